@@ -1,0 +1,124 @@
+"""The ``magfilter`` command line: a thin layer over the library.
+
+Bad input ends with one line on stderr naming the file, the field and the
+problem, and exit status 2; no traceback, no output file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .data import MagfilterError
+
+
+def _simulate(args: argparse.Namespace) -> None:
+    from .io import write_shot
+    from .layouts import load_layout
+    from .scenario import load_scenario, simulate
+
+    sc = load_scenario(args.scenario)
+    coils = load_layout(args.layout) if args.layout else None
+    shot = simulate(sc, coils, args.noise, args.seed)
+    if args.layout:
+        shot.attrs["layout"] = Path(args.layout).stem
+    write_shot(shot, args.out)
+    print(f"{args.out}: {shot.n_samples} samples x {len(shot.coils)} coils, "
+          f"scenario {sc.name}, layout {shot.attrs['layout']}, noise {shot.attrs['noise']:g}")
+
+
+def _track(args: argparse.Namespace) -> None:
+    from .estimators import run_method
+    from .io import read_shot, write_track
+
+    shot = read_shot(args.shot)
+    track = run_method(shot, args.method, args.config, progress=not args.quiet)
+    write_track(track, args.out)
+    ok = track.valid
+    print(f"{args.out}: method {args.method}, {int(ok.sum())} of {ok.size} samples valid")
+
+
+def _info(args: argparse.Namespace) -> None:
+    from .io import is_track_file, read_shot, read_track
+    from .report import describe_shot, describe_track
+
+    for path in args.files:
+        if is_track_file(path):
+            print(describe_track(read_track(path)))
+        else:
+            print(describe_shot(read_shot(path)))
+
+
+def _demo(args: argparse.Namespace) -> None:
+    from .demo import run_demo
+
+    run_demo(Path(args.out), progress=not args.quiet)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .estimators import METHODS
+
+    p = argparse.ArgumentParser(prog="magfilter", description="Track a magnetised projectile "
+                                "from the voltages it induces in fixed induction coils.")
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("simulate", help="simulate a shot from a scenario TOML")
+    s.add_argument("scenario", help="scenario file or built-in name")
+    s.add_argument("--out", required=True, help="shot file to write (.h5)")
+    s.add_argument("--layout", help="layout name (six, eight, ten, twelve) or TOML file")
+    s.add_argument("--noise", type=float, help="noise level, fraction of the largest peak-to-peak")
+    s.add_argument("--seed", type=int, help="random seed of the noise")
+    s.set_defaults(func=_simulate)
+    t = sub.add_parser("track", help="estimate the projectile's track from a shot")
+    t.add_argument("shot")
+    t.add_argument("--method", required=True, choices=sorted(METHODS))
+    t.add_argument("--out", required=True, help="track file to write (.h5)")
+    t.add_argument("--config", help="TOML config ([model] q_accel, q_dipole, ...)")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=_track)
+    i = sub.add_parser("info", help="summarise shot or track files")
+    i.add_argument("files", nargs="+")
+    i.set_defaults(func=_info)
+    d = sub.add_parser("demo", help="simulate the default shot, track it, report")
+    d.add_argument("--out", default="magfilter-demo", help="output folder (default magfilter-demo)")
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(func=_demo)
+    return p
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    warnings.showwarning = _show_warning
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for name in ("out",):
+        out = getattr(args, name, None)
+        if out and args.command != "demo":
+            folder = Path(out).parent
+            if not folder.is_dir():
+                print(f"magfilter: {out}: output folder {str(folder)!r} does not exist", file=sys.stderr)
+                return 2
+    try:
+        with np.errstate(all="ignore"):
+            args.func(args)
+    except MagfilterError as e:
+        print(f"magfilter: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("magfilter: interrupted; no output written", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

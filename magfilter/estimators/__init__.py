@@ -1,0 +1,42 @@
+"""Estimators: one file each, one interface ``track(shot, config, progress) -> Track``."""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+from ..data import Shot, Track
+from .common import load_config
+
+METHODS = {
+    "pointwise": "pointwise",
+    "twosample": "twosample",
+    "polynomial": "polynomial",
+    "ukf": "ukf",
+    "rts": "ukf",
+    "graph": "graph",
+    "fixedlag": "graph",
+}
+"""Command-line method name -> module in this package."""
+
+
+def run_method(shot: Shot, method: str, config: str | Path | dict | None = None,
+               progress: bool = False) -> Track:
+    """Track a shot with a named method.
+
+    Parameters
+    ----------
+    shot : Shot
+    method : str
+        One of :data:`METHODS`.
+    config : path, dict or None
+        A TOML config file, or a dict of overrides (``{"model": {"q_accel": ...}}``).
+    progress : bool
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
+    cfg = load_config(config) if not isinstance(config, dict) else load_config(overrides=config)
+    mod = importlib.import_module(f".{METHODS[method]}", __name__)
+    if METHODS[method] != method:
+        return mod.track(shot, cfg, progress, method=method)
+    return mod.track(shot, cfg, progress)

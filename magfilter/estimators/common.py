@@ -1,0 +1,150 @@
+"""What every estimator shares: configuration, track assembly, local
+derivatives, and parallel per-sample work with a progress bar."""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from ..angles import finish_track
+from ..config import check_keys, read_toml
+from ..data import MagfilterError, Shot, Track
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "model": {"q_accel": 1e2, "q_dipole": 1e8, "estimate_noise": False},
+    "seed": {"min_channels": 6, "max_position_std": 0.005, "snr": 20.0, "min_relative_signal": 0.02,
+             "far_field_correction": True, "workers": 2,
+             "nm_maxiter": 4000, "chunk": 64, "derivative_half_width": 3},
+    "ukf": {"alpha": 1.0, "beta": 2.0, "kappa": 0.0, "gate": 6.0, "init_window": 8,
+            "divergence_window": 50, "backend": "fast"},
+    "graph": {"robust": "huber", "huber_k": 3.0, "max_iterations": 30, "calibrate": False,
+              "lag": 0.0005},
+}
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:
+    """Defaults, updated from a TOML config file and then from ``overrides``.
+
+    The file's tables are ``[model]`` (``q_accel`` m^2/s^3, ``q_dipole``
+    A^2 m^4/s^3), ``[seed]`` (the AFRL baselines), ``[ukf]`` and ``[graph]``;
+    keys it omits keep the defaults; unknown keys are an error.
+    """
+    cfg = {k: dict(v) for k, v in DEFAULTS.items()}
+    doc = read_toml(path) if path else {}
+    src = str(path)
+    check_keys(doc, {k: dict for k in DEFAULTS}, src, "")
+    for layer in (doc, overrides or {}):
+        for table, vals in layer.items():
+            allowed = {k: (float if type(v) in (int, float) else type(v)) for k, v in DEFAULTS[table].items()}
+            check_keys(vals, allowed, src, table)
+            cfg[table].update(vals)
+    for key in ("q_accel", "q_dipole"):
+        if not cfg["model"][key] > 0 and cfg["model"][key] != 0:
+            raise MagfilterError(src, f"model.{key}", "must not be negative")
+    return cfg
+
+
+def make_track(shot: Shot, method: str, state: np.ndarray, cov: np.ndarray, valid: np.ndarray,
+               info: dict | None = None) -> Track:
+    """Assemble a contract track: angles, their std and the target-plane events."""
+    state = np.array(state, float)
+    cov = np.array(cov, float)
+    valid = np.asarray(valid, bool) & np.all(np.isfinite(state), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
+    tr = Track(shot.time.copy(), state, cov, valid, method, shot.source, info=dict(info or {}))
+    planes = {"entry": shot.entry_x, "exit": shot.exit_x}
+    return finish_track(tr, shot.nose_sign, planes)
+
+
+def local_derivative(t: np.ndarray, y: np.ndarray, var: np.ndarray, ok: np.ndarray,
+                     half: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Derivative of a sampled sequence by a local quadratic fit.
+
+    At each sample, a polynomial (quadratic with 5 or more valid neighbours
+    within ``half`` samples, else linear with 2 or more) is fitted to the valid
+    samples of the window; its slope at the sample is the derivative, and its
+    variance follows from the per-sample covariances, taken as independent.
+
+    Parameters
+    ----------
+    t : (N,) array
+    y : (N, D) array
+    var : (N, D, D) array
+        Covariance of each sample.
+    ok : (N,) bool array
+
+    Returns
+    -------
+    dy : (N, D) array
+    dvar : (N, D, D) array
+    defined : (N,) bool array
+    """
+    n, d = y.shape
+    dy = np.full((n, d), np.nan)
+    dvar = np.full((n, d, d), np.nan)
+    defined = np.zeros(n, bool)
+    for k in np.flatnonzero(ok):
+        lo, hi = max(0, k - half), min(n, k + half + 1)
+        idx = np.arange(lo, hi)[ok[lo:hi]]
+        if idx.size < 2:
+            continue
+        deg = 2 if idx.size >= 5 else 1
+        tau = t[idx] - t[k]
+        a = np.vander(tau / (np.ptp(tau) or 1.0), deg + 1, increasing=True)
+        coef = np.linalg.pinv(a)[1] / (np.ptp(tau) or 1.0)
+        dy[k] = coef @ y[idx]
+        dvar[k] = np.einsum("j,jab->ab", coef ** 2, var[idx])
+        defined[k] = True
+    return dy, dvar, defined
+
+
+def _chunks(index: np.ndarray, size: int) -> list[np.ndarray]:
+    """Split sample indices into runs of consecutive samples, at most ``size`` long."""
+    if index.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(index) > 1) + 1
+    runs = np.split(index, breaks)
+    out = []
+    for r in runs:
+        out.extend(r[i:i + size] for i in range(0, r.size, size))
+    return out
+
+
+def run_chunks(fn: Callable[[np.ndarray], Any], index: np.ndarray, size: int, workers: int,
+               progress: bool, desc: str) -> list[tuple[np.ndarray, Any]]:
+    """Run ``fn`` on runs of consecutive sample indices, on ``workers``
+    processes, with a progress bar counting samples.
+
+    ``fn`` must be picklable (a module-level function or a partial of one).
+    """
+    chunks = _chunks(np.asarray(index), size)
+    workers = max(1, min(int(workers), os.cpu_count() or 1, len(chunks) or 1))
+    bar = tqdm(total=int(sum(c.size for c in chunks)), desc=desc, unit="sample",
+               disable=not progress, leave=False)
+    out: list[tuple[np.ndarray, Any]] = []
+    try:
+        if workers == 1:
+            for c in chunks:
+                out.append((c, fn(c)))
+                bar.update(c.size)
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                futs = [(c, pool.submit(fn, c)) for c in chunks]
+                for c, fu in futs:
+                    out.append((c, fu.result()))
+                    bar.update(c.size)
+    finally:
+        bar.close()
+    return out
+
+
+def block_covariance(blocks: Sequence[tuple[slice, np.ndarray]], n: int) -> np.ndarray:
+    """(N, 12, 12) covariance from diagonal blocks ``(slice, (N, k, k) array)``."""
+    cov = np.zeros((n, 12, 12))
+    for sl, b in blocks:
+        cov[:, sl, sl] = b
+    return cov

@@ -1,0 +1,266 @@
+"""The AFRL report's preferred method: a 6-parameter fit per sample to the
+integrated field.
+
+1. Integrate each coil's voltage (trapezoid) to the field along its axis,
+   after removing the DC offset estimated from the pre-trigger samples
+   (:func:`magfilter.preprocess.integrate_flux`).
+2. At every sample, fit position ``p`` and moment ``m`` to the C field values:
+   Nelder-Mead first (scipy's, the report's ``fminsearch``), then
+   Levenberg-Marquardt from its result (the report's ``nlinfit``), keeping the
+   one with the lower sum of squares.  Each sample starts from the previous
+   one; the first of a run starts from a grid search along the array in which
+   ``m`` is solved linearly for each candidate ``p``.
+3. Velocity and dipole rate come from a local quadratic derivative of the
+   fitted sequence; the covariance of ``(p, m)`` is ``(J^T W J)^-1`` from the LM
+   Jacobian with ``W`` the integrated-noise variance, scaled by the reduced
+   chi-square where that exceeds one.
+
+Samples where the fit is not determined are ``valid = False``: fewer than
+``min_channels`` usable channels, no signal above ``snr`` times the integrated
+noise or
+below ``min_relative_signal`` of the shot's strongest field, a fitted position outside the array's bounding box grown by half its
+size, or a position standard deviation above ``max_position_std``.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares, minimize
+
+from ..data import Shot, Track
+from ..physics import coil_flux_density, flux_density_jacobian, flux_kernel
+from ..preprocess import analyse_channels, integrate_flux
+from .common import block_covariance, load_config, local_derivative, make_track, run_chunks
+
+NAME = "pointwise"
+
+
+@dataclass
+class _Problem:
+    flux: np.ndarray
+    sigma: np.ndarray
+    usable: np.ndarray
+    position: np.ndarray
+    axis: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    pscale: float
+    mscale: float
+    maxiter: int
+
+
+def _residual(theta: np.ndarray, pb: _Problem, k: int, cols: np.ndarray, out: np.ndarray) -> np.ndarray:
+    p = theta[:3] * pb.pscale
+    m = theta[3:] * pb.mscale
+    flux_kernel(p, m, pb.position, pb.axis, out)
+    return (out[cols] - pb.flux[k, cols]) / pb.sigma[k, cols]
+
+
+def _jac(theta: np.ndarray, pb: _Problem, k: int, cols: np.ndarray) -> np.ndarray:
+    p = theta[None, :3] * pb.pscale
+    m = theta[None, 3:] * pb.mscale
+    j = flux_density_jacobian(p, m, pb.position[cols], pb.axis[cols])[0]
+    return j * np.r_[[pb.pscale] * 3, [pb.mscale] * 3][None] / pb.sigma[k, cols][:, None]
+
+
+def _grid_start(pb: _Problem, k: int, cols: np.ndarray) -> np.ndarray:
+    """Best grid position with the moment solved by weighted linear least squares."""
+    ext = 0.4 * (pb.hi[0] - pb.lo[0])
+    gx = np.linspace(pb.lo[0] - ext, pb.hi[0] + ext, 31)
+    gy = np.linspace(pb.lo[1], pb.hi[1], 5)
+    gz = np.linspace(pb.lo[2], pb.hi[2], 5)
+    cand = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), -1).reshape(-1, 3)
+    w = 1.0 / pb.sigma[k, cols]
+    best, best_cost = None, np.inf
+    for p in cand:
+        a = flux_density_jacobian(p[None], np.zeros((1, 3)), pb.position[cols], pb.axis[cols])[0, :, 3:]
+        aw = a * w[:, None]
+        bw = pb.flux[k, cols] * w
+        m, *_ = np.linalg.lstsq(aw, bw, rcond=None)
+        cost = np.sum((aw @ m - bw) ** 2)
+        if cost < best_cost:
+            best, best_cost = np.r_[p / pb.pscale, m / pb.mscale], cost
+    return best
+
+
+def _fit_one(pb: _Problem, k: int, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """NM then LM from ``x0`` (scaled); the lower sum of squares wins.
+
+    Returns scaled parameters, their (6, 6) covariance in SI, the sum of
+    squares (whitened), and which won (1 = NM, 2 = LM, as in the report).
+    """
+    cols = np.flatnonzero(pb.usable[k])
+    buf = np.empty(pb.position.shape[0])
+    f = lambda th: float(np.sum(_residual(th, pb, k, cols, buf) ** 2))  # noqa: E731
+    step = np.r_[[0.005] * 3, [0.02] * 3]
+    simplex = np.vstack([x0, x0 + np.diag(step)])
+    fatol = 1e-8 * max(f(x0), cols.size)
+    nm = minimize(f, x0, method="Nelder-Mead",
+                  options={"initial_simplex": simplex, "xatol": 1e-6, "fatol": fatol,
+                           "maxiter": pb.maxiter, "maxfev": 2 * pb.maxiter})
+    cand = [(float(nm.fun), nm.x, 1)]
+    try:
+        lm = least_squares(lambda th: _residual(th, pb, k, cols, buf).copy(), nm.x,
+                           jac=lambda th: _jac(th, pb, k, cols), method="lm", xtol=1e-12, ftol=1e-12)
+        cand.append((float(2 * lm.cost), lm.x, 2))
+    except (ValueError, np.linalg.LinAlgError):
+        pass
+    cost, x, which = min(cand, key=lambda c: c[0])
+    j = _jac(x, pb, k, cols)
+    scale = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
+    dof = max(cols.size - 6, 1)
+    try:
+        # scaled by the reduced chi-square where the model does not fit to the noise
+        cov_scaled = np.linalg.inv(j.T @ j) * max(1.0, cost / dof)
+    except np.linalg.LinAlgError:
+        cov_scaled = np.full((6, 6), np.inf)
+    return x, cov_scaled * np.outer(scale, scale), cost, which
+
+
+def _fit_run(index: np.ndarray, pb: _Problem, starts: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fit a run of consecutive samples, each warm-started from the previous
+    (or from ``starts[k]``, SI units, where given and finite)."""
+    x = np.full((index.size, 6), np.nan)
+    cov = np.full((index.size, 6, 6), np.nan)
+    cost = np.full(index.size, np.nan)
+    which = np.zeros(index.size, int)
+    prev = None
+    unit = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
+    with np.errstate(all="ignore"):
+        for i, k in enumerate(index):
+            if starts is not None and np.all(np.isfinite(starts[k])):
+                prev = starts[k] / unit
+            x0 = _grid_start(pb, k, np.flatnonzero(pb.usable[k])) if prev is None else prev
+            xi, ci, fi, wi = _fit_one(pb, k, x0)
+            dof = max(int(pb.usable[k].sum()) - 6, 1)
+            if prev is not None and fi > 25.0 * dof:
+                # lost track: restart from the grid and keep the better
+                xg, cg, fg, wg = _fit_one(pb, k, _grid_start(pb, k, np.flatnonzero(pb.usable[k])))
+                if fg < fi:
+                    xi, ci, fi, wi = xg, cg, fg, wg
+            x[i], cov[i], cost[i], which[i] = xi * unit, ci, fi, wi
+            prev = xi
+    return x, cov, cost, which
+
+
+def _far_field(shot: Shot, pm: np.ndarray, cov: np.ndarray, fit_idx: np.ndarray, max_std: float,
+               n_early: int = 40) -> np.ndarray:
+    """Field along each coil axis at the first sample, from the earliest fits
+    extrapolated back along a straight line at constant moment.
+
+    Integration takes the field as zero at the record's start; a projectile
+    3.5 m from the nearest coil still gives about 1e-3 of the peak field
+    there, which biases every fit by a fraction of a millimetre.  This
+    estimate removes the bias in a second pass.
+    """
+    with np.errstate(invalid="ignore"):
+        pstd = np.sqrt(np.max(np.einsum("nii->ni", cov[fit_idx, :3, :3]), axis=1))
+    ok = fit_idx[np.all(np.isfinite(pm[fit_idx]), axis=1) & (pstd < max_std)][:n_early]
+    if ok.size < 3:
+        return np.zeros(len(shot.coils))
+    t = shot.time[ok] - shot.time[0]
+    a = np.vander(t, 2)
+    coef, *_ = np.linalg.lstsq(a, pm[ok, :3], rcond=None)
+    p0 = coef[1]
+    m0 = np.median(pm[ok, 3:], axis=0)
+    return coil_flux_density(p0[None], m0[None], shot.coils.position, shot.coils.axis)[0]
+
+
+def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """Per-sample (p, m) fits and their covariances.
+
+    Returns
+    -------
+    pm : (N, 6) array
+        Fitted position (m) and moment (A m^2); NaN where not fitted.
+    cov : (N, 6, 6) array
+    valid : (N,) bool array
+    info : dict
+        ``nm_selected``, ``lm_selected`` counts, ``channels_masked``, ``offsets``...
+    """
+    cfg = load_config(overrides=config) if config is None or "seed" not in config else config
+    sc = cfg["seed"]
+    ch = analyse_channels(shot)
+    flux, var = integrate_flux(shot, ch)
+    sigma = np.sqrt(var)
+    usable = np.isfinite(shot.voltage)
+    snr = np.nanmax(np.where(usable, np.abs(flux) / sigma, 0.0), axis=1)
+    enough = usable.sum(axis=1) >= sc["min_channels"]
+    strength = np.nanmax(np.where(usable, np.abs(flux), 0.0), axis=1)
+    strong = strength > sc["min_relative_signal"] * np.nanmax(strength)
+    fit_idx = np.flatnonzero(enough & (snr > sc["snr"]) & strong)
+    pos = shot.coils.position
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    span = hi - lo
+    mscale = 1.0
+    pb = _Problem(flux, sigma, usable, np.ascontiguousarray(pos), np.ascontiguousarray(shot.coils.axis),
+                  lo + 0.1 * span, hi - 0.1 * span, 0.1, mscale, int(sc["nm_maxiter"]))
+    n = shot.n_samples
+    pm = np.full((n, 6), np.nan)
+    cov = np.full((n, 6, 6), np.nan)
+    cost = np.full(n, np.nan)
+    which = np.zeros(n, int)
+    if fit_idx.size:
+        # moment scale from a first fit at the strongest sample
+        kmax = int(fit_idx[np.argmax(snr[fit_idx])])
+        x0 = _grid_start(pb, kmax, np.flatnonzero(usable[kmax]))
+        pb.mscale = max(float(np.linalg.norm(x0[3:])), 1e-12)
+        passes = [None]
+        if sc["far_field_correction"]:
+            passes.append("refit")
+        b0 = np.zeros(len(shot.coils))
+        for pas in passes:
+            starts = None
+            if pas == "refit":
+                b0 = _far_field(shot, pm, cov, fit_idx, sc["max_position_std"])
+                pb.flux = flux + b0[None]
+                starts = pm.copy()
+            results = run_chunks(functools.partial(_fit_run, pb=pb, starts=starts), fit_idx,
+                                 int(sc["chunk"]), int(sc["workers"]), progress,
+                                 "pointwise fit" + (" (far-field refit)" if pas else ""))
+            for idx, (x, c, f, w) in results:
+                pm[idx], cov[idx], cost[idx], which[idx] = x, c, f, w
+    grow_lo, grow_hi = lo - 0.5 * span, hi + 0.5 * span
+    with np.errstate(invalid="ignore"):
+        pstd = np.sqrt(np.einsum("nii->ni", cov[:, :3, :3]))
+        valid = (np.all(np.isfinite(pm), axis=1) & enough
+                 & np.all((pm[:, :3] >= grow_lo) & (pm[:, :3] <= grow_hi), axis=1)
+                 & (np.max(pstd, axis=1) < sc["max_position_std"]))
+    masked = [shot.coils.name[c] for c in np.flatnonzero(~usable.all(axis=0))]
+    if masked:
+        warnings.warn(f"{shot.source}: channels with missing samples were left out of those samples' "
+                      f"fits: {', '.join(masked)}", stacklevel=2)
+    info = {"nm_selected": int((which == 1).sum()), "lm_selected": int((which == 2).sum()),
+            "fitted_samples": int(fit_idx.size), "channels_with_gaps": ",".join(masked),
+            "pretrigger_samples": ch.n_pretrigger, "far_field_b0_max": float(np.max(np.abs(b0))), "median_cost": float(np.nanmedian(cost)) if fit_idx.size else np.nan}
+    return pm, cov, valid, info
+
+
+def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Track:
+    """Run the pointwise baseline on a shot.
+
+    Parameters
+    ----------
+    shot : Shot
+    config : dict, optional
+        As :func:`magfilter.estimators.common.load_config` returns.
+    progress : bool
+        Show a progress bar.
+    """
+    cfg = config or load_config()
+    pm, cov6, ok, info = fit_pointwise(shot, cfg, progress)
+    half = int(cfg["seed"]["derivative_half_width"])
+    dp, dpv, okp = local_derivative(shot.time, pm[:, :3], cov6[:, :3, :3], ok, half)
+    dm, dmv, okm = local_derivative(shot.time, pm[:, 3:], cov6[:, 3:, 3:], ok, half)
+    n = shot.n_samples
+    state = np.concatenate([pm[:, :3], dp, pm[:, 3:], dm], axis=1)
+    cov = block_covariance([(slice(3, 6), dpv), (slice(9, 12), dmv)], n)
+    idx = np.r_[0:3, 6:9]
+    cov[:, idx[:, None], idx[None, :]] = cov6
+    return make_track(shot, NAME, state, cov, ok & okp & okm, info)

@@ -1,0 +1,108 @@
+"""Coil-array layouts: TOML files of triaxial sensors or individual coils.
+
+A layout file::
+
+    name = "eight"
+    description = "..."
+    [box]                      # observation volume, centred on the origin, m
+    length = 1.0               # along x
+    height = 0.5               # along y
+    width = 0.5                # along z
+    [coil]                     # constants shared by every coil
+    turns = 500
+    area = 2.0e-4              # m^2
+    gain = 1.0
+    [[sensor]]                 # a triaxial sensor: coils along x, y, z
+    position = [-0.5, -0.25, -0.25]
+    [[channel]]                # or single coils (any axis, own constants)
+    name = "s0x"
+    position = [...]
+    axis = [1, 0, 0]
+    polarity = -1              # wired backwards: the record's sign is flipped
+
+Sensor coils are named ``s<i>x``, ``s<i>y``, ``s<i>z``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .config import check_keys, read_toml, resolve, vector
+from .data import CoilArray, MagfilterError
+
+BUILTIN_LAYOUTS = ("six", "eight", "ten", "twelve")
+
+_COIL_KEYS = {"turns": float, "area": float, "gain": float}
+
+
+def load_layout(name_or_path: str | Path) -> CoilArray:
+    """Load a built-in layout by name or a user TOML layout file.
+
+    Returns
+    -------
+    CoilArray
+        With ``gain`` including each channel's polarity.
+    """
+    path = resolve(name_or_path, "layouts")
+    src = str(path)
+    doc = read_toml(path)
+    check_keys(doc, {"name": str, "description": str, "box": dict, "coil": dict,
+                     "sensor": list, "channel": list}, src, "")
+    if "box" in doc:
+        check_keys(doc["box"], {"length": float, "height": float, "width": float}, src, "box")
+    shared = doc.get("coil", {})
+    check_keys(shared, _COIL_KEYS, src, "coil")
+    pos, ax, tu, ar, ga, se, nm = [], [], [], [], [], [], []
+
+    def const(tab: dict, key: str, where: str) -> float:
+        if key in tab:
+            return float(tab[key])
+        if key in shared:
+            return float(shared[key])
+        if key == "gain":
+            return 1.0
+        raise MagfilterError(src, f"{where}.{key}", "is required (here or in [coil])")
+
+    for i, s in enumerate(doc.get("sensor", [])):
+        where = f"sensor[{i}]"
+        check_keys(s, {"position": list, **_COIL_KEYS}, src, where, required=("position",))
+        p = vector(s["position"], src, f"{where}.position")
+        for j, a in enumerate("xyz"):
+            pos.append(p)
+            ax.append(np.eye(3)[j])
+            tu.append(const(s, "turns", where))
+            ar.append(const(s, "area", where))
+            ga.append(const(s, "gain", where))
+            se.append(i)
+            nm.append(f"s{i}{a}")
+    base = len(doc.get("sensor", []))
+    for i, ch in enumerate(doc.get("channel", [])):
+        where = f"channel[{i}]"
+        check_keys(ch, {"name": str, "position": list, "axis": list, "sensor": int,
+                        "polarity": int, **_COIL_KEYS}, src, where, required=("position", "axis"))
+        a = np.array(vector(ch["axis"], src, f"{where}.axis"))
+        if not np.linalg.norm(a) > 0:
+            raise MagfilterError(src, f"{where}.axis", "must be non-zero")
+        pol = ch.get("polarity", 1)
+        if pol not in (1, -1):
+            raise MagfilterError(src, f"{where}.polarity", "must be +1 or -1")
+        pos.append(vector(ch["position"], src, f"{where}.position"))
+        ax.append(a / np.linalg.norm(a))
+        tu.append(const(ch, "turns", where))
+        ar.append(const(ch, "area", where))
+        ga.append(pol * const(ch, "gain", where))
+        se.append(ch.get("sensor", base + i))
+        nm.append(ch.get("name", f"c{base + i:02d}"))
+    if not pos:
+        raise MagfilterError(src, "sensor", "the layout has no sensor and no channel")
+    return CoilArray.create(np.array(pos), np.array(ax), tu, ar, ga, np.array(se, dtype=np.int64), nm,
+                            source=src)
+
+
+def layout_box(name_or_path: str | Path) -> tuple[float, float, float] | None:
+    """The ``[box]`` size (length, height, width) of a layout, m, if it has one."""
+    doc = read_toml(resolve(name_or_path, "layouts"))
+    b = doc.get("box")
+    return None if b is None else (float(b["length"]), float(b["height"]), float(b["width"]))

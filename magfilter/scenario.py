@@ -1,0 +1,285 @@
+"""Scenarios: TOML descriptions of a shot, turned into an exact truth 12-state
+and simulated coil voltages.
+
+A scenario file::
+
+    name = "sand_target"
+    description = "..."
+    layout = "ten"              # built-in name or a layout file (relative to this file)
+    sample_rate = 100e3         # Hz
+    duration = 0.02             # s, from t = 0
+    noise = 0.001               # default noise level (fraction of max peak-to-peak)
+    seed = 1
+    nose_sign = 1
+    [target]                    # optional: the sand bed between two planes
+    entry_x = -0.45             # m
+    exit_x = 0.45
+    drag = 0.47                 # 1/m: ds/dt = -drag s^2 between the planes
+    [trajectory]
+    start = [-3.8, 0.0, 0.0]    # position at t = 0, m
+    velocity = [760, 0, 0]      # m/s at t = 0; the straight line's direction
+    [[trajectory.wiggle]]       # p += amplitude sin(2 pi frequency t + phase)
+    amplitude = [0, 0.01, 0]    # m
+    frequency = 150             # Hz
+    phase = 0                   # deg
+    [moment]
+    magnitude = 2.0             # A m^2
+    [[moment.tilt]]             # tilt of the nose from +x, deg: a sum of terms
+    kind = "sine"               # constant | linear | sine | logistic | depth
+    amplitude = 5
+    frequency = 400
+    [[moment.roll]]             # plane of the tilt, deg from +y toward +z
+    kind = "constant"
+    value = 90
+
+The nose axis is ``u = (cos tilt, sin tilt cos roll, sin tilt sin roll)`` and
+``m = nose_sign * magnitude * u``.  Every term has an analytic time
+derivative, so the truth dipole rate is exact.
+
+Terms: ``constant`` (value), ``linear`` (rate deg/s, t0), ``sine`` (amplitude,
+frequency, phase, growth 1/s: amplitude e^(growth t)), ``logistic`` (start,
+end, t0, width: a smooth step), ``depth`` (value reached at the exit plane,
+growing as the square of the penetration depth, held after exit).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import check_keys, read_toml, resolve, vector
+from .data import CoilArray, MagfilterError, Shot
+from .layouts import load_layout
+from .physics import coil_voltages
+
+_TERM_KEYS = {"kind": str, "value": float, "rate": float, "t0": float, "amplitude": float,
+              "frequency": float, "phase": float, "growth": float, "start": float, "end": float,
+              "width": float}
+_TERM_KINDS = {"constant": ("value",), "linear": ("rate",), "sine": ("amplitude", "frequency"),
+               "logistic": ("start", "end", "t0", "width"), "depth": ("value",)}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A parsed, validated scenario (see the module docstring)."""
+
+    name: str
+    source: str
+    layout: str
+    sample_rate: float
+    duration: float
+    noise: float
+    seed: int
+    nose_sign: float
+    start: np.ndarray
+    velocity: np.ndarray
+    wiggles: tuple
+    magnitude: float
+    tilt: tuple
+    roll: tuple
+    entry_x: float | None = None
+    exit_x: float | None = None
+    drag: float = 0.0
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Read and validate a scenario file (or a built-in scenario name)."""
+    path = resolve(name_or_path, "scenarios")
+    src = str(path)
+    d = read_toml(path)
+    check_keys(d, {"name": str, "description": str, "layout": str, "sample_rate": float,
+                   "duration": float, "noise": float, "seed": int, "nose_sign": int,
+                   "target": dict, "trajectory": dict, "moment": dict}, src, "",
+               required=("sample_rate", "duration", "trajectory", "moment"))
+    for key in ("sample_rate", "duration"):
+        if not d[key] > 0:
+            raise MagfilterError(src, key, f"must be positive, got {d[key]}")
+    if d.get("noise", 0.0) < 0:
+        raise MagfilterError(src, "noise", "must not be negative")
+    if d.get("nose_sign", 1) not in (1, -1):
+        raise MagfilterError(src, "nose_sign", "must be +1 or -1")
+    n = d["sample_rate"] * d["duration"]
+    if n < 10 or n > 5e7:
+        raise MagfilterError(src, "sample_rate", f"sample_rate * duration gives {n:.0f} samples "
+                                                 "(10 to 5e7 allowed)")
+    tr = d["trajectory"]
+    check_keys(tr, {"start": list, "velocity": list, "wiggle": list}, src, "trajectory",
+               required=("start", "velocity"))
+    v0 = np.array(vector(tr["velocity"], src, "trajectory.velocity"))
+    if not np.linalg.norm(v0) > 0:
+        raise MagfilterError(src, "trajectory.velocity", "must be non-zero")
+    wig = []
+    for i, w in enumerate(tr.get("wiggle", [])):
+        check_keys(w, {"amplitude": list, "frequency": float, "phase": float}, src,
+                   f"trajectory.wiggle[{i}]", required=("amplitude", "frequency"))
+        wig.append((np.array(vector(w["amplitude"], src, f"trajectory.wiggle[{i}].amplitude")),
+                    float(w["frequency"]), np.radians(w.get("phase", 0.0))))
+    mo = d["moment"]
+    check_keys(mo, {"magnitude": float, "tilt": list, "roll": list}, src, "moment",
+               required=("magnitude",))
+    if not mo["magnitude"] > 0:
+        raise MagfilterError(src, "moment.magnitude", "must be positive")
+
+    def terms(key: str) -> tuple:
+        out = []
+        for i, t in enumerate(mo.get(key, [])):
+            where = f"moment.{key}[{i}]"
+            check_keys(t, _TERM_KEYS, src, where, required=("kind",))
+            if t["kind"] not in _TERM_KINDS:
+                raise MagfilterError(src, f"{where}.kind", f"unknown kind {t['kind']!r} "
+                                                           f"(known: {', '.join(_TERM_KINDS)})")
+            for req in _TERM_KINDS[t["kind"]]:
+                if req not in t:
+                    raise MagfilterError(src, f"{where}.{req}", f"is required for kind {t['kind']!r}")
+            if t["kind"] == "logistic" and not t["width"] > 0:
+                raise MagfilterError(src, f"{where}.width", "must be positive")
+            out.append(dict(t))
+        return tuple(out)
+
+    tg = d.get("target")
+    entry = exit_ = None
+    drag = 0.0
+    if tg is not None:
+        check_keys(tg, {"entry_x": float, "exit_x": float, "drag": float}, src, "target",
+                   required=("entry_x", "exit_x"))
+        entry, exit_, drag = float(tg["entry_x"]), float(tg["exit_x"]), float(tg.get("drag", 0.0))
+        if not exit_ > entry:
+            raise MagfilterError(src, "target.exit_x", "must be greater than entry_x")
+        if drag < 0:
+            raise MagfilterError(src, "target.drag", "must not be negative")
+        if drag > 0 and not v0[0] > 0:
+            raise MagfilterError(src, "trajectory.velocity", "must point toward +x with a target")
+    layout = d.get("layout", "eight")
+    lp = Path(layout)
+    if lp.suffix == ".toml" and not lp.is_absolute():
+        layout = str(path.parent / lp)
+    return Scenario(d.get("name", path.stem), src, layout, float(d["sample_rate"]), float(d["duration"]),
+                    float(d.get("noise", 0.0)), int(d.get("seed", 0)), float(d.get("nose_sign", 1)),
+                    np.array(vector(tr["start"], src, "trajectory.start")), v0, tuple(wig),
+                    float(mo["magnitude"]), terms("tilt"), terms("roll"), entry, exit_, drag)
+
+
+def _along_track(sc: Scenario, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance along the straight line and speed: constant, then quadratic drag
+    between the target planes, then constant again."""
+    s0 = float(np.linalg.norm(sc.velocity))
+    e = sc.velocity / s0
+    if sc.entry_x is None or sc.drag == 0.0:
+        return s0 * t, np.full_like(t, s0)
+    d_in = (sc.entry_x - sc.start[0]) / e[0]
+    length = (sc.exit_x - sc.entry_x) / e[0]
+    t_in = d_in / s0
+    k = sc.drag
+    tau_out = np.expm1(k * length) / (k * s0)
+    s_out = s0 * np.exp(-k * length)
+    tau = t - t_in
+    inside = (tau > 0) & (tau <= tau_out)
+    after = tau > tau_out
+    dist = np.where(tau <= 0, s0 * t, 0.0)
+    speed = np.where(tau <= 0, s0, 0.0)
+    ti = np.where(inside, tau, 0.0)
+    dist = np.where(inside, d_in + np.log1p(k * s0 * ti) / k, dist)
+    speed = np.where(inside, s0 / (1.0 + k * s0 * ti), speed)
+    dist = np.where(after, d_in + length + s_out * (tau - tau_out), dist)
+    speed = np.where(after, s_out, speed)
+    return dist, speed
+
+
+def _terms(terms: tuple, t: np.ndarray, x: np.ndarray, vx: np.ndarray,
+           sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Sum of angle terms (deg) and its time derivative (deg/s)."""
+    val = np.zeros_like(t)
+    rate = np.zeros_like(t)
+    for term in terms:
+        kind = term["kind"]
+        if kind == "constant":
+            val += term["value"]
+        elif kind == "linear":
+            val += term["rate"] * (t - term.get("t0", 0.0))
+            rate += term["rate"]
+        elif kind == "sine":
+            w = 2 * np.pi * term["frequency"]
+            ph = np.radians(term.get("phase", 0.0))
+            g = term.get("growth", 0.0)
+            env = term["amplitude"] * np.exp(g * t)
+            val += env * np.sin(w * t + ph)
+            rate += env * (g * np.sin(w * t + ph) + w * np.cos(w * t + ph))
+        elif kind == "logistic":
+            z = (t - term["t0"]) / term["width"]
+            sig = 0.5 * (1.0 + np.tanh(0.5 * z))
+            span = term["end"] - term["start"]
+            val += term["start"] + span * sig
+            rate += span * sig * (1.0 - sig) / term["width"]
+        elif kind == "depth":
+            if sc.entry_x is None:
+                raise MagfilterError(sc.source, "moment", "a 'depth' term needs a [target]")
+            span = sc.exit_x - sc.entry_x
+            xi = (x - sc.entry_x) / span
+            inside = (xi > 0) & (xi < 1)
+            val += term["value"] * np.clip(xi, 0.0, 1.0) ** 2
+            rate += np.where(inside, 2.0 * term["value"] * xi * vx / span, 0.0)
+    return val, rate
+
+
+def truth_state(sc: Scenario, t: np.ndarray) -> np.ndarray:
+    """The exact 12-state of a scenario at times ``t``.
+
+    Returns
+    -------
+    (N, 12) array
+    """
+    t = np.asarray(t, float)
+    dist, speed = _along_track(sc, t)
+    e = sc.velocity / np.linalg.norm(sc.velocity)
+    pos = sc.start + dist[:, None] * e
+    vel = speed[:, None] * e
+    for amp, f, ph in sc.wiggles:
+        w = 2 * np.pi * f
+        pos = pos + amp * np.sin(w * t + ph)[:, None]
+        vel = vel + amp * (w * np.cos(w * t + ph))[:, None]
+    tilt, tilt_rate = (np.radians(a) for a in _terms(sc.tilt, t, pos[:, 0], vel[:, 0], sc))
+    roll, roll_rate = (np.radians(a) for a in _terms(sc.roll, t, pos[:, 0], vel[:, 0], sc))
+    ct, st, cr, sr = np.cos(tilt), np.sin(tilt), np.cos(roll), np.sin(roll)
+    u = np.stack([ct, st * cr, st * sr], axis=1)
+    du = np.stack([-st * tilt_rate,
+                   ct * cr * tilt_rate - st * sr * roll_rate,
+                   ct * sr * tilt_rate + st * cr * roll_rate], axis=1)
+    k = sc.nose_sign * sc.magnitude
+    return np.concatenate([pos, vel, k * u, k * du], axis=1)
+
+
+def simulate(sc: Scenario, coils: CoilArray | None = None, noise: float | None = None,
+             seed: int | None = None) -> Shot:
+    """Simulate a shot: exact truth, clean voltages, and white Gaussian noise of
+    standard deviation ``noise * max_c(peak-to-peak of V_c)`` on every channel.
+
+    Parameters
+    ----------
+    sc : Scenario
+    coils : CoilArray, optional
+        Overrides the scenario's layout.
+    noise : float, optional
+        Overrides the scenario's noise level.
+    seed : int, optional
+        Overrides the scenario's seed.
+    """
+    coils = load_layout(sc.layout) if coils is None else coils
+    noise = sc.noise if noise is None else float(noise)
+    if noise < 0:
+        raise MagfilterError("--noise", "", "must not be negative")
+    seed = sc.seed if seed is None else int(seed)
+    n = int(round(sc.sample_rate * sc.duration))
+    t = np.arange(n) / sc.sample_rate
+    truth = truth_state(sc, t)
+    dmin = np.min(np.linalg.norm(truth[:, None, :3] - coils.position[None], axis=2))
+    if dmin < 1e-3:
+        raise MagfilterError(sc.source, "trajectory", f"passes within {dmin * 1e3:.2f} mm of a coil")
+    clean = coil_voltages(truth, coils.position, coils.axis, coils.sensitivity)
+    std = noise * float(np.max(np.ptp(clean, axis=0)))
+    rng = np.random.default_rng(seed)
+    volt = clean + std * rng.standard_normal(clean.shape) if std > 0 else clean
+    attrs = {"scenario": sc.name, "layout": Path(sc.layout).stem, "noise": noise, "seed": seed}
+    return Shot(t, volt, coils, sc.nose_sign, sc.entry_x, sc.exit_x,
+                np.full(len(coils), std) if std > 0 else None, truth, source=sc.name, attrs=attrs)
