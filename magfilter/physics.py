@@ -220,46 +220,62 @@ def voltage_jacobian(state: np.ndarray, position: np.ndarray, axis: np.ndarray,
 # Compiled kernels: the same equations, one loop, no temporaries.
 
 
-@njit(cache=True, fastmath=False)
-def voltages_kernel(states: np.ndarray, position: np.ndarray, axis: np.ndarray,
+_JIT = dict(cache=True, fastmath=True, error_model="numpy")
+"""Kernels may reassociate sums (fastmath) and never check for division by
+zero (error_model numpy): this lets LLVM vectorise the loop over coils."""
+
+
+@njit(**_JIT)
+def voltages_kernel(states: np.ndarray, position_t: np.ndarray, axis_t: np.ndarray,
                     sensitivity: np.ndarray, out: np.ndarray) -> None:
-    """Compiled :func:`coil_voltages`: writes the (N, C) voltages into ``out``."""
+    """Compiled :func:`coil_voltages`.
+
+    Parameters
+    ----------
+    states : (N, 12) array
+    position_t, axis_t : (3, C) C-contiguous arrays
+        Coil centres and axes, transposed (one row per component) so that
+        the loop over coils runs over contiguous memory.
+    sensitivity : (C,) array
+    out : (N, C) array
+        Receives the voltages, V.
+    """
     n = states.shape[0]
-    c = position.shape[0]
+    c = position_t.shape[1]
     for i in range(n):
         px, py, pz = states[i, 0], states[i, 1], states[i, 2]
         vx, vy, vz = states[i, 3], states[i, 4], states[i, 5]
         mx, my, mz = states[i, 6], states[i, 7], states[i, 8]
         nx, ny, nz = states[i, 9], states[i, 10], states[i, 11]
+        mv = mx * vx + my * vy + mz * vz
         for k in range(c):
-            dx = position[k, 0] - px
-            dy = position[k, 1] - py
-            dz = position[k, 2] - pz
-            ax, ay, az = axis[k, 0], axis[k, 1], axis[k, 2]
+            dx = position_t[0, k] - px
+            dy = position_t[1, k] - py
+            dz = position_t[2, k] - pz
+            ax, ay, az = axis_t[0, k], axis_t[1, k], axis_t[2, k]
             r2 = dx * dx + dy * dy + dz * dz
             ir2 = 1.0 / r2
             ir3 = ir2 / np.sqrt(r2)
             ir5 = ir3 * ir2
-            ir7 = ir5 * ir2
             al = ax * dx + ay * dy + az * dz
             be = mx * dx + my * dy + mz * dz
             ga = vx * dx + vy * dy + vz * dz
             de = nx * dx + ny * dy + nz * dz
             av = ax * vx + ay * vy + az * vz
             am = ax * mx + ay * my + az * mz
-            mv = mx * vx + my * vy + mz * vz
             amd = ax * nx + ay * ny + az * nz
-            t1 = 3.0 * (av * be + al * mv + am * ga) * ir5 - 15.0 * al * ga * be * ir7
+            t1 = 3.0 * (av * be + al * mv + am * ga) * ir5 - 15.0 * al * ga * be * ir5 * ir2
             t2 = 3.0 * al * de * ir5 - amd * ir3
             out[i, k] = K_MU0 * sensitivity[k] * (t1 - t2)
 
 
-@njit(cache=True, fastmath=False)
-def jacobian_kernel(states: np.ndarray, position: np.ndarray, axis: np.ndarray,
+@njit(**_JIT)
+def jacobian_kernel(states: np.ndarray, position_t: np.ndarray, axis_t: np.ndarray,
                     sensitivity: np.ndarray, out: np.ndarray) -> None:
-    """Compiled :func:`voltage_jacobian`: writes the (N, C, 12) Jacobian into ``out``."""
+    """Compiled :func:`voltage_jacobian`: writes the (N, C, 12) Jacobian into
+    ``out``; arguments as :func:`voltages_kernel`."""
     n = states.shape[0]
-    c = position.shape[0]
+    c = position_t.shape[1]
     d = np.empty(3)
     a = np.empty(3)
     for i in range(n):
@@ -269,8 +285,8 @@ def jacobian_kernel(states: np.ndarray, position: np.ndarray, axis: np.ndarray,
         md = states[i, 9:12]
         for k in range(c):
             for j in range(3):
-                d[j] = position[k, j] - p[j]
-                a[j] = axis[k, j]
+                d[j] = position_t[j, k] - p[j]
+                a[j] = axis_t[j, k]
             r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
             ir2 = 1.0 / r2
             ir3 = ir2 / np.sqrt(r2)
@@ -303,7 +319,8 @@ def voltages_fast(states: np.ndarray, position: np.ndarray, axis: np.ndarray,
     """Compiled coil voltages, (N, 12) states -> (N, C) volts."""
     states = np.ascontiguousarray(np.atleast_2d(states), dtype=float)
     out = np.empty((states.shape[0], position.shape[0]))
-    voltages_kernel(states, position, axis, sensitivity, out)
+    voltages_kernel(states, np.ascontiguousarray(np.asarray(position, float).T),
+                    np.ascontiguousarray(np.asarray(axis, float).T), np.asarray(sensitivity, float), out)
     return out
 
 
@@ -312,11 +329,12 @@ def jacobian_fast(states: np.ndarray, position: np.ndarray, axis: np.ndarray,
     """Compiled voltage Jacobian, (N, 12) states -> (N, C, 12)."""
     states = np.ascontiguousarray(np.atleast_2d(states), dtype=float)
     out = np.empty((states.shape[0], position.shape[0], 12))
-    jacobian_kernel(states, position, axis, sensitivity, out)
+    jacobian_kernel(states, np.ascontiguousarray(np.asarray(position, float).T),
+                    np.ascontiguousarray(np.asarray(axis, float).T), np.asarray(sensitivity, float), out)
     return out
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def flux_kernel(position_dipole: np.ndarray, moment: np.ndarray, position: np.ndarray,
                 axis: np.ndarray, out: np.ndarray) -> None:
     """Compiled :func:`coil_flux_density` for one dipole: writes (C,) teslas into ``out``."""

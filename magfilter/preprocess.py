@@ -144,7 +144,8 @@ def integrate_flux(shot: Shot, ch: Channels, b0: np.ndarray | None = None) -> tu
     -------
     flux : (N, C) array, T
     var : (N, C) array, T^2
-        Variance of the integrated white noise (a random walk from the start).
+        Variance of the integrated white noise (a random walk from the start)
+        plus that of the offset estimate's error integrated to a ramp.
     """
     v = bridge_nans(shot.voltage, shot.time, shot.source) - ch.offset
     dt = np.diff(shot.time)
@@ -153,5 +154,7 @@ def integrate_flux(shot: Shot, ch: Channels, b0: np.ndarray | None = None) -> tu
     if b0 is not None:
         flux = flux + np.asarray(b0, float)[None]
     steps = np.maximum(np.concatenate([[0.0], np.cumsum(dt ** 2)]), np.median(dt) ** 2)
-    var = steps[:, None] * (ch.noise / shot.coils.sensitivity)[None] ** 2
+    # the offset estimate's own error integrates to a ramp
+    elapsed2 = (shot.time - shot.time[0]) ** 2 / max(ch.n_pretrigger, 1)
+    var = (steps + elapsed2)[:, None] * (ch.noise / shot.coils.sensitivity)[None] ** 2
     return flux, var

@@ -264,3 +264,125 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     idx = np.r_[0:3, 6:9]
     cov[:, idx[:, None], idx[None, :]] = cov6
     return make_track(shot, NAME, state, cov, ok & okp & okm, info)
+
+
+def _line_fit(t: np.ndarray, y: np.ndarray, var: np.ndarray, t0: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted straight line per component: value and slope at ``t0`` with
+    their variances, inflated by the reduced chi-square where above one."""
+    a = np.vander(t - t0, 2, increasing=True)
+    val, slope, vv, vs = (np.zeros(y.shape[1]) for _ in range(4))
+    for j in range(y.shape[1]):
+        w = 1.0 / var[:, j]
+        ata = a.T @ (a * w[:, None])
+        cinv = np.linalg.inv(ata)
+        coef = cinv @ (a.T @ (w * y[:, j]))
+        chi2 = float(np.sum(w * (a @ coef - y[:, j]) ** 2)) / max(y.shape[0] - 2, 1)
+        cinv = cinv * max(1.0, chi2)
+        val[j], slope[j], vv[j], vs[j] = coef[0], coef[1], cinv[0, 0], cinv[1, 1]
+    return val, slope, vv, vs
+
+
+def _spread(a: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
+    out = np.full((n,) + a.shape[1:], np.nan)
+    out[idx] = a
+    return out
+
+
+def initial_state(shot: Shot, config: dict | None = None, window: int = 8, stride: int = 32,
+                  inflate: float = 4.0) -> tuple[int, np.ndarray, np.ndarray, dict]:
+    """Initial 12-state for the filters, from pointwise fits once the signal rises.
+
+    From the trigger on, every ``stride``-th sample is fitted cold until a fit
+    is determined (position std below ``max_position_std``, inside the grown
+    box), and bisection finds the first determined sample; then ``window``
+    consecutive samples are fitted warm (twice: the second time with the
+    far-field integration constant removed), and a straight
+    line through their positions and moments gives position, velocity, moment
+    and dipole rate at the next sample ``k0``.  The covariance is the line
+    fit's, times ``inflate``.  The filter starts at ``k0``, so no sample's
+    voltage is used twice.
+
+    Returns
+    -------
+    k0 : int
+        First sample the filter processes.
+    x0 : (12,) array
+        State at ``time[k0]``.
+    p0 : (12, 12) array
+    info : dict
+        ``init_sample``, ``init_fits``.
+
+    Raises
+    ------
+    MagfilterError
+        When no sample of the shot gives a determined fit.
+    """
+    from ..data import MagfilterError
+
+    cfg = config or load_config()
+    sc = cfg["seed"]
+    ch = analyse_channels(shot)
+    flux, var = integrate_flux(shot, ch)
+    usable = np.isfinite(shot.voltage)
+    pos = shot.coils.position
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    span = hi - lo
+    pb = _Problem(flux, np.sqrt(var), usable, np.ascontiguousarray(pos),
+                  np.ascontiguousarray(shot.coils.axis), lo + 0.1 * span, hi - 0.1 * span, 0.1, 1.0,
+                  int(sc["nm_maxiter"]))
+    n = shot.n_samples
+    unit = np.r_[[0.1] * 3, [1.0] * 3]
+    fits = 0
+
+    def determined(k: int) -> np.ndarray | None:
+        nonlocal fits
+        if usable[k].sum() < sc["min_channels"]:
+            return None
+        x, c, _, _ = _fit_one(pb, k, _grid_start(pb, k, np.flatnonzero(usable[k])))
+        fits += 1
+        p = x[:3] * pb.pscale
+        with np.errstate(invalid="ignore"):
+            good = (np.max(np.sqrt(np.diag(c)[:3])) < sc["max_position_std"]
+                    and np.all(p >= lo - 0.5 * span) and np.all(p <= hi + 0.5 * span))
+        return x if good else None
+
+    # coarse steps from the trigger, then bisection back to the first determined sample
+    start = None
+    prev = max(ch.trigger, 0)
+    for k in range(prev, n - window - 1, stride):
+        x = determined(k)
+        if x is not None:
+            start = (k, x)
+            break
+        prev = k
+    if start is None:
+        raise MagfilterError(shot.source, "voltage", "no sample gives a determined position fit: "
+                                                     "the projectile never comes close enough to the coils")
+    lo_k, hi_k = prev, start[0]
+    while hi_k - lo_k > 1:
+        mid = (lo_k + hi_k) // 2
+        x = determined(mid)
+        if x is None:
+            lo_k = mid
+        else:
+            hi_k, start = mid, (mid, x)
+    k, x = start
+    idx = np.arange(k, k + window)
+    seeds = np.full((n, 6), np.nan)
+    seeds[k] = x * unit
+    pm, cov6 = _fit_run(idx, pb, starts=seeds)[:2]
+    # remove the far-field integration constant and refit
+    pb.flux = flux + _far_field(shot, np.where(np.arange(n)[:, None] >= k, np.nan, 0.0) + _spread(pm, idx, n),
+                                _spread(cov6, idx, n), idx, np.inf)[None]
+    seeds[idx] = pm
+    pm, cov6 = _fit_run(idx, pb, starts=seeds)[:2]
+    fits += 2 * window
+    k0 = k + window
+    t = shot.time[idx]
+    var6 = np.einsum("nii->ni", cov6)
+    p0, v0, pvar, vvar = _line_fit(t, pm[:, :3], var6[:, :3], shot.time[k0])
+    m0, md0, mvar, mdvar = _line_fit(t, pm[:, 3:], var6[:, 3:], shot.time[k0])
+    x0 = np.r_[p0, v0, m0, md0]
+    p_init = np.diag(np.r_[pvar, vvar, mvar, mdvar]) * inflate
+    return k0, x0, p_init, {"init_sample": int(k0), "init_fits": int(fits)}
