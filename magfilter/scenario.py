@@ -283,3 +283,24 @@ def simulate(sc: Scenario, coils: CoilArray | None = None, noise: float | None =
     attrs = {"scenario": sc.name, "layout": Path(sc.layout).stem, "noise": noise, "seed": seed}
     return Shot(t, volt, coils, sc.nose_sign, sc.entry_x, sc.exit_x,
                 np.full(len(coils), std) if std > 0 else None, truth, source=sc.name, attrs=attrs)
+
+
+def simulate_process_model(coils: CoilArray, times: np.ndarray, x0: np.ndarray, p0: np.ndarray,
+                           q_accel: float, q_dipole: float, noise_std: float, seed: int = 0) -> Shot:
+    """A shot drawn from the filters' own model: the initial state from
+    ``N(x0, p0)``, then ``x_{k+1} = F x_k + w_k`` with ``w_k ~ N(0, Q_k)``, and
+    voltages with white noise of ``noise_std`` volts (for consistency tests).
+    """
+    from .models import process_noise, transition
+
+    rng = np.random.default_rng(seed)
+    n = times.size
+    x = np.empty((n, 12))
+    x[0] = rng.multivariate_normal(x0, p0)
+    for k in range(1, n):
+        dt = times[k] - times[k - 1]
+        x[k] = transition(dt) @ x[k - 1] + rng.multivariate_normal(np.zeros(12), process_noise(dt, q_accel, q_dipole))
+    clean = coil_voltages(x, coils.position, coils.axis, coils.sensitivity)
+    volt = clean + noise_std * rng.standard_normal(clean.shape)
+    return Shot(np.asarray(times, float), volt, coils, 1.0, None, None, np.full(len(coils), noise_std), x,
+                source=f"process-model-{seed}", attrs={"scenario": "process_model", "seed": seed})

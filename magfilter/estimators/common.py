@@ -16,10 +16,10 @@ from ..config import check_keys, read_toml
 from ..data import MagfilterError, Shot, Track
 
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "model": {"q_accel": 1e2, "q_dipole": 1e8, "estimate_noise": False},
-    "seed": {"min_channels": 6, "max_position_std": 0.005, "snr": 20.0, "min_relative_signal": 0.02,
+    "model": {"q_accel": 1e6, "q_dipole": 1e10, "estimate_noise": False},
+    "seed": {"min_channels": 6, "max_position_std": 0.02, "init_position_std": 0.003, "snr": 20.0, "min_relative_signal": 0.02,
              "far_field_correction": True, "workers": 2,
-             "nm_maxiter": 4000, "chunk": 64, "derivative_half_width": 3},
+             "chunk": 64, "derivative_half_width": 3},
     "ukf": {"alpha": 1.0, "beta": 2.0, "kappa": 0.0, "gate": 6.0, "init_window": 8,
             "divergence_window": 50, "backend": "fast"},
     "graph": {"robust": "huber", "huber_k": 3.0, "max_iterations": 30, "calibrate": False,

@@ -50,7 +50,6 @@ class _Problem:
     hi: np.ndarray
     pscale: float
     mscale: float
-    maxiter: int
 
 
 def _residual(theta: np.ndarray, pb: _Problem, k: int, cols: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -98,10 +97,11 @@ def _fit_one(pb: _Problem, k: int, x0: np.ndarray) -> tuple[np.ndarray, np.ndarr
     f = lambda th: float(np.sum(_residual(th, pb, k, cols, buf) ** 2))  # noqa: E731
     step = np.r_[[0.005] * 3, [0.02] * 3]
     simplex = np.vstack([x0, x0 + np.diag(step)])
-    fatol = 1e-8 * max(f(x0), cols.size)
+    # MATLAB fminsearch's defaults, as the report used: TolX = TolFun = 1e-4,
+    # at most 200 iterations and evaluations per parameter
     nm = minimize(f, x0, method="Nelder-Mead",
-                  options={"initial_simplex": simplex, "xatol": 1e-6, "fatol": fatol,
-                           "maxiter": pb.maxiter, "maxfev": 2 * pb.maxiter})
+                  options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-4,
+                           "maxiter": 200 * 6, "maxfev": 200 * 6})
     cand = [(float(nm.fun), nm.x, 1)]
     try:
         lm = least_squares(lambda th: _residual(th, pb, k, cols, buf).copy(), nm.x,
@@ -200,7 +200,7 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
     span = hi - lo
     mscale = 1.0
     pb = _Problem(flux, sigma, usable, np.ascontiguousarray(pos), np.ascontiguousarray(shot.coils.axis),
-                  lo + 0.1 * span, hi - 0.1 * span, 0.1, mscale, int(sc["nm_maxiter"]))
+                  lo + 0.1 * span, hi - 0.1 * span, 0.1, mscale)
     n = shot.n_samples
     pm = np.full((n, 6), np.nan)
     cov = np.full((n, 6, 6), np.nan)
@@ -294,8 +294,9 @@ def initial_state(shot: Shot, config: dict | None = None, window: int = 8, strid
     """Initial 12-state for the filters, from pointwise fits once the signal rises.
 
     From the trigger on, every ``stride``-th sample is fitted cold until a fit
-    is determined (position std below ``max_position_std``, inside the grown
-    box), and bisection finds the first determined sample; then ``window``
+    is good enough to start from (position std below ``init_position_std``,
+    inside the grown box; failing that, the best fit found if its std is below
+    ``max_position_std``), and bisection finds the first such sample; then ``window``
     consecutive samples are fitted warm (twice: the second time with the
     far-field integration constant removed), and a straight
     line through their positions and moments gives position, velocity, moment
@@ -329,13 +330,14 @@ def initial_state(shot: Shot, config: dict | None = None, window: int = 8, strid
     lo, hi = pos.min(axis=0), pos.max(axis=0)
     span = hi - lo
     pb = _Problem(flux, np.sqrt(var), usable, np.ascontiguousarray(pos),
-                  np.ascontiguousarray(shot.coils.axis), lo + 0.1 * span, hi - 0.1 * span, 0.1, 1.0,
-                  int(sc["nm_maxiter"]))
+                  np.ascontiguousarray(shot.coils.axis), lo + 0.1 * span, hi - 0.1 * span, 0.1, 1.0)
     n = shot.n_samples
     unit = np.r_[[0.1] * 3, [1.0] * 3]
     fits = 0
 
-    def determined(k: int) -> np.ndarray | None:
+    best: list = [np.inf, None, None]
+
+    def determined(k: int, limit: float) -> np.ndarray | None:
         nonlocal fits
         if usable[k].sum() < sc["min_channels"]:
             return None
@@ -343,26 +345,35 @@ def initial_state(shot: Shot, config: dict | None = None, window: int = 8, strid
         fits += 1
         p = x[:3] * pb.pscale
         with np.errstate(invalid="ignore"):
-            good = (np.max(np.sqrt(np.diag(c)[:3])) < sc["max_position_std"]
-                    and np.all(p >= lo - 0.5 * span) and np.all(p <= hi + 0.5 * span))
-        return x if good else None
+            std = float(np.max(np.sqrt(np.diag(c)[:3])))
+            inside = bool(np.all(p >= lo - 0.5 * span) and np.all(p <= hi + 0.5 * span))
+        if inside and std < best[0]:
+            best[:] = [std, k, x]
+        return x if (inside and std < limit) else None
 
-    # coarse steps from the trigger, then bisection back to the first determined sample
+    # coarse steps from the trigger, then bisection back to the first sample
+    # whose fit is good enough to start from (init_position_std); if none is,
+    # the best fit found, provided it is determined at all (max_position_std)
+    limit = sc["init_position_std"]
     start = None
     prev = max(ch.trigger, 0)
     for k in range(prev, n - window - 1, stride):
-        x = determined(k)
+        x = determined(k, limit)
         if x is not None:
             start = (k, x)
             break
         prev = k
+    if start is None and best[0] < sc["max_position_std"]:
+        limit = best[0] * 1.0001
+        start = (best[1], best[2])
+        prev = max(best[1] - stride, ch.trigger, 0)
     if start is None:
         raise MagfilterError(shot.source, "voltage", "no sample gives a determined position fit: "
                                                      "the projectile never comes close enough to the coils")
     lo_k, hi_k = prev, start[0]
     while hi_k - lo_k > 1:
         mid = (lo_k + hi_k) // 2
-        x = determined(mid)
+        x = determined(mid, limit)
         if x is None:
             lo_k = mid
         else:

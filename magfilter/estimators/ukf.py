@@ -118,23 +118,6 @@ def _chol_repair(p: np.ndarray, out: np.ndarray) -> int:
     return tries
 
 
-@njit(cache=True)
-def _solve_chol(lo: np.ndarray, b: np.ndarray, m: int) -> None:
-    """Solve (L L^T) X^T = B^T in place for the rows of ``b`` (k, m) over the
-    leading m x m block of ``lo``."""
-    for r in range(b.shape[0]):
-        for i in range(m):
-            s = b[r, i]
-            for k in range(i):
-                s -= lo[i, k] * b[r, k]
-            b[r, i] = s / lo[i, i]
-        for i in range(m - 1, -1, -1):
-            s = b[r, i]
-            for k in range(i + 1, m):
-                s -= lo[k, i] * b[r, k]
-            b[r, i] = s / lo[i, i]
-
-
 @njit(cache=True, fastmath=True, error_model="numpy")
 def _run(x0, p0, dts, z, zmask, q_accel, q_dipole, scale, position_t, axis_t, sens, wm, wc, spread, gate,
          xs, ps, xpr, ppr, nis, nused, loglik, rejected, repairs):
@@ -163,7 +146,6 @@ def _run(x0, p0, dts, z, zmask, q_accel, q_dipole, scale, position_t, axis_t, se
     ls = np.empty((nc, nc))
     use = np.empty(nc, np.int64)
     y = np.empty(nc)
-    kg = np.empty((n_s, nc))
     fm = np.eye(n_s)
     qm = np.zeros((n_s, n_s))
     sq = math.sqrt(spread)
@@ -245,11 +227,16 @@ def _run(x0, p0, dts, z, zmask, q_accel, q_dipole, scale, position_t, axis_t, se
             xs[k] = x
             ps[k] = p
             continue
-        pxz = xw.T @ np.ascontiguousarray(hu[:, :m])
-        for r in range(n_s):
-            for a in range(m):
-                kg[r, a] = pxz[r, a]
-        _solve_chol(ls, kg[:, :m], m)
+        # with S = L L^T and B = L^-1 Pxz^T:  K y = B^T (L^-1 y),  K S K^T = B^T B
+        bt = np.ascontiguousarray(hu[:, :m]).T @ xw
+        for i in range(m):
+            for kk in range(i):
+                f = ls[i, kk]
+                for r in range(n_s):
+                    bt[i, r] -= f * bt[kk, r]
+            f = 1.0 / ls[i, i]
+            for r in range(n_s):
+                bt[i, r] *= f
         w = y[:m].copy()
         for i in range(m):
             s_ = w[i]
@@ -263,10 +250,8 @@ def _run(x0, p0, dts, z, zmask, q_accel, q_dipole, scale, position_t, axis_t, se
             logdet += 2.0 * math.log(ls[i, i])
         nis[k] = val
         loglik[k] = -0.5 * (val + logdet + m * math.log(2.0 * math.pi))
-        km = np.ascontiguousarray(kg[:, :m])
-        x = x + km @ y[:m]
-        # P - K S K^T = P - K Pxz^T
-        p = p - km @ pxz.T
+        x = x + bt.T @ w
+        p = p - bt.T @ bt
         p = 0.5 * (p + p.T)
         xs[k] = x
         ps[k] = p
@@ -416,8 +401,11 @@ def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: floa
 
 
 def divergence_flags(run: FilterRun, window: int, prob: float = 0.999) -> np.ndarray:
-    """Samples where the windowed mean NIS lies outside its two-sided
-    chi-square bounds (at probability ``prob``): a diverging filter.
+    """Samples where the windowed NIS sum exceeds its chi-square bound (at
+    probability ``prob``): innovations larger than the filter expects, a
+    diverging filter.  (NIS below its bound means a conservative filter, for
+    example a process noise larger than the shot needs; that is reported as
+    ``mean_nis_per_channel``, not flagged.)
 
     Returns
     -------
@@ -432,18 +420,17 @@ def divergence_flags(run: FilterRun, window: int, prob: float = 0.999) -> np.nda
     cs_n = np.convolve(np.where(ok, nis, 0.0), np.ones(window), "same")
     cs_d = np.convolve(np.where(ok, dof, 0.0), np.ones(window), "same")
     hi = chi2.ppf(prob, np.maximum(cs_d, 1))
-    lo = chi2.ppf(1 - prob, np.maximum(cs_d, 1))
     full = np.convolve(ok.astype(float), np.ones(window), "same") >= window
-    flags = full & ((cs_n > hi) | (cs_n < lo))
-    return flags
+    return full & (cs_n > hi)
 
 
 def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: bool = False) -> tuple[float, float, dict]:
     """Maximum innovation likelihood for ``(q_accel, q_dipole)``.
 
-    A Nelder-Mead search over ``log10 q`` of the filter's total
-    log-likelihood (a sum over samples of ``log N(y; 0, S)``), started from the
-    configured values.  Each evaluation is one fast filter pass.
+    A Nelder-Mead search over ``log10 q`` of the filter's log-likelihood
+    (a sum of ``log N(y; 0, S)`` over the samples where some channel exceeds
+    20 noise deviations), started from the configured values.  Each
+    evaluation is one fast filter pass.
     """
     from scipy.optimize import minimize
     from tqdm import tqdm
@@ -451,10 +438,14 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: boo
     u = cfg["ukf"]
     bar = tqdm(desc="estimating q", unit="pass", disable=not progress, leave=False)
 
+    # only samples where the projectile is seen: the long flight far from the
+    # array says little about the motion inside it and would pull q down
+    seen = np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1)) > 20.0
+
     def negll(lq: np.ndarray) -> float:
         bar.update(1)
         r = run_filter(shot, 10 ** lq[0], 10 ** lq[1], init, ch, u["alpha"], u["beta"], u["kappa"], u["gate"])
-        ll = np.nansum(r.loglik)
+        ll = np.nansum(r.loglik[seen])
         # a rejected channel removes its term: penalise so the gate cannot buy likelihood
         ll -= 0.5 * u["gate"] ** 2 * float(r.rejected.sum())
         return -ll if np.isfinite(ll) else 1e300

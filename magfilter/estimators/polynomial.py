@@ -1,0 +1,115 @@
+"""The AFRL report's whole-shot model: x, y, z, mx, my, mz each a 4th-order
+polynomial of time (30 parameters), fitted to all integrated-field samples
+by chi-square minimisation.
+
+The fit window is every sample where the field is determined (the
+pointwise method's signal criteria).  Time is normalised to ``tau = (t - tc) / T``
+over the window.  The fit starts from the pointwise seed (a straight line at
+the seed's velocity and dipole rate) and runs scipy's trust-region
+least squares with the analytic Jacobian.  The field at the record's start is
+taken from the seed line extrapolated back (as in the pointwise method).
+
+Chi-square here treats the integrated noise as independent between samples;
+it is a random walk, so the covariance ``(J^T W J)^-1`` is scaled by the
+reduced chi-square where that exceeds one, and mapped to each sample's state
+(position and moment from the polynomials, velocity and dipole rate from
+their derivatives).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..data import Shot, Track
+from ..physics import coil_flux_density, flux_density_jacobian
+from ..preprocess import analyse_channels, integrate_flux
+from .common import load_config, make_track
+from .pointwise import initial_state
+
+NAME = "polynomial"
+DEGREE = 4
+
+
+def _basis(tau: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 5) powers of tau and (N, 5) their time derivatives."""
+    pw = np.vander(tau, DEGREE + 1, increasing=True)
+    d = np.zeros_like(pw)
+    d[:, 1:] = pw[:, :-1] * np.arange(1, DEGREE + 1) / scale
+    return pw, d
+
+
+def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Track:
+    """Fit the whole-shot polynomial model."""
+    cfg = config or load_config()
+    sc = cfg["seed"]
+    ch = analyse_channels(shot)
+    k0, x0, _, info = initial_state(shot, cfg)
+    t_seed = shot.time[k0]
+    p_start = x0[:3] + x0[3:6] * (shot.time[0] - t_seed)
+    b0 = coil_flux_density(p_start[None], x0[6:9][None], shot.coils.position, shot.coils.axis)[0]
+    flux, var = integrate_flux(shot, ch, b0=b0 if sc["far_field_correction"] else None)
+    usable = np.isfinite(shot.voltage)
+    strength = np.nanmax(np.where(usable, np.abs(flux), 0.0), axis=1)
+    snr = np.nanmax(np.where(usable, np.abs(flux) / np.sqrt(var), 0.0), axis=1)
+    enough = usable.sum(axis=1) >= sc["min_channels"]
+    win = np.flatnonzero(enough & (snr > sc["snr"]) & (strength > sc["min_relative_signal"] * np.nanmax(strength)))
+    win = np.arange(win[0], win[-1] + 1)
+    t = shot.time[win]
+    tc, half = 0.5 * (t[0] + t[-1]), 0.5 * (t[-1] - t[0])
+    pw, dpw = _basis((t - tc) / half, half)
+    w = 1.0 / np.sqrt(var[win])
+    ok = usable[win]
+    pos, axis = shot.coils.position, shot.coils.axis
+
+    # initial coefficients: the seed's straight line in p and m
+    coef0 = np.zeros((DEGREE + 1, 6))
+    for j, (val, rate) in enumerate(zip(np.r_[x0[:3], x0[6:9]], np.r_[x0[3:6], x0[9:12]])):
+        coef0[0, j] = val + rate * (tc - t_seed)
+        coef0[1, j] = rate * half
+    cscale = np.abs(coef0).max(axis=0) + np.r_[[0.1] * 3, [1.0] * 3]
+
+    def unpack(c: np.ndarray) -> np.ndarray:
+        return c.reshape(DEGREE + 1, 6) * cscale
+
+    def resid(c: np.ndarray) -> np.ndarray:
+        pm = pw @ unpack(c)
+        f = coil_flux_density(pm[:, :3], pm[:, 3:], pos, axis)
+        return ((f - flux[win]) * w)[ok]
+
+    def jac(c: np.ndarray) -> np.ndarray:
+        pm = pw @ unpack(c)
+        j = flux_density_jacobian(pm[:, :3], pm[:, 3:], pos, axis) * w[:, :, None]   # (N, C, 6)
+        full = j[:, :, None, :] * pw[:, None, :, None] * cscale[None, None, None, :]  # (N, C, 5, 6)
+        return full[ok].reshape(-1, (DEGREE + 1) * 6)
+
+    res = least_squares(resid, (coef0 / cscale).ravel(), jac=jac, method="trf", x_scale="jac",
+                        max_nfev=200, verbose=2 if progress else 0)
+    coef = unpack(res.x)
+    dof = max(res.fun.size - coef.size, 1)
+    chi2 = float(2 * res.cost)
+    jj = jac(res.x)
+    try:
+        ccov = np.linalg.inv(jj.T @ jj) * max(1.0, chi2 / dof)
+    except np.linalg.LinAlgError:
+        ccov = np.full((coef.size, coef.size), np.inf)
+    cs = np.tile(cscale, DEGREE + 1)
+    ccov = ccov * np.outer(cs, cs)
+
+    n = shot.n_samples
+    state = np.full((n, 12), np.nan)
+    cov = np.full((n, 12, 12), np.nan)
+    pm, dpm = pw @ coef, dpw @ coef
+    state[win] = np.concatenate([pm[:, :3], dpm[:, :3], pm[:, 3:], dpm[:, 3:]], axis=1)
+    # state = A(t) vec(coef), vec row-major over (power, component)
+    a = np.zeros((win.size, 12, coef.size))
+    for j, col in enumerate((0, 1, 2, 6, 7, 8)):
+        for d in range(DEGREE + 1):
+            a[:, col, d * 6 + j] = pw[:, d]
+            a[:, col + 3, d * 6 + j] = dpw[:, d]
+    cov[win] = np.einsum("nip,pq,njq->nij", a, ccov, a)
+    valid = np.zeros(n, bool)
+    valid[win] = True
+    info.update({"fit_samples": int(win.size), "chi2": chi2, "dof": int(dof), "nfev": int(res.nfev),
+                 "success": bool(res.success)})
+    return make_track(shot, NAME, state, cov, valid, info)

@@ -1,0 +1,170 @@
+"""The AFRL report's 12-parameter method: position, velocity, moment and dipole
+rate fitted at every sample to the raw voltages of two consecutive samples.
+
+At sample k the parameters are the state ``x`` at ``t_k``; the model predicts
+the voltages at ``t_k`` from ``x`` and at ``t_{k+1}`` from ``F(dt) x`` (constant
+velocity and dipole rate over the step).  The 2C whitened residuals are
+minimised by Nelder-Mead (scipy), then Levenberg-Marquardt from its result,
+keeping the lower sum of squares, as the report did.  Each sample starts from
+the previous sample's solution propagated by ``F``; the first of a run starts
+from the pointwise grid search for ``(p, m)`` on the integrated field, with
+``(v, mdot)`` then solved linearly (the voltages are linear in them for fixed
+``p, m``).  The covariance is ``(J^T J)^-1`` of the whitened LM Jacobian,
+scaled by the reduced chi-square where that exceeds one.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares, minimize
+
+from ..data import Shot, Track
+from ..models import state_scale, transition
+from ..physics import jacobian_kernel, voltages_kernel
+from ..preprocess import analyse_channels, integrate_flux
+from . import pointwise
+from .common import load_config, make_track, run_chunks
+
+NAME = "twosample"
+
+
+@dataclass
+class _Problem:
+    z: np.ndarray          # (N, C) whitened voltages
+    usable: np.ndarray     # (N, C)
+    time: np.ndarray
+    position_t: np.ndarray
+    axis_t: np.ndarray
+    sens: np.ndarray       # whitened sensitivity
+    seed: pointwise._Problem
+
+
+def _model(x: np.ndarray, pb: _Problem, k: int) -> tuple[np.ndarray, np.ndarray]:
+    f = transition(pb.time[k + 1] - pb.time[k])
+    states = np.vstack([x, f @ x])
+    out = np.empty((2, pb.sens.size))
+    voltages_kernel(states, pb.position_t, pb.axis_t, pb.sens, out)
+    return out, f
+
+
+def _residual(u: np.ndarray, scale: np.ndarray, pb: _Problem, k: int) -> np.ndarray:
+    v, _ = _model(u * scale, pb, k)
+    use = pb.usable[k:k + 2]
+    return (v - pb.z[k:k + 2])[use]
+
+
+def _jac(u: np.ndarray, scale: np.ndarray, pb: _Problem, k: int) -> np.ndarray:
+    x = u * scale
+    f = transition(pb.time[k + 1] - pb.time[k])
+    states = np.vstack([x, f @ x])
+    j = np.empty((2, pb.sens.size, 12))
+    jacobian_kernel(states, pb.position_t, pb.axis_t, pb.sens, j)
+    j[1] = j[1] @ f
+    use = pb.usable[k:k + 2]
+    return j[use] * scale[None]
+
+
+def _cold_start(pb: _Problem, k: int) -> np.ndarray:
+    """(p, m) from the integrated-field grid search and fit, then (v, mdot)
+    by linear least squares on the two samples' voltages."""
+    sp = pb.seed
+    cols = np.flatnonzero(sp.usable[k])
+    pm, _, _, _ = pointwise._fit_one(sp, k, pointwise._grid_start(sp, k, cols))
+    p, m = pm[:3] * sp.pscale, pm[3:] * sp.mscale
+    x = np.r_[p, 0, 0, 0, m, 0, 0, 0]
+    a = _jac(x, np.ones(12), pb, k)[:, np.r_[3:6, 9:12]]
+    b = -_residual(x, np.ones(12), pb, k)
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    x[3:6], x[9:12] = sol[:3], sol[3:]
+    return x
+
+
+def _fit_one(pb: _Problem, k: int, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int]:
+    scale = state_scale(x0)
+    u0 = x0 / scale
+    f = lambda u: float(np.sum(_residual(u, scale, pb, k) ** 2))  # noqa: E731
+    step = np.r_[[0.005] * 3, [0.02] * 3, [0.02] * 3, [0.05] * 3]
+    simplex = np.vstack([u0, u0 + np.diag(step)])
+    # MATLAB fminsearch's defaults, as the report used (see pointwise)
+    nm = minimize(f, u0, method="Nelder-Mead",
+                  options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-4,
+                           "maxiter": 200 * 12, "maxfev": 200 * 12})
+    cand = [(float(nm.fun), nm.x, 1)]
+    try:
+        lm = least_squares(lambda u: _residual(u, scale, pb, k), nm.x,
+                           jac=lambda u: _jac(u, scale, pb, k), method="lm", xtol=1e-12, ftol=1e-12)
+        cand.append((float(2 * lm.cost), lm.x, 2))
+    except (ValueError, np.linalg.LinAlgError):
+        pass
+    cost, u, which = min(cand, key=lambda c: c[0])
+    j = _jac(u, scale, pb, k)
+    dof = max(j.shape[0] - 12, 1)
+    try:
+        cov = np.linalg.inv(j.T @ j) * max(1.0, cost / dof) * np.outer(scale, scale)
+    except np.linalg.LinAlgError:
+        cov = np.full((12, 12), np.inf)
+    return u * scale, cov, cost, which
+
+
+def _fit_run(index: np.ndarray, pb: _Problem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    x = np.full((index.size, 12), np.nan)
+    cov = np.full((index.size, 12, 12), np.nan)
+    cost = np.full(index.size, np.nan)
+    which = np.zeros(index.size, int)
+    prev = None
+    with np.errstate(all="ignore"):
+        for i, k in enumerate(index):
+            x0 = _cold_start(pb, k) if prev is None else transition(pb.time[k] - pb.time[k - 1]) @ prev
+            xi, ci, fi, wi = _fit_one(pb, k, x0)
+            dof = max(int(pb.usable[k:k + 2].sum()) - 12, 1)
+            if prev is not None and fi > 25.0 * dof:
+                xg, cg, fg, wg = _fit_one(pb, k, _cold_start(pb, k))
+                if fg < fi:
+                    xi, ci, fi, wi = xg, cg, fg, wg
+            x[i], cov[i], cost[i], which[i] = xi, ci, fi, wi
+            prev = xi
+    return x, cov, cost, which
+
+
+def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Track:
+    """Run the two-sample 12-parameter baseline on a shot."""
+    cfg = config or load_config()
+    sc = cfg["seed"]
+    ch = analyse_channels(shot)
+    flux, var = integrate_flux(shot, ch)
+    z = (shot.voltage - ch.offset) / ch.noise
+    usable = np.isfinite(z)
+    coils = shot.coils
+    pos = coils.position
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    span = hi - lo
+    seed = pointwise._Problem(flux, np.sqrt(var), usable, np.ascontiguousarray(pos),
+                              np.ascontiguousarray(coils.axis), lo + 0.1 * span, hi - 0.1 * span, 0.1, 1.0)
+    pb = _Problem(np.where(usable, z, 0.0), usable, shot.time, np.ascontiguousarray(pos.T),
+                  np.ascontiguousarray(coils.axis.T), coils.sensitivity / ch.noise, seed)
+    strength = np.nanmax(np.where(usable, np.abs(flux), 0.0), axis=1)
+    snr = np.nanmax(np.where(usable, np.abs(flux) / np.sqrt(var), 0.0), axis=1)
+    enough = usable.sum(axis=1) >= sc["min_channels"]
+    cand = enough & (snr > sc["snr"]) & (strength > sc["min_relative_signal"] * np.nanmax(strength))
+    cand[-1] = False
+    fit_idx = np.flatnonzero(cand)
+    n = shot.n_samples
+    x = np.full((n, 12), np.nan)
+    cov = np.full((n, 12, 12), np.nan)
+    cost = np.full(n, np.nan)
+    which = np.zeros(n, int)
+    for idx, (xi, ci, fi, wi) in run_chunks(functools.partial(_fit_run, pb=pb), fit_idx, int(sc["chunk"]),
+                                            int(sc["workers"]), progress, "two-sample fit"):
+        x[idx], cov[idx], cost[idx], which[idx] = xi, ci, fi, wi
+    with np.errstate(invalid="ignore"):
+        pstd = np.sqrt(np.einsum("nii->ni", cov[:, :3, :3]))
+        valid = (np.all(np.isfinite(x), axis=1)
+                 & np.all((x[:, :3] >= lo - 0.5 * span) & (x[:, :3] <= hi + 0.5 * span), axis=1)
+                 & (np.max(pstd, axis=1) < sc["max_position_std"]))
+    info = {"nm_selected": int((which == 1).sum()), "lm_selected": int((which == 2).sum()),
+            "fitted_samples": int(fit_idx.size), "pretrigger_samples": ch.n_pretrigger,
+            "median_cost": float(np.nanmedian(cost)) if fit_idx.size else np.nan}
+    return make_track(shot, NAME, x, cov, valid, info)
