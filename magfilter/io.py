@@ -175,7 +175,18 @@ def read_shot(path: str | Path) -> Shot:
 
 
 def write_shot(shot: Shot, path: str | Path) -> None:
-    """Write a shot file (atomically)."""
+    """Write a shot file (atomically).
+
+    Raises
+    ------
+    ValueError
+        When the arrays do not fit together (nothing is written then).
+    """
+    n, c = np.shape(shot.voltage)
+    if np.shape(shot.time) != (n,) or len(shot.coils) != c:
+        raise ValueError(f"shot has time {np.shape(shot.time)}, voltage {(n, c)} and {len(shot.coils)} coils")
+    if shot.truth is not None and np.shape(shot.truth) != (n, 12):
+        raise ValueError(f"shot truth has shape {np.shape(shot.truth)}, expected {(n, 12)}")
     with atomic_h5(path) as f:
         f.attrs["format"] = "magfilter-shot"
         f.attrs["version"] = FORMAT_VERSION

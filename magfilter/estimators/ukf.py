@@ -392,7 +392,7 @@ def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: floa
         pp = run.p_prior[k + 1]
         scale = np.sqrt(np.abs(np.diag(pp))) + 1e-300
         ppn = pp / np.outer(scale, scale)
-        gain_t = np.linalg.solve(ppn, (f @ run.p[k]).T / scale[:, None]) / scale[:, None]
+        gain_t = np.linalg.solve(ppn, (f @ run.p[k]) / scale[:, None]) / scale[:, None]
         gain = gain_t.T
         xs[k] = run.x[k] + gain @ (xs[k + 1] - run.x_prior[k + 1])
         pk = run.p[k] + gain @ (ps[k + 1] - pp) @ gain.T
@@ -500,3 +500,142 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
         warnings.warn(f"{shot.source}: the filter's innovations left their chi-square bounds on "
                       f"{int(div.sum())} samples (flagged in the track's diverging_samples)", stacklevel=2)
     return make_track(shot, method, x, p, run.processed, info)
+
+
+@dataclass
+class Estimate:
+    """One causal estimate: state (12,), covariance (12, 12), and whether the
+    filter is running yet (False while it waits for the signal to rise)."""
+
+    time: float
+    state: np.ndarray
+    covariance: np.ndarray
+    valid: bool
+    nis: float = float("nan")
+    channels_used: int = 0
+
+
+class Tracker:
+    """Streaming UKF: feed samples as they arrive, get causal estimates.
+
+    The first ``pretrigger`` samples fix each channel's offset and noise
+    (unless ``noise_std`` is given).  Samples are buffered until the pointwise
+    seed can start the filter (:func:`magfilter.estimators.pointwise.initial_state`,
+    tried every ``retry`` samples once some channel exceeds ``start_level``
+    noise deviations); the buffer is then
+    filtered at once and every later sample costs one compiled update.
+
+    Parameters
+    ----------
+    coils : CoilArray
+    config : dict, optional
+        As :func:`magfilter.estimators.common.load_config` returns.
+    noise_std : (C,) array, optional
+        Known channel noise, V.
+    pretrigger : int
+        Samples of the quiet record start used for offsets and noise.
+    retry : int
+        Samples between attempts to start the filter.
+    start_level : float
+        Attempts begin once some channel exceeds this many noise deviations.
+
+    Attributes
+    ----------
+    init : (k0, x0, p0)
+        The seed the filter started from (once running).
+    """
+
+    def __init__(self, coils, config: dict | None = None, noise_std: np.ndarray | None = None,
+                 pretrigger: int = 200, retry: int = 16, start_level: float = 50.0):
+        self.coils = coils
+        self.cfg = config or load_config()
+        self.noise_std = noise_std
+        self.pretrigger = int(pretrigger)
+        self.retry = int(retry)
+        self.start_level = float(start_level)
+        self.init = None
+        self._quiet = None
+        self._t: list[float] = []
+        self._v: list[np.ndarray] = []
+        self._state: tuple[np.ndarray, np.ndarray] | None = None
+        self._ch = None
+        self._last_try = -10 ** 9
+        u = self.cfg["ukf"]
+        self._w = merwe_weights(12, u["alpha"], u["beta"], u["kappa"])
+        self._scale: np.ndarray | None = None
+
+    @property
+    def running(self) -> bool:
+        """True once the filter has started."""
+        return self._state is not None
+
+    def _shot(self) -> Shot:
+        return Shot(np.asarray(self._t), np.asarray(self._v), self.coils, noise_std=self.noise_std,
+                    source="stream")
+
+    def _try_start(self) -> list[Estimate]:
+        from ..data import MagfilterError
+
+        shot = self._shot()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ch = analyse_channels(shot)
+        if ch.trigger >= shot.n_samples - 1 or ch.n_pretrigger == 0:
+            return []
+        try:
+            init = initial_state(shot, self.cfg)[:3]
+        except MagfilterError:
+            return []
+        self._ch = ch
+        self.init = init
+        u = self.cfg["ukf"]
+        run = run_filter(shot, self.cfg["model"]["q_accel"], self.cfg["model"]["q_dipole"], init, ch,
+                         u["alpha"], u["beta"], u["kappa"], u["gate"])
+        self._state = (run.x[-1], run.p[-1])
+        self._scale = state_scale(init[1])
+        return [Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]), int(run.n_used[k]))
+                for k in range(run.k0, shot.n_samples)]
+
+    def step(self, t: float, voltages: np.ndarray) -> list[Estimate]:
+        """Add one sample; returns the estimates that became available: none
+        while waiting, the whole backlog when the filter starts, then one per
+        sample."""
+        v = np.asarray(voltages, float)
+        if not self.running:
+            self._t.append(float(t))
+            self._v.append(v)
+            n = len(self._t)
+            if n == self.pretrigger:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    self._quiet = analyse_channels(self._shot())
+            if n > self.pretrigger and n - self._last_try >= self.retry:
+                q = self._quiet
+                if np.nanmax(np.abs(v - q.offset) / q.noise) > self.start_level:
+                    self._last_try = n
+                    return self._try_start()
+            return []
+        x, p = self._state
+        dt = float(t) - self._t[-1]
+        self._t.append(float(t))
+        f = transition(dt)
+        xp = f @ x
+        pp = f @ p @ f.T + process_noise(dt, self.cfg["model"]["q_accel"], self.cfg["model"]["q_dipole"])
+        ch, sc, u = self._ch, self._scale, self.cfg["ukf"]
+        z = ((v - ch.offset) / ch.noise)[None]
+        mask = np.isfinite(z)
+        out = [np.zeros((1, 12)), np.zeros((1, 12, 12)), np.zeros((1, 12)), np.zeros((1, 12, 12)),
+               np.full(1, np.nan), np.zeros(1, np.int64), np.full(1, np.nan), np.zeros((1, v.size), bool),
+               np.zeros(1, np.int64)]
+        wm, wc, spread = self._w
+        _run(xp / sc, pp / np.outer(sc, sc), np.zeros(1), np.where(mask, z, 0.0), mask,
+             float(self.cfg["model"]["q_accel"]), float(self.cfg["model"]["q_dipole"]), sc,
+             np.ascontiguousarray(self.coils.position.T), np.ascontiguousarray(self.coils.axis.T),
+             self.coils.sensitivity / ch.noise, wm, wc, spread, float(u["gate"]), *out)
+        x, p = out[0][0] * sc, out[1][0] * np.outer(sc, sc)
+        self._state = (x, p)
+        return [Estimate(float(t), x, p, True, float(out[4][0]), int(out[5][0]))]
+
+    def run(self, shot: Shot) -> Track:
+        """The batch call: the whole shot at once (same as ``magfilter track --method ukf``)."""
+        return track(shot, self.cfg, method="ukf")

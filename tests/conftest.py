@@ -1,0 +1,62 @@
+"""Shared fixtures: small simulated shots, the contract checker, the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from magfilter.scenario import load_scenario, simulate
+
+ROOT = Path(__file__).resolve().parent.parent
+SHARED = ROOT.parent / "shared"
+CHECKER = SHARED / "tools" / "check_files.py"
+SCENARIOS = ("straight_yaw", "complex_manoeuvre", "sand_target", "tumbling")
+LAYOUTS = ("six", "eight", "ten", "twelve")
+
+
+@pytest.fixture(scope="session")
+def checker():
+    """Run ../shared/tools/check_files.py; skips where ../shared is absent."""
+    if not CHECKER.exists():
+        pytest.skip("../shared/tools/check_files.py is not here (a user's clone has no ../shared)")
+
+    def run(*paths, physics=False):
+        args = [sys.executable, str(CHECKER), *map(str, paths)] + (["--physics"] if physics else [])
+        return subprocess.run(args, capture_output=True, text=True, timeout=120)
+
+    return run
+
+
+def run_cli(*args, timeout=600):
+    """The command line as a user runs it, in a fresh interpreter."""
+    return subprocess.run([sys.executable, "-m", "magfilter", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def small_shot(name: str, noise: float | None = None, rate: float | None = None, seed: int | None = None):
+    """A built-in scenario, optionally at a lower sampling rate (fast tests)."""
+    sc = load_scenario(name)
+    if rate is not None:
+        sc = dataclasses.replace(sc, sample_rate=rate)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return simulate(sc, noise=noise, seed=seed)
+
+
+def inside_box(shot, margin=0.0):
+    """Samples whose true position is inside the coils' bounding box."""
+    pos = shot.coils.position
+    lo, hi = pos.min(axis=0) - margin, pos.max(axis=0) + margin
+    return np.all((shot.truth[:, :3] >= lo) & (shot.truth[:, :3] <= hi), axis=1)
+
+
+def position_rmse(track, shot, mask):
+    ok = mask & track.valid
+    e = track.state[ok, :3] - shot.truth[ok, :3]
+    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))), int(ok.sum())

@@ -1,0 +1,92 @@
+"""The AFRL report's three estimators, against truth on noise-free shots."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+from conftest import inside_box, position_rmse, small_shot
+from magfilter.estimators import run_method
+from magfilter.io import write_shot, write_track
+from magfilter.preprocess import MagfilterWarning, analyse_channels
+
+
+@pytest.fixture(scope="module")
+def manoeuvre():
+    return small_shot("complex_manoeuvre", noise=0.0, rate=5e3)
+
+
+@pytest.fixture(scope="module")
+def pointwise_track(manoeuvre):
+    return run_method(manoeuvre, "pointwise")
+
+
+def test_pointwise_noise_free_well_under_a_millimetre(manoeuvre, pointwise_track):
+    rmse, n = position_rmse(pointwise_track, manoeuvre, inside_box(manoeuvre))
+    assert n == inside_box(manoeuvre).sum()
+    assert rmse < 0.5e-3  # 5 kHz: trapezoid integration error dominates (0.08 mm at 50 kHz)
+    # far from the array the fit is not determined: those samples are invalid, not garbage
+    far = np.min(np.linalg.norm(manoeuvre.truth[:, None, :3] - manoeuvre.coils.position[None], axis=2), axis=1) > 2.0
+    assert not pointwise_track.valid[far].any()
+
+
+def test_pointwise_covariance_is_honest_with_noise():
+    shot = small_shot("sand_target", noise=0.001)
+    tr = run_method(shot, "pointwise")
+    ok = tr.valid & inside_box(shot)
+    e = tr.state[ok, :3] - shot.truth[ok, :3]
+    z = e / np.sqrt(np.einsum("nii->ni", tr.covariance[ok, :3, :3]))
+    assert ok.sum() > 100
+    assert 0.3 < np.sqrt(np.mean(z ** 2)) < 3.0
+
+
+def test_twosample_noise_free():
+    shot = small_shot("sand_target", noise=0.0)
+    tr = run_method(shot, "twosample")
+    rmse, n = position_rmse(tr, shot, inside_box(shot))
+    assert n > 0.9 * inside_box(shot).sum()
+    assert rmse < 1e-3
+    ok = tr.valid & inside_box(shot)
+    v_err = np.abs(tr.state[ok, 3] - shot.truth[ok, 3])
+    air = shot.truth[ok, 0] < shot.entry_x
+    # constant velocity over a step is exact in the air; in the sand, drag
+    # (about 2.7e5 m/s^2) biases the two-sample model by metres per second
+    assert np.max(v_err[air]) < 0.01
+    assert np.median(v_err[~air]) < 20.0
+
+
+def test_polynomial_noise_free_on_a_smooth_shot():
+    shot = small_shot("sand_target", noise=0.0)
+    tr = run_method(shot, "polynomial")
+    rmse, n = position_rmse(tr, shot, inside_box(shot))
+    assert n == inside_box(shot).sum()
+    assert rmse < 5e-3
+    assert tr.info["success"]
+
+
+def test_baseline_tracks_pass_the_contract_check(tmp_path, checker, manoeuvre, pointwise_track):
+    write_shot(manoeuvre, tmp_path / "s.h5")
+    write_track(pointwise_track, tmp_path / "t.h5")
+    out = checker(tmp_path / "s.h5", tmp_path / "t.h5")
+    assert out.returncode == 0, out.stdout
+
+
+def test_missing_samples_are_skipped_and_few_channels_invalid():
+    shot = small_shot("sand_target", noise=0.001)
+    k = np.flatnonzero(inside_box(shot))[len(np.flatnonzero(inside_box(shot))) // 2]
+    shot.voltage[k - 5:k + 5, :3] = np.nan          # a gap in three channels
+    shot.voltage[k + 20, 5:] = np.nan                # only five channels left at one sample
+    with pytest.warns(MagfilterWarning, match="bridged"):
+        tr = run_method(shot, "pointwise")
+    assert tr.valid[k - 5:k + 5].all()
+    assert not tr.valid[k + 20]
+    assert "s0x" in tr.info["channels_with_gaps"]
+
+
+def test_short_pretrigger_warns_and_uses_zero_offsets():
+    shot = small_shot("sand_target", noise=0.001)
+    cut = int(np.argmax(np.linalg.norm(shot.truth[:, :3], axis=1) < 1.2))
+    shot.time, shot.voltage, shot.truth = shot.time[cut:], shot.voltage[cut:], shot.truth[cut:]
+    with pytest.warns(MagfilterWarning, match="pre-trigger"):
+        ch = analyse_channels(shot)
+    assert np.all(ch.offset == 0)

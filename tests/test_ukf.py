@@ -1,0 +1,167 @@
+"""The UKF and RTS smoother: filterpy as the oracle, consistency, robustness."""
+
+import warnings
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from conftest import inside_box, position_rmse, small_shot
+from magfilter.estimators import run_method, ukf
+from magfilter.estimators.common import load_config
+from magfilter.io import write_shot, write_track
+from magfilter.layouts import load_layout
+from magfilter.models import process_noise, transition
+from magfilter.preprocess import analyse_channels
+from magfilter.scenario import simulate_process_model
+
+X0 = np.r_[-0.3, 0.02, 0.01, 300.0, 0, 0, 2.0, 0, 0, 0, 0, 0]
+P0 = np.diag(np.r_[[1e-3 ** 2] * 3, [5.0 ** 2] * 3, [0.02 ** 2] * 3, [20.0 ** 2] * 3])
+QA, QD = 1e6, 1e8
+
+
+def _model_shot(seed, n=200, times=None):
+    t = np.arange(n) / 1e5 if times is None else times
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return simulate_process_model(load_layout("eight"), t, X0, P0, QA, QD, 2e-5, seed)
+
+
+def _quiet_channels(shot):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ch = analyse_channels(shot)
+    ch.offset[:] = 0.0
+    return ch
+
+
+@pytest.mark.parametrize("uniform", [True, False])
+def test_fast_path_equals_filterpy(uniform):
+    rng = np.random.default_rng(1)
+    t = np.arange(120) / 1e5 if uniform else np.cumsum(rng.uniform(0.5e-5, 1.5e-5, 120))
+    shot = _model_shot(0, times=t)
+    shot.voltage[30:40, 2] = np.nan                   # missing samples are left out of the update
+    ch = _quiet_channels(shot)
+    fast = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf)
+    ref = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, backend="filterpy")
+    scale = np.abs(ref.x).max(axis=0)
+    assert np.max(np.abs(fast.x - ref.x) / scale) < 1e-9
+    assert np.max(np.abs(fast.p - ref.p)) / np.max(np.abs(ref.p)) < 1e-9
+    assert np.allclose(fast.nis, ref.nis, rtol=1e-9)
+    assert fast.n_used[35] == len(shot.coils) - 1
+
+
+def test_rts_equals_filterpy_smoother_on_a_uniform_axis():
+    from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+    shot = _model_shot(2, n=80)
+    ch = _quiet_channels(shot)
+    run = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf)
+    xs, ps = ukf.rts_smooth(run, shot.time, QA, QD)
+    dt = 1e-5
+    f = UnscentedKalmanFilter(12, 1, dt, hx=None, fx=lambda x, dt: transition(dt) @ x,
+                                  points=MerweScaledSigmaPoints(12, 1.0, 2.0, 0.0))
+    f.Q = process_noise(dt, QA, QD)
+    xr, pr, _ = f.rts_smoother(run.x, run.p)
+    assert np.max(np.abs(xs - xr) / np.abs(xr).max(axis=0)) < 1e-8
+    assert np.max(np.abs(ps - pr)) / np.max(np.abs(pr)) < 1e-8
+
+
+def test_nees_and_nis_inside_chi_square_bounds_on_process_model_shots():
+    """Average NEES and NIS over 40 Monte Carlo runs of the filter's own model.
+
+    The per-sample bounds are those of an average of ``runs`` chi-square
+    variables; the average over all samples is held to the same bounds (the
+    samples of one run are correlated, so they add little independent
+    information).  Measured: NEES about 11.5 of 12 (slightly conservative).
+    """
+    runs = 40
+    nees, nis, dof = [], [], []
+    for seed in range(runs):
+        shot = _model_shot(100 + seed)
+        run = ukf.run_filter(shot, QA, QD, (0, X0, P0), _quiet_channels(shot), gate=np.inf)
+        e = shot.truth - run.x
+        nees.append(np.einsum("ni,ni->n", e, np.linalg.solve(run.p, e[..., None])[..., 0]))
+        nis.append(run.nis)
+        dof.append(run.n_used)
+    nees, nis, dof = np.array(nees), np.array(nis), np.array(dof)
+    lo, hi = chi2.ppf([0.025, 0.975], 12 * runs) / runs
+    assert lo < nees.mean() < hi
+    per_sample = nees.mean(axis=0)
+    assert np.mean(per_sample > hi) < 0.05          # never overconfident beyond chance
+    assert np.mean((per_sample > lo) & (per_sample < hi)) > 0.8
+    d = dof.sum(axis=0)
+    lo_s, hi_s = chi2.ppf(0.025, d) / d, chi2.ppf(0.975, d) / d
+    nis_mean = nis.sum(axis=0) / d
+    assert lo_s.mean() < nis_mean.mean() < hi_s.mean()
+    assert np.mean((nis_mean > lo_s) & (nis_mean < hi_s)) > 0.9
+
+
+def test_streaming_tracker_equals_the_batch_filter():
+    shot = small_shot("sand_target", noise=0.001)
+    tr = ukf.Tracker(shot.coils, noise_std=shot.noise_std)
+    got = {}
+    for k in range(shot.n_samples):
+        for e in tr.step(shot.time[k], shot.voltage[k]):
+            got[e.time] = e
+    assert tr.running
+    run = ukf.run_filter(shot, *(load_config()["model"][q] for q in ("q_accel", "q_dipole")), tr.init, tr._ch)
+    ks = np.flatnonzero(run.processed)
+    x = np.array([got[shot.time[k]].state for k in ks])
+    assert np.max(np.abs(x - run.x[ks]) / np.abs(run.x[ks]).max(axis=0)) < 1e-9
+
+
+@pytest.fixture(scope="module")
+def sand():
+    return small_shot("sand_target", noise=0.001)
+
+
+def test_ukf_and_rts_beat_pointwise_inside_the_array(sand):
+    box = inside_box(sand)
+    f, _ = position_rmse(run_method(sand, "ukf"), sand, box)
+    s, n = position_rmse(run_method(sand, "rts"), sand, box)
+    p, _ = position_rmse(run_method(sand, "pointwise"), sand, box)
+    assert n == box.sum()
+    assert s < f < p and s < 0.5 * p
+
+
+def test_dead_and_spiky_channels_are_masked_and_reported(sand):
+    shot = small_shot("sand_target", noise=0.001)
+    rng = np.random.default_rng(5)
+    spikes = rng.choice(np.flatnonzero(inside_box(shot)), 8, replace=False)
+    shot.voltage[spikes, 7] += 50 * shot.noise_std[7]
+    shot.voltage[400:450, 11] = np.nan
+    tr = run_method(shot, "rts")
+    assert "s2y" in tr.info["channels_gated"] and "s3z:50" in tr.info["channels_missing"]
+    clean, _ = position_rmse(run_method(sand, "rts"), sand, inside_box(sand))
+    dirty, _ = position_rmse(tr, shot, inside_box(shot))
+    assert dirty < 1.5 * clean
+
+
+def test_long_hard_shot_keeps_covariances_positive(tmp_path, checker):
+    shot = small_shot("tumbling", noise=0.01)
+    for method in ("ukf", "rts"):
+        tr = run_method(shot, method)
+        ok = tr.valid
+        assert ok.sum() > 100
+        assert np.all(np.linalg.eigvalsh(tr.covariance[ok]) > 0)
+        write_shot(shot, tmp_path / "s.h5")
+        write_track(tr, tmp_path / "t.h5")
+        assert checker(tmp_path / "s.h5", tmp_path / "t.h5").returncode == 0
+        e = (tr.state[ok, :3] - shot.truth[ok, :3]) / np.sqrt(np.einsum("nii->ni", tr.covariance[ok, :3, :3]))
+        assert np.sqrt(np.mean(e ** 2)) < 3.0
+
+
+def test_divergence_is_flagged():
+    shot = small_shot("straight_yaw", noise=0.001)
+    # the wrong coil constants: every voltage is 3x the model's
+    shot.voltage *= 3.0
+    with pytest.warns(UserWarning, match="chi-square"):
+        tr = run_method(shot, "ukf")
+    assert tr.info["diverged"] and tr.info["diverging_samples"] > 0
+
+
+def test_estimated_process_noise_runs_and_is_reported(sand):
+    tr = run_method(sand, "rts", {"model": {"estimate_noise": True}})
+    assert tr.info["q_estimated"] and tr.info["q_passes"] > 3
+    assert tr.info["q_accel"] != load_config()["model"]["q_accel"]
