@@ -60,3 +60,9 @@ def position_rmse(track, shot, mask):
     ok = mask & track.valid
     e = track.state[ok, :3] - shot.truth[ok, :3]
     return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))), int(ok.sum())
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """A run that collected no test is a failure, not pytest's exit 5."""
+    if exitstatus == 5:
+        session.exitstatus = 1

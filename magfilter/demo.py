@@ -1,0 +1,67 @@
+"""``magfilter demo``: the main job on the built-in default shot.
+
+Simulates the sand-target scenario, tracks it with every method that has
+landed, writes the shot, the tracks and figures to a folder, and prints a
+summary table against the truth.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .angles import derived_angles, wrap
+from .data import MagfilterError, Shot, Track
+from .estimators import run_method
+from .io import write_shot, write_track
+from .plots import plot_tracks, plot_voltages
+from .report import describe_shot, describe_track
+from .scenario import load_scenario, simulate
+
+DEFAULT_SCENARIO = "sand_target"
+DEMO_METHODS = ("pointwise", "polynomial", "ukf", "rts")
+
+
+def summary_table(shot: Shot, tracks: dict[str, tuple[Track, float]]) -> str:
+    """Markdown table: position and attitude RMSE inside the array, time per sample."""
+    pos = shot.coils.position
+    box = np.all((shot.truth[:, :3] >= pos.min(0)) & (shot.truth[:, :3] <= pos.max(0)), axis=1)
+    ta = derived_angles(shot.truth, shot.nose_sign)
+    rows = ["| method | valid in array | position RMSE (mm) | attitude RMSE (deg) | time per sample (ms) |",
+            "|---|---|---|---|---|"]
+    for name, (tr, sec) in tracks.items():
+        ok = tr.valid & box
+        e = tr.state[ok, :3] - shot.truth[ok, :3]
+        att = [wrap(tr.angles[k][ok] - ta[k][ok]) for k in ("attitude_up", "attitude_right")]
+        rows.append(f"| {name} | {ok.sum()}/{box.sum()} | {1e3 * np.sqrt(np.mean(np.sum(e ** 2, 1))):.3f} | "
+                    f"{np.sqrt(np.mean(np.square(att))):.3f} | {1e3 * sec / shot.n_samples:.3f} |")
+    return "\n".join(rows)
+
+
+def run_demo(out: Path, progress: bool = True) -> None:
+    """Simulate, track with each method, write files and figures to ``out``."""
+    if out.exists() and not out.is_dir():
+        raise MagfilterError(str(out), "", "exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    shot = simulate(load_scenario(DEFAULT_SCENARIO))
+    shot.source = "shot.h5"
+    write_shot(shot, out / "shot.h5")
+    print(describe_shot(shot))
+    plot_voltages(shot, out / "voltages.png")
+    tracks: dict[str, tuple[Track, float]] = {}
+    for m in DEMO_METHODS:
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            tr = run_method(shot, m, progress=progress)
+        tracks[m] = (tr, time.perf_counter() - t0)
+        write_track(tr, out / f"track_{m}.h5")
+        print(describe_track(tr))
+    plot_tracks(shot, [t for t, _ in tracks.values()], out / "tracks.png")
+    table = summary_table(shot, tracks)
+    (out / "summary.md").write_text(table + "\n")
+    print("\n" + table)
+    print(f"\nwrote {out}/: shot.h5, track_*.h5, voltages.png, tracks.png, summary.md")

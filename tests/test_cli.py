@@ -1,0 +1,93 @@
+"""The command line: the main job, and bad input refused in one line."""
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+
+
+@pytest.fixture(scope="module")
+def shot_file(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    out = run_cli("simulate", "sand_target", "--out", d / "shot.h5", "--noise", "0.001", "--seed", "9")
+    assert out.returncode == 0, out.stderr
+    return d / "shot.h5"
+
+
+def test_simulate_info_track_and_contract(shot_file, checker, tmp_path):
+    info = run_cli("info", shot_file)
+    assert info.returncode == 0 and "pre-trigger" in info.stdout and "truth        present" in info.stdout
+    for method in ("ukf", "rts", "polynomial"):
+        out = run_cli("track", shot_file, "--method", method, "--out", tmp_path / f"{method}.h5", "--quiet")
+        assert out.returncode == 0, out.stderr
+        assert checker(shot_file, tmp_path / f"{method}.h5").returncode == 0
+    info = run_cli("info", tmp_path / "rts.h5")
+    assert "exit at t =" in info.stdout and "angle_of_attack" in info.stdout
+
+
+def test_simulate_with_another_layout(tmp_path, checker):
+    out = run_cli("simulate", "tumbling", "--layout", "six", "--out", tmp_path / "s.h5")
+    assert out.returncode == 0, out.stderr
+    assert checker(tmp_path / "s.h5", physics=True).returncode == 0
+
+
+def test_config_file_sets_the_model(shot_file, tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[model]\nq_accel = 2e5\nq_dipole = 3e9\n")
+    out = run_cli("track", shot_file, "--method", "ukf", "--out", tmp_path / "t.h5", "--config", cfg, "--quiet")
+    assert out.returncode == 0, out.stderr
+    import h5py
+
+    with h5py.File(tmp_path / "t.h5") as f:
+        assert f.attrs["q_accel"] == 2e5 and f.attrs["q_dipole"] == 3e9
+
+
+def _bad(tmp_path, *args):
+    out = run_cli(*args)
+    assert out.returncode == 2, (out.returncode, out.stderr)
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
+    return lines[0]
+
+
+def test_bad_inputs_exit_2_with_one_line(tmp_path, shot_file):
+    txt = tmp_path / "text.h5"
+    txt.write_text("not hdf5")
+    assert "not a readable HDF5" in _bad(tmp_path, "info", txt)
+    trunc = tmp_path / "trunc.h5"
+    trunc.write_bytes(shot_file.read_bytes()[:4000])
+    assert "trunc.h5" in _bad(tmp_path, "track", trunc, "--method", "ukf", "--out", tmp_path / "o.h5")
+    assert "does not exist" in _bad(tmp_path, "simulate", "sand_target", "--out", tmp_path / "no" / "s.h5")
+    sc = tmp_path / "sc.toml"
+    sc.write_text('sample_rate = -5\nduration = 0.01\n[trajectory]\nstart = [0,0,0]\nvelocity = [1,0,0]\n'
+                  '[moment]\nmagnitude = 1\n')
+    assert "sample_rate" in _bad(tmp_path, "simulate", sc, "--out", tmp_path / "s.h5")
+    sc.write_text('sample_rate = 5e4\nduration = 0.01\nspeed = 3\n[trajectory]\nstart = [0,0,0]\n'
+                  'velocity = [1,0,0]\n[moment]\nmagnitude = 1\n')
+    assert "speed: unknown key" in _bad(tmp_path, "simulate", sc, "--out", tmp_path / "s.h5")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[model]\nq_acel = 1\n")
+    assert "q_acel" in _bad(tmp_path, "track", shot_file, "--method", "ukf", "--out", tmp_path / "o.h5",
+                            "--config", cfg)
+    assert not (tmp_path / "o.h5").exists() and not (tmp_path / "s.h5").exists()
+    assert not list(tmp_path.glob(".*.part"))
+
+
+def test_existing_output_is_replaced_only_when_complete(tmp_path, shot_file):
+    out = tmp_path / "t.h5"
+    out.write_bytes(b"old")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[model]\nq_accel = -1\n")
+    _bad(tmp_path, "track", shot_file, "--method", "ukf", "--out", out, "--config", cfg)
+    assert out.read_bytes() == b"old"
+
+
+def test_demo_runs_the_main_job(tmp_path):
+    out = run_cli("demo", "--out", tmp_path / "demo", "--quiet")
+    assert out.returncode == 0, out.stderr
+    for f in ("shot.h5", "track_rts.h5", "voltages.png", "tracks.png", "summary.md"):
+        assert (tmp_path / "demo" / f).exists()
+    table = (tmp_path / "demo" / "summary.md").read_text()
+    rmse = {row.split("|")[1].strip(): float(row.split("|")[3]) for row in table.splitlines()[2:]}
+    assert rmse["rts"] < rmse["ukf"] < rmse["pointwise"]
+    assert np.isfinite(list(rmse.values())).all()
