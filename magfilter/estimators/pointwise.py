@@ -33,7 +33,7 @@ from scipy.optimize import least_squares, minimize
 
 from ..data import Shot, Track
 from ..physics import coil_flux_density, flux_density_jacobian, flux_kernel
-from ..preprocess import analyse_channels, integrate_flux
+from ..preprocess import MagfilterWarning, analyse_channels, integrate_flux
 from .common import block_covariance, load_config, local_derivative, make_track, run_chunks
 
 NAME = "pointwise"
@@ -218,7 +218,12 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
         for pas in passes:
             starts = None
             if pas == "refit":
-                b0 = _far_field(shot, pm, cov, fit_idx, sc["max_position_std"])
+                b0 = _far_field(shot, pm, cov, fit_idx, sc["init_position_std"])
+                if np.max(np.abs(b0)) > 0.01 * np.nanmax(np.abs(flux)):
+                    warnings.warn(f"{shot.source}: the far-field correction came out above 1 % of the peak "
+                                  "field (the record may not start far from the array); not applied",
+                                  MagfilterWarning, stacklevel=2)
+                    b0 = np.zeros_like(b0)
                 pb.flux = flux + b0[None]
                 starts = pm.copy()
             results = run_chunks(functools.partial(_fit_run, pb=pb, starts=starts), fit_idx,
