@@ -40,6 +40,9 @@ class Channels:
         The estimate from the pre-trigger samples (first differences).
     trigger : int
         First sample where some channel rises above its noise.
+    dead : (C,) bool array
+        Flat channels (no sample-to-sample change at all while others see
+        noise or signal): estimators leave them out.
     """
 
     n_pretrigger: int
@@ -47,6 +50,11 @@ class Channels:
     noise: np.ndarray
     noise_pretrigger: np.ndarray
     trigger: int
+    dead: np.ndarray = None  # type: ignore[assignment]
+
+    def usable(self, voltage: np.ndarray) -> np.ndarray:
+        """(N, C) bool: samples present on channels that are not dead."""
+        return np.isfinite(voltage) & ~self.dead[None]
 
 
 def _robust_std(x: np.ndarray, axis: int = 0) -> np.ndarray:
@@ -62,7 +70,26 @@ def _diff_noise(x: np.ndarray, floor: float) -> np.ndarray:
     return np.where(np.isfinite(nz) & (nz > floor), nz, floor)
 
 
+def _dead(v: np.ndarray) -> np.ndarray:
+    """Channels whose record never changes while some other channel does."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        change = np.nanmax(np.abs(np.diff(v, axis=0)), axis=0)
+    change = np.nan_to_num(change)
+    return change <= 1e-12 * max(float(change.max()), 1e-300)
+
+
 def analyse_channels(shot: Shot, threshold: float = 8.0) -> Channels:
+    """Pre-trigger window, offsets, noise and dead channels (see below)."""
+    ch = _analyse(shot, threshold)
+    ch.dead = _dead(shot.voltage)
+    if ch.dead.any():
+        names = ", ".join(shot.coils.name[c] for c in np.flatnonzero(ch.dead))
+        warnings.warn(f"{shot.source}: flat (dead) channels left out: {names}", MagfilterWarning, stacklevel=2)
+    return ch
+
+
+def _analyse(shot: Shot, threshold: float) -> Channels:
     """Find the pre-trigger window and estimate offsets and noise from it.
 
     The noise comes from first differences (``std(diff) / sqrt 2``, robust),

@@ -189,7 +189,7 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
     ch = analyse_channels(shot)
     flux, var = integrate_flux(shot, ch)
     sigma = np.sqrt(var)
-    usable = np.isfinite(shot.voltage)
+    usable = ch.usable(shot.voltage)
     snr = np.nanmax(np.where(usable, np.abs(flux) / sigma, 0.0), axis=1)
     enough = usable.sum(axis=1) >= sc["min_channels"]
     strength = np.nanmax(np.where(usable, np.abs(flux), 0.0), axis=1)
@@ -330,7 +330,7 @@ def initial_state(shot: Shot, config: dict | None = None, window: int = 8, strid
     sc = cfg["seed"]
     ch = analyse_channels(shot)
     flux, var = integrate_flux(shot, ch)
-    usable = np.isfinite(shot.voltage)
+    usable = ch.usable(shot.voltage)
     pos = shot.coils.position
     lo, hi = pos.min(axis=0), pos.max(axis=0)
     span = hi - lo

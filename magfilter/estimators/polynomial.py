@@ -49,7 +49,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     p_start = x0[:3] + x0[3:6] * (shot.time[0] - t_seed)
     b0 = coil_flux_density(p_start[None], x0[6:9][None], shot.coils.position, shot.coils.axis)[0]
     flux, var = integrate_flux(shot, ch, b0=b0 if sc["far_field_correction"] else None)
-    usable = np.isfinite(shot.voltage)
+    usable = ch.usable(shot.voltage)
     strength = np.nanmax(np.where(usable, np.abs(flux), 0.0), axis=1)
     snr = np.nanmax(np.where(usable, np.abs(flux) / np.sqrt(var), 0.0), axis=1)
     enough = usable.sum(axis=1) >= sc["min_channels"]

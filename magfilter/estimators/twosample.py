@@ -136,7 +136,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     ch = analyse_channels(shot)
     flux, var = integrate_flux(shot, ch)
     z = (shot.voltage - ch.offset) / ch.noise
-    usable = np.isfinite(z)
+    usable = ch.usable(shot.voltage)
     coils = shot.coils
     pos = coils.position
     lo, hi = pos.min(axis=0), pos.max(axis=0)

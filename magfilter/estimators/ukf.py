@@ -283,7 +283,7 @@ class FilterRun:
 
 def _whiten(shot: Shot, ch) -> tuple[np.ndarray, np.ndarray]:
     z = (shot.voltage - ch.offset) / ch.noise
-    mask = np.isfinite(z)
+    mask = ch.usable(shot.voltage)
     return np.where(mask, z, 0.0), mask
 
 
@@ -487,7 +487,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
         x, p = run.x, run.p
     div = divergence_flags(run, int(cfg["ukf"]["divergence_window"]))
     rejected = run.rejected.sum(axis=0)
-    masked = (~np.isfinite(shot.voltage)).sum(axis=0)
+    masked = (~ch.usable(shot.voltage)).sum(axis=0)
     info = dict(run.info)
     info.update({"q_accel": qa, "q_dipole": qd, "covariance_repairs": run.repairs,
                  "diverging_samples": int(div.sum()), "diverged": bool(div.any()),

@@ -1,0 +1,374 @@
+"""GTSAM factor-graph smoother: batch (``graph``) and causal fixed-lag (``fixedlag``).
+
+Factors (GTSAM keeps them apart from the Values and the optimiser, and so
+does this file):
+
+- one 12-vector variable per processed sample, in the scaled state
+  ``s = x / scale`` (:func:`magfilter.models.state_scale`);
+- a prior on the first state: the pointwise seed, the same as the UKF's;
+- a motion factor between consecutive samples, ``s_{k+1} - F s_k`` with
+  noise ``Q`` from the same discretised process model as the UKF;
+- a coil-voltage factor per sample, ``w (h(x_k) - z_k)`` over the channels
+  present at that sample (whitened voltages), with the analytic Jacobian of
+  :mod:`magfilter.physics`; ``w`` are per-channel Huber weights (iteratively
+  reweighted least squares: the weights are refreshed from the residuals at
+  every iteration, so one spiky channel is down-weighted, not the sample);
+- optionally (``calibrate``) two shot-wide variables, every coil's DC offset
+  (in noise units, prior 0 +- ``offset_prior``) and gain (prior 1 +-
+  ``gain_prior``), which enter every voltage factor as ``g h(x) + o``.
+
+The batch solve drives Levenberg-Marquardt itself: ``graph.linearize``
+(linear in the number of factors), a damped linear solve of the Gaussian
+factor graph, ``retract``; gtsam's own optimisers take time quadratic in the
+number of Python CustomFactors (measured in the issue).  Covariances come
+from ``gtsam.Marginals``.
+
+The fixed-lag variant feeds the same factors to
+``gtsam.IncrementalFixedLagSmoother`` sample by sample; each sample's output
+is its estimate and marginal covariance ``lag`` seconds later.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import gtsam
+import numpy as np
+from tqdm import tqdm
+
+from ..data import Shot, Track
+from ..models import state_scale, transition, process_noise
+from ..physics import jacobian_kernel, voltages_kernel
+from ..preprocess import analyse_channels
+from .common import load_config, make_track
+from .pointwise import initial_state
+from . import ukf as ukf_mod
+
+NAME = "graph"
+
+
+def X(k: int) -> int:
+    """Key of the state at sample k."""
+    return gtsam.symbol("x", k)
+
+
+OFFSET, GAIN = gtsam.symbol("o", 0), gtsam.symbol("g", 0)
+
+
+def _checked(err: np.ndarray, jacs: list[np.ndarray], widths: list[int]) -> np.ndarray:
+    """Shapes that gtsam's CustomFactor would otherwise crash on (a 2-D error,
+    a 1-D Jacobian) or accept silently (a wrong width)."""
+    if err.ndim != 1:
+        raise ValueError(f"factor error must be 1-D, got shape {err.shape}")
+    for j, w in zip(jacs, widths):
+        if j.ndim != 2 or j.shape != (err.size, w):
+            raise ValueError(f"factor Jacobian has shape {j.shape}, expected {(err.size, w)}")
+    return err
+
+
+class _Model:
+    """Whitened voltage model of one shot in scaled coordinates."""
+
+    def __init__(self, shot: Shot, ch, scale: np.ndarray, robust: str, k: float, calibrate: bool):
+        self.z = (shot.voltage - ch.offset) / ch.noise
+        self.mask = ch.usable(shot.voltage)
+        self.z = np.where(self.mask, self.z, 0.0)
+        self.pos_t = np.ascontiguousarray(shot.coils.position.T)
+        self.axis_t = np.ascontiguousarray(shot.coils.axis.T)
+        self.sens = shot.coils.sensitivity / ch.noise
+        self.scale = scale
+        if robust not in ("huber", "cauchy", "none"):
+            raise ValueError(f"graph.robust must be huber, cauchy or none, got {robust!r}")
+        self.robust, self.k = robust, float(k)
+        self.calibrate = calibrate
+        self.weights = np.ones_like(self.z)
+        self._v = np.empty((1, self.z.shape[1]))
+        self._j = np.empty((1, self.z.shape[1], 12))
+
+    def predict(self, s: np.ndarray, jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        x = (s * self.scale)[None]
+        voltages_kernel(x, self.pos_t, self.axis_t, self.sens, self._v)
+        if not jac:
+            return self._v[0].copy(), None
+        jacobian_kernel(x, self.pos_t, self.axis_t, self.sens, self._j)
+        return self._v[0].copy(), self._j[0] * self.scale[None]
+
+    def residual(self, k: int, s: np.ndarray, off: np.ndarray | None, gain: np.ndarray | None,
+                 jac: bool) -> tuple[np.ndarray, list[np.ndarray]]:
+        use = self.mask[k]
+        h, hj = self.predict(s, jac)
+        g = np.ones_like(h) if gain is None else gain
+        o = np.zeros_like(h) if off is None else off
+        w = np.sqrt(self.weights[k])[use]
+        r = w * (g * h + o - self.z[k])[use]
+        jacs = []
+        if jac:
+            jacs.append(w[:, None] * (g[:, None] * hj)[use])
+            if self.calibrate:
+                c = h.size
+                jacs.append(np.diag(w) @ np.eye(c)[use])
+                jacs.append(np.diag(w) @ np.diag(h)[use])
+        return r, jacs
+
+    def reweight(self, states: dict[int, np.ndarray], off, gain) -> int:
+        """Robust weights from the current residuals (Huber: ``min(1, k/|r|)``;
+        Cauchy: ``1 / (1 + (r/k)^2)``); returns how many are below 0.99."""
+        if self.robust == "none":
+            return 0
+        for j, s in states.items():
+            h, _ = self.predict(s, False)
+            g = np.ones_like(h) if gain is None else gain
+            o = np.zeros_like(h) if off is None else off
+            a = np.abs(g * h + o - self.z[j])
+            if self.robust == "huber":
+                self.weights[j] = np.where(a > self.k, self.k / np.maximum(a, 1e-300), 1.0)
+            else:
+                self.weights[j] = 1.0 / (1.0 + (a / self.k) ** 2)
+        return int((self.weights[list(states)] < 0.99).sum())
+
+
+def _voltage_factor(model: _Model, k: int) -> gtsam.CustomFactor:
+    keys = [X(k)] + ([OFFSET, GAIN] if model.calibrate else [])
+    m = int(model.mask[k].sum())
+
+    def error(this, values, H):
+        s = values.atVector(X(k))
+        off = values.atVector(OFFSET) if model.calibrate else None
+        gain = values.atVector(GAIN) if model.calibrate else None
+        r, jacs = model.residual(k, s, off, gain, H is not None)
+        if H is not None:
+            widths = [12] + ([model.z.shape[1]] * 2 if model.calibrate else [])
+            _checked(r, jacs, widths)
+            for i, j in enumerate(jacs):
+                H[i] = j
+        return _checked(r, [], [])
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, error)
+
+
+def _motion_factor(k: int, fs: np.ndarray, qs: np.ndarray) -> gtsam.CustomFactor:
+    """``s_{k+1} - F s_k`` with noise Q (scaled)."""
+    def error(this, values, H):
+        a, b = values.atVector(X(k)), values.atVector(X(k + 1))
+        if H is not None:
+            H[0] = -fs
+            H[1] = np.eye(12)
+        return b - fs @ a
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(qs), [X(k), X(k + 1)], error)
+
+
+def _scaled_dynamics(dt: float, q_accel: float, q_dipole: float, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    f = transition(dt) * scale[None, :] / scale[:, None]
+    q = process_noise(dt, q_accel, q_dipole) / np.outer(scale, scale)
+    return f, q
+
+
+def _prior(k0: int, x0: np.ndarray, p0: np.ndarray, scale: np.ndarray) -> gtsam.PriorFactorVector:
+    return gtsam.PriorFactorVector(X(k0), x0 / scale, gtsam.noiseModel.Gaussian.Covariance(p0 / np.outer(scale, scale)))
+
+
+def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], cfg: dict,
+                n: int) -> gtsam.NonlinearFactorGraph:
+    """All factors of samples ``k0 .. n-1`` of a shot (see the module docstring)."""
+    k0, x0, p0 = init
+    g = gtsam.NonlinearFactorGraph()
+    g.add(_prior(k0, x0, p0, model.scale))
+    for k in range(k0, n):
+        if k > k0:
+            f, qq = _scaled_dynamics(shot.time[k] - shot.time[k - 1], *q, model.scale)
+            g.add(_motion_factor(k - 1, f, qq))
+        if model.mask[k].any():
+            g.add(_voltage_factor(model, k))
+    if model.calibrate:
+        c = shot.coils.position.shape[0]
+        gc = cfg["graph"]
+        g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["offset_prior"])))
+        g.add(gtsam.PriorFactorVector(GAIN, np.ones(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["gain_prior"])))
+    return g
+
+
+def _damped(lin: gtsam.GaussianFactorGraph, keys: list[tuple[int, int]], lam: float) -> gtsam.GaussianFactorGraph:
+    d = gtsam.GaussianFactorGraph()
+    d.push_back(lin)
+    for key, dim in keys:
+        d.add(gtsam.JacobianFactor(key, np.sqrt(lam) * np.eye(dim), np.zeros(dim), gtsam.noiseModel.Unit.Create(dim)))
+    return d
+
+
+def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list[tuple[int, int]],
+             reweight=None, max_iterations: int = 30, progress: bool = False) -> tuple[gtsam.Values, dict]:
+    """Levenberg-Marquardt driven here: linearise, damped solve, retract.
+
+    Parameters
+    ----------
+    graph : NonlinearFactorGraph
+    values : Values
+        Initial estimate.
+    keys : list of (key, dimension)
+        Every variable (for the damping).
+    reweight : callable(Values) -> int, optional
+        Refreshes robust weights from the current estimate after each
+        accepted step; returns how many measurements it down-weighted.
+    """
+    lam = 1e-3
+    err = graph.error(values)
+    it = 0
+    history = [err]
+    t0 = time.perf_counter()
+    bar = tqdm(total=max_iterations, desc="graph LM", disable=not progress, leave=False)
+    while it < max_iterations:
+        it += 1
+        bar.update(1)
+        lin = graph.linearize(values)
+        improved = False
+        for _ in range(8):
+            delta = _damped(lin, keys, lam).optimize(gtsam.EliminateQR)
+            cand = values.retract(delta)
+            e2 = graph.error(cand)
+            if e2 < err:
+                values, lam, improved = cand, max(lam / 10.0, 1e-9), True
+                break
+            lam *= 10.0
+        if not improved:
+            break
+        rel = (err - e2) / max(err, 1e-300)
+        err = e2
+        history.append(err)
+        if reweight is not None and reweight(values):
+            err = graph.error(values)      # same factors, new weights
+        step = float(np.max(np.abs(delta.vector()))) if delta.size() else 0.0
+        if rel < 1e-10 or step < 1e-10:
+            break
+    bar.close()
+    return values, {"iterations": it, "final_error": float(err), "initial_error": float(history[0]),
+                    "optimise_seconds": time.perf_counter() - t0}
+
+
+def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
+    """Batch factor-graph smoothing of a whole shot, initialised from RTS."""
+    gc = cfg["graph"]
+    run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress)
+    xs, ps = ukf_mod.rts_smooth(run, shot.time, qa, qd)
+    k0 = run.k0
+    init = (k0, run.x_prior[k0], run.p_prior[k0])
+    scale = state_scale(init[1])
+    model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], bool(gc["calibrate"]))
+    # the graph ends where the smoothed position is no longer determined (the
+    # projectile gone from the array): beyond, the system is too ill-conditioned
+    pstd = np.sqrt(np.nan_to_num(np.max(np.einsum("nii->ni", ps[:, :3, :3]), axis=1), nan=np.inf))
+    seen = np.flatnonzero(pstd[k0:] < gc["max_position_std"]) + k0
+    n_total, c = shot.n_samples, len(shot.coils)
+    n = int(seen[-1]) + 1 if seen.size else k0 + 1
+    values = gtsam.Values()
+    keys = []
+    for k in range(k0, n):
+        values.insert(X(k), xs[k] / scale)
+        keys.append((X(k), 12))
+    if model.calibrate:
+        values.insert(OFFSET, np.zeros(c))
+        values.insert(GAIN, np.ones(c))
+        keys += [(OFFSET, c), (GAIN, c)]
+    graph = build_graph(shot, model, init, (qa, qd), cfg, n)
+    states = {k: xs[k] / scale for k in range(k0, n)}
+    model.reweight(states, None, None)
+    def reweight(v: gtsam.Values) -> int:
+        st = {k: v.atVector(X(k)) for k in range(k0, n)}
+        return model.reweight(st, v.atVector(OFFSET) if model.calibrate else None,
+                              v.atVector(GAIN) if model.calibrate else None)
+
+    values, info = optimise(graph, values, keys, reweight, int(gc["max_iterations"]), progress)
+    t0 = time.perf_counter()
+    marg = gtsam.Marginals(graph, values)
+    state = np.full((n_total, 12), np.nan)
+    cov = np.full((n_total, 12, 12), np.nan)
+    ss = np.outer(scale, scale)
+    for k in range(k0, n):
+        state[k] = values.atVector(X(k)) * scale
+        cov[k] = marg.marginalCovariance(X(k)) * ss
+    info["marginals_seconds"] = time.perf_counter() - t0
+    info.update({"q_accel": qa, "q_dipole": qd, "robust": gc["robust"],
+                 "downweighted_measurements": int((model.weights < 0.99).sum())})
+    if model.calibrate:
+        info["offset_estimate_V"] = values.atVector(OFFSET) * ch.noise
+        info["gain_estimate"] = values.atVector(GAIN)
+        info["offset_std_V"] = np.sqrt(np.diag(marg.marginalCovariance(OFFSET))) * ch.noise
+        info["gain_std"] = np.sqrt(np.diag(marg.marginalCovariance(GAIN)))
+    valid = np.zeros(n_total, bool)
+    valid[k0:n] = True
+    info["graph_samples"] = n - k0
+    return make_track(shot, "graph", state, cov, valid, info)
+
+
+def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
+    """Causal fixed-lag smoothing: each sample's estimate ``lag`` s after it."""
+    gc = cfg["graph"]
+    ch = analyse_channels(shot)
+    k0, x0, p0, info = initial_state(shot, cfg)
+    qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
+    scale = state_scale(x0)
+    model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], False)
+    lag = float(gc["lag"])
+    smoother = gtsam.IncrementalFixedLagSmoother(lag * 1.5 + 4 * float(np.median(np.diff(shot.time))))
+    n = shot.n_samples
+    state = np.full((n, 12), np.nan)
+    cov = np.full((n, 12, 12), np.nan)
+    ss = np.outer(scale, scale)
+    pending = k0
+    last = k0 - 1
+    guess = x0 / scale
+    bar = tqdm(total=n - k0, desc="fixed-lag", unit="sample", disable=not progress, leave=False)
+
+    emitted = np.zeros(n, bool)
+
+    def emit(j: int) -> None:
+        state[j] = smoother.calculateEstimateVector(X(j)) * scale
+        cov[j] = smoother.marginalCovariance(X(j)) * ss
+        emitted[j] = True
+
+    for k in range(k0, n):
+        g = gtsam.NonlinearFactorGraph()
+        vals = gtsam.Values()
+        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        if k == k0:
+            g.add(_prior(k0, x0, p0, scale))
+        else:
+            f, qq = _scaled_dynamics(shot.time[k] - shot.time[k - 1], qa, qd, scale)
+            g.add(_motion_factor(k - 1, f, qq))
+            guess = f @ smoother.calculateEstimateVector(X(k - 1))
+        model.reweight({k: guess}, None, None)
+        if model.mask[k].any():
+            g.add(_voltage_factor(model, k))
+        vals.insert(X(k), guess)
+        stamps.insert((X(k), float(shot.time[k])))
+        try:
+            smoother.update(g, vals, stamps)
+        except RuntimeError:
+            # the projectile has left the array and the window is no longer
+            # determined: stop here, the rest stays invalid
+            info["stopped_at_sample"] = k
+            break
+        while pending <= k and shot.time[k] - shot.time[pending] >= lag - 1e-12:
+            emit(pending)
+            pending += 1
+        last = k
+        bar.update(1)
+    bar.close()
+    try:
+        while pending <= last:   # the record (or the window) ends: what there is
+            emit(pending)
+            pending += 1
+    except RuntimeError:
+        pass
+    info.update({"q_accel": qa, "q_dipole": qd, "lag_s": lag})
+    valid = emitted
+    return make_track(shot, "fixedlag", state, cov, valid, info)
+
+
+def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "graph") -> Track:
+    """``graph`` (batch) or ``fixedlag`` (causal fixed-lag)."""
+    cfg = config or load_config()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return fixed_lag(shot, cfg, progress) if method == "fixedlag" else batch(shot, cfg, progress)
