@@ -10,6 +10,7 @@ the samples fitted (pointwise and two-sample use both cores).
 Usage: python benchmarks/seed_tables.py   (prints markdown tables)
 """
 
+import sys
 import time
 import warnings
 
@@ -35,7 +36,7 @@ def main() -> None:
                 e = track_errors(shot, tr)
                 fitted = tr.info.get("fitted_samples", tr.info.get("fit_samples", shot.n_samples))
                 rows.append((layout, noise, m, e, 1e3 * sec / max(int(fitted), 1)))
-                print(f"done {layout} {noise} {m}", flush=True)
+                print(f"done {layout} {noise} {m}", file=sys.stderr, flush=True)
     print("\n### Table 1: position errors (mm) and Table 2: moment errors (A m^2), inside the array\n")
     print("| sensors | noise | method | valid | x avg | x max | x sum sq (mm^2) | z avg | z max | z sum sq (mm^2) "
           "| mx avg | mx max | mx sum sq | mz avg | mz max | mz sum sq |")

@@ -48,7 +48,8 @@ def test_twosample_noise_free():
     assert rmse < 1e-3
     ok = tr.valid & inside_box(shot)
     v_err = np.abs(tr.state[ok, 3] - shot.truth[ok, 3])
-    air = shot.truth[ok, 0] < shot.entry_x
+    idx = np.flatnonzero(ok)
+    air = shot.truth[idx + 1, 0] < shot.entry_x      # both samples of the pair before the bed
     # constant velocity over a step is exact in the air; in the sand, drag
     # (about 2.7e5 m/s^2) biases the two-sample model by metres per second
     assert np.max(v_err[air]) < 0.01
