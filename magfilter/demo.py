@@ -13,31 +13,26 @@ from pathlib import Path
 
 import numpy as np
 
-from .angles import derived_angles, wrap
 from .data import MagfilterError, Shot, Track
 from .estimators import run_method
+from .evaluate import track_errors
 from .io import write_shot, write_track
 from .plots import plot_tracks, plot_voltages
 from .report import describe_shot, describe_track
 from .scenario import load_scenario, simulate
 
 DEFAULT_SCENARIO = "sand_target"
-DEMO_METHODS = ("pointwise", "polynomial", "ukf", "rts")
+DEMO_METHODS = ("pointwise", "polynomial", "ukf", "rts", "graph")
 
 
 def summary_table(shot: Shot, tracks: dict[str, tuple[Track, float]]) -> str:
     """Markdown table: position and attitude RMSE inside the array, time per sample."""
-    pos = shot.coils.position
-    box = np.all((shot.truth[:, :3] >= pos.min(0)) & (shot.truth[:, :3] <= pos.max(0)), axis=1)
-    ta = derived_angles(shot.truth, shot.nose_sign)
-    rows = ["| method | valid in array | position RMSE (mm) | attitude RMSE (deg) | time per sample (ms) |",
-            "|---|---|---|---|---|"]
+    rows = ["| method | valid in array | position RMSE (mm) | attitude RMSE (deg) | "
+            "wall time per sample, with seeding (ms) |", "|---|---|---|---|---|"]
     for name, (tr, sec) in tracks.items():
-        ok = tr.valid & box
-        e = tr.state[ok, :3] - shot.truth[ok, :3]
-        att = [wrap(tr.angles[k][ok] - ta[k][ok]) for k in ("attitude_up", "attitude_right")]
-        rows.append(f"| {name} | {ok.sum()}/{box.sum()} | {1e3 * np.sqrt(np.mean(np.sum(e ** 2, 1))):.3f} | "
-                    f"{np.sqrt(np.mean(np.square(att))):.3f} | {1e3 * sec / shot.n_samples:.3f} |")
+        e = track_errors(shot, tr)
+        rows.append(f"| {name} | {e['n_valid']}/{e['n_region']} | {e.get('pos_rmse_mm', np.nan):.3f} | "
+                    f"{e.get('att_rmse_deg', np.nan):.3f} | {1e3 * sec / shot.n_samples:.3f} |")
     return "\n".join(rows)
 
 

@@ -17,7 +17,7 @@ def shot_file(tmp_path_factory):
 def test_simulate_info_track_and_contract(shot_file, checker, tmp_path):
     info = run_cli("info", shot_file)
     assert info.returncode == 0 and "pre-trigger" in info.stdout and "truth        present" in info.stdout
-    for method in ("ukf", "rts", "polynomial"):
+    for method in ("ukf", "rts", "polynomial", "graph", "fixedlag"):
         out = run_cli("track", shot_file, "--method", method, "--out", tmp_path / f"{method}.h5", "--quiet")
         assert out.returncode == 0, out.stderr
         assert checker(shot_file, tmp_path / f"{method}.h5").returncode == 0

@@ -115,11 +115,17 @@ def test_self_calibration_recovers_offsets_and_gains():
     rng = np.random.default_rng(4)
     c = len(shot.coils)
     gains = 1 + rng.uniform(-0.05, 0.05, c)
-    shot.voltage = shot.voltage * gains
+    offsets = rng.normal(0.0, 5.0, c) * shot.noise_std
+    shot.voltage = shot.voltage * gains + offsets
     plain = run_method(shot, "graph")
     cal = run_method(shot, "graph", {"graph": {"calibrate": True}})
     est = cal.info["gain_estimate"]
     assert np.sqrt(np.mean((est - gains) ** 2)) < 0.3 * np.sqrt(np.mean((gains - 1) ** 2))
+    # the pre-trigger offsets remove most of each offset; the graph's estimate is what is left
+    from magfilter.preprocess import analyse_channels
+
+    left = offsets - analyse_channels(shot).offset
+    assert np.all(np.abs(cal.info["offset_estimate_V"] - left) < 4 * cal.info["offset_std_V"] + 1e-12)
     assert track_errors(shot, cal)["pos_rmse_mm"] < track_errors(shot, plain)["pos_rmse_mm"]
 
 

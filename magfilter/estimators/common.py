@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+from scipy.optimize import least_squares, minimize
 from tqdm import tqdm
 
 from ..angles import finish_track
@@ -101,6 +102,38 @@ def local_derivative(t: np.ndarray, y: np.ndarray, var: np.ndarray, ok: np.ndarr
         dvar[k] = np.einsum("j,jab->ab", coef ** 2, var[idx])
         defined[k] = True
     return dy, dvar, defined
+
+
+def nm_then_lm(resid: Callable[[np.ndarray], np.ndarray], jac: Callable[[np.ndarray], np.ndarray],
+               x0: np.ndarray, step: np.ndarray) -> tuple[float, np.ndarray, int]:
+    """The AFRL report's fit: Nelder-Mead (MATLAB ``fminsearch``), then
+    Levenberg-Marquardt (``nlinfit``) from its result; the lower sum of
+    squares wins.
+
+    Nelder-Mead uses ``fminsearch``'s defaults, as the report did: TolX =
+    TolFun = 1e-4 and at most 200 iterations and evaluations per parameter,
+    from a simplex of the given ``step`` around ``x0``.
+
+    Returns
+    -------
+    cost : float
+        Sum of squared residuals of the winner.
+    x : array
+    which : int
+        1 for Nelder-Mead, 2 for Levenberg-Marquardt (the report's labels).
+    """
+    n = x0.size
+    f = lambda x: float(np.sum(resid(x) ** 2))  # noqa: E731
+    nm = minimize(f, x0, method="Nelder-Mead",
+                  options={"initial_simplex": np.vstack([x0, x0 + np.diag(step)]), "xatol": 1e-4,
+                           "fatol": 1e-4, "maxiter": 200 * n, "maxfev": 200 * n})
+    cand = [(float(nm.fun), nm.x, 1)]
+    try:
+        lm = least_squares(lambda x: np.array(resid(x)), nm.x, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
+        cand.append((float(2 * lm.cost), lm.x, 2))
+    except (ValueError, np.linalg.LinAlgError):
+        pass
+    return min(cand, key=lambda c: c[0])
 
 
 def _chunks(index: np.ndarray, size: int) -> list[np.ndarray]:

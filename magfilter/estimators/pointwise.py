@@ -29,12 +29,11 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares, minimize
 
 from ..data import Shot, Track
 from ..physics import coil_flux_density, flux_density_jacobian, flux_kernel
 from ..preprocess import MagfilterWarning, analyse_channels, integrate_flux
-from .common import block_covariance, load_config, local_derivative, make_track, run_chunks
+from .common import block_covariance, load_config, local_derivative, make_track, nm_then_lm, run_chunks
 
 NAME = "pointwise"
 
@@ -94,22 +93,8 @@ def _fit_one(pb: _Problem, k: int, x0: np.ndarray) -> tuple[np.ndarray, np.ndarr
     """
     cols = np.flatnonzero(pb.usable[k])
     buf = np.empty(pb.position.shape[0])
-    f = lambda th: float(np.sum(_residual(th, pb, k, cols, buf) ** 2))  # noqa: E731
-    step = np.r_[[0.005] * 3, [0.02] * 3]
-    simplex = np.vstack([x0, x0 + np.diag(step)])
-    # MATLAB fminsearch's defaults, as the report used: TolX = TolFun = 1e-4,
-    # at most 200 iterations and evaluations per parameter
-    nm = minimize(f, x0, method="Nelder-Mead",
-                  options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-4,
-                           "maxiter": 200 * 6, "maxfev": 200 * 6})
-    cand = [(float(nm.fun), nm.x, 1)]
-    try:
-        lm = least_squares(lambda th: _residual(th, pb, k, cols, buf).copy(), nm.x,
-                           jac=lambda th: _jac(th, pb, k, cols), method="lm", xtol=1e-12, ftol=1e-12)
-        cand.append((float(2 * lm.cost), lm.x, 2))
-    except (ValueError, np.linalg.LinAlgError):
-        pass
-    cost, x, which = min(cand, key=lambda c: c[0])
+    cost, x, which = nm_then_lm(lambda th: _residual(th, pb, k, cols, buf), lambda th: _jac(th, pb, k, cols),
+                                x0, np.r_[[0.005] * 3, [0.02] * 3])
     j = _jac(x, pb, k, cols)
     scale = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
     dof = max(cols.size - 6, 1)

@@ -19,14 +19,13 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares, minimize
 
 from ..data import Shot, Track
 from ..models import state_scale, transition
 from ..physics import jacobian_kernel, voltages_kernel
 from ..preprocess import analyse_channels, integrate_flux
 from . import pointwise
-from .common import load_config, make_track, run_chunks
+from .common import load_config, make_track, nm_then_lm, run_chunks
 
 NAME = "twosample"
 
@@ -85,21 +84,8 @@ def _cold_start(pb: _Problem, k: int) -> np.ndarray:
 def _fit_one(pb: _Problem, k: int, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int]:
     scale = state_scale(x0)
     u0 = x0 / scale
-    f = lambda u: float(np.sum(_residual(u, scale, pb, k) ** 2))  # noqa: E731
-    step = np.r_[[0.005] * 3, [0.02] * 3, [0.02] * 3, [0.05] * 3]
-    simplex = np.vstack([u0, u0 + np.diag(step)])
-    # MATLAB fminsearch's defaults, as the report used (see pointwise)
-    nm = minimize(f, u0, method="Nelder-Mead",
-                  options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-4,
-                           "maxiter": 200 * 12, "maxfev": 200 * 12})
-    cand = [(float(nm.fun), nm.x, 1)]
-    try:
-        lm = least_squares(lambda u: _residual(u, scale, pb, k), nm.x,
-                           jac=lambda u: _jac(u, scale, pb, k), method="lm", xtol=1e-12, ftol=1e-12)
-        cand.append((float(2 * lm.cost), lm.x, 2))
-    except (ValueError, np.linalg.LinAlgError):
-        pass
-    cost, u, which = min(cand, key=lambda c: c[0])
+    cost, u, which = nm_then_lm(lambda u: _residual(u, scale, pb, k), lambda u: _jac(u, scale, pb, k), u0,
+                                np.r_[[0.005] * 3, [0.02] * 3, [0.02] * 3, [0.05] * 3])
     j = _jac(u, scale, pb, k)
     dof = max(j.shape[0] - 12, 1)
     try:
