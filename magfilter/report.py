@@ -33,7 +33,7 @@ def describe_shot(shot: Shot) -> str:
              + ("" if shot.noise_std is None else
                 f"; /noise_std says {np.median(shot.noise_std) * 1e6:.4g} uV"),
              f"  missing      {int(missing.sum())} NaN samples in {int((missing > 0).sum())} channels",
-             f"  target       " + (f"entry_x {shot.entry_x:g} m, exit_x {shot.exit_x:g} m"
+             "  target       " + (f"entry_x {shot.entry_x:g} m, exit_x {shot.exit_x:g} m"
                                   if shot.entry_x is not None else "none"),
              f"  nose_sign    {shot.nose_sign:+g}",
              f"  truth        {'present' if shot.truth is not None else 'absent'}"]

@@ -1,6 +1,5 @@
 """The AFRL report's three estimators, against truth on noise-free shots."""
 
-import warnings
 
 import numpy as np
 import pytest
