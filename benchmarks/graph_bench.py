@@ -23,13 +23,18 @@ from magfilter.scenario import load_scenario, simulate
 warnings.simplefilter("ignore")
 
 
-def timed(shot, method, cfg=None):
-    tracemalloc.start()
+def timed(shot, method, cfg=None, memory=False):
+    """Wall time of one run; with ``memory``, a second run under tracemalloc
+    (which slows Python down) gives the peak Python memory."""
     t0 = time.perf_counter()
     tr = run_method(shot, method, cfg or {})
     sec = time.perf_counter() - t0
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
+    peak = float("nan")
+    if memory:
+        tracemalloc.start()
+        run_method(shot, method, cfg or {})
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
     return tr, sec, peak
 
 
@@ -57,7 +62,7 @@ def main() -> None:
     print("| method | wall time (s) | peak Python memory (MB) | position RMSE (mm) | attitude RMSE (deg) | iterations |")
     print("|---|---|---|---|---|---|")
     for m in ("rts", "graph", "fixedlag"):
-        tr, sec, peak = timed(shot, m)
+        tr, sec, peak = timed(shot, m, memory=True)
         e = track_errors(shot, tr)
         print(f"| {m} | {sec:.2f} | {peak / 1e6:.1f} | {e['pos_rmse_mm']:.3f} | {e['att_rmse_deg']:.3f} | "
               f"{tr.info.get('iterations', '')} |", flush=True)

@@ -25,7 +25,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
             "divergence_window": 50, "backend": "fast"},
     "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": False,
               "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005,
-              "max_position_std": 0.05},
+              "max_position_std": 0.01},
 }
 
 

@@ -3,8 +3,13 @@
 Factors (GTSAM keeps them apart from the Values and the optimiser, and so
 does this file):
 
-- one 12-vector variable per processed sample, in the scaled state
-  ``s = x / scale`` (:func:`magfilter.models.state_scale`);
+- one 12-vector variable per processed sample, in a scaled state
+  ``s_k = x_k / scale_k``: for the batch graph ``scale_k`` is the RTS
+  smoother's standard deviation of each component at that sample, so every
+  variable is of order one around the solution (the state spans nine orders
+  of magnitude, and a weakly determined sample would otherwise make the
+  elimination numerically indeterminate); the fixed-lag smoother uses
+  :func:`magfilter.models.state_scale`;
 - a prior on the first state: the pointwise seed, the same as the UKF's;
 - a motion factor between consecutive samples, ``s_{k+1} - F s_k`` with
   noise ``Q`` from the same discretised process model as the UKF;
@@ -71,6 +76,7 @@ class _Model:
     """Whitened voltage model of one shot in scaled coordinates."""
 
     def __init__(self, shot: Shot, ch, scale: np.ndarray, robust: str, k: float, calibrate: bool):
+        """``scale`` is (N, 12): each sample's scale."""
         self.z = (shot.voltage - ch.offset) / ch.noise
         self.mask = ch.usable(shot.voltage)
         self.z = np.where(self.mask, self.z, 0.0)
@@ -86,18 +92,18 @@ class _Model:
         self._v = np.empty((1, self.z.shape[1]))
         self._j = np.empty((1, self.z.shape[1], 12))
 
-    def predict(self, s: np.ndarray, jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        x = (s * self.scale)[None]
+    def predict(self, k: int, s: np.ndarray, jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        x = (s * self.scale[k])[None]
         voltages_kernel(x, self.pos_t, self.axis_t, self.sens, self._v)
         if not jac:
             return self._v[0].copy(), None
         jacobian_kernel(x, self.pos_t, self.axis_t, self.sens, self._j)
-        return self._v[0].copy(), self._j[0] * self.scale[None]
+        return self._v[0].copy(), self._j[0] * self.scale[k][None]
 
     def residual(self, k: int, s: np.ndarray, off: np.ndarray | None, gain: np.ndarray | None,
                  jac: bool) -> tuple[np.ndarray, list[np.ndarray]]:
         use = self.mask[k]
-        h, hj = self.predict(s, jac)
+        h, hj = self.predict(k, s, jac)
         g = np.ones_like(h) if gain is None else gain
         o = np.zeros_like(h) if off is None else off
         w = np.sqrt(self.weights[k])[use]
@@ -117,7 +123,7 @@ class _Model:
         if self.robust == "none":
             return 0
         for j, s in states.items():
-            h, _ = self.predict(s, False)
+            h, _ = self.predict(j, s, False)
             g = np.ones_like(h) if gain is None else gain
             o = np.zeros_like(h) if off is None else off
             a = np.abs(g * h + o - self.z[j])
@@ -148,7 +154,7 @@ def _voltage_factor(model: _Model, k: int) -> gtsam.CustomFactor:
 
 
 def _motion_factor(k: int, fs: np.ndarray, qs: np.ndarray) -> gtsam.CustomFactor:
-    """``s_{k+1} - F s_k`` with noise Q (scaled)."""
+    """``s_{k+1} - F s_k`` with noise Q (both in the scaled states)."""
     def error(this, values, H):
         a, b = values.atVector(X(k)), values.atVector(X(k + 1))
         if H is not None:
@@ -159,9 +165,11 @@ def _motion_factor(k: int, fs: np.ndarray, qs: np.ndarray) -> gtsam.CustomFactor
     return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(qs), [X(k), X(k + 1)], error)
 
 
-def _scaled_dynamics(dt: float, q_accel: float, q_dipole: float, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    f = transition(dt) * scale[None, :] / scale[:, None]
-    q = process_noise(dt, q_accel, q_dipole) / np.outer(scale, scale)
+def _scaled_dynamics(dt: float, q_accel: float, q_dipole: float, scale_a: np.ndarray,
+                     scale_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """F and Q from state ``a = x_k / scale_a`` to ``b = x_{k+1} / scale_b``."""
+    f = transition(dt) * scale_a[None, :] / scale_b[:, None]
+    q = process_noise(dt, q_accel, q_dipole) / np.outer(scale_b, scale_b)
     return f, q
 
 
@@ -174,10 +182,10 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
     """All factors of samples ``k0 .. n-1`` of a shot (see the module docstring)."""
     k0, x0, p0 = init
     g = gtsam.NonlinearFactorGraph()
-    g.add(_prior(k0, x0, p0, model.scale))
+    g.add(_prior(k0, x0, p0, model.scale[k0]))
     for k in range(k0, n):
         if k > k0:
-            f, qq = _scaled_dynamics(shot.time[k] - shot.time[k - 1], *q, model.scale)
+            f, qq = _scaled_dynamics(shot.time[k] - shot.time[k - 1], *q, model.scale[k - 1], model.scale[k])
             g.add(_motion_factor(k - 1, f, qq))
         if model.mask[k].any():
             g.add(_voltage_factor(model, k))
@@ -253,25 +261,27 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     xs, ps = ukf_mod.rts_smooth(run, shot.time, qa, qd)
     k0 = run.k0
     init = (k0, run.x_prior[k0], run.p_prior[k0])
-    scale = state_scale(init[1])
-    model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], bool(gc["calibrate"]))
+    with np.errstate(invalid="ignore"):
+        scale = np.sqrt(np.abs(np.einsum("nii->ni", ps)))
+    scale = np.where(np.isfinite(scale) & (scale > 0), scale, state_scale(init[1])[None])
     # the graph ends where the smoothed position is no longer determined (the
     # projectile gone from the array): beyond, the system is too ill-conditioned
     pstd = np.sqrt(np.nan_to_num(np.max(np.einsum("nii->ni", ps[:, :3, :3]), axis=1), nan=np.inf))
     seen = np.flatnonzero(pstd[k0:] < gc["max_position_std"]) + k0
     n_total, c = shot.n_samples, len(shot.coils)
     n = int(seen[-1]) + 1 if seen.size else k0 + 1
+    model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], bool(gc["calibrate"]))
     values = gtsam.Values()
     keys = []
     for k in range(k0, n):
-        values.insert(X(k), xs[k] / scale)
+        values.insert(X(k), xs[k] / scale[k])
         keys.append((X(k), 12))
     if model.calibrate:
         values.insert(OFFSET, np.zeros(c))
         values.insert(GAIN, np.ones(c))
         keys += [(OFFSET, c), (GAIN, c)]
     graph = build_graph(shot, model, init, (qa, qd), cfg, n)
-    states = {k: xs[k] / scale for k in range(k0, n)}
+    states = {k: xs[k] / scale[k] for k in range(k0, n)}
     model.reweight(states, None, None)
     def reweight(v: gtsam.Values) -> int:
         st = {k: v.atVector(X(k)) for k in range(k0, n)}
@@ -283,10 +293,9 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     marg = gtsam.Marginals(graph, values)
     state = np.full((n_total, 12), np.nan)
     cov = np.full((n_total, 12, 12), np.nan)
-    ss = np.outer(scale, scale)
     for k in range(k0, n):
-        state[k] = values.atVector(X(k)) * scale
-        cov[k] = marg.marginalCovariance(X(k)) * ss
+        state[k] = values.atVector(X(k)) * scale[k]
+        cov[k] = marg.marginalCovariance(X(k)) * np.outer(scale[k], scale[k])
     info["marginals_seconds"] = time.perf_counter() - t0
     info.update({"q_accel": qa, "q_dipole": qd, "robust": gc["robust"],
                  "downweighted_measurements": int((model.weights < 0.99).sum())})
@@ -308,7 +317,7 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     k0, x0, p0, info = initial_state(shot, cfg)
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
     scale = state_scale(x0)
-    model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], False)
+    model = _Model(shot, ch, np.broadcast_to(scale, (shot.n_samples, 12)), gc["robust"], gc["robust_k"], False)
     lag = float(gc["lag"])
     smoother = gtsam.IncrementalFixedLagSmoother(lag * 1.5 + 4 * float(np.median(np.diff(shot.time))))
     n = shot.n_samples
@@ -334,7 +343,7 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
         if k == k0:
             g.add(_prior(k0, x0, p0, scale))
         else:
-            f, qq = _scaled_dynamics(shot.time[k] - shot.time[k - 1], qa, qd, scale)
+            f, qq = _scaled_dynamics(shot.time[k] - shot.time[k - 1], qa, qd, scale, scale)
             g.add(_motion_factor(k - 1, f, qq))
             guess = f @ smoother.calculateEstimateVector(X(k - 1))
         model.reweight({k: guess}, None, None)
