@@ -25,8 +25,10 @@ does this file):
 The batch solve drives Levenberg-Marquardt itself: ``graph.linearize``
 (linear in the number of factors), a damped linear solve of the Gaussian
 factor graph, ``retract``; gtsam's own optimisers take time quadratic in the
-number of Python CustomFactors (measured in the issue).  Covariances come
-from ``gtsam.Marginals``.
+number of Python CustomFactors (measured in the issue).  Covariances are the
+marginals of the Bayes tree from a QR elimination of the final
+linearisation (what ``gtsam.Marginals`` computes, but ``Marginals``
+eliminates by Cholesky, which long shots make numerically indeterminate).
 
 The fixed-lag variant feeds the same factors to
 ``gtsam.IncrementalFixedLagSmoother`` sample by sample; each sample's output
@@ -290,7 +292,9 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
 
     values, info = optimise(graph, values, keys, reweight, int(gc["max_iterations"]), progress)
     t0 = time.perf_counter()
-    marg = gtsam.Marginals(graph, values)
+    # marginals from a QR elimination of the final linearisation: gtsam.Marginals
+    # eliminates by Cholesky, which fails ("indeterminate") on long shots
+    marg = graph.linearize(values).eliminateMultifrontal(function=gtsam.EliminateQR)
     state = np.full((n_total, 12), np.nan)
     cov = np.full((n_total, 12, 12), np.nan)
     for k in range(k0, n):
