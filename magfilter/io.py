@@ -100,7 +100,7 @@ def _check_header(f: h5py.File, src: str, fmt: str) -> None:
     got = f.attrs.get("format")
     if isinstance(got, bytes):
         got = got.decode(errors="replace")
-    if got != fmt:
+    if not isinstance(got, str) or got != fmt:
         raise MagfilterError(src, "attr format", f"is {got!r}, expected {fmt!r}")
     ver = f.attrs.get("version")
     try:
@@ -273,4 +273,5 @@ def is_track_file(path: str | Path) -> bool:
     """True when ``path`` is an HDF5 file whose format attribute says track."""
     with _open(path) as f:
         fmt = f.attrs.get("format")
-    return (fmt.decode() if isinstance(fmt, bytes) else fmt) == "magfilter-track"
+    fmt = fmt.decode(errors="replace") if isinstance(fmt, bytes) else fmt
+    return isinstance(fmt, str) and fmt == "magfilter-track"

@@ -19,7 +19,7 @@ damage = st.lists(st.tuples(st.sampled_from(["remove", "reshape", "retype", "att
                             st.sampled_from(DATASETS + ATTRS), st.integers(0, 5)), min_size=1, max_size=4)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(damage)
 def test_corrupted_files_read_or_raise_our_error(tmp_path, edits):
     path = tmp_path / "s.h5"

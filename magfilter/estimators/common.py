@@ -136,6 +136,22 @@ def nm_then_lm(resid: Callable[[np.ndarray], np.ndarray], jac: Callable[[np.ndar
     return min(cand, key=lambda c: c[0])
 
 
+def ls_covariance(jac: np.ndarray, cost: float, n_params: int) -> np.ndarray:
+    """Covariance of a whitened least-squares fit, ``(J^T J)^-1`` scaled by the
+    reduced chi-square where that exceeds one; from the SVD of J, so it is
+    symmetric positive semi-definite even when J is nearly singular (then
+    the poorly determined directions get huge variances, not negative ones)."""
+    dof = max(jac.shape[0] - n_params, 1)
+    try:
+        _, s, vt = np.linalg.svd(jac, full_matrices=False)
+    except np.linalg.LinAlgError:
+        return np.full((n_params, n_params), np.inf)
+    if s.size < n_params or not s[-1] > 0:
+        return np.full((n_params, n_params), np.inf)
+    cov = (vt.T / s ** 2) @ vt
+    return 0.5 * (cov + cov.T) * max(1.0, cost / dof)
+
+
 def _chunks(index: np.ndarray, size: int) -> list[np.ndarray]:
     """Split sample indices into runs of consecutive samples, at most ``size`` long."""
     if index.size == 0:

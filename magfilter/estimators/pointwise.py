@@ -33,7 +33,8 @@ import numpy as np
 from ..data import Shot, Track
 from ..physics import coil_flux_density, flux_density_jacobian, flux_kernel
 from ..preprocess import MagfilterWarning, analyse_channels, integrate_flux
-from .common import block_covariance, load_config, local_derivative, make_track, nm_then_lm, run_chunks
+from .common import (block_covariance, load_config, local_derivative, ls_covariance, make_track, nm_then_lm,
+                     run_chunks)
 
 NAME = "pointwise"
 
@@ -95,15 +96,8 @@ def _fit_one(pb: _Problem, k: int, x0: np.ndarray) -> tuple[np.ndarray, np.ndarr
     buf = np.empty(pb.position.shape[0])
     cost, x, which = nm_then_lm(lambda th: _residual(th, pb, k, cols, buf), lambda th: _jac(th, pb, k, cols),
                                 x0, np.r_[[0.005] * 3, [0.02] * 3])
-    j = _jac(x, pb, k, cols)
     scale = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
-    dof = max(cols.size - 6, 1)
-    try:
-        # scaled by the reduced chi-square where the model does not fit to the noise
-        cov_scaled = np.linalg.inv(j.T @ j) * max(1.0, cost / dof)
-    except np.linalg.LinAlgError:
-        cov_scaled = np.full((6, 6), np.inf)
-    return x, cov_scaled * np.outer(scale, scale), cost, which
+    return x, ls_covariance(_jac(x, pb, k, cols), cost, 6) * np.outer(scale, scale), cost, which
 
 
 def _fit_run(index: np.ndarray, pb: _Problem, starts: np.ndarray | None = None

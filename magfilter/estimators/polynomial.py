@@ -24,7 +24,7 @@ from scipy.optimize import least_squares
 from ..data import Shot, Track
 from ..physics import coil_flux_density, flux_density_jacobian
 from ..preprocess import analyse_channels, integrate_flux
-from .common import load_config, make_track
+from .common import load_config, ls_covariance, make_track
 from .pointwise import initial_state
 
 NAME = "polynomial"
@@ -88,11 +88,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     coef = unpack(res.x)
     dof = max(res.fun.size - coef.size, 1)
     chi2 = float(2 * res.cost)
-    jj = jac(res.x)
-    try:
-        ccov = np.linalg.inv(jj.T @ jj) * max(1.0, chi2 / dof)
-    except np.linalg.LinAlgError:
-        ccov = np.full((coef.size, coef.size), np.inf)
+    ccov = ls_covariance(jac(res.x), chi2, coef.size)
     cs = np.tile(cscale, DEGREE + 1)
     ccov = ccov * np.outer(cs, cs)
 

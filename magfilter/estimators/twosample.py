@@ -25,7 +25,7 @@ from ..models import state_scale, transition
 from ..physics import jacobian_kernel, voltages_kernel
 from ..preprocess import analyse_channels, integrate_flux
 from . import pointwise
-from .common import load_config, make_track, nm_then_lm, run_chunks
+from .common import load_config, ls_covariance, make_track, nm_then_lm, run_chunks
 
 NAME = "twosample"
 
@@ -86,12 +86,7 @@ def _fit_one(pb: _Problem, k: int, x0: np.ndarray) -> tuple[np.ndarray, np.ndarr
     u0 = x0 / scale
     cost, u, which = nm_then_lm(lambda u: _residual(u, scale, pb, k), lambda u: _jac(u, scale, pb, k), u0,
                                 np.r_[[0.005] * 3, [0.02] * 3, [0.02] * 3, [0.05] * 3])
-    j = _jac(u, scale, pb, k)
-    dof = max(j.shape[0] - 12, 1)
-    try:
-        cov = np.linalg.inv(j.T @ j) * max(1.0, cost / dof) * np.outer(scale, scale)
-    except np.linalg.LinAlgError:
-        cov = np.full((12, 12), np.inf)
+    cov = ls_covariance(_jac(u, scale, pb, k), cost, 12) * np.outer(scale, scale)
     return u * scale, cov, cost, which
 
 
