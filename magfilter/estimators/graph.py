@@ -318,7 +318,7 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     """Causal fixed-lag smoothing: each sample's estimate ``lag`` s after it."""
     gc = cfg["graph"]
     ch = analyse_channels(shot)
-    k0, x0, p0, info = initial_state(shot, cfg)
+    k0, x0, p0, info = initial_state(shot, cfg, ch)
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
     scale = state_scale(x0)
     model = _Model(shot, ch, np.broadcast_to(scale, (shot.n_samples, 12)), gc["robust"], gc["robust_k"], False)

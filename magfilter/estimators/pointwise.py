@@ -52,6 +52,43 @@ class _Problem:
     mscale: float
 
 
+def flux_problem(shot: Shot, ch, b0: np.ndarray | None = None) -> _Problem:
+    """The integrated-field fit problem of a shot: flux, its noise, usable
+    samples, coil geometry and the grid-search box (the coils' bounding box
+    shrunk by a tenth of its size on each side)."""
+    flux, var = integrate_flux(shot, ch, b0)
+    pos = shot.coils.position
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    span = hi - lo
+    return _Problem(flux, np.sqrt(var), ch.usable(shot.voltage), np.ascontiguousarray(pos),
+                    np.ascontiguousarray(shot.coils.axis), lo + 0.1 * span, hi - 0.1 * span, 0.1, 1.0)
+
+
+def determined_samples(pb: _Problem, sc: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Samples where the field says something: at least ``min_channels``
+    usable channels, some channel above ``snr`` times its integrated noise, and
+    the strongest channel above ``min_relative_signal`` of the shot's peak.
+
+    Returns
+    -------
+    mask : (N,) bool array
+    snr : (N,) array
+        Largest channel signal-to-noise ratio at each sample.
+    """
+    snr = np.nanmax(np.where(pb.usable, np.abs(pb.flux) / pb.sigma, 0.0), axis=1)
+    strength = np.nanmax(np.where(pb.usable, np.abs(pb.flux), 0.0), axis=1)
+    enough = pb.usable.sum(axis=1) >= sc["min_channels"]
+    return enough & (snr > sc["snr"]) & (strength > sc["min_relative_signal"] * np.nanmax(strength)), snr
+
+
+def grown_box(shot: Shot) -> tuple[np.ndarray, np.ndarray]:
+    """The coils' bounding box grown by half its size on each side: fitted
+    positions outside it are not determined."""
+    pos = shot.coils.position
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    return lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo)
+
+
 def _residual(theta: np.ndarray, pb: _Problem, k: int, cols: np.ndarray, out: np.ndarray) -> np.ndarray:
     p = theta[:3] * pb.pscale
     m = theta[3:] * pb.mscale
@@ -166,20 +203,11 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
     cfg = load_config(overrides=config) if config is None or "seed" not in config else config
     sc = cfg["seed"]
     ch = analyse_channels(shot)
-    flux, var = integrate_flux(shot, ch)
-    sigma = np.sqrt(var)
-    usable = ch.usable(shot.voltage)
-    snr = np.nanmax(np.where(usable, np.abs(flux) / sigma, 0.0), axis=1)
+    pb = flux_problem(shot, ch)
+    flux, usable = pb.flux, pb.usable
+    cand, snr = determined_samples(pb, sc)
+    fit_idx = np.flatnonzero(cand)
     enough = usable.sum(axis=1) >= sc["min_channels"]
-    strength = np.nanmax(np.where(usable, np.abs(flux), 0.0), axis=1)
-    strong = strength > sc["min_relative_signal"] * np.nanmax(strength)
-    fit_idx = np.flatnonzero(enough & (snr > sc["snr"]) & strong)
-    pos = shot.coils.position
-    lo, hi = pos.min(axis=0), pos.max(axis=0)
-    span = hi - lo
-    mscale = 1.0
-    pb = _Problem(flux, sigma, usable, np.ascontiguousarray(pos), np.ascontiguousarray(shot.coils.axis),
-                  lo + 0.1 * span, hi - 0.1 * span, 0.1, mscale)
     n = shot.n_samples
     pm = np.full((n, 6), np.nan)
     cov = np.full((n, 6, 6), np.nan)
@@ -210,7 +238,7 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
                                  "pointwise fit" + (" (far-field refit)" if pas else ""))
             for idx, (x, c, f, w) in results:
                 pm[idx], cov[idx], cost[idx], which[idx] = x, c, f, w
-    grow_lo, grow_hi = lo - 0.5 * span, hi + 0.5 * span
+    grow_lo, grow_hi = grown_box(shot)
     with np.errstate(invalid="ignore"):
         pstd = np.sqrt(np.einsum("nii->ni", cov[:, :3, :3]))
         valid = (np.all(np.isfinite(pm), axis=1) & enough
@@ -273,20 +301,28 @@ def _spread(a: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def initial_state(shot: Shot, config: dict | None = None, window: int = 8, stride: int = 32,
+def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int = 32,
                   inflate: float = 4.0) -> tuple[int, np.ndarray, np.ndarray, dict]:
     """Initial 12-state for the filters, from pointwise fits once the signal rises.
 
     From the trigger on, every ``stride``-th sample is fitted cold until a fit
     is good enough to start from (position std below ``init_position_std``,
     inside the grown box; failing that, the best fit found if its std is below
-    ``max_position_std``), and bisection finds the first such sample; then ``window``
-    consecutive samples are fitted warm (twice: the second time with the
+    ``max_position_std``), and bisection finds the first such sample; then
+    ``init_window`` consecutive samples are fitted warm (twice: the second time with the
     far-field integration constant removed), and a straight
     line through their positions and moments gives position, velocity, moment
     and dipole rate at the next sample ``k0``.  The covariance is the line
     fit's, times ``inflate``.  The filter starts at ``k0``, so no sample's
     voltage is used twice.
+
+    Parameters
+    ----------
+    shot : Shot
+    config : dict, optional
+        As :func:`magfilter.estimators.common.load_config` returns.
+    ch : Channels, optional
+        The shot's channel analysis, if the caller has it already.
 
     Returns
     -------
@@ -307,14 +343,11 @@ def initial_state(shot: Shot, config: dict | None = None, window: int = 8, strid
 
     cfg = config or load_config()
     sc = cfg["seed"]
-    ch = analyse_channels(shot)
-    flux, var = integrate_flux(shot, ch)
-    usable = ch.usable(shot.voltage)
-    pos = shot.coils.position
-    lo, hi = pos.min(axis=0), pos.max(axis=0)
-    span = hi - lo
-    pb = _Problem(flux, np.sqrt(var), usable, np.ascontiguousarray(pos),
-                  np.ascontiguousarray(shot.coils.axis), lo + 0.1 * span, hi - 0.1 * span, 0.1, 1.0)
+    window = int(sc["init_window"])
+    ch = analyse_channels(shot) if ch is None else ch
+    pb = flux_problem(shot, ch)
+    flux, usable = pb.flux, pb.usable
+    lo, hi = grown_box(shot)
     n = shot.n_samples
     unit = np.r_[[0.1] * 3, [1.0] * 3]
     fits = 0
@@ -330,7 +363,7 @@ def initial_state(shot: Shot, config: dict | None = None, window: int = 8, strid
         p = x[:3] * pb.pscale
         with np.errstate(invalid="ignore"):
             std = float(np.max(np.sqrt(np.diag(c)[:3])))
-            inside = bool(np.all(p >= lo - 0.5 * span) and np.all(p <= hi + 0.5 * span))
+            inside = bool(np.all(p >= lo) and np.all(p <= hi))
         if inside and std < best[0]:
             best[:] = [std, k, x]
         return x if (inside and std < limit) else None

@@ -23,9 +23,9 @@ from scipy.optimize import least_squares
 
 from ..data import Shot, Track
 from ..physics import coil_flux_density, flux_density_jacobian
-from ..preprocess import analyse_channels, integrate_flux
+from ..preprocess import analyse_channels
 from .common import load_config, ls_covariance, make_track
-from .pointwise import initial_state
+from .pointwise import determined_samples, flux_problem, initial_state
 
 NAME = "polynomial"
 DEGREE = 4
@@ -44,21 +44,18 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     cfg = config or load_config()
     sc = cfg["seed"]
     ch = analyse_channels(shot)
-    k0, x0, _, info = initial_state(shot, cfg)
+    k0, x0, _, info = initial_state(shot, cfg, ch)
     t_seed = shot.time[k0]
     p_start = x0[:3] + x0[3:6] * (shot.time[0] - t_seed)
     b0 = coil_flux_density(p_start[None], x0[6:9][None], shot.coils.position, shot.coils.axis)[0]
-    flux, var = integrate_flux(shot, ch, b0=b0 if sc["far_field_correction"] else None)
-    usable = ch.usable(shot.voltage)
-    strength = np.nanmax(np.where(usable, np.abs(flux), 0.0), axis=1)
-    snr = np.nanmax(np.where(usable, np.abs(flux) / np.sqrt(var), 0.0), axis=1)
-    enough = usable.sum(axis=1) >= sc["min_channels"]
-    win = np.flatnonzero(enough & (snr > sc["snr"]) & (strength > sc["min_relative_signal"] * np.nanmax(strength)))
+    pb = flux_problem(shot, ch, b0 if sc["far_field_correction"] else None)
+    flux, usable = pb.flux, pb.usable
+    win = np.flatnonzero(determined_samples(pb, sc)[0])
     win = np.arange(win[0], win[-1] + 1)
     t = shot.time[win]
     tc, half = 0.5 * (t[0] + t[-1]), 0.5 * (t[-1] - t[0])
     pw, dpw = _basis((t - tc) / half, half)
-    w = 1.0 / np.sqrt(var[win])
+    w = 1.0 / pb.sigma[win]
     ok = usable[win]
     pos, axis = shot.coils.position, shot.coils.axis
 

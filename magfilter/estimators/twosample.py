@@ -23,7 +23,7 @@ import numpy as np
 from ..data import Shot, Track
 from ..models import state_scale, transition
 from ..physics import jacobian_kernel, voltages_kernel
-from ..preprocess import analyse_channels, integrate_flux
+from ..preprocess import analyse_channels
 from . import pointwise
 from .common import load_config, ls_covariance, make_track, nm_then_lm, run_chunks
 
@@ -115,21 +115,13 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     cfg = config or load_config()
     sc = cfg["seed"]
     ch = analyse_channels(shot)
-    flux, var = integrate_flux(shot, ch)
+    seed = pointwise.flux_problem(shot, ch)
+    usable = seed.usable
     z = (shot.voltage - ch.offset) / ch.noise
-    usable = ch.usable(shot.voltage)
     coils = shot.coils
-    pos = coils.position
-    lo, hi = pos.min(axis=0), pos.max(axis=0)
-    span = hi - lo
-    seed = pointwise._Problem(flux, np.sqrt(var), usable, np.ascontiguousarray(pos),
-                              np.ascontiguousarray(coils.axis), lo + 0.1 * span, hi - 0.1 * span, 0.1, 1.0)
-    pb = _Problem(np.where(usable, z, 0.0), usable, shot.time, np.ascontiguousarray(pos.T),
+    pb = _Problem(np.where(usable, z, 0.0), usable, shot.time, np.ascontiguousarray(coils.position.T),
                   np.ascontiguousarray(coils.axis.T), coils.sensitivity / ch.noise, seed)
-    strength = np.nanmax(np.where(usable, np.abs(flux), 0.0), axis=1)
-    snr = np.nanmax(np.where(usable, np.abs(flux) / np.sqrt(var), 0.0), axis=1)
-    enough = usable.sum(axis=1) >= sc["min_channels"]
-    cand = enough & (snr > sc["snr"]) & (strength > sc["min_relative_signal"] * np.nanmax(strength))
+    cand, _ = pointwise.determined_samples(seed, sc)
     cand[-1] = False
     fit_idx = np.flatnonzero(cand)
     n = shot.n_samples
@@ -140,10 +132,11 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     for idx, (xi, ci, fi, wi) in run_chunks(functools.partial(_fit_run, pb=pb), fit_idx, int(sc["chunk"]),
                                             int(sc["workers"]), progress, "two-sample fit"):
         x[idx], cov[idx], cost[idx], which[idx] = xi, ci, fi, wi
+    lo, hi = pointwise.grown_box(shot)
     with np.errstate(invalid="ignore"):
         pstd = np.sqrt(np.einsum("nii->ni", cov[:, :3, :3]))
         valid = (np.all(np.isfinite(x), axis=1)
-                 & np.all((x[:, :3] >= lo - 0.5 * span) & (x[:, :3] <= hi + 0.5 * span), axis=1)
+                 & np.all((x[:, :3] >= lo) & (x[:, :3] <= hi), axis=1)
                  & (np.max(pstd, axis=1) < sc["max_position_std"]))
     info = {"nm_selected": int((which == 1).sum()), "lm_selected": int((which == 2).sum()),
             "fitted_samples": int(fit_idx.size), "pretrigger_samples": ch.n_pretrigger,

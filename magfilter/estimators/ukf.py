@@ -465,7 +465,7 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
     Returns the run, the q values used, and the channel analysis.
     """
     ch = analyse_channels(shot)
-    k0, x0, p0, info = initial_state(shot, cfg)
+    k0, x0, p0, info = initial_state(shot, cfg, ch)
     u = cfg["ukf"]
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
     if cfg["model"].get("estimate_noise", False):
@@ -583,7 +583,7 @@ class Tracker:
         if ch.trigger >= shot.n_samples - 1 or ch.n_pretrigger == 0:
             return []
         try:
-            init = initial_state(shot, self.cfg)[:3]
+            init = initial_state(shot, self.cfg, ch)[:3]
         except MagfilterError:
             return []
         self._ch = ch
