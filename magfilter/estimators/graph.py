@@ -283,13 +283,13 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
         values.insert(GAIN, np.ones(c))
         keys += [(OFFSET, c), (GAIN, c)]
     graph = build_graph(shot, model, init, (qa, qd), cfg, n)
-    states = {k: xs[k] / scale[k] for k in range(k0, n)}
-    model.reweight(states, None, None)
+
     def reweight(v: gtsam.Values) -> int:
         st = {k: v.atVector(X(k)) for k in range(k0, n)}
         return model.reweight(st, v.atVector(OFFSET) if model.calibrate else None,
                               v.atVector(GAIN) if model.calibrate else None)
 
+    reweight(values)          # robust weights at the RTS solution
     values, info = optimise(graph, values, keys, reweight, int(gc["max_iterations"]), progress)
     t0 = time.perf_counter()
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
