@@ -23,7 +23,7 @@ COLOURS = {"pointwise": "tab:orange", "twosample": "tab:brown", "polynomial": "t
 def active_window(shot: Shot, level: float = 0.01) -> tuple[float, float]:
     """Time span (ms) where some channel exceeds ``level`` of the peak voltage,
     padded by a fifth on each side."""
-    ch = analyse_channels(shot)
+    ch = analyse_channels(shot, polarity=False)
     a = np.nanmax(np.abs(shot.voltage - ch.offset), axis=1)
     idx = np.flatnonzero(a > level * np.nanmax(a))
     t0, t1 = shot.time[idx[0]], shot.time[idx[-1]]

@@ -43,6 +43,13 @@ class Channels:
     dead : (C,) bool array
         Flat channels (no sample-to-sample change at all while others see
         noise or signal): estimators leave them out.
+    saturated : (N, C) bool array
+        Samples in clipped runs at a channel's rails.
+    spikes : (N, C) bool array
+        Isolated one-sample outliers.
+    flipped : (C,) bool array
+        Channels whose sign disagrees with the array-wide fit
+        (:func:`polarity_check`; all False when not checked).
     """
 
     n_pretrigger: int
@@ -51,10 +58,34 @@ class Channels:
     noise_pretrigger: np.ndarray
     trigger: int
     dead: np.ndarray = None  # type: ignore[assignment]
+    saturated: np.ndarray = None  # type: ignore[assignment]
+    spikes: np.ndarray = None  # type: ignore[assignment]
+    flipped: np.ndarray = None  # type: ignore[assignment]
 
     def usable(self, voltage: np.ndarray) -> np.ndarray:
-        """(N, C) bool: samples present on channels that are not dead."""
-        return np.isfinite(voltage) & ~self.dead[None]
+        """(N, C) bool: samples present, not clipped, not spikes, on channels
+        that are neither dead nor flipped."""
+        ok = np.isfinite(voltage) & ~self.whole_channel()[None]
+        if self.saturated is not None:
+            n = min(ok.shape[0], self.saturated.shape[0])   # a stream outgrows its analysis
+            ok[:n] &= ~(self.saturated[:n] | self.spikes[:n])
+        return ok
+
+    def whole_channel(self) -> np.ndarray:
+        """(C,) bool: channels left out entirely (dead or flipped)."""
+        out = np.zeros(self.offset.shape, bool)
+        for flags in (self.dead, self.flipped):
+            if flags is not None:
+                out |= flags
+        return out
+
+    def masked_counts(self, voltage: np.ndarray) -> dict[str, np.ndarray]:
+        """(C,) counts of the samples each reason masks: ``missing``, ``dead``,
+        ``saturated``, ``spikes``, ``flipped``."""
+        n = voltage.shape[0]
+        return {"missing": (~np.isfinite(voltage)).sum(axis=0), "dead": n * self.dead,
+                "saturated": self.saturated.sum(axis=0), "spikes": self.spikes.sum(axis=0),
+                "flipped": n * self.flipped}
 
 
 def _robust_std(x: np.ndarray, axis: int = 0) -> np.ndarray:
@@ -79,14 +110,166 @@ def _dead(v: np.ndarray) -> np.ndarray:
     return change <= 1e-12 * max(float(change.max()), 1e-300)
 
 
-def analyse_channels(shot: Shot, threshold: float = 8.0) -> Channels:
-    """Pre-trigger window, offsets, noise and dead channels (see below)."""
+def _clipped(v: np.ndarray, run: int = 3) -> np.ndarray:
+    """(N, C) bool: runs of ``run`` or more samples sitting exactly at a
+    channel's largest or smallest value (a digitiser's rail)."""
+    out = np.zeros(v.shape, bool)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        hi, lo = np.nanmax(v, axis=0), np.nanmin(v, axis=0)
+    tol = 1e-9 * np.nan_to_num(hi - lo)
+    for rail in (np.abs(v - hi) <= tol, np.abs(v - lo) <= tol):
+        for c in np.flatnonzero(rail.sum(axis=0) >= run):
+            x = np.r_[0, rail[:, c].astype(np.int8), 0]
+            starts, ends = np.flatnonzero(np.diff(x) == 1), np.flatnonzero(np.diff(x) == -1)
+            for a, b in zip(starts, ends):
+                if b - a >= run:
+                    out[a:b, c] = True
+    return out
+
+
+_D4 = np.array([1.0, -4.0, 6.0, -4.0, 1.0])
+
+
+def _spikes(v: np.ndarray, noise: np.ndarray, level: float = 8.0) -> np.ndarray:
+    """(N, C) bool: one-sample outliers.
+
+    A spike of height A at sample k makes the fourth difference
+    ``A (1, -4, 6, -4, 1)`` centred on k, while a smooth signal's fourth
+    difference is small.  Where the fourth difference exceeds ``level`` times
+    that of white noise (``sqrt(70)`` noise deviations), the samples around
+    are fitted, by least squares, as a sum of such patterns (one unknown
+    height per sample of the cluster, so that spikes two or three samples
+    apart are told apart).  A height is a spike when its pattern exceeds the
+    same level, its neighbours' heights are below a third of it (a step
+    gives a run of equal heights), and the patterns explain the cluster's
+    fourth differences to a quarter of their size.
+    """
+    n, c = v.shape
+    out = np.zeros(v.shape, bool)
+    if n < 9:
+        return out
+    d4 = np.zeros(v.shape)
+    d4[2:-2] = np.nan_to_num(np.diff(v, 4, axis=0))      # centred on each sample
+    thr = level * np.sqrt(70.0) * noise
+    for ch in np.flatnonzero((np.abs(d4) > thr[None]).any(axis=0)):
+        hot = np.flatnonzero(np.abs(d4[:, ch]) > thr[ch])
+        for cluster in np.split(hot, np.flatnonzero(np.diff(hot) > 4) + 1):
+            cand = np.arange(max(cluster[0], 2), min(cluster[-1], n - 3) + 1)
+            obs = np.arange(max(cand[0] - 2, 2), min(cand[-1] + 2, n - 3) + 1)
+            off = obs[:, None] - cand[None, :] + 2
+            m = np.where((off >= 0) & (off <= 4), _D4[np.clip(off, 0, 4)], 0.0)
+            y = d4[obs, ch]
+            h, *_ = np.linalg.lstsq(m, y, rcond=None)
+            if np.linalg.norm(m @ h - y) > 0.25 * np.linalg.norm(y):
+                continue
+            big = 6.0 * np.abs(h) > thr[ch]
+            nb = np.maximum(np.abs(np.r_[0.0, h[:-1]]), np.abs(np.r_[h[1:], 0.0]))
+            out[cand[big & (nb < np.abs(h) / 3.0)], ch] = True
+    return out
+
+
+def analyse_channels(shot: Shot, threshold: float = 8.0, polarity: bool = True) -> Channels:
+    """Pre-trigger window, offsets, noise (see :func:`_analyse`), and the
+    channels' health: dead channels, clipped runs, spikes and, with
+    ``polarity``, flipped channels (:func:`polarity_check`).  Warns with what
+    is masked."""
     ch = _analyse(shot, threshold)
-    ch.dead = _dead(shot.voltage)
-    if ch.dead.any():
-        names = ", ".join(shot.coils.name[c] for c in np.flatnonzero(ch.dead))
-        warnings.warn(f"{shot.source}: flat (dead) channels left out: {names}", MagfilterWarning, stacklevel=2)
+    v = shot.voltage
+    ch.dead = _dead(v)
+    ch.saturated = _clipped(v) & ~ch.dead[None]
+    ch.spikes = _spikes(v, ch.noise_pretrigger) & ~ch.dead[None]
+    ch.flipped = np.zeros(v.shape[1], bool)
+    if polarity:
+        ch.flipped = polarity_check(shot, ch)[0]
+    names = shot.coils.name
+    for what, per in (("flat (dead) channels left out", ch.dead),
+                      ("channels whose sign disagrees with the array-wide fit (fix the layout's polarity) "
+                       "left out", ch.flipped)):
+        if per.any():
+            warnings.warn(f"{shot.source}: {what}: {', '.join(names[c] for c in np.flatnonzero(per))}",
+                          MagfilterWarning, stacklevel=2)
+    for what, mask in (("clipped samples at the rails", ch.saturated), ("spikes", ch.spikes)):
+        if mask.any():
+            cnt = mask.sum(axis=0)
+            warnings.warn(f"{shot.source}: masked {what}: "
+                          + ", ".join(f"{names[c]}:{cnt[c]}" for c in np.flatnonzero(cnt)),
+                          MagfilterWarning, stacklevel=2)
     return ch
+
+
+def polarity_check(shot: Shot, ch: Channels, n_fits: int = 8, limit: float = -0.3
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Channels whose sign disagrees with the array-wide fit.
+
+    The integrated field is fitted (the pointwise dipole fit) at ``n_fits``
+    samples spread over the determined part of the shot (the strongest of
+    each of ``n_fits`` equal runs).  At each, every sensor in turn is left
+    out and the fit redone from the all-sensor fit (Levenberg-Marquardt), so
+    that a channel's predicted field never depends on the channel itself.
+    Each channel's measured field is regressed on its prediction (weighted by
+    the integrated noise): the slope is about +1, or -1 for a channel wired
+    backwards; a slope below ``limit`` flags it.  Channels the fits predict
+    less than five noise deviations on are not judged, nor a channel after
+    more than two of its samples have been missing or masked (the bridged
+    integral is no longer its field).  Without a pre-trigger record (the
+    projectile near the coils from the start: the integrated field's
+    constant unknown) nothing is judged.
+
+    Returns
+    -------
+    flipped : (C,) bool array
+    slope : (C,) array
+        NaN where not judged (or where no sample is determined).
+    """
+    from scipy.optimize import least_squares
+
+    from .estimators.common import DEFAULTS  # the dipole fit lives with the estimators
+    from .estimators.pointwise import _fit_one, _grid_start, _jac, _residual, determined_samples, flux_problem
+
+    c = len(shot.coils)
+    slope = np.full(c, np.nan)
+    if ch.flipped is None:
+        ch.flipped = np.zeros(c, bool)
+    if ch.n_pretrigger == 0:
+        return np.zeros(c, bool), slope
+    pb = flux_problem(shot, ch)
+    pb.usable &= np.cumsum(~ch.usable(shot.voltage), axis=0) <= 2
+    sc = DEFAULTS["seed"]
+    ok, snr = determined_samples(pb, sc)
+    idx = np.flatnonzero(ok)
+    if idx.size < 3:
+        return np.zeros(c, bool), slope
+    pick = [r[np.argmax(snr[r])] for r in np.array_split(idx, min(n_fits, idx.size)) if r.size]
+    sensors = shot.coils.sensor
+    buf = np.empty(c)
+    num, den = np.zeros(c), np.zeros(c)
+    with np.errstate(all="ignore"):
+        for k in pick:
+            cols = np.flatnonzero(pb.usable[k])
+            if cols.size < sc["min_channels"] + 3:
+                continue
+            x_all = _fit_one(pb, k, _grid_start(pb, k, cols))[0]
+            for s in np.unique(sensors[cols]):
+                out = cols[sensors[cols] == s]
+                keep = cols[sensors[cols] != s]
+                fit = least_squares(lambda th: _residual(th, pb, k, keep, buf), x_all,
+                                    jac=lambda th: _jac(th, pb, k, keep), method="lm")
+                pred = flux_kernel_at(fit.x, pb)[out] / pb.sigma[k, out]
+                num[out] += pred * pb.flux[k, out] / pb.sigma[k, out]
+                den[out] += pred ** 2
+        seen = np.sqrt(den) > 5.0
+        slope = np.where(seen, num / den, np.nan)
+    return np.nan_to_num(slope, nan=1.0) < limit, slope
+
+
+def flux_kernel_at(x: np.ndarray, pb) -> np.ndarray:
+    """Field along every coil axis for scaled dipole-fit parameters ``x``."""
+    from .physics import flux_kernel
+
+    out = np.empty(pb.position.shape[0])
+    flux_kernel(x[:3] * pb.pscale, x[3:] * pb.mscale, pb.position, pb.axis, out)
+    return out
 
 
 def _analyse(shot: Shot, threshold: float) -> Channels:
@@ -174,7 +357,8 @@ def integrate_flux(shot: Shot, ch: Channels, b0: np.ndarray | None = None) -> tu
         Variance of the integrated white noise (a random walk from the start)
         plus that of the offset estimate's error integrated to a ramp.
     """
-    v = bridge_nans(shot.voltage, shot.time, shot.source) - ch.offset
+    bad = np.isfinite(shot.voltage) & ~ch.usable(shot.voltage) & ~ch.whole_channel()[None]
+    v = bridge_nans(np.where(bad, np.nan, shot.voltage), shot.time, shot.source) - ch.offset
     dt = np.diff(shot.time)
     inc = 0.5 * (v[1:] + v[:-1]) * dt[:, None]
     flux = np.vstack([np.zeros((1, v.shape[1])), np.cumsum(inc, axis=0)]) / (-shot.coils.sensitivity)

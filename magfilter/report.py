@@ -39,7 +39,41 @@ def describe_shot(shot: Shot) -> str:
              f"  truth        {'present' if shot.truth is not None else 'absent'}"]
     for w in caught:
         lines.append(f"  warning      {w.message}")
+    lines += channel_health(shot, ch)
     return "\n".join(lines)
+
+
+def _longest_run(bad: np.ndarray) -> np.ndarray:
+    """(C,) longest run of True down each column."""
+    run = np.zeros(bad.shape[1], int)
+    best = np.zeros(bad.shape[1], int)
+    for row in bad:
+        run = np.where(row, run + 1, 0)
+        best = np.maximum(best, run)
+    return best
+
+
+def channel_health(shot: Shot, ch) -> list[str]:
+    """The per-channel health table: offset and noise from the pre-trigger,
+    peak, clipped samples, spikes, missing samples (longest run) and flags:
+    ``DEAD`` (flat), ``FLIPPED`` (sign against the array-wide fit),
+    ``OFFSET`` (DC offset above three noise deviations; removed)."""
+    v = shot.voltage
+    peak = np.nanmax(np.abs(v - ch.offset), axis=0)
+    nan = ~np.isfinite(v)
+    nan_run = _longest_run(nan)
+    rows = ["  channel health (offsets are removed; flagged samples and channels are masked)",
+            f"    {'coil':<8}{'offset uV':>11}{'noise uV':>10}{'peak mV':>10}{'clipped':>9}{'spikes':>8}"
+            f"{'NaN (run)':>12}  flags"]
+    for c, name in enumerate(shot.coils.name):
+        flags = [f for f, on in (("DEAD", ch.dead[c]), ("FLIPPED", ch.flipped[c]),
+                                 ("OFFSET", abs(ch.offset[c]) > 3 * ch.noise_pretrigger[c] and ch.n_pretrigger),
+                                 ("CLIPPED", ch.saturated[:, c].any()),
+                                 ("SPIKES", ch.spikes[:, c].any()), ("GAPS", nan[:, c].any())) if on]
+        rows.append(f"    {name:<8}{ch.offset[c] * 1e6:>11.3g}{ch.noise_pretrigger[c] * 1e6:>10.3g}"
+                    f"{peak[c] * 1e3:>10.4g}{int(ch.saturated[:, c].sum()):>9}{int(ch.spikes[:, c].sum()):>8}"
+                    f"{f'{int(nan[:, c].sum())} ({int(nan_run[c])})':>12}  {' '.join(flags)}")
+    return rows
 
 
 def describe_track(track: Track) -> str:

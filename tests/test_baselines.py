@@ -80,7 +80,7 @@ def test_missing_samples_are_skipped_and_few_channels_invalid():
         tr = run_method(shot, "pointwise")
     assert tr.valid[k - 5:k + 5].all()
     assert not tr.valid[k + 20]
-    assert "s0x" in tr.info["channels_with_gaps"]
+    assert "s0x:missing" in tr.info["channels_masked"]
 
 
 def test_short_pretrigger_warns_and_uses_zero_offsets():

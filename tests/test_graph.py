@@ -131,11 +131,13 @@ def test_self_calibration_recovers_offsets_and_gains():
 
 def test_fixed_lag_is_causal_with_its_lag(sand):
     lag = 2e-4
-    a = run_method(sand, "fixedlag", {"graph": {"lag": lag}})
+    # the channel polarity check reads the whole record: off for a strict causality test
+    cfg = {"graph": {"lag": lag}, "health": {"polarity_check": False}}
+    a = run_method(sand, "fixedlag", cfg)
     shot = small_shot("sand_target", noise=0.001)
     k = int(np.flatnonzero(array_region(shot))[60])
     shot.voltage[k:] += 5 * shot.noise_std          # change every sample from k on
-    b = run_method(shot, "fixedlag", {"graph": {"lag": lag}})
+    b = run_method(shot, "fixedlag", cfg)
     dt = np.median(np.diff(shot.time))
     before = np.flatnonzero(a.valid & (shot.time < shot.time[k] - lag - dt))
     after = np.flatnonzero(a.valid & (shot.time > shot.time[k]))

@@ -132,7 +132,7 @@ def test_dead_and_spiky_channels_are_masked_and_reported(sand):
     shot.voltage[spikes, 7] += 50 * shot.noise_std[7]
     shot.voltage[400:450, 11] = np.nan
     tr = run_method(shot, "rts")
-    assert "s2y" in tr.info["channels_gated"] and "s3z:50" in tr.info["channels_missing"]
+    assert "s2y:spikes 8" in tr.info["channels_masked"] and "s3z:missing 50" in tr.info["channels_masked"]
     clean, _ = position_rmse(run_method(sand, "rts"), sand, inside_box(sand))
     dirty, _ = position_rmse(tr, shot, inside_box(shot))
     assert dirty < 1.5 * clean

@@ -26,7 +26,18 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": False,
               "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005,
               "max_position_std": 0.01},
+    "health": {"polarity_check": True},
 }
+
+
+def channels_of(shot: Shot, cfg: dict):
+    """The shot's channel analysis and health
+    (:func:`magfilter.preprocess.analyse_channels`) as the config asks:
+    ``[health] polarity_check`` (a whole-record check: turn it off where
+    strict causality matters more than a miswired channel)."""
+    from ..preprocess import analyse_channels
+
+    return analyse_channels(shot, polarity=bool(cfg["health"]["polarity_check"]))
 
 
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:
@@ -51,13 +62,37 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     return cfg
 
 
+def channel_report(shot: Shot, ch) -> dict[str, str]:
+    """Which channels an estimator used, and what it masked and why.
+
+    Returns
+    -------
+    dict with ``channels_used`` (names of channels with any usable sample)
+    and ``channels_masked`` (``name:reason count`` for every masked sample
+    count, e.g. ``s2y:spikes 9``; ``dead`` and ``flipped`` mask a whole
+    channel).
+    """
+    names = shot.coils.name
+    used = ch.usable(shot.voltage).any(axis=0)
+    masked = []
+    for reason, cnt in ch.masked_counts(shot.voltage).items():
+        masked += [f"{names[c]}:{reason} {int(cnt[c])}" for c in np.flatnonzero(cnt)]
+    return {"channels_used": ",".join(names[c] for c in np.flatnonzero(used)),
+            "channels_masked": ",".join(masked)}
+
+
 def make_track(shot: Shot, method: str, state: np.ndarray, cov: np.ndarray, valid: np.ndarray,
-               info: dict | None = None) -> Track:
-    """Assemble a contract track: angles, their std and the target-plane events."""
+               info: dict | None = None, ch=None) -> Track:
+    """Assemble a contract track: angles, their std and the target-plane
+    events; with the channel analysis ``ch``, also the channels used and
+    masked (:func:`channel_report`) in the info."""
     state = np.array(state, float)
     cov = np.array(cov, float)
     valid = np.asarray(valid, bool) & np.all(np.isfinite(state), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
-    tr = Track(shot.time.copy(), state, cov, valid, method, shot.source, info=dict(info or {}))
+    info = dict(info or {})
+    if ch is not None:
+        info.update(channel_report(shot, ch))
+    tr = Track(shot.time.copy(), state, cov, valid, method, shot.source, info=info)
     planes = {"entry": shot.entry_x, "exit": shot.exit_x}
     return finish_track(tr, shot.nose_sign, planes)
 

@@ -47,8 +47,7 @@ from tqdm import tqdm
 from ..data import Shot, Track
 from ..models import state_scale, transition, process_noise
 from ..physics import jacobian_kernel, voltages_kernel
-from ..preprocess import analyse_channels
-from .common import load_config, make_track
+from .common import channels_of, load_config, make_track
 from .pointwise import initial_state
 from . import ukf as ukf_mod
 
@@ -311,13 +310,13 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     valid = np.zeros(n_total, bool)
     valid[k0:n] = True
     info["graph_samples"] = n - k0
-    return make_track(shot, "graph", state, cov, valid, info)
+    return make_track(shot, "graph", state, cov, valid, info, ch)
 
 
 def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     """Causal fixed-lag smoothing: each sample's estimate ``lag`` s after it."""
     gc = cfg["graph"]
-    ch = analyse_channels(shot)
+    ch = channels_of(shot, cfg)
     k0, x0, p0, info = initial_state(shot, cfg, ch)
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
     scale = state_scale(x0)
@@ -376,7 +375,7 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
         pass
     info.update({"q_accel": qa, "q_dipole": qd, "lag_s": lag})
     valid = emitted
-    return make_track(shot, "fixedlag", state, cov, valid, info)
+    return make_track(shot, "fixedlag", state, cov, valid, info, ch)
 
 
 def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "graph") -> Track:

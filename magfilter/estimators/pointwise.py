@@ -32,8 +32,8 @@ import numpy as np
 
 from ..data import Shot, Track
 from ..physics import coil_flux_density, flux_density_jacobian, flux_kernel
-from ..preprocess import MagfilterWarning, analyse_channels, integrate_flux
-from .common import (block_covariance, load_config, local_derivative, ls_covariance, make_track, nm_then_lm,
+from ..preprocess import MagfilterWarning, integrate_flux
+from .common import (block_covariance, channel_report, channels_of, load_config, local_derivative, ls_covariance, make_track, nm_then_lm,
                      run_chunks)
 
 NAME = "pointwise"
@@ -202,7 +202,7 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
     """
     cfg = load_config(overrides=config) if config is None or "seed" not in config else config
     sc = cfg["seed"]
-    ch = analyse_channels(shot)
+    ch = channels_of(shot, cfg)
     pb = flux_problem(shot, ch)
     flux, usable = pb.flux, pb.usable
     cand, snr = determined_samples(pb, sc)
@@ -244,13 +244,10 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
         valid = (np.all(np.isfinite(pm), axis=1) & enough
                  & np.all((pm[:, :3] >= grow_lo) & (pm[:, :3] <= grow_hi), axis=1)
                  & (np.max(pstd, axis=1) < sc["max_position_std"]))
-    masked = [shot.coils.name[c] for c in np.flatnonzero(~usable.all(axis=0))]
-    if masked:
-        warnings.warn(f"{shot.source}: channels with missing samples were left out of those samples' "
-                      f"fits: {', '.join(masked)}", stacklevel=2)
     info = {"nm_selected": int((which == 1).sum()), "lm_selected": int((which == 2).sum()),
-            "fitted_samples": int(fit_idx.size), "channels_with_gaps": ",".join(masked),
-            "pretrigger_samples": ch.n_pretrigger, "far_field_b0_max": float(np.max(np.abs(b0))), "median_cost": float(np.nanmedian(cost)) if fit_idx.size else np.nan}
+            "fitted_samples": int(fit_idx.size), "pretrigger_samples": ch.n_pretrigger,
+            "far_field_b0_max": float(np.max(np.abs(b0))),
+            "median_cost": float(np.nanmedian(cost)) if fit_idx.size else np.nan, **channel_report(shot, ch)}
     return pm, cov, valid, info
 
 
@@ -344,7 +341,7 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
     cfg = config or load_config()
     sc = cfg["seed"]
     window = int(sc["init_window"])
-    ch = analyse_channels(shot) if ch is None else ch
+    ch = channels_of(shot, cfg) if ch is None else ch
     pb = flux_problem(shot, ch)
     flux, usable = pb.flux, pb.usable
     lo, hi = grown_box(shot)

@@ -23,8 +23,7 @@ from scipy.optimize import least_squares
 
 from ..data import Shot, Track
 from ..physics import coil_flux_density, flux_density_jacobian
-from ..preprocess import analyse_channels
-from .common import load_config, ls_covariance, make_track
+from .common import channels_of, load_config, ls_covariance, make_track
 from .pointwise import determined_samples, flux_problem, initial_state
 
 NAME = "polynomial"
@@ -43,7 +42,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     """Fit the whole-shot polynomial model."""
     cfg = config or load_config()
     sc = cfg["seed"]
-    ch = analyse_channels(shot)
+    ch = channels_of(shot, cfg)
     k0, x0, _, info = initial_state(shot, cfg, ch)
     t_seed = shot.time[k0]
     p_start = x0[:3] + x0[3:6] * (shot.time[0] - t_seed)
@@ -105,4 +104,4 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     valid[win] = True
     info.update({"fit_samples": int(win.size), "chi2": chi2, "dof": int(dof), "nfev": int(res.nfev),
                  "success": bool(res.success)})
-    return make_track(shot, NAME, state, cov, valid, info)
+    return make_track(shot, NAME, state, cov, valid, info, ch)

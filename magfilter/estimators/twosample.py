@@ -23,9 +23,8 @@ import numpy as np
 from ..data import Shot, Track
 from ..models import state_scale, transition
 from ..physics import jacobian_kernel, voltages_kernel
-from ..preprocess import analyse_channels
 from . import pointwise
-from .common import load_config, ls_covariance, make_track, nm_then_lm, run_chunks
+from .common import channels_of, load_config, ls_covariance, make_track, nm_then_lm, run_chunks
 
 NAME = "twosample"
 
@@ -114,7 +113,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     """Run the two-sample 12-parameter baseline on a shot."""
     cfg = config or load_config()
     sc = cfg["seed"]
-    ch = analyse_channels(shot)
+    ch = channels_of(shot, cfg)
     seed = pointwise.flux_problem(shot, ch)
     usable = seed.usable
     z = (shot.voltage - ch.offset) / ch.noise
@@ -141,4 +140,4 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     info = {"nm_selected": int((which == 1).sum()), "lm_selected": int((which == 2).sum()),
             "fitted_samples": int(fit_idx.size), "pretrigger_samples": ch.n_pretrigger,
             "median_cost": float(np.nanmedian(cost)) if fit_idx.size else np.nan}
-    return make_track(shot, NAME, x, cov, valid, info)
+    return make_track(shot, NAME, x, cov, valid, info, ch)

@@ -44,7 +44,7 @@ from ..data import Shot, Track
 from ..models import process_noise, state_scale, transition, transitions
 from ..physics import voltages_kernel
 from ..preprocess import analyse_channels
-from .common import load_config, make_track
+from .common import channels_of, load_config, make_track
 from .pointwise import initial_state
 
 NAME = "ukf"
@@ -464,7 +464,7 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
 
     Returns the run, the q values used, and the channel analysis.
     """
-    ch = analyse_channels(shot)
+    ch = channels_of(shot, cfg)
     k0, x0, p0, info = initial_state(shot, cfg, ch)
     u = cfg["ukf"]
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
@@ -487,19 +487,16 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
         x, p = run.x, run.p
     div = divergence_flags(run, int(cfg["ukf"]["divergence_window"]))
     rejected = run.rejected.sum(axis=0)
-    masked = (~ch.usable(shot.voltage)).sum(axis=0)
     info = dict(run.info)
     info.update({"q_accel": qa, "q_dipole": qd, "covariance_repairs": run.repairs,
                  "diverging_samples": int(div.sum()), "diverged": bool(div.any()),
                  "channels_gated": ",".join(f"{shot.coils.name[c]}:{int(rejected[c])}"
                                             for c in np.flatnonzero(rejected)),
-                 "channels_missing": ",".join(f"{shot.coils.name[c]}:{int(masked[c])}"
-                                              for c in np.flatnonzero(masked)),
                  "mean_nis_per_channel": float(np.nansum(run.nis) / max(np.sum(run.n_used), 1))})
     if div.any():
         warnings.warn(f"{shot.source}: the filter's innovations left their chi-square bounds on "
                       f"{int(div.sum())} samples (flagged in the track's diverging_samples)", stacklevel=2)
-    return make_track(shot, method, x, p, run.processed, info)
+    return make_track(shot, method, x, p, run.processed, info, ch)
 
 
 @dataclass
@@ -579,7 +576,7 @@ class Tracker:
         shot = self._shot()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            ch = analyse_channels(shot)
+            ch = analyse_channels(shot, polarity=False)
         if ch.trigger >= shot.n_samples - 1 or ch.n_pretrigger == 0:
             return []
         try:
@@ -608,7 +605,7 @@ class Tracker:
             if n == self.pretrigger:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    self._quiet = analyse_channels(self._shot())
+                    self._quiet = analyse_channels(self._shot(), polarity=False)
             if n > self.pretrigger and n - self._last_try >= self.retry:
                 q = self._quiet
                 if np.nanmax(np.abs(v - q.offset) / q.noise) > self.start_level:
