@@ -36,6 +36,8 @@ def _track(args: argparse.Namespace) -> None:
     from .estimators import run_method
     from .io import read_shot, write_track
 
+    if Path(args.out).resolve() == Path(args.shot).resolve():
+        raise MagfilterError(args.out, "--out", "is the input shot: write the track elsewhere")
     shot = read_shot(args.shot)
     track = run_method(shot, args.method, args.config, progress=not args.quiet)
     write_track(track, args.out)
@@ -52,6 +54,20 @@ def _info(args: argparse.Namespace) -> None:
             print(describe_track(read_track(path)))
         else:
             print(describe_shot(read_shot(path)))
+
+
+def _import(args: argparse.Namespace) -> None:
+    from .importers import import_record
+    from .io import write_shot
+
+    if Path(args.out).resolve() == Path(args.record).resolve():
+        raise MagfilterError(args.out, "--out", "is the input record: write the shot elsewhere")
+    shot = import_record(args.record, args.layout, args.format, args.units, args.time_units, args.group,
+                         args.voltage_dataset, args.time_dataset, args.sample_rate, args.entry_x, args.exit_x,
+                         args.nose_sign)
+    write_shot(shot, args.out)
+    print(f"{args.out}: {shot.n_samples} samples x {len(shot.coils)} coils from {args.record} "
+          f"(layout {shot.attrs['layout']})")
 
 
 def _demo(args: argparse.Namespace) -> None:
@@ -80,6 +96,22 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--config", help="TOML config ([model] q_accel, q_dipole, ...)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_track)
+    m = sub.add_parser("import", help="a digitiser record (CSV, TDMS, HDF5) to a shot file")
+    m.add_argument("record", help="record file (.csv, .tdms, .h5)")
+    m.add_argument("--layout", required=True, help="layout name or TOML file (coil geometry and record mapping)")
+    m.add_argument("--out", required=True, help="shot file to write (.h5)")
+    m.add_argument("--format", choices=("csv", "tdms", "h5"), help="record format (default: from the suffix)")
+    m.add_argument("--units", help="voltage unit where the record does not state it (V, mV, uV)")
+    m.add_argument("--time-units", help="time unit where the record does not state it (s, ms, us)")
+    m.add_argument("--group", help="TDMS group to read (default: all groups)")
+    m.add_argument("--voltage-dataset", help="HDF5: group of per-channel datasets or (N, K) dataset")
+    m.add_argument("--time-dataset", help="HDF5: time dataset")
+    m.add_argument("--sample-rate", type=float, help="HDF5: sampling rate, Hz, when there is no time dataset")
+    m.add_argument("--entry-x", type=float, help="target entry plane, m")
+    m.add_argument("--exit-x", type=float, help="target exit plane, m")
+    m.add_argument("--nose-sign", type=float, default=1.0, choices=(1.0, -1.0),
+                   help="+1 if the dipole points along the nose (default), -1 if against it")
+    m.set_defaults(func=_import)
     i = sub.add_parser("info", help="summarise shot or track files")
     i.add_argument("files", nargs="+")
     i.set_defaults(func=_info)

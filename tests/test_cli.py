@@ -91,3 +91,77 @@ def test_demo_runs_the_main_job(tmp_path):
     rmse = {row.split("|")[1].strip(): float(row.split("|")[3]) for row in table.splitlines()[2:]}
     assert rmse["rts"] < rmse["ukf"] < rmse["pointwise"]
     assert np.isfinite(list(rmse.values())).all()
+
+
+def _rewrite(path, name, data):
+    import h5py
+
+    with h5py.File(path, "a") as f:
+        if name in f:
+            del f[name]
+        if data is not None:
+            f[name] = data
+
+
+BROKEN = {
+    "extra voltage column": (lambda v, t: ("voltage", np.hstack([v, v[:, :1]])), "voltage: has 31 channels"),
+    "time not increasing": (lambda v, t: ("time", np.r_[t[:10], t[9], t[11:]]), "time: is not strictly increasing"),
+    "NaN in time": (lambda v, t: ("time", np.where(np.arange(t.size) == 7, np.nan, t)), "time: has non-finite"),
+    "no coils group": (lambda v, t: ("coils", None), "coils: missing"),
+    "zero-length voltage": (lambda v, t: ("voltage", np.zeros((0, v.shape[1]))), "voltage: has 0 samples"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BROKEN))
+def test_broken_shot_files_exit_2_naming_file_and_field(case, shot_file, tmp_path):
+    import h5py
+
+    bad = tmp_path / "broken.h5"
+    bad.write_bytes(shot_file.read_bytes())
+    with h5py.File(bad) as f:
+        v, t = f["voltage"][()], f["time"][()]
+    make, expect = BROKEN[case]
+    _rewrite(bad, *make(v, t))
+    for args in (("info", bad), ("track", bad, "--method", "ukf", "--out", tmp_path / "o.h5")):
+        line = _bad(tmp_path, *args)
+        assert "broken.h5" in line and expect in line, line
+    assert not (tmp_path / "o.h5").exists() and not list(tmp_path.glob(".*.part"))
+
+
+def test_input_is_never_opened_for_writing(shot_file, tmp_path):
+    import hashlib
+    import os
+    import stat
+
+    ro = tmp_path / "ro.h5"
+    ro.write_bytes(shot_file.read_bytes())
+    os.chmod(ro, stat.S_IRUSR | stat.S_IRGRP)
+    before = hashlib.sha256(ro.read_bytes()).hexdigest()
+    out = run_cli("track", ro, "--method", "ukf", "--out", tmp_path / "t.h5", "--quiet")
+    assert out.returncode == 0, out.stderr
+    assert hashlib.sha256(ro.read_bytes()).hexdigest() == before
+    assert "is the input" in _bad(tmp_path, "track", ro, "--method", "ukf", "--out", ro)
+
+
+def test_interrupted_track_leaves_no_file(shot_file, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    old = tmp_path / "t.h5"
+    old.write_bytes(b"previous result")
+    proc = subprocess.Popen([sys.executable, "-m", "magfilter", "track", str(shot_file), "--method", "pointwise",
+                             "--out", str(old)], stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    seen = ""
+    while time.time() < deadline and "pointwise fit" not in seen:   # wait for the progress bar
+        seen += proc.stderr.read(1)
+    assert "pointwise fit" in seen, seen
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 130, (proc.returncode, err)
+    assert "interrupted; no output written" in err and "Traceback" not in err, err
+    assert old.read_bytes() == b"previous result"
+    assert not list(tmp_path.glob(".*.part"))

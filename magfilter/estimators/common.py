@@ -4,6 +4,7 @@ derivatives, and parallel per-sample work with a progress bar."""
 from __future__ import annotations
 
 import os
+import signal
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -217,14 +218,25 @@ def run_chunks(fn: Callable[[np.ndarray], Any], index: np.ndarray, size: int, wo
                 out.append((c, fn(c)))
                 bar.update(c.size)
         else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
+            # workers ignore Ctrl-C (the terminal sends it to them too); the parent
+            # stops them without waiting for the queued chunks
+            pool = ProcessPoolExecutor(max_workers=workers, initializer=_ignore_sigint)
+            try:
                 futs = [(c, pool.submit(fn, c)) for c in chunks]
                 for c, fu in futs:
                     out.append((c, fu.result()))
                     bar.update(c.size)
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+            pool.shutdown()
     finally:
         bar.close()
     return out
+
+
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def block_covariance(blocks: Sequence[tuple[slice, np.ndarray]], n: int) -> np.ndarray:

@@ -1,0 +1,280 @@
+"""Records from lab digitisers to shot files: CSV, NI TDMS and other tools' HDF5.
+
+Every importer finds, for each coil of the layout, its record channel by
+name (the layout's ``record`` names, by default the coil names), converts
+the voltages to volts and the time to seconds, and returns a
+:class:`~magfilter.data.Shot` whose coils carry the layout's gains and
+polarities.  Units come from, in this order: the caller (``units=``), the
+record itself (a CSV header ``s0x [mV]``, a TDMS channel's ``unit_string``,
+an HDF5 dataset's ``units`` attribute), the layout's ``[record] units``;
+otherwise volts, with a warning.  Record channels no coil uses are ignored
+with a warning; a coil without a channel is an error.  Records are opened
+read-only.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .data import MagfilterError, Shot
+from .layouts import load_layout_record
+from .preprocess import MagfilterWarning
+
+VOLT = {"v": 1.0, "mv": 1e-3, "uv": 1e-6, "µv": 1e-6, "μv": 1e-6, "kv": 1e3}
+SECOND = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "μs": 1e-6, "ns": 1e-9}
+TIME_NAMES = ("time", "t", "time_s", "seconds")
+FORMATS = ("csv", "tdms", "h5")
+
+
+def _factor(unit: str | None, table: dict, src: str, field: str) -> float | None:
+    if unit is None or unit == "":
+        return None
+    key = unit.strip().lower().replace("volts", "v").replace("volt", "v")
+    if key not in table:
+        raise MagfilterError(src, field, f"unknown unit {unit!r} (known: {', '.join(sorted(table))})")
+    return table[key]
+
+
+def _split_unit(header: str) -> tuple[str, str | None]:
+    """``"s0x [mV]"`` or ``"s0x (mV)"`` -> ``("s0x", "mV")``."""
+    m = re.fullmatch(r"\s*(.*?)\s*[\[(]\s*([^\])]*?)\s*[\])]\s*", header)
+    return (m.group(1), m.group(2)) if m else (header.strip(), None)
+
+
+def _assemble(src: str, layout: str | Path, time: np.ndarray, columns: dict[str, np.ndarray],
+              units: dict[str, str | None], unit_option: str | None, planes: dict) -> Shot:
+    """Map record channels to the layout's coils and build the shot."""
+    coils, names, record = load_layout_record(layout)
+    missing = [r for r in names if r not in columns]
+    if missing:
+        raise MagfilterError(src, "channels", f"no record channel for layout coil(s) {', '.join(missing)} "
+                                              f"(record has: {', '.join(columns) or 'none'})")
+    extra = [k for k in columns if k not in names]
+    if extra:
+        warnings.warn(f"{src}: record channels not in the layout, ignored: {', '.join(extra)}",
+                      MagfilterWarning, stacklevel=3)
+    fallback = _factor(record.get("units"), VOLT, str(layout), "record.units")
+    option = _factor(unit_option, VOLT, src, "--units")
+    volts = np.empty((time.size, len(names)))
+    unstated = []
+    for c, r in enumerate(names):
+        f = option or _factor(units.get(r), VOLT, src, f"{r} units") or fallback
+        if f is None:
+            unstated.append(r)
+            f = 1.0
+        col = np.asarray(columns[r], float)
+        if col.shape != time.shape:
+            raise MagfilterError(src, r, f"has {col.size} samples, the time axis {time.size}")
+        volts[:, c] = col * f
+    if unstated:
+        warnings.warn(f"{src}: no voltage unit stated for {len(unstated)} channel(s): taken as volts "
+                      "(give --units or [record] units in the layout)", MagfilterWarning, stacklevel=3)
+    if time.size < 2:
+        raise MagfilterError(src, "time", f"has {time.size} samples, need at least 2")
+    if not np.all(np.isfinite(time)):
+        raise MagfilterError(src, "time", f"has non-finite values (first at sample {int(np.argmin(np.isfinite(time)))})")
+    if not np.all(np.diff(time) > 0):
+        raise MagfilterError(src, "time", f"is not strictly increasing (first at sample "
+                                          f"{int(np.argmax(np.diff(time) <= 0)) + 1})")
+    shot = Shot(time, volts, coils, source=Path(src).name,
+                attrs={"imported_from": Path(src).name, "layout": Path(str(layout)).stem}, **planes)
+    return shot
+
+
+def _time_factor(unit: str | None, src: str) -> float:
+    return _factor(unit, SECOND, src, "time unit") or 1.0
+
+
+def read_csv(path: str | Path, time_units: str | None = None) -> tuple[np.ndarray, dict, dict]:
+    """Time (s), columns by name, and their stated units from a CSV record.
+
+    Lines starting with ``#`` before the header are skipped; the delimiter
+    (comma, semicolon or tab) is sniffed; an empty cell is a missing sample.
+    """
+    src = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as e:
+        raise MagfilterError(src, "", f"cannot be read as text ({e.__class__.__name__})") from None
+    numbered = [(i + 1, ln) for i, ln in enumerate(text.splitlines())
+                if ln.strip() and not ln.lstrip().startswith("#")]
+    if not numbered:
+        raise MagfilterError(src, "header", "the file has no header line")
+    lineno = [i for i, _ in numbered]
+    delim = max(",;\t", key=numbered[0][1].count)
+    rows = list(csv.reader([ln for _, ln in numbered], delimiter=delim))
+    header = [_split_unit(h) for h in rows[0]]
+    if len(header) < 2:
+        raise MagfilterError(src, "header", "needs a time column and at least one coil column")
+    tname, tunit = header[0]
+    if tname.lower() not in TIME_NAMES:
+        raise MagfilterError(src, "header", f"first column {rows[0][0]!r} is not a time column "
+                                            f"(expected one of {', '.join(TIME_NAMES)})")
+    names = [h[0] for h in header[1:]]
+    if len(set(names)) != len(names):
+        raise MagfilterError(src, "header", "repeats a column name")
+    data = np.full((len(rows) - 1, len(header)), np.nan)
+    for i, row in enumerate(rows[1:]):
+        if len(row) != len(header):
+            raise MagfilterError(src, f"line {lineno[i + 1]}", f"has {len(row)} fields, the header {len(header)}")
+        for j, cell in enumerate(row):
+            cell = cell.strip()
+            if cell and cell.lower() != "nan":
+                try:
+                    data[i, j] = float(cell)
+                except ValueError:
+                    raise MagfilterError(src, f"line {lineno[i + 1]}, column {rows[0][j]!r}",
+                                         f"{cell!r} is not a number") from None
+    time = data[:, 0] * _time_factor(time_units or tunit, src)
+    return time, {n: data[:, j + 1] for j, n in enumerate(names)}, {n: h[1] for n, h in zip(names, header[1:])}
+
+
+def read_tdms(path: str | Path, group: str | None = None) -> tuple[np.ndarray, dict, dict]:
+    """Time (s), channels by name and their ``unit_string`` from an NI TDMS
+    file; time from the channels' ``wf_start_offset`` and ``wf_increment``."""
+    from nptdms import TdmsFile
+
+    src = str(path)
+    try:
+        f = TdmsFile.read(path)
+    except Exception as e:  # npTDMS raises plain ValueError/KeyError/struct.error on bad files
+        raise MagfilterError(src, "", f"not a readable TDMS file ({e.__class__.__name__}: {e})") from None
+    groups = f.groups()
+    if group is not None:
+        groups = [g for g in groups if g.name == group]
+        if not groups:
+            raise MagfilterError(src, "group", f"no group {group!r} (has: {', '.join(g.name for g in f.groups())})")
+    columns, units, steps = {}, {}, {}
+    for g in groups:
+        for ch in g.channels():
+            if ch.name in columns:
+                raise MagfilterError(src, ch.name, "appears in more than one group: give --group")
+            columns[ch.name] = ch[:]
+            units[ch.name] = ch.properties.get("unit_string")
+            if "wf_increment" not in ch.properties:
+                raise MagfilterError(src, f"{g.name}/{ch.name}", "has no wf_increment property (no time axis)")
+            steps[ch.name] = (float(ch.properties.get("wf_start_offset", 0.0)), float(ch.properties["wf_increment"]))
+    if not columns:
+        raise MagfilterError(src, "", "has no channels")
+    first = next(iter(steps.values()))
+    for name, st in steps.items():
+        if not np.allclose(st, first, rtol=1e-9, atol=0.0):
+            raise MagfilterError(src, name, f"time axis (offset, increment) {st} differs from the others' {first}")
+    n = max(len(c) for c in columns.values())
+    return first[0] + first[1] * np.arange(n), columns, units
+
+
+def read_h5(path: str | Path, voltage: str, time: str | None = None, sample_rate: float | None = None,
+            time_units: str | None = None) -> tuple[np.ndarray, dict, dict]:
+    """Time (s), channels and units from another tool's HDF5 file.
+
+    ``voltage`` is the path of a group with one 1-D dataset per channel, or
+    of a 2-D (N, K) dataset whose ``channels`` (or ``names``) attribute names
+    its columns.  Time is the dataset ``time`` (its ``units`` attribute, else
+    ``time_units``), or ``sample_rate`` (Hz) from t = 0.
+    """
+    import h5py
+
+    src = str(path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise MagfilterError(src, "", "not a readable HDF5 file (truncated or not HDF5)") from None
+
+    def attr_str(obj, *keys):
+        for k in keys:
+            if k in obj.attrs:
+                v = obj.attrs[k]
+                return v.decode() if isinstance(v, bytes) else str(v)
+        return None
+
+    with f:
+        if voltage not in f:
+            raise MagfilterError(src, voltage, "missing (the --voltage-dataset path)")
+        obj = f[voltage]
+        columns, units = {}, {}
+        if isinstance(obj, h5py.Group):
+            for name, ds in obj.items():
+                if isinstance(ds, h5py.Dataset) and ds.ndim == 1:
+                    columns[name], units[name] = ds[()], attr_str(ds, "units", "unit")
+        else:
+            if obj.ndim != 2:
+                raise MagfilterError(src, voltage, f"has shape {obj.shape}, expected (N, channels)")
+            names = obj.attrs.get("channels", obj.attrs.get("names"))
+            if names is None or len(names) != obj.shape[1]:
+                raise MagfilterError(src, voltage, f"needs a 'channels' attribute naming its {obj.shape[1]} columns")
+            data = obj[()]
+            unit = attr_str(obj, "units", "unit")
+            for j, nm in enumerate(names):
+                nm = nm.decode() if isinstance(nm, bytes) else str(nm)
+                columns[nm], units[nm] = data[:, j], unit
+        n = max((len(c) for c in columns.values()), default=0)
+        if time is not None:
+            if time not in f or not isinstance(f[time], h5py.Dataset):
+                raise MagfilterError(src, time, "missing (the --time-dataset path)")
+            t = np.asarray(f[time][()], float).ravel() * _time_factor(time_units or attr_str(f[time], "units", "unit"), src)
+        elif sample_rate is not None:
+            if not sample_rate > 0:
+                raise MagfilterError(src, "--sample-rate", "must be positive")
+            t = np.arange(n) / sample_rate
+        else:
+            raise MagfilterError(src, "time", "give --time-dataset or --sample-rate")
+    return t, columns, units
+
+
+def import_record(path: str | Path, layout: str | Path, fmt: str | None = None, units: str | None = None,
+                  time_units: str | None = None, group: str | None = None, voltage_dataset: str | None = None,
+                  time_dataset: str | None = None, sample_rate: float | None = None,
+                  entry_x: float | None = None, exit_x: float | None = None, nose_sign: float = 1.0) -> Shot:
+    """Read a digitiser record and map it onto a layout's coils.
+
+    Parameters
+    ----------
+    path : str or Path
+        The record: ``.csv``, ``.tdms`` or ``.h5``/``.hdf5`` (or say ``fmt``).
+    layout : str or Path
+        Built-in layout name or TOML file, with the record mapping.
+    units, time_units : str, optional
+        Voltage and time units of the record where it does not state them
+        (``V``, ``mV``, ``uV``; ``s``, ``ms``, ``us``).
+    group : str, optional
+        TDMS group to read (default: all).
+    voltage_dataset, time_dataset, sample_rate
+        HDF5 only: see :func:`read_h5`.
+    entry_x, exit_x, nose_sign
+        The target planes and nose direction to record in the shot.
+    """
+    src = str(path)
+    if not Path(path).is_file():
+        raise MagfilterError(src, "", "no such file")
+    suffix = Path(path).suffix.lower().lstrip(".")
+    fmt = fmt or {"csv": "csv", "txt": "csv", "tdms": "tdms", "h5": "h5", "hdf5": "h5"}.get(suffix)
+    if fmt not in FORMATS:
+        raise MagfilterError(src, "", f"cannot tell the record format from {suffix!r}: give --format "
+                                      f"({', '.join(FORMATS)})")
+    if fmt == "csv":
+        t, cols, un = read_csv(path, time_units)
+    elif fmt == "tdms":
+        t, cols, un = read_tdms(path, group)
+    else:
+        if voltage_dataset is None:
+            raise MagfilterError(src, "--voltage-dataset", "is required for HDF5 records")
+        t, cols, un = read_h5(path, voltage_dataset, time_dataset, sample_rate, time_units)
+    planes = {"entry_x": entry_x, "exit_x": exit_x, "nose_sign": float(nose_sign)}
+    return _assemble(src, layout, t, cols, un, units, planes)
+
+
+def write_csv(path: str | Path, time: np.ndarray, columns: dict[str, np.ndarray], units: str = "V") -> None:
+    """Write a record the way :func:`read_csv` reads it (for examples and tests)."""
+    names = list(columns)
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["time [s]"] + [f"{n} [{units}]" for n in names])
+        for i, ti in enumerate(time):
+            w.writerow([repr(float(ti))] + ["" if not np.isfinite(columns[n][i]) else repr(float(columns[n][i]))
+                                            for n in names])
