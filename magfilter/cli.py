@@ -70,6 +70,52 @@ def _import(args: argparse.Namespace) -> None:
           f"(layout {shot.attrs['layout']})")
 
 
+def _report(args: argparse.Namespace) -> None:
+    from .io import read_shot, read_track
+    from .report import write_report
+
+    shot = read_shot(args.shot)
+    tracks = [read_track(p) for p in args.tracks]
+    for p, tr in zip(args.tracks, tracks):
+        if tr.state.shape[0] != shot.n_samples or not np.allclose(tr.time, shot.time, rtol=0, atol=1e-12):
+            raise MagfilterError(p, "time", f"is not the time axis of {args.shot}")
+    page = write_report(shot, tracks, args.out)
+    print(f"{page}: report of {len(tracks)} track(s)")
+
+
+def _bench(args: argparse.Namespace) -> None:
+    import json
+
+    from .campaign import jobs_of, run_campaign, table
+    from .estimators import METHODS
+
+    def listed(text: str, what: str, known=None) -> list[str]:
+        items = [s.strip() for s in text.split(",") if s.strip()]
+        bad = [s for s in items if known is not None and s not in known]
+        if not items or bad:
+            raise MagfilterError(f"--{what}", what, f"{','.join(bad) or 'nothing'} is not one of {', '.join(known)}"
+                                 if bad else "is empty")
+        return items
+
+    try:
+        noises = [float(s) for s in listed(args.noise, "noise")]
+    except ValueError:
+        raise MagfilterError("--noise", "noise", f"{args.noise!r} is not a comma-separated list of numbers") from None
+    layouts = [None if s == "default" else s for s in listed(args.layouts, "layouts")]
+    jobs = jobs_of(listed(args.scenarios, "scenarios"), layouts, noises,
+                   listed(args.methods, "methods", sorted(METHODS)), args.seeds)
+    rows = run_campaign(jobs, args.workers, args.dask, progress=not args.quiet)
+    text = table(rows)
+    print(text)
+    if args.out:
+        from .io import atomic_text
+
+        with atomic_text(args.out) as fh:
+            fh.write(text + "\n")
+        with atomic_text(Path(args.out).with_suffix(".json")) as fh:
+            json.dump(rows, fh, indent=1, default=float)
+
+
 def _demo(args: argparse.Namespace) -> None:
     from .demo import run_demo
 
@@ -115,6 +161,23 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="summarise shot or track files")
     i.add_argument("files", nargs="+")
     i.set_defaults(func=_info)
+    r = sub.add_parser("report", help="figures and an HTML page for a shot and its tracks")
+    r.add_argument("shot")
+    r.add_argument("tracks", nargs="+", help="track files of this shot")
+    r.add_argument("--out", required=True, help="output folder (created)")
+    r.set_defaults(func=_report)
+    b = sub.add_parser("bench", help="Monte Carlo campaign: scenarios x layouts x noise x methods x seeds")
+    b.add_argument("--scenarios", default="straight_yaw,complex_manoeuvre,sand_target,tumbling,process_model",
+                   help="comma-separated built-in scenarios and/or process_model")
+    b.add_argument("--layouts", default="default", help="comma-separated layouts; 'default' = each scenario's own")
+    b.add_argument("--noise", default="0.001,0.01", help="comma-separated noise levels")
+    b.add_argument("--methods", default="ukf,rts,graph,fixedlag", help="comma-separated methods")
+    b.add_argument("--seeds", type=int, default=3, help="noise seeds per combination")
+    b.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
+    b.add_argument("--dask", metavar="ADDRESS", help="run on the Dask scheduler at ADDRESS instead")
+    b.add_argument("--out", help="markdown table to write (the rows go beside it as .json)")
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(func=_bench)
     d = sub.add_parser("demo", help="simulate the default shot, track it, report")
     d.add_argument("--out", default="magfilter-demo", help="output folder (default magfilter-demo)")
     d.add_argument("--quiet", action="store_true")

@@ -134,6 +134,10 @@ class Shot:
         Where it came from (file name), for messages.
     attrs : dict
         Other metadata (scenario name, layout, noise level, seed).
+    prior : (x0, p0) or None
+        Known prior of the state at the first sample (shots drawn from the
+        process model, in memory only): the filters start there instead of
+        from a pointwise seed.
     """
 
     time: np.ndarray
@@ -146,6 +150,7 @@ class Shot:
     truth: np.ndarray | None = None
     source: str = "shot"
     attrs: dict = field(default_factory=dict)
+    prior: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def n_samples(self) -> int:

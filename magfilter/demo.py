@@ -1,8 +1,9 @@
 """``magfilter demo``: the main job on the built-in default shot.
 
-Simulates the sand-target scenario, tracks it with every method that has
-landed, writes the shot, the tracks and figures to a folder, and prints a
-summary table against the truth.
+Simulates the sand-target scenario, tracks it with the baselines, the UKF,
+the RTS smoother and the factor graph, writes the shot, the tracks, a
+summary table against the truth and the shot report (``report/report.html``)
+to a folder.
 """
 
 from __future__ import annotations
@@ -18,11 +19,12 @@ from .estimators import run_method
 from .evaluate import track_errors
 from .io import write_shot, write_track
 from .plots import plot_tracks, plot_voltages
-from .report import describe_shot, describe_track
+from .report import describe_shot, describe_track, write_report
 from .scenario import load_scenario, simulate
 
 DEFAULT_SCENARIO = "sand_target"
 DEMO_METHODS = ("pointwise", "polynomial", "ukf", "rts", "graph")
+REPORT_METHODS = ("pointwise", "ukf", "rts", "graph")
 
 
 def summary_table(shot: Shot, tracks: dict[str, tuple[Track, float]]) -> str:
@@ -58,5 +60,7 @@ def run_demo(out: Path, progress: bool = True) -> None:
     plot_tracks(shot, [t for t, _ in tracks.values()], out / "tracks.png")
     table = summary_table(shot, tracks)
     (out / "summary.md").write_text(table + "\n")
+    page = write_report(shot, [tracks[m][0] for m in REPORT_METHODS], out / "report")
     print("\n" + table)
     print(f"\nwrote {out}/: shot.h5, track_*.h5, voltages.png, tracks.png, summary.md")
+    print(f"open {page} for the shot report (entry/exit attitude with 95 % intervals, figures)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .angles import derived_angles, wrap
+from .angles import derived_angles, plane_events, wrap
 from .data import Shot, Track
 
 
@@ -50,3 +50,10 @@ def track_errors(shot: Shot, track: Track, region: np.ndarray | None = None) -> 
     except np.linalg.LinAlgError:
         out["pos_coverage95"] = float("nan")
     return out
+
+
+def truth_events(shot: Shot) -> dict[str, dict]:
+    """The true crossing of the shot's target planes and the angles there."""
+    n = shot.n_samples
+    truth = Track(shot.time, shot.truth, np.zeros((n, 12, 12)), np.ones(n, bool), "truth")
+    return plane_events(truth, {"entry": shot.entry_x, "exit": shot.exit_x}, shot.nose_sign)

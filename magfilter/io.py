@@ -42,6 +42,24 @@ def atomic_h5(path: str | Path) -> Iterator[h5py.File]:
         raise
 
 
+@contextlib.contextmanager
+def atomic_text(path: str | Path) -> Iterator:
+    """Open a temporary text file beside ``path``; rename it to ``path`` on success."""
+    dest = Path(path)
+    folder = dest.parent if str(dest.parent) else Path(".")
+    if not folder.is_dir():
+        raise MagfilterError(str(dest), "", f"output folder {str(folder)!r} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".part", dir=folder)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            yield fh
+        os.replace(tmp, dest)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
 def _open(path: str | Path) -> h5py.File:
     p = Path(path)
     if not p.exists():

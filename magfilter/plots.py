@@ -37,14 +37,19 @@ def _label_lines(ax) -> None:
     y0, y1 = ax.get_ylim()
     used: list[float] = []
     for line in ax.get_lines():
-        x, y = line.get_xdata(), line.get_ydata()
+        if line.get_label().startswith("_"):      # axvline/axhline markers, unlabelled lines
+            continue
+        x, y = np.asarray(line.get_xdata(), float), np.asarray(line.get_ydata(), float)
         vis = np.flatnonzero(np.isfinite(y) & (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))
         if not vis.size:
             continue
         k = vis[-1]
         yy = float(y[k])
-        while any(abs(yy - u) < 0.06 * (y1 - y0) for u in used):
-            yy += 0.06 * (y1 - y0) * (1 if yy < 0.5 * (y0 + y1) else -1)
+        step = 0.06 * (y1 - y0) * (1 if yy < 0.5 * (y0 + y1) else -1)
+        for _ in range(20):                       # move away from labels already placed
+            if not any(abs(yy - u) < 0.06 * (y1 - y0) for u in used):
+                break
+            yy += step
         used.append(yy)
         ax.annotate(line.get_label(), (x[k], yy), color=line.get_color(), fontsize=8, xytext=(3, 0),
                     textcoords="offset points", va="center", annotation_clip=False)
@@ -107,6 +112,159 @@ def plot_tracks(shot: Shot, tracks: list[Track], path: str | Path) -> Path:
     for ax in axes:
         _label_lines(ax)
     axes[0].set_title(f"{shot.source}: {'position error' if has_truth else 'position'}, bands +-2 sigma")
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+ANGLE_UNITS = "deg"
+
+
+def _window_limits(t: np.ndarray, ys: list[np.ndarray], window: tuple[float, float], pad: float = 0.08
+                   ) -> tuple[float, float] | None:
+    """y limits covering the curves (not their bands) inside the time window."""
+    inside = (t >= window[0]) & (t <= window[1])
+    vals = np.concatenate([y[inside][np.isfinite(y[inside])] for y in ys]) if ys else np.array([])
+    if not vals.size:
+        return None
+    lo, hi = float(vals.min()), float(vals.max())
+    span = max(hi - lo, 1e-9 * max(abs(lo), abs(hi), 1.0), 1e-6)
+    return lo - pad * span, hi + pad * span
+
+
+def _events(ax, tracks: list[Track]) -> None:
+    """Dotted vertical lines at each track's plane crossings."""
+    for tr in tracks:
+        for ev in tr.events.values():
+            ax.axvline(ev["time"] * 1e3, color=COLOURS.get(tr.method, "0.5"), ls=":", lw=0.8)
+
+
+def _mark_planes(ax, shot: Shot, tracks: list[Track]) -> None:
+    """Name the target planes at the top of the panel, once."""
+    for name in ("entry", "exit"):
+        times = [tr.events[name]["time"] for tr in tracks if name in tr.events]
+        if times:
+            ax.annotate(name, (1e3 * float(np.median(times)), 1.0), xycoords=("data", "axes fraction"),
+                        fontsize=8, ha="center", va="bottom", color="0.3")
+
+
+def plot_positions(shot: Shot, tracks: list[Track], path: str | Path) -> Path:
+    """Position components against time, +-2 sigma bands, the truth dashed,
+    the target planes (horizontal on x) and each track's crossings dotted."""
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True, constrained_layout=True)
+    t = shot.time * 1e3
+    win = active_window(shot)
+    reach = 1.1 * float(np.max(np.abs(shot.coils.position[:, 0])))
+    for i, ax in enumerate(axes):
+        curves = []   # for the y limits: y and z only where the projectile is along the array
+        for tr in tracks:
+            y = np.where(tr.valid, tr.state[:, i], np.nan) * 1e3
+            s = np.where(tr.valid, np.sqrt(np.abs(tr.covariance[:, i, i])), np.nan) * 1e3
+            line, = ax.plot(t, y, lw=1.0, color=COLOURS.get(tr.method), label=tr.method)
+            ax.fill_between(t, y - 2 * s, y + 2 * s, color=line.get_color(), alpha=0.18, lw=0)
+            curves.append(y if i == 0 else np.where(np.abs(tr.state[:, 0]) <= reach, y, np.nan))
+        if shot.truth is not None:
+            y = shot.truth[:, i] * 1e3
+            ax.plot(t, y, color="black", ls="--", lw=0.8, label="truth")
+            curves.append(y if i == 0 else np.where(np.abs(shot.truth[:, 0]) <= reach, y, np.nan))
+        if i == 0:
+            for X in (shot.entry_x, shot.exit_x):
+                if X is not None:
+                    ax.axhline(X * 1e3, color="0.5", lw=0.6)
+        lim = _window_limits(t, curves, win)
+        if lim:
+            ax.set_ylim(*lim)
+        _events(ax, tracks)
+        ax.set_ylabel(f"{'xyz'[i]} (mm)")
+        ax.grid(alpha=0.3)
+    axes[1].annotate("y and z limits: where the projectile is along the array", (0.01, 0.02),
+                     xycoords="axes fraction", fontsize=7, color="0.4")
+    axes[-1].set_xlim(*win)
+    axes[-1].set_xlabel("time (ms)")
+    for ax in axes:
+        _label_lines(ax)
+    _mark_planes(axes[0], shot, tracks)
+    axes[0].set_title(f"{shot.source}: position, bands +-2 sigma", pad=14)
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def plot_angles(shot: Shot, tracks: list[Track], path: str | Path) -> Path:
+    """The six derived angles against time with +-2 sigma bands (truth dashed)."""
+    from .angles import derived_angles
+    from .data import ANGLE_NAMES
+
+    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True, constrained_layout=True)
+    t = shot.time * 1e3
+    win = active_window(shot)
+    truth = derived_angles(shot.truth, shot.nose_sign) if shot.truth is not None else None
+    for ax, name in zip(axes.T.ravel(), ANGLE_NAMES):
+        curves = []
+        for tr in tracks:
+            y, s = tr.angles[name], tr.angles_std[name]
+            line, = ax.plot(t, y, lw=1.0, color=COLOURS.get(tr.method), label=tr.method)
+            ax.fill_between(t, y - 2 * s, y + 2 * s, color=line.get_color(), alpha=0.18, lw=0)
+            curves.append(y)
+        if truth is not None:
+            ax.plot(t, truth[name], color="black", ls="--", lw=0.8, label="truth")
+            curves.append(truth[name])
+        lim = _window_limits(t, curves, win, pad=0.25)
+        if lim:
+            ax.set_ylim(*lim)
+        _events(ax, tracks)
+        ax.set_ylabel(f"{name.replace('_', ' ')} ({ANGLE_UNITS})")
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlim(*win)
+        ax.set_xlabel("time (ms)")
+    for ax in axes.ravel():
+        _label_lines(ax)
+    fig.suptitle(f"{shot.source}: attitude, bands +-2 sigma; dotted: target planes")
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def voltage_residuals(shot: Shot, track: Track) -> np.ndarray:
+    """(N, C) measured minus predicted voltage over the channel noise (NaN
+    where the track is invalid or the sample missing)."""
+    from .physics import voltages_fast
+
+    ch = analyse_channels(shot, polarity=False)
+    res = np.full(shot.voltage.shape, np.nan)
+    ok = track.valid
+    if ok.any():
+        pred = voltages_fast(track.state[ok], shot.coils.position, shot.coils.axis, shot.coils.sensitivity)
+        res[ok] = (shot.voltage[ok] - ch.offset - pred) / ch.noise
+    return res
+
+
+def plot_residuals(shot: Shot, tracks: list[Track], path: str | Path, clip: float = 5.0) -> Path:
+    """Per-coil voltage residuals of each track, in noise deviations, as a
+    coil x time map (white = no residual, red/blue = +-``clip`` or beyond)."""
+    fig, axes = plt.subplots(len(tracks), 1, figsize=(9, 1.0 + 2.6 * len(tracks)), sharex=True,
+                             constrained_layout=True, squeeze=False)
+    t = shot.time * 1e3
+    win = active_window(shot)
+    names = shot.coils.name
+    im = None
+    for ax, tr in zip(axes[:, 0], tracks):
+        res = voltage_residuals(shot, tr)
+        im = ax.imshow(res.T, aspect="auto", origin="lower", cmap="RdBu_r", vmin=-clip, vmax=clip,
+                       extent=(t[0], t[-1], -0.5, len(names) - 0.5), interpolation="nearest")
+        step = max(1, len(names) // 15)
+        ax.set_yticks(range(0, len(names), step), [names[c] for c in range(0, len(names), step)], fontsize=7)
+        rms = float(np.sqrt(np.nanmean(res ** 2))) if np.isfinite(res).any() else float("nan")
+        ax.set_title(f"{tr.method}: voltage residual, RMS {rms:.2f} noise deviations", fontsize=9)
+        ax.set_ylabel("coil")
+    axes[-1, 0].set_xlim(*win)
+    axes[-1, 0].set_xlabel("time (ms)")
+    if im is not None:
+        fig.colorbar(im, ax=axes[:, 0], label="(measured - predicted) / noise sigma", shrink=0.8)
     out = Path(path)
     fig.savefig(out, dpi=110)
     plt.close(fig)

@@ -1,10 +1,13 @@
-"""Products for people: text summaries of shots and tracks."""
+"""Products for people: text summaries of shots and tracks, and the shot
+report (figures and one self-contained HTML page)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from .data import ANGLE_NAMES, Shot, Track
+from pathlib import Path
+
+from .data import ANGLE_NAMES, MagfilterError, Shot, Track
 from .preprocess import analyse_channels
 
 
@@ -94,3 +97,100 @@ def describe_track(track: Track) -> str:
         for nm in ANGLE_NAMES:
             lines.append(f"    {nm:<16} {a[nm]:8.3f} +- {1.96 * a[nm + '_std']:.3f} deg (95 %)")
     return "\n".join(lines)
+
+
+def event_table(shot: Shot, tracks: list[Track]) -> list[dict]:
+    """Rows of the entry/exit table: event, quantity, truth (if known) and,
+    per method, ``(value, half-width of the 95 % interval)``."""
+    from .evaluate import truth_events
+
+    truth = truth_events(shot) if shot.truth is not None else {}
+    rows = []
+    for ev in ("entry", "exit"):
+        if not any(ev in tr.events for tr in tracks):
+            continue
+        for q in ("time",) + ANGLE_NAMES:
+            row = {"event": ev, "quantity": q, "truth": truth.get(ev, {}).get(q)}
+            for tr in tracks:
+                e = tr.events.get(ev)
+                std_key = "time_std" if q == "time" else q + "_std"
+                row[tr.method] = None if e is None else (e[q], 1.96 * e.get(std_key, np.nan))
+            rows.append(row)
+    return rows
+
+
+def _cell(v, q: str) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, tuple):
+        val, half = v
+        return (f"{val * 1e3:.4f} &plusmn; {half * 1e3:.4f}" if q == "time" else f"{val:.3f} &plusmn; {half:.3f}")
+    return f"{v * 1e3:.4f}" if q == "time" else f"{v:.3f}"
+
+
+def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
+    """Figures (PNG) and ``report.html`` (figures embedded) in folder ``out``.
+
+    The page has the shot's summary and channel health, each track's summary,
+    the entry/exit table (95 % intervals, truth when known), and the figures:
+    positions and angles with +-2 sigma bands, position errors (with truth),
+    per-coil voltage residuals.
+
+    Returns
+    -------
+    Path of the HTML page.
+    """
+    import base64
+    import html
+    import os
+
+    from .io import atomic_text
+    from .plots import plot_angles, plot_positions, plot_residuals, plot_tracks
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise MagfilterError(str(out), "--out", "exists and is not a folder")
+    if not out.parent.is_dir():
+        raise MagfilterError(str(out), "--out", f"parent folder {str(out.parent)!r} does not exist")
+    out.mkdir(exist_ok=True)
+    figures = [("Position", plot_positions(shot, tracks, out / "positions.png")),
+               ("Attitude", plot_angles(shot, tracks, out / "angles.png"))]
+    if shot.truth is not None:
+        figures.append(("Position error against the truth", plot_tracks(shot, tracks, out / "errors.png")))
+    figures.append(("Voltage residuals per coil", plot_residuals(shot, tracks, out / "residuals.png")))
+    methods = [tr.method for tr in tracks]
+    rows = event_table(shot, tracks)
+    parts = [f"<h1>magfilter report: {html.escape(shot.source)}</h1>",
+             f"<p>Tracks: {', '.join(html.escape(m) for m in methods)}. Bands and intervals are from each "
+             "method's own covariance: plots show &plusmn;2&sigma;, the table 95 % intervals "
+             "(&plusmn;1.96&sigma;, crossing-time uncertainty included).</p>"]
+    if rows:
+        has_truth = any(r["truth"] is not None for r in rows)
+        head = "<tr><th>event</th><th>quantity</th>" + ("<th>truth</th>" if has_truth else "") + "".join(
+            f"<th>{html.escape(m)}</th>" for m in methods) + "</tr>"
+        body = []
+        for r in rows:
+            unit = "ms" if r["quantity"] == "time" else "deg"
+            cells = [f"<td>{r['event']}</td><td>{r['quantity'].replace('_', ' ')} ({unit})</td>"]
+            if has_truth:
+                cells.append(f"<td>{_cell(r['truth'], r['quantity'])}</td>")
+            cells += [f"<td>{_cell(r[m], r['quantity'])}</td>" for m in methods]
+            body.append("<tr>" + "".join(cells) + "</tr>")
+        parts += ["<h2>Entry and exit (95 % intervals)</h2>", f"<table>{head}{''.join(body)}</table>"]
+    else:
+        parts.append("<p>No target planes crossed (the shot has no entry_x / exit_x, or no track crosses them).</p>")
+    for title, path in figures:
+        data = base64.b64encode(Path(path).read_bytes()).decode()
+        parts += [f"<h2>{html.escape(title)}</h2>", f'<img alt="{html.escape(title)}" src="data:image/png;base64,{data}">']
+    parts += ["<h2>Shot</h2>", f"<pre>{html.escape(describe_shot(shot))}</pre>", "<h2>Tracks</h2>"]
+    parts += [f"<pre>{html.escape(describe_track(tr))}</pre>" for tr in tracks]
+    page = ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>magfilter report</title><style>"
+            "body{font-family:sans-serif;max-width:1150px;margin:1em auto;padding:0 1em}"
+            "table{border-collapse:collapse}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}"
+            "img{max-width:100%}pre{background:#f6f6f6;padding:6px;overflow-x:auto;font-size:12px}"
+            "</style></head><body>" + "\n".join(parts) + "</body></html>\n")
+    dest = out / "report.html"
+    with atomic_text(dest) as fh:
+        fh.write(page)
+    os.chmod(dest, 0o644)
+    return dest

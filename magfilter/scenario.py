@@ -303,4 +303,5 @@ def simulate_process_model(coils: CoilArray, times: np.ndarray, x0: np.ndarray, 
     clean = coil_voltages(x, coils.position, coils.axis, coils.sensitivity)
     volt = clean + noise_std * rng.standard_normal(clean.shape)
     return Shot(np.asarray(times, float), volt, coils, 1.0, None, None, np.full(len(coils), noise_std), x,
-                source=f"process-model-{seed}", attrs={"scenario": "process_model", "seed": seed})
+                source=f"process-model-{seed}", attrs={"scenario": "process_model", "seed": seed},
+                prior=(np.asarray(x0, float), np.asarray(p0, float)))

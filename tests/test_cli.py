@@ -85,7 +85,8 @@ def test_existing_output_is_replaced_only_when_complete(tmp_path, shot_file):
 def test_demo_runs_the_main_job(tmp_path):
     out = run_cli("demo", "--out", tmp_path / "demo", "--quiet")
     assert out.returncode == 0, out.stderr
-    for f in ("shot.h5", "track_rts.h5", "voltages.png", "tracks.png", "summary.md"):
+    for f in ("shot.h5", "track_rts.h5", "voltages.png", "tracks.png", "summary.md", "report/report.html",
+              "report/positions.png", "report/angles.png", "report/errors.png", "report/residuals.png"):
         assert (tmp_path / "demo" / f).exists()
     table = (tmp_path / "demo" / "summary.md").read_text()
     rmse = {row.split("|")[1].strip(): float(row.split("|")[3]) for row in table.splitlines()[2:]}

@@ -102,7 +102,8 @@ def test_robust_graph_resists_dead_coil_spikes_and_gaps(sand):
     box = np.flatnonzero(array_region(shot))
     rng = np.random.default_rng(2)
     shot.voltage[:, 4] = 0.0                                      # a dead channel
-    shot.voltage[rng.choice(box, 10), 13] += 80 * shot.noise_std[13]   # spikes
+    burst = rng.choice(box[:-3], 4, replace=False)[:, None] + np.arange(3)       # 3-sample bursts:
+    shot.voltage[burst.ravel(), 13] += 80 * shot.noise_std[13]                   # not one-sample spikes
     shot.voltage[box[20]:box[40], 20:23] = np.nan                 # a gap in one sensor
     robust = track_errors(shot, run_method(shot, "graph"))["pos_rmse_mm"]
     plain = track_errors(shot, run_method(shot, "graph", {"graph": {"robust": "none"}}))["pos_rmse_mm"]

@@ -179,13 +179,16 @@ def _prior(k0: int, x0: np.ndarray, p0: np.ndarray, scale: np.ndarray) -> gtsam.
 
 
 def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], cfg: dict,
-                n: int) -> gtsam.NonlinearFactorGraph:
-    """All factors of samples ``k0 .. n-1`` of a shot (see the module docstring)."""
+                n: int, first: int | None = None) -> gtsam.NonlinearFactorGraph:
+    """All factors of samples ``first .. n-1`` of a shot (see the module
+    docstring), with the prior ``init = (k0, x0, p0)`` on sample ``k0``
+    (``first`` defaults to ``k0``; earlier samples are the backward extension)."""
     k0, x0, p0 = init
+    first = k0 if first is None else first
     g = gtsam.NonlinearFactorGraph()
     g.add(_prior(k0, x0, p0, model.scale[k0]))
-    for k in range(k0, n):
-        if k > k0:
+    for k in range(first, n):
+        if k > first:
             f, qq = _scaled_dynamics(shot.time[k] - shot.time[k - 1], *q, model.scale[k - 1], model.scale[k])
             g.add(_motion_factor(k - 1, f, qq))
         if model.mask[k].any():
@@ -262,6 +265,11 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     xs, ps = ukf_mod.rts_smooth(run, shot.time, qa, qd)
     k0 = run.k0
     init = (k0, run.x_prior[k0], run.p_prior[k0])
+    first = k0
+    if shot.prior is None:
+        # the samples between the trigger and the seed, as the RTS track has them
+        xs, ps, back, _ = ukf_mod.extend_backward(shot, ch, xs, ps, k0, qa, qd, cfg)
+        first = int(np.argmax(back)) if back.any() else k0
     with np.errstate(invalid="ignore"):
         scale = np.sqrt(np.abs(np.einsum("nii->ni", ps)))
     scale = np.where(np.isfinite(scale) & (scale > 0), scale, state_scale(init[1])[None])
@@ -274,17 +282,17 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], bool(gc["calibrate"]))
     values = gtsam.Values()
     keys = []
-    for k in range(k0, n):
+    for k in range(first, n):
         values.insert(X(k), xs[k] / scale[k])
         keys.append((X(k), 12))
     if model.calibrate:
         values.insert(OFFSET, np.zeros(c))
         values.insert(GAIN, np.ones(c))
         keys += [(OFFSET, c), (GAIN, c)]
-    graph = build_graph(shot, model, init, (qa, qd), cfg, n)
+    graph = build_graph(shot, model, init, (qa, qd), cfg, n, first)
 
     def reweight(v: gtsam.Values) -> int:
-        st = {k: v.atVector(X(k)) for k in range(k0, n)}
+        st = {k: v.atVector(X(k)) for k in range(first, n)}
         return model.reweight(st, v.atVector(OFFSET) if model.calibrate else None,
                               v.atVector(GAIN) if model.calibrate else None)
 
@@ -296,7 +304,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     marg = graph.linearize(values).eliminateMultifrontal(function=gtsam.EliminateQR)
     state = np.full((n_total, 12), np.nan)
     cov = np.full((n_total, 12, 12), np.nan)
-    for k in range(k0, n):
+    for k in range(first, n):
         state[k] = values.atVector(X(k)) * scale[k]
         cov[k] = marg.marginalCovariance(X(k)) * np.outer(scale[k], scale[k])
     info["marginals_seconds"] = time.perf_counter() - t0
@@ -308,8 +316,9 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
         info["offset_std_V"] = np.sqrt(np.diag(marg.marginalCovariance(OFFSET))) * ch.noise
         info["gain_std"] = np.sqrt(np.diag(marg.marginalCovariance(GAIN)))
     valid = np.zeros(n_total, bool)
-    valid[k0:n] = True
-    info["graph_samples"] = n - k0
+    valid[first:n] = True
+    info["graph_samples"] = n - first
+    info["backward_samples"] = k0 - first
     return make_track(shot, "graph", state, cov, valid, info, ch)
 
 
@@ -361,9 +370,13 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
             # determined: stop here, the rest stays invalid
             info["stopped_at_sample"] = k
             break
-        while pending <= k and shot.time[k] - shot.time[pending] >= lag - 1e-12:
-            emit(pending)
-            pending += 1
+        try:
+            while pending <= k and shot.time[k] - shot.time[pending] >= lag - 1e-12:
+                emit(pending)
+                pending += 1
+        except (RuntimeError, IndexError):
+            info["stopped_at_sample"] = k
+            break
         last = k
         bar.update(1)
     bar.close()
@@ -371,7 +384,8 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
         while pending <= last:   # the record (or the window) ends: what there is
             emit(pending)
             pending += 1
-    except RuntimeError:
+    except (RuntimeError, IndexError):
+        # a failed update can leave the window without its last keys
         pass
     info.update({"q_accel": qa, "q_dipole": qd, "lag_s": lag})
     valid = emitted

@@ -300,7 +300,8 @@ def _spread(a: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
 
 def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int = 32,
                   inflate: float = 4.0) -> tuple[int, np.ndarray, np.ndarray, dict]:
-    """Initial 12-state for the filters, from pointwise fits once the signal rises.
+    """Initial 12-state for the filters, from pointwise fits once the signal rises
+    (or the shot's own ``prior`` at its first sample, when it has one).
 
     From the trigger on, every ``stride``-th sample is fitted cold until a fit
     is good enough to start from (position std below ``init_position_std``,
@@ -338,6 +339,8 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
     """
     from ..data import MagfilterError
 
+    if shot.prior is not None:
+        return 0, shot.prior[0].copy(), shot.prior[1].copy(), {"init_sample": 0, "init_fits": 0}
     cfg = config or load_config()
     sc = cfg["seed"]
     window = int(sc["init_window"])

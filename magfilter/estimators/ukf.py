@@ -400,6 +400,58 @@ def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: floa
     return xs, ps
 
 
+REVERSE = np.r_[[1.0] * 3, [-1.0] * 3, [1.0] * 3, [-1.0] * 3]
+"""Time reversal of the state: position and moment stay, their rates change sign."""
+
+
+def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_accel: float, q_dipole: float,
+                    cfg: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """Smoothed estimates before the filter's first sample, by a UKF run
+    backward in time from the smoothed state at ``k0`` down to the trigger.
+
+    Reversing time keeps position and moment, flips velocity and dipole rate,
+    and flips the sign of every voltage (``V`` is linear in the rates); the
+    same filter then runs on the reversed record, starting from the smoothed
+    estimate at ``k0`` predicted one step back (so no sample is used twice).
+    The estimate at ``k < k0`` is then conditioned on the samples from ``k`` to
+    the end: all but the weak ones before ``k``, where the projectile is
+    farther away.
+
+    Returns
+    -------
+    x, p : the smoothed arrays with samples ``trigger .. k0-1`` filled in
+    extended : (N,) bool array, the samples filled in
+    info : dict, ``backward_samples`` and ``backward_gated``
+    """
+    import dataclasses
+
+    from ..models import process_noise, transition
+
+    n = shot.n_samples
+    start = max(int(ch.trigger), 0)
+    extended = np.zeros(n, bool)
+    if k0 - start < 1:
+        return x, p, extended, {"backward_samples": 0}
+    rev = slice(None, start - 1 if start > 0 else None, -1)        # samples n-1 .. start
+    rshot = Shot(-shot.time[rev], -shot.voltage[rev], shot.coils, noise_std=shot.noise_std, source=shot.source)
+    rch = dataclasses.replace(ch, offset=-ch.offset, saturated=ch.saturated[rev], spikes=ch.spikes[rev])
+    kr = n - 1 - k0
+    dt = float(shot.time[k0] - shot.time[k0 - 1])
+    f = transition(dt)
+    xr = REVERSE * x[k0]
+    pr = REVERSE[:, None] * p[k0] * REVERSE[None]
+    u = cfg["ukf"]
+    run = run_filter(rshot, q_accel, q_dipole, (kr + 1, f @ xr, f @ pr @ f.T + process_noise(dt, q_accel, q_dipole)),
+                     rch, u["alpha"], u["beta"], u["kappa"], u["gate"], u.get("backend", "fast"))
+    x, p = x.copy(), p.copy()
+    idx = np.arange(kr + 1, rshot.n_samples)
+    orig = n - 1 - idx
+    x[orig] = REVERSE * run.x[idx]
+    p[orig] = REVERSE[:, None] * run.p[idx] * REVERSE[None]
+    extended[orig] = True
+    return x, p, extended, {"backward_samples": int(idx.size), "backward_gated": int(run.rejected.sum())}
+
+
 def divergence_flags(run: FilterRun, window: int, prob: float = 0.999) -> np.ndarray:
     """Samples where the windowed NIS sum exceeds its chi-square bound (at
     probability ``prob``): innovations larger than the filter expects, a
@@ -481,8 +533,13 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
     """Causal UKF (``method='ukf'``) or UKF + RTS smoother (``'rts'``)."""
     cfg = config or load_config()
     run, qa, qd, ch = filter_shot(shot, cfg, progress)
+    valid = run.processed
+    extra: dict = {}
     if method == "rts":
         x, p = rts_smooth(run, shot.time, qa, qd)
+        if shot.prior is None:
+            x, p, back, extra = extend_backward(shot, ch, x, p, run.k0, qa, qd, cfg)
+            valid = valid | back
     else:
         x, p = run.x, run.p
     div = divergence_flags(run, int(cfg["ukf"]["divergence_window"]))
@@ -496,7 +553,8 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
     if div.any():
         warnings.warn(f"{shot.source}: the filter's innovations left their chi-square bounds on "
                       f"{int(div.sum())} samples (flagged in the track's diverging_samples)", stacklevel=2)
-    return make_track(shot, method, x, p, run.processed, info, ch)
+    info.update(extra)
+    return make_track(shot, method, x, p, valid, info, ch)
 
 
 @dataclass

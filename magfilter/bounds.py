@@ -1,0 +1,182 @@
+"""Posterior Cramér-Rao bounds for the filter and the smoother.
+
+For the process model ``x_{k+1} = F_k x_k + w_k``, ``w_k ~ N(0, Q_k)``
+(:mod:`magfilter.models`) and coil voltages with white noise, the
+information a measurement brings at sample k is ``H_k^T R_k^-1 H_k``, with
+``H_k`` the voltage Jacobian at the true state and ``R_k`` the noise
+variances of the channels present.
+
+- **Filter** (Tichavsky, Muravchik and Nehorai 1998): ``J_k0 = P0^-1 + Jz_k0`` and
+  ``J_{k+1} = Q^-1 + Jz_{k+1} - Q^-1 F (J_k + F^T Q^-1 F)^-1 F^T Q^-1``;
+  the bound on the filter's covariance at k is ``J_k^-1``.
+- **Smoother**: the diagonal blocks of the inverse of the full-trajectory
+  information matrix, by block elimination (never forming the matrix).
+
+The Jacobian is evaluated on the given true trajectory, so this is the bound
+conditional on that trajectory; averaged over shots drawn from the process
+model it approaches the unconditional PCRB.  Everything runs in scaled
+coordinates (:func:`magfilter.models.state_scale`): the state spans nine
+orders of magnitude.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .data import Shot
+from .models import state_scale, transitions
+from .physics import jacobian_fast
+
+
+def _sym(a: np.ndarray) -> np.ndarray:
+    return 0.5 * (a + np.swapaxes(a, -1, -2))
+
+
+def _inv(a: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive-definite matrix via Cholesky."""
+    c = np.linalg.cholesky(_sym(a))
+    ci = np.linalg.solve(c, np.eye(a.shape[-1]))
+    return ci.T @ ci
+
+
+def filter_bound(f: np.ndarray, q: np.ndarray, jz: np.ndarray, p0: np.ndarray) -> np.ndarray:
+    """Tichavsky recursion.
+
+    With a linear transition and additive Gaussian process noise, the
+    recursion ``J_{k+1} = D22 - D21 (J_k + D11)^-1 D12`` is, by the matrix
+    inversion lemma, ``J_{k+1} = (F J_k^-1 F^T + Q)^-1 + Jz_{k+1}``: that form
+    is used, as it never inverts ``Q`` (whose position-velocity blocks are
+    ill-conditioned at high sampling rates).
+
+    Parameters
+    ----------
+    f, q : (N-1, n, n) arrays
+        Transition and process noise of each step k -> k+1.
+    jz : (N, n, n) array
+        Measurement information ``H^T R^-1 H`` at each sample.
+    p0 : (n, n) array
+        Prior covariance at the first sample (before its measurement).
+
+    Returns
+    -------
+    (N, n, n) array
+        Lower bound on the filtered covariance at each sample.
+    """
+    return _passes(f, q, jz, p0)[0]
+
+
+def _passes(f: np.ndarray, q: np.ndarray, jz: np.ndarray, p0: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Forward (filter) bounds and their one-step predictions."""
+    n = jz.shape[0]
+    filt = np.empty_like(jz)
+    pred = np.empty_like(jz)
+    pred[0] = p0
+    for k in range(n):
+        if k:
+            pred[k] = _sym(f[k - 1] @ filt[k - 1] @ f[k - 1].T + q[k - 1])
+        filt[k] = _inv(_inv(pred[k]) + jz[k])
+    return filt, pred
+
+
+def smoother_bound(f: np.ndarray, q: np.ndarray, jz: np.ndarray, p0: np.ndarray) -> np.ndarray:
+    """Diagonal blocks of the inverse of the full-trajectory information.
+
+    The trajectory information is block tridiagonal (diagonal
+    ``P0^-1 [k = 0] + Jz_k + Q_{k-1}^-1 + F_k^T Q_k^-1 F_k``, off-diagonal
+    ``-F_k^T Q_k^-1``); its inverse's diagonal blocks follow from the forward
+    pass of :func:`filter_bound` and the backward pass
+    ``S_k = P_k + G_k (S_{k+1} - P^-_{k+1}) G_k^T``, ``G_k = P_k F_k^T (P^-_{k+1})^-1``
+    (block elimination of that matrix, never formed; the tests check it
+    against the dense inverse).
+
+    Parameters and returns as :func:`filter_bound`; the result bounds the
+    smoothed covariance at each sample.
+    """
+    filt, pred = _passes(f, q, jz, p0)
+    out = np.empty_like(filt)
+    out[-1] = filt[-1]
+    for k in range(jz.shape[0] - 2, -1, -1):
+        g = filt[k] @ f[k].T @ _inv(pred[k + 1])
+        out[k] = _sym(filt[k] + g @ (out[k + 1] - pred[k + 1]) @ g.T)
+    return out
+
+
+def shot_information(shot: Shot, q_accel: float, q_dipole: float, truth: np.ndarray | None = None,
+                     noise: np.ndarray | None = None, mask: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Scaled model terms of a shot for the bounds.
+
+    Parameters
+    ----------
+    shot : Shot
+    q_accel, q_dipole : float
+        Process-noise spectral densities.
+    truth : (N, 12) array, optional
+        The true trajectory (default ``shot.truth``).
+    noise : (C,) array, optional
+        Channel noise std, V (default ``shot.noise_std``).
+    mask : (N, C) bool array, optional
+        Channels present at each sample (default: the finite voltages).
+
+    Returns
+    -------
+    f, q, jz : scaled arrays as :func:`filter_bound` takes
+    scale : (12,) array
+        Physical covariance = ``scale_i scale_j`` times the scaled one.
+    """
+    truth = shot.truth if truth is None else truth
+    noise = shot.noise_std if noise is None else noise
+    if truth is None or noise is None:
+        raise ValueError("the bound needs the true trajectory and the channel noise")
+    mask = np.isfinite(shot.voltage) if mask is None else mask
+    scale = state_scale(truth[int(np.argmax(np.linalg.norm(truth[:, 6:9], axis=1)))])
+    f, q = transitions(shot.time, q_accel, q_dipole)
+    f = f * scale[None, None, :] / scale[None, :, None]
+    q = q / np.outer(scale, scale)[None]
+    h = jacobian_fast(truth, shot.coils.position, shot.coils.axis, shot.coils.sensitivity) * scale[None, None]
+    w = np.where(mask, 1.0 / np.asarray(noise, float)[None] ** 2, 0.0)
+    jz = np.einsum("nci,nc,ncj->nij", h, w, h)
+    return f, q, jz, scale
+
+
+DIFFUSE = 1e8
+"""Prior variance (scaled units) at the start of a smoother bound whose prior
+sits later, on ``k0``: no information there."""
+
+
+def bounds(shot: Shot, q_accel: float, q_dipole: float, p0: np.ndarray, k0: int = 0,
+           truth: np.ndarray | None = None, noise: np.ndarray | None = None,
+           mask: np.ndarray | None = None, first: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Filter bound from sample ``k0`` on, smoother bound from ``first`` on.
+
+    Parameters
+    ----------
+    p0 : (12, 12) array
+        Prior covariance at ``k0`` (SI), e.g. the filter's own initial one.
+    first : int, optional
+        First sample of the smoothed trajectory (default ``k0``).  A smoother
+        that reaches back before its prior's sample (the RTS track's backward
+        extension) is bounded with the prior entering at ``k0`` as one more
+        measurement of the state, and no prior information at ``first``.
+    Others as :func:`shot_information`.
+
+    Returns
+    -------
+    filt, smooth : (N, 12, 12) arrays, SI
+        NaN before ``k0`` (filter) and ``first`` (smoother).
+    """
+    f, q, jz, s = shot_information(shot, q_accel, q_dipole, truth, noise, mask)
+    ss = np.outer(s, s)
+    p0s = np.asarray(p0, float) / ss
+    first = k0 if first is None else int(first)
+    n = shot.n_samples
+    filt = np.full((n, 12, 12), np.nan)
+    smooth = np.full((n, 12, 12), np.nan)
+    filt[k0:] = filter_bound(f[k0:], q[k0:], jz[k0:], p0s) * ss
+    if first < k0:
+        jz = jz.copy()
+        jz[k0] += _inv(p0s)
+        p0s = DIFFUSE * np.eye(12)
+    smooth[first:] = smoother_bound(f[first:], q[first:], jz[first:], p0s) * ss
+    return filt, smooth

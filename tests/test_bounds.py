@@ -1,0 +1,86 @@
+"""Posterior Cramér-Rao bounds: equal to the Kalman filter's and the RTS
+smoother's covariances on a linear-Gaussian model (filterpy as the
+reference), equal to the dense inverse of the trajectory information, and
+sane on a shot."""
+
+import numpy as np
+from conftest import small_shot
+from filterpy.kalman import KalmanFilter, rts_smoother
+
+from magfilter.bounds import bounds, filter_bound, smoother_bound
+from magfilter.models import transitions
+
+
+def _linear_model(rng, n=40, m=5, unit=1e-3):
+    times = np.cumsum(rng.uniform(0.5, 1.5, n)) * unit
+    f, q = transitions(times, 3.0, 7.0)
+    hs = rng.normal(size=(n, m, 12))
+    r = np.diag(rng.uniform(0.5, 2.0, m))
+    p0 = np.diag(rng.uniform(0.5, 2.0, 12))
+    jz = np.einsum("nci,cd,ndj->nij", hs, np.linalg.inv(r), hs)
+    return f, q, hs, r, p0, jz
+
+
+def test_filter_and_smoother_bounds_equal_kalman_and_rts_covariances():
+    rng = np.random.default_rng(3)
+    f, q, hs, r, p0, jz = _linear_model(rng)
+    n = hs.shape[0]
+    kf = KalmanFilter(dim_x=12, dim_z=r.shape[0])
+    kf.x, kf.P, kf.R = np.zeros(12), p0.copy(), r
+    xs, ps, fs, qs = [], [], [], []
+    for k in range(n):
+        if k:
+            kf.predict(F=f[k - 1], Q=q[k - 1])
+        kf.update(np.zeros(r.shape[0]), H=hs[k])
+        xs.append(kf.x.copy())
+        ps.append(kf.P.copy())
+    # filterpy's rts_smoother applies Fs[k], Qs[k] for the step k -> k+1
+    fs = np.concatenate([f, np.eye(12)[None]])
+    qs = np.concatenate([q, np.eye(12)[None]])
+    _, p_rts, _, _ = rts_smoother(np.array(xs), np.array(ps), fs, qs)
+    fb = filter_bound(f, q, jz, p0)
+    sb = smoother_bound(f, q, jz, p0)
+    assert np.max(np.abs(fb - np.array(ps))) < 1e-9 * np.max(np.abs(ps))
+    assert np.max(np.abs(sb - p_rts)) < 1e-9 * np.max(np.abs(p_rts))
+
+
+def test_smoother_bound_is_the_inverse_of_the_trajectory_information():
+    rng = np.random.default_rng(4)
+    # steps of ~1 s keep Q well conditioned, so that the dense inverse is accurate
+    f, q, hs, r, p0, jz = _linear_model(rng, n=12, unit=1.0)
+    n = jz.shape[0]
+    big = np.zeros((12 * n, 12 * n))
+    for k in range(n):
+        big[12 * k:12 * k + 12, 12 * k:12 * k + 12] += jz[k]
+    big[:12, :12] += np.linalg.inv(p0)
+    for k in range(n - 1):
+        qi = np.linalg.inv(q[k])
+        a, b = slice(12 * k, 12 * k + 12), slice(12 * k + 12, 12 * k + 24)
+        big[a, a] += f[k].T @ qi @ f[k]
+        big[b, b] += qi
+        big[a, b] -= f[k].T @ qi
+        big[b, a] -= qi @ f[k]
+    dense = np.linalg.inv(big)
+    sb = smoother_bound(f, q, jz, p0)
+    for k in range(n):
+        blk = dense[12 * k:12 * k + 12, 12 * k:12 * k + 12]
+        assert np.allclose(sb[k], blk, rtol=1e-8, atol=1e-12 * np.abs(blk).max())
+
+
+def test_bounds_on_a_shot_are_ordered_and_positive():
+    shot = small_shot("sand_target", noise=0.001, rate=2e4)
+    k0 = int(np.argmax(np.linalg.norm(shot.truth[:, :3], axis=1) < 1.0))
+    p0 = np.diag(np.r_[[1e-6] * 3, [1.0] * 3, [1e-2] * 3, [10.0] * 3])
+    filt, smooth = bounds(shot, 1e6, 1e10, p0, k0)
+    assert np.all(np.isnan(filt[:k0])) and np.all(np.isfinite(filt[k0:]))
+    assert np.all(np.linalg.eigvalsh(smooth[k0:]) > 0)
+    d = filt[k0:, :3, :3] - smooth[k0:, :3, :3]
+    assert np.all(np.linalg.eigvalsh(d) > -1e-9 * np.abs(filt[k0:, :3, :3]).max())
+    # the smoother's bound at the last sample is the filter's
+    assert np.allclose(smooth[-1], filt[-1], rtol=1e-6, atol=0)
+    # the bound tightens as more noise-free information arrives
+    half = small_shot("sand_target", noise=0.001, rate=2e4)
+    half.noise_std = half.noise_std * 0.5
+    f2, s2 = bounds(half, 1e6, 1e10, p0, k0)
+    inside = np.linalg.norm(shot.truth[:, :3], axis=1) < 0.3
+    assert np.all(np.trace(s2[inside, :3, :3], axis1=1, axis2=2) < np.trace(smooth[inside, :3, :3], axis1=1, axis2=2))

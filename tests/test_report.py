@@ -1,0 +1,64 @@
+"""The shot report: figures and one self-contained HTML page with the
+entry/exit table for every method side by side."""
+
+import re
+
+import numpy as np
+import pytest
+from conftest import run_cli, small_shot
+
+from magfilter.estimators import run_method
+from magfilter.io import write_shot, write_track
+from magfilter.report import event_table
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("report")
+    shot = small_shot("sand_target", noise=0.001, seed=5)
+    write_shot(shot, d / "shot.h5")
+    tracks = {}
+    for m in ("ukf", "rts"):
+        tracks[m] = run_method(shot, m)
+        write_track(tracks[m], d / f"{m}.h5")
+    return d, shot, tracks
+
+
+def test_report_command_writes_figures_and_one_page(files):
+    d, shot, tracks = files
+    out = run_cli("report", d / "shot.h5", d / "ukf.h5", d / "rts.h5", "--out", d / "rep")
+    assert out.returncode == 0, out.stderr
+    page = (d / "rep" / "report.html").read_text()
+    for png in ("positions", "angles", "errors", "residuals"):
+        assert (d / "rep" / f"{png}.png").stat().st_size > 20_000
+    assert page.count('src="data:image/png;base64,') == 4 and "<img" in page and 'src="http' not in page
+    head = re.search(r"<tr><th>event</th>(.*?)</tr>", page).group(1)
+    assert "<th>truth</th><th>ukf</th><th>rts</th>" in head
+    for ev in ("entry", "exit"):
+        for q in ("time (ms)", "angle of attack (deg)", "obliquity (deg)", "pitch (deg)", "yaw (deg)"):
+            assert f"<td>{ev}</td><td>{q}</td>" in page
+    # the table shows each track's own event values and 95 % half-widths
+    e = tracks["rts"].events["entry"]
+    assert f"{e['angle_of_attack']:.3f} &plusmn; {1.96 * e['angle_of_attack_std']:.3f}" in page
+
+
+def test_event_table_holds_truth_and_every_method(files):
+    d, shot, tracks = files
+    rows = event_table(shot, list(tracks.values()))
+    assert len(rows) == 2 * 7
+    for r in rows:
+        assert r["truth"] is not None and np.isfinite(r["truth"])
+        for m in tracks:
+            val, half = r[m]
+            assert np.isfinite(val) and half > 0
+    aoa = [r for r in rows if r["event"] == "exit" and r["quantity"] == "angle_of_attack"][0]
+    assert abs(aoa["rts"][0] - aoa["truth"]) < 3 * aoa["rts"][1]
+
+
+def test_report_refuses_a_track_of_another_shot(files, tmp_path):
+    d, shot, tracks = files
+    other = small_shot("straight_yaw", noise=0.001, rate=2e4)
+    write_track(run_method(other, "ukf"), tmp_path / "other.h5")
+    out = run_cli("report", d / "shot.h5", tmp_path / "other.h5", "--out", tmp_path / "rep")
+    assert out.returncode == 2 and "other.h5" in out.stderr and "time axis" in out.stderr
+    assert not (tmp_path / "rep").exists()
