@@ -24,8 +24,9 @@ FORMAT_VERSION = 1
 
 
 @contextlib.contextmanager
-def atomic_h5(path: str | Path) -> Iterator[h5py.File]:
-    """Open a temporary HDF5 file beside ``path``; rename it to ``path`` on success."""
+def _atomic(path: str | Path, open_temporary) -> Iterator:
+    """Open a temporary file beside ``path`` with ``open_temporary(name)``;
+    rename it to ``path`` once the block completes, delete it otherwise."""
     dest = Path(path)
     folder = dest.parent if str(dest.parent) else Path(".")
     if not folder.is_dir():
@@ -33,8 +34,11 @@ def atomic_h5(path: str | Path) -> Iterator[h5py.File]:
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".part", dir=folder)
     os.close(fd)
     try:
-        with h5py.File(tmp, "w") as f:
+        with open_temporary(tmp) as f:
             yield f
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)   # mkstemp's 0600 would hide the result from the group
         os.replace(tmp, dest)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -42,22 +46,14 @@ def atomic_h5(path: str | Path) -> Iterator[h5py.File]:
         raise
 
 
-@contextlib.contextmanager
-def atomic_text(path: str | Path) -> Iterator:
-    """Open a temporary text file beside ``path``; rename it to ``path`` on success."""
-    dest = Path(path)
-    folder = dest.parent if str(dest.parent) else Path(".")
-    if not folder.is_dir():
-        raise MagfilterError(str(dest), "", f"output folder {str(folder)!r} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".part", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            yield fh
-        os.replace(tmp, dest)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+def atomic_h5(path: str | Path) -> contextlib.AbstractContextManager[h5py.File]:
+    """A new HDF5 file at ``path``, there only once complete."""
+    return _atomic(path, lambda tmp: h5py.File(tmp, "w"))
+
+
+def atomic_text(path: str | Path) -> contextlib.AbstractContextManager:
+    """A new text file at ``path``, there only once complete."""
+    return _atomic(path, lambda tmp: open(tmp, "w", encoding="utf-8"))
 
 
 def _open(path: str | Path) -> h5py.File:

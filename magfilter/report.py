@@ -142,7 +142,6 @@ def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
     """
     import base64
     import html
-    import os
 
     from .io import atomic_text
     from .plots import plot_angles, plot_positions, plot_residuals, plot_tracks
@@ -192,5 +191,4 @@ def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
     dest = out / "report.html"
     with atomic_text(dest) as fh:
         fh.write(page)
-    os.chmod(dest, 0o644)
     return dest

@@ -39,6 +39,16 @@ def run_cli(*args, timeout=600):
                           text=True, timeout=timeout)
 
 
+def refused(*args) -> str:
+    """Run the command line expecting bad input: exit 2, one line on stderr,
+    no traceback.  Returns the line."""
+    out = run_cli(*args)
+    assert out.returncode == 2, (out.returncode, out.stderr)
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
+    return lines[0]
+
+
 def small_shot(name: str, noise: float | None = None, rate: float | None = None, seed: int | None = None):
     """A built-in scenario, optionally at a lower sampling rate (fast tests)."""
     sc = load_scenario(name)

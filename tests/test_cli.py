@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from conftest import refused, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -42,32 +42,24 @@ def test_config_file_sets_the_model(shot_file, tmp_path):
         assert f.attrs["q_accel"] == 2e5 and f.attrs["q_dipole"] == 3e9
 
 
-def _bad(tmp_path, *args):
-    out = run_cli(*args)
-    assert out.returncode == 2, (out.returncode, out.stderr)
-    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
-    return lines[0]
-
-
 def test_bad_inputs_exit_2_with_one_line(tmp_path, shot_file):
     txt = tmp_path / "text.h5"
     txt.write_text("not hdf5")
-    assert "not a readable HDF5" in _bad(tmp_path, "info", txt)
+    assert "not a readable HDF5" in refused("info", txt)
     trunc = tmp_path / "trunc.h5"
     trunc.write_bytes(shot_file.read_bytes()[:4000])
-    assert "trunc.h5" in _bad(tmp_path, "track", trunc, "--method", "ukf", "--out", tmp_path / "o.h5")
-    assert "does not exist" in _bad(tmp_path, "simulate", "sand_target", "--out", tmp_path / "no" / "s.h5")
+    assert "trunc.h5" in refused("track", trunc, "--method", "ukf", "--out", tmp_path / "o.h5")
+    assert "does not exist" in refused("simulate", "sand_target", "--out", tmp_path / "no" / "s.h5")
     sc = tmp_path / "sc.toml"
     sc.write_text('sample_rate = -5\nduration = 0.01\n[trajectory]\nstart = [0,0,0]\nvelocity = [1,0,0]\n'
                   '[moment]\nmagnitude = 1\n')
-    assert "sample_rate" in _bad(tmp_path, "simulate", sc, "--out", tmp_path / "s.h5")
+    assert "sample_rate" in refused("simulate", sc, "--out", tmp_path / "s.h5")
     sc.write_text('sample_rate = 5e4\nduration = 0.01\nspeed = 3\n[trajectory]\nstart = [0,0,0]\n'
                   'velocity = [1,0,0]\n[moment]\nmagnitude = 1\n')
-    assert "speed: unknown key" in _bad(tmp_path, "simulate", sc, "--out", tmp_path / "s.h5")
+    assert "speed: unknown key" in refused("simulate", sc, "--out", tmp_path / "s.h5")
     cfg = tmp_path / "c.toml"
     cfg.write_text("[model]\nq_acel = 1\n")
-    assert "q_acel" in _bad(tmp_path, "track", shot_file, "--method", "ukf", "--out", tmp_path / "o.h5",
+    assert "q_acel" in refused("track", shot_file, "--method", "ukf", "--out", tmp_path / "o.h5",
                             "--config", cfg)
     assert not (tmp_path / "o.h5").exists() and not (tmp_path / "s.h5").exists()
     assert not list(tmp_path.glob(".*.part"))
@@ -78,7 +70,7 @@ def test_existing_output_is_replaced_only_when_complete(tmp_path, shot_file):
     out.write_bytes(b"old")
     cfg = tmp_path / "c.toml"
     cfg.write_text("[model]\nq_accel = -1\n")
-    _bad(tmp_path, "track", shot_file, "--method", "ukf", "--out", out, "--config", cfg)
+    refused("track", shot_file, "--method", "ukf", "--out", out, "--config", cfg)
     assert out.read_bytes() == b"old"
 
 
@@ -124,7 +116,7 @@ def test_broken_shot_files_exit_2_naming_file_and_field(case, shot_file, tmp_pat
     make, expect = BROKEN[case]
     _rewrite(bad, *make(v, t))
     for args in (("info", bad), ("track", bad, "--method", "ukf", "--out", tmp_path / "o.h5")):
-        line = _bad(tmp_path, *args)
+        line = refused(*args)
         assert "broken.h5" in line and expect in line, line
     assert not (tmp_path / "o.h5").exists() and not list(tmp_path.glob(".*.part"))
 
@@ -141,7 +133,7 @@ def test_input_is_never_opened_for_writing(shot_file, tmp_path):
     out = run_cli("track", ro, "--method", "ukf", "--out", tmp_path / "t.h5", "--quiet")
     assert out.returncode == 0, out.stderr
     assert hashlib.sha256(ro.read_bytes()).hexdigest() == before
-    assert "is the input" in _bad(tmp_path, "track", ro, "--method", "ukf", "--out", ro)
+    assert "is the input" in refused("track", ro, "--method", "ukf", "--out", ro)
 
 
 def test_interrupted_track_leaves_no_file(shot_file, tmp_path):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
-from conftest import run_cli, small_shot
+from conftest import refused, run_cli, small_shot
 
 from magfilter.importers import import_record, write_csv
 from magfilter.io import read_shot
@@ -132,34 +132,26 @@ def test_hdf5_round_trip(lab, tmp_path, form):
     _same(import_record(tmp_path / "rec.h5", layout, voltage_dataset=ds, time_dataset="acq/t"), shot)
 
 
-def _bad(*args):
-    out = run_cli(*args)
-    assert out.returncode == 2, (out.returncode, out.stderr)
-    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
-    return lines[0]
-
-
 def test_records_that_do_not_fit_are_refused(lab, tmp_path):
     d, layout, shot, names = lab
     cols = _columns(shot, names)
     cols.pop("ai3")
     write_csv(tmp_path / "short.csv", shot.time, cols)
-    line = _bad("import", tmp_path / "short.csv", "--layout", layout, "--out", tmp_path / "o.h5")
+    line = refused("import", tmp_path / "short.csv", "--layout", layout, "--out", tmp_path / "o.h5")
     assert "short.csv" in line and "ai3" in line
     write_csv(tmp_path / "names.csv", shot.time, _columns(shot, [f"x{i}" for i in range(24)]))
-    line = _bad("import", tmp_path / "names.csv", "--layout", layout, "--out", tmp_path / "o.h5")
+    line = refused("import", tmp_path / "names.csv", "--layout", layout, "--out", tmp_path / "o.h5")
     assert "names.csv" in line and "no record channel" in line
     back = shot.time.copy()
     back[50] = back[49]
     write_csv(tmp_path / "time.csv", back, _columns(shot, names))
-    assert "not strictly increasing" in _bad("import", tmp_path / "time.csv", "--layout", layout,
+    assert "not strictly increasing" in refused("import", tmp_path / "time.csv", "--layout", layout,
                                              "--out", tmp_path / "o.h5")
     (tmp_path / "text.csv").write_text("time,ai0\n0.0,abc\n")
-    assert "'abc' is not a number" in _bad("import", tmp_path / "text.csv", "--layout", layout,
+    assert "'abc' is not a number" in refused("import", tmp_path / "text.csv", "--layout", layout,
                                            "--out", tmp_path / "o.h5")
     write_csv(tmp_path / "ok.csv", shot.time, _columns(shot, names))
-    assert "is the input" in _bad("import", tmp_path / "ok.csv", "--layout", layout, "--out", tmp_path / "ok.csv")
+    assert "is the input" in refused("import", tmp_path / "ok.csv", "--layout", layout, "--out", tmp_path / "ok.csv")
     assert not (tmp_path / "o.h5").exists() and not list(tmp_path.glob(".*.part"))
 
 
