@@ -1,6 +1,8 @@
 """The AFRL report's three estimators, against truth on noise-free shots."""
 
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -90,3 +92,14 @@ def test_short_pretrigger_warns_and_uses_zero_offsets():
     with pytest.warns(MagfilterWarning, match="pre-trigger"):
         ch = analyse_channels(shot)
     assert np.all(ch.offset == 0)
+
+
+def test_a_shot_with_nothing_determined_gives_an_all_invalid_track():
+    shot = small_shot("sand_target", noise=0.001)
+    shot.voltage = shot.voltage * 1e-4 + 1e-3 * np.nanmax(np.abs(shot.voltage)) * \
+        np.random.default_rng(0).standard_normal(shot.voltage.shape)       # signal buried in noise
+    shot.noise_std = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(shot, "pointwise")
+    assert not tr.valid.any() and tr.state.shape == (shot.n_samples, 12)

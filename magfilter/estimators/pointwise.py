@@ -213,6 +213,7 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
     cov = np.full((n, 6, 6), np.nan)
     cost = np.full(n, np.nan)
     which = np.zeros(n, int)
+    b0 = np.zeros(len(shot.coils))
     if fit_idx.size:
         # moment scale from a first fit at the strongest sample
         kmax = int(fit_idx[np.argmax(snr[fit_idx])])
@@ -221,7 +222,6 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
         passes = [None]
         if sc["far_field_correction"]:
             passes.append("refit")
-        b0 = np.zeros(len(shot.coils))
         for pas in passes:
             starts = None
             if pas == "refit":
