@@ -28,6 +28,13 @@ from .models import state_scale, transitions
 from .physics import jacobian_fast
 
 
+DIFFUSE = 1e4
+"""Prior variance (scaled units: a standard deviation of 100 state scales,
+10 m in position) at the start of a smoother bound whose prior sits later:
+no information there in effect.  (Much larger values lose precision in the
+covariance-form recursion: at 1e8 the tests see 6 % errors, at 1e4 1e-9.)"""
+
+
 def _sym(a: np.ndarray) -> np.ndarray:
     return 0.5 * (a + np.swapaxes(a, -1, -2))
 
@@ -79,8 +86,12 @@ def _passes(f: np.ndarray, q: np.ndarray, jz: np.ndarray, p0: np.ndarray
     return filt, pred
 
 
-def smoother_bound(f: np.ndarray, q: np.ndarray, jz: np.ndarray, p0: np.ndarray) -> np.ndarray:
+def smoother_bound(f: np.ndarray, q: np.ndarray, jz: np.ndarray, p0: np.ndarray, at: int = 0) -> np.ndarray:
     """Diagonal blocks of the inverse of the full-trajectory information.
+
+    With ``at > 0`` the prior ``p0`` bears on sample ``at`` (as one more
+    measurement of the state there) and the first sample has none
+    (variance :data:`DIFFUSE`, scaled units).
 
     The trajectory information is block tridiagonal (diagonal
     ``P0^-1 [k = 0] + Jz_k + Q_{k-1}^-1 + F_k^T Q_k^-1 F_k``, off-diagonal
@@ -93,6 +104,10 @@ def smoother_bound(f: np.ndarray, q: np.ndarray, jz: np.ndarray, p0: np.ndarray)
     Parameters and returns as :func:`filter_bound`; the result bounds the
     smoothed covariance at each sample.
     """
+    if at:
+        jz = jz.copy()
+        jz[at] += _inv(p0)
+        p0 = DIFFUSE * np.eye(p0.shape[0])
     filt, pred = _passes(f, q, jz, p0)
     out = np.empty_like(filt)
     out[-1] = filt[-1]
@@ -140,11 +155,6 @@ def shot_information(shot: Shot, q_accel: float, q_dipole: float, truth: np.ndar
     return f, q, jz, scale
 
 
-DIFFUSE = 1e8
-"""Prior variance (scaled units) at the start of a smoother bound whose prior
-sits later, on ``k0``: no information there."""
-
-
 def bounds(shot: Shot, q_accel: float, q_dipole: float, p0: np.ndarray, k0: int = 0,
            truth: np.ndarray | None = None, noise: np.ndarray | None = None,
            mask: np.ndarray | None = None, first: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -174,9 +184,5 @@ def bounds(shot: Shot, q_accel: float, q_dipole: float, p0: np.ndarray, k0: int 
     filt = np.full((n, 12, 12), np.nan)
     smooth = np.full((n, 12, 12), np.nan)
     filt[k0:] = filter_bound(f[k0:], q[k0:], jz[k0:], p0s) * ss
-    if first < k0:
-        jz = jz.copy()
-        jz[k0] += _inv(p0s)
-        p0s = DIFFUSE * np.eye(12)
-    smooth[first:] = smoother_bound(f[first:], q[first:], jz[first:], p0s) * ss
+    smooth[first:] = smoother_bound(f[first:], q[first:], jz[first:], p0s, k0 - first) * ss
     return filt, smooth

@@ -4,10 +4,11 @@ reference), equal to the dense inverse of the trajectory information, and
 sane on a shot."""
 
 import numpy as np
+import pytest
 from conftest import small_shot
 from filterpy.kalman import KalmanFilter, rts_smoother
 
-from magfilter.bounds import bounds, filter_bound, smoother_bound
+from magfilter.bounds import DIFFUSE, bounds, filter_bound, smoother_bound
 from magfilter.models import transitions
 
 
@@ -44,7 +45,8 @@ def test_filter_and_smoother_bounds_equal_kalman_and_rts_covariances():
     assert np.max(np.abs(sb - p_rts)) < 1e-9 * np.max(np.abs(p_rts))
 
 
-def test_smoother_bound_is_the_inverse_of_the_trajectory_information():
+@pytest.mark.parametrize("at", [0, 5])
+def test_smoother_bound_is_the_inverse_of_the_trajectory_information(at):
     rng = np.random.default_rng(4)
     # steps of ~1 s keep Q well conditioned, so that the dense inverse is accurate
     f, q, hs, r, p0, jz = _linear_model(rng, n=12, unit=1.0)
@@ -52,7 +54,9 @@ def test_smoother_bound_is_the_inverse_of_the_trajectory_information():
     big = np.zeros((12 * n, 12 * n))
     for k in range(n):
         big[12 * k:12 * k + 12, 12 * k:12 * k + 12] += jz[k]
-    big[:12, :12] += np.linalg.inv(p0)
+    big[12 * at:12 * at + 12, 12 * at:12 * at + 12] += np.linalg.inv(p0)   # the prior on sample `at`
+    if at:
+        big[:12, :12] += np.eye(12) / DIFFUSE
     for k in range(n - 1):
         qi = np.linalg.inv(q[k])
         a, b = slice(12 * k, 12 * k + 12), slice(12 * k + 12, 12 * k + 24)
@@ -61,10 +65,12 @@ def test_smoother_bound_is_the_inverse_of_the_trajectory_information():
         big[a, b] -= f[k].T @ qi
         big[b, a] -= qi @ f[k]
     dense = np.linalg.inv(big)
-    sb = smoother_bound(f, q, jz, p0)
+    sb = smoother_bound(f, q, jz, p0, at)
     for k in range(n):
         blk = dense[12 * k:12 * k + 12, 12 * k:12 * k + 12]
-        assert np.allclose(sb[k], blk, rtol=1e-8, atol=1e-12 * np.abs(blk).max())
+        # relative to the block's largest entry: the diffuse start (at > 0) costs digits
+        # in the covariance-form recursion (about 5e-10 here, see DIFFUSE)
+        assert np.max(np.abs(sb[k] - blk)) < 1e-8 * np.abs(blk).max()
 
 
 def test_bounds_on_a_shot_are_ordered_and_positive():
