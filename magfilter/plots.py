@@ -133,6 +133,22 @@ def _window_limits(t: np.ndarray, ys: list[np.ndarray], window: tuple[float, flo
     return lo - pad * span, hi + pad * span
 
 
+def _bands(ax, t: np.ndarray, curves: list[tuple], window: tuple[float, float]) -> None:
+    """+-2 sigma bands: filled for the tighter tracks, outlined (thin dotted
+    edges) for a track whose median band is three times the tightest's, so a
+    loose baseline does not bury the others."""
+    inside = (t >= window[0]) & (t <= window[1])
+    width = [np.nanmedian(s[inside]) if np.isfinite(s[inside]).any() else np.inf for _, _, s in curves]
+    tight = min(width) if width else np.inf
+    for (line, y, s), w in zip(curves, width):
+        col = line.get_color()
+        if w > 3.0 * tight:
+            for edge in (y - 2 * s, y + 2 * s):
+                ax.plot(t, edge, color=col, lw=0.6, ls=":", label="_band")
+        else:
+            ax.fill_between(t, y - 2 * s, y + 2 * s, color=col, alpha=0.18, lw=0)
+
+
 def _events(ax, tracks: list[Track]) -> None:
     """Dotted vertical lines at each track's plane crossings."""
     for tr in tracks:
@@ -158,16 +174,18 @@ def plot_positions(shot: Shot, tracks: list[Track], path: str | Path) -> Path:
     reach = 1.1 * float(np.max(np.abs(shot.coils.position[:, 0])))
     for i, ax in enumerate(axes):
         curves = []   # for the y limits: y and z only where the projectile is along the array
+        bands: list[tuple] = []
         for tr in tracks:
             y = np.where(tr.valid, tr.state[:, i], np.nan) * 1e3
             s = np.where(tr.valid, np.sqrt(np.abs(tr.covariance[:, i, i])), np.nan) * 1e3
             line, = ax.plot(t, y, lw=1.0, color=COLOURS.get(tr.method), label=tr.method)
-            ax.fill_between(t, y - 2 * s, y + 2 * s, color=line.get_color(), alpha=0.18, lw=0)
+            bands.append((line, y, s))
             curves.append(y if i == 0 else np.where(np.abs(tr.state[:, 0]) <= reach, y, np.nan))
         if shot.truth is not None:
             y = shot.truth[:, i] * 1e3
             ax.plot(t, y, color="black", ls="--", lw=0.8, label="truth")
             curves.append(y if i == 0 else np.where(np.abs(shot.truth[:, 0]) <= reach, y, np.nan))
+        _bands(ax, t, bands, win)
         if i == 0:
             for X in (shot.entry_x, shot.exit_x):
                 if X is not None:
@@ -202,12 +220,13 @@ def plot_angles(shot: Shot, tracks: list[Track], path: str | Path) -> Path:
     win = active_window(shot)
     truth = derived_angles(shot.truth, shot.nose_sign) if shot.truth is not None else None
     for ax, name in zip(axes.T.ravel(), ANGLE_NAMES):
-        curves = []
+        curves, bands = [], []
         for tr in tracks:
             y, s = tr.angles[name], tr.angles_std[name]
             line, = ax.plot(t, y, lw=1.0, color=COLOURS.get(tr.method), label=tr.method)
-            ax.fill_between(t, y - 2 * s, y + 2 * s, color=line.get_color(), alpha=0.18, lw=0)
+            bands.append((line, y, s))
             curves.append(y)
+        _bands(ax, t, bands, win)
         if truth is not None:
             ax.plot(t, truth[name], color="black", ls="--", lw=0.8, label="truth")
             curves.append(truth[name])
