@@ -7,17 +7,22 @@ from hypothesis import strategies as st
 
 from magfilter import physics as ph
 
-RNG = np.random.default_rng(7)
-
-
-def _random_setup(n=6, c=9):
-    state = RNG.normal(size=(n, 12))
+def _random_setup(n=6, c=9, seed=7, min_distance=0.1):
+    """Random states and coils, the same whatever order the tests run in (each
+    call its own generator), every coil at least ``min_distance`` from every
+    dipole (the field is singular at the dipole; real coils are further)."""
+    rng = np.random.default_rng(seed)
+    state = rng.normal(size=(n, 12))
     state[:, 3:6] *= 800.0
     state[:, 9:12] *= 300.0
-    pos = RNG.normal(size=(c, 3)) * 0.3 + np.array([0.0, 0.6, 0.0])
-    axis = RNG.normal(size=(c, 3))
+    pos = np.empty((0, 3))
+    while pos.shape[0] < c:
+        p = rng.normal(size=3) * 0.3 + np.array([0.0, 0.6, 0.0])
+        if np.min(np.linalg.norm(state[:, :3] - p, axis=1)) >= min_distance:
+            pos = np.vstack([pos, p])
+    axis = rng.normal(size=(c, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    sens = RNG.uniform(0.05, 0.2, c)
+    sens = rng.uniform(0.05, 0.2, c)
     return state, pos, axis, sens
 
 
@@ -48,12 +53,15 @@ def test_field_rate_is_the_time_derivative_along_a_motion():
     """dB/dt from the state equals the numerical derivative of B(p(t), m(t))."""
     state, pos, _, _ = _random_setup(n=1)
     x = state[0]
-    h = 1e-7
+    h = 2e-7
 
     def b_at(t):
         return ph.dipole_field(pos, (x[:3] + x[3:6] * t)[None], (x[6:9] + x[9:12] * t)[None])[0]
 
-    fd = (b_at(h) - b_at(-h)) / (2 * h)
+    def central(step):
+        return (b_at(step) - b_at(-step)) / (2 * step)
+
+    fd = (4 * central(h / 2) - central(h)) / 3      # Richardson: error O(h^4), not O(h^2)
     assert np.allclose(ph.field_rate(x[None], pos)[0], fd, rtol=1e-6, atol=1e-9 * np.abs(fd).max())
 
 
