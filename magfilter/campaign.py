@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from .angles import wrap
+from .angles import derived_angles, wrap
 from .data import ANGLE_NAMES, MagfilterError, Shot, Track
 from .evaluate import array_region, track_errors, truth_events
 from .models import state_scale
@@ -87,8 +87,6 @@ def score(shot: Shot, track: Track, bound: np.ndarray | None, seconds: float) ->
             err = track.state[b, :3] - shot.truth[b, :3]
             out["rmse_over_bound"] = float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))
                                                    / np.mean(np.trace(bound[b, :3, :3], axis1=1, axis2=2))))
-    from .angles import derived_angles
-
     ta = derived_angles(shot.truth[ok], shot.nose_sign)
     inside = [np.abs(wrap(track.angles[k][ok] - ta[k])) <= 1.96 * track.angles_std[k][ok] for k in ANGLE_NAMES]
     out["ang_cov95"] = float(np.mean(inside))
