@@ -165,3 +165,25 @@ def test_estimated_process_noise_runs_and_is_reported(sand):
     tr = run_method(sand, "rts", {"model": {"estimate_noise": True}})
     assert tr.info["q_estimated"] and tr.info["q_passes"] > 3
     assert tr.info["q_accel"] != load_config()["model"]["q_accel"]
+
+
+def test_rts_reaches_back_from_a_late_seed_to_the_trigger():
+    """At 1 % noise the sand-target seed comes after the entry plane; the
+    backward pass covers the samples before it, with honest bands."""
+    shot = small_shot("sand_target", noise=0.01, seed=1000)
+    tr = run_method(shot, "rts")
+    k0, back = tr.info["init_sample"], tr.info["backward_samples"]
+    assert back > 0 and tr.valid[k0 - back:].all() and not tr.valid[:k0 - back].any()
+    box = inside_box(shot)
+    assert (tr.valid & box).sum() == box.sum()
+    near = inside_box(shot, margin=0.25)
+    early = near & (np.arange(shot.n_samples) < k0)
+    assert early.sum() >= 20
+    e_early, _ = position_rmse(tr, shot, early)
+    predicted = np.sqrt(np.mean(np.trace(tr.covariance[early, :3, :3], axis1=1, axis2=2)))
+    assert e_early < 1.5 * predicted and e_early < 0.01          # as accurate as it says, and useful
+    err = tr.state[early, :3] - shot.truth[early, :3]
+    d2 = np.einsum("ni,ni->n", err, np.linalg.solve(tr.covariance[early, :3, :3], err[..., None])[..., 0])
+    assert np.mean(d2 < 7.81) > 0.8                 # its bands hold there too
+    truth_x = shot.truth[:, 0]
+    assert "entry" in tr.events and truth_x[k0] > shot.entry_x   # the entry plane lies in the backward part
