@@ -10,7 +10,10 @@ does this file):
   of magnitude, and a weakly determined sample would otherwise make the
   elimination numerically indeterminate); the fixed-lag smoother uses
   :func:`magfilter.models.state_scale`;
-- a prior on the first state: the pointwise seed, the same as the UKF's;
+- a prior on the seed sample: the pointwise seed, the same as the UKF's; the
+  batch graph's variables start earlier, at the trigger, where the RTS track
+  (its initial values) reaches back by the backward pass
+  (:func:`magfilter.estimators.ukf.extend_backward`);
 - a motion factor between consecutive samples, ``s_{k+1} - F s_k`` with
   noise ``Q`` from the same discretised process model as the UKF;
 - a coil-voltage factor per sample, ``w (h(x_k) - z_k)`` over the channels
