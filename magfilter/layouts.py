@@ -18,7 +18,7 @@ A layout file::
     position = [-0.5, -0.25, -0.25]
     record = ["ai0", "ai1", "ai2"]   # record channel of each coil (default: coil names)
     polarity = [1, 1, -1]      # per coil; -1: wired backwards
-    gain = 10.0                # amplifier gain, record volts per coil volt
+    gain = 10.0                # amplifier gain, record volts per coil volt (or one per coil)
     [[channel]]                # or single coils (any axis, own constants)
     name = "c30"
     record = "Dev1/ai30"
@@ -97,11 +97,13 @@ def load_layout_record(name_or_path: str | Path) -> tuple[CoilArray, list[str], 
 
     for i, s in enumerate(doc.get("sensor", [])):
         where = f"sensor[{i}]"
-        check_keys(s, {"position": list, "record": list, "polarity": list, **_COIL_KEYS}, src, where,
-                   required=("position",))
+        check_keys(s, {"position": list, "record": list, "polarity": list, **_COIL_KEYS,
+                       "gain": (float, list)}, src, where, required=("position",))
         p = vector(s["position"], src, f"{where}.position")
         names = s.get("record", [f"s{i}{a}" for a in "xyz"])
         pols = s.get("polarity", [1, 1, 1])
+        gains = s.get("gain")
+        gains = vector(gains, src, f"{where}.gain") if isinstance(gains, list) else [None] * 3
         for key, val in (("record", names), ("polarity", pols)):
             if len(val) != 3:
                 raise MagfilterError(src, f"{where}.{key}", f"needs 3 entries (x, y, z), has {len(val)}")
@@ -110,7 +112,8 @@ def load_layout_record(name_or_path: str | Path) -> tuple[CoilArray, list[str], 
             ax.append(np.eye(3)[j])
             tu.append(const(s, "turns", where))
             ar.append(const(s, "area", where))
-            ga.append(polarity(pols[j], where) * const(s, "gain", where))
+            gain = const(s, "gain", where) if gains[j] is None else float(gains[j])
+            ga.append(polarity(pols[j], where) * gain)
             se.append(i)
             nm.append(f"s{i}{a}")
             rec.append(str(names[j]))

@@ -25,7 +25,7 @@ area = 2.0e-4
 
 def lab_layout(tmp_path):
     """Eight corner sensors; record names ai0..ai23 in a scrambled order, one
-    coil wired backwards, gains of 2 and 5 on two sensors."""
+    coil wired backwards, a gain of 2 on one sensor and per-coil gains on another."""
     rng = np.random.default_rng(0)
     order = rng.permutation(24)
     text = LAYOUT
@@ -35,8 +35,10 @@ def lab_layout(tmp_path):
         text += f"[[sensor]]\nposition = {list(p)}\nrecord = [{names}]\n"
         if i == 2:
             text += "polarity = [1, -1, 1]\n"
-        if i in (4, 6):
-            text += f"gain = {2.0 if i == 4 else 5.0}\n"
+        if i == 4:
+            text += "gain = 2.0\n"
+        if i == 6:
+            text += "gain = [5.0, 5.0, 2.5]   # one per coil\n"
     path = tmp_path / "lab.toml"
     path.write_text(text)
     return path
@@ -71,7 +73,8 @@ def _same(imported, shot):
 def test_layout_gains_and_polarities(lab):
     _, layout, shot, _ = lab
     g = load_layout(layout).gain
-    assert g[7] == -1 and np.all(g[12:15] == 2) and np.all(g[18:21] == 5) and (g == 1).sum() == 17
+    assert g[7] == -1 and np.all(g[12:15] == 2) and np.all(g[18:20] == 5) and g[20] == 2.5
+    assert (g == 1).sum() == 17
 
 
 def test_csv_round_trip_with_units_and_mapping(lab, tmp_path, checker):
