@@ -121,7 +121,7 @@ def run_job(job: Job) -> list[dict]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            ch = analyse_channels(shot, polarity=False)
+            ch = analyse_channels(shot)
             k0, _, p0, _ = initial_state(shot, cfg, ch)
             first = k0 if shot.prior is not None else min(k0, ch.trigger)   # the smoothers' backward extension
             filt, smooth = bounds(shot, cfg["model"]["q_accel"], cfg["model"]["q_dipole"], p0, k0, first=first)

@@ -23,7 +23,7 @@ COLOURS = {"pointwise": "tab:orange", "twosample": "tab:brown", "polynomial": "t
 def active_window(shot: Shot, level: float = 0.01) -> tuple[float, float]:
     """Time span (ms) where some channel exceeds ``level`` of the peak voltage,
     padded by a fifth on each side."""
-    ch = analyse_channels(shot, polarity=False)
+    ch = analyse_channels(shot)
     a = np.nanmax(np.abs(shot.voltage - ch.offset), axis=1)
     idx = np.flatnonzero(a > level * np.nanmax(a))
     t0, t1 = shot.time[idx[0]], shot.time[idx[-1]]
@@ -253,7 +253,7 @@ def voltage_residuals(shot: Shot, track: Track) -> np.ndarray:
     where the track is invalid or the sample missing)."""
     from .physics import voltages_fast
 
-    ch = analyse_channels(shot, polarity=False)
+    ch = analyse_channels(shot)
     res = np.full(shot.voltage.shape, np.nan)
     ok = track.valid
     if ok.any():

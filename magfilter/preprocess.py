@@ -49,7 +49,8 @@ class Channels:
         Isolated one-sample outliers.
     flipped : (C,) bool array
         Channels whose sign disagrees with the array-wide fit
-        (:func:`polarity_check`; all False when not checked).
+        (:func:`magfilter.estimators.pointwise.polarity_check`; all False
+        when not checked).
     """
 
     n_pretrigger: int
@@ -169,26 +170,22 @@ def _spikes(v: np.ndarray, noise: np.ndarray, level: float = 8.0) -> np.ndarray:
     return out
 
 
-def analyse_channels(shot: Shot, threshold: float = 8.0, polarity: bool = True) -> Channels:
+def analyse_channels(shot: Shot, threshold: float = 8.0) -> Channels:
     """Pre-trigger window, offsets, noise (see :func:`_analyse`), and the
-    channels' health: dead channels, clipped runs, spikes and, with
-    ``polarity``, flipped channels (:func:`polarity_check`).  Warns with what
-    is masked."""
+    channels' health: dead channels, clipped runs and spikes.  Warns with what
+    is masked.  Flipped channels need an array-wide dipole fit, so the check
+    lives with the fit (:func:`magfilter.estimators.pointwise.polarity_check`;
+    :func:`magfilter.estimators.common.channels_of` runs both)."""
     ch = _analyse(shot, threshold)
     v = shot.voltage
     ch.dead = _dead(v)
     ch.saturated = _clipped(v) & ~ch.dead[None]
     ch.spikes = _spikes(v, ch.noise_pretrigger) & ~ch.dead[None]
     ch.flipped = np.zeros(v.shape[1], bool)
-    if polarity:
-        ch.flipped = polarity_check(shot, ch)[0]
     names = shot.coils.name
-    for what, per in (("flat (dead) channels left out", ch.dead),
-                      ("channels whose sign disagrees with the array-wide fit (fix the layout's polarity) "
-                       "left out", ch.flipped)):
-        if per.any():
-            warnings.warn(f"{shot.source}: {what}: {', '.join(names[c] for c in np.flatnonzero(per))}",
-                          MagfilterWarning, stacklevel=2)
+    if ch.dead.any():
+        warnings.warn(f"{shot.source}: flat (dead) channels left out: "
+                      f"{', '.join(names[c] for c in np.flatnonzero(ch.dead))}", MagfilterWarning, stacklevel=2)
     for what, mask in (("clipped samples at the rails", ch.saturated), ("spikes", ch.spikes)):
         if mask.any():
             cnt = mask.sum(axis=0)
@@ -196,80 +193,6 @@ def analyse_channels(shot: Shot, threshold: float = 8.0, polarity: bool = True) 
                           + ", ".join(f"{names[c]}:{cnt[c]}" for c in np.flatnonzero(cnt)),
                           MagfilterWarning, stacklevel=2)
     return ch
-
-
-def polarity_check(shot: Shot, ch: Channels, n_fits: int = 8, limit: float = -0.3
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Channels whose sign disagrees with the array-wide fit.
-
-    The integrated field is fitted (the pointwise dipole fit) at ``n_fits``
-    samples spread over the determined part of the shot (the strongest of
-    each of ``n_fits`` equal runs).  At each, every sensor in turn is left
-    out and the fit redone from the all-sensor fit (Levenberg-Marquardt), so
-    that a channel's predicted field never depends on the channel itself.
-    Each channel's measured field is regressed on its prediction (weighted by
-    the integrated noise): the slope is about +1, or -1 for a channel wired
-    backwards; a slope below ``limit`` flags it.  Channels the fits predict
-    less than five noise deviations on are not judged, nor a channel after
-    more than two of its samples have been missing or masked (the bridged
-    integral is no longer its field).  Without a pre-trigger record (the
-    projectile near the coils from the start: the integrated field's
-    constant unknown) nothing is judged.
-
-    Returns
-    -------
-    flipped : (C,) bool array
-    slope : (C,) array
-        NaN where not judged (or where no sample is determined).
-    """
-    from scipy.optimize import least_squares
-
-    from .estimators.common import DEFAULTS  # the dipole fit lives with the estimators
-    from .estimators.pointwise import _fit_one, _grid_start, _jac, _residual, determined_samples, flux_problem
-
-    c = len(shot.coils)
-    slope = np.full(c, np.nan)
-    if ch.flipped is None:
-        ch.flipped = np.zeros(c, bool)
-    if ch.n_pretrigger == 0:
-        return np.zeros(c, bool), slope
-    pb = flux_problem(shot, ch)
-    pb.usable &= np.cumsum(~ch.usable(shot.voltage), axis=0) <= 2
-    sc = DEFAULTS["seed"]
-    ok, snr = determined_samples(pb, sc)
-    idx = np.flatnonzero(ok)
-    if idx.size < 3:
-        return np.zeros(c, bool), slope
-    pick = [r[np.argmax(snr[r])] for r in np.array_split(idx, min(n_fits, idx.size)) if r.size]
-    sensors = shot.coils.sensor
-    buf = np.empty(c)
-    num, den = np.zeros(c), np.zeros(c)
-    with np.errstate(all="ignore"):
-        for k in pick:
-            cols = np.flatnonzero(pb.usable[k])
-            if cols.size < sc["min_channels"] + 3:
-                continue
-            x_all = _fit_one(pb, k, _grid_start(pb, k, cols))[0]
-            for s in np.unique(sensors[cols]):
-                out = cols[sensors[cols] == s]
-                keep = cols[sensors[cols] != s]
-                fit = least_squares(lambda th: _residual(th, pb, k, keep, buf), x_all,
-                                    jac=lambda th: _jac(th, pb, k, keep), method="lm")
-                pred = flux_kernel_at(fit.x, pb)[out] / pb.sigma[k, out]
-                num[out] += pred * pb.flux[k, out] / pb.sigma[k, out]
-                den[out] += pred ** 2
-        seen = np.sqrt(den) > 5.0
-        slope = np.where(seen, num / den, np.nan)
-    return np.nan_to_num(slope, nan=1.0) < limit, slope
-
-
-def flux_kernel_at(x: np.ndarray, pb) -> np.ndarray:
-    """Field along every coil axis for scaled dipole-fit parameters ``x``."""
-    from .physics import flux_kernel
-
-    out = np.empty(pb.position.shape[0])
-    flux_kernel(x[:3] * pb.pscale, x[3:] * pb.mscale, pb.position, pb.axis, out)
-    return out
 
 
 def _analyse(shot: Shot, threshold: float) -> Channels:

@@ -8,7 +8,7 @@ import numpy as np
 from pathlib import Path
 
 from .data import ANGLE_NAMES, MagfilterError, Shot, Track
-from .preprocess import analyse_channels
+from .estimators.common import channels_of
 
 
 def describe_shot(shot: Shot) -> str:
@@ -18,7 +18,7 @@ def describe_shot(shot: Shot) -> str:
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        ch = analyse_channels(shot)
+        ch = channels_of(shot)
     v = shot.voltage
     n, c = v.shape
     peak = np.nanmax(np.abs(v - ch.offset), axis=0)

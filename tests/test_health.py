@@ -12,7 +12,7 @@ from conftest import SCENARIOS, run_cli, small_shot
 from magfilter.estimators import run_method
 from magfilter.evaluate import array_region, track_errors
 from magfilter.io import write_shot
-from magfilter.preprocess import analyse_channels
+from magfilter.estimators.common import channels_of
 
 DEAD, SPIKY, OFFSET, CLIPPED, FLIPPED, GAPPY = 4, 13, 7, 17, 25, 20
 
@@ -38,7 +38,7 @@ def faulty_sand_shot():
 def quiet_analysis(shot):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return analyse_channels(shot)
+        return channels_of(shot)
 
 
 def test_every_injected_fault_is_flagged_and_nothing_else():

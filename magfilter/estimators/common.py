@@ -31,14 +31,27 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
-def channels_of(shot: Shot, cfg: dict):
+def channels_of(shot: Shot, cfg: dict | None = None):
     """The shot's channel analysis and health
-    (:func:`magfilter.preprocess.analyse_channels`) as the config asks:
-    ``[health] polarity_check`` (a whole-record check: turn it off where
-    strict causality matters more than a miswired channel)."""
-    from ..preprocess import analyse_channels
+    (:func:`magfilter.preprocess.analyse_channels`) and, if the config's
+    ``[health] polarity_check`` says so (default), the flipped channels
+    (:func:`magfilter.estimators.pointwise.polarity_check`: a whole-record
+    check, to turn off where strict causality matters more than a miswired
+    channel), with a warning naming them."""
+    import warnings
 
-    return analyse_channels(shot, polarity=bool(cfg["health"]["polarity_check"]))
+    from ..preprocess import MagfilterWarning, analyse_channels
+    from .pointwise import polarity_check
+
+    cfg = cfg or load_config()
+    ch = analyse_channels(shot)
+    if cfg["health"]["polarity_check"]:
+        ch.flipped = polarity_check(shot, ch)[0]
+        if ch.flipped.any():
+            names = ", ".join(shot.coils.name[c] for c in np.flatnonzero(ch.flipped))
+            warnings.warn(f"{shot.source}: channels whose sign disagrees with the array-wide fit (fix the "
+                          f"layout's polarity) left out: {names}", MagfilterWarning, stacklevel=2)
+    return ch
 
 
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:

@@ -89,10 +89,15 @@ def grown_box(shot: Shot) -> tuple[np.ndarray, np.ndarray]:
     return lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo)
 
 
+def _flux_at(theta: np.ndarray, pb: _Problem, out: np.ndarray | None = None) -> np.ndarray:
+    """Field along every coil axis for scaled fit parameters ``theta``."""
+    out = np.empty(pb.position.shape[0]) if out is None else out
+    flux_kernel(theta[:3] * pb.pscale, theta[3:] * pb.mscale, pb.position, pb.axis, out)
+    return out
+
+
 def _residual(theta: np.ndarray, pb: _Problem, k: int, cols: np.ndarray, out: np.ndarray) -> np.ndarray:
-    p = theta[:3] * pb.pscale
-    m = theta[3:] * pb.mscale
-    flux_kernel(p, m, pb.position, pb.axis, out)
+    _flux_at(theta, pb, out)
     return (out[cols] - pb.flux[k, cols]) / pb.sigma[k, cols]
 
 
@@ -296,6 +301,70 @@ def _spread(a: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
     out = np.full((n,) + a.shape[1:], np.nan)
     out[idx] = a
     return out
+
+
+def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Channels whose sign disagrees with the array-wide fit.
+
+    The integrated field is fitted (the pointwise dipole fit) at ``n_fits``
+    samples spread over the determined part of the shot (the strongest of
+    each of ``n_fits`` equal runs).  At each, every sensor in turn is left
+    out and the fit redone from the all-sensor fit (Levenberg-Marquardt), so
+    that a channel's predicted field never depends on the channel itself.
+    Each channel's measured field is regressed on its prediction (weighted by
+    the integrated noise): the slope is about +1, or -1 for a channel wired
+    backwards; a slope below ``limit`` flags it.  Channels the fits predict
+    less than five noise deviations on are not judged, nor a channel after
+    more than two of its samples have been missing or masked (the bridged
+    integral is no longer its field).  Without a pre-trigger record (the
+    projectile near the coils from the start: the integrated field's
+    constant unknown) nothing is judged.
+
+    Returns
+    -------
+    flipped : (C,) bool array
+    slope : (C,) array
+        NaN where not judged (or where no sample is determined).
+    """
+    from scipy.optimize import least_squares
+
+    from .common import DEFAULTS
+
+    c = len(shot.coils)
+    slope = np.full(c, np.nan)
+    if ch.flipped is None:
+        ch.flipped = np.zeros(c, bool)
+    if ch.n_pretrigger == 0:
+        return np.zeros(c, bool), slope
+    pb = flux_problem(shot, ch)
+    pb.usable &= np.cumsum(~ch.usable(shot.voltage), axis=0) <= 2
+    sc = DEFAULTS["seed"]
+    ok, snr = determined_samples(pb, sc)
+    idx = np.flatnonzero(ok)
+    if idx.size < 3:
+        return np.zeros(c, bool), slope
+    pick = [r[np.argmax(snr[r])] for r in np.array_split(idx, min(n_fits, idx.size)) if r.size]
+    sensors = shot.coils.sensor
+    buf = np.empty(c)
+    num, den = np.zeros(c), np.zeros(c)
+    with np.errstate(all="ignore"):
+        for k in pick:
+            cols = np.flatnonzero(pb.usable[k])
+            if cols.size < sc["min_channels"] + 3:
+                continue
+            x_all = _fit_one(pb, k, _grid_start(pb, k, cols))[0]
+            for s in np.unique(sensors[cols]):
+                out = cols[sensors[cols] == s]
+                keep = cols[sensors[cols] != s]
+                fit = least_squares(lambda th: _residual(th, pb, k, keep, buf), x_all,
+                                    jac=lambda th: _jac(th, pb, k, keep), method="lm")
+                pred = _flux_at(fit.x, pb)[out] / pb.sigma[k, out]
+                num[out] += pred * pb.flux[k, out] / pb.sigma[k, out]
+                den[out] += pred ** 2
+        seen = np.sqrt(den) > 5.0
+        slope = np.where(seen, num / den, np.nan)
+    return np.nan_to_num(slope, nan=1.0) < limit, slope
 
 
 def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int = 32,

@@ -634,7 +634,7 @@ class Tracker:
         shot = self._shot()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            ch = analyse_channels(shot, polarity=False)
+            ch = analyse_channels(shot)
         if ch.trigger >= shot.n_samples - 1 or ch.n_pretrigger == 0:
             return []
         try:
@@ -663,7 +663,7 @@ class Tracker:
             if n == self.pretrigger:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    self._quiet = analyse_channels(self._shot(), polarity=False)
+                    self._quiet = analyse_channels(self._shot())
             if n > self.pretrigger and n - self._last_try >= self.retry:
                 q = self._quiet
                 if np.nanmax(np.abs(v - q.offset) / q.noise) > self.start_level:
