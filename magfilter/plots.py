@@ -248,12 +248,13 @@ def plot_angles(shot: Shot, tracks: list[Track], path: str | Path) -> Path:
     return out
 
 
-def voltage_residuals(shot: Shot, track: Track) -> np.ndarray:
+def voltage_residuals(shot: Shot, track: Track, ch=None) -> np.ndarray:
     """(N, C) measured minus predicted voltage over the channel noise (NaN
-    where the track is invalid or the sample missing)."""
+    where the track is invalid or the sample missing); ``ch``: the shot's
+    channel analysis, if the caller has it."""
     from .physics import voltages_fast
 
-    ch = analyse_channels(shot)
+    ch = analyse_channels(shot) if ch is None else ch
     res = np.full(shot.voltage.shape, np.nan)
     ok = track.valid
     if ok.any():
@@ -270,9 +271,10 @@ def plot_residuals(shot: Shot, tracks: list[Track], path: str | Path, clip: floa
     t = shot.time * 1e3
     win = active_window(shot)
     names = shot.coils.name
+    ch = analyse_channels(shot)
     im = None
     for ax, tr in zip(axes[:, 0], tracks):
-        res = voltage_residuals(shot, tr)
+        res = voltage_residuals(shot, tr, ch)
         im = ax.imshow(res.T, aspect="auto", origin="lower", cmap="RdBu_r", vmin=-clip, vmax=clip,
                        extent=(t[0], t[-1], -0.5, len(names) - 0.5), interpolation="nearest")
         step = max(1, len(names) // 15)
