@@ -16,4 +16,4 @@ from .scenario import load_scenario, simulate
 
 __all__ = ["CoilArray", "MagfilterError", "Shot", "Track", "METHODS", "run_method", "read_shot",
            "read_track", "write_shot", "write_track", "load_layout", "load_scenario", "simulate"]
-__version__ = "0.1.0"
+__version__ = "0.2.0"

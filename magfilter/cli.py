@@ -7,6 +7,7 @@ problem, and exit status 2; no traceback, no output file.
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 import warnings
@@ -15,6 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from .data import MagfilterError
+
+log = logging.getLogger("magfilter")
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    """Progress bars only for a person watching: not with --quiet, not when stderr is no terminal."""
+    return not (args.quiet or args.log_quiet) and sys.stderr.isatty()
 
 
 def _simulate(args: argparse.Namespace) -> None:
@@ -39,7 +47,7 @@ def _track(args: argparse.Namespace) -> None:
     if Path(args.out).resolve() == Path(args.shot).resolve():
         raise MagfilterError(args.out, "--out", "is the input shot: write the track elsewhere")
     shot = read_shot(args.shot)
-    track = run_method(shot, args.method, args.config, progress=not args.quiet)
+    track = run_method(shot, args.method, args.config, progress=_progress(args))
     write_track(track, args.out)
     ok = track.valid
     print(f"{args.out}: method {args.method}, {int(ok.sum())} of {ok.size} samples valid")
@@ -104,7 +112,7 @@ def _bench(args: argparse.Namespace) -> None:
     layouts = [None if s == "default" else s for s in listed(args.layouts, "layouts")]
     jobs = jobs_of(listed(args.scenarios, "scenarios"), layouts, noises,
                    listed(args.methods, "methods", sorted(METHODS)), args.seeds)
-    rows = run_campaign(jobs, args.workers, args.dask, progress=not args.quiet)
+    rows = run_campaign(jobs, args.workers, args.dask, progress=_progress(args))
     text = table(rows)
     print(text)
     if args.out:
@@ -119,14 +127,28 @@ def _bench(args: argparse.Namespace) -> None:
 def _demo(args: argparse.Namespace) -> None:
     from .demo import run_demo
 
-    run_demo(Path(args.out), progress=not args.quiet)
+    from .estimators import METHODS
+
+    methods = tuple(s.strip() for s in args.methods.split(",") if s.strip())
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise MagfilterError("--methods", "methods", f"{','.join(bad) or 'nothing'} is not one of "
+                             f"{', '.join(sorted(METHODS))}")
+    run_demo(Path(args.out), progress=_progress(args), methods=methods)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .demo import DEMO_METHODS
     from .estimators import METHODS
+
+    from . import __version__
 
     p = argparse.ArgumentParser(prog="magfilter", description="Track a magnetised projectile "
                                 "from the voltages it induces in fixed induction coils.")
+    p.add_argument("--version", action="version", version=f"magfilter {__version__}")
+    p.add_argument("-q", "--quiet", dest="log_quiet", action="store_true",
+                   help="errors only: no warnings, no progress bars")
+    p.add_argument("-v", "--verbose", action="store_true", help="diagnostics (debug log) on stderr")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("simulate", help="simulate a shot from a scenario TOML")
     s.add_argument("scenario", help="scenario file or built-in name")
@@ -180,13 +202,27 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_bench)
     d = sub.add_parser("demo", help="simulate the default shot, track it, report")
     d.add_argument("--out", default="magfilter-demo", help="output folder (default magfilter-demo)")
+    d.add_argument("--methods", default=",".join(DEMO_METHODS),
+                   help=f"comma-separated methods to run (default: {','.join(DEMO_METHODS)})")
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=_demo)
     return p
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
-    print(f"warning: {message}", file=sys.stderr)
+    log.warning("%s", message)
+
+
+def _setup_logging(quiet: bool, verbose: bool) -> None:
+    """One line per record on stderr: ``warning: ...`` as before, diagnostics with --verbose."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
+    logging.addLevelName(logging.WARNING, "warning")
+    logging.addLevelName(logging.INFO, "info")
+    logging.addLevelName(logging.DEBUG, "debug")
+    log.handlers[:] = [handler]
+    log.propagate = False
+    log.setLevel(logging.ERROR if quiet else logging.DEBUG if verbose else logging.WARNING)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -195,6 +231,10 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     parser = build_parser()
     args = parser.parse_args(argv)
+    if not hasattr(args, "quiet"):
+        args.quiet = False
+    _setup_logging(args.log_quiet, args.verbose)
+    log.debug("magfilter %s: %s", args.command, " ".join(sys.argv[1:] if argv is None else argv))
     for name in ("out",):
         out = getattr(args, name, None)
         if out and args.command != "demo":

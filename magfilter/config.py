@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import importlib.resources
 import tomllib
 from pathlib import Path
 from typing import Any
 
 from .data import MagfilterError
 
-BUILTIN_DIR = Path(__file__).resolve().parent.parent / "scenarios"
-"""The repository's ``scenarios/`` folder (built-in scenarios and layouts)."""
+def builtin_dir() -> Path:
+    """The built-in scenarios and layouts: the package data ``magfilter.builtin``.
+
+    In a checkout this is the repository's ``scenarios/`` folder (mapped onto
+    the package by ``pyproject.toml``); in a wheel it is installed inside the
+    package.
+    """
+    return Path(str(importlib.resources.files("magfilter.builtin")))
 
 
 def read_toml(path: str | Path) -> dict:
@@ -76,7 +83,8 @@ def resolve(name_or_path: str | Path, kind: str) -> Path:
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         return p
-    base = BUILTIN_DIR / "layouts" if kind == "layouts" else BUILTIN_DIR
+    root = builtin_dir()
+    base = root / "layouts" if kind == "layouts" else root
     cand = base / f"{name_or_path}.toml"
     if cand.exists():
         return cand

@@ -38,8 +38,18 @@ def summary_table(shot: Shot, tracks: dict[str, tuple[Track, float]]) -> str:
     return "\n".join(rows)
 
 
-def run_demo(out: Path, progress: bool = True) -> None:
-    """Simulate, track with each method, write files and figures to ``out``."""
+def run_demo(out: Path, progress: bool = True, methods: tuple[str, ...] = DEMO_METHODS) -> None:
+    """Simulate, track with each method, write files and figures to ``out``.
+
+    Parameters
+    ----------
+    out : Path
+        Output folder (created).
+    progress : bool
+    methods : tuple of str
+        The methods to run (default :data:`DEMO_METHODS`); the report shows
+        those of :data:`REPORT_METHODS` among them.
+    """
     if out.exists() and not out.is_dir():
         raise MagfilterError(str(out), "", "exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
@@ -49,7 +59,7 @@ def run_demo(out: Path, progress: bool = True) -> None:
     print(describe_shot(shot))
     plot_voltages(shot, out / "voltages.png")
     tracks: dict[str, tuple[Track, float]] = {}
-    for m in DEMO_METHODS:
+    for m in methods:
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -60,7 +70,8 @@ def run_demo(out: Path, progress: bool = True) -> None:
     plot_tracks(shot, [t for t, _ in tracks.values()], out / "tracks.png")
     table = summary_table(shot, tracks)
     (out / "summary.md").write_text(table + "\n")
-    page = write_report(shot, [tracks[m][0] for m in REPORT_METHODS], out / "report")
+    page = write_report(shot, [tracks[m][0] for m in REPORT_METHODS if m in tracks] or
+                        [t for t, _ in tracks.values()], out / "report")
     print("\n" + table)
     print(f"\nwrote {out}/: shot.h5, track_*.h5, voltages.png, tracks.png, summary.md")
     print(f"open {page} for the shot report (entry/exit attitude with 95 % intervals, figures)")

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import importlib
+import logging
+import time
 from pathlib import Path
 
 from ..data import Shot, Track
 from .common import load_config
+
+log = logging.getLogger(__name__)
 
 METHODS = {
     "pointwise": "pointwise",
@@ -37,6 +41,10 @@ def run_method(shot: Shot, method: str, config: str | Path | dict | None = None,
         raise ValueError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
     cfg = load_config(config) if not isinstance(config, dict) else load_config(overrides=config)
     mod = importlib.import_module(f".{METHODS[method]}", __name__)
-    if METHODS[method] != method:
-        return mod.track(shot, cfg, progress, method=method)
-    return mod.track(shot, cfg, progress)
+    log.debug("%s: %s on %d samples x %d coils", shot.source, method, shot.n_samples, len(shot.coils))
+    t0 = time.perf_counter()
+    track = mod.track(shot, cfg, progress, method=method) if METHODS[method] != method else \
+        mod.track(shot, cfg, progress)
+    log.debug("%s: %s took %.2f s, %d of %d samples valid", shot.source, method, time.perf_counter() - t0,
+              int(track.valid.sum()), track.valid.size)
+    return track

@@ -1,0 +1,1 @@
+"""Built-in scenarios (TOML), shipped as the package data ``magfilter.builtin``."""

@@ -1,0 +1,1 @@
+"""Built-in layouts (TOML), shipped as the package data ``magfilter.builtin.layouts``."""
