@@ -60,11 +60,21 @@ def _import(args: argparse.Namespace) -> None:
     from .importers import import_record
     from .io import write_shot
 
-    if Path(args.out).resolve() == Path(args.record).resolve():
-        raise MagfilterError(args.out, "--out", "is the input record: write the shot elsewhere")
-    shot = import_record(args.record, args.layout, args.format, args.units, args.time_units, args.group,
-                         args.voltage_dataset, args.time_dataset, args.sample_rate, args.entry_x, args.exit_x,
-                         args.nose_sign)
+    for rec in args.record:
+        if Path(args.out).resolve() == Path(rec).resolve():
+            raise MagfilterError(args.out, "--out", "is the input record: write the shot elsewhere")
+    if len(args.record) > 1:
+        from .scopes import import_scopes
+
+        if args.format not in (None, "scope"):
+            raise MagfilterError(args.record[0], "--format", "several records are oscilloscope records only")
+        shot = import_scopes(args.record, args.layout, args.units, args.entry_x, args.exit_x, args.nose_sign)
+        args.record = ", ".join(args.record)
+    else:
+        args.record = args.record[0]
+        shot = import_record(args.record, args.layout, args.format, args.units, args.time_units, args.group,
+                             args.voltage_dataset, args.time_dataset, args.sample_rate, args.entry_x, args.exit_x,
+                             args.nose_sign)
     write_shot(shot, args.out)
     print(f"{args.out}: {shot.n_samples} samples x {len(shot.coils)} coils from {args.record} "
           f"(layout {shot.attrs['layout']})")
@@ -142,11 +152,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--config", help="TOML config ([model] q_accel, q_dipole, ...)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_track)
-    m = sub.add_parser("import", help="a digitiser record (CSV, TDMS, HDF5) to a shot file")
-    m.add_argument("record", help="record file (.csv, .tdms, .h5)")
+    m = sub.add_parser("import", help="a digitiser record (CSV, TDMS, HDF5) or oscilloscope records to a shot file")
+    m.add_argument("record", nargs="+", help="record file (.csv, .tdms, .h5), or oscilloscope records "
+                   "(.trc, .isf, .wfm, .bin: several make one shot; layout records name 'stem' or 'stem:CHn')")
     m.add_argument("--layout", required=True, help="layout name or TOML file (coil geometry and record mapping)")
     m.add_argument("--out", required=True, help="shot file to write (.h5)")
-    m.add_argument("--format", choices=("csv", "tdms", "h5"), help="record format (default: from the suffix)")
+    m.add_argument("--format", choices=("csv", "tdms", "h5", "scope"), help="record format (default: from the suffix)")
     m.add_argument("--units", help="voltage unit where the record does not state it (V, mV, uV)")
     m.add_argument("--time-units", help="time unit where the record does not state it (s, ms, us)")
     m.add_argument("--group", help="TDMS group to read (default: all groups)")

@@ -253,6 +253,10 @@ def import_record(path: str | Path, layout: str | Path, fmt: str | None = None, 
     if not Path(path).is_file():
         raise MagfilterError(src, "", "no such file")
     suffix = Path(path).suffix.lower().lstrip(".")
+    if (fmt or suffix) in ("scope", "trc", "isf", "wfm", "bin"):
+        from .scopes import import_scopes
+
+        return import_scopes([path], layout, units, entry_x, exit_x, nose_sign)
     fmt = fmt or {"csv": "csv", "txt": "csv", "tdms": "tdms", "h5": "h5", "hdf5": "h5"}.get(suffix)
     if fmt not in FORMATS:
         raise MagfilterError(src, "", f"cannot tell the record format from {suffix!r}: give --format "

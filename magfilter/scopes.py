@@ -298,7 +298,7 @@ def import_scopes(paths: list[str | Path], layout: str | Path, units: str | None
     units : str, optional
         Voltage unit where a record does not state it.
     """
-    from .importers import _assemble
+    from .importers import VOLT, _assemble, _factor
 
     ps = [Path(p) for p in paths]
     chans = [read_scope(p, model) for p in ps]
@@ -320,13 +320,15 @@ def import_scopes(paths: list[str | Path], layout: str | Path, units: str | None
     time, cols, note = align(picked)
     unit_of = {r: c.unit for r, c in picked.items()}
     src = str(ps[0]) if len(ps) == 1 else f"{ps[0]} (+{len(ps) - 1} records)"
+    planes = {"entry_x": entry_x, "exit_x": exit_x, "nose_sign": float(nose_sign)}
+    for r, c in picked.items():
+        _factor(c.unit, VOLT, c.source, f"{r} unit")
+    shot = _assemble(src, layout, time, cols, unit_of, units, planes)
     if extra:
         from .preprocess import MagfilterWarning
 
         warnings.warn(f"{src}: record channels not in the layout, ignored: {', '.join(extra)}",
                       MagfilterWarning, stacklevel=2)
-    planes = {"entry_x": entry_x, "exit_x": exit_x, "nose_sign": float(nose_sign)}
-    shot = _assemble(src, layout, time, cols, unit_of, units, planes)
     shot.attrs["imported_from"] = ",".join(p.name for p in ps)
     shot.attrs["auto_scope_timebase"] = note
     return shot
