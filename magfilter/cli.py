@@ -93,6 +93,43 @@ def _report(args: argparse.Namespace) -> None:
     print(f"{page}: report of {len(tracks)} track(s)")
 
 
+def _stream(args: argparse.Namespace) -> None:
+    from .stream import Publisher, frames_from_file, frames_from_zmq, replay, run_stream
+
+    sources = [x for x in (args.shot, args.stdin or None, args.subscribe) if x]
+    if len(sources) != 1:
+        raise MagfilterError("stream", "source", "give exactly one of SHOT, --stdin, --subscribe ADDRESS")
+    if args.every < 1:
+        raise MagfilterError("stream", "--every", "must be at least 1")
+    config = None
+    if args.config:
+        from .estimators.common import load_config
+
+        config = load_config(args.config)
+    if args.shot:
+        from .io import read_shot
+
+        shot = read_shot(args.shot)
+        coils, noise = shot.coils, shot.noise_std
+        frames = replay(shot, args.speed)
+        period = 1.0 / (shot.sample_rate * args.speed) if args.speed > 0 else None
+    else:
+        from .layouts import load_layout
+
+        if not args.layout or not args.sample_rate or args.sample_rate <= 0:
+            raise MagfilterError("stream", "--layout/--sample-rate", "frames need a layout and a positive sample rate")
+        coils, noise = load_layout(args.layout), None
+        frames = (frames_from_file(sys.stdin.buffer, len(coils), args.sample_rate) if args.stdin
+                  else frames_from_zmq(args.subscribe, len(coils), args.sample_rate))
+        period = 1.0 / args.sample_rate
+    pub = Publisher(args.publish, args.wait_subscriber)
+    try:
+        stats = run_stream(coils, frames, pub, args.every, config, noise, period)
+    finally:
+        pub.close()
+    print(stats.summary(), file=sys.stderr)
+
+
 def _bench(args: argparse.Namespace) -> None:
     import json
 
@@ -177,6 +214,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("tracks", nargs="+", help="track files of this shot")
     r.add_argument("--out", required=True, help="output folder (created)")
     r.set_defaults(func=_report)
+    st = sub.add_parser("stream", help="run the causal filter sample by sample, estimates as NDJSON")
+    st.add_argument("shot", nargs="?", help="shot file to replay")
+    st.add_argument("--stdin", action="store_true", help="read float32 frames of the layout's voltages from stdin")
+    st.add_argument("--subscribe", metavar="ADDRESS", help="read float32 frames from a ZeroMQ PUB at ADDRESS")
+    st.add_argument("--layout", help="layout of the frames (--stdin, --subscribe)")
+    st.add_argument("--sample-rate", type=float, help="sampling rate of the frames, Hz")
+    st.add_argument("--speed", type=float, default=0.0,
+                    help="replay at this multiple of the recorded rate (default 0: as fast as possible)")
+    st.add_argument("--every", type=int, default=1, help="publish every k-th sample (default 1)")
+    st.add_argument("--publish", default="-", help="'-' for stdout (default) or a ZeroMQ PUB address tcp://HOST:PORT")
+    st.add_argument("--wait-subscriber", type=float, default=0.0, metavar="SECONDS",
+                    help="wait up to this long for a subscriber before starting (ZeroMQ)")
+    st.add_argument("--config", help="TOML config ([model] q_accel, q_dipole, ...)")
+    st.set_defaults(func=_stream)
     b = sub.add_parser("bench", help="Monte Carlo campaign: scenarios x layouts x noise x methods x seeds")
     b.add_argument("--scenarios", default="straight_yaw,complex_manoeuvre,sand_target,tumbling,process_model",
                    help="comma-separated built-in scenarios and/or process_model")
