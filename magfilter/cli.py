@@ -49,6 +49,15 @@ def _info(args: argparse.Namespace) -> None:
     from .io import is_track_file, read_shot, read_track
     from .report import describe_shot, describe_track
 
+    if args.json:
+        import json
+
+        from .export import shot_summary, track_summary
+
+        rows = [track_summary(read_track(p), p) if is_track_file(p) else shot_summary(read_shot(p), p)
+                for p in args.files]
+        print(json.dumps(rows if len(rows) > 1 else rows[0], indent=1, allow_nan=False))
+        return
     for path in args.files:
         if is_track_file(path):
             print(describe_track(read_track(path)))
@@ -130,6 +139,17 @@ def _stream(args: argparse.Namespace) -> None:
     print(stats.summary(), file=sys.stderr)
 
 
+def _export(args: argparse.Namespace) -> None:
+    from .export import write_csv, write_netcdf
+    from .io import read_track
+
+    if Path(args.out).resolve() == Path(args.track).resolve():
+        raise MagfilterError(args.out, "--out", "is the input track: write the export elsewhere")
+    track = read_track(args.track)
+    (write_csv if args.to == "csv" else write_netcdf)(track, args.out)
+    print(f"{args.out}: {track.time.size} samples of {args.track} as {args.to}")
+
+
 def _bench(args: argparse.Namespace) -> None:
     import json
 
@@ -208,12 +228,18 @@ def build_parser() -> argparse.ArgumentParser:
     m.set_defaults(func=_import)
     i = sub.add_parser("info", help="summarise shot or track files")
     i.add_argument("files", nargs="+")
+    i.add_argument("--json", action="store_true", help="one JSON object per file (a list for several) for scripts")
     i.set_defaults(func=_info)
     r = sub.add_parser("report", help="figures and an HTML page for a shot and its tracks")
     r.add_argument("shot")
     r.add_argument("tracks", nargs="+", help="track files of this shot")
     r.add_argument("--out", required=True, help="output folder (created)")
     r.set_defaults(func=_report)
+    x = sub.add_parser("export", help="a track file to CSV or CF netCDF")
+    x.add_argument("track")
+    x.add_argument("--to", required=True, choices=("csv", "netcdf"))
+    x.add_argument("--out", required=True, help="file to write")
+    x.set_defaults(func=_export)
     st = sub.add_parser("stream", help="run the causal filter sample by sample, estimates as NDJSON")
     st.add_argument("shot", nargs="?", help="shot file to replay")
     st.add_argument("--stdin", action="store_true", help="read float32 frames of the layout's voltages from stdin")

@@ -192,3 +192,9 @@ class Track:
     angles_std: dict = field(default_factory=dict)
     events: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+
+    def to_xarray(self):
+        """The track as a CF trajectory :class:`xarray.Dataset` (:func:`magfilter.export.track_to_xarray`)."""
+        from .export import track_to_xarray
+
+        return track_to_xarray(self)

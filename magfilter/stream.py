@@ -38,13 +38,14 @@ from .data import CoilArray, MagfilterError
 class StreamStats:
     """What a stream did: samples in, messages out, samples that fell behind
     (estimate later than one sample period after the sample arrived), and
-    every message's latency, s."""
+    every message's latency, s, and valid flag."""
 
     samples: int = 0
     messages: int = 0
     behind: int = 0
     period: float | None = None
     latencies: list = field(default_factory=list)
+    valid: list = field(default_factory=list)
 
     def summary(self) -> str:
         lat = np.asarray(self.latencies)
@@ -98,6 +99,9 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple[float, np.ndarray, float
                 send(line)
                 st.messages += 1
                 st.latencies.append(lat)
+                st.valid.append(False)
+            if period is not None and time.perf_counter() - arrival > period:
+                st.behind += 1
             continue
         pending = waiting[len(waiting) - (len(ests) - 1):] if len(ests) > 1 else []
         pending.append((k, t, arrival))
@@ -109,6 +113,7 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple[float, np.ndarray, float
             send(line)
             st.messages += 1
             st.latencies.append(lat)
+            st.valid.append(bool(e.valid))
             late = late or (period is not None and lat > period)
         if period is not None and (late or time.perf_counter() - arrival > period):
             st.behind += 1

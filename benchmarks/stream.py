@@ -1,0 +1,123 @@
+"""Latency of ``magfilter stream``: a straight_yaw shot on the ten-sensor
+(30-coil) layout replayed at its recorded rate (``speed 1``) at 50 kHz and
+100 kHz, published as NDJSON to a ZeroMQ PUB socket on loopback with a
+subscriber reading it.  Latency is from a sample's scheduled arrival to its
+message being handed to the socket.  Also: the filter's own cost per sample
+(replay as fast as possible) and how many samples fell behind.
+
+Usage: python benchmarks/stream.py [--out benchmarks/results/stream.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import threading
+import time
+import warnings
+
+import numpy as np
+
+
+def shot_at(rate: float):
+    from magfilter.layouts import load_layout
+    from magfilter.scenario import load_scenario, simulate
+
+    sc = dataclasses.replace(load_scenario("straight_yaw"), sample_rate=rate)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return simulate(sc, load_layout("ten"), noise=0.01, seed=1)
+
+
+def run(shot, speed: float) -> tuple:
+    import zmq
+
+    from magfilter.stream import Publisher, replay, run_stream
+
+    pub = Publisher("tcp://127.0.0.1:*", 0.0)
+    endpoint = pub.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.connect(endpoint)
+    assert pub.sock.poll(10000)
+    pub.sock.recv()
+    got = [0]
+
+    def read():
+        while sub.poll(30000):
+            if not sub.recv():
+                return
+            got[0] += 1
+
+    th = threading.Thread(target=read)
+    th.start()
+    period = 1.0 / (shot.sample_rate * speed) if speed > 0 else None
+    t0 = time.perf_counter()
+    st = run_stream(shot.coils, replay(shot, speed), pub, 1, None, shot.noise_std, period)
+    wall = time.perf_counter() - t0
+    pub.close()
+    th.join(60)
+    sub.close(linger=0)
+    return st, wall, got[0]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out")
+    a = ap.parse_args()
+    load = os.getloadavg()[0]
+    rows = ["| rate | coils | samples | mode | latency median (us) | p99 (us) | running: median (us) | "
+            "running: p99 (us) | valid messages | fell behind | messages sent / received | wall (s) | "
+            "step cost once running (us) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for rate in (50e3, 100e3):
+        shot = shot_at(rate)
+        run(shot, 0.0)                                   # compile and warm up
+        for speed in (1.0, 0.0):
+            st, wall, recv = run(shot, speed)
+            lat = np.asarray(st.latencies) * 1e6
+            ok = np.asarray(st.valid)
+            mode = "recorded rate (speed 1)" if speed else "as fast as possible"
+
+            def q(a):
+                return f"{np.median(a):.0f} | {np.percentile(a, 99):.0f}" if a.size else "- | -"
+
+            if speed == 0:
+                # filter cost once running: the per-sample step alone
+                from magfilter.estimators.ukf import Tracker
+
+                tr = Tracker(shot.coils, noise_std=shot.noise_std)
+                cost = []
+                for t, v in zip(shot.time, shot.voltage):
+                    a0 = time.perf_counter()
+                    n_est = len(tr.step(t, v))
+                    if tr.running and n_est == 1:
+                        cost.append(time.perf_counter() - a0)
+                step_cost = f"{np.median(cost) * 1e6:.0f} (median of {len(cost)} running steps)" if cost else "-"
+            else:
+                step_cost = "see next row"
+            rows.append(f"| {rate / 1e3:.0f} kHz | {len(shot.coils)} | {st.samples} | {mode} | {q(lat)} | "
+                        f"{q(lat[ok])} | {int(ok.sum())} | {st.behind if speed else '-'} | {st.messages} / {recv} | "
+                        f"{wall:.3f} | {step_cost} |")
+    text = "\n".join([
+        "Latency of `magfilter stream` (benchmarks/stream.py): straight_yaw on the `ten` layout (30 coils), "
+        "noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber.",
+        f"Machine: 2 cores shared with other jobs (1-minute load average {load:.1f} at the start), so the "
+        "figures are upper bounds.", "",
+        *rows, "",
+        "Latency is from a sample's scheduled arrival to its message leaving for the socket. "
+        "'Fell behind' counts samples whose estimate left later than one sample period after arrival; "
+        "the samples buffered while the filter waits for its seed are published in one burst when it starts, "
+        "and count as behind. 'Running' columns are the messages of valid estimates only. While the filter "
+        "waits for the signal it tries the pointwise seed every 16 samples, and each try blocks the stream "
+        "(that is where most of the wall time goes); once running, one sample costs the 'step cost'. "
+        "One core keeps up with a rate only while its period exceeds the step cost."])
+    print(text)
+    if a.out:
+        with open(a.out, "w") as fh:
+            fh.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

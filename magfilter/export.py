@@ -1,0 +1,166 @@
+"""Tracks out to the tools analysts use: CSV, CF netCDF (through xarray),
+and plain-JSON summaries for scripts (``magfilter info --json``).
+
+The netCDF file follows the CF conventions (1.8) for one trajectory
+(``featureType = "trajectory"``, a ``trajectory`` variable with
+``cf_role = "trajectory_id"``, every variable along the ``obs`` dimension)
+with units on every variable.  CF standard names are given where one
+exists (``time``); the state has none (positions in the array frame,
+dipole moments), so those carry a ``long_name``.  The record has no absolute
+clock, so ``time`` is in seconds from the record's own zero (its trigger),
+not from an epoch.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .data import ANGLE_NAMES, STATE_NAMES, MagfilterError, Shot, Track
+
+STATE_UNITS = ("m",) * 3 + ("m s-1",) * 3 + ("A m2",) * 3 + ("A m2 s-1",) * 3
+STATE_LONG = ("dipole position x (down-range)", "dipole position y (up)", "dipole position z (cross-range)",
+              "velocity x", "velocity y", "velocity z", "dipole moment x", "dipole moment y", "dipole moment z",
+              "dipole moment rate x", "dipole moment rate y", "dipole moment rate z")
+
+
+def _attr(v):
+    """A netCDF-storable attribute value (None when it has none)."""
+    if isinstance(v, bytes):
+        return v.decode(errors="replace")
+    if isinstance(v, (bool, np.bool_)):
+        return int(v)
+    if isinstance(v, (str, int, float, np.integer, np.floating)):
+        return v
+    a = np.asarray(v)
+    return a if a.dtype.kind in "iuf" and a.ndim == 1 else str(v)
+
+
+def track_to_xarray(track: Track):
+    """The track as a CF trajectory :class:`xarray.Dataset` (see the module docstring)."""
+    try:
+        import xarray as xr
+    except ImportError:
+        raise MagfilterError("export", "xarray", "needs xarray: pip install 'magfilter[export]'") from None
+    n = track.time.shape[0]
+    std = np.sqrt(np.clip(np.einsum("nii->ni", track.covariance), 0.0, None))
+    data = {"trajectory": ((), np.int32(0), {"cf_role": "trajectory_id", "long_name": "shot"}),
+            "valid": ("obs", track.valid.astype(np.int8),
+                      {"long_name": "estimate defined", "flag_values": np.array([0, 1], np.int8),
+                       "flag_meanings": "undefined defined"}),
+            "covariance": (("obs", "state", "state_"), np.asarray(track.covariance, float),
+                           {"long_name": "state covariance (units: products of the state components' units)"})}
+    for j, (nm, unit, long) in enumerate(zip(STATE_NAMES, STATE_UNITS, STATE_LONG)):
+        data[nm] = ("obs", track.state[:, j], {"units": unit, "long_name": long})
+        data[nm + "_std"] = ("obs", std[:, j], {"units": unit, "long_name": f"standard deviation of {long}"})
+    for nm in ANGLE_NAMES:
+        if nm in track.angles:
+            data[nm] = ("obs", np.asarray(track.angles[nm], float),
+                        {"units": "degree", "long_name": nm.replace("_", " ")})
+            data[nm + "_std"] = ("obs", np.asarray(track.angles_std[nm], float),
+                                 {"units": "degree", "long_name": f"standard deviation of {nm.replace('_', ' ')}"})
+    coords = {"time": ("obs", np.asarray(track.time, float),
+                       {"standard_name": "time", "units": "s", "axis": "T",
+                        "long_name": "time from the record's zero (its trigger); the record has no absolute clock"}),
+              "state": ("state", np.array(STATE_NAMES)), "state_": ("state_", np.array(STATE_NAMES))}
+    attrs = {"Conventions": "CF-1.8", "featureType": "trajectory",
+             "title": f"magfilter track of {track.shot} by {track.method}", "source": "magfilter",
+             "method": track.method, "shot": track.shot,
+             "frame": "x down-range along the shot line, y up, z cross-range to the right (right-handed), m"}
+    for k, v in track.info.items():
+        a = _attr(v)
+        if a is not None:
+            attrs[k] = a
+    for ev, ea in track.events.items():
+        for k, v in ea.items():
+            attrs[f"event_{ev}_{k}"] = float(v)
+    ds = xr.Dataset({k: xr.Variable(*v) for k, v in data.items()}, coords=coords, attrs=attrs)
+    assert ds.sizes["obs"] == n
+    return ds
+
+
+def _atomic_file(path: str | Path, write) -> None:
+    dest = Path(path)
+    folder = dest.parent if str(dest.parent) else Path(".")
+    if not folder.is_dir():
+        raise MagfilterError(str(dest), "--out", f"output folder {str(folder)!r} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".part", dir=folder)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, dest)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_netcdf(track: Track, path: str | Path) -> None:
+    """The track as a CF netCDF-4 file (h5netcdf engine, else netCDF4)."""
+    ds = track_to_xarray(track)
+    try:
+        import h5netcdf  # noqa: F401
+        engine = "h5netcdf"
+    except ImportError:
+        engine = "netcdf4"
+    _atomic_file(path, lambda tmp: ds.to_netcdf(tmp, engine=engine))
+
+
+def write_csv(track: Track, path: str | Path) -> None:
+    """One row per sample: time, valid, the state, its standard deviations,
+    the angles and theirs; units in the header (``px [m]``)."""
+    from .io import atomic_text
+
+    std = np.sqrt(np.clip(np.einsum("nii->ni", track.covariance), 0.0, None))
+    cols = [("time", "s", track.time), ("valid", "1", track.valid.astype(int))]
+    cols += [(nm, u, track.state[:, j]) for j, (nm, u) in enumerate(zip(STATE_NAMES, STATE_UNITS))]
+    cols += [(nm + "_std", u, std[:, j]) for j, (nm, u) in enumerate(zip(STATE_NAMES, STATE_UNITS))]
+    for nm in ANGLE_NAMES:
+        if nm in track.angles:
+            cols += [(nm, "deg", track.angles[nm]), (nm + "_std", "deg", track.angles_std[nm])]
+    with atomic_text(path) as fh:
+        fh.write(",".join(f"{nm} [{u}]" for nm, u, _ in cols) + "\n")
+        for i in range(track.time.shape[0]):
+            fh.write(",".join("" if not np.isfinite(c[i]) else repr(float(c[i])) if nm != "valid" else str(int(c[i]))
+                              for nm, _, c in cols) + "\n")
+
+
+def _plain(v):
+    if isinstance(v, bytes):
+        return v.decode(errors="replace")
+    if isinstance(v, (np.integer, np.bool_)):
+        return v.item()
+    if isinstance(v, (float, np.floating)):
+        f = float(v)
+        return f if np.isfinite(f) else None
+    if isinstance(v, np.ndarray):
+        return [_plain(x) for x in v.tolist()]
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    return v
+
+
+def shot_summary(shot: Shot, path: str) -> dict:
+    """Plain-JSON facts of a shot file."""
+    v = shot.voltage
+    return {"file": str(path), "kind": "shot", "samples": int(shot.n_samples), "channels": int(v.shape[1]),
+            "sample_rate_hz": float(shot.sample_rate), "t_start_s": float(shot.time[0]),
+            "t_end_s": float(shot.time[-1]), "coils": list(shot.coils.name),
+            "missing_samples": int((~np.isfinite(v)).sum()), "nose_sign": float(shot.nose_sign),
+            "entry_x": shot.entry_x, "exit_x": shot.exit_x, "truth": shot.truth is not None,
+            "attrs": {k: _plain(a) for k, a in shot.attrs.items()}}
+
+
+def track_summary(track: Track, path: str) -> dict:
+    """Plain-JSON facts of a track file, every ``info`` attr (``auto_*`` included) and the events."""
+    ok = track.valid
+    out = {"file": str(path), "kind": "track", "method": track.method, "shot": track.shot,
+           "samples": int(ok.size), "valid": int(ok.sum()),
+           "valid_from_s": float(track.time[ok][0]) if ok.any() else None,
+           "valid_to_s": float(track.time[ok][-1]) if ok.any() else None,
+           "attrs": {k: _plain(a) for k, a in track.info.items()},
+           "events": {ev: {k: _plain(x) for k, x in a.items()} for ev, a in track.events.items()}}
+    return out
