@@ -100,6 +100,10 @@ def _report(args: argparse.Namespace) -> None:
             raise MagfilterError(p, "time", f"is not the time axis of {args.shot}")
     page = write_report(shot, tracks, args.out)
     print(f"{page}: report of {len(tracks)} track(s)")
+    if args.interactive:
+        from .interactive import write_interactive
+
+        print(f"{write_interactive(shot, tracks, Path(args.out) / 'report_interactive.html')}: interactive report")
 
 
 def _stream(args: argparse.Namespace) -> None:
@@ -234,6 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("shot")
     r.add_argument("tracks", nargs="+", help="track files of this shot")
     r.add_argument("--out", required=True, help="output folder (created)")
+    r.add_argument("--interactive", action="store_true",
+                   help="also report_interactive.html: zoomable traces with bands (self-contained, needs plotly)")
     r.set_defaults(func=_report)
     x = sub.add_parser("export", help="a track file to CSV or CF netCDF")
     x.add_argument("track")
