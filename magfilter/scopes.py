@@ -12,6 +12,8 @@ calibration is applied here in float64 from the header fields RigolWFM parses
   ``t = XZERO + (k - PT_OFF) * XINCR``, units ``YUNIT``/``XUNIT``; the curve
   is exactly the byte count its ``#<n><count>`` block header states.
 
+Tektronix ``.wfm`` files go through tm_data_types (Tektronix's own reader,
+float64 calibration) when it is installed and reads them, else RigolWFM.
 Other formats take RigolWFM's volts and time axis as they are (Keysight
 ``.bin`` stores float32 volts and float64 time origin and increment).
 
@@ -181,6 +183,31 @@ def _isf(path: Path) -> list[ScopeChannel]:
                          fields.get("yunit", "").strip('"').strip() or None, src)]
 
 
+def _tek_wfm(path: Path) -> list[ScopeChannel] | None:
+    """A Tektronix ``.wfm`` through tm_data_types (Tektronix's reader, float64
+    calibration), when it is installed and reads the file; else None."""
+    try:
+        import tm_data_types as tm
+    except ImportError:
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            w = tm.read_file(str(path))
+        v = np.asarray(w.normalized_vertical_values, float)
+        t = np.asarray(w.normalized_horizontal_values, float)
+    except Exception:  # not a file tm_data_types reads (older WFM#001/#002, or not Tektronix): RigolWFM tries
+        return None
+    if v.ndim != 1 or v.size < 2 or t.shape != v.shape:
+        return None
+    name = str(getattr(w, "source_name", "") or "CH1").upper().replace(" ", "")
+    xunit = str(getattr(w, "x_axis_units", "s") or "s")
+    if xunit.lower() != "s":
+        raise MagfilterError(str(path), "x_axis_units", f"is {xunit!r}: a time record in seconds is needed")
+    return [ScopeChannel(name if name.startswith("CH") else "CH1", float(t[0]), float(w.x_axis_spacing), v,
+                         str(getattr(w, "y_axis_units", "") or "") or None, str(path))]
+
+
 def _generic(path: Path, model: str = "auto") -> list[ScopeChannel]:
     """Any format RigolWFM reads, its calibration as it gives it."""
     wfm = _reader()
@@ -225,6 +252,10 @@ def read_scope(path: str | Path, model: str = "auto") -> list[ScopeChannel]:
         return _lecroy(p)
     if p.suffix.lower() == ".isf" or head.lstrip().startswith((b":WFMP", b":WFMO", b"WFMP", b"WFMO", b"BYT_N")):
         return _isf(p)
+    if p.suffix.lower() == ".wfm" and model == "auto" and head[2:10] in (b":WFM#003", b":WFM#002", b":WFM#001"):
+        tek = _tek_wfm(p)
+        if tek is not None:
+            return tek
     return _generic(p, model)
 
 

@@ -152,3 +152,23 @@ def test_instrument_written_samples_agree_with_the_reader():
             t = a.t0 + a.dt * np.arange(a.volts.size)
             np.testing.assert_allclose(t, b.times, rtol=0, atol=1e-6 * a.dt + 1e-9 * abs(a.t0))
             np.testing.assert_allclose(a.volts, b.volts, rtol=2 ** -23, atol=1e-12)
+
+
+def test_tektronix_wfm_written_by_tektronix_library(tmp_path):
+    """A WFM#003 file written by tm_data_types (Tektronix's own library)
+    joins a LeCroy record in one shot, volts exactly raw * spacing + offset."""
+    tm = pytest.importorskip("tm_data_types")
+    rng = np.random.default_rng(5)
+    raw = rng.integers(-20000, 20000, N).astype(np.int16)
+    w = tm.AnalogWaveform()
+    w.y_axis_values, w.y_axis_spacing, w.y_axis_offset = raw, 2.5e-6, 1e-3
+    w.x_axis_spacing, w.trigger_index = DT, -T0 / DT
+    tm.write_file(str(tmp_path / "tek7.wfm"), w)
+    files, layout, adc, _ = records(tmp_path)
+    (tmp_path / "two.toml").write_text(LAYOUT.rsplit("[[channel]]", 1)[0])
+    out = run_cli("import", files[0], tmp_path / "tek7.wfm", "--layout", tmp_path / "two.toml",
+                  "--out", tmp_path / "shot.h5")
+    assert out.returncode == 0, out.stderr
+    shot = read_shot(tmp_path / "shot.h5")
+    np.testing.assert_array_equal(shot.voltage[:, 1], raw * 2.5e-6 + 1e-3)
+    assert shot.n_samples == N and shot.time[0] == pytest.approx(T0, abs=1e-15)
