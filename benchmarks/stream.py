@@ -1,4 +1,4 @@
-"""Latency of ``magfilter stream``: a straight_yaw shot on the ten-sensor
+"""Latency of ``magfilter stream``: a sand_target shot on the ten-sensor
 (30-coil) layout replayed at its recorded rate (``speed 1``) at 50 kHz and
 100 kHz, published as NDJSON to a ZeroMQ PUB socket on loopback with a
 subscriber reading it.  Latency is from a sample's scheduled arrival to its
@@ -24,7 +24,7 @@ def shot_at(rate: float):
     from magfilter.layouts import load_layout
     from magfilter.scenario import load_scenario, simulate
 
-    sc = dataclasses.replace(load_scenario("straight_yaw"), sample_rate=rate)
+    sc = dataclasses.replace(load_scenario("sand_target"), sample_rate=rate)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return simulate(sc, load_layout("ten"), noise=0.01, seed=1)
@@ -101,7 +101,7 @@ def main() -> None:
                         f"{q(lat[ok])} | {int(ok.sum())} | {st.behind if speed else '-'} | {st.messages} / {recv} | "
                         f"{wall:.3f} | {step_cost} |")
     text = "\n".join([
-        "Latency of `magfilter stream` (benchmarks/stream.py): straight_yaw on the `ten` layout (30 coils), "
+        "Latency of `magfilter stream` (benchmarks/stream.py): sand_target on the `ten` layout (30 coils), "
         "noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber.",
         f"Machine: 2 cores shared with other jobs (1-minute load average {load:.1f} at the start), so the "
         "figures are upper bounds.", "",
