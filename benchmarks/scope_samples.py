@@ -33,9 +33,14 @@ def main() -> int:
     from magfilter.data import MagfilterError
     from magfilter.scopes import read_scope
 
-    files = sorted(folder.rglob("*.trc")) + sorted(folder.rglob("agilent*.bin")) + sorted(folder.rglob("*.isf"))
+    files = (sorted(folder.rglob("*.trc")) + sorted(folder.rglob("agilent*.bin")) + sorted(folder.rglob("*.isf"))
+             + sorted(f for f in folder.rglob("*.bin") if not f.name.startswith("agilent"))
+             + sorted(folder.rglob("*.wfm")))
     rows = [f"Instrument-written records from RigolWFM {getattr(RigolWFM, '__version__', '?')}'s sdist, "
-            "read by magfilter.scopes against RigolWFM's `Wfm.from_file` (float32 volts).", "",
+            "read by magfilter.scopes against RigolWFM's `Wfm.from_file` (float32 volts). LeCroy and ISF "
+            "files are calibrated by magfilter in float64 from the header; the other formats (Rigol, Siglent "
+            "`.bin`) take RigolWFM's reading, so for them the table shows that they are read and their time base.",
+            "",
             "| file | channel | samples | dt (s) | t0 (s) | unit | max time diff (samples) | max volt diff / range |",
             "|---|---|---|---|---|---|---|---|"]
     for f in files:
@@ -49,7 +54,13 @@ def main() -> int:
                 ours_says = f"refused: {m.problem[:60]}"
             rows.append(f"| {f.name} | - | - | - | - | - | RigolWFM fails ({e.__class__.__name__}) | {ours_says} |")
             continue
-        for o, t in zip(read_scope(f), theirs):
+        try:
+            ours = read_scope(f)
+        except MagfilterError as m:
+            rows.append(f"| {f.name} | - | - | - | - | - | RigolWFM reads {len(theirs)} channels | "
+                        f"refused: {m.problem[:60]} |")
+            continue
+        for o, t in zip(ours, theirs):
             tt = o.t0 + o.dt * np.arange(o.volts.size)
             dtime = np.max(np.abs(tt - t.times)) / o.dt
             rng = float(np.ptp(o.volts)) or 1.0

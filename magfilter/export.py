@@ -13,8 +13,7 @@ not from an epoch.
 
 from __future__ import annotations
 
-import os
-import tempfile
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -82,22 +81,6 @@ def track_to_xarray(track: Track):
     return ds
 
 
-def _atomic_file(path: str | Path, write) -> None:
-    dest = Path(path)
-    folder = dest.parent if str(dest.parent) else Path(".")
-    if not folder.is_dir():
-        raise MagfilterError(str(dest), "--out", f"output folder {str(folder)!r} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".part", dir=folder)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, dest)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_netcdf(track: Track, path: str | Path) -> None:
     """The track as a CF netCDF-4 file (h5netcdf engine, else netCDF4)."""
     ds = track_to_xarray(track)
@@ -106,7 +89,10 @@ def write_netcdf(track: Track, path: str | Path) -> None:
         engine = "h5netcdf"
     except ImportError:
         engine = "netcdf4"
-    _atomic_file(path, lambda tmp: ds.to_netcdf(tmp, engine=engine))
+    from .io import _atomic
+
+    with _atomic(path, contextlib.nullcontext) as tmp:     # the temporary's name; renamed once complete
+        ds.to_netcdf(tmp, engine=engine)
 
 
 def write_csv(track: Track, path: str | Path) -> None:

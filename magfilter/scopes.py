@@ -28,6 +28,8 @@ offsets are cut to their common span, and the shot says so in its attrs.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import re
 import warnings
 from dataclasses import dataclass
@@ -69,8 +71,6 @@ def _text(raw: bytes) -> str:
 
 def _lecroy(path: Path) -> list[ScopeChannel]:
     """A LeCroy LECROY_2_3 ``.trc`` record through RigolWFM's parser, calibrated in float64."""
-    import io
-
     from kaitaistruct import KaitaiStream
     from RigolWFM import lecroy, lecroy_2_3_be_trc, lecroy_2_3_le_trc
 
@@ -131,8 +131,6 @@ def _isf_fields(text: str) -> dict[str, str]:
 
 def _isf(path: Path) -> list[ScopeChannel]:
     """A Tektronix ``.isf`` record through RigolWFM's parser, calibrated in float64."""
-    import io
-
     from kaitaistruct import KaitaiStream
     from RigolWFM import tektronix_internal_isf
 
@@ -213,7 +211,8 @@ def _generic(path: Path, model: str = "auto") -> list[ScopeChannel]:
     wfm = _reader()
     src = str(path)
     try:
-        with warnings.catch_warnings():
+        # RigolWFM prints its own notes to stderr; keep the one-line error contract
+        with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
             warnings.simplefilter("ignore")
             w = wfm.Wfm.from_file(src, model)
     except Exception as e:  # RigolWFM raises its own errors, ValueError, EOFError, struct.error...
@@ -248,10 +247,10 @@ def read_scope(path: str | Path, model: str = "auto") -> list[ScopeChannel]:
         raise MagfilterError(str(p), "", "no such file")
     _reader()
     head = p.read_bytes()[:4096]
-    if b"WAVEDESC" in head:
-        return _lecroy(p)
     if p.suffix.lower() == ".isf" or head.lstrip().startswith((b":WFMP", b":WFMO", b"WFMP", b"WFMO", b"BYT_N")):
         return _isf(p)
+    if b"WAVEDESC" in head:
+        return _lecroy(p)
     if p.suffix.lower() == ".wfm" and model == "auto" and head[2:10] in (b":WFM#003", b":WFM#002", b":WFM#001"):
         tek = _tek_wfm(p)
         if tek is not None:

@@ -16,8 +16,10 @@ are published at once (a second, valid message for those ``t``).
 
 Nothing is dropped: the ZeroMQ queues are unbounded (high-water mark 0), and
 a sample whose estimate leaves later than one sample period after the sample
-arrived is counted as *fell behind*; the count, the latency median and 99th
-percentile go to standard error at the end (and in :class:`StreamStats`).
+arrived is counted as *fell behind* (the first one is reported at once); the
+count, the latency median and 99th percentile go to standard error at the end
+(and in :class:`StreamStats`).  On ZeroMQ an empty message follows the last
+line: the end of the stream.
 """
 
 from __future__ import annotations
@@ -26,8 +28,8 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -46,6 +48,15 @@ class StreamStats:
     period: float | None = None
     latencies: list = field(default_factory=list)
     valid: list = field(default_factory=list)
+
+    def fell_behind(self, k: int, t: float) -> None:
+        """Count a sample that fell behind; the first one is reported at once."""
+        if self.behind == 0:
+            import warnings
+
+            warnings.warn(f"stream: fell behind at sample {k} (t = {t:.6g} s): its estimate left more than one "
+                          f"sample period after it arrived; counting, nothing is dropped", stacklevel=3)
+        self.behind += 1
 
     def summary(self) -> str:
         lat = np.asarray(self.latencies)
@@ -101,7 +112,7 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple[float, np.ndarray, float
                 st.latencies.append(lat)
                 st.valid.append(False)
             if period is not None and time.perf_counter() - arrival > period:
-                st.behind += 1
+                st.fell_behind(k, t)
             continue
         pending = waiting[len(waiting) - (len(ests) - 1):] if len(ests) > 1 else []
         pending.append((k, t, arrival))
@@ -116,7 +127,7 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple[float, np.ndarray, float
             st.valid.append(bool(e.valid))
             late = late or (period is not None and lat > period)
         if period is not None and (late or time.perf_counter() - arrival > period):
-            st.behind += 1
+            st.fell_behind(k, t)
     return st
 
 

@@ -35,7 +35,8 @@ def test_csv_has_every_sample_with_units(files):
     d, _, tr = files
     out = run_cli("export", d / "track.h5", "--to", "csv", "--out", d / "t.csv")
     assert out.returncode == 0, out.stderr
-    rows = list(csv.reader(open(d / "t.csv")))
+    with open(d / "t.csv") as fh:
+        rows = list(csv.reader(fh))
     head = rows[0]
     assert head[:3] == ["time [s]", "valid [1]", "px [m]"] and "mdz_std [A m2 s-1]" in head
     assert len(rows) - 1 == tr.time.size
@@ -100,7 +101,7 @@ def test_interactive_report_renders_in_headless_chromium(files):
                           "--no-first-run", "--disable-background-networking", "--disable-component-update",
                           "--disable-sync", f"--user-data-dir={d / 'chrome'}", "--enable-logging=stderr", "--v=0",
                           "--virtual-time-budget=20000", "--dump-dom", page.as_uri()],
-                         capture_output=True, text=True, timeout=240, env={**os.environ, "HOME": str(d)})
+                         capture_output=True, text=True, timeout=240, check=False, env={**os.environ, "HOME": str(d)})
     assert res.returncode == 0, res.stderr[-2000:]
     console = [ln for ln in res.stderr.splitlines() if "CONSOLE" in ln]
     assert not [ln for ln in console if "Uncaught" in ln or "Error" in ln], console

@@ -164,7 +164,7 @@ def test_tektronix_wfm_written_by_tektronix_library(tmp_path):
     w.y_axis_values, w.y_axis_spacing, w.y_axis_offset = raw, 2.5e-6, 1e-3
     w.x_axis_spacing, w.trigger_index = DT, -T0 / DT
     tm.write_file(str(tmp_path / "tek7.wfm"), w)
-    files, layout, adc, _ = records(tmp_path)
+    files, _, _, _ = records(tmp_path)
     (tmp_path / "two.toml").write_text(LAYOUT.rsplit("[[channel]]", 1)[0])
     out = run_cli("import", files[0], tmp_path / "tek7.wfm", "--layout", tmp_path / "two.toml",
                   "--out", tmp_path / "shot.h5")

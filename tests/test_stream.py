@@ -102,7 +102,8 @@ def test_frames_from_stdin(shot_file, tmp_path):
     shot, _ = shot_file
     frames = shot.voltage.astype("<f4").tobytes()
     out = subprocess.run([sys.executable, "-m", "magfilter", "stream", "--stdin", "--layout", "eight",
-                          "--sample-rate", str(shot.sample_rate)], input=frames, capture_output=True, timeout=300)
+                          "--sample-rate", str(shot.sample_rate)], input=frames, capture_output=True,
+                         timeout=300, check=False)
     assert out.returncode == 0, out.stderr
     final = last_by_time(messages(out.stdout.decode()))
     assert len(final) == shot.n_samples and any(m["valid"] for m in final.values())
