@@ -82,7 +82,7 @@ def message(t: float, state: np.ndarray | None, cov: np.ndarray | None, valid: b
 
 def run_stream(coils: CoilArray, frames: Iterable[tuple[float, np.ndarray, float]], send: Callable[[str], None],
                every: int = 1, config: dict | None = None, noise_std: np.ndarray | None = None,
-               period: float | None = None) -> StreamStats:
+               period: float | None = None, tracker=None) -> StreamStats:
     """Filter ``frames`` (``(t, voltages, arrival)`` with ``arrival`` a
     ``time.perf_counter()`` reading) and ``send`` one line per published sample.
 
@@ -93,10 +93,12 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple[float, np.ndarray, float
     period : float, optional
         Time between arrivals, s; a sample whose estimate leaves later than
         this after its arrival counts as fallen behind.
+    tracker : Tracker, optional
+        Go on with this (possibly running) tracker instead of a new one.
     """
     from .estimators.ukf import Tracker
 
-    tracker = Tracker(coils, config, noise_std)
+    tracker = tracker or Tracker(coils, config, noise_std)
     st = StreamStats(period=period)
     waiting: list[tuple[int, float, float]] = []          # (index, t, arrival) while the filter waits
     for k, (t, v, arrival) in enumerate(frames):
