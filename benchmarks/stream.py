@@ -30,7 +30,19 @@ def shot_at(rate: float):
         return simulate(sc, load_layout("ten"), noise=0.01, seed=1)
 
 
-def run(shot, speed: float) -> tuple:
+def started(shot):
+    """A Tracker fed the shot until its filter runs, and the index of the next sample."""
+    from magfilter.estimators.ukf import Tracker
+
+    tr = Tracker(shot.coils, noise_std=shot.noise_std)
+    k = 0
+    while not tr.running:
+        tr.step(shot.time[k], shot.voltage[k])
+        k += 1
+    return tr, k
+
+
+def run(shot, speed: float, running: bool = False) -> tuple:
     import zmq
 
     from magfilter.stream import Publisher, replay, run_stream
@@ -53,8 +65,11 @@ def run(shot, speed: float) -> tuple:
     th = threading.Thread(target=read)
     th.start()
     period = 1.0 / (shot.sample_rate * speed) if speed > 0 else None
+    tracker, rest = started(shot) if running else (None, 0)
+    if running:
+        shot = dataclasses.replace(shot, time=shot.time[rest:], voltage=shot.voltage[rest:])
     t0 = time.perf_counter()
-    st = run_stream(shot.coils, replay(shot, speed), pub, 1, None, shot.noise_std, period)
+    st = run_stream(shot.coils, replay(shot, speed), pub, 1, None, shot.noise_std, period, tracker)
     wall = time.perf_counter() - t0
     pub.close()
     th.join(60)
@@ -68,43 +83,51 @@ def main() -> None:
     a = ap.parse_args()
     load = os.getloadavg()[0]
     rows = ["| rate | coils | samples | mode | latency median (us) | p99 (us) | running: median (us) | "
-            "running: p99 (us) | valid messages | fell behind | messages sent / received | wall (s) | "
+            "running: p99 (us) | last half of running: median (us) | p99 (us) | valid messages | fell behind | messages sent / received | wall (s) | "
             "step cost once running (us) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for rate in (50e3, 100e3):
         shot = shot_at(rate)
         run(shot, 0.0)                                   # compile and warm up
-        for speed in (1.0, 0.0):
-            st, wall, recv = run(shot, speed)
+        for speed, running in ((1.0, False), (0.0, False), (1.0, True), (0.1, True), (0.05, True)):
+            st, wall, recv = run(shot, speed, running)
             lat = np.asarray(st.latencies) * 1e6
             ok = np.asarray(st.valid)
-            mode = "recorded rate (speed 1)" if speed else "as fast as possible"
+            mode = ("from the first sample, " if not running else "once running, ") + (
+                "as fast as possible" if speed == 0 else f"speed {speed:g} ({rate * speed / 1e3:g} kHz)")
+            okl = lat[ok]
+            okl = okl[okl.size // 2:]                    # the last half of the valid messages
 
             def q(a):
                 return f"{np.median(a):.0f} | {np.percentile(a, 99):.0f}" if a.size else "- | -"
 
-            if speed == 0:
+            if speed == 0 and not running:
                 # filter cost once running: the per-sample step alone
                 from magfilter.estimators.ukf import Tracker
 
                 tr = Tracker(shot.coils, noise_std=shot.noise_std)
-                cost = []
+                cost, cpu = [], []
                 for t, v in zip(shot.time, shot.voltage):
-                    a0 = time.perf_counter()
+                    a0, c0 = time.perf_counter(), time.process_time()
                     n_est = len(tr.step(t, v))
                     if tr.running and n_est == 1:
                         cost.append(time.perf_counter() - a0)
-                step_cost = f"{np.median(cost) * 1e6:.0f} (median of {len(cost)} running steps)" if cost else "-"
+                        cpu.append(time.process_time() - c0)
+                step_cost = (f"wall {np.median(cost) * 1e6:.0f} median, CPU {np.mean(cpu) * 1e6:.0f} mean "
+                             f"({len(cost)} running steps)" if cost else "-")
             else:
-                step_cost = "see next row"
+                step_cost = "see the 'as fast as possible' row"
             rows.append(f"| {rate / 1e3:.0f} kHz | {len(shot.coils)} | {st.samples} | {mode} | {q(lat)} | "
-                        f"{q(lat[ok])} | {int(ok.sum())} | {st.behind if speed else '-'} | {st.messages} / {recv} | "
+                        f"{q(lat[ok])} | {q(okl)} | {int(ok.sum())} | {st.behind if speed else '-'} | {st.messages} / {recv} | "
                         f"{wall:.3f} | {step_cost} |")
     text = "\n".join([
         "Latency of `magfilter stream` (benchmarks/stream.py): sand_target on the `ten` layout (30 coils), "
         "noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber.",
-        f"Machine: 2 cores shared with other jobs (1-minute load average {load:.1f} at the start), so the "
-        "figures are upper bounds.", "",
+        f"Machine: 2 cores shared with other jobs (1-minute load average {load:.1f} at the start) and the "
+        "benchmark run at nice 15, so wall-clock latencies are upper bounds, far above what a dedicated core "
+        "gives; the CPU time per step (process time, which the load does not inflate much) is the figure "
+        "that decides whether one core can keep up: it must stay below the sample period (20 us at 50 kHz, "
+        "10 us at 100 kHz).", "",
         *rows, "",
         "Latency is from a sample's scheduled arrival to its message leaving for the socket. "
         "'Fell behind' counts samples whose estimate left later than one sample period after arrival; "
@@ -112,7 +135,15 @@ def main() -> None:
         "and count as behind. 'Running' columns are the messages of valid estimates only. While the filter "
         "waits for the signal it tries the pointwise seed every 16 samples, and each try blocks the stream "
         "(that is where most of the wall time goes); once running, one sample costs the 'step cost'. "
-        "One core keeps up with a rate only while its period exceeds the step cost."])
+        "One core keeps up with a rate only while its period exceeds the step cost. The 'once running' rows "
+        "start the stream with a Tracker already fed the shot up to its seed (as fast as possible) and replay "
+        "the rest at the given speed: the latency of a running filter, without the seed's wait.", "",
+        "Where a step goes (cProfile and timeit of `Tracker.step` once running, 100 kHz, 30 coils, measured "
+        "separately on the loaded machine): `models.process_noise` (NumPy `ix_` indexing) and "
+        "`models.transition`, both Python, take over half; the compiled `_run` kernel for one sample a fifth "
+        "to a third; the rest is the step's own array set-up. A compiled predict inside the kernel call "
+        "(issue 12's `ukf.py`) would cut the step two- to threefold; even then one sample costs more than the "
+        "10 us period of 100 kHz on this machine."])
     print(text)
     if a.out:
         with open(a.out, "w") as fh:
