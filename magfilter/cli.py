@@ -107,7 +107,7 @@ def _report(args: argparse.Namespace) -> None:
 
 
 def _stream(args: argparse.Namespace) -> None:
-    from .stream import Publisher, frames_from_file, frames_from_zmq, replay, run_stream
+    from .stream import Publisher, frames_from_file, frames_from_zmq, received, replay, run_stream
 
     sources = [x for x in (args.shot, args.stdin or None, args.subscribe) if x]
     if len(sources) != 1:
@@ -132,8 +132,8 @@ def _stream(args: argparse.Namespace) -> None:
         if not args.layout or not args.sample_rate or args.sample_rate <= 0:
             raise MagfilterError("stream", "--layout/--sample-rate", "frames need a layout and a positive sample rate")
         coils, noise = load_layout(args.layout), None
-        frames = (frames_from_file(sys.stdin.buffer, len(coils), args.sample_rate) if args.stdin
-                  else frames_from_zmq(args.subscribe, len(coils), args.sample_rate))
+        frames = received(frames_from_file(sys.stdin.buffer, len(coils), args.sample_rate) if args.stdin
+                          else frames_from_zmq(args.subscribe, len(coils), args.sample_rate))
         period = 1.0 / args.sample_rate
     pub = Publisher(args.publish, args.wait_subscriber)
     try:

@@ -4,7 +4,9 @@ Sources: a shot file replayed at its recorded rate times ``speed`` (``speed``
 0: as fast as possible), or float32 frames of the C voltages of a layout
 (little-endian, one frame = C values, times ``k / sample_rate``) from standard
 input or a ZeroMQ SUB socket (each message one or more whole frames; an empty
-message ends the stream).
+message ends the stream).  Frames are read in a thread of their own and
+stamped on arrival, so time a frame waits while the filter is busy counts as
+latency.
 
 Each sample goes through :meth:`magfilter.estimators.ukf.Tracker.step`.  One
 JSON line per sample (or every ``every``-th) is published, with the
@@ -197,6 +199,36 @@ def frames_from_zmq(address: str, channels: int, rate: float) -> Iterator[tuple[
                 k += 1
     finally:
         sock.close(linger=0)
+
+
+def received(frames: Iterator[tuple[float, np.ndarray, float]]) -> Iterator[tuple[float, np.ndarray, float]]:
+    """Read ``frames`` in a thread of its own, into an unbounded queue, so that
+    each frame is stamped when it arrives even while the filter is busy (the
+    stamp is otherwise taken only when the filter asks for the next frame, and
+    time spent waiting in the pipe or socket would not count as latency).
+    Errors of the reader are raised here."""
+    import queue
+    import threading
+
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    end = object()
+
+    def read() -> None:
+        try:
+            for item in frames:
+                q.put(item)
+        except BaseException as e:  # handed to the consumer, raised there
+            q.put(e)
+        q.put(end)
+
+    threading.Thread(target=read, daemon=True, name="magfilter-stream-reader").start()
+    while True:
+        item = q.get()
+        if item is end:
+            return
+        if isinstance(item, BaseException):
+            raise item
+        yield item
 
 
 def _zmq():

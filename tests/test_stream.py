@@ -110,6 +110,10 @@ def test_frames_from_stdin(shot_file, tmp_path):
     assert b"fell behind on" in out.stderr
     line = refused("stream", "--stdin")
     assert "--layout" in line
+    bad = subprocess.run([sys.executable, "-m", "magfilter", "stream", "--stdin", "--layout", "eight",
+                          "--sample-rate", "1e5"], input=frames[:4 * 24 * 3 + 10], capture_output=True,
+                         timeout=300, check=False)
+    assert bad.returncode == 2 and b"ends inside a frame" in bad.stderr and b"Traceback" not in bad.stderr
 
 
 def test_frames_and_estimates_over_zeromq(shot_file):
