@@ -130,14 +130,30 @@ def _plain(v):
 
 
 def shot_summary(shot: Shot, path: str) -> dict:
-    """Plain-JSON facts of a shot file."""
+    """Plain-JSON facts of a shot file, with the channel analysis the
+    estimators use (per channel: offset, noise, peak, masked samples, flags)."""
+    import warnings
+
+    from .estimators.common import channels_of
+
     v = shot.voltage
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ch = channels_of(shot)
+    peak = np.nanmax(np.abs(v - ch.offset), axis=0)
+    health = [{"name": nm, "offset_v": float(ch.offset[c]), "noise_v": float(ch.noise[c]),
+               "noise_pretrigger_v": _plain(ch.noise_pretrigger[c]), "peak_v": _plain(peak[c]),
+               "clipped_samples": int(ch.saturated[:, c].sum()), "spike_samples": int(ch.spikes[:, c].sum()),
+               "missing_samples": int((~np.isfinite(v[:, c])).sum()),
+               "dead": bool(ch.dead[c]), "flipped": bool(ch.flipped[c])} for c, nm in enumerate(shot.coils.name)]
     return {"file": str(path), "kind": "shot", "samples": int(shot.n_samples), "channels": int(v.shape[1]),
             "sample_rate_hz": float(shot.sample_rate), "t_start_s": float(shot.time[0]),
             "t_end_s": float(shot.time[-1]), "coils": list(shot.coils.name),
             "missing_samples": int((~np.isfinite(v)).sum()), "nose_sign": float(shot.nose_sign),
             "entry_x": shot.entry_x, "exit_x": shot.exit_x, "truth": shot.truth is not None,
-            "attrs": {k: _plain(a) for k, a in shot.attrs.items()}}
+            "attrs": {k: _plain(a) for k, a in shot.attrs.items()},
+            "pretrigger_samples": int(ch.n_pretrigger), "trigger_sample": int(ch.trigger),
+            "channel_health": health, "warnings": [str(w.message) for w in caught]}
 
 
 def track_summary(track: Track, path: str) -> dict:

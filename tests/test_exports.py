@@ -74,6 +74,8 @@ def test_info_json(files):
     s, t = json.loads(out.stdout)
     assert (s["kind"], s["samples"], s["channels"]) == ("shot", shot.n_samples, len(shot.coils))
     assert s["sample_rate_hz"] == pytest.approx(50e3)
+    assert [h["name"] for h in s["channel_health"]] == list(shot.coils.name)
+    assert all(h["noise_v"] > 0 and not h["dead"] for h in s["channel_health"])
     assert (t["kind"], t["method"], t["valid"]) == ("track", "ukf", int(tr.valid.sum()))
     assert t["attrs"]["auto_test_decision"] == "from the data"
     one = json.loads(run_cli("info", "--json", d / "track.h5").stdout)
