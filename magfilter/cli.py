@@ -57,6 +57,15 @@ def _info(args: argparse.Namespace) -> None:
     from .io import is_track_file, read_shot, read_track
     from .report import describe_shot, describe_track
 
+    if args.json:
+        import json
+
+        from .export import shot_summary, track_summary
+
+        rows = [track_summary(read_track(p), p) if is_track_file(p) else shot_summary(read_shot(p), p)
+                for p in args.files]
+        print(json.dumps(rows if len(rows) > 1 else rows[0], indent=1, allow_nan=False))
+        return
     for path in args.files:
         if is_track_file(path):
             print(describe_track(read_track(path)))
@@ -68,11 +77,21 @@ def _import(args: argparse.Namespace) -> None:
     from .importers import import_record
     from .io import write_shot
 
-    if Path(args.out).resolve() == Path(args.record).resolve():
-        raise MagfilterError(args.out, "--out", "is the input record: write the shot elsewhere")
-    shot = import_record(args.record, args.layout, args.format, args.units, args.time_units, args.group,
-                         args.voltage_dataset, args.time_dataset, args.sample_rate, args.entry_x, args.exit_x,
-                         args.nose_sign)
+    for rec in args.record:
+        if Path(args.out).resolve() == Path(rec).resolve():
+            raise MagfilterError(args.out, "--out", "is the input record: write the shot elsewhere")
+    if len(args.record) > 1:
+        from .scopes import import_scopes
+
+        if args.format not in (None, "scope"):
+            raise MagfilterError(args.record[0], "--format", "several records are oscilloscope records only")
+        shot = import_scopes(args.record, args.layout, args.units, args.entry_x, args.exit_x, args.nose_sign)
+        args.record = ", ".join(args.record)
+    else:
+        args.record = args.record[0]
+        shot = import_record(args.record, args.layout, args.format, args.units, args.time_units, args.group,
+                             args.voltage_dataset, args.time_dataset, args.sample_rate, args.entry_x, args.exit_x,
+                             args.nose_sign)
     write_shot(shot, args.out)
     print(f"{args.out}: {shot.n_samples} samples x {len(shot.coils)} coils from {args.record} "
           f"(layout {shot.attrs['layout']})")
@@ -89,6 +108,58 @@ def _report(args: argparse.Namespace) -> None:
             raise MagfilterError(p, "time", f"is not the time axis of {args.shot}")
     page = write_report(shot, tracks, args.out)
     print(f"{page}: report of {len(tracks)} track(s)")
+    if args.interactive:
+        from .interactive import write_interactive
+
+        print(f"{write_interactive(shot, tracks, Path(args.out) / 'report_interactive.html')}: interactive report")
+
+
+def _stream(args: argparse.Namespace) -> None:
+    from .stream import Publisher, frames_from_file, frames_from_zmq, received, replay, run_stream
+
+    sources = [x for x in (args.shot, args.stdin or None, args.subscribe) if x]
+    if len(sources) != 1:
+        raise MagfilterError("stream", "source", "give exactly one of SHOT, --stdin, --subscribe ADDRESS")
+    if args.every < 1:
+        raise MagfilterError("stream", "--every", "must be at least 1")
+    config = None
+    if args.config:
+        from .estimators.common import load_config
+
+        config = load_config(args.config)
+    if args.shot:
+        from .io import read_shot
+
+        shot = read_shot(args.shot)
+        coils, noise = shot.coils, shot.noise_std
+        frames = replay(shot, args.speed)
+        period = 1.0 / (shot.sample_rate * args.speed) if args.speed > 0 else None
+    else:
+        from .layouts import load_layout
+
+        if not args.layout or not args.sample_rate or args.sample_rate <= 0:
+            raise MagfilterError("stream", "--layout/--sample-rate", "frames need a layout and a positive sample rate")
+        coils, noise = load_layout(args.layout), None
+        frames = received(frames_from_file(sys.stdin.buffer, len(coils), args.sample_rate) if args.stdin
+                          else frames_from_zmq(args.subscribe, len(coils), args.sample_rate))
+        period = 1.0 / args.sample_rate
+    pub = Publisher(args.publish, args.wait_subscriber)
+    try:
+        stats = run_stream(coils, frames, pub, args.every, config, noise, period)
+    finally:
+        pub.close()
+    print(stats.summary(), file=sys.stderr)
+
+
+def _export(args: argparse.Namespace) -> None:
+    from .export import write_csv, write_netcdf
+    from .io import read_track
+
+    if Path(args.out).resolve() == Path(args.track).resolve():
+        raise MagfilterError(args.out, "--out", "is the input track: write the export elsewhere")
+    track = read_track(args.track)
+    (write_csv if args.to == "csv" else write_netcdf)(track, args.out)
+    print(f"{args.out}: {track.time.size} samples of {args.track} as {args.to}")
 
 
 def _bench(args: argparse.Namespace) -> None:
@@ -164,11 +235,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--config", help="TOML config ([model] q_accel, q_dipole, ...)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_track)
-    m = sub.add_parser("import", help="a digitiser record (CSV, TDMS, HDF5) to a shot file")
-    m.add_argument("record", help="record file (.csv, .tdms, .h5)")
+    m = sub.add_parser("import", help="a digitiser record (CSV, TDMS, HDF5) or oscilloscope records to a shot file")
+    m.add_argument("record", nargs="+", help="record file (.csv, .tdms, .h5), or oscilloscope records "
+                   "(.trc, .isf, .wfm, .bin: several make one shot; layout records name 'stem' or 'stem:CHn')")
     m.add_argument("--layout", required=True, help="layout name or TOML file (coil geometry and record mapping)")
     m.add_argument("--out", required=True, help="shot file to write (.h5)")
-    m.add_argument("--format", choices=("csv", "tdms", "h5"), help="record format (default: from the suffix)")
+    m.add_argument("--format", choices=("csv", "tdms", "h5", "scope"), help="record format (default: from the suffix)")
     m.add_argument("--units", help="voltage unit where the record does not state it (V, mV, uV)")
     m.add_argument("--time-units", help="time unit where the record does not state it (s, ms, us)")
     m.add_argument("--group", help="TDMS group to read (default: all groups)")
@@ -182,12 +254,34 @@ def build_parser() -> argparse.ArgumentParser:
     m.set_defaults(func=_import)
     i = sub.add_parser("info", help="summarise shot or track files")
     i.add_argument("files", nargs="+")
+    i.add_argument("--json", action="store_true", help="one JSON object per file (a list for several) for scripts")
     i.set_defaults(func=_info)
     r = sub.add_parser("report", help="figures and an HTML page for a shot and its tracks")
     r.add_argument("shot")
     r.add_argument("tracks", nargs="+", help="track files of this shot")
     r.add_argument("--out", required=True, help="output folder (created)")
+    r.add_argument("--interactive", action="store_true",
+                   help="also report_interactive.html: zoomable traces with bands (self-contained, needs plotly)")
     r.set_defaults(func=_report)
+    x = sub.add_parser("export", help="a track file to CSV or CF netCDF")
+    x.add_argument("track")
+    x.add_argument("--to", required=True, choices=("csv", "netcdf"))
+    x.add_argument("--out", required=True, help="file to write")
+    x.set_defaults(func=_export)
+    st = sub.add_parser("stream", help="run the causal filter sample by sample, estimates as NDJSON")
+    st.add_argument("shot", nargs="?", help="shot file to replay")
+    st.add_argument("--stdin", action="store_true", help="read float32 frames of the layout's voltages from stdin")
+    st.add_argument("--subscribe", metavar="ADDRESS", help="read float32 frames from a ZeroMQ PUB at ADDRESS")
+    st.add_argument("--layout", help="layout of the frames (--stdin, --subscribe)")
+    st.add_argument("--sample-rate", type=float, help="sampling rate of the frames, Hz")
+    st.add_argument("--speed", type=float, default=0.0,
+                    help="replay at this multiple of the recorded rate (default 0: as fast as possible)")
+    st.add_argument("--every", type=int, default=1, help="publish every k-th sample (default 1)")
+    st.add_argument("--publish", default="-", help="'-' for stdout (default) or a ZeroMQ PUB address tcp://HOST:PORT")
+    st.add_argument("--wait-subscriber", type=float, default=0.0, metavar="SECONDS",
+                    help="wait up to this long for a subscriber before starting (ZeroMQ)")
+    st.add_argument("--config", help="TOML config ([model] q_accel, q_dipole, ...)")
+    st.set_defaults(func=_stream)
     b = sub.add_parser("bench", help="Monte Carlo campaign: scenarios x layouts x noise x methods x seeds")
     b.add_argument("--scenarios", default="straight_yaw,complex_manoeuvre,sand_target,tumbling,process_model",
                    help="comma-separated built-in scenarios and/or process_model")
