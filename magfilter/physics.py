@@ -348,3 +348,561 @@ def flux_kernel(position_dipole: np.ndarray, moment: np.ndarray, position: np.nd
         ad = axis[k, 0] * dx + axis[k, 1] * dy + axis[k, 2] * dz
         am = axis[k, 0] * moment[0] + axis[k, 1] * moment[1] + axis[k, 2] * moment[2]
         out[k] = K_MU0 * (3.0 * ad * md / r2 - am) * ir3
+
+
+# --------------------------------------------------------------------------
+# Beyond the point dipole: finite bodies and finite coils.
+#
+# Every source here is axisymmetric about its axis ``u = m / |m|`` through the
+# state's position ``p`` and linear in ``|m|``: ``B(d) = |m| F(d, u)`` with
+# ``d = x - p``.  A kernel needs the field ``B`` and its spatial gradient
+# ``G = dB/dd`` (symmetric: B is curl-free outside the body) at a point; the
+# flux density ``f = a.B`` then has the exact gradient with respect to the
+# 12-state's ``p`` and ``m``
+#
+#     df/dp = -G a,
+#     df/dm = ((a.B) u + X x u) / |m|,   X = B x a - d x (G a),
+#
+# (the second from the body's rotation: turning ``u`` by ``w`` turns the field,
+# ``dB = w x B - G (w x d)``; a change of ``|m|`` scales it).  The voltage is
+# ``V = -s (df/dp . v + df/dm . mdot)`` (the coil reads ``-s d/dt (a.B)``), and
+# its Jacobian with respect to ``(p, m)`` is ``-s H w`` with ``H`` the Hessian
+# of ``f`` and ``w = (v, mdot)``: a complex step of the exact gradient along
+# ``w`` gives it to machine precision, ``H w = Im grad f(x + i h w) / h``.  So
+# the kernels below are written once, in complex arithmetic, and evaluate each
+# source once per point: the real part is the voltage and its (v, mdot)
+# columns, the imaginary part its (p, m) columns.
+#
+# Models (``model`` code, ``params``):
+#
+# - ``SOURCE_DIPOLE`` (0): the point dipole (params ignored).
+# - ``SOURCE_MULTIPOLE`` (1): the axial multipole expansion of an axisymmetric
+#   body, scalar potential ``psi = sum_l M_l P_l(cos theta) / r^(l+1)`` with
+#   ``B = -K grad psi``, ``M_1 = |m|`` and ``M_l = |m| c_l`` for
+#   ``l = 2 .. 1 + len(params)``: the shape coefficients ``c_l`` (m^(l-1)) are
+#   lengths relative to |m| (``c_2``: how far the body's magnetic centre is
+#   ahead of ``p``; ``c_3``: its axial spread, ``L^2/4 - 3 D^2/16`` for a
+#   uniform cylinder).  Orders up to ``MAX_ORDER``.
+# - ``SOURCE_CYLINDER`` (2): coaxial, uniformly axially magnetised cylinders,
+#   ``params`` rows ``(length, diameter, offset, fraction)``: each centred at
+#   ``p + offset u`` and carrying ``fraction`` of ``|m|`` (one row
+#   ``(L, D, 0, 1)`` is the contract's uniform body).  The exact field is the
+#   closed form of Derby and Olbert (Am. J. Phys. 78, 229, 2010) in Bulirsch's
+#   complete elliptic integral ``cel``; its gradient comes from the end
+#   current loops (``dB/dz`` of a uniform solenoid is the difference of the
+#   fields of its two end loops).
+
+SOURCE_DIPOLE, SOURCE_MULTIPOLE, SOURCE_CYLINDER = 0, 1, 2
+SOURCE_CODES = {"dipole": SOURCE_DIPOLE, "multipole": SOURCE_MULTIPOLE, "cylinder": SOURCE_CYLINDER}
+MAX_ORDER = 5
+"""Highest axial multipole order the kernels evaluate."""
+
+_STEP = 1e-20
+"""Complex step, in units of the state's rates (seconds)."""
+
+_JITC = dict(cache=True, error_model="numpy")
+"""Complex kernels: no fastmath (the complex step must not be reassociated away)."""
+
+
+@njit(**_JITC)
+def cel(kc: complex, p: complex, c: complex, s: complex) -> complex:
+    """Bulirsch's complete elliptic integral
+    ``cel(kc, p, c, s) = int_0^(pi/2) (c cos^2 + s sin^2) / ((cos^2 + p sin^2) sqrt(cos^2 + kc^2 sin^2))``
+    for ``p > 0`` (complex arguments near the real axis, for the complex step;
+    the iteration stops on the real part, converging quadratically)."""
+    k = kc
+    em = 1.0 + 0j
+    pp = np.sqrt(p)
+    ss = s / pp
+    f = c
+    cc = c + ss / pp
+    g = k / pp
+    ss = 2.0 * (ss + f * g)
+    pp = g + pp
+    g = em
+    em = k + em
+    kk = k
+    for _ in range(60):
+        if abs((g - k).real) <= g.real * 1e-9:
+            break
+        k = 2.0 * np.sqrt(kk)
+        kk = k * em
+        f = cc
+        cc = cc + ss / pp
+        g = kk / pp
+        ss = 2.0 * (ss + f * g)
+        pp = g + pp
+        g = em
+        em = k + em
+    return 0.5 * np.pi * (ss + cc * em) / (em * (em + pp))
+
+
+@njit(**_JITC)
+def _legendre_poly(order: int, z: complex, rr: complex):
+    """``g = r^l P_l(z / r)`` as a polynomial of ``z`` and ``R = r^2``, with its
+    partial derivatives ``g_z, g_R, g_zz, g_zR, g_RR``."""
+    z2 = z * z
+    z3 = z2 * z
+    z4 = z2 * z2
+    if order == 1:
+        return z, 1.0 + 0j, 0j, 0j, 0j, 0j
+    if order == 2:
+        return (3 * z * z - rr) / 2, 3 * z, -0.5 + 0j, 3.0 + 0j, 0j, 0j
+    if order == 3:
+        return (5 * z3 - 3 * z * rr) / 2, (15 * z * z - 3 * rr) / 2, -1.5 * z, 15 * z, -1.5 + 0j, 0j
+    if order == 4:
+        return ((35 * z4 - 30 * z * z * rr + 3 * rr * rr) / 8, (140 * z3 - 60 * z * rr) / 8,
+                (-30 * z * z + 6 * rr) / 8, (420 * z * z - 60 * rr) / 8, -7.5 * z, 0.75 + 0j)
+    return ((63 * z4 * z - 70 * z3 * rr + 15 * z * rr * rr) / 8, (315 * z4 - 210 * z * z * rr + 15 * rr * rr) / 8,
+            (-70 * z3 + 30 * z * rr) / 8, (1260 * z3 - 420 * z * rr) / 8, (-210 * z * z + 30 * rr) / 8,
+            3.75 * z)
+
+
+@njit(**_JITC)
+def _add_multipole(order: int, coef: complex, d, u, mabs: complex, b, g) -> None:
+    """Add the field and gradient of the axial ``order``-pole ``M_l = coef |m|``."""
+    z = u[0] * d[0] + u[1] * d[1] + u[2] * d[2]
+    rr = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    inv = 1.0 / rr
+    rk = 1.0 / np.sqrt(rr)
+    for _ in range(order):
+        rk = rk * inv              # no complex powers: they go through log/exp and lose the step
+    kk = order + 0.5
+    q, qz, qr, qzz, qzr, qrr = _legendre_poly(order, z, rr)
+    pz = qz * rk
+    pr = (qr - kk * q * inv) * rk
+    pzz = qzz * rk
+    pzr = (qzr - kk * qz * inv) * rk
+    prr = (qrr - 2 * kk * qr * inv + kk * (kk + 1) * q * inv * inv) * rk
+    s = -K_MU0 * mabs * coef
+    for i in range(3):
+        b[i] += s * (pz * u[i] + 2 * pr * d[i])
+        for j in range(3):
+            gij = pzz * u[i] * u[j] + 2 * pzr * (u[i] * d[j] + d[i] * u[j]) + 4 * prr * d[i] * d[j]
+            if i == j:
+                gij += 2 * pr
+            g[i, j] += s * gij
+
+
+@njit(**_JITC)
+def _loop_field(radius: float, rho: complex, z: complex):
+    """``(B_rho, B_z) * 2 pi / mu0`` of a unit-current loop of ``radius`` in the plane z = 0."""
+    ap2 = (radius + rho) * (radius + rho) + z * z
+    am2 = (radius - rho) * (radius - rho) + z * z
+    kc = np.sqrt(am2 / ap2)
+    kell = cel(kc, 1.0 + 0j, 1.0 + 0j, 1.0 + 0j)
+    eell = cel(kc, 1.0 + 0j, 1.0 + 0j, kc * kc)
+    sq = np.sqrt(ap2)
+    bz = (kell + (radius * radius - rho * rho - z * z) / am2 * eell) / sq
+    br = z / (rho * sq) * (-kell + (radius * radius + rho * rho + z * z) / am2 * eell)
+    return br, bz
+
+
+@njit(**_JITC)
+def _add_cylinder(length: float, diameter: float, offset: float, fraction: float, d, u, mabs: complex,
+                  b, g) -> None:
+    """Add the exact field and gradient of a uniformly axially magnetised
+    cylinder (Derby and Olbert's closed form)."""
+    a = 0.5 * diameter
+    hb = 0.5 * length
+    dx = d[0] - offset * u[0]
+    dy = d[1] - offset * u[1]
+    dz = d[2] - offset * u[2]
+    z = u[0] * dx + u[1] * dy + u[2] * dz
+    ex = dx - z * u[0]
+    ey = dy - z * u[1]
+    ez = dz - z * u[2]
+    rho = np.sqrt(ex * ex + ey * ey + ez * ez)
+    ex, ey, ez = ex / rho, ey / rho, ez / rho
+    mag = fraction * mabs / (np.pi * a * a * length)      # magnetisation, A/m
+    b0 = 4.0 * K_MU0 * mag                              # mu0 M / pi
+    zp, zm = z + hb, z - hb
+    sp = np.sqrt(zp * zp + (rho + a) * (rho + a))
+    sm = np.sqrt(zm * zm + (rho + a) * (rho + a))
+    kp = np.sqrt((zp * zp + (a - rho) * (a - rho)) / (sp * sp))
+    km = np.sqrt((zm * zm + (a - rho) * (a - rho)) / (sm * sm))
+    gam = (a - rho) / (a + rho)
+    one = 1.0 + 0j
+    br = b0 * (a / sp * cel(kp, one, one, -one) - a / sm * cel(km, one, one, -one))
+    bz = b0 * a / (a + rho) * (zp / sp * cel(kp, gam * gam, one, gam) - zm / sm * cel(km, gam * gam, one, gam))
+    # gradient: d/dz of the solenoid is the difference of its two end loops
+    lrp, lzp = _loop_field(a, rho, zp)
+    lrm, lzm = _loop_field(a, rho, zm)
+    s = 2.0 * K_MU0 * mag                               # mu0 M / (2 pi)
+    gzz = s * (lzp - lzm)
+    gzr = s * (lrp - lrm)
+    gpp = br / rho
+    grr = -gzz - gpp
+    e = (ex, ey, ez)
+    for i in range(3):
+        b[i] += br * e[i] + bz * u[i]
+        for j in range(3):
+            gij = (gzz - gpp) * u[i] * u[j] + gzr * (u[i] * e[j] + e[i] * u[j]) + (grr - gpp) * e[i] * e[j]
+            if i == j:
+                gij += gpp
+            g[i, j] += gij
+
+
+@njit(**_JITC)
+def _field_term(model: int, term: int, params, d, u, mabs: complex, b, g) -> None:
+    """Field and gradient of one linear term of a source (``b``, ``g`` zeroed
+    here): the dipole (term 0), a multipole order ``term + 1`` with unit
+    coefficient, or all cylinders together."""
+    for i in range(3):
+        b[i] = 0j
+        for j in range(3):
+            g[i, j] = 0j
+    if model == SOURCE_CYLINDER:
+        for r in range(params.shape[0]):
+            _add_cylinder(params[r, 0], params[r, 1], params[r, 2], params[r, 3], d, u, mabs, b, g)
+    else:
+        _add_multipole(term + 1, 1.0 + 0j, d, u, mabs, b, g)
+
+
+@njit(**_JITC)
+def _flux_gradient(model: int, term: int, params, x, a, p, m, d, u, b, g, out) -> None:
+    """Exact gradient of ``f = a.B(x - p; m)`` with respect to ``(p, m)``
+    (six complex values into ``out``), from the field and its gradient."""
+    mabs = np.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])
+    for i in range(3):
+        d[i] = x[i] - p[i]
+        u[i] = m[i] / mabs
+    _field_term(model, term, params, d, u, mabs, b, g)
+    ga0 = g[0, 0] * a[0] + g[0, 1] * a[1] + g[0, 2] * a[2]
+    ga1 = g[1, 0] * a[0] + g[1, 1] * a[1] + g[1, 2] * a[2]
+    ga2 = g[2, 0] * a[0] + g[2, 1] * a[1] + g[2, 2] * a[2]
+    ab = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    # X = B x a - d x (G a)
+    x0 = b[1] * a[2] - b[2] * a[1] - (d[1] * ga2 - d[2] * ga1)
+    x1 = b[2] * a[0] - b[0] * a[2] - (d[2] * ga0 - d[0] * ga2)
+    x2 = b[0] * a[1] - b[1] * a[0] - (d[0] * ga1 - d[1] * ga0)
+    out[0], out[1], out[2] = -ga0, -ga1, -ga2
+    out[3] = (ab * u[0] + x1 * u[2] - x2 * u[1]) / mabs
+    out[4] = (ab * u[1] + x2 * u[0] - x0 * u[2]) / mabs
+    out[5] = (ab * u[2] + x0 * u[1] - x1 * u[0]) / mabs
+
+
+@njit(**_JITC)
+def source_kernel(states: np.ndarray, points: np.ndarray, weights: np.ndarray, axis: np.ndarray,
+                  sensitivity: np.ndarray, model: int, params: np.ndarray, want_jacobian: bool,
+                  out: np.ndarray, jac: np.ndarray, jac_params: np.ndarray) -> None:
+    """Coil voltages (and their Jacobians) of any source model and coil quadrature.
+
+    Parameters
+    ----------
+    states : (N, 12) array
+        CONTRACT.md states ``(p, v, m, mdot)``.
+    points : (C, Q, 3) array, m
+        Each coil's quadrature points (``Q = 1``: the centre, a point coil);
+        :func:`coil_points`.
+    weights : (C, Q) array
+        Quadrature weights, each row summing to 1.
+    axis : (C, 3) array
+        Unit coil normals.
+    sensitivity : (C,) array, m^2
+        ``gain * turns * area``.
+    model : int
+        ``SOURCE_DIPOLE``, ``SOURCE_MULTIPOLE`` or ``SOURCE_CYLINDER``.
+    params : 2-D array
+        Multipole: shape (1, P), the coefficients ``c_2 .. c_{P+1}``;
+        cylinder: shape (S, 4), rows ``(length, diameter, offset, fraction)``;
+        dipole: any (e.g. ``np.zeros((1, 0))``).
+    want_jacobian : bool
+        False: only ``out`` is written.
+    out : (N, C) array
+        Receives the voltages, V.
+    jac : (N, C, 12) array
+        Receives ``dV/dstate``.
+    jac_params : (N, C, P) array
+        Receives ``dV/dc_l`` of the multipole (untouched for other models).
+    """
+    n, c, nq = states.shape[0], points.shape[0], points.shape[1]
+    nterm = 1 + params.shape[1] if model == SOURCE_MULTIPOLE else 1
+    pc = np.empty(3, np.complex128)
+    mc = np.empty(3, np.complex128)
+    d = np.empty(3, np.complex128)
+    u = np.empty(3, np.complex128)
+    b = np.empty(3, np.complex128)
+    g = np.empty((3, 3), np.complex128)
+    grad = np.empty(6, np.complex128)
+    a = np.empty(3)
+    x = np.empty(3)
+    acc = np.empty(12)
+    for i in range(n):
+        h = _STEP if want_jacobian else 0.0
+        for j in range(3):
+            pc[j] = states[i, j] + 1j * h * states[i, 3 + j]
+            mc[j] = states[i, 6 + j] + 1j * h * states[i, 9 + j]
+        for k in range(c):
+            for j in range(3):
+                a[j] = axis[k, j]
+            vsum = 0.0
+            for j in range(12):
+                acc[j] = 0.0
+            for t in range(nterm):
+                coef = 1.0 if t == 0 else params[0, t - 1]
+                vt = 0.0
+                for q in range(nq):
+                    for j in range(3):
+                        x[j] = points[k, q, j]
+                    _flux_gradient(model, t, params, x, a, pc, mc, d, u, b, g, grad)
+                    w = weights[k, q]
+                    dfdt = 0.0
+                    for j in range(3):
+                        dfdt += grad[j].real * states[i, 3 + j] + grad[3 + j].real * states[i, 9 + j]
+                    vt += w * dfdt
+                    if want_jacobian:
+                        for j in range(3):
+                            acc[j] += coef * w * grad[j].imag / h
+                            acc[3 + j] += coef * w * grad[j].real
+                            acc[6 + j] += coef * w * grad[3 + j].imag / h
+                            acc[9 + j] += coef * w * grad[3 + j].real
+                vsum += coef * vt
+                if want_jacobian and t > 0:
+                    jac_params[i, k, t - 1] = -sensitivity[k] * vt
+            out[i, k] = -sensitivity[k] * vsum
+            if want_jacobian:
+                for j in range(12):
+                    jac[i, k, j] = -sensitivity[k] * acc[j]
+
+
+@njit(**_JITC)
+def source_field_kernel(points: np.ndarray, position: np.ndarray, moment: np.ndarray, model: int,
+                        params: np.ndarray, out: np.ndarray) -> None:
+    """Field ``B`` (T) of a source at ``points`` (P, 3) into ``out`` (P, 3), every term summed."""
+    nterm = 1 + params.shape[1] if model == SOURCE_MULTIPOLE else 1
+    d = np.empty(3, np.complex128)
+    u = np.empty(3, np.complex128)
+    b = np.empty(3, np.complex128)
+    g = np.empty((3, 3), np.complex128)
+    mabs = np.sqrt(moment[0] * moment[0] + moment[1] * moment[1] + moment[2] * moment[2]) + 0j
+    for j in range(3):
+        u[j] = moment[j] / mabs
+    for k in range(points.shape[0]):
+        for j in range(3):
+            d[j] = points[k, j] - position[j]
+            out[k, j] = 0.0
+        for t in range(nterm):
+            coef = 1.0 if t == 0 else params[0, t - 1]
+            _field_term(model, t, params, d, u, mabs, b, g)
+            for j in range(3):
+                out[k, j] += coef * b[j].real
+
+
+# --------------------------------------------------------------------------
+# Source specifications and coil quadrature (the Python side of the kernels).
+
+
+def source_params(model: str, shape=None) -> tuple[int, np.ndarray]:
+    """``(code, params)`` for :func:`source_kernel`.
+
+    Parameters
+    ----------
+    model : {"dipole", "multipole", "cylinder"}
+    shape : array-like
+        Multipole: the coefficients ``(c_2, c_3, ...)`` (m, m^2, ...);
+        cylinder: ``(length, diameter)`` of a uniform body, or rows
+        ``(length, diameter, offset, fraction)`` of coaxial cylinders.
+    """
+    if model not in SOURCE_CODES:
+        raise ValueError(f"unknown source model {model!r} (known: {', '.join(SOURCE_CODES)})")
+    code = SOURCE_CODES[model]
+    if code == SOURCE_DIPOLE:
+        return code, np.zeros((1, 0))
+    a = np.atleast_1d(np.asarray(shape, float))
+    if code == SOURCE_MULTIPOLE:
+        if a.ndim != 1 or a.size > MAX_ORDER - 1:
+            raise ValueError(f"multipole coefficients: at most {MAX_ORDER - 1} values (c_2 .. c_{MAX_ORDER})")
+        return code, a[None, :].copy()
+    if a.ndim == 1:
+        if a.size != 2:
+            raise ValueError("cylinder shape: (length, diameter) or rows (length, diameter, offset, fraction)")
+        a = np.array([[a[0], a[1], 0.0, 1.0]])
+    if a.ndim != 2 or a.shape[1] != 4 or np.any(a[:, :2] <= 0):
+        raise ValueError("cylinder rows must be (length > 0, diameter > 0, offset, fraction)")
+    return code, np.ascontiguousarray(a)
+
+
+def cylinder_multipole(length: float, diameter: float, order: int = 3) -> np.ndarray:
+    """The exact axial multipole coefficients ``c_2 .. c_order`` of a uniform
+    cylinder centred on ``p`` (its end faces are uniformly charged discs):
+    odd orders only, ``c_3 = L^2/4 - 3 D^2/16``,
+    ``c_5 = L^4/16 - 5 L^2 D^2/32 + 5 D^4/128``."""
+    lh, a = 0.5 * length, 0.5 * diameter
+    full = {2: 0.0, 3: lh ** 2 - 0.75 * a * a, 4: 0.0,
+            5: lh ** 4 - 2.5 * lh ** 2 * a * a + 0.625 * a ** 4}
+    return np.array([full[k] for k in range(2, order + 1)])
+
+
+def disc_rule(order: int) -> tuple[np.ndarray, np.ndarray]:
+    """Quadrature of the mean over the unit disc: ``order`` Gauss-Legendre
+    rings in ``s^2`` (uniform in area) times ``2 order + 2`` equally spaced
+    angles (staggered ring to ring).  Exact for polynomials of degree
+    ``2 order + 1`` in the plane.
+
+    Returns
+    -------
+    xy : (Q, 2) array
+        Points in the unit disc.
+    w : (Q,) array
+        Weights, summing to 1.
+    """
+    if order < 1:
+        raise ValueError("disc quadrature order must be >= 1")
+    t, wt = np.polynomial.legendre.leggauss(order)
+    s = np.sqrt(0.5 * (t + 1.0))
+    na = 2 * order + 2
+    xy, w = [], []
+    for i in range(order):
+        ang = 2 * np.pi * (np.arange(na) + 0.5 * (i % 2)) / na
+        xy.append(np.stack([s[i] * np.cos(ang), s[i] * np.sin(ang)], axis=1))
+        w.append(np.full(na, 0.5 * wt[i] / na))
+    return np.concatenate(xy), np.concatenate(w)
+
+
+def _plane(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors spanning the plane normal to each axis (C, 3)."""
+    ref = np.where(np.abs(axis[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    e1 = np.cross(axis, ref)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    return e1, np.cross(axis, e1)
+
+
+def coil_points(position: np.ndarray, axis: np.ndarray, radius: np.ndarray | None,
+                order: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Quadrature points and weights of every coil for :func:`source_kernel`.
+
+    Parameters
+    ----------
+    position, axis : (C, 3) arrays
+    radius : (C,) array or None, m
+        Winding radii; None (or zeros): point coils (one point, the centre).
+    order : int
+        :func:`disc_rule` order for disc coils.
+
+    Returns
+    -------
+    points : (C, Q, 3) array
+    weights : (C, Q) array
+    """
+    pos = np.asarray(position, float)
+    ax = np.asarray(axis, float)
+    if radius is None or not np.any(np.asarray(radius) > 0):
+        return np.ascontiguousarray(pos[:, None, :]), np.ones((pos.shape[0], 1))
+    xy, w = disc_rule(order)
+    e1, e2 = _plane(ax)
+    r = np.asarray(radius, float)[:, None, None]
+    pts = pos[:, None] + r * (xy[None, :, :1] * e1[:, None] + xy[None, :, 1:] * e2[:, None])
+    return np.ascontiguousarray(pts), np.ascontiguousarray(np.broadcast_to(w, (pos.shape[0], w.size)))
+
+
+def disc_order(radius: float, distance: float, tol: float = 1e-7, max_order: int = 8) -> tuple[int, float]:
+    """The lowest :func:`disc_rule` order whose mean of a dipole's flux density
+    over a disc of ``radius`` at ``distance`` (the closest approach) is within
+    ``tol`` (relative to the largest flux density there) of order ``max_order``,
+    over a set of dipole orientations and coil tilts.
+
+    Returns
+    -------
+    order : int
+    error : float
+        That order's measured relative error.
+    """
+    if not radius > 0:
+        return 1, 0.0
+    rng = np.random.default_rng(0)
+    m = rng.normal(size=(8, 3))
+    m /= np.linalg.norm(m, axis=1, keepdims=True)
+    ax = rng.normal(size=(8, 3))
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    centre = np.tile([[distance, 0.0, 0.0]], (8, 1))
+
+    def mean_flux(order: int) -> np.ndarray:
+        pts, w = coil_points(centre, ax, np.full(8, radius), order)
+        b = dipole_field(pts.reshape(-1, 3), np.zeros((8, 3)), m).reshape(8, 8, -1, 3)
+        f = np.einsum("ncqj,cj->ncq", b, ax)
+        return np.einsum("ncq,cq->nc", f, w)
+
+    ref = mean_flux(max_order)
+    scale = np.max(np.abs(ref))
+    for k in range(1, max_order):
+        err = float(np.max(np.abs(mean_flux(k) - ref)) / scale)
+        if err <= tol:
+            return k, err
+    return max_order, 0.0
+
+
+class Measurement:
+    """A compiled measurement function: the voltages of a shot's coils (point
+    or disc-averaged) for any source model, with Jacobians.
+
+    Parameters
+    ----------
+    position, axis : (C, 3) arrays
+    sensitivity : (C,) array, m^2
+    model : {"dipole", "multipole", "cylinder"}
+    shape : array-like, optional
+        See :func:`source_params`.
+    radius : (C,) array or None, m
+        Coil winding radii (None: point coils).
+    order : int, optional
+        Disc quadrature order; default from :func:`disc_order` at 0.2 m.
+
+    Attributes
+    ----------
+    points, weights, axis, sensitivity, code, params
+        The arguments of :func:`source_kernel`, ready to pass.
+    """
+
+    def __init__(self, position, axis, sensitivity, model: str = "dipole", shape=None, radius=None,
+                 order: int | None = None):
+        self.axis = np.ascontiguousarray(np.asarray(axis, float))
+        self.sensitivity = np.ascontiguousarray(np.asarray(sensitivity, float))
+        if order is None:
+            rmax = 0.0 if radius is None else float(np.max(radius))
+            order = disc_order(rmax, 0.2)[0]
+        self.order = int(order)
+        self.points, self.weights = coil_points(position, axis, radius, self.order)
+        self.code, self.params = source_params(model, shape)
+        self.model = model
+
+    @property
+    def n_params(self) -> int:
+        """Number of shape coefficients with a Jacobian (multipole only)."""
+        return self.params.shape[1] if self.code == SOURCE_MULTIPOLE else 0
+
+    def with_shape(self, shape) -> "Measurement":
+        """The same coils, new shape coefficients (cheap: no new quadrature)."""
+        new = object.__new__(Measurement)
+        new.__dict__.update(self.__dict__)
+        new.code, new.params = source_params(self.model, shape)
+        return new
+
+    def voltages(self, states: np.ndarray) -> np.ndarray:
+        """(N, 12) states -> (N, C) volts."""
+        states = np.ascontiguousarray(np.atleast_2d(states), dtype=float)
+        n, c = states.shape[0], self.points.shape[0]
+        out = np.empty((n, c))
+        source_kernel(states, self.points, self.weights, self.axis, self.sensitivity, self.code, self.params,
+                      False, out, np.empty((0, 0, 12)), np.empty((0, 0, 0)))
+        return out
+
+    def jacobian(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(N, 12) states -> voltages (N, C), ``dV/dstate`` (N, C, 12) and
+        ``dV/dshape`` (N, C, P)."""
+        states = np.ascontiguousarray(np.atleast_2d(states), dtype=float)
+        n, c = states.shape[0], self.points.shape[0]
+        out, jac, jp = np.empty((n, c)), np.empty((n, c, 12)), np.zeros((n, c, self.n_params))
+        source_kernel(states, self.points, self.weights, self.axis, self.sensitivity, self.code, self.params,
+                      True, out, jac, jp)
+        return out, jac, jp
+
+
+def source_field(points: np.ndarray, position: np.ndarray, moment: np.ndarray, model: str = "dipole",
+                 shape=None) -> np.ndarray:
+    """Field (T) of one source at ``points`` (P, 3): (P, 3)."""
+    code, params = source_params(model, shape)
+    pts = np.ascontiguousarray(np.atleast_2d(np.asarray(points, float)))
+    out = np.empty_like(pts)
+    source_field_kernel(pts, np.asarray(position, float), np.asarray(moment, float), code, params, out)
+    return out
