@@ -38,6 +38,9 @@ class CoilArray:
         Index of the triaxial sensor each coil belongs to.
     name : tuple of str
         Channel names (matched to record headers on import).
+    radius : (C,) array or None, m
+        Winding radii (CONTRACT.md ``/coils/radius``): the coil reads the mean
+        of ``B . axis`` over the disc of that radius; None: point coils.
     """
 
     position: np.ndarray
@@ -47,16 +50,19 @@ class CoilArray:
     gain: np.ndarray
     sensor: np.ndarray
     name: tuple[str, ...]
+    radius: np.ndarray | None = None
 
     @classmethod
     def create(cls, position: Any, axis: Any, turns: Any, area: Any, gain: Any = None,
-               sensor: Any = None, name: Any = None, source: str = "coil array") -> "CoilArray":
+               sensor: Any = None, name: Any = None, source: str = "coil array",
+               radius: Any = None) -> "CoilArray":
         """Build and validate a coil array; scalars broadcast over the coils.
 
         Raises
         ------
         MagfilterError
-            Non-unit axes, non-positive turns or area, duplicate coils, bad shapes.
+            Non-unit axes, non-positive turns or area, negative radius,
+            duplicate coils, bad shapes.
         """
         pos = np.asarray(position, float)
         if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] == 0:
@@ -81,6 +87,9 @@ class CoilArray:
         if np.max(np.abs(np.linalg.norm(ax, axis=1) - 1.0)) > 1e-9:
             raise MagfilterError(source, "axis", "rows are not unit vectors")
         tu, ar, ga = vec(turns, "turns"), vec(area, "area"), vec(gain, "gain", 1.0)
+        ra = None if radius is None else vec(radius, "radius")
+        if ra is not None and np.any(ra < 0):
+            raise MagfilterError(source, "radius", "must not be negative")
         for nm, v in (("turns", tu), ("area", ar)):
             if np.any(v <= 0):
                 raise MagfilterError(source, nm, "must be positive")
@@ -97,7 +106,7 @@ class CoilArray:
                 if np.allclose(pos[i], pos[j], atol=1e-9) and abs(ax[i] @ ax[j]) > 1 - 1e-9:
                     raise MagfilterError(source, "position/axis",
                                          f"coils {names[j]} and {names[i]} share one place and one axis")
-        return cls(pos, ax, tu, ar, ga, se.astype(np.int64), names)
+        return cls(pos, ax, tu, ar, ga, se.astype(np.int64), names, ra)
 
     def __len__(self) -> int:
         return self.position.shape[0]
@@ -112,7 +121,8 @@ class CoilArray:
         idx = np.arange(len(self))[index]
         return dataclasses.replace(self, position=self.position[idx], axis=self.axis[idx],
                                    turns=self.turns[idx], area=self.area[idx], gain=self.gain[idx],
-                                   sensor=self.sensor[idx], name=tuple(self.name[i] for i in idx))
+                                   sensor=self.sensor[idx], name=tuple(self.name[i] for i in idx),
+                                   radius=None if self.radius is None else self.radius[idx])
 
 
 @dataclass
@@ -155,6 +165,15 @@ class Shot:
     @property
     def n_samples(self) -> int:
         return self.time.shape[0]
+
+    @property
+    def magnet(self) -> tuple[float, float] | None:
+        """``(magnet_length, magnet_diameter)``, m (CONTRACT.md root attrs: a
+        uniformly, axially magnetised cylinder centred on the state's
+        position), or None when the shot does not say."""
+        if "magnet_length" not in self.attrs or "magnet_diameter" not in self.attrs:
+            return None
+        return float(self.attrs["magnet_length"]), float(self.attrs["magnet_diameter"])
 
     @property
     def sample_rate(self) -> float:

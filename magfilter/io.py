@@ -160,12 +160,13 @@ def read_shot(path: str | Path) -> Shot:
         area = _dataset(f, src, "coils/area", (c,))
         gain = _dataset(f, src, "coils/gain", (c,), required=False)
         sensor = _dataset(f, src, "coils/sensor", (c,), kind="i", required=False)
+        radius = _dataset(f, src, "coils/radius", (c,), required=False)
         names = None
         if "coils/name" in f:
             raw = f["coils/name"][()]
             names = [x.decode() if isinstance(x, bytes) else str(x) for x in np.atleast_1d(raw)]
         try:
-            coils = CoilArray.create(pos, axis, turns, area, gain, sensor, names, source=src)
+            coils = CoilArray.create(pos, axis, turns, area, gain, sensor, names, source=src, radius=radius)
         except MagfilterError as e:
             raise MagfilterError(src, f"coils/{e.field}", e.problem) from None
         if np.isinf(v).any():
@@ -179,6 +180,10 @@ def read_shot(path: str | Path) -> Shot:
         nose = _attr_float(f, src, "nose_sign")
         if nose is not None and nose not in (1.0, -1.0):
             raise MagfilterError(src, "attr nose_sign", f"is {nose}, expected +1 or -1")
+        for key in ("magnet_length", "magnet_diameter"):
+            size = _attr_float(f, src, key)
+            if size is not None and not size > 0:
+                raise MagfilterError(src, f"attr {key}", f"is {size}, expected a positive length (m)")
         entry, exit_ = _attr_float(f, src, "entry_x"), _attr_float(f, src, "exit_x")
         if entry is not None and exit_ is not None and not exit_ > entry:
             raise MagfilterError(src, "attr exit_x", "must be greater than entry_x")
@@ -219,6 +224,8 @@ def write_shot(shot: Shot, path: str | Path) -> None:
         g["turns"], g["area"], g["gain"] = c.turns, c.area, c.gain
         g["sensor"] = c.sensor.astype(np.int64)
         g["name"] = np.array(c.name, dtype=h5py.string_dtype())
+        if c.radius is not None:
+            g["radius"] = np.asarray(c.radius, np.float64)
         if shot.noise_std is not None:
             f["noise_std"] = np.asarray(shot.noise_std, np.float64)
         if shot.truth is not None:

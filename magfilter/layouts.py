@@ -12,6 +12,8 @@ A layout file::
     turns = 500
     area = 2.0e-4              # m^2
     gain = 1.0
+    radius = 0.0126            # m, optional: winding radius; the coil reads the
+                               # mean field over its disc (omitted: point coils)
     [record]                   # how a digitiser's record maps to the coils
     units = "mV"               # the record's voltage unit, where it does not say
     [[sensor]]                 # a triaxial sensor: coils along x, y, z
@@ -42,7 +44,7 @@ from .data import CoilArray, MagfilterError
 
 BUILTIN_LAYOUTS = ("six", "eight", "ten", "twelve")
 
-_COIL_KEYS = {"turns": float, "area": float, "gain": float}
+_COIL_KEYS = {"turns": float, "area": float, "gain": float, "radius": float}
 
 
 def load_layout(name_or_path: str | Path) -> CoilArray:
@@ -79,7 +81,7 @@ def load_layout_record(name_or_path: str | Path) -> tuple[CoilArray, list[str], 
         check_keys(doc["box"], {"length": float, "height": float, "width": float}, src, "box")
     shared = doc.get("coil", {})
     check_keys(shared, _COIL_KEYS, src, "coil")
-    pos, ax, tu, ar, ga, se, nm = [], [], [], [], [], [], []
+    pos, ax, tu, ar, ga, se, nm, rad = [], [], [], [], [], [], [], []
 
     def const(tab: dict, key: str, where: str) -> float:
         if key in tab:
@@ -88,6 +90,8 @@ def load_layout_record(name_or_path: str | Path) -> tuple[CoilArray, list[str], 
             return float(shared[key])
         if key == "gain":
             return 1.0
+        if key == "radius":
+            return 0.0
         raise MagfilterError(src, f"{where}.{key}", "is required (here or in [coil])")
 
     def polarity(value, where: str) -> int:
@@ -114,6 +118,7 @@ def load_layout_record(name_or_path: str | Path) -> tuple[CoilArray, list[str], 
             ar.append(const(s, "area", where))
             gain = const(s, "gain", where) if gains[j] is None else float(gains[j])
             ga.append(polarity(pols[j], where) * gain)
+            rad.append(const(s, "radius", where))
             se.append(i)
             nm.append(f"s{i}{a}")
             rec.append(str(names[j]))
@@ -131,6 +136,7 @@ def load_layout_record(name_or_path: str | Path) -> tuple[CoilArray, list[str], 
         tu.append(const(ch, "turns", where))
         ar.append(const(ch, "area", where))
         ga.append(pol * const(ch, "gain", where))
+        rad.append(const(ch, "radius", where))
         se.append(ch.get("sensor", base + i))
         nm.append(ch.get("name", f"c{base + i:02d}"))
         rec.append(ch.get("record", nm[-1]))
@@ -140,7 +146,7 @@ def load_layout_record(name_or_path: str | Path) -> tuple[CoilArray, list[str], 
         dup = sorted({r for r in rec if rec.count(r) > 1})
         raise MagfilterError(src, "record", f"record channel(s) {', '.join(dup)} feed more than one coil")
     coils = CoilArray.create(np.array(pos), np.array(ax), tu, ar, ga, np.array(se, dtype=np.int64), nm,
-                             source=src)
+                             source=src, radius=np.array(rad) if any(r > 0 for r in rad) else None)
     return coils, rec, record
 
 

@@ -31,6 +31,18 @@ A scenario file::
     [[moment.roll]]             # plane of the tilt, deg from +y toward +z
     kind = "constant"
     value = 90
+    [magnet]                    # optional: a finite body instead of a point dipole
+    length = 0.15               # m: a uniform, axially magnetised cylinder
+    diameter = 0.05             # (written to the shot as magnet_length/diameter)
+    [[magnet.segment]]          # or a non-uniform body: coaxial cylinders
+    length = 0.05               # m
+    diameter = 0.05             # m
+    offset = 0.05               # m, centre ahead of the position along the nose
+    strength = 0.6              # share of |m| (normalised to sum to 1)
+
+Voltages come from the exact cylinder field of :mod:`magfilter.physics`
+(with a ``[magnet]``) averaged over each coil's disc (when the layout gives a
+coil ``radius``), or from the point dipole at the coil centres.
 
 The nose axis is ``u = (cos tilt, sin tilt cos roll, sin tilt sin roll)`` and
 ``m = nose_sign * magnitude * u``.  Every term has an analytic time
@@ -82,6 +94,9 @@ class Scenario:
     entry_x: float | None = None
     exit_x: float | None = None
     drag: float = 0.0
+    magnet: np.ndarray | None = None
+    """Rows ``(length, diameter, offset, fraction)`` of coaxial cylinders, or None."""
+    magnet_uniform: bool = False
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -91,7 +106,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     d = read_toml(path)
     check_keys(d, {"name": str, "description": str, "layout": str, "sample_rate": float,
                    "duration": float, "noise": float, "seed": int, "nose_sign": int,
-                   "target": dict, "trajectory": dict, "moment": dict}, src, "",
+                   "target": dict, "trajectory": dict, "moment": dict, "magnet": dict}, src, "",
                required=("sample_rate", "duration", "trajectory", "moment"))
     for key in ("sample_rate", "duration"):
         if not d[key] > 0:
@@ -151,6 +166,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             raise MagfilterError(src, "target.drag", "must not be negative")
         if drag > 0 and not v0[0] > 0:
             raise MagfilterError(src, "trajectory.velocity", "must point toward +x with a target")
+    magnet, uniform = _magnet(d.get("magnet"), src)
     layout = d.get("layout", "eight")
     lp = Path(layout)
     if lp.suffix == ".toml" and not lp.is_absolute():
@@ -158,7 +174,41 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     return Scenario(d.get("name", path.stem), src, layout, float(d["sample_rate"]), float(d["duration"]),
                     float(d.get("noise", 0.0)), int(d.get("seed", 0)), float(d.get("nose_sign", 1)),
                     np.array(vector(tr["start"], src, "trajectory.start")), v0, tuple(wig),
-                    float(mo["magnitude"]), terms("tilt"), terms("roll"), entry, exit_, drag)
+                    float(mo["magnitude"]), terms("tilt"), terms("roll"), entry, exit_, drag, magnet, uniform)
+
+
+def _magnet(mg: dict | None, src: str) -> tuple[np.ndarray | None, bool]:
+    """The ``[magnet]`` table as cylinder rows, and whether it is one uniform body."""
+    if mg is None:
+        return None, False
+    check_keys(mg, {"length": float, "diameter": float, "segment": list}, src, "magnet")
+    if "segment" in mg:
+        if "length" in mg or "diameter" in mg:
+            raise MagfilterError(src, "magnet", "give length and diameter or segments, not both")
+        rows = []
+        for i, sg in enumerate(mg["segment"]):
+            where = f"magnet.segment[{i}]"
+            check_keys(sg, {"length": float, "diameter": float, "offset": float, "strength": float}, src, where,
+                       required=("length", "diameter", "strength"))
+            rows.append([float(sg["length"]), float(sg["diameter"]), float(sg.get("offset", 0.0)),
+                         float(sg["strength"])])
+        rows = np.array(rows).reshape(-1, 4)
+        if rows.shape[0] == 0:
+            raise MagfilterError(src, "magnet.segment", "needs at least one segment")
+        if not rows[:, 3].sum() > 0:
+            raise MagfilterError(src, "magnet.segment", "strengths must sum to a positive number")
+        rows[:, 3] /= rows[:, 3].sum()
+        uniform = False
+    else:
+        for key in ("length", "diameter"):
+            if key not in mg:
+                raise MagfilterError(src, f"magnet.{key}", "is required (or give [[magnet.segment]])")
+        rows = np.array([[float(mg["length"]), float(mg["diameter"]), 0.0, 1.0]])
+        uniform = True
+    for i, r in enumerate(rows):
+        if not (r[0] > 0 and r[1] > 0):
+            raise MagfilterError(src, "magnet", f"length and diameter must be positive (row {i})")
+    return rows, uniform
 
 
 def _along_track(sc: Scenario, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -276,11 +326,27 @@ def simulate(sc: Scenario, coils: CoilArray | None = None, noise: float | None =
     dmin = np.min(np.linalg.norm(truth[:, None, :3] - coils.position[None], axis=2))
     if dmin < 1e-3:
         raise MagfilterError(sc.source, "trajectory", f"passes within {dmin * 1e3:.2f} mm of a coil")
-    clean = coil_voltages(truth, coils.position, coils.axis, coils.sensitivity)
+    attrs = {}
+    if sc.magnet is None and coils.radius is None:
+        clean = coil_voltages(truth, coils.position, coils.axis, coils.sensitivity)
+    else:
+        from .physics import Measurement, disc_order
+
+        order = disc_order(float(np.max(coils.radius)), float(dmin), tol=1e-9)[0] if coils.radius is not None else 1
+        me = Measurement(coils.position, coils.axis, coils.sensitivity,
+                         "dipole" if sc.magnet is None else "cylinder", sc.magnet, coils.radius, order)
+        clean = me.voltages(truth)
+        if sc.magnet is not None and sc.magnet_uniform:
+            attrs.update(magnet_length=float(sc.magnet[0, 0]), magnet_diameter=float(sc.magnet[0, 1]))
+        elif sc.magnet is not None:
+            attrs["truth_magnet"] = "coaxial cylinders (length, diameter, offset, fraction of |m|): " + \
+                "; ".join(", ".join(f"{v:g}" for v in r) for r in sc.magnet)
+        if coils.radius is not None:
+            attrs["truth_disc_order"] = order
     std = noise * float(np.max(np.ptp(clean, axis=0)))
     rng = np.random.default_rng(seed)
     volt = clean + std * rng.standard_normal(clean.shape) if std > 0 else clean
-    attrs = {"scenario": sc.name, "layout": Path(sc.layout).stem, "noise": noise, "seed": seed}
+    attrs = {"scenario": sc.name, "layout": Path(sc.layout).stem, "noise": noise, "seed": seed, **attrs}
     return Shot(t, volt, coils, sc.nose_sign, sc.entry_x, sc.exit_x,
                 np.full(len(coils), std) if std > 0 else None, truth, source=sc.name, attrs=attrs)
 
