@@ -21,6 +21,15 @@ does this file):
   :mod:`magfilter.physics`; ``w`` are per-channel Huber weights (iteratively
   reweighted least squares: the weights are refreshed from the residuals at
   every iteration, so one spiky channel is down-weighted, not the sample);
+- the source model (``[model] source``, :mod:`magfilter.physics`): the point
+  dipole, an axial multipole whose shape coefficients ``c_3, c_4, c_5``
+  (``SHAPE_ORDERS``; ``c_2 = 0`` puts the position at the body's magnetic
+  centre) are one more shot-wide variable (prior 0 +- ``SHAPE_PRIOR``) estimated with the
+  track, or the exact cylinder of the shot's ``magnet_length`` and
+  ``magnet_diameter``; coils with a ``radius`` read the disc average.  By
+  default (``auto``) a shot with a magnet size uses the cylinder, any other
+  the dipole unless a likelihood-ratio test prefers the multipole
+  (:func:`track`; the track's ``auto_source_model`` says what was chosen);
 - optionally (``calibrate``) two shot-wide variables, every coil's DC offset
   (in noise units, prior 0 +- ``offset_prior``) and gain (prior 1 +-
   ``gain_prior``), which enter every voltage factor as ``g h(x) + o``.
@@ -47,9 +56,9 @@ import gtsam
 import numpy as np
 from tqdm import tqdm
 
-from ..data import Shot, Track
+from ..data import MagfilterError, Shot, Track
 from ..models import state_scale, transition, process_noise
-from ..physics import jacobian_kernel, voltages_kernel
+from ..physics import MAX_ORDER, Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
 from .common import channels_of, load_config, make_track
 from .pointwise import initial_state
 from . import ukf as ukf_mod
@@ -62,7 +71,19 @@ def X(k: int) -> int:
     return gtsam.symbol("x", k)
 
 
-OFFSET, GAIN = gtsam.symbol("o", 0), gtsam.symbol("g", 0)
+OFFSET, GAIN, SHAPE = gtsam.symbol("o", 0), gtsam.symbol("g", 0), gtsam.symbol("c", 0)
+
+SHAPE_ORDERS = np.array([3, 4, 5])
+"""The multipole orders whose shape coefficients the graph estimates.  ``c_2``
+is held at 0: it is twice the offset of the body's magnetic centre (the
+magnetisation's centroid) from ``p``, which moving ``p`` along the axis
+absorbs to first order; with it free the position along the axis is not
+determined.  So the track's position is the magnetic centre."""
+SHAPE_SCALE = np.array([0.005, 1e-4, 3e-5])
+"""Scale of the estimated shape coefficients ``c_3, c_4, c_5`` (m^2, m^3,
+m^4): the shot-wide variable is ``c / SHAPE_SCALE``."""
+SHAPE_PRIOR = 5.0
+"""Prior standard deviation of the scaled shape coefficients (0.1 m, 0.025 m^2)."""
 
 
 def _checked(err: np.ndarray, jacs: list[np.ndarray], widths: list[int]) -> np.ndarray:
@@ -79,8 +100,11 @@ def _checked(err: np.ndarray, jacs: list[np.ndarray], widths: list[int]) -> np.n
 class _Model:
     """Whitened voltage model of one shot in scaled coordinates."""
 
-    def __init__(self, shot: Shot, ch, scale: np.ndarray, robust: str, k: float, calibrate: bool):
-        """``scale`` is (N, 12): each sample's scale."""
+    def __init__(self, shot: Shot, ch, scale: np.ndarray, robust: str, k: float, calibrate: bool,
+                 source: Measurement | None = None):
+        """``scale`` is (N, 12): each sample's scale; ``source`` a
+        :class:`~magfilter.physics.Measurement` of whitened voltages (None: the
+        point dipole's own kernels)."""
         self.z = (shot.voltage - ch.offset) / ch.noise
         self.mask = ch.usable(shot.voltage)
         self.z = np.where(self.mask, self.z, 0.0)
@@ -95,9 +119,30 @@ class _Model:
         self.weights = np.ones_like(self.z)
         self._v = np.empty((1, self.z.shape[1]))
         self._j = np.empty((1, self.z.shape[1], 12))
+        self.source = source
+        self.n_shape = SHAPE_ORDERS.size if source is not None and source.n_params else 0
+        self._params = np.zeros((1, MAX_ORDER - 1))
+        self._jp = np.empty((1, self.z.shape[1], MAX_ORDER - 1 if self.n_shape else 0))
 
-    def predict(self, k: int, s: np.ndarray, jac: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    def predict(self, k: int, s: np.ndarray, jac: bool,
+                shape: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Whitened voltages of sample ``k`` at scaled state ``s`` (and scaled
+        shape coefficients), with the Jacobian ``[d/ds, d/dshape]``."""
         x = (s * self.scale[k])[None]
+        if self.source is not None:
+            me = self.source
+            params = me.params
+            if self.n_shape:
+                params = self._params
+                params[0, SHAPE_ORDERS - 2] = 0.0 if shape is None else shape * SHAPE_SCALE
+            source_kernel(x, me.points, me.weights, me.axis, me.sensitivity, me.code, params, jac,
+                          self._v, self._j, self._jp)
+            if not jac:
+                return self._v[0].copy(), None
+            hj = self._j[0] * self.scale[k][None]
+            if self.n_shape:
+                hj = np.concatenate([hj, self._jp[0][:, SHAPE_ORDERS - 2] * SHAPE_SCALE[None]], axis=1)
+            return self._v[0].copy(), hj
         voltages_kernel(x, self.pos_t, self.axis_t, self.sens, self._v)
         if not jac:
             return self._v[0].copy(), None
@@ -105,29 +150,32 @@ class _Model:
         return self._v[0].copy(), self._j[0] * self.scale[k][None]
 
     def residual(self, k: int, s: np.ndarray, off: np.ndarray | None, gain: np.ndarray | None,
-                 jac: bool) -> tuple[np.ndarray, list[np.ndarray]]:
+                 jac: bool, shape: np.ndarray | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
         use = self.mask[k]
-        h, hj = self.predict(k, s, jac)
+        h, hj = self.predict(k, s, jac, shape)
         g = np.ones_like(h) if gain is None else gain
         o = np.zeros_like(h) if off is None else off
         w = np.sqrt(self.weights[k])[use]
         r = w * (g * h + o - self.z[k])[use]
         jacs = []
         if jac:
-            jacs.append(w[:, None] * (g[:, None] * hj)[use])
+            jh = w[:, None] * (g[:, None] * hj)[use]
+            jacs.append(jh[:, :12])
+            if self.n_shape:
+                jacs.append(jh[:, 12:])
             if self.calibrate:
                 c = h.size
                 jacs.append(np.diag(w) @ np.eye(c)[use])
                 jacs.append(np.diag(w) @ np.diag(h)[use])
         return r, jacs
 
-    def reweight(self, states: dict[int, np.ndarray], off, gain) -> int:
+    def reweight(self, states: dict[int, np.ndarray], off, gain, shape: np.ndarray | None = None) -> int:
         """Robust weights from the current residuals (Huber: ``min(1, k/|r|)``;
         Cauchy: ``1 / (1 + (r/k)^2)``); returns how many are below 0.99."""
         if self.robust == "none":
             return 0
         for j, s in states.items():
-            h, _ = self.predict(j, s, False)
+            h, _ = self.predict(j, s, False, shape)
             g = np.ones_like(h) if gain is None else gain
             o = np.zeros_like(h) if off is None else off
             a = np.abs(g * h + o - self.z[j])
@@ -139,16 +187,18 @@ class _Model:
 
 
 def _voltage_factor(model: _Model, k: int) -> gtsam.CustomFactor:
-    keys = [X(k)] + ([OFFSET, GAIN] if model.calibrate else [])
+    keys = [X(k)] + ([SHAPE] if model.n_shape else []) + ([OFFSET, GAIN] if model.calibrate else [])
     m = int(model.mask[k].sum())
 
     def error(this, values, H):
         s = values.atVector(X(k))
         off = values.atVector(OFFSET) if model.calibrate else None
         gain = values.atVector(GAIN) if model.calibrate else None
-        r, jacs = model.residual(k, s, off, gain, H is not None)
+        shape = values.atVector(SHAPE) if model.n_shape else None
+        r, jacs = model.residual(k, s, off, gain, H is not None, shape)
         if H is not None:
-            widths = [12] + ([model.z.shape[1]] * 2 if model.calibrate else [])
+            widths = [12] + ([model.n_shape] if model.n_shape else []) + \
+                ([model.z.shape[1]] * 2 if model.calibrate else [])
             _checked(r, jacs, widths)
             for i, j in enumerate(jacs):
                 H[i] = j
@@ -196,6 +246,9 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
             g.add(_motion_factor(k - 1, f, qq))
         if model.mask[k].any():
             g.add(_voltage_factor(model, k))
+    if model.n_shape:
+        g.add(gtsam.PriorFactorVector(SHAPE, np.zeros(model.n_shape),
+                                      gtsam.noiseModel.Isotropic.Sigma(model.n_shape, SHAPE_PRIOR)))
     if model.calibrate:
         c = shot.coils.position.shape[0]
         gc = cfg["graph"]
@@ -282,9 +335,13 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     seen = np.flatnonzero(pstd[k0:] < gc["max_position_std"]) + k0
     n_total, c = shot.n_samples, len(shot.coils)
     n = int(seen[-1]) + 1 if seen.size else k0 + 1
-    model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], bool(gc["calibrate"]))
+    source, source_info = _source(shot, cfg, ch, xs[first:n, :3])
+    model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], bool(gc["calibrate"]), source)
     values = gtsam.Values()
     keys = []
+    if model.n_shape:
+        values.insert(SHAPE, np.zeros(model.n_shape))
+        keys.append((SHAPE, model.n_shape))
     for k in range(first, n):
         values.insert(X(k), xs[k] / scale[k])
         keys.append((X(k), 12))
@@ -297,7 +354,8 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     def reweight(v: gtsam.Values) -> int:
         st = {k: v.atVector(X(k)) for k in range(first, n)}
         return model.reweight(st, v.atVector(OFFSET) if model.calibrate else None,
-                              v.atVector(GAIN) if model.calibrate else None)
+                              v.atVector(GAIN) if model.calibrate else None,
+                              v.atVector(SHAPE) if model.n_shape else None)
 
     reweight(values)          # robust weights at the RTS solution
     values, info = optimise(graph, values, keys, reweight, int(gc["max_iterations"]), progress)
@@ -318,6 +376,12 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
         info["gain_estimate"] = values.atVector(GAIN)
         info["offset_std_V"] = np.sqrt(np.diag(marg.marginalCovariance(OFFSET))) * ch.noise
         info["gain_std"] = np.sqrt(np.diag(marg.marginalCovariance(GAIN)))
+    info.update(source_info)
+    if model.n_shape:
+        c_est = values.atVector(SHAPE) * SHAPE_SCALE
+        c_std = np.sqrt(np.diag(marg.marginalCovariance(SHAPE))) * SHAPE_SCALE
+        for i, order in enumerate(SHAPE_ORDERS):
+            info[f"shape_c{order}"], info[f"shape_c{order}_std"] = float(c_est[i]), float(c_std[i])
     valid = np.zeros(n_total, bool)
     valid[first:n] = True
     info["graph_samples"] = n - first
@@ -395,9 +459,77 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     return make_track(shot, "fixedlag", state, cov, valid, info, ch)
 
 
+def _source(shot: Shot, cfg: dict, ch, positions: np.ndarray) -> tuple[Measurement | None, dict]:
+    """The measurement model ``[model] source`` asks for (``auto``: the
+    shot's cylinder if it has a size, else the dipole), over disc-averaged
+    coils when the shot gives their radius (the quadrature order from its
+    measured error at the track's closest approach), and what was chosen."""
+    name = cfg["model"]["source"]
+    if name == "auto":
+        name = "cylinder" if shot.magnet is not None else "dipole"
+    radius = shot.coils.radius
+    info = {"source_model": name}
+    if name == "dipole" and radius is None:
+        return None, info
+    shape = None
+    if name == "cylinder":
+        if shot.magnet is None:
+            raise MagfilterError(shot.source, "attr magnet_length",
+                                 "[model] source = 'cylinder' needs the shot's magnet_length and magnet_diameter")
+        shape = shot.magnet
+    elif name == "multipole":
+        shape = np.zeros(MAX_ORDER - 1)
+    order = 1
+    if radius is not None:
+        pos = positions[np.all(np.isfinite(positions), axis=1)]
+        dmin = float(np.min(np.linalg.norm(pos[:, None] - shot.coils.position[None], axis=2))) if pos.size else 0.2
+        order, err = disc_order(float(np.max(radius)), max(dmin, 2.0 * float(np.max(radius))), tol=1e-7)
+        info.update(auto_disc_order=order, auto_disc_order_error=err)
+    return Measurement(shot.coils.position, shot.coils.axis, shot.coils.sensitivity / ch.noise, name, shape,
+                       radius, order), info
+
+
+LR_PROBABILITY = 0.999
+"""The likelihood-ratio test's level: the multipole replaces the dipole when
+twice the fall in the cost exceeds this quantile of chi^2 with one degree of
+freedom per shape coefficient."""
+
+
+def _auto_source(shot: Shot, cfg: dict, progress: bool) -> Track:
+    """``[model] source = "auto"`` on a shot without a magnet size: the dipole,
+    and the multipole when a likelihood-ratio test of the two solves says
+    the shot needs it.  The track says which (``auto_source_model``), with
+    the statistic and the threshold."""
+    from scipy.stats import chi2
+
+    def run(name: str) -> Track:
+        c = {k: dict(v) for k, v in cfg.items()}
+        c["model"]["source"] = name
+        return batch(shot, c, progress)
+
+    dip = run("dipole")
+    mul = run("multipole")
+    stat = 2.0 * (float(dip.info["final_error"]) - float(mul.info["final_error"]))
+    limit = float(chi2.ppf(LR_PROBABILITY, SHAPE_SCALE.size))
+    out = mul if stat > limit else dip
+    out.info.update(auto_source_model="multipole" if stat > limit else "dipole", auto_source_lr=stat,
+                    auto_source_lr_threshold=limit)
+    for order in SHAPE_ORDERS:
+        for key in (f"shape_c{order}", f"shape_c{order}_std"):
+            out.info[f"auto_source_{key}"] = mul.info[key]
+    return out
+
+
 def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "graph") -> Track:
     """``graph`` (batch) or ``fixedlag`` (causal fixed-lag)."""
     cfg = config or load_config()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        return fixed_lag(shot, cfg, progress) if method == "fixedlag" else batch(shot, cfg, progress)
+        if method == "fixedlag":
+            return fixed_lag(shot, cfg, progress)
+        if cfg["model"]["source"] == "auto" and shot.magnet is None:
+            return _auto_source(shot, cfg, progress)
+        tr = batch(shot, cfg, progress)
+        if cfg["model"]["source"] == "auto":
+            tr.info["auto_source_model"] = "cylinder (the shot's magnet_length and magnet_diameter)"
+        return tr
