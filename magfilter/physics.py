@@ -404,6 +404,22 @@ _JITC = dict(cache=True, error_model="numpy")
 """Complex kernels: no fastmath (the complex step must not be reassociated away)."""
 
 
+@njit(inline="always", **_JITC)
+def _inv(z: complex) -> complex:
+    """``1 / z`` to first order in ``Im z`` (exact for a complex step: the
+    imaginary parts are of order 1e-20 relative), without the generic
+    division's scaling."""
+    a = 1.0 / z.real
+    return complex(a, -z.imag * a * a)
+
+
+@njit(inline="always", **_JITC)
+def _sqrt(z: complex) -> complex:
+    """``sqrt(z)`` for ``Re z > 0``, to first order in ``Im z`` (as :func:`_inv`)."""
+    r = np.sqrt(z.real)
+    return complex(r, 0.5 * z.imag / r)
+
+
 @njit(**_JITC)
 def cel(kc: complex, p: complex, c: complex, s: complex) -> complex:
     """Bulirsch's complete elliptic integral
@@ -412,11 +428,12 @@ def cel(kc: complex, p: complex, c: complex, s: complex) -> complex:
     the iteration stops on the real part, converging quadratically)."""
     k = kc
     em = 1.0 + 0j
-    pp = np.sqrt(p)
-    ss = s / pp
+    pp = _sqrt(p)
+    ip = _inv(pp)
+    ss = s * ip
     f = c
-    cc = c + ss / pp
-    g = k / pp
+    cc = c + ss * ip
+    g = k * ip
     ss = 2.0 * (ss + f * g)
     pp = g + pp
     g = em
@@ -425,16 +442,17 @@ def cel(kc: complex, p: complex, c: complex, s: complex) -> complex:
     for _ in range(60):
         if abs((g - k).real) <= g.real * 1e-9:
             break
-        k = 2.0 * np.sqrt(kk)
+        k = 2.0 * _sqrt(kk)
         kk = k * em
         f = cc
-        cc = cc + ss / pp
-        g = kk / pp
+        ip = _inv(pp)
+        cc = cc + ss * ip
+        g = kk * ip
         ss = 2.0 * (ss + f * g)
         pp = g + pp
         g = em
         em = k + em
-    return 0.5 * np.pi * (ss + cc * em) / (em * (em + pp))
+    return 0.5 * np.pi * (ss + cc * em) * _inv(em * (em + pp))
 
 
 @njit(**_JITC)
@@ -447,14 +465,14 @@ def _legendre_poly(order: int, z: complex, rr: complex):
     if order == 1:
         return z, 1.0 + 0j, 0j, 0j, 0j, 0j
     if order == 2:
-        return (3 * z * z - rr) / 2, 3 * z, -0.5 + 0j, 3.0 + 0j, 0j, 0j
+        return (3 * z * z - rr)* 0.5, 3 * z, -0.5 + 0j, 3.0 + 0j, 0j, 0j
     if order == 3:
-        return (5 * z3 - 3 * z * rr) / 2, (15 * z * z - 3 * rr) / 2, -1.5 * z, 15 * z, -1.5 + 0j, 0j
+        return (5 * z3 - 3 * z * rr)* 0.5, (15 * z * z - 3 * rr)* 0.5, -1.5 * z, 15 * z, -1.5 + 0j, 0j
     if order == 4:
-        return ((35 * z4 - 30 * z * z * rr + 3 * rr * rr) / 8, (140 * z3 - 60 * z * rr) / 8,
-                (-30 * z * z + 6 * rr) / 8, (420 * z * z - 60 * rr) / 8, -7.5 * z, 0.75 + 0j)
-    return ((63 * z4 * z - 70 * z3 * rr + 15 * z * rr * rr) / 8, (315 * z4 - 210 * z * z * rr + 15 * rr * rr) / 8,
-            (-70 * z3 + 30 * z * rr) / 8, (1260 * z3 - 420 * z * rr) / 8, (-210 * z * z + 30 * rr) / 8,
+        return ((35 * z4 - 30 * z * z * rr + 3 * rr * rr)* 0.125, (140 * z3 - 60 * z * rr)* 0.125,
+                (-30 * z * z + 6 * rr)* 0.125, (420 * z * z - 60 * rr)* 0.125, -7.5 * z, 0.75 + 0j)
+    return ((63 * z4 * z - 70 * z3 * rr + 15 * z * rr * rr)* 0.125, (315 * z4 - 210 * z * z * rr + 15 * rr * rr)* 0.125,
+            (-70 * z3 + 30 * z * rr)* 0.125, (1260 * z3 - 420 * z * rr)* 0.125, (-210 * z * z + 30 * rr)* 0.125,
             3.75 * z)
 
 
@@ -463,8 +481,8 @@ def _add_multipole(order: int, coef: complex, d, u, mabs: complex, b, g) -> None
     """Add the field and gradient of the axial ``order``-pole ``M_l = coef |m|``."""
     z = u[0] * d[0] + u[1] * d[1] + u[2] * d[2]
     rr = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-    inv = 1.0 / rr
-    rk = 1.0 / np.sqrt(rr)
+    inv = _inv(rr)
+    rk = _inv(_sqrt(rr))
     for _ in range(order):
         rk = rk * inv              # no complex powers: they go through log/exp and lose the step
     kk = order + 0.5
@@ -489,12 +507,13 @@ def _loop_field(radius: float, rho: complex, z: complex):
     """``(B_rho, B_z) * 2 pi / mu0`` of a unit-current loop of ``radius`` in the plane z = 0."""
     ap2 = (radius + rho) * (radius + rho) + z * z
     am2 = (radius - rho) * (radius - rho) + z * z
-    kc = np.sqrt(am2 / ap2)
+    iam2 = _inv(am2)
+    kc = _sqrt(am2 * _inv(ap2))
     kell = cel(kc, 1.0 + 0j, 1.0 + 0j, 1.0 + 0j)
     eell = cel(kc, 1.0 + 0j, 1.0 + 0j, kc * kc)
-    sq = np.sqrt(ap2)
-    bz = (kell + (radius * radius - rho * rho - z * z) / am2 * eell) / sq
-    br = z / (rho * sq) * (-kell + (radius * radius + rho * rho + z * z) / am2 * eell)
+    isq = _inv(_sqrt(ap2))
+    bz = (kell + (radius * radius - rho * rho - z * z) * iam2 * eell) * isq
+    br = z * _inv(rho) * isq * (-kell + (radius * radius + rho * rho + z * z) * iam2 * eell)
     return br, bz
 
 
@@ -512,26 +531,30 @@ def _add_cylinder(length: float, diameter: float, offset: float, fraction: float
     ex = dx - z * u[0]
     ey = dy - z * u[1]
     ez = dz - z * u[2]
-    rho = np.sqrt(ex * ex + ey * ey + ez * ez)
-    ex, ey, ez = ex / rho, ey / rho, ez / rho
-    mag = fraction * mabs / (np.pi * a * a * length)      # magnetisation, A/m
+    rho = _sqrt(ex * ex + ey * ey + ez * ez)
+    irho = _inv(rho)
+    ex, ey, ez = ex * irho, ey * irho, ez * irho
+    mag = mabs * (fraction / (np.pi * a * a * length))    # magnetisation, A/m
     b0 = 4.0 * K_MU0 * mag                              # mu0 M / pi
     zp, zm = z + hb, z - hb
-    sp = np.sqrt(zp * zp + (rho + a) * (rho + a))
-    sm = np.sqrt(zm * zm + (rho + a) * (rho + a))
-    kp = np.sqrt((zp * zp + (a - rho) * (a - rho)) / (sp * sp))
-    km = np.sqrt((zm * zm + (a - rho) * (a - rho)) / (sm * sm))
-    gam = (a - rho) / (a + rho)
+    sp2 = zp * zp + (rho + a) * (rho + a)
+    sm2 = zm * zm + (rho + a) * (rho + a)
+    isp = _inv(_sqrt(sp2))
+    ism = _inv(_sqrt(sm2))
+    kp = _sqrt((zp * zp + (a - rho) * (a - rho)) * _inv(sp2))
+    km = _sqrt((zm * zm + (a - rho) * (a - rho)) * _inv(sm2))
+    iar = _inv(a + rho)
+    gam = (a - rho) * iar
     one = 1.0 + 0j
-    br = b0 * (a / sp * cel(kp, one, one, -one) - a / sm * cel(km, one, one, -one))
-    bz = b0 * a / (a + rho) * (zp / sp * cel(kp, gam * gam, one, gam) - zm / sm * cel(km, gam * gam, one, gam))
+    br = b0 * a * (isp * cel(kp, one, one, -one) - ism * cel(km, one, one, -one))
+    bz = b0 * a * iar * (zp * isp * cel(kp, gam * gam, one, gam) - zm * ism * cel(km, gam * gam, one, gam))
     # gradient: d/dz of the solenoid is the difference of its two end loops
     lrp, lzp = _loop_field(a, rho, zp)
     lrm, lzm = _loop_field(a, rho, zm)
     s = 2.0 * K_MU0 * mag                               # mu0 M / (2 pi)
     gzz = s * (lzp - lzm)
     gzr = s * (lrp - lrm)
-    gpp = br / rho
+    gpp = br * irho
     grr = -gzz - gpp
     e = (ex, ey, ez)
     for i in range(3):
@@ -563,10 +586,11 @@ def _field_term(model: int, term: int, params, d, u, mabs: complex, b, g) -> Non
 def _flux_gradient(model: int, term: int, params, x, a, p, m, d, u, b, g, out) -> None:
     """Exact gradient of ``f = a.B(x - p; m)`` with respect to ``(p, m)``
     (six complex values into ``out``), from the field and its gradient."""
-    mabs = np.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])
+    mabs = _sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])
+    imabs = _inv(mabs)
     for i in range(3):
         d[i] = x[i] - p[i]
-        u[i] = m[i] / mabs
+        u[i] = m[i] * imabs
     _field_term(model, term, params, d, u, mabs, b, g)
     ga0 = g[0, 0] * a[0] + g[0, 1] * a[1] + g[0, 2] * a[2]
     ga1 = g[1, 0] * a[0] + g[1, 1] * a[1] + g[1, 2] * a[2]
@@ -577,9 +601,9 @@ def _flux_gradient(model: int, term: int, params, x, a, p, m, d, u, b, g, out) -
     x1 = b[2] * a[0] - b[0] * a[2] - (d[2] * ga0 - d[0] * ga2)
     x2 = b[0] * a[1] - b[1] * a[0] - (d[0] * ga1 - d[1] * ga0)
     out[0], out[1], out[2] = -ga0, -ga1, -ga2
-    out[3] = (ab * u[0] + x1 * u[2] - x2 * u[1]) / mabs
-    out[4] = (ab * u[1] + x2 * u[0] - x0 * u[2]) / mabs
-    out[5] = (ab * u[2] + x0 * u[1] - x1 * u[0]) / mabs
+    out[3] = (ab * u[0] + x1 * u[2] - x2 * u[1]) * imabs
+    out[4] = (ab * u[1] + x2 * u[0] - x0 * u[2]) * imabs
+    out[5] = (ab * u[2] + x0 * u[1] - x1 * u[0]) * imabs
 
 
 @njit(**_JITC)
@@ -723,7 +747,7 @@ def source_params(model: str, shape=None) -> tuple[int, np.ndarray]:
     return code, np.ascontiguousarray(a)
 
 
-def cylinder_multipole(length: float, diameter: float, order: int = 3) -> np.ndarray:
+def cylinder_multipole(length: float, diameter: float, order: int = 5) -> np.ndarray:
     """The exact axial multipole coefficients ``c_2 .. c_order`` of a uniform
     cylinder centred on ``p`` (its end faces are uniformly charged discs):
     odd orders only, ``c_3 = L^2/4 - 3 D^2/16``,
@@ -732,6 +756,26 @@ def cylinder_multipole(length: float, diameter: float, order: int = 3) -> np.nda
     full = {2: 0.0, 3: lh ** 2 - 0.75 * a * a, 4: 0.0,
             5: lh ** 4 - 2.5 * lh ** 2 * a * a + 0.625 * a ** 4}
     return np.array([full[k] for k in range(2, order + 1)])
+
+
+def cylinders_multipole(rows, order: int = 5, centre: float = 0.0) -> np.ndarray:
+    """Axial multipole coefficients ``c_2 .. c_order`` of coaxial uniform
+    cylinders (rows ``(length, diameter, offset, fraction)``, as
+    :func:`source_params`) about the point ``centre`` on the axis (m from
+    ``p``).  Each cylinder's own moments (:func:`cylinder_multipole`) are
+    moved by the axial translation of solid harmonics,
+    ``M_l = sum_k C(l, k) s^(l-k) M_k(own)``.  ``c_2`` vanishes about the
+    magnetic centre ``sum fraction * offset``."""
+    from math import comb
+
+    rows = np.atleast_2d(np.asarray(rows, float))
+    out = np.zeros(order - 1)
+    for length, diameter, offset, fraction in rows:
+        own = np.r_[0.0, 1.0, cylinder_multipole(length, diameter, order)]   # c_0 .. c_order
+        s = offset - centre
+        for ll in range(2, order + 1):
+            out[ll - 2] += fraction * sum(comb(ll, k) * s ** (ll - k) * own[k] for k in range(1, ll + 1))
+    return out
 
 
 def disc_rule(order: int) -> tuple[np.ndarray, np.ndarray]:

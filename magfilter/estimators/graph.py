@@ -495,13 +495,21 @@ twice the fall in the cost exceeds this quantile of chi^2 with one degree of
 freedom per shape coefficient."""
 
 
+def source_test(dipole: Track, multipole: Track) -> tuple[str, float, float]:
+    """The likelihood-ratio test of two graph solves of one shot: the model
+    chosen, ``2 (cost_dipole - cost_multipole)`` and its threshold."""
+    from scipy.stats import chi2
+
+    stat = 2.0 * (float(dipole.info["final_error"]) - float(multipole.info["final_error"]))
+    limit = float(chi2.ppf(LR_PROBABILITY, SHAPE_SCALE.size))
+    return ("multipole" if stat > limit else "dipole"), stat, limit
+
+
 def _auto_source(shot: Shot, cfg: dict, progress: bool) -> Track:
     """``[model] source = "auto"`` on a shot without a magnet size: the dipole,
     and the multipole when a likelihood-ratio test of the two solves says
     the shot needs it.  The track says which (``auto_source_model``), with
     the statistic and the threshold."""
-    from scipy.stats import chi2
-
     def run(name: str) -> Track:
         c = {k: dict(v) for k, v in cfg.items()}
         c["model"]["source"] = name
@@ -509,11 +517,9 @@ def _auto_source(shot: Shot, cfg: dict, progress: bool) -> Track:
 
     dip = run("dipole")
     mul = run("multipole")
-    stat = 2.0 * (float(dip.info["final_error"]) - float(mul.info["final_error"]))
-    limit = float(chi2.ppf(LR_PROBABILITY, SHAPE_SCALE.size))
-    out = mul if stat > limit else dip
-    out.info.update(auto_source_model="multipole" if stat > limit else "dipole", auto_source_lr=stat,
-                    auto_source_lr_threshold=limit)
+    name, stat, limit = source_test(dip, mul)
+    out = mul if name == "multipole" else dip
+    out.info.update(auto_source_model=name, auto_source_lr=stat, auto_source_lr_threshold=limit)
     for order in SHAPE_ORDERS:
         for key in (f"shape_c{order}", f"shape_c{order}_std"):
             out.info[f"auto_source_{key}"] = mul.info[key]

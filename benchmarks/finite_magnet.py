@@ -1,0 +1,189 @@
+"""Finite magnets and finite coils (issue 13): the source models of
+:mod:`magfilter.physics` on shots simulated with the exact cylinder field
+averaged over 12.6 mm-radius coil discs.
+
+1. The multipole's truncation error against the exact cylinder, with distance.
+2. Tracking: the AFRL projectile (50 mm diameter, 150 mm and 200 mm long,
+   uniform; a nosed 100 mm body made of two coaxial cylinders of different
+   strength) through the sand target, ten and eight sensors, noise 0, 0.1 %
+   and 1 %; each beside the same motion with a point dipole (and the same
+   coils).  Methods: ``rts`` (the point dipole: the UKF kernel does not take
+   the source models yet) and the ``graph`` with ``[model] source`` =
+   dipole, multipole (shape unknown, estimated), cylinder (size given: the
+   nosed body is given its overall 100 x 50 mm, uniform assumed) and what
+   ``auto`` chooses (its likelihood-ratio test, from the same two solves).
+   The nosed shot's error is against its magnetic centre (10 mm ahead of the
+   reference point): the magnetisation alone cannot say where the geometric
+   centre is.
+3. Speed of the measurement kernels (voltages + Jacobian, 25 states x 30 coils).
+
+Usage: python benchmarks/finite_magnet.py [--quick]   (prints markdown)
+"""
+
+import dataclasses
+import sys
+import time
+import warnings
+
+import numpy as np
+
+from magfilter import physics as ph
+from magfilter.estimators import run_method
+from magfilter.estimators.graph import SHAPE_ORDERS, source_test
+from magfilter.evaluate import track_errors
+from magfilter.scenario import load_scenario, simulate
+
+warnings.simplefilter("ignore")
+
+SHOTS = [("afrl_projectile", "ten sensors, 50 x 150 mm uniform"),
+         ("afrl_projectile_long8", "eight sensors, 50 x 200 mm uniform"),
+         ("afrl_nosed", "ten sensors, nosed 50 x 100 mm, two cylinders")]
+NOISES = [0.001, 0.01, 0.0]
+
+
+def truncation_table() -> list[str]:
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(400, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    m = np.array([0.0, 0.0, 2.0])
+    out = ["| body | r (m) | r / L | dipole (l=1) | l <= 3 | l <= 5 |", "|---|---|---|---|---|---|"]
+    for length in (0.15, 0.2):
+        for r in (0.15, 0.2, 0.25, 0.3, 0.35, 0.5, 1.0):
+            ex = ph.source_field(dirs * r, np.zeros(3), m, "cylinder", (length, 0.05))
+            cells = []
+            for order in (1, 3, 5):
+                c = ph.cylinder_multipole(length, 0.05, order)
+                b = ph.source_field(dirs * r, np.zeros(3), m, "multipole", c) if order > 1 else \
+                    ph.source_field(dirs * r, np.zeros(3), m)
+                cells.append(f"{np.max(np.linalg.norm(b - ex, axis=1) / np.linalg.norm(ex, axis=1)):.1e}")
+            out.append(f"| 50 x {length * 1e3:.0f} mm | {r:.2f} | {r / length:.1f} | " + " | ".join(cells) + " |")
+    return out
+
+
+def magnetic_centre_truth(shot, sc):
+    """The truth moved to the body's magnetic centre (the magnetisation's
+    centroid along the axis), where the multipole's c_2 vanishes."""
+    zc = float(np.sum(sc.magnet[:, 2] * sc.magnet[:, 3])) if sc.magnet is not None else 0.0
+    if zc == 0.0:
+        return shot.truth, 0.0
+    t = shot.truth.copy()
+    mabs = np.linalg.norm(t[:, 6:9], axis=1, keepdims=True)
+    t[:, :3] += zc * t[:, 6:9] / mabs * sc.nose_sign
+    t[:, 3:6] += zc * t[:, 9:12] / mabs * sc.nose_sign
+    return t, zc
+
+
+def tracking_rows(quick: bool) -> tuple[list[str], list[str]]:
+    rows = ["| shot | noise | magnet | method | source | pos RMSE (mm) | 95 % coverage | seconds |",
+            "|---|---|---|---|---|---|---|---|"]
+    shape_rows = ["| shot | noise | c3 (mm^2) est +- std / truth | c4 (mm^3) | c5 (mm^4) | LR stat / threshold | auto chooses |",
+                  "|---|---|---|---|---|---|---|"]
+    shots = SHOTS[:1] if quick else SHOTS
+    noises = [0.001] if quick else NOISES
+    for name, desc in shots:
+        sc = load_scenario(name)
+        for noise in noises:
+            for finite in (False, True):
+                s = sc if finite else dataclasses.replace(sc, magnet=None, magnet_uniform=False)
+                shot = simulate(s, noise=noise)
+                truth, zc = magnetic_centre_truth(shot, s)
+                if finite and s.magnet is not None and not s.magnet_uniform:
+                    # the nosed body: its overall size, as a user would measure it
+                    span = np.r_[s.magnet[:, 2] - s.magnet[:, 0] / 2, s.magnet[:, 2] + s.magnet[:, 0] / 2]
+                    shot.attrs.update(magnet_length=float(span.max() - span.min()),
+                                      magnet_diameter=float(s.magnet[:, 1].max()))
+                ev = dataclasses.replace(shot, truth=truth)
+                runs = [("rts", None), ("graph", "dipole")]
+                if finite:
+                    runs += [("graph", "multipole"), ("graph", "cylinder")]
+                tracks = {}
+                for method, src in runs:
+                    t0 = time.perf_counter()
+                    try:
+                        tr = run_method(shot, method, {"model": {"source": src}} if src else {})
+                    except Exception as exc:       # a failure is a result: say so in the table
+                        rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
+                                    f"{src or 'dipole'} | failed: {type(exc).__name__}: {str(exc)[:60]} | | |")
+                        continue
+                    sec = time.perf_counter() - t0
+                    tracks[method, src] = tr
+                    e = track_errors(ev, tr)
+                    rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
+                                f"{src or 'dipole'} | {e.get('pos_rmse_mm', float('nan')):.3f} | "
+                                f"{e.get('pos_coverage95', float('nan')):.2f} | {sec:.1f} |")
+                    print(rows[-1], file=sys.stderr, flush=True)
+                if finite and ("graph", "multipole") in tracks and ("graph", "dipole") in tracks:
+                    mul = tracks["graph", "multipole"]
+                    chosen, stat, limit = source_test(tracks["graph", "dipole"], mul)
+                    true_c = ph.cylinders_multipole(s.magnet, 5, zc)
+                    cells = []
+                    for k, order in enumerate(SHAPE_ORDERS):
+                        unit = 1e3 ** order
+                        cells.append(f"{mul.info[f'shape_c{order}'] * unit:.4g} +- "
+                                     f"{mul.info[f'shape_c{order}_std'] * unit:.2g} / {true_c[order - 2] * unit:.4g}")
+                    shape_rows.append(f"| {name} | {noise:g} | " + " | ".join(cells) +
+                                      f" | {stat:.3g} / {limit:.3g} | {chosen} |")
+    return rows, shape_rows
+
+
+def speed_table() -> list[str]:
+    rng = np.random.default_rng(1)
+    states = rng.normal(size=(25, 12))
+    states[:, :3] *= 0.05
+    states[:, 3:6] *= 500
+    states[:, 6:9] += [2.0, 0, 0]
+    states[:, 9:12] *= 100
+    coils = load_scenario("afrl_projectile")
+    from magfilter.layouts import load_layout
+    co = load_layout(coils.layout)
+    out = ["| model | coils | points per coil | voltages (us per state) | voltages + Jacobian (us per state) |",
+           "|---|---|---|---|---|"]
+
+    def best(fn, reps=20):
+        fn()
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return 1e6 * min(ts) / states.shape[0]
+
+    out.append(f"| dipole (existing kernels) | point | 1 | "
+               f"{best(lambda: ph.voltages_fast(states, co.position, co.axis, co.sensitivity)):.2f} | "
+               f"{best(lambda: ph.jacobian_fast(states, co.position, co.axis, co.sensitivity)):.2f} |")
+    for model, shape in (("dipole", None), ("multipole", ph.cylinder_multipole(0.15, 0.05, 5)),
+                         ("cylinder", (0.15, 0.05))):
+        for radius in (None, co.radius):
+            me = ph.Measurement(co.position, co.axis, co.sensitivity, model, shape, radius,
+                                order=None if radius is None else ph.disc_order(0.0126, 0.25)[0])
+            out.append(f"| {model} | {'point' if radius is None else 'disc'} | {me.points.shape[1]} | "
+                       f"{best(lambda: me.voltages(states)):.1f} | {best(lambda: me.jacobian(states)):.1f} |")
+    return out
+
+
+def main() -> None:
+    quick = "--quick" in sys.argv
+    print("# Finite magnets and finite coils\n")
+    print("Generated by `python benchmarks/finite_magnet.py`.\n")
+    print("## Multipole truncation against the exact cylinder\n")
+    print("Largest relative error of the field, |B_multipole - B_cylinder| / |B_cylinder|, over 400 "
+          "directions at distance r from the body's centre; the multipole has the cylinder's exact "
+          "axial moments (`physics.cylinder_multipole`). Coils of the sand-target arrays are "
+          "0.25-0.35 m from the line of flight.\n")
+    print("\n".join(truncation_table()))
+    order, err = ph.disc_order(0.0126, 0.25, tol=1e-7)
+    print(f"\nDisc quadrature for 12.6 mm coils 0.25 m away: order {order} "
+          f"({ph.disc_rule(order)[0].shape[0]} points), measured error {err:.1e} (tolerance 1e-7).\n")
+    print("## Tracking\n")
+    rows, shape_rows = tracking_rows(quick)
+    print("\n".join(rows))
+    print("\n## Estimated shape coefficients (graph, multipole) against the truth\n")
+    print("Truth: the body's exact axial moments about its magnetic centre (`physics.cylinders_multipole`); "
+          "c5 absorbs the higher orders the model leaves out.\n")
+    print("\n".join(shape_rows))
+    print("\n## Speed of the measurement kernels\n")
+    print("\n".join(speed_table()))
+
+
+if __name__ == "__main__":
+    main()
