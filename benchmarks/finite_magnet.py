@@ -10,8 +10,9 @@ averaged over 12.6 mm-radius coil discs.
    coils).  Methods: ``rts`` (the point dipole: the UKF kernel does not take
    the source models yet) and the ``graph`` with ``[model] source`` =
    dipole, multipole (shape unknown, estimated), cylinder (size given: the
-   nosed body is given its overall 100 x 50 mm, uniform assumed) and what
-   ``auto`` chooses (its likelihood-ratio test, from the same two solves).
+   nosed body is given its overall 100 x 50 mm, uniform assumed) and
+   ``auto`` on the shot without its size (the score test at the dipole's
+   solution chooses dipole or multipole).
    The nosed shot's error is against its magnetic centre (10 mm ahead of the
    reference point): the magnetisation alone cannot say where the geometric
    centre is.
@@ -29,7 +30,7 @@ import numpy as np
 
 from magfilter import physics as ph
 from magfilter.estimators import run_method
-from magfilter.estimators.graph import SHAPE_ORDERS, source_test
+from magfilter.estimators.graph import SHAPE_ORDERS
 from magfilter.evaluate import track_errors
 from magfilter.scenario import load_scenario, simulate
 
@@ -76,8 +77,10 @@ def magnetic_centre_truth(shot, sc):
 def tracking_rows(quick: bool) -> tuple[list[str], list[str]]:
     rows = ["| shot | noise | magnet | method | source | pos RMSE (mm) | 95 % coverage | seconds |",
             "|---|---|---|---|---|---|---|---|"]
-    shape_rows = ["| shot | noise | c3 (mm^2) est +- std / truth | c4 (mm^3) | c5 (mm^4) | LR stat / threshold | auto chooses |",
-                  "|---|---|---|---|---|---|---|"]
+    shape_rows = ["| shot | noise | c3 (mm^2) est +- std / truth | c4 (mm^3) | c5 (mm^4) |",
+                  "|---|---|---|---|---|"]
+    score_rows = ["| shot | noise | magnet | score statistic | threshold (chi^2_3, 0.999) | auto chooses |",
+                  "|---|---|---|---|---|---|"]
     shots = SHOTS[:1] if quick else SHOTS
     noises = [0.001] if quick else NOISES
     for name, desc in shots:
@@ -96,11 +99,14 @@ def tracking_rows(quick: bool) -> tuple[list[str], list[str]]:
                 runs = [("rts", None), ("graph", "dipole")]
                 if finite:
                     runs += [("graph", "multipole"), ("graph", "cylinder")]
+                runs += [("graph", "auto")]
+                unsized = dataclasses.replace(shot, attrs={k: v for k, v in shot.attrs.items() if "magnet" not in k})
                 tracks = {}
                 for method, src in runs:
                     t0 = time.perf_counter()
                     try:
-                        tr = run_method(shot, method, {"model": {"source": src}} if src else {})
+                        tr = run_method(unsized if src == "auto" else shot, method,
+                                        {"model": {"source": src}} if src else {})
                     except Exception as exc:       # a failure is a result: say so in the table
                         rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
                                     f"{src or 'dipole'} | failed: {type(exc).__name__}: {str(exc)[:60]} | | |")
@@ -108,22 +114,28 @@ def tracking_rows(quick: bool) -> tuple[list[str], list[str]]:
                     sec = time.perf_counter() - t0
                     tracks[method, src] = tr
                     e = track_errors(ev, tr)
+                    label = src or "dipole"
+                    if src == "auto":
+                        label = f"auto (size not given): {tr.info.get('auto_source_model')}"
                     rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
-                                f"{src or 'dipole'} | {e.get('pos_rmse_mm', float('nan')):.3f} | "
+                                f"{label} | {e.get('pos_rmse_mm', float('nan')):.3f} | "
                                 f"{e.get('pos_coverage95', float('nan')):.2f} | {sec:.1f} |")
                     print(rows[-1], file=sys.stderr, flush=True)
-                if finite and ("graph", "multipole") in tracks and ("graph", "dipole") in tracks:
+                auto = tracks.get(("graph", "auto"))
+                if auto is not None and "auto_source_score" in auto.info:
+                    score_rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | "
+                                      f"{auto.info['auto_source_score']:.3g} | {auto.info['auto_source_threshold']:.3g} | "
+                                      f"{auto.info['auto_source_model']} |")
+                if finite and ("graph", "multipole") in tracks:
                     mul = tracks["graph", "multipole"]
-                    chosen, stat, limit = source_test(tracks["graph", "dipole"], mul)
                     true_c = ph.cylinders_multipole(s.magnet, 5, zc)
                     cells = []
                     for k, order in enumerate(SHAPE_ORDERS):
                         unit = 1e3 ** order
                         cells.append(f"{mul.info[f'shape_c{order}'] * unit:.4g} +- "
                                      f"{mul.info[f'shape_c{order}_std'] * unit:.2g} / {true_c[order - 2] * unit:.4g}")
-                    shape_rows.append(f"| {name} | {noise:g} | " + " | ".join(cells) +
-                                      f" | {stat:.3g} / {limit:.3g} | {chosen} |")
-    return rows, shape_rows
+                    shape_rows.append(f"| {name} | {noise:g} | " + " | ".join(cells) + " |")
+    return rows, shape_rows, score_rows
 
 
 def speed_table() -> list[str]:
@@ -175,12 +187,14 @@ def main() -> None:
     print(f"\nDisc quadrature for 12.6 mm coils 0.25 m away: order {order} "
           f"({ph.disc_rule(order)[0].shape[0]} points), measured error {err:.1e} (tolerance 1e-7).\n")
     print("## Tracking\n")
-    rows, shape_rows = tracking_rows(quick)
+    rows, shape_rows, score_rows = tracking_rows(quick)
     print("\n".join(rows))
     print("\n## Estimated shape coefficients (graph, multipole) against the truth\n")
     print("Truth: the body's exact axial moments about its magnetic centre (`physics.cylinders_multipole`); "
           "c5 absorbs the higher orders the model leaves out.\n")
     print("\n".join(shape_rows))
+    print("\n## What auto chooses (the score test at the dipole's solution)\n")
+    print("\n".join(score_rows))
     print("\n## Speed of the measurement kernels\n")
     print("\n".join(speed_table()))
 

@@ -400,8 +400,9 @@ MAX_ORDER = 5
 _STEP = 1e-20
 """Complex step, in units of the state's rates (seconds)."""
 
-_JITC = dict(cache=True, error_model="numpy")
-"""Complex kernels: no fastmath (the complex step must not be reassociated away)."""
+_JITC = dict(cache=True, fastmath=True, error_model="numpy")
+"""Complex kernels: fastmath reassociates real and imaginary parts separately,
+so the complex step survives it (the tests check the Jacobians)."""
 
 
 @njit(inline="always", **_JITC)
@@ -455,7 +456,7 @@ def cel(kc: complex, p: complex, c: complex, s: complex) -> complex:
     return 0.5 * np.pi * (ss + cc * em) * _inv(em * (em + pp))
 
 
-@njit(**_JITC)
+@njit(inline="always", **_JITC)
 def _legendre_poly(order: int, z: complex, rr: complex):
     """``g = r^l P_l(z / r)`` as a polynomial of ``z`` and ``R = r^2``, with its
     partial derivatives ``g_z, g_R, g_zz, g_zR, g_RR``."""
@@ -476,9 +477,10 @@ def _legendre_poly(order: int, z: complex, rr: complex):
             3.75 * z)
 
 
-@njit(**_JITC)
-def _add_multipole(order: int, coef: complex, d, u, mabs: complex, b, g) -> None:
-    """Add the field and gradient of the axial ``order``-pole ``M_l = coef |m|``."""
+@njit(inline="always", **_JITC)
+def _add_multipole(order: int, coef: complex, d, u, mabs: complex, a, b, ga) -> None:
+    """Add the field and the gradient along ``a`` (``G a``) of the axial
+    ``order``-pole ``M_l = coef |m|``."""
     z = u[0] * d[0] + u[1] * d[1] + u[2] * d[2]
     rr = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
     inv = _inv(rr)
@@ -493,13 +495,13 @@ def _add_multipole(order: int, coef: complex, d, u, mabs: complex, b, g) -> None
     pzr = (qzr - kk * qz * inv) * rk
     prr = (qrr - 2 * kk * qr * inv + kk * (kk + 1) * q * inv * inv) * rk
     s = -K_MU0 * mabs * coef
+    ua = u[0] * a[0] + u[1] * a[1] + u[2] * a[2]
+    da = d[0] * a[0] + d[1] * a[1] + d[2] * a[2]
+    cu = pzz * ua + 2 * pzr * da
+    cd = 2 * pzr * ua + 4 * prr * da
     for i in range(3):
         b[i] += s * (pz * u[i] + 2 * pr * d[i])
-        for j in range(3):
-            gij = pzz * u[i] * u[j] + 2 * pzr * (u[i] * d[j] + d[i] * u[j]) + 4 * prr * d[i] * d[j]
-            if i == j:
-                gij += 2 * pr
-            g[i, j] += s * gij
+        ga[i] += s * (cu * u[i] + cd * d[i] + 2 * pr * a[i])
 
 
 @njit(**_JITC)
@@ -519,7 +521,7 @@ def _loop_field(radius: float, rho: complex, z: complex):
 
 @njit(**_JITC)
 def _add_cylinder(length: float, diameter: float, offset: float, fraction: float, d, u, mabs: complex,
-                  b, g) -> None:
+                  av, b, ga) -> None:
     """Add the exact field and gradient of a uniformly axially magnetised
     cylinder (Derby and Olbert's closed form)."""
     a = 0.5 * diameter
@@ -557,44 +559,42 @@ def _add_cylinder(length: float, diameter: float, offset: float, fraction: float
     gpp = br * irho
     grr = -gzz - gpp
     e = (ex, ey, ez)
+    ua = u[0] * av[0] + u[1] * av[1] + u[2] * av[2]
+    ea = ex * av[0] + ey * av[1] + ez * av[2]
+    cu = (gzz - gpp) * ua + gzr * ea
+    ce = gzr * ua + (grr - gpp) * ea
     for i in range(3):
         b[i] += br * e[i] + bz * u[i]
-        for j in range(3):
-            gij = (gzz - gpp) * u[i] * u[j] + gzr * (u[i] * e[j] + e[i] * u[j]) + (grr - gpp) * e[i] * e[j]
-            if i == j:
-                gij += gpp
-            g[i, j] += gij
+        ga[i] += cu * u[i] + ce * e[i] + gpp * av[i]
 
 
-@njit(**_JITC)
-def _field_term(model: int, term: int, params, d, u, mabs: complex, b, g) -> None:
-    """Field and gradient of one linear term of a source (``b``, ``g`` zeroed
-    here): the dipole (term 0), a multipole order ``term + 1`` with unit
-    coefficient, or all cylinders together."""
+@njit(inline="always", **_JITC)
+def _field_term(model: int, term: int, params, d, u, mabs: complex, a, b, ga) -> None:
+    """Field ``b`` and gradient along ``a`` (``ga = G a``; both zeroed here) of
+    one linear term of a source: the dipole (term 0), a multipole order
+    ``term + 1`` with unit coefficient, or all cylinders together."""
     for i in range(3):
         b[i] = 0j
-        for j in range(3):
-            g[i, j] = 0j
+        ga[i] = 0j
     if model == SOURCE_CYLINDER:
         for r in range(params.shape[0]):
-            _add_cylinder(params[r, 0], params[r, 1], params[r, 2], params[r, 3], d, u, mabs, b, g)
+            _add_cylinder(params[r, 0], params[r, 1], params[r, 2], params[r, 3], d, u, mabs, a, b, ga)
     else:
-        _add_multipole(term + 1, 1.0 + 0j, d, u, mabs, b, g)
+        _add_multipole(term + 1, 1.0 + 0j, d, u, mabs, a, b, ga)
 
 
-@njit(**_JITC)
+@njit(inline="always", **_JITC)
 def _flux_gradient(model: int, term: int, params, x, a, p, m, d, u, b, g, out) -> None:
     """Exact gradient of ``f = a.B(x - p; m)`` with respect to ``(p, m)``
-    (six complex values into ``out``), from the field and its gradient."""
+    (six complex values into ``out``), from the field and its gradient
+    (``g``: a (3,) buffer for ``G a``)."""
     mabs = _sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])
     imabs = _inv(mabs)
     for i in range(3):
         d[i] = x[i] - p[i]
         u[i] = m[i] * imabs
-    _field_term(model, term, params, d, u, mabs, b, g)
-    ga0 = g[0, 0] * a[0] + g[0, 1] * a[1] + g[0, 2] * a[2]
-    ga1 = g[1, 0] * a[0] + g[1, 1] * a[1] + g[1, 2] * a[2]
-    ga2 = g[2, 0] * a[0] + g[2, 1] * a[1] + g[2, 2] * a[2]
+    _field_term(model, term, params, d, u, mabs, a, b, g)
+    ga0, ga1, ga2 = g[0], g[1], g[2]
     ab = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
     # X = B x a - d x (G a)
     x0 = b[1] * a[2] - b[2] * a[1] - (d[1] * ga2 - d[2] * ga1)
@@ -647,7 +647,7 @@ def source_kernel(states: np.ndarray, points: np.ndarray, weights: np.ndarray, a
     d = np.empty(3, np.complex128)
     u = np.empty(3, np.complex128)
     b = np.empty(3, np.complex128)
-    g = np.empty((3, 3), np.complex128)
+    g = np.empty(3, np.complex128)
     grad = np.empty(6, np.complex128)
     a = np.empty(3)
     x = np.empty(3)
@@ -698,17 +698,19 @@ def source_field_kernel(points: np.ndarray, position: np.ndarray, moment: np.nda
     d = np.empty(3, np.complex128)
     u = np.empty(3, np.complex128)
     b = np.empty(3, np.complex128)
-    g = np.empty((3, 3), np.complex128)
+    g = np.empty(3, np.complex128)
+    e = np.empty(3)
     mabs = np.sqrt(moment[0] * moment[0] + moment[1] * moment[1] + moment[2] * moment[2]) + 0j
     for j in range(3):
         u[j] = moment[j] / mabs
+        e[j] = 0.0
     for k in range(points.shape[0]):
         for j in range(3):
             d[j] = points[k, j] - position[j]
             out[k, j] = 0.0
         for t in range(nterm):
             coef = 1.0 if t == 0 else params[0, t - 1]
-            _field_term(model, t, params, d, u, mabs, b, g)
+            _field_term(model, t, params, d, u, mabs, e, b, g)
             for j in range(3):
                 out[k, j] += coef * b[j].real
 

@@ -28,8 +28,9 @@ does this file):
   track, or the exact cylinder of the shot's ``magnet_length`` and
   ``magnet_diameter``; coils with a ``radius`` read the disc average.  By
   default (``auto``) a shot with a magnet size uses the cylinder, any other
-  the dipole unless a likelihood-ratio test prefers the multipole
-  (:func:`track`; the track's ``auto_source_model`` says what was chosen);
+  the dipole unless a score test at its solution says the shot needs the
+  multipole (:func:`score_test`; the track's ``auto_source_model`` says what
+  was chosen, with the statistic and the shape coefficients);
 - optionally (``calibrate``) two shot-wide variables, every coil's DC offset
   (in noise units, prior 0 +- ``offset_prior``) and gain (prior 1 +-
   ``gain_prior``), which enter every voltage factor as ``g h(x) + o``.
@@ -359,6 +360,22 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
 
     reweight(values)          # robust weights at the RTS solution
     values, info = optimise(graph, values, keys, reweight, int(gc["max_iterations"]), progress)
+    if cfg["model"]["source"] == "auto" and shot.magnet is None:
+        # does the shot need more than a dipole? the score test of the multipole
+        msource, _ = _source(shot, cfg, ch, xs[first:n, :3], "multipole")
+        mmodel = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], bool(gc["calibrate"]), msource)
+        mmodel.weights = model.weights.copy()
+        mgraph = build_graph(shot, mmodel, init, (qa, qd), cfg, n, first)
+        mvalues = gtsam.Values(values)
+        mvalues.insert(SHAPE, np.zeros(mmodel.n_shape))
+        choice, test = score_test(mgraph, mvalues)
+        if choice == "multipole":
+            model, graph, keys = mmodel, mgraph, [(SHAPE, mmodel.n_shape)] + keys
+            source_info = {"source_model": "multipole", **{k: v for k, v in source_info.items() if k != "source_model"}}
+            dip_iterations = info["iterations"]
+            values, info = optimise(graph, mvalues, keys, reweight, int(gc["max_iterations"]), progress)
+            info["dipole_iterations"] = dip_iterations
+        info.update(test)
     t0 = time.perf_counter()
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots
@@ -459,12 +476,13 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     return make_track(shot, "fixedlag", state, cov, valid, info, ch)
 
 
-def _source(shot: Shot, cfg: dict, ch, positions: np.ndarray) -> tuple[Measurement | None, dict]:
+def _source(shot: Shot, cfg: dict, ch, positions: np.ndarray,
+            name: str | None = None) -> tuple[Measurement | None, dict]:
     """The measurement model ``[model] source`` asks for (``auto``: the
     shot's cylinder if it has a size, else the dipole), over disc-averaged
     coils when the shot gives their radius (the quadrature order from its
     measured error at the track's closest approach), and what was chosen."""
-    name = cfg["model"]["source"]
+    name = cfg["model"]["source"] if name is None else name
     if name == "auto":
         name = "cylinder" if shot.magnet is not None else "dipole"
     radius = shot.coils.radius
@@ -489,41 +507,43 @@ def _source(shot: Shot, cfg: dict, ch, positions: np.ndarray) -> tuple[Measureme
                        radius, order), info
 
 
-LR_PROBABILITY = 0.999
-"""The likelihood-ratio test's level: the multipole replaces the dipole when
-twice the fall in the cost exceeds this quantile of chi^2 with one degree of
-freedom per shape coefficient."""
+TEST_PROBABILITY = 0.999
+"""The source-model test's level: the multipole replaces the dipole when the
+score statistic exceeds this quantile of chi^2 with one degree of freedom
+per shape coefficient."""
 
 
-def source_test(dipole: Track, multipole: Track) -> tuple[str, float, float]:
-    """The likelihood-ratio test of two graph solves of one shot: the model
-    chosen, ``2 (cost_dipole - cost_multipole)`` and its threshold."""
+def score_test(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple[str, dict]:
+    """The score (Lagrange multiplier) test of the multipole at the dipole's
+    solution: ``values`` is that solution with the shape coefficients at 0,
+    ``graph`` the multipole's factors.  One Gauss-Newton step ``dc`` of the
+    shape and its marginal covariance ``S`` (from the same QR elimination)
+    give the statistic ``dc' S^-1 dc`` (for Gaussian least squares the score
+    statistic), chi^2 with one degree of freedom per coefficient under the
+    dipole.
+
+    Returns
+    -------
+    choice : "multipole" or "dipole"
+    info : dict
+        ``auto_source_model``, ``auto_source_score``,
+        ``auto_source_threshold``, and the one-step shape estimates with
+        their std (``auto_source_shape_c3``, ``auto_source_shape_c3_std`` ...).
+    """
     from scipy.stats import chi2
 
-    stat = 2.0 * (float(dipole.info["final_error"]) - float(multipole.info["final_error"]))
-    limit = float(chi2.ppf(LR_PROBABILITY, SHAPE_SCALE.size))
-    return ("multipole" if stat > limit else "dipole"), stat, limit
-
-
-def _auto_source(shot: Shot, cfg: dict, progress: bool) -> Track:
-    """``[model] source = "auto"`` on a shot without a magnet size: the dipole,
-    and the multipole when a likelihood-ratio test of the two solves says
-    the shot needs it.  The track says which (``auto_source_model``), with
-    the statistic and the threshold."""
-    def run(name: str) -> Track:
-        c = {k: dict(v) for k, v in cfg.items()}
-        c["model"]["source"] = name
-        return batch(shot, c, progress)
-
-    dip = run("dipole")
-    mul = run("multipole")
-    name, stat, limit = source_test(dip, mul)
-    out = mul if name == "multipole" else dip
-    out.info.update(auto_source_model=name, auto_source_lr=stat, auto_source_lr_threshold=limit)
-    for order in SHAPE_ORDERS:
-        for key in (f"shape_c{order}", f"shape_c{order}_std"):
-            out.info[f"auto_source_{key}"] = mul.info[key]
-    return out
+    bayes = graph.linearize(values).eliminateMultifrontal(function=gtsam.EliminateQR)
+    step = np.asarray(bayes.optimize().at(SHAPE))
+    cov = bayes.marginalCovariance(SHAPE)
+    stat = float(step @ np.linalg.solve(cov, step))
+    limit = float(chi2.ppf(TEST_PROBABILITY, step.size))
+    choice = "multipole" if stat > limit else "dipole"
+    info = {"auto_source_model": choice, "auto_source_score": stat, "auto_source_threshold": limit}
+    std = np.sqrt(np.diag(cov)) * SHAPE_SCALE
+    for i, order in enumerate(SHAPE_ORDERS):
+        info[f"auto_source_shape_c{order}"] = float(step[i] * SHAPE_SCALE[i])
+        info[f"auto_source_shape_c{order}_std"] = float(std[i])
+    return choice, info
 
 
 def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "graph") -> Track:
@@ -533,9 +553,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
         warnings.simplefilter("ignore", RuntimeWarning)
         if method == "fixedlag":
             return fixed_lag(shot, cfg, progress)
-        if cfg["model"]["source"] == "auto" and shot.magnet is None:
-            return _auto_source(shot, cfg, progress)
         tr = batch(shot, cfg, progress)
-        if cfg["model"]["source"] == "auto":
+        if cfg["model"]["source"] == "auto" and shot.magnet is not None:
             tr.info["auto_source_model"] = "cylinder (the shot's magnet_length and magnet_diameter)"
         return tr

@@ -1,0 +1,115 @@
+"""Finite magnets end to end: layout and scenario keys, shot files, and the
+factor graph's source models on a small AFRL-projectile shot."""
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+
+from magfilter.data import MagfilterError
+from magfilter.estimators import run_method
+from magfilter.estimators.common import load_config
+from magfilter.evaluate import track_errors
+from magfilter.io import read_shot, write_shot, write_track
+from magfilter.layouts import load_layout
+from magfilter.physics import coil_voltages
+from magfilter.scenario import load_scenario, simulate
+
+
+def _shot(name="afrl_projectile", magnet=True, noise=0.001, rate=25e3):
+    sc = load_scenario(name)
+    sc = dataclasses.replace(sc, sample_rate=rate)
+    if not magnet:
+        sc = dataclasses.replace(sc, magnet=None, magnet_uniform=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return simulate(sc, noise=noise)
+
+
+def test_layout_radius_and_files_round_trip(tmp_path, checker):
+    coils = load_layout("scenarios/layouts/ten_disc.toml")
+    assert coils.radius is not None and np.allclose(coils.radius, 0.0126)
+    assert load_layout("ten").radius is None
+    shot = _shot(rate=5e3)
+    assert shot.magnet == (0.15, 0.05)
+    write_shot(shot, tmp_path / "s.h5")
+    back = read_shot(tmp_path / "s.h5")
+    assert np.array_equal(back.coils.radius, coils.radius) and back.magnet == (0.15, 0.05)
+    assert np.array_equal(back.voltage, shot.voltage)
+    assert back.coils.subset([0, 4]).radius.shape == (2,)
+    assert checker(tmp_path / "s.h5").returncode == 0
+
+
+def test_a_bad_magnet_size_in_a_file_is_refused(tmp_path):
+    import h5py
+
+    shot = _shot(rate=5e3)
+    write_shot(shot, tmp_path / "s.h5")
+    with h5py.File(tmp_path / "s.h5", "a") as f:
+        f.attrs["magnet_length"] = -0.1
+    with pytest.raises(MagfilterError, match="magnet_length"):
+        read_shot(tmp_path / "s.h5")
+
+
+def test_scenario_magnet_keys(tmp_path):
+    base = open(load_scenario("afrl_projectile").source).read()
+    bad = base.replace("length = 0.15      # m", "length = -0.15")
+    (tmp_path / "bad.toml").write_text(bad.replace('layout = "layouts/ten_disc.toml"', 'layout = "ten"'))
+    with pytest.raises(MagfilterError, match="magnet"):
+        load_scenario(tmp_path / "bad.toml")
+    nosed = load_scenario("afrl_nosed")
+    assert nosed.magnet.shape == (2, 4) and np.isclose(nosed.magnet[:, 3].sum(), 1.0) and not nosed.magnet_uniform
+    shot = _shot("afrl_nosed", rate=5e3, noise=0.0)
+    assert "magnet_length" not in shot.attrs and "truth_magnet" in shot.attrs
+    # the finite body departs from the point dipole by far more than the noise
+    dip = coil_voltages(shot.truth, shot.coils.position, shot.coils.axis, shot.coils.sensitivity)
+    assert np.max(np.abs(dip - shot.voltage)) > 0.05 * np.max(np.ptp(shot.voltage, axis=0))
+
+
+def test_config_source_key():
+    assert load_config()["model"]["source"] == "auto"
+    with pytest.raises(MagfilterError, match="model.source"):
+        load_config(overrides={"model": {"source": "quadrupole"}})
+
+
+@pytest.fixture(scope="module")
+def shots():
+    return _shot(), _shot(magnet=False)
+
+
+def test_graph_models_on_a_finite_magnet(tmp_path):
+    """The exact cylinder (size given) and the multipole (size unknown, shape
+    estimated) track a 50 x 150 mm body about as well as the same motion with
+    a point dipole (at 50 kHz; at 25 kHz the multipole's three shape
+    coefficients cost 1.25x, see benchmarks/results/finite_magnet.md); the
+    dipole model does not."""
+    finite, point = _shot(rate=50e3), _shot(magnet=False, rate=50e3)
+    ref = track_errors(point, run_method(point, "graph", {"model": {"source": "dipole"}}))
+    out = {}
+    for src in ("dipole", "cylinder", "multipole"):
+        tr = run_method(finite, "graph", {"model": {"source": src}})
+        out[src] = (tr, track_errors(finite, tr))
+    assert out["cylinder"][1]["pos_rmse_mm"] < 1.1 * ref["pos_rmse_mm"] + 0.01
+    assert out["multipole"][1]["pos_rmse_mm"] < 1.2 * ref["pos_rmse_mm"] + 0.01
+    assert out["dipole"][1]["pos_rmse_mm"] > 5 * out["cylinder"][1]["pos_rmse_mm"]
+    for src in ("cylinder", "multipole"):
+        assert out[src][1]["pos_coverage95"] >= 0.9
+    info = out["multipole"][0].info
+    c3 = 0.15 ** 2 / 4 - 3 * 0.05 ** 2 / 16
+    assert abs(info["shape_c3"] - c3) < 0.05 * c3 and info["shape_c3_std"] > 0
+    write_track(out["multipole"][0], tmp_path / "t.h5")
+
+
+def test_auto_source_model(shots):
+    """auto: the shot's cylinder when it gives a size; otherwise the score test
+    chooses the multipole for the finite body and the dipole for a point."""
+    finite, point = shots
+    assert "cylinder" in run_method(finite, "graph").info["auto_source_model"]
+    unsized = dataclasses.replace(finite, attrs={k: v for k, v in finite.attrs.items() if "magnet" not in k})
+    tr = run_method(unsized, "graph")
+    assert tr.info["auto_source_model"] == "multipole" and tr.info["source_model"] == "multipole"
+    assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"] and "shape_c3_std" in tr.info
+    tr = run_method(point, "graph")
+    assert tr.info["auto_source_model"] == "dipole" and tr.info["source_model"] == "dipole"
+    assert tr.info["auto_source_score"] < tr.info["auto_source_threshold"] and "auto_source_shape_c3_std" in tr.info
