@@ -24,6 +24,13 @@ Two implementations are given: vectorised numpy functions (the readable
 reference, any number of states and coils), and compiled numba kernels with
 the same maths for the estimators' hot paths (25 sigma points x 30 coils).
 ``benchmarks/physics_speed.py`` measures both.
+
+Beyond the point dipole (the second half of this file): finite bodies (an
+axial multipole with shape coefficients; exact uniformly magnetised
+cylinders, alone or coaxial) and finite coils (the mean over a disc by
+quadrature), all through one compiled kernel, :func:`source_kernel`
+(voltages and exact Jacobians), wrapped by :class:`Measurement`.
+``benchmarks/finite_magnet.py`` measures their accuracy and cost.
 """
 
 from __future__ import annotations
