@@ -102,6 +102,8 @@ def tracking_rows(quick: bool) -> tuple[list[str], list[str]]:
                 if finite:
                     runs += [("graph", "multipole"), ("graph", "cylinder")]
                 runs += [("graph", "auto")]
+                if noise == 0.0:        # the graph starts from rts, which fails here (see the text)
+                    runs = [("rts", None)] + ([("graph", "cylinder")] if finite else [("graph", "dipole")])
                 unsized = dataclasses.replace(shot, attrs={k: v for k, v in shot.attrs.items() if "magnet" not in k})
                 tracks = {}
                 for method, src in runs:
@@ -112,6 +114,7 @@ def tracking_rows(quick: bool) -> tuple[list[str], list[str]]:
                     except Exception as exc:       # a failure is a result: say so in the table
                         rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
                                     f"{src or 'dipole'} | failed: {type(exc).__name__}: {str(exc)[:60]} | | |")
+                        print(rows[-1], file=sys.stderr, flush=True)
                         continue
                     sec = time.perf_counter() - t0
                     tracks[method, src] = tr
@@ -137,6 +140,7 @@ def tracking_rows(quick: bool) -> tuple[list[str], list[str]]:
                         cells.append(f"{mul.info[f'shape_c{order}'] * unit:.4g} +- "
                                      f"{mul.info[f'shape_c{order}_std'] * unit:.2g} / {true_c[order - 2] * unit:.4g}")
                     shape_rows.append(f"| {name} | {noise:g} | " + " | ".join(cells) + " |")
+                    print(shape_rows[-1], file=sys.stderr, flush=True)
     return rows, shape_rows, score_rows
 
 
@@ -204,6 +208,10 @@ def main() -> None:
     print("## Tracking\n")
     rows, shape_rows, score_rows = tracking_rows(quick)
     print("\n".join(rows))
+    print("\nNoise-free rows: the graph starts from the RTS track, and the UKF under it models point "
+          "coils and a point dipole (the issue-12 kernel does not take the source models yet): with no noise "
+          "to cover the disc coils' 0.2-0.3 % departure from point coils it diverges, even on the point-dipole "
+          "shot, and the graph cannot recover from that start (so only rts and one graph model run there).\n")
     print("\n## Estimated shape coefficients (graph, multipole) against the truth\n")
     print("Truth: the body's exact axial moments about its magnetic centre (`physics.cylinders_multipole`); "
           "c5 absorbs the higher orders the model leaves out.\n")

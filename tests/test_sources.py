@@ -206,3 +206,22 @@ def test_disc_rule_integrates_polynomials_exactly():
                     exact = (2 * gamma((i + 1) / 2) * gamma((j + 1) / 2) / gamma((i + j + 4) / 2) / (i + j + 2)
                              * (i + j + 2) / 2) / np.pi
                 assert abs(np.sum(w * x ** i * y ** j) - exact) < 1e-13, (order, i, j)
+
+
+def test_coaxial_multipole_about_the_magnetic_centre():
+    """c_2 vanishes about the magnetisation's centroid, and the moments of
+    coaxial cylinders converge to their exact field far away."""
+    rows = np.array([[0.04, 0.05, 0.03, 0.6], [0.06, 0.04, -0.02, 0.4]])
+    zc = float(np.sum(rows[:, 2] * rows[:, 3]))
+    assert np.isclose(ph.cylinders_multipole(rows, 2, 0.0)[0], 2 * zc)
+    assert abs(ph.cylinders_multipole(rows, 2, zc)[0]) < 1e-15
+    assert np.allclose(ph.cylinders_multipole([[L, D, 0.0, 1.0]], 5), ph.cylinder_multipole(L, D, 5))
+    rng = np.random.default_rng(8)
+    dirs = rng.normal(size=(50, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    m = np.array([0.0, 0.0, 2.0])
+    centre = np.array([0.0, 0.0, zc])
+    ex = ph.source_field(dirs * 1.0, np.zeros(3), m, "cylinder", rows)
+    err = [np.abs(ph.source_field(dirs, centre, m, "multipole", ph.cylinders_multipole(rows, o, zc)) - ex).max()
+           for o in (3, 5)]
+    assert err[1] < 0.01 * err[0] and err[1] < 1e-6 * np.abs(ex).max()
