@@ -113,7 +113,7 @@ def tracking_rows(quick: bool) -> tuple[list[str], list[str]]:
                                         {"model": {"source": src}} if src else {})
                     except Exception as exc:       # a failure is a result: say so in the table
                         rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
-                                    f"{src or 'dipole'} | failed: {type(exc).__name__}: {str(exc)[:60]} | | |")
+                                    f"{src or 'dipole'} | failed: {type(exc).__name__}: {' '.join(str(exc).split())[:60]} | | |")
                         print(rows[-1], file=sys.stderr, flush=True)
                         continue
                     sec = time.perf_counter() - t0
@@ -136,7 +136,7 @@ def tracking_rows(quick: bool) -> tuple[list[str], list[str]]:
                     true_c = ph.cylinders_multipole(s.magnet, 5, zc)
                     cells = []
                     for k, order in enumerate(SHAPE_ORDERS):
-                        unit = 1e3 ** order
+                        unit = 1e3 ** (order - 1)          # m^(l-1) -> mm^(l-1)
                         cells.append(f"{mul.info[f'shape_c{order}'] * unit:.4g} +- "
                                      f"{mul.info[f'shape_c{order}_std'] * unit:.2g} / {true_c[order - 2] * unit:.4g}")
                     shape_rows.append(f"| {name} | {noise:g} | " + " | ".join(cells) + " |")
