@@ -14,7 +14,8 @@ A scenario file::
     [target]                    # optional: the sand bed between two planes
     entry_x = -0.45             # m
     exit_x = 0.45
-    drag = 0.47                 # 1/m: ds/dt = -drag s^2 between the planes
+    drag = 0.47                 # 1/m: ds/dt = -(c0 + drag s^2) between the planes
+    c0 = 0.0                    # m/s^2, optional (Poncelet's constant term; may stop it inside)
     [trajectory]
     start = [-3.8, 0.0, 0.0]    # position at t = 0, m
     velocity = [760, 0, 0]      # m/s at t = 0; the straight line's direction
@@ -82,6 +83,7 @@ class Scenario:
     entry_x: float | None = None
     exit_x: float | None = None
     drag: float = 0.0
+    c0: float = 0.0
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -140,16 +142,19 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
 
     tg = d.get("target")
     entry = exit_ = None
-    drag = 0.0
+    drag = c0 = 0.0
     if tg is not None:
-        check_keys(tg, {"entry_x": float, "exit_x": float, "drag": float}, src, "target",
+        check_keys(tg, {"entry_x": float, "exit_x": float, "drag": float, "c0": float}, src, "target",
                    required=("entry_x", "exit_x"))
         entry, exit_, drag = float(tg["entry_x"]), float(tg["exit_x"]), float(tg.get("drag", 0.0))
+        c0 = float(tg.get("c0", 0.0))
+        if c0 < 0:
+            raise MagfilterError(src, "target.c0", "must not be negative")
         if not exit_ > entry:
             raise MagfilterError(src, "target.exit_x", "must be greater than entry_x")
         if drag < 0:
             raise MagfilterError(src, "target.drag", "must not be negative")
-        if drag > 0 and not v0[0] > 0:
+        if (drag > 0 or c0 > 0) and not v0[0] > 0:
             raise MagfilterError(src, "trajectory.velocity", "must point toward +x with a target")
     layout = d.get("layout", "eight")
     lp = Path(layout)
@@ -158,32 +163,59 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     return Scenario(d.get("name", path.stem), src, layout, float(d["sample_rate"]), float(d["duration"]),
                     float(d.get("noise", 0.0)), int(d.get("seed", 0)), float(d.get("nose_sign", 1)),
                     np.array(vector(tr["start"], src, "trajectory.start")), v0, tuple(wig),
-                    float(mo["magnitude"]), terms("tilt"), terms("roll"), entry, exit_, drag)
+                    float(mo["magnitude"]), terms("tilt"), terms("roll"), entry, exit_, drag, c0)
+
+
+def _poncelet(s0: float, c0: float, c2: float, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance and speed ``tau`` s after entry at ``s0`` under ds/dt = -(c0 + c2 s^2),
+    held at rest once the speed reaches zero (only when ``c0 > 0``)."""
+    if c0 == 0.0:
+        return np.log1p(c2 * s0 * tau) / c2, s0 / (1.0 + c2 * s0 * tau)
+    if c2 == 0.0:
+        ts = np.minimum(tau, s0 / c0)
+        return s0 * ts - 0.5 * c0 * ts ** 2, s0 - c0 * ts
+    a, w = np.sqrt(c0 / c2), np.sqrt(c0 * c2)
+    th0 = np.arctan(s0 / a)
+    th = th0 - w * np.minimum(tau, th0 / w)
+    return np.log(np.cos(th) / np.cos(th0)) / c2, a * np.tan(th)
 
 
 def _along_track(sc: Scenario, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance along the straight line and speed: constant, then quadratic drag
-    between the target planes, then constant again."""
+    """Distance along the straight line and speed: constant, then Poncelet drag
+    ds/dt = -(c0 + drag s^2) between the target planes (at rest where it stops
+    inside), then constant again."""
     s0 = float(np.linalg.norm(sc.velocity))
     e = sc.velocity / s0
-    if sc.entry_x is None or sc.drag == 0.0:
+    if sc.entry_x is None or (sc.drag == 0.0 and sc.c0 == 0.0):
         return s0 * t, np.full_like(t, s0)
     d_in = (sc.entry_x - sc.start[0]) / e[0]
     length = (sc.exit_x - sc.entry_x) / e[0]
     t_in = d_in / s0
-    k = sc.drag
-    tau_out = np.expm1(k * length) / (k * s0)
-    s_out = s0 * np.exp(-k * length)
+    c0, k = sc.c0, sc.drag
+    # time to cross the bed (inf where it stops inside)
+    if c0 == 0.0:
+        tau_out = np.expm1(k * length) / (k * s0)
+    elif k == 0.0:
+        disc = s0 ** 2 - 2.0 * c0 * length
+        tau_out = (s0 - np.sqrt(disc)) / c0 if disc > 0 else np.inf
+    else:
+        a, w = np.sqrt(c0 / k), np.sqrt(c0 * k)
+        th0 = np.arctan(s0 / a)
+        cth = np.cos(th0) * np.exp(k * length)
+        tau_out = (th0 - np.arccos(cth)) / w if cth < 1.0 else np.inf
+    s_out = float(_poncelet(s0, c0, k, np.array([tau_out]))[1][0]) if np.isfinite(tau_out) else 0.0
     tau = t - t_in
     inside = (tau > 0) & (tau <= tau_out)
     after = tau > tau_out
     dist = np.where(tau <= 0, s0 * t, 0.0)
     speed = np.where(tau <= 0, s0, 0.0)
     ti = np.where(inside, tau, 0.0)
-    dist = np.where(inside, d_in + np.log1p(k * s0 * ti) / k, dist)
-    speed = np.where(inside, s0 / (1.0 + k * s0 * ti), speed)
-    dist = np.where(after, d_in + length + s_out * (tau - tau_out), dist)
-    speed = np.where(after, s_out, speed)
+    d_i, s_i = _poncelet(s0, c0, k, ti)
+    dist = np.where(inside, d_in + d_i, dist)
+    speed = np.where(inside, s_i, speed)
+    if np.isfinite(tau_out):
+        dist = np.where(after, d_in + length + s_out * (tau - tau_out), dist)
+        speed = np.where(after, s_out, speed)
     return dist, speed
 
 
