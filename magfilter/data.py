@@ -180,6 +180,10 @@ class Track:
     info : dict
         Diagnostics (iterations, cost, channels used, divergence flags...),
         written as attributes of the track file.
+    acceleration, acceleration_std : (N, 3) arrays, m/s^2, optional
+        Estimate of dv/dt and its std (:mod:`magfilter.mechanics`).
+    mechanics : dict
+        The ``/mechanics`` attrs (Poncelet drag law), empty when not fitted.
     """
 
     time: np.ndarray
@@ -192,3 +196,6 @@ class Track:
     angles_std: dict = field(default_factory=dict)
     events: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    acceleration: np.ndarray | None = None
+    acceleration_std: np.ndarray | None = None
+    mechanics: dict = field(default_factory=dict)

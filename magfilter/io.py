@@ -256,6 +256,13 @@ def write_track(track: Track, path: str | Path) -> None:
             g = f.create_group(f"events/{ev}")
             for k, val in attrs.items():
                 g.attrs[k] = val
+        if track.acceleration is not None:
+            f["acceleration"] = np.asarray(track.acceleration, np.float64)
+            f["acceleration_std"] = np.asarray(track.acceleration_std, np.float64)
+        if track.mechanics:
+            g = f.create_group("mechanics")
+            for k, val in track.mechanics.items():
+                g.attrs[k] = val
 
 
 def read_track(path: str | Path) -> Track:
@@ -276,11 +283,17 @@ def read_track(path: str | Path) -> Track:
         if "events" in f:
             for ev in f["events"]:
                 events[ev] = {k: float(np.asarray(val).item()) for k, val in f[f"events/{ev}"].attrs.items()}
+        acc = _dataset(f, src, "acceleration", (n, 3), required=False)
+        acc_std = _dataset(f, src, "acceleration_std", (n, 3), required=acc is not None)
+        mech = {}
+        if "mechanics" in f:
+            mech = {k: (v.decode() if isinstance(v, bytes) else v.item() if hasattr(v, "item") else v)
+                    for k, v in f["mechanics"].attrs.items()}
         info = {k: f.attrs[k] for k in f.attrs if k not in ("format", "version", "method", "shot")}
         method = f.attrs.get("method", "")
         shot = f.attrs.get("shot", "")
     dec = lambda s: s.decode() if isinstance(s, bytes) else str(s)  # noqa: E731
-    return Track(t, x, p, ok.astype(bool), dec(method), dec(shot), ang, std, events, info)
+    return Track(t, x, p, ok.astype(bool), dec(method), dec(shot), ang, std, events, info, acc, acc_std, mech)
 
 
 def is_track_file(path: str | Path) -> bool:

@@ -304,7 +304,8 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     t0 = time.perf_counter()
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots
-    marg = graph.linearize(values).eliminateMultifrontal(function=gtsam.EliminateQR)
+    lin = graph.linearize(values)
+    marg = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
     state = np.full((n_total, 12), np.nan)
     cov = np.full((n_total, 12, 12), np.nan)
     for k in range(first, n):
@@ -322,7 +323,10 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     valid[first:n] = True
     info["graph_samples"] = n - first
     info["backward_samples"] = k0 - first
-    return make_track(shot, "graph", state, cov, valid, info, ch)
+    tr = make_track(shot, "graph", state, cov, valid, info, ch)
+    from ..mechanics import attach, graph_chain
+
+    return attach(tr, shot, graph_chain(lin, X, first, n, scale, shot.time, tr.state))
 
 
 def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:

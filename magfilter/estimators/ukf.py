@@ -554,7 +554,12 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
         warnings.warn(f"{shot.source}: the filter's innovations left their chi-square bounds on "
                       f"{int(div.sum())} samples (flagged in the track's diverging_samples)", stacklevel=2)
     info.update(extra)
-    return make_track(shot, method, x, p, valid, info, ch)
+    tr = make_track(shot, method, x, p, valid, info, ch)
+    if method == "rts":
+        from ..mechanics import attach, rts_chain
+
+        attach(tr, shot, rts_chain(run, shot.time, qa, qd, tr.state, tr.covariance))
+    return tr
 
 
 @dataclass

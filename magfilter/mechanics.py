@@ -1,0 +1,574 @@
+"""Penetration mechanics from a smoothed track: acceleration with its standard
+deviation, and Poncelet's drag law inside the target with the full covariance
+of its parameters.
+
+The smoothers' joint posterior
+------------------------------
+A smoothed track is a Gauss-Markov chain: with the marginal covariances
+``P_k`` and backward gains ``J_k``, the cross-covariance of two samples is
+
+    Cov(x_i, x_j) = J_i J_{i+1} ... J_{j-1} P_j         (i < j)
+
+(:class:`Chain`).  For the RTS smoother ``J_k`` is the smoother gain
+``G_k = P_k F_k^T (P^-_{k+1})^-1`` from the filter's posterior and prior
+covariances (the dynamics are linear), so ``Cov(x_k, x_{k+1}) = G_k P_{k+1|N}``
+(:func:`rts_chain`).  For the factor graph the chain comes from the
+linearised graph at the solution: its information matrix is block
+tridiagonal (motion factors join neighbours only), and a forward block
+elimination gives ``S_k``, the information of ``x_k`` given ``x_{k+1}``;
+then ``J_k = -S_k^-1 B_k`` and ``P_k = S_k^-1 + J_k P_{k+1} J_k^T``
+(:func:`graph_chain`, :func:`information_chain`).  With the shot-wide
+calibration variables on, their coupling is left out (the chain is then
+conditional on the calibration estimate).
+
+Acceleration
+------------
+``a_k`` is the slope of a least-squares line through the smoothed velocities
+of the ``2h+1`` samples around ``k`` (a linear functional ``sum w_j v_j``), and
+its variance is ``sum_ij w_i w_j Cov(v_i, v_j)`` from the chain.  The half
+width ``h`` is chosen per sample by the intersection-of-confidence-intervals
+rule (the largest ``h`` of a doubling grid whose 2-sigma interval still meets
+those of every smaller ``h``), so it is short at the target planes, where the
+deceleration jumps, and long in between.  Where the chain is not defined (the
+RTS track's backward extension before the filter's first sample) the
+standard deviation is the Cauchy-Schwarz bound ``sum_j |w_j| sigma_j``, which
+holds whatever the correlation.
+
+Drag law
+--------
+Inside the target the speed is fitted by dv/dt = -(c0 + c2 v^2): generalised
+least squares of the smoothed speeds of every sample between the planes,
+with their joint covariance ``u_i^T Cov(v_i, v_j) u_j`` (``u`` the direction
+of flight), on the solution of the ODE from the entry crossing (parameters
+entry speed, c0, c2; the ODE is integrated by RK4).  The parameter
+covariance is ``(J^T C^-1 J)^-1``, scaled up by the fit's chi-square per
+degree of freedom where that exceeds one (written as ``chi2_dof``).  Entry
+and exit speed come from the track at the plane crossings (as the angles of
+the events), the deflection is the angle between the velocities there, and a
+projectile that does not reach the exit plane gets the law's penetration
+depth ``ln(1 + c2 v_e^2 / c0) / (2 c2)`` with its delta-method standard
+deviation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .data import Shot, Track
+
+VEL = slice(3, 6)
+H_GRID = (2, 3, 4, 6, 8, 11, 16, 22, 32)
+"""Candidate half widths (samples) of the acceleration window."""
+ICI_GAMMA = 2.0
+"""Width (standard deviations) of the intervals the window rule intersects."""
+
+
+@dataclass
+class Chain:
+    """The joint posterior of a smoothed track as a Gauss-Markov chain.
+
+    Attributes
+    ----------
+    time : (N,) array, s
+    x : (N, 12) array
+        Posterior means.
+    p : (N, 12, 12) array
+        Marginal covariances.
+    gain : (N-1, 12, 12) array
+        ``J_k``: ``Cov(x_k, x_j) = J_k ... J_{j-1} P_j`` for ``k < j``.
+    ok : (N,) bool array
+        Samples where the chain is defined (one contiguous run); ``gain[k]``
+        is meaningful where ``ok[k] and ok[k+1]``.
+    """
+
+    time: np.ndarray
+    x: np.ndarray
+    p: np.ndarray
+    gain: np.ndarray
+    ok: np.ndarray
+
+
+def rts_chain(run, times: np.ndarray, q_accel: float, q_dipole: float, x: np.ndarray,
+              p: np.ndarray) -> Chain:
+    """The RTS smoother's chain: gains ``G_k = P_k F_k^T (P^-_{k+1})^-1``.
+
+    Parameters
+    ----------
+    run : magfilter.estimators.ukf.FilterRun
+        The filter pass (posterior ``p`` and prior ``p_prior`` covariances).
+    times : (N,) array, s
+    q_accel, q_dipole : float
+        The process noise the filter used.
+    x, p : (N, 12), (N, 12, 12) arrays
+        The smoothed means and covariances.
+    """
+    from .models import transition
+
+    n = times.shape[0]
+    k0 = int(run.k0)
+    gain = np.full((max(n - 1, 0), 12, 12), np.nan)
+    for k in range(k0, n - 1):
+        f = transition(float(times[k + 1] - times[k]))
+        pp = run.p_prior[k + 1]
+        sc = np.sqrt(np.abs(np.diag(pp))) + 1e-300
+        # G^T = (P^-)^-1 F P, solved in the prior's own scale
+        gt = np.linalg.solve(pp / np.outer(sc, sc), (f @ run.p[k]) / sc[:, None]) / sc[:, None]
+        gain[k] = gt.T
+    ok = np.zeros(n, bool)
+    ok[k0:] = True
+    ok &= np.all(np.isfinite(x), axis=1)
+    return Chain(np.asarray(times, float), x, p, gain, ok)
+
+
+def information_chain(diag: np.ndarray, off: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Marginals and backward gains of a Gaussian with block-tridiagonal
+    information matrix (diagonal blocks ``D_k``, upper blocks ``B_k = L_{k,k+1}``).
+
+    Parameters
+    ----------
+    diag : (M, d, d) array
+    off : (M-1, d, d) array
+
+    Returns
+    -------
+    p : (M, d, d) array, marginal covariances
+    gain : (M-1, d, d) array, ``J_k`` with ``Cov(x_k, x_{k+1}) = J_k P_{k+1}``
+    """
+    m, d = diag.shape[0], diag.shape[1]
+    s_inv = np.empty_like(diag)
+    s = diag[0]
+    for k in range(m):
+        if k > 0:
+            s = diag[k] - off[k - 1].T @ s_inv[k - 1] @ off[k - 1]
+        s = 0.5 * (s + s.T)
+        s_inv[k] = np.linalg.inv(s)
+    p = np.empty_like(diag)
+    gain = np.empty((max(m - 1, 0), d, d))
+    p[m - 1] = s_inv[m - 1]
+    for k in range(m - 2, -1, -1):
+        gain[k] = -s_inv[k] @ off[k]
+        pk = s_inv[k] + gain[k] @ p[k + 1] @ gain[k].T
+        p[k] = 0.5 * (pk + pk.T)
+    return p, gain
+
+
+def graph_chain(lin, key_of, first: int, last: int, scale: np.ndarray, times: np.ndarray,
+                x: np.ndarray) -> Chain:
+    """The factor graph's chain from its linearisation at the solution.
+
+    Parameters
+    ----------
+    lin : gtsam.GaussianFactorGraph
+        The linearised graph (whitened Jacobian factors, scaled states).
+    key_of : callable int -> key
+        The key of sample k's state.
+    first, last : int
+        Samples ``first .. last-1`` are the graph's variables.
+    scale : (N, 12) array
+        Each sample's state scale (``x_k = scale_k * s_k``).
+    times : (N,) array; x : (N, 12) array
+    """
+    n = times.shape[0]
+    m = last - first
+    index = {int(key_of(k)): k - first for k in range(first, last)}
+    diag = np.zeros((m, 12, 12))
+    off = np.zeros((max(m - 1, 0), 12, 12))
+    for i in range(lin.size()):
+        f = lin.at(i)
+        if f is None:
+            continue
+        a, _ = f.jacobian()
+        cols, pos = [], 0
+        for key in f.keys():
+            dim = int(f.getDim(f.find(key))) if hasattr(f, "getDim") else 12
+            cols.append((index.get(int(key)), pos, dim))
+            pos += dim
+        blocks = [(j, a[:, c:c + dim]) for j, c, dim in cols if j is not None]
+        for j1, a1 in blocks:
+            for j2, a2 in blocks:
+                if j1 == j2:
+                    diag[j1] += a1.T @ a2
+                elif j2 == j1 + 1:
+                    off[j1] += a1.T @ a2
+    ps, gs = information_chain(diag, off)
+    sc = scale[first:last]
+    p = np.full((n, 12, 12), np.nan)
+    gain = np.full((max(n - 1, 0), 12, 12), np.nan)
+    p[first:last] = ps * sc[:, :, None] * sc[:, None, :]
+    gain[first:last - 1] = gs * sc[:-1, :, None] / sc[1:, None, :]
+    ok = np.zeros(n, bool)
+    ok[first:last] = True
+    return Chain(np.asarray(times, float), x, p, gain, ok)
+
+
+def lag_covariances(chain: Chain, max_lag: int, sl: slice = VEL) -> np.ndarray:
+    """``C[L, i] = Cov(x_i[sl], x_{i+L}[sl])`` for lags ``0 .. max_lag``.
+
+    Returns
+    -------
+    (max_lag+1, N, d, d) array, NaN where ``i + L`` is beyond the record or the
+    chain is not defined at both ends
+    """
+    n = chain.time.shape[0]
+    d = sl.stop - sl.start
+    out = np.full((max_lag + 1, n, d, d), np.nan)
+    phi = np.broadcast_to(np.eye(12), (n, 12, 12)).copy()
+    out[0] = chain.p[:, sl, sl]
+    okrun = chain.ok.copy()
+    for lag in range(1, max_lag + 1):
+        if lag >= n:
+            break
+        phi = phi[: n - lag] @ chain.gain[lag - 1: n - 1]
+        okrun = okrun[: n - lag] & chain.ok[lag:]
+        c = phi[:, sl, :] @ chain.p[lag:, :, sl]
+        out[lag, : n - lag] = np.where(okrun[:, None, None], c, np.nan)
+    out[0][~chain.ok] = np.nan
+    return out
+
+
+def _slope_weights(t: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares slope weights over ``k-h .. k+h`` for every k: (N, 2h+1),
+    and which samples have the whole window."""
+    n = t.size
+    idx = np.arange(n)[:, None] + np.arange(-h, h + 1)[None]
+    full = (idx[:, 0] >= 0) & (idx[:, -1] < n)
+    tt = t[np.clip(idx, 0, n - 1)]
+    d = tt - tt.mean(axis=1, keepdims=True)
+    w = d / np.maximum(np.sum(d * d, axis=1, keepdims=True), 1e-300)
+    return w, full
+
+
+def windowed_acceleration(chain: Chain, h: int, cv: np.ndarray | None = None,
+                          valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Acceleration (slope of the velocity over ``k-h .. k+h``) and its std.
+
+    Parameters
+    ----------
+    chain : Chain
+    h : int
+        Half width, samples.
+    cv : array, optional
+        :func:`lag_covariances` up to lag ``2h`` (computed when omitted).
+    valid : (N,) bool array, optional
+        Samples whose velocity may be used (default: finite means).
+
+    Returns
+    -------
+    a, a_std : (N, 3) arrays, m/s^2; NaN where the window leaves the valid
+    samples.  The std is exact where the chain covers the window and the
+    Cauchy-Schwarz bound elsewhere.
+    """
+    n = chain.time.shape[0]
+    v = chain.x[:, VEL]
+    valid = np.all(np.isfinite(chain.x), axis=1) if valid is None else valid
+    cv = lag_covariances(chain, 2 * h) if cv is None else cv
+    w, full = _slope_weights(chain.time, h)
+    idx = np.clip(np.arange(n)[:, None] + np.arange(-h, h + 1)[None], 0, n - 1)
+    ok = full & np.all(valid[idx], axis=1)
+    a = np.einsum("nj,njc->nc", w, np.nan_to_num(v[idx]))
+    var = np.zeros((n, 3))
+    exact = np.ones(n, bool)
+    for i in range(2 * h + 1):
+        for j in range(i, 2 * h + 1):
+            c = cv[j - i][idx[:, i]]
+            cc = np.einsum("ncc->nc", c)
+            term = w[:, i, None] * w[:, j, None] * cc
+            exact &= np.all(np.isfinite(cc), axis=1)
+            var += np.nan_to_num(term) * (1.0 if i == j else 2.0)
+    sig = np.sqrt(np.maximum(np.einsum("ncc->nc", chain.p[:, VEL, VEL]), 0.0))
+    bound = np.einsum("nj,njc->nc", np.abs(w), np.nan_to_num(sig[idx]))
+    std = np.where(exact[:, None], np.sqrt(np.maximum(var, 0.0)), bound)
+    a[~ok] = np.nan
+    std[~ok] = np.nan
+    return a, std
+
+
+def acceleration(chain: Chain, valid: np.ndarray, grid: tuple = H_GRID,
+                 gamma: float = ICI_GAMMA) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Acceleration with its std at every valid sample, the window chosen per
+    sample by the intersection-of-confidence-intervals rule (module docstring).
+
+    Returns
+    -------
+    a, a_std : (N, 3) arrays, m/s^2 (NaN where not valid)
+    h : (N,) int array, the half width used (0 where not valid)
+    """
+    n = chain.time.shape[0]
+    cv = lag_covariances(chain, 2 * max(grid))
+    lo = np.full((n, 3), -np.inf)
+    hi = np.full((n, 3), np.inf)
+    a_out = np.full((n, 3), np.nan)
+    s_out = np.full((n, 3), np.nan)
+    h_out = np.zeros(n, int)
+    alive = np.ones(n, bool)
+    for h in grid:
+        a, s = windowed_acceleration(chain, h, cv, valid)
+        have = np.all(np.isfinite(a), axis=1) & np.all(np.isfinite(s), axis=1)
+        lo2 = np.maximum(lo, a - gamma * s)
+        hi2 = np.minimum(hi, a + gamma * s)
+        meets = np.all(lo2 <= hi2, axis=1)
+        take = alive & have & (meets | (h_out == 0))
+        a_out[take], s_out[take], h_out[take] = a[take], s[take], h
+        alive &= have & meets
+        lo, hi = np.where(alive[:, None], lo2, lo), np.where(alive[:, None], hi2, hi)
+    # the first and last few valid samples, where no window fits: the nearest
+    # estimate, its std doubled (a conservative extrapolation)
+    good = np.flatnonzero(h_out > 0)
+    miss = np.flatnonzero(valid & (h_out == 0))
+    if good.size and miss.size:
+        pos = np.clip(np.searchsorted(good, miss), 1, good.size - 1) if good.size > 1 else np.zeros(miss.size, int)
+        left, right = good[np.maximum(pos - 1, 0)], good[pos]
+        near = np.where(np.abs(left - miss) <= np.abs(right - miss), left, right)
+        a_out[miss], s_out[miss], h_out[miss] = a_out[near], 2.0 * s_out[near], -1
+    a_out[~valid], s_out[~valid] = np.nan, np.nan
+    return a_out, s_out, h_out
+
+
+# --------------------------------------------------------------------------
+# the drag law
+
+
+def poncelet_speed(t: np.ndarray, t0: float, v0: float, c0: float, c2: float, substeps: int = 4) -> np.ndarray:
+    """Speed at times ``t >= t0`` under dv/dt = -(c0 + c2 v^2) from ``v0`` at ``t0``
+    (RK4 over the sample intervals; at rest once the speed reaches zero).
+
+    Returns
+    -------
+    (len(t),) array, m/s
+    """
+    t = np.asarray(t, float)
+    out = np.empty_like(t)
+    v, tc = float(v0), float(t0)
+    f = lambda s: -(c0 + c2 * s * s)  # noqa: E731
+    for i, ti in enumerate(t):
+        h = (ti - tc) / substeps
+        for _ in range(substeps if ti > tc else 0):
+            if v <= 0.0:
+                break
+            k1 = f(v)
+            k2 = f(v + 0.5 * h * k1)
+            k3 = f(v + 0.5 * h * k2)
+            k4 = f(v + h * k3)
+            v = v + h * (k1 + 2 * k2 + 2 * k3 + k4) / 6.0
+        v = max(v, 0.0)
+        tc = ti
+        out[i] = v
+    return out
+
+
+def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Generalised least squares of speeds on the Poncelet law.
+
+    Parameters
+    ----------
+    t, s : (M,) arrays, the samples' times (s) and speeds (m/s)
+    cov : (M, M) array, the speeds' joint covariance
+    t0 : float, the reference time (entry)
+    theta0 : (3,) array, starting ``(v0, c0, c2)``
+
+    Returns
+    -------
+    theta : (3,) array ``(v0, c0, c2)``
+    cov_theta : (3, 3) array, ``(J^T C^-1 J)^-1`` (not inflated)
+    chi2 : float, the whitened residual's sum of squares at the solution
+    """
+    from scipy.linalg import cho_factor, solve_triangular
+    from scipy.optimize import least_squares
+
+    sc = np.sqrt(np.diag(cov))
+    corr = cov / np.outer(sc, sc)
+    jit = 0.0
+    for _ in range(12):
+        try:
+            lo = np.linalg.cholesky(corr + jit * np.eye(len(s)))
+            break
+        except np.linalg.LinAlgError:
+            jit = max(jit * 10, 1e-12)
+    else:
+        raise np.linalg.LinAlgError("speed covariance is not positive definite")
+    del cho_factor
+    unit = np.array([max(abs(theta0[0]), 1.0), max(abs(theta0[1]), 1e3), max(abs(theta0[2]), 1e-2)])
+
+    def white(r: np.ndarray) -> np.ndarray:
+        return solve_triangular(lo, r / sc, lower=True)
+
+    def res(q: np.ndarray) -> np.ndarray:
+        th = q * unit
+        return white(poncelet_speed(t, t0, th[0], th[1], th[2]) - s)
+
+    sol = least_squares(res, theta0 / unit, method="lm", x_scale="jac")
+    theta = sol.x * unit
+    jw = sol.jac / unit[None]
+    cov_theta = np.linalg.pinv(jw.T @ jw)
+    return theta, cov_theta, float(sol.fun @ sol.fun)
+
+
+def _crossing(chain: Chain, acc: np.ndarray, valid: np.ndarray, plane: float) -> dict | None:
+    """Speed and velocity at the first crossing of ``x = plane`` with their
+    linearised variances (crossing-time uncertainty included for the speed)."""
+    x = chain.x
+    idx = np.flatnonzero(valid[:-1] & valid[1:] & (x[:-1, 0] <= plane) & (x[1:, 0] > plane))
+    if idx.size == 0:
+        return None
+    k = int(idx[0])
+    v = x[k, VEL]
+    if not v[0] > 0:
+        return None
+    tau = (plane - x[k, 0]) / v[0]
+    a = np.nan_to_num(acc[k])
+    vs = v + a * tau
+    sp = float(np.linalg.norm(vs))
+    u = vs / sp
+    sdot = float(u @ a)
+    g = np.zeros(12)
+    g[VEL] = u
+    g[0] = -sdot / v[0]
+    var = float(g @ chain.p[k] @ g)
+    return {"k": k, "time": float(chain.time[k] + tau), "speed": sp, "speed_std": float(np.sqrt(max(var, 0.0))),
+            "velocity": vs}
+
+
+def _cross_cov(chain: Chain, i: int, j: int) -> np.ndarray:
+    """Cov(x_i, x_j), i <= j, from the chain (NaN if it does not cover both)."""
+    if not (chain.ok[i] and chain.ok[j] and np.all(chain.ok[i:j + 1])):
+        return np.full((12, 12), np.nan)
+    phi = np.eye(12)
+    for k in range(i, j):
+        phi = phi @ chain.gain[k]
+    return phi @ chain.p[j]
+
+
+def deflection(chain: Chain, ent: dict, ext: dict) -> tuple[float, float]:
+    """Angle (deg) between the velocities at entry and exit and its std; near
+    zero (below three spreads) the std is the RMS of the perpendicular spread."""
+    a, b = ent["velocity"], ext["velocity"]
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    ua, ub = a / na, b / nb
+    c = float(np.clip(ua @ ub, -1.0, 1.0))
+    ang = float(np.arccos(c))
+    ki, kj = ent["k"], ext["k"]
+    cab = _cross_cov(chain, ki, kj)[VEL, VEL]
+    pa, pb = chain.p[ki][VEL, VEL], chain.p[kj][VEL, VEL]
+    if not np.all(np.isfinite(cab)):
+        cab = np.zeros((3, 3))          # no chain: independence (wider, positive correlation)
+    joint = np.block([[pa, cab], [cab.T, pb]])
+    s = np.sqrt(max(1.0 - c * c, 1e-300))
+    g = np.r_[-(ub - c * ua) / (na * s), -(ua - c * ub) / (nb * s)]
+    std = float(np.sqrt(max(g @ joint @ g, 0.0)))
+    # the relative direction's spread: Var(b/|b| - a/|a|) perpendicular to the flight
+    proj = np.eye(3) - np.outer(ua, ua)
+    jd = np.hstack([-proj / na, proj / nb])
+    rms = float(np.sqrt(max(np.trace(jd @ joint @ jd.T), 0.0)))
+    if ang < 3.0 * rms:
+        std = rms
+    return float(np.degrees(ang)), float(np.degrees(std))
+
+
+def penetration_depth(theta: np.ndarray, cov_theta: np.ndarray) -> tuple[float, float]:
+    """Depth (m) at which the law stops a projectile entering at ``v0``:
+    ``ln(1 + c2 v0^2 / c0) / (2 c2)`` (``v0^2 / (2 c0)`` for ``c2 = 0``), and
+    its delta-method std; NaN where ``c0 <= 0`` (the law never stops it)."""
+    v0, c0, c2 = theta
+
+    def depth(th: np.ndarray) -> float:
+        v, a, b = th
+        if not a > 0:
+            return np.nan
+        if abs(b) < 1e-12:
+            return v * v / (2 * a)
+        return float(np.log1p(b * v * v / a) / (2 * b))
+
+    d = depth(theta)
+    if not np.isfinite(d):
+        return np.nan, np.nan
+    g = np.empty(3)
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = 1e-6 * max(abs(theta[i]), 1e-3)
+        g[i] = (depth(theta + e) - depth(theta - e)) / (2 * e[i])
+    return d, float(np.sqrt(max(g @ cov_theta @ g, 0.0)))
+
+
+def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float
+             ) -> dict | None:
+    """Poncelet's law over the samples between the planes (module docstring).
+
+    Returns
+    -------
+    dict of the ``/mechanics`` attrs (CONTRACT.md additions) plus
+    ``samples``, ``chi2_dof``, ``stopped_inside``, ``penetration_depth`` and
+    ``penetration_depth_std``; None when the track does not cross the entry
+    plane or has fewer than 8 samples inside.
+    """
+    ent = _crossing(chain, acc, valid, entry_x)
+    if ent is None:
+        return None
+    ext = _crossing(chain, acc, valid, exit_x)
+    x = chain.x
+    sp = np.linalg.norm(x[:, VEL], axis=1)
+    inside = valid & chain.ok & (x[:, 0] > entry_x) & (x[:, 0] < exit_x) & (chain.time > ent["time"])
+    if ext is not None:
+        inside &= chain.time < ext["time"]
+    # a projectile coming to rest: keep the samples whose speed is determined
+    ssd = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", x[:, VEL] / np.maximum(sp, 1e-300)[:, None],
+                                       chain.p[:, VEL, VEL], x[:, VEL] / np.maximum(sp, 1e-300)[:, None]), 0.0))
+    inside &= sp > 5.0 * ssd
+    idx = np.flatnonzero(inside)
+    if idx.size:
+        idx = idx[: np.argmax(np.r_[np.diff(idx) > 1, True]) + 1]       # the first contiguous run
+    if idx.size < 8:
+        return None
+    m = idx.size
+    cv = lag_covariances(Chain(chain.time[idx[0]:idx[-1] + 1], x[idx[0]:idx[-1] + 1], chain.p[idx[0]:idx[-1] + 1],
+                               chain.gain[idx[0]:idx[-1]], chain.ok[idx[0]:idx[-1] + 1]), m - 1)
+    u = x[idx, VEL] / sp[idx, None]
+    cov = np.empty((m, m))
+    for lag in range(m):
+        c = np.einsum("ic,icd,id->i", u[: m - lag], cv[lag, : m - lag], u[lag:])
+        cov[np.arange(m - lag), np.arange(lag, m)] = c
+        cov[np.arange(lag, m), np.arange(m - lag)] = c
+    # start: a straight line through the decelerations, -a = c0 + c2 v^2
+    aa = -np.einsum("ic,ic->i", u, np.nan_to_num(acc[idx]))
+    design = np.c_[np.ones(m), sp[idx] ** 2]
+    c0s, c2s = np.linalg.lstsq(design, aa, rcond=None)[0]
+    if not np.isfinite(c2s):
+        c0s, c2s = 0.0, 0.0
+    theta, cth, chi2 = gls_fit(chain.time[idx], sp[idx], cov, ent["time"], np.array([ent["speed"], c0s, c2s]))
+    dof = max(m - 3, 1)
+    infl = max(1.0, chi2 / dof)
+    cth = cth * infl
+    sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
+    out = {"model": "poncelet", "c0": float(theta[1]), "c0_std": float(sd[1]), "c2": float(theta[2]),
+           "c2_std": float(sd[2]), "c0_c2_corr": float(cth[1, 2] / max(sd[1] * sd[2], 1e-300)),
+           "entry_speed": ent["speed"], "entry_speed_std": ent["speed_std"],
+           "entry_speed_fit": float(theta[0]), "entry_speed_fit_std": float(sd[0]),
+           "samples": int(m), "chi2_dof": float(chi2 / dof), "stopped_inside": int(ext is None)}
+    if ext is not None:
+        out.update({"exit_speed": ext["speed"], "exit_speed_std": ext["speed_std"]})
+        out["deflection"], out["deflection_std"] = deflection(chain, ent, ext)
+        out["penetration_depth"], out["penetration_depth_std"] = np.nan, np.nan
+    else:
+        out.update({"exit_speed": np.nan, "exit_speed_std": np.nan, "deflection": np.nan, "deflection_std": np.nan})
+        out["penetration_depth"], out["penetration_depth_std"] = penetration_depth(theta, cth)
+    return out
+
+
+def attach(track: Track, shot: Shot, chain: Chain) -> Track:
+    """Fill ``track.acceleration``, ``acceleration_std`` and (when the shot has
+    both target planes) ``track.mechanics``; the window rule is recorded in
+    ``track.info`` as ``auto_acceleration_window``."""
+    valid = track.valid
+    a, s, h = acceleration(chain, valid)
+    track.acceleration, track.acceleration_std = a, s
+    used = h[valid & (h > 0)]
+    track.info["auto_acceleration_window"] = (
+        f"ICI rule, half width {int(used.min()) if used.size else 0}-{int(used.max()) if used.size else 0} "
+        f"samples (median {int(np.median(used)) if used.size else 0})")
+    if shot.entry_x is not None and shot.exit_x is not None:
+        mech = drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
+        if mech is not None:
+            track.mechanics = mech
+    return track
