@@ -43,8 +43,8 @@ of flight), on the solution of the ODE from the entry crossing (parameters
 entry speed, c0, c2; the ODE is integrated by RK4).  The parameter
 covariance is ``(J^T C^-1 J)^-1``, scaled up by the fit's chi-square per
 degree of freedom where that exceeds one (written as ``chi2_dof``).  Entry
-and exit speed come from the track at the plane crossings (as the angles of
-the events), the deflection is the angle between the velocities there, and a
+and exit speed are those of the samples in the air next to the planes (the
+last before the entry, the first after the exit), the deflection is the angle between the velocities there, and a
 projectile that does not reach the exit plane gets the law's penetration
 depth ``ln(1 + c2 v_e^2 / c0) / (2 c2)`` with its delta-method standard
 deviation.
@@ -90,8 +90,7 @@ class Chain:
     ok: np.ndarray
 
 
-def rts_chain(run, times: np.ndarray, q_accel: float, q_dipole: float, x: np.ndarray,
-              p: np.ndarray) -> Chain:
+def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray) -> Chain:
     """The RTS smoother's chain: gains ``G_k = P_k F_k^T (P^-_{k+1})^-1``.
 
     Parameters
@@ -99,8 +98,6 @@ def rts_chain(run, times: np.ndarray, q_accel: float, q_dipole: float, x: np.nda
     run : magfilter.estimators.ukf.FilterRun
         The filter pass (posterior ``p`` and prior ``p_prior`` covariances).
     times : (N,) array, s
-    q_accel, q_dipole : float
-        The process noise the filter used.
     x, p : (N, 12), (N, 12, 12) arrays
         The smoothed means and covariances.
     """
@@ -406,29 +403,24 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
     return theta, cov_theta, float(sol.fun @ sol.fun)
 
 
-def _crossing(chain: Chain, acc: np.ndarray, valid: np.ndarray, plane: float) -> dict | None:
-    """Speed and velocity at the first crossing of ``x = plane`` with their
-    linearised variances (crossing-time uncertainty included for the speed)."""
+def _crossing(chain: Chain, valid: np.ndarray, plane: float, side: str) -> dict | None:
+    """The sample in the air next to the first crossing of ``x = plane``: the
+    last one before it (``side='before'``, the entry) or the first one after
+    it (``'after'``, the exit).  Outside the target the drag is negligible, so
+    its speed and velocity are those at the plane, with the variance of that
+    sample (no crossing-time term: the speed is constant in the air)."""
     x = chain.x
     idx = np.flatnonzero(valid[:-1] & valid[1:] & (x[:-1, 0] <= plane) & (x[1:, 0] > plane))
     if idx.size == 0:
         return None
-    k = int(idx[0])
+    k = int(idx[0]) + (1 if side == "after" else 0)
     v = x[k, VEL]
-    if not v[0] > 0:
-        return None
-    tau = (plane - x[k, 0]) / v[0]
-    a = np.nan_to_num(acc[k])
-    vs = v + a * tau
-    sp = float(np.linalg.norm(vs))
-    u = vs / sp
-    sdot = float(u @ a)
-    g = np.zeros(12)
-    g[VEL] = u
-    g[0] = -sdot / v[0]
-    var = float(g @ chain.p[k] @ g)
-    return {"k": k, "time": float(chain.time[k] + tau), "speed": sp, "speed_std": float(np.sqrt(max(var, 0.0))),
-            "velocity": vs}
+    sp = float(np.linalg.norm(v))
+    u = v / sp
+    var = float(u @ chain.p[k][VEL, VEL] @ u)
+    tau = (plane - x[int(idx[0]), 0]) / max(x[int(idx[0]), 3], 1e-300)
+    return {"k": k, "time": float(chain.time[int(idx[0])] + tau), "speed": sp,
+            "speed_std": float(np.sqrt(max(var, 0.0))), "velocity": v}
 
 
 def _cross_cov(chain: Chain, i: int, j: int) -> np.ndarray:
@@ -503,10 +495,10 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     ``penetration_depth_std``; None when the track does not cross the entry
     plane or has fewer than 8 samples inside.
     """
-    ent = _crossing(chain, acc, valid, entry_x)
+    ent = _crossing(chain, valid, entry_x, "before")
     if ent is None:
         return None
-    ext = _crossing(chain, acc, valid, exit_x)
+    ext = _crossing(chain, valid, exit_x, "after")
     x = chain.x
     sp = np.linalg.norm(x[:, VEL], axis=1)
     inside = valid & chain.ok & (x[:, 0] > entry_x) & (x[:, 0] < exit_x) & (chain.time > ent["time"])

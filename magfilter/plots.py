@@ -290,3 +290,54 @@ def plot_residuals(shot: Shot, tracks: list[Track], path: str | Path, clip: floa
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_deceleration(shot: Shot, tracks: list[Track], path: str | Path) -> Path | None:
+    """Deceleration ``-a_x`` against time around the target, +-2 sigma bands,
+    each track's fitted drag law ``c0 + c2 v^2`` (on its own speeds) dashed,
+    the truth (from the truth velocities) in black; None when no track has
+    an acceleration."""
+    have = [tr for tr in tracks if tr.acceleration is not None]
+    if not have:
+        return None
+    fig, ax = plt.subplots(1, 1, figsize=(9, 4.2), constrained_layout=True)
+    t = shot.time * 1e3
+    curves = []
+    for tr in have:
+        col = COLOURS.get(tr.method, None)
+        y = np.where(tr.valid, -tr.acceleration[:, 0], np.nan)
+        s = np.where(tr.valid, tr.acceleration_std[:, 0], np.nan)
+        line, = ax.plot(t, y, lw=0.9, color=col, label=tr.method)
+        curves.append((line, y, s))
+        m = tr.mechanics
+        if m:
+            sp = np.linalg.norm(tr.state[:, 3:6], axis=1)
+            t0 = tr.events.get("entry", {}).get("time", np.nan)
+            t1 = tr.events.get("exit", {}).get("time", np.inf)
+            law = np.where(tr.valid & (shot.time > t0) & (shot.time < t1),
+                           m["c0"] + m["c2"] * sp ** 2, np.nan) * tr.state[:, 3] / np.maximum(sp, 1e-300)
+            ax.plot(t, law, color=line.get_color(), ls="--", lw=0.8, label="_law")
+    if shot.truth is not None:
+        ax.plot(t, -np.gradient(shot.truth[:, 3], shot.time), color="black", ls="--", lw=0.8, label="truth")
+    times = [tr.events[e]["time"] * 1e3 for tr in have for e in ("entry", "exit") if e in tr.events]
+    if times:
+        span = max(max(times) - min(times), 0.2)
+        window = (min(times) - 0.3 * span, max(times) + 0.3 * span)
+    else:
+        window = active_window(shot)
+    ax.set_xlim(*window)
+    lim = _window_limits(t, [c[1] for c in curves], window)
+    if lim:
+        ax.set_ylim(*lim)
+    _bands(ax, t, curves, window)
+    _events(ax, have)
+    _mark_planes(ax, shot, have)
+    ax.set_xlabel("time (ms)")
+    ax.set_ylabel("deceleration -a_x (m/s^2)")
+    ax.grid(alpha=0.3)
+    _label_lines(ax)
+    ax.set_title(f"{shot.source}: deceleration, bands +-2 sigma, fitted drag law dashed")
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

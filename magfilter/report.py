@@ -92,11 +92,51 @@ def describe_track(track: Track) -> str:
     for k, v in track.info.items():
         if np.ndim(v) == 0:
             lines.append(f"  {k:<12} {v}")
+    lines += describe_mechanics(track)
     for ev, a in track.events.items():
         lines.append(f"  {ev} at t = {a['time'] * 1e3:.4f} ms")
         for nm in ANGLE_NAMES:
             lines.append(f"    {nm:<16} {a[nm]:8.3f} +- {1.96 * a[nm + '_std']:.3f} deg (95 %)")
     return "\n".join(lines)
+
+
+MECHANICS_ROWS = (("c0", "c0", "m/s^2"), ("c2", "c2", "1/m"), ("entry_speed", "entry speed", "m/s"),
+                  ("exit_speed", "exit speed", "m/s"), ("deflection", "deflection", "deg"),
+                  ("penetration_depth", "penetration depth", "m"))
+
+
+def describe_mechanics(track: Track) -> list[str]:
+    """Lines of the track's acceleration and drag law (95 % intervals)."""
+    lines = []
+    if track.acceleration is not None and track.valid.any():
+        s = track.acceleration_std[track.valid]
+        lines.append(f"  acceleration std median {np.nanmedian(s):.4g} m/s^2 per component "
+                     f"(peak |a| {np.nanmax(np.abs(track.acceleration[track.valid])):.4g} m/s^2)")
+    m = track.mechanics
+    if m:
+        lines.append(f"  drag law     dv/dt = -(c0 + c2 v^2) over {m.get('samples', '?')} samples inside "
+                     f"(chi2/dof {m.get('chi2_dof', np.nan):.3g}), c0-c2 correlation {m['c0_c2_corr']:+.3f}")
+        for key, name, unit in MECHANICS_ROWS:
+            if key in m and np.isfinite(m[key]):
+                lines.append(f"    {name:<18} {m[key]:12.5g} +- {1.96 * m[key + '_std']:.3g} {unit} (95 %)")
+        if m.get("stopped_inside"):
+            lines.append("    stopped inside the target (no exit crossing): depth from the law")
+    return lines
+
+
+def mechanics_table(shot: Shot, tracks: list[Track]) -> list[dict]:
+    """Rows of the drag-law table: quantity, unit, truth (scenario attrs,
+    ``truth_c0`` / ``truth_c2``, when known) and per method ``(value, half-width of the 95 % interval)``."""
+    truth = {k: float(shot.attrs[f"truth_{k}"]) for k in ("c0", "c2") if f"truth_{k}" in shot.attrs}
+    rows = []
+    for key, name, unit in MECHANICS_ROWS:
+        row = {"quantity": name, "unit": unit, "truth": truth.get(key)}
+        for tr in tracks:
+            m = tr.mechanics
+            row[tr.method] = (m[key], 1.96 * m[key + "_std"]) if m and key in m and np.isfinite(m[key]) else None
+        if any(row[tr.method] is not None for tr in tracks):
+            rows.append(row)
+    return rows
 
 
 def event_table(shot: Shot, tracks: list[Track]) -> list[dict]:
@@ -144,7 +184,7 @@ def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
     import html
 
     from .io import atomic_text
-    from .plots import plot_angles, plot_positions, plot_residuals, plot_tracks
+    from .plots import plot_angles, plot_deceleration, plot_positions, plot_residuals, plot_tracks
 
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -156,6 +196,9 @@ def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
                ("Attitude", plot_angles(shot, tracks, out / "angles.png"))]
     if shot.truth is not None:
         figures.append(("Position error against the truth", plot_tracks(shot, tracks, out / "errors.png")))
+    decel = plot_deceleration(shot, tracks, out / "deceleration.png")
+    if decel is not None:
+        figures.append(("Deceleration and the fitted drag law", decel))
     figures.append(("Voltage residuals per coil", plot_residuals(shot, tracks, out / "residuals.png")))
     methods = [tr.method for tr in tracks]
     rows = event_table(shot, tracks)
@@ -178,6 +221,19 @@ def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
         parts += ["<h2>Entry and exit (95 % intervals)</h2>", f"<table>{head}{''.join(body)}</table>"]
     else:
         parts.append("<p>No target planes crossed (the shot has no entry_x / exit_x, or no track crosses them).</p>")
+    mrows = mechanics_table(shot, tracks)
+    if mrows:
+        mm = [tr.method for tr in tracks if tr.mechanics]
+        has_truth = any(r["truth"] is not None for r in mrows)
+        head = "<tr><th>quantity</th>" + ("<th>truth</th>" if has_truth else "") + "".join(
+            f"<th>{html.escape(m)}</th>" for m in mm) + "</tr>"
+        body = "".join(
+            "<tr><td>" + html.escape(f"{r['quantity']} ({r['unit']})") + "</td>"
+            + ((f"<td>{r['truth']:.5g}</td>" if r["truth"] is not None else "<td>-</td>") if has_truth else "")
+            + "".join("<td>-</td>" if r.get(m) is None else f"<td>{r[m][0]:.5g} &plusmn; {r[m][1]:.3g}</td>"
+                      for m in mm) + "</tr>" for r in mrows)
+        parts += ["<h2>Drag law inside the target: dv/dt = -(c0 + c2 v&sup2;) (95 % intervals)</h2>",
+                  f"<table>{head}{body}</table>"]
     for title, path in figures:
         data = base64.b64encode(Path(path).read_bytes()).decode()
         parts += [f"<h2>{html.escape(title)}</h2>", f'<img alt="{html.escape(title)}" src="data:image/png;base64,{data}">']

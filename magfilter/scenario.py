@@ -313,6 +313,8 @@ def simulate(sc: Scenario, coils: CoilArray | None = None, noise: float | None =
     rng = np.random.default_rng(seed)
     volt = clean + std * rng.standard_normal(clean.shape) if std > 0 else clean
     attrs = {"scenario": sc.name, "layout": Path(sc.layout).stem, "noise": noise, "seed": seed}
+    if sc.entry_x is not None:
+        attrs.update({"truth_c0": sc.c0, "truth_c2": sc.drag})     # the drag law inside the target
     return Shot(t, volt, coils, sc.nose_sign, sc.entry_x, sc.exit_x,
                 np.full(len(coils), std) if std > 0 else None, truth, source=sc.name, attrs=attrs)
 

@@ -558,7 +558,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
     if method == "rts":
         from ..mechanics import attach, rts_chain
 
-        attach(tr, shot, rts_chain(run, shot.time, qa, qd, tr.state, tr.covariance))
+        attach(tr, shot, rts_chain(run, shot.time, tr.state, tr.covariance))
     return tr
 
 

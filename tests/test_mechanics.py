@@ -1,0 +1,277 @@
+"""Penetration mechanics: the joint posterior of the smoothers, acceleration
+with its std, and the Poncelet fit, against independent references."""
+
+from __future__ import annotations
+
+import warnings
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from magfilter import mechanics as mech
+from magfilter.models import process_noise, transition
+
+
+def _linear_problem(n: int = 14, seed: int = 0):
+    """A linear-Gaussian 12-state problem: prior, the models' F and Q, and
+    noisy linear measurements of the positions and moments."""
+    rng = np.random.default_rng(seed)
+    times = np.cumsum(np.r_[0.0, rng.uniform(0.8, 1.2, n - 1)]) * 0.01
+    h = np.zeros((6, 12))
+    h[:3, :3] = np.eye(3)
+    h[3:, 6:9] = np.eye(3)
+    r = np.diag(rng.uniform(0.5, 2.0, 6)) * 1e-4
+    x0, p0 = np.zeros(12), np.eye(12) * 0.1
+    qa, qd = 3.0, 2.0
+    z = rng.standard_normal((n, 6)) * 0.01
+    return times, h, r, x0, p0, qa, qd, z
+
+
+def _kalman(times, h, r, x0, p0, qa, qd, z):
+    """Textbook linear Kalman filter + RTS smoother (the reference path)."""
+    n = times.size
+    xs, ps, xp, pp = (np.zeros((n, 12)), np.zeros((n, 12, 12)), np.zeros((n, 12)), np.zeros((n, 12, 12)))
+    x, p = x0.copy(), p0.copy()
+    for k in range(n):
+        if k:
+            f = transition(times[k] - times[k - 1])
+            x, p = f @ x, f @ p @ f.T + process_noise(times[k] - times[k - 1], qa, qd)
+        xp[k], pp[k] = x, p
+        s = h @ p @ h.T + r
+        kg = p @ h.T @ np.linalg.inv(s)
+        x = x + kg @ (z[k] - h @ x)
+        p = (np.eye(12) - kg @ h) @ p
+        xs[k], ps[k] = x, 0.5 * (p + p.T)
+    run = SimpleNamespace(x=xs, p=ps, x_prior=xp, p_prior=pp, k0=0)
+    from magfilter.estimators.ukf import rts_smooth
+
+    sx, sp = rts_smooth(run, times, qa, qd)
+    return run, sx, sp
+
+
+def _dense_posterior(times, h, r, x0, p0, qa, qd, z):
+    """The joint posterior of all samples by one dense information matrix:
+    the independent reference for every cross-covariance."""
+    n = times.size
+    info = np.zeros((12 * n, 12 * n))
+    vec = np.zeros(12 * n)
+    blk = lambda k: slice(12 * k, 12 * k + 12)  # noqa: E731
+    pi = np.linalg.inv(p0)
+    info[blk(0), blk(0)] += pi
+    vec[blk(0)] += pi @ x0
+    ri = np.linalg.inv(r)
+    for k in range(n):
+        info[blk(k), blk(k)] += h.T @ ri @ h
+        vec[blk(k)] += h.T @ ri @ z[k]
+        if k:
+            f = transition(times[k] - times[k - 1])
+            qi = np.linalg.inv(process_noise(times[k] - times[k - 1], qa, qd))
+            a = np.hstack([-f, np.eye(12)])
+            idx = np.r_[np.arange(12 * (k - 1), 12 * k), np.arange(12 * k, 12 * k + 12)]
+            info[np.ix_(idx, idx)] += a.T @ qi @ a
+    cov = np.linalg.inv(info)
+    return cov @ vec, cov, info
+
+
+def test_rts_chain_cross_covariances_equal_the_dense_posterior():
+    prob = _linear_problem()
+    run, sx, sp = _kalman(*prob)
+    mean, cov, _ = _dense_posterior(*prob)
+    n = prob[0].size
+    np.testing.assert_allclose(sx.ravel(), mean, atol=1e-9)
+    chain = mech.rts_chain(run, prob[0], sx, sp)
+    cv = mech.lag_covariances(chain, n - 1, slice(0, 12))
+    for lag in (0, 1, 3, n - 1):
+        for i in range(0, n - lag, 3):
+            ref = cov[12 * i:12 * i + 12, 12 * (i + lag):12 * (i + lag) + 12]
+            np.testing.assert_allclose(cv[lag, i], ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+
+
+def test_information_chain_equals_the_dense_inverse():
+    prob = _linear_problem(seed=3)
+    _, cov, info = _dense_posterior(*prob)
+    n = prob[0].size
+    diag = np.stack([info[12 * k:12 * k + 12, 12 * k:12 * k + 12] for k in range(n)])
+    off = np.stack([info[12 * k:12 * k + 12, 12 * k + 12:12 * k + 24] for k in range(n - 1)])
+    p, gain = mech.information_chain(diag, off)
+    chain = mech.Chain(prob[0], np.zeros((n, 12)), p, gain, np.ones(n, bool))
+    cv = mech.lag_covariances(chain, n - 1, slice(0, 12))
+    for lag in (0, 1, 5):
+        for i in range(0, n - lag, 4):
+            ref = cov[12 * i:12 * i + 12, 12 * (i + lag):12 * (i + lag) + 12]
+            np.testing.assert_allclose(cv[lag, i], ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+
+
+def test_windowed_acceleration_variance_is_the_quadratic_form_of_the_joint():
+    prob = _linear_problem(n=16, seed=5)
+    run, sx, sp = _kalman(*prob)
+    _, cov, _ = _dense_posterior(*prob)
+    chain = mech.rts_chain(run, prob[0], sx, sp)
+    hw = 3
+    a, s = mech.windowed_acceleration(chain, hw)
+    w, _ = mech._slope_weights(prob[0], hw)
+    for k in (3, 7, 12):
+        idx = np.arange(k - hw, k + hw + 1)
+        for c in range(3):
+            rows = 12 * idx + 3 + c
+            sub = cov[np.ix_(rows, rows)]
+            assert s[k, c] == pytest.approx(np.sqrt(w[k] @ sub @ w[k]), rel=1e-6)
+            assert a[k, c] == pytest.approx(w[k] @ sx[idx, 3 + c], rel=1e-9, abs=1e-12)
+    assert np.all(np.isnan(a[:hw])) and np.all(np.isnan(a[-hw:]))
+
+
+def test_poncelet_speed_matches_the_closed_form():
+    v0, c0, c2 = 760.0, 3e4, 0.47
+    t = np.linspace(0.0, 2e-3, 201)
+    a, w = np.sqrt(c0 / c2), np.sqrt(c0 * c2)
+    ref = a * np.tan(np.arctan(v0 / a) - w * t)
+    np.testing.assert_allclose(mech.poncelet_speed(t, 0.0, v0, c0, c2), ref, rtol=1e-9)
+    np.testing.assert_allclose(mech.poncelet_speed(t, 0.0, v0, 0.0, c2), v0 / (1 + c2 * v0 * t), rtol=1e-9)
+    # stops and stays at rest
+    ts = np.linspace(0.0, 0.01, 101)
+    vs = mech.poncelet_speed(ts, 0.0, 500.0, 1e5, 0.6)
+    assert vs[-1] == 0.0 and np.all(np.diff(vs) <= 0)
+
+
+def test_penetration_depth_and_its_delta_method():
+    th = np.array([500.0, 1e5, 0.6])
+    d, sd = mech.penetration_depth(th, np.diag([1.0, 1e6, 1e-4]))
+    assert d == pytest.approx(np.log(2.5) / 1.2, rel=1e-12)
+    # the same depth by integrating the law: distance travelled until rest
+    t = np.linspace(0.0, 0.005, 50001)
+    v = mech.poncelet_speed(t, 0.0, *th, substeps=1)
+    assert np.trapezoid(v, t) == pytest.approx(d, rel=1e-5)
+    # delta method against a Monte Carlo of the parameters
+    rng = np.random.default_rng(1)
+    draws = rng.multivariate_normal(th, np.diag([1.0, 1e6, 1e-4]), 4000)
+    mc = [mech.penetration_depth(x, np.eye(3))[0] for x in draws]
+    assert sd == pytest.approx(np.std(mc), rel=0.08)
+
+
+def _ar_chain(t: np.ndarray, x: np.ndarray, sigma_v: float, rho: float) -> mech.Chain:
+    """A stationary chain: every marginal sigma^2 I (velocities sigma_v), J = rho I."""
+    n = t.size
+    sig = np.r_[[1e-4] * 3, [sigma_v] * 3, [1e-3] * 6]
+    p = np.broadcast_to(np.diag(sig ** 2), (n, 12, 12)).copy()
+    gain = np.broadcast_to(rho * np.eye(12), (n - 1, 12, 12)).copy()
+    return mech.Chain(t, x, p, gain, np.ones(n, bool))
+
+
+def _law_track(c0: float, c2: float, v0: float = 760.0, entry: float = -0.45, exit_: float = 0.45,
+               dt: float = 1e-5, n: int = 320):
+    """A noise-free straight-line trajectory with the law between the planes."""
+    t = np.arange(n) * dt
+    t_in = 40 * dt + 0.3 * dt
+    x = np.zeros((n, 12))
+    sp = np.full(n, v0)
+    after = t > t_in
+    sp[after] = mech.poncelet_speed(t[after], t_in, v0, c0, c2, substeps=16)
+    # position: entry at t_in, then the integral of the speed (fine trapezoid)
+    tf = np.linspace(t_in, t[-1], 40 * n)
+    vf = mech.poncelet_speed(tf, t_in, v0, c0, c2, substeps=2)
+    dist = np.r_[0.0, np.cumsum(0.5 * (vf[1:] + vf[:-1]) * np.diff(tf))]
+    pos = np.where(after, entry + np.interp(t, tf, dist), entry - v0 * (t_in - t))
+    inside = pos < exit_
+    t_out = np.interp(exit_, entry + dist, tf)
+    v_out = float(mech.poncelet_speed(np.array([t_out]), t_in, v0, c0, c2, 64)[0])
+    out = ~inside
+    sp[out] = v_out
+    pos[out] = exit_ + v_out * (t[out] - t_out)
+    x[:, 0], x[:, 3] = pos, sp
+    x[:, 6] = 1.0
+    return t, x
+
+
+def test_noise_free_trajectory_recovers_c0_and_c2():
+    c0, c2 = 3e4, 0.47
+    t, x = _law_track(c0, c2)
+    chain = _ar_chain(t, x, 1.0, 0.9)
+    valid = np.ones(t.size, bool)
+    a, s, _ = mech.acceleration(chain, valid)
+    m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    assert m["model"] == "poncelet" and m["stopped_inside"] == 0
+    assert m["c2"] == pytest.approx(c2, rel=1e-4)
+    assert m["c0"] == pytest.approx(c0, rel=2e-3)
+    assert m["entry_speed"] == pytest.approx(760.0, rel=1e-4)
+    assert m["deflection"] == pytest.approx(0.0, abs=1e-9)
+    assert -1 < m["c0_c2_corr"] < 0
+
+
+def test_noise_free_stop_gives_the_law_depth():
+    c0, c2 = 1e5, 0.6
+    t, x = _law_track(c0, c2, v0=500.0, exit_=0.95, n=500)
+    chain = _ar_chain(t, x, 0.2, 0.9)
+    valid = np.ones(t.size, bool)
+    a, _, _ = mech.acceleration(chain, valid)
+    m = mech.drag_law(chain, a, valid, -0.45, 0.95)
+    assert m["stopped_inside"] == 1 and np.isnan(m["exit_speed"])
+    assert m["c2"] == pytest.approx(c2, rel=1e-3)
+    assert m["penetration_depth"] == pytest.approx(np.log(2.5) / 1.2, rel=1e-3)
+
+
+def test_gls_equals_the_linearised_closed_form_and_its_covariance():
+    """Speeds from the law plus correlated Gaussian noise: the fit is the GLS
+    solution (J^T C^-1 J)^-1 J^T C^-1 e of the linearised problem, with J by
+    finite differences of the law, and the spread over draws is its covariance."""
+    rng = np.random.default_rng(2)
+    t = np.arange(60) * 2e-5
+    th = np.array([760.0, 3e4, 0.47])
+    s0 = mech.poncelet_speed(t, 0.0, *th)
+    lag = np.abs(np.subtract.outer(np.arange(60), np.arange(60)))
+    cov = 0.05 ** 2 * 0.9 ** lag       # small: the linearisation is then exact to 1 %
+    jac = np.empty((60, 3))
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = 1e-5 * th[i]
+        jac[:, i] = (mech.poncelet_speed(t, 0.0, *(th + e)) - mech.poncelet_speed(t, 0.0, *(th - e))) / (2 * e[i])
+    ci = np.linalg.inv(cov)
+    ref_cov = np.linalg.inv(jac.T @ ci @ jac)
+    est = []
+    for _ in range(60):
+        eps = rng.multivariate_normal(np.zeros(60), cov)
+        got, gcov, chi2 = mech.gls_fit(t, s0 + eps, cov, 0.0, th * 1.02)
+        lin = th + ref_cov @ jac.T @ ci @ eps
+        assert np.all(np.abs(got - lin) <= 0.02 * np.sqrt(np.diag(ref_cov))), (got, lin)
+        # the fit's Jacobian is taken at its estimate, the reference's at the truth
+        np.testing.assert_allclose(gcov, ref_cov, rtol=1e-2)
+        est.append(got)
+    z = (np.array(est) - th) / np.sqrt(np.diag(ref_cov))
+    assert np.all(np.abs(z.mean(axis=0)) < 0.5) and np.all(np.abs(z.std(axis=0) - 1) < 0.3)
+
+
+def test_rts_track_writes_mechanics_that_read_back(tmp_path, request):
+    from magfilter.estimators import run_method
+    from magfilter.io import read_track, write_track
+    from magfilter.report import describe_track
+    from magfilter.scenario import load_scenario, simulate
+
+    sc = load_scenario("sand_poncelet")
+    shot = simulate(sc, noise=0.001, seed=11)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(shot, "rts", None, progress=False)
+    ok = tr.valid
+    assert np.all(np.isfinite(tr.acceleration[ok])) and np.all(tr.acceleration_std[ok] >= 0)
+    m = tr.mechanics
+    for key in ("c0", "c0_std", "c2", "c2_std", "c0_c2_corr", "entry_speed", "entry_speed_std",
+                "exit_speed", "exit_speed_std", "deflection", "deflection_std"):
+        assert np.isfinite(m[key]), key
+    assert abs(m["c2"] - 0.47) < 4 * m["c2_std"]
+    assert abs(m["entry_speed"] - 760.0) < 4 * m["entry_speed_std"]
+    from conftest import CHECKER
+
+    checker = request.getfixturevalue("checker") if CHECKER.exists() else None
+    path = tmp_path / "t.h5"
+    write_track(tr, path)
+    back = read_track(path)
+    np.testing.assert_array_equal(back.acceleration, tr.acceleration)
+    assert back.mechanics["c2"] == m["c2"] and back.mechanics["model"] == "poncelet"
+    text = describe_track(back)
+    assert "drag law" in text and "c2" in text
+    from magfilter.io import write_shot
+
+    write_shot(shot, tmp_path / "s.h5")
+    if checker is not None:
+        out = checker(tmp_path / "s.h5", path)
+        assert out.returncode == 0, out.stdout + out.stderr
