@@ -225,21 +225,51 @@ def lag_covariances(chain: Chain, max_lag: int, sl: slice = VEL) -> np.ndarray:
     return out
 
 
-def _slope_weights(t: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares slope weights over ``k-h .. k+h`` for every k: (N, 2h+1),
-    and which samples have the whole window."""
+def _segments(valid: np.ndarray, x: np.ndarray, planes: tuple = ()) -> np.ndarray:
+    """(N,) labels: runs of valid samples, split where the track crosses a
+    target plane (the acceleration jumps there); -1 where not valid."""
+    lab = np.zeros(valid.size, int)
+    for plane in planes:
+        if plane is not None:
+            lab += np.nan_to_num(x[:, 0], nan=-np.inf) > plane
+    run = np.cumsum(np.r_[True, (lab[1:] != lab[:-1]) | (valid[1:] != valid[:-1])])
+    return np.where(valid, run, -1)
+
+
+def _slope_weights(t: np.ndarray, h: int, seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weights of the derivative at ``t_k`` of a local quadratic through the
+    samples of ``k-h .. k+h`` in k's segment (the least-squares slope where
+    the window is symmetric).
+
+    Returns
+    -------
+    w : (N, 2h+1) array, 1/s, weights on samples ``lo_k .. lo_k + 2h``
+    lo : (N,) int array, the windows' first samples
+    ok : (N,) bool array, where a window of at least 4 samples exists
+    """
     n = t.size
-    idx = np.arange(n)[:, None] + np.arange(-h, h + 1)[None]
-    full = (idx[:, 0] >= 0) & (idx[:, -1] < n)
-    tt = t[np.clip(idx, 0, n - 1)]
-    d = tt - tt.mean(axis=1, keepdims=True)
-    w = d / np.maximum(np.sum(d * d, axis=1, keepdims=True), 1e-300)
-    return w, full
+    k = np.arange(n)
+    starts = np.r_[0, np.flatnonzero(seg[1:] != seg[:-1]) + 1]
+    first = np.repeat(starts, np.diff(np.r_[starts, n]))
+    last = np.repeat(np.r_[starts[1:] - 1, n - 1], np.diff(np.r_[starts, n]))
+    lo = np.maximum(k - h, first)
+    hi = np.minimum(k + h, last)
+    idx = lo[:, None] + np.arange(2 * h + 1)[None]
+    inwin = idx <= hi[:, None]
+    tau = (t[np.clip(idx, 0, n - 1)] - t[:, None]) / max(h * float(np.median(np.diff(t))), 1e-300)
+    xm = np.stack([np.ones_like(tau), tau, tau * tau], axis=2) * inwin[:, :, None]
+    ok = (hi - lo + 1 >= 4) & (seg >= 0)
+    xtx = np.einsum("nwi,nwj->nij", xm, xm) + np.where(ok, 0.0, 1.0)[:, None, None] * np.eye(3)
+    coef = np.linalg.solve(xtx, np.swapaxes(xm, 1, 2))          # (N, 3, W)
+    w = coef[:, 1, :] / max(h * float(np.median(np.diff(t))), 1e-300)
+    return np.where(ok[:, None], w, 0.0), lo, ok
 
 
 def windowed_acceleration(chain: Chain, h: int, cv: np.ndarray | None = None,
-                          valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Acceleration (slope of the velocity over ``k-h .. k+h``) and its std.
+                          valid: np.ndarray | None = None, seg: np.ndarray | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Acceleration (derivative of a local quadratic through the velocities
+    of ``k-h .. k+h``, kept inside k's segment) and its std.
 
     Parameters
     ----------
@@ -250,30 +280,35 @@ def windowed_acceleration(chain: Chain, h: int, cv: np.ndarray | None = None,
         :func:`lag_covariances` up to lag ``2h`` (computed when omitted).
     valid : (N,) bool array, optional
         Samples whose velocity may be used (default: finite means).
+    seg : (N,) int array, optional
+        Segment labels (:func:`_segments`); windows never cross a label
+        change (default: the runs of valid samples).
 
     Returns
     -------
-    a, a_std : (N, 3) arrays, m/s^2; NaN where the window leaves the valid
-    samples.  The std is exact where the chain covers the window and the
+    a, a_std : (N, 3) arrays, m/s^2; NaN where no window of 4 samples fits.
+    The std is exact where the chain covers the window and the
     Cauchy-Schwarz bound elsewhere.
     """
     n = chain.time.shape[0]
     v = chain.x[:, VEL]
     valid = np.all(np.isfinite(chain.x), axis=1) if valid is None else valid
+    seg = _segments(valid, chain.x) if seg is None else seg
     cv = lag_covariances(chain, 2 * h) if cv is None else cv
-    w, full = _slope_weights(chain.time, h)
-    idx = np.clip(np.arange(n)[:, None] + np.arange(-h, h + 1)[None], 0, n - 1)
-    ok = full & np.all(valid[idx], axis=1)
+    w, lo, ok = _slope_weights(chain.time, h, seg)
+    idx = np.clip(lo[:, None] + np.arange(2 * h + 1)[None], 0, n - 1)
     a = np.einsum("nj,njc->nc", w, np.nan_to_num(v[idx]))
     var = np.zeros((n, 3))
     exact = np.ones(n, bool)
     for i in range(2 * h + 1):
         for j in range(i, 2 * h + 1):
-            c = cv[j - i][idx[:, i]]
-            cc = np.einsum("ncc->nc", c)
+            use = (w[:, i] != 0) & (w[:, j] != 0)
+            if not use.any():
+                continue
+            cc = np.einsum("ncc->nc", cv[j - i][idx[:, i]])
+            exact &= ~use | np.all(np.isfinite(cc), axis=1)
             term = w[:, i, None] * w[:, j, None] * cc
-            exact &= np.all(np.isfinite(cc), axis=1)
-            var += np.nan_to_num(term) * (1.0 if i == j else 2.0)
+            var += np.where(use[:, None], np.nan_to_num(term), 0.0) * (1.0 if i == j else 2.0)
     sig = np.sqrt(np.maximum(np.einsum("ncc->nc", chain.p[:, VEL, VEL]), 0.0))
     bound = np.einsum("nj,njc->nc", np.abs(w), np.nan_to_num(sig[idx]))
     std = np.where(exact[:, None], np.sqrt(np.maximum(var, 0.0)), bound)
@@ -282,7 +317,7 @@ def windowed_acceleration(chain: Chain, h: int, cv: np.ndarray | None = None,
     return a, std
 
 
-def acceleration(chain: Chain, valid: np.ndarray, grid: tuple = H_GRID,
+def acceleration(chain: Chain, valid: np.ndarray, planes: tuple = (), grid: tuple = H_GRID,
                  gamma: float = ICI_GAMMA) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Acceleration with its std at every valid sample, the window chosen per
     sample by the intersection-of-confidence-intervals rule (module docstring).
@@ -294,6 +329,7 @@ def acceleration(chain: Chain, valid: np.ndarray, grid: tuple = H_GRID,
     """
     n = chain.time.shape[0]
     cv = lag_covariances(chain, 2 * max(grid))
+    seg = _segments(valid, chain.x, planes)
     lo = np.full((n, 3), -np.inf)
     hi = np.full((n, 3), np.inf)
     a_out = np.full((n, 3), np.nan)
@@ -301,7 +337,7 @@ def acceleration(chain: Chain, valid: np.ndarray, grid: tuple = H_GRID,
     h_out = np.zeros(n, int)
     alive = np.ones(n, bool)
     for h in grid:
-        a, s = windowed_acceleration(chain, h, cv, valid)
+        a, s = windowed_acceleration(chain, h, cv, valid, seg)
         have = np.all(np.isfinite(a), axis=1) & np.all(np.isfinite(s), axis=1)
         lo2 = np.maximum(lo, a - gamma * s)
         hi2 = np.minimum(hi, a + gamma * s)
@@ -553,7 +589,7 @@ def attach(track: Track, shot: Shot, chain: Chain) -> Track:
     both target planes) ``track.mechanics``; the window rule is recorded in
     ``track.info`` as ``auto_acceleration_window``."""
     valid = track.valid
-    a, s, h = acceleration(chain, valid)
+    a, s, h = acceleration(chain, valid, (shot.entry_x, shot.exit_x))
     track.acceleration, track.acceleration_std = a, s
     used = h[valid & (h > 0)]
     track.info["auto_acceleration_window"] = (

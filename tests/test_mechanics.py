@@ -110,15 +110,36 @@ def test_windowed_acceleration_variance_is_the_quadratic_form_of_the_joint():
     chain = mech.rts_chain(run, prob[0], sx, sp)
     hw = 3
     a, s = mech.windowed_acceleration(chain, hw)
-    w, _ = mech._slope_weights(prob[0], hw)
-    for k in (3, 7, 12):
-        idx = np.arange(k - hw, k + hw + 1)
+    t = prob[0]
+    for k in (0, 1, 7, 12, 15):
+        idx = np.arange(max(k - hw, 0), min(k + hw, t.size - 1) + 1)
+        # reference weights: the derivative at t_k of numpy's quadratic fit, one unit vector at a time
+        w = np.array([np.polyval(np.polyder(np.polyfit(t[idx] - t[k], np.eye(idx.size)[j], 2)), 0.0)
+                      for j in range(idx.size)])
         for c in range(3):
             rows = 12 * idx + 3 + c
             sub = cov[np.ix_(rows, rows)]
-            assert s[k, c] == pytest.approx(np.sqrt(w[k] @ sub @ w[k]), rel=1e-6)
-            assert a[k, c] == pytest.approx(w[k] @ sx[idx, 3 + c], rel=1e-9, abs=1e-12)
-    assert np.all(np.isnan(a[:hw])) and np.all(np.isnan(a[-hw:]))
+            assert s[k, c] == pytest.approx(np.sqrt(w @ sub @ w), rel=1e-6)
+            assert a[k, c] == pytest.approx(w @ sx[idx, 3 + c], rel=1e-7, abs=1e-9)
+
+
+def test_acceleration_windows_stop_at_the_target_planes():
+    """A velocity that drops linearly between two planes: windows that do
+    not cross a plane see a straight line, so the estimate is exact up to
+    the planes, on both sides."""
+    n = 80
+    t = np.arange(n) * 1e-5
+    x = np.zeros((n, 12))
+    v = np.where(t < 30e-5, 700.0, 700.0 - 2e5 * (t - 30e-5))
+    v = np.where(t > 60e-5, v[60], v)
+    x[:, 3], x[:, 6] = v, 1.0
+    x[:, 0] = np.where(np.arange(n) < 30, -1.0, np.where(np.arange(n) <= 60, 0.0, 1.0))
+    chain = _ar_chain(t, x, 1.0, 0.9)
+    a, s, h = mech.acceleration(chain, np.ones(n, bool), (-0.5, 0.5))
+    np.testing.assert_allclose(a[30:61, 0], -2e5, rtol=1e-9)
+    np.testing.assert_allclose(a[:30, 0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(a[61:, 0], 0.0, atol=1e-6)
+    assert np.all(s[:, 0] > 0)
 
 
 def test_poncelet_speed_matches_the_closed_form():

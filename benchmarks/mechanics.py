@@ -1,0 +1,210 @@
+"""Monte Carlo check of the penetration mechanics (issue 14).
+
+Shots of the scenarios with known drag laws (``sand_poncelet``: c0 = 3e4 m/s^2,
+c2 = 0.47 1/m through a 0.9 m bed; ``sand_stop``: stops inside a 1.4 m bed)
+on the eight and ten sensor layouts at 0.1 % and 1 % noise, over noise
+seeds, tracked by ``rts`` and ``graph``.  For each: the error of c0 and c2,
+of the entry and exit speed and of the penetration depth, whether the 95 %
+intervals cover the truth, and the acceleration's RMSE inside the target
+against the mean deceleration, with the coverage of its 95 % bands.  A
+second table compares ways of differentiating the RTS track (fixed windows
+against the per-sample ICI rule the tracks use).
+
+Usage::
+
+    python benchmarks/mechanics.py [--seeds 20] [--out benchmarks/results/mechanics.md]
+
+Prints markdown; the per-shot rows go beside the table as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from magfilter import mechanics as mech
+from magfilter.estimators import run_method
+from magfilter.estimators import ukf as ukf_mod
+from magfilter.estimators.common import load_config
+from magfilter.layouts import load_layout
+from magfilter.scenario import load_scenario, simulate
+
+EDGE = 10
+"""Samples next to the planes left out of the 'interior' acceleration RMSE."""
+
+
+def truth_mechanics(sc, shot) -> dict:
+    """The law's truth: acceleration (N, 3), inside mask, entry/exit speed, depth."""
+    x = shot.truth
+    s = np.linalg.norm(x[:, 3:6], axis=1)
+    e = x[:, 3:6] / np.maximum(s, 1e-300)[:, None]
+    inside = (x[:, 0] > sc.entry_x) & (x[:, 0] < sc.exit_x) & (s > 0)
+    acc = np.where(inside[:, None], -(sc.c0 + sc.drag * s[:, None] ** 2) * e, 0.0)
+    after = np.flatnonzero(x[:, 0] > sc.exit_x)
+    exit_speed = float(s[after[0]]) if after.size else np.nan
+    v0 = float(np.linalg.norm(sc.velocity))
+    depth = mech.penetration_depth(np.array([v0, sc.c0, sc.drag]), np.zeros((3, 3)))[0] if np.isnan(exit_speed) \
+        else np.nan
+    return {"acc": acc, "inside": inside, "entry_speed": v0, "exit_speed": exit_speed, "c0": sc.c0,
+            "c2": sc.drag, "penetration_depth": depth}
+
+
+def accel_metrics(a: np.ndarray, sd: np.ndarray, truth: dict, valid: np.ndarray) -> dict:
+    """RMSE of a_x inside the target over the mean deceleration (all samples
+    inside, and the interior EDGE samples away from the planes), and the
+    coverage of the 95 % bands."""
+    k = np.flatnonzero(truth["inside"] & valid & np.isfinite(a[:, 0]))
+    if k.size == 0:
+        return {}
+    ref = truth["acc"][k, 0]
+    err = a[k, 0] - ref
+    mean_decel = float(np.mean(-ref))
+    inner = (k >= k[0] + EDGE) & (k <= k[-1] - EDGE)
+    return {"acc_rmse_rel": float(np.sqrt(np.mean(err ** 2)) / mean_decel),
+            "acc_rmse_rel_inner": float(np.sqrt(np.mean(err[inner] ** 2)) / mean_decel) if inner.any() else np.nan,
+            "acc_cover": float(np.mean(np.abs(err) <= 1.96 * sd[k, 0])),
+            "acc_cover_inner": float(np.mean(np.abs(err[inner]) <= 1.96 * sd[k[inner], 0])) if inner.any() else np.nan,
+            "acc_std_rel": float(np.median(sd[k, 0]) / mean_decel)}
+
+
+def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, variants: bool) -> list[dict]:
+    sc = load_scenario(scenario)
+    shot = simulate(sc, load_layout(layout), noise=noise, seed=seed)
+    truth = truth_mechanics(sc, shot)
+    rows = []
+    for method in methods:
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            tr = run_method(shot, method, None, progress=False)
+        row = {"scenario": scenario, "layout": layout, "noise": noise, "seed": seed, "method": method,
+               "seconds": time.perf_counter() - t0}
+        m = tr.mechanics
+        for key in ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth"):
+            if m and key in m:
+                row[key], row[key + "_std"], row[key + "_truth"] = m[key], m[key + "_std"], truth[key]
+        if m:
+            row.update({"c0_c2_corr": m["c0_c2_corr"], "chi2_dof": m["chi2_dof"], "samples": m["samples"],
+                        "entry_speed_fit": m["entry_speed_fit"], "entry_speed_fit_std": m["entry_speed_fit_std"],
+                        "deflection": m["deflection"], "deflection_std": m["deflection_std"]})
+        row.update(accel_metrics(tr.acceleration, tr.acceleration_std, truth, tr.valid))
+        rows.append(row)
+    if variants:
+        cfg = load_config()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            run, qa, qd, _ = ukf_mod.filter_shot(shot, cfg)
+            xs, ps = ukf_mod.rts_smooth(run, shot.time, qa, qd)
+        chain = mech.rts_chain(run, shot.time, xs, ps)
+        valid = run.processed
+        planes = (sc.entry_x, sc.exit_x)
+        seg = mech._segments(valid, chain.x, planes)
+        for h in (2, 4, 8, 16, 32):
+            a, s = mech.windowed_acceleration(chain, h, valid=valid, seg=seg)
+            rows.append({"scenario": scenario, "layout": layout, "noise": noise, "seed": seed,
+                         "method": f"rts, fixed h={h}", **accel_metrics(a, s, truth, valid)})
+        for gamma in (1.0, 2.0, 3.0):
+            a, s, _ = mech.acceleration(chain, valid, planes, gamma=gamma)
+            rows.append({"scenario": scenario, "layout": layout, "noise": noise, "seed": seed,
+                         "method": f"rts, ICI gamma={gamma:g}", **accel_metrics(a, s, truth, valid)})
+    return rows
+
+
+def _cover(rows: list[dict], key: str) -> str:
+    ok = [r for r in rows if key in r and np.isfinite(r.get(key, np.nan)) and np.isfinite(r.get(key + "_truth", np.nan))]
+    if not ok:
+        return "-"
+    hit = [abs(r[key] - r[key + "_truth"]) <= 1.96 * r[key + "_std"] for r in ok]
+    return f"{100 * np.mean(hit):.0f} %"
+
+
+def _rel(rows: list[dict], key: str) -> tuple[float, float]:
+    ok = [r for r in rows if key in r and np.isfinite(r[key])]
+    e = np.array([(r[key] - r[key + "_truth"]) / r[key + "_truth"] for r in ok])
+    return (float(np.sqrt(np.mean(e ** 2))) if e.size else np.nan,
+            float(np.max(np.abs(e))) if e.size else np.nan)
+
+
+def _median(rows, key):
+    v = [r[key] for r in rows if key in r and np.isfinite(r[key])]
+    return float(np.median(v)) if v else np.nan
+
+
+def _mean(rows, key):
+    v = [r[key] for r in rows if key in r and np.isfinite(r[key])]
+    return float(np.mean(v)) if v else np.nan
+
+
+def table(rows: list[dict]) -> str:
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["scenario"], r["layout"], r["noise"], r["method"]), []).append(r)
+    main = [(k, g) for k, g in groups.items() if "," not in k[3]]
+    var = [(k, g) for k, g in groups.items() if "," in k[3]]
+    out = ["### Drag law and speeds (95 % interval coverage over seeds)", "",
+           "| scenario | layout | noise | method | shots | c2 rel. err RMS / max | c2 within 5 % / 15 % | "
+           "c2 rel. std | cover c0 | cover c2 | cover entry | cover exit | entry err mean (m/s) | "
+           "depth err RMS (m) | cover depth | chi2/dof median | s/shot |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for (scn, lay, noise, meth), g in sorted(main):
+        rms, mx = _rel(g, "c2")
+        e = np.array([abs(r["c2"] - r["c2_truth"]) / r["c2_truth"] for r in g if "c2" in r])
+        ent = [r["entry_speed"] - r["entry_speed_truth"] for r in g if "entry_speed" in r]
+        dep = [r["penetration_depth"] - r["penetration_depth_truth"] for r in g
+               if np.isfinite(r.get("penetration_depth", np.nan)) and np.isfinite(r.get("penetration_depth_truth", np.nan))]
+        out.append(f"| {scn} | {lay} | {noise:g} | {meth} | {len(g)} (fit {e.size}) | {100 * rms:.1f} / {100 * mx:.1f} % | "
+                   f"{100 * np.mean(e <= 0.05) if e.size else np.nan:.0f} / {100 * np.mean(e <= 0.15) if e.size else np.nan:.0f} % | "
+                   f"{100 * _median([dict(x=r['c2_std'] / r['c2_truth']) for r in g if 'c2' in r], 'x'):.1f} % | "
+                   f"{_cover(g, 'c0')} | {_cover(g, 'c2')} | {_cover(g, 'entry_speed')} | {_cover(g, 'exit_speed')} | "
+                   f"{np.mean(ent) if ent else np.nan:+.2f} | "
+                   f"{np.sqrt(np.mean(np.square(dep))) if dep else np.nan:.3g} | {_cover(g, 'penetration_depth')} | "
+                   f"{_median(g, 'chi2_dof'):.2f} | {_mean(g, 'seconds'):.1f} |")
+    out += ["", "### Acceleration inside the target (a_x; RMSE over the mean deceleration)", "",
+            "| scenario | layout | noise | method | shots | RMSE all inside | RMSE interior | "
+            "95 % band coverage all / interior | median std / mean decel |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for (scn, lay, noise, meth), g in sorted(main) + sorted(var):
+        out.append(f"| {scn} | {lay} | {noise:g} | {meth} | {len(g)} | {100 * _mean(g, 'acc_rmse_rel'):.1f} % | "
+                   f"{100 * _mean(g, 'acc_rmse_rel_inner'):.1f} % | {100 * _mean(g, 'acc_cover'):.0f} / "
+                   f"{100 * _mean(g, 'acc_cover_inner'):.0f} % | {100 * _median(g, 'acc_std_rel'):.2f} % |")
+    out += ["", f"RMSE is the root of the mean square over every shot's samples inside (the mean of the per-shot "
+            f"relative RMSE); 'interior' leaves out {EDGE} samples next to each plane, where the deceleration "
+            "jumps from and to zero and a smoothed velocity cannot follow."]
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=20)
+    p.add_argument("--stop-seeds", type=int, default=10)
+    p.add_argument("--out", help="markdown file to write (rows beside it as .json)")
+    p.add_argument("--rows", help="re-tabulate an existing JSON file of rows instead of running")
+    args = p.parse_args(argv)
+    if args.rows:
+        rows = json.loads(Path(args.rows).read_text())
+    else:
+        jobs = [("sand_poncelet", lay, noise, s, ("rts", "graph"), lay == "ten" and s < 10)
+                for noise in (0.001, 0.01) for lay in ("ten", "eight") for s in range(args.seeds)]
+        jobs += [("sand_stop", "ten", 0.001, s, ("rts", "graph"), False) for s in range(args.stop_seeds)]
+        rows = []
+        t0 = time.perf_counter()
+        for i, job in enumerate(jobs):
+            rows += one(*job)
+            print(f"[{i + 1}/{len(jobs)}] {job[:4]} {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+            if args.out:
+                Path(args.out).with_suffix(".json").write_text(json.dumps(rows, indent=1, default=float))
+    text = table(rows)
+    print(text)
+    if args.out:
+        Path(args.out).write_text("# Penetration mechanics: Monte Carlo (benchmarks/mechanics.py)\n\n" + text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
