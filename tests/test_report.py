@@ -29,9 +29,13 @@ def test_report_command_writes_figures_and_one_page(files):
     out = run_cli("report", d / "shot.h5", d / "ukf.h5", d / "rts.h5", "--out", d / "rep")
     assert out.returncode == 0, out.stderr
     page = (d / "rep" / "report.html").read_text()
-    for png in ("positions", "angles", "errors", "residuals"):
+    for png in ("positions", "angles", "errors", "deceleration", "residuals"):
         assert (d / "rep" / f"{png}.png").stat().st_size > 20_000
-    assert page.count('src="data:image/png;base64,') == 4 and "<img" in page and 'src="http' not in page
+    assert page.count('src="data:image/png;base64,') == 5 and "<img" in page and 'src="http' not in page
+    # the drag-law table: the scenario's truth and the smoother's 95 % interval
+    m = tracks["rts"].mechanics
+    assert "Drag law inside the target" in page and "<td>c2 (1/m)</td><td>0.47</td>" in page
+    assert f"{m['c2']:.5g} &plusmn; {1.96 * m['c2_std']:.3g}" in page
     head = re.search(r"<tr><th>event</th>(.*?)</tr>", page).group(1)
     assert "<th>truth</th><th>ukf</th><th>rts</th>" in head
     for ev in ("entry", "exit"):
