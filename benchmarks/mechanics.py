@@ -184,13 +184,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--stop-seeds", type=int, default=10)
     p.add_argument("--out", help="markdown file to write (rows beside it as .json)")
-    p.add_argument("--rows", help="re-tabulate an existing JSON file of rows instead of running")
+    p.add_argument("--noise", default="0.001,0.01", help="comma-separated noise levels of the sand_poncelet shots")
+    p.add_argument("--rows", nargs="+", help="re-tabulate existing JSON files of rows instead of running")
     args = p.parse_args(argv)
     if args.rows:
-        rows = json.loads(Path(args.rows).read_text())
+        rows = [r for f in args.rows for r in json.loads(Path(f).read_text())]
     else:
+        noises = [float(x) for x in args.noise.split(",") if x.strip()]
         jobs = [("sand_poncelet", lay, noise, s, ("rts", "graph"), lay == "ten" and s < 10)
-                for noise in (0.001, 0.01) for lay in ("ten", "eight") for s in range(args.seeds)]
+                for noise in noises for lay in ("ten", "eight") for s in range(args.seeds)]
         jobs += [("sand_stop", "ten", 0.001, s, ("rts", "graph"), False) for s in range(args.stop_seeds)]
         rows = []
         t0 = time.perf_counter()
