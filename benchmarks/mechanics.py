@@ -185,15 +185,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stop-seeds", type=int, default=10)
     p.add_argument("--out", help="markdown file to write (rows beside it as .json)")
     p.add_argument("--noise", default="0.001,0.01", help="comma-separated noise levels of the sand_poncelet shots")
+    p.add_argument("--methods", default="rts,graph", help="comma-separated smoothers")
+    p.add_argument("--no-variants", action="store_true", help="skip the differentiation variants")
     p.add_argument("--rows", nargs="+", help="re-tabulate existing JSON files of rows instead of running")
     args = p.parse_args(argv)
     if args.rows:
         rows = [r for f in args.rows for r in json.loads(Path(f).read_text())]
     else:
         noises = [float(x) for x in args.noise.split(",") if x.strip()]
-        jobs = [("sand_poncelet", lay, noise, s, ("rts", "graph"), lay == "ten" and s < 10)
-                for noise in noises for lay in ("ten", "eight") for s in range(args.seeds)]
-        jobs += [("sand_stop", "ten", 0.001, s, ("rts", "graph"), False) for s in range(args.stop_seeds)]
+        methods = tuple(m for m in args.methods.split(",") if m)
+        jobs = [("sand_stop", "ten", 0.001, s, methods, False) for s in range(args.stop_seeds)]
+        jobs += [("sand_poncelet", lay, noise, s, methods, lay == "ten" and s < 10 and not args.no_variants)
+                 for noise in noises for s in range(args.seeds) for lay in ("ten", "eight")]
         rows = []
         t0 = time.perf_counter()
         for i, job in enumerate(jobs):

@@ -296,3 +296,39 @@ def test_rts_track_writes_mechanics_that_read_back(tmp_path, request):
     if checker is not None:
         out = checker(tmp_path / "s.h5", path)
         assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_graph_chain_from_gtsam_factors_equals_the_dense_posterior():
+    """The same linear problem as gtsam Jacobian factors (whitened): the chain
+    assembled from the linear graph matches the dense inverse, and its
+    marginals match gtsam's own (Bayes tree) marginals."""
+    gtsam = pytest.importorskip("gtsam")
+    times, h, r, x0, p0, qa, qd, z = prob = _linear_problem(n=10, seed=7)
+    _, cov, _ = _dense_posterior(*prob)
+    n = times.size
+    key = lambda k: gtsam.symbol("x", k)  # noqa: E731
+    unit = lambda d: gtsam.noiseModel.Unit.Create(d)  # noqa: E731
+    white = lambda c: np.linalg.cholesky(np.linalg.inv(c)).T  # noqa: E731  (W^T W = C^-1)
+    # the variables are scaled states s_k = x_k / scale_k, as in the batch graph
+    scale = np.exp(np.random.default_rng(8).uniform(-3, 3, (n, 12)))
+    g = gtsam.GaussianFactorGraph()
+    w0 = white(p0)
+    g.add(gtsam.JacobianFactor(key(0), w0 * scale[0], w0 @ x0, unit(12)))
+    wr = white(r)
+    for k in range(n):
+        g.add(gtsam.JacobianFactor(key(k), wr @ h * scale[k], wr @ z[k], unit(6)))
+        if k:
+            f = transition(times[k] - times[k - 1])
+            wq = white(process_noise(times[k] - times[k - 1], qa, qd))
+            g.add(gtsam.JacobianFactor(key(k - 1), -wq @ f * scale[k - 1], key(k), wq * scale[k], np.zeros(12),
+                                       unit(12)))
+    chain = mech.graph_chain(g, key, 0, n, scale, times, np.zeros((n, 12)))
+    cv = mech.lag_covariances(chain, n - 1, slice(0, 12))
+    for lag in (0, 1, 4, n - 1):
+        for i in range(0, n - lag, 3):
+            ref = cov[12 * i:12 * i + 12, 12 * (i + lag):12 * (i + lag) + 12]
+            np.testing.assert_allclose(cv[lag, i], ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+    bt = g.eliminateMultifrontal(function=gtsam.EliminateQR)
+    for k in (0, 5, n - 1):
+        np.testing.assert_allclose(chain.p[k], bt.marginalCovariance(key(k)) * np.outer(scale[k], scale[k]), rtol=1e-6,
+                                   atol=1e-9 * np.abs(chain.p[k]).max())
