@@ -23,6 +23,8 @@ def test_simulate_info_track_and_contract(shot_file, checker, tmp_path):
         assert checker(shot_file, tmp_path / f"{method}.h5").returncode == 0
     info = run_cli("info", tmp_path / "rts.h5")
     assert "exit at t =" in info.stdout and "angle_of_attack" in info.stdout
+    for method in ("rts", "graph"):      # the smoothers' drag law (issue 14)
+        assert "drag law" in run_cli("info", tmp_path / f"{method}.h5").stdout
 
 
 def test_simulate_with_another_layout(tmp_path, checker):
