@@ -91,7 +91,8 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
                 row[key], row[key + "_std"], row[key + "_truth"] = m[key], m[key + "_std"], truth[key]
         if m:
             row.update({"c0_c2_corr": m["c0_c2_corr"], "chi2_dof": m["chi2_dof"], "samples": m["samples"],
-                        "entry_speed_fit": m["entry_speed_fit"], "entry_speed_fit_std": m["entry_speed_fit_std"],
+                        "entry_speed_track": m["entry_speed_track"], "entry_speed_track_std": m["entry_speed_track_std"],
+                        "entry_speed_track_truth": truth["entry_speed"],
                         "deflection": m["deflection"], "deflection_std": m["deflection_std"]})
         row.update(accel_metrics(tr.acceleration, tr.acceleration_std, truth, tr.valid))
         rows.append(row)
@@ -149,20 +150,21 @@ def table(rows: list[dict]) -> str:
     var = [(k, g) for k, g in groups.items() if "," in k[3]]
     out = ["### Drag law and speeds (95 % interval coverage over seeds)", "",
            "| scenario | layout | noise | method | shots | c2 rel. err RMS / max | c2 within 5 % / 15 % | "
-           "c2 rel. std | cover c0 | cover c2 | cover entry | cover exit | entry err mean (m/s) | "
+           "c2 rel. std | cover c0 | cover c2 | cover entry (fit / air sample) | cover exit | entry err mean fit / air (m/s) | "
            "depth err RMS (m) | cover depth | chi2/dof median | s/shot |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (scn, lay, noise, meth), g in sorted(main):
         rms, mx = _rel(g, "c2")
         e = np.array([abs(r["c2"] - r["c2_truth"]) / r["c2_truth"] for r in g if "c2" in r])
         ent = [r["entry_speed"] - r["entry_speed_truth"] for r in g if "entry_speed" in r]
+        air = [r["entry_speed_track"] - r["entry_speed_track_truth"] for r in g if "entry_speed_track" in r]
         dep = [r["penetration_depth"] - r["penetration_depth_truth"] for r in g
                if np.isfinite(r.get("penetration_depth", np.nan)) and np.isfinite(r.get("penetration_depth_truth", np.nan))]
         out.append(f"| {scn} | {lay} | {noise:g} | {meth} | {len(g)} (fit {e.size}) | {100 * rms:.1f} / {100 * mx:.1f} % | "
                    f"{100 * np.mean(e <= 0.05) if e.size else np.nan:.0f} / {100 * np.mean(e <= 0.15) if e.size else np.nan:.0f} % | "
                    f"{100 * _median([dict(x=r['c2_std'] / r['c2_truth']) for r in g if 'c2' in r], 'x'):.1f} % | "
-                   f"{_cover(g, 'c0')} | {_cover(g, 'c2')} | {_cover(g, 'entry_speed')} | {_cover(g, 'exit_speed')} | "
-                   f"{np.mean(ent) if ent else np.nan:+.2f} | "
+                   f"{_cover(g, 'c0')} | {_cover(g, 'c2')} | {_cover(g, 'entry_speed')} / {_cover(g, 'entry_speed_track')} | "
+                   f"{_cover(g, 'exit_speed')} | {np.mean(ent) if ent else np.nan:+.2f} / {np.mean(air) if air else np.nan:+.2f} | "
                    f"{np.sqrt(np.mean(np.square(dep))) if dep else np.nan:.3g} | {_cover(g, 'penetration_depth')} | "
                    f"{_median(g, 'chi2_dof'):.2f} | {_mean(g, 'seconds'):.1f} |")
     out += ["", "### Acceleration inside the target (a_x; RMSE over the mean deceleration)", "",
@@ -179,6 +181,16 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def _upgrade(row: dict) -> dict:
+    """Rows written before the entry speed became the fit's: the same two
+    numbers under their present names."""
+    if "entry_speed_fit" in row:
+        row["entry_speed_track"], row["entry_speed_track_std"] = row["entry_speed"], row["entry_speed_std"]
+        row["entry_speed_track_truth"] = row["entry_speed_truth"]
+        row["entry_speed"], row["entry_speed_std"] = row.pop("entry_speed_fit"), row.pop("entry_speed_fit_std")
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=20)
@@ -190,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rows", nargs="+", help="re-tabulate existing JSON files of rows instead of running")
     args = p.parse_args(argv)
     if args.rows:
-        rows = [r for f in args.rows for r in json.loads(Path(f).read_text())]
+        rows = [_upgrade(r) for f in args.rows for r in json.loads(Path(f).read_text())]
     else:
         noises = [float(x) for x in args.noise.split(",") if x.strip()]
         methods = tuple(m for m in args.methods.split(",") if m)

@@ -42,9 +42,13 @@ with their joint covariance ``u_i^T Cov(v_i, v_j) u_j`` (``u`` the direction
 of flight), on the solution of the ODE from the entry crossing (parameters
 entry speed, c0, c2; the ODE is integrated by RK4).  The parameter
 covariance is ``(J^T C^-1 J)^-1``, scaled up by the fit's chi-square per
-degree of freedom where that exceeds one (written as ``chi2_dof``).  Entry
-and exit speed are those of the samples in the air next to the planes (the
-last before the entry, the first after the exit), the deflection is the angle between the velocities there, and a
+degree of freedom where that exceeds one (written as ``chi2_dof``).  The
+entry speed is the fit's (the law's speed at the entry crossing, which pools
+every sample inside); the speed of the last sample in the air before the
+entry is kept as ``entry_speed_track``: the benchmark finds it biased where
+the filter starts near the entry plane (1 % noise), as the smoother's first
+samples are then weakly determined.  The exit speed is that of the first
+sample in the air after the exit plane, the deflection is the angle between the velocities there, and a
 projectile that does not reach the exit plane gets the law's penetration
 depth ``ln(1 + c2 v_e^2 / c0) / (2 c2)`` with its delta-method standard
 deviation.
@@ -527,8 +531,8 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     Returns
     -------
     dict of the ``/mechanics`` attrs (CONTRACT.md additions) plus
-    ``samples``, ``chi2_dof``, ``stopped_inside``, ``penetration_depth`` and
-    ``penetration_depth_std``; None when the track does not cross the entry
+    ``entry_speed_track`` (and ``_std``), ``samples``, ``chi2_dof``,
+    ``stopped_inside``, ``penetration_depth`` and ``penetration_depth_std``; None when the track does not cross the entry
     plane or has fewer than 8 samples inside.
     """
     ent = _crossing(chain, valid, entry_x, "before")
@@ -571,8 +575,8 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
     out = {"model": "poncelet", "c0": float(theta[1]), "c0_std": float(sd[1]), "c2": float(theta[2]),
            "c2_std": float(sd[2]), "c0_c2_corr": float(cth[1, 2] / max(sd[1] * sd[2], 1e-300)),
-           "entry_speed": ent["speed"], "entry_speed_std": ent["speed_std"],
-           "entry_speed_fit": float(theta[0]), "entry_speed_fit_std": float(sd[0]),
+           "entry_speed": float(theta[0]), "entry_speed_std": float(sd[0]),
+           "entry_speed_track": ent["speed"], "entry_speed_track_std": ent["speed_std"],
            "samples": int(m), "chi2_dof": float(chi2 / dof), "stopped_inside": int(ext is None)}
     if ext is not None:
         out.update({"exit_speed": ext["speed"], "exit_speed_std": ext["speed_std"]})
