@@ -203,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.rows:
         rows = [_upgrade(r) for f in args.rows for r in json.loads(Path(f).read_text())]
+        # the same shot and method from two files counts once
+        rows = list({(r["scenario"], r["layout"], r["noise"], r["seed"], r["method"]): r for r in rows}.values())
     else:
         noises = [float(x) for x in args.noise.split(",") if x.strip()]
         methods = tuple(m for m in args.methods.split(",") if m)
