@@ -156,7 +156,7 @@ def information_chain(diag: np.ndarray, off: np.ndarray) -> tuple[np.ndarray, np
 
 
 def graph_chain(lin, key_of, first: int, last: int, scale: np.ndarray, times: np.ndarray,
-                x: np.ndarray) -> Chain:
+                x: np.ndarray, dims: dict | None = None) -> Chain:
     """The factor graph's chain from its linearisation at the solution.
 
     Parameters
@@ -170,6 +170,8 @@ def graph_chain(lin, key_of, first: int, last: int, scale: np.ndarray, times: np
     scale : (N, 12) array
         Each sample's state scale (``x_k = scale_k * s_k``).
     times : (N,) array; x : (N, 12) array
+    dims : dict key -> int, optional
+        Dimensions of the variables that are not states (default 12 for all).
     """
     n = times.shape[0]
     m = last - first
@@ -183,7 +185,7 @@ def graph_chain(lin, key_of, first: int, last: int, scale: np.ndarray, times: np
         a, _ = f.jacobian()
         cols, pos = [], 0
         for key in f.keys():
-            dim = int(f.getDim(f.find(key))) if hasattr(f, "getDim") else 12
+            dim = int((dims or {}).get(int(key), 12))
             cols.append((index.get(int(key)), pos, dim))
             pos += dim
         blocks = [(j, a[:, c:c + dim]) for j, c, dim in cols if j is not None]

@@ -326,7 +326,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     tr = make_track(shot, "graph", state, cov, valid, info, ch)
     from ..mechanics import attach, graph_chain
 
-    return attach(tr, shot, graph_chain(lin, X, first, n, scale, shot.time, tr.state))
+    return attach(tr, shot, graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys)))
 
 
 def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
