@@ -414,7 +414,7 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
     cov_theta : (3, 3) array, ``(J^T C^-1 J)^-1`` (not inflated)
     chi2 : float, the whitened residual's sum of squares at the solution
     """
-    from scipy.linalg import cho_factor, solve_triangular
+    from scipy.linalg import solve_triangular
     from scipy.optimize import least_squares
 
     sc = np.sqrt(np.diag(cov))
@@ -428,7 +428,6 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
             jit = max(jit * 10, 1e-12)
     else:
         raise np.linalg.LinAlgError("speed covariance is not positive definite")
-    del cho_factor
     unit = np.array([max(abs(theta0[0]), 1.0), max(abs(theta0[1]), 1e3), max(abs(theta0[2]), 1e-2)])
 
     def white(r: np.ndarray) -> np.ndarray:
