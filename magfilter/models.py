@@ -8,43 +8,80 @@ dipole rate follow white-noise second derivative of density ``q_dipole``
     F = [[1, dt], [0, 1]],    Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]
 
 per pair ``(p_i, v_i)`` and ``(m_i, mdot_i)``, so a non-uniform time axis is
-handled step by step.
+handled step by step.  These two matrices are written once, in the compiled
+:func:`dynamics_kernel`; everything else (the numpy helpers below, the
+filters' compiled predict step, the factor graph's motion factors, the
+bounds) takes them from there.
 
 Measurement model: all coil voltages, ``z_c = V_c(x) + offset_c + noise``,
-:func:`magfilter.physics.coil_voltages`, white noise of std ``sigma_c``.
+:func:`magfilter.physics.coil_voltages`, white noise of std ``sigma_c``,
+plus an optional model-error floor: the variance of channel c is
+``sigma_c^2 + (model_error * |V_c(x)|)^2`` (``[model] model_error``).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 POS, VEL, MOM, RATE = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 
 
+@njit(cache=True)
+def dynamics_kernel(dt: float, q_accel: float, q_dipole: float, scale_a: np.ndarray, scale_b: np.ndarray,
+                    f: np.ndarray, q: np.ndarray) -> None:
+    """F and Q of one step, in scaled states: from ``a = x_k / scale_a`` to
+    ``b = x_{k+1} / scale_b`` (pass ones for SI units).
+
+    Writes ``F_ij = F^SI_ij scale_a_j / scale_b_i`` into ``f`` and
+    ``Q_ij = Q^SI_ij / (scale_b_i scale_b_j)`` into ``q``, both (12, 12).
+    """
+    for i in range(12):
+        for j in range(12):
+            f[i, j] = 0.0
+            q[i, j] = 0.0
+        f[i, i] = scale_a[i] / scale_b[i]
+    d2, d3 = dt * dt / 2.0, dt * dt * dt / 3.0
+    for i in range(3):
+        for a, qq in ((i, q_accel), (6 + i, q_dipole)):
+            b = a + 3
+            f[a, b] = dt * scale_a[b] / scale_b[a]
+            q[a, a] = qq * d3 / (scale_b[a] * scale_b[a])
+            q[a, b] = qq * d2 / (scale_b[a] * scale_b[b])
+            q[b, a] = q[a, b]
+            q[b, b] = qq * dt / (scale_b[b] * scale_b[b])
+
+
+def scaled_dynamics(dt: float, q_accel: float, q_dipole: float, scale_a: np.ndarray | None = None,
+                    scale_b: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(12, 12) F and Q over ``dt`` seconds (:func:`dynamics_kernel`; SI
+    units when the scales are omitted)."""
+    one = np.ones(12)
+    sa = one if scale_a is None else np.asarray(scale_a, float)
+    sb = sa if scale_b is None else np.asarray(scale_b, float)
+    f, q = np.empty((12, 12)), np.empty((12, 12))
+    dynamics_kernel(float(dt), float(q_accel), float(q_dipole), sa, sb, f, q)
+    return f, q
+
+
 def transition(dt: float) -> np.ndarray:
     """(12, 12) state transition over ``dt`` seconds."""
-    f = np.eye(12)
-    f[POS, VEL] = dt * np.eye(3)
-    f[MOM, RATE] = dt * np.eye(3)
-    return f
+    return scaled_dynamics(dt, 0.0, 0.0)[0]
 
 
 def process_noise(dt: float, q_accel: float, q_dipole: float) -> np.ndarray:
     """(12, 12) exactly discretised process noise over ``dt`` seconds."""
-    q = np.zeros((12, 12))
-    blk = np.array([[dt ** 3 / 3.0, dt ** 2 / 2.0], [dt ** 2 / 2.0, dt]])
-    for i in range(3):
-        for qq, (a, b) in ((q_accel, (i, 3 + i)), (q_dipole, (6 + i, 9 + i))):
-            idx = np.array([a, b])
-            q[np.ix_(idx, idx)] = qq * blk
-    return q
+    return scaled_dynamics(dt, q_accel, q_dipole)[1]
 
 
 def transitions(times: np.ndarray, q_accel: float, q_dipole: float) -> tuple[np.ndarray, np.ndarray]:
     """Per-step F and Q for a time axis: (N-1, 12, 12) each, step k -> k+1."""
     dts = np.diff(np.asarray(times, float))
-    return (np.stack([transition(d) for d in dts]) if dts.size else np.zeros((0, 12, 12)),
-            np.stack([process_noise(d, q_accel, q_dipole) for d in dts]) if dts.size else np.zeros((0, 12, 12)))
+    fs, qs = np.empty((dts.size, 12, 12)), np.empty((dts.size, 12, 12))
+    one = np.ones(12)
+    for k, d in enumerate(dts):
+        dynamics_kernel(float(d), float(q_accel), float(q_dipole), one, one, fs[k], qs[k])
+    return fs, qs
 
 
 def state_scale(x: np.ndarray) -> np.ndarray:

@@ -314,6 +314,68 @@ def jacobian_kernel(states: np.ndarray, position_t: np.ndarray, axis_t: np.ndarr
                 out[i, k, 9 + j] = -s * (3.0 * al * d[j] * ir5 - a[j] * ir3)
 
 
+@njit(**_JIT)
+def dipole_measurement(state: np.ndarray, params: np.ndarray, h: np.ndarray, jac: np.ndarray) -> None:
+    """Voltages and their Jacobian for one state, in one pass over the coils:
+    the filters' measurement function (the same maths as
+    :func:`voltages_kernel` and :func:`jacobian_kernel`).
+
+    Parameters
+    ----------
+    state : (12,) array
+    params : (7, C) C-contiguous array
+        Rows: coil centre x, y, z, axis x, y, z, sensitivity (what
+        :func:`measurement_params` packs).  Other source models take the
+        same call with their own rows.
+    h : (C,) array
+        Receives the voltages, V.
+    jac : (C, 12) array
+        Receives ``dV_c / dx_j``.
+    """
+    c = params.shape[1]
+    px, py, pz = state[0], state[1], state[2]
+    v = state[3:6]
+    m = state[6:9]
+    md = state[9:12]
+    mv = m[0] * v[0] + m[1] * v[1] + m[2] * v[2]
+    for k in range(c):
+        d0, d1, d2 = params[0, k] - px, params[1, k] - py, params[2, k] - pz
+        a0, a1, a2 = params[3, k], params[4, k], params[5, k]
+        r2 = d0 * d0 + d1 * d1 + d2 * d2
+        ir2 = 1.0 / r2
+        ir3 = ir2 / np.sqrt(r2)
+        ir5 = ir3 * ir2
+        ir7 = ir5 * ir2
+        ir9 = ir7 * ir2
+        al = a0 * d0 + a1 * d1 + a2 * d2
+        be = m[0] * d0 + m[1] * d1 + m[2] * d2
+        ga = v[0] * d0 + v[1] * d1 + v[2] * d2
+        de = md[0] * d0 + md[1] * d1 + md[2] * d2
+        av = a0 * v[0] + a1 * v[1] + a2 * v[2]
+        am = a0 * m[0] + a1 * m[1] + a2 * m[2]
+        amd = a0 * md[0] + a1 * md[1] + a2 * md[2]
+        s3 = av * be + al * mv + am * ga
+        s = K_MU0 * params[6, k]
+        h[k] = s * (3.0 * s3 * ir5 - 15.0 * al * ga * be * ir7 - 3.0 * al * de * ir5 + amd * ir3)
+        for j in range(3):
+            dj = d0 if j == 0 else (d1 if j == 1 else d2)
+            aj = a0 if j == 0 else (a1 if j == 1 else a2)
+            dt1 = (3.0 * (av * m[j] + mv * aj + am * v[j]) * ir5 - 15.0 * s3 * dj * ir7
+                   - 15.0 * (ga * be * aj + al * be * v[j] + al * ga * m[j]) * ir7
+                   + 105.0 * al * ga * be * dj * ir9)
+            dt2 = 3.0 * (de * aj + al * md[j]) * ir5 - 15.0 * al * de * dj * ir7 + 3.0 * amd * dj * ir5
+            jac[k, j] = -s * (dt1 - dt2)
+            jac[k, 3 + j] = s * (3.0 * (be * aj + al * m[j] + am * dj) * ir5 - 15.0 * al * be * dj * ir7)
+            jac[k, 6 + j] = s * (3.0 * (av * dj + al * v[j] + ga * aj) * ir5 - 15.0 * al * ga * dj * ir7)
+            jac[k, 9 + j] = -s * (3.0 * al * dj * ir5 - aj * ir3)
+
+
+def measurement_params(position: np.ndarray, axis: np.ndarray, sensitivity: np.ndarray) -> np.ndarray:
+    """(7, C) coil parameters of :func:`dipole_measurement`."""
+    return np.ascontiguousarray(np.vstack([np.asarray(position, float).T, np.asarray(axis, float).T,
+                                           np.asarray(sensitivity, float)[None]]))
+
+
 def voltages_fast(states: np.ndarray, position: np.ndarray, axis: np.ndarray,
                   sensitivity: np.ndarray) -> np.ndarray:
     """Compiled coil voltages, (N, 12) states -> (N, C) volts."""

@@ -42,8 +42,8 @@ def test_fast_path_equals_filterpy(uniform):
     shot = _model_shot(0, times=t)
     shot.voltage[30:40, 2] = np.nan                   # missing samples are left out of the update
     ch = _quiet_channels(shot)
-    fast = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf)
-    ref = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, backend="filterpy")
+    fast = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, update="ukf")
+    ref = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, backend="filterpy", update="ukf")
     scale = np.abs(ref.x).max(axis=0)
     assert np.max(np.abs(fast.x - ref.x) / scale) < 1e-9
     assert np.max(np.abs(fast.p - ref.p)) / np.max(np.abs(ref.p)) < 1e-9

@@ -18,12 +18,12 @@ from ..config import check_keys, read_toml
 from ..data import MagfilterError, Shot, Track
 
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "model": {"q_accel": 1e6, "q_dipole": 1e10, "estimate_noise": False},
+    "model": {"q_accel": 1e6, "q_dipole": 1e10, "estimate_noise": False, "model_error": 0.0},
     "seed": {"min_channels": 6, "max_position_std": 0.02, "init_position_std": 0.003, "snr": 20.0, "min_relative_signal": 0.02,
              "far_field_correction": True, "workers": 2,
              "chunk": 64, "derivative_half_width": 3, "init_window": 8},
     "ukf": {"alpha": 1.0, "beta": 2.0, "kappa": 0.0, "gate": 6.0,
-            "divergence_window": 50, "backend": "fast"},
+            "divergence_window": 50, "backend": "fast", "update": "iekf", "iterations": 3},
     "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": False,
               "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005,
               "max_position_std": 0.01},

@@ -48,7 +48,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..data import Shot, Track
-from ..models import state_scale, transition, process_noise
+from ..models import scaled_dynamics, state_scale
 from ..physics import jacobian_kernel, voltages_kernel
 from .common import channels_of, load_config, make_track
 from .pointwise import initial_state
@@ -171,10 +171,9 @@ def _motion_factor(k: int, fs: np.ndarray, qs: np.ndarray) -> gtsam.CustomFactor
 
 def _scaled_dynamics(dt: float, q_accel: float, q_dipole: float, scale_a: np.ndarray,
                      scale_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """F and Q from state ``a = x_k / scale_a`` to ``b = x_{k+1} / scale_b``."""
-    f = transition(dt) * scale_a[None, :] / scale_b[:, None]
-    q = process_noise(dt, q_accel, q_dipole) / np.outer(scale_b, scale_b)
-    return f, q
+    """F and Q from state ``a = x_k / scale_a`` to ``b = x_{k+1} / scale_b``
+    (:func:`magfilter.models.scaled_dynamics`, the filters' own)."""
+    return scaled_dynamics(dt, q_accel, q_dipole, scale_a, scale_b)
 
 
 def _prior(k0: int, x0: np.ndarray, p0: np.ndarray, scale: np.ndarray) -> gtsam.PriorFactorVector:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections import namedtuple
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,8 +42,8 @@ from numba import njit
 from scipy.stats import chi2
 
 from ..data import Shot, Track
-from ..models import process_noise, state_scale, transition, transitions
-from ..physics import voltages_kernel
+from ..models import dynamics_kernel, process_noise, state_scale, transition, transitions
+from ..physics import dipole_measurement, measurement_params, voltages_kernel
 from ..preprocess import analyse_channels
 from .common import channels_of, load_config, make_track
 from .pointwise import initial_state
@@ -69,7 +70,34 @@ def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
 
 
 # --------------------------------------------------------------------------
-# compiled kernels
+# compiled kernels: one sample's steps (predict, sigma points, the two
+# measurement updates) and the loop over samples that chains them
+
+
+UPDATES = {"iekf": 0, "ukf": 1}
+"""``[ukf] update`` -> kernel code: Gauss-Newton iterated EKF, or the plain UKF."""
+
+DIPOLE, LINEAR = 0, 1
+"""Measurement models of :func:`_measure`: the point dipole of
+:func:`magfilter.physics.dipole_measurement`, and ``h = A x`` (``params = A^T``,
+(12, C)), the linear model the tests hold the iterated update to the Kalman
+filter with."""
+
+Outputs = namedtuple("Outputs", "x p x_prior p_prior nis n_used loglik rejected iterations repairs")
+"""What the compiled filter writes, per sample (scaled state): posterior and
+prior means and covariances, NIS, channels used, log-likelihood, gated
+channels (N, C), measurement evaluations of the iterated update, and the
+count of covariance repairs (1,)."""
+
+
+def new_outputs(n: int, c: int) -> Outputs:
+    """Outputs for ``n`` samples and ``c`` channels."""
+    return Outputs(np.zeros((n, 12)), np.zeros((n, 12, 12)), np.zeros((n, 12)), np.zeros((n, 12, 12)),
+                   np.full(n, np.nan), np.zeros(n, np.int64), np.full(n, np.nan), np.zeros((n, c), bool),
+                   np.zeros(n, np.int64), np.zeros(1, np.int64))
+
+
+_JIT = dict(cache=True, fastmath=True, error_model="numpy")
 
 
 @njit(cache=True)
@@ -118,23 +146,89 @@ def _chol_repair(p: np.ndarray, out: np.ndarray) -> int:
     return tries
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
-def _run(x0, p0, dts, z, zmask, q_accel, q_dipole, scale, position_t, axis_t, sens, wm, wc, spread, gate,
-         xs, ps, xpr, ppr, nis, nused, loglik, rejected, repairs):
-    """The whole filter over N samples (scaled state).
+@njit(**_JIT)
+def _measure(model: int, state: np.ndarray, scale: np.ndarray, params: np.ndarray, si: np.ndarray,
+             h: np.ndarray, jac: np.ndarray) -> None:
+    """Measurement and its Jacobian at a scaled state: ``h(state * scale)``
+    into ``h`` (C,) and ``dh/dstate`` into ``jac`` (C, 12); ``si`` (12,) is
+    scratch.  The one place a source model plugs into the iterated update."""
+    for j in range(12):
+        si[j] = state[j] * scale[j]
+    if model == DIPOLE:
+        dipole_measurement(si, params, h, jac)
+    else:
+        for c in range(params.shape[1]):
+            s = 0.0
+            for j in range(12):
+                jac[c, j] = params[j, c]
+                s += params[j, c] * si[j]
+            h[c] = s
+    for c in range(h.shape[0]):
+        for j in range(12):
+            jac[c, j] *= scale[j]
 
-    x0, p0 : scaled initial mean and covariance at sample 0 (before its update)
-    dts : (N,) step before each sample (dts[0] unused)
-    z : (N, C) whitened voltages; zmask : (N, C) bool, usable
-    position_t, axis_t : (3, C) coil geometry; sens : (C,) whitened sensitivity
-    Outputs (scaled): xs, ps posterior; xpr, ppr prior; nis, nused, loglik per
-    sample; rejected (N, C) gated channels; repairs count.
-    """
-    n_s = x0.shape[0]
+
+@njit(**_JIT)
+def _voltages(model: int, states: np.ndarray, params: np.ndarray, out: np.ndarray) -> None:
+    """Measurement of many (SI) states, (N, 12) -> (N, C): the UKF's sigma points."""
+    if model == DIPOLE:
+        voltages_kernel(states, params[0:3], params[3:6], params[6], out)
+    else:
+        for i in range(states.shape[0]):
+            for c in range(params.shape[1]):
+                s = 0.0
+                for j in range(12):
+                    s += params[j, c] * states[i, j]
+                out[i, c] = s
+
+
+@njit(**_JIT)
+def _predict(x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray, xo: np.ndarray, po: np.ndarray,
+             tmp: np.ndarray) -> None:
+    """``xo = F x``, ``po = F P F^T + Q`` (symmetrised)."""
+    n = x.shape[0]
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += f[i, j] * x[j]
+        xo[i] = s
+        for j in range(n):
+            s = 0.0
+            for k in range(n):
+                s += f[i, k] * p[k, j]
+            tmp[i, j] = s
+    for i in range(n):
+        for j in range(i + 1):
+            s = q[i, j]
+            for k in range(n):
+                s += tmp[i, k] * f[j, k]
+            po[i, j] = s
+    for i in range(n):
+        for j in range(i + 1, n):
+            po[i, j] = po[j, i]
+
+
+@njit(**_JIT)
+def _sigma_points(x: np.ndarray, lo: np.ndarray, sq: float, sig: np.ndarray) -> None:
+    """Van der Merwe sigma points as rows, as filterpy: ``x``, ``x + sq L[:, i]``,
+    ``x - sq L[:, i]``."""
+    n = x.shape[0]
+    for j in range(n):
+        sig[0, j] = x[j]
+    for i in range(n):
+        for j in range(n):
+            sig[1 + i, j] = x[j] + sq * lo[j, i]
+            sig[1 + n + i, j] = x[j] - sq * lo[j, i]
+
+
+@njit(**_JIT)
+def _ukf_update(model, params, zk, maskk, x, p, scale, model_error, gate, wm, wc, spread, xo, po, rej):
+    """The plain UKF update of one sample (module docstring): writes the
+    posterior into ``xo, po`` and the gated channels into ``rej``; returns
+    ``(nis, channels used, log-likelihood, repairs)``."""
+    n_s = x.shape[0]
     nsig = 2 * n_s + 1
-    nsamp, nc = z.shape
-    x = x0.copy()
-    p = p0.copy()
+    nc = zk.shape[0]
     lo = np.empty((n_s, n_s))
     sig = np.empty((nsig, n_s))
     sig_si = np.empty((nsig, n_s))
@@ -146,115 +240,319 @@ def _run(x0, p0, dts, z, zmask, q_accel, q_dipole, scale, position_t, axis_t, se
     ls = np.empty((nc, nc))
     use = np.empty(nc, np.int64)
     y = np.empty(nc)
-    fm = np.eye(n_s)
-    qm = np.zeros((n_s, n_s))
-    sq = math.sqrt(spread)
-    for k in range(nsamp):
-        if k > 0:
-            dt = dts[k]
-            for i in range(3):
-                fm[i, 3 + i] = dt * scale[3 + i] / scale[i]
-                fm[6 + i, 9 + i] = dt * scale[9 + i] / scale[6 + i]
-            d2, d3 = dt * dt / 2.0, dt * dt * dt / 3.0
-            for i in range(3):
-                for a, b, qq in ((i, 3 + i, q_accel), (6 + i, 9 + i, q_dipole)):
-                    qm[a, a] = qq * d3 / (scale[a] * scale[a])
-                    qm[a, b] = qq * d2 / (scale[a] * scale[b])
-                    qm[b, a] = qm[a, b]
-                    qm[b, b] = qq * dt / (scale[b] * scale[b])
-            x = fm @ x
-            p = fm @ p @ fm.T + qm
-        p = 0.5 * (p + p.T)
-        xpr[k] = x
-        ppr[k] = p
-        repairs[0] += _chol_repair(p, lo)
-        # sigma points (rows), as filterpy: x, x + sqrt(c) L[:, i], x - sqrt(c) L[:, i]
+    for i in range(n_s):
+        xo[i] = x[i]
         for j in range(n_s):
-            sig[0, j] = x[j]
-        for i in range(n_s):
-            for j in range(n_s):
-                sig[1 + i, j] = x[j] + sq * lo[j, i]
-                sig[1 + n_s + i, j] = x[j] - sq * lo[j, i]
+            po[i, j] = p[i, j]
+    repairs = _chol_repair(po, lo)
+    _sigma_points(x, lo, math.sqrt(spread), sig)
+    for i in range(nsig):
+        for j in range(n_s):
+            sig_si[i, j] = sig[i, j] * scale[j]
+            xw[i, j] = wc[i] * (sig[i, j] - x[j])
+    _voltages(model, sig_si, params, hz)
+    m = 0
+    for c in range(nc):
+        if maskk[c]:
+            use[m] = c
+            m += 1
+    accepted = False
+    s_mat = np.empty((0, 0))
+    while m > 0:
+        hm = hu[:, :m]
         for i in range(nsig):
-            for j in range(n_s):
-                sig_si[i, j] = sig[i, j] * scale[j]
-                xw[i, j] = wc[i] * (sig[i, j] - x[j])
-        voltages_kernel(sig_si, position_t, axis_t, sens, hz)
-        m = 0
-        for c in range(nc):
-            if zmask[k, c]:
-                use[m] = c
-                m += 1
-        accepted = False
-        s_mat = np.empty((0, 0))
-        while m > 0:
-            hm = hu[:, :m]
-            for i in range(nsig):
-                for a in range(m):
-                    hm[i, a] = hz[i, use[a]]
             for a in range(m):
-                zp[a] = 0.0
-            for i in range(nsig):
-                for a in range(m):
-                    zp[a] += wm[i] * hm[i, a]
-            for i in range(nsig):
-                for a in range(m):
-                    hm[i, a] -= zp[a]
-                    zw[i, a] = wc[i] * hm[i, a]
-            s_mat = np.ascontiguousarray(zw[:, :m]).T @ np.ascontiguousarray(hm)
-            worst = -1
-            worst_v = gate
+                hm[i, a] = hz[i, use[a]]
+        for a in range(m):
+            zp[a] = 0.0
+        for i in range(nsig):
             for a in range(m):
-                s_mat[a, a] += 1.0
-                y[a] = z[k, use[a]] - zp[a]
-                v = abs(y[a]) / math.sqrt(s_mat[a, a])
-                if v > worst_v:
-                    worst_v = v
-                    worst = a
-            if worst >= 0:
-                # per-channel gate on the normalised innovation: drop the worst, redo
-                rejected[k, use[worst]] = True
-                for a in range(worst, m - 1):
-                    use[a] = use[a + 1]
-                m -= 1
-                continue
-            accepted = True
-            break
-        nused[k] = m
-        if not accepted or not _cholesky(s_mat, ls):
-            if accepted:
-                repairs[0] += 1
-            xs[k] = x
-            ps[k] = p
+                zp[a] += wm[i] * hm[i, a]
+        for i in range(nsig):
+            for a in range(m):
+                hm[i, a] -= zp[a]
+                zw[i, a] = wc[i] * hm[i, a]
+        s_mat = np.ascontiguousarray(zw[:, :m]).T @ np.ascontiguousarray(hm)
+        worst = -1
+        worst_v = gate
+        for a in range(m):
+            s_mat[a, a] += 1.0 + (model_error * zp[a]) ** 2
+            y[a] = zk[use[a]] - zp[a]
+            v = abs(y[a]) / math.sqrt(s_mat[a, a])
+            if v > worst_v:
+                worst_v = v
+                worst = a
+        if worst >= 0:
+            # per-channel gate on the normalised innovation: drop the worst, redo
+            rej[use[worst]] = True
+            for a in range(worst, m - 1):
+                use[a] = use[a + 1]
+            m -= 1
             continue
-        # with S = L L^T and B = L^-1 Pxz^T:  K y = B^T (L^-1 y),  K S K^T = B^T B
-        bt = np.ascontiguousarray(hu[:, :m]).T @ xw
-        for i in range(m):
-            for kk in range(i):
-                f = ls[i, kk]
-                for r in range(n_s):
-                    bt[i, r] -= f * bt[kk, r]
-            f = 1.0 / ls[i, i]
+        accepted = True
+        break
+    if not accepted or not _cholesky(s_mat, ls):
+        return np.nan, m, np.nan, repairs + (1 if accepted else 0)
+    # with S = L L^T and B = L^-1 Pxz^T:  K y = B^T (L^-1 y),  K S K^T = B^T B
+    bt = np.ascontiguousarray(hu[:, :m]).T @ xw
+    for i in range(m):
+        for kk in range(i):
+            f = ls[i, kk]
             for r in range(n_s):
-                bt[i, r] *= f
-        w = y[:m].copy()
-        for i in range(m):
-            s_ = w[i]
-            for kk in range(i):
-                s_ -= ls[i, kk] * w[kk]
-            w[i] = s_ / ls[i, i]
-        val = 0.0
-        logdet = 0.0
-        for i in range(m):
-            val += w[i] * w[i]
-            logdet += 2.0 * math.log(ls[i, i])
-        nis[k] = val
-        loglik[k] = -0.5 * (val + logdet + m * math.log(2.0 * math.pi))
-        x = x + bt.T @ w
-        p = p - bt.T @ bt
-        p = 0.5 * (p + p.T)
-        xs[k] = x
-        ps[k] = p
+                bt[i, r] -= f * bt[kk, r]
+        f = 1.0 / ls[i, i]
+        for r in range(n_s):
+            bt[i, r] *= f
+    w = y[:m].copy()
+    for i in range(m):
+        s_ = w[i]
+        for kk in range(i):
+            s_ -= ls[i, kk] * w[kk]
+        w[i] = s_ / ls[i, i]
+    val = 0.0
+    logdet = 0.0
+    for i in range(m):
+        val += w[i] * w[i]
+        logdet += 2.0 * math.log(ls[i, i])
+    xn = x + bt.T @ w
+    pn = po - bt.T @ bt
+    for i in range(n_s):
+        xo[i] = xn[i]
+        for j in range(n_s):
+            po[i, j] = 0.5 * (pn[i, j] + pn[j, i])
+    return val, m, -0.5 * (val + logdet + m * math.log(2.0 * math.pi)), repairs
+
+
+@njit(**_JIT)
+def _forward(lo: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """Solve ``lo out = b`` (lower triangular, b a vector)."""
+    n = b.shape[0]
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= lo[i, k] * out[k]
+        out[i] = s / lo[i, i]
+
+
+@njit(**_JIT)
+def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_iter, x_start, xo, po, rej):
+    """Gauss-Newton iterated EKF update of one sample (module docstring).
+
+    In the prior's square-root coordinates ``x = xp + L u`` (``P- = L L^T``)
+    the posterior mode minimises ``|u|^2 + |R^-1/2 (z - h(xp + L u))|^2``;
+    each Gauss-Newton step, with ``A = R^-1/2 H L`` at the current iterate
+    and ``r = R^-1/2 (z - h) + A u``, is ``u <- M^-1 A^T r``,
+    ``M = I + A^T A``; a step that raises the cost is halved (up to three
+    times).  The posterior covariance is ``L M^-1 L^T`` from the last
+    linearisation, formed as ``B^T B`` with ``B = U^-1 L^T`` (``M = U U^T``):
+    symmetric positive definite by construction, and equal to the Joseph
+    form ``(I - K H) P- (I - K H)^T + K R K^T`` with ``K = P- H^T S^-1``.
+    The gate and the NIS use the first linearisation (at ``x_start``, the
+    prior mean in the filter): ``S = R^1/2 (I + A A^T) R^1/2``, so
+    ``y^T S^-1 y = |r|^2 - |U^-1 A^T r|^2`` and ``log det S = log det M +
+    sum log R_c``.  ``R_c = 1 + (model_error h_c)^2`` at ``x_start``
+    (whitened units).  Returns ``(nis, channels used, log-likelihood,
+    measurement evaluations, repairs)``.
+    """
+    n = 12
+    nc = zk.shape[0]
+    lo = np.empty((n, n))
+    um = np.empty((n, n))
+    mm = np.empty((n, n))
+    h = np.empty(nc)
+    jac = np.empty((nc, n))
+    a = np.empty((nc, n))
+    r = np.empty(nc)
+    rw = np.empty(nc)
+    use = np.empty(nc, np.int64)
+    si = np.empty(n)
+    xi = np.empty(n)
+    u = np.empty(n)
+    u_prev = np.zeros(n)
+    b = np.empty(n)
+    g = np.empty(n)
+    for i in range(n):
+        for j in range(n):
+            po[i, j] = pp[i, j]
+    repairs = _chol_repair(po, lo)
+    for j in range(n):
+        xi[j] = x_start[j]
+        g[j] = xi[j] - xp[j]
+    _forward(lo, g, u)
+    _measure(model, xi, scale, params, si, h, jac)
+    evals = 1
+    # gate, on the linearisation about the start point
+    m = 0
+    for c in range(nc):
+        if not maskk[c]:
+            continue
+        rc = 1.0 + (model_error * h[c]) ** 2
+        y = zk[c] - h[c]
+        s_cc = rc
+        for j in range(n):
+            t = 0.0
+            for i in range(j, n):
+                t += jac[c, i] * lo[i, j]
+            y += t * u[j]
+            s_cc += t * t
+        if abs(y) > gate * math.sqrt(s_cc):
+            rej[c] = True
+            continue
+        use[m] = c
+        rw[m] = 1.0 / math.sqrt(rc)
+        m += 1
+    if m == 0:
+        for j in range(n):
+            xo[j] = xp[j]
+        return np.nan, 0, np.nan, evals, repairs
+    nis = np.nan
+    loglik = np.nan
+    cost_prev = np.inf
+    halvings = 0
+    it = 0
+    while True:
+        # A = R^-1/2 H L (H L: L lower triangular), r = R^-1/2 (z - h) + A u, cost
+        cost = 0.0
+        for j in range(n):
+            cost += u[j] * u[j]
+        for q in range(m):
+            c = use[q]
+            e = rw[q] * (zk[c] - h[c])
+            cost += e * e
+            s = e
+            for j in range(n):
+                t = 0.0
+                for i in range(j, n):
+                    t += jac[c, i] * lo[i, j]
+                a[q, j] = rw[q] * t
+                s += a[q, j] * u[j]
+            r[q] = s
+        if it > 0 and cost > cost_prev and halvings < 3:
+            halvings += 1
+            for j in range(n):
+                u[j] = 0.5 * (u[j] + u_prev[j])
+            for i in range(n):
+                s = xp[i]
+                for j in range(i + 1):
+                    s += lo[i, j] * u[j]
+                xi[i] = s
+            _measure(model, xi, scale, params, si, h, jac)
+            evals += 1
+            continue
+        # M = I + A^T A, b = A^T r, u_new = M^-1 b
+        for i in range(n):
+            s = 0.0
+            for q in range(m):
+                s += a[q, i] * r[q]
+            b[i] = s
+            for j in range(i + 1):
+                s = 1.0 if i == j else 0.0
+                for q in range(m):
+                    s += a[q, i] * a[q, j]
+                mm[i, j] = s
+                mm[j, i] = s
+        _cholesky(mm, um)
+        _forward(um, b, g)               # g = U^-1 A^T r
+        if it == 0:
+            rr = 0.0
+            gg = 0.0
+            logdet = 0.0
+            for q in range(m):
+                rr += r[q] * r[q]
+                logdet -= 2.0 * math.log(rw[q])
+            for j in range(n):
+                gg += g[j] * g[j]
+                logdet += 2.0 * math.log(um[j, j])
+            nis = rr - gg
+            loglik = -0.5 * (nis + logdet + m * math.log(2.0 * math.pi))
+        # back substitution U^T u = g
+        step = 0.0
+        for j in range(n):
+            u_prev[j] = u[j]
+        for i in range(n - 1, -1, -1):
+            s = g[i]
+            for k in range(i + 1, n):
+                s -= um[k, i] * u[k]
+            u[i] = s / um[i, i]
+            d = u[i] - u_prev[i]
+            step += d * d
+        for i in range(n):
+            s = xp[i]
+            for j in range(i + 1):
+                s += lo[i, j] * u[j]
+            xi[i] = s
+        it += 1
+        cost_prev = cost
+        halvings = 0
+        if it >= n_iter or step < 1e-12:
+            break
+        _measure(model, xi, scale, params, si, h, jac)
+        evals += 1
+    # posterior: x = xp + L u, P = B^T B with U B = L^T (from the last M)
+    for j in range(n):
+        xo[j] = xi[j]
+    for col in range(n):
+        for i in range(n):
+            g[i] = lo[col, i]           # column col of L^T
+        _forward(um, g, b)
+        for i in range(n):
+            mm[i, col] = b[i]           # mm = B
+    for i in range(n):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(n):
+                s += mm[k, i] * mm[k, j]
+            po[i, j] = s
+            po[j, i] = s
+    return nis, m, loglik, evals, repairs
+
+
+@njit(**_JIT)
+def _run(model, params, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, model_error, gate, update, n_iter,
+         wm, wc, spread, x_lin, k_start, out):
+    """The whole filter over N samples (scaled state): predict (F, Q of
+    :func:`magfilter.models.dynamics_kernel`) and update, sample by sample.
+
+    model, params : measurement model and its (P, C) parameters (:func:`_measure`)
+    x0, p0 : scaled prior mean and covariance at sample 0 (before its update)
+    dts : (N,) step before each sample (dts[0] unused)
+    z : (N, C) whitened measurements; zmask : (N, C) bool, usable
+    update : :data:`UPDATES` code; n_iter : Gauss-Newton steps of the iterated update
+    wm, wc, spread : sigma-point weights of the UKF update
+    x_lin : (N, 12) start points of the iterated update (an iterated
+        smoother's previous pass; a NaN row means the prior mean), or (0, 12)
+    k_start : first sample to process (a streaming step: 1, with sample 0
+        holding the previous posterior)
+    out : :class:`Outputs` of N samples
+    """
+    nsamp = z.shape[0]
+    fm = np.empty((12, 12))
+    qm = np.empty((12, 12))
+    tmp = np.empty((12, 12))
+    relin = x_lin.shape[0] == nsamp
+    for k in range(k_start, nsamp):
+        if k == 0:
+            for i in range(12):
+                out.x_prior[0, i] = x0[i]
+                for j in range(12):
+                    out.p_prior[0, i, j] = 0.5 * (p0[i, j] + p0[j, i])
+        else:
+            dynamics_kernel(dts[k], q_accel, q_dipole, scale, scale, fm, qm)
+            _predict(out.x[k - 1], out.p[k - 1], fm, qm, out.x_prior[k], out.p_prior[k], tmp)
+        if update == 1:
+            nis, m, ll, rep = _ukf_update(model, params, z[k], zmask[k], out.x_prior[k], out.p_prior[k], scale,
+                                          model_error, gate, wm, wc, spread, out.x[k], out.p[k], out.rejected[k])
+            ev = 1
+        else:
+            start = x_lin[k] if relin and np.isfinite(x_lin[k, 0]) else out.x_prior[k]
+            nis, m, ll, ev, rep = _iekf_update(model, params, z[k], zmask[k], out.x_prior[k], out.p_prior[k],
+                                               scale, model_error, gate, n_iter, start, out.x[k], out.p[k],
+                                               out.rejected[k])
+        out.nis[k] = nis
+        out.n_used[k] = m
+        out.loglik[k] = ll
+        out.iterations[k] = ev
+        out.repairs[0] += rep
 
 
 # --------------------------------------------------------------------------
@@ -265,6 +563,7 @@ class FilterRun:
     """Everything a filter pass leaves behind (SI units, all samples).
 
     Samples before ``k0`` are not processed (``processed`` False).
+    ``iterations`` counts the measurement evaluations of each iterated update.
     """
 
     x: np.ndarray
@@ -279,6 +578,7 @@ class FilterRun:
     k0: int
     repairs: int = 0
     info: dict = field(default_factory=dict)
+    iterations: np.ndarray | None = None
 
 
 def _whiten(shot: Shot, ch) -> tuple[np.ndarray, np.ndarray]:
@@ -287,10 +587,20 @@ def _whiten(shot: Shot, ch) -> tuple[np.ndarray, np.ndarray]:
     return np.where(mask, z, 0.0), mask
 
 
+def filter_options(cfg: dict) -> dict:
+    """The keyword arguments of :func:`run_filter` that a config sets
+    (``[ukf]`` and ``[model] model_error``)."""
+    u = cfg["ukf"]
+    return {"alpha": u["alpha"], "beta": u["beta"], "kappa": u["kappa"], "gate": u["gate"],
+            "backend": u.get("backend", "fast"), "update": u.get("update", "iekf"),
+            "iterations": int(u.get("iterations", 3)), "model_error": float(cfg["model"].get("model_error", 0.0))}
+
+
 def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.ndarray, np.ndarray],
                ch=None, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0, gate: float = 6.0,
-               backend: str = "fast") -> FilterRun:
-    """Run the UKF over a shot from an initial state.
+               backend: str = "fast", update: str = "iekf", iterations: int = 3, model_error: float = 0.0,
+               linearise_at: np.ndarray | None = None) -> FilterRun:
+    """Run the filter over a shot from an initial state.
 
     Parameters
     ----------
@@ -302,11 +612,24 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
     ch : Channels, optional
         Offsets and noise (default: :func:`analyse_channels`).
     alpha, beta, kappa : float
-        Sigma-point parameters.
+        Sigma-point parameters (``update = "ukf"``).
     gate : float
         Per-channel innovation gate, in standard deviations (``inf`` for none).
     backend : {'fast', 'filterpy'}
+        ``filterpy`` runs filterpy's UKF (the reference of ``update = "ukf"``).
+    update : {'iekf', 'ukf'}
+        Gauss-Newton iterated EKF on the analytic Jacobian, or the plain UKF.
+    iterations : int
+        Gauss-Newton steps of the iterated update (at most; it stops when a
+        step is below 1e-6 prior standard deviations).
+    model_error : float
+        Relative model error: channel variance ``sigma^2 + (model_error V)^2``.
+    linearise_at : (N, 12) array, optional
+        SI states to start each iterated update from (an iterated smoother's
+        previous pass) instead of the prior mean.
     """
+    if update not in UPDATES:
+        raise ValueError(f"unknown update {update!r} (known: {', '.join(UPDATES)})")
     ch = analyse_channels(shot) if ch is None else ch
     k0, x0, p0 = init
     z, mask = _whiten(shot, ch)
@@ -317,35 +640,33 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
     scale = state_scale(x0)
     dts = np.r_[0.0, np.diff(shot.time)][k0:]
     m = n - k0
-    xs, ps, xpr, ppr = np.zeros((m, 12)), np.zeros((m, 12, 12)), np.zeros((m, 12)), np.zeros((m, 12, 12))
-    nis, loglik = np.full(m, np.nan), np.full(m, np.nan)
-    nused = np.zeros(m, np.int64)
-    rej = np.zeros((m, c), bool)
-    repairs = np.zeros(1, np.int64)
+    out = new_outputs(m, c)
     if backend == "fast":
-        _run(x0 / scale, p0 / np.outer(scale, scale), dts, np.ascontiguousarray(z[k0:]),
-             np.ascontiguousarray(mask[k0:]), float(q_accel), float(q_dipole), scale,
-             np.ascontiguousarray(coils.position.T), np.ascontiguousarray(coils.axis.T), sens, wm, wc, spread,
-             float(gate), xs, ps, xpr, ppr, nis, nused, loglik, rej, repairs)
-        xs, xpr = xs * scale, xpr * scale
+        xl = np.zeros((0, 12)) if linearise_at is None else np.ascontiguousarray(linearise_at[k0:] / scale)
+        _run(DIPOLE, measurement_params(coils.position, coils.axis, sens), x0 / scale, p0 / np.outer(scale, scale),
+             dts, np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:]), float(q_accel), float(q_dipole),
+             scale, float(model_error), float(gate), UPDATES[update], int(iterations), wm, wc, spread, xl, 0, out)
         ss = np.outer(scale, scale)
-        ps, ppr = ps * ss, ppr * ss
+        xs, ps, xpr, ppr = out.x * scale, out.p * ss, out.x_prior * scale, out.p_prior * ss
     elif backend == "filterpy":
+        if update != "ukf" or model_error:
+            raise ValueError("the filterpy backend is the plain UKF without model error")
+        xs, ps, xpr, ppr = out.x, out.p, out.x_prior, out.p_prior
         _run_filterpy(shot, z[k0:], mask[k0:], sens, q_accel, q_dipole, x0, p0, dts, alpha, beta, kappa,
-                      xs, ps, xpr, ppr, nis, nused)
+                      xs, ps, xpr, ppr, out.nis, out.n_used)
     else:
         raise ValueError(f"unknown backend {backend!r}")
 
     def full(a: np.ndarray, fill: float = np.nan) -> np.ndarray:
-        out = np.full((n,) + a.shape[1:], fill, dtype=a.dtype if a.dtype == bool else float)
-        out[k0:] = a
-        return out
+        res = np.full((n,) + a.shape[1:], fill, dtype=a.dtype if a.dtype == bool else float)
+        res[k0:] = a
+        return res
 
     processed = np.zeros(n, bool)
     processed[k0:] = True
-    return FilterRun(full(xs), full(ps), full(xpr), full(ppr), full(nis), full(nused.astype(float), 0.0),
-                     full(loglik), full(rej, False) if rej.size else np.zeros((n, c), bool), processed,
-                     k0, int(repairs[0]))
+    return FilterRun(full(xs), full(ps), full(xpr), full(ppr), full(out.nis), full(out.n_used.astype(float), 0.0),
+                     full(out.loglik), full(out.rejected, False) if out.rejected.size else np.zeros((n, c), bool),
+                     processed, k0, int(out.repairs[0]), iterations=full(out.iterations.astype(float), 0.0))
 
 
 def _run_filterpy(shot, z, mask, sens, q_accel, q_dipole, x0, p0, dts, alpha, beta, kappa,
@@ -440,9 +761,8 @@ def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_acc
     f = transition(dt)
     xr = REVERSE * x[k0]
     pr = REVERSE[:, None] * p[k0] * REVERSE[None]
-    u = cfg["ukf"]
     run = run_filter(rshot, q_accel, q_dipole, (kr + 1, f @ xr, f @ pr @ f.T + process_noise(dt, q_accel, q_dipole)),
-                     rch, u["alpha"], u["beta"], u["kappa"], u["gate"], u.get("backend", "fast"))
+                     rch, **filter_options(cfg))
     x, p = x.copy(), p.copy()
     idx = np.arange(kr + 1, rshot.n_samples)
     orig = n - 1 - idx
@@ -488,6 +808,7 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: boo
     from tqdm import tqdm
 
     u = cfg["ukf"]
+    opts = filter_options(cfg)
     bar = tqdm(desc="estimating q", unit="pass", disable=not progress, leave=False)
 
     # only samples where the projectile is seen: the long flight far from the
@@ -496,7 +817,7 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: boo
 
     def negll(lq: np.ndarray) -> float:
         bar.update(1)
-        r = run_filter(shot, 10 ** lq[0], 10 ** lq[1], init, ch, u["alpha"], u["beta"], u["kappa"], u["gate"])
+        r = run_filter(shot, 10 ** lq[0], 10 ** lq[1], init, ch, **opts)
         ll = np.nansum(r.loglik[seen])
         # a rejected channel removes its term: penalise so the gate cannot buy likelihood
         ll -= 0.5 * u["gate"] ** 2 * float(r.rejected.sum())
@@ -518,13 +839,11 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
     """
     ch = channels_of(shot, cfg)
     k0, x0, p0, info = initial_state(shot, cfg, ch)
-    u = cfg["ukf"]
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
     if cfg["model"].get("estimate_noise", False):
         qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), ch, cfg, progress)
         info.update(qinfo)
-    run = run_filter(shot, qa, qd, (k0, x0, p0), ch, u["alpha"], u["beta"], u["kappa"], u["gate"],
-                     u.get("backend", "fast"))
+    run = run_filter(shot, qa, qd, (k0, x0, p0), ch, **filter_options(cfg))
     run.info.update(info)
     return run, qa, qd, ch
 
@@ -568,6 +887,9 @@ class Estimate:
     valid: bool
     nis: float = float("nan")
     channels_used: int = 0
+
+
+_NO_LIN = np.zeros((0, 12))
 
 
 class Tracker:
@@ -615,9 +937,12 @@ class Tracker:
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._ch = None
         self._last_try = -10 ** 9
-        u = self.cfg["ukf"]
-        self._w = merwe_weights(12, u["alpha"], u["beta"], u["kappa"])
+        self._opts = filter_options(self.cfg)
+        o = self._opts
+        self._w = merwe_weights(12, o["alpha"], o["beta"], o["kappa"])
         self._scale: np.ndarray | None = None
+        self._out: Outputs | None = None
+        self._params: np.ndarray | None = None
 
     @property
     def running(self) -> bool:
@@ -643,11 +968,17 @@ class Tracker:
             return []
         self._ch = ch
         self.init = init
-        u = self.cfg["ukf"]
-        run = run_filter(shot, self.cfg["model"]["q_accel"], self.cfg["model"]["q_dipole"], init, ch,
-                         u["alpha"], u["beta"], u["kappa"], u["gate"])
+        o = dict(self._opts, backend="fast")
+        run = run_filter(shot, self.cfg["model"]["q_accel"], self.cfg["model"]["q_dipole"], init, ch, **o)
         self._state = (run.x[-1], run.p[-1])
-        self._scale = state_scale(init[1])
+        sc = self._scale = state_scale(init[1])
+        # the streaming step's buffers: row 0 the last posterior, row 1 the new sample
+        self._out = new_outputs(2, len(self.coils))
+        self._out.x[0] = run.x[-1] / sc
+        self._out.p[0] = run.p[-1] / np.outer(sc, sc)
+        self._params = measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / ch.noise)
+        self._z = np.zeros((2, len(self.coils)))
+        self._mask = np.zeros((2, len(self.coils)), bool)
         return [Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]), int(run.n_used[k]))
                 for k in range(run.k0, shot.n_samples)]
 
@@ -670,26 +1001,21 @@ class Tracker:
                     self._last_try = n
                     return self._try_start()
             return []
-        x, p = self._state
         dt = float(t) - self._t[-1]
         self._t.append(float(t))
-        f = transition(dt)
-        xp = f @ x
-        pp = f @ p @ f.T + process_noise(dt, self.cfg["model"]["q_accel"], self.cfg["model"]["q_dipole"])
-        ch, sc, u = self._ch, self._scale, self.cfg["ukf"]
-        z = ((v - ch.offset) / ch.noise)[None]
-        mask = np.isfinite(z)
-        out = [np.zeros((1, 12)), np.zeros((1, 12, 12)), np.zeros((1, 12)), np.zeros((1, 12, 12)),
-               np.full(1, np.nan), np.zeros(1, np.int64), np.full(1, np.nan), np.zeros((1, v.size), bool),
-               np.zeros(1, np.int64)]
+        ch, sc, o, out = self._ch, self._scale, self._opts, self._out
+        z = (v - ch.offset) / ch.noise
+        mask = self._mask[1]
+        np.isfinite(z, out=mask)
+        self._z[1] = np.where(mask, z, 0.0)
         wm, wc, spread = self._w
-        _run(xp / sc, pp / np.outer(sc, sc), np.zeros(1), np.where(mask, z, 0.0), mask,
-             float(self.cfg["model"]["q_accel"]), float(self.cfg["model"]["q_dipole"]), sc,
-             np.ascontiguousarray(self.coils.position.T), np.ascontiguousarray(self.coils.axis.T),
-             self.coils.sensitivity / ch.noise, wm, wc, spread, float(u["gate"]), *out)
-        x, p = out[0][0] * sc, out[1][0] * np.outer(sc, sc)
+        _run(DIPOLE, self._params, out.x[0], out.p[0], np.array([0.0, dt]), self._z, self._mask,
+             float(self.cfg["model"]["q_accel"]), float(self.cfg["model"]["q_dipole"]), sc, o["model_error"],
+             float(o["gate"]), UPDATES[o["update"]], o["iterations"], wm, wc, spread, _NO_LIN, 1, out)
+        out.x[0], out.p[0] = out.x[1], out.p[1]
+        x, p = out.x[1] * sc, out.p[1] * np.outer(sc, sc)
         self._state = (x, p)
-        return [Estimate(float(t), x, p, True, float(out[4][0]), int(out[5][0]))]
+        return [Estimate(float(t), x, p, True, float(out.nis[1]), int(out.n_used[1]))]
 
     def run(self, shot: Shot) -> Track:
         """The batch call: the whole shot at once (same as ``magfilter track --method ukf``)."""
