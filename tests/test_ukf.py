@@ -20,11 +20,11 @@ P0 = np.diag(np.r_[[1e-3 ** 2] * 3, [5.0 ** 2] * 3, [0.02 ** 2] * 3, [20.0 ** 2]
 QA, QD = 1e6, 1e8
 
 
-def _model_shot(seed, n=200, times=None):
+def _model_shot(seed, n=200, times=None, noise=2e-5):
     t = np.arange(n) / 1e5 if times is None else times
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return simulate_process_model(load_layout("eight"), t, X0, P0, QA, QD, 2e-5, seed)
+        return simulate_process_model(load_layout("eight"), t, X0, P0, QA, QD, noise, seed)
 
 
 def _quiet_channels(shot):
@@ -187,3 +187,121 @@ def test_rts_reaches_back_from_a_late_seed_to_the_trigger():
     assert np.mean(d2 < 7.81) > 0.8                 # its bands hold there too
     truth_x = shot.truth[:, 0]
     assert "entry" in tr.events and truth_x[k0] > shot.entry_x   # the entry plane lies in the backward part
+
+
+# --------------------------------------------------------------------------
+# the iterated EKF update against independent references
+
+
+def _kernel_run(model, params, x0, p0, times, z, mask, qa, qd, scale, model_error=0.0, iterations=3, gate=np.inf):
+    out = ukf.new_outputs(times.size, z.shape[1])
+    wm, wc, spread = ukf.merwe_weights(12, 1.0, 2.0, 0.0)
+    ukf._run(model, params, x0 / scale, p0 / np.outer(scale, scale), np.r_[0.0, np.diff(times)], z, mask,
+             qa, qd, scale, model_error, gate, ukf.UPDATES["iekf"], iterations, wm, wc, spread,
+             np.zeros((0, 12)), 0, out)
+    ss = np.outer(scale, scale)
+    return out.x * scale, out.p * ss, out
+
+
+def _kalman(a, x0, p0, times, z, mask, qa, qd, r_of=None):
+    """The linear Kalman filter, covariance form, in numpy (R = I, or r_of(x-))."""
+    x, p = x0.copy(), p0.copy()
+    xs, ps = [], []
+    for k in range(times.size):
+        if k:
+            dt = times[k] - times[k - 1]
+            f = transition(dt)
+            x, p = f @ x, f @ p @ f.T + process_noise(dt, qa, qd)
+        c = np.flatnonzero(mask[k])
+        h = a[c]
+        r = np.eye(c.size) if r_of is None else np.diag(r_of(x)[c])
+        s = h @ p @ h.T + r
+        kg = np.linalg.solve(s, h @ p).T
+        x = x + kg @ (z[k, c] - h @ x)
+        ikh = np.eye(12) - kg @ h
+        p = ikh @ p @ ikh.T + kg @ r @ kg.T
+        xs.append(x)
+        ps.append(p)
+    return np.array(xs), np.array(ps)
+
+
+def test_iterated_update_on_a_linear_model_is_the_kalman_filter():
+    rng = np.random.default_rng(3)
+    times = np.cumsum(rng.uniform(0.5e-5, 1.5e-5, 60))
+    scale = np.r_[[0.1] * 3, [300.0] * 3, [2.0] * 3, [2e3] * 3]
+    a = rng.standard_normal((10, 12)) / scale[None] * 50.0        # 10 channels, each of order 50 noise units
+    x0 = X0 + rng.standard_normal(12) * np.sqrt(np.diag(P0))
+    truth = np.array([x0 + (t - times[0]) * np.r_[X0[3:6], 0, 0, 0, X0[9:12], 0, 0, 0] for t in times])
+    z = truth @ a.T + rng.standard_normal((times.size, 10))
+    mask = rng.uniform(size=z.shape) > 0.1
+    z = np.where(mask, z, 0.0)
+    params = np.ascontiguousarray(a.T)
+    ref_x, ref_p = _kalman(a, X0, P0, times, z, mask, QA, QD)
+    for iterations in (1, 3):
+        x, p, out = _kernel_run(ukf.LINEAR, params, X0, P0, times, z, mask, QA, QD, scale, iterations=iterations)
+        assert np.max(np.abs(x - ref_x) / np.sqrt(np.einsum("nii->ni", ref_p))) < 1e-7
+        assert np.max(np.abs(p - ref_p) / np.sqrt(np.einsum("nii,njj->nij", ref_p, ref_p))) < 1e-8
+        assert np.all(out.n_used == mask.sum(axis=1))
+    # the model-error floor: R_c = 1 + (e h_c(x-))^2 at the prior mean
+    e = 0.01
+    ref_x, ref_p = _kalman(a, X0, P0, times, z, mask, QA, QD, r_of=lambda xp: 1.0 + (e * (a @ xp)) ** 2)
+    x, p, _ = _kernel_run(ukf.LINEAR, params, X0, P0, times, z, mask, QA, QD, scale, model_error=e)
+    assert np.max(np.abs(x - ref_x) / np.sqrt(np.einsum("nii->ni", ref_p))) < 1e-7
+    assert np.max(np.abs(p - ref_p) / np.sqrt(np.einsum("nii,njj->nij", ref_p, ref_p))) < 1e-8
+
+
+def test_one_iteration_is_the_ekf_and_many_reach_the_gauss_newton_fixed_point():
+    from magfilter.physics import coil_voltages, voltage_jacobian
+
+    shot = _model_shot(4, n=60, noise=1e-6)          # informative enough that the update iterates
+    ch = _quiet_channels(shot)
+    c = shot.coils
+    sens = c.sensitivity / ch.noise
+    z = shot.voltage / ch.noise
+    h_of = lambda x: coil_voltages(x[None], c.position, c.axis, sens)[0]  # noqa: E731
+    j_of = lambda x: voltage_jacobian(x[None], c.position, c.axis, sens)[0]  # noqa: E731
+    # the EKF by hand, numpy physics (covariance form, Joseph update)
+    x, p = X0.copy(), P0.copy()
+    ref_x, ref_p = [], []
+    for k in range(shot.n_samples):
+        if k:
+            dt = shot.time[k] - shot.time[k - 1]
+            f = transition(dt)
+            x, p = f @ x, f @ p @ f.T + process_noise(dt, QA, QD)
+        h = j_of(x)
+        s = h @ p @ h.T + np.eye(len(c))
+        kg = np.linalg.solve(s, h @ p).T
+        x = x + kg @ (z[k] - h_of(x))
+        ikh = np.eye(12) - kg @ h
+        p = ikh @ p @ ikh.T + kg @ kg.T
+        ref_x.append(x)
+        ref_p.append(p)
+    ref_x, ref_p = np.array(ref_x), np.array(ref_p)
+    run = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, iterations=1)
+    sd = np.sqrt(np.einsum("nii->ni", ref_p))
+    assert np.max(np.abs(run.x - ref_x) / sd) < 1e-6
+    assert np.max(np.abs(run.p - ref_p) / (sd[:, :, None] * sd[:, None, :])) < 1e-6
+    assert np.all(run.iterations == 1)
+    # iterated to convergence: the Gauss-Newton step still left at each iterated estimate (numpy
+    # physics) is below 0.01 posterior deviations (ukf.STEP_TOL), where the EKF's is not; iterated
+    # are the samples where the data bring at least the prior's information (ukf.ITERATE_INFO)
+    def left_step(run, ks):
+        out = []
+        for k in ks:
+            xk, xp, pp = run.x[k], run.x_prior[k], run.p_prior[k]
+            sc = np.sqrt(np.diag(pp))
+            hs = j_of(xk) * sc
+            info = np.linalg.inv(pp / np.outer(sc, sc)) + hs.T @ hs
+            grad = sc * np.linalg.solve(pp, xk - xp) - hs.T @ (z[k] - h_of(xk))
+            out.append(np.sqrt(grad @ np.linalg.solve(info, grad)))
+        return np.array(out)
+
+    run = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, iterations=30)
+    iterated = np.flatnonzero(run.iterations > 1)
+    assert iterated.size > 0.8 * shot.n_samples
+    assert left_step(run, iterated).max() < 0.01
+    ekf = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, iterations=1)
+    assert left_step(ekf, iterated).max() > 0.1      # the EKF leaves up to half a deviation at the start
+    assert run.iterations.max() < 30                 # it stops once the steps vanish
+    # covariances stay symmetric positive definite
+    assert np.all(np.linalg.eigvalsh(run.p) > 0) and np.allclose(run.p, np.swapaxes(run.p, 1, 2), rtol=0, atol=0)

@@ -90,6 +90,20 @@ channels (N, C), measurement evaluations of the iterated update, and the
 count of covariance repairs (1,)."""
 
 
+Work = namedtuple("Work", "lo um mm h jac at r rw use si xi u u_prev b g sig sig_si hz hu zw xw ls")
+"""Scratch arrays of one sample's update, allocated once per filter pass."""
+
+
+@njit(cache=True)
+def _work(nc: int) -> Work:
+    n, nsig = 12, 25
+    return Work(np.empty((n, n)), np.empty((n, n)), np.empty((n, n)), np.empty(nc), np.empty((nc, n)),
+                np.empty((n, nc)), np.empty(nc), np.empty(nc), np.empty(nc, np.int64), np.empty(n), np.empty(n),
+                np.empty(n), np.zeros(n), np.empty(n), np.empty(n), np.empty((nsig, n)), np.empty((nsig, n)),
+                np.empty((nsig, nc)), np.empty((nsig, nc)), np.empty((nsig, nc)), np.empty((nsig, n)),
+                np.empty((nc, nc)))
+
+
 def new_outputs(n: int, c: int) -> Outputs:
     """Outputs for ``n`` samples and ``c`` channels."""
     return Outputs(np.zeros((n, 12)), np.zeros((n, 12, 12)), np.zeros((n, 12)), np.zeros((n, 12, 12)),
@@ -98,6 +112,23 @@ def new_outputs(n: int, c: int) -> Outputs:
 
 
 _JIT = dict(cache=True, fastmath=True, error_model="numpy")
+
+ITERATE_INFO = 12.0
+"""The update iterates only where the data bring at least the prior's
+information (``trace(M) - 12``, with ``M = I + A^T A`` the posterior
+information in prior-whitened coordinates, at least 12): then the posterior
+is tighter than the prior and its mode may lie far, in posterior deviations,
+from the prior mean the EKF linearises at.  With weaker data (a projectile
+leaving the array at 1 % noise) the prior's linearisation is accurate to
+within the posterior spread, and iterating only finds far modes where a
+stalled state explains the noise and linearises a confident covariance
+(measured on the tumbling shot: the iterated filter's error grew to 3 m with
+a 7 mm sigma)."""
+
+STEP_TOL = 1e-4
+"""The iterated update stops once a Gauss-Newton step is below this squared
+length in posterior standard deviations (0.01 of one): further steps move
+the estimate by far less than its uncertainty."""
 
 
 @njit(cache=True)
@@ -185,27 +216,33 @@ def _voltages(model: int, states: np.ndarray, params: np.ndarray, out: np.ndarra
 @njit(**_JIT)
 def _predict(x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray, xo: np.ndarray, po: np.ndarray,
              tmp: np.ndarray) -> None:
-    """``xo = F x``, ``po = F P F^T + Q`` (symmetrised)."""
+    """``xo = F x``, ``po = F P F^T + Q`` (lower triangle mirrored), skipping
+    the zeros of F (two entries a row at most)."""
     n = x.shape[0]
+    nz = np.empty((n, n), np.int64)
+    cnt = np.zeros(n, np.int64)
+    for i in range(n):
+        for k in range(n):
+            if f[i, k] != 0.0:
+                nz[i, cnt[i]] = k
+                cnt[i] += 1
     for i in range(n):
         s = 0.0
-        for j in range(n):
-            s += f[i, j] * x[j]
+        for t in range(cnt[i]):
+            s += f[i, nz[i, t]] * x[nz[i, t]]
         xo[i] = s
         for j in range(n):
             s = 0.0
-            for k in range(n):
-                s += f[i, k] * p[k, j]
+            for t in range(cnt[i]):
+                s += f[i, nz[i, t]] * p[nz[i, t], j]
             tmp[i, j] = s
     for i in range(n):
         for j in range(i + 1):
             s = q[i, j]
-            for k in range(n):
-                s += tmp[i, k] * f[j, k]
+            for t in range(cnt[j]):
+                s += tmp[i, nz[j, t]] * f[j, nz[j, t]]
             po[i, j] = s
-    for i in range(n):
-        for j in range(i + 1, n):
-            po[i, j] = po[j, i]
+            po[j, i] = s
 
 
 @njit(**_JIT)
@@ -222,24 +259,15 @@ def _sigma_points(x: np.ndarray, lo: np.ndarray, sq: float, sig: np.ndarray) -> 
 
 
 @njit(**_JIT)
-def _ukf_update(model, params, zk, maskk, x, p, scale, model_error, gate, wm, wc, spread, xo, po, rej):
+def _ukf_update(model, params, zk, maskk, x, p, scale, model_error, gate, wm, wc, spread, xo, po, rej, ws):
     """The plain UKF update of one sample (module docstring): writes the
     posterior into ``xo, po`` and the gated channels into ``rej``; returns
     ``(nis, channels used, log-likelihood, repairs)``."""
     n_s = x.shape[0]
     nsig = 2 * n_s + 1
     nc = zk.shape[0]
-    lo = np.empty((n_s, n_s))
-    sig = np.empty((nsig, n_s))
-    sig_si = np.empty((nsig, n_s))
-    hz = np.empty((nsig, nc))
-    hu = np.empty((nsig, nc))
-    zw = np.empty((nsig, nc))
-    xw = np.empty((nsig, n_s))
-    zp = np.empty(nc)
-    ls = np.empty((nc, nc))
-    use = np.empty(nc, np.int64)
-    y = np.empty(nc)
+    lo, sig, sig_si, hz, hu, zw, xw, zp, ls, use, y = (
+        ws.lo, ws.sig, ws.sig_si, ws.hz, ws.hu, ws.zw, ws.xw, ws.r, ws.ls, ws.use, ws.rw)
     for i in range(n_s):
         xo[i] = x[i]
         for j in range(n_s):
@@ -335,7 +363,25 @@ def _forward(lo: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
 
 
 @njit(**_JIT)
-def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_iter, x_start, xo, po, rej):
+def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarray, m: int, at: np.ndarray) -> None:
+    """``at[:, q] = rw_q (H L)_{use_q}``: the whitened Jacobian rows of the
+    used channels times the prior's Cholesky factor, transposed (12, m)."""
+    n = lo.shape[0]
+    for j in range(n):
+        for q in range(m):
+            at[j, q] = 0.0
+    for i in range(n):
+        for j in range(i + 1):
+            lij = lo[i, j]
+            for q in range(m):
+                at[j, q] += jac[use[q], i] * lij
+    for j in range(n):
+        for q in range(m):
+            at[j, q] *= rw[q]
+
+
+@njit(**_JIT)
+def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_iter, x_start, xo, po, rej, ws):
     """Gauss-Newton iterated EKF update of one sample (module docstring).
 
     In the prior's square-root coordinates ``x = xp + L u`` (``P- = L L^T``)
@@ -351,26 +397,13 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
     prior mean in the filter): ``S = R^1/2 (I + A A^T) R^1/2``, so
     ``y^T S^-1 y = |r|^2 - |U^-1 A^T r|^2`` and ``log det S = log det M +
     sum log R_c``.  ``R_c = 1 + (model_error h_c)^2`` at ``x_start``
-    (whitened units).  Returns ``(nis, channels used, log-likelihood,
+    (whitened units).  ``ws`` is the :data:`Work` space.  Returns ``(nis, channels used, log-likelihood,
     measurement evaluations, repairs)``.
     """
     n = 12
     nc = zk.shape[0]
-    lo = np.empty((n, n))
-    um = np.empty((n, n))
-    mm = np.empty((n, n))
-    h = np.empty(nc)
-    jac = np.empty((nc, n))
-    a = np.empty((nc, n))
-    r = np.empty(nc)
-    rw = np.empty(nc)
-    use = np.empty(nc, np.int64)
-    si = np.empty(n)
-    xi = np.empty(n)
-    u = np.empty(n)
-    u_prev = np.zeros(n)
-    b = np.empty(n)
-    g = np.empty(n)
+    lo, um, mm, h, jac, at, r, rw, use, si, xi, u, u_prev, b, g = (
+        ws.lo, ws.um, ws.mm, ws.h, ws.jac, ws.at, ws.r, ws.rw, ws.use, ws.si, ws.xi, ws.u, ws.u_prev, ws.b, ws.g)
     for i in range(n):
         for j in range(n):
             po[i, j] = pp[i, j]
@@ -381,26 +414,34 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
     _forward(lo, g, u)
     _measure(model, xi, scale, params, si, h, jac)
     evals = 1
-    # gate, on the linearisation about the start point
+    # gate, on the linearisation about the start point: y_c = z_c - h_c + (H L u)_c,
+    # S_cc = |(H L)_c|^2 + R_c
     m = 0
     for c in range(nc):
-        if not maskk[c]:
-            continue
+        if maskk[c]:
+            use[m] = c
+            rw[m] = 1.0
+            m += 1
+    _whitened_hl(jac, lo, use, rw, m, at)
+    kept = 0
+    for q in range(m):
+        c = use[q]
         rc = 1.0 + (model_error * h[c]) ** 2
         y = zk[c] - h[c]
         s_cc = rc
         for j in range(n):
-            t = 0.0
-            for i in range(j, n):
-                t += jac[c, i] * lo[i, j]
-            y += t * u[j]
-            s_cc += t * t
+            y += at[j, q] * u[j]
+            s_cc += at[j, q] * at[j, q]
         if abs(y) > gate * math.sqrt(s_cc):
             rej[c] = True
             continue
-        use[m] = c
-        rw[m] = 1.0 / math.sqrt(rc)
-        m += 1
+        f = 1.0 / math.sqrt(rc)
+        use[kept] = c
+        rw[kept] = f
+        for j in range(n):
+            at[j, kept] = f * at[j, q]
+        kept += 1
+    m = kept
     if m == 0:
         for j in range(n):
             xo[j] = xp[j]
@@ -411,22 +452,20 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
     halvings = 0
     it = 0
     while True:
-        # A = R^-1/2 H L (H L: L lower triangular), r = R^-1/2 (z - h) + A u, cost
+        # A = R^-1/2 H L (stored transposed), r = R^-1/2 (z - h) + A u, cost |u|^2 + |R^-1/2 (z - h)|^2
+        if it > 0:
+            _whitened_hl(jac, lo, use, rw, m, at)
         cost = 0.0
         for j in range(n):
             cost += u[j] * u[j]
         for q in range(m):
-            c = use[q]
-            e = rw[q] * (zk[c] - h[c])
+            e = rw[q] * (zk[use[q]] - h[use[q]])
             cost += e * e
-            s = e
-            for j in range(n):
-                t = 0.0
-                for i in range(j, n):
-                    t += jac[c, i] * lo[i, j]
-                a[q, j] = rw[q] * t
-                s += a[q, j] * u[j]
-            r[q] = s
+            r[q] = e
+        for j in range(n):
+            uj = u[j]
+            for q in range(m):
+                r[q] += at[j, q] * uj
         if it > 0 and cost > cost_prev and halvings < 3:
             halvings += 1
             for j in range(n):
@@ -443,17 +482,22 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
         for i in range(n):
             s = 0.0
             for q in range(m):
-                s += a[q, i] * r[q]
+                s += at[i, q] * r[q]
             b[i] = s
             for j in range(i + 1):
                 s = 1.0 if i == j else 0.0
                 for q in range(m):
-                    s += a[q, i] * a[q, j]
+                    s += at[i, q] * at[j, q]
                 mm[i, j] = s
                 mm[j, i] = s
         _cholesky(mm, um)
         _forward(um, b, g)               # g = U^-1 A^T r
         if it == 0:
+            info = -float(n)
+            for i in range(n):
+                info += mm[i, i]
+            if info < ITERATE_INFO:
+                n_iter = 1              # weak data: the prior's linearisation is the update
             rr = 0.0
             gg = 0.0
             logdet = 0.0
@@ -465,8 +509,7 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
                 logdet += 2.0 * math.log(um[j, j])
             nis = rr - gg
             loglik = -0.5 * (nis + logdet + m * math.log(2.0 * math.pi))
-        # back substitution U^T u = g
-        step = 0.0
+        # back substitution U^T u = g; the step's length in posterior deviations, |U^T (u - u_prev)|^2
         for j in range(n):
             u_prev[j] = u[j]
         for i in range(n - 1, -1, -1):
@@ -474,8 +517,12 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
             for k in range(i + 1, n):
                 s -= um[k, i] * u[k]
             u[i] = s / um[i, i]
-            d = u[i] - u_prev[i]
-            step += d * d
+        step = 0.0
+        for i in range(n):
+            s = 0.0
+            for k in range(i, n):
+                s += um[k, i] * (u[k] - u_prev[k])
+            step += s * s
         for i in range(n):
             s = xp[i]
             for j in range(i + 1):
@@ -484,7 +531,7 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
         it += 1
         cost_prev = cost
         halvings = 0
-        if it >= n_iter or step < 1e-12:
+        if it >= n_iter or step < STEP_TOL:
             break
         _measure(model, xi, scale, params, si, h, jac)
         evals += 1
@@ -530,6 +577,7 @@ def _run(model, params, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, model_e
     qm = np.empty((12, 12))
     tmp = np.empty((12, 12))
     relin = x_lin.shape[0] == nsamp
+    ws = _work(z.shape[1])
     for k in range(k_start, nsamp):
         if k == 0:
             for i in range(12):
@@ -541,13 +589,14 @@ def _run(model, params, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, model_e
             _predict(out.x[k - 1], out.p[k - 1], fm, qm, out.x_prior[k], out.p_prior[k], tmp)
         if update == 1:
             nis, m, ll, rep = _ukf_update(model, params, z[k], zmask[k], out.x_prior[k], out.p_prior[k], scale,
-                                          model_error, gate, wm, wc, spread, out.x[k], out.p[k], out.rejected[k])
+                                          model_error, gate, wm, wc, spread, out.x[k], out.p[k], out.rejected[k],
+                                          ws)
             ev = 1
         else:
             start = x_lin[k] if relin and np.isfinite(x_lin[k, 0]) else out.x_prior[k]
             nis, m, ll, ev, rep = _iekf_update(model, params, z[k], zmask[k], out.x_prior[k], out.p_prior[k],
                                                scale, model_error, gate, n_iter, start, out.x[k], out.p[k],
-                                               out.rejected[k])
+                                               out.rejected[k], ws)
         out.nis[k] = nis
         out.n_used[k] = m
         out.loglik[k] = ll
