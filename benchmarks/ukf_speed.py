@@ -1,5 +1,9 @@
 """Filter speed on one core.
 
+Times are CPU time of this process (``time.process_time``, best of
+several runs), so that other work on a shared machine inflates them less;
+the ``Tracker.step`` latencies are wall-clock (what a stream sees).
+
 1. The compiled filter: microseconds per sample for each measurement update
    (``[ukf] update``: the iterated EKF and the plain UKF) and for filterpy's
    UKF on the same shot (24 and 30 coils), with the real-time factor (shot
@@ -42,9 +46,9 @@ def _filter(shot, init, ch, q, update, backend):
 def _time(shot, update, backend, init, ch, q, repeat):
     best = np.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         _filter(shot, init, ch, q, update, backend)
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best / (shot.n_samples - init[0])
 
 
@@ -96,9 +100,9 @@ def whole_run(cfg, profile: bool) -> None:
         ukf.track(shot, c)                          # compile / warm
         best = np.inf
         for _ in range(3):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             ukf.track(shot, c)
-            best = min(best, time.perf_counter() - t0)
+            best = min(best, time.process_time() - t0)
         print(f"| update = {update} | {best:.3f} | {1e6 * best / shot.n_samples:.0f} |")
     if profile:
         pr = cProfile.Profile()

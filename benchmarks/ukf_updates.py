@@ -1,19 +1,20 @@
 """Plain UKF against the iterated EKF (``[ukf] update``), filter and RTS
 smoother, on shots drawn from the process model itself.
 
-Each shot: eight-sensor box, 50 kHz, the state drawn from the campaign's
-prior (``magfilter.campaign.PM_X0``, ``PM_P0``) but with the record starting
-``start`` metres before the array's centre (0.7 m near, 3.5 m far) and
-running until the projectile is 0.6 m past it; then
-``x_{k+1} = F x_k + w_k`` with the default ``q``; white noise of ``noise``
-times the largest peak-to-peak voltage.  The estimators get the true ``q``
+Each shot (:func:`make_shot`): eight-sensor box, 50 kHz, the state drawn
+from the campaign's prior (``magfilter.campaign.PM_X0``, ``PM_P0``) 0.7 m
+before the array's centre, then ``x_{k+1} = F x_k + w_k`` with the default
+``q`` until 0.6 m past it; records start there (near) or 3.5 m out (far,
+after a straight approach); white noise of ``noise`` times the largest
+peak-to-peak voltage.  The estimators get the true ``q``
 and the noise, but not the truth prior (they seed themselves, as on a real
 record).  Scores inside the array (:func:`magfilter.campaign.score`): RMSE
 over the posterior Cramér-Rao bound (filter bound for the causal filter,
 smoother bound for the smoothers, :mod:`magfilter.bounds`), 95 % position
 coverage, mean 12-state NEES, and lost tracks (RMSE > 3x the bound).
 
-Usage: python benchmarks/ukf_updates.py [--seeds 10] [--methods ukf:ukf,ukf:iekf,rts:ukf,rts:iekf]
+Usage: python benchmarks/ukf_updates.py [--seeds 10] [--methods ukf:ukf,ukf:iekf,rts:ukf,rts:iekf,rts:iekf:2]
+(``method:update[:smoother passes]``)
 """
 
 import argparse
@@ -38,13 +39,28 @@ CAUSAL = ("ukf",)
 
 
 def make_shot(start: float, noise: float, seed: int, rate: float = RATE):
-    """A process-model shot starting ``start`` m before the array (see above)."""
+    """A process-model shot whose record starts ``start`` m before the array:
+    the state is drawn at 0.7 m before it and follows the process model from
+    there to 0.6 m past the array; a far start (3.5 m) prepends the straight,
+    noise-free flight that leads to that state (a process model with
+    ``q = 1e6`` would wander a metre sideways over 3 m of flight)."""
+    import dataclasses
+
+    from magfilter.models import transition
+    from magfilter.physics import coil_voltages
+
     coils = load_layout("eight")
     x0 = PM_X0.copy()
-    x0[0] = -start
-    n = int(round((start + 0.6) / x0[3] * rate))
+    x0[0] = -0.7
+    n = int(round(1.3 / x0[3] * rate))
     m = DEFAULTS["model"]
     shot = simulate_process_model(coils, np.arange(n) / rate, x0, PM_P0, m["q_accel"], m["q_dipole"], 0.0, seed)
+    n_pre = int(round((start - 0.7) / x0[3] * rate))
+    if n_pre > 0:
+        pre = np.array([transition(-(n_pre - k) / rate) @ shot.truth[0] for k in range(n_pre)])
+        truth = np.vstack([pre, shot.truth])
+        volt = np.vstack([coil_voltages(pre, coils.position, coils.axis, coils.sensitivity), shot.voltage])
+        shot = dataclasses.replace(shot, time=np.arange(n + n_pre) / rate, voltage=volt, truth=truth)
     sigma = noise * float(np.max(np.ptp(shot.voltage, axis=0)))
     rng = np.random.default_rng(10_000 + seed)
     shot.voltage = shot.voltage + sigma * rng.standard_normal(shot.voltage.shape)
@@ -64,10 +80,11 @@ def run(shot, methods):
         filt = smooth = None
     rows = {}
     for label in methods:
-        method, update = label.split(":")
+        method, update, *passes = label.split(":")
+        u = {"update": update, **({"smoother_passes": int(passes[0])} if passes else {})}
         t0 = time.perf_counter()
         try:
-            tr = run_method(shot, method, {"seed": {"workers": 1}, "ukf": {"update": update}})
+            tr = run_method(shot, method, {"seed": {"workers": 1}, "ukf": u})
         except Exception as err:  # noqa: BLE001 - a benchmark reports failures
             rows[label] = {"failed": str(err)}
             continue
@@ -79,7 +96,7 @@ def run(shot, methods):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--methods", default="ukf:ukf,ukf:iekf,rts:ukf,rts:iekf")
+    ap.add_argument("--methods", default="ukf:ukf,ukf:iekf,rts:ukf,rts:iekf,rts:iekf:2")
     ap.add_argument("--noises", default="0.001,0.01")
     ap.add_argument("--starts", default="0.7,3.5")
     args = ap.parse_args()
@@ -103,7 +120,8 @@ def main() -> None:
                     v = [r[key] for r in rs if key in r and np.isfinite(r[key])]
                     return float(np.mean(v)) if v else float("nan")
 
-                method, update = m.split(":")
+                method, update = m.split(":")[:2]
+                update += f", {m.split(':')[2]} passes" if m.count(":") == 2 else ""
                 print(f"| {noise:g} | {start:g} | {method} | {update} | {len(ok)}/{len(res[m])} | "
                       f"{rb.mean():.2f} | {np.median(rb):.2f} | {mean('pos_rmse_mm'):.3f} | "
                       f"{mean('pos_cov95'):.2f} | {mean('nees'):.1f} | {int(np.sum(rb > 3.0))} | "

@@ -905,6 +905,13 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
     extra: dict = {}
     if method == "rts":
         x, p = rts_smooth(run, shot.time, qa, qd)
+        passes = int(cfg["ukf"].get("smoother_passes", 1))
+        for _ in range(passes - 1):
+            # iterated smoother: re-linearise every update about the smoothed trajectory
+            again = run_filter(shot, qa, qd, (run.k0, run.x_prior[run.k0], run.p_prior[run.k0]), ch,
+                               **filter_options(cfg), linearise_at=x)
+            x, p = rts_smooth(again, shot.time, qa, qd)
+        extra["smoother_passes"] = passes
         if shot.prior is None:
             x, p, back, extra = extend_backward(shot, ch, x, p, run.k0, qa, qd, cfg)
             valid = valid | back
