@@ -90,7 +90,7 @@ channels (N, C), measurement evaluations of the iterated update, and the
 count of covariance repairs (1,)."""
 
 
-Work = namedtuple("Work", "lo um mm h jac at r rw use si xi u u_prev b g sig sig_si hz hu zw xw ls")
+Work = namedtuple("Work", "lo um mm h jac at r rw use si xi u u_prev b g sig sig_si hz hu zw xw ls jt")
 """Scratch arrays of one sample's update, allocated once per filter pass."""
 
 
@@ -101,7 +101,7 @@ def _work(nc: int) -> Work:
                 np.empty((n, nc)), np.empty(nc), np.empty(nc), np.empty(nc, np.int64), np.empty(n), np.empty(n),
                 np.empty(n), np.zeros(n), np.empty(n), np.empty(n), np.empty((nsig, n)), np.empty((nsig, n)),
                 np.empty((nsig, nc)), np.empty((nsig, nc)), np.empty((nsig, nc)), np.empty((nsig, n)),
-                np.empty((nc, nc)))
+                np.empty((nc, nc)), np.empty((n, nc)))
 
 
 def new_outputs(n: int, c: int) -> Outputs:
@@ -363,10 +363,17 @@ def _forward(lo: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
 
 
 @njit(**_JIT)
-def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarray, m: int, at: np.ndarray) -> None:
+def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarray, m: int, at: np.ndarray,
+                 jt: np.ndarray) -> None:
     """``at[:, q] = rw_q (H L)_{use_q}``: the whitened Jacobian rows of the
-    used channels times the prior's Cholesky factor, transposed (12, m)."""
+    used channels times the prior's Cholesky factor, transposed (12, m);
+    ``jt`` (12, C) is scratch (the used rows gathered, so that the inner
+    loops run over contiguous memory)."""
     n = lo.shape[0]
+    for q in range(m):
+        c = use[q]
+        for i in range(n):
+            jt[i, q] = rw[q] * jac[c, i]
     for j in range(n):
         for q in range(m):
             at[j, q] = 0.0
@@ -374,10 +381,7 @@ def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarra
         for j in range(i + 1):
             lij = lo[i, j]
             for q in range(m):
-                at[j, q] += jac[use[q], i] * lij
-    for j in range(n):
-        for q in range(m):
-            at[j, q] *= rw[q]
+                at[j, q] += lij * jt[i, q]
 
 
 @njit(**_JIT)
@@ -422,7 +426,7 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
             use[m] = c
             rw[m] = 1.0
             m += 1
-    _whitened_hl(jac, lo, use, rw, m, at)
+    _whitened_hl(jac, lo, use, rw, m, at, ws.jt)
     kept = 0
     for q in range(m):
         c = use[q]
@@ -454,7 +458,7 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
     while True:
         # A = R^-1/2 H L (stored transposed), r = R^-1/2 (z - h) + A u, cost |u|^2 + |R^-1/2 (z - h)|^2
         if it > 0:
-            _whitened_hl(jac, lo, use, rw, m, at)
+            _whitened_hl(jac, lo, use, rw, m, at, ws.jt)
         cost = 0.0
         for j in range(n):
             cost += u[j] * u[j]
@@ -688,34 +692,29 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
     wm, wc, spread = merwe_weights(12, alpha, beta, kappa)
     scale = state_scale(x0)
     dts = np.r_[0.0, np.diff(shot.time)][k0:]
-    m = n - k0
-    out = new_outputs(m, c)
+    full = new_outputs(n, c)              # every sample; the kernel fills k0.. (views, scaled in place)
+    for a in (full.x, full.p, full.x_prior, full.p_prior):
+        a[:k0] = np.nan
+    out = Outputs(*(a[k0:] if a.shape[0] == n else a for a in full))
     if backend == "fast":
         xl = np.zeros((0, 12)) if linearise_at is None else np.ascontiguousarray(linearise_at[k0:] / scale)
         _run(DIPOLE, measurement_params(coils.position, coils.axis, sens), x0 / scale, p0 / np.outer(scale, scale),
              dts, np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:]), float(q_accel), float(q_dipole),
              scale, float(model_error), float(gate), UPDATES[update], int(iterations), wm, wc, spread, xl, 0, out)
         ss = np.outer(scale, scale)
-        xs, ps, xpr, ppr = out.x * scale, out.p * ss, out.x_prior * scale, out.p_prior * ss
+        for a, f in ((out.x, scale), (out.x_prior, scale), (out.p, ss), (out.p_prior, ss)):
+            a *= f
     elif backend == "filterpy":
         if update != "ukf" or model_error:
             raise ValueError("the filterpy backend is the plain UKF without model error")
-        xs, ps, xpr, ppr = out.x, out.p, out.x_prior, out.p_prior
         _run_filterpy(shot, z[k0:], mask[k0:], sens, q_accel, q_dipole, x0, p0, dts, alpha, beta, kappa,
-                      xs, ps, xpr, ppr, out.nis, out.n_used)
+                      out.x, out.p, out.x_prior, out.p_prior, out.nis, out.n_used)
     else:
         raise ValueError(f"unknown backend {backend!r}")
-
-    def full(a: np.ndarray, fill: float = np.nan) -> np.ndarray:
-        res = np.full((n,) + a.shape[1:], fill, dtype=a.dtype if a.dtype == bool else float)
-        res[k0:] = a
-        return res
-
     processed = np.zeros(n, bool)
     processed[k0:] = True
-    return FilterRun(full(xs), full(ps), full(xpr), full(ppr), full(out.nis), full(out.n_used.astype(float), 0.0),
-                     full(out.loglik), full(out.rejected, False) if out.rejected.size else np.zeros((n, c), bool),
-                     processed, k0, int(out.repairs[0]), iterations=full(out.iterations.astype(float), 0.0))
+    return FilterRun(full.x, full.p, full.x_prior, full.p_prior, full.nis, full.n_used.astype(float), full.loglik,
+                     full.rejected, processed, k0, int(full.repairs[0]), iterations=full.iterations.astype(float))
 
 
 def _run_filterpy(shot, z, mask, sens, q_accel, q_dipole, x0, p0, dts, alpha, beta, kappa,
@@ -881,8 +880,50 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: boo
     return float(qa), float(qd), {"q_estimated": True, "q_passes": int(res.nfev)}
 
 
+def first_divergence(run: FilterRun, window: int, prob: float = 0.999) -> int | None:
+    """The first sample whose trailing window of ``window`` processed samples
+    has a NIS sum above its chi-square bound (at ``prob``): the causal form of
+    :func:`divergence_flags`.  None if there is none."""
+    ok = run.processed & (run.n_used > 0) & np.isfinite(run.nis)
+    if ok.sum() < window:
+        return None
+    nis = np.cumsum(np.where(ok, run.nis, 0.0))
+    dof = np.cumsum(np.where(ok, run.n_used, 0.0))
+    cnt = np.cumsum(ok)
+    k = np.arange(window, nis.size)
+    s_n, s_d, s_c = nis[k] - nis[k - window], dof[k] - dof[k - window], cnt[k] - cnt[k - window]
+    bad = (s_c >= window) & (s_n > chi2.ppf(prob, np.maximum(s_d, 1)))
+    return int(k[np.argmax(bad)]) if bad.any() else None
+
+
+def reseed(shot: Shot, ch, cfg: dict, start: int) -> tuple[int, np.ndarray, np.ndarray] | None:
+    """A new seed from the record from sample ``start`` on (the pointwise
+    seed of :func:`~magfilter.estimators.pointwise.initial_state`, run on that
+    part alone), or None if it finds none."""
+    import dataclasses
+
+    from ..data import MagfilterError
+
+    part = slice(start, None)
+    sub = Shot(shot.time[part], shot.voltage[part], shot.coils, noise_std=shot.noise_std, source=shot.source)
+    sub_ch = dataclasses.replace(ch, trigger=0, saturated=ch.saturated[part], spikes=ch.spikes[part])
+    try:
+        k, x, p, _ = initial_state(sub, cfg, sub_ch)
+    except MagfilterError:
+        return None
+    return start + k, x, p
+
+
 def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRun, float, float, object]:
-    """Initialise (pointwise seed), optionally estimate q, and run the UKF.
+    """Initialise (pointwise seed), optionally estimate q, and run the filter.
+
+    Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
+    a trailing ``divergence_window`` leaves its 0.999 chi-square bound, the
+    filter is seeded again from the record after that window's start
+    (:func:`reseed`) and rerun from there; the samples before the new seed
+    are then not the causal filter's (the smoother's backward pass covers
+    them).  ``auto_recoveries`` counts the restarts, ``auto_recovery_samples``
+    lists where they began.
 
     Returns the run, the q values used, and the channel analysis.
     """
@@ -892,7 +933,23 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
     if cfg["model"].get("estimate_noise", False):
         qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), ch, cfg, progress)
         info.update(qinfo)
-    run = run_filter(shot, qa, qd, (k0, x0, p0), ch, **filter_options(cfg))
+    opts = filter_options(cfg)
+    run = run_filter(shot, qa, qd, (k0, x0, p0), ch, **opts)
+    window = int(cfg["ukf"]["divergence_window"])
+    starts = []
+    for _ in range(int(cfg["ukf"].get("recoveries", 0))):
+        j = first_divergence(run, window)
+        if j is None:
+            break
+        seed = reseed(shot, ch, cfg, max(j - window, run.k0 + 1))
+        if seed is None or seed[0] >= shot.n_samples - 1:
+            break
+        starts.append(seed[0])
+        run = run_filter(shot, qa, qd, seed, ch, **opts)
+    info["auto_recoveries"] = len(starts)
+    info["auto_recovery_samples"] = ",".join(map(str, starts))
+    if starts:
+        info["init_sample"] = run.k0
     run.info.update(info)
     return run, qa, qd, ch
 
