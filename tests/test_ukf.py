@@ -305,3 +305,38 @@ def test_one_iteration_is_the_ekf_and_many_reach_the_gauss_newton_fixed_point():
     assert run.iterations.max() < 30                 # it stops once the steps vanish
     # covariances stay symmetric positive definite
     assert np.all(np.linalg.eigvalsh(run.p) > 0) and np.allclose(run.p, np.swapaxes(run.p, 1, 2), rtol=0, atol=0)
+
+
+def test_a_diverging_filter_is_seeded_again_and_says_so(monkeypatch):
+    """A first seed 30 mm off with a tenth of its sigma: the NIS leaves its
+    bound, the filter is seeded again later, and its estimates from there are
+    honest and better."""
+    shot = small_shot("sand_target", noise=0.001)
+    good = ukf.initial_state
+    calls = []
+
+    def bad_seed(shot_, cfg, ch):
+        k, x, p, info = good(shot_, cfg, ch)
+        calls.append(k)
+        if len(calls) == 1:                 # the first seed only, not the re-seed
+            x = x.copy()
+            x[1] += 0.03
+            p = p * 0.01
+        return k, x, p, info
+
+    monkeypatch.setattr(ukf, "initial_state", bad_seed)
+    off = run_method(shot, "ukf", {"ukf": {"recoveries": 0}})
+    calls.clear()
+    tr = run_method(shot, "ukf")
+    assert off.info["auto_recoveries"] == 0 and off.info["diverged"]
+    assert tr.info["auto_recoveries"] >= 1 and not tr.info["diverged"]
+    k1 = int(tr.info["auto_recovery_samples"].split(",")[-1])
+    assert tr.info["init_sample"] == k1 and tr.valid[k1:].all() and not tr.valid[:k1].any()
+    box = inside_box(shot) & tr.valid
+    e = tr.state[box, :3] - shot.truth[box, :3]
+    d2 = np.einsum("ni,ni->n", e, np.linalg.solve(tr.covariance[box, :3, :3], e[..., None])[..., 0])
+    assert np.mean(d2 < 7.81) > 0.8
+    # where both estimate, the restarted filter is as good; before its restart the other was far off
+    assert position_rmse(tr, shot, box)[0] < 1.1 * position_rmse(off, shot, box)[0]
+    early = inside_box(shot) & off.valid & ~tr.valid
+    assert early.sum() > 10 and position_rmse(off, shot, early)[0] > 2 * position_rmse(tr, shot, box)[0]

@@ -897,21 +897,19 @@ def first_divergence(run: FilterRun, window: int, prob: float = 0.999) -> int | 
 
 
 def reseed(shot: Shot, ch, cfg: dict, start: int) -> tuple[int, np.ndarray, np.ndarray] | None:
-    """A new seed from the record from sample ``start`` on (the pointwise
-    seed of :func:`~magfilter.estimators.pointwise.initial_state`, run on that
-    part alone), or None if it finds none."""
+    """A new seed at or after sample ``start``: the pointwise seed of
+    :func:`~magfilter.estimators.pointwise.initial_state` with its search
+    starting there (the whole record's channels and flux), or None if it
+    finds none."""
     import dataclasses
 
     from ..data import MagfilterError
 
-    part = slice(start, None)
-    sub = Shot(shot.time[part], shot.voltage[part], shot.coils, noise_std=shot.noise_std, source=shot.source)
-    sub_ch = dataclasses.replace(ch, trigger=0, saturated=ch.saturated[part], spikes=ch.spikes[part])
     try:
-        k, x, p, _ = initial_state(sub, cfg, sub_ch)
+        k, x, p, _ = initial_state(shot, cfg, dataclasses.replace(ch, trigger=int(start)))
     except MagfilterError:
         return None
-    return start + k, x, p
+    return k, x, p
 
 
 def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRun, float, float, object]:
@@ -919,7 +917,7 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
 
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
     a trailing ``divergence_window`` leaves its 0.999 chi-square bound, the
-    filter is seeded again from the record after that window's start
+    filter is seeded again from the record after that window
     (:func:`reseed`) and rerun from there; the samples before the new seed
     are then not the causal filter's (the smoother's backward pass covers
     them).  ``auto_recoveries`` counts the restarts, ``auto_recovery_samples``
@@ -941,7 +939,7 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
         j = first_divergence(run, window)
         if j is None:
             break
-        seed = reseed(shot, ch, cfg, max(j - window, run.k0 + 1))
+        seed = reseed(shot, ch, cfg, max(j, run.k0 + 1))
         if seed is None or seed[0] >= shot.n_samples - 1:
             break
         starts.append(seed[0])
