@@ -11,7 +11,11 @@ and the noise, but not the truth prior (they seed themselves, as on a real
 record).  Scores inside the array (:func:`magfilter.campaign.score`): RMSE
 over the posterior Cramér-Rao bound (filter bound for the causal filter,
 smoother bound for the smoothers, :mod:`magfilter.bounds`), 95 % position
-coverage, mean 12-state NEES, and lost tracks (RMSE > 3x the bound).
+coverage, mean 12-state NEES, lost tracks (RMSE > 3x the bound), and the
+shots on which the filter re-seeded itself (``auto_recoveries``).  A row's
+"seeds" counts the shots with a bound and an in-array estimate; "valid in
+array" is the fraction of in-array samples with an estimate (a re-seeded
+causal filter has none before its new seed).
 
 Usage: python benchmarks/ukf_updates.py [--seeds 10] [--methods ukf:ukf,ukf:iekf,rts:ukf,rts:iekf,rts:iekf:2]
 (``method:update[:smoother passes]``)
@@ -103,9 +107,10 @@ def main() -> None:
     methods = args.methods.split(",")
     print(f"Process-model shots, eight-sensor box, {RATE / 1e3:g} kHz, {args.seeds} seeds per row, "
           "truth prior unknown to the estimators.\n")
-    print("| noise | start (m) | method | update | seeds | RMSE / bound (mean) | RMSE / bound (median) | "
-          "pos RMSE mm | 95 % pos coverage | NEES (12) | lost (> 3x bound) | us/sample |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| noise | start (m) | method | update | seeds | valid in array | RMSE / bound (mean) | "
+          "RMSE / bound (median) | pos RMSE mm | 95 % pos coverage | NEES (12) | lost (> 3x bound) | "
+          "re-seeded | us/sample |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for noise in map(float, args.noises.split(",")):
         for start in map(float, args.starts.split(",")):
             res = {m: [] for m in methods}
@@ -122,10 +127,11 @@ def main() -> None:
 
                 method, update = m.split(":")[:2]
                 update += f", {m.split(':')[2]} passes" if m.count(":") == 2 else ""
-                print(f"| {noise:g} | {start:g} | {method} | {update} | {len(ok)}/{len(res[m])} | "
+                valid = sum(r.get("n_valid", 0) for r in res[m]) / max(sum(r.get("n_region", 0) for r in res[m]), 1)
+                print(f"| {noise:g} | {start:g} | {method} | {update} | {len(ok)}/{len(res[m])} | {valid:.2f} | "
                       f"{rb.mean():.2f} | {np.median(rb):.2f} | {mean('pos_rmse_mm'):.3f} | "
                       f"{mean('pos_cov95'):.2f} | {mean('nees'):.1f} | {int(np.sum(rb > 3.0))} | "
-                      f"{mean('us_per_sample'):.0f} |", flush=True)
+                      f"{sum(r.get('recoveries', 0) > 0 for r in res[m])} | {mean('us_per_sample'):.0f} |", flush=True)
 
 
 if __name__ == "__main__":

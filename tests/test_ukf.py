@@ -340,3 +340,25 @@ def test_a_diverging_filter_is_seeded_again_and_says_so(monkeypatch):
     assert position_rmse(tr, shot, box)[0] < 1.1 * position_rmse(off, shot, box)[0]
     early = inside_box(shot) & off.valid & ~tr.valid
     assert early.sum() > 10 and position_rmse(off, shot, early)[0] > 2 * position_rmse(tr, shot, box)[0]
+
+
+def test_fixed_lag_smoother_spans_filter_to_rts():
+    """Lag 0 is the filter, a lag past the record's end the RTS smoother, and
+    lag L at sample k the RTS smoother of the run cut at k + L."""
+    import dataclasses
+
+    shot = _model_shot(2, n=80)
+    run = ukf.run_filter(shot, QA, QD, (0, X0, P0), _quiet_channels(shot), gate=np.inf)
+    xs, ps = ukf.rts_smooth(run, shot.time, QA, QD)
+    x, p = ukf.fixed_lag_smooth(run, shot.time, QA, QD, 0)
+    assert np.array_equal(x, run.x) and np.array_equal(p, run.p)
+    x, p = ukf.fixed_lag_smooth(run, shot.time, QA, QD, 200)
+    assert np.max(np.abs(x - xs) / np.abs(xs).max(axis=0)) < 1e-12 and np.max(np.abs(p - ps)) / np.abs(ps).max() < 1e-12
+    lag, k = 5, 10
+    x, p = ukf.fixed_lag_smooth(run, shot.time, QA, QD, lag)
+    cut = dataclasses.replace(run, **{f: getattr(run, f)[:k + lag + 1] for f in ("x", "p", "x_prior", "p_prior")})
+    xc, pc = ukf.rts_smooth(cut, shot.time[:k + lag + 1], QA, QD)
+    assert np.max(np.abs(x[k] - xc[k]) / np.abs(xc[k])) < 1e-9 and np.max(np.abs(p[k] - pc[k])) / np.abs(pc[k]).max() < 1e-9
+    assert not np.allclose(x[k], xs[k], rtol=1e-6, atol=0) and not np.allclose(x[k], run.x[k], rtol=1e-6, atol=0)
+    tr = run_method(small_shot("sand_target", noise=0.001), "fixedlag")
+    assert tr.info["fixedlag_solver"] == "filter" and tr.info["lag_samples"] == 50

@@ -26,7 +26,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
             "divergence_window": 50, "backend": "fast", "update": "iekf", "iterations": 3,
             "smoother_passes": 1, "recoveries": 3},
     "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": False,
-              "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005,
+              "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005, "fixedlag_solver": "filter",
               "max_position_std": 0.01},
     "health": {"polarity_check": True},
 }

@@ -325,8 +325,21 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
 
 
 def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
-    """Causal fixed-lag smoothing: each sample's estimate ``lag`` s after it."""
+    """Causal fixed-lag smoothing: each sample's estimate ``lag`` s after it.
+
+    ``[graph] fixedlag_solver = "filter"`` (default): the RTS recursion run
+    back ``lag`` from the causal filter (:func:`magfilter.estimators.ukf.fixed_lag_smooth`,
+    the filter's own update and recovery); ``"gtsam"``: the factors below fed
+    to ``gtsam.IncrementalFixedLagSmoother`` sample by sample.
+    """
     gc = cfg["graph"]
+    if gc.get("fixedlag_solver", "filter") == "filter":
+        run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress)
+        lag_n = int(round(float(gc["lag"]) / float(np.median(np.diff(shot.time)))))
+        x, p = ukf_mod.fixed_lag_smooth(run, shot.time, qa, qd, lag_n)
+        info = dict(run.info, q_accel=qa, q_dipole=qd, lag_s=float(gc["lag"]), lag_samples=lag_n,
+                    fixedlag_solver="filter")
+        return make_track(shot, "fixedlag", x, p, run.processed, info, ch)
     ch = channels_of(shot, cfg)
     k0, x0, p0, info = initial_state(shot, cfg, ch)
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])

@@ -1,33 +1,51 @@
-"""Causal unscented Kalman filter on the raw coil voltages, and its RTS smoother.
+"""Causal filter on the raw coil voltages (iterated EKF or UKF), and its RTS smoother.
 
-The algorithm is filterpy's ``UnscentedKalmanFilter`` (van der Merwe scaled
-sigma points), which is the reference this file is tested against:
+Predict (the process model is linear)::
 
-predict (the process model is linear, so the unscented transform of the
-prior is exactly)::
+    x- = F x,   P- = F P F^T + Q          (magfilter.models.dynamics_kernel)
 
-    x- = F x,   P- = F P F^T + Q                  (magfilter.models)
+Two measurement updates (``[ukf] update``), on whitened voltages
+``z = (V - offset) / sigma`` with ``R = I`` (plus the model-error floor
+``(model_error h_c)^2`` of ``[model] model_error``):
 
-update, with sigma points ``X_i`` of ``(x-, P-)``, weights ``Wm, Wc``,
-whitened voltages ``z = (V - offset) / sigma`` and ``R = I``::
+- ``iekf`` (default): Gauss-Newton iterated EKF on the analytic Jacobian of
+  :func:`magfilter.physics.dipole_measurement` (one compiled call for the
+  voltages and their Jacobian).  The posterior mode of
+  ``|x - x-|^2_{P-} + |z - h(x)|^2_R`` is found by Gauss-Newton in the
+  prior's square-root coordinates (:func:`_iekf_update`), at most
+  ``[ukf] iterations`` steps, stopping when a step is below 0.01 posterior
+  deviations; the covariance is ``L M^-1 L^T`` from the last linearisation,
+  a product form that stays symmetric positive definite (the Joseph form's
+  value).  With one step it is the EKF; where the data bring less than the
+  prior's information it does not iterate (:data:`ITERATE_INFO`).
+- ``ukf``: filterpy's ``UnscentedKalmanFilter`` (van der Merwe scaled sigma
+  points), the reference this path is tested against::
 
-    Z_i = h(X_i)                                  (all sigma points at once)
-    zp  = sum Wm_i Z_i
-    S   = sum Wc_i (Z_i - zp)(Z_i - zp)^T + I
-    Pxz = sum Wc_i (X_i - x-)(Z_i - zp)^T
-    K   = Pxz S^-1,   x = x- + K (z - zp),   P = P- - K S K^T
+    Z_i = h(X_i),  zp = sum Wm_i Z_i,  S = sum Wc_i (Z_i - zp)(Z_i - zp)^T + I
+    Pxz = sum Wc_i (X_i - x-)(Z_i - zp)^T,  K = Pxz S^-1,
+    x = x- + K (z - zp),  P = P- - K S K^T
 
 Channels that are missing (NaN) or whose normalised innovation
-``|z_c - zp_c| / sqrt(S_cc)`` exceeds ``gate`` are left out of that update and
-reported.  The state is scaled (:func:`magfilter.models.state_scale`) so that
-its components are of order one; covariances are symmetrised after every
-step and repaired with diagonal jitter if a Cholesky factorisation fails.
+``|y_c| / sqrt(S_cc)`` at the prior exceeds ``gate`` are left out of that
+update and reported.  The state is scaled (:func:`magfilter.models.state_scale`)
+so that its components are of order one; covariances are symmetric by
+construction and repaired with diagonal jitter if a Cholesky factorisation
+fails.
 
-The fast path is one compiled loop over the samples (numba).  The reference
-path drives filterpy's own class one sample at a time (``backend = "filterpy"``).
+The fast path is a compiled loop over the samples (numba) that chains small
+compiled steps (:func:`_predict`, :func:`_sigma_points`, :func:`_ukf_update`,
+:func:`_iekf_update`) writing into one :data:`Outputs` structure; the
+streaming :class:`Tracker` calls the same loop one sample at a time.  The
+reference path drives filterpy's own class one sample at a time
+(``backend = "filterpy"``, plain UKF).
+
+A filter whose innovations leave their chi-square bound is seeded again
+later (:func:`filter_shot`, ``auto_recoveries``).
 
 The RTS smoother uses each step's own F and Q (filterpy 2.0.0's
-``rts_smoother`` ignores its ``Qs`` argument, filterpy issue #287).
+``rts_smoother`` ignores its ``Qs`` argument, filterpy issue #287); with
+``[ukf] smoother_passes = 2`` the filter is rerun linearised about the
+smoothed trajectory and smoothed again (an iterated smoother).
 """
 
 from __future__ import annotations
@@ -767,6 +785,57 @@ def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: floa
         pk = run.p[k] + gain @ (ps[k + 1] - pp) @ gain.T
         ps[k] = 0.5 * (pk + pk.T)
     return xs, ps
+
+
+def rts_gains(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float) -> np.ndarray:
+    """RTS gains ``G_k = P_k F_k^T (P^-_{k+1})^-1`` of a filter run, samples
+    ``k0 .. N-2`` ((N-1-k0, 12, 12); the solve is scaled by the prior's
+    deviations, as in :func:`rts_smooth`)."""
+    k0 = run.k0
+    fs, _ = transitions(times[k0:], q_accel, q_dipole)
+    pp = run.p_prior[k0 + 1:]
+    sc = np.sqrt(np.abs(np.einsum("nii->ni", pp))) + 1e-300
+    ppn = pp / (sc[:, :, None] * sc[:, None, :])
+    rhs = np.einsum("nij,nkj->nik", fs, run.p[k0:-1]) / sc[:, :, None]
+    return np.swapaxes(np.linalg.solve(ppn, rhs) / sc[:, :, None], 1, 2)
+
+
+def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float,
+                     lag: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed-lag smoothing over a filter run: each sample's estimate from the
+    data up to ``lag`` samples after it (fewer at the record's end), by the
+    RTS recursion run back ``lag`` steps from the filtered estimate there
+    (the process model is linear, so this is the exact fixed-lag smoother of
+    the filter's linearisation), for all samples at once.
+
+    Returns
+    -------
+    x : (N, 12) array, p : (N, 12, 12) array
+        NaN before the run's first sample.
+    """
+    k0 = run.k0
+    n = times.shape[0]
+    m = n - k0
+    x, p, xp, pp = run.x[k0:], run.p[k0:], run.x_prior[k0:], run.p_prior[k0:]
+    g = rts_gains(run, times, q_accel, q_dipole)
+    k = np.arange(m)
+    end = np.minimum(k + int(lag), m - 1)
+    xs, ps = x[end].copy(), p[end].copy()
+    for step in range(int(lag) - 1, -1, -1):
+        j = k + step
+        act = j < end
+        if not act.any():
+            continue
+        jj = j[act]
+        gj = g[jj]
+        xs[act] = x[jj] + np.einsum("nij,nj->ni", gj, xs[act] - xp[jj + 1])
+        d = ps[act] - pp[jj + 1]
+        pk = p[jj] + gj @ d @ np.swapaxes(gj, 1, 2)
+        ps[act] = 0.5 * (pk + np.swapaxes(pk, 1, 2))
+    out_x = np.full((n, 12), np.nan)
+    out_p = np.full((n, 12, 12), np.nan)
+    out_x[k0:], out_p[k0:] = xs, ps
+    return out_x, out_p
 
 
 REVERSE = np.r_[[1.0] * 3, [-1.0] * 3, [1.0] * 3, [-1.0] * 3]
