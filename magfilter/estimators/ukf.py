@@ -987,7 +987,9 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
     a trailing ``divergence_window`` leaves its 0.999 chi-square bound, the
     filter is seeded again from the record after that window
-    (:func:`reseed`) and rerun from there; the samples before the new seed
+    (:func:`reseed`) and rerun from there, unless the new run diverges too
+    within two windows of its seed (then the model is wrong, not the seed:
+    miscalibrated gains, say, and the first run is kept); the samples before the new seed
     are then not the causal filter's (the smoother's backward pass covers
     them).  ``auto_recoveries`` counts the restarts, ``auto_recovery_samples``
     lists where they began.
@@ -1011,8 +1013,12 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
         seed = reseed(shot, ch, cfg, max(j, run.k0 + 1))
         if seed is None or seed[0] >= shot.n_samples - 1:
             break
+        again = run_filter(shot, qa, qd, seed, ch, **opts)
+        j2 = first_divergence(again, window)
+        if j2 is not None and j2 < again.k0 + 2 * window:
+            break                   # it diverges again at once: the model, not the seed, is wrong
         starts.append(seed[0])
-        run = run_filter(shot, qa, qd, seed, ch, **opts)
+        run = again
     info["auto_recoveries"] = len(starts)
     info["auto_recovery_samples"] = ",".join(map(str, starts))
     if starts:
