@@ -949,6 +949,13 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: boo
     return float(qa), float(qd), {"q_estimated": True, "q_passes": int(res.nfev)}
 
 
+RECOVER_PROB = 1.0 - 1e-9
+"""The chi-square probability a trailing NIS window must exceed for a re-seed
+(far beyond :func:`divergence_flags`' 0.999: a re-seed costs a pointwise
+seed, and a filter a little outside its bounds for a few samples, as at a
+high sampling rate with biased offsets, is flagged but not lost)."""
+
+
 def first_divergence(run: FilterRun, window: int, prob: float = 0.999) -> int | None:
     """The first sample whose trailing window of ``window`` processed samples
     has a NIS sum above its chi-square bound (at ``prob``): the causal form of
@@ -985,7 +992,8 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
     """Initialise (pointwise seed), optionally estimate q, and run the filter.
 
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
-    a trailing ``divergence_window`` leaves its 0.999 chi-square bound, the
+    a trailing ``divergence_window`` leaves its chi-square bound at
+    :data:`RECOVER_PROB`, the
     filter is seeded again from the record after that window
     (:func:`reseed`) and rerun from there, unless the new run diverges too
     within two windows of its seed (then the model is wrong, not the seed:
@@ -1007,14 +1015,14 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
     window = int(cfg["ukf"]["divergence_window"])
     starts = []
     for _ in range(int(cfg["ukf"].get("recoveries", 0))):
-        j = first_divergence(run, window)
+        j = first_divergence(run, window, RECOVER_PROB)
         if j is None:
             break
         seed = reseed(shot, ch, cfg, max(j, run.k0 + 1))
         if seed is None or seed[0] >= shot.n_samples - 1:
             break
         again = run_filter(shot, qa, qd, seed, ch, **opts)
-        j2 = first_divergence(again, window)
+        j2 = first_divergence(again, window, RECOVER_PROB)
         if j2 is not None and j2 < again.k0 + 2 * window:
             break                   # it diverges again at once: the model, not the seed, is wrong
         starts.append(seed[0])
