@@ -773,16 +773,11 @@ def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: floa
     k0 = run.k0
     n = times.shape[0]
     xs, ps = run.x.copy(), run.p.copy()
-    fs, _ = transitions(times[k0:], q_accel, q_dipole)
+    g = rts_gains(run, times, q_accel, q_dipole)
     for k in range(n - 2, k0 - 1, -1):
-        f = fs[k - k0]
-        pp = run.p_prior[k + 1]
-        scale = np.sqrt(np.abs(np.diag(pp))) + 1e-300
-        ppn = pp / np.outer(scale, scale)
-        gain_t = np.linalg.solve(ppn, (f @ run.p[k]) / scale[:, None]) / scale[:, None]
-        gain = gain_t.T
+        gain = g[k - k0]
         xs[k] = run.x[k] + gain @ (xs[k + 1] - run.x_prior[k + 1])
-        pk = run.p[k] + gain @ (ps[k + 1] - pp) @ gain.T
+        pk = run.p[k] + gain @ (ps[k + 1] - run.p_prior[k + 1]) @ gain.T
         ps[k] = 0.5 * (pk + pk.T)
     return xs, ps
 
@@ -790,7 +785,7 @@ def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: floa
 def rts_gains(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float) -> np.ndarray:
     """RTS gains ``G_k = P_k F_k^T (P^-_{k+1})^-1`` of a filter run, samples
     ``k0 .. N-2`` ((N-1-k0, 12, 12); the solve is scaled by the prior's
-    deviations, as in :func:`rts_smooth`)."""
+    deviations), for :func:`rts_smooth` and :func:`fixed_lag_smooth`."""
     k0 = run.k0
     fs, _ = transitions(times[k0:], q_accel, q_dipole)
     pp = run.p_prior[k0 + 1:]
