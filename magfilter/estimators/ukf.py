@@ -1031,7 +1031,7 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
 
 
 def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "ukf") -> Track:
-    """Causal UKF (``method='ukf'``) or UKF + RTS smoother (``'rts'``)."""
+    """Causal filter (``method="ukf"``, the configured update) or filter + RTS smoother (``"rts"``)."""
     cfg = config or load_config()
     run, qa, qd, ch = filter_shot(shot, cfg, progress)
     valid = run.processed
@@ -1053,6 +1053,8 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
     div = divergence_flags(run, int(cfg["ukf"]["divergence_window"]))
     rejected = run.rejected.sum(axis=0)
     info = dict(run.info)
+    info.update({"update": filter_options(cfg)["update"],
+                 "mean_evaluations": float(np.mean(run.iterations[run.processed])) if run.processed.any() else 0.0})
     info.update({"q_accel": qa, "q_dipole": qd, "covariance_repairs": run.repairs,
                  "diverging_samples": int(div.sum()), "diverged": bool(div.any()),
                  "channels_gated": ",".join(f"{shot.coils.name[c]}:{int(rejected[c])}"
@@ -1082,7 +1084,7 @@ _NO_LIN = np.zeros((0, 12))
 
 
 class Tracker:
-    """Streaming UKF: feed samples as they arrive, get causal estimates.
+    """Streaming filter (the configured update): feed samples as they arrive, get causal estimates.
 
     The first ``pretrigger`` samples fix each channel's offset and noise
     (unless ``noise_std`` is given).  Samples are buffered until the pointwise
