@@ -13,8 +13,9 @@ Two measurement updates (``[ukf] update``), on whitened voltages
   voltages and their Jacobian).  The posterior mode of
   ``|x - x-|^2_{P-} + |z - h(x)|^2_R`` is found by Gauss-Newton in the
   prior's square-root coordinates (:func:`_iekf_update`), at most
-  ``[ukf] iterations`` steps, stopping when a step is below 0.01 posterior
-  deviations; the covariance is ``L M^-1 L^T`` from the last linearisation,
+  ``[ukf] iterations`` steps (default 1, the EKF: iterating measured no
+  better, and worse on the complex manoeuvre at 1 % noise), stopping when a
+  step is below 0.01 posterior deviations; the covariance is ``L M^-1 L^T`` from the last linearisation,
   a product form that stays symmetric positive definite (the Joseph form's
   value).  With one step it is the EKF; where the data bring less than the
   prior's information it does not iterate (:data:`ITERATE_INFO`).
@@ -664,12 +665,12 @@ def filter_options(cfg: dict) -> dict:
     u = cfg["ukf"]
     return {"alpha": u["alpha"], "beta": u["beta"], "kappa": u["kappa"], "gate": u["gate"],
             "backend": u.get("backend", "fast"), "update": u.get("update", "iekf"),
-            "iterations": int(u.get("iterations", 3)), "model_error": float(cfg["model"].get("model_error", 0.0))}
+            "iterations": int(u.get("iterations", 1)), "model_error": float(cfg["model"].get("model_error", 0.0))}
 
 
 def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.ndarray, np.ndarray],
                ch=None, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0, gate: float = 6.0,
-               backend: str = "fast", update: str = "iekf", iterations: int = 3, model_error: float = 0.0,
+               backend: str = "fast", update: str = "iekf", iterations: int = 1, model_error: float = 0.0,
                linearise_at: np.ndarray | None = None) -> FilterRun:
     """Run the filter over a shot from an initial state.
 
