@@ -22,6 +22,7 @@ import cProfile
 import dataclasses
 import io
 import pstats
+import re
 import time
 import warnings
 
@@ -111,7 +112,7 @@ def whole_run(cfg, profile: bool) -> None:
         pr.disable()
         s = io.StringIO()
         pstats.Stats(pr, stream=s).sort_stats("cumulative").print_stats(18)
-        lines = [ln for ln in s.getvalue().splitlines() if ln.strip()]
+        lines = [re.sub(r"\S*/(site-packages|magfilter)/", r"\1/", ln) for ln in s.getvalue().splitlines() if ln.strip()]
         print("\nWhere the default run's time goes (cProfile, cumulative, top entries):\n")
         print("```")
         print("\n".join(lines[-19:]))
