@@ -58,7 +58,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..data import MagfilterError, Shot, Track
-from ..models import state_scale, transition, process_noise
+from ..models import scaled_dynamics, state_scale
 from ..physics import MAX_ORDER, Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
 from .common import channels_of, load_config, make_track
 from .pointwise import initial_state
@@ -222,10 +222,9 @@ def _motion_factor(k: int, fs: np.ndarray, qs: np.ndarray) -> gtsam.CustomFactor
 
 def _scaled_dynamics(dt: float, q_accel: float, q_dipole: float, scale_a: np.ndarray,
                      scale_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """F and Q from state ``a = x_k / scale_a`` to ``b = x_{k+1} / scale_b``."""
-    f = transition(dt) * scale_a[None, :] / scale_b[:, None]
-    q = process_noise(dt, q_accel, q_dipole) / np.outer(scale_b, scale_b)
-    return f, q
+    """F and Q from state ``a = x_k / scale_a`` to ``b = x_{k+1} / scale_b``
+    (:func:`magfilter.models.scaled_dynamics`, the filters' own)."""
+    return scaled_dynamics(dt, q_accel, q_dipole, scale_a, scale_b)
 
 
 def _prior(k0: int, x0: np.ndarray, p0: np.ndarray, scale: np.ndarray) -> gtsam.PriorFactorVector:
@@ -411,8 +410,21 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
 
 
 def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
-    """Causal fixed-lag smoothing: each sample's estimate ``lag`` s after it."""
+    """Causal fixed-lag smoothing: each sample's estimate ``lag`` s after it.
+
+    ``[graph] fixedlag_solver = "filter"`` (default): the RTS recursion run
+    back ``lag`` from the causal filter (:func:`magfilter.estimators.ukf.fixed_lag_smooth`,
+    the filter's own update and recovery); ``"gtsam"``: the factors below fed
+    to ``gtsam.IncrementalFixedLagSmoother`` sample by sample.
+    """
     gc = cfg["graph"]
+    if gc.get("fixedlag_solver", "filter") == "filter":
+        run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress)
+        lag_n = int(round(float(gc["lag"]) / float(np.median(np.diff(shot.time)))))
+        x, p = ukf_mod.fixed_lag_smooth(run, shot.time, qa, qd, lag_n)
+        info = dict(run.info, q_accel=qa, q_dipole=qd, lag_s=float(gc["lag"]), lag_samples=lag_n,
+                    fixedlag_solver="filter")
+        return make_track(shot, "fixedlag", x, p, run.processed, info, ch)
     ch = channels_of(shot, cfg)
     k0, x0, p0, info = initial_state(shot, cfg, ch)
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])

@@ -1,39 +1,59 @@
-"""Causal unscented Kalman filter on the raw coil voltages, and its RTS smoother.
+"""Causal filter on the raw coil voltages (iterated EKF or UKF), and its RTS smoother.
 
-The algorithm is filterpy's ``UnscentedKalmanFilter`` (van der Merwe scaled
-sigma points), which is the reference this file is tested against:
+Predict (the process model is linear)::
 
-predict (the process model is linear, so the unscented transform of the
-prior is exactly)::
+    x- = F x,   P- = F P F^T + Q          (magfilter.models.dynamics_kernel)
 
-    x- = F x,   P- = F P F^T + Q                  (magfilter.models)
+Two measurement updates (``[ukf] update``), on whitened voltages
+``z = (V - offset) / sigma`` with ``R = I`` (plus the model-error floor
+``(model_error h_c)^2`` of ``[model] model_error``):
 
-update, with sigma points ``X_i`` of ``(x-, P-)``, weights ``Wm, Wc``,
-whitened voltages ``z = (V - offset) / sigma`` and ``R = I``::
+- ``iekf`` (default): Gauss-Newton iterated EKF on the analytic Jacobian of
+  :func:`magfilter.physics.dipole_measurement` (one compiled call for the
+  voltages and their Jacobian).  The posterior mode of
+  ``|x - x-|^2_{P-} + |z - h(x)|^2_R`` is found by Gauss-Newton in the
+  prior's square-root coordinates (:func:`_iekf_update`), at most
+  ``[ukf] iterations`` steps (default 1, the EKF: iterating measured no
+  better, and worse on the complex manoeuvre at 1 % noise), stopping when a
+  step is below 0.01 posterior deviations; the covariance is ``L M^-1 L^T`` from the last linearisation,
+  a product form that stays symmetric positive definite (the Joseph form's
+  value).  With one step it is the EKF; where the data bring less than the
+  prior's information it does not iterate (:data:`ITERATE_INFO`).
+- ``ukf``: filterpy's ``UnscentedKalmanFilter`` (van der Merwe scaled sigma
+  points), the reference this path is tested against::
 
-    Z_i = h(X_i)                                  (all sigma points at once)
-    zp  = sum Wm_i Z_i
-    S   = sum Wc_i (Z_i - zp)(Z_i - zp)^T + I
-    Pxz = sum Wc_i (X_i - x-)(Z_i - zp)^T
-    K   = Pxz S^-1,   x = x- + K (z - zp),   P = P- - K S K^T
+    Z_i = h(X_i),  zp = sum Wm_i Z_i,  S = sum Wc_i (Z_i - zp)(Z_i - zp)^T + I
+    Pxz = sum Wc_i (X_i - x-)(Z_i - zp)^T,  K = Pxz S^-1,
+    x = x- + K (z - zp),  P = P- - K S K^T
 
 Channels that are missing (NaN) or whose normalised innovation
-``|z_c - zp_c| / sqrt(S_cc)`` exceeds ``gate`` are left out of that update and
-reported.  The state is scaled (:func:`magfilter.models.state_scale`) so that
-its components are of order one; covariances are symmetrised after every
-step and repaired with diagonal jitter if a Cholesky factorisation fails.
+``|y_c| / sqrt(S_cc)`` at the prior exceeds ``gate`` are left out of that
+update and reported.  The state is scaled (:func:`magfilter.models.state_scale`)
+so that its components are of order one; covariances are symmetric by
+construction and repaired with diagonal jitter if a Cholesky factorisation
+fails.
 
-The fast path is one compiled loop over the samples (numba).  The reference
-path drives filterpy's own class one sample at a time (``backend = "filterpy"``).
+The fast path is a compiled loop over the samples (numba) that chains small
+compiled steps (:func:`_predict`, :func:`_sigma_points`, :func:`_ukf_update`,
+:func:`_iekf_update`) writing into one :data:`Outputs` structure; the
+streaming :class:`Tracker` calls the same loop one sample at a time.  The
+reference path drives filterpy's own class one sample at a time
+(``backend = "filterpy"``, plain UKF).
+
+A filter whose innovations leave their chi-square bound is seeded again
+later (:func:`filter_shot`, ``auto_recoveries``).
 
 The RTS smoother uses each step's own F and Q (filterpy 2.0.0's
-``rts_smoother`` ignores its ``Qs`` argument, filterpy issue #287).
+``rts_smoother`` ignores its ``Qs`` argument, filterpy issue #287); with
+``[ukf] smoother_passes = 2`` the filter is rerun linearised about the
+smoothed trajectory and smoothed again (an iterated smoother).
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from collections import namedtuple
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,8 +61,8 @@ from numba import njit
 from scipy.stats import chi2
 
 from ..data import Shot, Track
-from ..models import process_noise, state_scale, transition, transitions
-from ..physics import voltages_kernel
+from ..models import dynamics_kernel, process_noise, state_scale, transition, transitions
+from ..physics import dipole_measurement, measurement_params, voltages_kernel
 from ..preprocess import analyse_channels
 from .common import channels_of, load_config, make_track
 from .pointwise import initial_state
@@ -69,7 +89,65 @@ def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
 
 
 # --------------------------------------------------------------------------
-# compiled kernels
+# compiled kernels: one sample's steps (predict, sigma points, the two
+# measurement updates) and the loop over samples that chains them
+
+
+UPDATES = {"iekf": 0, "ukf": 1}
+"""``[ukf] update`` -> kernel code: Gauss-Newton iterated EKF, or the plain UKF."""
+
+DIPOLE, LINEAR = 0, 1
+"""Measurement models of :func:`_measure`: the point dipole of
+:func:`magfilter.physics.dipole_measurement`, and ``h = A x`` (``params = A^T``,
+(12, C)), the linear model the tests hold the iterated update to the Kalman
+filter with."""
+
+Outputs = namedtuple("Outputs", "x p x_prior p_prior nis n_used loglik rejected iterations repairs")
+"""What the compiled filter writes, per sample (scaled state): posterior and
+prior means and covariances, NIS, channels used, log-likelihood, gated
+channels (N, C), measurement evaluations of the iterated update, and the
+count of covariance repairs (1,)."""
+
+
+Work = namedtuple("Work", "lo um mm h jac at r rw use si xi u u_prev b g sig sig_si hz hu zw xw ls jt")
+"""Scratch arrays of one sample's update, allocated once per filter pass."""
+
+
+@njit(cache=True)
+def _work(nc: int) -> Work:
+    n, nsig = 12, 25
+    return Work(np.empty((n, n)), np.empty((n, n)), np.empty((n, n)), np.empty(nc), np.empty((nc, n)),
+                np.empty((n, nc)), np.empty(nc), np.empty(nc), np.empty(nc, np.int64), np.empty(n), np.empty(n),
+                np.empty(n), np.zeros(n), np.empty(n), np.empty(n), np.empty((nsig, n)), np.empty((nsig, n)),
+                np.empty((nsig, nc)), np.empty((nsig, nc)), np.empty((nsig, nc)), np.empty((nsig, n)),
+                np.empty((nc, nc)), np.empty((n, nc)))
+
+
+def new_outputs(n: int, c: int) -> Outputs:
+    """Outputs for ``n`` samples and ``c`` channels."""
+    return Outputs(np.zeros((n, 12)), np.zeros((n, 12, 12)), np.zeros((n, 12)), np.zeros((n, 12, 12)),
+                   np.full(n, np.nan), np.zeros(n, np.int64), np.full(n, np.nan), np.zeros((n, c), bool),
+                   np.zeros(n, np.int64), np.zeros(1, np.int64))
+
+
+_JIT = dict(cache=True, fastmath=True, error_model="numpy")
+
+ITERATE_INFO = 12.0
+"""The update iterates only where the data bring at least the prior's
+information (``trace(M) - 12``, with ``M = I + A^T A`` the posterior
+information in prior-whitened coordinates, at least 12): then the posterior
+is tighter than the prior and its mode may lie far, in posterior deviations,
+from the prior mean the EKF linearises at.  With weaker data (a projectile
+leaving the array at 1 % noise) the prior's linearisation is accurate to
+within the posterior spread, and iterating only finds far modes where a
+stalled state explains the noise and linearises a confident covariance
+(measured on the tumbling shot: the iterated filter's error grew to 3 m with
+a 7 mm sigma)."""
+
+STEP_TOL = 1e-4
+"""The iterated update stops once a Gauss-Newton step is below this squared
+length in posterior standard deviations (0.01 of one): further steps move
+the estimate by far less than its uncertainty."""
 
 
 @njit(cache=True)
@@ -118,143 +196,435 @@ def _chol_repair(p: np.ndarray, out: np.ndarray) -> int:
     return tries
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
-def _run(x0, p0, dts, z, zmask, q_accel, q_dipole, scale, position_t, axis_t, sens, wm, wc, spread, gate,
-         xs, ps, xpr, ppr, nis, nused, loglik, rejected, repairs):
-    """The whole filter over N samples (scaled state).
+@njit(**_JIT)
+def _measure(model: int, state: np.ndarray, scale: np.ndarray, params: np.ndarray, si: np.ndarray,
+             h: np.ndarray, jac: np.ndarray) -> None:
+    """Measurement and its Jacobian at a scaled state: ``h(state * scale)``
+    into ``h`` (C,) and ``dh/dstate`` into ``jac`` (C, 12); ``si`` (12,) is
+    scratch.  The one place a source model plugs into the iterated update."""
+    for j in range(12):
+        si[j] = state[j] * scale[j]
+    if model == DIPOLE:
+        dipole_measurement(si, params, h, jac)
+    else:
+        for c in range(params.shape[1]):
+            s = 0.0
+            for j in range(12):
+                jac[c, j] = params[j, c]
+                s += params[j, c] * si[j]
+            h[c] = s
+    for c in range(h.shape[0]):
+        for j in range(12):
+            jac[c, j] *= scale[j]
 
-    x0, p0 : scaled initial mean and covariance at sample 0 (before its update)
-    dts : (N,) step before each sample (dts[0] unused)
-    z : (N, C) whitened voltages; zmask : (N, C) bool, usable
-    position_t, axis_t : (3, C) coil geometry; sens : (C,) whitened sensitivity
-    Outputs (scaled): xs, ps posterior; xpr, ppr prior; nis, nused, loglik per
-    sample; rejected (N, C) gated channels; repairs count.
-    """
-    n_s = x0.shape[0]
+
+@njit(**_JIT)
+def _voltages(model: int, states: np.ndarray, params: np.ndarray, out: np.ndarray) -> None:
+    """Measurement of many (SI) states, (N, 12) -> (N, C): the UKF's sigma points."""
+    if model == DIPOLE:
+        voltages_kernel(states, params[0:3], params[3:6], params[6], out)
+    else:
+        for i in range(states.shape[0]):
+            for c in range(params.shape[1]):
+                s = 0.0
+                for j in range(12):
+                    s += params[j, c] * states[i, j]
+                out[i, c] = s
+
+
+@njit(**_JIT)
+def _predict(x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray, xo: np.ndarray, po: np.ndarray,
+             tmp: np.ndarray) -> None:
+    """``xo = F x``, ``po = F P F^T + Q`` (lower triangle mirrored), skipping
+    the zeros of F (two entries a row at most)."""
+    n = x.shape[0]
+    nz = np.empty((n, n), np.int64)
+    cnt = np.zeros(n, np.int64)
+    for i in range(n):
+        for k in range(n):
+            if f[i, k] != 0.0:
+                nz[i, cnt[i]] = k
+                cnt[i] += 1
+    for i in range(n):
+        s = 0.0
+        for t in range(cnt[i]):
+            s += f[i, nz[i, t]] * x[nz[i, t]]
+        xo[i] = s
+        for j in range(n):
+            s = 0.0
+            for t in range(cnt[i]):
+                s += f[i, nz[i, t]] * p[nz[i, t], j]
+            tmp[i, j] = s
+    for i in range(n):
+        for j in range(i + 1):
+            s = q[i, j]
+            for t in range(cnt[j]):
+                s += tmp[i, nz[j, t]] * f[j, nz[j, t]]
+            po[i, j] = s
+            po[j, i] = s
+
+
+@njit(**_JIT)
+def _sigma_points(x: np.ndarray, lo: np.ndarray, sq: float, sig: np.ndarray) -> None:
+    """Van der Merwe sigma points as rows, as filterpy: ``x``, ``x + sq L[:, i]``,
+    ``x - sq L[:, i]``."""
+    n = x.shape[0]
+    for j in range(n):
+        sig[0, j] = x[j]
+    for i in range(n):
+        for j in range(n):
+            sig[1 + i, j] = x[j] + sq * lo[j, i]
+            sig[1 + n + i, j] = x[j] - sq * lo[j, i]
+
+
+@njit(**_JIT)
+def _ukf_update(model, params, zk, maskk, x, p, scale, model_error, gate, wm, wc, spread, xo, po, rej, ws):
+    """The plain UKF update of one sample (module docstring): writes the
+    posterior into ``xo, po`` and the gated channels into ``rej``; returns
+    ``(nis, channels used, log-likelihood, repairs)``."""
+    n_s = x.shape[0]
     nsig = 2 * n_s + 1
-    nsamp, nc = z.shape
-    x = x0.copy()
-    p = p0.copy()
-    lo = np.empty((n_s, n_s))
-    sig = np.empty((nsig, n_s))
-    sig_si = np.empty((nsig, n_s))
-    hz = np.empty((nsig, nc))
-    hu = np.empty((nsig, nc))
-    zw = np.empty((nsig, nc))
-    xw = np.empty((nsig, n_s))
-    zp = np.empty(nc)
-    ls = np.empty((nc, nc))
-    use = np.empty(nc, np.int64)
-    y = np.empty(nc)
-    fm = np.eye(n_s)
-    qm = np.zeros((n_s, n_s))
-    sq = math.sqrt(spread)
-    for k in range(nsamp):
-        if k > 0:
-            dt = dts[k]
-            for i in range(3):
-                fm[i, 3 + i] = dt * scale[3 + i] / scale[i]
-                fm[6 + i, 9 + i] = dt * scale[9 + i] / scale[6 + i]
-            d2, d3 = dt * dt / 2.0, dt * dt * dt / 3.0
-            for i in range(3):
-                for a, b, qq in ((i, 3 + i, q_accel), (6 + i, 9 + i, q_dipole)):
-                    qm[a, a] = qq * d3 / (scale[a] * scale[a])
-                    qm[a, b] = qq * d2 / (scale[a] * scale[b])
-                    qm[b, a] = qm[a, b]
-                    qm[b, b] = qq * dt / (scale[b] * scale[b])
-            x = fm @ x
-            p = fm @ p @ fm.T + qm
-        p = 0.5 * (p + p.T)
-        xpr[k] = x
-        ppr[k] = p
-        repairs[0] += _chol_repair(p, lo)
-        # sigma points (rows), as filterpy: x, x + sqrt(c) L[:, i], x - sqrt(c) L[:, i]
+    nc = zk.shape[0]
+    lo, sig, sig_si, hz, hu, zw, xw, zp, ls, use, y = (
+        ws.lo, ws.sig, ws.sig_si, ws.hz, ws.hu, ws.zw, ws.xw, ws.r, ws.ls, ws.use, ws.rw)
+    for i in range(n_s):
+        xo[i] = x[i]
         for j in range(n_s):
-            sig[0, j] = x[j]
-        for i in range(n_s):
-            for j in range(n_s):
-                sig[1 + i, j] = x[j] + sq * lo[j, i]
-                sig[1 + n_s + i, j] = x[j] - sq * lo[j, i]
+            po[i, j] = p[i, j]
+    repairs = _chol_repair(po, lo)
+    _sigma_points(x, lo, math.sqrt(spread), sig)
+    for i in range(nsig):
+        for j in range(n_s):
+            sig_si[i, j] = sig[i, j] * scale[j]
+            xw[i, j] = wc[i] * (sig[i, j] - x[j])
+    _voltages(model, sig_si, params, hz)
+    m = 0
+    for c in range(nc):
+        if maskk[c]:
+            use[m] = c
+            m += 1
+    accepted = False
+    s_mat = np.empty((0, 0))
+    while m > 0:
+        hm = hu[:, :m]
         for i in range(nsig):
-            for j in range(n_s):
-                sig_si[i, j] = sig[i, j] * scale[j]
-                xw[i, j] = wc[i] * (sig[i, j] - x[j])
-        voltages_kernel(sig_si, position_t, axis_t, sens, hz)
-        m = 0
-        for c in range(nc):
-            if zmask[k, c]:
-                use[m] = c
-                m += 1
-        accepted = False
-        s_mat = np.empty((0, 0))
-        while m > 0:
-            hm = hu[:, :m]
-            for i in range(nsig):
-                for a in range(m):
-                    hm[i, a] = hz[i, use[a]]
             for a in range(m):
-                zp[a] = 0.0
-            for i in range(nsig):
-                for a in range(m):
-                    zp[a] += wm[i] * hm[i, a]
-            for i in range(nsig):
-                for a in range(m):
-                    hm[i, a] -= zp[a]
-                    zw[i, a] = wc[i] * hm[i, a]
-            s_mat = np.ascontiguousarray(zw[:, :m]).T @ np.ascontiguousarray(hm)
-            worst = -1
-            worst_v = gate
+                hm[i, a] = hz[i, use[a]]
+        for a in range(m):
+            zp[a] = 0.0
+        for i in range(nsig):
             for a in range(m):
-                s_mat[a, a] += 1.0
-                y[a] = z[k, use[a]] - zp[a]
-                v = abs(y[a]) / math.sqrt(s_mat[a, a])
-                if v > worst_v:
-                    worst_v = v
-                    worst = a
-            if worst >= 0:
-                # per-channel gate on the normalised innovation: drop the worst, redo
-                rejected[k, use[worst]] = True
-                for a in range(worst, m - 1):
-                    use[a] = use[a + 1]
-                m -= 1
-                continue
-            accepted = True
-            break
-        nused[k] = m
-        if not accepted or not _cholesky(s_mat, ls):
-            if accepted:
-                repairs[0] += 1
-            xs[k] = x
-            ps[k] = p
+                zp[a] += wm[i] * hm[i, a]
+        for i in range(nsig):
+            for a in range(m):
+                hm[i, a] -= zp[a]
+                zw[i, a] = wc[i] * hm[i, a]
+        s_mat = np.ascontiguousarray(zw[:, :m]).T @ np.ascontiguousarray(hm)
+        worst = -1
+        worst_v = gate
+        for a in range(m):
+            s_mat[a, a] += 1.0 + (model_error * zp[a]) ** 2
+            y[a] = zk[use[a]] - zp[a]
+            v = abs(y[a]) / math.sqrt(s_mat[a, a])
+            if v > worst_v:
+                worst_v = v
+                worst = a
+        if worst >= 0:
+            # per-channel gate on the normalised innovation: drop the worst, redo
+            rej[use[worst]] = True
+            for a in range(worst, m - 1):
+                use[a] = use[a + 1]
+            m -= 1
             continue
-        # with S = L L^T and B = L^-1 Pxz^T:  K y = B^T (L^-1 y),  K S K^T = B^T B
-        bt = np.ascontiguousarray(hu[:, :m]).T @ xw
-        for i in range(m):
-            for kk in range(i):
-                f = ls[i, kk]
-                for r in range(n_s):
-                    bt[i, r] -= f * bt[kk, r]
-            f = 1.0 / ls[i, i]
+        accepted = True
+        break
+    if not accepted or not _cholesky(s_mat, ls):
+        return np.nan, m, np.nan, repairs + (1 if accepted else 0)
+    # with S = L L^T and B = L^-1 Pxz^T:  K y = B^T (L^-1 y),  K S K^T = B^T B
+    bt = np.ascontiguousarray(hu[:, :m]).T @ xw
+    for i in range(m):
+        for kk in range(i):
+            f = ls[i, kk]
             for r in range(n_s):
-                bt[i, r] *= f
-        w = y[:m].copy()
-        for i in range(m):
-            s_ = w[i]
-            for kk in range(i):
-                s_ -= ls[i, kk] * w[kk]
-            w[i] = s_ / ls[i, i]
-        val = 0.0
-        logdet = 0.0
-        for i in range(m):
-            val += w[i] * w[i]
-            logdet += 2.0 * math.log(ls[i, i])
-        nis[k] = val
-        loglik[k] = -0.5 * (val + logdet + m * math.log(2.0 * math.pi))
-        x = x + bt.T @ w
-        p = p - bt.T @ bt
-        p = 0.5 * (p + p.T)
-        xs[k] = x
-        ps[k] = p
+                bt[i, r] -= f * bt[kk, r]
+        f = 1.0 / ls[i, i]
+        for r in range(n_s):
+            bt[i, r] *= f
+    w = y[:m].copy()
+    for i in range(m):
+        s_ = w[i]
+        for kk in range(i):
+            s_ -= ls[i, kk] * w[kk]
+        w[i] = s_ / ls[i, i]
+    val = 0.0
+    logdet = 0.0
+    for i in range(m):
+        val += w[i] * w[i]
+        logdet += 2.0 * math.log(ls[i, i])
+    xn = x + bt.T @ w
+    pn = po - bt.T @ bt
+    for i in range(n_s):
+        xo[i] = xn[i]
+        for j in range(n_s):
+            po[i, j] = 0.5 * (pn[i, j] + pn[j, i])
+    return val, m, -0.5 * (val + logdet + m * math.log(2.0 * math.pi)), repairs
+
+
+@njit(**_JIT)
+def _forward(lo: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """Solve ``lo out = b`` (lower triangular, b a vector)."""
+    n = b.shape[0]
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= lo[i, k] * out[k]
+        out[i] = s / lo[i, i]
+
+
+@njit(**_JIT)
+def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarray, m: int, at: np.ndarray,
+                 jt: np.ndarray) -> None:
+    """``at[:, q] = rw_q (H L)_{use_q}``: the whitened Jacobian rows of the
+    used channels times the prior's Cholesky factor, transposed (12, m);
+    ``jt`` (12, C) is scratch (the used rows gathered, so that the inner
+    loops run over contiguous memory)."""
+    n = lo.shape[0]
+    for q in range(m):
+        c = use[q]
+        for i in range(n):
+            jt[i, q] = rw[q] * jac[c, i]
+    for j in range(n):
+        for q in range(m):
+            at[j, q] = 0.0
+    for i in range(n):
+        for j in range(i + 1):
+            lij = lo[i, j]
+            for q in range(m):
+                at[j, q] += lij * jt[i, q]
+
+
+@njit(**_JIT)
+def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_iter, x_start, xo, po, rej, ws):
+    """Gauss-Newton iterated EKF update of one sample (module docstring).
+
+    In the prior's square-root coordinates ``x = xp + L u`` (``P- = L L^T``)
+    the posterior mode minimises ``|u|^2 + |R^-1/2 (z - h(xp + L u))|^2``;
+    each Gauss-Newton step, with ``A = R^-1/2 H L`` at the current iterate
+    and ``r = R^-1/2 (z - h) + A u``, is ``u <- M^-1 A^T r``,
+    ``M = I + A^T A``; a step that raises the cost is halved (up to three
+    times).  The posterior covariance is ``L M^-1 L^T`` from the last
+    linearisation, formed as ``B^T B`` with ``B = U^-1 L^T`` (``M = U U^T``):
+    symmetric positive definite by construction, and equal to the Joseph
+    form ``(I - K H) P- (I - K H)^T + K R K^T`` with ``K = P- H^T S^-1``.
+    The gate and the NIS use the first linearisation (at ``x_start``, the
+    prior mean in the filter): ``S = R^1/2 (I + A A^T) R^1/2``, so
+    ``y^T S^-1 y = |r|^2 - |U^-1 A^T r|^2`` and ``log det S = log det M +
+    sum log R_c``.  ``R_c = 1 + (model_error h_c)^2`` at ``x_start``
+    (whitened units).  ``ws`` is the :data:`Work` space.  Returns ``(nis, channels used, log-likelihood,
+    measurement evaluations, repairs)``.
+    """
+    n = 12
+    nc = zk.shape[0]
+    lo, um, mm, h, jac, at, r, rw, use, si, xi, u, u_prev, b, g = (
+        ws.lo, ws.um, ws.mm, ws.h, ws.jac, ws.at, ws.r, ws.rw, ws.use, ws.si, ws.xi, ws.u, ws.u_prev, ws.b, ws.g)
+    for i in range(n):
+        for j in range(n):
+            po[i, j] = pp[i, j]
+    repairs = _chol_repair(po, lo)
+    for j in range(n):
+        xi[j] = x_start[j]
+        g[j] = xi[j] - xp[j]
+    _forward(lo, g, u)
+    _measure(model, xi, scale, params, si, h, jac)
+    evals = 1
+    # gate, on the linearisation about the start point: y_c = z_c - h_c + (H L u)_c,
+    # S_cc = |(H L)_c|^2 + R_c
+    m = 0
+    for c in range(nc):
+        if maskk[c]:
+            use[m] = c
+            rw[m] = 1.0
+            m += 1
+    _whitened_hl(jac, lo, use, rw, m, at, ws.jt)
+    kept = 0
+    for q in range(m):
+        c = use[q]
+        rc = 1.0 + (model_error * h[c]) ** 2
+        y = zk[c] - h[c]
+        s_cc = rc
+        for j in range(n):
+            y += at[j, q] * u[j]
+            s_cc += at[j, q] * at[j, q]
+        if abs(y) > gate * math.sqrt(s_cc):
+            rej[c] = True
+            continue
+        f = 1.0 / math.sqrt(rc)
+        use[kept] = c
+        rw[kept] = f
+        for j in range(n):
+            at[j, kept] = f * at[j, q]
+        kept += 1
+    m = kept
+    if m == 0:
+        for j in range(n):
+            xo[j] = xp[j]
+        return np.nan, 0, np.nan, evals, repairs
+    nis = np.nan
+    loglik = np.nan
+    cost_prev = np.inf
+    halvings = 0
+    it = 0
+    while True:
+        # A = R^-1/2 H L (stored transposed), r = R^-1/2 (z - h) + A u, cost |u|^2 + |R^-1/2 (z - h)|^2
+        if it > 0:
+            _whitened_hl(jac, lo, use, rw, m, at, ws.jt)
+        cost = 0.0
+        for j in range(n):
+            cost += u[j] * u[j]
+        for q in range(m):
+            e = rw[q] * (zk[use[q]] - h[use[q]])
+            cost += e * e
+            r[q] = e
+        for j in range(n):
+            uj = u[j]
+            for q in range(m):
+                r[q] += at[j, q] * uj
+        if it > 0 and cost > cost_prev and halvings < 3:
+            halvings += 1
+            for j in range(n):
+                u[j] = 0.5 * (u[j] + u_prev[j])
+            for i in range(n):
+                s = xp[i]
+                for j in range(i + 1):
+                    s += lo[i, j] * u[j]
+                xi[i] = s
+            _measure(model, xi, scale, params, si, h, jac)
+            evals += 1
+            continue
+        # M = I + A^T A, b = A^T r, u_new = M^-1 b
+        for i in range(n):
+            s = 0.0
+            for q in range(m):
+                s += at[i, q] * r[q]
+            b[i] = s
+            for j in range(i + 1):
+                s = 1.0 if i == j else 0.0
+                for q in range(m):
+                    s += at[i, q] * at[j, q]
+                mm[i, j] = s
+                mm[j, i] = s
+        _cholesky(mm, um)
+        _forward(um, b, g)               # g = U^-1 A^T r
+        if it == 0:
+            info = -float(n)
+            for i in range(n):
+                info += mm[i, i]
+            if info < ITERATE_INFO:
+                n_iter = 1              # weak data: the prior's linearisation is the update
+            rr = 0.0
+            gg = 0.0
+            logdet = 0.0
+            for q in range(m):
+                rr += r[q] * r[q]
+                logdet -= 2.0 * math.log(rw[q])
+            for j in range(n):
+                gg += g[j] * g[j]
+                logdet += 2.0 * math.log(um[j, j])
+            nis = rr - gg
+            loglik = -0.5 * (nis + logdet + m * math.log(2.0 * math.pi))
+        # back substitution U^T u = g; the step's length in posterior deviations, |U^T (u - u_prev)|^2
+        for j in range(n):
+            u_prev[j] = u[j]
+        for i in range(n - 1, -1, -1):
+            s = g[i]
+            for k in range(i + 1, n):
+                s -= um[k, i] * u[k]
+            u[i] = s / um[i, i]
+        step = 0.0
+        for i in range(n):
+            s = 0.0
+            for k in range(i, n):
+                s += um[k, i] * (u[k] - u_prev[k])
+            step += s * s
+        for i in range(n):
+            s = xp[i]
+            for j in range(i + 1):
+                s += lo[i, j] * u[j]
+            xi[i] = s
+        it += 1
+        cost_prev = cost
+        halvings = 0
+        if it >= n_iter or step < STEP_TOL:
+            break
+        _measure(model, xi, scale, params, si, h, jac)
+        evals += 1
+    # posterior: x = xp + L u, P = B^T B with U B = L^T (from the last M)
+    for j in range(n):
+        xo[j] = xi[j]
+    for col in range(n):
+        for i in range(n):
+            g[i] = lo[col, i]           # column col of L^T
+        _forward(um, g, b)
+        for i in range(n):
+            mm[i, col] = b[i]           # mm = B
+    for i in range(n):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(n):
+                s += mm[k, i] * mm[k, j]
+            po[i, j] = s
+            po[j, i] = s
+    return nis, m, loglik, evals, repairs
+
+
+@njit(**_JIT)
+def _run(model, params, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, model_error, gate, update, n_iter,
+         wm, wc, spread, x_lin, k_start, out):
+    """The whole filter over N samples (scaled state): predict (F, Q of
+    :func:`magfilter.models.dynamics_kernel`) and update, sample by sample.
+
+    model, params : measurement model and its (P, C) parameters (:func:`_measure`)
+    x0, p0 : scaled prior mean and covariance at sample 0 (before its update)
+    dts : (N,) step before each sample (dts[0] unused)
+    z : (N, C) whitened measurements; zmask : (N, C) bool, usable
+    update : :data:`UPDATES` code; n_iter : Gauss-Newton steps of the iterated update
+    wm, wc, spread : sigma-point weights of the UKF update
+    x_lin : (N, 12) start points of the iterated update (an iterated
+        smoother's previous pass; a NaN row means the prior mean), or (0, 12)
+    k_start : first sample to process (a streaming step: 1, with sample 0
+        holding the previous posterior)
+    out : :class:`Outputs` of N samples
+    """
+    nsamp = z.shape[0]
+    fm = np.empty((12, 12))
+    qm = np.empty((12, 12))
+    tmp = np.empty((12, 12))
+    relin = x_lin.shape[0] == nsamp
+    ws = _work(z.shape[1])
+    for k in range(k_start, nsamp):
+        if k == 0:
+            for i in range(12):
+                out.x_prior[0, i] = x0[i]
+                for j in range(12):
+                    out.p_prior[0, i, j] = 0.5 * (p0[i, j] + p0[j, i])
+        else:
+            dynamics_kernel(dts[k], q_accel, q_dipole, scale, scale, fm, qm)
+            _predict(out.x[k - 1], out.p[k - 1], fm, qm, out.x_prior[k], out.p_prior[k], tmp)
+        if update == 1:
+            nis, m, ll, rep = _ukf_update(model, params, z[k], zmask[k], out.x_prior[k], out.p_prior[k], scale,
+                                          model_error, gate, wm, wc, spread, out.x[k], out.p[k], out.rejected[k],
+                                          ws)
+            ev = 1
+        else:
+            start = x_lin[k] if relin and np.isfinite(x_lin[k, 0]) else out.x_prior[k]
+            nis, m, ll, ev, rep = _iekf_update(model, params, z[k], zmask[k], out.x_prior[k], out.p_prior[k],
+                                               scale, model_error, gate, n_iter, start, out.x[k], out.p[k],
+                                               out.rejected[k], ws)
+        out.nis[k] = nis
+        out.n_used[k] = m
+        out.loglik[k] = ll
+        out.iterations[k] = ev
+        out.repairs[0] += rep
 
 
 # --------------------------------------------------------------------------
@@ -265,6 +635,7 @@ class FilterRun:
     """Everything a filter pass leaves behind (SI units, all samples).
 
     Samples before ``k0`` are not processed (``processed`` False).
+    ``iterations`` counts the measurement evaluations of each iterated update.
     """
 
     x: np.ndarray
@@ -279,6 +650,7 @@ class FilterRun:
     k0: int
     repairs: int = 0
     info: dict = field(default_factory=dict)
+    iterations: np.ndarray | None = None
 
 
 def _whiten(shot: Shot, ch) -> tuple[np.ndarray, np.ndarray]:
@@ -287,10 +659,20 @@ def _whiten(shot: Shot, ch) -> tuple[np.ndarray, np.ndarray]:
     return np.where(mask, z, 0.0), mask
 
 
+def filter_options(cfg: dict) -> dict:
+    """The keyword arguments of :func:`run_filter` that a config sets
+    (``[ukf]`` and ``[model] model_error``)."""
+    u = cfg["ukf"]
+    return {"alpha": u["alpha"], "beta": u["beta"], "kappa": u["kappa"], "gate": u["gate"],
+            "backend": u.get("backend", "fast"), "update": u.get("update", "iekf"),
+            "iterations": int(u.get("iterations", 1)), "model_error": float(cfg["model"].get("model_error", 0.0))}
+
+
 def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.ndarray, np.ndarray],
                ch=None, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0, gate: float = 6.0,
-               backend: str = "fast") -> FilterRun:
-    """Run the UKF over a shot from an initial state.
+               backend: str = "fast", update: str = "iekf", iterations: int = 1, model_error: float = 0.0,
+               linearise_at: np.ndarray | None = None) -> FilterRun:
+    """Run the filter over a shot from an initial state.
 
     Parameters
     ----------
@@ -302,11 +684,24 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
     ch : Channels, optional
         Offsets and noise (default: :func:`analyse_channels`).
     alpha, beta, kappa : float
-        Sigma-point parameters.
+        Sigma-point parameters (``update = "ukf"``).
     gate : float
         Per-channel innovation gate, in standard deviations (``inf`` for none).
     backend : {'fast', 'filterpy'}
+        ``filterpy`` runs filterpy's UKF (the reference of ``update = "ukf"``).
+    update : {'iekf', 'ukf'}
+        Gauss-Newton iterated EKF on the analytic Jacobian, or the plain UKF.
+    iterations : int
+        Gauss-Newton steps of the iterated update (at most; it stops when a
+        step is below 1e-6 prior standard deviations).
+    model_error : float
+        Relative model error: channel variance ``sigma^2 + (model_error V)^2``.
+    linearise_at : (N, 12) array, optional
+        SI states to start each iterated update from (an iterated smoother's
+        previous pass) instead of the prior mean.
     """
+    if update not in UPDATES:
+        raise ValueError(f"unknown update {update!r} (known: {', '.join(UPDATES)})")
     ch = analyse_channels(shot) if ch is None else ch
     k0, x0, p0 = init
     z, mask = _whiten(shot, ch)
@@ -316,36 +711,29 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
     wm, wc, spread = merwe_weights(12, alpha, beta, kappa)
     scale = state_scale(x0)
     dts = np.r_[0.0, np.diff(shot.time)][k0:]
-    m = n - k0
-    xs, ps, xpr, ppr = np.zeros((m, 12)), np.zeros((m, 12, 12)), np.zeros((m, 12)), np.zeros((m, 12, 12))
-    nis, loglik = np.full(m, np.nan), np.full(m, np.nan)
-    nused = np.zeros(m, np.int64)
-    rej = np.zeros((m, c), bool)
-    repairs = np.zeros(1, np.int64)
+    full = new_outputs(n, c)              # every sample; the kernel fills k0.. (views, scaled in place)
+    for a in (full.x, full.p, full.x_prior, full.p_prior):
+        a[:k0] = np.nan
+    out = Outputs(*(a[k0:] if a.shape[0] == n else a for a in full))
     if backend == "fast":
-        _run(x0 / scale, p0 / np.outer(scale, scale), dts, np.ascontiguousarray(z[k0:]),
-             np.ascontiguousarray(mask[k0:]), float(q_accel), float(q_dipole), scale,
-             np.ascontiguousarray(coils.position.T), np.ascontiguousarray(coils.axis.T), sens, wm, wc, spread,
-             float(gate), xs, ps, xpr, ppr, nis, nused, loglik, rej, repairs)
-        xs, xpr = xs * scale, xpr * scale
+        xl = np.zeros((0, 12)) if linearise_at is None else np.ascontiguousarray(linearise_at[k0:] / scale)
+        _run(DIPOLE, measurement_params(coils.position, coils.axis, sens), x0 / scale, p0 / np.outer(scale, scale),
+             dts, np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:]), float(q_accel), float(q_dipole),
+             scale, float(model_error), float(gate), UPDATES[update], int(iterations), wm, wc, spread, xl, 0, out)
         ss = np.outer(scale, scale)
-        ps, ppr = ps * ss, ppr * ss
+        for a, f in ((out.x, scale), (out.x_prior, scale), (out.p, ss), (out.p_prior, ss)):
+            a *= f
     elif backend == "filterpy":
+        if update != "ukf" or model_error:
+            raise ValueError("the filterpy backend is the plain UKF without model error")
         _run_filterpy(shot, z[k0:], mask[k0:], sens, q_accel, q_dipole, x0, p0, dts, alpha, beta, kappa,
-                      xs, ps, xpr, ppr, nis, nused)
+                      out.x, out.p, out.x_prior, out.p_prior, out.nis, out.n_used)
     else:
         raise ValueError(f"unknown backend {backend!r}")
-
-    def full(a: np.ndarray, fill: float = np.nan) -> np.ndarray:
-        out = np.full((n,) + a.shape[1:], fill, dtype=a.dtype if a.dtype == bool else float)
-        out[k0:] = a
-        return out
-
     processed = np.zeros(n, bool)
     processed[k0:] = True
-    return FilterRun(full(xs), full(ps), full(xpr), full(ppr), full(nis), full(nused.astype(float), 0.0),
-                     full(loglik), full(rej, False) if rej.size else np.zeros((n, c), bool), processed,
-                     k0, int(repairs[0]))
+    return FilterRun(full.x, full.p, full.x_prior, full.p_prior, full.nis, full.n_used.astype(float), full.loglik,
+                     full.rejected, processed, k0, int(full.repairs[0]), iterations=full.iterations.astype(float))
 
 
 def _run_filterpy(shot, z, mask, sens, q_accel, q_dipole, x0, p0, dts, alpha, beta, kappa,
@@ -386,18 +774,64 @@ def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: floa
     k0 = run.k0
     n = times.shape[0]
     xs, ps = run.x.copy(), run.p.copy()
-    fs, _ = transitions(times[k0:], q_accel, q_dipole)
+    g = rts_gains(run, times, q_accel, q_dipole)
     for k in range(n - 2, k0 - 1, -1):
-        f = fs[k - k0]
-        pp = run.p_prior[k + 1]
-        scale = np.sqrt(np.abs(np.diag(pp))) + 1e-300
-        ppn = pp / np.outer(scale, scale)
-        gain_t = np.linalg.solve(ppn, (f @ run.p[k]) / scale[:, None]) / scale[:, None]
-        gain = gain_t.T
+        gain = g[k - k0]
         xs[k] = run.x[k] + gain @ (xs[k + 1] - run.x_prior[k + 1])
-        pk = run.p[k] + gain @ (ps[k + 1] - pp) @ gain.T
+        pk = run.p[k] + gain @ (ps[k + 1] - run.p_prior[k + 1]) @ gain.T
         ps[k] = 0.5 * (pk + pk.T)
     return xs, ps
+
+
+def rts_gains(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float) -> np.ndarray:
+    """RTS gains ``G_k = P_k F_k^T (P^-_{k+1})^-1`` of a filter run, samples
+    ``k0 .. N-2`` ((N-1-k0, 12, 12); the solve is scaled by the prior's
+    deviations), for :func:`rts_smooth` and :func:`fixed_lag_smooth`."""
+    k0 = run.k0
+    fs, _ = transitions(times[k0:], q_accel, q_dipole)
+    pp = run.p_prior[k0 + 1:]
+    sc = np.sqrt(np.abs(np.einsum("nii->ni", pp))) + 1e-300
+    ppn = pp / (sc[:, :, None] * sc[:, None, :])
+    rhs = np.einsum("nij,nkj->nik", fs, run.p[k0:-1]) / sc[:, :, None]
+    return np.swapaxes(np.linalg.solve(ppn, rhs) / sc[:, :, None], 1, 2)
+
+
+def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float,
+                     lag: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed-lag smoothing over a filter run: each sample's estimate from the
+    data up to ``lag`` samples after it (fewer at the record's end), by the
+    RTS recursion run back ``lag`` steps from the filtered estimate there
+    (the process model is linear, so this is the exact fixed-lag smoother of
+    the filter's linearisation), for all samples at once.
+
+    Returns
+    -------
+    x : (N, 12) array, p : (N, 12, 12) array
+        NaN before the run's first sample.
+    """
+    k0 = run.k0
+    n = times.shape[0]
+    m = n - k0
+    x, p, xp, pp = run.x[k0:], run.p[k0:], run.x_prior[k0:], run.p_prior[k0:]
+    g = rts_gains(run, times, q_accel, q_dipole)
+    k = np.arange(m)
+    end = np.minimum(k + int(lag), m - 1)
+    xs, ps = x[end].copy(), p[end].copy()
+    for step in range(int(lag) - 1, -1, -1):
+        j = k + step
+        act = j < end
+        if not act.any():
+            continue
+        jj = j[act]
+        gj = g[jj]
+        xs[act] = x[jj] + np.einsum("nij,nj->ni", gj, xs[act] - xp[jj + 1])
+        d = ps[act] - pp[jj + 1]
+        pk = p[jj] + gj @ d @ np.swapaxes(gj, 1, 2)
+        ps[act] = 0.5 * (pk + np.swapaxes(pk, 1, 2))
+    out_x = np.full((n, 12), np.nan)
+    out_p = np.full((n, 12, 12), np.nan)
+    out_x[k0:], out_p[k0:] = xs, ps
+    return out_x, out_p
 
 
 REVERSE = np.r_[[1.0] * 3, [-1.0] * 3, [1.0] * 3, [-1.0] * 3]
@@ -440,9 +874,8 @@ def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_acc
     f = transition(dt)
     xr = REVERSE * x[k0]
     pr = REVERSE[:, None] * p[k0] * REVERSE[None]
-    u = cfg["ukf"]
     run = run_filter(rshot, q_accel, q_dipole, (kr + 1, f @ xr, f @ pr @ f.T + process_noise(dt, q_accel, q_dipole)),
-                     rch, u["alpha"], u["beta"], u["kappa"], u["gate"], u.get("backend", "fast"))
+                     rch, **filter_options(cfg))
     x, p = x.copy(), p.copy()
     idx = np.arange(kr + 1, rshot.n_samples)
     orig = n - 1 - idx
@@ -488,6 +921,7 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: boo
     from tqdm import tqdm
 
     u = cfg["ukf"]
+    opts = filter_options(cfg)
     bar = tqdm(desc="estimating q", unit="pass", disable=not progress, leave=False)
 
     # only samples where the projectile is seen: the long flight far from the
@@ -496,7 +930,7 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: boo
 
     def negll(lq: np.ndarray) -> float:
         bar.update(1)
-        r = run_filter(shot, 10 ** lq[0], 10 ** lq[1], init, ch, u["alpha"], u["beta"], u["kappa"], u["gate"])
+        r = run_filter(shot, 10 ** lq[0], 10 ** lq[1], init, ch, **opts)
         ll = np.nansum(r.loglik[seen])
         # a rejected channel removes its term: penalise so the gate cannot buy likelihood
         ll -= 0.5 * u["gate"] ** 2 * float(r.rejected.sum())
@@ -511,32 +945,107 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: boo
     return float(qa), float(qd), {"q_estimated": True, "q_passes": int(res.nfev)}
 
 
+RECOVER_PROB = 1.0 - 1e-9
+"""The chi-square probability a trailing NIS window must exceed for a re-seed
+(far beyond :func:`divergence_flags`' 0.999: a re-seed costs a pointwise
+seed, and a filter a little outside its bounds for a few samples, as at a
+high sampling rate with biased offsets, is flagged but not lost)."""
+
+
+def first_divergence(run: FilterRun, window: int, prob: float = 0.999) -> int | None:
+    """The first sample whose trailing window of ``window`` processed samples
+    has a NIS sum above its chi-square bound (at ``prob``): the causal form of
+    :func:`divergence_flags`.  None if there is none."""
+    ok = run.processed & (run.n_used > 0) & np.isfinite(run.nis)
+    if ok.sum() < window:
+        return None
+    nis = np.cumsum(np.where(ok, run.nis, 0.0))
+    dof = np.cumsum(np.where(ok, run.n_used, 0.0))
+    cnt = np.cumsum(ok)
+    k = np.arange(window, nis.size)
+    s_n, s_d, s_c = nis[k] - nis[k - window], dof[k] - dof[k - window], cnt[k] - cnt[k - window]
+    bad = (s_c >= window) & (s_n > chi2.ppf(prob, np.maximum(s_d, 1)))
+    return int(k[np.argmax(bad)]) if bad.any() else None
+
+
+def reseed(shot: Shot, ch, cfg: dict, start: int) -> tuple[int, np.ndarray, np.ndarray] | None:
+    """A new seed at or after sample ``start``: the pointwise seed of
+    :func:`~magfilter.estimators.pointwise.initial_state` with its search
+    starting there (the whole record's channels and flux), or None if it
+    finds none."""
+    import dataclasses
+
+    from ..data import MagfilterError
+
+    try:
+        k, x, p, _ = initial_state(shot, cfg, dataclasses.replace(ch, trigger=int(start)))
+    except MagfilterError:
+        return None
+    return k, x, p
+
+
 def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRun, float, float, object]:
-    """Initialise (pointwise seed), optionally estimate q, and run the UKF.
+    """Initialise (pointwise seed), optionally estimate q, and run the filter.
+
+    Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
+    a trailing ``divergence_window`` leaves its chi-square bound at
+    :data:`RECOVER_PROB`, the
+    filter is seeded again from the record after that window
+    (:func:`reseed`) and rerun from there, unless the new run diverges too
+    within two windows of its seed (then the model is wrong, not the seed:
+    miscalibrated gains, say, and the first run is kept); the samples before the new seed
+    are then not the causal filter's (the smoother's backward pass covers
+    them).  ``auto_recoveries`` counts the restarts, ``auto_recovery_samples``
+    lists where they began.
 
     Returns the run, the q values used, and the channel analysis.
     """
     ch = channels_of(shot, cfg)
     k0, x0, p0, info = initial_state(shot, cfg, ch)
-    u = cfg["ukf"]
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
     if cfg["model"].get("estimate_noise", False):
         qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), ch, cfg, progress)
         info.update(qinfo)
-    run = run_filter(shot, qa, qd, (k0, x0, p0), ch, u["alpha"], u["beta"], u["kappa"], u["gate"],
-                     u.get("backend", "fast"))
+    opts = filter_options(cfg)
+    run = run_filter(shot, qa, qd, (k0, x0, p0), ch, **opts)
+    window = int(cfg["ukf"]["divergence_window"])
+    starts = []
+    for _ in range(int(cfg["ukf"].get("recoveries", 0))):
+        j = first_divergence(run, window, RECOVER_PROB)
+        if j is None:
+            break
+        seed = reseed(shot, ch, cfg, max(j, run.k0 + 1))
+        if seed is None or seed[0] >= shot.n_samples - 1:
+            break
+        again = run_filter(shot, qa, qd, seed, ch, **opts)
+        j2 = first_divergence(again, window, RECOVER_PROB)
+        if j2 is not None and j2 < again.k0 + 2 * window:
+            break                   # it diverges again at once: the model, not the seed, is wrong
+        starts.append(seed[0])
+        run = again
+    info["auto_recoveries"] = len(starts)
+    info["auto_recovery_samples"] = ",".join(map(str, starts))
+    if starts:
+        info["init_sample"] = run.k0
     run.info.update(info)
     return run, qa, qd, ch
 
 
 def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "ukf") -> Track:
-    """Causal UKF (``method='ukf'``) or UKF + RTS smoother (``'rts'``)."""
+    """Causal filter (``method="ukf"``, the configured update) or filter + RTS smoother (``"rts"``)."""
     cfg = config or load_config()
     run, qa, qd, ch = filter_shot(shot, cfg, progress)
     valid = run.processed
     extra: dict = {}
     if method == "rts":
         x, p = rts_smooth(run, shot.time, qa, qd)
+        passes = int(cfg["ukf"].get("smoother_passes", 1))
+        for _ in range(passes - 1):
+            # iterated smoother: re-linearise every update about the smoothed trajectory
+            again = run_filter(shot, qa, qd, (run.k0, run.x_prior[run.k0], run.p_prior[run.k0]), ch,
+                               **filter_options(cfg), linearise_at=x)
+            x, p = rts_smooth(again, shot.time, qa, qd)
+        extra["smoother_passes"] = passes
         if shot.prior is None:
             x, p, back, extra = extend_backward(shot, ch, x, p, run.k0, qa, qd, cfg)
             valid = valid | back
@@ -545,6 +1054,8 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
     div = divergence_flags(run, int(cfg["ukf"]["divergence_window"]))
     rejected = run.rejected.sum(axis=0)
     info = dict(run.info)
+    info.update({"update": filter_options(cfg)["update"],
+                 "mean_evaluations": float(np.mean(run.iterations[run.processed])) if run.processed.any() else 0.0})
     info.update({"q_accel": qa, "q_dipole": qd, "covariance_repairs": run.repairs,
                  "diverging_samples": int(div.sum()), "diverged": bool(div.any()),
                  "channels_gated": ",".join(f"{shot.coils.name[c]}:{int(rejected[c])}"
@@ -575,8 +1086,11 @@ class Estimate:
     channels_used: int = 0
 
 
+_NO_LIN = np.zeros((0, 12))
+
+
 class Tracker:
-    """Streaming UKF: feed samples as they arrive, get causal estimates.
+    """Streaming filter (the configured update): feed samples as they arrive, get causal estimates.
 
     The first ``pretrigger`` samples fix each channel's offset and noise
     (unless ``noise_std`` is given).  Samples are buffered until the pointwise
@@ -620,9 +1134,12 @@ class Tracker:
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._ch = None
         self._last_try = -10 ** 9
-        u = self.cfg["ukf"]
-        self._w = merwe_weights(12, u["alpha"], u["beta"], u["kappa"])
+        self._opts = filter_options(self.cfg)
+        o = self._opts
+        self._w = merwe_weights(12, o["alpha"], o["beta"], o["kappa"])
         self._scale: np.ndarray | None = None
+        self._out: Outputs | None = None
+        self._params: np.ndarray | None = None
 
     @property
     def running(self) -> bool:
@@ -648,11 +1165,17 @@ class Tracker:
             return []
         self._ch = ch
         self.init = init
-        u = self.cfg["ukf"]
-        run = run_filter(shot, self.cfg["model"]["q_accel"], self.cfg["model"]["q_dipole"], init, ch,
-                         u["alpha"], u["beta"], u["kappa"], u["gate"])
+        o = dict(self._opts, backend="fast")
+        run = run_filter(shot, self.cfg["model"]["q_accel"], self.cfg["model"]["q_dipole"], init, ch, **o)
         self._state = (run.x[-1], run.p[-1])
-        self._scale = state_scale(init[1])
+        sc = self._scale = state_scale(init[1])
+        # the streaming step's buffers: row 0 the last posterior, row 1 the new sample
+        self._out = new_outputs(2, len(self.coils))
+        self._out.x[0] = run.x[-1] / sc
+        self._out.p[0] = run.p[-1] / np.outer(sc, sc)
+        self._params = measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / ch.noise)
+        self._z = np.zeros((2, len(self.coils)))
+        self._mask = np.zeros((2, len(self.coils)), bool)
         return [Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]), int(run.n_used[k]))
                 for k in range(run.k0, shot.n_samples)]
 
@@ -675,26 +1198,21 @@ class Tracker:
                     self._last_try = n
                     return self._try_start()
             return []
-        x, p = self._state
         dt = float(t) - self._t[-1]
         self._t.append(float(t))
-        f = transition(dt)
-        xp = f @ x
-        pp = f @ p @ f.T + process_noise(dt, self.cfg["model"]["q_accel"], self.cfg["model"]["q_dipole"])
-        ch, sc, u = self._ch, self._scale, self.cfg["ukf"]
-        z = ((v - ch.offset) / ch.noise)[None]
-        mask = np.isfinite(z)
-        out = [np.zeros((1, 12)), np.zeros((1, 12, 12)), np.zeros((1, 12)), np.zeros((1, 12, 12)),
-               np.full(1, np.nan), np.zeros(1, np.int64), np.full(1, np.nan), np.zeros((1, v.size), bool),
-               np.zeros(1, np.int64)]
+        ch, sc, o, out = self._ch, self._scale, self._opts, self._out
+        z = (v - ch.offset) / ch.noise
+        mask = self._mask[1]
+        np.isfinite(z, out=mask)
+        self._z[1] = np.where(mask, z, 0.0)
         wm, wc, spread = self._w
-        _run(xp / sc, pp / np.outer(sc, sc), np.zeros(1), np.where(mask, z, 0.0), mask,
-             float(self.cfg["model"]["q_accel"]), float(self.cfg["model"]["q_dipole"]), sc,
-             np.ascontiguousarray(self.coils.position.T), np.ascontiguousarray(self.coils.axis.T),
-             self.coils.sensitivity / ch.noise, wm, wc, spread, float(u["gate"]), *out)
-        x, p = out[0][0] * sc, out[1][0] * np.outer(sc, sc)
+        _run(DIPOLE, self._params, out.x[0], out.p[0], np.array([0.0, dt]), self._z, self._mask,
+             float(self.cfg["model"]["q_accel"]), float(self.cfg["model"]["q_dipole"]), sc, o["model_error"],
+             float(o["gate"]), UPDATES[o["update"]], o["iterations"], wm, wc, spread, _NO_LIN, 1, out)
+        out.x[0], out.p[0] = out.x[1], out.p[1]
+        x, p = out.x[1] * sc, out.p[1] * np.outer(sc, sc)
         self._state = (x, p)
-        return [Estimate(float(t), x, p, True, float(out[4][0]), int(out[5][0]))]
+        return [Estimate(float(t), x, p, True, float(out.nis[1]), int(out.n_used[1]))]
 
     def run(self, shot: Shot) -> Track:
         """The batch call: the whole shot at once (same as ``magfilter track --method ukf``)."""
