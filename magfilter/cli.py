@@ -7,6 +7,7 @@ problem, and exit status 2; no traceback, no output file.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
 import warnings
@@ -36,8 +37,6 @@ def _track(args: argparse.Namespace) -> None:
     from .estimators import run_method
     from .io import read_shot, write_track
 
-    if Path(args.out).resolve() == Path(args.shot).resolve():
-        raise MagfilterError(args.out, "--out", "is the input shot: write the track elsewhere")
     shot = read_shot(args.shot)
     track = run_method(shot, args.method, args.config, progress=not args.quiet)
     write_track(track, args.out)
@@ -60,8 +59,6 @@ def _import(args: argparse.Namespace) -> None:
     from .importers import import_record
     from .io import write_shot
 
-    if Path(args.out).resolve() == Path(args.record).resolve():
-        raise MagfilterError(args.out, "--out", "is the input record: write the shot elsewhere")
     shot = import_record(args.record, args.layout, args.format, args.units, args.time_units, args.group,
                          args.voltage_dataset, args.time_dataset, args.sample_rate, args.entry_x, args.exit_x,
                          args.nose_sign)
@@ -125,15 +122,15 @@ def _demo(args: argparse.Namespace) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from .estimators import METHODS
 
-    p = argparse.ArgumentParser(prog="magfilter", description="Track a magnetised projectile "
+    p = _Parser(prog="magfilter", description="Track a magnetised projectile "
                                 "from the voltages it induces in fixed induction coils.")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("simulate", help="simulate a shot from a scenario TOML")
     s.add_argument("scenario", help="scenario file or built-in name")
     s.add_argument("--out", required=True, help="shot file to write (.h5)")
     s.add_argument("--layout", help="layout name (six, eight, ten, twelve) or TOML file")
-    s.add_argument("--noise", type=float, help="noise level, fraction of the largest peak-to-peak")
-    s.add_argument("--seed", type=int, help="random seed of the noise")
+    s.add_argument("--noise", type=_number(0.0), help="noise level, fraction of the largest peak-to-peak")
+    s.add_argument("--seed", type=_seed, help="random seed of the noise (0 to 2**63-1)")
     s.set_defaults(func=_simulate)
     t = sub.add_parser("track", help="estimate the projectile's track from a shot")
     t.add_argument("shot")
@@ -152,9 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--group", help="TDMS group to read (default: all groups)")
     m.add_argument("--voltage-dataset", help="HDF5: group of per-channel datasets or (N, K) dataset")
     m.add_argument("--time-dataset", help="HDF5: time dataset")
-    m.add_argument("--sample-rate", type=float, help="HDF5: sampling rate, Hz, when there is no time dataset")
-    m.add_argument("--entry-x", type=float, help="target entry plane, m")
-    m.add_argument("--exit-x", type=float, help="target exit plane, m")
+    m.add_argument("--sample-rate", type=_number(0.0, open_low=True),
+                   help="HDF5: sampling rate, Hz, when there is no time dataset")
+    m.add_argument("--entry-x", type=_number(), help="target entry plane, m")
+    m.add_argument("--exit-x", type=_number(), help="target exit plane, m")
     m.add_argument("--nose-sign", type=float, default=1.0, choices=(1.0, -1.0),
                    help="+1 if the dipole points along the nose (default), -1 if against it")
     m.set_defaults(func=_import)
@@ -172,8 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--layouts", default="default", help="comma-separated layouts; 'default' = each scenario's own")
     b.add_argument("--noise", default="0.001,0.01", help="comma-separated noise levels")
     b.add_argument("--methods", default="ukf,rts,graph,fixedlag", help="comma-separated methods")
-    b.add_argument("--seeds", type=int, default=3, help="noise seeds per combination")
-    b.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
+    b.add_argument("--seeds", type=_count, default=3, help="noise seeds per combination")
+    b.add_argument("--workers", type=_count, default=2, help="local processes (default 2)")
     b.add_argument("--dask", metavar="ADDRESS", help="run on the Dask scheduler at ADDRESS instead")
     b.add_argument("--out", help="markdown table to write (the rows go beside it as .json)")
     b.add_argument("--quiet", action="store_true")
@@ -185,35 +183,158 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _show_warning(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
-    print(f"warning: {message}", file=sys.stderr)
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors in one line (no usage block), exit 2."""
+
+    def error(self, message: str):  # noqa: ANN201
+        print(f"magfilter: {self.prog}: {message.splitlines()[0] if message else 'bad arguments'}",
+              file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _number(low: float | None = None, open_low: bool = False):
+    """An argparse type: a finite float, at least (or above) ``low``."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not np.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+        if low is not None and (v < low or (open_low and v == low)):
+            raise argparse.ArgumentTypeError(f"{text!r} must be {'above' if open_low else 'at least'} {low:g}")
+        return v
+    parse.__name__ = "number"
+    return parse
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= v < 2 ** 63:
+        raise argparse.ArgumentTypeError(f"{text!r} is outside 0 to 2**63-1")
+    return v
+
+
+def _count(text: str) -> int:
+    v = _seed(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
+    return v
+
+
+FOLDER_OUTPUTS = {"report": "replace", "demo": "fill"}
+"""Subcommands whose ``--out`` is a folder: replaced whole, or filled file by file."""
+
+
+def _input_paths(args: argparse.Namespace) -> list[str]:
+    """Every argument value naming an existing file (the inputs of the run)."""
+    found = []
+    for key, val in vars(args).items():
+        if key in ("out", "func", "command"):
+            continue
+        for v in (val if isinstance(val, list) else [val]):
+            if isinstance(v, (str, Path)) and str(v) and Path(v).exists():
+                found.append(str(v))
+    return found
+
+
+def guard_outputs(args: argparse.Namespace) -> None:
+    """Refuse the run's ``--out`` before any work (:func:`magfilter.io.check_output`):
+    a non-regular file, a folder where a file is wanted, one of the inputs,
+    an unwritable folder, a name too long."""
+    from .io import check_output
+
+    out = getattr(args, "out", None)
+    if not out:
+        return
+    kind = FOLDER_OUTPUTS.get(args.command)
+    inputs = _input_paths(args)
+    if kind == "fill":
+        dest = Path(out)
+        if dest.exists() and not dest.is_dir():
+            raise MagfilterError(out, "--out", "exists and is not a folder")
+        if not dest.parent.is_dir() and dest.parent != dest:
+            raise MagfilterError(out, "--out", f"output folder {str(dest.parent)!r} does not exist")
+        return
+    check_output(out, inputs, folder=kind == "replace")
+    if args.command == "bench":
+        check_output(Path(out).with_suffix(".json"), inputs)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised like Ctrl-C so that every temporary is
+    removed and every worker pool stopped on the way out."""
+
+
+def _terminate(signum, frame):  # noqa: ANN001
+    raise Terminated(signum)
+
+
+class _Warnings:
+    """Warnings of the run, held back: printed (once each) when the run
+    succeeds, dropped when it fails, so bad input stays one line.  Only
+    warnings meant for the user (``UserWarning`` and subclasses) are kept;
+    numerical library chatter (numpy's all-NaN slices, ...) is not."""
+
+    def __init__(self) -> None:
+        self.seen: list[str] = []
+
+    def show(self, message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
+        if not issubclass(category, UserWarning):
+            return
+        text = " ".join(str(message).split())
+        if text not in self.seen:
+            self.seen.append(text)
+
+    def flush(self) -> None:
+        for text in self.seen:
+            print(f"warning: {text}", file=sys.stderr)
+        self.seen.clear()
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
-    warnings.showwarning = _show_warning
+    import logging
+    import os
+
+    held = _Warnings()
+    warnings.showwarning = held.show
+    logging.captureWarnings(False)
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    for name in ("out",):
-        out = getattr(args, name, None)
-        if out and args.command != "demo":
-            folder = Path(out).parent
-            if not folder.is_dir():
-                print(f"magfilter: {out}: output folder {str(folder)!r} does not exist", file=sys.stderr)
-                return 2
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _terminate)
+    code = 0
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        guard_outputs(args)
         with np.errstate(all="ignore"):
             args.func(args)
+        sys.stdout.flush()
     except MagfilterError as e:
-        print(f"magfilter: {e}", file=sys.stderr)
+        held.seen.clear()
+        print(f"magfilter: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
+    except Terminated:
+        held.seen.clear()
+        print("magfilter: terminated; no output written", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
+        held.seen.clear()
         print("magfilter: interrupted; no output written", file=sys.stderr)
         return 130
-    return 0
+    except BrokenPipeError:
+        # the reader went away (``magfilter info ... | head``): stop quietly
+        with contextlib.suppress(OSError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        return 141
+    held.flush()
+    return code
 
 
 if __name__ == "__main__":
     sys.exit(main())
-

@@ -23,27 +23,165 @@ from .data import ANGLE_NAMES, CoilArray, MagfilterError, Shot, Track
 FORMAT_VERSION = 1
 
 
+_TEMP_TAIL = 16   # mkstemp's ".XXXXXXXX.part" after the (shortened) name
+
+
+def _name_max(folder: Path) -> int:
+    try:
+        return int(os.pathconf(folder, "PC_NAME_MAX"))
+    except (OSError, ValueError):
+        return 255
+
+
+def _temp_prefix(dest: Path) -> str:
+    """``.NAME.`` shortened so that the temporary name fits the folder's
+    file-name limit (a long but legal ``--out`` still works)."""
+    room = _name_max(dest.parent if str(dest.parent) else Path(".")) - _TEMP_TAIL - 2
+    name = os.fsencode(dest.name)[:max(room, 1)].decode(errors="ignore") or "out"
+    return f".{name}."
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        if a.resolve() == b.resolve():
+            return True
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except (OSError, RuntimeError):
+        return False
+
+
+def check_output(path: str | Path, inputs=(), folder: bool = False, option: str = "--out") -> None:
+    """Refuse an output target before any computation starts.
+
+    Refused: a missing or unwritable folder, a target that exists but is not
+    a regular file (a FIFO, a device, a socket) or, for a file, is a folder;
+    a target that is one of ``inputs`` (or, for an output folder, one that
+    contains an input, as the whole folder is replaced); a name longer than
+    the file system allows.
+
+    Raises
+    ------
+    MagfilterError
+        Naming the target and the reason.
+    """
+    dest = Path(path)
+    src = str(path)
+    parent = dest.parent if str(dest.parent) else Path(".")
+    if not str(dest.name) or dest.name in (".", ".."):
+        raise MagfilterError(src, option, "names no file")
+    if not parent.is_dir():
+        raise MagfilterError(src, option, f"output folder {str(parent)!r} does not exist")
+    if len(os.fsencode(dest.name)) > _name_max(parent):
+        raise MagfilterError(src, option, f"the name is longer than the file system allows "
+                                          f"({_name_max(parent)} bytes)")
+    for inp in inputs:
+        if inp is None:
+            continue
+        ip = Path(inp)
+        if _same_file(dest, ip):
+            raise MagfilterError(src, option, f"is the input {str(inp)!r}: write the output elsewhere")
+        if folder and ip.exists():
+            with contextlib.suppress(OSError, RuntimeError):
+                if dest.resolve() in ip.resolve().parents:
+                    raise MagfilterError(src, option, f"contains the input {str(inp)!r}, and the whole "
+                                                      "folder is replaced: write the output elsewhere")
+    if os.path.lexists(dest):
+        try:
+            st = os.stat(dest)
+        except OSError as e:
+            raise MagfilterError(src, option, f"cannot be examined ({e.strerror})") from None
+        import stat as _stat
+
+        if folder:
+            if not _stat.S_ISDIR(st.st_mode):
+                raise MagfilterError(src, option, "exists and is not a folder")
+            stray = [q.name for q in dest.iterdir() if q.name != REPORT_PAGE and q.suffix != ".png"]
+            if stray:
+                raise MagfilterError(src, option, f"is a folder holding other files ({stray[0]!r}...); "
+                                                  "the report replaces the whole folder: give a new or "
+                                                  "report-only folder")
+        elif _stat.S_ISDIR(st.st_mode):
+            raise MagfilterError(src, option, "is an existing folder, expected a file name")
+        elif not _stat.S_ISREG(st.st_mode):
+            raise MagfilterError(src, option, "exists and is not a regular file (a FIFO, device or socket "
+                                              "is never replaced)")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=_temp_prefix(dest), suffix=".part", dir=parent)
+    except OSError as e:
+        raise MagfilterError(src, option, f"cannot write in folder {str(parent)!r} ({e.strerror})") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(probe)
+
+
+REPORT_PAGE = "report.html"
+
+
+def _publish_mode(tmp: str, mode: int = 0o666) -> None:
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(tmp, mode & ~mask)   # mkstemp's 0600 would hide the result from the group
+
+
 @contextlib.contextmanager
 def _atomic(path: str | Path, open_temporary) -> Iterator:
     """Open a temporary file beside ``path`` with ``open_temporary(name)``;
-    rename it to ``path`` once the block completes, delete it otherwise."""
+    rename it to ``path`` once the block completes, delete it otherwise
+    (errors, signals turned into exceptions, a full disk).  A write error
+    becomes a :class:`MagfilterError` naming the target."""
     dest = Path(path)
+    check_output(dest)
     folder = dest.parent if str(dest.parent) else Path(".")
-    if not folder.is_dir():
-        raise MagfilterError(str(dest), "", f"output folder {str(folder)!r} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".part", dir=folder)
+    fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(dest), suffix=".part", dir=folder)
     os.close(fd)
     try:
-        with open_temporary(tmp) as f:
-            yield f
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)   # mkstemp's 0600 would hide the result from the group
-        os.replace(tmp, dest)
+        try:
+            with open_temporary(tmp) as f:
+                yield f
+            _publish_mode(tmp)
+            os.replace(tmp, dest)
+        except OSError as e:
+            why = e.strerror or str(e).splitlines()[0] if str(e) else e.__class__.__name__
+            raise MagfilterError(str(dest), "", f"cannot be written ({why}); nothing was written") from None
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | Path) -> Iterator[Path]:
+    """A new folder at ``path``, filled in the block under a temporary name
+    and swapped in whole (an existing folder is replaced only then; a
+    failure or signal leaves the old one as it was and no temporary)."""
+    import shutil
+
+    dest = Path(path)
+    check_output(dest, folder=True)
+    parent = dest.parent if str(dest.parent) else Path(".")
+    tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(dest), suffix=".part", dir=parent))
+    old = None
+    try:
+        try:
+            yield tmp
+            _publish_mode(str(tmp), 0o777)
+            for q in tmp.iterdir():
+                _publish_mode(str(q))
+            if dest.exists():
+                old = Path(tempfile.mkdtemp(prefix=_temp_prefix(dest), suffix=".old", dir=parent))
+                os.replace(dest, old / "x")
+            os.replace(tmp, dest)
+        except OSError as e:
+            if old is not None and not dest.exists():
+                os.replace(old / "x", dest)
+            raise MagfilterError(str(dest), "", f"cannot be written ({e.strerror or e}); "
+                                                "nothing was written") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def atomic_h5(path: str | Path) -> contextlib.AbstractContextManager[h5py.File]:
@@ -57,72 +195,203 @@ def atomic_text(path: str | Path) -> contextlib.AbstractContextManager:
 
 
 def _open(path: str | Path) -> h5py.File:
+    """Open an HDF5 file read-only; a missing, non-regular (a FIFO would
+    block) or unreadable file is a :class:`MagfilterError`."""
+    import stat as _stat
+
     p = Path(path)
-    if not p.exists():
-        raise MagfilterError(str(p), "", "no such file")
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise MagfilterError(str(p), "", "no such file") from None
+    except OSError as e:
+        raise MagfilterError(str(p), "", f"cannot be examined ({e.strerror})") from None
+    if _stat.S_ISDIR(st.st_mode):
+        raise MagfilterError(str(p), "", "is a folder, expected an HDF5 file")
+    if not _stat.S_ISREG(st.st_mode):
+        raise MagfilterError(str(p), "", "is not a regular file (a FIFO, device or socket); give the file itself")
     try:
         return h5py.File(p, "r")
-    except OSError:
+    except (OSError, ValueError, UnicodeDecodeError):
         raise MagfilterError(str(p), "", "not a readable HDF5 file (truncated or not HDF5)") from None
+
+
+_LOOKUP_ERRORS = (KeyError, RuntimeError, OSError, ValueError, TypeError)
+
+
+def _lookup(f: h5py.File, src: str, name: str):
+    """The object at ``name`` (a path inside the file), following soft links
+    only inside the file: an external link, a dangling or looping link is
+    a :class:`MagfilterError`; ``None`` when the path does not exist."""
+    node = f
+    done = []
+    for part in name.strip("/").split("/"):
+        here = "/".join(done + [part])
+        try:
+            if not isinstance(node, h5py.Group) or part not in node:
+                link = node.get(part, getlink=True) if isinstance(node, h5py.Group) else None
+                if link is None:
+                    return None
+            else:
+                link = node.get(part, getlink=True)
+            if isinstance(link, h5py.ExternalLink):
+                raise MagfilterError(src, here, f"is an external link to {link.filename!r}: links out of "
+                                                "the file are not followed")
+            obj = node.get(part)
+        except MagfilterError:
+            raise
+        except UnicodeDecodeError:
+            raise MagfilterError(src, here, "has a name with undecodable (non-UTF-8) bytes") from None
+        except _LOOKUP_ERRORS:
+            obj = None
+        if obj is None:
+            if isinstance(link, h5py.SoftLink):
+                raise MagfilterError(src, here, f"is a dangling or looping link (to {link.path!r})")
+            return None
+        node = obj
+        done.append(part)
+    return node
+
+
+def _available_memory() -> int:
+    try:
+        with open("/proc/meminfo") as fh:
+            for ln in fh:
+                if ln.startswith("MemAvailable:"):
+                    return int(ln.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (OSError, ValueError, AttributeError):
+        return 1 << 40
 
 
 def _dataset(f: h5py.File, src: str, name: str, shape: tuple, kind: str = "f",
              required: bool = True) -> np.ndarray | None:
-    """Read dataset ``name`` checking its shape (None = any length) and kind."""
-    if name not in f:
+    """Read dataset ``name`` checking its shape (None = any length) and kind.
+
+    The shape, type, storage (no external or virtual data) and size (against
+    the memory available) are checked from the metadata before reading, and
+    the data are read straight into the result's dtype (no second copy)."""
+    obj = _lookup(f, src, name)
+    if obj is None:
         if required:
             raise MagfilterError(src, name, "missing")
         return None
-    obj = f[name]
     if not isinstance(obj, h5py.Dataset):
         raise MagfilterError(src, name, "is a group, expected a dataset")
     try:
-        a = obj[()]
-    except (OSError, TypeError, ValueError) as e:
-        raise MagfilterError(src, name, f"cannot be read ({e})") from None
-    a = np.asarray(a)
-    if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+        dshape, dtype = obj.shape, obj.dtype
+        outside = bool(obj.external) or bool(getattr(obj, "is_virtual", False))
+    except _LOOKUP_ERRORS as e:
+        raise MagfilterError(src, name, f"cannot be read ({_one_line(e)})") from None
+    if outside:
+        raise MagfilterError(src, name, "keeps its data outside the file (external or virtual dataset): "
+                                        "not followed")
+    if dshape is None:
+        raise MagfilterError(src, name, "is empty (no dataspace)")
+    if len(dshape) != len(shape) or any(s is not None and s != n for s, n in zip(shape, dshape)):
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-        raise MagfilterError(src, name, f"has shape {a.shape}, expected {want}")
-    if kind == "f":
-        if a.dtype.kind not in "fiu":
-            raise MagfilterError(src, name, f"has dtype {a.dtype}, expected float64")
-        a = a.astype(np.float64)
-    elif kind == "i":
-        if a.dtype.kind not in "iu":
-            raise MagfilterError(src, name, f"has dtype {a.dtype}, expected int64")
-        a = a.astype(np.int64)
-    elif kind == "b":
-        if a.dtype.kind != "b":
-            raise MagfilterError(src, name, f"has dtype {a.dtype}, expected bool")
+        raise MagfilterError(src, name, f"has shape {dshape}, expected {want}")
+    target = {"f": np.float64, "i": np.int64, "b": np.bool_}[kind]
+    if kind == "f" and dtype.kind not in "fiu":
+        raise MagfilterError(src, name, f"has dtype {dtype}, expected float64")
+    if kind == "i" and dtype.kind not in "iu":
+        raise MagfilterError(src, name, f"has dtype {dtype}, expected int64")
+    if kind == "b" and dtype.kind != "b":
+        raise MagfilterError(src, name, f"has dtype {dtype}, expected bool")
+    need = int(np.prod(dshape, dtype=float) * np.dtype(target).itemsize)
+    avail = _available_memory()
+    if need > avail // 2:
+        raise MagfilterError(src, name, f"declares shape {dshape} ({need / 1e9:.3g} GB), more than half "
+                                        f"the memory available ({avail / 1e9:.3g} GB)")
+    try:
+        if kind == "b":
+            a = np.asarray(obj[()], bool)
+        else:
+            a = np.empty(dshape, target)
+            if a.size:
+                obj.read_direct(a)   # HDF5 converts the type while reading
+    except (_LOOKUP_ERRORS + (MemoryError,)) as e:
+        raise MagfilterError(src, name, f"cannot be read ({_one_line(e)})") from None
     return a
 
 
-def _attr_float(f: h5py.File, src: str, name: str) -> float | None:
-    if name not in f.attrs:
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return text[0][:200] if text else e.__class__.__name__
+
+
+def _text(v, src: str, where: str) -> str:
+    """A string attribute or dataset element; undecodable bytes are an error."""
+    if isinstance(v, np.ndarray) and v.ndim == 0:
+        v = v.item()
+    if isinstance(v, (bytes, np.bytes_)):
+        try:
+            return bytes(v).decode("utf-8")
+        except UnicodeDecodeError:
+            raise MagfilterError(src, where, "has undecodable (non-UTF-8) bytes") from None
+    return str(v)
+
+
+def _attrs(obj, src: str, where: str) -> dict:
+    """All attributes of ``obj``, strings decoded; an attribute that cannot be
+    read or decoded is a :class:`MagfilterError` naming it."""
+    out = {}
+    try:
+        keys = list(obj.attrs.keys())
+    except UnicodeDecodeError:
+        raise MagfilterError(src, f"{where}attrs", "an attribute name has undecodable (non-UTF-8) bytes") from None
+    except _LOOKUP_ERRORS as e:
+        raise MagfilterError(src, f"{where}attrs", f"cannot be read ({_one_line(e)})") from None
+    for k in keys:
+        try:
+            v = obj.attrs[k]
+        except UnicodeDecodeError:
+            raise MagfilterError(src, f"{where}attr {k}", "has undecodable (non-UTF-8) bytes") from None
+        except _LOOKUP_ERRORS as e:
+            raise MagfilterError(src, f"{where}attr {k}", f"cannot be read ({_one_line(e)})") from None
+        if isinstance(v, (bytes, np.bytes_)) or (isinstance(v, np.ndarray) and v.ndim == 0
+                                                   and v.dtype.kind in "SO"):
+            v = _text(v, src, f"{where}attr {k}")
+        elif isinstance(v, np.ndarray) and v.dtype.kind in "SO":
+            v = np.array([_text(x, src, f"{where}attr {k}") for x in v.ravel()], dtype=object)
+        out[k] = v
+    return out
+
+
+def _attr_float(attrs: dict, src: str, name: str, where: str = "", finite: bool = True) -> float | None:
+    if name not in attrs:
         return None
     try:
-        v = float(np.asarray(f.attrs[name]).item())
+        raw = np.asarray(attrs[name])
+        if raw.dtype.kind not in "fiub" or raw.size != 1:
+            raise TypeError
+        v = float(raw.item())
     except (TypeError, ValueError):
-        raise MagfilterError(src, f"attr {name}", "is not a number") from None
-    if not np.isfinite(v):
-        raise MagfilterError(src, f"attr {name}", "is not finite")
+        raise MagfilterError(src, f"{where}attr {name}", f"is {_short(attrs[name])}, not a number") from None
+    if finite and not np.isfinite(v):
+        raise MagfilterError(src, f"{where}attr {name}", "is not finite")
     return v
 
 
-def _check_header(f: h5py.File, src: str, fmt: str) -> None:
-    got = f.attrs.get("format")
-    if isinstance(got, bytes):
-        got = got.decode(errors="replace")
+def _short(v) -> str:
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _check_header(attrs: dict, src: str, fmt: str) -> None:
+    got = attrs.get("format")
     if not isinstance(got, str) or got != fmt:
-        raise MagfilterError(src, "attr format", f"is {got!r}, expected {fmt!r}")
-    ver = f.attrs.get("version")
-    try:
-        ok = ver is not None and int(np.asarray(ver).item()) == FORMAT_VERSION
-    except (TypeError, ValueError):
-        ok = False
+        raise MagfilterError(src, "attr format", f"is {_short(got)}, expected {fmt!r}")
+    ver = attrs.get("version")
+    raw = np.asarray(ver) if ver is not None else None
+    ok = (raw is not None and raw.size == 1 and raw.dtype.kind in "iuf"
+          and float(raw.item()) == FORMAT_VERSION)
     if not ok:
-        raise MagfilterError(src, "attr version", f"is {ver!r}, expected {FORMAT_VERSION}")
+        raise MagfilterError(src, "attr version", f"is {_short(ver)}, expected {FORMAT_VERSION} "
+                                                  "(this reader knows version 1 only)")
 
 
 def read_shot(path: str | Path) -> Shot:
@@ -135,7 +404,12 @@ def read_shot(path: str | Path) -> Shot:
     """
     src = str(path)
     with _open(path) as f:
-        _check_header(f, src, "magfilter-shot")
+        attrs = _attrs(f, src, "")
+        _check_header(attrs, src, "magfilter-shot")
+        tobj = _lookup(f, src, "time")
+        if isinstance(tobj, h5py.Dataset) and tobj.dtype.kind in "iu":
+            raise MagfilterError(src, "time", f"is {tobj.dtype} (integer counts: nanoseconds or sample "
+                                              "numbers?), expected float64 seconds; convert it to seconds")
         t = _dataset(f, src, "time", (None,))
         if t.shape[0] < 2:
             raise MagfilterError(src, "time", f"has {t.shape[0]} samples, need at least 2")
@@ -144,7 +418,7 @@ def read_shot(path: str | Path) -> Shot:
         if np.any(np.diff(t) <= 0):
             raise MagfilterError(src, "time", "is not strictly increasing")
         n = t.shape[0]
-        if "coils" not in f or not isinstance(f["coils"], h5py.Group):
+        if not isinstance(_lookup(f, src, "coils"), h5py.Group):
             raise MagfilterError(src, "coils", "missing group")
         v = _dataset(f, src, "voltage", (None, None))
         if v.shape[0] != n:
@@ -161,9 +435,15 @@ def read_shot(path: str | Path) -> Shot:
         gain = _dataset(f, src, "coils/gain", (c,), required=False)
         sensor = _dataset(f, src, "coils/sensor", (c,), kind="i", required=False)
         names = None
-        if "coils/name" in f:
-            raw = f["coils/name"][()]
-            names = [x.decode() if isinstance(x, bytes) else str(x) for x in np.atleast_1d(raw)]
+        nobj = _lookup(f, src, "coils/name")
+        if nobj is not None:
+            if not isinstance(nobj, h5py.Dataset) or nobj.shape != (c,) or nobj.dtype.kind not in "SOU":
+                raise MagfilterError(src, "coils/name", f"expected ({c},) strings")
+            try:
+                raw = nobj[()]
+            except _LOOKUP_ERRORS as e:
+                raise MagfilterError(src, "coils/name", f"cannot be read ({_one_line(e)})") from None
+            names = [_text(x, src, "coils/name") for x in np.atleast_1d(raw)]
         try:
             coils = CoilArray.create(pos, axis, turns, area, gain, sensor, names, source=src)
         except MagfilterError as e:
@@ -176,14 +456,13 @@ def read_shot(path: str | Path) -> Shot:
         truth = _dataset(f, src, "truth/state", (n, 12), required=False)
         if truth is not None and not np.all(np.isfinite(truth)):
             raise MagfilterError(src, "truth/state", "has non-finite values")
-        nose = _attr_float(f, src, "nose_sign")
+        nose = _attr_float(attrs, src, "nose_sign")
         if nose is not None and nose not in (1.0, -1.0):
             raise MagfilterError(src, "attr nose_sign", f"is {nose}, expected +1 or -1")
-        entry, exit_ = _attr_float(f, src, "entry_x"), _attr_float(f, src, "exit_x")
+        entry, exit_ = _attr_float(attrs, src, "entry_x"), _attr_float(attrs, src, "exit_x")
         if entry is not None and exit_ is not None and not exit_ > entry:
             raise MagfilterError(src, "attr exit_x", "must be greater than entry_x")
-        extra = {k: (f.attrs[k].decode() if isinstance(f.attrs[k], bytes) else f.attrs[k])
-                 for k in f.attrs if k not in ("format", "version", "nose_sign", "entry_x", "exit_x")}
+        extra = {k: v for k, v in attrs.items() if k not in ("format", "version", "nose_sign", "entry_x", "exit_x")}
     return Shot(t, v, coils, 1.0 if nose is None else nose, entry, exit_, noise, truth,
                 source=Path(src).name, attrs=extra)
 
@@ -262,7 +541,8 @@ def read_track(path: str | Path) -> Track:
     """Read and validate a track file."""
     src = str(path)
     with _open(path) as f:
-        _check_header(f, src, "magfilter-track")
+        attrs = _attrs(f, src, "")
+        _check_header(attrs, src, "magfilter-track")
         t = _dataset(f, src, "time", (None,))
         n = t.shape[0]
         x = _dataset(f, src, "state", (n, 12))
@@ -273,19 +553,36 @@ def read_track(path: str | Path) -> Track:
             ang[nm] = _dataset(f, src, f"angles/{nm}", (n,))
             std[nm] = _dataset(f, src, f"angles/{nm}_std", (n,))
         events = {}
-        if "events" in f:
-            for ev in f["events"]:
-                events[ev] = {k: float(np.asarray(val).item()) for k, val in f[f"events/{ev}"].attrs.items()}
-        info = {k: f.attrs[k] for k in f.attrs if k not in ("format", "version", "method", "shot")}
-        method = f.attrs.get("method", "")
-        shot = f.attrs.get("shot", "")
-    dec = lambda s: s.decode() if isinstance(s, bytes) else str(s)  # noqa: E731
-    return Track(t, x, p, ok.astype(bool), dec(method), dec(shot), ang, std, events, info)
+        evg = _lookup(f, src, "events")
+        if evg is not None:
+            if not isinstance(evg, h5py.Group):
+                raise MagfilterError(src, "events", "is a dataset, expected a group")
+            try:
+                evnames = list(evg.keys())
+            except UnicodeDecodeError:
+                raise MagfilterError(src, "events", "has a member name with undecodable bytes") from None
+            for ev in evnames:
+                g = _lookup(f, src, f"events/{ev}")
+                if not isinstance(g, h5py.Group):
+                    raise MagfilterError(src, f"events/{ev}", "expected a group")
+                ea = _attrs(g, src, f"events/{ev}: ")
+                need = ("time",) + tuple(x for nm in ANGLE_NAMES for x in (nm, nm + "_std"))
+                lack = [k for k in need if k not in ea]
+                if lack:
+                    raise MagfilterError(src, f"events/{ev}", f"lacks attribute(s) {', '.join(lack[:4])}")
+                events[ev] = {k: _attr_float(ea, src, k, f"events/{ev}: ", finite=False) for k in ea}
+        info = {k: v for k, v in attrs.items() if k not in ("format", "version", "method", "shot")}
+        method = _text(attrs.get("method", ""), src, "attr method")
+        shot = _text(attrs.get("shot", ""), src, "attr shot")
+    return Track(t, x, p, ok.astype(bool), method, shot, ang, std, events, info)
 
 
 def is_track_file(path: str | Path) -> bool:
     """True when ``path`` is an HDF5 file whose format attribute says track."""
     with _open(path) as f:
-        fmt = f.attrs.get("format")
-    fmt = fmt.decode(errors="replace") if isinstance(fmt, bytes) else fmt
+        try:
+            fmt = f.attrs.get("format")
+        except _LOOKUP_ERRORS + (UnicodeDecodeError,):
+            return False
+    fmt = fmt.decode(errors="replace") if isinstance(fmt, (bytes, np.bytes_)) else fmt
     return isinstance(fmt, str) and fmt == "magfilter-track"

@@ -140,18 +140,24 @@ def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
     -------
     Path of the HTML page.
     """
+    import matplotlib
+
+    from .io import atomic_folder
+
+    out = Path(out)
+    # built under a temporary name and swapped in whole; names from the files
+    # (coil names, sources) are drawn as they are, never parsed as mathtext
+    with atomic_folder(out) as tmp, matplotlib.rc_context({"text.parse_math": False}):
+        _fill_report(shot, tracks, tmp)
+    return out / "report.html"
+
+
+def _fill_report(shot: Shot, tracks: list[Track], out: Path) -> None:
     import base64
     import html
 
-    from .io import atomic_text
     from .plots import plot_angles, plot_positions, plot_residuals, plot_tracks
 
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise MagfilterError(str(out), "--out", "exists and is not a folder")
-    if not out.parent.is_dir():
-        raise MagfilterError(str(out), "--out", f"parent folder {str(out.parent)!r} does not exist")
-    out.mkdir(exist_ok=True)
     figures = [("Position", plot_positions(shot, tracks, out / "positions.png")),
                ("Attitude", plot_angles(shot, tracks, out / "angles.png"))]
     if shot.truth is not None:
@@ -188,7 +194,4 @@ def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
             "table{border-collapse:collapse}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}"
             "img{max-width:100%}pre{background:#f6f6f6;padding:6px;overflow-x:auto;font-size:12px}"
             "</style></head><body>" + "\n".join(parts) + "</body></html>\n")
-    dest = out / "report.html"
-    with atomic_text(dest) as fh:
-        fh.write(page)
-    return dest
+    (out / "report.html").write_text(page, encoding="utf-8")

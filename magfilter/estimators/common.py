@@ -14,7 +14,7 @@ from scipy.optimize import least_squares, minimize
 from tqdm import tqdm
 
 from ..angles import finish_track
-from ..config import check_keys, read_toml
+from ..config import check_keys, check_ranges, read_toml
 from ..data import MagfilterError, Shot, Track
 
 DEFAULTS: dict[str, dict[str, Any]] = {
@@ -70,9 +70,7 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
             allowed = {k: (float if type(v) in (int, float) else type(v)) for k, v in DEFAULTS[table].items()}
             check_keys(vals, allowed, src, table)
             cfg[table].update(vals)
-    for key in ("q_accel", "q_dipole"):
-        if not cfg["model"][key] > 0 and cfg["model"][key] != 0:
-            raise MagfilterError(src, f"model.{key}", "must not be negative")
+    check_ranges(cfg, src if path else "config")
     return cfg
 
 
@@ -233,14 +231,14 @@ def run_chunks(fn: Callable[[np.ndarray], Any], index: np.ndarray, size: int, wo
         else:
             # workers ignore Ctrl-C (the terminal sends it to them too); the parent
             # stops them without waiting for the queued chunks
-            pool = ProcessPoolExecutor(max_workers=workers, initializer=_ignore_sigint)
+            pool = ProcessPoolExecutor(max_workers=workers, initializer=worker_init)
             try:
                 futs = [(c, pool.submit(fn, c)) for c in chunks]
                 for c, fu in futs:
                     out.append((c, fu.result()))
                     bar.update(c.size)
             except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)
+                stop_pool(pool)
                 raise
             pool.shutdown()
     finally:
@@ -248,8 +246,38 @@ def run_chunks(fn: Callable[[np.ndarray], Any], index: np.ndarray, size: int, wo
     return out
 
 
-def _ignore_sigint() -> None:
+def worker_init() -> None:
+    """Pool worker set-up: ignore Ctrl-C (the parent handles it), take the
+    default SIGTERM, and die with the parent (Linux ``PR_SET_PDEATHSIG``),
+    so no worker outlives a killed run holding its pipes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)   # PR_SET_PDEATHSIG = 1
+        if os.getppid() == 1:                           # the parent died before the prctl
+            os._exit(1)
+    except (OSError, AttributeError):
+        pass
+
+
+def stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool now: cancel its queue and kill its workers (they may be
+    mid-chunk; nothing of theirs is wanted once the parent gives up)."""
+    procs = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        try:
+            p.kill()
+        except (OSError, ValueError, AttributeError):
+            pass
+    for p in procs:
+        try:
+            p.join(5)
+        except (OSError, ValueError, AssertionError, AttributeError):
+            pass
 
 
 def block_covariance(blocks: Sequence[tuple[slice, np.ndarray]], n: int) -> np.ndarray:
