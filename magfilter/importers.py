@@ -14,7 +14,9 @@ read-only.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import logging
 import re
 import warnings
 from pathlib import Path
@@ -29,6 +31,27 @@ VOLT = {"v": 1.0, "mv": 1e-3, "uv": 1e-6, "µv": 1e-6, "μv": 1e-6, "kv": 1e3}
 SECOND = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "μs": 1e-6, "ns": 1e-9}
 TIME_NAMES = ("time", "t", "time_s", "seconds")
 FORMATS = ("csv", "tdms", "h5")
+
+
+@contextlib.contextmanager
+def _captured_log(name: str):
+    """Collect a library logger's messages (one line each) instead of letting
+    them reach stderr on their own."""
+    said: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            said.append(" ".join(record.getMessage().split()))
+
+    log = logging.getLogger(name)
+    handler, old = Keep(logging.WARNING), log.propagate
+    log.addHandler(handler)
+    log.propagate = False
+    try:
+        yield said
+    finally:
+        log.removeHandler(handler)
+        log.propagate = old
 
 
 def _factor(unit: str | None, table: dict, src: str, field: str) -> float | None:
@@ -67,7 +90,13 @@ def _assemble(src: str, layout: str | Path, time: np.ndarray, columns: dict[str,
         if f is None:
             unstated.append(r)
             f = 1.0
-        col = np.asarray(columns[r], float)
+        try:
+            col = np.asarray(columns[r], float)
+        except (TypeError, ValueError):
+            raise MagfilterError(src, r, "holds values that are not numbers") from None
+        if np.isinf(col).any():
+            raise MagfilterError(src, r, f"has infinite values (first at sample {int(np.argmax(np.isinf(col)))}); "
+                                         "leave a missing sample empty or NaN")
         if col.shape != time.shape:
             raise MagfilterError(src, r, f"has {col.size} samples, the time axis {time.size}")
         volts[:, c] = col * f
@@ -81,6 +110,11 @@ def _assemble(src: str, layout: str | Path, time: np.ndarray, columns: dict[str,
     if not np.all(np.diff(time) > 0):
         raise MagfilterError(src, "time", f"is not strictly increasing (first at sample "
                                           f"{int(np.argmax(np.diff(time) <= 0)) + 1})")
+    from .plausibility import time_unit_warning
+
+    why = time_unit_warning(time)
+    if why:
+        warnings.warn(f"{src}: {why}", MagfilterWarning, stacklevel=3)
     shot = Shot(time, volts, coils, source=Path(src).name,
                 attrs={"imported_from": Path(src).name, "layout": Path(str(layout)).stem}, **planes)
     return shot
@@ -99,15 +133,26 @@ def read_csv(path: str | Path, time_units: str | None = None) -> tuple[np.ndarra
     src = str(path)
     try:
         text = Path(path).read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as e:
-        raise MagfilterError(src, "", f"cannot be read as text ({e.__class__.__name__})") from None
+    except UnicodeDecodeError as e:
+        raise MagfilterError(src, "", f"is not UTF-8 text (undecodable byte at offset {e.start}); "
+                                      "re-export the record as UTF-8") from None
+    except OSError as e:
+        raise MagfilterError(src, "", f"cannot be read as text ({e.strerror or e.__class__.__name__})") from None
+    if "\0" in text:
+        line = text[:text.index("\0")].count("\n") + 1
+        raise MagfilterError(src, f"line {line}", "has a NUL byte (a binary file, or a corrupted record)")
     numbered = [(i + 1, ln) for i, ln in enumerate(text.splitlines())
                 if ln.strip() and not ln.lstrip().startswith("#")]
     if not numbered:
         raise MagfilterError(src, "header", "the file has no header line")
     lineno = [i for i, _ in numbered]
     delim = max(",;\t", key=numbered[0][1].count)
-    rows = list(csv.reader([ln for _, ln in numbered], delimiter=delim))
+    reader = csv.reader([ln for _, ln in numbered], delimiter=delim, strict=True)
+    try:
+        rows = list(reader)
+    except csv.Error as e:
+        raise MagfilterError(src, f"line {lineno[min(reader.line_num, len(lineno)) - 1]}",
+                             f"is not valid CSV ({e})") from None
     header = [_split_unit(h) for h in rows[0]]
     if len(header) < 2:
         raise MagfilterError(src, "header", "needs a time column and at least one coil column")
@@ -129,7 +174,10 @@ def read_csv(path: str | Path, time_units: str | None = None) -> tuple[np.ndarra
                     data[i, j] = float(cell)
                 except ValueError:
                     raise MagfilterError(src, f"line {lineno[i + 1]}, column {rows[0][j]!r}",
-                                         f"{cell!r} is not a number") from None
+                                         f"{cell[:40]!r} is not a number") from None
+                if not np.isfinite(data[i, j]):
+                    raise MagfilterError(src, f"line {lineno[i + 1]}, column {rows[0][j]!r}",
+                                         f"{cell[:40]!r} is not finite (leave a missing sample empty)")
     time = data[:, 0] * _time_factor(time_units or tunit, src)
     return time, {n: data[:, j + 1] for j, n in enumerate(names)}, {n: h[1] for n, h in zip(names, header[1:])}
 
@@ -140,10 +188,15 @@ def read_tdms(path: str | Path, group: str | None = None) -> tuple[np.ndarray, d
     from nptdms import TdmsFile
 
     src = str(path)
-    try:
-        f = TdmsFile.read(path)
-    except Exception as e:  # npTDMS raises plain ValueError/KeyError/struct.error on bad files
-        raise MagfilterError(src, "", f"not a readable TDMS file ({e.__class__.__name__}: {e})") from None
+    with _captured_log("nptdms") as said:
+        try:
+            f = TdmsFile.read(path)
+        except Exception as e:  # npTDMS raises plain ValueError/KeyError/struct.error on bad files
+            raise MagfilterError(src, "", f"not a readable TDMS file ({e.__class__.__name__}: "
+                                          f"{' '.join(str(e).split())[:200]})") from None
+    if said:
+        warnings.warn(f"{src}: npTDMS says: {said[0]}" + (f" (and {len(said) - 1} more)" if len(said) > 1 else ""),
+                      MagfilterWarning, stacklevel=2)
     groups = f.groups()
     if group is not None:
         groups = [g for g in groups if g.name == group]
@@ -154,11 +207,25 @@ def read_tdms(path: str | Path, group: str | None = None) -> tuple[np.ndarray, d
         for ch in g.channels():
             if ch.name in columns:
                 raise MagfilterError(src, ch.name, "appears in more than one group: give --group")
-            columns[ch.name] = ch[:]
-            units[ch.name] = ch.properties.get("unit_string")
+            where = f"{g.name}/{ch.name}"
+            try:
+                data = ch[:]
+            except Exception as e:  # npTDMS: struct/Value errors on damaged data
+                raise MagfilterError(src, where, f"cannot be read ({e.__class__.__name__})") from None
+            if np.asarray(data).dtype.kind not in "fiu":
+                raise MagfilterError(src, where, f"holds {np.asarray(data).dtype} data, expected numbers")
+            columns[ch.name] = data
+            unit = ch.properties.get("unit_string")
+            units[ch.name] = None if unit is None else str(unit)
             if "wf_increment" not in ch.properties:
-                raise MagfilterError(src, f"{g.name}/{ch.name}", "has no wf_increment property (no time axis)")
-            steps[ch.name] = (float(ch.properties.get("wf_start_offset", 0.0)), float(ch.properties["wf_increment"]))
+                raise MagfilterError(src, where, "has no wf_increment property (no time axis)")
+            try:
+                st = (float(ch.properties.get("wf_start_offset", 0.0)), float(ch.properties["wf_increment"]))
+            except (TypeError, ValueError):
+                raise MagfilterError(src, where, "wf_start_offset / wf_increment are not numbers") from None
+            if not (np.all(np.isfinite(st)) and st[1] > 0):
+                raise MagfilterError(src, f"{where} wf_increment", f"is {st[1]!r}, must be a positive finite number")
+            steps[ch.name] = st
     if not columns:
         raise MagfilterError(src, "", "has no channels")
     first = next(iter(steps.values()))
@@ -180,47 +247,58 @@ def read_h5(path: str | Path, voltage: str, time: str | None = None, sample_rate
     """
     import h5py
 
-    src = str(path)
-    try:
-        f = h5py.File(path, "r")
-    except OSError:
-        raise MagfilterError(src, "", "not a readable HDF5 file (truncated or not HDF5)") from None
+    from .io import _attrs, _dataset, _lookup, _open, _text
 
-    def attr_str(obj, *keys):
+    src = str(path)
+    f = _open(path)
+
+    def attr_str(obj, where, *keys):
+        at = _attrs(obj, src, f"{where}: ")
         for k in keys:
-            if k in obj.attrs:
-                v = obj.attrs[k]
-                return v.decode() if isinstance(v, bytes) else str(v)
+            if k in at:
+                return _text(at[k], src, f"{where}: attr {k}")
         return None
 
     with f:
-        if voltage not in f:
+        obj = _lookup(f, src, voltage)
+        if obj is None:
             raise MagfilterError(src, voltage, "missing (the --voltage-dataset path)")
-        obj = f[voltage]
         columns, units = {}, {}
         if isinstance(obj, h5py.Group):
-            for name, ds in obj.items():
+            try:
+                members = list(obj.keys())
+            except UnicodeDecodeError:
+                raise MagfilterError(src, voltage, "has a member name with undecodable (non-UTF-8) bytes") from None
+            for name in members:
+                ds = _lookup(f, src, f"{voltage}/{name}")
                 if isinstance(ds, h5py.Dataset) and ds.ndim == 1:
-                    columns[name], units[name] = ds[()], attr_str(ds, "units", "unit")
+                    columns[name] = _dataset(f, src, f"{voltage}/{name}", (None,))
+                    units[name] = attr_str(ds, f"{voltage}/{name}", "units", "unit")
         else:
             if obj.ndim != 2:
                 raise MagfilterError(src, voltage, f"has shape {obj.shape}, expected (N, channels)")
-            names = obj.attrs.get("channels", obj.attrs.get("names"))
-            if names is None or len(names) != obj.shape[1]:
+            at = _attrs(obj, src, f"{voltage}: ")
+            names = at.get("channels", at.get("names"))
+            if names is None or np.ndim(names) != 1 or len(names) != obj.shape[1]:
                 raise MagfilterError(src, voltage, f"needs a 'channels' attribute naming its {obj.shape[1]} columns")
-            data = obj[()]
-            unit = attr_str(obj, "units", "unit")
+            data = _dataset(f, src, voltage, (None, obj.shape[1]))
+            unit = attr_str(obj, voltage, "units", "unit")
             for j, nm in enumerate(names):
-                nm = nm.decode() if isinstance(nm, bytes) else str(nm)
+                nm = _text(nm, src, f"{voltage}: attr channels")
                 columns[nm], units[nm] = data[:, j], unit
         n = max((len(c) for c in columns.values()), default=0)
         if time is not None:
-            if time not in f or not isinstance(f[time], h5py.Dataset):
+            tobj = _lookup(f, src, time)
+            if not isinstance(tobj, h5py.Dataset):
                 raise MagfilterError(src, time, "missing (the --time-dataset path)")
-            t = np.asarray(f[time][()], float).ravel() * _time_factor(time_units or attr_str(f[time], "units", "unit"), src)
+            unit = time_units or attr_str(tobj, time, "units", "unit")
+            if tobj.dtype.kind in "iu" and unit is None:
+                raise MagfilterError(src, time, f"is {tobj.dtype} with no unit (nanosecond counts? sample "
+                                                "numbers?): give --time-units (e.g. ns) or --sample-rate")
+            t = _dataset(f, src, time, (None,)) * _time_factor(unit, src)
         elif sample_rate is not None:
-            if not sample_rate > 0:
-                raise MagfilterError(src, "--sample-rate", "must be positive")
+            if not (np.isfinite(sample_rate) and sample_rate > 0):
+                raise MagfilterError(src, "--sample-rate", "must be a positive finite number")
             t = np.arange(n) / sample_rate
         else:
             raise MagfilterError(src, "time", "give --time-dataset or --sample-rate")
@@ -250,8 +328,10 @@ def import_record(path: str | Path, layout: str | Path, fmt: str | None = None, 
         The target planes and nose direction to record in the shot.
     """
     src = str(path)
-    if not Path(path).is_file():
+    if not Path(path).exists():
         raise MagfilterError(src, "", "no such file")
+    if not Path(path).is_file():
+        raise MagfilterError(src, "", "is not a regular file (a folder, FIFO or device); give the record itself")
     suffix = Path(path).suffix.lower().lstrip(".")
     fmt = fmt or {"csv": "csv", "txt": "csv", "tdms": "tdms", "h5": "h5", "hdf5": "h5"}.get(suffix)
     if fmt not in FORMATS:

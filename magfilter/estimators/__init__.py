@@ -38,5 +38,9 @@ def run_method(shot: Shot, method: str, config: str | Path | dict | None = None,
     cfg = load_config(config) if not isinstance(config, dict) else load_config(overrides=config)
     mod = importlib.import_module(f".{METHODS[method]}", __name__)
     if METHODS[method] != method:
-        return mod.track(shot, cfg, progress, method=method)
-    return mod.track(shot, cfg, progress)
+        track = mod.track(shot, cfg, progress, method=method)
+    else:
+        track = mod.track(shot, cfg, progress)
+    from ..plausibility import annotate
+
+    return annotate(shot, track, cfg)

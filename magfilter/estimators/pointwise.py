@@ -454,8 +454,11 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
         start = (best[1], best[2])
         prev = max(best[1] - stride, ch.trigger, 0)
     if start is None:
+        from ..plausibility import undetermined_cause
+
+        near = None if best[2] is None else best[2][:3] * pb.pscale
         raise MagfilterError(shot.source, "voltage", "no sample gives a determined position fit: "
-                                                     "the projectile never comes close enough to the coils")
+                             + undetermined_cause(shot, ch, sc, near))
     lo_k, hi_k = prev, start[0]
     while hi_k - lo_k > 1:
         mid = (lo_k + hi_k) // 2

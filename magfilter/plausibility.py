@@ -1,0 +1,313 @@
+"""Plausibility checks: results that run to the end but are probably wrong.
+
+Each check compares something the file says (its noise level, its channel
+gains, its units, its nose sign) with what the data and the track say, and
+returns a warning that names the likely cause and, where it is certain, the
+fix.  :func:`annotate` runs them all on a finished track (it is called once,
+from :func:`magfilter.estimators.run_method`), warns, and records each
+warning in the track's attributes as ``warning_<check>`` (and the list of
+checks run as ``auto_plausibility``), so that ``magfilter info`` and the
+report show them.  :func:`undetermined_cause` says why no sample of a shot
+gives a position fit.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from .data import Shot, Track
+
+CHECKS = ("time_unit", "noise", "residuals", "gain", "moment", "speed", "nose_sign", "valid")
+"""The checks :func:`annotate` runs, in order (the ``warning_<name>`` attrs)."""
+
+RATE_RANGE = (1e3, 1e9)
+"""Plausible sampling rates of a coil record, Hz."""
+MOMENT_RANGE = (1e-4, 1e3)
+"""Plausible dipole moments of a magnetised projectile, A m^2."""
+SPEED_RANGE = (1.0, 1e4)
+"""Plausible projectile speeds, m/s."""
+GAIN_FACTOR = 3.0
+"""A channel reading more than this factor above or below the array fit is flagged."""
+NOISE_FACTOR = 3.0
+"""A stated noise level this factor below the record's own is flagged."""
+
+
+def _units_hint(factor: float) -> str:
+    """``"~1e3 (mV read as V?)"`` for a factor near a power of ten."""
+    known = {3: "mV read as V", 6: "uV read as V", -3: "kV read as V, or a gain 1000x too large"}
+    p = int(np.round(np.log10(factor))) if factor > 0 and np.isfinite(factor) else 0
+    return f"about 1e{p}" + (f" ({known[p]}?)" if p in known else "")
+
+
+def time_unit_warning(time: np.ndarray) -> str | None:
+    """A warning when the sampling rate says the time is not in seconds."""
+    t = np.asarray(time, float)
+    if t.size < 2:
+        return None
+    dt = np.median(np.diff(t))
+    if not (np.isfinite(dt) and dt > 0):
+        return None
+    rate = 1.0 / dt
+    if RATE_RANGE[0] <= rate <= RATE_RANGE[1]:
+        return None
+    if rate < RATE_RANGE[0]:
+        unit = next((u for u, f in (("ms", 1e-3), ("us", 1e-6), ("ns", 1e-9)) if rate / f >= RATE_RANGE[0]), "ns")
+        return (f"time: sampling rate {rate:.3g} Hz is implausibly low for a coil record (expected "
+                f"{RATE_RANGE[0]:g} Hz to {RATE_RANGE[1]:g} Hz): the time is probably in {unit}, or sample "
+                "numbers, read as seconds (on import give --time-units)")
+    return (f"time: sampling rate {rate:.3g} Hz is implausibly high: the time is probably in seconds read "
+            "as a smaller unit (check --time-units)")
+
+
+def noise_warning(shot: Shot, ch) -> str | None:
+    """The file's ``noise_std`` against the record's own noise (robust first
+    differences over the whole record, and the pre-trigger estimate)."""
+    if shot.noise_std is None:
+        return None
+    stated = np.asarray(shot.noise_std, float)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        d = np.diff(shot.voltage, axis=0)
+        own = 1.4826 * np.nanmedian(np.abs(d - np.nanmedian(d, axis=0)), axis=0) / np.sqrt(2.0)
+        if ch is not None and ch.n_pretrigger:
+            own = np.fmin(own, np.asarray(ch.noise_pretrigger, float))
+        ratio = own / stated
+    low = np.isfinite(own) & (own > 0) & ((stated == 0) | (ratio > NOISE_FACTOR))
+    if not low.any():
+        return None
+    names = [shot.coils.name[c] for c in np.flatnonzero(low)]
+    zero = bool(np.all(stated[low] == 0))
+    what = "is 0" if zero else f"is {np.nanmedian(ratio[low]):.3g}x smaller than the record's own noise"
+    return (f"noise_std {what} on {len(names)} channel(s) ({', '.join(names[:6])}{'...' if len(names) > 6 else ''}; "
+            f"the record says {np.nanmedian(own[low]) * 1e6:.3g} uV): the bands are too narrow; fix /noise_std "
+            "or remove it (the noise is then measured from the pre-trigger samples)")
+
+
+def _judged(track: Track, shot: Shot, ch) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Measured (offset removed) and predicted voltages on the valid samples,
+    the noise per channel and the channels to judge."""
+    from .physics import coil_voltages
+
+    ok = track.valid & np.all(np.isfinite(track.state), axis=1)
+    if ok.sum() < 3:
+        return None
+    c = shot.coils
+    pred = coil_voltages(np.ascontiguousarray(track.state[ok]), c.position, c.axis, c.sensitivity)
+    meas = shot.voltage[ok] - (0.0 if ch is None else ch.offset)
+    use = np.isfinite(meas) & np.isfinite(pred)
+    if ch is not None:
+        use &= ch.usable(shot.voltage)[ok]
+    noise = np.asarray(ch.noise if ch is not None else np.nanstd(meas, axis=0), float)
+    return meas, pred, noise, use
+
+
+def gain_warning(shot: Shot, track: Track, ch, masked: set[str]) -> str | None:
+    """Each channel's voltage regressed on the track's prediction: a slope far
+    from the array's median (a factor :data:`GAIN_FACTOR`, significantly) is
+    a gain or unit slip on that channel, like a flipped one."""
+    got = _judged(track, shot, ch)
+    if got is None:
+        return None
+    meas, pred, noise, use = got
+    p = np.where(use, pred, 0.0)
+    m = np.where(use, meas, 0.0)
+    den = np.sum(p * p, axis=0)
+    with np.errstate(all="ignore"):
+        slope = np.sum(p * m, axis=0) / den
+        sig = noise / np.sqrt(den)        # the slope's standard deviation
+    names = shot.coils.name
+    keep = np.isfinite(slope) & np.array([n not in masked for n in names])
+    good = keep & (np.sqrt(den) > 5 * noise)       # channels that set the array's reference
+    judge = keep                                    # a loud channel's noise is loud too: its slope is
+    #                                                 judged by its significance alone
+    if good.sum() < 3:
+        return None
+    ref = float(np.median(slope[good]))
+    if not ref > 0:
+        return None
+    rel = slope / ref
+    off = judge & ((rel > GAIN_FACTOR) | (np.abs(rel) < 1 / GAIN_FACTOR)) & (np.abs(slope - ref) > 5 * sig)
+    off |= judge & (rel < -1 / GAIN_FACTOR) & (np.abs(slope - ref) > 5 * sig)
+    if not off.any():
+        return None
+    items = [f"{names[c]} x{rel[c]:.3g}" for c in np.flatnonzero(off)]
+    return ("channel gain against the array fit: " + ", ".join(items) + ": a gain, range or unit slip on "
+            "that channel (an amplifier setting, mV vs V); set its gain in the layout to the factor shown, "
+            "or leave the channel out")
+
+
+def residual_warning(shot: Shot, track: Track, ch) -> str | None:
+    """The track's voltage residuals against the noise level it assumed."""
+    got = _judged(track, shot, ch)
+    if got is None:
+        return None
+    meas, pred, noise, use = got
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r = np.where(use, (meas - pred) / noise, np.nan)
+        rms = np.sqrt(np.nanmean(r ** 2, axis=0))
+    rms = rms[np.isfinite(rms)]
+    if rms.size < 3:
+        return None
+    med = float(np.median(rms))
+    if med <= 10.0:
+        return None
+    src = "the file's /noise_std" if shot.noise_std is not None else "the pre-trigger estimate"
+    return (f"residuals: the voltage residuals are {med:.3g}x the noise level the track assumed ({src}): "
+            "the noise level is too small, or the model does not fit (wrong layout, units or magnet model); "
+            "the bands are too narrow")
+
+
+def moment_warning(track: Track) -> str | None:
+    """The fitted dipole moment against the physical range of a magnet."""
+    ok = track.valid
+    if not ok.any():
+        return None
+    mag = float(np.median(np.linalg.norm(track.state[ok, 6:9], axis=1)))
+    lo, hi = MOMENT_RANGE
+    if lo <= mag <= hi or not np.isfinite(mag):
+        return None
+    factor = mag / 1.0
+    return (f"moment: the fitted dipole moment is {mag:.3g} A m^2, outside the physical range {lo:g} to {hi:g} "
+            f"A m^2, {_units_hint(factor)}: the voltages are probably not in volts (give --units or the "
+            "layout's [record] units on import), or the coils' gains, turns or areas are off")
+
+
+def speed_warning(track: Track) -> str | None:
+    """The fitted speed against the physical range of a projectile."""
+    ok = track.valid
+    if not ok.any():
+        return None
+    v = float(np.median(np.linalg.norm(track.state[ok, 3:6], axis=1)))
+    lo, hi = SPEED_RANGE
+    if lo <= v <= hi or not np.isfinite(v):
+        return None
+    cause = ("the time is probably in a smaller unit read as seconds (ms, us: give --time-units)" if v < lo
+             else "the time is probably in seconds read as a smaller unit, or the coil positions are not in metres")
+    return f"speed: the fitted speed is {v:.3g} m/s, outside {lo:g} to {hi:g} m/s: {cause}"
+
+
+def nose_warning(shot: Shot, track: Track) -> str | None:
+    """``nose_sign`` against the angle of attack: a projectile flying tail
+    first means the magnet is the other way round."""
+    aoa = np.asarray(track.angles.get("angle_of_attack", []), float)
+    ok = track.valid & np.isfinite(aoa) if aoa.shape == track.valid.shape else None
+    if ok is None or ok.sum() < 3:
+        return None
+    med = float(np.median(aoa[ok]))
+    if med <= 90.0:
+        return None
+    ns = float(shot.nose_sign)
+    return (f"nose_sign: the median angle of attack is {med:.0f} deg with nose_sign {ns:+g}: the magnet is "
+            f"reversed; set nose_sign = {-ns:+g} (the shot's nose_sign attribute, import --nose-sign, or the "
+            "scenario's nose_sign)")
+
+
+def undetermined_cause(shot: Shot, ch, sc: dict, best_position: np.ndarray | None = None) -> str:
+    """Why no sample gives a determined position fit, the first failing
+    condition: too few channels, everything masked, too few usable at any
+    sample, the signal never above the noise, a sensor on the line, or the
+    projectile too far from the coils.
+
+    Parameters
+    ----------
+    sc : dict
+        The ``[seed]`` configuration table.
+    best_position : (3,) array, optional
+        The position of the best (though undetermined) fit.
+    """
+    from .estimators.pointwise import determined_samples, flux_problem
+
+    c = len(shot.coils)
+    need = int(sc["min_channels"])
+    if c < need:
+        return f"the layout has {c} channels, a position fit needs at least {need} (min_channels)"
+    usable = ch.usable(shot.voltage)
+    if not usable.any():
+        return "every sample of every channel is missing or masked (NaN, dead, clipped or flipped channels)"
+    most = int(usable.sum(axis=1).max())
+    if most < need:
+        out = [shot.coils.name[k] for k in np.flatnonzero(~usable.any(axis=0))]
+        return (f"at most {most} channels are usable at any sample, fewer than min_channels = {need}"
+                + (f" (left out: {', '.join(out[:8])})" if out else ""))
+    pb = flux_problem(shot, ch)
+    ok, snr = determined_samples(pb, sc)
+    peak = float(np.nanmax(snr)) if np.isfinite(snr).any() else 0.0
+    if peak <= sc["snr"]:
+        return (f"the signal never rises above {sc['snr']:g} times the noise (peak {peak:.3g}): the noise level "
+                f"({np.median(ch.noise) * 1e6:.3g} uV median) is too high for the signal, or the projectile "
+                "never comes close to the coils")
+    if best_position is not None and np.all(np.isfinite(best_position)):
+        d = np.linalg.norm(shot.coils.position - best_position, axis=1)
+        k = int(np.argmin(d))
+        if d[k] < 0.02:
+            return (f"the fitted line passes {d[k] * 1e3:.3g} mm from sensor {shot.coils.name[k]}, whose field "
+                    "then swamps the others' (a point dipole model fails there): leave that sensor out")
+    # the strongest sensor's share of the field at the determined samples
+    if ok.any():
+        share = np.abs(np.where(pb.usable, pb.flux, 0.0))[ok]
+        tot = share.sum(axis=1, keepdims=True)
+        with np.errstate(all="ignore"):
+            frac = share / tot
+        sensors = shot.coils.sensor
+        per = np.stack([frac[:, sensors == s].sum(axis=1) for s in np.unique(sensors)], axis=1)
+        top = np.nanmedian(per.max(axis=1))
+        if top > 0.9:
+            s = np.unique(sensors)[int(np.bincount(np.nanargmax(per, axis=1)).argmax())]
+            names = [shot.coils.name[i] for i in np.flatnonzero(sensors == s)]
+            return (f"one sensor ({', '.join(names)}) carries {top * 100:.0f} % of the field: the projectile "
+                    "passes next to it and the others see too little; leave that sensor out")
+    return "the projectile never comes close enough to the coils for a determined fit"
+
+
+def annotate(shot: Shot, track: Track, cfg: dict | None = None) -> Track:
+    """Run every check on a finished track: warn, and record each warning
+    as ``track.info["warning_<check>"]`` and the checks run as
+    ``auto_plausibility``.  Returns the track."""
+    from .preprocess import analyse_channels
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            ch = analyse_channels(shot)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+            ch = None
+    masked = set()
+    for item in str(track.info.get("channels_masked", "")).split(","):
+        name, _, why = item.partition(":")
+        if why.startswith(("flipped", "dead")):
+            masked.add(name)
+    found = {
+        "time_unit": time_unit_warning(shot.time),
+        "noise": noise_warning(shot, ch),
+        "moment": moment_warning(track),
+        "speed": speed_warning(track),
+        "nose_sign": None,
+        "valid": None,
+    }
+    if found["time_unit"]:
+        found["moment"] = None      # it follows from the time unit; its units hint would mislead
+    if not (found["time_unit"] or found["moment"] or found["speed"]):
+        # per-channel and angle judgements mean nothing under a record-wide units slip
+        found["residuals"] = residual_warning(shot, track, ch)
+        found["gain"] = gain_warning(shot, track, ch, masked)
+        found["nose_sign"] = nose_warning(shot, track)
+    if not track.valid.any():
+        try:
+            from .estimators.common import load_config
+
+            cause = undetermined_cause(shot, ch, (cfg or load_config())["seed"]) if ch is not None else None
+        except (ValueError, KeyError, IndexError, FloatingPointError, np.linalg.LinAlgError):
+            cause = None
+        found["valid"] = "no sample of the track is valid" + (f": {cause}" if cause else "")
+    track.info["auto_plausibility"] = ",".join(CHECKS)
+    from .preprocess import MagfilterWarning
+
+    for name in CHECKS:
+        text = found.get(name)
+        if text:
+            track.info[f"warning_{name}"] = text
+            warnings.warn(f"{shot.source}: {text}", MagfilterWarning, stacklevel=2)
+    return track
