@@ -326,6 +326,9 @@ def main(argv: list[str] | None = None) -> int:
         held.seen.clear()
         print("magfilter: interrupted; no output written", file=sys.stderr)
         return 130
+    except SystemExit as e:              # argparse: --help (0) or a one-line usage error (2)
+        held.seen.clear()
+        return e.code if isinstance(e.code, int) else 2
     except BrokenPipeError:
         # the reader went away (``magfilter info ... | head``): stop quietly
         with contextlib.suppress(OSError):

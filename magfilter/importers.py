@@ -43,15 +43,21 @@ def _captured_log(name: str):
         def emit(self, record: logging.LogRecord) -> None:
             said.append(" ".join(record.getMessage().split()))
 
-    log = logging.getLogger(name)
-    handler, old = Keep(logging.WARNING), log.propagate
-    log.addHandler(handler)
-    log.propagate = False
+    handler = Keep(logging.WARNING)
+    logging.getLogger(name)
+    names = [k for k in logging.root.manager.loggerDict if k == name or k.startswith(name + ".")]
+    saved = {}
+    for k in names:                      # npTDMS gives its module loggers their own stderr handlers
+        log = logging.getLogger(k)
+        saved[k] = (log.handlers[:], log.propagate)
+        log.handlers = [handler]
+        log.propagate = False
     try:
         yield said
     finally:
-        log.removeHandler(handler)
-        log.propagate = old
+        for k, (handlers, prop) in saved.items():
+            log = logging.getLogger(k)
+            log.handlers, log.propagate = handlers, prop
 
 
 def _factor(unit: str | None, table: dict, src: str, field: str) -> float | None:

@@ -186,7 +186,16 @@ def atomic_folder(path: str | Path) -> Iterator[Path]:
 
 def atomic_h5(path: str | Path) -> contextlib.AbstractContextManager[h5py.File]:
     """A new HDF5 file at ``path``, there only once complete."""
-    return _atomic(path, lambda tmp: h5py.File(tmp, "w"))
+    return _atomic(path, _h5_writer)
+
+
+@contextlib.contextmanager
+def _h5_writer(tmp: str) -> Iterator[h5py.File]:
+    """HDF5 through a Python file object: a failed write (full disk, file
+    size limit) is a plain OSError here, where HDF5's own driver can crash
+    the process on the close that follows."""
+    with open(tmp, "w+b") as fh, h5py.File(fh, "w") as f:
+        yield f
 
 
 def atomic_text(path: str | Path) -> contextlib.AbstractContextManager:
@@ -377,6 +386,8 @@ def _attr_float(attrs: dict, src: str, name: str, where: str = "", finite: bool 
 
 
 def _short(v) -> str:
+    if isinstance(v, np.generic):
+        v = v.item()
     text = repr(v)
     return text if len(text) <= 60 else text[:57] + "..."
 

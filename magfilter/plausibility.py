@@ -32,6 +32,8 @@ GAIN_FACTOR = 3.0
 """A channel reading more than this factor above or below the array fit is flagged."""
 NOISE_FACTOR = 3.0
 """A stated noise level this factor below the record's own is flagged."""
+NEAR_FACTOR = 100.0
+"""A sensor peaking this factor above the others' median sits on the shot line."""
 
 
 def _units_hint(factor: float) -> str:
@@ -232,6 +234,21 @@ def undetermined_cause(shot: Shot, ch, sc: dict, best_position: np.ndarray | Non
         out = [shot.coils.name[k] for k in np.flatnonzero(~usable.any(axis=0))]
         return (f"at most {most} channels are usable at any sample, fewer than min_channels = {need}"
                 + (f" (left out: {', '.join(out[:8])})" if out else ""))
+    sensors = shot.coils.sensor
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        peak = np.nanmax(np.abs(shot.voltage - ch.offset), axis=0)   # spikes included: a pass next
+        #                                                             to a coil is one
+        ids = np.unique(sensors)
+        per = np.array([np.nanmax(peak[sensors == s]) for s in ids])
+    if ids.size >= 3 and np.isfinite(per).sum() >= 3:
+        top = int(np.nanargmax(per))
+        rest = float(np.nanmedian(np.delete(per, top)))
+        if rest > 0 and per[top] > NEAR_FACTOR * rest:
+            names = [shot.coils.name[i] for i in np.flatnonzero(sensors == ids[top])]
+            return (f"sensor {'/'.join(names)} peaks at {per[top] / rest:.3g}x the other sensors' median: the "
+                    "projectile passes right next to it, its field swamps the others' (and a noise level set "
+                    "from the largest peak drowns them): leave that sensor out")
     pb = flux_problem(shot, ch)
     ok, snr = determined_samples(pb, sc)
     peak = float(np.nanmax(snr)) if np.isfinite(snr).any() else 0.0
@@ -245,20 +262,6 @@ def undetermined_cause(shot: Shot, ch, sc: dict, best_position: np.ndarray | Non
         if d[k] < 0.02:
             return (f"the fitted line passes {d[k] * 1e3:.3g} mm from sensor {shot.coils.name[k]}, whose field "
                     "then swamps the others' (a point dipole model fails there): leave that sensor out")
-    # the strongest sensor's share of the field at the determined samples
-    if ok.any():
-        share = np.abs(np.where(pb.usable, pb.flux, 0.0))[ok]
-        tot = share.sum(axis=1, keepdims=True)
-        with np.errstate(all="ignore"):
-            frac = share / tot
-        sensors = shot.coils.sensor
-        per = np.stack([frac[:, sensors == s].sum(axis=1) for s in np.unique(sensors)], axis=1)
-        top = np.nanmedian(per.max(axis=1))
-        if top > 0.9:
-            s = np.unique(sensors)[int(np.bincount(np.nanargmax(per, axis=1)).argmax())]
-            names = [shot.coils.name[i] for i in np.flatnonzero(sensors == s)]
-            return (f"one sensor ({', '.join(names)}) carries {top * 100:.0f} % of the field: the projectile "
-                    "passes next to it and the others see too little; leave that sensor out")
     return "the projectile never comes close enough to the coils for a determined fit"
 
 
