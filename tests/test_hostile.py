@@ -246,22 +246,20 @@ def test_signal_during_pool_fit(files, tmp_path, sig):
 def test_sigterm_during_the_write_leaves_no_part(files, tmp_path, monkeypatch):
     """SIGTERM arriving while the output is being written (a slow write
     simulated in-process): the temporary goes, the old file stays."""
-    from magfilter import io
-
     old = tmp_path / "s.h5"
     old.write_bytes(b"old")
     shot = read_shot(files / "shot.h5")
-    real = h5py.File
+    real = h5py.Group.create_group
 
-    def slow_file(*a, **k):
-        f = real(*a, **k)
+    def slow_group(self, *a, **k):
+        g = real(self, *a, **k)
         os.kill(os.getpid(), signal.SIGTERM)     # delivered while the block writes
-        return f
+        return g
 
     saved = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, cli._terminate)
     try:
-        monkeypatch.setattr(io.h5py, "File", slow_file)
+        monkeypatch.setattr(h5py.Group, "create_group", slow_group)
         with pytest.raises(cli.Terminated):
             write_shot(shot, old)
     finally:
