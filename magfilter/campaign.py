@@ -144,6 +144,14 @@ def run_job(job: Job) -> list[dict]:
     return rows
 
 
+def _pool_worker() -> None:
+    """A campaign pool worker: dies with the parent, then loads the kernels."""
+    from .estimators.common import worker_init
+
+    worker_init()
+    warm_up()
+
+
 def warm_up() -> None:
     """Load the compiled kernels in this process (so that the first job's
     time per sample does not include it)."""
@@ -181,10 +189,16 @@ def run_campaign(jobs: list[Job], workers: int = 2, dask_address: str | None = N
                 rows += run_job(job)
                 bar.update()
         else:
-            with ProcessPoolExecutor(max_workers=workers, initializer=warm_up) as pool:
-                for fut in as_completed([pool.submit(run_job, j) for j in jobs]):
-                    rows += fut.result()
-                    bar.update()
+            from .estimators.common import stop_pool
+
+            with ProcessPoolExecutor(max_workers=workers, initializer=_pool_worker) as pool:
+                try:
+                    for fut in as_completed([pool.submit(run_job, j) for j in jobs]):
+                        rows += fut.result()
+                        bar.update()
+                except BaseException:          # Ctrl-C, SIGTERM, a failed job: no worker outlives us
+                    stop_pool(pool)
+                    raise
     finally:
         bar.close()
     return rows

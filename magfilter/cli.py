@@ -264,6 +264,11 @@ def guard_outputs(args: argparse.Namespace) -> None:
         check_output(Path(out).with_suffix(".json"), inputs)
 
 
+LIVE_WARNINGS = {"stream"}
+"""Subcommands that run open-ended: their warnings are printed as they come,
+not held back until the run succeeds."""
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM or SIGHUP, raised like Ctrl-C so that every temporary is
     removed and every worker pool stopped on the way out."""
@@ -281,6 +286,7 @@ class _Warnings:
 
     def __init__(self) -> None:
         self.seen: list[str] = []
+        self.live = False      # long-running commands print each warning at once
 
     def show(self, message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
         if not issubclass(category, UserWarning):
@@ -288,10 +294,13 @@ class _Warnings:
         text = " ".join(str(message).split())
         if text not in self.seen:
             self.seen.append(text)
+            if self.live:
+                print(f"warning: {text}", file=sys.stderr)
 
     def flush(self) -> None:
-        for text in self.seen:
-            print(f"warning: {text}", file=sys.stderr)
+        if not self.live:
+            for text in self.seen:
+                print(f"warning: {text}", file=sys.stderr)
         self.seen.clear()
 
 
@@ -310,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
+        held.live = args.command in LIVE_WARNINGS
         guard_outputs(args)
         with np.errstate(all="ignore"):
             args.func(args)

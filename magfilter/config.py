@@ -97,7 +97,7 @@ RANGES: dict[str, tuple] = {
     "seed.workers": (1, 256, False, False),
     "seed.chunk": (1, INF, False, True),
     "seed.derivative_half_width": (1, INF, False, True),
-    "seed.init_window": (2, INF, False, True),
+    "seed.init_window": (3, INF, False, True),
     "ukf.alpha": (0.0, 1.0, True, False),
     "ukf.beta": (0.0, INF, False, True),
     "ukf.kappa": (-12.0, INF, True, True),

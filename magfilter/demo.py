@@ -17,7 +17,7 @@ import numpy as np
 from .data import MagfilterError, Shot, Track
 from .estimators import run_method
 from .evaluate import track_errors
-from .io import write_shot, write_track
+from .io import atomic_text, write_shot, write_track
 from .plots import plot_tracks, plot_voltages
 from .report import describe_shot, describe_track, write_report
 from .scenario import load_scenario, simulate
@@ -59,7 +59,8 @@ def run_demo(out: Path, progress: bool = True) -> None:
         print(describe_track(tr))
     plot_tracks(shot, [t for t, _ in tracks.values()], out / "tracks.png")
     table = summary_table(shot, tracks)
-    (out / "summary.md").write_text(table + "\n")
+    with atomic_text(out / "summary.md") as fh:
+        fh.write(table + "\n")
     page = write_report(shot, [tracks[m][0] for m in REPORT_METHODS], out / "report")
     print("\n" + table)
     print(f"\nwrote {out}/: shot.h5, track_*.h5, voltages.png, tracks.png, summary.md")

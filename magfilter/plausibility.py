@@ -32,6 +32,8 @@ GAIN_FACTOR = 3.0
 """A channel reading more than this factor above or below the array fit is flagged."""
 NOISE_FACTOR = 3.0
 """A stated noise level this factor below the record's own is flagged."""
+AOA_STD = 5.0
+"""deg: the angle of attack is judged only where its standard deviation is below this."""
 NEAR_FACTOR = 100.0
 """A sensor peaking this factor above the others' median sits on the shot line."""
 
@@ -85,6 +87,12 @@ def noise_warning(shot: Shot, ch) -> str | None:
     return (f"noise_std {what} on {len(names)} channel(s) ({', '.join(names[:6])}{'...' if len(names) > 6 else ''}; "
             f"the record says {np.nanmedian(own[low]) * 1e6:.3g} uV): the bands are too narrow; fix /noise_std "
             "or remove it (the noise is then measured from the pre-trigger samples)")
+
+
+def shot_warnings(shot: Shot, ch) -> list[str]:
+    """The checks a shot alone allows (for ``magfilter info``): its time
+    unit and its stated noise level."""
+    return [w for w in (time_unit_warning(shot.time), noise_warning(shot, ch)) if w]
 
 
 def _judged(track: Track, shot: Shot, ch) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
@@ -162,9 +170,18 @@ def residual_warning(shot: Shot, track: Track, ch) -> str | None:
             "the bands are too narrow")
 
 
+def _determined(track: Track, limit: float = 0.01) -> np.ndarray:
+    """Valid samples whose position is known to ``limit`` metres (all valid
+    ones when fewer than three are)."""
+    with np.errstate(invalid="ignore"):
+        pstd = np.sqrt(np.max(np.einsum("nii->ni", track.covariance[:, :3, :3]), axis=1))
+    ok = track.valid & (pstd < limit)
+    return ok if ok.sum() >= 3 else track.valid
+
+
 def moment_warning(track: Track) -> str | None:
     """The fitted dipole moment against the physical range of a magnet."""
-    ok = track.valid
+    ok = _determined(track)
     if not ok.any():
         return None
     mag = float(np.median(np.linalg.norm(track.state[ok, 6:9], axis=1)))
@@ -179,7 +196,7 @@ def moment_warning(track: Track) -> str | None:
 
 def speed_warning(track: Track) -> str | None:
     """The fitted speed against the physical range of a projectile."""
-    ok = track.valid
+    ok = _determined(track)
     if not ok.any():
         return None
     v = float(np.median(np.linalg.norm(track.state[ok, 3:6], axis=1)))
@@ -193,13 +210,17 @@ def speed_warning(track: Track) -> str | None:
 
 def nose_warning(shot: Shot, track: Track) -> str | None:
     """``nose_sign`` against the angle of attack: a projectile flying tail
-    first means the magnet is the other way round."""
+    first (median angle of attack above 120 deg where it is determined to
+    :data:`AOA_STD`) means the magnet is the other way round."""
     aoa = np.asarray(track.angles.get("angle_of_attack", []), float)
-    ok = track.valid & np.isfinite(aoa) if aoa.shape == track.valid.shape else None
-    if ok is None or ok.sum() < 3:
+    std = np.asarray(track.angles_std.get("angle_of_attack", []), float)
+    if aoa.shape != track.valid.shape or std.shape != aoa.shape:
+        return None
+    ok = track.valid & np.isfinite(aoa) & (std < AOA_STD)   # only where the angle is determined
+    if ok.sum() < 3:
         return None
     med = float(np.median(aoa[ok]))
-    if med <= 90.0:
+    if med <= 120.0:
         return None
     ns = float(shot.nose_sign)
     return (f"nose_sign: the median angle of attack is {med:.0f} deg with nose_sign {ns:+g}: the magnet is "

@@ -19,6 +19,10 @@ def describe_shot(shot: Shot) -> str:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         ch = channels_of(shot)
+        from .plausibility import shot_warnings
+
+        for text in shot_warnings(shot, ch):
+            warnings.warn(text)
     v = shot.voltage
     n, c = v.shape
     peak = np.nanmax(np.abs(v - ch.offset), axis=0)

@@ -98,6 +98,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             raise MagfilterError(src, key, f"must be positive, got {d[key]}")
     if d.get("noise", 0.0) < 0:
         raise MagfilterError(src, "noise", "must not be negative")
+    if not 0 <= d.get("seed", 0) < 2 ** 63:
+        raise MagfilterError(src, "seed", f"is {d['seed']}, allowed range [0, 2**63-1]")
     if d.get("nose_sign", 1) not in (1, -1):
         raise MagfilterError(src, "nose_sign", "must be +1 or -1")
     n = d["sample_rate"] * d["duration"]
