@@ -60,6 +60,18 @@ def _captured_log(name: str):
             log.handlers, log.propagate = handlers, prop
 
 
+def _fits_memory(path: str | Path, factor: float) -> None:
+    """Refuse a record whose reading would need more than half the memory
+    available (about ``factor`` times its size)."""
+    from .io import _available_memory
+
+    size = Path(path).stat().st_size
+    avail = _available_memory()
+    if size * factor > avail / 2:
+        raise MagfilterError(str(path), "", f"is {size / 1e9:.3g} GB: reading it needs about {factor:g}x that, "
+                                            f"more than half the memory available ({avail / 1e9:.3g} GB)")
+
+
 def _factor(unit: str | None, table: dict, src: str, field: str) -> float | None:
     if unit is None or unit == "":
         return None
@@ -137,6 +149,7 @@ def read_csv(path: str | Path, time_units: str | None = None) -> tuple[np.ndarra
     (comma, semicolon or tab) is sniffed; an empty cell is a missing sample.
     """
     src = str(path)
+    _fits_memory(path, 8)        # the text, its lines and cells, and the numbers
     try:
         text = Path(path).read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as e:
@@ -194,6 +207,7 @@ def read_tdms(path: str | Path, group: str | None = None) -> tuple[np.ndarray, d
     from nptdms import TdmsFile
 
     src = str(path)
+    _fits_memory(path, 3)
     with _captured_log("nptdms") as said:
         try:
             f = TdmsFile.read(path)

@@ -179,30 +179,33 @@ def _determined(track: Track, limit: float = 0.01) -> np.ndarray:
     return ok if ok.sum() >= 3 else track.valid
 
 
-def moment_warning(track: Track) -> str | None:
-    """The fitted dipole moment against the physical range of a magnet."""
+def _outside(track: Track, cols: slice, bounds: tuple[float, float]) -> float | None:
+    """The median norm of state columns ``cols`` over the determined samples,
+    when it is outside ``bounds`` (else None)."""
     ok = _determined(track)
     if not ok.any():
         return None
-    mag = float(np.median(np.linalg.norm(track.state[ok, 6:9], axis=1)))
-    lo, hi = MOMENT_RANGE
-    if lo <= mag <= hi or not np.isfinite(mag):
+    val = float(np.median(np.linalg.norm(track.state[ok, cols], axis=1)))
+    return None if (bounds[0] <= val <= bounds[1] or not np.isfinite(val)) else val
+
+
+def moment_warning(track: Track) -> str | None:
+    """The fitted dipole moment against the physical range of a magnet."""
+    mag = _outside(track, slice(6, 9), MOMENT_RANGE)
+    if mag is None:
         return None
-    factor = mag / 1.0
+    lo, hi = MOMENT_RANGE
     return (f"moment: the fitted dipole moment is {mag:.3g} A m^2, outside the physical range {lo:g} to {hi:g} "
-            f"A m^2, {_units_hint(factor)}: the voltages are probably not in volts (give --units or the "
+            f"A m^2, {_units_hint(mag / 1.0)}: the voltages are probably not in volts (give --units or the "
             "layout's [record] units on import), or the coils' gains, turns or areas are off")
 
 
 def speed_warning(track: Track) -> str | None:
     """The fitted speed against the physical range of a projectile."""
-    ok = _determined(track)
-    if not ok.any():
+    v = _outside(track, slice(3, 6), SPEED_RANGE)
+    if v is None:
         return None
-    v = float(np.median(np.linalg.norm(track.state[ok, 3:6], axis=1)))
     lo, hi = SPEED_RANGE
-    if lo <= v <= hi or not np.isfinite(v):
-        return None
     cause = ("the time is probably in a smaller unit read as seconds (ms, us: give --time-units)" if v < lo
              else "the time is probably in seconds read as a smaller unit, or the coil positions are not in metres")
     return f"speed: the fitted speed is {v:.3g} m/s, outside {lo:g} to {hi:g} m/s: {cause}"
