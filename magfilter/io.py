@@ -149,6 +149,20 @@ def _atomic(path: str | Path, open_temporary) -> Iterator:
         raise
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``);
+    False where the system cannot, and nothing is changed then."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    return fn(at_fdcwd, os.fsencode(str(a)), at_fdcwd, os.fsencode(str(b)), rename_exchange) == 0
+
+
 @contextlib.contextmanager
 def atomic_folder(path: str | Path) -> Iterator[Path]:
     """A new folder at ``path``, filled in the block under a temporary name
@@ -162,25 +176,28 @@ def atomic_folder(path: str | Path) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=_temp_prefix(dest), suffix=".part", dir=parent))
     old = None
     try:
-        try:
-            yield tmp
-            _publish_mode(str(tmp), 0o777)
-            for q in tmp.iterdir():
-                _publish_mode(str(q))
-            if dest.exists():
-                old = Path(tempfile.mkdtemp(prefix=_temp_prefix(dest), suffix=".old", dir=parent))
-                os.replace(dest, old / "x")
-            os.replace(tmp, dest)
-        except OSError as e:
-            if old is not None and not dest.exists():
-                os.replace(old / "x", dest)
+        yield tmp
+        _publish_mode(str(tmp), 0o777)
+        for q in tmp.iterdir():
+            _publish_mode(str(q))
+        if dest.exists() and _exchange(tmp, dest):
+            shutil.rmtree(tmp, ignore_errors=True)       # tmp now holds the old folder
+            return
+        if dest.exists():
+            old = Path(tempfile.mkdtemp(prefix=_temp_prefix(dest), suffix=".old", dir=parent))
+            os.replace(dest, old / "x")
+        os.replace(tmp, dest)
+    except BaseException as e:
+        if old is not None and (old / "x").exists() and not dest.exists():
+            with contextlib.suppress(OSError):
+                os.replace(old / "x", dest)          # the old folder back, as it was
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, OSError):
             raise MagfilterError(str(dest), "", f"cannot be written ({e.strerror or e}); "
                                                 "nothing was written") from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
         raise
     finally:
-        if old is not None:
+        if old is not None and dest.exists():
             shutil.rmtree(old, ignore_errors=True)
 
 

@@ -170,6 +170,12 @@ def test_report_folder_swapped_whole(files, tmp_path, cli_run, refuse, monkeypat
     assert "failed half-way" in refuse("report", files / "shot.h5", files / "track.h5", "--out", rep)
     assert {p.name: p.read_bytes() for p in rep.iterdir()} == first
     assert [p.name for p in tmp_path.iterdir()] == ["rep"]
+    monkeypatch.undo()
+    (rep / "stale.png").write_bytes(b"from an older report")
+    code, _, err = cli_run("report", files / "shot.h5", files / "track.h5", "--out", rep)
+    assert code == 0, err
+    assert sorted(p.name for p in rep.iterdir()) == sorted(first)        # swapped whole: no stale figure
+    assert [p.name for p in tmp_path.iterdir()] == ["rep"]
     # a folder holding other files, or the inputs, is never swapped away
     (rep / "notes.txt").write_text("mine")
     assert "other files" in refuse("report", files / "shot.h5", files / "track.h5", "--out", rep)
