@@ -231,6 +231,8 @@ FOLDER_OUTPUTS = {"report": "replace", "demo": "fill"}
 
 def _input_paths(args: argparse.Namespace) -> list[str]:
     """Every argument value naming an existing file (the inputs of the run)."""
+    from .config import resolve
+
     found = []
     for key, val in vars(args).items():
         if key in ("out", "func", "command"):
@@ -238,6 +240,9 @@ def _input_paths(args: argparse.Namespace) -> list[str]:
         for v in (val if isinstance(val, list) else [val]):
             if isinstance(v, (str, Path)) and str(v) and Path(v).exists():
                 found.append(str(v))
+            elif isinstance(v, str) and key in ("scenario", "layout", "layouts", "scenarios"):
+                with contextlib.suppress(MagfilterError, OSError, ValueError):   # a built-in name
+                    found.append(str(resolve(v, "layouts" if key.startswith("layout") else "scenarios")))
     return found
 
 

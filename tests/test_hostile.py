@@ -89,6 +89,8 @@ def test_out_refusals_before_any_work(files, tmp_path, refuse):
     before = sc.read_bytes()
     assert "is the input" in refuse("simulate", sc, "--out", sc)
     assert sc.read_bytes() == before
+    builtin = _scenario_path("straight_yaw")
+    assert "is the input" in refuse("simulate", "straight_yaw", "--out", builtin)     # by its built-in name
     fifo = tmp_path / "fifo"
     os.mkfifo(fifo)
     assert "not a regular file" in refuse("simulate", sc, "--out", fifo)
