@@ -32,6 +32,10 @@ GAIN_FACTOR = 3.0
 """A channel reading more than this factor above or below the array fit is flagged."""
 NOISE_FACTOR = 3.0
 """A stated noise level this factor below the record's own is flagged."""
+VOLTAGE_FIT_METHODS = ("ukf", "rts", "graph", "fixedlag")
+"""Methods whose state is fitted to the voltages themselves (the baselines fit
+the integrated field; their velocities and dipole rates are local
+derivatives, so their predicted voltages are no test of the noise level)."""
 AOA_STD = 5.0
 """deg: the angle of attack is judged only where its standard deviation is below this."""
 NEAR_FACTOR = 100.0
@@ -89,10 +93,43 @@ def noise_warning(shot: Shot, ch) -> str | None:
             "or remove it (the noise is then measured from the pre-trigger samples)")
 
 
+def noise_gain_ratio(shot: Shot, ch) -> np.ndarray:
+    """(C,) each channel's pre-trigger noise against the array's median,
+    both as recorded and divided by its stated gain (noise added after the
+    amplifier, or before it), whichever is closer to 1: about 1 for like
+    coils; far from 1 both ways, the gain is not what the layout says (NaN
+    where unknown)."""
+    c = len(shot.coils)
+    if ch is None or not ch.n_pretrigger:
+        return np.full(c, np.nan)
+    out = []
+    with np.errstate(all="ignore"):
+        for per in (np.asarray(ch.noise_pretrigger, float),
+                    np.asarray(ch.noise_pretrigger, float) / np.abs(shot.coils.gain)):
+            per = np.where(np.isfinite(per) & (per > 0) & ~ch.whole_channel(), per, np.nan)
+            if np.isfinite(per).sum() < 3:
+                return np.full(c, np.nan)
+            out.append(per / np.nanmedian(per))
+        a, b = out
+        return np.where(np.abs(np.log(a)) < np.abs(np.log(b)), a, b)
+
+
+def gain_noise_warning(shot: Shot, ch) -> str | None:
+    """Channels whose noise, for their stated gain, is :data:`GAIN_FACTOR`
+    or more away from the array's median: a gain or range slip."""
+    r = noise_gain_ratio(shot, ch)
+    off = np.isfinite(r) & ((r > GAIN_FACTOR) | (r < 1 / GAIN_FACTOR))
+    if not off.any():
+        return None
+    items = [f"{shot.coils.name[c]} x{r[c]:.3g}" for c in np.flatnonzero(off)]
+    return ("channel noise for its stated gain, against the array's median: " + ", ".join(items)
+            + ": that channel's gain or input range is probably not what the layout says")
+
+
 def shot_warnings(shot: Shot, ch) -> list[str]:
     """The checks a shot alone allows (for ``magfilter info``): its time
-    unit and its stated noise level."""
-    return [w for w in (time_unit_warning(shot.time), noise_warning(shot, ch)) if w]
+    unit, its stated noise level and each channel's noise for its gain."""
+    return [w for w in (time_unit_warning(shot.time), noise_warning(shot, ch), gain_noise_warning(shot, ch)) if w]
 
 
 def _judged(track: Track, shot: Shot, ch) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
@@ -318,7 +355,8 @@ def annotate(shot: Shot, track: Track, cfg: dict | None = None) -> Track:
         found["moment"] = None      # it follows from the time unit; its units hint would mislead
     if not (found["time_unit"] or found["moment"] or found["speed"]):
         # per-channel and angle judgements mean nothing under a record-wide units slip
-        found["residuals"] = residual_warning(shot, track, ch)
+        if track.method in VOLTAGE_FIT_METHODS:
+            found["residuals"] = residual_warning(shot, track, ch)
         found["gain"] = gain_warning(shot, track, ch, masked)
         found["nose_sign"] = nose_warning(shot, track)
     if not track.valid.any():

@@ -63,19 +63,24 @@ def _longest_run(bad: np.ndarray) -> np.ndarray:
 def channel_health(shot: Shot, ch) -> list[str]:
     """The per-channel health table: offset and noise from the pre-trigger,
     peak, clipped samples, spikes, missing samples (longest run) and flags:
-    ``DEAD`` (flat), ``FLIPPED`` (sign against the array-wide fit),
+    ``DEAD`` (flat), ``FLIPPED`` (sign against the array-wide fit), ``GAIN?``
+    (noise far from the array's for its stated gain: a gain or range slip),
     ``OFFSET`` (DC offset above three noise deviations; removed)."""
     v = shot.voltage
     peak = np.nanmax(np.abs(v - ch.offset), axis=0)
     nan = ~np.isfinite(v)
     nan_run = _longest_run(nan)
+    from .plausibility import GAIN_FACTOR, noise_gain_ratio
+
+    gain_off = noise_gain_ratio(shot, ch)
+    gain_off = np.isfinite(gain_off) & ((gain_off > GAIN_FACTOR) | (gain_off < 1 / GAIN_FACTOR))
     rows = ["  channel health (offsets are removed; flagged samples and channels are masked)",
             f"    {'coil':<8}{'offset uV':>11}{'noise uV':>10}{'peak mV':>10}{'clipped':>9}{'spikes':>8}"
             f"{'NaN (run)':>12}  flags"]
     for c, name in enumerate(shot.coils.name):
         flags = [f for f, on in (("DEAD", ch.dead[c]), ("FLIPPED", ch.flipped[c]),
                                  ("OFFSET", abs(ch.offset[c]) > 3 * ch.noise_pretrigger[c] and ch.n_pretrigger),
-                                 ("CLIPPED", ch.saturated[:, c].any()),
+                                 ("GAIN?", gain_off[c]), ("CLIPPED", ch.saturated[:, c].any()),
                                  ("SPIKES", ch.spikes[:, c].any()), ("GAPS", nan[:, c].any())) if on]
         rows.append(f"    {name:<8}{ch.offset[c] * 1e6:>11.3g}{ch.noise_pretrigger[c] * 1e6:>10.3g}"
                     f"{peak[c] * 1e3:>10.4g}{int(ch.saturated[:, c].sum()):>9}{int(ch.spikes[:, c].sum()):>8}"

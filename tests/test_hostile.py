@@ -621,6 +621,18 @@ def test_silent_wrong_answers_are_named(kind, attr, text, shot):
     assert attr in found and text in found[attr], found
 
 
+def test_gain_fault_in_the_health_table(shot, tmp_path, cli_run):
+    s = _faulty(shot, "coil 100x")
+    write_shot(s, tmp_path / "s.h5")
+    code, out, err = cli_run("info", tmp_path / "s.h5")
+    row = [ln for ln in out.splitlines() if ln.strip().startswith("s3x ")]
+    assert code == 0 and row and "GAIN?" in row[0], out
+    assert sum("GAIN?" in ln for ln in out.splitlines()) == 1
+    assert "s3x x" in out          # and the warning names it with its factor
+    write_shot(shot, tmp_path / "ok.h5")
+    assert "GAIN?" not in cli_run("info", tmp_path / "ok.h5")[1]
+
+
 def test_reversed_magnet_names_nose_sign(tmp_path, cli_run):
     from magfilter.scenario import load_scenario, simulate
 
