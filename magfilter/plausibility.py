@@ -19,7 +19,7 @@ import numpy as np
 
 from .data import Shot, Track
 
-CHECKS = ("time_unit", "noise", "residuals", "gain", "moment", "speed", "nose_sign", "valid")
+CHECKS = ("time_unit", "noise", "drift", "residuals", "gain", "moment", "speed", "nose_sign", "valid")
 """The checks :func:`annotate` runs, in order (the ``warning_<name>`` attrs)."""
 
 RATE_RANGE = (1e3, 1e9)
@@ -39,6 +39,9 @@ derivatives, so their predicted voltages are no test of the noise level)."""
 AOA_STD = 5.0
 """deg: the angle of attack is judged only where its standard deviation is below this."""
 NEAR_FACTOR = 100.0
+"""A sensor peaking this factor above the others' median sits on the shot line."""
+DRIFT_FACTOR = 3.0
+"""Pre-trigger samples spread this factor above their white noise: a drift or hum."""
 """A sensor peaking this factor above the others' median sits on the shot line."""
 
 
@@ -126,10 +129,50 @@ def gain_noise_warning(shot: Shot, ch) -> str | None:
             + ": that channel's gain or input range is probably not what the layout says")
 
 
+def drift_ratio(shot: Shot, ch) -> tuple[float, float]:
+    """How far the quiet parts of the record (the pre-trigger samples and the
+    last tenth) spread beyond white noise: the median over channels of
+    ``std / first-difference noise`` (about 1 for white noise), and the
+    spread in volts; the larger of the two windows."""
+    n = shot.n_samples
+    k = max(16, n // 10)
+    windows = [shot.voltage[-k:]] + ([shot.voltage[:ch.n_pretrigger]] if ch is not None and ch.n_pretrigger >= 16
+                                     else [])
+    skip = ch.whole_channel() if ch is not None else np.zeros(len(shot.coils), bool)
+    best = (np.nan, np.nan)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for w in windows:
+            if w.shape[0] < 16 or n < 4 * k:
+                continue
+            d = np.diff(w, axis=0)
+            white = 1.4826 * np.nanmedian(np.abs(d - np.nanmedian(d, axis=0)), axis=0) / np.sqrt(2.0)
+            spread = np.nanstd(w, axis=0)
+            r = spread / white
+            ok = np.isfinite(r) & ~skip
+            if ok.sum() >= 3 and not np.median(r[ok]) <= (best[0] if np.isfinite(best[0]) else 0):
+                best = (float(np.median(r[ok])), float(np.median(spread[ok])))
+    return best
+
+
+def drift_warning(shot: Shot, ch, factor: float | None = None) -> str | None:
+    """The quiet parts of the record against white noise (:func:`drift_ratio`):
+    a spread ``factor`` (default :data:`DRIFT_FACTOR`) above it is a slow
+    drift or hum (mains pick-up), which the estimators' constant offsets do
+    not remove and the integrated field accumulates."""
+    ratio, spread = drift_ratio(shot, ch)
+    if not ratio > (DRIFT_FACTOR if factor is None else factor):
+        return None
+    return (f"drift: the quiet samples (before the trigger, at the end) vary by {spread * 1e6:.3g} uV rms, "
+            f"{ratio:.3g}x their white noise: a slow drift or hum (mains pick-up?) that constant offsets do "
+            "not remove; high-pass filter the record (or fix the grounding) before tracking")
+
+
 def shot_warnings(shot: Shot, ch) -> list[str]:
     """The checks a shot alone allows (for ``magfilter info``): its time
     unit, its stated noise level and each channel's noise for its gain."""
-    return [w for w in (time_unit_warning(shot.time), noise_warning(shot, ch), gain_noise_warning(shot, ch)) if w]
+    return [w for w in (time_unit_warning(shot.time), noise_warning(shot, ch), drift_warning(shot, ch),
+                        gain_noise_warning(shot, ch)) if w]
 
 
 def _judged(track: Track, shot: Shot, ch) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
@@ -323,6 +366,9 @@ def undetermined_cause(shot: Shot, ch, sc: dict, best_position: np.ndarray | Non
         if d[k] < 0.02:
             return (f"the fitted line passes {d[k] * 1e3:.3g} mm from sensor {shot.coils.name[k]}, whose field "
                     "then swamps the others' (a point dipole model fails there): leave that sensor out")
+    drift = drift_warning(shot, ch, factor=1.5)     # failing already: a weaker sign will do
+    if drift:
+        return drift.replace("drift: ", "", 1)
     return "the projectile never comes close enough to the coils for a determined fit"
 
 
@@ -346,6 +392,7 @@ def annotate(shot: Shot, track: Track, cfg: dict | None = None) -> Track:
     found = {
         "time_unit": time_unit_warning(shot.time),
         "noise": noise_warning(shot, ch),
+        "drift": drift_warning(shot, ch),
         "moment": moment_warning(track),
         "speed": speed_warning(track),
         "nose_sign": None,

@@ -680,6 +680,16 @@ def test_no_determined_sample_names_the_cause(kind, text, shot, tmp_path, refuse
     assert text in line, line
 
 
+def test_mains_hum_is_named(tmp_path, refuse):
+    """50 uV of 50 Hz hum (15x the white noise): the integrated field drifts
+    and no fit is determined; the message names the hum, not the distance."""
+    s = small_shot("straight_yaw", noise=0.001, seed=3)
+    s.voltage += 50e-6 * np.sin(2 * np.pi * 50 * s.time[:, None] + 0.3 * np.arange(len(s.coils))[None])
+    write_shot(s, tmp_path / "s.h5")
+    line = refuse("track", tmp_path / "s.h5", "--method", "ukf", "--out", tmp_path / "t.h5", "--quiet")
+    assert "hum" in line, line
+
+
 def test_sensor_on_the_line_is_named(tmp_path, refuse):
     """An extra sensor 2 mm from the shot line: the fit fails near it, and
     the message says so rather than 'never comes close'."""
