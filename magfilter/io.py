@@ -508,6 +508,11 @@ def write_shot(shot: Shot, path: str | Path) -> None:
         raise ValueError(f"shot has time {np.shape(shot.time)}, voltage {(n, c)} and {len(shot.coils)} coils")
     if shot.truth is not None and np.shape(shot.truth) != (n, 12):
         raise ValueError(f"shot truth has shape {np.shape(shot.truth)}, expected {(n, 12)}")
+    # never write what read_shot would refuse
+    if not np.all(np.isfinite(shot.time)) or np.any(np.diff(shot.time) <= 0):
+        raise MagfilterError(str(path), "time", "would not be finite and strictly increasing: nothing written")
+    if np.isinf(shot.voltage).any():
+        raise MagfilterError(str(path), "voltage", "would have infinite values: nothing written")
     with atomic_h5(path) as f:
         f.attrs["format"] = "magfilter-shot"
         f.attrs["version"] = FORMAT_VERSION

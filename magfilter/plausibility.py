@@ -41,12 +41,11 @@ AOA_STD = 5.0
 NEAR_FACTOR = 100.0
 """A sensor peaking this factor above the others' median sits on the shot line."""
 DRIFT_FACTOR = 3.0
-"""Pre-trigger samples spread this factor above their white noise: a drift or hum."""
-"""A sensor peaking this factor above the others' median sits on the shot line."""
+"""Quiet samples spread this factor above their white noise: a drift or hum."""
 
 
 def _units_hint(factor: float) -> str:
-    """``"~1e3 (mV read as V?)"`` for a factor near a power of ten."""
+    """``"about 1e3 (mV read as V?)"`` for a factor near a power of ten."""
     known = {3: "mV read as V", 6: "uV read as V", -3: "kV read as V, or a gain 1000x too large"}
     p = int(np.round(np.log10(factor))) if factor > 0 and np.isfinite(factor) else 0
     return f"about 1e{p}" + (f" ({known[p]}?)" if p in known else "")

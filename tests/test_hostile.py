@@ -115,6 +115,14 @@ def _scenario_path(name):
     return resolve(name, "scenarios")
 
 
+def test_no_shot_written_that_the_reader_refuses(shot, tmp_path):
+    bad = dataclasses.replace(shot, voltage=shot.voltage.copy())
+    bad.voltage[3, 2] = np.inf
+    with pytest.raises(MagfilterError, match="voltage: would have infinite values"):
+        write_shot(bad, tmp_path / "s.h5")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_long_but_legal_name_is_written(tmp_path, cli_run):
     sc = tmp_path / "sc.toml"
     sc.write_text(open(_scenario_path("straight_yaw")).read().replace("sample_rate = ", "sample_rate = 1e4 #"))
