@@ -257,8 +257,6 @@ def worker_init() -> None:
 
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)   # PR_SET_PDEATHSIG = 1
-        if os.getppid() == 1:                           # the parent died before the prctl
-            os._exit(1)
     except (OSError, AttributeError):
         pass
 
