@@ -323,7 +323,7 @@ def _soft(name, target):
 def _external(name):
     def fn(f):
         del f[name]
-        f[name] = h5py.ExternalLink("/etc/passwd", "/x")
+        f[name] = h5py.ExternalLink("elsewhere.h5", "/x")
     return fn
 
 
