@@ -108,7 +108,8 @@ def noise_gain_ratio(shot: Shot, ch) -> np.ndarray:
     with np.errstate(all="ignore"):
         for per in (np.asarray(ch.noise_pretrigger, float),
                     np.asarray(ch.noise_pretrigger, float) / np.abs(shot.coils.gain)):
-            per = np.where(np.isfinite(per) & (per > 0) & ~ch.whole_channel(), per, np.nan)
+            dead = np.zeros(c, bool) if ch.dead is None else np.asarray(ch.dead, bool)
+            per = np.where(np.isfinite(per) & (per > 0) & ~dead, per, np.nan)
             if np.isfinite(per).sum() < 3:
                 return np.full(c, np.nan)
             out.append(per / np.nanmedian(per))
@@ -165,6 +166,19 @@ def drift_warning(shot: Shot, ch, factor: float | None = None) -> str | None:
     return (f"drift: the quiet samples (before the trigger, at the end) vary by {spread * 1e6:.3g} uV rms, "
             f"{ratio:.3g}x their white noise: a slow drift or hum (mains pick-up?) that constant offsets do "
             "not remove; high-pass filter the record (or fix the grounding) before tracking")
+
+
+def gain_suspects(shot: Shot, ch) -> tuple[np.ndarray, str | None]:
+    """(C,) channels to leave out for a gain or range slip (their noise is
+    :data:`GAIN_FACTOR` or more from the array's both as recorded and for
+    the stated gain, :func:`noise_gain_ratio`), and the warning naming them."""
+    r = noise_gain_ratio(shot, ch)
+    off = np.isfinite(r) & ((r > GAIN_FACTOR) | (r < 1 / GAIN_FACTOR))
+    if not off.any():
+        return off, None
+    items = [f"{shot.coils.name[c]} x{r[c]:.3g}" for c in np.flatnonzero(off)]
+    return off, ("channels whose noise, for their stated gain, is far from the array's (a gain or input-range "
+                 "slip: fix the layout's gain for them) left out: " + ", ".join(items))
 
 
 def shot_warnings(shot: Shot, ch) -> list[str]:
@@ -404,6 +418,8 @@ def annotate(shot: Shot, track: Track, cfg: dict | None = None) -> Track:
         if track.method in VOLTAGE_FIT_METHODS:
             found["residuals"] = residual_warning(shot, track, ch)
         found["gain"] = gain_warning(shot, track, ch, masked)
+    if not found.get("gain") and ch is not None:
+        found["gain"] = gain_suspects(shot, ch)[1]     # the channels left out before the fit
         found["nose_sign"] = nose_warning(shot, track)
     if not track.valid.any():
         try:

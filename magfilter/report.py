@@ -78,7 +78,7 @@ def channel_health(shot: Shot, ch) -> list[str]:
             f"    {'coil':<8}{'offset uV':>11}{'noise uV':>10}{'peak mV':>10}{'clipped':>9}{'spikes':>8}"
             f"{'NaN (run)':>12}  flags"]
     for c, name in enumerate(shot.coils.name):
-        flags = [f for f, on in (("DEAD", ch.dead[c]), ("FLIPPED", ch.flipped[c]),
+        flags = [f for f, on in (("DEAD", ch.dead[c]), ("FLIPPED", ch.flipped[c] and not gain_off[c]),
                                  ("OFFSET", abs(ch.offset[c]) > 3 * ch.noise_pretrigger[c] and ch.n_pretrigger),
                                  ("GAIN?", gain_off[c]), ("CLIPPED", ch.saturated[:, c].any()),
                                  ("SPIKES", ch.spikes[:, c].any()), ("GAPS", nan[:, c].any())) if on]

@@ -27,14 +27,16 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": False,
               "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005,
               "max_position_std": 0.01},
-    "health": {"polarity_check": True},
+    "health": {"polarity_check": True, "gain_check": True},
 }
 
 
 def channels_of(shot: Shot, cfg: dict | None = None):
     """The shot's channel analysis and health
-    (:func:`magfilter.preprocess.analyse_channels`) and, if the config's
-    ``[health] polarity_check`` says so (default), the flipped channels
+    (:func:`magfilter.preprocess.analyse_channels`); if ``[health]
+    gain_check`` says so (default), channels with a gain or range slip
+    (:func:`magfilter.plausibility.gain_suspects`) left out like flipped
+    ones; and, if ``[health] polarity_check`` says so (default), the flipped channels
     (:func:`magfilter.estimators.pointwise.polarity_check`: a whole-record
     check, to turn off where strict causality matters more than a miswired
     channel), with a warning naming them."""
@@ -45,10 +47,18 @@ def channels_of(shot: Shot, cfg: dict | None = None):
 
     cfg = cfg or load_config()
     ch = analyse_channels(shot)
+    if cfg["health"].get("gain_check", True):
+        from ..plausibility import gain_suspects
+
+        ch.flipped, why = gain_suspects(shot, ch)     # left out like a flipped channel
+        if why:
+            warnings.warn(f"{shot.source}: {why}", MagfilterWarning, stacklevel=2)
     if cfg["health"]["polarity_check"]:
-        ch.flipped = polarity_check(shot, ch)[0]
-        if ch.flipped.any():
-            names = ", ".join(shot.coils.name[c] for c in np.flatnonzero(ch.flipped))
+        before = np.zeros(len(shot.coils), bool) if ch.flipped is None else ch.flipped.copy()
+        new = polarity_check(shot, ch)[0] & ~before
+        ch.flipped = before | new
+        if new.any():
+            names = ", ".join(shot.coils.name[c] for c in np.flatnonzero(new))
             warnings.warn(f"{shot.source}: channels whose sign disagrees with the array-wide fit (fix the "
                           f"layout's polarity) left out: {names}", MagfilterWarning, stacklevel=2)
     return ch
