@@ -129,15 +129,21 @@ def gain_noise_warning(shot: Shot, ch) -> str | None:
             + ": that channel's gain or input range is probably not what the layout says")
 
 
-def drift_ratio(shot: Shot, ch) -> tuple[float, float]:
-    """How far the quiet parts of the record (the pre-trigger samples and the
-    last tenth) spread beyond white noise: the median over channels of
-    ``std / first-difference noise`` (about 1 for white noise), and the
-    spread in volts; the larger of the two windows."""
+def drift_ratio(shot: Shot, ch, tail: bool = False) -> tuple[float, float]:
+    """How far the quiet parts of the record (the pre-trigger samples and,
+    with ``tail``, the last tenth, where a far projectile may still be seen)
+    spread beyond white noise: the median over channels of ``std /
+    first-difference noise`` (about 1 for white noise), and the spread in
+    volts; the larger of the windows.  A spread below a thousandth of the
+    median channel peak does not count (a noise-free record's rounding)."""
     n = shot.n_samples
     k = max(16, n // 10)
-    windows = [shot.voltage[-k:]] + ([shot.voltage[:ch.n_pretrigger]] if ch is not None and ch.n_pretrigger >= 16
-                                     else [])
+    windows = ([shot.voltage[-k:]] if tail else []) + (
+        [shot.voltage[:ch.n_pretrigger]] if ch is not None and ch.n_pretrigger >= 16 else [])
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        floor = 1e-3 * float(np.nanmedian(np.nanmax(np.abs(shot.voltage - np.nanmedian(shot.voltage, axis=0)),
+                                                    axis=0)))
     skip = ch.whole_channel() if ch is not None else np.zeros(len(shot.coils), bool)
     best = (np.nan, np.nan)
     with np.errstate(all="ignore"), warnings.catch_warnings():
@@ -150,20 +156,21 @@ def drift_ratio(shot: Shot, ch) -> tuple[float, float]:
             spread = np.nanstd(w, axis=0)
             r = spread / white
             ok = np.isfinite(r) & ~skip
-            if ok.sum() >= 3 and not np.median(r[ok]) <= (best[0] if np.isfinite(best[0]) else 0):
+            if (ok.sum() >= 3 and np.median(spread[ok]) > floor
+                    and not np.median(r[ok]) <= (best[0] if np.isfinite(best[0]) else 0)):
                 best = (float(np.median(r[ok])), float(np.median(spread[ok])))
     return best
 
 
-def drift_warning(shot: Shot, ch, factor: float | None = None) -> str | None:
+def drift_warning(shot: Shot, ch, factor: float | None = None, tail: bool = False) -> str | None:
     """The quiet parts of the record against white noise (:func:`drift_ratio`):
     a spread ``factor`` (default :data:`DRIFT_FACTOR`) above it is a slow
     drift or hum (mains pick-up), which the estimators' constant offsets do
     not remove and the integrated field accumulates."""
-    ratio, spread = drift_ratio(shot, ch)
+    ratio, spread = drift_ratio(shot, ch, tail)
     if not ratio > (DRIFT_FACTOR if factor is None else factor):
         return None
-    return (f"drift: the quiet samples (before the trigger, at the end) vary by {spread * 1e6:.3g} uV rms, "
+    return (f"drift: the quiet samples ({'before the trigger, at the end' if tail else 'before the trigger'}) vary by {spread * 1e6:.3g} uV rms, "
             f"{ratio:.3g}x their white noise: a slow drift or hum (mains pick-up?) that constant offsets do "
             "not remove; high-pass filter the record (or fix the grounding) before tracking")
 
@@ -379,7 +386,7 @@ def undetermined_cause(shot: Shot, ch, sc: dict, best_position: np.ndarray | Non
         if d[k] < 0.02:
             return (f"the fitted line passes {d[k] * 1e3:.3g} mm from sensor {shot.coils.name[k]}, whose field "
                     "then swamps the others' (a point dipole model fails there): leave that sensor out")
-    drift = drift_warning(shot, ch, factor=1.5)     # failing already: a weaker sign will do
+    drift = drift_warning(shot, ch, factor=1.5, tail=True)     # failing already: a weaker sign will do
     if drift:
         return drift.replace("drift: ", "", 1)
     return "the projectile never comes close enough to the coils for a determined fit"
