@@ -19,6 +19,10 @@ def describe_shot(shot: Shot) -> str:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         ch = channels_of(shot)
+        from .plausibility import shot_warnings
+
+        for text in shot_warnings(shot, ch):
+            warnings.warn(text)
     v = shot.voltage
     n, c = v.shape
     peak = np.nanmax(np.abs(v - ch.offset), axis=0)
@@ -59,19 +63,24 @@ def _longest_run(bad: np.ndarray) -> np.ndarray:
 def channel_health(shot: Shot, ch) -> list[str]:
     """The per-channel health table: offset and noise from the pre-trigger,
     peak, clipped samples, spikes, missing samples (longest run) and flags:
-    ``DEAD`` (flat), ``FLIPPED`` (sign against the array-wide fit),
+    ``DEAD`` (flat), ``FLIPPED`` (sign against the array-wide fit), ``GAIN?``
+    (noise far from the array's for its stated gain: a gain or range slip),
     ``OFFSET`` (DC offset above three noise deviations; removed)."""
     v = shot.voltage
     peak = np.nanmax(np.abs(v - ch.offset), axis=0)
     nan = ~np.isfinite(v)
     nan_run = _longest_run(nan)
+    from .plausibility import GAIN_FACTOR, noise_gain_ratio
+
+    gain_off = noise_gain_ratio(shot, ch)
+    gain_off = np.isfinite(gain_off) & ((gain_off > GAIN_FACTOR) | (gain_off < 1 / GAIN_FACTOR))
     rows = ["  channel health (offsets are removed; flagged samples and channels are masked)",
             f"    {'coil':<8}{'offset uV':>11}{'noise uV':>10}{'peak mV':>10}{'clipped':>9}{'spikes':>8}"
             f"{'NaN (run)':>12}  flags"]
     for c, name in enumerate(shot.coils.name):
-        flags = [f for f, on in (("DEAD", ch.dead[c]), ("FLIPPED", ch.flipped[c]),
+        flags = [f for f, on in (("DEAD", ch.dead[c]), ("FLIPPED", ch.flipped[c] and not gain_off[c]),
                                  ("OFFSET", abs(ch.offset[c]) > 3 * ch.noise_pretrigger[c] and ch.n_pretrigger),
-                                 ("CLIPPED", ch.saturated[:, c].any()),
+                                 ("GAIN?", gain_off[c]), ("CLIPPED", ch.saturated[:, c].any()),
                                  ("SPIKES", ch.spikes[:, c].any()), ("GAPS", nan[:, c].any())) if on]
         rows.append(f"    {name:<8}{ch.offset[c] * 1e6:>11.3g}{ch.noise_pretrigger[c] * 1e6:>10.3g}"
                     f"{peak[c] * 1e3:>10.4g}{int(ch.saturated[:, c].sum()):>9}{int(ch.spikes[:, c].sum()):>8}"
@@ -168,8 +177,12 @@ def _cell(v, q: str) -> str:
     return f"{v * 1e3:.4f}" if q == "time" else f"{v:.3f}"
 
 
-def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
+def write_report(shot: Shot, tracks: list[Track], out: str | Path, interactive: bool = False) -> Path:
     """Figures (PNG) and ``report.html`` (figures embedded) in folder ``out``.
+
+    With ``interactive``, also ``report_interactive.html``
+    (:func:`magfilter.interactive.write_interactive`), inside the same
+    folder swap.
 
     The page has the shot's summary and channel health, each track's summary,
     the entry/exit table (95 % intervals, truth when known), and the figures:
@@ -180,18 +193,29 @@ def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
     -------
     Path of the HTML page.
     """
+    import matplotlib
+
+    from .io import atomic_folder
+
+    out = Path(out)
+    # built under a temporary name and swapped in whole; names from the files
+    # (coil names, sources) are drawn as they are, never parsed as mathtext
+    with atomic_folder(out) as tmp, matplotlib.rc_context({"text.parse_math": False}):
+        _fill_report(shot, tracks, tmp)
+        if interactive:
+            from .interactive import write_interactive
+
+            write_interactive(shot, tracks, tmp / "report_interactive.html")
+    return out / "report.html"
+
+
+def _fill_report(shot: Shot, tracks: list[Track], out: Path) -> None:
     import base64
     import html
 
     from .io import atomic_text
     from .plots import plot_angles, plot_deceleration, plot_positions, plot_residuals, plot_tracks
 
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise MagfilterError(str(out), "--out", "exists and is not a folder")
-    if not out.parent.is_dir():
-        raise MagfilterError(str(out), "--out", f"parent folder {str(out.parent)!r} does not exist")
-    out.mkdir(exist_ok=True)
     figures = [("Position", plot_positions(shot, tracks, out / "positions.png")),
                ("Attitude", plot_angles(shot, tracks, out / "angles.png"))]
     if shot.truth is not None:
@@ -244,7 +268,4 @@ def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
             "table{border-collapse:collapse}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}"
             "img{max-width:100%}pre{background:#f6f6f6;padding:6px;overflow-x:auto;font-size:12px}"
             "</style></head><body>" + "\n".join(parts) + "</body></html>\n")
-    dest = out / "report.html"
-    with atomic_text(dest) as fh:
-        fh.write(page)
-    return dest
+    (out / "report.html").write_text(page, encoding="utf-8")

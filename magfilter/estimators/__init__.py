@@ -43,8 +43,12 @@ def run_method(shot: Shot, method: str, config: str | Path | dict | None = None,
     mod = importlib.import_module(f".{METHODS[method]}", __name__)
     log.debug("%s: %s on %d samples x %d coils", shot.source, method, shot.n_samples, len(shot.coils))
     t0 = time.perf_counter()
-    track = mod.track(shot, cfg, progress, method=method) if METHODS[method] != method else \
-        mod.track(shot, cfg, progress)
+    if METHODS[method] != method:
+        track = mod.track(shot, cfg, progress, method=method)
+    else:
+        track = mod.track(shot, cfg, progress)
     log.debug("%s: %s took %.2f s, %d of %d samples valid", shot.source, method, time.perf_counter() - t0,
               int(track.valid.sum()), track.valid.size)
-    return track
+    from ..plausibility import annotate
+
+    return annotate(shot, track, cfg)

@@ -14,7 +14,7 @@ from scipy.optimize import least_squares, minimize
 from tqdm import tqdm
 
 from ..angles import finish_track
-from ..config import check_keys, read_toml
+from ..config import check_keys, check_ranges, read_toml
 from ..data import MagfilterError, Shot, Track
 
 DEFAULTS: dict[str, dict[str, Any]] = {
@@ -28,14 +28,16 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": False,
               "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005, "fixedlag_solver": "filter",
               "max_position_std": 0.01},
-    "health": {"polarity_check": True},
+    "health": {"polarity_check": True, "gain_check": True},
 }
 
 
 def channels_of(shot: Shot, cfg: dict | None = None):
     """The shot's channel analysis and health
-    (:func:`magfilter.preprocess.analyse_channels`) and, if the config's
-    ``[health] polarity_check`` says so (default), the flipped channels
+    (:func:`magfilter.preprocess.analyse_channels`); if ``[health]
+    gain_check`` says so (default), channels with a gain or range slip
+    (:func:`magfilter.plausibility.gain_suspects`) left out like flipped
+    ones; and, if ``[health] polarity_check`` says so (default), the flipped channels
     (:func:`magfilter.estimators.pointwise.polarity_check`: a whole-record
     check, to turn off where strict causality matters more than a miswired
     channel), with a warning naming them."""
@@ -46,10 +48,18 @@ def channels_of(shot: Shot, cfg: dict | None = None):
 
     cfg = cfg or load_config()
     ch = analyse_channels(shot)
+    if cfg["health"].get("gain_check", True):
+        from ..plausibility import gain_suspects
+
+        ch.flipped, why = gain_suspects(shot, ch)     # left out like a flipped channel
+        if why:
+            warnings.warn(f"{shot.source}: {why}", MagfilterWarning, stacklevel=2)
     if cfg["health"]["polarity_check"]:
-        ch.flipped = polarity_check(shot, ch)[0]
-        if ch.flipped.any():
-            names = ", ".join(shot.coils.name[c] for c in np.flatnonzero(ch.flipped))
+        before = np.zeros(len(shot.coils), bool) if ch.flipped is None else ch.flipped.copy()
+        new = polarity_check(shot, ch)[0] & ~before
+        ch.flipped = before | new
+        if new.any():
+            names = ", ".join(shot.coils.name[c] for c in np.flatnonzero(new))
             warnings.warn(f"{shot.source}: channels whose sign disagrees with the array-wide fit (fix the "
                           f"layout's polarity) left out: {names}", MagfilterWarning, stacklevel=2)
     return ch
@@ -71,12 +81,7 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
             allowed = {k: (float if type(v) in (int, float) else type(v)) for k, v in DEFAULTS[table].items()}
             check_keys(vals, allowed, src, table)
             cfg[table].update(vals)
-    for key in ("q_accel", "q_dipole"):
-        if not cfg["model"][key] > 0 and cfg["model"][key] != 0:
-            raise MagfilterError(src, f"model.{key}", "must not be negative")
-    if cfg["model"]["source"] not in ("auto", "dipole", "multipole", "cylinder"):
-        raise MagfilterError(src, "model.source", f"is {cfg['model']['source']!r}, expected auto, dipole, "
-                                                  "multipole or cylinder")
+    check_ranges(cfg, src if path else "config")
     return cfg
 
 
@@ -237,14 +242,14 @@ def run_chunks(fn: Callable[[np.ndarray], Any], index: np.ndarray, size: int, wo
         else:
             # workers ignore Ctrl-C (the terminal sends it to them too); the parent
             # stops them without waiting for the queued chunks
-            pool = ProcessPoolExecutor(max_workers=workers, initializer=_ignore_sigint)
+            pool = ProcessPoolExecutor(max_workers=workers, initializer=worker_init)
             try:
                 futs = [(c, pool.submit(fn, c)) for c in chunks]
                 for c, fu in futs:
                     out.append((c, fu.result()))
                     bar.update(c.size)
             except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)
+                stop_pool(pool)
                 raise
             pool.shutdown()
     finally:
@@ -252,8 +257,36 @@ def run_chunks(fn: Callable[[np.ndarray], Any], index: np.ndarray, size: int, wo
     return out
 
 
-def _ignore_sigint() -> None:
+def worker_init() -> None:
+    """Pool worker set-up: ignore Ctrl-C (the parent handles it), take the
+    default SIGTERM, and die with the parent (Linux ``PR_SET_PDEATHSIG``),
+    so no worker outlives a killed run holding its pipes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)   # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+
+
+def stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool now: cancel its queue and kill its workers (they may be
+    mid-chunk; nothing of theirs is wanted once the parent gives up)."""
+    procs = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        try:
+            p.kill()
+        except (OSError, ValueError, AttributeError):
+            pass
+    for p in procs:
+        try:
+            p.join(5)
+        except (OSError, ValueError, AssertionError, AttributeError):
+            pass
 
 
 def block_covariance(blocks: Sequence[tuple[slice, np.ndarray]], n: int) -> np.ndarray:
