@@ -22,7 +22,16 @@ def _simulate(args: argparse.Namespace) -> None:
     from .layouts import load_layout
     from .scenario import load_scenario, simulate
 
+    import dataclasses
+
+    from .scenario import check_record_options
+
     sc = load_scenario(args.scenario)
+    opts = {k: getattr(args, k) for k in ("start_distance", "pretrigger", "offsets", "gain_error", "spikes",
+                                           "spike_height", "nan_gap") if getattr(args, k) is not None}
+    if args.dead is not None:
+        opts["dead"] = [s.strip() for s in args.dead.split(",") if s.strip()]
+    sc = dataclasses.replace(sc, **check_record_options(opts, "simulate"))
     coils = load_layout(args.layout) if args.layout else None
     shot = simulate(sc, coils, args.noise, args.seed)
     if args.layout:
@@ -134,6 +143,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--layout", help="layout name (six, eight, ten, twelve) or TOML file")
     s.add_argument("--noise", type=float, help="noise level, fraction of the largest peak-to-peak")
     s.add_argument("--seed", type=int, help="random seed of the noise")
+    s.add_argument("--start-distance", type=float, help="record starts this far (m) before the first coil plane")
+    s.add_argument("--pretrigger", type=int, help="samples recorded before that point (default 0)")
+    s.add_argument("--offsets", type=float, help="per-coil DC offsets, std as a fraction of the max peak-to-peak")
+    s.add_argument("--gain-error", type=float, help="per-coil relative gain error, std")
+    s.add_argument("--dead", help="comma-separated coil names that read a constant")
+    s.add_argument("--spikes", type=int, help="number of one-sample spikes")
+    s.add_argument("--spike-height", type=float, help="spike height, fraction of the max peak-to-peak")
+    s.add_argument("--nan-gap", type=int, help="samples of one NaN run on one coil inside the array")
     s.set_defaults(func=_simulate)
     t = sub.add_parser("track", help="estimate the projectile's track from a shot")
     t.add_argument("shot")

@@ -31,6 +31,16 @@ A scenario file::
     [[moment.roll]]             # plane of the tilt, deg from +y toward +z
     kind = "constant"
     value = 90
+    [record]                    # optional: where the record starts
+    start_distance = 0.7        # m before the first coil plane at the record's first sample
+    pretrigger = 0              # samples recorded before that point (along the same motion)
+    [faults]                    # optional: a record that is not ideal
+    offsets = 0.002             # per-coil DC offsets, std as a fraction of the max peak-to-peak
+    gain_error = 0.0            # per-coil relative gain error, std
+    dead = ["s2y"]              # coils that read a constant (their offset)
+    spikes = 20                 # one-sample spikes on random coils and samples
+    spike_height = 0.05         # their height, fraction of the max peak-to-peak (random sign)
+    nan_gap = 20                # one run of this many missing samples on one coil, inside the array
 
 The nose axis is ``u = (cos tilt, sin tilt cos roll, sin tilt sin roll)`` and
 ``m = nose_sign * magnitude * u``.  Every term has an analytic time
@@ -40,6 +50,13 @@ Terms: ``constant`` (value), ``linear`` (rate deg/s, t0), ``sine`` (amplitude,
 frequency, phase, growth 1/s: amplitude e^(growth t)), ``logistic`` (start,
 end, t0, width: a smooth step), ``depth`` (value reached at the exit plane,
 growing as the square of the penetration depth, held after exit).
+
+``[record] start_distance`` moves the record's start, not the motion: the
+record begins (after ``pretrigger`` earlier samples) when the projectile is
+that far before the first coil plane, the truth is the same function of the
+scenario's time, and the record's time axis starts at 0.  ``[faults]`` are
+drawn from the shot's seed (a generator of their own, so a fault never
+changes the noise) and recorded in the shot's attrs (``fault_*``).
 """
 
 from __future__ import annotations
@@ -82,6 +99,48 @@ class Scenario:
     entry_x: float | None = None
     exit_x: float | None = None
     drag: float = 0.0
+    start_distance: float | None = None
+    pretrigger: int = 0
+    offsets: float = 0.0
+    gain_error: float = 0.0
+    dead: tuple = ()
+    spikes: int = 0
+    spike_height: float = 0.05
+    nan_gap: int = 0
+
+
+_RECORD_KEYS = {"start_distance": float, "pretrigger": int}
+_FAULT_KEYS = {"offsets": float, "gain_error": float, "dead": list, "spikes": int, "spike_height": float,
+               "nan_gap": int}
+
+
+def _record_options(d: dict, src: str) -> dict:
+    """The ``[record]`` and ``[faults]`` tables, checked."""
+    out: dict = {}
+    rec, flt = d.get("record", {}), d.get("faults", {})
+    check_keys(rec, _RECORD_KEYS, src, "record")
+    check_keys(flt, _FAULT_KEYS, src, "faults")
+    out.update(rec)
+    out.update(flt)
+    return check_record_options(out, src)
+
+
+def check_record_options(opts: dict, src: str) -> dict:
+    """Validate record/fault options (from a scenario's tables or the
+    command line); returns them with ``dead`` as a tuple."""
+    for key in ("pretrigger", "spikes", "nan_gap"):
+        if key in opts and opts[key] < 0:
+            raise MagfilterError(src, key, f"must not be negative, got {opts[key]}")
+    for key in ("offsets", "gain_error", "spike_height"):
+        if key in opts and not opts[key] >= 0:
+            raise MagfilterError(src, key, f"must not be negative, got {opts[key]}")
+    if "start_distance" in opts and not np.isfinite(opts["start_distance"]):
+        raise MagfilterError(src, "start_distance", "must be a finite distance in metres")
+    if "dead" in opts:
+        if not all(isinstance(n, str) for n in opts["dead"]):
+            raise MagfilterError(src, "dead", "must be a list of coil names")
+        opts["dead"] = tuple(opts["dead"])
+    return opts
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -91,7 +150,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     d = read_toml(path)
     check_keys(d, {"name": str, "description": str, "layout": str, "sample_rate": float,
                    "duration": float, "noise": float, "seed": int, "nose_sign": int,
-                   "target": dict, "trajectory": dict, "moment": dict}, src, "",
+                   "target": dict, "trajectory": dict, "moment": dict, "record": dict, "faults": dict}, src, "",
                required=("sample_rate", "duration", "trajectory", "moment"))
     for key in ("sample_rate", "duration"):
         if not d[key] > 0:
@@ -158,7 +217,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     return Scenario(d.get("name", path.stem), src, layout, float(d["sample_rate"]), float(d["duration"]),
                     float(d.get("noise", 0.0)), int(d.get("seed", 0)), float(d.get("nose_sign", 1)),
                     np.array(vector(tr["start"], src, "trajectory.start")), v0, tuple(wig),
-                    float(mo["magnitude"]), terms("tilt"), terms("roll"), entry, exit_, drag)
+                    float(mo["magnitude"]), terms("tilt"), terms("roll"), entry, exit_, drag,
+                    **_record_options(d, src))
 
 
 def _along_track(sc: Scenario, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -270,19 +330,106 @@ def simulate(sc: Scenario, coils: CoilArray | None = None, noise: float | None =
     if noise < 0:
         raise MagfilterError("--noise", "", "must not be negative")
     seed = sc.seed if seed is None else int(seed)
-    n = int(round(sc.sample_rate * sc.duration))
+    t_true = record_times(sc, coils)
+    n = t_true.size
     t = np.arange(n) / sc.sample_rate
-    truth = truth_state(sc, t)
+    truth = truth_state(sc, t_true)
     dmin = np.min(np.linalg.norm(truth[:, None, :3] - coils.position[None], axis=2))
     if dmin < 1e-3:
         raise MagfilterError(sc.source, "trajectory", f"passes within {dmin * 1e3:.2f} mm of a coil")
     clean = coil_voltages(truth, coils.position, coils.axis, coils.sensitivity)
-    std = noise * float(np.max(np.ptp(clean, axis=0)))
+    ref = float(np.max(np.ptp(clean, axis=0)))
+    std = noise * ref
     rng = np.random.default_rng(seed)
     volt = clean + std * rng.standard_normal(clean.shape) if std > 0 else clean
     attrs = {"scenario": sc.name, "layout": Path(sc.layout).stem, "noise": noise, "seed": seed}
+    if sc.start_distance is not None or sc.pretrigger:
+        attrs["record_start_distance"] = float(coils.position[:, 0].min() - truth[sc.pretrigger, 0])
+        attrs["record_pretrigger"] = int(sc.pretrigger)
+    volt = _apply_faults(sc, coils, truth, clean, volt, ref, seed, attrs)
     return Shot(t, volt, coils, sc.nose_sign, sc.entry_x, sc.exit_x,
                 np.full(len(coils), std) if std > 0 else None, truth, source=sc.name, attrs=attrs)
+
+
+def record_times(sc: Scenario, coils: CoilArray) -> np.ndarray:
+    """The scenario times of the record's samples.
+
+    Without ``start_distance`` the record runs from ``-pretrigger`` samples to
+    ``duration``; with it, it starts ``pretrigger`` samples before the time the
+    projectile is ``start_distance`` before the first coil plane (the smallest
+    coil x), and ends at ``duration`` as before.
+    """
+    from scipy.optimize import brentq
+
+    fs = sc.sample_rate
+    t_s = 0.0
+    if sc.start_distance is not None:
+        target = float(coils.position[:, 0].min()) - sc.start_distance
+
+        def gap(tt: float) -> float:
+            return float(truth_state(sc, np.array([tt]))[0, 0]) - target
+
+        guess = (target - sc.start[0]) / sc.velocity[0] if sc.velocity[0] > 0 else np.nan
+        if not np.isfinite(guess):
+            raise MagfilterError(sc.source, "record.start_distance", "needs a velocity toward +x")
+        lo, hi = guess - 1e-3, guess + 1e-3
+        for _ in range(60):
+            if gap(lo) < 0 < gap(hi):
+                break
+            lo, hi = lo - (hi - lo), hi + (hi - lo)
+        else:
+            raise MagfilterError(sc.source, "record.start_distance", "the projectile never gets there")
+        t_s = brentq(gap, lo, hi, xtol=1e-12)
+    first = t_s - sc.pretrigger / fs
+    n = int(round((sc.duration - first) * fs))
+    if n < 10 or n > 5e7:
+        raise MagfilterError(sc.source, "record", f"the record has {n} samples (10 to 5e7 allowed): "
+                                                  "start_distance or pretrigger leave too little of it")
+    return first + np.arange(n) / fs
+
+
+def _apply_faults(sc: Scenario, coils: CoilArray, truth: np.ndarray, clean: np.ndarray, volt: np.ndarray,
+                  ref: float, seed: int, attrs: dict) -> np.ndarray:
+    """Gains, offsets, dead coils, spikes and a NaN gap (``[faults]``), drawn
+    from a generator of their own; what was drawn goes into ``attrs``."""
+    c = len(coils)
+    names = list(coils.name)
+    if not (sc.offsets or sc.gain_error or sc.dead or sc.spikes or sc.nan_gap):
+        return volt
+    rng = np.random.default_rng([seed, 0xFA17])
+    gains = 1.0 + sc.gain_error * rng.standard_normal(c)
+    offsets = sc.offsets * ref * rng.standard_normal(c)
+    volt = volt + (gains - 1.0) * clean + offsets
+    dead = []
+    for nm in sc.dead:
+        if nm not in names:
+            raise MagfilterError(sc.source, "faults.dead", f"no coil named {nm!r} (coils: {', '.join(names)})")
+        dead.append(names.index(nm))
+    volt[:, dead] = offsets[dead]
+    live = np.setdiff1d(np.arange(c), dead)
+    lo, hi = coils.position[:, 0].min(), coils.position[:, 0].max()
+    near = np.flatnonzero((truth[:, 0] > lo - 0.5 * (hi - lo)) & (truth[:, 0] < hi + 0.5 * (hi - lo)))
+    if near.size == 0:
+        near = np.arange(volt.shape[0])
+    spikes = np.zeros((0, 2), int)
+    if sc.spikes and live.size:
+        ks = rng.choice(near, size=sc.spikes, replace=near.size < sc.spikes)
+        cs = rng.choice(live, size=sc.spikes)
+        volt[ks, cs] += sc.spike_height * ref * rng.choice([-1.0, 1.0], size=sc.spikes)
+        spikes = np.stack([ks, cs], axis=1)
+    if sc.nan_gap and live.size:
+        inside = np.flatnonzero((truth[:, 0] >= lo) & (truth[:, 0] <= hi))
+        inside = inside if inside.size else near
+        k = int(rng.choice(inside))
+        cg = int(rng.choice(live))
+        k = min(k, volt.shape[0] - sc.nan_gap)
+        volt[k:k + sc.nan_gap, cg] = np.nan
+        attrs["fault_nan_gap"] = f"{names[cg]}:{k}-{k + sc.nan_gap - 1}"
+    attrs["fault_offsets_V"] = offsets
+    attrs["fault_gains"] = gains
+    attrs["fault_dead"] = ",".join(names[i] for i in dead)
+    attrs["fault_spikes"] = int(spikes.shape[0])
+    return volt
 
 
 def simulate_process_model(coils: CoilArray, times: np.ndarray, x0: np.ndarray, p0: np.ndarray,
