@@ -13,8 +13,15 @@ from .data import Shot
 MIN_PRETRIGGER = 16
 """Fewest pre-trigger samples from which offsets and noise are estimated."""
 
-NOISE_FLOOR = 1e-9
-"""Noise level assumed for noise-free records, relative to the largest voltage."""
+NOISE_FLOOR = 1e-4
+"""Least noise level assumed, relative to the largest channel peak-to-peak
+(so that noise-free records track: their estimated noise is this floor, or
+the record's quantisation step over sqrt 12 where that is larger)."""
+
+QUIET_LEVEL = 5.0
+"""A pre-trigger window is quiet when no channel's trend across it (the
+difference of the means of its two halves) nor its spread about its mean
+exceeds this many standard deviations of what noise alone gives."""
 
 
 class MagfilterWarning(UserWarning):
@@ -51,6 +58,15 @@ class Channels:
         Channels whose sign disagrees with the array-wide fit
         (:func:`magfilter.estimators.pointwise.polarity_check`; all False
         when not checked).
+    noise_source : str
+        ``given`` (the shot's ``noise_std``), ``pretrigger``, ``data`` (the
+        whole record's fourth differences, see :func:`data_noise`); with
+        ``+floor`` where the floor (:data:`NOISE_FLOOR`) applied.
+    offset_source : str
+        ``pretrigger`` (a quiet pre-trigger measured them) or why not:
+        ``none: too few pre-trigger samples`` or ``none: the pre-trigger
+        holds signal``.  Estimators that can estimate offsets from the data
+        do so when they were not measured.
     """
 
     n_pretrigger: int
@@ -62,6 +78,19 @@ class Channels:
     saturated: np.ndarray = None  # type: ignore[assignment]
     spikes: np.ndarray = None  # type: ignore[assignment]
     flipped: np.ndarray = None  # type: ignore[assignment]
+    noise_source: str = "pretrigger"
+    offset_source: str = "pretrigger"
+    offset_samples: int = 0
+
+    @property
+    def offsets_measured(self) -> bool:
+        """True when a quiet pre-trigger measured the DC offsets."""
+        return self.n_pretrigger > 0
+
+    def auto_attrs(self) -> dict:
+        """The track attrs stating what the channel analysis decided."""
+        return {"auto_noise_source": self.noise_source, "auto_noise_median_V": float(np.median(self.noise)),
+                "auto_offsets_source": self.offset_source, "auto_pretrigger_samples": int(self.n_pretrigger)}
 
     def usable(self, voltage: np.ndarray) -> np.ndarray:
         """(N, C) bool: samples present, not clipped, not spikes, on channels
@@ -195,32 +224,83 @@ def analyse_channels(shot: Shot, threshold: float = 8.0) -> Channels:
     return ch
 
 
-def _analyse(shot: Shot, threshold: float) -> Channels:
-    """Find the pre-trigger window and estimate offsets and noise from it.
+def data_noise(v: np.ndarray) -> np.ndarray:
+    """White-noise standard deviation of each channel from the whole record:
+    the robust scale (MAD) of its fourth differences over ``sqrt 70`` (the
+    fourth difference of white noise has variance ``70 sigma^2``; that of a
+    signal sampled well above its bandwidth is far smaller, and the MAD
+    ignores the minority of samples where it is not)."""
+    return _robust_std(np.diff(v, 4, axis=0)) / np.sqrt(70.0)
 
-    The noise comes from first differences (``std(diff) / sqrt 2``, robust),
-    which the slow rise of the signal hardly touches.  The trigger is the
-    first sample where any channel departs from its offset by ``threshold``
-    noise deviations for two samples running.  The pre-trigger window is the
-    first third of the samples before the trigger (the signal rises as
-    ``r^-4``: there it is ~1/80 of the trigger level), and each offset is the
-    mean of its samples within four noise deviations of their median.  With
-    fewer than :data:`MIN_PRETRIGGER` samples a warning is given and the
-    offsets are zero.  A noise-free (simulated) record is recognised by its
-    vanishing second differences: no offsets, noise at :data:`NOISE_FLOOR`.
+
+def quantisation_step(v: np.ndarray) -> np.ndarray:
+    """(C,) the digitiser step of each channel where its samples sit on a
+    grid (every difference a whole multiple of the smallest one), else 0."""
+    out = np.zeros(v.shape[1])
+    for c in range(v.shape[1]):
+        d = np.abs(np.diff(v[:, c]))
+        d = d[np.isfinite(d) & (d > 0)]
+        if d.size < 16:
+            continue
+        q = float(d.min())
+        r = d / q
+        if np.mean(np.abs(r - np.round(r)) < 1e-3) > 0.99 and np.median(r) < 1e4:
+            out[c] = q
+    return out
+
+
+def quiet(x: np.ndarray, noise: np.ndarray, level: float = QUIET_LEVEL) -> bool:
+    """Whether a window of samples holds nothing but noise (and offsets):
+    on every channel, the difference of the means of its two halves and the
+    excess of its spread over the noise stay below ``level`` standard
+    deviations of what white noise gives (a far-field signal rising through
+    the window fails the first; any other signal the second)."""
+    n = x.shape[0]
+    if n < 4:
+        return False
+    h = n // 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        trend = (np.nanmean(x[n - h:], axis=0) - np.nanmean(x[:h], axis=0)) / (noise * np.sqrt(2.0 / h))
+        chi = np.nansum(((x - np.nanmean(x, axis=0)) / noise) ** 2, axis=0)
+    spread = (chi - (n - 1)) / np.sqrt(2.0 * (n - 1))
+    return bool(np.all(np.nan_to_num(np.abs(trend)) < level) and np.all(np.nan_to_num(spread) < level))
+
+
+def _analyse(shot: Shot, threshold: float) -> Channels:
+    """Find the pre-trigger window, judge it, and estimate offsets and noise.
+
+    Noise: the shot's ``noise_std`` when it has one; else from a quiet
+    pre-trigger (first differences, ``std(diff) / sqrt 2``, robust); else
+    from the whole record (:func:`data_noise`).  Every level is floored at
+    :data:`NOISE_FLOOR` of the largest peak-to-peak or the quantisation
+    step over sqrt 12, so noise-free records get a finite, small noise.
+
+    The trigger is the first sample where any channel departs from its
+    offset by ``threshold`` noise deviations for two samples running.  The
+    pre-trigger window is the first third of the samples before the trigger
+    (the signal rises as ``r^-4``: there it is ~1/80 of the trigger level);
+    it is judged by :func:`quiet` and halved while it holds signal (a far
+    field already present, e.g. at a high sampling rate), and each offset is
+    the mean of its samples within four noise deviations of their median.
+    With fewer than :data:`MIN_PRETRIGGER` quiet samples a warning is given
+    and the offsets are zero: not measured (``offset_source`` says why).
     """
     v = shot.voltage
     n, c = v.shape
-    vmax = float(np.nanmax(np.abs(v))) if np.isfinite(v).any() else 1.0
-    floor = NOISE_FLOOR * vmax or 1e-30
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ptp = np.nan_to_num(np.nanmax(v, axis=0) - np.nanmin(v, axis=0))
+    floor = np.maximum(NOISE_FLOOR * float(ptp.max()), quantisation_step(v) / np.sqrt(12.0))
+    floor = np.where(floor > 0, floor, 1e-30)
+    given = None if shot.noise_std is None else np.asarray(shot.noise_std, float)
+    nd = np.nan_to_num(data_noise(v), nan=0.0)
+    whole = np.maximum(nd, floor)
+    floored = nd < floor
     head = v[: max(MIN_PRETRIGGER, n // 20)]
-    given = None if shot.noise_std is None else np.maximum(np.asarray(shot.noise_std, float), floor)
-    curv = np.nan_to_num(_robust_std(np.diff(head, 2, axis=0)))
-    if given is None and np.all(curv <= 1e-6 * vmax):
-        quiet = np.full(c, floor)
-        return Channels(head.shape[0], np.zeros(c), quiet, quiet, 0)
     noise_head = _diff_noise(head, floor)
-    scale = noise_head if given is None else given
+    scale = np.maximum(given, floor) if given is not None else np.minimum(noise_head, whole)
+    scale = np.maximum(scale, floor)
     offset0 = np.nan_to_num(np.nanmedian(head, axis=0))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -229,10 +309,29 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
     both = hot[:-1] & hot[1:]
     trigger = int(np.argmax(both)) if both.any() else n
     n_pre = int(trigger // 3)
+
+    def source(base: str, fl: np.ndarray) -> str:
+        return base + ("+floor" if np.any(fl) else "")
+
+    def without(why: str) -> Channels:
+        warnings.warn(f"{shot.source}: {why}: DC offsets are not measured (taken as zero, or estimated from "
+                      "the data by the estimators that can)", MagfilterWarning, stacklevel=3)
+        if given is not None:
+            return Channels(0, np.zeros(c), np.maximum(given, floor), whole, trigger, noise_source=source(
+                "given", given < floor), offset_source=f"none: {why}")
+        return Channels(0, np.zeros(c), whole, whole, trigger, noise_source=source("data", floored),
+                        offset_source=f"none: {why}")
+
     if n_pre < MIN_PRETRIGGER:
-        warnings.warn(f"{shot.source}: only {n_pre} pre-trigger samples (need {MIN_PRETRIGGER}): "
-                      "DC offsets are taken as zero", MagfilterWarning, stacklevel=2)
-        return Channels(0, np.zeros(c), scale, noise_head, trigger)
+        return without(f"only {n_pre} pre-trigger samples (need {MIN_PRETRIGGER})")
+    # judged against the noise actually there (not the floor): on a noise-free
+    # record any far field present makes the pre-trigger not quiet
+    tiny = 1e-12 * float(ptp.max()) or 1e-30
+    while n_pre >= MIN_PRETRIGGER and not quiet(v[:n_pre], _diff_noise(v[:n_pre], tiny)
+                                                if given is None else np.maximum(given, tiny)):
+        n_pre //= 2
+    if n_pre < MIN_PRETRIGGER:
+        return without("the pre-trigger holds signal (the projectile's far field)")
     pre = v[:n_pre]
     noise_pre = _diff_noise(pre, floor)
     med = np.nanmedian(pre, axis=0)
@@ -240,7 +339,11 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
     with np.errstate(invalid="ignore", divide="ignore"):
         offset = np.nansum(np.where(clip, pre, 0.0), axis=0) / clip.sum(axis=0)
     offset = np.where(np.isfinite(offset), offset, 0.0)
-    return Channels(n_pre, offset, noise_pre if given is None else given, noise_pre, trigger)
+    if given is not None:
+        return Channels(n_pre, offset, np.maximum(given, floor), noise_pre, trigger,
+                        noise_source=source("given", given < floor))
+    return Channels(n_pre, offset, noise_pre, noise_pre, trigger,
+                    noise_source=source("pretrigger", noise_pre <= floor * 1.0000001))
 
 
 def bridge_nans(v: np.ndarray, t: np.ndarray, source: str = "shot") -> np.ndarray:
@@ -289,6 +392,6 @@ def integrate_flux(shot: Shot, ch: Channels, b0: np.ndarray | None = None) -> tu
         flux = flux + np.asarray(b0, float)[None]
     steps = np.maximum(np.concatenate([[0.0], np.cumsum(dt ** 2)]), np.median(dt) ** 2)
     # the offset estimate's own error integrates to a ramp
-    elapsed2 = (shot.time - shot.time[0]) ** 2 / max(ch.n_pretrigger, 1)
+    elapsed2 = (shot.time - shot.time[0]) ** 2 / max(ch.n_pretrigger, ch.offset_samples, 1)
     var = (steps + elapsed2)[:, None] * (ch.noise / shot.coils.sensitivity)[None] ** 2
     return flux, var

@@ -24,10 +24,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
              "chunk": 64, "derivative_half_width": 3, "init_window": 8},
     "ukf": {"alpha": 1.0, "beta": 2.0, "kappa": 0.0, "gate": 6.0,
             "divergence_window": 50, "backend": "fast"},
-    "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": False,
+    "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": "auto",
               "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005,
               "max_position_std": 0.01},
-    "health": {"polarity_check": True},
+    "health": {"polarity_check": True, "offsets": "auto"},
 }
 
 
@@ -54,6 +54,67 @@ def channels_of(shot: Shot, cfg: dict | None = None):
     return ch
 
 
+def first_pass_offsets(shot: Shot, ch, cfg: dict, passes: int = 2):
+    """DC offsets from the data where no quiet pre-trigger measured them.
+
+    Each pass seeds and runs the UKF and its RTS smoother with the current
+    offsets, predicts every coil's voltage from the smoothed states, and adds
+    to each channel's offset the clipped mean (within four noise deviations
+    of the median) of its residuals over the processed samples: away from
+    the array the prediction is near zero and the residual is the offset;
+    near it, the median ignores the fit's own misfit.  Two passes (the seed
+    and the filter of the first are pulled by the offsets they do not know).
+    A whole-record step, as the polarity check is: ``[health] offsets =
+    "pretrigger"`` turns it off where strict causality matters.
+
+    Returns
+    -------
+    ch : Channels
+        A copy with the offsets, ``offset_samples`` and ``offset_source`` set
+        (unchanged when the shot gives no seed).
+    info : dict
+        ``auto_offsets``: what was done.
+    """
+    import dataclasses
+    import warnings
+
+    from ..physics import coil_voltages
+    from . import ukf
+    from .pointwise import initial_state
+
+    if ch.offsets_measured or cfg["health"].get("offsets", "auto") != "auto":
+        return ch, {"auto_offsets": "pretrigger" if ch.offsets_measured else "none"}
+    u = cfg["ukf"]
+    qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
+    coils = shot.coils
+    done = 0
+    for _ in range(passes):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                k0, x0, p0, _ = initial_state(shot, cfg, ch)
+                run = ukf.run_filter(shot, qa, qd, (k0, x0, p0), ch, u["alpha"], u["beta"], u["kappa"],
+                                     u["gate"], u.get("backend", "fast"))
+                xs, _ = ukf.rts_smooth(run, shot.time, qa, qd)
+        except (MagfilterError, np.linalg.LinAlgError, ValueError):
+            break
+        ok = np.all(np.isfinite(xs[k0:]), axis=1)
+        h = np.zeros((shot.n_samples - k0, len(coils)))
+        h[ok] = coil_voltages(xs[k0:][ok], coils.position, coils.axis, coils.sensitivity)
+        use = ch.usable(shot.voltage)[k0:] & ok[:, None]
+        r = np.where(use, shot.voltage[k0:] - ch.offset - h, np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(r, axis=0)
+            keep = np.abs(r - med) <= 4.0 * ch.noise
+            cnt = keep.sum(axis=0)
+            d = np.where(cnt > 0, np.nansum(np.where(keep, r, 0.0), axis=0) / np.maximum(cnt, 1), 0.0)
+        ch = dataclasses.replace(ch, offset=ch.offset + np.nan_to_num(d), offset_samples=int(np.median(cnt)),
+                                 offset_source="first pass (UKF+RTS residuals)")
+        done += 1
+    return ch, {"auto_offsets": f"first pass, {done} UKF+RTS passes" if done else "none (no seed)"}
+
+
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:
     """Defaults, updated from a TOML config file and then from ``overrides``.
 
@@ -68,8 +129,13 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     for layer in (doc, overrides or {}):
         for table, vals in layer.items():
             allowed = {k: (float if type(v) in (int, float) else type(v)) for k, v in DEFAULTS[table].items()}
+            if table == "graph":
+                allowed["calibrate"] = (bool, str)
             check_keys(vals, allowed, src, table)
             cfg[table].update(vals)
+    if cfg["graph"]["calibrate"] not in (True, False, "auto", "offsets", "test"):
+        raise MagfilterError(src, "graph.calibrate", "must be true, false, \"auto\", \"offsets\" or \"test\", "
+                                                     f"got {cfg['graph']['calibrate']!r}")
     for key in ("q_accel", "q_dipole"):
         if not cfg["model"][key] > 0 and cfg["model"][key] != 0:
             raise MagfilterError(src, f"model.{key}", "must not be negative")
@@ -106,6 +172,7 @@ def make_track(shot: Shot, method: str, state: np.ndarray, cov: np.ndarray, vali
     info = dict(info or {})
     if ch is not None:
         info.update(channel_report(shot, ch))
+        info.update({k: v for k, v in ch.auto_attrs().items() if k not in info})
     tr = Track(shot.time.copy(), state, cov, valid, method, shot.source, info=info)
     planes = {"entry": shot.entry_x, "exit": shot.exit_x}
     return finish_track(tr, shot.nose_sign, planes)

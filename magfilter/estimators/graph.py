@@ -21,9 +21,21 @@ does this file):
   :mod:`magfilter.physics`; ``w`` are per-channel Huber weights (iteratively
   reweighted least squares: the weights are refreshed from the residuals at
   every iteration, so one spiky channel is down-weighted, not the sample);
-- optionally (``calibrate``) two shot-wide variables, every coil's DC offset
-  (in noise units, prior 0 +- ``offset_prior``) and gain (prior 1 +-
-  ``gain_prior``), which enter every voltage factor as ``g h(x) + o``.
+- shot-wide calibration variables, every coil's DC offset (in noise units,
+  prior 0 +- ``offset_prior``) and gain (prior 1 +- ``gain_prior``), which
+  enter every voltage factor as ``g h(x) + o``.  ``[graph] calibrate``:
+  ``true`` both, ``false`` neither, ``"offsets"`` the offsets only, and
+  ``"auto"`` (default) decides from the data: the offsets are variables
+  when no quiet pre-trigger measured them (``Channels.offset_source``); the
+  gains only when asked.  ``"test"`` is ``"auto"`` plus a likelihood-ratio
+  test for the gains: the graph with gains is solved too and kept when
+  twice its drop in error (a chi-square with one degree of freedom per coil
+  under "no gain error") exceeds the chi-square's 99.9 % point.  It is not
+  the default because it false-alarms: on the clean straight_yaw shot the
+  ratio is 143 against 51 for 24 coils (the Huber-reweighted errors are not
+  a Gaussian likelihood), and the gains then cost accuracy (0.43 mm against
+  0.20 mm).  What was decided is the track's
+  ``auto_calibration`` attr.
 
 The batch solve drives Levenberg-Marquardt itself: ``graph.linearize``
 (linear in the number of factors), a damped linear solve of the Gaussian
@@ -79,8 +91,10 @@ def _checked(err: np.ndarray, jacs: list[np.ndarray], widths: list[int]) -> np.n
 class _Model:
     """Whitened voltage model of one shot in scaled coordinates."""
 
-    def __init__(self, shot: Shot, ch, scale: np.ndarray, robust: str, k: float, calibrate: bool):
-        """``scale`` is (N, 12): each sample's scale."""
+    def __init__(self, shot: Shot, ch, scale: np.ndarray, robust: str, k: float, calibrate: bool,
+                 gains: bool | None = None):
+        """``scale`` is (N, 12): each sample's scale; ``calibrate`` turns on
+        the offset variables, ``gains`` (default: as ``calibrate``) the gains."""
         self.z = (shot.voltage - ch.offset) / ch.noise
         self.mask = ch.usable(shot.voltage)
         self.z = np.where(self.mask, self.z, 0.0)
@@ -91,7 +105,8 @@ class _Model:
         if robust not in ("huber", "cauchy", "none"):
             raise ValueError(f"graph.robust must be huber, cauchy or none, got {robust!r}")
         self.robust, self.k = robust, float(k)
-        self.calibrate = calibrate
+        self.calibrate = bool(calibrate)
+        self.gains = self.calibrate if gains is None else bool(gains) and self.calibrate
         self.weights = np.ones_like(self.z)
         self._v = np.empty((1, self.z.shape[1]))
         self._j = np.empty((1, self.z.shape[1], 12))
@@ -118,7 +133,8 @@ class _Model:
             if self.calibrate:
                 c = h.size
                 jacs.append(np.diag(w) @ np.eye(c)[use])
-                jacs.append(np.diag(w) @ np.diag(h)[use])
+                if self.gains:
+                    jacs.append(np.diag(w) @ np.diag(h)[use])
         return r, jacs
 
     def reweight(self, states: dict[int, np.ndarray], off, gain) -> int:
@@ -139,16 +155,16 @@ class _Model:
 
 
 def _voltage_factor(model: _Model, k: int) -> gtsam.CustomFactor:
-    keys = [X(k)] + ([OFFSET, GAIN] if model.calibrate else [])
+    keys = [X(k)] + ([OFFSET] if model.calibrate else []) + ([GAIN] if model.gains else [])
     m = int(model.mask[k].sum())
 
     def error(this, values, H):
         s = values.atVector(X(k))
         off = values.atVector(OFFSET) if model.calibrate else None
-        gain = values.atVector(GAIN) if model.calibrate else None
+        gain = values.atVector(GAIN) if model.gains else None
         r, jacs = model.residual(k, s, off, gain, H is not None)
         if H is not None:
-            widths = [12] + ([model.z.shape[1]] * 2 if model.calibrate else [])
+            widths = [12] + [model.z.shape[1]] * (len(keys) - 1)
             _checked(r, jacs, widths)
             for i, j in enumerate(jacs):
                 H[i] = j
@@ -200,7 +216,8 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
         c = shot.coils.position.shape[0]
         gc = cfg["graph"]
         g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["offset_prior"])))
-        g.add(gtsam.PriorFactorVector(GAIN, np.ones(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["gain_prior"])))
+        if model.gains:
+            g.add(gtsam.PriorFactorVector(GAIN, np.ones(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["gain_prior"])))
     return g
 
 
@@ -282,25 +299,52 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     seen = np.flatnonzero(pstd[k0:] < gc["max_position_std"]) + k0
     n_total, c = shot.n_samples, len(shot.coils)
     n = int(seen[-1]) + 1 if seen.size else k0 + 1
-    model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], bool(gc["calibrate"]))
-    values = gtsam.Values()
-    keys = []
-    for k in range(first, n):
-        values.insert(X(k), xs[k] / scale[k])
-        keys.append((X(k), 12))
-    if model.calibrate:
-        values.insert(OFFSET, np.zeros(c))
-        values.insert(GAIN, np.ones(c))
-        keys += [(OFFSET, c), (GAIN, c)]
-    graph = build_graph(shot, model, init, (qa, qd), cfg, n, first)
+    cal = gc["calibrate"]
+    want_off = cal in (True, "offsets") or (cal in ("auto", "test") and not ch.offsets_measured)
+    if cal in ("auto", "test"):
+        why = "offsets: variables (no quiet pre-trigger measured them)" if want_off else \
+            "offsets: from the pre-trigger"
+    else:
+        why = f"as configured (calibrate = {cal})"
 
-    def reweight(v: gtsam.Values) -> int:
-        st = {k: v.atVector(X(k)) for k in range(first, n)}
-        return model.reweight(st, v.atVector(OFFSET) if model.calibrate else None,
-                              v.atVector(GAIN) if model.calibrate else None)
+    def solve(offsets: bool, gains: bool):
+        model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], offsets or gains, gains)
+        values = gtsam.Values()
+        keys = []
+        for k in range(first, n):
+            values.insert(X(k), xs[k] / scale[k])
+            keys.append((X(k), 12))
+        if model.calibrate:
+            values.insert(OFFSET, np.zeros(c))
+            keys.append((OFFSET, c))
+        if model.gains:
+            values.insert(GAIN, np.ones(c))
+            keys.append((GAIN, c))
+        graph = build_graph(shot, model, init, (qa, qd), cfg, n, first)
 
-    reweight(values)          # robust weights at the RTS solution
-    values, info = optimise(graph, values, keys, reweight, int(gc["max_iterations"]), progress)
+        def reweight(v: gtsam.Values) -> int:
+            st = {k: v.atVector(X(k)) for k in range(first, n)}
+            return model.reweight(st, v.atVector(OFFSET) if model.calibrate else None,
+                                  v.atVector(GAIN) if model.gains else None)
+
+        reweight(values)          # robust weights at the RTS solution
+        values, info = optimise(graph, values, keys, reweight, int(gc["max_iterations"]), progress)
+        return model, graph, values, info
+
+    model, graph, values, info = solve(want_off, cal is True)
+    if cal == "test":
+        # likelihood-ratio test for the gains, against the fit without them
+        m2, g2, v2, i2 = solve(True, True)
+        used = int(model.mask.any(axis=0).sum())
+        from scipy.stats import chi2 as _chi2
+        lr = 2.0 * (info["final_error"] - i2["final_error"])
+        info["auto_gain_lr"] = float(lr)
+        if lr > _chi2.ppf(0.999, max(used, 1)):
+            model, graph, values, info = m2, g2, v2, dict(i2, auto_gain_lr=float(lr))
+            why += f"; gains: variables (likelihood ratio {lr:.3g} > chi2_{used} 99.9 %)"
+        else:
+            why += f"; gains: not calibrated (likelihood ratio {lr:.3g} <= chi2_{used} 99.9 %)"
+    info["auto_calibration"] = why
     t0 = time.perf_counter()
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots
@@ -313,10 +357,12 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     info["marginals_seconds"] = time.perf_counter() - t0
     info.update({"q_accel": qa, "q_dipole": qd, "robust": gc["robust"],
                  "downweighted_measurements": int((model.weights < 0.99).sum())})
+    info.update({k: v for k, v in run.info.items() if k.startswith("auto_")})
     if model.calibrate:
         info["offset_estimate_V"] = values.atVector(OFFSET) * ch.noise
-        info["gain_estimate"] = values.atVector(GAIN)
         info["offset_std_V"] = np.sqrt(np.diag(marg.marginalCovariance(OFFSET))) * ch.noise
+    if model.gains:
+        info["gain_estimate"] = values.atVector(GAIN)
         info["gain_std"] = np.sqrt(np.diag(marg.marginalCovariance(GAIN)))
     valid = np.zeros(n_total, bool)
     valid[first:n] = True

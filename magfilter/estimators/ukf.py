@@ -44,7 +44,7 @@ from ..data import Shot, Track
 from ..models import process_noise, state_scale, transition, transitions
 from ..physics import voltages_kernel
 from ..preprocess import analyse_channels
-from .common import channels_of, load_config, make_track
+from .common import channels_of, first_pass_offsets, load_config, make_track
 from .pointwise import initial_state
 
 NAME = "ukf"
@@ -517,7 +517,9 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
     Returns the run, the q values used, and the channel analysis.
     """
     ch = channels_of(shot, cfg)
+    ch, oinfo = first_pass_offsets(shot, ch, cfg)   # offsets a pre-trigger did not measure
     k0, x0, p0, info = initial_state(shot, cfg, ch)
+    info.update(oinfo)
     u = cfg["ukf"]
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
     if cfg["model"].get("estimate_noise", False):
