@@ -96,3 +96,15 @@ def test_scenario_tables_are_checked(tmp_path):
     from magfilter.data import MagfilterError
     with pytest.raises(MagfilterError, match="ofsets"):
         load_scenario(p)
+
+
+def test_a_shot_the_data_do_not_determine_gives_an_invalid_track_not_a_refusal(tmp_path):
+    shot, track = tmp_path / "shot.h5", tmp_path / "track.h5"
+    assert run_cli("simulate", "straight_yaw", "--out", shot, "--noise", "5", "--layout", "six").returncode == 0
+    r = run_cli("track", shot, "--method", "ukf", "--out", track, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "every sample invalid" in r.stderr and "Traceback" not in r.stderr
+    from magfilter.io import read_track
+    tr = read_track(track)
+    assert not tr.valid.any() and "auto_undetermined" in tr.info
+    assert "auto_undetermined" in run_cli("info", track).stdout

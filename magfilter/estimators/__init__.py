@@ -6,7 +6,7 @@ import importlib
 from pathlib import Path
 
 from ..data import Shot, Track
-from .common import load_config
+from .common import UndeterminedShot, load_config, undetermined_track
 
 METHODS = {
     "pointwise": "pointwise",
@@ -37,6 +37,9 @@ def run_method(shot: Shot, method: str, config: str | Path | dict | None = None,
         raise ValueError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
     cfg = load_config(config) if not isinstance(config, dict) else load_config(overrides=config)
     mod = importlib.import_module(f".{METHODS[method]}", __name__)
-    if METHODS[method] != method:
-        return mod.track(shot, cfg, progress, method=method)
-    return mod.track(shot, cfg, progress)
+    try:
+        if METHODS[method] != method:
+            return mod.track(shot, cfg, progress, method=method)
+        return mod.track(shot, cfg, progress)
+    except UndeterminedShot as e:      # a valid shot the data do not determine: say so, do not refuse
+        return undetermined_track(shot, method, e.problem)

@@ -31,6 +31,26 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
+class UndeterminedShot(MagfilterError):
+    """A valid shot whose data never determine the state (too weak, too few
+    channels): not bad input, so the estimators give an all-invalid track
+    (:func:`undetermined_track`) instead of refusing it."""
+
+
+def undetermined_track(shot: Shot, method: str, why: str) -> Track:
+    """All samples ``valid = False``, with a warning and the reason in the
+    track's ``auto_undetermined`` attr."""
+    import warnings
+
+    from ..preprocess import MagfilterWarning
+
+    warnings.warn(f"{shot.source}: {method}: {why}; the track is written with every sample invalid",
+                  MagfilterWarning, stacklevel=3)
+    n = shot.n_samples
+    return make_track(shot, method, np.full((n, 12), np.nan), np.full((n, 12, 12), np.nan), np.zeros(n, bool),
+                      {"auto_undetermined": why})
+
+
 def channels_of(shot: Shot, cfg: dict | None = None):
     """The shot's channel analysis and health
     (:func:`magfilter.preprocess.analyse_channels`) and, if the config's

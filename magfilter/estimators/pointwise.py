@@ -406,7 +406,7 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
     MagfilterError
         When no sample of the shot gives a determined fit.
     """
-    from ..data import MagfilterError
+    from .common import UndeterminedShot
 
     if shot.prior is not None:
         return 0, shot.prior[0].copy(), shot.prior[1].copy(), {"init_sample": 0, "init_fits": 0}
@@ -454,8 +454,8 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
         start = (best[1], best[2])
         prev = max(best[1] - stride, ch.trigger, 0)
     if start is None:
-        raise MagfilterError(shot.source, "voltage", "no sample gives a determined position fit: "
-                                                     "the projectile never comes close enough to the coils")
+        raise UndeterminedShot(shot.source, "voltage", "no sample gives a determined position fit: "
+                                                       "the projectile never comes close enough to the coils")
     lo_k, hi_k = prev, start[0]
     while hi_k - lo_k > 1:
         mid = (lo_k + hi_k) // 2

@@ -23,7 +23,7 @@ from scipy.optimize import least_squares
 
 from ..data import Shot, Track
 from ..physics import coil_flux_density, flux_density_jacobian
-from .common import channels_of, load_config, ls_covariance, make_track
+from .common import UndeterminedShot, channels_of, load_config, ls_covariance, make_track
 from .pointwise import determined_samples, flux_problem, initial_state
 
 NAME = "polynomial"
@@ -50,6 +50,8 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     pb = flux_problem(shot, ch, b0 if sc["far_field_correction"] else None)
     flux, usable = pb.flux, pb.usable
     win = np.flatnonzero(determined_samples(pb, sc)[0])
+    if win.size < 2 * (DEGREE + 1):
+        raise UndeterminedShot(shot.source, "voltage", f"only {win.size} samples determine the field")
     win = np.arange(win[0], win[-1] + 1)
     t = shot.time[win]
     tc, half = 0.5 * (t[0] + t[-1]), 0.5 * (t[-1] - t[0])
