@@ -47,7 +47,7 @@ def run_one(job: tuple) -> list[dict]:
         row = {"scenario": scen, "start": start, "faults": fault, "noise": noise, "seed": seed, "method": m}
         t0 = time.perf_counter()
         try:
-            tr = run_method(shot, m, None)
+            tr = run_method(shot, m, {"seed": {"workers": 1}})   # pool workers may not fork
             e = track_errors(shot, tr)
             row.update({"rmse_mm": e.get("pos_rmse_mm", np.nan), "coverage": e.get("pos_coverage95", np.nan),
                         "valid_frac": e["n_valid"] / max(e["n_region"], 1),

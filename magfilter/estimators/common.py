@@ -74,65 +74,54 @@ def channels_of(shot: Shot, cfg: dict | None = None):
     return ch
 
 
-def first_pass_offsets(shot: Shot, ch, cfg: dict, passes: int = 2):
-    """DC offsets from the data where no quiet pre-trigger measured them.
+def first_pass_offsets(shot: Shot, ch, cfg: dict):
+    """DC offsets from the data where no quiet pre-trigger measured them, for
+    the methods that cannot estimate them themselves (ukf, rts, fixedlag).
 
-    Each pass seeds and runs the UKF and its RTS smoother with the current
-    offsets, predicts every coil's voltage from the smoothed states, and adds
-    to each channel's offset the clipped mean (within four noise deviations
-    of the median) of its residuals over the processed samples: away from
-    the array the prediction is near zero and the residual is the offset;
-    near it, the median ignores the fit's own misfit.  Two passes (the seed
-    and the filter of the first are pulled by the offsets they do not know).
-    A whole-record step, as the polarity check is: ``[health] offsets =
-    "pretrigger"`` turns it off where strict causality matters.
+    The first pass is the batch factor graph with the offsets as variables
+    (``[graph] calibrate = "offsets"``): every coil's offset is estimated
+    jointly with the trajectory.  Its estimates are added to the channels'
+    offsets, and their standard deviation sets ``offset_samples`` (the
+    offset error's integrated ramp in :func:`magfilter.preprocess.integrate_flux`).
+    Measured on straight_yaw started 0.7 m out with offsets of 2 noise
+    deviations: the graph's offsets are off by 0.2 deviations rms; medians of
+    the UKF+RTS residuals (tried first) by 0.5-0.65 (the far field after the
+    exit is not zero and the smoother is loose there).  A whole-record step,
+    as the polarity check is: ``[health] offsets = "pretrigger"`` turns it
+    off where strict causality matters.
 
     Returns
     -------
     ch : Channels
         A copy with the offsets, ``offset_samples`` and ``offset_source`` set
-        (unchanged when the shot gives no seed).
+        (unchanged when the first pass fails).
     info : dict
         ``auto_offsets``: what was done.
     """
+    import copy
     import dataclasses
     import warnings
 
-    from ..physics import coil_voltages
-    from . import ukf
-    from .pointwise import initial_state
-
     if ch.offsets_measured or cfg["health"].get("offsets", "auto") != "auto":
-        return ch, {"auto_offsets": "pretrigger" if ch.offsets_measured else "none"}
-    u = cfg["ukf"]
-    qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
-    coils = shot.coils
-    done = 0
-    for _ in range(passes):
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                k0, x0, p0, _ = initial_state(shot, cfg, ch)
-                run = ukf.run_filter(shot, qa, qd, (k0, x0, p0), ch, u["alpha"], u["beta"], u["kappa"],
-                                     u["gate"], u.get("backend", "fast"))
-                xs, _ = ukf.rts_smooth(run, shot.time, qa, qd)
-        except (MagfilterError, np.linalg.LinAlgError, ValueError):
-            break
-        ok = np.all(np.isfinite(xs[k0:]), axis=1)
-        h = np.zeros((shot.n_samples - k0, len(coils)))
-        h[ok] = coil_voltages(xs[k0:][ok], coils.position, coils.axis, coils.sensitivity)
-        use = ch.usable(shot.voltage)[k0:] & ok[:, None]
-        r = np.where(use, shot.voltage[k0:] - ch.offset - h, np.nan)
+        return ch, {"auto_offsets": "pretrigger" if ch.offsets_measured else "none (not measured)"}
+    from .graph import batch
+
+    sub = copy.deepcopy(cfg)
+    sub["health"]["offsets"] = "pretrigger"
+    sub["graph"]["calibrate"] = "offsets"
+    try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(r, axis=0)
-            keep = np.abs(r - med) <= 4.0 * ch.noise
-            cnt = keep.sum(axis=0)
-            d = np.where(cnt > 0, np.nansum(np.where(keep, r, 0.0), axis=0) / np.maximum(cnt, 1), 0.0)
-        ch = dataclasses.replace(ch, offset=ch.offset + np.nan_to_num(d), offset_samples=int(np.median(cnt)),
-                                 offset_source="first pass (UKF+RTS residuals)")
-        done += 1
-    return ch, {"auto_offsets": f"first pass, {done} UKF+RTS passes" if done else "none (no seed)"}
+            warnings.simplefilter("ignore")
+            tr = batch(shot, sub)
+    except (MagfilterError, np.linalg.LinAlgError, ValueError, RuntimeError) as e:
+        return ch, {"auto_offsets": f"none (first pass failed: {e})"}
+    d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float))
+    std = np.asarray(tr.info["offset_std_V"], float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        count = int(np.nan_to_num(np.median((ch.noise / std) ** 2), nan=1.0, posinf=1.0))
+    ch = dataclasses.replace(ch, offset=ch.offset + d, offset_samples=max(count, 1),
+                             offset_source="first pass (graph offset variables)")
+    return ch, {"auto_offsets": "first pass: graph with the offsets as variables"}
 
 
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:

@@ -62,7 +62,7 @@ from tqdm import tqdm
 from ..data import Shot, Track
 from ..models import state_scale, transition, process_noise
 from ..physics import jacobian_kernel, voltages_kernel
-from .common import channels_of, load_config, make_track
+from .common import channels_of, first_pass_offsets, load_config, make_track
 from .pointwise import initial_state
 from . import ukf as ukf_mod
 
@@ -256,7 +256,11 @@ def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list
         lin = graph.linearize(values)
         improved = False
         for _ in range(8):
-            delta = _damped(lin, keys, lam).optimize(gtsam.EliminateQR)
+            try:
+                delta = _damped(lin, keys, lam).optimize(gtsam.EliminateQR)
+            except RuntimeError:        # indeterminate at this damping: damp more
+                lam *= 10.0
+                continue
             cand = values.retract(delta)
             e2 = graph.error(cand)
             if e2 < err:
@@ -281,6 +285,10 @@ def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list
 def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     """Batch factor-graph smoothing of a whole shot, initialised from RTS."""
     gc = cfg["graph"]
+    if gc["calibrate"] is not False and cfg["health"].get("offsets", "auto") == "auto":
+        # the graph's own offset variables estimate what a pre-trigger did not
+        # measure: its RTS initialisation needs no first pass of its own
+        cfg = {**cfg, "health": {**cfg["health"], "offsets": "pretrigger"}}
     run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress)
     xs, ps = ukf_mod.rts_smooth(run, shot.time, qa, qd)
     k0 = run.k0
@@ -299,6 +307,13 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     seen = np.flatnonzero(pstd[k0:] < gc["max_position_std"]) + k0
     n_total, c = shot.n_samples, len(shot.coils)
     n = int(seen[-1]) + 1 if seen.size else k0 + 1
+    # ... nor beyond the last sample where some channel sees the projectile
+    # (20 noise deviations): on a noise-free record the floor noise keeps the
+    # position std small long after the signal is gone
+    with np.errstate(invalid="ignore"):
+        strong = np.flatnonzero(np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1)) > 20.0)
+    if strong.size and strong[-1] + 1 > k0:
+        n = min(n, int(strong[-1]) + 1)
     cal = gc["calibrate"]
     want_off = cal in (True, "offsets") or (cal in ("auto", "test") and not ch.offsets_measured)
     if cal in ("auto", "test"):
@@ -357,13 +372,19 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     info["marginals_seconds"] = time.perf_counter() - t0
     info.update({"q_accel": qa, "q_dipole": qd, "robust": gc["robust"],
                  "downweighted_measurements": int((model.weights < 0.99).sum())})
-    info.update({k: v for k, v in run.info.items() if k.startswith("auto_")})
+    info.update({k: v for k, v in run.info.items() if k.startswith("auto_") and k not in info})
     if model.calibrate:
         info["offset_estimate_V"] = values.atVector(OFFSET) * ch.noise
-        info["offset_std_V"] = np.sqrt(np.diag(marg.marginalCovariance(OFFSET))) * ch.noise
+        try:
+            info["offset_std_V"] = np.sqrt(np.diag(marg.marginalCovariance(OFFSET))) * ch.noise
+        except RuntimeError:
+            info["offset_std_V"] = np.full(c, np.nan)
     if model.gains:
         info["gain_estimate"] = values.atVector(GAIN)
-        info["gain_std"] = np.sqrt(np.diag(marg.marginalCovariance(GAIN)))
+        try:
+            info["gain_std"] = np.sqrt(np.diag(marg.marginalCovariance(GAIN)))
+        except RuntimeError:
+            info["gain_std"] = np.full(c, np.nan)
     valid = np.zeros(n_total, bool)
     valid[first:n] = True
     info["graph_samples"] = n - first
@@ -375,7 +396,9 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     """Causal fixed-lag smoothing: each sample's estimate ``lag`` s after it."""
     gc = cfg["graph"]
     ch = channels_of(shot, cfg)
+    ch, oinfo = first_pass_offsets(shot, ch, cfg)   # offsets a pre-trigger did not measure
     k0, x0, p0, info = initial_state(shot, cfg, ch)
+    info.update(oinfo)
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
     scale = state_scale(x0)
     model = _Model(shot, ch, np.broadcast_to(scale, (shot.n_samples, 12)), gc["robust"], gc["robust_k"], False)
