@@ -181,6 +181,12 @@ def write_report(shot: Shot, tracks: list[Track], out: str | Path) -> Path:
     for title, path in figures:
         data = base64.b64encode(Path(path).read_bytes()).decode()
         parts += [f"<h2>{html.escape(title)}</h2>", f'<img alt="{html.escape(title)}" src="data:image/png;base64,{data}">']
+    auto = [(tr.method, k, v) for tr in tracks for k, v in tr.info.items() if k.startswith("auto_") and np.ndim(v) == 0]
+    if auto:   # every automatic decision, as the track attrs state it
+        parts += ["<h2>Automatic decisions</h2>", "<table><tr><th>method</th><th>decision</th><th>value</th></tr>"
+                  + "".join(f"<tr><td>{html.escape(m)}</td><td>{html.escape(k[5:])}</td>"
+                            f"<td style='text-align:left'>{html.escape(str(v))}</td></tr>" for m, k, v in auto)
+                  + "</table>"]
     parts += ["<h2>Shot</h2>", f"<pre>{html.escape(describe_shot(shot))}</pre>", "<h2>Tracks</h2>"]
     parts += [f"<pre>{html.escape(describe_track(tr))}</pre>" for tr in tracks]
     page = ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>magfilter report</title><style>"

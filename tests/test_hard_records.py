@@ -108,3 +108,55 @@ def test_a_shot_the_data_do_not_determine_gives_an_invalid_track_not_a_refusal(t
     tr = read_track(track)
     assert not tr.valid.any() and "auto_undetermined" in tr.info
     assert "auto_undetermined" in run_cli("info", track).stdout
+
+
+def _channels(shot):
+    from magfilter.preprocess import analyse_channels
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return analyse_channels(shot)
+
+
+def test_a_pretrigger_holding_the_far_field_is_not_taken_as_quiet():
+    # noise-free: the far field 3.5 m out is all the pre-trigger holds
+    ch = _channels(_sim(noise=0.0))
+    assert ch.n_pretrigger == 0 and "holds signal" in ch.offset_source
+    # the same start with noise: quiet at that noise, offsets measured
+    sh = _sim(noise=0.001)
+    sh.noise_std = None
+    ch = _channels(sh)
+    assert ch.n_pretrigger >= 16 and ch.offset_source == "pretrigger" and ch.noise_source == "pretrigger"
+
+
+def test_without_pretrigger_or_noise_std_the_noise_comes_from_the_data():
+    sh = _sim(noise=0.001, start_distance=0.7)
+    true = sh.noise_std.copy()
+    sh.noise_std = None
+    ch = _channels(sh)
+    assert ch.n_pretrigger == 0 and ch.noise_source == "data"
+    np.testing.assert_allclose(ch.noise, true, rtol=0.15)
+    ch0 = _channels(_sim(noise=0.0, start_distance=0.7))     # noise-free: the floor
+    assert ch0.noise_source == "data+floor" and np.all(ch0.noise > 0)
+
+
+def test_quantised_records_get_the_quantisation_floor():
+    from magfilter.preprocess import quantisation_step
+
+    sh = _sim(noise=0.0, start_distance=0.7)
+    q = 1e-3 * np.max(np.abs(sh.voltage))
+    v = np.round(sh.voltage / q) * q
+    assert np.allclose(quantisation_step(v), q, rtol=1e-6)
+    assert not quantisation_step(sh.voltage).any()
+
+
+def test_decisions_are_in_the_track_and_info(tmp_path):
+    shot, track = tmp_path / "shot.h5", tmp_path / "track.h5"
+    assert run_cli("simulate", "straight_yaw", "--out", shot, "--start-distance", "0.7", "--offsets", "0.002",
+                   "--layout", "six").returncode == 0
+    r = run_cli("track", shot, "--method", "graph", "--out", track, "--quiet")
+    assert r.returncode == 0, r.stderr
+    text = run_cli("info", track).stdout
+    for key in ("auto_noise_source", "auto_offsets_source", "auto_calibration"):
+        assert key in text
+    assert "offsets: variables" in text

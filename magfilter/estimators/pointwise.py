@@ -128,21 +128,30 @@ def _grid_start(pb: _Problem, k: int, cols: np.ndarray) -> np.ndarray:
     return best
 
 
-def _fit_one(pb: _Problem, k: int, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """NM then LM from ``x0`` (scaled); the lower sum of squares wins.
+def _fit_one(pb: _Problem, k: int, x0: np.ndarray, lm_only: bool = False
+             ) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """NM then LM from ``x0`` (scaled); the lower sum of squares wins
+    (``lm_only``: LM alone, for warm-started refits).
 
     Returns scaled parameters, their (6, 6) covariance in SI, the sum of
     squares (whitened), and which won (1 = NM, 2 = LM, as in the report).
     """
     cols = np.flatnonzero(pb.usable[k])
     buf = np.empty(pb.position.shape[0])
-    cost, x, which = nm_then_lm(lambda th: _residual(th, pb, k, cols, buf), lambda th: _jac(th, pb, k, cols),
-                                x0, np.r_[[0.005] * 3, [0.02] * 3])
+    if lm_only:
+        from scipy.optimize import least_squares
+
+        fit = least_squares(lambda th: _residual(th, pb, k, cols, buf), x0, jac=lambda th: _jac(th, pb, k, cols),
+                            method="lm", xtol=1e-12, ftol=1e-12)
+        cost, x, which = float(2 * fit.cost), fit.x, 2
+    else:
+        cost, x, which = nm_then_lm(lambda th: _residual(th, pb, k, cols, buf), lambda th: _jac(th, pb, k, cols),
+                                    x0, np.r_[[0.005] * 3, [0.02] * 3])
     scale = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
     return x, ls_covariance(_jac(x, pb, k, cols), cost, 6) * np.outer(scale, scale), cost, which
 
 
-def _fit_run(index: np.ndarray, pb: _Problem, starts: np.ndarray | None = None
+def _fit_run(index: np.ndarray, pb: _Problem, starts: np.ndarray | None = None, lm_only: bool = False
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Fit a run of consecutive samples, each warm-started from the previous
     (or from ``starts[k]``, SI units, where given and finite)."""
@@ -157,7 +166,7 @@ def _fit_run(index: np.ndarray, pb: _Problem, starts: np.ndarray | None = None
             if starts is not None and np.all(np.isfinite(starts[k])):
                 prev = starts[k] / unit
             x0 = _grid_start(pb, k, np.flatnonzero(pb.usable[k])) if prev is None else prev
-            xi, ci, fi, wi = _fit_one(pb, k, x0)
+            xi, ci, fi, wi = _fit_one(pb, k, x0, lm_only and prev is not None)
             dof = max(int(pb.usable[k].sum()) - 6, 1)
             if prev is not None and fi > 25.0 * dof:
                 # lost track: restart from the grid and keep the better
@@ -192,6 +201,84 @@ def _far_field(shot: Shot, pm: np.ndarray, cov: np.ndarray, fit_idx: np.ndarray,
     return coil_flux_density(p0[None], m0[None], shot.coils.position, shot.coils.axis)[0]
 
 
+def coil_constants(shot: Shot, pb: _Problem, pm: np.ndarray, ok: np.ndarray, slope: bool,
+                   iterations: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-coil constants of the integrated field, jointly with the fits.
+
+    The integrated field is the coil's field less its value ``b0_c`` at the
+    record's first sample and, where the DC offsets were not measured, less
+    a ramp ``beta_c (t - t_0)`` (an offset error ``s_c beta_c`` integrates to
+    it).  Over the samples ``ok``, Gauss-Newton solves for every sample's
+    ``(p, m)`` and the constants together, minimising the whitened misfit of
+    ``field(p_k, m_k) = flux_k + b0 + beta t_k``: each sample's 6 unknowns are
+    eliminated (Schur complement), leaving a ``C`` (or ``2C``) system for
+    the constants, so the cost is linear in the samples.  The constants are
+    unknowns of the fit, not an extrapolation from its ends.
+
+    Returns
+    -------
+    b0, beta : (C,) arrays (T, T/s); beta is zero unless ``slope``.
+    pm : (N, 6) array, the jointly fitted ``(p, m)`` (NaN outside ``ok``).
+    """
+    c = pb.flux.shape[1]
+    g = np.zeros(2 * c if slope else c)
+    idx = np.flatnonzero(ok & np.all(np.isfinite(pm), axis=1))
+    out = np.full_like(pm, np.nan)
+    if idx.size < 8:
+        return g[:c], np.zeros(c), out
+    x = pm[idx].copy()
+    t = shot.time[idx] - shot.time[0]
+    w = np.where(pb.usable[idx], 1.0 / pb.sigma[idx], 0.0)                   # (K, C)
+    d = np.zeros((idx.size, c, g.size))                                       # d(model)/d(g), whitened
+    d[:, np.arange(c), np.arange(c)] = -w
+    if slope:
+        d[:, np.arange(c), c + np.arange(c)] = -w * t[:, None]
+    eye6 = np.eye(6)
+
+    def misfit(xx: np.ndarray, gg: np.ndarray) -> np.ndarray:
+        pred = coil_flux_density(xx[:, :3], xx[:, 3:], shot.coils.position, shot.coils.axis)
+        tgt = pb.flux[idx] + gg[None, :c] + (gg[None, c:] * t[:, None] if slope else 0.0)
+        return np.nan_to_num((pred - tgt) * w)
+
+    cost = float(np.sum(misfit(x, g) ** 2))
+    lam = 1e-6
+    for _ in range(iterations):
+        e = misfit(x, g)
+        a = flux_density_jacobian(x[:, :3], x[:, 3:], shot.coils.position, shot.coils.axis) * w[:, :, None]
+        a = np.nan_to_num(a)
+        ata = np.einsum("kci,kcj->kij", a, a)
+        scale = np.einsum("kii->ki", ata).mean(axis=1)[:, None, None]
+        inv = np.linalg.inv(ata + lam * scale * eye6)
+        atd = np.einsum("kci,kcg->kig", a, d)
+        ate = np.einsum("kci,kc->ki", a, e)
+        dtd = np.einsum("kcg,kch->gh", d, d)
+        dte = np.einsum("kcg,kc->g", d, e)
+        s_mat = dtd - np.einsum("kig,kij,kjh->gh", atd, inv, atd)
+        rhs = dte - np.einsum("kig,kij,kj->g", atd, inv, ate)
+        s_mat += 1e-9 * np.trace(s_mat) / g.size * np.eye(g.size)
+        dg = -np.linalg.solve(s_mat, rhs)
+        dx = -np.einsum("kij,kj->ki", inv, ate + np.einsum("kig,g->ki", atd, dg))
+        new_cost = float(np.sum(misfit(x + dx, g + dg) ** 2))
+        if not new_cost < cost:
+            lam *= 100.0
+            continue
+        x, g, lam = x + dx, g + dg, max(lam / 10.0, 1e-9)
+        rel = (cost - new_cost) / max(cost, 1e-300)
+        cost = new_cost
+        if rel < 1e-9:
+            break
+    out[idx] = x
+    return g[:c], (g[c:] if slope else np.zeros(c)), out
+
+
+CONSTANTS_POSITION_STD = 0.005
+"""First fits that enter the joint solve for the constants: position std below this (m)."""
+
+JOINT_ROUNDS = 1
+"""Joint solves of the constants (each followed by the per-sample refits)
+after the first pointwise fit."""
+
+
 def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Per-sample (p, m) fits and their covariances.
@@ -224,23 +311,26 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
         kmax = int(fit_idx[np.argmax(snr[fit_idx])])
         x0 = _grid_start(pb, kmax, np.flatnonzero(usable[kmax]))
         pb.mscale = max(float(np.linalg.norm(x0[3:])), 1e-12)
-        passes = [None]
-        if sc["far_field_correction"]:
-            passes.append("refit")
-        for pas in passes:
+        slope = not ch.offsets_measured
+        rounds = [None] + (["joint"] * JOINT_ROUNDS if sc["far_field_correction"] else [])
+        ramp = np.zeros(len(shot.coils))
+        for r, pas in enumerate(rounds):
             starts = None
-            if pas == "refit":
-                b0 = _far_field(shot, pm, cov, fit_idx, sc["init_position_std"])
-                if np.max(np.abs(b0)) > 0.01 * np.nanmax(np.abs(flux)):
-                    warnings.warn(f"{shot.source}: the far-field correction came out above 1 % of the peak "
-                                  "field (the record may not start far from the array); not applied",
-                                  MagfilterWarning, stacklevel=2)
-                    b0 = np.zeros_like(b0)
-                pb.flux = flux + b0[None]
-                starts = pm.copy()
-            results = run_chunks(functools.partial(_fit_run, pb=pb, starts=starts), fit_idx,
-                                 int(sc["chunk"]), int(sc["workers"]), progress,
-                                 "pointwise fit" + (" (far-field refit)" if pas else ""))
+            if pas == "joint":
+                with np.errstate(invalid="ignore"):
+                    pstd = np.sqrt(np.max(np.einsum("nii->ni", cov[:, :3, :3]), axis=1))
+                # only well-determined first fits: loose ones lead the joint
+                # solve to another minimum (measured: 11.6 mm inside the array
+                # with the 2 cm limit, 0.52 mm with 5 mm, on straight_yaw
+                # started 0.7 m out, 50 kHz, 0.1 % noise)
+                good = np.all(np.isfinite(pm), axis=1) & (pstd < CONSTANTS_POSITION_STD)
+                b0, ramp, joint = coil_constants(shot, pb, pm, good, slope)
+                pb.flux = flux + b0[None] + ramp[None] * (shot.time - shot.time[0])[:, None]
+                starts = np.where(np.isfinite(joint), joint, pm)
+            last = r == len(rounds) - 1
+            results = run_chunks(functools.partial(_fit_run, pb=pb, starts=starts, lm_only=pas is not None and not last),
+                                 fit_idx, int(sc["chunk"]), int(sc["workers"]), progress,
+                                 "pointwise fit" + (f" (joint constants, round {r})" if pas else ""))
             for idx, (x, c, f, w) in results:
                 pm[idx], cov[idx], cost[idx], which[idx] = x, c, f, w
     grow_lo, grow_hi = grown_box(shot)
@@ -252,6 +342,10 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
     info = {"nm_selected": int((which == 1).sum()), "lm_selected": int((which == 2).sum()),
             "fitted_samples": int(fit_idx.size), "pretrigger_samples": ch.n_pretrigger,
             "far_field_b0_max": float(np.max(np.abs(b0))),
+            "auto_integration_constants": ("per-coil field at the start" + (" and offset ramp" if not
+                                           ch.offsets_measured else "") + f", jointly over the fits "
+                                           f"({JOINT_ROUNDS} rounds)") if sc["far_field_correction"] else "off",
+            **ch.auto_attrs(),
             "median_cost": float(np.nanmedian(cost)) if fit_idx.size else np.nan, **channel_report(shot, ch)}
     return pm, cov, valid, info
 
