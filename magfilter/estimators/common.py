@@ -18,7 +18,7 @@ from ..config import check_keys, read_toml
 from ..data import MagfilterError, Shot, Track
 
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "model": {"q_accel": 1e6, "q_dipole": 1e10, "estimate_noise": False},
+    "model": {"q_accel": 1e6, "q_dipole": 1e10, "estimate_noise": False, "model_error": 0.0},
     "seed": {"min_channels": 6, "max_position_std": 0.02, "init_position_std": 0.003, "snr": 20.0, "min_relative_signal": 0.02,
              "far_field_correction": True, "workers": 2,
              "chunk": 64, "derivative_half_width": 3, "init_window": 8},
@@ -145,6 +145,8 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     if cfg["graph"]["calibrate"] not in (True, False, "auto", "offsets", "test"):
         raise MagfilterError(src, "graph.calibrate", "must be true, false, \"auto\", \"offsets\" or \"test\", "
                                                      f"got {cfg['graph']['calibrate']!r}")
+    if not cfg["model"]["model_error"] >= 0:
+        raise MagfilterError(src, "model.model_error", "must not be negative")
     for key in ("q_accel", "q_dipole"):
         if not cfg["model"][key] > 0 and cfg["model"][key] != 0:
             raise MagfilterError(src, f"model.{key}", "must not be negative")

@@ -139,18 +139,26 @@ class _Model:
 
     def reweight(self, states: dict[int, np.ndarray], off, gain) -> int:
         """Robust weights from the current residuals (Huber: ``min(1, k/|r|)``;
-        Cauchy: ``1 / (1 + (r/k)^2)``); returns how many are below 0.99."""
-        if self.robust == "none":
+        Cauchy: ``1 / (1 + (r/k)^2)``), with the model-error floor
+        (``[model] model_error``, the variance ``1 + (model_error h)^2`` in
+        noise units, ``h`` the predicted voltage, fixed at each iterate);
+        returns how many are below 0.99."""
+        me = float(getattr(self, "model_error", 0.0))
+        if self.robust == "none" and me == 0.0:
             return 0
         for j, s in states.items():
             h, _ = self.predict(j, s, False)
             g = np.ones_like(h) if gain is None else gain
             o = np.zeros_like(h) if off is None else off
-            a = np.abs(g * h + o - self.z[j])
+            var = 1.0 + (me * g * h) ** 2
+            a = np.abs(g * h + o - self.z[j]) / np.sqrt(var)
             if self.robust == "huber":
-                self.weights[j] = np.where(a > self.k, self.k / np.maximum(a, 1e-300), 1.0)
+                w = np.where(a > self.k, self.k / np.maximum(a, 1e-300), 1.0)
+            elif self.robust == "cauchy":
+                w = 1.0 / (1.0 + (a / self.k) ** 2)
             else:
-                self.weights[j] = 1.0 / (1.0 + (a / self.k) ** 2)
+                w = np.ones_like(a)
+            self.weights[j] = w / var
         return int((self.weights[list(states)] < 0.99).sum())
 
 
@@ -324,6 +332,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
 
     def solve(offsets: bool, gains: bool):
         model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], offsets or gains, gains)
+        model.model_error = float(cfg["model"].get("model_error", 0.0))
         values = gtsam.Values()
         keys = []
         for k in range(first, n):
@@ -360,6 +369,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
         else:
             why += f"; gains: not calibrated (likelihood ratio {lr:.3g} <= chi2_{used} 99.9 %)"
     info["auto_calibration"] = why
+    info["auto_model_error"] = float(cfg["model"].get("model_error", 0.0))
     t0 = time.perf_counter()
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots

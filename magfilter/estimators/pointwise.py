@@ -271,6 +271,18 @@ def coil_constants(shot: Shot, pb: _Problem, pm: np.ndarray, ok: np.ndarray, slo
     return g[:c], (g[c:] if slope else np.zeros(c)), out
 
 
+def _walk_sigma(shot: Shot, ch, t_ref: float, n_offset: int) -> np.ndarray:
+    """(N, C) std of the integrated noise once the constants are fitted:
+    a random walk from ``t_ref`` (the fitted samples' median time), where the
+    constants pin it, not from the record's start; plus the ramp of the
+    offset error (its estimate from ``n_offset`` samples), from ``t_ref``
+    too (cf. :func:`magfilter.preprocess.integrate_flux`)."""
+    dt = float(np.median(np.diff(shot.time)))
+    lag = np.abs(shot.time - t_ref)
+    var = np.maximum(lag * dt, dt ** 2) + lag ** 2 / max(n_offset, 1)
+    return np.sqrt(var)[:, None] * (ch.noise / shot.coils.sensitivity)[None]
+
+
 CONSTANTS_POSITION_STD = 0.005
 """First fits that enter the joint solve for the constants: position std below this (m)."""
 
@@ -326,6 +338,9 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
                 good = np.all(np.isfinite(pm), axis=1) & (pstd < CONSTANTS_POSITION_STD)
                 b0, ramp, joint = coil_constants(shot, pb, pm, good, slope)
                 pb.flux = flux + b0[None] + ramp[None] * (shot.time - shot.time[0])[:, None]
+                if good.sum() >= 8:
+                    pb.sigma = _walk_sigma(shot, ch, float(np.median(shot.time[good])),
+                                           max(ch.n_pretrigger, ch.offset_samples, int(good.sum())))
                 starts = np.where(np.isfinite(joint), joint, pm)
             last = r == len(rounds) - 1
             results = run_chunks(functools.partial(_fit_run, pb=pb, starts=starts, lm_only=pas is not None and not last),

@@ -81,12 +81,43 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
         full = j[:, :, None, :] * pw[:, None, :, None] * cscale[None, None, None, :]  # (N, C, 5, 6)
         return full[ok].reshape(-1, (DEGREE + 1) * 6)
 
-    res = least_squares(resid, (coef0 / cscale).ravel(), jac=jac, method="trf", x_scale="jac",
-                        max_nfev=200, verbose=2 if progress else 0)
-    coef = unpack(res.x)
-    dof = max(res.fun.size - coef.size, 1)
+    # the integration constants (each coil's field at the record's start, and
+    # the ramp of an offset no pre-trigger measured) are unknowns of the fit,
+    # beside the 30 coefficients: the seed's extrapolated b0 only starts them
+    slope = not ch.offsets_measured
+    c = flux.shape[1]
+    n_g = 2 * c if slope else c
+    tt = (t - shot.time[0])[:, None]
+    gscale = np.full(n_g, max(float(np.nanmax(np.abs(flux[win]))), 1e-30) * 1e-2)
+    if slope:
+        gscale[c:] /= max(float(tt[-1, 0]), 1e-30)
+    ncoef = (DEGREE + 1) * 6
+    gjac = np.zeros(ok.shape + (n_g,))
+    gjac[:, np.arange(c), np.arange(c)] = -w * gscale[:c]
+    if slope:
+        gjac[:, np.arange(c), c + np.arange(c)] = -w * tt * gscale[c:]
+    gjac = gjac[ok]
+
+    def consts(u: np.ndarray) -> np.ndarray:
+        g = u[ncoef:] * gscale
+        return g[None, :c] + (g[None, c:] * tt if slope else 0.0)
+
+    def resid_g(u: np.ndarray) -> np.ndarray:
+        pm = pw @ unpack(u[:ncoef])
+        f = coil_flux_density(pm[:, :3], pm[:, 3:], pos, axis)
+        return ((f - flux[win] - consts(u)) * w)[ok]
+
+    def jac_g(u: np.ndarray) -> np.ndarray:
+        return np.hstack([jac(u[:ncoef]), gjac])
+
+    res = least_squares(resid_g, np.r_[(coef0 / cscale).ravel(), np.zeros(n_g)], jac=jac_g, method="trf",
+                        x_scale="jac", max_nfev=200, verbose=2 if progress else 0)
+    g_fit = res.x[ncoef:] * gscale
+    coef = unpack(res.x[:ncoef])
+    dof = max(res.fun.size - res.x.size, 1)
     chi2 = float(2 * res.cost)
-    ccov = ls_covariance(jac(res.x), chi2, coef.size)
+    # the coefficients' covariance with the constants' uncertainty in it
+    ccov = ls_covariance(jac_g(res.x), chi2, res.x.size)[:ncoef, :ncoef]
     cs = np.tile(cscale, DEGREE + 1)
     ccov = ccov * np.outer(cs, cs)
 
@@ -104,6 +135,9 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     cov[win] = np.einsum("nip,pq,njq->nij", a, ccov, a)
     valid = np.zeros(n, bool)
     valid[win] = True
+    info.update({"auto_integration_constants": "per-coil field at the start" + (" and offset ramp" if slope else "")
+                 + " fitted with the polynomials", "integration_constant_max": float(np.max(np.abs(g_fit[:c] + b0)))
+                 if sc["far_field_correction"] else float(np.max(np.abs(g_fit[:c])))})
     info.update({"fit_samples": int(win.size), "chi2": chi2, "dof": int(dof), "nfev": int(res.nfev),
                  "success": bool(res.success)})
     return make_track(shot, NAME, state, cov, valid, info, ch)
