@@ -83,6 +83,7 @@ def main() -> None:
     ap.add_argument("--methods", default="ukf,rts,graph,fixedlag,pointwise,twosample,polynomial")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--starts", default=",".join(STARTS))
     ap.add_argument("--table-only", action="store_true")
     a = ap.parse_args()
     RESULTS.mkdir(exist_ok=True)
@@ -93,7 +94,7 @@ def main() -> None:
     jobs = []
     for scen in a.scenarios.split(","):
         for noise in map(float, a.noise.split(",")):
-            for start in STARTS:
+            for start in a.starts.split(","):
                 for fault in FAULTS:
                     for seed in range(a.seeds):
                         todo = tuple(m for m in methods if (scen, start, fault, noise, seed, m) not in have)

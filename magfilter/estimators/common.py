@@ -119,9 +119,38 @@ def first_pass_offsets(shot: Shot, ch, cfg: dict):
     std = np.asarray(tr.info["offset_std_V"], float)
     with np.errstate(divide="ignore", invalid="ignore"):
         count = int(np.nan_to_num(np.median((ch.noise / std) ** 2), nan=1.0, posinf=1.0))
-    ch = dataclasses.replace(ch, offset=ch.offset + d, offset_samples=max(count, 1),
-                             offset_source="first pass (graph offset variables)")
-    return ch, {"auto_offsets": "first pass: graph with the offsets as variables"}
+    new = dataclasses.replace(ch, offset=ch.offset + d, offset_samples=max(count, 1),
+                              offset_source="first pass (graph offset variables)")
+    # keep them only if the UKF's innovation likelihood of the record says so,
+    # less one unit per estimated offset (data-estimated offsets are weakly
+    # determined on a late start: measured, they cost accuracy when the true
+    # offsets are zero and win when they are not)
+    from . import ukf
+    from .pointwise import initial_state
+
+    u = cfg["ukf"]
+    qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
+    ll = []
+    for cand in (ch, new):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                init = initial_state(shot, cfg, cand)[:3]
+                run = ukf.run_filter(shot, qa, qd, init, cand, u["alpha"], u["beta"], u["kappa"], u["gate"],
+                                     u.get("backend", "fast"))
+            seen = np.zeros(shot.n_samples, bool)
+            seen[max(init[0], 0):] = True
+            ll.append(float(np.nansum(run.loglik[seen])) - 0.5 * u["gate"] ** 2 * float(run.rejected.sum()))
+        except (MagfilterError, np.linalg.LinAlgError, ValueError):
+            ll.append(-np.inf)
+    penalty = float(np.sum(ch.usable(shot.voltage).any(axis=0)))
+    gain = ll[1] - ll[0] - penalty
+    if not gain > 0:
+        return ch, {"auto_offsets": f"none: the first-pass offsets did not raise the UKF likelihood "
+                                    f"(by {gain:.3g} after the {penalty:.0f}-offset penalty)"}
+    new.offset_source += f" (log-likelihood +{gain:.3g})"
+    return new, {"auto_offsets": f"first pass: graph with the offsets as variables (UKF log-likelihood "
+                                 f"+{gain:.3g} after the {penalty:.0f}-offset penalty)"}
 
 
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:

@@ -293,10 +293,6 @@ def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list
 def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     """Batch factor-graph smoothing of a whole shot, initialised from RTS."""
     gc = cfg["graph"]
-    if gc["calibrate"] is not False and cfg["health"].get("offsets", "auto") == "auto":
-        # the graph's own offset variables estimate what a pre-trigger did not
-        # measure: its RTS initialisation needs no first pass of its own
-        cfg = {**cfg, "health": {**cfg["health"], "offsets": "pretrigger"}}
     run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress)
     xs, ps = ukf_mod.rts_smooth(run, shot.time, qa, qd)
     k0 = run.k0
@@ -323,10 +319,14 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     if strong.size and strong[-1] + 1 > k0:
         n = min(n, int(strong[-1]) + 1)
     cal = gc["calibrate"]
-    want_off = cal in (True, "offsets") or (cal in ("auto", "test") and not ch.offsets_measured)
+    # auto: offset variables where the first pass (ukf.filter_shot) found the
+    # data ask for offsets no quiet pre-trigger measured
+    from_data = ch.offset_source.startswith("first pass")
+    want_off = cal in (True, "offsets") or (cal in ("auto", "test") and from_data)
     if cal in ("auto", "test"):
-        why = "offsets: variables (no quiet pre-trigger measured them)" if want_off else \
-            "offsets: from the pre-trigger"
+        why = ("offsets: variables (no quiet pre-trigger measured them; the first pass found them)" if want_off
+               else "offsets: from the pre-trigger" if ch.offsets_measured
+               else "offsets: not estimated (the first pass did not raise the likelihood)")
     else:
         why = f"as configured (calibrate = {cal})"
 
