@@ -311,12 +311,14 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     seen = np.flatnonzero(pstd[k0:] < gc["max_position_std"]) + k0
     n_total, c = shot.n_samples, len(shot.coils)
     n = int(seen[-1]) + 1 if seen.size else k0 + 1
-    # ... nor beyond the last sample where some channel sees the projectile
-    # (20 noise deviations): on a noise-free record the floor noise keeps the
-    # position std small long after the signal is gone
+    # ... nor, where the noise is the floor (a noise-free record), beyond the
+    # last sample where some channel sees the projectile (20 noise
+    # deviations): the floor keeps the position std small long after the
+    # signal is gone (on noisy shots this cut loses information: measured,
+    # the gains of test_self_calibration 0.0066 -> 0.0096 rms)
     with np.errstate(invalid="ignore"):
         strong = np.flatnonzero(np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1)) > 20.0)
-    if strong.size and strong[-1] + 1 > k0:
+    if "floor" in ch.noise_source and strong.size and strong[-1] + 1 > k0:   # noisy shots: as before
         n = min(n, int(strong[-1]) + 1)
     cal = gc["calibrate"]
     # auto: offset variables where the first pass (ukf.filter_shot) found the
