@@ -81,9 +81,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: dict):
     The first pass is the batch factor graph with the offsets as variables
     (``[graph] calibrate = "offsets"``): every coil's offset is estimated
     jointly with the trajectory.  Its estimates are added to the channels'
-    offsets, and their standard deviation sets ``offset_samples`` (the
-    offset error's integrated ramp in :func:`magfilter.preprocess.integrate_flux`).
-    Measured on straight_yaw started 0.7 m out with offsets of 2 noise
+    offsets (``offset_samples`` stays 0: see below).  Measured on straight_yaw started 0.7 m out with offsets of 2 noise
     deviations: the graph's offsets are off by 0.2 deviations rms; medians of
     the UKF+RTS residuals (tried first) by 0.5-0.65 (the far field after the
     exit is not zero and the smoother is loose there).  A whole-record step,
@@ -93,8 +91,8 @@ def first_pass_offsets(shot: Shot, ch, cfg: dict):
     Returns
     -------
     ch : Channels
-        A copy with the offsets, ``offset_samples`` and ``offset_source`` set
-        (unchanged when the first pass fails).
+        A copy with the offsets and ``offset_source`` set (unchanged when
+        the first pass fails or does not raise the likelihood).
     info : dict
         ``auto_offsets``: what was done.
     """
@@ -116,11 +114,12 @@ def first_pass_offsets(shot: Shot, ch, cfg: dict):
     except (MagfilterError, np.linalg.LinAlgError, ValueError, RuntimeError) as e:
         return ch, {"auto_offsets": f"none (first pass failed: {e})"}
     d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float))
-    std = np.asarray(tr.info["offset_std_V"], float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        count = int(np.nan_to_num(np.median((ch.noise / std) ** 2), nan=1.0, posinf=1.0))
-    new = dataclasses.replace(ch, offset=ch.offset + d, offset_samples=max(count, 1),
-                              offset_source="first pass (graph offset variables)")
+    # offset_samples stays 0: the graph's offset std is taken as a one-sample
+    # error in the seed's integrated-field variance (claiming the graph's
+    # own std made the seed over-confident: measured on straight_yaw started
+    # 0.7 m out with offsets, rts 0.80 -> 0.60 mm and graph 1.37 -> 0.90 mm
+    # without the claim)
+    new = dataclasses.replace(ch, offset=ch.offset + d, offset_source="first pass (graph offset variables)")
     # keep them only if the UKF's innovation likelihood of the record says so,
     # less one unit per estimated offset (data-estimated offsets are weakly
     # determined on a late start: measured, they cost accuracy when the true

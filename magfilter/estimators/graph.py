@@ -318,7 +318,11 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     # the gains of test_self_calibration 0.0066 -> 0.0096 rms)
     with np.errstate(invalid="ignore"):
         strong = np.flatnonzero(np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1)) > 20.0)
-    if "floor" in ch.noise_source and strong.size and strong[-1] + 1 > k0:   # noisy shots: as before
+    # (also where the offsets come from the data: after the exit the weak far
+    # field is confounded with them; measured on straight_yaw started 0.7 m
+    # out with offsets: 0.52 mm with the cut, 1.37 mm without)
+    cut = "floor" in ch.noise_source or ch.offset_source.startswith("first pass")
+    if cut and strong.size and strong[-1] + 1 > k0:
         n = min(n, int(strong[-1]) + 1)
     cal = gc["calibrate"]
     # auto: offset variables where the first pass (ukf.filter_shot) found the
