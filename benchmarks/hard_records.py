@@ -109,10 +109,11 @@ def main() -> None:
                     done.append(r)
     text = table(done)
     print(text)
+    notes = RESULTS / "hard_records_notes.md"
     (RESULTS / "hard_records.md").write_text(
         "# Hard records\n\nWritten by `benchmarks/hard_records.py` (see its docstring for the grid's meaning). "
         "Figures over the samples inside the array; the RMSE and coverage are medians over seeds.\n\n"
-        + text + "\n")
+        + (notes.read_text() + "\n" if notes.exists() else "") + text + "\n")
 
 
 if __name__ == "__main__":
