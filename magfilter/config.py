@@ -122,6 +122,7 @@ RANGES: dict[str, tuple] = {
     "graph.offset_prior": (0.0, INF, True, True),
     "graph.gain_prior": (0.0, INF, True, True),
     "graph.lag": (0.0, INF, False, True),
+    "health.offsets": ("auto", "pretrigger"),
     "graph.fixedlag_solver": ("filter", "gtsam"),
     "graph.max_position_std": (0.0, INF, True, True),
 }

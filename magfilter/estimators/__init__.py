@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from ..data import Shot, Track
-from .common import load_config
+from .common import UndeterminedShot, load_config, undetermined_track
 
 log = logging.getLogger(__name__)
 
@@ -43,10 +43,13 @@ def run_method(shot: Shot, method: str, config: str | Path | dict | None = None,
     mod = importlib.import_module(f".{METHODS[method]}", __name__)
     log.debug("%s: %s on %d samples x %d coils", shot.source, method, shot.n_samples, len(shot.coils))
     t0 = time.perf_counter()
-    if METHODS[method] != method:
-        track = mod.track(shot, cfg, progress, method=method)
-    else:
-        track = mod.track(shot, cfg, progress)
+    try:
+        if METHODS[method] != method:
+            track = mod.track(shot, cfg, progress, method=method)
+        else:
+            track = mod.track(shot, cfg, progress)
+    except UndeterminedShot as e:      # a valid shot the data do not determine: say so, do not refuse
+        return undetermined_track(shot, method, e.problem)
     log.debug("%s: %s took %.2f s, %d of %d samples valid", shot.source, method, time.perf_counter() - t0,
               int(track.valid.sum()), track.valid.size)
     from ..plausibility import annotate

@@ -25,11 +25,31 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "ukf": {"alpha": 1.0, "beta": 2.0, "kappa": 0.0, "gate": 6.0,
             "divergence_window": 50, "backend": "fast", "update": "iekf", "iterations": 1,
             "smoother_passes": 1, "recoveries": 3},
-    "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": False,
+    "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": "auto",
               "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005, "fixedlag_solver": "filter",
               "max_position_std": 0.01},
-    "health": {"polarity_check": True, "gain_check": True},
+    "health": {"polarity_check": True, "gain_check": True, "offsets": "auto"},
 }
+
+
+class UndeterminedShot(MagfilterError):
+    """A valid shot whose data never determine the state (too weak, too few
+    channels): not bad input, so the estimators give an all-invalid track
+    (:func:`undetermined_track`) instead of refusing it."""
+
+
+def undetermined_track(shot: Shot, method: str, why: str) -> Track:
+    """All samples ``valid = False``, with a warning and the reason in the
+    track's ``auto_undetermined`` attr."""
+    import warnings
+
+    from ..preprocess import MagfilterWarning
+
+    warnings.warn(f"{shot.source}: {method}: {why}; the track is written with every sample invalid",
+                  MagfilterWarning, stacklevel=3)
+    n = shot.n_samples
+    return make_track(shot, method, np.full((n, 12), np.nan), np.full((n, 12, 12), np.nan), np.zeros(n, bool),
+                      {"auto_undetermined": why})
 
 
 def channels_of(shot: Shot, cfg: dict | None = None):
@@ -65,6 +85,84 @@ def channels_of(shot: Shot, cfg: dict | None = None):
     return ch
 
 
+def first_pass_offsets(shot: Shot, ch, cfg: dict):
+    """DC offsets from the data where no quiet pre-trigger measured them, for
+    the methods that cannot estimate them themselves (ukf, rts, fixedlag).
+
+    The first pass is the batch factor graph with the offsets as variables
+    (``[graph] calibrate = "offsets"``): every coil's offset is estimated
+    jointly with the trajectory.  Its estimates are added to the channels'
+    offsets (``offset_samples`` stays 0: see below).  Measured on straight_yaw started 0.7 m out with offsets of 2 noise
+    deviations: the graph's offsets are off by 0.2 deviations rms; medians of
+    the UKF+RTS residuals (tried first) by 0.5-0.65 (the far field after the
+    exit is not zero and the smoother is loose there).  A whole-record step,
+    as the polarity check is: ``[health] offsets = "pretrigger"`` turns it
+    off where strict causality matters.
+
+    Returns
+    -------
+    ch : Channels
+        A copy with the offsets and ``offset_source`` set (unchanged when
+        the first pass fails or does not raise the likelihood).
+    info : dict
+        ``auto_offsets``: what was done.
+    """
+    import copy
+    import dataclasses
+    import warnings
+
+    if ch.offsets_measured or cfg["health"].get("offsets", "auto") != "auto":
+        return ch, {"auto_offsets": "pretrigger" if ch.offsets_measured else "none (not measured)"}
+    from .graph import batch
+
+    sub = copy.deepcopy(cfg)
+    sub["health"]["offsets"] = "pretrigger"
+    sub["graph"]["calibrate"] = "offsets"
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            tr = batch(shot, sub)
+    except (MagfilterError, np.linalg.LinAlgError, ValueError, RuntimeError) as e:
+        return ch, {"auto_offsets": f"none (first pass failed: {e})"}
+    d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float))
+    # offset_samples stays 0: the graph's offset std is taken as a one-sample
+    # error in the seed's integrated-field variance (claiming the graph's
+    # own std made the seed over-confident: measured on straight_yaw started
+    # 0.7 m out with offsets, rts 0.80 -> 0.60 mm and graph 1.37 -> 0.90 mm
+    # without the claim)
+    new = dataclasses.replace(ch, offset=ch.offset + d, offset_source="first pass (graph offset variables)")
+    # keep them only if the UKF's innovation likelihood of the record says so,
+    # less one unit per estimated offset (data-estimated offsets are weakly
+    # determined on a late start: measured, they cost accuracy when the true
+    # offsets are zero and win when they are not)
+    from . import ukf
+    from .pointwise import initial_state
+
+    u = cfg["ukf"]
+    qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
+    ll = []
+    for cand in (ch, new):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                init = initial_state(shot, cfg, cand)[:3]
+                run = ukf.run_filter(shot, qa, qd, init, cand, u["alpha"], u["beta"], u["kappa"], u["gate"],
+                                     u.get("backend", "fast"))
+            seen = np.zeros(shot.n_samples, bool)
+            seen[max(init[0], 0):] = True
+            ll.append(float(np.nansum(run.loglik[seen])) - 0.5 * u["gate"] ** 2 * float(run.rejected.sum()))
+        except (MagfilterError, np.linalg.LinAlgError, ValueError):
+            ll.append(-np.inf)
+    penalty = float(np.sum(ch.usable(shot.voltage).any(axis=0)))
+    gain = ll[1] - ll[0] - penalty
+    if not gain > 0:
+        return ch, {"auto_offsets": f"none: the first-pass offsets did not raise the UKF likelihood "
+                                    f"(by {gain:.3g} after the {penalty:.0f}-offset penalty)"}
+    new.offset_source += f" (log-likelihood +{gain:.3g})"
+    return new, {"auto_offsets": f"first pass: graph with the offsets as variables (UKF log-likelihood "
+                                 f"+{gain:.3g} after the {penalty:.0f}-offset penalty)"}
+
+
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:
     """Defaults, updated from a TOML config file and then from ``overrides``.
 
@@ -79,9 +177,14 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     for layer in (doc, overrides or {}):
         for table, vals in layer.items():
             allowed = {k: (float if type(v) in (int, float) else type(v)) for k, v in DEFAULTS[table].items()}
+            if table == "graph":
+                allowed["calibrate"] = (bool, str)
             check_keys(vals, allowed, src, table)
             cfg[table].update(vals)
     check_ranges(cfg, src if path else "config")
+    if cfg["graph"]["calibrate"] not in (True, False, "auto", "offsets", "test"):
+        raise MagfilterError(src, "graph.calibrate", "must be true, false, \"auto\", \"offsets\" or \"test\", "
+                                                     f"got {cfg['graph']['calibrate']!r}")
     return cfg
 
 
@@ -115,6 +218,7 @@ def make_track(shot: Shot, method: str, state: np.ndarray, cov: np.ndarray, vali
     info = dict(info or {})
     if ch is not None:
         info.update(channel_report(shot, ch))
+        info.update({k: v for k, v in ch.auto_attrs().items() if k not in info})
     tr = Track(shot.time.copy(), state, cov, valid, method, shot.source, info=info)
     planes = {"entry": shot.entry_x, "exit": shot.exit_x}
     return finish_track(tr, shot.nose_sign, planes)

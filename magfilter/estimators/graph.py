@@ -31,9 +31,21 @@ does this file):
   the dipole unless a score test at its solution says the shot needs the
   multipole (:func:`score_test`; the track's ``auto_source_model`` says what
   was chosen, with the statistic and the shape coefficients);
-- optionally (``calibrate``) two shot-wide variables, every coil's DC offset
-  (in noise units, prior 0 +- ``offset_prior``) and gain (prior 1 +-
-  ``gain_prior``), which enter every voltage factor as ``g h(x) + o``.
+- shot-wide calibration variables, every coil's DC offset (in noise units,
+  prior 0 +- ``offset_prior``) and gain (prior 1 +- ``gain_prior``), which
+  enter every voltage factor as ``g h(x) + o``.  ``[graph] calibrate``:
+  ``true`` both, ``false`` neither, ``"offsets"`` the offsets only, and
+  ``"auto"`` (default) decides from the data: the offsets are variables
+  when no quiet pre-trigger measured them (``Channels.offset_source``); the
+  gains only when asked.  ``"test"`` is ``"auto"`` plus a likelihood-ratio
+  test for the gains: the graph with gains is solved too and kept when
+  twice its drop in error (a chi-square with one degree of freedom per coil
+  under "no gain error") exceeds the chi-square's 99.9 % point.  It is not
+  the default because it false-alarms: on the clean straight_yaw shot the
+  ratio is 143 against 51 for 24 coils (the Huber-reweighted errors are not
+  a Gaussian likelihood), and the gains then cost accuracy (0.43 mm against
+  0.20 mm).  What was decided is the track's
+  ``auto_calibration`` attr.
 
 The batch solve drives Levenberg-Marquardt itself: ``graph.linearize``
 (linear in the number of factors), a damped linear solve of the Gaussian
@@ -60,7 +72,7 @@ from tqdm import tqdm
 from ..data import MagfilterError, Shot, Track
 from ..models import scaled_dynamics, state_scale
 from ..physics import MAX_ORDER, Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
-from .common import channels_of, load_config, make_track
+from .common import channels_of, first_pass_offsets, load_config, make_track
 from .pointwise import initial_state
 from . import ukf as ukf_mod
 
@@ -102,10 +114,11 @@ class _Model:
     """Whitened voltage model of one shot in scaled coordinates."""
 
     def __init__(self, shot: Shot, ch, scale: np.ndarray, robust: str, k: float, calibrate: bool,
-                 source: Measurement | None = None):
-        """``scale`` is (N, 12): each sample's scale; ``source`` a
-        :class:`~magfilter.physics.Measurement` of whitened voltages (None: the
-        point dipole's own kernels)."""
+                 gains: bool | None = None, source: Measurement | None = None):
+        """``scale`` is (N, 12): each sample's scale; ``calibrate`` turns on
+        the offset variables, ``gains`` (default: as ``calibrate``) the gains;
+        ``source`` a :class:`~magfilter.physics.Measurement` of whitened
+        voltages (None: the point dipole's own kernels)."""
         self.z = (shot.voltage - ch.offset) / ch.noise
         self.mask = ch.usable(shot.voltage)
         self.z = np.where(self.mask, self.z, 0.0)
@@ -116,7 +129,8 @@ class _Model:
         if robust not in ("huber", "cauchy", "none"):
             raise ValueError(f"graph.robust must be huber, cauchy or none, got {robust!r}")
         self.robust, self.k = robust, float(k)
-        self.calibrate = calibrate
+        self.calibrate = bool(calibrate)
+        self.gains = self.calibrate if gains is None else bool(gains) and self.calibrate
         self.weights = np.ones_like(self.z)
         self._v = np.empty((1, self.z.shape[1]))
         self._j = np.empty((1, self.z.shape[1], 12))
@@ -167,39 +181,49 @@ class _Model:
             if self.calibrate:
                 c = h.size
                 jacs.append(np.diag(w) @ np.eye(c)[use])
-                jacs.append(np.diag(w) @ np.diag(h)[use])
+                if self.gains:
+                    jacs.append(np.diag(w) @ np.diag(h)[use])
         return r, jacs
 
     def reweight(self, states: dict[int, np.ndarray], off, gain, shape: np.ndarray | None = None) -> int:
         """Robust weights from the current residuals (Huber: ``min(1, k/|r|)``;
-        Cauchy: ``1 / (1 + (r/k)^2)``); returns how many are below 0.99."""
-        if self.robust == "none":
+        Cauchy: ``1 / (1 + (r/k)^2)``), with the model-error floor
+        (``[model] model_error``, the variance ``1 + (model_error h)^2`` in
+        noise units, ``h`` the predicted voltage, fixed at each iterate);
+        returns how many are below 0.99."""
+        me = float(getattr(self, "model_error", 0.0))
+        if self.robust == "none" and me == 0.0:
             return 0
         for j, s in states.items():
             h, _ = self.predict(j, s, False, shape)
             g = np.ones_like(h) if gain is None else gain
             o = np.zeros_like(h) if off is None else off
-            a = np.abs(g * h + o - self.z[j])
+            var = 1.0 + (me * g * h) ** 2
+            a = np.abs(g * h + o - self.z[j]) / np.sqrt(var)
             if self.robust == "huber":
-                self.weights[j] = np.where(a > self.k, self.k / np.maximum(a, 1e-300), 1.0)
+                w = np.where(a > self.k, self.k / np.maximum(a, 1e-300), 1.0)
+            elif self.robust == "cauchy":
+                w = 1.0 / (1.0 + (a / self.k) ** 2)
             else:
-                self.weights[j] = 1.0 / (1.0 + (a / self.k) ** 2)
+                w = np.ones_like(a)
+            self.weights[j] = w / var
         return int((self.weights[list(states)] < 0.99).sum())
 
 
 def _voltage_factor(model: _Model, k: int) -> gtsam.CustomFactor:
-    keys = [X(k)] + ([SHAPE] if model.n_shape else []) + ([OFFSET, GAIN] if model.calibrate else [])
+    keys = [X(k)] + ([SHAPE] if model.n_shape else []) + ([OFFSET] if model.calibrate else []) + \
+        ([GAIN] if model.gains else [])
     m = int(model.mask[k].sum())
 
     def error(this, values, H):
         s = values.atVector(X(k))
         off = values.atVector(OFFSET) if model.calibrate else None
-        gain = values.atVector(GAIN) if model.calibrate else None
+        gain = values.atVector(GAIN) if model.gains else None
         shape = values.atVector(SHAPE) if model.n_shape else None
         r, jacs = model.residual(k, s, off, gain, H is not None, shape)
         if H is not None:
             widths = [12] + ([model.n_shape] if model.n_shape else []) + \
-                ([model.z.shape[1]] * 2 if model.calibrate else [])
+                [model.z.shape[1]] * (int(model.calibrate) + int(model.gains))
             _checked(r, jacs, widths)
             for i, j in enumerate(jacs):
                 H[i] = j
@@ -253,7 +277,8 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
         c = shot.coils.position.shape[0]
         gc = cfg["graph"]
         g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["offset_prior"])))
-        g.add(gtsam.PriorFactorVector(GAIN, np.ones(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["gain_prior"])))
+        if model.gains:
+            g.add(gtsam.PriorFactorVector(GAIN, np.ones(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["gain_prior"])))
     return g
 
 
@@ -292,7 +317,11 @@ def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list
         lin = graph.linearize(values)
         improved = False
         for _ in range(8):
-            delta = _damped(lin, keys, lam).optimize(gtsam.EliminateQR)
+            try:
+                delta = _damped(lin, keys, lam).optimize(gtsam.EliminateQR)
+            except RuntimeError:        # indeterminate at this damping: damp more
+                lam *= 10.0
+                continue
             cand = values.retract(delta)
             e2 = graph.error(cand)
             if e2 < err:
@@ -335,46 +364,103 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     seen = np.flatnonzero(pstd[k0:] < gc["max_position_std"]) + k0
     n_total, c = shot.n_samples, len(shot.coils)
     n = int(seen[-1]) + 1 if seen.size else k0 + 1
+    # ... nor, where the noise is the floor (a noise-free record), beyond the
+    # last sample where some channel sees the projectile (20 noise
+    # deviations): the floor keeps the position std small long after the
+    # signal is gone (on noisy shots this cut loses information: measured,
+    # the gains of test_self_calibration 0.0066 -> 0.0096 rms)
+    with np.errstate(invalid="ignore"):
+        strong = np.flatnonzero(np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1)) > 20.0)
+    # (also where the offsets come from the data: after the exit the weak far
+    # field is confounded with them; measured on straight_yaw started 0.7 m
+    # out with offsets: 0.52 mm with the cut, 1.37 mm without)
+    cut = "floor" in ch.noise_source or ch.offset_source.startswith("first pass")
+    if cut and strong.size and strong[-1] + 1 > k0:
+        n = min(n, int(strong[-1]) + 1)
+    cal = gc["calibrate"]
+    # auto: offset variables where the first pass (ukf.filter_shot) found the
+    # data ask for offsets no quiet pre-trigger measured
+    from_data = ch.offset_source.startswith("first pass")
+    want_off = cal in (True, "offsets") or (cal in ("auto", "test") and from_data)
+    if cal in ("auto", "test"):
+        why = ("offsets: variables (no quiet pre-trigger measured them; the first pass found them)" if want_off
+               else "offsets: from the pre-trigger" if ch.offsets_measured
+               else "offsets: not estimated (the first pass did not raise the likelihood)")
+    else:
+        why = f"as configured (calibrate = {cal})"
     source, source_info = _source(shot, cfg, ch, xs[first:n, :3])
-    model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], bool(gc["calibrate"]), source)
-    values = gtsam.Values()
-    keys = []
-    if model.n_shape:
-        values.insert(SHAPE, np.zeros(model.n_shape))
-        keys.append((SHAPE, model.n_shape))
-    for k in range(first, n):
-        values.insert(X(k), xs[k] / scale[k])
-        keys.append((X(k), 12))
-    if model.calibrate:
-        values.insert(OFFSET, np.zeros(c))
-        values.insert(GAIN, np.ones(c))
-        keys += [(OFFSET, c), (GAIN, c)]
-    graph = build_graph(shot, model, init, (qa, qd), cfg, n, first)
 
-    def reweight(v: gtsam.Values) -> int:
-        st = {k: v.atVector(X(k)) for k in range(first, n)}
-        return model.reweight(st, v.atVector(OFFSET) if model.calibrate else None,
-                              v.atVector(GAIN) if model.calibrate else None,
-                              v.atVector(SHAPE) if model.n_shape else None)
+    def setup(offsets: bool, gains: bool, src: Measurement | None, start: gtsam.Values | None = None,
+              weights: np.ndarray | None = None):
+        """The model, graph, initial values, keys and reweighting of one
+        choice of variables (from the RTS track, or from ``start``)."""
+        model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], offsets or gains, gains, src)
+        model.model_error = float(cfg["model"].get("model_error", 0.0))
+        if weights is not None:
+            model.weights = weights.copy()
+        values = gtsam.Values() if start is None else gtsam.Values(start)
+        keys = []
+        if model.n_shape:
+            if not values.exists(SHAPE):
+                values.insert(SHAPE, np.zeros(model.n_shape))
+            keys.append((SHAPE, model.n_shape))
+        for k in range(first, n):
+            if start is None:
+                values.insert(X(k), xs[k] / scale[k])
+            keys.append((X(k), 12))
+        if model.calibrate:
+            if not values.exists(OFFSET):
+                values.insert(OFFSET, np.zeros(c))
+            keys.append((OFFSET, c))
+        if model.gains:
+            if not values.exists(GAIN):
+                values.insert(GAIN, np.ones(c))
+            keys.append((GAIN, c))
+        graph = build_graph(shot, model, init, (qa, qd), cfg, n, first)
 
-    reweight(values)          # robust weights at the RTS solution
-    values, info = optimise(graph, values, keys, reweight, int(gc["max_iterations"]), progress)
+        def reweight(v: gtsam.Values) -> int:
+            st = {k: v.atVector(X(k)) for k in range(first, n)}
+            return model.reweight(st, v.atVector(OFFSET) if model.calibrate else None,
+                                  v.atVector(GAIN) if model.gains else None,
+                                  v.atVector(SHAPE) if model.n_shape else None)
+
+        return model, graph, values, keys, reweight
+
+    def solve(offsets: bool, gains: bool, src: Measurement | None):
+        model, graph, values, keys, reweight = setup(offsets, gains, src)
+        reweight(values)          # robust weights at the RTS solution
+        values, info = optimise(graph, values, keys, reweight, int(gc["max_iterations"]), progress)
+        return model, graph, values, keys, reweight, info
+
+    model, graph, values, keys, reweight, info = solve(want_off, cal is True, source)
+    if cal == "test":
+        # likelihood-ratio test for the gains, against the fit without them
+        alt = solve(True, True, source)
+        used = int(model.mask.any(axis=0).sum())
+        from scipy.stats import chi2 as _chi2
+        lr = 2.0 * (info["final_error"] - alt[-1]["final_error"])
+        if lr > _chi2.ppf(0.999, max(used, 1)):
+            model, graph, values, keys, reweight, info = alt
+            why += f"; gains: variables (likelihood ratio {lr:.3g} > chi2_{used} 99.9 %)"
+        else:
+            why += f"; gains: not calibrated (likelihood ratio {lr:.3g} <= chi2_{used} 99.9 %)"
+        info["auto_gain_lr"] = float(lr)
     if cfg["model"]["source"] == "auto" and shot.magnet is None:
         # does the shot need more than a dipole? the score test of the multipole
         msource, _ = _source(shot, cfg, ch, xs[first:n, :3], "multipole")
-        mmodel = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], bool(gc["calibrate"]), msource)
-        mmodel.weights = model.weights.copy()
-        mgraph = build_graph(shot, mmodel, init, (qa, qd), cfg, n, first)
-        mvalues = gtsam.Values(values)
-        mvalues.insert(SHAPE, np.zeros(mmodel.n_shape))
+        mmodel, mgraph, mvalues, mkeys, mreweight = setup(model.calibrate, model.gains, msource, values,
+                                                          model.weights)
         choice, test = score_test(mgraph, mvalues)
         if choice == "multipole":
-            model, graph, keys = mmodel, mgraph, [(SHAPE, mmodel.n_shape)] + keys
+            kept = {k: v for k, v in info.items() if k.startswith("auto_")}
+            model, graph, keys, reweight = mmodel, mgraph, mkeys, mreweight
             source_info = {"source_model": "multipole", **{k: v for k, v in source_info.items() if k != "source_model"}}
             dip_iterations = info["iterations"]
             values, info = optimise(graph, mvalues, keys, reweight, int(gc["max_iterations"]), progress)
-            info["dipole_iterations"] = dip_iterations
+            info.update(kept, dipole_iterations=dip_iterations)
         info.update(test)
+    info["auto_calibration"] = why
+    info["auto_model_error"] = float(cfg["model"].get("model_error", 0.0))
     t0 = time.perf_counter()
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots
@@ -388,11 +474,19 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     info["marginals_seconds"] = time.perf_counter() - t0
     info.update({"q_accel": qa, "q_dipole": qd, "robust": gc["robust"],
                  "downweighted_measurements": int((model.weights < 0.99).sum())})
+    info.update({k: v for k, v in run.info.items() if k.startswith("auto_") and k not in info})
     if model.calibrate:
         info["offset_estimate_V"] = values.atVector(OFFSET) * ch.noise
+        try:
+            info["offset_std_V"] = np.sqrt(np.diag(marg.marginalCovariance(OFFSET))) * ch.noise
+        except RuntimeError:
+            info["offset_std_V"] = np.full(c, np.nan)
+    if model.gains:
         info["gain_estimate"] = values.atVector(GAIN)
-        info["offset_std_V"] = np.sqrt(np.diag(marg.marginalCovariance(OFFSET))) * ch.noise
-        info["gain_std"] = np.sqrt(np.diag(marg.marginalCovariance(GAIN)))
+        try:
+            info["gain_std"] = np.sqrt(np.diag(marg.marginalCovariance(GAIN)))
+        except RuntimeError:
+            info["gain_std"] = np.full(c, np.nan)
     info.update(source_info)
     if model.n_shape:
         c_est = values.atVector(SHAPE) * SHAPE_SCALE
@@ -426,7 +520,9 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
                     fixedlag_solver="filter")
         return make_track(shot, "fixedlag", x, p, run.processed, info, ch)
     ch = channels_of(shot, cfg)
+    ch, oinfo = first_pass_offsets(shot, ch, cfg)   # offsets a pre-trigger did not measure
     k0, x0, p0, info = initial_state(shot, cfg, ch)
+    info.update(oinfo)
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
     scale = state_scale(x0)
     model = _Model(shot, ch, np.broadcast_to(scale, (shot.n_samples, 12)), gc["robust"], gc["robust_k"], False)

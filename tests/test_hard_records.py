@@ -1,0 +1,196 @@
+"""Records that are not ideal: where the record starts, its pre-trigger,
+DC offsets, gain errors, dead coils, spikes, NaN gaps and zero noise."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+
+from magfilter.io import read_shot
+from magfilter.scenario import load_scenario, simulate
+
+from conftest import refused, run_cli
+
+
+def _sim(name="straight_yaw", noise=None, **opts):
+    sc = dataclasses.replace(load_scenario(name), **opts)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return simulate(sc, noise=noise)
+
+
+def test_a_late_start_is_the_same_motion_cut_later():
+    far = _sim()
+    late = _sim(start_distance=0.7)
+    k = far.n_samples - late.n_samples
+    first_plane = far.coils.position[:, 0].min()
+    assert first_plane - late.truth[0, 0] == pytest.approx(0.7, abs=1e-9)
+    np.testing.assert_allclose(late.truth, far.truth[k:], rtol=0, atol=1e-9)
+    assert late.time[0] == 0.0 and late.attrs["record_start_distance"] == pytest.approx(0.7)
+
+
+def test_pretrigger_samples_come_before_the_start_point_along_the_same_motion():
+    sh = _sim(start_distance=0.7, pretrigger=40)
+    fs = 1.0 / np.median(np.diff(sh.time))
+    first_plane = sh.coils.position[:, 0].min()
+    assert first_plane - sh.truth[40, 0] == pytest.approx(0.7, abs=1e-9)
+    assert sh.truth[40, 0] - sh.truth[0, 0] == pytest.approx(40 / fs * 500.0, rel=1e-9)
+
+
+def test_faults_are_what_the_options_ask_for_and_recorded():
+    clean = _sim(noise=0.0, start_distance=0.7)
+    sh = _sim(noise=0.0, start_distance=0.7, offsets=0.002, gain_error=0.05, dead=("s2y",), spikes=20,
+              spike_height=0.05, nan_gap=20)
+    ref = np.max(np.ptp(clean.voltage, axis=0))
+    names = list(sh.coils.name)
+    d = names.index("s2y")
+    off = sh.attrs["fault_offsets_V"]
+    assert np.ptp(sh.voltage[:, d]) == 0.0 and sh.voltage[0, d] == off[d]
+    assert np.isnan(sh.voltage).sum() == 20
+    gap_coil = names.index(sh.attrs["fault_nan_gap"].split(":")[0])
+    assert np.isnan(sh.voltage[:, gap_coil]).sum() == 20
+    live = [c for c in range(len(names)) if c != d]
+    resid = sh.voltage[:, live] - (clean.voltage[:, live] * sh.attrs["fault_gains"][live] + off[live])
+    big = np.abs(np.nan_to_num(resid)) > 1e-9 * ref
+    assert big.sum() == 20 and sh.attrs["fault_spikes"] == 20     # the spikes, nothing else
+    assert np.allclose(np.abs(resid[big]), 0.05 * ref)
+    assert 0.0005 * ref < np.std(off) < 0.005 * ref
+    assert sh.noise_std is None
+
+
+def test_faults_do_not_change_the_noise_draw():
+    a = _sim(noise=0.001, start_distance=0.7)
+    b = _sim(noise=0.001, start_distance=0.7, offsets=0.002)
+    np.testing.assert_allclose(b.voltage - b.attrs["fault_offsets_V"], a.voltage, rtol=0, atol=1e-15)
+
+
+def test_simulate_command_line_options(tmp_path):
+    out = tmp_path / "shot.h5"
+    r = run_cli("simulate", "straight_yaw", "--out", out, "--start-distance", "0.7", "--pretrigger", "0",
+                "--offsets", "0.002", "--dead", "s2y", "--spikes", "5", "--nan-gap", "10", "--noise", "0")
+    assert r.returncode == 0, r.stderr
+    sh = read_shot(out)
+    assert sh.attrs["fault_dead"] == "s2y" and np.isnan(sh.voltage).sum() == 10
+    assert sh.coils.position[:, 0].min() - sh.truth[0, 0] == pytest.approx(0.7)
+
+
+def test_bad_record_options_are_refused(tmp_path):
+    out = tmp_path / "shot.h5"
+    assert "no coil named 'zz'" in refused("simulate", "straight_yaw", "--out", out, "--dead", "zz")
+    assert "pretrigger" in refused("simulate", "straight_yaw", "--out", out, "--pretrigger", "-3")
+    assert "record" in refused("simulate", "straight_yaw", "--out", out, "--start-distance", "-20")
+    assert not out.exists()
+
+
+def test_scenario_tables_are_checked(tmp_path):
+    src = (load_scenario("straight_yaw").source)
+    text = open(src).read()
+    p = tmp_path / "s.toml"
+    p.write_text(text + "\n[record]\nstart_distance = 0.7\n[faults]\noffsets = 0.002\nspikes = 3\n")
+    sc = load_scenario(p)
+    assert sc.start_distance == 0.7 and sc.offsets == 0.002 and sc.spikes == 3
+    p.write_text(text + "\n[faults]\nofsets = 0.002\n")
+    from magfilter.data import MagfilterError
+    with pytest.raises(MagfilterError, match="ofsets"):
+        load_scenario(p)
+
+
+def test_a_shot_the_data_do_not_determine_gives_an_invalid_track_not_a_refusal(tmp_path):
+    shot, track = tmp_path / "shot.h5", tmp_path / "track.h5"
+    assert run_cli("simulate", "straight_yaw", "--out", shot, "--noise", "5", "--layout", "six").returncode == 0
+    r = run_cli("track", shot, "--method", "ukf", "--out", track, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "every sample invalid" in r.stderr and "Traceback" not in r.stderr
+    from magfilter.io import read_track
+    tr = read_track(track)
+    assert not tr.valid.any() and "auto_undetermined" in tr.info
+    assert "auto_undetermined" in run_cli("info", track).stdout
+
+
+def _channels(shot):
+    from magfilter.preprocess import analyse_channels
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return analyse_channels(shot)
+
+
+def test_a_pretrigger_holding_the_far_field_is_not_taken_as_quiet():
+    # noise-free: the far field 3.5 m out is all the pre-trigger holds
+    ch = _channels(_sim(noise=0.0))
+    assert ch.n_pretrigger == 0 and "holds signal" in ch.offset_source
+    # the same start with noise: quiet at that noise, offsets measured
+    sh = _sim(noise=0.001)
+    sh.noise_std = None
+    ch = _channels(sh)
+    assert ch.n_pretrigger >= 16 and ch.offset_source == "pretrigger" and ch.noise_source == "pretrigger"
+
+
+def test_without_pretrigger_or_noise_std_the_noise_comes_from_the_data():
+    sh = _sim(noise=0.001, start_distance=0.7)
+    true = sh.noise_std.copy()
+    sh.noise_std = None
+    ch = _channels(sh)
+    assert ch.n_pretrigger == 0 and ch.noise_source == "data"
+    np.testing.assert_allclose(ch.noise, true, rtol=0.15)
+    ch0 = _channels(_sim(noise=0.0, start_distance=0.7))     # noise-free: the floor
+    assert ch0.noise_source == "data+floor" and np.all(ch0.noise > 0)
+
+
+def test_quantised_records_get_the_quantisation_floor():
+    from magfilter.preprocess import quantisation_step
+
+    sh = _sim(noise=0.0, start_distance=0.7)
+    q = 1e-3 * np.max(np.abs(sh.voltage))
+    v = np.round(sh.voltage / q) * q
+    assert np.allclose(quantisation_step(v), q, rtol=1e-6)
+    assert not quantisation_step(sh.voltage).any()
+
+
+def test_decisions_are_in_the_track_and_info(tmp_path):
+    shot, track = tmp_path / "shot.h5", tmp_path / "track.h5"
+    assert run_cli("simulate", "straight_yaw", "--out", shot, "--start-distance", "0.7", "--offsets", "0.002",
+                   "--layout", "six").returncode == 0
+    r = run_cli("track", shot, "--method", "graph", "--out", track, "--quiet")
+    assert r.returncode == 0, r.stderr
+    text = run_cli("info", track).stdout
+    for key in ("auto_noise_source", "auto_offsets_source", "auto_calibration"):
+        assert key in text
+    assert "offsets: variables" in text
+
+
+def test_joint_integration_constants_recover_the_field_at_a_late_start():
+    from magfilter.estimators import pointwise as pw
+    from magfilter.estimators.common import channels_of, load_config
+    from magfilter.physics import coil_flux_density
+
+    sh = _sim(noise=0.001, start_distance=0.7, sample_rate=50e3)
+    cfg = load_config()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ch = channels_of(sh, cfg)
+    pb = pw.flux_problem(sh, ch)
+    true_b0 = coil_flux_density(sh.truth[:1, :3], sh.truth[:1, 6:9], sh.coils.position, sh.coils.axis)[0]
+    assert np.abs(true_b0).max() > 0.05 * np.nanmax(np.abs(pb.flux))     # a late start: b0 is not small
+    det, _ = pw.determined_samples(pb, cfg["seed"])
+    start = np.concatenate([sh.truth[:, :3] + 0.002, sh.truth[:, 6:9]], axis=1)   # 2 mm off
+    b0, beta, joint = pw.coil_constants(sh, pb, start, det, False)
+    assert np.abs(b0 - true_b0).max() < 0.05 * np.abs(true_b0).max()
+    inside = det & np.all((sh.truth[:, :3] >= sh.coils.position.min(0))
+                          & (sh.truth[:, :3] <= sh.coils.position.max(0)), axis=1)
+    assert np.sqrt(np.mean(np.sum((joint[inside, :3] - sh.truth[inside, :3]) ** 2, axis=1))) < 1e-3
+
+
+def test_graph_calibrate_values_are_checked():
+    from magfilter.data import MagfilterError
+    from magfilter.estimators.common import load_config
+
+    for ok in (True, False, "auto", "offsets", "test"):
+        assert load_config(overrides={"graph": {"calibrate": ok}})["graph"]["calibrate"] == ok
+    with pytest.raises(MagfilterError, match="calibrate"):
+        load_config(overrides={"graph": {"calibrate": "maybe"}})
+    with pytest.raises(MagfilterError, match="model_error"):
+        load_config(overrides={"model": {"model_error": -0.1}})
