@@ -184,7 +184,7 @@ def graph_chain(lin, key_of, first: int, last: int, scale: np.ndarray, times: np
             continue
         a, _ = f.jacobian()
         cols, pos = [], 0
-        for key in f.keys():
+        for key in f.keys():  # noqa: SIM118 (a gtsam factor, not a dict)
             dim = int((dims or {}).get(int(key), 12))
             cols.append((index.get(int(key)), pos, dim))
             pos += dim

@@ -22,7 +22,7 @@ def describe_shot(shot: Shot) -> str:
         from .plausibility import shot_warnings
 
         for text in shot_warnings(shot, ch):
-            warnings.warn(text)
+            warnings.warn(text, stacklevel=2)
     v = shot.voltage
     n, c = v.shape
     peak = np.nanmax(np.abs(v - ch.offset), axis=0)

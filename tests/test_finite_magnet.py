@@ -69,7 +69,7 @@ def test_scenario_magnet_keys(tmp_path):
 
 def test_config_source_key():
     assert load_config()["model"]["source"] == "auto"
-    with pytest.raises(MagfilterError, match="model.source"):
+    with pytest.raises(MagfilterError, match=r"model\.source"):
         load_config(overrides={"model": {"source": "quadrupole"}})
 
 

@@ -55,7 +55,7 @@ def test_event_table_holds_truth_and_every_method(files):
         for m in tracks:
             val, half = r[m]
             assert np.isfinite(val) and half > 0
-    aoa = [r for r in rows if r["event"] == "exit" and r["quantity"] == "angle_of_attack"][0]
+    aoa = next(r for r in rows if r["event"] == "exit" and r["quantity"] == "angle_of_attack")
     assert abs(aoa["rts"][0] - aoa["truth"]) < 3 * aoa["rts"][1]
 
 
