@@ -215,6 +215,11 @@ def _h5_writer(tmp: str) -> Iterator[h5py.File]:
         yield f
 
 
+def atomic_binary(path: str | Path) -> contextlib.AbstractContextManager:
+    """A new binary file at ``path`` (a figure), there only once complete."""
+    return _atomic(path, lambda tmp: open(tmp, "wb"))
+
+
 def atomic_text(path: str | Path) -> contextlib.AbstractContextManager:
     """A new text file at ``path``, there only once complete."""
     return _atomic(path, lambda tmp: open(tmp, "w", encoding="utf-8"))

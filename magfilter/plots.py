@@ -20,6 +20,14 @@ COLOURS = {"pointwise": "tab:orange", "twosample": "tab:brown", "polynomial": "t
            "truth": "black"}
 
 
+
+def _save(fig, out: Path) -> None:
+    """Save a figure as PNG under a temporary name, renamed only when complete."""
+    from .io import atomic_binary
+
+    with atomic_binary(out) as fh:
+        fig.savefig(fh, dpi=110, format="png")
+
 def active_window(shot: Shot, level: float = 0.01) -> tuple[float, float]:
     """Time span (ms) where some channel exceeds ``level`` of the peak voltage,
     padded by a fifth on each side."""
@@ -78,7 +86,7 @@ def plot_voltages(shot: Shot, path: str | Path) -> Path:
     axes[-1].set_xlim(*active_window(shot))
     axes[0].set_title(f"{shot.source}: {len(shot.coils)} coil voltages")
     out = Path(path)
-    fig.savefig(out, dpi=110)
+    _save(fig, out)
     plt.close(fig)
     return out
 
@@ -113,7 +121,7 @@ def plot_tracks(shot: Shot, tracks: list[Track], path: str | Path) -> Path:
         _label_lines(ax)
     axes[0].set_title(f"{shot.source}: {'position error' if has_truth else 'position'}, bands +-2 sigma")
     out = Path(path)
-    fig.savefig(out, dpi=110)
+    _save(fig, out)
     plt.close(fig)
     return out
 
@@ -205,7 +213,7 @@ def plot_positions(shot: Shot, tracks: list[Track], path: str | Path) -> Path:
     _mark_planes(axes[0], shot, tracks)
     axes[0].set_title(f"{shot.source}: position, bands +-2 sigma", pad=14)
     out = Path(path)
-    fig.savefig(out, dpi=110)
+    _save(fig, out)
     plt.close(fig)
     return out
 
@@ -243,7 +251,7 @@ def plot_angles(shot: Shot, tracks: list[Track], path: str | Path) -> Path:
         _label_lines(ax)
     fig.suptitle(f"{shot.source}: attitude, bands +-2 sigma; dotted: target planes")
     out = Path(path)
-    fig.savefig(out, dpi=110)
+    _save(fig, out)
     plt.close(fig)
     return out
 
@@ -287,7 +295,7 @@ def plot_residuals(shot: Shot, tracks: list[Track], path: str | Path, clip: floa
     if im is not None:
         fig.colorbar(im, ax=axes[:, 0], label="(measured - predicted) / noise sigma", shrink=0.8)
     out = Path(path)
-    fig.savefig(out, dpi=110)
+    _save(fig, out)
     plt.close(fig)
     return out
 
@@ -338,6 +346,6 @@ def plot_deceleration(shot: Shot, tracks: list[Track], path: str | Path) -> Path
     _label_lines(ax)
     ax.set_title(f"{shot.source}: deceleration, bands +-2 sigma, fitted drag law dashed")
     out = Path(path)
-    fig.savefig(out, dpi=110)
+    _save(fig, out)
     plt.close(fig)
     return out
