@@ -146,11 +146,11 @@ def test_interrupted_track_leaves_no_file(shot_file, tmp_path):
 
     old = tmp_path / "t.h5"
     old.write_bytes(b"previous result")
-    proc = subprocess.Popen([sys.executable, "-m", "magfilter", "track", str(shot_file), "--method", "pointwise",
+    proc = subprocess.Popen([sys.executable, "-m", "magfilter", "-v", "track", str(shot_file), "--method", "pointwise",
                              "--out", str(old)], stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     seen = ""
-    while time.time() < deadline and "pointwise fit" not in seen:   # wait for the progress bar
+    while time.time() < deadline and "pointwise fit" not in seen:   # wait for the pool (the -v log)
         seen += proc.stderr.read(1)
     assert "pointwise fit" in seen, seen
     time.sleep(1.0)

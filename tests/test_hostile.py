@@ -233,7 +233,7 @@ def test_signal_during_pool_fit(files, tmp_path, sig):
     their parent)."""
     old = tmp_path / "t.h5"
     old.write_bytes(b"previous result")
-    proc = subprocess.Popen([sys.executable, "-m", "magfilter", "track", str(files / "shot.h5"), "--method",
+    proc = subprocess.Popen([sys.executable, "-m", "magfilter", "-v", "track", str(files / "shot.h5"), "--method",
                              "pointwise", "--out", str(old)], stderr=subprocess.PIPE, stdout=subprocess.PIPE,
                             text=True)
     seen, deadline = "", time.time() + 300

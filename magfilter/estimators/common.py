@@ -3,6 +3,7 @@ derivatives, and parallel per-sample work with a progress bar."""
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 from concurrent.futures import ProcessPoolExecutor
@@ -16,6 +17,8 @@ from tqdm import tqdm
 from ..angles import finish_track
 from ..config import check_keys, check_ranges, read_toml
 from ..data import MagfilterError, Shot, Track
+
+log = logging.getLogger(__name__)
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     "model": {"q_accel": 1e6, "q_dipole": 1e10, "estimate_noise": False, "model_error": 0.0, "source": "auto"},
@@ -335,8 +338,9 @@ def run_chunks(fn: Callable[[np.ndarray], Any], index: np.ndarray, size: int, wo
     """
     chunks = _chunks(np.asarray(index), size)
     workers = max(1, min(int(workers), os.cpu_count() or 1, len(chunks) or 1))
-    bar = tqdm(total=int(sum(c.size for c in chunks)), desc=desc, unit="sample",
-               disable=not progress, leave=False)
+    total = int(sum(c.size for c in chunks))
+    log.debug("%s: %d samples in %d chunks on %d worker(s)", desc, total, len(chunks), workers)
+    bar = tqdm(total=total, desc=desc, unit="sample", disable=not progress, leave=False)
     out: list[tuple[np.ndarray, Any]] = []
     try:
         if workers == 1:
