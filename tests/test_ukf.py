@@ -196,7 +196,7 @@ def test_rts_reaches_back_from_a_late_seed_to_the_trigger():
 def _kernel_run(model, params, x0, p0, times, z, mask, qa, qd, scale, model_error=0.0, iterations=3, gate=np.inf):
     out = ukf.new_outputs(times.size, z.shape[1])
     wm, wc, spread = ukf.merwe_weights(12, 1.0, 2.0, 0.0)
-    ukf._run(model, params, x0 / scale, p0 / np.outer(scale, scale), np.r_[0.0, np.diff(times)], z, mask,
+    ukf._run(model, params, ukf.NO_SOURCE, x0 / scale, p0 / np.outer(scale, scale), np.r_[0.0, np.diff(times)], z, mask,
              qa, qd, scale, model_error, gate, ukf.UPDATES["iekf"], iterations, wm, wc, spread,
              np.zeros((0, 12)), 0, out)
     ss = np.outer(scale, scale)

@@ -18,7 +18,8 @@ from ..config import check_keys, read_toml
 from ..data import MagfilterError, Shot, Track
 
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "model": {"q_accel": 1e6, "q_dipole": 1e10, "estimate_noise": False, "model_error": 0.0, "source": "auto"},
+    "model": {"q_accel": 1e6, "q_dipole": 1e10, "estimate_noise": False, "model_error": 0.0, "source": "auto",
+              "shape": []},
     "seed": {"min_channels": 6, "max_position_std": 0.02, "init_position_std": 0.003, "snr": 20.0, "min_relative_signal": 0.02,
              "far_field_correction": True, "workers": 2,
              "chunk": 64, "derivative_half_width": 3, "init_window": 8},

@@ -324,7 +324,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     first = k0
     if shot.prior is None:
         # the samples between the trigger and the seed, as the RTS track has them
-        xs, ps, back, _ = ukf_mod.extend_backward(shot, ch, xs, ps, k0, qa, qd, cfg)
+        xs, ps, back, _ = ukf_mod.extend_backward(shot, ch, xs, ps, k0, qa, qd, cfg, run.source)
         first = int(np.argmax(back)) if back.any() else k0
     with np.errstate(invalid="ignore"):
         scale = np.sqrt(np.abs(np.einsum("nii->ni", ps)))

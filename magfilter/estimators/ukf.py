@@ -62,7 +62,8 @@ from scipy.stats import chi2
 
 from ..data import Shot, Track
 from ..models import dynamics_kernel, process_noise, state_scale, transition, transitions
-from ..physics import dipole_measurement, measurement_params, voltages_kernel
+from ..physics import (SOURCE_CYLINDER, SOURCE_DIPOLE, SOURCE_MULTIPOLE, Measurement, dipole_measurement,
+                       disc_order, measurement_params, source_kernel, voltages_kernel)
 from ..preprocess import analyse_channels
 from .common import channels_of, load_config, make_track
 from .pointwise import initial_state
@@ -96,11 +97,30 @@ def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
 UPDATES = {"iekf": 0, "ukf": 1}
 """``[ukf] update`` -> kernel code: Gauss-Newton iterated EKF, or the plain UKF."""
 
-DIPOLE, LINEAR = 0, 1
+DIPOLE, LINEAR, SOURCE = 0, 1, 2
 """Measurement models of :func:`_measure`: the point dipole of
-:func:`magfilter.physics.dipole_measurement`, and ``h = A x`` (``params = A^T``,
-(12, C)), the linear model the tests hold the iterated update to the Kalman
-filter with."""
+:func:`magfilter.physics.dipole_measurement` over point coils (the fast
+path), ``h = A x`` (``params = A^T``, (12, C)), the linear model the tests
+hold the iterated update to the Kalman filter with, and any source model of
+:func:`magfilter.physics.source_kernel` (multipole, cylinder, disc coils),
+described by a :data:`Source`."""
+
+Source = namedtuple("Source", "code params points weights axis sensitivity jp")
+"""The arguments of :func:`magfilter.physics.source_kernel` for the
+``SOURCE`` model (whitened sensitivities), and ``jp`` (1, C, P) scratch for
+its shape Jacobian (:func:`kernel_source`)."""
+
+NO_SOURCE = Source(0, np.zeros((1, 0)), np.zeros((0, 1, 3)), np.zeros((0, 1)), np.zeros((0, 3)), np.zeros(0),
+                   np.zeros((1, 0, 0)))
+"""The :data:`Source` the ``DIPOLE`` and ``LINEAR`` models pass (unused)."""
+
+
+def kernel_source(me: Measurement, noise: np.ndarray) -> Source:
+    """A :class:`~magfilter.physics.Measurement` (volts) as the kernel's
+    :data:`Source` of whitened voltages (sensitivity / channel noise)."""
+    c = me.points.shape[0]
+    return Source(int(me.code), np.ascontiguousarray(me.params), me.points, np.ascontiguousarray(me.weights),
+                  me.axis, np.ascontiguousarray(me.sensitivity / noise), np.zeros((1, c, me.params.shape[1])))
 
 Outputs = namedtuple("Outputs", "x p x_prior p_prior nis n_used loglik rejected iterations repairs")
 """What the compiled filter writes, per sample (scaled state): posterior and
@@ -197,8 +217,8 @@ def _chol_repair(p: np.ndarray, out: np.ndarray) -> int:
 
 
 @njit(**_JIT)
-def _measure(model: int, state: np.ndarray, scale: np.ndarray, params: np.ndarray, si: np.ndarray,
-             h: np.ndarray, jac: np.ndarray) -> None:
+def _measure(model: int, state: np.ndarray, scale: np.ndarray, params: np.ndarray, src: Source,
+             si: np.ndarray, h: np.ndarray, jac: np.ndarray) -> None:
     """Measurement and its Jacobian at a scaled state: ``h(state * scale)``
     into ``h`` (C,) and ``dh/dstate`` into ``jac`` (C, 12); ``si`` (12,) is
     scratch.  The one place a source model plugs into the iterated update."""
@@ -206,6 +226,10 @@ def _measure(model: int, state: np.ndarray, scale: np.ndarray, params: np.ndarra
         si[j] = state[j] * scale[j]
     if model == DIPOLE:
         dipole_measurement(si, params, h, jac)
+    elif model == SOURCE:
+        nc = h.shape[0]
+        source_kernel(si.reshape((1, 12)), src.points, src.weights, src.axis, src.sensitivity, src.code,
+                      src.params, True, h.reshape((1, nc)), jac.reshape((1, nc, 12)), src.jp)
     else:
         for c in range(params.shape[1]):
             s = 0.0
@@ -219,10 +243,13 @@ def _measure(model: int, state: np.ndarray, scale: np.ndarray, params: np.ndarra
 
 
 @njit(**_JIT)
-def _voltages(model: int, states: np.ndarray, params: np.ndarray, out: np.ndarray) -> None:
+def _voltages(model: int, states: np.ndarray, params: np.ndarray, src: Source, out: np.ndarray) -> None:
     """Measurement of many (SI) states, (N, 12) -> (N, C): the UKF's sigma points."""
     if model == DIPOLE:
         voltages_kernel(states, params[0:3], params[3:6], params[6], out)
+    elif model == SOURCE:
+        source_kernel(states, src.points, src.weights, src.axis, src.sensitivity, src.code, src.params, False,
+                      out, src.jp, src.jp)
     else:
         for i in range(states.shape[0]):
             for c in range(params.shape[1]):
@@ -278,7 +305,7 @@ def _sigma_points(x: np.ndarray, lo: np.ndarray, sq: float, sig: np.ndarray) -> 
 
 
 @njit(**_JIT)
-def _ukf_update(model, params, zk, maskk, x, p, scale, model_error, gate, wm, wc, spread, xo, po, rej, ws):
+def _ukf_update(model, params, src, zk, maskk, x, p, scale, model_error, gate, wm, wc, spread, xo, po, rej, ws):
     """The plain UKF update of one sample (module docstring): writes the
     posterior into ``xo, po`` and the gated channels into ``rej``; returns
     ``(nis, channels used, log-likelihood, repairs)``."""
@@ -297,7 +324,7 @@ def _ukf_update(model, params, zk, maskk, x, p, scale, model_error, gate, wm, wc
         for j in range(n_s):
             sig_si[i, j] = sig[i, j] * scale[j]
             xw[i, j] = wc[i] * (sig[i, j] - x[j])
-    _voltages(model, sig_si, params, hz)
+    _voltages(model, sig_si, params, src, hz)
     m = 0
     for c in range(nc):
         if maskk[c]:
@@ -404,7 +431,7 @@ def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarra
 
 
 @njit(**_JIT)
-def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_iter, x_start, xo, po, rej, ws):
+def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate, n_iter, x_start, xo, po, rej, ws):
     """Gauss-Newton iterated EKF update of one sample (module docstring).
 
     In the prior's square-root coordinates ``x = xp + L u`` (``P- = L L^T``)
@@ -435,7 +462,7 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
         xi[j] = x_start[j]
         g[j] = xi[j] - xp[j]
     _forward(lo, g, u)
-    _measure(model, xi, scale, params, si, h, jac)
+    _measure(model, xi, scale, params, src, si, h, jac)
     evals = 1
     # gate, on the linearisation about the start point: y_c = z_c - h_c + (H L u)_c,
     # S_cc = |(H L)_c|^2 + R_c
@@ -498,7 +525,7 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
                 for j in range(i + 1):
                     s += lo[i, j] * u[j]
                 xi[i] = s
-            _measure(model, xi, scale, params, si, h, jac)
+            _measure(model, xi, scale, params, src, si, h, jac)
             evals += 1
             continue
         # M = I + A^T A, b = A^T r, u_new = M^-1 b
@@ -556,7 +583,7 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
         halvings = 0
         if it >= n_iter or step < STEP_TOL:
             break
-        _measure(model, xi, scale, params, si, h, jac)
+        _measure(model, xi, scale, params, src, si, h, jac)
         evals += 1
     # posterior: x = xp + L u, P = B^T B with U B = L^T (from the last M)
     for j in range(n):
@@ -578,12 +605,13 @@ def _iekf_update(model, params, zk, maskk, xp, pp, scale, model_error, gate, n_i
 
 
 @njit(**_JIT)
-def _run(model, params, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, model_error, gate, update, n_iter,
+def _run(model, params, src, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, model_error, gate, update, n_iter,
          wm, wc, spread, x_lin, k_start, out):
     """The whole filter over N samples (scaled state): predict (F, Q of
     :func:`magfilter.models.dynamics_kernel`) and update, sample by sample.
 
-    model, params : measurement model and its (P, C) parameters (:func:`_measure`)
+    model, params, src : measurement model, its (P, C) parameters and its
+        :data:`Source` (:func:`_measure`)
     x0, p0 : scaled prior mean and covariance at sample 0 (before its update)
     dts : (N,) step before each sample (dts[0] unused)
     z : (N, C) whitened measurements; zmask : (N, C) bool, usable
@@ -611,13 +639,13 @@ def _run(model, params, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, model_e
             dynamics_kernel(dts[k], q_accel, q_dipole, scale, scale, fm, qm)
             _predict(out.x[k - 1], out.p[k - 1], fm, qm, out.x_prior[k], out.p_prior[k], tmp)
         if update == 1:
-            nis, m, ll, rep = _ukf_update(model, params, z[k], zmask[k], out.x_prior[k], out.p_prior[k], scale,
+            nis, m, ll, rep = _ukf_update(model, params, src, z[k], zmask[k], out.x_prior[k], out.p_prior[k], scale,
                                           model_error, gate, wm, wc, spread, out.x[k], out.p[k], out.rejected[k],
                                           ws)
             ev = 1
         else:
             start = x_lin[k] if relin and np.isfinite(x_lin[k, 0]) else out.x_prior[k]
-            nis, m, ll, ev, rep = _iekf_update(model, params, z[k], zmask[k], out.x_prior[k], out.p_prior[k],
+            nis, m, ll, ev, rep = _iekf_update(model, params, src, z[k], zmask[k], out.x_prior[k], out.p_prior[k],
                                                scale, model_error, gate, n_iter, start, out.x[k], out.p[k],
                                                out.rejected[k], ws)
         out.nis[k] = nis
@@ -651,6 +679,81 @@ class FilterRun:
     repairs: int = 0
     info: dict = field(default_factory=dict)
     iterations: np.ndarray | None = None
+    source: Measurement | None = None
+
+
+def source_model(shot: Shot, cfg: dict, positions: np.ndarray | None = None,
+                 velocity: np.ndarray | None = None) -> tuple[Measurement | None, dict]:
+    """The measurement model the filter uses, and what was chosen (track attrs).
+
+    ``[model] source``: ``dipole``, ``cylinder`` (the shot's
+    ``magnet_length`` and ``magnet_diameter``), ``multipole`` (the fixed
+    coefficients ``[model] shape = [c_2, c_3, ...]``, e.g. the graph's
+    estimates: the filter does not estimate them; without them, all zero:
+    the dipole), or ``auto``: the cylinder
+    when the shot gives the magnet's size, else the multipole when
+    ``[model] shape`` is given, else the dipole.  Coils are disc-averaged
+    whenever the shot gives ``/coils/radius``, the quadrature order from its
+    measured error (:func:`magfilter.physics.disc_order`, 1e-7) at the
+    closest approach: of ``positions`` (M, 3), or of the straight line from
+    ``positions`` (3,) along ``velocity`` (the seed), at least two radii.
+
+    Returns
+    -------
+    source : Measurement or None
+        None: the point dipole over point coils (the fast path).
+    info : dict
+        ``source_model``, ``auto_source_model`` and, for disc coils,
+        ``auto_disc_order`` and ``auto_disc_order_error``.
+    """
+    from ..data import MagfilterError
+
+    asked = cfg["model"]["source"]
+    shape = cfg["model"].get("shape", [])
+    if not (isinstance(shape, (list, tuple)) and len(shape) <= 4 and all(isinstance(v, (int, float)) for v in shape)):
+        raise MagfilterError("config", "model.shape", "must be a list of at most 4 numbers (c_2 .. c_5)")
+    name, why = asked, "[model] source"
+    if asked == "auto":
+        if shot.magnet is not None:
+            name, why = "cylinder", "the shot's magnet_length and magnet_diameter"
+        elif len(shape):
+            name, why = "multipole", "[model] shape given"
+        else:
+            name, why = "dipole", "no magnet size in the shot"
+    if name == "cylinder" and shot.magnet is None:
+        raise MagfilterError(shot.source, "attr magnet_length",
+                             "[model] source = 'cylinder' needs the shot's magnet_length and magnet_diameter")
+    if name == "multipole" and not len(shape):
+        # the filter does not estimate shape coefficients: all zero, the dipole (the graph's start)
+        name, why = "dipole", "multipole without [model] shape: coefficients 0"
+    info = {"source_model": name, "auto_source_model": f"{name} ({why})"}
+    radius = shot.coils.radius
+    if radius is not None and not np.any(radius > 0):
+        radius = None
+    if name == "dipole" and radius is None:
+        return None, info
+    spec = {"cylinder": shot.magnet, "multipole": list(shape), "dipole": None}[name]
+    if name == "multipole":
+        info["source_shape"] = ",".join(f"{v:.6g}" for v in shape)
+    order = 1
+    if radius is not None:
+        rmax = float(np.max(radius))
+        dmin = 0.2
+        cp = shot.coils.position
+        if positions is not None and velocity is not None and np.all(np.isfinite(np.r_[positions, velocity])):
+            d = cp - positions
+            vn = np.linalg.norm(velocity)
+            if vn > 0:
+                d = d - np.outer(d @ (velocity / vn), velocity / vn)
+            dmin = float(np.min(np.linalg.norm(d, axis=1)))
+        elif positions is not None:
+            pos = np.atleast_2d(positions)
+            pos = pos[np.all(np.isfinite(pos), axis=1)]
+            if pos.size:
+                dmin = float(np.min(np.linalg.norm(pos[:, None] - cp[None], axis=2)))
+        order, err = disc_order(rmax, max(dmin, 2.0 * rmax), tol=1e-7)
+        info.update(auto_disc_order=order, auto_disc_order_error=err)
+    return Measurement(shot.coils.position, shot.coils.axis, shot.coils.sensitivity, name, spec, radius, order), info
 
 
 def _whiten(shot: Shot, ch) -> tuple[np.ndarray, np.ndarray]:
@@ -671,7 +774,7 @@ def filter_options(cfg: dict) -> dict:
 def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.ndarray, np.ndarray],
                ch=None, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0, gate: float = 6.0,
                backend: str = "fast", update: str = "iekf", iterations: int = 1, model_error: float = 0.0,
-               linearise_at: np.ndarray | None = None) -> FilterRun:
+               linearise_at: np.ndarray | None = None, source: Measurement | None = None) -> FilterRun:
     """Run the filter over a shot from an initial state.
 
     Parameters
@@ -699,6 +802,9 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
     linearise_at : (N, 12) array, optional
         SI states to start each iterated update from (an iterated smoother's
         previous pass) instead of the prior mean.
+    source : Measurement, optional
+        The source model and coils (volts, :func:`source_model`); None: the
+        point dipole over point coils (the fast path).
     """
     if update not in UPDATES:
         raise ValueError(f"unknown update {update!r} (known: {', '.join(UPDATES)})")
@@ -717,15 +823,19 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
     out = Outputs(*(a[k0:] if a.shape[0] == n else a for a in full))
     if backend == "fast":
         xl = np.zeros((0, 12)) if linearise_at is None else np.ascontiguousarray(linearise_at[k0:] / scale)
-        _run(DIPOLE, measurement_params(coils.position, coils.axis, sens), x0 / scale, p0 / np.outer(scale, scale),
+        if source is None:
+            model, params, src = DIPOLE, measurement_params(coils.position, coils.axis, sens), NO_SOURCE
+        else:
+            model, params, src = SOURCE, np.zeros((1, 0)), kernel_source(source, ch.noise)
+        _run(model, params, src, x0 / scale, p0 / np.outer(scale, scale),
              dts, np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:]), float(q_accel), float(q_dipole),
              scale, float(model_error), float(gate), UPDATES[update], int(iterations), wm, wc, spread, xl, 0, out)
         ss = np.outer(scale, scale)
         for a, f in ((out.x, scale), (out.x_prior, scale), (out.p, ss), (out.p_prior, ss)):
             a *= f
     elif backend == "filterpy":
-        if update != "ukf" or model_error:
-            raise ValueError("the filterpy backend is the plain UKF without model error")
+        if update != "ukf" or model_error or source is not None:
+            raise ValueError("the filterpy backend is the plain UKF of the point dipole without model error")
         _run_filterpy(shot, z[k0:], mask[k0:], sens, q_accel, q_dipole, x0, p0, dts, alpha, beta, kappa,
                       out.x, out.p, out.x_prior, out.p_prior, out.nis, out.n_used)
     else:
@@ -839,7 +949,8 @@ REVERSE = np.r_[[1.0] * 3, [-1.0] * 3, [1.0] * 3, [-1.0] * 3]
 
 
 def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_accel: float, q_dipole: float,
-                    cfg: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+                    cfg: dict, source: Measurement | None | str = "auto"
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Smoothed estimates before the filter's first sample, by a UKF run
     backward in time from the smoothed state at ``k0`` down to the trigger.
 
@@ -849,7 +960,9 @@ def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_acc
     estimate at ``k0`` predicted one step back (so no sample is used twice).
     The estimate at ``k < k0`` is then conditioned on the samples from ``k`` to
     the end: all but the weak ones before ``k``, where the projectile is
-    farther away.
+    farther away.  ``source`` is the filter's measurement model
+    (:func:`source_model`; ``"auto"``: chosen from ``cfg`` and the smoothed
+    positions).
 
     Returns
     -------
@@ -866,6 +979,8 @@ def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_acc
     extended = np.zeros(n, bool)
     if k0 - start < 1:
         return x, p, extended, {"backward_samples": 0}
+    if isinstance(source, str):
+        source = source_model(shot, cfg, x[k0:, :3])[0]
     rev = slice(None, start - 1 if start > 0 else None, -1)        # samples n-1 .. start
     rshot = Shot(-shot.time[rev], -shot.voltage[rev], shot.coils, noise_std=shot.noise_std, source=shot.source)
     rch = dataclasses.replace(ch, offset=-ch.offset, saturated=ch.saturated[rev], spikes=ch.spikes[rev])
@@ -875,7 +990,7 @@ def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_acc
     xr = REVERSE * x[k0]
     pr = REVERSE[:, None] * p[k0] * REVERSE[None]
     run = run_filter(rshot, q_accel, q_dipole, (kr + 1, f @ xr, f @ pr @ f.T + process_noise(dt, q_accel, q_dipole)),
-                     rch, **filter_options(cfg))
+                     rch, **filter_options(cfg), source=source)
     x, p = x.copy(), p.copy()
     idx = np.arange(kr + 1, rshot.n_samples)
     orig = n - 1 - idx
@@ -909,7 +1024,8 @@ def divergence_flags(run: FilterRun, window: int, prob: float = 0.999) -> np.nda
     return full & (cs_n > hi)
 
 
-def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: bool = False) -> tuple[float, float, dict]:
+def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: bool = False,
+                           source: Measurement | None = None) -> tuple[float, float, dict]:
     """Maximum innovation likelihood for ``(q_accel, q_dipole)``.
 
     A Nelder-Mead search over ``log10 q`` of the filter's log-likelihood
@@ -930,7 +1046,7 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: boo
 
     def negll(lq: np.ndarray) -> float:
         bar.update(1)
-        r = run_filter(shot, 10 ** lq[0], 10 ** lq[1], init, ch, **opts)
+        r = run_filter(shot, 10 ** lq[0], 10 ** lq[1], init, ch, **opts, source=source)
         ll = np.nansum(r.loglik[seen])
         # a rejected channel removes its term: penalise so the gate cannot buy likelihood
         ll -= 0.5 * u["gate"] ** 2 * float(r.rejected.sum())
@@ -1002,11 +1118,14 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
     """
     ch = channels_of(shot, cfg)
     k0, x0, p0, info = initial_state(shot, cfg, ch)
+    source, sinfo = source_model(shot, cfg, x0[:3], x0[3:6])
+    info.update(sinfo)
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
     if cfg["model"].get("estimate_noise", False):
-        qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), ch, cfg, progress)
+        qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), ch, cfg, progress, source)
         info.update(qinfo)
     opts = filter_options(cfg)
+    opts["source"] = source
     run = run_filter(shot, qa, qd, (k0, x0, p0), ch, **opts)
     window = int(cfg["ukf"]["divergence_window"])
     starts = []
@@ -1028,6 +1147,7 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
     if starts:
         info["init_sample"] = run.k0
     run.info.update(info)
+    run.source = source
     return run, qa, qd, ch
 
 
@@ -1043,11 +1163,11 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
         for _ in range(passes - 1):
             # iterated smoother: re-linearise every update about the smoothed trajectory
             again = run_filter(shot, qa, qd, (run.k0, run.x_prior[run.k0], run.p_prior[run.k0]), ch,
-                               **filter_options(cfg), linearise_at=x)
+                               **filter_options(cfg), linearise_at=x, source=run.source)
             x, p = rts_smooth(again, shot.time, qa, qd)
         extra["smoother_passes"] = passes
         if shot.prior is None:
-            x, p, back, extra = extend_backward(shot, ch, x, p, run.k0, qa, qd, cfg)
+            x, p, back, extra = extend_backward(shot, ch, x, p, run.k0, qa, qd, cfg, run.source)
             valid = valid | back
     else:
         x, p = run.x, run.p
@@ -1206,7 +1326,7 @@ class Tracker:
         np.isfinite(z, out=mask)
         self._z[1] = np.where(mask, z, 0.0)
         wm, wc, spread = self._w
-        _run(DIPOLE, self._params, out.x[0], out.p[0], np.array([0.0, dt]), self._z, self._mask,
+        _run(DIPOLE, self._params, NO_SOURCE, out.x[0], out.p[0], np.array([0.0, dt]), self._z, self._mask,
              float(self.cfg["model"]["q_accel"]), float(self.cfg["model"]["q_dipole"]), sc, o["model_error"],
              float(o["gate"]), UPDATES[o["update"]], o["iterations"], wm, wc, spread, _NO_LIN, 1, out)
         out.x[0], out.p[0] = out.x[1], out.p[1]
