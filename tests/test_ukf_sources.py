@@ -1,0 +1,121 @@
+"""The filter's source-model path (ukf.SOURCE): the compiled measurement
+against physics' and the graph's, its Jacobian against finite differences,
+and rts on a finite magnet against the same motion with a point dipole."""
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+
+from magfilter import physics as ph
+from magfilter.estimators import run_method, ukf
+from magfilter.estimators.common import channels_of, load_config
+from magfilter.evaluate import track_errors
+from magfilter.models import state_scale
+from magfilter.scenario import load_scenario, simulate
+
+
+def _shot(name="afrl_projectile", magnet=True, noise=0.001, rate=25e3):
+    sc = dataclasses.replace(load_scenario(name), sample_rate=rate)
+    if not magnet:
+        sc = dataclasses.replace(sc, magnet=None, magnet_uniform=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return simulate(sc, noise=noise)
+
+
+@pytest.fixture(scope="module")
+def finite():
+    return _shot()
+
+
+def _states(shot, n=25):
+    rng = np.random.default_rng(3)
+    k = rng.integers(shot.n_samples // 4, 3 * shot.n_samples // 4, n)
+    return np.ascontiguousarray(shot.truth[k] * (1 + 0.05 * rng.normal(size=(n, 12))))
+
+
+@pytest.mark.parametrize("model", ["cylinder", "multipole", "dipole"])
+def test_kernel_voltages_equal_physics_and_graph(finite, model):
+    """The UKF's sigma-point call and the iterated update's call give the
+    voltages of physics.Measurement, and of the graph's own measurement model
+    (same source, same disc quadrature), for the same states."""
+    gtsam_graph = pytest.importorskip("magfilter.estimators.graph")
+    cfg = load_config(overrides={"model": {"source": model, "shape": [0.0, 0.005, 0.0, 2e-5]}})
+    ch = channels_of(finite, cfg)
+    states = _states(finite)
+    me, info = ukf.source_model(finite, cfg, finite.truth[:, :3])
+    assert me is not None and me.model == model and info["auto_disc_order"] >= 1
+    src = ukf.kernel_source(me, ch.noise)
+    out = np.empty((states.shape[0], len(finite.coils)))
+    ukf._voltages(ukf.SOURCE, states, np.zeros((1, 0)), src, out)
+    ref = me.voltages(states) / ch.noise
+    assert np.max(np.abs(out - ref)) <= 1e-12 * np.max(np.abs(ref))
+    if model != "multipole":          # the graph estimates the multipole's shape (zero at its start)
+        gme, _ = gtsam_graph._source(finite, cfg, ch, finite.truth[:, :3])
+        assert gme.order == me.order
+        g = gme.voltages(states)
+        assert np.max(np.abs(out - g)) <= 1e-12 * np.max(np.abs(g))
+    # the iterated update's call, one scaled state at a time
+    scale = state_scale(states[0])
+    h, jac, si = np.empty(out.shape[1]), np.empty((out.shape[1], 12)), np.empty(12)
+    for i in range(3):
+        ukf._measure(ukf.SOURCE, states[i] / scale, scale, np.zeros((1, 0)), src, si, h, jac)
+        assert np.max(np.abs(h - ref[i])) <= 1e-12 * np.max(np.abs(ref[i]))
+
+
+@pytest.mark.parametrize("model", ["cylinder", "multipole"])
+def test_iekf_jacobian_against_finite_differences(finite, model):
+    cfg = load_config(overrides={"model": {"source": model, "shape": [0.001, 0.005, 1e-4, 2e-5]}})
+    ch = channels_of(finite, cfg)
+    me, _ = ukf.source_model(finite, cfg, finite.truth[:, :3])
+    src = ukf.kernel_source(me, ch.noise)
+    x = _states(finite, 2)[1]
+    scale = state_scale(x)
+    xs = x / scale
+    c = len(finite.coils)
+    h, jac, si = np.empty(c), np.empty((c, 12)), np.empty(12)
+    ukf._measure(ukf.SOURCE, xs, scale, np.zeros((1, 0)), src, si, h, jac)
+    fd = np.empty((c, 12))
+    hp, hm, jd = np.empty(c), np.empty(c), np.empty((c, 12))
+    for j in range(12):
+        e = np.zeros(12)
+        e[j] = 1e-5
+        ukf._measure(ukf.SOURCE, xs + e, scale, np.zeros((1, 0)), src, si, hp, jd)
+        ukf._measure(ukf.SOURCE, xs - e, scale, np.zeros((1, 0)), src, si, hm, jd)
+        fd[:, j] = (hp - hm) / 2e-5
+    assert np.max(np.abs(jac - fd)) <= 1e-6 * np.max(np.abs(jac))
+
+
+def test_source_path_with_a_point_dipole_is_the_dipole_path():
+    """A dipole over point coils through source_kernel filters exactly as the fast path."""
+    shot = _shot(magnet=False)
+    shot = dataclasses.replace(shot, coils=dataclasses.replace(shot.coils, radius=None))
+    cfg = load_config()
+    ch = channels_of(shot, cfg)
+    from magfilter.estimators.pointwise import initial_state
+
+    init = initial_state(shot, cfg, ch)[:3]
+    me = ph.Measurement(shot.coils.position, shot.coils.axis, shot.coils.sensitivity, "dipole", order=1)
+    for update in ("iekf", "ukf"):
+        a = ukf.run_filter(shot, 1e6, 1e10, init, ch, update=update)
+        b = ukf.run_filter(shot, 1e6, 1e10, init, ch, update=update, source=me)
+        ok = a.processed
+        assert np.allclose(a.x[ok], b.x[ok], rtol=1e-8, atol=1e-12)
+        assert np.allclose(a.p[ok], b.p[ok], rtol=1e-6, atol=1e-18)
+
+
+def test_rts_on_a_finite_magnet_with_its_size(finite):
+    """50 x 150 mm cylinder, 0.1 % noise, size in the shot: rts within 1.2x
+    of the same motion with a point dipole, with honest bands."""
+    point = _shot(magnet=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = track_errors(point, run_method(point, "rts", {"model": {"source": "dipole"}}))
+        tr = run_method(finite, "rts")
+    e = track_errors(finite, tr)
+    assert "cylinder" in tr.info["auto_source_model"] and tr.info["source_model"] == "cylinder"
+    assert tr.info["auto_disc_order"] >= 1
+    assert e["pos_rmse_mm"] < 1.2 * ref["pos_rmse_mm"]
+    assert e["pos_coverage95"] >= 0.85
