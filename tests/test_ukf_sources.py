@@ -47,9 +47,10 @@ def test_kernel_voltages_equal_physics_and_graph(finite, model):
     states = _states(finite)
     me, info = ukf.source_model(finite, cfg, finite.truth[:, :3])
     assert me is not None and me.model == model and info["auto_disc_order"] >= 1
-    src = ukf.kernel_source(me, ch.noise)
+    code, params, src = ukf.kernel_source(me, ch.noise)
+    assert code == (ukf.DISC_DIPOLE if model == "dipole" else ukf.SOURCE)
     out = np.empty((states.shape[0], len(finite.coils)))
-    ukf._voltages(ukf.SOURCE, states, np.zeros((1, 0)), src, out)
+    ukf._voltages(code, states, params, src, out)
     ref = me.voltages(states) / ch.noise
     assert np.max(np.abs(out - ref)) <= 1e-12 * np.max(np.abs(ref))
     if model != "multipole":          # the graph estimates the multipole's shape (zero at its start)
@@ -61,49 +62,59 @@ def test_kernel_voltages_equal_physics_and_graph(finite, model):
     scale = state_scale(states[0])
     h, jac, si = np.empty(out.shape[1]), np.empty((out.shape[1], 12)), np.empty(12)
     for i in range(3):
-        ukf._measure(ukf.SOURCE, states[i] / scale, scale, np.zeros((1, 0)), src, si, h, jac)
+        ukf._measure(code, states[i] / scale, scale, params, src, si, h, jac)
         assert np.max(np.abs(h - ref[i])) <= 1e-12 * np.max(np.abs(ref[i]))
 
 
-@pytest.mark.parametrize("model", ["cylinder", "multipole"])
+@pytest.mark.parametrize("model", ["cylinder", "multipole", "dipole"])
 def test_iekf_jacobian_against_finite_differences(finite, model):
     cfg = load_config(overrides={"model": {"source": model, "shape": [0.001, 0.005, 1e-4, 2e-5]}})
     ch = channels_of(finite, cfg)
     me, _ = ukf.source_model(finite, cfg, finite.truth[:, :3])
-    src = ukf.kernel_source(me, ch.noise)
+    code, params, src = ukf.kernel_source(me, ch.noise)
     x = _states(finite, 2)[1]
     scale = state_scale(x)
     xs = x / scale
     c = len(finite.coils)
     h, jac, si = np.empty(c), np.empty((c, 12)), np.empty(12)
-    ukf._measure(ukf.SOURCE, xs, scale, np.zeros((1, 0)), src, si, h, jac)
+    ukf._measure(code, xs, scale, params, src, si, h, jac)
     fd = np.empty((c, 12))
     hp, hm, jd = np.empty(c), np.empty(c), np.empty((c, 12))
     for j in range(12):
         e = np.zeros(12)
         e[j] = 1e-5
-        ukf._measure(ukf.SOURCE, xs + e, scale, np.zeros((1, 0)), src, si, hp, jd)
-        ukf._measure(ukf.SOURCE, xs - e, scale, np.zeros((1, 0)), src, si, hm, jd)
+        ukf._measure(code, xs + e, scale, params, src, si, hp, jd)
+        ukf._measure(code, xs - e, scale, params, src, si, hm, jd)
         fd[:, j] = (hp - hm) / 2e-5
     assert np.max(np.abs(jac - fd)) <= 1e-6 * np.max(np.abs(jac))
 
 
-def test_source_path_with_a_point_dipole_is_the_dipole_path():
-    """A dipole over point coils through source_kernel filters exactly as the fast path."""
-    shot = _shot(magnet=False)
-    shot = dataclasses.replace(shot, coils=dataclasses.replace(shot.coils, radius=None))
-    cfg = load_config()
-    ch = channels_of(shot, cfg)
+def test_disc_dipole_path_is_the_source_kernel_path(finite):
+    """The point dipole over disc coils filters the same through its real
+    per-point kernel (DISC_DIPOLE) as through source_kernel (SOURCE), in
+    both updates."""
+    cfg = load_config(overrides={"model": {"source": "dipole"}})
+    ch = channels_of(finite, cfg)
     from magfilter.estimators.pointwise import initial_state
 
-    init = initial_state(shot, cfg, ch)[:3]
-    me = ph.Measurement(shot.coils.position, shot.coils.axis, shot.coils.sensitivity, "dipole", order=1)
-    for update in ("iekf", "ukf"):
-        a = ukf.run_filter(shot, 1e6, 1e10, init, ch, update=update)
-        b = ukf.run_filter(shot, 1e6, 1e10, init, ch, update=update, source=me)
-        ok = a.processed
-        assert np.allclose(a.x[ok], b.x[ok], rtol=1e-8, atol=1e-12)
-        assert np.allclose(a.p[ok], b.p[ok], rtol=1e-6, atol=1e-18)
+    k0, x0, p0 = initial_state(finite, cfg, ch)[:3]
+    me, _ = ukf.source_model(finite, cfg, finite.truth[:, :3])
+    code, params, src = ukf.kernel_source(me, ch.noise)
+    z, mask = ukf._whiten(finite, ch)
+    z, mask = np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:])
+    scale = state_scale(x0)
+    dts = np.r_[0.0, np.diff(finite.time)][k0:]
+    wm, wc, spread = ukf.merwe_weights(12, 1.0, 2.0, 0.0)
+    for update in (0, 1):
+        runs = []
+        for model, prm in ((code, params), (ukf.SOURCE, np.zeros((1, 0)))):
+            out = ukf.new_outputs(z.shape[0], z.shape[1])
+            ukf._run(model, prm, src, x0 / scale, p0 / np.outer(scale, scale), dts, z, mask, 1e6, 1e10, scale,
+                     0.0, 6.0, update, 1, wm, wc, spread, np.zeros((0, 12)), 0, out)
+            runs.append(out)
+        a, b = runs
+        assert np.allclose(a.x, b.x, rtol=1e-8, atol=1e-10)
+        assert np.allclose(a.p, b.p, rtol=1e-6, atol=1e-14)
 
 
 def test_rts_on_a_finite_magnet_with_its_size(finite):

@@ -97,30 +97,43 @@ def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
 UPDATES = {"iekf": 0, "ukf": 1}
 """``[ukf] update`` -> kernel code: Gauss-Newton iterated EKF, or the plain UKF."""
 
-DIPOLE, LINEAR, SOURCE = 0, 1, 2
+DIPOLE, LINEAR, SOURCE, DISC_DIPOLE = 0, 1, 2, 3
 """Measurement models of :func:`_measure`: the point dipole of
 :func:`magfilter.physics.dipole_measurement` over point coils (the fast
 path), ``h = A x`` (``params = A^T``, (12, C)), the linear model the tests
 hold the iterated update to the Kalman filter with, and any source model of
 :func:`magfilter.physics.source_kernel` (multipole, cylinder, disc coils),
-described by a :data:`Source`."""
+described by a :data:`Source`; ``DISC_DIPOLE``, the point dipole over disc
+coils, evaluates the real dipole kernel at every quadrature point (``params``
+the (7, C Q) parameters of those points, weight times sensitivity) and sums
+each coil's points (the same mean as :func:`magfilter.physics.source_kernel`,
+without its complex step)."""
 
-Source = namedtuple("Source", "code params points weights axis sensitivity jp")
+Source = namedtuple("Source", "code params points weights axis sensitivity jp hq jq")
 """The arguments of :func:`magfilter.physics.source_kernel` for the
-``SOURCE`` model (whitened sensitivities), and ``jp`` (1, C, P) scratch for
-its shape Jacobian (:func:`kernel_source`)."""
+``SOURCE`` model (whitened sensitivities), ``jp`` (1, C, P) scratch for
+its shape Jacobian, and ``hq`` (C Q,), ``jq`` (C Q, 12) scratch of the
+``DISC_DIPOLE`` model (:func:`kernel_source`)."""
 
 NO_SOURCE = Source(0, np.zeros((1, 0)), np.zeros((0, 1, 3)), np.zeros((0, 1)), np.zeros((0, 3)), np.zeros(0),
-                   np.zeros((1, 0, 0)))
+                   np.zeros((1, 0, 0)), np.zeros(0), np.zeros((0, 12)))
 """The :data:`Source` the ``DIPOLE`` and ``LINEAR`` models pass (unused)."""
 
 
-def kernel_source(me: Measurement, noise: np.ndarray) -> Source:
+def kernel_source(me: Measurement, noise: np.ndarray) -> tuple[int, np.ndarray, Source]:
     """A :class:`~magfilter.physics.Measurement` (volts) as the kernel's
-    :data:`Source` of whitened voltages (sensitivity / channel noise)."""
-    c = me.points.shape[0]
-    return Source(int(me.code), np.ascontiguousarray(me.params), me.points, np.ascontiguousarray(me.weights),
-                  me.axis, np.ascontiguousarray(me.sensitivity / noise), np.zeros((1, c, me.params.shape[1])))
+    ``(model, params, Source)`` of whitened voltages (sensitivity / channel
+    noise): ``DISC_DIPOLE`` for the point dipole, else ``SOURCE``."""
+    c, nq = me.points.shape[:2]
+    sens = np.ascontiguousarray(me.sensitivity / noise)
+    src = Source(int(me.code), np.ascontiguousarray(me.params), me.points, np.ascontiguousarray(me.weights),
+                 me.axis, sens, np.zeros((1, c, me.params.shape[1])), np.zeros(c * nq), np.zeros((c * nq, 12)))
+    if me.code != SOURCE_DIPOLE:
+        return SOURCE, np.zeros((1, 0)), src
+    params = measurement_params(me.points.reshape(-1, 3), np.repeat(me.axis, nq, axis=0),
+                                (sens[:, None] * me.weights).ravel())
+    return DISC_DIPOLE, params, src
+
 
 Outputs = namedtuple("Outputs", "x p x_prior p_prior nis n_used loglik rejected iterations repairs")
 """What the compiled filter writes, per sample (scaled state): posterior and
@@ -230,6 +243,18 @@ def _measure(model: int, state: np.ndarray, scale: np.ndarray, params: np.ndarra
         nc = h.shape[0]
         source_kernel(si.reshape((1, 12)), src.points, src.weights, src.axis, src.sensitivity, src.code,
                       src.params, True, h.reshape((1, nc)), jac.reshape((1, nc, 12)), src.jp)
+    elif model == DISC_DIPOLE:
+        nq = src.points.shape[1]
+        dipole_measurement(si, params, src.hq, src.jq)
+        for c in range(h.shape[0]):
+            s = 0.0
+            for j in range(12):
+                jac[c, j] = 0.0
+            for q in range(c * nq, (c + 1) * nq):
+                s += src.hq[q]
+                for j in range(12):
+                    jac[c, j] += src.jq[q, j]
+            h[c] = s
     else:
         for c in range(params.shape[1]):
             s = 0.0
@@ -250,6 +275,16 @@ def _voltages(model: int, states: np.ndarray, params: np.ndarray, src: Source, o
     elif model == SOURCE:
         source_kernel(states, src.points, src.weights, src.axis, src.sensitivity, src.code, src.params, False,
                       out, src.jp, src.jp)
+    elif model == DISC_DIPOLE:
+        nq = src.points.shape[1]
+        vq = np.empty((states.shape[0], params.shape[1]))
+        voltages_kernel(states, params[0:3], params[3:6], params[6], vq)
+        for i in range(states.shape[0]):
+            for c in range(out.shape[1]):
+                s = 0.0
+                for q in range(c * nq, (c + 1) * nq):
+                    s += vq[i, q]
+                out[i, c] = s
     else:
         for i in range(states.shape[0]):
             for c in range(params.shape[1]):
@@ -826,7 +861,7 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
         if source is None:
             model, params, src = DIPOLE, measurement_params(coils.position, coils.axis, sens), NO_SOURCE
         else:
-            model, params, src = SOURCE, np.zeros((1, 0)), kernel_source(source, ch.noise)
+            model, params, src = kernel_source(source, ch.noise)
         _run(model, params, src, x0 / scale, p0 / np.outer(scale, scale),
              dts, np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:]), float(q_accel), float(q_dipole),
              scale, float(model_error), float(gate), UPDATES[update], int(iterations), wm, wc, spread, xl, 0, out)
