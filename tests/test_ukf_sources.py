@@ -8,7 +8,6 @@ import warnings
 import numpy as np
 import pytest
 
-from magfilter import physics as ph
 from magfilter.estimators import run_method, ukf
 from magfilter.estimators.common import channels_of, load_config
 from magfilter.evaluate import track_errors

@@ -62,8 +62,15 @@ from scipy.stats import chi2
 
 from ..data import Shot, Track
 from ..models import dynamics_kernel, process_noise, state_scale, transition, transitions
-from ..physics import (SOURCE_CYLINDER, SOURCE_DIPOLE, SOURCE_MULTIPOLE, Measurement, dipole_measurement,
-                       disc_order, measurement_params, source_kernel, voltages_kernel)
+from ..physics import (
+    SOURCE_DIPOLE,
+    Measurement,
+    dipole_measurement,
+    disc_order,
+    measurement_params,
+    source_kernel,
+    voltages_kernel,
+)
 from ..preprocess import analyse_channels
 from .common import channels_of, load_config, make_track
 from .pointwise import initial_state
@@ -984,7 +991,7 @@ REVERSE = np.r_[[1.0] * 3, [-1.0] * 3, [1.0] * 3, [-1.0] * 3]
 
 
 def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_accel: float, q_dipole: float,
-                    cfg: dict, source: Measurement | None | str = "auto"
+                    cfg: dict, source: Measurement | str | None = "auto"
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Smoothed estimates before the filter's first sample, by a UKF run
     backward in time from the smoothed state at ``k0`` down to the trigger.
