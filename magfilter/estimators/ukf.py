@@ -26,6 +26,14 @@ Two measurement updates (``[ukf] update``), on whitened voltages
     Pxz = sum Wc_i (X_i - x-)(Z_i - zp)^T,  K = Pxz S^-1,
     x = x- + K (z - zp),  P = P- - K S K^T
 
+The measurement model is the shot's (:func:`source_model`, ``[model]
+source``; the track's ``auto_source_model`` says which): the point dipole
+over point coils (the fast path), the point dipole over disc coils (the real
+dipole kernel at each coil's quadrature points), or a finite body (the exact
+cylinder of the shot's ``magnet_length`` and ``magnet_diameter``, or a
+multipole with the fixed coefficients ``[model] shape``) through
+:func:`magfilter.physics.source_kernel`.
+
 Channels that are missing (NaN) or whose normalised innovation
 ``|y_c| / sqrt(S_cc)`` at the prior exceeds ``gate`` are left out of that
 update and reported.  The state is scaled (:func:`magfilter.models.state_scale`)
