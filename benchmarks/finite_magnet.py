@@ -88,7 +88,7 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
         sc = load_scenario(name)
         for noise in noises:
             if noise == 0.0 and name != SHOTS[0][0]:
-                continue        # noise-free: one shot shows it (the rts seed fails there, see the text)
+                continue        # noise-free: one shot shows it (see the text)
             for finite in (False, True):
                 s = sc if finite else dataclasses.replace(sc, magnet=None, magnet_uniform=False)
                 shot = simulate(s, noise=noise)
@@ -215,10 +215,13 @@ def main() -> None:
     print("## Tracking\n")
     rows, shape_rows, score_rows = tracking_rows(quick, methods)
     print("\n".join(rows))
-    print("\nNoise-free rows: the graph starts from the RTS track, and the UKF under it models point "
-          "coils and a point dipole (the issue-12 kernel does not take the source models yet): with no noise "
-          "to cover the disc coils' 0.2-0.3 % departure from point coils it diverges, even on the point-dipole "
-          "shot, and the graph cannot recover from that start (so only rts and one graph model run there).\n")
+    print("\nrts and ukf take the shot's source model and coil discs (`ukf.source_model`: `dipole` is the "
+          "point dipole over the discs, `cylinder` the shot's size).  Noise-free rows: rts and ukf track to "
+          "within 0.01 mm, but their 95 % bands are too tight (coverage about 0.1): with no noise the "
+          "channels' noise estimate is tiny and any residual model error (the disc quadrature's ~1e-8 of "
+          "the signal) exceeds it; `[model] model_error` is the remedy, not measured here.  The graph fails "
+          "on them from that good start, on the point-dipole shot too (gtsam: indeterminate linear system): "
+          "the failure is the graph's own, not its RTS start's.\n")
     print("\n## Estimated shape coefficients (graph, multipole) against the truth\n")
     print("Truth: the body's exact axial moments about its magnetic centre (`physics.cylinders_multipole`); "
           "c5 absorbs the higher orders the model leaves out.\n")
