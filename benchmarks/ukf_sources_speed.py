@@ -44,7 +44,7 @@ def main() -> None:
              ("multipole", shot, list(cylinder_multipole(0.15, 0.05, 5)))]
     for src, s, shape in cases:
         c = load_config(overrides={"model": {"source": src, "shape": shape or []}})
-        me, info = ukf.source_model(s, c, init[1][:3], init[1][3:6])
+        me = ukf.source_model(s, c, init[1][:3], init[1][3:6])[0]
         kind = "DIPOLE" if me is None else ("DISC_DIPOLE" if me.model == "dipole" else "SOURCE")
         npts = 1 if me is None else me.points.shape[1]
         for update in ("iekf", "ukf"):
