@@ -76,9 +76,6 @@ def test_streamed_estimates_equal_the_filter_kernel_from_the_trackers_start(shot
     assert np.max(np.abs(s - sd) / sd) < 1e-9
 
 
-@pytest.mark.xfail(strict=True, reason="the Tracker seeds causally from the samples it has seen; "
-                                       "track --method ukf seeds from the whole record (another start sample "
-                                       "and channel analysis), so the two differ by up to a few std")
 def test_streamed_estimates_equal_track_ukf(shot_file):
     shot, path = shot_file
     final = last_by_time(messages(run_cli("stream", path, "--publish", "-").stdout))

@@ -671,7 +671,7 @@ def filter_options(cfg: dict) -> dict:
 def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.ndarray, np.ndarray],
                ch=None, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0, gate: float = 6.0,
                backend: str = "fast", update: str = "iekf", iterations: int = 1, model_error: float = 0.0,
-               linearise_at: np.ndarray | None = None) -> FilterRun:
+               linearise_at: np.ndarray | None = None, zmask: tuple | None = None) -> FilterRun:
     """Run the filter over a shot from an initial state.
 
     Parameters
@@ -699,12 +699,15 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
     linearise_at : (N, 12) array, optional
         SI states to start each iterated update from (an iterated smoother's
         previous pass) instead of the prior mean.
+    zmask : (z, mask), optional
+        Whitened voltages and usable samples (N, C) to filter instead of
+        ``ch``'s (the causal :class:`Measurement`'s, in :class:`Tracker`).
     """
     if update not in UPDATES:
         raise ValueError(f"unknown update {update!r} (known: {', '.join(UPDATES)})")
     ch = analyse_channels(shot) if ch is None else ch
     k0, x0, p0 = init
-    z, mask = _whiten(shot, ch)
+    z, mask = _whiten(shot, ch) if zmask is None else zmask
     n, c = z.shape
     coils = shot.coils
     sens = coils.sensitivity / ch.noise
@@ -1032,9 +1035,23 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
 
 
 def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "ukf") -> Track:
-    """Causal filter (``method="ukf"``, the configured update) or filter + RTS smoother (``"rts"``)."""
+    """Causal filter (``method="ukf"``, the configured update) or filter + RTS smoother (``"rts"``).
+
+    ``ukf`` is :func:`causal_run` (the streaming :class:`Tracker`'s seed,
+    masks and recovery, so that ``magfilter stream`` equals it), except for a
+    shot with a prior or with ``[model] estimate_noise`` (whole-record
+    decisions; ``auto_start`` says which).  ``rts`` keeps the whole-record
+    seed and channel analysis of :func:`filter_shot` (it is offline)."""
     cfg = config or load_config()
-    run, qa, qd, ch = filter_shot(shot, cfg, progress)
+    if method == "ukf" and shot.prior is None and not cfg["model"].get("estimate_noise", False):
+        # the causal filter is the stream's procedure (Tracker), run over the record
+        run, tracker = causal_run(shot, cfg)
+        qa, qd, ch = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"]), tracker._ch
+    else:
+        run, qa, qd, ch = filter_shot(shot, cfg, progress)
+        if method == "ukf":
+            run.info["auto_start"] = ("whole record: " + ("the shot's prior" if shot.prior is not None
+                                                         else "estimate_noise needs the whole record"))
     valid = run.processed
     extra: dict = {}
     if method == "rts":
@@ -1055,7 +1072,8 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
     rejected = run.rejected.sum(axis=0)
     info = dict(run.info)
     info.update({"update": filter_options(cfg)["update"],
-                 "mean_evaluations": float(np.mean(run.iterations[run.processed])) if run.processed.any() else 0.0})
+                 "mean_evaluations": (float(np.mean(run.iterations[run.processed]))
+                                      if run.processed.any() and run.iterations is not None else float("nan"))})
     info.update({"q_accel": qa, "q_dipole": qd, "covariance_repairs": run.repairs,
                  "diverging_samples": int(div.sum()), "diverged": bool(div.any()),
                  "channels_gated": ",".join(f"{shot.coils.name[c]}:{int(rejected[c])}"
@@ -1076,7 +1094,9 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
 @dataclass
 class Estimate:
     """One causal estimate: state (12,), covariance (12, 12), and whether the
-    filter is running yet (False while it waits for the signal to rise)."""
+    filter is running yet (False while it waits for the signal to rise);
+    ``index`` is the sample's index in the stream, ``rejected`` (C,) the
+    channels the gate left out."""
 
     time: float
     state: np.ndarray
@@ -1084,20 +1104,92 @@ class Estimate:
     valid: bool
     nis: float = float("nan")
     channels_used: int = 0
+    index: int = -1
+    rejected: np.ndarray | None = None
+
+
+class Measurement:
+    """One shot's measurement as the causal filter sees it, built once from
+    (coils, channel analysis): whitened voltages ``z = (V - offset) / noise``,
+    the usable-sample mask, and the kernel's measurement parameters (coil
+    positions, axes, sensitivities over noise).
+
+    The mask is causal: a sample's mask depends on that sample and the ones
+    before it only, so a stream and a whole record mask the same samples.
+    What a causal analysis decides, and what it cannot:
+
+    - missing (NaN) samples: masked;
+    - dead and flipped channels: decided once, on the samples up to the
+      filter's seed (the Tracker's analysis of what it has seen, and the
+      polarity check on the seed's window, ``[health] polarity_check``), and
+      left out from then on; a channel that dies later is not recognised
+      (the innovation gate catches what it gets wrong);
+    - clipped samples: the third and later samples of a run of equal values
+      at the channel's running extreme (a digitiser's rail); the first two
+      of a run cannot be told from signal until the third arrives, and are
+      used;
+    - spikes: not decidable causally (the fourth-difference test needs the
+      two samples after one); left to the per-channel innovation gate.
+
+    :meth:`whiten` is stateful (the running extremes and the last two
+    samples): feed it the record in order, in blocks of any size.
+    """
+
+    def __init__(self, coils, ch):
+        self.offset = np.asarray(ch.offset, float)
+        self.noise = np.asarray(ch.noise, float)
+        self.whole = ch.whole_channel()
+        self.params = measurement_params(coils.position, coils.axis, coils.sensitivity / self.noise)
+        c = self.offset.shape[0]
+        self._hi = np.full(c, -np.inf)
+        self._lo = np.full(c, np.inf)
+        self._last = np.full((2, c), np.nan)
+        self.clipped = np.zeros(c, np.int64)
+
+    def whiten(self, voltage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Whitened voltages (0 where masked) and the usable mask of the next
+        samples, (M, C) each."""
+        v = np.atleast_2d(np.asarray(voltage, float))
+        with np.errstate(invalid="ignore"):
+            hi = np.fmax.accumulate(np.vstack([self._hi[None], v]), axis=0)[1:]
+            lo = np.fmin.accumulate(np.vstack([self._lo[None], v]), axis=0)[1:]
+            tol = 1e-9 * np.nan_to_num(hi - lo, posinf=0.0)
+            ext = np.vstack([self._last, v])
+            same = (np.abs(ext[2:] - ext[1:-1]) <= tol) & (np.abs(ext[2:] - ext[:-2]) <= tol)
+            rail = (np.abs(v - hi) <= tol) | (np.abs(v - lo) <= tol)
+        clip = same & rail
+        self._hi, self._lo, self._last = hi[-1], lo[-1], ext[-2:]
+        self.clipped += clip.sum(axis=0)
+        z = (v - self.offset) / self.noise
+        mask = np.isfinite(z) & ~self.whole[None] & ~clip
+        return np.where(mask, z, 0.0), mask
 
 
 _NO_LIN = np.zeros((0, 12))
 
 
 class Tracker:
-    """Streaming filter (the configured update): feed samples as they arrive, get causal estimates.
+    """Streaming filter (the configured update): feed samples as they arrive,
+    get causal estimates.  ``magfilter track --method ukf`` is this procedure
+    run over the record (:func:`causal_run`), so the two agree to rounding.
 
-    The first ``pretrigger`` samples fix each channel's offset and noise
-    (unless ``noise_std`` is given).  Samples are buffered until the pointwise
-    seed can start the filter (:func:`magfilter.estimators.pointwise.initial_state`,
-    tried every ``retry`` samples once some channel exceeds ``start_level``
-    noise deviations); the buffer is then
-    filtered at once and every later sample costs one compiled update.
+    The first ``pretrigger`` samples fix the level the start waits for.
+    Samples are buffered until the pointwise seed can start the filter
+    (:func:`magfilter.estimators.pointwise.initial_state` on the samples
+    seen so far, with their channel analysis and, if ``[health]
+    polarity_check``, the polarity check on them); attempts are made every
+    ``retry`` samples once some channel exceeds ``start_level`` noise
+    deviations and the integrated field is determined somewhere
+    (:func:`magfilter.estimators.pointwise.determined_samples`, a cheap test
+    before the fits).  The buffer is then filtered at once and every later
+    sample costs one compiled update.  The masks are :class:`Measurement`'s.
+
+    Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
+    the trailing ``divergence_window`` processed samples leaves its
+    chi-square bound at :data:`RECOVER_PROB`, the running filter goes on
+    while a new seed is sought (every ``retry`` samples) from that sample on;
+    when one is found the filter restarts from it and the estimates since
+    its first sample are published again.
 
     Parameters
     ----------
@@ -1107,7 +1199,8 @@ class Tracker:
     noise_std : (C,) array, optional
         Known channel noise, V.
     pretrigger : int
-        Samples of the quiet record start used for offsets and noise.
+        Samples of the quiet record start used for offsets and noise of the
+        start level.
     retry : int
         Samples between attempts to start the filter.
     start_level : float
@@ -1116,7 +1209,11 @@ class Tracker:
     Attributes
     ----------
     init : (k0, x0, p0)
-        The seed the filter started from (once running).
+        The seed the filter started from (once running; the latest re-seed).
+    recoveries : list of int
+        First samples of the re-seeded runs.
+    attempts : int
+        Seed attempts made (each runs the pointwise fits).
     """
 
     def __init__(self, coils, config: dict | None = None, noise_std: np.ndarray | None = None,
@@ -1128,18 +1225,27 @@ class Tracker:
         self.retry = int(retry)
         self.start_level = float(start_level)
         self.init = None
+        self.recoveries: list[int] = []
+        self.attempts = 0
+        self.repairs = 0
+        self.flipped = np.zeros(len(coils), bool)
         self._quiet = None
         self._t: list[float] = []
         self._v: list[np.ndarray] = []
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._ch = None
+        self.meas: Measurement | None = None
         self._last_try = -10 ** 9
+        self._seek: int | None = None            # diverged: a re-seed is sought from this sample
         self._opts = filter_options(self.cfg)
         o = self._opts
         self._w = merwe_weights(12, o["alpha"], o["beta"], o["kappa"])
+        self._qa, self._qd = float(self.cfg["model"]["q_accel"]), float(self.cfg["model"]["q_dipole"])
+        self._window = int(self.cfg["ukf"]["divergence_window"])
+        self._max_rec = int(self.cfg["ukf"].get("recoveries", 0))
         self._scale: np.ndarray | None = None
         self._out: Outputs | None = None
-        self._params: np.ndarray | None = None
+        self._bound: dict[int, float] = {}
 
     @property
     def running(self) -> bool:
@@ -1150,39 +1256,105 @@ class Tracker:
         return Shot(np.asarray(self._t), np.asarray(self._v), self.coils, noise_std=self.noise_std,
                     source="stream")
 
-    def _try_start(self) -> list[Estimate]:
+    def _seed(self, shot: Shot, ch):
+        """The pointwise seed on ``shot`` (the samples so far), or None."""
         from ..data import MagfilterError
+        from .pointwise import determined_samples, flux_problem
+
+        with np.errstate(all="ignore"):
+            ok = determined_samples(flux_problem(shot, ch), self.cfg["seed"])[0]
+        if not ok[max(ch.trigger, 0):].any():
+            return None                          # nothing determined yet: no fits
+        self.attempts += 1
+        try:
+            return initial_state(shot, self.cfg, ch)[:3]
+        except MagfilterError:
+            return None
+
+    def _try_start(self) -> list[Estimate]:
+        import dataclasses
 
         shot = self._shot()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            ch = analyse_channels(shot)
-        if ch.trigger >= shot.n_samples - 1 or ch.n_pretrigger == 0:
-            return []
-        try:
-            init = initial_state(shot, self.cfg, ch)[:3]
-        except MagfilterError:
-            return []
+        if self._seek is None:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                ch = analyse_channels(shot)
+            if ch.trigger >= shot.n_samples - 1 or ch.n_pretrigger == 0:
+                return []
+            init = self._seed(shot, ch)
+            if init is None:
+                return []
+            if self.cfg["health"]["polarity_check"]:
+                from .pointwise import polarity_check
+
+                flipped = polarity_check(shot, ch)[0]
+                if flipped.any():
+                    ch.flipped = flipped
+                    init = self._seed(shot, ch)
+                    if init is None:
+                        return []
+                self.flipped = ch.flipped
+        else:
+            ch = dataclasses.replace(self._ch, trigger=self._seek)
+            init = self._seed(shot, ch)
+            if init is None or init[0] >= shot.n_samples - 1:
+                return []
+            ch = self._ch
+            self.recoveries.append(int(init[0]))
+            self._seek = None
+        return self._start(shot, ch, init)
+
+    def _start(self, shot: Shot, ch, init) -> list[Estimate]:
         self._ch = ch
         self.init = init
+        self.meas = Measurement(self.coils, ch)
+        zm = self.meas.whiten(shot.voltage)
         o = dict(self._opts, backend="fast")
-        run = run_filter(shot, self.cfg["model"]["q_accel"], self.cfg["model"]["q_dipole"], init, ch, **o)
+        run = run_filter(shot, self._qa, self._qd, init, ch, **o, zmask=zm)
+        self.repairs += run.repairs
         self._state = (run.x[-1], run.p[-1])
         sc = self._scale = state_scale(init[1])
         # the streaming step's buffers: row 0 the last posterior, row 1 the new sample
         self._out = new_outputs(2, len(self.coils))
         self._out.x[0] = run.x[-1] / sc
         self._out.p[0] = run.p[-1] / np.outer(sc, sc)
-        self._params = measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / ch.noise)
         self._z = np.zeros((2, len(self.coils)))
         self._mask = np.zeros((2, len(self.coils)), bool)
-        return [Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]), int(run.n_used[k]))
-                for k in range(run.k0, shot.n_samples)]
+        self._nis: list[float] = []
+        self._dof: list[float] = []
+        self._ok: list[bool] = []
+        out = []
+        for k in range(run.k0, shot.n_samples):
+            out.append(Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]),
+                                int(run.n_used[k]), k, run.rejected[k].copy()))
+            self._watch(k, float(run.nis[k]), float(run.n_used[k]))
+        return out
+
+    def _watch(self, k: int, nis: float, dof: float) -> None:
+        """Push one processed sample's NIS into the trailing window; on a
+        divergence (:func:`first_divergence`'s test, causally) start seeking
+        a re-seed from the next sample."""
+        w = self._window
+        ok = dof > 0 and math.isfinite(nis)
+        self._nis.append(nis if ok else 0.0)
+        self._dof.append(dof if ok else 0.0)
+        self._ok.append(ok)
+        if len(self._ok) > w + 1:
+            del self._nis[0], self._dof[0], self._ok[0]
+        if (self._seek is not None or len(self.recoveries) >= self._max_rec or len(self._ok) <= w
+                or not all(self._ok[1:])):
+            return
+        d = int(round(sum(self._dof[1:])))
+        if d not in self._bound:
+            self._bound[d] = float(chi2.ppf(RECOVER_PROB, max(d, 1)))
+        if sum(self._nis[1:]) > self._bound[d]:
+            self._seek = max(k, self.init[0] + 1)
+            self._last_try = -10 ** 9
 
     def step(self, t: float, voltages: np.ndarray) -> list[Estimate]:
         """Add one sample; returns the estimates that became available: none
-        while waiting, the whole backlog when the filter starts, then one per
-        sample."""
+        while waiting, the whole backlog when the filter starts (or restarts
+        after a divergence), then one per sample."""
         v = np.asarray(voltages, float)
         if not self.running:
             self._t.append(float(t))
@@ -1194,26 +1366,73 @@ class Tracker:
                     self._quiet = analyse_channels(self._shot())
             if n > self.pretrigger and n - self._last_try >= self.retry:
                 q = self._quiet
-                if np.nanmax(np.abs(v - q.offset) / q.noise) > self.start_level:
-                    self._last_try = n
-                    return self._try_start()
+                with np.errstate(invalid="ignore"):
+                    if np.nanmax(np.abs(v - q.offset) / q.noise) > self.start_level:
+                        self._last_try = n
+                        return self._try_start()
             return []
         dt = float(t) - self._t[-1]
         self._t.append(float(t))
-        ch, sc, o, out = self._ch, self._scale, self._opts, self._out
-        z = (v - ch.offset) / ch.noise
-        mask = self._mask[1]
-        np.isfinite(z, out=mask)
-        self._z[1] = np.where(mask, z, 0.0)
+        self._v.append(v)
+        k = len(self._t) - 1
+        sc, o, out = self._scale, self._opts, self._out
+        z, mask = self.meas.whiten(v[None])
+        self._z[1], self._mask[1] = z[0], mask[0]
+        out.rejected[1] = False
+        out.repairs[0] = 0
         wm, wc, spread = self._w
-        _run(DIPOLE, self._params, out.x[0], out.p[0], np.array([0.0, dt]), self._z, self._mask,
-             float(self.cfg["model"]["q_accel"]), float(self.cfg["model"]["q_dipole"]), sc, o["model_error"],
-             float(o["gate"]), UPDATES[o["update"]], o["iterations"], wm, wc, spread, _NO_LIN, 1, out)
+        _run(DIPOLE, self.meas.params, out.x[0], out.p[0], np.array([0.0, dt]), self._z, self._mask,
+             self._qa, self._qd, sc, o["model_error"], float(o["gate"]), UPDATES[o["update"]], o["iterations"],
+             wm, wc, spread, _NO_LIN, 1, out)
+        self.repairs += int(out.repairs[0])
         out.x[0], out.p[0] = out.x[1], out.p[1]
         x, p = out.x[1] * sc, out.p[1] * np.outer(sc, sc)
         self._state = (x, p)
-        return [Estimate(float(t), x, p, True, float(out.nis[1]), int(out.n_used[1]))]
+        est = [Estimate(float(t), x, p, True, float(out.nis[1]), int(out.n_used[1]), k, out.rejected[1].copy())]
+        self._watch(k, float(out.nis[1]), float(out.n_used[1]))
+        if self._seek is not None and k + 1 - self._last_try >= self.retry:
+            self._last_try = k + 1
+            again = self._try_start()
+            if again:
+                return again
+        return est
 
     def run(self, shot: Shot) -> Track:
         """The batch call: the whole shot at once (same as ``magfilter track --method ukf``)."""
         return track(shot, self.cfg, method="ukf")
+
+
+def causal_run(shot: Shot, cfg: dict) -> tuple[FilterRun, Tracker]:
+    """The causal filter over a whole record: the shot fed through
+    :meth:`Tracker.step` sample by sample, each sample's last estimate kept
+    (a re-seed replaces the estimates from its first sample on; the samples
+    before the latest seed are not the final filter's and are not
+    processed).  Returns the run (priors not kept: NaN) and the tracker."""
+    n, c = shot.n_samples, len(shot.coils)
+    x = np.full((n, 12), np.nan)
+    p = np.full((n, 12, 12), np.nan)
+    nis = np.full(n, np.nan)
+    used = np.zeros(n)
+    rej = np.zeros((n, c), bool)
+    tr = Tracker(shot.coils, cfg, shot.noise_std)
+    for t, v in zip(shot.time, shot.voltage):
+        for e in tr.step(t, v):
+            x[e.index], p[e.index], nis[e.index], used[e.index] = e.state, e.covariance, e.nis, e.channels_used
+            rej[e.index] = e.rejected
+    if not tr.running:
+        from ..data import MagfilterError
+
+        raise MagfilterError(shot.source, "voltage", "the causal filter never started: no sample gives a "
+                                                     "determined position fit")
+    k0 = tr.init[0]
+    processed = np.zeros(n, bool)
+    processed[k0:] = True
+    run = FilterRun(x, p, np.full_like(x, np.nan), np.full_like(p, np.nan), nis, used, np.full(n, np.nan), rej,
+                    processed, k0, tr.repairs)
+    run.info.update({"init_sample": int(k0), "init_attempts": tr.attempts,
+                     "auto_recoveries": len(tr.recoveries),
+                     "auto_recovery_samples": ",".join(map(str, tr.recoveries)),
+                     "auto_start": f"causal: seeded at sample {tr.init[0]} from the samples before it (tries every "
+                                   f"{tr.retry} samples above {tr.start_level:g} noise deviations)",
+                     "causal_clipped_samples": int(tr.meas.clipped.sum())})
+    return run, tr
