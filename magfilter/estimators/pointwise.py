@@ -303,7 +303,7 @@ def _spread(a: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3
+def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3, among: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Channels whose sign disagrees with the array-wide fit.
 
@@ -319,7 +319,8 @@ def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3
     more than two of its samples have been missing or masked (the bridged
     integral is no longer its field).  Without a pre-trigger record (the
     projectile near the coils from the start: the integrated field's
-    constant unknown) nothing is judged.
+    constant unknown) nothing is judged.  ``among`` ((N,) bool), if given,
+    restricts the fits to those samples (the causal filter's seed window).
 
     Returns
     -------
@@ -341,6 +342,8 @@ def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3
     pb.usable &= np.cumsum(~ch.usable(shot.voltage), axis=0) <= 2
     sc = DEFAULTS["seed"]
     ok, snr = determined_samples(pb, sc)
+    if among is not None:
+        ok &= among
     idx = np.flatnonzero(ok)
     if idx.size < 3:
         return np.zeros(c, bool), slope
@@ -368,7 +371,7 @@ def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3
 
 
 def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int = 32,
-                  inflate: float = 4.0) -> tuple[int, np.ndarray, np.ndarray, dict]:
+                  inflate: float = 4.0, fallback: bool = True) -> tuple[int, np.ndarray, np.ndarray, dict]:
     """Initial 12-state for the filters, from pointwise fits once the signal rises
     (or the shot's own ``prior`` at its first sample, when it has one).
 
@@ -390,6 +393,10 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
         As :func:`magfilter.estimators.common.load_config` returns.
     ch : Channels, optional
         The shot's channel analysis, if the caller has it already.
+    fallback : bool
+        Take the best fit found when none reaches ``init_position_std``
+        (False: a causal caller, whose record may not have reached its good
+        samples yet).
 
     Returns
     -------
@@ -449,7 +456,7 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
             start = (k, x)
             break
         prev = k
-    if start is None and best[0] < sc["max_position_std"]:
+    if start is None and fallback and best[0] < sc["max_position_std"]:
         limit = best[0] * 1.0001
         start = (best[1], best[2])
         prev = max(best[1] - stride, ch.trigger, 0)

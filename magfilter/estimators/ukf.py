@@ -1262,12 +1262,16 @@ class Tracker:
         from .pointwise import determined_samples, flux_problem
 
         with np.errstate(all="ignore"):
-            ok = determined_samples(flux_problem(shot, ch), self.cfg["seed"])[0]
-        if not ok[max(ch.trigger, 0):].any():
+            ok, snr = determined_samples(flux_problem(shot, ch), self.cfg["seed"])
+        after = slice(max(ch.trigger, 0), None)
+        if not ok[after].any():
             return None                          # nothing determined yet: no fits
+        # the best fit so far may start the filter (when none reaches init_position_std)
+        # only once the signal has passed its peak: later samples will not be better
+        passed = bool(snr[-1] < 0.5 * np.max(snr[after]))
         self.attempts += 1
         try:
-            return initial_state(shot, self.cfg, ch)[:3]
+            return initial_state(shot, self.cfg, ch, fallback=passed)[:3]
         except MagfilterError:
             return None
 
@@ -1287,7 +1291,11 @@ class Tracker:
             if self.cfg["health"]["polarity_check"]:
                 from .pointwise import polarity_check
 
-                flipped = polarity_check(shot, ch)[0]
+                # judged on the seed's window only (the fits there are determined; earlier,
+                # weaker samples of a prefix give slopes of either sign)
+                among = np.zeros(shot.n_samples, bool)
+                among[max(init[0] - int(self.cfg["seed"]["init_window"]), 0):] = True
+                flipped = polarity_check(shot, ch, among=among)[0]
                 if flipped.any():
                     ch.flipped = flipped
                     init = self._seed(shot, ch)
