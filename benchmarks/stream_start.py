@@ -47,7 +47,7 @@ def start_cost(shot) -> dict:
             cpu += time.process_time() - c0
             worst = max(worst, dw)
             k += 1
-    return {"wall": wall, "cpu": cpu, "worst": worst, "attempts": getattr(tr, "attempts", None),
+    return {"wall": wall, "cpu": cpu, "worst": worst, "attempts": getattr(tr, "attempts", None), "probes": getattr(tr, "probes", None),
             "k0": tr.init[0] if tr.init else None, "fed": k}
 
 
@@ -59,14 +59,14 @@ def main() -> None:
              ("straight_yaw", "eight", None, 0.01), ("straight_yaw", "eight", None, 0.001)]
     print(f"load average at start: {os.getloadavg()[0]:.1f} (2 cores shared)\n")
     print("| scenario | layout | rate | noise | samples fed until running | first filtered sample | seed attempts "
-          "with fits | time in step until running, wall s | CPU s | longest step call, wall s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "with fits | one-fit probes | time in step until running, wall s | CPU s | longest step call, wall s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, layout, rate, noise in cases:
         shot = shot_at(name, layout, rate, noise)
         start_cost(shot)                       # warm (numba compile, caches)
         r = start_cost(shot)
         print(f"| {name} | {layout} | {shot.sample_rate / 1e3:.0f} kHz | {noise} | {r['fed']} | {r['k0']} | "
-              f"{r['attempts'] if r['attempts'] is not None else '-'} | {r['wall']:.2f} | {r['cpu']:.2f} | "
+              f"{r['attempts'] if r['attempts'] is not None else '-'} | {r['probes'] if r['probes'] is not None else '-'} | {r['wall']:.2f} | {r['cpu']:.2f} | "
               f"{r['worst']:.2f} |", flush=True)
 
 

@@ -370,6 +370,22 @@ def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3, among: 
     return np.nan_to_num(slope, nan=1.0) < limit, slope
 
 
+def determined_at(shot: Shot, ch, k: int, sc: dict) -> bool:
+    """Whether one cold fit at sample ``k`` is good enough to seed from
+    (:func:`initial_state`'s test: at least ``min_channels`` usable channels,
+    position std below ``init_position_std``, inside the grown box)."""
+    pb = flux_problem(shot, ch)
+    cols = np.flatnonzero(pb.usable[k])
+    if cols.size < sc["min_channels"]:
+        return False
+    lo, hi = grown_box(shot)
+    with np.errstate(all="ignore"):
+        x, c, _, _ = _fit_one(pb, k, _grid_start(pb, k, cols))
+        p = x[:3] * pb.pscale
+        std = float(np.max(np.sqrt(np.diag(c)[:3])))
+    return bool(np.all(p >= lo) and np.all(p <= hi) and std < sc["init_position_std"])
+
+
 def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int = 32,
                   inflate: float = 4.0, fallback: bool = True) -> tuple[int, np.ndarray, np.ndarray, dict]:
     """Initial 12-state for the filters, from pointwise fits once the signal rises

@@ -1179,9 +1179,16 @@ class Tracker:
     seen so far, with their channel analysis and, if ``[health]
     polarity_check``, the polarity check on them); attempts are made every
     ``retry`` samples once some channel exceeds ``start_level`` noise
-    deviations and the integrated field is determined somewhere
-    (:func:`magfilter.estimators.pointwise.determined_samples`, a cheap test
-    before the fits).  The buffer is then filtered at once and every later
+    deviations (and from then on, whatever the level), provided the
+    integrated field is determined somewhere
+    (:func:`magfilter.estimators.pointwise.determined_samples`) and, while
+    the signal still rises, one cold fit at the latest usable sample is
+    good enough to seed from (:meth:`_probe`): cheap tests before the
+    seed's fits.  The seed takes the best fit found when none reaches
+    ``init_position_std`` only once the signal has passed its peak (below
+    half its largest integrated signal-to-noise ratio so far): before that,
+    a later sample may be better determined, and the best so far may be a
+    confident wrong fit.  The buffer is then filtered at once and every later
     sample costs one compiled update.  The masks are :class:`Measurement`'s.
 
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
@@ -1213,7 +1220,9 @@ class Tracker:
     recoveries : list of int
         First samples of the re-seeded runs.
     attempts : int
-        Seed attempts made (each runs the pointwise fits).
+        Seed attempts made (each runs the pointwise seed's fits).
+    probes : int
+        One-fit tests made before an attempt (:meth:`_probe`).
     """
 
     def __init__(self, coils, config: dict | None = None, noise_std: np.ndarray | None = None,
@@ -1227,6 +1236,7 @@ class Tracker:
         self.init = None
         self.recoveries: list[int] = []
         self.attempts = 0
+        self.probes = 0
         self.repairs = 0
         self.flipped = np.zeros(len(coils), bool)
         self._quiet = None
@@ -1269,11 +1279,26 @@ class Tracker:
         # the best fit so far may start the filter (when none reaches init_position_std)
         # only once the signal has passed its peak: later samples will not be better
         passed = bool(snr[-1] < 0.5 * np.max(snr[after]))
+        if not passed:
+            self.probes += 1
+            if not self._probe(shot, ch):
+                return None
         self.attempts += 1
         try:
             return initial_state(shot, self.cfg, ch, fallback=passed)[:3]
         except MagfilterError:
             return None
+
+    def _probe(self, shot: Shot, ch) -> bool:
+        """The cheap test before a full seed: one cold fit at the latest
+        sample a seed could start from (``init_window`` + 1 before the end).
+        While the signal rises, an earlier sample is not better determined:
+        if this one is not (position std below ``init_position_std``, inside
+        the grown box) the seed's scan would find none."""
+        from .pointwise import determined_at
+
+        k = shot.n_samples - int(self.cfg["seed"]["init_window"]) - 2
+        return k >= max(ch.trigger, 0) and determined_at(shot, ch, k, self.cfg["seed"])
 
     def _try_start(self) -> list[Estimate]:
         import dataclasses
@@ -1375,9 +1400,10 @@ class Tracker:
             if n > self.pretrigger and n - self._last_try >= self.retry:
                 q = self._quiet
                 with np.errstate(invalid="ignore"):
-                    if np.nanmax(np.abs(v - q.offset) / q.noise) > self.start_level:
-                        self._last_try = n
-                        return self._try_start()
+                    armed = self._last_try > 0 or np.nanmax(np.abs(v - q.offset) / q.noise) > self.start_level
+                if armed:                        # once begun, attempts go on (the signal may fall again)
+                    self._last_try = n
+                    return self._try_start()
             return []
         dt = float(t) - self._t[-1]
         self._t.append(float(t))
@@ -1437,7 +1463,7 @@ def causal_run(shot: Shot, cfg: dict) -> tuple[FilterRun, Tracker]:
     processed[k0:] = True
     run = FilterRun(x, p, np.full_like(x, np.nan), np.full_like(p, np.nan), nis, used, np.full(n, np.nan), rej,
                     processed, k0, tr.repairs)
-    run.info.update({"init_sample": int(k0), "init_attempts": tr.attempts,
+    run.info.update({"init_sample": int(k0), "init_attempts": tr.attempts, "init_probes": tr.probes,
                      "auto_recoveries": len(tr.recoveries),
                      "auto_recovery_samples": ",".join(map(str, tr.recoveries)),
                      "auto_start": f"causal: seeded at sample {tr.init[0]} from the samples before it (tries every "
