@@ -315,8 +315,8 @@ def test_a_diverging_filter_is_seeded_again_and_says_so(monkeypatch):
     good = ukf.initial_state
     calls = []
 
-    def bad_seed(shot_, cfg, ch):
-        k, x, p, info = good(shot_, cfg, ch)
+    def bad_seed(shot_, cfg, ch, **kw):
+        k, x, p, info = good(shot_, cfg, ch, **kw)
         calls.append(k)
         if len(calls) == 1:                 # the first seed only, not the re-seed
             x = x.copy()
