@@ -13,7 +13,7 @@ import pytest
 from conftest import refused, run_cli, small_shot
 
 from magfilter.estimators.common import load_config
-from magfilter.estimators.ukf import Tracker, run_filter, track
+from magfilter.estimators.ukf import Measurement, Tracker, run_filter, track
 from magfilter.io import write_shot
 
 FIELDS = {"t", "state", "std", "valid", "latency_s"}
@@ -156,3 +156,37 @@ def test_frames_and_estimates_over_zeromq(shot_file):
         sink.close(linger=0)
     assert len(last_by_time(got)) == n
     assert all(set(m) == FIELDS for m in got)
+
+
+def test_tracker_masks_what_track_ukf_masks():
+    """One measurement object: a dead channel, NaN samples and a clipped run
+    (the channel held at its rail) are masked alike by the Tracker fed
+    sample by sample and by ``track --method ukf``; the estimates agree to
+    1e-9 of their std, and the clipped run (but its first two samples) and
+    the dead channel are left out of the updates."""
+    shot = small_shot("straight_yaw", noise=0.01, seed=1)
+    v = shot.voltage.copy()
+    v[:, 5] = 0.003                                            # dead
+    k_peak = int(np.argmax(np.abs(v[:, 2])))
+    rail = float(v[k_peak, 2])
+    v[k_peak:k_peak + 6, 2] = rail                             # clipped at its rail
+    v[k_peak + 20:k_peak + 23, 7] = np.nan                     # missing
+    import dataclasses
+
+    faulty = dataclasses.replace(shot, voltage=v)
+    tr = track(faulty, load_config())
+    ref = Tracker(faulty.coils, noise_std=faulty.noise_std)
+    got = {}
+    for t, row in zip(faulty.time, v):
+        for e in ref.step(t, row):
+            got[e.index] = e
+    ks = np.flatnonzero(tr.valid)
+    assert ks.size > 100 and set(ks) <= set(got)
+    x = np.array([got[k].state for k in ks])
+    sd = np.sqrt(np.einsum("nii->ni", tr.covariance[ks]))
+    assert np.max(np.abs(x - tr.state[ks]) / sd) < 1e-9
+    assert ref.meas.whole[5] and ref.meas.clipped[2] == 4 and tr.info["causal_clipped_samples"] == 4
+    mask = Measurement(faulty.coils, ref._ch).whiten(v)[1]
+    assert not mask[:, 5].any() and not mask[k_peak + 2:k_peak + 6, 2].any() and mask[k_peak:k_peak + 2, 2].all()
+    assert not mask[k_peak + 20:k_peak + 23, 7].any()
+    assert max(got[k].channels_used for k in ks) <= len(faulty.coils) - 1

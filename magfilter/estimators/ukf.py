@@ -1157,7 +1157,7 @@ class Measurement:
             ext = np.vstack([self._last, v])
             same = (np.abs(ext[2:] - ext[1:-1]) <= tol) & (np.abs(ext[2:] - ext[:-2]) <= tol)
             rail = (np.abs(v - hi) <= tol) | (np.abs(v - lo) <= tol)
-        clip = same & rail
+        clip = same & rail & ~self.whole[None]
         self._hi, self._lo, self._last = hi[-1], lo[-1], ext[-2:]
         self.clipped += clip.sum(axis=0)
         z = (v - self.offset) / self.noise
