@@ -1167,6 +1167,10 @@ class Measurement:
 
 _NO_LIN = np.zeros((0, 12))
 
+STALL = 64
+"""Samples over which an integrated signal growing by less than 1 % counts
+as stalled (:class:`Tracker`'s seed may then take its best fit so far)."""
+
 
 class Tracker:
     """Streaming filter (the configured update): feed samples as they arrive,
@@ -1179,14 +1183,13 @@ class Tracker:
     seen so far, with their channel analysis and, if ``[health]
     polarity_check``, the polarity check on them); attempts are made every
     ``retry`` samples once some channel exceeds ``start_level`` noise
-    deviations (and from then on, whatever the level), provided the
-    integrated field is determined somewhere
-    (:func:`magfilter.estimators.pointwise.determined_samples`) and, while
-    the signal still rises, one cold fit at the latest usable sample is
+    deviations (and from then on, whatever the level), provided that,
+    while the signal still rises, one cold fit at the latest usable sample is
     good enough to seed from (:meth:`_probe`): cheap tests before the
     seed's fits.  The seed takes the best fit found when none reaches
     ``init_position_std`` only once the signal has passed its peak (below
-    half its largest integrated signal-to-noise ratio so far): before that,
+    half its largest integrated signal-to-noise ratio so far) or stopped
+    growing (by less than 1 % over :data:`STALL` samples): before that,
     a later sample may be better determined, and the best so far may be a
     confident wrong fit.  The buffer is then filtered at once and every later
     sample costs one compiled update.  The masks are :class:`Measurement`'s.
@@ -1272,13 +1275,15 @@ class Tracker:
         from .pointwise import determined_samples, flux_problem
 
         with np.errstate(all="ignore"):
-            ok, snr = determined_samples(flux_problem(shot, ch), self.cfg["seed"])
-        after = slice(max(ch.trigger, 0), None)
-        if not ok[after].any():
-            return None                          # nothing determined yet: no fits
+            snr = determined_samples(flux_problem(shot, ch), self.cfg["seed"])[1][max(ch.trigger, 0):]
+        if snr.size == 0:
+            return None
         # the best fit so far may start the filter (when none reaches init_position_std)
-        # only once the signal has passed its peak: later samples will not be better
-        passed = bool(snr[-1] < 0.5 * np.max(snr[after]))
+        # only once the signal has passed its peak or stopped growing (a projectile at
+        # rest): later samples will not be better determined
+        recent = snr[-STALL:]
+        passed = bool(snr[-1] < 0.5 * np.max(snr)
+                      or (snr.size > STALL and np.max(recent) <= 1.01 * np.max(snr[:-STALL])))
         if not passed:
             self.probes += 1
             if not self._probe(shot, ch):
