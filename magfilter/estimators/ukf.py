@@ -1382,7 +1382,7 @@ class Tracker:
         if (self._seek is not None or len(self.recoveries) >= self._max_rec or len(self._ok) <= w
                 or not all(self._ok[1:])):
             return
-        d = int(round(sum(self._dof[1:])))
+        d = round(sum(self._dof[1:]))
         if d not in self._bound:
             self._bound[d] = float(chi2.ppf(RECOVER_PROB, max(d, 1)))
         if sum(self._nis[1:]) > self._bound[d]:
