@@ -14,7 +14,9 @@ contract's fields ``t``, ``state``, ``std``, ``valid`` and ``latency_s``
 (from the sample's arrival to the message).  While the filter waits for the
 signal the message has ``valid`` false and ``state``/``std`` null; when the
 filter starts, the estimates of the buffered samples since its first sample
-are published at once (a second, valid message for those ``t``).
+are published at once (a second, valid message for those ``t``), and so are
+they when the filter restarts from a new seed after a divergence (the last
+message for a ``t`` is the one that counts).
 
 Nothing is dropped: the ZeroMQ queues are unbounded (high-water mark 0), and
 a sample whose estimate leaves later than one sample period after the sample
@@ -102,13 +104,14 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple[float, np.ndarray, float
 
     tracker = tracker or Tracker(coils, config, noise_std)
     st = StreamStats(period=period)
-    waiting: list[tuple[int, float, float]] = []          # (index, t, arrival) while the filter waits
+    arrivals: list[float] = []                            # every sample's arrival (a backlog's estimates)
+    base = tracker.samples                                # a running tracker's samples before these
     for k, (t, v, arrival) in enumerate(frames):
         st.samples += 1
+        arrivals.append(arrival)
         ests = tracker.step(t, v)
         late = False
         if not ests:
-            waiting.append((k, t, arrival))
             if k % every == 0:
                 line, lat = message(t, None, None, False, arrival)
                 send(line)
@@ -118,13 +121,13 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple[float, np.ndarray, float
             if period is not None and time.perf_counter() - arrival > period:
                 st.fell_behind(k, t)
             continue
-        pending = waiting[len(waiting) - (len(ests) - 1):] if len(ests) > 1 else []
-        pending.append((k, t, arrival))
-        waiting = []
-        for (i, ti, arr), e in zip(pending, ests):
+        # one estimate, or a backlog (the start, or a restart after a divergence: the
+        # samples since the new seed, published again)
+        for e in ests:
+            i = e.index - base
             if i % every:
                 continue
-            line, lat = message(ti, e.state, e.covariance, e.valid, arr)
+            line, lat = message(e.time, e.state, e.covariance, e.valid, arrivals[i])
             send(line)
             st.messages += 1
             st.latencies.append(lat)

@@ -1265,6 +1265,11 @@ class Tracker:
         """True once the filter has started."""
         return self._state is not None
 
+    @property
+    def samples(self) -> int:
+        """Samples fed so far."""
+        return len(self._t)
+
     def _shot(self) -> Shot:
         return Shot(np.asarray(self._t), np.asarray(self._v), self.coils, noise_std=self.noise_std,
                     source="stream")
