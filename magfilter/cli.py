@@ -230,14 +230,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--layout", help="layout name (six, eight, ten, twelve) or TOML file")
     s.add_argument("--noise", type=_number(0.0), help="noise level, fraction of the largest peak-to-peak")
     s.add_argument("--seed", type=_seed, help="random seed of the noise (0 to 2**63-1)")
-    s.add_argument("--start-distance", type=_number(0.0), help="record starts this far (m) before the first coil plane")
-    s.add_argument("--pretrigger", type=_count, help="samples recorded before that point (default 0)")
+    s.add_argument("--start-distance", type=_number(), help="record starts this far (m) before the first coil plane")
+    s.add_argument("--pretrigger", type=_nonnegative, help="samples recorded before that point (default 0)")
     s.add_argument("--offsets", type=_number(0.0), help="per-coil DC offsets, std as a fraction of the max peak-to-peak")
     s.add_argument("--gain-error", type=_number(0.0), help="per-coil relative gain error, std")
     s.add_argument("--dead", help="comma-separated coil names that read a constant")
-    s.add_argument("--spikes", type=_count, help="number of one-sample spikes")
+    s.add_argument("--spikes", type=_nonnegative, help="number of one-sample spikes")
     s.add_argument("--spike-height", type=_number(0.0), help="spike height, fraction of the max peak-to-peak")
-    s.add_argument("--nan-gap", type=_count, help="samples of one NaN run on one coil inside the array")
+    s.add_argument("--nan-gap", type=_nonnegative, help="samples of one NaN run on one coil inside the array")
     s.set_defaults(func=_simulate)
     t = sub.add_parser("track", help="estimate the projectile's track from a shot")
     t.add_argument("shot")
@@ -347,6 +347,17 @@ def _seed(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
     if not 0 <= v < 2 ** 63:
         raise argparse.ArgumentTypeError(f"{text!r} is outside 0 to 2**63-1")
+    return v
+
+
+def _nonnegative(text: str) -> int:
+    """An argparse type: a whole number, 0 or more."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must not be negative")
     return v
 
 

@@ -55,6 +55,20 @@ def refuse(cli_run):
     return run
 
 
+@pytest.fixture
+def undetermined(cli_run):
+    """Expect exit 0 (a valid shot is never refused), a warning line naming
+    the cause, and a track with every sample invalid; returns the warning."""
+    def run(*args):
+        code, out, err = cli_run(*args)
+        lines = [ln for ln in err if "every sample invalid" in ln]
+        assert code == 0 and len(lines) == 1 and not any("Traceback" in ln for ln in err), (code, err)
+        out_path = args[args.index("--out") + 1]
+        assert not read_track(out_path).valid.any()
+        return lines[0]
+    return run
+
+
 @pytest.fixture(scope="module")
 def shot():
     return small_shot("straight_yaw", noise=0.001, rate=2e4, seed=1)
@@ -582,7 +596,7 @@ def test_scenario_and_layout_numbers_finite(tmp_path, refuse):
 
 # --- 4. plausibility: a warning naming the cause -----------------------------------------------------------
 
-def _warnings_of(shot, method="ukf"):
+def _warnings_of(shot, method="rts"):
     from magfilter.estimators import run_method
 
     with warnings.catch_warnings():
@@ -672,7 +686,7 @@ def test_library_chatter_is_not_printed(shot, tmp_path, cli_run):
     ("three coils", "the layout has 3 channels"),
     ("noise", "never rises above"),
 ])
-def test_no_determined_sample_names_the_cause(kind, text, shot, tmp_path, refuse):
+def test_no_determined_sample_names_the_cause(kind, text, shot, tmp_path, undetermined):
     s = dataclasses.replace(shot, voltage=shot.voltage.copy())
     if kind == "all NaN":
         s.voltage[:] = np.nan
@@ -684,21 +698,21 @@ def test_no_determined_sample_names_the_cause(kind, text, shot, tmp_path, refuse
         s.voltage += 0.05 * np.nanmax(np.abs(s.voltage)) * rng.standard_normal(s.voltage.shape)
         s.noise_std = None
     write_shot(s, tmp_path / "s.h5")
-    line = refuse("track", tmp_path / "s.h5", "--method", "ukf", "--out", tmp_path / "t.h5", "--quiet")
+    line = undetermined("track", tmp_path / "s.h5", "--method", "ukf", "--out", tmp_path / "t.h5", "--quiet")
     assert text in line, line
 
 
-def test_mains_hum_is_named(tmp_path, refuse):
+def test_mains_hum_is_named(tmp_path, undetermined):
     """50 uV of 50 Hz hum (15x the white noise): the integrated field drifts
     and no fit is determined; the message names the hum, not the distance."""
     s = small_shot("straight_yaw", noise=0.001, seed=3)
     s.voltage += 50e-6 * np.sin(2 * np.pi * 50 * s.time[:, None] + 0.3 * np.arange(len(s.coils))[None])
     write_shot(s, tmp_path / "s.h5")
-    line = refuse("track", tmp_path / "s.h5", "--method", "ukf", "--out", tmp_path / "t.h5", "--quiet")
+    line = undetermined("track", tmp_path / "s.h5", "--method", "ukf", "--out", tmp_path / "t.h5", "--quiet")
     assert "hum" in line, line
 
 
-def test_sensor_on_the_line_is_named(tmp_path, refuse):
+def test_sensor_on_the_line_is_named(tmp_path, undetermined):
     """An extra sensor 2 mm from the shot line: the fit fails near it, and
     the message says so rather than 'never comes close'."""
     from magfilter.config import resolve
@@ -710,5 +724,5 @@ def test_sensor_on_the_line_is_named(tmp_path, refuse):
     sc.write_text(open(_scenario_path("straight_yaw")).read().replace("sample_rate = 100e3", "sample_rate = 2e4"))
     code = cli.main(["simulate", str(sc), "--layout", str(lay), "--out", str(tmp_path / "s.h5")])
     assert code == 0
-    line = refuse("track", tmp_path / "s.h5", "--method", "ukf", "--out", tmp_path / "t.h5", "--quiet")
+    line = undetermined("track", tmp_path / "s.h5", "--method", "ukf", "--out", tmp_path / "t.h5", "--quiet")
     assert "sensor" in line and "leave that sensor out" in line, line

@@ -1643,10 +1643,13 @@ def causal_run(shot: Shot, cfg: dict) -> tuple[FilterRun, Tracker]:
             x[e.index], p[e.index], nis[e.index], used[e.index] = e.state, e.covariance, e.nis, e.channels_used
             rej[e.index] = e.rejected
     if not tr.running:
-        from ..data import MagfilterError
+        # a valid shot is never refused: the whole-record seed says why (its
+        # UndeterminedShot names the failing condition), else the record ended first
+        from .common import UndeterminedShot
 
-        raise MagfilterError(shot.source, "voltage", "the causal filter never started: no sample gives a "
-                                                     "determined position fit")
+        initial_state(shot, cfg, channels_of(shot, cfg))
+        raise UndeterminedShot(shot.source, "voltage", "the causal filter never started: no sample before the "
+                                                       "record's end gave a determined position fit")
     k0 = tr.init[0]
     processed = np.zeros(n, bool)
     processed[k0:] = True
