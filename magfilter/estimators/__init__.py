@@ -49,7 +49,7 @@ def run_method(shot: Shot, method: str, config: str | Path | dict | None = None,
         else:
             track = mod.track(shot, cfg, progress)
     except UndeterminedShot as e:      # a valid shot the data do not determine: say so, do not refuse
-        return undetermined_track(shot, method, e.problem)
+        track = undetermined_track(shot, method, e.problem)
     log.debug("%s: %s took %.2f s, %d of %d samples valid", shot.source, method, time.perf_counter() - t0,
               int(track.valid.sum()), track.valid.size)
     from ..plausibility import annotate
