@@ -88,7 +88,7 @@ def main() -> None:
             try:
                 e = track_errors(s, run_method(s, m, cfg))
                 cells.append(f"{e['pos_rmse_mm']:.3f} / {e['att_rmse_deg']:.3f}")
-            except Exception as exc:  # noqa: BLE001 - a failed run is a table entry
+            except Exception as exc:
                 cells.append(f"failed ({type(exc).__name__})")
         print(f"| {kind} | " + " | ".join(cells) + " |", flush=True)
 

@@ -54,7 +54,7 @@ def run_one(job: tuple) -> list[dict]:
                         "events": ",".join(sorted(tr.events)),
                         "auto": "; ".join(f"{k}={v}" for k, v in tr.info.items() if k.startswith("auto_")
                                           and np.ndim(v) == 0)})
-        except Exception as ex:  # noqa: BLE001 - a benchmark records failures
+        except Exception as ex:
             row.update({"error": f"{type(ex).__name__}: {ex}"})
         row["seconds"] = time.perf_counter() - t0
         rows.append(row)

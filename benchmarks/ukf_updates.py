@@ -89,7 +89,7 @@ def run(shot, methods):
         t0 = time.perf_counter()
         try:
             tr = run_method(shot, method, {"seed": {"workers": 1}, "ukf": u})
-        except Exception as err:  # noqa: BLE001 - a benchmark reports failures
+        except Exception as err:
             rows[label] = {"failed": str(err)}
             continue
         rows[label] = score(shot, tr, filt if method in CAUSAL else smooth, time.perf_counter() - t0)

@@ -14,6 +14,6 @@ from .io import read_shot, read_track, write_shot, write_track
 from .layouts import load_layout
 from .scenario import load_scenario, simulate
 
-__all__ = ["CoilArray", "MagfilterError", "Shot", "Track", "METHODS", "run_method", "read_shot",
-           "read_track", "write_shot", "write_track", "load_layout", "load_scenario", "simulate"]
+__all__ = ["METHODS", "CoilArray", "MagfilterError", "Shot", "Track", "load_layout", "load_scenario", "read_shot",
+           "read_track", "run_method", "simulate", "write_shot", "write_track"]
 __version__ = "0.2.0"

@@ -27,7 +27,6 @@ from .data import Shot
 from .models import state_scale, transitions
 from .physics import jacobian_fast
 
-
 DIFFUSE = 1e4
 """Prior variance (scaled units: a standard deviation of 100 state scales,
 10 m in position) at the start of a smoother bound whose prior sits later:

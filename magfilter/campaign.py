@@ -136,7 +136,7 @@ def run_job(job: Job) -> list[dict]:
             warnings.simplefilter("ignore")
             try:
                 tr = run_method(shot, method, {"seed": {"workers": 1}})
-            except Exception as err:  # noqa: BLE001 - a campaign reports failures, it does not stop on them
+            except Exception as err:
                 rows.append({**base, "method": method, "failed": f"{type(err).__name__}: {err}"})
                 continue
         secs = time.perf_counter() - t0
@@ -176,7 +176,8 @@ def run_campaign(jobs: list[Job], workers: int = 2, dask_address: str | None = N
     bar = tqdm(total=len(jobs), desc="campaign", unit="shot", disable=not progress)
     try:
         if dask_address:
-            from distributed import Client, as_completed as dask_completed
+            from distributed import Client
+            from distributed import as_completed as dask_completed
 
             with Client(dask_address) as client:
                 client.run(warm_up)

@@ -27,13 +27,11 @@ def _progress(args: argparse.Namespace) -> bool:
 
 
 def _simulate(args: argparse.Namespace) -> None:
-    from .io import write_shot
-    from .layouts import load_layout
-    from .scenario import load_scenario, simulate
-
     import dataclasses
 
-    from .scenario import check_record_options
+    from .io import write_shot
+    from .layouts import load_layout
+    from .scenario import check_record_options, load_scenario, simulate
 
     sc = load_scenario(args.scenario)
     opts = {k: getattr(args, k) for k in ("start_distance", "pretrigger", "offsets", "gain_error", "spikes",
@@ -200,7 +198,6 @@ def _bench(args: argparse.Namespace) -> None:
 
 def _demo(args: argparse.Namespace) -> None:
     from .demo import run_demo
-
     from .estimators import METHODS
 
     methods = tuple(s.strip() for s in args.methods.split(",") if s.strip())
@@ -212,10 +209,9 @@ def _demo(args: argparse.Namespace) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
     from .demo import DEMO_METHODS
     from .estimators import METHODS
-
-    from . import __version__
 
     p = _Parser(prog="magfilter", description="Track a magnetised projectile "
                                 "from the voltages it induces in fixed induction coils.")
@@ -318,7 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
 class _Parser(argparse.ArgumentParser):
     """argparse with its errors in one line (no usage block), exit 2."""
 
-    def error(self, message: str):  # noqa: ANN201
+    def error(self, message: str):
         print(f"magfilter: {self.prog}: {message.splitlines()[0] if message else 'bad arguments'}",
               file=sys.stderr)
         raise SystemExit(2)
@@ -422,7 +418,7 @@ class Terminated(KeyboardInterrupt):
     removed and every worker pool stopped on the way out."""
 
 
-def _terminate(signum, frame):  # noqa: ANN001
+def _terminate(signum, frame):
     raise Terminated(signum)
 
 
@@ -437,7 +433,7 @@ class _Warnings:
         self.live = False      # long-running commands print each warning at once
         self.quiet = False     # --quiet: errors only
 
-    def show(self, message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
+    def show(self, message, category, filename, lineno, file=None, line=None):
         if not issubclass(category, UserWarning):
             return
         text = " ".join(str(message).split())

@@ -12,6 +12,7 @@ from typing import Any
 
 from .data import MagfilterError
 
+
 def builtin_dir() -> Path:
     """The built-in scenarios and layouts: the package data ``magfilter.builtin``.
 

@@ -55,7 +55,7 @@ class CoilArray:
     @classmethod
     def create(cls, position: Any, axis: Any, turns: Any, area: Any, gain: Any = None,
                sensor: Any = None, name: Any = None, source: str = "coil array",
-               radius: Any = None) -> "CoilArray":
+               radius: Any = None) -> CoilArray:
         """Build and validate a coil array; scalars broadcast over the coils.
 
         Raises
@@ -116,7 +116,7 @@ class CoilArray:
         """(C,) ``gain * turns * area``, m^2: volts per (T/s) along the axis."""
         return self.gain * self.turns * self.area
 
-    def subset(self, index: Any) -> "CoilArray":
+    def subset(self, index: Any) -> CoilArray:
         """The coils selected by ``index`` (a mask or indices)."""
         idx = np.arange(len(self))[index]
         return dataclasses.replace(self, position=self.position[idx], axis=self.axis[idx],

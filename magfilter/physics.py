@@ -986,7 +986,7 @@ class Measurement:
         """Number of shape coefficients with a Jacobian (multipole only)."""
         return self.params.shape[1] if self.code == SOURCE_MULTIPOLE else 0
 
-    def with_shape(self, shape) -> "Measurement":
+    def with_shape(self, shape) -> Measurement:
         """The same coils, new shape coefficients (cheap: no new quadrature)."""
         new = object.__new__(Measurement)
         new.__dict__.update(self.__dict__)

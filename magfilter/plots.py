@@ -9,11 +9,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from .data import Shot, Track  # noqa: E402
-from .preprocess import analyse_channels  # noqa: E402
+from .data import Shot, Track
+from .preprocess import analyse_channels
 
 COLOURS = {"pointwise": "tab:orange", "twosample": "tab:brown", "polynomial": "tab:purple",
            "ukf": "tab:blue", "rts": "tab:green", "graph": "tab:red", "fixedlag": "tab:pink",
@@ -99,7 +99,7 @@ def plot_tracks(shot: Shot, tracks: list[Track], path: str | Path) -> Path:
     for i, ax in enumerate(axes):
         for tr in tracks:
             ok = tr.valid
-            col = COLOURS.get(tr.method, None)
+            col = COLOURS.get(tr.method)
             y = tr.state[:, i] - (shot.truth[:, i] if has_truth else 0.0)
             s = np.sqrt(np.abs(tr.covariance[:, i, i]))
             y = np.where(ok, y, np.nan) * 1e3
@@ -312,7 +312,7 @@ def plot_deceleration(shot: Shot, tracks: list[Track], path: str | Path) -> Path
     t = shot.time * 1e3
     curves = []
     for tr in have:
-        col = COLOURS.get(tr.method, None)
+        col = COLOURS.get(tr.method)
         y = np.where(tr.valid, -tr.acceleration[:, 0], np.nan)
         s = np.where(tr.valid, tr.acceleration_std[:, 0], np.nan)
         line, = ax.plot(t, y, lw=0.9, color=col, label=tr.method)

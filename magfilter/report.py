@@ -3,11 +3,11 @@ report (figures and one self-contained HTML page)."""
 
 from __future__ import annotations
 
-import numpy as np
-
 from pathlib import Path
 
-from .data import ANGLE_NAMES, MagfilterError, Shot, Track
+import numpy as np
+
+from .data import ANGLE_NAMES, Shot, Track
 from .estimators.common import channels_of
 
 
@@ -213,7 +213,6 @@ def _fill_report(shot: Shot, tracks: list[Track], out: Path) -> None:
     import base64
     import html
 
-    from .io import atomic_text
     from .plots import plot_angles, plot_deceleration, plot_positions, plot_residuals, plot_tracks
 
     figures = [("Position", plot_positions(shot, tracks, out / "positions.png")),

@@ -86,8 +86,8 @@ magfilter("report", work / "shot.h5", work / "ukf.h5", work / "rts.h5", "--out",
 # ## How close is it? (only possible because we made the record)
 
 # %%
-from magfilter.evaluate import track_errors  # noqa: E402
-from magfilter.io import read_track  # noqa: E402
+from magfilter.evaluate import track_errors
+from magfilter.io import read_track
 
 tr = read_track(work / "rts.h5")
 e = track_errors(shot, tr)

@@ -5,8 +5,8 @@ import warnings
 
 import numpy as np
 import pytest
-
 from conftest import inside_box, position_rmse, small_shot
+
 from magfilter.estimators import run_method
 from magfilter.io import write_shot, write_track
 from magfilter.preprocess import MagfilterWarning, analyse_channels

@@ -5,8 +5,8 @@ import dataclasses
 import h5py
 import numpy as np
 import pytest
-
 from conftest import LAYOUTS, SCENARIOS, small_shot
+
 from magfilter.angles import angle_std, derived_angles, finish_track, wrap
 from magfilter.data import CoilArray, MagfilterError, Track
 from magfilter.io import read_shot, read_track, write_shot, write_track
@@ -111,10 +111,9 @@ def test_shot_roundtrip_and_atomic_replace(tmp_path):
 def test_interrupted_write_leaves_nothing(tmp_path):
     from magfilter.io import atomic_h5
 
-    with pytest.raises(KeyboardInterrupt):
-        with atomic_h5(tmp_path / "t.h5") as f:
-            f["x"] = np.zeros(3)
-            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt), atomic_h5(tmp_path / "t.h5") as f:
+        f["x"] = np.zeros(3)
+        raise KeyboardInterrupt
     assert list(tmp_path.iterdir()) == []
 
 

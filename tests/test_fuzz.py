@@ -2,10 +2,10 @@
 
 import h5py
 import numpy as np
+from conftest import small_shot
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import small_shot
 from magfilter.data import MagfilterError
 from magfilter.io import read_shot, write_shot
 

@@ -3,8 +3,8 @@
 import gtsam
 import numpy as np
 import pytest
-
 from conftest import small_shot
+
 from magfilter.estimators import run_method
 from magfilter.estimators.graph import X, _motion_factor, optimise
 from magfilter.evaluate import array_region, track_errors

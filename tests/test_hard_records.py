@@ -8,11 +8,10 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import refused, run_cli
 
 from magfilter.io import read_shot
 from magfilter.scenario import load_scenario, simulate
-
-from conftest import refused, run_cli
 
 
 def _sim(name="straight_yaw", noise=None, **opts):

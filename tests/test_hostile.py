@@ -19,9 +19,9 @@ import warnings
 import h5py
 import numpy as np
 import pytest
-
 from conftest import small_shot
-from magfilter import cli, plausibility
+
+from magfilter import cli
 from magfilter.data import MagfilterError
 from magfilter.io import read_shot, read_track, write_shot, write_track
 

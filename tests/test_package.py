@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import importlib.resources
 
-import magfilter
 from conftest import ROOT, run_cli
+
+import magfilter
 from magfilter.config import builtin_dir, resolve
 
 

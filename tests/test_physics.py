@@ -7,6 +7,7 @@ from hypothesis import strategies as st
 
 from magfilter import physics as ph
 
+
 def _random_setup(n=6, c=9, seed=7, min_distance=0.1):
     """Random states and coils, the same whatever order the tests run in (each
     call its own generator), every coil at least ``min_distance`` from every

@@ -15,8 +15,8 @@ from scope_files import write_isf, write_keysight_bin, write_trc
 
 pytest.importorskip("RigolWFM")
 
-from magfilter.io import read_shot  # noqa: E402
-from magfilter.scopes import read_scope  # noqa: E402
+from magfilter.io import read_shot
+from magfilter.scopes import read_scope
 
 F32 = np.float32
 N, DT, T0 = 600, 1e-5, -2e-3

@@ -4,9 +4,9 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import inside_box, position_rmse, small_shot
 from scipy.stats import chi2
 
-from conftest import inside_box, position_rmse, small_shot
 from magfilter.estimators import run_method, ukf
 from magfilter.estimators.common import load_config
 from magfilter.io import write_shot, write_track

@@ -6,9 +6,10 @@ from __future__ import annotations
 import logging
 import os
 import signal
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares, minimize
@@ -177,7 +178,7 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     cfg = {k: dict(v) for k, v in DEFAULTS.items()}
     doc = read_toml(path) if path else {}
     src = str(path)
-    check_keys(doc, {k: dict for k in DEFAULTS}, src, "")
+    check_keys(doc, dict.fromkeys(DEFAULTS, dict), src, "")
     for layer in (doc, overrides or {}):
         for table, vals in layer.items():
             allowed = {k: (float if type(v) in (int, float) else type(v)) for k, v in DEFAULTS[table].items()}

@@ -72,9 +72,9 @@ from tqdm import tqdm
 from ..data import MagfilterError, Shot, Track
 from ..models import scaled_dynamics, state_scale
 from ..physics import MAX_ORDER, Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
+from . import ukf as ukf_mod
 from .common import channels_of, first_pass_offsets, load_config, make_track
 from .pointwise import initial_state
-from . import ukf as ukf_mod
 
 NAME = "graph"
 

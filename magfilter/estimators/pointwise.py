@@ -25,16 +25,24 @@ size, or a position standard deviation above ``max_position_std``.
 from __future__ import annotations
 
 import functools
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..data import Shot, Track
 from ..physics import coil_flux_density, flux_density_jacobian, flux_kernel
-from ..preprocess import MagfilterWarning, integrate_flux
-from .common import (block_covariance, channel_report, channels_of, load_config, local_derivative, ls_covariance, make_track, nm_then_lm,
-                     run_chunks)
+from ..preprocess import integrate_flux
+from .common import (
+    block_covariance,
+    channel_report,
+    channels_of,
+    load_config,
+    local_derivative,
+    ls_covariance,
+    make_track,
+    nm_then_lm,
+    run_chunks,
+)
 
 NAME = "pointwise"
 
