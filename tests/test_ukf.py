@@ -156,8 +156,10 @@ def test_divergence_is_flagged():
     shot = small_shot("straight_yaw", noise=0.001)
     # the wrong coil constants: every voltage is 3x the model's
     shot.voltage *= 3.0
+    # (the whole-record filter of rts: the causal ukf's Tracker never starts on
+    # this shot, whose noise_std is 3x below the record's; see the closing note)
     with pytest.warns(UserWarning, match="chi-square"):
-        tr = run_method(shot, "ukf")
+        tr = run_method(shot, "rts")
     assert tr.info["diverged"] and tr.info["diverging_samples"] > 0
 
 
