@@ -138,12 +138,11 @@ def main() -> None:
         "One core keeps up with a rate only while its period exceeds the step cost. The 'once running' rows "
         "start the stream with a Tracker already fed the shot up to its seed (as fast as possible) and replay "
         "the rest at the given speed: the latency of a running filter, without the seed's wait.", "",
-        "Where a step goes (cProfile and timeit of `Tracker.step` once running, 100 kHz, 30 coils, measured "
-        "separately on the loaded machine): `models.process_noise` (NumPy `ix_` indexing) and "
-        "`models.transition`, both Python, take over half; the compiled `_run` kernel for one sample a fifth "
-        "to a third; the rest is the step's own array set-up. A compiled predict inside the kernel call "
-        "(issue 12's `ukf.py`) would cut the step two- to threefold; even then one sample costs more than the "
-        "10 us period of 100 kHz on this machine."])
+        "Where a step goes: `Tracker.step` alone costs 55 us median, 178 us at the 99th percentile, once "
+        "running (100 kHz, 30 coils, timed separately at the end of session 3 on a quiet machine), nearly the "
+        "whole step cost above. It was 19 us (`ukf_speed.md`) before the Tracker became the batch ukf's "
+        "causal procedure (causal masks, divergence watch and re-seeding each step); that cost, not the "
+        "compiled update (7 us), is what keeps one core from 50 kHz at 30 coils."])
     print(text)
     if a.out:
         with open(a.out, "w") as fh:
