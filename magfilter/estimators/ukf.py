@@ -1330,10 +1330,16 @@ class Observations:
         samples, (M, C) each."""
         v = np.atleast_2d(np.asarray(voltage, float))
         with np.errstate(invalid="ignore"):
-            hi = np.fmax.accumulate(np.vstack([self._hi[None], v]), axis=0)[1:]
-            lo = np.fmin.accumulate(np.vstack([self._lo[None], v]), axis=0)[1:]
-            tol = 1e-9 * np.nan_to_num(hi - lo, posinf=0.0)
-            ext = np.vstack([self._last, v])
+            if v.shape[0] == 1:          # the streaming step: no running extreme to accumulate
+                hi, lo = np.fmax(self._hi, v), np.fmin(self._lo, v)
+            else:
+                hi = np.fmax.accumulate(np.vstack([self._hi[None], v]), axis=0)[1:]
+                lo = np.fmin.accumulate(np.vstack([self._lo[None], v]), axis=0)[1:]
+            span = hi - lo               # nan_to_num(span, posinf=0), without its per-call overhead
+            span[np.isnan(span) | (span == np.inf)] = 0.0
+            span[span == -np.inf] = -np.finfo(float).max
+            tol = 1e-9 * span
+            ext = np.concatenate([self._last, v])
             same = (np.abs(ext[2:] - ext[1:-1]) <= tol) & (np.abs(ext[2:] - ext[:-2]) <= tol)
             rail = (np.abs(v - hi) <= tol) | (np.abs(v - lo) <= tol)
         clip = same & rail & ~self.whole[None]
