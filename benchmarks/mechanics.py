@@ -32,6 +32,7 @@ from magfilter import mechanics as mech
 from magfilter.estimators import run_method
 from magfilter.estimators import ukf as ukf_mod
 from magfilter.estimators.common import load_config
+from magfilter.estimators.offsets import shot_channels
 from magfilter.layouts import load_layout
 from magfilter.scenario import load_scenario, simulate
 
@@ -100,7 +101,7 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
         cfg = load_config()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            run, qa, qd, _ = ukf_mod.filter_shot(shot, cfg)
+            run, qa, qd, _ = ukf_mod.filter_shot(shot, cfg, False, *shot_channels(shot, cfg))
             xs, ps = ukf_mod.rts_smooth(run, shot.time, qa, qd)
         chain = mech.rts_chain(run, shot.time, xs, ps)
         valid = run.processed

@@ -21,9 +21,10 @@ import warnings
 import numpy as np
 
 from magfilter.estimators import ukf
-from magfilter.estimators.common import channels_of, load_config
-from magfilter.estimators.pointwise import initial_state
+from magfilter.estimators.common import load_config
+from magfilter.estimators.seed import initial_state
 from magfilter.evaluate import array_region
+from magfilter.health import channels_of
 from magfilter.scenario import load_scenario, simulate
 
 warnings.simplefilter("ignore")

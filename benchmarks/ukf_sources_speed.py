@@ -19,7 +19,7 @@ import warnings
 
 from magfilter.estimators import ukf
 from magfilter.estimators.common import load_config
-from magfilter.estimators.pointwise import initial_state
+from magfilter.estimators.seed import initial_state
 from magfilter.physics import cylinder_multipole
 from magfilter.preprocess import analyse_channels
 from magfilter.scenario import load_scenario, simulate

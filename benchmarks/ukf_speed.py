@@ -30,7 +30,7 @@ import numpy as np
 
 from magfilter.estimators import ukf
 from magfilter.estimators.common import DEFAULTS, load_config
-from magfilter.estimators.pointwise import initial_state
+from magfilter.estimators.seed import initial_state
 from magfilter.layouts import load_layout
 from magfilter.preprocess import analyse_channels
 from magfilter.scenario import load_scenario, simulate

@@ -32,7 +32,7 @@ from magfilter.campaign import PM_P0, PM_X0, score
 from magfilter.data import MagfilterError
 from magfilter.estimators import run_method
 from magfilter.estimators.common import DEFAULTS, load_config
-from magfilter.estimators.pointwise import initial_state
+from magfilter.estimators.seed import initial_state
 from magfilter.layouts import load_layout
 from magfilter.preprocess import analyse_channels
 from magfilter.scenario import simulate_process_model

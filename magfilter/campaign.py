@@ -113,7 +113,7 @@ def run_job(job: Job) -> list[dict]:
     from .bounds import bounds
     from .estimators import run_method
     from .estimators.common import load_config
-    from .estimators.pointwise import initial_state
+    from .estimators.seed import initial_state
     from .preprocess import analyse_channels
 
     shot = make_shot(job)

@@ -84,7 +84,7 @@ def _import(args: argparse.Namespace) -> None:
     from .io import write_shot
 
     if len(args.record) > 1:
-        from .scopes import import_scopes
+        from .importers import import_scopes
 
         if args.format not in (None, "scope"):
             raise MagfilterError(args.record[0], "--format", "several records are oscilloscope records only")

@@ -220,7 +220,66 @@ class Track:
     mechanics: dict = field(default_factory=dict)
 
     def to_xarray(self):
-        """The track as a CF trajectory :class:`xarray.Dataset` (:func:`magfilter.export.track_to_xarray`)."""
-        from .export import track_to_xarray
-
+        """The track as a CF trajectory :class:`xarray.Dataset` (:func:`track_to_xarray`)."""
         return track_to_xarray(self)
+
+
+STATE_UNITS = ("m",) * 3 + ("m s-1",) * 3 + ("A m2",) * 3 + ("A m2 s-1",) * 3
+STATE_LONG = ("dipole position x (down-range)", "dipole position y (up)", "dipole position z (cross-range)",
+              "velocity x", "velocity y", "velocity z", "dipole moment x", "dipole moment y", "dipole moment z",
+              "dipole moment rate x", "dipole moment rate y", "dipole moment rate z")
+
+
+def netcdf_attr(v):
+    """A netCDF-storable attribute value (None when it has none)."""
+    if isinstance(v, bytes):
+        return v.decode(errors="replace")
+    if isinstance(v, (bool, np.bool_)):
+        return int(v)
+    if isinstance(v, (str, int, float, np.integer, np.floating)):
+        return v
+    a = np.asarray(v)
+    return a if a.dtype.kind in "iuf" and a.ndim == 1 else str(v)
+
+
+def track_to_xarray(track: Track):
+    """The track as a CF trajectory :class:`xarray.Dataset` (the conventions: :mod:`magfilter.export`)."""
+    try:
+        import xarray as xr
+    except ImportError:
+        raise MagfilterError("export", "xarray", "needs xarray: pip install 'magfilter[export]'") from None
+    n = track.time.shape[0]
+    std = np.sqrt(np.clip(np.einsum("nii->ni", track.covariance), 0.0, None))
+    data = {"trajectory": ((), np.int32(0), {"cf_role": "trajectory_id", "long_name": "shot"}),
+            "valid": ("obs", track.valid.astype(np.int8),
+                      {"long_name": "estimate defined", "flag_values": np.array([0, 1], np.int8),
+                       "flag_meanings": "undefined defined"}),
+            "covariance": (("obs", "state", "state_"), np.asarray(track.covariance, float),
+                           {"long_name": "state covariance (units: products of the state components' units)"})}
+    for j, (nm, unit, long) in enumerate(zip(STATE_NAMES, STATE_UNITS, STATE_LONG)):
+        data[nm] = ("obs", track.state[:, j], {"units": unit, "long_name": long})
+        data[nm + "_std"] = ("obs", std[:, j], {"units": unit, "long_name": f"standard deviation of {long}"})
+    for nm in ANGLE_NAMES:
+        if nm in track.angles:
+            data[nm] = ("obs", np.asarray(track.angles[nm], float),
+                        {"units": "degree", "long_name": nm.replace("_", " ")})
+            data[nm + "_std"] = ("obs", np.asarray(track.angles_std[nm], float),
+                                 {"units": "degree", "long_name": f"standard deviation of {nm.replace('_', ' ')}"})
+    coords = {"time": ("obs", np.asarray(track.time, float),
+                       {"standard_name": "time", "units": "s", "axis": "T",
+                        "long_name": "time from the record's zero (its trigger); the record has no absolute clock"}),
+              "state": ("state", np.array(STATE_NAMES)), "state_": ("state_", np.array(STATE_NAMES))}
+    attrs = {"Conventions": "CF-1.8", "featureType": "trajectory",
+             "title": f"magfilter track of {track.shot} by {track.method}", "source": "magfilter",
+             "method": track.method, "shot": track.shot,
+             "frame": "x down-range along the shot line, y up, z cross-range to the right (right-handed), m"}
+    for k, v in track.info.items():
+        a = netcdf_attr(v)
+        if a is not None:
+            attrs[k] = a
+    for ev, ea in track.events.items():
+        for k, v in ea.items():
+            attrs[f"event_{ev}_{k}"] = float(v)
+    ds = xr.Dataset({k: xr.Variable(*v) for k, v in data.items()}, coords=coords, attrs=attrs)
+    assert ds.sizes["obs"] == n
+    return ds

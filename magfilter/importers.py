@@ -63,10 +63,10 @@ def _captured_log(name: str):
 def _fits_memory(path: str | Path, factor: float) -> None:
     """Refuse a record whose reading would need more than half the memory
     available (about ``factor`` times its size)."""
-    from .io import _available_memory
+    from .io import available_memory
 
     size = Path(path).stat().st_size
-    avail = _available_memory()
+    avail = available_memory()
     if size * factor > avail / 2:
         raise MagfilterError(str(path), "", f"is {size / 1e9:.3g} GB: reading it needs about {factor:g}x that, "
                                             f"more than half the memory available ({avail / 1e9:.3g} GB)")
@@ -267,20 +267,20 @@ def read_h5(path: str | Path, voltage: str, time: str | None = None, sample_rate
     """
     import h5py
 
-    from .io import _attrs, _dataset, _lookup, _open, _text
+    from .io import decode_text, h5_lookup, open_h5, read_attrs, read_dataset
 
     src = str(path)
-    f = _open(path)
+    f = open_h5(path)
 
     def attr_str(obj, where, *keys):
-        at = _attrs(obj, src, f"{where}: ")
+        at = read_attrs(obj, src, f"{where}: ")
         for k in keys:
             if k in at:
-                return _text(at[k], src, f"{where}: attr {k}")
+                return decode_text(at[k], src, f"{where}: attr {k}")
         return None
 
     with f:
-        obj = _lookup(f, src, voltage)
+        obj = h5_lookup(f, src, voltage)
         if obj is None:
             raise MagfilterError(src, voltage, "missing (the --voltage-dataset path)")
         columns, units = {}, {}
@@ -290,32 +290,32 @@ def read_h5(path: str | Path, voltage: str, time: str | None = None, sample_rate
             except UnicodeDecodeError:
                 raise MagfilterError(src, voltage, "has a member name with undecodable (non-UTF-8) bytes") from None
             for name in members:
-                ds = _lookup(f, src, f"{voltage}/{name}")
+                ds = h5_lookup(f, src, f"{voltage}/{name}")
                 if isinstance(ds, h5py.Dataset) and ds.ndim == 1:
-                    columns[name] = _dataset(f, src, f"{voltage}/{name}", (None,))
+                    columns[name] = read_dataset(f, src, f"{voltage}/{name}", (None,))
                     units[name] = attr_str(ds, f"{voltage}/{name}", "units", "unit")
         else:
             if obj.ndim != 2:
                 raise MagfilterError(src, voltage, f"has shape {obj.shape}, expected (N, channels)")
-            at = _attrs(obj, src, f"{voltage}: ")
+            at = read_attrs(obj, src, f"{voltage}: ")
             names = at.get("channels", at.get("names"))
             if names is None or np.ndim(names) != 1 or len(names) != obj.shape[1]:
                 raise MagfilterError(src, voltage, f"needs a 'channels' attribute naming its {obj.shape[1]} columns")
-            data = _dataset(f, src, voltage, (None, obj.shape[1]))
+            data = read_dataset(f, src, voltage, (None, obj.shape[1]))
             unit = attr_str(obj, voltage, "units", "unit")
             for j, nm in enumerate(names):
-                nm = _text(nm, src, f"{voltage}: attr channels")
+                nm = decode_text(nm, src, f"{voltage}: attr channels")
                 columns[nm], units[nm] = data[:, j], unit
         n = max((len(c) for c in columns.values()), default=0)
         if time is not None:
-            tobj = _lookup(f, src, time)
+            tobj = h5_lookup(f, src, time)
             if not isinstance(tobj, h5py.Dataset):
                 raise MagfilterError(src, time, "missing (the --time-dataset path)")
             unit = time_units or attr_str(tobj, time, "units", "unit")
             if tobj.dtype.kind in "iu" and unit is None:
                 raise MagfilterError(src, time, f"is {tobj.dtype} with no unit (nanosecond counts? sample "
                                                 "numbers?): give --time-units (e.g. ns) or --sample-rate")
-            t = _dataset(f, src, time, (None,)) * _time_factor(unit, src)
+            t = read_dataset(f, src, time, (None,)) * _time_factor(unit, src)
         elif sample_rate is not None:
             if not (np.isfinite(sample_rate) and sample_rate > 0):
                 raise MagfilterError(src, "--sample-rate", "must be a positive finite number")
@@ -354,8 +354,6 @@ def import_record(path: str | Path, layout: str | Path, fmt: str | None = None, 
         raise MagfilterError(src, "", "is not a regular file (a folder, FIFO or device); give the record itself")
     suffix = Path(path).suffix.lower().lstrip(".")
     if (fmt or suffix) in ("scope", "trc", "isf", "wfm", "bin"):
-        from .scopes import import_scopes
-
         return import_scopes([path], layout, units, entry_x, exit_x, nose_sign)
     fmt = fmt or {"csv": "csv", "txt": "csv", "tdms": "tdms", "h5": "h5", "hdf5": "h5"}.get(suffix)
     if fmt not in FORMATS:
@@ -382,3 +380,51 @@ def write_csv(path: str | Path, time: np.ndarray, columns: dict[str, np.ndarray]
         for i, ti in enumerate(time):
             w.writerow([repr(float(ti))] + ["" if not np.isfinite(columns[n][i]) else repr(float(columns[n][i]))
                                             for n in names])
+
+
+def import_scopes(paths: list[str | Path], layout: str | Path, units: str | None = None,
+                  entry_x: float | None = None, exit_x: float | None = None, nose_sign: float = 1.0,
+                  model: str = "auto") -> Shot:
+    """Several oscilloscope records, one shot (:mod:`magfilter.scopes` reads them).
+
+    Parameters
+    ----------
+    paths : list of str or Path
+        The records.
+    layout : str or Path
+        Layout whose ``record`` entries name ``stem`` or ``stem:CHn``.
+    units : str, optional
+        Voltage unit where a record does not state it.
+    """
+    from .scopes import align, named_channels, read_scope
+
+    ps = [Path(p) for p in paths]
+    chans = [read_scope(p, model) for p in ps]
+    named = named_channels(ps, chans)
+    _, wanted, _ = load_layout_record(layout)
+    single = {p.stem: f"{p.stem}:{cs[0].name}" for p, cs in zip(ps, chans) if len(cs) == 1}
+    picked: dict = {}
+    for r in wanted:
+        key = r if r in named else single.get(r)
+        if key is not None:
+            picked[r] = named[key]
+    used = {id(c) for c in picked.values()}
+    extra = [k for k, c in named.items() if id(c) not in used]
+    if not picked:
+        raise MagfilterError(str(ps[0]), "channels", f"no record channel for any layout coil "
+                                                     f"(records have: {', '.join(named)})")
+    time, cols, note = align(picked)
+    unit_of = {r: c.unit for r, c in picked.items()}
+    src = str(ps[0]) if len(ps) == 1 else f"{ps[0]} (+{len(ps) - 1} records)"
+    planes = {"entry_x": entry_x, "exit_x": exit_x, "nose_sign": float(nose_sign)}
+    for r, c in picked.items():
+        _factor(c.unit, VOLT, c.source, f"{r} unit")
+    shot = _assemble(src, layout, time, cols, unit_of, units, planes)
+    if extra:
+        from .preprocess import MagfilterWarning
+
+        warnings.warn(f"{src}: record channels not in the layout, ignored: {', '.join(extra)}",
+                      MagfilterWarning, stacklevel=2)
+    shot.attrs["imported_from"] = ",".join(p.name for p in ps)
+    shot.attrs["auto_scope_timebase"] = note
+    return shot

@@ -124,7 +124,7 @@ def _publish_mode(tmp: str, mode: int = 0o666) -> None:
 
 
 @contextlib.contextmanager
-def _atomic(path: str | Path, open_temporary) -> Iterator:
+def atomic_file(path: str | Path, open_temporary) -> Iterator:
     """Open a temporary file beside ``path`` with ``open_temporary(name)``;
     rename it to ``path`` once the block completes, delete it otherwise
     (errors, signals turned into exceptions, a full disk).  A write error
@@ -203,7 +203,7 @@ def atomic_folder(path: str | Path) -> Iterator[Path]:
 
 def atomic_h5(path: str | Path) -> contextlib.AbstractContextManager[h5py.File]:
     """A new HDF5 file at ``path``, there only once complete."""
-    return _atomic(path, _h5_writer)
+    return atomic_file(path, _h5_writer)
 
 
 @contextlib.contextmanager
@@ -217,15 +217,15 @@ def _h5_writer(tmp: str) -> Iterator[h5py.File]:
 
 def atomic_binary(path: str | Path) -> contextlib.AbstractContextManager:
     """A new binary file at ``path`` (a figure), there only once complete."""
-    return _atomic(path, lambda tmp: open(tmp, "wb"))
+    return atomic_file(path, lambda tmp: open(tmp, "wb"))
 
 
 def atomic_text(path: str | Path) -> contextlib.AbstractContextManager:
     """A new text file at ``path``, there only once complete."""
-    return _atomic(path, lambda tmp: open(tmp, "w", encoding="utf-8"))
+    return atomic_file(path, lambda tmp: open(tmp, "w", encoding="utf-8"))
 
 
-def _open(path: str | Path) -> h5py.File:
+def open_h5(path: str | Path) -> h5py.File:
     """Open an HDF5 file read-only; a missing, non-regular (a FIFO would
     block) or unreadable file is a :class:`MagfilterError`."""
     import stat as _stat
@@ -250,7 +250,7 @@ def _open(path: str | Path) -> h5py.File:
 _LOOKUP_ERRORS = (KeyError, RuntimeError, OSError, ValueError, TypeError)
 
 
-def _lookup(f: h5py.File, src: str, name: str):
+def h5_lookup(f: h5py.File, src: str, name: str):
     """The object at ``name`` (a path inside the file), following soft links
     only inside the file: an external link, a dangling or looping link is
     a :class:`MagfilterError`; ``None`` when the path does not exist."""
@@ -284,7 +284,7 @@ def _lookup(f: h5py.File, src: str, name: str):
     return node
 
 
-def _available_memory() -> int:
+def available_memory() -> int:
     try:
         with open("/proc/meminfo") as fh:
             for ln in fh:
@@ -298,14 +298,14 @@ def _available_memory() -> int:
         return 1 << 40
 
 
-def _dataset(f: h5py.File, src: str, name: str, shape: tuple, kind: str = "f",
+def read_dataset(f: h5py.File, src: str, name: str, shape: tuple, kind: str = "f",
              required: bool = True) -> np.ndarray | None:
     """Read dataset ``name`` checking its shape (None = any length) and kind.
 
     The shape, type, storage (no external or virtual data) and size (against
     the memory available) are checked from the metadata before reading, and
     the data are read straight into the result's dtype (no second copy)."""
-    obj = _lookup(f, src, name)
+    obj = h5_lookup(f, src, name)
     if obj is None:
         if required:
             raise MagfilterError(src, name, "missing")
@@ -333,7 +333,7 @@ def _dataset(f: h5py.File, src: str, name: str, shape: tuple, kind: str = "f",
     if kind == "b" and dtype.kind != "b":
         raise MagfilterError(src, name, f"has dtype {dtype}, expected bool")
     need = int(np.prod(dshape, dtype=float) * np.dtype(target).itemsize)
-    avail = _available_memory()
+    avail = available_memory()
     if need > avail // 2:
         raise MagfilterError(src, name, f"declares shape {dshape} ({need / 1e9:.3g} GB), more than half "
                                         f"the memory available ({avail / 1e9:.3g} GB)")
@@ -354,7 +354,7 @@ def _one_line(e: BaseException) -> str:
     return text[0][:200] if text else e.__class__.__name__
 
 
-def _text(v, src: str, where: str) -> str:
+def decode_text(v, src: str, where: str) -> str:
     """A string attribute or dataset element; undecodable bytes are an error."""
     if isinstance(v, np.ndarray) and v.ndim == 0:
         v = v.item()
@@ -366,7 +366,7 @@ def _text(v, src: str, where: str) -> str:
     return str(v)
 
 
-def _attrs(obj, src: str, where: str) -> dict:
+def read_attrs(obj, src: str, where: str) -> dict:
     """All attributes of ``obj``, strings decoded; an attribute that cannot be
     read or decoded is a :class:`MagfilterError` naming it."""
     out = {}
@@ -385,9 +385,9 @@ def _attrs(obj, src: str, where: str) -> dict:
             raise MagfilterError(src, f"{where}attr {k}", f"cannot be read ({_one_line(e)})") from None
         if isinstance(v, (bytes, np.bytes_)) or (isinstance(v, np.ndarray) and v.ndim == 0
                                                    and v.dtype.kind in "SO"):
-            v = _text(v, src, f"{where}attr {k}")
+            v = decode_text(v, src, f"{where}attr {k}")
         elif isinstance(v, np.ndarray) and v.dtype.kind in "SO":
-            v = np.array([_text(x, src, f"{where}attr {k}") for x in v.ravel()], dtype=object)
+            v = np.array([decode_text(x, src, f"{where}attr {k}") for x in v.ravel()], dtype=object)
         out[k] = v
     return out
 
@@ -436,14 +436,14 @@ def read_shot(path: str | Path) -> Shot:
         For any departure from the contract.
     """
     src = str(path)
-    with _open(path) as f:
-        attrs = _attrs(f, src, "")
+    with open_h5(path) as f:
+        attrs = read_attrs(f, src, "")
         _check_header(attrs, src, "magfilter-shot")
-        tobj = _lookup(f, src, "time")
+        tobj = h5_lookup(f, src, "time")
         if isinstance(tobj, h5py.Dataset) and tobj.dtype.kind in "iu":
             raise MagfilterError(src, "time", f"is {tobj.dtype} (integer counts: nanoseconds or sample "
                                               "numbers?), expected float64 seconds; convert it to seconds")
-        t = _dataset(f, src, "time", (None,))
+        t = read_dataset(f, src, "time", (None,))
         if t.shape[0] < 2:
             raise MagfilterError(src, "time", f"has {t.shape[0]} samples, need at least 2")
         if not np.all(np.isfinite(t)):
@@ -451,25 +451,25 @@ def read_shot(path: str | Path) -> Shot:
         if np.any(np.diff(t) <= 0):
             raise MagfilterError(src, "time", "is not strictly increasing")
         n = t.shape[0]
-        if not isinstance(_lookup(f, src, "coils"), h5py.Group):
+        if not isinstance(h5_lookup(f, src, "coils"), h5py.Group):
             raise MagfilterError(src, "coils", "missing group")
-        v = _dataset(f, src, "voltage", (None, None))
+        v = read_dataset(f, src, "voltage", (None, None))
         if v.shape[0] != n:
             raise MagfilterError(src, "voltage", f"has {v.shape[0]} samples, time has {n}")
         c = v.shape[1]
         if c == 0:
             raise MagfilterError(src, "voltage", "has no channels")
-        pos = _dataset(f, src, "coils/position", (None, 3))
+        pos = read_dataset(f, src, "coils/position", (None, 3))
         if pos.shape[0] != c:
             raise MagfilterError(src, "voltage", f"has {c} channels, coils/position has {pos.shape[0]} coils")
-        axis = _dataset(f, src, "coils/axis", (c, 3))
-        turns = _dataset(f, src, "coils/turns", (c,))
-        area = _dataset(f, src, "coils/area", (c,))
-        gain = _dataset(f, src, "coils/gain", (c,), required=False)
-        sensor = _dataset(f, src, "coils/sensor", (c,), kind="i", required=False)
-        radius = _dataset(f, src, "coils/radius", (c,), required=False)
+        axis = read_dataset(f, src, "coils/axis", (c, 3))
+        turns = read_dataset(f, src, "coils/turns", (c,))
+        area = read_dataset(f, src, "coils/area", (c,))
+        gain = read_dataset(f, src, "coils/gain", (c,), required=False)
+        sensor = read_dataset(f, src, "coils/sensor", (c,), kind="i", required=False)
+        radius = read_dataset(f, src, "coils/radius", (c,), required=False)
         names = None
-        nobj = _lookup(f, src, "coils/name")
+        nobj = h5_lookup(f, src, "coils/name")
         if nobj is not None:
             if not isinstance(nobj, h5py.Dataset) or nobj.shape != (c,) or nobj.dtype.kind not in "SOU":
                 raise MagfilterError(src, "coils/name", f"expected ({c},) strings")
@@ -477,17 +477,17 @@ def read_shot(path: str | Path) -> Shot:
                 raw = nobj[()]
             except _LOOKUP_ERRORS as e:
                 raise MagfilterError(src, "coils/name", f"cannot be read ({_one_line(e)})") from None
-            names = [_text(x, src, "coils/name") for x in np.atleast_1d(raw)]
+            names = [decode_text(x, src, "coils/name") for x in np.atleast_1d(raw)]
         try:
             coils = CoilArray.create(pos, axis, turns, area, gain, sensor, names, source=src, radius=radius)
         except MagfilterError as e:
             raise MagfilterError(src, f"coils/{e.field}", e.problem) from None
         if np.isinf(v).any():
             raise MagfilterError(src, "voltage", "has infinite values (NaN marks a missing sample)")
-        noise = _dataset(f, src, "noise_std", (c,), required=False)
+        noise = read_dataset(f, src, "noise_std", (c,), required=False)
         if noise is not None and (not np.all(np.isfinite(noise)) or np.any(noise < 0)):
             raise MagfilterError(src, "noise_std", "must be finite and non-negative")
-        truth = _dataset(f, src, "truth/state", (n, 12), required=False)
+        truth = read_dataset(f, src, "truth/state", (n, 12), required=False)
         if truth is not None and not np.all(np.isfinite(truth)):
             raise MagfilterError(src, "truth/state", "has non-finite values")
         nose = _attr_float(attrs, src, "nose_sign")
@@ -592,20 +592,20 @@ def write_track(track: Track, path: str | Path) -> None:
 def read_track(path: str | Path) -> Track:
     """Read and validate a track file."""
     src = str(path)
-    with _open(path) as f:
-        attrs = _attrs(f, src, "")
+    with open_h5(path) as f:
+        attrs = read_attrs(f, src, "")
         _check_header(attrs, src, "magfilter-track")
-        t = _dataset(f, src, "time", (None,))
+        t = read_dataset(f, src, "time", (None,))
         n = t.shape[0]
-        x = _dataset(f, src, "state", (n, 12))
-        p = _dataset(f, src, "covariance", (n, 12, 12))
-        ok = _dataset(f, src, "valid", (n,), kind="b")
+        x = read_dataset(f, src, "state", (n, 12))
+        p = read_dataset(f, src, "covariance", (n, 12, 12))
+        ok = read_dataset(f, src, "valid", (n,), kind="b")
         ang, std = {}, {}
         for nm in ANGLE_NAMES:
-            ang[nm] = _dataset(f, src, f"angles/{nm}", (n,))
-            std[nm] = _dataset(f, src, f"angles/{nm}_std", (n,))
+            ang[nm] = read_dataset(f, src, f"angles/{nm}", (n,))
+            std[nm] = read_dataset(f, src, f"angles/{nm}_std", (n,))
         events = {}
-        evg = _lookup(f, src, "events")
+        evg = h5_lookup(f, src, "events")
         if evg is not None:
             if not isinstance(evg, h5py.Group):
                 raise MagfilterError(src, "events", "is a dataset, expected a group")
@@ -614,32 +614,32 @@ def read_track(path: str | Path) -> Track:
             except UnicodeDecodeError:
                 raise MagfilterError(src, "events", "has a member name with undecodable bytes") from None
             for ev in evnames:
-                g = _lookup(f, src, f"events/{ev}")
+                g = h5_lookup(f, src, f"events/{ev}")
                 if not isinstance(g, h5py.Group):
                     raise MagfilterError(src, f"events/{ev}", "expected a group")
-                ea = _attrs(g, src, f"events/{ev}: ")
+                ea = read_attrs(g, src, f"events/{ev}: ")
                 need = ("time",) + tuple(x for nm in ANGLE_NAMES for x in (nm, nm + "_std"))
                 lack = [k for k in need if k not in ea]
                 if lack:
                     raise MagfilterError(src, f"events/{ev}", f"lacks attribute(s) {', '.join(lack[:4])}")
                 events[ev] = {k: _attr_float(ea, src, k, f"events/{ev}: ", finite=False) for k in ea}
-        acc = _dataset(f, src, "acceleration", (n, 3), required=False)
-        acc_std = _dataset(f, src, "acceleration_std", (n, 3), required=acc is not None)
+        acc = read_dataset(f, src, "acceleration", (n, 3), required=False)
+        acc_std = read_dataset(f, src, "acceleration_std", (n, 3), required=acc is not None)
         mech = {}
-        mg = _lookup(f, src, "mechanics")
+        mg = h5_lookup(f, src, "mechanics")
         if mg is not None:
             if not isinstance(mg, h5py.Group):
                 raise MagfilterError(src, "mechanics", "is a dataset, expected a group")
-            mech = {k: (v.item() if hasattr(v, "item") else v) for k, v in _attrs(mg, src, "mechanics: ").items()}
+            mech = {k: (v.item() if hasattr(v, "item") else v) for k, v in read_attrs(mg, src, "mechanics: ").items()}
         info = {k: v for k, v in attrs.items() if k not in ("format", "version", "method", "shot")}
-        method = _text(attrs.get("method", ""), src, "attr method")
-        shot = _text(attrs.get("shot", ""), src, "attr shot")
+        method = decode_text(attrs.get("method", ""), src, "attr method")
+        shot = decode_text(attrs.get("shot", ""), src, "attr shot")
     return Track(t, x, p, ok.astype(bool), method, shot, ang, std, events, info, acc, acc_std, mech)
 
 
 def is_track_file(path: str | Path) -> bool:
     """True when ``path`` is an HDF5 file whose format attribute says track."""
-    with _open(path) as f:
+    with open_h5(path) as f:
         try:
             fmt = f.attrs.get("format")
         except _LOOKUP_ERRORS + (UnicodeDecodeError,):

@@ -344,7 +344,7 @@ def undetermined_cause(shot: Shot, ch, sc: dict, best_position: np.ndarray | Non
     best_position : (3,) array, optional
         The position of the best (though undetermined) fit.
     """
-    from .estimators.pointwise import determined_samples, flux_problem
+    from .estimators.fluxfit import determined_samples, flux_problem
 
     c = len(shot.coils)
     need = int(sc["min_channels"])

@@ -56,7 +56,7 @@ class Channels:
         Isolated one-sample outliers.
     flipped : (C,) bool array
         Channels whose sign disagrees with the array-wide fit
-        (:func:`magfilter.estimators.pointwise.polarity_check`; all False
+        (:func:`magfilter.health.polarity_check`; all False
         when not checked).
     noise_source : str
         ``given`` (the shot's ``noise_std``), ``pretrigger``, ``data`` (the
@@ -203,8 +203,8 @@ def analyse_channels(shot: Shot, threshold: float = 8.0) -> Channels:
     """Pre-trigger window, offsets, noise (see :func:`_analyse`), and the
     channels' health: dead channels, clipped runs and spikes.  Warns with what
     is masked.  Flipped channels need an array-wide dipole fit, so the check
-    lives with the fit (:func:`magfilter.estimators.pointwise.polarity_check`;
-    :func:`magfilter.estimators.common.channels_of` runs both)."""
+    lives with the fit (:func:`magfilter.health.polarity_check`;
+    :func:`magfilter.health.channels_of` runs both)."""
     ch = _analyse(shot, threshold)
     v = shot.voltage
     ch.dead = _dead(v)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .data import ANGLE_NAMES, Shot, Track
-from .estimators.common import channels_of
+from .health import channels_of
 
 
 def describe_shot(shot: Shot) -> str:

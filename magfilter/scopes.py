@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import MagfilterError, Shot
+from .data import MagfilterError
 
 SCOPE_SUFFIXES = ("trc", "isf", "wfm", "bin")
 TOL = 0.01
@@ -258,7 +258,7 @@ def read_scope(path: str | Path, model: str = "auto") -> list[ScopeChannel]:
     return _generic(p, model)
 
 
-def _named(paths: list[Path], chans: list[list[ScopeChannel]]) -> dict[str, ScopeChannel]:
+def named_channels(paths: list[Path], chans: list[list[ScopeChannel]]) -> dict[str, ScopeChannel]:
     stems = [p.stem for p in paths]
     if len(set(stems)) != len(stems):
         dup = sorted({s for s in stems if stems.count(s) > 1})
@@ -312,53 +312,3 @@ def align(channels: dict[str, ScopeChannel]) -> tuple[np.ndarray, dict[str, np.n
     note = (f"{len(names)} channels, sample interval {dt:.10g} s, trigger offsets aligned"
             + (f"; cut to the common span of {stop - start} samples ({', '.join(cut)} longer)" if cut else ""))
     return ref.t0 + dt * np.arange(start, stop), cols, note
-
-
-def import_scopes(paths: list[str | Path], layout: str | Path, units: str | None = None,
-                  entry_x: float | None = None, exit_x: float | None = None, nose_sign: float = 1.0,
-                  model: str = "auto") -> Shot:
-    """Several oscilloscope records, one shot (see the module docstring).
-
-    Parameters
-    ----------
-    paths : list of str or Path
-        The records.
-    layout : str or Path
-        Layout whose ``record`` entries name ``stem`` or ``stem:CHn``.
-    units : str, optional
-        Voltage unit where a record does not state it.
-    """
-    from .importers import VOLT, _assemble, _factor
-
-    ps = [Path(p) for p in paths]
-    chans = [read_scope(p, model) for p in ps]
-    named = _named(ps, chans)
-    from .layouts import load_layout_record
-
-    _, wanted, _ = load_layout_record(layout)
-    single = {p.stem: f"{p.stem}:{cs[0].name}" for p, cs in zip(ps, chans) if len(cs) == 1}
-    picked: dict[str, ScopeChannel] = {}
-    for r in wanted:
-        key = r if r in named else single.get(r)
-        if key is not None:
-            picked[r] = named[key]
-    used = {id(c) for c in picked.values()}
-    extra = [k for k, c in named.items() if id(c) not in used]
-    if not picked:
-        raise MagfilterError(str(ps[0]), "channels", f"no record channel for any layout coil "
-                                                     f"(records have: {', '.join(named)})")
-    time, cols, note = align(picked)
-    unit_of = {r: c.unit for r, c in picked.items()}
-    src = str(ps[0]) if len(ps) == 1 else f"{ps[0]} (+{len(ps) - 1} records)"
-    planes = {"entry_x": entry_x, "exit_x": exit_x, "nose_sign": float(nose_sign)}
-    for r, c in picked.items():
-        _factor(c.unit, VOLT, c.source, f"{r} unit")
-    shot = _assemble(src, layout, time, cols, unit_of, units, planes)
-    if extra:
-        from .preprocess import MagfilterWarning
-
-        warnings.warn(f"{src}: record channels not in the layout, ignored: {', '.join(extra)}",
-                      MagfilterWarning, stacklevel=2)
-    shot.attrs["imported_from"] = ",".join(p.name for p in ps)
-    shot.attrs["auto_scope_timebase"] = note
-    return shot

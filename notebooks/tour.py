@@ -25,7 +25,7 @@ import numpy as np
 
 from magfilter.bounds import bounds
 from magfilter.estimators import run_method
-from magfilter.estimators.pointwise import initial_state
+from magfilter.estimators.seed import initial_state
 from magfilter.evaluate import array_region, track_errors
 from magfilter.io import write_shot, write_track
 from magfilter.preprocess import analyse_channels

@@ -10,8 +10,8 @@ import pytest
 from conftest import SCENARIOS, run_cli, small_shot
 
 from magfilter.estimators import run_method
-from magfilter.estimators.common import channels_of
 from magfilter.evaluate import array_region, track_errors
+from magfilter.health import channels_of
 from magfilter.io import write_shot
 
 DEAD, SPIKY, OFFSET, CLIPPED, FLIPPED, GAPPY = 4, 13, 7, 17, 25, 20

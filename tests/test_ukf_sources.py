@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from magfilter.estimators import run_method, ukf
-from magfilter.estimators.common import channels_of, load_config
+from magfilter.estimators.common import load_config
 from magfilter.evaluate import track_errors
+from magfilter.health import channels_of
 from magfilter.models import state_scale
 from magfilter.scenario import load_scenario, simulate
 
@@ -94,7 +95,7 @@ def test_disc_dipole_path_is_the_source_kernel_path(finite):
     both updates."""
     cfg = load_config(overrides={"model": {"source": "dipole"}})
     ch = channels_of(finite, cfg)
-    from magfilter.estimators.pointwise import initial_state
+    from magfilter.estimators.seed import initial_state
 
     k0, x0, p0 = initial_state(finite, cfg, ch)[:3]
     me, _ = ukf.source_model(finite, cfg, finite.truth[:, :3])

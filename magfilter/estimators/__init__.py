@@ -44,8 +44,13 @@ def run_method(shot: Shot, method: str, config: str | Path | dict | None = None,
     log.debug("%s: %s on %d samples x %d coils", shot.source, method, shot.n_samples, len(shot.coils))
     t0 = time.perf_counter()
     try:
-        if METHODS[method] != method:
-            track = mod.track(shot, cfg, progress, method=method)
+        if METHODS[method] in ("ukf", "graph"):
+            # the offsets a pre-trigger did not measure are decided here, once,
+            # and the channels handed down (the first pass runs the graph)
+            from .offsets import needs_first_pass, shot_channels
+
+            ch, ch_info = shot_channels(shot, cfg) if needs_first_pass(shot, cfg, method) else (None, None)
+            track = mod.track(shot, cfg, progress, method=method, ch=ch, ch_info=ch_info)
         else:
             track = mod.track(shot, cfg, progress)
     except UndeterminedShot as e:      # a valid shot the data do not determine: say so, do not refuse

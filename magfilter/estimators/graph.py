@@ -70,11 +70,12 @@ import numpy as np
 from tqdm import tqdm
 
 from ..data import MagfilterError, Shot, Track
+from ..health import channels_of
 from ..models import scaled_dynamics, state_scale
 from ..physics import MAX_ORDER, Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
 from . import ukf as ukf_mod
-from .common import channels_of, first_pass_offsets, load_config, make_track
-from .pointwise import initial_state
+from .common import load_config, make_track
+from .seed import initial_state
 
 NAME = "graph"
 
@@ -343,10 +344,12 @@ def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list
                     "optimise_seconds": time.perf_counter() - t0}
 
 
-def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
-    """Batch factor-graph smoothing of a whole shot, initialised from RTS."""
+def batch(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict | None = None) -> Track:
+    """Batch factor-graph smoothing of a whole shot, initialised from RTS
+    (``ch``, ``ch_info``: the channels handed down, as for
+    :func:`magfilter.estimators.ukf.filter_shot`)."""
     gc = cfg["graph"]
-    run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress)
+    run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress, ch, ch_info)
     xs, ps = ukf_mod.rts_smooth(run, shot.time, qa, qd)
     k0 = run.k0
     init = (k0, run.x_prior[k0], run.p_prior[k0])
@@ -503,26 +506,27 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     return attach(tr, shot, graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys)))
 
 
-def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
+def fixed_lag(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict | None = None) -> Track:
     """Causal fixed-lag smoothing: each sample's estimate ``lag`` s after it.
 
     ``[graph] fixedlag_solver = "filter"`` (default): the RTS recursion run
     back ``lag`` from the causal filter (:func:`magfilter.estimators.ukf.fixed_lag_smooth`,
     the filter's own update and recovery); ``"gtsam"``: the factors below fed
-    to ``gtsam.IncrementalFixedLagSmoother`` sample by sample.
+    to ``gtsam.IncrementalFixedLagSmoother`` sample by sample.  ``ch``,
+    ``ch_info``: the channels handed down, as for
+    :func:`magfilter.estimators.ukf.filter_shot`.
     """
     gc = cfg["graph"]
     if gc.get("fixedlag_solver", "filter") == "filter":
-        run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress)
+        run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress, ch, ch_info)
         lag_n = int(round(float(gc["lag"]) / float(np.median(np.diff(shot.time)))))
         x, p = ukf_mod.fixed_lag_smooth(run, shot.time, qa, qd, lag_n)
         info = dict(run.info, q_accel=qa, q_dipole=qd, lag_s=float(gc["lag"]), lag_samples=lag_n,
                     fixedlag_solver="filter")
         return make_track(shot, "fixedlag", x, p, run.processed, info, ch)
-    ch = channels_of(shot, cfg)
-    ch, oinfo = first_pass_offsets(shot, ch, cfg)   # offsets a pre-trigger did not measure
+    ch = channels_of(shot, cfg) if ch is None else ch
     k0, x0, p0, info = initial_state(shot, cfg, ch)
-    info.update(oinfo)
+    info.update(ch_info or {})
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
     scale = state_scale(x0)
     model = _Model(shot, ch, np.broadcast_to(scale, (shot.n_samples, 12)), gc["robust"], gc["robust_k"], False)
@@ -658,14 +662,16 @@ def score_test(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple
     return choice, info
 
 
-def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "graph") -> Track:
-    """``graph`` (batch) or ``fixedlag`` (causal fixed-lag)."""
+def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "graph", ch=None,
+          ch_info: dict | None = None) -> Track:
+    """``graph`` (batch) or ``fixedlag`` (causal fixed-lag), with the
+    channels ``ch`` the caller hands down (:mod:`magfilter.estimators.offsets`)."""
     cfg = config or load_config()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         if method == "fixedlag":
-            return fixed_lag(shot, cfg, progress)
-        tr = batch(shot, cfg, progress)
+            return fixed_lag(shot, cfg, progress, ch, ch_info)
+        tr = batch(shot, cfg, progress, ch, ch_info)
         if cfg["model"]["source"] == "auto" and shot.magnet is not None:
             tr.info["auto_source_model"] = "cylinder (the shot's magnet_length and magnet_diameter)"
         return tr

@@ -22,9 +22,11 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from ..data import Shot, Track
+from ..health import channels_of
 from ..physics import coil_flux_density, flux_density_jacobian
-from .common import UndeterminedShot, channels_of, load_config, ls_covariance, make_track
-from .pointwise import determined_samples, flux_problem, initial_state
+from .common import UndeterminedShot, load_config, ls_covariance, make_track
+from .fluxfit import determined_samples, flux_problem
+from .seed import initial_state
 
 NAME = "polynomial"
 DEGREE = 4

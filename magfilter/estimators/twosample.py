@@ -21,10 +21,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..data import Shot, Track
+from ..health import channels_of
 from ..models import state_scale, transition
 from ..physics import jacobian_kernel, voltages_kernel
-from . import pointwise
-from .common import channels_of, load_config, ls_covariance, make_track, nm_then_lm, run_chunks
+from . import fluxfit
+from .common import load_config, ls_covariance, make_track, nm_then_lm, run_chunks
 
 NAME = "twosample"
 
@@ -37,7 +38,7 @@ class _Problem:
     position_t: np.ndarray
     axis_t: np.ndarray
     sens: np.ndarray       # whitened sensitivity
-    seed: pointwise._Problem
+    seed: fluxfit.FluxProblem
 
 
 def _model(x: np.ndarray, pb: _Problem, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -70,7 +71,7 @@ def _cold_start(pb: _Problem, k: int) -> np.ndarray:
     by linear least squares on the two samples' voltages."""
     sp = pb.seed
     cols = np.flatnonzero(sp.usable[k])
-    pm, _, _, _ = pointwise._fit_one(sp, k, pointwise._grid_start(sp, k, cols))
+    pm, _, _, _ = fluxfit.fit_one(sp, k, fluxfit.grid_start(sp, k, cols))
     p, m = pm[:3] * sp.pscale, pm[3:] * sp.mscale
     x = np.r_[p, 0, 0, 0, m, 0, 0, 0]
     a = _jac(x, np.ones(12), pb, k)[:, np.r_[3:6, 9:12]]
@@ -114,13 +115,13 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     cfg = config or load_config()
     sc = cfg["seed"]
     ch = channels_of(shot, cfg)
-    seed = pointwise.flux_problem(shot, ch)
+    seed = fluxfit.flux_problem(shot, ch)
     usable = seed.usable
     z = (shot.voltage - ch.offset) / ch.noise
     coils = shot.coils
     pb = _Problem(np.where(usable, z, 0.0), usable, shot.time, np.ascontiguousarray(coils.position.T),
                   np.ascontiguousarray(coils.axis.T), coils.sensitivity / ch.noise, seed)
-    cand, _ = pointwise.determined_samples(seed, sc)
+    cand, _ = fluxfit.determined_samples(seed, sc)
     cand[-1] = False
     fit_idx = np.flatnonzero(cand)
     n = shot.n_samples
@@ -131,7 +132,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     for idx, (xi, ci, fi, wi) in run_chunks(functools.partial(_fit_run, pb=pb), fit_idx, int(sc["chunk"]),
                                             int(sc["workers"]), progress, "two-sample fit"):
         x[idx], cov[idx], cost[idx], which[idx] = xi, ci, fi, wi
-    lo, hi = pointwise.grown_box(shot)
+    lo, hi = fluxfit.grown_box(shot)
     with np.errstate(invalid="ignore"):
         pstd = np.sqrt(np.einsum("nii->ni", cov[:, :3, :3]))
         valid = (np.all(np.isfinite(x), axis=1)

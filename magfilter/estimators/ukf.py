@@ -69,6 +69,7 @@ from numba import njit
 from scipy.stats import chi2
 
 from ..data import Shot, Track
+from ..health import channels_of
 from ..models import dynamics_kernel, process_noise, state_scale, transition, transitions
 from ..physics import (
     SOURCE_DIPOLE,
@@ -80,8 +81,8 @@ from ..physics import (
     voltages_kernel,
 )
 from ..preprocess import analyse_channels
-from .common import channels_of, first_pass_offsets, load_config, make_track
-from .pointwise import initial_state
+from .common import load_config, make_track
+from .seed import initial_state
 
 NAME = "ukf"
 
@@ -1140,7 +1141,7 @@ def first_divergence(run: FilterRun, window: int, prob: float = 0.999) -> int | 
 
 def reseed(shot: Shot, ch, cfg: dict, start: int) -> tuple[int, np.ndarray, np.ndarray] | None:
     """A new seed at or after sample ``start``: the pointwise seed of
-    :func:`~magfilter.estimators.pointwise.initial_state` with its search
+    :func:`~magfilter.estimators.seed.initial_state` with its search
     starting there (the whole record's channels and flux), or None if it
     finds none."""
     import dataclasses
@@ -1154,7 +1155,8 @@ def reseed(shot: Shot, ch, cfg: dict, start: int) -> tuple[int, np.ndarray, np.n
     return k, x, p
 
 
-def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRun, float, float, object]:
+def filter_shot(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict | None = None
+                ) -> tuple[FilterRun, float, float, object]:
     """Initialise (pointwise seed), optionally estimate q, and run the filter.
 
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
@@ -1168,12 +1170,17 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
     them).  ``auto_recoveries`` counts the restarts, ``auto_recovery_samples``
     lists where they began.
 
+    ``ch`` is the channel analysis to filter with, decided above the
+    estimators (:func:`magfilter.estimators.offsets.shot_channels`: with the
+    offsets a pre-trigger did not measure), ``ch_info`` what it decided
+    (track attrs); default: :func:`~magfilter.health.channels_of`, offsets
+    from the pre-trigger only.
+
     Returns the run, the q values used, and the channel analysis.
     """
-    ch = channels_of(shot, cfg)
-    ch, oinfo = first_pass_offsets(shot, ch, cfg)   # offsets a pre-trigger did not measure
+    ch = channels_of(shot, cfg) if ch is None else ch
     k0, x0, p0, info = initial_state(shot, cfg, ch)
-    info.update(oinfo)
+    info.update(ch_info or {})
     source, sinfo = source_model(shot, cfg, x0[:3], x0[3:6])
     info.update(sinfo)
     qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
@@ -1207,7 +1214,17 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False) -> tuple[FilterRu
     return run, qa, qd, ch
 
 
-def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "ukf") -> Track:
+def causal(shot: Shot, cfg: dict) -> bool:
+    """Whether ``ukf`` runs the causal :class:`Tracker` procedure on this
+    shot (see :func:`track`): no prior, no ``[model] estimate_noise``, and
+    the point dipole over point coils."""
+    point = (shot.coils.radius is None and shot.magnet is None and cfg["model"]["source"] in ("auto", "dipole")
+             and not cfg["model"].get("shape"))
+    return shot.prior is None and not cfg["model"].get("estimate_noise", False) and point
+
+
+def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "ukf", ch=None,
+          ch_info: dict | None = None) -> Track:
     """Causal filter (``method="ukf"``, the configured update) or filter + RTS smoother (``"rts"``).
 
     ``ukf`` is :func:`causal_run` (the streaming :class:`Tracker`'s seed,
@@ -1215,16 +1232,16 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
     shot with a prior or with ``[model] estimate_noise`` (whole-record
     decisions) or one whose source model is not the point dipole over point
     coils (the Tracker has only that); ``auto_start`` says which.  ``rts`` keeps the whole-record
-    seed and channel analysis of :func:`filter_shot` (it is offline)."""
+    seed and channel analysis of :func:`filter_shot` (it is offline), with
+    the channels ``ch`` (and what decided them, ``ch_info``) the caller
+    hands down (:mod:`magfilter.estimators.offsets`)."""
     cfg = config or load_config()
-    point = (shot.coils.radius is None and shot.magnet is None and cfg["model"]["source"] in ("auto", "dipole")
-             and not cfg["model"].get("shape"))
-    if method == "ukf" and shot.prior is None and not cfg["model"].get("estimate_noise", False) and point:
+    if method == "ukf" and causal(shot, cfg):
         # the causal filter is the stream's procedure (Tracker), run over the record
         run, tracker = causal_run(shot, cfg)
         qa, qd, ch = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"]), tracker._ch
     else:
-        run, qa, qd, ch = filter_shot(shot, cfg, progress)
+        run, qa, qd, ch = filter_shot(shot, cfg, progress, ch, ch_info)
         if method == "ukf":
             run.info["auto_start"] = ("whole record: " + ("the shot's prior" if shot.prior is not None
                                                          else "estimate_noise needs the whole record"
@@ -1364,7 +1381,7 @@ class Tracker:
 
     The first ``pretrigger`` samples fix the level the start waits for.
     Samples are buffered until the pointwise seed can start the filter
-    (:func:`magfilter.estimators.pointwise.initial_state` on the samples
+    (:func:`magfilter.estimators.seed.initial_state` on the samples
     seen so far, with their channel analysis and, if ``[health]
     polarity_check``, the polarity check on them); attempts are made every
     ``retry`` samples once some channel exceeds ``start_level`` noise
@@ -1462,7 +1479,7 @@ class Tracker:
     def _seed(self, shot: Shot, ch):
         """The pointwise seed on ``shot`` (the samples so far), or None."""
         from ..data import MagfilterError
-        from .pointwise import determined_samples, flux_problem
+        from .fluxfit import determined_samples, flux_problem
 
         with np.errstate(all="ignore"):
             snr = determined_samples(flux_problem(shot, ch), self.cfg["seed"])[1][max(ch.trigger, 0):]
@@ -1490,7 +1507,7 @@ class Tracker:
         While the signal rises, an earlier sample is not better determined:
         if this one is not (position std below ``init_position_std``, inside
         the grown box) the seed's scan would find none."""
-        from .pointwise import determined_at
+        from .seed import determined_at
 
         k = shot.n_samples - int(self.cfg["seed"]["init_window"]) - 2
         return k >= max(ch.trigger, 0) and determined_at(shot, ch, k, self.cfg["seed"])
@@ -1509,13 +1526,13 @@ class Tracker:
             if init is None:
                 return []
             if self.cfg["health"]["polarity_check"]:
-                from .pointwise import polarity_check
+                from ..health import polarity_check
 
                 # judged on the seed's window only (the fits there are determined; earlier,
                 # weaker samples of a prefix give slopes of either sign)
                 among = np.zeros(shot.n_samples, bool)
                 among[max(init[0] - int(self.cfg["seed"]["init_window"]), 0):] = True
-                flipped = polarity_check(shot, ch, among=among)[0]
+                flipped = polarity_check(shot, ch, among=among, seed=self.cfg["seed"])[0]
                 if flipped.any():
                     ch.flipped = flipped
                     init = self._seed(shot, ch)

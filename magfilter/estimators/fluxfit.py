@@ -1,0 +1,174 @@
+"""The integrated-field dipole fit shared by the pointwise baseline, the
+two-sample baseline, the filters' seed (:mod:`magfilter.estimators.seed`) and
+the channel polarity check (:mod:`magfilter.health`): the fit problem of a
+shot, the samples it determines, and one sample's Nelder-Mead then
+Levenberg-Marquardt fit (the AFRL report's ``fminsearch`` then ``nlinfit``)
+from a grid start, or a run of samples each warm-started from the previous."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..data import Shot
+from ..physics import flux_density_jacobian, flux_kernel
+from ..preprocess import integrate_flux
+from .common import ls_covariance, nm_then_lm
+
+
+@dataclass
+class FluxProblem:
+    """One shot's integrated-field fit problem (:func:`flux_problem`).
+
+    Attributes
+    ----------
+    flux, sigma : (N, C) arrays
+        Integrated field along each coil axis (T) and its noise std (T).
+    usable : (N, C) bool array
+        Samples the channel analysis keeps.
+    position, axis : (C, 3) arrays
+        Coil positions (m) and unit axes.
+    lo, hi : (3,) arrays
+        The grid-search box (m).
+    pscale, mscale : float
+        Scales of the fit parameters: position (m) and moment (A m^2).
+    """
+
+    flux: np.ndarray
+    sigma: np.ndarray
+    usable: np.ndarray
+    position: np.ndarray
+    axis: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    pscale: float
+    mscale: float
+
+
+def flux_problem(shot: Shot, ch, b0: np.ndarray | None = None) -> FluxProblem:
+    """The integrated-field fit problem of a shot: flux, its noise, usable
+    samples, coil geometry and the grid-search box (the coils' bounding box
+    shrunk by a tenth of its size on each side)."""
+    flux, var = integrate_flux(shot, ch, b0)
+    pos = shot.coils.position
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    span = hi - lo
+    return FluxProblem(flux, np.sqrt(var), ch.usable(shot.voltage), np.ascontiguousarray(pos),
+                    np.ascontiguousarray(shot.coils.axis), lo + 0.1 * span, hi - 0.1 * span, 0.1, 1.0)
+
+
+def determined_samples(pb: FluxProblem, sc: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Samples where the field says something: at least ``min_channels``
+    usable channels, some channel above ``snr`` times its integrated noise, and
+    the strongest channel above ``min_relative_signal`` of the shot's peak.
+
+    Returns
+    -------
+    mask : (N,) bool array
+    snr : (N,) array
+        Largest channel signal-to-noise ratio at each sample.
+    """
+    snr = np.nanmax(np.where(pb.usable, np.abs(pb.flux) / pb.sigma, 0.0), axis=1)
+    strength = np.nanmax(np.where(pb.usable, np.abs(pb.flux), 0.0), axis=1)
+    enough = pb.usable.sum(axis=1) >= sc["min_channels"]
+    return enough & (snr > sc["snr"]) & (strength > sc["min_relative_signal"] * np.nanmax(strength)), snr
+
+
+def grown_box(shot: Shot) -> tuple[np.ndarray, np.ndarray]:
+    """The coils' bounding box grown by half its size on each side: fitted
+    positions outside it are not determined."""
+    pos = shot.coils.position
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    return lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo)
+
+
+def flux_at(theta: np.ndarray, pb: FluxProblem, out: np.ndarray | None = None) -> np.ndarray:
+    """Field along every coil axis for scaled fit parameters ``theta``."""
+    out = np.empty(pb.position.shape[0]) if out is None else out
+    flux_kernel(theta[:3] * pb.pscale, theta[3:] * pb.mscale, pb.position, pb.axis, out)
+    return out
+
+
+def residual(theta: np.ndarray, pb: FluxProblem, k: int, cols: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Whitened misfit of sample ``k``'s channels ``cols`` (``out``: a (C,) buffer)."""
+    flux_at(theta, pb, out)
+    return (out[cols] - pb.flux[k, cols]) / pb.sigma[k, cols]
+
+
+def jacobian(theta: np.ndarray, pb: FluxProblem, k: int, cols: np.ndarray) -> np.ndarray:
+    """Jacobian of :func:`residual` with respect to the scaled parameters."""
+    p = theta[None, :3] * pb.pscale
+    m = theta[None, 3:] * pb.mscale
+    j = flux_density_jacobian(p, m, pb.position[cols], pb.axis[cols])[0]
+    return j * np.r_[[pb.pscale] * 3, [pb.mscale] * 3][None] / pb.sigma[k, cols][:, None]
+
+
+def grid_start(pb: FluxProblem, k: int, cols: np.ndarray) -> np.ndarray:
+    """Best grid position with the moment solved by weighted linear least squares."""
+    ext = 0.4 * (pb.hi[0] - pb.lo[0])
+    gx = np.linspace(pb.lo[0] - ext, pb.hi[0] + ext, 31)
+    gy = np.linspace(pb.lo[1], pb.hi[1], 5)
+    gz = np.linspace(pb.lo[2], pb.hi[2], 5)
+    cand = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), -1).reshape(-1, 3)
+    w = 1.0 / pb.sigma[k, cols]
+    best, best_cost = None, np.inf
+    for p in cand:
+        a = flux_density_jacobian(p[None], np.zeros((1, 3)), pb.position[cols], pb.axis[cols])[0, :, 3:]
+        aw = a * w[:, None]
+        bw = pb.flux[k, cols] * w
+        m, *_ = np.linalg.lstsq(aw, bw, rcond=None)
+        cost = np.sum((aw @ m - bw) ** 2)
+        if cost < best_cost:
+            best, best_cost = np.r_[p / pb.pscale, m / pb.mscale], cost
+    return best
+
+
+def fit_one(pb: FluxProblem, k: int, x0: np.ndarray, lm_only: bool = False
+             ) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """NM then LM from ``x0`` (scaled); the lower sum of squares wins
+    (``lm_only``: LM alone, for warm-started refits).
+
+    Returns scaled parameters, their (6, 6) covariance in SI, the sum of
+    squares (whitened), and which won (1 = NM, 2 = LM, as in the report).
+    """
+    cols = np.flatnonzero(pb.usable[k])
+    buf = np.empty(pb.position.shape[0])
+    if lm_only:
+        from scipy.optimize import least_squares
+
+        fit = least_squares(lambda th: residual(th, pb, k, cols, buf), x0, jac=lambda th: jacobian(th, pb, k, cols),
+                            method="lm", xtol=1e-12, ftol=1e-12)
+        cost, x, which = float(2 * fit.cost), fit.x, 2
+    else:
+        cost, x, which = nm_then_lm(lambda th: residual(th, pb, k, cols, buf), lambda th: jacobian(th, pb, k, cols),
+                                    x0, np.r_[[0.005] * 3, [0.02] * 3])
+    scale = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
+    return x, ls_covariance(jacobian(x, pb, k, cols), cost, 6) * np.outer(scale, scale), cost, which
+
+
+def fit_run(index: np.ndarray, pb: FluxProblem, starts: np.ndarray | None = None, lm_only: bool = False
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fit a run of consecutive samples, each warm-started from the previous
+    (or from ``starts[k]``, SI units, where given and finite)."""
+    x = np.full((index.size, 6), np.nan)
+    cov = np.full((index.size, 6, 6), np.nan)
+    cost = np.full(index.size, np.nan)
+    which = np.zeros(index.size, int)
+    prev = None
+    unit = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
+    with np.errstate(all="ignore"):
+        for i, k in enumerate(index):
+            if starts is not None and np.all(np.isfinite(starts[k])):
+                prev = starts[k] / unit
+            x0 = grid_start(pb, k, np.flatnonzero(pb.usable[k])) if prev is None else prev
+            xi, ci, fi, wi = fit_one(pb, k, x0, lm_only and prev is not None)
+            dof = max(int(pb.usable[k].sum()) - 6, 1)
+            if prev is not None and fi > 25.0 * dof:
+                # lost track: restart from the grid and keep the better
+                xg, cg, fg, wg = fit_one(pb, k, grid_start(pb, k, np.flatnonzero(pb.usable[k])))
+                if fg < fi:
+                    xi, ci, fi, wi = xg, cg, fg, wg
+            x[i], cov[i], cost[i], which[i] = xi * unit, ci, fi, wi
+            prev = xi
+    return x, cov, cost, which

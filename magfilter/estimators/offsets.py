@@ -1,0 +1,116 @@
+"""The offsets a quiet pre-trigger did not measure, decided once per shot
+above the estimators: :func:`run_method <magfilter.estimators.run_method>`
+asks :func:`shot_channels` for the channel analysis of the methods that
+filter the whole record (rts, graph, fixedlag, and ukf where it does not
+run causally) and hands it down; the estimators never decide the offsets
+themselves (the first pass runs the graph, which runs the filter)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..data import MagfilterError, Shot
+from ..health import channels_of
+
+WHOLE_RECORD = ("ukf", "rts", "graph", "fixedlag")
+"""Methods whose filter takes the first-pass offsets (ukf only where it is not causal)."""
+
+
+def needs_first_pass(shot: Shot, cfg: dict, method: str) -> bool:
+    """Whether ``method`` on ``shot`` filters the whole record with the
+    channel analysis of :func:`shot_channels` (the causal ``ukf`` makes its
+    own, from the samples it has seen)."""
+    from . import ukf
+
+    return method in WHOLE_RECORD and not (method == "ukf" and ukf.causal(shot, cfg))
+
+
+def shot_channels(shot: Shot, cfg: dict):
+    """The whole-record channel analysis (:func:`magfilter.health.channels_of`)
+    with the first-pass offsets (:func:`first_pass_offsets`).
+
+    Returns
+    -------
+    ch : Channels
+    info : dict
+        ``auto_offsets``: what was done.
+    """
+    return first_pass_offsets(shot, channels_of(shot, cfg), cfg)
+
+
+def first_pass_offsets(shot: Shot, ch, cfg: dict):
+    """DC offsets from the data where no quiet pre-trigger measured them, for
+    the methods that cannot estimate them themselves (ukf, rts, fixedlag).
+
+    The first pass is the batch factor graph with the offsets as variables
+    (``[graph] calibrate = "offsets"``): every coil's offset is estimated
+    jointly with the trajectory.  Its estimates are added to the channels'
+    offsets (``offset_samples`` stays 0: see below).  Measured on straight_yaw started 0.7 m out with offsets of 2 noise
+    deviations: the graph's offsets are off by 0.2 deviations rms; medians of
+    the UKF+RTS residuals (tried first) by 0.5-0.65 (the far field after the
+    exit is not zero and the smoother is loose there).  A whole-record step,
+    as the polarity check is: ``[health] offsets = "pretrigger"`` turns it
+    off where strict causality matters.
+
+    Returns
+    -------
+    ch : Channels
+        A copy with the offsets and ``offset_source`` set (unchanged when
+        the first pass fails or does not raise the likelihood).
+    info : dict
+        ``auto_offsets``: what was done.
+    """
+    import copy
+    import dataclasses
+    import warnings
+
+    if ch.offsets_measured or cfg["health"].get("offsets", "auto") != "auto":
+        return ch, {"auto_offsets": "pretrigger" if ch.offsets_measured else "none (not measured)"}
+    from .graph import batch
+
+    sub = copy.deepcopy(cfg)
+    sub["health"]["offsets"] = "pretrigger"
+    sub["graph"]["calibrate"] = "offsets"
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            tr = batch(shot, sub)
+    except (MagfilterError, np.linalg.LinAlgError, ValueError, RuntimeError) as e:
+        return ch, {"auto_offsets": f"none (first pass failed: {e})"}
+    d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float))
+    # offset_samples stays 0: the graph's offset std is taken as a one-sample
+    # error in the seed's integrated-field variance (claiming the graph's
+    # own std made the seed over-confident: measured on straight_yaw started
+    # 0.7 m out with offsets, rts 0.80 -> 0.60 mm and graph 1.37 -> 0.90 mm
+    # without the claim)
+    new = dataclasses.replace(ch, offset=ch.offset + d, offset_source="first pass (graph offset variables)")
+    # keep them only if the UKF's innovation likelihood of the record says so,
+    # less one unit per estimated offset (data-estimated offsets are weakly
+    # determined on a late start: measured, they cost accuracy when the true
+    # offsets are zero and win when they are not)
+    from . import ukf
+    from .seed import initial_state
+
+    u = cfg["ukf"]
+    qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
+    ll = []
+    for cand in (ch, new):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                init = initial_state(shot, cfg, cand)[:3]
+                run = ukf.run_filter(shot, qa, qd, init, cand, u["alpha"], u["beta"], u["kappa"], u["gate"],
+                                     u.get("backend", "fast"))
+            seen = np.zeros(shot.n_samples, bool)
+            seen[max(init[0], 0):] = True
+            ll.append(float(np.nansum(run.loglik[seen])) - 0.5 * u["gate"] ** 2 * float(run.rejected.sum()))
+        except (MagfilterError, np.linalg.LinAlgError, ValueError):
+            ll.append(-np.inf)
+    penalty = float(np.sum(ch.usable(shot.voltage).any(axis=0)))
+    gain = ll[1] - ll[0] - penalty
+    if not gain > 0:
+        return ch, {"auto_offsets": f"none: the first-pass offsets did not raise the UKF likelihood "
+                                    f"(by {gain:.3g} after the {penalty:.0f}-offset penalty)"}
+    new.offset_source += f" (log-likelihood +{gain:.3g})"
+    return new, {"auto_offsets": f"first pass: graph with the offsets as variables (UKF log-likelihood "
+                                 f"+{gain:.3g} after the {penalty:.0f}-offset penalty)"}
