@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from magfilter import mechanics as mech
+from magfilter.config import load_config
 from magfilter.estimators import run_method
 from magfilter.estimators import ukf as ukf_mod
-from magfilter.estimators.common import load_config
 from magfilter.estimators.offsets import shot_channels
 from magfilter.layouts import load_layout
 from magfilter.scenario import load_scenario, simulate

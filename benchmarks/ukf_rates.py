@@ -20,8 +20,8 @@ import warnings
 
 import numpy as np
 
+from magfilter.config import load_config
 from magfilter.estimators import ukf
-from magfilter.estimators.common import load_config
 from magfilter.estimators.seed import initial_state
 from magfilter.evaluate import array_region
 from magfilter.health import channels_of
@@ -62,7 +62,7 @@ def main() -> None:
             ch = channels_of(shot, cfg)
             ch.offset[:] = 0.0
             init = initial_state(shot, cfg, ch)[:3]
-            q = (cfg["model"]["q_accel"], cfg["model"]["q_dipole"])
+            q = (cfg.model.q_accel, cfg.model.q_dipole)
             run = ukf.run_filter(shot, *q, init, ch, **ukf.filter_options(cfg))
             t_f = time.process_time() - t0
             xs, ps = ukf.rts_smooth(run, shot.time, *q)

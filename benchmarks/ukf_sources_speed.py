@@ -17,8 +17,8 @@ import dataclasses
 import time
 import warnings
 
+from magfilter.config import load_config
 from magfilter.estimators import ukf
-from magfilter.estimators.common import load_config
 from magfilter.estimators.seed import initial_state
 from magfilter.physics import cylinder_multipole
 from magfilter.preprocess import analyse_channels
@@ -34,7 +34,7 @@ def main() -> None:
     point = dataclasses.replace(shot, coils=dataclasses.replace(shot.coils, radius=None))
     ch = analyse_channels(shot)
     init = initial_state(shot, cfg)[:3]
-    q = (cfg["model"]["q_accel"], cfg["model"]["q_dipole"])
+    q = (cfg.model.q_accel, cfg.model.q_dipole)
     print("# Filter cost per source model (`benchmarks/ukf_sources_speed.py`)\n")
     print(f"afrl_projectile, {len(shot.coils)} coils, {RATE / 1e3:g} kHz, {shot.n_samples - init[0]} samples "
           "filtered; CPU time, best of three, on a shared 2-core machine (indicative).\n")

@@ -28,20 +28,19 @@ import warnings
 
 import numpy as np
 
+from magfilter.config import load_config
 from magfilter.estimators import ukf
-from magfilter.estimators.common import DEFAULTS, load_config
 from magfilter.estimators.seed import initial_state
 from magfilter.layouts import load_layout
 from magfilter.preprocess import analyse_channels
 from magfilter.scenario import load_scenario, simulate
 
 warnings.simplefilter("ignore")
-UPDATES = ("iekf", "ukf") if "update" in DEFAULTS["ukf"] else ("ukf",)
+UPDATES = ("iekf", "ukf")
 
 
 def _filter(shot, init, ch, q, update, backend):
-    kw = {"update": update} if "update" in DEFAULTS["ukf"] else {}
-    return ukf.run_filter(shot, *q, init, ch, backend=backend, **kw)
+    return ukf.run_filter(shot, *q, init, ch, backend=backend, update=update)
 
 
 def _time(shot, update, backend, init, ch, q, repeat):
@@ -54,7 +53,7 @@ def _time(shot, update, backend, init, ch, q, repeat):
 
 
 def kernel_table(cfg) -> None:
-    q = (cfg["model"]["q_accel"], cfg["model"]["q_dipole"])
+    q = (cfg.model.q_accel, cfg.model.q_dipole)
     print("| shot | coils | sample rate (kHz) | implementation | us per sample | real-time factor |")
     print("|---|---|---|---|---|---|")
     for layout, rate in (("eight", 1e5), ("ten", 1e5), ("ten", 5e4)):

@@ -29,9 +29,9 @@ import numpy as np
 
 from magfilter.bounds import bounds
 from magfilter.campaign import PM_P0, PM_X0, score
+from magfilter.config import ModelConfig, load_config
 from magfilter.data import MagfilterError
 from magfilter.estimators import run_method
-from magfilter.estimators.common import DEFAULTS, load_config
 from magfilter.estimators.seed import initial_state
 from magfilter.layouts import load_layout
 from magfilter.preprocess import analyse_channels
@@ -57,8 +57,8 @@ def make_shot(start: float, noise: float, seed: int, rate: float = RATE):
     x0 = PM_X0.copy()
     x0[0] = -0.7
     n = int(round(1.3 / x0[3] * rate))
-    m = DEFAULTS["model"]
-    shot = simulate_process_model(coils, np.arange(n) / rate, x0, PM_P0, m["q_accel"], m["q_dipole"], 0.0, seed)
+    m = ModelConfig()
+    shot = simulate_process_model(coils, np.arange(n) / rate, x0, PM_P0, m.q_accel, m.q_dipole, 0.0, seed)
     n_pre = int(round((start - 0.7) / x0[3] * rate))
     if n_pre > 0:
         pre = np.array([transition(-(n_pre - k) / rate) @ shot.truth[0] for k in range(n_pre)])
@@ -78,7 +78,7 @@ def run(shot, methods):
     try:
         ch = analyse_channels(shot)
         k0, _, p0, _ = initial_state(shot, cfg, ch)
-        filt, smooth = bounds(shot, cfg["model"]["q_accel"], cfg["model"]["q_dipole"], p0, k0,
+        filt, smooth = bounds(shot, cfg.model.q_accel, cfg.model.q_dipole, p0, k0,
                               first=min(k0, ch.trigger))
     except (MagfilterError, np.linalg.LinAlgError):
         filt = smooth = None

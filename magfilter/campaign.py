@@ -46,10 +46,10 @@ class Job:
 
 def make_shot(job: Job) -> Shot:
     """The job's shot.  ``process_model`` draws 200 samples at 50 kHz from
-    the default process model (``q`` of :data:`magfilter.estimators.common.DEFAULTS`)
+    the default process model (``q`` of :class:`magfilter.config.ModelConfig`)
     through the layout (default ``eight``), noise relative to the largest
     peak-to-peak voltage as for the scenarios."""
-    from .estimators.common import DEFAULTS
+    from .config import ModelConfig
     from .layouts import load_layout
     from .scenario import load_scenario, simulate, simulate_process_model
 
@@ -60,8 +60,8 @@ def make_shot(job: Job) -> Shot:
             return simulate(load_scenario(job.scenario), coils, job.noise, job.seed)
     coils = load_layout(job.layout or "eight")
     t = np.arange(PM_SAMPLES) / PM_RATE
-    m = DEFAULTS["model"]
-    shot = simulate_process_model(coils, t, PM_X0, PM_P0, m["q_accel"], m["q_dipole"], 0.0, job.seed)
+    m = ModelConfig()
+    shot = simulate_process_model(coils, t, PM_X0, PM_P0, m.q_accel, m.q_dipole, 0.0, job.seed)
     sigma = job.noise * float(np.max(np.ptp(shot.voltage, axis=0)))
     rng = np.random.default_rng(10_000 + job.seed)
     shot.voltage = shot.voltage + sigma * rng.standard_normal(shot.voltage.shape)
@@ -111,8 +111,8 @@ def score(shot: Shot, track: Track, bound: np.ndarray | None, seconds: float) ->
 def run_job(job: Job) -> list[dict]:
     """Simulate, bound and track one shot with each method; one row per method."""
     from .bounds import bounds
+    from .config import load_config
     from .estimators import run_method
-    from .estimators.common import load_config
     from .estimators.seed import initial_state
     from .preprocess import analyse_channels
 
@@ -124,7 +124,7 @@ def run_job(job: Job) -> list[dict]:
             ch = analyse_channels(shot)
             k0, _, p0, _ = initial_state(shot, cfg, ch)
             first = k0 if shot.prior is not None else min(k0, ch.trigger)   # the smoothers' backward extension
-            filt, smooth = bounds(shot, cfg["model"]["q_accel"], cfg["model"]["q_dipole"], p0, k0, first=first)
+            filt, smooth = bounds(shot, cfg.model.q_accel, cfg.model.q_dipole, p0, k0, first=first)
         except (MagfilterError, np.linalg.LinAlgError):
             filt = smooth = None
     rows = []

@@ -125,7 +125,7 @@ def _stream(args: argparse.Namespace) -> None:
         raise MagfilterError("stream", "--every", "must be at least 1")
     config = None
     if args.config:
-        from .estimators.common import load_config
+        from .config import load_config
 
         config = load_config(args.config)
     if args.shot:

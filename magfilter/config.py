@@ -1,12 +1,21 @@
 """Strict TOML reading shared by layouts, scenarios and estimator configs:
 unknown keys, wrong types, non-finite numbers and values outside their
-allowed range are refused in one line naming the file and the key."""
+allowed range are refused in one line naming the file and the key.
+
+The estimator configuration is typed: one frozen dataclass per TOML table
+(:class:`ModelConfig`, :class:`SeedConfig`, :class:`UkfConfig`,
+:class:`GraphConfig`, :class:`HealthConfig`), gathered in :class:`Config`
+and built by :func:`load_config`; every field carries its default, unit and
+meaning.  The estimators read their sections (``cfg.ukf.gate``); nothing
+outside this module looks the configuration up by string."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.resources
 import math
 import tomllib
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -188,3 +197,186 @@ def resolve(name_or_path: str | Path, kind: str) -> Path:
     known = sorted(q.stem for q in base.glob("*.toml")) if base.exists() else []
     raise MagfilterError(str(name_or_path), "", f"no such {kind[:-1]} file or built-in name "
                                                 f"(built-in: {', '.join(known) or 'none'})")
+
+
+# --- the estimator configuration: one frozen dataclass per TOML table ------------------------------------
+
+def _opt(default: Any, unit: str, doc: str) -> Any:
+    """A configuration field: its default, unit and meaning, kept with it
+    (``dataclasses.fields(ModelConfig)[i].metadata``)."""
+    return field(default=default, metadata={"unit": unit, "doc": doc})
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """``[model]``: the motion and source model (each field's ``metadata``
+    holds its ``unit`` and ``doc``; the default is the field's)."""
+
+    q_accel: float = _opt(1e6, "m^2/s^3", "process-noise spectral density of the acceleration (white-noise "
+                                          "acceleration per axis)")
+    q_dipole: float = _opt(1e10, "A^2 m^4/s^3", "process-noise spectral density of the dipole moment's "
+                                                "second derivative, per axis")
+    estimate_noise: bool = _opt(False, "", "estimate (q_accel, q_dipole) by maximum innovation likelihood "
+                                           "(whole-record filters)")
+    model_error: float = _opt(0.0, "1 (relative)", "relative model error: each channel's variance is "
+                                                   "sigma^2 + (model_error V)^2; in [0, 1]")
+    source: str = _opt("auto", "", "source model: auto, dipole, multipole or cylinder")
+    shape: tuple[float, ...] = _opt((), "m^n per order", "fixed axial multipole coefficients c_2 .. c_5 "
+                                                         "(at most 4) for the filters; empty: none")
+
+
+@dataclass(frozen=True)
+class SeedConfig:
+    """``[seed]``: the pointwise fits (the AFRL baselines and the filters'
+    seed)."""
+
+    min_channels: int = _opt(6, "channels", "usable channels a sample needs to be fitted (at least 6)")
+    max_position_std: float = _opt(0.02, "m", "largest position std of a valid pointwise fit (and of the "
+                                              "seed's fallback fit)")
+    init_position_std: float = _opt(0.003, "m", "position std of a fit good enough to seed the filters from")
+    snr: float = _opt(20.0, "1", "some channel's integrated field must exceed this many integrated-noise "
+                                 "deviations")
+    min_relative_signal: float = _opt(0.02, "1 (of the shot's peak)", "the strongest channel's field must "
+                                                                       "exceed this fraction of the shot's "
+                                                                       "strongest")
+    far_field_correction: bool = _opt(True, "", "fit the per-coil integration constants (field at the "
+                                                "record's start, offset ramp)")
+    workers: int = _opt(2, "processes", "worker processes of the per-sample fits")
+    chunk: int = _opt(64, "samples", "consecutive samples per worker task")
+    derivative_half_width: int = _opt(3, "samples", "half width of the local quadratic derivative "
+                                                    "(velocity, dipole rate)")
+    init_window: int = _opt(8, "samples", "consecutive fits the seed's straight line is drawn through")
+
+
+@dataclass(frozen=True)
+class UkfConfig:
+    """``[ukf]``: the filters (ukf, rts, fixedlag)."""
+
+    alpha: float = _opt(1.0, "1", "sigma-point spread (update = ukf); in (0, 1]")
+    beta: float = _opt(2.0, "1", "sigma-point prior-knowledge weight (2: Gaussian)")
+    kappa: float = _opt(0.0, "1", "sigma-point secondary scaling")
+    gate: float = _opt(6.0, "standard deviations", "per-channel innovation gate")
+    divergence_window: int = _opt(50, "samples", "window of the NIS divergence test")
+    backend: str = _opt("fast", "", "fast (compiled) or filterpy (the reference UKF)")
+    update: str = _opt("iekf", "", "measurement update: iekf (Gauss-Newton iterated EKF) or ukf")
+    iterations: int = _opt(1, "steps", "Gauss-Newton steps of the iterated update (at most)")
+    smoother_passes: int = _opt(1, "passes", "RTS passes (more: re-linearised about the smoothed track)")
+    recoveries: int = _opt(3, "re-seeds", "re-seeds allowed after a divergence")
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """``[graph]``: the factor graph (graph, fixedlag)."""
+
+    robust: str = _opt("huber", "", "robust loss of the voltage factors: huber, cauchy or none")
+    robust_k: float = _opt(3.0, "noise deviations", "robust loss threshold")
+    max_iterations: int = _opt(30, "iterations", "Levenberg-Marquardt iterations at most")
+    calibrate: bool | str = _opt("auto", "", "calibration variables: true (offsets and gains), false, "
+                                             "\"offsets\", \"auto\" (offsets where no pre-trigger measured "
+                                             "them) or \"test\" (auto plus a gains test)")
+    offset_prior: float = _opt(10.0, "noise deviations", "prior std of each coil's DC offset variable")
+    gain_prior: float = _opt(0.1, "1 (relative)", "prior std of each coil's gain variable (about 1)")
+    lag: float = _opt(0.0005, "s", "fixed-lag smoother's lag")
+    fixedlag_solver: str = _opt("filter", "", "fixedlag by the filter's RTS recursion (filter) or gtsam's "
+                                              "incremental smoother (gtsam)")
+    max_position_std: float = _opt(0.01, "m", "the graph ends where the smoothed position std exceeds this")
+
+
+@dataclass(frozen=True)
+class HealthConfig:
+    """``[health]``: the channel checks before the estimators."""
+
+    polarity_check: bool = _opt(True, "", "leave out channels whose sign disagrees with the array-wide fit "
+                                          "(a whole-record check)")
+    gain_check: bool = _opt(True, "", "leave out channels with a gain or range slip")
+    offsets: str = _opt("auto", "", "auto (a first pass estimates offsets no pre-trigger measured) or "
+                                    "pretrigger (the pre-trigger's only)")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The estimator configuration, one typed section per TOML table
+    (:func:`load_config` builds it; :meth:`replace` derives one)."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    seed: SeedConfig = field(default_factory=SeedConfig)
+    ukf: UkfConfig = field(default_factory=UkfConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    health: HealthConfig = field(default_factory=HealthConfig)
+
+    def replace(self, **tables: dict[str, Any]) -> Config:
+        """A copy with some fields changed: ``cfg.replace(graph={"calibrate": "offsets"})``
+        (:func:`dataclasses.replace` per table; the values are not checked)."""
+        return dataclasses.replace(self, **{t: dataclasses.replace(getattr(self, t), **v) for t, v in tables.items()})
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """The configuration as TOML-like nested dicts (the multipole shape as a list)."""
+        out = dataclasses.asdict(self)
+        out["model"]["shape"] = list(out["model"]["shape"])
+        return out
+
+
+TABLES: dict[str, type] = {f.name: f.default_factory for f in dataclasses.fields(Config)}
+"""TOML table name -> its dataclass."""
+
+_TYPES = {"float": float, "int": float, "bool": bool, "str": str, "tuple[float, ...]": list, "bool | str": (bool, str)}
+"""A field's annotation -> the TOML types it accepts (an int field accepts integral floats, as before)."""
+
+
+def _table_types(cls: type) -> dict[str, type | tuple]:
+    return {f.name: _TYPES[f.type] for f in dataclasses.fields(cls)}
+
+
+def _section(cls: type, values: dict[str, Any], source: str, table: str) -> Any:
+    """One table's dataclass from its merged, checked values."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in values:
+            continue
+        v = values[f.name]
+        if f.type == "int" and not isinstance(v, bool):
+            if v != int(v):
+                raise MagfilterError(source, f"{table}.{f.name}", f"must be an integer, got {v!r}")
+            v = int(v)
+        elif f.type == "float":
+            v = float(v)
+        elif f.type.startswith("tuple"):
+            v = tuple(v)
+        out[f.name] = v
+    return cls(**out)
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> Config:
+    """Defaults, updated from a TOML config file and then from ``overrides``
+    (a dict of tables, ``{"model": {"q_accel": 1e5}}``).
+
+    The file's tables are those of :class:`Config` (``[model]``, ``[seed]``,
+    ``[ukf]``, ``[graph]``, ``[health]``); keys it omits keep the defaults.
+    Unknown tables and keys, values of the wrong type and values outside
+    :data:`RANGES` are refused in one line naming the file and the key.
+    """
+    doc = read_toml(path) if path else {}
+    src = str(path)
+    check_keys(doc, dict.fromkeys(TABLES, dict), src, "")
+    check_keys(overrides or {}, dict.fromkeys(TABLES, dict), src if path else "config", "")
+    merged: dict[str, dict[str, Any]] = {t: {} for t in TABLES}
+    for layer in (doc, overrides or {}):
+        for table, vals in layer.items():
+            check_keys(vals, _table_types(TABLES[table]), src, table)
+            merged[table].update(vals)
+    full = {t: {**dataclasses.asdict(cls()), **merged[t]} for t, cls in TABLES.items()}
+    check_ranges(full, src if path else "config")
+    if full["graph"]["calibrate"] not in (True, False, "auto", "offsets", "test"):
+        raise MagfilterError(src, "graph.calibrate", "must be true, false, \"auto\", \"offsets\" or \"test\", "
+                                                     f"got {full['graph']['calibrate']!r}")
+    return Config(**{t: _section(cls, merged[t], src, t) for t, cls in TABLES.items()})
+
+
+def as_config(config: str | Path | dict | Config | None) -> Config:
+    """A :class:`Config` from what callers pass: a Config (as it is), a
+    dict of overrides, a TOML file's path, or None (the defaults)."""
+    if isinstance(config, Config):
+        return config
+    if isinstance(config, dict):
+        return load_config(overrides=config)
+    return load_config(config)

@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from .config import Config, SeedConfig, as_config
 from .data import Shot
-from .estimators.common import load_config
 from .estimators.fluxfit import determined_samples, fit_one, flux_at, flux_problem, grid_start, jacobian, residual
 from .preprocess import MagfilterWarning, analyse_channels
 
 
-def channels_of(shot: Shot, cfg: dict | None = None):
+def channels_of(shot: Shot, cfg: Config | dict | None = None):
     """The shot's channel analysis and health
     (:func:`magfilter.preprocess.analyse_channels`); if ``[health]
     gain_check`` says so (default), channels with a gain or range slip
@@ -23,17 +23,17 @@ def channels_of(shot: Shot, cfg: dict | None = None):
     channel), with a warning naming them."""
     import warnings
 
-    cfg = cfg or load_config()
+    cfg = as_config(cfg)
     ch = analyse_channels(shot)
-    if cfg["health"].get("gain_check", True):
+    if cfg.health.gain_check:
         from .plausibility import gain_suspects
 
         ch.flipped, why = gain_suspects(shot, ch)     # left out like a flipped channel
         if why:
             warnings.warn(f"{shot.source}: {why}", MagfilterWarning, stacklevel=2)
-    if cfg["health"]["polarity_check"]:
+    if cfg.health.polarity_check:
         before = np.zeros(len(shot.coils), bool) if ch.flipped is None else ch.flipped.copy()
-        new = polarity_check(shot, ch, seed=cfg["seed"])[0] & ~before
+        new = polarity_check(shot, ch, seed=cfg.seed)[0] & ~before
         ch.flipped = before | new
         if new.any():
             names = ", ".join(shot.coils.name[c] for c in np.flatnonzero(new))
@@ -43,7 +43,7 @@ def channels_of(shot: Shot, cfg: dict | None = None):
 
 
 def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3, among: np.ndarray | None = None,
-                   seed: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   seed: SeedConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Channels whose sign disagrees with the array-wide fit.
 
     The integrated field is fitted (the pointwise dipole fit) at ``n_fits``
@@ -60,7 +60,7 @@ def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3, among: 
     projectile near the coils from the start: the integrated field's
     constant unknown) nothing is judged.  ``among`` ((N,) bool), if given,
     restricts the fits to those samples (the causal filter's seed window).
-    ``seed`` is the configuration's ``[seed]`` table (default: the
+    ``seed`` is the configuration's ``[seed]`` section (default: the
     defaults): its ``min_channels``, ``snr`` and ``min_relative_signal``
     decide which samples are determined.
 
@@ -80,7 +80,7 @@ def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3, among: 
         return np.zeros(c, bool), slope
     pb = flux_problem(shot, ch)
     pb.usable &= np.cumsum(~ch.usable(shot.voltage), axis=0) <= 2
-    sc = load_config()["seed"] if seed is None else seed
+    sc = SeedConfig() if seed is None else seed
     ok, snr = determined_samples(pb, sc)
     if among is not None:
         ok &= among
@@ -94,7 +94,7 @@ def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3, among: 
     with np.errstate(all="ignore"):
         for k in pick:
             cols = np.flatnonzero(pb.usable[k])
-            if cols.size < sc["min_channels"] + 3:
+            if cols.size < sc.min_channels + 3:
                 continue
             x_all = fit_one(pb, k, grid_start(pb, k, cols))[0]
             for s in np.unique(sensors[cols]):

@@ -17,6 +17,7 @@ import warnings
 
 import numpy as np
 
+from .config import Config, SeedConfig
 from .data import Shot, Track
 
 CHECKS = ("time_unit", "noise", "drift", "residuals", "gain", "moment", "speed", "nose_sign", "valid")
@@ -331,7 +332,7 @@ def nose_warning(shot: Shot, track: Track) -> str | None:
             "scenario's nose_sign)")
 
 
-def undetermined_cause(shot: Shot, ch, sc: dict, best_position: np.ndarray | None = None) -> str:
+def undetermined_cause(shot: Shot, ch, sc: SeedConfig, best_position: np.ndarray | None = None) -> str:
     """Why no sample gives a determined position fit, the first failing
     condition: too few channels, everything masked, too few usable at any
     sample, the signal never above the noise, a sensor on the line, or the
@@ -347,7 +348,7 @@ def undetermined_cause(shot: Shot, ch, sc: dict, best_position: np.ndarray | Non
     from .estimators.fluxfit import determined_samples, flux_problem
 
     c = len(shot.coils)
-    need = int(sc["min_channels"])
+    need = int(sc.min_channels)
     if c < need:
         return f"the layout has {c} channels, a position fit needs at least {need} (min_channels)"
     usable = ch.usable(shot.voltage)
@@ -376,8 +377,8 @@ def undetermined_cause(shot: Shot, ch, sc: dict, best_position: np.ndarray | Non
     pb = flux_problem(shot, ch)
     ok, snr = determined_samples(pb, sc)
     peak = float(np.nanmax(snr)) if np.isfinite(snr).any() else 0.0
-    if peak <= sc["snr"]:
-        return (f"the signal never rises above {sc['snr']:g} times the noise (peak {peak:.3g}): the noise level "
+    if peak <= sc.snr:
+        return (f"the signal never rises above {sc.snr:g} times the noise (peak {peak:.3g}): the noise level "
                 f"({np.median(ch.noise) * 1e6:.3g} uV median) is too high for the signal, or the projectile "
                 "never comes close to the coils")
     if best_position is not None and np.all(np.isfinite(best_position)):
@@ -392,7 +393,7 @@ def undetermined_cause(shot: Shot, ch, sc: dict, best_position: np.ndarray | Non
     return "the projectile never comes close enough to the coils for a determined fit"
 
 
-def annotate(shot: Shot, track: Track, cfg: dict | None = None) -> Track:
+def annotate(shot: Shot, track: Track, cfg: Config | dict | None = None) -> Track:
     """Run every check on a finished track: warn, and record each warning
     as ``track.info["warning_<check>"]`` and the checks run as
     ``auto_plausibility``.  Returns the track."""
@@ -430,9 +431,9 @@ def annotate(shot: Shot, track: Track, cfg: dict | None = None) -> Track:
         found["nose_sign"] = nose_warning(shot, track)
     if not track.valid.any():
         try:
-            from .estimators.common import load_config
+            from .config import as_config
 
-            cause = undetermined_cause(shot, ch, (cfg or load_config())["seed"]) if ch is not None else None
+            cause = undetermined_cause(shot, ch, as_config(cfg).seed) if ch is not None else None
         except (ValueError, KeyError, IndexError, FloatingPointError, np.linalg.LinAlgError):
             cause = None
         found["valid"] = "no sample of the track is valid" + (f": {cause}" if cause else "")

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from conftest import refused, run_cli, small_shot
 
+from magfilter.config import load_config
 from magfilter.data import ANGLE_NAMES, STATE_NAMES
-from magfilter.estimators.common import load_config
 from magfilter.estimators.ukf import track
 from magfilter.io import read_track, write_shot, write_track
 

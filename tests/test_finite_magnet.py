@@ -7,9 +7,9 @@ import warnings
 import numpy as np
 import pytest
 
+from magfilter.config import load_config
 from magfilter.data import MagfilterError
 from magfilter.estimators import run_method
-from magfilter.estimators.common import load_config
 from magfilter.evaluate import track_errors
 from magfilter.io import read_shot, write_shot, write_track
 from magfilter.layouts import load_layout
@@ -68,7 +68,7 @@ def test_scenario_magnet_keys(tmp_path):
 
 
 def test_config_source_key():
-    assert load_config()["model"]["source"] == "auto"
+    assert load_config().model.source == "auto"
     with pytest.raises(MagfilterError, match=r"model\.source"):
         load_config(overrides={"model": {"source": "quadrupole"}})
 

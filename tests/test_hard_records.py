@@ -162,9 +162,9 @@ def test_decisions_are_in_the_track_and_info(tmp_path):
 
 
 def test_joint_integration_constants_recover_the_field_at_a_late_start():
+    from magfilter.config import load_config
     from magfilter.estimators import fluxfit
     from magfilter.estimators import pointwise as pw
-    from magfilter.estimators.common import load_config
     from magfilter.health import channels_of
     from magfilter.physics import coil_flux_density
 
@@ -176,7 +176,7 @@ def test_joint_integration_constants_recover_the_field_at_a_late_start():
     pb = fluxfit.flux_problem(sh, ch)
     true_b0 = coil_flux_density(sh.truth[:1, :3], sh.truth[:1, 6:9], sh.coils.position, sh.coils.axis)[0]
     assert np.abs(true_b0).max() > 0.05 * np.nanmax(np.abs(pb.flux))     # a late start: b0 is not small
-    det, _ = fluxfit.determined_samples(pb, cfg["seed"])
+    det, _ = fluxfit.determined_samples(pb, cfg.seed)
     start = np.concatenate([sh.truth[:, :3] + 0.002, sh.truth[:, 6:9]], axis=1)   # 2 mm off
     b0, beta, joint = pw.coil_constants(sh, pb, start, det, False)
     assert np.abs(b0 - true_b0).max() < 0.05 * np.abs(true_b0).max()
@@ -186,11 +186,11 @@ def test_joint_integration_constants_recover_the_field_at_a_late_start():
 
 
 def test_graph_calibrate_values_are_checked():
+    from magfilter.config import load_config
     from magfilter.data import MagfilterError
-    from magfilter.estimators.common import load_config
 
     for ok in (True, False, "auto", "offsets", "test"):
-        assert load_config(overrides={"graph": {"calibrate": ok}})["graph"]["calibrate"] == ok
+        assert load_config(overrides={"graph": {"calibrate": ok}}).graph.calibrate == ok
     with pytest.raises(MagfilterError, match="calibrate"):
         load_config(overrides={"graph": {"calibrate": "maybe"}})
     with pytest.raises(MagfilterError, match="model_error"):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from conftest import refused, run_cli, small_shot
 
-from magfilter.estimators.common import load_config
+from magfilter.config import load_config
 from magfilter.estimators.ukf import Observations, Tracker, run_filter, track
 from magfilter.io import write_shot
 
@@ -64,9 +64,9 @@ def test_streamed_estimates_equal_the_filter_kernel_from_the_trackers_start(shot
     ref = Tracker(shot.coils, noise_std=shot.noise_std)
     for t, v in zip(shot.time, shot.voltage):
         ref.step(t, v)
-    cfg, u = ref.cfg, ref.cfg["ukf"]
-    run = run_filter(shot, cfg["model"]["q_accel"], cfg["model"]["q_dipole"], ref.init, ref._ch,
-                     u["alpha"], u["beta"], u["kappa"], u["gate"])
+    cfg, u = ref.cfg, ref.cfg.ukf
+    run = run_filter(shot, cfg.model.q_accel, cfg.model.q_dipole, ref.init, ref._ch,
+                     u.alpha, u.beta, u.kappa, u.gate)
     ks = [k for k, t in enumerate(shot.time) if final[t]["valid"]]
     assert ks[0] == ref.init[0]
     x = np.array([final[shot.time[k]]["state"] for k in ks])

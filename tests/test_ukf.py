@@ -7,8 +7,8 @@ import pytest
 from conftest import inside_box, position_rmse, small_shot
 from scipy.stats import chi2
 
+from magfilter.config import load_config
 from magfilter.estimators import run_method, ukf
-from magfilter.estimators.common import load_config
 from magfilter.io import write_shot, write_track
 from magfilter.layouts import load_layout
 from magfilter.models import process_noise, transition
@@ -105,7 +105,7 @@ def test_streaming_tracker_equals_the_batch_filter():
         for e in tr.step(shot.time[k], shot.voltage[k]):
             got[e.time] = e
     assert tr.running
-    run = ukf.run_filter(shot, *(load_config()["model"][q] for q in ("q_accel", "q_dipole")), tr.init, tr._ch)
+    run = ukf.run_filter(shot, *(getattr(load_config().model, q) for q in ("q_accel", "q_dipole")), tr.init, tr._ch)
     ks = np.flatnonzero(run.processed)
     x = np.array([got[shot.time[k]].state for k in ks])
     assert np.max(np.abs(x - run.x[ks]) / np.abs(run.x[ks]).max(axis=0)) < 1e-9
@@ -166,7 +166,7 @@ def test_divergence_is_flagged():
 def test_estimated_process_noise_runs_and_is_reported(sand):
     tr = run_method(sand, "rts", {"model": {"estimate_noise": True}})
     assert tr.info["q_estimated"] and tr.info["q_passes"] > 3
-    assert tr.info["q_accel"] != load_config()["model"]["q_accel"]
+    assert tr.info["q_accel"] != load_config().model.q_accel
 
 
 def test_rts_reaches_back_from_a_late_seed_to_the_trigger():

@@ -8,8 +8,8 @@ import warnings
 import numpy as np
 import pytest
 
+from magfilter.config import load_config
 from magfilter.estimators import run_method, ukf
-from magfilter.estimators.common import load_config
 from magfilter.evaluate import track_errors
 from magfilter.health import channels_of
 from magfilter.models import state_scale

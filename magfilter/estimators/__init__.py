@@ -7,8 +7,9 @@ import logging
 import time
 from pathlib import Path
 
+from ..config import Config, as_config
 from ..data import Shot, Track
-from .common import UndeterminedShot, load_config, undetermined_track
+from .common import UndeterminedShot, undetermined_track
 
 log = logging.getLogger(__name__)
 
@@ -24,7 +25,7 @@ METHODS = {
 """Command-line method name -> module in this package."""
 
 
-def run_method(shot: Shot, method: str, config: str | Path | dict | None = None,
+def run_method(shot: Shot, method: str, config: str | Path | dict | Config | None = None,
                progress: bool = False) -> Track:
     """Track a shot with a named method.
 
@@ -33,13 +34,14 @@ def run_method(shot: Shot, method: str, config: str | Path | dict | None = None,
     shot : Shot
     method : str
         One of :data:`METHODS`.
-    config : path, dict or None
-        A TOML config file, or a dict of overrides (``{"model": {"q_accel": ...}}``).
+    config : path, dict, Config or None
+        A TOML config file, a dict of overrides (``{"model": {"q_accel": ...}}``)
+        or a :class:`~magfilter.config.Config`.
     progress : bool
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r} (known: {', '.join(sorted(METHODS))})")
-    cfg = load_config(config) if not isinstance(config, dict) else load_config(overrides=config)
+    cfg = as_config(config)
     mod = importlib.import_module(f".{METHODS[method]}", __name__)
     log.debug("%s: %s on %d samples x %d coils", shot.source, method, shot.n_samples, len(shot.coils))
     t0 = time.perf_counter()

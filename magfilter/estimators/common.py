@@ -8,7 +8,6 @@ import os
 import signal
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,26 +15,9 @@ from scipy.optimize import least_squares, minimize
 from tqdm import tqdm
 
 from ..angles import finish_track
-from ..config import check_keys, check_ranges, read_toml
 from ..data import MagfilterError, Shot, Track
 
 log = logging.getLogger(__name__)
-
-DEFAULTS: dict[str, dict[str, Any]] = {
-    "model": {"q_accel": 1e6, "q_dipole": 1e10, "estimate_noise": False, "model_error": 0.0, "source": "auto",
-              "shape": []},
-    "seed": {"min_channels": 6, "max_position_std": 0.02, "init_position_std": 0.003, "snr": 20.0, "min_relative_signal": 0.02,
-             "far_field_correction": True, "workers": 2,
-             "chunk": 64, "derivative_half_width": 3, "init_window": 8},
-    "ukf": {"alpha": 1.0, "beta": 2.0, "kappa": 0.0, "gate": 6.0,
-            "divergence_window": 50, "backend": "fast", "update": "iekf", "iterations": 1,
-            "smoother_passes": 1, "recoveries": 3},
-    "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": "auto",
-              "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005, "fixedlag_solver": "filter",
-              "max_position_std": 0.01},
-    "health": {"polarity_check": True, "gain_check": True, "offsets": "auto"},
-}
-
 
 class UndeterminedShot(MagfilterError):
     """A valid shot whose data never determine the state (too weak, too few
@@ -55,31 +37,6 @@ def undetermined_track(shot: Shot, method: str, why: str) -> Track:
     n = shot.n_samples
     return make_track(shot, method, np.full((n, 12), np.nan), np.full((n, 12, 12), np.nan), np.zeros(n, bool),
                       {"auto_undetermined": why})
-
-
-def load_config(path: str | Path | None = None, overrides: dict | None = None) -> dict:
-    """Defaults, updated from a TOML config file and then from ``overrides``.
-
-    The file's tables are ``[model]`` (``q_accel`` m^2/s^3, ``q_dipole``
-    A^2 m^4/s^3), ``[seed]`` (the AFRL baselines), ``[ukf]`` and ``[graph]``;
-    keys it omits keep the defaults; unknown keys are an error.
-    """
-    cfg = {k: dict(v) for k, v in DEFAULTS.items()}
-    doc = read_toml(path) if path else {}
-    src = str(path)
-    check_keys(doc, dict.fromkeys(DEFAULTS, dict), src, "")
-    for layer in (doc, overrides or {}):
-        for table, vals in layer.items():
-            allowed = {k: (float if type(v) in (int, float) else type(v)) for k, v in DEFAULTS[table].items()}
-            if table == "graph":
-                allowed["calibrate"] = (bool, str)
-            check_keys(vals, allowed, src, table)
-            cfg[table].update(vals)
-    check_ranges(cfg, src if path else "config")
-    if cfg["graph"]["calibrate"] not in (True, False, "auto", "offsets", "test"):
-        raise MagfilterError(src, "graph.calibrate", "must be true, false, \"auto\", \"offsets\" or \"test\", "
-                                                     f"got {cfg['graph']['calibrate']!r}")
-    return cfg
 
 
 def channel_report(shot: Shot, ch) -> dict[str, str]:

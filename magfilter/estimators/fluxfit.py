@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import SeedConfig
 from ..data import Shot
 from ..physics import flux_density_jacobian, flux_kernel
 from ..preprocess import integrate_flux
@@ -58,7 +59,7 @@ def flux_problem(shot: Shot, ch, b0: np.ndarray | None = None) -> FluxProblem:
                     np.ascontiguousarray(shot.coils.axis), lo + 0.1 * span, hi - 0.1 * span, 0.1, 1.0)
 
 
-def determined_samples(pb: FluxProblem, sc: dict) -> tuple[np.ndarray, np.ndarray]:
+def determined_samples(pb: FluxProblem, sc: SeedConfig) -> tuple[np.ndarray, np.ndarray]:
     """Samples where the field says something: at least ``min_channels``
     usable channels, some channel above ``snr`` times its integrated noise, and
     the strongest channel above ``min_relative_signal`` of the shot's peak.
@@ -71,8 +72,8 @@ def determined_samples(pb: FluxProblem, sc: dict) -> tuple[np.ndarray, np.ndarra
     """
     snr = np.nanmax(np.where(pb.usable, np.abs(pb.flux) / pb.sigma, 0.0), axis=1)
     strength = np.nanmax(np.where(pb.usable, np.abs(pb.flux), 0.0), axis=1)
-    enough = pb.usable.sum(axis=1) >= sc["min_channels"]
-    return enough & (snr > sc["snr"]) & (strength > sc["min_relative_signal"] * np.nanmax(strength)), snr
+    enough = pb.usable.sum(axis=1) >= sc.min_channels
+    return enough & (snr > sc.snr) & (strength > sc.min_relative_signal * np.nanmax(strength)), snr
 
 
 def grown_box(shot: Shot) -> tuple[np.ndarray, np.ndarray]:

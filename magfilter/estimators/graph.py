@@ -69,12 +69,13 @@ import gtsam
 import numpy as np
 from tqdm import tqdm
 
+from ..config import Config, as_config
 from ..data import MagfilterError, Shot, Track
 from ..health import channels_of
 from ..models import scaled_dynamics, state_scale
 from ..physics import MAX_ORDER, Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
 from . import ukf as ukf_mod
-from .common import load_config, make_track
+from .common import make_track
 from .seed import initial_state
 
 NAME = "graph"
@@ -256,7 +257,7 @@ def _prior(k0: int, x0: np.ndarray, p0: np.ndarray, scale: np.ndarray) -> gtsam.
     return gtsam.PriorFactorVector(X(k0), x0 / scale, gtsam.noiseModel.Gaussian.Covariance(p0 / np.outer(scale, scale)))
 
 
-def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], cfg: dict,
+def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], cfg: Config,
                 n: int, first: int | None = None) -> gtsam.NonlinearFactorGraph:
     """All factors of samples ``first .. n-1`` of a shot (see the module
     docstring), with the prior ``init = (k0, x0, p0)`` on sample ``k0``
@@ -276,10 +277,10 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
                                       gtsam.noiseModel.Isotropic.Sigma(model.n_shape, SHAPE_PRIOR)))
     if model.calibrate:
         c = shot.coils.position.shape[0]
-        gc = cfg["graph"]
-        g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["offset_prior"])))
+        gc = cfg.graph
+        g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), gtsam.noiseModel.Isotropic.Sigma(c, gc.offset_prior)))
         if model.gains:
-            g.add(gtsam.PriorFactorVector(GAIN, np.ones(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["gain_prior"])))
+            g.add(gtsam.PriorFactorVector(GAIN, np.ones(c), gtsam.noiseModel.Isotropic.Sigma(c, gc.gain_prior)))
     return g
 
 
@@ -344,11 +345,11 @@ def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list
                     "optimise_seconds": time.perf_counter() - t0}
 
 
-def batch(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict | None = None) -> Track:
+def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None) -> Track:
     """Batch factor-graph smoothing of a whole shot, initialised from RTS
     (``ch``, ``ch_info``: the channels handed down, as for
     :func:`magfilter.estimators.ukf.filter_shot`)."""
-    gc = cfg["graph"]
+    gc = cfg.graph
     run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress, ch, ch_info)
     xs, ps = ukf_mod.rts_smooth(run, shot.time, qa, qd)
     k0 = run.k0
@@ -364,7 +365,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict 
     # the graph ends where the smoothed position is no longer determined (the
     # projectile gone from the array): beyond, the system is too ill-conditioned
     pstd = np.sqrt(np.nan_to_num(np.max(np.einsum("nii->ni", ps[:, :3, :3]), axis=1), nan=np.inf))
-    seen = np.flatnonzero(pstd[k0:] < gc["max_position_std"]) + k0
+    seen = np.flatnonzero(pstd[k0:] < gc.max_position_std) + k0
     n_total, c = shot.n_samples, len(shot.coils)
     n = int(seen[-1]) + 1 if seen.size else k0 + 1
     # ... nor, where the noise is the floor (a noise-free record), beyond the
@@ -380,7 +381,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict 
     cut = "floor" in ch.noise_source or ch.offset_source.startswith("first pass")
     if cut and strong.size and strong[-1] + 1 > k0:
         n = min(n, int(strong[-1]) + 1)
-    cal = gc["calibrate"]
+    cal = gc.calibrate
     # auto: offset variables where the first pass (ukf.filter_shot) found the
     # data ask for offsets no quiet pre-trigger measured
     from_data = ch.offset_source.startswith("first pass")
@@ -397,8 +398,8 @@ def batch(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict 
               weights: np.ndarray | None = None):
         """The model, graph, initial values, keys and reweighting of one
         choice of variables (from the RTS track, or from ``start``)."""
-        model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], offsets or gains, gains, src)
-        model.model_error = float(cfg["model"].get("model_error", 0.0))
+        model = _Model(shot, ch, scale, gc.robust, gc.robust_k, offsets or gains, gains, src)
+        model.model_error = float(cfg.model.model_error)
         if weights is not None:
             model.weights = weights.copy()
         values = gtsam.Values() if start is None else gtsam.Values(start)
@@ -432,7 +433,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict 
     def solve(offsets: bool, gains: bool, src: Measurement | None):
         model, graph, values, keys, reweight = setup(offsets, gains, src)
         reweight(values)          # robust weights at the RTS solution
-        values, info = optimise(graph, values, keys, reweight, int(gc["max_iterations"]), progress)
+        values, info = optimise(graph, values, keys, reweight, int(gc.max_iterations), progress)
         return model, graph, values, keys, reweight, info
 
     model, graph, values, keys, reweight, info = solve(want_off, cal is True, source)
@@ -448,7 +449,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict 
         else:
             why += f"; gains: not calibrated (likelihood ratio {lr:.3g} <= chi2_{used} 99.9 %)"
         info["auto_gain_lr"] = float(lr)
-    if cfg["model"]["source"] == "auto" and shot.magnet is None:
+    if cfg.model.source == "auto" and shot.magnet is None:
         # does the shot need more than a dipole? the score test of the multipole
         msource, _ = _source(shot, cfg, ch, xs[first:n, :3], "multipole")
         mmodel, mgraph, mvalues, mkeys, mreweight = setup(model.calibrate, model.gains, msource, values,
@@ -459,11 +460,11 @@ def batch(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict 
             model, graph, keys, reweight = mmodel, mgraph, mkeys, mreweight
             source_info = {"source_model": "multipole", **{k: v for k, v in source_info.items() if k != "source_model"}}
             dip_iterations = info["iterations"]
-            values, info = optimise(graph, mvalues, keys, reweight, int(gc["max_iterations"]), progress)
+            values, info = optimise(graph, mvalues, keys, reweight, int(gc.max_iterations), progress)
             info.update(kept, dipole_iterations=dip_iterations)
         info.update(test)
     info["auto_calibration"] = why
-    info["auto_model_error"] = float(cfg["model"].get("model_error", 0.0))
+    info["auto_model_error"] = float(cfg.model.model_error)
     t0 = time.perf_counter()
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots
@@ -475,7 +476,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict 
         state[k] = values.atVector(X(k)) * scale[k]
         cov[k] = marg.marginalCovariance(X(k)) * np.outer(scale[k], scale[k])
     info["marginals_seconds"] = time.perf_counter() - t0
-    info.update({"q_accel": qa, "q_dipole": qd, "robust": gc["robust"],
+    info.update({"q_accel": qa, "q_dipole": qd, "robust": gc.robust,
                  "downweighted_measurements": int((model.weights < 0.99).sum())})
     info.update({k: v for k, v in run.info.items() if k.startswith("auto_") and k not in info})
     if model.calibrate:
@@ -506,7 +507,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict 
     return attach(tr, shot, graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys)))
 
 
-def fixed_lag(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict | None = None) -> Track:
+def fixed_lag(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None) -> Track:
     """Causal fixed-lag smoothing: each sample's estimate ``lag`` s after it.
 
     ``[graph] fixedlag_solver = "filter"`` (default): the RTS recursion run
@@ -516,21 +517,21 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: d
     ``ch_info``: the channels handed down, as for
     :func:`magfilter.estimators.ukf.filter_shot`.
     """
-    gc = cfg["graph"]
-    if gc.get("fixedlag_solver", "filter") == "filter":
+    gc = cfg.graph
+    if gc.fixedlag_solver == "filter":
         run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress, ch, ch_info)
-        lag_n = int(round(float(gc["lag"]) / float(np.median(np.diff(shot.time)))))
+        lag_n = int(round(float(gc.lag) / float(np.median(np.diff(shot.time)))))
         x, p = ukf_mod.fixed_lag_smooth(run, shot.time, qa, qd, lag_n)
-        info = dict(run.info, q_accel=qa, q_dipole=qd, lag_s=float(gc["lag"]), lag_samples=lag_n,
+        info = dict(run.info, q_accel=qa, q_dipole=qd, lag_s=float(gc.lag), lag_samples=lag_n,
                     fixedlag_solver="filter")
         return make_track(shot, "fixedlag", x, p, run.processed, info, ch)
     ch = channels_of(shot, cfg) if ch is None else ch
     k0, x0, p0, info = initial_state(shot, cfg, ch)
     info.update(ch_info or {})
-    qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
+    qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
     scale = state_scale(x0)
-    model = _Model(shot, ch, np.broadcast_to(scale, (shot.n_samples, 12)), gc["robust"], gc["robust_k"], False)
-    lag = float(gc["lag"])
+    model = _Model(shot, ch, np.broadcast_to(scale, (shot.n_samples, 12)), gc.robust, gc.robust_k, False)
+    lag = float(gc.lag)
     smoother = gtsam.IncrementalFixedLagSmoother(lag * 1.5 + 4 * float(np.median(np.diff(shot.time))))
     n = shot.n_samples
     state = np.full((n, 12), np.nan)
@@ -592,13 +593,13 @@ def fixed_lag(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: d
     return make_track(shot, "fixedlag", state, cov, valid, info, ch)
 
 
-def _source(shot: Shot, cfg: dict, ch, positions: np.ndarray,
+def _source(shot: Shot, cfg: Config, ch, positions: np.ndarray,
             name: str | None = None) -> tuple[Measurement | None, dict]:
     """The measurement model ``[model] source`` asks for (``auto``: the
     shot's cylinder if it has a size, else the dipole), over disc-averaged
     coils when the shot gives their radius (the quadrature order from its
     measured error at the track's closest approach), and what was chosen."""
-    name = cfg["model"]["source"] if name is None else name
+    name = cfg.model.source if name is None else name
     if name == "auto":
         name = "cylinder" if shot.magnet is not None else "dipole"
     radius = shot.coils.radius
@@ -662,16 +663,16 @@ def score_test(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple
     return choice, info
 
 
-def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "graph", ch=None,
+def track(shot: Shot, config: Config | dict | None = None, progress: bool = False, method: str = "graph", ch=None,
           ch_info: dict | None = None) -> Track:
     """``graph`` (batch) or ``fixedlag`` (causal fixed-lag), with the
     channels ``ch`` the caller hands down (:mod:`magfilter.estimators.offsets`)."""
-    cfg = config or load_config()
+    cfg = as_config(config)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         if method == "fixedlag":
             return fixed_lag(shot, cfg, progress, ch, ch_info)
         tr = batch(shot, cfg, progress, ch, ch_info)
-        if cfg["model"]["source"] == "auto" and shot.magnet is not None:
+        if cfg.model.source == "auto" and shot.magnet is not None:
             tr.info["auto_source_model"] = "cylinder (the shot's magnet_length and magnet_diameter)"
         return tr

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..config import Config
 from ..data import MagfilterError, Shot
 from ..health import channels_of
 
@@ -16,7 +17,7 @@ WHOLE_RECORD = ("ukf", "rts", "graph", "fixedlag")
 """Methods whose filter takes the first-pass offsets (ukf only where it is not causal)."""
 
 
-def needs_first_pass(shot: Shot, cfg: dict, method: str) -> bool:
+def needs_first_pass(shot: Shot, cfg: Config, method: str) -> bool:
     """Whether ``method`` on ``shot`` filters the whole record with the
     channel analysis of :func:`shot_channels` (the causal ``ukf`` makes its
     own, from the samples it has seen)."""
@@ -25,7 +26,7 @@ def needs_first_pass(shot: Shot, cfg: dict, method: str) -> bool:
     return method in WHOLE_RECORD and not (method == "ukf" and ukf.causal(shot, cfg))
 
 
-def shot_channels(shot: Shot, cfg: dict):
+def shot_channels(shot: Shot, cfg: Config):
     """The whole-record channel analysis (:func:`magfilter.health.channels_of`)
     with the first-pass offsets (:func:`first_pass_offsets`).
 
@@ -38,7 +39,7 @@ def shot_channels(shot: Shot, cfg: dict):
     return first_pass_offsets(shot, channels_of(shot, cfg), cfg)
 
 
-def first_pass_offsets(shot: Shot, ch, cfg: dict):
+def first_pass_offsets(shot: Shot, ch, cfg: Config):
     """DC offsets from the data where no quiet pre-trigger measured them, for
     the methods that cannot estimate them themselves (ukf, rts, fixedlag).
 
@@ -60,17 +61,14 @@ def first_pass_offsets(shot: Shot, ch, cfg: dict):
     info : dict
         ``auto_offsets``: what was done.
     """
-    import copy
     import dataclasses
     import warnings
 
-    if ch.offsets_measured or cfg["health"].get("offsets", "auto") != "auto":
+    if ch.offsets_measured or cfg.health.offsets != "auto":
         return ch, {"auto_offsets": "pretrigger" if ch.offsets_measured else "none (not measured)"}
     from .graph import batch
 
-    sub = copy.deepcopy(cfg)
-    sub["health"]["offsets"] = "pretrigger"
-    sub["graph"]["calibrate"] = "offsets"
+    sub = cfg.replace(health={"offsets": "pretrigger"}, graph={"calibrate": "offsets"})
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -91,19 +89,19 @@ def first_pass_offsets(shot: Shot, ch, cfg: dict):
     from . import ukf
     from .seed import initial_state
 
-    u = cfg["ukf"]
-    qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
+    u = cfg.ukf
+    qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
     ll = []
     for cand in (ch, new):
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 init = initial_state(shot, cfg, cand)[:3]
-                run = ukf.run_filter(shot, qa, qd, init, cand, u["alpha"], u["beta"], u["kappa"], u["gate"],
-                                     u.get("backend", "fast"))
+                run = ukf.run_filter(shot, qa, qd, init, cand, u.alpha, u.beta, u.kappa, u.gate,
+                                     u.backend)
             seen = np.zeros(shot.n_samples, bool)
             seen[max(init[0], 0):] = True
-            ll.append(float(np.nansum(run.loglik[seen])) - 0.5 * u["gate"] ** 2 * float(run.rejected.sum()))
+            ll.append(float(np.nansum(run.loglik[seen])) - 0.5 * u.gate ** 2 * float(run.rejected.sum()))
         except (MagfilterError, np.linalg.LinAlgError, ValueError):
             ll.append(-np.inf)
     penalty = float(np.sum(ch.usable(shot.voltage).any(axis=0)))

@@ -28,10 +28,11 @@ import functools
 
 import numpy as np
 
+from ..config import Config, as_config
 from ..data import Shot, Track
 from ..health import channels_of
 from ..physics import coil_flux_density, flux_density_jacobian
-from .common import block_covariance, channel_report, load_config, local_derivative, make_track, run_chunks
+from .common import block_covariance, channel_report, local_derivative, make_track, run_chunks
 from .fluxfit import FluxProblem, determined_samples, fit_run, flux_problem, grid_start, grown_box
 
 NAME = "pointwise"
@@ -127,7 +128,7 @@ JOINT_ROUNDS = 1
 after the first pointwise fit."""
 
 
-def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
+def fit_pointwise(shot: Shot, config: Config | dict | None = None, progress: bool = False
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Per-sample (p, m) fits and their covariances.
 
@@ -140,14 +141,14 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
     info : dict
         ``nm_selected``, ``lm_selected`` counts, ``channels_masked``, ``offsets``...
     """
-    cfg = load_config(overrides=config) if config is None or "seed" not in config else config
-    sc = cfg["seed"]
+    cfg = as_config(config)
+    sc = cfg.seed
     ch = channels_of(shot, cfg)
     pb = flux_problem(shot, ch)
     flux, usable = pb.flux, pb.usable
     cand, snr = determined_samples(pb, sc)
     fit_idx = np.flatnonzero(cand)
-    enough = usable.sum(axis=1) >= sc["min_channels"]
+    enough = usable.sum(axis=1) >= sc.min_channels
     n = shot.n_samples
     pm = np.full((n, 6), np.nan)
     cov = np.full((n, 6, 6), np.nan)
@@ -160,7 +161,7 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
         x0 = grid_start(pb, kmax, np.flatnonzero(usable[kmax]))
         pb.mscale = max(float(np.linalg.norm(x0[3:])), 1e-12)
         slope = not ch.offsets_measured
-        rounds = [None] + (["joint"] * JOINT_ROUNDS if sc["far_field_correction"] else [])
+        rounds = [None] + (["joint"] * JOINT_ROUNDS if sc.far_field_correction else [])
         ramp = np.zeros(len(shot.coils))
         for r, pas in enumerate(rounds):
             starts = None
@@ -180,7 +181,7 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
                 starts = np.where(np.isfinite(joint), joint, pm)
             last = r == len(rounds) - 1
             results = run_chunks(functools.partial(fit_run, pb=pb, starts=starts, lm_only=pas is not None and not last),
-                                 fit_idx, int(sc["chunk"]), int(sc["workers"]), progress,
+                                 fit_idx, int(sc.chunk), int(sc.workers), progress,
                                  "pointwise fit" + (f" (joint constants, round {r})" if pas else ""))
             for idx, (x, c, f, w) in results:
                 pm[idx], cov[idx], cost[idx], which[idx] = x, c, f, w
@@ -189,32 +190,32 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
         pstd = np.sqrt(np.einsum("nii->ni", cov[:, :3, :3]))
         valid = (np.all(np.isfinite(pm), axis=1) & enough
                  & np.all((pm[:, :3] >= grow_lo) & (pm[:, :3] <= grow_hi), axis=1)
-                 & (np.max(pstd, axis=1) < sc["max_position_std"]))
+                 & (np.max(pstd, axis=1) < sc.max_position_std))
     info = {"nm_selected": int((which == 1).sum()), "lm_selected": int((which == 2).sum()),
             "fitted_samples": int(fit_idx.size), "pretrigger_samples": ch.n_pretrigger,
             "far_field_b0_max": float(np.max(np.abs(b0))),
             "auto_integration_constants": ("per-coil field at the start" + (" and offset ramp" if not
                                            ch.offsets_measured else "") + f", jointly over the fits "
-                                           f"({JOINT_ROUNDS} rounds)") if sc["far_field_correction"] else "off",
+                                           f"({JOINT_ROUNDS} rounds)") if sc.far_field_correction else "off",
             **ch.auto_attrs(),
             "median_cost": float(np.nanmedian(cost)) if fit_idx.size else np.nan, **channel_report(shot, ch)}
     return pm, cov, valid, info
 
 
-def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Track:
+def track(shot: Shot, config: Config | dict | None = None, progress: bool = False) -> Track:
     """Run the pointwise baseline on a shot.
 
     Parameters
     ----------
     shot : Shot
     config : dict, optional
-        As :func:`magfilter.estimators.common.load_config` returns.
+        As :func:`magfilter.config.load_config` returns (or a dict of overrides).
     progress : bool
         Show a progress bar.
     """
-    cfg = config or load_config()
+    cfg = as_config(config)
     pm, cov6, ok, info = fit_pointwise(shot, cfg, progress)
-    half = int(cfg["seed"]["derivative_half_width"])
+    half = int(cfg.seed.derivative_half_width)
     dp, dpv, okp = local_derivative(shot.time, pm[:, :3], cov6[:, :3, :3], ok, half)
     dm, dmv, okm = local_derivative(shot.time, pm[:, 3:], cov6[:, 3:, 3:], ok, half)
     n = shot.n_samples

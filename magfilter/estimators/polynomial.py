@@ -21,10 +21,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
+from ..config import Config, as_config
 from ..data import Shot, Track
 from ..health import channels_of
 from ..physics import coil_flux_density, flux_density_jacobian
-from .common import UndeterminedShot, load_config, ls_covariance, make_track
+from .common import UndeterminedShot, ls_covariance, make_track
 from .fluxfit import determined_samples, flux_problem
 from .seed import initial_state
 
@@ -40,16 +41,16 @@ def _basis(tau: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
     return pw, d
 
 
-def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Track:
+def track(shot: Shot, config: Config | dict | None = None, progress: bool = False) -> Track:
     """Fit the whole-shot polynomial model."""
-    cfg = config or load_config()
-    sc = cfg["seed"]
+    cfg = as_config(config)
+    sc = cfg.seed
     ch = channels_of(shot, cfg)
     k0, x0, _, info = initial_state(shot, cfg, ch)
     t_seed = shot.time[k0]
     p_start = x0[:3] + x0[3:6] * (shot.time[0] - t_seed)
     b0 = coil_flux_density(p_start[None], x0[6:9][None], shot.coils.position, shot.coils.axis)[0]
-    pb = flux_problem(shot, ch, b0 if sc["far_field_correction"] else None)
+    pb = flux_problem(shot, ch, b0 if sc.far_field_correction else None)
     flux, usable = pb.flux, pb.usable
     win = np.flatnonzero(determined_samples(pb, sc)[0])
     if win.size < 2 * (DEGREE + 1):
@@ -139,7 +140,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     valid[win] = True
     info.update({"auto_integration_constants": "per-coil field at the start" + (" and offset ramp" if slope else "")
                  + " fitted with the polynomials", "integration_constant_max": float(np.max(np.abs(g_fit[:c] + b0)))
-                 if sc["far_field_correction"] else float(np.max(np.abs(g_fit[:c])))})
+                 if sc.far_field_correction else float(np.max(np.abs(g_fit[:c])))})
     info.update({"fit_samples": int(win.size), "chi2": chi2, "dof": int(dof), "nfev": int(res.nfev),
                  "success": bool(res.success)})
     return make_track(shot, NAME, state, cov, valid, info, ch)

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..config import Config, SeedConfig, as_config
 from ..data import Shot
 from ..health import channels_of
 from ..physics import coil_flux_density
-from .common import load_config
 from .fluxfit import fit_one, fit_run, flux_problem, grid_start, grown_box
 
 
@@ -59,23 +59,23 @@ def _spread(a: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def determined_at(shot: Shot, ch, k: int, sc: dict) -> bool:
+def determined_at(shot: Shot, ch, k: int, sc: SeedConfig) -> bool:
     """Whether one cold fit at sample ``k`` is good enough to seed from
     (:func:`initial_state`'s test: at least ``min_channels`` usable channels,
     position std below ``init_position_std``, inside the grown box)."""
     pb = flux_problem(shot, ch)
     cols = np.flatnonzero(pb.usable[k])
-    if cols.size < sc["min_channels"]:
+    if cols.size < sc.min_channels:
         return False
     lo, hi = grown_box(shot)
     with np.errstate(all="ignore"):
         x, c, _, _ = fit_one(pb, k, grid_start(pb, k, cols))
         p = x[:3] * pb.pscale
         std = float(np.max(np.sqrt(np.diag(c)[:3])))
-    return bool(np.all(p >= lo) and np.all(p <= hi) and std < sc["init_position_std"])
+    return bool(np.all(p >= lo) and np.all(p <= hi) and std < sc.init_position_std)
 
 
-def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int = 32,
+def initial_state(shot: Shot, config: Config | dict | None = None, ch=None, stride: int = 32,
                   inflate: float = 4.0, fallback: bool = True) -> tuple[int, np.ndarray, np.ndarray, dict]:
     """Initial 12-state for the filters, from pointwise fits once the signal rises
     (or the shot's own ``prior`` at its first sample, when it has one).
@@ -95,7 +95,7 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
     ----------
     shot : Shot
     config : dict, optional
-        As :func:`magfilter.estimators.common.load_config` returns.
+        As :func:`magfilter.config.load_config` returns (or a dict of overrides).
     ch : Channels, optional
         The shot's channel analysis, if the caller has it already.
     fallback : bool
@@ -122,9 +122,9 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
 
     if shot.prior is not None:
         return 0, shot.prior[0].copy(), shot.prior[1].copy(), {"init_sample": 0, "init_fits": 0}
-    cfg = config or load_config()
-    sc = cfg["seed"]
-    window = int(sc["init_window"])
+    cfg = as_config(config)
+    sc = cfg.seed
+    window = int(sc.init_window)
     ch = channels_of(shot, cfg) if ch is None else ch
     pb = flux_problem(shot, ch)
     flux, usable = pb.flux, pb.usable
@@ -137,7 +137,7 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
 
     def determined(k: int, limit: float) -> np.ndarray | None:
         nonlocal fits
-        if usable[k].sum() < sc["min_channels"]:
+        if usable[k].sum() < sc.min_channels:
             return None
         x, c, _, _ = fit_one(pb, k, grid_start(pb, k, np.flatnonzero(usable[k])))
         fits += 1
@@ -152,7 +152,7 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
     # coarse steps from the trigger, then bisection back to the first sample
     # whose fit is good enough to start from (init_position_std); if none is,
     # the best fit found, provided it is determined at all (max_position_std)
-    limit = sc["init_position_std"]
+    limit = sc.init_position_std
     start = None
     prev = max(ch.trigger, 0)
     for k in range(prev, n - window - 1, stride):
@@ -161,7 +161,7 @@ def initial_state(shot: Shot, config: dict | None = None, ch=None, stride: int =
             start = (k, x)
             break
         prev = k
-    if start is None and fallback and best[0] < sc["max_position_std"]:
+    if start is None and fallback and best[0] < sc.max_position_std:
         limit = best[0] * 1.0001
         start = (best[1], best[2])
         prev = max(best[1] - stride, ch.trigger, 0)

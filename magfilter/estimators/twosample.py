@@ -20,12 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import Config, as_config
 from ..data import Shot, Track
 from ..health import channels_of
 from ..models import state_scale, transition
 from ..physics import jacobian_kernel, voltages_kernel
 from . import fluxfit
-from .common import load_config, ls_covariance, make_track, nm_then_lm, run_chunks
+from .common import ls_covariance, make_track, nm_then_lm, run_chunks
 
 NAME = "twosample"
 
@@ -110,10 +111,10 @@ def _fit_run(index: np.ndarray, pb: _Problem) -> tuple[np.ndarray, np.ndarray, n
     return x, cov, cost, which
 
 
-def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Track:
+def track(shot: Shot, config: Config | dict | None = None, progress: bool = False) -> Track:
     """Run the two-sample 12-parameter baseline on a shot."""
-    cfg = config or load_config()
-    sc = cfg["seed"]
+    cfg = as_config(config)
+    sc = cfg.seed
     ch = channels_of(shot, cfg)
     seed = fluxfit.flux_problem(shot, ch)
     usable = seed.usable
@@ -129,15 +130,15 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     cov = np.full((n, 12, 12), np.nan)
     cost = np.full(n, np.nan)
     which = np.zeros(n, int)
-    for idx, (xi, ci, fi, wi) in run_chunks(functools.partial(_fit_run, pb=pb), fit_idx, int(sc["chunk"]),
-                                            int(sc["workers"]), progress, "two-sample fit"):
+    for idx, (xi, ci, fi, wi) in run_chunks(functools.partial(_fit_run, pb=pb), fit_idx, int(sc.chunk),
+                                            int(sc.workers), progress, "two-sample fit"):
         x[idx], cov[idx], cost[idx], which[idx] = xi, ci, fi, wi
     lo, hi = fluxfit.grown_box(shot)
     with np.errstate(invalid="ignore"):
         pstd = np.sqrt(np.einsum("nii->ni", cov[:, :3, :3]))
         valid = (np.all(np.isfinite(x), axis=1)
                  & np.all((x[:, :3] >= lo) & (x[:, :3] <= hi), axis=1)
-                 & (np.max(pstd, axis=1) < sc["max_position_std"]))
+                 & (np.max(pstd, axis=1) < sc.max_position_std))
     info = {"nm_selected": int((which == 1).sum()), "lm_selected": int((which == 2).sum()),
             "fitted_samples": int(fit_idx.size), "pretrigger_samples": ch.n_pretrigger,
             "median_cost": float(np.nanmedian(cost)) if fit_idx.size else np.nan}

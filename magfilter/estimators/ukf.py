@@ -68,6 +68,7 @@ import numpy as np
 from numba import njit
 from scipy.stats import chi2
 
+from ..config import Config, as_config
 from ..data import Shot, Track
 from ..health import channels_of
 from ..models import dynamics_kernel, process_noise, state_scale, transition, transitions
@@ -81,7 +82,7 @@ from ..physics import (
     voltages_kernel,
 )
 from ..preprocess import analyse_channels
-from .common import load_config, make_track
+from .common import make_track
 from .seed import initial_state
 
 NAME = "ukf"
@@ -733,7 +734,7 @@ class FilterRun:
     source: Measurement | None = None
 
 
-def source_model(shot: Shot, cfg: dict, positions: np.ndarray | None = None,
+def source_model(shot: Shot, cfg: Config, positions: np.ndarray | None = None,
                  velocity: np.ndarray | None = None) -> tuple[Measurement | None, dict]:
     """The measurement model the filter uses, and what was chosen (track attrs).
 
@@ -759,8 +760,8 @@ def source_model(shot: Shot, cfg: dict, positions: np.ndarray | None = None,
     """
     from ..data import MagfilterError
 
-    asked = cfg["model"]["source"]
-    shape = cfg["model"].get("shape", [])
+    asked = cfg.model.source
+    shape = cfg.model.shape
     if not (isinstance(shape, (list, tuple)) and len(shape) <= 4 and all(isinstance(v, (int, float)) for v in shape)):
         raise MagfilterError("config", "model.shape", "must be a list of at most 4 numbers (c_2 .. c_5)")
     name, why = asked, "[model] source"
@@ -813,13 +814,13 @@ def _whiten(shot: Shot, ch) -> tuple[np.ndarray, np.ndarray]:
     return np.where(mask, z, 0.0), mask
 
 
-def filter_options(cfg: dict) -> dict:
+def filter_options(cfg: Config) -> dict:
     """The keyword arguments of :func:`run_filter` that a config sets
     (``[ukf]`` and ``[model] model_error``)."""
-    u = cfg["ukf"]
-    return {"alpha": u["alpha"], "beta": u["beta"], "kappa": u["kappa"], "gate": u["gate"],
-            "backend": u.get("backend", "fast"), "update": u.get("update", "iekf"),
-            "iterations": int(u.get("iterations", 1)), "model_error": float(cfg["model"].get("model_error", 0.0))}
+    u = cfg.ukf
+    return {"alpha": u.alpha, "beta": u.beta, "kappa": u.kappa, "gate": u.gate,
+            "backend": u.backend, "update": u.update,
+            "iterations": int(u.iterations), "model_error": float(cfg.model.model_error)}
 
 
 def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.ndarray, np.ndarray],
@@ -1004,7 +1005,7 @@ REVERSE = np.r_[[1.0] * 3, [-1.0] * 3, [1.0] * 3, [-1.0] * 3]
 
 
 def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_accel: float, q_dipole: float,
-                    cfg: dict, source: Measurement | str | None = "auto"
+                    cfg: Config, source: Measurement | str | None = "auto"
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Smoothed estimates before the filter's first sample, by a UKF run
     backward in time from the smoothed state at ``k0`` down to the trigger.
@@ -1079,7 +1080,7 @@ def divergence_flags(run: FilterRun, window: int, prob: float = 0.999) -> np.nda
     return full & (cs_n > hi)
 
 
-def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: bool = False,
+def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: Config, progress: bool = False,
                            source: Measurement | None = None) -> tuple[float, float, dict]:
     """Maximum innovation likelihood for ``(q_accel, q_dipole)``.
 
@@ -1091,7 +1092,7 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: boo
     from scipy.optimize import minimize
     from tqdm import tqdm
 
-    u = cfg["ukf"]
+    u = cfg.ukf
     opts = filter_options(cfg)
     bar = tqdm(desc="estimating q", unit="pass", disable=not progress, leave=False)
 
@@ -1104,10 +1105,10 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: dict, progress: boo
         r = run_filter(shot, 10 ** lq[0], 10 ** lq[1], init, ch, **opts, source=source)
         ll = np.nansum(r.loglik[seen])
         # a rejected channel removes its term: penalise so the gate cannot buy likelihood
-        ll -= 0.5 * u["gate"] ** 2 * float(r.rejected.sum())
+        ll -= 0.5 * u.gate ** 2 * float(r.rejected.sum())
         return -ll if np.isfinite(ll) else 1e300
 
-    x0 = np.log10([cfg["model"]["q_accel"], cfg["model"]["q_dipole"]])
+    x0 = np.log10([cfg.model.q_accel, cfg.model.q_dipole])
     res = minimize(negll, x0, method="Nelder-Mead",
                    options={"xatol": 0.05, "fatol": 0.5, "maxfev": 80, "initial_simplex":
                             np.array([x0, x0 + [1.0, 0.0], x0 + [0.0, 1.0]])})
@@ -1139,7 +1140,7 @@ def first_divergence(run: FilterRun, window: int, prob: float = 0.999) -> int | 
     return int(k[np.argmax(bad)]) if bad.any() else None
 
 
-def reseed(shot: Shot, ch, cfg: dict, start: int) -> tuple[int, np.ndarray, np.ndarray] | None:
+def reseed(shot: Shot, ch, cfg: Config, start: int) -> tuple[int, np.ndarray, np.ndarray] | None:
     """A new seed at or after sample ``start``: the pointwise seed of
     :func:`~magfilter.estimators.seed.initial_state` with its search
     starting there (the whole record's channels and flux), or None if it
@@ -1155,7 +1156,7 @@ def reseed(shot: Shot, ch, cfg: dict, start: int) -> tuple[int, np.ndarray, np.n
     return k, x, p
 
 
-def filter_shot(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info: dict | None = None
+def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None
                 ) -> tuple[FilterRun, float, float, object]:
     """Initialise (pointwise seed), optionally estimate q, and run the filter.
 
@@ -1183,16 +1184,16 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info:
     info.update(ch_info or {})
     source, sinfo = source_model(shot, cfg, x0[:3], x0[3:6])
     info.update(sinfo)
-    qa, qd = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"])
-    if cfg["model"].get("estimate_noise", False):
+    qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
+    if cfg.model.estimate_noise:
         qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), ch, cfg, progress, source)
         info.update(qinfo)
     opts = filter_options(cfg)
     opts["source"] = source
     run = run_filter(shot, qa, qd, (k0, x0, p0), ch, **opts)
-    window = int(cfg["ukf"]["divergence_window"])
+    window = int(cfg.ukf.divergence_window)
     starts = []
-    for _ in range(int(cfg["ukf"].get("recoveries", 0))):
+    for _ in range(int(cfg.ukf.recoveries)):
         j = first_divergence(run, window, RECOVER_PROB)
         if j is None:
             break
@@ -1214,16 +1215,16 @@ def filter_shot(shot: Shot, cfg: dict, progress: bool = False, ch=None, ch_info:
     return run, qa, qd, ch
 
 
-def causal(shot: Shot, cfg: dict) -> bool:
+def causal(shot: Shot, cfg: Config) -> bool:
     """Whether ``ukf`` runs the causal :class:`Tracker` procedure on this
     shot (see :func:`track`): no prior, no ``[model] estimate_noise``, and
     the point dipole over point coils."""
-    point = (shot.coils.radius is None and shot.magnet is None and cfg["model"]["source"] in ("auto", "dipole")
-             and not cfg["model"].get("shape"))
-    return shot.prior is None and not cfg["model"].get("estimate_noise", False) and point
+    point = (shot.coils.radius is None and shot.magnet is None and cfg.model.source in ("auto", "dipole")
+             and not cfg.model.shape)
+    return shot.prior is None and not cfg.model.estimate_noise and point
 
 
-def track(shot: Shot, config: dict | None = None, progress: bool = False, method: str = "ukf", ch=None,
+def track(shot: Shot, config: Config | dict | None = None, progress: bool = False, method: str = "ukf", ch=None,
           ch_info: dict | None = None) -> Track:
     """Causal filter (``method="ukf"``, the configured update) or filter + RTS smoother (``"rts"``).
 
@@ -1235,24 +1236,24 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
     seed and channel analysis of :func:`filter_shot` (it is offline), with
     the channels ``ch`` (and what decided them, ``ch_info``) the caller
     hands down (:mod:`magfilter.estimators.offsets`)."""
-    cfg = config or load_config()
+    cfg = as_config(config)
     if method == "ukf" and causal(shot, cfg):
         # the causal filter is the stream's procedure (Tracker), run over the record
         run, tracker = causal_run(shot, cfg)
-        qa, qd, ch = float(cfg["model"]["q_accel"]), float(cfg["model"]["q_dipole"]), tracker._ch
+        qa, qd, ch = float(cfg.model.q_accel), float(cfg.model.q_dipole), tracker._ch
     else:
         run, qa, qd, ch = filter_shot(shot, cfg, progress, ch, ch_info)
         if method == "ukf":
             run.info["auto_start"] = ("whole record: " + ("the shot's prior" if shot.prior is not None
                                                          else "estimate_noise needs the whole record"
-                                                         if cfg["model"].get("estimate_noise", False)
+                                                         if cfg.model.estimate_noise
                                                          else "the source model (finite magnet or disc coils) "
                                                               "is not in the streaming Tracker"))
     valid = run.processed
     extra: dict = {}
     if method == "rts":
         x, p = rts_smooth(run, shot.time, qa, qd)
-        passes = int(cfg["ukf"].get("smoother_passes", 1))
+        passes = int(cfg.ukf.smoother_passes)
         for _ in range(passes - 1):
             # iterated smoother: re-linearise every update about the smoothed trajectory
             again = run_filter(shot, qa, qd, (run.k0, run.x_prior[run.k0], run.p_prior[run.k0]), ch,
@@ -1264,7 +1265,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
             valid = valid | back
     else:
         x, p = run.x, run.p
-    div = divergence_flags(run, int(cfg["ukf"]["divergence_window"]))
+    div = divergence_flags(run, int(cfg.ukf.divergence_window))
     rejected = run.rejected.sum(axis=0)
     info = dict(run.info)
     info.update({"update": filter_options(cfg)["update"],
@@ -1407,7 +1408,7 @@ class Tracker:
     ----------
     coils : CoilArray
     config : dict, optional
-        As :func:`magfilter.estimators.common.load_config` returns.
+        As :func:`magfilter.config.load_config` returns (or a dict of overrides).
     noise_std : (C,) array, optional
         Known channel noise, V.
     pretrigger : int
@@ -1430,10 +1431,10 @@ class Tracker:
         One-fit tests made before an attempt (:meth:`_probe`).
     """
 
-    def __init__(self, coils, config: dict | None = None, noise_std: np.ndarray | None = None,
+    def __init__(self, coils, config: Config | dict | None = None, noise_std: np.ndarray | None = None,
                  pretrigger: int = 200, retry: int = 16, start_level: float = 50.0):
         self.coils = coils
-        self.cfg = config or load_config()
+        self.cfg = as_config(config)
         self.noise_std = noise_std
         self.pretrigger = int(pretrigger)
         self.retry = int(retry)
@@ -1455,9 +1456,9 @@ class Tracker:
         self._opts = filter_options(self.cfg)
         o = self._opts
         self._w = merwe_weights(12, o["alpha"], o["beta"], o["kappa"])
-        self._qa, self._qd = float(self.cfg["model"]["q_accel"]), float(self.cfg["model"]["q_dipole"])
-        self._window = int(self.cfg["ukf"]["divergence_window"])
-        self._max_rec = int(self.cfg["ukf"].get("recoveries", 0))
+        self._qa, self._qd = float(self.cfg.model.q_accel), float(self.cfg.model.q_dipole)
+        self._window = int(self.cfg.ukf.divergence_window)
+        self._max_rec = int(self.cfg.ukf.recoveries)
         self._scale: np.ndarray | None = None
         self._out: Outputs | None = None
         self._bound: dict[int, float] = {}
@@ -1482,7 +1483,7 @@ class Tracker:
         from .fluxfit import determined_samples, flux_problem
 
         with np.errstate(all="ignore"):
-            snr = determined_samples(flux_problem(shot, ch), self.cfg["seed"])[1][max(ch.trigger, 0):]
+            snr = determined_samples(flux_problem(shot, ch), self.cfg.seed)[1][max(ch.trigger, 0):]
         if snr.size == 0:
             return None
         # the best fit so far may start the filter (when none reaches init_position_std)
@@ -1509,8 +1510,8 @@ class Tracker:
         the grown box) the seed's scan would find none."""
         from .seed import determined_at
 
-        k = shot.n_samples - int(self.cfg["seed"]["init_window"]) - 2
-        return k >= max(ch.trigger, 0) and determined_at(shot, ch, k, self.cfg["seed"])
+        k = shot.n_samples - int(self.cfg.seed.init_window) - 2
+        return k >= max(ch.trigger, 0) and determined_at(shot, ch, k, self.cfg.seed)
 
     def _try_start(self) -> list[Estimate]:
         import dataclasses
@@ -1525,14 +1526,14 @@ class Tracker:
             init = self._seed(shot, ch)
             if init is None:
                 return []
-            if self.cfg["health"]["polarity_check"]:
+            if self.cfg.health.polarity_check:
                 from ..health import polarity_check
 
                 # judged on the seed's window only (the fits there are determined; earlier,
                 # weaker samples of a prefix give slopes of either sign)
                 among = np.zeros(shot.n_samples, bool)
-                among[max(init[0] - int(self.cfg["seed"]["init_window"]), 0):] = True
-                flipped = polarity_check(shot, ch, among=among, seed=self.cfg["seed"])[0]
+                among[max(init[0] - int(self.cfg.seed.init_window), 0):] = True
+                flipped = polarity_check(shot, ch, among=among, seed=self.cfg.seed)[0]
                 if flipped.any():
                     ch.flipped = flipped
                     init = self._seed(shot, ch)
@@ -1648,7 +1649,7 @@ class Tracker:
         return track(shot, self.cfg, method="ukf")
 
 
-def causal_run(shot: Shot, cfg: dict) -> tuple[FilterRun, Tracker]:
+def causal_run(shot: Shot, cfg: Config) -> tuple[FilterRun, Tracker]:
     """The causal filter over a whole record: the shot fed through
     :meth:`Tracker.step` sample by sample, each sample's last estimate kept
     (a re-seed replaces the estimates from its first sample on; the samples
