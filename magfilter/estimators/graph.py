@@ -72,6 +72,7 @@ from tqdm import tqdm
 from ..config import Config, as_config
 from ..data import MagfilterError, Shot, Track
 from ..health import channels_of
+from ..measurement import Observations
 from ..models import scaled_dynamics, state_scale
 from ..physics import MAX_ORDER, Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
 from . import ukf as ukf_mod
@@ -121,12 +122,9 @@ class _Model:
         the offset variables, ``gains`` (default: as ``calibrate``) the gains;
         ``source`` a :class:`~magfilter.physics.Measurement` of whitened
         voltages (None: the point dipole's own kernels)."""
-        self.z = (shot.voltage - ch.offset) / ch.noise
-        self.mask = ch.usable(shot.voltage)
-        self.z = np.where(self.mask, self.z, 0.0)
-        self.pos_t = np.ascontiguousarray(shot.coils.position.T)
-        self.axis_t = np.ascontiguousarray(shot.coils.axis.T)
-        self.sens = shot.coils.sensitivity / ch.noise
+        obs = Observations(shot.coils, ch)           # the shot's one measurement object
+        self.z, self.mask = obs.record(shot.voltage)
+        self.pos_t, self.axis_t, self.sens = obs.position_t, obs.axis_t, obs.sensitivity
         self.scale = scale
         if robust not in ("huber", "cauchy", "none"):
             raise ValueError(f"graph.robust must be huber, cauchy or none, got {robust!r}")

@@ -23,6 +23,7 @@ import numpy as np
 from ..config import Config, as_config
 from ..data import Shot, Track
 from ..health import channels_of
+from ..measurement import Observations
 from ..models import state_scale, transition
 from ..physics import jacobian_kernel, voltages_kernel
 from . import fluxfit
@@ -117,11 +118,9 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
     sc = cfg.seed
     ch = channels_of(shot, cfg)
     seed = fluxfit.flux_problem(shot, ch)
-    usable = seed.usable
-    z = (shot.voltage - ch.offset) / ch.noise
-    coils = shot.coils
-    pb = _Problem(np.where(usable, z, 0.0), usable, shot.time, np.ascontiguousarray(coils.position.T),
-                  np.ascontiguousarray(coils.axis.T), coils.sensitivity / ch.noise, seed)
+    obs = Observations(shot.coils, ch)               # the shot's one measurement object
+    z, usable = obs.record(shot.voltage)
+    pb = _Problem(z, usable, shot.time, obs.position_t, obs.axis_t, obs.sensitivity, seed)
     cand, _ = fluxfit.determined_samples(seed, sc)
     cand[-1] = False
     fit_idx = np.flatnonzero(cand)

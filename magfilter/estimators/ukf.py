@@ -71,6 +71,7 @@ from scipy.stats import chi2
 from ..config import Config, as_config
 from ..data import Shot, Track
 from ..health import channels_of
+from ..measurement import Observations
 from ..models import dynamics_kernel, process_noise, state_scale, transition, transitions
 from ..physics import (
     SOURCE_DIPOLE,
@@ -809,9 +810,7 @@ def source_model(shot: Shot, cfg: Config, positions: np.ndarray | None = None,
 
 
 def _whiten(shot: Shot, ch) -> tuple[np.ndarray, np.ndarray]:
-    z = (shot.voltage - ch.offset) / ch.noise
-    mask = ch.usable(shot.voltage)
-    return np.where(mask, z, 0.0), mask
+    return Observations(shot.coils, ch).record(shot.voltage)
 
 
 def filter_options(cfg: Config) -> dict:
@@ -1303,69 +1302,6 @@ class Estimate:
     channels_used: int = 0
     index: int = -1
     rejected: np.ndarray | None = None
-
-
-class Observations:
-    """One shot's measurement as the causal filter sees it, built once from
-    (coils, channel analysis): whitened voltages ``z = (V - offset) / noise``,
-    the usable-sample mask, and the kernel's measurement parameters (coil
-    positions, axes, sensitivities over noise).
-
-    The mask is causal: a sample's mask depends on that sample and the ones
-    before it only, so a stream and a whole record mask the same samples.
-    What a causal analysis decides, and what it cannot:
-
-    - missing (NaN) samples: masked;
-    - dead and flipped channels: decided once, on the samples up to the
-      filter's seed (the Tracker's analysis of what it has seen, and the
-      polarity check on the seed's window, ``[health] polarity_check``), and
-      left out from then on; a channel that dies later is not recognised
-      (the innovation gate catches what it gets wrong);
-    - clipped samples: the third and later samples of a run of equal values
-      at the channel's running extreme (a digitiser's rail); the first two
-      of a run cannot be told from signal until the third arrives, and are
-      used;
-    - spikes: not decidable causally (the fourth-difference test needs the
-      two samples after one); left to the per-channel innovation gate.
-
-    :meth:`whiten` is stateful (the running extremes and the last two
-    samples): feed it the record in order, in blocks of any size.
-    """
-
-    def __init__(self, coils, ch):
-        self.offset = np.asarray(ch.offset, float)
-        self.noise = np.asarray(ch.noise, float)
-        self.whole = ch.whole_channel()
-        self.params = measurement_params(coils.position, coils.axis, coils.sensitivity / self.noise)
-        c = self.offset.shape[0]
-        self._hi = np.full(c, -np.inf)
-        self._lo = np.full(c, np.inf)
-        self._last = np.full((2, c), np.nan)
-        self.clipped = np.zeros(c, np.int64)
-
-    def whiten(self, voltage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Whitened voltages (0 where masked) and the usable mask of the next
-        samples, (M, C) each."""
-        v = np.atleast_2d(np.asarray(voltage, float))
-        with np.errstate(invalid="ignore"):
-            if v.shape[0] == 1:          # the streaming step: no running extreme to accumulate
-                hi, lo = np.fmax(self._hi, v), np.fmin(self._lo, v)
-            else:
-                hi = np.fmax.accumulate(np.vstack([self._hi[None], v]), axis=0)[1:]
-                lo = np.fmin.accumulate(np.vstack([self._lo[None], v]), axis=0)[1:]
-            span = hi - lo               # nan_to_num(span, posinf=0), without its per-call overhead
-            span[np.isnan(span) | (span == np.inf)] = 0.0
-            span[span == -np.inf] = -np.finfo(float).max
-            tol = 1e-9 * span
-            ext = np.concatenate([self._last, v])
-            same = (np.abs(ext[2:] - ext[1:-1]) <= tol) & (np.abs(ext[2:] - ext[:-2]) <= tol)
-            rail = (np.abs(v - hi) <= tol) | (np.abs(v - lo) <= tol)
-        clip = same & rail & ~self.whole[None]
-        self._hi, self._lo, self._last = hi[-1], lo[-1], ext[-2:]
-        self.clipped += clip.sum(axis=0)
-        z = (v - self.offset) / self.noise
-        mask = np.isfinite(z) & ~self.whole[None] & ~clip
-        return np.where(mask, z, 0.0), mask
 
 
 _NO_LIN = np.zeros((0, 12))
