@@ -1343,14 +1343,18 @@ class Observations:
             same = (np.abs(ext[2:] - ext[1:-1]) <= tol) & (np.abs(ext[2:] - ext[:-2]) <= tol)
             rail = (np.abs(v - hi) <= tol) | (np.abs(v - lo) <= tol)
         clip = same & rail & ~self.whole[None]
-        self._hi, self._lo, self._last = hi[-1], lo[-1], ext[-2:]
+        # in place: the compiled step (:func:`~magfilter.estimators.causal_kernel.whiten_one`) holds these
+        self._hi[:], self._lo[:], self._last[:] = hi[-1], lo[-1], ext[-2:]
         self.clipped += clip.sum(axis=0)
         z = (v - self.offset) / self.noise
         mask = np.isfinite(z) & ~self.whole[None] & ~clip
         return np.where(mask, z, 0.0), mask
 
 
-_NO_LIN = np.zeros((0, 12))
+BLOCK = 256
+"""Rows of the output blocks (posterior means, covariances, gated channels)
+the running :class:`Tracker` allocates at a time; each estimate's arrays are
+views of one row."""
 
 STALL = 64
 """Samples over which an integrated signal growing by less than 1 % counts
@@ -1442,8 +1446,12 @@ class Tracker:
         self._window = int(self.cfg["ukf"]["divergence_window"])
         self._max_rec = int(self.cfg["ukf"].get("recoveries", 0))
         self._scale: np.ndarray | None = None
-        self._out: Outputs | None = None
-        self._bound: dict[int, float] = {}
+        self._bound: np.ndarray | None = None    # chi-square bound of the divergence watch by degrees of freedom
+        self._kernel = None                      # the compiled step, its state buffers and output blocks
+        self._F = self._I = None
+        self._st = None
+        self._blk: tuple = ()
+        self._row = 0
 
     @property
     def running(self) -> bool:
@@ -1533,57 +1541,68 @@ class Tracker:
         return self._start(shot, ch, init)
 
     def _start(self, shot: Shot, ch, init) -> list[Estimate]:
+        from . import causal_kernel as ck
+
         self._ch = ch
         self.init = init
-        self.meas = Observations(self.coils, ch)
-        zm = self.meas.whiten(shot.voltage)
+        self.meas = m = Observations(self.coils, ch)
+        zm = m.whiten(shot.voltage)
         o = dict(self._opts, backend="fast")
         run = run_filter(shot, self._qa, self._qd, init, ch, **o, zmask=zm)
         self.repairs += run.repairs
         self._state = (run.x[-1], run.p[-1])
         sc = self._scale = state_scale(init[1])
-        # the streaming step's buffers: row 0 the last posterior, row 1 the new sample
-        self._out = new_outputs(2, len(self.coils))
-        self._out.x[0] = run.x[-1] / sc
-        self._out.p[0] = run.p[-1] / np.outer(sc, sc)
-        self._z = np.zeros((2, len(self.coils)))
-        self._mask = np.zeros((2, len(self.coils)), bool)
-        self._nis: list[float] = []
-        self._dof: list[float] = []
-        self._ok: list[bool] = []
-        out = []
-        for k in range(run.k0, shot.n_samples):
-            out.append(Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]),
-                                int(run.n_used[k]), k, run.rejected[k].copy()))
-            self._watch(k, float(run.nis[k]), float(run.n_used[k]))
+        c = len(self.coils)
+        # the compiled step's state (:data:`~magfilter.estimators.causal_kernel.StepState`): the
+        # Observations, the last posterior (scaled), the divergence watch; the Observations then
+        # keep their running state in it
+        o = self._opts
+        self._F, self._I = ck.new_state(c, self._window, UPDATES[o["update"]], int(o["iterations"]))
+        st = ck.views(self._F, self._I)
+        wm, wc, spread = self._w
+        for name, value in (("offset", m.offset), ("noise", m.noise), ("hi", m._hi), ("lo", m._lo),
+                            ("last", m._last), ("params", m.params), ("x", run.x[-1] / sc),
+                            ("p", run.p[-1] / np.outer(sc, sc)), ("scale", sc), ("wm", wm), ("wc", wc),
+                            ("consts", (self._qa, self._qd, o["model_error"], o["gate"], spread)),
+                            ("whole", m.whole), ("clipped", m.clipped)):
+            getattr(st, name)[...] = value
+        if self._bound is None or self._bound.size != st.bound.size:
+            self._bound = chi2.ppf(RECOVER_PROB, np.maximum(np.arange(st.bound.size), 1))
+        st.bound[:] = self._bound
+        m._hi, m._lo, m._last, m.clipped = st.hi, st.lo, st.last, st.clipped
+        self._st = st
+        self._kernel = ck.causal_step
+        self._row = BLOCK
+        out = [Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]), int(run.n_used[k]), k,
+                        run.rejected[k].copy()) for k in range(run.k0, shot.n_samples)]
+        ks = np.arange(run.k0, shot.n_samples)
+        nis = np.ascontiguousarray(run.nis[ks], dtype=float)
+        dof = np.ascontiguousarray(run.n_used[ks], dtype=float)
+        first = ck.watch_run(nis, dof, st.ring_nis, st.ring_dof, st.ring_ok, st.count, self._armed(), st.bound)
+        if first >= 0:
+            self._diverged(int(ks[first]))
         return out
 
-    def _watch(self, k: int, nis: float, dof: float) -> None:
-        """Push one processed sample's NIS into the trailing window; on a
-        divergence (:func:`first_divergence`'s test, causally) start seeking
-        a re-seed from the next sample."""
-        w = self._window
-        ok = dof > 0 and math.isfinite(nis)
-        self._nis.append(nis if ok else 0.0)
-        self._dof.append(dof if ok else 0.0)
-        self._ok.append(ok)
-        if len(self._ok) > w + 1:
-            del self._nis[0], self._dof[0], self._ok[0]
-        if (self._seek is not None or len(self.recoveries) >= self._max_rec or len(self._ok) <= w
-                or not all(self._ok[1:])):
-            return
-        d = round(sum(self._dof[1:]))
-        if d not in self._bound:
-            self._bound[d] = float(chi2.ppf(RECOVER_PROB, max(d, 1)))
-        if sum(self._nis[1:]) > self._bound[d]:
-            self._seek = max(k, self.init[0] + 1)
-            self._last_try = -10 ** 9
+    def _armed(self) -> bool:
+        """Whether the divergence watch may flag a divergence now."""
+        return self._seek is None and len(self.recoveries) < self._max_rec
+
+    def _diverged(self, k: int) -> None:
+        """The trailing NIS window left its chi-square bound at sample ``k``
+        (:func:`first_divergence`'s test, causally): seek a re-seed from the
+        next sample on."""
+        self._seek = max(k, self.init[0] + 1)
+        self._last_try = -10 ** 9
 
     def step(self, t: float, voltages: np.ndarray) -> list[Estimate]:
         """Add one sample; returns the estimates that became available: none
         while waiting, the whole backlog when the filter starts (or restarts
-        after a divergence), then one per sample."""
-        v = np.asarray(voltages, float)
+        after a divergence), then one per sample.
+
+        Once running, a sample is one compiled call
+        (:func:`magfilter.estimators.causal_kernel.causal_step`: whitening
+        and masks, predict and update, the divergence watch)."""
+        v = np.ascontiguousarray(voltages, dtype=float)
         if not self.running:
             self._t.append(float(t))
             self._v.append(v)
@@ -1600,25 +1619,26 @@ class Tracker:
                     self._last_try = n
                     return self._try_start()
             return []
-        dt = float(t) - self._t[-1]
-        self._t.append(float(t))
+        t = float(t)
+        dt = t - self._t[-1]
+        self._t.append(t)
         self._v.append(v)
         k = len(self._t) - 1
-        sc, o, out = self._scale, self._opts, self._out
-        z, mask = self.meas.whiten(v[None])
-        self._z[1], self._mask[1] = z[0], mask[0]
-        out.rejected[1] = False
-        out.repairs[0] = 0
-        wm, wc, spread = self._w
-        _run(DIPOLE, self.meas.params, NO_SOURCE, out.x[0], out.p[0], np.array([0.0, dt]), self._z, self._mask,
-             self._qa, self._qd, sc, o["model_error"], float(o["gate"]), UPDATES[o["update"]], o["iterations"],
-             wm, wc, spread, _NO_LIN, 1, out)
-        self.repairs += int(out.repairs[0])
-        out.x[0], out.p[0] = out.x[1], out.p[1]
-        x, p = out.x[1] * sc, out.p[1] * np.outer(sc, sc)
+        r = self._row
+        if r == BLOCK:                           # output rows for the next samples
+            c = len(self.coils)
+            self._blk = (np.empty((BLOCK, 12)), np.empty((BLOCK, 12, 12)), np.empty((BLOCK, c), bool))
+            r = 0
+        xb, pb, rb = self._blk
+        nis, used, rep, div = self._kernel(dt, v, self._seek is None and len(self.recoveries) < self._max_rec,
+                                           self._F, self._I, xb, pb, rb, r)
+        self._row = r + 1
+        self.repairs += rep
+        x, p = xb[r], pb[r]
         self._state = (x, p)
-        est = [Estimate(float(t), x, p, True, float(out.nis[1]), int(out.n_used[1]), k, out.rejected[1].copy())]
-        self._watch(k, float(out.nis[1]), float(out.n_used[1]))
+        est = [Estimate(t, x, p, True, nis, used, k, rb[r])]
+        if div:
+            self._diverged(k)
         if self._seek is not None and k + 1 - self._last_try >= self.retry:
             self._last_try = k + 1
             again = self._try_start()
