@@ -190,3 +190,154 @@ def test_tracker_masks_what_track_ukf_masks():
     assert not mask[:, 5].any() and not mask[k_peak + 2:k_peak + 6, 2].any() and mask[k_peak:k_peak + 2, 2].all()
     assert not mask[k_peak + 20:k_peak + 23, 7].any()
     assert max(got[k].channels_used for k in ks) <= len(faulty.coils) - 1
+
+
+# --------------------------------------------------------------------------
+# the compiled step (magfilter.estimators.causal_kernel) against the numpy
+# and Python code it replaces
+
+
+def _awkward_record(rng, n=400, c=6):
+    """Voltages with NaN and inf samples, runs held at a rail, a constant
+    channel and a channel that starts missing."""
+    v = rng.normal(size=(n, c)).cumsum(axis=0)
+    v[50:60, 1] = v[:, 1].max() + 1.0             # held at its (new) running maximum
+    v[200:203, 1] = v[:, 1].min() - 1.0           # three at a new minimum
+    v[100:104, 2] = np.nan
+    v[150, 3] = np.inf
+    v[151, 3] = -np.inf
+    v[:, 4] = 0.25                                # constant throughout
+    v[:30, 5] = np.nan                            # no finite sample at first
+    v[300:310, 5] = v[299, 5]                     # held, not at an extreme
+    return v
+
+
+def _channels(c, whole=(4,)):
+    import types
+
+    ch = types.SimpleNamespace(offset=np.linspace(-0.1, 0.1, c), noise=np.linspace(0.5, 1.5, c))
+    w = np.zeros(c, bool)
+    w[list(whole)] = True
+    ch.whole_channel = lambda: w
+    return ch
+
+
+def test_compiled_whitening_equals_the_numpy_whitening():
+    import types
+
+    from magfilter.estimators.causal_kernel import whiten_one
+
+    rng = np.random.default_rng(3)
+    v = _awkward_record(rng)
+    c = v.shape[1]
+    coils = types.SimpleNamespace(position=rng.normal(size=(c, 3)), axis=np.tile([0.0, 0.0, 1.0], (c, 1)),
+                                  sensitivity=np.ones(c))
+    ch = _channels(c)
+    ref = Observations(coils, ch)
+    z_ref, m_ref = ref.whiten(v[:7])                # a block, then one sample at a time
+    z_ref = list(z_ref)
+    m_ref = list(m_ref)
+    for row in v[7:]:
+        z, m = ref.whiten(row)
+        z_ref.append(z[0])
+        m_ref.append(m[0])
+    ob = Observations(coils, ch)
+    ob.whiten(v[:7])
+    got_z, got_m = [], []
+    for row in v[7:]:
+        z, m = np.zeros(c), np.zeros(c, bool)
+        whiten_one(np.ascontiguousarray(row), ob.offset, ob.noise, ob.whole.astype(np.int64), ob._hi, ob._lo,
+                   ob._last, ob.clipped, z, m)
+        got_z.append(z)
+        got_m.append(m)
+    assert np.array_equal(np.array(got_z), np.array(z_ref[7:]))
+    assert np.array_equal(np.array(got_m), np.array(m_ref[7:]))
+    assert np.array_equal(ob.clipped, ref.clipped) and ref.clipped[1] == 8 + 1 and ref.clipped[5] == 0
+    assert np.array_equal(ob._hi, ref._hi) and np.array_equal(ob._lo, ref._lo)
+    assert np.array_equal(ob._last, ref._last, equal_nan=True)
+
+
+def _watch_reference(nis, dof, window, bound_of, armed=True):
+    """The Tracker's former Python divergence watch: the first sample whose
+    trailing window of NIS leaves its bound, or -1."""
+    ring_n, ring_d, ring_ok = [], [], []
+    for k, (a, d) in enumerate(zip(nis, dof)):
+        ok = d > 0 and np.isfinite(a)
+        ring_n.append(a if ok else 0.0)
+        ring_d.append(d if ok else 0.0)
+        ring_ok.append(ok)
+        if len(ring_ok) > window + 1:
+            del ring_n[0], ring_d[0], ring_ok[0]
+        if not armed or len(ring_ok) <= window or not all(ring_ok[1:]):
+            continue
+        if sum(ring_n[1:]) > bound_of(round(sum(ring_d[1:]))):
+            return k
+    return -1
+
+
+@pytest.mark.parametrize("case", ["calm", "diverges", "gaps", "disarmed"])
+def test_compiled_divergence_watch_equals_the_python_watch(case):
+    from scipy.stats import chi2
+
+    from magfilter.estimators.causal_kernel import watch_push, watch_run
+    from magfilter.estimators.ukf import RECOVER_PROB
+
+    rng = np.random.default_rng({"calm": 1, "diverges": 2, "gaps": 3, "disarmed": 2}[case])
+    window, c, n = 20, 8, 300
+    dof = rng.integers(5, c + 1, n).astype(float)
+    nis = rng.chisquare(dof)
+    if case in ("diverges", "disarmed"):
+        nis[200:] *= 4.0
+    if case == "gaps":
+        nis[40:45] = np.nan
+        dof[90:92] = 0.0
+        nis[150:] *= 4.0
+    armed = case != "disarmed"
+    bound = chi2.ppf(RECOVER_PROB, np.maximum(np.arange(window * c + 1), 1))
+    expect = _watch_reference(nis, dof, window, lambda d: float(chi2.ppf(RECOVER_PROB, max(d, 1))), armed)
+    assert (expect > 0) == (case in ("diverges", "gaps"))
+    ring = (np.zeros(window + 1), np.zeros(window + 1), np.zeros(window + 1, np.int64), np.zeros(1, np.int64))
+    assert watch_run(nis, dof, *ring, armed, bound) == expect
+    ring = (np.zeros(window + 1), np.zeros(window + 1), np.zeros(window + 1, np.int64), np.zeros(1, np.int64))
+    flags = [watch_push(a, d, *ring, armed, bound) for a, d in zip(nis, dof)]
+    assert (int(np.argmax(flags)) if any(flags) else -1) == expect
+
+
+def test_compiled_step_equals_the_kernel_loop_one_sample_at_a_time():
+    """Each running step of the Tracker equals the filter kernel's loop
+    (:func:`_run`) called for that one sample from the same posterior, with
+    the numpy whitening: mean, covariance, NIS, channels used, gated channels."""
+    from magfilter.estimators.ukf import DIPOLE, NO_SOURCE, UPDATES, _run, new_outputs
+
+    shot = small_shot("straight_yaw", noise=0.01, seed=2)
+    cfg = load_config()
+    tr = Tracker(shot.coils, cfg, noise_std=shot.noise_std)
+    k = 0
+    while not tr.running:
+        tr.step(shot.time[k], shot.voltage[k])
+        k += 1
+    ref = Observations(shot.coils, tr._ch)
+    ref.whiten(shot.voltage[:k])
+    o, sc = tr._opts, tr._scale
+    wm, wc, spread = tr._w
+    out = new_outputs(2, len(shot.coils))
+    out.x[0] = tr._state[0] / sc
+    out.p[0] = tr._state[1] / np.outer(sc, sc)
+    checked = 0
+    for j in range(k, min(k + 120, shot.n_samples)):
+        z, m = ref.whiten(shot.voltage[j][None])
+        zz, mm = np.zeros((2, z.shape[1])), np.zeros((2, z.shape[1]), bool)
+        zz[1], mm[1] = z[0], m[0]
+        out.rejected[1] = False
+        _run(DIPOLE, ref.params, NO_SOURCE, out.x[0], out.p[0], np.array([0.0, shot.time[j] - shot.time[j - 1]]),
+             zz, mm, tr._qa, tr._qd, sc, o["model_error"], float(o["gate"]), UPDATES[o["update"]], o["iterations"],
+             wm, wc, spread, np.zeros((0, 12)), 1, out)
+        out.x[0], out.p[0] = out.x[1], out.p[1]
+        (e,) = tr.step(shot.time[j], shot.voltage[j])
+        sd = np.sqrt(np.diag(e.covariance))
+        assert np.max(np.abs(e.state - out.x[1] * sc) / sd) < 1e-12
+        assert np.max(np.abs(e.covariance - out.p[1] * np.outer(sc, sc)) / np.outer(sd, sd)) < 1e-12
+        assert e.nis == pytest.approx(out.nis[1], rel=1e-12) and e.channels_used == out.n_used[1]
+        assert np.array_equal(e.rejected, out.rejected[1])
+        checked += 1
+    assert checked == 120 and np.array_equal(tr.meas.clipped, ref.clipped)
