@@ -20,6 +20,16 @@ import warnings
 import numpy as np
 
 
+def _commit() -> str:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
 def shot_at(rate: float):
     from magfilter.layouts import load_layout
     from magfilter.scenario import load_scenario, simulate
@@ -122,7 +132,7 @@ def main() -> None:
                         f"{wall:.3f} | {step_cost} |")
     text = "\n".join([
         "Latency of `magfilter stream` (benchmarks/stream.py): sand_target on the `ten` layout (30 coils), "
-        "noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber.",
+        f"noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber. Code: commit {_commit()}.",
         f"Machine: 2 cores shared with other jobs (1-minute load average {load:.1f} at the start) and the "
         "benchmark run at nice 15, so wall-clock latencies are upper bounds, far above what a dedicated core "
         "gives; the CPU time per step (process time, which the load does not inflate much) is the figure "
@@ -138,11 +148,11 @@ def main() -> None:
         "One core keeps up with a rate only while its period exceeds the step cost. The 'once running' rows "
         "start the stream with a Tracker already fed the shot up to its seed (as fast as possible) and replay "
         "the rest at the given speed: the latency of a running filter, without the seed's wait.", "",
-        "Where a step goes: `Tracker.step` alone costs 55 us median, 178 us at the 99th percentile, once "
-        "running (100 kHz, 30 coils, timed separately at the end of session 3 on a quiet machine), nearly the "
-        "whole step cost above. It was 19 us (`ukf_speed.md`) before the Tracker became the batch ukf's "
-        "causal procedure (causal masks, divergence watch and re-seeding each step); that cost, not the "
-        "compiled update (7 us), is what keeps one core from 50 kHz at 30 coils."])
+        "The step cost is `Tracker.step` alone once running (the 'as fast as possible' rows' column): one "
+        "compiled call per sample since this commit (whitening and masks, predict and update, divergence "
+        "watch). Formatting a message (two lists of 12 floats as JSON) and handing it to the socket cost about "
+        "as much again, in Python.",
+        f"Load average at the end: {os.getloadavg()[0]:.1f}."])
     print(text)
     if a.out:
         with open(a.out, "w") as fh:

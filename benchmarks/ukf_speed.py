@@ -9,10 +9,12 @@ the ``Tracker.step`` latencies are wall-clock (what a stream sees).
    UKF on the same shot (24 and 30 coils), with the real-time factor (shot
    duration / compute time).
 2. ``Tracker.step`` latency per sample once the streaming filter runs
-   (median and 99th percentile), 30 coils at 100 kHz.
+   (wall median and 99th percentile; CPU mean), 30 coils at 100 kHz, beside
+   the batch kernel's CPU time per sample on the same samples.
 3. The whole ``track(shot, method="ukf")`` call (channel analysis and health
    check, seed, filter, track assembly) on a 7,000-sample record (30 coils,
-   350 kHz), per sample, and where its time goes (cProfile, top entries).
+   350 kHz), per sample (CPU and wall), and where its time goes (the
+   seed's parts timed call by call; cProfile, top entries).
 
 Usage: python benchmarks/ukf_speed.py [--quick]   (prints markdown)
 """
@@ -73,8 +75,9 @@ def kernel_table(cfg) -> None:
 
 def tracker_table(cfg) -> None:
     shot = simulate(load_scenario("sand_target"))
-    print("\n| Tracker.step, sand_target, 30 coils, 100 kHz | median us | 99th percentile us | steps |")
-    print("|---|---|---|---|")
+    print("\n| Tracker.step once running, sand_target, 30 coils, 100 kHz | wall median us | wall 99th percentile us "
+          "| CPU mean us | steps | batch kernel, same shot, CPU us per sample |")
+    print("|---|---|---|---|---|---|")
     for update in UPDATES:
         c = load_config(overrides={"ukf": {"update": update}}) if len(UPDATES) > 1 else cfg
         for rep in range(2):                       # the first pass compiles
@@ -86,25 +89,90 @@ def tracker_table(cfg) -> None:
                 tr.step(shot.time[k], shot.voltage[k])
                 if running:
                     lat.append(time.perf_counter() - t0)
+        # CPU time of the running steps, without per-step timers (best of three passes)
+        cpu = np.inf
+        for _ in range(3):
+            tr = ukf.Tracker(shot.coils, c, noise_std=shot.noise_std)
+            k = 0
+            while not tr.running:
+                tr.step(shot.time[k], shot.voltage[k])
+                k += 1
+            c0 = time.process_time()
+            for j in range(k, shot.n_samples):
+                tr.step(shot.time[j], shot.voltage[j])
+            cpu = min(cpu, (time.process_time() - c0) / (shot.n_samples - k))
+        # the batch kernel over the same samples from the Tracker's seed
+        batch = _time(shot, update, "fast", tr.init, tr._ch, (tr._qa, tr._qd), 5)
         lat = 1e6 * np.array(lat)
-        print(f"| update = {update} | {np.median(lat):.1f} | {np.percentile(lat, 99):.1f} | {lat.size} |")
+        print(f"| update = {update} | {np.median(lat):.1f} | {np.percentile(lat, 99):.1f} | {cpu * 1e6:.1f} | "
+              f"{lat.size} | {batch * 1e6:.1f} |")
+
+
+def start_costs(shot, cfg) -> str:
+    """Where the whole causal run's CPU time goes: each call of the seed's
+    parts (timed by wrapping them for this measurement only)."""
+    from magfilter.estimators import pointwise
+
+    log = []
+
+    def wrap(mod, name):
+        f = getattr(mod, name)
+
+        def w(*a, **k):
+            c0, how = time.process_time(), ""
+            try:
+                return f(*a, **k)
+            except Exception:
+                how = "raised"
+                raise
+            finally:
+                log.append((name, time.process_time() - c0, how))
+        setattr(mod, name, w)
+        return f
+
+    saved = [(ukf, n, wrap(ukf, n)) for n in ("analyse_channels", "initial_state", "run_filter")]
+    saved += [(pointwise, n, wrap(pointwise, n)) for n in ("polarity_check", "determined_at", "_grid_start")]
+    try:
+        c0 = time.process_time()
+        ukf.track(shot, cfg)
+        total = time.process_time() - c0
+    finally:
+        for mod, n, f in saved:
+            setattr(mod, n, f)
+    rows = ["| part | calls | CPU s | share |", "|---|---|---|---|"]
+    names = {"analyse_channels": "channel analysis of the samples so far (each attempt)",
+             "determined_at": "one-fit probe before an attempt (`pointwise.determined_at`)",
+             "initial_state": "pointwise seed (`pointwise.initial_state`: stride scan, bisection, window fits)",
+             "polarity_check": "polarity check on the seed window (`pointwise.polarity_check`)",
+             "_grid_start": "of which: cold-fit grid searches (`pointwise._grid_start`, 775 candidates each)",
+             "run_filter": "filter over the backlog at the start (compiled)"}
+    for n, label in names.items():
+        ts = [d for name, d, _ in log if name == n]
+        failed = sum(1 for name, _, how in log if name == n and how == "raised")
+        extra = f" ({failed} raised: no determined start yet)" if failed else ""
+        rows.append(f"| {label}{extra} | {len(ts)} | {sum(ts):.3f} | {sum(ts) / total:.0%} |")
+    rows.append(f"| whole `track(method='ukf')` | 1 | {total:.3f} | 100% |")
+    return "\n".join(rows)
 
 
 def whole_run(cfg, profile: bool) -> None:
     sc = dataclasses.replace(load_scenario("sand_target"), sample_rate=350e3)
     shot = simulate(sc)
     print(f"\n| whole track(method='ukf'), sand_target at 350 kHz, {shot.n_samples} samples, "
-          f"{len(shot.coils)} coils | s | us per sample |")
-    print("|---|---|---|")
+          f"{len(shot.coils)} coils | CPU s | CPU us per sample | wall s |")
+    print("|---|---|---|---|")
     for update in UPDATES:
         c = load_config(overrides={"ukf": {"update": update}}) if len(UPDATES) > 1 else cfg
         ukf.track(shot, c)                          # compile / warm
-        best = np.inf
+        best, wall = np.inf, np.inf
         for _ in range(3):
-            t0 = time.process_time()
+            t0, w0 = time.process_time(), time.perf_counter()
             ukf.track(shot, c)
             best = min(best, time.process_time() - t0)
-        print(f"| update = {update} | {best:.3f} | {1e6 * best / shot.n_samples:.0f} |")
+            wall = min(wall, time.perf_counter() - w0)
+        print(f"| update = {update} | {best:.3f} | {1e6 * best / shot.n_samples:.0f} | {wall:.3f} |")
+    print("\nWhere the default run's CPU time goes (each part's calls timed):\n")
+    print(start_costs(shot, cfg))
     if profile:
         pr = cProfile.Profile()
         pr.enable()
@@ -113,7 +181,7 @@ def whole_run(cfg, profile: bool) -> None:
         s = io.StringIO()
         pstats.Stats(pr, stream=s).sort_stats("cumulative").print_stats(18)
         lines = [re.sub(r"\S*/(site-packages|magfilter)/", r"\1/", ln) for ln in s.getvalue().splitlines() if ln.strip()]
-        print("\nWhere the default run's time goes (cProfile, cumulative, top entries):\n")
+        print("\ncProfile of the same run (cumulative, top entries; the profiler inflates Python-heavy parts):\n")
         print("```")
         print("\n".join(lines[-19:]))
         print("```")
@@ -124,10 +192,18 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="kernel table only")
     args = ap.parse_args()
     cfg = load_config()
+    import os
+    import subprocess
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    print(f"Code: commit {commit or 'unknown'}; 1-minute load average at the start {os.getloadavg()[0]:.1f} "
+          "(2 cores). Kernel, CPU-mean and whole-run figures are CPU time of the process; latencies are wall "
+          "time.\n")
     kernel_table(cfg)
     if not args.quick:
         tracker_table(cfg)
         whole_run(cfg, profile=True)
+    print(f"\n1-minute load average at the end {os.getloadavg()[0]:.1f}.")
 
 
 if __name__ == "__main__":

@@ -73,11 +73,23 @@ class StreamStats:
 
 def message(t: float, state: np.ndarray | None, cov: np.ndarray | None, valid: bool,
             arrival: float) -> tuple[str, float]:
-    """One NDJSON line (contract fields; non-finite numbers become null) and its latency, s."""
+    """One NDJSON line (contract fields; non-finite numbers become null) and its latency, s.
+
+    The common case (finite state and std) is formatted directly, as
+    ``json.dumps`` would (floats as ``repr``); the rest goes through
+    ``json.dumps``."""
+    if state is not None:
+        std = np.sqrt(np.clip(np.diagonal(cov), 0.0, None))
+        if np.isfinite(state).all() and np.isfinite(std).all():
+            lat = time.perf_counter() - arrival
+            return (f'{{"t": {float(t)!r}, "state": {state.tolist()!r}, "std": {std.tolist()!r}, '
+                    f'"valid": {"true" if valid else "false"}, "latency_s": {lat!r}}}'), lat
+    else:
+        std = None
+
     def fl(a):
         return None if a is None else [x if math.isfinite(x) else None for x in map(float, a)]
 
-    std = None if cov is None else np.sqrt(np.clip(np.diag(cov), 0.0, None))
     body = {"t": float(t), "state": fl(state), "std": fl(std), "valid": bool(valid)}
     lat = time.perf_counter() - arrival
     body["latency_s"] = lat

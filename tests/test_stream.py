@@ -341,3 +341,23 @@ def test_compiled_step_equals_the_kernel_loop_one_sample_at_a_time():
         assert np.array_equal(e.rejected, out.rejected[1])
         checked += 1
     assert checked == 120 and np.array_equal(tr.meas.clipped, ref.clipped)
+
+
+def test_message_fast_path_is_the_json_encoding():
+    """The directly formatted line parses to what ``json.dumps`` of the same
+    fields gives, number for number; non-finite values still become null."""
+    from magfilter.stream import message
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=12) * 10.0 ** rng.integers(-9, 6, 12)
+    cov = np.diag(rng.random(12) * 1e-6)
+    cov[3, 3] = 0.0
+    line, lat = message(0.125, x, cov, True, 0.0)
+    m = json.loads(line)
+    assert set(m) == FIELDS and m["valid"] is True and m["latency_s"] == lat and m["t"] == 0.125
+    assert m["state"] == x.tolist() and m["std"] == np.sqrt(np.diag(cov)).tolist()
+    x[2] = np.nan
+    m = json.loads(message(0.5, x, cov, False, 0.0)[0])
+    assert m["state"][2] is None and m["state"][3] == x[3] and m["valid"] is False
+    m = json.loads(message(0.5, None, None, False, 0.0)[0])
+    assert m["state"] is None and m["std"] is None
