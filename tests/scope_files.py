@@ -8,6 +8,15 @@ layout (test data; independent of magfilter's and RigolWFM's readers).
 - Keysight/Agilent ``.bin``: the ``AG10`` file header, a 140-byte waveform
   header and a 12-byte data header per waveform, float32 volts (the
   InfiniiVision/Infiniium user's guide, "binary data file format").
+- Rigol DS1000E/D ``.wfm``: the 276-byte little-endian header of Rigol's
+  "DS1000E/D WFM structure instruction" (as RigolWFM's ``rigol_1000e_wfm``
+  Kaitai description lays it out: magic ``a5 a5 00 00``, the channel-1
+  depth at byte 28, two 24-byte channel headers from byte 34, the time
+  header at byte 84, trigger headers, the channel-2 depth at byte 232),
+  then one unsigned byte per sample and channel.  Volts are
+  ``scale (125 - raw) - shift scale`` with ``scale = 1e-6 scale_measured
+  probe / 25`` (a division is 25 counts); times are ``offset - depth dt / 2
+  + k dt`` with ``dt = 1 / sample_rate`` and the offset in picoseconds.
 """
 
 from __future__ import annotations
@@ -85,3 +94,31 @@ def write_keysight_bin(path: Path, waves: list[tuple[np.ndarray, float, float, s
         body += wh + dh + v.tobytes()
     head = struct.pack("<2s2sii", b"AG", b"10", 12 + len(body), len(waves))
     Path(path).write_bytes(head + body)
+
+
+def write_rigol_1000e_wfm(path: Path, raw: list[np.ndarray | None], scale_uv: list[int], shift: list[int],
+                          probe: list[float], sample_rate: float, offset_ps: int, scale_ps: int = 10 ** 9) -> None:
+    """Rigol DS1000E ``.wfm`` of two channels (``raw[i]`` uint8 samples, or
+    None for a channel that is off): ``scale_uv`` the measured vertical
+    scale, microvolts per division, ``shift`` the measured offset in counts,
+    ``probe`` the probe ratio; ``sample_rate`` Hz (stored as float32),
+    ``offset_ps`` the trigger offset, ``scale_ps`` the time per division."""
+    on = [r is not None for r in raw]
+    depth = next(len(r) for r in raw if r is not None)
+    h = bytearray(276)
+    struct.pack_into("<4s", h, 0, b"\xa5\xa5\x00\x00")
+    struct.pack_into("<I", h, 28, depth)                 # channel 1 memory depth (no roll-stop padding)
+    struct.pack_into("<B", h, 32, 0)                     # active channel
+    for i in range(2):
+        # unknown u2, scale_display s4, shift_display s2, u1, u1, probe f4, invert_disp u1, enabled u1,
+        # inverted u1, unknown u1, scale_measured s4, shift_measured s2
+        struct.pack_into("<HihBBfBBBBih", h, 34 + 24 * i, 0, scale_uv[i], shift[i], 0, 0, probe[i], 0,
+                         1 if on[i] else 0, 0, 0, scale_uv[i], shift[i])
+    time = struct.pack("<qqfqq", scale_ps, offset_ps, sample_rate, scale_ps, offset_ps)
+    h[84:84 + 36] = time                                 # time header (after time_offset u1 and a pad byte)
+    h[142] = 0                                           # trigger mode: edge (channel 2 shares channel 1's time)
+    struct.pack_into("<I", h, 232, depth if on[1] else 0)  # channel 2 memory depth
+    h[236:236 + 36] = time
+    struct.pack_into("<f", h, 272, 0.0)                  # logic analyser sample rate
+    body = b"".join(np.asarray(r, np.uint8).tobytes() for r in raw if r is not None)
+    Path(path).write_bytes(bytes(h) + body)

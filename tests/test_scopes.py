@@ -1,5 +1,5 @@
-"""Oscilloscope records in: LeCroy .trc, Tektronix .isf and Keysight .bin
-files written to their documented layouts (tests/scope_files.py) become one
+"""Oscilloscope records in: LeCroy .trc, Tektronix .isf, Keysight .bin and
+Rigol DS1000E .wfm files written to their documented layouts (tests/scope_files.py) become one
 shot with the time base and volts the files state; mismatched time bases are
 refused in one line."""
 
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import refused, run_cli
-from scope_files import write_isf, write_keysight_bin, write_trc
+from scope_files import write_isf, write_keysight_bin, write_rigol_1000e_wfm, write_trc
 
 pytest.importorskip("RigolWFM")
 
@@ -123,6 +123,75 @@ def test_one_record_through_import_record(tmp_path):
     (tmp_path / "one.toml").write_text(LAYOUT.split("[[channel]]")[0] + "[[channel]]" + LAYOUT.split("[[channel]]")[1])
     shot = import_record(files[0], tmp_path / "one.toml")
     np.testing.assert_array_equal(shot.voltage[:, 0], float(F32(2.5e-6)) * adc[0, :N] - float(F32(-1e-3)))
+
+
+RIGOL_LAYOUT = """name = "rigol"
+[coil]
+turns = 500
+area = 2.0e-4
+[[channel]]
+name = "a"
+record = "ds1102e:CH1"
+position = [0.0, 0.3, 0.0]
+axis = [1, 0, 0]
+[[channel]]
+name = "b"
+record = "ds1102e:CH2"
+position = [0.0, 0.3, 0.0]
+axis = [0, 1, 0]
+[[channel]]
+name = "c"
+record = "ds1052e:CH1"
+position = [0.0, 0.3, 0.0]
+axis = [0, 0, 1]
+"""
+
+
+def rigol_records(tmp_path: Path):
+    """A two-channel DS1000E record (10x probe on channel 2) and a one-channel
+    one (channel 2 off), 100 kHz, trigger offset 2 us: each channel's volts
+    and the first sample's time as the file states them."""
+    rng = np.random.default_rng(11)
+    raw = rng.integers(0, 256, (3, N)).astype(np.uint8)
+    rate = 1e5
+    write_rigol_1000e_wfm(tmp_path / "ds1102e.wfm", [raw[0], raw[1]], [500_000, 2_000_000], [-30, 12], [1.0, 10.0],
+                          rate, 2_000_000)
+    write_rigol_1000e_wfm(tmp_path / "ds1052e.wfm", [raw[2], None], [100_000, 100_000], [7, 0], [1.0, 1.0], rate,
+                          2_000_000)
+    (tmp_path / "rigol.toml").write_text(RIGOL_LAYOUT)
+
+    def volts(raw_i, scale_uv, shift, probe):
+        per_count = 1e-6 * scale_uv * float(F32(probe)) / 25.0    # a division is 25 counts
+        return per_count * (125.0 - raw_i.astype(float)) - shift * per_count
+
+    dt = 1.0 / float(F32(rate))
+    t0 = 1e-12 * 2_000_000 - N * dt / 2            # the trigger offset is the record's middle
+    expect = [volts(raw[0], 500_000, -30, 1.0), volts(raw[1], 2_000_000, 12, 10.0), volts(raw[2], 100_000, 7, 1.0)]
+    return [tmp_path / "ds1102e.wfm", tmp_path / "ds1052e.wfm"], tmp_path / "rigol.toml", expect, t0, dt
+
+
+def test_rigol_wfm_reads_its_documented_time_base_and_calibration(tmp_path):
+    files, _, expect, t0, dt = rigol_records(tmp_path)
+    c1, c2 = read_scope(files[0])
+    assert (c1.name, c2.name, c1.unit, c2.unit) == ("CH1", "CH2", "V", "V")
+    assert c1.t0 == c2.t0 == t0 and c1.dt == pytest.approx(dt, rel=1e-12) and c2.dt == pytest.approx(dt, rel=1e-12)
+    np.testing.assert_array_equal(c1.volts, expect[0])
+    np.testing.assert_array_equal(c2.volts, expect[1])
+    (c,) = read_scope(files[1])                                   # channel 2 off: not in the record
+    assert c.name == "CH1" and c.t0 == t0
+    np.testing.assert_array_equal(c.volts, expect[2])
+
+
+def test_rigol_wfm_records_make_one_shot(tmp_path):
+    files, layout, expect, t0, dt = rigol_records(tmp_path)
+    out = run_cli("import", *files, "--layout", layout, "--out", tmp_path / "shot.h5")
+    assert out.returncode == 0, out.stderr
+    shot = read_shot(tmp_path / "shot.h5")
+    assert shot.n_samples == N
+    np.testing.assert_allclose(shot.time, t0 + dt * np.arange(N), rtol=0, atol=1e-15)
+    for j in range(3):
+        np.testing.assert_array_equal(shot.voltage[:, j], expect[j])
+    assert "trigger offsets aligned" in shot.attrs["auto_scope_timebase"]
 
 
 SAMPLES = os.environ.get("MAGFILTER_SCOPE_SAMPLES")
