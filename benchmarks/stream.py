@@ -78,13 +78,13 @@ def run(shot, speed: float, running: bool = False) -> tuple:
     tracker, rest = started(shot) if running else (None, 0)
     if running:
         shot = dataclasses.replace(shot, time=shot.time[rest:], voltage=shot.voltage[rest:])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     st = run_stream(shot.coils, replay(shot, speed), pub, 1, None, shot.noise_std, period, tracker)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
     pub.close()
     th.join(60)
     sub.close(linger=0)
-    return st, wall, got[0]
+    return st, wall, got[0], cpu
 
 
 def main() -> None:
@@ -94,13 +94,13 @@ def main() -> None:
     load = os.getloadavg()[0]
     rows = ["| rate | coils | samples | mode | latency median (us) | p99 (us) | running: median (us) | "
             "running: p99 (us) | last half of running: median (us) | p99 (us) | valid messages | fell behind | messages sent / received | wall (s) | "
-            "step cost once running (us) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "stream loop CPU per sample (us) | step cost once running (us) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for rate in (50e3, 100e3):
         shot = shot_at(rate)
         run(shot, 0.0)                                   # compile and warm up
-        for speed, running in ((1.0, False), (0.0, False), (1.0, True), (0.1, True), (0.05, True)):
-            st, wall, recv = run(shot, speed, running)
+        for speed, running in ((1.0, False), (0.0, False), (0.0, True), (1.0, True), (0.1, True), (0.05, True)):
+            st, wall, recv, cpu = run(shot, speed, running)
             lat = np.asarray(st.latencies) * 1e6
             ok = np.asarray(st.valid)
             mode = ("from the first sample, " if not running else "once running, ") + (
@@ -116,28 +116,30 @@ def main() -> None:
                 from magfilter.estimators.ukf import Tracker
 
                 tr = Tracker(shot.coils, noise_std=shot.noise_std)
-                cost, cpu = [], []
+                cost, cpus = [], []
                 for t, v in zip(shot.time, shot.voltage):
                     a0, c0 = time.perf_counter(), time.process_time()
                     n_est = len(tr.step(t, v))
                     if tr.running and n_est == 1:
                         cost.append(time.perf_counter() - a0)
-                        cpu.append(time.process_time() - c0)
-                step_cost = (f"wall {np.median(cost) * 1e6:.0f} median, CPU {np.mean(cpu) * 1e6:.0f} mean "
+                        cpus.append(time.process_time() - c0)
+                step_cost = (f"wall {np.median(cost) * 1e6:.0f} median, CPU {np.mean(cpus) * 1e6:.0f} mean "
                              f"({len(cost)} running steps)" if cost else "-")
             else:
                 step_cost = "see the 'as fast as possible' row"
             rows.append(f"| {rate / 1e3:.0f} kHz | {len(shot.coils)} | {st.samples} | {mode} | {q(lat)} | "
                         f"{q(lat[ok])} | {q(okl)} | {int(ok.sum())} | {st.behind if speed else '-'} | {st.messages} / {recv} | "
-                        f"{wall:.3f} | {step_cost} |")
+                        f"{wall:.3f} | {f'{1e6 * cpu / st.samples:.1f}' if speed == 0 else '-'} | {step_cost} |")
     text = "\n".join([
         "Latency of `magfilter stream` (benchmarks/stream.py): sand_target on the `ten` layout (30 coils), "
         f"noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber. Code: commit {_commit()}.",
         f"Machine: 2 cores shared with other jobs (1-minute load average {load:.1f} at the start) and the "
-        "benchmark run at nice 15, so wall-clock latencies are upper bounds, far above what a dedicated core "
-        "gives; the CPU time per step (process time, which the load does not inflate much) is the figure "
-        "that decides whether one core can keep up: it must stay below the sample period (20 us at 50 kHz, "
-        "10 us at 100 kHz).", "",
+        f"benchmark run at nice {os.nice(0)}, so wall-clock latencies are upper bounds, far above what a dedicated "
+        "core gives; the CPU time per sample (thread or process CPU time, which the load does not inflate much) "
+        "is the figure that decides whether one core can keep up: it must stay below the sample period (20 us "
+        "at 50 kHz, 10 us at 100 kHz). 'Stream loop CPU per sample' is the CPU time of the thread running the "
+        "stream (replay, `Tracker.step`, message formatting, the socket send) per sample, in the runs as fast "
+        "as possible (at a given speed the replay's wait spins, and would count).", "",
         *rows, "",
         "Latency is from a sample's scheduled arrival to its message leaving for the socket. "
         "'Fell behind' counts samples whose estimate left later than one sample period after arrival; "
