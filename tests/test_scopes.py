@@ -21,26 +21,16 @@ from magfilter.scopes import read_scope
 F32 = np.float32
 N, DT, T0 = 600, 1e-5, -2e-3
 
-LAYOUT = """name = "scopes"
-[coil]
-turns = 500
-area = 2.0e-4
-[[channel]]
-name = "a"
-record = "C1Trace00000"
-position = [0.0, 0.3, 0.0]
-axis = [1, 0, 0]
-[[channel]]
-name = "b"
-record = "tek7"
-position = [0.0, 0.3, 0.0]
-axis = [0, 1, 0]
-[[channel]]
-name = "c"
-record = "scope2:CH2"
-position = [0.0, 0.3, 0.0]
-axis = [0, 0, 1]
-"""
+def layout_text(name: str, records: list[str]) -> str:
+    """A layout of one three-axis sensor whose channels are ``records``."""
+    text = f'name = "{name}"\n[coil]\nturns = 500\narea = 2.0e-4\n'
+    for label, rec, axis in zip("abc", records, ("1, 0, 0", "0, 1, 0", "0, 0, 1")):
+        text += (f'[[channel]]\nname = "{label}"\nrecord = "{rec}"\nposition = [0.0, 0.3, 0.0]\n'
+                 f"axis = [{axis}]\n")
+    return text
+
+
+LAYOUT = layout_text("scopes", ["C1Trace00000", "tek7", "scope2:CH2"])
 
 
 def records(tmp_path: Path, tek_t0: float = T0, tek_dt: float = DT, tek_n: int = N, unit: str = "V"):
@@ -125,26 +115,7 @@ def test_one_record_through_import_record(tmp_path):
     np.testing.assert_array_equal(shot.voltage[:, 0], float(F32(2.5e-6)) * adc[0, :N] - float(F32(-1e-3)))
 
 
-RIGOL_LAYOUT = """name = "rigol"
-[coil]
-turns = 500
-area = 2.0e-4
-[[channel]]
-name = "a"
-record = "ds1102e:CH1"
-position = [0.0, 0.3, 0.0]
-axis = [1, 0, 0]
-[[channel]]
-name = "b"
-record = "ds1102e:CH2"
-position = [0.0, 0.3, 0.0]
-axis = [0, 1, 0]
-[[channel]]
-name = "c"
-record = "ds1052e:CH1"
-position = [0.0, 0.3, 0.0]
-axis = [0, 0, 1]
-"""
+RIGOL_LAYOUT = layout_text("rigol", ["ds1102e:CH1", "ds1102e:CH2", "ds1052e:CH1"])
 
 
 def rigol_records(tmp_path: Path):
