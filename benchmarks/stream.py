@@ -152,8 +152,8 @@ def main() -> None:
         "the rest at the given speed: the latency of a running filter, without the seed's wait.", "",
         "The step cost is `Tracker.step` alone once running (the 'as fast as possible' rows' column): one "
         "compiled call per sample since this commit (whitening and masks, predict and update, divergence "
-        "watch). Formatting a message (two lists of 12 floats as JSON) and handing it to the socket cost about "
-        "as much again, in Python.",
+        "watch). Formatting the messages (two lists of 12 floats as JSON) and handing them to the socket, in "
+        "Python, make up the rest of the stream loop's CPU per sample.",
         f"Load average at the end: {os.getloadavg()[0]:.1f}."])
     print(text)
     if a.out:
