@@ -57,6 +57,9 @@ def main() -> None:
     Tracker(shot_at("straight_yaw", "eight", None, 0.01).coils)      # imports, compile caches warm
     cases = [("sand_target", "ten", 50e3, 0.01), ("sand_target", "ten", 100e3, 0.01),
              ("straight_yaw", "eight", None, 0.01), ("straight_yaw", "eight", None, 0.001)]
+    from ukf_speed import PARTS, timed_parts
+
+    parts = []
     print(f"load average at start: {os.getloadavg()[0]:.1f} (2 cores shared)\n")
     print("| scenario | layout | rate | noise | samples fed until running | first filtered sample | seed attempts "
           "with fits | one-fit probes | time in step until running, wall s | CPU s | longest step call, wall s |")
@@ -68,6 +71,18 @@ def main() -> None:
         print(f"| {name} | {layout} | {shot.sample_rate / 1e3:.0f} kHz | {noise} | {r['fed']} | {r['k0']} | "
               f"{r['attempts'] if r['attempts'] is not None else '-'} | {r['probes'] if r['probes'] is not None else '-'} | {r['wall']:.2f} | {r['cpu']:.2f} | "
               f"{r['worst']:.2f} |", flush=True)
+        parts.append((f"{name}, {layout}, {shot.sample_rate / 1e3:.0f} kHz, noise {noise}",
+                      timed_parts(lambda shot=shot: start_cost(shot))))
+    # where the start's CPU time goes, call by call (benchmarks/ukf_speed.py's timed parts)
+    print("\n| case | " + " | ".join(PARTS.values()) + " | whole start, CPU s |")
+    print("|---|" + "---|" * (len(PARTS) + 1))
+    for case, (log, total) in parts:
+        cells = []
+        for n in PARTS:
+            ts = [d for name, d, _ in log if name == n]
+            failed = sum(1 for name, _, how in log if name == n and how == "raised")
+            cells.append(f"{len(ts)} calls, {sum(ts):.2f} s" + (f" ({failed} raised)" if failed else ""))
+        print(f"| {case} | " + " | ".join(cells) + f" | {total:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

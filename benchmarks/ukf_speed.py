@@ -108,9 +108,19 @@ def tracker_table(cfg) -> None:
               f"{lat.size} | {batch * 1e6:.1f} |")
 
 
-def start_costs(shot, cfg) -> str:
-    """Where the whole causal run's CPU time goes: each call of the seed's
-    parts (timed by wrapping them for this measurement only)."""
+PARTS = {"analyse_channels": "channel analysis of the samples so far (each attempt)",
+         "determined_at": "one-fit probe before an attempt (`pointwise.determined_at`)",
+         "initial_state": "pointwise seed (`pointwise.initial_state`: stride scan, bisection, window fits)",
+         "polarity_check": "polarity check on the seed window (`pointwise.polarity_check`)",
+         "_grid_start": "of which: cold-fit grid searches (`pointwise._grid_start`, 775 candidates each)",
+         "run_filter": "filter over the backlog at the start (compiled)"}
+"""The parts of the causal filter's start timed call by call (:func:`timed_parts`)."""
+
+
+def timed_parts(run) -> tuple[list, float]:
+    """Call ``run()`` with the parts of :data:`PARTS` timed call by call
+    (wrapped for this measurement only); returns ``[(name, CPU s, "raised"
+    or "")]`` and the total CPU time."""
     from magfilter.estimators import pointwise
 
     log = []
@@ -134,19 +144,20 @@ def start_costs(shot, cfg) -> str:
     saved += [(pointwise, n, wrap(pointwise, n)) for n in ("polarity_check", "determined_at", "_grid_start")]
     try:
         c0 = time.process_time()
-        ukf.track(shot, cfg)
+        run()
         total = time.process_time() - c0
     finally:
         for mod, n, f in saved:
             setattr(mod, n, f)
+    return log, total
+
+
+def start_costs(shot, cfg) -> str:
+    """Where the whole causal run's CPU time goes: each call of the seed's
+    parts (:func:`timed_parts`)."""
+    log, total = timed_parts(lambda: ukf.track(shot, cfg))
     rows = ["| part | calls | CPU s | share |", "|---|---|---|---|"]
-    names = {"analyse_channels": "channel analysis of the samples so far (each attempt)",
-             "determined_at": "one-fit probe before an attempt (`pointwise.determined_at`)",
-             "initial_state": "pointwise seed (`pointwise.initial_state`: stride scan, bisection, window fits)",
-             "polarity_check": "polarity check on the seed window (`pointwise.polarity_check`)",
-             "_grid_start": "of which: cold-fit grid searches (`pointwise._grid_start`, 775 candidates each)",
-             "run_filter": "filter over the backlog at the start (compiled)"}
-    for n, label in names.items():
+    for n, label in PARTS.items():
         ts = [d for name, d, _ in log if name == n]
         failed = sum(1 for name, _, how in log if name == n and how == "raised")
         extra = f" ({failed} raised: no determined start yet)" if failed else ""

@@ -1,26 +1,26 @@
-"""Compiled per-sample work of the causal filter (:meth:`magfilter.estimators.ukf.Tracker.step`).
+"""Compiled per-sample helpers of the causal filter (:meth:`magfilter.estimators.ukf.Tracker.step`).
 
-Once the filter runs, one sample is one compiled call, :func:`causal_step`:
+Once the filter runs, one sample is one compiled call,
+:func:`magfilter.estimators.ukf.causal_step`, which chains
 
 1. the causal whitening and masks of :meth:`magfilter.estimators.ukf.Observations.whiten`
    for one sample (:func:`whiten_one`: running extremes, clipped runs,
    whitened voltages, usable mask);
 2. the predict and measurement update of the filter kernel (the body of
-   :func:`magfilter.estimators.ukf._run` for one sample: ``dynamics_kernel``,
-   ``_predict``, then ``_iekf_update`` or ``_ukf_update``);
+   :func:`magfilter.estimators.ukf._run` for one sample);
 3. the posterior in SI units, and the divergence watch of the trailing NIS
    window (:func:`watch_push`, the test of
    :func:`magfilter.estimators.ukf.first_divergence` applied causally).
 
-Python is left with the rare events (the start, a re-seed).  The arguments
-are plain arrays and numbers: numba's dispatcher unboxes those in tens of
-nanoseconds each, against microseconds for a namedtuple of arrays, so the
-kernel's scratch (:data:`magfilter.estimators.ukf.Work`) and the unused
-:data:`magfilter.estimators.ukf.Source` are carved out of two flat buffers
-(:func:`new_state`) inside the call; the outputs go to rows of blocks the
-caller allocates once per many samples.  Nothing here is ``fastmath``: the
-masks compare with NaN and the sums are added in the order the Python code
-they replace adds them, so the results are the same.
+Python is left with the rare events (the start, a re-seed).  The step's
+arguments are plain arrays and numbers: numba's dispatcher unboxes those in
+tens of nanoseconds each, against microseconds for a namedtuple of arrays,
+so the state lives in two flat buffers (:func:`new_state`, named by
+:data:`StepState`) and the kernel's scratch is carved out of them inside the
+call (:func:`take`).  Nothing here is ``fastmath``: the masks compare with
+NaN and the sums are added in the order of the Python code they replaced,
+so the results are the same.  This module imports nothing from the package
+(the step that needs the filter kernel lives beside it, in ``ukf``).
 """
 
 from __future__ import annotations
@@ -29,9 +29,6 @@ from collections import namedtuple
 
 import numpy as np
 from numba import njit
-
-from ..models import dynamics_kernel
-from .ukf import DIPOLE, Source, Work, _iekf_update, _predict, _ukf_update
 
 N_STATE = 12
 N_SIGMA = 2 * N_STATE + 1
@@ -79,35 +76,37 @@ def new_state(nc: int, window: int, update: int, n_iter: int) -> tuple[np.ndarra
 
 
 @njit(cache=True)
-def _take(buf: np.ndarray, at: int, size: int) -> tuple[np.ndarray, int]:
+def take(buf: np.ndarray, at: int, size: int) -> tuple[np.ndarray, int]:
+    """``buf[at:at + size]`` and the next offset (carving a flat buffer)."""
     return buf[at:at + size], at + size
 
 
 @njit(cache=True)
-def _state(fbuf: np.ndarray, ibuf: np.ndarray) -> tuple[StepState, int]:
-    """The named views of the buffers, and where the float scratch begins."""
+def state_views(fbuf: np.ndarray, ibuf: np.ndarray) -> tuple[StepState, int]:
+    """The named views of the buffers of :func:`new_state`, and where the
+    float scratch begins."""
     nc, w1, nb = ibuf[0], ibuf[1], ibuf[2]
     at = 0
-    offset, at = _take(fbuf, at, nc)
-    noise, at = _take(fbuf, at, nc)
-    hi, at = _take(fbuf, at, nc)
-    lo, at = _take(fbuf, at, nc)
-    last, at = _take(fbuf, at, 2 * nc)
-    params, at = _take(fbuf, at, 7 * nc)
-    x, at = _take(fbuf, at, N_STATE)
-    p, at = _take(fbuf, at, N_STATE * N_STATE)
-    scale, at = _take(fbuf, at, N_STATE)
-    wm, at = _take(fbuf, at, N_SIGMA)
-    wc, at = _take(fbuf, at, N_SIGMA)
-    consts, at = _take(fbuf, at, 5)
-    ring_nis, at = _take(fbuf, at, w1)
-    ring_dof, at = _take(fbuf, at, w1)
-    bound, at = _take(fbuf, at, nb)
+    offset, at = take(fbuf, at, nc)
+    noise, at = take(fbuf, at, nc)
+    hi, at = take(fbuf, at, nc)
+    lo, at = take(fbuf, at, nc)
+    last, at = take(fbuf, at, 2 * nc)
+    params, at = take(fbuf, at, 7 * nc)
+    x, at = take(fbuf, at, N_STATE)
+    p, at = take(fbuf, at, N_STATE * N_STATE)
+    scale, at = take(fbuf, at, N_STATE)
+    wm, at = take(fbuf, at, N_SIGMA)
+    wc, at = take(fbuf, at, N_SIGMA)
+    consts, at = take(fbuf, at, 5)
+    ring_nis, at = take(fbuf, at, w1)
+    ring_dof, at = take(fbuf, at, w1)
+    bound, at = take(fbuf, at, nb)
     it = _HEAD
-    whole, it = _take(ibuf, it, nc)
-    clipped, it = _take(ibuf, it, nc)
-    ring_ok, it = _take(ibuf, it, w1)
-    count, it = _take(ibuf, it, 1)
+    whole, it = take(ibuf, it, nc)
+    clipped, it = take(ibuf, it, nc)
+    ring_ok, it = take(ibuf, it, w1)
+    count, it = take(ibuf, it, 1)
     return StepState(offset, noise, hi, lo, last.reshape((2, nc)), params.reshape((7, nc)), x,
                      p.reshape((N_STATE, N_STATE)), scale, wm, wc, consts, ring_nis, ring_dof, bound, whole,
                      clipped, ring_ok, count), at
@@ -116,7 +115,7 @@ def _state(fbuf: np.ndarray, ibuf: np.ndarray) -> tuple[StepState, int]:
 @njit(cache=True)
 def views(fbuf: np.ndarray, ibuf: np.ndarray) -> StepState:
     """:data:`StepState`: the named parts of the buffers of :func:`new_state`."""
-    return _state(fbuf, ibuf)[0]
+    return state_views(fbuf, ibuf)[0]
 
 
 @njit(cache=True)
@@ -211,115 +210,3 @@ def watch_run(nis: np.ndarray, dof: np.ndarray, ring_nis: np.ndarray, ring_dof: 
         if watch_push(nis[k], dof[k], ring_nis, ring_dof, ring_ok, count, armed and first < 0, bound):
             first = k
     return first
-
-
-
-
-@njit(cache=True)
-def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray, xb: np.ndarray,
-                pb: np.ndarray, rb: np.ndarray, row: int) -> tuple[float, int, int, bool]:
-    """One sample of the running causal filter (point dipole, point coils):
-    whitening and masks (:func:`whiten_one`), predict and measurement update
-    (the body of :func:`magfilter.estimators.ukf._run` for one sample), the
-    posterior in SI units, and the divergence watch (:func:`watch_push`).
-
-    Parameters
-    ----------
-    dt : float
-        Time since the previous sample, s.
-    v : (C,) float64
-        The sample's voltages, V.
-    armed : bool
-        Whether a divergence may be flagged (the Tracker is not already
-        seeking a re-seed and has recoveries left).
-    fbuf, ibuf
-        The state of :func:`new_state` (:data:`StepState`), updated in
-        place: the Observations' running extremes, last samples and clipped
-        counts, the posterior, the watch's rings; and the scratch.
-    xb, pb, rb : (B, 12), (B, 12, 12), (B, C) bool
-        Output blocks: row ``row`` receives the posterior mean and
-        covariance (SI) and the channels the gate left out.
-
-    Returns
-    -------
-    nis : float
-    used : int
-        Channels in the update.
-    repairs : int
-        Covariance repairs.
-    diverged : bool
-        The trailing NIS window left its bound.
-    """
-    n, s = N_STATE, N_SIGMA
-    st, at = _state(fbuf, ibuf)
-    nc = st.offset.shape[0]
-    flo, at = _take(fbuf, at, n * n)
-    fum, at = _take(fbuf, at, n * n)
-    fmm, at = _take(fbuf, at, n * n)
-    ff, at = _take(fbuf, at, n * n)
-    fq, at = _take(fbuf, at, n * n)
-    fpp, at = _take(fbuf, at, n * n)
-    fpo, at = _take(fbuf, at, n * n)
-    xp, at = _take(fbuf, at, n)
-    xo, at = _take(fbuf, at, n)
-    ftmp, at = _take(fbuf, at, n * n)
-    h, at = _take(fbuf, at, nc)
-    fjac, at = _take(fbuf, at, nc * n)
-    fat, at = _take(fbuf, at, n * nc)
-    r, at = _take(fbuf, at, nc)
-    rw, at = _take(fbuf, at, nc)
-    si, at = _take(fbuf, at, n)
-    xi, at = _take(fbuf, at, n)
-    u, at = _take(fbuf, at, n)
-    u_prev, at = _take(fbuf, at, n)
-    b, at = _take(fbuf, at, n)
-    g, at = _take(fbuf, at, n)
-    fsig, at = _take(fbuf, at, s * n)
-    fsig_si, at = _take(fbuf, at, s * n)
-    fhz, at = _take(fbuf, at, s * nc)
-    fhu, at = _take(fbuf, at, s * nc)
-    fzw, at = _take(fbuf, at, s * nc)
-    fxw, at = _take(fbuf, at, s * n)
-    fls, at = _take(fbuf, at, nc * nc)
-    fjt, at = _take(fbuf, at, n * nc)
-    z, at = _take(fbuf, at, nc)
-    use = ibuf[ibuf.shape[0] - nc:]
-    ws = Work(flo.reshape((n, n)), fum.reshape((n, n)), fmm.reshape((n, n)), h, fjac.reshape((nc, n)),
-              fat.reshape((n, nc)), r, rw, use, si, xi, u, u_prev, b, g, fsig.reshape((s, n)),
-              fsig_si.reshape((s, n)), fhz.reshape((s, nc)), fhu.reshape((s, nc)), fzw.reshape((s, nc)),
-              fxw.reshape((s, n)), fls.reshape((nc, nc)), fjt.reshape((n, nc)))
-    e0 = fbuf[:0]
-    src = Source(np.int64(0), e0.reshape((1, 0)), e0.reshape((0, 1, 3)), e0.reshape((0, 1)), e0.reshape((0, 3)),
-                 e0, e0.reshape((1, 0, 0)), e0, e0.reshape((0, 12)))
-    q_accel, q_dipole, model_error, gate, spread = st.consts[0], st.consts[1], st.consts[2], st.consts[3], \
-        st.consts[4]
-    update, n_iter = ibuf[3], ibuf[4]
-    mask = np.zeros(nc, np.bool_)
-    whiten_one(v, st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
-    fm = ff.reshape((n, n))
-    qm = fq.reshape((n, n))
-    pp = fpp.reshape((n, n))
-    po = fpo.reshape((n, n))
-    dynamics_kernel(dt, q_accel, q_dipole, st.scale, st.scale, fm, qm)
-    _predict(st.x, st.p, fm, qm, xp, pp, ftmp.reshape((n, n)))
-    rej = rb[row]
-    for c in range(nc):
-        rej[c] = False
-    if update == 1:
-        nis, m, _ll, rep = _ukf_update(DIPOLE, st.params, src, z, mask, xp, pp, st.scale, model_error, gate,
-                                       st.wm, st.wc, spread, xo, po, rej, ws)
-    else:
-        nis, m, _ll, _ev, rep = _iekf_update(DIPOLE, st.params, src, z, mask, xp, pp, st.scale, model_error, gate,
-                                             n_iter, xp, xo, po, rej, ws)
-    x, p, scale = st.x, st.p, st.scale
-    x_si = xb[row]
-    p_si = pb[row]
-    for i in range(n):
-        x[i] = xo[i]
-        x_si[i] = xo[i] * scale[i]
-    for i in range(n):
-        for j in range(n):
-            p[i, j] = po[i, j]
-            p_si[i, j] = po[i, j] * (scale[i] * scale[j])
-    diverged = watch_push(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound)
-    return nis, m, rep, diverged

@@ -80,6 +80,7 @@ from ..physics import (
     voltages_kernel,
 )
 from ..preprocess import analyse_channels
+from .causal_kernel import new_state, state_views, take, views, watch_push, watch_run, whiten_one
 from .common import channels_of, first_pass_offsets, load_config, make_track
 from .pointwise import initial_state
 
@@ -1287,6 +1288,118 @@ class Estimate:
     rejected: np.ndarray | None = None
 
 
+@njit(cache=True)
+def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray, xb: np.ndarray,
+                pb: np.ndarray, rb: np.ndarray, row: int) -> tuple[float, int, int, bool]:
+    """One sample of the running causal filter (point dipole, point coils),
+    :meth:`Tracker.step`'s one compiled call: whitening and masks
+    (:func:`~magfilter.estimators.causal_kernel.whiten_one`), predict and
+    measurement update (the body of :func:`_run` for one sample), the
+    posterior in SI units, and the divergence watch
+    (:func:`~magfilter.estimators.causal_kernel.watch_push`).
+
+    Parameters
+    ----------
+    dt : float
+        Time since the previous sample, s.
+    v : (C,) float64
+        The sample's voltages, V.
+    armed : bool
+        Whether a divergence may be flagged (the Tracker is not already
+        seeking a re-seed and has recoveries left).
+    fbuf, ibuf
+        The state of :func:`~magfilter.estimators.causal_kernel.new_state`, updated in
+        place: the Observations' running extremes, last samples and clipped
+        counts, the posterior, the watch's rings; and the scratch.
+    xb, pb, rb : (B, 12), (B, 12, 12), (B, C) bool
+        Output blocks: row ``row`` receives the posterior mean and
+        covariance (SI) and the channels the gate left out.
+
+    Returns
+    -------
+    nis : float
+    used : int
+        Channels in the update.
+    repairs : int
+        Covariance repairs.
+    diverged : bool
+        The trailing NIS window left its bound.
+    """
+    n, s = 12, 25
+    st, at = state_views(fbuf, ibuf)
+    nc = st.offset.shape[0]
+    flo, at = take(fbuf, at, n * n)
+    fum, at = take(fbuf, at, n * n)
+    fmm, at = take(fbuf, at, n * n)
+    ff, at = take(fbuf, at, n * n)
+    fq, at = take(fbuf, at, n * n)
+    fpp, at = take(fbuf, at, n * n)
+    fpo, at = take(fbuf, at, n * n)
+    xp, at = take(fbuf, at, n)
+    xo, at = take(fbuf, at, n)
+    ftmp, at = take(fbuf, at, n * n)
+    h, at = take(fbuf, at, nc)
+    fjac, at = take(fbuf, at, nc * n)
+    fat, at = take(fbuf, at, n * nc)
+    r, at = take(fbuf, at, nc)
+    rw, at = take(fbuf, at, nc)
+    si, at = take(fbuf, at, n)
+    xi, at = take(fbuf, at, n)
+    u, at = take(fbuf, at, n)
+    u_prev, at = take(fbuf, at, n)
+    b, at = take(fbuf, at, n)
+    g, at = take(fbuf, at, n)
+    fsig, at = take(fbuf, at, s * n)
+    fsig_si, at = take(fbuf, at, s * n)
+    fhz, at = take(fbuf, at, s * nc)
+    fhu, at = take(fbuf, at, s * nc)
+    fzw, at = take(fbuf, at, s * nc)
+    fxw, at = take(fbuf, at, s * n)
+    fls, at = take(fbuf, at, nc * nc)
+    fjt, at = take(fbuf, at, n * nc)
+    z, at = take(fbuf, at, nc)
+    use = ibuf[ibuf.shape[0] - nc:]
+    ws = Work(flo.reshape((n, n)), fum.reshape((n, n)), fmm.reshape((n, n)), h, fjac.reshape((nc, n)),
+              fat.reshape((n, nc)), r, rw, use, si, xi, u, u_prev, b, g, fsig.reshape((s, n)),
+              fsig_si.reshape((s, n)), fhz.reshape((s, nc)), fhu.reshape((s, nc)), fzw.reshape((s, nc)),
+              fxw.reshape((s, n)), fls.reshape((nc, nc)), fjt.reshape((n, nc)))
+    e0 = fbuf[:0]
+    src = Source(np.int64(0), e0.reshape((1, 0)), e0.reshape((0, 1, 3)), e0.reshape((0, 1)), e0.reshape((0, 3)),
+                 e0, e0.reshape((1, 0, 0)), e0, e0.reshape((0, 12)))
+    q_accel, q_dipole, model_error, gate, spread = st.consts[0], st.consts[1], st.consts[2], st.consts[3], \
+        st.consts[4]
+    update, n_iter = ibuf[3], ibuf[4]
+    mask = np.zeros(nc, np.bool_)
+    whiten_one(v, st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
+    fm = ff.reshape((n, n))
+    qm = fq.reshape((n, n))
+    pp = fpp.reshape((n, n))
+    po = fpo.reshape((n, n))
+    dynamics_kernel(dt, q_accel, q_dipole, st.scale, st.scale, fm, qm)
+    _predict(st.x, st.p, fm, qm, xp, pp, ftmp.reshape((n, n)))
+    rej = rb[row]
+    for c in range(nc):
+        rej[c] = False
+    if update == 1:
+        nis, m, _ll, rep = _ukf_update(DIPOLE, st.params, src, z, mask, xp, pp, st.scale, model_error, gate,
+                                       st.wm, st.wc, spread, xo, po, rej, ws)
+    else:
+        nis, m, _ll, _ev, rep = _iekf_update(DIPOLE, st.params, src, z, mask, xp, pp, st.scale, model_error, gate,
+                                             n_iter, xp, xo, po, rej, ws)
+    x, p, scale = st.x, st.p, st.scale
+    x_si = xb[row]
+    p_si = pb[row]
+    for i in range(n):
+        x[i] = xo[i]
+        x_si[i] = xo[i] * scale[i]
+    for i in range(n):
+        for j in range(n):
+            p[i, j] = po[i, j]
+            p_si[i, j] = po[i, j] * (scale[i] * scale[j])
+    diverged = watch_push(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound)
+    return nis, m, rep, diverged
+
+
 class Observations:
     """One shot's measurement as the causal filter sees it, built once from
     (coils, channel analysis): whitened voltages ``z = (V - offset) / noise``,
@@ -1343,8 +1456,7 @@ class Observations:
             same = (np.abs(ext[2:] - ext[1:-1]) <= tol) & (np.abs(ext[2:] - ext[:-2]) <= tol)
             rail = (np.abs(v - hi) <= tol) | (np.abs(v - lo) <= tol)
         clip = same & rail & ~self.whole[None]
-        # in place: the compiled step (:func:`~magfilter.estimators.causal_kernel.whiten_one`) holds these
-        self._hi[:], self._lo[:], self._last[:] = hi[-1], lo[-1], ext[-2:]
+        self._hi, self._lo, self._last = hi[-1], lo[-1], ext[-2:]
         self.clipped += clip.sum(axis=0)
         z = (v - self.offset) / self.noise
         mask = np.isfinite(z) & ~self.whole[None] & ~clip
@@ -1541,8 +1653,6 @@ class Tracker:
         return self._start(shot, ch, init)
 
     def _start(self, shot: Shot, ch, init) -> list[Estimate]:
-        from . import causal_kernel as ck
-
         self._ch = ch
         self.init = init
         self.meas = m = Observations(self.coils, ch)
@@ -1557,8 +1667,8 @@ class Tracker:
         # Observations, the last posterior (scaled), the divergence watch; the Observations then
         # keep their running state in it
         o = self._opts
-        self._F, self._I = ck.new_state(c, self._window, UPDATES[o["update"]], int(o["iterations"]))
-        st = ck.views(self._F, self._I)
+        self._F, self._I = new_state(c, self._window, UPDATES[o["update"]], int(o["iterations"]))
+        st = views(self._F, self._I)
         wm, wc, spread = self._w
         for name, value in (("offset", m.offset), ("noise", m.noise), ("hi", m._hi), ("lo", m._lo),
                             ("last", m._last), ("params", m.params), ("x", run.x[-1] / sc),
@@ -1571,14 +1681,14 @@ class Tracker:
         st.bound[:] = self._bound
         m._hi, m._lo, m._last, m.clipped = st.hi, st.lo, st.last, st.clipped
         self._st = st
-        self._kernel = ck.causal_step
+        self._kernel = causal_step
         self._row = BLOCK
         out = [Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]), int(run.n_used[k]), k,
                         run.rejected[k].copy()) for k in range(run.k0, shot.n_samples)]
         ks = np.arange(run.k0, shot.n_samples)
         nis = np.ascontiguousarray(run.nis[ks], dtype=float)
         dof = np.ascontiguousarray(run.n_used[ks], dtype=float)
-        first = ck.watch_run(nis, dof, st.ring_nis, st.ring_dof, st.ring_ok, st.count, self._armed(), st.bound)
+        first = watch_run(nis, dof, st.ring_nis, st.ring_dof, st.ring_ok, st.count, self._armed(), st.bound)
         if first >= 0:
             self._diverged(int(ks[first]))
         return out
@@ -1600,7 +1710,7 @@ class Tracker:
         after a divergence), then one per sample.
 
         Once running, a sample is one compiled call
-        (:func:`magfilter.estimators.causal_kernel.causal_step`: whitening
+        (:func:`causal_step`: whitening
         and masks, predict and update, the divergence watch)."""
         v = np.ascontiguousarray(voltages, dtype=float)
         if not self.running:
