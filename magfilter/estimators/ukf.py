@@ -83,6 +83,7 @@ from ..physics import (
     voltages_kernel,
 )
 from ..preprocess import analyse_channels
+from .causal_kernel import new_state, state_views, take, views, watch_push, watch_run, whiten_one
 from .common import make_track
 from .seed import initial_state
 
@@ -1304,7 +1305,122 @@ class Estimate:
     rejected: np.ndarray | None = None
 
 
-_NO_LIN = np.zeros((0, 12))
+@njit(cache=True)
+def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray, xb: np.ndarray,
+                pb: np.ndarray, rb: np.ndarray, row: int) -> tuple[float, int, int, bool]:
+    """One sample of the running causal filter (point dipole, point coils),
+    :meth:`Tracker.step`'s one compiled call: whitening and masks
+    (:func:`~magfilter.estimators.causal_kernel.whiten_one`), predict and
+    measurement update (the body of :func:`_run` for one sample), the
+    posterior in SI units, and the divergence watch
+    (:func:`~magfilter.estimators.causal_kernel.watch_push`).
+
+    Parameters
+    ----------
+    dt : float
+        Time since the previous sample, s.
+    v : (C,) float64
+        The sample's voltages, V.
+    armed : bool
+        Whether a divergence may be flagged (the Tracker is not already
+        seeking a re-seed and has recoveries left).
+    fbuf, ibuf
+        The state of :func:`~magfilter.estimators.causal_kernel.new_state`, updated in
+        place: the Observations' running extremes, last samples and clipped
+        counts, the posterior, the watch's rings; and the scratch.
+    xb, pb, rb : (B, 12), (B, 12, 12), (B, C) bool
+        Output blocks: row ``row`` receives the posterior mean and
+        covariance (SI) and the channels the gate left out.
+
+    Returns
+    -------
+    nis : float
+    used : int
+        Channels in the update.
+    repairs : int
+        Covariance repairs.
+    diverged : bool
+        The trailing NIS window left its bound.
+    """
+    n, s = 12, 25
+    st, at = state_views(fbuf, ibuf)
+    nc = st.offset.shape[0]
+    flo, at = take(fbuf, at, n * n)
+    fum, at = take(fbuf, at, n * n)
+    fmm, at = take(fbuf, at, n * n)
+    ff, at = take(fbuf, at, n * n)
+    fq, at = take(fbuf, at, n * n)
+    fpp, at = take(fbuf, at, n * n)
+    fpo, at = take(fbuf, at, n * n)
+    xp, at = take(fbuf, at, n)
+    xo, at = take(fbuf, at, n)
+    ftmp, at = take(fbuf, at, n * n)
+    h, at = take(fbuf, at, nc)
+    fjac, at = take(fbuf, at, nc * n)
+    fat, at = take(fbuf, at, n * nc)
+    r, at = take(fbuf, at, nc)
+    rw, at = take(fbuf, at, nc)
+    si, at = take(fbuf, at, n)
+    xi, at = take(fbuf, at, n)
+    u, at = take(fbuf, at, n)
+    u_prev, at = take(fbuf, at, n)
+    b, at = take(fbuf, at, n)
+    g, at = take(fbuf, at, n)
+    fsig, at = take(fbuf, at, s * n)
+    fsig_si, at = take(fbuf, at, s * n)
+    fhz, at = take(fbuf, at, s * nc)
+    fhu, at = take(fbuf, at, s * nc)
+    fzw, at = take(fbuf, at, s * nc)
+    fxw, at = take(fbuf, at, s * n)
+    fls, at = take(fbuf, at, nc * nc)
+    fjt, at = take(fbuf, at, n * nc)
+    z, at = take(fbuf, at, nc)
+    use = ibuf[ibuf.shape[0] - nc:]
+    ws = Work(flo.reshape((n, n)), fum.reshape((n, n)), fmm.reshape((n, n)), h, fjac.reshape((nc, n)),
+              fat.reshape((n, nc)), r, rw, use, si, xi, u, u_prev, b, g, fsig.reshape((s, n)),
+              fsig_si.reshape((s, n)), fhz.reshape((s, nc)), fhu.reshape((s, nc)), fzw.reshape((s, nc)),
+              fxw.reshape((s, n)), fls.reshape((nc, nc)), fjt.reshape((n, nc)))
+    e0 = fbuf[:0]
+    src = Source(np.int64(0), e0.reshape((1, 0)), e0.reshape((0, 1, 3)), e0.reshape((0, 1)), e0.reshape((0, 3)),
+                 e0, e0.reshape((1, 0, 0)), e0, e0.reshape((0, 12)))
+    q_accel, q_dipole, model_error, gate, spread = st.consts[0], st.consts[1], st.consts[2], st.consts[3], \
+        st.consts[4]
+    update, n_iter = ibuf[3], ibuf[4]
+    mask = np.zeros(nc, np.bool_)
+    whiten_one(v, st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
+    fm = ff.reshape((n, n))
+    qm = fq.reshape((n, n))
+    pp = fpp.reshape((n, n))
+    po = fpo.reshape((n, n))
+    dynamics_kernel(dt, q_accel, q_dipole, st.scale, st.scale, fm, qm)
+    _predict(st.x, st.p, fm, qm, xp, pp, ftmp.reshape((n, n)))
+    rej = rb[row]
+    for c in range(nc):
+        rej[c] = False
+    if update == 1:
+        nis, m, _ll, rep = _ukf_update(DIPOLE, st.params, src, z, mask, xp, pp, st.scale, model_error, gate,
+                                       st.wm, st.wc, spread, xo, po, rej, ws)
+    else:
+        nis, m, _ll, _ev, rep = _iekf_update(DIPOLE, st.params, src, z, mask, xp, pp, st.scale, model_error, gate,
+                                             n_iter, xp, xo, po, rej, ws)
+    x, p, scale = st.x, st.p, st.scale
+    x_si = xb[row]
+    p_si = pb[row]
+    for i in range(n):
+        x[i] = xo[i]
+        x_si[i] = xo[i] * scale[i]
+    for i in range(n):
+        for j in range(n):
+            p[i, j] = po[i, j]
+            p_si[i, j] = po[i, j] * (scale[i] * scale[j])
+    diverged = watch_push(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound)
+    return nis, m, rep, diverged
+
+
+BLOCK = 256
+"""Rows of the output blocks (posterior means, covariances, gated channels)
+the running :class:`Tracker` allocates at a time; each estimate's arrays are
+views of one row."""
 
 STALL = 64
 """Samples over which an integrated signal growing by less than 1 % counts
@@ -1396,8 +1512,12 @@ class Tracker:
         self._window = int(self.cfg.ukf.divergence_window)
         self._max_rec = int(self.cfg.ukf.recoveries)
         self._scale: np.ndarray | None = None
-        self._out: Outputs | None = None
-        self._bound: dict[int, float] = {}
+        self._bound: np.ndarray | None = None    # chi-square bound of the divergence watch by degrees of freedom
+        self._kernel = None                      # the compiled step, its state buffers and output blocks
+        self._F = self._I = None
+        self._st = None
+        self._blk: tuple = ()
+        self._row = 0
 
     @property
     def running(self) -> bool:
@@ -1489,55 +1609,64 @@ class Tracker:
     def _start(self, shot: Shot, ch, init) -> list[Estimate]:
         self._ch = ch
         self.init = init
-        self.meas = Observations(self.coils, ch)
-        zm = self.meas.whiten(shot.voltage)
+        self.meas = m = Observations(self.coils, ch)
+        zm = m.whiten(shot.voltage)
         o = dict(self._opts, backend="fast")
         run = run_filter(shot, self._qa, self._qd, init, ch, **o, zmask=zm)
         self.repairs += run.repairs
         self._state = (run.x[-1], run.p[-1])
         sc = self._scale = state_scale(init[1])
-        # the streaming step's buffers: row 0 the last posterior, row 1 the new sample
-        self._out = new_outputs(2, len(self.coils))
-        self._out.x[0] = run.x[-1] / sc
-        self._out.p[0] = run.p[-1] / np.outer(sc, sc)
-        self._z = np.zeros((2, len(self.coils)))
-        self._mask = np.zeros((2, len(self.coils)), bool)
-        self._nis: list[float] = []
-        self._dof: list[float] = []
-        self._ok: list[bool] = []
-        out = []
-        for k in range(run.k0, shot.n_samples):
-            out.append(Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]),
-                                int(run.n_used[k]), k, run.rejected[k].copy()))
-            self._watch(k, float(run.nis[k]), float(run.n_used[k]))
+        c = len(self.coils)
+        # the compiled step's state (:data:`~magfilter.estimators.causal_kernel.StepState`): the
+        # Observations, the last posterior (scaled), the divergence watch; the Observations then
+        # keep their running state in it
+        o = self._opts
+        self._F, self._I = new_state(c, self._window, UPDATES[o["update"]], int(o["iterations"]))
+        st = views(self._F, self._I)
+        wm, wc, spread = self._w
+        for name, value in (("offset", m.offset), ("noise", m.noise), ("hi", m._hi), ("lo", m._lo),
+                            ("last", m._last), ("params", m.params), ("x", run.x[-1] / sc),
+                            ("p", run.p[-1] / np.outer(sc, sc)), ("scale", sc), ("wm", wm), ("wc", wc),
+                            ("consts", (self._qa, self._qd, o["model_error"], o["gate"], spread)),
+                            ("whole", m.whole), ("clipped", m.clipped)):
+            getattr(st, name)[...] = value
+        if self._bound is None or self._bound.size != st.bound.size:
+            self._bound = chi2.ppf(RECOVER_PROB, np.maximum(np.arange(st.bound.size), 1))
+        st.bound[:] = self._bound
+        m._hi, m._lo, m._last, m.clipped = st.hi, st.lo, st.last, st.clipped
+        self._st = st
+        self._kernel = causal_step
+        self._row = BLOCK
+        out = [Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]), int(run.n_used[k]), k,
+                        run.rejected[k].copy()) for k in range(run.k0, shot.n_samples)]
+        ks = np.arange(run.k0, shot.n_samples)
+        nis = np.ascontiguousarray(run.nis[ks], dtype=float)
+        dof = np.ascontiguousarray(run.n_used[ks], dtype=float)
+        first = watch_run(nis, dof, st.ring_nis, st.ring_dof, st.ring_ok, st.count, self._armed(), st.bound)
+        if first >= 0:
+            self._diverged(int(ks[first]))
         return out
 
-    def _watch(self, k: int, nis: float, dof: float) -> None:
-        """Push one processed sample's NIS into the trailing window; on a
-        divergence (:func:`first_divergence`'s test, causally) start seeking
-        a re-seed from the next sample."""
-        w = self._window
-        ok = dof > 0 and math.isfinite(nis)
-        self._nis.append(nis if ok else 0.0)
-        self._dof.append(dof if ok else 0.0)
-        self._ok.append(ok)
-        if len(self._ok) > w + 1:
-            del self._nis[0], self._dof[0], self._ok[0]
-        if (self._seek is not None or len(self.recoveries) >= self._max_rec or len(self._ok) <= w
-                or not all(self._ok[1:])):
-            return
-        d = round(sum(self._dof[1:]))
-        if d not in self._bound:
-            self._bound[d] = float(chi2.ppf(RECOVER_PROB, max(d, 1)))
-        if sum(self._nis[1:]) > self._bound[d]:
-            self._seek = max(k, self.init[0] + 1)
-            self._last_try = -10 ** 9
+    def _armed(self) -> bool:
+        """Whether the divergence watch may flag a divergence now."""
+        return self._seek is None and len(self.recoveries) < self._max_rec
+
+    def _diverged(self, k: int) -> None:
+        """The trailing NIS window left its chi-square bound at sample ``k``
+        (:func:`first_divergence`'s test, causally): seek a re-seed from the
+        next sample on."""
+        self._seek = max(k, self.init[0] + 1)
+        self._last_try = -10 ** 9
 
     def step(self, t: float, voltages: np.ndarray) -> list[Estimate]:
         """Add one sample; returns the estimates that became available: none
         while waiting, the whole backlog when the filter starts (or restarts
-        after a divergence), then one per sample."""
-        v = np.asarray(voltages, float)
+        after a divergence), then one per sample.
+
+        Once running, a sample is one compiled call
+        (:func:`causal_step`: whitening
+        and masks, predict and update, the divergence watch)."""
+        v = np.ascontiguousarray(voltages, dtype=float)
         if not self.running:
             self._t.append(float(t))
             self._v.append(v)
@@ -1554,25 +1683,26 @@ class Tracker:
                     self._last_try = n
                     return self._try_start()
             return []
-        dt = float(t) - self._t[-1]
-        self._t.append(float(t))
+        t = float(t)
+        dt = t - self._t[-1]
+        self._t.append(t)
         self._v.append(v)
         k = len(self._t) - 1
-        sc, o, out = self._scale, self._opts, self._out
-        z, mask = self.meas.whiten(v[None])
-        self._z[1], self._mask[1] = z[0], mask[0]
-        out.rejected[1] = False
-        out.repairs[0] = 0
-        wm, wc, spread = self._w
-        _run(DIPOLE, self.meas.params, NO_SOURCE, out.x[0], out.p[0], np.array([0.0, dt]), self._z, self._mask,
-             self._qa, self._qd, sc, o["model_error"], float(o["gate"]), UPDATES[o["update"]], o["iterations"],
-             wm, wc, spread, _NO_LIN, 1, out)
-        self.repairs += int(out.repairs[0])
-        out.x[0], out.p[0] = out.x[1], out.p[1]
-        x, p = out.x[1] * sc, out.p[1] * np.outer(sc, sc)
+        r = self._row
+        if r == BLOCK:                           # output rows for the next samples
+            c = len(self.coils)
+            self._blk = (np.empty((BLOCK, 12)), np.empty((BLOCK, 12, 12)), np.empty((BLOCK, c), bool))
+            r = 0
+        xb, pb, rb = self._blk
+        nis, used, rep, div = self._kernel(dt, v, self._seek is None and len(self.recoveries) < self._max_rec,
+                                           self._F, self._I, xb, pb, rb, r)
+        self._row = r + 1
+        self.repairs += rep
+        x, p = xb[r], pb[r]
         self._state = (x, p)
-        est = [Estimate(float(t), x, p, True, float(out.nis[1]), int(out.n_used[1]), k, out.rejected[1].copy())]
-        self._watch(k, float(out.nis[1]), float(out.n_used[1]))
+        est = [Estimate(t, x, p, True, nis, used, k, rb[r])]
+        if div:
+            self._diverged(k)
         if self._seek is not None and k + 1 - self._last_try >= self.retry:
             self._last_try = k + 1
             again = self._try_start()

@@ -1,0 +1,212 @@
+"""Compiled per-sample helpers of the causal filter (:meth:`magfilter.estimators.ukf.Tracker.step`).
+
+Once the filter runs, one sample is one compiled call,
+:func:`magfilter.estimators.ukf.causal_step`, which chains
+
+1. the causal whitening and masks of :meth:`magfilter.estimators.ukf.Observations.whiten`
+   for one sample (:func:`whiten_one`: running extremes, clipped runs,
+   whitened voltages, usable mask);
+2. the predict and measurement update of the filter kernel (the body of
+   :func:`magfilter.estimators.ukf._run` for one sample);
+3. the posterior in SI units, and the divergence watch of the trailing NIS
+   window (:func:`watch_push`, the test of
+   :func:`magfilter.estimators.ukf.first_divergence` applied causally).
+
+Python is left with the rare events (the start, a re-seed).  The step's
+arguments are plain arrays and numbers: numba's dispatcher unboxes those in
+tens of nanoseconds each, against microseconds for a namedtuple of arrays,
+so the state lives in two flat buffers (:func:`new_state`, named by
+:data:`StepState`) and the kernel's scratch is carved out of them inside the
+call (:func:`take`).  Nothing here is ``fastmath``: the masks compare with
+NaN and the sums are added in the order of the Python code they replaced,
+so the results are the same.  This module imports nothing from the package
+(the step that needs the filter kernel lives beside it, in ``ukf``).
+"""
+
+from __future__ import annotations
+
+from collections import namedtuple
+
+import numpy as np
+from numba import njit
+
+N_STATE = 12
+N_SIGMA = 2 * N_STATE + 1
+
+StepState = namedtuple("StepState", "offset noise hi lo last params x p scale wm wc consts ring_nis ring_dof bound "
+                                    "whole clipped ring_ok count")
+"""The running filter's state, as views of the two flat buffers of
+:func:`new_state` (float64 ``F`` and int64 ``I``): the
+:class:`~magfilter.estimators.ukf.Observations` (``offset``, ``noise``
+(C,); running extremes ``hi``, ``lo`` (C,), last samples ``last`` (2, C),
+``whole`` channels (C,) 0/1 and ``clipped`` counts (C,)); the measurement
+parameters ``params`` (7, C); the posterior ``x`` (12,), ``p`` (12, 12) in
+scaled states and the ``scale`` (12,); sigma-point weights ``wm``, ``wc``
+(25,); ``consts`` (q_accel, q_dipole, model_error, gate, spread); the
+divergence watch's rings ``ring_nis``, ``ring_dof``, ``ring_ok`` (window +
+1), filled ``count`` (1,), and its chi-square ``bound`` by degrees of
+freedom (window C + 1,)."""
+
+_HEAD = 5
+"""int64 header of ``I``: channels, window + 1, bound length, update code, Gauss-Newton steps."""
+
+
+def _sizes(nc: int, w1: int, nb: int) -> tuple[int, int]:
+    n, s = N_STATE, N_SIGMA
+    state = 6 * nc + 7 * nc + n + n * n + n + 2 * s + 5 + 2 * w1 + nb
+    work = (3 * n * n + 2 * n * n            # lo um mm; F, Q
+            + 2 * n * n + 2 * n + n * n       # prior and posterior covariance and mean; predict's scratch
+            + nc + 2 * nc * n + 2 * nc        # h jac at r rw
+            + 6 * n                           # si xi u u_prev b g
+            + 2 * s * n + 3 * s * nc + s * n + nc * nc + n * nc  # sig sig_si hz hu zw xw ls jt
+            + nc)                             # z, the whitened sample
+    return state + work, _HEAD + 3 * nc + w1 + 1
+
+
+def new_state(nc: int, window: int, update: int, n_iter: int) -> tuple[np.ndarray, np.ndarray]:
+    """Zeroed buffers ``(F, I)`` of the compiled step for ``nc`` channels, a
+    divergence window of ``window`` samples, the kernel's ``update`` code and
+    ``n_iter`` Gauss-Newton steps; :func:`views` names their parts."""
+    w1 = window + 1
+    nb = window * nc + 1
+    nf, ni = _sizes(nc, w1, nb)
+    ibuf = np.zeros(ni, np.int64)
+    ibuf[:_HEAD] = nc, w1, nb, update, n_iter
+    return np.zeros(nf), ibuf
+
+
+@njit(cache=True)
+def take(buf: np.ndarray, at: int, size: int) -> tuple[np.ndarray, int]:
+    """``buf[at:at + size]`` and the next offset (carving a flat buffer)."""
+    return buf[at:at + size], at + size
+
+
+@njit(cache=True)
+def state_views(fbuf: np.ndarray, ibuf: np.ndarray) -> tuple[StepState, int]:
+    """The named views of the buffers of :func:`new_state`, and where the
+    float scratch begins."""
+    nc, w1, nb = ibuf[0], ibuf[1], ibuf[2]
+    at = 0
+    offset, at = take(fbuf, at, nc)
+    noise, at = take(fbuf, at, nc)
+    hi, at = take(fbuf, at, nc)
+    lo, at = take(fbuf, at, nc)
+    last, at = take(fbuf, at, 2 * nc)
+    params, at = take(fbuf, at, 7 * nc)
+    x, at = take(fbuf, at, N_STATE)
+    p, at = take(fbuf, at, N_STATE * N_STATE)
+    scale, at = take(fbuf, at, N_STATE)
+    wm, at = take(fbuf, at, N_SIGMA)
+    wc, at = take(fbuf, at, N_SIGMA)
+    consts, at = take(fbuf, at, 5)
+    ring_nis, at = take(fbuf, at, w1)
+    ring_dof, at = take(fbuf, at, w1)
+    bound, at = take(fbuf, at, nb)
+    it = _HEAD
+    whole, it = take(ibuf, it, nc)
+    clipped, it = take(ibuf, it, nc)
+    ring_ok, it = take(ibuf, it, w1)
+    count, it = take(ibuf, it, 1)
+    return StepState(offset, noise, hi, lo, last.reshape((2, nc)), params.reshape((7, nc)), x,
+                     p.reshape((N_STATE, N_STATE)), scale, wm, wc, consts, ring_nis, ring_dof, bound, whole,
+                     clipped, ring_ok, count), at
+
+
+@njit(cache=True)
+def views(fbuf: np.ndarray, ibuf: np.ndarray) -> StepState:
+    """:data:`StepState`: the named parts of the buffers of :func:`new_state`."""
+    return state_views(fbuf, ibuf)[0]
+
+
+@njit(cache=True)
+def whiten_one(v: np.ndarray, offset: np.ndarray, noise: np.ndarray, whole: np.ndarray, hi: np.ndarray,
+               lo: np.ndarray, last: np.ndarray, clipped: np.ndarray, z: np.ndarray, mask: np.ndarray) -> None:
+    """One sample of :meth:`~magfilter.estimators.ukf.Observations.whiten`:
+    updates the running extremes ``hi``, ``lo`` (C,), the last two samples
+    ``last`` (2, C) and the clipped counts (C,) in place, and writes the
+    whitened voltages (0 where masked) into ``z`` and the usable mask into
+    ``mask`` (C,).
+
+    As the numpy code: ``hi = fmax(hi, v)``, ``lo = fmin(lo, v)`` (NaN
+    ignored); ``span = hi - lo`` with NaN and +inf taken as 0 and -inf as
+    the most negative float; a sample is clipped when it equals (within
+    ``1e-9 span``) the two before it and a running extreme, on a channel not
+    left out whole."""
+    big = np.finfo(np.float64).max
+    for i in range(v.shape[0]):
+        x = v[i]
+        h = hi[i]
+        if not (h >= x or x != x):        # np.fmax(h, x)
+            h = x
+        lw = lo[i]
+        if not (lw <= x or x != x):       # np.fmin(lw, x)
+            lw = x
+        span = h - lw
+        if span != span or span == np.inf:
+            span = 0.0
+        elif span == -np.inf:
+            span = -big
+        tol = 1e-9 * span
+        same = abs(x - last[1, i]) <= tol and abs(x - last[0, i]) <= tol
+        rail = abs(x - h) <= tol or abs(x - lw) <= tol
+        clip = same and rail and not whole[i]
+        hi[i] = h
+        lo[i] = lw
+        last[0, i] = last[1, i]
+        last[1, i] = x
+        if clip:
+            clipped[i] += 1
+        zi = (x - offset[i]) / noise[i]
+        ok = np.isfinite(zi) and not whole[i] and not clip
+        z[i] = zi if ok else 0.0
+        mask[i] = ok
+
+
+@njit(cache=True)
+def watch_push(nis: float, dof: float, ring_nis: np.ndarray, ring_dof: np.ndarray, ring_ok: np.ndarray,
+               count: np.ndarray, armed: bool, bound: np.ndarray) -> bool:
+    """Push one processed sample's NIS and degrees of freedom into the
+    trailing window (rings of ``window + 1``, oldest first, ``count[0]``
+    filled) and test it: True when ``armed``, the last ``window`` samples
+    all had an update, and the sum of their NIS exceeds ``bound[d]``, ``d``
+    the sum of their degrees of freedom (the Tracker's former
+    ``_watch``: the same sums, in the same order)."""
+    w1 = ring_nis.shape[0]
+    ok = dof > 0 and np.isfinite(nis)
+    n = count[0]
+    if n == w1:
+        for i in range(w1 - 1):
+            ring_nis[i] = ring_nis[i + 1]
+            ring_dof[i] = ring_dof[i + 1]
+            ring_ok[i] = ring_ok[i + 1]
+        n -= 1
+    ring_nis[n] = nis if ok else 0.0
+    ring_dof[n] = dof if ok else 0.0
+    ring_ok[n] = ok
+    count[0] = n + 1
+    if not armed or count[0] < w1:
+        return False
+    for i in range(1, w1):
+        if not ring_ok[i]:
+            return False
+    d = 0.0
+    s = 0.0
+    for i in range(1, w1):
+        d += ring_dof[i]
+    for i in range(1, w1):
+        s += ring_nis[i]
+    return s > bound[int(round(d))]
+
+
+@njit(cache=True)
+def watch_run(nis: np.ndarray, dof: np.ndarray, ring_nis: np.ndarray, ring_dof: np.ndarray, ring_ok: np.ndarray,
+              count: np.ndarray, armed: bool, bound: np.ndarray) -> int:
+    """:func:`watch_push` over a run of samples (the backlog the filter
+    starts with); returns the index of the first that leaves the bound, -1
+    if none (after it the watch is disarmed, as the Tracker is then
+    seeking a re-seed)."""
+    first = -1
+    for k in range(nis.shape[0]):
+        if watch_push(nis[k], dof[k], ring_nis, ring_dof, ring_ok, count, armed and first < 0, bound):
+            first = k
+    return first
