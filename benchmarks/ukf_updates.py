@@ -73,18 +73,55 @@ def make_shot(start: float, noise: float, seed: int, rate: float = RATE):
     return shot
 
 
+def data_bounds(shot, cfg, first):
+    """Data-only bounds from ``first`` (a diffuse prior there: the estimators
+    know no prior): filter, smoother and fixed-lag (``[graph] lag``)."""
+    from magfilter.bounds import DIFFUSE, filter_bound, fixed_lag_bound, shot_information, smoother_bound
+
+    f, q, jz, s = shot_information(shot, cfg["model"]["q_accel"], cfg["model"]["q_dipole"])
+    ss = np.outer(s, s)
+    lag = int(round(float(cfg["graph"]["lag"]) / float(np.median(np.diff(shot.time)))))
+    out = {}
+    for key, fn in (("filter", filter_bound), ("smoother", smoother_bound),
+                    ("fixedlag", lambda *a: fixed_lag_bound(*a, lag))):
+        b = np.full((shot.n_samples, 12, 12), np.nan)
+        b[first:] = fn(f[first:], q[first:], jz[first:], DIFFUSE * np.eye(12)) * ss
+        out[key] = b
+    return out
+
+
+BOUND_OF = {"ukf": "filter", "rts": "smoother", "graph": "smoother", "fixedlag": "fixedlag"}
+"""Each method's own bound; the second ratio column is the causal filter's
+against the bound from its own seed and the fixed-lag smoother's against the
+smoothing bound."""
+
+
+def seed_check(shot, cfg, ch):
+    """The pointwise seed's error against its covariance: 12-state and
+    position NEES, and the seed sample."""
+    from scipy.stats import chi2
+
+    k0, x0, p0, _ = initial_state(shot, cfg, ch)
+    e = x0 - shot.truth[k0]
+    d12 = float(e @ np.linalg.solve(p0, e))
+    d3 = float(e[:3] @ np.linalg.solve(p0[:3, :3], e[:3]))
+    return k0, p0, {"seed_sample": k0, "seed_frac": k0 / shot.n_samples, "seed_nees": d12,
+                    "seed_in12": d12 < chi2.ppf(0.95, 12), "seed_in3": d3 < chi2.ppf(0.95, 3)}
+
+
 def run(shot, methods):
     cfg = load_config(overrides={"seed": {"workers": 1}})
+    ch = analyse_channels(shot)
+    first = max(int(ch.trigger), 0)
     try:
-        ch = analyse_channels(shot)
-        k0, _, p0, _ = initial_state(shot, cfg, ch)
-        filt, smooth = bounds(shot, cfg["model"]["q_accel"], cfg["model"]["q_dipole"], p0, k0,
-                              first=min(k0, ch.trigger))
+        k0, p0, seed = seed_check(shot, cfg, ch)
+        own = bounds(shot, cfg["model"]["q_accel"], cfg["model"]["q_dipole"], p0, k0)[0]
     except (MagfilterError, np.linalg.LinAlgError):
-        filt = smooth = None
+        seed, own = {}, None
+    data = data_bounds(shot, cfg, first)
     rows = {}
     for label in methods:
-        method, update, *passes = label.split(":")
+        method, update, *passes = (label.split(":") + ["iekf"])[:2] + label.split(":")[2:]
         u = {"update": update, **({"smoother_passes": int(passes[0])} if passes else {})}
         t0 = time.perf_counter()
         try:
@@ -92,46 +129,96 @@ def run(shot, methods):
         except Exception as err:
             rows[label] = {"failed": str(err)}
             continue
-        rows[label] = score(shot, tr, filt if method in CAUSAL else smooth, time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        rows[label] = score(shot, tr, data[BOUND_OF[method]], dt)
+        second = own if method == "ukf" else data["smoother"] if method == "fixedlag" else None
+        if second is not None:
+            r2 = score(shot, tr, second, dt).get("rmse_over_bound")
+            if r2 is not None:
+                rows[label]["ratio2"] = r2
         rows[label]["recoveries"] = tr.info.get("auto_recoveries", 0)
-    return rows
+    return rows, seed
+
+
+def _label(m):
+    parts = m.split(":")
+    upd = parts[1] if len(parts) > 1 else "iekf"
+    return parts[0], upd + (f", {parts[2]} passes" if len(parts) > 2 else "")
+
+
+def table(res, noise, start, methods):
+    """Rows of one (noise, start) cell: per-shot results ``res[method]``."""
+    lines = []
+    for m in methods:
+        ok = [r for r in res[m] if "rmse_over_bound" in r]
+        rb = np.array([r["rmse_over_bound"] for r in ok]) if ok else np.array([np.nan])
+
+        def mean(key, rs=ok):
+            v = [r[key] for r in rs if key in r and np.isfinite(r[key])]
+            return float(np.mean(v)) if v else float("nan")
+
+        method, update = _label(m)
+        valid = sum(r.get("n_valid", 0) for r in res[m]) / max(sum(r.get("n_region", 0) for r in res[m]), 1)
+        r2 = mean("ratio2")
+        lines.append(f"| {noise:g} | {start:g} | {method} | {update} | {len(ok)}/{len(res[m])} | {valid:.2f} | "
+                     f"{rb.mean():.2f} | {np.median(rb):.2f} | {np.sqrt(np.mean(rb ** 2)):.2f} | "
+                     f"{'' if np.isnan(r2) else f'{r2:.2f}'} | {mean('pos_rmse_mm'):.3f} | "
+                     f"{mean('pos_cov95'):.2f} | {mean('nees'):.1f} | {int(np.sum(rb > 3.0))} | "
+                     f"{sum(r.get('recoveries', 0) > 0 for r in res[m])} | {mean('us_per_sample'):.0f} |")
+    return lines
+
+
+HEADER = ("| noise | start (m) | method | update | seeds | valid in array | RMSE / bound (mean) | "
+          "RMSE / bound (median) | RMSE / bound (RMS) | second ratio | pos RMSE mm | 95 % pos coverage | "
+          "NEES (12) | lost (> 3x bound) | re-seeded | us/sample |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def main() -> None:
+    import json
+
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--methods", default="ukf:ukf,ukf:iekf,rts:ukf,rts:iekf,rts:iekf:2")
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--methods", default="ukf,rts:iekf:1,rts,graph,fixedlag")
     ap.add_argument("--noises", default="0.001,0.01")
     ap.add_argument("--starts", default="0.7,3.5")
+    ap.add_argument("--jsonl", default=None, help="also write every shot's scores here, one JSON line each")
     args = ap.parse_args()
     methods = args.methods.split(",")
+    sink = open(args.jsonl, "a") if args.jsonl else None
     print(f"Process-model shots, eight-sensor box, {RATE / 1e3:g} kHz, {args.seeds} seeds per row, "
           "truth prior unknown to the estimators.\n")
-    print("| noise | start (m) | method | update | seeds | valid in array | RMSE / bound (mean) | "
-          "RMSE / bound (median) | pos RMSE mm | 95 % pos coverage | NEES (12) | lost (> 3x bound) | "
-          "re-seeded | us/sample |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    tables, seeds_rows = [], []
     for noise in map(float, args.noises.split(",")):
         for start in map(float, args.starts.split(",")):
             res = {m: [] for m in methods}
-            for seed in range(args.seeds):
-                for m, r in run(make_shot(start, noise, seed), methods).items():
+            seeds = []
+            for seed in range(args.first_seed, args.first_seed + args.seeds):
+                rows, sd = run(make_shot(start, noise, seed), methods)
+                seeds.append(sd)
+                for m, r in rows.items():
                     res[m].append(r)
-            for m in methods:
-                ok = [r for r in res[m] if "rmse_over_bound" in r]
-                rb = np.array([r["rmse_over_bound"] for r in ok])
-
-                def mean(key, rs=ok):
-                    v = [r[key] for r in rs if key in r and np.isfinite(r[key])]
-                    return float(np.mean(v)) if v else float("nan")
-
-                method, update = m.split(":")[:2]
-                update += f", {m.split(':')[2]} passes" if m.count(":") == 2 else ""
-                valid = sum(r.get("n_valid", 0) for r in res[m]) / max(sum(r.get("n_region", 0) for r in res[m]), 1)
-                print(f"| {noise:g} | {start:g} | {method} | {update} | {len(ok)}/{len(res[m])} | {valid:.2f} | "
-                      f"{rb.mean():.2f} | {np.median(rb):.2f} | {mean('pos_rmse_mm'):.3f} | "
-                      f"{mean('pos_cov95'):.2f} | {mean('nees'):.1f} | {int(np.sum(rb > 3.0))} | "
-                      f"{sum(r.get('recoveries', 0) > 0 for r in res[m])} | {mean('us_per_sample'):.0f} |", flush=True)
+                if sink:
+                    sink.write(json.dumps({"noise": noise, "start": start, "seed": seed, "seed_check": sd,
+                                           "rows": rows}, default=float) + "\n")
+                    sink.flush()
+            lines = table(res, noise, start, methods)
+            tables += lines
+            print(HEADER)
+            print("\n".join(lines), flush=True)
+            sv = [s for s in seeds if s]
+            seeds_rows.append(f"| {noise:g} | {start:g} | {len(sv)}/{len(seeds)} | "
+                              f"{np.median([s['seed_frac'] for s in sv]):.2f} | "
+                              f"{np.mean([s['seed_in3'] for s in sv]):.2f} | {np.mean([s['seed_in12'] for s in sv]):.2f} | "
+                              f"{np.median([s['seed_nees'] for s in sv]):.1f} |")
+    print("\nAll rows:\n")
+    print(HEADER)
+    print("\n".join(tables))
+    print("\nThe pointwise seed (whole record) against the truth at its sample:\n")
+    print("| noise | start (m) | seeded | seed sample / record (median) | 95 % position coverage | "
+          "95 % 12-state coverage | NEES (12, median) |\n|---|---|---|---|---|---|---|")
+    print("\n".join(seeds_rows))
 
 
 if __name__ == "__main__":

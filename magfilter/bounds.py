@@ -116,6 +116,32 @@ def smoother_bound(f: np.ndarray, q: np.ndarray, jz: np.ndarray, p0: np.ndarray,
     return out
 
 
+def fixed_lag_bound(f: np.ndarray, q: np.ndarray, jz: np.ndarray, p0: np.ndarray, lag: int) -> np.ndarray:
+    """Bound on a fixed-lag smoother's covariance: at each sample k, the
+    smoother bound of the trajectory cut at ``k + lag`` (the data a lag-``lag``
+    smoother has), by the backward pass of :func:`smoother_bound` run
+    ``lag`` steps back from the filter bound at ``k + lag`` (fewer at the
+    record's end, where it is the smoother bound).
+
+    Parameters as :func:`filter_bound`, and ``lag`` (samples).
+    """
+    filt, pred = _passes(f, q, jz, p0)
+    n = jz.shape[0]
+    k = np.arange(n)
+    end = np.minimum(k + int(lag), n - 1)
+    out = filt[end].copy()
+    gains = np.empty_like(filt[:-1])
+    for j in range(n - 1):
+        gains[j] = filt[j] @ f[j].T @ _inv(pred[j + 1])
+    for step in range(int(lag) - 1, -1, -1):
+        j = k + step
+        act = j < end
+        jj = j[act]
+        g = gains[jj]
+        out[act] = _sym(filt[jj] + g @ (out[act] - pred[jj + 1]) @ np.swapaxes(g, 1, 2))
+    return out
+
+
 def shot_information(shot: Shot, q_accel: float, q_dipole: float, truth: np.ndarray | None = None,
                      noise: np.ndarray | None = None, mask: np.ndarray | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

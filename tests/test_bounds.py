@@ -8,7 +8,7 @@ import pytest
 from conftest import small_shot
 from filterpy.kalman import KalmanFilter, rts_smoother
 
-from magfilter.bounds import DIFFUSE, bounds, filter_bound, smoother_bound
+from magfilter.bounds import DIFFUSE, bounds, filter_bound, fixed_lag_bound, smoother_bound
 from magfilter.models import transitions
 
 
@@ -90,3 +90,16 @@ def test_bounds_on_a_shot_are_ordered_and_positive():
     f2, s2 = bounds(half, 1e6, 1e10, p0, k0)
     inside = np.linalg.norm(shot.truth[:, :3], axis=1) < 0.3
     assert np.all(np.trace(s2[inside, :3, :3], axis1=1, axis2=2) < np.trace(smooth[inside, :3, :3], axis1=1, axis2=2))
+
+
+def test_fixed_lag_bound_is_the_smoother_bound_of_the_cut_trajectory():
+    rng = np.random.default_rng(5)
+    f, q, _, _, p0, jz = _linear_model(rng, n=30)
+    lag = 4
+    fl = fixed_lag_bound(f, q, jz, p0, lag)
+    for k in (0, 7, 25, 29):
+        end = min(k + lag, 29)
+        cut = smoother_bound(f[:end], q[:end], jz[:end + 1], p0)
+        assert np.allclose(fl[k], cut[k], rtol=1e-9, atol=1e-12 * np.abs(cut[k]).max())
+    assert np.allclose(fixed_lag_bound(f, q, jz, p0, 0), filter_bound(f, q, jz, p0))
+    assert np.allclose(fixed_lag_bound(f, q, jz, p0, 40), smoother_bound(f, q, jz, p0))

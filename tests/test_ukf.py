@@ -364,3 +364,52 @@ def test_fixed_lag_smoother_spans_filter_to_rts():
     assert not np.allclose(x[k], xs[k], rtol=1e-6, atol=0) and not np.allclose(x[k], run.x[k], rtol=1e-6, atol=0)
     tr = run_method(small_shot("sand_target", noise=0.001), "fixedlag")
     assert tr.info["fixedlag_solver"] == "filter" and tr.info["lag_samples"] == 50
+
+
+def test_trajectory_smoother_about_the_truth_is_the_smoother_bound():
+    """Linearised about the true trajectory, one Gauss-Newton pass of the
+    whole-trajectory smoother is the linear-Gaussian RTS smoother of the
+    bound's model (same F, Q, samples and diffuse prior), so its covariances
+    are the smoother bound's, sample by sample.  (Not at ``first`` itself,
+    where the diffuse prior sits: there both covariance-form recursions
+    subtract a filtered variance of ~1e8 (m/s)^2 down to ~20 and keep only
+    a few digits.)"""
+    from magfilter.bounds import DIFFUSE, shot_information, smoother_bound
+
+    shot = _model_shot(7)
+    ch = _quiet_channels(shot)
+    ch.noise[:] = shot.noise_std
+    cfg = load_config()
+    cfg["ukf"]["gate"] = np.inf
+    first = 20
+    _, p, run = ukf.trajectory_smooth(shot, ch, shot.truth, first, QA, QD, cfg, passes=1)
+    f, q, jz, s = shot_information(shot, QA, QD)
+    sb = smoother_bound(f[first:], q[first:], jz[first:], DIFFUSE * np.eye(12)) * np.outer(s, s)
+    assert run.k0 == first and np.isnan(p[:first]).all()
+    rel = np.abs(p[first + 1:] - sb[1:]) / np.sqrt(np.einsum("nii,njj->nij", sb[1:], sb[1:]))
+    assert rel.max() < 1e-6
+
+
+def test_iterated_smoother_reaches_its_fixed_point_and_counts_each_sample_once():
+    """From the RTS track, the Gauss-Newton passes converge (a further pass
+    moves the trajectory by a negligible fraction of its deviations) and the
+    result's covariance matches the data-only smoother bound at the truth."""
+    from magfilter.bounds import DIFFUSE, shot_information, smoother_bound
+
+    shot = _model_shot(8, noise=2e-4)
+    ch = _quiet_channels(shot)
+    cfg = load_config()
+    run = ukf.run_filter(shot, QA, QD, (60, shot.truth[60] + 1e-3 * np.r_[1, -1, 1, [0] * 9], P0 * 4), ch)
+    x, p = ukf.rts_smooth(run, shot.time, QA, QD)
+    x, p, back, _ = ukf.extend_backward(shot, ch, x, p, run.k0, QA, QD, cfg, None)
+    first = int(np.argmax(run.processed | back))
+    x1, _, _ = ukf.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=2)
+    x2, p2, _ = ukf.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=3)
+    x3, _, _ = ukf.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=4)
+    sd = np.sqrt(np.einsum("nii->ni", p2[first:]))
+    step2, step3 = (np.max(np.abs(b[first:] - a[first:]) / sd) for a, b in ((x1, x2), (x2, x3)))
+    assert step3 < 0.01 and step3 < 0.5 * step2     # Gauss-Newton contracts
+    f, q, jz, s = shot_information(shot, QA, QD, noise=ch.noise)
+    sb = smoother_bound(f[first:], q[first:], jz[first:], DIFFUSE * np.eye(12)) * np.outer(s, s)
+    ratio = np.trace(p2[first:, :3, :3], axis1=1, axis2=2) / np.trace(sb[:, :3, :3], axis1=1, axis2=2)
+    assert np.all(np.abs(ratio - 1) < 0.05)

@@ -29,7 +29,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
              "chunk": 64, "derivative_half_width": 3, "init_window": 8},
     "ukf": {"alpha": 1.0, "beta": 2.0, "kappa": 0.0, "gate": 6.0,
             "divergence_window": 50, "backend": "fast", "update": "iekf", "iterations": 1,
-            "smoother_passes": 1, "recoveries": 3},
+            "smoother_passes": 3, "recoveries": 3},
     "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": "auto",
               "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005, "fixedlag_solver": "filter",
               "max_position_std": 0.01},

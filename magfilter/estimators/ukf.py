@@ -52,9 +52,14 @@ A filter whose innovations leave their chi-square bound is seeded again
 later (:func:`filter_shot`, ``auto_recoveries``).
 
 The RTS smoother uses each step's own F and Q (filterpy 2.0.0's
-``rts_smoother`` ignores its ``Qs`` argument, filterpy issue #287); with
-``[ukf] smoother_passes = 2`` the filter is rerun linearised about the
-smoothed trajectory and smoothed again (an iterated smoother).
+``rts_smoother`` ignores its ``Qs`` argument, filterpy issue #287).  The
+first RTS pass runs from the filter's seed, and the samples before the seed
+are filled in by a filter run backward (:func:`extend_backward`); with
+``[ukf] smoother_passes = p > 1`` (default 3) that trajectory is then
+refined by ``p - 1`` Gauss-Newton passes over the whole trajectory from a
+diffuse prior (:func:`trajectory_smooth`, an iterated smoother), which
+counts every sample once and conditions every estimate on the whole
+record.
 """
 
 from __future__ import annotations
@@ -998,6 +1003,118 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     return out_x, out_p
 
 
+WEAK = 0.3
+"""Model voltage (noise deviations) below which, on every channel, a sample
+is left out of the trajectory smoother's Gauss-Newton passes."""
+
+
+def _whitened_voltages(shot: Shot, ch, x: np.ndarray, source: Measurement | None) -> np.ndarray:
+    """Whitened model voltages (N, C) of SI states (N, 12), by the filter's
+    measurement model (``source``; None: the point dipole)."""
+    coils = shot.coils
+    if source is None:
+        model, params, src = DIPOLE, measurement_params(coils.position, coils.axis, coils.sensitivity / ch.noise), \
+            NO_SOURCE
+    else:
+        model, params, src = kernel_source(source, ch.noise)
+    xs = np.ascontiguousarray(x, dtype=float)
+    h = np.empty((xs.shape[0], coils.position.shape[0]))
+    _voltages(model, xs, params, src, h)
+    return h
+
+
+def trajectory_cost(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float,
+                    source: Measurement | None = None, zmask: tuple | None = None) -> float:
+    """Negative log-likelihood (up to a constant, times 2) of a trajectory
+    from sample ``first``: the whitened residuals of the usable channels
+    (``zmask``'s, default the channel analysis's) plus the process-noise
+    terms ``|Q_k^-1/2 (x_{k+1} - F_k x_k)|^2`` (in the state's scaled
+    coordinates); the cost :func:`trajectory_smooth`'s Gauss-Newton passes
+    lower."""
+    z, mask = _whiten(shot, ch) if zmask is None else zmask
+    xs = np.ascontiguousarray(x[first:], dtype=float)
+    h = _whitened_voltages(shot, ch, xs, source)
+    meas = float(np.sum(np.where(mask[first:], (z[first:] - h) ** 2, 0.0)))
+    s = state_scale(xs[int(np.argmax(np.linalg.norm(xs[:, 6:9], axis=1)))])
+    f, q = transitions(shot.time[first:], q_accel, q_dipole)
+    r = (xs[1:] - np.einsum("nij,nj->ni", f, xs[:-1])) / s
+    lq = np.linalg.cholesky(q / np.outer(s, s)[None])
+    w = np.linalg.solve(lq, r[..., None])[..., 0]
+    return meas + float(np.sum(w ** 2))
+
+
+def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: dict,
+                      source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+    """Gauss-Newton on the whole trajectory from sample ``first``: each pass
+    linearises every measurement about the current trajectory ``x`` and runs
+    the linear Kalman filter and RTS smoother from a diffuse prior at
+    ``first`` (:data:`magfilter.bounds.DIFFUSE` state scales squared, so
+    the seed's covariance is not counted on top of the samples it was fitted
+    from), which is one Gauss-Newton step towards the maximum-likelihood
+    trajectory; ``passes`` such steps.  A step that raises
+    :func:`trajectory_cost` is halved (up to three times) and, if it still
+    does, the passes stop there (with the last accepted trajectory).
+    Samples where the starting trajectory's model voltage is below 0.3 noise
+    deviation (:data:`WEAK`) on every channel are left out (they carry next to no
+    information, and linearised about a trajectory far from the truth, as in
+    a record's long tail after the array, they would pull it away).
+
+    Parameters
+    ----------
+    shot : Shot
+    ch : Channels
+    x : (N, 12) array
+        Starting trajectory (finite from ``first`` on), e.g. the RTS track.
+    first : int
+        First sample of the smoothed trajectory.
+    q_accel, q_dipole : float
+    cfg : dict
+    source : Measurement, optional
+        The filter's measurement model.
+    passes : int
+    p : (N, 12, 12) array, optional
+        Covariance of ``x``, returned when no step is accepted.
+
+    Returns
+    -------
+    x, p : (N, 12), (N, 12, 12) arrays
+        NaN before ``first``.
+    run : FilterRun or None
+        The last accepted pass's forward run (linearised about the previous
+        trajectory); None if no step was accepted.
+    """
+    from ..bounds import DIFFUSE
+
+    opts = dict(filter_options(cfg), update="iekf", iterations=1)
+    p = np.full((shot.n_samples, 12, 12), np.nan) if p is None else p
+    run = None
+    z, mask = _whiten(shot, ch)
+    weak = np.ones(shot.n_samples, bool)
+    weak[first:] = np.max(np.abs(_whitened_voltages(shot, ch, x[first:], source)), axis=1) < WEAK
+    zmask = (z, mask & ~weak[:, None])
+    cost = trajectory_cost(shot, ch, x, first, q_accel, q_dipole, source, zmask)
+    for _ in range(int(passes)):
+        s = state_scale(x[first + int(np.argmax(np.linalg.norm(x[first:, 6:9], axis=1)))])
+        p0 = DIFFUSE * np.diag(s ** 2)
+        again = run_filter(shot, q_accel, q_dipole, (first, x[first].copy(), p0), ch, **opts,
+                           linearise_at=x, source=source, zmask=zmask)
+        xn, pn = rts_smooth(again, shot.time, q_accel, q_dipole)
+        step, accepted = 1.0, False
+        for _ in range(4):
+            xt = x.copy()
+            xt[first:] = x[first:] + step * (xn[first:] - x[first:])
+            c = trajectory_cost(shot, ch, xt, first, q_accel, q_dipole, source, zmask)
+            if np.isfinite(c) and c <= cost:
+                accepted = True
+                break
+            step *= 0.5
+        if not accepted:
+            break
+        x, p, run, cost = xt, pn, again, c
+    return x, p, run
+
+
 REVERSE = np.r_[[1.0] * 3, [-1.0] * 3, [1.0] * 3, [-1.0] * 3]
 """Time reversal of the state: position and moment stay, their rates change sign."""
 
@@ -1236,15 +1353,24 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
     if method == "rts":
         x, p = rts_smooth(run, shot.time, qa, qd)
         passes = int(cfg["ukf"].get("smoother_passes", 1))
-        for _ in range(passes - 1):
-            # iterated smoother: re-linearise every update about the smoothed trajectory
-            again = run_filter(shot, qa, qd, (run.k0, run.x_prior[run.k0], run.p_prior[run.k0]), ch,
-                               **filter_options(cfg), linearise_at=x, source=run.source)
-            x, p = rts_smooth(again, shot.time, qa, qd)
-        extra["smoother_passes"] = passes
+        chain_run = run
         if shot.prior is None:
             x, p, back, extra = extend_backward(shot, ch, x, p, run.k0, qa, qd, cfg, run.source)
             valid = valid | back
+            first = int(np.argmax(valid)) if valid.any() else run.k0
+            if passes > 1 and np.all(np.isfinite(x[first:])):
+                # iterated smoother: Gauss-Newton on the whole trajectory, from a diffuse prior
+                x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p)
+                if again is not None:
+                    chain_run = again
+                    valid = again.processed.copy()
+        else:
+            for _ in range(passes - 1):
+                # with the shot's prior: re-linearise every update about the smoothed trajectory
+                again = run_filter(shot, qa, qd, (run.k0, run.x_prior[run.k0], run.p_prior[run.k0]), ch,
+                                   **filter_options(cfg), linearise_at=x, source=run.source)
+                x, p = rts_smooth(again, shot.time, qa, qd)
+        extra["smoother_passes"] = passes
     else:
         x, p = run.x, run.p
     div = divergence_flags(run, int(cfg["ukf"]["divergence_window"]))
@@ -1266,7 +1392,7 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False, method
     if method == "rts":
         from ..mechanics import attach, rts_chain
 
-        attach(tr, shot, rts_chain(run, shot.time, tr.state, tr.covariance))
+        attach(tr, shot, rts_chain(chain_run, shot.time, tr.state, tr.covariance))
     return tr
 
 
