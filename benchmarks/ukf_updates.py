@@ -9,16 +9,21 @@ after a straight approach); white noise of ``noise`` times the largest
 peak-to-peak voltage.  The estimators get the true ``q``
 and the noise, but not the truth prior (they seed themselves, as on a real
 record).  Scores inside the array (:func:`magfilter.campaign.score`): RMSE
-over the posterior Cramér-Rao bound (filter bound for the causal filter,
-smoother bound for the smoothers, :mod:`magfilter.bounds`), 95 % position
-coverage, mean 12-state NEES, lost tracks (RMSE > 3x the bound), and the
-shots on which the filter re-seeded itself (``auto_recoveries``).  A row's
-"seeds" counts the shots with a bound and an in-array estimate; "valid in
-array" is the fraction of in-array samples with an estimate (a re-seeded
-causal filter has none before its new seed).
+over the data-only posterior Cramér-Rao bound (:func:`data_bounds`: a
+diffuse prior at the trigger; the filter bound for the causal filter, the
+smoother bound for rts and graph, the fixed-lag bound for fixedlag), a
+second ratio (the causal filter against the bound from its own seed, the
+fixed-lag smoother against the smoothing bound), 95 % position coverage,
+mean 12-state NEES, lost tracks (RMSE > 3x the bound), and the shots on
+which the filter re-seeded itself (``auto_recoveries``).  A row's "seeds"
+counts the shots with a bound and an in-array estimate; "valid in array" is
+the fraction of in-array samples with an estimate.  A last table checks the
+whole-record pointwise seed against the truth (:func:`seed_check`).
 
-Usage: python benchmarks/ukf_updates.py [--seeds 10] [--methods ukf:ukf,ukf:iekf,rts:ukf,rts:iekf,rts:iekf:2]
-(``method:update[:smoother passes]``)
+Usage: python benchmarks/ukf_updates.py [--seeds 10] [--first-seed 0]
+[--methods ukf,rts:iekf:1,rts,graph,fixedlag] [--noises 0.001,0.01]
+[--starts 0.7,3.5] [--jsonl FILE]
+(``method[:update[:smoother passes]]``)
 """
 
 import argparse
