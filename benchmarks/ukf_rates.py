@@ -68,8 +68,17 @@ def main() -> None:
             t_s = time.process_time() - t0
             nis = float(np.nansum(run.nis) / max(np.sum(run.n_used), 1))
             ev = float(np.mean(run.iterations[run.processed]))
-            for method, x, p, sec in (("filter", run.x, run.p, t_f), ("rts", xs, ps, t_s)):
-                rmse, cov, n = scores(shot, x, p, run.processed)
+            # the track's rts: backward extension, then Gauss-Newton over the whole trajectory
+            xb, pb, back, _ = ukf.extend_backward(shot, ch, xs, ps, run.k0, *q, cfg, None)
+            first = int(np.argmax(run.processed | back))
+            xg, pg, again = ukf.trajectory_smooth(shot, ch, xb, first, *q, cfg, None,
+                                                  int(cfg["ukf"]["smoother_passes"]) - 1, pb)
+            t_g = time.process_time() - t0
+            for method, x, p, sec, ok in (("filter", run.x, run.p, t_f, run.processed),
+                                          ("rts", xs, ps, t_s, run.processed),
+                                          ("rts, iterated", xg, pg, t_g,
+                                           run.processed if again is None else again.processed)):
+                rmse, cov, n = scores(shot, x, p, ok)
                 print(f"| {rate / 1e3:g} | {shot.n_samples} | {update} | {method} | {n} | {rmse:.3f} | {cov:.2f} | "
                       f"{nis:.2f} | {ev:.2f} | {sec:.1f} |", flush=True)
 
