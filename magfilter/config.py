@@ -260,7 +260,8 @@ class UkfConfig:
     backend: str = _opt("fast", "", "fast (compiled) or filterpy (the reference UKF)")
     update: str = _opt("iekf", "", "measurement update: iekf (Gauss-Newton iterated EKF) or ukf")
     iterations: int = _opt(1, "steps", "Gauss-Newton steps of the iterated update (at most)")
-    smoother_passes: int = _opt(1, "passes", "RTS passes (more: re-linearised about the smoothed track)")
+    smoother_passes: int = _opt(3, "passes", "smoother passes: 1 is RTS; each further one a Gauss-Newton "
+                                "step over the whole trajectory, re-linearised about the smoothed track")
     recoveries: int = _opt(3, "re-seeds", "re-seeds allowed after a divergence")
 
 
