@@ -126,6 +126,8 @@ RANGES: dict[str, tuple] = {
     "health.offsets": ("auto", "pretrigger"),
     "graph.fixedlag_solver": ("filter", "gtsam"),
     "graph.max_position_std": (0.0, INF, True, True),
+    "graph.drag_model": ("none", "poncelet"),
+    "graph.pretrigger_offsets": ("variables", "fixed"),
 }
 """Allowed values of the estimator configuration, checked at load time."""
 

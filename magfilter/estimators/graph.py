@@ -244,6 +244,95 @@ def _motion_factor(k: int, fs: np.ndarray, qs: np.ndarray) -> gtsam.CustomFactor
     return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(qs), [X(k), X(k + 1)], error)
 
 
+DRAG = gtsam.symbol("d", 0)
+DRAG_SCALE = np.array([1e4, 0.1])
+"""Scale of the drag-law variable ``(c0, c2)`` (m/s^2, 1/m): the shot-wide
+variable is ``(c0, c2) / DRAG_SCALE``."""
+DRAG_PRIOR = 1e3
+"""Prior standard deviation of the scaled drag-law variable (about 0 +- 1e7
+m/s^2 and 0 +- 100 1/m: no information, it only keeps a shot that never
+enters the target determined)."""
+
+
+def poncelet_acceleration(v: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poncelet's drag ``a = -(c0 + c2 |v|^2) v / |v|`` and its Jacobians.
+
+    Parameters
+    ----------
+    v : (3,) array, m/s
+    c : (2,) array, ``(c0, c2)`` in m/s^2 and 1/m
+
+    Returns
+    -------
+    a : (3,) array, m/s^2
+    da_dv : (3, 3) array
+    da_dc : (3, 2) array
+    """
+    s = float(np.linalg.norm(v))
+    if s <= 0.0:
+        return np.zeros(3), np.zeros((3, 3)), np.zeros((3, 2))
+    u = v / s
+    c0, c2 = float(c[0]), float(c[1])
+    a = -(c0 + c2 * s * s) * u
+    da_dv = -(c0 / s + c2 * s) * np.eye(3) - (c2 * s - c0 / s) * np.outer(u, u)
+    da_dc = np.c_[-u, -s * s * u]
+    return a, da_dv, da_dc
+
+
+def _drag_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, frac: float,
+                        scale_a: np.ndarray, scale_b: np.ndarray) -> gtsam.CustomFactor:
+    """The motion factor with Poncelet's law inside the target:
+    ``s_{k+1} - F s_k - u / scale_{k+1}``, where ``u`` adds the drag's mean
+    acceleration over the interval (the trapezoid of its values at both
+    ends, times ``frac``, the interval's fraction inside the target) to the
+    position (``dt^2 / 2``) and velocity (``dt``); keys ``x_k, x_{k+1}`` and
+    the shot-wide drag variable."""
+    gp, gv = frac * 0.25 * dt * dt / scale_b[0:3], frac * 0.5 * dt / scale_b[3:6]
+
+    def error(this, values, H):
+        a, b = values.atVector(X(k)), values.atVector(X(k + 1))
+        c = values.atVector(DRAG) * DRAG_SCALE
+        acc_a, dva, dca = poncelet_acceleration(a[3:6] * scale_a[3:6], c)
+        acc_b, dvb, dcb = poncelet_acceleration(b[3:6] * scale_b[3:6], c)
+        tot = acc_a + acc_b
+        u = np.zeros(12)
+        u[0:3], u[3:6] = gp * tot, gv * tot
+        if H is not None:
+            ja, jb = -fs.copy(), np.eye(12)
+            ja[0:3, 3:6] -= gp[:, None] * dva * scale_a[None, 3:6]
+            ja[3:6, 3:6] -= gv[:, None] * dva * scale_a[None, 3:6]
+            jb[0:3, 3:6] -= gp[:, None] * dvb * scale_b[None, 3:6]
+            jb[3:6, 3:6] -= gv[:, None] * dvb * scale_b[None, 3:6]
+            jc = np.zeros((12, 2))
+            jc[0:3] = -gp[:, None] * (dca + dcb) * DRAG_SCALE[None]
+            jc[3:6] = -gv[:, None] * (dca + dcb) * DRAG_SCALE[None]
+            H[0], H[1], H[2] = ja, jb, jc
+        return b - fs @ a - u
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(qs), [X(k), X(k + 1), DRAG], error)
+
+
+def inside_fractions(x: np.ndarray, speed: np.ndarray, entry_x: float, exit_x: float,
+                     min_speed: float) -> np.ndarray:
+    """Fraction of each sample interval ``k -> k+1`` spent between the target
+    planes, from positions ``x`` (N,) along the flight line (linear
+    interpolation at a crossing); 0 where either end is slower than
+    ``min_speed`` (a projectile at rest feels no drag law).
+
+    Returns
+    -------
+    (N-1,) array in [0, 1]
+    """
+    a, b = x[:-1], x[1:]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    width = np.maximum(hi - lo, 1e-300)
+    overlap = np.clip(np.minimum(hi, exit_x) - np.maximum(lo, entry_x), 0.0, None)
+    frac = np.where(hi > lo, overlap / width, ((a > entry_x) & (a < exit_x)).astype(float))
+    frac = np.where(np.isfinite(frac), frac, 0.0)
+    slow = (np.nan_to_num(speed[:-1]) < min_speed) | (np.nan_to_num(speed[1:]) < min_speed)
+    return np.where(slow, 0.0, np.clip(frac, 0.0, 1.0))
+
+
 def _scaled_dynamics(dt: float, q_accel: float, q_dipole: float, scale_a: np.ndarray,
                      scale_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """F and Q from state ``a = x_k / scale_a`` to ``b = x_{k+1} / scale_b``
@@ -264,19 +353,29 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
     first = k0 if first is None else first
     g = gtsam.NonlinearFactorGraph()
     g.add(_prior(k0, x0, p0, model.scale[k0]))
+    drag = getattr(model, "drag_fraction", None)
     for k in range(first, n):
         if k > first:
-            f, qq = _scaled_dynamics(shot.time[k] - shot.time[k - 1], *q, model.scale[k - 1], model.scale[k])
-            g.add(_motion_factor(k - 1, f, qq))
+            dt = shot.time[k] - shot.time[k - 1]
+            f, qq = _scaled_dynamics(dt, *q, model.scale[k - 1], model.scale[k])
+            if drag is not None and drag[k - 1] > 0.0:
+                g.add(_drag_motion_factor(k - 1, f, qq, dt, float(drag[k - 1]), model.scale[k - 1], model.scale[k]))
+            else:
+                g.add(_motion_factor(k - 1, f, qq))
         if model.mask[k].any():
             g.add(_voltage_factor(model, k))
+    if drag is not None:
+        g.add(gtsam.PriorFactorVector(DRAG, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, DRAG_PRIOR)))
     if model.n_shape:
         g.add(gtsam.PriorFactorVector(SHAPE, np.zeros(model.n_shape),
                                       gtsam.noiseModel.Isotropic.Sigma(model.n_shape, SHAPE_PRIOR)))
     if model.calibrate:
         c = shot.coils.position.shape[0]
         gc = cfg["graph"]
-        g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["offset_prior"])))
+        sig = getattr(model, "offset_sigma", None)
+        noise = (gtsam.noiseModel.Isotropic.Sigma(c, gc["offset_prior"]) if sig is None
+                 else gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sig, float)))
+        g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), noise))
         if model.gains:
             g.add(gtsam.PriorFactorVector(GAIN, np.ones(c), gtsam.noiseModel.Isotropic.Sigma(c, gc["gain_prior"])))
     return g
@@ -382,13 +481,34 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     # data ask for offsets no quiet pre-trigger measured
     from_data = ch.offset_source.startswith("first pass")
     want_off = cal in (True, "offsets") or (cal in ("auto", "test") and from_data)
+    # a pre-trigger's offsets are a mean of n_pretrigger noisy samples: their
+    # error (1/sqrt(n) noise deviations, the same on every sample) is as large
+    # as what the whole pass averages the white noise down to, so it goes in as
+    # offset variables with that prior (measured on afrl_projectile_long8 at
+    # 0.1 %: taken as exact, 0.30 mm at coverage 0.59; with the true offsets
+    # 0.16 mm at 1.00)
+    pre_sigma = None
+    if (cal in ("auto", "test") and not want_off and ch.offsets_measured
+            and gc.get("pretrigger_offsets", "variables") == "variables"):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = np.nan_to_num(ch.noise_pretrigger / ch.noise, nan=1.0, posinf=1.0)
+        pre_sigma = np.maximum(ratio, 1e-3) / np.sqrt(float(ch.n_pretrigger))
+        want_off = True
     if cal in ("auto", "test"):
-        why = ("offsets: variables (no quiet pre-trigger measured them; the first pass found them)" if want_off
+        why = ("offsets: variables with the pre-trigger's prior (its mean of "
+               f"{int(ch.n_pretrigger)} samples, +- 1/sqrt(n) noise deviations)" if pre_sigma is not None
+               else "offsets: variables (no quiet pre-trigger measured them; the first pass found them)" if want_off
                else "offsets: from the pre-trigger" if ch.offsets_measured
                else "offsets: not estimated (the first pass did not raise the likelihood)")
     else:
         why = f"as configured (calibrate = {cal})"
     source, source_info = _source(shot, cfg, ch, xs[first:n, :3])
+    drag_frac, drag_start = None, None
+    if gc.get("drag_model", "none") == "poncelet":
+        drag_frac, drag_start, dinfo = _drag_setup(shot, run, xs, ps, first, n)
+        info_drag = dinfo
+    else:
+        info_drag = {"auto_drag_model": "none (the constant-velocity prior everywhere)"}
 
     def setup(offsets: bool, gains: bool, src: Measurement | None, start: gtsam.Values | None = None,
               weights: np.ndarray | None = None):
@@ -396,10 +516,17 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
         choice of variables (from the RTS track, or from ``start``)."""
         model = _Model(shot, ch, scale, gc["robust"], gc["robust_k"], offsets or gains, gains, src)
         model.model_error = float(cfg["model"].get("model_error", 0.0))
+        model.offset_sigma = pre_sigma
         if weights is not None:
             model.weights = weights.copy()
         values = gtsam.Values() if start is None else gtsam.Values(start)
         keys = []
+        if drag_frac is not None:
+            model.drag_fraction = np.zeros(n_total)
+            model.drag_fraction[:drag_frac.size] = drag_frac
+            if not values.exists(DRAG):
+                values.insert(DRAG, drag_start / DRAG_SCALE)
+            keys.append((DRAG, 2))
         if model.n_shape:
             if not values.exists(SHAPE):
                 values.insert(SHAPE, np.zeros(model.n_shape))
@@ -461,6 +588,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
         info.update(test)
     info["auto_calibration"] = why
     info["auto_model_error"] = float(cfg["model"].get("model_error", 0.0))
+    info.update(info_drag)
     t0 = time.perf_counter()
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots
@@ -500,7 +628,52 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     tr = make_track(shot, "graph", state, cov, valid, info, ch)
     from ..mechanics import attach, graph_chain
 
-    return attach(tr, shot, graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys)))
+    chain = graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys))
+    tr = attach(tr, shot, chain)
+    if drag_frac is not None:
+        c_est = values.atVector(DRAG) * DRAG_SCALE
+        c_cov = marg.marginalCovariance(DRAG) * np.outer(DRAG_SCALE, DRAG_SCALE)
+        tr.info["drag_c0"], tr.info["drag_c2"] = float(c_est[0]), float(c_est[1])
+        if tr.mechanics:
+            # the law is the graph's own motion model: its parameters and their
+            # marginal covariance replace the fit of the smoothed speeds
+            sd = np.sqrt(np.maximum(np.diag(c_cov), 0.0))
+            tr.mechanics.update({"model": "poncelet (graph motion model)", "c0": float(c_est[0]),
+                                 "c0_std": float(sd[0]), "c2": float(c_est[1]), "c2_std": float(sd[1]),
+                                 "c0_c2_corr": float(c_cov[0, 1] / max(sd[0] * sd[1], 1e-300))})
+    return tr
+
+
+def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: int
+                ) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
+    """``[graph] drag_model = "poncelet"``: each interval's fraction inside
+    the target (from the RTS track) and the drag variable's start (the
+    generalised least-squares fit of the RTS speeds,
+    :func:`magfilter.mechanics.drag_law`); (None, None, why) where the shot
+    has no target or the RTS track does not cross it."""
+    from .. import mechanics as mech
+
+    if shot.entry_x is None or shot.exit_x is None:
+        return None, None, {"auto_drag_model": "none (the shot has no target planes)"}
+    chain = mech.rts_chain(run, shot.time, xs, ps)
+    valid = np.zeros(shot.n_samples, bool)
+    valid[first:n] = True
+    valid &= np.all(np.isfinite(xs), axis=1)
+    a, _, _ = mech.acceleration(chain, valid, (shot.entry_x, shot.exit_x))
+    law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
+    if law is None:
+        return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
+    speed = np.linalg.norm(xs[:, 3:6], axis=1)
+    frac = inside_fractions(xs[:, 0], speed, shot.entry_x, shot.exit_x, DRAG_MIN_SPEED)
+    frac[: max(first, 0)] = 0.0
+    frac[max(n - 1, 0):] = 0.0
+    start = np.array([law["c0"], law["c2"]])
+    return frac, start, {"auto_drag_model": f"poncelet inside the target ({int((frac > 0).sum())} intervals; "
+                                            f"start c0 = {start[0]:.4g}, c2 = {start[1]:.4g} from the RTS fit)"}
+
+
+DRAG_MIN_SPEED = 10.0
+"""Speed (m/s) below which an interval gets no drag law (at rest)."""
 
 
 def fixed_lag(shot: Shot, cfg: dict, progress: bool = False) -> Track:
