@@ -35,6 +35,13 @@ from magfilter.estimators.common import load_config
 from magfilter.layouts import load_layout
 from magfilter.scenario import load_scenario, simulate
 
+VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "drag_q_accel": 1e4}}),
+            "graph-fixed-offsets": ("graph", {"graph": {"pretrigger_offsets": "fixed"}})}
+"""Method names beside the estimators': a method and its configuration
+(``graph-poncelet``: the drag law as the graph's motion model inside the
+target, white acceleration 1e4 m^2/s^3; ``graph-fixed-offsets``: the pre-trigger offsets taken as exact, as
+before they became variables)."""
+
 EDGE = 10
 """Samples next to the planes left out of the 'interior' acceleration RMSE."""
 
@@ -82,7 +89,8 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            tr = run_method(shot, method, None, progress=False)
+            base, cfg = VARIANTS.get(method, (method, None))
+            tr = run_method(shot, base, cfg, progress=False)
         row = {"scenario": scenario, "layout": layout, "noise": noise, "seed": seed, "method": method,
                "seconds": time.perf_counter() - t0}
         m = tr.mechanics
@@ -199,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", default="0.001,0.01", help="comma-separated noise levels of the sand_poncelet shots")
     p.add_argument("--methods", default="rts,graph", help="comma-separated smoothers")
     p.add_argument("--no-variants", action="store_true", help="skip the differentiation variants")
+    p.add_argument("--cells", default="", help="comma-separated scenario:layout:noise cells to run "
+                   "(default: every cell)")
     p.add_argument("--rows", nargs="+", help="re-tabulate existing JSON files of rows instead of running")
     args = p.parse_args(argv)
     if args.rows:
@@ -211,6 +221,9 @@ def main(argv: list[str] | None = None) -> int:
         jobs = [("sand_stop", "ten", 0.001, s, methods, False) for s in range(args.stop_seeds)]
         jobs += [("sand_poncelet", lay, noise, s, methods, lay == "ten" and s < 10 and not args.no_variants)
                  for noise in noises for s in range(args.seeds) for lay in ("ten", "eight")]
+        if args.cells:
+            want = {tuple(c.split(":")) for c in args.cells.split(",")}
+            jobs = [j for j in jobs if (j[0], j[1], f"{j[2]:g}") in want]
         rows = []
         t0 = time.perf_counter()
         for i, job in enumerate(jobs):

@@ -128,6 +128,7 @@ RANGES: dict[str, tuple] = {
     "graph.max_position_std": (0.0, INF, True, True),
     "graph.drag_model": ("none", "poncelet"),
     "graph.pretrigger_offsets": ("variables", "fixed"),
+    "graph.drag_q_accel": (0.0, INF, False, True),
 }
 """Allowed values of the estimator configuration, checked at load time."""
 

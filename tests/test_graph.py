@@ -146,3 +146,87 @@ def test_fixed_lag_is_causal_with_its_lag(sand):
     assert not np.allclose(a.state[after], b.state[after])
     e = track_errors(sand, a)
     assert e["n_valid"] == e["n_region"]
+
+
+def test_poncelet_acceleration_jacobians_match_finite_differences():
+    from magfilter.estimators.graph import poncelet_acceleration
+
+    v, c = np.array([700.0, 12.0, -30.0]), np.array([3e4, 0.47])
+    a, dv, dc = poncelet_acceleration(v, c)
+    s = np.linalg.norm(v)
+    assert np.allclose(a, -(c[0] + c[1] * s * s) * v / s)
+    for i in range(3):
+        h = np.zeros(3)
+        h[i] = 1e-3
+        num = (poncelet_acceleration(v + h, c)[0] - poncelet_acceleration(v - h, c)[0]) / 2e-3
+        assert np.allclose(dv[:, i], num, rtol=1e-7, atol=1e-9 * np.abs(a).max())
+    for i, step in enumerate((1.0, 1e-5)):
+        h = np.zeros(2)
+        h[i] = step
+        num = (poncelet_acceleration(v, c + h)[0] - poncelet_acceleration(v, c - h)[0]) / (2 * step)
+        assert np.allclose(dc[:, i], num, rtol=1e-8)
+
+
+def test_drag_motion_factor_jacobians_and_zero_drag_limit():
+    """The drag factor's whitened Jacobians against central differences of its
+    whitened error, and with c = 0 it is the constant-velocity factor."""
+    from magfilter.estimators.graph import DRAG, DRAG_SCALE, _drag_motion_factor, _scaled_dynamics
+
+    rng = np.random.default_rng(3)
+    dt = 1e-5
+    sa = np.r_[np.full(3, 1e-4), np.full(3, 0.5), np.full(3, 1e-3), np.full(3, 5.0)] * rng.uniform(0.5, 2, 12)
+    sb = sa * rng.uniform(0.8, 1.2, 12)
+    f, q = _scaled_dynamics(dt, 1e6, 1e10, sa, sb)
+    fac = _drag_motion_factor(0, f, q, dt, 0.7, sa, sb)
+    x0 = np.r_[0.1, 0.0, 0.0, 700.0, 5.0, -3.0, 2.0, 0.1, 0.0, 0.0, 10.0, 0.0]
+    vals = gtsam.Values()
+    vals.insert(X(0), x0 / sa)
+    vals.insert(X(1), (x0 + np.r_[700 * dt, 0, 0, -2.0, 0, 0, np.zeros(6)]) / sb)
+    vals.insert(DRAG, np.array([3e4, 0.47]) / DRAG_SCALE)
+    a, _ = fac.linearize(vals).jacobian()
+    col = 0
+    for key, dim in ((X(0), 12), (X(1), 12), (DRAG, 2)):
+        for i in range(dim):
+            up, dn = gtsam.Values(vals), gtsam.Values(vals)
+            h = np.zeros(dim)
+            h[i] = 1e-4
+            up.update(key, vals.atVector(key) + h)
+            dn.update(key, vals.atVector(key) - h)
+            num = (fac.whitenedError(up) - fac.whitenedError(dn)) / 2e-4
+            assert np.allclose(a[:, col], num, rtol=1e-5, atol=1e-6 * (np.abs(a).max() + 1))
+            col += 1
+    vals.update(DRAG, np.zeros(2))
+    plain = _motion_factor(0, f, q)
+    assert np.allclose(fac.whitenedError(vals), plain.whitenedError(vals), atol=1e-12)
+
+
+def test_inside_fractions_at_the_planes_and_at_rest():
+    from magfilter.estimators.graph import inside_fractions
+
+    x = np.array([-0.6, -0.5, -0.4, 0.0, 0.4, 0.5, 0.6])
+    speed = np.array([700, 700, 690, 600, 500, 480, 480.0])
+    frac = inside_fractions(x, speed, -0.45, 0.45, 10.0)
+    assert np.allclose(frac, [0.0, 0.5, 1.0, 1.0, 0.5, 0.0])
+    speed[3:] = 0.0        # at rest from sample 3: no law
+    assert np.allclose(inside_fractions(x, speed, -0.45, 0.45, 10.0), [0.0, 0.5, 0.0, 0.0, 0.0, 0.0])
+
+
+def test_pretrigger_offsets_are_variables_with_their_prior():
+    """The pre-trigger mean of n samples is off by about 1/sqrt(n) noise
+    deviations: the graph's offset variables (prior that wide) estimate what
+    is left, inside their bands, and are tighter than the prior."""
+    from magfilter.preprocess import analyse_channels
+
+    shot = small_shot("sand_target", noise=0.001, seed=5)
+    tr = run_method(shot, "graph")
+    ch = analyse_channels(shot)
+    assert "pre-trigger's prior" in tr.info["auto_calibration"]
+    left = -ch.offset                       # the simulated offsets are 0
+    est, sd = tr.info["offset_estimate_V"], tr.info["offset_std_V"]
+    prior = ch.noise_pretrigger / np.sqrt(ch.n_pretrigger)
+    assert np.all(sd < prior) and np.all(sd > 0)
+    assert np.all(np.abs(est - left) < 4 * sd)
+    # and they are the better estimate of the offsets than the pre-trigger's own
+    assert np.sqrt(np.mean((est - left) ** 2)) < np.sqrt(np.mean(left ** 2))
+    fixed = run_method(shot, "graph", {"graph": {"pretrigger_offsets": "fixed"}})
+    assert "offset_estimate_V" not in fixed.info

@@ -33,7 +33,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "graph": {"robust": "huber", "robust_k": 3.0, "max_iterations": 30, "calibrate": "auto",
               "offset_prior": 10.0, "gain_prior": 0.1, "lag": 0.0005, "fixedlag_solver": "filter",
               "max_position_std": 0.01, "drag_model": "none",
-              "pretrigger_offsets": "variables"},
+              "pretrigger_offsets": "variables", "drag_q_accel": 0.0},
     "health": {"polarity_check": True, "gain_check": True, "offsets": "auto"},
 }
 

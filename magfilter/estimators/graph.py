@@ -15,7 +15,14 @@ does this file):
   (its initial values) reaches back by the backward pass
   (:func:`magfilter.estimators.ukf.extend_backward`);
 - a motion factor between consecutive samples, ``s_{k+1} - F s_k`` with
-  noise ``Q`` from the same discretised process model as the UKF;
+  noise ``Q`` from the same discretised process model as the UKF; with
+  ``[graph] drag_model = "poncelet"`` the intervals inside the target (from
+  the RTS track, :func:`inside_fractions`) add Poncelet's drag
+  ``dv/dt = -(c0 + c2 |v|^2) v/|v|`` (:func:`_drag_motion_factor`), ``(c0,
+  c2)`` one more shot-wide variable started from the RTS track's drag-law fit,
+  and the white acceleration is then ``[graph] drag_q_accel`` (what the law
+  leaves out); the track's ``/mechanics`` c0 and c2 are then that variable
+  and its marginal covariance;
 - a coil-voltage factor per sample, ``w (h(x_k) - z_k)`` over the channels
   present at that sample (whitened voltages), with the analytic Jacobian of
   :mod:`magfilter.physics`; ``w`` are per-channel Huber weights (iteratively
@@ -32,7 +39,10 @@ does this file):
   multipole (:func:`score_test`; the track's ``auto_source_model`` says what
   was chosen, with the statistic and the shape coefficients);
 - shot-wide calibration variables, every coil's DC offset (in noise units,
-  prior 0 +- ``offset_prior``) and gain (prior 1 +- ``gain_prior``), which
+  prior 0 +- ``offset_prior``; where a quiet pre-trigger of n samples
+  measured them, prior 0 +- 1/sqrt(n) around that measurement unless
+  ``[graph] pretrigger_offsets = "fixed"``: the mean's error is the same on
+  every sample, so taken as exact it made the bands overconfident) and gain (prior 1 +- ``gain_prior``), which
   enter every voltage factor as ``g h(x) + o``.  ``[graph] calibrate``:
   ``true`` both, ``false`` neither, ``"offsets"`` the offsets only, and
   ``"auto"`` (default) decides from the data: the offsets are variables
@@ -509,6 +519,10 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
         info_drag = dinfo
     else:
         info_drag = {"auto_drag_model": "none (the constant-velocity prior everywhere)"}
+    # with the drag law in the motion model the white acceleration is only
+    # what the law leaves out: [graph] drag_q_accel (0: [model] q_accel)
+    qg = float(gc.get("drag_q_accel", 0.0)) if drag_frac is not None else 0.0
+    qg = qg if qg > 0.0 else qa
 
     def setup(offsets: bool, gains: bool, src: Measurement | None, start: gtsam.Values | None = None,
               weights: np.ndarray | None = None):
@@ -543,7 +557,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
             if not values.exists(GAIN):
                 values.insert(GAIN, np.ones(c))
             keys.append((GAIN, c))
-        graph = build_graph(shot, model, init, (qa, qd), cfg, n, first)
+        graph = build_graph(shot, model, init, (qg, qd), cfg, n, first)
 
         def reweight(v: gtsam.Values) -> int:
             st = {k: v.atVector(X(k)) for k in range(first, n)}
@@ -600,7 +614,7 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
         state[k] = values.atVector(X(k)) * scale[k]
         cov[k] = marg.marginalCovariance(X(k)) * np.outer(scale[k], scale[k])
     info["marginals_seconds"] = time.perf_counter() - t0
-    info.update({"q_accel": qa, "q_dipole": qd, "robust": gc["robust"],
+    info.update({"q_accel": qg, "q_dipole": qd, "robust": gc["robust"],
                  "downweighted_measurements": int((model.weights < 0.99).sum())})
     info.update({k: v for k, v in run.info.items() if k.startswith("auto_") and k not in info})
     if model.calibrate:
