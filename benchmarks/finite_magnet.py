@@ -48,12 +48,12 @@ def truncation_table() -> list[str]:
     dirs = rng.normal(size=(400, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     m = np.array([0.0, 0.0, 2.0])
-    out = ["| body | r (m) | r / L | dipole (l=1) | l <= 3 | l <= 5 |", "|---|---|---|---|---|---|"]
+    out = ["| body | r (m) | r / L | dipole (l=1) | l <= 3 | l <= 5 | l <= 7 |", "|---|---|---|---|---|---|---|"]
     for length in (0.15, 0.2):
         for r in (0.15, 0.2, 0.25, 0.3, 0.35, 0.5, 1.0):
             ex = ph.source_field(dirs * r, np.zeros(3), m, "cylinder", (length, 0.05))
             cells = []
-            for order in (1, 3, 5):
+            for order in (1, 3, 5, 7):
                 c = ph.cylinder_multipole(length, 0.05, order)
                 b = ph.source_field(dirs * r, np.zeros(3), m, "multipole", c) if order > 1 else \
                     ph.source_field(dirs * r, np.zeros(3), m)

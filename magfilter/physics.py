@@ -463,7 +463,7 @@ def flux_kernel(position_dipole: np.ndarray, moment: np.ndarray, position: np.nd
 
 SOURCE_DIPOLE, SOURCE_MULTIPOLE, SOURCE_CYLINDER = 0, 1, 2
 SOURCE_CODES = {"dipole": SOURCE_DIPOLE, "multipole": SOURCE_MULTIPOLE, "cylinder": SOURCE_CYLINDER}
-MAX_ORDER = 5
+MAX_ORDER = 7
 """Highest axial multipole order the kernels evaluate."""
 
 _STEP = 1e-20
@@ -541,9 +541,24 @@ def _legendre_poly(order: int, z: complex, rr: complex):
     if order == 4:
         return ((35 * z4 - 30 * z * z * rr + 3 * rr * rr)* 0.125, (140 * z3 - 60 * z * rr)* 0.125,
                 (-30 * z * z + 6 * rr)* 0.125, (420 * z * z - 60 * rr)* 0.125, -7.5 * z, 0.75 + 0j)
-    return ((63 * z4 * z - 70 * z3 * rr + 15 * z * rr * rr)* 0.125, (315 * z4 - 210 * z * z * rr + 15 * rr * rr)* 0.125,
-            (-70 * z3 + 30 * z * rr)* 0.125, (1260 * z3 - 420 * z * rr)* 0.125, (-210 * z * z + 30 * rr)* 0.125,
-            3.75 * z)
+    if order == 5:
+        return ((63 * z4 * z - 70 * z3 * rr + 15 * z * rr * rr)* 0.125, (315 * z4 - 210 * z * z * rr + 15 * rr * rr)* 0.125,
+                (-70 * z3 + 30 * z * rr)* 0.125, (1260 * z3 - 420 * z * rr)* 0.125, (-210 * z * z + 30 * rr)* 0.125,
+                3.75 * z)
+    r2 = rr * rr
+    if order == 6:
+        return ((231 * z4 * z2 - 315 * z4 * rr + 105 * z2 * r2 - 5 * r2 * rr) * 0.0625,
+                (1386 * z4 * z - 1260 * z3 * rr + 210 * z * r2) * 0.0625,
+                (-315 * z4 + 210 * z2 * rr - 15 * r2) * 0.0625,
+                (6930 * z4 - 3780 * z2 * rr + 210 * r2) * 0.0625,
+                (-1260 * z3 + 420 * z * rr) * 0.0625,
+                (210 * z2 - 30 * rr) * 0.0625)
+    return ((429 * z4 * z3 - 693 * z4 * z * rr + 315 * z3 * r2 - 35 * z * r2 * rr) * 0.0625,
+            (3003 * z4 * z2 - 3465 * z4 * rr + 945 * z2 * r2 - 35 * r2 * rr) * 0.0625,
+            (-693 * z4 * z + 630 * z3 * rr - 105 * z * r2) * 0.0625,
+            (18018 * z4 * z - 13860 * z3 * rr + 1890 * z * r2) * 0.0625,
+            (-3465 * z4 + 1890 * z2 * rr - 105 * r2) * 0.0625,
+            (630 * z3 - 210 * z * rr) * 0.0625)
 
 
 @njit(inline="always", **_JITC)
@@ -819,13 +834,16 @@ def source_params(model: str, shape=None) -> tuple[int, np.ndarray]:
 
 
 def cylinder_multipole(length: float, diameter: float, order: int = 5) -> np.ndarray:
-    """The exact axial multipole coefficients ``c_2 .. c_order`` of a uniform
-    cylinder centred on ``p`` (its end faces are uniformly charged discs):
-    odd orders only, ``c_3 = L^2/4 - 3 D^2/16``,
-    ``c_5 = L^4/16 - 5 L^2 D^2/32 + 5 D^4/128``."""
+    """The exact axial multipole coefficients ``c_2 .. c_order`` (order up
+    to ``MAX_ORDER``) of a uniform cylinder centred on ``p`` (its end faces
+    are uniformly charged discs): odd orders only, ``c_3 = L^2/4 - 3 D^2/16``,
+    ``c_5 = L^4/16 - 5 L^2 D^2/32 + 5 D^4/128``, and with ``h = L/2``,
+    ``a = D/2``, ``c_7 = h^6 - 21/4 h^4 a^2 + 35/8 h^2 a^4 - 35/64 a^6``
+    (a disc's own moments ``1, -a^2/4, a^4/8, -5 a^6/64`` moved to ``+-h``)."""
     lh, a = 0.5 * length, 0.5 * diameter
     full = {2: 0.0, 3: lh ** 2 - 0.75 * a * a, 4: 0.0,
-            5: lh ** 4 - 2.5 * lh ** 2 * a * a + 0.625 * a ** 4}
+            5: lh ** 4 - 2.5 * lh ** 2 * a * a + 0.625 * a ** 4, 6: 0.0,
+            7: lh ** 6 - 5.25 * lh ** 4 * a ** 2 + 4.375 * lh ** 2 * a ** 4 - 35.0 / 64.0 * a ** 6}
     return np.array([full[k] for k in range(2, order + 1)])
 
 

@@ -90,7 +90,7 @@ def _setup(seed=5, n=3, c=8, distance=0.3):
     return state, pos, axis, rng.uniform(0.05, 0.2, c)
 
 
-MODELS = [("multipole", (0.012, 0.005, -0.0004, 2e-5)), ("cylinder", (L, D)),
+MODELS = [("multipole", (0.012, 0.005, -0.0004, 2e-5, 1e-6, 5e-7)), ("cylinder", (L, D)),
           ("cylinder", [[0.05, 0.05, 0.05, 0.6], [0.1, 0.04, -0.025, 0.4]])]
 
 
@@ -146,15 +146,16 @@ def test_multipole_converges_to_the_cylinder_with_distance_and_order():
     errors = {}
     for r in (0.3, 1.0):
         ex = ph.source_field(dirs * r, np.zeros(3), m, "cylinder", (L, D))
-        for order in (1, 3, 5):
+        for order in (1, 3, 5, 7):
             b = ph.source_field(dirs * r, np.zeros(3), m, "multipole", ph.cylinder_multipole(L, D, order)[:order - 1])
             errors[r, order] = np.abs(b - ex).max() / np.abs(ex).max()
     for r in (0.3, 1.0):
-        assert errors[r, 1] > errors[r, 3] > errors[r, 5]
-    for order in (1, 3, 5):
+        assert errors[r, 1] > errors[r, 3] > errors[r, 5] > errors[r, 7]
+    for order in (1, 3, 5, 7):
         ratio = errors[0.3, order] / errors[1.0, order]
         assert 0.5 * (1 / 0.3) ** (order + 1) < ratio < 2.0 * (1 / 0.3) ** (order + 1)
     assert errors[1.0, 5] < 1e-6
+    assert errors[1.0, 7] < 1e-8
 
 
 def test_disc_average_matches_a_dense_magpylib_average():

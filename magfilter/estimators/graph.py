@@ -81,7 +81,7 @@ from tqdm import tqdm
 
 from ..data import MagfilterError, Shot, Track
 from ..models import scaled_dynamics, state_scale
-from ..physics import MAX_ORDER, Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
+from ..physics import Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
 from . import ukf as ukf_mod
 from .common import channels_of, first_pass_offsets, load_config, make_track
 from .pointwise import initial_state
@@ -97,7 +97,9 @@ def X(k: int) -> int:
 OFFSET, GAIN, SHAPE = gtsam.symbol("o", 0), gtsam.symbol("g", 0), gtsam.symbol("c", 0)
 
 SHAPE_ORDERS = np.array([3, 4, 5])
-"""The multipole orders whose shape coefficients the graph estimates.  ``c_2``
+"""The multipole orders whose shape coefficients the graph estimates (the
+kernels go to ``MAX_ORDER`` = 7; measured on afrl_projectile_long8 at 0.1 %,
+size unknown: orders 3-5 0.45 mm, 3-7 0.51 mm, 3, 5, 7 0.52 mm).  ``c_2``
 is held at 0: it is twice the offset of the body's magnetic centre (the
 magnetisation's centroid) from ``p``, which moving ``p`` along the axis
 absorbs to first order; with it free the position along the axis is not
@@ -146,8 +148,9 @@ class _Model:
         self._j = np.empty((1, self.z.shape[1], 12))
         self.source = source
         self.n_shape = SHAPE_ORDERS.size if source is not None and source.n_params else 0
-        self._params = np.zeros((1, MAX_ORDER - 1))
-        self._jp = np.empty((1, self.z.shape[1], MAX_ORDER - 1 if self.n_shape else 0))
+        width = int(SHAPE_ORDERS.max()) - 1        # c_2 .. c_(highest estimated order)
+        self._params = np.zeros((1, width))
+        self._jp = np.empty((1, self.z.shape[1], width if self.n_shape else 0))
 
     def predict(self, k: int, s: np.ndarray, jac: bool,
                 shape: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -795,7 +798,7 @@ def _source(shot: Shot, cfg: dict, ch, positions: np.ndarray,
                                  "[model] source = 'cylinder' needs the shot's magnet_length and magnet_diameter")
         shape = shot.magnet
     elif name == "multipole":
-        shape = np.zeros(MAX_ORDER - 1)
+        shape = np.zeros(int(SHAPE_ORDERS.max()) - 1)
     order = 1
     if radius is not None:
         pos = positions[np.all(np.isfinite(positions), axis=1)]
