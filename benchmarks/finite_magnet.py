@@ -19,7 +19,8 @@ averaged over 12.6 mm-radius coil discs.
    centre is.
 3. Speed of the measurement kernels (voltages + Jacobian, 25 states x 30 coils).
 
-Usage: python benchmarks/finite_magnet.py [--quick] [--methods rts,ukf,graph]   (prints markdown)
+Usage: python benchmarks/finite_magnet.py [--quick] [--methods rts,ukf,graph] [--shots a,b] [--noises 0.001,0]
+(prints markdown)
 """
 
 import dataclasses
@@ -84,6 +85,11 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                   "|---|---|---|---|---|---|"]
     shots = SHOTS[:1] if quick else SHOTS
     noises = [0.001] if quick else NOISES
+    if "--shots" in sys.argv:
+        want = sys.argv[sys.argv.index("--shots") + 1].split(",")
+        shots = [s for s in SHOTS if s[0] in want]
+    if "--noises" in sys.argv:
+        noises = [float(x) for x in sys.argv[sys.argv.index("--noises") + 1].split(",")]
     for name, desc in shots:
         sc = load_scenario(name)
         for noise in noises:
@@ -220,9 +226,10 @@ def main() -> None:
           "point dipole over the discs, `cylinder` the shot's size).  Noise-free rows: rts and ukf track to "
           "within 0.01 mm, but their 95 % bands are too tight (coverage about 0.1): with no noise the "
           "channels' noise estimate is tiny and any residual model error (the disc quadrature's ~1e-8 of "
-          "the signal) exceeds it; `[model] model_error` is the remedy, not measured here.  The graph fails "
-          "on them from that good start, on the point-dipole shot too (gtsam: indeterminate linear system): "
-          "the failure is the graph's own, not its RTS start's.\n")
+          "the signal) exceeds it; `[model] model_error` is the remedy, not measured here.  The graph solves "
+          "the noise-free shots (its rows above); its noise-free bands are set by the channels' noise floor.  "
+          "The graph's pre-trigger offsets are variables with the pre-trigger mean's 1/sqrt(n) prior "
+          "(`[graph] pretrigger_offsets`); rts and ukf take them as exact.\n")
     print("\n## Estimated shape coefficients (graph, multipole) against the truth\n")
     print("Truth: the body's exact axial moments about its magnetic centre (`physics.cylinders_multipole`); "
           "c5 absorbs the higher orders the model leaves out.\n")

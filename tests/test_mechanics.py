@@ -332,3 +332,29 @@ def test_graph_chain_from_gtsam_factors_equals_the_dense_posterior():
     for k in (0, 5, n - 1):
         np.testing.assert_allclose(chain.p[k], bt.marginalCovariance(key(k)) * np.outer(scale[k], scale[k]), rtol=1e-6,
                                    atol=1e-9 * np.abs(chain.p[k]).max())
+
+
+def test_graph_with_the_drag_law_as_motion_model_recovers_it(tmp_path):
+    """``[graph] drag_model = "poncelet"``: (c0, c2) are the graph's own
+    variable; the truth lies inside their marginal bands, the law is the
+    track's /mechanics and it reads back."""
+    from magfilter.estimators import run_method
+    from magfilter.io import read_track, write_track
+    from magfilter.scenario import load_scenario, simulate
+
+    sc = load_scenario("sand_poncelet")
+    shot = simulate(sc, noise=0.001, seed=12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(shot, "graph", {"graph": {"drag_model": "poncelet", "drag_q_accel": 1e4}})
+    m = tr.mechanics
+    assert m["model"] == "poncelet (graph motion model)"
+    assert "poncelet inside the target" in tr.info["auto_drag_model"]
+    assert tr.info["q_accel"] == 1e4
+    assert m["c0"] == tr.info["drag_c0"] and m["c2"] == tr.info["drag_c2"]
+    assert 0 < m["c2_std"] < 0.1 * 0.47 and m["c0_std"] > 0
+    assert abs(m["c2"] - sc.drag) < 4 * m["c2_std"]
+    assert abs(m["c0"] - sc.c0) < 4 * m["c0_std"]
+    assert -1 < m["c0_c2_corr"] < 0
+    write_track(tr, tmp_path / "t.h5")
+    assert read_track(tmp_path / "t.h5").mechanics["c2"] == m["c2"]

@@ -646,6 +646,11 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
     from ..mechanics import attach, graph_chain
 
     chain = graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys))
+    if drag_frac is not None:
+        # the chain is conditional on the shot-wide variables; with the law in
+        # the motion model the drag variable's uncertainty dominates each
+        # speed's, so single samples take the graph's full marginals
+        chain.p[first:n] = cov[first:n]
     tr = attach(tr, shot, chain)
     if drag_frac is not None:
         c_est = values.atVector(DRAG) * DRAG_SCALE
@@ -657,7 +662,11 @@ def batch(shot: Shot, cfg: dict, progress: bool = False) -> Track:
             sd = np.sqrt(np.maximum(np.diag(c_cov), 0.0))
             tr.mechanics.update({"model": "poncelet (graph motion model)", "c0": float(c_est[0]),
                                  "c0_std": float(sd[0]), "c2": float(c_est[1]), "c2_std": float(sd[1]),
-                                 "c0_c2_corr": float(c_cov[0, 1] / max(sd[0] * sd[1], 1e-300))})
+                                 "c0_c2_corr": float(c_cov[0, 1] / max(sd[0] * sd[1], 1e-300)),
+                                 # the entry speed: the graph's own at the last sample before the
+                                 # entry (its full marginal), not a fit of its speeds
+                                 "entry_speed": tr.mechanics["entry_speed_track"],
+                                 "entry_speed_std": tr.mechanics["entry_speed_track_std"]})
     return tr
 
 
