@@ -135,6 +135,9 @@ RANGES: dict[str, tuple] = {
     "health.offsets": ("auto", "pretrigger"),
     "graph.fixedlag_solver": ("filter", "gtsam"),
     "graph.max_position_std": (0.0, INF, True, True),
+    "graph.drag_model": ("none", "poncelet"),
+    "graph.pretrigger_offsets": ("variables", "fixed"),
+    "graph.drag_q_accel": (0.0, INF, False, True),
 }
 """Allowed values of the estimator configuration, checked at load time."""
 
@@ -281,6 +284,11 @@ class GraphConfig:
     fixedlag_solver: str = _opt("filter", "", "fixedlag by the filter's RTS recursion (filter) or gtsam's "
                                               "incremental smoother (gtsam)")
     max_position_std: float = _opt(0.01, "m", "the graph ends where the smoothed position std exceeds this")
+    drag_model: str = _opt("none", "", "\"poncelet\": Poncelet's drag law as the motion model inside the "
+                                       "target, (c0, c2) a shot-wide variable; \"none\": constant velocity")
+    pretrigger_offsets: str = _opt("variables", "", "offsets a quiet pre-trigger measured: variables with a "
+                                                    "1/sqrt(n) prior (variables) or taken as exact (fixed)")
+    drag_q_accel: float = _opt(0.0, "m^2/s^3", "white acceleration left with the drag law (0: [model] q_accel)")
 
 
 @dataclass(frozen=True)

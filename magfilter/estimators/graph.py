@@ -15,7 +15,14 @@ does this file):
   (its initial values) reaches back by the backward pass
   (:func:`magfilter.estimators.ukf.extend_backward`);
 - a motion factor between consecutive samples, ``s_{k+1} - F s_k`` with
-  noise ``Q`` from the same discretised process model as the UKF;
+  noise ``Q`` from the same discretised process model as the UKF; with
+  ``[graph] drag_model = "poncelet"`` the intervals inside the target (from
+  the RTS track, :func:`inside_fractions`) add Poncelet's drag
+  ``dv/dt = -(c0 + c2 |v|^2) v/|v|`` (:func:`_drag_motion_factor`), ``(c0,
+  c2)`` one more shot-wide variable started from the RTS track's drag-law fit,
+  and the white acceleration is then ``[graph] drag_q_accel`` (what the law
+  leaves out); the track's ``/mechanics`` c0 and c2 are then that variable
+  and its marginal covariance;
 - a coil-voltage factor per sample, ``w (h(x_k) - z_k)`` over the channels
   present at that sample (whitened voltages), with the analytic Jacobian of
   :mod:`magfilter.physics`; ``w`` are per-channel Huber weights (iteratively
@@ -32,7 +39,10 @@ does this file):
   multipole (:func:`score_test`; the track's ``auto_source_model`` says what
   was chosen, with the statistic and the shape coefficients);
 - shot-wide calibration variables, every coil's DC offset (in noise units,
-  prior 0 +- ``offset_prior``) and gain (prior 1 +- ``gain_prior``), which
+  prior 0 +- ``offset_prior``; where a quiet pre-trigger of n samples
+  measured them, prior 0 +- 1/sqrt(n) around that measurement unless
+  ``[graph] pretrigger_offsets = "fixed"``: the mean's error is the same on
+  every sample, so taken as exact it made the bands overconfident) and gain (prior 1 +- ``gain_prior``), which
   enter every voltage factor as ``g h(x) + o``.  ``[graph] calibrate``:
   ``true`` both, ``false`` neither, ``"offsets"`` the offsets only, and
   ``"auto"`` (default) decides from the data: the offsets are variables
@@ -74,7 +84,7 @@ from ..data import MagfilterError, Shot, Track
 from ..health import channels_of
 from ..measurement import Observations
 from ..models import scaled_dynamics, state_scale
-from ..physics import MAX_ORDER, Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
+from ..physics import Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
 from . import ukf as ukf_mod
 from .common import make_track
 from .seed import initial_state
@@ -90,7 +100,9 @@ def X(k: int) -> int:
 OFFSET, GAIN, SHAPE = gtsam.symbol("o", 0), gtsam.symbol("g", 0), gtsam.symbol("c", 0)
 
 SHAPE_ORDERS = np.array([3, 4, 5])
-"""The multipole orders whose shape coefficients the graph estimates.  ``c_2``
+"""The multipole orders whose shape coefficients the graph estimates (the
+kernels go to ``MAX_ORDER`` = 7; measured on afrl_projectile_long8 at 0.1 %,
+size unknown: orders 3-5 0.45 mm, 3-7 0.51 mm, 3, 5, 7 0.52 mm).  ``c_2``
 is held at 0: it is twice the offset of the body's magnetic centre (the
 magnetisation's centroid) from ``p``, which moving ``p`` along the axis
 absorbs to first order; with it free the position along the axis is not
@@ -136,8 +148,9 @@ class _Model:
         self._j = np.empty((1, self.z.shape[1], 12))
         self.source = source
         self.n_shape = SHAPE_ORDERS.size if source is not None and source.n_params else 0
-        self._params = np.zeros((1, MAX_ORDER - 1))
-        self._jp = np.empty((1, self.z.shape[1], MAX_ORDER - 1 if self.n_shape else 0))
+        width = int(SHAPE_ORDERS.max()) - 1        # c_2 .. c_(highest estimated order)
+        self._params = np.zeros((1, width))
+        self._jp = np.empty((1, self.z.shape[1], width if self.n_shape else 0))
 
     def predict(self, k: int, s: np.ndarray, jac: bool,
                 shape: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -244,6 +257,95 @@ def _motion_factor(k: int, fs: np.ndarray, qs: np.ndarray) -> gtsam.CustomFactor
     return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(qs), [X(k), X(k + 1)], error)
 
 
+DRAG = gtsam.symbol("d", 0)
+DRAG_SCALE = np.array([1e4, 0.1])
+"""Scale of the drag-law variable ``(c0, c2)`` (m/s^2, 1/m): the shot-wide
+variable is ``(c0, c2) / DRAG_SCALE``."""
+DRAG_PRIOR = 1e3
+"""Prior standard deviation of the scaled drag-law variable (about 0 +- 1e7
+m/s^2 and 0 +- 100 1/m: no information, it only keeps a shot that never
+enters the target determined)."""
+
+
+def poncelet_acceleration(v: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poncelet's drag ``a = -(c0 + c2 |v|^2) v / |v|`` and its Jacobians.
+
+    Parameters
+    ----------
+    v : (3,) array, m/s
+    c : (2,) array, ``(c0, c2)`` in m/s^2 and 1/m
+
+    Returns
+    -------
+    a : (3,) array, m/s^2
+    da_dv : (3, 3) array
+    da_dc : (3, 2) array
+    """
+    s = float(np.linalg.norm(v))
+    if s <= 0.0:
+        return np.zeros(3), np.zeros((3, 3)), np.zeros((3, 2))
+    u = v / s
+    c0, c2 = float(c[0]), float(c[1])
+    a = -(c0 + c2 * s * s) * u
+    da_dv = -(c0 / s + c2 * s) * np.eye(3) - (c2 * s - c0 / s) * np.outer(u, u)
+    da_dc = np.c_[-u, -s * s * u]
+    return a, da_dv, da_dc
+
+
+def _drag_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, frac: float,
+                        scale_a: np.ndarray, scale_b: np.ndarray) -> gtsam.CustomFactor:
+    """The motion factor with Poncelet's law inside the target:
+    ``s_{k+1} - F s_k - u / scale_{k+1}``, where ``u`` adds the drag's mean
+    acceleration over the interval (the trapezoid of its values at both
+    ends, times ``frac``, the interval's fraction inside the target) to the
+    position (``dt^2 / 2``) and velocity (``dt``); keys ``x_k, x_{k+1}`` and
+    the shot-wide drag variable."""
+    gp, gv = frac * 0.25 * dt * dt / scale_b[0:3], frac * 0.5 * dt / scale_b[3:6]
+
+    def error(this, values, H):
+        a, b = values.atVector(X(k)), values.atVector(X(k + 1))
+        c = values.atVector(DRAG) * DRAG_SCALE
+        acc_a, dva, dca = poncelet_acceleration(a[3:6] * scale_a[3:6], c)
+        acc_b, dvb, dcb = poncelet_acceleration(b[3:6] * scale_b[3:6], c)
+        tot = acc_a + acc_b
+        u = np.zeros(12)
+        u[0:3], u[3:6] = gp * tot, gv * tot
+        if H is not None:
+            ja, jb = -fs.copy(), np.eye(12)
+            ja[0:3, 3:6] -= gp[:, None] * dva * scale_a[None, 3:6]
+            ja[3:6, 3:6] -= gv[:, None] * dva * scale_a[None, 3:6]
+            jb[0:3, 3:6] -= gp[:, None] * dvb * scale_b[None, 3:6]
+            jb[3:6, 3:6] -= gv[:, None] * dvb * scale_b[None, 3:6]
+            jc = np.zeros((12, 2))
+            jc[0:3] = -gp[:, None] * (dca + dcb) * DRAG_SCALE[None]
+            jc[3:6] = -gv[:, None] * (dca + dcb) * DRAG_SCALE[None]
+            H[0], H[1], H[2] = ja, jb, jc
+        return b - fs @ a - u
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(qs), [X(k), X(k + 1), DRAG], error)
+
+
+def inside_fractions(x: np.ndarray, speed: np.ndarray, entry_x: float, exit_x: float,
+                     min_speed: float) -> np.ndarray:
+    """Fraction of each sample interval ``k -> k+1`` spent between the target
+    planes, from positions ``x`` (N,) along the flight line (linear
+    interpolation at a crossing); 0 where either end is slower than
+    ``min_speed`` (a projectile at rest feels no drag law).
+
+    Returns
+    -------
+    (N-1,) array in [0, 1]
+    """
+    a, b = x[:-1], x[1:]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    width = np.maximum(hi - lo, 1e-300)
+    overlap = np.clip(np.minimum(hi, exit_x) - np.maximum(lo, entry_x), 0.0, None)
+    frac = np.where(hi > lo, overlap / width, ((a > entry_x) & (a < exit_x)).astype(float))
+    frac = np.where(np.isfinite(frac), frac, 0.0)
+    slow = (np.nan_to_num(speed[:-1]) < min_speed) | (np.nan_to_num(speed[1:]) < min_speed)
+    return np.where(slow, 0.0, np.clip(frac, 0.0, 1.0))
+
+
 def _scaled_dynamics(dt: float, q_accel: float, q_dipole: float, scale_a: np.ndarray,
                      scale_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """F and Q from state ``a = x_k / scale_a`` to ``b = x_{k+1} / scale_b``
@@ -264,19 +366,29 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
     first = k0 if first is None else first
     g = gtsam.NonlinearFactorGraph()
     g.add(_prior(k0, x0, p0, model.scale[k0]))
+    drag = getattr(model, "drag_fraction", None)
     for k in range(first, n):
         if k > first:
-            f, qq = _scaled_dynamics(shot.time[k] - shot.time[k - 1], *q, model.scale[k - 1], model.scale[k])
-            g.add(_motion_factor(k - 1, f, qq))
+            dt = shot.time[k] - shot.time[k - 1]
+            f, qq = _scaled_dynamics(dt, *q, model.scale[k - 1], model.scale[k])
+            if drag is not None and drag[k - 1] > 0.0:
+                g.add(_drag_motion_factor(k - 1, f, qq, dt, float(drag[k - 1]), model.scale[k - 1], model.scale[k]))
+            else:
+                g.add(_motion_factor(k - 1, f, qq))
         if model.mask[k].any():
             g.add(_voltage_factor(model, k))
+    if drag is not None:
+        g.add(gtsam.PriorFactorVector(DRAG, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, DRAG_PRIOR)))
     if model.n_shape:
         g.add(gtsam.PriorFactorVector(SHAPE, np.zeros(model.n_shape),
                                       gtsam.noiseModel.Isotropic.Sigma(model.n_shape, SHAPE_PRIOR)))
     if model.calibrate:
         c = shot.coils.position.shape[0]
         gc = cfg.graph
-        g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), gtsam.noiseModel.Isotropic.Sigma(c, gc.offset_prior)))
+        sig = getattr(model, "offset_sigma", None)
+        noise = (gtsam.noiseModel.Isotropic.Sigma(c, gc.offset_prior) if sig is None
+                 else gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sig, float)))
+        g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), noise))
         if model.gains:
             g.add(gtsam.PriorFactorVector(GAIN, np.ones(c), gtsam.noiseModel.Isotropic.Sigma(c, gc.gain_prior)))
     return g
@@ -384,13 +496,38 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     # data ask for offsets no quiet pre-trigger measured
     from_data = ch.offset_source.startswith("first pass")
     want_off = cal in (True, "offsets") or (cal in ("auto", "test") and from_data)
+    # a pre-trigger's offsets are a mean of n_pretrigger noisy samples: their
+    # error (1/sqrt(n) noise deviations, the same on every sample) is as large
+    # as what the whole pass averages the white noise down to, so it goes in as
+    # offset variables with that prior (measured on afrl_projectile_long8 at
+    # 0.1 %: taken as exact, 0.30 mm at coverage 0.59; with the true offsets
+    # 0.16 mm at 1.00)
+    pre_sigma = None
+    if (cal in ("auto", "test") and not want_off and ch.offsets_measured
+            and gc.pretrigger_offsets == "variables"):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = np.nan_to_num(ch.noise_pretrigger / ch.noise, nan=1.0, posinf=1.0)
+        pre_sigma = np.maximum(ratio, 1e-3) / np.sqrt(float(ch.n_pretrigger))
+        want_off = True
     if cal in ("auto", "test"):
-        why = ("offsets: variables (no quiet pre-trigger measured them; the first pass found them)" if want_off
+        why = ("offsets: variables with the pre-trigger's prior (its mean of "
+               f"{int(ch.n_pretrigger)} samples, +- 1/sqrt(n) noise deviations)" if pre_sigma is not None
+               else "offsets: variables (no quiet pre-trigger measured them; the first pass found them)" if want_off
                else "offsets: from the pre-trigger" if ch.offsets_measured
                else "offsets: not estimated (the first pass did not raise the likelihood)")
     else:
         why = f"as configured (calibrate = {cal})"
     source, source_info = _source(shot, cfg, ch, xs[first:n, :3])
+    drag_frac, drag_start = None, None
+    if gc.drag_model == "poncelet":
+        drag_frac, drag_start, dinfo = _drag_setup(shot, run, xs, ps, first, n)
+        info_drag = dinfo
+    else:
+        info_drag = {"auto_drag_model": "none (the constant-velocity prior everywhere)"}
+    # with the drag law in the motion model the white acceleration is only
+    # what the law leaves out: [graph] drag_q_accel (0: [model] q_accel)
+    qg = float(gc.drag_q_accel) if drag_frac is not None else 0.0
+    qg = qg if qg > 0.0 else qa
 
     def setup(offsets: bool, gains: bool, src: Measurement | None, start: gtsam.Values | None = None,
               weights: np.ndarray | None = None):
@@ -398,10 +535,17 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         choice of variables (from the RTS track, or from ``start``)."""
         model = _Model(shot, ch, scale, gc.robust, gc.robust_k, offsets or gains, gains, src)
         model.model_error = float(cfg.model.model_error)
+        model.offset_sigma = pre_sigma
         if weights is not None:
             model.weights = weights.copy()
         values = gtsam.Values() if start is None else gtsam.Values(start)
         keys = []
+        if drag_frac is not None:
+            model.drag_fraction = np.zeros(n_total)
+            model.drag_fraction[:drag_frac.size] = drag_frac
+            if not values.exists(DRAG):
+                values.insert(DRAG, drag_start / DRAG_SCALE)
+            keys.append((DRAG, 2))
         if model.n_shape:
             if not values.exists(SHAPE):
                 values.insert(SHAPE, np.zeros(model.n_shape))
@@ -418,7 +562,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             if not values.exists(GAIN):
                 values.insert(GAIN, np.ones(c))
             keys.append((GAIN, c))
-        graph = build_graph(shot, model, init, (qa, qd), cfg, n, first)
+        graph = build_graph(shot, model, init, (qg, qd), cfg, n, first)
 
         def reweight(v: gtsam.Values) -> int:
             st = {k: v.atVector(X(k)) for k in range(first, n)}
@@ -463,6 +607,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         info.update(test)
     info["auto_calibration"] = why
     info["auto_model_error"] = float(cfg.model.model_error)
+    info.update(info_drag)
     t0 = time.perf_counter()
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots
@@ -474,7 +619,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         state[k] = values.atVector(X(k)) * scale[k]
         cov[k] = marg.marginalCovariance(X(k)) * np.outer(scale[k], scale[k])
     info["marginals_seconds"] = time.perf_counter() - t0
-    info.update({"q_accel": qa, "q_dipole": qd, "robust": gc.robust,
+    info.update({"q_accel": qg, "q_dipole": qd, "robust": gc.robust,
                  "downweighted_measurements": int((model.weights < 0.99).sum())})
     info.update({k: v for k, v in run.info.items() if k.startswith("auto_") and k not in info})
     if model.calibrate:
@@ -502,7 +647,61 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     tr = make_track(shot, "graph", state, cov, valid, info, ch)
     from ..mechanics import attach, graph_chain
 
-    return attach(tr, shot, graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys)))
+    chain = graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys))
+    if drag_frac is not None:
+        # the chain is conditional on the shot-wide variables; with the law in
+        # the motion model the drag variable's uncertainty dominates each
+        # speed's, so single samples take the graph's full marginals
+        chain.p[first:n] = cov[first:n]
+    tr = attach(tr, shot, chain)
+    if drag_frac is not None:
+        c_est = values.atVector(DRAG) * DRAG_SCALE
+        c_cov = marg.marginalCovariance(DRAG) * np.outer(DRAG_SCALE, DRAG_SCALE)
+        tr.info["drag_c0"], tr.info["drag_c2"] = float(c_est[0]), float(c_est[1])
+        if tr.mechanics:
+            # the law is the graph's own motion model: its parameters and their
+            # marginal covariance replace the fit of the smoothed speeds
+            sd = np.sqrt(np.maximum(np.diag(c_cov), 0.0))
+            tr.mechanics.update({"model": "poncelet (graph motion model)", "c0": float(c_est[0]),
+                                 "c0_std": float(sd[0]), "c2": float(c_est[1]), "c2_std": float(sd[1]),
+                                 "c0_c2_corr": float(c_cov[0, 1] / max(sd[0] * sd[1], 1e-300)),
+                                 # the entry speed: the graph's own at the last sample before the
+                                 # entry (its full marginal), not a fit of its speeds
+                                 "entry_speed": tr.mechanics["entry_speed_track"],
+                                 "entry_speed_std": tr.mechanics["entry_speed_track_std"]})
+    return tr
+
+
+def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: int
+                ) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
+    """``[graph] drag_model = "poncelet"``: each interval's fraction inside
+    the target (from the RTS track) and the drag variable's start (the
+    generalised least-squares fit of the RTS speeds,
+    :func:`magfilter.mechanics.drag_law`); (None, None, why) where the shot
+    has no target or the RTS track does not cross it."""
+    from .. import mechanics as mech
+
+    if shot.entry_x is None or shot.exit_x is None:
+        return None, None, {"auto_drag_model": "none (the shot has no target planes)"}
+    chain = mech.rts_chain(run, shot.time, xs, ps)
+    valid = np.zeros(shot.n_samples, bool)
+    valid[first:n] = True
+    valid &= np.all(np.isfinite(xs), axis=1)
+    a, _, _ = mech.acceleration(chain, valid, (shot.entry_x, shot.exit_x))
+    law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
+    if law is None:
+        return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
+    speed = np.linalg.norm(xs[:, 3:6], axis=1)
+    frac = inside_fractions(xs[:, 0], speed, shot.entry_x, shot.exit_x, DRAG_MIN_SPEED)
+    frac[: max(first, 0)] = 0.0
+    frac[max(n - 1, 0):] = 0.0
+    start = np.array([law["c0"], law["c2"]])
+    return frac, start, {"auto_drag_model": f"poncelet inside the target ({int((frac > 0).sum())} intervals; "
+                                            f"start c0 = {start[0]:.4g}, c2 = {start[1]:.4g} from the RTS fit)"}
+
+
+DRAG_MIN_SPEED = 10.0
+"""Speed (m/s) below which an interval gets no drag law (at rest)."""
 
 
 def fixed_lag(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None) -> Track:
@@ -611,7 +810,7 @@ def _source(shot: Shot, cfg: Config, ch, positions: np.ndarray,
                                  "[model] source = 'cylinder' needs the shot's magnet_length and magnet_diameter")
         shape = shot.magnet
     elif name == "multipole":
-        shape = np.zeros(MAX_ORDER - 1)
+        shape = np.zeros(int(SHAPE_ORDERS.max()) - 1)
     order = 1
     if radius is not None:
         pos = positions[np.all(np.isfinite(positions), axis=1)]
