@@ -9,7 +9,8 @@ samples inside the array: position RMSE, 95 % position coverage and the
 fraction of those samples that are valid.
 
     python benchmarks/hard_records.py [--scenarios a,b] [--noise 0,0.001,0.01]
-        [--methods ukf,rts,graph,fixedlag,pointwise] [--seeds 1] [--workers 2]
+        [--methods ukf,rts,graph,fixedlag,pointwise] [--seeds 3] [--workers 1]
+        [--starts far,late] [--faults clean,offsets,all] [--config JSON] [--budget MIN]
 
 Rows are appended to ``results/hard_records.jsonl`` as they finish (a
 re-run skips rows already there); the table goes to ``results/hard_records.md``.
@@ -20,6 +21,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import subprocess
 import time
 import warnings
 from multiprocessing import Pool
@@ -33,81 +36,167 @@ FAULTS = {"clean": {}, "offsets": {"offsets": 0.002},
           "all": {"offsets": 0.002, "dead": ("s2y",), "spikes": 20, "spike_height": 0.05, "nan_gap": 20}}
 
 
-def run_one(job: tuple) -> list[dict]:
-    from magfilter.estimators import run_method
-    from magfilter.evaluate import track_errors
+class _SharedFilter:
+    """The forward filter run of one shot, shared by ``rts`` and ``fixedlag``.
+
+    Both call :func:`magfilter.estimators.ukf.filter_shot` with the same shot
+    and configuration (channel analysis, first-pass offsets, seed, filter,
+    recoveries) and only differ in the smoother run over it; neither
+    modifies the run (they copy its ``info``), so the second method takes
+    the first one's run instead of recomputing it.  ``ukf`` is the causal
+    Tracker and does not use it.
+    """
+
+    def __init__(self) -> None:
+        from magfilter.estimators import ukf
+
+        self.mod, self.orig, self.key, self.value, self.hits = ukf, ukf.filter_shot, None, None, 0
+
+    def __enter__(self) -> _SharedFilter:
+        def shared(shot, cfg, progress=False):
+            key = (id(shot), json.dumps(cfg, sort_keys=True, default=str))
+            if key != self.key:
+                self.key, self.value = key, self.orig(shot, cfg, progress)
+            else:
+                self.hits += 1
+            return self.value
+
+        self.mod.filter_shot = shared
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.mod.filter_shot = self.orig
+
+
+def make_shot(scen: str, start: str, fault: str, noise: float, seed: int):
+    """The benchmark's shot: scenario, record start, faults, noise level and seed."""
     from magfilter.scenario import load_scenario, simulate
 
-    scen, start, fault, noise, seed, methods = job
-    warnings.simplefilter("ignore")
     sc = dataclasses.replace(load_scenario(scen), **STARTS[start], **FAULTS[fault])
-    shot = simulate(sc, noise=noise, seed=sc.seed + 1000 * seed)
+    return simulate(sc, noise=noise, seed=sc.seed + 1000 * seed)
+
+
+def run_one(job: tuple) -> list[dict]:
+    """Simulate one shot once and run every method of the job on it (the
+    filter run shared by rts and fixedlag)."""
+    from magfilter.estimators import run_method
+    from magfilter.evaluate import track_errors
+
+    scen, start, fault, noise, seed, methods, overrides = job
+    warnings.simplefilter("ignore")
+    shot = make_shot(scen, start, fault, noise, seed)
     rows = []
-    for m in methods:
-        row = {"scenario": scen, "start": start, "faults": fault, "noise": noise, "seed": seed, "method": m}
-        t0 = time.perf_counter()
-        try:
-            tr = run_method(shot, m, {"seed": {"workers": 1}})   # pool workers may not fork
-            e = track_errors(shot, tr)
-            row.update({"rmse_mm": e.get("pos_rmse_mm", np.nan), "coverage": e.get("pos_coverage95", np.nan),
-                        "valid_frac": e["n_valid"] / max(e["n_region"], 1),
-                        "events": ",".join(sorted(tr.events)),
-                        "auto": "; ".join(f"{k}={v}" for k, v in tr.info.items() if k.startswith("auto_")
-                                          and np.ndim(v) == 0)})
-        except Exception as ex:
-            row.update({"error": f"{type(ex).__name__}: {ex}"})
-        row["seconds"] = time.perf_counter() - t0
-        rows.append(row)
+    with _SharedFilter():
+        for m in methods:
+            row = {"scenario": scen, "start": start, "faults": fault, "noise": noise, "seed": seed, "method": m,
+                   "config": json.dumps(overrides, sort_keys=True)}
+            t0 = time.perf_counter()
+            try:
+                cfg = json.loads(json.dumps(overrides))
+                cfg.setdefault("seed", {})["workers"] = 1    # pool workers may not fork
+                tr = run_method(shot, m, cfg)
+                e = track_errors(shot, tr)
+                row.update({"rmse_mm": e.get("pos_rmse_mm", np.nan), "coverage": e.get("pos_coverage95", np.nan),
+                            "valid_frac": e["n_valid"] / max(e["n_region"], 1),
+                            "events": ",".join(sorted(tr.events)),
+                            "auto": "; ".join(f"{k}={v}" for k, v in tr.info.items() if k.startswith("auto_")
+                                              and np.ndim(v) == 0)})
+            except Exception as ex:
+                row.update({"error": f"{type(ex).__name__}: {ex}"})
+            row["seconds"] = time.perf_counter() - t0
+            rows.append(row)
     return rows
 
 
-def table(rows: list[dict]) -> str:
+def _key(r: dict) -> tuple:
+    return (r["scenario"], r["start"], r["faults"], r["noise"], r["seed"], r["method"], r.get("config", "{}"))
+
+
+def table(rows: list[dict], config: str = "{}") -> str:
+    """Markdown table of the rows run with one configuration: medians over seeds."""
     groups: dict = {}
     for r in rows:
-        groups.setdefault((r["scenario"], r["start"], r["faults"], r["noise"], r["method"]), []).append(r)
+        if r.get("config", "{}") == config:
+            groups.setdefault((r["scenario"], r["start"], r["faults"], r["noise"], r["method"]), []).append(r)
     lines = ["| scenario | start | faults | noise | method | seeds | RMSE mm (median) | 95 % coverage | "
-             "valid in array | errors |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "valid in array | errors | s/shot |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for key in sorted(groups, key=lambda k: (k[0], k[1], list(FAULTS).index(k[2]), k[3], k[4])):
         g = groups[key]
         ok = [r for r in g if "error" not in r]
         f = lambda name: np.nanmedian([r[name] for r in ok]) if ok else np.nan  # noqa: E731
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]:g} | {key[4]} | {len(g)} | {f('rmse_mm'):.3g} | "
-                     f"{f('coverage'):.2f} | {f('valid_frac'):.2f} | {len(g) - len(ok)} |")
+                     f"{f('coverage'):.2f} | {f('valid_frac'):.2f} | {len(g) - len(ok)} | "
+                     f"{np.median([r['seconds'] for r in g]):.1f} |")
     return "\n".join(lines)
 
 
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenarios", default="straight_yaw,complex_manoeuvre,sand_target,tumbling")
     ap.add_argument("--noise", default="0,0.001,0.01")
     ap.add_argument("--methods", default="ukf,rts,graph,fixedlag,pointwise,twosample,polynomial")
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--starts", default=",".join(STARTS))
+    ap.add_argument("--faults", default=",".join(FAULTS))
+    ap.add_argument("--config", default="{}", help="JSON overrides of the estimators' configuration, "
+                                                   "e.g. '{\"model\": {\"model_error\": 0.001}}'")
+    ap.add_argument("--budget", type=float, default=np.inf, help="minutes: launch no shot after this")
     ap.add_argument("--table-only", action="store_true")
     a = ap.parse_args()
     RESULTS.mkdir(exist_ok=True)
     store = RESULTS / "hard_records.jsonl"
     done = [json.loads(ln) for ln in store.read_text().splitlines()] if store.exists() else []
-    have = {(r["scenario"], r["start"], r["faults"], r["noise"], r["seed"], r["method"]) for r in done}
+    have = {_key(r) for r in done}
     methods = a.methods.split(",")
+    config = json.dumps(json.loads(a.config), sort_keys=True)
     jobs = []
-    for scen in a.scenarios.split(","):
-        for noise in map(float, a.noise.split(",")):
+    # seed outermost: a budget that runs out leaves whole seeds of the grid, not whole scenarios missing
+    for seed in range(a.seeds):
+        for scen in a.scenarios.split(","):
             for start in a.starts.split(","):
-                for fault in FAULTS:
-                    for seed in range(a.seeds):
-                        todo = tuple(m for m in methods if (scen, start, fault, noise, seed, m) not in have)
+                for fault in a.faults.split(","):
+                    for noise in map(float, a.noise.split(",")):
+                        todo = tuple(m for m in methods if (scen, start, fault, noise, seed, m, config) not in have)
                         if todo:
-                            jobs.append((scen, start, fault, noise, seed, todo))
+                            jobs.append((scen, start, fault, noise, seed, todo, json.loads(config)))
+    t_end = time.monotonic() + 60.0 * a.budget
+    commit = _commit()
     if not a.table_only and jobs:
         with Pool(a.workers) as pool, store.open("a") as fh:
-            for rows in pool.imap_unordered(run_one, jobs):
-                for r in rows:
+            pending = iter(jobs)
+            running = []
+            for job in pending:
+                if time.monotonic() > t_end:
+                    break
+                running.append(pool.apply_async(run_one, (job,)))
+                while len(running) >= a.workers:
+                    running[0].wait()
+                    for res in [x for x in running if x.ready()]:
+                        running.remove(res)
+                        for r in res.get():
+                            r.update(commit=commit, load=os.getloadavg()[0])
+                            fh.write(json.dumps(r, default=float) + "\n")
+                            fh.flush()
+                            done.append(r)
+                            print(f"{r['scenario']} {r['start']} {r['faults']} {r['noise']:g} seed {r['seed']} "
+                                  f"{r['method']}: {r.get('rmse_mm', r.get('error'))} mm, cov "
+                                  f"{r.get('coverage')}, {r['seconds']:.1f} s", flush=True)
+            for res in running:
+                for r in res.get():
+                    r.update(commit=commit, load=os.getloadavg()[0])
                     fh.write(json.dumps(r, default=float) + "\n")
-                    fh.flush()
                     done.append(r)
-    text = table(done)
+    configs = sorted({r.get("config", "{}") for r in done}, key=lambda c: (c != "{}", c))
+    text = "\n\n".join((f"### Configuration {c}\n\n" if c != "{}" else "") + table(done, c) for c in configs)
     print(text)
     notes = RESULTS / "hard_records_notes.md"
     (RESULTS / "hard_records.md").write_text(
