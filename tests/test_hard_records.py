@@ -183,6 +183,42 @@ def test_joint_integration_constants_recover_the_field_at_a_late_start():
     assert np.sqrt(np.mean(np.sum((joint[inside, :3] - sh.truth[inside, :3]) ** 2, axis=1))) < 1e-3
 
 
+
+def test_joint_constants_with_an_unmeasured_offset_ramp_are_pinned_by_the_far_samples():
+    """No pre-trigger, so the offsets are not measured and each coil's ramp is
+    an unknown too: the samples outside the array (the tail rows) pin it; the
+    in-array samples alone leave it nearly degenerate with the fits."""
+    from magfilter.estimators import pointwise as pw
+    from magfilter.estimators.common import channels_of, load_config
+    from magfilter.physics import coil_flux_density
+
+    sh = _sim(noise=0.001, start_distance=0.7, pretrigger=0, sample_rate=50e3)
+    cfg = load_config()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ch = channels_of(sh, cfg)
+    assert not ch.offsets_measured
+    pb = pw.flux_problem(sh, ch)
+    true_b0 = coil_flux_density(sh.truth[:1, :3], sh.truth[:1, 6:9], sh.coils.position, sh.coils.axis)[0]
+    det, _ = pw.determined_samples(pb, cfg["seed"])
+    inside = np.all((sh.truth[:, :3] >= sh.coils.position.min(0)) & (sh.truth[:, :3] <= sh.coils.position.max(0)),
+                    axis=1)
+    ok = det & inside
+    start = np.concatenate([sh.truth[:, :3] + 0.002, sh.truth[:, 6:9]], axis=1)
+    walk = pw._walk_sigma(sh, ch, float(sh.time[0]), 0)
+    span = float(sh.time[-1] - sh.time[0])
+    ramp_noise = float(np.max(walk[-1]))            # one integrated-noise deviation at the record's end
+
+    def errors(tail):
+        b0, beta, joint = pw.coil_constants(sh, pb, start, ok, True, tail=tail, sigma=walk)
+        rms = np.sqrt(np.mean(np.sum((joint[ok, :3] - sh.truth[ok, :3]) ** 2, axis=1)))
+        return np.abs(b0 - true_b0).max() / np.abs(true_b0).max(), np.abs(beta).max() * span / ramp_noise, rms
+
+    b0_err, ramp, rms = errors(True)
+    assert b0_err < 0.05 and ramp < 5.0 and rms < 1e-3
+    assert errors(False)[1] > 2 * ramp      # without the far samples the ramp wanders
+
+
 def test_graph_calibrate_values_are_checked():
     from magfilter.data import MagfilterError
     from magfilter.estimators.common import load_config

@@ -209,8 +209,73 @@ def _far_field(shot: Shot, pm: np.ndarray, cov: np.ndarray, fit_idx: np.ndarray,
     return coil_flux_density(p0[None], m0[None], shot.coils.position, shot.coils.axis)[0]
 
 
+TAIL_SAMPLES = 8
+"""Samples on each side of the fitted span that enter the joint solve with
+the field of the extrapolated trajectory (:func:`_tail_rows`)."""
+
+TAIL_MODEL_ERROR = 0.3
+"""Relative error taken for the field of the extrapolated trajectory."""
+
+
+def _tail_rows(shot: Shot, pb: _Problem, pm: np.ndarray, ok: np.ndarray, sigma: np.ndarray, n_line: int = 40
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Samples outside the fitted span, with the field the trajectory
+    extrapolated to them predicts, for the joint solve of the constants.
+
+    Inside the array only, the field's constant ``b0_c`` and the ramp
+    ``beta_c t`` of an unmeasured offset are nearly degenerate with the
+    per-sample fits (measured on straight_yaw started 0.7 m out: the ramp
+    came out at five noise deviations of offset, with none in the record,
+    and pointwise 8.4 mm against 0.51 mm without the ramp).  Before and
+    after the array the field is small and the extrapolation good enough:
+    there the integrated field pins ``b0 + beta t`` directly.  Each side
+    takes :data:`TAIL_SAMPLES` samples spread over those between the
+    record's end and the fitted span whose extrapolated position is outside
+    the coils' bounding box grown by half its size (:func:`grown_box`), the
+    field from a straight line (constant moment)
+    through the ``n_line`` nearest fits, with a relative model error of
+    :data:`TAIL_MODEL_ERROR` beside the integrated noise.
+
+    Returns
+    -------
+    k : (T,) int array
+        The samples.
+    field : (T, C) array
+        Predicted field along each coil axis.
+    w : (T, C) array
+        Weights (1/std), zero where a channel is not usable.
+    """
+    idx = np.flatnonzero(ok & np.all(np.isfinite(pm), axis=1))
+    ks, fields = [], []
+    if idx.size < 3:
+        return np.zeros(0, int), np.zeros((0, pb.flux.shape[1])), np.zeros((0, pb.flux.shape[1]))
+    n = shot.n_samples
+    lo, hi = grown_box(shot)
+    for near, span in ((idx[:n_line], np.arange(0, idx[0])), (idx[-n_line:], np.arange(idx[-1] + 1, n))):
+        if span.size == 0 or near.size < 3:
+            continue
+        t = shot.time[near] - shot.time[0]
+        coef, *_ = np.linalg.lstsq(np.vander(t, 2), pm[near, :3], rcond=None)
+        line = (shot.time[span] - shot.time[0])[:, None] * coef[0][None] + coef[1][None]
+        span = span[np.any((line < lo) | (line > hi), axis=1)]      # outside the grown box only
+        if span.size == 0:
+            continue
+        pick = np.unique(span[np.linspace(0, span.size - 1, min(TAIL_SAMPLES, span.size)).round().astype(int)])
+        p = (shot.time[pick] - shot.time[0])[:, None] * coef[0][None] + coef[1][None]
+        m = np.broadcast_to(np.median(pm[near, 3:], axis=0), p.shape)
+        ks.append(pick)
+        fields.append(coil_flux_density(p, np.ascontiguousarray(m), shot.coils.position, shot.coils.axis))
+    if not ks:
+        return np.zeros(0, int), np.zeros((0, pb.flux.shape[1])), np.zeros((0, pb.flux.shape[1]))
+    k, field = np.concatenate(ks), np.concatenate(fields)
+    std = np.sqrt(sigma[k] ** 2 + (TAIL_MODEL_ERROR * field) ** 2)
+    w = np.where(pb.usable[k] & np.isfinite(pb.flux[k]), 1.0 / std, 0.0)
+    return k, field, w
+
+
 def coil_constants(shot: Shot, pb: _Problem, pm: np.ndarray, ok: np.ndarray, slope: bool,
-                   iterations: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   iterations: int = 20, tail: bool = True, sigma: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-coil constants of the integrated field, jointly with the fits.
 
     The integrated field is the coil's field less its value ``b0_c`` at the
@@ -221,7 +286,14 @@ def coil_constants(shot: Shot, pb: _Problem, pm: np.ndarray, ok: np.ndarray, slo
     ``field(p_k, m_k) = flux_k + b0 + beta t_k``: each sample's 6 unknowns are
     eliminated (Schur complement), leaving a ``C`` (or ``2C``) system for
     the constants, so the cost is linear in the samples.  The constants are
-    unknowns of the fit, not an extrapolation from its ends.
+    unknowns of the fit, not an extrapolation from its ends; with ``tail``,
+    samples before and after the fitted span add the field of the
+    extrapolated trajectory as observations of the constants alone
+    (:func:`_tail_rows`: without them the ramp is nearly degenerate with
+    the fits).  ``sigma`` ((N, C), default ``pb.sigma``) weights the
+    misfit: with the ramp an unknown, the integrated noise without the
+    offset-error ramp (:func:`_walk_sigma` from the start), or the late
+    samples are weighted as if the ramp were not being fitted.
 
     Returns
     -------
@@ -236,19 +308,37 @@ def coil_constants(shot: Shot, pb: _Problem, pm: np.ndarray, ok: np.ndarray, slo
         return g[:c], np.zeros(c), out
     x = pm[idx].copy()
     t = shot.time[idx] - shot.time[0]
-    w = np.where(pb.usable[idx], 1.0 / pb.sigma[idx], 0.0)                   # (K, C)
+    sigma = pb.sigma if sigma is None else sigma
+    w = np.where(pb.usable[idx], 1.0 / sigma[idx], 0.0)                      # (K, C)
     d = np.zeros((idx.size, c, g.size))                                       # d(model)/d(g), whitened
     d[:, np.arange(c), np.arange(c)] = -w
     if slope:
         d[:, np.arange(c), c + np.arange(c)] = -w * t[:, None]
     eye6 = np.eye(6)
+    # rows that see the constants only: samples outside the fitted span
+    tk, tfield, tw = _tail_rows(shot, pb, pm, ok, sigma) if tail else (np.zeros(0, int), None, None)
+    td = np.zeros((tk.size, c, g.size))
+    if tk.size:
+        td[:, np.arange(c), np.arange(c)] = -tw
+        if slope:
+            td[:, np.arange(c), c + np.arange(c)] = -tw * (shot.time[tk] - shot.time[0])[:, None]
+        tdtd = np.einsum("kcg,kch->gh", td, td)
+
+    def tail_misfit(gg: np.ndarray) -> np.ndarray:
+        if not tk.size:
+            return np.zeros((0, c))
+        tgt = pb.flux[tk] + gg[None, :c] + (gg[None, c:] * (shot.time[tk] - shot.time[0])[:, None] if slope else 0.0)
+        return np.nan_to_num((tfield - tgt) * tw)
 
     def misfit(xx: np.ndarray, gg: np.ndarray) -> np.ndarray:
         pred = coil_flux_density(xx[:, :3], xx[:, 3:], shot.coils.position, shot.coils.axis)
         tgt = pb.flux[idx] + gg[None, :c] + (gg[None, c:] * t[:, None] if slope else 0.0)
         return np.nan_to_num((pred - tgt) * w)
 
-    cost = float(np.sum(misfit(x, g) ** 2))
+    def total(xx: np.ndarray, gg: np.ndarray) -> float:
+        return float(np.sum(misfit(xx, gg) ** 2) + np.sum(tail_misfit(gg) ** 2))
+
+    cost = total(x, g)
     lam = 1e-6
     for _ in range(iterations):
         e = misfit(x, g)
@@ -261,12 +351,15 @@ def coil_constants(shot: Shot, pb: _Problem, pm: np.ndarray, ok: np.ndarray, slo
         ate = np.einsum("kci,kc->ki", a, e)
         dtd = np.einsum("kcg,kch->gh", d, d)
         dte = np.einsum("kcg,kc->g", d, e)
+        if tk.size:
+            dtd = dtd + tdtd
+            dte = dte + np.einsum("kcg,kc->g", td, tail_misfit(g))
         s_mat = dtd - np.einsum("kig,kij,kjh->gh", atd, inv, atd)
         rhs = dte - np.einsum("kig,kij,kj->g", atd, inv, ate)
         s_mat += 1e-9 * np.trace(s_mat) / g.size * np.eye(g.size)
         dg = -np.linalg.solve(s_mat, rhs)
         dx = -np.einsum("kij,kj->ki", inv, ate + np.einsum("kig,g->ki", atd, dg))
-        new_cost = float(np.sum(misfit(x + dx, g + dg) ** 2))
+        new_cost = total(x + dx, g + dg)
         if not new_cost < cost:
             lam *= 100.0
             continue
@@ -284,10 +377,11 @@ def _walk_sigma(shot: Shot, ch, t_ref: float, n_offset: int) -> np.ndarray:
     a random walk from ``t_ref`` (the fitted samples' median time), where the
     constants pin it, not from the record's start; plus the ramp of the
     offset error (its estimate from ``n_offset`` samples), from ``t_ref``
-    too (cf. :func:`magfilter.preprocess.integrate_flux`)."""
+    too (cf. :func:`magfilter.preprocess.integrate_flux`); ``n_offset = 0``:
+    no ramp term (the ramp is an unknown of the fit)."""
     dt = float(np.median(np.diff(shot.time)))
     lag = np.abs(shot.time - t_ref)
-    var = np.maximum(lag * dt, dt ** 2) + lag ** 2 / max(n_offset, 1)
+    var = np.maximum(lag * dt, dt ** 2) + (lag ** 2 / n_offset if n_offset > 0 else 0.0)
     return np.sqrt(var)[:, None] * (ch.noise / shot.coils.sensitivity)[None]
 
 
@@ -344,7 +438,8 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
                 # with the 2 cm limit, 0.52 mm with 5 mm, on straight_yaw
                 # started 0.7 m out, 50 kHz, 0.1 % noise)
                 good = np.all(np.isfinite(pm), axis=1) & (pstd < CONSTANTS_POSITION_STD)
-                b0, ramp, joint = coil_constants(shot, pb, pm, good, slope)
+                walk = _walk_sigma(shot, ch, float(shot.time[0]), 0) if slope else None
+                b0, ramp, joint = coil_constants(shot, pb, pm, good, slope, sigma=walk)
                 pb.flux = flux + b0[None] + ramp[None] * (shot.time - shot.time[0])[:, None]
                 if good.sum() >= 8:
                     pb.sigma = _walk_sigma(shot, ch, float(np.median(shot.time[good])),
