@@ -13,7 +13,8 @@ Chi-square here treats the integrated noise as independent between samples;
 it is a random walk, so the covariance ``(J^T W J)^-1`` is scaled by the
 reduced chi-square where that exceeds one, and mapped to each sample's state
 (position and moment from the polynomials, velocity and dipole rate from
-their derivatives).
+their derivatives).  The polynomials' own model error is then added, as
+measured sample by sample from the misfit (:func:`_model_error`).
 """
 
 from __future__ import annotations
@@ -36,6 +37,65 @@ def _basis(tau: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
     d = np.zeros_like(pw)
     d[:, 1:] = pw[:, :-1] * np.arange(1, DEGREE + 1) / scale
     return pw, d
+
+
+MISFIT_HALF_WIDTH = 5
+"""Half width (samples) of the running mean of the misfit displacements."""
+
+
+def _model_error(pm: np.ndarray, target: np.ndarray, w: np.ndarray, ok: np.ndarray, pos: np.ndarray,
+                 axis: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The polynomials' model error, measured: at each sample, the
+    Gauss-Newton step ``d_k`` in ``(p, m)`` that the sample's own residuals
+    ask for (the pointwise fit's correction to the polynomial there).
+
+    Four polynomials of time cannot follow a real flight: their error is
+    systematic, correlated over the record, so the chi-square scaling of
+    ``(J^T W J)^-1`` does not reach it (coverage was 0.00 everywhere on
+    ``hard_records.md``).  The covariance added is the running mean of
+    ``d d^T``'s diagonal over ``2 MISFIT_HALF_WIDTH + 1`` samples, for
+    position and moment, and that of the time derivative of ``d`` for
+    velocity and dipole rate; ``d`` also carries the sample's noise, so the band errs wide where
+    the noise dominates.
+
+    Returns
+    -------
+    cov : (K, 12, 12) array
+    pos_std : (K,) array
+        Largest position standard deviation added, m.
+    """
+    k = pm.shape[0]
+    a = np.nan_to_num(flux_density_jacobian(pm[:, :3], pm[:, 3:], pos, axis) * w[:, :, None])
+    r = np.nan_to_num((coil_flux_density(pm[:, :3], pm[:, 3:], pos, axis) - target) * w)
+    a = np.where(ok[:, :, None], a, 0.0)
+    r = np.where(ok, r, 0.0)
+    ata = np.einsum("kci,kcj->kij", a, a)
+    atr = np.einsum("kci,kc->ki", a, r)
+    d = np.zeros((k, 6))
+    for i in range(k):
+        try:
+            d[i] = -np.linalg.lstsq(ata[i], atr[i], rcond=1e-12)[0]
+        except np.linalg.LinAlgError:
+            d[i] = 0.0
+    dd = np.gradient(d, t, axis=0) if k > 1 else np.zeros_like(d)
+    h = MISFIT_HALF_WIDTH
+    kernel = np.ones(2 * h + 1)
+
+    def running(x: np.ndarray) -> np.ndarray:
+        outer = np.einsum("ki,kj->kij", x, x).reshape(k, -1)
+        num = np.apply_along_axis(lambda col: np.convolve(col, kernel, "same"), 0, outer)
+        cnt = np.convolve(np.ones(k), kernel, "same")[:, None]
+        return (num / cnt).reshape(k, 6, 6)
+
+    # the diagonal only: averaged outer products of a steady step are nearly
+    # of rank one, and an error slightly off its direction falls far
+    # outside (measured: coverage 0.06 with the full matrix)
+    cd, cdd = (np.einsum("kii->ki", running(x))[:, :, None] * np.eye(6)[None] for x in (d, dd))
+    cov = np.zeros((k, 12, 12))
+    val, rate = np.r_[0:3, 6:9], np.r_[3:6, 9:12]
+    cov[:, val[:, None], val[None, :]] = cd
+    cov[:, rate[:, None], rate[None, :]] = cdd
+    return cov, np.sqrt(np.max(np.einsum("kii->ki", cd[:, :3, :3]), axis=1))
 
 
 def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Track:
@@ -133,11 +193,15 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
             a[:, col, d * 6 + j] = pw[:, d]
             a[:, col + 3, d * 6 + j] = dpw[:, d]
     cov[win] = np.einsum("nip,pq,njq->nij", a, ccov, a)
+    model_cov, model_std = _model_error(pm, flux[win] + consts(res.x), w, ok, pos, axis, shot.time[win])
+    cov[win] += model_cov
     valid = np.zeros(n, bool)
     valid[win] = True
     info.update({"auto_integration_constants": "per-coil field at the start" + (" and offset ramp" if slope else "")
                  + " fitted with the polynomials", "integration_constant_max": float(np.max(np.abs(g_fit[:c] + b0)))
                  if sc["far_field_correction"] else float(np.max(np.abs(g_fit[:c])))})
+    info["auto_model_error"] = (f"the polynomials' misfit, measured per sample (median position "
+                                f"{1e3 * float(np.median(model_std)):.3g} mm), added to the covariance")
     info.update({"fit_samples": int(win.size), "chi2": chi2, "dof": int(dof), "nfev": int(res.nfev),
                  "success": bool(res.success)})
     return make_track(shot, NAME, state, cov, valid, info, ch)
