@@ -439,7 +439,11 @@ def fit_pointwise(shot: Shot, config: dict | None = None, progress: bool = False
                 # started 0.7 m out, 50 kHz, 0.1 % noise)
                 good = np.all(np.isfinite(pm), axis=1) & (pstd < CONSTANTS_POSITION_STD)
                 walk = _walk_sigma(shot, ch, float(shot.time[0]), 0) if slope else None
-                b0, ramp, joint = coil_constants(shot, pb, pm, good, slope, sigma=walk)
+                # the far samples only with the ramp an unknown: with measured offsets
+                # the integrated field still drifts by the offset estimate's error, and
+                # pinning b0 at the record's ends then costs accuracy (measured on
+                # straight_yaw far 0.1 %: 0.43 mm without them, 1.43 mm with them)
+                b0, ramp, joint = coil_constants(shot, pb, pm, good, slope, sigma=walk, tail=slope)
                 pb.flux = flux + b0[None] + ramp[None] * (shot.time - shot.time[0])[:, None]
                 if good.sum() >= 8:
                     pb.sigma = _walk_sigma(shot, ch, float(np.median(shot.time[good])),
