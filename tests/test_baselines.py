@@ -103,3 +103,35 @@ def test_a_shot_with_nothing_determined_gives_an_all_invalid_track():
         warnings.simplefilter("ignore")
         tr = run_method(shot, "pointwise")
     assert not tr.valid.any() and tr.state.shape == (shot.n_samples, 12)
+
+
+def test_twosample_offsets_are_unknowns_of_a_joint_fit_when_not_measured():
+    """No pre-trigger: the per-coil DC offsets are estimated jointly over the
+    samples, each sample's 12 parameters eliminated; from the true states,
+    the joint solve recovers the true offsets (drawn at ~2 noise deviations)."""
+    import dataclasses
+
+    from magfilter.estimators import twosample
+    from magfilter.estimators.common import channels_of, load_config
+    from magfilter.estimators.pointwise import flux_problem
+    from magfilter.scenario import load_scenario, simulate
+
+    sc = dataclasses.replace(load_scenario("straight_yaw"), sample_rate=25e3, start_distance=0.7, pretrigger=0,
+                             offsets=0.002)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.001)
+        ch = channels_of(shot, load_config())
+    assert not ch.offsets_measured
+    seed = flux_problem(shot, ch)
+    coils = shot.coils
+    z = (shot.voltage - ch.offset) / ch.noise
+    pb = twosample._Problem(np.where(seed.usable, z, 0.0), seed.usable, shot.time,
+                            np.ascontiguousarray(coils.position.T), np.ascontiguousarray(coils.axis.T),
+                            coils.sensitivity / ch.noise, seed)
+    idx = np.flatnonzero(inside_box(shot))[:-1]
+    o, xj = twosample.joint_offsets(pb, shot.truth.copy(), idx, 10.0)
+    true = (np.asarray(shot.attrs["fault_offsets_V"]) - ch.offset) / ch.noise
+    assert np.sqrt(np.mean(true ** 2)) > 1.0                     # offsets the fit must see
+    assert np.sqrt(np.mean((o - true) ** 2)) < 0.3 * np.sqrt(np.mean(true ** 2))
+    assert np.sqrt(np.mean(np.sum((xj[:, :3] - shot.truth[idx, :3]) ** 2, axis=1))) < 2e-3
