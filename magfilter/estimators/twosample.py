@@ -199,7 +199,10 @@ def joint_offsets(pb: _Problem, x: np.ndarray, idx: np.ndarray, prior: float, it
 
 
 JOINT_POSITION_STD = 0.005
-"""Samples whose first fit has a position std below this (m) enter the joint offset solve."""
+"""Samples whose first fit has a position std below this (m) enter the joint offset solve ..."""
+
+JOINT_MISFIT = 3.0
+"""... if their reduced chi-square is at most this many times the median of those."""
 
 
 def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Track:
@@ -229,7 +232,15 @@ def track(shot: Shot, config: dict | None = None, progress: bool = False) -> Tra
     else:
         with np.errstate(invalid="ignore"):
             pstd = np.sqrt(np.max(np.einsum("nii->ni", cov[:, :3, :3]), axis=1))
-        good = np.flatnonzero(np.all(np.isfinite(x), axis=1) & (pstd < JOINT_POSITION_STD))
+        dof = np.maximum(pb.usable[:-1].sum(axis=1) + pb.usable[1:].sum(axis=1) - 12, 1)
+        red = np.r_[cost[:-1] / dof, np.nan]
+        fine = np.all(np.isfinite(x), axis=1) & (pstd < JOINT_POSITION_STD)
+        # and fits as good as most: where the two-sample model itself is wrong
+        # (drag in a sand bed) the offsets would absorb its error (measured on
+        # noise-free sand_target: air velocity error 0.08 m/s with those
+        # samples, the test's 0.01 without)
+        fine &= red <= JOINT_MISFIT * np.nanmedian(red[fine]) if fine.any() else fine
+        good = np.flatnonzero(fine)
         if good.size >= 8:
             o, xj = joint_offsets(pb, x, good, float(cfg["graph"]["offset_prior"]))
             pb.z = np.where(usable, pb.z - o[None], 0.0)
