@@ -130,6 +130,23 @@ def table(rows: list[dict], config: str = "{}") -> str:
     return "\n".join(lines)
 
 
+def compare(rows: list[dict], config: str) -> str:
+    """Markdown table: the rows run with ``config`` beside the same shots
+    (scenario, start, faults, noise, seed) and method with the defaults."""
+    base = {_key(r)[:6]: r for r in rows if r.get("config", "{}") == "{}"}
+    lines = ["| scenario | start | faults | noise | seed | method | RMSE mm default | RMSE mm this | "
+             "coverage default | coverage this |", "|---|---|---|---|---|---|---|---|---|---|"]
+    fmt = lambda r, k: ("error" if "error" in r else f"{r[k]:.3g}" if k == "rmse_mm" else f"{r[k]:.2f}")  # noqa: E731
+    for r in sorted((r for r in rows if r.get("config", "{}") == config), key=lambda r: _key(r)):
+        b = base.get(_key(r)[:6])
+        if b is None:
+            continue
+        lines.append(f"| {r['scenario']} | {r['start']} | {r['faults']} | {r['noise']:g} | {r['seed']} | "
+                     f"{r['method']} | {fmt(b, 'rmse_mm')} | {fmt(r, 'rmse_mm')} | {fmt(b, 'coverage')} | "
+                     f"{fmt(r, 'coverage')} |")
+    return "\n".join(lines)
+
+
 def _commit() -> str:
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
@@ -196,7 +213,8 @@ def main() -> None:
                     fh.write(json.dumps(r, default=float) + "\n")
                     done.append(r)
     configs = sorted({r.get("config", "{}") for r in done}, key=lambda c: (c != "{}", c))
-    text = "\n\n".join((f"### Configuration {c}\n\n" if c != "{}" else "") + table(done, c) for c in configs)
+    text = "\n\n".join((f"### Configuration {c} against the defaults\n\n" + compare(done, c)) if c != "{}"
+                         else "### Default configuration\n\n" + table(done, c) for c in configs)
     print(text)
     notes = RESULTS / "hard_records_notes.md"
     (RESULTS / "hard_records.md").write_text(

@@ -392,10 +392,37 @@ def undetermined_cause(shot: Shot, ch, sc: dict, best_position: np.ndarray | Non
     return "the projectile never comes close enough to the coils for a determined fit"
 
 
+FILTER_METHODS = ("ukf", "rts", "fixedlag", "graph")
+"""Methods whose measurement variance has the ``[model] model_error`` floor
+and whose motion model has the process noise q."""
+
+
+def _decisions(track: Track, cfg: dict | None) -> dict[str, str]:
+    """The model-error floor and the process noise a track used, as
+    ``auto_model_error`` and ``auto_q`` (issue 11's "say what was decided"),
+    where the estimator did not record them itself."""
+    from .estimators.common import load_config
+
+    cfg = cfg or load_config()
+    out: dict[str, str] = {}
+    if "auto_model_error" not in track.info:
+        me = float(cfg["model"].get("model_error", 0.0))
+        out["auto_model_error"] = (f"{me:g} of each channel's predicted voltage ([model] model_error)"
+                                   if track.method in FILTER_METHODS else "none (not in this method's model)")
+    if track.method in FILTER_METHODS and "auto_q" not in track.info:
+        qa = track.info.get("q_accel", cfg["model"]["q_accel"])
+        qd = track.info.get("q_dipole", cfg["model"]["q_dipole"])
+        how = ("estimated from the shot ([model] estimate_noise)" if cfg["model"].get("estimate_noise", False)
+               else "the configured value ([model] q_accel, q_dipole)")
+        out["auto_q"] = f"q_accel {float(qa):.3g} m^2/s^3, q_dipole {float(qd):.3g} A^2 m^4/s^3: {how}"
+    return out
+
+
 def annotate(shot: Shot, track: Track, cfg: dict | None = None) -> Track:
     """Run every check on a finished track: warn, and record each warning
     as ``track.info["warning_<check>"]`` and the checks run as
-    ``auto_plausibility``.  Returns the track."""
+    ``auto_plausibility``; record the model-error floor and q used
+    (:func:`_decisions`).  Returns the track."""
     from .preprocess import analyse_channels
 
     with warnings.catch_warnings():
@@ -437,6 +464,7 @@ def annotate(shot: Shot, track: Track, cfg: dict | None = None) -> Track:
             cause = None
         found["valid"] = "no sample of the track is valid" + (f": {cause}" if cause else "")
     track.info["auto_plausibility"] = ",".join(CHECKS)
+    track.info.update(_decisions(track, cfg))
     from .preprocess import MagfilterWarning
 
     for name in CHECKS:

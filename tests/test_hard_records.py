@@ -156,7 +156,8 @@ def test_decisions_are_in_the_track_and_info(tmp_path):
     r = run_cli("track", shot, "--method", "graph", "--out", track, "--quiet")
     assert r.returncode == 0, r.stderr
     text = run_cli("info", track).stdout
-    for key in ("auto_noise_source", "auto_offsets_source", "auto_calibration"):
+    for key in ("auto_noise_source", "auto_noise_median_V", "auto_offsets_source", "auto_calibration",
+                "auto_model_error", "auto_q"):
         assert key in text
     assert "offsets: variables" in text
 
