@@ -108,10 +108,10 @@ def tracker_table(cfg) -> None:
 
 
 PARTS = {"analyse_channels": "channel analysis of the samples so far (each attempt)",
-         "determined_at": "one-fit probe before an attempt (`pointwise.determined_at`)",
-         "initial_state": "pointwise seed (`pointwise.initial_state`: stride scan, bisection, window fits)",
-         "polarity_check": "polarity check on the seed window (`pointwise.polarity_check`)",
-         "_grid_start": "of which: cold-fit grid searches (`pointwise._grid_start`, 775 candidates each)",
+         "determined_at": "one-fit probe before an attempt (`seed.determined_at`)",
+         "initial_state": "pointwise seed (`seed.initial_state`: stride scan, bisection, window fits)",
+         "polarity_check": "polarity check on the seed window (`health.polarity_check`)",
+         "grid_start": "of which: cold-fit grid searches (`fluxfit.grid_start`, 775 candidates each)",
          "run_filter": "filter over the backlog at the start (compiled)"}
 """The parts of the causal filter's start timed call by call (:func:`timed_parts`)."""
 
@@ -120,7 +120,8 @@ def timed_parts(run) -> tuple[list, float]:
     """Call ``run()`` with the parts of :data:`PARTS` timed call by call
     (wrapped for this measurement only); returns ``[(name, CPU s, "raised"
     or "")]`` and the total CPU time."""
-    from magfilter.estimators import pointwise
+    from magfilter import health
+    from magfilter.estimators import fluxfit, seed
 
     log = []
 
@@ -140,7 +141,9 @@ def timed_parts(run) -> tuple[list, float]:
         return f
 
     saved = [(ukf, n, wrap(ukf, n)) for n in ("analyse_channels", "initial_state", "run_filter")]
-    saved += [(pointwise, n, wrap(pointwise, n)) for n in ("polarity_check", "determined_at", "_grid_start")]
+    saved += [(seed, n, wrap(seed, n)) for n in ("determined_at", "grid_start")]
+    saved += [(health, n, wrap(health, n)) for n in ("polarity_check", "grid_start")]
+    saved += [(fluxfit, "grid_start", wrap(fluxfit, "grid_start"))]
     try:
         c0 = time.process_time()
         run()

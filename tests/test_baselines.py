@@ -136,3 +136,34 @@ def test_twosample_offsets_are_unknowns_of_a_joint_fit_when_not_measured():
     assert np.sqrt(np.mean(true ** 2)) > 1.0                     # offsets the fit must see
     assert np.sqrt(np.mean((o - true) ** 2)) < 0.3 * np.sqrt(np.mean(true ** 2))
     assert np.sqrt(np.mean(np.sum((xj[:, :3] - shot.truth[idx, :3]) ** 2, axis=1))) < 2e-3
+
+
+def test_compiled_grid_start_equals_the_numpy_search(manoeuvre):
+    """The compiled grid search (moment by weighted least squares at each of
+    the 775 candidate positions) against the same search written with
+    numpy's ``lstsq`` on the analytic Jacobian's moment columns, on samples
+    across a shot and with a channel left out."""
+    from magfilter.config import load_config
+    from magfilter.estimators import fluxfit
+    from magfilter.health import channels_of
+    from magfilter.physics import flux_density_jacobian
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ch = channels_of(manoeuvre, load_config())
+    pb = fluxfit.flux_problem(manoeuvre, ch)
+    det, _ = fluxfit.determined_samples(pb, load_config().seed)
+    cand = fluxfit.grid_candidates(pb)
+    assert cand.shape == (775, 3)
+    for k in np.flatnonzero(det)[:: max(int(det.sum()) // 6, 1)]:
+        for cols in (np.flatnonzero(pb.usable[k]), np.flatnonzero(pb.usable[k])[1:]):
+            w = 1.0 / pb.sigma[k, cols]
+            best, best_cost = None, np.inf
+            for p in cand:
+                a = flux_density_jacobian(p[None], np.zeros((1, 3)), pb.position[cols], pb.axis[cols])[0, :, 3:]
+                m, *_ = np.linalg.lstsq(a * w[:, None], pb.flux[k, cols] * w, rcond=None)
+                cost = np.sum((a @ m - pb.flux[k, cols]) ** 2 * w ** 2)
+                if cost < best_cost:
+                    best, best_cost = np.r_[p / pb.pscale, m / pb.mscale], cost
+            got = fluxfit.grid_start(pb, int(k), cols)
+            np.testing.assert_allclose(got, best, rtol=1e-9, atol=1e-12 * np.abs(best).max())

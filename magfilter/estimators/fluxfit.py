@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from ..config import SeedConfig
 from ..data import Shot
@@ -105,24 +106,70 @@ def jacobian(theta: np.ndarray, pb: FluxProblem, k: int, cols: np.ndarray) -> np
     return j * np.r_[[pb.pscale] * 3, [pb.mscale] * 3][None] / pb.sigma[k, cols][:, None]
 
 
-def grid_start(pb: FluxProblem, k: int, cols: np.ndarray) -> np.ndarray:
-    """Best grid position with the moment solved by weighted linear least squares."""
+GRID_SHAPE = (31, 5, 5)
+"""Grid-start candidates along x (the array's length, extended by 0.4 of it
+on each side), y and z (inside the grid-search box)."""
+
+
+def grid_candidates(pb: FluxProblem) -> np.ndarray:
+    """The grid start's candidate positions, (775, 3) m."""
     ext = 0.4 * (pb.hi[0] - pb.lo[0])
-    gx = np.linspace(pb.lo[0] - ext, pb.hi[0] + ext, 31)
-    gy = np.linspace(pb.lo[1], pb.hi[1], 5)
-    gz = np.linspace(pb.lo[2], pb.hi[2], 5)
-    cand = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), -1).reshape(-1, 3)
-    w = 1.0 / pb.sigma[k, cols]
-    best, best_cost = None, np.inf
-    for p in cand:
-        a = flux_density_jacobian(p[None], np.zeros((1, 3)), pb.position[cols], pb.axis[cols])[0, :, 3:]
-        aw = a * w[:, None]
-        bw = pb.flux[k, cols] * w
-        m, *_ = np.linalg.lstsq(aw, bw, rcond=None)
-        cost = np.sum((aw @ m - bw) ** 2)
-        if cost < best_cost:
-            best, best_cost = np.r_[p / pb.pscale, m / pb.mscale], cost
-    return best
+    gx = np.linspace(pb.lo[0] - ext, pb.hi[0] + ext, GRID_SHAPE[0])
+    gy = np.linspace(pb.lo[1], pb.hi[1], GRID_SHAPE[1])
+    gz = np.linspace(pb.lo[2], pb.hi[2], GRID_SHAPE[2])
+    return np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), -1).reshape(-1, 3)
+
+
+@njit(cache=True)
+def grid_costs(cand: np.ndarray, position: np.ndarray, axis: np.ndarray, flux: np.ndarray,
+               w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each candidate position, the moment solving the weighted linear
+    least squares of the field (linear in the moment: its columns are the
+    field of unit moments) and the sum of squares left; ``inf`` where the
+    field is not finite (a candidate on a coil).
+
+    Returns
+    -------
+    cost : (K,) array
+    moment : (K, 3) array, A m^2
+    """
+    n, c = cand.shape[0], position.shape[0]
+    cost = np.full(n, np.inf)
+    moment = np.zeros((n, 3))
+    a = np.empty((c, 3))
+    col = np.empty(c)
+    unit = np.zeros(3)
+    bw = flux * w
+    rcond = np.finfo(np.float64).eps * max(c, 3)
+    for i in range(n):
+        ok = True
+        for j in range(3):
+            unit[:] = 0.0
+            unit[j] = 1.0
+            flux_kernel(cand[i], unit, position, axis, col)
+            for r in range(c):
+                a[r, j] = col[r] * w[r]
+                ok = ok and np.isfinite(a[r, j])
+        if not ok:
+            continue
+        m = np.linalg.lstsq(a, bw, rcond)[0]
+        res = a @ m - bw
+        cost[i] = np.sum(res * res)
+        moment[i] = m
+    return cost, moment
+
+
+def grid_start(pb: FluxProblem, k: int, cols: np.ndarray) -> np.ndarray | None:
+    """Best grid position (:func:`grid_candidates`) with the moment solved by
+    weighted linear least squares (:func:`grid_costs`), scaled; None if no
+    candidate gives a finite fit."""
+    cand = grid_candidates(pb)
+    cost, moment = grid_costs(cand, np.ascontiguousarray(pb.position[cols]), np.ascontiguousarray(pb.axis[cols]),
+                              np.ascontiguousarray(pb.flux[k, cols]), 1.0 / pb.sigma[k, cols])
+    i = int(np.argmin(cost))
+    if not np.isfinite(cost[i]):
+        return None
+    return np.r_[cand[i] / pb.pscale, moment[i] / pb.mscale]
 
 
 def fit_one(pb: FluxProblem, k: int, x0: np.ndarray, lm_only: bool = False
