@@ -42,7 +42,9 @@ class Observations:
       two samples after one); left to the per-channel innovation gate.
 
     :meth:`whiten` is stateful (the running extremes and the last two
-    samples): feed it the record in order, in blocks of any size.
+    samples): feed it the record in order, in blocks of any size (the
+    running stream's one-sample step is the compiled
+    :func:`~magfilter.estimators.causal_kernel.whiten_one`, tested equal to it).
     :meth:`record` is the whole record's view (the offline estimators'):
     the channel analysis' own mask, with the clipped runs and spikes it
     found using the samples after them.
@@ -82,14 +84,9 @@ class Observations:
         samples, (M, C) each."""
         v = np.atleast_2d(np.asarray(voltage, float))
         with np.errstate(invalid="ignore"):
-            if v.shape[0] == 1:          # the streaming step: no running extreme to accumulate
-                hi, lo = np.fmax(self._hi, v), np.fmin(self._lo, v)
-            else:
-                hi = np.fmax.accumulate(np.vstack([self._hi[None], v]), axis=0)[1:]
-                lo = np.fmin.accumulate(np.vstack([self._lo[None], v]), axis=0)[1:]
-            span = hi - lo               # nan_to_num(span, posinf=0), without its per-call overhead
-            span[np.isnan(span) | (span == np.inf)] = 0.0
-            span[span == -np.inf] = -np.finfo(float).max
+            hi = np.fmax.accumulate(np.vstack([self._hi[None], v]), axis=0)[1:]
+            lo = np.fmin.accumulate(np.vstack([self._lo[None], v]), axis=0)[1:]
+            span = np.nan_to_num(hi - lo, nan=0.0, posinf=0.0)
             tol = 1e-9 * span
             ext = np.concatenate([self._last, v])
             same = (np.abs(ext[2:] - ext[1:-1]) <= tol) & (np.abs(ext[2:] - ext[:-2]) <= tol)

@@ -17,7 +17,7 @@ import warnings
 
 import numpy as np
 
-from .config import Config, SeedConfig
+from .config import Config, SeedConfig, as_config
 from .data import Shot, Track
 
 CHECKS = ("time_unit", "noise", "drift", "residuals", "gain", "moment", "speed", "nose_sign", "valid")
@@ -402,8 +402,6 @@ def _decisions(track: Track, cfg: Config | dict | None) -> dict[str, str]:
     """The model-error floor and the process noise a track used, as
     ``auto_model_error`` and ``auto_q`` (issue 11's "say what was decided"),
     where the estimator did not record them itself."""
-    from .config import as_config
-
     cfg = as_config(cfg)
     out: dict[str, str] = {}
     if "auto_model_error" not in track.info:
@@ -458,8 +456,6 @@ def annotate(shot: Shot, track: Track, cfg: Config | dict | None = None) -> Trac
         found["nose_sign"] = nose_warning(shot, track)
     if not track.valid.any():
         try:
-            from .config import as_config
-
             cause = undetermined_cause(shot, ch, as_config(cfg).seed) if ch is not None else None
         except (ValueError, KeyError, IndexError, FloatingPointError, np.linalg.LinAlgError):
             cause = None

@@ -3,7 +3,7 @@
 Once the filter runs, one sample is one compiled call,
 :func:`magfilter.estimators.ukf.causal_step`, which chains
 
-1. the causal whitening and masks of :meth:`magfilter.estimators.ukf.Observations.whiten`
+1. the causal whitening and masks of :meth:`magfilter.measurement.Observations.whiten`
    for one sample (:func:`whiten_one`: running extremes, clipped runs,
    whitened voltages, usable mask);
 2. the predict and measurement update of the filter kernel (the body of
@@ -37,7 +37,7 @@ StepState = namedtuple("StepState", "offset noise hi lo last params x p scale wm
                                     "whole clipped ring_ok count")
 """The running filter's state, as views of the two flat buffers of
 :func:`new_state` (float64 ``F`` and int64 ``I``): the
-:class:`~magfilter.estimators.ukf.Observations` (``offset``, ``noise``
+:class:`~magfilter.measurement.Observations` (``offset``, ``noise``
 (C,); running extremes ``hi``, ``lo`` (C,), last samples ``last`` (2, C),
 ``whole`` channels (C,) 0/1 and ``clipped`` counts (C,)); the measurement
 parameters ``params`` (7, C); the posterior ``x`` (12,), ``p`` (12, 12) in
@@ -121,7 +121,7 @@ def views(fbuf: np.ndarray, ibuf: np.ndarray) -> StepState:
 @njit(cache=True)
 def whiten_one(v: np.ndarray, offset: np.ndarray, noise: np.ndarray, whole: np.ndarray, hi: np.ndarray,
                lo: np.ndarray, last: np.ndarray, clipped: np.ndarray, z: np.ndarray, mask: np.ndarray) -> None:
-    """One sample of :meth:`~magfilter.estimators.ukf.Observations.whiten`:
+    """One sample of :meth:`~magfilter.measurement.Observations.whiten`:
     updates the running extremes ``hi``, ``lo`` (C,), the last two samples
     ``last`` (2, C) and the clipped counts (C,) in place, and writes the
     whitened voltages (0 where masked) into ``z`` and the usable mask into

@@ -144,6 +144,12 @@ class _Model:
         self.calibrate = bool(calibrate)
         self.gains = self.calibrate if gains is None else bool(gains) and self.calibrate
         self.weights = np.ones_like(self.z)
+        # set by the caller where used: the relative model-error floor ([model] model_error),
+        # the offset variables' prior std (a pre-trigger's 1/sqrt(n); None: [graph] offset_prior)
+        # and each interval's fraction inside the target for the drag law (None: no drag law)
+        self.model_error = 0.0
+        self.offset_sigma: np.ndarray | None = None
+        self.drag_fraction: np.ndarray | None = None
         self._v = np.empty((1, self.z.shape[1]))
         self._j = np.empty((1, self.z.shape[1], 12))
         self.source = source
@@ -204,7 +210,7 @@ class _Model:
         (``[model] model_error``, the variance ``1 + (model_error h)^2`` in
         noise units, ``h`` the predicted voltage, fixed at each iterate);
         returns how many are below 0.99."""
-        me = float(getattr(self, "model_error", 0.0))
+        me = float(self.model_error)
         if self.robust == "none" and me == 0.0:
             return 0
         for j, s in states.items():
@@ -366,7 +372,7 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
     first = k0 if first is None else first
     g = gtsam.NonlinearFactorGraph()
     g.add(_prior(k0, x0, p0, model.scale[k0]))
-    drag = getattr(model, "drag_fraction", None)
+    drag = model.drag_fraction
     for k in range(first, n):
         if k > first:
             dt = shot.time[k] - shot.time[k - 1]
@@ -385,7 +391,7 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
     if model.calibrate:
         c = shot.coils.position.shape[0]
         gc = cfg.graph
-        sig = getattr(model, "offset_sigma", None)
+        sig = model.offset_sigma
         noise = (gtsam.noiseModel.Isotropic.Sigma(c, gc.offset_prior) if sig is None
                  else gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sig, float)))
         g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), noise))

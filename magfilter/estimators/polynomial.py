@@ -84,16 +84,16 @@ def _model_error(pm: np.ndarray, target: np.ndarray, w: np.ndarray, ok: np.ndarr
     h = MISFIT_HALF_WIDTH
     kernel = np.ones(2 * h + 1)
 
-    def running(x: np.ndarray) -> np.ndarray:
-        outer = np.einsum("ki,kj->kij", x, x).reshape(k, -1)
-        num = np.apply_along_axis(lambda col: np.convolve(col, kernel, "same"), 0, outer)
-        cnt = np.convolve(np.ones(k), kernel, "same")[:, None]
-        return (num / cnt).reshape(k, 6, 6)
+    cnt = np.convolve(np.ones(k), kernel, "same")[:, None]
+
+    def running_square(x: np.ndarray) -> np.ndarray:
+        """Running mean of ``x**2`` per component, (K, 6)."""
+        return np.apply_along_axis(lambda col: np.convolve(col, kernel, "same"), 0, x * x) / cnt
 
     # the diagonal only: averaged outer products of a steady step are nearly
     # of rank one, and an error slightly off its direction falls far
     # outside (measured: coverage 0.06 with the full matrix)
-    cd, cdd = (np.einsum("kii->ki", running(x))[:, :, None] * np.eye(6)[None] for x in (d, dd))
+    cd, cdd = (running_square(x)[:, :, None] * np.eye(6)[None] for x in (d, dd))
     cov = np.zeros((k, 12, 12))
     val, rate = np.r_[0:3, 6:9], np.r_[3:6, 9:12]
     cov[:, val[:, None], val[None, :]] = cd

@@ -1045,7 +1045,7 @@ def trajectory_cost(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q
     return meas + float(np.sum(w ** 2))
 
 
-def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: dict,
+def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
@@ -1071,7 +1071,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     first : int
         First sample of the smoothed trajectory.
     q_accel, q_dipole : float
-    cfg : dict
+    cfg : Config
     source : Measurement, optional
         The filter's measurement model.
     passes : int
@@ -1820,8 +1820,7 @@ class Tracker:
             self._blk = (np.empty((BLOCK, 12)), np.empty((BLOCK, 12, 12)), np.empty((BLOCK, c), bool))
             r = 0
         xb, pb, rb = self._blk
-        nis, used, rep, div = self._kernel(dt, v, self._seek is None and len(self.recoveries) < self._max_rec,
-                                           self._F, self._I, xb, pb, rb, r)
+        nis, used, rep, div = self._kernel(dt, v, self._armed(), self._F, self._I, xb, pb, rb, r)
         self._row = r + 1
         self.repairs += rep
         x, p = xb[r], pb[r]
