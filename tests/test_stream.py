@@ -3,6 +3,7 @@ estimates equal to the filter's batch kernel, frames from stdin and ZeroMQ."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
@@ -361,3 +362,36 @@ def test_message_fast_path_is_the_json_encoding():
     assert m["state"][2] is None and m["state"][3] == x[3] and m["valid"] is False
     m = json.loads(message(0.5, None, None, False, 0.0)[0])
     assert m["state"] is None and m["std"] is None
+
+
+@pytest.mark.parametrize("disturbed", [False, True])
+def test_step_block_equals_step_sample_by_sample_to_the_bit(disturbed):
+    """:meth:`Tracker.step_block` over blocks of uneven sizes returns what
+    :meth:`Tracker.step` returns sample by sample, one list after the other,
+    equal to the bit (the start's backlog included; disturbed: 20 samples
+    shifted by 20 noise deviations on every channel while running, so that
+    the divergence watch fires inside a block and a re-seed is sought)."""
+    from magfilter.estimators.ukf import Estimates
+
+    shot = small_shot("straight_yaw", noise=0.01, seed=2)
+    volts = shot.voltage.copy()
+    if disturbed:
+        volts[780:800] += 20 * shot.noise_std
+    one = Tracker(shot.coils, noise_std=shot.noise_std)
+    ref = Estimates.join([Estimates.of(one.step(t, v), len(shot.coils)) for t, v in zip(shot.time, volts)],
+                         len(shot.coils))
+    blk = Tracker(shot.coils, noise_std=shot.noise_std)
+    rng = np.random.default_rng(3)
+    cuts = np.cumsum(rng.integers(1, 40, shot.n_samples))
+    cuts = np.concatenate([[0], cuts[cuts < shot.n_samples], [shot.n_samples]])
+    got = Estimates.join([blk.step_block(shot.time[a:b], volts[a:b]) for a, b in itertools.pairwise(cuts)],
+                         len(shot.coils))
+    assert (one._seek is not None or bool(one.recoveries)) == disturbed
+    assert one._seek == blk._seek and one.recoveries == blk.recoveries and one.attempts == blk.attempts
+    assert one.running and blk.running and len(ref) > 500
+    for f in ("time", "state", "covariance", "valid", "nis", "channels_used", "index", "rejected"):
+        a, b = getattr(ref, f), getattr(got, f)
+        assert a.shape == b.shape and np.array_equal(a, b, equal_nan=f not in ("valid", "rejected")), f
+    assert one.repairs == blk.repairs and one.samples == blk.samples == shot.n_samples
+    assert np.array_equal(one.meas.clipped, blk.meas.clipped)
+    assert np.array_equal(one._state[0], blk._state[0]) and np.array_equal(one._state[1], blk._state[1])

@@ -1543,6 +1543,79 @@ def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: n
     return nis, m, rep, diverged
 
 
+@njit(cache=True)
+def causal_block(dts: np.ndarray, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray, xb: np.ndarray,
+                 pb: np.ndarray, rb: np.ndarray, nisb: np.ndarray, usedb: np.ndarray) -> tuple[int, int, bool]:
+    """:func:`causal_step` over a block of samples in one call
+    (:meth:`Tracker.step_block`): sample ``i`` (time step ``dts[i]``,
+    voltages ``v[i]``) writes row ``i`` of the output blocks ``xb``, ``pb``,
+    ``rb`` and its NIS and channels used into ``nisb[i]``, ``usedb[i]``.
+    Stops after the first sample whose divergence watch fires (the Tracker
+    then seeks a re-seed, in Python).
+
+    Returns
+    -------
+    done : int
+        Samples processed (all of them unless the watch fired).
+    repairs : int
+        Covariance repairs over those samples.
+    diverged : bool
+        Whether the last processed sample's watch fired.
+    """
+    rep = 0
+    for i in range(dts.shape[0]):
+        nis, m, r, div = causal_step(dts[i], v[i], armed, fbuf, ibuf, xb, pb, rb, i)
+        nisb[i] = nis
+        usedb[i] = m
+        rep += r
+        if div:
+            return i + 1, rep, True
+    return dts.shape[0], rep, False
+
+
+@dataclass
+class Estimates:
+    """A run of causal estimates as arrays (:meth:`Tracker.step_block`): the
+    fields of :class:`Estimate`, one row per estimate, in the order
+    :meth:`Tracker.step` would have returned them."""
+
+    time: np.ndarray
+    state: np.ndarray
+    covariance: np.ndarray
+    valid: np.ndarray
+    nis: np.ndarray
+    channels_used: np.ndarray
+    index: np.ndarray
+    rejected: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.time.shape[0])
+
+    @classmethod
+    def of(cls, ests: list[Estimate], c: int) -> Estimates:
+        """The arrays of a list of :class:`Estimate` (``c`` channels)."""
+        n = len(ests)
+        if n == 0:
+            return cls(np.empty(0), np.empty((0, 12)), np.empty((0, 12, 12)), np.empty(0, bool), np.empty(0),
+                       np.empty(0, np.int64), np.empty(0, np.int64), np.empty((0, c), bool))
+        return cls(np.array([e.time for e in ests], float), np.array([e.state for e in ests], float),
+                   np.array([e.covariance for e in ests], float), np.array([e.valid for e in ests], bool),
+                   np.array([e.nis for e in ests], float), np.array([e.channels_used for e in ests], np.int64),
+                   np.array([e.index for e in ests], np.int64),
+                   np.array([np.zeros(c, bool) if e.rejected is None else e.rejected for e in ests], bool))
+
+    @classmethod
+    def join(cls, parts: list[Estimates], c: int) -> Estimates:
+        """The parts one after the other."""
+        parts = [q for q in parts if len(q)]
+        if len(parts) == 1:
+            return parts[0]
+        if not parts:
+            return cls.of([], c)
+        return cls(*(np.concatenate([getattr(q, f) for q in parts]) for f in
+                     ("time", "state", "covariance", "valid", "nis", "channels_used", "index", "rejected")))
+
+
 BLOCK = 256
 """Rows of the output blocks (posterior means, covariances, gated channels)
 the running :class:`Tracker` allocates at a time; each estimate's arrays are
@@ -1834,6 +1907,59 @@ class Tracker:
             if again:
                 return again
         return est
+
+    def step_block(self, times: np.ndarray, voltages: np.ndarray) -> Estimates:
+        """Add a block of samples (``times`` (n,), ``voltages`` (n, C)); returns
+        the estimates that became available, as arrays: exactly what
+        :meth:`step` called on each sample in turn would return, one list
+        after the other (the same arithmetic, so equal to the bit).
+
+        While the filter runs (and seeks no re-seed) the samples go through
+        the compiled step in one call (:func:`causal_block`), until a
+        divergence; the start and a re-seed's search go sample by sample
+        through :meth:`step`."""
+        times = np.asarray(times, dtype=float).reshape(-1)
+        v = np.ascontiguousarray(voltages, dtype=float)
+        n, c = times.shape[0], len(self.coils)
+        if v.shape != (n, c):
+            raise ValueError(f"step_block: voltages of shape {v.shape}, expected ({n}, {c})")
+        parts: list[Estimates] = []
+        i = 0
+        while i < n:
+            if not self.running or self._seek is not None:
+                parts.append(Estimates.of(self.step(times[i], v[i]), c))
+                i += 1
+                continue
+            ts = times[i:]
+            m = ts.shape[0]
+            dts = np.empty(m)
+            dts[0] = ts[0] - self._t[-1]
+            np.subtract(ts[1:], ts[:-1], out=dts[1:])
+            xb, pb, rb = np.empty((m, 12)), np.empty((m, 12, 12)), np.empty((m, c), bool)
+            nisb, usedb = np.empty(m), np.empty(m, np.int64)
+            done, rep, div = causal_block(dts, v[i:], self._armed(), self._F, self._I, xb, pb, rb, nisb, usedb)
+            k0 = len(self._t)
+            self._t.extend(ts[:done].tolist())
+            self._v.extend(v[i:i + done])
+            self.repairs += rep
+            self._state = (xb[done - 1], pb[done - 1])
+            blk = Estimates(ts[:done], xb[:done], pb[:done], np.ones(done, bool), nisb[:done], usedb[:done],
+                            np.arange(k0, k0 + done), rb[:done])
+            i += done
+            if div:
+                k = k0 + done - 1
+                self._diverged(k)
+                if self._seek is not None and k + 1 - self._last_try >= self.retry:
+                    self._last_try = k + 1
+                    again = self._try_start()
+                    if again:                    # the last sample's estimate is in the new backlog
+                        parts.append(Estimates(*(a[:done - 1] for a in (
+                            blk.time, blk.state, blk.covariance, blk.valid, blk.nis, blk.channels_used,
+                            blk.index, blk.rejected))))
+                        parts.append(Estimates.of(again, c))
+                        continue
+            parts.append(blk)
+        return Estimates.join(parts, c)
 
     def run(self, shot: Shot) -> Track:
         """The batch call: the whole shot at once (same as ``magfilter track --method ukf``)."""
