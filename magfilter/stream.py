@@ -8,22 +8,31 @@ message ends the stream).  Frames are read in a thread of their own and
 stamped on arrival, so time a frame waits while the filter is busy counts as
 latency.
 
-Each sample goes through :meth:`magfilter.estimators.ukf.Tracker.step`.  One
-JSON line per sample (or every ``every``-th) is published, with the
-contract's fields ``t``, ``state``, ``std``, ``valid`` and ``latency_s``
-(from the sample's arrival to the message).  While the filter waits for the
-signal the message has ``valid`` false and ``state``/``std`` null; when the
-filter starts, the estimates of the buffered samples since its first sample
-are published at once (a second, valid message for those ``t``), and so are
-they when the filter restarts from a new seed after a divergence (the last
-message for a ``t`` is the one that counts).
+The stream works in blocks: every frame that has arrived while the previous
+block was being handled makes the next block.  While the filter waits for
+the signal the samples go one by one through
+:meth:`magfilter.estimators.ukf.Tracker.step`; once it runs, a block is one
+compiled call (:meth:`~magfilter.estimators.ukf.Tracker.step_block`, equal
+to the bit to the step sample by sample), its lines are formatted in one
+compiled call (:func:`magfilter.ndjson.lines`, numbers that read back as the
+same doubles) and handed over at once: one write to standard output, one
+ZeroMQ message per line.  One JSON line per sample (or every ``every``-th)
+is published, with the contract's fields ``t``, ``state``, ``std``,
+``valid`` and ``latency_s`` (from the sample's arrival to the start of its
+block's formatting).  While the filter waits for the signal the message has
+``valid`` false and ``state``/``std`` null; when the filter starts, the
+estimates of the buffered samples since its first sample are published at
+once (a second, valid message for those ``t``), and so are they when the
+filter restarts from a new seed after a divergence (the last message for a
+``t`` is the one that counts).
 
 Nothing is dropped: the ZeroMQ queues are unbounded (high-water mark 0), and
-a sample whose estimate leaves later than one sample period after the sample
-arrived is counted as *fell behind* (the first one is reported at once); the
-count, the latency median and 99th percentile go to standard error at the end
-(and in :class:`StreamStats`).  On ZeroMQ an empty message follows the last
-line: the end of the stream.
+a sample whose estimate leaves later than the latency budget
+(:data:`LATENCY_BUDGET`, 2 ms, or one sample period if longer) after the
+sample arrived is counted as *fell behind* (the first one is reported at
+once); the count, the latency median and 99th percentile go to standard
+error at the end (and in :class:`StreamStats`).  On ZeroMQ an empty message
+follows the last line: the end of the stream.
 """
 
 from __future__ import annotations
@@ -38,158 +47,260 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .data import CoilArray, MagfilterError
+from .ndjson import LINE_BYTES, POW_HI, POW_LO, lines
+
+LATENCY_BUDGET = 2e-3
+"""Latency, s, beyond which a sample counts as *fell behind* (or one sample
+period, if longer): the stream publishes in blocks (every frame that has
+arrived goes through the filter and out in one go), so a sample may wait for
+the block it arrived in; falling behind is a latency past this budget."""
 
 
 @dataclass
 class StreamStats:
     """What a stream did: samples in, messages out, samples that fell behind
-    (estimate later than one sample period after the sample arrived), and
-    every message's latency, s, and valid flag."""
+    (estimate later than the latency budget, or one sample period if longer,
+    after the sample arrived), and every message's latency, s (from the
+    sample's arrival to the end of the send of its block), and valid flag."""
 
     samples: int = 0
     messages: int = 0
     behind: int = 0
     period: float | None = None
+    budget: float = LATENCY_BUDGET
+    blocks: int = 0
     latencies: list = field(default_factory=list)
     valid: list = field(default_factory=list)
 
-    def fell_behind(self, k: int, t: float) -> None:
-        """Count a sample that fell behind; the first one is reported at once."""
+    @property
+    def limit(self) -> float | None:
+        """Latency, s, past which a sample counts as fallen behind (None: replayed as fast as possible)."""
+        return None if self.period is None else max(self.period, self.budget)
+
+    def fell_behind(self, k: int, t: float, count: int = 1) -> None:
+        """Count samples that fell behind; the first one is reported at once."""
         if self.behind == 0:
             import warnings
 
-            warnings.warn(f"stream: fell behind at sample {k} (t = {t:.6g} s): its estimate left more than one "
-                          f"sample period after it arrived; counting, nothing is dropped", stacklevel=3)
-        self.behind += 1
+            warnings.warn(f"stream: fell behind at sample {k} (t = {t:.6g} s): its estimate left more than "
+                          f"{self.limit * 1e6:.4g} us after it arrived; counting, nothing is dropped", stacklevel=3)
+        self.behind += count
 
     def summary(self) -> str:
         lat = np.asarray(self.latencies)
         q = (f"latency median {np.median(lat) * 1e6:.0f} us, 99th percentile {np.percentile(lat, 99) * 1e6:.0f} us"
              if lat.size else "no messages")
-        per = (f"fell behind on {self.behind} (estimate later than one sample period, "
-               f"{self.period * 1e6:.3g} us, after arrival)" if self.period else "replayed as fast as possible")
-        return f"stream: {self.samples} samples in, {self.messages} messages out, {per}; {q}; nothing dropped"
+        per = (f"fell behind on {self.behind} (estimate later than {self.limit * 1e6:.4g} us after arrival: "
+               f"the latency budget or one sample period, {self.period * 1e6:.3g} us, if longer)"
+               if self.period else "replayed as fast as possible")
+        return (f"stream: {self.samples} samples in, {self.messages} messages out in {self.blocks} blocks, {per}; "
+                f"{q}; nothing dropped")
 
 
-def message(t: float, state: np.ndarray | None, cov: np.ndarray | None, valid: bool,
-            arrival: float) -> tuple[str, float]:
-    """One NDJSON line (contract fields; non-finite numbers become null) and its latency, s.
-
-    The common case (finite state and std) is formatted directly, as
-    ``json.dumps`` would (floats as ``repr``); the rest goes through
-    ``json.dumps``."""
-    if state is not None:
-        std = np.sqrt(np.clip(np.diagonal(cov), 0.0, None))
-        if np.isfinite(state).all() and np.isfinite(std).all():
-            lat = time.perf_counter() - arrival
-            return (f'{{"t": {float(t)!r}, "state": {state.tolist()!r}, "std": {std.tolist()!r}, '
-                    f'"valid": {"true" if valid else "false"}, "latency_s": {lat!r}}}'), lat
-    else:
-        std = None
+def message(t: float, state: np.ndarray | None, cov: np.ndarray | None, valid: bool, latency: float) -> str:
+    """One NDJSON line through ``json.dumps`` (contract fields; non-finite
+    numbers become null): the reference of :func:`magfilter.ndjson.lines`,
+    and the line of a sample with a number outside its range."""
+    std = None if state is None else np.sqrt(np.clip(np.diagonal(cov), 0.0, None))
 
     def fl(a):
         return None if a is None else [x if math.isfinite(x) else None for x in map(float, a)]
 
-    body = {"t": float(t), "state": fl(state), "std": fl(std), "valid": bool(valid)}
-    lat = time.perf_counter() - arrival
-    body["latency_s"] = lat
-    return json.dumps(body, allow_nan=False), lat
+    body = {"t": float(t), "state": fl(state), "std": fl(std), "valid": bool(valid), "latency_s": float(latency)}
+    return json.dumps(body, allow_nan=False)
 
 
-def run_stream(coils: CoilArray, frames: Iterable[tuple[float, np.ndarray, float]], send: Callable[[str], None],
-               every: int = 1, config: dict | None = None, noise_std: np.ndarray | None = None,
-               period: float | None = None, tracker=None) -> StreamStats:
-    """Filter ``frames`` (``(t, voltages, arrival)`` with ``arrival`` a
-    ``time.perf_counter()`` reading) and ``send`` one line per published sample.
+class _Lines:
+    """The byte buffer the compiled formatter writes a block's lines into."""
+
+    def __init__(self) -> None:
+        self.out = np.empty(64 * LINE_BYTES, np.uint8)
+
+    def format(self, t, state, cov, has, valid, latency) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = t.shape[0]
+        if self.out.size < n * LINE_BYTES:
+            self.out = np.empty(2 * n * LINE_BYTES, np.uint8)
+        ends = np.empty(n, np.int64)
+        ok = np.empty(n, bool)
+        nb = lines(t, state, cov, has, valid, latency, self.out, ends, ok, POW_HI, POW_LO)
+        buf = self.out[:nb]
+        if not ok.all():                         # a number outside the formatter's range: json.dumps
+            text = []
+            a = 0
+            for i in range(n):
+                text.append(bytes(buf[a:ends[i]]) if ok[i] else
+                            (message(t[i], state[i] if has[i] else None, cov[i], valid[i], latency[i]) +
+                             "\n").encode())
+                a = ends[i]
+            whole = b"".join(text)
+            buf = np.frombuffer(whole, np.uint8)
+            ends = np.cumsum([len(x) for x in text]).astype(np.int64)
+        return buf, ends, ok
+
+
+def _send_lines(send, buf: np.ndarray, ends: np.ndarray) -> None:
+    """A block of lines: through ``send.lines`` (a :class:`Publisher`), else one ``send(line)`` each."""
+    if hasattr(send, "lines"):
+        send.lines(buf, ends)
+        return
+    text = bytes(buf).decode("ascii")
+    a = 0
+    for e in ends:
+        send(text[a:e - 1])
+        a = e
+
+
+def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], None], every: int = 1,
+               config: dict | None = None, noise_std: np.ndarray | None = None, period: float | None = None,
+               tracker=None, budget: float = LATENCY_BUDGET) -> StreamStats:
+    """Filter ``frames`` and ``send`` one line per published sample.
+
+    Each item of ``frames`` is a block ``(t, voltages, arrival)``: times (n,),
+    voltages (n, C) and arrivals (n,) (``time.perf_counter()`` readings), or
+    one sample (a time, a (C,) row, an arrival).  While the filter waits for
+    its start the samples go one by one through :meth:`Tracker.step`; once it
+    runs, a block goes through :meth:`Tracker.step_block` in one compiled
+    call, its lines are formatted in one compiled call
+    (:func:`magfilter.ndjson.lines`) and handed over at once
+    (``send.lines(buf, ends)`` of a :class:`Publisher`: one write, or one
+    ZeroMQ message a line; else ``send(line)`` each).  A line's
+    ``latency_s`` is stamped when its block's formatting begins; the
+    latencies in the stats run to the end of the block's send.
 
     Parameters
     ----------
     every : int
         Publish samples whose index is a multiple of ``every``.
     period : float, optional
-        Time between arrivals, s; a sample whose estimate leaves later than
-        this after its arrival counts as fallen behind.
+        Time between arrivals, s (None: replayed as fast as possible, nothing
+        counted as behind).
     tracker : Tracker, optional
         Go on with this (possibly running) tracker instead of a new one.
+    budget : float
+        Latency, s, past which (or past ``period`` if longer) a sample counts
+        as fallen behind.
     """
-    from .estimators.ukf import Tracker
+    from .estimators.ukf import Estimates, Tracker
 
     tracker = tracker or Tracker(coils, config, noise_std)
-    st = StreamStats(period=period)
-    arrivals: list[float] = []                            # every sample's arrival (a backlog's estimates)
+    c = len(coils)
+    st = StreamStats(period=period, budget=budget)
+    fmt = _Lines()
+    arrivals = np.empty(4096)                             # every sample's arrival (a backlog's estimates)
     base = tracker.samples                                # a running tracker's samples before these
-    for k, (t, v, arrival) in enumerate(frames):
-        st.samples += 1
-        arrivals.append(arrival)
-        ests = tracker.step(t, v)
-        late = False
-        if not ests:
-            if k % every == 0:
-                line, lat = message(t, None, None, False, arrival)
-                send(line)
-                st.messages += 1
-                st.latencies.append(lat)
-                st.valid.append(False)
-            if period is not None and time.perf_counter() - arrival > period:
-                st.fell_behind(k, t)
-            continue
-        # one estimate, or a backlog (the start, or a restart after a divergence: the
-        # samples since the new seed, published again)
-        for e in ests:
-            i = e.index - base
-            if i % every:
-                continue
-            line, lat = message(e.time, e.state, e.covariance, e.valid, arrivals[i])
-            send(line)
-            st.messages += 1
-            st.latencies.append(lat)
-            st.valid.append(bool(e.valid))
-            late = late or (period is not None and lat > period)
-        if period is not None and (late or time.perf_counter() - arrival > period):
-            st.fell_behind(k, t)
+    eye = np.zeros((1, 12, 12))
+    none = np.zeros((1, 12))
+
+    def publish(t, state, cov, has, valid, arr, ks) -> None:
+        now = time.perf_counter()
+        buf, ends, _ = fmt.format(t, state, cov, has, valid, now - arr)
+        _send_lines(send, buf, ends)
+        sent = time.perf_counter()
+        lat = sent - arr
+        st.messages += t.shape[0]
+        st.blocks += 1
+        st.latencies.extend(lat.tolist())
+        st.valid.extend(valid.tolist())
+        if st.limit is not None:
+            late = lat > st.limit
+            if late.any():
+                j = int(np.argmax(late))
+                st.fell_behind(int(ks[j]), float(t[j]), int(late.sum()))
+
+    def publish_estimates(ests: Estimates) -> None:
+        i = ests.index - base
+        if every > 1:
+            keep = i % every == 0
+            if not keep.all():
+                ests = Estimates(*(a[keep] for a in (ests.time, ests.state, ests.covariance, ests.valid, ests.nis,
+                                                     ests.channels_used, ests.index, ests.rejected)))
+                i = i[keep]
+        if len(ests):
+            publish(ests.time, ests.state, ests.covariance, np.ones(len(ests), bool), ests.valid, arrivals[i], i)
+
+    for item in frames:
+        t, v, arr = item
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        v = np.asarray(v, dtype=float).reshape(t.shape[0], c)
+        arr = np.broadcast_to(np.asarray(arr, dtype=float), t.shape)
+        n, k0 = t.shape[0], st.samples
+        if k0 + n > arrivals.size:
+            arrivals = np.concatenate([arrivals, np.empty(max(arrivals.size, n))])
+        arrivals[k0:k0 + n] = arr
+        i = 0
+        while i < n and not tracker.running:              # waiting for the start: one by one
+            k = k0 + i
+            st.samples += 1
+            ests = tracker.step(t[i], v[i])
+            if ests:                                      # the start: the backlog since the seed
+                publish_estimates(Estimates.of(ests, c))
+            elif k % every == 0:
+                publish(t[i:i + 1], none, eye, np.zeros(1, bool), np.zeros(1, bool), arr[i:i + 1],
+                        np.array([k]))
+            i += 1
+        if i < n:
+            st.samples += n - i
+            publish_estimates(tracker.step_block(t[i:], v[i:]))
     return st
 
 
-def replay(shot, speed: float = 0.0) -> Iterator[tuple[float, np.ndarray, float]]:
-    """A shot's samples at ``speed`` times the recorded rate (0: at once).
-    A sample's arrival is its scheduled time (or, at speed 0, when it is taken)."""
+def replay(shot, speed: float = 0.0, block: int = 64) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """A shot's samples at ``speed`` times the recorded rate, in blocks: each
+    block is every sample due by the time the previous one has been handled
+    (at least one; a sample's arrival is its scheduled time).  ``speed`` 0:
+    as fast as possible, in blocks of ``block`` samples that arrive when
+    taken."""
+    n = shot.n_samples
+    t_all = np.asarray(shot.time, dtype=float)
+    v_all = np.asarray(shot.voltage, dtype=float)
+    if speed <= 0:
+        for a in range(0, n, block):
+            b = min(a + block, n)
+            yield t_all[a:b], v_all[a:b], np.full(b - a, time.perf_counter())
+        return
     start = time.perf_counter()
-    t0 = float(shot.time[0])
-    for t, v in zip(shot.time, shot.voltage):
-        if speed > 0:
-            due = start + (float(t) - t0) / speed
-            while True:
-                left = due - time.perf_counter()
-                if left <= 0:
-                    break
-                if left > 2e-3:
-                    time.sleep(left - 1e-3)
-            yield float(t), v, due
-        else:
-            yield float(t), v, time.perf_counter()
+    due = start + (t_all - t_all[0]) / speed
+    a = 0
+    while a < n:
+        while True:
+            left = due[a] - time.perf_counter()
+            if left <= 0:
+                break
+            if left > 2e-3:
+                time.sleep(left - 1e-3)
+        b = int(np.searchsorted(due, time.perf_counter(), side="right"))
+        b = max(b, a + 1)
+        yield t_all[a:b], v_all[a:b], due[a:b]
+        a = b
 
 
-def frames_from_file(fh, channels: int, rate: float) -> Iterator[tuple[float, np.ndarray, float]]:
-    """float32 frames of ``channels`` voltages from a binary stream, until EOF."""
+def frames_from_file(fh, channels: int, rate: float) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """float32 frames of ``channels`` voltages from a binary stream, until
+    EOF, in blocks: the whole frames of each read (``read1``: what the pipe
+    holds, up to 64 KiB), stamped on arrival."""
     size = 4 * channels
+    read = getattr(fh, "read1", fh.read)
     k = 0
+    rest = b""
     while True:
-        buf = fh.read(size)
+        buf = read(max(65536 // size, 1) * size)
         if not buf:
+            if rest:
+                raise MagfilterError("stdin", "frames", f"ends inside a frame ({len(rest)} of {size} bytes)")
             return
-        while len(buf) < size:
-            more = fh.read(size - len(buf))
-            if not more:
-                raise MagfilterError("stdin", "frames", f"ends inside a frame ({len(buf)} of {size} bytes)")
-            buf += more
         arrival = time.perf_counter()
-        yield k / rate, np.frombuffer(buf, "<f4").astype(np.float64), arrival
-        k += 1
+        buf = rest + buf if rest else buf
+        m = len(buf) // size
+        rest = buf[m * size:]
+        if m:
+            v = np.frombuffer(buf, "<f4", count=m * channels).reshape(m, channels).astype(np.float64)
+            yield np.arange(k, k + m) / rate, v, np.full(m, arrival)
+            k += m
 
 
-def frames_from_zmq(address: str, channels: int, rate: float) -> Iterator[tuple[float, np.ndarray, float]]:
-    """float32 frames from a ZeroMQ SUB socket connected to ``address``; an
-    empty message ends the stream."""
+def frames_from_zmq(address: str, channels: int, rate: float) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """float32 frames from a ZeroMQ SUB socket connected to ``address``, a
+    block per message; an empty message ends the stream."""
     zmq = _zmq()
     ctx = zmq.Context.instance()
     sock = ctx.socket(zmq.SUB)
@@ -209,19 +320,22 @@ def frames_from_zmq(address: str, channels: int, rate: float) -> Iterator[tuple[
             if len(buf) % (4 * channels):
                 raise MagfilterError(address, "frames", f"a message of {len(buf)} bytes is not whole frames of "
                                                         f"{channels} float32")
-            for row in np.frombuffer(buf, "<f4").reshape(-1, channels):
-                yield k / rate, row.astype(np.float64), arrival
-                k += 1
+            v = np.frombuffer(buf, "<f4").reshape(-1, channels).astype(np.float64)
+            m = v.shape[0]
+            yield np.arange(k, k + m) / rate, v, np.full(m, arrival)
+            k += m
     finally:
         sock.close(linger=0)
 
 
-def received(frames: Iterator[tuple[float, np.ndarray, float]]) -> Iterator[tuple[float, np.ndarray, float]]:
-    """Read ``frames`` in a thread of its own, into an unbounded queue, so that
-    each frame is stamped when it arrives even while the filter is busy (the
-    stamp is otherwise taken only when the filter asks for the next frame, and
-    time spent waiting in the pipe or socket would not count as latency).
-    Errors of the reader are raised here."""
+def received(frames: Iterator[tuple]) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Read ``frames`` (blocks) in a thread of its own, into an unbounded
+    queue, so that each frame is stamped when it arrives even while the
+    filter is busy (the stamp is otherwise taken only when the filter asks
+    for the next frame, and time spent waiting in the pipe or socket would
+    not count as latency).  Yields every block that has arrived since the
+    last one was taken, joined into one.  Errors of the reader are raised
+    here."""
     import queue
     import threading
 
@@ -237,13 +351,23 @@ def received(frames: Iterator[tuple[float, np.ndarray, float]]) -> Iterator[tupl
         q.put(end)
 
     threading.Thread(target=read, daemon=True, name="magfilter-stream-reader").start()
-    while True:
-        item = q.get()
-        if item is end:
-            return
-        if isinstance(item, BaseException):
-            raise item
-        yield item
+    done = False
+    while not done:
+        items = [q.get()]
+        while not q.empty():
+            items.append(q.get())
+        blocks = []
+        for item in items:
+            if item is end:
+                done = True
+                break
+            if isinstance(item, BaseException):
+                raise item
+            blocks.append(item)
+        if len(blocks) == 1:
+            yield blocks[0]
+        elif blocks:
+            yield tuple(np.concatenate([np.atleast_1d(b[i]) for b in blocks]) for i in range(3))
 
 
 def _zmq():
@@ -280,6 +404,20 @@ class Publisher:
             sys.stdout.write(line + "\n")
         else:
             self.sock.send_string(line)
+
+    def lines(self, buf: np.ndarray, ends: np.ndarray) -> None:
+        """A block of lines (``buf`` uint8, each line ending in a newline at
+        ``ends``): one write to standard output, or one ZeroMQ message a
+        line (without its newline)."""
+        data = buf.tobytes()
+        if self.sock is None:
+            sys.stdout.write(data.decode("ascii"))
+            return
+        send = self.sock.send
+        a = 0
+        for e in ends.tolist():
+            send(data[a:e - 1])
+            a = e
 
     def close(self) -> None:
         if self.sock is None:

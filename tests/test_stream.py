@@ -344,24 +344,55 @@ def test_compiled_step_equals_the_kernel_loop_one_sample_at_a_time():
     assert checked == 120 and np.array_equal(tr.meas.clipped, ref.clipped)
 
 
-def test_message_fast_path_is_the_json_encoding():
-    """The directly formatted line parses to what ``json.dumps`` of the same
-    fields gives, number for number; non-finite values still become null."""
-    from magfilter.stream import message
+def test_compiled_lines_are_the_json_encoding():
+    """The compiled lines parse to what ``json.dumps`` of the same fields
+    gives, number for number (every double read back exactly);
+    non-finite values become null; a waiting sample's state and std are
+    null; a number outside the formatter's range goes through json.dumps."""
+    from magfilter.ndjson import LINE_BYTES, POW_HI, POW_LO, lines
+    from magfilter.stream import _Lines, message
 
     rng = np.random.default_rng(5)
-    x = rng.normal(size=12) * 10.0 ** rng.integers(-9, 6, 12)
-    cov = np.diag(rng.random(12) * 1e-6)
-    cov[3, 3] = 0.0
-    line, lat = message(0.125, x, cov, True, 0.0)
-    m = json.loads(line)
-    assert set(m) == FIELDS and m["valid"] is True and m["latency_s"] == lat and m["t"] == 0.125
-    assert m["state"] == x.tolist() and m["std"] == np.sqrt(np.diag(cov)).tolist()
-    x[2] = np.nan
-    m = json.loads(message(0.5, x, cov, False, 0.0)[0])
-    assert m["state"][2] is None and m["state"][3] == x[3] and m["valid"] is False
-    m = json.loads(message(0.5, None, None, False, 0.0)[0])
-    assert m["state"] is None and m["std"] is None
+    n = 400
+    x = rng.normal(size=(n, 12)) * 10.0 ** rng.integers(-12, 8, (n, 12))
+    cov = np.zeros((n, 12, 12))
+    cov[:, np.arange(12), np.arange(12)] = rng.random((n, 12)) * 10.0 ** rng.integers(-20, 4, (n, 12))
+    cov[0, 3, 3] = 0.0
+    cov[1, 4, 4] = -1e-30                                 # clipped to 0, as np.clip
+    x[2, 2] = np.nan
+    x[3, 5] = -np.inf
+    cov[4, 6, 6] = np.nan
+    x[5, 0] = -0.0
+    t = np.arange(n) / 1e5 + rng.random(n) * 1e-7
+    lat = rng.random(n) * 1e-3
+    has = np.ones(n, bool)
+    has[7] = False
+    valid = rng.random(n) < 0.5
+    out, ends, ok = np.empty(n * LINE_BYTES, np.uint8), np.empty(n, np.int64), np.empty(n, bool)
+    nb = lines(t, x, cov, has, valid, lat, out, ends, ok, POW_HI, POW_LO)
+    text = out[:nb].tobytes().decode()
+    assert ok.all() and ends[-1] == nb and text.count("\n") == n
+    for i, ln in enumerate(text.splitlines()):
+        got = json.loads(ln)
+        ref = json.loads(message(t[i], x[i] if has[i] else None, cov[i], valid[i], lat[i]))
+        assert set(got) == FIELDS and got == ref, i
+        assert str(got) == str(ref)                       # -0.0 and None where json.dumps has them
+    assert json.loads(text.splitlines()[7])["state"] is None
+    assert json.loads(text.splitlines()[2])["state"][2] is None
+    # every double of every magnitude in range reads back as itself
+    vals = rng.normal(size=(2000, 12)) * 10.0 ** rng.uniform(-270, 270, (2000, 12))
+    out2 = np.empty(2000 * LINE_BYTES, np.uint8)
+    e2, ok2 = np.empty(2000, np.int64), np.empty(2000, bool)
+    nb = lines(vals[:, 0].copy(), vals, np.zeros((2000, 12, 12)), np.ones(2000, bool), np.ones(2000, bool),
+               np.zeros(2000), out2, e2, ok2, POW_HI, POW_LO)
+    back = np.array([json.loads(ln)["state"] for ln in out2[:nb].tobytes().decode().splitlines()])
+    assert ok2.all() and np.array_equal(back, vals)
+    # out of range: the line goes through json.dumps
+    x[9, 1] = 1e-300
+    buf, ends, ok = _Lines().format(t[:12], x[:12], cov[:12], has[:12], valid[:12], lat[:12])
+    got = [json.loads(ln) for ln in buf.tobytes().decode().splitlines()]
+    assert not ok[9] and ok[:9].all() and got[9]["state"][1] == 1e-300 and len(got) == 12
+    assert ends[-1] == buf.size and all(set(m) == FIELDS for m in got)
 
 
 @pytest.mark.parametrize("disturbed", [False, True])
@@ -395,3 +426,24 @@ def test_step_block_equals_step_sample_by_sample_to_the_bit(disturbed):
     assert one.repairs == blk.repairs and one.samples == blk.samples == shot.n_samples
     assert np.array_equal(one.meas.clipped, blk.meas.clipped)
     assert np.array_equal(one._state[0], blk._state[0]) and np.array_equal(one._state[1], blk._state[1])
+
+
+def test_stream_counts_what_fell_behind_and_drops_nothing(shot_file):
+    """Every sample reaches ``send`` (a plain callable: one line each), and
+    the messages whose latency passed the budget are the ones counted as
+    fell behind (a budget between the shortest and longest latency)."""
+    from magfilter.stream import replay, run_stream
+
+    shot, _ = shot_file
+    got: list[str] = []
+    st = run_stream(shot.coils, replay(shot, 0.0, block=16), got.append, noise_std=shot.noise_std)
+    lat = np.asarray(st.latencies)
+    assert st.behind == 0 and st.messages == len(got) == lat.size and st.samples == shot.n_samples
+    budget = float(np.median(lat))
+    got2: list[str] = []
+    st2 = run_stream(shot.coils, replay(shot, 0.0, block=16), got2.append, noise_std=shot.noise_std,
+                     period=1e-9, budget=budget)
+    lat2 = np.asarray(st2.latencies)
+    assert 0 < st2.behind == int(np.sum(lat2 > budget)) < st2.messages == len(got2)
+    assert sorted(last_by_time(messages("\n".join(got2)))) == list(shot.time)
+    assert [json.loads(a)["state"] for a in got] == [json.loads(b)["state"] for b in got2]

@@ -1,0 +1,230 @@
+"""Compiled NDJSON lines of the live output (``magfilter stream``).
+
+:func:`lines` writes a block of estimates as the contract's "Live output"
+lines (``t``, ``state``, ``std``, ``valid``, ``latency_s``; one JSON object
+per line, ``json.dumps``'s separators) into a byte buffer in one compiled
+call, instead of one Python ``json`` call per sample.
+
+Numbers are written with 17 significant digits (trailing zeros dropped),
+which identifies every double: the decimal is within half a unit of the
+17th digit of the double (the digits come from the double times a power of
+ten in double-double arithmetic, about 100 bits, so the rounding to the
+17th digit is off by at most one unit in the rare near-ties), and half a
+unit (at most 5e-17 of the leading digit) is less than half the double's
+spacing (at least 1.1e-16 of it), so ``float(text)`` gives back the same
+double; a one-unit slip (at most 1e-16) still does.  The tests check it on
+random doubles of every magnitude.  Non-finite numbers become ``null``, as
+the contract asks.  Magnitudes below 1e-280 or from 1e280 up (never a state,
+std, time or latency of a real record) are flagged and their line is left
+to ``json.dumps`` by the caller.
+"""
+
+from __future__ import annotations
+
+from fractions import Fraction
+
+import numpy as np
+from numba import njit
+
+_K0 = -300
+"""Exponent of the first entry of the power-of-ten tables."""
+
+
+def _powers() -> tuple[np.ndarray, np.ndarray]:
+    ks = range(_K0, 301)
+    hi = np.empty(len(ks))
+    lo = np.empty(len(ks))
+    for i, k in enumerate(ks):
+        exact = Fraction(10) ** k
+        h = float(exact)
+        hi[i] = h
+        lo[i] = float(exact - Fraction(h))
+    return hi, lo
+
+
+POW_HI, POW_LO = _powers()
+"""``10**k`` as double-double (``hi + lo``, about 106 bits) for k from -300 to 300."""
+
+LINE_BYTES = 1024
+"""Room for one line (26 numbers of at most 24 characters and the keys)."""
+
+_SPLIT = 134217729.0                     # 2**27 + 1: Dekker's split of a double into two halves
+
+
+@njit(cache=True)
+def _two_prod(a: float, b: float) -> tuple[float, float]:
+    """``a * b = p + e`` exactly (Dekker, no fused multiply-add needed)."""
+    p = a * b
+    t = _SPLIT * a
+    ah = t - (t - a)
+    al = a - ah
+    t = _SPLIT * b
+    bh = t - (t - b)
+    bl = b - bh
+    e = ((ah * bh - p) + ah * bl + al * bh) + al * bl
+    return p, e
+
+
+@njit(cache=True)
+def _put(out: np.ndarray, at: int, text: bytes) -> int:
+    for i in range(len(text)):
+        out[at + i] = text[i]
+    return at + len(text)
+
+
+@njit(cache=True)
+def _digits17(a: float, phi: np.ndarray, plo: np.ndarray) -> tuple[int, int]:
+    """For ``a`` in [1e-280, 1e280): the integer ``n`` of 16 or 17 digits and
+    the power ``k`` with ``a * 10**k`` within one unit of ``n``."""
+    e10 = int(np.floor(np.log10(a)))
+    for _ in range(3):
+        k = 16 - e10
+        p, e = _two_prod(a, phi[k - _K0])
+        e += a * plo[k - _K0]
+        if p >= 1e17:
+            e10 += 1
+        elif p < 1e16:
+            e10 -= 1
+        else:
+            break
+    n = np.int64(p) + np.int64(np.floor(e + 0.5))
+    return n, k
+
+
+@njit(cache=True)
+def write_number(x: float, out: np.ndarray, at: int, phi: np.ndarray, plo: np.ndarray) -> tuple[int, bool]:
+    """``x`` as JSON at ``out[at:]`` (17 significant digits, trailing zeros
+    dropped; ``null`` if not finite); returns the next offset and False if
+    ``x`` is outside the tables' range (nothing sensible written)."""
+    if not np.isfinite(x):
+        return _put(out, at, b"null"), True
+    if x == 0.0:
+        if np.signbit(x):
+            return _put(out, at, b"-0.0"), True
+        return _put(out, at, b"0.0"), True
+    a = abs(x)
+    if a < 1e-280 or a >= 1e280:
+        return at, False
+    if x < 0:
+        out[at] = 45                         # '-'
+        at += 1
+    n, k = _digits17(a, phi, plo)
+    dig = np.empty(20, np.uint8)
+    nd = 0
+    while n > 0:
+        dig[nd] = 48 + n % 10
+        n //= 10
+        nd += 1
+    # dig holds the digits last first; the value is 0.d1d2... * 10**(nd - k)
+    exp10 = nd - 1 - k                       # exponent of the leading digit
+    lo = 0
+    while lo < nd - 1 and dig[lo] == 48:     # trailing zeros
+        lo += 1
+    keep = nd - lo                           # significant digits written
+    if -4 <= exp10 < 16:
+        if exp10 >= 0:
+            for i in range(exp10 + 1):
+                out[at] = dig[nd - 1 - i] if i < keep else 48
+                at += 1
+            out[at] = 46                     # '.'
+            at += 1
+            if keep <= exp10 + 1:
+                out[at] = 48
+                at += 1
+            else:
+                for i in range(exp10 + 1, keep):
+                    out[at] = dig[nd - 1 - i]
+                    at += 1
+        else:
+            out[at] = 48
+            out[at + 1] = 46
+            at += 2
+            for _ in range(-exp10 - 1):
+                out[at] = 48
+                at += 1
+            for i in range(keep):
+                out[at] = dig[nd - 1 - i]
+                at += 1
+        return at, True
+    out[at] = dig[nd - 1]
+    out[at + 1] = 46
+    at += 2
+    if keep == 1:
+        out[at] = 48
+        at += 1
+    for i in range(1, keep):
+        out[at] = dig[nd - 1 - i]
+        at += 1
+    out[at] = 101                            # 'e'
+    out[at + 1] = 45 if exp10 < 0 else 43
+    at += 2
+    ex = abs(exp10)
+    if ex >= 100:
+        out[at] = 48 + ex // 100
+        at += 1
+    out[at] = 48 + (ex // 10) % 10
+    out[at + 1] = 48 + ex % 10
+    return at + 2, True
+
+
+@njit(cache=True)
+def lines(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, valid: np.ndarray,
+          latency: np.ndarray, out: np.ndarray, ends: np.ndarray, ok: np.ndarray,
+          phi: np.ndarray, plo: np.ndarray) -> int:
+    """The NDJSON lines of a block of ``n`` samples into ``out`` (uint8, at
+    least ``n * LINE_BYTES``), each ending in a newline.
+
+    Parameters
+    ----------
+    t, latency : (n,) float
+        Sample time, s; latency to write, s.
+    state, cov : (n, 12), (n, 12, 12)
+        Posterior mean and covariance (SI); ``std`` is the square root of
+        the diagonal (negative values taken as 0, as ``np.clip``).
+    has : (n,) bool
+        False: ``state`` and ``std`` are ``null`` (the filter waits).
+    valid : (n,) bool
+    ends : (n,) int64
+        Receives the offset just past each line's newline.
+    ok : (n,) bool
+        Receives False for a line with a number outside the tables' range
+        (format it in Python instead).
+
+    Returns
+    -------
+    int
+        Bytes written.
+    """
+    at = 0
+    for i in range(t.shape[0]):
+        good = True
+        at = _put(out, at, b'{"t": ')
+        at, g = write_number(t[i], out, at, phi, plo)
+        good = good and g
+        if has[i]:
+            at = _put(out, at, b', "state": [')
+            for j in range(12):
+                if j:
+                    at = _put(out, at, b", ")
+                at, g = write_number(state[i, j], out, at, phi, plo)
+                good = good and g
+            at = _put(out, at, b'], "std": [')
+            for j in range(12):
+                if j:
+                    at = _put(out, at, b", ")
+                d = cov[i, j, j]
+                if d < 0.0:
+                    d = 0.0
+                at, g = write_number(np.sqrt(d), out, at, phi, plo)
+                good = good and g
+            at = _put(out, at, b"]")
+        else:
+            at = _put(out, at, b', "state": null, "std": null')
+        at = _put(out, at, b', "valid": true' if valid[i] else b', "valid": false')
+        at = _put(out, at, b', "latency_s": ')
+        at, g = write_number(latency[i], out, at, phi, plo)
+        good = good and g
+        at = _put(out, at, b"}\n")
+        ends[i] = at
+        ok[i] = good
+    return at
