@@ -21,6 +21,7 @@ to ``json.dumps`` by the caller.
 
 from __future__ import annotations
 
+import math
 from fractions import Fraction
 
 import numpy as np
@@ -48,10 +49,13 @@ POW_HI, POW_LO = _powers()
 LINE_BYTES = 1024
 """Room for one line (26 numbers of at most 24 characters and the keys)."""
 
+_PAIRS = np.frombuffer("".join(f"{i:02d}" for i in range(100)).encode(), np.uint8).copy()
+"""The ASCII digits of 00 to 99, two bytes each."""
+
 _SPLIT = 134217729.0                     # 2**27 + 1: Dekker's split of a double into two halves
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _two_prod(a: float, b: float) -> tuple[float, float]:
     """``a * b = p + e`` exactly (Dekker, no fused multiply-add needed)."""
     p = a * b
@@ -65,67 +69,80 @@ def _two_prod(a: float, b: float) -> tuple[float, float]:
     return p, e
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _put(out: np.ndarray, at: int, text: bytes) -> int:
     for i in range(len(text)):
         out[at + i] = text[i]
     return at + len(text)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _digits17(a: float, phi: np.ndarray, plo: np.ndarray) -> tuple[int, int]:
     """For ``a`` in [1e-280, 1e280): the integer ``n`` of 16 or 17 digits and
     the power ``k`` with ``a * 10**k`` within one unit of ``n``."""
-    e10 = int(np.floor(np.log10(a)))
-    for _ in range(3):
-        k = 16 - e10
+    e2 = math.frexp(a)[1]                    # a = f 2**e2, f in [0.5, 1)
+    e10 = int(math.floor((e2 - 1) * 0.30102999566398120))    # log10(a), or one less
+    e10 += int(a >= phi[e10 + 1 - _K0])      # without a branch (it would go either way at random)
+    k = 16 - e10
+    p, e = _two_prod(a, phi[k - _K0])
+    if p >= 1e17:
+        k -= 1
         p, e = _two_prod(a, phi[k - _K0])
-        e += a * plo[k - _K0]
-        if p >= 1e17:
-            e10 += 1
-        elif p < 1e16:
-            e10 -= 1
-        else:
-            break
-    n = np.int64(p) + np.int64(np.floor(e + 0.5))
+    elif p < 1e16:
+        k += 1
+        p, e = _two_prod(a, phi[k - _K0])
+    e += a * plo[k - _K0]
+    n = np.int64(p) + np.int64(math.floor(e + 0.5))
     return n, k
 
 
-@njit(cache=True)
-def write_number(x: float, out: np.ndarray, at: int, phi: np.ndarray, plo: np.ndarray) -> tuple[int, bool]:
+@njit(cache=True, error_model="numpy", inline="always")
+def write_number(x: float, out: np.ndarray, at: int, phi: np.ndarray, plo: np.ndarray,
+                 dig: np.ndarray) -> tuple[int, bool]:
     """``x`` as JSON at ``out[at:]`` (17 significant digits, trailing zeros
     dropped; ``null`` if not finite); returns the next offset and False if
-    ``x`` is outside the tables' range (nothing sensible written)."""
-    if not np.isfinite(x):
+    ``x`` is outside the tables' range (nothing sensible written).  ``dig``
+    (20,) uint8 is scratch."""
+    if not math.isfinite(x):
         return _put(out, at, b"null"), True
     if x == 0.0:
-        if np.signbit(x):
+        if math.copysign(1.0, x) < 0:
             return _put(out, at, b"-0.0"), True
         return _put(out, at, b"0.0"), True
     a = abs(x)
     if a < 1e-280 or a >= 1e280:
         return at, False
-    if x < 0:
-        out[at] = 45                         # '-'
-        at += 1
+    out[at] = 45                             # '-', kept only if negative (no branch)
+    at += int(x < 0)
     n, k = _digits17(a, phi, plo)
-    dig = np.empty(20, np.uint8)
-    nd = 0
-    while n > 0:
-        dig[nd] = 48 + n % 10
-        n //= 10
-        nd += 1
-    # dig holds the digits last first; the value is 0.d1d2... * 10**(nd - k)
-    exp10 = nd - 1 - k                       # exponent of the leading digit
-    lo = 0
-    while lo < nd - 1 and dig[lo] == 48:     # trailing zeros
-        lo += 1
-    keep = nd - lo                           # significant digits written
+    # the digits of n (16 or 17 of them), leading first, into dig, two at a time
+    if n >= 10 ** 16:
+        keep = 17
+        top = n // 10 ** 16
+        dig[0] = 48 + top
+        n -= top * 10 ** 16
+    else:
+        keep = 16
+    hi8 = np.uint32(n // 100000000)
+    lo8 = np.uint32(n - np.int64(hi8) * 100000000)
+    at8 = keep - 16
+    for half in (hi8, lo8):
+        for j in range(3, -1, -1):
+            q = half // np.uint32(100)
+            r = half - q * np.uint32(100)
+            dig[at8 + 2 * j] = _PAIRS[2 * r]
+            dig[at8 + 2 * j + 1] = _PAIRS[2 * r + 1]
+            half = q
+        at8 += 8
+    while dig[keep - 1] == 48:               # trailing zeros (the value is n 10**-k)
+        keep -= 1
+        k -= 1
+    exp10 = keep - 1 - k                     # exponent of the leading digit
     if -4 <= exp10 < 16:
         if exp10 >= 0:
             for i in range(exp10 + 1):
-                out[at] = dig[nd - 1 - i] if i < keep else 48
-                at += 1
+                out[at + i] = dig[i] if i < keep else 48
+            at += exp10 + 1
             out[at] = 46                     # '.'
             at += 1
             if keep <= exp10 + 1:
@@ -133,7 +150,7 @@ def write_number(x: float, out: np.ndarray, at: int, phi: np.ndarray, plo: np.nd
                 at += 1
             else:
                 for i in range(exp10 + 1, keep):
-                    out[at] = dig[nd - 1 - i]
+                    out[at] = dig[i]
                     at += 1
         else:
             out[at] = 48
@@ -143,17 +160,17 @@ def write_number(x: float, out: np.ndarray, at: int, phi: np.ndarray, plo: np.nd
                 out[at] = 48
                 at += 1
             for i in range(keep):
-                out[at] = dig[nd - 1 - i]
-                at += 1
+                out[at + i] = dig[i]
+            at += keep
         return at, True
-    out[at] = dig[nd - 1]
+    out[at] = dig[0]
     out[at + 1] = 46
     at += 2
     if keep == 1:
         out[at] = 48
         at += 1
     for i in range(1, keep):
-        out[at] = dig[nd - 1 - i]
+        out[at] = dig[i]
         at += 1
     out[at] = 101                            # 'e'
     out[at + 1] = 45 if exp10 < 0 else 43
@@ -167,7 +184,7 @@ def write_number(x: float, out: np.ndarray, at: int, phi: np.ndarray, plo: np.nd
     return at + 2, True
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def lines(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, valid: np.ndarray,
           latency: np.ndarray, out: np.ndarray, ends: np.ndarray, ok: np.ndarray,
           phi: np.ndarray, plo: np.ndarray) -> int:
@@ -196,17 +213,18 @@ def lines(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, va
         Bytes written.
     """
     at = 0
+    dig = np.empty(20, np.uint8)
     for i in range(t.shape[0]):
         good = True
         at = _put(out, at, b'{"t": ')
-        at, g = write_number(t[i], out, at, phi, plo)
+        at, g = write_number(t[i], out, at, phi, plo, dig)
         good = good and g
         if has[i]:
             at = _put(out, at, b', "state": [')
             for j in range(12):
                 if j:
                     at = _put(out, at, b", ")
-                at, g = write_number(state[i, j], out, at, phi, plo)
+                at, g = write_number(state[i, j], out, at, phi, plo, dig)
                 good = good and g
             at = _put(out, at, b'], "std": [')
             for j in range(12):
@@ -215,14 +233,14 @@ def lines(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, va
                 d = cov[i, j, j]
                 if d < 0.0:
                     d = 0.0
-                at, g = write_number(np.sqrt(d), out, at, phi, plo)
+                at, g = write_number(np.sqrt(d), out, at, phi, plo, dig)
                 good = good and g
             at = _put(out, at, b"]")
         else:
             at = _put(out, at, b', "state": null, "std": null')
         at = _put(out, at, b', "valid": true' if valid[i] else b', "valid": false')
         at = _put(out, at, b', "latency_s": ')
-        at, g = write_number(latency[i], out, at, phi, plo)
+        at, g = write_number(latency[i], out, at, phi, plo, dig)
         good = good and g
         at = _put(out, at, b"}\n")
         ends[i] = at

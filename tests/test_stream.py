@@ -426,6 +426,17 @@ def test_step_block_equals_step_sample_by_sample_to_the_bit(disturbed):
     assert one.repairs == blk.repairs and one.samples == blk.samples == shot.n_samples
     assert np.array_equal(one.meas.clipped, blk.meas.clipped)
     assert np.array_equal(one._state[0], blk._state[0]) and np.array_equal(one._state[1], blk._state[1])
+    # the whole-record causal run (track --method ukf) keeps each sample's last estimate
+    import dataclasses
+
+    from magfilter.estimators.ukf import causal_run
+
+    run = causal_run(dataclasses.replace(shot, voltage=volts), one.cfg)[0]
+    last = {int(k): j for j, k in enumerate(ref.index)}
+    ks = np.array(sorted(last))
+    js = np.array([last[k] for k in ks])
+    assert np.array_equal(run.x[ks], ref.state[js]) and np.array_equal(run.p[ks], ref.covariance[js])
+    assert np.array_equal(run.nis[ks], ref.nis[js], equal_nan=True) and np.isnan(run.x[:ks[0]]).all()
 
 
 def test_stream_counts_what_fell_behind_and_drops_nothing(shot_file):

@@ -1968,7 +1968,8 @@ class Tracker:
 
 def causal_run(shot: Shot, cfg: Config) -> tuple[FilterRun, Tracker]:
     """The causal filter over a whole record: the shot fed through
-    :meth:`Tracker.step` sample by sample, each sample's last estimate kept
+    :meth:`Tracker.step_block` (the same as :meth:`Tracker.step` sample by
+    sample, to the bit), each sample's last estimate kept
     (a re-seed replaces the estimates from its first sample on; the samples
     before the latest seed are not the final filter's and are not
     processed).  Returns the run (priors not kept: NaN) and the tracker."""
@@ -1979,10 +1980,12 @@ def causal_run(shot: Shot, cfg: Config) -> tuple[FilterRun, Tracker]:
     used = np.zeros(n)
     rej = np.zeros((n, c), bool)
     tr = Tracker(shot.coils, cfg, shot.noise_std)
-    for t, v in zip(shot.time, shot.voltage):
-        for e in tr.step(t, v):
-            x[e.index], p[e.index], nis[e.index], used[e.index] = e.state, e.covariance, e.nis, e.channels_used
-            rej[e.index] = e.rejected
+    est = tr.step_block(shot.time, shot.voltage)     # = Tracker.step sample by sample, to the bit
+    # the last estimate of each sample (a restart publishes its samples again)
+    last = est.index.size - 1 - np.unique(est.index[::-1], return_index=True)[1]
+    k = est.index[last]
+    x[k], p[k], nis[k], used[k], rej[k] = (est.state[last], est.covariance[last], est.nis[last],
+                                           est.channels_used[last], est.rejected[last])
     if not tr.running:
         # a valid shot is never refused: the whole-record seed says why (its
         # UndeterminedShot names the failing condition), else the record ended first
