@@ -116,6 +116,10 @@ RANGES: dict[str, tuple] = {
     "seed.chunk": (1, INF, False, True),
     "seed.derivative_half_width": (1, INF, False, True),
     "seed.init_window": (3, INF, False, True),
+    "seed.start": ("batch", "pointwise"),
+    "seed.start_window": (16, INF, False, True),
+    "seed.start_passes": (1, 20, False, False),
+    "seed.start_stride": (1, INF, False, True),
     "ukf.alpha": (0.0, 1.0, True, False),
     "ukf.beta": (0.0, INF, False, True),
     "ukf.kappa": (-12.0, INF, True, True),
@@ -249,6 +253,12 @@ class SeedConfig:
     derivative_half_width: int = _opt(3, "samples", "half width of the local quadratic derivative "
                                                     "(velocity, dipole rate)")
     init_window: int = _opt(8, "samples", "consecutive fits the seed's straight line is drawn through")
+    start: str = _opt("batch", "", "how the filters start: batch (a short Gauss-Newton trajectory solve over the "
+                                   "samples so far, as soon as its covariance says the state is determined) or "
+                                   "pointwise (the line through pointwise fits only)")
+    start_window: int = _opt(256, "samples", "longest window of the batch start (a sliding window after that)")
+    start_passes: int = _opt(4, "passes", "Gauss-Newton passes of the batch start")
+    start_stride: int = _opt(16, "samples", "samples between the whole-record scan's batch-start attempts")
 
 
 @dataclass(frozen=True)

@@ -314,19 +314,22 @@ def test_a_diverging_filter_is_seeded_again_and_says_so(monkeypatch):
     bound, the filter is seeded again later, and its estimates from there are
     honest and better."""
     shot = small_shot("sand_target", noise=0.001)
-    good = ukf.initial_state
+    good = ukf.BatchStart.attempt
     calls = []
 
-    def bad_seed(shot_, cfg, ch, **kw):
-        k, x, p, info = good(shot_, cfg, ch, **kw)
+    def bad_seed(self, *args, **kw):
+        got = good(self, *args, **kw)
+        if got is None:
+            return None
+        (k, x, p), info = got
         calls.append(k)
         if len(calls) == 1:                 # the first seed only, not the re-seed
             x = x.copy()
             x[1] += 0.03
             p = p * 0.01
-        return k, x, p, info
+        return (k, x, p), info
 
-    monkeypatch.setattr(ukf, "initial_state", bad_seed)
+    monkeypatch.setattr(ukf.BatchStart, "attempt", bad_seed)
     off = run_method(shot, "ukf", {"ukf": {"recoveries": 0}})
     calls.clear()
     tr = run_method(shot, "ukf")

@@ -198,3 +198,43 @@ def initial_state(shot: Shot, config: Config | dict | None = None, ch=None, stri
     x0 = np.r_[p0, v0, m0, md0]
     p_init = np.diag(np.r_[pvar, vvar, mvar, mdvar]) * inflate
     return k0, x0, p_init, {"init_sample": int(k0), "init_fits": int(fits)}
+
+
+def line_guess(shot: Shot, ch, end: int, window: int, sc: SeedConfig) -> np.ndarray | None:
+    """A rough 12-state at sample ``end`` from the samples up to it only:
+    the pointwise fits of the ``window`` samples ending there (the first
+    cold, from :func:`~magfilter.estimators.fluxfit.grid_start`, the others
+    warm) and a straight line through their positions and moments (no
+    determination test: the start of a batch solve, which decides).
+
+    Returns
+    -------
+    (12,) array or None
+        None when the window's first sample has fewer than ``min_channels``
+        usable channels or no finite grid start.
+    """
+    pb = flux_problem(shot, ch)
+    k = end - window + 1
+    if k < 0:
+        return None
+    cols = np.flatnonzero(pb.usable[k])
+    if cols.size < sc.min_channels:
+        return None
+    with np.errstate(all="ignore"):
+        g = grid_start(pb, k, cols)
+        if g is None:
+            return None
+        x = fit_one(pb, k, g)[0]
+        seeds = np.full((shot.n_samples, 6), np.nan)
+        seeds[k] = x * np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
+        idx = np.arange(k, end + 1)
+        pm, cov6 = fit_run(idx, pb, starts=seeds)[:2]
+    var6 = np.einsum("nii->ni", cov6)
+    ok = np.all(np.isfinite(pm), axis=1) & np.all(np.isfinite(var6) & (var6 > 0), axis=1)
+    if ok.sum() < 3:
+        return None
+    t = shot.time[idx[ok]]
+    p0, v0 = _line_fit(t, pm[ok, :3], var6[ok, :3], shot.time[end])[:2]
+    m0, md0 = _line_fit(t, pm[ok, 3:], var6[ok, 3:], shot.time[end])[:2]
+    out = np.r_[p0, v0, m0, md0]
+    return out if np.all(np.isfinite(out)) else None

@@ -1257,25 +1257,199 @@ def first_divergence(run: FilterRun, window: int, prob: float = 0.999) -> int | 
     return int(k[np.argmax(bad)]) if bad.any() else None
 
 
-def reseed(shot: Shot, ch, cfg: Config, start: int) -> tuple[int, np.ndarray, np.ndarray] | None:
-    """A new seed at or after sample ``start``: the pointwise seed of
+def reseed(shot: Shot, ch, cfg: Config, start: int, source: Measurement | None = None
+           ) -> tuple[int, np.ndarray, np.ndarray] | None:
+    """A new seed at or after sample ``start``: with ``[seed] start =
+    "batch"`` the batch start over a window sliding on from ``start``
+    (:func:`scan_start`, the samples from ``start`` on only), else (or when
+    it finds none) the pointwise seed of
     :func:`~magfilter.estimators.seed.initial_state` with its search
-    starting there (the whole record's channels and flux), or None if it
-    finds none."""
+    starting there (the whole record's channels and flux); None if neither
+    finds one."""
     import dataclasses
 
     from ..data import MagfilterError
 
+    after = dataclasses.replace(ch, trigger=int(start))
+    if cfg.seed.start == "batch":
+        got = scan_start(shot, after, cfg, source)
+        if got is not None:
+            return got[0]
     try:
-        k, x, p, _ = initial_state(shot, cfg, dataclasses.replace(ch, trigger=int(start)))
+        k, x, p, _ = initial_state(shot, cfg, after)
     except MagfilterError:
         return None
     return k, x, p
 
 
+START_PROB = 0.999
+"""The batch start's fit is consistent when its cost (whitened residuals and
+process-noise terms) stays below the chi-square bound at this probability."""
+
+
+def _cv_fill(times: np.ndarray, x: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """``x`` (N, 12) with its NaN rows in ``lo .. hi`` filled by the
+    constant-velocity transition from the nearest finite row (backward before
+    the finite stretch, forward after it)."""
+    out = x.copy()
+    fin = np.flatnonzero(np.all(np.isfinite(x[lo:hi + 1]), axis=1)) + lo
+    a, b = int(fin[0]), int(fin[-1])
+    for k in range(lo, a):
+        out[k] = transition(float(times[k] - times[a])) @ x[a]
+    for k in range(b + 1, hi + 1):
+        out[k] = transition(float(times[k] - times[b])) @ x[b]
+    return out
+
+
+class BatchStart:
+    """The causal start as soon as the data determine the state: a short
+    batch Gauss-Newton solve of the trajectory over the samples so far
+    (:meth:`attempt`), made again as samples arrive.
+
+    Each attempt solves the window ``first .. end`` (from the channel
+    analysis's trigger, or the sample a re-seed is sought from; at most
+    ``[seed] start_window`` samples: a sliding window after that) by
+    :func:`trajectory_smooth` on the record cut after ``end`` (``[seed]
+    start_passes`` Gauss-Newton passes, each the linear filter and RTS
+    smoother about the previous trajectory from a diffuse prior, with the
+    process noise).  Multi-start: from the last consistent attempt's
+    trajectory carried on at constant velocity (the growing window), and
+    from the constant-velocity trajectory through a straight line of
+    pointwise fits at the window's end
+    (:func:`~magfilter.estimators.seed.line_guess` over ``init_window`` and
+    twice as many samples); the lowest cost wins.  The state at ``end`` is
+    the filtered estimate there, its covariance the Gauss-Newton posterior
+    scaled by the reduced chi-square of the fit (the cost over the strong
+    samples' channels, less 12) where above one.  Accepted when that cost is
+    below its chi-square bound at :data:`START_PROB`, the position std below
+    ``[seed] init_position_std`` and the position inside the grown coil box.
+    The filter starts at ``end + 1`` from the prediction there, so no sample
+    is used twice.  Only samples up to ``end`` are read: the start is causal.
+
+    Attributes
+    ----------
+    attempts : int
+    trajectory : (x, lo, end) or None
+        The last consistent solve (the next attempt's warm start).
+    """
+
+    def __init__(self, cfg: Config, source: Measurement | None = None):
+        self.cfg = cfg
+        self.source = source
+        self.attempts = 0
+        self.trajectory: tuple[np.ndarray, int, int] | None = None
+
+    def attempt(self, shot: Shot, ch, end: int, first: int | None = None
+                ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
+        """One attempt at sample ``end`` (``first``: the window's first
+        sample, default the trigger).
+
+        Returns
+        -------
+        ((k0, x0, p0), info) or None
+            ``k0 = end + 1`` and the prior there; info: ``init_sample``,
+            ``init_source`` ("batch"), ``init_window_first``, ``init_chi2``
+            (reduced chi-square), ``init_position_std``.  None when not
+            accepted.
+        """
+        import dataclasses
+
+        from .fluxfit import grown_box
+        from .seed import line_guess
+
+        cfg, source = self.cfg, self.source
+        sc = cfg.seed
+        w = int(sc.init_window)
+        lo = max(int(ch.trigger) if first is None else int(first), 0, end + 1 - int(sc.start_window))
+        if end - lo + 1 < 2 * w or end + 1 >= shot.n_samples:
+            return None
+        self.attempts += 1
+        m = end + 1
+        ps = Shot(shot.time[:m], shot.voltage[:m], shot.coils, noise_std=shot.noise_std, source=shot.source)
+        pch = dataclasses.replace(ch, saturated=ch.saturated[:m], spikes=ch.spikes[:m])
+        qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
+        z, mask = _whiten(ps, pch)
+        starts = []
+        if self.trajectory is not None:
+            xp, lp, ep = self.trajectory
+            if lp <= end and ep >= lo:
+                xs = np.full((m, 12), np.nan)
+                a, b = max(lo, lp), min(end, ep)
+                xs[a:b + 1] = xp[a:b + 1]
+                starts.append(_cv_fill(ps.time, xs, lo, end))
+        for win in (w, 2 * w):
+            g = line_guess(ps, pch, end, win, sc)
+            if g is not None:
+                xs = np.full((m, 12), np.nan)
+                xs[end] = g
+                starts.append(_cv_fill(ps.time, xs, lo, end))
+        best = None
+        for xs in starts:
+            with np.errstate(all="ignore"):
+                x, p, run = trajectory_smooth(ps, pch, xs, lo, qa, qd, cfg, source, int(sc.start_passes))
+                if run is None or not np.all(np.isfinite(x[lo:])):
+                    continue
+                strong = np.zeros(m, bool)
+                strong[lo:] = np.max(np.abs(_whitened_voltages(ps, pch, x[lo:], source)), axis=1) >= WEAK
+                use = mask & strong[:, None]
+                cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z, use))
+            dof = int(use.sum()) - 12
+            if dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof) and (
+                    best is None or cost < best[0]):
+                best = (cost, dof, x, p)
+        if best is None:
+            return None
+        cost, dof, x, p = best
+        self.trajectory = (x, lo, end)
+        red = cost / dof
+        pe = p[end] * max(1.0, red)
+        std = float(np.sqrt(np.max(np.diag(pe)[:3])))
+        box = grown_box(shot)
+        if not (std < sc.init_position_std and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
+            return None
+        dt = float(shot.time[end + 1] - shot.time[end])
+        f = transition(dt)
+        x0 = f @ x[end]
+        p0 = f @ pe @ f.T + process_noise(dt, qa, qd)
+        return (m, x0, 0.5 * (p0 + p0.T)), {"init_sample": m, "init_source": "batch", "init_window_first": lo,
+                                            "init_chi2": float(red), "init_position_std": std}
+
+
+def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None
+               ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
+    """The whole-record form of the causal start: :meth:`BatchStart.attempt` at
+    every ``[seed] start_stride``-th sample from the trigger on, the first
+    accepted (each attempt uses the samples before it only), or None."""
+    w = int(cfg.seed.init_window)
+    first = max(int(ch.trigger), 0)
+    search = BatchStart(cfg, source)
+    for end in range(first + 2 * w - 1, shot.n_samples - 1, int(cfg.seed.start_stride)):
+        got = search.attempt(shot, ch, end, first)
+        if got is not None:
+            return got
+    return None
+
+
+def start_state(shot: Shot, ch, cfg: Config, source: Measurement | None = None) -> tuple[int, np.ndarray,
+                                                                                         np.ndarray, dict]:
+    """The filters' start on a whole record: the shot's prior, else (``[seed]
+    start = "batch"``) :func:`scan_start`, else the pointwise seed
+    (:func:`~magfilter.estimators.seed.initial_state`; ``init_source``
+    "pointwise", also when the batch start found none)."""
+    if shot.prior is None and cfg.seed.start == "batch":
+        got = scan_start(shot, ch, cfg, source)
+        if got is not None:
+            return (*got[0], got[1])
+    k0, x0, p0, info = initial_state(shot, cfg, ch)
+    info["init_source"] = "prior" if shot.prior is not None else "pointwise"
+    return k0, x0, p0, info
+
+
 def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None
                 ) -> tuple[FilterRun, float, float, object]:
-    """Initialise (pointwise seed), optionally estimate q, and run the filter.
+    """Initialise (:func:`start_state`: the batch start as soon as the data
+    determine the state, else the pointwise seed), optionally estimate q,
+    and run the filter.
 
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
     a trailing ``divergence_window`` leaves its chi-square bound at
@@ -1297,7 +1471,7 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     Returns the run, the q values used, and the channel analysis.
     """
     ch = channels_of(shot, cfg) if ch is None else ch
-    k0, x0, p0, info = initial_state(shot, cfg, ch)
+    k0, x0, p0, info = start_state(shot, ch, cfg, source_model(shot, cfg)[0])
     info.update(ch_info or {})
     source, sinfo = source_model(shot, cfg, x0[:3], x0[3:6])
     info.update(sinfo)
@@ -1314,7 +1488,7 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
         j = first_divergence(run, window, RECOVER_PROB)
         if j is None:
             break
-        seed = reseed(shot, ch, cfg, max(j, run.k0 + 1))
+        seed = reseed(shot, ch, cfg, max(j, run.k0 + 1), source)
         if seed is None or seed[0] >= shot.n_samples - 1:
             break
         again = run_filter(shot, qa, qd, seed, ch, **opts)
@@ -1631,6 +1805,8 @@ class Tracker:
         self.meas: Observations | None = None
         self._last_try = -10 ** 9
         self._seek: int | None = None            # diverged: a re-seed is sought from this sample
+        self._search: tuple[int, BatchStart] | None = None   # the batch start's search (its window start)
+        self.start_info: dict = {}               # what the latest start decided (track attrs)
         self._opts = filter_options(self.cfg)
         o = self._opts
         self._w = merwe_weights(12, o["alpha"], o["beta"], o["kappa"])
@@ -1660,10 +1836,24 @@ class Tracker:
                     source="stream")
 
     def _seed(self, shot: Shot, ch):
-        """The pointwise seed on ``shot`` (the samples so far), or None."""
+        """The start on ``shot`` (the samples so far), or None: with
+        ``[seed] start = "batch"`` the batch start at the last sample but one
+        (:class:`BatchStart`, one search per window start, warm from its
+        previous attempt), which :func:`scan_start` makes on a whole record;
+        else, or once the signal has passed its peak or stalled with no batch
+        start accepted, the pointwise seed."""
         from ..data import MagfilterError
         from .fluxfit import determined_samples, flux_problem
 
+        first = max(int(ch.trigger), 0)
+        if self.cfg.seed.start == "batch":
+            if self._search is None or self._search[0] != first:
+                self._search = (first, BatchStart(self.cfg))
+            got = self._search[1].attempt(shot, ch, shot.n_samples - 2, first)
+            self.attempts += 1
+            if got is not None:
+                self.start_info = got[1]
+                return got[0]
         with np.errstate(all="ignore"):
             snr = determined_samples(flux_problem(shot, ch), self.cfg.seed)[1][max(ch.trigger, 0):]
         if snr.size == 0:
@@ -1674,15 +1864,19 @@ class Tracker:
         recent = snr[-STALL:]
         passed = bool(snr[-1] < 0.5 * np.max(snr)
                       or (snr.size > STALL and np.max(recent) <= 1.01 * np.max(snr[:-STALL])))
+        if self.cfg.seed.start == "batch" and not passed:
+            return None
         if not passed:
             self.probes += 1
             if not self._probe(shot, ch):
                 return None
         self.attempts += 1
         try:
-            return initial_state(shot, self.cfg, ch, fallback=passed)[:3]
+            k0, x0, p0, info = initial_state(shot, self.cfg, ch, fallback=passed)
         except MagfilterError:
             return None
+        self.start_info = dict(info, init_source="pointwise")
+        return k0, x0, p0
 
     def _probe(self, shot: Shot, ch) -> bool:
         """The cheap test before a full seed: one cold fit at the latest
@@ -1876,4 +2070,5 @@ def causal_run(shot: Shot, cfg: Config) -> tuple[FilterRun, Tracker]:
                      "auto_start": f"causal: seeded at sample {tr.init[0]} from the samples before it (tries every "
                                    f"{tr.retry} samples above {tr.start_level:g} noise deviations)",
                      "causal_clipped_samples": int(tr.meas.clipped.sum())})
+    run.info.update({k: v for k, v in tr.start_info.items() if k != "init_sample"})
     return run, tr
