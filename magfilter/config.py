@@ -126,6 +126,8 @@ RANGES: dict[str, tuple] = {
     "ukf.iterations": (1, 50, False, False),
     "ukf.smoother_passes": (1, 10, False, False),
     "ukf.recoveries": (0, 1000, False, False),
+    "ukf.smoother_offsets": ("variables", "fixed"),
+    "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
     "graph.robust_k": (0.0, INF, True, True),
     "graph.max_iterations": (1, INF, False, True),
@@ -266,6 +268,10 @@ class UkfConfig:
     smoother_passes: int = _opt(3, "passes", "smoother passes: 1 is RTS; each further one a Gauss-Newton "
                                 "step over the whole trajectory, re-linearised about the smoothed track")
     recoveries: int = _opt(3, "re-seeds", "re-seeds allowed after a divergence")
+    smoother_offsets: str = _opt("variables", "", "rts's Gauss-Newton passes: each coil's offset a shot-level "
+                                 "unknown (variables: 1/sqrt(n) prior from a pre-trigger) or exact (fixed)")
+    offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns no "
+                                                         "pre-trigger measured")
 
 
 @dataclass(frozen=True)

@@ -1045,9 +1045,32 @@ def trajectory_cost(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q
     return meas + float(np.sum(w ** 2))
 
 
+def _process_whitened(xs: np.ndarray, f: np.ndarray, lq: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Whitened process residuals ``L_q^-1 (x_{k+1} - F_k x_k) / s`` of a
+    trajectory (M, 12): (M-1, 12) (``lq`` the Cholesky factors of the scaled
+    process noise, ``s`` the state scale)."""
+    r = (xs[1:] - np.einsum("nij,nj->ni", f, xs[:-1])) / s
+    return np.linalg.solve(lq, r[..., None])[..., 0]
+
+
+def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray, str]:
+    """Prior std (C,), in noise deviations, of each coil's offset correction
+    as an unknown of :func:`trajectory_smooth`, and where it comes from: the
+    pre-trigger mean's ``1/sqrt(n)`` where a quiet pre-trigger of n samples
+    measured the offsets, else ``[ukf] offset_prior`` (about the first-pass
+    estimate where :mod:`magfilter.estimators.offsets` made one, else about
+    zero)."""
+    c = ch.offset.shape[0]
+    if ch.offsets_measured:
+        return np.full(c, 1.0 / np.sqrt(ch.n_pretrigger)), f"pre-trigger mean of {ch.n_pretrigger} samples"
+    return np.full(c, float(cfg.ukf.offset_prior)), (f"[ukf] offset_prior about the {ch.offset_source}"
+                                                     if ch.offset_source.startswith("first pass")
+                                                     else "[ukf] offset_prior about zero (not measured)")
+
+
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
-                      source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+                      source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
+                      offsets: bool = False) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
     the linear Kalman filter and RTS smoother from a diffuse prior at
@@ -1061,6 +1084,25 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     deviation (:data:`WEAK`) on every channel are left out (they carry next to no
     information, and linearised about a trajectory far from the truth, as in
     a record's long tail after the array, they would pull it away).
+
+    With ``offsets``, every coil's constant offset correction ``u_c`` (noise
+    deviations, on top of the channels' offsets) is a shot-level unknown of
+    the same Gauss-Newton step, with the prior 0 +- :func:`smoother_offset_prior`
+    (a pre-trigger mean's ``1/sqrt(n)``, or the wide ``[ukf] offset_prior``).
+    The linearised problem is linear in the trajectory and the offsets
+    jointly, so they are eliminated exactly: the smoother's answer is
+    affine in the measurements, ``X(u + d) = X(u) + S d``, with the response
+    ``S`` (N, 12, C) from one gate-free smoother run per coil on the same
+    samples (the base run's gated channels masked) with that coil's
+    measurements lowered by one deviation; the profile cost in ``d``
+    (measurement residuals ``r - (I + H S) d``, ``H S`` by the secant of the
+    model voltages, process residuals and the prior) is a C-unknown least
+    squares, whose inverse normal matrix is the offsets' posterior
+    covariance ``Sigma``; the position covariance then carries it,
+    ``P + S Sigma S^T``.  The offsets that the data leave uncertain are
+    thus neither taken as exact (the pre-trigger's mean of ~100 samples has
+    a 0.1-deviation error, enough to make the bands over-confident on a
+    long array) nor left out.
 
     Parameters
     ----------
@@ -1077,6 +1119,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     passes : int
     p : (N, 12, 12) array, optional
         Covariance of ``x``, returned when no step is accepted.
+    offsets : bool
+        Estimate the coils' offsets jointly (``[ukf] smoother_offsets =
+        "variables"`` in :func:`track`).
 
     Returns
     -------
@@ -1084,7 +1129,11 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         NaN before ``first``.
     run : FilterRun or None
         The last accepted pass's forward run (linearised about the previous
-        trajectory); None if no step was accepted.
+        trajectory); None if no step was accepted.  With ``offsets``, its
+        ``info`` holds ``auto_smoother_offsets`` (what was done),
+        ``smoother_offset_V`` and ``smoother_offset_std_V`` (C,) (the
+        corrections added to the channels' offsets, and their posterior
+        std; NaN for coils without usable samples).
     """
     from ..bounds import DIFFUSE
 
@@ -1094,26 +1143,87 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     z, mask = _whiten(shot, ch)
     weak = np.ones(shot.n_samples, bool)
     weak[first:] = np.max(np.abs(_whitened_voltages(shot, ch, x[first:], source)), axis=1) < WEAK
-    zmask = (z, mask & ~weak[:, None])
-    cost = trajectory_cost(shot, ch, x, first, q_accel, q_dipole, source, zmask)
+    mask = mask & ~weak[:, None]
+    nc = z.shape[1]
+    cols = np.flatnonzero(mask[first:].any(axis=0)) if offsets else np.zeros(0, int)
+    sig, why = smoother_offset_prior(ch, cfg)
+    u = np.zeros(nc)
+    u_std = np.full(nc, np.nan)
+
+    def total(xt: np.ndarray, ut: np.ndarray) -> float:
+        return (trajectory_cost(shot, ch, xt, first, q_accel, q_dipole, source, (z - ut[None], mask))
+                + float(np.sum((ut[cols] / sig[cols]) ** 2)))
+
+    cost = total(x, u)
+    if cols.size:
+        f, q = transitions(shot.time[first:], q_accel, q_dipole)
+        me = float(cfg.model.model_error)
     for _ in range(int(passes)):
         s = state_scale(x[first + int(np.argmax(np.linalg.norm(x[first:, 6:9], axis=1)))])
         p0 = DIFFUSE * np.diag(s ** 2)
+        zu = z - u[None]
         again = run_filter(shot, q_accel, q_dipole, (first, x[first].copy(), p0), ch, **opts,
-                           linearise_at=x, source=source, zmask=zmask)
+                           linearise_at=x, source=source, zmask=(zu, mask))
         xn, pn = rts_smooth(again, shot.time, q_accel, q_dipole)
+        un, sd = u, u_std
+        if cols.size and np.all(np.isfinite(xn[first:])):
+            used = mask & ~again.rejected
+            ungated = dict(opts, gate=np.inf)
+            resp = np.zeros((shot.n_samples - first, 12, cols.size))
+            for j, c in enumerate(cols):
+                zc = zu.copy()
+                zc[:, c] -= 1.0
+                rc = run_filter(shot, q_accel, q_dipole, (first, x[first].copy(), p0), ch, **ungated,
+                                linearise_at=x, source=source, zmask=(zc, used))
+                resp[:, :, j] = rts_smooth(rc, shot.time, q_accel, q_dipole)[0][first:] - xn[first:]
+            h0 = _whitened_voltages(shot, ch, xn[first:], source)
+            w = np.where(used[first:], 1.0 / np.sqrt(1.0 + (me * _whitened_voltages(shot, ch, x[first:], source))
+                                                      ** 2), 0.0)
+            r0 = (w * (zu[first:] - h0)).ravel()
+            b = np.empty((r0.size, cols.size))
+            lq = np.linalg.cholesky(q / np.outer(s, s)[None])
+            p0r = _process_whitened(xn[first:], f, lq, s).ravel()
+            pm = np.empty((p0r.size, cols.size))
+            for j, c in enumerate(cols):
+                hm = _whitened_voltages(shot, ch, xn[first:] + resp[:, :, j], source) - h0
+                hm[:, c] += 1.0
+                b[:, j] = (w * hm).ravel()
+                pm[:, j] = _process_whitened(resp[:, :, j], f, lq, s).ravel()
+            info = b.T @ b + pm.T @ pm + np.diag(1.0 / sig[cols] ** 2)
+            grad = b.T @ r0 - pm.T @ p0r - u[cols] / sig[cols] ** 2
+            try:
+                cov = np.linalg.inv(info)
+                d = cov @ grad
+            except np.linalg.LinAlgError:
+                cov = None
+            if cov is not None and np.all(np.isfinite(d)):
+                un = u.copy()
+                un[cols] += d
+                sd = np.full(nc, np.nan)
+                sd[cols] = np.sqrt(np.diag(cov))
+                xn = xn.copy()
+                xn[first:] += np.einsum("nij,j->ni", resp, d)
+                pn = pn.copy()
+                pn[first:] += np.einsum("nic,cd,njd->nij", resp, cov, resp)
         step, accepted = 1.0, False
         for _ in range(4):
             xt = x.copy()
             xt[first:] = x[first:] + step * (xn[first:] - x[first:])
-            c = trajectory_cost(shot, ch, xt, first, q_accel, q_dipole, source, zmask)
+            ut = u + step * (un - u)
+            c = total(xt, ut)
             if np.isfinite(c) and c <= cost:
                 accepted = True
                 break
             step *= 0.5
         if not accepted:
             break
-        x, p, run, cost = xt, pn, again, c
+        x, p, run, cost, u, u_std = xt, pn, again, c, ut, sd
+    if run is not None and offsets:
+        run.info.update({
+            "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why})" if cols.size
+                                      else "none (no coil with usable samples)"),
+            "smoother_offset_V": np.where(np.isin(np.arange(nc), cols), u * ch.noise, np.nan),
+            "smoother_offset_std_V": u_std * ch.noise})
     return x, p, run
 
 
@@ -1378,9 +1488,11 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
             first = int(np.argmax(valid)) if valid.any() else run.k0
             if passes > 1 and np.all(np.isfinite(x[first:])):
                 # iterated smoother: Gauss-Newton on the whole trajectory, from a diffuse prior
-                x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p)
+                x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
+                                                offsets=cfg.ukf.smoother_offsets == "variables")
                 if again is not None:
                     chain_run = again
+                    extra.update(again.info)
                     valid = again.processed.copy()
         else:
             for _ in range(passes - 1):
