@@ -37,10 +37,17 @@ from magfilter.layouts import load_layout
 from magfilter.scenario import load_scenario, simulate
 
 VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "drag_q_accel": 1e4}}),
-            "graph-fixed-offsets": ("graph", {"graph": {"pretrigger_offsets": "fixed"}})}
+            **{f"graph-poncelet-q1e{e}": ("graph", {"graph": {"drag_model": "poncelet", "drag_q_accel": 10.0 ** e}})
+               for e in range(1, 6)},
+            "graph-no-drag": ("graph", {"graph": {"drag_model": "none"}}),
+            "graph-fixed-offsets": ("graph", {"graph": {"pretrigger_offsets": "fixed"}}),
+            **{f"graph-jerk-1e{e}": ("graph", {"graph": {"motion": "white_jerk", "q_jerk": 10.0 ** e}})
+               for e in range(9, 15)}}
 """Method names beside the estimators': a method and its configuration
 (``graph-poncelet``: the drag law as the graph's motion model inside the
-target, white acceleration 1e4 m^2/s^3; ``graph-fixed-offsets``: the pre-trigger offsets taken as exact, as
+target, white acceleration 1e4 m^2/s^3; ``graph-jerk-Q``: the white-jerk model, acceleration
+variables with white jerk of density Q m^2/s^5; ``graph-no-drag``: the constant-velocity
+prior everywhere (the graph's default before drag_model = "auto"); ``graph-fixed-offsets``: the pre-trigger offsets taken as exact, as
 before they became variables)."""
 
 EDGE = 10

@@ -135,9 +135,11 @@ RANGES: dict[str, tuple] = {
     "health.offsets": ("auto", "pretrigger"),
     "graph.fixedlag_solver": ("filter", "gtsam"),
     "graph.max_position_std": (0.0, INF, True, True),
-    "graph.drag_model": ("none", "poncelet"),
+    "graph.drag_model": ("auto", "none", "poncelet"),
     "graph.pretrigger_offsets": ("variables", "fixed"),
     "graph.drag_q_accel": (0.0, INF, False, True),
+    "graph.motion": ("white_accel", "white_jerk"),
+    "graph.q_jerk": (0.0, INF, True, True),
 }
 """Allowed values of the estimator configuration, checked at load time."""
 
@@ -284,11 +286,14 @@ class GraphConfig:
     fixedlag_solver: str = _opt("filter", "", "fixedlag by the filter's RTS recursion (filter) or gtsam's "
                                               "incremental smoother (gtsam)")
     max_position_std: float = _opt(0.01, "m", "the graph ends where the smoothed position std exceeds this")
-    drag_model: str = _opt("none", "", "\"poncelet\": Poncelet's drag law as the motion model inside the "
-                                       "target, (c0, c2) a shot-wide variable; \"none\": constant velocity")
+    drag_model: str = _opt("auto", "", "\"poncelet\": Poncelet's drag law as the motion model inside the "
+                                       "target, (c0, c2) a shot-wide variable; \"none\": constant velocity; "
+                                       "\"auto\": poncelet where the shot has target planes")
     pretrigger_offsets: str = _opt("variables", "", "offsets a quiet pre-trigger measured: variables with a "
                                                     "1/sqrt(n) prior (variables) or taken as exact (fixed)")
-    drag_q_accel: float = _opt(0.0, "m^2/s^3", "white acceleration left with the drag law (0: [model] q_accel)")
+    drag_q_accel: float = _opt(1e4, "m^2/s^3", "white acceleration left with the drag law (0: [model] q_accel)")
+    motion: str = _opt("white_accel", "", "motion model: white acceleration, or white jerk (acceleration variables)")
+    q_jerk: float = _opt(1e12, "m^2/s^5", "white jerk spectral density (graph.motion = \"white_jerk\")")
 
 
 @dataclass(frozen=True)

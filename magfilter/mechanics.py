@@ -156,7 +156,7 @@ def information_chain(diag: np.ndarray, off: np.ndarray) -> tuple[np.ndarray, np
 
 
 def graph_chain(lin, key_of, first: int, last: int, scale: np.ndarray, times: np.ndarray,
-                x: np.ndarray, dims: dict | None = None) -> Chain:
+                x: np.ndarray, dims: dict | None = None, aux_of=None) -> Chain:
     """The factor graph's chain from its linearisation at the solution.
 
     Parameters
@@ -172,12 +172,19 @@ def graph_chain(lin, key_of, first: int, last: int, scale: np.ndarray, times: np
     times : (N,) array; x : (N, 12) array
     dims : dict key -> int, optional
         Dimensions of the variables that are not states (default 12 for all).
+    aux_of : callable int -> key, optional
+        The key of a 3-vector that belongs to sample k's block (the white-jerk
+        model's acceleration): the chain's samples are then ``[x_k, a_k]``
+        (15 wide; ``scale`` and ``x`` are then (N, 15)).
     """
     n = times.shape[0]
     m = last - first
-    index = {int(key_of(k)): k - first for k in range(first, last)}
-    diag = np.zeros((m, 12, 12))
-    off = np.zeros((max(m - 1, 0), 12, 12))
+    d = 12 + (3 if aux_of is not None else 0)
+    index = {int(key_of(k)): (k - first, 0) for k in range(first, last)}
+    if aux_of is not None:
+        index.update({int(aux_of(k)): (k - first, 12) for k in range(first, last)})
+    diag = np.zeros((m, d, d))
+    off = np.zeros((max(m - 1, 0), d, d))
     for i in range(lin.size()):
         f = lin.at(i)
         if f is None:
@@ -188,17 +195,18 @@ def graph_chain(lin, key_of, first: int, last: int, scale: np.ndarray, times: np
             dim = int((dims or {}).get(int(key), 12))
             cols.append((index.get(int(key)), pos, dim))
             pos += dim
-        blocks = [(j, a[:, c:c + dim]) for j, c, dim in cols if j is not None]
-        for j1, a1 in blocks:
-            for j2, a2 in blocks:
+        blocks = [(jo[0], jo[1], a[:, c:c + dim]) for jo, c, dim in cols if jo is not None]
+        for j1, o1, a1 in blocks:
+            for j2, o2, a2 in blocks:
+                w1, w2 = a1.shape[1], a2.shape[1]
                 if j1 == j2:
-                    diag[j1] += a1.T @ a2
+                    diag[j1, o1:o1 + w1, o2:o2 + w2] += a1.T @ a2
                 elif j2 == j1 + 1:
-                    off[j1] += a1.T @ a2
+                    off[j1, o1:o1 + w1, o2:o2 + w2] += a1.T @ a2
     ps, gs = information_chain(diag, off)
     sc = scale[first:last]
-    p = np.full((n, 12, 12), np.nan)
-    gain = np.full((max(n - 1, 0), 12, 12), np.nan)
+    p = np.full((n, d, d), np.nan)
+    gain = np.full((max(n - 1, 0), d, d), np.nan)
     p[first:last] = ps * sc[:, :, None] * sc[:, None, :]
     gain[first:last - 1] = gs * sc[:-1, :, None] / sc[1:, None, :]
     ok = np.zeros(n, bool)
@@ -217,7 +225,8 @@ def lag_covariances(chain: Chain, max_lag: int, sl: slice = VEL) -> np.ndarray:
     n = chain.time.shape[0]
     d = sl.stop - sl.start
     out = np.full((max_lag + 1, n, d, d), np.nan)
-    phi = np.broadcast_to(np.eye(12), (n, 12, 12)).copy()
+    w = chain.p.shape[-1]
+    phi = np.broadcast_to(np.eye(w), (n, w, w)).copy()
     out[0] = chain.p[:, sl, sl]
     okrun = chain.ok.copy()
     for lag in range(1, max_lag + 1):
@@ -427,7 +436,16 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
         except np.linalg.LinAlgError:
             jit = max(jit * 10, 1e-12)
     else:
-        raise np.linalg.LinAlgError("speed covariance is not positive definite")
+        # not positive definite even with a jitter (a chain whose marginals are
+        # the full ones but whose gains are conditional on the shot-wide
+        # variables, as the graph's with the drag law): the nearest positive
+        # definite correlation, its eigenvalues clipped at 1e-9 of the largest
+        w, vec = np.linalg.eigh(0.5 * (corr + corr.T))
+        w = np.maximum(w, 1e-9 * max(float(w.max()), 1e-300))
+        corr = (vec * w) @ vec.T
+        d = np.sqrt(np.diag(corr))
+        corr = corr / np.outer(d, d)
+        lo = np.linalg.cholesky(corr + 1e-12 * np.eye(len(s)))
     unit = np.array([max(abs(theta0[0]), 1.0), max(abs(theta0[1]), 1e3), max(abs(theta0[2]), 1e-2)])
 
     def white(r: np.ndarray) -> np.ndarray:
@@ -444,7 +462,7 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
     return theta, cov_theta, float(sol.fun @ sol.fun)
 
 
-def _crossing(chain: Chain, valid: np.ndarray, plane: float, side: str) -> dict | None:
+def crossing(chain: Chain, valid: np.ndarray, plane: float, side: str) -> dict | None:
     """The sample in the air next to the first crossing of ``x = plane``: the
     last one before it (``side='before'``, the entry) or the first one after
     it (``'after'``, the exit).  Outside the target the drag is negligible, so
@@ -466,9 +484,10 @@ def _crossing(chain: Chain, valid: np.ndarray, plane: float, side: str) -> dict 
 
 def _cross_cov(chain: Chain, i: int, j: int) -> np.ndarray:
     """Cov(x_i, x_j), i <= j, from the chain (NaN if it does not cover both)."""
+    w = chain.p.shape[-1]
     if not (chain.ok[i] and chain.ok[j] and np.all(chain.ok[i:j + 1])):
-        return np.full((12, 12), np.nan)
-    phi = np.eye(12)
+        return np.full((w, w), np.nan)
+    phi = np.eye(w)
     for k in range(i, j):
         phi = phi @ chain.gain[k]
     return phi @ chain.p[j]
@@ -536,10 +555,10 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     ``stopped_inside``, ``penetration_depth`` and ``penetration_depth_std``; None when the track does not cross the entry
     plane or has fewer than 8 samples inside.
     """
-    ent = _crossing(chain, valid, entry_x, "before")
+    ent = crossing(chain, valid, entry_x, "before")
     if ent is None:
         return None
-    ext = _crossing(chain, valid, exit_x, "after")
+    ext = crossing(chain, valid, exit_x, "after")
     x = chain.x
     sp = np.linalg.norm(x[:, VEL], axis=1)
     inside = valid & chain.ok & (x[:, 0] > entry_x) & (x[:, 0] < exit_x) & (chain.time > ent["time"])
@@ -589,17 +608,24 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     return out
 
 
-def attach(track: Track, shot: Shot, chain: Chain) -> Track:
+def attach(track: Track, shot: Shot, chain: Chain,
+           acc: tuple[np.ndarray, np.ndarray] | None = None) -> Track:
     """Fill ``track.acceleration``, ``acceleration_std`` and (when the shot has
     both target planes) ``track.mechanics``; the window rule is recorded in
-    ``track.info`` as ``auto_acceleration_window``."""
+    ``track.info`` as ``auto_acceleration_window``.  ``acc``: the estimator's
+    own acceleration and std, (N, 3) each (the graph's white-jerk model),
+    used instead of differentiating the velocities."""
     valid = track.valid
-    a, s, h = acceleration(chain, valid, (shot.entry_x, shot.exit_x))
+    if acc is not None:
+        a, s = np.where(valid[:, None], acc[0], np.nan), np.where(valid[:, None], acc[1], np.nan)
+        track.info["auto_acceleration_window"] = "none: the estimator's acceleration variables (white-jerk model)"
+    else:
+        a, s, h = acceleration(chain, valid, (shot.entry_x, shot.exit_x))
+        used = h[valid & (h > 0)]
+        track.info["auto_acceleration_window"] = (
+            f"ICI rule, half width {int(used.min()) if used.size else 0}-{int(used.max()) if used.size else 0} "
+            f"samples (median {int(np.median(used)) if used.size else 0})")
     track.acceleration, track.acceleration_std = a, s
-    used = h[valid & (h > 0)]
-    track.info["auto_acceleration_window"] = (
-        f"ICI rule, half width {int(used.min()) if used.size else 0}-{int(used.max()) if used.size else 0} "
-        f"samples (median {int(np.median(used)) if used.size else 0})")
     if shot.entry_x is not None and shot.exit_x is not None:
         mech = drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
         if mech is not None:

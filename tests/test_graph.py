@@ -230,3 +230,60 @@ def test_pretrigger_offsets_are_variables_with_their_prior():
     assert np.sqrt(np.mean((est - left) ** 2)) < np.sqrt(np.mean(left ** 2))
     fixed = run_method(shot, "graph", {"graph": {"pretrigger_offsets": "fixed"}})
     assert "offset_estimate_V" not in fixed.info
+
+
+def test_jerk_dynamics_is_the_exact_white_jerk_discretisation():
+    """F and Q of the white-jerk model against Van Loan's matrix exponential of
+    the continuous (p, v, a) system, in scaled states; the moment block is the
+    filters' own."""
+    from scipy.linalg import expm
+
+    from magfilter.estimators.graph import ACC_SCALE, jerk_dynamics
+    from magfilter.models import scaled_dynamics
+
+    rng = np.random.default_rng(4)
+    dt, qj, qd = 2e-5, 3e12, 1e10
+    sa = np.r_[np.full(3, 1e-4), np.full(3, 0.5), np.full(3, 1e-3), np.full(3, 5.0)] * rng.uniform(0.5, 2, 12)
+    sb = sa * rng.uniform(0.8, 1.2, 12)
+    f, q = jerk_dynamics(dt, qj, qd, sa, sb)
+    ac = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
+    gq = np.zeros((3, 3))
+    gq[2, 2] = qj
+    vl = expm(np.block([[-ac, gq], [np.zeros((3, 3)), ac.T]]) * dt)
+    f_si = vl[3:, 3:].T
+    q_si = f_si @ vl[:3, 3:]
+    for i in range(3):
+        idx = [i, 3 + i, 12 + i]
+        s_a = np.array([sa[i], sa[3 + i], ACC_SCALE])
+        s_b = np.array([sb[i], sb[3 + i], ACC_SCALE])
+        np.testing.assert_allclose(f[np.ix_(idx, idx)], f_si * s_a[None] / s_b[:, None], rtol=1e-10)
+        np.testing.assert_allclose(q[np.ix_(idx, idx)], q_si / np.outer(s_b, s_b), rtol=1e-8)
+    f12, q12 = scaled_dynamics(dt, 0.0, qd, sa, sb)
+    np.testing.assert_array_equal(f[6:12, 6:12], f12[6:12, 6:12])
+    np.testing.assert_array_equal(q[6:12, 6:12], q12[6:12, 6:12])
+    assert np.all(np.linalg.eigvalsh(q) > 0)
+
+
+def test_white_jerk_graph_estimates_the_deceleration_with_bands():
+    """``[graph] motion = "white_jerk"``: the acceleration is the graph's own
+    variable, written as the track's acceleration with its marginal std; inside
+    the target its mean is the law's within 10 % and the truth lies within its
+    band on most interior samples (it cannot follow the jumps at the planes)."""
+    from magfilter.scenario import load_scenario, simulate
+
+    sc = load_scenario("sand_poncelet")
+    shot = simulate(sc, noise=0.001, seed=3)
+    tr = run_method(shot, "graph", {"graph": {"motion": "white_jerk", "q_jerk": 1e13}})
+    assert "acceleration variables" in tr.info["auto_acceleration_window"]
+    assert tr.info["q_jerk"] == 1e13 and tr.info["auto_drag_model"].startswith("none")
+    x = shot.truth
+    s = np.linalg.norm(x[:, 3:6], axis=1)
+    inside = np.flatnonzero((x[:, 0] > sc.entry_x) & (x[:, 0] < sc.exit_x) & tr.valid)
+    inner = inside[10:-10]
+    truth = -(sc.c0 + sc.drag * s[inner] ** 2)
+    a, sd = tr.acceleration[inner, 0], tr.acceleration_std[inner, 0]
+    assert np.all(np.isfinite(sd)) and np.all(sd > 0)
+    assert abs(np.mean(a) / np.mean(truth) - 1) < 0.1
+    assert np.mean(np.abs(a - truth) < 1.96 * sd) > 0.8
+    with pytest.raises(Exception, match="two motion models"):
+        run_method(shot, "graph", {"graph": {"motion": "white_jerk", "drag_model": "poncelet"}})

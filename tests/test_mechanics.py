@@ -348,7 +348,7 @@ def test_graph_with_the_drag_law_as_motion_model_recovers_it(tmp_path):
         warnings.simplefilter("ignore")
         tr = run_method(shot, "graph", {"graph": {"drag_model": "poncelet", "drag_q_accel": 1e4}})
     m = tr.mechanics
-    assert m["model"] == "poncelet (graph motion model)"
+    assert m["model"] == "poncelet" and "drag-law variable" in tr.info["auto_mechanics"]
     assert "poncelet inside the target" in tr.info["auto_drag_model"]
     assert tr.info["q_accel"] == 1e4
     assert m["c0"] == tr.info["drag_c0"] and m["c2"] == tr.info["drag_c2"]
@@ -358,3 +358,79 @@ def test_graph_with_the_drag_law_as_motion_model_recovers_it(tmp_path):
     assert -1 < m["c0_c2_corr"] < 0
     write_track(tr, tmp_path / "t.h5")
     assert read_track(tmp_path / "t.h5").mechanics["c2"] == m["c2"]
+
+
+def test_graph_chain_with_acceleration_blocks_equals_the_dense_posterior():
+    """The white-jerk model's chain: each sample's block is the state and the
+    acceleration variable (two gtsam keys); the chain assembled from the linear
+    graph matches the dense inverse, and the graph's QR marginal and joint
+    marginal helpers match it too."""
+    gtsam = pytest.importorskip("gtsam")
+    from magfilter.estimators.graph import (
+        ACC_SCALE,
+        A,
+        X,
+        _jerk_motion_factor,
+        jerk_dynamics,
+        joint_marginal,
+        marginal_qr,
+    )
+
+    rng = np.random.default_rng(11)
+    n, d = 9, 15
+    times = np.cumsum(np.r_[0.0, rng.uniform(0.8, 1.2, n - 1)]) * 1e-4
+    scale = np.c_[np.exp(rng.uniform(-2, 2, (n, 12))), np.full((n, 3), ACC_SCALE)]
+    h = np.zeros((6, d))
+    h[:3, :3] = np.eye(3)
+    h[3:, 6:9] = np.eye(3)
+    r = np.diag(rng.uniform(0.5, 2.0, 6)) * 1e-6
+    p0 = np.diag(np.r_[np.full(12, 0.1), np.full(3, 1e8)])
+    z = rng.standard_normal((n, 6)) * 1e-3
+    info = np.zeros((d * n, d * n))
+    blk = lambda k: slice(d * k, d * k + d)  # noqa: E731
+    white = lambda c: np.linalg.cholesky(np.linalg.inv(c)).T  # noqa: E731
+    unit = lambda m: gtsam.noiseModel.Unit.Create(m)  # noqa: E731
+    g = gtsam.GaussianFactorGraph()
+    zero = gtsam.Values()
+    for k in range(n):
+        zero.insert(X(k), np.zeros(12))
+        zero.insert(A(k), np.zeros(3))
+    w0 = white(p0)
+    g.add(gtsam.JacobianFactor(X(0), w0[:, :12] * scale[0, :12], A(0), w0[:, 12:] * ACC_SCALE, np.zeros(d), unit(d)))
+    info[blk(0), blk(0)] += np.linalg.inv(p0)
+    wr = white(r)
+    ri = np.linalg.inv(r)
+    for k in range(n):
+        g.add(gtsam.JacobianFactor(X(k), wr @ h[:, :12] * scale[k, :12], wr @ z[k], unit(6)))
+        info[blk(k), blk(k)] += h.T @ ri @ h
+        if k:
+            f, q = jerk_dynamics(times[k] - times[k - 1], 1e12, 1e4, np.ones(12), np.ones(12))
+            # jerk_dynamics with unit state scales still scales the acceleration by ACC_SCALE
+            sa = np.r_[np.ones(12), np.full(3, ACC_SCALE)]
+            f_si = f * sa[:, None] / sa[None]
+            q_si = q * np.outer(sa, sa)
+            # the graph's own factor in the scaled variables, linearised (it is linear)
+            fac = _jerk_motion_factor(k - 1, *jerk_dynamics(times[k] - times[k - 1], 1e12, 1e4, scale[k - 1, :12],
+                                                            scale[k, :12]))
+            g.push_back(fac.linearize(zero))
+            qi = np.linalg.inv(q_si)
+            blkm = np.hstack([-f_si, np.eye(d)])
+            idx = np.r_[np.arange(d * (k - 1), d * k), np.arange(d * k, d * k + d)]
+            info[np.ix_(idx, idx)] += blkm.T @ qi @ blkm
+    cov = np.linalg.inv(info)
+    dims = {int(A(k)): 3 for k in range(n)}
+    chain = mech.graph_chain(g, X, 0, n, scale, times, np.zeros((n, d)), dims, aux_of=A)
+    cv = mech.lag_covariances(chain, n - 1, slice(0, d))
+    for lag in (0, 1, 3, n - 1):
+        for i in range(0, n - lag, 2):
+            ref = cov[d * i:d * i + d, d * (i + lag):d * (i + lag) + d]
+            np.testing.assert_allclose(cv[lag, i], ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+    bt = g.eliminateMultifrontal(function=gtsam.EliminateQR)
+    for k in (0, 4, n - 1):
+        ref = cov[d * k + 12:d * k + 15, d * k + 12:d * k + 15]
+        np.testing.assert_allclose(marginal_qr(bt, A(k)) * ACC_SCALE ** 2, ref, rtol=1e-6)
+    jm = joint_marginal(bt, [X(2), A(6)])
+    sc = np.r_[scale[2, :12], np.full(3, ACC_SCALE)]
+    ref = cov[np.ix_(np.r_[np.arange(d * 2, d * 2 + 12), np.arange(d * 6 + 12, d * 6 + 15)],
+                     np.r_[np.arange(d * 2, d * 2 + 12), np.arange(d * 6 + 12, d * 6 + 15)])]
+    np.testing.assert_allclose(jm * np.outer(sc, sc), ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())

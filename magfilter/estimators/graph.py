@@ -331,6 +331,59 @@ def _drag_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, frac:
     return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(qs), [X(k), X(k + 1), DRAG], error)
 
 
+def A(k: int) -> int:
+    """Key of the acceleration at sample k (``[graph] motion = "white_jerk"``)."""
+    return gtsam.symbol("a", k)
+
+
+ACC_SCALE = 1e4
+"""Scale (m/s^2) of the acceleration variables: the variable is ``a / ACC_SCALE``."""
+ACC_PRIOR = 100.0
+"""Prior standard deviation of the first sample's scaled acceleration (0 +- 1e6
+m/s^2: no information, it only keeps the chain determined)."""
+
+
+def jerk_dynamics(dt: float, q_jerk: float, q_dipole: float, scale_a: np.ndarray,
+                  scale_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(15, 15) F and Q of the white-jerk model in scaled states ``[x / scale,
+    a / ACC_SCALE]``: on each axis ``(p, v, a)`` follow white jerk of spectral
+    density ``q_jerk`` (m^2/s^5), exactly discretised,
+
+        F = [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]],
+        Q = q [[dt^5/20, dt^4/8, dt^3/6], [dt^4/8, dt^3/3, dt^2/2], [dt^3/6, dt^2/2, dt]],
+
+    and the moment block is the filters' own (:func:`magfilter.models.scaled_dynamics`
+    with no white acceleration)."""
+    f12, q12 = scaled_dynamics(dt, 0.0, q_dipole, scale_a, scale_b)
+    f, q = np.zeros((15, 15)), np.zeros((15, 15))
+    f[:12, :12], q[:12, :12] = f12, q12
+    f[12:, 12:] = np.eye(3)
+    m = q_jerk * np.array([[dt ** 5 / 20, dt ** 4 / 8, dt ** 3 / 6], [dt ** 4 / 8, dt ** 3 / 3, dt ** 2 / 2],
+                           [dt ** 3 / 6, dt ** 2 / 2, dt]])
+    for i in range(3):
+        f[i, 12 + i] = 0.5 * dt * dt * ACC_SCALE / scale_b[i]
+        f[3 + i, 12 + i] = dt * ACC_SCALE / scale_b[3 + i]
+        idx = [i, 3 + i, 12 + i]
+        sc = np.array([scale_b[i], scale_b[3 + i], ACC_SCALE])
+        q[np.ix_(idx, idx)] = m / np.outer(sc, sc)
+    return f, q
+
+
+def _jerk_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray) -> gtsam.CustomFactor:
+    """``[s_{k+1}, a_{k+1}] - F [s_k, a_k]`` with noise Q (:func:`jerk_dynamics`)."""
+    ha, hb = -fs[:, :12].copy(), -fs[:, 12:].copy()
+    hc, hd = np.eye(15)[:, :12].copy(), np.eye(15)[:, 12:].copy()
+
+    def error(this, values, H):
+        a = np.r_[values.atVector(X(k)), values.atVector(A(k))]
+        b = np.r_[values.atVector(X(k + 1)), values.atVector(A(k + 1))]
+        if H is not None:
+            H[0], H[1], H[2], H[3] = ha, hb, hc, hd
+        return b - fs @ a
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(qs), [X(k), A(k), X(k + 1), A(k + 1)], error)
+
+
 def inside_fractions(x: np.ndarray, speed: np.ndarray, entry_x: float, exit_x: float,
                      min_speed: float) -> np.ndarray:
     """Fraction of each sample interval ``k -> k+1`` spent between the target
@@ -373,9 +426,17 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
     g = gtsam.NonlinearFactorGraph()
     g.add(_prior(k0, x0, p0, model.scale[k0]))
     drag = model.drag_fraction
+    jerk = float(cfg.graph.q_jerk) if cfg.graph.motion == "white_jerk" else 0.0
+    if jerk:
+        g.add(gtsam.PriorFactorVector(A(first), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, ACC_PRIOR)))
     for k in range(first, n):
         if k > first:
             dt = shot.time[k] - shot.time[k - 1]
+            if jerk:
+                g.add(_jerk_motion_factor(k - 1, *jerk_dynamics(dt, jerk, q[1], model.scale[k - 1], model.scale[k])))
+                if model.mask[k].any():
+                    g.add(_voltage_factor(model, k))
+                continue
             f, qq = _scaled_dynamics(dt, *q, model.scale[k - 1], model.scale[k])
             if drag is not None and drag[k - 1] > 0.0:
                 g.add(_drag_motion_factor(k - 1, f, qq, dt, float(drag[k - 1]), model.scale[k - 1], model.scale[k]))
@@ -398,6 +459,32 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
         if model.gains:
             g.add(gtsam.PriorFactorVector(GAIN, np.ones(c), gtsam.noiseModel.Isotropic.Sigma(c, gc.gain_prior)))
     return g
+
+
+def marginal_qr(bayes: gtsam.GaussianBayesTree, key: int) -> np.ndarray:
+    """Marginal covariance of ``key`` from its marginal factor eliminated by
+    QR (in the variables' scaled units)."""
+    return np.linalg.pinv(bayes.marginalFactor(key, gtsam.EliminateQR).information())
+
+
+def marginal(bayes: gtsam.GaussianBayesTree, key: int) -> np.ndarray:
+    """``bayes.marginalCovariance(key)``, or :func:`marginal_qr` where its
+    Cholesky finds the marginal indeterminate (the white-jerk model's
+    acceleration variables make it so)."""
+    try:
+        return bayes.marginalCovariance(key)
+    except RuntimeError:
+        return marginal_qr(bayes, key)
+
+
+def joint_marginal(bayes: gtsam.GaussianBayesTree, keys: list[int]) -> np.ndarray:
+    """Joint marginal covariance of ``keys`` (in that order, scaled units),
+    from their joint factor graph eliminated by QR."""
+    g = bayes.joint(list(keys), gtsam.EliminateQR)
+    order = gtsam.Ordering()
+    for key in keys:
+        order.push_back(key)
+    return np.linalg.pinv(g.hessian(order)[0])
 
 
 def _damped(lin: gtsam.GaussianFactorGraph, keys: list[tuple[int, int]], lam: float) -> gtsam.GaussianFactorGraph:
@@ -525,11 +612,18 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         why = f"as configured (calibrate = {cal})"
     source, source_info = _source(shot, cfg, ch, xs[first:n, :3])
     drag_frac, drag_start = None, None
-    if gc.drag_model == "poncelet":
+    jerk = gc.motion == "white_jerk"
+    if jerk and gc.drag_model == "poncelet":
+        raise MagfilterError(shot.source, "[graph]", "motion = 'white_jerk' and drag_model = 'poncelet' "
+                             "are two motion models: choose one")
+    if gc.drag_model == "poncelet" or (gc.drag_model == "auto" and not jerk):
+        # auto: the law wherever the shot has a target the track crosses
+        # (benchmarks/results/mechanics.md: it wins on every cell measured)
         drag_frac, drag_start, dinfo = _drag_setup(shot, run, xs, ps, first, n)
-        info_drag = dinfo
+        info_drag = {"auto_drag_model": f"{dinfo['auto_drag_model']} (drag_model = {gc.drag_model})"}
     else:
-        info_drag = {"auto_drag_model": "none (the constant-velocity prior everywhere)"}
+        info_drag = {"auto_drag_model": "none (the constant-velocity prior everywhere; "
+                                        f"drag_model = {gc.drag_model}, motion = {gc.motion})"}
     # with the drag law in the motion model the white acceleration is only
     # what the law leaves out: [graph] drag_q_accel (0: [model] q_accel)
     qg = float(gc.drag_q_accel) if drag_frac is not None else 0.0
@@ -560,6 +654,10 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             if start is None:
                 values.insert(X(k), xs[k] / scale[k])
             keys.append((X(k), 12))
+            if jerk:
+                if not values.exists(A(k)):
+                    values.insert(A(k), np.zeros(3))
+                keys.append((A(k), 3))
         if model.calibrate:
             if not values.exists(OFFSET):
                 values.insert(OFFSET, np.zeros(c))
@@ -623,7 +721,16 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     cov = np.full((n_total, 12, 12), np.nan)
     for k in range(first, n):
         state[k] = values.atVector(X(k)) * scale[k]
-        cov[k] = marg.marginalCovariance(X(k)) * np.outer(scale[k], scale[k])
+        cov[k] = marginal(marg, X(k)) * np.outer(scale[k], scale[k])
+    acc = None
+    if jerk:
+        acc = (np.full((n_total, 3), np.nan), np.full((n_total, 3), np.nan))
+        for k in range(first, n):
+            acc[0][k] = values.atVector(A(k)) * ACC_SCALE
+            # the marginal by QR (the Bayes tree's default Cholesky finds the
+            # acceleration's marginal factor indeterminate)
+            acc[1][k] = np.sqrt(np.maximum(np.diag(marginal_qr(marg, A(k))), 0.0)) * ACC_SCALE
+        info["q_jerk"] = float(gc.q_jerk)
     info["marginals_seconds"] = time.perf_counter() - t0
     info.update({"q_accel": qg, "q_dipole": qd, "robust": gc.robust,
                  "downweighted_measurements": int((model.weights < 0.99).sum())})
@@ -631,19 +738,19 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     if model.calibrate:
         info["offset_estimate_V"] = values.atVector(OFFSET) * ch.noise
         try:
-            info["offset_std_V"] = np.sqrt(np.diag(marg.marginalCovariance(OFFSET))) * ch.noise
+            info["offset_std_V"] = np.sqrt(np.diag(marginal(marg, OFFSET))) * ch.noise
         except RuntimeError:
             info["offset_std_V"] = np.full(c, np.nan)
     if model.gains:
         info["gain_estimate"] = values.atVector(GAIN)
         try:
-            info["gain_std"] = np.sqrt(np.diag(marg.marginalCovariance(GAIN)))
+            info["gain_std"] = np.sqrt(np.diag(marginal(marg, GAIN)))
         except RuntimeError:
             info["gain_std"] = np.full(c, np.nan)
     info.update(source_info)
     if model.n_shape:
         c_est = values.atVector(SHAPE) * SHAPE_SCALE
-        c_std = np.sqrt(np.diag(marg.marginalCovariance(SHAPE))) * SHAPE_SCALE
+        c_std = np.sqrt(np.diag(marginal(marg, SHAPE))) * SHAPE_SCALE
         for i, order in enumerate(SHAPE_ORDERS):
             info[f"shape_c{order}"], info[f"shape_c{order}_std"] = float(c_est[i]), float(c_std[i])
     valid = np.zeros(n_total, bool)
@@ -653,29 +760,63 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     tr = make_track(shot, "graph", state, cov, valid, info, ch)
     from ..mechanics import attach, graph_chain
 
-    chain = graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys))
+    if jerk:
+        # the chain's samples are the state and its acceleration, [x_k, a_k]
+        scale15 = np.c_[scale, np.full((n_total, 3), ACC_SCALE)]
+        chain = graph_chain(lin, X, first, n, scale15, shot.time, np.c_[tr.state, acc[0]], dict(keys), aux_of=A)
+    else:
+        chain = graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys))
     if drag_frac is not None:
         # the chain is conditional on the shot-wide variables; with the law in
         # the motion model the drag variable's uncertainty dominates each
         # speed's, so single samples take the graph's full marginals
         chain.p[first:n] = cov[first:n]
-    tr = attach(tr, shot, chain)
+    tr = attach(tr, shot, chain, acc)
     if drag_frac is not None:
         c_est = values.atVector(DRAG) * DRAG_SCALE
-        c_cov = marg.marginalCovariance(DRAG) * np.outer(DRAG_SCALE, DRAG_SCALE)
+        c_cov = marginal(marg, DRAG) * np.outer(DRAG_SCALE, DRAG_SCALE)
         tr.info["drag_c0"], tr.info["drag_c2"] = float(c_est[0]), float(c_est[1])
         if tr.mechanics:
             # the law is the graph's own motion model: its parameters and their
             # marginal covariance replace the fit of the smoothed speeds
             sd = np.sqrt(np.maximum(np.diag(c_cov), 0.0))
-            tr.mechanics.update({"model": "poncelet (graph motion model)", "c0": float(c_est[0]),
+            tr.info["auto_mechanics"] = ("c0, c2: the graph's drag-law variable (its motion model inside the "
+                                         "target) with its marginal covariance; entry speed: the graph's own at "
+                                         "the last sample in the air")
+            tr.mechanics.update({"model": "poncelet", "c0": float(c_est[0]),
                                  "c0_std": float(sd[0]), "c2": float(c_est[1]), "c2_std": float(sd[1]),
                                  "c0_c2_corr": float(c_cov[0, 1] / max(sd[0] * sd[1], 1e-300)),
                                  # the entry speed: the graph's own at the last sample before the
                                  # entry (its full marginal), not a fit of its speeds
                                  "entry_speed": tr.mechanics["entry_speed_track"],
                                  "entry_speed_std": tr.mechanics["entry_speed_track_std"]})
+            if tr.mechanics.get("stopped_inside"):
+                tr.mechanics["penetration_depth"], tr.mechanics["penetration_depth_std"] = _law_depth(
+                    marg, chain, tr.valid, shot.entry_x, scale, c_est)
     return tr
+
+
+def _law_depth(marg: gtsam.GaussianBayesTree, chain, valid: np.ndarray, entry_x: float, scale: np.ndarray,
+               c: np.ndarray) -> tuple[float, float]:
+    """The drag law's penetration depth from the graph's own entry speed and
+    (c0, c2), with the delta-method std of their joint marginal (the entry
+    sample's velocity and the drag variable are correlated: both are fitted
+    to the same samples inside)."""
+    from .. import mechanics as mech
+
+    ent = mech.crossing(chain, valid, entry_x, "before")
+    if ent is None:
+        return np.nan, np.nan
+    k = ent["k"]
+    joint = joint_marginal(marg, [X(k), DRAG])
+    sc = np.r_[scale[k], DRAG_SCALE]
+    joint = joint * np.outer(sc, sc)
+    v = ent["velocity"]
+    g = np.zeros((3, 14))
+    g[0, 3:6] = v / np.linalg.norm(v)             # d|v| / dv
+    g[1, 12], g[2, 13] = 1.0, 1.0
+    cov3 = g @ joint @ g.T
+    return mech.penetration_depth(np.r_[ent["speed"], c], cov3)
 
 
 def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: int
@@ -854,7 +995,7 @@ def score_test(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple
 
     bayes = graph.linearize(values).eliminateMultifrontal(function=gtsam.EliminateQR)
     step = np.asarray(bayes.optimize().at(SHAPE))
-    cov = bayes.marginalCovariance(SHAPE)
+    cov = marginal(bayes, SHAPE)
     stat = float(step @ np.linalg.solve(cov, step))
     limit = float(chi2.ppf(TEST_PROBABILITY, step.size))
     choice = "multipole" if stat > limit else "dipole"
