@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import threading
 import time
 import warnings
 
@@ -52,28 +51,38 @@ def started(shot):
     return tr, k
 
 
+SUBSCRIBER = r"""
+import sys, zmq
+sub = zmq.Context.instance().socket(zmq.SUB)
+sub.setsockopt(zmq.SUBSCRIBE, b"")
+sub.setsockopt(zmq.RCVHWM, 0)
+sub.connect(sys.argv[1])
+n = 0
+while sub.poll(60000):
+    if not sub.recv():
+        break
+    n += 1
+print(n)
+"""
+
+
 def run(shot, speed: float, running: bool = False) -> tuple:
+    """One stream over ``shot`` to a ZeroMQ PUB on loopback, read by a
+    subscriber in a process of its own (so that it takes no time from the
+    stream's interpreter).  Returns the stats, wall s, messages received,
+    and the stream thread's CPU s."""
+    import subprocess
+    import sys
+
     import zmq
 
     from magfilter.stream import Publisher, replay, run_stream
 
     pub = Publisher("tcp://127.0.0.1:*", 0.0)
     endpoint = pub.sock.getsockopt_string(zmq.LAST_ENDPOINT)
-    sub = zmq.Context.instance().socket(zmq.SUB)
-    sub.setsockopt(zmq.SUBSCRIBE, b"")
-    sub.connect(endpoint)
-    assert pub.sock.poll(10000)
+    proc = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint], stdout=subprocess.PIPE, text=True)
+    assert pub.sock.poll(60000), "the subscriber never subscribed"
     pub.sock.recv()
-    got = [0]
-
-    def read():
-        while sub.poll(30000):
-            if not sub.recv():
-                return
-            got[0] += 1
-
-    th = threading.Thread(target=read)
-    th.start()
     period = 1.0 / (shot.sample_rate * speed) if speed > 0 else None
     tracker, rest = started(shot) if running else (None, 0)
     if running:
@@ -82,83 +91,148 @@ def run(shot, speed: float, running: bool = False) -> tuple:
     st = run_stream(shot.coils, replay(shot, speed), pub, 1, None, shot.noise_std, period, tracker)
     wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
     pub.close()
-    th.join(60)
-    sub.close(linger=0)
-    return st, wall, got[0], cpu
+    out, _ = proc.communicate(timeout=120)
+    return st, wall, int(out.strip() or 0), cpu
+
+
+def step_costs(shot) -> tuple[str, str]:
+    """``Tracker.step`` once running, sample by sample (wall median, CPU
+    mean), and ``Tracker.step_block`` over the same samples in blocks of 64
+    (CPU per sample)."""
+    from magfilter.estimators.ukf import Tracker
+
+    for _ in range(2):                                   # the first pass loads the compiled step
+        tr = Tracker(shot.coils, noise_std=shot.noise_std)
+        cost, cpus = [], []
+        for t, v in zip(shot.time, shot.voltage):
+            a0, c0 = time.perf_counter(), time.process_time()
+            n_est = len(tr.step(t, v))
+            if tr.running and n_est == 1:
+                cost.append(time.perf_counter() - a0)
+                cpus.append(time.process_time() - c0)
+    best = np.inf
+    for _ in range(3):
+        tr, k = started(shot)
+        c0 = time.process_time()
+        for i in range(k, shot.n_samples, 64):
+            tr.step_block(shot.time[i:i + 64], shot.voltage[i:i + 64])
+        best = min(best, (time.process_time() - c0) / (shot.n_samples - k))
+    return (f"wall {np.median(cost) * 1e6:.1f} median, CPU {np.mean(cpus) * 1e6:.1f} mean ({len(cost)} running steps)",
+            f"{best * 1e6:.1f}")
+
+
+def breakdown(shot) -> list[str]:
+    """Where the running stream loop's CPU goes, per sample: the compiled
+    block step, the compiled formatting, the ZeroMQ sends (one message a
+    line), in blocks of 64 (best of three)."""
+    import zmq
+
+    from magfilter.stream import Publisher, _Lines
+
+    best = [np.inf] * 3
+    for _ in range(3):
+        tr, k = started(shot)
+        n = shot.n_samples - k
+        c0 = time.process_time()
+        res = [tr.step_block(shot.time[i:i + 64], shot.voltage[i:i + 64]) for i in range(k, shot.n_samples, 64)]
+        c1 = time.process_time()
+        f = _Lines()
+        outs = [f.format(e.time, e.state, e.covariance, np.ones(len(e), bool), e.valid, e.time) for e in res]
+        c2 = time.process_time()
+        pub = Publisher("tcp://127.0.0.1:*", 0.0)
+        sub = zmq.Context.instance().socket(zmq.SUB)
+        sub.setsockopt(zmq.SUBSCRIBE, b"")
+        sub.connect(pub.sock.getsockopt_string(zmq.LAST_ENDPOINT))
+        pub.sock.poll(10000)
+        pub.sock.recv()
+        c3 = time.process_time()
+        for buf, ends, _ in outs:
+            pub.lines(buf, ends)
+        c4 = time.process_time()
+        sub.close(linger=0)
+        pub.sock.close(linger=0)
+        best = [min(b, x) for b, x in zip(best, ((c1 - c0) / n, (c2 - c1) / n, (c4 - c3) / n))]
+    return [f"| {shot.sample_rate / 1e3:.0f} kHz | {len(shot.coils)} | {best[0] * 1e6:.1f} | {best[1] * 1e6:.1f} | "
+            f"{best[2] * 1e6:.1f} | {sum(best) * 1e6:.1f} |"]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--out")
+    ap.add_argument("--out", help="put the tables at the top of this md, keeping what it held below them")
     a = ap.parse_args()
     load = os.getloadavg()[0]
     rows = ["| rate | coils | samples | mode | latency median (us) | p99 (us) | running: median (us) | "
-            "running: p99 (us) | last half of running: median (us) | p99 (us) | valid messages | fell behind | messages sent / received | wall (s) | "
-            "stream loop CPU per sample (us) | step cost once running (us) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "running: p99 (us) | last half of running: median (us) | p99 (us) | valid messages | "
+            "fell behind (over 2 ms) | over one period | blocks | messages sent / received | wall (s) | "
+            "stream loop CPU per sample (us) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    costs = ["| rate | coils | `Tracker.step` once running, sample by sample (us) | `Tracker.step_block`, blocks "
+             "of 64, CPU per sample (us) |", "|---|---|---|---|"]
+    parts = ["| rate | coils | step_block (us) | formatting (us) | ZeroMQ sends (us) | sum (us) |",
+             "|---|---|---|---|---|---|"]
     for rate in (50e3, 100e3):
         shot = shot_at(rate)
         run(shot, 0.0)                                   # compile and warm up
-        for speed, running in ((1.0, False), (0.0, False), (0.0, True), (1.0, True), (0.1, True), (0.05, True)):
+        for speed, running in ((1.0, False), (0.0, False), (0.0, True), (1.0, True), (0.1, True)):
             st, wall, recv, cpu = run(shot, speed, running)
             lat = np.asarray(st.latencies) * 1e6
             ok = np.asarray(st.valid)
             mode = ("from the first sample, " if not running else "once running, ") + (
-                "as fast as possible" if speed == 0 else f"speed {speed:g} ({rate * speed / 1e3:g} kHz)")
+                "as fast as possible (blocks of 64)" if speed == 0 else f"speed {speed:g} ({rate * speed / 1e3:g} kHz)")
             okl = lat[ok]
             okl = okl[okl.size // 2:]                    # the last half of the valid messages
 
             def q(a):
                 return f"{np.median(a):.0f} | {np.percentile(a, 99):.0f}" if a.size else "- | -"
 
-            if speed == 0 and not running:
-                # filter cost once running: the per-sample step alone
-                from magfilter.estimators.ukf import Tracker
-
-                tr = Tracker(shot.coils, noise_std=shot.noise_std)
-                cost, cpus = [], []
-                for t, v in zip(shot.time, shot.voltage):
-                    a0, c0 = time.perf_counter(), time.process_time()
-                    n_est = len(tr.step(t, v))
-                    if tr.running and n_est == 1:
-                        cost.append(time.perf_counter() - a0)
-                        cpus.append(time.process_time() - c0)
-                step_cost = (f"wall {np.median(cost) * 1e6:.0f} median, CPU {np.mean(cpus) * 1e6:.0f} mean "
-                             f"({len(cost)} running steps)" if cost else "-")
-            else:
-                step_cost = "see the 'as fast as possible' row"
+            over = int(np.sum(lat > 1e6 / (rate * speed))) if speed else "-"
             rows.append(f"| {rate / 1e3:.0f} kHz | {len(shot.coils)} | {st.samples} | {mode} | {q(lat)} | "
-                        f"{q(lat[ok])} | {q(okl)} | {int(ok.sum())} | {st.behind if speed else '-'} | {st.messages} / {recv} | "
-                        f"{wall:.3f} | {f'{1e6 * cpu / st.samples:.1f}' if speed == 0 else '-'} | {step_cost} |")
+                        f"{q(lat[ok])} | {q(okl)} | {int(ok.sum())} | {st.behind if speed else '-'} | {over} | "
+                        f"{st.blocks} | {st.messages} / {recv} | {wall:.3f} | "
+                        f"{f'{1e6 * cpu / st.samples:.1f}' if speed == 0 else '-'} |")
+            print(rows[-1], flush=True)
+        one, blk = step_costs(shot)
+        costs.append(f"| {rate / 1e3:.0f} kHz | {len(shot.coils)} | {one} | {blk} |")
+        parts += breakdown(shot)
     text = "\n".join([
         "Latency of `magfilter stream` (benchmarks/stream.py): sand_target on the `ten` layout (30 coils), "
-        f"noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber. Code: commit {_commit()}.",
+        f"noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber (a process of its own). "
+        f"Code: commit {_commit()}.",
         f"Machine: 2 cores shared with other jobs (1-minute load average {load:.1f} at the start) and the "
         f"benchmark run at nice {os.nice(0)}, so wall-clock latencies are upper bounds, far above what a dedicated "
         "core gives; the CPU time per sample (thread or process CPU time, which the load does not inflate much) "
         "is the figure that decides whether one core can keep up: it must stay below the sample period (20 us "
         "at 50 kHz, 10 us at 100 kHz). 'Stream loop CPU per sample' is the CPU time of the thread running the "
-        "stream (replay, `Tracker.step`, message formatting, the socket send) per sample, in the runs as fast "
-        "as possible (at a given speed the replay's wait spins, and would count).", "",
+        "stream (replay, `Tracker.step_block`, message formatting, the socket sends) per sample, in the runs as "
+        "fast as possible (at a given speed the replay's wait spins, and would count).", "",
         *rows, "",
-        "Latency is from a sample's scheduled arrival to its message leaving for the socket. "
-        "'Fell behind' counts samples whose estimate left later than one sample period after arrival; "
-        "the samples buffered while the filter waits for its seed are published in one burst when it starts, "
+        "The stream works in blocks: every sample that has arrived while the previous block was handled makes "
+        "the next block (replayed at a speed: every sample due by then; as fast as possible: 64 at a time). "
+        "Latency is from a sample's scheduled arrival to the end of the send of its block. "
+        "'Fell behind' counts the messages that left more than the latency budget (2 ms, or one sample period "
+        "if longer) after their sample arrived; 'over one period' counts those later than one sample period "
+        "(the former definition of falling behind, which a block-wise stream meets only with blocks of one). "
+        "The samples buffered while the filter waits for its seed are published in one burst when it starts, "
         "and count as behind. 'Running' columns are the messages of valid estimates only. While the filter "
-        "waits for the signal it tries the pointwise seed every 16 samples, and each try blocks the stream "
-        "(that is where most of the wall time goes); once running, one sample costs the 'step cost'. "
-        "One core keeps up with a rate only while its period exceeds the step cost. The 'once running' rows "
-        "start the stream with a Tracker already fed the shot up to its seed (as fast as possible) and replay "
-        "the rest at the given speed: the latency of a running filter, without the seed's wait.", "",
-        "The step cost is `Tracker.step` alone once running (the 'as fast as possible' rows' column): one "
-        "compiled call per sample since this commit (whitening and masks, predict and update, divergence "
-        "watch). Formatting the messages (two lists of 12 floats as JSON) and handing them to the socket, in "
-        "Python, make up the rest of the stream loop's CPU per sample.",
+        "waits for the signal it tries the pointwise seed every 16 samples, and each try blocks the stream. The "
+        "'once running' rows start the stream with a Tracker already fed the shot up to its seed (as fast as "
+        "possible) and replay the rest at the given speed: the latency of a running filter, without the seed's "
+        "wait.", "",
+        *costs, "",
+        "Where the running stream loop's CPU goes, per sample (best of three, blocks of 64; process CPU time):", "",
+        *parts, "",
         f"Load average at the end: {os.getloadavg()[0]:.1f}."])
     print(text)
     if a.out:
+        old = ""
+        if os.path.exists(a.out):
+            with open(a.out) as fh:
+                old = fh.read()
+        head, sep, rest = old.partition("\n## ")
+        title = head if sep else "# `magfilter stream` latency (`benchmarks/stream.py`)\n"
         with open(a.out, "w") as fh:
-            fh.write(text + "\n")
+            fh.write(title.rstrip() + "\n\n## New run (commit " + _commit() + ")\n\n" + text + "\n\n"
+                     + (("## " + rest) if sep else "") )
 
 
 if __name__ == "__main__":

@@ -75,8 +75,9 @@ def kernel_table(cfg) -> None:
 def tracker_table(cfg) -> None:
     shot = simulate(load_scenario("sand_target"))
     print("\n| Tracker.step once running, sand_target, 30 coils, 100 kHz | wall median us | wall 99th percentile us "
-          "| CPU mean us | steps | batch kernel, same shot, CPU us per sample |")
-    print("|---|---|---|---|---|---|")
+          "| CPU mean us | steps | `Tracker.step_block`, blocks of 64, CPU us per sample | `step_block`, all at once "
+          "| batch kernel (`run_filter`, numpy whitening), same shot, CPU us per sample |")
+    print("|---|---|---|---|---|---|---|---|")
     for update in UPDATES:
         c = load_config(overrides={"ukf": {"update": update}}) if len(UPDATES) > 1 else cfg
         for rep in range(2):                       # the first pass compiles
@@ -100,11 +101,28 @@ def tracker_table(cfg) -> None:
             for j in range(k, shot.n_samples):
                 tr.step(shot.time[j], shot.voltage[j])
             cpu = min(cpu, (time.process_time() - c0) / (shot.n_samples - k))
+        # Tracker.step_block over the same running samples, in blocks of 64 (the stream's
+        # blocks) and all at once (best of three passes)
+        blocks = {}
+        for size in (64, None):
+            best = np.inf
+            for _ in range(3):
+                tr = ukf.Tracker(shot.coils, c, noise_std=shot.noise_std)
+                k = 0
+                while not tr.running:
+                    tr.step(shot.time[k], shot.voltage[k])
+                    k += 1
+                step = size or shot.n_samples
+                c0 = time.process_time()
+                for j in range(k, shot.n_samples, step):
+                    tr.step_block(shot.time[j:j + step], shot.voltage[j:j + step])
+                best = min(best, (time.process_time() - c0) / (shot.n_samples - k))
+            blocks[size] = best
         # the batch kernel over the same samples from the Tracker's seed
         batch = _time(shot, update, "fast", tr.init, tr._ch, (tr._qa, tr._qd), 5)
         lat = 1e6 * np.array(lat)
         print(f"| update = {update} | {np.median(lat):.1f} | {np.percentile(lat, 99):.1f} | {cpu * 1e6:.1f} | "
-              f"{lat.size} | {batch * 1e6:.1f} |")
+              f"{lat.size} | {blocks[64] * 1e6:.1f} | {blocks[None] * 1e6:.1f} | {batch * 1e6:.1f} |")
 
 
 PARTS = {"analyse_channels": "channel analysis of the samples so far (each attempt)",
