@@ -1468,6 +1468,16 @@ def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: n
     diverged : bool
         The trailing NIS window left its bound.
     """
+    views_, mask = _carve(fbuf, ibuf)
+    return _advance(dt, v, armed, views_, mask, xb, pb, rb, row)
+
+
+@njit(cache=True)
+def _carve(fbuf: np.ndarray, ibuf: np.ndarray):
+    """The named views of :func:`causal_step`'s buffers (state, the kernel's
+    :data:`Work` space and the step's own scratch) and a mask buffer: made
+    once per call of :func:`causal_step`, or once per block
+    (:func:`causal_block`)."""
     n, s = 12, 25
     st, at = state_views(fbuf, ibuf)
     nc = st.offset.shape[0]
@@ -1509,17 +1519,22 @@ def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: n
     e0 = fbuf[:0]
     src = Source(np.int64(0), e0.reshape((1, 0)), e0.reshape((0, 1, 3)), e0.reshape((0, 1)), e0.reshape((0, 3)),
                  e0, e0.reshape((1, 0, 0)), e0, e0.reshape((0, 12)))
+    return ((st, ws, src, ff.reshape((n, n)), fq.reshape((n, n)), fpp.reshape((n, n)), fpo.reshape((n, n)), xp, xo,
+             ftmp.reshape((n, n)), z, ibuf[3], ibuf[4]), np.zeros(nc, np.bool_))
+
+
+@njit(cache=True)
+def _advance(dt: float, v: np.ndarray, armed: bool, views_, mask: np.ndarray, xb: np.ndarray, pb: np.ndarray,
+             rb: np.ndarray, row: int) -> tuple[float, int, int, bool]:
+    """:func:`causal_step` on the views of :func:`_carve`."""
+    n = 12
+    st, ws, src, fm, qm, pp, po, xp, xo, tmp, z, update, n_iter = views_
+    nc = st.offset.shape[0]
     q_accel, q_dipole, model_error, gate, spread = st.consts[0], st.consts[1], st.consts[2], st.consts[3], \
         st.consts[4]
-    update, n_iter = ibuf[3], ibuf[4]
-    mask = np.zeros(nc, np.bool_)
     whiten_one(v, st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
-    fm = ff.reshape((n, n))
-    qm = fq.reshape((n, n))
-    pp = fpp.reshape((n, n))
-    po = fpo.reshape((n, n))
     dynamics_kernel(dt, q_accel, q_dipole, st.scale, st.scale, fm, qm)
-    _predict(st.x, st.p, fm, qm, xp, pp, ftmp.reshape((n, n)))
+    _predict(st.x, st.p, fm, qm, xp, pp, tmp)
     rej = rb[row]
     for c in range(nc):
         rej[c] = False
@@ -1547,11 +1562,12 @@ def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: n
 def causal_block(dts: np.ndarray, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray, xb: np.ndarray,
                  pb: np.ndarray, rb: np.ndarray, nisb: np.ndarray, usedb: np.ndarray) -> tuple[int, int, bool]:
     """:func:`causal_step` over a block of samples in one call
-    (:meth:`Tracker.step_block`): sample ``i`` (time step ``dts[i]``,
-    voltages ``v[i]``) writes row ``i`` of the output blocks ``xb``, ``pb``,
-    ``rb`` and its NIS and channels used into ``nisb[i]``, ``usedb[i]``.
-    Stops after the first sample whose divergence watch fires (the Tracker
-    then seeks a re-seed, in Python).
+    (:meth:`Tracker.step_block`; the buffers' views are made once for the
+    block): sample ``i`` (time step ``dts[i]``, voltages ``v[i]``) writes
+    row ``i`` of the output blocks ``xb``, ``pb``, ``rb`` and its NIS and
+    channels used into ``nisb[i]``, ``usedb[i]``.  Stops after the first
+    sample whose divergence watch fires (the Tracker then seeks a re-seed,
+    in Python).
 
     Returns
     -------
@@ -1562,9 +1578,10 @@ def causal_block(dts: np.ndarray, v: np.ndarray, armed: bool, fbuf: np.ndarray, 
     diverged : bool
         Whether the last processed sample's watch fired.
     """
+    views_, mask = _carve(fbuf, ibuf)
     rep = 0
     for i in range(dts.shape[0]):
-        nis, m, r, div = causal_step(dts[i], v[i], armed, fbuf, ibuf, xb, pb, rb, i)
+        nis, m, r, div = _advance(dts[i], v[i], armed, views_, mask, xb, pb, rb, i)
         nisb[i] = nis
         usedb[i] = m
         rep += r
