@@ -101,29 +101,51 @@ against the bound from its own seed and the fixed-lag smoother's against the
 smoothing bound."""
 
 
-def seed_check(shot, cfg, ch):
-    """The pointwise seed's error against its covariance: 12-state and
-    position NEES, and the seed sample."""
+def _nees(x0, p0, truth):
     from scipy.stats import chi2
 
-    k0, x0, p0, _ = initial_state(shot, cfg, ch)
-    e = x0 - shot.truth[k0]
+    e = x0 - truth
     d12 = float(e @ np.linalg.solve(p0, e))
     d3 = float(e[:3] @ np.linalg.solve(p0[:3, :3], e[:3]))
-    return k0, p0, {"seed_sample": k0, "seed_frac": k0 / shot.n_samples, "seed_nees": d12,
-                    "seed_in12": d12 < chi2.ppf(0.95, 12), "seed_in3": d3 < chi2.ppf(0.95, 3)}
+    return d12, bool(d12 < chi2.ppf(0.95, 12)), bool(d3 < chi2.ppf(0.95, 3))
+
+
+def seed_check(shot, cfg, ch, filt=None):
+    """The filters' start (:func:`magfilter.estimators.ukf.start_state`: the
+    batch start, else the pointwise seed) and the pointwise seed alone
+    (``pw_``), each against the truth at its sample: 12-state and position
+    NEES, the start sample, and the first sample where the data-only filter
+    bound ``filt`` says the position is determined (std below ``[seed]
+    init_position_std``)."""
+    from magfilter.estimators.ukf import start_state
+
+    k0, x0, p0, info = start_state(shot, ch, cfg)
+    d12, in12, in3 = _nees(x0, p0, shot.truth[k0])
+    out = {"seed_sample": k0, "seed_frac": k0 / shot.n_samples, "seed_nees": d12, "seed_in12": in12,
+           "seed_in3": in3, "seed_source": info.get("init_source", "")}
+    if filt is not None:
+        std = np.sqrt(np.nanmax(np.einsum("nii->ni", filt[:, :3, :3]), axis=1))
+        det = np.flatnonzero(std < cfg.seed.init_position_std)
+        out["determined_at"] = int(det[0]) if det.size else -1
+    try:
+        kp, xp, pp, _ = initial_state(shot, cfg, ch)
+        d12, in12, in3 = _nees(xp, pp, shot.truth[kp])
+        out.update(pw_sample=kp, pw_nees=d12, pw_in12=in12, pw_in3=in3)
+    except MagfilterError:
+        pass
+    return k0, p0, out
 
 
 def run(shot, methods):
     cfg = load_config(overrides={"seed": {"workers": 1}})
     ch = analyse_channels(shot)
     first = max(int(ch.trigger), 0)
+    data = data_bounds(shot, cfg, first)
     try:
-        k0, p0, seed = seed_check(shot, cfg, ch)
+        k0, p0, seed = seed_check(shot, cfg, ch, data["filter"])
         own = bounds(shot, cfg.model.q_accel, cfg.model.q_dipole, p0, k0)[0]
     except (MagfilterError, np.linalg.LinAlgError):
         seed, own = {}, None
-    data = data_bounds(shot, cfg, first)
     rows = {}
     for label in methods:
         method, update, *passes = (label.split(":") + ["iekf"])[:2] + label.split(":")[2:]
@@ -142,7 +164,37 @@ def run(shot, methods):
             if r2 is not None:
                 rows[label]["ratio2"] = r2
         rows[label]["recoveries"] = tr.info.get("auto_recoveries", 0)
+        rows[label]["start_source"] = tr.info.get("init_source", "")
+        rows[label]["events"] = len(getattr(tr, "events", {}) or {})
     return rows, seed
+
+
+def seed_row(noise, start, seeds):
+    """One row of the start table: the filters' start and the pointwise seed."""
+    sv = [s for s in seeds if s]
+    pw = [s for s in seeds if "pw_sample" in s]
+
+    def med(key, rs):
+        v = [r[key] for r in rs if key in r]
+        return float(np.median(v)) if v else float("nan")
+
+    def avg(key, rs):
+        v = [r[key] for r in rs if key in r]
+        return float(np.mean(v)) if v else float("nan")
+
+    late = [s["seed_sample"] - s["determined_at"] for s in sv if s.get("determined_at", -1) >= 0]
+    batch = sum(s.get("seed_source") == "batch" for s in sv)
+    return (f"| {noise:g} | {start:g} | {len(sv)}/{len(seeds)} ({batch} batch) | {med('seed_sample', sv):.0f} | "
+            f"{med('determined_at', sv):.0f} | {np.median(late) if late else float('nan'):.0f} | "
+            f"{avg('seed_in3', sv):.2f} | {avg('seed_in12', sv):.2f} | {med('seed_nees', sv):.1f} | "
+            f"{len(pw)}/{len(seeds)} | {med('pw_sample', pw):.0f} | {avg('pw_in3', pw):.2f} | "
+            f"{med('pw_nees', pw):.1f} |")
+
+
+SEED_HEADER = ("| noise | start (m) | started | start sample (median) | determined at (median) | "
+               "start - determined (median) | 95 % position coverage | 95 % 12-state coverage | NEES (12, median) | "
+               "pointwise seeded | pointwise sample (median) | pointwise 95 % position coverage | "
+               "pointwise NEES (12, median) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def _label(m):
@@ -212,17 +264,13 @@ def main() -> None:
             tables += lines
             print(HEADER)
             print("\n".join(lines), flush=True)
-            sv = [s for s in seeds if s]
-            seeds_rows.append(f"| {noise:g} | {start:g} | {len(sv)}/{len(seeds)} | "
-                              f"{np.median([s['seed_frac'] for s in sv]):.2f} | "
-                              f"{np.mean([s['seed_in3'] for s in sv]):.2f} | {np.mean([s['seed_in12'] for s in sv]):.2f} | "
-                              f"{np.median([s['seed_nees'] for s in sv]):.1f} |")
+            seeds_rows.append(seed_row(noise, start, seeds))
     print("\nAll rows:\n")
     print(HEADER)
     print("\n".join(tables))
-    print("\nThe pointwise seed (whole record) against the truth at its sample:\n")
-    print("| noise | start (m) | seeded | seed sample / record (median) | 95 % position coverage | "
-          "95 % 12-state coverage | NEES (12, median) |\n|---|---|---|---|---|---|---|")
+    print("\nThe filters' start (batch start, else the pointwise seed) and the pointwise seed alone, against "
+          "the truth at their samples:\n")
+    print(SEED_HEADER)
     print("\n".join(seeds_rows))
 
 

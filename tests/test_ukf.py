@@ -415,3 +415,92 @@ def test_iterated_smoother_reaches_its_fixed_point_and_counts_each_sample_once()
     sb = smoother_bound(f[first:], q[first:], jz[first:], DIFFUSE * np.eye(12)) * np.outer(s, s)
     ratio = np.trace(p2[first:, :3, :3], axis1=1, axis2=2) / np.trace(sb[:, :3, :3], axis1=1, axis2=2)
     assert np.all(np.abs(ratio - 1) < 0.05)
+
+
+def _near_start_shot(seed, noise=0.001, rate=5e4):
+    """A process-model shot whose record starts 0.7 m before the array
+    (``benchmarks/ukf_updates.py``'s near start), with its data-only filter
+    bound from the trigger (a diffuse prior: what the data alone determine)."""
+    from magfilter.bounds import DIFFUSE, filter_bound, shot_information
+    from magfilter.campaign import PM_P0, PM_X0
+
+    coils = load_layout("eight")
+    x0 = PM_X0.copy()
+    x0[0] = -0.7
+    n = int(round(1.3 / x0[3] * rate))
+    cfg = load_config()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate_process_model(coils, np.arange(n) / rate, x0, PM_P0, cfg.model.q_accel, cfg.model.q_dipole,
+                                      0.0, seed)
+        sigma = noise * float(np.max(np.ptp(shot.voltage, axis=0)))
+        shot.voltage = shot.voltage + sigma * np.random.default_rng(10_000 + seed).standard_normal(shot.voltage.shape)
+        shot.noise_std = np.full(len(coils), sigma)
+        shot.prior = None
+        ch = analyse_channels(shot)
+    first = max(int(ch.trigger), 0)
+    f, q, jz, s = shot_information(shot, cfg.model.q_accel, cfg.model.q_dipole)
+    b = filter_bound(f[first:], q[first:], jz[first:], DIFFUSE * np.eye(12)) * np.outer(s, s)
+    std = np.sqrt(np.max(np.einsum("nii->ni", b[:, :3, :3]), axis=1))
+    det = first + int(np.argmax(std < cfg.seed.init_position_std))
+    return shot, ch, det, cfg
+
+
+def test_batch_start_comes_as_the_data_determine_the_state_and_covers_its_error():
+    """Near-start shots at 0.1 %: the causal start (the whole-record scan of
+    the batch start, and the Tracker behind ``track --method ukf``) comes
+    within two attempts (32 samples) of the sample where the data-only
+    filter bound says the position is determined (std below 3 mm; the
+    pointwise seed came 45-150 samples after it on such shots), and its
+    covariance covers its error: 12-state NEES inside chi-square(12)'s 97.5 %
+    point on every shot and its mean inside the band of the mean."""
+    nees, late = [], []
+    for seed in range(6):
+        shot, ch, det, cfg = _near_start_shot(seed)
+        (k0, x0, p0), info = ukf.scan_start(shot, ch, cfg)
+        assert info["init_source"] == "batch"
+        late.append(k0 - det)
+        e = x0 - shot.truth[k0]
+        nees.append(float(e @ np.linalg.solve(p0, e)))
+        if seed < 2:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                tr = run_method(shot, "ukf")
+            assert tr.info["init_source"] == "batch"
+            assert int(np.argmax(tr.valid)) <= det + 32 and tr.valid[int(np.argmax(tr.valid)):].all()
+    assert max(late) <= 32, late
+    nees = np.array(nees)
+    assert np.all(nees < chi2.ppf(0.975, 12)), nees
+    assert chi2.ppf(0.025, 12 * 6) / 6 < nees.mean() < chi2.ppf(0.975, 12 * 6) / 6, nees
+
+
+def test_batch_start_reads_no_later_sample_and_the_tracker_starts_with_it():
+    """The batch start at sample k uses the samples up to k only (the same
+    result on the record cut after k + 1), and the streaming Tracker starts
+    from it: its seed is a batch start whose state agrees with a fresh
+    attempt at the same sample (to 5 % of a deviation: the Tracker's attempt
+    is warm-started from its previous one, both converge to the same fit)."""
+    import dataclasses
+
+    shot, _, _, cfg = _near_start_shot(1)
+    tr = ukf.Tracker(shot.coils, cfg, shot.noise_std)
+    for t, v in zip(shot.time, shot.voltage):
+        tr.step(t, v)
+        if tr.running:
+            break
+    assert tr.start_info["init_source"] == "batch"
+    k0, x0, p0 = tr.init
+    ch = tr._ch
+    cut = dataclasses.replace(shot, time=shot.time[:k0 + 1], voltage=shot.voltage[:k0 + 1], truth=None)
+    chc = dataclasses.replace(ch, saturated=ch.saturated[:k0 + 1], spikes=ch.spikes[:k0 + 1])
+    a = ukf.BatchStart(cfg).attempt(cut, chc, k0 - 1)
+    chf = dataclasses.replace(ch, saturated=np.zeros((shot.n_samples, len(shot.coils)), bool),
+                              spikes=np.zeros((shot.n_samples, len(shot.coils)), bool))
+    chf.saturated[:k0 + 1], chf.spikes[:k0 + 1] = ch.saturated[:k0 + 1], ch.spikes[:k0 + 1]
+    b = ukf.BatchStart(cfg).attempt(shot, chf, k0 - 1)
+    assert a is not None and b is not None
+    assert a[0][0] == b[0][0] == k0
+    assert np.array_equal(a[0][1], b[0][1]) and np.array_equal(a[0][2], b[0][2])
+    sd = np.sqrt(np.diag(a[0][2]))
+    assert np.max(np.abs(x0 - a[0][1]) / sd) < 0.05
+    assert np.allclose(np.sqrt(np.diag(p0)), sd, rtol=0.05)

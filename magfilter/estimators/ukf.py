@@ -1722,6 +1722,11 @@ BLOCK = 256
 the running :class:`Tracker` allocates at a time; each estimate's arrays are
 views of one row."""
 
+EARLY_LEVEL = 10.0
+"""Noise deviations some channel must exceed for the :class:`Tracker` to try
+the batch start before its pre-trigger samples are complete (a record that
+starts with the signal up; the batch start's own covariance then decides)."""
+
 STALL = 64
 """Samples over which an integrated signal growing by less than 1 % counts
 as stalled (:class:`Tracker`'s seed may then take its best fit so far)."""
@@ -1836,7 +1841,7 @@ class Tracker:
                     source="stream")
 
     def _seed(self, shot: Shot, ch):
-        """The start on ``shot`` (the samples so far), or None: with
+        """The start ``((k0, x0, p0), info)`` on ``shot`` (the samples so far), or None: with
         ``[seed] start = "batch"`` the batch start at the last sample but one
         (:class:`BatchStart`, one search per window start, warm from its
         previous attempt), which :func:`scan_start` makes on a whole record;
@@ -1852,8 +1857,7 @@ class Tracker:
             got = self._search[1].attempt(shot, ch, shot.n_samples - 2, first)
             self.attempts += 1
             if got is not None:
-                self.start_info = got[1]
-                return got[0]
+                return got
         with np.errstate(all="ignore"):
             snr = determined_samples(flux_problem(shot, ch), self.cfg.seed)[1][max(ch.trigger, 0):]
         if snr.size == 0:
@@ -1875,8 +1879,7 @@ class Tracker:
             k0, x0, p0, info = initial_state(shot, self.cfg, ch, fallback=passed)
         except MagfilterError:
             return None
-        self.start_info = dict(info, init_source="pointwise")
-        return k0, x0, p0
+        return (k0, x0, p0), dict(info, init_source="pointwise")
 
     def _probe(self, shot: Shot, ch) -> bool:
         """The cheap test before a full seed: one cold fit at the latest
@@ -1897,11 +1900,19 @@ class Tracker:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 ch = analyse_channels(shot)
-            if ch.trigger >= shot.n_samples - 1 or ch.n_pretrigger == 0:
+            early = shot.n_samples < self.pretrigger
+            if ch.trigger >= shot.n_samples - 1 or (ch.n_pretrigger == 0 and self.cfg.seed.start != "batch"):
                 return []
-            init = self._seed(shot, ch)
-            if init is None:
+            if early:
+                # before the pre-trigger is complete, only on a record whose signal is up already
+                with np.errstate(invalid="ignore"):
+                    level = np.nanmax(np.abs(shot.voltage - ch.offset) / ch.noise)
+                if not level > EARLY_LEVEL:
+                    return []
+            got = self._seed(shot, ch)
+            if got is None:
                 return []
+            init, info = got
             if self.cfg.health.polarity_check:
                 from ..health import polarity_check
 
@@ -1912,18 +1923,21 @@ class Tracker:
                 flipped = polarity_check(shot, ch, among=among, seed=self.cfg.seed)[0]
                 if flipped.any():
                     ch.flipped = flipped
-                    init = self._seed(shot, ch)
-                    if init is None:
+                    got = self._seed(shot, ch)
+                    if got is None:
                         return []
+                    init, info = got
                 self.flipped = ch.flipped
         else:
             ch = dataclasses.replace(self._ch, trigger=self._seek)
-            init = self._seed(shot, ch)
-            if init is None or init[0] >= shot.n_samples - 1:
+            got = self._seed(shot, ch)
+            if got is None or got[0][0] > shot.n_samples - 1:
                 return []
+            init, info = got
             ch = self._ch
             self.recoveries.append(int(init[0]))
             self._seek = None
+        self.start_info = info
         return self._start(shot, ch, init)
 
     def _start(self, shot: Shot, ch, init) -> list[Estimate]:
@@ -2002,6 +2016,12 @@ class Tracker:
                 if armed:                        # once begun, attempts go on (the signal may fall again)
                     self._last_try = n
                     return self._try_start()
+            elif n < self.pretrigger and n % self.retry == 0 and self.cfg.seed.start == "batch":
+                tried = self.attempts            # a record that starts with the signal up (_try_start decides)
+                out = self._try_start()
+                if self.attempts > tried:
+                    self._last_try = n
+                return out
             return []
         t = float(t)
         dt = t - self._t[-1]
