@@ -67,6 +67,15 @@ class Channels:
         ``none: too few pre-trigger samples`` or ``none: the pre-trigger
         holds signal``.  Estimators that can estimate offsets from the data
         do so when they were not measured.
+    offset_samples : int
+        Samples an estimate of the offsets from the data counts as (the
+        integrated field's offset ramp; 0: one sample).
+    offset_std : (C,) array, V, or None
+        Std of a pre-trigger's offset estimate: ``noise / sqrt(n)``, and at
+        least the window's trend (the difference of the means of its halves)
+        on channels whose noise is below the floor (:data:`NOISE_FLOOR`),
+        where a far field rising through the window, not the noise, is the
+        error of the mean (noise-free records); None when not measured.
     """
 
     n_pretrigger: int
@@ -81,11 +90,24 @@ class Channels:
     noise_source: str = "pretrigger"
     offset_source: str = "pretrigger"
     offset_samples: int = 0
+    offset_std: np.ndarray | None = None
 
     @property
     def offsets_measured(self) -> bool:
         """True when a quiet pre-trigger measured the DC offsets."""
         return self.n_pretrigger > 0
+
+    @property
+    def offsets_exact(self) -> bool:
+        """True when a quiet pre-trigger measured the offsets to its mean's
+        ``noise / sqrt(n)``; False also where it measured them at the noise
+        floor (a noise-free record), where the far field in the window biases
+        the mean by more (``offset_std``): the baselines then fit the offsets'
+        ramp as they do where none were measured."""
+        if not self.offsets_measured:
+            return False
+        return self.offset_std is None or bool(np.all(self.offset_std <= 1.0001 * self.noise
+                                                      / np.sqrt(self.n_pretrigger)))
 
     def auto_attrs(self) -> dict:
         """The track attrs stating what the channel analysis decided."""
@@ -324,11 +346,14 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
 
     if n_pre < MIN_PRETRIGGER:
         return without(f"only {n_pre} pre-trigger samples (need {MIN_PRETRIGGER})")
-    # judged against the noise actually there (not the floor): on a noise-free
-    # record any far field present makes the pre-trigger not quiet
-    tiny = 1e-12 * float(ptp.max()) or 1e-30
-    while n_pre >= MIN_PRETRIGGER and not quiet(v[:n_pre], _diff_noise(v[:n_pre], tiny)
-                                                if given is None else np.maximum(given, tiny)):
+    # judged against the noise the estimators will use (floored): on a
+    # noise-free record the far field is always there, and judged against the
+    # noise actually there (none) no pre-trigger was ever quiet, so offsets
+    # went unmeasured (straight_yaw noise-free with offsets: rts 1.8 mm,
+    # coverage 0); where the floor sets the level, the window's trend goes
+    # into the offsets' std (offset_std) instead
+    while n_pre >= MIN_PRETRIGGER and not quiet(v[:n_pre], _diff_noise(v[:n_pre], floor)
+                                                if given is None else np.maximum(given, floor)):
         n_pre //= 2
     if n_pre < MIN_PRETRIGGER:
         return without("the pre-trigger holds signal (the projectile's far field)")
@@ -339,11 +364,18 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
     with np.errstate(invalid="ignore", divide="ignore"):
         offset = np.nansum(np.where(clip, pre, 0.0), axis=0) / clip.sum(axis=0)
     offset = np.where(np.isfinite(offset), offset, 0.0)
+    noise = np.maximum(given, floor) if given is not None else noise_pre
+    h = n_pre // 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        trend = np.nan_to_num(np.abs(np.nanmean(pre[n_pre - h:], axis=0) - np.nanmean(pre[:h], axis=0)))
+    below = _diff_noise(pre, 0.0) < floor if given is None else given < floor
+    std = np.where(below, np.maximum(noise, 2.0 * trend), noise / np.sqrt(n_pre))
     if given is not None:
-        return Channels(n_pre, offset, np.maximum(given, floor), noise_pre, trigger,
-                        noise_source=source("given", given < floor))
+        return Channels(n_pre, offset, noise, noise_pre, trigger, noise_source=source("given", given < floor),
+                        offset_std=std)
     return Channels(n_pre, offset, noise_pre, noise_pre, trigger,
-                    noise_source=source("pretrigger", noise_pre <= floor * 1.0000001))
+                    noise_source=source("pretrigger", noise_pre <= floor * 1.0000001), offset_std=std)
 
 
 def bridge_nans(v: np.ndarray, t: np.ndarray, source: str = "shot") -> np.ndarray:
@@ -392,6 +424,9 @@ def integrate_flux(shot: Shot, ch: Channels, b0: np.ndarray | None = None) -> tu
         flux = flux + np.asarray(b0, float)[None]
     steps = np.maximum(np.concatenate([[0.0], np.cumsum(dt ** 2)]), np.median(dt) ** 2)
     # the offset estimate's own error integrates to a ramp
-    elapsed2 = (shot.time - shot.time[0]) ** 2 / max(ch.n_pretrigger, ch.offset_samples, 1)
-    var = (steps + elapsed2)[:, None] * (ch.noise / shot.coils.sensitivity)[None] ** 2
+    elapsed2 = (shot.time - shot.time[0]) ** 2
+    var = (steps[:, None] * ch.noise[None] ** 2
+           + elapsed2[:, None] * (ch.noise[None] ** 2 / max(ch.n_pretrigger, ch.offset_samples, 1)
+                                  if ch.offset_std is None or not ch.n_pretrigger else ch.offset_std[None] ** 2)
+           ) / shot.coils.sensitivity[None] ** 2
     return flux, var

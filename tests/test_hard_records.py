@@ -117,15 +117,23 @@ def _channels(shot):
         return analyse_channels(shot)
 
 
-def test_a_pretrigger_holding_the_far_field_is_not_taken_as_quiet():
-    # noise-free: the far field 3.5 m out is all the pre-trigger holds
+def test_a_noise_free_pretrigger_measures_offsets_with_the_far_field_in_their_std():
+    # noise-free: the far field 3.5 m out is all the pre-trigger holds; judged
+    # against the noise floor it is quiet, and the offsets' std covers the far
+    # field's bias of the mean (the true offsets are 0)
     ch = _channels(_sim(noise=0.0))
-    assert ch.n_pretrigger == 0 and "holds signal" in ch.offset_source
-    # the same start with noise: quiet at that noise, offsets measured
+    assert ch.n_pretrigger >= 16 and ch.offset_source == "pretrigger" and "floor" in ch.noise_source
+    assert np.all(ch.offset_std >= ch.noise) and np.all(np.abs(ch.offset) <= 3 * ch.offset_std)
+    assert np.abs(ch.offset).max() > 0.3 * ch.noise.max()       # the bias is there: the std is not for show
+    # with a far field rising through the window (0.5 m before the array) it is not quiet
+    ch = _channels(_sim(noise=0.0, start_distance=0.5))
+    assert ch.n_pretrigger == 0
+    # the same start with noise: quiet at that noise, offsets measured to noise / sqrt(n)
     sh = _sim(noise=0.001)
     sh.noise_std = None
     ch = _channels(sh)
     assert ch.n_pretrigger >= 16 and ch.offset_source == "pretrigger" and ch.noise_source == "pretrigger"
+    np.testing.assert_allclose(ch.offset_std, ch.noise / np.sqrt(ch.n_pretrigger))
 
 
 def test_without_pretrigger_or_noise_std_the_noise_comes_from_the_data():

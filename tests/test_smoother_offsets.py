@@ -31,7 +31,8 @@ def _shot_and_channels(seed: int, offset_error: np.ndarray | None = None):
     c = shot.coils.position.shape[0]
     ch.noise[:] = shot.noise_std
     err = np.random.default_rng(100 + seed).normal(0, 1 / np.sqrt(N_PRE), c) if offset_error is None else offset_error
-    ch = dataclasses.replace(ch, n_pretrigger=N_PRE, offset=err * ch.noise, offset_source="pretrigger")
+    ch = dataclasses.replace(ch, n_pretrigger=N_PRE, offset=err * ch.noise, offset_source="pretrigger",
+                             offset_std=None)
     return shot, ch, err
 
 

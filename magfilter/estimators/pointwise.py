@@ -254,7 +254,7 @@ def fit_pointwise(shot: Shot, config: Config | dict | None = None, progress: boo
         kmax = int(fit_idx[np.argmax(snr[fit_idx])])
         x0 = grid_start(pb, kmax, np.flatnonzero(usable[kmax]))
         pb.mscale = max(float(np.linalg.norm(x0[3:])), 1e-12)
-        slope = not ch.offsets_measured
+        slope = not ch.offsets_exact
         rounds = [None] + (["joint"] * JOINT_ROUNDS if sc.far_field_correction else [])
         ramp = np.zeros(len(shot.coils))
         for r, pas in enumerate(rounds):
@@ -294,7 +294,7 @@ def fit_pointwise(shot: Shot, config: Config | dict | None = None, progress: boo
             "fitted_samples": int(fit_idx.size), "pretrigger_samples": ch.n_pretrigger,
             "far_field_b0_max": float(np.max(np.abs(b0))),
             "auto_integration_constants": ("per-coil field at the start" + (" and offset ramp" if not
-                                           ch.offsets_measured else "") + f", jointly over the fits "
+                                           ch.offsets_exact else "") + f", jointly over the fits "
                                            f"({JOINT_ROUNDS} rounds)") if sc.far_field_correction else "off",
             **ch.auto_attrs(),
             "median_cost": float(np.nanmedian(cost)) if fit_idx.size else np.nan, **channel_report(shot, ch)}

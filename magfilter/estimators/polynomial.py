@@ -147,7 +147,7 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
     # the integration constants (each coil's field at the record's start, and
     # the ramp of an offset no pre-trigger measured) are unknowns of the fit,
     # beside the 30 coefficients: the seed's extrapolated b0 only starts them
-    slope = not ch.offsets_measured
+    slope = not ch.offsets_exact
     c = flux.shape[1]
     n_g = 2 * c if slope else c
     tt = (t - shot.time[0])[:, None]

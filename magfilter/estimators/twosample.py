@@ -228,7 +228,7 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
     for idx, (xi, ci, fi, wi) in run_chunks(functools.partial(_fit_run, pb=pb), fit_idx, int(sc.chunk),
                                             int(sc.workers), progress, "two-sample fit"):
         x[idx], cov[idx], cost[idx], which[idx] = xi, ci, fi, wi
-    if ch.offsets_measured:
+    if ch.offsets_exact:
         offsets = "pretrigger"
     else:
         with np.errstate(invalid="ignore"):

@@ -1005,6 +1005,16 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     return out_x, out_p
 
 
+EXTRA_PASSES = 6
+"""Gauss-Newton passes :func:`trajectory_smooth` adds at most, with the
+offsets as unknowns on a record whose noise is at its floor (noise-free),
+while the last pass moved an offset by more than half its posterior
+deviation.  Measured on straight_yaw far clean: noise-free, 2 passes 0.049
+mm at coverage 0.90, 8 passes 0.015 mm at 1.00 (the pre-trigger's far field
+biased its offsets by ~1 floor deviation); at 0.1 % the extra passes moved
+the offsets as much but the RMSE by 0.05 % (0.2083 -> 0.2082 mm) at three
+times the CPU, so they are not run there."""
+
 WEAK = 0.3
 """Model voltage (noise deviations) below which, on every channel, a sample
 is left out of the trajectory smoother's Gauss-Newton passes."""
@@ -1057,12 +1067,18 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray, str]:
     """Prior std (C,), in noise deviations, of each coil's offset correction
     as an unknown of :func:`trajectory_smooth`, and where it comes from: the
     pre-trigger mean's ``1/sqrt(n)`` where a quiet pre-trigger of n samples
-    measured the offsets, else ``[ukf] offset_prior`` (about the first-pass
+    measured the offsets (``Channels.offset_std``: at least the window's
+    trend where the noise is below its floor), else ``[ukf] offset_prior`` (about the first-pass
     estimate where :mod:`magfilter.estimators.offsets` made one, else about
     zero)."""
     c = ch.offset.shape[0]
     if ch.offsets_measured:
-        return np.full(c, 1.0 / np.sqrt(ch.n_pretrigger)), f"pre-trigger mean of {ch.n_pretrigger} samples"
+        why = f"pre-trigger mean of {ch.n_pretrigger} samples"
+        if ch.offset_std is None:
+            return np.full(c, 1.0 / np.sqrt(ch.n_pretrigger)), why
+        sig = np.maximum(ch.offset_std / ch.noise, 1e-3 / np.sqrt(ch.n_pretrigger))
+        wide = sig > 1.0000001 / np.sqrt(ch.n_pretrigger)
+        return sig, why + (f" (its trend on the {int(wide.sum())} channels at the noise floor)" if wide.any() else "")
     return np.full(c, float(cfg.ukf.offset_prior)), (f"[ukf] offset_prior about the {ch.offset_source}"
                                                      if ch.offset_source.startswith("first pass")
                                                      else "[ukf] offset_prior about zero (not measured)")
@@ -1099,7 +1115,10 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     model voltages, process residuals and the prior) is a C-unknown least
     squares, whose inverse normal matrix is the offsets' posterior
     covariance ``Sigma``; the position covariance then carries it,
-    ``P + S Sigma S^T``.  The offsets that the data leave uncertain are
+    ``P + S Sigma S^T``.  While a pass moves an offset by more than half
+    its posterior deviation on a noise-free record (noise at its floor), up
+    to :data:`EXTRA_PASSES` more passes are run.
+    The offsets that the data leave uncertain are
     thus neither taken as exact (the pre-trigger's mean of ~100 samples has
     a 0.1-deviation error, enough to make the bands over-confident on a
     long array) nor left out.
@@ -1158,7 +1177,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     if cols.size:
         f, q = transitions(shot.time[first:], q_accel, q_dipole)
         me = float(cfg.model.model_error)
-    for _ in range(int(passes)):
+    done, moved, floored = 0, False, bool(cols.size) and "floor" in ch.noise_source
+    while done < int(passes) or (moved and done < int(passes) + EXTRA_PASSES):
+        done += 1
         s = state_scale(x[first + int(np.argmax(np.linalg.norm(x[first:, 6:9], axis=1)))])
         p0 = DIFFUSE * np.diag(s ** 2)
         zu = z - u[None]
@@ -1217,10 +1238,13 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             step *= 0.5
         if not accepted:
             break
+        # the offsets still moving by half a posterior deviation: not converged, pass again
+        moved = floored and bool(np.nanmax(np.abs(ut - u)[cols] / sd[cols]) > 0.5)
         x, p, run, cost, u, u_std = xt, pn, again, c, ut, sd
     if run is not None and offsets:
         run.info.update({
-            "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why})" if cols.size
+            "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why}; {done} passes)"
+                                      if cols.size
                                       else "none (no coil with usable samples)"),
             "smoother_offset_V": np.where(np.isin(np.arange(nc), cols), u * ch.noise, np.nan),
             "smoother_offset_std_V": u_std * ch.noise})
