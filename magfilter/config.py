@@ -288,7 +288,8 @@ class GraphConfig:
     max_position_std: float = _opt(0.01, "m", "the graph ends where the smoothed position std exceeds this")
     drag_model: str = _opt("auto", "", "\"poncelet\": Poncelet's drag law as the motion model inside the "
                                        "target, (c0, c2) a shot-wide variable; \"none\": constant velocity; "
-                                       "\"auto\": poncelet where the shot has target planes")
+                                       "\"auto\": poncelet where the track passes through the shot's "
+                                       "target planes, none where it stops inside")
     pretrigger_offsets: str = _opt("variables", "", "offsets a quiet pre-trigger measured: variables with a "
                                                     "1/sqrt(n) prior (variables) or taken as exact (fixed)")
     drag_q_accel: float = _opt(1e4, "m^2/s^3", "white acceleration left with the drag law (0: [model] q_accel)")

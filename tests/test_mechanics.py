@@ -434,3 +434,38 @@ def test_graph_chain_with_acceleration_blocks_equals_the_dense_posterior():
     ref = cov[np.ix_(np.r_[np.arange(d * 2, d * 2 + 12), np.arange(d * 6 + 12, d * 6 + 15)],
                      np.r_[np.arange(d * 2, d * 2 + 12), np.arange(d * 6 + 12, d * 6 + 15)])]
     np.testing.assert_allclose(jm * np.outer(sc, sc), ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+
+
+def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
+    """``drag_model = "auto"`` (the default): the law is the graph's motion
+    model on a shot through the target, not on one that stops inside (said in
+    the track); with the law asked for on the stopping shot, the depth and its
+    std come from the graph's entry velocity and (c0, c2), jointly, and cover
+    the truth."""
+    from magfilter.estimators import run_method
+    from magfilter.scenario import load_scenario, simulate
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sc = load_scenario("sand_poncelet")
+        tr = run_method(simulate(sc, noise=0.001, seed=4), "graph")
+        assert tr.info["auto_drag_model"].startswith("poncelet inside the target")
+        assert tr.mechanics["c2"] == tr.info["drag_c2"]
+        sc = load_scenario("sand_stop")
+        shot = simulate(sc, noise=0.001, seed=2)
+        auto = run_method(shot, "graph")
+        assert "stops inside" in auto.info["auto_drag_model"] and "drag_c2" not in auto.info
+        law = run_method(shot, "graph", {"graph": {"drag_model": "poncelet"}})
+    m = law.mechanics
+    assert m["stopped_inside"] == 1 and m["c2"] == law.info["drag_c2"]
+    v0 = float(np.linalg.norm(sc.velocity))
+    truth = mech.penetration_depth(np.array([v0, sc.c0, sc.drag]), np.zeros((3, 3)))[0]
+    # the law's depth at the graph's own numbers, and a std wider than the one
+    # that ignores the uncertainty of (c0, c2)
+    d_own = mech.penetration_depth(np.array([m["entry_speed"], m["c0"], m["c2"]]), np.zeros((3, 3)))[0]
+    assert m["penetration_depth"] == pytest.approx(d_own, rel=1e-12)
+    only_speed = mech.penetration_depth(np.array([m["entry_speed"], m["c0"], m["c2"]]),
+                                        np.diag([m["entry_speed_std"] ** 2, 0.0, 0.0]))[1]
+    assert m["penetration_depth_std"] > only_speed
+    assert abs(m["penetration_depth"] - truth) < 3 * m["penetration_depth_std"]
+    assert m["penetration_depth_std"] < 0.02

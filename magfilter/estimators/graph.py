@@ -617,9 +617,12 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         raise MagfilterError(shot.source, "[graph]", "motion = 'white_jerk' and drag_model = 'poncelet' "
                              "are two motion models: choose one")
     if gc.drag_model == "poncelet" or (gc.drag_model == "auto" and not jerk):
-        # auto: the law wherever the shot has a target the track crosses
-        # (benchmarks/results/mechanics.md: it wins on every cell measured)
-        drag_frac, drag_start, dinfo = _drag_setup(shot, run, xs, ps, first, n)
+        # auto: the law wherever the shot has a target the RTS track passes
+        # through; not where it stops inside (benchmarks/results/mechanics.md:
+        # the law wins on every sand_poncelet cell, but on sand_stop its c2
+        # and depth are less accurate than the fit of the smoothed speeds)
+        drag_frac, drag_start, dinfo = _drag_setup(shot, run, xs, ps, first, n,
+                                                   through_only=gc.drag_model == "auto")
         info_drag = {"auto_drag_model": f"{dinfo['auto_drag_model']} (drag_model = {gc.drag_model})"}
     else:
         info_drag = {"auto_drag_model": "none (the constant-velocity prior everywhere; "
@@ -819,13 +822,14 @@ def _law_depth(marg: gtsam.GaussianBayesTree, chain, valid: np.ndarray, entry_x:
     return mech.penetration_depth(np.r_[ent["speed"], c], cov3)
 
 
-def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: int
+def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: int, through_only: bool = False
                 ) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
     """``[graph] drag_model = "poncelet"``: each interval's fraction inside
     the target (from the RTS track) and the drag variable's start (the
     generalised least-squares fit of the RTS speeds,
     :func:`magfilter.mechanics.drag_law`); (None, None, why) where the shot
-    has no target or the RTS track does not cross it."""
+    has no target or the RTS track does not cross it, or (``through_only``,
+    the ``auto`` rule) where the RTS track stops inside."""
     from .. import mechanics as mech
 
     if shot.entry_x is None or shot.exit_x is None:
@@ -838,6 +842,9 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
     if law is None:
         return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
+    if through_only and law["stopped_inside"]:
+        return None, None, {"auto_drag_model": "none (the RTS track stops inside the target: the law is "
+                                               "fitted to the smoothed speeds instead)"}
     speed = np.linalg.norm(xs[:, 3:6], axis=1)
     frac = inside_fractions(xs[:, 0], speed, shot.entry_x, shot.exit_x, DRAG_MIN_SPEED)
     frac[: max(first, 0)] = 0.0
