@@ -1435,7 +1435,8 @@ class Estimate:
 def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray, xb: np.ndarray,
                 pb: np.ndarray, rb: np.ndarray, row: int) -> tuple[float, int, int, bool]:
     """One sample of the running causal filter (point dipole, point coils),
-    :meth:`Tracker.step`'s one compiled call: whitening and masks
+    :meth:`Tracker.step`'s one compiled call (:func:`causal_block` over this
+    one sample, so that step and block are the same code): whitening and masks
     (:func:`~magfilter.estimators.causal_kernel.whiten_one`), predict and
     measurement update (the body of :func:`_run` for one sample), the
     posterior in SI units, and the divergence watch
@@ -1468,8 +1469,11 @@ def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: n
     diverged : bool
         The trailing NIS window left its bound.
     """
-    views_, mask = _carve(fbuf, ibuf)
-    return _advance(dt, v, armed, views_, mask, xb, pb, rb, row)
+    nisb = np.empty(1)
+    usedb = np.empty(1, np.int64)
+    _, rep, div = causal_block(np.full(1, dt), v.reshape((1, v.shape[0])), armed, fbuf, ibuf, xb, pb, rb, nisb,
+                               usedb, row)
+    return nisb[0], usedb[0], rep, div
 
 
 @njit(cache=True)
@@ -1524,50 +1528,19 @@ def _carve(fbuf: np.ndarray, ibuf: np.ndarray):
 
 
 @njit(cache=True)
-def _advance(dt: float, v: np.ndarray, armed: bool, views_, mask: np.ndarray, xb: np.ndarray, pb: np.ndarray,
-             rb: np.ndarray, row: int) -> tuple[float, int, int, bool]:
-    """:func:`causal_step` on the views of :func:`_carve`."""
-    n = 12
-    st, ws, src, fm, qm, pp, po, xp, xo, tmp, z, update, n_iter = views_
-    nc = st.offset.shape[0]
-    q_accel, q_dipole, model_error, gate, spread = st.consts[0], st.consts[1], st.consts[2], st.consts[3], \
-        st.consts[4]
-    whiten_one(v, st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
-    dynamics_kernel(dt, q_accel, q_dipole, st.scale, st.scale, fm, qm)
-    _predict(st.x, st.p, fm, qm, xp, pp, tmp)
-    rej = rb[row]
-    for c in range(nc):
-        rej[c] = False
-    if update == 1:
-        nis, m, _ll, rep = _ukf_update(DIPOLE, st.params, src, z, mask, xp, pp, st.scale, model_error, gate,
-                                       st.wm, st.wc, spread, xo, po, rej, ws)
-    else:
-        nis, m, _ll, _ev, rep = _iekf_update(DIPOLE, st.params, src, z, mask, xp, pp, st.scale, model_error, gate,
-                                             n_iter, xp, xo, po, rej, ws)
-    x, p, scale = st.x, st.p, st.scale
-    x_si = xb[row]
-    p_si = pb[row]
-    for i in range(n):
-        x[i] = xo[i]
-        x_si[i] = xo[i] * scale[i]
-    for i in range(n):
-        for j in range(n):
-            p[i, j] = po[i, j]
-            p_si[i, j] = po[i, j] * (scale[i] * scale[j])
-    diverged = watch_push(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound)
-    return nis, m, rep, diverged
-
-
-@njit(cache=True)
 def causal_block(dts: np.ndarray, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray, xb: np.ndarray,
-                 pb: np.ndarray, rb: np.ndarray, nisb: np.ndarray, usedb: np.ndarray) -> tuple[int, int, bool]:
-    """:func:`causal_step` over a block of samples in one call
-    (:meth:`Tracker.step_block`; the buffers' views are made once for the
-    block): sample ``i`` (time step ``dts[i]``, voltages ``v[i]``) writes
-    row ``i`` of the output blocks ``xb``, ``pb``, ``rb`` and its NIS and
-    channels used into ``nisb[i]``, ``usedb[i]``.  Stops after the first
-    sample whose divergence watch fires (the Tracker then seeks a re-seed,
-    in Python).
+                 pb: np.ndarray, rb: np.ndarray, nisb: np.ndarray, usedb: np.ndarray,
+                 row0: int) -> tuple[int, int, bool]:
+    """The running causal filter over a block of samples in one call
+    (:meth:`Tracker.step_block`; :func:`causal_step` is this over one
+    sample, so the two are the same code): sample ``i`` (time step
+    ``dts[i]``, voltages ``v[i]``) writes row ``row0 + i`` of the output
+    blocks ``xb``, ``pb``, ``rb`` and its NIS and channels used into
+    ``nisb[i]``, ``usedb[i]``.  The buffers' views are made once for the
+    block and the sample's work is written out in the loop (a call per
+    sample with the views as arguments costs about a microsecond).  Stops
+    after the first sample whose divergence watch fires (the Tracker then
+    seeks a re-seed, in Python).
 
     Returns
     -------
@@ -1579,14 +1552,41 @@ def causal_block(dts: np.ndarray, v: np.ndarray, armed: bool, fbuf: np.ndarray, 
         Whether the last processed sample's watch fired.
     """
     views_, mask = _carve(fbuf, ibuf)
+    st, ws, src, fm, qm, pp, po, xp, xo, tmp, z, update, n_iter = views_
+    n = 12
+    nc = st.offset.shape[0]
+    q_accel, q_dipole, model_error, gate, spread = st.consts[0], st.consts[1], st.consts[2], st.consts[3], \
+        st.consts[4]
+    x, p, scale = st.x, st.p, st.scale
     rep = 0
-    for i in range(dts.shape[0]):
-        nis, m, r, div = _advance(dts[i], v[i], armed, views_, mask, xb, pb, rb, i)
-        nisb[i] = nis
-        usedb[i] = m
+    for i0 in range(dts.shape[0]):
+        row = row0 + i0
+        whiten_one(v[i0], st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
+        dynamics_kernel(dts[i0], q_accel, q_dipole, scale, scale, fm, qm)
+        _predict(x, p, fm, qm, xp, pp, tmp)
+        rej = rb[row]
+        for c in range(nc):
+            rej[c] = False
+        if update == 1:
+            nis, m, _ll, r = _ukf_update(DIPOLE, st.params, src, z, mask, xp, pp, scale, model_error, gate,
+                                         st.wm, st.wc, spread, xo, po, rej, ws)
+        else:
+            nis, m, _ll, _ev, r = _iekf_update(DIPOLE, st.params, src, z, mask, xp, pp, scale, model_error, gate,
+                                               n_iter, xp, xo, po, rej, ws)
+        x_si = xb[row]
+        p_si = pb[row]
+        for i in range(n):
+            x[i] = xo[i]
+            x_si[i] = xo[i] * scale[i]
+        for i in range(n):
+            for j in range(n):
+                p[i, j] = po[i, j]
+                p_si[i, j] = po[i, j] * (scale[i] * scale[j])
+        nisb[i0] = nis
+        usedb[i0] = m
         rep += r
-        if div:
-            return i + 1, rep, True
+        if watch_push(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound):
+            return i0 + 1, rep, True
     return dts.shape[0], rep, False
 
 
@@ -1954,7 +1954,7 @@ class Tracker:
             np.subtract(ts[1:], ts[:-1], out=dts[1:])
             xb, pb, rb = np.empty((m, 12)), np.empty((m, 12, 12)), np.empty((m, c), bool)
             nisb, usedb = np.empty(m), np.empty(m, np.int64)
-            done, rep, div = causal_block(dts, v[i:], self._armed(), self._F, self._I, xb, pb, rb, nisb, usedb)
+            done, rep, div = causal_block(dts, v[i:], self._armed(), self._F, self._I, xb, pb, rb, nisb, usedb, 0)
             k0 = len(self._t)
             self._t.extend(ts[:done].tolist())
             self._v.extend(v[i:i + done])
