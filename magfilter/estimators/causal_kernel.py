@@ -1,7 +1,9 @@
 """Compiled per-sample helpers of the causal filter (:meth:`magfilter.estimators.ukf.Tracker.step`).
 
 Once the filter runs, one sample is one compiled call,
-:func:`magfilter.estimators.ukf.causal_step`, which chains
+:func:`magfilter.estimators.ukf.causal_step`, and a block of samples one call
+of :func:`magfilter.estimators.ukf.causal_block` (the step is the block over
+one sample), which chains, sample by sample,
 
 1. the causal whitening and masks of :meth:`magfilter.measurement.Observations.whiten`
    for one sample (:func:`whiten_one`: running extremes, clipped runs,
