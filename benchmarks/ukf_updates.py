@@ -119,7 +119,7 @@ def seed_check(shot, cfg, ch, filt=None):
     init_position_std``)."""
     from magfilter.estimators.ukf import start_state
 
-    k0, x0, p0, info = start_state(shot, ch, cfg)
+    k0, x0, p0, info, _ = start_state(shot, ch, cfg)
     d12, in12, in3 = _nees(x0, p0, shot.truth[k0])
     out = {"seed_sample": k0, "seed_frac": k0 / shot.n_samples, "seed_nees": d12, "seed_in12": in12,
            "seed_in3": in3, "seed_source": info.get("init_source", "")}

@@ -457,7 +457,7 @@ def test_batch_start_comes_as_the_data_determine_the_state_and_covers_its_error(
     nees, late = [], []
     for seed in range(6):
         shot, ch, det, cfg = _near_start_shot(seed)
-        (k0, x0, p0), info = ukf.scan_start(shot, ch, cfg)
+        (k0, x0, p0), info, _ = ukf.scan_start(shot, ch, cfg)
         assert info["init_source"] == "batch"
         late.append(k0 - det)
         e = x0 - shot.truth[k0]
@@ -504,3 +504,23 @@ def test_batch_start_reads_no_later_sample_and_the_tracker_starts_with_it():
     sd = np.sqrt(np.diag(a[0][2]))
     assert np.max(np.abs(x0 - a[0][1]) / sd) < 0.05
     assert np.allclose(np.sqrt(np.diag(p0)), sd, rtol=0.05)
+
+
+def test_fixed_lag_publishes_the_batch_start_window_within_its_lag():
+    """fixedlag on a near-start shot: the samples up to ``lag`` before the
+    filter's first one come from the batch start's window trajectory (data up
+    to the start only, so within the lag), its track is valid from there on,
+    and those back-filled estimates are honest."""
+    shot, _, _, _ = _near_start_shot(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(shot, "fixedlag")
+    assert tr.info["init_source"] == "batch"
+    k0, lag = int(tr.info["init_sample"]), int(tr.info["lag_samples"])
+    first = int(np.argmax(tr.valid))
+    assert first == max(int(tr.info["init_window_first"]), k0 - 1 - lag) < k0
+    assert tr.valid[first:].all()
+    seg = np.arange(first, k0)
+    e = tr.state[seg, :3] - shot.truth[seg, :3]
+    d2 = np.einsum("ni,ni->n", e, np.linalg.solve(tr.covariance[seg, :3, :3], e[..., None])[..., 0])
+    assert np.mean(d2 < chi2.ppf(0.95, 3)) > 0.8, d2

@@ -727,7 +727,7 @@ def fixed_lag(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info:
         x, p = ukf_mod.fixed_lag_smooth(run, shot.time, qa, qd, lag_n)
         info = dict(run.info, q_accel=qa, q_dipole=qd, lag_s=float(gc.lag), lag_samples=lag_n,
                     fixedlag_solver="filter")
-        return make_track(shot, "fixedlag", x, p, run.processed, info, ch)
+        return make_track(shot, "fixedlag", x, p, run.processed | np.isfinite(x[:, 0]), info, ch)
     ch = channels_of(shot, cfg) if ch is None else ch
     k0, x0, p0, info = initial_state(shot, cfg, ch)
     info.update(ch_info or {})

@@ -48,8 +48,17 @@ streaming :class:`Tracker` calls the same loop one sample at a time.  The
 reference path drives filterpy's own class one sample at a time
 (``backend = "filterpy"``, plain UKF).
 
-A filter whose innovations leave their chi-square bound is seeded again
-later (:func:`filter_shot`, ``auto_recoveries``).
+The filters start as soon as the data determine the state (``[seed] start
+= "batch"``, :class:`BatchStart`): a short Gauss-Newton solve of the
+trajectory over the samples so far, accepted once its chi-square-scaled
+posterior puts the position std below ``[seed] init_position_std``; the
+filter then starts after the window with that mean and covariance (causal:
+only past samples).  The pointwise seed
+(:func:`~magfilter.estimators.seed.initial_state`) is the fallback
+(``init_source`` and ``auto_init`` say which started it).  A filter whose
+innovations leave their chi-square bound is seeded again later by the same
+batch start over a window from there (:func:`filter_shot`,
+``auto_recoveries``).
 
 The RTS smoother uses each step's own F and Q (filterpy 2.0.0's
 ``rts_smoother`` ignores its ``Qs`` argument, filterpy issue #287).  The
@@ -723,6 +732,10 @@ class FilterRun:
 
     Samples before ``k0`` are not processed (``processed`` False).
     ``iterations`` counts the measurement evaluations of each iterated update.
+    ``lead`` is ``(first, x, p)``: the batch start's smoothed trajectory over
+    its window ``first .. k0 - 1`` (each estimate conditioned on the samples up
+    to ``k0 - 1``), when the run started from it (:func:`fixed_lag_smooth`
+    publishes those within the lag of ``k0 - 1``).
     """
 
     x: np.ndarray
@@ -739,6 +752,7 @@ class FilterRun:
     info: dict = field(default_factory=dict)
     iterations: np.ndarray | None = None
     source: Measurement | None = None
+    lead: tuple | None = None
 
 
 def source_model(shot: Shot, cfg: Config, positions: np.ndarray | None = None,
@@ -973,7 +987,9 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     data up to ``lag`` samples after it (fewer at the record's end), by the
     RTS recursion run back ``lag`` steps from the filtered estimate there
     (the process model is linear, so this is the exact fixed-lag smoother of
-    the filter's linearisation), for all samples at once.
+    the filter's linearisation), for all samples at once.  The ``lag``
+    samples before the run's first one come from its batch start's window
+    (``run.lead``, conditioned on the samples up to ``k0 - 1``), when it has one.
 
     Returns
     -------
@@ -1002,6 +1018,12 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     out_x = np.full((n, 12), np.nan)
     out_p = np.full((n, 12, 12), np.nan)
     out_x[k0:], out_p[k0:] = xs, ps
+    if run.lead is not None:
+        # before the filter's first sample: the batch start's window trajectory, conditioned on the
+        # samples up to k0 - 1, where that is within the lag
+        first, xl, pl = run.lead
+        a = max(first, k0 - 1 - int(lag))
+        out_x[a:k0], out_p[a:k0] = xl[a - first:], pl[a - first:]
     return out_x, out_p
 
 
@@ -1331,6 +1353,8 @@ class BatchStart:
     attempts : int
     trajectory : (x, lo, end) or None
         The last consistent solve (the next attempt's warm start).
+    lead : (lo, x, p) or None
+        The accepted attempt's smoothed window trajectory (:attr:`FilterRun.lead`).
     """
 
     def __init__(self, cfg: Config, source: Measurement | None = None):
@@ -1338,6 +1362,7 @@ class BatchStart:
         self.source = source
         self.attempts = 0
         self.trajectory: tuple[np.ndarray, int, int] | None = None
+        self.lead: tuple | None = None
 
     def attempt(self, shot: Shot, ch, end: int, first: int | None = None
                 ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
@@ -1407,42 +1432,58 @@ class BatchStart:
         box = grown_box(shot)
         if not (std < sc.init_position_std and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
             return None
+        self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red))
         dt = float(shot.time[end + 1] - shot.time[end])
         f = transition(dt)
         x0 = f @ x[end]
         p0 = f @ pe @ f.T + process_noise(dt, qa, qd)
-        return (m, x0, 0.5 * (p0 + p0.T)), {"init_sample": m, "init_source": "batch", "init_window_first": lo,
-                                            "init_chi2": float(red), "init_position_std": std}
+        return (m, x0, 0.5 * (p0 + p0.T)), {
+            "init_sample": m, "init_source": "batch", "init_window_first": lo, "init_chi2": float(red),
+            "init_position_std": std,
+            "auto_init": f"batch start at sample {m}: a Gauss-Newton trajectory fit of samples {lo}-{end} "
+                         f"(chi2/dof {red:.3g}{', covariance scaled by it' if red > 1 else ''}, position std "
+                         f"{std * 1e3:.3g} mm < [seed] init_position_std)"}
 
 
 def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None
-               ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
+               ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict, tuple] | None:
     """The whole-record form of the causal start: :meth:`BatchStart.attempt` at
     every ``[seed] start_stride``-th sample from the trigger on, the first
-    accepted (each attempt uses the samples before it only), or None."""
+    accepted (each attempt uses the samples before it only), with its
+    :attr:`BatchStart.lead`; or None."""
     w = int(cfg.seed.init_window)
     first = max(int(ch.trigger), 0)
     search = BatchStart(cfg, source)
     for end in range(first + 2 * w - 1, shot.n_samples - 1, int(cfg.seed.start_stride)):
         got = search.attempt(shot, ch, end, first)
         if got is not None:
-            return got
+            return (*got, search.lead)
     return None
 
 
-def start_state(shot: Shot, ch, cfg: Config, source: Measurement | None = None) -> tuple[int, np.ndarray,
-                                                                                         np.ndarray, dict]:
+def start_state(shot: Shot, ch, cfg: Config, source: Measurement | None = None
+                ) -> tuple[int, np.ndarray, np.ndarray, dict, tuple | None]:
     """The filters' start on a whole record: the shot's prior, else (``[seed]
     start = "batch"``) :func:`scan_start`, else the pointwise seed
     (:func:`~magfilter.estimators.seed.initial_state`; ``init_source``
-    "pointwise", also when the batch start found none)."""
+    "pointwise", also when the batch start found none).  Returns ``k0, x0,
+    p0, info`` and the batch start's window trajectory
+    (:attr:`FilterRun.lead`; None for the others)."""
     if shot.prior is None and cfg.seed.start == "batch":
         got = scan_start(shot, ch, cfg, source)
         if got is not None:
-            return (*got[0], got[1])
+            return (*got[0], got[1], got[2])
     k0, x0, p0, info = initial_state(shot, cfg, ch)
     info["init_source"] = "prior" if shot.prior is not None else "pointwise"
-    return k0, x0, p0, info
+    info["auto_init"] = _pointwise_why(k0, shot.prior is not None, cfg.seed.start)
+    return k0, x0, p0, info, None
+
+
+def _pointwise_why(k0: int, prior: bool, mode: str) -> str:
+    if prior:
+        return "the shot's prior at sample 0"
+    return f"pointwise seed at sample {k0} (" + ("[seed] start = pointwise)" if mode == "pointwise" else
+                                                 "no batch start was determined before it)")
 
 
 def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None
@@ -1471,7 +1512,7 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     Returns the run, the q values used, and the channel analysis.
     """
     ch = channels_of(shot, cfg) if ch is None else ch
-    k0, x0, p0, info = start_state(shot, ch, cfg, source_model(shot, cfg)[0])
+    k0, x0, p0, info, lead = start_state(shot, ch, cfg, source_model(shot, cfg)[0])
     info.update(ch_info or {})
     source, sinfo = source_model(shot, cfg, x0[:3], x0[3:6])
     info.update(sinfo)
@@ -1482,6 +1523,7 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     opts = filter_options(cfg)
     opts["source"] = source
     run = run_filter(shot, qa, qd, (k0, x0, p0), ch, **opts)
+    run.lead = lead
     window = int(cfg.ukf.divergence_window)
     starts = []
     for _ in range(int(cfg.ukf.recoveries)):
@@ -1496,7 +1538,7 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
         if j2 is not None and j2 < again.k0 + 2 * window:
             break                   # it diverges again at once: the model, not the seed, is wrong
         starts.append(seed[0])
-        run = again
+        run = again                 # (its lead is not kept: the samples before the re-seed are the old run's)
     info["auto_recoveries"] = len(starts)
     info["auto_recovery_samples"] = ",".join(map(str, starts))
     if starts:
@@ -1738,10 +1780,16 @@ class Tracker:
     run over the record (:func:`causal_run`), so the two agree to rounding.
 
     The first ``pretrigger`` samples fix the level the start waits for.
-    Samples are buffered until the pointwise seed can start the filter
-    (:func:`magfilter.estimators.seed.initial_state` on the samples
-    seen so far, with their channel analysis and, if ``[health]
-    polarity_check``, the polarity check on them); attempts are made every
+    Samples are buffered until the start can start the filter: with
+    ``[seed] start = "batch"`` (default) the batch start at the last sample
+    but one (:meth:`BatchStart.attempt` on the samples seen so far, with
+    their channel analysis and, if ``[health] polarity_check``, the polarity
+    check on them), tried also before the pre-trigger is complete on a
+    record whose signal is up already (some channel above
+    :data:`EARLY_LEVEL` noise deviations); the pointwise seed below only
+    once the signal has passed its peak or stalled.  With ``"pointwise"``:
+    the pointwise seed (:func:`magfilter.estimators.seed.initial_state`);
+    attempts are made every
     ``retry`` samples once some channel exceeds ``start_level`` noise
     deviations (and from then on, whatever the level), provided that,
     while the signal still rises, one cold fit at the latest usable sample is
@@ -1757,7 +1805,8 @@ class Tracker:
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
     the trailing ``divergence_window`` processed samples leaves its
     chi-square bound at :data:`RECOVER_PROB`, the running filter goes on
-    while a new seed is sought (every ``retry`` samples) from that sample on;
+    while a new start is sought (every ``retry`` samples, the batch start
+    over the samples from that one on) from that sample on;
     when one is found the filter restarts from it and the estimates since
     its first sample are published again.
 
@@ -1879,7 +1928,8 @@ class Tracker:
             k0, x0, p0, info = initial_state(shot, self.cfg, ch, fallback=passed)
         except MagfilterError:
             return None
-        return (k0, x0, p0), dict(info, init_source="pointwise")
+        return (k0, x0, p0), dict(info, init_source="pointwise",
+                                  auto_init=_pointwise_why(k0, False, self.cfg.seed.start))
 
     def _probe(self, shot: Shot, ch) -> bool:
         """The cheap test before a full seed: one cold fit at the latest
