@@ -1715,7 +1715,7 @@ class Tracker:
         self.flipped = np.zeros(len(coils), bool)
         self._quiet = None
         self._t: list[float] = []
-        self._v: list[np.ndarray] = []
+        self._v: list[np.ndarray] = []          # the samples so far: rows (C,) and blocks (n, C)
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._ch = None
         self.meas: Observations | None = None
@@ -1746,7 +1746,8 @@ class Tracker:
         return len(self._t)
 
     def _shot(self) -> Shot:
-        return Shot(np.asarray(self._t), np.asarray(self._v), self.coils, noise_std=self.noise_std,
+        v = np.vstack(self._v) if self._v else np.empty((0, len(self.coils)))   # rows and blocks of rows
+        return Shot(np.asarray(self._t), v, self.coils, noise_std=self.noise_std,
                     source="stream")
 
     def _seed(self, shot: Shot, ch):
@@ -1957,7 +1958,7 @@ class Tracker:
             done, rep, div = causal_block(dts, v[i:], self._armed(), self._F, self._I, xb, pb, rb, nisb, usedb, 0)
             k0 = len(self._t)
             self._t.extend(ts[:done].tolist())
-            self._v.extend(v[i:i + done])
+            self._v.append(v[i:i + done])        # a block of rows (_shot stacks them)
             self.repairs += rep
             self._state = (xb[done - 1], pb[done - 1])
             blk = Estimates(ts[:done], xb[:done], pb[:done], np.ones(done, bool), nisb[:done], usedb[:done],
