@@ -115,7 +115,8 @@ def write_number(x: float, out: np.ndarray, at: int, phi: np.ndarray, plo: np.nd
     out[at] = 45                             # '-', kept only if negative (no branch)
     at += int(x < 0)
     n, k = _digits17(a, phi, plo)
-    # the digits of n (16 or 17 of them), leading first, into dig, two at a time
+    # the digits of n (16 or 17 of them), leading first, into dig[0:17], two at a time
+    # (a 16-digit n is followed by a '0')
     if n >= 10 ** 16:
         keep = 17
         top = n // 10 ** 16
@@ -123,6 +124,7 @@ def write_number(x: float, out: np.ndarray, at: int, phi: np.ndarray, plo: np.nd
         n -= top * 10 ** 16
     else:
         keep = 16
+        dig[16] = 48
     hi8 = np.uint32(n // 100000000)
     lo8 = np.uint32(n - np.int64(hi8) * 100000000)
     at8 = keep - 16
@@ -134,44 +136,37 @@ def write_number(x: float, out: np.ndarray, at: int, phi: np.ndarray, plo: np.nd
             dig[at8 + 2 * j + 1] = _PAIRS[2 * r + 1]
             half = q
         at8 += 8
-    while dig[keep - 1] == 48:               # trailing zeros (the value is n 10**-k)
-        keep -= 1
-        k -= 1
     exp10 = keep - 1 - k                     # exponent of the leading digit
+    while dig[keep - 1] == 48:               # trailing zeros (dig[keep:17] stay '0')
+        keep -= 1
+    # all 17 digits are copied (fixed trip counts, no branch on the length) and
+    # the end is then set after the last significant one
     if -4 <= exp10 < 16:
         if exp10 >= 0:
-            for i in range(exp10 + 1):
-                out[at + i] = dig[i] if i < keep else 48
-            at += exp10 + 1
-            out[at] = 46                     # '.'
-            at += 1
-            if keep <= exp10 + 1:
-                out[at] = 48
-                at += 1
-            else:
-                for i in range(exp10 + 1, keep):
-                    out[at] = dig[i]
-                    at += 1
-        else:
-            out[at] = 48
-            out[at + 1] = 46
-            at += 2
-            for _ in range(-exp10 - 1):
-                out[at] = 48
-                at += 1
-            for i in range(keep):
+            ip = exp10 + 1                   # digits before the point
+            for i in range(ip):
                 out[at + i] = dig[i]
-            at += keep
-        return at, True
+            out[at + ip] = 46                # '.'
+            for i in range(ip, 17):
+                out[at + 1 + i] = dig[i]
+            frac = keep - ip                 # at least one digit after the point (a '0')
+            if frac < 1:
+                frac = 1
+            return at + ip + 1 + frac, True
+        lead = -exp10 - 1                    # zeros after the point
+        out[at] = 48
+        out[at + 1] = 46
+        for i in range(lead):
+            out[at + 2 + i] = 48
+        at += 2 + lead
+        for i in range(17):
+            out[at + i] = dig[i]
+        return at + keep, True
     out[at] = dig[0]
     out[at + 1] = 46
-    at += 2
-    if keep == 1:
-        out[at] = 48
-        at += 1
-    for i in range(1, keep):
-        out[at] = dig[i]
-        at += 1
+    for i in range(1, 17):
+        out[at + 1 + i] = dig[i]
+    at += 2 + (keep - 1 if keep > 1 else 1)
     out[at] = 101                            # 'e'
     out[at + 1] = 45 if exp10 < 0 else 43
     at += 2
