@@ -10,7 +10,7 @@ Figures over the samples inside the array: the fraction that is valid (goal
 present (goal: both), the start sample and what started the filter
 (``init_source``), and the CPU seconds of the whole method.
 
-    python benchmarks/causal_start.py [--scenarios straight_yaw] [--noise 0,0.001,0.01]
+    python benchmarks/causal_start.py [--scenarios straight_yaw,sand_target] [--noise 0,0.001,0.01]
         [--starts far,late] [--methods ukf,fixedlag] [--seeds 1]
 """
 
@@ -46,7 +46,7 @@ def run_one(shot, method: str, mode: str) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scenarios", default="straight_yaw")
+    ap.add_argument("--scenarios", default="straight_yaw,sand_target")
     ap.add_argument("--noise", default="0,0.001,0.01")
     ap.add_argument("--starts", default="far,late")
     ap.add_argument("--methods", default="ukf,fixedlag")
@@ -54,7 +54,7 @@ def main() -> None:
     a = ap.parse_args()
     warnings.simplefilter("ignore")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip()
+                            cwd=Path(__file__).parent).stdout.strip() or "unknown (not a git checkout)"
     print(f"commit {commit}; load average at the start {open('/proc/loadavg').read().split()[0]}\n")
     print("| scenario | start | noise | seed | method | start mode | valid in array | RMSE mm | 95 % coverage | "
           "events | start sample | started by | CPU s |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")

@@ -116,7 +116,7 @@ def seed_check(shot, cfg, ch, filt=None):
     (``pw_``), each against the truth at its sample: 12-state and position
     NEES, the start sample, and the first sample where the data-only filter
     bound ``filt`` says the position is determined (std below ``[seed]
-    init_position_std``)."""
+    start_position_std``, the batch start's acceptance)."""
     from magfilter.estimators.ukf import start_state
 
     k0, x0, p0, info, _ = start_state(shot, ch, cfg)
@@ -125,7 +125,7 @@ def seed_check(shot, cfg, ch, filt=None):
            "seed_in3": in3, "seed_source": info.get("init_source", "")}
     if filt is not None:
         std = np.sqrt(np.nanmax(np.einsum("nii->ni", filt[:, :3, :3]), axis=1))
-        det = np.flatnonzero(std < cfg.seed.init_position_std)
+        det = np.flatnonzero(std < cfg.seed.start_position_std)
         out["determined_at"] = int(det[0]) if det.size else -1
     try:
         kp, xp, pp, _ = initial_state(shot, cfg, ch)

@@ -117,6 +117,7 @@ RANGES: dict[str, tuple] = {
     "seed.derivative_half_width": (1, INF, False, True),
     "seed.init_window": (3, INF, False, True),
     "seed.start": ("batch", "pointwise"),
+    "seed.start_position_std": (0.0, INF, True, True),
     "seed.start_window": (16, INF, False, True),
     "seed.start_passes": (1, 20, False, False),
     "seed.start_stride": (1, INF, False, True),
@@ -256,6 +257,8 @@ class SeedConfig:
     start: str = _opt("batch", "", "how the filters start: batch (a short Gauss-Newton trajectory solve over the "
                                    "samples so far, as soon as its covariance says the state is determined) or "
                                    "pointwise (the line through pointwise fits only)")
+    start_position_std: float = _opt(0.01, "m", "position std (chi-square scaled) below which the batch start "
+                                                "is accepted")
     start_window: int = _opt(256, "samples", "longest window of the batch start (a sliding window after that)")
     start_passes: int = _opt(4, "passes", "Gauss-Newton passes of the batch start")
     start_stride: int = _opt(16, "samples", "samples between the whole-record scan's batch-start attempts")

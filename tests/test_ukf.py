@@ -170,10 +170,12 @@ def test_estimated_process_noise_runs_and_is_reported(sand):
 
 
 def test_rts_reaches_back_from_a_late_seed_to_the_trigger():
-    """At 1 % noise the sand-target seed comes after the entry plane; the
-    backward pass covers the samples before it, with honest bands."""
+    """At 1 % noise the sand-target pointwise seed comes after the entry
+    plane; the backward pass covers the samples before it, with honest bands.
+    (The pointwise seed: the batch start comes earlier, leaving too few
+    samples before it for this test of the backward pass.)"""
     shot = small_shot("sand_target", noise=0.01, seed=1000)
-    tr = run_method(shot, "rts")
+    tr = run_method(shot, "rts", {"seed": {"start": "pointwise"}})
     k0, back = tr.info["init_sample"], tr.info["backward_samples"]
     assert back > 0 and tr.valid[k0 - back:].all() and not tr.valid[:k0 - back].any()
     box = inside_box(shot)
@@ -442,7 +444,7 @@ def _near_start_shot(seed, noise=0.001, rate=5e4):
     f, q, jz, s = shot_information(shot, cfg.model.q_accel, cfg.model.q_dipole)
     b = filter_bound(f[first:], q[first:], jz[first:], DIFFUSE * np.eye(12)) * np.outer(s, s)
     std = np.sqrt(np.max(np.einsum("nii->ni", b[:, :3, :3]), axis=1))
-    det = first + int(np.argmax(std < cfg.seed.init_position_std))
+    det = first + int(np.argmax(std < cfg.seed.start_position_std))
     return shot, ch, det, cfg
 
 
@@ -450,8 +452,9 @@ def test_batch_start_comes_as_the_data_determine_the_state_and_covers_its_error(
     """Near-start shots at 0.1 %: the causal start (the whole-record scan of
     the batch start, and the Tracker behind ``track --method ukf``) comes
     within two attempts (32 samples) of the sample where the data-only
-    filter bound says the position is determined (std below 3 mm; the
-    pointwise seed came 45-150 samples after it on such shots), and its
+    filter bound says the position is determined (std below ``[seed]
+    start_position_std``; the pointwise seed came 45-150 samples after the
+    bound's 3 mm on such shots), and its
     covariance covers its error: 12-state NEES inside chi-square(12)'s 97.5 %
     point on every shot and its mean inside the band of the mean."""
     nees, late = [], []

@@ -51,7 +51,7 @@ reference path drives filterpy's own class one sample at a time
 The filters start as soon as the data determine the state (``[seed] start
 = "batch"``, :class:`BatchStart`): a short Gauss-Newton solve of the
 trajectory over the samples so far, accepted once its chi-square-scaled
-posterior puts the position std below ``[seed] init_position_std``; the
+posterior puts the position std below ``[seed] start_position_std``; the
 filter then starts after the window with that mean and covariance (causal:
 only past samples).  The pointwise seed
 (:func:`~magfilter.estimators.seed.initial_state`) is the fallback
@@ -1344,7 +1344,9 @@ class BatchStart:
     scaled by the reduced chi-square of the fit (the cost over the strong
     samples' channels, less 12) where above one.  Accepted when that cost is
     below its chi-square bound at :data:`START_PROB`, the position std below
-    ``[seed] init_position_std`` and the position inside the grown coil box.
+    ``[seed] start_position_std`` (1 cm: the covariance is honest, so the
+    filter may start before the pointwise seed's 3 mm) and the position
+    inside the grown coil box.
     The filter starts at ``end + 1`` from the prediction there, so no sample
     is used twice.  Only samples up to ``end`` are read: the start is causal.
 
@@ -1374,7 +1376,7 @@ class BatchStart:
         ((k0, x0, p0), info) or None
             ``k0 = end + 1`` and the prior there; info: ``init_sample``,
             ``init_source`` ("batch"), ``init_window_first``, ``init_chi2``
-            (reduced chi-square), ``init_position_std``.  None when not
+            (reduced chi-square), ``init_position_std_m``.  None when not
             accepted.
         """
         import dataclasses
@@ -1430,7 +1432,7 @@ class BatchStart:
         pe = p[end] * max(1.0, red)
         std = float(np.sqrt(np.max(np.diag(pe)[:3])))
         box = grown_box(shot)
-        if not (std < sc.init_position_std and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
+        if not (std < sc.start_position_std and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
             return None
         self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red))
         dt = float(shot.time[end + 1] - shot.time[end])
@@ -1439,10 +1441,10 @@ class BatchStart:
         p0 = f @ pe @ f.T + process_noise(dt, qa, qd)
         return (m, x0, 0.5 * (p0 + p0.T)), {
             "init_sample": m, "init_source": "batch", "init_window_first": lo, "init_chi2": float(red),
-            "init_position_std": std,
+            "init_position_std_m": std,
             "auto_init": f"batch start at sample {m}: a Gauss-Newton trajectory fit of samples {lo}-{end} "
                          f"(chi2/dof {red:.3g}{', covariance scaled by it' if red > 1 else ''}, position std "
-                         f"{std * 1e3:.3g} mm < [seed] init_position_std)"}
+                         f"{std * 1e3:.3g} mm < [seed] start_position_std)"}
 
 
 def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None
