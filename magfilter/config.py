@@ -270,8 +270,8 @@ class UkfConfig:
     recoveries: int = _opt(3, "re-seeds", "re-seeds allowed after a divergence")
     smoother_offsets: str = _opt("variables", "", "rts's Gauss-Newton passes: each coil's offset a shot-level "
                                  "unknown (variables: 1/sqrt(n) prior from a pre-trigger) or exact (fixed)")
-    offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns no "
-                                                         "pre-trigger measured")
+    offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns where the "
+                                                         "first pass gave no std")
 
 
 @dataclass(frozen=True)

@@ -114,3 +114,20 @@ def test_track_reports_the_smoother_offsets():
     assert np.asarray(tr.info["smoother_offset_std_V"]).shape == (shot.coils.position.shape[0],)
     fixed = run_method(shot, "rts", {"ukf": {"smoother_offsets": "fixed"}})
     assert "auto_smoother_offsets" not in fixed.info
+
+
+def test_the_offsets_prior_follows_what_measured_them():
+    """A pre-trigger: its mean's 1/sqrt(n); the first pass: the wide
+    ``[ukf] offset_prior``; a first pass that failed: the same about zero;
+    neither (the first pass found no offsets): none, the offsets stay."""
+    shot, ch, _ = _shot_and_channels(1)
+    cfg = load_config().replace(ukf={"offset_prior": 7.0})
+    sig, _ = ukf.smoother_offset_prior(ch, cfg)
+    np.testing.assert_allclose(sig, 1 / np.sqrt(N_PRE))
+    none = dataclasses.replace(ch, n_pretrigger=0, offset_source="none: only 0 pre-trigger samples (need 16)")
+    assert ukf.smoother_offset_prior(none, cfg)[0] is None
+    for src in ("first pass (graph offset variables)", "none: only 0 pre-trigger samples; the first pass failed"):
+        sig, why = ukf.smoother_offset_prior(dataclasses.replace(none, offset_source=src), cfg)
+        np.testing.assert_allclose(sig, 7.0)
+    x, _, run = ukf.trajectory_smooth(shot, none, shot.truth, 20, QA, QD, cfg, passes=1, offsets=True)
+    assert run.info["auto_smoother_offsets"].startswith("none") and np.isnan(run.info["smoother_offset_V"]).all()

@@ -514,6 +514,8 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         with np.errstate(invalid="ignore", divide="ignore"):
             ratio = np.nan_to_num(ch.noise_pretrigger / ch.noise, nan=1.0, posinf=1.0)
         pre_sigma = np.maximum(ratio, 1e-3) / np.sqrt(float(ch.n_pretrigger))
+        if ch.offset_std is not None:     # at the noise floor the far field in the window biases the mean more
+            pre_sigma = np.maximum(pre_sigma, ch.offset_std / ch.noise)
         want_off = True
     if cal in ("auto", "test"):
         why = ("offsets: variables with the pre-trigger's prior (its mean of "

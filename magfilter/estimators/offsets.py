@@ -74,7 +74,9 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
             warnings.simplefilter("ignore")
             tr = batch(shot, sub)
     except (MagfilterError, np.linalg.LinAlgError, ValueError, RuntimeError) as e:
-        return ch, {"auto_offsets": f"none (first pass failed: {e})"}
+        # said in offset_source too: rts's smoother then estimates them itself (ukf.smoother_offset_prior)
+        return (dataclasses.replace(ch, offset_source=ch.offset_source + "; the first pass failed"),
+                {"auto_offsets": f"none (first pass failed: {e})"})
     d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float))
     # offset_samples stays 0: the graph's offset std is taken as a one-sample
     # error in the seed's integrated-field variance (claiming the graph's

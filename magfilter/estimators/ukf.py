@@ -1005,6 +1005,14 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     return out_x, out_p
 
 
+STRONG = 20.0
+"""Whitened voltage above which a sample counts as seeing the projectile
+(:func:`trajectory_smooth`'s cut of the record's tail)."""
+
+SECANT = 1e-3
+"""Fraction of the smoother's response to a unit offset over which
+:func:`trajectory_smooth` differences the model voltages (``H S``)."""
+
 EXTRA_PASSES = 6
 """Gauss-Newton passes :func:`trajectory_smooth` adds at most, with the
 offsets as unknowns on a record whose noise is at its floor (noise-free),
@@ -1063,14 +1071,22 @@ def _process_whitened(xs: np.ndarray, f: np.ndarray, lq: np.ndarray, s: np.ndarr
     return np.linalg.solve(lq, r[..., None])[..., 0]
 
 
-def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray, str]:
+def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
     """Prior std (C,), in noise deviations, of each coil's offset correction
     as an unknown of :func:`trajectory_smooth`, and where it comes from: the
     pre-trigger mean's ``1/sqrt(n)`` where a quiet pre-trigger of n samples
     measured the offsets (``Channels.offset_std``: at least the window's
-    trend where the noise is below its floor), else ``[ukf] offset_prior`` (about the first-pass
-    estimate where :mod:`magfilter.estimators.offsets` made one, else about
-    zero)."""
+    trend where the noise is below its floor); the wide ``[ukf]
+    offset_prior`` about the first pass's estimates where
+    :mod:`magfilter.estimators.offsets` made them (the graph's own std of
+    them is over-confident: measured on straight_yaw late with offsets,
+    seed 0, 0.376 mm at coverage 0.68 with it as the prior, 0.203 at 1.00
+    with the wide one); None (the offsets stay as they are) where neither
+    measured them: the first pass's likelihood test found the data do not
+    ask for offsets, or ``[health] offsets = "pretrigger"`` asked for none.
+    (Measured, ``smoother_offsets.md``: the smoother's offsets alone, with
+    the wide prior about zero, lose to the first pass on late starts, and on
+    late starts with zero offsets they cost 0.178 -> 0.212 mm.)"""
     c = ch.offset.shape[0]
     if ch.offsets_measured:
         why = f"pre-trigger mean of {ch.n_pretrigger} samples"
@@ -1079,9 +1095,11 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray, str]:
         sig = np.maximum(ch.offset_std / ch.noise, 1e-3 / np.sqrt(ch.n_pretrigger))
         wide = sig > 1.0000001 / np.sqrt(ch.n_pretrigger)
         return sig, why + (f" (its trend on the {int(wide.sum())} channels at the noise floor)" if wide.any() else "")
-    return np.full(c, float(cfg.ukf.offset_prior)), (f"[ukf] offset_prior about the {ch.offset_source}"
-                                                     if ch.offset_source.startswith("first pass")
-                                                     else "[ukf] offset_prior about zero (not measured)")
+    if ch.offset_source.startswith("first pass"):
+        return np.full(c, float(cfg.ukf.offset_prior)), f"[ukf] offset_prior about the {ch.offset_source}"
+    if ch.offset_source.endswith("the first pass failed"):
+        return np.full(c, float(cfg.ukf.offset_prior)), "[ukf] offset_prior about zero (the first pass failed)"
+    return None, f"none (offsets {ch.offset_source})"
 
 
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
@@ -1104,15 +1122,16 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     With ``offsets``, every coil's constant offset correction ``u_c`` (noise
     deviations, on top of the channels' offsets) is a shot-level unknown of
     the same Gauss-Newton step, with the prior 0 +- :func:`smoother_offset_prior`
-    (a pre-trigger mean's ``1/sqrt(n)``, or the wide ``[ukf] offset_prior``).
+    (a pre-trigger mean's ``1/sqrt(n)``, or the first pass's std; none, and
+    the offsets stay fixed, where neither estimated them).
     The linearised problem is linear in the trajectory and the offsets
     jointly, so they are eliminated exactly: the smoother's answer is
     affine in the measurements, ``X(u + d) = X(u) + S d``, with the response
     ``S`` (N, 12, C) from one gate-free smoother run per coil on the same
     samples (the base run's gated channels masked) with that coil's
     measurements lowered by one deviation; the profile cost in ``d``
-    (measurement residuals ``r - (I + H S) d``, ``H S`` by the secant of the
-    model voltages, process residuals and the prior) is a C-unknown least
+    (measurement residuals ``r - (I + H S) d``, ``H S`` by a central
+    difference of the model voltages along the response (:data:`SECANT`), process residuals and the prior) is a C-unknown least
     squares, whose inverse normal matrix is the offsets' posterior
     covariance ``Sigma``; the position covariance then carries it,
     ``P + S Sigma S^T``.  While a pass moves an offset by more than half
@@ -1164,14 +1183,22 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     weak[first:] = np.max(np.abs(_whitened_voltages(shot, ch, x[first:], source)), axis=1) < WEAK
     mask = mask & ~weak[:, None]
     nc = z.shape[1]
-    cols = np.flatnonzero(mask[first:].any(axis=0)) if offsets else np.zeros(0, int)
     sig, why = smoother_offset_prior(ch, cfg)
+    if offsets and sig is not None and not ch.offsets_measured:
+        # offsets from the data (the first pass): after the last sample where some channel sees the
+        # projectile (STRONG deviations), the weak far field is confounded with them, so those
+        # samples are left out, as the graph does (measured on complex_manoeuvre late with offsets)
+        strong = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > STRONG)
+        if strong.size and strong[-1] + 1 > first:
+            mask = mask.copy()
+            mask[strong[-1] + 1:] = False
+    cols = np.flatnonzero(mask[first:].any(axis=0)) if offsets and sig is not None else np.zeros(0, int)
     u = np.zeros(nc)
     u_std = np.full(nc, np.nan)
 
     def total(xt: np.ndarray, ut: np.ndarray) -> float:
         return (trajectory_cost(shot, ch, xt, first, q_accel, q_dipole, source, (z - ut[None], mask))
-                + float(np.sum((ut[cols] / sig[cols]) ** 2)))
+                + (float(np.sum((ut[cols] / sig[cols]) ** 2)) if cols.size else 0.0))
 
     cost = total(x, u)
     if cols.size:
@@ -1206,7 +1233,12 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             p0r = _process_whitened(xn[first:], f, lq, s).ravel()
             pm = np.empty((p0r.size, cols.size))
             for j, c in enumerate(cols):
-                hm = _whitened_voltages(shot, ch, xn[first:] + resp[:, :, j], source) - h0
+                # H S_c by a central difference along the response, small enough to be linear (a
+                # unit offset can move a weakly determined stretch of trajectory far: measured on
+                # complex_manoeuvre late, the secant over the whole response inflated the
+                # offsets' information a hundredfold)
+                hm = (_whitened_voltages(shot, ch, xn[first:] + SECANT * resp[:, :, j], source)
+                      - _whitened_voltages(shot, ch, xn[first:] - SECANT * resp[:, :, j], source)) / (2 * SECANT)
                 hm[:, c] += 1.0
                 b[:, j] = (w * hm).ravel()
                 pm[:, j] = _process_whitened(resp[:, :, j], f, lq, s).ravel()
@@ -1244,7 +1276,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     if run is not None and offsets:
         run.info.update({
             "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why}; {done} passes)"
-                                      if cols.size
+                                      if cols.size else why if sig is None
                                       else "none (no coil with usable samples)"),
             "smoother_offset_V": np.where(np.isin(np.arange(nc), cols), u * ch.noise, np.nan),
             "smoother_offset_std_V": u_std * ch.noise})
