@@ -124,13 +124,14 @@ def main() -> None:
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--supersede", default="", help="variants whose rows from other commits are kept as "
                                                     "'before' columns and run again on this one")
+    ap.add_argument("--commit", default="", help="the commit to record (run from an exported tree)")
     ap.add_argument("--table-only", action="store_true")
     a = ap.parse_args()
     warnings.simplefilter("ignore")
     store = RESULTS / "smoother_offsets.jsonl"
     rows = [json.loads(ln) for ln in store.read_text().splitlines()] if store.exists() else []
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    commit = a.commit or subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                        cwd=Path(__file__).parent).stdout.strip() or "unknown"
     again = set(filter(None, a.supersede.split(",")))
     for r in rows:
         if r["variant"] in again and r.get("commit") != commit:
