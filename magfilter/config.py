@@ -257,8 +257,9 @@ class SeedConfig:
     start: str = _opt("batch", "", "how the filters start: batch (a short Gauss-Newton trajectory solve over the "
                                    "samples so far, as soon as its covariance says the state is determined) or "
                                    "pointwise (the line through pointwise fits only)")
-    start_position_std: float = _opt(0.01, "m", "position std (chi-square scaled) below which the batch start "
-                                                "is accepted")
+    start_position_std: float = _opt(0.003, "m", "position std (chi-square scaled) below which the batch start "
+                                                 "is accepted (1 cm starts earlier but covers less: "
+                                                 "ukf_updates.md)")
     start_window: int = _opt(256, "samples", "longest window of the batch start (a sliding window after that)")
     start_passes: int = _opt(4, "passes", "Gauss-Newton passes of the batch start")
     start_stride: int = _opt(16, "samples", "samples between the whole-record scan's batch-start attempts")

@@ -1344,9 +1344,9 @@ class BatchStart:
     scaled by the reduced chi-square of the fit (the cost over the strong
     samples' channels, less 12) where above one.  Accepted when that cost is
     below its chi-square bound at :data:`START_PROB`, the position std below
-    ``[seed] start_position_std`` (1 cm: the covariance is honest, so the
-    filter may start before the pointwise seed's 3 mm) and the position
-    inside the grown coil box.
+    ``[seed] start_position_std`` (3 mm; 1 cm starts earlier, with a
+    seed coverage below 0.9: ``ukf_updates.md``) and the position inside
+    the grown coil box.
     The filter starts at ``end + 1`` from the prediction there, so no sample
     is used twice.  Only samples up to ``end`` are read: the start is causal.
 
