@@ -148,6 +148,33 @@ def compare(rows: list[dict], config: str) -> str:
     return "\n".join(lines)
 
 
+def before_after(rows: list[dict]) -> str:
+    """Markdown table: the rows re-run on a later commit (``--rerun``) beside
+    the earlier rows of the same shot and method (medians over the seeds
+    each has)."""
+    old: dict = {}
+    new: dict = {}
+    for r in rows:
+        if r.get("config", "{}") != "{}":
+            continue
+        k = (r["scenario"], r["start"], r["faults"], r["noise"], r["method"])
+        (old if r.get("superseded") else new).setdefault(k, []).append(r)
+    lines = ["| scenario | start | faults | noise | method | before: commits, seeds, RMSE mm, coverage | "
+             "after: commit, seeds, RMSE mm, coverage |", "|---|---|---|---|---|---|---|"]
+
+    def cell(g: list[dict]) -> str:
+        ok = [r for r in g if "error" not in r]
+        com = ",".join(sorted({str(r.get("commit", "?")) for r in g}))
+        if not ok:
+            return f"{com}, {len(g)}, failed ({g[0]['error'][:40]})"
+        return (f"{com}, {len(g)}, {np.nanmedian([r['rmse_mm'] for r in ok]):.3g}, "
+                f"{np.nanmedian([r['coverage'] for r in ok]):.2f}" + (f" ({len(g) - len(ok)} failed)" if len(ok) < len(g) else ""))
+
+    for k in sorted(set(old) & set(new), key=lambda k: (k[0], k[1], list(FAULTS).index(k[2]), k[3], k[4])):
+        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]:g} | {k[4]} | {cell(old[k])} | {cell(new[k])} |")
+    return "\n".join(lines)
+
+
 def _commit() -> str:
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
@@ -168,12 +195,26 @@ def main() -> None:
     ap.add_argument("--config", default="{}", help="JSON overrides of the estimators' configuration, "
                                                    "e.g. '{\"model\": {\"model_error\": 0.001}}'")
     ap.add_argument("--budget", type=float, default=np.inf, help="minutes: launch no shot after this")
+    ap.add_argument("--rerun", default="", help="methods whose rows from other commits are kept as 'before' "
+                                                "rows and run again on this one")
+    ap.add_argument("--commit", default="", help="the commit to record (run from an exported tree)")
     ap.add_argument("--table-only", action="store_true")
     a = ap.parse_args()
     RESULTS.mkdir(exist_ok=True)
     store = RESULTS / "hard_records.jsonl"
     done = [json.loads(ln) for ln in store.read_text().splitlines()] if store.exists() else []
-    have = {_key(r) for r in done}
+    commit = a.commit or _commit()
+    again = set(filter(None, a.rerun.split(",")))
+    if again:
+        scen_set, start_set, fault_set = set(a.scenarios.split(",")), set(a.starts.split(",")), set(a.faults.split(","))
+        noise_set = set(map(float, a.noise.split(",")))
+        for r in done:
+            if (r["method"] in again and r.get("commit") != commit and r["scenario"] in scen_set
+                    and r["start"] in start_set and r["faults"] in fault_set and r["noise"] in noise_set
+                    and r["seed"] < a.seeds):
+                r["superseded"] = True
+        store.write_text("".join(json.dumps(r, default=float) + "\n" for r in done))
+    have = {_key(r) for r in done if not r.get("superseded")}
     methods = a.methods.split(",")
     config = json.dumps(json.loads(a.config), sort_keys=True)
     jobs = []
@@ -187,7 +228,6 @@ def main() -> None:
                         if todo:
                             jobs.append((scen, start, fault, noise, seed, todo, json.loads(config)))
     t_end = time.monotonic() + 60.0 * a.budget
-    commit = _commit()
     if not a.table_only and jobs:
         with Pool(a.workers) as pool, store.open("a") as fh:
             pending = iter(jobs)
@@ -213,9 +253,13 @@ def main() -> None:
                     r.update(commit=commit, load=os.getloadavg()[0])
                     fh.write(json.dumps(r, default=float) + "\n")
                     done.append(r)
-    configs = sorted({r.get("config", "{}") for r in done}, key=lambda c: (c != "{}", c))
-    text = "\n\n".join((f"### Configuration {c} against the defaults\n\n" + compare(done, c)) if c != "{}"
-                         else "### Default configuration\n\n" + table(done, c) for c in configs)
+    current = [r for r in done if not r.get("superseded")]
+    configs = sorted({r.get("config", "{}") for r in current}, key=lambda c: (c != "{}", c))
+    text = "\n\n".join((f"### Configuration {c} against the defaults\n\n" + compare(current, c)) if c != "{}"
+                         else "### Default configuration (the latest row of each shot and method)\n\n"
+                         + table(current, c) for c in configs)
+    if any(r.get("superseded") for r in done):
+        text += "\n\n### Re-run rows: before (earlier commits) and after\n\n" + before_after(done)
     print(text)
     notes = RESULTS / "hard_records_notes.md"
     (RESULTS / "hard_records.md").write_text(
