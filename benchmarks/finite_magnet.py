@@ -20,6 +20,8 @@ averaged over 12.6 mm-radius coil discs.
 3. Speed of the measurement kernels (voltages + Jacobian, 25 states x 30 coils).
 
 Usage: python benchmarks/finite_magnet.py [--quick] [--methods rts,ukf,graph] [--shots a,b] [--noises 0.001,0]
+[--drag auto|none|poncelet] (the graph's ``[graph] drag_model``; default: its default, ``auto``)
+[--q-dipole Q] (``[model] q_dipole`` for every method; default: the configuration's)
 (prints markdown)
 """
 
@@ -119,8 +121,12 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                 for method, src in runs:
                     t0 = time.perf_counter()
                     try:
-                        tr = run_method(unsized if src == "auto" else shot, method,
-                                        {"model": {"source": src}})
+                        cfg = {"model": {"source": src}}
+                        if "--q-dipole" in sys.argv:
+                            cfg["model"]["q_dipole"] = float(sys.argv[sys.argv.index("--q-dipole") + 1])
+                        if method == "graph" and "--drag" in sys.argv:
+                            cfg["graph"] = {"drag_model": sys.argv[sys.argv.index("--drag") + 1]}
+                        tr = run_method(unsized if src == "auto" else shot, method, cfg)
                     except Exception as exc:       # a failure is a result: say so in the table
                         rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
                                     f"{src or 'dipole'} | failed: {type(exc).__name__}: {' '.join(str(exc).split())[:60]} | | |")
