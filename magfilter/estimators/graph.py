@@ -412,6 +412,9 @@ def _scaled_dynamics(dt: float, q_accel: float, q_dipole: float, scale_a: np.nda
     return scaled_dynamics(dt, q_accel, q_dipole, scale_a, scale_b)
 
 
+DIFFUSE_START = 1e3   # the seed sample's prior std over the filter's start std, without a shot prior
+
+
 def _prior(k0: int, x0: np.ndarray, p0: np.ndarray, scale: np.ndarray) -> gtsam.PriorFactorVector:
     return gtsam.PriorFactorVector(X(k0), x0 / scale, gtsam.noiseModel.Gaussian.Covariance(p0 / np.outer(scale, scale)))
 
@@ -559,6 +562,10 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     init = (k0, run.x_prior[k0], run.p_prior[k0])
     first = k0
     if shot.prior is None:
+        # the filter's start came from these same samples (a batch solve or a
+        # pointwise fit): as a prior it would count them twice, so it only
+        # regularises (std x DIFFUSE_START)
+        init = (k0, init[1], init[2] * DIFFUSE_START ** 2)
         # the samples between the trigger and the seed, as the RTS track has them
         xs, ps, back, _ = ukf_mod.extend_backward(shot, ch, xs, ps, k0, qa, qd, cfg, run.source)
         first = int(np.argmax(back)) if back.any() else k0
