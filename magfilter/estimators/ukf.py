@@ -322,32 +322,32 @@ def _voltages(model: int, states: np.ndarray, params: np.ndarray, src: Source, o
 def _predict(x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray, xo: np.ndarray, po: np.ndarray,
              tmp: np.ndarray) -> None:
     """``xo = F x``, ``po = F P F^T + Q`` (lower triangle mirrored), skipping
-    the zeros of F (two entries a row at most)."""
+    the zeros of F (two entries a row at most; each row scanned for them in
+    place, so that the call allocates nothing)."""
     n = x.shape[0]
-    nz = np.empty((n, n), np.int64)
-    cnt = np.zeros(n, np.int64)
-    for i in range(n):
-        for k in range(n):
-            if f[i, k] != 0.0:
-                nz[i, cnt[i]] = k
-                cnt[i] += 1
     for i in range(n):
         s = 0.0
-        for t in range(cnt[i]):
-            s += f[i, nz[i, t]] * x[nz[i, t]]
+        for k in range(n):
+            if f[i, k] != 0.0:
+                s += f[i, k] * x[k]
         xo[i] = s
         for j in range(n):
-            s = 0.0
-            for t in range(cnt[i]):
-                s += f[i, nz[i, t]] * p[nz[i, t], j]
-            tmp[i, j] = s
-    for i in range(n):
-        for j in range(i + 1):
-            s = q[i, j]
-            for t in range(cnt[j]):
-                s += tmp[i, nz[j, t]] * f[j, nz[j, t]]
-            po[i, j] = s
-            po[j, i] = s
+            tmp[i, j] = 0.0
+        for k in range(n):
+            fik = f[i, k]
+            if fik != 0.0:
+                for j in range(n):
+                    tmp[i, j] += fik * p[k, j]
+    for j in range(n):
+        for i in range(j, n):
+            po[i, j] = q[i, j]
+        for k in range(n):
+            fjk = f[j, k]
+            if fjk != 0.0:
+                for i in range(j, n):
+                    po[i, j] += tmp[i, k] * fjk
+        for i in range(j + 1, n):
+            po[j, i] = po[i, j]
 
 
 @njit(**_JIT)
@@ -612,7 +612,8 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
             logdet = 0.0
             for q in range(m):
                 rr += r[q] * r[q]
-                logdet -= 2.0 * math.log(rw[q])
+                if rw[q] != 1.0:        # log 1 = 0: no model error, no call
+                    logdet -= 2.0 * math.log(rw[q])
             for j in range(n):
                 gg += g[j] * g[j]
                 logdet += 2.0 * math.log(um[j, j])
@@ -644,22 +645,32 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
             break
         _measure(model, xi, scale, params, src, si, h, jac)
         evals += 1
-    # posterior: x = xp + L u, P = B^T B with U B = L^T (from the last M)
+    # posterior: x = xp + L u, P = B^T B with U B = L^T (from the last M); B solved
+    # row by row for all columns at once, P summed as rank-one rows of B (each
+    # entry the same sums, in the same order, as a column-by-column solve)
     for j in range(n):
         xo[j] = xi[j]
-    for col in range(n):
-        for i in range(n):
-            g[i] = lo[col, i]           # column col of L^T
-        _forward(um, g, b)
-        for i in range(n):
-            mm[i, col] = b[i]           # mm = B
     for i in range(n):
-        for j in range(i + 1):
-            s = 0.0
-            for k in range(n):
-                s += mm[k, i] * mm[k, j]
-            po[i, j] = s
-            po[j, i] = s
+        for col in range(n):
+            mm[i, col] = lo[col, i]     # row i of L^T
+        for k in range(i):
+            f = um[i, k]
+            for col in range(n):
+                mm[i, col] -= f * mm[k, col]
+        d = um[i, i]
+        for col in range(n):
+            mm[i, col] /= d             # mm = B
+    for i in range(n):
+        for j in range(n):
+            po[i, j] = 0.0
+    for k in range(n):
+        for i in range(n):
+            bki = mm[k, i]
+            for j in range(i + 1):
+                po[i, j] += bki * mm[k, j]
+    for i in range(n):
+        for j in range(i):
+            po[j, i] = po[i, j]
     return nis, m, loglik, evals, repairs
 
 
