@@ -16,7 +16,7 @@ the ``Tracker.step`` latencies are wall-clock (what a stream sees).
    350 kHz), per sample (CPU and wall), and where its time goes (the
    seed's parts timed call by call; cProfile, top entries).
 
-Usage: python benchmarks/ukf_speed.py [--quick]   (prints markdown)
+Usage: python benchmarks/ukf_speed.py [--quick | --no-whole]   (prints markdown)
 """
 
 import argparse
@@ -221,6 +221,7 @@ def whole_run(cfg, profile: bool) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="kernel table only")
+    ap.add_argument("--no-whole", action="store_true", help="kernel and Tracker tables, not the whole track run")
     args = ap.parse_args()
     cfg = load_config()
     import os
@@ -233,6 +234,7 @@ def main() -> None:
     kernel_table(cfg)
     if not args.quick:
         tracker_table(cfg)
+    if not args.quick and not args.no_whole:
         whole_run(cfg, profile=True)
     print(f"\n1-minute load average at the end {os.getloadavg()[0]:.1f}.")
 

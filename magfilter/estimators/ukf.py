@@ -517,10 +517,16 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
         for j in range(n):
             po[i, j] = pp[i, j]
     repairs = _chol_repair(po, lo)
+    moved = False
     for j in range(n):
         xi[j] = x_start[j]
         g[j] = xi[j] - xp[j]
-    _forward(lo, g, u)
+        moved = moved or g[j] != 0.0
+    if moved:
+        _forward(lo, g, u)
+    else:                               # from the prior mean (the filter): u = 0, no solve
+        for j in range(n):
+            u[j] = 0.0
     _measure(model, xi, scale, params, src, si, h, jac)
     evals = 1
     # gate, on the linearisation about the start point: y_c = z_c - h_c + (H L u)_c,
@@ -532,15 +538,24 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
             rw[m] = 1.0
             m += 1
     _whitened_hl(jac, lo, use, rw, m, at, ws.jt)
+    # y and S_cc of all channels at once (r, b as scratch), summed over the state in order
+    yv, sv = r, ws.ls[0]
+    for q in range(m):
+        c = use[q]
+        yv[q] = zk[c] - h[c]
+        sv[q] = 1.0 + (model_error * h[c]) ** 2
+    for j in range(n):
+        uj = u[j]
+        for q in range(m):
+            a = at[j, q]
+            yv[q] += a * uj
+            sv[q] += a * a
     kept = 0
     for q in range(m):
         c = use[q]
         rc = 1.0 + (model_error * h[c]) ** 2
-        y = zk[c] - h[c]
-        s_cc = rc
-        for j in range(n):
-            y += at[j, q] * u[j]
-            s_cc += at[j, q] * at[j, q]
+        y = yv[q]
+        s_cc = sv[q]
         if abs(y) > gate * math.sqrt(s_cc):
             rej[c] = True
             continue
