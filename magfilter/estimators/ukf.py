@@ -1768,8 +1768,9 @@ views of one row."""
 
 EARLY_LEVEL = 10.0
 """Noise deviations some channel must exceed for the :class:`Tracker` to try
-the batch start before its pre-trigger samples are complete (a record that
-starts with the signal up; the batch start's own covariance then decides)."""
+the batch start (``start_level`` is the pointwise seed's); also before its
+pre-trigger samples are complete (a record that starts with the signal up).
+The batch start's own covariance then decides."""
 
 STALL = 64
 """Samples over which an integrated signal growing by less than 1 % counts
@@ -2064,7 +2065,8 @@ class Tracker:
             if n > self.pretrigger and n - self._last_try >= self.retry:
                 q = self._quiet
                 with np.errstate(invalid="ignore"):
-                    armed = self._last_try > 0 or np.nanmax(np.abs(v - q.offset) / q.noise) > self.start_level
+                    level = EARLY_LEVEL if self.cfg.seed.start == "batch" else self.start_level
+                    armed = self._last_try > 0 or np.nanmax(np.abs(v - q.offset) / q.noise) > level
                 if armed:                        # once begun, attempts go on (the signal may fall again)
                     self._last_try = n
                     return self._try_start()
