@@ -122,6 +122,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--starts", default="far,late", help="only the shots with these starts")
     ap.add_argument("--supersede", default="", help="variants whose rows from other commits are kept as "
                                                     "'before' columns and run again on this one")
     ap.add_argument("--commit", default="", help="the commit to record (run from an exported tree)")
@@ -134,7 +135,7 @@ def main() -> None:
                                         cwd=Path(__file__).parent).stdout.strip() or "unknown"
     again = set(filter(None, a.supersede.split(",")))
     for r in rows:
-        if r["variant"] in again and r.get("commit") != commit:
+        if r["variant"] in again and r.get("commit") != commit and r["start"] in a.starts.split(","):
             r["superseded"] = True
     if again:
         store.write_text("".join(json.dumps(r, default=float) + "\n" for r in rows))
@@ -143,7 +144,7 @@ def main() -> None:
     if not a.table_only:
         with store.open("a") as fh:
             for seed in range(a.seeds):
-                for spec in SHOTS:
+                for spec in (x for x in SHOTS if x[1] in a.starts.split(",")):
                     for v in a.variants.split(","):
                         # where a pre-trigger measured the offsets, "smoother only" is "variables"
                         if v == "smoother only" and spec[1] == "far":

@@ -1009,10 +1009,6 @@ STRONG = 20.0
 """Whitened voltage above which a sample counts as seeing the projectile
 (:func:`trajectory_smooth`'s cut of the record's tail)."""
 
-SECANT = 1e-3
-"""Fraction of the smoother's response to a unit offset over which
-:func:`trajectory_smooth` differences the model voltages (``H S``)."""
-
 EXTRA_PASSES = 6
 """Gauss-Newton passes :func:`trajectory_smooth` adds at most, with the
 offsets as unknowns on a record whose noise is at its floor (noise-free),
@@ -1130,8 +1126,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     ``S`` (N, 12, C) from one gate-free smoother run per coil on the same
     samples (the base run's gated channels masked) with that coil's
     measurements lowered by one deviation; the profile cost in ``d``
-    (measurement residuals ``r - (I + H S) d``, ``H S`` by a central
-    difference of the model voltages along the response (:data:`SECANT`), process residuals and the prior) is a C-unknown least
+    (measurement residuals ``r - (I + H S) d``, ``H S`` by the secant of
+    the model voltages from the new trajectory along the response, process residuals and the prior) is a C-unknown least
     squares, whose inverse normal matrix is the offsets' posterior
     covariance ``Sigma``; the position covariance then carries it,
     ``P + S Sigma S^T``.  While a pass moves an offset by more than half
@@ -1224,21 +1220,22 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 rc = run_filter(shot, q_accel, q_dipole, (first, x[first].copy(), p0), ch, **ungated,
                                 linearise_at=x, source=source, zmask=(zc, used))
                 resp[:, :, j] = rts_smooth(rc, shot.time, q_accel, q_dipole)[0][first:] - xn[first:]
+            # H S_c by the secant of the model voltages from the new trajectory along the whole
+            # response (measured against the central difference about x, the linearisation the
+            # pass solved: straight_yaw far 0.1 %, seed 0, 0.208 mm at coverage 0.87 against 0.219
+            # at 0.81; on complex_manoeuvre late both 0.221 once the record's tail is cut, which
+            # was what inflated the offsets' information there)
+            xl = x[first:]
+            hx = _whitened_voltages(shot, ch, xl, source)
+            w = np.where(used[first:], 1.0 / np.sqrt(1.0 + (me * hx) ** 2), 0.0)
             h0 = _whitened_voltages(shot, ch, xn[first:], source)
-            w = np.where(used[first:], 1.0 / np.sqrt(1.0 + (me * _whitened_voltages(shot, ch, x[first:], source))
-                                                      ** 2), 0.0)
             r0 = (w * (zu[first:] - h0)).ravel()
             b = np.empty((r0.size, cols.size))
             lq = np.linalg.cholesky(q / np.outer(s, s)[None])
             p0r = _process_whitened(xn[first:], f, lq, s).ravel()
             pm = np.empty((p0r.size, cols.size))
             for j, c in enumerate(cols):
-                # H S_c by a central difference along the response, small enough to be linear (a
-                # unit offset can move a weakly determined stretch of trajectory far: measured on
-                # complex_manoeuvre late, the secant over the whole response inflated the
-                # offsets' information a hundredfold)
-                hm = (_whitened_voltages(shot, ch, xn[first:] + SECANT * resp[:, :, j], source)
-                      - _whitened_voltages(shot, ch, xn[first:] - SECANT * resp[:, :, j], source)) / (2 * SECANT)
+                hm = _whitened_voltages(shot, ch, xn[first:] + resp[:, :, j], source) - h0
                 hm[:, c] += 1.0
                 b[:, j] = (w * hm).ravel()
                 pm[:, j] = _process_whitened(resp[:, :, j], f, lq, s).ravel()
