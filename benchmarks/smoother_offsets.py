@@ -161,6 +161,7 @@ def main() -> None:
     loads = [r["load"] for r in rows if "load" in r]
     text = table(rows)
     print(text)
+    notes = RESULTS / "smoother_offsets_notes.md"
     (RESULTS / "smoother_offsets.md").write_text(
         "# rts: offsets as unknowns of the smoother, taken as exact, or from the first pass\n\n"
         "Written by `benchmarks/smoother_offsets.py` (its docstring defines the variants and shots). "
@@ -168,7 +169,9 @@ def main() -> None:
         f"Commit(s): {', '.join(commits)}; machine: the shared 2-core machine, load average "
         f"{min(loads, default=np.nan):.1f}-{max(loads, default=np.nan):.1f} while the rows ran (CPU seconds "
         "per rts run, indicative). `smoother only` is not run on far starts (a pre-trigger measured the "
-        "offsets there: it is `variables`).\n\n" + text + "\n")
+        "offsets there: it is `variables`). A column marked `@commit` holds rows of an earlier version "
+        "of the code (kept to show what moved).\n\n"
+        + (notes.read_text() + "\n" if notes.exists() else "") + text + "\n")
 
 
 if __name__ == "__main__":
