@@ -93,7 +93,7 @@ def summarise(rows: list[dict], values: list[float]) -> tuple[str, str]:
                        f"{gv:.3f} against {g0:.3f}: {'passes' if ok else 'fails'} the rule.")
         if ok and (best == values[0] or gv < float(np.mean(gap[best]))):
             best = v
-    verdict.append(f"By the rule, the default is {best:g}.")
+    verdict.append(f"By the rule on the rows that ran, the default would be {best:g} (config.py holds the one adopted).")
     return "\n".join(lines), " ".join(verdict)
 
 
