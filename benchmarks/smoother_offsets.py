@@ -122,6 +122,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--starts", default="far,late", help="only the shots with these starts")
     ap.add_argument("--supersede", default="", help="variants whose rows from other commits are kept as "
                                                     "'before' columns and run again on this one")
     ap.add_argument("--commit", default="", help="the commit to record (run from an exported tree)")
@@ -134,7 +135,7 @@ def main() -> None:
                                         cwd=Path(__file__).parent).stdout.strip() or "unknown"
     again = set(filter(None, a.supersede.split(",")))
     for r in rows:
-        if r["variant"] in again and r.get("commit") != commit:
+        if r["variant"] in again and r.get("commit") != commit and r["start"] in a.starts.split(","):
             r["superseded"] = True
     if again:
         store.write_text("".join(json.dumps(r, default=float) + "\n" for r in rows))
@@ -143,7 +144,7 @@ def main() -> None:
     if not a.table_only:
         with store.open("a") as fh:
             for seed in range(a.seeds):
-                for spec in SHOTS:
+                for spec in (x for x in SHOTS if x[1] in a.starts.split(",")):
                     for v in a.variants.split(","):
                         # where a pre-trigger measured the offsets, "smoother only" is "variables"
                         if v == "smoother only" and spec[1] == "far":
@@ -160,6 +161,7 @@ def main() -> None:
     loads = [r["load"] for r in rows if "load" in r]
     text = table(rows)
     print(text)
+    notes = RESULTS / "smoother_offsets_notes.md"
     (RESULTS / "smoother_offsets.md").write_text(
         "# rts: offsets as unknowns of the smoother, taken as exact, or from the first pass\n\n"
         "Written by `benchmarks/smoother_offsets.py` (its docstring defines the variants and shots). "
@@ -167,7 +169,9 @@ def main() -> None:
         f"Commit(s): {', '.join(commits)}; machine: the shared 2-core machine, load average "
         f"{min(loads, default=np.nan):.1f}-{max(loads, default=np.nan):.1f} while the rows ran (CPU seconds "
         "per rts run, indicative). `smoother only` is not run on far starts (a pre-trigger measured the "
-        "offsets there: it is `variables`).\n\n" + text + "\n")
+        "offsets there: it is `variables`). A column marked `@commit` holds rows of an earlier version "
+        "of the code (kept to show what moved).\n\n"
+        + (notes.read_text() + "\n" if notes.exists() else "") + text + "\n")
 
 
 if __name__ == "__main__":
