@@ -121,7 +121,15 @@ def test_self_calibration_recovers_offsets_and_gains():
     plain = run_method(shot, "graph")
     cal = run_method(shot, "graph", {"graph": {"calibrate": True}})
     est = cal.info["gain_estimate"]
-    assert np.sqrt(np.mean((est - gains) ** 2)) < 0.3 * np.sqrt(np.mean((gains - 1) ** 2))
+    # a common factor of every gain is the moment's magnitude over again (the
+    # voltages see only their product, which the gain prior alone pins): the
+    # data determine the gains relative to each other
+    rel, true_rel = est / np.mean(est), gains / np.mean(gains)
+    assert np.sqrt(np.mean((rel - true_rel) ** 2)) < 0.3 * np.sqrt(np.mean((true_rel - 1) ** 2))
+    m_est = np.linalg.norm(cal.state[:, 6:9], axis=1) * np.mean(est)
+    m_true = np.linalg.norm(shot.truth[:, 6:9], axis=1) * np.mean(gains)
+    k = np.flatnonzero(cal.valid)
+    assert np.median(np.abs(m_est[k] / m_true[k] - 1)) < 0.3 * np.sqrt(np.mean((gains - 1) ** 2))
     # the pre-trigger offsets remove most of each offset; the graph's estimate is what is left
     from magfilter.preprocess import analyse_channels
 
