@@ -487,7 +487,12 @@ def joint_marginal(bayes: gtsam.GaussianBayesTree, keys: list[int]) -> np.ndarra
     order = gtsam.Ordering()
     for key in keys:
         order.push_back(key)
-    return np.linalg.pinv(g.hessian(order)[0])
+    h = g.hessian(order)[0]
+    # equilibrated first: the variables' scales differ by orders of magnitude,
+    # and a pseudo-inverse of the raw matrix cuts directions by rounding
+    d = np.sqrt(np.abs(np.diag(h)))
+    d = np.where(d > 0, d, 1.0)
+    return np.linalg.pinv(h / np.outer(d, d), hermitian=True) / np.outer(d, d)
 
 
 def _damped(lin: gtsam.GaussianFactorGraph, keys: list[tuple[int, int]], lam: float) -> gtsam.GaussianFactorGraph:
