@@ -72,6 +72,16 @@ def kernel_table(cfg) -> None:
                   f"{(1.0 / rate) / per:.2f} |", flush=True)
 
 
+def _running(shot, c) -> tuple:
+    """A Tracker fed ``shot`` until it runs, and the first sample not fed."""
+    tr = ukf.Tracker(shot.coils, c, noise_std=shot.noise_std)
+    k = 0
+    while not tr.running:
+        tr.step(shot.time[k], shot.voltage[k])
+        k += 1
+    return tr, k
+
+
 def tracker_table(cfg) -> None:
     shot = simulate(load_scenario("sand_target"))
     print("\n| Tracker.step once running, sand_target, 30 coils, 100 kHz | wall median us | wall 99th percentile us "
@@ -92,11 +102,7 @@ def tracker_table(cfg) -> None:
         # CPU time of the running steps, without per-step timers (best of three passes)
         cpu = np.inf
         for _ in range(3):
-            tr = ukf.Tracker(shot.coils, c, noise_std=shot.noise_std)
-            k = 0
-            while not tr.running:
-                tr.step(shot.time[k], shot.voltage[k])
-                k += 1
+            tr, k = _running(shot, c)
             c0 = time.process_time()
             for j in range(k, shot.n_samples):
                 tr.step(shot.time[j], shot.voltage[j])
@@ -107,11 +113,7 @@ def tracker_table(cfg) -> None:
         for size in (64, None):
             best = np.inf
             for _ in range(3):
-                tr = ukf.Tracker(shot.coils, c, noise_std=shot.noise_std)
-                k = 0
-                while not tr.running:
-                    tr.step(shot.time[k], shot.voltage[k])
-                    k += 1
+                tr, k = _running(shot, c)
                 step = size or shot.n_samples
                 c0 = time.process_time()
                 for j in range(k, shot.n_samples, step):
