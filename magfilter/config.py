@@ -404,6 +404,10 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     if full["graph"]["calibrate"] not in (True, False, "auto", "offsets", "test"):
         raise MagfilterError(src, "graph.calibrate", "must be true, false, \"auto\", \"offsets\" or \"test\", "
                                                      f"got {full['graph']['calibrate']!r}")
+    if full["seed"]["start_window"] < 2 * full["seed"]["init_window"]:
+        # the batch start's window holds its two straight-line guesses of init_window fits each
+        raise MagfilterError(src, "seed.start_window", f"is {full['seed']['start_window']}, must be at least twice "
+                                                       f"seed.init_window ({full['seed']['init_window']})")
     return Config(**{t: _section(cls, merged[t], src, t) for t, cls in TABLES.items()})
 
 

@@ -71,11 +71,12 @@ class Channels:
         Samples an estimate of the offsets from the data counts as (the
         integrated field's offset ramp; 0: one sample).
     offset_std : (C,) array, V, or None
-        Std of a pre-trigger's offset estimate: ``noise / sqrt(n)``, and at
-        least the window's trend (the difference of the means of its halves)
-        on channels whose noise is below the floor (:data:`NOISE_FLOOR`),
-        where a far field rising through the window, not the noise, is the
-        error of the mean (noise-free records); None when not measured.
+        Std of a pre-trigger's offset estimate: ``noise / sqrt(n)``; on
+        channels whose noise is below the floor (:data:`NOISE_FLOOR`)
+        ``max(noise, 2 * trend)`` instead (trend: the difference of the means
+        of the window's halves), where a far field rising through the window,
+        not the noise, is the error of the mean (noise-free records); None
+        when not measured.
     """
 
     n_pretrigger: int

@@ -113,3 +113,10 @@ def test_bad_overrides_are_refused():
         load_config(overrides={"ukf": {"gaet": 1.0}})
     with pytest.raises(MagfilterError, match="modle: unknown key"):
         load_config(overrides={"modle": {}})
+
+
+def test_batch_start_window_holds_its_line_guesses():
+    """A start window shorter than two init windows would silently disable the batch start."""
+    with pytest.raises(MagfilterError, match=r"seed\.start_window.*twice seed\.init_window"):
+        load_config(overrides={"seed": {"start_window": 20, "init_window": 12}})
+    assert load_config(overrides={"seed": {"start_window": 24, "init_window": 12}}).seed.start_window == 24

@@ -478,8 +478,9 @@ def test_batch_start_comes_as_the_data_determine_the_state_and_covers_its_error(
 
 
 def test_batch_start_reads_no_later_sample_and_the_tracker_starts_with_it():
-    """The batch start at sample k uses the samples up to k only (the same
-    result on the record cut after k + 1), and the streaming Tracker starts
+    """The batch start at sample k uses the voltages up to k only (the same
+    result on the record cut after k + 1, and on the whole record with every
+    voltage from k + 1 on changed), and the streaming Tracker starts
     from it: its seed is a batch start whose state agrees with a fresh
     attempt at the same sample (to 5 % of a deviation: the Tracker's attempt
     is warm-started from its previous one, both converge to the same fit)."""
@@ -500,7 +501,10 @@ def test_batch_start_reads_no_later_sample_and_the_tracker_starts_with_it():
     chf = dataclasses.replace(ch, saturated=np.zeros((shot.n_samples, len(shot.coils)), bool),
                               spikes=np.zeros((shot.n_samples, len(shot.coils)), bool))
     chf.saturated[:k0 + 1], chf.spikes[:k0 + 1] = ch.saturated[:k0 + 1], ch.spikes[:k0 + 1]
-    b = ukf.BatchStart(cfg).attempt(shot, chf, k0 - 1)
+    # the whole record, with every voltage from the start sample on changed: none of them may matter
+    later = dataclasses.replace(shot, voltage=shot.voltage.copy())
+    later.voltage[k0:] += 100.0 * shot.noise_std
+    b = ukf.BatchStart(cfg).attempt(later, chf, k0 - 1)
     assert a is not None and b is not None
     assert a[0][0] == b[0][0] == k0
     assert np.array_equal(a[0][1], b[0][1]) and np.array_equal(a[0][2], b[0][2])

@@ -1166,8 +1166,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     With ``offsets``, every coil's constant offset correction ``u_c`` (noise
     deviations, on top of the channels' offsets) is a shot-level unknown of
     the same Gauss-Newton step, with the prior 0 +- :func:`smoother_offset_prior`
-    (a pre-trigger mean's ``1/sqrt(n)``, or the first pass's std; none, and
-    the offsets stay fixed, where neither estimated them).
+    (a pre-trigger mean's ``1/sqrt(n)``, or the wide ``[ukf] offset_prior``
+    about the first pass's estimates; none, and the offsets stay fixed, where
+    neither estimated them).
     The linearised problem is linear in the trajectory and the offsets
     jointly, so they are eliminated exactly: the smoother's answer is
     affine in the measurements, ``X(u + d) = X(u) + S d``, with the response
@@ -1537,7 +1538,10 @@ class BatchStart:
     seed coverage below 0.9: ``ukf_updates.md``) and the position inside
     the grown coil box.
     The filter starts at ``end + 1`` from the prediction there, so no sample
-    is used twice.  Only samples up to ``end`` are read: the start is causal.
+    is used twice.  Only samples up to ``end`` are read: the start is causal
+    given the channel analysis ``ch`` it is handed (the Tracker's is of the
+    samples so far; :func:`scan_start`'s, from :func:`filter_shot`, is the
+    whole record's: its trigger, noise and offsets read every sample).
 
     Attributes
     ----------
@@ -1640,8 +1644,9 @@ def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None
                ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict, tuple] | None:
     """The whole-record form of the causal start: :meth:`BatchStart.attempt` at
     every ``[seed] start_stride``-th sample from the trigger on, the first
-    accepted (each attempt uses the samples before it only), with its
-    :attr:`BatchStart.lead`; or None."""
+    accepted (each attempt's voltages are the samples before it only; the
+    channel analysis ``ch`` is the caller's, the whole record's from
+    :func:`filter_shot`), with its :attr:`BatchStart.lead`; or None."""
     w = int(cfg.seed.init_window)
     first = max(int(ch.trigger), 0)
     search = BatchStart(cfg, source)
@@ -2480,7 +2485,10 @@ def causal_run(shot: Shot, cfg: Config) -> tuple[FilterRun, Tracker]:
                      "auto_recoveries": len(tr.recoveries),
                      "auto_recovery_samples": ",".join(map(str, tr.recoveries)),
                      "auto_start": f"causal: seeded at sample {tr.init[0]} from the samples before it (tries every "
-                                   f"{tr.retry} samples above {tr.start_level:g} noise deviations)",
+                                   f"{tr.retry} samples above "
+                                   f"{EARLY_LEVEL if cfg.seed.start == 'batch' else tr.start_level:g} noise deviations"
+                                   + (", also before the pre-trigger is complete)" if cfg.seed.start == "batch"
+                                      else ")"),
                      "causal_clipped_samples": int(tr.meas.clipped.sum())})
     run.info.update({k: v for k, v in tr.start_info.items() if k != "init_sample"})
     return run, tr
