@@ -464,10 +464,19 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
     return g
 
 
+def _inverse(info: np.ndarray) -> np.ndarray:
+    """Covariance from an information matrix by a pseudo-inverse, equilibrated
+    first: the variables' scales differ by orders of magnitude, and a
+    pseudo-inverse of the raw matrix cuts directions by rounding."""
+    d = np.sqrt(np.abs(np.diag(info)))
+    d = np.where(d > 0, d, 1.0)
+    return np.linalg.pinv(info / np.outer(d, d), hermitian=True) / np.outer(d, d)
+
+
 def marginal_qr(bayes: gtsam.GaussianBayesTree, key: int) -> np.ndarray:
     """Marginal covariance of ``key`` from its marginal factor eliminated by
     QR (in the variables' scaled units)."""
-    return np.linalg.pinv(bayes.marginalFactor(key, gtsam.EliminateQR).information())
+    return _inverse(bayes.marginalFactor(key, gtsam.EliminateQR).information())
 
 
 def marginal(bayes: gtsam.GaussianBayesTree, key: int) -> np.ndarray:
@@ -487,12 +496,7 @@ def joint_marginal(bayes: gtsam.GaussianBayesTree, keys: list[int]) -> np.ndarra
     order = gtsam.Ordering()
     for key in keys:
         order.push_back(key)
-    h = g.hessian(order)[0]
-    # equilibrated first: the variables' scales differ by orders of magnitude,
-    # and a pseudo-inverse of the raw matrix cuts directions by rounding
-    d = np.sqrt(np.abs(np.diag(h)))
-    d = np.where(d > 0, d, 1.0)
-    return np.linalg.pinv(h / np.outer(d, d), hermitian=True) / np.outer(d, d)
+    return _inverse(g.hessian(order)[0])
 
 
 def _damped(lin: gtsam.GaussianFactorGraph, keys: list[tuple[int, int]], lam: float) -> gtsam.GaussianFactorGraph:
