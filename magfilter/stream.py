@@ -61,7 +61,8 @@ class StreamStats:
     """What a stream did: samples in, messages out, samples that fell behind
     (estimate later than the latency budget, or one sample period if longer,
     after the sample arrived), and every message's latency, s (from the
-    sample's arrival to the end of the send of its block), and valid flag."""
+    sample's arrival to the end of the send of its block), and valid flag
+    (:attr:`latencies`, :attr:`valid`: arrays, one entry a message)."""
 
     samples: int = 0
     messages: int = 0
@@ -69,13 +70,36 @@ class StreamStats:
     period: float | None = None
     budget: float = LATENCY_BUDGET
     blocks: int = 0
-    latencies: list = field(default_factory=list)
-    valid: list = field(default_factory=list)
+    _lat: np.ndarray = field(default_factory=lambda: np.empty(4096), repr=False)
+    _ok: np.ndarray = field(default_factory=lambda: np.empty(4096, bool), repr=False)
 
     @property
     def limit(self) -> float | None:
         """Latency, s, past which a sample counts as fallen behind (None: replayed as fast as possible)."""
         return None if self.period is None else max(self.period, self.budget)
+
+    @property
+    def latencies(self) -> np.ndarray:
+        """(messages,) latency of each message, s."""
+        return self._lat[:self.messages]
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(messages,) whether each message holds a valid estimate."""
+        return self._ok[:self.messages]
+
+    def record(self, latency: np.ndarray, valid: np.ndarray) -> None:
+        """Count a block of messages: their latencies, s, and valid flags."""
+        a, n = self.messages, latency.shape[0]
+        if a + n > self._lat.shape[0]:
+            size = max(2 * self._lat.shape[0], a + n)
+            lat, ok = np.empty(size), np.empty(size, bool)
+            lat[:a], ok[:a] = self._lat[:a], self._ok[:a]
+            self._lat, self._ok = lat, ok
+        self._lat[a:a + n] = latency
+        self._ok[a:a + n] = valid
+        self.messages = a + n
+        self.blocks += 1
 
     def fell_behind(self, k: int, t: float, count: int = 1) -> None:
         """Count samples that fell behind; the first one is reported at once."""
@@ -115,13 +139,19 @@ class _Lines:
 
     def __init__(self) -> None:
         self.out = np.empty(64 * LINE_BYTES, np.uint8)
+        self.ends = np.empty(64, np.int64)
+        self.ok = np.empty(64, bool)
 
     def format(self, t, state, cov, has, valid, latency) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The block's lines: the bytes, the offset past each line's newline
+        and whether the compiled formatter wrote it (else ``json.dumps``).
+        The arrays are the formatter's buffers, overwritten by the next call."""
         n = t.shape[0]
-        if self.out.size < n * LINE_BYTES:
+        if self.ends.size < n:
             self.out = np.empty(2 * n * LINE_BYTES, np.uint8)
-        ends = np.empty(n, np.int64)
-        ok = np.empty(n, bool)
+            self.ends = np.empty(2 * n, np.int64)
+            self.ok = np.empty(2 * n, bool)
+        ends, ok = self.ends[:n], self.ok[:n]
         nb = lines(t, state, cov, has, valid, latency, self.out, ends, ok, POW_HI, POW_LO)
         buf = self.out[:nb]
         if not ok.all():                         # a number outside the formatter's range: json.dumps
@@ -190,39 +220,42 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
     base = tracker.samples                                # a running tracker's samples before these
     eye = np.zeros((1, 12, 12))
     none = np.zeros((1, 12))
+    has = np.ones(256, bool)                              # every published estimate has a state
+    limit = st.limit
 
     def publish(t, state, cov, has, valid, arr, ks) -> None:
         now = time.perf_counter()
         buf, ends, _ = fmt.format(t, state, cov, has, valid, now - arr)
         _send_lines(send, buf, ends)
-        sent = time.perf_counter()
-        lat = sent - arr
-        st.messages += t.shape[0]
-        st.blocks += 1
-        st.latencies.extend(lat.tolist())
-        st.valid.extend(valid.tolist())
-        if st.limit is not None:
-            late = lat > st.limit
+        lat = time.perf_counter() - arr
+        st.record(lat, valid)
+        if limit is not None:
+            late = lat > limit
             if late.any():
                 j = int(np.argmax(late))
                 st.fell_behind(int(ks[j]), float(t[j]), int(late.sum()))
 
     def publish_estimates(ests: Estimates) -> None:
+        nonlocal has
         i = ests.index - base
         if every > 1:
             keep = i % every == 0
             if not keep.all():
-                ests = Estimates(*(a[keep] for a in (ests.time, ests.state, ests.covariance, ests.valid, ests.nis,
-                                                     ests.channels_used, ests.index, ests.rejected)))
+                ests = ests.take(keep)
                 i = i[keep]
-        if len(ests):
-            publish(ests.time, ests.state, ests.covariance, np.ones(len(ests), bool), ests.valid, arrivals[i], i)
+        m = len(ests)
+        if m:
+            if m > has.size:
+                has = np.ones(2 * m, bool)
+            publish(ests.time, ests.state, ests.covariance, has[:m], ests.valid, arrivals[i], i)
 
     for item in frames:
         t, v, arr = item
         t = np.atleast_1d(np.asarray(t, dtype=float))
         v = np.asarray(v, dtype=float).reshape(t.shape[0], c)
-        arr = np.broadcast_to(np.asarray(arr, dtype=float), t.shape)
+        arr = np.asarray(arr, dtype=float)
+        if arr.shape != t.shape:
+            arr = np.broadcast_to(arr, t.shape)
         n, k0 = t.shape[0], st.samples
         if k0 + n > arrivals.size:
             arrivals = np.concatenate([arrivals, np.empty(max(arrivals.size, n))])
@@ -398,6 +431,11 @@ class Publisher:
             raise MagfilterError(address, "--publish", f"cannot bind ({e})") from None
         if wait > 0 and self.sock.poll(int(wait * 1000)):
             self.sock.recv()                     # the subscription message
+        # the compiled socket's own send: pyzmq's Python-level send adds only the DRAFT
+        # routing_id / group options (unused here), about 0.15 us a message
+        base = getattr(zmq, "backend", None)
+        base = getattr(base, "Socket", None)
+        self._send = base.send.__get__(self.sock) if base and isinstance(self.sock, base) else self.sock.send
 
     def __call__(self, line: str) -> None:
         if self.sock is None:
@@ -407,13 +445,21 @@ class Publisher:
 
     def lines(self, buf: np.ndarray, ends: np.ndarray) -> None:
         """A block of lines (``buf`` uint8, each line ending in a newline at
-        ``ends``): one write to standard output, or one ZeroMQ message a
-        line (without its newline)."""
+        ``ends``): one write to standard output (its bytes, flushed: the
+        block leaves now), or one ZeroMQ message a line (without its
+        newline)."""
         data = buf.tobytes()
         if self.sock is None:
-            sys.stdout.write(data.decode("ascii"))
+            out = sys.stdout
+            raw = getattr(out, "buffer", None)
+            if raw is None:
+                out.write(data.decode("ascii"))
+                return
+            out.flush()                          # what the text layer holds goes first
+            raw.write(data)
+            raw.flush()
             return
-        send = self.sock.send
+        send = self._send
         a = 0
         for e in ends.tolist():
             send(data[a:e - 1])

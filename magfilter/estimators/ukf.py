@@ -2022,6 +2022,22 @@ class Estimates:
     def __len__(self) -> int:
         return int(self.time.shape[0])
 
+    def take(self, rows: slice | np.ndarray) -> Estimates:
+        """The estimates of ``rows`` (a slice, a boolean mask or indices), every field alike.
+
+        Parameters
+        ----------
+        rows : slice or (n,) bool array or array of int
+            Which rows to keep, as numpy indexing reads them.
+
+        Returns
+        -------
+        Estimates
+            Views of these arrays for a slice, copies otherwise.
+        """
+        return Estimates(self.time[rows], self.state[rows], self.covariance[rows], self.valid[rows],
+                         self.nis[rows], self.channels_used[rows], self.index[rows], self.rejected[rows])
+
     @classmethod
     def of(cls, ests: list[Estimate], c: int) -> Estimates:
         """The arrays of a list of :class:`Estimate` (``c`` channels)."""
@@ -2141,8 +2157,9 @@ class Tracker:
         self.repairs = 0
         self.flipped = np.zeros(len(coils), bool)
         self._quiet = None
-        self._t: list[float] = []
-        self._v: list[np.ndarray] = []          # the samples so far: rows (C,) and blocks (n, C)
+        self._n = 0                              # samples so far: times _t[:_n], voltages _v[:_n]
+        self._t = np.empty(1024)
+        self._v = np.empty((1024, len(coils)))
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._ch = None
         self.meas: Observations | None = None
@@ -2172,11 +2189,25 @@ class Tracker:
     @property
     def samples(self) -> int:
         """Samples fed so far."""
-        return len(self._t)
+        return self._n
+
+    def _keep(self, times: np.ndarray | float, voltages: np.ndarray) -> None:
+        """Append samples (a time and a (C,) row, or (n,) times and (n, C)
+        rows) to the history (arrays grown by doubling: no object per sample)."""
+        n = self._n
+        end = n + (len(times) if np.ndim(times) else 1)
+        if end > self._t.shape[0]:
+            size = max(2 * self._t.shape[0], end)
+            t, v = np.empty(size), np.empty((size, self._v.shape[1]))
+            t[:n], v[:n] = self._t[:n], self._v[:n]
+            self._t, self._v = t, v
+        self._t[n:end] = times
+        self._v[n:end] = voltages
+        self._n = end
 
     def _shot(self) -> Shot:
-        v = np.vstack(self._v) if self._v else np.empty((0, len(self.coils)))   # rows and blocks of rows
-        return Shot(np.asarray(self._t), v, self.coils, noise_std=self.noise_std,
+        n = self._n
+        return Shot(self._t[:n].copy(), self._v[:n].copy(), self.coils, noise_std=self.noise_std,
                     source="stream")
 
     def _seed(self, shot: Shot, ch):
@@ -2342,9 +2373,8 @@ class Tracker:
         and masks, predict and update, the divergence watch)."""
         v = np.ascontiguousarray(voltages, dtype=float)
         if not self.running:
-            self._t.append(float(t))
-            self._v.append(v)
-            n = len(self._t)
+            self._keep(float(t), v)
+            n = self._n
             if n == self.pretrigger:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
@@ -2365,10 +2395,9 @@ class Tracker:
                 return out
             return []
         t = float(t)
-        dt = t - self._t[-1]
-        self._t.append(t)
-        self._v.append(v)
-        k = len(self._t) - 1
+        k = self._n
+        dt = t - self._t[k - 1]
+        self._keep(t, v)
         r = self._row
         if r == BLOCK:                           # output rows for the next samples
             c = len(self.coils)
@@ -2412,21 +2441,21 @@ class Tracker:
                 parts.append(Estimates.of(self.step(times[i], v[i]), c))
                 i += 1
                 continue
-            ts = times[i:]
+            ts = times[i:] if i else times
             m = ts.shape[0]
+            k0 = self._n
             dts = np.empty(m)
-            dts[0] = ts[0] - self._t[-1]
+            dts[0] = ts[0] - self._t[k0 - 1]
             np.subtract(ts[1:], ts[:-1], out=dts[1:])
-            xb, pb, rb = np.empty((m, 12)), np.empty((m, 12, 12)), np.empty((m, c), bool)
-            nisb, usedb = np.empty(m), np.empty(m, np.int64)
-            done, rep, div = causal_block(dts, v[i:], self._armed(), self._F, self._I, xb, pb, rb, nisb, usedb, 0)
-            k0 = len(self._t)
-            self._t.extend(ts[:done].tolist())
-            self._v.append(v[i:i + done])        # a block of rows (_shot stacks them)
+            blk = Estimates(ts, np.empty((m, 12)), np.empty((m, 12, 12)), np.ones(m, bool), np.empty(m),
+                            np.empty(m, np.int64), np.arange(k0, k0 + m), np.empty((m, c), bool))
+            done, rep, div = causal_block(dts, v[i:] if i else v, self._armed(), self._F, self._I, blk.state,
+                                          blk.covariance, blk.rejected, blk.nis, blk.channels_used, 0)
+            if done < m:                         # the divergence watch fired inside the block
+                blk = blk.take(slice(0, done))
+            self._keep(blk.time, v[i:i + done])
             self.repairs += rep
-            self._state = (xb[done - 1], pb[done - 1])
-            blk = Estimates(ts[:done], xb[:done], pb[:done], np.ones(done, bool), nisb[:done], usedb[:done],
-                            np.arange(k0, k0 + done), rb[:done])
+            self._state = (blk.state[done - 1], blk.covariance[done - 1])
             i += done
             if div:
                 k = k0 + done - 1
@@ -2435,13 +2464,11 @@ class Tracker:
                     self._last_try = k + 1
                     again = self._try_start()
                     if again:                    # the last sample's estimate is in the new backlog
-                        parts.append(Estimates(*(a[:done - 1] for a in (
-                            blk.time, blk.state, blk.covariance, blk.valid, blk.nis, blk.channels_used,
-                            blk.index, blk.rejected))))
+                        parts.append(blk.take(slice(0, done - 1)))
                         parts.append(Estimates.of(again, c))
                         continue
             parts.append(blk)
-        return Estimates.join(parts, c)
+        return parts[0] if len(parts) == 1 else Estimates.join(parts, c)
 
     def run(self, shot: Shot) -> Track:
         """The batch call: the whole shot at once (same as ``magfilter track --method ukf``)."""
