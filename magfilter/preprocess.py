@@ -92,6 +92,7 @@ class Channels:
     offset_source: str = "pretrigger"
     offset_samples: int = 0
     offset_std: np.ndarray | None = None
+    offset_noise: bool = False
 
     @property
     def offsets_measured(self) -> bool:
@@ -109,6 +110,31 @@ class Channels:
             return False
         return self.offset_std is None or bool(np.all(self.offset_std <= 1.0001 * self.noise
                                                       / np.sqrt(self.n_pretrigger)))
+
+    def with_offset_noise(self) -> Channels:
+        """A copy whose ``noise`` carries the offsets' std, for the filters
+        that take the offsets as exact (ukf, fixedlag and rts's first pass).
+
+        Each channel's measurement variance becomes
+        ``noise^2 + offset_std^2``: the offset estimate's error, the same on
+        every sample, is added to the white noise of each.  On a noisy
+        record it is ``noise^2 (1 + 1/n)``, a rise of at most 3 %; on a
+        noise-free one, where the far field rising through the pre-trigger
+        biases the offsets (``offset_std`` at least the floor or twice the
+        window's trend), it keeps the bands honest (fixedlag, straight_yaw
+        far clean, noise 0: coverage 0.24 with the offsets taken as exact).
+        Unchanged (``self``) where no pre-trigger measured the offsets or
+        the copy already carries them.
+
+        Returns
+        -------
+        Channels
+        """
+        if self.offset_noise or self.offset_std is None or not self.offsets_measured:
+            return self
+        import dataclasses
+
+        return dataclasses.replace(self, noise=np.hypot(self.noise, self.offset_std), offset_noise=True)
 
     def auto_attrs(self) -> dict:
         """The track attrs stating what the channel analysis decided."""

@@ -136,6 +136,37 @@ def test_a_noise_free_pretrigger_measures_offsets_with_the_far_field_in_their_st
     np.testing.assert_allclose(ch.offset_std, ch.noise / np.sqrt(ch.n_pretrigger))
 
 
+def test_fixedlag_on_a_noise_free_far_record_keeps_honest_bands():
+    # the pre-trigger 3.5 m out holds the far field, which biases the offsets
+    # it measures at the noise floor by up to 1.6 floor deviations (the true
+    # offsets are 0); fixedlag takes offsets as exact: with the biased ones
+    # 0.145 mm at coverage 0.24 (session 5), with the first pass's 4e-5 mm
+    from magfilter.estimators import run_method
+    from magfilter.evaluate import track_errors
+
+    shot = _sim(noise=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(shot, "fixedlag", {"seed": {"workers": 1}})
+    e = track_errors(shot, tr)
+    assert e["n_valid"] >= 0.95 * e["n_region"]
+    assert e["pos_coverage95"] >= 0.9 and e["pos_rmse_mm"] < 0.01
+    assert tr.info["auto_offsets_source"].startswith("first pass")
+    assert "offsets' std carried in the measurement noise" in tr.info["auto_offset_noise"]
+
+
+def test_the_offsets_std_joins_the_noise_of_the_filters_that_take_them_as_exact():
+    sh = _sim(noise=0.001)
+    sh.noise_std = None
+    ch = _channels(sh)
+    f = ch.with_offset_noise()
+    np.testing.assert_allclose(f.noise, ch.noise * np.sqrt(1.0 + 1.0 / ch.n_pretrigger))
+    assert f.offset_noise and not ch.offset_noise and f.with_offset_noise() is f
+    assert np.array_equal(f.offset, ch.offset) and np.array_equal(f.noise_pretrigger, ch.noise_pretrigger)
+    late = _channels(_sim(noise=0.001, start_distance=0.7))     # not measured: nothing to carry
+    assert late.with_offset_noise() is late
+
+
 def test_without_pretrigger_or_noise_std_the_noise_comes_from_the_data():
     sh = _sim(noise=0.001, start_distance=0.7)
     true = sh.noise_std.copy()

@@ -64,7 +64,14 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     import dataclasses
     import warnings
 
-    if ch.offsets_measured or cfg.health.offsets != "auto":
+    # a pre-trigger that measured the offsets only at the noise floor (a
+    # noise-free record: Channels.offsets_exact False) holds the far field,
+    # whose bias the filters that take the offsets as exact cannot carry as
+    # white noise (measured on straight_yaw far, clean, noise 0: fixedlag
+    # coverage 0.32 with offset_std in the noise, 0.48 with the true error as
+    # its std): the first pass estimates them too, about the pre-trigger's
+    inexact = ch.offsets_measured and not ch.offsets_exact
+    if (ch.offsets_measured and not inexact) or cfg.health.offsets != "auto":
         return ch, {"auto_offsets": "pretrigger" if ch.offsets_measured else "none (not measured)"}
     from .graph import batch
 
@@ -83,7 +90,8 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     # own std made the seed over-confident: measured on straight_yaw started
     # 0.7 m out with offsets, rts 0.80 -> 0.60 mm and graph 1.37 -> 0.90 mm
     # without the claim)
-    new = dataclasses.replace(ch, offset=ch.offset + d, offset_source="first pass (graph offset variables)")
+    new = dataclasses.replace(ch, offset=ch.offset + d, offset_source="first pass (graph offset variables)"
+                              + (", the pre-trigger's at the noise floor" if inexact else ""))
     # keep them only if the UKF's innovation likelihood of the record says so,
     # less one unit per estimated offset (data-estimated offsets are weakly
     # determined on a late start: measured, they cost accuracy when the true

@@ -1682,6 +1682,23 @@ def _pointwise_why(k0: int, prior: bool, mode: str) -> str:
                                                  "no batch start was determined before it)")
 
 
+def offset_noise_said(ch, fch) -> str:
+    """What :meth:`~magfilter.preprocess.Channels.with_offset_noise` did to
+    the filter's measurement noise (the ``auto_offset_noise`` track attr).
+
+    Parameters
+    ----------
+    ch, fch : Channels
+        The channel analysis and the copy the filter runs with.
+    """
+    if fch is ch:
+        return "offsets not measured by a pre-trigger: noise as analysed" if not ch.offsets_measured else \
+            "noise as analysed"
+    rise = fch.noise / ch.noise
+    return (f"the offsets' std carried in the measurement noise (noise x{np.median(rise):.3g} median, "
+            f"x{np.max(rise):.3g} largest)")
+
+
 def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None
                 ) -> tuple[FilterRun, float, float, object]:
     """Initialise (:func:`start_state`: the batch start as soon as the data
@@ -1705,7 +1722,12 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     (track attrs); default: :func:`~magfilter.health.channels_of`, offsets
     from the pre-trigger only.
 
-    Returns the run, the q values used, and the channel analysis.
+    The filter takes the offsets as exact: it runs with
+    :meth:`~magfilter.preprocess.Channels.with_offset_noise` (their std in
+    each channel's noise; ``auto_offset_noise`` says so).
+
+    Returns the run, the q values used, and the channel analysis (without
+    the offsets' std in its noise).
     """
     ch = channels_of(shot, cfg) if ch is None else ch
     k0, x0, p0, info, lead = start_state(shot, ch, cfg, source_model(shot, cfg)[0])
@@ -1713,12 +1735,14 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     source, sinfo = source_model(shot, cfg, x0[:3], x0[3:6])
     info.update(sinfo)
     qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
+    fch = ch.with_offset_noise()         # the filter takes the offsets as exact: their std joins the noise
+    info["auto_offset_noise"] = offset_noise_said(ch, fch)
     if cfg.model.estimate_noise:
-        qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), ch, cfg, progress, source)
+        qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), fch, cfg, progress, source)
         info.update(qinfo)
     opts = filter_options(cfg)
     opts["source"] = source
-    run = run_filter(shot, qa, qd, (k0, x0, p0), ch, **opts)
+    run = run_filter(shot, qa, qd, (k0, x0, p0), fch, **opts)
     run.lead = lead
     window = int(cfg.ukf.divergence_window)
     starts = []
@@ -1729,7 +1753,7 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
         seed = reseed(shot, ch, cfg, max(j, run.k0 + 1), source)
         if seed is None or seed[0] >= shot.n_samples - 1:
             break
-        again = run_filter(shot, qa, qd, seed, ch, **opts)
+        again = run_filter(shot, qa, qd, seed, fch, **opts)
         j2 = first_divergence(again, window, RECOVER_PROB)
         if j2 is not None and j2 < again.k0 + 2 * window:
             break                   # it diverges again at once: the model, not the seed, is wrong
@@ -2283,10 +2307,12 @@ class Tracker:
     def _start(self, shot: Shot, ch, init) -> list[Estimate]:
         self._ch = ch
         self.init = init
-        self.meas = m = Observations(self.coils, ch)
+        fch = ch.with_offset_noise()     # the filter takes the offsets as exact: their std joins the noise
+        self.start_info["auto_offset_noise"] = offset_noise_said(ch, fch)
+        self.meas = m = Observations(self.coils, fch)
         zm = m.whiten(shot.voltage)
         o = dict(self._opts, backend="fast")
-        run = run_filter(shot, self._qa, self._qd, init, ch, **o, zmask=zm)
+        run = run_filter(shot, self._qa, self._qd, init, fch, **o, zmask=zm)
         self.repairs += run.repairs
         self._state = (run.x[-1], run.p[-1])
         sc = self._scale = state_scale(init[1])
