@@ -77,6 +77,18 @@ class Channels:
         of the window's halves), where a far field rising through the window,
         not the noise, is the error of the mean (noise-free records); None
         when not measured.
+    offset_noise : bool
+        True on the copy :meth:`with_offset_noise` makes (``noise`` then
+        carries the offsets' std).
+    noise_floored : bool
+        Some channel's noise is the floor (:data:`NOISE_FLOOR`; the
+        ``+floor`` of ``noise_source``).
+    offsets_from_data : bool
+        The offsets are the first pass's estimates from the data
+        (:func:`magfilter.estimators.offsets.first_pass_offsets`), not (only)
+        a pre-trigger's.
+    first_pass_failed : bool
+        The first pass was tried and failed (the offsets are as analysed).
     """
 
     n_pretrigger: int
@@ -93,6 +105,9 @@ class Channels:
     offset_samples: int = 0
     offset_std: np.ndarray | None = None
     offset_noise: bool = False
+    noise_floored: bool = False
+    offsets_from_data: bool = False
+    first_pass_failed: bool = False
 
     @property
     def offsets_measured(self) -> bool:
@@ -110,6 +125,49 @@ class Channels:
             return False
         return self.offset_std is None or bool(np.all(self.offset_std <= 1.0001 * self.noise
                                                       / np.sqrt(self.n_pretrigger)))
+
+    def offset_prior(self, wide: float) -> tuple[np.ndarray | None, str]:
+        """Prior std (C,), in noise deviations (``noise``), of each offset's
+        error about ``offset``, for the estimators that take the offsets as
+        unknowns (the graph's offset variables, rts's smoother offsets), and
+        where it comes from.
+
+        - the first pass's estimates (``offsets_from_data``): ``wide`` (its
+          own std is over-confident: measured on straight_yaw late with
+          offsets, seed 0, rts 0.376 mm at coverage 0.68 with it as the
+          prior, 0.203 at 1.00 with the wide one);
+        - a pre-trigger's mean of n samples: the larger of ``offset_std``
+          (the far field's bias where the noise is at its floor) and the
+          window's own noise over sqrt n (``noise_pretrigger``, which a given
+          ``noise_std`` may differ from), at least 1e-3 / sqrt n;
+        - the first pass failed: ``wide`` about zero;
+        - else None: nothing measured the offsets and the data did not ask
+          for them (the offsets stay as they are).
+
+        Parameters
+        ----------
+        wide : float
+            The wide prior std, noise deviations (``[ukf] offset_prior``,
+            ``[graph] offset_prior``).
+        """
+        c = self.offset.shape[0]
+        if self.offsets_from_data:
+            return np.full(c, float(wide)), f"+-{wide:g} noise deviations about the {self.offset_source}"
+        if self.offsets_measured:
+            n = float(self.n_pretrigger)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                ratio = np.nan_to_num(self.noise_pretrigger / self.noise, nan=1.0, posinf=1.0)
+            sig = np.maximum(ratio, 1e-3) / np.sqrt(n)
+            why = f"pre-trigger mean of {self.n_pretrigger} samples"
+            if self.offset_std is not None:
+                wider = self.offset_std / self.noise > 1.0000001 * sig
+                sig = np.maximum(sig, self.offset_std / self.noise)
+                if wider.any():
+                    why += f" (the far field's bias on the {int(wider.sum())} channels at the noise floor)"
+            return sig, why
+        if self.first_pass_failed:
+            return np.full(c, float(wide)), f"+-{wide:g} noise deviations about zero (the first pass failed)"
+        return None, f"none (offsets {self.offset_source})"
 
     def with_offset_noise(self) -> Channels:
         """A copy whose ``noise`` carries the offsets' std, for the filters
@@ -362,14 +420,18 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
     def source(base: str, fl: np.ndarray) -> str:
         return base + ("+floor" if np.any(fl) else "")
 
+    def made(out: Channels) -> Channels:
+        out.noise_floored = out.noise_source.endswith("+floor")   # what source() decided, as a field
+        return out
+
     def without(why: str) -> Channels:
         warnings.warn(f"{shot.source}: {why}: DC offsets are not measured (taken as zero, or estimated from "
                       "the data by the estimators that can)", MagfilterWarning, stacklevel=3)
         if given is not None:
-            return Channels(0, np.zeros(c), np.maximum(given, floor), whole, trigger, noise_source=source(
-                "given", given < floor), offset_source=f"none: {why}")
-        return Channels(0, np.zeros(c), whole, whole, trigger, noise_source=source("data", floored),
-                        offset_source=f"none: {why}")
+            return made(Channels(0, np.zeros(c), np.maximum(given, floor), whole, trigger, noise_source=source(
+                "given", given < floor), offset_source=f"none: {why}"))
+        return made(Channels(0, np.zeros(c), whole, whole, trigger, noise_source=source("data", floored),
+                             offset_source=f"none: {why}"))
 
     if n_pre < MIN_PRETRIGGER:
         return without(f"only {n_pre} pre-trigger samples (need {MIN_PRETRIGGER})")
@@ -399,10 +461,10 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
     below = _diff_noise(pre, 0.0) < floor if given is None else given < floor
     std = np.where(below, np.maximum(noise, 2.0 * trend), noise / np.sqrt(n_pre))
     if given is not None:
-        return Channels(n_pre, offset, noise, noise_pre, trigger, noise_source=source("given", given < floor),
-                        offset_std=std)
-    return Channels(n_pre, offset, noise_pre, noise_pre, trigger,
-                    noise_source=source("pretrigger", noise_pre <= floor * 1.0000001), offset_std=std)
+        return made(Channels(n_pre, offset, noise, noise_pre, trigger, noise_source=source("given", given < floor),
+                             offset_std=std))
+    return made(Channels(n_pre, offset, noise_pre, noise_pre, trigger,
+                         noise_source=source("pretrigger", noise_pre <= floor * 1.0000001), offset_std=std))
 
 
 def bridge_nans(v: np.ndarray, t: np.ndarray, source: str = "shot") -> np.ndarray:

@@ -123,11 +123,12 @@ def test_the_offsets_prior_follows_what_measured_them():
     shot, ch, _ = _shot_and_channels(1)
     cfg = load_config().replace(ukf={"offset_prior": 7.0})
     sig, _ = ukf.smoother_offset_prior(ch, cfg)
-    np.testing.assert_allclose(sig, 1 / np.sqrt(N_PRE))
+    # the window's own noise over sqrt(n) (Channels.offset_prior, the graph's too)
+    np.testing.assert_allclose(sig, np.maximum(ch.noise_pretrigger / ch.noise, 1e-3) / np.sqrt(N_PRE))
     none = dataclasses.replace(ch, n_pretrigger=0, offset_source="none: only 0 pre-trigger samples (need 16)")
     assert ukf.smoother_offset_prior(none, cfg)[0] is None
-    for src in ("first pass (graph offset variables)", "none: only 0 pre-trigger samples; the first pass failed"):
-        sig, why = ukf.smoother_offset_prior(dataclasses.replace(none, offset_source=src), cfg)
+    for flag in ("offsets_from_data", "first_pass_failed"):
+        sig, why = ukf.smoother_offset_prior(dataclasses.replace(none, **{flag: True}), cfg)
         np.testing.assert_allclose(sig, 7.0)
     x, _, run = ukf.trajectory_smooth(shot, none, shot.truth, 20, QA, QD, cfg, passes=1, offsets=True)
     assert run.info["auto_smoother_offsets"].startswith("none") and np.isnan(run.info["smoother_offset_V"]).all()

@@ -597,13 +597,13 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     # (also where the offsets come from the data: after the exit the weak far
     # field is confounded with them; measured on straight_yaw started 0.7 m
     # out with offsets: 0.52 mm with the cut, 1.37 mm without)
-    cut = "floor" in ch.noise_source or ch.offset_source.startswith("first pass")
+    cut = ch.noise_floored or ch.offsets_from_data
     if cut and strong.size and strong[-1] + 1 > k0:
         n = min(n, int(strong[-1]) + 1)
     cal = gc.calibrate
     # auto: offset variables where the first pass (ukf.filter_shot) found the
     # data ask for offsets no quiet pre-trigger measured
-    from_data = ch.offset_source.startswith("first pass")
+    from_data = ch.offsets_from_data
     want_off = cal in (True, "offsets") or (cal in ("auto", "test") and from_data)
     # a pre-trigger's offsets are a mean of n_pretrigger noisy samples: their
     # error (1/sqrt(n) noise deviations, the same on every sample) is as large
@@ -614,11 +614,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     pre_sigma = None
     if (cal in ("auto", "test") and not want_off and ch.offsets_measured
             and gc.pretrigger_offsets == "variables"):
-        with np.errstate(invalid="ignore", divide="ignore"):
-            ratio = np.nan_to_num(ch.noise_pretrigger / ch.noise, nan=1.0, posinf=1.0)
-        pre_sigma = np.maximum(ratio, 1e-3) / np.sqrt(float(ch.n_pretrigger))
-        if ch.offset_std is not None:     # at the noise floor the far field in the window biases the mean more
-            pre_sigma = np.maximum(pre_sigma, ch.offset_std / ch.noise)
+        pre_sigma = ch.offset_prior(gc.offset_prior)[0]     # the pre-trigger's (offsets_measured)
         want_off = True
     if cal in ("auto", "test"):
         why = ("offsets: variables with the pre-trigger's prior (its mean of "

@@ -81,8 +81,9 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
             warnings.simplefilter("ignore")
             tr = batch(shot, sub)
     except (MagfilterError, np.linalg.LinAlgError, ValueError, RuntimeError) as e:
-        # said in offset_source too: rts's smoother then estimates them itself (ukf.smoother_offset_prior)
-        return (dataclasses.replace(ch, offset_source=ch.offset_source + "; the first pass failed"),
+        # said in offset_source too: rts's smoother then estimates them itself (Channels.offset_prior)
+        return (dataclasses.replace(ch, offset_source=ch.offset_source + "; the first pass failed",
+                                    first_pass_failed=True),
                 {"auto_offsets": f"none (first pass failed: {e})"})
     d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float))
     # offset_samples stays 0: the graph's offset std is taken as a one-sample
@@ -91,7 +92,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     # 0.7 m out with offsets, rts 0.80 -> 0.60 mm and graph 1.37 -> 0.90 mm
     # without the claim)
     new = dataclasses.replace(ch, offset=ch.offset + d, offset_source="first pass (graph offset variables)"
-                              + (", the pre-trigger's at the noise floor" if inexact else ""))
+                              + (", the pre-trigger's at the noise floor" if inexact else ""), offsets_from_data=True)
     # keep them only if the UKF's innovation likelihood of the record says so,
     # less one unit per estimated offset (data-estimated offsets are weakly
     # determined on a late start: measured, they cost accuracy when the true

@@ -1117,33 +1117,20 @@ def _process_whitened(xs: np.ndarray, f: np.ndarray, lq: np.ndarray, s: np.ndarr
 
 def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
     """Prior std (C,), in noise deviations, of each coil's offset correction
-    as an unknown of :func:`trajectory_smooth`, and where it comes from: the
-    pre-trigger mean's ``1/sqrt(n)`` where a quiet pre-trigger of n samples
-    measured the offsets (``Channels.offset_std``: at least the window's
-    trend where the noise is below its floor); the wide ``[ukf]
-    offset_prior`` about the first pass's estimates where
-    :mod:`magfilter.estimators.offsets` made them (the graph's own std of
-    them is over-confident: measured on straight_yaw late with offsets,
-    seed 0, 0.376 mm at coverage 0.68 with it as the prior, 0.203 at 1.00
-    with the wide one); None (the offsets stay as they are) where neither
-    measured them: the first pass's likelihood test found the data do not
-    ask for offsets, or ``[health] offsets = "pretrigger"`` asked for none.
-    (Measured, ``smoother_offsets.md``: the smoother's offsets alone, with
-    the wide prior about zero, lose to the first pass on late starts, and on
-    late starts with zero offsets they cost 0.178 -> 0.212 mm.)"""
-    c = ch.offset.shape[0]
-    if ch.offsets_measured:
-        why = f"pre-trigger mean of {ch.n_pretrigger} samples"
-        if ch.offset_std is None:
-            return np.full(c, 1.0 / np.sqrt(ch.n_pretrigger)), why
-        sig = np.maximum(ch.offset_std / ch.noise, 1e-3 / np.sqrt(ch.n_pretrigger))
-        wide = sig > 1.0000001 / np.sqrt(ch.n_pretrigger)
-        return sig, why + (f" (its trend on the {int(wide.sum())} channels at the noise floor)" if wide.any() else "")
-    if ch.offset_source.startswith("first pass"):
-        return np.full(c, float(cfg.ukf.offset_prior)), f"[ukf] offset_prior about the {ch.offset_source}"
-    if ch.offset_source.endswith("the first pass failed"):
-        return np.full(c, float(cfg.ukf.offset_prior)), "[ukf] offset_prior about zero (the first pass failed)"
-    return None, f"none (offsets {ch.offset_source})"
+    as an unknown of :func:`trajectory_smooth`, and where it comes from:
+    :meth:`Channels.offset_prior <magfilter.preprocess.Channels.offset_prior>`
+    with the wide ``[ukf] offset_prior`` (the graph's offset variables take
+    the same, with ``[graph] offset_prior``).  (Measured,
+    ``smoother_offsets.md``: the smoother's offsets alone, with the wide
+    prior about zero, lose to the first pass on late starts, and on late
+    starts with zero offsets they cost 0.178 -> 0.212 mm.)
+
+    Parameters
+    ----------
+    ch : Channels
+    cfg : Config
+    """
+    return ch.offset_prior(float(cfg.ukf.offset_prior))
 
 
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
@@ -1249,7 +1236,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     if cols.size:
         f, q = transitions(shot.time[first:], q_accel, q_dipole)
         me = float(cfg.model.model_error)
-    done, moved, floored = 0, False, bool(cols.size) and "floor" in ch.noise_source
+    done, moved, floored = 0, False, bool(cols.size) and ch.noise_floored
     while done < int(passes) or (moved and done < int(passes) + EXTRA_PASSES):
         done += 1
         s = state_scale(x[first + int(np.argmax(np.linalg.norm(x[first:, 6:9], axis=1)))])
