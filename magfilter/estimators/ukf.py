@@ -1117,33 +1117,20 @@ def _process_whitened(xs: np.ndarray, f: np.ndarray, lq: np.ndarray, s: np.ndarr
 
 def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
     """Prior std (C,), in noise deviations, of each coil's offset correction
-    as an unknown of :func:`trajectory_smooth`, and where it comes from: the
-    pre-trigger mean's ``1/sqrt(n)`` where a quiet pre-trigger of n samples
-    measured the offsets (``Channels.offset_std``: at least the window's
-    trend where the noise is below its floor); the wide ``[ukf]
-    offset_prior`` about the first pass's estimates where
-    :mod:`magfilter.estimators.offsets` made them (the graph's own std of
-    them is over-confident: measured on straight_yaw late with offsets,
-    seed 0, 0.376 mm at coverage 0.68 with it as the prior, 0.203 at 1.00
-    with the wide one); None (the offsets stay as they are) where neither
-    measured them: the first pass's likelihood test found the data do not
-    ask for offsets, or ``[health] offsets = "pretrigger"`` asked for none.
-    (Measured, ``smoother_offsets.md``: the smoother's offsets alone, with
-    the wide prior about zero, lose to the first pass on late starts, and on
-    late starts with zero offsets they cost 0.178 -> 0.212 mm.)"""
-    c = ch.offset.shape[0]
-    if ch.offsets_measured:
-        why = f"pre-trigger mean of {ch.n_pretrigger} samples"
-        if ch.offset_std is None:
-            return np.full(c, 1.0 / np.sqrt(ch.n_pretrigger)), why
-        sig = np.maximum(ch.offset_std / ch.noise, 1e-3 / np.sqrt(ch.n_pretrigger))
-        wide = sig > 1.0000001 / np.sqrt(ch.n_pretrigger)
-        return sig, why + (f" (its trend on the {int(wide.sum())} channels at the noise floor)" if wide.any() else "")
-    if ch.offset_source.startswith("first pass"):
-        return np.full(c, float(cfg.ukf.offset_prior)), f"[ukf] offset_prior about the {ch.offset_source}"
-    if ch.offset_source.endswith("the first pass failed"):
-        return np.full(c, float(cfg.ukf.offset_prior)), "[ukf] offset_prior about zero (the first pass failed)"
-    return None, f"none (offsets {ch.offset_source})"
+    as an unknown of :func:`trajectory_smooth`, and where it comes from:
+    :meth:`Channels.offset_prior <magfilter.preprocess.Channels.offset_prior>`
+    with the wide ``[ukf] offset_prior`` (the graph's offset variables take
+    the same, with ``[graph] offset_prior``).  (Measured,
+    ``smoother_offsets.md``: the smoother's offsets alone, with the wide
+    prior about zero, lose to the first pass on late starts, and on late
+    starts with zero offsets they cost 0.178 -> 0.212 mm.)
+
+    Parameters
+    ----------
+    ch : Channels
+    cfg : Config
+    """
+    return ch.offset_prior(float(cfg.ukf.offset_prior))
 
 
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
@@ -1249,7 +1236,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     if cols.size:
         f, q = transitions(shot.time[first:], q_accel, q_dipole)
         me = float(cfg.model.model_error)
-    done, moved, floored = 0, False, bool(cols.size) and "floor" in ch.noise_source
+    done, moved, floored = 0, False, bool(cols.size) and ch.noise_floored
     while done < int(passes) or (moved and done < int(passes) + EXTRA_PASSES):
         done += 1
         s = state_scale(x[first + int(np.argmax(np.linalg.norm(x[first:, 6:9], axis=1)))])
@@ -1682,6 +1669,23 @@ def _pointwise_why(k0: int, prior: bool, mode: str) -> str:
                                                  "no batch start was determined before it)")
 
 
+def offset_noise_said(ch, fch) -> str:
+    """What :meth:`~magfilter.preprocess.Channels.with_offset_noise` did to
+    the filter's measurement noise (the ``auto_offset_noise`` track attr).
+
+    Parameters
+    ----------
+    ch, fch : Channels
+        The channel analysis and the copy the filter runs with.
+    """
+    if fch is ch:
+        return "offsets not measured by a pre-trigger: noise as analysed" if not ch.offsets_measured else \
+            "noise as analysed"
+    rise = fch.noise / ch.noise
+    return (f"the offsets' std carried in the measurement noise (noise x{np.median(rise):.3g} median, "
+            f"x{np.max(rise):.3g} largest)")
+
+
 def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None
                 ) -> tuple[FilterRun, float, float, object]:
     """Initialise (:func:`start_state`: the batch start as soon as the data
@@ -1705,7 +1709,12 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     (track attrs); default: :func:`~magfilter.health.channels_of`, offsets
     from the pre-trigger only.
 
-    Returns the run, the q values used, and the channel analysis.
+    The filter takes the offsets as exact: it runs with
+    :meth:`~magfilter.preprocess.Channels.with_offset_noise` (their std in
+    each channel's noise; ``auto_offset_noise`` says so).
+
+    Returns the run, the q values used, and the channel analysis (without
+    the offsets' std in its noise).
     """
     ch = channels_of(shot, cfg) if ch is None else ch
     k0, x0, p0, info, lead = start_state(shot, ch, cfg, source_model(shot, cfg)[0])
@@ -1713,12 +1722,14 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     source, sinfo = source_model(shot, cfg, x0[:3], x0[3:6])
     info.update(sinfo)
     qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
+    fch = ch.with_offset_noise()         # the filter takes the offsets as exact: their std joins the noise
+    info["auto_offset_noise"] = offset_noise_said(ch, fch)
     if cfg.model.estimate_noise:
-        qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), ch, cfg, progress, source)
+        qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), fch, cfg, progress, source)
         info.update(qinfo)
     opts = filter_options(cfg)
     opts["source"] = source
-    run = run_filter(shot, qa, qd, (k0, x0, p0), ch, **opts)
+    run = run_filter(shot, qa, qd, (k0, x0, p0), fch, **opts)
     run.lead = lead
     window = int(cfg.ukf.divergence_window)
     starts = []
@@ -1729,7 +1740,7 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
         seed = reseed(shot, ch, cfg, max(j, run.k0 + 1), source)
         if seed is None or seed[0] >= shot.n_samples - 1:
             break
-        again = run_filter(shot, qa, qd, seed, ch, **opts)
+        again = run_filter(shot, qa, qd, seed, fch, **opts)
         j2 = first_divergence(again, window, RECOVER_PROB)
         if j2 is not None and j2 < again.k0 + 2 * window:
             break                   # it diverges again at once: the model, not the seed, is wrong
@@ -2314,10 +2325,12 @@ class Tracker:
     def _start(self, shot: Shot, ch, init) -> list[Estimate]:
         self._ch = ch
         self.init = init
-        self.meas = m = Observations(self.coils, ch)
+        fch = ch.with_offset_noise()     # the filter takes the offsets as exact: their std joins the noise
+        self.start_info["auto_offset_noise"] = offset_noise_said(ch, fch)
+        self.meas = m = Observations(self.coils, fch)
         zm = m.whiten(shot.voltage)
         o = dict(self._opts, backend="fast")
-        run = run_filter(shot, self._qa, self._qd, init, ch, **o, zmask=zm)
+        run = run_filter(shot, self._qa, self._qd, init, fch, **o, zmask=zm)
         self.repairs += run.repairs
         self._state = (run.x[-1], run.p[-1])
         sc = self._scale = state_scale(init[1])
