@@ -466,6 +466,28 @@ SOURCE_CODES = {"dipole": SOURCE_DIPOLE, "multipole": SOURCE_MULTIPOLE, "cylinde
 MAX_ORDER = 7
 """Highest axial multipole order the kernels evaluate."""
 
+SHAPE_ORDERS = np.array([3, 4, 5])
+"""The multipole orders whose shape coefficients an estimator takes as
+shot-level unknowns when the body's size is not given (the graph's choice,
+``magfilter.estimators.graph.SHAPE_ORDERS``, which measured orders 3-5 best on
+afrl_projectile_long8): ``c_2`` is held at 0, because it is twice the offset
+of the body's magnetic centre from ``p`` along the axis, which moving ``p``
+absorbs to first order (with it free the position along the axis is not
+determined), so the estimated position is the magnetic centre."""
+SHAPE_SCALE = np.array([0.005, 1e-4, 3e-5])
+"""Scale of the estimated shape coefficients ``c_3, c_4, c_5`` (m^2, m^3,
+m^4): the unknown is ``c / SHAPE_SCALE`` (as the graph's)."""
+SHAPE_PRIOR = 5.0
+"""Prior standard deviation of the scaled shape coefficients (as the graph's)."""
+
+
+def shape_vector(scaled: np.ndarray) -> np.ndarray:
+    """Multipole coefficients ``c_2 .. c_max(SHAPE_ORDERS)`` from the scaled
+    unknowns of :data:`SHAPE_ORDERS` (``c_2`` and any order not estimated 0)."""
+    out = np.zeros(int(SHAPE_ORDERS.max()) - 1)
+    out[SHAPE_ORDERS - 2] = np.asarray(scaled, float) * SHAPE_SCALE
+    return out
+
 _STEP = 1e-20
 """Complex step, in units of the state's rates (seconds)."""
 
@@ -1009,6 +1031,15 @@ class Measurement:
         new = object.__new__(Measurement)
         new.__dict__.update(self.__dict__)
         new.code, new.params = source_params(self.model, shape)
+        return new
+
+    def as_multipole(self, shape) -> Measurement:
+        """The same coils and quadrature, the multipole source with the
+        coefficients ``shape`` (``c_2, c_3, ...``)."""
+        new = object.__new__(Measurement)
+        new.__dict__.update(self.__dict__)
+        new.model = "multipole"
+        new.code, new.params = source_params("multipole", shape)
         return new
 
     def voltages(self, states: np.ndarray) -> np.ndarray:

@@ -131,3 +131,72 @@ def test_the_offsets_prior_follows_what_measured_them():
         np.testing.assert_allclose(sig, 7.0)
     x, _, run = ukf.trajectory_smooth(shot, none, shot.truth, 20, QA, QD, cfg, passes=1, offsets=True)
     assert run.info["auto_smoother_offsets"].startswith("none") and np.isnan(run.info["smoother_offset_V"]).all()
+
+
+def _response_both(shot, ch, source=None, shape_columns=None):
+    """The offsets' (and a source's extra columns') response of one
+    Gauss-Newton pass: by the linear pass (:func:`ukf.parameter_response`)
+    and by the form it replaced, one gate-free smoother run per column with
+    the measurements lowered by that column (the difference of two runs)."""
+    from magfilter.bounds import DIFFUSE
+
+    cfg = load_config()
+    run0 = ukf.run_filter(shot, QA, QD, (60, shot.truth[60] + 1e-3 * np.r_[1, -1, 1, [0] * 9], P0 * 4), ch,
+                          source=source)
+    x, _ = ukf.rts_smooth(run0, shot.time, QA, QD)
+    first = 60
+    opts = dict(ukf.filter_options(cfg), update="iekf", iterations=1)
+    z, mask = ukf._whiten(shot, ch)
+    p0 = DIFFUSE * np.diag(ukf.state_scale(x[first + 10]) ** 2)
+    base = ukf.run_filter(shot, QA, QD, (first, x[first].copy(), p0), ch, **opts, linearise_at=x,
+                          source=source, zmask=(z, mask))
+    xn = ukf.rts_smooth(base, shot.time, QA, QD)[0]
+    used = (mask & ~base.rejected)[first:]
+    m, nc = used.shape
+    cols = np.zeros((m, nc, nc))
+    cols[:, np.arange(nc), np.arange(nc)] = 1.0
+    if shape_columns is not None:
+        cols = np.concatenate([cols, shape_columns(x[first:])], axis=2)
+    old = np.zeros((m, 12, cols.shape[2]))
+    for j in range(cols.shape[2]):
+        zc = z.copy()
+        zc[first:] -= cols[:, :, j]
+        rc = ukf.run_filter(shot, QA, QD, (first, x[first].copy(), p0), ch, **dict(opts, gate=np.inf),
+                            linearise_at=x, source=source, zmask=(zc, np.r_[mask[:first], used]))
+        old[:, :, j] = ukf.rts_smooth(rc, shot.time, QA, QD)[0][first:] - xn[first:]
+    _, jac, _ = ukf.measurement_jacobians(shot, ch, x[first:], source)
+    new = ukf.parameter_response(base, shot.time, QA, QD, jac, used.astype(float), cols)
+    return old, new
+
+
+def test_the_offsets_response_in_one_linear_pass_equals_one_run_per_coil():
+    """The linear pass's response equals the form it replaced (a filter and
+    smoother run per coil) to rounding: the two-run difference's own
+    cancellation, ~1e-16 of the state over the response (measured 1e-9 at
+    most); a response that skipped the RTS gains or a coil's gain would be
+    off by order one."""
+    shot, ch, _ = _shot_and_channels(3)
+    old, new = _response_both(shot, ch)
+    scale = np.abs(old).max(axis=0)                # (12, C): each state component's response to each coil
+    assert scale.min() > 0
+    assert np.max(np.abs(new - old) / scale) < 1e-7
+
+
+def test_a_source_s_shape_response_equals_the_runs_it_stands_for():
+    """The same with a multipole over disc coils and the shape coefficients'
+    Jacobian columns (physics.source_kernel's dh/dc_l): the linear pass is
+    generic over shot-level parameters of the measurement model."""
+    from magfilter.physics import SHAPE_ORDERS, SHAPE_SCALE, Measurement, shape_vector
+
+    shot, ch, _ = _shot_and_channels(4)
+    co = shot.coils
+    me = Measurement(co.position, co.axis, co.sensitivity, "multipole", shape_vector([1.0, 0.5, 1.0]),
+                     np.full(co.position.shape[0], 0.0126), 2)
+
+    def columns(xl):
+        return ukf.measurement_jacobians(shot, ch, xl, me)[2][:, :, SHAPE_ORDERS - 2] * SHAPE_SCALE
+
+    old, new = _response_both(shot, ch, me, columns)
+    scale = np.abs(old).max(axis=0)
+    assert scale.min() > 0
+    assert np.max(np.abs(new - old) / scale) < 1e-7

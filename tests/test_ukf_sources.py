@@ -89,6 +89,32 @@ def test_iekf_jacobian_against_finite_differences(finite, model):
     assert np.max(np.abs(jac - fd)) <= 1e-6 * np.max(np.abs(jac))
 
 
+def test_measurement_jacobians_against_finite_differences(finite):
+    """The whitened model's Jacobians that the smoother's linear pass uses
+    (ukf.measurement_jacobians): ``dh/dx`` equals the iterated update's own
+    (_measure), and the multipole's ``dh/dc_l`` equals central differences
+    of the voltages in each coefficient."""
+    cfg = load_config(overrides={"model": {"source": "multipole", "shape": [0.0, 0.005, 1e-4, 2e-5]}})
+    ch = channels_of(finite, cfg)
+    me, _ = ukf.source_model(finite, cfg, finite.truth[:, :3])
+    xs = _states(finite, 4)
+    h, jac, jp = ukf.measurement_jacobians(finite, ch, xs, me)
+    code, params, src = ukf.kernel_source(me, ch.noise)
+    c = len(finite.coils)
+    h1, j1, si = np.empty(c), np.empty((c, 12)), np.empty(12)
+    for i in range(xs.shape[0]):
+        ukf._measure(code, xs[i], np.ones(12), params, src, si, h1, j1)
+        assert np.array_equal(h1, h[i]) and np.array_equal(j1, jac[i])
+    assert jp.shape == (4, c, 4)
+    for q in range(4):
+        step = np.zeros(4)
+        step[q] = 1e-4 * 10.0 ** -q
+        hp = ukf.measurement_jacobians(finite, ch, xs, me.with_shape(np.asarray(cfg.model.shape) + step))[0]
+        hm = ukf.measurement_jacobians(finite, ch, xs, me.with_shape(np.asarray(cfg.model.shape) - step))[0]
+        fd = (hp - hm) / (2 * step[q])
+        assert np.max(np.abs(jp[:, :, q] - fd)) <= 1e-6 * np.max(np.abs(fd))
+
+
 def test_disc_dipole_path_is_the_source_kernel_path(finite):
     """The point dipole over disc coils filters the same through its real
     per-point kernel (DISC_DIPOLE) as through source_kernel (SOURCE), in

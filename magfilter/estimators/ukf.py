@@ -88,11 +88,15 @@ from ..health import channels_of
 from ..measurement import Observations
 from ..models import dynamics_kernel, process_noise, state_scale, transition, transitions
 from ..physics import (
+    SHAPE_ORDERS,
+    SHAPE_PRIOR,
+    SHAPE_SCALE,
     SOURCE_DIPOLE,
     Measurement,
     dipole_measurement,
     disc_order,
     measurement_params,
+    shape_vector,
     source_kernel,
     voltages_kernel,
 )
@@ -699,6 +703,24 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
 
 
 @njit(**_JIT)
+def _jacobians(model: int, params: np.ndarray, src: Source, states: np.ndarray, h: np.ndarray, jac: np.ndarray,
+               jp: np.ndarray) -> None:
+    """The iterated update's measurement and Jacobian (:func:`_measure`) at
+    many SI states (N, 12): ``h`` (N, C), ``dh/dx`` (N, C, 12) and, for the
+    ``SOURCE`` model of a multipole, ``dh/dc_l`` into ``jp`` (N, C, P) (else
+    untouched)."""
+    one = np.ones(12)
+    si = np.empty(12)
+    want = model == SOURCE and jp.shape[0] == states.shape[0]
+    for i in range(states.shape[0]):
+        _measure(model, states[i], one, params, src, si, h[i], jac[i])
+        if want:
+            for c in range(jp.shape[1]):
+                for q in range(jp.shape[2]):
+                    jp[i, c, q] = src.jp[0, c, q]
+
+
+@njit(**_JIT)
 def _run(model, params, src, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, model_error, gate, update, n_iter,
          wm, wc, spread, x_lin, k_start, out):
     """The whole filter over N samples (scaled state): predict (F, Q of
@@ -973,9 +995,11 @@ def _run_filterpy(shot, z, mask, sens, q_accel, q_dipole, x0, p0, dts, alpha, be
         nused[k] = cols.size
 
 
-def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float) -> tuple[np.ndarray, np.ndarray]:
+def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float,
+               gains: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Rauch-Tung-Striebel smoother over a stored filter run, with each
-    step's own F and Q (non-uniform time axes).
+    step's own F and Q (non-uniform time axes); ``gains`` the run's
+    :func:`rts_gains`, when the caller has them already.
 
     Returns
     -------
@@ -985,7 +1009,7 @@ def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: floa
     k0 = run.k0
     n = times.shape[0]
     xs, ps = run.x.copy(), run.p.copy()
-    g = rts_gains(run, times, q_accel, q_dipole)
+    g = rts_gains(run, times, q_accel, q_dipole) if gains is None else gains
     for k in range(n - 2, k0 - 1, -1):
         gain = g[k - k0]
         xs[k] = run.x[k] + gain @ (xs[k + 1] - run.x_prior[k + 1])
@@ -1005,6 +1029,84 @@ def rts_gains(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float
     ppn = pp / (sc[:, :, None] * sc[:, None, :])
     rhs = np.einsum("nij,nkj->nik", fs, run.p[k0:-1]) / sc[:, :, None]
     return np.swapaxes(np.linalg.solve(ppn, rhs) / sc[:, :, None], 1, 2)
+
+
+def measurement_jacobians(shot: Shot, ch, x: np.ndarray, source: Measurement | None
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The filter's whitened measurement model at SI states (M, 12), as its
+    iterated update evaluates it (:func:`_measure`): voltages (M, C), their
+    Jacobian ``dh/dx`` (M, C, 12), and the multipole's ``dh/dc_l`` (M, C, P)
+    (P = 0 for any other source)."""
+    coils = shot.coils
+    if source is None:
+        model, params, src = DIPOLE, measurement_params(coils.position, coils.axis, coils.sensitivity / ch.noise), \
+            NO_SOURCE
+    else:
+        model, params, src = kernel_source(source, ch.noise)
+    xs = np.ascontiguousarray(x, dtype=float)
+    m, c = xs.shape[0], coils.position.shape[0]
+    h, jac = np.empty((m, c)), np.empty((m, c, 12))
+    npar = source.n_params if source is not None else 0
+    jp = np.zeros((m, c, npar))
+    _jacobians(model, params, src, xs, h, jac, jp if npar else np.zeros((0, c, 0)))
+    return h, jac, jp
+
+
+def parameter_response(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float, jac: np.ndarray,
+                       weight: np.ndarray, columns: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
+    """The smoothed trajectory's response to shot-level parameters of the
+    measurement model, by one linear pass over a filter run.
+
+    About a fixed linearisation (every update of ``run`` an iterated EKF
+    update of one Gauss-Newton step from its ``linearise_at`` state, ungated
+    on the channels it used) the filter and its RTS smoother are linear in
+    the measurements: the update is ``x = x- + K (z - h - H (x- - x_l))``
+    with ``K = P H^T R^-1`` (``P`` the run's posterior covariance), whose
+    gain does not depend on ``z``.  A parameter ``theta_j`` entering the
+    whitened model voltages with the Jacobian column ``J_j = dh/dtheta_j``
+    moves them as ``z`` lowered by ``J_j`` would, so its response
+    ``S_j = dX/dtheta_j`` is the same recursion run on ``-J_j`` from a zero
+    prior: forward ``D_k = D-_k + K_k (-J_jk - H_k D-_k)``,
+    ``D-_(k+1) = F_k D_k``, then back ``S_k = D_k + G_k (S_(k+1) - D-_(k+1))``
+    with the run's RTS gains; all P columns at once.
+
+    Parameters
+    ----------
+    run : FilterRun
+        The pass (SI), from its first sample ``run.k0``.
+    times : (N,) array
+    q_accel, q_dipole : float
+    jac : (M, C, 12) array
+        ``dh/dx`` at the linearisation, samples ``k0 ..`` (M = N - k0)
+        (:func:`measurement_jacobians`).
+    weight : (M, C) array
+        ``R^-1`` of each channel the run used (0 where it did not: missing,
+        masked or gated).
+    columns : (M, C, P) array
+        The parameters' Jacobian columns ``dh/dtheta`` (whitened voltages).
+    gains : array, optional
+        The run's :func:`rts_gains`.
+
+    Returns
+    -------
+    (M, 12, P) array
+        ``dX/dtheta`` of the smoothed states (SI).
+    """
+    k0 = run.k0
+    m, _, npar = columns.shape
+    g = rts_gains(run, times, q_accel, q_dipole) if gains is None else gains
+    fs, _ = transitions(times[k0:], q_accel, q_dipole)
+    gain = np.einsum("nij,ncj->nic", run.p[k0:], jac * weight[..., None])
+    post = np.empty((m, 12, npar))
+    prior = np.zeros((m, 12, npar))
+    for k in range(m):
+        if k:
+            prior[k] = fs[k - 1] @ post[k - 1]
+        post[k] = prior[k] - gain[k] @ (columns[k] + jac[k] @ prior[k])
+    out = post.copy()
+    for k in range(m - 2, -1, -1):
+        out[k] = post[k] + g[k] @ (out[k + 1] - prior[k + 1])
+    return out
 
 
 def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float,
@@ -1148,7 +1250,8 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
 
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
-                      offsets: bool = False) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+                      offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False
+                      ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
     the linear Kalman filter and RTS smoother from a diffuse prior at
@@ -1172,9 +1275,11 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     The linearised problem is linear in the trajectory and the offsets
     jointly, so they are eliminated exactly: the smoother's answer is
     affine in the measurements, ``X(u + d) = X(u) + S d``, with the response
-    ``S`` (N, 12, C) from one gate-free smoother run per coil on the same
-    samples (the base run's gated channels masked) with that coil's
-    measurements lowered by one deviation; the profile cost in ``d``
+    ``S`` (N, 12, C) from one linear pass with a C-column right-hand side
+    over the pass's own gains (:func:`parameter_response`; the base run's
+    gated channels left out; it equals one gate-free smoother run per coil
+    with that coil's measurements lowered by one deviation, to rounding,
+    which it replaced); the profile cost in ``d``
     (measurement residuals ``r - (I + H S) d``, ``H S`` by the secant of
     the model voltages from the new trajectory along the response, process residuals and the prior) is a C-unknown least
     squares, whose inverse normal matrix is the offsets' posterior
@@ -1186,6 +1291,21 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     thus neither taken as exact (the pre-trigger's mean of ~100 samples has
     a 0.1-deviation error, enough to make the bands over-confident on a
     long array) nor left out.
+
+    With ``shape`` (a :class:`~magfilter.physics.Measurement` of the coils),
+    the axial multipole's shape coefficients ``c_3, c_4, c_5``
+    (:data:`~magfilter.physics.SHAPE_ORDERS`, scaled by ``SHAPE_SCALE``,
+    prior 0 +- ``SHAPE_PRIOR``, ``c_2 = 0``: the position is the body's
+    magnetic centre) are shot-level unknowns of the same passes, by the same
+    elimination: their Jacobian columns are the multipole's terms
+    (:func:`measurement_jacobians`), re-linearised every pass, and the
+    passes use the multipole with the current coefficients; up to
+    :data:`EXTRA_PASSES` more passes while a coefficient moves by more than
+    half its posterior deviation.  With ``shape_test`` the passes use
+    ``source`` (the dipole) and then the score test of the multipole at
+    their solution decides (:func:`_shape_score`); if it asks for the
+    multipole, the test's step is the first of ``passes`` more with the
+    shape estimated.
 
     Parameters
     ----------
@@ -1205,6 +1325,12 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     offsets : bool
         Estimate the coils' offsets jointly (``[ukf] smoother_offsets =
         "variables"`` in :func:`track`).
+    shape : Measurement, optional
+        The coils (and quadrature) of the multipole whose shape
+        coefficients are estimated jointly.
+    shape_test : bool
+        Estimate them only if the score test at the dipole's solution asks
+        for the multipole (``[model] source = "auto"``).
 
     Returns
     -------
@@ -1216,7 +1342,11 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         ``info`` holds ``auto_smoother_offsets`` (what was done),
         ``smoother_offset_V`` and ``smoother_offset_std_V`` (C,) (the
         corrections added to the channels' offsets, and their posterior
-        std; NaN for coils without usable samples).
+        std; NaN for coils without usable samples).  With ``shape``:
+        ``shape_c3`` .. ``shape_c5`` and their ``_std`` (m^(l-1)) and
+        ``source_model`` when the shape was estimated; with ``shape_test``
+        the test's ``auto_source_model``, ``auto_source_score``,
+        ``auto_source_threshold`` and its one-step estimates.
     """
     from ..bounds import DIFFUSE
 
@@ -1240,56 +1370,87 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     cols = np.flatnonzero(mask[first:].any(axis=0)) if offsets and sig is not None else np.zeros(0, int)
     u = np.zeros(nc)
     u_std = np.full(nc, np.nan)
+    ns = SHAPE_ORDERS.size if shape is not None else 0
+    cs = np.zeros(ns)                   # the scaled shape coefficients (c / SHAPE_SCALE)
+    cs_cov = np.full((ns, ns), np.nan)
+    estimating = shape is not None and not shape_test
+    test_info: dict = {}
 
-    def total(xt: np.ndarray, ut: np.ndarray) -> float:
-        return (trajectory_cost(shot, ch, xt, first, q_accel, q_dipole, source, (z - ut[None], mask))
-                + (float(np.sum((ut[cols] / sig[cols]) ** 2)) if cols.size else 0.0))
+    def src_of(ct: np.ndarray) -> Measurement | None:
+        return shape.as_multipole(shape_vector(ct)) if estimating else source
 
-    cost = total(x, u)
-    if cols.size:
+    def total(xt: np.ndarray, ut: np.ndarray, ct: np.ndarray) -> float:
+        return (trajectory_cost(shot, ch, xt, first, q_accel, q_dipole, src_of(ct), (z - ut[None], mask))
+                + (float(np.sum((ut[cols] / sig[cols]) ** 2)) if cols.size else 0.0)
+                + (float(np.sum((ct / SHAPE_PRIOR) ** 2)) if estimating else 0.0))
+
+    cost = total(x, u, cs)
+    if cols.size or ns:
         f, q = transitions(shot.time[first:], q_accel, q_dipole)
         me = float(cfg.model.model_error)
-    done, moved, floored = 0, False, bool(cols.size) and "floor" in ch.noise_source
-    while done < int(passes) or (moved and done < int(passes) + EXTRA_PASSES):
-        done += 1
+
+    def gauss_newton(x: np.ndarray, u: np.ndarray, ct: np.ndarray, with_shape: bool) -> tuple:
+        """One pass about ``x``: the smoother, then the shot-level unknowns
+        (the offsets of ``cols``, and the shape with ``with_shape``)
+        eliminated by their response; the proposal ``(x, p, u, c, u_std,
+        shape covariance, run)``."""
         s = state_scale(x[first + int(np.argmax(np.linalg.norm(x[first:, 6:9], axis=1)))])
         p0 = DIFFUSE * np.diag(s ** 2)
         zu = z - u[None]
+        src = src_of(ct)
         again = run_filter(shot, q_accel, q_dipole, (first, x[first].copy(), p0), ch, **opts,
-                           linearise_at=x, source=source, zmask=(zu, mask))
-        xn, pn = rts_smooth(again, shot.time, q_accel, q_dipole)
-        un, sd = u, u_std
-        if cols.size and np.all(np.isfinite(xn[first:])):
-            used = mask & ~again.rejected
-            ungated = dict(opts, gate=np.inf)
-            resp = np.zeros((shot.n_samples - first, 12, cols.size))
-            for j, c in enumerate(cols):
-                zc = zu.copy()
-                zc[:, c] -= 1.0
-                rc = run_filter(shot, q_accel, q_dipole, (first, x[first].copy(), p0), ch, **ungated,
-                                linearise_at=x, source=source, zmask=(zc, used))
-                resp[:, :, j] = rts_smooth(rc, shot.time, q_accel, q_dipole)[0][first:] - xn[first:]
-            # H S_c by the secant of the model voltages from the new trajectory along the whole
-            # response (measured against the central difference about x, the linearisation the
-            # pass solved: straight_yaw far 0.1 %, seed 0, 0.208 mm at coverage 0.87 against 0.219
-            # at 0.81; on complex_manoeuvre late both 0.221 once the record's tail is cut, which
-            # was what inflated the offsets' information there)
+                           linearise_at=x, source=src, zmask=(zu, mask))
+        gains = rts_gains(again, shot.time, q_accel, q_dipole)
+        xn, pn = rts_smooth(again, shot.time, q_accel, q_dipole, gains)
+        nu = cols.size
+        npar = nu + (ns if with_shape else 0)
+        un, cn, sd, ccov = u, ct, u_std, None
+        if npar and np.all(np.isfinite(xn[first:])):
+            used = (mask & ~again.rejected)[first:]
             xl = x[first:]
-            hx = _whitened_voltages(shot, ch, xl, source)
-            w = np.where(used[first:], 1.0 / np.sqrt(1.0 + (me * hx) ** 2), 0.0)
-            h0 = _whitened_voltages(shot, ch, xn[first:], source)
+            m = xl.shape[0]
+            hx, hj, _ = measurement_jacobians(shot, ch, xl, src)
+            rinv = 1.0 / (1.0 + (me * hx) ** 2)
+            w = np.where(used, np.sqrt(rinv), 0.0)
+            # the unknowns' Jacobian columns dh/dtheta: an offset raises its own coil's voltage by
+            # one deviation; a shape coefficient adds its multipole term (physics.source_kernel)
+            jcol = np.zeros((m, nc, npar))
+            jcol[:, cols, np.arange(nu)] = 1.0
+            mp = shape.as_multipole(shape_vector(ct)) if with_shape else None
+            if with_shape:
+                jcol[:, :, nu:] = measurement_jacobians(shot, ch, xl, mp)[2][:, :, SHAPE_ORDERS - 2] * SHAPE_SCALE
+            # the response S = dX/dtheta: one linear pass with the pass's own gains (the smoother
+            # is linear in the measurements about this linearisation)
+            resp = parameter_response(again, shot.time, q_accel, q_dipole, hj, np.where(used, rinv, 0.0), jcol,
+                                      gains)
+            # H S_j by the secant of the model voltages from the new trajectory along the whole
+            # response (for the offsets: measured against the central difference about x, the
+            # linearisation the pass solved: straight_yaw far 0.1 %, seed 0, 0.208 mm at coverage
+            # 0.87 against 0.219 at 0.81; on complex_manoeuvre late both 0.221 once the record's
+            # tail is cut, which was what inflated the offsets' information there)
+            h0 = _whitened_voltages(shot, ch, xn[first:], src)
             r0 = (w * (zu[first:] - h0)).ravel()
-            b = np.empty((r0.size, cols.size))
+            b = np.empty((r0.size, npar))
             lq = np.linalg.cholesky(q / np.outer(s, s)[None])
             p0r = _process_whitened(xn[first:], f, lq, s).ravel()
-            pm = np.empty((p0r.size, cols.size))
-            for j, c in enumerate(cols):
-                hm = _whitened_voltages(shot, ch, xn[first:] + resp[:, :, j], source) - h0
-                hm[:, c] += 1.0
+            pm = np.empty((p0r.size, npar))
+            for j in range(npar):
+                if j < nu:
+                    hm = _whitened_voltages(shot, ch, xn[first:] + resp[:, :, j], src) - h0
+                    hm[:, cols[j]] += 1.0
+                else:
+                    # the voltages are linear in a shape coefficient: the secant along a small step
+                    # of its response plus its own term there
+                    xs = xn[first:] + SHAPE_STEP * resp[:, :, j]
+                    hm = ((_whitened_voltages(shot, ch, xs, src) - h0) / SHAPE_STEP
+                          + measurement_jacobians(shot, ch, xs, mp)[2][:, :, SHAPE_ORDERS[j - nu] - 2]
+                          * SHAPE_SCALE[j - nu])
                 b[:, j] = (w * hm).ravel()
                 pm[:, j] = _process_whitened(resp[:, :, j], f, lq, s).ravel()
-            info = b.T @ b + pm.T @ pm + np.diag(1.0 / sig[cols] ** 2)
-            grad = b.T @ r0 - pm.T @ p0r - u[cols] / sig[cols] ** 2
+            theta = np.r_[u[cols], ct if with_shape else np.zeros(0)]
+            prior = np.r_[sig[cols] if nu else np.zeros(0), np.full(npar - nu, SHAPE_PRIOR)]
+            info = b.T @ b + pm.T @ pm + np.diag(1.0 / prior ** 2)
+            grad = b.T @ r0 - pm.T @ p0r - theta / prior ** 2
             try:
                 cov = np.linalg.inv(info)
                 d = cov @ grad
@@ -1297,28 +1458,60 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 cov = None
             if cov is not None and np.all(np.isfinite(d)):
                 un = u.copy()
-                un[cols] += d
+                un[cols] += d[:nu]
                 sd = np.full(nc, np.nan)
-                sd[cols] = np.sqrt(np.diag(cov))
+                sd[cols] = np.sqrt(np.diag(cov))[:nu]
+                if with_shape:
+                    cn, ccov = ct + d[nu:], cov[nu:, nu:]
                 xn = xn.copy()
                 xn[first:] += np.einsum("nij,j->ni", resp, d)
                 pn = pn.copy()
                 pn[first:] += np.einsum("nic,cd,njd->nij", resp, cov, resp)
+        return xn, pn, un, cn, sd, ccov, again
+
+    done, moved, floored = 0, False, bool(cols.size) and "floor" in ch.noise_source
+    target, pending, tested = int(passes), None, False
+    while True:
+        if pending is None:
+            if not (done < target or (moved and done < target + EXTRA_PASSES)):
+                if not (shape_test and not tested):
+                    break
+                # does the shot need more than a dipole? the score test of the multipole at the
+                # dipole's solution: one Gauss-Newton step of the shape with its covariance
+                tested = True
+                prop = gauss_newton(x, u, cs, True)
+                choice, test_info = _shape_score(prop[3], prop[5])
+                if choice != "multipole":
+                    break
+                estimating = True
+                cost = total(x, u, cs)
+                pending, target, moved = prop, done + int(passes), False
+                continue
+            prop = gauss_newton(x, u, cs, estimating)
+        else:
+            prop, pending = pending, None
+        done += 1
+        xn, pn, un, cn, sd, ccov, again = prop
         step, accepted = 1.0, False
         for _ in range(4):
             xt = x.copy()
             xt[first:] = x[first:] + step * (xn[first:] - x[first:])
             ut = u + step * (un - u)
-            c = total(xt, ut)
+            ct = cs + step * (cn - cs)
+            c = total(xt, ut, ct)
             if np.isfinite(c) and c <= cost:
                 accepted = True
                 break
             step *= 0.5
         if not accepted:
             break
-        # the offsets still moving by half a posterior deviation: not converged, pass again
+        # the offsets (on a noise-free record) or the shape still moving by half a posterior
+        # deviation: not converged, pass again
         moved = floored and bool(np.nanmax(np.abs(ut - u)[cols] / sd[cols]) > 0.5)
-        x, p, run, cost, u, u_std = xt, pn, again, c, ut, sd
+        if estimating and ccov is not None:
+            moved = moved or bool(np.max(np.abs(ct - cs) / np.sqrt(np.diag(ccov))) > 0.5)
+            cs_cov = ccov
+        x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
     if run is not None and offsets:
         run.info.update({
             "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why}; {done} passes)"
@@ -1326,7 +1519,47 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                                       else "none (no coil with usable samples)"),
             "smoother_offset_V": np.where(np.isin(np.arange(nc), cols), u * ch.noise, np.nan),
             "smoother_offset_std_V": u_std * ch.noise})
+    if run is not None and shape is not None:
+        run.info.update(test_info)
+        if estimating:
+            run.info["source_model"] = "multipole"
+            run.info["smoother_shape_passes"] = done
+            c_est, c_std = shape_vector(cs)[SHAPE_ORDERS - 2], np.sqrt(np.diag(cs_cov)) * SHAPE_SCALE
+            for i, order in enumerate(SHAPE_ORDERS):
+                run.info[f"shape_c{order}"], run.info[f"shape_c{order}_std"] = float(c_est[i]), float(c_std[i])
     return x, p, run
+
+
+SHAPE_STEP = 1e-3
+"""Step (scaled shape units, :data:`magfilter.physics.SHAPE_SCALE`) of the
+secant along a shape coefficient's response in :func:`trajectory_smooth`:
+small, so the column is the Gauss-Newton tangent at the new trajectory."""
+
+SHAPE_TEST_PROBABILITY = 0.999
+"""The source-model test's level (as the graph's): the multipole replaces
+the dipole when the score statistic exceeds this quantile of chi^2 with one
+degree of freedom per shape coefficient."""
+
+
+def _shape_score(step: np.ndarray, cov: np.ndarray | None) -> tuple[str, dict]:
+    """The score test of the multipole from one Gauss-Newton step ``step``
+    of the scaled shape coefficients at the dipole's solution, and its
+    covariance: ``step' cov^-1 step``, chi^2 with one degree of freedom per
+    coefficient under the dipole; the choice and the track attrs."""
+    if cov is None or not np.all(np.isfinite(cov)):
+        return "dipole", {"auto_source_model": "dipole (the score test of the multipole could not be solved)"}
+    stat = float(step @ np.linalg.solve(cov, step))
+    limit = float(chi2.ppf(SHAPE_TEST_PROBABILITY, step.size))
+    choice = "multipole" if stat > limit else "dipole"
+    info = {"auto_source_model": f"{choice} (score test of the multipole's shape coefficients at the dipole's "
+                                 f"solution: {stat:.4g} {'>' if stat > limit else '<='} {limit:.4g}, chi2_"
+                                 f"{step.size} {SHAPE_TEST_PROBABILITY:g})",
+            "auto_source_score": stat, "auto_source_threshold": limit}
+    std = np.sqrt(np.diag(cov)) * SHAPE_SCALE
+    for i, order in enumerate(SHAPE_ORDERS):
+        info[f"auto_source_shape_c{order}"] = float(step[i] * SHAPE_SCALE[i])
+        info[f"auto_source_shape_c{order}_std"] = float(std[i])
+    return choice, info
 
 
 REVERSE = np.r_[[1.0] * 3, [-1.0] * 3, [1.0] * 3, [-1.0] * 3]
