@@ -14,7 +14,7 @@ from numba import njit
 
 from ..config import SeedConfig
 from ..data import Shot
-from ..physics import flux_density_jacobian, flux_kernel
+from ..physics import K_MU0, flux_density_jacobian, flux_kernel
 from ..preprocess import integrate_flux
 from .common import ls_covariance, nm_then_lm
 
@@ -220,3 +220,107 @@ def fit_run(index: np.ndarray, pb: FluxProblem, starts: np.ndarray | None = None
             x[i], cov[i], cost[i], which[i] = xi * unit, ci, fi, wi
             prev = xi
     return x, cov, cost, which
+
+
+@njit(cache=True)
+def _whitened_fit(theta: np.ndarray, position: np.ndarray, axis: np.ndarray, flux: np.ndarray, sigma: np.ndarray,
+                  pscale: float, mscale: float, res: np.ndarray, jac: np.ndarray) -> float:
+    """Whitened residuals (into ``res``) and their Jacobian with respect to the
+    scaled parameters (into ``jac``) of one sample's channels; the sum of
+    squares.  ``f = K (3 (a.d)(m.d) / r^2 - a.m) / r^3`` with ``d`` the coil's
+    offset from the dipole: ``df/dm = K (3 (a.d) d / r^2 - a) / r^3`` and
+    ``df/dp = -df/dd``."""
+    px, py, pz = theta[0] * pscale, theta[1] * pscale, theta[2] * pscale
+    mx, my, mz = theta[3] * mscale, theta[4] * mscale, theta[5] * mscale
+    total = 0.0
+    for k in range(position.shape[0]):
+        dx, dy, dz = position[k, 0] - px, position[k, 1] - py, position[k, 2] - pz
+        ax, ay, az = axis[k, 0], axis[k, 1], axis[k, 2]
+        s = dx * dx + dy * dy + dz * dz
+        ir3 = 1.0 / (s * np.sqrt(s))
+        ir5 = ir3 / s
+        a_d = ax * dx + ay * dy + az * dz
+        m_d = mx * dx + my * dy + mz * dz
+        a_m = ax * mx + ay * my + az * mz
+        w = 1.0 / sigma[k]
+        res[k] = (K_MU0 * (3.0 * a_d * m_d * ir5 - a_m * ir3) - flux[k]) * w
+        c1 = 3.0 * ir5
+        c2 = -15.0 * a_d * m_d * ir5 / s + 3.0 * a_m * ir5
+        # d f / d p = -(c1 (a m.d + m a.d) + c2 d) K
+        jac[k, 0] = -K_MU0 * (c1 * (ax * m_d + mx * a_d) + c2 * dx) * pscale * w
+        jac[k, 1] = -K_MU0 * (c1 * (ay * m_d + my * a_d) + c2 * dy) * pscale * w
+        jac[k, 2] = -K_MU0 * (c1 * (az * m_d + mz * a_d) + c2 * dz) * pscale * w
+        jac[k, 3] = K_MU0 * (3.0 * a_d * dx * ir5 - ax * ir3) * mscale * w
+        jac[k, 4] = K_MU0 * (3.0 * a_d * dy * ir5 - ay * ir3) * mscale * w
+        jac[k, 5] = K_MU0 * (3.0 * a_d * dz * ir5 - az * ir3) * mscale * w
+        total += res[k] * res[k]
+    return total
+
+
+@njit(cache=True)
+def lm_kernel(theta0: np.ndarray, position: np.ndarray, axis: np.ndarray, flux: np.ndarray, sigma: np.ndarray,
+              pscale: float, mscale: float, max_iter: int, jac: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """Compiled Levenberg-Marquardt fit of one sample (Marquardt's scaling of
+    the normal equations by their diagonal), from the scaled ``theta0``:
+    the scaled parameters, their sum of squares (whitened) and the
+    iterations taken (-1: no finite fit).  ``jac`` receives the Jacobian at
+    the result.  Stops when a step lowers the sum of squares by less than
+    1e-12 of it (or it is below 1e-300), or after ``max_iter`` iterations."""
+    c = position.shape[0]
+    res = np.empty(c)
+    theta = theta0.copy()
+    cost = _whitened_fit(theta, position, axis, flux, sigma, pscale, mscale, res, jac)
+    if not np.isfinite(cost):
+        return theta, cost, -1
+    trial = np.empty(6)
+    rt = np.empty(c)
+    jt = np.empty((c, 6))
+    lam = 1e-3
+    it = 0
+    while it < max_iter:
+        it += 1
+        h = jac.T @ jac
+        g = jac.T @ res
+        improved = False
+        for _ in range(30):
+            a = h.copy()
+            for i in range(6):
+                a[i, i] += lam * max(h[i, i], 1e-300)
+            step = np.linalg.solve(a, -g)
+            trial[:] = theta + step
+            ct = _whitened_fit(trial, position, axis, flux, sigma, pscale, mscale, rt, jt)
+            if np.isfinite(ct) and ct <= cost:
+                improved = True
+                break
+            lam *= 10.0
+        if not improved:
+            break
+        drop = cost - ct
+        theta[:] = trial
+        res[:] = rt
+        jac[:, :] = jt
+        cost = ct
+        lam = max(lam * 0.1, 1e-12)
+        if drop <= 1e-12 * cost or cost < 1e-300:
+            break
+    return theta, cost, it
+
+
+def fit_lm(pb: FluxProblem, k: int, x0: np.ndarray, max_iter: int = 100
+           ) -> tuple[np.ndarray, np.ndarray, float, bool]:
+    """Sample ``k``'s fit by the compiled Levenberg-Marquardt (:func:`lm_kernel`)
+    from the scaled ``x0``: scaled parameters, their (6, 6) covariance in SI
+    (:func:`~magfilter.estimators.common.ls_covariance`), the sum of squares
+    (whitened) and whether the fit is finite (False: the caller falls back
+    to :func:`fit_one`)."""
+    cols = np.flatnonzero(pb.usable[k])
+    jac = np.empty((cols.size, 6))
+    x, cost, it = lm_kernel(np.asarray(x0, float), np.ascontiguousarray(pb.position[cols]),
+                            np.ascontiguousarray(pb.axis[cols]), np.ascontiguousarray(pb.flux[k, cols]),
+                            np.ascontiguousarray(pb.sigma[k, cols]), float(pb.pscale), float(pb.mscale),
+                            int(max_iter), jac)
+    ok = it >= 0 and bool(np.isfinite(cost)) and bool(np.all(np.isfinite(x))) and bool(np.all(np.isfinite(jac)))
+    if not ok:
+        return x, np.full((6, 6), np.nan), float(cost), False
+    scale = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
+    return x, ls_covariance(jac, cost, 6) * np.outer(scale, scale), float(cost), True

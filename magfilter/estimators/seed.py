@@ -10,7 +10,7 @@ from ..config import Config, SeedConfig, as_config
 from ..data import Shot
 from ..health import channels_of
 from ..physics import coil_flux_density
-from .fluxfit import fit_one, fit_run, flux_problem, grid_start, grown_box
+from .fluxfit import fit_lm, fit_one, fit_run, flux_problem, grid_start, grown_box
 
 
 def _far_field(shot: Shot, pm: np.ndarray, cov: np.ndarray, fit_idx: np.ndarray, max_std: float,
@@ -229,6 +229,13 @@ def line_guess(shot: Shot, ch, end: int, window: int, sc: SeedConfig) -> np.ndar
         seeds[k] = x * np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
         idx = np.arange(k, end + 1)
         pm, cov6 = fit_run(idx, pb, starts=seeds)[:2]
+    return _line_state(shot, idx, pm, cov6, end)
+
+
+def _line_state(shot: Shot, idx: np.ndarray, pm: np.ndarray, cov6: np.ndarray, end: int) -> np.ndarray | None:
+    """The straight line through a run of pointwise fits (SI ``pm``, (n, 6)
+    covariances ``cov6``) as a 12-state at sample ``end``; None with fewer
+    than three finite fits."""
     var6 = np.einsum("nii->ni", cov6)
     ok = np.all(np.isfinite(pm), axis=1) & np.all(np.isfinite(var6) & (var6 > 0), axis=1)
     if ok.sum() < 3:
@@ -238,3 +245,93 @@ def line_guess(shot: Shot, ch, end: int, window: int, sc: SeedConfig) -> np.ndar
     m0, md0 = _line_fit(t, pm[ok, 3:], var6[ok, 3:], shot.time[end])[:2]
     out = np.r_[p0, v0, m0, md0]
     return out if np.all(np.isfinite(out)) else None
+
+
+class LineGuesses:
+    """The batch start's straight-line guesses, made cheaply: what
+    :func:`line_guess` gives over ``w`` and ``2 w`` samples, with the
+    warm-started fits compiled.
+
+    Each window's first sample is fitted cold, as :func:`line_guess` does
+    (the grid start, then Nelder-Mead and LM,
+    :func:`~magfilter.estimators.fluxfit.fit_one`); the others by the
+    compiled Levenberg-Marquardt alone
+    (:func:`~magfilter.estimators.fluxfit.fit_lm`), each warm-started from
+    the previous sample's fit, with Nelder-Mead then LM from the same start
+    only where it fails (no finite fit).  Unlike
+    :func:`~magfilter.estimators.fluxfit.fit_run`, a warm fit whose sum of
+    squares is high is not restarted from the grid: the window's own cold
+    start is the independent start (on the 350 kHz sand_target record such
+    restarts, on most warm fits, found the same minimum).  A straight line
+    through each window's fits (:func:`_line_fit`) gives its guess.
+
+    Attributes
+    ----------
+    fits, lm_failures, grid_starts : int
+        Pointwise fits made, warm fits where LM failed (Nelder-Mead then
+        LM instead), and grid starts, over all calls.
+    """
+
+    def __init__(self) -> None:
+        self.fits = self.lm_failures = self.grid_starts = 0
+
+    def _fit(self, pb, k: int, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        self.fits += 1
+        x, c, f, ok = fit_lm(pb, k, x0)
+        if ok:
+            return x, c, f
+        self.lm_failures += 1
+        x, c, f, _ = fit_one(pb, k, x0)
+        return x, c, f
+
+    def _grid(self, pb, k: int) -> np.ndarray | None:
+        self.grid_starts += 1
+        return grid_start(pb, k, np.flatnonzero(pb.usable[k]))
+
+    def _run(self, pb, idx: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Warm fits of the samples ``idx``, the first from ``x0`` (scaled), each
+        next from the previous finite one; SI fits and their covariances."""
+        unit = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
+        pm = np.full((idx.size, 6), np.nan)
+        cov = np.full((idx.size, 6, 6), np.nan)
+        prev = x0
+        for i, k in enumerate(idx):
+            x, c, _ = self._fit(pb, int(k), prev)
+            pm[i], cov[i] = x * unit, c
+            if np.all(np.isfinite(x)):
+                prev = x
+        return pm, cov
+
+    def _cold(self, pb, k: int) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """Sample ``k``'s cold fit: the grid start, then Nelder-Mead and LM
+        (:func:`~magfilter.estimators.fluxfit.fit_one`, as :func:`line_guess`)."""
+        g = self._grid(pb, k)
+        if g is None:
+            return None
+        self.fits += 1
+        x, c, f, _ = fit_one(pb, k, g)
+        return x, c, f
+
+    def __call__(self, shot: Shot, pb, end: int, w: int, sc: SeedConfig) -> list[np.ndarray]:
+        """The guesses (12-states at sample ``end``) on ``shot`` (the record
+        cut after ``end``) with its fit problem ``pb``: the ``w`` line, then
+        the ``2 w`` line; a window is left out where it starts before the
+        record, its first sample has fewer than ``min_channels`` usable
+        channels or no finite grid start, or it has under three finite fits."""
+        out: list[np.ndarray] = []
+        unit = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
+        with np.errstate(all="ignore"):
+            for win in (w, 2 * w):
+                k = end - win + 1
+                if k < 0 or int(pb.usable[k].sum()) < sc.min_channels:
+                    continue
+                cold = self._cold(pb, k)
+                if cold is None:
+                    continue
+                idx = np.arange(k + 1, end + 1)
+                pm, cov = self._run(pb, idx, cold[0])
+                g = _line_state(shot, np.r_[k, idx], np.vstack([cold[0] * unit, pm]),
+                                np.concatenate([cold[1][None], cov]), end)
+                if g is not None:
+                    out.append(g)
+        return out

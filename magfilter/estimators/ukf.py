@@ -1524,12 +1524,14 @@ class BatchStart:
     :func:`trajectory_smooth` on the record cut after ``end`` (``[seed]
     start_passes`` Gauss-Newton passes, each the linear filter and RTS
     smoother about the previous trajectory from a diffuse prior, with the
-    process noise).  Multi-start: from the last consistent attempt's
-    trajectory carried on at constant velocity (the growing window), and
-    from the constant-velocity trajectory through a straight line of
-    pointwise fits at the window's end
-    (:func:`~magfilter.estimators.seed.line_guess` over ``init_window`` and
-    twice as many samples); the lowest cost wins.  The state at ``end`` is
+    process noise).  Multi-start: first from the last consistent attempt's
+    trajectory carried on at constant velocity (the growing window); only
+    when that solve is not consistent (or there is none), from the
+    constant-velocity trajectories through straight lines of pointwise fits
+    at the window's end (:class:`~magfilter.estimators.seed.LineGuesses`:
+    :func:`~magfilter.estimators.seed.line_guess` over ``init_window`` and
+    twice as many samples, its warm fits compiled, on one fit problem per
+    attempt); the lowest cost wins.  The state at ``end`` is
     the filtered estimate there, its covariance the Gauss-Newton posterior
     scaled by the reduced chi-square of the fit (the cost over the strong
     samples' channels, less 12) where above one.  Accepted when that cost is
@@ -1546,6 +1548,10 @@ class BatchStart:
     Attributes
     ----------
     attempts : int
+    solves : int
+        Batch solves made (one to three an attempt).
+    guesses : :class:`~magfilter.estimators.seed.LineGuesses`
+        The line guesses, with their fit counts.
     trajectory : (x, lo, end) or None
         The last consistent solve (the next attempt's warm start).
     lead : (lo, x, p) or None
@@ -1553,11 +1559,16 @@ class BatchStart:
     """
 
     def __init__(self, cfg: Config, source: Measurement | None = None):
+        from .seed import LineGuesses
+
         self.cfg = cfg
         self.source = source
         self.attempts = 0
+        self.solves = 0
+        self.guesses = LineGuesses()
         self.trajectory: tuple[np.ndarray, int, int] | None = None
         self.lead: tuple | None = None
+        self._box: tuple[np.ndarray, np.ndarray] | None = None
 
     def attempt(self, shot: Shot, ch, end: int, first: int | None = None
                 ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
@@ -1574,8 +1585,7 @@ class BatchStart:
         """
         import dataclasses
 
-        from .fluxfit import grown_box
-        from .seed import line_guess
+        from .fluxfit import flux_problem, grown_box
 
         cfg, source = self.cfg, self.source
         sc = cfg.seed
@@ -1584,39 +1594,46 @@ class BatchStart:
         if end - lo + 1 < 2 * w or end + 1 >= shot.n_samples:
             return None
         self.attempts += 1
+        if self._box is None:
+            self._box = grown_box(shot)
         m = end + 1
         ps = Shot(shot.time[:m], shot.voltage[:m], shot.coils, noise_std=shot.noise_std, source=shot.source)
         pch = dataclasses.replace(ch, saturated=ch.saturated[:m], spikes=ch.spikes[:m])
         qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
         z, mask = _whiten(ps, pch)
-        starts = []
+
+        def solve(xs: np.ndarray) -> tuple | None:
+            """The batch solve from ``xs``: (cost, dof, x, p) if consistent, else None."""
+            self.solves += 1
+            with np.errstate(all="ignore"):
+                x, p, run = trajectory_smooth(ps, pch, xs, lo, qa, qd, cfg, source, int(sc.start_passes))
+                if run is None or not np.all(np.isfinite(x[lo:])):
+                    return None
+                strong = np.zeros(m, bool)
+                strong[lo:] = np.max(np.abs(_whitened_voltages(ps, pch, x[lo:], source)), axis=1) >= WEAK
+                use = mask & strong[:, None]
+                cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z, use))
+            dof = int(use.sum()) - 12
+            ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
+            return (cost, dof, x, p) if ok else None
+
+        best = None
         if self.trajectory is not None:
             xp, lp, ep = self.trajectory
             if lp <= end and ep >= lo:
                 xs = np.full((m, 12), np.nan)
                 a, b = max(lo, lp), min(end, ep)
                 xs[a:b + 1] = xp[a:b + 1]
-                starts.append(_cv_fill(ps.time, xs, lo, end))
-        for win in (w, 2 * w):
-            g = line_guess(ps, pch, end, win, sc)
-            if g is not None:
+                best = solve(_cv_fill(ps.time, xs, lo, end))
+        if best is None:
+            # no consistent warm solve: the straight lines of pointwise fits
+            pb = flux_problem(ps, pch)
+            for g in self.guesses(ps, pb, end, w, sc):
                 xs = np.full((m, 12), np.nan)
                 xs[end] = g
-                starts.append(_cv_fill(ps.time, xs, lo, end))
-        best = None
-        for xs in starts:
-            with np.errstate(all="ignore"):
-                x, p, run = trajectory_smooth(ps, pch, xs, lo, qa, qd, cfg, source, int(sc.start_passes))
-                if run is None or not np.all(np.isfinite(x[lo:])):
-                    continue
-                strong = np.zeros(m, bool)
-                strong[lo:] = np.max(np.abs(_whitened_voltages(ps, pch, x[lo:], source)), axis=1) >= WEAK
-                use = mask & strong[:, None]
-                cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z, use))
-            dof = int(use.sum()) - 12
-            if dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof) and (
-                    best is None or cost < best[0]):
-                best = (cost, dof, x, p)
+                got = solve(_cv_fill(ps.time, xs, lo, end))
+                if got is not None and (best is None or got[0] < best[0]):
+                    best = got
         if best is None:
             return None
         cost, dof, x, p = best
@@ -1624,7 +1641,7 @@ class BatchStart:
         red = cost / dof
         pe = p[end] * max(1.0, red)
         std = float(np.sqrt(np.max(np.diag(pe)[:3])))
-        box = grown_box(shot)
+        box = self._box
         if not (std < sc.start_position_std and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
             return None
         self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red))
