@@ -121,6 +121,7 @@ RANGES: dict[str, tuple] = {
     "seed.start_window": (16, INF, False, True),
     "seed.start_passes": (1, 20, False, False),
     "seed.start_stride": (1, INF, False, True),
+    "seed.start_attempts": (0, INF, False, True),
     "ukf.alpha": (0.0, 1.0, True, False),
     "ukf.beta": (0.0, INF, False, True),
     "ukf.kappa": (-12.0, INF, True, True),
@@ -267,6 +268,8 @@ class SeedConfig:
     start_window: int = _opt(256, "samples", "longest window of the batch start (a sliding window after that)")
     start_passes: int = _opt(4, "passes", "Gauss-Newton passes of the batch start")
     start_stride: int = _opt(16, "samples", "samples between the whole-record scan's batch-start attempts")
+    start_attempts: int = _opt(32, "attempts", "failed batch-start attempts of one search after which the gap to "
+                               "the next doubles with each failure (from 2 start_stride on; 0: never)")
 
 
 @dataclass(frozen=True)

@@ -1545,9 +1545,22 @@ class BatchStart:
     samples so far; :func:`scan_start`'s, from :func:`filter_shot`, is the
     whole record's: its trigger, noise and offsets read every sample).
 
+    Attempts are capped on records where no window is determined: after
+    ``[seed] start_attempts`` consecutive attempts not accepted, the gap to
+    the next attempt doubles with each further failure (from twice ``[seed]
+    start_stride`` on), so a search over N samples makes about
+    ``start_attempts + log2 N`` attempts; calls inside a gap return None at
+    once (:attr:`skipped`).  The accepted start's info then says so
+    (``auto_start_cap``, :meth:`cap_note`).
+
     Attributes
     ----------
     attempts : int
+        Attempts made (calls skipped by the cap, or with too short a window, not counted).
+    failed, skipped : int
+        Consecutive attempts not accepted; calls skipped by the cap.
+    capped_at : int or None
+        The attempt sample at which the cap first acted.
     solves : int
         Batch solves made (one to three an attempt).
     guesses : :class:`~magfilter.estimators.seed.LineGuesses`
@@ -1565,6 +1578,10 @@ class BatchStart:
         self.source = source
         self.attempts = 0
         self.solves = 0
+        self.failed = 0
+        self.skipped = 0
+        self.capped_at: int | None = None
+        self._next: int | None = None
         self.guesses = LineGuesses()
         self.trajectory: tuple[np.ndarray, int, int] | None = None
         self.lead: tuple | None = None
@@ -1580,22 +1597,55 @@ class BatchStart:
         ((k0, x0, p0), info) or None
             ``k0 = end + 1`` and the prior there; info: ``init_sample``,
             ``init_source`` ("batch"), ``init_window_first``, ``init_chi2``
-            (reduced chi-square), ``init_position_std_m``.  None when not
-            accepted.
+            (reduced chi-square), ``init_position_std_m``, and
+            ``auto_start_cap`` if the attempt cap acted in this search.  None
+            when not accepted (or skipped by the cap).
         """
-        import dataclasses
+        from .fluxfit import grown_box
 
-        from .fluxfit import flux_problem, grown_box
-
-        cfg, source = self.cfg, self.source
-        sc = cfg.seed
+        sc = self.cfg.seed
         w = int(sc.init_window)
         lo = max(int(ch.trigger) if first is None else int(first), 0, end + 1 - int(sc.start_window))
         if end - lo + 1 < 2 * w or end + 1 >= shot.n_samples:
             return None
+        if self._next is not None and end < self._next:
+            self.skipped += 1
+            return None
         self.attempts += 1
         if self._box is None:
             self._box = grown_box(shot)
+        got = self._solve_at(shot, ch, end, lo)
+        cap = int(sc.start_attempts)
+        if got is not None:
+            if self.capped_at is not None:
+                got[1]["auto_start_cap"] = self.cap_note()
+            self.failed, self._next = 0, None
+            return got
+        self.failed += 1
+        if cap > 0 and self.failed >= cap:
+            self._next = end + int(sc.start_stride) * 2 ** (self.failed - cap + 1)
+            if self.capped_at is None:
+                self.capped_at = end
+        return None
+
+    def cap_note(self) -> str:
+        """What the attempt cap did (``auto_start_cap`` in the track), or "" if it never acted."""
+        if self.capped_at is None:
+            return ""
+        return (f"batch start: {int(self.cfg.seed.start_attempts)} attempts without a determined window by sample "
+                f"{self.capped_at} ([seed] start_attempts), then the gap to each next attempt doubled; "
+                f"{self.attempts} attempts made, {self.skipped} skipped")
+
+    def _solve_at(self, shot: Shot, ch, end: int, lo: int
+                  ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
+        """The attempt at ``end`` over the window from ``lo`` (:meth:`attempt`)."""
+        import dataclasses
+
+        from .fluxfit import flux_problem
+
+        cfg, source = self.cfg, self.source
+        sc = cfg.seed
+        w = int(sc.init_window)
         m = end + 1
         ps = Shot(shot.time[:m], shot.voltage[:m], shot.coils, noise_std=shot.noise_std, source=shot.source)
         pch = dataclasses.replace(ch, saturated=ch.saturated[:m], spikes=ch.spikes[:m])
@@ -1657,13 +1707,16 @@ class BatchStart:
                          f"{std * 1e3:.3g} mm < [seed] start_position_std)"}
 
 
-def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None
+def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None, note: dict | None = None
                ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict, tuple] | None:
     """The whole-record form of the causal start: :meth:`BatchStart.attempt` at
     every ``[seed] start_stride``-th sample from the trigger on, the first
     accepted (each attempt's voltages are the samples before it only; the
     channel analysis ``ch`` is the caller's, the whole record's from
-    :func:`filter_shot`), with its :attr:`BatchStart.lead`; or None."""
+    :func:`filter_shot`), with its :attr:`BatchStart.lead`; or None.  The
+    attempts are capped as :class:`BatchStart` says; ``note`` (a dict), if
+    given, receives ``auto_start_cap`` when the cap acted and none was
+    accepted."""
     w = int(cfg.seed.init_window)
     first = max(int(ch.trigger), 0)
     search = BatchStart(cfg, source)
@@ -1671,6 +1724,8 @@ def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None
         got = search.attempt(shot, ch, end, first)
         if got is not None:
             return (*got, search.lead)
+    if note is not None and search.cap_note():
+        note["auto_start_cap"] = search.cap_note()
     return None
 
 
@@ -1679,16 +1734,19 @@ def start_state(shot: Shot, ch, cfg: Config, source: Measurement | None = None
     """The filters' start on a whole record: the shot's prior, else (``[seed]
     start = "batch"``) :func:`scan_start`, else the pointwise seed
     (:func:`~magfilter.estimators.seed.initial_state`; ``init_source``
-    "pointwise", also when the batch start found none).  Returns ``k0, x0,
+    "pointwise", also when the batch start found none; ``auto_start_cap``
+    when the batch start's attempts were capped).  Returns ``k0, x0,
     p0, info`` and the batch start's window trajectory
     (:attr:`FilterRun.lead`; None for the others)."""
+    note: dict = {}
     if shot.prior is None and cfg.seed.start == "batch":
-        got = scan_start(shot, ch, cfg, source)
+        got = scan_start(shot, ch, cfg, source, note)
         if got is not None:
             return (*got[0], got[1], got[2])
     k0, x0, p0, info = initial_state(shot, cfg, ch)
     info["init_source"] = "prior" if shot.prior is not None else "pointwise"
     info["auto_init"] = _pointwise_why(k0, shot.prior is not None, cfg.seed.start)
+    info.update(note)
     return k0, x0, p0, info, None
 
 
@@ -2138,7 +2196,8 @@ class Tracker:
     recoveries : list of int
         First samples of the re-seeded runs.
     attempts : int
-        Seed attempts made (each runs the pointwise seed's fits).
+        Seed attempts made (batch-start attempts and pointwise seeds; calls the
+        batch start's cap skipped, or made with too short a window, are not counted).
     probes : int
         One-fit tests made before an attempt (:meth:`_probe`).
     """
@@ -2207,13 +2266,21 @@ class Tracker:
         from .fluxfit import determined_samples, flux_problem
 
         first = max(int(ch.trigger), 0)
+        note: dict = {}
         if self.cfg.seed.start == "batch":
             if self._search is None or self._search[0] != first:
                 self._search = (first, BatchStart(self.cfg))
-            got = self._search[1].attempt(shot, ch, shot.n_samples - 2, first)
-            self.attempts += 1
+            search = self._search[1]
+            made = search.attempts
+            got = search.attempt(shot, ch, shot.n_samples - 2, first)
+            self.attempts += search.attempts - made
             if got is not None:
                 return got
+            if search.cap_note():
+                note["auto_start_cap"] = search.cap_note()
+                if self._seek is not None:
+                    # a re-seed search capped while the filter runs on: said in the track
+                    self.start_info = dict(self.start_info, **note)
         with np.errstate(all="ignore"):
             snr = determined_samples(flux_problem(shot, ch), self.cfg.seed)[1][max(ch.trigger, 0):]
         if snr.size == 0:
@@ -2236,7 +2303,7 @@ class Tracker:
         except MagfilterError:
             return None
         return (k0, x0, p0), dict(info, init_source="pointwise",
-                                  auto_init=_pointwise_why(k0, False, self.cfg.seed.start))
+                                  auto_init=_pointwise_why(k0, False, self.cfg.seed.start), **note)
 
     def _probe(self, shot: Shot, ch) -> bool:
         """The cheap test before a full seed: one cold fit at the latest
