@@ -76,7 +76,8 @@ def determined_at(shot: Shot, ch, k: int, sc: SeedConfig) -> bool:
 
 
 def initial_state(shot: Shot, config: Config | dict | None = None, ch=None, stride: int = 32,
-                  inflate: float = 4.0, fallback: bool = True) -> tuple[int, np.ndarray, np.ndarray, dict]:
+                  inflate: float = 4.0, fallback: bool = True, cold: dict | None = None
+                  ) -> tuple[int, np.ndarray, np.ndarray, dict]:
     """Initial 12-state for the filters, from pointwise fits once the signal rises
     (or the shot's own ``prior`` at its first sample, when it has one).
 
@@ -102,6 +103,11 @@ def initial_state(shot: Shot, config: Config | dict | None = None, ch=None, stri
         Take the best fit found when none reaches ``init_position_std``
         (False: a causal caller, whose record may not have reached its good
         samples yet).
+    cold : dict, optional
+        The cold fits of earlier calls, by sample (filled in here): a caller
+        that calls again on a longer prefix of the same record with the same
+        ``ch`` (a sample's integrated field depends on the samples up to it
+        only) skips the samples already fitted.
 
     Returns
     -------
@@ -139,12 +145,17 @@ def initial_state(shot: Shot, config: Config | dict | None = None, ch=None, stri
         nonlocal fits
         if usable[k].sum() < sc.min_channels:
             return None
-        x, c, _, _ = fit_one(pb, k, grid_start(pb, k, np.flatnonzero(usable[k])))
-        fits += 1
-        p = x[:3] * pb.pscale
-        with np.errstate(invalid="ignore"):
-            std = float(np.max(np.sqrt(np.diag(c)[:3])))
-            inside = bool(np.all(p >= lo) and np.all(p <= hi))
+        if cold is not None and k in cold:
+            x, std, inside = cold[k]
+        else:
+            x, c, _, _ = fit_one(pb, k, grid_start(pb, k, np.flatnonzero(usable[k])))
+            fits += 1
+            p = x[:3] * pb.pscale
+            with np.errstate(invalid="ignore"):
+                std = float(np.max(np.sqrt(np.diag(c)[:3])))
+                inside = bool(np.all(p >= lo) and np.all(p <= hi))
+            if cold is not None:
+                cold[k] = (x, std, inside)
         if inside and std < best[0]:
             best[:] = [std, k, x]
         return x if (inside and std < limit) else None

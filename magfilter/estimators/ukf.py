@@ -2225,6 +2225,7 @@ class Tracker:
         self._last_try = -10 ** 9
         self._seek: int | None = None            # diverged: a re-seed is sought from this sample
         self._search: tuple[int, BatchStart] | None = None   # the batch start's search (its window start)
+        self._cold: tuple[int, dict] | None = None  # a re-seed's pointwise cold fits, by sample (initial_state)
         self.start_info: dict = {}               # what the latest start decided (track attrs)
         self._opts = filter_options(self.cfg)
         o = self._opts
@@ -2298,8 +2299,15 @@ class Tracker:
             if not self._probe(shot, ch):
                 return None
         self.attempts += 1
+        # a re-seed keeps its channel analysis: its cold fits carry over to the next try
+        if self._seek is None:
+            cold = None
+        else:
+            if self._cold is None or self._cold[0] != self._seek:
+                self._cold = (self._seek, {})
+            cold = self._cold[1]
         try:
-            k0, x0, p0, info = initial_state(shot, self.cfg, ch, fallback=passed)
+            k0, x0, p0, info = initial_state(shot, self.cfg, ch, fallback=passed, cold=cold)
         except MagfilterError:
             return None
         return (k0, x0, p0), dict(info, init_source="pointwise",
