@@ -1744,12 +1744,14 @@ class BatchStart:
     :func:`trajectory_smooth` on the record cut after ``end`` (``[seed]
     start_passes`` Gauss-Newton passes, each the linear filter and RTS
     smoother about the previous trajectory from a diffuse prior, with the
-    process noise).  Multi-start: from the last consistent attempt's
-    trajectory carried on at constant velocity (the growing window), and
-    from the constant-velocity trajectory through a straight line of
-    pointwise fits at the window's end
-    (:func:`~magfilter.estimators.seed.line_guess` over ``init_window`` and
-    twice as many samples); the lowest cost wins.  The state at ``end`` is
+    process noise).  Multi-start: first from the last consistent attempt's
+    trajectory carried on at constant velocity (the growing window); only
+    when that solve is not consistent (or there is none), from the
+    constant-velocity trajectories through straight lines of pointwise fits
+    at the window's end (:class:`~magfilter.estimators.seed.LineGuesses`:
+    :func:`~magfilter.estimators.seed.line_guess` over ``init_window`` and
+    twice as many samples, its warm fits compiled, on one fit problem per
+    attempt); the lowest cost wins.  The state at ``end`` is
     the filtered estimate there, its covariance the Gauss-Newton posterior
     scaled by the reduced chi-square of the fit (the cost over the strong
     samples' channels, less 12) where above one.  Accepted when that cost is
@@ -1763,9 +1765,26 @@ class BatchStart:
     samples so far; :func:`scan_start`'s, from :func:`filter_shot`, is the
     whole record's: its trigger, noise and offsets read every sample).
 
+    Attempts are capped on records where no window is determined: after
+    ``[seed] start_attempts`` consecutive attempts not accepted, the gap to
+    the next attempt doubles with each further failure (from twice ``[seed]
+    start_stride`` on), so a search over N samples makes about
+    ``start_attempts + log2 N`` attempts; calls inside a gap return None at
+    once (:attr:`skipped`).  The accepted start's info then says so
+    (``auto_start_cap``, :meth:`cap_note`).
+
     Attributes
     ----------
     attempts : int
+        Attempts made (calls skipped by the cap, or with too short a window, not counted).
+    failed, skipped : int
+        Consecutive attempts not accepted; calls skipped by the cap.
+    capped_at : int or None
+        The attempt sample at which the cap first acted.
+    solves : int
+        Batch solves made (one to three an attempt).
+    guesses : :class:`~magfilter.estimators.seed.LineGuesses`
+        The line guesses, with their fit counts.
     trajectory : (x, lo, end) or None
         The last consistent solve (the next attempt's warm start).
     lead : (lo, x, p) or None
@@ -1773,11 +1792,20 @@ class BatchStart:
     """
 
     def __init__(self, cfg: Config, source: Measurement | None = None):
+        from .seed import LineGuesses
+
         self.cfg = cfg
         self.source = source
         self.attempts = 0
+        self.solves = 0
+        self.failed = 0
+        self.skipped = 0
+        self.capped_at: int | None = None
+        self._next: int | None = None
+        self.guesses = LineGuesses()
         self.trajectory: tuple[np.ndarray, int, int] | None = None
         self.lead: tuple | None = None
+        self._box: tuple[np.ndarray, np.ndarray] | None = None
 
     def attempt(self, shot: Shot, ch, end: int, first: int | None = None
                 ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
@@ -1789,54 +1817,93 @@ class BatchStart:
         ((k0, x0, p0), info) or None
             ``k0 = end + 1`` and the prior there; info: ``init_sample``,
             ``init_source`` ("batch"), ``init_window_first``, ``init_chi2``
-            (reduced chi-square), ``init_position_std_m``.  None when not
-            accepted.
+            (reduced chi-square), ``init_position_std_m``, and
+            ``auto_start_cap`` if the attempt cap acted in this search.  None
+            when not accepted (or skipped by the cap).
         """
-        import dataclasses
-
         from .fluxfit import grown_box
-        from .seed import line_guess
 
-        cfg, source = self.cfg, self.source
-        sc = cfg.seed
+        sc = self.cfg.seed
         w = int(sc.init_window)
         lo = max(int(ch.trigger) if first is None else int(first), 0, end + 1 - int(sc.start_window))
         if end - lo + 1 < 2 * w or end + 1 >= shot.n_samples:
             return None
+        if self._next is not None and end < self._next:
+            self.skipped += 1
+            return None
         self.attempts += 1
+        if self._box is None:
+            self._box = grown_box(shot)
+        got = self._solve_at(shot, ch, end, lo)
+        cap = int(sc.start_attempts)
+        if got is not None:
+            if self.capped_at is not None:
+                got[1]["auto_start_cap"] = self.cap_note()
+            self.failed, self._next = 0, None
+            return got
+        self.failed += 1
+        if cap > 0 and self.failed >= cap:
+            self._next = end + int(sc.start_stride) * 2 ** (self.failed - cap + 1)
+            if self.capped_at is None:
+                self.capped_at = end
+        return None
+
+    def cap_note(self) -> str:
+        """What the attempt cap did (``auto_start_cap`` in the track), or "" if it never acted."""
+        if self.capped_at is None:
+            return ""
+        return (f"batch start: {int(self.cfg.seed.start_attempts)} attempts without a determined window by sample "
+                f"{self.capped_at} ([seed] start_attempts), then the gap to each next attempt doubled; "
+                f"{self.attempts} attempts made, {self.skipped} skipped")
+
+    def _solve_at(self, shot: Shot, ch, end: int, lo: int
+                  ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
+        """The attempt at ``end`` over the window from ``lo`` (:meth:`attempt`)."""
+        import dataclasses
+
+        from .fluxfit import flux_problem
+
+        cfg, source = self.cfg, self.source
+        sc = cfg.seed
+        w = int(sc.init_window)
         m = end + 1
         ps = Shot(shot.time[:m], shot.voltage[:m], shot.coils, noise_std=shot.noise_std, source=shot.source)
         pch = dataclasses.replace(ch, saturated=ch.saturated[:m], spikes=ch.spikes[:m])
         qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
         z, mask = _whiten(ps, pch)
-        starts = []
+
+        def solve(xs: np.ndarray) -> tuple | None:
+            """The batch solve from ``xs``: (cost, dof, x, p) if consistent, else None."""
+            self.solves += 1
+            with np.errstate(all="ignore"):
+                x, p, run = trajectory_smooth(ps, pch, xs, lo, qa, qd, cfg, source, int(sc.start_passes))
+                if run is None or not np.all(np.isfinite(x[lo:])):
+                    return None
+                strong = np.zeros(m, bool)
+                strong[lo:] = np.max(np.abs(_whitened_voltages(ps, pch, x[lo:], source)), axis=1) >= WEAK
+                use = mask & strong[:, None]
+                cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z, use))
+            dof = int(use.sum()) - 12
+            ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
+            return (cost, dof, x, p) if ok else None
+
+        best = None
         if self.trajectory is not None:
             xp, lp, ep = self.trajectory
             if lp <= end and ep >= lo:
                 xs = np.full((m, 12), np.nan)
                 a, b = max(lo, lp), min(end, ep)
                 xs[a:b + 1] = xp[a:b + 1]
-                starts.append(_cv_fill(ps.time, xs, lo, end))
-        for win in (w, 2 * w):
-            g = line_guess(ps, pch, end, win, sc)
-            if g is not None:
+                best = solve(_cv_fill(ps.time, xs, lo, end))
+        if best is None:
+            # no consistent warm solve: the straight lines of pointwise fits
+            pb = flux_problem(ps, pch)
+            for g in self.guesses(ps, pb, end, w, sc):
                 xs = np.full((m, 12), np.nan)
                 xs[end] = g
-                starts.append(_cv_fill(ps.time, xs, lo, end))
-        best = None
-        for xs in starts:
-            with np.errstate(all="ignore"):
-                x, p, run = trajectory_smooth(ps, pch, xs, lo, qa, qd, cfg, source, int(sc.start_passes))
-                if run is None or not np.all(np.isfinite(x[lo:])):
-                    continue
-                strong = np.zeros(m, bool)
-                strong[lo:] = np.max(np.abs(_whitened_voltages(ps, pch, x[lo:], source)), axis=1) >= WEAK
-                use = mask & strong[:, None]
-                cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z, use))
-            dof = int(use.sum()) - 12
-            if dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof) and (
-                    best is None or cost < best[0]):
-                best = (cost, dof, x, p)
+                got = solve(_cv_fill(ps.time, xs, lo, end))
+                if got is not None and (best is None or got[0] < best[0]):
+                    best = got
         if best is None:
             return None
         cost, dof, x, p = best
@@ -1844,7 +1911,7 @@ class BatchStart:
         red = cost / dof
         pe = p[end] * max(1.0, red)
         std = float(np.sqrt(np.max(np.diag(pe)[:3])))
-        box = grown_box(shot)
+        box = self._box
         if not (std < sc.start_position_std and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
             return None
         self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red))
@@ -1860,13 +1927,16 @@ class BatchStart:
                          f"{std * 1e3:.3g} mm < [seed] start_position_std)"}
 
 
-def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None
+def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None, note: dict | None = None
                ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict, tuple] | None:
     """The whole-record form of the causal start: :meth:`BatchStart.attempt` at
     every ``[seed] start_stride``-th sample from the trigger on, the first
     accepted (each attempt's voltages are the samples before it only; the
     channel analysis ``ch`` is the caller's, the whole record's from
-    :func:`filter_shot`), with its :attr:`BatchStart.lead`; or None."""
+    :func:`filter_shot`), with its :attr:`BatchStart.lead`; or None.  The
+    attempts are capped as :class:`BatchStart` says; ``note`` (a dict), if
+    given, receives ``auto_start_cap`` when the cap acted and none was
+    accepted."""
     w = int(cfg.seed.init_window)
     first = max(int(ch.trigger), 0)
     search = BatchStart(cfg, source)
@@ -1874,6 +1944,8 @@ def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None
         got = search.attempt(shot, ch, end, first)
         if got is not None:
             return (*got, search.lead)
+    if note is not None and search.cap_note():
+        note["auto_start_cap"] = search.cap_note()
     return None
 
 
@@ -1882,16 +1954,19 @@ def start_state(shot: Shot, ch, cfg: Config, source: Measurement | None = None
     """The filters' start on a whole record: the shot's prior, else (``[seed]
     start = "batch"``) :func:`scan_start`, else the pointwise seed
     (:func:`~magfilter.estimators.seed.initial_state`; ``init_source``
-    "pointwise", also when the batch start found none).  Returns ``k0, x0,
+    "pointwise", also when the batch start found none; ``auto_start_cap``
+    when the batch start's attempts were capped).  Returns ``k0, x0,
     p0, info`` and the batch start's window trajectory
     (:attr:`FilterRun.lead`; None for the others)."""
+    note: dict = {}
     if shot.prior is None and cfg.seed.start == "batch":
-        got = scan_start(shot, ch, cfg, source)
+        got = scan_start(shot, ch, cfg, source, note)
         if got is not None:
             return (*got[0], got[1], got[2])
     k0, x0, p0, info = initial_state(shot, cfg, ch)
     info["init_source"] = "prior" if shot.prior is not None else "pointwise"
     info["auto_init"] = _pointwise_why(k0, shot.prior is not None, cfg.seed.start)
+    info.update(note)
     return k0, x0, p0, info, None
 
 
@@ -2381,7 +2456,8 @@ class Tracker:
     recoveries : list of int
         First samples of the re-seeded runs.
     attempts : int
-        Seed attempts made (each runs the pointwise seed's fits).
+        Seed attempts made (batch-start attempts and pointwise seeds; calls the
+        batch start's cap skipped, or made with too short a window, are not counted).
     probes : int
         One-fit tests made before an attempt (:meth:`_probe`).
     """
@@ -2410,6 +2486,7 @@ class Tracker:
         self._last_try = -10 ** 9
         self._seek: int | None = None            # diverged: a re-seed is sought from this sample
         self._search: tuple[int, BatchStart] | None = None   # the batch start's search (its window start)
+        self._cold: tuple[int, dict] | None = None  # a re-seed's pointwise cold fits, by sample (initial_state)
         self.start_info: dict = {}               # what the latest start decided (track attrs)
         self._opts = filter_options(self.cfg)
         o = self._opts
@@ -2465,13 +2542,21 @@ class Tracker:
         from .fluxfit import determined_samples, flux_problem
 
         first = max(int(ch.trigger), 0)
+        note: dict = {}
         if self.cfg.seed.start == "batch":
             if self._search is None or self._search[0] != first:
                 self._search = (first, BatchStart(self.cfg))
-            got = self._search[1].attempt(shot, ch, shot.n_samples - 2, first)
-            self.attempts += 1
+            search = self._search[1]
+            made = search.attempts
+            got = search.attempt(shot, ch, shot.n_samples - 2, first)
+            self.attempts += search.attempts - made
             if got is not None:
                 return got
+            if search.cap_note():
+                note["auto_start_cap"] = search.cap_note()
+                if self._seek is not None:
+                    # a re-seed search capped while the filter runs on: said in the track
+                    self.start_info = dict(self.start_info, **note)
         with np.errstate(all="ignore"):
             snr = determined_samples(flux_problem(shot, ch), self.cfg.seed)[1][max(ch.trigger, 0):]
         if snr.size == 0:
@@ -2489,12 +2574,19 @@ class Tracker:
             if not self._probe(shot, ch):
                 return None
         self.attempts += 1
+        # a re-seed keeps its channel analysis: its cold fits carry over to the next try
+        if self._seek is None:
+            cold = None
+        else:
+            if self._cold is None or self._cold[0] != self._seek:
+                self._cold = (self._seek, {})
+            cold = self._cold[1]
         try:
-            k0, x0, p0, info = initial_state(shot, self.cfg, ch, fallback=passed)
+            k0, x0, p0, info = initial_state(shot, self.cfg, ch, fallback=passed, cold=cold)
         except MagfilterError:
             return None
         return (k0, x0, p0), dict(info, init_source="pointwise",
-                                  auto_init=_pointwise_why(k0, False, self.cfg.seed.start))
+                                  auto_init=_pointwise_why(k0, False, self.cfg.seed.start), **note)
 
     def _probe(self, shot: Shot, ch) -> bool:
         """The cheap test before a full seed: one cold fit at the latest
