@@ -5,7 +5,7 @@ subscriber reading it.  Latency is from a sample's scheduled arrival to its
 message being handed to the socket.  Also: the filter's own cost per sample
 (replay as fast as possible) and how many samples fell behind.
 
-Usage: python benchmarks/stream.py [--out benchmarks/results/stream.md]
+Usage: python benchmarks/stream.py [--out benchmarks/results/stream.md] [--rates 50e3,100e3]
 """
 
 from __future__ import annotations
@@ -159,6 +159,7 @@ def breakdown(shot) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", help="put the tables at the top of this md, keeping what it held below them")
+    ap.add_argument("--rates", default="50e3,100e3", help="sample rates, Hz, comma-separated")
     a = ap.parse_args()
     load = os.getloadavg()[0]
     rows = ["| rate | coils | samples | mode | latency median (us) | p99 (us) | running: median (us) | "
@@ -170,7 +171,7 @@ def main() -> None:
              "of 64, CPU per sample (us) |", "|---|---|---|---|"]
     parts = ["| rate | coils | step_block (us) | formatting (us) | ZeroMQ sends (us) | sum (us) |",
              "|---|---|---|---|---|---|"]
-    for rate in (50e3, 100e3):
+    for rate in (float(r) for r in a.rates.split(",")):
         shot = shot_at(rate)
         run(shot, 0.0)                                   # compile and warm up
         for speed, running in ((1.0, False), (0.0, False), (0.0, True), (1.0, True), (0.1, True)):
@@ -214,7 +215,8 @@ def main() -> None:
         "(the former definition of falling behind, which a block-wise stream meets only with blocks of one). "
         "The samples buffered while the filter waits for its seed are published in one burst when it starts, "
         "and count as behind. 'Running' columns are the messages of valid estimates only. While the filter "
-        "waits for the signal it tries the pointwise seed every 16 samples, and each try blocks the stream. The "
+        "waits for the signal it tries its start (the batch start by default) every 16 samples, and each try "
+        "blocks the stream (its cost: `stream_start.md`). The "
         "'once running' rows start the stream with a Tracker already fed the shot up to its seed (as fast as "
         "possible) and replay the rest at the given speed: the latency of a running filter, without the seed's "
         "wait.", "",
