@@ -2192,17 +2192,23 @@ class Tracker:
         return self._n
 
     def _keep(self, times: np.ndarray | float, voltages: np.ndarray) -> None:
-        """Append samples (a time and a (C,) row, or (n,) times and (n, C)
-        rows) to the history (arrays grown by doubling: no object per sample)."""
+        """Append samples (a float time and a (C,) row, or (n,) times and
+        (n, C) rows) to the history (arrays grown by doubling: no object per
+        sample)."""
         n = self._n
-        end = n + (len(times) if np.ndim(times) else 1)
+        one = isinstance(times, float)
+        end = n + 1 if one else n + len(times)
         if end > self._t.shape[0]:
             size = max(2 * self._t.shape[0], end)
             t, v = np.empty(size), np.empty((size, self._v.shape[1]))
             t[:n], v[:n] = self._t[:n], self._v[:n]
             self._t, self._v = t, v
-        self._t[n:end] = times
-        self._v[n:end] = voltages
+        if one:
+            self._t[n] = times
+            self._v[n] = voltages
+        else:
+            self._t[n:end] = times
+            self._v[n:end] = voltages
         self._n = end
 
     def _shot(self) -> Shot:
