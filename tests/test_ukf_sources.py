@@ -156,3 +156,65 @@ def test_rts_on_a_finite_magnet_with_its_size(finite):
     assert tr.info["auto_disc_order"] >= 1
     assert e["pos_rmse_mm"] < 1.2 * ref["pos_rmse_mm"]
     assert e["pos_coverage95"] >= 0.85
+
+
+def _unsized(shot):
+    return dataclasses.replace(shot, attrs={k: v for k, v in shot.attrs.items() if "magnet" not in k})
+
+
+def test_rts_estimates_a_finite_magnet_s_shape_when_its_size_is_unknown(finite):
+    """50 x 150 mm cylinder, 0.1 % noise, size not in the shot: with the
+    default ``auto`` the score test at the dipole's solution asks for the
+    multipole, the smoother estimates c_3..c_5 with the track, and rts is
+    within 1.2x of the same motion with a point dipole, with honest bands;
+    c_3 is the body's (L^2/4 - 3 D^2/16) within 2 % and its std; on the
+    point-dipole shot the test keeps the dipole."""
+    point = _shot(magnet=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tp = run_method(point, "rts")
+        tr = run_method(_unsized(finite), "rts")
+    ref, e = track_errors(point, tp), track_errors(finite, tr)
+    assert tp.info["source_model"] == "dipole" and tp.info["auto_source_model"].startswith("dipole (score test")
+    assert tp.info["auto_source_score"] < tp.info["auto_source_threshold"]
+    assert tr.info["source_model"] == "multipole" and tr.info["auto_source_model"].startswith("multipole (score")
+    assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"]
+    assert e["pos_rmse_mm"] < 1.2 * ref["pos_rmse_mm"]
+    assert e["pos_coverage95"] >= 0.9
+    c3 = 0.15 ** 2 / 4 - 3 * 0.05 ** 2 / 16
+    assert abs(tr.info["shape_c3"] - c3) < 0.02 * c3
+    assert 0 < tr.info["shape_c3_std"] < 0.02 * c3
+    assert abs(tr.info["shape_c3"] - c3) < 4 * tr.info["shape_c3_std"] + 2e-3 * c3
+
+
+def test_the_shape_unknowns_are_eliminated_exactly(finite):
+    """At the joint solution of the trajectory and the shape coefficients,
+    a pass with the shape fixed at its estimate (taken as exact) does not
+    move the trajectory (by a small fraction of its deviations), and its
+    covariance is smaller: the profile over the shape is the joint solve.
+    (On the record cut to where some coil sees over 5 % of the peak voltage,
+    so that no sample is weak and both solve the same samples: the weak set
+    is decided from each call's starting trajectory.)"""
+    from magfilter.physics import SHAPE_SCALE, shape_vector
+
+    cfg = load_config()
+    ch = channels_of(finite, cfg)
+    co = finite.coils
+    seen = np.flatnonzero(np.max(np.abs(finite.voltage), axis=1) > 0.05 * np.max(np.abs(finite.voltage)))
+    first, end = int(seen[0]), int(seen[-1]) + 1
+    finite = dataclasses.replace(finite, time=finite.time[:end], voltage=finite.voltage[:end],
+                                 truth=finite.truth[:end])
+    disc = ukf.source_model(finite, load_config(overrides={"model": {"source": "dipole"}}),
+                            finite.truth[:, :3])[0]
+    assert disc is not None and co.radius is not None
+    x0 = finite.truth.copy()
+    xv, pv, run = ukf.trajectory_smooth(finite, ch, x0, first, 1e6, 1e10, cfg, disc, passes=6, shape=disc)
+    assert run.info["source_model"] == "multipole"
+    est = np.array([run.info[f"shape_c{o}"] for o in (3, 4, 5)])
+    fixed = disc.as_multipole(shape_vector(est / SHAPE_SCALE))
+    xf, pf, again = ukf.trajectory_smooth(finite, ch, xv, first, 1e6, 1e10, cfg, fixed, passes=1)
+    assert again is not None
+    sd = np.sqrt(np.einsum("nii->ni", pf[first:, :3, :3]))
+    assert np.max(np.abs(xf[first:, :3] - xv[first:, :3]) / sd) < 0.05
+    extra = np.einsum("nii->n", pv[first:, :3, :3]) / np.einsum("nii->n", pf[first:, :3, :3])
+    assert np.all(extra >= 1 - 1e-6) and extra.max() > 1.01

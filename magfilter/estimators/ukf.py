@@ -845,8 +845,9 @@ def source_model(shot: Shot, cfg: Config, positions: np.ndarray | None = None,
         raise MagfilterError(shot.source, "attr magnet_length",
                              "[model] source = 'cylinder' needs the shot's magnet_length and magnet_diameter")
     if name == "multipole" and not len(shape):
-        # the filter does not estimate shape coefficients: all zero, the dipole (the graph's start)
-        name, why = "dipole", "multipole without [model] shape: coefficients 0"
+        # the filter does not estimate shape coefficients: all zero, the dipole (the graph's start);
+        # rts's smoother estimates them (shape_unknowns)
+        name, why = "dipole", "multipole without [model] shape: the filter's coefficients 0"
     info = {"source_model": name, "auto_source_model": f"{name} ({why})"}
     radius = shot.coils.radius
     if radius is not None and not np.any(radius > 0):
@@ -1409,44 +1410,56 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             used = (mask & ~again.rejected)[first:]
             xl = x[first:]
             m = xl.shape[0]
-            hx, hj, _ = measurement_jacobians(shot, ch, xl, src)
+            hx, hj, jpl = measurement_jacobians(shot, ch, xl, src)
             rinv = 1.0 / (1.0 + (me * hx) ** 2)
             w = np.where(used, np.sqrt(rinv), 0.0)
             # the unknowns' Jacobian columns dh/dtheta: an offset raises its own coil's voltage by
             # one deviation; a shape coefficient adds its multipole term (physics.source_kernel)
-            jcol = np.zeros((m, nc, npar))
-            jcol[:, cols, np.arange(nu)] = 1.0
             mp = shape.as_multipole(shape_vector(ct)) if with_shape else None
-            if with_shape:
-                jcol[:, :, nu:] = measurement_jacobians(shot, ch, xl, mp)[2][:, :, SHAPE_ORDERS - 2] * SHAPE_SCALE
+
+            def columns(jp: np.ndarray) -> np.ndarray:
+                jc = np.zeros((m, nc, npar))
+                jc[:, cols, np.arange(nu)] = 1.0
+                if with_shape:
+                    jc[:, :, nu:] = jp[:, :, SHAPE_ORDERS - 2] * SHAPE_SCALE
+                return jc
+
+            if with_shape and not estimating:           # the test's step: the passes' source is the dipole
+                jpl = measurement_jacobians(shot, ch, xl, mp)[2]
             # the response S = dX/dtheta: one linear pass with the pass's own gains (the smoother
             # is linear in the measurements about this linearisation)
-            resp = parameter_response(again, shot.time, q_accel, q_dipole, hj, np.where(used, rinv, 0.0), jcol,
-                                      gains)
-            # H S_j by the secant of the model voltages from the new trajectory along the whole
-            # response (for the offsets: measured against the central difference about x, the
-            # linearisation the pass solved: straight_yaw far 0.1 %, seed 0, 0.208 mm at coverage
-            # 0.87 against 0.219 at 0.81; on complex_manoeuvre late both 0.221 once the record's
-            # tail is cut, which was what inflated the offsets' information there)
-            h0 = _whitened_voltages(shot, ch, xn[first:], src)
-            r0 = (w * (zu[first:] - h0)).ravel()
-            b = np.empty((r0.size, npar))
+            resp = parameter_response(again, shot.time, q_accel, q_dipole, hj, np.where(used, rinv, 0.0),
+                                      columns(jpl), gains)
             lq = np.linalg.cholesky(q / np.outer(s, s)[None])
             p0r = _process_whitened(xn[first:], f, lq, s).ravel()
-            pm = np.empty((p0r.size, npar))
-            for j in range(npar):
-                if j < nu:
-                    hm = _whitened_voltages(shot, ch, xn[first:] + resp[:, :, j], src) - h0
-                    hm[:, cols[j]] += 1.0
-                else:
-                    # the voltages are linear in a shape coefficient: the secant along a small step
-                    # of its response plus its own term there
-                    xs = xn[first:] + SHAPE_STEP * resp[:, :, j]
-                    hm = ((_whitened_voltages(shot, ch, xs, src) - h0) / SHAPE_STEP
-                          + measurement_jacobians(shot, ch, xs, mp)[2][:, :, SHAPE_ORDERS[j - nu] - 2]
-                          * SHAPE_SCALE[j - nu])
-                b[:, j] = (w * hm).ravel()
-                pm[:, j] = _process_whitened(resp[:, :, j], f, lq, s).ravel()
+            pm = np.stack([_process_whitened(resp[:, :, j], f, lq, s).ravel() for j in range(npar)], axis=1)
+            if estimating:
+                # the multipole's passes: H S_j + dh/dtheta_j by the Jacobians at the new trajectory
+                # (one evaluation; the offsets' secant below costs one per coil, and the multipole over
+                # disc coils takes ~2.5 ms a state)
+                h0, hn, jpn = measurement_jacobians(shot, ch, xn[first:], src)
+                b = (w[..., None] * (np.einsum("ncj,njp->ncp", hn, resp) + columns(jpn))).reshape(-1, npar)
+            else:
+                # H S_j by the secant of the model voltages from the new trajectory along the whole
+                # response (for the offsets: measured against the central difference about x, the
+                # linearisation the pass solved: straight_yaw far 0.1 %, seed 0, 0.208 mm at coverage
+                # 0.87 against 0.219 at 0.81; on complex_manoeuvre late both 0.221 once the record's
+                # tail is cut, which was what inflated the offsets' information there)
+                h0 = _whitened_voltages(shot, ch, xn[first:], src)
+                b = np.empty((h0.size, npar))
+                jpn = measurement_jacobians(shot, ch, xn[first:], mp)[2] if with_shape else None
+                for j in range(npar):
+                    if j < nu:
+                        hm = _whitened_voltages(shot, ch, xn[first:] + resp[:, :, j], src) - h0
+                        hm[:, cols[j]] += 1.0
+                    else:
+                        # linear in the coefficient: the secant along a small step of its response,
+                        # plus its own term
+                        xs = xn[first:] + SHAPE_STEP * resp[:, :, j]
+                        hm = ((_whitened_voltages(shot, ch, xs, src) - h0) / SHAPE_STEP
+                              + jpn[:, :, SHAPE_ORDERS[j - nu] - 2] * SHAPE_SCALE[j - nu])
+                    b[:, j] = (w * hm).ravel()
+            r0 = (w * (zu[first:] - h0)).ravel()
             theta = np.r_[u[cols], ct if with_shape else np.zeros(0)]
             prior = np.r_[sig[cols] if nu else np.zeros(0), np.full(npar - nu, SHAPE_PRIOR)]
             info = b.T @ b + pm.T @ pm + np.diag(1.0 / prior ** 2)
@@ -1977,6 +1990,23 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     return run, qa, qd, ch
 
 
+def shape_unknowns(shot: Shot, cfg: Config, source: Measurement | None) -> tuple[Measurement | None, bool]:
+    """Whether rts's smoother takes the multipole's shape coefficients as
+    unknowns (:func:`trajectory_smooth`'s ``shape``, ``shape_test``):
+    ``[model] source = "multipole"`` without ``[model] shape`` estimates
+    them; ``"auto"`` on a shot without a magnet size (and no ``[model]
+    shape``) lets the score test at the dipole's solution decide; else none.
+    The coils are ``source``'s (disc-averaged where the shot gives their
+    radius), else point coils."""
+    name = cfg.model.source
+    if len(cfg.model.shape) or name not in ("multipole", "auto") or (name == "auto" and shot.magnet is not None):
+        return None, False
+    if source is None:
+        co = shot.coils
+        source = Measurement(co.position, co.axis, co.sensitivity, "dipole", None, None, 1)
+    return source, name == "auto"
+
+
 def causal(shot: Shot, cfg: Config) -> bool:
     """Whether ``ukf`` runs the causal :class:`Tracker` procedure on this
     shot (see :func:`track`): no prior, no ``[model] estimate_noise``, and
@@ -2023,12 +2053,18 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
             first = int(np.argmax(valid)) if valid.any() else run.k0
             if passes > 1 and np.all(np.isfinite(x[first:])):
                 # iterated smoother: Gauss-Newton on the whole trajectory, from a diffuse prior
+                shape, test = shape_unknowns(shot, cfg, run.source)
                 x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
-                                                offsets=cfg.ukf.smoother_offsets == "variables")
+                                                offsets=cfg.ukf.smoother_offsets == "variables", shape=shape,
+                                                shape_test=test)
                 if again is not None:
                     chain_run = again
                     extra.update(again.info)
                     valid = again.processed.copy()
+                if shape is not None and not test:
+                    extra["auto_source_model"] = ("multipole ([model] source without [model] shape: c_"
+                                                  + ", c_".join(map(str, SHAPE_ORDERS))
+                                                  + " estimated by the smoother, the filter's pass a dipole)")
         else:
             for _ in range(passes - 1):
                 # with the shot's prior: re-linearise every update about the smoothed trajectory
