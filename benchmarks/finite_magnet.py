@@ -9,7 +9,9 @@ averaged over 12.6 mm-radius coil discs.
    and 1 %; each beside the same motion with a point dipole (and the same
    coils).  Methods: ``rts`` and ``ukf`` (the causal filter) with
    ``[model] source`` = dipole and cylinder (size given), both over the
-   shot's coil discs, and the ``graph`` with ``[model] source`` =
+   shot's coil discs, rts also with ``multipole`` (size unknown: its
+   smoother estimates the shape) and ``auto`` on the shot without its size
+   (its score test chooses), and the ``graph`` with ``[model] source`` =
    dipole, multipole (shape unknown, estimated), cylinder (size given: the
    nosed body is given its overall 100 x 50 mm, uniform assumed) and
    ``auto`` on the shot without its size (the score test at the dipole's
@@ -42,8 +44,11 @@ warnings.simplefilter("ignore")
 
 SHOTS = [("afrl_projectile", "ten sensors, 50 x 150 mm uniform"),
          ("afrl_projectile_long8", "eight sensors, 50 x 200 mm uniform"),
-         ("afrl_nosed", "ten sensors, nosed 50 x 100 mm, two cylinders")]
+         ("afrl_nosed", "ten sensors, nosed 50 x 100 mm, two cylinders"),
+         ("small_magnet", "eight sensors, 15 x 26 mm uniform, straight pass (noise-free only)")]
 NOISES = [0.001, 0.01, 0.0]
+NOISE_FREE = ("afrl_projectile", "small_magnet")
+"""The shots also run noise-free (small_magnet only noise-free: its scenario is)."""
 
 
 def truncation_table() -> list[str]:
@@ -79,10 +84,10 @@ def magnetic_centre_truth(shot, sc):
 
 
 def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]]:
-    rows = ["| shot | noise | magnet | method | source | pos RMSE (mm) | 95 % coverage | seconds |",
-            "|---|---|---|---|---|---|---|---|"]
-    shape_rows = ["| shot | noise | c3 (mm^2) est +- std / truth | c4 (mm^3) | c5 (mm^4) |",
-                  "|---|---|---|---|---|"]
+    rows = ["| shot | noise | magnet | method | source | pos RMSE (mm) | 95 % coverage | seconds | CPU seconds |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    shape_rows = ["| shot | noise | method, source | c3 (mm^2) est +- std / truth | c4 (mm^3) | c5 (mm^4) |",
+                  "|---|---|---|---|---|---|"]
     score_rows = ["| shot | noise | magnet | score statistic | threshold (chi^2_3, 0.999) | auto chooses |",
                   "|---|---|---|---|---|---|"]
     shots = SHOTS[:1] if quick else SHOTS
@@ -95,8 +100,8 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
     for name, desc in shots:
         sc = load_scenario(name)
         for noise in noises:
-            if noise == 0.0 and name != SHOTS[0][0]:
-                continue        # noise-free: one shot shows it (see the text)
+            if (noise != 0.0 and name == "small_magnet") or (noise == 0.0 and name not in NOISE_FREE):
+                continue        # noise-free: the shots of NOISE_FREE show it (see the text)
             for finite in (False, True):
                 s = sc if finite else dataclasses.replace(sc, magnet=None, magnet_uniform=False)
                 shot = simulate(s, noise=noise)
@@ -111,6 +116,10 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                 for method in ("rts", "ukf"):
                     if method in methods:
                         runs += [(method, "dipole")] + ([(method, "cylinder")] if finite else [])
+                if "rts" in methods:
+                    # the size unknown: rts's smoother estimates the multipole's shape (multipole), or
+                    # its score test decides (auto, on the shot without its size)
+                    runs += ([("rts", "multipole")] if finite else []) + [("rts", "auto")]
                 if "graph" in methods:
                     runs += [("graph", "dipole")]
                     if finite:
@@ -119,7 +128,7 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                 unsized = dataclasses.replace(shot, attrs={k: v for k, v in shot.attrs.items() if "magnet" not in k})
                 tracks = {}
                 for method, src in runs:
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     try:
                         cfg = {"model": {"source": src}}
                         if "--q-dipole" in sys.argv:
@@ -132,7 +141,7 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                                     f"{src or 'dipole'} | failed: {type(exc).__name__}: {' '.join(str(exc).split())[:60]} | | |")
                         print(rows[-1], file=sys.stderr, flush=True)
                         continue
-                    sec = time.perf_counter() - t0
+                    sec, cpu = time.perf_counter() - t0, time.process_time() - c0
                     tracks[method, src] = tr
                     e = track_errors(ev, tr)
                     label = src or "dipole"
@@ -140,8 +149,22 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                         label = f"auto (size not given): {tr.info.get('auto_source_model')}"
                     rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
                                 f"{label} | {e.get('pos_rmse_mm', float('nan')):.3f} | "
-                                f"{e.get('pos_coverage95', float('nan')):.2f} | {sec:.1f} |")
+                                f"{e.get('pos_coverage95', float('nan')):.2f} | {sec:.1f} | {cpu:.1f} |")
                     print(rows[-1], file=sys.stderr, flush=True)
+                    if method == "rts" and "shape_c3" in tr.info:
+                        true_c = ph.cylinders_multipole(s.magnet, 5, zc) if s.magnet is not None else np.zeros(4)
+                        cells = []
+                        for order in SHAPE_ORDERS:
+                            unit = 1e3 ** (order - 1)          # m^(l-1) -> mm^(l-1)
+                            cells.append(f"{tr.info[f'shape_c{order}'] * unit:.4g} +- "
+                                         f"{tr.info[f'shape_c{order}_std'] * unit:.2g} / "
+                                         f"{true_c[order - 2] * unit:.4g}")
+                        shape_rows.append(f"| {name} | {noise:g} | rts {label} | " + " | ".join(cells) + " |")
+                        print(shape_rows[-1], file=sys.stderr, flush=True)
+                    if method == "rts" and src == "auto" and "auto_source_score" in tr.info:
+                        score_rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} "
+                                          f"(rts) | {tr.info['auto_source_score']:.3g} | "
+                                          f"{tr.info['auto_source_threshold']:.3g} | {tr.info['source_model']} |")
                 auto = tracks.get(("graph", "auto"))
                 if auto is not None and "auto_source_score" in auto.info:
                     score_rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | "
@@ -155,7 +178,7 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                         unit = 1e3 ** (order - 1)          # m^(l-1) -> mm^(l-1)
                         cells.append(f"{mul.info[f'shape_c{order}'] * unit:.4g} +- "
                                      f"{mul.info[f'shape_c{order}_std'] * unit:.2g} / {true_c[order - 2] * unit:.4g}")
-                    shape_rows.append(f"| {name} | {noise:g} | " + " | ".join(cells) + " |")
+                    shape_rows.append(f"| {name} | {noise:g} | graph multipole | " + " | ".join(cells) + " |")
                     print(shape_rows[-1], file=sys.stderr, flush=True)
     return rows, shape_rows, score_rows
 
