@@ -40,6 +40,7 @@ VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "dr
             **{f"graph-poncelet-q1e{e}": ("graph", {"graph": {"drag_model": "poncelet", "drag_q_accel": 10.0 ** e}})
                for e in range(1, 6)},
             "graph-no-drag": ("graph", {"graph": {"drag_model": "none"}}),
+            "graph-fixed-q": ("graph", {"graph": {"drag_q_accel": 1e4, "drag_q_select": "fixed", "q_dipole_select": "fixed"}}),
             "graph-fixed-offsets": ("graph", {"graph": {"pretrigger_offsets": "fixed"}}),
             **{f"graph-jerk-1e{e}": ("graph", {"graph": {"motion": "white_jerk", "q_jerk": 10.0 ** e}})
                for e in range(9, 15)}}
@@ -48,7 +49,8 @@ VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "dr
 target, white acceleration 1e4 m^2/s^3; ``graph-jerk-Q``: the white-jerk model, acceleration
 variables with white jerk of density Q m^2/s^5; ``graph-no-drag``: the constant-velocity
 prior everywhere (the graph's default before drag_model = "auto"); ``graph-fixed-offsets``: the pre-trigger offsets taken as exact, as
-before they became variables)."""
+before they became variables; ``graph-fixed-q``: drag_q_accel and q_dipole as configured, 1e4 and 1e10,
+not chosen by the likelihood, the default before session 6)."""
 
 EDGE = 10
 """Samples next to the planes left out of the 'interior' acceleration RMSE."""
@@ -141,6 +143,14 @@ def _cover(rows: list[dict], key: str) -> str:
     return f"{100 * np.mean(hit):.0f} %"
 
 
+def _zrms(rows: list[dict], key: str) -> str:
+    """Root mean square of (estimate - truth) / std: 1 for honest stds."""
+    z = [(r[key] - r[key + "_truth"]) / r[key + "_std"] for r in rows
+         if key in r and np.isfinite(r.get(key, np.nan)) and np.isfinite(r.get(key + "_truth", np.nan))
+         and r.get(key + "_std", 0) > 0]
+    return f"{np.sqrt(np.mean(np.square(z))):.2f}" if z else "-"
+
+
 def _rel(rows: list[dict], key: str) -> tuple[float, float]:
     ok = [r for r in rows if key in r and np.isfinite(r[key])]
     e = np.array([(r[key] - r[key + "_truth"]) / r[key + "_truth"] for r in ok])
@@ -197,6 +207,32 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def compare(before: list[dict], after: list[dict]) -> str:
+    """Per cell (scenario, layout, noise), each method of ``before`` and of
+    ``after`` on one line: c2's error and std, and the calibration (z RMS,
+    1 for honest stds) and 95 % coverage of c0, c2, entry and exit speed."""
+    cells: dict = {}
+    for tag, rows in (("before", before), ("after", after)):
+        for r in rows:
+            cells.setdefault((r["scenario"], r["layout"], r["noise"]), {}).setdefault((tag, r["method"]), []).append(r)
+    keys = ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth")
+    out = ["| scenario | layout | noise | run | method | shots | c2 err RMS / max | c2 within 5 / 15 % | c2 rel. std | "
+           "z RMS c0 / c2 / entry / exit / depth | cover c0 / c2 / entry / exit / depth | accel RMSE / cover |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for cell in sorted(cells):
+        for (tag, meth), g in sorted(cells[cell].items(), key=lambda kv: (kv[0][0] != "before", kv[0][1])):
+            rms, mx = _rel(g, "c2")
+            e = np.array([abs(r["c2"] - r["c2_truth"]) / r["c2_truth"] for r in g if "c2" in r])
+            rel_sd = _median([dict(x=r["c2_std"] / r["c2_truth"]) for r in g if "c2" in r], "x")
+            out.append(f"| {cell[0]} | {cell[1]} | {cell[2]:g} | {tag} | {meth} | {len(g)} | "
+                       f"{100 * rms:.1f} / {100 * mx:.1f} % | "
+                       f"{100 * np.mean(e <= 0.05) if e.size else np.nan:.0f} / "
+                       f"{100 * np.mean(e <= 0.15) if e.size else np.nan:.0f} % | {100 * rel_sd:.1f} % | "
+                       f"{' / '.join(_zrms(g, k) for k in keys)} | {' / '.join(_cover(g, k) for k in keys)} | "
+                       f"{100 * _mean(g, 'acc_rmse_rel'):.1f} % / {100 * _mean(g, 'acc_cover'):.0f} % |")
+    return "\n".join(out)
+
+
 def _upgrade(row: dict) -> dict:
     """Rows written before the entry speed became the fit's: the same two
     numbers under their present names."""
@@ -218,6 +254,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cells", default="", help="comma-separated scenario:layout:noise cells to run "
                    "(default: every cell)")
     p.add_argument("--rows", nargs="+", help="re-tabulate existing JSON files of rows instead of running")
+    p.add_argument("--before", nargs="+", help="JSON rows of an earlier run: print a before / after table "
+                   "against the rows of this run (or of --rows)")
+    p.add_argument("--before-methods", default="", help="comma-separated methods of the --before rows to keep "
+                   "(default: all)")
     args = p.parse_args(argv)
     if args.rows:
         rows = [_upgrade(r) for f in args.rows for r in json.loads(Path(f).read_text())]
@@ -240,6 +280,12 @@ def main(argv: list[str] | None = None) -> int:
             if args.out:
                 Path(args.out).with_suffix(".json").write_text(json.dumps(rows, indent=1, default=float))
     text = table(rows)
+    if args.before:
+        keep = {m for m in args.before_methods.split(",") if m}
+        before = [_upgrade(r) for f in args.before for r in json.loads(Path(f).read_text())
+                  if not keep or r["method"] in keep]
+        before = list({(r["scenario"], r["layout"], r["noise"], r["seed"], r["method"]): r for r in before}.values())
+        text = "### Before / after\n\n" + compare(before, rows) + "\n\n" + text
     print(text)
     if args.out:
         Path(args.out).write_text("# Penetration mechanics: Monte Carlo (benchmarks/mechanics.py)\n\n" + text + "\n")

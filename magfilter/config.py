@@ -147,6 +147,8 @@ RANGES: dict[str, tuple] = {
     "graph.drag_q_accel": (0.0, INF, False, True),
     "graph.motion": ("white_accel", "white_jerk"),
     "graph.q_jerk": (0.0, INF, True, True),
+    "graph.drag_q_select": ("likelihood", "fixed"),
+    "graph.q_dipole_select": ("likelihood", "fixed"),
 }
 """Allowed values of the estimator configuration, checked at load time."""
 
@@ -312,7 +314,10 @@ class GraphConfig:
                                        "target planes, none where it stops inside")
     pretrigger_offsets: str = _opt("variables", "", "offsets a quiet pre-trigger measured: variables with a "
                                                     "1/sqrt(n) prior (variables) or taken as exact (fixed)")
-    drag_q_accel: float = _opt(1e4, "m^2/s^3", "white acceleration left with the drag law (0: [model] q_accel)")
+    drag_q_accel: float = _opt(1e2, "m^2/s^3", "white acceleration left with the drag law (0: [model] q_accel; "
+                                               "where the walk starts when drag_q_select = likelihood)")
+    drag_q_select: str = _opt("likelihood", "", "drag_q_accel by maximum marginal likelihood (likelihood) or as set (fixed)")
+    q_dipole_select: str = _opt("likelihood", "", "the graph's q_dipole by maximum marginal likelihood, from [model] q_dipole (likelihood), or as set (fixed)")
     motion: str = _opt("white_accel", "", "motion model: white acceleration, or white jerk (acceleration variables)")
     q_jerk: float = _opt(1e12, "m^2/s^5", "white jerk spectral density (graph.motion = \"white_jerk\")")
 

@@ -609,16 +609,18 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
 
 
 def attach(track: Track, shot: Shot, chain: Chain,
-           acc: tuple[np.ndarray, np.ndarray] | None = None) -> Track:
+           acc: tuple[np.ndarray, np.ndarray] | None = None, note: str | None = None) -> Track:
     """Fill ``track.acceleration``, ``acceleration_std`` and (when the shot has
     both target planes) ``track.mechanics``; the window rule is recorded in
     ``track.info`` as ``auto_acceleration_window``.  ``acc``: the estimator's
-    own acceleration and std, (N, 3) each (the graph's white-jerk model),
-    used instead of differentiating the velocities."""
+    own acceleration and std, (N, 3) each (the graph's white-jerk model, or
+    its drag law inside the target), used instead of differentiating the
+    velocities; ``note`` then says where it came from (default: the
+    white-jerk model's acceleration variables)."""
     valid = track.valid
     if acc is not None:
         a, s = np.where(valid[:, None], acc[0], np.nan), np.where(valid[:, None], acc[1], np.nan)
-        track.info["auto_acceleration_window"] = "none: the estimator's acceleration variables (white-jerk model)"
+        track.info["auto_acceleration_window"] = note or "none: the estimator's acceleration variables (white-jerk model)"
     else:
         a, s, h = acceleration(chain, valid, (shot.entry_x, shot.exit_x))
         used = h[valid & (h > 0)]

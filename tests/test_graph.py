@@ -295,3 +295,142 @@ def test_white_jerk_graph_estimates_the_deceleration_with_bands():
     assert np.mean(np.abs(a - truth) < 1.96 * sd) > 0.8
     with pytest.raises(Exception, match="two motion models"):
         run_method(shot, "graph", {"graph": {"motion": "white_jerk", "drag_model": "poncelet"}})
+
+
+def _chain_graph(zs, r, x0, p0, times, q, scale):
+    """A linear chain of the graph's own motion factors (scaled states) with
+    every state measured directly (noise ``r``, SI), its prior ``(x0, p0)``."""
+    from magfilter.estimators.graph import _scaled_dynamics
+
+    ss = np.outer(scale, scale)
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorVector(X(0), x0 / scale, gtsam.noiseModel.Gaussian.Covariance(p0 / ss)))
+    for k in range(len(zs)):
+        if k:
+            f, qq = _scaled_dynamics(times[k] - times[k - 1], *q, scale, scale)
+            g.add(_motion_factor(k - 1, f, qq))
+        g.add(gtsam.PriorFactorVector(X(k), zs[k] / scale, gtsam.noiseModel.Gaussian.Covariance(r / ss)))
+    vals = gtsam.Values()
+    for k in range(len(zs)):
+        vals.insert(X(k), zs[k] / scale)
+    vals, _ = optimise(g, vals, [(X(k), 12) for k in range(len(zs))])
+    return g, vals
+
+
+def _simulated_chain(n, q, seed):
+    from magfilter.models import scaled_dynamics, state_scale
+
+    rng = np.random.default_rng(seed)
+    dt = 1e-5
+    times = np.arange(n) * dt
+    x0 = np.r_[0.0, 0.0, 0.0, 500.0, 2.0, -1.0, 2.0, 0.1, 0.0, 0.0, 50.0, 0.0]
+    p0 = np.diag(np.r_[np.full(3, 1e-6), np.full(3, 1.0), np.full(3, 1e-4), np.full(3, 1e2)])
+    r = np.diag(np.r_[np.full(3, 1e-6 ** 2), np.full(3, 0.5 ** 2), np.full(3, 1e-5 ** 2), np.full(3, 10.0 ** 2)])
+    f, qq = scaled_dynamics(dt, *q)
+    xs = [x0 + rng.multivariate_normal(np.zeros(12), p0)]
+    for _ in range(n - 1):
+        xs.append(f @ xs[-1] + rng.multivariate_normal(np.zeros(12), qq))
+    zs = [x + rng.multivariate_normal(np.zeros(12), r) for x in xs]
+    return times, zs, r, x0, p0, state_scale(x0)
+
+
+def test_log_evidence_differences_equal_the_dense_marginal_likelihood():
+    """On a linear-Gaussian chain the Laplace evidence is exact: its changes
+    with the process noise equal those of the dense Gaussian likelihood of
+    all the measurements (the constant it leaves out does not depend on q)."""
+    from magfilter.estimators.graph import log_evidence
+    from magfilter.models import scaled_dynamics
+
+    n = 20
+    times, zs, r, x0, p0, scale = _simulated_chain(n, (1e5, 1e9), 1)
+    d = np.diag(1.0 / scale)
+
+    def dense(q):
+        f, qq = scaled_dynamics(1e-5, *q)
+        fs, qs, ps, rs = d @ f @ np.linalg.inv(d), d @ qq @ d, d @ p0 @ d, d @ r @ d
+        t = np.zeros((12 * n, 12 * n))
+        for k in range(n):
+            for j in range(k + 1):
+                t[12 * k:12 * k + 12, 12 * j:12 * j + 12] = np.linalg.matrix_power(fs, k - j)
+        blocks = np.zeros((12 * n, 12 * n))
+        blocks[:12, :12] = ps
+        for k in range(1, n):
+            blocks[12 * k:12 * k + 12, 12 * k:12 * k + 12] = qs
+        cov = t @ blocks @ t.T + np.kron(np.eye(n), rs)
+        mean = np.concatenate([np.linalg.matrix_power(fs, k) @ (x0 / scale) for k in range(n)])
+        res = np.concatenate(zs) / np.tile(scale, n) - mean
+        return -0.5 * (np.linalg.slogdet(cov)[1] + res @ np.linalg.solve(cov, res))
+
+    qs = [(1e5, 1e9), (1e4, 1e9), (1e7, 1e9), (1e5, 1e8), (1e5, 1e11)]
+    ev = [log_evidence(*_chain_graph(zs, r, x0, p0, times, q, scale), times, q) for q in qs]
+    ref = [dense(q) for q in qs]
+    got, want = np.array(ev) - ev[0], np.array(ref) - ref[0]
+    assert np.max(np.abs(want)) > 5.0            # the values of q are told apart
+    assert np.allclose(got, want, rtol=1e-6, atol=1e-4)
+
+
+def test_select_noise_finds_the_process_noise_that_made_the_data():
+    """Maximum marginal likelihood over decades picks the white acceleration
+    and the moment's noise a chain was simulated with, walking up or down
+    from where it starts."""
+    from magfilter.estimators.graph import log_evidence, select_noise
+
+    times, zs, r, x0, p0, scale = _simulated_chain(300, (1e5, 1e9), 2)
+
+    def at(which, other):
+        def solve_at(q):
+            qq = (q, other) if which == 0 else (other, q)
+            return log_evidence(*_chain_graph(zs, r, x0, p0, times, qq, scale), times, qq), qq
+        return solve_at
+
+    for start, walked in ((1e3, [1e3, 1e2, 1e4, 1e5, 1e6]), (1e7, [1e7, 1e6, 1e5, 1e4])):
+        q, tried, best = select_noise(at(0, 1e9), start, 1.0, 1e8)
+        assert q == pytest.approx(1e5) and best == (q, 1e9)
+        assert [t for t, _ in tried] == pytest.approx(walked)
+    q, _, _ = select_noise(at(1, 1e5), 1e11, 1e6, 1e14)
+    assert q == pytest.approx(1e9)
+
+
+def test_select_noise_walks_to_the_peak_and_stops_at_the_bound():
+    from magfilter.estimators.graph import select_noise
+
+    calls = []
+
+    def peak(at):
+        def solve_at(q):
+            calls.append(q)
+            return -(np.log10(q) - at) ** 2, q
+        return solve_at
+
+    assert select_noise(peak(3.0), 1.0, 1e-2, 1e6)[0] == pytest.approx(1e3)
+    assert select_noise(peak(3.0), 1e6, 1e-2, 1e6)[0] == pytest.approx(1e3)
+    calls.clear()
+    q, tried, _ = select_noise(peak(-5.0), 1e2, 1.0, 1e6)
+    assert q == pytest.approx(1.0) and min(calls) == pytest.approx(1.0)   # never below the bound
+    assert [t for t, _ in tried] == pytest.approx([1e2, 1e1, 1.0])
+
+
+def test_drag_factor_position_is_second_order_exact():
+    """The drag factor's position step integrates an acceleration linear over
+    the interval exactly, so on Poncelet's closed form (c0 = 0) its position
+    residual falls as dt^4 (the trapezoid's fell as dt^3)."""
+    from magfilter.estimators.graph import DRAG, DRAG_SCALE, _drag_motion_factor, _scaled_dynamics
+
+    v0, c2 = 760.0, 0.47
+    one = np.ones(12)
+
+    def residual(dt):
+        t = np.array([0.0, dt])
+        v = v0 / (1 + c2 * v0 * t)
+        x = np.log1p(c2 * v0 * t) / c2
+        f, q = _scaled_dynamics(dt, 1e6, 1e10, one, one)
+        fac = _drag_motion_factor(0, f, q, dt, 1.0, one, one)
+        vals = gtsam.Values()
+        for k in range(2):
+            vals.insert(X(k), np.r_[x[k], 0, 0, v[k], 0, 0, 2.0, 0, 0, 0, 0, 0])
+        vals.insert(DRAG, np.array([0.0, c2]) / DRAG_SCALE)
+        return fac.unwhitenedError(vals)
+
+    big, small = residual(2e-5), residual(1e-5)
+    assert abs(big[0]) / abs(small[0]) > 14.0
+    assert abs(big[3]) / abs(small[3]) > 7.0       # the velocity's trapezoid: third order

@@ -346,11 +346,12 @@ def test_graph_with_the_drag_law_as_motion_model_recovers_it(tmp_path):
     shot = simulate(sc, noise=0.001, seed=12)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        tr = run_method(shot, "graph", {"graph": {"drag_model": "poncelet", "drag_q_accel": 1e4}})
+        tr = run_method(shot, "graph", {"graph": {"drag_model": "poncelet", "drag_q_accel": 1e4,
+                                                  "drag_q_select": "fixed"}})
     m = tr.mechanics
     assert m["model"] == "poncelet" and "drag-law variable" in tr.info["auto_mechanics"]
     assert "poncelet inside the target" in tr.info["auto_drag_model"]
-    assert tr.info["q_accel"] == 1e4
+    assert tr.info["q_accel"] == 1e4 and "as configured" in tr.info["auto_drag_q_accel"]
     assert m["c0"] == tr.info["drag_c0"] and m["c2"] == tr.info["drag_c2"]
     assert 0 < m["c2_std"] < 0.1 * 0.47 and m["c0_std"] > 0
     assert abs(m["c2"] - sc.drag) < 4 * m["c2_std"]
@@ -443,14 +444,28 @@ def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
     std come from the graph's entry velocity and (c0, c2), jointly, and cover
     the truth."""
     from magfilter.estimators import run_method
+    from magfilter.estimators.graph import EVIDENCE_TOL
     from magfilter.scenario import load_scenario, simulate
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         sc = load_scenario("sand_poncelet")
-        tr = run_method(simulate(sc, noise=0.001, seed=4), "graph")
+        shot = simulate(sc, noise=0.001, seed=4)
+        tr = run_method(shot, "graph")
         assert tr.info["auto_drag_model"].startswith("poncelet inside the target")
         assert tr.mechanics["c2"] == tr.info["drag_c2"]
+        # the white acceleration left with the law, chosen by the likelihood and said
+        assert "maximum marginal likelihood" in tr.info["auto_drag_q_accel"]
+        ev = dict(zip(tr.info["drag_q_accel_tried"], tr.info["drag_q_accel_log_evidence"]))
+        assert ev[tr.info["q_accel"]] == 0 and max(ev.values()) < EVIDENCE_TOL and len(ev) >= 3
+        assert "maximum marginal likelihood" in tr.info["auto_q_dipole"]
+        # inside the target the acceleration is the law's, its band covering the truth's
+        k = np.flatnonzero(tr.valid & (shot.truth[:, 0] > sc.entry_x + 0.02) & (shot.truth[:, 0] < sc.exit_x - 0.02))
+        assert "drag law at the graph's velocity" in tr.info["auto_acceleration_window"]
+        s = np.linalg.norm(shot.truth[k, 3:6], axis=1)
+        true_a = -(sc.c0 + sc.drag * s ** 2)
+        assert np.mean(np.abs(tr.acceleration[k, 0] - true_a) <= 3 * tr.acceleration_std[k, 0]) > 0.9
+        assert np.sqrt(np.mean((tr.acceleration[k, 0] - true_a) ** 2)) < 0.02 * np.mean(-true_a)
         sc = load_scenario("sand_stop")
         shot = simulate(sc, noise=0.001, seed=2)
         auto = run_method(shot, "graph")

@@ -304,26 +304,31 @@ def _drag_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, frac:
     ``s_{k+1} - F s_k - u / scale_{k+1}``, where ``u`` adds the drag's mean
     acceleration over the interval (the trapezoid of its values at both
     ends, times ``frac``, the interval's fraction inside the target) to the
-    position (``dt^2 / 2``) and velocity (``dt``); keys ``x_k, x_{k+1}`` and
+    velocity (``dt``), and to the position its double integral for an
+    acceleration linear over the interval, ``dt^2 (2 a_k + a_{k+1}) / 6``
+    (the trapezoid ``dt^2 (a_k + a_{k+1}) / 4`` is off by ``dt^3 a' / 12``, at
+    sand_poncelet's entry 2e-8 m a sample: the size of the position's own
+    process noise once the white acceleration left with the law is as small
+    as the law's fit asks, see :func:`select_noise`); keys ``x_k, x_{k+1}`` and
     the shot-wide drag variable."""
-    gp, gv = frac * 0.25 * dt * dt / scale_b[0:3], frac * 0.5 * dt / scale_b[3:6]
+    gpa, gpb = frac * dt * dt / 3.0 / scale_b[0:3], frac * dt * dt / 6.0 / scale_b[0:3]
+    gv = frac * 0.5 * dt / scale_b[3:6]
 
     def error(this, values, H):
         a, b = values.atVector(X(k)), values.atVector(X(k + 1))
         c = values.atVector(DRAG) * DRAG_SCALE
         acc_a, dva, dca = poncelet_acceleration(a[3:6] * scale_a[3:6], c)
         acc_b, dvb, dcb = poncelet_acceleration(b[3:6] * scale_b[3:6], c)
-        tot = acc_a + acc_b
         u = np.zeros(12)
-        u[0:3], u[3:6] = gp * tot, gv * tot
+        u[0:3], u[3:6] = gpa * acc_a + gpb * acc_b, gv * (acc_a + acc_b)
         if H is not None:
             ja, jb = -fs.copy(), np.eye(12)
-            ja[0:3, 3:6] -= gp[:, None] * dva * scale_a[None, 3:6]
+            ja[0:3, 3:6] -= gpa[:, None] * dva * scale_a[None, 3:6]
             ja[3:6, 3:6] -= gv[:, None] * dva * scale_a[None, 3:6]
-            jb[0:3, 3:6] -= gp[:, None] * dvb * scale_b[None, 3:6]
+            jb[0:3, 3:6] -= gpb[:, None] * dvb * scale_b[None, 3:6]
             jb[3:6, 3:6] -= gv[:, None] * dvb * scale_b[None, 3:6]
             jc = np.zeros((12, 2))
-            jc[0:3] = -gp[:, None] * (dca + dcb) * DRAG_SCALE[None]
+            jc[0:3] = -(gpa[:, None] * dca + gpb[:, None] * dcb) * DRAG_SCALE[None]
             jc[3:6] = -gv[:, None] * (dca + dcb) * DRAG_SCALE[None]
             H[0], H[1], H[2] = ja, jb, jc
         return b - fs @ a - u
@@ -499,6 +504,103 @@ def joint_marginal(bayes: gtsam.GaussianBayesTree, keys: list[int]) -> np.ndarra
     return _inverse(g.hessian(order)[0])
 
 
+def motion_log_det(times: np.ndarray, q_accel: float, q_dipole: float) -> float:
+    """Half the sum of ``log det Q_k`` (SI units) of the motion factors
+    between consecutive ``times``: the process noise's part of the marginal
+    likelihood (:func:`log_evidence`; the states' scales add a constant).
+
+    Parameters
+    ----------
+    times : (N,) array, s
+    q_accel, q_dipole : float
+        Spectral densities (m^2/s^3, A^2 m^4/s^3), both > 0.
+    """
+    dts = np.diff(np.asarray(times, float))
+    if dts.size == 0:
+        return 0.0
+    # the sample intervals are nearly all alike: one determinant per distinct interval
+    uniq, counts = np.unique(np.round(dts / dts.max(), 9), return_counts=True)
+    total = 0.0
+    for u, c in zip(uniq, counts):
+        q = scaled_dynamics(float(u * dts.max()), q_accel, q_dipole)[1]
+        d = np.sqrt(np.diag(q))
+        sign, logdet = np.linalg.slogdet(q / np.outer(d, d))
+        if sign <= 0 or not np.all(d > 0):
+            raise ValueError("process noise not positive definite")
+        total += c * 0.5 * (logdet + 2.0 * float(np.sum(np.log(d))))
+    return float(total)
+
+
+def log_evidence(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, times: np.ndarray,
+                 q: tuple[float, float]) -> float:
+    """Laplace approximation of the log marginal likelihood of the data under
+    the process noise ``q = (q_accel, q_dipole)``, up to a constant that does
+    not depend on ``q``: at the solution ``values`` (a minimum of the graph's
+    error ``E``) ``log p(z | q) = -E - log det R - motion_log_det + const``,
+    ``R`` the QR factor of the whitened linearisation (``log det R`` is half
+    the log determinant of the information matrix).  The robust weights are
+    held as they are: compare values of ``q`` with the same weights.
+
+    Parameters
+    ----------
+    graph, values : the graph built with ``q`` and its solution
+    times : (N,) array
+        The times of the chain's samples (its motion factors join consecutive ones).
+    q : (q_accel, q_dipole)
+    """
+    net = graph.linearize(values).eliminateSequential(function=gtsam.EliminateQR)
+    # log |det R| from the conditionals' diagonals (QR leaves some negative:
+    # gtsam's logDeterminant takes their log unsigned and gives nan)
+    log_det = sum(float(np.sum(np.log(np.abs(np.diag(net.at(i).R()))))) for i in range(net.size()))
+    return float(-graph.error(values) - log_det - motion_log_det(times, *q))
+
+
+EVIDENCE_TOL = 0.1
+"""A step of :func:`select_noise` must raise the log evidence by more than
+this to be taken (below it the data do not tell the two values apart)."""
+
+
+def select_noise(solve_at, q0: float, lo: float, hi: float, step: float = 10.0,
+                 tol: float = EVIDENCE_TOL) -> tuple[float, list, object]:
+    """Maximum marginal likelihood over a geometric grid: from ``q0`` walk
+    down by ``step`` while the evidence rises (by more than ``tol``), else
+    up, within ``[lo, hi]``.
+
+    Parameters
+    ----------
+    solve_at : callable(q) -> (log evidence, result)
+        Solves the graph with the process-noise density ``q`` (warm-started)
+        and returns its :func:`log_evidence` and whatever the caller keeps.
+    q0 : float
+        Where the walk starts (the configured value).
+    lo, hi : float
+        The grid's bounds.
+
+    Returns
+    -------
+    q : float
+        The grid value of largest evidence.
+    tried : list of (q, log evidence)
+        Every value solved, in order.
+    result : the best value's result
+    """
+    best_e, best_r = solve_at(q0)
+    best_q, tried = q0, [(q0, best_e)]
+    for direction in (1.0 / step, step):
+        q = best_q * direction
+        moved = False
+        while lo * (1 - 1e-9) <= q <= hi * (1 + 1e-9):
+            e, r = solve_at(q)
+            tried.append((q, e))
+            if not e > best_e + tol:
+                break
+            best_q, best_e, best_r, moved = q, e, r, True
+            q *= direction
+        if moved:
+            break
+    return best_q, tried, best_r
+
+
 def _damped(lin: gtsam.GaussianFactorGraph, keys: list[tuple[int, int]], lam: float) -> gtsam.GaussianFactorGraph:
     d = gtsam.GaussianFactorGraph()
     d.push_back(lin)
@@ -508,7 +610,8 @@ def _damped(lin: gtsam.GaussianFactorGraph, keys: list[tuple[int, int]], lam: fl
 
 
 def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list[tuple[int, int]],
-             reweight=None, max_iterations: int = 30, progress: bool = False) -> tuple[gtsam.Values, dict]:
+             reweight=None, max_iterations: int = 30, progress: bool = False,
+             tol: float = 1e-10) -> tuple[gtsam.Values, dict]:
     """Levenberg-Marquardt driven here: linearise, damped solve, retract.
 
     Parameters
@@ -521,6 +624,9 @@ def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list
     reweight : callable(Values) -> int, optional
         Refreshes robust weights from the current estimate after each
         accepted step; returns how many measurements it down-weighted.
+    tol : float
+        Stop once a step lowers the error by less than this fraction (or
+        moves no variable by more than 1e-10).
     """
     lam = 1e-3
     err = graph.error(values)
@@ -553,7 +659,7 @@ def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list
         if reweight is not None and reweight(values):
             err = graph.error(values)      # same factors, new weights
         step = float(np.max(np.abs(delta.vector()))) if delta.size() else 0.0
-        if rel < 1e-10 or step < 1e-10:
+        if rel < tol or step < 1e-10:
             break
     bar.close()
     return values, {"iterations": it, "final_error": float(err), "initial_error": float(history[0]),
@@ -649,11 +755,13 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     # what the law leaves out: [graph] drag_q_accel (0: [model] q_accel)
     qg = float(gc.drag_q_accel) if drag_frac is not None else 0.0
     qg = qg if qg > 0.0 else qa
+    qnow = [qg, qd]          # the process noise the graphs are built with (select_noise may change it)
 
     def setup(offsets: bool, gains: bool, src: Measurement | None, start: gtsam.Values | None = None,
-              weights: np.ndarray | None = None):
+              weights: np.ndarray | None = None, q: tuple[float, float] | None = None):
         """The model, graph, initial values, keys and reweighting of one
-        choice of variables (from the RTS track, or from ``start``)."""
+        choice of variables (from the RTS track, or from ``start``), with the
+        process noise ``q`` (default: ``qnow``)."""
         model = _Model(shot, ch, scale, gc.robust, gc.robust_k, offsets or gains, gains, src)
         model.model_error = float(cfg.model.model_error)
         model.offset_sigma = pre_sigma
@@ -687,7 +795,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             if not values.exists(GAIN):
                 values.insert(GAIN, np.ones(c))
             keys.append((GAIN, c))
-        graph = build_graph(shot, model, init, (qg, qd), cfg, n, first)
+        graph = build_graph(shot, model, init, tuple(qnow) if q is None else q, cfg, n, first)
 
         def reweight(v: gtsam.Values) -> int:
             st = {k: v.atVector(X(k)) for k in range(first, n)}
@@ -730,6 +838,10 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             values, info = optimise(graph, mvalues, keys, reweight, int(gc.max_iterations), progress)
             info.update(kept, dipole_iterations=dip_iterations)
         info.update(test)
+    if not jerk:
+        model, graph, values, keys, reweight, info = _choose_noise(
+            shot, cfg, setup, (model, graph, values, keys, reweight, info), qnow, first, n,
+            drag_frac is not None, qa)
     info["auto_calibration"] = why
     info["auto_model_error"] = float(cfg.model.model_error)
     info.update(info_drag)
@@ -753,7 +865,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             acc[1][k] = np.sqrt(np.maximum(np.diag(marginal_qr(marg, A(k))), 0.0)) * ACC_SCALE
         info["q_jerk"] = float(gc.q_jerk)
     info["marginals_seconds"] = time.perf_counter() - t0
-    info.update({"q_accel": qg, "q_dipole": qd, "robust": gc.robust,
+    info.update({"q_accel": qnow[0], "q_dipole": qnow[1], "robust": gc.robust,
                  "downweighted_measurements": int((model.weights < 0.99).sum())})
     info.update({k: v for k, v in run.info.items() if k.startswith("auto_") and k not in info})
     if model.calibrate:
@@ -792,8 +904,24 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         # the motion model the drag variable's uncertainty dominates each
         # speed's, so single samples take the graph's full marginals
         chain.p[first:n] = cov[first:n]
-    tr = attach(tr, shot, chain, acc)
+    acc_note, law_seconds = None, 0.0
     if drag_frac is not None:
+        # inside the target the acceleration is the law's at each sample's
+        # velocity, with the delta-method std of the joint marginal of that
+        # velocity and (c0, c2): the chain is conditional on the drag variable,
+        # and with the small white acceleration the likelihood leaves beside the
+        # law its differentiated velocities would be as sure as (c0, c2) were known
+        t0 = time.perf_counter()
+        acc = _law_acceleration(lin, keys, chain, tr.state, tr.covariance, tr.valid, shot, scale,
+                                values.atVector(DRAG) * DRAG_SCALE)
+        acc_note = (f"inside the target: the drag law at the graph's velocity, std from the joint marginal of "
+                    f"the velocity and (c0, c2) ({int(np.isfinite(acc[2]).sum())} samples); outside it the "
+                    "chain's differentiated velocities (ICI rule)")
+        acc = acc[:2]
+        law_seconds = time.perf_counter() - t0
+    tr = attach(tr, shot, chain, acc, acc_note)
+    if drag_frac is not None:
+        tr.info["law_acceleration_seconds"] = law_seconds
         c_est = values.atVector(DRAG) * DRAG_SCALE
         c_cov = marginal(marg, DRAG) * np.outer(DRAG_SCALE, DRAG_SCALE)
         tr.info["drag_c0"], tr.info["drag_c2"] = float(c_est[0]), float(c_est[1])
@@ -815,6 +943,140 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 tr.mechanics["penetration_depth"], tr.mechanics["penetration_depth_std"] = _law_depth(
                     marg, chain, tr.valid, shot.entry_x, scale, c_est)
     return tr
+
+
+DRAG_Q_LOW = 1.0
+"""Lowest white acceleration (m^2/s^3) the likelihood may leave with the drag
+law (the grid's top is ``[model] q_accel``)."""
+Q_DIPOLE_RANGE = (1e8, 1e14)
+"""The grid's bounds for the moment's process noise (A^2 m^4/s^3).  The floor
+is measured: on straight_yaw (a 5 deg, 400 Hz yaw) at 1 % noise the
+likelihood prefers 1e7 by 12 log units over 1e8, and 1e7 gives 2.04 mm at
+95 % coverage 0.36 against 1.32 mm at 0.95 (1e10: 1.36 mm at 0.98): a white
+moment acceleration is no model of a periodic yaw, and where the data are
+weak the evidence then takes the moment for steadier than it is
+(benchmarks/results/graph_noise.md)."""
+WALK_ITERATIONS, WALK_TOL = 3, 1e-7
+"""Levenberg-Marquardt iterations at most, and relative tolerance, of each
+graph the walk solves (warm-started from the previous one)."""
+
+
+def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, first: int, n: int,
+                  drag: bool, q_top: float) -> tuple:
+    """``[graph] drag_q_select`` and ``q_dipole_select`` = "likelihood": the
+    white acceleration left with the drag law (where the law is the motion
+    model) and then the moment's process noise, each by maximum marginal
+    likelihood (:func:`select_noise`, decades from the configured value),
+    every graph re-solved from the last solution with the robust weights
+    held.  Updates ``qnow`` and ``info`` (``auto_drag_q_accel``,
+    ``auto_q_dipole``: the value, what was tried and each log evidence
+    relative to the chosen; ``drag_q_accel_tried``, ``q_dipole_tried`` and
+    their ``_log_evidence``: the same as arrays); returns the chosen solution
+    as ``current``."""
+    gc = cfg.graph
+    model = current[0]
+    kept = dict(current[5])
+    times = shot.time[first:n]
+    last = {"values": current[2]}
+    notes = {}
+
+    def walk(which: int, lo: float, hi: float, what: str, unit: str):
+        nonlocal current
+
+        def solve_at(q: float):
+            qq = list(qnow)
+            qq[which] = q
+            m, g, v, kk, rw = setup(model.calibrate, model.gains, model.source, last["values"], model.weights,
+                                    tuple(qq))
+            # warm-started, weights held, to the evidence's accuracy (not the final solve's)
+            v, inf = optimise(g, v, kk, None, min(int(gc.max_iterations), WALK_ITERATIONS), False, WALK_TOL)
+            last["values"] = v
+            return log_evidence(g, v, times, tuple(qq)), (m, g, v, kk, rw, inf)
+
+        q, tried, best = select_noise(solve_at, qnow[which], lo, hi)
+        e_best = dict(tried)[q]
+        qnow[which] = q
+        current = best
+        last["values"] = best[2]
+        rows = ", ".join(f"{t:.0e}: {e - e_best:+.1f}" for t, e in sorted(tried))
+        notes[what] = (f"{q:.3g} {unit} (maximum marginal likelihood, decades from the configured "
+                       f"{tried[0][0]:.3g}; log evidence against the chosen: {rows})")
+        bare = what[len("auto_"):]
+        notes[bare + "_tried"] = np.array([t for t, _ in tried])
+        notes[bare + "_log_evidence"] = np.array([e - e_best for _, e in tried])
+
+    if drag and gc.drag_q_select == "likelihood" and qnow[0] > 0 and qnow[1] > 0:
+        walk(0, DRAG_Q_LOW, max(q_top, qnow[0]), "auto_drag_q_accel", "m^2/s^3")
+    elif drag:
+        notes["auto_drag_q_accel"] = f"{qnow[0]:.3g} m^2/s^3 (as configured: drag_q_select = {gc.drag_q_select})"
+    if gc.q_dipole_select == "likelihood" and qnow[0] > 0 and qnow[1] > 0:
+        walk(1, *Q_DIPOLE_RANGE, "auto_q_dipole", "A^2 m^4/s^3")
+    else:
+        notes["auto_q_dipole"] = f"{qnow[1]:.3g} A^2 m^4/s^3 (as configured: q_dipole_select = {gc.q_dipole_select})"
+    m, g, v, kk, rw, inf = current
+    if "drag_q_accel_tried" in notes or "q_dipole_tried" in notes:
+        # the chosen graph solved to the end, with the robust reweighting
+        v, inf = optimise(g, v, kk, rw, int(gc.max_iterations), False)
+    return m, g, v, kk, rw, {**kept, **inf, **notes}
+
+
+def covariance_columns(lin: gtsam.GaussianFactorGraph, key: int, dim: int,
+                       keys: list[tuple[int, int]]) -> dict[int, np.ndarray]:
+    """The columns of the covariance (the inverse information) that belong to
+    ``key``: for every variable its cross-covariance with ``key``, (its
+    dimension, ``dim``) in the variables' own (scaled) units, by two
+    triangular solves per column with the QR factor of ``lin`` (a full
+    covariance column, not one joint marginal per variable).
+
+    Parameters
+    ----------
+    lin : the linearised graph
+    key, dim : the variable and its dimension
+    keys : list of (key, dimension)
+        Every variable of ``lin``.
+    """
+    net = lin.eliminateSequential(function=gtsam.EliminateQR)
+    cols = []
+    for j in range(dim):
+        e = gtsam.VectorValues()
+        for kk, d in keys:
+            v = np.zeros(d)
+            if kk == key:
+                v[j] = 1.0
+            e.insert(kk, v)
+        cols.append(net.backSubstitute(net.backSubstituteTranspose(e)))
+    return {kk: np.column_stack([np.asarray(col.at(kk)) for col in cols]) for kk, _ in keys}
+
+
+def _law_acceleration(lin: gtsam.GaussianFactorGraph, keys: list[tuple[int, int]], chain, state: np.ndarray,
+                      cov: np.ndarray, valid: np.ndarray, shot: Shot, scale: np.ndarray,
+                      c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The acceleration (N, 3) and its std: inside the target (the graph's
+    position between the planes, faster than ``DRAG_MIN_SPEED``) Poncelet's
+    law at the sample's velocity and ``c = (c0, c2)``, its std by the delta
+    method from their joint covariance (each sample's marginal ``cov``, and
+    its cross-covariance with the drag variable, :func:`covariance_columns`);
+    elsewhere the chain's differentiated velocities
+    (:func:`magfilter.mechanics.acceleration`).  The third array is 1 where
+    the law was used, nan elsewhere."""
+    from .. import mechanics as mech
+
+    a, s, _ = mech.acceleration(chain, valid, (shot.entry_x, shot.exit_x))
+    used = np.full(shot.n_samples, np.nan)
+    speed = np.linalg.norm(np.nan_to_num(state[:, 3:6]), axis=1)
+    inside = valid & (state[:, 0] > shot.entry_x) & (state[:, 0] < shot.exit_x) & (speed > DRAG_MIN_SPEED)
+    if not inside.any():
+        return a, s, used
+    cols = covariance_columns(lin, DRAG, 2, keys)
+    c_cov = cols[DRAG] * np.outer(DRAG_SCALE, DRAG_SCALE)
+    for k in np.flatnonzero(inside):
+        cross = cols[X(k)][3:6] * scale[k, 3:6, None] * DRAG_SCALE[None]
+        joint = np.block([[cov[k, 3:6, 3:6], cross], [cross.T, c_cov]])
+        acc, dv, dc = poncelet_acceleration(state[k, 3:6], c)
+        jac = np.c_[dv, dc]
+        a[k], s[k] = acc, np.sqrt(np.maximum(np.diag(jac @ joint @ jac.T), 0.0))
+        used[k] = 1.0
+    return a, s, used
 
 
 def _law_depth(marg: gtsam.GaussianBayesTree, chain, valid: np.ndarray, entry_x: float, scale: np.ndarray,
