@@ -89,6 +89,11 @@ class Channels:
         a pre-trigger's.
     first_pass_failed : bool
         The first pass was tried and failed (the offsets are as analysed).
+    far_field_V : (C,) array, V, or None
+        The projectile's far field in the pre-trigger window (its mean),
+        predicted from the filter's start and taken out of ``offset``
+        (:func:`magfilter.estimators.offsets.far_field_offsets`); None: not
+        done.
     """
 
     n_pretrigger: int
@@ -108,6 +113,7 @@ class Channels:
     noise_floored: bool = False
     offsets_from_data: bool = False
     first_pass_failed: bool = False
+    far_field_V: np.ndarray | None = None
 
     @property
     def offsets_measured(self) -> bool:

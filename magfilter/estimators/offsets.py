@@ -85,7 +85,10 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
         return (dataclasses.replace(ch, offset_source=ch.offset_source + "; the first pass failed",
                                     first_pass_failed=True),
                 {"auto_offsets": f"none (first pass failed: {e})"})
-    d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float))
+    # relative to the offsets handed to the graph (its filter takes the far
+    # field out of a pre-trigger's first: far_field_offsets)
+    d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float)
+                      - np.asarray(tr.info.get("auto_offsets_far_field_V", 0.0), float))
     # offset_samples stays 0: the graph's offset std is taken as a one-sample
     # error in the seed's integrated-field variance (claiming the graph's
     # own std made the seed over-confident: measured on straight_yaw started
@@ -123,3 +126,58 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     new.offset_source += f" (log-likelihood +{gain:.3g})"
     return new, {"auto_offsets": f"first pass: graph with the offsets as variables (UKF log-likelihood "
                                  f"+{gain:.3g} after the {penalty:.0f}-offset penalty)"}
+
+
+def far_field_offsets(shot: Shot, ch, k0: int, x0: np.ndarray):
+    """The pre-trigger's offsets less the projectile's far field in its
+    window, predicted from the filter's start.
+
+    A pre-trigger window holds the far field of the approaching projectile
+    as well as the offsets, and its mean takes that field for offset: a
+    bias the same on every sample, which the filters that take the offsets
+    as exact cannot average down, and which grows against the mean's
+    ``noise / sqrt(n)`` as the sampling rate rises (issue 12 item 5: the
+    sand-target shot at 250 kHz, fixedlag 0.185 mm at coverage 0.67 with
+    the pre-trigger's offsets, 0.124 mm at 1.00 with the true ones).  Once
+    the start ``(k0, x0)`` is known, the dipole's voltages over the window
+    follow from it, carried back at constant velocity and moment (the field
+    there is far and weak: its direction changes little), and their mean is
+    subtracted from the offsets.  Causal given the start: it reads the
+    samples up to ``k0`` only.
+
+    Parameters
+    ----------
+    shot : Shot
+    ch : Channels
+    k0 : int
+        The start's sample.
+    x0 : (12,) array
+        The start's state there (SI).
+
+    Returns
+    -------
+    Channels
+        A copy with the corrected offsets and ``far_field_V`` (C,), the
+        mean far field removed; ``ch`` itself where no pre-trigger measured
+        the offsets, the first pass estimated them, the start is not finite
+        or lies inside the window, or it was done already.
+    """
+    import dataclasses
+
+    from ..physics import coil_voltages
+
+    n = int(ch.n_pretrigger)
+    x0 = np.asarray(x0, float)
+    if (not ch.offsets_measured or ch.offsets_from_data or ch.far_field_V is not None
+            or not np.all(np.isfinite(x0)) or k0 < n):
+        return ch
+    dt = shot.time[:n] - shot.time[k0]
+    states = np.zeros((n, 12))
+    states[:, :3] = x0[:3] + dt[:, None] * x0[3:6]
+    states[:, 3:6] = x0[3:6]
+    states[:, 6:9] = x0[6:9]
+    with np.errstate(all="ignore"):
+        far = np.mean(coil_voltages(states, shot.coils.position, shot.coils.axis, shot.coils.sensitivity), axis=0)
+    if not np.all(np.isfinite(far)):
+        return ch
+    return dataclasses.replace(ch, offset=ch.offset - far, far_field_V=far)

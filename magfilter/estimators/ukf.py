@@ -1678,12 +1678,27 @@ def offset_noise_said(ch, fch) -> str:
     ch, fch : Channels
         The channel analysis and the copy the filter runs with.
     """
-    if fch is ch:
+    if not fch.offset_noise:
         return "offsets not measured by a pre-trigger: noise as analysed" if not ch.offsets_measured else \
             "noise as analysed"
-    rise = fch.noise / ch.noise
+    rise = fch.noise / np.sqrt(np.maximum(fch.noise ** 2 - fch.offset_std ** 2, 1e-300))
     return (f"the offsets' std carried in the measurement noise (noise x{np.median(rise):.3g} median, "
             f"x{np.max(rise):.3g} largest)")
+
+
+def far_field_said(ch) -> str:
+    """What :func:`~magfilter.estimators.offsets.far_field_offsets` did (the
+    ``auto_offsets_far_field`` track attr).
+
+    Parameters
+    ----------
+    ch : Channels
+    """
+    if ch.far_field_V is None:
+        return "not removed (no pre-trigger offsets, or the first pass's)"
+    rel = np.abs(ch.far_field_V) / (ch.noise / np.sqrt(ch.n_pretrigger) if ch.offset_std is None else ch.offset_std)
+    return (f"the far field in the {ch.n_pretrigger}-sample pre-trigger, predicted from the start, taken out "
+            f"of the offsets (median {np.median(rel):.3g}, largest {np.max(rel):.3g} offset std)")
 
 
 def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None
@@ -1722,8 +1737,15 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     source, sinfo = source_model(shot, cfg, x0[:3], x0[3:6])
     info.update(sinfo)
     qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
-    fch = ch.with_offset_noise()         # the filter takes the offsets as exact: their std joins the noise
+    from .offsets import far_field_offsets
+
+    # the filter takes the offsets as exact: less the far field in the pre-trigger, their std in the noise
+    ch = far_field_offsets(shot, ch, k0, x0)
+    fch = ch.with_offset_noise()
     info["auto_offset_noise"] = offset_noise_said(ch, fch)
+    info["auto_offsets_far_field"] = far_field_said(ch)
+    if ch.far_field_V is not None:       # (what was taken out of the offsets the caller handed down)
+        info["auto_offsets_far_field_V"] = ch.far_field_V
     if cfg.model.estimate_noise:
         qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), fch, cfg, progress, source)
         info.update(qinfo)
@@ -2292,10 +2314,14 @@ class Tracker:
         return self._start(shot, ch, init)
 
     def _start(self, shot: Shot, ch, init) -> list[Estimate]:
-        self._ch = ch
         self.init = init
-        fch = ch.with_offset_noise()     # the filter takes the offsets as exact: their std joins the noise
+        from .offsets import far_field_offsets
+
+        # the filter takes the offsets as exact: less the far field in the pre-trigger, their std in the noise
+        ch = far_field_offsets(shot, ch, init[0], init[1])
+        fch = self._ch = ch.with_offset_noise()      # (the channels the filter runs with)
         self.start_info["auto_offset_noise"] = offset_noise_said(ch, fch)
+        self.start_info["auto_offsets_far_field"] = far_field_said(ch)
         self.meas = m = Observations(self.coils, fch)
         zm = m.whiten(shot.voltage)
         o = dict(self._opts, backend="fast")
