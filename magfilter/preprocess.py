@@ -92,7 +92,7 @@ class Channels:
     far_field_V : (C,) array, V, or None
         The projectile's far field in the pre-trigger window (its mean),
         predicted from the filter's start and taken out of ``offset``
-        (:func:`magfilter.estimators.offsets.far_field_offsets`); None: not
+        (:func:`far_field_offsets`); None: not
         done.
     """
 
@@ -471,6 +471,61 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
                              offset_std=std))
     return made(Channels(n_pre, offset, noise_pre, noise_pre, trigger,
                          noise_source=source("pretrigger", noise_pre <= floor * 1.0000001), offset_std=std))
+
+
+def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray) -> Channels:
+    """The pre-trigger's offsets less the projectile's far field in its
+    window, predicted from the filter's start.
+
+    A pre-trigger window holds the far field of the approaching projectile
+    as well as the offsets, and its mean takes that field for offset: a
+    bias the same on every sample, which the filters that take the offsets
+    as exact cannot average down, and which grows against the mean's
+    ``noise / sqrt(n)`` as the sampling rate rises (issue 12 item 5: the
+    sand-target shot at 250 kHz, fixedlag 0.185 mm at coverage 0.67 with
+    the pre-trigger's offsets, 0.124 mm at 1.00 with the true ones).  Once
+    the start ``(k0, x0)`` is known, the dipole's voltages over the window
+    follow from it, carried back at constant velocity and moment (the field
+    there is far and weak: its direction changes little), and their mean is
+    subtracted from the offsets.  Causal given the start: it reads the
+    samples up to ``k0`` only.
+
+    Parameters
+    ----------
+    shot : Shot
+    ch : Channels
+    k0 : int
+        The start's sample.
+    x0 : (12,) array
+        The start's state there (SI).
+
+    Returns
+    -------
+    Channels
+        A copy with the corrected offsets and ``far_field_V`` (C,), the
+        mean far field removed; ``ch`` itself where no pre-trigger measured
+        the offsets, the first pass estimated them, the start is not finite
+        or lies inside the window, or it was done already.
+    """
+    import dataclasses
+
+    from .physics import coil_voltages
+
+    n = int(ch.n_pretrigger)
+    x0 = np.asarray(x0, float)
+    if (not ch.offsets_measured or ch.offsets_from_data or ch.far_field_V is not None
+            or not np.all(np.isfinite(x0)) or k0 < n):
+        return ch
+    dt = shot.time[:n] - shot.time[k0]
+    states = np.zeros((n, 12))
+    states[:, :3] = x0[:3] + dt[:, None] * x0[3:6]
+    states[:, 3:6] = x0[3:6]
+    states[:, 6:9] = x0[6:9]
+    with np.errstate(all="ignore"):
+        far = np.mean(coil_voltages(states, shot.coils.position, shot.coils.axis, shot.coils.sensitivity), axis=0)
+    if not np.all(np.isfinite(far)):
+        return ch
+    return dataclasses.replace(ch, offset=ch.offset - far, far_field_V=far)
 
 
 def bridge_nans(v: np.ndarray, t: np.ndarray, source: str = "shot") -> np.ndarray:

@@ -1687,7 +1687,7 @@ def offset_noise_said(ch, fch) -> str:
 
 
 def far_field_said(ch) -> str:
-    """What :func:`~magfilter.estimators.offsets.far_field_offsets` did (the
+    """What :func:`~magfilter.preprocess.far_field_offsets` did (the
     ``auto_offsets_far_field`` track attr).
 
     Parameters
@@ -1737,7 +1737,7 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     source, sinfo = source_model(shot, cfg, x0[:3], x0[3:6])
     info.update(sinfo)
     qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
-    from .offsets import far_field_offsets
+    from ..preprocess import far_field_offsets
 
     # the filter takes the offsets as exact: less the far field in the pre-trigger, their std in the noise
     ch = far_field_offsets(shot, ch, k0, x0)
@@ -2315,7 +2315,7 @@ class Tracker:
 
     def _start(self, shot: Shot, ch, init) -> list[Estimate]:
         self.init = init
-        from .offsets import far_field_offsets
+        from ..preprocess import far_field_offsets
 
         # the filter takes the offsets as exact: less the far field in the pre-trigger, their std in the noise
         ch = far_field_offsets(shot, ch, init[0], init[1])
