@@ -85,7 +85,10 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
         return (dataclasses.replace(ch, offset_source=ch.offset_source + "; the first pass failed",
                                     first_pass_failed=True),
                 {"auto_offsets": f"none (first pass failed: {e})"})
-    d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float))
+    # relative to the offsets handed to the graph (its filter takes the far
+    # field out of a pre-trigger's first: far_field_offsets)
+    d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float)
+                      - np.asarray(tr.info.get("auto_offsets_far_field_V", 0.0), float))
     # offset_samples stays 0: the graph's offset std is taken as a one-sample
     # error in the seed's integrated-field variance (claiming the graph's
     # own std made the seed over-confident: measured on straight_yaw started
@@ -123,3 +126,4 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     new.offset_source += f" (log-likelihood +{gain:.3g})"
     return new, {"auto_offsets": f"first pass: graph with the offsets as variables (UKF log-likelihood "
                                  f"+{gain:.3g} after the {penalty:.0f}-offset penalty)"}
+
