@@ -222,7 +222,7 @@ def fit_run(index: np.ndarray, pb: FluxProblem, starts: np.ndarray | None = None
     return x, cov, cost, which
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _whitened_fit(theta: np.ndarray, position: np.ndarray, axis: np.ndarray, flux: np.ndarray, sigma: np.ndarray,
                   pscale: float, mscale: float, res: np.ndarray, jac: np.ndarray) -> float:
     """Whitened residuals (into ``res``) and their Jacobian with respect to the
@@ -257,7 +257,7 @@ def _whitened_fit(theta: np.ndarray, position: np.ndarray, axis: np.ndarray, flu
     return total
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def lm_kernel(theta0: np.ndarray, position: np.ndarray, axis: np.ndarray, flux: np.ndarray, sigma: np.ndarray,
               pscale: float, mscale: float, max_iter: int, jac: np.ndarray) -> tuple[np.ndarray, float, int]:
     """Compiled Levenberg-Marquardt fit of one sample (Marquardt's scaling of
@@ -315,10 +315,13 @@ def fit_lm(pb: FluxProblem, k: int, x0: np.ndarray, max_iter: int = 100
     to :func:`fit_one`)."""
     cols = np.flatnonzero(pb.usable[k])
     jac = np.empty((cols.size, 6))
-    x, cost, it = lm_kernel(np.asarray(x0, float), np.ascontiguousarray(pb.position[cols]),
-                            np.ascontiguousarray(pb.axis[cols]), np.ascontiguousarray(pb.flux[k, cols]),
-                            np.ascontiguousarray(pb.sigma[k, cols]), float(pb.pscale), float(pb.mscale),
-                            int(max_iter), jac)
+    try:
+        x, cost, it = lm_kernel(np.asarray(x0, float), np.ascontiguousarray(pb.position[cols]),
+                                np.ascontiguousarray(pb.axis[cols]), np.ascontiguousarray(pb.flux[k, cols]),
+                                np.ascontiguousarray(pb.sigma[k, cols]), float(pb.pscale), float(pb.mscale),
+                                int(max_iter), jac)
+    except (np.linalg.LinAlgError, ZeroDivisionError, ValueError):     # a singular step: no fit
+        return np.asarray(x0, float), np.full((6, 6), np.nan), np.inf, False
     ok = it >= 0 and bool(np.isfinite(cost)) and bool(np.all(np.isfinite(x))) and bool(np.all(np.isfinite(jac)))
     if not ok:
         return x, np.full((6, 6), np.nan), float(cost), False

@@ -1,0 +1,199 @@
+"""The batch start's cheap paths: the compiled Levenberg-Marquardt fit and its
+fall-back, the line guesses against :func:`seed.line_guess`, the warm solve
+that spares the guesses, the cap on records where no window is determined,
+and the re-seed's carried-over pointwise fits."""
+
+import warnings
+
+import numpy as np
+import pytest
+from conftest import small_shot
+
+from magfilter.campaign import PM_P0, PM_X0
+from magfilter.config import load_config
+from magfilter.estimators import fluxfit, run_method, seed, ukf
+from magfilter.layouts import load_layout
+from magfilter.preprocess import analyse_channels
+from magfilter.scenario import simulate_process_model
+
+
+def _near_shot(s: int, noise: float = 0.001, rate: float = 5e4):
+    """A process-model shot whose record starts 0.7 m before the array (as
+    ``benchmarks/ukf_updates.py``'s near start), its channel analysis and
+    the default configuration."""
+    coils = load_layout("eight")
+    x0 = PM_X0.copy()
+    x0[0] = -0.7
+    n = int(round(1.3 / x0[3] * rate))
+    cfg = load_config()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate_process_model(coils, np.arange(n) / rate, x0, PM_P0, cfg.model.q_accel, cfg.model.q_dipole,
+                                      0.0, s)
+        sigma = noise * float(np.max(np.ptp(shot.voltage, axis=0)))
+        shot.voltage = shot.voltage + sigma * np.random.default_rng(10_000 + s).standard_normal(shot.voltage.shape)
+        shot.noise_std = np.full(len(coils), sigma)
+        shot.prior = None
+        ch = analyse_channels(shot)
+    return shot, ch, cfg
+
+
+@pytest.fixture(scope="module")
+def sand():
+    shot = small_shot("sand_target", noise=0.001)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ch = analyse_channels(shot)
+    return shot, ch, fluxfit.flux_problem(shot, ch)
+
+
+def _determined(pb, sc):
+    return np.flatnonzero(fluxfit.determined_samples(pb, sc)[0])
+
+
+def test_compiled_lm_fit_equals_scipy_lm(sand):
+    """``fluxfit.fit_lm`` (compiled) reaches scipy's LM fit (``fit_one(...,
+    lm_only=True)``) from the same grid start: same sum of squares, same
+    parameters and covariance; its Jacobian is ``fluxfit.jacobian``'s."""
+    shot, ch, pb = sand
+    ks = _determined(pb, load_config().seed)
+    assert ks.size > 20
+    for k in ks[:: max(ks.size // 8, 1)]:
+        cols = np.flatnonzero(pb.usable[k])
+        g = fluxfit.grid_start(pb, k, cols)
+        x, c, f, ok = fluxfit.fit_lm(pb, k, g)
+        xs, cs, fs, _ = fluxfit.fit_one(pb, k, g, lm_only=True)
+        assert ok
+        assert f == pytest.approx(fs, rel=1e-9)
+        assert np.allclose(x, xs, rtol=0, atol=1e-6)
+        sd = np.sqrt(np.diag(cs))
+        assert np.allclose(c / np.outer(sd, sd), cs / np.outer(sd, sd), rtol=0, atol=1e-5)
+        # the kernel's Jacobian away from the minimum
+        th = g + 0.01
+        res, jac = np.empty(cols.size), np.empty((cols.size, 6))
+        fluxfit._whitened_fit(th, np.ascontiguousarray(pb.position[cols]), np.ascontiguousarray(pb.axis[cols]),
+                              np.ascontiguousarray(pb.flux[k, cols]), np.ascontiguousarray(pb.sigma[k, cols]),
+                              pb.pscale, pb.mscale, res, jac)
+        ref = fluxfit.jacobian(th, pb, k, cols)
+        assert np.max(np.abs(jac - ref)) < 1e-12 * np.max(np.abs(ref))
+        assert np.allclose(res, fluxfit.residual(th, pb, k, cols, np.empty(len(shot.coils))), rtol=1e-12, atol=1e-12)
+
+
+def test_a_failed_lm_fit_falls_back_to_nelder_mead(sand):
+    """From a start on a coil (no finite field) the compiled LM gives no fit;
+    the line guesses' warm fit then takes Nelder-Mead then LM from the same
+    start (``fit_one``), and counts it."""
+    shot, ch, pb = sand
+    k = int(_determined(pb, load_config().seed)[0])
+    x0 = np.r_[pb.position[0] / pb.pscale, 1.0, 0.0, 0.0]
+    assert not fluxfit.fit_lm(pb, k, x0)[3]
+    lg = seed.LineGuesses()
+    x, c, f = lg._fit(pb, k, x0)
+    xr, cr, fr, _ = fluxfit.fit_one(pb, k, x0)
+    assert lg.lm_failures == 1 and lg.fits == 1
+    assert np.isfinite(f) and f == fr and np.array_equal(x, xr) and np.array_equal(c, cr, equal_nan=True)
+    # a finite start does not fall back
+    lg._fit(pb, k, x)
+    assert lg.lm_failures == 1 and lg.fits == 2
+
+
+def test_line_guesses_equal_line_guess():
+    """Where no warm fit loses the track (so ``fit_run`` makes no grid
+    restart), the line guesses are :func:`seed.line_guess`'s over ``w`` and
+    ``2 w`` samples, from one cold start per window and 3 w fits."""
+    shot, ch, cfg = _near_shot(1)
+    sc = cfg.seed
+    w = int(sc.init_window)
+    pb = fluxfit.flux_problem(shot, ch)
+    checked = 0
+    for end in (80, 120, 160):
+        ref = [seed.line_guess(shot, ch, end, win, sc) for win in (w, 2 * w)]
+        idx = np.arange(end - 2 * w + 1, end + 1)
+        costs = fluxfit.fit_run(idx, pb)[2]
+        dof = pb.usable[idx].sum(axis=1) - 6
+        if np.any(costs > 25.0 * dof) or any(r is None for r in ref):
+            continue
+        lg = seed.LineGuesses()
+        got = lg(shot, pb, end, w, sc)
+        assert len(got) == 2 and lg.fits == 3 * w and lg.grid_starts == 2 and lg.lm_failures == 0
+        for a, b in zip(got, ref):
+            assert np.allclose(a, b, rtol=1e-6, atol=1e-9), (a - b)
+        checked += 1
+    assert checked >= 2
+
+
+def test_a_consistent_warm_solve_spares_the_line_guesses():
+    """Once an attempt's solve is consistent, the next attempt starts from its
+    trajectory alone when that solve is consistent too: one solve, no
+    pointwise fit; the scan's start is the one :func:`ukf.scan_start` gives."""
+    shot, ch, cfg = _near_shot(0)
+    w = int(cfg.seed.init_window)
+    first = max(int(ch.trigger), 0)
+    search = ukf.BatchStart(cfg)
+    spared = 0
+    got = None
+    for end in range(first + 2 * w - 1, shot.n_samples - 1, int(cfg.seed.start_stride)):
+        warm = search.trajectory is not None
+        fits, solves = search.guesses.fits, search.solves
+        got = search.attempt(shot, ch, end, first)
+        if warm and search.trajectory is not None and search.trajectory[2] == end and search.solves == solves + 1:
+            assert search.guesses.fits == fits
+            spared += 1
+        if got is not None:
+            break
+    assert got is not None and spared >= 1
+    ref = ukf.scan_start(shot, ch, cfg)
+    assert ref[0][0] == got[0][0] and np.array_equal(ref[0][1], got[0][1])
+
+
+def test_the_attempt_cap_spaces_attempts_and_says_so():
+    """With no window accepted (a position std threshold no window meets),
+    after ``[seed] start_attempts`` failures the gap to the next attempt
+    doubles each time; the scan says so, and so does the causal track (the
+    Tracker's search, whose start then falls to the pointwise seed)."""
+    shot, ch, _ = _near_shot(1)
+    cfg = load_config(overrides={"seed": {"start_attempts": 2, "start_position_std": 1e-5}})
+    w, stride = int(cfg.seed.init_window), int(cfg.seed.start_stride)
+    first = max(int(ch.trigger), 0)
+    search = ukf.BatchStart(cfg)
+    made = []
+    for end in range(first + 2 * w - 1, shot.n_samples - 1, stride):
+        before = search.attempts
+        assert search.attempt(shot, ch, end, first) is None
+        if search.attempts > before:
+            made.append(end)
+    gaps = np.diff(made)
+    assert len(made) >= 4 and search.skipped > 0
+    assert list(gaps[:2]) == [stride, 2 * stride] and np.all(gaps[2:] == 2 * gaps[1:-1])
+    assert search.capped_at == made[1]
+    note = {}
+    assert ukf.scan_start(shot, ch, cfg, note=note) is None
+    assert "start_attempts" in note["auto_start_cap"]
+    # the whole-record start falls to the pointwise seed and says both
+    info = ukf.start_state(shot, ch, cfg)[3]
+    assert info["init_source"] == "pointwise" and info["auto_start_cap"] == note["auto_start_cap"]
+    # without the cap every attempt is made
+    free = ukf.BatchStart(load_config(overrides={"seed": {"start_attempts": 0, "start_position_std": 1e-5}}))
+    for end in range(first + 2 * w - 1, shot.n_samples - 1, stride):
+        free.attempt(shot, ch, end, first)
+    assert free.skipped == 0 and free.capped_at is None and free.attempts > search.attempts
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(shot, "ukf", cfg)
+    assert tr.info["init_source"] == "pointwise" and "start_attempts" in tr.info["auto_start_cap"]
+
+
+def test_the_pointwise_seed_reuses_its_cold_fits():
+    """``initial_state(cold=...)``: a second call on the same record with the
+    same channel analysis gives the same seed, fitting only the window."""
+    shot, ch, cfg = _near_shot(1)
+    cold = {}
+    with np.errstate(all="ignore"):
+        a = seed.initial_state(shot, cfg, ch, cold=cold)
+        b = seed.initial_state(shot, cfg, ch, cold=cold)
+        c = seed.initial_state(shot, cfg, ch)
+    assert len(cold) > 0
+    assert a[0] == b[0] == c[0]
+    for u, v in ((a, b), (a, c)):
+        assert np.array_equal(u[1], v[1]) and np.array_equal(u[2], v[2])
+    assert b[3]["init_fits"] == 2 * int(cfg.seed.init_window) < a[3]["init_fits"] == c[3]["init_fits"]
