@@ -10,7 +10,7 @@ from ..config import Config, SeedConfig, as_config
 from ..data import Shot
 from ..health import channels_of
 from ..physics import coil_flux_density
-from .fluxfit import fit_lm, fit_one, fit_run, flux_problem, grid_start, grown_box
+from .fluxfit import fit_lm, fit_one, fit_run, flux_problem, grid_candidates, grid_costs, grid_start, grown_box
 
 
 def _far_field(shot: Shot, pm: np.ndarray, cov: np.ndarray, fit_idx: np.ndarray, max_std: float,
@@ -283,6 +283,9 @@ class LineGuesses:
         LM instead), and grid starts, over all calls.
     """
 
+    STARTS = 8
+    """Grid candidates a cold fit starts the compiled LM from."""
+
     def __init__(self) -> None:
         self.fits = self.lm_failures = self.grid_starts = 0
 
@@ -314,14 +317,32 @@ class LineGuesses:
         return pm, cov
 
     def _cold(self, pb, k: int) -> tuple[np.ndarray, np.ndarray, float] | None:
-        """Sample ``k``'s cold fit: the grid start, then Nelder-Mead and LM
-        (:func:`~magfilter.estimators.fluxfit.fit_one`, as :func:`line_guess`)."""
-        g = self._grid(pb, k)
-        if g is None:
+        """Sample ``k``'s cold fit: the compiled LM from each of the
+        :attr:`STARTS` best grid candidates
+        (:func:`~magfilter.estimators.fluxfit.grid_costs`), the lowest sum of
+        squares; Nelder-Mead then LM from the best candidate
+        (:func:`~magfilter.estimators.fluxfit.fit_one`) where none gives a
+        finite fit.  None without a finite candidate."""
+        self.grid_starts += 1
+        cols = np.flatnonzero(pb.usable[k])
+        cand = grid_candidates(pb)
+        cost, moment = grid_costs(cand, np.ascontiguousarray(pb.position[cols]), np.ascontiguousarray(pb.axis[cols]),
+                                  np.ascontiguousarray(pb.flux[k, cols]), 1.0 / pb.sigma[k, cols])
+        order = [i for i in np.argsort(cost)[:self.STARTS] if np.isfinite(cost[i])]
+        if not order:
             return None
-        self.fits += 1
-        x, c, f, _ = fit_one(pb, k, g)
-        return x, c, f
+        best = None
+        for i in order:
+            self.fits += 1
+            x, c, f, ok = fit_lm(pb, k, np.r_[cand[i] / pb.pscale, moment[i] / pb.mscale])
+            if ok and (best is None or f < best[2]):
+                best = (x, c, f)
+        if best is None:
+            self.lm_failures += 1
+            i = order[0]
+            x, c, f, _ = fit_one(pb, k, np.r_[cand[i] / pb.pscale, moment[i] / pb.mscale])
+            best = (x, c, f)
+        return best
 
     def __call__(self, shot: Shot, pb, end: int, w: int, sc: SeedConfig) -> list[np.ndarray]:
         """The guesses (12-states at sample ``end``) on ``shot`` (the record
