@@ -260,27 +260,29 @@ def _line_state(shot: Shot, idx: np.ndarray, pm: np.ndarray, cov6: np.ndarray, e
 
 class LineGuesses:
     """The batch start's straight-line guesses, made cheaply: what
-    :func:`line_guess` gives over ``w`` and ``2 w`` samples, with the
-    warm-started fits compiled.
+    :func:`line_guess` gives over ``w`` and ``2 w`` samples, with every fit
+    the compiled Levenberg-Marquardt
+    (:func:`~magfilter.estimators.fluxfit.fit_lm`).
 
-    Each window's first sample is fitted cold, as :func:`line_guess` does
-    (the grid start, then Nelder-Mead and LM,
-    :func:`~magfilter.estimators.fluxfit.fit_one`); the others by the
-    compiled Levenberg-Marquardt alone
-    (:func:`~magfilter.estimators.fluxfit.fit_lm`), each warm-started from
-    the previous sample's fit, with Nelder-Mead then LM from the same start
-    only where it fails (no finite fit).  Unlike
-    :func:`~magfilter.estimators.fluxfit.fit_run`, a warm fit whose sum of
-    squares is high is not restarted from the grid: the window's own cold
-    start is the independent start (on the 350 kHz sand_target record such
-    restarts, on most warm fits, found the same minimum).  A straight line
-    through each window's fits (:func:`_line_fit`) gives its guess.
+    Each window's first sample is fitted cold (:meth:`_cold`: LM from each
+    of the :attr:`STARTS` best grid candidates, the lowest sum of squares;
+    where :func:`line_guess` takes Nelder-Mead then LM from the best
+    candidate only, which can stay in a mirrored minimum the next
+    candidates leave); the others warm, each from the previous sample's
+    fit, with Nelder-Mead then LM from the same start
+    (:func:`~magfilter.estimators.fluxfit.fit_one`) only where LM gives no
+    finite fit.  Unlike :func:`~magfilter.estimators.fluxfit.fit_run`, a
+    warm fit whose sum of squares is high is not restarted from the grid:
+    the window's own cold start is the independent start (on the 350 kHz
+    sand_target record such restarts, on most warm fits, found the same
+    minimum).  A straight line through each window's fits
+    (:func:`_line_fit`) gives its guess.
 
     Attributes
     ----------
     fits, lm_failures, grid_starts : int
-        Pointwise fits made, warm fits where LM failed (Nelder-Mead then
-        LM instead), and grid starts, over all calls.
+        Pointwise fits made (each LM start counted), fits where LM failed
+        (Nelder-Mead then LM instead), and grid searches, over all calls.
     """
 
     STARTS = 8
