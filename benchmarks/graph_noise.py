@@ -1,14 +1,16 @@
 """The graph's process noise chosen by the data (issues 13 and 14).
 
-``[graph] drag_q_select`` and ``q_dipole_select`` = "likelihood" (the
-default since session 6): the white acceleration left beside the drag law and
-the moment's process noise are each chosen by maximum marginal likelihood
-(``magfilter.estimators.graph.select_noise``).  This runs the graph on the
+``[graph] drag_q_select`` and ``q_dipole_select`` = "likelihood": the white
+acceleration left beside the drag law and the moment's process noise are each
+chosen by maximum marginal likelihood
+(``magfilter.estimators.graph.select_noise``); the default since session 6 is
+``drag_q_select = "likelihood"``, ``q_dipole_select = "auto"`` (the
+likelihood only where the graph estimates the body's shape).  This runs the graph on the
 built-in scenarios (their own noise seed, as ``ukf_accuracy.py`` does) and on
 the finite-magnet shots of ``finite_magnet.py`` with the body's size not given
 (``[model] source = "auto"``: the score test picks the multipole), at 0.1 % and
-1 % noise, twice: with the choice (``likelihood``) and with both values as
-configured (``fixed``: drag_q_accel 1e4, q_dipole 1e10, the default before).
+1 % noise, under ``default``, ``likelihood`` (q_dipole chosen on every shot)
+and ``fixed`` (drag_q_accel 1e4, q_dipole 1e10, the default before).
 Position RMSE and 95 % coverage over the array region (the finite shots
 against the body's magnetic centre), the values chosen, c3 against its truth
 where the multipole was chosen, and the wall time (indicative under load).
@@ -37,7 +39,7 @@ from magfilter.scenario import load_scenario, simulate
 
 BUILTIN = ("straight_yaw", "complex_manoeuvre", "sand_target", "tumbling")
 FINITE = ("afrl_projectile", "afrl_projectile_long8", "afrl_nosed")
-CONFIGS = {"likelihood": {},
+CONFIGS = {"default": {}, "likelihood": {"graph": {"q_dipole_select": "likelihood"}},
            "fixed": {"graph": {"drag_q_accel": 1e4, "drag_q_select": "fixed", "q_dipole_select": "fixed"}}}
 
 
@@ -74,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--shots", default=",".join(BUILTIN + FINITE))
     ap.add_argument("--noises", default="0.001,0.01")
-    ap.add_argument("--configs", default="likelihood,fixed", help="comma-separated: likelihood, fixed")
+    ap.add_argument("--configs", default="default,likelihood,fixed",
+                    help="comma-separated: default, likelihood (q_dipole too), fixed")
     args = ap.parse_args(argv)
     lines = ["| shot | noise | q | source | valid in array | position RMSE (mm) | 95 % coverage | attitude RMSE (deg) | "
              "q_accel | q_dipole | c3 (mm^2) est +- std / truth | s |",

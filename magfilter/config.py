@@ -148,7 +148,7 @@ RANGES: dict[str, tuple] = {
     "graph.motion": ("white_accel", "white_jerk"),
     "graph.q_jerk": (0.0, INF, True, True),
     "graph.drag_q_select": ("likelihood", "fixed"),
-    "graph.q_dipole_select": ("likelihood", "fixed"),
+    "graph.q_dipole_select": ("auto", "likelihood", "fixed"),
 }
 """Allowed values of the estimator configuration, checked at load time."""
 
@@ -317,7 +317,9 @@ class GraphConfig:
     drag_q_accel: float = _opt(1e2, "m^2/s^3", "white acceleration left with the drag law (0: [model] q_accel; "
                                                "where the walk starts when drag_q_select = likelihood)")
     drag_q_select: str = _opt("likelihood", "", "drag_q_accel by maximum marginal likelihood (likelihood) or as set (fixed)")
-    q_dipole_select: str = _opt("likelihood", "", "the graph's q_dipole by maximum marginal likelihood, from [model] q_dipole (likelihood), or as set (fixed)")
+    q_dipole_select: str = _opt("auto", "", "the graph's q_dipole by maximum marginal likelihood from [model] q_dipole "
+                                           "(likelihood), as set (fixed), or auto: likelihood where the graph "
+                                           "estimates the body's shape (multipole), else as set")
     motion: str = _opt("white_accel", "", "motion model: white acceleration, or white jerk (acceleration variables)")
     q_jerk: float = _opt(1e12, "m^2/s^5", "white jerk spectral density (graph.motion = \"white_jerk\")")
 

@@ -1009,10 +1009,18 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
         walk(0, DRAG_Q_LOW, max(q_top, qnow[0]), "auto_drag_q_accel", "m^2/s^3")
     elif drag:
         notes["auto_drag_q_accel"] = f"{qnow[0]:.3g} m^2/s^3 (as configured: drag_q_select = {gc.drag_q_select})"
-    if gc.q_dipole_select == "likelihood" and qnow[0] > 0 and qnow[1] > 0:
+    # auto: the moment's noise from the data where the graph estimates the
+    # body's shape (multipole: a loose moment soaks up the finite body's field,
+    # finite_magnet.md), as configured on a point dipole (there the likelihood
+    # takes the moment for steadier than it is at 1 % noise: tumbling's
+    # attitude 0.44 -> 0.57 deg, straight_yaw's 0.32 -> 0.35 deg; graph_noise.md)
+    want_qd = gc.q_dipole_select == "likelihood" or (gc.q_dipole_select == "auto" and model.n_shape > 0)
+    if want_qd and qnow[0] > 0 and qnow[1] > 0:
         walk(1, *Q_DIPOLE_RANGE, "auto_q_dipole", "A^2 m^4/s^3")
+        notes["auto_q_dipole"] += f" (q_dipole_select = {gc.q_dipole_select})"
     else:
-        notes["auto_q_dipole"] = f"{qnow[1]:.3g} A^2 m^4/s^3 (as configured: q_dipole_select = {gc.q_dipole_select})"
+        why = ("the source is a point dipole" if gc.q_dipole_select == "auto" else "as configured")
+        notes["auto_q_dipole"] = (f"{qnow[1]:.3g} A^2 m^4/s^3 ({why}: q_dipole_select = {gc.q_dipole_select})")
     m, g, v, kk, rw, inf = current
     if "drag_q_accel_tried" in notes or "q_dipole_tried" in notes:
         # the chosen graph solved to the end, with the robust reweighting
