@@ -408,6 +408,10 @@ def test_select_noise_walks_to_the_peak_and_stops_at_the_bound():
     q, tried, _ = select_noise(peak(-5.0), 1e2, 1.0, 1e6)
     assert q == pytest.approx(1.0) and min(calls) == pytest.approx(1.0)   # never below the bound
     assert [t for t, _ in tried] == pytest.approx([1e2, 1e1, 1.0])
+    # a configured value outside the grid starts the walk at the nearest bound
+    # (it used to stay where it was, reported as the likelihood's choice)
+    assert select_noise(peak(3.0), 1e-5, 1e-2, 1e6)[0] == pytest.approx(1e3)
+    assert select_noise(peak(3.0), 1e9, 1e-2, 1e6)[0] == pytest.approx(1e3)
 
 
 def test_drag_factor_position_is_second_order_exact():

@@ -223,3 +223,24 @@ def test_the_shape_unknowns_are_eliminated_exactly(finite):
     assert np.max(np.abs(xf[first:, :3] - xv[first:, :3]) / sd) < 0.05
     extra = np.einsum("nii->n", pv[first:, :3, :3]) / np.einsum("nii->n", pf[first:, :3, :3])
     assert np.all(extra >= 1 - 1e-6) and extra.max() > 1.01
+
+
+def test_a_multipole_pass_that_does_not_lower_the_cost_is_not_reported(finite, monkeypatch):
+    """Where no multipole pass of the smoother is accepted (here forced: its
+    shape columns scaled 1e-3, so its steps are 1e3 times too long and every
+    step of the line search raises the cost), the track keeps the dipole's solution and says so: it is not
+    labelled multipole with zero coefficients of NaN std."""
+    true_jacobians = ukf.measurement_jacobians
+
+    def wrong(*args, **kw):
+        h, jac, jp = true_jacobians(*args, **kw)
+        return h, jac, 1e-3 * jp
+
+    monkeypatch.setattr(ukf, "measurement_jacobians", wrong)
+    cfg = load_config(overrides={"model": {"source": "multipole"}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(_unsized(finite), "rts", cfg)
+    assert tr.info["source_model"] == "dipole"
+    assert "shape_c3" not in tr.info
+    assert tr.info["auto_source_model"].startswith("dipole (no pass of the smoother lowered the cost")

@@ -572,7 +572,8 @@ def select_noise(solve_at, q0: float, lo: float, hi: float, step: float = 10.0,
         Solves the graph with the process-noise density ``q`` (warm-started)
         and returns its :func:`log_evidence` and whatever the caller keeps.
     q0 : float
-        Where the walk starts (the configured value).
+        Where the walk starts (the configured value, clipped into
+        ``[lo, hi]``: a start outside would never step inside).
     lo, hi : float
         The grid's bounds.
 
@@ -584,6 +585,7 @@ def select_noise(solve_at, q0: float, lo: float, hi: float, step: float = 10.0,
         Every value solved, in order.
     result : the best value's result
     """
+    q0 = min(max(q0, lo), hi)
     best_e, best_r = solve_at(q0)
     best_q, tried = q0, [(q0, best_e)]
     for direction in (1.0 / step, step):

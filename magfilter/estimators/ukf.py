@@ -1470,7 +1470,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         return xn, pn, un, cn, sd, ccov, again
 
     done, moved, floored = 0, False, bool(cols.size) and ch.noise_floored
-    target, pending, tested = int(passes), None, False
+    target, pending, tested, shape_taken = int(passes), None, False, False
     while True:
         if pending is None:
             if not (done < target or (moved and done < target + EXTRA_PASSES)):
@@ -1504,7 +1504,18 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 break
             step *= 0.5
         if not accepted:
+            if estimating and shape_test and not shape_taken:
+                # the test chose the multipole, but its first pass did not lower the cost: the
+                # dipole's solution stays, and the track says so
+                estimating = False
+                test_info["auto_source_model"] += "; its first pass did not lower the cost: the dipole's solution kept"
+                break
+            if shape_test and not tested:
+                # no further pass of the dipole lowers the cost: on to the test
+                target, moved = done, False
+                continue
             break
+        shape_taken = shape_taken or estimating
         # the offsets (on a noise-free record) or the shape still moving by half a posterior
         # deviation: not converged, pass again
         moved = floored and bool(np.nanmax(np.abs(ut - u)[cols] / sd[cols]) > 0.5)
@@ -1521,7 +1532,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             "smoother_offset_std_V": u_std * ch.noise})
     if run is not None and shape is not None:
         run.info.update(test_info)
-        if estimating:
+        if shape_taken:
             run.info["source_model"] = "multipole"
             run.info["smoother_shape_passes"] = done
             c_est, c_std = shape_vector(cs)[SHAPE_ORDERS - 2], np.sqrt(np.diag(cs_cov)) * SHAPE_SCALE
@@ -2169,10 +2180,13 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                     chain_run = again
                     extra.update(again.info)
                     valid = again.processed.copy()
-                if shape is not None and not test:
+                if shape is not None and not test and "smoother_shape_passes" in extra:
                     extra["auto_source_model"] = ("multipole ([model] source without [model] shape: c_"
                                                   + ", c_".join(map(str, SHAPE_ORDERS))
                                                   + " estimated by the smoother, the filter's pass a dipole)")
+                elif shape is not None and "smoother_shape_passes" not in extra:
+                    extra.setdefault("auto_source_model", "dipole (no pass of the smoother lowered the cost: the "
+                                                          "filter's dipole solution kept)")
         else:
             for _ in range(passes - 1):
                 # with the shot's prior: re-linearise every update about the smoothed trajectory
