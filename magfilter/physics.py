@@ -467,18 +467,18 @@ MAX_ORDER = 7
 """Highest axial multipole order the kernels evaluate."""
 
 SHAPE_ORDERS = np.array([3, 4, 5])
-"""The multipole orders whose shape coefficients an estimator takes as
-shot-level unknowns when the body's size is not given (the graph's choice,
-``magfilter.estimators.graph.SHAPE_ORDERS``, which measured orders 3-5 best on
-afrl_projectile_long8): ``c_2`` is held at 0, because it is twice the offset
+"""The multipole orders whose shape coefficients the estimators (graph, rts)
+take as shot-level unknowns when the body's size is not given (measured with
+the graph on afrl_projectile_long8 at 0.1 %, size unknown: orders 3-5
+0.45 mm, 3-7 0.51 mm, 3, 5, 7 0.52 mm): ``c_2`` is held at 0, because it is twice the offset
 of the body's magnetic centre from ``p`` along the axis, which moving ``p``
 absorbs to first order (with it free the position along the axis is not
 determined), so the estimated position is the magnetic centre."""
 SHAPE_SCALE = np.array([0.005, 1e-4, 3e-5])
 """Scale of the estimated shape coefficients ``c_3, c_4, c_5`` (m^2, m^3,
-m^4): the unknown is ``c / SHAPE_SCALE`` (as the graph's)."""
+m^4): the unknown is ``c / SHAPE_SCALE``."""
 SHAPE_PRIOR = 5.0
-"""Prior standard deviation of the scaled shape coefficients (as the graph's)."""
+"""Prior standard deviation of the scaled shape coefficients (0.1 m, 0.025 m^2)."""
 
 
 def shape_vector(scaled: np.ndarray) -> np.ndarray:

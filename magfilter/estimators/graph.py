@@ -84,7 +84,16 @@ from ..data import MagfilterError, Shot, Track
 from ..health import channels_of
 from ..measurement import Observations
 from ..models import scaled_dynamics, state_scale
-from ..physics import Measurement, disc_order, jacobian_kernel, source_kernel, voltages_kernel
+from ..physics import (
+    SHAPE_ORDERS,
+    SHAPE_PRIOR,
+    SHAPE_SCALE,
+    Measurement,
+    disc_order,
+    jacobian_kernel,
+    source_kernel,
+    voltages_kernel,
+)
 from . import ukf as ukf_mod
 from .common import make_track
 from .seed import initial_state
@@ -99,19 +108,6 @@ def X(k: int) -> int:
 
 OFFSET, GAIN, SHAPE = gtsam.symbol("o", 0), gtsam.symbol("g", 0), gtsam.symbol("c", 0)
 
-SHAPE_ORDERS = np.array([3, 4, 5])
-"""The multipole orders whose shape coefficients the graph estimates (the
-kernels go to ``MAX_ORDER`` = 7; measured on afrl_projectile_long8 at 0.1 %,
-size unknown: orders 3-5 0.45 mm, 3-7 0.51 mm, 3, 5, 7 0.52 mm).  ``c_2``
-is held at 0: it is twice the offset of the body's magnetic centre (the
-magnetisation's centroid) from ``p``, which moving ``p`` along the axis
-absorbs to first order; with it free the position along the axis is not
-determined.  So the track's position is the magnetic centre."""
-SHAPE_SCALE = np.array([0.005, 1e-4, 3e-5])
-"""Scale of the estimated shape coefficients ``c_3, c_4, c_5`` (m^2, m^3,
-m^4): the shot-wide variable is ``c / SHAPE_SCALE``."""
-SHAPE_PRIOR = 5.0
-"""Prior standard deviation of the scaled shape coefficients (0.1 m, 0.025 m^2)."""
 
 
 def _checked(err: np.ndarray, jacs: list[np.ndarray], widths: list[int]) -> np.ndarray:

@@ -300,10 +300,6 @@ class LineGuesses:
         x, c, f, _ = fit_one(pb, k, x0)
         return x, c, f
 
-    def _grid(self, pb, k: int) -> np.ndarray | None:
-        self.grid_starts += 1
-        return grid_start(pb, k, np.flatnonzero(pb.usable[k]))
-
     def _run(self, pb, idx: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Warm fits of the samples ``idx``, the first from ``x0`` (scaled), each
         next from the previous finite one; SI fits and their covariances."""
