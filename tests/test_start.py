@@ -97,26 +97,10 @@ def test_a_failed_lm_fit_falls_back_to_nelder_mead(sand):
     assert lg.lm_failures == 1 and lg.fits == 2
 
 
-def test_the_multi_start_cold_fit_is_no_worse_than_nelder_mead_from_the_best_grid_start(sand):
-    """The line guesses' cold fit (compiled LM from the best grid candidates)
-    reaches a sum of squares no higher than Nelder-Mead then LM from the best
-    one (``fit_one`` from ``grid_start``, :func:`seed.line_guess`'s cold fit),
-    on samples across the shot."""
-    shot, ch, pb = sand
-    ks = _determined(pb, load_config().seed)
-    lg = seed.LineGuesses()
-    for k in ks[:: max(ks.size // 10, 1)]:
-        x, c, f = lg._cold(pb, int(k))
-        ref = fluxfit.fit_one(pb, int(k), fluxfit.grid_start(pb, int(k), np.flatnonzero(pb.usable[k])))
-        assert f <= ref[2] * (1 + 1e-9), (k, f, ref[2])
-        assert np.all(np.isfinite(c))
-
-
 def test_line_guesses_equal_line_guess():
     """Where no warm fit loses the track (so ``fit_run`` makes no grid
     restart), the line guesses are :func:`seed.line_guess`'s over ``w`` and
-    ``2 w`` samples, from one multi-start cold fit per window (``STARTS`` LM
-    fits) and a warm fit for each other sample."""
+    ``2 w`` samples, from one cold start per window and 3 w fits."""
     shot, ch, cfg = _near_shot(1)
     sc = cfg.seed
     w = int(sc.init_window)
@@ -131,8 +115,7 @@ def test_line_guesses_equal_line_guess():
             continue
         lg = seed.LineGuesses()
         got = lg(shot, pb, end, w, sc)
-        assert len(got) == 2 and lg.grid_starts == 2 and lg.lm_failures == 0
-        assert lg.fits == 2 * seed.LineGuesses.STARTS + 3 * w - 2
+        assert len(got) == 2 and lg.fits == 3 * w and lg.grid_starts == 2 and lg.lm_failures == 0
         for a, b in zip(got, ref):
             assert np.allclose(a, b, rtol=1e-6, atol=1e-9), (a - b)
         checked += 1

@@ -10,7 +10,7 @@ from ..config import Config, SeedConfig, as_config
 from ..data import Shot
 from ..health import channels_of
 from ..physics import coil_flux_density
-from .fluxfit import fit_lm, fit_one, fit_run, flux_problem, grid_candidates, grid_costs, grid_start, grown_box
+from .fluxfit import fit_lm, fit_one, fit_run, flux_problem, grid_start, grown_box
 
 
 def _far_field(shot: Shot, pm: np.ndarray, cov: np.ndarray, fit_idx: np.ndarray, max_std: float,
@@ -260,33 +260,28 @@ def _line_state(shot: Shot, idx: np.ndarray, pm: np.ndarray, cov6: np.ndarray, e
 
 class LineGuesses:
     """The batch start's straight-line guesses, made cheaply: what
-    :func:`line_guess` gives over ``w`` and ``2 w`` samples, with every fit
-    the compiled Levenberg-Marquardt
-    (:func:`~magfilter.estimators.fluxfit.fit_lm`).
+    :func:`line_guess` gives over ``w`` and ``2 w`` samples, with the
+    warm-started fits compiled.
 
-    Each window's first sample is fitted cold (:meth:`_cold`: LM from each
-    of the :attr:`STARTS` best grid candidates, the lowest sum of squares;
-    where :func:`line_guess` takes Nelder-Mead then LM from the best
-    candidate only, which can stay in a mirrored minimum the next
-    candidates leave); the others warm, each from the previous sample's
-    fit, with Nelder-Mead then LM from the same start
-    (:func:`~magfilter.estimators.fluxfit.fit_one`) only where LM gives no
-    finite fit.  Unlike :func:`~magfilter.estimators.fluxfit.fit_run`, a
-    warm fit whose sum of squares is high is not restarted from the grid:
-    the window's own cold start is the independent start (on the 350 kHz
-    sand_target record such restarts, on most warm fits, found the same
-    minimum).  A straight line through each window's fits
-    (:func:`_line_fit`) gives its guess.
+    Each window's first sample is fitted cold, as :func:`line_guess` does
+    (the grid start, then Nelder-Mead and LM,
+    :func:`~magfilter.estimators.fluxfit.fit_one`); the others by the
+    compiled Levenberg-Marquardt alone
+    (:func:`~magfilter.estimators.fluxfit.fit_lm`), each warm-started from
+    the previous sample's fit, with Nelder-Mead then LM from the same start
+    only where it fails (no finite fit).  Unlike
+    :func:`~magfilter.estimators.fluxfit.fit_run`, a warm fit whose sum of
+    squares is high is not restarted from the grid: the window's own cold
+    start is the independent start (on the 350 kHz sand_target record such
+    restarts, on most warm fits, found the same minimum).  A straight line
+    through each window's fits (:func:`_line_fit`) gives its guess.
 
     Attributes
     ----------
     fits, lm_failures, grid_starts : int
-        Pointwise fits made (each LM start counted), fits where LM failed
-        (Nelder-Mead then LM instead), and grid searches, over all calls.
+        Pointwise fits made, warm fits where LM failed (Nelder-Mead then
+        LM instead), and grid starts, over all calls.
     """
-
-    STARTS = 8
-    """Grid candidates a cold fit starts the compiled LM from."""
 
     def __init__(self) -> None:
         self.fits = self.lm_failures = self.grid_starts = 0
@@ -315,32 +310,15 @@ class LineGuesses:
         return pm, cov
 
     def _cold(self, pb, k: int) -> tuple[np.ndarray, np.ndarray, float] | None:
-        """Sample ``k``'s cold fit: the compiled LM from each of the
-        :attr:`STARTS` best grid candidates
-        (:func:`~magfilter.estimators.fluxfit.grid_costs`), the lowest sum of
-        squares; Nelder-Mead then LM from the best candidate
-        (:func:`~magfilter.estimators.fluxfit.fit_one`) where none gives a
-        finite fit.  None without a finite candidate."""
+        """Sample ``k``'s cold fit: the grid start, then Nelder-Mead and LM
+        (:func:`~magfilter.estimators.fluxfit.fit_one`, as :func:`line_guess`)."""
         self.grid_starts += 1
-        cols = np.flatnonzero(pb.usable[k])
-        cand = grid_candidates(pb)
-        cost, moment = grid_costs(cand, np.ascontiguousarray(pb.position[cols]), np.ascontiguousarray(pb.axis[cols]),
-                                  np.ascontiguousarray(pb.flux[k, cols]), 1.0 / pb.sigma[k, cols])
-        order = [i for i in np.argsort(cost)[:self.STARTS] if np.isfinite(cost[i])]
-        if not order:
+        g = grid_start(pb, k, np.flatnonzero(pb.usable[k]))
+        if g is None:
             return None
-        best = None
-        for i in order:
-            self.fits += 1
-            x, c, f, ok = fit_lm(pb, k, np.r_[cand[i] / pb.pscale, moment[i] / pb.mscale])
-            if ok and (best is None or f < best[2]):
-                best = (x, c, f)
-        if best is None:
-            self.lm_failures += 1
-            i = order[0]
-            x, c, f, _ = fit_one(pb, k, np.r_[cand[i] / pb.pscale, moment[i] / pb.mscale])
-            best = (x, c, f)
-        return best
+        self.fits += 1
+        x, c, f, _ = fit_one(pb, k, g)
+        return x, c, f
 
     def __call__(self, shot: Shot, pb, end: int, w: int, sc: SeedConfig) -> list[np.ndarray]:
         """The guesses (12-states at sample ``end``) on ``shot`` (the record
