@@ -214,6 +214,10 @@ stalled state explains the noise and linearises a confident covariance
 (measured on the tumbling shot: the iterated filter's error grew to 3 m with
 a 7 mm sigma)."""
 
+LEVERAGE_TOL = 1e-6
+"""The conditional gate (:func:`_outlier_gate`) tests a channel only where
+the sample's other channels predict it: ``1 - leverage`` at least this."""
+
 STEP_TOL = 1e-4
 """The iterated update stops once a Gauss-Newton step is below this squared
 length in posterior standard deviations (0.01 of one): further steps move
@@ -503,7 +507,86 @@ def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarra
 
 
 @njit(**_JIT)
-def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate, n_iter, x_start, xo, po, rej, ws):
+def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
+    """The conditional gate: channels ``use[:m]`` (``at`` their columns of
+    ``A = R^-1/2 H L``, ``rw`` their ``R^-1/2``) whose innovation,
+    predicted from the other channels of the sample, lies more than ``gate``
+    of its deviation away are left out (``rej``), the worst first, one at a
+    time, until none is; returns the channels kept (compacted in ``use``,
+    ``rw``, ``at``).
+
+    With ``S = I + A A^T`` (whitened) and ``e`` the innovation, the
+    leave-one-out residual of channel ``q`` is ``(S^-1 e)_q / (S^-1)_qq``,
+    with variance ``1 / (S^-1)_qq``; by Woodbury ``S^-1 = I - A M^-1 A^T``,
+    ``M = I + A^T A = U U^T``, so its standardised value is ``(e_q - w_q .
+    U^-1 A^T e) / sqrt(1 - |w_q|^2)``, ``w_q = U^-1 a_q``.  The
+    per-channel gate on ``S_qq`` alone passes a one-sample spike of 50
+    deviations on a coil near the projectile, whose marginal innovation
+    spread is tens of deviations (the position's uncertainty times the
+    field's steep gradient), although the sample's other channels pin it to
+    a few (:class:`Tracker`: spikes are not decidable causally); a channel
+    of leverage ``|w_q|^2`` near one (no other channel predicts it) is not
+    tested.
+    """
+    n = 12
+    mm, um, b, g, wv = ws.mm, ws.um, ws.b, ws.g, ws.u_prev
+    e = ws.r
+    while m > 1:
+        for q in range(m):
+            c = use[q]
+            s = rw[q] * (zk[c] - h[c])
+            for j in range(n):
+                s += at[j, q] * u[j]
+            e[q] = s
+        for i in range(n):
+            s = 0.0
+            for q in range(m):
+                s += at[i, q] * e[q]
+            b[i] = s
+            for j in range(i + 1):
+                s = 1.0 if i == j else 0.0
+                for q in range(m):
+                    s += at[i, q] * at[j, q]
+                mm[i, j] = s
+                mm[j, i] = s
+        if not _cholesky(mm, um):
+            break
+        _forward(um, b, g)
+        worst = -1
+        top = gate
+        for q in range(m):
+            for i in range(n):
+                s = at[i, q]
+                for k in range(i):
+                    s -= um[i, k] * wv[k]
+                wv[i] = s / um[i, i]
+            lev = 0.0
+            proj = 0.0
+            for i in range(n):
+                lev += wv[i] * wv[i]
+                proj += wv[i] * g[i]
+            d = 1.0 - lev
+            if d < LEVERAGE_TOL:
+                continue
+            t = abs(e[q] - proj) / math.sqrt(d)
+            if t > top:
+                top = t
+                worst = q
+        if worst < 0:
+            break
+        rej[use[worst]] = True
+        for q in range(worst, m - 1):
+            use[q] = use[q + 1]
+            rw[q] = rw[q + 1]
+            for j in range(n):
+                at[j, q] = at[j, q + 1]
+        m -= 1
+    return m
+
+
+@njit(**_JIT)
+def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate, n_iter, x_start, xo, po, rej, ws,
+                 loo=False):
     """Gauss-Newton iterated EKF update of one sample (module docstring).
 
     In the prior's square-root coordinates ``x = xp + L u`` (``P- = L L^T``)
@@ -579,6 +662,8 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
             at[j, kept] = f * at[j, q]
         kept += 1
     m = kept
+    if loo:
+        m = _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws)
     if m == 0:
         for j in range(n):
             xo[j] = xp[j]
@@ -722,7 +807,7 @@ def _jacobians(model: int, params: np.ndarray, src: Source, states: np.ndarray, 
 
 @njit(**_JIT)
 def _run(model, params, src, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, model_error, gate, update, n_iter,
-         wm, wc, spread, x_lin, k_start, out):
+         wm, wc, spread, x_lin, k_start, out, loo=False):
     """The whole filter over N samples (scaled state): predict (F, Q of
     :func:`magfilter.models.dynamics_kernel`) and update, sample by sample.
 
@@ -738,6 +823,7 @@ def _run(model, params, src, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, mo
     k_start : first sample to process (a streaming step: 1, with sample 0
         holding the previous posterior)
     out : :class:`Outputs` of N samples
+    loo : the conditional gate of the iterated update (:func:`_outlier_gate`)
     """
     nsamp = z.shape[0]
     fm = np.empty((12, 12))
@@ -763,7 +849,7 @@ def _run(model, params, src, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, mo
             start = x_lin[k] if relin and np.isfinite(x_lin[k, 0]) else out.x_prior[k]
             nis, m, ll, ev, rep = _iekf_update(model, params, src, z[k], zmask[k], out.x_prior[k], out.p_prior[k],
                                                scale, model_error, gate, n_iter, start, out.x[k], out.p[k],
-                                               out.rejected[k], ws)
+                                               out.rejected[k], ws, loo)
         out.nis[k] = nis
         out.n_used[k] = m
         out.loglik[k] = ll
@@ -895,7 +981,7 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
                ch=None, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0, gate: float = 6.0,
                backend: str = "fast", update: str = "iekf", iterations: int = 1, model_error: float = 0.0,
                linearise_at: np.ndarray | None = None, source: Measurement | None = None,
-               zmask: tuple | None = None) -> FilterRun:
+               zmask: tuple | None = None, outlier_gate: bool = False) -> FilterRun:
     """Run the filter over a shot from an initial state.
 
     Parameters
@@ -929,6 +1015,10 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
     zmask : (z, mask), optional
         Whitened voltages and usable samples (N, C) to filter instead of
         ``ch``'s (the causal :class:`Observations`', in :class:`Tracker`).
+    outlier_gate : bool
+        Also the conditional gate (:func:`_outlier_gate`; ``update =
+        "iekf"``): the causal :class:`Tracker`'s, whose masks cannot find
+        spikes; the offline filters mask them from the channel analysis.
     """
     if update not in UPDATES:
         raise ValueError(f"unknown update {update!r} (known: {', '.join(UPDATES)})")
@@ -953,7 +1043,8 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
             model, params, src = kernel_source(source, ch.noise)
         _run(model, params, src, x0 / scale, p0 / np.outer(scale, scale),
              dts, np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:]), float(q_accel), float(q_dipole),
-             scale, float(model_error), float(gate), UPDATES[update], int(iterations), wm, wc, spread, xl, 0, out)
+             scale, float(model_error), float(gate), UPDATES[update], int(iterations), wm, wc, spread, xl, 0, out,
+             bool(outlier_gate))
         ss = np.outer(scale, scale)
         for a, f in ((out.x, scale), (out.x_prior, scale), (out.p, ss), (out.p_prior, ss)):
             a *= f
@@ -2363,7 +2454,7 @@ def causal_block(dts: np.ndarray, v: np.ndarray, armed: bool, fbuf: np.ndarray, 
                                          st.wm, st.wc, spread, xo, po, rej, ws)
         else:
             nis, m, _ll, _ev, r = _iekf_update(DIPOLE, st.params, src, z, mask, xp, pp, scale, model_error, gate,
-                                               n_iter, xp, xo, po, rej, ws)
+                                               n_iter, xp, xo, po, rej, ws, True)
         x_si = xb[row]
         p_si = pb[row]
         for i in range(n):
@@ -2723,7 +2814,7 @@ class Tracker:
         self.meas = m = Observations(self.coils, fch)
         zm = m.whiten(shot.voltage)
         o = dict(self._opts, backend="fast")
-        run = run_filter(shot, self._qa, self._qd, init, fch, **o, zmask=zm)
+        run = run_filter(shot, self._qa, self._qd, init, fch, **o, zmask=zm, outlier_gate=True)
         self.repairs += run.repairs
         self._state = (run.x[-1], run.p[-1])
         sc = self._scale = state_scale(init[1])
