@@ -187,14 +187,17 @@ class Channels:
         biases the offsets (``offset_std`` at least the floor or twice the
         window's trend), it keeps the bands honest (fixedlag, straight_yaw
         far clean, noise 0: coverage 0.24 with the offsets taken as exact).
-        Unchanged (``self``) where no pre-trigger measured the offsets or
+        Also where the causal batch start estimated them from the data
+        (``offsets_from_data`` with their ``offset_std``:
+        :func:`magfilter.estimators.ukf.start_offsets`).  Unchanged
+        (``self``) where neither measured the offsets (or gave no std) or
         the copy already carries them.
 
         Returns
         -------
         Channels
         """
-        if self.offset_noise or self.offset_std is None or not self.offsets_measured:
+        if self.offset_noise or self.offset_std is None or not (self.offsets_measured or self.offsets_from_data):
             return self
         import dataclasses
 

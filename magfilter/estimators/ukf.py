@@ -1329,8 +1329,8 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
 
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
-                      offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False
-                      ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+                      offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
+                      offset_prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
     the linear Kalman filter and RTS smoother from a diffuse prior at
@@ -1410,6 +1410,10 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     shape_test : bool
         Estimate them only if the score test at the dipole's solution asks
         for the multipole (``[model] source = "auto"``).
+    offset_prior : (C,) array, optional
+        With ``offsets``: the offsets' prior std (noise deviations) instead
+        of :func:`smoother_offset_prior`'s (the causal batch start's, where
+        nothing measured them: :class:`BatchStart`).
 
     Returns
     -------
@@ -1438,6 +1442,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     mask = mask & ~weak[:, None]
     nc = z.shape[1]
     sig, why = smoother_offset_prior(ch, cfg)
+    if offset_prior is not None:
+        sig, why = np.asarray(offset_prior, float), "the caller's"
     if offsets and sig is not None and not ch.offsets_measured:
         # offsets from the data (the first pass): after the last sample where some channel sees the
         # projectile (STRONG deviations), the weak far field is confounded with them, so those
@@ -1818,6 +1824,12 @@ def reseed(shot: Shot, ch, cfg: Config, start: int, source: Measurement | None =
     return k, x, p
 
 
+OFFSET_START_STD = 1.0 / 3.0
+"""The batch start with the offsets as unknowns (:class:`BatchStart`) is
+accepted only below this fraction of ``[seed] start_position_std``: the
+filter then takes its offsets as exact, and a start at 3 mm has offsets
+off by 2-4 of their std (straight_yaw late with offsets, 0.1 %, seed 0)."""
+
 START_PROB = 0.999
 """The batch start's fit is consistent when its cost (whitened residuals and
 process-noise terms) stays below the chi-square bound at this probability."""
@@ -1869,6 +1881,18 @@ class BatchStart:
     samples so far; :func:`scan_start`'s, from :func:`filter_shot`, is the
     whole record's: its trigger, noise and offsets read every sample).
 
+    With ``offsets`` (the :class:`Tracker`'s), on channels whose offsets
+    neither a pre-trigger nor the data measured: an attempt whose fit with
+    the offsets taken as zero is not consistent is solved again with every
+    coil's offset an unknown of the fit (:func:`trajectory_smooth`'s, prior
+    0 +- ``[ukf] offset_prior`` deviations), accepted only below
+    :data:`OFFSET_START_STD` of the position std limit; the accepted
+    start's info then holds ``init_offsets_V`` and ``init_offsets_std_V``
+    (scaled as the covariance), which the Tracker's filter takes as its
+    offsets (:func:`start_offsets`).  A fit consistent with zero offsets
+    keeps them zero (straight_yaw late clean: the start and the track are
+    unchanged).
+
     Attempts are capped on records where no window is determined: after
     ``[seed] start_attempts`` consecutive attempts not accepted, the gap to
     the next attempt doubles with each further failure (from twice ``[seed]
@@ -1895,11 +1919,12 @@ class BatchStart:
         The accepted attempt's smoothed window trajectory (:attr:`FilterRun.lead`).
     """
 
-    def __init__(self, cfg: Config, source: Measurement | None = None):
+    def __init__(self, cfg: Config, source: Measurement | None = None, offsets: bool = False):
         from .seed import LineGuesses
 
         self.cfg = cfg
         self.source = source
+        self.offsets = bool(offsets)
         self.attempts = 0
         self.solves = 0
         self.failed = 0
@@ -1939,6 +1964,9 @@ class BatchStart:
         if self._box is None:
             self._box = grown_box(shot)
         got = self._solve_at(shot, ch, end, lo)
+        if got is None and self.offsets and not ch.offsets_measured and not ch.offsets_from_data:
+            # the offsets taken as zero give no consistent fit: try them as unknowns of the fit
+            got = self._solve_at(shot, ch, end, lo, offsets=True)
         cap = int(sc.start_attempts)
         if got is not None:
             if self.capped_at is not None:
@@ -1960,7 +1988,7 @@ class BatchStart:
                 f"{self.capped_at} ([seed] start_attempts), then the gap to each next attempt doubled; "
                 f"{self.attempts} attempts made, {self.skipped} skipped")
 
-    def _solve_at(self, shot: Shot, ch, end: int, lo: int
+    def _solve_at(self, shot: Shot, ch, end: int, lo: int, offsets: bool = False
                   ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
         """The attempt at ``end`` over the window from ``lo`` (:meth:`attempt`)."""
         import dataclasses
@@ -1975,21 +2003,32 @@ class BatchStart:
         pch = dataclasses.replace(ch, saturated=ch.saturated[:m], spikes=ch.spikes[:m])
         qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
         z, mask = _whiten(ps, pch)
+        nc = z.shape[1]
+        # no pre-trigger measured the offsets (nor the data, before): unknowns of the solve
+        est = offsets
+        prior = np.full(nc, float(cfg.ukf.offset_prior)) if est else None
 
         def solve(xs: np.ndarray) -> tuple | None:
-            """The batch solve from ``xs``: (cost, dof, x, p) if consistent, else None."""
+            """The batch solve from ``xs``: (cost, dof, x, p, offsets, their std) if consistent, else None."""
             self.solves += 1
             with np.errstate(all="ignore"):
-                x, p, run = trajectory_smooth(ps, pch, xs, lo, qa, qd, cfg, source, int(sc.start_passes))
+                x, p, run = trajectory_smooth(ps, pch, xs, lo, qa, qd, cfg, source, int(sc.start_passes),
+                                              offsets=est, offset_prior=prior)
                 if run is None or not np.all(np.isfinite(x[lo:])):
                     return None
+                off = np.zeros(nc)
+                off_std = np.zeros(nc)
+                if est:
+                    got = np.isfinite(run.info["smoother_offset_V"])
+                    off[got] = run.info["smoother_offset_V"][got]
+                    off_std[got] = run.info["smoother_offset_std_V"][got]
                 strong = np.zeros(m, bool)
                 strong[lo:] = np.max(np.abs(_whitened_voltages(ps, pch, x[lo:], source)), axis=1) >= WEAK
                 use = mask & strong[:, None]
-                cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z, use))
-            dof = int(use.sum()) - 12
+                cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z - off[None] / pch.noise, use))
+            dof = int(use.sum()) - 12 - (int(np.sum(off_std > 0)) if est else 0)
             ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
-            return (cost, dof, x, p) if ok else None
+            return (cost, dof, x, p, off, off_std) if ok else None
 
         best = None
         if self.trajectory is not None:
@@ -2010,25 +2049,57 @@ class BatchStart:
                     best = got
         if best is None:
             return None
-        cost, dof, x, p = best
+        cost, dof, x, p, off, off_std = best
         self.trajectory = (x, lo, end)
         red = cost / dof
         pe = p[end] * max(1.0, red)
         std = float(np.sqrt(np.max(np.diag(pe)[:3])))
         box = self._box
-        if not (std < sc.start_position_std and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
+        limit = sc.start_position_std * (OFFSET_START_STD if est else 1.0)
+        if not (std < limit and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
             return None
         self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red))
         dt = float(shot.time[end + 1] - shot.time[end])
         f = transition(dt)
         x0 = f @ x[end]
         p0 = f @ pe @ f.T + process_noise(dt, qa, qd)
-        return (m, x0, 0.5 * (p0 + p0.T)), {
-            "init_sample": m, "init_source": "batch", "init_window_first": lo, "init_chi2": float(red),
-            "init_position_std_m": std,
-            "auto_init": f"batch start at sample {m}: a Gauss-Newton trajectory fit of samples {lo}-{end} "
-                         f"(chi2/dof {red:.3g}{', covariance scaled by it' if red > 1 else ''}, position std "
-                         f"{std * 1e3:.3g} mm < [seed] start_position_std)"}
+        info = {"init_sample": m, "init_source": "batch", "init_window_first": lo, "init_chi2": float(red),
+                "init_position_std_m": std,
+                "auto_init": f"batch start at sample {m}: a Gauss-Newton trajectory fit of samples {lo}-{end} "
+                             f"(chi2/dof {red:.3g}{', covariance scaled by it' if red > 1 else ''}, position std "
+                             f"{std * 1e3:.3g} mm < [seed] start_position_std"
+                             + (f"; the {int(np.sum(off_std > 0))} coils' DC offsets unknowns of the fit, no "
+                                "pre-trigger measured them)" if est else ")")}
+        if est:
+            # their std scaled as the state's covariance is
+            info.update({"init_offsets_V": off, "init_offsets_std_V": off_std * np.sqrt(max(1.0, red))})
+        return (m, x0, 0.5 * (p0 + p0.T)), info
+
+
+def start_offsets(ch, info: dict):
+    """The channels with the batch start's offset estimates (``info``'s
+    ``init_offsets_V`` and ``init_offsets_std_V``, from
+    :meth:`BatchStart.attempt` with ``offsets``) added to their offsets:
+    ``offsets_from_data``, with the estimates' std as ``offset_std`` (which
+    :meth:`~magfilter.preprocess.Channels.with_offset_noise` then carries
+    in the noise).  The causal filter takes them as exact from its start on,
+    as it takes a pre-trigger's.
+
+    Parameters
+    ----------
+    ch : Channels
+    info : dict
+
+    Returns
+    -------
+    Channels
+    """
+    import dataclasses
+
+    return dataclasses.replace(ch, offset=ch.offset + info["init_offsets_V"],
+                               offset_std=np.asarray(info["init_offsets_std_V"], float), offsets_from_data=True,
+                               offset_source=f"batch start (unknowns of its fit from sample "
+                                             f"{info['init_window_first']}; {ch.offset_source})")
 
 
 def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None, note: dict | None = None
@@ -2575,6 +2646,13 @@ class Tracker:
     confident wrong fit.  The buffer is then filtered at once and every later
     sample costs one compiled update.  The masks are :class:`Observations`'.
 
+    The running filter's update has the conditional gate as well as the
+    per-channel one (:func:`_outlier_gate`): spikes, which the causal masks
+    cannot find, are left out where the sample's other channels contradict
+    them.  A record without a pre-trigger gets its offsets from the batch
+    start's fit when zero offsets do not fit (:class:`BatchStart` with
+    ``offsets``; ``auto_offsets_source`` says so).
+
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
     the trailing ``divergence_window`` processed samples leaves its
     chi-square bound at :data:`RECOVER_PROB`, the running filter goes on
@@ -2700,7 +2778,7 @@ class Tracker:
         note: dict = {}
         if self.cfg.seed.start == "batch":
             if self._search is None or self._search[0] != first:
-                self._search = (first, BatchStart(self.cfg))
+                self._search = (first, BatchStart(self.cfg, offsets=True))
             search = self._search[1]
             made = search.attempts
             got = search.attempt(shot, ch, shot.n_samples - 2, first)
@@ -2806,8 +2884,11 @@ class Tracker:
         self.init = init
         from ..preprocess import far_field_offsets
 
-        # the filter takes the offsets as exact: less the far field in the pre-trigger, their std in the noise
+        # the filter takes the offsets as exact: less the far field in the pre-trigger (or the batch
+        # start's estimates where none measured them), their std in the noise
         ch = far_field_offsets(shot, ch, init[0], init[1])
+        if "init_offsets_V" in self.start_info and not ch.offsets_from_data:
+            ch = start_offsets(ch, self.start_info)
         fch = self._ch = ch.with_offset_noise()      # (the channels the filter runs with)
         self.start_info["auto_offset_noise"] = offset_noise_said(ch, fch)
         self.start_info["auto_offsets_far_field"] = far_field_said(ch)

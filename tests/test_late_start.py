@@ -1,0 +1,74 @@
+"""The causal filter (ukf, the streaming Tracker) on records that are not
+ideal: spikes it cannot mask causally, and a late start whose DC offsets no
+pre-trigger measured (hard_records.md's failing ukf rows)."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+
+from magfilter.estimators import ukf
+from magfilter.evaluate import track_errors
+from magfilter.scenario import load_scenario, simulate
+
+ALL = {"offsets": 0.002, "dead": ("s2y",), "spikes": 20, "spike_height": 0.05, "nan_gap": 20}
+LATE = {"start_distance": 0.7, "pretrigger": 0}
+
+
+def _shot(**opts):
+    """hard_records.py's shot of seed 0 at 0.1 % noise."""
+    sc = dataclasses.replace(load_scenario("straight_yaw"), **opts)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return simulate(sc, noise=0.001, seed=sc.seed)
+
+
+def _ukf(shot):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = ukf.track(shot, {"seed": {"workers": 1}}, method="ukf")
+    return tr, track_errors(shot, tr)
+
+
+def test_spikes_near_the_projectile_are_gated_not_taken_for_a_divergence():
+    # far start, all faults: 50-deviation spikes on coils near the projectile passed the
+    # per-channel gate (marginal innovation spread of tens of deviations), the NIS watch took
+    # them for divergences and three re-seeds left the filter valid on 27 % of the array
+    shot = _shot(**ALL)
+    tr, e = _ukf(shot)
+    assert tr.info["auto_recoveries"] == 0
+    assert e["n_valid"] >= 0.95 * e["n_region"]
+    assert e["pos_rmse_mm"] < 0.5 and e["pos_coverage95"] >= 0.9
+    # the conditional gate, not the per-channel one, left the spikes out
+    from magfilter.preprocess import analyse_channels
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        spikes = analyse_channels(shot).spikes
+    k0 = tr.info["init_sample"]
+    sp = np.argwhere(spikes[k0:]) + [k0, 0]
+    run, tracker = ukf.causal_run(shot, ukf.as_config({"seed": {"workers": 1}}))
+    assert np.all(run.rejected[sp[:, 0], sp[:, 1]])
+    zm = ukf.Observations(shot.coils, tracker._ch).whiten(shot.voltage)
+    marginal = ukf.run_filter(shot, tracker._qa, tracker._qd, tracker.init, tracker._ch,
+                              **dict(tracker._opts, backend="fast"), zmask=zm)
+    assert not np.all(marginal.rejected[sp[:, 0], sp[:, 1]])
+
+
+def test_a_late_start_without_pretrigger_estimates_the_offsets_in_its_start():
+    # no pre-trigger, offsets of ~2 noise deviations: the batch start with the offsets taken
+    # as zero was never consistent, the pointwise seeds diverged and the last re-seed came
+    # after the array (valid on 0 % of it)
+    shot = _shot(**LATE, offsets=0.002)
+    tr, e = _ukf(shot)
+    assert tr.info["init_source"] == "batch" and "DC offsets unknowns" in tr.info["auto_init"]
+    assert e["n_valid"] >= 0.95 * e["n_region"]
+    assert e["pos_rmse_mm"] < 1.0
+    err = (np.asarray(tr.info["init_offsets_V"]) - shot.attrs["fault_offsets_V"]) / tr.info["init_offsets_std_V"]
+    assert np.max(np.abs(err)) < 3.0
+    # without offsets the start takes them as zero, as before (the fit is consistent)
+    clean = _shot(**LATE)
+    tc, ec = _ukf(clean)
+    assert "init_offsets_V" not in tc.info and ec["n_valid"] >= 0.95 * ec["n_region"]
