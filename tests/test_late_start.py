@@ -68,7 +68,24 @@ def test_a_late_start_without_pretrigger_estimates_the_offsets_in_its_start():
     assert e["pos_rmse_mm"] < 1.0
     err = (np.asarray(tr.info["init_offsets_V"]) - shot.attrs["fault_offsets_V"]) / tr.info["init_offsets_std_V"]
     assert np.max(np.abs(err)) < 3.0
+    # the offsets' error, the same on every sample, widens the published bands (consider term):
+    # taken as white noise only, the coverage was 0.49
+    assert e["pos_coverage95"] >= 0.9
     # without offsets the start takes them as zero, as before (the fit is consistent)
     clean = _shot(**LATE)
     tc, ec = _ukf(clean)
     assert "init_offsets_V" not in tc.info and ec["n_valid"] >= 0.95 * ec["n_region"]
+
+
+def test_the_consider_term_is_the_same_sample_by_sample_and_in_blocks():
+    shot = _shot(**LATE, offsets=0.002)
+    cfg = ukf.as_config({"seed": {"workers": 1}})
+    run, _ = ukf.causal_run(shot, cfg)
+    one = ukf.Tracker(shot.coils, cfg, shot.noise_std)
+    last: dict = {}
+    for t, v in zip(shot.time, shot.voltage):
+        for est in one.step(float(t), v):
+            last[est.index] = est.covariance
+    ks = np.flatnonzero(run.processed)
+    assert one._cons is not None
+    np.testing.assert_array_equal(np.stack([last[k] for k in ks]), run.p[ks])

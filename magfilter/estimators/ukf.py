@@ -1514,6 +1514,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             # is linear in the measurements about this linearisation)
             resp = parameter_response(again, shot.time, q_accel, q_dipole, hj, np.where(used, rinv, 0.0),
                                       columns(jpl), gains)
+            again.info["offset_response_end"] = resp[-1, :, :nu].copy()   # dX/du at the last sample
             lq = np.linalg.cholesky(q / np.outer(s, s)[None])
             p0r = _process_whitened(xn[first:], f, lq, s).ravel()
             pm = np.stack([_process_whitened(resp[:, :, j], f, lq, s).ravel() for j in range(npar)], axis=1)
@@ -2018,17 +2019,20 @@ class BatchStart:
                     return None
                 off = np.zeros(nc)
                 off_std = np.zeros(nc)
+                resp = np.zeros((12, nc))
                 if est:
                     got = np.isfinite(run.info["smoother_offset_V"])
                     off[got] = run.info["smoother_offset_V"][got]
                     off_std[got] = run.info["smoother_offset_std_V"][got]
+                    if "offset_response_end" in run.info:
+                        resp[:, got] = run.info["offset_response_end"]
                 strong = np.zeros(m, bool)
                 strong[lo:] = np.max(np.abs(_whitened_voltages(ps, pch, x[lo:], source)), axis=1) >= WEAK
                 use = mask & strong[:, None]
                 cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z - off[None] / pch.noise, use))
             dof = int(use.sum()) - 12 - (int(np.sum(off_std > 0)) if est else 0)
             ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
-            return (cost, dof, x, p, off, off_std) if ok else None
+            return (cost, dof, x, p, off, off_std, resp) if ok else None
 
         best = None
         if self.trajectory is not None:
@@ -2049,7 +2053,7 @@ class BatchStart:
                     best = got
         if best is None:
             return None
-        cost, dof, x, p, off, off_std = best
+        cost, dof, x, p, off, off_std, resp = best
         self.trajectory = (x, lo, end)
         red = cost / dof
         pe = p[end] * max(1.0, red)
@@ -2072,7 +2076,9 @@ class BatchStart:
                                 "pre-trigger measured them)" if est else ")")}
         if est:
             # their std scaled as the state's covariance is
-            info.update({"init_offsets_V": off, "init_offsets_std_V": off_std * np.sqrt(max(1.0, red))})
+            # and the start's error through them (dx/du, whitened offsets), carried to the first sample
+            info.update({"init_offsets_V": off, "init_offsets_std_V": off_std * np.sqrt(max(1.0, red)),
+                         "init_offsets_response": f @ resp})
         return (m, x0, 0.5 * (p0 + p0.T)), info
 
 
@@ -2651,7 +2657,9 @@ class Tracker:
     cannot find, are left out where the sample's other channels contradict
     them.  A record without a pre-trigger gets its offsets from the batch
     start's fit when zero offsets do not fit (:class:`BatchStart` with
-    ``offsets``; ``auto_offsets_source`` says so).
+    ``offsets``; ``auto_offsets_source`` says so); the filter takes them as
+    exact, and the covariances it publishes carry their error
+    (:meth:`_consider`).
 
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
     the trailing ``divergence_window`` processed samples leaves its
@@ -2715,6 +2723,7 @@ class Tracker:
         self._search: tuple[int, BatchStart] | None = None   # the batch start's search (its window start)
         self._cold: tuple[int, dict] | None = None  # a re-seed's pointwise cold fits, by sample (initial_state)
         self.start_info: dict = {}               # what the latest start decided (track attrs)
+        self._cons: list | None = None           # the start's offsets' consider term (_consider)
         self._opts = filter_options(self.cfg)
         o = self._opts
         self._w = merwe_weights(12, o["alpha"], o["beta"], o["kappa"])
@@ -2889,7 +2898,16 @@ class Tracker:
         ch = far_field_offsets(shot, ch, init[0], init[1])
         if "init_offsets_V" in self.start_info and not ch.offsets_from_data:
             ch = start_offsets(ch, self.start_info)
+            self._cons = []
         fch = self._ch = ch.with_offset_noise()      # (the channels the filter runs with)
+        if self._cons is not None:
+            # from this start on: its offsets' error, whitened by the filter's noise, and no effect yet
+            s0 = np.zeros((12, len(self.coils)))
+            if "init_offsets_response" in self.start_info:
+                # the start's own error through the offsets (its covariance has that part too: left in)
+                s0 = self.start_info["init_offsets_response"] * (fch.noise / ch.noise)[None]
+            self._cons = [None, s0, (fch.offset_std / fch.noise) ** 2,
+                          measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / fch.noise)]
         self.start_info["auto_offset_noise"] = offset_noise_said(ch, fch)
         self.start_info["auto_offsets_far_field"] = far_field_said(ch)
         self.meas = m = Observations(self.coils, fch)
@@ -2920,6 +2938,8 @@ class Tracker:
         self._st = st
         self._kernel = causal_step
         self._row = BLOCK
+        ks = np.arange(run.k0, shot.n_samples)
+        self._consider(shot.time[ks], run.x[ks], run.p[run.k0:], run.rejected[ks], ks)
         out = [Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]), int(run.n_used[k]), k,
                         run.rejected[k].copy()) for k in range(run.k0, shot.n_samples)]
         ks = np.arange(run.k0, shot.n_samples)
@@ -2929,6 +2949,50 @@ class Tracker:
         if first >= 0:
             self._diverged(int(ks[first]))
         return out
+
+    def _consider(self, times: np.ndarray, x: np.ndarray, p: np.ndarray, rejected: np.ndarray,
+                  ks: np.ndarray) -> None:
+        """Add to the published covariances ``p`` (M, 12, 12), in place, the
+        error of the offsets the batch start estimated (:func:`start_offsets`;
+        nothing otherwise): a Schmidt (consider) term ``S Sigma S^T``.
+
+        The filter takes those offsets as exact, so their error ``e``
+        (whitened, ``Sigma`` diagonal from their std) is the same on every
+        sample and enters each update through the gain: the state's error
+        carries ``S e`` with ``S_k = (I - K_k H_k) F_k S_(k-1) - K_k E_k``
+        (``E_k`` the channels the update used, ``K_k = P_k H_k^T R_k^-1`` from
+        the posterior and the Jacobian at the estimate), from zero at the
+        start.  The filter's own covariance (its next prior, the gate and
+        the NIS) is unchanged; only what it publishes is widened.
+
+        Parameters
+        ----------
+        times : (M,) array
+        x, p : (M, 12), (M, 12, 12) arrays
+            The estimates (SI) of samples ``ks`` (M,), in order.
+        rejected : (M, C) bool array
+            The channels the gates left out.
+        ks : (M,) int array
+        """
+        if self._cons is None:
+            return
+        t_prev, sens, sig2, params = self._cons
+        m, c = x.shape[0], len(self.coils)
+        h, jac = np.empty((m, c)), np.empty((m, c, 12))
+        _jacobians(DIPOLE, params, NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac, np.zeros((0, c, 0)))
+        used = np.isfinite(self._v[ks]) & ~self._ch.whole_channel()[None] & ~rejected
+        me = float(self._opts["model_error"])
+        for i in range(m):
+            if t_prev is not None:
+                sens = transition(float(times[i] - t_prev)) @ sens
+            u = used[i]
+            hu = jac[i, u]
+            k = (p[i] @ hu.T) / (1.0 + (me * h[i, u]) ** 2)[None]
+            sens = sens - k @ (hu @ sens)
+            sens[:, u] -= k
+            p[i] += (sens * sig2[None]) @ sens.T
+            t_prev = float(times[i])
+        self._cons[0], self._cons[1] = t_prev, sens
 
     def _armed(self) -> bool:
         """Whether the divergence watch may flag a divergence now."""
@@ -2985,6 +3049,7 @@ class Tracker:
         nis, used, rep, div = self._kernel(dt, v, self._armed(), self._F, self._I, xb, pb, rb, r)
         self._row = r + 1
         self.repairs += rep
+        self._consider(np.array([t]), xb[r:r + 1], pb[r:r + 1], rb[r:r + 1], np.array([k]))
         x, p = xb[r], pb[r]
         self._state = (x, p)
         est = [Estimate(t, x, p, True, nis, used, k, rb[r])]
@@ -3032,6 +3097,7 @@ class Tracker:
             if done < m:                         # the divergence watch fired inside the block
                 blk = blk.take(slice(0, done))
             self._keep(blk.time, v[i:i + done])
+            self._consider(blk.time, blk.state, blk.covariance, blk.rejected, blk.index)
             self.repairs += rep
             self._state = (blk.state[done - 1], blk.covariance[done - 1])
             i += done
