@@ -1514,7 +1514,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             # is linear in the measurements about this linearisation)
             resp = parameter_response(again, shot.time, q_accel, q_dipole, hj, np.where(used, rinv, 0.0),
                                       columns(jpl), gains)
-            again.info["offset_response_end"] = resp[-1, :, :nu].copy()   # dX/du at the last sample
+            if offset_prior is not None:     # the causal start's: dX/du at the window's end (Tracker._consider)
+                again.info["offset_response_end"] = resp[-1, :, :nu].copy()
             lq = np.linalg.cholesky(q / np.outer(s, s)[None])
             p0r = _process_whitened(xn[first:], f, lq, s).ravel()
             pm = np.stack([_process_whitened(resp[:, :, j], f, lq, s).ravel() for j in range(npar)], axis=1)
