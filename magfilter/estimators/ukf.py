@@ -214,6 +214,10 @@ stalled state explains the noise and linearises a confident covariance
 (measured on the tumbling shot: the iterated filter's error grew to 3 m with
 a 7 mm sigma)."""
 
+LEVERAGE_TOL = 1e-6
+"""The conditional gate (:func:`_outlier_gate`) tests a channel only where
+the sample's other channels predict it: ``1 - leverage`` at least this."""
+
 STEP_TOL = 1e-4
 """The iterated update stops once a Gauss-Newton step is below this squared
 length in posterior standard deviations (0.01 of one): further steps move
@@ -503,7 +507,86 @@ def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarra
 
 
 @njit(**_JIT)
-def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate, n_iter, x_start, xo, po, rej, ws):
+def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
+    """The conditional gate: channels ``use[:m]`` (``at`` their columns of
+    ``A = R^-1/2 H L``, ``rw`` their ``R^-1/2``) whose innovation,
+    predicted from the other channels of the sample, lies more than ``gate``
+    of its deviation away are left out (``rej``), the worst first, one at a
+    time, until none is; returns the channels kept (compacted in ``use``,
+    ``rw``, ``at``).
+
+    With ``S = I + A A^T`` (whitened) and ``e`` the innovation, the
+    leave-one-out residual of channel ``q`` is ``(S^-1 e)_q / (S^-1)_qq``,
+    with variance ``1 / (S^-1)_qq``; by Woodbury ``S^-1 = I - A M^-1 A^T``,
+    ``M = I + A^T A = U U^T``, so its standardised value is ``(e_q - w_q .
+    U^-1 A^T e) / sqrt(1 - |w_q|^2)``, ``w_q = U^-1 a_q``.  The
+    per-channel gate on ``S_qq`` alone passes a one-sample spike of 50
+    deviations on a coil near the projectile, whose marginal innovation
+    spread is tens of deviations (the position's uncertainty times the
+    field's steep gradient), although the sample's other channels pin it to
+    a few (:class:`Tracker`: spikes are not decidable causally); a channel
+    of leverage ``|w_q|^2`` near one (no other channel predicts it) is not
+    tested.
+    """
+    n = 12
+    mm, um, b, g, wv = ws.mm, ws.um, ws.b, ws.g, ws.u_prev
+    e = ws.r
+    while m > 1:
+        for q in range(m):
+            c = use[q]
+            s = rw[q] * (zk[c] - h[c])
+            for j in range(n):
+                s += at[j, q] * u[j]
+            e[q] = s
+        for i in range(n):
+            s = 0.0
+            for q in range(m):
+                s += at[i, q] * e[q]
+            b[i] = s
+            for j in range(i + 1):
+                s = 1.0 if i == j else 0.0
+                for q in range(m):
+                    s += at[i, q] * at[j, q]
+                mm[i, j] = s
+                mm[j, i] = s
+        if not _cholesky(mm, um):
+            break
+        _forward(um, b, g)
+        worst = -1
+        top = gate
+        for q in range(m):
+            for i in range(n):
+                s = at[i, q]
+                for k in range(i):
+                    s -= um[i, k] * wv[k]
+                wv[i] = s / um[i, i]
+            lev = 0.0
+            proj = 0.0
+            for i in range(n):
+                lev += wv[i] * wv[i]
+                proj += wv[i] * g[i]
+            d = 1.0 - lev
+            if d < LEVERAGE_TOL:
+                continue
+            t = abs(e[q] - proj) / math.sqrt(d)
+            if t > top:
+                top = t
+                worst = q
+        if worst < 0:
+            break
+        rej[use[worst]] = True
+        for q in range(worst, m - 1):
+            use[q] = use[q + 1]
+            rw[q] = rw[q + 1]
+            for j in range(n):
+                at[j, q] = at[j, q + 1]
+        m -= 1
+    return m
+
+
+@njit(**_JIT)
+def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate, n_iter, x_start, xo, po, rej, ws,
+                 loo=False):
     """Gauss-Newton iterated EKF update of one sample (module docstring).
 
     In the prior's square-root coordinates ``x = xp + L u`` (``P- = L L^T``)
@@ -579,6 +662,8 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
             at[j, kept] = f * at[j, q]
         kept += 1
     m = kept
+    if loo:
+        m = _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws)
     if m == 0:
         for j in range(n):
             xo[j] = xp[j]
@@ -722,7 +807,7 @@ def _jacobians(model: int, params: np.ndarray, src: Source, states: np.ndarray, 
 
 @njit(**_JIT)
 def _run(model, params, src, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, model_error, gate, update, n_iter,
-         wm, wc, spread, x_lin, k_start, out):
+         wm, wc, spread, x_lin, k_start, out, loo=False):
     """The whole filter over N samples (scaled state): predict (F, Q of
     :func:`magfilter.models.dynamics_kernel`) and update, sample by sample.
 
@@ -738,6 +823,7 @@ def _run(model, params, src, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, mo
     k_start : first sample to process (a streaming step: 1, with sample 0
         holding the previous posterior)
     out : :class:`Outputs` of N samples
+    loo : the conditional gate of the iterated update (:func:`_outlier_gate`)
     """
     nsamp = z.shape[0]
     fm = np.empty((12, 12))
@@ -763,7 +849,7 @@ def _run(model, params, src, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, mo
             start = x_lin[k] if relin and np.isfinite(x_lin[k, 0]) else out.x_prior[k]
             nis, m, ll, ev, rep = _iekf_update(model, params, src, z[k], zmask[k], out.x_prior[k], out.p_prior[k],
                                                scale, model_error, gate, n_iter, start, out.x[k], out.p[k],
-                                               out.rejected[k], ws)
+                                               out.rejected[k], ws, loo)
         out.nis[k] = nis
         out.n_used[k] = m
         out.loglik[k] = ll
@@ -895,7 +981,7 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
                ch=None, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0, gate: float = 6.0,
                backend: str = "fast", update: str = "iekf", iterations: int = 1, model_error: float = 0.0,
                linearise_at: np.ndarray | None = None, source: Measurement | None = None,
-               zmask: tuple | None = None) -> FilterRun:
+               zmask: tuple | None = None, outlier_gate: bool = False) -> FilterRun:
     """Run the filter over a shot from an initial state.
 
     Parameters
@@ -929,6 +1015,10 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
     zmask : (z, mask), optional
         Whitened voltages and usable samples (N, C) to filter instead of
         ``ch``'s (the causal :class:`Observations`', in :class:`Tracker`).
+    outlier_gate : bool
+        Also the conditional gate (:func:`_outlier_gate`; ``update =
+        "iekf"``): the causal :class:`Tracker`'s, whose masks cannot find
+        spikes; the offline filters mask them from the channel analysis.
     """
     if update not in UPDATES:
         raise ValueError(f"unknown update {update!r} (known: {', '.join(UPDATES)})")
@@ -953,7 +1043,8 @@ def run_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple[int, np.
             model, params, src = kernel_source(source, ch.noise)
         _run(model, params, src, x0 / scale, p0 / np.outer(scale, scale),
              dts, np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:]), float(q_accel), float(q_dipole),
-             scale, float(model_error), float(gate), UPDATES[update], int(iterations), wm, wc, spread, xl, 0, out)
+             scale, float(model_error), float(gate), UPDATES[update], int(iterations), wm, wc, spread, xl, 0, out,
+             bool(outlier_gate))
         ss = np.outer(scale, scale)
         for a, f in ((out.x, scale), (out.x_prior, scale), (out.p, ss), (out.p_prior, ss)):
             a *= f
@@ -1238,8 +1329,8 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
 
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
-                      offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False
-                      ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+                      offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
+                      offset_prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
     the linear Kalman filter and RTS smoother from a diffuse prior at
@@ -1319,6 +1410,10 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     shape_test : bool
         Estimate them only if the score test at the dipole's solution asks
         for the multipole (``[model] source = "auto"``).
+    offset_prior : (C,) array, optional
+        With ``offsets``: the offsets' prior std (noise deviations) instead
+        of :func:`smoother_offset_prior`'s (the causal batch start's, where
+        nothing measured them: :class:`BatchStart`).
 
     Returns
     -------
@@ -1347,6 +1442,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     mask = mask & ~weak[:, None]
     nc = z.shape[1]
     sig, why = smoother_offset_prior(ch, cfg)
+    if offset_prior is not None:
+        sig, why = np.asarray(offset_prior, float), "the caller's"
     if offsets and sig is not None and not ch.offsets_measured:
         # offsets from the data (the first pass): after the last sample where some channel sees the
         # projectile (STRONG deviations), the weak far field is confounded with them, so those
@@ -1417,6 +1514,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             # is linear in the measurements about this linearisation)
             resp = parameter_response(again, shot.time, q_accel, q_dipole, hj, np.where(used, rinv, 0.0),
                                       columns(jpl), gains)
+            if offset_prior is not None:     # the causal start's: dX/du at the window's end (Tracker._consider)
+                again.info["offset_response_end"] = resp[-1, :, :nu].copy()
             lq = np.linalg.cholesky(q / np.outer(s, s)[None])
             p0r = _process_whitened(xn[first:], f, lq, s).ravel()
             pm = np.stack([_process_whitened(resp[:, :, j], f, lq, s).ravel() for j in range(npar)], axis=1)
@@ -1738,6 +1837,12 @@ def reseed(shot: Shot, ch, cfg: Config, start: int, source: Measurement | None =
     return k, x, p
 
 
+OFFSET_START_STD = 1.0 / 3.0
+"""The batch start with the offsets as unknowns (:class:`BatchStart`) is
+accepted only below this fraction of ``[seed] start_position_std``: the
+filter then takes its offsets as exact, and a start at 3 mm has offsets
+off by 2-4 of their std (straight_yaw late with offsets, 0.1 %, seed 0)."""
+
 START_PROB = 0.999
 """The batch start's fit is consistent when its cost (whitened residuals and
 process-noise terms) stays below the chi-square bound at this probability."""
@@ -1789,6 +1894,18 @@ class BatchStart:
     samples so far; :func:`scan_start`'s, from :func:`filter_shot`, is the
     whole record's: its trigger, noise and offsets read every sample).
 
+    With ``offsets`` (the :class:`Tracker`'s), on channels whose offsets
+    neither a pre-trigger nor the data measured: an attempt whose fit with
+    the offsets taken as zero is not consistent is solved again with every
+    coil's offset an unknown of the fit (:func:`trajectory_smooth`'s, prior
+    0 +- ``[ukf] offset_prior`` deviations), accepted only below
+    :data:`OFFSET_START_STD` of the position std limit; the accepted
+    start's info then holds ``init_offsets_V`` and ``init_offsets_std_V``
+    (scaled as the covariance), which the Tracker's filter takes as its
+    offsets (:func:`start_offsets`).  A fit consistent with zero offsets
+    keeps them zero (straight_yaw late clean: the start and the track are
+    unchanged).
+
     Attempts are capped on records where no window is determined: after
     ``[seed] start_attempts`` consecutive attempts not accepted, the gap to
     the next attempt doubles with each further failure (from twice ``[seed]
@@ -1815,11 +1932,12 @@ class BatchStart:
         The accepted attempt's smoothed window trajectory (:attr:`FilterRun.lead`).
     """
 
-    def __init__(self, cfg: Config, source: Measurement | None = None):
+    def __init__(self, cfg: Config, source: Measurement | None = None, offsets: bool = False):
         from .seed import LineGuesses
 
         self.cfg = cfg
         self.source = source
+        self.offsets = bool(offsets)
         self.attempts = 0
         self.solves = 0
         self.failed = 0
@@ -1859,6 +1977,9 @@ class BatchStart:
         if self._box is None:
             self._box = grown_box(shot)
         got = self._solve_at(shot, ch, end, lo)
+        if got is None and self.offsets and not ch.offsets_measured and not ch.offsets_from_data:
+            # the offsets taken as zero give no consistent fit: try them as unknowns of the fit
+            got = self._solve_at(shot, ch, end, lo, offsets=True)
         cap = int(sc.start_attempts)
         if got is not None:
             if self.capped_at is not None:
@@ -1880,7 +2001,7 @@ class BatchStart:
                 f"{self.capped_at} ([seed] start_attempts), then the gap to each next attempt doubled; "
                 f"{self.attempts} attempts made, {self.skipped} skipped")
 
-    def _solve_at(self, shot: Shot, ch, end: int, lo: int
+    def _solve_at(self, shot: Shot, ch, end: int, lo: int, offsets: bool = False
                   ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
         """The attempt at ``end`` over the window from ``lo`` (:meth:`attempt`)."""
         import dataclasses
@@ -1895,21 +2016,35 @@ class BatchStart:
         pch = dataclasses.replace(ch, saturated=ch.saturated[:m], spikes=ch.spikes[:m])
         qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
         z, mask = _whiten(ps, pch)
+        nc = z.shape[1]
+        # no pre-trigger measured the offsets (nor the data, before): unknowns of the solve
+        est = offsets
+        prior = np.full(nc, float(cfg.ukf.offset_prior)) if est else None
 
         def solve(xs: np.ndarray) -> tuple | None:
-            """The batch solve from ``xs``: (cost, dof, x, p) if consistent, else None."""
+            """The batch solve from ``xs``: (cost, dof, x, p, offsets, their std) if consistent, else None."""
             self.solves += 1
             with np.errstate(all="ignore"):
-                x, p, run = trajectory_smooth(ps, pch, xs, lo, qa, qd, cfg, source, int(sc.start_passes))
+                x, p, run = trajectory_smooth(ps, pch, xs, lo, qa, qd, cfg, source, int(sc.start_passes),
+                                              offsets=est, offset_prior=prior)
                 if run is None or not np.all(np.isfinite(x[lo:])):
                     return None
+                off = np.zeros(nc)
+                off_std = np.zeros(nc)
+                resp = np.zeros((12, nc))
+                if est:
+                    got = np.isfinite(run.info["smoother_offset_V"])
+                    off[got] = run.info["smoother_offset_V"][got]
+                    off_std[got] = run.info["smoother_offset_std_V"][got]
+                    if "offset_response_end" in run.info:
+                        resp[:, got] = run.info["offset_response_end"]
                 strong = np.zeros(m, bool)
                 strong[lo:] = np.max(np.abs(_whitened_voltages(ps, pch, x[lo:], source)), axis=1) >= WEAK
                 use = mask & strong[:, None]
-                cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z, use))
-            dof = int(use.sum()) - 12
+                cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z - off[None] / pch.noise, use))
+            dof = int(use.sum()) - 12 - (int(np.sum(off_std > 0)) if est else 0)
             ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
-            return (cost, dof, x, p) if ok else None
+            return (cost, dof, x, p, off, off_std, resp) if ok else None
 
         best = None
         if self.trajectory is not None:
@@ -1930,25 +2065,59 @@ class BatchStart:
                     best = got
         if best is None:
             return None
-        cost, dof, x, p = best
+        cost, dof, x, p, off, off_std, resp = best
         self.trajectory = (x, lo, end)
         red = cost / dof
         pe = p[end] * max(1.0, red)
         std = float(np.sqrt(np.max(np.diag(pe)[:3])))
         box = self._box
-        if not (std < sc.start_position_std and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
+        limit = sc.start_position_std * (OFFSET_START_STD if est else 1.0)
+        if not (std < limit and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
             return None
         self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red))
         dt = float(shot.time[end + 1] - shot.time[end])
         f = transition(dt)
         x0 = f @ x[end]
         p0 = f @ pe @ f.T + process_noise(dt, qa, qd)
-        return (m, x0, 0.5 * (p0 + p0.T)), {
-            "init_sample": m, "init_source": "batch", "init_window_first": lo, "init_chi2": float(red),
-            "init_position_std_m": std,
-            "auto_init": f"batch start at sample {m}: a Gauss-Newton trajectory fit of samples {lo}-{end} "
-                         f"(chi2/dof {red:.3g}{', covariance scaled by it' if red > 1 else ''}, position std "
-                         f"{std * 1e3:.3g} mm < [seed] start_position_std)"}
+        info = {"init_sample": m, "init_source": "batch", "init_window_first": lo, "init_chi2": float(red),
+                "init_position_std_m": std,
+                "auto_init": f"batch start at sample {m}: a Gauss-Newton trajectory fit of samples {lo}-{end} "
+                             f"(chi2/dof {red:.3g}{', covariance scaled by it' if red > 1 else ''}, position std "
+                             f"{std * 1e3:.3g} mm < [seed] start_position_std"
+                             + (f"; the {int(np.sum(off_std > 0))} coils' DC offsets unknowns of the fit, no "
+                                "pre-trigger measured them)" if est else ")")}
+        if est:
+            # their std scaled as the state's covariance is
+            # and the start's error through them (dx/du, whitened offsets), carried to the first sample
+            info.update({"init_offsets_V": off, "init_offsets_std_V": off_std * np.sqrt(max(1.0, red)),
+                         "init_offsets_response": f @ resp})
+        return (m, x0, 0.5 * (p0 + p0.T)), info
+
+
+def start_offsets(ch, info: dict):
+    """The channels with the batch start's offset estimates (``info``'s
+    ``init_offsets_V`` and ``init_offsets_std_V``, from
+    :meth:`BatchStart.attempt` with ``offsets``) added to their offsets:
+    ``offsets_from_data``, with the estimates' std as ``offset_std`` (which
+    :meth:`~magfilter.preprocess.Channels.with_offset_noise` then carries
+    in the noise).  The causal filter takes them as exact from its start on,
+    as it takes a pre-trigger's.
+
+    Parameters
+    ----------
+    ch : Channels
+    info : dict
+
+    Returns
+    -------
+    Channels
+    """
+    import dataclasses
+
+    return dataclasses.replace(ch, offset=ch.offset + info["init_offsets_V"],
+                               offset_std=np.asarray(info["init_offsets_std_V"], float), offsets_from_data=True,
+                               offset_source=f"batch start (unknowns of its fit from sample "
+                                             f"{info['init_window_first']}; {ch.offset_source})")
 
 
 def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None, note: dict | None = None
@@ -2377,7 +2546,7 @@ def causal_block(dts: np.ndarray, v: np.ndarray, armed: bool, fbuf: np.ndarray, 
                                          st.wm, st.wc, spread, xo, po, rej, ws)
         else:
             nis, m, _ll, _ev, r = _iekf_update(DIPOLE, st.params, src, z, mask, xp, pp, scale, model_error, gate,
-                                               n_iter, xp, xo, po, rej, ws)
+                                               n_iter, xp, xo, po, rej, ws, True)
         x_si = xb[row]
         p_si = pb[row]
         for i in range(n):
@@ -2498,6 +2667,15 @@ class Tracker:
     confident wrong fit.  The buffer is then filtered at once and every later
     sample costs one compiled update.  The masks are :class:`Observations`'.
 
+    The running filter's update has the conditional gate as well as the
+    per-channel one (:func:`_outlier_gate`): spikes, which the causal masks
+    cannot find, are left out where the sample's other channels contradict
+    them.  A record without a pre-trigger gets its offsets from the batch
+    start's fit when zero offsets do not fit (:class:`BatchStart` with
+    ``offsets``; ``auto_offsets_source`` says so); the filter takes them as
+    exact, and the covariances it publishes carry their error
+    (:meth:`_consider`).
+
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
     the trailing ``divergence_window`` processed samples leaves its
     chi-square bound at :data:`RECOVER_PROB`, the running filter goes on
@@ -2560,6 +2738,7 @@ class Tracker:
         self._search: tuple[int, BatchStart] | None = None   # the batch start's search (its window start)
         self._cold: tuple[int, dict] | None = None  # a re-seed's pointwise cold fits, by sample (initial_state)
         self.start_info: dict = {}               # what the latest start decided (track attrs)
+        self._cons: list | None = None           # the start's offsets' consider term (_consider)
         self._opts = filter_options(self.cfg)
         o = self._opts
         self._w = merwe_weights(12, o["alpha"], o["beta"], o["kappa"])
@@ -2623,7 +2802,7 @@ class Tracker:
         note: dict = {}
         if self.cfg.seed.start == "batch":
             if self._search is None or self._search[0] != first:
-                self._search = (first, BatchStart(self.cfg))
+                self._search = (first, BatchStart(self.cfg, offsets=True))
             search = self._search[1]
             made = search.attempts
             got = search.attempt(shot, ch, shot.n_samples - 2, first)
@@ -2729,15 +2908,27 @@ class Tracker:
         self.init = init
         from ..preprocess import far_field_offsets
 
-        # the filter takes the offsets as exact: less the far field in the pre-trigger, their std in the noise
+        # the filter takes the offsets as exact: less the far field in the pre-trigger (or the batch
+        # start's estimates where none measured them), their std in the noise
         ch = far_field_offsets(shot, ch, init[0], init[1])
+        if "init_offsets_V" in self.start_info and not ch.offsets_from_data:
+            ch = start_offsets(ch, self.start_info)
+            self._cons = []
         fch = self._ch = ch.with_offset_noise()      # (the channels the filter runs with)
+        if self._cons is not None:
+            # from this start on: its offsets' error, whitened by the filter's noise, and no effect yet
+            s0 = np.zeros((12, len(self.coils)))
+            if "init_offsets_response" in self.start_info:
+                # the start's own error through the offsets (its covariance has that part too: left in)
+                s0 = self.start_info["init_offsets_response"] * (fch.noise / ch.noise)[None]
+            self._cons = [None, s0, (fch.offset_std / fch.noise) ** 2,
+                          measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / fch.noise)]
         self.start_info["auto_offset_noise"] = offset_noise_said(ch, fch)
         self.start_info["auto_offsets_far_field"] = far_field_said(ch)
         self.meas = m = Observations(self.coils, fch)
         zm = m.whiten(shot.voltage)
         o = dict(self._opts, backend="fast")
-        run = run_filter(shot, self._qa, self._qd, init, fch, **o, zmask=zm)
+        run = run_filter(shot, self._qa, self._qd, init, fch, **o, zmask=zm, outlier_gate=True)
         self.repairs += run.repairs
         self._state = (run.x[-1], run.p[-1])
         sc = self._scale = state_scale(init[1])
@@ -2762,6 +2953,8 @@ class Tracker:
         self._st = st
         self._kernel = causal_step
         self._row = BLOCK
+        ks = np.arange(run.k0, shot.n_samples)
+        self._consider(shot.time[ks], run.x[ks], run.p[run.k0:], run.rejected[ks], ks)
         out = [Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]), int(run.n_used[k]), k,
                         run.rejected[k].copy()) for k in range(run.k0, shot.n_samples)]
         ks = np.arange(run.k0, shot.n_samples)
@@ -2771,6 +2964,50 @@ class Tracker:
         if first >= 0:
             self._diverged(int(ks[first]))
         return out
+
+    def _consider(self, times: np.ndarray, x: np.ndarray, p: np.ndarray, rejected: np.ndarray,
+                  ks: np.ndarray) -> None:
+        """Add to the published covariances ``p`` (M, 12, 12), in place, the
+        error of the offsets the batch start estimated (:func:`start_offsets`;
+        nothing otherwise): a Schmidt (consider) term ``S Sigma S^T``.
+
+        The filter takes those offsets as exact, so their error ``e``
+        (whitened, ``Sigma`` diagonal from their std) is the same on every
+        sample and enters each update through the gain: the state's error
+        carries ``S e`` with ``S_k = (I - K_k H_k) F_k S_(k-1) - K_k E_k``
+        (``E_k`` the channels the update used, ``K_k = P_k H_k^T R_k^-1`` from
+        the posterior and the Jacobian at the estimate), from zero at the
+        start.  The filter's own covariance (its next prior, the gate and
+        the NIS) is unchanged; only what it publishes is widened.
+
+        Parameters
+        ----------
+        times : (M,) array
+        x, p : (M, 12), (M, 12, 12) arrays
+            The estimates (SI) of samples ``ks`` (M,), in order.
+        rejected : (M, C) bool array
+            The channels the gates left out.
+        ks : (M,) int array
+        """
+        if self._cons is None:
+            return
+        t_prev, sens, sig2, params = self._cons
+        m, c = x.shape[0], len(self.coils)
+        h, jac = np.empty((m, c)), np.empty((m, c, 12))
+        _jacobians(DIPOLE, params, NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac, np.zeros((0, c, 0)))
+        used = np.isfinite(self._v[ks]) & ~self._ch.whole_channel()[None] & ~rejected
+        me = float(self._opts["model_error"])
+        for i in range(m):
+            if t_prev is not None:
+                sens = transition(float(times[i] - t_prev)) @ sens
+            u = used[i]
+            hu = jac[i, u]
+            k = (p[i] @ hu.T) / (1.0 + (me * h[i, u]) ** 2)[None]
+            sens = sens - k @ (hu @ sens)
+            sens[:, u] -= k
+            p[i] += (sens * sig2[None]) @ sens.T
+            t_prev = float(times[i])
+        self._cons[0], self._cons[1] = t_prev, sens
 
     def _armed(self) -> bool:
         """Whether the divergence watch may flag a divergence now."""
@@ -2827,6 +3064,7 @@ class Tracker:
         nis, used, rep, div = self._kernel(dt, v, self._armed(), self._F, self._I, xb, pb, rb, r)
         self._row = r + 1
         self.repairs += rep
+        self._consider(np.array([t]), xb[r:r + 1], pb[r:r + 1], rb[r:r + 1], np.array([k]))
         x, p = xb[r], pb[r]
         self._state = (x, p)
         est = [Estimate(t, x, p, True, nis, used, k, rb[r])]
@@ -2874,6 +3112,7 @@ class Tracker:
             if done < m:                         # the divergence watch fired inside the block
                 blk = blk.take(slice(0, done))
             self._keep(blk.time, v[i:i + done])
+            self._consider(blk.time, blk.state, blk.covariance, blk.rejected, blk.index)
             self.repairs += rep
             self._state = (blk.state[done - 1], blk.covariance[done - 1])
             i += done
