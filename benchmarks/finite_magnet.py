@@ -83,13 +83,14 @@ def magnetic_centre_truth(shot, sc):
     return t, zc
 
 
-def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]]:
+def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str], list[str], list[str]]:
     rows = ["| shot | noise | magnet | method | source | pos RMSE (mm) | 95 % coverage | seconds | CPU seconds |",
             "|---|---|---|---|---|---|---|---|---|"]
     shape_rows = ["| shot | noise | method, source | c3 (mm^2) est +- std / truth | c4 (mm^3) | c5 (mm^4) |",
                   "|---|---|---|---|---|---|"]
     score_rows = ["| shot | noise | magnet | score statistic | threshold (chi^2_3, 0.999) | auto chooses |",
                   "|---|---|---|---|---|---|"]
+    q_rows = ["| shot | noise | magnet | source | the graph's q_dipole (`auto_q_dipole`) |", "|---|---|---|---|---|"]
     shots = SHOTS[:1] if quick else SHOTS
     noises = [0.001] if quick else NOISES
     if "--shots" in sys.argv:
@@ -161,6 +162,10 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                                          f"{true_c[order - 2] * unit:.4g}")
                         shape_rows.append(f"| {name} | {noise:g} | rts {label} | " + " | ".join(cells) + " |")
                         print(shape_rows[-1], file=sys.stderr, flush=True)
+                    if method == "graph" and "auto_q_dipole" in tr.info:
+                        q_rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | "
+                                      f"{label} | {' '.join(str(tr.info['auto_q_dipole']).split())} |")
+                        print(q_rows[-1], file=sys.stderr, flush=True)
                     if method == "rts" and src == "auto" and "auto_source_score" in tr.info:
                         score_rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} "
                                           f"(rts) | {tr.info['auto_source_score']:.3g} | "
@@ -180,7 +185,7 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                                      f"{mul.info[f'shape_c{order}_std'] * unit:.2g} / {true_c[order - 2] * unit:.4g}")
                     shape_rows.append(f"| {name} | {noise:g} | graph multipole | " + " | ".join(cells) + " |")
                     print(shape_rows[-1], file=sys.stderr, flush=True)
-    return rows, shape_rows, score_rows
+    return rows, shape_rows, score_rows, q_rows
 
 
 def speed_table() -> list[str]:
@@ -249,7 +254,7 @@ def main() -> None:
     print(f"\nDisc quadrature for 12.6 mm coils 0.25 m away: order {order} "
           f"({ph.disc_rule(order)[0].shape[0]} points), measured error {err:.1e} (tolerance 1e-7).\n")
     print("## Tracking\n")
-    rows, shape_rows, score_rows = tracking_rows(quick, methods)
+    rows, shape_rows, score_rows, q_rows = tracking_rows(quick, methods)
     print("\n".join(rows))
     print("\nrts and ukf take the shot's source model and coil discs (`ukf.source_model`: `dipole` is the "
           "point dipole over the discs, `cylinder` the shot's size).  Noise-free rows: rts and ukf track to "
@@ -265,6 +270,9 @@ def main() -> None:
     print("\n".join(shape_rows))
     print("\n## What auto chooses (the score test at the dipole's solution)\n")
     print("\n".join(score_rows))
+    if len(q_rows) > 2:
+        print("\n## The graph's moment process noise (`[graph] q_dipole_select`)\n")
+        print("\n".join(q_rows))
     print("\n## Speed of the measurement kernels\n")
     print("\n".join(speed_table()))
 
