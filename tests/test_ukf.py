@@ -531,3 +531,26 @@ def test_fixed_lag_publishes_the_batch_start_window_within_its_lag():
     e = tr.state[seg, :3] - shot.truth[seg, :3]
     d2 = np.einsum("ni,ni->n", e, np.linalg.solve(tr.covariance[seg, :3, :3], e[..., None])[..., 0])
     assert np.mean(d2 < chi2.ppf(0.95, 3)) > 0.8, d2
+
+
+def test_rts_gains_survive_a_singular_prior_covariance():
+    """A singular prior covariance at one sample (seen on a noise-free finite
+    body in the batch start's solves: numpy's solve raised LinAlgError out
+    of the start search) gives the pseudo-inverse's gain there, finite, and
+    the same gains as the plain solve at every other sample."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(0)
+    n = 6
+    times = np.arange(n) * 1e-5
+    a = rng.normal(size=(n, 12, 12))
+    p = np.einsum("nij,nkj->nik", a, a) + 12 * np.eye(12)
+    good = SimpleNamespace(k0=0, p=p, p_prior=p.copy())
+    singular = p.copy()
+    singular[3] = np.outer(a[3, 0], a[3, 0])            # rank one
+    bad = SimpleNamespace(k0=0, p=p, p_prior=singular)
+    g_good = ukf.rts_gains(good, times, 1e6, 1e10)
+    g_bad = ukf.rts_gains(bad, times, 1e6, 1e10)
+    assert np.all(np.isfinite(g_bad))
+    keep = np.arange(n - 1) != 2                      # p_prior[k0 + 1 + 2] is sample 3's
+    assert np.allclose(g_bad[keep], g_good[keep], rtol=1e-9, atol=1e-12)

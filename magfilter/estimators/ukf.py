@@ -1113,14 +1113,20 @@ def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: floa
 def rts_gains(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float) -> np.ndarray:
     """RTS gains ``G_k = P_k F_k^T (P^-_{k+1})^-1`` of a filter run, samples
     ``k0 .. N-2`` ((N-1-k0, 12, 12); the solve is scaled by the prior's
-    deviations), for :func:`rts_smooth` and :func:`fixed_lag_smooth`."""
+    deviations), for :func:`rts_smooth` and :func:`fixed_lag_smooth`.
+    Where some prior covariance is singular (seen on a noise-free finite
+    body, in the batch start's solves) the gains are the pseudo-inverse's."""
     k0 = run.k0
     fs, _ = transitions(times[k0:], q_accel, q_dipole)
     pp = run.p_prior[k0 + 1:]
     sc = np.sqrt(np.abs(np.einsum("nii->ni", pp))) + 1e-300
     ppn = pp / (sc[:, :, None] * sc[:, None, :])
     rhs = np.einsum("nij,nkj->nik", fs, run.p[k0:-1]) / sc[:, :, None]
-    return np.swapaxes(np.linalg.solve(ppn, rhs) / sc[:, :, None], 1, 2)
+    try:
+        g = np.linalg.solve(ppn, rhs)
+    except np.linalg.LinAlgError:
+        g = np.linalg.pinv(ppn, hermitian=True) @ rhs
+    return np.swapaxes(g / sc[:, :, None], 1, 2)
 
 
 def measurement_jacobians(shot: Shot, ch, x: np.ndarray, source: Measurement | None
