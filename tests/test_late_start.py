@@ -89,3 +89,48 @@ def test_the_consider_term_is_the_same_sample_by_sample_and_in_blocks():
     ks = np.flatnonzero(run.processed)
     assert one._cons is not None
     np.testing.assert_array_equal(np.stack([last[k] for k in ks]), run.p[ks])
+
+
+def _loo_reference(a: np.ndarray, e: np.ndarray, gate: float) -> set[int]:
+    """The conditional gate by dense linear algebra: with ``S = I + A A^T``
+    over the channels kept, channel ``q``'s standardised leave-one-out
+    residual is ``(S^-1 e)_q / sqrt((S^-1)_qq)``; the worst beyond ``gate``
+    is left out, until none is."""
+    keep = list(range(e.size))
+    out: set[int] = set()
+    while len(keep) > 1:
+        ak, ek = a[keep], e[keep]
+        si = np.linalg.inv(np.eye(len(keep)) + ak @ ak.T)
+        lev = np.einsum("qi,ij,qj->q", ak, np.linalg.inv(np.eye(a.shape[1]) + ak.T @ ak), ak)
+        t = np.abs(si @ ek) / np.sqrt(np.diag(si))
+        t[1 - lev < ukf.LEVERAGE_TOL] = 0.0
+        if t.max() <= gate:
+            break
+        worst = keep[int(np.argmax(t))]
+        out.add(worst)
+        keep.remove(worst)
+    return out
+
+
+def test_the_conditional_gate_equals_dense_leave_one_out():
+    """``ukf._outlier_gate`` (Woodbury on the 12x12 information, and its
+    early exit where the sample's whole NIS is inside the gate) leaves out
+    the same channels as the dense leave-one-out reference, on samples
+    drawn from the model with and without spikes."""
+    rng = np.random.default_rng(7)
+    nc, gate = 30, 6.0
+    cases = 0
+    for trial in range(40):
+        a = rng.normal(scale=rng.choice([0.3, 3.0]), size=(nc, 12))
+        e = np.linalg.cholesky(np.eye(nc) + a @ a.T) @ rng.normal(size=nc)
+        for q in rng.choice(nc, size=trial % 4, replace=False):
+            e[q] += rng.choice([-1, 1]) * rng.uniform(6, 60)
+        ref = _loo_reference(a, e, gate)
+        use = np.arange(nc, dtype=np.int64)
+        rej = np.zeros(nc, bool)
+        m = ukf._outlier_gate(np.ascontiguousarray(a.T), use, np.ones(nc), e.copy(), np.zeros(nc), np.zeros(12),
+                              nc, gate, rej, ukf._work(nc))
+        assert set(np.flatnonzero(rej)) == ref, trial
+        assert m == nc - len(ref) and set(use[:m]) == set(range(nc)) - ref
+        cases += bool(ref)
+    assert cases >= 20          # spikes were found, not only passed

@@ -552,6 +552,16 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
         if not _cholesky(mm, um):
             break
         _forward(um, b, g)
+        # every channel's t_q^2 <= e' S^-1 e = |e|^2 - |g|^2 (Cauchy-Schwarz in S^-1's inner
+        # product): a sample whose whole NIS is inside the gate has no channel beyond it, and
+        # the per-channel solves are spared (most samples)
+        nis = 0.0
+        for q in range(m):
+            nis += e[q] * e[q]
+        for i in range(n):
+            nis -= g[i] * g[i]
+        if nis <= 0.999999 * gate * gate:
+            break
         worst = -1
         top = gate
         for q in range(m):
