@@ -10,7 +10,8 @@ built-in scenarios (their own noise seed, as ``ukf_accuracy.py`` does) and on
 the finite-magnet shots of ``finite_magnet.py`` with the body's size not given
 (``[model] source = "auto"``: the score test picks the multipole), at 0.1 % and
 1 % noise, under ``default``, ``likelihood`` (q_dipole chosen on every shot)
-and ``fixed`` (drag_q_accel 1e4, q_dipole 1e10, the default before).
+and ``fixed`` (drag_q_accel 1e4, q_dipole 1e10, the default before), and
+``drag-only`` / ``qdipole-only`` (one of the two choices each).
 Position RMSE and 95 % coverage over the array region (the finite shots
 against the body's magnetic centre), the values chosen, c3 against its truth
 where the multipole was chosen, and the wall time (indicative under load).
@@ -40,7 +41,12 @@ from magfilter.scenario import load_scenario, simulate
 BUILTIN = ("straight_yaw", "complex_manoeuvre", "sand_target", "tumbling")
 FINITE = ("afrl_projectile", "afrl_projectile_long8", "afrl_nosed")
 CONFIGS = {"default": {}, "likelihood": {"graph": {"q_dipole_select": "likelihood"}},
-           "fixed": {"graph": {"drag_q_accel": 1e4, "drag_q_select": "fixed", "q_dipole_select": "fixed"}}}
+           "fixed": {"graph": {"drag_q_accel": 1e4, "drag_q_select": "fixed", "q_dipole_select": "fixed"}},
+           "drag-only": {"graph": {"q_dipole_select": "fixed"}},
+           "qdipole-only": {"graph": {"drag_q_accel": 1e4, "drag_q_select": "fixed"}}}
+"""The configurations: ``drag-only`` and ``qdipole-only`` split the default's
+two choices (only drag_q_accel chosen, q_dipole 1e10; only q_dipole chosen
+where the shape is estimated, drag_q_accel 1e4) to tell which one moves a row."""
 
 
 def row(name: str, noise: float, configs: list[str]) -> list[str]:
@@ -77,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shots", default=",".join(BUILTIN + FINITE))
     ap.add_argument("--noises", default="0.001,0.01")
     ap.add_argument("--configs", default="default,likelihood,fixed",
-                    help="comma-separated: default, likelihood (q_dipole too), fixed")
+                    help="comma-separated: default, likelihood (q_dipole too), fixed, drag-only, qdipole-only")
     args = ap.parse_args(argv)
     lines = ["| shot | noise | q | source | valid in array | position RMSE (mm) | 95 % coverage | attitude RMSE (deg) | "
              "q_accel | q_dipole | c3 (mm^2) est +- std / truth | s |",
