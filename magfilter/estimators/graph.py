@@ -947,8 +947,8 @@ law (the grid's top is ``[model] q_accel``)."""
 Q_DIPOLE_RANGE = (1e8, 1e14)
 """The grid's bounds for the moment's process noise (A^2 m^4/s^3).  The floor
 is measured: on straight_yaw (a 5 deg, 400 Hz yaw) at 1 % noise the
-likelihood prefers 1e7 by 12 log units over 1e8, and 1e7 gives 2.04 mm at
-95 % coverage 0.36 against 1.32 mm at 0.95 (1e10: 1.36 mm at 0.98): a white
+likelihood prefers 1e7 by 12 log units over 1e8, and 1e7 gives 1.98 mm at
+95 % coverage 0.41 against 1.35 mm at 0.95 (1e10: 1.38 mm at 0.98): a white
 moment acceleration is no model of a periodic yaw, and where the data are
 weak the evidence then takes the moment for steadier than it is
 (benchmarks/results/graph_noise.md)."""
