@@ -42,6 +42,7 @@ VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "dr
             "graph-no-drag": ("graph", {"graph": {"drag_model": "none"}}),
             "graph-fixed-q": ("graph", {"graph": {"drag_q_accel": 1e4, "drag_q_select": "fixed", "q_dipole_select": "fixed"}}),
             "graph-fixed-offsets": ("graph", {"graph": {"pretrigger_offsets": "fixed"}}),
+            "graph-qdipole-likelihood": ("graph", {"graph": {"q_dipole_select": "likelihood"}}),
             **{f"graph-jerk-1e{e}": ("graph", {"graph": {"motion": "white_jerk", "q_jerk": 10.0 ** e}})
                for e in range(9, 15)}}
 """Method names beside the estimators': a method and its configuration
@@ -50,7 +51,8 @@ target, white acceleration 1e4 m^2/s^3; ``graph-jerk-Q``: the white-jerk model, 
 variables with white jerk of density Q m^2/s^5; ``graph-no-drag``: the constant-velocity
 prior everywhere (the graph's default before drag_model = "auto"); ``graph-fixed-offsets``: the pre-trigger offsets taken as exact, as
 before they became variables; ``graph-fixed-q``: drag_q_accel and q_dipole as configured, 1e4 and 1e10,
-not chosen by the likelihood, the default before session 6)."""
+not chosen by the likelihood, the default before session 6; ``graph-qdipole-likelihood``: q_dipole chosen by the
+likelihood on a point dipole too, the default of session 6's runs)."""
 
 EDGE = 10
 """Samples next to the planes left out of the 'interior' acceleration RMSE."""
