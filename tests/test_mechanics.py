@@ -458,8 +458,8 @@ def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
         assert "maximum marginal likelihood" in tr.info["auto_drag_q_accel"]
         ev = dict(zip(tr.info["drag_q_accel_tried"], tr.info["drag_q_accel_log_evidence"]))
         assert ev[tr.info["q_accel"]] == 0 and max(ev.values()) < EVIDENCE_TOL and len(ev) >= 3
-        # q_dipole_select = auto: a point dipole keeps [model] q_dipole
-        assert "point dipole" in tr.info["auto_q_dipole"] and tr.info["q_dipole"] == 1e10
+        # q_dipole_select = auto: with no shape estimated [model] q_dipole is kept
+        assert "no shape is estimated" in tr.info["auto_q_dipole"] and tr.info["q_dipole"] == 1e10
         # inside the target the acceleration is the law's, its band covering the truth's
         k = np.flatnonzero(tr.valid & (shot.truth[:, 0] > sc.entry_x + 0.02) & (shot.truth[:, 0] < sc.exit_x - 0.02))
         assert "drag law at the graph's velocity" in tr.info["auto_acceleration_window"]

@@ -1013,7 +1013,7 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
         walk(1, *Q_DIPOLE_RANGE, "auto_q_dipole", "A^2 m^4/s^3")
         notes["auto_q_dipole"] += f" (q_dipole_select = {gc.q_dipole_select})"
     else:
-        why = ("the source is a point dipole" if gc.q_dipole_select == "auto" else "as configured")
+        why = ("no shape is estimated" if gc.q_dipole_select == "auto" else "as configured")
         notes["auto_q_dipole"] = (f"{qnow[1]:.3g} A^2 m^4/s^3 ({why}: q_dipole_select = {gc.q_dipole_select})")
     m, g, v, kk, rw, inf = current
     if "drag_q_accel_tried" in notes or "q_dipole_tried" in notes:
