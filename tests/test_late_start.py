@@ -128,8 +128,8 @@ def test_the_conditional_gate_equals_dense_leave_one_out():
         ref = _loo_reference(a, e, gate)
         use = np.arange(nc, dtype=np.int64)
         rej = np.zeros(nc, bool)
-        m = ukf._outlier_gate(np.ascontiguousarray(a.T), use, np.ones(nc), e.copy(), np.zeros(nc), np.zeros(12),
-                              nc, gate, rej, ukf._work(nc))
+        m, _ = ukf._outlier_gate(np.ascontiguousarray(a.T), use, np.ones(nc), e.copy(), np.zeros(nc), np.zeros(12),
+                                 nc, gate, rej, ukf._work(nc))
         assert set(np.flatnonzero(rej)) == ref, trial
         assert m == nc - len(ref) and set(use[:m]) == set(range(nc)) - ref
         cases += bool(ref)

@@ -507,13 +507,35 @@ def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarra
 
 
 @njit(**_JIT)
+def _normal_equations(at: np.ndarray, r: np.ndarray, m: int, mm: np.ndarray, b: np.ndarray) -> None:
+    """``M = I + A^T A`` into ``mm`` (12, 12) and ``b = A^T r`` into ``b``
+    (12,), from the first ``m`` columns of ``at`` (``A^T``, 12 x C) and
+    ``r``: the Gauss-Newton normal equations of the iterated update, and
+    the conditional gate's Woodbury form."""
+    n = 12
+    for i in range(n):
+        s = 0.0
+        for q in range(m):
+            s += at[i, q] * r[q]
+        b[i] = s
+        for j in range(i + 1):
+            s = 1.0 if i == j else 0.0
+            for q in range(m):
+                s += at[i, q] * at[j, q]
+            mm[i, j] = s
+            mm[j, i] = s
+
+
+@njit(**_JIT)
 def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
     """The conditional gate: channels ``use[:m]`` (``at`` their columns of
     ``A = R^-1/2 H L``, ``rw`` their ``R^-1/2``) whose innovation,
     predicted from the other channels of the sample, lies more than ``gate``
     of its deviation away are left out (``rej``), the worst first, one at a
     time, until none is; returns the channels kept (compacted in ``use``,
-    ``rw``, ``at``).
+    ``rw``, ``at``) and whether ``ws.mm``, ``ws.um``, ``ws.b`` and ``ws.g``
+    hold ``M``, its Cholesky factor, ``A^T e`` and ``U^-1 A^T e`` of those
+    channels (the update's first Gauss-Newton step then reuses them).
 
     With ``S = I + A A^T`` (whitened) and ``e`` the innovation, the
     leave-one-out residual of channel ``q`` is ``(S^-1 e)_q / (S^-1)_qq``,
@@ -531,6 +553,7 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
     n = 12
     mm, um, b, g, wv = ws.mm, ws.um, ws.b, ws.g, ws.u_prev
     e = ws.r
+    fresh = False
     while m > 1:
         for q in range(m):
             c = use[q]
@@ -538,17 +561,7 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
             for j in range(n):
                 s += at[j, q] * u[j]
             e[q] = s
-        for i in range(n):
-            s = 0.0
-            for q in range(m):
-                s += at[i, q] * e[q]
-            b[i] = s
-            for j in range(i + 1):
-                s = 1.0 if i == j else 0.0
-                for q in range(m):
-                    s += at[i, q] * at[j, q]
-                mm[i, j] = s
-                mm[j, i] = s
+        _normal_equations(at, e, m, mm, b)
         if not _cholesky(mm, um):
             break
         _forward(um, b, g)
@@ -561,6 +574,7 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
         for i in range(n):
             nis -= g[i] * g[i]
         if nis <= 0.999999 * gate * gate:
+            fresh = True
             break
         worst = -1
         top = gate
@@ -583,6 +597,7 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
                 top = t
                 worst = q
         if worst < 0:
+            fresh = True
             break
         rej[use[worst]] = True
         for q in range(worst, m - 1):
@@ -591,7 +606,7 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
             for j in range(n):
                 at[j, q] = at[j, q + 1]
         m -= 1
-    return m
+    return m, fresh
 
 
 @njit(**_JIT)
@@ -672,8 +687,9 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
             at[j, kept] = f * at[j, q]
         kept += 1
     m = kept
+    fresh = False
     if loo:
-        m = _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws)
+        m, fresh = _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws)
     if m == 0:
         for j in range(n):
             xo[j] = xp[j]
@@ -710,20 +726,12 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
             _measure(model, xi, scale, params, src, si, h, jac)
             evals += 1
             continue
-        # M = I + A^T A, b = A^T r, u_new = M^-1 b
-        for i in range(n):
-            s = 0.0
-            for q in range(m):
-                s += at[i, q] * r[q]
-            b[i] = s
-            for j in range(i + 1):
-                s = 1.0 if i == j else 0.0
-                for q in range(m):
-                    s += at[i, q] * at[j, q]
-                mm[i, j] = s
-                mm[j, i] = s
-        _cholesky(mm, um)
-        _forward(um, b, g)               # g = U^-1 A^T r
+        # M = I + A^T A, b = A^T r, u_new = M^-1 b (on the first step the conditional gate's
+        # last factorisation where it was of these channels at this point: the same sums)
+        if not (it == 0 and fresh):
+            _normal_equations(at, r, m, mm, b)
+            _cholesky(mm, um)
+            _forward(um, b, g)           # g = U^-1 A^T r
         if it == 0:
             info = -float(n)
             for i in range(n):
