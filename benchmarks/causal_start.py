@@ -17,13 +17,12 @@ present (goal: both), the start sample and what started the filter
 from __future__ import annotations
 
 import argparse
-import subprocess
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
 from hard_records import make_shot
+from provenance import commit as provenance_commit
 
 MODES = ("pointwise", "batch")
 
@@ -53,8 +52,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1)
     a = ap.parse_args()
     warnings.simplefilter("ignore")
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).parent).stdout.strip() or "unknown (not a git checkout)"
+    commit = provenance_commit()
     print(f"commit {commit}; load average at the start {open('/proc/loadavg').read().split()[0]}\n")
     print("| scenario | start | noise | seed | method | start mode | valid in array | RMSE mm | 95 % coverage | "
           "events | start sample | started by | CPU s |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")

@@ -15,12 +15,12 @@ Usage: python benchmarks/finite_magnet_speed.py [--reps N] [--rows a,b]   (print
 """
 
 import dataclasses
-import subprocess
 import sys
 import time
 import warnings
 
-import magfilter
+from provenance import commit as provenance_commit
+
 from magfilter.estimators import run_method
 from magfilter.evaluate import track_errors
 from magfilter.scenario import load_scenario, simulate
@@ -46,12 +46,7 @@ def shot_of(name: str, kind: str):
 def main() -> None:
     reps = int(sys.argv[sys.argv.index("--reps") + 1]) if "--reps" in sys.argv else 1
     want = sys.argv[sys.argv.index("--rows") + 1].split(",") if "--rows" in sys.argv else None
-    tree = magfilter.__file__.rsplit("/magfilter/", 1)[0]
-    try:
-        commit = subprocess.run(["git", "-C", tree, "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True).stdout.strip()
-    except OSError:
-        commit = "?"
+    commit = provenance_commit()
     print(f"rts CPU seconds per shot, code at {commit}, best of {reps} after a warm-up\n")
     print("| shot | magnet | source | CPU s | pos RMSE (mm) | 95 % coverage | source used |")
     print("|---|---|---|---|---|---|---|")

@@ -22,13 +22,13 @@ import argparse
 import dataclasses
 import json
 import os
-import subprocess
 import time
 import warnings
 from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
+from provenance import commit as provenance_commit
 
 RESULTS = Path(__file__).parent / "results"
 STARTS = {"far": {}, "late": {"start_distance": 0.7, "pretrigger": 0}}
@@ -175,14 +175,6 @@ def before_after(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenarios", default="straight_yaw,complex_manoeuvre,sand_target,tumbling")
@@ -203,7 +195,7 @@ def main() -> None:
     RESULTS.mkdir(exist_ok=True)
     store = RESULTS / "hard_records.jsonl"
     done = [json.loads(ln) for ln in store.read_text().splitlines()] if store.exists() else []
-    commit = a.commit or _commit()
+    commit = a.commit or provenance_commit()
     again = set(filter(None, a.rerun.split(",")))
     if again:
         scen_set, start_set, fault_set = set(a.scenarios.split(",")), set(a.starts.split(",")), set(a.faults.split(","))

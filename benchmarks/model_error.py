@@ -21,12 +21,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+from provenance import commit as provenance_commit
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -114,8 +114,7 @@ def main() -> None:
     store = RESULTS / "model_error.jsonl"
     rows = [json.loads(ln) for ln in store.read_text().splitlines()] if store.exists() else []
     have = {(r["scenario"], r["noise"], r["seed"]) for r in rows}
-    commit = a.commit or subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                        cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    commit = a.commit or provenance_commit()
     t_end = time.monotonic() + 60.0 * a.budget
     if not a.table_only:
         with store.open("a") as fh:

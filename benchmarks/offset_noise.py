@@ -25,21 +25,14 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import time
 import warnings
 from pathlib import Path
 
+from provenance import commit as provenance_commit
+
 sys.path.insert(0, str(Path(__file__).parent))
-
-
-def _commit(path: Path) -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=path, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def run(args: list[str]) -> None:
@@ -47,7 +40,6 @@ def run(args: list[str]) -> None:
 
     from hard_records import make_shot
 
-    import magfilter
     from magfilter.estimators import run_method
     from magfilter.evaluate import track_errors
 
@@ -58,7 +50,7 @@ def run(args: list[str]) -> None:
     ap.add_argument("--seeds", type=int, default=1)
     a = ap.parse_args(args)
     warnings.simplefilter("ignore")
-    commit = _commit(Path(magfilter.__file__).parent)
+    commit = provenance_commit()
     for scen in a.scenarios.split(","):
         for noise in map(float, a.noise.split(",")):
             for seed in range(a.seeds):

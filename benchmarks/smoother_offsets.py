@@ -31,13 +31,13 @@ import argparse
 import dataclasses
 import json
 import os
-import subprocess
 import sys
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+from provenance import commit as provenance_commit
 
 sys.path.insert(0, str(Path(__file__).parent))
 
@@ -131,8 +131,7 @@ def main() -> None:
     warnings.simplefilter("ignore")
     store = RESULTS / "smoother_offsets.jsonl"
     rows = [json.loads(ln) for ln in store.read_text().splitlines()] if store.exists() else []
-    commit = a.commit or subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                        cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    commit = a.commit or provenance_commit()
     again = set(filter(None, a.supersede.split(",")))
     for r in rows:
         if r["variant"] in again and r.get("commit") != commit and r["start"] in a.starts.split(","):

@@ -17,16 +17,7 @@ import time
 import warnings
 
 import numpy as np
-
-
-def _commit() -> str:
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+from provenance import commit as provenance_commit
 
 
 def shot_at(rate: float):
@@ -198,7 +189,7 @@ def main() -> None:
     text = "\n".join([
         "Latency of `magfilter stream` (benchmarks/stream.py): sand_target on the `ten` layout (30 coils), "
         f"noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber (a process of its own). "
-        f"Code: commit {_commit()}.",
+        f"Code: commit {provenance_commit()}.",
         f"Machine: 2 cores shared with other jobs (1-minute load average {load:.1f} at the start) and the "
         f"benchmark run at nice {os.nice(0)}, so wall-clock latencies are upper bounds, far above what a dedicated "
         "core gives; the CPU time per sample (thread or process CPU time, which the load does not inflate much) "
@@ -233,7 +224,7 @@ def main() -> None:
         head, sep, rest = old.partition("\n## ")
         title = head if sep else "# `magfilter stream` latency (`benchmarks/stream.py`)\n"
         with open(a.out, "w") as fh:
-            fh.write(title.rstrip() + "\n\n## New run (commit " + _commit() + ")\n\n" + text + "\n\n"
+            fh.write(title.rstrip() + "\n\n## New run (commit " + provenance_commit() + ")\n\n" + text + "\n\n"
                      + (("## " + rest) if sep else "") )
 
 

@@ -22,12 +22,11 @@ Usage: python benchmarks/ukf_rates.py [--mode default] [--methods ukf,rts,fixedl
 
 import argparse
 import dataclasses
-import subprocess
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
+from provenance import commit as provenance_commit
 
 from magfilter.config import load_config
 from magfilter.estimators import run_method, ukf
@@ -63,18 +62,10 @@ def scores(shot, x, p, valid):
     return 1e3 * float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))), float(np.mean(d2 < 7.8147)), int(ok.sum())
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def default_mode(args) -> None:
     import os
 
-    print(f"commit {_commit()}, load average {os.getloadavg()[0]:.1f} at the start "
+    print(f"commit {provenance_commit()}, load average {os.getloadavg()[0]:.1f} at the start "
           "('CPU s' is CPU time per shot, indicative under load)\n")
     print("| rate (kHz) | samples | method | in-array samples | valid in array | pos RMSE mm | 95 % pos coverage "
           "| pre-trigger samples used | offsets | noise | CPU s |")

@@ -29,6 +29,7 @@ import time
 import warnings
 
 import numpy as np
+from provenance import commit as provenance_commit
 
 from magfilter.config import load_config
 from magfilter.estimators import ukf
@@ -227,10 +228,8 @@ def main() -> None:
     args = ap.parse_args()
     cfg = load_config()
     import os
-    import subprocess
-
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    print(f"Code: commit {commit or 'unknown'}; 1-minute load average at the start {os.getloadavg()[0]:.1f} "
+    commit = provenance_commit()
+    print(f"Code: commit {commit}; 1-minute load average at the start {os.getloadavg()[0]:.1f} "
           "(2 cores). Kernel, CPU-mean and whole-run figures are CPU time of the process; latencies are wall "
           "time.\n")
     kernel_table(cfg)
