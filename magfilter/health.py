@@ -8,7 +8,16 @@ import numpy as np
 
 from .config import Config, SeedConfig, as_config
 from .data import Shot
-from .estimators.fluxfit import determined_samples, fit_one, flux_at, flux_problem, grid_start, jacobian, residual
+from .estimators.fluxfit import (
+    determined_samples,
+    fit_one,
+    flux_at,
+    flux_problem,
+    grid_start,
+    jacobian,
+    lm_kernel,
+    residual,
+)
 from .preprocess import MagfilterWarning, analyse_channels
 
 
@@ -70,8 +79,6 @@ def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3, among: 
     slope : (C,) array
         NaN where not judged (or where no sample is determined).
     """
-    from scipy.optimize import least_squares
-
     c = len(shot.coils)
     slope = np.full(c, np.nan)
     if ch.flipped is None:
@@ -100,11 +107,30 @@ def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3, among: 
             for s in np.unique(sensors[cols]):
                 out = cols[sensors[cols] == s]
                 keep = cols[sensors[cols] != s]
-                fit = least_squares(lambda th: residual(th, pb, k, keep, buf), x_all,
-                                    jac=lambda th: jacobian(th, pb, k, keep), method="lm")
-                pred = flux_at(fit.x, pb)[out] / pb.sigma[k, out]
+                pred = flux_at(_left_out_fit(pb, k, keep, x_all, buf), pb)[out] / pb.sigma[k, out]
                 num[out] += pred * pb.flux[k, out] / pb.sigma[k, out]
                 den[out] += pred ** 2
         seen = np.sqrt(den) > 5.0
         slope = np.where(seen, num / den, np.nan)
     return np.nan_to_num(slope, nan=1.0) < limit, slope
+
+
+def _left_out_fit(pb, k: int, keep: np.ndarray, x0: np.ndarray, buf: np.ndarray) -> np.ndarray:
+    """Sample ``k``'s fit on the channels ``keep`` from the all-sensor fit
+    ``x0`` (scaled): the compiled Levenberg-Marquardt
+    (:func:`~magfilter.estimators.fluxfit.lm_kernel`), or scipy's where that
+    gives no finite fit.  Returns the scaled parameters."""
+    x, it = x0, -1
+    try:
+        x, _, it = lm_kernel(np.asarray(x0, float), np.ascontiguousarray(pb.position[keep]),
+                             np.ascontiguousarray(pb.axis[keep]), np.ascontiguousarray(pb.flux[k, keep]),
+                             np.ascontiguousarray(pb.sigma[k, keep]), float(pb.pscale), float(pb.mscale), 100,
+                             np.empty((keep.size, 6)))
+    except (np.linalg.LinAlgError, ZeroDivisionError, ValueError):     # a singular step
+        it = -1
+    if it >= 0 and np.all(np.isfinite(x)):
+        return x
+    from scipy.optimize import least_squares
+
+    return least_squares(lambda th: residual(th, pb, k, keep, buf), x0, jac=lambda th: jacobian(th, pb, k, keep),
+                         method="lm").x

@@ -197,3 +197,73 @@ def test_the_pointwise_seed_reuses_its_cold_fits():
     for u, v in ((a, b), (a, c)):
         assert np.array_equal(u[1], v[1]) and np.array_equal(u[2], v[2])
     assert b[3]["init_fits"] == 2 * int(cfg.seed.init_window) < a[3]["init_fits"] == c[3]["init_fits"]
+
+
+def _scipy_nelder_mead(pb, k, cols, x0):
+    """``common.nm_then_lm``'s Nelder-Mead on sample ``k`` (scipy's)."""
+    from scipy.optimize import minimize
+
+    buf = np.empty(pb.position.shape[0])
+    nm = minimize(lambda th: float(np.sum(fluxfit.residual(th, pb, k, cols, buf) ** 2)), x0, method="Nelder-Mead",
+                  options={"initial_simplex": np.vstack([x0, x0 + np.diag(fluxfit.NM_STEP)]), "xatol": 1e-4,
+                           "fatol": 1e-4, "maxiter": 1200, "maxfev": 1200})
+    return float(nm.fun), nm.x
+
+
+def test_the_compiled_nelder_mead_is_scipys_to_the_bit(sand):
+    """``fluxfit.nelder_mead`` (the compiled copy of scipy's Nelder-Mead that
+    ``fit_one`` uses) gives scipy's sum of squares and parameters to the
+    bit, from grid starts and from poor starts; where it cannot promise
+    that (a start on a coil: costs tie at infinity) it runs scipy's."""
+    shot, ch, pb = sand
+    ks = _determined(pb, load_config().seed)
+    rng = np.random.default_rng(4)
+    n = 0
+    for k in ks[:: max(ks.size // 10, 1)]:
+        cols = np.flatnonzero(pb.usable[k])
+        for x0 in (fluxfit.grid_start(pb, k, cols), rng.normal(size=6)):
+            got, ref = fluxfit.nelder_mead(pb, k, cols, x0), _scipy_nelder_mead(pb, k, cols, x0)
+            assert got[0] == ref[0] and np.array_equal(got[1], ref[1])
+            n += 1
+    assert n >= 16
+    k = int(ks[0])
+    cols = np.flatnonzero(pb.usable[k])
+    x0 = np.r_[pb.position[cols[0]] / pb.pscale, 1.0, 0.0, 0.0]
+    assert not fluxfit.nelder_mead_kernel(np.vstack([x0, x0 + np.diag(fluxfit.NM_STEP)]), 1200, 1e-4, 1e-4,
+                                          pb.pscale, pb.mscale, pb.position, pb.axis, pb.flux[k], pb.sigma[k],
+                                          cols)[2]
+    got, ref = fluxfit.nelder_mead(pb, k, cols, x0), _scipy_nelder_mead(pb, k, cols, x0)
+    assert got[0] == ref[0] and np.array_equal(got[1], ref[1])
+
+
+def test_the_compiled_sum_is_numpys_to_the_bit():
+    """``fluxfit._np_sum`` (the Nelder-Mead cost's sum) is ``np.sum`` to the
+    bit up to numpy's pairwise block."""
+    rng = np.random.default_rng(5)
+    for n in range(fluxfit.PAIRWISE_BLOCK + 1):
+        a = rng.random(n) * 10.0 ** rng.uniform(-6, 6, n)
+        assert fluxfit._np_sum(a, n) == np.sum(a)
+
+
+def test_the_polarity_checks_compiled_refits_give_scipys_slopes(monkeypatch):
+    """The polarity check's leave-one-sensor-out refits (compiled LM) give
+    the slopes scipy's LM gives to 1e-3 (scipy's default tolerances, 1e-8,
+    stop it a little short of the minimum the compiled fit reaches; the
+    slopes are about +-1 against a -0.3 limit), and the same flipped channel."""
+    from scipy.optimize import least_squares
+
+    from magfilter import health
+
+    shot = small_shot("sand_target", noise=0.001, seed=3)
+    shot.voltage[:, 25] *= -1
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ch = analyse_channels(shot)
+    flipped, slope = health.polarity_check(shot, ch)
+    monkeypatch.setattr(health, "_left_out_fit", lambda pb, k, keep, x0, buf: least_squares(
+        lambda th: fluxfit.residual(th, pb, k, keep, buf), x0, jac=lambda th: fluxfit.jacobian(th, pb, k, keep),
+        method="lm").x)
+    ref_flipped, ref = health.polarity_check(shot, ch)
+    assert np.flatnonzero(flipped).tolist() == np.flatnonzero(ref_flipped).tolist() == [25]
+    assert np.array_equal(np.isnan(slope), np.isnan(ref)) and np.sum(np.isfinite(ref)) > 20
+    assert np.nanmax(np.abs(slope - ref)) < 1e-3

@@ -16,7 +16,7 @@ from ..config import SeedConfig
 from ..data import Shot
 from ..physics import K_MU0, flux_density_jacobian, flux_kernel
 from ..preprocess import integrate_flux
-from .common import ls_covariance, nm_then_lm
+from .common import ls_covariance
 
 
 @dataclass
@@ -172,6 +172,205 @@ def grid_start(pb: FluxProblem, k: int, cols: np.ndarray) -> np.ndarray | None:
     return np.r_[cand[i] / pb.pscale, moment[i] / pb.mscale]
 
 
+NM_STEP = np.r_[[0.005] * 3, [0.02] * 3]
+"""The Nelder-Mead simplex's initial steps (scaled parameters), as
+:func:`~magfilter.estimators.common.nm_then_lm` is given them."""
+
+
+PAIRWISE_BLOCK = 128
+"""numpy's pairwise-summation block: a sum of at most this many terms is
+one block of eight accumulators (:func:`_np_sum`)."""
+
+
+@njit(cache=True)
+def _np_sum(a: np.ndarray, n: int) -> float:
+    """``np.sum(a[:n])`` to the bit for ``n <= PAIRWISE_BLOCK``: numpy's
+    pairwise summation, which below that is one block of eight accumulators
+    (sequential below eight terms)."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i]
+        return res
+    r = a[:8].copy()
+    i = 8
+    while i < n - n % 8:
+        for j in range(8):
+            r[j] += a[i + j]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        res += a[i]
+        i += 1
+    return res
+
+
+@njit(cache=True)
+def _nm_cost(theta: np.ndarray, pscale: float, mscale: float, position: np.ndarray, axis: np.ndarray,
+             flux: np.ndarray, sigma: np.ndarray, cols: np.ndarray, buf: np.ndarray, sq: np.ndarray) -> float:
+    """Sum of squares of :func:`residual` (one sample's ``flux`` and ``sigma`` rows), as numpy computes it."""
+    flux_kernel(theta[:3] * pscale, theta[3:] * mscale, position, axis, buf)
+    for i in range(cols.size):
+        c = cols[i]
+        r = (buf[c] - flux[c]) / sigma[c]
+        sq[i] = r * r
+    return _np_sum(sq, cols.size)
+
+
+@njit(cache=True)
+def _sort_simplex(sim: np.ndarray, fsim: np.ndarray) -> bool:
+    """Sort the vertices by cost, in place (insertion sort); False, leaving
+    the order undefined, when two costs tie or one is NaN (numpy's argsort
+    may then order them otherwise)."""
+    n = fsim.size
+    for i in range(n):
+        if np.isnan(fsim[i]):
+            return False
+        for j in range(i):
+            if fsim[i] == fsim[j]:
+                return False
+    for i in range(1, n):
+        f = fsim[i]
+        row = sim[i].copy()
+        j = i - 1
+        while j >= 0 and fsim[j] > f:
+            fsim[j + 1] = fsim[j]
+            sim[j + 1] = sim[j]
+            j -= 1
+        fsim[j + 1] = f
+        sim[j + 1] = row
+    return True
+
+
+@njit(cache=True)
+def nelder_mead_kernel(simplex: np.ndarray, maxfev: int, xatol: float, fatol: float, pscale: float, mscale: float,
+                       position: np.ndarray, axis: np.ndarray, flux: np.ndarray, sigma: np.ndarray,
+                       cols: np.ndarray) -> tuple[np.ndarray, float, bool]:
+    """scipy's Nelder-Mead (``scipy.optimize.minimize(method="Nelder-Mead")``
+    with ``initial_simplex``, ``xatol``, ``fatol``, ``maxiter = maxfev``, not
+    adaptive, no bounds) of :func:`_nm_cost`, compiled: the same steps in the
+    same floating-point order, so the same result to the bit.
+
+    Returns the best vertex, its cost, and False where the result may
+    differ from scipy's (two vertex costs tied or one was NaN at a sort):
+    the caller then runs scipy's."""
+    sim = simplex.copy()
+    nv, n = sim.shape
+    buf = np.empty(position.shape[0])
+    sq = np.empty(cols.size)
+    fsim = np.full(nv, np.inf)
+    calls = 0
+    for k in range(nv):
+        if calls >= maxfev:
+            break
+        calls += 1
+        fsim[k] = _nm_cost(sim[k], pscale, mscale, position, axis, flux, sigma, cols, buf, sq)
+    if not _sort_simplex(sim, fsim):
+        return sim[0].copy(), np.inf, False
+    iterations = 1
+    xbar = np.empty(n)
+    while calls < maxfev and iterations < maxfev:
+        conv = True
+        for j in range(1, nv):
+            for i in range(n):
+                if not abs(sim[j, i] - sim[0, i]) <= xatol:
+                    conv = False
+        for j in range(1, nv):
+            if not abs(fsim[0] - fsim[j]) <= fatol:
+                conv = False
+        if conv:
+            break
+        xbar[:] = sim[0]
+        for j in range(1, nv - 1):
+            xbar += sim[j]
+        xbar /= n
+        last = sim[nv - 1]
+        calls += 1
+        xr = 2.0 * xbar - last
+        fxr = _nm_cost(xr, pscale, mscale, position, axis, flux, sigma, cols, buf, sq)
+        stop = False
+        if fxr < fsim[0]:
+            if calls >= maxfev:
+                stop = True
+            else:
+                calls += 1
+                xe = 3.0 * xbar - 2.0 * last
+                fxe = _nm_cost(xe, pscale, mscale, position, axis, flux, sigma, cols, buf, sq)
+                if fxe < fxr:
+                    sim[nv - 1] = xe
+                    fsim[nv - 1] = fxe
+                else:
+                    sim[nv - 1] = xr
+                    fsim[nv - 1] = fxr
+        elif fxr < fsim[nv - 2]:
+            sim[nv - 1] = xr
+            fsim[nv - 1] = fxr
+        else:
+            shrink = False
+            if fxr < fsim[nv - 1]:
+                if calls >= maxfev:
+                    stop = True
+                else:
+                    calls += 1
+                    xc = 1.5 * xbar - 0.5 * last
+                    fxc = _nm_cost(xc, pscale, mscale, position, axis, flux, sigma, cols, buf, sq)
+                    if fxc <= fxr:
+                        sim[nv - 1] = xc
+                        fsim[nv - 1] = fxc
+                    else:
+                        shrink = True
+            elif calls >= maxfev:
+                stop = True
+            else:
+                calls += 1
+                xcc = 0.5 * xbar + 0.5 * last
+                fxcc = _nm_cost(xcc, pscale, mscale, position, axis, flux, sigma, cols, buf, sq)
+                if fxcc < fsim[nv - 1]:
+                    sim[nv - 1] = xcc
+                    fsim[nv - 1] = fxcc
+                else:
+                    shrink = True
+            if shrink:
+                for j in range(1, nv):
+                    sim[j] = sim[0] + 0.5 * (sim[j] - sim[0])
+                    if calls >= maxfev:
+                        stop = True
+                        break
+                    calls += 1
+                    fsim[j] = _nm_cost(sim[j], pscale, mscale, position, axis, flux, sigma, cols, buf, sq)
+        if not stop:
+            iterations += 1
+        if not _sort_simplex(sim, fsim):
+            return sim[0].copy(), np.inf, False
+    return sim[0].copy(), fsim[0], True
+
+
+def nelder_mead(pb: FluxProblem, k: int, cols: np.ndarray, x0: np.ndarray) -> tuple[float, np.ndarray]:
+    """Sample ``k``'s Nelder-Mead fit from the scaled ``x0`` as
+    :func:`~magfilter.estimators.common.nm_then_lm` makes it (scipy's, with
+    ``fminsearch``'s defaults and steps :data:`NM_STEP`), by the compiled
+    copy :func:`nelder_mead_kernel`, or scipy's where that cannot promise
+    the same result.  Returns the sum of squares and the scaled parameters."""
+    x0 = np.asarray(x0, dtype=float)
+    n = x0.size
+    simplex = np.vstack([x0, x0 + np.diag(NM_STEP)])
+    same = cols.size <= PAIRWISE_BLOCK
+    if same:
+        x, cost, same = nelder_mead_kernel(simplex, 200 * n, 1e-4, 1e-4, float(pb.pscale), float(pb.mscale),
+                                           pb.position, pb.axis, np.ascontiguousarray(pb.flux[k]),
+                                           np.ascontiguousarray(pb.sigma[k]),
+                                           np.ascontiguousarray(cols, dtype=np.int64))
+    if same:
+        return float(cost), x
+    from scipy.optimize import minimize
+
+    buf = np.empty(pb.position.shape[0])
+    nm = minimize(lambda th: float(np.sum(residual(th, pb, k, cols, buf) ** 2)), x0, method="Nelder-Mead",
+                  options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-4, "maxiter": 200 * n,
+                           "maxfev": 200 * n})
+    return float(nm.fun), nm.x
+
+
 def fit_one(pb: FluxProblem, k: int, x0: np.ndarray, lm_only: bool = False
              ) -> tuple[np.ndarray, np.ndarray, float, int]:
     """NM then LM from ``x0`` (scaled); the lower sum of squares wins
@@ -189,8 +388,18 @@ def fit_one(pb: FluxProblem, k: int, x0: np.ndarray, lm_only: bool = False
                             method="lm", xtol=1e-12, ftol=1e-12)
         cost, x, which = float(2 * fit.cost), fit.x, 2
     else:
-        cost, x, which = nm_then_lm(lambda th: residual(th, pb, k, cols, buf), lambda th: jacobian(th, pb, k, cols),
-                                    x0, np.r_[[0.005] * 3, [0.02] * 3])
+        # nm_then_lm's fit, its Nelder-Mead compiled (:func:`nelder_mead`): the same result to the bit
+        from scipy.optimize import least_squares
+
+        nm_cost, nm_x = nelder_mead(pb, k, cols, x0)
+        cand = [(nm_cost, nm_x, 1)]
+        try:
+            lm = least_squares(lambda th: np.array(residual(th, pb, k, cols, buf)), nm_x,
+                               jac=lambda th: jacobian(th, pb, k, cols), method="lm", xtol=1e-12, ftol=1e-12)
+            cand.append((float(2 * lm.cost), lm.x, 2))
+        except (ValueError, np.linalg.LinAlgError):
+            pass
+        cost, x, which = min(cand, key=lambda c: c[0])
     scale = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
     return x, ls_covariance(jacobian(x, pb, k, cols), cost, 6) * np.outer(scale, scale), cost, which
 
