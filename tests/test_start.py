@@ -267,3 +267,41 @@ def test_the_polarity_checks_compiled_refits_give_scipys_slopes(monkeypatch):
     assert np.flatnonzero(flipped).tolist() == np.flatnonzero(ref_flipped).tolist() == [25]
     assert np.array_equal(np.isnan(slope), np.isnan(ref)) and np.sum(np.isfinite(ref)) > 20
     assert np.nanmax(np.abs(slope - ref)) < 1e-3
+
+
+def test_the_grid_starts_least_squares_is_lapacks(sand):
+    """The grid start's per-candidate moment solve (``fluxfit._small_lstsq``,
+    Gram-Schmidt) gives ``np.linalg.lstsq``'s moments and sums of squares to
+    rounding and the same best candidate; a rank-deficient system gets
+    lstsq's minimum-norm solution."""
+    shot, ch, pb = sand
+    cand = fluxfit.grid_candidates(pb)
+    rcond = np.finfo(float).eps * 30
+    q, r, qb = np.empty((30, 3)), np.empty((3, 3)), np.empty(3)
+    ks = _determined(pb, load_config().seed)
+    for k in ks[:: max(ks.size // 6, 1)]:
+        cols = np.flatnonzero(pb.usable[k])
+        w = 1.0 / pb.sigma[k, cols]
+        cost, moment = fluxfit.grid_costs(cand, np.ascontiguousarray(pb.position[cols]),
+                                          np.ascontiguousarray(pb.axis[cols]), np.ascontiguousarray(pb.flux[k, cols]), w)
+        ref = np.full(cand.shape[0], np.inf)
+        for i in range(0, cand.shape[0], 7):
+            a = np.stack([coil_flux(cand[i], e, pb.position[cols], pb.axis[cols]) * w for e in np.eye(3)], axis=1)
+            m = np.linalg.lstsq(a, pb.flux[k, cols] * w, rcond=None)[0]
+            ref[i] = np.sum((a @ m - pb.flux[k, cols] * w) ** 2)
+            assert np.allclose(moment[i], m, rtol=1e-9, atol=1e-12 * np.max(np.abs(m)))
+            assert cost[i] == pytest.approx(ref[i], rel=1e-9)
+        assert np.argmin(cost[::7]) == np.argmin(ref[::7])
+    a = np.random.default_rng(6).normal(size=(30, 3))
+    a[:, 2] = 2.0 * a[:, 0]
+    b = np.random.default_rng(7).normal(size=30)
+    q = np.empty((30, 3))
+    assert np.allclose(fluxfit._small_lstsq(a, b, rcond, q, r, qb), np.linalg.lstsq(a, b, rcond=rcond)[0],
+                       rtol=1e-12, atol=1e-14)
+
+
+def coil_flux(p: np.ndarray, m: np.ndarray, position: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Field of the dipole ``m`` at ``p`` along each coil's axis (numpy, from physics)."""
+    from magfilter.physics import coil_flux_density
+
+    return coil_flux_density(p[None], m[None], position, axis)[0]

@@ -121,12 +121,62 @@ def grid_candidates(pb: FluxProblem) -> np.ndarray:
 
 
 @njit(cache=True)
+def _small_lstsq(a: np.ndarray, b: np.ndarray, rcond: float, q: np.ndarray, r: np.ndarray, qb: np.ndarray
+                 ) -> np.ndarray:
+    """The least-squares solution of ``a x = b`` for a (C, 3) ``a`` by
+    modified Gram-Schmidt with one reorthogonalisation (``q``, ``r``, ``qb``:
+    (C, 3), (3, 3), (3,) work arrays); where ``a`` is rank-deficient at
+    ``rcond`` (a diagonal of ``r`` at or below ``rcond`` times the largest
+    column norm), ``np.linalg.lstsq``'s minimum-norm solution instead.  A
+    few times faster than LAPACK's SVD solver on 3 columns."""
+    c, n = a.shape
+    q[:, :] = a
+    r[:, :] = 0.0
+    big = 0.0
+    for j in range(n):
+        d = 0.0
+        for k in range(c):
+            d += a[k, j] * a[k, j]
+        big = max(big, np.sqrt(d))
+    for j in range(n):
+        for _ in range(2):
+            for i in range(j):
+                d = 0.0
+                for k in range(c):
+                    d += q[k, i] * q[k, j]
+                r[i, j] += d
+                for k in range(c):
+                    q[k, j] -= d * q[k, i]
+        nrm = 0.0
+        for k in range(c):
+            nrm += q[k, j] * q[k, j]
+        nrm = np.sqrt(nrm)
+        if not nrm > rcond * big:
+            return np.linalg.lstsq(a, b, rcond)[0]
+        r[j, j] = nrm
+        for k in range(c):
+            q[k, j] /= nrm
+    for j in range(n):
+        d = 0.0
+        for k in range(c):
+            d += q[k, j] * b[k]
+        qb[j] = d
+    x = np.empty(n)
+    for j in range(n - 1, -1, -1):
+        d = qb[j]
+        for i in range(j + 1, n):
+            d -= r[j, i] * x[i]
+        x[j] = d / r[j, j]
+    return x
+
+
+@njit(cache=True)
 def grid_costs(cand: np.ndarray, position: np.ndarray, axis: np.ndarray, flux: np.ndarray,
                w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For each candidate position, the moment solving the weighted linear
     least squares of the field (linear in the moment: its columns are the
-    field of unit moments) and the sum of squares left; ``inf`` where the
-    field is not finite (a candidate on a coil).
+    field of unit moments; :func:`_small_lstsq`) and the sum of squares
+    left; ``inf`` where the field is not finite (a candidate on a coil).
 
     Returns
     -------
@@ -139,6 +189,7 @@ def grid_costs(cand: np.ndarray, position: np.ndarray, axis: np.ndarray, flux: n
     a = np.empty((c, 3))
     col = np.empty(c)
     unit = np.zeros(3)
+    wq, wr, wqb = np.empty((c, 3)), np.empty((3, 3)), np.empty(3)
     bw = flux * w
     rcond = np.finfo(np.float64).eps * max(c, 3)
     for i in range(n):
@@ -152,9 +203,12 @@ def grid_costs(cand: np.ndarray, position: np.ndarray, axis: np.ndarray, flux: n
                 ok = ok and np.isfinite(a[r, j])
         if not ok:
             continue
-        m = np.linalg.lstsq(a, bw, rcond)[0]
-        res = a @ m - bw
-        cost[i] = np.sum(res * res)
+        m = _small_lstsq(a, bw, rcond, wq, wr, wqb)
+        total = 0.0
+        for r in range(c):
+            e = a[r, 0] * m[0] + a[r, 1] * m[1] + a[r, 2] * m[2] - bw[r]
+            total += e * e
+        cost[i] = total
         moment[i] = m
     return cost, moment
 
