@@ -458,3 +458,45 @@ def test_stream_counts_what_fell_behind_and_drops_nothing(shot_file):
     assert 0 < st2.behind == int(np.sum(lat2 > budget)) < st2.messages == len(got2)
     assert sorted(last_by_time(messages("\n".join(got2)))) == list(shot.time)
     assert [json.loads(a)["state"] for a in got] == [json.loads(b)["state"] for b in got2]
+
+
+def _consider_loop(dts, carried, sens, used, jac, h, p, sig2, me):
+    """``Tracker._consider``'s loop as it was in numpy (the reference of the compiled one)."""
+    from magfilter.models import transition
+
+    for i in range(p.shape[0]):
+        if i > 0 or carried:
+            sens = transition(float(dts[i])) @ sens
+        u = used[i]
+        hu = jac[i, u]
+        k = (p[i] @ hu.T) / (1.0 + (me * h[i, u]) ** 2)[None]
+        sens = sens - k @ (hu @ sens)
+        sens[:, u] -= k
+        p[i] += (sens * sig2[None]) @ sens.T
+    return sens
+
+
+def test_the_compiled_consider_term_equals_the_numpy_loop(monkeypatch):
+    """On a late start whose offsets the batch start estimated (the consider
+    term in use), the compiled ``_consider_run`` widens the published
+    covariances as the numpy loop did, to rounding; the states are the same."""
+    import dataclasses
+    import warnings
+
+    from magfilter.estimators import ukf
+    from magfilter.scenario import load_scenario, simulate
+
+    sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0, offsets=0.002)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.001, seed=sc.seed)
+    cfg = ukf.as_config({"seed": {"workers": 1}})
+    run, tr = ukf.causal_run(shot, cfg)
+    assert tr._cons is not None
+    monkeypatch.setattr(ukf, "_consider_run", _consider_loop)
+    ref, _ = ukf.causal_run(shot, cfg)
+    ks = np.flatnonzero(run.processed)
+    np.testing.assert_array_equal(run.x[ks], ref.x[ks])
+    scale = np.sqrt(np.einsum("nii->ni", ref.p[ks]))
+    widened = ref.p[ks] / (scale[:, :, None] * scale[:, None, :])
+    assert np.max(np.abs(run.p[ks] / (scale[:, :, None] * scale[:, None, :]) - widened)) < 1e-10

@@ -2663,6 +2663,38 @@ STALL = 64
 as stalled (:class:`Tracker`'s seed may then take its best fit so far)."""
 
 
+@njit(cache=True)
+def _consider_run(dts: np.ndarray, carried: bool, sens: np.ndarray, used: np.ndarray, jac: np.ndarray, h: np.ndarray,
+                  p: np.ndarray, sig2: np.ndarray, me: float) -> np.ndarray:
+    """The loop of :meth:`Tracker._consider`, compiled: over the samples
+    ``i`` of ``p`` (M, 12, 12; widened in place), the consider sensitivity
+    ``sens`` (12, C) carried by the transition over ``dts[i]`` (for ``i =
+    0`` only if ``carried``), then through the update on the channels
+    ``used[i]`` (gain from ``p[i]`` and the Jacobian ``jac[i]``, model
+    error ``me`` on the predicted ``h[i]``), and ``sens diag(sig2) sens^T``
+    added to ``p[i]``.  Returns the last sensitivity."""
+    m = p.shape[0]
+    f, q, one = np.empty((12, 12)), np.empty((12, 12)), np.ones(12)
+    for i in range(m):
+        if i > 0 or carried:
+            dynamics_kernel(dts[i], 0.0, 0.0, one, one, f, q)
+            sens = f @ sens
+        idx = np.flatnonzero(used[i])
+        nu = idx.size
+        hu = np.empty((nu, 12))
+        for a in range(nu):
+            hu[a] = jac[i, idx[a]]
+        k = p[i] @ np.ascontiguousarray(hu.T)
+        for a in range(nu):
+            k[:, a] /= 1.0 + (me * h[i, idx[a]]) ** 2
+        sens = sens - k @ (hu @ sens)
+        for a in range(nu):
+            sens[:, idx[a]] -= k[:, a]
+        sw = sens * sig2.reshape(1, -1)
+        p[i] += sw @ np.ascontiguousarray(sens.T)
+    return sens
+
+
 class Tracker:
     """Streaming filter (the configured update): feed samples as they arrive,
     get causal estimates.  ``magfilter track --method ukf`` is this procedure
@@ -3002,7 +3034,8 @@ class Tracker:
         (``E_k`` the channels the update used, ``K_k = P_k H_k^T R_k^-1`` from
         the posterior and the Jacobian at the estimate), from zero at the
         start.  The filter's own covariance (its next prior, the gate and
-        the NIS) is unchanged; only what it publishes is widened.
+        the NIS) is unchanged; only what it publishes is widened.  The loop
+        over the samples is compiled (:func:`_consider_run`).
 
         Parameters
         ----------
@@ -3013,7 +3046,7 @@ class Tracker:
             The channels the gates left out.
         ks : (M,) int array
         """
-        if self._cons is None:
+        if self._cons is None or len(times) == 0:
             return
         t_prev, sens, sig2, params = self._cons
         m, c = x.shape[0], len(self.coils)
@@ -3021,17 +3054,13 @@ class Tracker:
         _jacobians(DIPOLE, params, NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac, np.zeros((0, c, 0)))
         used = np.isfinite(self._v[ks]) & ~self._ch.whole_channel()[None] & ~rejected
         me = float(self._opts["model_error"])
-        for i in range(m):
-            if t_prev is not None:
-                sens = transition(float(times[i] - t_prev)) @ sens
-            u = used[i]
-            hu = jac[i, u]
-            k = (p[i] @ hu.T) / (1.0 + (me * h[i, u]) ** 2)[None]
-            sens = sens - k @ (hu @ sens)
-            sens[:, u] -= k
-            p[i] += (sens * sig2[None]) @ sens.T
-            t_prev = float(times[i])
-        self._cons[0], self._cons[1] = t_prev, sens
+        dts = np.diff(np.r_[0.0 if t_prev is None else t_prev, np.asarray(times, float)])
+        pc = np.ascontiguousarray(p)
+        sens = _consider_run(dts, t_prev is not None, np.ascontiguousarray(sens, dtype=float), used, jac, h, pc,
+                             np.ascontiguousarray(sig2, dtype=float), me)
+        if pc is not p:
+            p[...] = pc
+        self._cons[0], self._cons[1] = float(times[-1]), sens
 
     def _armed(self) -> bool:
         """Whether the divergence watch may flag a divergence now."""
