@@ -95,6 +95,14 @@ def test_graph_models_on_a_finite_magnet(tmp_path):
     assert out["dipole"][1]["pos_rmse_mm"] > 5 * out["cylinder"][1]["pos_rmse_mm"]
     for src in ("cylinder", "multipole"):
         assert out[src][1]["pos_coverage95"] >= 0.9
+        # the moment's noise by the likelihood on both finite-body models (the
+        # cylinder used to keep the configured value), at a maximum the walk
+        # brackets: a value tried on each side, both of lower evidence
+        tr = out[src][0]
+        assert "maximum marginal likelihood" in tr.info["auto_q_dipole"]
+        tried, ev = tr.info["q_dipole_tried"], tr.info["q_dipole_log_evidence"]
+        q = tr.info["q_dipole"]
+        assert np.any(tried < q) and np.any(tried > q) and np.all(ev <= 0)
     info = out["multipole"][0].info
     c3 = 0.15 ** 2 / 4 - 3 * 0.05 ** 2 / 16
     assert abs(info["shape_c3"] - c3) < 0.05 * c3 and info["shape_c3_std"] > 0

@@ -281,9 +281,15 @@ def test_white_jerk_graph_estimates_the_deceleration_with_bands():
 
     sc = load_scenario("sand_poncelet")
     shot = simulate(sc, noise=0.001, seed=3)
-    tr = run_method(shot, "graph", {"graph": {"motion": "white_jerk", "q_jerk": 1e13}})
+    tr = run_method(shot, "graph", {"graph": {"motion": "white_jerk", "q_jerk": 1e13,
+                                              "q_dipole_select": "likelihood"}})
     assert "acceleration variables" in tr.info["auto_acceleration_window"]
     assert tr.info["q_jerk"] == 1e13 and tr.info["auto_drag_model"].startswith("none")
+    # the noise walks do not run with white jerk, and the track says so (they
+    # used to be skipped silently)
+    assert "q_dipole_select = likelihood is not applied" in tr.info["auto_q_dipole"]
+    assert "not applied" in tr.info["auto_drag_q_accel"] and "q_dipole_tried" not in tr.info
+    assert tr.info["q_dipole"] == 1e10
     x = shot.truth
     s = np.linalg.norm(x[:, 3:6], axis=1)
     inside = np.flatnonzero((x[:, 0] > sc.entry_x) & (x[:, 0] < sc.exit_x) & tr.valid)
@@ -378,7 +384,7 @@ def test_select_noise_finds_the_process_noise_that_made_the_data():
     times, zs, r, x0, p0, scale = _simulated_chain(300, (1e5, 1e9), 2)
 
     def at(which, other):
-        def solve_at(q):
+        def solve_at(q, warm):
             qq = (q, other) if which == 0 else (other, q)
             return log_evidence(*_chain_graph(zs, r, x0, p0, times, qq, scale), times, qq), qq
         return solve_at
@@ -397,7 +403,7 @@ def test_select_noise_walks_to_the_peak_and_stops_at_the_bound():
     calls = []
 
     def peak(at):
-        def solve_at(q):
+        def solve_at(q, warm):
             calls.append(q)
             return -(np.log10(q) - at) ** 2, q
         return solve_at
@@ -412,6 +418,62 @@ def test_select_noise_walks_to_the_peak_and_stops_at_the_bound():
     # (it used to stay where it was, reported as the likelihood's choice)
     assert select_noise(peak(3.0), 1e-5, 1e-2, 1e6)[0] == pytest.approx(1e3)
     assert select_noise(peak(3.0), 1e9, 1e-2, 1e6)[0] == pytest.approx(1e3)
+
+
+def test_select_noise_warm_starts_from_the_best_accepted_value():
+    """Every solve after the first is handed the result of the best value
+    accepted so far, never that of a value the walk rejected (it used to
+    warm-start from the last value tried)."""
+    from magfilter.estimators.graph import select_noise
+
+    seen = []
+
+    def solve_at(q, warm):
+        seen.append((q, warm))
+        return -(np.log10(q) - 3.0) ** 2, q
+
+    q, tried, best = select_noise(solve_at, 1.0, 1e-2, 1e6)
+    assert q == pytest.approx(1e3) and best == q
+    # tried: 1 (start), 0.1 (rejected), 10, 100, 1000, 1e4 (rejected)
+    assert [t for t, _ in seen] == pytest.approx([1.0, 0.1, 10.0, 100.0, 1e3, 1e4])
+    assert [w for _, w in seen] == [None, 1.0, 1.0, 10.0, 100.0, 1e3]
+
+
+def test_select_noise_refines_between_the_decades():
+    """With ``refine`` the walk's bracket is narrowed by parabolic steps in
+    log q: a maximum between two decades is found within 0.05 decades (the
+    grid alone returns the nearest decade, 0.4 decades off), and at a bound
+    (no bracket) nothing more is solved."""
+    from magfilter.estimators.graph import select_noise
+
+    def peak(at):
+        def solve_at(q, warm):
+            x = np.log10(q) - at
+            return -x ** 2 - 0.3 * x ** 3 * (x < 0), q      # not a parabola below the peak
+        return solve_at
+
+    assert select_noise(peak(7.6), 1e10, 1e6, 1e14)[0] == pytest.approx(1e8)
+    q, tried, best = select_noise(peak(7.6), 1e10, 1e6, 1e14, refine=2)
+    assert abs(np.log10(q) - 7.6) < 0.05 and best == q and len(tried) <= 6
+    q, tried, _ = select_noise(peak(5.0), 1e8, 1e6, 1e14, refine=2)
+    assert q == pytest.approx(1e6) and len(tried) == 3
+
+
+def test_select_noise_refined_on_a_chain_between_decades():
+    """On a simulated chain whose white acceleration lies between two
+    decades (3e5), the refined choice is nearer the truth than the decade
+    grid's."""
+    from magfilter.estimators.graph import log_evidence, select_noise
+
+    times, zs, r, x0, p0, scale = _simulated_chain(300, (3e5, 1e9), 4)
+
+    def solve_at(q, warm):
+        qq = (q, 1e9)
+        return log_evidence(*_chain_graph(zs, r, x0, p0, times, qq, scale), times, qq), qq
+
+    grid = select_noise(solve_at, 1e3, 1.0, 1e8)[0]
+    fine = select_noise(solve_at, 1e3, 1.0, 1e8, refine=2)[0]
+    assert abs(np.log10(fine / 3e5)) < abs(np.log10(grid / 3e5)) and abs(np.log10(fine / 3e5)) < 0.25
 
 
 def test_drag_factor_position_is_second_order_exact():

@@ -557,38 +557,48 @@ this to be taken (below it the data do not tell the two values apart)."""
 
 
 def select_noise(solve_at, q0: float, lo: float, hi: float, step: float = 10.0,
-                 tol: float = EVIDENCE_TOL) -> tuple[float, list, object]:
-    """Maximum marginal likelihood over a geometric grid: from ``q0`` walk
-    down by ``step`` while the evidence rises (by more than ``tol``), else
-    up, within ``[lo, hi]``.
+                 tol: float = EVIDENCE_TOL, refine: int = 0) -> tuple[float, list, object]:
+    """Maximum marginal likelihood in ``log q``: from ``q0`` walk down by
+    ``step`` while the evidence rises (by more than ``tol``), else up, within
+    ``[lo, hi]``; then, where the best grid value has a tried neighbour on
+    each side (a bracket), up to ``refine`` steps of successive parabolic
+    interpolation in ``log q`` inside it.
 
     Parameters
     ----------
-    solve_at : callable(q) -> (log evidence, result)
-        Solves the graph with the process-noise density ``q`` (warm-started)
-        and returns its :func:`log_evidence` and whatever the caller keeps.
+    solve_at : callable(q, warm) -> (log evidence, result)
+        Solves the graph with the process-noise density ``q`` and returns
+        its :func:`log_evidence` and whatever the caller keeps.  ``warm`` is
+        the result of the best value accepted so far (``None`` for the
+        first solve), to warm-start from: never a value the walk rejected.
     q0 : float
         Where the walk starts (the configured value, clipped into
         ``[lo, hi]``: a start outside would never step inside).
     lo, hi : float
         The grid's bounds.
+    refine : int
+        Parabolic steps after the walk (0: the grid value).  A step is
+        solved only where the parabola through the best value and its two
+        nearest tried neighbours is concave and its vertex is more than
+        ``REFINE_MIN`` of a step from every value tried; it is kept if its
+        evidence exceeds the best by more than ``tol``.
 
     Returns
     -------
     q : float
-        The grid value of largest evidence.
+        The value of largest evidence.
     tried : list of (q, log evidence)
         Every value solved, in order.
     result : the best value's result
     """
     q0 = min(max(q0, lo), hi)
-    best_e, best_r = solve_at(q0)
+    best_e, best_r = solve_at(q0, None)
     best_q, tried = q0, [(q0, best_e)]
     for direction in (1.0 / step, step):
         q = best_q * direction
         moved = False
         while lo * (1 - 1e-9) <= q <= hi * (1 + 1e-9):
-            e, r = solve_at(q)
+            e, r = solve_at(q, best_r)
             tried.append((q, e))
             if not e > best_e + tol:
                 break
@@ -596,7 +606,34 @@ def select_noise(solve_at, q0: float, lo: float, hi: float, step: float = 10.0,
             q *= direction
         if moved:
             break
+    for _ in range(refine):
+        u = np.log(np.array([t for t, _ in tried]) / best_q) / np.log(step)
+        ev = np.array([e for _, e in tried])
+        below, above = np.flatnonzero(u < -1e-9), np.flatnonzero(u > 1e-9)
+        if not below.size or not above.size:
+            break                       # at a bound: no bracket
+        i, j = below[np.argmax(u[below])], above[np.argmin(u[above])]
+        (um, em), (up, ep) = (u[i], ev[i]), (u[j], ev[j])
+        # the vertex of the parabola through (um, em), (0, best_e), (up, ep)
+        a = ((em - best_e) / um - (ep - best_e) / up) / (um - up)
+        b = (em - best_e) / um - a * um
+        if not a < 0:
+            break
+        v = float(np.clip(-b / (2 * a), um / 2, up / 2))
+        if np.min(np.abs(u - v)) < REFINE_MIN:
+            break
+        q = best_q * step ** v
+        e, r = solve_at(q, best_r)
+        tried.append((q, e))
+        if not e > best_e + tol:
+            break
+        best_q, best_e, best_r = q, e, r
     return best_q, tried, best_r
+
+
+REFINE_MIN = 0.05
+"""The parabolic refinement of :func:`select_noise` stops where its next
+value is within this fraction of a step (in ``log q``) of one tried."""
 
 
 def _damped(lin: gtsam.GaussianFactorGraph, keys: list[tuple[int, int]], lam: float) -> gtsam.GaussianFactorGraph:
@@ -836,6 +873,13 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         model, graph, values, keys, reweight, info = _choose_noise(
             shot, cfg, setup, (model, graph, values, keys, reweight, info), qnow, first, n,
             drag_frac is not None, qa)
+    else:
+        # the walks' evidence and their starting points are the white-acceleration
+        # model's: with white jerk both values stay as configured, and the track says so
+        info["auto_q_dipole"] = (f"{qnow[1]:.3g} A^2 m^4/s^3 (as configured: q_dipole_select = "
+                                 f"{gc.q_dipole_select} is not applied with motion = white_jerk)")
+        info["auto_drag_q_accel"] = (f"not used (motion = white_jerk has no drag law; drag_q_select = "
+                                     f"{gc.drag_q_select} is not applied)")
     info["auto_calibration"] = why
     info["auto_model_error"] = float(cfg.model.model_error)
     info.update(info_drag)
@@ -950,6 +994,13 @@ likelihood prefers 1e7 by 12 log units over 1e8, and 1e7 gives 1.98 mm at
 moment acceleration is no model of a periodic yaw, and where the data are
 weak the evidence then takes the moment for steadier than it is
 (benchmarks/results/graph_noise.md)."""
+Q_DIPOLE_BODY_RANGE = (1e6, 1e14)
+"""The grid's bounds where the source is a finite body (multipole or
+cylinder): the evidence's maximum can lie below ``Q_DIPOLE_RANGE``'s floor
+(afrl_projectile at 0.1 %, benchmarks/results/finite_magnet.md)."""
+Q_DIPOLE_REFINE = 2
+"""Parabolic steps in ``log q`` after the decade walk of the moment's noise
+(:func:`select_noise`)."""
 WALK_ITERATIONS, WALK_TOL = 3, 1e-7
 """Levenberg-Marquardt iterations at most, and relative tolerance, of each
 graph the walk solves (warm-started from the previous one)."""
@@ -971,28 +1022,27 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
     model = current[0]
     kept = dict(current[5])
     times = shot.time[first:n]
-    last = {"values": current[2]}
     notes = {}
 
-    def walk(which: int, lo: float, hi: float, what: str, unit: str):
+    def walk(which: int, lo: float, hi: float, what: str, unit: str, refine: int = 0):
         nonlocal current
 
-        def solve_at(q: float):
+        def solve_at(q: float, warm: tuple | None):
             qq = list(qnow)
             qq[which] = q
-            m, g, v, kk, rw = setup(model.calibrate, model.gains, model.source, last["values"], model.weights,
-                                    tuple(qq))
-            # warm-started, weights held, to the evidence's accuracy (not the final solve's)
+            # warm-started from the best solution accepted so far (the walk's
+            # start: the solution handed in), never from a rejected value
+            start = (current if warm is None else warm)[2]
+            m, g, v, kk, rw = setup(model.calibrate, model.gains, model.source, start, model.weights, tuple(qq))
+            # weights held, to the evidence's accuracy (not the final solve's)
             v, inf = optimise(g, v, kk, None, min(int(gc.max_iterations), WALK_ITERATIONS), False, WALK_TOL)
-            last["values"] = v
             return log_evidence(g, v, times, tuple(qq)), (m, g, v, kk, rw, inf)
 
-        q, tried, best = select_noise(solve_at, qnow[which], lo, hi)
+        q, tried, best = select_noise(solve_at, qnow[which], lo, hi, refine=refine)
         e_best = dict(tried)[q]
         qnow[which] = q
         current = best
-        last["values"] = best[2]
-        rows = ", ".join(f"{t:.0e}: {e - e_best:+.1f}" for t, e in sorted(tried))
+        rows = ", ".join(f"{t:.2g}: {e - e_best:+.1f}" for t, e in sorted(tried))
         notes[what] = (f"{q:.3g} {unit} (maximum marginal likelihood, decades from the configured "
                        f"{tried[0][0]:.3g}; log evidence against the chosen: {rows})")
         bare = what[len("auto_"):]
@@ -1003,17 +1053,20 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
         walk(0, DRAG_Q_LOW, max(q_top, qnow[0]), "auto_drag_q_accel", "m^2/s^3")
     elif drag:
         notes["auto_drag_q_accel"] = f"{qnow[0]:.3g} m^2/s^3 (as configured: drag_q_select = {gc.drag_q_select})"
-    # auto: the moment's noise from the data where the graph estimates the
-    # body's shape (multipole: a loose moment soaks up the finite body's field,
-    # finite_magnet.md), as configured on a point dipole (there the likelihood
-    # takes the moment for steadier than it is at 1 % noise: tumbling's
-    # attitude 0.44 -> 0.57 deg, straight_yaw's 0.32 -> 0.35 deg; graph_noise.md)
-    want_qd = gc.q_dipole_select == "likelihood" or (gc.q_dipole_select == "auto" and model.n_shape > 0)
+    # auto: the moment's noise from the data where the source is a finite body
+    # (multipole or cylinder: a loose moment soaks up the body's field the
+    # model leaves out, finite_magnet.md); as configured on a point dipole
+    # (there the likelihood takes the moment for steadier than it is at 1 %
+    # noise: tumbling's attitude 0.44 -> 0.57 deg, straight_yaw's 0.32 -> 0.35
+    # deg; graph_noise.md)
+    body = model.source is not None and model.source.model != "dipole"
+    want_qd = gc.q_dipole_select == "likelihood" or (gc.q_dipole_select == "auto" and body)
     if want_qd and qnow[0] > 0 and qnow[1] > 0:
-        walk(1, *Q_DIPOLE_RANGE, "auto_q_dipole", "A^2 m^4/s^3")
+        walk(1, *(Q_DIPOLE_BODY_RANGE if body else Q_DIPOLE_RANGE), "auto_q_dipole", "A^2 m^4/s^3",
+             refine=Q_DIPOLE_REFINE)
         notes["auto_q_dipole"] += f" (q_dipole_select = {gc.q_dipole_select})"
     else:
-        why = ("no shape is estimated" if gc.q_dipole_select == "auto" else "as configured")
+        why = ("the source is a point dipole" if gc.q_dipole_select == "auto" else "as configured")
         notes["auto_q_dipole"] = (f"{qnow[1]:.3g} A^2 m^4/s^3 ({why}: q_dipole_select = {gc.q_dipole_select})")
     m, g, v, kk, rw, inf = current
     if "drag_q_accel_tried" in notes or "q_dipole_tried" in notes:
