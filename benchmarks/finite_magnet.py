@@ -24,6 +24,8 @@ averaged over 12.6 mm-radius coil discs.
 Usage: python benchmarks/finite_magnet.py [--quick] [--methods rts,ukf,graph] [--shots a,b] [--noises 0.001,0]
 [--drag auto|none|poncelet] (the graph's ``[graph] drag_model``; default: its default, ``auto``)
 [--q-dipole Q] (``[model] q_dipole`` for every method; default: the configuration's)
+[--sources point:dipole,finite:multipole,finite:cylinder] (only these runs: ``point:`` or ``finite:`` and a
+source, or a bare source for both; default: all)
 (prints markdown)
 """
 
@@ -126,6 +128,10 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                     if finite:
                         runs += [("graph", "multipole"), ("graph", "cylinder")]
                     runs += [("graph", "auto")]
+                if "--sources" in sys.argv:
+                    want = sys.argv[sys.argv.index("--sources") + 1].split(",")
+                    kind = "finite" if finite else "point"
+                    runs = [r for r in runs if r[1] in want or f"{kind}:{r[1]}" in want]
                 unsized = dataclasses.replace(shot, attrs={k: v for k, v in shot.attrs.items() if "magnet" not in k})
                 tracks = {}
                 for method, src in runs:

@@ -16,9 +16,14 @@ Position RMSE and 95 % coverage over the array region (the finite shots
 against the body's magnetic centre), the values chosen, c3 against its truth
 where the multipole was chosen, and the wall time (indicative under load).
 
+``--seeds`` draws the noise with the given seeds instead (several draws a
+cell); ``--sized`` keeps the finite shots' size (``auto`` then runs the exact
+cylinder).
+
 Usage::
 
     python benchmarks/graph_noise.py [--shots straight_yaw,afrl_projectile_long8] [--noises 0.001,0.01]
+        [--configs default,drag-only] [--seeds 0,1,2] [--sized]
 
 Prints markdown.
 """
@@ -49,12 +54,13 @@ two choices (only drag_q_accel chosen, q_dipole 1e10; only q_dipole chosen
 where the shape is estimated, drag_q_accel 1e4) to tell which one moves a row."""
 
 
-def row(name: str, noise: float, configs: list[str]) -> list[str]:
+def row(name: str, noise: float, configs: list[str], seed: int | None = None, sized: bool = False) -> list[str]:
     sc = load_scenario(name)
-    shot = simulate(sc, noise=noise)
+    shot = simulate(sc, noise=noise, seed=seed)
     truth, zc = magnetic_centre_truth(shot, sc)
     ev = dataclasses.replace(shot, truth=truth)
-    unsized = dataclasses.replace(shot, attrs={k: v for k, v in shot.attrs.items() if "magnet" not in k})
+    unsized = shot if sized else dataclasses.replace(shot, attrs={k: v for k, v in shot.attrs.items()
+                                                                  if "magnet" not in k})
     out = []
     for label in configs:
         cfg = CONFIGS[label]
@@ -70,7 +76,8 @@ def row(name: str, noise: float, configs: list[str]) -> list[str]:
             true3 = ph.cylinders_multipole(sc.magnet, 5, zc)[1]
             c3 = (f"{tr.info['shape_c3'] * 1e6:.5g} +- {tr.info['shape_c3_std'] * 1e6:.2g} / {true3 * 1e6:.5g} "
                   f"({100 * (tr.info['shape_c3'] / true3 - 1):+.1f} %)")
-        out.append(f"| {name} | {noise:g} | {label} | {src} | {e['n_valid']}/{e['n_region']} | "
+        out.append(f"| {name} | {noise:g} | {'-' if seed is None else seed} | {label} | {src} | "
+                   f"{e['n_valid']}/{e['n_region']} | "
                    f"{e.get('pos_rmse_mm', float('nan')):.3f} | {e.get('pos_coverage95', float('nan')):.2f} | "
                    f"{e.get('att_rmse_deg', float('nan')):.3f} | {tr.info['q_accel']:.0e} | "
                    f"{tr.info['q_dipole']:.0e} | {c3} | {sec:.1f} |")
@@ -84,13 +91,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--noises", default="0.001,0.01")
     ap.add_argument("--configs", default="default,likelihood,fixed",
                     help="comma-separated: default, likelihood (q_dipole too), fixed, drag-only, qdipole-only")
+    ap.add_argument("--seeds", default="", help="comma-separated noise seeds (default: the scenario's own)")
+    ap.add_argument("--sized", action="store_true", help="keep the finite shots' size (auto: the cylinder)")
     args = ap.parse_args(argv)
-    lines = ["| shot | noise | q | source | valid in array | position RMSE (mm) | 95 % coverage | attitude RMSE (deg) | "
-             "q_accel | q_dipole | c3 (mm^2) est +- std / truth | s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    seeds = [int(x) for x in args.seeds.split(",") if x.strip()] or [None]
+    lines = ["| shot | noise | seed | q | source | valid in array | position RMSE (mm) | 95 % coverage | "
+             "attitude RMSE (deg) | q_accel | q_dipole | c3 (mm^2) est +- std / truth | s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name in args.shots.split(","):
         for noise in (float(x) for x in args.noises.split(",")):
-            lines += row(name, noise, args.configs.split(","))
+            for seed in seeds:
+                lines += row(name, noise, args.configs.split(","), seed, args.sized)
     print("\n".join(lines))
     return 0
 

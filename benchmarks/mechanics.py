@@ -43,6 +43,7 @@ VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "dr
             "graph-fixed-q": ("graph", {"graph": {"drag_q_accel": 1e4, "drag_q_select": "fixed", "q_dipole_select": "fixed"}}),
             "graph-fixed-offsets": ("graph", {"graph": {"pretrigger_offsets": "fixed"}}),
             "graph-qdipole-likelihood": ("graph", {"graph": {"q_dipole_select": "likelihood"}}),
+            "graph-qdipole-fixed": ("graph", {"graph": {"q_dipole_select": "fixed"}}),
             **{f"graph-jerk-1e{e}": ("graph", {"graph": {"motion": "white_jerk", "q_jerk": 10.0 ** e}})
                for e in range(9, 15)}}
 """Method names beside the estimators': a method and its configuration
@@ -52,7 +53,8 @@ variables with white jerk of density Q m^2/s^5; ``graph-no-drag``: the constant-
 prior everywhere (the graph's default before drag_model = "auto"); ``graph-fixed-offsets``: the pre-trigger offsets taken as exact, as
 before they became variables; ``graph-fixed-q``: drag_q_accel and q_dipole as configured, 1e4 and 1e10,
 not chosen by the likelihood, the default before session 6; ``graph-qdipole-likelihood``: q_dipole chosen by the
-likelihood on a point dipole too, the default of session 6's runs)."""
+likelihood on a point dipole too, the default of session 6's runs; ``graph-qdipole-fixed``: q_dipole as
+configured, 1e10, the default on a point dipole before session 8)."""
 
 EDGE = 10
 """Samples next to the planes left out of the 'interior' acceleration RMSE."""
@@ -261,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
                    "against the rows of this run (or of --rows)")
     p.add_argument("--before-methods", default="", help="comma-separated methods of the --before rows to keep "
                    "(default: all)")
+    p.add_argument("--before-seeds", type=int, default=None, help="keep the --before rows of seeds below this "
+                   "(default: all): to pair them with a run of fewer seeds")
     args = p.parse_args(argv)
     if args.rows:
         rows = [_upgrade(r) for f in args.rows for r in json.loads(Path(f).read_text())]
@@ -287,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.before:
         keep = {m for m in args.before_methods.split(",") if m}
         before = [_upgrade(r) for f in args.before for r in json.loads(Path(f).read_text())
-                  if not keep or r["method"] in keep]
+                  if (not keep or r["method"] in keep) and (args.before_seeds is None or r["seed"] < args.before_seeds)]
         before = list({(r["scenario"], r["layout"], r["noise"], r["seed"], r["method"]): r for r in before}.values())
         text = "### Before / after\n\n" + compare(before, rows) + "\n\n" + text
     print(text)

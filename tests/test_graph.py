@@ -91,6 +91,11 @@ def test_graph_matches_rts_and_passes_the_contract(sand, sand_rts, tmp_path, che
     assert g["n_valid"] == g["n_region"]
     assert g["pos_rmse_mm"] < 1.15 * r["pos_rmse_mm"]
     assert tr.info["iterations"] >= 1 and tr.info["final_error"] <= tr.info["initial_error"]
+    # a point dipole with the drag law as its motion model: auto chooses the
+    # moment's noise by the likelihood too (it used to keep the configured
+    # 1e10 on every point dipole; benchmarks/results/mechanics.md)
+    assert "drag_c2" in tr.info and "maximum marginal likelihood" in tr.info["auto_q_dipole"]
+    assert tr.info["q_dipole_tried"].size >= 2 and np.all(tr.info["q_dipole_log_evidence"] <= 0)
     write_shot(sand, tmp_path / "s.h5")
     write_track(tr, tmp_path / "t.h5")
     assert checker(tmp_path / "s.h5", tmp_path / "t.h5").returncode == 0

@@ -1055,18 +1055,19 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
         notes["auto_drag_q_accel"] = f"{qnow[0]:.3g} m^2/s^3 (as configured: drag_q_select = {gc.drag_q_select})"
     # auto: the moment's noise from the data where the source is a finite body
     # (multipole or cylinder: a loose moment soaks up the body's field the
-    # model leaves out, finite_magnet.md); as configured on a point dipole
-    # (there the likelihood takes the moment for steadier than it is at 1 %
-    # noise: tumbling's attitude 0.44 -> 0.57 deg, straight_yaw's 0.32 -> 0.35
-    # deg; graph_noise.md)
+    # model leaves out, finite_magnet.md) or where the drag law is the motion
+    # model (sand_poncelet's c2, mechanics.md); as configured on a point dipole
+    # in free flight (there the likelihood takes the moment for steadier than
+    # it is at 1 % noise: tumbling's attitude 0.44 -> 0.57 deg, straight_yaw's
+    # 0.32 -> 0.35 deg; graph_noise.md)
     body = model.source is not None and model.source.model != "dipole"
-    want_qd = gc.q_dipole_select == "likelihood" or (gc.q_dipole_select == "auto" and body)
+    want_qd = gc.q_dipole_select == "likelihood" or (gc.q_dipole_select == "auto" and (body or drag))
     if want_qd and qnow[0] > 0 and qnow[1] > 0:
         walk(1, *(Q_DIPOLE_BODY_RANGE if body else Q_DIPOLE_RANGE), "auto_q_dipole", "A^2 m^4/s^3",
              refine=Q_DIPOLE_REFINE)
         notes["auto_q_dipole"] += f" (q_dipole_select = {gc.q_dipole_select})"
     else:
-        why = ("the source is a point dipole" if gc.q_dipole_select == "auto" else "as configured")
+        why = ("a point dipole without the drag law" if gc.q_dipole_select == "auto" else "as configured")
         notes["auto_q_dipole"] = (f"{qnow[1]:.3g} A^2 m^4/s^3 ({why}: q_dipole_select = {gc.q_dipole_select})")
     m, g, v, kk, rw, inf = current
     if "drag_q_accel_tried" in notes or "q_dipole_tried" in notes:
