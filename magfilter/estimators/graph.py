@@ -1011,8 +1011,9 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
     """``[graph] drag_q_select`` and ``q_dipole_select`` = "likelihood": the
     white acceleration left with the drag law (where the law is the motion
     model) and then the moment's process noise, each by maximum marginal
-    likelihood (:func:`select_noise`, decades from the configured value),
-    every graph re-solved from the last solution with the robust weights
+    likelihood (:func:`select_noise`, decades from the configured value; the
+    moment's then refined in log q, ``Q_DIPOLE_REFINE``), every graph
+    re-solved from the best solution accepted so far with the robust weights
     held.  Updates ``qnow`` and ``info`` (``auto_drag_q_accel``,
     ``auto_q_dipole``: the value, what was tried and each log evidence
     relative to the chosen; ``drag_q_accel_tried``, ``q_dipole_tried`` and
