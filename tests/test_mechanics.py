@@ -458,8 +458,9 @@ def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
         assert "maximum marginal likelihood" in tr.info["auto_drag_q_accel"]
         ev = dict(zip(tr.info["drag_q_accel_tried"], tr.info["drag_q_accel_log_evidence"]))
         assert ev[tr.info["q_accel"]] == 0 and max(ev.values()) < EVIDENCE_TOL and len(ev) >= 3
-        # q_dipole_select = auto: with no shape estimated [model] q_dipole is kept
-        assert "no shape is estimated" in tr.info["auto_q_dipole"] and tr.info["q_dipole"] == 1e10
+        # q_dipole_select = auto: with the drag law as the motion model the moment's
+        # noise is chosen by the likelihood too (mechanics.md, session 8)
+        assert "maximum marginal likelihood" in tr.info["auto_q_dipole"] and tr.info["q_dipole"] < 1e10
         # inside the target the acceleration is the law's, its band covering the truth's
         k = np.flatnonzero(tr.valid & (shot.truth[:, 0] > sc.entry_x + 0.02) & (shot.truth[:, 0] < sc.exit_x - 0.02))
         assert "drag law at the graph's velocity" in tr.info["auto_acceleration_window"]
@@ -471,6 +472,8 @@ def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
         shot = simulate(sc, noise=0.001, seed=2)
         auto = run_method(shot, "graph")
         assert "stops inside" in auto.info["auto_drag_model"] and "drag_c2" not in auto.info
+        # without the law, on a point dipole, [model] q_dipole is kept
+        assert "a point dipole without the drag law" in auto.info["auto_q_dipole"] and auto.info["q_dipole"] == 1e10
         law = run_method(shot, "graph", {"graph": {"drag_model": "poncelet"}})
     m = law.mechanics
     assert m["stopped_inside"] == 1 and m["c2"] == law.info["drag_c2"]
