@@ -24,6 +24,10 @@ difference of the means of its two halves) nor its spread about its mean
 exceeds this many standard deviations of what noise alone gives."""
 
 
+OFFSET_KINDS = ("pretrigger", "pretrigger less far field", "first pass", "batch start", "none")
+"""The estimates of the DC offsets that can be in force (``Channels.offset_kind``)."""
+
+
 class MagfilterWarning(UserWarning):
     """Something about the data that the user should know (masked channels,
     bridged gaps, missing pre-trigger)."""
@@ -63,37 +67,43 @@ class Channels:
         whole record's fourth differences, see :func:`data_noise`); with
         ``+floor`` where the floor (:data:`NOISE_FLOOR`) applied.
     offset_source : str
-        ``pretrigger`` (a quiet pre-trigger measured them) or why not:
-        ``none: too few pre-trigger samples`` or ``none: the pre-trigger
-        holds signal``.  Estimators that can estimate offsets from the data
-        do so when they were not measured.
+        What the offsets in force are, in words (the ``auto_offsets_source``
+        track attr): ``pretrigger`` (a quiet pre-trigger measured them), or
+        why not (``none: too few pre-trigger samples``, ``none: the
+        pre-trigger holds signal``), or the estimate that replaced them.
+    offset_kind : str
+        Which estimate of the offsets is in force, the one record every
+        route into ``offset`` sets together with ``offset_std``
+        (:meth:`with_offsets`): ``pretrigger`` (the window's clipped mean),
+        ``pretrigger less far field`` (:func:`far_field_offsets`), ``first
+        pass`` (:func:`magfilter.estimators.offsets.first_pass_offsets`),
+        ``batch start`` (:func:`magfilter.estimators.ukf.start_offsets`) or
+        ``none`` (zero: nothing measured them).
     offset_samples : int
         Samples an estimate of the offsets from the data counts as (the
         integrated field's offset ramp; 0: one sample).
     offset_std : (C,) array, V, or None
-        Std of a pre-trigger's offset estimate: ``noise / sqrt(n)``; on
-        channels whose noise is below the floor (:data:`NOISE_FLOOR`)
-        ``max(noise, 2 * trend)`` instead (trend: the difference of the means
-        of the window's halves), where a far field rising through the window,
-        not the noise, is the error of the mean (noise-free records); None
-        when not measured.
+        Std of the offsets in force (of ``offset_kind``'s estimate); None
+        where none is in force (``none``).  A pre-trigger's:
+        ``noise / sqrt(n)``, on channels whose noise is below the floor
+        (:data:`NOISE_FLOOR`) ``max(noise, 2 * trend)`` instead (trend: the
+        difference of the means of the window's halves), where a far field
+        rising through the window, not the noise, is the error of the mean
+        (noise-free records); the other estimates' are theirs (see
+        :func:`far_field_offsets`, :func:`magfilter.estimators.offsets.first_pass_offsets`,
+        :func:`magfilter.estimators.ukf.start_offsets`).
     offset_noise : bool
         True on the copy :meth:`with_offset_noise` makes (``noise`` then
-        carries the offsets' std).
+        carries ``offset_std``).
     noise_floored : bool
         Some channel's noise is the floor (:data:`NOISE_FLOOR`; the
-        ``+floor`` of ``noise_source``).
-    offsets_from_data : bool
-        The offsets are the first pass's estimates from the data
-        (:func:`magfilter.estimators.offsets.first_pass_offsets`), not (only)
-        a pre-trigger's.
+        ``+floor`` of ``noise_source``), decided where the noise is.
     first_pass_failed : bool
         The first pass was tried and failed (the offsets are as analysed).
     far_field_V : (C,) array, V, or None
         The projectile's far field in the pre-trigger window (its mean),
         predicted from the filter's start and taken out of ``offset``
-        (:func:`far_field_offsets`); None: not
-        done.
+        (:func:`far_field_offsets`); None: not done.
     """
 
     n_pretrigger: int
@@ -107,30 +117,86 @@ class Channels:
     flipped: np.ndarray = None  # type: ignore[assignment]
     noise_source: str = "pretrigger"
     offset_source: str = "pretrigger"
+    offset_kind: str = "pretrigger"
     offset_samples: int = 0
     offset_std: np.ndarray | None = None
     offset_noise: bool = False
     noise_floored: bool = False
-    offsets_from_data: bool = False
     first_pass_failed: bool = False
     far_field_V: np.ndarray | None = None
 
     @property
     def offsets_measured(self) -> bool:
-        """True when a quiet pre-trigger measured the DC offsets."""
+        """True when a quiet pre-trigger measured the DC offsets (whether or
+        not a later estimate replaced them: ``offset_kind``)."""
         return self.n_pretrigger > 0
 
     @property
+    def offsets_from_data(self) -> bool:
+        """True when the offsets in force were estimated from the data (the
+        first pass's or the batch start's: ``offset_kind``), not a
+        pre-trigger's."""
+        return self.offset_kind in ("first pass", "batch start")
+
+    @property
+    def cut_after_signal(self) -> bool:
+        """Whether the smoothers (rts's :func:`~magfilter.estimators.ukf.trajectory_smooth`,
+        the graph) leave out the samples after the last one where some
+        channel sees the projectile: where some channel's noise is the floor
+        (a noise-free record: the floor keeps the position std small long
+        after the signal is gone), or where the offsets are the data's (the
+        first pass's, the batch start's) or the first pass failed (the
+        smoother estimates them about zero): after the exit the weak far
+        field is confounded with them (measured on straight_yaw started
+        0.7 m out with offsets: graph 0.52 mm with the cut, 1.37 mm
+        without).  Not on a noisy record whose offsets a pre-trigger
+        measured, where the cut loses information (the gains of
+        test_self_calibration 0.0066 -> 0.0096 rms with it)."""
+        return self.noise_floored or self.offsets_from_data or self.first_pass_failed
+
+    @property
     def offsets_exact(self) -> bool:
-        """True when a quiet pre-trigger measured the offsets to its mean's
-        ``noise / sqrt(n)``; False also where it measured them at the noise
-        floor (a noise-free record), where the far field in the window biases
-        the mean by more (``offset_std``): the baselines then fit the offsets'
-        ramp as they do where none were measured."""
-        if not self.offsets_measured:
+        """True when a quiet pre-trigger measured the offsets in force to its
+        mean's ``noise / sqrt(n)``; False also where it measured them at the
+        noise floor (a noise-free record), where the far field in the window
+        biases the mean by more (``offset_std``): the baselines then fit the
+        offsets' ramp as they do where none were measured."""
+        if not self.offsets_measured or not self.offset_kind.startswith("pretrigger"):
             return False
         return self.offset_std is None or bool(np.all(self.offset_std <= 1.0001 * self.noise
                                                       / np.sqrt(self.n_pretrigger)))
+
+    def with_offsets(self, offset: np.ndarray, std: np.ndarray | None, kind: str, source: str,
+                     **fields) -> Channels:
+        """A copy with another estimate of the offsets in force: the one
+        route every estimate takes into ``offset``, which replaces the
+        offsets, their std, ``offset_kind`` and ``offset_source`` together.
+        On a copy that carries the old std in its noise
+        (:meth:`with_offset_noise`) the noise is the analysed one again.
+
+        Parameters
+        ----------
+        offset : (C,) array, V
+        std : (C,) array, V, or None
+            The estimate's std (None: none in force).
+        kind : str
+            ``offset_kind``.
+        source : str
+            ``offset_source``.
+        **fields
+            Other fields the same route sets (``far_field_V``,
+            ``first_pass_failed``).
+        """
+        import dataclasses
+
+        if kind not in OFFSET_KINDS:
+            raise ValueError(f"unknown offset kind {kind!r}")
+        noise = self.noise
+        if self.offset_noise:
+            noise = np.sqrt(np.maximum(noise ** 2 - self.offset_std ** 2, 0.0))
+        return dataclasses.replace(self, offset=np.asarray(offset, float), noise=noise, offset_noise=False,
+                                   offset_std=None if std is None else np.asarray(std, float), offset_kind=kind,
+                                   offset_source=source, **fields)
 
     def offset_prior(self, wide: float) -> tuple[np.ndarray | None, str]:
         """Prior std (C,), in noise deviations (``noise``), of each offset's
@@ -138,14 +204,17 @@ class Channels:
         unknowns (the graph's offset variables, rts's smoother offsets), and
         where it comes from.
 
-        - the first pass's estimates (``offsets_from_data``): ``wide`` (its
-          own std is over-confident: measured on straight_yaw late with
-          offsets, seed 0, rts 0.376 mm at coverage 0.68 with it as the
-          prior, 0.203 at 1.00 with the wide one);
-        - a pre-trigger's mean of n samples: the larger of ``offset_std``
-          (the far field's bias where the noise is at its floor) and the
-          window's own noise over sqrt n (``noise_pretrigger``, which a given
-          ``noise_std`` may differ from), at least 1e-3 / sqrt n;
+        - the data's estimates (``offsets_from_data``: the first pass's,
+          the batch start's): ``wide`` (the first pass's own std is
+          over-confident: measured on straight_yaw late with offsets, seed
+          0, rts 0.376 mm at coverage 0.68 with it as the prior, 0.203 at
+          1.00 with the wide one);
+        - a pre-trigger's mean of n samples (``offset_kind`` ``pretrigger``,
+          also less the far field): the larger of ``offset_std`` (the far
+          field's bias where the noise is at its floor, or the error of its
+          prediction) and the window's own noise over sqrt n
+          (``noise_pretrigger``, which a given ``noise_std`` may differ
+          from), at least 1e-3 / sqrt n;
         - the first pass failed: ``wide`` about zero;
         - else None: nothing measured the offsets and the data did not ask
           for them (the offsets stay as they are).
@@ -159,45 +228,53 @@ class Channels:
         c = self.offset.shape[0]
         if self.offsets_from_data:
             return np.full(c, float(wide)), f"+-{wide:g} noise deviations about the {self.offset_source}"
-        if self.offsets_measured:
+        if self.offset_kind.startswith("pretrigger") and self.offsets_measured:
             n = float(self.n_pretrigger)
             with np.errstate(invalid="ignore", divide="ignore"):
                 ratio = np.nan_to_num(self.noise_pretrigger / self.noise, nan=1.0, posinf=1.0)
             sig = np.maximum(ratio, 1e-3) / np.sqrt(n)
             why = f"pre-trigger mean of {self.n_pretrigger} samples"
+            if self.offset_kind != "pretrigger":
+                why += " less its far field"
             if self.offset_std is not None:
-                wider = self.offset_std / self.noise > 1.0000001 * sig
-                sig = np.maximum(sig, self.offset_std / self.noise)
+                base = self.noise
+                if self.offset_noise:
+                    base = np.sqrt(np.maximum(base ** 2 - self.offset_std ** 2, 1e-300))
+                wider = self.offset_std / base > 1.0000001 * sig
+                sig = np.maximum(sig, self.offset_std / base)
                 if wider.any():
-                    why += f" (the far field's bias on the {int(wider.sum())} channels at the noise floor)"
+                    why += (f" (the far field's bias on the {int(wider.sum())} channels at the noise floor)"
+                            if self.offset_kind == "pretrigger" else
+                            f" (its std on {int(wider.sum())} channels)")
             return sig, why
         if self.first_pass_failed:
             return np.full(c, float(wide)), f"+-{wide:g} noise deviations about zero (the first pass failed)"
         return None, f"none (offsets {self.offset_source})"
 
     def with_offset_noise(self) -> Channels:
-        """A copy whose ``noise`` carries the offsets' std, for the filters
-        that take the offsets as exact (ukf, fixedlag and rts's first pass).
+        """A copy whose ``noise`` carries the std of the offsets in force,
+        for the filters that take the offsets as exact (ukf, fixedlag and
+        rts's first pass).
 
         Each channel's measurement variance becomes
         ``noise^2 + offset_std^2``: the offset estimate's error, the same on
-        every sample, is added to the white noise of each.  On a noisy
-        record it is ``noise^2 (1 + 1/n)``, a rise of at most 3 %; on a
-        noise-free one, where the far field rising through the pre-trigger
-        biases the offsets (``offset_std`` at least the floor or twice the
-        window's trend), it keeps the bands honest (fixedlag, straight_yaw
-        far clean, noise 0: coverage 0.24 with the offsets taken as exact).
-        Also where the causal batch start estimated them from the data
-        (``offsets_from_data`` with their ``offset_std``:
-        :func:`magfilter.estimators.ukf.start_offsets`).  Unchanged
-        (``self``) where neither measured the offsets (or gave no std) or
-        the copy already carries them.
+        every sample, is added to the white noise of each.  ``offset_std``
+        is that of the one estimate in force (``offset_kind``: the
+        pre-trigger's, the pre-trigger's less its far field, the first
+        pass's or the batch start's), never one that estimate replaced.  On
+        a noisy record with a pre-trigger it is ``noise^2 (1 + 1/n)``, a rise
+        of at most 3 %; on a noise-free one, where the far field rising
+        through the pre-trigger biases the offsets, it keeps the bands
+        honest (fixedlag, straight_yaw far clean, noise 0: coverage 0.24
+        with the offsets taken as exact).  Unchanged (``self``) where no
+        estimate is in force (or it gave no std) or the copy already
+        carries it.
 
         Returns
         -------
         Channels
         """
-        if self.offset_noise or self.offset_std is None or not (self.offsets_measured or self.offsets_from_data):
+        if self.offset_noise or self.offset_std is None or self.offset_kind == "none":
             return self
         import dataclasses
 
@@ -206,7 +283,10 @@ class Channels:
     def auto_attrs(self) -> dict:
         """The track attrs stating what the channel analysis decided."""
         return {"auto_noise_source": self.noise_source, "auto_noise_median_V": float(np.median(self.noise)),
-                "auto_offsets_source": self.offset_source, "auto_pretrigger_samples": int(self.n_pretrigger)}
+                "auto_offsets_source": self.offset_source, "auto_offsets_kind": self.offset_kind,
+                "auto_offsets_std_median_V": (float(np.median(self.offset_std)) if self.offset_std is not None
+                                              else float("nan")),
+                "auto_pretrigger_samples": int(self.n_pretrigger)}
 
     def usable(self, voltage: np.ndarray) -> np.ndarray:
         """(N, C) bool: samples present, not clipped, not spikes, on channels
@@ -426,21 +506,18 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
     trigger = int(np.argmax(both)) if both.any() else n
     n_pre = int(trigger // 3)
 
-    def source(base: str, fl: np.ndarray) -> str:
-        return base + ("+floor" if np.any(fl) else "")
-
-    def made(out: Channels) -> Channels:
-        out.noise_floored = out.noise_source.endswith("+floor")   # what source() decided, as a field
-        return out
+    def noise_said(base: str, fl: np.ndarray) -> dict:
+        # the noise's source and whether the floor set some channel's level, decided together
+        return {"noise_source": base + ("+floor" if np.any(fl) else ""), "noise_floored": bool(np.any(fl))}
 
     def without(why: str) -> Channels:
         warnings.warn(f"{shot.source}: {why}: DC offsets are not measured (taken as zero, or estimated from "
                       "the data by the estimators that can)", MagfilterWarning, stacklevel=3)
         if given is not None:
-            return made(Channels(0, np.zeros(c), np.maximum(given, floor), whole, trigger, noise_source=source(
-                "given", given < floor), offset_source=f"none: {why}"))
-        return made(Channels(0, np.zeros(c), whole, whole, trigger, noise_source=source("data", floored),
-                             offset_source=f"none: {why}"))
+            return Channels(0, np.zeros(c), np.maximum(given, floor), whole, trigger, **noise_said("given", given < floor),
+                            offset_source=f"none: {why}", offset_kind="none")
+        return Channels(0, np.zeros(c), whole, whole, trigger, **noise_said("data", floored),
+                        offset_source=f"none: {why}", offset_kind="none")
 
     if n_pre < MIN_PRETRIGGER:
         return without(f"only {n_pre} pre-trigger samples (need {MIN_PRETRIGGER})")
@@ -463,22 +540,26 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
         offset = np.nansum(np.where(clip, pre, 0.0), axis=0) / clip.sum(axis=0)
     offset = np.where(np.isfinite(offset), offset, 0.0)
     noise = np.maximum(given, floor) if given is not None else noise_pre
-    h = n_pre // 2
+    below = _diff_noise(pre, 0.0) < floor if given is None else given < floor
+    std = np.where(below, np.maximum(noise, 2.0 * _trend(pre)), noise / np.sqrt(n_pre))
+    if given is not None:
+        return Channels(n_pre, offset, noise, noise_pre, trigger, **noise_said("given", given < floor), offset_std=std)
+    return Channels(n_pre, offset, noise_pre, noise_pre, trigger,
+                    **noise_said("pretrigger", noise_pre <= floor * 1.0000001), offset_std=std)
+
+
+def _trend(x: np.ndarray) -> np.ndarray:
+    """(C,) the difference of the means of a window's two halves, absolute."""
+    h = x.shape[0] // 2
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        trend = np.nan_to_num(np.abs(np.nanmean(pre[n_pre - h:], axis=0) - np.nanmean(pre[:h], axis=0)))
-    below = _diff_noise(pre, 0.0) < floor if given is None else given < floor
-    std = np.where(below, np.maximum(noise, 2.0 * trend), noise / np.sqrt(n_pre))
-    if given is not None:
-        return made(Channels(n_pre, offset, noise, noise_pre, trigger, noise_source=source("given", given < floor),
-                             offset_std=std))
-    return made(Channels(n_pre, offset, noise_pre, noise_pre, trigger,
-                         noise_source=source("pretrigger", noise_pre <= floor * 1.0000001), offset_std=std))
+        return np.nan_to_num(np.abs(np.nanmean(x[x.shape[0] - h:], axis=0) - np.nanmean(x[:h], axis=0)))
 
 
-def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray) -> Channels:
+def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray, p0: np.ndarray | None = None) -> Channels:
     """The pre-trigger's offsets less the projectile's far field in its
-    window, predicted from the filter's start.
+    window, predicted from the filter's start, with the std of that
+    estimate.
 
     A pre-trigger window holds the far field of the approaching projectile
     as well as the offsets, and its mean takes that field for offset: a
@@ -493,6 +574,16 @@ def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray) -> Chan
     subtracted from the offsets.  Causal given the start: it reads the
     samples up to ``k0`` only.
 
+    The corrected estimate's std (``offset_std``, replacing the
+    pre-trigger's, which on channels at the noise floor was made of the far
+    field's trend this removes): with ``p0``, the mean's white-noise error
+    ``noise / sqrt(n)`` and the predicted far field's, ``p0`` carried
+    through it (linearised, central differences), in quadrature; on the
+    channels at the noise floor at least twice the trend left in the window
+    once the prediction is taken out (the prediction's own shape error).
+    Without ``p0`` the pre-trigger's std is kept (it bounds the error of
+    the corrected mean too).
+
     Parameters
     ----------
     shot : Shot
@@ -501,34 +592,61 @@ def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray) -> Chan
         The start's sample.
     x0 : (12,) array
         The start's state there (SI).
+    p0 : (12, 12) array, optional
+        Its covariance.
 
     Returns
     -------
     Channels
-        A copy with the corrected offsets and ``far_field_V`` (C,), the
-        mean far field removed; ``ch`` itself where no pre-trigger measured
-        the offsets, the first pass estimated them, the start is not finite
-        or lies inside the window, or it was done already.
+        A copy with the corrected offsets (``offset_kind`` ``pretrigger
+        less far field``), their std and ``far_field_V`` (C,), the mean far
+        field removed; ``ch`` itself where the pre-trigger's offsets are not
+        the ones in force (none measured, or another estimate replaced them,
+        or this was done already), or the start is not finite or lies inside
+        the window.
     """
-    import dataclasses
-
     from .physics import coil_voltages
 
     n = int(ch.n_pretrigger)
     x0 = np.asarray(x0, float)
-    if (not ch.offsets_measured or ch.offsets_from_data or ch.far_field_V is not None
-            or not np.all(np.isfinite(x0)) or k0 < n):
+    if (not ch.offsets_measured or ch.offset_kind != "pretrigger" or not np.all(np.isfinite(x0)) or k0 < n):
         return ch
     dt = shot.time[:n] - shot.time[k0]
-    states = np.zeros((n, 12))
-    states[:, :3] = x0[:3] + dt[:, None] * x0[3:6]
-    states[:, 3:6] = x0[3:6]
-    states[:, 6:9] = x0[6:9]
-    with np.errstate(all="ignore"):
-        far = np.mean(coil_voltages(states, shot.coils.position, shot.coils.axis, shot.coils.sensitivity), axis=0)
+    co = shot.coils
+
+    def window(x: np.ndarray) -> np.ndarray:
+        states = np.zeros((n, 12))
+        states[:, :3] = x[:3] + dt[:, None] * x[3:6]
+        states[:, 3:6] = x[3:6]
+        states[:, 6:9] = x[6:9]
+        with np.errstate(all="ignore"):
+            return coil_voltages(states, co.position, co.axis, co.sensitivity)
+
+    samples = window(x0)
+    far = np.mean(samples, axis=0)
     if not np.all(np.isfinite(far)):
         return ch
-    return dataclasses.replace(ch, offset=ch.offset - far, far_field_V=far)
+    std = ch.offset_std
+    if p0 is not None and std is not None:
+        p0 = np.asarray(p0, float)
+        jac = np.zeros((far.size, 12))
+        for i in range(12):
+            h = 1e-3 * np.sqrt(p0[i, i]) if np.isfinite(p0[i, i]) and p0[i, i] > 0 else 0.0
+            if h > 0:
+                e = np.zeros(12)
+                e[i] = h
+                jac[:, i] = (np.mean(window(x0 + e), axis=0) - np.mean(window(x0 - e), axis=0)) / (2 * h)
+        ok = np.all(np.isfinite(p0)) and np.all(np.isfinite(jac))
+        var = np.einsum("ci,ij,cj->c", jac, p0, jac) if ok else np.full(far.size, np.inf)
+        white = ch.noise / np.sqrt(n)
+        floored = std > 1.0001 * white          # the pre-trigger's std was its far field's trend
+        pred = np.sqrt(np.maximum(var, 0.0))
+        pred = np.where(floored, np.maximum(pred, 2.0 * _trend(shot.voltage[:n] - samples)), pred)
+        new = np.hypot(white, pred)
+        std = np.where(np.isfinite(new), new, std)
+    return ch.with_offsets(ch.offset - far, std, "pretrigger less far field",
+                           f"{ch.offset_source} less the projectile's far field in it (predicted from the start "
+                           f"at sample {int(k0)})", far_field_V=far)
 
 
 def bridge_nans(v: np.ndarray, t: np.ndarray, source: str = "shot") -> np.ndarray:
@@ -580,6 +698,6 @@ def integrate_flux(shot: Shot, ch: Channels, b0: np.ndarray | None = None) -> tu
     elapsed2 = (shot.time - shot.time[0]) ** 2
     var = (steps[:, None] * ch.noise[None] ** 2
            + elapsed2[:, None] * (ch.noise[None] ** 2 / max(ch.n_pretrigger, ch.offset_samples, 1)
-                                  if ch.offset_std is None or not ch.n_pretrigger else ch.offset_std[None] ** 2)
+                                  if ch.offset_std is None else ch.offset_std[None] ** 2)
            ) / shot.coils.sensitivity[None] ** 2
     return flux, var

@@ -4,6 +4,7 @@ DC offsets, gain errors, dead coils, spikes, NaN gaps and zero noise."""
 from __future__ import annotations
 
 import dataclasses
+import types
 import warnings
 
 import numpy as np
@@ -151,8 +152,9 @@ def test_fixedlag_on_a_noise_free_far_record_keeps_honest_bands():
     e = track_errors(shot, tr)
     assert e["n_valid"] >= 0.95 * e["n_region"]
     assert e["pos_coverage95"] >= 0.9 and e["pos_rmse_mm"] < 0.01
-    assert tr.info["auto_offsets_source"].startswith("first pass")
-    assert "offsets' std carried in the measurement noise" in tr.info["auto_offset_noise"]
+    assert tr.info["auto_offsets_source"].startswith("first pass") and tr.info["auto_offsets_kind"] == "first pass"
+    # the first pass's std, not the pre-trigger's it replaced
+    assert "offsets' std carried in the measurement noise (first pass's" in tr.info["auto_offset_noise"]
 
 
 def test_the_offsets_std_joins_the_noise_of_the_filters_that_take_them_as_exact():
@@ -273,3 +275,138 @@ def test_graph_calibrate_values_are_checked():
         load_config(overrides={"graph": {"calibrate": "maybe"}})
     with pytest.raises(MagfilterError, match="model_error"):
         load_config(overrides={"model": {"model_error": -0.1}})
+
+
+def _far_noise_free():
+    """straight_yaw far start, noise-free (the pre-trigger's offsets at the
+    noise floor, biased by the far field; the true offsets are 0), its
+    channels and a start near the array: the true state and a small
+    covariance."""
+    shot = _sim(noise=0.0)
+    ch = _channels(shot)
+    k0 = int(np.argmax(shot.truth[:, 0] > shot.coils.position[:, 0].min() - 0.7))
+    p0 = np.diag(np.r_[[1e-3 ** 2] * 3, [1.0 ** 2] * 3, [1e-3 ** 2] * 3, [1.0] * 3])
+    return shot, ch, k0, p0
+
+
+def test_the_far_field_correction_replaces_the_offsets_std_it_was_made_of():
+    # the pre-trigger's std at the noise floor is its far field's trend (at
+    # least the floor); once the far field is taken out, that std is the
+    # corrected estimate's (the start's covariance through the prediction),
+    # not the pre-trigger's added again, and it still covers the error
+    from magfilter.preprocess import far_field_offsets
+
+    shot, ch, k0, p0 = _far_noise_free()
+    assert ch.offset_kind == "pretrigger" and np.all(ch.offset_std >= ch.noise)
+    got = far_field_offsets(shot, ch, k0, shot.truth[k0], p0)
+    assert got.offset_kind == "pretrigger less far field" and got.far_field_V is not None
+    # (the z coils keep much of their far field: the 400 Hz yaw in the window is not the start's
+    # constant moment; the trend left in the window keeps their std near the pre-trigger's)
+    assert np.median(got.offset_std / ch.offset_std) < 0.3
+    assert np.all(np.abs(got.offset) <= 3 * got.offset_std)       # the true offsets are 0
+    assert np.median(np.abs(got.offset) / np.abs(ch.offset)) < 0.1
+    np.testing.assert_allclose(got.with_offset_noise().noise, np.hypot(ch.noise, got.offset_std))
+    # without the start's covariance the pre-trigger's std is kept (it bounds the corrected mean's error)
+    assert np.array_equal(far_field_offsets(shot, ch, k0, shot.truth[k0]).offset_std, ch.offset_std)
+    # done once: the corrected offsets are not corrected again
+    assert far_field_offsets(shot, got, k0, shot.truth[k0], p0) is got
+
+
+def test_every_route_into_the_offsets_replaces_their_std_and_kind_together():
+    from magfilter.estimators.ukf import start_offsets
+
+    shot, ch, k0, p0 = _far_noise_free()
+    c = ch.offset.size
+    fp = ch.with_offsets(ch.offset + 1e-9, np.full(c, 2e-9), "first pass", "first pass (test)")
+    assert fp.offsets_from_data and fp.offsets_measured and not fp.offsets_exact
+    np.testing.assert_allclose(fp.with_offset_noise().noise, np.hypot(ch.noise, 2e-9))  # not the pre-trigger's
+    inflated = ch.with_offset_noise()
+    assert inflated.offset_noise
+    bs = start_offsets(inflated, {"init_offsets_V": np.zeros(c), "init_offsets_std_V": np.full(c, 3e-9),
+                                  "init_window_first": 5})
+    assert bs.offset_kind == "batch start" and not bs.offset_noise
+    np.testing.assert_allclose(bs.noise, ch.noise)                 # the old std out of the noise again
+    np.testing.assert_allclose(bs.with_offset_noise().noise, np.hypot(ch.noise, 3e-9))
+    with pytest.raises(ValueError):
+        ch.with_offsets(ch.offset, None, "guess", "?")
+
+
+def test_the_late_sample_cut_is_one_rule_for_rts_and_the_graph():
+    shot, ch, k0, p0 = _far_noise_free()
+    noisy = _channels(_sim(noise=0.001))
+    assert ch.noise_floored and ch.cut_after_signal                 # noise-free: the floor
+    assert not noisy.noise_floored and not noisy.cut_after_signal   # a pre-trigger's offsets, noisy
+    c = noisy.offset.size
+    assert noisy.with_offsets(noisy.offset, np.ones(c), "first pass", "fp").cut_after_signal
+    assert dataclasses.replace(noisy, first_pass_failed=True).cut_after_signal
+    late = _channels(_sim(noise=0.001, start_distance=0.7))
+    assert late.offset_kind == "none" and not late.cut_after_signal
+    assert late.noise_floored == ("+floor" in late.noise_source)
+
+
+def test_rts_cuts_the_tail_of_a_noise_free_record_as_the_graph_does():
+    # rts's smoother cut the tail only where no pre-trigger measured the
+    # offsets; on a noise-free far record (a pre-trigger at the noise floor)
+    # the graph cut it and rts did not
+    from magfilter.config import load_config
+    from magfilter.estimators import ukf
+
+    shot, ch, k0, p0 = _far_noise_free()
+    cfg = load_config()
+    ch = dataclasses.replace(ch, noise=np.maximum(ch.noise, 1e-3 * np.abs(shot.voltage).max()))
+    with np.errstate(invalid="ignore"):
+        strong = np.flatnonzero(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1) > ukf.STRONG)
+    assert strong[-1] < shot.n_samples - 50                       # a tail after the signal
+    x, p, run = ukf.trajectory_smooth(shot, ch, shot.truth, k0, 1e6, 1e10, cfg, passes=1)
+    assert run is not None and not np.any(run.n_used[strong[-1] + 1:])
+    assert np.any(run.n_used[k0:strong[-1] + 1])
+
+
+def test_first_pass_rejected_says_the_far_field_corrected_pretrigger_offsets_are_in_force(monkeypatch):
+    # where the first pass's offsets do not raise the likelihood, the
+    # offsets in force are the pre-trigger's less the far field (which the
+    # comparison scored), and auto_offsets says so (it said "none")
+    from magfilter.config import load_config
+    from magfilter.estimators import graph, offsets
+
+    shot, ch, k0, p0 = _far_noise_free()
+    seen = {}
+
+    def fake_batch(sh, cfg, progress=False, ch=None, ch_info=None):
+        seen["ch"] = ch
+        return types.SimpleNamespace(info={"offset_estimate_V": 50.0 * ch.noise, "offset_std_V": ch.noise})
+
+    monkeypatch.setattr(graph, "batch", fake_batch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        got, info = offsets.first_pass_offsets(shot, ch, load_config())
+    assert seen["ch"].offset_kind == "pretrigger less far field"   # the graph starts from those
+    assert got.offset_kind == "pretrigger less far field" and got.far_field_V is not None
+    assert info["auto_offsets"].startswith("pretrigger less far field in force: the first-pass offsets did not")
+
+
+def test_the_filters_auto_attrs_are_words_and_scalars():
+    # auto_offsets_far_field_V was an array among them, carrying data to the first pass
+    from magfilter.estimators import run_method
+
+    shot = _sim(noise=0.001)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(shot, "rts", {"seed": {"workers": 1}})
+    auto = {k: v for k, v in tr.info.items() if k.startswith("auto_")}
+    assert auto and all(np.ndim(v) == 0 for v in auto.values()), [k for k, v in auto.items() if np.ndim(v)]
+    assert tr.info["auto_offsets_kind"] == "pretrigger less far field"
+    assert tr.info["auto_offsets_far_field"].startswith("the far field in the")
+
+
+def test_far_field_said_gives_the_reason_it_did_nothing():
+    from magfilter.estimators.ukf import far_field_said
+    from magfilter.preprocess import far_field_offsets
+
+    shot, ch, k0, p0 = _far_noise_free()
+    late = _channels(_sim(noise=0.001, start_distance=0.7))
+    assert "no pre-trigger measured" in far_field_said(late)
+    fp = ch.with_offsets(ch.offset, ch.noise, "first pass", "first pass (test)")
+    assert "not in force (first pass" in far_field_said(far_field_offsets(shot, fp, k0, shot.truth[k0], p0))
+    inside = far_field_offsets(shot, ch, ch.n_pretrigger - 1, shot.truth[0], p0)
+    assert "inside the pre-trigger" in far_field_said(inside)

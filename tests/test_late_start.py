@@ -134,3 +134,21 @@ def test_the_conditional_gate_equals_dense_leave_one_out():
         assert m == nc - len(ref) and set(use[:m]) == set(range(nc)) - ref
         cases += bool(ref)
     assert cases >= 20          # spikes were found, not only passed
+
+
+def test_a_reseed_keeps_the_estimates_before_the_diverged_window():
+    # causal_run counted every sample before the latest start as invalid: a
+    # re-seed after a false divergence threw the good estimates before it away
+    n, w, c = 100, 10, 8
+    rng = np.random.default_rng(0)
+    used = np.full(n, float(c))
+    nis = rng.chisquare(c, n)
+    nis[50:60] = 1e4                       # the first run diverges at sample 50
+    index = np.arange(10, n)
+    out = ukf.recovered_samples(index, np.ones(index.size, bool), nis, used, [60], n, w)
+    assert out[10:41].all() and not out[:10].any()
+    assert not out[41:60].any()             # the window that left its bound, and on to the re-seed
+    assert out[60:].all()
+    # no re-seed: every running sample
+    assert np.array_equal(ukf.recovered_samples(index, np.ones(index.size, bool), nis, used, [], n, w),
+                          np.arange(n) >= 10)

@@ -32,7 +32,7 @@ def _shot_and_channels(seed: int, offset_error: np.ndarray | None = None):
     ch.noise[:] = shot.noise_std
     err = np.random.default_rng(100 + seed).normal(0, 1 / np.sqrt(N_PRE), c) if offset_error is None else offset_error
     ch = dataclasses.replace(ch, n_pretrigger=N_PRE, offset=err * ch.noise, offset_source="pretrigger",
-                             offset_std=None)
+                             offset_kind="pretrigger", offset_std=None)
     return shot, ch, err
 
 
@@ -125,10 +125,11 @@ def test_the_offsets_prior_follows_what_measured_them():
     sig, _ = ukf.smoother_offset_prior(ch, cfg)
     # the window's own noise over sqrt(n) (Channels.offset_prior, the graph's too)
     np.testing.assert_allclose(sig, np.maximum(ch.noise_pretrigger / ch.noise, 1e-3) / np.sqrt(N_PRE))
-    none = dataclasses.replace(ch, n_pretrigger=0, offset_source="none: only 0 pre-trigger samples (need 16)")
+    none = dataclasses.replace(ch, n_pretrigger=0, offset_source="none: only 0 pre-trigger samples (need 16)",
+                               offset_kind="none")
     assert ukf.smoother_offset_prior(none, cfg)[0] is None
-    for flag in ("offsets_from_data", "first_pass_failed"):
-        sig, why = ukf.smoother_offset_prior(dataclasses.replace(none, **{flag: True}), cfg)
+    for flag in ({"offset_kind": "first pass"}, {"offset_kind": "batch start"}, {"first_pass_failed": True}):
+        sig, why = ukf.smoother_offset_prior(dataclasses.replace(none, **flag), cfg)
         np.testing.assert_allclose(sig, 7.0)
     x, _, run = ukf.trajectory_smooth(shot, none, shot.truth, 20, QA, QD, cfg, passes=1, offsets=True)
     assert run.info["auto_smoother_offsets"].startswith("none") and np.isnan(run.info["smoother_offset_V"]).all()

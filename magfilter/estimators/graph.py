@@ -691,18 +691,14 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     seen = np.flatnonzero(pstd[k0:] < gc.max_position_std) + k0
     n_total, c = shot.n_samples, len(shot.coils)
     n = int(seen[-1]) + 1 if seen.size else k0 + 1
-    # ... nor, where the noise is the floor (a noise-free record), beyond the
-    # last sample where some channel sees the projectile (20 noise
-    # deviations): the floor keeps the position std small long after the
-    # signal is gone (on noisy shots this cut loses information: measured,
-    # the gains of test_self_calibration 0.0066 -> 0.0096 rms)
+    # ... nor beyond the last sample where some channel sees the projectile
+    # (ukf_mod.STRONG noise deviations) where Channels.cut_after_signal says
+    # so (the noise at its floor, or offsets from the data: rts's smoother
+    # has the same rule)
     with np.errstate(invalid="ignore"):
-        strong = np.flatnonzero(np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1)) > 20.0)
-    # (also where the offsets come from the data: after the exit the weak far
-    # field is confounded with them; measured on straight_yaw started 0.7 m
-    # out with offsets: 0.52 mm with the cut, 1.37 mm without)
-    cut = ch.noise_floored or ch.offsets_from_data
-    if cut and strong.size and strong[-1] + 1 > k0:
+        strong = np.flatnonzero(np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1))
+                                > ukf_mod.STRONG)
+    if ch.cut_after_signal and strong.size and strong[-1] + 1 > k0:
         n = min(n, int(strong[-1]) + 1)
     cal = gc.calibrate
     # auto: offset variables where the first pass (ukf.filter_shot) found the
@@ -716,9 +712,9 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     # 0.1 %: taken as exact, 0.30 mm at coverage 0.59; with the true offsets
     # 0.16 mm at 1.00)
     pre_sigma = None
-    if (cal in ("auto", "test") and not want_off and ch.offsets_measured
+    if (cal in ("auto", "test") and not want_off and ch.offsets_measured and ch.offset_kind.startswith("pretrigger")
             and gc.pretrigger_offsets == "variables"):
-        pre_sigma = ch.offset_prior(gc.offset_prior)[0]     # the pre-trigger's (offsets_measured)
+        pre_sigma = ch.offset_prior(gc.offset_prior)[0]     # the pre-trigger's (less its far field)
         want_off = True
     if cal in ("auto", "test"):
         why = ("offsets: variables with the pre-trigger's prior (its mean of "

@@ -45,23 +45,34 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
 
     The first pass is the batch factor graph with the offsets as variables
     (``[graph] calibrate = "offsets"``): every coil's offset is estimated
-    jointly with the trajectory.  Its estimates are added to the channels'
-    offsets (``offset_samples`` stays 0: see below).  Measured on straight_yaw started 0.7 m out with offsets of 2 noise
+    jointly with the trajectory.  Where a pre-trigger measured them only at
+    the noise floor, they are first corrected for the far field in the
+    window (:func:`~magfilter.preprocess.far_field_offsets`, from the
+    filters' start), as the filters would use them, and the graph starts
+    from those; its estimates are added to the offsets it was handed.
+    Measured on straight_yaw started 0.7 m out with offsets of 2 noise
     deviations: the graph's offsets are off by 0.2 deviations rms; medians of
     the UKF+RTS residuals (tried first) by 0.5-0.65 (the far field after the
     exit is not zero and the smoother is loose there).  A whole-record step,
     as the polarity check is: ``[health] offsets = "pretrigger"`` turns it
     off where strict causality matters.
 
+    The first pass's estimate replaces the offsets and their std together
+    (:meth:`~magfilter.preprocess.Channels.with_offsets`, ``offset_kind``
+    ``first pass``); its std is :func:`first_pass_std`.  It is kept only if
+    the UKF's innovation likelihood of the record rises, against the offsets
+    the filters would use otherwise (the pre-trigger's less its far field,
+    or none), both scored with the analysed noise.
+
     Returns
     -------
     ch : Channels
-        A copy with the offsets and ``offset_source`` set (unchanged when
-        the first pass fails or does not raise the likelihood).
+        A copy with the offsets in force (unchanged, or the pre-trigger's
+        less the far field, when the first pass fails or does not raise the
+        likelihood).
     info : dict
-        ``auto_offsets``: what was done.
+        ``auto_offsets``: what was done, naming the offsets in force.
     """
-    import dataclasses
     import warnings
 
     # a pre-trigger that measured the offsets only at the noise floor (a
@@ -72,37 +83,52 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     # its std): the first pass estimates them too, about the pre-trigger's
     inexact = ch.offsets_measured and not ch.offsets_exact
     if (ch.offsets_measured and not inexact) or cfg.health.offsets != "auto":
-        return ch, {"auto_offsets": "pretrigger" if ch.offsets_measured else "none (not measured)"}
+        return ch, {"auto_offsets": f"{ch.offset_kind} (no first pass: "
+                                    + ("a quiet pre-trigger measured them)" if ch.offsets_measured and not inexact
+                                       else f"[health] offsets = {cfg.health.offsets})")}
+    from . import ukf
     from .graph import batch
+    from .seed import initial_state
 
+    if inexact:
+        # the far field out of the pre-trigger's offsets first, from the filters' start
+        from ..preprocess import far_field_offsets
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                k0, x0, p0 = ukf.start_state(shot, ch, cfg, ukf.source_model(shot, cfg)[0])[:3]
+            ch = far_field_offsets(shot, ch, k0, x0, p0)
+        except (MagfilterError, np.linalg.LinAlgError, ValueError):
+            pass
+    said = f"{ch.offset_kind} in force" if ch.offset_kind != "none" else "none in force (taken as zero)"
     sub = cfg.replace(health={"offsets": "pretrigger"}, graph={"calibrate": "offsets"})
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            tr = batch(shot, sub)
+            tr = batch(shot, sub, ch=ch)
     except (MagfilterError, np.linalg.LinAlgError, ValueError, RuntimeError) as e:
         # said in offset_source too: rts's smoother then estimates them itself (Channels.offset_prior)
+        import dataclasses
+
         return (dataclasses.replace(ch, offset_source=ch.offset_source + "; the first pass failed",
                                     first_pass_failed=True),
-                {"auto_offsets": f"none (first pass failed: {e})"})
-    # relative to the offsets handed to the graph (its filter takes the far
-    # field out of a pre-trigger's first: far_field_offsets)
-    d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float)
-                      - np.asarray(tr.info.get("auto_offsets_far_field_V", 0.0), float))
+                {"auto_offsets": f"{said} (first pass failed: {e})"})
+    # relative to the offsets handed to the graph
+    d = np.nan_to_num(np.asarray(tr.info["offset_estimate_V"], float))
     # offset_samples stays 0: the graph's offset std is taken as a one-sample
     # error in the seed's integrated-field variance (claiming the graph's
     # own std made the seed over-confident: measured on straight_yaw started
     # 0.7 m out with offsets, rts 0.80 -> 0.60 mm and graph 1.37 -> 0.90 mm
     # without the claim)
-    new = dataclasses.replace(ch, offset=ch.offset + d, offset_source="first pass (graph offset variables)"
-                              + (", the pre-trigger's at the noise floor" if inexact else ""), offsets_from_data=True)
+    new = ch.with_offsets(ch.offset + d, first_pass_std(ch, tr.info.get("offset_std_V")), "first pass",
+                          "first pass (graph offset variables)"
+                          + (", the pre-trigger's at the noise floor" if inexact else ""))
     # keep them only if the UKF's innovation likelihood of the record says so,
     # less one unit per estimated offset (data-estimated offsets are weakly
     # determined on a late start: measured, they cost accuracy when the true
-    # offsets are zero and win when they are not)
-    from . import ukf
-    from .seed import initial_state
-
+    # offsets are zero and win when they are not); both candidates with the
+    # analysed noise (their stds would otherwise decide it)
     u = cfg.ukf
     qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
     ll = []
@@ -121,9 +147,28 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     penalty = float(np.sum(ch.usable(shot.voltage).any(axis=0)))
     gain = ll[1] - ll[0] - penalty
     if not gain > 0:
-        return ch, {"auto_offsets": f"none: the first-pass offsets did not raise the UKF likelihood "
+        return ch, {"auto_offsets": f"{said}: the first-pass offsets did not raise the UKF likelihood "
                                     f"(by {gain:.3g} after the {penalty:.0f}-offset penalty)"}
     new.offset_source += f" (log-likelihood +{gain:.3g})"
     return new, {"auto_offsets": f"first pass: graph with the offsets as variables (UKF log-likelihood "
                                  f"+{gain:.3g} after the {penalty:.0f}-offset penalty)"}
 
+
+FIRST_PASS_STD = "sample"
+"""How :func:`first_pass_std` states the first pass's offsets' std."""
+
+
+def first_pass_std(ch, graph_std) -> np.ndarray:
+    """(C,) V: the std of the first pass's offsets.
+
+    ``sample``: one sample's noise, ``noise / sqrt(max(offset_samples,
+    1))`` (the error the seed's integrated field already counted them as;
+    the graph's own posterior std is over-confident, see
+    :meth:`~magfilter.preprocess.Channels.offset_prior`); ``graph``: that
+    posterior std (``offset_std_V``; the sample's where not finite).
+    """
+    one = ch.noise / np.sqrt(max(int(ch.offset_samples), 1))
+    if FIRST_PASS_STD == "graph" and graph_std is not None:
+        g = np.asarray(graph_std, float)
+        return np.where(np.isfinite(g), g, one)
+    return one

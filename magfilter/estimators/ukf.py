@@ -1468,10 +1468,11 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     sig, why = smoother_offset_prior(ch, cfg)
     if offset_prior is not None:
         sig, why = np.asarray(offset_prior, float), "the caller's"
-    if offsets and sig is not None and not ch.offsets_measured:
-        # offsets from the data (the first pass): after the last sample where some channel sees the
-        # projectile (STRONG deviations), the weak far field is confounded with them, so those
-        # samples are left out, as the graph does (measured on complex_manoeuvre late with offsets)
+    if ch.cut_after_signal:
+        # the graph's rule (Channels.cut_after_signal: offsets not a pre-trigger's, or noise at the
+        # floor): after the last sample where some channel sees the projectile (STRONG deviations),
+        # the weak far field is confounded with the offsets, so those samples are left out
+        # (measured on complex_manoeuvre late with offsets)
         strong = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > STRONG)
         if strong.size and strong[-1] + 1 > first:
             mask = mask.copy()
@@ -2122,10 +2123,12 @@ def start_offsets(ch, info: dict):
     """The channels with the batch start's offset estimates (``info``'s
     ``init_offsets_V`` and ``init_offsets_std_V``, from
     :meth:`BatchStart.attempt` with ``offsets``) added to their offsets:
-    ``offsets_from_data``, with the estimates' std as ``offset_std`` (which
+    the offsets in force become the batch start's (``offset_kind`` ``batch
+    start``), with the estimates' std as ``offset_std`` (which
     :meth:`~magfilter.preprocess.Channels.with_offset_noise` then carries
-    in the noise).  The causal filter takes them as exact from its start on,
-    as it takes a pre-trigger's.
+    in the noise), replacing whatever std the channels had.  The causal
+    filter takes them as exact from its start on, as it takes a
+    pre-trigger's.
 
     Parameters
     ----------
@@ -2136,12 +2139,10 @@ def start_offsets(ch, info: dict):
     -------
     Channels
     """
-    import dataclasses
-
-    return dataclasses.replace(ch, offset=ch.offset + info["init_offsets_V"],
-                               offset_std=np.asarray(info["init_offsets_std_V"], float), offsets_from_data=True,
-                               offset_source=f"batch start (unknowns of its fit from sample "
-                                             f"{info['init_window_first']}; {ch.offset_source})")
+    return ch.with_offsets(ch.offset + np.asarray(info["init_offsets_V"], float),
+                           np.asarray(info["init_offsets_std_V"], float), "batch start",
+                           f"batch start (unknowns of its fit from sample {info['init_window_first']}; "
+                           f"{ch.offset_source})")
 
 
 def scan_start(shot: Shot, ch, cfg: Config, source: Measurement | None = None, note: dict | None = None
@@ -2204,26 +2205,35 @@ def offset_noise_said(ch, fch) -> str:
         The channel analysis and the copy the filter runs with.
     """
     if not fch.offset_noise:
-        return "offsets not measured by a pre-trigger: noise as analysed" if not ch.offsets_measured else \
-            "noise as analysed"
+        return ("no offsets in force (none measured or estimated): noise as analysed"
+                if ch.offset_kind == "none" else "noise as analysed (the offsets' estimate gave no std)")
     rise = fch.noise / np.sqrt(np.maximum(fch.noise ** 2 - fch.offset_std ** 2, 1e-300))
-    return (f"the offsets' std carried in the measurement noise (noise x{np.median(rise):.3g} median, "
-            f"x{np.max(rise):.3g} largest)")
+    return (f"the offsets' std carried in the measurement noise ({fch.offset_kind}'s; noise "
+            f"x{np.median(rise):.3g} median, x{np.max(rise):.3g} largest)")
 
 
 def far_field_said(ch) -> str:
-    """What :func:`~magfilter.preprocess.far_field_offsets` did (the
-    ``auto_offsets_far_field`` track attr).
+    """What :func:`~magfilter.preprocess.far_field_offsets` did, or why it
+    did nothing (the ``auto_offsets_far_field`` track attr).
 
     Parameters
     ----------
     ch : Channels
+        The channels the filter runs with (after
+        :func:`~magfilter.preprocess.far_field_offsets`).
     """
     if ch.far_field_V is None:
-        return "not removed (no pre-trigger offsets, or the first pass's)"
-    rel = np.abs(ch.far_field_V) / (ch.noise / np.sqrt(ch.n_pretrigger) if ch.offset_std is None else ch.offset_std)
+        if not ch.offsets_measured:
+            why = "no pre-trigger measured offsets"
+        elif ch.offset_kind != "pretrigger":
+            why = f"the pre-trigger's offsets are not in force ({ch.offset_kind}: {ch.offset_source})"
+        else:
+            why = "the start is not finite, lies inside the pre-trigger or predicts no finite field there"
+        return f"not removed ({why})"
+    rel = np.abs(ch.far_field_V) / ch.offset_std
     return (f"the far field in the {ch.n_pretrigger}-sample pre-trigger, predicted from the start, taken out "
-            f"of the offsets (median {np.median(rel):.3g}, largest {np.max(rel):.3g} offset std)")
+            f"of the offsets (median {np.median(rel):.3g}, largest {np.max(rel):.3g} of the corrected offsets' "
+            f"std)")
 
 
 def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None
@@ -2265,12 +2275,10 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     from ..preprocess import far_field_offsets
 
     # the filter takes the offsets as exact: less the far field in the pre-trigger, their std in the noise
-    ch = far_field_offsets(shot, ch, k0, x0)
+    ch = far_field_offsets(shot, ch, k0, x0, p0)
     fch = ch.with_offset_noise()
     info["auto_offset_noise"] = offset_noise_said(ch, fch)
     info["auto_offsets_far_field"] = far_field_said(ch)
-    if ch.far_field_V is not None:       # (what was taken out of the offsets the caller handed down)
-        info["auto_offsets_far_field_V"] = ch.far_field_V
     if cfg.model.estimate_noise:
         qa, qd, qinfo = estimate_process_noise(shot, (k0, x0, p0), fch, cfg, progress, source)
         info.update(qinfo)
@@ -3158,13 +3166,66 @@ class Tracker:
         return track(shot, self.cfg, method="ukf")
 
 
+def recovered_samples(index: np.ndarray, running: np.ndarray, nis: np.ndarray, used: np.ndarray,
+                      restarts: list[int], n: int, window: int) -> np.ndarray:
+    """(N,) bool: the samples whose last published causal estimate is the
+    filter's (:func:`causal_run`'s ``processed``).
+
+    Every sample with a running estimate counts, except, before each
+    re-seed, those from the first sample of the trailing NIS window that
+    left its bound (:func:`first_divergence`'s test on that run's
+    estimates, at :data:`RECOVER_PROB`) up to the re-seed: the diverged
+    filter's.  The estimates before that window were the filter's while its
+    innovations stayed inside their bounds, and are kept (they were counted
+    invalid from the first start to the latest re-seed).  A run whose
+    divergence is not found again is left out whole.
+
+    Parameters
+    ----------
+    index : (M,) int array
+        The samples that have a last published estimate.
+    running : (M,) bool array
+        Whether that estimate is the running filter's.
+    nis, used : (N,) arrays
+        Each sample's NIS and channels used (of its last estimate).
+    restarts : list of int
+        The re-seeds' first samples, in order.
+    n : int
+        Samples in the record.
+    window : int
+        ``[ukf] divergence_window``.
+    """
+    from itertools import pairwise
+
+    out = np.zeros(n, bool)
+    out[index[running]] = True
+    if not out.any():
+        return out
+    starts = [int(np.argmax(out))] + list(restarts)
+    for a, b in pairwise(starts):
+        seg = np.zeros(n, bool)
+        seg[a:b] = out[a:b]
+        ok = seg & (used > 0) & np.isfinite(nis)
+        first = None
+        if ok.sum() >= window:
+            cn, cd, cc = (np.cumsum(np.where(ok, nis, 0.0)), np.cumsum(np.where(ok, used, 0.0)), np.cumsum(ok))
+            k = np.arange(window, n)
+            bad = (cc[k] - cc[k - window] >= window) & (cn[k] - cn[k - window]
+                                                        > chi2.ppf(RECOVER_PROB, np.maximum(cd[k] - cd[k - window], 1)))
+            if bad.any():
+                j = int(k[np.argmax(bad)])
+                first = int(np.flatnonzero(ok[:j + 1])[-window])
+        out[a if first is None else first:b] = False
+    return out
+
+
 def causal_run(shot: Shot, cfg: Config) -> tuple[FilterRun, Tracker]:
     """The causal filter over a whole record: the shot fed through
     :meth:`Tracker.step_block` (the same as :meth:`Tracker.step` sample by
     sample, to the bit), each sample's last estimate kept
-    (a re-seed replaces the estimates from its first sample on; the samples
-    before the latest seed are not the final filter's and are not
-    processed).  Returns the run (priors not kept: NaN) and the tracker."""
+    (a re-seed replaces the estimates from its first sample on; the
+    diverged filter's before it are not processed, the earlier ones are:
+    :func:`recovered_samples`).  Returns the run (priors not kept: NaN) and the tracker."""
     n, c = shot.n_samples, len(shot.coils)
     x = np.full((n, 12), np.nan)
     p = np.full((n, 12, 12), np.nan)
@@ -3187,8 +3248,8 @@ def causal_run(shot: Shot, cfg: Config) -> tuple[FilterRun, Tracker]:
         raise UndeterminedShot(shot.source, "voltage", "the causal filter never started: no sample before the "
                                                        "record's end gave a determined position fit")
     k0 = tr.init[0]
-    processed = np.zeros(n, bool)
-    processed[k0:] = True
+    processed = recovered_samples(k, est.valid[last], nis, used, [int(r) for r in tr.recoveries], n,
+                                  int(cfg.ukf.divergence_window))
     run = FilterRun(x, p, np.full_like(x, np.nan), np.full_like(p, np.nan), nis, used, np.full(n, np.nan), rej,
                     processed, k0, tr.repairs)
     run.info.update({"init_sample": int(k0), "init_attempts": tr.attempts, "init_probes": tr.probes,
