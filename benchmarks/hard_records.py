@@ -120,26 +120,40 @@ def table(rows: list[dict], config: str = "{}") -> str:
         if r.get("config", "{}") == config:
             groups.setdefault((r["scenario"], r["start"], r["faults"], r["noise"], r["method"]), []).append(r)
     lines = ["| scenario | start | faults | noise | method | seeds | RMSE mm (median) | 95 % coverage | "
-             "valid in array | errors | s/shot |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "valid in array | errors | s/shot | commits |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key in sorted(groups, key=lambda k: (k[0], k[1], list(FAULTS).index(k[2]), k[3], k[4])):
         g = groups[key]
         ok = [r for r in g if "error" not in r]
         f = lambda name: np.nanmedian([r[name] for r in ok]) if ok else np.nan  # noqa: E731
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]:g} | {key[4]} | {len(g)} | {f('rmse_mm'):.3g} | "
                      f"{f('coverage'):.2f} | {f('valid_frac'):.2f} | {len(g) - len(ok)} | "
-                     f"{np.median([r['seconds'] for r in g]):.1f} |")
+                     f"{np.median([r['seconds'] for r in g]):.1f} | {','.join(sorted({str(r.get('commit', '?')) for r in g}))} |")
     return "\n".join(lines)
 
 
 def compare(rows: list[dict], config: str) -> str:
-    """Markdown table: the rows run with ``config`` beside the same shots
-    (scenario, start, faults, noise, seed) and method with the defaults."""
-    base = {_key(r)[:6]: r for r in rows if r.get("config", "{}") == "{}"}
+    """Markdown table: the current rows run with ``config`` beside the same
+    shots (scenario, start, faults, noise, seed) and method with the
+    defaults, as they stood when the ``config`` row was run (the latest
+    default row before it in ``rows``, all rows in run order, superseded
+    included; else the first after it), so that both are of the same code."""
+    base: dict = {}
+    latest: dict = {}
+    for r in rows:
+        if r.get("config", "{}") == "{}":
+            latest[_key(r)[:6]] = r
+        elif r.get("config") == config and not r.get("superseded") and _key(r)[:6] in latest:
+            base[id(r)] = latest[_key(r)[:6]]
+    first = {}
+    for r in rows:
+        if r.get("config", "{}") == "{}":
+            first.setdefault(_key(r)[:6], r)
     lines = ["| scenario | start | faults | noise | seed | method | RMSE mm default | RMSE mm this | "
              "coverage default | coverage this |", "|---|---|---|---|---|---|---|---|---|---|"]
     fmt = lambda r, k: ("error" if "error" in r else f"{r[k]:.3g}" if k == "rmse_mm" else f"{r[k]:.2f}")  # noqa: E731
-    for r in sorted((r for r in rows if r.get("config", "{}") == config), key=lambda r: _key(r)):
-        b = base.get(_key(r)[:6])
+    for r in sorted((r for r in rows if r.get("config", "{}") == config and not r.get("superseded")),
+                    key=lambda r: _key(r)):
+        b = base.get(id(r), first.get(_key(r)[:6]))
         if b is None:
             continue
         lines.append(f"| {r['scenario']} | {r['start']} | {r['faults']} | {r['noise']:g} | {r['seed']} | "
@@ -175,6 +189,22 @@ def before_after(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def mark_superseded(rows: list[dict]) -> bool:
+    """Mark a row superseded (a 'before' row) exactly when a later row of the
+    same shot, method and configuration exists; return whether any flag
+    changed.  Rows are in the order they were run."""
+    last = {_key(r): i for i, r in enumerate(rows)}
+    changed = False
+    for i, r in enumerate(rows):
+        if (last[_key(r)] != i) != bool(r.get("superseded")):
+            changed = True
+            if last[_key(r)] != i:
+                r["superseded"] = True
+            else:
+                r.pop("superseded")
+    return changed
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenarios", default="straight_yaw,complex_manoeuvre,sand_target,tumbling")
@@ -197,16 +227,9 @@ def main() -> None:
     done = [json.loads(ln) for ln in store.read_text().splitlines()] if store.exists() else []
     commit = a.commit or provenance_commit()
     again = set(filter(None, a.rerun.split(",")))
-    if again:
-        scen_set, start_set, fault_set = set(a.scenarios.split(",")), set(a.starts.split(",")), set(a.faults.split(","))
-        noise_set = set(map(float, a.noise.split(",")))
-        for r in done:
-            if (r["method"] in again and r.get("commit") != commit and r["scenario"] in scen_set
-                    and r["start"] in start_set and r["faults"] in fault_set and r["noise"] in noise_set
-                    and r["seed"] < a.seeds):
-                r["superseded"] = True
-        store.write_text("".join(json.dumps(r, default=float) + "\n" for r in done))
-    have = {_key(r) for r in done if not r.get("superseded")}
+    # rows of --rerun methods from other commits are run again; they become 'before' rows (superseded) only
+    # once their new row exists (mark_superseded), so a run cut short by --budget loses no row from the table
+    have = {_key(r) for r in done if not r.get("superseded") and not (r["method"] in again and r.get("commit") != commit)}
     methods = a.methods.split(",")
     config = json.dumps(json.loads(a.config), sort_keys=True)
     jobs = []
@@ -245,9 +268,11 @@ def main() -> None:
                     r.update(commit=commit, load=os.getloadavg()[0])
                     fh.write(json.dumps(r, default=float) + "\n")
                     done.append(r)
+    if mark_superseded(done):
+        store.write_text("".join(json.dumps(r, default=float) + "\n" for r in done))
     current = [r for r in done if not r.get("superseded")]
     configs = sorted({r.get("config", "{}") for r in current}, key=lambda c: (c != "{}", c))
-    text = "\n\n".join((f"### Configuration {c} against the defaults\n\n" + compare(current, c)) if c != "{}"
+    text = "\n\n".join((f"### Configuration {c} against the defaults\n\n" + compare(done, c)) if c != "{}"
                          else "### Default configuration (the latest row of each shot and method)\n\n"
                          + table(current, c) for c in configs)
     if any(r.get("superseded") for r in done):
