@@ -410,3 +410,30 @@ def test_far_field_said_gives_the_reason_it_did_nothing():
     assert "not in force (first pass" in far_field_said(far_field_offsets(shot, fp, k0, shot.truth[k0], p0))
     inside = far_field_offsets(shot, ch, ch.n_pretrigger - 1, shot.truth[0], p0)
     assert "inside the pre-trigger" in far_field_said(inside)
+
+
+def test_the_causal_filter_takes_the_far_field_corrected_offsets_std_from_its_start(monkeypatch):
+    # the Tracker's far-field correction is given its start's covariance, as
+    # filter_shot's is: the std in force is the corrected estimate's, not the
+    # pre-trigger's (made of the far field's trend) carried over (was: 5x
+    # larger here, the pre-trigger's)
+    import magfilter.preprocess as pre
+    from magfilter.config import load_config
+    from magfilter.estimators import ukf
+
+    calls, real = [], pre.far_field_offsets
+
+    def spy(shot, ch, k0, x0, p0=None):
+        calls.append((ch, k0, p0, real(shot, ch, k0, x0, p0)))
+        return calls[-1][-1]
+
+    monkeypatch.setattr(pre, "far_field_offsets", spy)
+    shot = _far_noise_free()[0]
+    _, tr = ukf.causal_run(shot, load_config())
+    assert tr.running and calls
+    ch, k0, p0, got = calls[-1]
+    assert k0 == tr.init[0] and p0 is not None and np.array_equal(p0, tr.init[2])
+    assert got.offset_kind == "pretrigger less far field" and tr._ch.offset_kind == got.offset_kind
+    assert np.median(got.offset_std / ch.offset_std) < 0.3
+    np.testing.assert_array_equal(tr._ch.offset_std, got.offset_std)
+    np.testing.assert_allclose(tr._ch.noise, np.hypot(ch.noise, got.offset_std), rtol=1e-12)

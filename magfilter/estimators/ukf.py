@@ -2974,7 +2974,7 @@ class Tracker:
 
         # the filter takes the offsets as exact: less the far field in the pre-trigger (or the batch
         # start's estimates where none measured them), their std in the noise
-        ch = far_field_offsets(shot, ch, init[0], init[1])
+        ch = far_field_offsets(shot, ch, init[0], init[1], init[2])   # the start's covariance: the std
         if "init_offsets_V" in self.start_info and not ch.offsets_from_data:
             ch = start_offsets(ch, self.start_info)
             self._cons = []
