@@ -9,6 +9,7 @@ import numpy as np
 from .config import Config, SeedConfig, as_config
 from .data import Shot
 from .estimators.fluxfit import (
+    FluxProblem,
     determined_samples,
     fit_one,
     flux_at,
@@ -115,7 +116,7 @@ def polarity_check(shot: Shot, ch, n_fits: int = 8, limit: float = -0.3, among: 
     return np.nan_to_num(slope, nan=1.0) < limit, slope
 
 
-def _left_out_fit(pb, k: int, keep: np.ndarray, x0: np.ndarray, buf: np.ndarray) -> np.ndarray:
+def _left_out_fit(pb: FluxProblem, k: int, keep: np.ndarray, x0: np.ndarray, buf: np.ndarray) -> np.ndarray:
     """Sample ``k``'s fit on the channels ``keep`` from the all-sensor fit
     ``x0`` (scaled): the compiled Levenberg-Marquardt
     (:func:`~magfilter.estimators.fluxfit.lm_kernel`), or scipy's where that

@@ -10,6 +10,7 @@ import pytest
 from magfilter.config import load_config
 from magfilter.data import MagfilterError
 from magfilter.estimators import run_method
+from magfilter.estimators.graph import EVIDENCE_TOL
 from magfilter.evaluate import track_errors
 from magfilter.io import read_shot, write_shot, write_track
 from magfilter.layouts import load_layout
@@ -102,7 +103,7 @@ def test_graph_models_on_a_finite_magnet(tmp_path):
         assert "maximum marginal likelihood" in tr.info["auto_q_dipole"]
         tried, ev = tr.info["q_dipole_tried"], tr.info["q_dipole_log_evidence"]
         q = tr.info["q_dipole"]
-        assert np.any(tried < q) and np.any(tried > q) and np.all(ev <= 0)
+        assert np.any(tried < q) and np.any(tried > q) and np.all(ev <= EVIDENCE_TOL)   # (select_noise's rule)
     info = out["multipole"][0].info
     c3 = 0.15 ** 2 / 4 - 3 * 0.05 ** 2 / 16
     assert abs(info["shape_c3"] - c3) < 0.05 * c3 and info["shape_c3_std"] > 0

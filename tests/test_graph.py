@@ -6,7 +6,7 @@ import pytest
 from conftest import small_shot
 
 from magfilter.estimators import run_method
-from magfilter.estimators.graph import X, _motion_factor, optimise
+from magfilter.estimators.graph import EVIDENCE_TOL, X, _motion_factor, optimise
 from magfilter.evaluate import array_region, track_errors
 from magfilter.io import write_shot, write_track
 
@@ -95,7 +95,7 @@ def test_graph_matches_rts_and_passes_the_contract(sand, sand_rts, tmp_path, che
     # moment's noise by the likelihood too (it used to keep the configured
     # 1e10 on every point dipole; benchmarks/results/mechanics.md)
     assert "drag_c2" in tr.info and "maximum marginal likelihood" in tr.info["auto_q_dipole"]
-    assert tr.info["q_dipole_tried"].size >= 2 and np.all(tr.info["q_dipole_log_evidence"] <= 0)
+    assert tr.info["q_dipole_tried"].size >= 2 and np.all(tr.info["q_dipole_log_evidence"] <= EVIDENCE_TOL)
     write_shot(sand, tmp_path / "s.h5")
     write_track(tr, tmp_path / "t.h5")
     assert checker(tmp_path / "s.h5", tmp_path / "t.h5").returncode == 0

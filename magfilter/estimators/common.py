@@ -118,14 +118,18 @@ def local_derivative(t: np.ndarray, y: np.ndarray, var: np.ndarray, ok: np.ndarr
 
 
 def nm_then_lm(resid: Callable[[np.ndarray], np.ndarray], jac: Callable[[np.ndarray], np.ndarray],
-               x0: np.ndarray, step: np.ndarray) -> tuple[float, np.ndarray, int]:
+               x0: np.ndarray, step: np.ndarray,
+               nelder_mead: Callable[[np.ndarray], tuple[float, np.ndarray]] | None = None
+               ) -> tuple[float, np.ndarray, int]:
     """The AFRL report's fit: Nelder-Mead (MATLAB ``fminsearch``), then
     Levenberg-Marquardt (``nlinfit``) from its result; the lower sum of
     squares wins.
 
     Nelder-Mead uses ``fminsearch``'s defaults, as the report did: TolX =
     TolFun = 1e-4 and at most 200 iterations and evaluations per parameter,
-    from a simplex of the given ``step`` around ``x0``.
+    from a simplex of the given ``step`` around ``x0``.  ``nelder_mead``,
+    where given, makes that fit instead (``x0 -> (sum of squares, x)``: a
+    compiled copy of scipy's, :func:`magfilter.estimators.fluxfit.nelder_mead`).
 
     Returns
     -------
@@ -136,13 +140,17 @@ def nm_then_lm(resid: Callable[[np.ndarray], np.ndarray], jac: Callable[[np.ndar
         1 for Nelder-Mead, 2 for Levenberg-Marquardt (the report's labels).
     """
     n = x0.size
-    f = lambda x: float(np.sum(resid(x) ** 2))  # noqa: E731
-    nm = minimize(f, x0, method="Nelder-Mead",
-                  options={"initial_simplex": np.vstack([x0, x0 + np.diag(step)]), "xatol": 1e-4,
-                           "fatol": 1e-4, "maxiter": 200 * n, "maxfev": 200 * n})
-    cand = [(float(nm.fun), nm.x, 1)]
+    if nelder_mead is None:
+        f = lambda x: float(np.sum(resid(x) ** 2))  # noqa: E731
+        nm = minimize(f, x0, method="Nelder-Mead",
+                      options={"initial_simplex": np.vstack([x0, x0 + np.diag(step)]), "xatol": 1e-4,
+                               "fatol": 1e-4, "maxiter": 200 * n, "maxfev": 200 * n})
+        nm_cost, nm_x = float(nm.fun), nm.x
+    else:
+        nm_cost, nm_x = nelder_mead(x0)
+    cand = [(nm_cost, nm_x, 1)]
     try:
-        lm = least_squares(lambda x: np.array(resid(x)), nm.x, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
+        lm = least_squares(lambda x: np.array(resid(x)), nm_x, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
         cand.append((float(2 * lm.cost), lm.x, 2))
     except (ValueError, np.linalg.LinAlgError):
         pass

@@ -16,7 +16,7 @@ from ..config import SeedConfig
 from ..data import Shot
 from ..physics import K_MU0, flux_density_jacobian, flux_kernel
 from ..preprocess import integrate_flux
-from .common import ls_covariance
+from .common import ls_covariance, nm_then_lm
 
 
 @dataclass
@@ -442,18 +442,9 @@ def fit_one(pb: FluxProblem, k: int, x0: np.ndarray, lm_only: bool = False
                             method="lm", xtol=1e-12, ftol=1e-12)
         cost, x, which = float(2 * fit.cost), fit.x, 2
     else:
-        # nm_then_lm's fit, its Nelder-Mead compiled (:func:`nelder_mead`): the same result to the bit
-        from scipy.optimize import least_squares
-
-        nm_cost, nm_x = nelder_mead(pb, k, cols, x0)
-        cand = [(nm_cost, nm_x, 1)]
-        try:
-            lm = least_squares(lambda th: np.array(residual(th, pb, k, cols, buf)), nm_x,
-                               jac=lambda th: jacobian(th, pb, k, cols), method="lm", xtol=1e-12, ftol=1e-12)
-            cand.append((float(2 * lm.cost), lm.x, 2))
-        except (ValueError, np.linalg.LinAlgError):
-            pass
-        cost, x, which = min(cand, key=lambda c: c[0])
+        # the report's fit, its Nelder-Mead compiled (:func:`nelder_mead`): the same result to the bit
+        cost, x, which = nm_then_lm(lambda th: residual(th, pb, k, cols, buf), lambda th: jacobian(th, pb, k, cols),
+                                    x0, NM_STEP, lambda th: nelder_mead(pb, k, cols, th))
     scale = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
     return x, ls_covariance(jacobian(x, pb, k, cols), cost, 6) * np.outer(scale, scale), cost, which
 

@@ -1040,8 +1040,10 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
         qnow[which] = q
         current = best
         rows = ", ".join(f"{t:.2g}: {e - e_best:+.1f}" for t, e in sorted(tried))
+        steps = (f", then up to {refine} parabolic steps in log q" if refine else "")
         notes[what] = (f"{q:.3g} {unit} (maximum marginal likelihood, decades from the configured "
-                       f"{tried[0][0]:.3g}; log evidence against the chosen: {rows})")
+                       f"{tried[0][0]:.3g} within [{lo:.3g}, {hi:.3g}]{steps}; log evidence against the "
+                       f"chosen: {rows})")
         bare = what[len("auto_"):]
         notes[bare + "_tried"] = np.array([t for t, _ in tried])
         notes[bare + "_log_evidence"] = np.array([e - e_best for _, e in tried])

@@ -12,6 +12,7 @@ import numpy as np
 from ..config import Config
 from ..data import MagfilterError, Shot
 from ..health import channels_of
+from ..preprocess import Channels
 
 WHOLE_RECORD = ("ukf", "rts", "graph", "fixedlag")
 """Methods whose filter takes the first-pass offsets (ukf only where it is not causal)."""
@@ -121,7 +122,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     # own std made the seed over-confident: measured on straight_yaw started
     # 0.7 m out with offsets, rts 0.80 -> 0.60 mm and graph 1.37 -> 0.90 mm
     # without the claim)
-    new = ch.with_offsets(ch.offset + d, first_pass_std(ch, tr.info.get("offset_std_V")), "first pass",
+    new = ch.with_offsets(ch.offset + d, first_pass_std(ch), "first pass",
                           "first pass (graph offset variables)"
                           + (", the pre-trigger's at the noise floor" if inexact else ""))
     # keep them only if the UKF's innovation likelihood of the record says so,
@@ -154,21 +155,16 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
                                  f"+{gain:.3g} after the {penalty:.0f}-offset penalty)"}
 
 
-FIRST_PASS_STD = "sample"
-"""How :func:`first_pass_std` states the first pass's offsets' std."""
+def first_pass_std(ch: Channels) -> np.ndarray:
+    """(C,) V: the std of the first pass's offsets: one sample's noise,
+    ``noise / sqrt(max(offset_samples, 1))``, the error the seed's
+    integrated field already counted them as (the graph's own posterior std
+    is over-confident, see
+    :meth:`~magfilter.preprocess.Channels.offset_prior`).
 
-
-def first_pass_std(ch, graph_std) -> np.ndarray:
-    """(C,) V: the std of the first pass's offsets.
-
-    ``sample``: one sample's noise, ``noise / sqrt(max(offset_samples,
-    1))`` (the error the seed's integrated field already counted them as;
-    the graph's own posterior std is over-confident, see
-    :meth:`~magfilter.preprocess.Channels.offset_prior`); ``graph``: that
-    posterior std (``offset_std_V``; the sample's where not finite).
+    Parameters
+    ----------
+    ch : Channels
+        The channel analysis the first pass ran on.
     """
-    one = ch.noise / np.sqrt(max(int(ch.offset_samples), 1))
-    if FIRST_PASS_STD == "graph" and graph_std is not None:
-        g = np.asarray(graph_std, float)
-        return np.where(np.isfinite(g), g, one)
-    return one
+    return ch.noise / np.sqrt(max(int(ch.offset_samples), 1))

@@ -1821,20 +1821,34 @@ seed, and a filter a little outside its bounds for a few samples, as at a
 high sampling rate with biased offsets, is flagged but not lost)."""
 
 
+def _window_divergence(ok: np.ndarray, nis: np.ndarray, used: np.ndarray, window: int, prob: float) -> int | None:
+    """The first sample whose trailing ``window`` samples (all of them
+    ``ok``) have a NIS sum above its chi-square bound at ``prob`` (degrees
+    of freedom: the channels ``used``); None if there is none.
+
+    Parameters
+    ----------
+    ok : (N,) bool array
+        The samples that count (processed, some channel used, NIS finite).
+    nis, used : (N,) arrays
+    window : int
+    prob : float
+    """
+    if ok.sum() < window:
+        return None
+    cn, cd, cc = np.cumsum(np.where(ok, nis, 0.0)), np.cumsum(np.where(ok, used, 0.0)), np.cumsum(ok)
+    k = np.arange(window, ok.size)
+    bad = (cc[k] - cc[k - window] >= window) & (cn[k] - cn[k - window]
+                                                > chi2.ppf(prob, np.maximum(cd[k] - cd[k - window], 1)))
+    return int(k[np.argmax(bad)]) if bad.any() else None
+
+
 def first_divergence(run: FilterRun, window: int, prob: float = 0.999) -> int | None:
     """The first sample whose trailing window of ``window`` processed samples
     has a NIS sum above its chi-square bound (at ``prob``): the causal form of
     :func:`divergence_flags`.  None if there is none."""
     ok = run.processed & (run.n_used > 0) & np.isfinite(run.nis)
-    if ok.sum() < window:
-        return None
-    nis = np.cumsum(np.where(ok, run.nis, 0.0))
-    dof = np.cumsum(np.where(ok, run.n_used, 0.0))
-    cnt = np.cumsum(ok)
-    k = np.arange(window, nis.size)
-    s_n, s_d, s_c = nis[k] - nis[k - window], dof[k] - dof[k - window], cnt[k] - cnt[k - window]
-    bad = (s_c >= window) & (s_n > chi2.ppf(prob, np.maximum(s_d, 1)))
-    return int(k[np.argmax(bad)]) if bad.any() else None
+    return _window_divergence(ok, run.nis, run.n_used, window, prob)
 
 
 def reseed(shot: Shot, ch, cfg: Config, start: int, source: Measurement | None = None
@@ -3235,15 +3249,8 @@ def recovered_samples(index: np.ndarray, running: np.ndarray, nis: np.ndarray, u
         seg = np.zeros(n, bool)
         seg[a:b] = out[a:b]
         ok = seg & (used > 0) & np.isfinite(nis)
-        first = None
-        if ok.sum() >= window:
-            cn, cd, cc = (np.cumsum(np.where(ok, nis, 0.0)), np.cumsum(np.where(ok, used, 0.0)), np.cumsum(ok))
-            k = np.arange(window, n)
-            bad = (cc[k] - cc[k - window] >= window) & (cn[k] - cn[k - window]
-                                                        > chi2.ppf(RECOVER_PROB, np.maximum(cd[k] - cd[k - window], 1)))
-            if bad.any():
-                j = int(k[np.argmax(bad)])
-                first = int(np.flatnonzero(ok[:j + 1])[-window])
+        j = _window_divergence(ok, nis, used, window, RECOVER_PROB)
+        first = None if j is None else int(np.flatnonzero(ok[:j + 1])[-window])
         out[a if first is None else first:b] = False
     return out
 
