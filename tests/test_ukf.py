@@ -554,3 +554,26 @@ def test_rts_gains_survive_a_singular_prior_covariance():
     assert np.all(np.isfinite(g_bad))
     keep = np.arange(n - 1) != 2                      # p_prior[k0 + 1 + 2] is sample 3's
     assert np.allclose(g_bad[keep], g_good[keep], rtol=1e-9, atol=1e-12)
+
+
+def test_rts_gains_give_nan_not_an_error_where_a_prior_covariance_is_not_finite():
+    """A prior covariance with NaN beside a singular one (the batch start's
+    offsets solve on tumbling, noise-free with offsets: numpy's pinv raised
+    'Eigenvalues did not converge' out of the start and the shot was
+    refused): NaN gains there, the pseudo-inverse's at the singular sample,
+    the plain solve's everywhere else."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(1)
+    n = 6
+    times = np.arange(n) * 1e-5
+    a = rng.normal(size=(n, 12, 12))
+    p = np.einsum("nij,nkj->nik", a, a) + 12 * np.eye(12)
+    g_good = ukf.rts_gains(SimpleNamespace(k0=0, p=p, p_prior=p.copy()), times, 1e6, 1e10)
+    prior = p.copy()
+    prior[2] = np.outer(a[2, 0], a[2, 0])             # rank one: sample 2's gain is index 1
+    prior[4, 0, 0] = np.nan                           # not finite: index 3
+    g = ukf.rts_gains(SimpleNamespace(k0=0, p=p, p_prior=prior), times, 1e6, 1e10)
+    assert np.all(np.isnan(g[3])) and np.all(np.isfinite(g[1]))
+    keep = np.array([0, 2, 4])
+    assert np.allclose(g[keep], g_good[keep], rtol=1e-9, atol=1e-12)

@@ -1133,7 +1133,12 @@ def rts_gains(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float
     ``k0 .. N-2`` ((N-1-k0, 12, 12); the solve is scaled by the prior's
     deviations), for :func:`rts_smooth` and :func:`fixed_lag_smooth`.
     Where some prior covariance is singular (seen on a noise-free finite
-    body, in the batch start's solves) the gains are the pseudo-inverse's."""
+    body, in the batch start's solves) the gains there are the
+    pseudo-inverse's; where it is not finite (or the pseudo-inverse fails)
+    they are NaN, so the smoothed trajectory is not finite there and the
+    caller's solve fails as a solve, not with numpy's LinAlgError (seen on
+    tumbling, noise-free with offsets, in the batch start's offsets solve:
+    the shot was refused)."""
     k0 = run.k0
     fs, _ = transitions(times[k0:], q_accel, q_dipole)
     pp = run.p_prior[k0 + 1:]
@@ -1143,7 +1148,15 @@ def rts_gains(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float
     try:
         g = np.linalg.solve(ppn, rhs)
     except np.linalg.LinAlgError:
-        g = np.linalg.pinv(ppn, hermitian=True) @ rhs
+        g = np.full_like(rhs, np.nan)
+        for i in np.flatnonzero(np.all(np.isfinite(ppn), axis=(1, 2)) & np.all(np.isfinite(rhs), axis=(1, 2))):
+            try:
+                g[i] = np.linalg.solve(ppn[i], rhs[i])
+            except np.linalg.LinAlgError:
+                try:
+                    g[i] = np.linalg.pinv(ppn[i], hermitian=True) @ rhs[i]
+                except np.linalg.LinAlgError:
+                    pass
     return np.swapaxes(g / sc[:, :, None], 1, 2)
 
 
