@@ -453,12 +453,8 @@ def _ukf_update(model, params, src, zk, maskk, x, p, scale, model_error, gate, w
         f = 1.0 / ls[i, i]
         for r in range(n_s):
             bt[i, r] *= f
-    w = y[:m].copy()
-    for i in range(m):
-        s_ = w[i]
-        for kk in range(i):
-            s_ -= ls[i, kk] * w[kk]
-        w[i] = s_ / ls[i, i]
+    w = np.empty(m)
+    _forward(ls, y[:m], w)
     val = 0.0
     logdet = 0.0
     for i in range(m):
@@ -579,11 +575,7 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
         worst = -1
         top = gate
         for q in range(m):
-            for i in range(n):
-                s = at[i, q]
-                for k in range(i):
-                    s -= um[i, k] * wv[k]
-                wv[i] = s / um[i, i]
+            _forward(um, at[:n, q], wv)
             lev = 0.0
             proj = 0.0
             for i in range(n):
