@@ -74,13 +74,20 @@ def process_noise(dt: float, q_accel: float, q_dipole: float) -> np.ndarray:
     return scaled_dynamics(dt, q_accel, q_dipole)[1]
 
 
-def transitions(times: np.ndarray, q_accel: float, q_dipole: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per-step F and Q for a time axis: (N-1, 12, 12) each, step k -> k+1."""
-    dts = np.diff(np.asarray(times, float))
-    fs, qs = np.empty((dts.size, 12, 12)), np.empty((dts.size, 12, 12))
+@njit(cache=True)
+def _transitions_kernel(dts: np.ndarray, q_accel: float, q_dipole: float, fs: np.ndarray, qs: np.ndarray) -> None:
+    """:func:`dynamics_kernel` (SI units) of every step ``dts`` into ``fs``, ``qs`` (M, 12, 12)."""
     one = np.ones(12)
-    for k, d in enumerate(dts):
-        dynamics_kernel(float(d), float(q_accel), float(q_dipole), one, one, fs[k], qs[k])
+    for k in range(dts.shape[0]):
+        dynamics_kernel(dts[k], q_accel, q_dipole, one, one, fs[k], qs[k])
+
+
+def transitions(times: np.ndarray, q_accel: float, q_dipole: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step F and Q for a time axis: (N-1, 12, 12) each, step k -> k+1
+    (one compiled loop over :func:`dynamics_kernel`)."""
+    dts = np.ascontiguousarray(np.diff(np.asarray(times, float)))
+    fs, qs = np.empty((dts.size, 12, 12)), np.empty((dts.size, 12, 12))
+    _transitions_kernel(dts, float(q_accel), float(q_dipole), fs, qs)
     return fs, qs
 
 

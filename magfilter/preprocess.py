@@ -314,17 +314,32 @@ class Channels:
                 "flipped": n * self.flipped}
 
 
+def _nanmedian(x: np.ndarray, axis: int = 0, keepdims: bool = False) -> np.ndarray:
+    """``np.nanmedian``, by ``np.median`` where every value is finite (the
+    same numbers to the bit, several times faster on (N, C) arrays: numpy's
+    nanmedian of a short axis goes through masked arrays)."""
+    if x.shape[axis] > 0 and np.isfinite(x).all():
+        return np.median(x, axis=axis, keepdims=keepdims)
+    return np.nanmedian(x, axis=axis, keepdims=keepdims)
+
+
 def _robust_std(x: np.ndarray, axis: int = 0) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(x, axis=axis, keepdims=True)
-        return 1.4826 * np.nanmedian(np.abs(x - med), axis=axis)
+        med = _nanmedian(x, axis=axis, keepdims=True)
+        return 1.4826 * _nanmedian(np.abs(x - med), axis=axis)
 
 
-def _diff_noise(x: np.ndarray, floor: float) -> np.ndarray:
-    """White-noise std per channel from first differences, floored."""
-    nz = _robust_std(np.diff(x, axis=0)) / np.sqrt(2.0)
+def _diff_noise(x: np.ndarray, floor: float, nz: np.ndarray | None = None) -> np.ndarray:
+    """White-noise std per channel from first differences, floored (``nz``:
+    the unfloored std, :func:`_diff_std`, when the caller has it)."""
+    nz = _diff_std(x) if nz is None else nz
     return np.where(np.isfinite(nz) & (nz > floor), nz, floor)
+
+
+def _diff_std(x: np.ndarray) -> np.ndarray:
+    """The robust std of the first differences per channel over sqrt 2 (unfloored)."""
+    return _robust_std(np.diff(x, axis=0)) / np.sqrt(2.0)
 
 
 def _dead(v: np.ndarray) -> np.ndarray:
@@ -433,15 +448,19 @@ def quantisation_step(v: np.ndarray) -> np.ndarray:
     """(C,) the digitiser step of each channel where its samples sit on a
     grid (every difference a whole multiple of the smallest one), else 0."""
     out = np.zeros(v.shape[1])
-    for c in range(v.shape[1]):
-        d = np.abs(np.diff(v[:, c]))
-        d = d[np.isfinite(d) & (d > 0)]
-        if d.size < 16:
-            continue
-        q = float(d.min())
-        r = d / q
-        if np.mean(np.abs(r - np.round(r)) < 1e-3) > 0.99 and np.median(r) < 1e4:
-            out[c] = q
+    d = np.abs(np.diff(v, axis=0))
+    use = np.isfinite(d) & (d > 0)
+    size = use.sum(axis=0)
+    # every channel's test at once (the same numbers as one channel at a time); the median only
+    # where the grid test passes
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = np.min(np.where(use, d, np.inf), axis=0) if d.shape[0] else np.full(d.shape[1], np.inf)
+        r = d / q[None]
+        on = (np.abs(r - np.round(r)) < 1e-3) & use
+        frac = on.sum(axis=0) / np.maximum(size, 1)
+    for c in np.flatnonzero((size >= 16) & (frac > 0.99)):
+        if np.median(r[use[:, c], c]) < 1e4:
+            out[c] = q[c]
     return out
 
 
@@ -490,14 +509,21 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
     floor = np.maximum(NOISE_FLOOR * float(ptp.max()), quantisation_step(v) / np.sqrt(12.0))
     floor = np.where(floor > 0, floor, 1e-30)
     given = None if shot.noise_std is None else np.asarray(shot.noise_std, float)
-    nd = np.nan_to_num(data_noise(v), nan=0.0)
-    whole = np.maximum(nd, floor)
-    floored = nd < floor
+
+    def whole_noise() -> tuple[np.ndarray, np.ndarray]:
+        # the whole record's noise (data_noise) and where the floor sets it: only where it is used
+        # (no given noise, or no pre-trigger to measure one)
+        nd = np.nan_to_num(data_noise(v), nan=0.0)
+        return np.maximum(nd, floor), nd < floor
+
     head = v[: max(MIN_PRETRIGGER, n // 20)]
-    noise_head = _diff_noise(head, floor)
-    scale = np.maximum(given, floor) if given is not None else np.minimum(noise_head, whole)
+    if given is not None:
+        scale = np.maximum(given, floor)
+    else:
+        whole, floored = whole_noise()
+        scale = np.minimum(_diff_noise(head, floor), whole)
     scale = np.maximum(scale, floor)
-    offset0 = np.nan_to_num(np.nanmedian(head, axis=0))
+    offset0 = np.nan_to_num(_nanmedian(head, axis=0))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         dev = np.nanmax(np.abs(v - offset0) / scale, axis=1)
@@ -514,7 +540,8 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
         warnings.warn(f"{shot.source}: {why}: DC offsets are not measured (taken as zero, or estimated from "
                       "the data by the estimators that can)", MagfilterWarning, stacklevel=3)
         if given is not None:
-            return Channels(0, np.zeros(c), np.maximum(given, floor), whole, trigger, **noise_said("given", given < floor),
+            return Channels(0, np.zeros(c), np.maximum(given, floor), whole_noise()[0], trigger,
+                            **noise_said("given", given < floor),
                             offset_source=f"none: {why}", offset_kind="none")
         return Channels(0, np.zeros(c), whole, whole, trigger, **noise_said("data", floored),
                         offset_source=f"none: {why}", offset_kind="none")
@@ -533,14 +560,15 @@ def _analyse(shot: Shot, threshold: float) -> Channels:
     if n_pre < MIN_PRETRIGGER:
         return without("the pre-trigger holds signal (the projectile's far field)")
     pre = v[:n_pre]
-    noise_pre = _diff_noise(pre, floor)
-    med = np.nanmedian(pre, axis=0)
+    nz_pre = _diff_std(pre)
+    noise_pre = _diff_noise(pre, floor, nz_pre)
+    med = _nanmedian(pre, axis=0)
     clip = np.abs(pre - med) <= 4.0 * noise_pre
     with np.errstate(invalid="ignore", divide="ignore"):
         offset = np.nansum(np.where(clip, pre, 0.0), axis=0) / clip.sum(axis=0)
     offset = np.where(np.isfinite(offset), offset, 0.0)
     noise = np.maximum(given, floor) if given is not None else noise_pre
-    below = _diff_noise(pre, 0.0) < floor if given is None else given < floor
+    below = _diff_noise(pre, 0.0, nz_pre) < floor if given is None else given < floor
     std = np.where(below, np.maximum(noise, 2.0 * _trend(pre)), noise / np.sqrt(n_pre))
     if given is not None:
         return Channels(n_pre, offset, noise, noise_pre, trigger, **noise_said("given", given < floor), offset_std=std)
