@@ -139,6 +139,61 @@ def coil_voltages(state: np.ndarray, position: np.ndarray, axis: np.ndarray,
     return -np.asarray(sensitivity, float) * np.sum(rate * np.asarray(axis, float), -1)
 
 
+@njit(cache=True, error_model="numpy")
+def _reference_voltages(states: np.ndarray, position: np.ndarray, axis: np.ndarray, sensitivity: np.ndarray,
+                        out: np.ndarray) -> None:
+    """:func:`coil_voltages`'s arithmetic, operation by operation in numpy's
+    order (no fastmath), one state and coil at a time: (N, C) into ``out``."""
+    g = np.empty((3, 3))
+    for k in range(states.shape[0]):
+        p0, p1, p2 = states[k, 0], states[k, 1], states[k, 2]
+        v, m, w = states[k, 3:6], states[k, 6:9], states[k, 9:12]
+        for c in range(position.shape[0]):
+            d = (position[c, 0] - p0, position[c, 1] - p1, position[c, 2] - p2)
+            r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            r5 = r2 * r2 * np.sqrt(r2)
+            md = m[0] * d[0] + m[1] * d[1] + m[2] * d[2]
+            for i in range(3):                   # field_gradient
+                for j in range(3):
+                    e = md if i == j else 0.0 * md
+                    g[i, j] = K_MU0 * (3.0 * (e + d[i] * m[j] + d[j] * m[i]) / r5
+                                       - 15.0 * (d[i] * d[j]) * md / (r5 * r2))
+            r = np.sqrt(r2)
+            wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
+            acc = 0.0
+            for i in range(3):
+                gv = (g[i, 0] * v[0] + g[i, 2] * v[2]) + g[i, 1] * v[1]     # numpy's einsum order
+                b = K_MU0 * (3.0 * d[i] * wd / (r2 * r2 * r) - w[i] / (r2 * r))   # dipole_field of mdot
+                t = (-gv + b) * axis[c, i]
+                acc = t if i == 0 else acc + t
+            out[k, c] = -sensitivity[c] * acc
+
+
+def coil_voltages_compiled(state: np.ndarray, position: np.ndarray, axis: np.ndarray,
+                           sensitivity: np.ndarray) -> np.ndarray:
+    """:func:`coil_voltages` compiled, equal to it to the bit (the same
+    operations in the same order; ``tests/test_physics.py`` checks it), for
+    the reference's callers that evaluate many states (the far field of a
+    pre-trigger window, :func:`magfilter.preprocess.far_field_offsets`).
+
+    Parameters
+    ----------
+    state : (N, 12) array
+    position, axis : (C, 3) arrays
+    sensitivity : (C,) array
+
+    Returns
+    -------
+    (N, C) array, V
+    """
+    st = np.ascontiguousarray(np.atleast_2d(state), dtype=float)
+    pos = np.ascontiguousarray(position, dtype=float)
+    out = np.empty((st.shape[0], pos.shape[0]))
+    _reference_voltages(st, pos, np.ascontiguousarray(axis, dtype=float),
+                        np.ascontiguousarray(np.broadcast_to(np.asarray(sensitivity, float), pos.shape[:1])), out)
+    return out
+
+
 def coil_flux_density(position_dipole: np.ndarray, moment: np.ndarray, position: np.ndarray,
                       axis: np.ndarray) -> np.ndarray:
     """Field component along each coil axis, ``a_c . B(c)`` (what integrating

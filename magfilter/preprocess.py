@@ -633,7 +633,7 @@ def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray, p0: np.
         or this was done already), or the start is not finite or lies inside
         the window.
     """
-    from .physics import coil_voltages
+    from .physics import coil_voltages_compiled
 
     n = int(ch.n_pretrigger)
     x0 = np.asarray(x0, float)
@@ -648,7 +648,7 @@ def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray, p0: np.
         states[:, 3:6] = x[3:6]
         states[:, 6:9] = x[6:9]
         with np.errstate(all="ignore"):
-            return coil_voltages(states, co.position, co.axis, co.sensitivity)
+            return coil_voltages_compiled(states, co.position, co.axis, co.sensitivity)
 
     samples = window(x0)
     far = np.mean(samples, axis=0)
