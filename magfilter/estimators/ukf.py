@@ -1098,26 +1098,37 @@ def _run_filterpy(shot, z, mask, sens, q_accel, q_dipole, x0, p0, dts, alpha, be
 
 
 def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float,
-               gains: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+               gains: np.ndarray | None = None, covariance: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Rauch-Tung-Striebel smoother over a stored filter run, with each
     step's own F and Q (non-uniform time axes); ``gains`` the run's
-    :func:`rts_gains`, when the caller has them already.
+    :func:`rts_gains`, when the caller has them already.  Without
+    ``covariance`` only the mean is smoothed (the two recursions are
+    independent: :func:`rts_covariance` gives the other, the same numbers).
 
     Returns
     -------
-    x : (N, 12) array, p : (N, 12, 12) array
+    x : (N, 12) array, p : (N, 12, 12) array or None
         NaN before the run's first sample.
     """
     k0 = run.k0
     n = times.shape[0]
-    xs, ps = run.x.copy(), run.p.copy()
+    xs = run.x.copy()
     g = rts_gains(run, times, q_accel, q_dipole) if gains is None else gains
     for k in range(n - 2, k0 - 1, -1):
-        gain = g[k - k0]
-        xs[k] = run.x[k] + gain @ (xs[k + 1] - run.x_prior[k + 1])
+        xs[k] = run.x[k] + g[k - k0] @ (xs[k + 1] - run.x_prior[k + 1])
+    return xs, (rts_covariance(run, g) if covariance else None)
+
+
+def rts_covariance(run: FilterRun, gains: np.ndarray) -> np.ndarray:
+    """The RTS smoother's covariances (N, 12, 12) over a filter run with its
+    :func:`rts_gains` (NaN before the run's first sample)."""
+    k0 = run.k0
+    ps = run.p.copy()
+    for k in range(run.p.shape[0] - 2, k0 - 1, -1):
+        gain = gains[k - k0]
         pk = run.p[k] + gain @ (ps[k + 1] - run.p_prior[k + 1]) @ gain.T
         ps[k] = 0.5 * (pk + pk.T)
-    return xs, ps
+    return ps
 
 
 def rts_gains(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float) -> np.ndarray:
@@ -1325,9 +1336,19 @@ def trajectory_cost(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q
     s = state_scale(xs[int(np.argmax(np.linalg.norm(xs[:, 6:9], axis=1)))])
     f, q = transitions(shot.time[first:], q_accel, q_dipole)
     r = (xs[1:] - np.einsum("nij,nj->ni", f, xs[:-1])) / s
-    lq = np.linalg.cholesky(q / np.outer(s, s)[None])
+    lq = _scaled_cholesky(shot.time[first:], q, s)
     w = np.linalg.solve(lq, r[..., None])[..., 0]
     return meas + float(np.sum(w ** 2))
+
+
+def _scaled_cholesky(times: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Cholesky factors of the scaled process noise ``q_k / (s s^T)`` of the
+    steps of ``times`` (``q`` from :func:`transitions`), factorised once per
+    distinct step (equal steps give equal matrices, so equal factors: the
+    same numbers as factorising each, at a fraction of the cost on a
+    uniform time axis)."""
+    _, first, inverse = np.unique(np.diff(np.asarray(times, float)), return_index=True, return_inverse=True)
+    return np.linalg.cholesky(q[first] / np.outer(s, s)[None])[inverse.reshape(-1)]
 
 
 def _process_whitened(xs: np.ndarray, f: np.ndarray, lq: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -1508,7 +1529,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         """One pass about ``x``: the smoother, then the shot-level unknowns
         (the offsets of ``cols``, and the shape with ``with_shape``)
         eliminated by their response; the proposal ``(x, p, u, c, u_std,
-        shape covariance, run)``."""
+        shape covariance, run)``, its covariance ``p`` a function (made only
+        for the accepted pass: no step reads it)."""
         s = state_scale(x[first + int(np.argmax(np.linalg.norm(x[first:, 6:9], axis=1)))])
         p0 = DIFFUSE * np.diag(s ** 2)
         zu = z - u[None]
@@ -1516,7 +1538,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         again = run_filter(shot, q_accel, q_dipole, (first, x[first].copy(), p0), ch, **opts,
                            linearise_at=x, source=src, zmask=(zu, mask))
         gains = rts_gains(again, shot.time, q_accel, q_dipole)
-        xn, pn = rts_smooth(again, shot.time, q_accel, q_dipole, gains)
+        xn = rts_smooth(again, shot.time, q_accel, q_dipole, gains, covariance=False)[0]
+        consider = None                  # the unknowns' part of the covariance (response, covariance)
         nu = cols.size
         npar = nu + (ns if with_shape else 0)
         un, cn, sd, ccov = u, ct, u_std, None
@@ -1546,7 +1569,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                                       columns(jpl), gains)
             if offset_prior is not None:     # the causal start's: dX/du at the window's end (Tracker._consider)
                 again.info["offset_response_end"] = resp[-1, :, :nu].copy()
-            lq = np.linalg.cholesky(q / np.outer(s, s)[None])
+            lq = _scaled_cholesky(shot.time[first:], q, s)
             p0r = _process_whitened(xn[first:], f, lq, s).ravel()
             pm = np.stack([_process_whitened(resp[:, :, j], f, lq, s).ravel() for j in range(npar)], axis=1)
             if estimating:
@@ -1594,8 +1617,14 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                     cn, ccov = ct + d[nu:], cov[nu:, nu:]
                 xn = xn.copy()
                 xn[first:] += np.einsum("nij,j->ni", resp, d)
-                pn = pn.copy()
-                pn[first:] += np.einsum("nic,cd,njd->nij", resp, cov, resp)
+                consider = (resp, cov)
+
+        def pn() -> np.ndarray:
+            out = rts_covariance(again, gains)
+            if consider is not None:
+                out[first:] += np.einsum("nic,cd,njd->nij", consider[0], consider[1], consider[0])
+            return out
+
         return xn, pn, un, cn, sd, ccov, again
 
     done, moved, floored = 0, False, bool(cols.size) and ch.noise_floored
@@ -1652,6 +1681,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             moved = moved or bool(np.max(np.abs(ct - cs) / np.sqrt(np.diag(ccov))) > 0.5)
             cs_cov = ccov
         x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
+    if callable(p):
+        p = p()                          # the accepted pass's covariance
     if run is not None and offsets:
         run.info.update({
             "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why}; {done} passes)"
