@@ -16,7 +16,12 @@ the ``Tracker.step`` latencies are wall-clock (what a stream sees).
    350 kHz), per sample (CPU and wall), and where its time goes (the
    seed's parts timed call by call; cProfile, top entries).
 
-Usage: python benchmarks/ukf_speed.py [--quick | --no-whole]   (prints markdown)
+Usage: python benchmarks/ukf_speed.py [--quick | --no-whole | --whole-only]   (prints markdown)
+
+``--whole-only``: the whole run alone, best and median of five after a warm
+run, as one table row headed by ``--label`` (for alternating an old tree and
+a new one under the same load: ``PYTHONPATH=<old tree> python
+benchmarks/ukf_speed.py --whole-only --label old``).
 """
 
 import argparse
@@ -221,12 +226,35 @@ def whole_run(cfg, profile: bool) -> None:
         print("```")
 
 
+def whole_only(cfg, label: str) -> None:
+    """The whole default run on the 350 kHz record: CPU s best and median of five (after a warm run),
+    as a row ``| label | best s | us per sample | median s | load |``."""
+    import os
+
+    shot = simulate(dataclasses.replace(load_scenario("sand_target"), sample_rate=350e3))
+    ukf.track(shot, cfg)
+    load0 = os.getloadavg()[0]
+    ts = []
+    for _ in range(5):
+        t0 = time.process_time()
+        ukf.track(shot, cfg)
+        ts.append(time.process_time() - t0)
+    best, med = min(ts), float(np.median(ts))
+    print(f"| {label} | {best:.3f} | {1e6 * best / shot.n_samples:.0f} | {med:.3f} | "
+          f"{load0:.1f}-{os.getloadavg()[0]:.1f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="kernel table only")
     ap.add_argument("--no-whole", action="store_true", help="kernel and Tracker tables, not the whole track run")
+    ap.add_argument("--whole-only", action="store_true", help="the whole run alone: best and median of five")
+    ap.add_argument("--label", default="", help="the --whole-only row's first cell (the tree timed)")
     args = ap.parse_args()
     cfg = load_config()
+    if args.whole_only:
+        whole_only(cfg, args.label)
+        return
     import os
     commit = provenance_commit()
     print(f"Code: commit {commit}; 1-minute load average at the start {os.getloadavg()[0]:.1f} "

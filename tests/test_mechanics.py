@@ -88,6 +88,19 @@ def test_rts_chain_cross_covariances_equal_the_dense_posterior():
             np.testing.assert_allclose(cv[lag, i], ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
 
 
+def test_rts_smooth_mean_alone_and_its_covariance_apart_are_the_same_numbers():
+    # trajectory_smooth smooths a pass's mean alone and its covariance only once the pass is
+    # accepted: the same numbers as the joint recursion
+    from magfilter.estimators.ukf import rts_covariance, rts_gains, rts_smooth
+
+    prob = _linear_problem()
+    run, sx, sp = _kalman(*prob)
+    qa, qd = prob[5], prob[6]
+    x_only, none = rts_smooth(run, prob[0], qa, qd, covariance=False)
+    assert none is None and np.array_equal(x_only, sx)
+    assert np.array_equal(rts_covariance(run, rts_gains(run, prob[0], qa, qd)), sp)
+
+
 def test_information_chain_equals_the_dense_inverse():
     prob = _linear_problem(seed=3)
     _, cov, info = _dense_posterior(*prob)

@@ -577,3 +577,17 @@ def test_rts_gains_give_nan_not_an_error_where_a_prior_covariance_is_not_finite(
     assert np.all(np.isnan(g[3])) and np.all(np.isfinite(g[1]))
     keep = np.array([0, 2, 4])
     assert np.allclose(g[keep], g_good[keep], rtol=1e-9, atol=1e-12)
+
+
+def test_scaled_process_noise_factors_once_per_step_are_the_factors_of_each():
+    # trajectory_cost factorises the scaled process noise once per distinct step: the same
+    # numbers as one factorisation per sample, on a uniform axis (rounding makes a few distinct
+    # steps) and on an irregular one
+    from magfilter.models import transitions
+
+    rng = np.random.default_rng(3)
+    s = np.r_[[0.1] * 3, [300.0] * 3, [1.5] * 3, [1.5e3] * 3]
+    for times in (np.arange(400) / 350e3, np.cumsum(rng.uniform(0.5, 1.5, 300)) * 1e-5):
+        _, q = transitions(times, 2e3, 3e-4)
+        ref = np.linalg.cholesky(q / np.outer(s, s)[None])
+        assert np.array_equal(ukf._scaled_cholesky(times, q, s), ref)
