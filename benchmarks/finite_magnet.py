@@ -26,6 +26,7 @@ Usage: python benchmarks/finite_magnet.py [--quick] [--methods rts,ukf,graph] [-
 [--q-dipole Q] (``[model] q_dipole`` for every method; default: the configuration's)
 [--sources point:dipole,finite:multipole,finite:cylinder] (only these runs: ``point:`` or ``finite:`` and a
 source, or a bare source for both; default: all)
+[--seeds 3,5,7] (the noise draws: each shot is simulated at each seed; default: the scenario's own seed)
 (prints markdown)
 """
 
@@ -100,97 +101,100 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
         shots = [s for s in SHOTS if s[0] in want]
     if "--noises" in sys.argv:
         noises = [float(x) for x in sys.argv[sys.argv.index("--noises") + 1].split(",")]
-    for name, desc in shots:
+    seeds = [None]
+    if "--seeds" in sys.argv:
+        seeds = [int(x) for x in sys.argv[sys.argv.index("--seeds") + 1].split(",")]
+    for name, desc, noise, seed in [(a, b, c, d) for a, b in shots for c in noises for d in seeds]:
         sc = load_scenario(name)
-        for noise in noises:
-            if (noise != 0.0 and name == "small_magnet") or (noise == 0.0 and name not in NOISE_FREE):
-                continue        # noise-free: the shots of NOISE_FREE show it (see the text)
-            for finite in (False, True):
-                s = sc if finite else dataclasses.replace(sc, magnet=None, magnet_uniform=False)
-                shot = simulate(s, noise=noise)
-                truth, zc = magnetic_centre_truth(shot, s)
-                if finite and s.magnet is not None and not s.magnet_uniform:
-                    # the nosed body: its overall size, as a user would measure it
-                    span = np.r_[s.magnet[:, 2] - s.magnet[:, 0] / 2, s.magnet[:, 2] + s.magnet[:, 0] / 2]
-                    shot.attrs.update(magnet_length=float(span.max() - span.min()),
-                                      magnet_diameter=float(s.magnet[:, 1].max()))
-                ev = dataclasses.replace(shot, truth=truth)
-                runs = []
-                for method in ("rts", "ukf"):
-                    if method in methods:
-                        runs += [(method, "dipole")] + ([(method, "cylinder")] if finite else [])
-                if "rts" in methods:
-                    # the size unknown: rts's smoother estimates the multipole's shape (multipole), or
-                    # its score test decides (auto, on the shot without its size)
-                    runs += ([("rts", "multipole")] if finite else []) + [("rts", "auto")]
-                if "graph" in methods:
-                    runs += [("graph", "dipole")]
-                    if finite:
-                        runs += [("graph", "multipole"), ("graph", "cylinder")]
-                    runs += [("graph", "auto")]
-                if "--sources" in sys.argv:
-                    want = sys.argv[sys.argv.index("--sources") + 1].split(",")
-                    kind = "finite" if finite else "point"
-                    runs = [r for r in runs if r[1] in want or f"{kind}:{r[1]}" in want]
-                unsized = dataclasses.replace(shot, attrs={k: v for k, v in shot.attrs.items() if "magnet" not in k})
-                tracks = {}
-                for method, src in runs:
-                    t0, c0 = time.perf_counter(), time.process_time()
-                    try:
-                        cfg = {"model": {"source": src}}
-                        if "--q-dipole" in sys.argv:
-                            cfg["model"]["q_dipole"] = float(sys.argv[sys.argv.index("--q-dipole") + 1])
-                        if method == "graph" and "--drag" in sys.argv:
-                            cfg["graph"] = {"drag_model": sys.argv[sys.argv.index("--drag") + 1]}
-                        tr = run_method(unsized if src == "auto" else shot, method, cfg)
-                    except Exception as exc:       # a failure is a result: say so in the table
-                        rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
-                                    f"{src or 'dipole'} | failed: {type(exc).__name__}: {' '.join(str(exc).split())[:60]} | | |")
-                        print(rows[-1], file=sys.stderr, flush=True)
-                        continue
-                    sec, cpu = time.perf_counter() - t0, time.process_time() - c0
-                    tracks[method, src] = tr
-                    e = track_errors(ev, tr)
-                    label = src or "dipole"
-                    if src == "auto":
-                        label = f"auto (size not given): {tr.info.get('auto_source_model')}"
-                    rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
-                                f"{label} | {e.get('pos_rmse_mm', float('nan')):.3f} | "
-                                f"{e.get('pos_coverage95', float('nan')):.2f} | {sec:.1f} | {cpu:.1f} |")
+        tag = name if seed is None else f"{name} (seed {seed})"
+        if (noise != 0.0 and name == "small_magnet") or (noise == 0.0 and name not in NOISE_FREE):
+            continue        # noise-free: the shots of NOISE_FREE show it (see the text)
+        for finite in (False, True):
+            s = sc if finite else dataclasses.replace(sc, magnet=None, magnet_uniform=False)
+            shot = simulate(s, noise=noise, seed=seed)
+            truth, zc = magnetic_centre_truth(shot, s)
+            if finite and s.magnet is not None and not s.magnet_uniform:
+                # the nosed body: its overall size, as a user would measure it
+                span = np.r_[s.magnet[:, 2] - s.magnet[:, 0] / 2, s.magnet[:, 2] + s.magnet[:, 0] / 2]
+                shot.attrs.update(magnet_length=float(span.max() - span.min()),
+                                  magnet_diameter=float(s.magnet[:, 1].max()))
+            ev = dataclasses.replace(shot, truth=truth)
+            runs = []
+            for method in ("rts", "ukf"):
+                if method in methods:
+                    runs += [(method, "dipole")] + ([(method, "cylinder")] if finite else [])
+            if "rts" in methods:
+                # the size unknown: rts's smoother estimates the multipole's shape (multipole), or
+                # its score test decides (auto, on the shot without its size)
+                runs += ([("rts", "multipole")] if finite else []) + [("rts", "auto")]
+            if "graph" in methods:
+                runs += [("graph", "dipole")]
+                if finite:
+                    runs += [("graph", "multipole"), ("graph", "cylinder")]
+                runs += [("graph", "auto")]
+            if "--sources" in sys.argv:
+                want = sys.argv[sys.argv.index("--sources") + 1].split(",")
+                kind = "finite" if finite else "point"
+                runs = [r for r in runs if r[1] in want or f"{kind}:{r[1]}" in want]
+            unsized = dataclasses.replace(shot, attrs={k: v for k, v in shot.attrs.items() if "magnet" not in k})
+            tracks = {}
+            for method, src in runs:
+                t0, c0 = time.perf_counter(), time.process_time()
+                try:
+                    cfg = {"model": {"source": src}}
+                    if "--q-dipole" in sys.argv:
+                        cfg["model"]["q_dipole"] = float(sys.argv[sys.argv.index("--q-dipole") + 1])
+                    if method == "graph" and "--drag" in sys.argv:
+                        cfg["graph"] = {"drag_model": sys.argv[sys.argv.index("--drag") + 1]}
+                    tr = run_method(unsized if src == "auto" else shot, method, cfg)
+                except Exception as exc:       # a failure is a result: say so in the table
+                    rows.append(f"| {tag} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
+                                f"{src or 'dipole'} | failed: {type(exc).__name__}: {' '.join(str(exc).split())[:60]} | | |")
                     print(rows[-1], file=sys.stderr, flush=True)
-                    if method == "rts" and "shape_c3" in tr.info:
-                        true_c = ph.cylinders_multipole(s.magnet, 5, zc) if s.magnet is not None else np.zeros(4)
-                        cells = []
-                        for order in SHAPE_ORDERS:
-                            unit = 1e3 ** (order - 1)          # m^(l-1) -> mm^(l-1)
-                            cells.append(f"{tr.info[f'shape_c{order}'] * unit:.4g} +- "
-                                         f"{tr.info[f'shape_c{order}_std'] * unit:.2g} / "
-                                         f"{true_c[order - 2] * unit:.4g}")
-                        shape_rows.append(f"| {name} | {noise:g} | rts {label} | " + " | ".join(cells) + " |")
-                        print(shape_rows[-1], file=sys.stderr, flush=True)
-                    if method == "graph" and "auto_q_dipole" in tr.info:
-                        q_rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | "
-                                      f"{label} | {' '.join(str(tr.info['auto_q_dipole']).split())} |")
-                        print(q_rows[-1], file=sys.stderr, flush=True)
-                    if method == "rts" and src == "auto" and "auto_source_score" in tr.info:
-                        score_rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} "
-                                          f"(rts) | {tr.info['auto_source_score']:.3g} | "
-                                          f"{tr.info['auto_source_threshold']:.3g} | {tr.info['source_model']} |")
-                auto = tracks.get(("graph", "auto"))
-                if auto is not None and "auto_source_score" in auto.info:
-                    score_rows.append(f"| {name} | {noise:g} | {'finite' if finite else 'point dipole'} | "
-                                      f"{auto.info['auto_source_score']:.3g} | {auto.info['auto_source_threshold']:.3g} | "
-                                      f"{auto.info['auto_source_model']} |")
-                if finite and ("graph", "multipole") in tracks:
-                    mul = tracks["graph", "multipole"]
-                    true_c = ph.cylinders_multipole(s.magnet, 5, zc)
+                    continue
+                sec, cpu = time.perf_counter() - t0, time.process_time() - c0
+                tracks[method, src] = tr
+                e = track_errors(ev, tr)
+                label = src or "dipole"
+                if src == "auto":
+                    label = f"auto (size not given): {tr.info.get('auto_source_model')}"
+                rows.append(f"| {tag} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
+                            f"{label} | {e.get('pos_rmse_mm', float('nan')):.3f} | "
+                            f"{e.get('pos_coverage95', float('nan')):.2f} | {sec:.1f} | {cpu:.1f} |")
+                print(rows[-1], file=sys.stderr, flush=True)
+                if method == "rts" and "shape_c3" in tr.info:
+                    true_c = ph.cylinders_multipole(s.magnet, int(SHAPE_ORDERS.max()), zc) if s.magnet is not None else np.zeros(4)
                     cells = []
-                    for k, order in enumerate(SHAPE_ORDERS):
+                    for order in ph.SHAPE_ORDERS:
                         unit = 1e3 ** (order - 1)          # m^(l-1) -> mm^(l-1)
-                        cells.append(f"{mul.info[f'shape_c{order}'] * unit:.4g} +- "
-                                     f"{mul.info[f'shape_c{order}_std'] * unit:.2g} / {true_c[order - 2] * unit:.4g}")
-                    shape_rows.append(f"| {name} | {noise:g} | graph multipole | " + " | ".join(cells) + " |")
+                        cells.append(f"{tr.info[f'shape_c{order}'] * unit:.4g} +- "
+                                     f"{tr.info[f'shape_c{order}_std'] * unit:.2g} / "
+                                     f"{true_c[order - 2] * unit:.4g}")
+                    shape_rows.append(f"| {tag} | {noise:g} | rts {label} | " + " | ".join(cells) + " |")
                     print(shape_rows[-1], file=sys.stderr, flush=True)
+                if method == "graph" and "auto_q_dipole" in tr.info:
+                    q_rows.append(f"| {tag} | {noise:g} | {'finite' if finite else 'point dipole'} | "
+                                  f"{label} | {' '.join(str(tr.info['auto_q_dipole']).split())} |")
+                    print(q_rows[-1], file=sys.stderr, flush=True)
+                if method == "rts" and src == "auto" and "auto_source_score" in tr.info:
+                    score_rows.append(f"| {tag} | {noise:g} | {'finite' if finite else 'point dipole'} "
+                                      f"(rts) | {tr.info['auto_source_score']:.3g} | "
+                                      f"{tr.info['auto_source_threshold']:.3g} | {tr.info['source_model']} |")
+            auto = tracks.get(("graph", "auto"))
+            if auto is not None and "auto_source_score" in auto.info:
+                score_rows.append(f"| {tag} | {noise:g} | {'finite' if finite else 'point dipole'} | "
+                                  f"{auto.info['auto_source_score']:.3g} | {auto.info['auto_source_threshold']:.3g} | "
+                                  f"{auto.info['auto_source_model']} |")
+            if finite and ("graph", "multipole") in tracks:
+                mul = tracks["graph", "multipole"]
+                true_c = ph.cylinders_multipole(s.magnet, int(SHAPE_ORDERS.max()), zc)
+                cells = []
+                for k, order in enumerate(SHAPE_ORDERS):
+                    unit = 1e3 ** (order - 1)          # m^(l-1) -> mm^(l-1)
+                    cells.append(f"{mul.info[f'shape_c{order}'] * unit:.4g} +- "
+                                 f"{mul.info[f'shape_c{order}_std'] * unit:.2g} / {true_c[order - 2] * unit:.4g}")
+                shape_rows.append(f"| {tag} | {noise:g} | graph multipole | " + " | ".join(cells) + " |")
+                print(shape_rows[-1], file=sys.stderr, flush=True)
     return rows, shape_rows, score_rows, q_rows
 
 

@@ -29,7 +29,7 @@ does this file):
   reweighted least squares: the weights are refreshed from the residuals at
   every iteration, so one spiky channel is down-weighted, not the sample);
 - the source model (``[model] source``, :mod:`magfilter.physics`): the point
-  dipole, an axial multipole whose shape coefficients ``c_3, c_4, c_5``
+  dipole, an axial multipole whose shape coefficients ``c_3 .. c_7``
   (``SHAPE_ORDERS``; ``c_2 = 0`` puts the position at the body's magnetic
   centre) are one more shot-wide variable (prior 0 +- ``SHAPE_PRIOR``) estimated with the
   track, or the exact cylinder of the shot's ``magnet_length`` and
@@ -85,9 +85,7 @@ from ..health import channels_of
 from ..measurement import Observations
 from ..models import scaled_dynamics, state_scale
 from ..physics import (
-    SHAPE_ORDERS,
     SHAPE_PRIOR,
-    SHAPE_SCALE,
     Measurement,
     disc_order,
     jacobian_kernel,
@@ -107,6 +105,22 @@ def X(k: int) -> int:
 
 
 OFFSET, GAIN, SHAPE = gtsam.symbol("o", 0), gtsam.symbol("g", 0), gtsam.symbol("c", 0)
+
+SHAPE_ORDERS = np.array([3, 4, 5, 6, 7])
+"""The multipole orders whose shape coefficients the graph estimates with the
+track when the body's size is not given (rts keeps
+:data:`magfilter.physics.SHAPE_ORDERS`, 3-5).  ``c_2 = 0``: the position is
+the body's magnetic centre.  Orders 6 and 7 (the highest the kernels
+evaluate) are measured at seeds 3, 5, 7 on afrl_projectile and afrl_nosed
+(benchmarks/results/finite_magnet.md, session 9): at 0.1 % noise the 95 %
+coverage of the draws that missed went 0.81 -> 1.00 and 0.68 -> 1.00 (the
+nosed body's at 1 % 0.63 -> 0.79), the error over the three draws 0.086 ->
+0.081 mm and 0.132 -> 0.131 mm; each shot then costs about twice the CPU
+time of orders 3-5."""
+SHAPE_SCALE = np.array([0.005, 1e-4, 3e-5, 2e-6, 1e-7])
+"""Scale of the estimated ``c_3 .. c_7`` (m^2 .. m^6; about ``a^(l-1)`` for a
+body's length scale ``a`` of 50-75 mm): the unknown is ``c / SHAPE_SCALE``,
+prior 0 +- ``SHAPE_PRIOR``."""
 
 
 
