@@ -467,8 +467,9 @@ MAX_ORDER = 7
 """Highest axial multipole order the kernels evaluate."""
 
 SHAPE_ORDERS = np.array([3, 4, 5])
-"""The multipole orders whose shape coefficients the estimators (graph, rts)
-take as shot-level unknowns when the body's size is not given (measured with
+"""The multipole orders whose shape coefficients rts takes as shot-level
+unknowns when the body's size is not given (the graph estimates 3-7,
+:data:`magfilter.estimators.graph.SHAPE_ORDERS`; these were measured with
 the graph on afrl_projectile_long8 at 0.1 %, size unknown: orders 3-5
 0.45 mm, 3-7 0.51 mm, 3, 5, 7 0.52 mm): ``c_2`` is held at 0, because it is twice the offset
 of the body's magnetic centre from ``p`` along the axis, which moving ``p``
