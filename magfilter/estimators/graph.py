@@ -115,8 +115,7 @@ evaluate) are measured at seeds 3, 5, 7 on afrl_projectile and afrl_nosed
 (benchmarks/results/finite_magnet.md, session 9): at 0.1 % noise the 95 %
 coverage of the draws that missed went 0.81 -> 1.00 and 0.68 -> 1.00 (the
 nosed body's at 1 % 0.63 -> 0.79), the error over the three draws 0.086 ->
-0.081 mm and 0.132 -> 0.131 mm; each shot then costs about twice the CPU
-time of orders 3-5."""
+0.081 mm and 0.132 -> 0.131 mm, at 0-45 % more CPU time a shot."""
 SHAPE_SCALE = np.array([0.005, 1e-4, 3e-5, 2e-6, 1e-7])
 """Scale of the estimated ``c_3 .. c_7`` (m^2 .. m^6; about ``a^(l-1)`` for a
 body's length scale ``a`` of 50-75 mm): the unknown is ``c / SHAPE_SCALE``,
