@@ -118,7 +118,9 @@ nosed body's at 1 % 0.63 -> 0.79), the error over the three draws 0.086 ->
 0.081 mm and 0.132 -> 0.131 mm, at 0-45 % more CPU time a shot.  Not a
 cure for the nosed body's along-track speed error with the drag law (its
 excess over the point dipole, 1.6x at 0.1 %, is unchanged; without the
-scenario's depth tilt seed 5 covers 0.49 with either set of orders)."""
+scenario's depth tilt seed 5 covers 0.49 with either set of orders): that
+comes from the motion model, the drag law's target window and lever arm
+referred to a point 10 mm behind the magnetic centre the graph tracks."""
 SHAPE_SCALE = np.array([0.005, 1e-4, 3e-5, 2e-6, 1e-7])
 """Scale of the estimated ``c_3 .. c_7`` (m^2 .. m^6; about ``a^(l-1)`` for a
 body's length scale ``a`` of 50-75 mm): the unknown is ``c / SHAPE_SCALE``,
