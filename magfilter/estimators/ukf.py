@@ -2776,7 +2776,9 @@ class Tracker:
     seed's fits.  The seed takes the best fit found when none reaches
     ``init_position_std`` only once the signal has passed its peak (below
     half its largest integrated signal-to-noise ratio so far) or stopped
-    growing (by less than 1 % over :data:`STALL` samples): before that,
+    growing (by less than 1 % over :data:`STALL` samples), and only once that
+    largest ratio is above ``[seed] snr`` (below it the integrated flux is
+    the noise's random walk, not a peak): before that,
     a later sample may be better determined, and the best so far may be a
     confident wrong fit.  The buffer is then filtered at once and every later
     sample costs one compiled update.  The masks are :class:`Observations`'.
@@ -2934,10 +2936,13 @@ class Tracker:
             return None
         # the best fit so far may start the filter (when none reaches init_position_std)
         # only once the signal has passed its peak or stopped growing (a projectile at
-        # rest): later samples will not be better determined
+        # rest): later samples will not be better determined.  A peak is one only
+        # above [seed] snr: below it the integrated flux is the noise's random walk,
+        # whose rises and falls say nothing of the projectile's passage
         recent = snr[-STALL:]
-        passed = bool(snr[-1] < 0.5 * np.max(snr)
-                      or (snr.size > STALL and np.max(recent) <= 1.01 * np.max(snr[:-STALL])))
+        passed = bool(np.max(snr) > self.cfg.seed.snr
+                      and (snr[-1] < 0.5 * np.max(snr)
+                           or (snr.size > STALL and np.max(recent) <= 1.01 * np.max(snr[:-STALL]))))
         if self.cfg.seed.start == "batch" and not passed:
             return None
         if not passed:
