@@ -322,8 +322,9 @@ class GraphConfig:
     drag_q_select: str = _opt("likelihood", "", "drag_q_accel by maximum marginal likelihood (likelihood) or as set (fixed)")
     q_dipole_select: str = _opt("auto", "", "the graph's q_dipole by maximum marginal likelihood from [model] q_dipole "
                                            "(likelihood), as set (fixed), or auto: likelihood where the source "
-                                           "is a finite body (multipole, cylinder) or the drag law is the "
-                                           "motion model, else as set (not applied with motion = white_jerk)")
+                                           "is a finite body (multipole, cylinder), the drag law is the "
+                                           "motion model or the track stops inside the target, else as set "
+                                           "(not applied with motion = white_jerk)")
     motion: str = _opt("white_accel", "", "motion model: white acceleration, or white jerk (acceleration variables)")
     q_jerk: float = _opt(1e12, "m^2/s^5", "white jerk spectral density (graph.motion = \"white_jerk\")")
 

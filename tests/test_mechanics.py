@@ -472,8 +472,14 @@ def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
         shot = simulate(sc, noise=0.001, seed=2)
         auto = run_method(shot, "graph")
         assert "stops inside" in auto.info["auto_drag_model"] and "drag_c2" not in auto.info
-        # without the law, on a point dipole, [model] q_dipole is kept
-        assert "a point dipole without the drag law" in auto.info["auto_q_dipole"] and auto.info["q_dipole"] == 1e10
+        # a track that stops inside: the moment's noise is chosen by the likelihood
+        # (near rest a loose moment trades its magnitude for the speed; mechanics.md, session 9)
+        assert "maximum marginal likelihood" in auto.info["auto_q_dipole"] and auto.info["q_dipole"] < 1e10
+        # ... and the moment's magnitude over the last 20 samples before the stop
+        # stays within 1 % of the truth (+1.4 to +1.9 % on 16 seeds at 1e10, +0.2 to +0.4 % at 1e8)
+        k = np.flatnonzero(np.linalg.norm(shot.truth[:, 3:6], axis=1) > 0)[-1]
+        mag = np.linalg.norm(auto.state[k - 20:k + 1, 6:9], axis=1) / np.linalg.norm(shot.truth[k - 20:k + 1, 6:9], axis=1)
+        assert abs(np.mean(mag) - 1.0) < 0.01
         law = run_method(shot, "graph", {"graph": {"drag_model": "poncelet"}})
     m = law.mechanics
     assert m["stopped_inside"] == 1 and m["c2"] == law.info["drag_c2"]

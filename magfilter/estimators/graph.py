@@ -762,7 +762,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     else:
         why = f"as configured (calibrate = {cal})"
     source, source_info = _source(shot, cfg, ch, xs[first:n, :3])
-    drag_frac, drag_start = None, None
+    drag_frac, drag_start, stops = None, None, False
     jerk = gc.motion == "white_jerk"
     if jerk and gc.drag_model == "poncelet":
         raise MagfilterError(shot.source, "[graph]", "motion = 'white_jerk' and drag_model = 'poncelet' "
@@ -775,6 +775,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         drag_frac, drag_start, dinfo = _drag_setup(shot, run, xs, ps, first, n,
                                                    through_only=gc.drag_model == "auto")
         info_drag = {"auto_drag_model": f"{dinfo['auto_drag_model']} (drag_model = {gc.drag_model})"}
+        stops = bool(dinfo.get("stops"))
     else:
         info_drag = {"auto_drag_model": "none (the constant-velocity prior everywhere; "
                                         f"drag_model = {gc.drag_model}, motion = {gc.motion})"}
@@ -868,7 +869,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     if not jerk:
         model, graph, values, keys, reweight, info = _choose_noise(
             shot, cfg, setup, (model, graph, values, keys, reweight, info), qnow, first, n,
-            drag_frac is not None, qa)
+            drag_frac is not None, qa, stops)
     else:
         # the walks' evidence and their starting points are the white-acceleration
         # model's: with white jerk both values stay as configured, and the track says so
@@ -1003,7 +1004,7 @@ graph the walk solves (warm-started from the previous one)."""
 
 
 def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, first: int, n: int,
-                  drag: bool, q_top: float) -> tuple:
+                  drag: bool, q_top: float, stops: bool = False) -> tuple:
     """``[graph] drag_q_select`` and ``q_dipole_select`` = "likelihood": the
     white acceleration left with the drag law (where the law is the motion
     model) and then the moment's process noise, each by maximum marginal
@@ -1014,7 +1015,8 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
     ``auto_q_dipole``: the value, what was tried and each log evidence
     relative to the chosen; ``drag_q_accel_tried``, ``q_dipole_tried`` and
     their ``_log_evidence``: the same as arrays); returns the chosen solution
-    as ``current``."""
+    as ``current``.  ``stops``: the RTS track comes to rest inside the
+    target (the moment's noise is then chosen too, see below)."""
     gc = cfg.graph
     model = current[0]
     kept = dict(current[5])
@@ -1055,18 +1057,23 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
     # auto: the moment's noise from the data where the source is a finite body
     # (multipole or cylinder: a loose moment soaks up the body's field the
     # model leaves out, finite_magnet.md) or where the drag law is the motion
-    # model (sand_poncelet's c2, mechanics.md); as configured on a point dipole
-    # in free flight (there the likelihood takes the moment for steadier than
-    # it is at 1 % noise: tumbling's attitude 0.44 -> 0.57 deg, straight_yaw's
-    # 0.32 -> 0.35 deg; graph_noise.md)
+    # model (sand_poncelet's c2, mechanics.md), or where the track comes to
+    # rest inside the target (near rest the voltages fix only the product of
+    # moment and speed, and a loose moment trades its magnitude for the speed:
+    # on sand_stop at 1e10 |m| +1.7 % and the speed -1.5 % before the stop,
+    # c0 +0.2 % and the depth -0.36 mm, mechanics.md); as configured on a
+    # point dipole in free flight (there the likelihood takes the moment for
+    # steadier than it is at 1 % noise: tumbling's attitude 0.44 -> 0.57 deg,
+    # straight_yaw's 0.32 -> 0.35 deg; graph_noise.md)
     body = model.source is not None and model.source.model != "dipole"
-    want_qd = gc.q_dipole_select == "likelihood" or (gc.q_dipole_select == "auto" and (body or drag))
+    want_qd = gc.q_dipole_select == "likelihood" or (gc.q_dipole_select == "auto" and (body or drag or stops))
     if want_qd and qnow[0] > 0 and qnow[1] > 0:
         walk(1, *(Q_DIPOLE_BODY_RANGE if body else Q_DIPOLE_RANGE), "auto_q_dipole", "A^2 m^4/s^3",
              refine=Q_DIPOLE_REFINE)
         notes["auto_q_dipole"] += f" (q_dipole_select = {gc.q_dipole_select})"
     else:
-        why = ("a point dipole without the drag law" if gc.q_dipole_select == "auto" else "as configured")
+        why = ("a point dipole without the drag law, not stopping inside the target" if gc.q_dipole_select == "auto"
+               else "as configured")
         notes["auto_q_dipole"] = (f"{qnow[1]:.3g} A^2 m^4/s^3 ({why}: q_dipole_select = {gc.q_dipole_select})")
     m, g, v, kk, rw, inf = current
     if "drag_q_accel_tried" in notes or "q_dipole_tried" in notes:
@@ -1179,7 +1186,7 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
         return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
     if through_only and law["stopped_inside"]:
         return None, None, {"auto_drag_model": "none (the RTS track stops inside the target: the law is "
-                                               "fitted to the smoothed speeds instead)"}
+                                               "fitted to the smoothed speeds instead)", "stops": True}
     speed = np.linalg.norm(xs[:, 3:6], axis=1)
     frac = inside_fractions(xs[:, 0], speed, shot.entry_x, shot.exit_x, DRAG_MIN_SPEED)
     frac[: max(first, 0)] = 0.0
