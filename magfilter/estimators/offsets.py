@@ -82,16 +82,13 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     # white noise (measured on straight_yaw far, clean, noise 0: fixedlag
     # coverage 0.32 with offset_std in the noise, 0.48 with the true error as
     # its std): the first pass estimates them too, about the pre-trigger's
-    inexact = ch.offsets_measured and not ch.offsets_exact
-    if (ch.offsets_measured and not inexact) or cfg.health.offsets != "auto":
-        return ch, {"auto_offsets": f"{ch.offset_kind} (no first pass: "
-                                    + ("a quiet pre-trigger measured them)" if ch.offsets_measured and not inexact
-                                       else f"[health] offsets = {cfg.health.offsets})")}
     from . import ukf
     from .graph import batch
     from .seed import initial_state
 
-    if inexact:
+    inexact = ch.offsets_measured and not ch.offsets_exact
+    held = False
+    if ch.offsets_measured and cfg.health.offsets == "auto":
         # the far field out of the pre-trigger's offsets first, from the filters' start
         from ..preprocess import far_field_offsets
 
@@ -99,9 +96,28 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 k0, x0, p0 = ukf.start_state(shot, ch, cfg, ukf.source_model(shot, cfg)[0])[:3]
-            ch = far_field_offsets(shot, ch, k0, x0, p0)
+            cff = far_field_offsets(shot, ch, k0, x0, p0)
         except (MagfilterError, np.linalg.LinAlgError, ValueError):
-            pass
+            cff = ch
+        # a window that holds the far field as a level above one sample's
+        # noise is no pre-trigger for the filters that take its offsets as
+        # exact: a record started near the array, whose "quiet" window
+        # :func:`~magfilter.preprocess.quiet` passes because a nearly
+        # constant level has neither trend nor spread (tumbling started 0.7 m
+        # out, 0.1 %: 28-29 samples holding 2.9 noise deviations rms of far
+        # field; fixedlag 0.86 / 1.11 mm at coverage 0.31 / 0.21 on seeds 0-1,
+        # with the window refused 0.27 / 0.19 mm at 0.98 / 1.00).  Far
+        # starts' windows hold 0.02-0.13 deviations (complex_manoeuvre far
+        # 0.1 %) and keep the pre-trigger's offsets.
+        far = cff.far_field_V
+        held = (not inexact and far is not None
+                and bool(np.any(np.abs(np.nan_to_num(far)) > ch.noise)))
+        if inexact or held:
+            ch = cff
+    if (ch.offsets_measured and not inexact and not held) or cfg.health.offsets != "auto":
+        return ch, {"auto_offsets": f"{ch.offset_kind} (no first pass: "
+                                    + ("a quiet pre-trigger measured them)" if ch.offsets_measured and not inexact
+                                       else f"[health] offsets = {cfg.health.offsets})")}
     said = f"{ch.offset_kind} in force" if ch.offset_kind != "none" else "none in force (taken as zero)"
     sub = cfg.replace(health={"offsets": "pretrigger"}, graph={"calibrate": "offsets"})
     try:
@@ -124,7 +140,8 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     # without the claim)
     new = ch.with_offsets(ch.offset + d, first_pass_std(ch), "first pass",
                           "first pass (graph offset variables)"
-                          + (", the pre-trigger's at the noise floor" if inexact else ""))
+                          + (", the pre-trigger's at the noise floor" if inexact
+                             else ", the pre-trigger's holding the far field" if held else ""))
     # keep them only if the UKF's innovation likelihood of the record says so,
     # less one unit per estimated offset (data-estimated offsets are weakly
     # determined on a late start: measured, they cost accuracy when the true
