@@ -437,3 +437,31 @@ def test_the_causal_filter_takes_the_far_field_corrected_offsets_std_from_its_st
     assert np.median(got.offset_std / ch.offset_std) < 0.3
     np.testing.assert_array_equal(tr._ch.offset_std, got.offset_std)
     np.testing.assert_allclose(tr._ch.noise, np.hypot(ch.noise, got.offset_std), rtol=1e-12)
+
+
+def test_a_pretrigger_holding_the_far_field_gets_the_first_pass():
+    """tumbling started 0.7 m out has 28-29 samples that pass the quiet test
+    while they hold ~3 noise deviations of far field: the first pass runs
+    there (its offsets within 0.5 deviations rms of the true ones, the
+    window's raw mean ~2.8 off), and a far start keeps its pre-trigger."""
+    from magfilter.config import as_config
+    from magfilter.estimators.offsets import shot_channels
+    from magfilter.preprocess import analyse_channels
+
+    cfg = as_config({"seed": {"workers": 1}})
+    sc = dataclasses.replace(load_scenario("tumbling"), start_distance=0.7, pretrigger=0, offsets=0.002)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.001, seed=sc.seed)
+        raw = analyse_channels(shot)
+        ch, info = shot_channels(shot, cfg)
+    true = np.asarray(shot.attrs["fault_offsets_V"], float)
+    assert raw.offset_kind == "pretrigger"
+    assert np.sqrt(np.mean(((raw.offset - true) / shot.noise_std) ** 2)) > 2.0
+    assert ch.offset_kind == "first pass" and "holding the far field" in ch.offset_source
+    assert np.sqrt(np.mean(((ch.offset - true) / shot.noise_std) ** 2)) < 0.5
+    far = dataclasses.replace(load_scenario("tumbling"), offsets=0.002)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        chf, _ = shot_channels(simulate(far, noise=0.001, seed=far.seed), cfg)
+    assert chf.offset_kind == "pretrigger"

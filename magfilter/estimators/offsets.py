@@ -47,10 +47,13 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     The first pass is the batch factor graph with the offsets as variables
     (``[graph] calibrate = "offsets"``): every coil's offset is estimated
     jointly with the trajectory.  Where a pre-trigger measured them only at
-    the noise floor, they are first corrected for the far field in the
-    window (:func:`~magfilter.preprocess.far_field_offsets`, from the
-    filters' start), as the filters would use them, and the graph starts
-    from those; its estimates are added to the offsets it was handed.
+    the noise floor, or where the far field predicted in the window (from
+    the filters' start, :func:`~magfilter.preprocess.far_field_offsets`)
+    exceeds one sample's noise on some coil (a record started near the
+    array: a nearly constant far field passes the quiet test), they are
+    first corrected for that far field, as the filters would use them, and
+    the graph starts from those; its estimates are added to the offsets it
+    was handed.  Other pre-triggers keep their offsets (no first pass).
     Measured on straight_yaw started 0.7 m out with offsets of 2 noise
     deviations: the graph's offsets are off by 0.2 deviations rms; medians of
     the UKF+RTS residuals (tried first) by 0.5-0.65 (the far field after the
