@@ -23,7 +23,10 @@ written out in :func:`voltage_jacobian`.
 Two implementations are given: vectorised numpy functions (the readable
 reference, any number of states and coils), and compiled numba kernels with
 the same maths for the estimators' hot paths (25 sigma points x 30 coils).
-``benchmarks/physics_speed.py`` measures both.
+``benchmarks/physics_speed.py`` measures both.  One more compiled copy,
+:func:`coil_voltages_compiled`, repeats the reference operation by operation
+in numpy's order for the reference's callers that evaluate many states (the
+far field of a pre-trigger window), so that their results do not move.
 
 Beyond the point dipole (the second half of this file): finite bodies (an
 axial multipole with shape coefficients; exact uniformly magnetised
@@ -171,8 +174,10 @@ def _reference_voltages(states: np.ndarray, position: np.ndarray, axis: np.ndarr
 
 def coil_voltages_compiled(state: np.ndarray, position: np.ndarray, axis: np.ndarray,
                            sensitivity: np.ndarray) -> np.ndarray:
-    """:func:`coil_voltages` compiled, equal to it to the bit (the same
-    operations in the same order; ``tests/test_physics.py`` checks it), for
+    """:func:`coil_voltages` compiled: the same operations in numpy's order,
+    so equal to it to the bit where numpy's einsum sums as its X86_V2 build
+    does (where it was measured), and to a few ulps on a build that fuses or sums in
+    four lanes (``tests/test_physics.py`` checks it), for
     the reference's callers that evaluate many states (the far field of a
     pre-trigger window, :func:`magfilter.preprocess.far_field_offsets`).
 

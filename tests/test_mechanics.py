@@ -94,11 +94,22 @@ def test_rts_smooth_mean_alone_and_its_covariance_apart_are_the_same_numbers():
     from magfilter.estimators.ukf import rts_covariance, rts_gains, rts_smooth
 
     prob = _linear_problem()
-    run, sx, sp = _kalman(*prob)
+    run, _, _ = _kalman(*prob)
     qa, qd = prob[5], prob[6]
-    x_only, none = rts_smooth(run, prob[0], qa, qd, covariance=False)
-    assert none is None and np.array_equal(x_only, sx)
-    assert np.array_equal(rts_covariance(run, rts_gains(run, prob[0], qa, qd)), sp)
+    times = prob[0]
+    # the joint recursion as rts_smooth wrote it before session 9 (the reference)
+    g = rts_gains(run, times, qa, qd)
+    xs, ps = run.x.copy(), run.p.copy()
+    for k in range(times.shape[0] - 2, run.k0 - 1, -1):
+        gain = g[k - run.k0]
+        xs[k] = run.x[k] + gain @ (xs[k + 1] - run.x_prior[k + 1])
+        pk = run.p[k] + gain @ (ps[k + 1] - run.p_prior[k + 1]) @ gain.T
+        ps[k] = 0.5 * (pk + pk.T)
+    x_only, none = rts_smooth(run, times, qa, qd, covariance=False)
+    assert none is None and np.array_equal(x_only, xs)
+    assert np.array_equal(rts_covariance(run, g), ps)
+    x_both, p_both = rts_smooth(run, times, qa, qd)
+    assert np.array_equal(x_both, xs) and np.array_equal(p_both, ps)
 
 
 def test_information_chain_equals_the_dense_inverse():

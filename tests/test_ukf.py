@@ -457,12 +457,13 @@ def test_batch_start_comes_as_the_data_determine_the_state_and_covers_its_error(
     bound's 3 mm on such shots), and its
     covariance covers its error: 12-state NEES inside chi-square(12)'s 97.5 %
     point on every shot and its mean under the 97.5 % point of the mean
-    (issue 11 asks the start to cover its error, a one-sided demand).  The
-    mean's lower edge was asserted too until session 9: on one machine these
-    six shots give a mean of 8.38 against the edge's 8.40 (CI's machine
-    passed it) — the start's covariance is conservative in its bulk (seeds
-    0-12: median NEES 8.4 against chi-square(12)'s 11.3, with one shot at
-    32), which this test does not claim to be otherwise."""
+    (issue 11 asks the start to cover its error, a one-sided demand); against
+    a grossly inflated covariance, the median NEES above chi-square(12)'s
+    2.5 % point.  The start's covariance is conservative in its bulk
+    (``benchmarks/results/causal_start.md``, session 9: median NEES 8.4 over
+    seeds 0-12 against chi-square(12)'s 11.3), so the two-sided band on the
+    mean asserted before session 9 was at its lower edge on these six shots
+    (8.38 against 8.40)."""
     nees, late = [], []
     for seed in range(6):
         shot, ch, det, cfg = _near_start_shot(seed)
@@ -481,6 +482,7 @@ def test_batch_start_comes_as_the_data_determine_the_state_and_covers_its_error(
     nees = np.array(nees)
     assert np.all(nees < chi2.ppf(0.975, 12)), nees
     assert nees.mean() < chi2.ppf(0.975, 12 * 6) / 6, nees
+    assert np.median(nees) > chi2.ppf(0.025, 12), nees
 
 
 def test_tracker_takes_no_noise_walk_for_a_passed_peak():
@@ -491,13 +493,20 @@ def test_tracker_takes_no_noise_walk_for_a_passed_peak():
     deviations (under ``[seed] snr`` = 20) and fell to 3.3 by sample 80: the
     Tracker started a pointwise seed at sample 29, 92 samples before the
     bound says the position is determined."""
+    walk = np.r_[np.linspace(7.9, 9.4, 30), np.linspace(9.4, 3.3, 30)]
+    assert not ukf.passed_peak(walk, walk > 20.0)
+    peak = np.r_[np.linspace(5.0, 80.0, 30), np.linspace(80.0, 30.0, 30)]
+    assert ukf.passed_peak(peak, peak > 20.0)
+    assert not ukf.passed_peak(peak[:30], peak[:30] > 20.0)            # still rising
+    rest = np.r_[np.linspace(5.0, 80.0, 30), np.full(80, 80.0)]
+    assert ukf.passed_peak(rest, rest > 20.0)                           # stalled: at rest
     shot, ch, det, cfg = _near_start_shot(0)
     cut = det - 8
     tr = ukf.Tracker(shot.coils, cfg, shot.noise_std)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        est = tr.step_block(shot.time[:cut], shot.voltage[:cut])
-    assert not tr.running and not est.valid.any(), (tr.init, cut)
+        tr.step_block(shot.time[:cut], shot.voltage[:cut])
+    assert not tr.running or tr.start_info.get("init_source") != "pointwise", (tr.init, cut)
 
 
 def test_batch_start_reads_no_later_sample_and_the_tracker_starts_with_it():

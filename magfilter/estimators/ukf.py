@@ -2753,6 +2753,36 @@ def _consider_run(dts: np.ndarray, carried: bool, sens: np.ndarray, used: np.nda
     return sens
 
 
+def passed_peak(snr: np.ndarray, determined: np.ndarray) -> bool:
+    """Whether the signal so far has passed its peak or stopped growing (a
+    projectile at rest), so that the best pointwise fit so far may start the
+    filter when none reaches ``init_position_std``: later samples will not be
+    better determined.
+
+    Parameters
+    ----------
+    snr : (N,) array
+        Largest channel's integrated signal-to-noise ratio at each sample
+        since the trigger (:func:`magfilter.estimators.fluxfit.determined_samples`).
+    determined : (N,) bool array
+        Its mask of samples where the field says something.
+
+    Returns
+    -------
+    bool
+        True once the ratio has fallen below half its largest value, or grown
+        by less than 1 % over the last :data:`STALL` samples, and only if some
+        sample was determined: before that the integrated flux is the noise's
+        random walk, whose rises and falls say nothing of the projectile's
+        passage (a walk that peaked at 9.4 and fell to 3.3 once started a
+        pointwise seed 92 samples before the data determined the state).
+    """
+    if snr.size == 0 or not np.any(determined):
+        return False
+    top = np.max(snr)
+    return bool(snr[-1] < 0.5 * top or (snr.size > STALL and np.max(snr[-STALL:]) <= 1.01 * np.max(snr[:-STALL])))
+
+
 class Tracker:
     """Streaming filter (the configured update): feed samples as they arrive,
     get causal estimates.  ``magfilter track --method ukf`` is this procedure
@@ -2776,9 +2806,8 @@ class Tracker:
     seed's fits.  The seed takes the best fit found when none reaches
     ``init_position_std`` only once the signal has passed its peak (below
     half its largest integrated signal-to-noise ratio so far) or stopped
-    growing (by less than 1 % over :data:`STALL` samples), and only once that
-    largest ratio is above ``[seed] snr`` (below it the integrated flux is
-    the noise's random walk, not a peak): before that,
+    growing (by less than 1 % over :data:`STALL` samples), and only once some
+    sample was determined (:func:`passed_peak`): before that,
     a later sample may be better determined, and the best so far may be a
     confident wrong fit.  The buffer is then filtered at once and every later
     sample costs one compiled update.  The masks are :class:`Observations`'.
@@ -2931,18 +2960,10 @@ class Tracker:
                     # a re-seed search capped while the filter runs on: said in the track
                     self.start_info = dict(self.start_info, **note)
         with np.errstate(all="ignore"):
-            snr = determined_samples(flux_problem(shot, ch), self.cfg.seed)[1][max(ch.trigger, 0):]
-        if snr.size == 0:
+            determined, snr = determined_samples(flux_problem(shot, ch), self.cfg.seed)
+        if snr.size <= first:
             return None
-        # the best fit so far may start the filter (when none reaches init_position_std)
-        # only once the signal has passed its peak or stopped growing (a projectile at
-        # rest): later samples will not be better determined.  A peak is one only
-        # above [seed] snr: below it the integrated flux is the noise's random walk,
-        # whose rises and falls say nothing of the projectile's passage
-        recent = snr[-STALL:]
-        passed = bool(np.max(snr) > self.cfg.seed.snr
-                      and (snr[-1] < 0.5 * np.max(snr)
-                           or (snr.size > STALL and np.max(recent) <= 1.01 * np.max(snr[:-STALL]))))
+        passed = passed_peak(snr[first:], determined[first:])
         if self.cfg.seed.start == "batch" and not passed:
             return None
         if not passed:
