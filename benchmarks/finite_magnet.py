@@ -89,9 +89,12 @@ def magnetic_centre_truth(shot, sc):
 def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str], list[str], list[str]]:
     rows = ["| shot | noise | magnet | method | source | pos RMSE (mm) | 95 % coverage | seconds | CPU seconds |",
             "|---|---|---|---|---|---|---|---|---|"]
-    shape_rows = ["| shot | noise | method, source | c3 (mm^2) est +- std / truth | c4 (mm^3) | c5 (mm^4) |",
-                  "|---|---|---|---|---|---|"]
-    score_rows = ["| shot | noise | magnet | score statistic | threshold (chi^2_3, 0.999) | auto chooses |",
+    shape_rows = ["| shot | noise | method, source | "
+                  + " | ".join(f"c{o} (mm^{o - 1})" + (" est +- std / truth" if i == 0 else "")
+                               for i, o in enumerate(SHAPE_ORDERS)) + " |",
+                  "|---|---|---|" + "---|" * len(SHAPE_ORDERS)]
+    score_rows = ["| shot | noise | magnet | score statistic | threshold (chi^2 on the estimated orders, 0.999) "
+                  "| auto chooses |",
                   "|---|---|---|---|---|---|"]
     q_rows = ["| shot | noise | magnet | source | the graph's q_dipole (`auto_q_dipole`) |", "|---|---|---|---|---|"]
     shots = SHOTS[:1] if quick else SHOTS
@@ -163,9 +166,12 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                             f"{e.get('pos_coverage95', float('nan')):.2f} | {sec:.1f} | {cpu:.1f} |")
                 print(rows[-1], file=sys.stderr, flush=True)
                 if method == "rts" and "shape_c3" in tr.info:
-                    true_c = ph.cylinders_multipole(s.magnet, int(SHAPE_ORDERS.max()), zc) if s.magnet is not None else np.zeros(4)
+                    true_c = ph.cylinders_multipole(s.magnet, int(SHAPE_ORDERS.max()), zc) if s.magnet is not None else np.zeros(int(SHAPE_ORDERS.max()) - 1)
                     cells = []
-                    for order in ph.SHAPE_ORDERS:
+                    for order in SHAPE_ORDERS:             # rts estimates physics.SHAPE_ORDERS only
+                        if order not in ph.SHAPE_ORDERS:
+                            cells.append("-")
+                            continue
                         unit = 1e3 ** (order - 1)          # m^(l-1) -> mm^(l-1)
                         cells.append(f"{tr.info[f'shape_c{order}'] * unit:.4g} +- "
                                      f"{tr.info[f'shape_c{order}_std'] * unit:.2g} / "

@@ -1120,8 +1120,20 @@ def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: floa
 
 
 def rts_covariance(run: FilterRun, gains: np.ndarray) -> np.ndarray:
-    """The RTS smoother's covariances (N, 12, 12) over a filter run with its
-    :func:`rts_gains` (NaN before the run's first sample)."""
+    """The RTS smoother's covariances over a filter run.
+
+    Parameters
+    ----------
+    run : FilterRun
+        The stored filter run (its ``p`` and ``p_prior`` from ``k0`` on).
+    gains : (N-1-k0, 12, 12) array
+        Its :func:`rts_gains`.
+
+    Returns
+    -------
+    (N, 12, 12) array
+        Symmetrised smoothed covariances; NaN before the run's first sample.
+    """
     k0 = run.k0
     ps = run.p.copy()
     for k in range(run.p.shape[0] - 2, k0 - 1, -1):
