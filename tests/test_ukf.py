@@ -158,8 +158,11 @@ def test_divergence_is_flagged():
     shot.voltage *= 3.0
     # (the whole-record filter of rts: the causal ukf's Tracker never starts on
     # this shot, whose noise_std is 3x below the record's; see the closing note)
+    # The offsets as the pre-trigger leaves them (none here): the first pass's
+    # graph (offsets estimated, the multipole's noise walk) is not what this
+    # test checks and took 5/6 of its time.
     with pytest.warns(UserWarning, match="chi-square"):
-        tr = run_method(shot, "rts")
+        tr = run_method(shot, "rts", {"health": {"offsets": "pretrigger"}})
     assert tr.info["diverged"] and tr.info["diverging_samples"] > 0
 
 
