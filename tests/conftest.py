@@ -3,15 +3,25 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import subprocess
 import sys
 import warnings
 from pathlib import Path
 
-import numpy as np
-import pytest
+# One BLAS thread per test process, set before numpy and scipy load OpenBLAS
+# (and inherited by the command lines the tests start): the suite runs one
+# process per core (pytest -n 2 on 2 cores), and OpenBLAS's own threads on
+# top of that oversubscribe the cores; measured under load (5 on 2 cores),
+# test_polynomial_noise_free_on_a_smooth_shot 13.8 s -> 2.0 s, its 9000 x 90
+# SVDs 10x slower with two threads.  A value set by the caller is kept.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from magfilter.scenario import load_scenario, simulate
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from magfilter.scenario import load_scenario, simulate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED = ROOT.parent / "shared"
