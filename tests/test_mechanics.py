@@ -474,7 +474,13 @@ def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
         assert "stops inside" in auto.info["auto_drag_model"] and "drag_c2" not in auto.info
         # without the law, on a point dipole, [model] q_dipole is kept
         assert "a point dipole without the drag law" in auto.info["auto_q_dipole"] and auto.info["q_dipole"] == 1e10
-        law = run_method(shot, "graph", {"graph": {"drag_model": "poncelet"}})
+        # the two noise walks pinned at what they choose on this shot (drag_q_accel
+        # 1e3, q_dipole 1e8; the walks themselves are checked on sand_poncelet
+        # above): the depth from the joint is what is checked here, and the
+        # walks took 20 of this run's 34 s (depth and std equal to 4e-5 m)
+        law = run_method(shot, "graph", {"model": {"q_dipole": 1e8},
+                                         "graph": {"drag_model": "poncelet", "drag_q_select": "fixed",
+                                                   "drag_q_accel": 1e3, "q_dipole_select": "fixed"}})
     m = law.mechanics
     assert m["stopped_inside"] == 1 and m["c2"] == law.info["drag_c2"]
     v0 = float(np.linalg.norm(sc.velocity))
