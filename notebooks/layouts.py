@@ -35,11 +35,15 @@ scenario = dataclasses.replace(load_scenario("complex_manoeuvre"), sample_rate=2
 LAYOUTS = ("six", "eight", "ten", "twelve")
 METHODS = ("ukf", "rts")
 
+# %% tags=["parameters"]
+# noise seeds per layout (the test suite runs the notebook with one)
+SEEDS = 3
+
 # %%
 rmse = {m: {lay: [] for lay in LAYOUTS} for m in METHODS}
 for lay in LAYOUTS:
     coils = load_layout(lay)
-    for seed in range(3):
+    for seed in range(SEEDS):
         shot = simulate(scenario, coils, noise=0.001, seed=seed)
         for m in METHODS:
             rmse[m][lay].append(track_errors(shot, run_method(shot, m))["pos_rmse_mm"])
@@ -56,7 +60,7 @@ for i, m in enumerate(METHODS):
         ax.annotate(f"{v:.2f}", (xi + 0.4 * i - 0.2, v), ha="center", va="bottom", fontsize=8)
 ax.set_xticks(x, [f"{lay}\n({len(load_layout(lay)) // 3} sensors)" for lay in LAYOUTS])
 ax.set_ylabel("position RMSE inside the array (mm)")
-ax.set_title("complex manoeuvre, 0.1 % noise, mean of 3 seeds")
+ax.set_title(f"complex manoeuvre, 0.1 % noise, mean of {SEEDS} seeds")
 ax.legend(frameon=False)
 fig.savefig("layouts.png", dpi=100)
 
