@@ -85,8 +85,14 @@ def sand_rts(sand):
     return run_method(sand, "rts")
 
 
-def test_graph_matches_rts_and_passes_the_contract(sand, sand_rts, tmp_path, checker):
-    tr = run_method(sand, "graph")
+@pytest.fixture(scope="module")
+def sand_graph(sand):
+    """The graph's default track of ``sand`` (read, never changed, by the tests)."""
+    return run_method(sand, "graph")
+
+
+def test_graph_matches_rts_and_passes_the_contract(sand, sand_rts, sand_graph, tmp_path, checker):
+    tr = sand_graph
     g, r = track_errors(sand, tr), track_errors(sand, sand_rts)
     assert g["n_valid"] == g["n_region"]
     assert g["pos_rmse_mm"] < 1.15 * r["pos_rmse_mm"]
@@ -101,8 +107,8 @@ def test_graph_matches_rts_and_passes_the_contract(sand, sand_rts, tmp_path, che
     assert checker(tmp_path / "s.h5", tmp_path / "t.h5").returncode == 0
 
 
-def test_robust_graph_resists_dead_coil_spikes_and_gaps(sand):
-    clean = track_errors(sand, run_method(sand, "graph"))["pos_rmse_mm"]
+def test_robust_graph_resists_dead_coil_spikes_and_gaps(sand, sand_graph):
+    clean = track_errors(sand, sand_graph)["pos_rmse_mm"]
     shot = small_shot("sand_target", noise=0.001)
     box = np.flatnonzero(array_region(shot))
     rng = np.random.default_rng(2)
