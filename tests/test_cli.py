@@ -20,10 +20,10 @@ def test_simulate_info_track_and_contract(shot_file, checker, tmp_path):
         out = run_cli("track", shot_file, "--method", method, "--out", tmp_path / f"{method}.h5", "--quiet")
         assert out.returncode == 0, out.stderr
         assert checker(shot_file, tmp_path / f"{method}.h5").returncode == 0
-    info = run_cli("info", tmp_path / "rts.h5")
-    assert "exit at t =" in info.stdout and "angle_of_attack" in info.stdout
+    told = {method: run_cli("info", tmp_path / f"{method}.h5").stdout for method in ("rts", "graph")}
+    assert "exit at t =" in told["rts"] and "angle_of_attack" in told["rts"]
     for method in ("rts", "graph"):      # the smoothers' drag law (issue 14)
-        assert "drag law" in run_cli("info", tmp_path / f"{method}.h5").stdout
+        assert "drag law" in told[method]
 
 
 def test_simulate_with_another_layout(tmp_path, checker):
