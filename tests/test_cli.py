@@ -152,7 +152,11 @@ def test_interrupted_track_leaves_no_file(shot_file, tmp_path):
     while time.time() < deadline and "pointwise fit" not in seen:   # wait for the pool (the -v log)
         seen += proc.stderr.read(1)
     assert "pointwise fit" in seen, seen
-    time.sleep(1.0)
+    # then at once when a pool worker is up (a fixed 1 s wait came after the
+    # fit, 0.85 s, once the suite ran with one BLAS thread per process)
+    while time.time() < deadline and not subprocess.run(["ps", "-o", "pid=", "--ppid", str(proc.pid)],
+                                                        capture_output=True, text=True).stdout.split():
+        time.sleep(0.02)
     proc.send_signal(signal.SIGINT)
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == 130, (proc.returncode, err)
