@@ -239,15 +239,25 @@ def _alive(pid):
         return True
 
 
+@pytest.fixture(scope="module")
+def long_file(tmp_path_factory):
+    """The hostile shot at five times its rate: a pointwise fit of several
+    seconds, so that the signal surely arrives during it (at 20 kHz the fit
+    took under a second and sometimes ended before the signal)."""
+    d = tmp_path_factory.mktemp("hostile_long")
+    write_shot(small_shot("straight_yaw", noise=0.001, rate=1e5, seed=1), d / "shot.h5")
+    return d / "shot.h5"
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
-def test_signal_during_pool_fit(files, tmp_path, sig):
+def test_signal_during_pool_fit(long_file, tmp_path, sig):
     """A signal to the main process of a pointwise run (two pool workers):
     exit status 143/130 with its one line, no partial or temporary file, the
     old output intact, and no worker left (with SIGKILL too: they die with
     their parent)."""
     old = tmp_path / "t.h5"
     old.write_bytes(b"previous result")
-    proc = subprocess.Popen([sys.executable, "-m", "magfilter", "-v", "track", str(files / "shot.h5"), "--method",
+    proc = subprocess.Popen([sys.executable, "-m", "magfilter", "-v", "track", str(long_file), "--method",
                              "pointwise", "--out", str(old)], stderr=subprocess.PIPE, stdout=subprocess.PIPE,
                             text=True)
     seen, deadline = "", time.time() + 300
