@@ -107,6 +107,9 @@ def test_graph_models_on_a_finite_magnet(tmp_path):
     info = out["multipole"][0].info
     c3 = 0.15 ** 2 / 4 - 3 * 0.05 ** 2 / 16
     assert abs(info["shape_c3"] - c3) < 0.05 * c3 and info["shape_c3_std"] > 0
+    # the graph estimates c3..c7; a uniform cylinder is fore-aft symmetric: c4 = c6 = 0
+    assert all(np.isfinite(info[f"shape_c{o}"]) and info[f"shape_c{o}_std"] > 0 for o in range(3, 8))
+    assert all(abs(info[f"shape_c{o}"]) < 4 * info[f"shape_c{o}_std"] for o in (4, 6))
     write_track(out["multipole"][0], tmp_path / "t.h5")
 
 
