@@ -677,6 +677,36 @@ def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray, p0: np.
                            f"at sample {int(k0)})", far_field_V=far)
 
 
+def far_field_held(ch: Channels) -> float:
+    """The far field a pre-trigger window held, as predicted by
+    :func:`far_field_offsets` (``ch.far_field_V``), in one sample's noise:
+    the largest over the coils (0 where none was predicted).
+
+    Above 1 the window is no quiet pre-trigger for the filters that take
+    its offsets as exact: a record started near the array, whose "quiet"
+    window :func:`quiet` passes because a nearly constant level has neither
+    trend nor spread (tumbling started 0.7 m out, 0.1 %: 22-29 samples
+    holding 6.5-7.2 noise deviations of far field on the worst coil).  The
+    whole-record filters then estimate the offsets by a first pass
+    (:func:`~magfilter.estimators.offsets.first_pass_offsets`); the causal
+    filter (:class:`~magfilter.estimators.ukf.Tracker`), which has no pass
+    over the record, keeps the corrected offsets with a std of at least the
+    far field taken out, carried in its noise and published covariances.
+
+    Parameters
+    ----------
+    ch : Channels
+        After :func:`far_field_offsets`.
+
+    Returns
+    -------
+    float
+    """
+    if ch.far_field_V is None:
+        return 0.0
+    return float(np.max(np.abs(np.nan_to_num(ch.far_field_V)) / ch.noise))
+
+
 def bridge_nans(v: np.ndarray, t: np.ndarray, source: str = "shot") -> np.ndarray:
     """Linear interpolation across NaN samples of each channel (for integration),
     with a warning naming the channels bridged."""

@@ -2831,7 +2831,12 @@ class Tracker:
     start's fit when zero offsets do not fit (:class:`BatchStart` with
     ``offsets``; ``auto_offsets_source`` says so); the filter takes them as
     exact, and the covariances it publishes carry their error
-    (:meth:`_consider`).
+    (:meth:`_consider`).  A quiet pre-trigger whose far field, predicted
+    from the start, exceeds one sample's noise on some coil
+    (:func:`~magfilter.preprocess.far_field_held`, the rule of
+    :func:`~magfilter.estimators.offsets.first_pass_offsets`) keeps its
+    corrected offsets with a std of at least the far field taken out, in
+    the noise and in the published covariances the same way.
 
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
     the trailing ``divergence_window`` processed samples leaves its
@@ -3058,13 +3063,25 @@ class Tracker:
 
     def _start(self, shot: Shot, ch, init) -> list[Estimate]:
         self.init = init
-        from ..preprocess import far_field_offsets
+        from ..preprocess import far_field_held, far_field_offsets
 
         # the filter takes the offsets as exact: less the far field in the pre-trigger (or the batch
         # start's estimates where none measured them), their std in the noise
+        exact = ch.offset_kind == "pretrigger" and ch.offsets_exact
         ch = far_field_offsets(shot, ch, init[0], init[1], init[2])   # the start's covariance: the std
         if "init_offsets_V" in self.start_info and not ch.offsets_from_data:
             ch = start_offsets(ch, self.start_info)
+            self._cons = []
+        elif ch.far_field_V is not None and ch.offset_std is not None and self.cfg.health.offsets == "auto" \
+                and exact and far_field_held(ch) > 1.0:
+            # a quiet pre-trigger that held the far field above one sample's noise on some coil (the rule
+            # of offsets.first_pass_offsets, which the causal start cannot follow: no first pass over the
+            # record): the corrected offsets' error is bounded by the whole correction, not by the
+            # prediction's std (tumbling late 0.1 %: 1.0-1.3 noise deviations rms, up to 2.9, against a
+            # std of 0.22), and the published covariances carry it (_consider)
+            ch = ch.with_offsets(ch.offset, np.maximum(ch.offset_std, np.abs(ch.far_field_V)), ch.offset_kind,
+                                 f"{ch.offset_source}; std at least the far field taken out (the window held "
+                                 f"up to {far_field_held(ch):.3g} noise deviations)", far_field_V=ch.far_field_V)
             self._cons = []
         fch = self._ch = ch.with_offset_noise()      # (the channels the filter runs with)
         if self._cons is not None:
