@@ -1930,6 +1930,10 @@ accepted only below this fraction of ``[seed] start_position_std``: the
 filter then takes its offsets as exact, and a start at 3 mm has offsets
 off by 2-4 of their std (straight_yaw late with offsets, 0.1 %, seed 0)."""
 
+FAR_FIELD_REFITS = 4
+"""Refits of the causal start about the pre-trigger's offsets less the far
+field predicted from the previous fit (:meth:`BatchStart._far_field_refit`)."""
+
 START_PROB = 0.999
 """The batch start's fit is consistent when its cost (whitened residuals and
 process-noise terms) stays below the chi-square bound at this probability."""
@@ -2067,6 +2071,9 @@ class BatchStart:
         if got is None and self.offsets and not ch.offsets_measured and not ch.offsets_from_data:
             # the offsets taken as zero give no consistent fit: try them as unknowns of the fit
             got = self._solve_at(shot, ch, end, lo, offsets=True)
+        if (got is not None and self.offsets and self.cfg.health.offsets == "auto" and ch.offset_kind == "pretrigger"
+                and ch.offsets_exact):
+            got = self._far_field_refit(shot, ch, end, lo, got)
         cap = int(sc.start_attempts)
         if got is not None:
             if self.capped_at is not None:
@@ -2079,6 +2086,34 @@ class BatchStart:
             if self.capped_at is None:
                 self.capped_at = end
         return None
+
+    def _far_field_refit(self, shot: Shot, ch, end: int, lo: int, got: tuple) -> tuple:
+        """The accepted start ``got`` fitted again about the pre-trigger's
+        offsets less the far field its window held as predicted from it
+        (:func:`~magfilter.preprocess.far_field_offsets`), while that far
+        field exceeds one sample's noise on some coil
+        (:func:`~magfilter.preprocess.far_field_held`) and moves by more than
+        a tenth of it (at most :data:`FAR_FIELD_REFITS` times); the last
+        consistent fit is returned.  The fit made about offsets biased by the
+        far field is biased itself, and so is the far field predicted from
+        it (tumbling late 0.1 %: corrected offsets off by 1.0-1.3 noise
+        deviations rms from the first fit's start, 0.2 from the true start)."""
+        from ..preprocess import far_field_held, far_field_offsets
+
+        cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
+        if far_field_held(cff) <= 1.0:
+            return got
+        for _ in range(FAR_FIELD_REFITS):
+            again = self._solve_at(shot, cff, end, lo)
+            if again is None:
+                break
+            got = again
+            new = far_field_offsets(shot, ch, got[0][0], got[0][1])
+            moved = float(np.max(np.abs(new.far_field_V - cff.far_field_V) / ch.noise))
+            cff = new
+            if moved <= 0.1:
+                break
+        return got
 
     def cap_note(self) -> str:
         """What the attempt cap did (``auto_start_cap`` in the track), or "" if it never acted."""
@@ -2836,7 +2871,9 @@ class Tracker:
     (:func:`~magfilter.preprocess.far_field_held`, the rule of
     :func:`~magfilter.estimators.offsets.first_pass_offsets`) keeps its
     corrected offsets with a std of at least the far field taken out, in
-    the noise and in the published covariances the same way.
+    the noise and in the published covariances the same way; its batch
+    start is fitted again about those offsets until the far field predicted
+    from it settles (:meth:`BatchStart._far_field_refit`).
 
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
     the trailing ``divergence_window`` processed samples leaves its
