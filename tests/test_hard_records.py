@@ -465,3 +465,36 @@ def test_a_pretrigger_holding_the_far_field_gets_the_first_pass():
         warnings.simplefilter("ignore")
         chf, _ = shot_channels(simulate(far, noise=0.001, seed=far.seed), cfg)
     assert chf.offset_kind == "pretrigger"
+
+
+def test_the_causal_filter_on_a_pretrigger_holding_the_far_field():
+    """tumbling started 0.7 m out: the Tracker's 22-sample pre-trigger holds
+    up to ~7 noise deviations of far field.  Its start is fitted again about
+    the offsets less the far field predicted from it, and the corrected
+    offsets keep a std of at least that far field (in the noise and the
+    published covariances): their error 0.45 deviations rms here (1.34 when
+    corrected from the first fit's start, the filter then re-seeded three
+    times).  A far start's pre-trigger is left as it was."""
+    from magfilter.config import as_config
+    from magfilter.estimators import ukf
+
+    cfg = as_config({"seed": {"workers": 1}})
+    sc = dataclasses.replace(load_scenario("tumbling"), start_distance=0.7, pretrigger=0, offsets=0.002)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.001, seed=sc.seed)
+        _, tr = ukf.causal_run(shot, cfg)
+    ch = tr._ch
+    err = (ch.offset - np.asarray(shot.attrs["fault_offsets_V"], float)) / shot.noise_std
+    assert ch.offset_kind == "pretrigger less far field" and "std at least the far field" in ch.offset_source
+    assert np.max(np.abs(ch.far_field_V) / shot.noise_std) > 1.0
+    assert np.all(ch.offset_std >= np.abs(ch.far_field_V))
+    assert np.sqrt(np.mean(err ** 2)) < 0.7
+    assert "fitted" in tr.start_info["auto_init"] and "time(s) more" in tr.start_info["auto_init"]
+    assert tr._cons is not None and tr.recoveries == []
+    far = dataclasses.replace(load_scenario("tumbling"), offsets=0.002)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, trf = ukf.causal_run(simulate(far, noise=0.001, seed=far.seed), cfg)
+    assert trf._ch.offset_kind == "pretrigger less far field" and "std at least" not in trf._ch.offset_source
+    assert "time(s) more" not in trf.start_info["auto_init"] and trf._cons is None

@@ -2103,16 +2103,21 @@ class BatchStart:
         cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
         if far_field_held(cff) <= 1.0:
             return got
+        refits = 0
         for _ in range(FAR_FIELD_REFITS):
             again = self._solve_at(shot, cff, end, lo)
             if again is None:
                 break
-            got = again
+            got, refits = again, refits + 1
             new = far_field_offsets(shot, ch, got[0][0], got[0][1])
             moved = float(np.max(np.abs(new.far_field_V - cff.far_field_V) / ch.noise))
             cff = new
             if moved <= 0.1:
                 break
+        if refits:
+            got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
+                                    f"pre-trigger's offsets less the far field its window held (up to "
+                                    f"{far_field_held(cff):.3g} noise deviations), predicted from the fit before")
         return got
 
     def cap_note(self) -> str:
