@@ -29,7 +29,15 @@ its variance is ``sum_ij w_i w_j Cov(v_i, v_j)`` from the chain.  The half
 width ``h`` is chosen per sample by the intersection-of-confidence-intervals
 rule (the largest ``h`` of a doubling grid whose 2-sigma interval still meets
 those of every smaller ``h``), so it is short at the target planes, where the
-deceleration jumps, and long in between.  Where the chain is not defined (the
+deceleration jumps, and long in between.  The rule lets the chosen window's
+bias reach about two of its standard deviations (the windows' estimates are
+strongly correlated, so their intervals keep meeting), and the chain's
+variance does not carry it; so the reported std adds, in quadrature, the
+step ``|a_h - a_h'|`` from the next smaller window's estimate ``a_h'`` (an
+estimate of how far the longer window has moved, bias and noise): on
+sand_stop at 0.1 % noise, where the deceleration changes fastest after the
+entry and jumps to zero at rest, the bands' coverage was 85 % without it
+(benchmarks/results/mechanics.md, session 9).  Where the chain is not defined (the
 RTS track's backward extension before the filter's first sample) the
 standard deviation is the Cauchy-Schwarz bound ``sum_j |w_j| sigma_j``, which
 holds whatever the correlation.
@@ -339,7 +347,9 @@ def acceleration(chain: Chain, valid: np.ndarray, planes: tuple = (), grid: tupl
 
     Returns
     -------
-    a, a_std : (N, 3) arrays, m/s^2 (NaN where not valid)
+    a, a_std : (N, 3) arrays, m/s^2 (NaN where not valid); ``a_std`` is the
+        chosen window's std and its step from the next smaller window's
+        estimate, added in quadrature
     h : (N,) int array, the half width used (0 where not valid)
     """
     n = chain.time.shape[0]
@@ -350,6 +360,8 @@ def acceleration(chain: Chain, valid: np.ndarray, planes: tuple = (), grid: tupl
     a_out = np.full((n, 3), np.nan)
     s_out = np.full((n, 3), np.nan)
     h_out = np.zeros(n, int)
+    step = np.zeros((n, 3))
+    prev = np.full((n, 3), np.nan)
     alive = np.ones(n, bool)
     for h in grid:
         a, s = windowed_acceleration(chain, h, cv, valid, seg)
@@ -359,8 +371,12 @@ def acceleration(chain: Chain, valid: np.ndarray, planes: tuple = (), grid: tupl
         meets = np.all(lo2 <= hi2, axis=1)
         take = alive & have & (meets | (h_out == 0))
         a_out[take], s_out[take], h_out[take] = a[take], s[take], h
+        # the window's move from the next smaller one: its bias, carried by the std
+        step[take] = np.where(np.isfinite(prev[take]), np.abs(a[take] - prev[take]), 0.0)
+        prev = np.where(have[:, None], a, prev)
         alive &= have & meets
         lo, hi = np.where(alive[:, None], lo2, lo), np.where(alive[:, None], hi2, hi)
+    s_out = np.sqrt(s_out ** 2 + step ** 2)
     # the first and last few valid samples, where no window fits: the nearest
     # estimate, its std doubled (a conservative extrapolation)
     good = np.flatnonzero(h_out > 0)
