@@ -166,6 +166,52 @@ def test_acceleration_windows_stop_at_the_target_planes():
     assert np.all(s[:, 0] > 0)
 
 
+def test_acceleration_band_carries_the_window_bias():
+    """A noise-free velocity with a cubic term: the long windows the ICI rule
+    keeps (their intervals meet) are biased by it, and the chain's variance
+    does not know; the band, with the window's step from the next smaller
+    one, covers the truth (the chain's std alone covers none of these
+    samples; mechanics.md, session 9, second part)."""
+    n = 400
+    t = np.arange(n) * 1e-5
+    x = np.zeros((n, 12))
+    c = 2e10
+    x[:, 3], x[:, 6] = 500.0 - c * (t - t[-1] / 2) ** 3, 1.0
+    true = -3 * c * (t - t[-1] / 2) ** 2
+    chain = _ar_chain(t, x, 0.05, 0.9)
+    a, s, h = mech.acceleration(chain, np.ones(n, bool))
+    k = slice(40, n - 40)
+    assert np.median(h[k]) >= 16
+    assert np.mean(np.abs(a[k, 0] - true[k]) <= 1.96 * s[k, 0]) > 0.95
+    # the chosen window's own std is smaller: the step is what covers
+    hw = int(np.median(h[k]))
+    _, s_h = mech.windowed_acceleration(chain, hw)
+    sel = np.flatnonzero(h == hw)
+    sel = sel[(sel >= 40) & (sel < n - 40)]
+    assert np.all(s[sel, 0] >= s_h[sel, 0]) and np.mean(np.abs(a[sel, 0] - true[sel]) <= 1.96 * s_h[sel, 0]) < 0.5
+
+
+def test_rts_q_dipole_select_auto_on_a_stop():
+    """``[ukf] q_dipole_select = "auto"``: rts's track stops inside sand_stop's
+    bed, so q_dipole is walked down by the filter's likelihood (it rises to
+    the floor there, mechanics.md session 9); "fixed" keeps the configured."""
+    from magfilter.estimators import run_method
+    from magfilter.estimators.ukf import RTS_Q_DIPOLE_FLOOR
+    from magfilter.scenario import load_scenario, simulate
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(load_scenario("sand_stop"), noise=0.001, seed=2)
+        auto = run_method(shot, "rts", {"ukf": {"q_dipole_select": "auto"}})
+        fixed = run_method(shot, "rts")
+    assert "maximum innovation likelihood" in auto.info["auto_q_dipole"]
+    ll = dict(zip(auto.info["q_dipole_tried"], auto.info["q_dipole_log_likelihood"]))
+    assert ll[auto.info["q_dipole"]] == 0 and max(ll.values()) == 0 and len(ll) >= 2
+    assert RTS_Q_DIPOLE_FLOOR <= auto.info["q_dipole"] < 1e10
+    assert fixed.info["q_dipole"] == 1e10 and "q_dipole_select = fixed" in fixed.info["auto_q_dipole"]
+    assert auto.mechanics["stopped_inside"] == 1 and auto.mechanics["c0_std"] > 0
+
+
 def test_poncelet_speed_matches_the_closed_form():
     v0, c0, c2 = 760.0, 3e4, 0.47
     t = np.linspace(0.0, 2e-3, 201)

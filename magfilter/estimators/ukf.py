@@ -1825,6 +1825,87 @@ def divergence_flags(run: FilterRun, window: int, prob: float = 0.999) -> np.nda
     return full & (cs_n > hi)
 
 
+def seen_samples(shot: Shot, ch) -> np.ndarray:
+    """(N,) bool: the samples where some channel exceeds 20 noise deviations
+    (the projectile is seen; the long flight far from the array says little
+    about the motion inside it)."""
+    return np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1)) > 20.0
+
+
+def innovation_loglik(run: FilterRun, seen: np.ndarray, gate: float) -> float:
+    """The filter's log-likelihood, a sum of ``log N(y; 0, S)`` over the
+    ``seen`` samples, less ``gate^2 / 2`` per gated channel value (a
+    rejected channel removes its term: the gate must not buy likelihood)."""
+    return float(np.nansum(run.loglik[seen]) - 0.5 * gate ** 2 * float(run.rejected.sum()))
+
+
+RTS_Q_DIPOLE_FLOOR = 1e8
+"""The lowest ``q_dipole`` (A^2 m^4/s^3) rts's walk tries where its track
+stops inside the target: the graph's floor for a point dipole
+(:data:`magfilter.estimators.graph.Q_DIPOLE_RANGE`, measured on
+straight_yaw, graph_noise.md)."""
+
+
+def stops_inside(shot: Shot, run: FilterRun, q_accel: float, q_dipole: float) -> bool:
+    """Whether the RTS pass of ``run`` comes to rest between the target planes
+    (:func:`magfilter.mechanics.drag_law`'s ``stopped_inside``)."""
+    from .. import mechanics as mech
+
+    if shot.entry_x is None or shot.exit_x is None:
+        return False
+    xs, ps = rts_smooth(run, shot.time, q_accel, q_dipole)
+    chain = mech.rts_chain(run, shot.time, xs, ps)
+    valid = run.processed & np.all(np.isfinite(xs), axis=1)
+    a, _, _ = mech.acceleration(chain, valid, (shot.entry_x, shot.exit_x))
+    law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
+    return bool(law and law["stopped_inside"])
+
+
+def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
+                  first: tuple[float, float] | None = None) -> tuple[float, dict]:
+    """``[ukf] q_dipole_select = "auto"`` where rts's track stops inside the
+    target: ``q_dipole`` by the filter's innovation likelihood
+    (:func:`innovation_loglik`), decades down from ``[model] q_dipole`` while
+    it rises, not below :data:`RTS_Q_DIPOLE_FLOOR`.  Near rest the voltages
+    fix only the product of moment and speed, and a loose moment trades its
+    magnitude for the speed (benchmarks/results/mechanics.md, session 9).
+
+    Parameters
+    ----------
+    shot : Shot
+    cfg : Config
+    ch, ch_info
+        As :func:`filter_shot`'s.
+    first : (float, float), optional
+        The configured value's log likelihood, already known (not run again).
+
+    Returns
+    -------
+    q_dipole : float
+    info : dict
+        ``auto_q_dipole`` (what was tried, log likelihood against the chosen),
+        ``q_dipole_tried`` and ``q_dipole_log_likelihood`` (arrays).
+    """
+    q = float(cfg.model.q_dipole)
+    tried: list[tuple[float, float]] = [first] if first is not None else []
+    if first is not None:
+        q /= 10.0
+    while q >= RTS_Q_DIPOLE_FLOOR * (1.0 - 1e-9):
+        run, _, _, fch = filter_shot(shot, cfg.replace(model={"q_dipole": q}), False, ch, ch_info)
+        tried.append((q, innovation_loglik(run, seen_samples(shot, fch.with_offset_noise()), float(cfg.ukf.gate))))
+        if len(tried) > 1 and not tried[-1][1] > tried[-2][1]:
+            break
+        q /= 10.0
+    best = max(tried, key=lambda t: t[1])
+    rows = ", ".join(f"{t:.2g}: {e - best[1]:+.1f}" for t, e in sorted(tried))
+    return best[0], {"auto_q_dipole": (f"{best[0]:.3g} A^2 m^4/s^3 (the track stops inside the target: maximum "
+                                       f"innovation likelihood, decades down from the configured "
+                                       f"{tried[0][0]:.3g}, not below {RTS_Q_DIPOLE_FLOOR:.3g}; log likelihood "
+                                       f"against the chosen: {rows}; q_dipole_select = auto)"),
+                     "q_dipole_tried": np.array([t for t, _ in tried]),
+                     "q_dipole_log_likelihood": np.array([e - best[1] for _, e in tried])}
+
+
 def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: Config, progress: bool = False,
                            source: Measurement | None = None) -> tuple[float, float, dict]:
     """Maximum innovation likelihood for ``(q_accel, q_dipole)``.
@@ -1843,14 +1924,12 @@ def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: Config, progress: b
 
     # only samples where the projectile is seen: the long flight far from the
     # array says little about the motion inside it and would pull q down
-    seen = np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1)) > 20.0
+    seen = seen_samples(shot, ch)
 
     def negll(lq: np.ndarray) -> float:
         bar.update(1)
-        r = run_filter(shot, 10 ** lq[0], 10 ** lq[1], init, ch, **opts, source=source)
-        ll = np.nansum(r.loglik[seen])
-        # a rejected channel removes its term: penalise so the gate cannot buy likelihood
-        ll -= 0.5 * u.gate ** 2 * float(r.rejected.sum())
+        ll = innovation_loglik(run_filter(shot, 10 ** lq[0], 10 ** lq[1], init, ch, **opts, source=source),
+                               seen, u.gate)
         return -ll if np.isfinite(ll) else 1e300
 
     x0 = np.log10([cfg.model.q_accel, cfg.model.q_dipole])
@@ -2411,12 +2490,24 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
     the channels ``ch`` (and what decided them, ``ch_info``) the caller
     hands down (:mod:`magfilter.estimators.offsets`)."""
     cfg = as_config(config)
+    ch_arg = ch
     if method == "ukf" and causal(shot, cfg):
         # the causal filter is the stream's procedure (Tracker), run over the record
         run, tracker = causal_run(shot, cfg)
         qa, qd, ch = float(cfg.model.q_accel), float(cfg.model.q_dipole), tracker._ch
     else:
         run, qa, qd, ch = filter_shot(shot, cfg, progress, ch, ch_info)
+        if method == "rts":
+            qinfo = {"auto_q_dipole": f"{qd:.3g} A^2 m^4/s^3 (q_dipole_select = {cfg.ukf.q_dipole_select}"
+                                      + (": the first RTS pass does not stop inside the target)"
+                                         if cfg.ukf.q_dipole_select == "auto" else ")")}
+            if cfg.ukf.q_dipole_select == "auto" and stops_inside(shot, run, qa, qd):
+                # near rest a loose moment trades its magnitude for the speed: q_dipole by the likelihood
+                first = (qd, innovation_loglik(run, seen_samples(shot, ch.with_offset_noise()), float(cfg.ukf.gate)))
+                q, qinfo = stop_q_dipole(shot, cfg, ch_arg, ch_info, first)
+                if q != qd:
+                    cfg = cfg.replace(model={"q_dipole": q})
+                    run, qa, qd, ch = filter_shot(shot, cfg, progress, ch_arg, ch_info)
         if method == "ukf":
             run.info["auto_start"] = ("whole record: " + ("the shot's prior" if shot.prior is not None
                                                          else "estimate_noise needs the whole record"
@@ -2479,6 +2570,7 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
         from ..mechanics import attach, rts_chain
 
         attach(tr, shot, rts_chain(chain_run, shot.time, tr.state, tr.covariance))
+        tr.info.update(qinfo)
     return tr
 
 
