@@ -44,6 +44,7 @@ VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "dr
             "graph-fixed-offsets": ("graph", {"graph": {"pretrigger_offsets": "fixed"}}),
             "graph-qdipole-likelihood": ("graph", {"graph": {"q_dipole_select": "likelihood"}}),
             "graph-qdipole-fixed": ("graph", {"graph": {"q_dipole_select": "fixed"}}),
+            "rts-qdipole-auto": ("rts", {"ukf": {"q_dipole_select": "auto"}}),
             **{f"graph-jerk-1e{e}": ("graph", {"graph": {"motion": "white_jerk", "q_jerk": 10.0 ** e}})
                for e in range(9, 15)}}
 """Method names beside the estimators': a method and its configuration
@@ -54,7 +55,8 @@ prior everywhere (the graph's default before drag_model = "auto"); ``graph-fixed
 before they became variables; ``graph-fixed-q``: drag_q_accel and q_dipole as configured, 1e4 and 1e10,
 not chosen by the likelihood, the default before session 6; ``graph-qdipole-likelihood``: q_dipole chosen by the
 likelihood on a point dipole too, the default of session 6's runs; ``graph-qdipole-fixed``: q_dipole as
-configured, 1e10, the default on a point dipole before session 8)."""
+configured, 1e10, the default on a point dipole before session 8; ``rts-qdipole-auto``: rts with
+[ukf] q_dipole_select = "auto", q_dipole by the filter's likelihood where its track stops inside)."""
 
 EDGE = 10
 """Samples next to the planes left out of the 'interior' acceleration RMSE."""
