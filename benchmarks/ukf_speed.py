@@ -240,8 +240,8 @@ def whole_only(cfg, label: str) -> None:
         ukf.track(shot, cfg)
         ts.append(time.process_time() - t0)
     best, med = min(ts), float(np.median(ts))
-    print(f"| {label} | {best:.3f} | {1e6 * best / shot.n_samples:.0f} | {med:.3f} | "
-          f"{load0:.1f}-{os.getloadavg()[0]:.1f} |")
+    print(f"| {label} (library {provenance_commit()}) | {best:.3f} | {1e6 * best / shot.n_samples:.0f} "
+          f"| {med:.3f} | {load0:.1f}-{os.getloadavg()[0]:.1f} |")
 
 
 def main() -> None:

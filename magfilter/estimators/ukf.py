@@ -1359,6 +1359,8 @@ def _scaled_cholesky(times: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndar
     distinct step (equal steps give equal matrices, so equal factors: the
     same numbers as factorising each, at a fraction of the cost on a
     uniform time axis)."""
+    if q.shape[0] != len(times) - 1:
+        raise ValueError(f"{q.shape[0]} process-noise matrices for {len(times) - 1} steps")
     _, first, inverse = np.unique(np.diff(np.asarray(times, float)), return_index=True, return_inverse=True)
     return np.linalg.cholesky(q[first] / np.outer(s, s)[None])[inverse.reshape(-1)]
 
