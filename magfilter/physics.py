@@ -535,18 +535,24 @@ the graph on afrl_projectile_long8 at 0.1 %, size unknown: orders 3-5
 of the body's magnetic centre from ``p`` along the axis, which moving ``p``
 absorbs to first order (with it free the position along the axis is not
 determined), so the estimated position is the magnetic centre."""
-SHAPE_SCALE = np.array([0.005, 1e-4, 3e-5])
+ORDER_SCALE = np.array([np.nan, np.nan, np.nan, 0.005, 1e-4, 3e-5, 2e-6, 1e-7])
+"""Scale of the shape coefficient ``c_l`` of each order ``l`` (index ``l``,
+3 to :data:`MAX_ORDER`; m^(l-1), about ``a^(l-1)`` for a body's length scale
+``a`` of 50-75 mm): an estimator's unknown is ``c_l / ORDER_SCALE[l]``."""
+
+SHAPE_SCALE = ORDER_SCALE[SHAPE_ORDERS]
 """Scale of the estimated shape coefficients ``c_3, c_4, c_5`` (m^2, m^3,
 m^4): the unknown is ``c / SHAPE_SCALE``."""
 SHAPE_PRIOR = 5.0
 """Prior standard deviation of the scaled shape coefficients (0.1 m, 0.025 m^2)."""
 
 
-def shape_vector(scaled: np.ndarray) -> np.ndarray:
-    """Multipole coefficients ``c_2 .. c_max(SHAPE_ORDERS)`` from the scaled
-    unknowns of :data:`SHAPE_ORDERS` (``c_2`` and any order not estimated 0)."""
-    out = np.zeros(int(SHAPE_ORDERS.max()) - 1)
-    out[SHAPE_ORDERS - 2] = np.asarray(scaled, float) * SHAPE_SCALE
+def shape_vector(scaled: np.ndarray, orders: np.ndarray = SHAPE_ORDERS) -> np.ndarray:
+    """Multipole coefficients ``c_2 .. c_max(orders)`` from the scaled
+    unknowns of ``orders`` (default :data:`SHAPE_ORDERS`; scales
+    :data:`ORDER_SCALE`; ``c_2`` and any order not estimated 0)."""
+    out = np.zeros(int(orders.max()) - 1)
+    out[orders - 2] = np.asarray(scaled, float) * ORDER_SCALE[orders]
     return out
 
 _STEP = 1e-20

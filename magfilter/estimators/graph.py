@@ -85,6 +85,7 @@ from ..health import channels_of
 from ..measurement import Observations
 from ..models import scaled_dynamics, state_scale
 from ..physics import (
+    ORDER_SCALE,
     SHAPE_PRIOR,
     Measurement,
     disc_order,
@@ -121,9 +122,9 @@ excess over the point dipole, 1.6x at 0.1 %, is unchanged; without the
 scenario's depth tilt seed 5 covers 0.49 with either set of orders): that
 comes from the motion model, the drag law's target window and lever arm
 referred to a point 10 mm behind the magnetic centre the graph tracks."""
-SHAPE_SCALE = np.array([0.005, 1e-4, 3e-5, 2e-6, 1e-7])
-"""Scale of the estimated ``c_3 .. c_7`` (m^2 .. m^6; about ``a^(l-1)`` for a
-body's length scale ``a`` of 50-75 mm): the unknown is ``c / SHAPE_SCALE``,
+SHAPE_SCALE = ORDER_SCALE[SHAPE_ORDERS]
+"""Scale of the estimated ``c_3 .. c_7`` (:data:`magfilter.physics.ORDER_SCALE`,
+m^2 .. m^6): the unknown is ``c / SHAPE_SCALE``,
 prior 0 +- ``SHAPE_PRIOR``."""
 
 

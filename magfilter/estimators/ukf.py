@@ -1864,7 +1864,7 @@ def stops_inside(shot: Shot, run: FilterRun, q_accel: float, q_dipole: float) ->
 
 
 def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
-                  first: tuple[float, float] | None = None) -> tuple[float, dict]:
+                  first: tuple[float, float] | None = None) -> tuple[float, dict, tuple | None]:
     """``[ukf] q_dipole_select = "auto"`` where rts's track stops inside the
     target: ``q_dipole`` by the filter's innovation likelihood
     (:func:`innovation_loglik`), decades down from ``[model] q_dipole`` while
@@ -1887,13 +1887,18 @@ def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
     info : dict
         ``auto_q_dipole`` (what was tried, log likelihood against the chosen),
         ``q_dipole_tried`` and ``q_dipole_log_likelihood`` (arrays).
+    result : tuple or None
+        :func:`filter_shot`'s return at the chosen value (None where that is
+        ``first``'s, which this function did not run).
     """
     q = float(cfg.model.q_dipole)
     tried: list[tuple[float, float]] = [first] if first is not None else []
+    runs: dict[float, tuple] = {}
     if first is not None:
         q /= 10.0
     while q >= RTS_Q_DIPOLE_FLOOR * (1.0 - 1e-9):
-        run, _, _, fch = filter_shot(shot, cfg.replace(model={"q_dipole": q}), False, ch, ch_info)
+        runs[q] = filter_shot(shot, cfg.replace(model={"q_dipole": q}), False, ch, ch_info)
+        run, fch = runs[q][0], runs[q][3]
         tried.append((q, innovation_loglik(run, seen_samples(shot, fch.with_offset_noise()), float(cfg.ukf.gate))))
         if len(tried) > 1 and not tried[-1][1] > tried[-2][1]:
             break
@@ -1905,7 +1910,7 @@ def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
                                        f"{tried[0][0]:.3g}, not below {RTS_Q_DIPOLE_FLOOR:.3g}; log likelihood "
                                        f"against the chosen: {rows}; q_dipole_select = auto)"),
                      "q_dipole_tried": np.array([t for t, _ in tried]),
-                     "q_dipole_log_likelihood": np.array([e - best[1] for _, e in tried])}
+                     "q_dipole_log_likelihood": np.array([e - best[1] for _, e in tried])}, runs.get(best[0])
 
 
 def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: Config, progress: bool = False,
@@ -2545,11 +2550,13 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                                          if cfg.ukf.q_dipole_select == "auto" else ")")}
             if cfg.ukf.q_dipole_select == "auto" and stops_inside(shot, run, qa, qd):
                 # near rest a loose moment trades its magnitude for the speed: q_dipole by the likelihood
-                first = (qd, innovation_loglik(run, seen_samples(shot, ch.with_offset_noise()), float(cfg.ukf.gate)))
-                q, qinfo = stop_q_dipole(shot, cfg, ch_arg, ch_info, first)
-                if q != qd:
+                configured = (qd, innovation_loglik(run, seen_samples(shot, ch.with_offset_noise()),
+                                                    float(cfg.ukf.gate)))
+                q, qinfo, chosen = stop_q_dipole(shot, cfg, ch_arg, ch_info, configured)
+                if chosen is not None:
+                    # the walk's own filter run at the chosen value (not run again)
                     cfg = cfg.replace(model={"q_dipole": q})
-                    run, qa, qd, ch = filter_shot(shot, cfg, progress, ch_arg, ch_info)
+                    run, qa, qd, ch = chosen
         if method == "ukf":
             run.info["auto_start"] = ("whole record: " + ("the shot's prior" if shot.prior is not None
                                                          else "estimate_noise needs the whole record"
