@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import refused, run_cli
+from conftest import refused, run_cli, small_shot
 
 
 @pytest.fixture(scope="module")
@@ -137,12 +137,18 @@ def test_input_is_never_opened_for_writing(shot_file, tmp_path):
     assert "is the input" in refused("track", ro, "--method", "ukf", "--out", ro)
 
 
-def test_interrupted_track_leaves_no_file(shot_file, tmp_path):
+def test_interrupted_track_leaves_no_file(tmp_path):
     import signal
     import subprocess
     import sys
     import time
 
+    from magfilter.io import write_shot
+
+    # its own shot at 100 kHz: a pointwise fit of several seconds, so that the signal surely comes
+    # during it (on the shared 20 kHz shot the fit could end first: flaky in the session-9 suite)
+    shot_file = tmp_path / "long.h5"
+    write_shot(small_shot("straight_yaw", noise=0.001, rate=1e5, seed=1), shot_file)
     old = tmp_path / "t.h5"
     old.write_bytes(b"previous result")
     proc = subprocess.Popen([sys.executable, "-m", "magfilter", "-v", "track", str(shot_file), "--method", "pointwise",
