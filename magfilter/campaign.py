@@ -13,7 +13,7 @@ from __future__ import annotations
 import itertools
 import time
 import warnings
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 
 import numpy as np
@@ -144,11 +144,11 @@ def run_job(job: Job) -> list[dict]:
     return rows
 
 
-def _pool_worker() -> None:
+def _pool_worker(parent: int) -> None:
     """A campaign pool worker: dies with the parent, then loads the kernels."""
     from .estimators.common import worker_init
 
-    worker_init()
+    worker_init(parent)
     warm_up()
 
 
@@ -190,16 +190,13 @@ def run_campaign(jobs: list[Job], workers: int = 2, dask_address: str | None = N
                 rows += run_job(job)
                 bar.update()
         else:
-            from .estimators.common import stop_pool
+            from .estimators.common import worker_pool
 
-            with ProcessPoolExecutor(max_workers=workers, initializer=_pool_worker) as pool:
-                try:
-                    for fut in as_completed([pool.submit(run_job, j) for j in jobs]):
-                        rows += fut.result()
-                        bar.update()
-                except BaseException:          # Ctrl-C, SIGTERM, a failed job: no worker outlives us
-                    stop_pool(pool)
-                    raise
+            # Ctrl-C, SIGTERM, a failed job: no worker outlives us
+            with worker_pool(workers, _pool_worker) as pool:
+                for fut in as_completed([pool.submit(run_job, j) for j in jobs]):
+                    rows += fut.result()
+                    bar.update()
     finally:
         bar.close()
     return rows

@@ -283,6 +283,38 @@ def test_signal_during_pool_fit(long_file, tmp_path, sig):
         assert not list(tmp_path.glob(".*.part"))
 
 
+SIGNAL_IN_THE_FORK = """
+import concurrent.futures.process as cfp, functools, numpy as np
+from magfilter.estimators import common
+real, n = cfp.ProcessPoolExecutor._spawn_process, [0]
+def spawn(self):
+    n[0] += 1
+    if n[0] < 2:
+        return real(self)
+    cfp.mp.Process(target=cfp._process_worker, args=(self._call_queue, self._result_queue, self._initializer,
+                   self._initargs, self._max_tasks_per_child)).start()
+    raise KeyboardInterrupt       # after the second fork, before the pool records that worker
+cfp.ProcessPoolExecutor._spawn_process = spawn
+try:
+    common.run_chunks(functools.partial(np.sum), np.arange(100), 10, 2, False, "x")
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+"""
+
+
+def test_a_signal_between_a_workers_fork_and_the_pools_record_does_not_hang_the_exit():
+    """The window CI hit once (SIGTERM to a pointwise run printed its line,
+    then the process never exited): a worker forked but not yet recorded by
+    the pool is unknown to it, and the interpreter's exit joins every child
+    for ever.  The parent must kill it too and exit at once."""
+    try:
+        run = subprocess.run([sys.executable, "-c", SIGNAL_IN_THE_FORK], capture_output=True, text=True,
+                             timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the interrupted pool's parent did not exit (a worker outlived it)")
+    assert run.returncode == 0 and "interrupted" in run.stdout, run.stderr
+
+
 def test_sigterm_during_the_write_leaves_no_part(files, tmp_path, monkeypatch):
     """SIGTERM arriving while the output is being written (a slow write
     simulated in-process): the temporary goes, the old file stays."""

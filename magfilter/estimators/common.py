@@ -3,10 +3,12 @@ derivatives, and parallel per-sample work with a progress bar."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import multiprocessing
 import os
 import signal
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -206,25 +208,65 @@ def run_chunks(fn: Callable[[np.ndarray], Any], index: np.ndarray, size: int, wo
         else:
             # workers ignore Ctrl-C (the terminal sends it to them too); the parent
             # stops them without waiting for the queued chunks
-            pool = ProcessPoolExecutor(max_workers=workers, initializer=worker_init)
-            try:
+            with worker_pool(workers) as pool:
                 futs = [(c, pool.submit(fn, c)) for c in chunks]
                 for c, fu in futs:
                     out.append((c, fu.result()))
                     bar.update(c.size)
-            except BaseException:
-                stop_pool(pool)
-                raise
-            pool.shutdown()
     finally:
         bar.close()
     return out
 
 
-def worker_init() -> None:
+@contextlib.contextmanager
+def worker_pool(workers: int, initializer: Callable[[int], None] | None = None
+                ) -> Iterator[ProcessPoolExecutor]:
+    """A process pool whose workers never outlive a failure of the parent.
+
+    On any exception inside the block (Ctrl-C, SIGTERM, a failed chunk) the
+    queue is cancelled and every worker started since the pool was made is
+    killed, before the exception goes on.  That includes a worker whose fork
+    a signal interrupted before the pool recorded it: the pool does not know
+    it, and the interpreter's exit would wait for it for ever.
+
+    Parameters
+    ----------
+    workers : int
+        Number of worker processes.
+    initializer : callable, optional
+        Run in each worker with the parent's pid; it must call
+        :func:`worker_init` with it (the default is :func:`worker_init`).
+    """
+    before = {p.pid for p in multiprocessing.active_children()}
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=initializer or worker_init,
+                               initargs=(os.getpid(),))
+    try:
+        yield pool
+    except BaseException:
+        procs = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        procs += [p for p in multiprocessing.active_children() if p.pid not in before]
+        for p in procs:
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                p.kill()
+        for p in procs:
+            with contextlib.suppress(OSError, ValueError, AssertionError, AttributeError):
+                p.join(5)
+        raise
+    pool.shutdown()
+
+
+def worker_init(parent: int) -> None:
     """Pool worker set-up: ignore Ctrl-C (the parent handles it), take the
     default SIGTERM, and die with the parent (Linux ``PR_SET_PDEATHSIG``),
-    so no worker outlives a killed run holding its pipes."""
+    so no worker outlives a killed run holding its pipes.
+
+    Parameters
+    ----------
+    parent : int
+        The parent's pid: a worker whose parent died before the death signal
+        was armed exits at once.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
@@ -234,23 +276,8 @@ def worker_init() -> None:
         libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)   # PR_SET_PDEATHSIG = 1
     except (OSError, AttributeError):
         pass
-
-
-def stop_pool(pool: ProcessPoolExecutor) -> None:
-    """Stop a pool now: cancel its queue and kill its workers (they may be
-    mid-chunk; nothing of theirs is wanted once the parent gives up)."""
-    procs = list(getattr(pool, "_processes", {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for p in procs:
-        try:
-            p.kill()
-        except (OSError, ValueError, AttributeError):
-            pass
-    for p in procs:
-        try:
-            p.join(5)
-        except (OSError, ValueError, AssertionError, AttributeError):
-            pass
+    if os.getppid() != parent:
+        os._exit(1)
 
 
 def block_covariance(blocks: Sequence[tuple[slice, np.ndarray]], n: int) -> np.ndarray:
