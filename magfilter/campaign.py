@@ -144,7 +144,7 @@ def run_job(job: Job) -> list[dict]:
     return rows
 
 
-def _pool_worker(parent: int) -> None:
+def _pool_worker(parent: int | None) -> None:
     """A campaign pool worker: dies with the parent, then loads the kernels."""
     from .estimators.common import worker_init
 

@@ -219,7 +219,7 @@ def run_chunks(fn: Callable[[np.ndarray], Any], index: np.ndarray, size: int, wo
 
 
 @contextlib.contextmanager
-def worker_pool(workers: int, initializer: Callable[[int], None] | None = None
+def worker_pool(workers: int, initializer: Callable[[int | None], None] | None = None
                 ) -> Iterator[ProcessPoolExecutor]:
     """A process pool whose workers never outlive a failure of the parent.
 
@@ -234,12 +234,14 @@ def worker_pool(workers: int, initializer: Callable[[int], None] | None = None
     workers : int
         Number of worker processes.
     initializer : callable, optional
-        Run in each worker with the parent's pid; it must call
-        :func:`worker_init` with it (the default is :func:`worker_init`).
+        Run in each worker with the parent's pid (None where the workers are
+        not forked from this process); it must call :func:`worker_init` with
+        it (the default is :func:`worker_init`).
     """
     before = {p.pid for p in multiprocessing.active_children()}
+    forked = multiprocessing.get_start_method() == "fork"
     pool = ProcessPoolExecutor(max_workers=workers, initializer=initializer or worker_init,
-                               initargs=(os.getpid(),))
+                               initargs=(os.getpid() if forked else None,))
     try:
         yield pool
     except BaseException:
@@ -256,16 +258,16 @@ def worker_pool(workers: int, initializer: Callable[[int], None] | None = None
     pool.shutdown()
 
 
-def worker_init(parent: int) -> None:
+def worker_init(parent: int | None = None) -> None:
     """Pool worker set-up: ignore Ctrl-C (the parent handles it), take the
     default SIGTERM, and die with the parent (Linux ``PR_SET_PDEATHSIG``),
     so no worker outlives a killed run holding its pipes.
 
     Parameters
     ----------
-    parent : int
-        The parent's pid: a worker whose parent died before the death signal
-        was armed exits at once.
+    parent : int, optional
+        The parent's pid, for forked workers: one whose parent died before
+        the death signal was armed exits at once.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -276,7 +278,7 @@ def worker_init(parent: int) -> None:
         libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)   # PR_SET_PDEATHSIG = 1
     except (OSError, AttributeError):
         pass
-    if os.getppid() != parent:
+    if parent is not None and os.getppid() != parent:
         os._exit(1)
 
 
