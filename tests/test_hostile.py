@@ -296,7 +296,8 @@ def spawn(self):
     raise KeyboardInterrupt       # after the second fork, before the pool records that worker
 cfp.ProcessPoolExecutor._spawn_process = spawn
 try:
-    common.run_chunks(functools.partial(np.sum), np.arange(100), 10, 2, False, "x")
+    with common.worker_pool(2) as pool:       # two workers whatever the CPU count
+        pool.submit(functools.partial(np.sum, np.arange(10))).result()
 except KeyboardInterrupt:
     print("interrupted", flush=True)
 """
