@@ -28,15 +28,17 @@ def test_scenario_jobs_score_entry_and_exit():
     assert 0.0 <= r["entry_cov95"] <= 1.0
 
 
-def test_dask_cluster_gives_the_local_rows():
+def test_pool_and_dask_cluster_give_the_local_rows():
     from distributed import LocalCluster
 
     jobs = jobs_of([PROCESS_MODEL], [None], [0.001], ["ukf"], 2)
     local = run_campaign(jobs, workers=1, progress=False)
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
         remote = run_campaign(jobs, dask_address=cluster.scheduler_address, progress=False)
+    pooled = run_campaign(jobs, workers=2, progress=False)      # the local process pool
     key = lambda r: (r["seed"], r["method"])  # noqa: E731
     assert _strip_time(sorted(local, key=key)) == _strip_time(sorted(remote, key=key))
+    assert _strip_time(sorted(local, key=key)) == _strip_time(sorted(pooled, key=key))
     text = table(local)
     assert "| process_model | eight | 0.001 | ukf | 2/2 | 1.00 |" in text
 
