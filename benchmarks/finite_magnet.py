@@ -91,8 +91,9 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
             "|---|---|---|---|---|---|---|---|---|"]
     shape_rows = ["| shot | noise | method, source | "
                   + " | ".join(f"c{o} (mm^{o - 1})" + (" est +- std / truth" if i == 0 else "")
-                               for i, o in enumerate(SHAPE_ORDERS)) + " |",
-                  "|---|---|---|" + "---|" * len(SHAPE_ORDERS)]
+                               for i, o in enumerate(SHAPE_ORDERS))
+                  + " | lever d (mm) est +- std / truth | drag c2 (1/m) |",
+                  "|---|---|---|" + "---|" * (len(SHAPE_ORDERS) + 2)]
     score_rows = ["| shot | noise | magnet | score statistic | threshold (chi^2 on the estimated orders, 0.999) "
                   "| auto chooses |",
                   "|---|---|---|---|---|---|"]
@@ -176,7 +177,7 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                         cells.append(f"{tr.info[f'shape_c{order}'] * unit:.4g} +- "
                                      f"{tr.info[f'shape_c{order}_std'] * unit:.2g} / "
                                      f"{true_c[order - 2] * unit:.4g}")
-                    shape_rows.append(f"| {tag} | {noise:g} | rts {label} | " + " | ".join(cells) + " |")
+                    shape_rows.append(f"| {tag} | {noise:g} | rts {label} | " + " | ".join(cells) + " | - | - |")
                     print(shape_rows[-1], file=sys.stderr, flush=True)
                 if method == "graph" and "auto_q_dipole" in tr.info:
                     q_rows.append(f"| {tag} | {noise:g} | {'finite' if finite else 'point dipole'} | "
@@ -199,7 +200,12 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                     unit = 1e3 ** (order - 1)          # m^(l-1) -> mm^(l-1)
                     cells.append(f"{mul.info[f'shape_c{order}'] * unit:.4g} +- "
                                  f"{mul.info[f'shape_c{order}_std'] * unit:.2g} / {true_c[order - 2] * unit:.4g}")
-                shape_rows.append(f"| {tag} | {noise:g} | graph multipole | " + " | ".join(cells) + " |")
+                # the graph's lever: the magnetic centre's offset ahead of the point the drag law moves
+                lever = (f"{mul.info['lever_offset_m'] * 1e3:.2f} +- {mul.info['lever_offset_std_m'] * 1e3:.2f} / "
+                         f"{zc * 1e3:.2f}" if "lever_offset_m" in mul.info else "-")
+                c2 = f"{mul.info['drag_c2']:.3f}" if "drag_c2" in mul.info else "-"
+                shape_rows.append(f"| {tag} | {noise:g} | graph multipole | " + " | ".join(cells)
+                                  + f" | {lever} | {c2} |")
                 print(shape_rows[-1], file=sys.stderr, flush=True)
     return rows, shape_rows, score_rows, q_rows
 

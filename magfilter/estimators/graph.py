@@ -165,6 +165,9 @@ class _Model:
         self.model_error = 0.0
         self.offset_sigma: np.ndarray | None = None
         self.drag_fraction: np.ndarray | None = None
+        # the lever (set by the caller where used: a multipole with the drag law): each interval's
+        # drag-law window is the reference point's, evaluated at the current estimate where True
+        self.lever_window: np.ndarray | None = None
         self._v = np.empty((1, self.z.shape[1]))
         self._j = np.empty((1, self.z.shape[1], 12))
         self.source = source
@@ -351,6 +354,130 @@ def _drag_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, frac:
     return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(qs), [X(k), X(k + 1), DRAG], error)
 
 
+LEVER = gtsam.symbol("l", 0)
+LEVER_SCALE = 0.01
+"""Scale (m) of the lever variable ``d``: the shot-wide variable is ``d / LEVER_SCALE``."""
+LEVER_PRIOR = 10.0
+"""Prior standard deviation of the scaled lever variable (0 +- 0.1 m: it only
+keeps ``d`` determined on a shot where neither the body's rotation nor the
+drag law's window timing says where the reference point is)."""
+WINDOW_MARGIN = 0.1
+"""Distance (m) beyond each target plane, along the RTS track, over which
+the lever's motion factors evaluate the drag law's window from the current
+reference point (the offset may move the window by up to this much)."""
+
+
+def reference_state(x: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The state moved from the magnetic centre to the body's reference point
+    ``d`` behind it on the moment's axis: position ``p - d m_hat`` and
+    velocity ``v - d dm_hat/dt`` (moment and its rate unchanged), where
+    ``m_hat = m / |m|`` and ``dm_hat/dt = (I - m_hat m_hat') mdot / |m|``.
+
+    Parameters
+    ----------
+    x : (12,) array
+        State at the magnetic centre (physical units).
+    d : float
+        Offset (m) of the magnetic centre ahead of the reference point along
+        ``m_hat`` (the multipole's ``c_2 / 2`` about the reference point).
+
+    Returns
+    -------
+    y : (12,) array
+        The state at the reference point.
+    dy_dx : (12, 12) array
+    dy_dd : (12,) array
+    """
+    m, rho = x[6:9], x[9:12]
+    nm = float(np.linalg.norm(m))
+    y, jx, jd = x.copy(), np.eye(12), np.zeros(12)
+    if nm <= 0.0:
+        return y, jx, jd
+    u = m / nm
+    proj = np.eye(3) - np.outer(u, u)
+    ud = proj @ rho / nm
+    y[0:3] -= d * u
+    y[3:6] -= d * ud
+    jd[0:3], jd[3:6] = -u, -ud
+    jx[0:3, 6:9] = -d * proj / nm
+    jx[3:6, 6:9] = d * (float(u @ rho) * proj + np.outer(u, rho @ proj) + nm * np.outer(ud, u)) / nm ** 2
+    jx[3:6, 9:12] = -d * proj / nm
+    return y, jx, jd
+
+
+def window_fraction(xa: float, xb: float, entry_x: float, exit_x: float) -> tuple[float, float, float]:
+    """Fraction of the interval between positions ``xa`` and ``xb`` (along
+    the flight line, linear in time) inside ``entry_x .. exit_x``
+    (:func:`inside_fractions` for one interval), with its derivatives
+    ``d/dxa``, ``d/dxb`` (piecewise: 0 where a plane is not inside the interval)."""
+    if xb == xa:
+        return float(entry_x < xa < exit_x), 0.0, 0.0
+    lo, hi, flip = (xa, xb, False) if xb > xa else (xb, xa, True)
+    top, bottom = min(hi, exit_x), max(lo, entry_x)
+    overlap = top - bottom
+    if overlap <= 0.0:
+        return 0.0, 0.0, 0.0
+    width = hi - lo
+    frac = overlap / width
+    dhi = (float(hi < exit_x) - frac) / width       # d frac / d hi
+    dlo = (-float(lo > entry_x) + frac) / width     # d frac / d lo
+    if frac >= 1.0:
+        return 1.0, 0.0, 0.0
+    return (frac, dhi, dlo) if flip else (frac, dlo, dhi)
+
+
+def _lever_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, window: tuple[float, float] | None,
+                         scale_a: np.ndarray, scale_b: np.ndarray) -> gtsam.CustomFactor:
+    """The motion factor of the body's reference point, where the tracked
+    magnetic centre is ``d`` ahead of it on the moment's axis (``d`` the
+    shot-wide lever variable): the constant-velocity model, and inside the
+    drag law's window Poncelet's law (as :func:`_drag_motion_factor`), act on
+    :func:`reference_state` of both ends, ``y_{k+1} - F y_k - u``; the
+    window's fraction of the interval is the reference point's
+    (:func:`window_fraction` of its x at both ends; ``window`` the target
+    planes, None: no drag law on this interval).  Keys ``x_k, x_{k+1}``, the
+    lever and (with a window) the drag variable."""
+    f = fs * scale_b[:, None] / scale_a[None, :]          # F in physical units
+    eye = np.eye(12)
+
+    def error(this, values, H):
+        xa, xb = values.atVector(X(k)) * scale_a, values.atVector(X(k + 1)) * scale_b
+        d = float(values.atVector(LEVER)[0]) * LEVER_SCALE
+        ya, jya, jda = reference_state(xa, d)
+        yb, jyb, jdb = reference_state(xb, d)
+        e = yb - f @ ya
+        ea, eb = -f.copy(), eye.copy()          # de/dya, de/dyb
+        if window is not None:
+            c = values.atVector(DRAG) * DRAG_SCALE
+            frac, dfa, dfb = window_fraction(ya[0], yb[0], window[0], window[1])
+            acc_a, dva, dca = poncelet_acceleration(ya[3:6], c)
+            acc_b, dvb, dcb = poncelet_acceleration(yb[3:6], c)
+            u1 = np.zeros(12)                   # u per unit fraction
+            u1[0:3] = dt * dt * (acc_a / 3.0 + acc_b / 6.0)
+            u1[3:6] = 0.5 * dt * (acc_a + acc_b)
+            e = e - frac * u1
+            if H is not None:
+                ea[0:3, 3:6] -= frac * dt * dt / 3.0 * dva
+                ea[3:6, 3:6] -= frac * 0.5 * dt * dva
+                eb[0:3, 3:6] -= frac * dt * dt / 6.0 * dvb
+                eb[3:6, 3:6] -= frac * 0.5 * dt * dvb
+                ea[:, 0] -= u1 * dfa
+                eb[:, 0] -= u1 * dfb
+                jc = np.zeros((12, 2))
+                jc[0:3] = -frac * dt * dt * (dca / 3.0 + dcb / 6.0)
+                jc[3:6] = -frac * 0.5 * dt * (dca + dcb)
+        if H is not None:
+            H[0] = (ea @ jya) * scale_a[None, :] / scale_b[:, None]
+            H[1] = (eb @ jyb) * scale_b[None, :] / scale_b[:, None]
+            H[2] = ((ea @ jda + eb @ jdb) * LEVER_SCALE / scale_b)[:, None]
+            if window is not None:
+                H[3] = jc * DRAG_SCALE[None] / scale_b[:, None]
+        return e / scale_b
+
+    keys = [X(k), X(k + 1), LEVER] + ([DRAG] if window is not None else [])
+    return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(qs), keys, error)
+
+
 def A(k: int) -> int:
     """Key of the acceleration at sample k (``[graph] motion = "white_jerk"``)."""
     return gtsam.symbol("a", k)
@@ -461,7 +588,10 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
                     g.add(_voltage_factor(model, k))
                 continue
             f, qq = _scaled_dynamics(dt, *q, model.scale[k - 1], model.scale[k])
-            if drag is not None and drag[k - 1] > 0.0:
+            if model.lever_window is not None and model.lever_window[k - 1]:
+                g.add(_lever_motion_factor(k - 1, f, qq, dt, (shot.entry_x, shot.exit_x), model.scale[k - 1],
+                                           model.scale[k]))
+            elif drag is not None and drag[k - 1] > 0.0:
                 g.add(_drag_motion_factor(k - 1, f, qq, dt, float(drag[k - 1]), model.scale[k - 1], model.scale[k]))
             else:
                 g.add(_motion_factor(k - 1, f, qq))
@@ -469,6 +599,8 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
             g.add(_voltage_factor(model, k))
     if drag is not None:
         g.add(gtsam.PriorFactorVector(DRAG, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, DRAG_PRIOR)))
+    if model.lever_window is not None:
+        g.add(gtsam.PriorFactorVector(LEVER, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, LEVER_PRIOR)))
     if model.n_shape:
         g.add(gtsam.PriorFactorVector(SHAPE, np.zeros(model.n_shape),
                                       gtsam.noiseModel.Isotropic.Sigma(model.n_shape, SHAPE_PRIOR)))
@@ -798,6 +930,16 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     else:
         info_drag = {"auto_drag_model": "none (the constant-velocity prior everywhere; "
                                         f"drag_model = {gc.drag_model}, motion = {gc.motion})"}
+    lever_window = None
+    if drag_frac is not None:
+        # the intervals where the reference point may be inside the target:
+        # the RTS track's, the planes widened by WINDOW_MARGIN
+        wide = inside_fractions(xs[:, 0], np.linalg.norm(xs[:, 3:6], axis=1), shot.entry_x - WINDOW_MARGIN,
+                                shot.exit_x + WINDOW_MARGIN, DRAG_MIN_SPEED) > 0.0
+        wide[: max(first, 0)] = False
+        wide[max(n - 1, 0):] = False
+        lever_window = np.zeros(n_total, bool)
+        lever_window[:wide.size] = wide
     # with the drag law in the motion model the white acceleration is only
     # what the law leaves out: [graph] drag_q_accel (0: [model] q_accel)
     qg = float(gc.drag_q_accel) if drag_frac is not None else 0.0
@@ -805,10 +947,12 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     qnow = [qg, qd]          # the process noise the graphs are built with (select_noise may change it)
 
     def setup(offsets: bool, gains: bool, src: Measurement | None, start: gtsam.Values | None = None,
-              weights: np.ndarray | None = None, q: tuple[float, float] | None = None):
+              weights: np.ndarray | None = None, q: tuple[float, float] | None = None, lever: bool = True):
         """The model, graph, initial values, keys and reweighting of one
         choice of variables (from the RTS track, or from ``start``), with the
-        process noise ``q`` (default: ``qnow``)."""
+        process noise ``q`` (default: ``qnow``); ``lever``: the lever
+        variable where the source is a multipole of unknown shape and the
+        drag law is the motion model."""
         model = _Model(shot, ch, scale, gc.robust, gc.robust_k, offsets or gains, gains, src)
         model.model_error = float(cfg.model.model_error)
         model.offset_sigma = pre_sigma
@@ -826,6 +970,11 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             if not values.exists(SHAPE):
                 values.insert(SHAPE, np.zeros(model.n_shape))
             keys.append((SHAPE, model.n_shape))
+            if lever and lever_window is not None and not jerk:
+                model.lever_window = lever_window
+                if not values.exists(LEVER):
+                    values.insert(LEVER, np.zeros(1))
+                keys.append((LEVER, 1))
         for k in range(first, n):
             if start is None:
                 values.insert(X(k), xs[k] / scale[k])
@@ -874,11 +1023,14 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     if cfg.model.source == "auto" and shot.magnet is None:
         # does the shot need more than a dipole? the score test of the multipole
         msource, _ = _source(shot, cfg, ch, xs[first:n, :3], "multipole")
+        # (the test without the lever: the dipole's graph has none)
         mmodel, mgraph, mvalues, mkeys, mreweight = setup(model.calibrate, model.gains, msource, values,
-                                                          model.weights)
+                                                          model.weights, lever=False)
         choice, test = score_test(mgraph, mvalues)
         if choice == "multipole":
             kept = {k: v for k, v in info.items() if k.startswith("auto_")}
+            mmodel, mgraph, mvalues, mkeys, mreweight = setup(model.calibrate, model.gains, msource, mvalues,
+                                                              model.weights)
             model, graph, keys, reweight = mmodel, mgraph, mkeys, mreweight
             source_info = {"source_model": "multipole", **{k: v for k, v in source_info.items() if k != "source_model"}}
             dip_iterations = info["iterations"]
@@ -940,6 +1092,9 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         c_std = np.sqrt(np.diag(marginal(marg, SHAPE))) * SHAPE_SCALE
         for i, order in enumerate(SHAPE_ORDERS):
             info[f"shape_c{order}"], info[f"shape_c{order}_std"] = float(c_est[i]), float(c_std[i])
+    if model.lever_window is not None:
+        info["lever_offset_m"] = float(values.atVector(LEVER)[0]) * LEVER_SCALE
+        info["lever_offset_std_m"] = float(np.sqrt(marginal(marg, LEVER)[0, 0])) * LEVER_SCALE
     valid = np.zeros(n_total, bool)
     valid[first:n] = True
     info["graph_samples"] = n - first
