@@ -22,7 +22,14 @@ does this file):
   c2)`` one more shot-wide variable started from the RTS track's drag-law fit,
   and the white acceleration is then ``[graph] drag_q_accel`` (what the law
   leaves out); the track's ``/mechanics`` c0 and c2 are then that variable
-  and its marginal covariance;
+  and its marginal covariance; where the source is a multipole of unknown
+  shape, the tracked magnetic centre need not be the point the drag law
+  moves (a nosed body's is ahead of it): one more shot-wide variable, the
+  lever ``d`` (``LEVER``, prior 0 +- 0.1 m), puts that reference point at
+  ``p - d m/|m|``, and inside the target (its planes widened by
+  ``WINDOW_MARGIN``) the motion factors and the law's window act on it
+  (:func:`_lever_motion_factor`; the track's ``lever_offset_m`` and its
+  std): the window's timing and the axis's rotation determine ``d``;
 - a coil-voltage factor per sample, ``w (h(x_k) - z_k)`` over the channels
   present at that sample (whitened voltages), with the analytic Jacobian of
   :mod:`magfilter.physics`; ``w`` are per-channel Huber weights (iteratively
@@ -116,12 +123,12 @@ evaluate) are measured at seeds 3, 5, 7 on afrl_projectile and afrl_nosed
 (benchmarks/results/finite_magnet.md, session 9): at 0.1 % noise the 95 %
 coverage of the draws that missed went 0.81 -> 1.00 and 0.68 -> 1.00 (the
 nosed body's at 1 % 0.63 -> 0.79), the error over the three draws 0.086 ->
-0.081 mm and 0.132 -> 0.131 mm, at 0-45 % more CPU time a shot.  Not a
-cure for the nosed body's along-track speed error with the drag law (its
-excess over the point dipole, 1.6x at 0.1 %, is unchanged; without the
-scenario's depth tilt seed 5 covers 0.49 with either set of orders): that
-comes from the motion model, the drag law's target window and lever arm
-referred to a point 10 mm behind the magnetic centre the graph tracks."""
+0.081 mm and 0.132 -> 0.131 mm, at 0-45 % more CPU time a shot.  They were
+not the cure for the nosed body's along-track speed error with the drag law
+(its excess over the point dipole, 1.6x at 0.1 %): that came from the
+motion model, the drag law's target window and lever arm referred to a
+point 10 mm behind the magnetic centre the graph tracks, and is what the
+lever (``LEVER``) mends (finite_magnet.md, session 10)."""
 SHAPE_SCALE = ORDER_SCALE[SHAPE_ORDERS]
 """Scale of the estimated ``c_3 .. c_7`` (:data:`magfilter.physics.ORDER_SCALE`,
 m^2 .. m^6): the unknown is ``c / SHAPE_SCALE``,

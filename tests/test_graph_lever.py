@@ -1,0 +1,92 @@
+"""The graph's lever (graph.LEVER): the magnetic centre tracked ``d`` ahead of
+the point the drag law moves."""
+
+import gtsam
+import numpy as np
+
+from magfilter.estimators import graph as G
+
+ENTRY, EXIT, C2, D = -0.15, 0.15, 0.47, 0.010
+
+
+def _nosed_motion(rate: float = 100e3):
+    """A reference point through a target (Poncelet's law, c0 = 0, between
+    ENTRY and EXIT), its axis tilting from 1 deg as the square of the depth
+    (to 15 deg at the exit, held after), and the magnetic centre D ahead on
+    the axis: the states of the magnetic centre at ``rate``."""
+    sub = 50
+    h = 1.0 / rate / sub
+    r, v = np.array([-0.35, 0.004, -0.01]), np.array([760.0, 0.0, 1.5])
+    k_tilt, phi = np.radians(14.0) / (EXIT - ENTRY) ** 2, np.radians(60.0)
+
+    def acc(r, v):
+        if not ENTRY <= r[0] <= EXIT:
+            return np.zeros(3)
+        s = np.linalg.norm(v)
+        return -C2 * s * v
+
+    out = []
+    while r[0] < 0.35:
+        depth = np.clip(r[0] - ENTRY, 0.0, EXIT - ENTRY)
+        th = np.radians(1.0) + k_tilt * depth ** 2
+        thd = 2.0 * k_tilt * depth * v[0] if ENTRY < r[0] < EXIT else 0.0
+        u = np.array([np.cos(th), np.sin(th) * np.cos(phi), np.sin(th) * np.sin(phi)])
+        ud = np.array([-np.sin(th), np.cos(th) * np.cos(phi), np.cos(th) * np.sin(phi)]) * thd
+        out.append(np.r_[r + D * u, v + D * ud, 2.0 * u, 2.0 * ud])
+        for _ in range(sub):        # RK4 of the reference point
+            k1v, k1r = acc(r, v), v
+            k2v, k2r = acc(r + 0.5 * h * k1r, v + 0.5 * h * k1v), v + 0.5 * h * k1v
+            k3v, k3r = acc(r + 0.5 * h * k2r, v + 0.5 * h * k2v), v + 0.5 * h * k2v
+            k4v, k4r = acc(r + h * k3r, v + h * k3v), v + h * k3v
+            r = r + h / 6 * (k1r + 2 * k2r + 2 * k3r + k4r)
+            v = v + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+    return np.array(out), 1.0 / rate
+
+
+def test_lever_reference_state_jacobian():
+    """reference_state's Jacobian against a complex-free central difference."""
+    rng = np.random.default_rng(4)
+    x = np.r_[rng.normal(size=3), 700 * rng.normal(size=3), rng.normal(size=3), 50 * rng.normal(size=3)]
+    y, jx, jd = G.reference_state(x, 0.013)
+    num = np.zeros((12, 12))
+    for i in range(12):
+        e = np.zeros(12)
+        e[i] = 1e-6 * max(1.0, abs(x[i]))
+        num[:, i] = (G.reference_state(x + e, 0.013)[0] - G.reference_state(x - e, 0.013)[0]) / (2 * e[i])
+    assert np.allclose(jx, num, rtol=1e-5, atol=1e-5 * np.abs(jx).max())
+    assert np.allclose(jd, (G.reference_state(x, 0.014)[0] - G.reference_state(x, 0.012)[0]) / 0.002)
+    assert np.allclose(y[0:3], x[0:3] - 0.013 * x[6:9] / np.linalg.norm(x[6:9]))
+
+
+def test_lever_recovers_offset_and_drag_law():
+    """The magnetic centre's positions and moments (10 um, the moment to
+    1e-6) of a body whose reference point, 10 mm behind, obeys the drag law:
+    the lever's motion factors give back the 10 mm and c2 (with the drag law
+    applied at the tracked point, its window 13 us early and the axis's
+    rotation unmodelled, c2 comes out 0.42-0.44, finite_magnet.md)."""
+    states, dt = _nosed_motion()
+    n = len(states)
+    scale = np.r_[np.full(3, 1e-4), np.full(3, 1.0), np.full(3, 1e-4), np.full(3, 1.0)]
+    sig = np.r_[np.full(3, 1e-5), np.full(3, 1e3), np.full(3, 1e-6), np.full(3, 1e3)] / scale
+    speed = np.linalg.norm(states[:, 3:6], axis=1)
+    wide = G.inside_fractions(states[:, 0], speed, ENTRY - G.WINDOW_MARGIN, EXIT + G.WINDOW_MARGIN, 10.0) > 0
+    g, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for k in range(n):
+        g.add(gtsam.PriorFactorVector(G.X(k), states[k] / scale, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        start = states[k].copy()
+        start[3:6] = states[k, 3:6] + np.array([5.0, -1.0, 1.0])    # velocities not given
+        values.insert(G.X(k), start / scale)
+        if k:
+            f, q = G._scaled_dynamics(dt, 10.0, 1e6, scale, scale)
+            g.add(G._lever_motion_factor(k - 1, f, q, dt, (ENTRY, EXIT), scale, scale) if wide[k - 1]
+                  else G._motion_factor(k - 1, f, q))
+    g.add(gtsam.PriorFactorVector(G.DRAG, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, G.DRAG_PRIOR)))
+    g.add(gtsam.PriorFactorVector(G.LEVER, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, G.LEVER_PRIOR)))
+    values.insert(G.DRAG, np.array([0.0, 0.40]) / G.DRAG_SCALE)
+    values.insert(G.LEVER, np.zeros(1))
+    keys = [(G.X(k), 12) for k in range(n)] + [(G.DRAG, 2), (G.LEVER, 1)]
+    out, _ = G.optimise(g, values, keys, max_iterations=30)
+    d = float(out.atVector(G.LEVER)[0]) * G.LEVER_SCALE
+    c0, c2 = out.atVector(G.DRAG) * G.DRAG_SCALE
+    assert abs(d - D) < 0.5e-3, d
+    assert abs(c2 - C2) < 0.005, c2
