@@ -44,7 +44,7 @@ def _nosed_motion(rate: float = 100e3):
 
 
 def test_lever_reference_state_jacobian():
-    """reference_state's Jacobian against a complex-free central difference."""
+    """reference_state's Jacobian against central differences."""
     rng = np.random.default_rng(4)
     x = np.r_[rng.normal(size=3), 700 * rng.normal(size=3), rng.normal(size=3), 50 * rng.normal(size=3)]
     y, jx, jd = G.reference_state(x, 0.013)
@@ -63,7 +63,7 @@ def test_lever_recovers_offset_and_drag_law():
     1e-6) of a body whose reference point, 10 mm behind, obeys the drag law:
     the lever's motion factors give back the 10 mm and c2 (with the drag law
     applied at the tracked point, its window 13 us early and the axis's
-    rotation unmodelled, c2 comes out 0.42-0.44, finite_magnet.md)."""
+    rotation unmodelled, the graph's c2 came out 0.42-0.43 on afrl_nosed, finite_magnet.md session 9)."""
     states, dt = _nosed_motion()
     n = len(states)
     scale = np.r_[np.full(3, 1e-4), np.full(3, 1.0), np.full(3, 1e-4), np.full(3, 1.0)]
