@@ -101,6 +101,8 @@ def measure(shot, method: str, overrides: dict) -> dict:
         out["bound_over_error"] = (bound / erms).tolist()
         out["band_over_bound"] = (band / bound).tolist()
     out["q"] = f"{tr.info.get('q_accel', '?')},{tr.info.get('q_dipole', '?')}"
+    if "q_accel_axes" in tr.info:      # [graph] q_accel_select = axis: q_accel is their geometric mean
+        out["q_accel_axes"] = [float(v) for v in tr.info["q_accel_axes"]]
     return out
 
 

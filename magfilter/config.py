@@ -150,6 +150,7 @@ RANGES: dict[str, tuple] = {
     "graph.q_jerk": (0.0, INF, True, True),
     "graph.drag_q_select": ("likelihood", "fixed"),
     "graph.q_dipole_select": ("auto", "likelihood", "fixed"),
+    "graph.q_accel_select": ("fixed", "likelihood", "axis"),
     "ukf.q_dipole_select": ("auto", "fixed"),
 }
 """Allowed values of the estimator configuration, checked at load time."""
@@ -330,6 +331,11 @@ class GraphConfig:
                                            "is a finite body (multipole, cylinder), the drag law is the "
                                            "motion model or the track stops inside the target, else as set "
                                            "(not applied with motion = white_jerk)")
+    q_accel_select: str = _opt("fixed", "", "the graph's white acceleration ([model] q_accel, or drag_q_accel "
+                                           "with the drag law) as set (fixed), by maximum marginal likelihood "
+                                           "(likelihood: one value for the three axes) or per axis (axis: "
+                                           "one value for each of x, y, z); not applied with motion = "
+                                           "white_jerk")
     motion: str = _opt("white_accel", "", "motion model: white acceleration, or white jerk (acceleration variables)")
     q_jerk: float = _opt(1e12, "m^2/s^5", "white jerk spectral density (graph.motion = \"white_jerk\")")
 

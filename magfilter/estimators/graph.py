@@ -425,11 +425,21 @@ def inside_fractions(x: np.ndarray, speed: np.ndarray, entry_x: float, exit_x: f
     return np.where(slow, 0.0, np.clip(frac, 0.0, 1.0))
 
 
-def _scaled_dynamics(dt: float, q_accel: float, q_dipole: float, scale_a: np.ndarray,
-                     scale_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _scaled_dynamics(dt: float, q_accel: float | np.ndarray, q_dipole: float, scale_a: np.ndarray | None,
+                     scale_b: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """F and Q from state ``a = x_k / scale_a`` to ``b = x_{k+1} / scale_b``
-    (:func:`magfilter.models.scaled_dynamics`, the filters' own)."""
-    return scaled_dynamics(dt, q_accel, q_dipole, scale_a, scale_b)
+    (:func:`magfilter.models.scaled_dynamics`, the filters' own; SI units
+    where the scales are None).  ``q_accel`` is one density for the three
+    axes or a (3,) array, one per axis x, y, z (``[graph] q_accel_select =
+    "axis"``): axis i's (position, velocity) block of Q is then that of
+    ``q_accel[i]`` (the blocks are linear in q and the axes do not mix)."""
+    qa = np.asarray(q_accel, float)
+    if qa.ndim == 0:
+        return scaled_dynamics(dt, float(qa), q_dipole, scale_a, scale_b)
+    f, q = scaled_dynamics(dt, 1.0, q_dipole, scale_a, scale_b)
+    w = np.ones(12)
+    w[0:3] = w[3:6] = np.sqrt(qa)
+    return f, q * np.outer(w, w)
 
 
 DIFFUSE_START = 1e3   # the seed sample's prior std over the filter's start std, without a shot prior
@@ -519,7 +529,7 @@ def joint_marginal(bayes: gtsam.GaussianBayesTree, keys: list[int]) -> np.ndarra
     return _inverse(g.hessian(order)[0])
 
 
-def motion_log_det(times: np.ndarray, q_accel: float, q_dipole: float) -> float:
+def motion_log_det(times: np.ndarray, q_accel: float | np.ndarray, q_dipole: float) -> float:
     """Half the sum of ``log det Q_k`` (SI units) of the motion factors
     between consecutive ``times``: the process noise's part of the marginal
     likelihood (:func:`log_evidence`; the states' scales add a constant).
@@ -528,7 +538,8 @@ def motion_log_det(times: np.ndarray, q_accel: float, q_dipole: float) -> float:
     ----------
     times : (N,) array, s
     q_accel, q_dipole : float
-        Spectral densities (m^2/s^3, A^2 m^4/s^3), both > 0.
+        Spectral densities (m^2/s^3, A^2 m^4/s^3), both > 0; ``q_accel`` may
+        be a (3,) array, one per axis (:func:`_scaled_dynamics`).
     """
     dts = np.diff(np.asarray(times, float))
     if dts.size == 0:
@@ -537,7 +548,7 @@ def motion_log_det(times: np.ndarray, q_accel: float, q_dipole: float) -> float:
     uniq, counts = np.unique(np.round(dts / dts.max(), 9), return_counts=True)
     total = 0.0
     for u, c in zip(uniq, counts):
-        q = scaled_dynamics(float(u * dts.max()), q_accel, q_dipole)[1]
+        q = _scaled_dynamics(float(u * dts.max()), q_accel, q_dipole, None, None)[1]
         d = np.sqrt(np.diag(q))
         sign, logdet = np.linalg.slogdet(q / np.outer(d, d))
         if sign <= 0 or not np.all(d > 0):
@@ -896,6 +907,9 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                                  f"{gc.q_dipole_select} is not applied with motion = white_jerk)")
         info["auto_drag_q_accel"] = (f"not used (motion = white_jerk has no drag law; drag_q_select = "
                                      f"{gc.drag_q_select} is not applied)")
+        if gc.q_accel_select != "fixed":
+            info["auto_q_accel"] = (f"not used (motion = white_jerk; q_accel_select = {gc.q_accel_select} "
+                                    "is not applied)")
     info["auto_calibration"] = why
     info["auto_model_error"] = float(cfg.model.model_error)
     info.update(info_drag)
@@ -919,7 +933,11 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             acc[1][k] = np.sqrt(np.maximum(np.diag(marginal_qr(marg, A(k))), 0.0)) * ACC_SCALE
         info["q_jerk"] = float(gc.q_jerk)
     info["marginals_seconds"] = time.perf_counter() - t0
-    info.update({"q_accel": qnow[0], "q_dipole": qnow[1], "robust": gc.robust,
+    qa_used = np.asarray(qnow[0], float)
+    if qa_used.ndim:
+        # one density per axis: the track's q_accel is their geometric mean, q_accel_axes the three
+        info["q_accel_axes"] = qa_used.copy()
+    info.update({"q_accel": float(np.exp(np.mean(np.log(qa_used)))), "q_dipole": qnow[1], "robust": gc.robust,
                  "downweighted_measurements": int((model.weights < 0.99).sum())})
     info.update({k: v for k, v in run.info.items() if k.startswith("auto_") and k not in info})
     if model.calibrate:
@@ -1014,6 +1032,12 @@ Q_DIPOLE_BODY_RANGE = (1e6, 1e14)
 """The grid's bounds where the source is a finite body (multipole or
 cylinder): the evidence's maximum can lie below ``Q_DIPOLE_RANGE``'s floor
 (afrl_projectile at 0.1 %, benchmarks/results/finite_magnet.md)."""
+Q_ACCEL_RANGE = (1e1, 1e9)
+"""The grid's bounds for the white acceleration (m^2/s^3) where ``[graph]
+q_accel_select`` walks it without the drag law."""
+Q_ACCEL_REFINE = 2
+"""Parabolic steps in ``log q`` after the decade walk of the white
+acceleration."""
 Q_DIPOLE_REFINE = 2
 """Parabolic steps in ``log q`` after the decade walk of the moment's noise
 (:func:`select_noise`)."""
@@ -1035,31 +1059,59 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
     relative to the chosen; ``drag_q_accel_tried``, ``q_dipole_tried`` and
     their ``_log_evidence``: the same as arrays); returns the chosen solution
     as ``current``.  ``stops``: the RTS track comes to rest inside the
-    target (the moment's noise is then chosen too, see below)."""
+    target (the moment's noise is then chosen too, see below).
+
+    ``[graph] q_accel_select`` (default fixed) walks the white acceleration
+    the same way after the drag law's: one value (likelihood, free flight
+    only: with the law drag_q_select's walk is that already) within
+    ``Q_ACCEL_RANGE``, or one per axis x, y, z (axis, one walk after the
+    other, the law's range with the law), each refined by
+    ``Q_ACCEL_REFINE`` parabolic steps; ``auto_q_accel`` and ``auto_q`` say
+    what was chosen, ``q_accel_tried_x`` etc. what was tried.  A value whose
+    graph cannot be solved is never chosen."""
     gc = cfg.graph
     model = current[0]
     kept = dict(current[5])
     times = shot.time[first:n]
     notes = {}
 
-    def walk(which: int, lo: float, hi: float, what: str, unit: str, refine: int = 0):
+    def with_q(which: int, axis: int | None, q: float) -> list:
+        qq = list(qnow)
+        if axis is None:
+            qq[which] = q
+        else:
+            per_axis = np.broadcast_to(np.asarray(qq[0], float), (3,)).copy()
+            per_axis[axis] = q
+            qq[0] = per_axis
+        return qq
+
+    def walk(which: int, lo: float, hi: float, what: str, unit: str, refine: int = 0, axis: int | None = None):
         nonlocal current
 
         def solve_at(q: float, warm: tuple | None):
-            qq = list(qnow)
-            qq[which] = q
+            qq = with_q(which, axis, q)
             # warm-started from the best solution accepted so far (the walk's
             # start: the solution handed in), never from a rejected value
             start = (current if warm is None else warm)[2]
             m, g, v, kk, rw = setup(model.calibrate, model.gains, model.source, start, model.weights, tuple(qq))
             # weights held, to the evidence's accuracy (not the final solve's)
-            v, inf = optimise(g, v, kk, None, min(int(gc.max_iterations), WALK_ITERATIONS), False, WALK_TOL)
-            return log_evidence(g, v, times, tuple(qq)), (m, g, v, kk, rw, inf)
+            try:
+                v, inf = optimise(g, v, kk, None, min(int(gc.max_iterations), WALK_ITERATIONS), False, WALK_TOL)
+                e = log_evidence(g, v, times, tuple(qq))
+            except (RuntimeError, ValueError):
+                # a graph that cannot be solved or whose evidence is not
+                # defined at this q is never chosen
+                return -np.inf, None
+            return e, (m, g, v, kk, rw, inf)
 
-        q, tried, best = select_noise(solve_at, qnow[which], lo, hi, refine=refine)
+        q0 = qnow[which] if axis is None else float(np.broadcast_to(np.asarray(qnow[0], float), (3,))[axis])
+        q, tried, best = select_noise(solve_at, q0, lo, hi, refine=refine)
         e_best = dict(tried)[q]
-        qnow[which] = q
-        current = best
+        if best is None:            # no value could be solved: the start kept
+            q, e_best = q0, e_best if np.isfinite(e_best) else 0.0
+        else:
+            qnow[:] = with_q(which, axis, q)
+            current = best
         rows = ", ".join(f"{t:.2g}: {e - e_best:+.1f}" for t, e in sorted(tried))
         steps = (f", then up to {refine} parabolic steps in log q" if refine else "")
         notes[what] = (f"{q:.3g} {unit} (maximum marginal likelihood, decades from the configured "
@@ -1073,6 +1125,30 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
         walk(0, DRAG_Q_LOW, max(q_top, qnow[0]), "auto_drag_q_accel", "m^2/s^3")
     elif drag:
         notes["auto_drag_q_accel"] = f"{qnow[0]:.3g} m^2/s^3 (as configured: drag_q_select = {gc.drag_q_select})"
+    # the white acceleration from the data (opt-in, benchmarks/results/band_width.md session 10): one value
+    # (likelihood; with the drag law drag_q_select's walk is that already) or one per axis (axis)
+    qsel = gc.q_accel_select
+    lo, hi = (DRAG_Q_LOW, max(q_top, qnow[0])) if drag else Q_ACCEL_RANGE
+    if qsel == "likelihood" and not drag and qnow[0] > 0 and qnow[1] > 0:
+        walk(0, lo, hi, "auto_q_accel", "m^2/s^3", refine=Q_ACCEL_REFINE)
+    elif qsel == "axis" and qnow[0] > 0 and qnow[1] > 0:
+        axes = []
+        for axis in range(3):
+            walk(0, lo, hi, "auto_q_accel", "m^2/s^3", refine=Q_ACCEL_REFINE, axis=axis)
+            axes.append(f"{'xyz'[axis]}: {notes['auto_q_accel']}")
+            for key in ("q_accel_tried", "q_accel_log_evidence"):
+                notes[f"{key}_{'xyz'[axis]}"] = notes.pop(key)
+        notes["auto_q_accel"] = "per axis, one walk after the other; " + "; ".join(axes)
+    if qsel != "fixed" and "auto_q_accel" not in notes:
+        notes["auto_q_accel"] = (f"{qnow[0]:.3g} m^2/s^3 (q_accel_select = {qsel} not applied: "
+                                 + ("drag_q_select's walk chose it)" if drag else "no positive q)"))
+    if qsel != "fixed":
+        qa_now = np.atleast_1d(np.asarray(qnow[0], float))
+        notes["auto_q_accel"] += f" (q_accel_select = {qsel})"
+        notes["auto_q"] = (f"q_accel {', '.join(f'{v:.3g}' for v in qa_now)} m^2/s^3"
+                           + (" (x, y, z)" if qa_now.size == 3 else "")
+                           + f", q_dipole {qnow[1]:.3g} A^2 m^4/s^3: the graph's white acceleration by maximum "
+                             f"marginal likelihood ([graph] q_accel_select = {qsel}); see auto_q_accel")
     # auto: the moment's noise from the data where the source is a finite body
     # (multipole or cylinder: a loose moment soaks up the body's field the
     # model leaves out, finite_magnet.md) or where the drag law is the motion
@@ -1086,7 +1162,7 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
     # straight_yaw's 0.32 -> 0.35 deg; graph_noise.md)
     body = model.source is not None and model.source.model != "dipole"
     want_qd = gc.q_dipole_select == "likelihood" or (gc.q_dipole_select == "auto" and (body or drag or stops))
-    if want_qd and qnow[0] > 0 and qnow[1] > 0:
+    if want_qd and np.all(np.asarray(qnow[0]) > 0) and qnow[1] > 0:
         walk(1, *(Q_DIPOLE_BODY_RANGE if body else Q_DIPOLE_RANGE), "auto_q_dipole", "A^2 m^4/s^3",
              refine=Q_DIPOLE_REFINE)
         notes["auto_q_dipole"] += f" (q_dipole_select = {gc.q_dipole_select})"
@@ -1095,7 +1171,7 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
                else "as configured")
         notes["auto_q_dipole"] = (f"{qnow[1]:.3g} A^2 m^4/s^3 ({why}: q_dipole_select = {gc.q_dipole_select})")
     m, g, v, kk, rw, inf = current
-    if "drag_q_accel_tried" in notes or "q_dipole_tried" in notes:
+    if any(key.endswith("_tried") or "_tried_" in key for key in notes):
         # the chosen graph solved to the end, with the robust reweighting
         v, inf = optimise(g, v, kk, rw, int(gc.max_iterations), False)
     return m, g, v, kk, rw, {**kept, **inf, **notes}
