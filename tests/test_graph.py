@@ -511,3 +511,80 @@ def test_drag_factor_position_is_second_order_exact():
     big, small = residual(2e-5), residual(1e-5)
     assert abs(big[0]) / abs(small[0]) > 14.0
     assert abs(big[3]) / abs(small[3]) > 7.0       # the velocity's trapezoid: third order
+
+
+def _axis_chain(n, q_axes, q_dipole, seed):
+    """:func:`_simulated_chain` with one white-acceleration density per axis."""
+    from magfilter.estimators.graph import _scaled_dynamics
+
+    times, _, r, x0, p0, scale = _simulated_chain(2, (1e5, q_dipole), seed)
+    rng = np.random.default_rng(seed)
+    f, qq = _scaled_dynamics(times[1] - times[0], np.asarray(q_axes, float), q_dipole, None, None)
+    xs = [x0 + rng.multivariate_normal(np.zeros(12), p0)]
+    for _ in range(n - 1):
+        xs.append(f @ xs[-1] + rng.multivariate_normal(np.zeros(12), qq))
+    zs = [x + rng.multivariate_normal(np.zeros(12), r) for x in xs]
+    return np.arange(n) * (times[1] - times[0]), zs, r, x0, p0, scale
+
+
+def test_per_axis_q_accel_is_each_axis_block_and_its_evidence_is_exact():
+    """``[graph] q_accel_select = axis``'s motion noise: axis i's (position,
+    velocity) block is the scalar model's at ``q_accel[i]``, the moment's
+    untouched, and the Laplace evidence's changes with the per-axis values
+    equal those of the dense Gaussian likelihood (as for one value)."""
+    from magfilter.estimators.graph import _scaled_dynamics, log_evidence, motion_log_det
+    from magfilter.models import scaled_dynamics
+
+    sa, sb = np.linspace(0.5, 2.0, 12), np.linspace(1.5, 0.7, 12)
+    f3, q3 = _scaled_dynamics(2e-5, np.array([1e3, 1e6, 1e8]), 1e9, sa, sb)
+    for i, qa in enumerate((1e3, 1e6, 1e8)):
+        f1, q1 = scaled_dynamics(2e-5, qa, 1e9, sa, sb)
+        idx = np.ix_([i, i + 3], [i, i + 3])
+        assert np.allclose(q3[idx], q1[idx], rtol=1e-12) and np.allclose(f3, f1)
+    assert np.allclose(q3[6:, 6:], q1[6:, 6:], rtol=1e-12)
+    times = np.arange(5) * 2e-5
+    assert motion_log_det(times, np.full(3, 1e5), 1e9) == pytest.approx(motion_log_det(times, 1e5, 1e9), rel=1e-12)
+
+    n = 20
+    times, zs, r, x0, p0, scale = _axis_chain(n, (1e7, 1e4, 1e5), 1e9, 3)
+    d = np.diag(1.0 / scale)
+
+    def dense(q):
+        f, qq = _scaled_dynamics(1e-5, q[0], q[1], None, None)
+        fs, qs, ps, rs = d @ f @ np.linalg.inv(d), d @ qq @ d, d @ p0 @ d, d @ r @ d
+        t = np.zeros((12 * n, 12 * n))
+        for k in range(n):
+            for j in range(k + 1):
+                t[12 * k:12 * k + 12, 12 * j:12 * j + 12] = np.linalg.matrix_power(fs, k - j)
+        blocks = np.zeros((12 * n, 12 * n))
+        blocks[:12, :12] = ps
+        for k in range(1, n):
+            blocks[12 * k:12 * k + 12, 12 * k:12 * k + 12] = qs
+        cov = t @ blocks @ t.T + np.kron(np.eye(n), rs)
+        mean = np.concatenate([np.linalg.matrix_power(fs, k) @ (x0 / scale) for k in range(n)])
+        res = np.concatenate(zs) / np.tile(scale, n) - mean
+        return -0.5 * (np.linalg.slogdet(cov)[1] + res @ np.linalg.solve(cov, res))
+
+    qs = [(np.array(v, float), 1e9) for v in ((1e5, 1e5, 1e5), (1e7, 1e4, 1e5), (1e3, 1e5, 1e8), (1e6, 1e6, 1e4))]
+    ev = [log_evidence(*_chain_graph(zs, r, x0, p0, times, q, scale), times, q) for q in qs]
+    ref = [dense(q) for q in qs]
+    got, want = np.array(ev) - ev[0], np.array(ref) - ref[0]
+    assert np.max(np.abs(want)) > 5.0
+    assert np.allclose(got, want, rtol=1e-6, atol=1e-4)
+
+
+def test_per_axis_walk_finds_each_axis_white_acceleration():
+    """One walk per axis (as ``_choose_noise`` does for ``q_accel_select =
+    axis``) finds the three densities a chain was simulated with, decades
+    apart, to within half a decade."""
+    from magfilter.estimators.graph import log_evidence, select_noise
+
+    truth = np.array([1e7, 1e3, 1e5])
+    times, zs, r, x0, p0, scale = _axis_chain(400, truth, 1e9, 4)
+    qa = np.full(3, 1e5)
+    for axis in range(3):
+        def solve_at(q, warm, axis=axis):
+            qq = (np.where(np.arange(3) == axis, q, qa), 1e9)
+            return log_evidence(*_chain_graph(zs, r, x0, p0, times, qq, scale), times, qq), None
+        qa[axis] = select_noise(solve_at, qa[axis], 1.0, 1e9, refine=2)[0]
+    assert np.all(np.abs(np.log10(qa / truth)) < 0.5), qa
