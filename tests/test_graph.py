@@ -588,3 +588,22 @@ def test_per_axis_walk_finds_each_axis_white_acceleration():
             return log_evidence(*_chain_graph(zs, r, x0, p0, times, qq, scale), times, qq), None
         qa[axis] = select_noise(solve_at, qa[axis], 1.0, 1e9, refine=2)[0]
     assert np.all(np.abs(np.log10(qa / truth)) < 0.5), qa
+
+
+def test_graph_chooses_each_axis_white_acceleration_and_says_so():
+    """``[graph] q_accel_select = axis`` on a free flight (straight_yaw,
+    no drag law): one walk per axis from the configured 1e6, each axis's
+    value the best of what it tried, the three in ``q_accel_axes`` (their
+    geometric mean in ``q_accel``) and the choice in ``auto_q_accel`` and
+    ``auto_q``; on this straight pass the data ask for far less than 1e6."""
+    shot = small_shot("straight_yaw", noise=0.001, rate=20_000.0, seed=1)
+    tr = run_method(shot, "graph", {"graph": {"q_accel_select": "axis"}, "seed": {"workers": 1}})
+    qa = tr.info["q_accel_axes"]
+    assert qa.shape == (3,) and np.all(qa < 1e5) and np.all(qa >= 1e1)
+    assert tr.info["q_accel"] == pytest.approx(float(np.exp(np.mean(np.log(qa)))))
+    for axis, q in zip("xyz", qa):
+        tried, ev = tr.info[f"q_accel_tried_{axis}"], tr.info[f"q_accel_log_evidence_{axis}"]
+        assert tried[0] == pytest.approx(1e6)           # each axis walks from the configured value
+        assert q in tried and np.all(ev <= EVIDENCE_TOL) and tried.size >= 2
+    assert "per axis" in tr.info["auto_q_accel"] and "q_accel_select = axis" in tr.info["auto_q"]
+    assert track_errors(shot, tr)["n_valid"] > 0
