@@ -937,7 +937,8 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     if qa_used.ndim:
         # one density per axis: the track's q_accel is their geometric mean, q_accel_axes the three
         info["q_accel_axes"] = qa_used.copy()
-    info.update({"q_accel": float(np.exp(np.mean(np.log(qa_used)))), "q_dipole": qnow[1], "robust": gc.robust,
+    qa_track = float(np.exp(np.mean(np.log(qa_used)))) if qa_used.ndim else float(qa_used)
+    info.update({"q_accel": qa_track, "q_dipole": qnow[1], "robust": gc.robust,
                  "downweighted_measurements": int((model.weights < 0.99).sum())})
     info.update({k: v for k, v in run.info.items() if k.startswith("auto_") and k not in info})
     if model.calibrate:
