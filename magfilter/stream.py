@@ -60,9 +60,12 @@ the block it arrived in; falling behind is a latency past this budget."""
 class StreamStats:
     """What a stream did: samples in, messages out, samples that fell behind
     (estimate later than the latency budget, or one sample period if longer,
-    after the sample arrived), and every message's latency, s (from the
+    after the sample arrived), and the latest messages' latency, s (from the
     sample's arrival to the end of the send of its block), and valid flag
-    (:attr:`latencies`, :attr:`valid`: arrays, one entry a message)."""
+    (:attr:`latencies`, :attr:`valid`: arrays, one entry a message; at most
+    ``keep`` of them, the latest, so that an open-ended stream's memory
+    stays flat: past that the older half is let go, :attr:`released`
+    counts them).  The counts are of every message."""
 
     samples: int = 0
     messages: int = 0
@@ -70,6 +73,8 @@ class StreamStats:
     period: float | None = None
     budget: float = LATENCY_BUDGET
     blocks: int = 0
+    keep: int = 1 << 20
+    released: int = 0
     _lat: np.ndarray = field(default_factory=lambda: np.empty(4096), repr=False)
     _ok: np.ndarray = field(default_factory=lambda: np.empty(4096, bool), repr=False)
 
@@ -80,17 +85,22 @@ class StreamStats:
 
     @property
     def latencies(self) -> np.ndarray:
-        """(messages,) latency of each message, s."""
-        return self._lat[:self.messages]
+        """(messages held,) latency of each message, s (the latest :attr:`keep` at most)."""
+        return self._lat[:self.messages - self.released]
 
     @property
     def valid(self) -> np.ndarray:
-        """(messages,) whether each message holds a valid estimate."""
-        return self._ok[:self.messages]
+        """(messages held,) whether each message holds a valid estimate."""
+        return self._ok[:self.messages - self.released]
 
     def record(self, latency: np.ndarray, valid: np.ndarray) -> None:
         """Count a block of messages: their latencies, s, and valid flags."""
-        a, n = self.messages, latency.shape[0]
+        a, n = self.messages - self.released, latency.shape[0]
+        if a + n > self.keep:                    # let the older half go
+            h = min(a, max(self.keep // 2 - n, 0))
+            self._lat[:h], self._ok[:h] = self._lat[a - h:a], self._ok[a - h:a]
+            self.released += a - h
+            a = h
         if a + n > self._lat.shape[0]:
             size = max(2 * self._lat.shape[0], a + n)
             lat, ok = np.empty(size), np.empty(size, bool)
@@ -98,7 +108,7 @@ class StreamStats:
             self._lat, self._ok = lat, ok
         self._lat[a:a + n] = latency
         self._ok[a:a + n] = valid
-        self.messages = a + n
+        self.messages += n
         self.blocks += 1
 
     def fell_behind(self, k: int, t: float, count: int = 1) -> None:
@@ -113,7 +123,7 @@ class StreamStats:
     def summary(self) -> str:
         lat = np.asarray(self.latencies)
         q = (f"latency median {np.median(lat) * 1e6:.0f} us, 99th percentile {np.percentile(lat, 99) * 1e6:.0f} us"
-             if lat.size else "no messages")
+             + (f" (of the last {lat.size} messages)" if self.released else "") if lat.size else "no messages")
         per = (f"fell behind on {self.behind} (estimate later than {self.limit * 1e6:.4g} us after arrival: "
                f"the latency budget or one sample period, {self.period * 1e6:.3g} us, if longer)"
                if self.period else "replayed as fast as possible")
@@ -216,10 +226,12 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
     c = len(coils)
     st = StreamStats(period=period, budget=budget)
     fmt = _Lines()
-    arrivals = np.empty(4096)                             # every sample's arrival (a backlog's estimates)
+    # the arrivals of the samples from a0 on (those the tracker holds: a backlog's estimates)
+    arrivals = np.empty(4096)
+    a0 = 0
     base = tracker.samples                                # a running tracker's samples before these
-    eye = np.zeros((1, 12, 12))
-    none = np.zeros((1, 12))
+    eye = np.zeros((64, 12, 12))                          # the state and covariance of a message without
+    none = np.zeros((64, 12))
     has = np.ones(256, bool)                              # every published estimate has a state
     limit = st.limit
 
@@ -235,6 +247,20 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
                 j = int(np.argmax(late))
                 st.fell_behind(int(ks[j]), float(t[j]), int(late.sum()))
 
+    def publish_waiting(t, arr, k0) -> None:
+        """The messages of samples ``k0 ..`` kept while the filter waits (valid false, no state)."""
+        nonlocal eye, none
+        ks = np.arange(k0, k0 + t.shape[0])
+        if every > 1:
+            keep = ks % every == 0
+            t, arr, ks = t[keep], arr[keep], ks[keep]
+        m = t.shape[0]
+        if m:
+            if m > none.shape[0]:
+                eye, none = np.zeros((2 * m, 12, 12)), np.zeros((2 * m, 12))
+            off = np.zeros(m, bool)
+            publish(t, none[:m], eye[:m], off, off, arr, ks)
+
     def publish_estimates(ests: Estimates) -> None:
         nonlocal has
         i = ests.index - base
@@ -247,7 +273,7 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
         if m:
             if m > has.size:
                 has = np.ones(2 * m, bool)
-            publish(ests.time, ests.state, ests.covariance, has[:m], ests.valid, arrivals[i], i)
+            publish(ests.time, ests.state, ests.covariance, has[:m], ests.valid, arrivals[i - a0], i)
 
     for item in frames:
         t, v, arr = item
@@ -257,20 +283,31 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
         if arr.shape != t.shape:
             arr = np.broadcast_to(arr, t.shape)
         n, k0 = t.shape[0], st.samples
-        if k0 + n > arrivals.size:
-            arrivals = np.concatenate([arrivals, np.empty(max(arrivals.size, n))])
-        arrivals[k0:k0 + n] = arr
+        if k0 + n - a0 > arrivals.size:
+            drop = min(max(tracker.oldest - base, 0), k0) - a0   # those of samples the tracker no longer holds
+            if drop > 0:
+                arrivals[:k0 - a0 - drop] = arrivals[drop:k0 - a0]
+                a0 += drop
+            if k0 + n - a0 > arrivals.size:
+                grown = np.empty(max(2 * arrivals.size, k0 + n - a0))
+                grown[:k0 - a0] = arrivals[:k0 - a0]
+                arrivals = grown
+        arrivals[k0 - a0:k0 - a0 + n] = arr
         i = 0
-        while i < n and not tracker.running:              # waiting for the start: one by one
-            k = k0 + i
-            st.samples += 1
-            ests = tracker.step(t[i], v[i])
-            if ests:                                      # the start: the backlog since the seed
-                publish_estimates(Estimates.of(ests, c))
-            elif k % every == 0:
-                publish(t[i:i + 1], none, eye, np.zeros(1, bool), np.zeros(1, bool), arr[i:i + 1],
-                        np.array([k]))
-            i += 1
+        while i < n and not tracker.running:              # waiting for the start
+            j = tracker.wait_block(t[i:], v[i:])          # kept, no try: their messages at once
+            if j:
+                st.samples += j
+                publish_waiting(t[i:i + j], arr[i:i + j], k0 + i)
+                i += j
+            if i < n:                                     # a sample that tries the start
+                st.samples += 1
+                ests = tracker.step_block(t[i:i + 1], v[i:i + 1])
+                if len(ests):                             # the start: the backlog since the seed
+                    publish_estimates(ests)
+                else:
+                    publish_waiting(t[i:i + 1], arr[i:i + 1], k0 + i)
+                i += 1
         if i < n:
             st.samples += n - i
             publish_estimates(tracker.step_block(t[i:], v[i:]))

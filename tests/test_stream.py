@@ -500,3 +500,140 @@ def test_the_compiled_consider_term_equals_the_numpy_loop(monkeypatch):
     scale = np.sqrt(np.einsum("nii->ni", ref.p[ks]))
     widened = ref.p[ks] / (scale[:, :, None] * scale[:, None, :])
     assert np.max(np.abs(run.p[ks] / (scale[:, :, None] * scale[:, None, :]) - widened)) < 1e-10
+
+
+def _long_record(lead: int, tail: int):
+    """straight_yaw (24 coils) with ``lead`` quiet samples before it and
+    ``tail`` after it (noise about the pre-trigger's mean), 20 samples
+    shifted by 20 noise deviations during the passage (the divergence watch
+    fires, a re-seed follows) and a clipped run at the running extreme on one
+    channel at sample 300 (long gone from a short ring by the re-seed)."""
+    shot = small_shot("straight_yaw", noise=0.01, seed=2)
+    rng = np.random.default_rng(5)
+    c, dt = len(shot.coils), shot.time[1] - shot.time[0]
+    off = shot.voltage[:100].mean(axis=0)
+    v = np.vstack([off + shot.noise_std * rng.standard_normal((lead, c)), shot.voltage,
+                   off + shot.noise_std * rng.standard_normal((tail, c))])
+    t = shot.time[0] + dt * (np.arange(v.shape[0]) - lead)
+    v[lead + 780:lead + 800] += 20 * shot.noise_std
+    v[300:306, 3] = v[:300, 3].max()
+    return shot, t, v
+
+
+def test_a_running_tracker_holds_memory_flat_with_the_record_length():
+    """Once running, the Tracker holds its last ``history`` samples only:
+    the memory it allocates (traced) grows by less than 60 kB from 6,000 to
+    16,600 samples, where holding every sample would take 2.1 MB more
+    (10,600 samples of 24 coils and a time)."""
+    import tracemalloc
+    import warnings
+
+    shot, t, v = _long_record(3000, 12000)
+    tr = Tracker(shot.coils, noise_std=shot.noise_std, history=1024)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for a in range(0, 2048, 64):                    # the pre-trigger's analysis, numba's kernels loaded
+            tr.step_block(t[a:a + 64], v[a:a + 64])
+        tracemalloc.start()
+        try:
+            for a in range(2048, 6016, 64):
+                tr.step_block(t[a:a + 64], v[a:a + 64])
+            before = tracemalloc.get_traced_memory()[0]
+            for a in range(6016, t.size, 64):
+                tr.step_block(t[a:a + 64], v[a:a + 64])
+            after = tracemalloc.get_traced_memory()[0]
+        finally:
+            tracemalloc.stop()
+    assert tr.running and tr.samples == t.size
+    assert after - before < 60_000, after - before
+    assert tr.samples - tr.oldest <= 1024
+
+
+def test_a_reseed_after_samples_left_the_ring():
+    """A re-seed once the ring has let samples go (history 1024: at the
+    divergence, samples before 2800 are gone; the pre-trigger's too): the
+    estimates before it are those of a Tracker holding every sample (to the
+    bit: the running filter reads no history), the re-seed is made at the
+    same sample with the whole record's masks (the clipped run long gone
+    from the ring is still counted: the whitening's state kept), and
+    :meth:`Tracker.step_block` still equals :meth:`Tracker.step` to the bit."""
+    import warnings
+
+    from magfilter.estimators.ukf import Estimates
+
+    shot, t, v = _long_record(3000, 400)
+    c = len(shot.coils)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        full = Tracker(shot.coils, noise_std=shot.noise_std)
+        ref = full.step_block(t, v)
+        one = Tracker(shot.coils, noise_std=shot.noise_std, history=1024)
+        got = Estimates.join([Estimates.of(one.step(a, b), c) for a, b in zip(t, v)], c)
+        blk = Tracker(shot.coils, noise_std=shot.noise_std, history=1024)
+        rng = np.random.default_rng(4)
+        cuts = np.cumsum(rng.integers(1, 90, t.size))
+        cuts = np.concatenate([[0], cuts[cuts < t.size], [t.size]])
+        got_blk = Estimates.join([blk.step_block(t[a:b], v[a:b]) for a, b in itertools.pairwise(cuts)], c)
+    assert full.recoveries == one.recoveries == blk.recoveries == [3873] and one.oldest == blk.oldest > 3000
+    assert int(full.meas.clipped.sum()) == int(one.meas.clipped.sum()) == int(blk.meas.clipped.sum()) >= 3
+    for f in ("time", "state", "covariance", "valid", "nis", "channels_used", "index", "rejected"):
+        a, b = getattr(got, f), getattr(got_blk, f)
+        assert a.shape == b.shape and np.array_equal(a, b, equal_nan=f not in ("valid", "rejected")), f
+    before = np.flatnonzero(ref.index < 3873)
+    assert before.size > 150 and np.array_equal(ref.index[before], got.index[before])
+    assert np.array_equal(ref.state[before], got.state[before])
+    assert np.array_equal(ref.covariance[before], got.covariance[before])
+    after = got.index >= 3873
+    assert after.sum() > 1000 and got.valid[after].all() and np.isfinite(got.state[after]).all()
+
+
+def test_stream_stats_hold_the_latest_latencies_only():
+    """Past ``keep`` messages the stats let the older half go: the counts are
+    of every message, the latencies held the latest ones, in order."""
+    from magfilter.stream import StreamStats
+
+    st = StreamStats(keep=100)
+    lat = np.arange(1000) * 1e-6
+    for a in range(0, 1000, 7):
+        st.record(lat[a:a + 7], np.ones(lat[a:a + 7].size, bool))
+    held = st.latencies
+    assert st.messages == 1000 and held.size <= 100 and st.released == 1000 - held.size
+    assert np.array_equal(held, lat[1000 - held.size:]) and held.size >= 40
+    assert "of the last" in st.summary()
+
+
+def test_a_long_stream_with_a_reseed_publishes_every_sample_with_its_latency():
+    """The stream over the long record (a re-seed after the ring let samples
+    go, history 1024): every sample's messages, the re-seed's backlog
+    published again with latencies from the arrivals kept for it (finite,
+    non-negative, under the stream's wall time), and the last message of
+    each sample is the Tracker's own estimate."""
+    import time as _time
+    import warnings
+
+    from magfilter.stream import run_stream
+
+    shot, t, v = _long_record(3000, 2000)
+    lines = []
+    frames = ((t[a:a + 64], v[a:a + 64], np.full(t[a:a + 64].size, _time.perf_counter()))
+              for a in range(0, t.size, 64))
+    tr = Tracker(shot.coils, noise_std=shot.noise_std, history=1024)
+    w0 = _time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        st = run_stream(shot.coils, frames, lines.append, tracker=tr)
+    wall = _time.perf_counter() - w0
+    msgs = [json.loads(ln) for ln in lines]
+    assert st.samples == t.size and st.messages == len(msgs) >= t.size and tr.recoveries == [3873]
+    final = last_by_time(msgs)
+    assert sorted(final) == sorted(t.tolist())
+    lat = np.array([m["latency_s"] for m in msgs])
+    assert np.all(np.isfinite(lat)) and lat.min() >= 0 and lat.max() <= wall
+    ref = Tracker(shot.coils, noise_std=shot.noise_std, history=1024)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est = ref.step_block(t, v)
+    last = {int(k): j for j, k in enumerate(est.index)}
+    ks = np.array(sorted(last))
+    x = np.array([final[t[k]]["state"] for k in ks])
+    assert np.max(np.abs(x - est.state[[last[k] for k in ks]])) == 0.0

@@ -2173,6 +2173,17 @@ class BatchStart:
                 self.capped_at = end
         return None
 
+    def rebase(self, shift: int) -> None:
+        """The records' sample ``shift`` becomes sample 0 (a :class:`Tracker`
+        whose ring dropped ``shift`` samples during a re-seed's search): the
+        warm start's trajectory and the cap's next attempt are moved with it
+        (the warm start is dropped once its window has left)."""
+        if self._next is not None:
+            self._next -= shift
+        if self.trajectory is not None:
+            x, lo, end = self.trajectory
+            self.trajectory = (x[shift:], lo - shift, end - shift) if lo >= shift else None
+
     def _far_field_refit(self, shot: Shot, ch, end: int, lo: int, got: tuple) -> tuple:
         """The accepted start ``got`` fitted again about the pre-trigger's
         offsets less the far field its window held as predicted from it
@@ -2833,6 +2844,13 @@ class Estimates:
         return Estimates(self.time[rows], self.state[rows], self.covariance[rows], self.valid[rows],
                          self.nis[rows], self.channels_used[rows], self.index[rows], self.rejected[rows])
 
+    def listed(self) -> list[Estimate]:
+        """The rows as a list of :class:`Estimate` (what :meth:`Tracker.step` returns); state,
+        covariance and gated channels are views of these arrays."""
+        return [Estimate(float(self.time[i]), self.state[i], self.covariance[i], bool(self.valid[i]),
+                         float(self.nis[i]), int(self.channels_used[i]), int(self.index[i]), self.rejected[i])
+                for i in range(len(self))]
+
     @classmethod
     def of(cls, ests: list[Estimate], c: int) -> Estimates:
         """The arrays of a list of :class:`Estimate` (``c`` channels)."""
@@ -2869,6 +2887,15 @@ the batch start (``start_level`` is the pointwise seed's); also before its
 pre-trigger samples are complete (a record that starts with the signal up).
 The batch start's own covariance then decides."""
 
+HISTORY = 1 << 17
+"""Samples a running :class:`Tracker` holds (its ``history``): the latest
+ones, in a ring, for a re-seed after a divergence (whose search reads them:
+the batch start's window, the integrated flux of the pointwise fits); older
+ones leave the ring, their running extremes folded into the whitening's
+state.  131072 samples: 1.3 s at 100 kHz, longer than any record here
+(0.08 s at most), so that a record's re-seeds see all of it.  32 MB at 30
+coils."""
+
 STALL = 64
 """Samples over which an integrated signal growing by less than 1 % counts
 as stalled (:class:`Tracker`'s seed may then take its best fit so far)."""
@@ -2904,6 +2931,20 @@ def _consider_run(dts: np.ndarray, carried: bool, sens: np.ndarray, used: np.nda
         sw = sens * sig2.reshape(1, -1)
         p[i] += sw @ np.ascontiguousarray(sens.T)
     return sens
+
+
+@njit(cache=True)
+def _fold_rows(v: np.ndarray, offset: np.ndarray, noise: np.ndarray, whole: np.ndarray, hi: np.ndarray,
+               lo: np.ndarray, last: np.ndarray, clipped: np.ndarray) -> None:
+    """The samples ``v`` (M, C) through the causal whitening's state (running
+    extremes ``hi``, ``lo``, last two samples ``last``, clipped counts; in
+    place, :func:`~magfilter.estimators.causal_kernel.whiten_one` sample by
+    sample), their whitened values dropped: what :class:`Tracker` keeps of
+    the samples that leave its ring."""
+    z = np.empty(v.shape[1])
+    mask = np.empty(v.shape[1], np.bool_)
+    for i in range(v.shape[0]):
+        whiten_one(v[i], offset, noise, whole, hi, lo, last, clipped, z, mask)
 
 
 def passed_peak(snr: np.ndarray, determined: np.ndarray) -> bool:
@@ -3003,6 +3044,20 @@ class Tracker:
         Samples between attempts to start the filter.
     start_level : float
         Attempts begin once some channel exceeds this many noise deviations.
+    history : int
+        Samples held once the filter runs (:data:`HISTORY`): the latest
+        ones, in a ring of that size, so that memory stays flat however long
+        the stream (the running filter needs only the last sample; a re-seed
+        searches the samples it holds, the integrated flux of its pointwise
+        fits starts at the oldest).  Until the first start every sample is
+        held (the start's channel analysis and integrated flux read them
+        all from the record's first).  The samples that leave the ring pass
+        through the causal whitening's state first (running extremes, last
+        samples, clipped counts: :func:`_fold_rows`), so that a re-seed's
+        masks are those of the whole record; the pre-trigger's samples are
+        kept apart for its far-field correction.  On a record of at most
+        ``history`` samples nothing leaves: the result is that of a Tracker
+        holding every sample, to the bit.
 
     Attributes
     ----------
@@ -3018,8 +3073,11 @@ class Tracker:
     """
 
     def __init__(self, coils, config: Config | dict | None = None, noise_std: np.ndarray | None = None,
-                 pretrigger: int = 200, retry: int = 16, start_level: float = 50.0):
+                 pretrigger: int = 200, retry: int = 16, start_level: float = 50.0, history: int = HISTORY):
+        if int(history) < 4 * int(retry) or int(history) < 64:
+            raise ValueError(f"Tracker: history {history} is too short (at least 64 samples and 4 retry)")
         self.coils = coils
+        self.history = int(history)
         self.cfg = as_config(config)
         self.noise_std = noise_std
         self.pretrigger = int(pretrigger)
@@ -3035,13 +3093,19 @@ class Tracker:
         self._n = 0                              # samples so far: times _t[:_n], voltages _v[:_n]
         self._t = np.empty(1024)
         self._v = np.empty((1024, len(coils)))
+        # once running, a ring of `history` samples: sample k at k % _cap, those from _b to _n held
+        self._cap: int | None = None
+        self._b = 0
+        self._t_last = float("nan")              # the last sample's time
+        self._snap: tuple | None = None          # the whitening's state after sample _b - 1
+        self._head: tuple | None = None          # the pre-trigger's times and voltages (a re-seed's far field)
         self._state: tuple[np.ndarray, np.ndarray] | None = None
         self._ch = None
         self.meas: Observations | None = None
         self._last_try = -10 ** 9
         self._seek: int | None = None            # diverged: a re-seed is sought from this sample
-        self._search: tuple[int, BatchStart] | None = None   # the batch start's search (its window start)
-        self._cold: tuple[int, dict] | None = None  # a re-seed's pointwise cold fits, by sample (initial_state)
+        self._search: tuple[int, BatchStart, int] | None = None  # the batch start's search (its window start, oldest)
+        self._cold: tuple[tuple, dict] | None = None  # a re-seed's pointwise cold fits, by sample (initial_state)
         self.start_info: dict = {}               # what the latest start decided (track attrs)
         self._cons: list | None = None           # the start's offsets' consider term (_consider)
         self._opts = filter_options(self.cfg)
@@ -3068,12 +3132,20 @@ class Tracker:
         """Samples fed so far."""
         return self._n
 
+    @property
+    def oldest(self) -> int:
+        """The oldest sample held (0 until the ring has been filled once; see ``history``)."""
+        return self._b
+
     def _keep(self, times: np.ndarray | float, voltages: np.ndarray) -> None:
         """Append samples (a float time and a (C,) row, or (n,) times and
-        (n, C) rows) to the history (arrays grown by doubling: no object per
-        sample)."""
+        (n, C) rows) to the history: arrays grown by doubling until the
+        first start (no object per sample), then the ring (:meth:`_ring_keep`)."""
         n = self._n
         one = isinstance(times, float)
+        if self._cap is not None:
+            self._ring_keep(np.full(1, times) if one else times, voltages.reshape(1, -1) if one else voltages)
+            return
         end = n + 1 if one else n + len(times)
         if end > self._t.shape[0]:
             size = max(2 * self._t.shape[0], end)
@@ -3087,11 +3159,72 @@ class Tracker:
             self._t[n:end] = times
             self._v[n:end] = voltages
         self._n = end
+        if end:
+            self._t_last = float(self._t[end - 1])
+
+    def _ring(self, a: int, b: int) -> list[slice]:
+        """The ring's slices holding samples ``a .. b - 1`` (held ones), in order."""
+        if b <= a:
+            return []
+        cap = self._cap
+        i = a % cap
+        if b - a <= cap - i:
+            return [slice(i, i + b - a)]
+        return [slice(i, cap), slice(0, b - a - (cap - i))]
+
+    def _fold(self, v: np.ndarray) -> None:
+        """Samples leaving the ring: through the whitening's state (:func:`_fold_rows`)."""
+        if v.shape[0]:
+            m = self.meas
+            _fold_rows(np.ascontiguousarray(v), m.offset, m.noise, m.whole, *self._snap)
+
+    def _ring_keep(self, ts: np.ndarray, vs: np.ndarray) -> None:
+        """Append samples to the ring; those they push out (the oldest held)
+        are folded into the whitening's state first."""
+        n, m, cap = self._n, ts.shape[0], self._cap
+        end = n + m
+        b = max(self._b, end - cap)
+        if b > self._b:
+            for sl in self._ring(self._b, min(b, n)):
+                self._fold(self._v[sl])
+            if b > n:
+                self._fold(vs[:b - n])
+            self._b = b
+        j = max(b - n, 0)
+        at = j
+        for sl in self._ring(n + j, end):
+            w = sl.stop - sl.start
+            self._t[sl] = ts[at:at + w]
+            self._v[sl] = vs[at:at + w]
+            at += w
+        self._n = end
+        self._t_last = float(ts[-1])
+
+    def _to_ring(self) -> None:
+        """At the first start: the samples so far into a ring of ``history``
+        samples (the older ones folded into the whitening's state), and the
+        pre-trigger's samples kept apart."""
+        n, cap, c = self._n, self.history, len(self.coils)
+        npre = min(int(self._ch.n_pretrigger), n)
+        self._head = (self._t[:npre].copy(), self._v[:npre].copy())
+        self._snap = (np.full(c, -np.inf), np.full(c, np.inf), np.full((2, c), np.nan), np.zeros(c, np.int64))
+        t, v = self._t, self._v
+        self._t, self._v, self._cap = np.empty(cap), np.empty((cap, c)), cap
+        b = max(n - cap, 0)
+        self._fold(v[:b])
+        self._b = self._n = b
+        self._ring_keep(t[b:n], v[b:n])
 
     def _shot(self) -> Shot:
+        """The samples held, as a shot (from sample :attr:`oldest`: index ``k`` is sample ``oldest + k``)."""
         n = self._n
-        return Shot(self._t[:n].copy(), self._v[:n].copy(), self.coils, noise_std=self.noise_std,
-                    source="stream")
+        if self._cap is None:
+            t, v = self._t[:n].copy(), self._v[:n].copy()
+        else:
+            parts = self._ring(self._b, n)
+            t = np.concatenate([self._t[sl] for sl in parts])
+            v = np.concatenate([self._v[sl] for sl in parts])
+        return Shot(t, v, self.coils, noise_std=self.noise_std, source="stream")
 
     def _seed(self, shot: Shot, ch):
         """The start ``((k0, x0, p0), info)`` on ``shot`` (the samples so far), or None: with
@@ -3106,8 +3239,12 @@ class Tracker:
         first = max(int(ch.trigger), 0)
         note: dict = {}
         if self.cfg.seed.start == "batch":
-            if self._search is None or self._search[0] != first:
-                self._search = (first, BatchStart(self.cfg, offsets=True))
+            first_at = first + self._b               # the window's first sample, in the stream
+            if self._search is None or self._search[0] != first_at:
+                self._search = (first_at, BatchStart(self.cfg, offsets=True), self._b)
+            elif self._search[2] != self._b:         # samples left the ring during the search
+                self._search[1].rebase(self._b - self._search[2])
+                self._search = (first_at, self._search[1], self._b)
             search = self._search[1]
             made = search.attempts
             got = search.attempt(shot, ch, shot.n_samples - 2, first)
@@ -3135,8 +3272,8 @@ class Tracker:
         if self._seek is None:
             cold = None
         else:
-            if self._cold is None or self._cold[0] != self._seek:
-                self._cold = (self._seek, {})
+            if self._cold is None or self._cold[0] != (self._seek, self._b):
+                self._cold = ((self._seek, self._b), {})
             cold = self._cold[1]
         try:
             k0, x0, p0, info = initial_state(shot, self.cfg, ch, fallback=passed, cold=cold)
@@ -3156,7 +3293,9 @@ class Tracker:
         k = shot.n_samples - int(self.cfg.seed.init_window) - 2
         return k >= max(ch.trigger, 0) and determined_at(shot, ch, k, self.cfg.seed)
 
-    def _try_start(self) -> list[Estimate]:
+    def _try_start(self) -> Estimates | None:
+        """A start (or, while a re-seed is sought, a re-seed) on the samples
+        held: the backlog's estimates from its first sample, or None."""
         import dataclasses
 
         shot = self._shot()
@@ -3166,16 +3305,16 @@ class Tracker:
                 ch = analyse_channels(shot)
             early = shot.n_samples < self.pretrigger
             if ch.trigger >= shot.n_samples - 1 or (ch.n_pretrigger == 0 and self.cfg.seed.start != "batch"):
-                return []
+                return None
             if early:
                 # before the pre-trigger is complete, only on a record whose signal is up already
                 with np.errstate(invalid="ignore"):
                     level = np.nanmax(np.abs(shot.voltage - ch.offset) / ch.noise)
                 if not level > EARLY_LEVEL:
-                    return []
+                    return None
             got = self._seed(shot, ch)
             if got is None:
-                return []
+                return None
             init, info = got
             if self.cfg.health.polarity_check:
                 from ..health import polarity_check
@@ -3189,29 +3328,47 @@ class Tracker:
                     ch.flipped = flipped
                     got = self._seed(shot, ch)
                     if got is None:
-                        return []
+                        return None
                     init, info = got
                 self.flipped = ch.flipped
         else:
-            ch = dataclasses.replace(self._ch, trigger=self._seek)
+            b = self._b                          # the shot held starts at sample b
+            ch = dataclasses.replace(self._ch, trigger=max(self._seek, b) - b)
+            if b and ch.saturated is not None:
+                ch = dataclasses.replace(ch, saturated=ch.saturated[b:], spikes=ch.spikes[b:])
             got = self._seed(shot, ch)
             if got is None or got[0][0] > shot.n_samples - 1:
-                return []
+                return None
             init, info = got
             ch = self._ch
-            self.recoveries.append(int(init[0]))
+            self.recoveries.append(int(init[0]) + b)
             self._seek = None
+            self.start_info = info
+            return self._start(shot, ch, init, b)
         self.start_info = info
         return self._start(shot, ch, init)
 
-    def _start(self, shot: Shot, ch, init) -> list[Estimate]:
-        self.init = init
+    def _start(self, shot: Shot, ch, init, base: int = 0) -> Estimates:
+        """Start (or restart) the filter from ``init`` on ``shot`` (the
+        samples held, from sample ``base`` on: ``init[0]`` is the shot's
+        index); returns the backlog's estimates, from the start's first
+        sample to the last one held, as arrays."""
+        self.init = (int(init[0]) + base, init[1], init[2])
         from ..preprocess import far_field_held, far_field_offsets
 
         # the filter takes the offsets as exact: less the far field in the pre-trigger (or the batch
         # start's estimates where none measured them), their std in the noise
         exact = ch.offset_kind == "pretrigger" and ch.offsets_exact
-        ch = far_field_offsets(shot, ch, init[0], init[1], init[2])   # the start's covariance: the std
+        if base == 0:
+            ch = far_field_offsets(shot, ch, init[0], init[1], init[2])   # the start's covariance: the std
+        else:
+            # the pre-trigger has left the ring: its samples kept apart, and the start's time
+            ht, hv = self._head
+            k0 = int(init[0]) + base
+            if k0 >= ht.size:
+                ht, hv = np.r_[ht, shot.time[init[0]]], np.vstack([hv, shot.voltage[init[0]]])
+            hs = Shot(ht, hv, self.coils, noise_std=self.noise_std, source="stream")
+            ch = far_field_offsets(hs, ch, min(k0, self._head[0].size), init[1], init[2])
         if "init_offsets_V" in self.start_info and not ch.offsets_from_data:
             ch = start_offsets(ch, self.start_info)
             self._cons = []
@@ -3238,6 +3395,9 @@ class Tracker:
         self.start_info["auto_offset_noise"] = offset_noise_said(ch, fch)
         self.start_info["auto_offsets_far_field"] = far_field_said(ch)
         self.meas = m = Observations(self.coils, fch)
+        if base:
+            # the whitening's state after the samples that left the ring
+            m._hi, m._lo, m._last, m.clipped = (a.copy() for a in self._snap)
         zm = m.whiten(shot.voltage)
         o = dict(self._opts, backend="fast")
         run = run_filter(shot, self._qa, self._qd, init, fch, **o, zmask=zm, outlier_gate=True)
@@ -3266,19 +3426,21 @@ class Tracker:
         self._kernel = causal_step
         self._row = BLOCK
         ks = np.arange(run.k0, shot.n_samples)
-        self._consider(shot.time[ks], run.x[ks], run.p[run.k0:], run.rejected[ks], ks)
-        out = [Estimate(float(shot.time[k]), run.x[k], run.p[k], True, float(run.nis[k]), int(run.n_used[k]), k,
-                        run.rejected[k].copy()) for k in range(run.k0, shot.n_samples)]
-        ks = np.arange(run.k0, shot.n_samples)
+        pk = run.p[run.k0:]
+        self._consider(shot.time[ks], run.x[ks], pk, run.rejected[ks], shot.voltage[ks])
         nis = np.ascontiguousarray(run.nis[ks], dtype=float)
         dof = np.ascontiguousarray(run.n_used[ks], dtype=float)
+        out = Estimates(shot.time[ks], run.x[ks], pk, np.ones(ks.size, bool), nis, run.n_used[ks].astype(np.int64),
+                        ks + base, run.rejected[ks])
         first = watch_run(nis, dof, st.ring_nis, st.ring_dof, st.ring_ok, st.count, self._armed(), st.bound)
+        if self._cap is None:
+            self._to_ring()
         if first >= 0:
-            self._diverged(int(ks[first]))
+            self._diverged(int(ks[first]) + base)
         return out
 
     def _consider(self, times: np.ndarray, x: np.ndarray, p: np.ndarray, rejected: np.ndarray,
-                  ks: np.ndarray) -> None:
+                  voltages: np.ndarray) -> None:
         """Add to the published covariances ``p`` (M, 12, 12), in place, the
         error of the offsets the batch start estimated (:func:`start_offsets`;
         nothing otherwise): a Schmidt (consider) term ``S Sigma S^T``.
@@ -3300,7 +3462,8 @@ class Tracker:
             The estimates (SI) of samples ``ks`` (M,), in order.
         rejected : (M, C) bool array
             The channels the gates left out.
-        ks : (M,) int array
+        voltages : (M, C) array
+            The samples' voltages.
         """
         if self._cons is None or len(times) == 0:
             return
@@ -3308,7 +3471,7 @@ class Tracker:
         m, c = x.shape[0], len(self.coils)
         h, jac = np.empty((m, c)), np.empty((m, c, 12))
         _jacobians(DIPOLE, params, NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac, np.zeros((0, c, 0)))
-        used = np.isfinite(self._v[ks]) & ~self._ch.whole_channel()[None] & ~rejected
+        used = np.isfinite(voltages) & ~self._ch.whole_channel()[None] & ~rejected
         me = float(self._opts["model_error"])
         dts = np.diff(np.r_[0.0 if t_prev is None else t_prev, np.asarray(times, float)])
         pc = np.ascontiguousarray(p)
@@ -3339,30 +3502,11 @@ class Tracker:
         and masks, predict and update, the divergence watch)."""
         v = np.ascontiguousarray(voltages, dtype=float)
         if not self.running:
-            self._keep(float(t), v)
-            n = self._n
-            if n == self.pretrigger:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    self._quiet = analyse_channels(self._shot())
-            if n > self.pretrigger and n - self._last_try >= self.retry:
-                q = self._quiet
-                with np.errstate(invalid="ignore"):
-                    level = EARLY_LEVEL if self.cfg.seed.start == "batch" else self.start_level
-                    armed = self._last_try > 0 or np.nanmax(np.abs(v - q.offset) / q.noise) > level
-                if armed:                        # once begun, attempts go on (the signal may fall again)
-                    self._last_try = n
-                    return self._try_start()
-            elif n < self.pretrigger and n % self.retry == 0 and self.cfg.seed.start == "batch":
-                tried = self.attempts            # a record that starts with the signal up (_try_start decides)
-                out = self._try_start()
-                if self.attempts > tried:
-                    self._last_try = n
-                return out
-            return []
+            got = self._wait_one(float(t), v)
+            return [] if got is None else got.listed()
         t = float(t)
         k = self._n
-        dt = t - self._t[k - 1]
+        dt = t - self._t_last
         self._keep(t, v)
         r = self._row
         if r == BLOCK:                           # output rows for the next samples
@@ -3373,7 +3517,7 @@ class Tracker:
         nis, used, rep, div = self._kernel(dt, v, self._armed(), self._F, self._I, xb, pb, rb, r)
         self._row = r + 1
         self.repairs += rep
-        self._consider(np.array([t]), xb[r:r + 1], pb[r:r + 1], rb[r:r + 1], np.array([k]))
+        self._consider(np.array([t]), xb[r:r + 1], pb[r:r + 1], rb[r:r + 1], v[None])
         x, p = xb[r], pb[r]
         self._state = (x, p)
         est = [Estimate(t, x, p, True, nis, used, k, rb[r])]
@@ -3382,9 +3526,83 @@ class Tracker:
         if self._seek is not None and k + 1 - self._last_try >= self.retry:
             self._last_try = k + 1
             again = self._try_start()
-            if again:
-                return again
+            if again is not None:
+                return again.listed()
         return est
+
+    def _wait_one(self, t: float, v: np.ndarray) -> Estimates | None:
+        """One sample while the filter waits for its start (:meth:`step`):
+        kept; the pre-trigger's analysis at its last sample; a start tried
+        when due.  Returns the backlog's estimates if the filter started."""
+        self._keep(t, v)
+        n = self._n
+        if n == self.pretrigger:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                self._quiet = analyse_channels(self._shot())
+        if n > self.pretrigger and n - self._last_try >= self.retry:
+            q = self._quiet
+            with np.errstate(invalid="ignore"):
+                level = EARLY_LEVEL if self.cfg.seed.start == "batch" else self.start_level
+                armed = self._last_try > 0 or np.nanmax(np.abs(v - q.offset) / q.noise) > level
+            if armed:                            # once begun, attempts go on (the signal may fall again)
+                self._last_try = n
+                return self._try_start()
+        elif n < self.pretrigger and n % self.retry == 0 and self.cfg.seed.start == "batch":
+            tried = self.attempts                # a record that starts with the signal up (_try_start decides)
+            out = self._try_start()
+            if self.attempts > tried:
+                self._last_try = n
+            return out
+        return None
+
+    def wait_block(self, times: np.ndarray, voltages: np.ndarray) -> int:
+        """While the filter waits for its start: keep the samples of a block
+        up to the first one whose :meth:`step` would do more than keep it
+        (the pre-trigger's analysis, or a try at the start); returns how many
+        were kept (all of them if none would).  The same decisions as
+        :meth:`step` sample by sample (the level test on the whole block at
+        once), so that a stream waiting for the signal costs a copy per
+        sample, not a call.  0 once running."""
+        if self.running:
+            return 0
+        t = np.asarray(times, dtype=float).reshape(-1)
+        v = np.asarray(voltages, dtype=float).reshape(t.shape[0], -1)
+        m, done = t.shape[0], 0
+        pre, retry = self.pretrigger, self.retry
+        batch = self.cfg.seed.start == "batch"
+        while done < m:
+            n0, rest = self._n, m - done             # the next sample makes n0 + 1 samples
+            if n0 + 1 < pre:
+                take = min(rest, pre - 1 - n0)       # the samples before the pre-trigger's last
+                stop = False
+                if batch:                            # a try at each multiple of retry (_wait_one)
+                    nxt = (n0 // retry + 1) * retry
+                    if nxt - n0 <= take:
+                        take, stop = nxt - n0 - 1, True
+                self._keep(t[done:done + take], v[done:done + take])
+                done += take
+                if stop:
+                    return done
+                continue
+            if n0 + 1 == pre:                        # the pre-trigger's analysis: _wait_one
+                return done
+            s0 = max(self._last_try + retry - (n0 + 1), 0)   # the first sample a try is due at
+            stop = rest
+            if s0 < rest:
+                if self._last_try > 0:
+                    stop = s0
+                else:
+                    q = self._quiet
+                    level = EARLY_LEVEL if batch else self.start_level
+                    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                        warnings.simplefilter("ignore", RuntimeWarning)
+                        over = np.flatnonzero(np.nanmax(np.abs(v[done + s0:] - q.offset) / q.noise, axis=1) > level)
+                    if over.size:
+                        stop = s0 + int(over[0])
+            self._keep(t[done:done + stop], v[done:done + stop])
+            return done + stop
+        return done
 
     def step_block(self, times: np.ndarray, voltages: np.ndarray) -> Estimates:
         """Add a block of samples (``times`` (n,), ``voltages`` (n, C)); returns
@@ -3394,8 +3612,9 @@ class Tracker:
 
         While the filter runs (and seeks no re-seed) the samples go through
         the compiled step in one call (:func:`causal_block`), until a
-        divergence; the start and a re-seed's search go sample by sample
-        through :meth:`step`."""
+        divergence; while it waits for its start they are kept a stretch at
+        a time (:meth:`wait_block`) up to each sample that tries it; a
+        re-seed's search goes sample by sample through :meth:`step`."""
         times = np.asarray(times, dtype=float).reshape(-1)
         v = np.ascontiguousarray(voltages, dtype=float)
         n, c = times.shape[0], len(self.coils)
@@ -3404,7 +3623,15 @@ class Tracker:
         parts: list[Estimates] = []
         i = 0
         while i < n:
-            if not self.running or self._seek is not None:
+            if not self.running:
+                i += self.wait_block(times[i:], v[i:])
+                if i < n:
+                    got = self._wait_one(float(times[i]), v[i])
+                    if got is not None:
+                        parts.append(got)
+                    i += 1
+                continue
+            if self._seek is not None:
                 parts.append(Estimates.of(self.step(times[i], v[i]), c))
                 i += 1
                 continue
@@ -3412,16 +3639,17 @@ class Tracker:
             m = ts.shape[0]
             k0 = self._n
             dts = np.empty(m)
-            dts[0] = ts[0] - self._t[k0 - 1]
+            dts[0] = ts[0] - self._t_last
             np.subtract(ts[1:], ts[:-1], out=dts[1:])
             blk = Estimates(ts, np.empty((m, 12)), np.empty((m, 12, 12)), np.ones(m, bool), np.empty(m),
                             np.empty(m, np.int64), np.arange(k0, k0 + m), np.empty((m, c), bool))
-            done, rep, div = causal_block(dts, v[i:] if i else v, self._armed(), self._F, self._I, blk.state,
+            vi = v[i:] if i else v
+            done, rep, div = causal_block(dts, vi, self._armed(), self._F, self._I, blk.state,
                                           blk.covariance, blk.rejected, blk.nis, blk.channels_used, 0)
             if done < m:                         # the divergence watch fired inside the block
                 blk = blk.take(slice(0, done))
-            self._keep(blk.time, v[i:i + done])
-            self._consider(blk.time, blk.state, blk.covariance, blk.rejected, blk.index)
+            self._keep(blk.time, vi[:done])
+            self._consider(blk.time, blk.state, blk.covariance, blk.rejected, vi[:done])
             self.repairs += rep
             self._state = (blk.state[done - 1], blk.covariance[done - 1])
             i += done
@@ -3431,11 +3659,13 @@ class Tracker:
                 if self._seek is not None and k + 1 - self._last_try >= self.retry:
                     self._last_try = k + 1
                     again = self._try_start()
-                    if again:                    # the last sample's estimate is in the new backlog
+                    if again is not None:        # the last sample's estimate is in the new backlog
                         parts.append(blk.take(slice(0, done - 1)))
-                        parts.append(Estimates.of(again, c))
+                        parts.append(again)
                         continue
             parts.append(blk)
+        if not parts:
+            return Estimates.of([], c)
         return parts[0] if len(parts) == 1 else Estimates.join(parts, c)
 
     def run(self, shot: Shot) -> Track:
