@@ -521,12 +521,15 @@ def _long_record(lead: int, tail: int):
 
 
 def test_a_running_tracker_holds_memory_flat_with_the_record_length():
-    """Once running, the Tracker holds its last ``history`` samples only:
+    """Once running, the Tracker holds its last ``history`` samples only
+    (and up to ``HISTORY_SLACK`` more):
     the memory it allocates (traced) grows by less than 60 kB from 6,000 to
     16,600 samples, where holding every sample would take 2.1 MB more
     (10,600 samples of 24 coils and a time)."""
     import tracemalloc
     import warnings
+
+    from magfilter.estimators.ukf import HISTORY_SLACK
 
     shot, t, v = _long_record(3000, 12000)
     tr = Tracker(shot.coils, noise_std=shot.noise_std, history=1024)
@@ -546,12 +549,12 @@ def test_a_running_tracker_holds_memory_flat_with_the_record_length():
             tracemalloc.stop()
     assert tr.running and tr.samples == t.size
     assert after - before < 60_000, after - before
-    assert tr.samples - tr.oldest <= 1024
+    assert tr.samples - tr.oldest <= 1024 + HISTORY_SLACK
 
 
 def test_a_reseed_after_samples_left_the_ring():
     """A re-seed once the ring has let samples go (history 1024: at the
-    divergence, samples before 2800 are gone; the pre-trigger's too): the
+    divergence, samples before 2676 are gone; the pre-trigger's too): the
     estimates before it are those of a Tracker holding every sample (to the
     bit: the running filter reads no history), the re-seed is made at the
     same sample with the whole record's masks (the clipped run long gone
@@ -574,7 +577,7 @@ def test_a_reseed_after_samples_left_the_ring():
         cuts = np.cumsum(rng.integers(1, 90, t.size))
         cuts = np.concatenate([[0], cuts[cuts < t.size], [t.size]])
         got_blk = Estimates.join([blk.step_block(t[a:b], v[a:b]) for a, b in itertools.pairwise(cuts)], c)
-    assert full.recoveries == one.recoveries == blk.recoveries == [3873] and one.oldest == blk.oldest > 3000
+    assert full.recoveries == one.recoveries == blk.recoveries == [3873] and one.oldest == blk.oldest == 2676
     assert int(full.meas.clipped.sum()) == int(one.meas.clipped.sum()) == int(blk.meas.clipped.sum()) >= 3
     for f in ("time", "state", "covariance", "valid", "nis", "channels_used", "index", "rejected"):
         a, b = getattr(got, f), getattr(got_blk, f)

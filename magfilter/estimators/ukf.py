@@ -2691,7 +2691,7 @@ def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: n
     """
     nisb = np.empty(1)
     usedb = np.empty(1, np.int64)
-    _, rep, div = causal_block(np.full(1, dt), v.reshape((1, v.shape[0])), armed, fbuf, ibuf, xb, pb, rb, nisb,
+    _, rep, div = causal_block(np.full(1, dt), 0.0, v.reshape((1, v.shape[0])), armed, fbuf, ibuf, xb, pb, rb, nisb,
                                usedb, row)
     return nisb[0], usedb[0], rep, div
 
@@ -2748,13 +2748,14 @@ def _carve(fbuf: np.ndarray, ibuf: np.ndarray):
 
 
 @njit(cache=True)
-def causal_block(dts: np.ndarray, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray, xb: np.ndarray,
-                 pb: np.ndarray, rb: np.ndarray, nisb: np.ndarray, usedb: np.ndarray,
+def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray,
+                 xb: np.ndarray, pb: np.ndarray, rb: np.ndarray, nisb: np.ndarray, usedb: np.ndarray,
                  row0: int) -> tuple[int, int, bool]:
     """The running causal filter over a block of samples in one call
     (:meth:`Tracker.step_block`; :func:`causal_step` is this over one
-    sample, so the two are the same code): sample ``i`` (time step
-    ``dts[i]``, voltages ``v[i]``) writes row ``row0 + i`` of the output
+    sample, so the two are the same code): sample ``i`` (time ``times[i]``,
+    time step from the previous sample's, ``t_prev`` for the first;
+    voltages ``v[i]``) writes row ``row0 + i`` of the output
     blocks ``xb``, ``pb``, ``rb`` and its NIS and channels used into
     ``nisb[i]``, ``usedb[i]``.  The buffers' views are made once for the
     block and the sample's work is written out in the loop (a call per
@@ -2779,10 +2780,11 @@ def causal_block(dts: np.ndarray, v: np.ndarray, armed: bool, fbuf: np.ndarray, 
         st.consts[4]
     x, p, scale = st.x, st.p, st.scale
     rep = 0
-    for i0 in range(dts.shape[0]):
+    for i0 in range(times.shape[0]):
         row = row0 + i0
         whiten_one(v[i0], st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
-        dynamics_kernel(dts[i0], q_accel, q_dipole, scale, scale, fm, qm)
+        dt = times[i0] - (t_prev if i0 == 0 else times[i0 - 1])
+        dynamics_kernel(dt, q_accel, q_dipole, scale, scale, fm, qm)
         _predict(x, p, fm, qm, xp, pp, tmp)
         rej = rb[row]
         for c in range(nc):
@@ -2807,7 +2809,7 @@ def causal_block(dts: np.ndarray, v: np.ndarray, armed: bool, fbuf: np.ndarray, 
         rep += r
         if watch_push(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound):
             return i0 + 1, rep, True
-    return dts.shape[0], rep, False
+    return times.shape[0], rep, False
 
 
 @dataclass
@@ -2881,6 +2883,15 @@ BLOCK = 256
 the running :class:`Tracker` allocates at a time; each estimate's arrays are
 views of one row."""
 
+ROWS = 1024
+"""Rows of the chunks :meth:`Tracker.step_block` hands its running
+estimates out of (views of the next free rows: no allocation per call)."""
+
+HISTORY_SLACK = 4096
+"""Samples the :class:`Tracker`'s ring holds beyond ``history``: the
+oldest leave it that many at a time (one call folds them), not on every
+call."""
+
 EARLY_LEVEL = 10.0
 """Noise deviations some channel must exceed for the :class:`Tracker` to try
 the batch start (``start_level`` is the pointwise seed's); also before its
@@ -2888,13 +2899,13 @@ pre-trigger samples are complete (a record that starts with the signal up).
 The batch start's own covariance then decides."""
 
 HISTORY = 1 << 17
-"""Samples a running :class:`Tracker` holds (its ``history``): the latest
-ones, in a ring, for a re-seed after a divergence (whose search reads them:
-the batch start's window, the integrated flux of the pointwise fits); older
-ones leave the ring, their running extremes folded into the whitening's
-state.  131072 samples: 1.3 s at 100 kHz, longer than any record here
-(0.08 s at most), so that a record's re-seeds see all of it.  32 MB at 30
-coils."""
+"""Samples a running :class:`Tracker` holds at least (its ``history``;
+up to :data:`HISTORY_SLACK` more): the latest ones, in a ring, for a
+re-seed after a divergence (whose search reads them: the batch start's
+window, the integrated flux of the pointwise fits); older ones leave the
+ring, their running extremes folded into the whitening's state.  131072
+samples: 1.3 s at 100 kHz, longer than any record here (0.08 s at most), so
+that a record's re-seeds see all of it.  34 MB at 30 coils."""
 
 STALL = 64
 """Samples over which an integrated signal growing by less than 1 % counts
@@ -3046,7 +3057,8 @@ class Tracker:
         Attempts begin once some channel exceeds this many noise deviations.
     history : int
         Samples held once the filter runs (:data:`HISTORY`): the latest
-        ones, in a ring of that size, so that memory stays flat however long
+        ones (at least ``history``, up to :data:`HISTORY_SLACK` more), in a
+        ring, so that memory stays flat however long
         the stream (the running filter needs only the last sample; a re-seed
         searches the samples it holds, the integrated flux of its pointwise
         fits starts at the oldest).  Until the first start every sample is
@@ -3093,7 +3105,7 @@ class Tracker:
         self._n = 0                              # samples so far: times _t[:_n], voltages _v[:_n]
         self._t = np.empty(1024)
         self._v = np.empty((1024, len(coils)))
-        # once running, a ring of `history` samples: sample k at k % _cap, those from _b to _n held
+        # once running, a ring of history + HISTORY_SLACK samples: sample k at k % _cap, those from _b to _n held
         self._cap: int | None = None
         self._b = 0
         self._t_last = float("nan")              # the last sample's time
@@ -3121,6 +3133,8 @@ class Tracker:
         self._st = None
         self._blk: tuple = ()
         self._row = 0
+        self._chunk: tuple = ()                  # step_block's output rows (_rows)
+        self._chunk_at = ROWS
 
     @property
     def running(self) -> bool:
@@ -3183,7 +3197,14 @@ class Tracker:
         are folded into the whitening's state first."""
         n, m, cap = self._n, ts.shape[0], self._cap
         end = n + m
-        b = max(self._b, end - cap)
+        i = n % cap
+        if end - self._b <= cap and i + m <= cap:    # room, no wrap: the common case
+            self._t[i:i + m] = ts
+            self._v[i:i + m] = vs
+            self._n = end
+            self._t_last = float(ts[-1])
+            return
+        b = self._b if end - self._b <= cap else max(self._b, end - self.history)
         if b > self._b:
             for sl in self._ring(self._b, min(b, n)):
                 self._fold(self._v[sl])
@@ -3201,16 +3222,16 @@ class Tracker:
         self._t_last = float(ts[-1])
 
     def _to_ring(self) -> None:
-        """At the first start: the samples so far into a ring of ``history``
-        samples (the older ones folded into the whitening's state), and the
+        """At the first start: the samples so far into the ring (the latest
+        ``history`` of them; the older ones folded into the whitening's state), and the
         pre-trigger's samples kept apart."""
-        n, cap, c = self._n, self.history, len(self.coils)
+        n, cap, c = self._n, self.history + HISTORY_SLACK, len(self.coils)
         npre = min(int(self._ch.n_pretrigger), n)
         self._head = (self._t[:npre].copy(), self._v[:npre].copy())
         self._snap = (np.full(c, -np.inf), np.full(c, np.inf), np.full((2, c), np.nan), np.zeros(c, np.int64))
         t, v = self._t, self._v
         self._t, self._v, self._cap = np.empty(cap), np.empty((cap, c)), cap
-        b = max(n - cap, 0)
+        b = max(n - self.history, 0)
         self._fold(v[:b])
         self._b = self._n = b
         self._ring_keep(t[b:n], v[b:n])
@@ -3556,6 +3577,26 @@ class Tracker:
             return out
         return None
 
+    def _rows(self, ts: np.ndarray, k0: int) -> Estimates:
+        """Output rows for the running estimates of samples ``k0 ..`` at
+        times ``ts``: views of the next free rows of a chunk of
+        :data:`ROWS` (a fresh chunk when too few are left; rows are never
+        handed out twice, so what a call returned stays as it was), or
+        arrays of their own for a block longer than a chunk."""
+        m, c = ts.shape[0], len(self.coils)
+        if m > ROWS:
+            return Estimates(ts, np.empty((m, 12)), np.empty((m, 12, 12)), np.ones(m, bool), np.empty(m),
+                             np.empty(m, np.int64), np.arange(k0, k0 + m), np.empty((m, c), bool))
+        a = self._chunk_at
+        if a + m > ROWS:
+            self._chunk = (np.empty((ROWS, 12)), np.empty((ROWS, 12, 12)), np.ones(ROWS, bool), np.empty(ROWS),
+                           np.empty(ROWS, np.int64), np.empty((ROWS, c), bool))
+            a = 0
+        self._chunk_at = a + m
+        x, p, ok, nis, used, rej = self._chunk
+        b = a + m
+        return Estimates(ts, x[a:b], p[a:b], ok[a:b], nis[a:b], used[a:b], np.arange(k0, k0 + m), rej[a:b])
+
     def wait_block(self, times: np.ndarray, voltages: np.ndarray) -> int:
         """While the filter waits for its start: keep the samples of a block
         up to the first one whose :meth:`step` would do more than keep it
@@ -3638,13 +3679,9 @@ class Tracker:
             ts = times[i:] if i else times
             m = ts.shape[0]
             k0 = self._n
-            dts = np.empty(m)
-            dts[0] = ts[0] - self._t_last
-            np.subtract(ts[1:], ts[:-1], out=dts[1:])
-            blk = Estimates(ts, np.empty((m, 12)), np.empty((m, 12, 12)), np.ones(m, bool), np.empty(m),
-                            np.empty(m, np.int64), np.arange(k0, k0 + m), np.empty((m, c), bool))
+            blk = self._rows(ts, k0)
             vi = v[i:] if i else v
-            done, rep, div = causal_block(dts, vi, self._armed(), self._F, self._I, blk.state,
+            done, rep, div = causal_block(ts, self._t_last, vi, self._armed(), self._F, self._I, blk.state,
                                           blk.covariance, blk.rejected, blk.nis, blk.channels_used, 0)
             if done < m:                         # the divergence watch fired inside the block
                 blk = blk.take(slice(0, done))
