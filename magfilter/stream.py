@@ -33,6 +33,15 @@ sample arrived is counted as *fell behind* (the first one is reported at
 once); the count, the latency median and 99th percentile go to standard
 error at the end (and in :class:`StreamStats`).  On ZeroMQ an empty message
 follows the last line: the end of the stream.
+
+Memory stays flat however long the stream once the filter runs: the
+Tracker holds its latest ``history`` samples in a ring
+(:data:`~magfilter.estimators.ukf.HISTORY`), the stream the arrivals of the
+samples the Tracker holds, and the stats the latest ``keep`` latencies
+(the counts are of every message).  While the filter waits for its start
+every sample is held (the start reads them all), and a waiting stretch
+costs a copy per sample (:meth:`~magfilter.estimators.ukf.Tracker.wait_block`),
+its messages formatted and sent in one call.
 """
 
 from __future__ import annotations
