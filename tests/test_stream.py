@@ -607,10 +607,13 @@ def test_stream_stats_hold_the_latest_latencies_only():
 
 def test_a_long_stream_with_a_reseed_publishes_every_sample_with_its_latency():
     """The stream over the long record (a re-seed after the ring let samples
-    go, history 1024): every sample's messages, the re-seed's backlog
-    published again with latencies from the arrivals kept for it (finite,
-    non-negative, under the stream's wall time), and the last message of
-    each sample is the Tracker's own estimate."""
+    go, history 1024, and the stream's arrivals with them): every sample's
+    messages, each with the latency from its own sample's arrival (the
+    arrivals stamped 10 ms apart in the past, so that a message given
+    another sample's arrival is off by far more than the stream's wall
+    time), and the last message of each sample is the Tracker's own
+    estimate.  (The batch start's re-seed publishes its last sample only,
+    so no backlog here reaches back past the arrivals let go.)"""
     import time as _time
     import warnings
 
@@ -618,10 +621,10 @@ def test_a_long_stream_with_a_reseed_publishes_every_sample_with_its_latency():
 
     shot, t, v = _long_record(3000, 2000)
     lines = []
-    frames = ((t[a:a + 64], v[a:a + 64], np.full(t[a:a + 64].size, _time.perf_counter()))
-              for a in range(0, t.size, 64))
-    tr = Tracker(shot.coils, noise_std=shot.noise_std, history=1024)
     w0 = _time.perf_counter()
+    ago = (t.size - np.arange(t.size)) * 0.01             # sample k arrived this long before w0
+    frames = ((t[a:a + 64], v[a:a + 64], w0 - ago[a:a + 64]) for a in range(0, t.size, 64))
+    tr = Tracker(shot.coils, noise_std=shot.noise_std, history=1024)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         st = run_stream(shot.coils, frames, lines.append, tracker=tr)
@@ -630,8 +633,9 @@ def test_a_long_stream_with_a_reseed_publishes_every_sample_with_its_latency():
     assert st.samples == t.size and st.messages == len(msgs) >= t.size and tr.recoveries == [3873]
     final = last_by_time(msgs)
     assert sorted(final) == sorted(t.tolist())
-    lat = np.array([m["latency_s"] for m in msgs])
-    assert np.all(np.isfinite(lat)) and lat.min() >= 0 and lat.max() <= wall
+    idx = {x: k for k, x in enumerate(t.tolist())}
+    own = np.array([m["latency_s"] - ago[idx[m["t"]]] for m in msgs])   # from w0 to the message's formatting
+    assert own.min() >= 0 and own.max() <= wall
     ref = Tracker(shot.coils, noise_std=shot.noise_std, history=1024)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -640,3 +644,58 @@ def test_a_long_stream_with_a_reseed_publishes_every_sample_with_its_latency():
     ks = np.array(sorted(last))
     x = np.array([final[t[k]]["state"] for k in ks])
     assert np.max(np.abs(x - est.state[[last[k] for k in ks]])) == 0.0
+
+
+class _Republishing:
+    """A stand-in for a running Tracker: holds its last 1000 samples, and
+    each time the stream passes a multiple of 640 samples publishes the 600
+    before the block again (a re-seed's backlog) with the block's own."""
+
+    running = True
+
+    def __init__(self, times: np.ndarray, c: int):
+        self.samples, self.times, self.c = 0, times, c
+
+    @property
+    def oldest(self) -> int:
+        return max(self.samples - 1000, 0)
+
+    def wait_block(self, times, voltages) -> int:
+        return 0
+
+    def step_block(self, times, voltages):
+        from magfilter.estimators.ukf import Estimates
+
+        k0, m = self.samples, len(times)
+        self.samples += m
+        idx = np.arange(k0, k0 + m)
+        if k0 >= 600 and k0 // 640 != (k0 + m) // 640:
+            idx = np.r_[np.arange(k0 - 600, k0), idx]
+        n = idx.size
+        return Estimates(self.times[idx], np.zeros((n, 12)), np.tile(np.eye(12), (n, 1, 1)), np.ones(n, bool),
+                         np.zeros(n), np.full(n, self.c), idx, np.zeros((n, self.c), bool))
+
+
+def test_a_backlog_gets_its_own_samples_arrivals_after_older_ones_were_let_go():
+    """The stream keeps the arrivals of the samples its tracker holds only
+    (8,000 samples, a tracker holding 1,000); backlogs reaching 600 samples
+    back (past the arrivals let go at samples 4,050 and 7,100) are still published with their own samples' arrivals (stamped 10
+    ms apart, so that another sample's arrival would be off by far more
+    than the stream's wall time)."""
+    import time as _time
+
+    from magfilter.stream import run_stream
+
+    n, c = 8000, 3
+    t = np.arange(n) * 1e-5
+    w0 = _time.perf_counter()
+    ago = (n - np.arange(n)) * 0.01
+    frames = ((t[a:a + 50], np.zeros((t[a:a + 50].size, c)), w0 - ago[a:a + 50]) for a in range(0, n, 50))
+    lines = []
+    st = run_stream(np.zeros(c), frames, lines.append, tracker=_Republishing(t, c))   # (only len(coils) is read)
+    wall = _time.perf_counter() - w0
+    msgs = [json.loads(ln) for ln in lines]
+    k = np.round(np.array([m["t"] for m in msgs]) / 1e-5).astype(int)
+    assert st.samples == n and len(msgs) == st.messages > n + 10 * 600
+    own = np.array([m["latency_s"] for m in msgs]) - ago[k]
+    assert own.min() >= 0 and own.max() <= wall
