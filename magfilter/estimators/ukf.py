@@ -3588,7 +3588,7 @@ class Tracker:
             return Estimates(ts, np.empty((m, 12)), np.empty((m, 12, 12)), np.ones(m, bool), np.empty(m),
                              np.empty(m, np.int64), np.arange(k0, k0 + m), np.empty((m, c), bool))
         a = self._chunk_at
-        if a + m > ROWS:
+        if a + m > ROWS or not self._chunk:
             self._chunk = (np.empty((ROWS, 12)), np.empty((ROWS, 12, 12)), np.ones(ROWS, bool), np.empty(ROWS),
                            np.empty(ROWS, np.int64), np.empty((ROWS, c), bool))
             a = 0
