@@ -244,3 +244,23 @@ def test_a_multipole_pass_that_does_not_lower_the_cost_is_not_reported(finite, m
     assert tr.info["source_model"] == "dipole"
     assert "shape_c3" not in tr.info
     assert tr.info["auto_source_model"].startswith("dipole (no pass of the smoother lowered the cost")
+
+
+def test_a_score_test_the_passes_do_not_confirm_keeps_the_dipole():
+    """A point-dipole shot whose record starts 0.7 m before the array, with
+    no pre-trigger (straight_yaw, 0.1 %): the score test at the dipole's
+    solution asks for the multipole (its linearisation: score in the
+    thousands), but the multipole's passes lower the cost by less than the
+    test's threshold.  The dipole's solution stays, the track says why, and
+    its bands cover (taken, the multipole moved the track 0.18 -> 0.76 mm at
+    coverage 0.17)."""
+    sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0)
+    shot = simulate(sc, noise=0.001, seed=sc.seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(shot, "rts", {"seed": {"workers": 1}})
+    e = track_errors(shot, tr)
+    assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"]
+    assert tr.info["source_model"] == "dipole" and "shape_c3" not in tr.info
+    assert tr.info["auto_source_model"].startswith("dipole (the score test asked for the multipole")
+    assert e["pos_rmse_mm"] < 0.25 and e["pos_coverage95"] >= 0.9

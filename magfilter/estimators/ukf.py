@@ -1643,6 +1643,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
 
     done, moved, floored = 0, False, bool(cols.size) and ch.noise_floored
     target, pending, tested, shape_taken = int(passes), None, False, False
+    dipole: tuple | None = None           # the dipole's solution while the multipole is tried
     while True:
         if pending is None:
             if not (done < target or (moved and done < target + EXTRA_PASSES)):
@@ -1657,6 +1658,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                     break
                 estimating = True
                 cost = total(x, u, cs)
+                dipole = (x, p, run, cost, u, u_std)          # kept unless the multipole earns its place
                 pending, target, moved = prop, done + int(passes), False
                 continue
             prop = gauss_newton(x, u, cs, estimating)
@@ -1695,6 +1697,18 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             moved = moved or bool(np.max(np.abs(ct - cs) / np.sqrt(np.diag(ccov))) > 0.5)
             cs_cov = ccov
         x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
+    if shape_taken and dipole is not None and dipole[3] - cost <= test_info["auto_source_threshold"]:
+        # the score test is a linearisation at the dipole's solution; the passes measure what the
+        # multipole gives: a cost (-2 log posterior) lowered by no more than the test's chi-square
+        # threshold is no evidence for it (straight_yaw late clean 0.1 %, a point dipole: score
+        # 3183, the passes lowered the cost by 9.5 and moved the track 0.18 -> 0.76 mm, coverage
+        # 1.00 -> 0.17), so the dipole's solution stays, and the track says so
+        shape_taken = False
+        test_info["auto_source_model"] = (
+            f"dipole (the score test asked for the multipole ({test_info['auto_source_score']:.4g} > "
+            f"{test_info['auto_source_threshold']:.4g}), but its passes lowered the cost by only "
+            f"{dipole[3] - cost:.4g}: the dipole's solution kept)")
+        x, p, run, cost, u, u_std = dipole
     if callable(p):
         p = p()                          # the accepted pass's covariance
     if run is not None and offsets:
