@@ -1697,6 +1697,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             moved = moved or bool(np.max(np.abs(ct - cs) / np.sqrt(np.diag(ccov))) > 0.5)
             cs_cov = ccov
         x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
+    if shape_taken and dipole is not None:
+        test_info["auto_source_cost_drop"] = dipole[3] - cost
     if shape_taken and dipole is not None and dipole[3] - cost <= test_info["auto_source_threshold"]:
         # the score test is a linearisation at the dipole's solution; the passes measure what the
         # multipole gives: a cost (-2 log posterior) lowered by no more than the test's chi-square
