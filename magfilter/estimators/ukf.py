@@ -2203,11 +2203,11 @@ class BatchStart:
     def _far_field_refit(self, shot: Shot, ch, end: int, lo: int, got: tuple) -> tuple:
         """The accepted start ``got`` fitted again about the pre-trigger's
         offsets less the far field its window held as predicted from it
-        (:func:`~magfilter.preprocess.far_field_offsets`), while that far
+        (:func:`~magfilter.preprocess.far_field_offsets`), where that far
         field exceeds one sample's noise on some coil
-        (:func:`~magfilter.preprocess.far_field_held`) and moves by more than
-        a tenth of it (at most :data:`FAR_FIELD_REFITS` times); the last
-        consistent fit is returned.  The fit made about offsets biased by the
+        (:func:`~magfilter.preprocess.far_field_held`), again while it moves
+        by more than a tenth of a noise deviation (at most
+        :data:`FAR_FIELD_REFITS` times); the last consistent fit is returned.  The fit made about offsets biased by the
         far field is biased itself, and so is the far field predicted from
         it (tumbling late 0.1 %: corrected offsets off by 1.0-1.3 noise
         deviations rms from the first fit's start, 0.2 from the true start)."""
@@ -2223,6 +2223,8 @@ class BatchStart:
                 break
             got, refits = again, refits + 1
             new = far_field_offsets(shot, ch, got[0][0], got[0][1])
+            if new.far_field_V is None:          # no far field predicted from this fit: keep the last
+                break
             moved = float(np.max(np.abs(new.far_field_V - cff.far_field_V) / ch.noise))
             cff = new
             if moved <= 0.1:
