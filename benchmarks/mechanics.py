@@ -96,19 +96,45 @@ def accel_metrics(a: np.ndarray, sd: np.ndarray, truth: dict, valid: np.ndarray)
             "acc_std_rel": float(np.median(sd[k, 0]) / mean_decel)}
 
 
+def _watch_gls() -> list:
+    """Record, for every call of ``mechanics.gls_fit`` from here on, the
+    smallest and largest eigenvalue of the speeds' correlation matrix it is
+    handed (the drag law's weights: a joint covariance is positive definite)."""
+    seen: list = []
+    fit = mech.gls_fit
+
+    def watched(t, s, cov, t0, theta0):
+        sd = np.sqrt(np.diag(cov))
+        w = np.linalg.eigvalsh(0.5 * (cov + cov.T) / np.outer(sd, sd))
+        seen.append((float(w[0]), float(w[-1])))
+        return fit(t, s, cov, t0, theta0)
+
+    mech.gls_fit = watched
+    return seen
+
+
 def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, variants: bool) -> list[dict]:
     sc = load_scenario(scenario)
     shot = simulate(sc, load_layout(layout), noise=noise, seed=seed)
     truth = truth_mechanics(sc, shot)
     rows = []
+    fit = mech.gls_fit
     for method in methods:
         t0 = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            base, cfg = VARIANTS.get(method, (method, None))
-            tr = run_method(shot, base, cfg, progress=False)
+        seen = _watch_gls()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                base, cfg = VARIANTS.get(method, (method, None))
+                tr = run_method(shot, base, cfg, progress=False)
+        finally:
+            mech.gls_fit = fit
         row = {"scenario": scenario, "layout": layout, "noise": noise, "seed": seed, "method": method,
                "seconds": time.perf_counter() - t0}
+        if seen:
+            # the track's own fit is the last call (the graph's drag-law start and rts's stop check come first)
+            row["corr_eig_min"], row["corr_eig_max"] = seen[-1]
+            row["corr_eig_min_all"] = min(w[0] for w in seen)
         m = tr.mechanics
         for key in ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth"):
             if m and key in m:

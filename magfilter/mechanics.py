@@ -17,9 +17,14 @@ linearised graph at the solution: its information matrix is block
 tridiagonal (motion factors join neighbours only), and a forward block
 elimination gives ``S_k``, the information of ``x_k`` given ``x_{k+1}``;
 then ``J_k = -S_k^-1 B_k`` and ``P_k = S_k^-1 + J_k P_{k+1} J_k^T``
-(:func:`graph_chain`, :func:`information_chain`).  With the shot-wide
-calibration variables on, their coupling is left out (the chain is then
-conditional on the calibration estimate).
+(:func:`graph_chain`, :func:`information_chain`).  Shot-wide unknowns
+(the smoother's offsets and shape coefficients, the graph's offsets, gains,
+drag law and shape) add a low-rank part ``S_i sigma S_j^T`` to every pair
+(:class:`Chain`): the chain proper is the posterior conditional on them.
+Pairing the full marginals with the conditional chain's gains, as before
+session 10, is not a covariance (the speeds' joint covariance had negative
+eigenvalues on the graph's drag-law path and on rts with offset variables),
+and :func:`gls_fit` now refuses such a matrix.
 
 Acceleration
 ------------
@@ -64,6 +69,7 @@ deviation.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,20 +85,35 @@ ICI_GAMMA = 2.0
 
 @dataclass
 class Chain:
-    """The joint posterior of a smoothed track as a Gauss-Markov chain.
+    """The joint posterior of a smoothed track: a Gauss-Markov chain
+    conditional on the shot-wide unknowns, plus their low-rank part.
+
+    With shot-wide unknowns ``g`` (offsets, gains, the drag law's or the
+    shape's coefficients) of covariance ``sigma`` and response ``S_k =
+    dx_k/dg``, the joint covariance is
+
+        Cov(x_i, x_j) = J_i ... J_{j-1} (P_j - S_j sigma S_j^T) + S_i sigma S_j^T   (i <= j),
+
+    the conditional chain (a Gauss-Markov chain whose marginals are ``P_k -
+    S_k sigma S_k^T``) plus the unknowns' part: positive semi-definite by
+    construction.  Without them (``resp`` None) it is ``J_i ... J_{j-1} P_j``.
 
     Attributes
     ----------
     time : (N,) array, s
-    x : (N, 12) array
-        Posterior means.
-    p : (N, 12, 12) array
-        Marginal covariances.
-    gain : (N-1, 12, 12) array
-        ``J_k``: ``Cov(x_k, x_j) = J_k ... J_{j-1} P_j`` for ``k < j``.
+    x : (N, w) array
+        Posterior means (w = 12, or 15 with the white-jerk model's acceleration).
+    p : (N, w, w) array
+        Full marginal covariances (with the shot-wide unknowns' part).
+    gain : (N-1, w, w) array
+        ``J_k``, the conditional chain's backward gains.
     ok : (N,) bool array
         Samples where the chain is defined (one contiguous run); ``gain[k]``
         is meaningful where ``ok[k] and ok[k+1]``.
+    resp : (N, w, r) array, optional
+        ``S_k``, the response of each sample to the r shot-wide unknowns.
+    sigma : (r, r) array, optional
+        Their posterior covariance (in the units ``resp`` is per).
     """
 
     time: np.ndarray
@@ -100,6 +121,27 @@ class Chain:
     p: np.ndarray
     gain: np.ndarray
     ok: np.ndarray
+    resp: np.ndarray | None = None
+    sigma: np.ndarray | None = None
+
+    def lowrank(self) -> np.ndarray | None:
+        """``R_k = S_k L`` with ``sigma = L L^T`` ((N, w, r); None without
+        shot-wide unknowns): their part of ``Cov(x_i, x_j)`` is ``R_i R_j^T``."""
+        if self.resp is None or self.sigma is None or self.sigma.size == 0:
+            return None
+        w, vec = np.linalg.eigh(0.5 * (self.sigma + self.sigma.T))
+        half = vec * np.sqrt(np.maximum(w, 0.0))
+        return np.nan_to_num(self.resp) @ half
+
+    def conditional(self) -> np.ndarray:
+        """The conditional chain's marginals ``P_k - S_k sigma S_k^T`` ((N, w, w))."""
+        r = self.lowrank()
+        return self.p if r is None else self.p - r @ np.swapaxes(r, 1, 2)
+
+    def sub(self, lo: int, hi: int) -> Chain:
+        """Samples ``lo .. hi-1``."""
+        return Chain(self.time[lo:hi], self.x[lo:hi], self.p[lo:hi], self.gain[lo:hi - 1], self.ok[lo:hi],
+                     None if self.resp is None else self.resp[lo:hi], self.sigma)
 
 
 def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray) -> Chain:
@@ -111,7 +153,14 @@ def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray) -> Chain:
         The filter pass (posterior ``p`` and prior ``p_prior`` covariances).
     times : (N,) array, s
     x, p : (N, 12), (N, 12, 12) arrays
-        The smoothed means and covariances.
+        The smoothed means and covariances.  Where ``run.consider`` is set
+        (:func:`magfilter.estimators.ukf.trajectory_smooth`'s shot-wide
+        unknowns: their response ``S`` from the pass's first sample on and
+        covariance ``sigma``), ``p`` is ``P + S sigma S^T`` and the chain
+        carries the low-rank part (:class:`Chain`): pairing ``p`` with the
+        filter's gains alone made the speeds' joint covariance indefinite
+        (sand_stop, eight sensors, seed 8, rts with q_dipole 1e8: eigenvalues
+        down to -15 (m/s)^2 against a diagonal of 1.0).
     """
     from .models import transition
 
@@ -128,7 +177,30 @@ def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray) -> Chain:
     ok = np.zeros(n, bool)
     ok[k0:] = True
     ok &= np.all(np.isfinite(x), axis=1)
-    return Chain(np.asarray(times, float), x, p, gain, ok)
+    resp, sigma = None, None
+    if getattr(run, "consider", None) is not None:
+        # the Gauss-Newton pass's shot-wide unknowns (offsets, shape): their
+        # response from the pass's first sample and their covariance; ``p``
+        # holds their part, the filter's gains do not
+        r, sigma = run.consider
+        resp = np.zeros((n, 12, r.shape[-1]))
+        resp[n - r.shape[0]:] = r
+    return Chain(np.asarray(times, float), x, p, gain, ok, resp, sigma)
+
+
+def _forward_elimination(diag: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """``S_k^-1``: the inverse information of ``x_k`` given ``x_{k+1}`` after
+    eliminating ``x_0 .. x_{k-1}`` (block-tridiagonal information, diagonal
+    blocks ``D_k``, upper blocks ``B_k``), (M, d, d)."""
+    m = diag.shape[0]
+    s_inv = np.empty_like(diag)
+    s = diag[0]
+    for k in range(m):
+        if k > 0:
+            s = diag[k] - off[k - 1].T @ s_inv[k - 1] @ off[k - 1]
+        s = 0.5 * (s + s.T)
+        s_inv[k] = np.linalg.inv(s)
+    return s_inv
 
 
 def information_chain(diag: np.ndarray, off: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -146,13 +218,7 @@ def information_chain(diag: np.ndarray, off: np.ndarray) -> tuple[np.ndarray, np
     gain : (M-1, d, d) array, ``J_k`` with ``Cov(x_k, x_{k+1}) = J_k P_{k+1}``
     """
     m, d = diag.shape[0], diag.shape[1]
-    s_inv = np.empty_like(diag)
-    s = diag[0]
-    for k in range(m):
-        if k > 0:
-            s = diag[k] - off[k - 1].T @ s_inv[k - 1] @ off[k - 1]
-        s = 0.5 * (s + s.T)
-        s_inv[k] = np.linalg.inv(s)
+    s_inv = _forward_elimination(diag, off)
     p = np.empty_like(diag)
     gain = np.empty((max(m - 1, 0), d, d))
     p[m - 1] = s_inv[m - 1]
@@ -163,9 +229,47 @@ def information_chain(diag: np.ndarray, off: np.ndarray) -> tuple[np.ndarray, np
     return p, gain
 
 
+def information_solve(diag: np.ndarray, off: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve ``L y = rhs`` for the block-tridiagonal information ``L`` of
+    :func:`information_chain` (block Thomas: forward elimination, back
+    substitution with its gains).
+
+    Parameters
+    ----------
+    diag, off : as for :func:`information_chain`
+    rhs : (M, d, r) array
+
+    Returns
+    -------
+    (M, d, r) array
+    """
+    m = diag.shape[0]
+    s_inv = _forward_elimination(diag, off)
+    y = np.empty_like(rhs, dtype=float)
+    y[0] = rhs[0]
+    for k in range(1, m):
+        y[k] = rhs[k] - off[k - 1].T @ (s_inv[k - 1] @ y[k - 1])
+    out = np.empty_like(y)
+    out[m - 1] = s_inv[m - 1] @ y[m - 1]
+    for k in range(m - 2, -1, -1):
+        out[k] = s_inv[k] @ (y[k] - off[k] @ out[k + 1])
+    return out
+
+
 def graph_chain(lin, key_of, first: int, last: int, scale: np.ndarray, times: np.ndarray,
                 x: np.ndarray, dims: dict | None = None, aux_of=None) -> Chain:
-    """The factor graph's chain from its linearisation at the solution.
+    """The factor graph's joint posterior from its linearisation at the solution.
+
+    The states' information ``L`` is block tridiagonal (motion factors join
+    neighbours only): its chain (:func:`information_chain`) is the states'
+    posterior conditional on the shot-wide variables ``g`` (every variable
+    that is not a state: offsets, gains, the drag law's or the shape's
+    coefficients).  With their coupling ``B`` (states x g) and information
+    ``G`` the full posterior adds their part (:class:`Chain`): the
+    response ``S = -L^-1 B`` (:func:`information_solve`) and their marginal
+    covariance ``sigma = (G - B^T L^-1 B)^-1``, the Schur complement's
+    inverse, so that ``Cov(x) = L^-1 + S sigma S^T`` exactly (the marginals
+    equal the graph's own).
 
     Parameters
     ----------
@@ -191,39 +295,71 @@ def graph_chain(lin, key_of, first: int, last: int, scale: np.ndarray, times: np
     index = {int(key_of(k)): (k - first, 0) for k in range(first, last)}
     if aux_of is not None:
         index.update({int(aux_of(k)): (k - first, 12) for k in range(first, last)})
+    factors = [lin.at(i) for i in range(lin.size())]
+    factors = [f for f in factors if f is not None]
+    glob: dict = {}                     # shot-wide variable -> (column, dim)
+    ng = 0
+    for f in factors:
+        for key in f.keys():  # noqa: SIM118 (a gtsam factor, not a dict)
+            kk = int(key)
+            if kk not in index and kk not in glob:
+                dim = int((dims or {}).get(kk, 12))
+                glob[kk] = (ng, dim)
+                ng += dim
     diag = np.zeros((m, d, d))
     off = np.zeros((max(m - 1, 0), d, d))
-    for i in range(lin.size()):
-        f = lin.at(i)
-        if f is None:
-            continue
+    coup = np.zeros((m, d, ng))
+    ginfo = np.zeros((ng, ng))
+    for f in factors:
         a, _ = f.jacobian()
-        cols, pos = [], 0
-        for key in f.keys():  # noqa: SIM118 (a gtsam factor, not a dict)
-            dim = int((dims or {}).get(int(key), 12))
-            cols.append((index.get(int(key)), pos, dim))
+        blocks, gblocks, pos = [], [], 0
+        for key in f.keys():  # noqa: SIM118
+            kk = int(key)
+            dim = glob[kk][1] if kk in glob else int((dims or {}).get(kk, 12))
+            if kk in index:
+                blocks.append((*index[kk], a[:, pos:pos + dim]))
+            else:
+                gblocks.append((glob[kk][0], a[:, pos:pos + dim]))
             pos += dim
-        blocks = [(jo[0], jo[1], a[:, c:c + dim]) for jo, c, dim in cols if jo is not None]
         for j1, o1, a1 in blocks:
+            w1 = a1.shape[1]
             for j2, o2, a2 in blocks:
-                w1, w2 = a1.shape[1], a2.shape[1]
+                w2 = a2.shape[1]
                 if j1 == j2:
                     diag[j1, o1:o1 + w1, o2:o2 + w2] += a1.T @ a2
                 elif j2 == j1 + 1:
                     off[j1, o1:o1 + w1, o2:o2 + w2] += a1.T @ a2
+            for c2, ag in gblocks:
+                coup[j1, o1:o1 + w1, c2:c2 + ag.shape[1]] += a1.T @ ag
+        for c1, ag1 in gblocks:
+            for c2, ag2 in gblocks:
+                ginfo[c1:c1 + ag1.shape[1], c2:c2 + ag2.shape[1]] += ag1.T @ ag2
     ps, gs = information_chain(diag, off)
     sc = scale[first:last]
     p = np.full((n, d, d), np.nan)
     gain = np.full((max(n - 1, 0), d, d), np.nan)
+    resp, sigma = None, None
+    if ng:
+        s_resp = -information_solve(diag, off, coup)                        # (m, d, g), scaled
+        schur = ginfo + np.einsum("mdg,mdh->gh", coup, s_resp)
+        schur = 0.5 * (schur + schur.T)
+        gs_d = np.sqrt(np.abs(np.diag(schur)))
+        gs_d = np.where(gs_d > 0, gs_d, 1.0)
+        sigma = np.linalg.inv(schur / np.outer(gs_d, gs_d)) / np.outer(gs_d, gs_d)
+        sigma = 0.5 * (sigma + sigma.T)
+        ps = ps + s_resp @ sigma @ np.swapaxes(s_resp, 1, 2)
+        resp = np.zeros((n, d, ng))
+        resp[first:last] = s_resp * sc[:, :, None]
     p[first:last] = ps * sc[:, :, None] * sc[:, None, :]
     gain[first:last - 1] = gs * sc[:-1, :, None] / sc[1:, None, :]
     ok = np.zeros(n, bool)
     ok[first:last] = True
-    return Chain(np.asarray(times, float), x, p, gain, ok)
+    return Chain(np.asarray(times, float), x, p, gain, ok, resp, sigma)
 
 
 def lag_covariances(chain: Chain, max_lag: int, sl: slice = VEL) -> np.ndarray:
-    """``C[L, i] = Cov(x_i[sl], x_{i+L}[sl])`` for lags ``0 .. max_lag``.
+    """``C[L, i] = Cov(x_i[sl], x_{i+L}[sl])`` for lags ``0 .. max_lag``
+    (the conditional chain's part and the shot-wide unknowns', :class:`Chain`).
 
     Returns
     -------
@@ -234,6 +370,9 @@ def lag_covariances(chain: Chain, max_lag: int, sl: slice = VEL) -> np.ndarray:
     d = sl.stop - sl.start
     out = np.full((max_lag + 1, n, d, d), np.nan)
     w = chain.p.shape[-1]
+    r = chain.lowrank()
+    pc = chain.conditional()
+    rs = None if r is None else r[:, sl, :]
     phi = np.broadcast_to(np.eye(w), (n, w, w)).copy()
     out[0] = chain.p[:, sl, sl]
     okrun = chain.ok.copy()
@@ -242,7 +381,9 @@ def lag_covariances(chain: Chain, max_lag: int, sl: slice = VEL) -> np.ndarray:
             break
         phi = phi[: n - lag] @ chain.gain[lag - 1: n - 1]
         okrun = okrun[: n - lag] & chain.ok[lag:]
-        c = phi[:, sl, :] @ chain.p[lag:, :, sl]
+        c = phi[:, sl, :] @ pc[lag:, :, sl]
+        if rs is not None:
+            c = c + rs[: n - lag] @ np.swapaxes(rs[lag:], 1, 2)
         out[lag, : n - lag] = np.where(okrun[:, None, None], c, np.nan)
     out[0][~chain.ok] = np.nan
     return out
@@ -422,6 +563,42 @@ def poncelet_speed(t: np.ndarray, t0: float, v0: float, c0: float, c2: float, su
     return out
 
 
+PD_TOLERANCE = 1e-9
+"""Smallest eigenvalue of the speeds' correlation matrix, relative to the
+largest, that :func:`gls_fit` treats as rounding (it adds that much to the
+diagonal); below ``-PD_TOLERANCE`` the matrix is refused."""
+
+
+class IndefiniteCovariance(ValueError):
+    """The speeds' joint covariance handed to :func:`gls_fit` is not positive
+    semi-definite: an error in its assembly, not something to clip."""
+
+
+def _correlation_cholesky(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lower Cholesky factor of the correlation matrix of ``cov`` and the
+    standard deviations.  A joint posterior covariance cannot be indefinite:
+    a matrix whose smallest eigenvalue is below ``-PD_TOLERANCE`` of its
+    largest is refused (:class:`IndefiniteCovariance`), not clipped to
+    the nearest positive definite one (which made near-singular weights and
+    near-zero intervals: benchmarks/results/mechanics.md, session 10); within
+    the tolerance it gets that jitter on the diagonal.
+    """
+    sc = np.sqrt(np.diag(cov))
+    if not (np.all(np.isfinite(cov)) and np.all(sc > 0)):
+        raise IndefiniteCovariance("the speeds' covariance has non-finite or non-positive variances")
+    corr = cov / np.outer(sc, sc)
+    corr = 0.5 * (corr + corr.T)
+    try:
+        return np.linalg.cholesky(corr), sc
+    except np.linalg.LinAlgError:
+        pass
+    w = np.linalg.eigvalsh(corr)
+    if w[0] < -PD_TOLERANCE * w[-1]:
+        raise IndefiniteCovariance(f"the speeds' correlation matrix is indefinite (eigenvalues {w[0]:.3g} .. "
+                                   f"{w[-1]:.3g}): its assembly from the chain is wrong")
+    return np.linalg.cholesky(corr + 2 * PD_TOLERANCE * w[-1] * np.eye(len(sc))), sc
+
+
 def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np.ndarray
             ) -> tuple[np.ndarray, np.ndarray, float]:
     """Generalised least squares of speeds on the Poncelet law.
@@ -438,30 +615,16 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
     theta : (3,) array ``(v0, c0, c2)``
     cov_theta : (3, 3) array, ``(J^T C^-1 J)^-1`` (not inflated)
     chi2 : float, the whitened residual's sum of squares at the solution
+
+    Raises
+    ------
+    IndefiniteCovariance
+        Where ``cov`` is not a covariance (:func:`_correlation_cholesky`).
     """
     from scipy.linalg import solve_triangular
     from scipy.optimize import least_squares
 
-    sc = np.sqrt(np.diag(cov))
-    corr = cov / np.outer(sc, sc)
-    jit = 0.0
-    for _ in range(12):
-        try:
-            lo = np.linalg.cholesky(corr + jit * np.eye(len(s)))
-            break
-        except np.linalg.LinAlgError:
-            jit = max(jit * 10, 1e-12)
-    else:
-        # not positive definite even with a jitter (a chain whose marginals are
-        # the full ones but whose gains are conditional on the shot-wide
-        # variables, as the graph's with the drag law): the nearest positive
-        # definite correlation, its eigenvalues clipped at 1e-9 of the largest
-        w, vec = np.linalg.eigh(0.5 * (corr + corr.T))
-        w = np.maximum(w, 1e-9 * max(float(w.max()), 1e-300))
-        corr = (vec * w) @ vec.T
-        d = np.sqrt(np.diag(corr))
-        corr = corr / np.outer(d, d)
-        lo = np.linalg.cholesky(corr + 1e-12 * np.eye(len(s)))
+    lo, sc = _correlation_cholesky(cov)
     unit = np.array([max(abs(theta0[0]), 1.0), max(abs(theta0[1]), 1e3), max(abs(theta0[2]), 1e-2)])
 
     def white(r: np.ndarray) -> np.ndarray:
@@ -503,10 +666,15 @@ def _cross_cov(chain: Chain, i: int, j: int) -> np.ndarray:
     w = chain.p.shape[-1]
     if not (chain.ok[i] and chain.ok[j] and np.all(chain.ok[i:j + 1])):
         return np.full((w, w), np.nan)
+    if i == j:
+        return chain.p[i]
     phi = np.eye(w)
     for k in range(i, j):
         phi = phi @ chain.gain[k]
-    return phi @ chain.p[j]
+    r = chain.lowrank()
+    if r is None:
+        return phi @ chain.p[j]
+    return phi @ (chain.p[j] - r[j] @ r[j].T) + r[i] @ r[j].T
 
 
 def deflection(chain: Chain, ent: dict, ext: dict) -> tuple[float, float]:
@@ -590,8 +758,7 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     if idx.size < 8:
         return None
     m = idx.size
-    cv = lag_covariances(Chain(chain.time[idx[0]:idx[-1] + 1], x[idx[0]:idx[-1] + 1], chain.p[idx[0]:idx[-1] + 1],
-                               chain.gain[idx[0]:idx[-1]], chain.ok[idx[0]:idx[-1] + 1]), m - 1)
+    cv = lag_covariances(chain.sub(int(idx[0]), int(idx[-1]) + 1), m - 1)
     u = x[idx, VEL] / sp[idx, None]
     cov = np.empty((m, m))
     for lag in range(m):
@@ -604,9 +771,15 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     c0s, c2s = np.linalg.lstsq(design, aa, rcond=None)[0]
     if not np.isfinite(c2s):
         c0s, c2s = 0.0, 0.0
-    theta, cth, chi2 = gls_fit(chain.time[idx], sp[idx], cov, ent["time"], np.array([ent["speed"], c0s, c2s]))
+    try:
+        theta, cth, chi2 = gls_fit(chain.time[idx], sp[idx], cov, ent["time"], np.array([ent["speed"], c0s, c2s]))
+    except IndefiniteCovariance as err:
+        # no weights to fit with: the law's intervals are refused (NaN), loudly
+        warnings.warn(f"drag law: {err}; c0, c2 and the entry speed are the straight-line start, without "
+                      "intervals", RuntimeWarning, stacklevel=2)
+        theta, cth, chi2 = np.array([ent["speed"], c0s, c2s]), np.full((3, 3), np.nan), np.nan
     dof = max(m - 3, 1)
-    infl = max(1.0, chi2 / dof)
+    infl = max(1.0, chi2 / dof) if np.isfinite(chi2) else 1.0
     cth = cth * infl
     sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
     out = {"model": "poncelet", "c0": float(theta[1]), "c0_std": float(sd[1]), "c2": float(theta[2]),

@@ -953,11 +953,8 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         chain = graph_chain(lin, X, first, n, scale15, shot.time, np.c_[tr.state, acc[0]], dict(keys), aux_of=A)
     else:
         chain = graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys))
-    if drag_frac is not None:
-        # the chain is conditional on the shot-wide variables; with the law in
-        # the motion model the drag variable's uncertainty dominates each
-        # speed's, so single samples take the graph's full marginals
-        chain.p[first:n] = cov[first:n]
+    # (the chain carries the shot-wide variables' part: its marginals are the
+    # graph's own, and its cross-covariances are consistent with them)
     acc_note, law_seconds = None, 0.0
     if drag_frac is not None:
         # inside the target the acceleration is the law's at each sample's

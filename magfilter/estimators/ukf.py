@@ -879,7 +879,12 @@ class FilterRun:
     ``lead`` is ``(first, x, p)``: the batch start's smoothed trajectory over
     its window ``first .. k0 - 1`` (each estimate conditioned on the samples up
     to ``k0 - 1``), when the run started from it (:func:`fixed_lag_smooth`
-    publishes those within the lag of ``k0 - 1``).
+    publishes those within the lag of ``k0 - 1``).  ``consider`` is
+    ``(S, sigma)`` on a Gauss-Newton pass of :func:`trajectory_smooth` with
+    shot-wide unknowns: their response ``S`` ((N - k0, 12, r), from ``k0``)
+    and posterior covariance, which the smoothed covariance adds to the
+    RTS recursion's (``P + S sigma S^T``; the joint posterior,
+    :class:`magfilter.mechanics.Chain`, needs them apart).
     """
 
     x: np.ndarray
@@ -897,6 +902,7 @@ class FilterRun:
     iterations: np.ndarray | None = None
     source: Measurement | None = None
     lead: tuple | None = None
+    consider: tuple | None = None
 
 
 def source_model(shot: Shot, cfg: Config, positions: np.ndarray | None = None,
@@ -1638,6 +1644,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             if consider is not None:
                 out[first:] += np.einsum("nic,cd,njd->nij", consider[0], consider[1], consider[0])
             return out
+
+        again.consider = consider       # the joint posterior's low-rank part (mechanics.rts_chain)
 
         return xn, pn, un, cn, sd, ccov, again
 
