@@ -12,7 +12,8 @@ against the per-sample ICI rule the tracks use).
 
 Usage::
 
-    python benchmarks/mechanics.py [--seeds 20] [--out benchmarks/results/mechanics.md]
+    python benchmarks/mechanics.py [--seeds 20] [--stop-seeds 10] [--stop-layouts ten,eight]
+        [--stop-noise 0.001,0.01] [--methods rts,graph] [--out benchmarks/results/mechanics.md]
 
 Prints markdown; the per-shot rows go beside the table as JSON.
 """
@@ -280,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--stop-seeds", type=int, default=10)
     p.add_argument("--stop-layouts", default="ten", help="comma-separated layouts of the sand_stop shots")
+    p.add_argument("--stop-noise", default="0.001", help="comma-separated noise levels of the sand_stop shots")
     p.add_argument("--out", help="markdown file to write (rows beside it as .json)")
     p.add_argument("--noise", default="0.001,0.01", help="comma-separated noise levels of the sand_poncelet shots")
     p.add_argument("--methods", default="rts,graph", help="comma-separated smoothers")
@@ -301,8 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         noises = [float(x) for x in args.noise.split(",") if x.strip()]
         methods = tuple(m for m in args.methods.split(",") if m)
-        jobs = [("sand_stop", lay, 0.001, s, methods, False) for s in range(args.stop_seeds)
-                for lay in args.stop_layouts.split(",") if lay]
+        jobs = [("sand_stop", lay, float(noise), s, methods, False) for noise in args.stop_noise.split(",")
+                for s in range(args.stop_seeds) for lay in args.stop_layouts.split(",") if lay]
         jobs += [("sand_poncelet", lay, noise, s, methods, lay == "ten" and s < 10 and not args.no_variants)
                  for noise in noises for s in range(args.seeds) for lay in ("ten", "eight")]
         if args.cells:

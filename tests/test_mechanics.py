@@ -127,6 +127,139 @@ def test_information_chain_equals_the_dense_inverse():
             np.testing.assert_allclose(cv[lag, i], ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
 
 
+def _dense_with_unknowns(times, h, r, x0, p0, qa, qd, z, e, sig_g):
+    """The dense joint posterior of the states and shot-wide unknowns ``g``
+    that enter every measurement as ``e @ g`` (offsets), prior ``0 +- sig_g``:
+    the states' block of its inverse, and ``g``'s."""
+    n, ng = times.size, e.shape[1]
+    _, _, info_x = _dense_posterior(times, h, r, x0, p0, qa, qd, z)
+    info = np.zeros((12 * n + ng, 12 * n + ng))
+    info[:12 * n, :12 * n] = info_x
+    ri = np.linalg.inv(r)
+    info[12 * n:, 12 * n:] = np.diag(1.0 / sig_g ** 2) + n * e.T @ ri @ e
+    for k in range(n):
+        info[12 * k:12 * k + 12, 12 * n:] = h.T @ ri @ e
+        info[12 * n:, 12 * k:12 * k + 12] = e.T @ ri @ h
+    cov = np.linalg.inv(info)
+    return cov[:12 * n, :12 * n], cov[12 * n:, 12 * n:]
+
+
+def _speed_covariance(cv: np.ndarray, m: int) -> np.ndarray:
+    """drag_law's joint covariance of the x velocities (flight along x)."""
+    cov = np.empty((m, m))
+    for lag in range(m):
+        c = cv[lag, : m - lag, 0, 0]
+        cov[np.arange(m - lag), np.arange(lag, m)] = c
+        cov[np.arange(lag, m), np.arange(m - lag)] = c
+    return cov
+
+
+def test_rts_chain_with_shot_wide_unknowns_equals_the_dense_posterior():
+    """trajectory_smooth's offsets (or shape) are shot-wide unknowns: its
+    covariance is the RTS recursion's plus ``S sigma S^T`` (FilterRun.consider).
+    The chain built from them gives every cross-covariance of the dense joint
+    posterior, and the speeds' joint covariance is positive definite.  Before
+    session 10 the chain paired those full marginals with the filter's gains
+    alone: the cross-covariances missed the unknowns' part (and, on sand_stop
+    eight seed 8, the speeds' covariance was indefinite)."""
+    prob = _linear_problem(n=14, seed=4)
+    times, h, r, x0, p0, qa, qd, z = prob
+    n = times.size
+    rng = np.random.default_rng(9)
+    e = rng.standard_normal((6, 3)) * 1e-2
+    sig_g = np.array([0.5, 1.0, 2.0])
+    ref, sigma = _dense_with_unknowns(*prob, e, sig_g)
+    run, sx, sp = _kalman(*prob)               # the pass conditional on the unknowns
+    # the smoothed mean's response to g: the smoother of the data -e @ g, from a zero prior mean
+    resp = np.stack([_kalman(times, h, r, np.zeros(12), p0, qa, qd, np.tile(-e[:, j], (n, 1)))[1]
+                     for j in range(3)], axis=2)
+    run.consider = (resp, sigma)
+    full = sp + resp @ sigma @ np.swapaxes(resp, 1, 2)
+    chain = mech.rts_chain(run, times, sx, full)
+    cv = mech.lag_covariances(chain, n - 1, slice(0, 12))
+    for lag in (0, 1, 4, n - 1):
+        for i in range(0, n - lag, 3):
+            blk = ref[12 * i:12 * i + 12, 12 * (i + lag):12 * (i + lag) + 12]
+            np.testing.assert_allclose(cv[lag, i], blk, rtol=1e-6, atol=1e-8 * np.abs(blk).max())
+    np.testing.assert_allclose(mech._cross_cov(chain, 2, 9), ref[24:36, 108:120], rtol=1e-6,
+                               atol=1e-8 * np.abs(ref[24:36, 108:120]).max())
+    vel = mech.lag_covariances(chain, n - 1)
+    assert np.linalg.eigvalsh(_speed_covariance(vel, n)).min() > 0
+
+
+def test_graph_chain_with_shot_wide_variables_equals_the_dense_posterior():
+    """A gtsam linear graph with a shot-wide variable in every measurement
+    factor (the graph's offsets, or the drag law in its motion factors): the
+    chain carries its part by the Schur complement, so its cross-covariances
+    and marginals are the dense joint posterior's (before session 10 the chain
+    was conditional on it, and the graph's drag-law path paired the full
+    marginals with the conditional gains)."""
+    gtsam = pytest.importorskip("gtsam")
+    times, h, r, x0, p0, qa, qd, z = prob = _linear_problem(n=10, seed=7)
+    n = times.size
+    rng = np.random.default_rng(10)
+    e = rng.standard_normal((6, 2)) * 1e-2
+    sig_g = np.array([0.3, 3.0])
+    ref, _ = _dense_with_unknowns(*prob, e, sig_g)
+    key = lambda k: gtsam.symbol("x", k)  # noqa: E731
+    gkey = gtsam.symbol("o", 0)
+    unit = lambda d: gtsam.noiseModel.Unit.Create(d)  # noqa: E731
+    white = lambda c: np.linalg.cholesky(np.linalg.inv(c)).T  # noqa: E731
+    scale = np.exp(np.random.default_rng(8).uniform(-3, 3, (n, 12)))
+    g = gtsam.GaussianFactorGraph()
+    w0 = white(p0)
+    g.add(gtsam.JacobianFactor(key(0), w0 * scale[0], w0 @ x0, unit(12)))
+    g.add(gtsam.JacobianFactor(gkey, np.diag(1.0 / sig_g), np.zeros(2), unit(2)))
+    wr = white(r)
+    for k in range(n):
+        g.add(gtsam.JacobianFactor(key(k), wr @ h * scale[k], gkey, wr @ e, wr @ z[k], unit(6)))
+        if k:
+            f = transition(times[k] - times[k - 1])
+            wq = white(process_noise(times[k] - times[k - 1], qa, qd))
+            g.add(gtsam.JacobianFactor(key(k - 1), -wq @ f * scale[k - 1], key(k), wq * scale[k], np.zeros(12),
+                                       unit(12)))
+    chain = mech.graph_chain(g, key, 0, n, scale, times, np.zeros((n, 12)), {int(gkey): 2})
+    cv = mech.lag_covariances(chain, n - 1, slice(0, 12))
+    for lag in (0, 1, 4, n - 1):
+        for i in range(0, n - lag, 3):
+            blk = ref[12 * i:12 * i + 12, 12 * (i + lag):12 * (i + lag) + 12]
+            np.testing.assert_allclose(cv[lag, i], blk, rtol=1e-6, atol=1e-8 * np.abs(blk).max())
+    bt = g.eliminateMultifrontal(function=gtsam.EliminateQR)
+    for k in (0, 5, n - 1):
+        np.testing.assert_allclose(chain.p[k], bt.marginalCovariance(key(k)) * np.outer(scale[k], scale[k]),
+                                   rtol=1e-6, atol=1e-9 * np.abs(chain.p[k]).max())
+    assert np.linalg.eigvalsh(_speed_covariance(mech.lag_covariances(chain, n - 1), n)).min() > 0
+
+
+def test_gls_fit_refuses_an_indefinite_covariance():
+    """An indefinite 'covariance' is an assembly error: gls_fit raises (it
+    used to clip the eigenvalues, which made near-zero intervals), drag_law
+    warns and leaves the law's intervals NaN; a covariance singular to
+    rounding is still fitted."""
+    t = np.arange(40) * 2e-5
+    th = np.array([760.0, 3e4, 0.47])
+    s0 = mech.poncelet_speed(t, 0.0, *th)
+    lag = np.abs(np.subtract.outer(np.arange(40), np.arange(40)))
+    good = 0.05 ** 2 * 0.9 ** lag
+    w, vec = np.linalg.eigh(good)
+    bad = (vec * np.r_[-0.2 * w[-1], w[1:]]) @ vec.T
+    with pytest.raises(mech.IndefiniteCovariance, match="indefinite"):
+        mech.gls_fit(t, s0, bad, 0.0, th)
+    # rank-deficient by one direction, negative only by rounding: fitted
+    low = (vec * np.r_[-1e-13 * w[-1], w[1:]]) @ vec.T
+    got, cov, _ = mech.gls_fit(t, s0, low, 0.0, th * 1.01)
+    np.testing.assert_allclose(got, th, rtol=1e-6)
+    # drag_law on a chain whose gains exceed what its marginals allow (|J| > 1: not a covariance)
+    c0, c2 = 3e4, 0.47
+    tt, x = _law_track(c0, c2)
+    chain = _ar_chain(tt, x, 1.0, 0.9)
+    chain.gain[:] = np.diag(np.r_[[0.9] * 3, [1.3] * 3, [0.9] * 6])
+    valid = np.ones(tt.size, bool)
+    with pytest.warns(RuntimeWarning, match="indefinite"):
+        m = mech.drag_law(chain, np.zeros((tt.size, 3)), valid, -0.45, 0.45)
+    assert np.isnan(m["c0_std"]) and np.isnan(m["c2_std"]) and np.isnan(m["entry_speed_std"])
+
+
 def test_windowed_acceleration_variance_is_the_quadratic_form_of_the_joint():
     prob = _linear_problem(n=16, seed=5)
     run, sx, sp = _kalman(*prob)
