@@ -17,14 +17,23 @@ linearised graph at the solution: its information matrix is block
 tridiagonal (motion factors join neighbours only), and a forward block
 elimination gives ``S_k``, the information of ``x_k`` given ``x_{k+1}``;
 then ``J_k = -S_k^-1 B_k`` and ``P_k = S_k^-1 + J_k P_{k+1} J_k^T``
-(:func:`graph_chain`, :func:`information_chain`).  Shot-wide unknowns
-(the smoother's offsets and shape coefficients, the graph's offsets, gains,
-drag law and shape) add a low-rank part ``S_i sigma S_j^T`` to every pair
-(:class:`Chain`): the chain proper is the posterior conditional on them.
-Pairing the full marginals with the conditional chain's gains, as before
-session 10, is not a covariance (the speeds' joint covariance had negative
-eigenvalues on the graph's drag-law path and on rts with offset variables),
-and :func:`gls_fit` now refuses such a matrix.
+(:func:`graph_chain`, :func:`information_chain`).
+
+Shot-wide unknowns ``g`` (rts's Gauss-Newton offsets and shape coefficients,
+the graph's offsets, gains, drag law and shape) couple every pair of
+samples: the chain above is the posterior conditional on them, and the
+joint posterior adds ``dx_i/dg sigma (dx_j/dg)^T``, their response and
+covariance (:class:`Chain`; rts: :attr:`FilterRun.consider
+<magfilter.estimators.ukf.FilterRun>`; the graph: the Schur complement of
+the states).  Until session 10 the chains paired the full marginals with
+the conditional gains, which is not a covariance: the speeds' joint
+covariance that the drag law weights by had eigenvalues down to -15 (m/s)^2
+against a diagonal of 1.0 (rts, sand_stop, eight sensors, seed 8, q_dipole
+1e8: the fit's intervals collapsed to c0 +- 0.019 m/s^2) and its correlation
+down to -0.07 (the graph's drag-law path, sand_poncelet, eight, seed 0);
+:func:`gls_fit` now refuses such a matrix (:class:`IndefiniteCovariance`)
+instead of clipping its eigenvalues (benchmarks/results/mechanics.md,
+session 10).
 
 Acceleration
 ------------
@@ -55,7 +64,9 @@ with their joint covariance ``u_i^T Cov(v_i, v_j) u_j`` (``u`` the direction
 of flight), on the solution of the ODE from the entry crossing (parameters
 entry speed, c0, c2; the ODE is integrated by RK4).  The parameter
 covariance is ``(J^T C^-1 J)^-1``, scaled up by the fit's chi-square per
-degree of freedom where that exceeds one (written as ``chi2_dof``).  The
+degree of freedom where that exceeds one (written as ``chi2_dof``).  A
+covariance that is not positive definite (beyond rounding) is refused:
+:func:`drag_law` then warns and leaves the law's intervals NaN.  The
 entry speed is the fit's (the law's speed at the entry crossing, which pools
 every sample inside); the speed of the last sample in the air before the
 entry is kept as ``entry_speed_track``: the benchmark finds it biased where
