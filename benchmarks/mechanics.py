@@ -46,6 +46,7 @@ VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "dr
             "graph-qdipole-likelihood": ("graph", {"graph": {"q_dipole_select": "likelihood"}}),
             "graph-qdipole-fixed": ("graph", {"graph": {"q_dipole_select": "fixed"}}),
             "rts-qdipole-auto": ("rts", {"ukf": {"q_dipole_select": "auto"}}),
+            "rts-qdipole-fixed": ("rts", {"ukf": {"q_dipole_select": "fixed"}}),
             **{f"graph-jerk-1e{e}": ("graph", {"graph": {"motion": "white_jerk", "q_jerk": 10.0 ** e}})
                for e in range(9, 15)}}
 """Method names beside the estimators': a method and its configuration
@@ -57,7 +58,8 @@ before they became variables; ``graph-fixed-q``: drag_q_accel and q_dipole as co
 not chosen by the likelihood, the default before session 6; ``graph-qdipole-likelihood``: q_dipole chosen by the
 likelihood on a point dipole too, the default of session 6's runs; ``graph-qdipole-fixed``: q_dipole as
 configured, 1e10, the default on a point dipole before session 8; ``rts-qdipole-auto``: rts with
-[ukf] q_dipole_select = "auto", q_dipole by the filter's likelihood where its track stops inside)."""
+[ukf] q_dipole_select = "auto", q_dipole by the filter's likelihood where its track stops inside (the
+default since session 10); ``rts-qdipole-fixed``: q_dipole as configured, the default before)."""
 
 EDGE = 10
 """Samples next to the planes left out of the 'interior' acceleration RMSE."""
@@ -132,6 +134,7 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
             mech.gls_fit = fit
         row = {"scenario": scenario, "layout": layout, "noise": noise, "seed": seed, "method": method,
                "seconds": time.perf_counter() - t0}
+        row["q_dipole"] = float(tr.info.get("q_dipole", np.nan))
         if seen:
             # the track's own fit is the last call (the graph's drag-law start and rts's stop check come first)
             row["corr_eig_min"], row["corr_eig_max"] = seen[-1]

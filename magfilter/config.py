@@ -294,10 +294,10 @@ class UkfConfig:
                                  "unknown (variables: 1/sqrt(n) prior from a pre-trigger) or exact (fixed)")
     offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns where the "
                                                          "first pass gave no std")
-    q_dipole_select: str = _opt("fixed", "", "rts's q_dipole: as configured (fixed), or, where the first RTS "
-                                "pass stops inside the target, the filter's innovation likelihood, decades down "
-                                "from [model] q_dipole to 1e8 (auto; not the default: on one sand_stop shot of "
-                                "20 its drag-law covariance collapsed, mechanics.md session 9)")
+    q_dipole_select: str = _opt("auto", "", "rts's q_dipole: where the first RTS pass stops inside the target, "
+                                "the filter's innovation likelihood, decades down from [model] q_dipole to 1e8 "
+                                "(auto), or as configured (fixed); auto is the default since the drag-law "
+                                "covariance of rts's chain is a covariance (mechanics.md session 10)")
 
 
 @dataclass(frozen=True)

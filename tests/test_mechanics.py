@@ -325,9 +325,10 @@ def test_acceleration_band_carries_the_window_bias():
 
 
 def test_rts_q_dipole_select_auto_on_a_stop():
-    """``[ukf] q_dipole_select = "auto"``: rts's track stops inside sand_stop's
-    bed, so q_dipole is walked down by the filter's likelihood (it rises to
-    the floor there, mechanics.md session 9); "fixed" keeps the configured."""
+    """``[ukf] q_dipole_select = "auto"`` (the default since session 10): rts's
+    track stops inside sand_stop's bed, so q_dipole is walked down by the
+    filter's likelihood (it rises to the floor there, mechanics.md session 9);
+    "fixed" keeps the configured."""
     from magfilter.estimators import run_method
     from magfilter.estimators.ukf import RTS_Q_DIPOLE_FLOOR
     from magfilter.scenario import load_scenario, simulate
@@ -336,7 +337,7 @@ def test_rts_q_dipole_select_auto_on_a_stop():
         warnings.simplefilter("ignore")
         shot = simulate(load_scenario("sand_stop"), noise=0.001, seed=2)
         auto = run_method(shot, "rts", {"ukf": {"q_dipole_select": "auto"}})
-        fixed = run_method(shot, "rts")
+        fixed = run_method(shot, "rts", {"ukf": {"q_dipole_select": "fixed"}})
     assert "maximum innovation likelihood" in auto.info["auto_q_dipole"]
     ll = dict(zip(auto.info["q_dipole_tried"], auto.info["q_dipole_log_likelihood"]))
     assert ll[auto.info["q_dipole"]] == 0 and max(ll.values()) == 0 and len(ll) >= 2
