@@ -269,6 +269,34 @@ def compare(before: list[dict], after: list[dict]) -> str:
     return "\n".join(out)
 
 
+def bias(before: list[dict], after: list[dict]) -> str:
+    """Per cell and method, before and after: the z mean (estimate - truth) /
+    std of c0, c2, the entry and exit speed and the depth (0 for an unbiased
+    estimate) with the 95 % coverage, the median c0 std, and the smallest
+    eigenvalue of the speeds' correlation matrix the track's fit was handed
+    (min / median over the shots; rows written before session 10 have none)."""
+    cells: dict = {}
+    for tag, rows in (("before", before), ("after", after)):
+        for r in rows:
+            cells.setdefault((r["scenario"], r["layout"], r["noise"], r["method"], tag), []).append(r)
+    out = ["| scenario | layout | noise | method | run | shots | speeds' correlation, min eigenvalue (min / median) | "
+           "c0 z mean / cover | c2 | entry speed | exit speed | depth | c0 std median (m/s^2) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key in sorted(cells, key=lambda k: (k[:4], k[4] != "before")):
+        g = cells[key]
+        eig = [r["corr_eig_min"] for r in g if "corr_eig_min" in r]
+        zs = []
+        for name in ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth"):
+            ok = [r for r in g if np.isfinite(r.get(name, np.nan)) and np.isfinite(r.get(name + "_truth", np.nan))]
+            z = np.array([(r[name] - r[name + "_truth"]) / r[name + "_std"] if r[name + "_std"] > 0 else np.nan
+                          for r in ok])
+            zs.append(f"{np.nanmean(z):+.2f} / {100 * np.mean(np.abs(z) <= 1.96):.0f} %" if ok else "-")
+        out.append(f"| {key[0]} | {key[1]} | {key[2]:g} | {key[3]} | {key[4]} | {len(g)} | "
+                   + (f"{min(eig):.3g} / {np.median(eig):.3g}" if eig else "-") + " | " + " | ".join(zs)
+                   + f" | {_median(g, 'c0_std'):.0f} |")
+    return "\n".join(out)
+
+
 def _upgrade(row: dict) -> dict:
     """Rows written before the entry speed became the fit's: the same two
     numbers under their present names."""
@@ -279,35 +307,50 @@ def _upgrade(row: dict) -> dict:
     return row
 
 
+def _load(spec: str) -> list[dict]:
+    """Rows of a JSON file; ``FILE@OLD:NEW`` renames method OLD of that file
+    (rows written when it was the default under another configuration)."""
+    path, _, ren = spec.partition("@")
+    old, _, new = ren.partition(":")
+    rows = [_upgrade(r) for r in json.loads(Path(path).read_text())]
+    for r in rows:
+        if ren and r["method"] == old:
+            r["method"] = new
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--stop-seeds", type=int, default=10)
     p.add_argument("--stop-layouts", default="ten", help="comma-separated layouts of the sand_stop shots")
     p.add_argument("--stop-noise", default="0.001", help="comma-separated noise levels of the sand_stop shots")
+    p.add_argument("--stop-first-seed", type=int, default=0, help="first seed of the sand_stop shots")
     p.add_argument("--out", help="markdown file to write (rows beside it as .json)")
     p.add_argument("--noise", default="0.001,0.01", help="comma-separated noise levels of the sand_poncelet shots")
     p.add_argument("--methods", default="rts,graph", help="comma-separated smoothers")
     p.add_argument("--no-variants", action="store_true", help="skip the differentiation variants")
     p.add_argument("--cells", default="", help="comma-separated scenario:layout:noise cells to run "
                    "(default: every cell)")
-    p.add_argument("--rows", nargs="+", help="re-tabulate existing JSON files of rows instead of running")
+    p.add_argument("--rows", nargs="+", help="re-tabulate existing JSON files of rows instead of running "
+                   "(FILE@OLD:NEW renames method OLD of that file)")
     p.add_argument("--before", nargs="+", help="JSON rows of an earlier run: print a before / after table "
-                   "against the rows of this run (or of --rows)")
+                   "against the rows of this run (or of --rows); FILE@OLD:NEW renames method OLD of that file")
     p.add_argument("--before-methods", default="", help="comma-separated methods of the --before rows to keep "
                    "(default: all)")
     p.add_argument("--before-seeds", type=int, default=None, help="keep the --before rows of seeds below this "
                    "(default: all): to pair them with a run of fewer seeds")
     args = p.parse_args(argv)
     if args.rows:
-        rows = [_upgrade(r) for f in args.rows for r in json.loads(Path(f).read_text())]
+        rows = [r for f in args.rows for r in _load(f)]
         # the same shot and method from two files counts once
         rows = list({(r["scenario"], r["layout"], r["noise"], r["seed"], r["method"]): r for r in rows}.values())
     else:
         noises = [float(x) for x in args.noise.split(",") if x.strip()]
         methods = tuple(m for m in args.methods.split(",") if m)
         jobs = [("sand_stop", lay, float(noise), s, methods, False) for noise in args.stop_noise.split(",")
-                for s in range(args.stop_seeds) for lay in args.stop_layouts.split(",") if lay]
+                for s in range(args.stop_first_seed, args.stop_first_seed + args.stop_seeds)
+                for lay in args.stop_layouts.split(",") if lay]
         jobs += [("sand_poncelet", lay, noise, s, methods, lay == "ten" and s < 10 and not args.no_variants)
                  for noise in noises for s in range(args.seeds) for lay in ("ten", "eight")]
         if args.cells:
@@ -323,10 +366,11 @@ def main(argv: list[str] | None = None) -> int:
     text = table(rows)
     if args.before:
         keep = {m for m in args.before_methods.split(",") if m}
-        before = [_upgrade(r) for f in args.before for r in json.loads(Path(f).read_text())
+        before = [r for f in args.before for r in _load(f)
                   if (not keep or r["method"] in keep) and (args.before_seeds is None or r["seed"] < args.before_seeds)]
         before = list({(r["scenario"], r["layout"], r["noise"], r["seed"], r["method"]): r for r in before}.values())
-        text = "### Before / after\n\n" + compare(before, rows) + "\n\n" + text
+        text = ("### Before / after\n\n" + compare(before, rows) + "\n\nBias and coverage:\n\n" + bias(before, rows)
+                + "\n\n" + text)
     print(text)
     if args.out:
         Path(args.out).write_text("# Penetration mechanics: Monte Carlo (benchmarks/mechanics.py)\n\n" + text + "\n")
