@@ -498,3 +498,34 @@ def test_the_causal_filter_on_a_pretrigger_holding_the_far_field():
         _, trf = ukf.causal_run(simulate(far, noise=0.001, seed=far.seed), cfg)
     assert trf._ch.offset_kind == "pretrigger less far field" and "std at least" not in trf._ch.offset_source
     assert "time(s) more" not in trf.start_info["auto_init"] and trf._cons is None
+
+
+def test_a_failed_pointwise_seed_is_no_evidence_for_the_first_pass_offsets(monkeypatch):
+    # process-model campaign, 1 % noise, 0.7 m out, seed 21: the analysed
+    # (zero) offsets' pointwise seed failed, so their score was -inf and the
+    # first pass's offsets were kept on a +inf gain although they were wrong
+    # (rts 34x its bound); both are now scored from the filters' own start
+    from magfilter.config import load_config
+    from magfilter.data import MagfilterError
+    from magfilter.estimators import graph, offsets, seed, ukf
+
+    shot = _sim(noise=0.001, start_distance=0.7)
+    ch = _channels(shot)
+    assert ch.offset_kind == "none"            # the true offsets are 0
+    k0 = int(np.argmax(shot.truth[:, 0] > shot.coils.position[:, 0].min()))
+    p0 = np.diag(np.r_[[1e-3 ** 2] * 3, [1.0 ** 2] * 3, [1e-3 ** 2] * 3, [1.0] * 3])
+
+    def pointwise(sh, cfg, c, *a, **k):
+        if c.offset_kind == "none":
+            raise MagfilterError("test", "seed", "no pointwise seed")
+        return k0, shot.truth[k0], p0, {}
+
+    monkeypatch.setattr(graph, "batch", lambda sh, cfg, progress=False, ch=None, ch_info=None: types.SimpleNamespace(
+        info={"offset_estimate_V": 30.0 * ch.noise, "offset_std_V": ch.noise}))
+    monkeypatch.setattr(seed, "initial_state", pointwise)
+    monkeypatch.setattr(ukf, "start_state", lambda sh, c, cfg, source=None: (k0, shot.truth[k0], p0, {}, None))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        got, info = offsets.first_pass_offsets(shot, ch, load_config())
+    assert got.offset_kind == "none", info["auto_offsets"]
+    assert "scored from the filters' own starts" in info["auto_offsets"]

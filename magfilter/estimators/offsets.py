@@ -66,7 +66,13 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     ``first pass``); its std is :func:`first_pass_std`.  It is kept only if
     the UKF's innovation likelihood of the record rises, against the offsets
     the filters would use otherwise (the pre-trigger's less its far field,
-    or none), both scored with the analysed noise.
+    or none), both scored with the analysed noise, each from its pointwise
+    seed.  Where one of those scores is not finite (its pointwise seed or
+    filter run failed: no evidence for the other candidate), both are scored
+    again from the filters' own starts
+    (:func:`~magfilter.estimators.ukf.start_state`, the batch start first)
+    on the samples both runs cover; a candidate that cannot start the
+    filter loses, and the analysed offsets stay where neither can.
 
     Returns
     -------
@@ -87,7 +93,6 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     # its std): the first pass estimates them too, about the pre-trigger's
     from . import ukf
     from .graph import batch
-    from .seed import initial_state
 
     inexact = ch.offsets_measured and not ch.offsets_exact
     held = False
@@ -148,29 +153,86 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     # determined on a late start: measured, they cost accuracy when the true
     # offsets are zero and win when they are not); both candidates with the
     # analysed noise (their stds would otherwise decide it)
-    u = cfg.ukf
-    qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
-    ll = []
-    for cand in (ch, new):
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                init = initial_state(shot, cfg, cand)[:3]
-                run = ukf.run_filter(shot, qa, qd, init, cand, u.alpha, u.beta, u.kappa, u.gate,
-                                     u.backend)
-            seen = np.zeros(shot.n_samples, bool)
-            seen[max(init[0], 0):] = True
-            ll.append(float(np.nansum(run.loglik[seen])) - 0.5 * u.gate ** 2 * float(run.rejected.sum()))
-        except (MagfilterError, np.linalg.LinAlgError, ValueError):
-            ll.append(-np.inf)
+    scores = [_score(shot, cfg, cand, "pointwise") for cand in (ch, new)]
     penalty = float(np.sum(ch.usable(shot.voltage).any(axis=0)))
-    gain = ll[1] - ll[0] - penalty
+    gain = scores[1][0] - scores[0][0] - penalty
+    how = ""
+    if not np.isfinite(gain):
+        # one candidate's pointwise seed or filter run failed, which is no
+        # evidence for the other's offsets (process-model campaign, 1 % noise,
+        # started 0.7 m out, seed 21: the zero offsets' pointwise seed failed,
+        # the first pass's scored, gain +inf; its offsets then refused every
+        # batch start and the late pointwise seed started on a wrong solution,
+        # rts 34x its bound, graph 32x; with the zero offsets the batch start
+        # is accepted).  Both are scored again as the filter would start with
+        # them (start_state: the batch start first), on the samples both runs
+        # cover; one that cannot start the filter at all loses
+        pw = [r[0] for r in scores]
+        scores = [_score(shot, cfg, cand, "filter") for cand in (ch, new)]
+        k = max(scores[0][1], scores[1][1])
+        both = [float(np.nansum(r[2][k:])) if r[2] is not None else -np.inf for r in scores]
+        gain = both[1] - both[0] - penalty
+        if scores[0][2] is None and scores[1][2] is not None:
+            gain = np.inf
+        how = (f" (the pointwise seeds scored {pw[0]:.3g} / {pw[1]:.3g}: scored from the "
+               f"filters' own starts on samples {k}-)") if np.isfinite(gain) else (
+               " (a candidate's pointwise seed failed; scored from the filters' own starts: "
+               + ("neither starts)" if scores[0][2] is None and scores[1][2] is None
+                  else "only the " + ("first pass's" if scores[0][2] is None else "analysed") + " starts)"))
     if not gain > 0:
         return ch, {"auto_offsets": f"{said}: the first-pass offsets did not raise the UKF likelihood "
-                                    f"(by {gain:.3g} after the {penalty:.0f}-offset penalty)"}
+                                    f"(by {gain:.3g} after the {penalty:.0f}-offset penalty{how})"}
     new.offset_source += f" (log-likelihood +{gain:.3g})"
     return new, {"auto_offsets": f"first pass: graph with the offsets as variables (UKF log-likelihood "
-                                 f"+{gain:.3g} after the {penalty:.0f}-offset penalty)"}
+                                 f"+{gain:.3g} after the {penalty:.0f}-offset penalty{how})"}
+
+
+def _score(shot: Shot, cfg: Config, ch, start: str) -> tuple[float, int, np.ndarray | None]:
+    """The UKF's innovation log-likelihood of the record with the channel
+    analysis ``ch`` (its noise as analysed), less ``gate^2 / 2`` per
+    rejected channel, for :func:`first_pass_offsets`.
+
+    Parameters
+    ----------
+    shot : Shot
+    cfg : Config
+    ch : Channels
+        The candidate offsets.
+    start : {"pointwise", "filter"}
+        Start from the pointwise seed
+        (:func:`~magfilter.estimators.seed.initial_state`) or as the filter
+        does (:func:`~magfilter.estimators.ukf.start_state`).
+
+    Returns
+    -------
+    score : float
+        The sum from the start on; ``-inf`` where the start or the run fails.
+    k0 : int
+        The start's sample (0 on failure).
+    per_sample : (N,) array or None
+        Each sample's term (0 before the start); None on failure.
+    """
+    import warnings
+
+    from . import ukf
+    from .seed import initial_state
+
+    u = cfg.ukf
+    qa, qd = float(cfg.model.q_accel), float(cfg.model.q_dipole)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            init = (initial_state(shot, cfg, ch)[:3] if start == "pointwise"
+                    else ukf.start_state(shot, ch, cfg, ukf.source_model(shot, cfg)[0])[:3])
+            run = ukf.run_filter(shot, qa, qd, init, ch, u.alpha, u.beta, u.kappa, u.gate, u.backend)
+    except (MagfilterError, np.linalg.LinAlgError, ValueError):
+        return -np.inf, 0, None
+    k0 = max(int(init[0]), 0)
+    seen = np.zeros(shot.n_samples, bool)
+    seen[k0:] = True
+    rejected = np.asarray(run.rejected).reshape(shot.n_samples, -1).sum(axis=1)
+    per = np.where(seen, np.nan_to_num(np.asarray(run.loglik, float)) - 0.5 * u.gate ** 2 * rejected, 0.0)
+    return float(np.nansum(run.loglik[seen])) - 0.5 * u.gate ** 2 * float(run.rejected.sum()), k0, per
 
 
 def first_pass_std(ch: Channels) -> np.ndarray:
