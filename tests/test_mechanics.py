@@ -340,10 +340,12 @@ def test_rts_q_dipole_select_auto_on_a_stop():
         fixed = run_method(shot, "rts", {"ukf": {"q_dipole_select": "fixed"}})
     assert "maximum innovation likelihood" in auto.info["auto_q_dipole"]
     ll = dict(zip(auto.info["q_dipole_tried"], auto.info["q_dipole_log_likelihood"]))
-    assert ll[auto.info["q_dipole"]] == 0 and max(ll.values()) == 0 and len(ll) >= 2
+    assert len(ll) >= 2 and ll[1e10] < 0            # the configured value's likelihood is below the chosen's
     assert RTS_Q_DIPOLE_FLOOR <= auto.info["q_dipole"] < 1e10
     assert fixed.info["q_dipole"] == 1e10 and "q_dipole_select = fixed" in fixed.info["auto_q_dipole"]
-    assert auto.mechanics["stopped_inside"] == 1 and auto.mechanics["c0_std"] > 0
+    # intervals, not a collapsed covariance (an indefinite chain gave c0 std 0.019 against ~170 m/s^2)
+    assert auto.mechanics["stopped_inside"] == 1
+    assert auto.mechanics["c0_std"] > 0.2 * fixed.mechanics["c0_std"]
 
 
 def test_poncelet_speed_matches_the_closed_form():

@@ -1921,9 +1921,11 @@ def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
     if first is not None:
         q /= 10.0
     while q >= RTS_Q_DIPOLE_FLOOR * (1.0 - 1e-9):
-        runs[q] = filter_shot(shot, cfg.replace(model={"q_dipole": q}), False, ch, ch_info)
-        run, fch = runs[q][0], runs[q][3]
-        tried.append((q, innovation_loglik(run, seen_samples(shot, fch.with_offset_noise()), float(cfg.ukf.gate))))
+        got = filter_shot(shot, cfg.replace(model={"q_dipole": q}), False, ch, ch_info)
+        tried.append((q, innovation_loglik(got[0], seen_samples(shot, got[3].with_offset_noise()),
+                                           float(cfg.ukf.gate))))
+        if tried[-1][1] > max((e for _, e in tried[:-1]), default=-np.inf):
+            runs = {q: got}              # only the best run so far is kept (a run holds the whole record)
         if len(tried) > 1 and not tried[-1][1] > tried[-2][1]:
             break
         q /= 10.0
@@ -2582,10 +2584,14 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
     else:
         run, qa, qd, ch = filter_shot(shot, cfg, progress, ch, ch_info)
         if method == "rts":
+            walk = cfg.ukf.q_dipole_select == "auto"
             qinfo = {"auto_q_dipole": f"{qd:.3g} A^2 m^4/s^3 (q_dipole_select = {cfg.ukf.q_dipole_select}"
-                                      + (": the first RTS pass does not stop inside the target)"
-                                         if cfg.ukf.q_dipole_select == "auto" else ")")}
-            if cfg.ukf.q_dipole_select == "auto" and stops_inside(shot, run, qa, qd):
+                                      + (": not walked, [model] estimate_noise chose it)" if walk
+                                         and cfg.model.estimate_noise
+                                         else ": the first RTS pass does not stop inside the target)" if walk
+                                         else ")")}
+            # with estimate_noise every candidate would estimate q again: the walk is its own choice of q
+            if walk and not cfg.model.estimate_noise and stops_inside(shot, run, qa, qd):
                 # near rest a loose moment trades its magnitude for the speed: q_dipole by the likelihood
                 configured = (qd, innovation_loglik(run, seen_samples(shot, ch.with_offset_noise()),
                                                     float(cfg.ukf.gate)))
