@@ -334,6 +334,28 @@ def _chain_graph(zs, r, x0, p0, times, q, scale):
     return g, vals
 
 
+def _dense_loglik(f, qq, zs, r, x0, p0, scale):
+    """The log likelihood of a linear chain's measurements ``zs`` (one
+    12-vector a step, noise ``r``, start ``x0``, ``p0``), with the step's
+    transition ``f`` and process noise ``qq``, from the dense joint
+    covariance (the reference for the graph's evidence)."""
+    n = len(zs)
+    d = np.diag(1.0 / scale)
+    fs, qs, ps, rs = d @ f @ np.linalg.inv(d), d @ qq @ d, d @ p0 @ d, d @ r @ d
+    t = np.zeros((12 * n, 12 * n))
+    for k in range(n):
+        for j in range(k + 1):
+            t[12 * k:12 * k + 12, 12 * j:12 * j + 12] = np.linalg.matrix_power(fs, k - j)
+    blocks = np.zeros((12 * n, 12 * n))
+    blocks[:12, :12] = ps
+    for k in range(1, n):
+        blocks[12 * k:12 * k + 12, 12 * k:12 * k + 12] = qs
+    cov = t @ blocks @ t.T + np.kron(np.eye(n), rs)
+    mean = np.concatenate([np.linalg.matrix_power(fs, k) @ (x0 / scale) for k in range(n)])
+    res = np.concatenate(zs) / np.tile(scale, n) - mean
+    return -0.5 * (np.linalg.slogdet(cov)[1] + res @ np.linalg.solve(cov, res))
+
+
 def _simulated_chain(n, q, seed):
     from magfilter.models import scaled_dynamics, state_scale
 
@@ -360,23 +382,9 @@ def test_log_evidence_differences_equal_the_dense_marginal_likelihood():
 
     n = 20
     times, zs, r, x0, p0, scale = _simulated_chain(n, (1e5, 1e9), 1)
-    d = np.diag(1.0 / scale)
 
     def dense(q):
-        f, qq = scaled_dynamics(1e-5, *q)
-        fs, qs, ps, rs = d @ f @ np.linalg.inv(d), d @ qq @ d, d @ p0 @ d, d @ r @ d
-        t = np.zeros((12 * n, 12 * n))
-        for k in range(n):
-            for j in range(k + 1):
-                t[12 * k:12 * k + 12, 12 * j:12 * j + 12] = np.linalg.matrix_power(fs, k - j)
-        blocks = np.zeros((12 * n, 12 * n))
-        blocks[:12, :12] = ps
-        for k in range(1, n):
-            blocks[12 * k:12 * k + 12, 12 * k:12 * k + 12] = qs
-        cov = t @ blocks @ t.T + np.kron(np.eye(n), rs)
-        mean = np.concatenate([np.linalg.matrix_power(fs, k) @ (x0 / scale) for k in range(n)])
-        res = np.concatenate(zs) / np.tile(scale, n) - mean
-        return -0.5 * (np.linalg.slogdet(cov)[1] + res @ np.linalg.solve(cov, res))
+        return _dense_loglik(*scaled_dynamics(1e-5, *q), zs, r, x0, p0, scale)
 
     qs = [(1e5, 1e9), (1e4, 1e9), (1e7, 1e9), (1e5, 1e8), (1e5, 1e11)]
     ev = [log_evidence(*_chain_graph(zs, r, x0, p0, times, q, scale), times, q) for q in qs]
@@ -547,23 +555,9 @@ def test_per_axis_q_accel_is_each_axis_block_and_its_evidence_is_exact():
 
     n = 20
     times, zs, r, x0, p0, scale = _axis_chain(n, (1e7, 1e4, 1e5), 1e9, 3)
-    d = np.diag(1.0 / scale)
 
     def dense(q):
-        f, qq = _scaled_dynamics(1e-5, q[0], q[1], None, None)
-        fs, qs, ps, rs = d @ f @ np.linalg.inv(d), d @ qq @ d, d @ p0 @ d, d @ r @ d
-        t = np.zeros((12 * n, 12 * n))
-        for k in range(n):
-            for j in range(k + 1):
-                t[12 * k:12 * k + 12, 12 * j:12 * j + 12] = np.linalg.matrix_power(fs, k - j)
-        blocks = np.zeros((12 * n, 12 * n))
-        blocks[:12, :12] = ps
-        for k in range(1, n):
-            blocks[12 * k:12 * k + 12, 12 * k:12 * k + 12] = qs
-        cov = t @ blocks @ t.T + np.kron(np.eye(n), rs)
-        mean = np.concatenate([np.linalg.matrix_power(fs, k) @ (x0 / scale) for k in range(n)])
-        res = np.concatenate(zs) / np.tile(scale, n) - mean
-        return -0.5 * (np.linalg.slogdet(cov)[1] + res @ np.linalg.solve(cov, res))
+        return _dense_loglik(*_scaled_dynamics(1e-5, q[0], q[1], None, None), zs, r, x0, p0, scale)
 
     qs = [(np.array(v, float), 1e9) for v in ((1e5, 1e5, 1e5), (1e7, 1e4, 1e5), (1e3, 1e5, 1e8), (1e6, 1e6, 1e4))]
     ev = [log_evidence(*_chain_graph(zs, r, x0, p0, times, q, scale), times, q) for q in qs]

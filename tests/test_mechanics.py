@@ -187,6 +187,24 @@ def test_rts_chain_with_shot_wide_unknowns_equals_the_dense_posterior():
     assert np.linalg.eigvalsh(_speed_covariance(vel, n)).min() > 0
 
 
+def _assert_chain_is(chain, ref, g, key, scale, atol):
+    """The chain's cross-covariances at lags 0, 1, 4 and n - 1 equal the
+    dense joint ``ref`` (``atol`` relative to each block's largest), and its
+    marginals gtsam's own (Bayes tree) marginals of the linear graph ``g``."""
+    import gtsam
+
+    n = chain.p.shape[0]
+    cv = mech.lag_covariances(chain, n - 1, slice(0, 12))
+    for lag in (0, 1, 4, n - 1):
+        for i in range(0, n - lag, 3):
+            blk = ref[12 * i:12 * i + 12, 12 * (i + lag):12 * (i + lag) + 12]
+            np.testing.assert_allclose(cv[lag, i], blk, rtol=1e-6, atol=atol * np.abs(blk).max())
+    bt = g.eliminateMultifrontal(function=gtsam.EliminateQR)
+    for k in (0, 5, n - 1):
+        np.testing.assert_allclose(chain.p[k], bt.marginalCovariance(key(k)) * np.outer(scale[k], scale[k]),
+                                   rtol=1e-6, atol=1e-9 * np.abs(chain.p[k]).max())
+
+
 def test_graph_chain_with_shot_wide_variables_equals_the_dense_posterior():
     """A gtsam linear graph with a shot-wide variable in every measurement
     factor (the graph's offsets, or the drag law in its motion factors): the
@@ -219,15 +237,7 @@ def test_graph_chain_with_shot_wide_variables_equals_the_dense_posterior():
             g.add(gtsam.JacobianFactor(key(k - 1), -wq @ f * scale[k - 1], key(k), wq * scale[k], np.zeros(12),
                                        unit(12)))
     chain = mech.graph_chain(g, key, 0, n, scale, times, np.zeros((n, 12)), {int(gkey): 2})
-    cv = mech.lag_covariances(chain, n - 1, slice(0, 12))
-    for lag in (0, 1, 4, n - 1):
-        for i in range(0, n - lag, 3):
-            blk = ref[12 * i:12 * i + 12, 12 * (i + lag):12 * (i + lag) + 12]
-            np.testing.assert_allclose(cv[lag, i], blk, rtol=1e-6, atol=1e-8 * np.abs(blk).max())
-    bt = g.eliminateMultifrontal(function=gtsam.EliminateQR)
-    for k in (0, 5, n - 1):
-        np.testing.assert_allclose(chain.p[k], bt.marginalCovariance(key(k)) * np.outer(scale[k], scale[k]),
-                                   rtol=1e-6, atol=1e-9 * np.abs(chain.p[k]).max())
+    _assert_chain_is(chain, ref, g, key, scale, 1e-8)
     assert np.linalg.eigvalsh(_speed_covariance(mech.lag_covariances(chain, n - 1), n)).min() > 0
 
 
@@ -529,15 +539,7 @@ def test_graph_chain_from_gtsam_factors_equals_the_dense_posterior():
             g.add(gtsam.JacobianFactor(key(k - 1), -wq @ f * scale[k - 1], key(k), wq * scale[k], np.zeros(12),
                                        unit(12)))
     chain = mech.graph_chain(g, key, 0, n, scale, times, np.zeros((n, 12)))
-    cv = mech.lag_covariances(chain, n - 1, slice(0, 12))
-    for lag in (0, 1, 4, n - 1):
-        for i in range(0, n - lag, 3):
-            ref = cov[12 * i:12 * i + 12, 12 * (i + lag):12 * (i + lag) + 12]
-            np.testing.assert_allclose(cv[lag, i], ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
-    bt = g.eliminateMultifrontal(function=gtsam.EliminateQR)
-    for k in (0, 5, n - 1):
-        np.testing.assert_allclose(chain.p[k], bt.marginalCovariance(key(k)) * np.outer(scale[k], scale[k]), rtol=1e-6,
-                                   atol=1e-9 * np.abs(chain.p[k]).max())
+    _assert_chain_is(chain, cov, g, key, scale, 1e-9)
 
 
 def test_graph_with_the_drag_law_as_motion_model_recovers_it(tmp_path):
