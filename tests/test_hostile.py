@@ -316,6 +316,35 @@ def test_a_signal_between_a_workers_fork_and_the_pools_record_does_not_hang_the_
     assert run.returncode == 0 and "interrupted" in run.stdout, run.stderr
 
 
+SIGNAL_IN_AN_AFTER_FORK_HOOK = """
+import os, signal, time
+from magfilter.estimators import common
+
+def hook():
+    os.kill(os.getpid(), signal.SIGINT)
+    for _ in range(10000):          # Python code after the signal: its handler runs inside the hook
+        pass
+
+os.register_at_fork(after_in_parent=hook)
+try:
+    with common.worker_pool(2) as pool:
+        pool.submit(time.sleep, 1.0).result()
+    print("finished")
+except KeyboardInterrupt:
+    print("interrupted")
+"""
+
+
+def test_a_ctrl_c_while_the_workers_are_forked_is_not_lost():
+    """Python drops an exception raised in its after-fork hooks: a Ctrl-C
+    whose handler ran there was lost, and the run went on to its end with
+    exit 0 (CI, test_interrupted_track_leaves_no_file).  The pool holds the
+    signals while it forks and delivers them after."""
+    run = subprocess.run([sys.executable, "-c", SIGNAL_IN_AN_AFTER_FORK_HOOK], capture_output=True, text=True,
+                         timeout=60)
+    assert run.returncode == 0 and "interrupted" in run.stdout, (run.stdout, run.stderr)
+
+
 def test_sigterm_during_the_write_leaves_no_part(files, tmp_path, monkeypatch):
     """SIGTERM arriving while the output is being written (a slow write
     simulated in-process): the temporary goes, the old file stays."""

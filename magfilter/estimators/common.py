@@ -8,6 +8,7 @@ import logging
 import multiprocessing
 import os
 import signal
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
@@ -243,6 +244,7 @@ def worker_pool(workers: int, initializer: Callable[[int | None], None] | None =
     pool = ProcessPoolExecutor(max_workers=workers, initializer=initializer or worker_init,
                                initargs=(os.getpid() if forked else None,))
     try:
+        _launch(pool)
         yield pool
     except BaseException:
         procs = list(getattr(pool, "_processes", {}).values())
@@ -258,9 +260,41 @@ def worker_pool(workers: int, initializer: Callable[[int | None], None] | None =
     pool.shutdown()
 
 
+HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""The signals :func:`_launch` holds while the pool's workers are forked."""
+
+
+def _launch(pool: ProcessPoolExecutor) -> None:
+    """Start the pool's workers now (its first submit forks them all under
+    the fork start method), with SIGINT, SIGTERM and SIGHUP held until they
+    exist, then delivered to their own handlers.  Python drops an exception
+    raised in its after-fork hooks ("Exception ignored in _releaseLock"), so
+    a Ctrl-C landing there was lost and the run went on to its end (CI,
+    test_interrupted_track_leaves_no_file)."""
+    if threading.current_thread() is not threading.main_thread():
+        pool.submit(os.getpid)
+        return
+    old = {s: signal.getsignal(s) for s in HELD_SIGNALS}
+    old = {s: h for s, h in old.items() if h is not None}      # handlers not set from Python stay
+    got: list[int] = []
+    for s in old:
+        signal.signal(s, lambda signum, frame: got.append(signum))
+    try:
+        pool.submit(os.getpid)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if got:
+        h = old[got[0]]
+        if callable(h):
+            h(got[0], None)
+        elif h == signal.SIG_DFL:
+            signal.raise_signal(got[0])
+
+
 def worker_init(parent: int | None = None) -> None:
     """Pool worker set-up: ignore Ctrl-C (the parent handles it), take the
-    default SIGTERM, and die with the parent (Linux ``PR_SET_PDEATHSIG``),
+    default SIGTERM and SIGHUP, and die with the parent (Linux ``PR_SET_PDEATHSIG``),
     so no worker outlives a killed run holding its pipes.
 
     Parameters
@@ -271,6 +305,7 @@ def worker_init(parent: int | None = None) -> None:
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)      # not the parent's (nor _launch's recorder)
     try:
         import ctypes
 
