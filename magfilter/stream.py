@@ -282,6 +282,9 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
         if m:
             if m > has.size:
                 has = np.ones(2 * m, bool)
+            if i.min() < a0:
+                raise RuntimeError(f"stream: estimate of sample {int(i.min()) + base} is older than the arrival "
+                                   "times kept (a bug: its latency would be another sample's)")
             publish(ests.time, ests.state, ests.covariance, has[:m], ests.valid, arrivals[i - a0], i)
 
     for item in frames:

@@ -8,6 +8,7 @@ as a user does, in a fresh interpreter."""
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 import os
 import signal
 import stat
@@ -303,6 +304,9 @@ except KeyboardInterrupt:
 """
 
 
+@pytest.mark.skipif((multiprocessing.get_start_method(allow_none=True)
+                     or multiprocessing.get_all_start_methods()[0]) != "fork",
+                    reason="the pool forks its workers at the first submit only under the fork start method")
 def test_a_signal_between_a_workers_fork_and_the_pools_record_does_not_hang_the_exit():
     """The window CI hit once (SIGTERM to a pointwise run printed its line,
     then the process never exited): a worker forked but not yet recorded by
@@ -335,6 +339,9 @@ except KeyboardInterrupt:
 """
 
 
+@pytest.mark.skipif((multiprocessing.get_start_method(allow_none=True)
+                     or multiprocessing.get_all_start_methods()[0]) != "fork",
+                    reason="the pool forks its workers at the first submit only under the fork start method")
 def test_a_ctrl_c_while_the_workers_are_forked_is_not_lost():
     """Python drops an exception raised in its after-fork hooks: a Ctrl-C
     whose handler ran there was lost, and the run went on to its end with

@@ -228,7 +228,8 @@ def worker_pool(workers: int, initializer: Callable[[int | None], None] | None =
     queue is cancelled and every worker started since the pool was made is
     killed, before the exception goes on.  That includes a worker whose fork
     a signal interrupted before the pool recorded it: the pool does not know
-    it, and the interpreter's exit would wait for it for ever.
+    it, and the interpreter's exit would wait for it for ever.  (Any other
+    multiprocessing child the block starts is killed too.)
 
     Parameters
     ----------
@@ -240,7 +241,8 @@ def worker_pool(workers: int, initializer: Callable[[int | None], None] | None =
         it (the default is :func:`worker_init`).
     """
     before = {p.pid for p in multiprocessing.active_children()}
-    forked = multiprocessing.get_start_method() == "fork"
+    forked = (multiprocessing.get_start_method(allow_none=True)
+              or multiprocessing.get_all_start_methods()[0]) == "fork"
     pool = ProcessPoolExecutor(max_workers=workers, initializer=initializer or worker_init,
                                initargs=(os.getpid() if forked else None,))
     try:

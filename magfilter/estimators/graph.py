@@ -1276,7 +1276,9 @@ def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, fi
         steps = (f", then up to {refine} parabolic steps in log q" if refine else "")
         notes[what] = (f"{q:.3g} {unit} (maximum marginal likelihood, decades from the configured "
                        f"{tried[0][0]:.3g} within [{lo:.3g}, {hi:.3g}]{steps}; log evidence against the "
-                       f"chosen: {rows})")
+                       f"chosen: {rows})" if best is not None else
+                       f"{q:.3g} {unit} (as configured: no value tried within [{lo:.3g}, {hi:.3g}] could be "
+                       f"solved: {', '.join(f'{t:.2g}' for t, _ in sorted(tried))})")
         bare = what[len("auto_"):]
         notes[bare + "_tried"] = np.array([t for t, _ in tried])
         notes[bare + "_log_evidence"] = np.array([e - e_best for _, e in tried])

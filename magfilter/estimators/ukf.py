@@ -1666,7 +1666,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                     break
                 estimating = True
                 cost = total(x, u, cs)
-                dipole = (x, p, run, cost, u, u_std)          # kept unless the multipole earns its place
+                dipole = (x, p, run, cost, u, u_std, done)    # kept unless the multipole earns its place
                 pending, target, moved = prop, done + int(passes), False
                 continue
             prop = gauss_newton(x, u, cs, estimating)
@@ -1718,7 +1718,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             f"dipole (the score test asked for the multipole ({test_info['auto_source_score']:.4g} > "
             f"{test_info['auto_source_threshold']:.4g}), but its passes lowered the cost by only "
             f"{dipole[3] - cost:.4g}: the dipole's solution kept)")
-        x, p, run, cost, u, u_std = dipole
+        x, p, run, cost, u, u_std, done = dipole
     if callable(p):
         p = p()                          # the accepted pass's covariance
     if run is not None and offsets:
