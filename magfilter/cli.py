@@ -461,6 +461,27 @@ def _setup_logging(quiet: bool, verbose: bool) -> None:
     log.setLevel(logging.ERROR if quiet else logging.DEBUG if verbose else logging.WARNING)
 
 
+def run() -> None:
+    """The ``magfilter`` command: :func:`main`, then the exit.
+
+    A run ended by a signal (exit 130 or 143) leaves at once, once its
+    temporaries are gone and its line is printed: the interpreter's normal
+    exit joins every thread and child process, and one left in an odd state
+    by the signal (a pool worker forked but not yet recorded by its pool)
+    would hold it for ever; the workers die with this process
+    (:func:`~magfilter.estimators.common.worker_init`).
+    """
+    import os
+
+    code = main()
+    if code in (130, 143):
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(OSError, ValueError):
+                stream.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     import logging

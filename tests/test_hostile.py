@@ -352,6 +352,28 @@ def test_a_ctrl_c_while_the_workers_are_forked_is_not_lost():
     assert run.returncode == 0 and "interrupted" in run.stdout, (run.stdout, run.stderr)
 
 
+A_TERMINATED_RUN_WITH_A_THREAD_LEFT = """
+import threading
+from magfilter import cli
+threading.Thread(target=threading.Event().wait).start()     # never ends: the normal exit would wait for it
+cli.main = lambda: 143                                       # the run ended by SIGTERM (its line printed)
+cli.run()
+"""
+
+
+def test_a_run_ended_by_a_signal_exits_whatever_it_leaves_behind():
+    """``magfilter`` (cli.run) leaves at once after a signal ended the run:
+    the interpreter's normal exit joins every thread and child, and one the
+    signal left in an odd state held it for ever (CI, session 10: a pointwise
+    run printed "terminated; no output written" and never exited)."""
+    try:
+        run = subprocess.run([sys.executable, "-c", A_TERMINATED_RUN_WITH_A_THREAD_LEFT], capture_output=True,
+                             text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the terminated run did not exit")
+    assert run.returncode == 143, run.stderr
+
+
 def test_sigterm_during_the_write_leaves_no_part(files, tmp_path, monkeypatch):
     """SIGTERM arriving while the output is being written (a slow write
     simulated in-process): the temporary goes, the old file stays."""
