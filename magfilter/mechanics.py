@@ -652,6 +652,12 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
     return theta, cov_theta, float(sol.fun @ sol.fun)
 
 
+def crossings(x: np.ndarray, valid: np.ndarray, plane: float) -> np.ndarray:
+    """Samples ``k`` (both ``k`` and ``k + 1`` valid) after which the track's
+    ``x`` crosses ``x = plane`` going forward."""
+    return np.flatnonzero(valid[:-1] & valid[1:] & (x[:-1] <= plane) & (x[1:] > plane))
+
+
 def crossing(chain: Chain, valid: np.ndarray, plane: float, side: str) -> dict | None:
     """The sample in the air next to the first crossing of ``x = plane``: the
     last one before it (``side='before'``, the entry) or the first one after
@@ -659,7 +665,7 @@ def crossing(chain: Chain, valid: np.ndarray, plane: float, side: str) -> dict |
     its speed and velocity are those at the plane, with the variance of that
     sample (no crossing-time term: the speed is constant in the air)."""
     x = chain.x
-    idx = np.flatnonzero(valid[:-1] & valid[1:] & (x[:-1, 0] <= plane) & (x[1:, 0] > plane))
+    idx = crossings(x[:, 0], valid, plane)
     if idx.size == 0:
         return None
     k = int(idx[0]) + (1 if side == "after" else 0)

@@ -249,9 +249,8 @@ def worker_pool(workers: int, initializer: Callable[[int | None], None] | None =
         _launch(pool)
         yield pool
     except BaseException:
-        procs = list(getattr(pool, "_processes", {}).values())
         pool.shutdown(wait=False, cancel_futures=True)
-        procs += [p for p in multiprocessing.active_children() if p.pid not in before]
+        procs = [p for p in multiprocessing.active_children() if p.pid not in before]   # the pool's among them
         for p in procs:
             with contextlib.suppress(OSError, ValueError, AttributeError):
                 p.kill()

@@ -1879,6 +1879,11 @@ def stops_inside(shot: Shot, run: FilterRun, q_accel: float, q_dipole: float) ->
 
     if shot.entry_x is None or shot.exit_x is None:
         return False
+    # a track that crosses the exit plane does not stop inside (drag_law's exit crossing): the
+    # smoothed means decide it, without the covariances and the law's fit
+    xs = rts_smooth(run, shot.time, q_accel, q_dipole, covariance=False)[0]
+    if mech.crossings(xs[:, 0], run.processed & np.all(np.isfinite(xs), axis=1), shot.exit_x).size:
+        return False
     xs, ps = rts_smooth(run, shot.time, q_accel, q_dipole)
     chain = mech.rts_chain(run, shot.time, xs, ps)
     valid = run.processed & np.all(np.isfinite(xs), axis=1)
