@@ -677,12 +677,18 @@ def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray, p0: np.
                            f"at sample {int(k0)})", far_field_V=far)
 
 
+FAR_FIELD_HELD = 1.0
+"""The far field (in one sample's noise, :func:`far_field_held`) above which
+a pre-trigger window is no quiet pre-trigger for the filters that take its
+offsets as exact (the rule of the first pass and of the causal start)."""
+
+
 def far_field_held(ch: Channels) -> float:
     """The far field a pre-trigger window held, as predicted by
     :func:`far_field_offsets` (``ch.far_field_V``), in one sample's noise:
     the largest over the coils (0 where none was predicted).
 
-    Above 1 the window is no quiet pre-trigger for the filters that take
+    Above :data:`FAR_FIELD_HELD` the window is no quiet pre-trigger for the filters that take
     its offsets as exact: a record started near the array, whose "quiet"
     window :func:`quiet` passes because a nearly constant level has neither
     trend nor spread (tumbling started 0.7 m out, 0.1 %: 22-29 samples

@@ -98,7 +98,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     held = False
     if ch.offsets_measured and cfg.health.offsets == "auto":
         # the far field out of the pre-trigger's offsets first, from the filters' start
-        from ..preprocess import far_field_held, far_field_offsets
+        from ..preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
 
         try:
             with warnings.catch_warnings():
@@ -117,7 +117,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
         # with the window refused 0.27 / 0.19 mm at 0.98 / 1.00).  Far
         # starts' windows hold 0.02-0.13 deviations (complex_manoeuvre far
         # 0.1 %) and keep the pre-trigger's offsets.
-        held = not inexact and far_field_held(cff) > 1.0
+        held = not inexact and far_field_held(cff) > FAR_FIELD_HELD
         if inexact or held:
             ch = cff
     if (ch.offsets_measured and not inexact and not held) or cfg.health.offsets != "auto":

@@ -2226,10 +2226,10 @@ class BatchStart:
         far field is biased itself, and so is the far field predicted from
         it (tumbling late 0.1 %: corrected offsets off by 1.0-1.3 noise
         deviations rms from the first fit's start, 0.2 from the true start)."""
-        from ..preprocess import far_field_held, far_field_offsets
+        from ..preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
 
         cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
-        if far_field_held(cff) <= 1.0:
+        if far_field_held(cff) <= FAR_FIELD_HELD:
             return got
         refits = 0
         for _ in range(FAR_FIELD_REFITS):
@@ -3412,7 +3412,7 @@ class Tracker:
         index); returns the backlog's estimates, from the start's first
         sample to the last one held, as arrays."""
         self.init = (int(init[0]) + base, init[1], init[2])
-        from ..preprocess import far_field_held, far_field_offsets
+        from ..preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
 
         # the filter takes the offsets as exact: less the far field in the pre-trigger (or the batch
         # start's estimates where none measured them), their std in the noise
@@ -3431,7 +3431,7 @@ class Tracker:
             ch = start_offsets(ch, self.start_info)
             self._cons = []
         elif ch.far_field_V is not None and ch.offset_std is not None and self.cfg.health.offsets == "auto" \
-                and exact and far_field_held(ch) > 1.0:
+                and exact and far_field_held(ch) > FAR_FIELD_HELD:
             # a quiet pre-trigger that held the far field above one sample's noise on some coil (the rule
             # of offsets.first_pass_offsets, which the causal start cannot follow: no first pass over the
             # record): the corrected offsets' error is bounded by the whole correction, not by the
