@@ -90,7 +90,7 @@ from ..config import Config, as_config
 from ..data import MagfilterError, Shot, Track
 from ..health import channels_of
 from ..measurement import Observations
-from ..models import scaled_dynamics, state_scale
+from ..models import Q_DIPOLE_POINT_FLOOR, scaled_dynamics, state_scale
 from ..physics import (
     ORDER_SCALE,
     SHAPE_PRIOR,
@@ -1180,7 +1180,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
 DRAG_Q_LOW = 1.0
 """Lowest white acceleration (m^2/s^3) the likelihood may leave with the drag
 law (the grid's top is ``[model] q_accel``)."""
-Q_DIPOLE_RANGE = (1e8, 1e14)
+Q_DIPOLE_RANGE = (Q_DIPOLE_POINT_FLOOR, 1e14)
 """The grid's bounds for the moment's process noise (A^2 m^4/s^3).  The floor
 is measured: on straight_yaw (a 5 deg, 400 Hz yaw) at 1 % noise the
 likelihood prefers 1e7 by 12 log units over 1e8, and 1e7 gives 1.98 mm at

@@ -86,7 +86,7 @@ from ..config import Config, as_config
 from ..data import Shot, Track
 from ..health import channels_of
 from ..measurement import Observations
-from ..models import dynamics_kernel, process_noise, state_scale, transition, transitions
+from ..models import Q_DIPOLE_POINT_FLOOR, dynamics_kernel, process_noise, state_scale, transition, transitions
 from ..physics import (
     SHAPE_ORDERS,
     SHAPE_PRIOR,
@@ -1865,7 +1865,7 @@ def innovation_loglik(run: FilterRun, seen: np.ndarray, gate: float) -> float:
     return float(np.nansum(run.loglik[seen]) - 0.5 * gate ** 2 * float(run.rejected.sum()))
 
 
-RTS_Q_DIPOLE_FLOOR = 1e8
+RTS_Q_DIPOLE_FLOOR = Q_DIPOLE_POINT_FLOOR
 """The lowest ``q_dipole`` (A^2 m^4/s^3) rts's walk tries where its track
 stops inside the target: the graph's floor for a point dipole
 (:data:`magfilter.estimators.graph.Q_DIPOLE_RANGE`, measured on
