@@ -13,7 +13,10 @@ over the data-only posterior Cramér-Rao bound (:func:`data_bounds`: a
 diffuse prior at the trigger; the filter bound for the causal filter, the
 smoother bound for rts and graph, the fixed-lag bound for fixedlag), a
 second ratio (the causal filter against the bound from its own seed, the
-fixed-lag smoother against the smoothing bound), 95 % position coverage,
+fixed-lag smoother against the smoothing bound), the ratio to the same
+bound with every coil's DC offset an unknown known beforehand only to its
+pre-trigger's std (:func:`pretrigger_bounds`: no estimator knows the
+offsets better; RMS over the shots with pre-trigger offsets), 95 % position coverage,
 mean 12-state NEES, lost tracks (RMSE > 3x the bound), and the shots on
 which the filter re-seeded itself (``auto_recoveries``).  A row's "seeds"
 counts the shots with a bound and an in-array estimate; "valid in array" is
@@ -78,6 +81,10 @@ def make_shot(start: float, noise: float, seed: int, rate: float = RATE):
     return shot
 
 
+def _lag(shot, cfg) -> int:
+    return int(round(float(cfg.graph.lag) / float(np.median(np.diff(shot.time)))))
+
+
 def data_bounds(shot, cfg, first):
     """Data-only bounds from ``first`` (a diffuse prior there: the estimators
     know no prior): filter, smoother and fixed-lag (``[graph] lag``)."""
@@ -85,7 +92,7 @@ def data_bounds(shot, cfg, first):
 
     f, q, jz, s = shot_information(shot, cfg.model.q_accel, cfg.model.q_dipole)
     ss = np.outer(s, s)
-    lag = int(round(float(cfg.graph.lag) / float(np.median(np.diff(shot.time)))))
+    lag = _lag(shot, cfg)
     out = {}
     for key, fn in (("filter", filter_bound), ("smoother", smoother_bound),
                     ("fixedlag", lambda *a: fixed_lag_bound(*a, lag))):
@@ -93,6 +100,18 @@ def data_bounds(shot, cfg, first):
         b[first:] = fn(f[first:], q[first:], jz[first:], DIFFUSE * np.eye(12)) * ss
         out[key] = b
     return out
+
+
+def pretrigger_bounds(shot, cfg, ch, first):
+    """The same bounds with every coil's DC offset an unknown known beforehand
+    to the pre-trigger's std (:func:`magfilter.bounds.offset_bounds`), or None
+    where the analysed channels have no pre-trigger offsets."""
+    from magfilter.bounds import offset_bounds
+
+    std = np.asarray(ch.offset_std, float) if ch.offset_std is not None else None
+    if not (ch.offsets_measured and ch.offset_kind == "pretrigger" and std is not None and np.all(std > 0)):
+        return None
+    return offset_bounds(shot, cfg.model.q_accel, cfg.model.q_dipole, std, first, _lag(shot, cfg))
 
 
 BOUND_OF = {"ukf": "filter", "rts": "smoother", "graph": "smoother", "fixedlag": "fixedlag"}
@@ -141,6 +160,7 @@ def run(shot, methods):
     ch = analyse_channels(shot)
     first = max(int(ch.trigger), 0)
     data = data_bounds(shot, cfg, first)
+    pre = pretrigger_bounds(shot, cfg, ch, first)
     try:
         k0, p0, seed = seed_check(shot, cfg, ch, data["filter"])
         own = bounds(shot, cfg.model.q_accel, cfg.model.q_dipole, p0, k0)[0]
@@ -163,6 +183,10 @@ def run(shot, methods):
             r2 = score(shot, tr, second, dt).get("rmse_over_bound")
             if r2 is not None:
                 rows[label]["ratio2"] = r2
+        if pre is not None:
+            r3 = score(shot, tr, pre[BOUND_OF[method]], dt).get("rmse_over_bound")
+            if r3 is not None:
+                rows[label]["ratio_offsets"] = r3
         rows[label]["recoveries"] = tr.info.get("auto_recoveries", 0)
         rows[label]["start_source"] = tr.info.get("init_source", "")
         rows[label]["events"] = len(getattr(tr, "events", {}) or {})
@@ -217,18 +241,20 @@ def table(res, noise, start, methods):
         method, update = _label(m)
         valid = sum(r.get("n_valid", 0) for r in res[m]) / max(sum(r.get("n_region", 0) for r in res[m]), 1)
         r2 = mean("ratio2")
+        ro = np.array([r["ratio_offsets"] for r in ok if "ratio_offsets" in r])
+        rms_off = f"{np.sqrt(np.mean(ro ** 2)):.2f} ({len(ro)})" if ro.size else ""
         lines.append(f"| {noise:g} | {start:g} | {method} | {update} | {len(ok)}/{len(res[m])} | {valid:.2f} | "
                      f"{rb.mean():.2f} | {np.median(rb):.2f} | {np.sqrt(np.mean(rb ** 2)):.2f} | "
-                     f"{'' if np.isnan(r2) else f'{r2:.2f}'} | {mean('pos_rmse_mm'):.3f} | "
+                     f"{'' if np.isnan(r2) else f'{r2:.2f}'} | {rms_off} | {mean('pos_rmse_mm'):.3f} | "
                      f"{mean('pos_cov95'):.2f} | {mean('nees'):.1f} | {int(np.sum(rb > 3.0))} | "
                      f"{sum(r.get('recoveries', 0) > 0 for r in res[m])} | {mean('us_per_sample'):.0f} |")
     return lines
 
 
 HEADER = ("| noise | start (m) | method | update | seeds | valid in array | RMSE / bound (mean) | "
-          "RMSE / bound (median) | RMSE / bound (RMS) | second ratio | pos RMSE mm | 95 % pos coverage | "
-          "NEES (12) | lost (> 3x bound) | re-seeded | us/sample |\n"
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "RMSE / bound (median) | RMSE / bound (RMS) | second ratio | RMSE / bound, offsets unknown (RMS, shots) | "
+          "pos RMSE mm | 95 % pos coverage | NEES (12) | lost (> 3x bound) | re-seeded | us/sample |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def main() -> None:

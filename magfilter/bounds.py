@@ -12,6 +12,13 @@ variances of the channels present.
 - **Smoother**: the diagonal blocks of the inverse of the full-trajectory
   information matrix, by block elimination (never forming the matrix).
 
+With the channels' DC offsets unknown (:func:`offset_bounds`): each
+coil's offset is a constant unknown, with the prior its pre-trigger
+measured (the mean of ``n`` quiet samples: ``noise / sqrt(n)``), carried
+as extra states that never move (:func:`with_offsets`); the bound is then
+that of a record whose offsets no estimator knows better than its data and
+its pre-trigger say.
+
 The Jacobian is evaluated on the given true trajectory, so this is the bound
 conditional on that trajectory; averaged over shots drawn from the process
 model it approaches the unconditional PCRB.  Everything runs in scaled
@@ -211,3 +218,103 @@ def bounds(shot: Shot, q_accel: float, q_dipole: float, p0: np.ndarray, k0: int 
     filt[k0:] = filter_bound(f[k0:], q[k0:], jz[k0:], p0s) * ss
     smooth[first:] = smoother_bound(f[first:], q[first:], jz[first:], p0s, k0 - first) * ss
     return filt, smooth
+
+
+def with_offsets(f: np.ndarray, q: np.ndarray, jz: np.ndarray, hw: np.ndarray, present: np.ndarray,
+                 p0: np.ndarray, offset_var: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The model terms with every channel's constant offset an unknown.
+
+    The state is augmented by ``C`` offsets ``u`` in noise units (the offset
+    over its channel's noise), which do not move (``F = I``, no process
+    noise), with the prior ``0 +- offset_var`` at the first sample.  A
+    measurement's whitened residual is ``z - h(x) - u``, so its information
+    on ``(x, u)`` is ``[[Jz, Hw^T], [Hw, D]]``, with ``Hw`` the whitened
+    Jacobian and ``D`` the channels present (1 on the diagonal where the
+    channel has a sample).  :func:`filter_bound`, :func:`smoother_bound`
+    and :func:`fixed_lag_bound` take the result as they are; their leading
+    ``n x n`` blocks are the state's bounds with the offsets unknown.
+
+    Parameters
+    ----------
+    f, q, jz, p0 : as :func:`filter_bound` (n states)
+    hw : (N, C, n) array
+        Whitened Jacobian (rows divided by the channels' noise), zero where a
+        channel has no sample.
+    present : (N, C) bool array
+        Channels with a sample.
+    offset_var : (C,) array
+        Prior variance of each offset, in noise units squared (a pre-trigger
+        mean of ``n`` samples: ``1 / n``); positive.
+
+    Returns
+    -------
+    fa, qa, jza, p0a
+        The augmented terms, ``n + C`` states.
+    """
+    nn, c = p0.shape[0], hw.shape[1]
+    na = nn + c
+    fa = np.zeros((f.shape[0], na, na))
+    fa[:, :nn, :nn] = f
+    fa[:, nn:, nn:] = np.eye(c)
+    qa = np.zeros((q.shape[0], na, na))
+    qa[:, :nn, :nn] = q
+    ja = np.zeros((jz.shape[0], na, na))
+    ja[:, :nn, :nn] = jz
+    ja[:, :nn, nn:] = np.swapaxes(hw, 1, 2)
+    ja[:, nn:, :nn] = hw
+    ja[:, nn:, nn:] = np.asarray(present, float)[:, :, None] * np.eye(c)[None]
+    p0a = np.zeros((na, na))
+    p0a[:nn, :nn] = p0
+    p0a[nn:, nn:] = np.diag(np.asarray(offset_var, float))
+    return fa, qa, ja, p0a
+
+
+def offset_bounds(shot: Shot, q_accel: float, q_dipole: float, offset_std: np.ndarray, first: int = 0,
+                  lag: int | None = None, noise: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Data-only bounds (a diffuse prior at ``first``) with the channels'
+    offsets unknown, known beforehand to ``offset_std`` (:func:`with_offsets`).
+
+    A filter that takes a pre-trigger's offsets as exact still carries their
+    error, the same on every sample: it does not average down as the noise
+    does, so on a long 1 % track it is a sizeable part of the error (process-model
+    shots started 3.5 m out: ``ukf_updates.md``, session 11).
+
+    Parameters
+    ----------
+    shot : Shot
+        With ``truth`` and ``noise_std`` (or ``noise``).
+    q_accel, q_dipole : float
+    offset_std : (C,) array
+        The offsets' std before the record (V), e.g. a pre-trigger's
+        ``Channels.offset_std``; positive.
+    first : int
+        The bounds' first sample (the diffuse prior's).
+    lag : int, optional
+        Also the fixed-lag bound of this many samples.
+    noise : (C,) array, optional
+        Channel noise std, V (default ``shot.noise_std``).
+
+    Returns
+    -------
+    dict
+        ``filter``, ``smoother`` (and ``fixedlag``): (N, 12, 12) arrays, SI,
+        NaN before ``first``.
+    """
+    noise = np.asarray(shot.noise_std if noise is None else noise, float)
+    f, q, jz, s = shot_information(shot, q_accel, q_dipole, noise=noise)
+    present = np.isfinite(shot.voltage)
+    h = jacobian_fast(shot.truth, shot.coils.position, shot.coils.axis, shot.coils.sensitivity) * s[None, None]
+    hw = h * np.where(present, 1.0 / noise[None], 0.0)[..., None]
+    var = (np.asarray(offset_std, float) / noise) ** 2
+    fa, qa, ja, p0a = with_offsets(f[first:], q[first:], jz[first:], hw[first:], present[first:],
+                                   DIFFUSE * np.eye(12), var)
+    ss = np.outer(s, s)
+    fns = {"filter": filter_bound, "smoother": smoother_bound}
+    if lag is not None:
+        fns["fixedlag"] = lambda *a: fixed_lag_bound(*a, int(lag))
+    out = {}
+    for key, fn in fns.items():
+        b = np.full((shot.n_samples, 12, 12), np.nan)
+        b[first:] = fn(fa, qa, ja, p0a)[:, :12, :12] * ss
+        out[key] = b
+    return out

@@ -8,7 +8,8 @@ import pytest
 from conftest import small_shot
 from filterpy.kalman import KalmanFilter, rts_smoother
 
-from magfilter.bounds import DIFFUSE, bounds, filter_bound, fixed_lag_bound, smoother_bound
+from magfilter.bounds import (DIFFUSE, bounds, filter_bound, fixed_lag_bound, offset_bounds, shot_information,
+                              smoother_bound, with_offsets)
 from magfilter.models import transitions
 
 
@@ -103,3 +104,67 @@ def test_fixed_lag_bound_is_the_smoother_bound_of_the_cut_trajectory():
         assert np.allclose(fl[k], cut[k], rtol=1e-9, atol=1e-12 * np.abs(cut[k]).max())
     assert np.allclose(fixed_lag_bound(f, q, jz, p0, 0), filter_bound(f, q, jz, p0))
     assert np.allclose(fixed_lag_bound(f, q, jz, p0, 40), smoother_bound(f, q, jz, p0))
+
+
+def test_bounds_with_unknown_offsets_are_the_inverse_of_the_joint_information():
+    """with_offsets: the trajectory and C constant offsets (prior 0 +- var),
+    against the dense inverse of their joint information; a prior that pins
+    the offsets gives the bound with them known."""
+    rng = np.random.default_rng(5)
+    n, c = 10, 3
+    f, q, _, _, p0, _ = _linear_model(rng, n=n, unit=1.0)
+    present = rng.uniform(size=(n, c)) > 0.2
+    hw = rng.normal(size=(n, c, 12)) * present[..., None]
+    jz = np.einsum("nci,ncj->nij", hw, hw)
+    var = np.array([0.5, 0.02, 2.0])
+    fa, qa, ja, pa = with_offsets(f, q, jz, hw, present, p0, var)
+    m = 12 * n + c
+    big = np.zeros((m, m))
+    u = slice(12 * n, m)
+    big[u, u] += np.diag(1.0 / var)
+    big[:12, :12] += np.linalg.inv(p0)
+    for k in range(n):
+        a = slice(12 * k, 12 * k + 12)
+        big[a, a] += jz[k]
+        big[a, u] += hw[k].T
+        big[u, a] += hw[k]
+        big[u, u] += np.diag(present[k].astype(float))
+    for k in range(n - 1):
+        qi = np.linalg.inv(q[k])
+        a, b = slice(12 * k, 12 * k + 12), slice(12 * k + 12, 12 * k + 24)
+        big[a, a] += f[k].T @ qi @ f[k]
+        big[b, b] += qi
+        big[a, b] -= f[k].T @ qi
+        big[b, a] -= qi @ f[k]
+    dense = np.linalg.inv(big)
+    sb = smoother_bound(fa, qa, ja, pa)
+    for k in range(n):
+        blk = dense[12 * k:12 * k + 12, 12 * k:12 * k + 12]
+        assert np.max(np.abs(sb[k, :12, :12] - blk)) < 1e-8 * np.abs(blk).max()
+    assert np.max(np.abs(sb[0, 12:, 12:] - dense[u, u])) < 1e-8 * np.abs(dense[u, u]).max()
+    # the filter's bound at the last sample is the smoother's
+    assert np.allclose(filter_bound(fa, qa, ja, pa)[-1], sb[-1], rtol=1e-8, atol=1e-12)
+    # unknown offsets loosen the bound; pinned ones give the bound with them known
+    plain = smoother_bound(f, q, jz, p0)
+    assert np.all(np.trace(sb[:, :3, :3], axis1=1, axis2=2) > np.trace(plain[:, :3, :3], axis1=1, axis2=2))
+    pinned = smoother_bound(*with_offsets(f, q, jz, hw, present, p0, np.full(c, 1e-12)))[:, :12, :12]
+    assert np.max(np.abs(pinned - plain)) < 1e-6 * np.abs(plain).max()
+
+
+def test_offset_bounds_on_a_shot_lie_above_the_known_offsets_bounds():
+    shot = small_shot("sand_target", noise=0.001, rate=2e4)
+    k0 = int(np.argmax(np.linalg.norm(shot.truth[:, :3], axis=1) < 1.0))
+    ob = offset_bounds(shot, 1e6, 1e10, shot.noise_std / np.sqrt(50.0), k0, lag=10)
+    pinned = offset_bounds(shot, 1e6, 1e10, shot.noise_std * 1e-6, k0)
+    f, q, jz, s = shot_information(shot, 1e6, 1e10)
+    known = smoother_bound(f[k0:], q[k0:], jz[k0:], DIFFUSE * np.eye(12)) * np.outer(s, s)
+    assert np.all(np.isnan(ob["smoother"][:k0])) and set(ob) == {"filter", "smoother", "fixedlag"}
+
+    def tr(b):
+        return np.trace(b[:, :3, :3], axis1=1, axis2=2)
+
+    assert np.allclose(tr(pinned["smoother"][k0:]), tr(known), rtol=1e-6, atol=0)
+    assert np.all(tr(ob["smoother"][k0:]) > tr(known) * (1 + 1e-6))
+    # the fixed-lag bound lies between the smoother's and the filter's
+    assert np.all(tr(ob["fixedlag"][k0:]) >= tr(ob["smoother"][k0:]) * (1 - 1e-9))
+    assert np.all(tr(ob["fixedlag"][k0:]) <= tr(ob["filter"][k0:]) * (1 + 1e-9))
