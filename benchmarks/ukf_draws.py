@@ -106,7 +106,7 @@ def main() -> None:
     rows, profiles = [], []
     for seed in map(int, args.seeds.split(",")):
         got = {m: [] for m in methods}
-        prof = {m: None for m in methods}
+        prof = dict.fromkeys(methods)
         t0 = time.perf_counter()
         for d, shot in draws(args.noise, args.start, seed, args.draws):
             ch = analyse_channels(shot)

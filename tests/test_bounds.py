@@ -8,8 +8,16 @@ import pytest
 from conftest import small_shot
 from filterpy.kalman import KalmanFilter, rts_smoother
 
-from magfilter.bounds import (DIFFUSE, bounds, filter_bound, fixed_lag_bound, offset_bounds, shot_information,
-                              smoother_bound, with_offsets)
+from magfilter.bounds import (
+    DIFFUSE,
+    bounds,
+    filter_bound,
+    fixed_lag_bound,
+    offset_bounds,
+    shot_information,
+    smoother_bound,
+    with_offsets,
+)
 from magfilter.models import transitions
 
 
