@@ -1047,13 +1047,36 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         choice, test = score_test(mgraph, mvalues)
         if choice == "multipole":
             kept = {k: v for k, v in info.items() if k.startswith("auto_")}
+            dipole = (model, graph, values, keys, reweight, info, source_info)
             mmodel, mgraph, mvalues, mkeys, mreweight = setup(model.calibrate, model.gains, msource, mvalues,
                                                               model.weights)
-            model, graph, keys, reweight = mmodel, mgraph, mkeys, mreweight
-            source_info = {"source_model": "multipole", **{k: v for k, v in source_info.items() if k != "source_model"}}
-            dip_iterations = info["iterations"]
-            values, info = optimise(graph, mvalues, keys, reweight, int(gc.max_iterations), progress)
-            info.update(kept, dipole_iterations=dip_iterations)
+            mvalues, minfo = optimise(mgraph, mvalues, mkeys, mreweight, int(gc.max_iterations), progress)
+            # the multipole must earn its place by the Bayes factor at the two solutions, as rts's
+            # (ukf.multipole_earns_place: the score test is not chi^2 under the dipole on a short
+            # or noisy record; 1 % far seed 16: score 24.4, the multipole's track 26.7 mm at
+            # coverage 0 against the dipole's 7.3 mm); the graph's error is half the cost
+            drop = 2.0 * (info["final_error"] - minfo["final_error"])
+            try:
+                scov = marginal(mgraph.linearize(mvalues).eliminateMultifrontal(function=gtsam.EliminateQR), SHAPE)
+            except RuntimeError:
+                scov = np.full((mmodel.n_shape, mmodel.n_shape), np.nan)
+            lead = float(mvalues.atVector(SHAPE)[0] / np.sqrt(scov[0, 0])) if scov[0, 0] > 0 else 0.0
+            keep, log_bf, occam, limit = ukf_mod.multipole_earns_place(drop, scov, SHAPE_PRIOR, lead)
+            test.update(auto_source_cost_drop=drop, auto_source_log_bayes_factor=log_bf, auto_source_occam=occam,
+                        auto_source_drop_limit=limit, auto_source_c3_z=lead)
+            if keep:
+                model, graph, values, keys, reweight = mmodel, mgraph, mvalues, mkeys, mreweight
+                source_info = {"source_model": "multipole",
+                               **{k: v for k, v in source_info.items() if k != "source_model"}}
+                dip_iterations = info["iterations"]
+                info = minfo
+                info.update(kept, dipole_iterations=dip_iterations)
+            else:
+                model, graph, values, keys, reweight, info, source_info = dipole
+                test["auto_source_model"] = (
+                    f"dipole (the score test asked for the multipole ({test['auto_source_score']:.4g} > "
+                    f"{test['auto_source_threshold']:.4g}), but at its solution "
+                    + ukf_mod.shortfall(drop, limit, occam, lead) + ": the dipole's solution kept)")
         info.update(test)
     if not jerk:
         model, graph, values, keys, reweight, info = _choose_noise(

@@ -1706,19 +1706,26 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             cs_cov = ccov
         x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
     if shape_taken and dipole is not None:
-        test_info["auto_source_cost_drop"] = dipole[3] - cost
-    if shape_taken and dipole is not None and dipole[3] - cost <= test_info["auto_source_threshold"]:
-        # the score test is a linearisation at the dipole's solution; the passes measure what the
-        # multipole gives: a cost (-2 log posterior) lowered by no more than the test's chi-square
-        # threshold is no evidence for it (straight_yaw late clean 0.1 %, a point dipole: score
-        # 3183, the passes lowered the cost by 9.5 and moved the track 0.18 -> 0.76 mm, coverage
-        # 1.00 -> 0.17), so the dipole's solution stays, and the track says so
-        shape_taken = False
-        test_info["auto_source_model"] = (
-            f"dipole (the score test asked for the multipole ({test_info['auto_source_score']:.4g} > "
-            f"{test_info['auto_source_threshold']:.4g}), but its passes lowered the cost by only "
-            f"{dipole[3] - cost:.4g}: the dipole's solution kept)")
-        x, p, run, cost, u, u_std, done = dipole
+        drop = dipole[3] - cost
+        test_info["auto_source_cost_drop"] = drop
+        lead = float(cs[0] / np.sqrt(cs_cov[0, 0])) if cs_cov[0, 0] > 0 else 0.0
+        keep, log_bf, occam, limit = multipole_earns_place(drop, cs_cov, SHAPE_PRIOR, lead)
+        test_info.update(auto_source_log_bayes_factor=log_bf, auto_source_occam=occam,
+                         auto_source_drop_limit=limit, auto_source_c3_z=lead)
+        if not keep:
+            # the score test is a linearisation at the dipole's solution and, on a short or
+            # noisy record, not chi^2 under the dipole (its process-noise prior leaves a part of
+            # the motion in the residuals, which the shape coefficients absorb: 1 % far seed 16,
+            # score 22.7, cost drop 18.0, the multipole's track 23.4 mm at coverage 0 against the
+            # dipole's 7.3 mm at 1.00); the passes measure what the multipole gives, and it must
+            # earn its place by the Bayes factor (multipole_earns_place), so the dipole's
+            # solution stays, and the track says so
+            shape_taken = False
+            test_info["auto_source_model"] = (
+                f"dipole (the score test asked for the multipole ({test_info['auto_source_score']:.4g} > "
+                f"{test_info['auto_source_threshold']:.4g}), but at its passes' solution "
+                + shortfall(drop, limit, occam, lead) + ": the dipole's solution kept)")
+            x, p, run, cost, u, u_std, done = dipole
     if callable(p):
         p = p()                          # the accepted pass's covariance
     if run is not None and offsets:
@@ -1743,6 +1750,85 @@ SHAPE_STEP = 1e-3
 """Step (scaled shape units, :data:`magfilter.physics.SHAPE_SCALE`) of the
 secant along a shape coefficient's response in :func:`trajectory_smooth`:
 small, so the column is the Gauss-Newton tangent at the new trajectory."""
+
+SHAPE_BAYES_FACTOR = 1000.0
+"""The Bayes factor the multipole must reach against the dipole once its
+passes have run (:func:`multipole_earns_place`; "decisive" on Jeffreys'
+scale): under the dipole, a Bayes factor reaches ``K`` with probability at
+most ``1/K``."""
+
+
+def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, lead_z: float,
+                          factor: float = SHAPE_BAYES_FACTOR) -> tuple[bool, float, float, float]:
+    """Whether the multipole replaces the dipole once its passes have run:
+    its Bayes factor against the dipole (Laplace approximation at the two
+    solutions) exceeds ``factor``, and its leading shape coefficient
+    ``c_3`` is determined.
+
+    ``2 ln B = drop - ln det(P0 S^-1)``: the cost drop (-2 log posterior,
+    the dipole's minus the multipole's) less the shape coefficients' Occam
+    term, the log ratio of their prior covariance ``P0 = prior_std^2 I`` to
+    their posterior ``S`` (the trajectory's own term, the same model on both
+    sides, is left out).  A fixed chi-square threshold on the drop ignores
+    how little the data determine the shape: on a short 1 % record two of
+    the three coefficients are barely narrower than their prior.
+
+    ``c_3`` (the body's axial spread, ``L^2/4 - 3 D^2/16`` for a uniform
+    cylinder) is the multipole's leading term: a finite body shows itself
+    there first (the AFRL bodies at 1 %: 10-30 deviations; c_4 and c_5 0-3),
+    and a body whose c_3 vanishes (``L ~ 0.87 D``) is squat, with higher
+    terms smaller still.  On the process-model shots where the score test
+    misjudges a point dipole the drop comes from c_4 (a fore-aft
+    asymmetry) with c_3 undetermined, the shape absorbing a part of the
+    motion that the process-noise prior leaves in the residuals; so ``c_3``
+    must differ from 0 by the test's level, ``lead_z^2 > chi^2_1`` at
+    :data:`SHAPE_TEST_PROBABILITY`.
+
+    Parameters
+    ----------
+    drop : float
+        Cost of the dipole's solution minus the multipole's.
+    shape_cov : (k, k) array
+        Posterior covariance of the scaled shape coefficients.
+    prior_std : float
+        Their prior std (the same units).
+    lead_z : float
+        ``c_3`` over its posterior std.
+    factor : float
+        The Bayes factor to reach.
+
+    Returns
+    -------
+    keep : bool
+    log_bf : float
+        ``2 ln B``.
+    occam : float
+        ``ln det(P0 S^-1)``.
+    limit : float
+        The drop the multipole needed: ``occam + 2 ln factor``.
+    """
+    cov = np.asarray(shape_cov, float)
+    sign, logdet = np.linalg.slogdet(cov) if np.all(np.isfinite(cov)) else (0.0, np.nan)
+    if not sign > 0:
+        return False, float("nan"), float("nan"), float("nan")
+    occam = float(cov.shape[0] * np.log(prior_std ** 2) - logdet)
+    limit = occam + 2.0 * float(np.log(factor))
+    log_bf = float(drop) - occam
+    lead = float(lead_z) ** 2 > float(chi2.ppf(SHAPE_TEST_PROBABILITY, 1))
+    return bool(drop > limit and lead), log_bf, occam, limit
+
+
+def shortfall(drop: float, limit: float, occam: float, lead_z: float) -> str:
+    """What the multipole missed (:func:`multipole_earns_place`), for the track's ``auto_source_model``."""
+    out = []
+    if not drop > limit:
+        out.append(f"the cost fell by only {drop:.4g}, not more than {limit:.4g} (the shape's Occam term "
+                   f"{occam:.4g} + 2 ln {SHAPE_BAYES_FACTOR:g})")
+    if not lead_z ** 2 > chi2.ppf(SHAPE_TEST_PROBABILITY, 1):
+        out.append(f"c3 is {lead_z:.3g} deviations from 0, not more than "
+                   f"{np.sqrt(chi2.ppf(SHAPE_TEST_PROBABILITY, 1)):.3g}")
+    return " and ".join(out) if out else "the Bayes factor could not be computed"
+
 
 SHAPE_TEST_PROBABILITY = 0.999
 """The source-model test's level (as the graph's): the multipole replaces

@@ -1,0 +1,152 @@
+"""The source-model choice (``[model] source = "auto"``) on point-dipole and
+finite-magnet shots: how often rts and the graph take the multipole, and
+what that choice costs.
+
+Two kinds of shot, each run with ``rts`` and ``graph`` at their defaults
+(``auto``, the shot's magnet size not given):
+
+- ``pm``: the process-model shots of ``benchmarks/ukf_updates.py``
+  (:func:`ukf_updates.make_shot`: a point dipole, eight sensors, records
+  starting 0.7 m or 3.5 m out), scored against the data-only smoothing bound
+  (RMSE / bound, 95 % position coverage);
+- ``fm``: the finite-magnet shots of ``benchmarks/finite_magnet.py``
+  (magpylib-free exact cylinder fields over coil discs; the size removed
+  from the shot), scored against the magnetic centre (position RMSE, 95 %
+  coverage).
+
+Each shot's row records the choice (``source_model``), the score statistic
+and its threshold, and where the multipole's passes ran, the cost drop and
+the criterion it was held to (``auto_source_cost_drop``,
+``auto_source_drop_limit`` where the code has them).
+
+Usage: python benchmarks/source_selection.py pm NOISE START FIRST LAST [--methods rts,graph] [--jsonl FILE]
+       python benchmarks/source_selection.py fm SHOTS NOISES SEEDS [--methods rts,graph] [--jsonl FILE]
+(SHOTS, NOISES, SEEDS comma-separated; prints one line per run and a summary table)
+"""
+
+import dataclasses
+import json
+import sys
+import time
+import warnings
+
+import numpy as np
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+
+from finite_magnet import magnetic_centre_truth
+from ukf_updates import BOUND_OF, data_bounds, make_shot
+
+from magfilter.campaign import score
+from magfilter.config import load_config
+from magfilter.estimators import run_method
+from magfilter.evaluate import track_errors
+from magfilter.preprocess import analyse_channels
+from magfilter.scenario import load_scenario, simulate
+
+warnings.simplefilter("ignore")
+KEYS = ("source_model", "auto_source_score", "auto_source_threshold", "auto_source_cost_drop",
+        "auto_source_drop_limit", "auto_source_measurements", "auto_source_model")
+
+
+def _info(tr) -> dict:
+    out = {}
+    for k in KEYS:
+        v = tr.info.get(k)
+        if v is not None:
+            out[k] = v if isinstance(v, (str, int, float)) else float(v)
+    return out
+
+
+def pm_rows(noise: float, start: float, seeds: range, methods: list[str]):
+    """Process-model shots (point dipole): one row per shot and method."""
+    for seed in seeds:
+        shot = make_shot(start, noise, seed)
+        cfg = load_config(overrides={"seed": {"workers": 1}})
+        ch = analyse_channels(shot)
+        data = data_bounds(shot, cfg, max(int(ch.trigger), 0))
+        for m in methods:
+            t0 = time.perf_counter()
+            row = {"kind": "pm", "noise": noise, "start": start, "seed": seed, "method": m}
+            try:
+                tr = run_method(shot, m, {"seed": {"workers": 1}})
+            except Exception as err:          # a failure is a result
+                yield {**row, "failed": str(err)}
+                continue
+            s = score(shot, tr, data[BOUND_OF[m]], time.perf_counter() - t0)
+            yield {**row, "seconds": time.perf_counter() - t0,
+                   **{k: s[k] for k in ("rmse_over_bound", "pos_rmse_mm", "pos_cov95", "nees") if k in s},
+                   **_info(tr)}
+
+
+def fm_rows(shots: list[str], noises: list[float], seeds: list[int], methods: list[str]):
+    """Finite-magnet shots (the size not given): one row per shot, noise, seed and method."""
+    for name in shots:
+        sc = load_scenario(name)
+        for noise in noises:
+            for seed in seeds:
+                shot = simulate(sc, noise=noise, seed=seed)
+                truth, _ = magnetic_centre_truth(shot, sc)
+                ev = dataclasses.replace(shot, truth=truth)
+                unsized = dataclasses.replace(shot, attrs={k: v for k, v in shot.attrs.items() if "magnet" not in k})
+                for m in methods:
+                    t0 = time.perf_counter()
+                    row = {"kind": "fm", "shot": name, "noise": noise, "seed": seed, "method": m}
+                    try:
+                        tr = run_method(unsized, m, {"model": {"source": "auto"}})
+                    except Exception as err:
+                        yield {**row, "failed": str(err)}
+                        continue
+                    e = track_errors(ev, tr)
+                    yield {**row, "seconds": time.perf_counter() - t0, "pos_rmse_mm": e.get("pos_rmse_mm"),
+                           "pos_cov95": e.get("pos_coverage95"), **_info(tr)}
+
+
+def summary(rows: list[dict]) -> list[str]:
+    """Per (kind, noise, start or shot, method): shots with a test, multipole choices, worst score."""
+    out = ["| kind | noise | start / shot | method | shots tested | multipole chosen | score > threshold | "
+           "max score | mean score | chosen: RMSE / bound or mm, coverage |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["kind"], r["noise"], r.get("start", r.get("shot")), r["method"]), []).append(r)
+    for (kind, noise, where, m), rs in groups.items():
+        tested = [r for r in rs if "auto_source_score" in r]
+        chosen = [r for r in tested if r.get("source_model") == "multipole"]
+        over = [r for r in tested if r["auto_source_score"] > r["auto_source_threshold"]]
+        sc = [r["auto_source_score"] for r in tested]
+        err = "rmse_over_bound" if kind == "pm" else "pos_rmse_mm"
+        cells = ", ".join(f"s{r['seed']}: {r.get(err, float('nan')):.3g} / {r.get('pos_cov95', float('nan')):.2f}"
+                          for r in chosen)
+        out.append(f"| {kind} | {noise:g} | {where} | {m} | {len(tested)}/{len(rs)} | {len(chosen)} | {len(over)} | "
+                   f"{max(sc) if sc else float('nan'):.3g} | {np.mean(sc) if sc else float('nan'):.3g} | {cells} |")
+    return out
+
+
+def main() -> None:
+    args = sys.argv[1:]
+    methods = ["rts", "graph"]
+    jsonl = None
+    if "--methods" in args:
+        methods = args[args.index("--methods") + 1].split(",")
+    if "--jsonl" in args:
+        jsonl = args[args.index("--jsonl") + 1]
+    if args[0] == "pm":
+        gen = pm_rows(float(args[1]), float(args[2]), range(int(args[3]), int(args[4])), methods)
+    else:
+        gen = fm_rows(args[1].split(","), [float(x) for x in args[2].split(",")],
+                      [int(x) for x in args[3].split(",")], methods)
+    rows = []
+    fh = open(jsonl, "a") if jsonl else None
+    for r in gen:
+        rows.append(r)
+        line = json.dumps(r)
+        if fh:
+            fh.write(line + "\n")
+            fh.flush()
+        print(line, flush=True)
+    print("\n".join(summary(rows)))
+
+
+if __name__ == "__main__":
+    main()
