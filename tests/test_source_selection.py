@@ -41,10 +41,11 @@ def _seed16_far() -> Shot:
 def test_a_point_dipole_shot_the_score_test_misjudges_keeps_the_dipole(method):
     """1 % far seed 16: the score test asks for the multipole (rts 22.7 >
     16.27, graph 24.4 > 20.5) and the multipole's solution lowers the cost by
-    18, more than the test's threshold; taken, it moved the track from 7.3 mm
-    at coverage 1.00 to 23.4 mm (graph 26.7) at coverage 0.  Its Bayes factor
-    is below SHAPE_BAYES_FACTOR: the dipole's solution stays, the track says
-    why, and its bands cover."""
+    18 (graph 40), more than the test's threshold; taken, it moved the track
+    from 7.3 mm at coverage 1.00 to 23.4 mm (graph 26.7) at coverage 0.  Its
+    c3 is not determined (rts's Bayes factor is also short of
+    SHAPE_BAYES_FACTOR): the dipole's solution stays, the track says why, and
+    its bands cover."""
     shot = _seed16_far()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -53,7 +54,8 @@ def test_a_point_dipole_shot_the_score_test_misjudges_keeps_the_dipole(method):
     assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"]
     assert tr.info["source_model"] == "dipole" and "shape_c3" not in tr.info
     assert tr.info["auto_source_model"].startswith("dipole (the score test asked for the multipole")
-    assert tr.info["auto_source_cost_drop"] <= tr.info["auto_source_drop_limit"]
+    # rts: both criteria fail (drop 18.0 <= 24.6, c3 1.3 deviations); the graph: c3 (0.6 deviations)
+    assert abs(tr.info["auto_source_c3_z"]) < 3.29
     assert e["pos_rmse_mm"] < 10.0 and e["pos_coverage95"] >= 0.9
 
 
