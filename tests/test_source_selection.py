@@ -10,7 +10,7 @@ import pytest
 
 from magfilter.data import Shot
 from magfilter.estimators import run_method
-from magfilter.estimators.ukf import SHAPE_BAYES_FACTOR, multipole_earns_place
+from magfilter.estimators.ukf import SHAPE_BAYES_FACTOR, SHAPE_LEAD_DEVIATIONS, multipole_earns_place
 from magfilter.evaluate import track_errors
 from magfilter.layouts import load_layout
 from magfilter.models import transition
@@ -55,7 +55,7 @@ def test_a_point_dipole_shot_the_score_test_misjudges_keeps_the_dipole(method):
     assert tr.info["source_model"] == "dipole" and "shape_c3" not in tr.info
     assert tr.info["auto_source_model"].startswith("dipole (the score test asked for the multipole")
     # rts: both criteria fail (drop 18.0 <= 24.6, c3 1.3 deviations); the graph: c3 (0.6 deviations)
-    assert abs(tr.info["auto_source_c3_z"]) < 3.29
+    assert abs(tr.info["auto_source_c3_z"]) < SHAPE_LEAD_DEVIATIONS
     assert e["pos_rmse_mm"] < 10.0 and e["pos_coverage95"] >= 0.9
 
 
@@ -75,6 +75,8 @@ def test_the_multipole_must_reach_the_bayes_factor_with_its_c3_determined():
     finite = np.diag(np.r_[0.04, 0.2, 0.15] ** 2)
     assert multipole_earns_place(120.0, finite, SHAPE_PRIOR, 12.0)[0]
     assert not multipole_earns_place(120.0, finite, SHAPE_PRIOR, 2.0)[0]
+    assert not multipole_earns_place(120.0, finite, SHAPE_PRIOR, -3.8)[0]      # seed 68's c3
+    assert multipole_earns_place(120.0, finite, SHAPE_PRIOR, -9.8)[0]
     assert not multipole_earns_place(30.0, finite, SHAPE_PRIOR, 12.0)[0]
     assert not multipole_earns_place(1e3, np.diag([1.0, -1.0, 1.0]), SHAPE_PRIOR, 12.0)[0]
     assert not multipole_earns_place(1e3, np.full((3, 3), np.nan), SHAPE_PRIOR, 12.0)[0]

@@ -1751,6 +1751,16 @@ SHAPE_STEP = 1e-3
 secant along a shape coefficient's response in :func:`trajectory_smooth`:
 small, so the column is the Gauss-Newton tangent at the new trajectory."""
 
+SHAPE_LEAD_DEVIATIONS = 5.0
+"""How many posterior deviations from 0 the multipole's leading shape
+coefficient ``c_3`` must be (:func:`multipole_earns_place`).  Not a
+chi-square quantile: on point-dipole process-model shots the tests'
+statistics are not chi-square (1 % far, 200 shots, rts: 5 of 122 over
+the 0.999 quantile, seed 16's motion 12 of 40 noise draws), and there
+the multipole's c_3 reached 3.8 and 4.6 deviations (seeds 68 and 127;
+seed 68's multipole 2.80x the bound at coverage 0, the dipole's 1.57x at
+1.00); the finite AFRL bodies at 1 % have 9.8 (the nosed body) to 25."""
+
 SHAPE_BAYES_FACTOR = 1000.0
 """The Bayes factor the multipole must reach against the dipole once its
 passes have run (:func:`multipole_earns_place`; "decisive" on Jeffreys'
@@ -1781,8 +1791,7 @@ def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, 
     misjudges a point dipole the drop comes from c_4 (a fore-aft
     asymmetry) with c_3 undetermined, the shape absorbing a part of the
     motion that the process-noise prior leaves in the residuals; so ``c_3``
-    must differ from 0 by the test's level, ``lead_z^2 > chi^2_1`` at
-    :data:`SHAPE_TEST_PROBABILITY`.
+    must differ from 0 by more than :data:`SHAPE_LEAD_DEVIATIONS`.
 
     Parameters
     ----------
@@ -1814,8 +1823,7 @@ def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, 
     occam = float(cov.shape[0] * np.log(prior_std ** 2) - logdet)
     limit = occam + 2.0 * float(np.log(factor))
     log_bf = float(drop) - occam
-    lead = float(lead_z) ** 2 > float(chi2.ppf(SHAPE_TEST_PROBABILITY, 1))
-    return bool(drop > limit and lead), log_bf, occam, limit
+    return bool(drop > limit and abs(float(lead_z)) > SHAPE_LEAD_DEVIATIONS), log_bf, occam, limit
 
 
 def shortfall(drop: float, limit: float, occam: float, lead_z: float) -> str:
@@ -1824,9 +1832,8 @@ def shortfall(drop: float, limit: float, occam: float, lead_z: float) -> str:
     if not drop > limit:
         out.append(f"the cost fell by only {drop:.4g}, not more than {limit:.4g} (the shape's Occam term "
                    f"{occam:.4g} + 2 ln {SHAPE_BAYES_FACTOR:g})")
-    if not lead_z ** 2 > chi2.ppf(SHAPE_TEST_PROBABILITY, 1):
-        out.append(f"c3 is {lead_z:.3g} deviations from 0, not more than "
-                   f"{np.sqrt(chi2.ppf(SHAPE_TEST_PROBABILITY, 1)):.3g}")
+    if not abs(lead_z) > SHAPE_LEAD_DEVIATIONS:
+        out.append(f"c3 is {lead_z:.3g} deviations from 0, not more than {SHAPE_LEAD_DEVIATIONS:g}")
     return " and ".join(out) if out else "the Bayes factor could not be computed"
 
 
