@@ -19,8 +19,13 @@ and its threshold, and where the multipole's passes ran, the cost drop and
 the criterion it was held to (``auto_source_cost_drop``,
 ``auto_source_drop_limit`` where the code has them).
 
+- ``draws``: one process-model shot's motion (seed ``SEED``) with other
+  noise draws (``default_rng(777000 + draw)``), to see the score's
+  distribution on one motion.
+
 Usage: python benchmarks/source_selection.py pm NOISE START FIRST LAST [--methods rts,graph] [--jsonl FILE]
        python benchmarks/source_selection.py fm SHOTS NOISES SEEDS [--methods rts,graph] [--jsonl FILE]
+       python benchmarks/source_selection.py draws NOISE START SEED FIRST LAST [--methods rts,graph] [--jsonl FILE]
 (SHOTS, NOISES, SEEDS comma-separated; prints one line per run and a summary table)
 """
 
@@ -80,6 +85,27 @@ def pm_rows(noise: float, start: float, seeds: range, methods: list[str]):
                    **_info(tr)}
 
 
+def draw_rows(noise: float, start: float, seed: int, draws: range, methods: list[str]):
+    """One motion (``make_shot``'s ``seed``), the noise drawn again: one row per draw and method."""
+    base = make_shot(start, noise, seed)
+    sigma = float(base.noise_std[0])
+    clean = base.voltage - sigma * np.random.default_rng(10_000 + seed).standard_normal(base.voltage.shape)
+    for d in draws:
+        shot = dataclasses.replace(base, voltage=clean + sigma * np.random.default_rng(777_000 + d).standard_normal(
+            clean.shape))
+        cfg = load_config(overrides={"seed": {"workers": 1}})
+        data = data_bounds(shot, cfg, max(int(analyse_channels(shot).trigger), 0))
+        for m in methods:
+            row = {"kind": "draws", "noise": noise, "start": start, "seed": seed, "draw": d, "method": m}
+            try:
+                tr = run_method(shot, m, {"seed": {"workers": 1}})
+            except Exception as err:
+                yield {**row, "failed": str(err)}
+                continue
+            s = score(shot, tr, data[BOUND_OF[m]], 0.0)
+            yield {**row, **{k: s[k] for k in ("rmse_over_bound", "pos_rmse_mm", "pos_cov95") if k in s}, **_info(tr)}
+
+
 def fm_rows(shots: list[str], noises: list[float], seeds: list[int], methods: list[str]):
     """Finite-magnet shots (the size not given): one row per shot, noise, seed and method."""
     for name in shots:
@@ -117,7 +143,7 @@ def summary(rows: list[dict]) -> list[str]:
         over = [r for r in tested if r["auto_source_score"] > r["auto_source_threshold"]]
         sc = [r["auto_source_score"] for r in tested]
         err = "rmse_over_bound" if kind == "pm" else "pos_rmse_mm"
-        cells = ", ".join(f"s{r['seed']}: {r.get(err, float('nan')):.3g} / {r.get('pos_cov95', float('nan')):.2f}"
+        cells = ", ".join(f"s{r.get('draw', r['seed'])}: {r.get(err, float('nan')):.3g} / {r.get('pos_cov95', float('nan')):.2f}"
                           for r in chosen)
         out.append(f"| {kind} | {noise:g} | {where} | {m} | {len(tested)}/{len(rs)} | {len(chosen)} | {len(over)} | "
                    f"{max(sc) if sc else float('nan'):.3g} | {np.mean(sc) if sc else float('nan'):.3g} | {cells} |")
@@ -134,6 +160,8 @@ def main() -> None:
         jsonl = args[args.index("--jsonl") + 1]
     if args[0] == "pm":
         gen = pm_rows(float(args[1]), float(args[2]), range(int(args[3]), int(args[4])), methods)
+    elif args[0] == "draws":
+        gen = draw_rows(float(args[1]), float(args[2]), int(args[3]), range(int(args[4]), int(args[5])), methods)
     else:
         gen = fm_rows(args[1].split(","), [float(x) for x in args[2].split(",")],
                       [int(x) for x in args[3].split(",")], methods)
