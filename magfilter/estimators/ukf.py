@@ -1759,13 +1759,17 @@ statistics are not chi-square (1 % far, 200 shots, rts: 5 of 122 over
 the 0.999 quantile, seed 16's motion 12 of 40 noise draws), and there
 the multipole's c_3 reached 3.8 and 4.6 deviations (seeds 68 and 127;
 seed 68's multipole 2.80x the bound at coverage 0, the dipole's 1.57x at
-1.00); the finite AFRL bodies at 1 % have 9.8 (the nosed body) to 25."""
+1.00); the finite AFRL bodies at 1 % have 8.3-9.6 (the nosed body, rts,
+seeds 3, 5, 7) to 17-25 (the uniform 200 and 150 mm bodies)."""
 
 SHAPE_BAYES_FACTOR = 1000.0
 """The Bayes factor the multipole must reach against the dipole once its
 passes have run (:func:`multipole_earns_place`; "decisive" on Jeffreys'
-scale): under the dipole, a Bayes factor reaches ``K`` with probability at
-most ``1/K``."""
+scale).  Under the dipole the exact Bayes factor, averaged over the
+prior, reaches ``K`` with probability at most ``1/K``; its Laplace
+approximation on one motion need not (1 % far seed 16: the graph's
+``2 ln B`` is 28.6 on a point dipole), hence the c_3 requirement
+(:data:`SHAPE_LEAD_DEVIATIONS`)."""
 
 
 def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, lead_z: float,
@@ -1785,7 +1789,7 @@ def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, 
 
     ``c_3`` (the body's axial spread, ``L^2/4 - 3 D^2/16`` for a uniform
     cylinder) is the multipole's leading term: a finite body shows itself
-    there first (the AFRL bodies at 1 %: 10-30 deviations; c_4 and c_5 0-3),
+    there first (the AFRL bodies at 1 %: 8-25 deviations; c_4 and c_5 0-3),
     and a body whose c_3 vanishes (``L ~ 0.87 D``) is squat, with higher
     terms smaller still.  On the process-model shots where the score test
     misjudges a point dipole the drop comes from c_4 (a fore-aft
