@@ -65,8 +65,12 @@ of flight), on the solution of the ODE from the entry crossing (parameters
 entry speed, c0, c2; the ODE is integrated by RK4).  The parameter
 covariance is ``(J^T C^-1 J)^-1``, scaled up by the fit's chi-square per
 degree of freedom where that exceeds one (written as ``chi2_dof``).  A
-covariance that is not positive definite (beyond rounding) is refused:
-:func:`drag_law` then warns and leaves the law's intervals NaN.  The
+covariance that is not positive definite (beyond rounding), a law the samples
+do not determine (a singular Jacobian, a law that accelerates the projectile,
+or samples that begin further from the entry crossing than they span) are
+refused: :func:`drag_law` then warns, writes every value of the law (c0, c2,
+their stds and correlation, the entry speed, the depth) as NaN and the reason
+in ``fit_status`` (``"ok"`` for a fit).  The
 entry speed is the fit's (the law's speed at the entry crossing, which pools
 every sample inside); the speed of the last sample in the air before the
 entry is kept as ``entry_speed_track``: the benchmark finds it biased where
@@ -550,6 +554,10 @@ def poncelet_speed(t: np.ndarray, t0: float, v0: float, c0: float, c2: float, su
     """Speed at times ``t >= t0`` under dv/dt = -(c0 + c2 v^2) from ``v0`` at ``t0``
     (RK4 over the sample intervals; at rest once the speed reaches zero).
 
+    A law that accelerates the projectile (``c0 + c2 v^2 < 0``, a trial
+    parameter of a fit) can leave every finite speed in finite time: from
+    there on the speed is ``inf``.
+
     Returns
     -------
     (len(t),) array, m/s
@@ -557,17 +565,20 @@ def poncelet_speed(t: np.ndarray, t0: float, v0: float, c0: float, c2: float, su
     t = np.asarray(t, float)
     out = np.empty_like(t)
     v, tc = float(v0), float(t0)
-    f = lambda s: -(c0 + c2 * s * s)  # noqa: E731
+    a0, a2 = float(c0), float(c2)        # Python floats: an overflow is inf, not a warning
+    f = lambda s: -(a0 + a2 * s * s)  # noqa: E731
     for i, ti in enumerate(t):
-        h = (ti - tc) / substeps
+        h = float(ti - tc) / substeps
         for _ in range(substeps if ti > tc else 0):
-            if v <= 0.0:
+            if v <= 0.0 or not v < np.inf:
                 break
             k1 = f(v)
             k2 = f(v + 0.5 * h * k1)
             k3 = f(v + 0.5 * h * k2)
             k4 = f(v + h * k3)
             v = v + h * (k1 + 2 * k2 + 2 * k3 + k4) / 6.0
+            if v != v:                   # inf - inf on the way to the blow-up
+                v = np.inf
         v = max(v, 0.0)
         tc = ti
         out[i] = v
@@ -580,9 +591,26 @@ largest, that :func:`gls_fit` treats as rounding (it adds that much to the
 diagonal); below ``-PD_TOLERANCE`` the matrix is refused."""
 
 
-class IndefiniteCovariance(ValueError):
+LAW_RCOND = 1e-10
+"""Smallest ratio of the least and greatest singular value of the fit's
+whitened Jacobian (in units of the parameters' magnitudes) that
+:func:`gls_fit` accepts: below it ``(v0, c0, c2)`` are not determined by the
+samples (the linearised covariance is then singular to double precision)."""
+
+
+class RefusedFit(ValueError):
+    """The drag law cannot be fitted to these speeds: :func:`drag_law`
+    reports no values (NaN) and says why in ``fit_status``."""
+
+
+class IndefiniteCovariance(RefusedFit):
     """The speeds' joint covariance handed to :func:`gls_fit` is not positive
     semi-definite: an error in its assembly, not something to clip."""
+
+
+class UndeterminedLaw(RefusedFit):
+    """The samples do not determine the law: the fit's Jacobian is singular
+    (:data:`LAW_RCOND`), or the law found accelerates the projectile."""
 
 
 def _correlation_cholesky(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -631,24 +659,59 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
     ------
     IndefiniteCovariance
         Where ``cov`` is not a covariance (:func:`_correlation_cholesky`).
+    UndeterminedLaw
+        Where the samples do not determine ``(v0, c0, c2)``: the whitened
+        Jacobian at the solution is singular (:data:`LAW_RCOND`; its
+        pseudo-inverse, used before session 11, dropped the undetermined
+        direction and reported c0 +- 4e-5 m/s^2 for a law whose linearised
+        std is 5e5: afrl_projectile, seed 13, 1 %), or the law found
+        accelerates the projectile at the entry speed or at the slowest speed
+        fitted.
+
+    Notes
+    -----
+    A trial law that accelerates the projectile without bound (its speed
+    ``inf``, :func:`poncelet_speed`) is given the finite speed ten times the
+    fastest sample's, so the step is rejected: the least-squares solver
+    cannot take non-finite residuals (the fit of that shot raised "array must
+    not contain infs or NaNs").
     """
     from scipy.linalg import solve_triangular
     from scipy.optimize import least_squares
 
     lo, sc = _correlation_cholesky(cov)
     unit = np.array([max(abs(theta0[0]), 1.0), max(abs(theta0[1]), 1e3), max(abs(theta0[2]), 1e-2)])
+    ceiling = 10.0 * max(float(np.max(np.abs(s))), abs(float(theta0[0])))
 
     def white(r: np.ndarray) -> np.ndarray:
         return solve_triangular(lo, r / sc, lower=True)
 
     def res(q: np.ndarray) -> np.ndarray:
         th = q * unit
-        return white(poncelet_speed(t, t0, th[0], th[1], th[2]) - s)
+        pred = poncelet_speed(t, t0, th[0], th[1], th[2])
+        return white(np.minimum(np.nan_to_num(pred, nan=ceiling, posinf=ceiling), ceiling) - s)
 
     sol = least_squares(res, theta0 / unit, method="lm", x_scale="jac")
     theta = sol.x * unit
-    jw = sol.jac / unit[None]
-    cov_theta = np.linalg.pinv(jw.T @ jw)
+    # the whitened Jacobian at the solution (central differences; the
+    # solver's own is a forward one from an earlier iterate), in units of the
+    # parameters' magnitudes, where its singular values say whether the
+    # samples determine them
+    mag = np.maximum(np.abs(theta), [1.0, 1e3, 1e-2])
+    jw = np.empty((t.size, 3))
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = 1e-6 * mag[i]
+        jw[:, i] = (res((theta + e) / unit) - res((theta - e) / unit)) / 2e-6
+    sv, vt = np.linalg.svd(jw, full_matrices=False)[1:]
+    if not (np.all(np.isfinite(sv)) and sv[-1] > LAW_RCOND * sv[0]):
+        raise UndeterminedLaw(f"the samples do not determine (v0, c0, c2): the fit's scaled singular values "
+                              f"{sv[0]:.3g} .. {sv[-1]:.3g} (ratio below {LAW_RCOND:g})")
+    v_slow = float(np.min(s))
+    if not (theta[1] + theta[2] * theta[0] ** 2 > 0 and theta[1] + theta[2] * v_slow ** 2 > 0):
+        raise UndeterminedLaw(f"the law found (c0 = {theta[1]:.4g} m/s^2, c2 = {theta[2]:.4g} 1/m) "
+                              f"accelerates the projectile between {v_slow:.4g} and {theta[0]:.4g} m/s")
+    cov_theta = (vt.T / sv ** 2) @ vt * np.outer(mag, mag)
     return theta, cov_theta, float(sol.fun @ sol.fun)
 
 
@@ -752,8 +815,10 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     Returns
     -------
     dict of the ``/mechanics`` attrs (CONTRACT.md additions) plus
-    ``entry_speed_track`` (and ``_std``), ``samples``, ``chi2_dof``,
-    ``stopped_inside``, ``penetration_depth`` and ``penetration_depth_std``; None when the track does not cross the entry
+    ``fit_status`` (``"ok"``, or ``"refused: <why>"`` with every value of
+    the law NaN: :class:`RefusedFit`), ``entry_speed_track`` (and ``_std``),
+    ``samples``, ``chi2_dof``, ``stopped_inside``, ``penetration_depth`` and
+    ``penetration_depth_std``; None when the track does not cross the entry
     plane or has fewer than 8 samples inside.
     """
     ent = crossing(chain, valid, entry_x, "before")
@@ -782,25 +847,43 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
         c = np.einsum("ic,icd,id->i", u[: m - lag], cv[lag, : m - lag], u[lag:])
         cov[np.arange(m - lag), np.arange(lag, m)] = c
         cov[np.arange(lag, m), np.arange(m - lag)] = c
-    # start: a straight line through the decelerations, -a = c0 + c2 v^2
+    # start: a straight line through the decelerations, -a = c0 + c2 v^2;
+    # where that law would accelerate the projectile (at the entry speed or
+    # the slowest speed fitted: a narrow speed range separates c0 from c2
+    # badly), the line with c0, c2 >= 0, which decelerates at every speed
     aa = -np.einsum("ic,ic->i", u, np.nan_to_num(acc[idx]))
     design = np.c_[np.ones(m), sp[idx] ** 2]
     c0s, c2s = np.linalg.lstsq(design, aa, rcond=None)[0]
     if not np.isfinite(c2s):
         c0s, c2s = 0.0, 0.0
+    if not (c0s + c2s * ent["speed"] ** 2 > 0 and c0s + c2s * np.min(sp[idx]) ** 2 > 0):
+        from scipy.optimize import nnls
+
+        c0s, c2s = nnls(design, aa)[0]
+    # the law's entry speed is its value at the entry crossing: refused where
+    # the fitted samples begin further from it than they span (the chain
+    # starts deep inside: afrl_projectile, seed 13, 1 %, the graph's RTS
+    # track from x = 0.14 m in a bed from -0.45 m: 0.9 ms to the first
+    # sample, 0.56 ms of samples; its fit was v0 561 +- 7 m/s for 760)
+    gap, span = float(chain.time[idx[0]] - ent["time"]), float(chain.time[idx[-1]] - chain.time[idx[0]])
+    status = "ok"
     try:
+        if gap > span:
+            raise UndeterminedLaw(f"the fitted samples begin {1e3 * gap:.3g} ms after the entry crossing and span "
+                                  f"{1e3 * span:.3g} ms: the entry speed would be extrapolated")
         theta, cth, chi2 = gls_fit(chain.time[idx], sp[idx], cov, ent["time"], np.array([ent["speed"], c0s, c2s]))
-    except IndefiniteCovariance as err:
-        # no weights to fit with: the law's intervals are refused (NaN), loudly
-        warnings.warn(f"drag law: {err}; c0, c2 and the entry speed are the straight-line start, without "
-                      "intervals", RuntimeWarning, stacklevel=2)
-        theta, cth, chi2 = np.array([ent["speed"], c0s, c2s]), np.full((3, 3), np.nan), np.nan
+    except RefusedFit as err:
+        # no law to report: every value of it NaN (not the start, which looked
+        # like an estimate), and the reason in fit_status
+        warnings.warn(f"drag law refused: {err}", RuntimeWarning, stacklevel=2)
+        theta, cth, chi2 = np.full(3, np.nan), np.full((3, 3), np.nan), np.nan
+        status = f"refused: {err}"
     dof = max(m - 3, 1)
     infl = max(1.0, chi2 / dof) if np.isfinite(chi2) else 1.0
     cth = cth * infl
     sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
-    out = {"model": "poncelet", "c0": float(theta[1]), "c0_std": float(sd[1]), "c2": float(theta[2]),
-           "c2_std": float(sd[2]), "c0_c2_corr": float(cth[1, 2] / max(sd[1] * sd[2], 1e-300)),
+    out = {"model": "poncelet", "fit_status": status, "c0": float(theta[1]), "c0_std": float(sd[1]),
+           "c2": float(theta[2]), "c2_std": float(sd[2]), "c0_c2_corr": float(cth[1, 2] / max(sd[1] * sd[2], 1e-300)),
            "entry_speed": float(theta[0]), "entry_speed_std": float(sd[0]),
            "entry_speed_track": ent["speed"], "entry_speed_track_std": ent["speed_std"],
            "samples": int(m), "chi2_dof": float(chi2 / dof), "stopped_inside": int(ext is None)}
@@ -810,7 +893,8 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
         out["penetration_depth"], out["penetration_depth_std"] = np.nan, np.nan
     else:
         out.update({"exit_speed": np.nan, "exit_speed_std": np.nan, "deflection": np.nan, "deflection_std": np.nan})
-        out["penetration_depth"], out["penetration_depth_std"] = penetration_depth(theta, cth)
+        out["penetration_depth"], out["penetration_depth_std"] = (penetration_depth(theta, cth) if status == "ok"
+                                                                  else (np.nan, np.nan))
     return out
 
 

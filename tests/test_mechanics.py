@@ -268,6 +268,82 @@ def test_gls_fit_refuses_an_indefinite_covariance():
     with pytest.warns(RuntimeWarning, match="indefinite"):
         m = mech.drag_law(chain, np.zeros((tt.size, 3)), valid, -0.45, 0.45)
     assert np.isnan(m["c0_std"]) and np.isnan(m["c2_std"]) and np.isnan(m["entry_speed_std"])
+    # no value of the refused law either (it used to report the straight-line start as c0, c2, v0)
+    assert np.isnan(m["c0"]) and np.isnan(m["c2"]) and np.isnan(m["entry_speed"]) and np.isnan(m["c0_c2_corr"])
+    assert m["fit_status"].startswith("refused: ") and "indefinite" in m["fit_status"]
+    # what the track itself says is kept
+    assert m["exit_speed"] > 0 and np.isfinite(m["entry_speed_track"])
+
+
+def test_refused_fit_writes_no_law_and_says_why(tmp_path):
+    """A refused fit of a projectile that stops inside: no depth from a law
+    that was not fitted, and the status survives the track file."""
+    from magfilter.data import Track
+    from magfilter.io import read_track, write_track
+
+    c0, c2 = 1e5, 0.6
+    t, x = _law_track(c0, c2, v0=500.0, exit_=0.95, n=500)
+    chain = _ar_chain(t, x, 0.2, 0.9)
+    valid = np.ones(t.size, bool)
+    a, _, _ = mech.acceleration(chain, valid)
+    ok = mech.drag_law(chain, a, valid, -0.45, 0.95)
+    assert ok["fit_status"] == "ok" and np.isfinite(ok["penetration_depth"])
+    chain.gain[:] = np.diag(np.r_[[0.9] * 3, [1.3] * 3, [0.9] * 6])
+    with pytest.warns(RuntimeWarning, match="refused"):
+        m = mech.drag_law(chain, a, valid, -0.45, 0.95)
+    assert m["stopped_inside"] == 1 and m["fit_status"].startswith("refused: ")
+    assert np.isnan(m["penetration_depth"]) and np.isnan(m["penetration_depth_std"]) and np.isnan(m["c0"])
+    from magfilter.data import ANGLE_NAMES
+
+    n = t.size
+    tr = Track(method="rts", time=t, state=x, covariance=np.broadcast_to(np.eye(12), (n, 12, 12)).copy(),
+               valid=valid, angles={a: np.zeros(n) for a in ANGLE_NAMES},
+               angles_std={a: np.ones(n) for a in ANGLE_NAMES}, mechanics=m)
+    write_track(tr, tmp_path / "t.h5")
+    back = read_track(tmp_path / "t.h5").mechanics
+    assert back["fit_status"] == m["fit_status"] and np.isnan(back["c0"])
+
+
+def test_gls_fit_survives_a_start_whose_law_blows_up():
+    """afrl_projectile seed 13 at 1 %: the graph's RTS chain starts 0.59 m
+    inside the bed, its straight-line start accelerates the projectile
+    (c2 < 0), and a trial step's law left every finite speed before the
+    samples: least_squares raised "array must not contain infs or NaNs".
+    The same geometry here (samples 0.9 ms after the entry, over 0.56 ms,
+    speeds +- 5 m/s strongly correlated), from that start: a fit, or a refusal
+    that says so, never a crash."""
+    t = 0.9e-3 + np.arange(57) * 1e-5
+    th = np.array([760.0, 0.0, 0.47])
+    lag = np.abs(np.subtract.outer(np.arange(57), np.arange(57)))
+    cov = 5.0 ** 2 * 0.9 ** lag
+    s = mech.poncelet_speed(t, 0.0, *th) + np.random.default_rng(0).multivariate_normal(np.zeros(57), cov)
+    # the trial law of that shot leaves every finite speed in 0.5 ms: inf, not an overflow
+    assert np.isinf(mech.poncelet_speed(t, 0.0, 962.4, 2.0178e6, -2.2748)[-1])
+    try:
+        got, gcov, _ = mech.gls_fit(t, s, cov, 0.0, np.array([748.5, 4.74e5, -1.22]))
+    except mech.UndeterminedLaw:
+        return
+    assert np.all(np.isfinite(got)) and np.all(np.isfinite(gcov))
+
+
+def test_drag_law_refuses_a_law_extrapolated_to_the_entry():
+    """The chain (the filter's pass) begins deep inside the target: the fitted
+    samples start further after the entry crossing than they span, so the
+    law's entry speed would be an extrapolation: refused, with NaN values."""
+    c0, c2 = 0.0, 0.47
+    t, x = _law_track(c0, c2)
+    chain = _ar_chain(t, x, 1.0, 0.9)
+    valid = np.ones(t.size, bool)
+    a, _, _ = mech.acceleration(chain, valid)
+    chain.ok[: int(np.argmax(x[:, 0] > 0.14))] = False
+    with pytest.warns(RuntimeWarning, match="extrapolated"):
+        m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    assert m["fit_status"].startswith("refused: ") and np.isnan(m["entry_speed"]) and np.isnan(m["c2"])
+    # from 0.3 m before the exit on, the samples span longer than the gap: fitted
+    chain.ok[:] = True
+    chain.ok[: int(np.argmax(x[:, 0] > -0.15))] = False
+    m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    assert m["fit_status"] == "ok" and m["c2"] == pytest.approx(c2, rel=1e-3)
 
 
 def test_windowed_acceleration_variance_is_the_quadratic_form_of_the_joint():

@@ -1427,8 +1427,9 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     the target (from the RTS track) and the drag variable's start (the
     generalised least-squares fit of the RTS speeds,
     :func:`magfilter.mechanics.drag_law`); (None, None, why) where the shot
-    has no target or the RTS track does not cross it, or (``through_only``,
-    the ``auto`` rule) where the RTS track stops inside."""
+    has no target or the RTS track does not cross it, where that fit is
+    refused (its ``fit_status``), or (``through_only``, the ``auto`` rule)
+    where the RTS track stops inside."""
     from .. import mechanics as mech
 
     if shot.entry_x is None or shot.exit_x is None:
@@ -1441,6 +1442,9 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
     if law is None:
         return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
+    if law["fit_status"] != "ok":
+        # no start for the drag variable (the RTS speeds do not determine the law)
+        return None, None, {"auto_drag_model": f"none (the RTS fit of the law: {law['fit_status']})"}
     if through_only and law["stopped_inside"]:
         return None, None, {"auto_drag_model": "none (the RTS track stops inside the target: the law is "
                                                "fitted to the smoothed speeds instead)", "stops": True}
