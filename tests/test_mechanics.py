@@ -302,6 +302,12 @@ def test_refused_fit_writes_no_law_and_says_why(tmp_path):
     write_track(tr, tmp_path / "t.h5")
     back = read_track(tmp_path / "t.h5").mechanics
     assert back["fit_status"] == m["fit_status"] and np.isnan(back["c0"])
+    # info says so, and prints no value of the law
+    from magfilter.report import describe_mechanics
+
+    lines = [ln.strip() for ln in describe_mechanics(tr)]
+    assert any("refused" in ln for ln in lines)
+    assert not any(ln.startswith(("c0 ", "c2 ", "entry speed", "penetration depth")) for ln in lines)
 
 
 def test_gls_fit_survives_a_start_whose_law_blows_up():
