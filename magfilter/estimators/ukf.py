@@ -2563,8 +2563,13 @@ def _shape_test_before_walk(shot: Shot, configured_pass: tuple, shape: Measureme
                             ) -> tuple[Measurement | None, dict]:
     """rts's source-model test where the stop walk lowered ``q_dipole``
     (:func:`stop_q_dipole`): the score test of the multipole is made on the
-    smoother of the configured ``q_dipole``'s pass, and the walk's pass
-    estimates the shape coefficients (``shape`` returned) or not (None).
+    smoother of the configured ``q_dipole``'s pass.  Where it keeps the
+    dipole (None returned) the walk's pass estimates no shape; where it
+    chooses the multipole (``shape`` returned) the walk's pass makes its own
+    test as before.  (Estimating the shape at the walk's value straight
+    away, without its test's dipole passes first, moved sand_stop at 1 %,
+    where both tests choose the multipole, further off: c2 error RMS 43 ->
+    60 % over eight-sensor seeds 0-4.)
 
     At the walk's stiffer moment the dipole's solution leaves a misfit the
     shape coefficients take up: on point-dipole shots of sand_stop (eight
@@ -2668,8 +2673,11 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                 shape, test = shape_unknowns(shot, cfg, run.source)
                 walked_test = None
                 if test and configured_pass is not None:
-                    shape, walked_test = _shape_test_before_walk(shot, configured_pass, shape, passes)
-                    test = False
+                    keep, walked_test = _shape_test_before_walk(shot, configured_pass, shape, passes)
+                    if keep is None:
+                        shape, test = None, False
+                    else:
+                        walked_test = None          # the multipole: tested again at the walk's q_dipole, as before
                 x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
                                                 offsets=cfg.ukf.smoother_offsets == "variables", shape=shape,
                                                 shape_test=test)
