@@ -693,10 +693,11 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
 
     sol = least_squares(res, theta0 / unit, method="lm", x_scale="jac")
     theta = sol.x * unit
-    # the whitened Jacobian at the solution (central differences; the
-    # solver's own is a forward one from an earlier iterate), in units of the
-    # parameters' magnitudes, where its singular values say whether the
-    # samples determine them
+    # the whitened Jacobian at the solution by central differences (the
+    # solver's returned one gave c0 +- 4e-5 m/s^2 where these give +- 5e5:
+    # afrl_projectile, seed 13, 1 %), in units of the parameters'
+    # magnitudes, where its singular values say whether the samples
+    # determine them
     mag = np.maximum(np.abs(theta), [1.0, 1e3, 1e-2])
     jw = np.empty((t.size, 3))
     for i in range(3):
