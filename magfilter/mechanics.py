@@ -661,12 +661,12 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
         Where ``cov`` is not a covariance (:func:`_correlation_cholesky`).
     UndeterminedLaw
         Where the samples do not determine ``(v0, c0, c2)``: the whitened
-        Jacobian at the solution is singular (:data:`LAW_RCOND`; its
-        pseudo-inverse, used before session 11, dropped the undetermined
-        direction and reported c0 +- 4e-5 m/s^2 for a law whose linearised
-        std is 5e5: afrl_projectile, seed 13, 1 %), or the law found
-        accelerates the projectile at the entry speed or at the slowest speed
-        fitted.
+        Jacobian at the solution is singular (:data:`LAW_RCOND`), or the
+        law found accelerates the projectile at the entry speed or at the
+        slowest speed fitted.  (Before session 11 the covariance was the
+        pseudo-inverse from the solver's returned Jacobian, without a check:
+        c0 +- 4e-5 m/s^2 on afrl_projectile, seed 13, 1 %, where central
+        differences at the solution give +- 5e5.)
 
     Notes
     -----
