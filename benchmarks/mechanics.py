@@ -47,6 +47,7 @@ VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "dr
             "graph-qdipole-fixed": ("graph", {"graph": {"q_dipole_select": "fixed"}}),
             "rts-qdipole-auto": ("rts", {"ukf": {"q_dipole_select": "auto"}}),
             "rts-qdipole-fixed": ("rts", {"ukf": {"q_dipole_select": "fixed"}}),
+            "rts-dipole": ("rts", {"model": {"source": "dipole"}}),
             **{f"graph-jerk-1e{e}": ("graph", {"graph": {"motion": "white_jerk", "q_jerk": 10.0 ** e}})
                for e in range(9, 15)}}
 """Method names beside the estimators': a method and its configuration
@@ -59,7 +60,8 @@ not chosen by the likelihood, the default before session 6; ``graph-qdipole-like
 likelihood on a point dipole too, the default of session 6's runs; ``graph-qdipole-fixed``: q_dipole as
 configured, 1e10, the default on a point dipole before session 8; ``rts-qdipole-auto``: rts with
 [ukf] q_dipole_select = "auto", q_dipole by the filter's likelihood where its track stops inside (the
-default since session 10); ``rts-qdipole-fixed``: q_dipole as configured, the default before)."""
+default since session 10); ``rts-qdipole-fixed``: q_dipole as configured, the default before; ``rts-dipole``:
+rts with [model] source = "dipole", no source test)."""
 
 EDGE = 10
 """Samples next to the planes left out of the 'interior' acceleration RMSE."""
