@@ -90,3 +90,41 @@ def test_lever_recovers_offset_and_drag_law():
     c0, c2 = out.atVector(G.DRAG) * G.DRAG_SCALE
     assert abs(d - D) < 0.5e-3, d
     assert abs(c2 - C2) < 0.005, c2
+
+
+def test_lever_factors_foresee_the_crossing_moving_over_a_sample():
+    """The window's edges as the graph builds them (``lever_edges``: ramps of
+    ``WINDOW_RAMP`` samples' travel): the linearised lever factors foresee what
+    a step of ``d`` by half a sample's travel does to them where the step moves
+    the reference point's exit crossing into the interval before.  With a step
+    edge that interval's fraction has no derivative (the linearisation
+    foresees none of its change): on afrl_nosed at 1 % Levenberg-Marquardt then
+    crept in ``d`` to its iteration cap (finite_magnet.md, session 11)."""
+    states, dt = _nosed_motion()
+    n = len(states)
+    scale = np.r_[np.full(3, 1e-4), np.full(3, 1.0), np.full(3, 1e-4), np.full(3, 1.0)]
+    ux = states[:, 6] / np.linalg.norm(states[:, 6:9], axis=1)
+    xr = states[:, 0] - D * ux                          # the reference point at the true lever
+    j = int(np.argmax(xr > EXIT))
+    travel = xr[j] - xr[j - 1]
+    edges = G.lever_edges(states[:, 0], ENTRY, EXIT)
+    assert edges[:2] == (ENTRY, EXIT) and np.isclose(edges[3], G.WINDOW_RAMP * travel, rtol=0.05)
+    d0 = D + (xr[j] - EXIT + 0.2 * travel) / ux[j]      # the crossing 0.2 samples after sample j
+    step = -0.5 * travel / ux[j] / G.LEVER_SCALE        # moves it 0.3 samples before sample j
+    values = gtsam.Values()
+    for k in range(n):
+        values.insert(G.X(k), states[k] / scale)
+    values.insert(G.DRAG, np.array([0.0, C2]) / G.DRAG_SCALE)
+    values.insert(G.LEVER, np.array([d0 / G.LEVER_SCALE]))
+    moved = gtsam.Values(values)
+    moved.update(G.LEVER, np.array([d0 / G.LEVER_SCALE + step]))
+    f, q = G._scaled_dynamics(dt, 10.0, 1e6, scale, scale)
+    change, miss = 0.0, 0.0
+    for k in range(j - 4, j + 4):
+        fac = G._lever_motion_factor(k, f, q, dt, edges, scale, scale)
+        e0, e1 = fac.whitenedError(values), fac.whitenedError(moved)
+        lin = fac.linearize(values)
+        col = lin.getA()[:, 24]                         # keys x_k, x_k+1, the lever, the drag variable
+        change += float(np.sum((e1 - e0) ** 2))
+        miss += float(np.sum((e0 + col * step - e1) ** 2))
+    assert np.sqrt(miss / change) < 0.1, np.sqrt(miss / change)

@@ -175,6 +175,8 @@ class _Model:
         # the lever (set by the caller where used: a multipole with the drag law): each interval's
         # drag-law window is the reference point's, evaluated at the current estimate where True
         self.lever_window: np.ndarray | None = None
+        # the drag law's window for the lever's factors: (entry_x, exit_x, entry ramp, exit ramp)
+        self.lever_edges: tuple[float, float, float, float] | None = None
         self._v = np.empty((1, self.z.shape[1]))
         self._j = np.empty((1, self.z.shape[1], 12))
         self.source = source
@@ -412,28 +414,80 @@ def reference_state(x: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray, np
     return y, jx, jd
 
 
-def window_fraction(xa: float, xb: float, entry_x: float, exit_x: float) -> tuple[float, float, float]:
+WINDOW_RAMP = 3.0
+"""Width of the lever's window edges, in samples' travel: inside the lever's
+motion factors the drag law's window rises from 0 to 1 linearly over this many
+samples' travel (the RTS track's at each plane, :func:`lever_edges`), centred
+on the plane, instead of a step.  With a step the fraction of an interval is
+piecewise linear in the reference point's position, and its derivative
+vanishes on the interval next to the crossing, so a Levenberg-Marquardt step
+that moves the crossing over a sample is not foreseen by the linearisation
+and is refused: on afrl_nosed seed 5 at 1 % the final solve crept 3.7 ->
+10.9 mm in ``d`` over its 30 iterations, the cap (finite_magnet.md, session
+11).  One sample's ramp still left it creeping (the fraction's curvature,
+``1 / (ramp x travel)``, against a lever that the data determine to 10 mm);
+three converge.  The ramp keeps the law's impulse (the same in total, centred
+on the plane) and spreads its onset with a standard deviation of
+``WINDOW_RAMP / sqrt(12)`` = 0.87 samples (9 us at 100 kHz: about
+``a sigma_t^2 / 2`` = 10 um of position at Poncelet's 2.7e5 m/s^2 on entry)."""
+
+
+def _ramp(x: float, plane: float, width: float) -> tuple[float, float]:
+    """The window edge at ``plane`` (0 before, 1 after, linear over ``width``
+    centred on it; a step where ``width`` is 0) and its integral from far
+    before: ``(indicator(x), integral(x))``."""
+    s = x - plane
+    if width <= 0.0:
+        return float(s > 0.0), max(s, 0.0)
+    h = 0.5 * width
+    if s <= -h:
+        return 0.0, 0.0
+    if s >= h:
+        return 1.0, s
+    return (s + h) / width, (s + h) ** 2 / (2.0 * width)
+
+
+def window_fraction(xa: float, xb: float, entry_x: float, exit_x: float, entry_ramp: float = 0.0,
+                    exit_ramp: float = 0.0) -> tuple[float, float, float]:
     """Fraction of the interval between positions ``xa`` and ``xb`` (along
     the flight line, linear in time) inside ``entry_x .. exit_x``
-    (:func:`inside_fractions` for one interval), with its derivatives
-    ``d/dxa``, ``d/dxb`` (piecewise: 0 where a plane is not inside the interval)."""
+    (:func:`inside_fractions` for one interval where the ramps are 0), with
+    its derivatives ``d/dxa``, ``d/dxb``.
+
+    The window is ``r_entry(x) - r_exit(x)``, each edge a linear ramp of width
+    ``entry_ramp``, ``exit_ramp`` (m) centred on its plane (:func:`_ramp`; a
+    step where 0: the fraction is then piecewise linear, its derivatives 0
+    where a plane is not inside the interval); the fraction is the window's
+    mean over the interval, ``(W(xb) - W(xa)) / (xb - xa)`` with ``W`` its
+    integral, so the fractions of consecutive intervals telescope to the
+    window's integral whatever the ramps."""
+    ia, wa = _ramp(xa, entry_x, entry_ramp)
+    ib, wb = _ramp(xb, entry_x, entry_ramp)
+    ja, va = _ramp(xa, exit_x, exit_ramp)
+    jb, vb = _ramp(xb, exit_x, exit_ramp)
     if xb == xa:
-        return float(entry_x < xa < exit_x), 0.0, 0.0
-    lo, hi, flip = (xa, xb, False) if xb > xa else (xb, xa, True)
-    top, bottom = min(hi, exit_x), max(lo, entry_x)
-    overlap = top - bottom
-    if overlap <= 0.0:
-        return 0.0, 0.0, 0.0
-    width = hi - lo
-    frac = overlap / width
-    dhi = (float(hi < exit_x) - frac) / width       # d frac / d hi
-    dlo = (-float(lo > entry_x) + frac) / width     # d frac / d lo
-    if frac >= 1.0:
-        return 1.0, 0.0, 0.0
-    return (frac, dhi, dlo) if flip else (frac, dlo, dhi)
+        return ia - ja, 0.0, 0.0
+    width = xb - xa
+    frac = ((wb - vb) - (wa - va)) / width
+    return frac, (frac - (ia - ja)) / width, ((ib - jb) - frac) / width
 
 
-def _lever_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, window: tuple[float, float] | None,
+def lever_edges(x: np.ndarray, entry_x: float, exit_x: float) -> tuple[float, float, float, float]:
+    """The drag law's window for the lever's motion factors: ``(entry_x,
+    exit_x, entry ramp, exit ramp)``, each ramp ``WINDOW_RAMP`` times the
+    distance between the two samples of the track's positions ``x`` (N,, along
+    the flight line) on either side of its plane (the first crossing; 0, a
+    step, where the track does not cross it)."""
+    ramps = []
+    for plane in (entry_x, exit_x):
+        with np.errstate(invalid="ignore"):
+            side = x > plane
+        k = np.flatnonzero(np.isfinite(x[:-1]) & np.isfinite(x[1:]) & (side[:-1] != side[1:]))
+        ramps.append(WINDOW_RAMP * float(abs(x[k[0] + 1] - x[k[0]])) if k.size else 0.0)
+    return float(entry_x), float(exit_x), ramps[0], ramps[1]
+
+
+def _lever_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, window: tuple[float, ...] | None,
                          scale_a: np.ndarray, scale_b: np.ndarray) -> gtsam.CustomFactor:
     """The motion factor of the body's reference point, where the tracked
     magnetic centre is ``d`` ahead of it on the moment's axis (``d`` the
@@ -456,7 +510,7 @@ def _lever_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, wind
         ea, eb = -f.copy(), eye.copy()          # de/dya, de/dyb
         if window is not None:
             c = values.atVector(DRAG) * DRAG_SCALE
-            frac, dfa, dfb = window_fraction(ya[0], yb[0], window[0], window[1])
+            frac, dfa, dfb = window_fraction(ya[0], yb[0], *window)
             acc_a, dva, dca = poncelet_acceleration(ya[3:6], c)
             acc_b, dvb, dcb = poncelet_acceleration(yb[3:6], c)
             u1 = np.zeros(12)                   # u per unit fraction
@@ -606,7 +660,7 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
                 continue
             f, qq = _scaled_dynamics(dt, *q, model.scale[k - 1], model.scale[k])
             if model.lever_window is not None and model.lever_window[k - 1]:
-                g.add(_lever_motion_factor(k - 1, f, qq, dt, (shot.entry_x, shot.exit_x), model.scale[k - 1],
+                g.add(_lever_motion_factor(k - 1, f, qq, dt, model.lever_edges, model.scale[k - 1],
                                            model.scale[k]))
             elif drag is not None and drag[k - 1] > 0.0:
                 g.add(_drag_motion_factor(k - 1, f, qq, dt, float(drag[k - 1]), model.scale[k - 1], model.scale[k]))
@@ -948,7 +1002,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     else:
         info_drag = {"auto_drag_model": "none (the constant-velocity prior everywhere; "
                                         f"drag_model = {gc.drag_model}, motion = {gc.motion})"}
-    lever_window = None
+    lever_window, window_edges = None, None
     if drag_frac is not None:
         # the intervals where the reference point may be inside the target:
         # the RTS track's, the planes widened by WINDOW_MARGIN
@@ -958,6 +1012,8 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         wide[max(n - 1, 0):] = False
         lever_window = np.zeros(n_total, bool)
         lever_window[:wide.size] = wide
+        # the window's edges: ramps WINDOW_RAMP samples' travel wide (the RTS track's at each plane)
+        window_edges = lever_edges(xs[first:n, 0], shot.entry_x, shot.exit_x)
     # with the drag law in the motion model the white acceleration is only
     # what the law leaves out: [graph] drag_q_accel (0: [model] q_accel)
     qg = float(gc.drag_q_accel) if drag_frac is not None else 0.0
@@ -989,7 +1045,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 values.insert(SHAPE, np.zeros(model.n_shape))
             keys.append((SHAPE, model.n_shape))
             if lever and lever_window is not None and not jerk:
-                model.lever_window = lever_window
+                model.lever_window, model.lever_edges = lever_window, window_edges
                 if not values.exists(LEVER):
                     values.insert(LEVER, np.zeros(1))
                 keys.append((LEVER, 1))
