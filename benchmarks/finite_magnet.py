@@ -13,7 +13,8 @@ averaged over 12.6 mm-radius coil discs.
    smoother estimates the shape) and ``auto`` on the shot without its size
    (its score test chooses), and the ``graph`` with ``[model] source`` =
    dipole, multipole (shape unknown, estimated), cylinder (size given: the
-   nosed body is given its overall 100 x 50 mm, uniform assumed) and
+   nosed body is given its overall 100 x 50 mm, uniform assumed), ``auto``
+   on the shot with its size (``sized``: the given-size check decides) and
    ``auto`` on the shot without its size (the score test at the dipole's
    solution chooses dipole or multipole).
    The nosed shot's error is against its magnetic centre (10 mm ahead of the
@@ -24,7 +25,7 @@ averaged over 12.6 mm-radius coil discs.
 Usage: python benchmarks/finite_magnet.py [--quick] [--methods rts,ukf,graph] [--shots a,b] [--noises 0.001,0]
 [--drag auto|none|poncelet] (the graph's ``[graph] drag_model``; default: its default, ``auto``)
 [--q-dipole Q] (``[model] q_dipole`` for every method; default: the configuration's)
-[--sources point:dipole,finite:multipole,finite:cylinder] (only these runs: ``point:`` or ``finite:`` and a
+[--sources point:dipole,finite:multipole,finite:cylinder,finite:sized] (only these runs: ``point:`` or ``finite:`` and a
 source, or a bare source for both; default: all)
 [--seeds 3,5,7] (the noise draws: each shot is simulated at each seed; default: the scenario's own seed)
 (prints markdown)
@@ -86,7 +87,7 @@ def magnetic_centre_truth(shot, sc):
     return t, zc
 
 
-def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str], list[str], list[str]]:
+def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str], list[str], list[str], list[str]]:
     rows = ["| shot | noise | magnet | method | source | pos RMSE (mm) | 95 % coverage | seconds | CPU seconds |",
             "|---|---|---|---|---|---|---|---|---|"]
     shape_rows = ["| shot | noise | method, source | "
@@ -98,6 +99,7 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                   "| auto chooses |",
                   "|---|---|---|---|---|---|"]
     q_rows = ["| shot | noise | magnet | source | the graph's q_dipole (`auto_q_dipole`) |", "|---|---|---|---|---|"]
+    check_rows = ["| shot | noise | source | likelihood ratio | threshold | `auto_source_check` |", "|---|---|---|---|---|---|"]
     shots = SHOTS[:1] if quick else SHOTS
     noises = [0.001] if quick else NOISES
     if "--shots" in sys.argv:
@@ -134,7 +136,8 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
             if "graph" in methods:
                 runs += [("graph", "dipole")]
                 if finite:
-                    runs += [("graph", "multipole"), ("graph", "cylinder")]
+                    # sized: auto on the shot with its size (the given-size check decides)
+                    runs += [("graph", "multipole"), ("graph", "cylinder"), ("graph", "sized")]
                 runs += [("graph", "auto")]
             if "--sources" in sys.argv:
                 want = sys.argv[sys.argv.index("--sources") + 1].split(",")
@@ -145,7 +148,7 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
             for method, src in runs:
                 t0, c0 = time.perf_counter(), time.process_time()
                 try:
-                    cfg = {"model": {"source": src}}
+                    cfg = {"model": {"source": "auto" if src == "sized" else src}}
                     if "--q-dipole" in sys.argv:
                         cfg["model"]["q_dipole"] = float(sys.argv[sys.argv.index("--q-dipole") + 1])
                     if method == "graph" and "--drag" in sys.argv:
@@ -162,6 +165,12 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                 label = src or "dipole"
                 if src == "auto":
                     label = f"auto (size not given): {tr.info.get('auto_source_model')}"
+                if src == "sized":
+                    label = f"auto (size given): {tr.info.get('source_model')}"
+                if method == "graph" and "auto_source_check" in tr.info:
+                    check_rows.append(f"| {tag} | {noise:g} | {label} | {tr.info['auto_source_check_lr']:.4g} | "
+                                      f"{tr.info['auto_source_check_threshold']:.3g} | {tr.info['auto_source_check']} |")
+                    print(check_rows[-1], file=sys.stderr, flush=True)
                 rows.append(f"| {tag} | {noise:g} | {'finite' if finite else 'point dipole'} | {method} | "
                             f"{label} | {e.get('pos_rmse_mm', float('nan')):.3f} | "
                             f"{e.get('pos_coverage95', float('nan')):.2f} | {sec:.1f} | {cpu:.1f} |")
@@ -207,7 +216,7 @@ def tracking_rows(quick: bool, methods: list[str]) -> tuple[list[str], list[str]
                 shape_rows.append(f"| {tag} | {noise:g} | graph multipole | " + " | ".join(cells)
                                   + f" | {lever} | {c2} |")
                 print(shape_rows[-1], file=sys.stderr, flush=True)
-    return rows, shape_rows, score_rows, q_rows
+    return rows, shape_rows, score_rows, q_rows, check_rows
 
 
 def speed_table() -> list[str]:
@@ -276,7 +285,7 @@ def main() -> None:
     print(f"\nDisc quadrature for 12.6 mm coils 0.25 m away: order {order} "
           f"({ph.disc_rule(order)[0].shape[0]} points), measured error {err:.1e} (tolerance 1e-7).\n")
     print("## Tracking\n")
-    rows, shape_rows, score_rows, q_rows = tracking_rows(quick, methods)
+    rows, shape_rows, score_rows, q_rows, check_rows = tracking_rows(quick, methods)
     print("\n".join(rows))
     print("\nrts and ukf take the shot's source model and coil discs (`ukf.source_model`: `dipole` is the "
           "point dipole over the discs, `cylinder` the shot's size).  Noise-free rows: rts and ukf track to "
@@ -292,6 +301,11 @@ def main() -> None:
     print("\n".join(shape_rows))
     print("\n## What auto chooses (the score test at the dipole's solution)\n")
     print("\n".join(score_rows))
+    if len(check_rows) > 2:
+        print("\n## The given size against the data (`graph._given_size_check`)\n")
+        print("The multipole of unknown shape solved from the cylinder's solution; twice its drop in error "
+              "against chi^2 on its extra variables (0.999).\n")
+        print("\n".join(check_rows))
     if len(q_rows) > 2:
         print("\n## The graph's moment process noise (`[graph] q_dipole_select`)\n")
         print("\n".join(q_rows))

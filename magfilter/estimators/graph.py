@@ -95,6 +95,7 @@ from ..physics import (
     ORDER_SCALE,
     SHAPE_PRIOR,
     Measurement,
+    cylinder_multipole,
     disc_order,
     jacobian_kernel,
     source_kernel,
@@ -1125,6 +1126,17 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         if gc.q_accel_select != "fixed":
             info["auto_q_accel"] = (f"not used (motion = white_jerk; q_accel_select = {gc.q_accel_select} "
                                     "is not applied)")
+    if source_info["source_model"] == "cylinder" and not jerk:
+        # configure from the data, and say so: do the data contradict the given cylinder?
+        alt, check = _given_size_check(shot, cfg, ch, setup, (model, graph, values, keys, reweight, info),
+                                       xs[first:n, :3])
+        info.update(check)
+        if alt is not None:
+            # auto: the multipole of unknown shape, its noise chosen as on any multipole shot
+            model, graph, values, keys, reweight, info = _choose_noise(
+                shot, cfg, setup, alt, qnow, first, n, drag_frac is not None, qa, stops)
+            info.update(check)
+            source_info = {**source_info, "source_model": "multipole"}
     info["auto_calibration"] = why
     info["auto_model_error"] = float(cfg.model.model_error)
     info.update(info_drag)
@@ -1599,6 +1611,66 @@ def fixed_lag(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info:
     return make_track(shot, "fixedlag", state, cov, valid, info, ch)
 
 
+SIZE_CHECK_PROBABILITY = 0.999
+"""The given-size check's level (:func:`_given_size_check`): the data
+contradict the shot's cylinder when twice the drop in error the multipole of
+unknown shape brings exceeds this quantile of chi^2 with one degree of freedom
+per extra variable (its shape coefficients and the lever)."""
+
+
+def _given_size_check(shot: Shot, cfg: Config, ch, setup, current: tuple,
+                      positions: np.ndarray) -> tuple[tuple | None, dict]:
+    """Do the data contradict the given cylinder?  The multipole of unknown
+    shape (c_3 .. c_7 started at the cylinder's exact moments,
+    :func:`magfilter.physics.cylinder_multipole`, and with the drag law the
+    lever, started at 0) is solved from the cylinder's solution ``current``
+    at the same process noise and robust weights; twice the drop in error is
+    a likelihood ratio, chi^2 with one degree of freedom per extra variable
+    where the shot's body is the uniform cylinder it gives (the multipole of
+    order 7 then reproduces it to its truncation error, 5e-5 of the field at
+    0.25 m from a 50 x 150 mm body, :func:`magfilter.physics.cylinder_multipole`).
+
+    Returns
+    -------
+    alt : tuple or None
+        Where ``[model] source = "auto"`` and the ratio exceeds
+        ``SIZE_CHECK_PROBABILITY``'s quantile: the multipole's ``(model, graph,
+        values, keys, reweight, info)`` to use instead; else None (an
+        explicit ``cylinder`` is kept, with a warning when contradicted).
+    info : dict
+        ``auto_source_check`` (what was found and done),
+        ``auto_source_check_lr``, ``auto_source_check_threshold``.
+    """
+    from scipy.stats import chi2
+
+    model, graph, values, keys, reweight, info = current
+    length, diameter = shot.magnet
+    msource, _ = _source(shot, cfg, ch, positions, "multipole")
+    start = gtsam.Values(values)
+    start.insert(SHAPE, cylinder_multipole(length, diameter, int(SHAPE_ORDERS.max()))[SHAPE_ORDERS - 2] / SHAPE_SCALE)
+    m2, g2, v2, k2, rw2 = setup(model.calibrate, model.gains, msource, start, model.weights)
+    v2, info2 = optimise(g2, v2, k2, rw2, int(cfg.graph.max_iterations), False)
+    dof = m2.n_shape + int(m2.lever_window is not None)
+    lr = 2.0 * (graph.error(values) - g2.error(v2))
+    limit = float(chi2.ppf(SIZE_CHECK_PROBABILITY, dof))
+    what = (f"c3..c{int(SHAPE_ORDERS.max())}" + (" and the lever" if m2.lever_window is not None else ""))
+    size = f"{length * 1e3:.4g} x {diameter * 1e3:.4g} mm"
+    out = {"auto_source_check_lr": float(lr), "auto_source_check_threshold": limit}
+    if lr <= limit:
+        out["auto_source_check"] = (f"the given cylinder ({size}) fits: the multipole of unknown shape ({what} free) "
+                                    f"lowers twice the error by {lr:.3g} <= chi2_{dof} {SIZE_CHECK_PROBABILITY:.1%} "
+                                    f"({limit:.3g})")
+        return None, out
+    found = (f"the data contradict the given cylinder ({size}): the multipole of unknown shape ({what} free) "
+             f"lowers twice the error by {lr:.3g} > chi2_{dof} {SIZE_CHECK_PROBABILITY:.1%} ({limit:.3g})")
+    if cfg.model.source == "auto":
+        out["auto_source_check"] = found + "; the multipole of unknown shape is used (source = auto)"
+        return (m2, g2, v2, k2, rw2, {**info2, **{k: v for k, v in info.items() if k.startswith("auto_")}}), out
+    out["auto_source_check"] = found + "; kept (source = cylinder, as configured): its bands are too narrow"
+    warnings.warn(f"{shot.source}: {out['auto_source_check']}", stacklevel=2)
+    return None, out
+
+
 def _source(shot: Shot, cfg: Config, ch, positions: np.ndarray,
             name: str | None = None) -> tuple[Measurement | None, dict]:
     """The measurement model ``[model] source`` asks for (``auto``: the
@@ -1680,5 +1752,7 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
             return fixed_lag(shot, cfg, progress, ch, ch_info)
         tr = batch(shot, cfg, progress, ch, ch_info)
         if cfg.model.source == "auto" and shot.magnet is not None:
-            tr.info["auto_source_model"] = "cylinder (the shot's magnet_length and magnet_diameter)"
+            tr.info["auto_source_model"] = (
+                "cylinder (the shot's magnet_length and magnet_diameter)" if tr.info.get("source_model") == "cylinder"
+                else "multipole (the shot gives a size, but the data contradict its cylinder: auto_source_check)")
         return tr
