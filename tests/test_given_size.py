@@ -30,10 +30,10 @@ def test_a_given_size_the_data_contradict_is_reported_and_auto_falls_back():
     check finds it contradicted and auto uses the multipole of unknown shape
     (the given cylinder was 3.5-6.7x its point-dipole twin at 0.1 %, its 95 %
     coverage 0.34-0.51: finite_magnet.md, session 10); the uniform
-    afrl_projectile given its true size keeps the cylinder (at 12.5 kHz, for
-    time: the check's ratio was -13 there, -4.5 at 25 kHz, against 22.5; the
-    nosed body's 70 at 25 kHz, 19 at 12.5 kHz)."""
-    tr = run_method(_sized("afrl_nosed"), "graph")
+    afrl_projectile given its true size keeps the cylinder (at 20 and 12.5 kHz,
+    for time: the check's ratios were 56 and -13 against 22.5; at 25 kHz 70
+    and -4.5, at 12.5 kHz the nosed body's only 19)."""
+    tr = run_method(_sized("afrl_nosed", rate=20e3), "graph")
     assert "contradict" in tr.info["auto_source_check"], tr.info["auto_source_check"]
     assert tr.info["auto_source_check_lr"] > tr.info["auto_source_check_threshold"]
     assert tr.info["source_model"] == "multipole" and tr.info["auto_source_model"].startswith("multipole")

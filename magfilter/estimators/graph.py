@@ -29,7 +29,10 @@ does this file):
   ``p - d m/|m|``, and inside the target (its planes widened by
   ``WINDOW_MARGIN``) the motion factors and the law's window act on it
   (:func:`_lever_motion_factor`; the track's ``lever_offset_m`` and its
-  std): the window's timing and the axis's rotation determine ``d``;
+  std): the window's timing and the axis's rotation determine ``d``; there
+  the window's edges are ramps ``WINDOW_RAMP`` samples' travel wide
+  (:func:`lever_edges`), so that the linearisation sees the crossing move
+  over a sample;
 - a coil-voltage factor per sample, ``w (h(x_k) - z_k)`` over the channels
   present at that sample (whitened voltages), with the analytic Jacobian of
   :mod:`magfilter.physics`; ``w`` are per-channel Huber weights (iteratively
@@ -41,7 +44,10 @@ does this file):
   centre) are one more shot-wide variable (prior 0 +- ``SHAPE_PRIOR``) estimated with the
   track, or the exact cylinder of the shot's ``magnet_length`` and
   ``magnet_diameter``; coils with a ``radius`` read the disc average.  By
-  default (``auto``) a shot with a magnet size uses the cylinder, any other
+  default (``auto``) a shot with a magnet size uses the cylinder unless the
+  data contradict it (:func:`_given_size_check`, run on every cylinder: the
+  multipole of unknown shape is then used; the track's ``auto_source_check``
+  says what was found), any other
   the dipole unless a score test at its solution says the shot needs the
   multipole (:func:`score_test`; the track's ``auto_source_model`` says what
   was chosen, with the statistic and the shape coefficients);
