@@ -29,7 +29,10 @@ does this file):
   ``p - d m/|m|``, and inside the target (its planes widened by
   ``WINDOW_MARGIN``) the motion factors and the law's window act on it
   (:func:`_lever_motion_factor`; the track's ``lever_offset_m`` and its
-  std): the window's timing and the axis's rotation determine ``d``;
+  std): the window's timing and the axis's rotation determine ``d``; there
+  the window's edges are ramps ``WINDOW_RAMP`` samples' travel wide
+  (:func:`lever_edges`), so that the linearisation sees the crossing move
+  over a sample;
 - a coil-voltage factor per sample, ``w (h(x_k) - z_k)`` over the channels
   present at that sample (whitened voltages), with the analytic Jacobian of
   :mod:`magfilter.physics`; ``w`` are per-channel Huber weights (iteratively
@@ -41,7 +44,10 @@ does this file):
   centre) are one more shot-wide variable (prior 0 +- ``SHAPE_PRIOR``) estimated with the
   track, or the exact cylinder of the shot's ``magnet_length`` and
   ``magnet_diameter``; coils with a ``radius`` read the disc average.  By
-  default (``auto``) a shot with a magnet size uses the cylinder, any other
+  default (``auto``) a shot with a magnet size uses the cylinder unless the
+  data contradict it (:func:`_given_size_check`, run on every cylinder: the
+  multipole of unknown shape is then used; the track's ``auto_source_check``
+  says what was found), any other
   the dipole unless a score test at its solution says the shot needs the
   multipole (:func:`score_test`; the track's ``auto_source_model`` says what
   was chosen, with the statistic and the shape coefficients);
@@ -95,6 +101,7 @@ from ..physics import (
     ORDER_SCALE,
     SHAPE_PRIOR,
     Measurement,
+    cylinder_multipole,
     disc_order,
     jacobian_kernel,
     source_kernel,
@@ -175,6 +182,8 @@ class _Model:
         # the lever (set by the caller where used: a multipole with the drag law): each interval's
         # drag-law window is the reference point's, evaluated at the current estimate where True
         self.lever_window: np.ndarray | None = None
+        # the drag law's window for the lever's factors: (entry_x, exit_x, entry ramp, exit ramp)
+        self.lever_edges: tuple[float, float, float, float] | None = None
         self._v = np.empty((1, self.z.shape[1]))
         self._j = np.empty((1, self.z.shape[1], 12))
         self.source = source
@@ -412,28 +421,80 @@ def reference_state(x: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray, np
     return y, jx, jd
 
 
-def window_fraction(xa: float, xb: float, entry_x: float, exit_x: float) -> tuple[float, float, float]:
+WINDOW_RAMP = 3.0
+"""Width of the lever's window edges, in samples' travel: inside the lever's
+motion factors the drag law's window rises from 0 to 1 linearly over this many
+samples' travel (the RTS track's at each plane, :func:`lever_edges`), centred
+on the plane, instead of a step.  With a step the fraction of an interval is
+piecewise linear in the reference point's position, and its derivative
+vanishes on the interval next to the crossing, so a Levenberg-Marquardt step
+that moves the crossing over a sample is not foreseen by the linearisation
+and is refused: on afrl_nosed seed 5 at 1 % the final solve crept 3.7 ->
+10.9 mm in ``d`` over its 30 iterations, the cap (finite_magnet.md, session
+11).  One sample's ramp still left it creeping (the fraction's curvature,
+``1 / (ramp x travel)``, against a lever that the data determine to 10 mm);
+three converge.  The ramp keeps the law's impulse (the same in total, centred
+on the plane) and spreads its onset with a standard deviation of
+``WINDOW_RAMP / sqrt(12)`` = 0.87 samples (9 us at 100 kHz: about
+``a sigma_t^2 / 2`` = 10 um of position at Poncelet's 2.7e5 m/s^2 on entry)."""
+
+
+def _ramp(x: float, plane: float, width: float) -> tuple[float, float]:
+    """The window edge at ``plane`` (0 before, 1 after, linear over ``width``
+    centred on it; a step where ``width`` is 0) and its integral from far
+    before: ``(indicator(x), integral(x))``."""
+    s = x - plane
+    if width <= 0.0:
+        return float(s > 0.0), max(s, 0.0)
+    h = 0.5 * width
+    if s <= -h:
+        return 0.0, 0.0
+    if s >= h:
+        return 1.0, s
+    return (s + h) / width, (s + h) ** 2 / (2.0 * width)
+
+
+def window_fraction(xa: float, xb: float, entry_x: float, exit_x: float, entry_ramp: float = 0.0,
+                    exit_ramp: float = 0.0) -> tuple[float, float, float]:
     """Fraction of the interval between positions ``xa`` and ``xb`` (along
     the flight line, linear in time) inside ``entry_x .. exit_x``
-    (:func:`inside_fractions` for one interval), with its derivatives
-    ``d/dxa``, ``d/dxb`` (piecewise: 0 where a plane is not inside the interval)."""
+    (:func:`inside_fractions` for one interval where the ramps are 0), with
+    its derivatives ``d/dxa``, ``d/dxb``.
+
+    The window is ``r_entry(x) - r_exit(x)``, each edge a linear ramp of width
+    ``entry_ramp``, ``exit_ramp`` (m) centred on its plane (:func:`_ramp`; a
+    step where 0: the fraction is then piecewise linear, its derivatives 0
+    where a plane is not inside the interval); the fraction is the window's
+    mean over the interval, ``(W(xb) - W(xa)) / (xb - xa)`` with ``W`` its
+    integral, so the fractions of consecutive intervals telescope to the
+    window's integral whatever the ramps."""
+    ia, wa = _ramp(xa, entry_x, entry_ramp)
+    ib, wb = _ramp(xb, entry_x, entry_ramp)
+    ja, va = _ramp(xa, exit_x, exit_ramp)
+    jb, vb = _ramp(xb, exit_x, exit_ramp)
     if xb == xa:
-        return float(entry_x < xa < exit_x), 0.0, 0.0
-    lo, hi, flip = (xa, xb, False) if xb > xa else (xb, xa, True)
-    top, bottom = min(hi, exit_x), max(lo, entry_x)
-    overlap = top - bottom
-    if overlap <= 0.0:
-        return 0.0, 0.0, 0.0
-    width = hi - lo
-    frac = overlap / width
-    dhi = (float(hi < exit_x) - frac) / width       # d frac / d hi
-    dlo = (-float(lo > entry_x) + frac) / width     # d frac / d lo
-    if frac >= 1.0:
-        return 1.0, 0.0, 0.0
-    return (frac, dhi, dlo) if flip else (frac, dlo, dhi)
+        return ia - ja, 0.0, 0.0
+    width = xb - xa
+    frac = ((wb - vb) - (wa - va)) / width
+    return frac, (frac - (ia - ja)) / width, ((ib - jb) - frac) / width
 
 
-def _lever_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, window: tuple[float, float] | None,
+def lever_edges(x: np.ndarray, entry_x: float, exit_x: float) -> tuple[float, float, float, float]:
+    """The drag law's window for the lever's motion factors: ``(entry_x,
+    exit_x, entry ramp, exit ramp)``, each ramp ``WINDOW_RAMP`` times the
+    distance between the two samples of the track's positions ``x`` (N,, along
+    the flight line) on either side of its plane (the first crossing; 0, a
+    step, where the track does not cross it)."""
+    ramps = []
+    for plane in (entry_x, exit_x):
+        with np.errstate(invalid="ignore"):
+            side = x > plane
+        k = np.flatnonzero(np.isfinite(x[:-1]) & np.isfinite(x[1:]) & (side[:-1] != side[1:]))
+        ramps.append(WINDOW_RAMP * float(abs(x[k[0] + 1] - x[k[0]])) if k.size else 0.0)
+    return float(entry_x), float(exit_x), ramps[0], ramps[1]
+
+
+def _lever_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, window: tuple[float, ...] | None,
                          scale_a: np.ndarray, scale_b: np.ndarray) -> gtsam.CustomFactor:
     """The motion factor of the body's reference point, where the tracked
     magnetic centre is ``d`` ahead of it on the moment's axis (``d`` the
@@ -456,7 +517,7 @@ def _lever_motion_factor(k: int, fs: np.ndarray, qs: np.ndarray, dt: float, wind
         ea, eb = -f.copy(), eye.copy()          # de/dya, de/dyb
         if window is not None:
             c = values.atVector(DRAG) * DRAG_SCALE
-            frac, dfa, dfb = window_fraction(ya[0], yb[0], window[0], window[1])
+            frac, dfa, dfb = window_fraction(ya[0], yb[0], *window)
             acc_a, dva, dca = poncelet_acceleration(ya[3:6], c)
             acc_b, dvb, dcb = poncelet_acceleration(yb[3:6], c)
             u1 = np.zeros(12)                   # u per unit fraction
@@ -606,7 +667,7 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
                 continue
             f, qq = _scaled_dynamics(dt, *q, model.scale[k - 1], model.scale[k])
             if model.lever_window is not None and model.lever_window[k - 1]:
-                g.add(_lever_motion_factor(k - 1, f, qq, dt, (shot.entry_x, shot.exit_x), model.scale[k - 1],
+                g.add(_lever_motion_factor(k - 1, f, qq, dt, model.lever_edges, model.scale[k - 1],
                                            model.scale[k]))
             elif drag is not None and drag[k - 1] > 0.0:
                 g.add(_drag_motion_factor(k - 1, f, qq, dt, float(drag[k - 1]), model.scale[k - 1], model.scale[k]))
@@ -948,7 +1009,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     else:
         info_drag = {"auto_drag_model": "none (the constant-velocity prior everywhere; "
                                         f"drag_model = {gc.drag_model}, motion = {gc.motion})"}
-    lever_window = None
+    lever_window, window_edges = None, None
     if drag_frac is not None:
         # the intervals where the reference point may be inside the target:
         # the RTS track's, the planes widened by WINDOW_MARGIN
@@ -958,6 +1019,8 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         wide[max(n - 1, 0):] = False
         lever_window = np.zeros(n_total, bool)
         lever_window[:wide.size] = wide
+        # the window's edges: ramps WINDOW_RAMP samples' travel wide (the RTS track's at each plane)
+        window_edges = lever_edges(xs[first:n, 0], shot.entry_x, shot.exit_x)
     # with the drag law in the motion model the white acceleration is only
     # what the law leaves out: [graph] drag_q_accel (0: [model] q_accel)
     qg = float(gc.drag_q_accel) if drag_frac is not None else 0.0
@@ -989,7 +1052,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 values.insert(SHAPE, np.zeros(model.n_shape))
             keys.append((SHAPE, model.n_shape))
             if lever and lever_window is not None and not jerk:
-                model.lever_window = lever_window
+                model.lever_window, model.lever_edges = lever_window, window_edges
                 if not values.exists(LEVER):
                     values.insert(LEVER, np.zeros(1))
                 keys.append((LEVER, 1))
@@ -1092,6 +1155,17 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         if gc.q_accel_select != "fixed":
             info["auto_q_accel"] = (f"not used (motion = white_jerk; q_accel_select = {gc.q_accel_select} "
                                     "is not applied)")
+    if source_info["source_model"] == "cylinder" and not jerk:
+        # configure from the data, and say so: do the data contradict the given cylinder?
+        alt, check = _given_size_check(shot, cfg, ch, setup, (model, graph, values, keys, reweight, info),
+                                       xs[first:n, :3])
+        info.update(check)
+        if alt is not None:
+            # auto: the multipole of unknown shape, its noise chosen as on any multipole shot
+            model, graph, values, keys, reweight, info = _choose_noise(
+                shot, cfg, setup, alt, qnow, first, n, drag_frac is not None, qa, stops)
+            info.update(check)
+            source_info = {**source_info, "source_model": "multipole"}
     info["auto_calibration"] = why
     info["auto_model_error"] = float(cfg.model.model_error)
     info.update(info_drag)
@@ -1570,6 +1644,66 @@ def fixed_lag(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info:
     return make_track(shot, "fixedlag", state, cov, valid, info, ch)
 
 
+SIZE_CHECK_PROBABILITY = 0.999
+"""The given-size check's level (:func:`_given_size_check`): the data
+contradict the shot's cylinder when twice the drop in error the multipole of
+unknown shape brings exceeds this quantile of chi^2 with one degree of freedom
+per extra variable (its shape coefficients and the lever)."""
+
+
+def _given_size_check(shot: Shot, cfg: Config, ch, setup, current: tuple,
+                      positions: np.ndarray) -> tuple[tuple | None, dict]:
+    """Do the data contradict the given cylinder?  The multipole of unknown
+    shape (c_3 .. c_7 started at the cylinder's exact moments,
+    :func:`magfilter.physics.cylinder_multipole`, and with the drag law the
+    lever, started at 0) is solved from the cylinder's solution ``current``
+    at the same process noise and robust weights; twice the drop in error is
+    a likelihood ratio, chi^2 with one degree of freedom per extra variable
+    where the shot's body is the uniform cylinder it gives (the multipole of
+    order 7 then reproduces it to its truncation error, 5e-5 of the field at
+    0.25 m from a 50 x 150 mm body, :func:`magfilter.physics.cylinder_multipole`).
+
+    Returns
+    -------
+    alt : tuple or None
+        Where ``[model] source = "auto"`` and the ratio exceeds
+        ``SIZE_CHECK_PROBABILITY``'s quantile: the multipole's ``(model, graph,
+        values, keys, reweight, info)`` to use instead; else None (an
+        explicit ``cylinder`` is kept, with a warning when contradicted).
+    info : dict
+        ``auto_source_check`` (what was found and done),
+        ``auto_source_check_lr``, ``auto_source_check_threshold``.
+    """
+    from scipy.stats import chi2
+
+    model, graph, values, keys, reweight, info = current
+    length, diameter = shot.magnet
+    msource, _ = _source(shot, cfg, ch, positions, "multipole")
+    start = gtsam.Values(values)
+    start.insert(SHAPE, cylinder_multipole(length, diameter, int(SHAPE_ORDERS.max()))[SHAPE_ORDERS - 2] / SHAPE_SCALE)
+    m2, g2, v2, k2, rw2 = setup(model.calibrate, model.gains, msource, start, model.weights)
+    v2, info2 = optimise(g2, v2, k2, rw2, int(cfg.graph.max_iterations), False)
+    dof = m2.n_shape + int(m2.lever_window is not None)
+    lr = 2.0 * (graph.error(values) - g2.error(v2))
+    limit = float(chi2.ppf(SIZE_CHECK_PROBABILITY, dof))
+    what = (f"c3..c{int(SHAPE_ORDERS.max())}" + (" and the lever" if m2.lever_window is not None else ""))
+    size = f"{length * 1e3:.4g} x {diameter * 1e3:.4g} mm"
+    out = {"auto_source_check_lr": float(lr), "auto_source_check_threshold": limit}
+    if lr <= limit:
+        out["auto_source_check"] = (f"the given cylinder ({size}) fits: the multipole of unknown shape ({what} free) "
+                                    f"lowers twice the error by {lr:.3g} <= chi2_{dof} {SIZE_CHECK_PROBABILITY:.1%} "
+                                    f"({limit:.3g})")
+        return None, out
+    found = (f"the data contradict the given cylinder ({size}): the multipole of unknown shape ({what} free) "
+             f"lowers twice the error by {lr:.3g} > chi2_{dof} {SIZE_CHECK_PROBABILITY:.1%} ({limit:.3g})")
+    if cfg.model.source == "auto":
+        out["auto_source_check"] = found + "; the multipole of unknown shape is used (source = auto)"
+        return (m2, g2, v2, k2, rw2, {**info2, **{k: v for k, v in info.items() if k.startswith("auto_")}}), out
+    out["auto_source_check"] = found + "; kept (source = cylinder, as configured): its bands are too narrow"
+    warnings.warn(f"{shot.source}: {out['auto_source_check']}", stacklevel=2)
+    return None, out
+
+
 def _source(shot: Shot, cfg: Config, ch, positions: np.ndarray,
             name: str | None = None) -> tuple[Measurement | None, dict]:
     """The measurement model ``[model] source`` asks for (``auto``: the
@@ -1651,5 +1785,7 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
             return fixed_lag(shot, cfg, progress, ch, ch_info)
         tr = batch(shot, cfg, progress, ch, ch_info)
         if cfg.model.source == "auto" and shot.magnet is not None:
-            tr.info["auto_source_model"] = "cylinder (the shot's magnet_length and magnet_diameter)"
+            tr.info["auto_source_model"] = (
+                "cylinder (the shot's magnet_length and magnet_diameter)" if tr.info.get("source_model") == "cylinder"
+                else "multipole (the shot gives a size, but the data contradict its cylinder: auto_source_check)")
         return tr
