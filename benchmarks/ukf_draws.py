@@ -20,6 +20,13 @@ here) and the coverage.
 
 Usage: python benchmarks/ukf_draws.py [--noise 0.01] [--start 3.5]
 [--seeds 3,9] [--draws 40] [--methods ukf] [--profile] [--blocks 10]
+[--true-offsets]
+
+``--true-offsets``: the whole-record methods (rts, graph, fixedlag) get
+the true DC offsets (zero) with the first pass's std
+(:func:`magfilter.estimators.offsets.first_pass_std`) in place of the
+first pass's decision (:func:`~magfilter.estimators.offsets.first_pass_offsets`):
+what the offsets' choice costs on a trajectory.
 """
 
 import argparse
@@ -91,6 +98,21 @@ HEADER = ("| noise | start (m) | seed | method | tracked draws | benchmark draw:
           "|---|---|---|---|---|---|---|---|---|---|---|")
 
 
+def true_offsets() -> None:
+    """Hand the whole-record methods the true offsets (zero) with the first
+    pass's std, wherever the first pass would decide (``--true-offsets``)."""
+    from magfilter.estimators import offsets
+
+    decide = offsets.first_pass_offsets
+
+    def truth(shot, ch, cfg):
+        got, _ = decide(shot, ch, cfg)
+        return (dataclasses.replace(got, offset=np.zeros_like(got.offset), offset_std=offsets.first_pass_std(got)),
+                {"auto_offsets": "the true offsets (ukf_draws.py --true-offsets)"})
+
+    offsets.first_pass_offsets = truth
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--noise", type=float, default=0.01)
@@ -100,7 +122,10 @@ def main() -> None:
     ap.add_argument("--methods", default="ukf")
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--blocks", type=int, default=10)
+    ap.add_argument("--true-offsets", action="store_true")
     args = ap.parse_args()
+    if args.true_offsets:
+        true_offsets()
     cfg = load_config(overrides={"seed": {"workers": 1}})
     methods = args.methods.split(",")
     rows, profiles = [], []
