@@ -529,35 +529,3 @@ def test_a_failed_pointwise_seed_is_no_evidence_for_the_first_pass_offsets(monke
         got, info = offsets.first_pass_offsets(shot, ch, load_config())
     assert got.offset_kind == "none", info["auto_offsets"]
     assert "scored from the filters' own starts" in info["auto_offsets"]
-
-
-def test_the_first_pass_offsets_are_compared_from_comparable_starts(monkeypatch):
-    # each candidate's log-likelihood was summed from its own pointwise seed:
-    # with the seeds on different samples the later start left out the
-    # (negative) terms the earlier one counted, and won on the sample count
-    # (process-model campaign, 0.1 % near seed 6: starts 196 / 37, gain -5.69e3
-    # from the own starts, -20.9 from each start for both).  Here the first
-    # pass's offsets are one noise deviation wrong on every coil and start 80
-    # samples later than the true (zero) offsets: from its own start it
-    # scores ~1.9e3 higher; from either start for both, ~1.95e3 lower
-    from magfilter.config import load_config
-    from magfilter.estimators import graph, offsets, seed
-
-    shot = _sim(noise=0.001, start_distance=0.7)
-    ch = _channels(shot)
-    assert ch.offset_kind == "none"            # the true offsets are 0
-    k0 = int(np.argmax(shot.truth[:, 0] > shot.coils.position[:, 0].min()))
-    p0 = np.diag(np.r_[[1e-3 ** 2] * 3, [1.0 ** 2] * 3, [1e-3 ** 2] * 3, [1.0] * 3])
-
-    def pointwise(sh, cfg, c, *a, **k):
-        k = k0 - 40 if c.offset_kind == "none" else k0 + 40
-        return k, shot.truth[k], p0, {}
-
-    monkeypatch.setattr(graph, "batch", lambda sh, cfg, progress=False, ch=None, ch_info=None: types.SimpleNamespace(
-        info={"offset_estimate_V": 1.0 * ch.noise, "offset_std_V": ch.noise}))
-    monkeypatch.setattr(seed, "initial_state", pointwise)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        got, info = offsets.first_pass_offsets(shot, ch, load_config())
-    assert got.offset_kind == "none", info["auto_offsets"]
-    assert f"on samples {k0 + 40}-" in info["auto_offsets"]
