@@ -157,17 +157,6 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     penalty = float(np.sum(ch.usable(shot.voltage).any(axis=0)))
     gain = scores[1][0] - scores[0][0] - penalty
     how = ""
-    if np.isfinite(gain) and scores[0][1] != scores[1][1]:
-        # the pointwise seeds start on different samples: each sum from its
-        # own start weighs the sample counts, and on the samples both cover
-        # the earlier run has converged where the later one has just started
-        # (process-model campaign, 0.1 % noise, 0.7 m out, seed 6: starts 196
-        # / 37, gain -5.69e3 from the own starts, +16.4 from the own starts
-        # on samples 196-, -20.8 / -20.9 from either start for both)
-        gain, k = _common_gain(shot, cfg, (ch, new), scores)
-        gain -= penalty
-        how = (f" (the pointwise seeds start at samples {scores[0][1]} / {scores[1][1]}: both scored "
-               f"from each start on samples {k}-, averaged)")
     if not np.isfinite(gain):
         # one candidate's pointwise seed or filter run failed, which is no
         # evidence for the other's offsets (process-model campaign, 1 % noise,
@@ -176,19 +165,17 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
         # batch start and the late pointwise seed started on a wrong solution,
         # rts 34x its bound, graph 32x; with the zero offsets the batch start
         # is accepted).  Both are scored again as the filter would start with
-        # them (start_state: the batch start first), each from both starts,
-        # on the samples both runs cover; one that cannot start the filter at
-        # all loses
+        # them (start_state: the batch start first), on the samples both runs
+        # cover; one that cannot start the filter at all loses
         pw = [r[0] for r in scores]
         scores = [_score(shot, cfg, cand, "filter") for cand in (ch, new)]
-        if scores[0][2] is None or scores[1][2] is None:
-            gain = np.inf if scores[0][2] is None and scores[1][2] is not None else -np.inf
-            k = 0
-        else:
-            gain, k = _common_gain(shot, cfg, (ch, new), scores)
-            gain -= penalty
+        k = max(scores[0][1], scores[1][1])
+        both = [float(np.nansum(r[2][k:])) if r[2] is not None else -np.inf for r in scores]
+        gain = both[1] - both[0] - penalty
+        if scores[0][2] is None and scores[1][2] is not None:
+            gain = np.inf
         how = (f" (the pointwise seeds scored {pw[0]:.3g} / {pw[1]:.3g}: scored from the "
-               f"filters' own starts, each for both, on samples {k}-)") if np.isfinite(gain) else (
+               f"filters' own starts on samples {k}-)") if np.isfinite(gain) else (
                " (a candidate's pointwise seed failed; scored from the filters' own starts: "
                + ("neither starts)" if scores[0][2] is None and scores[1][2] is None
                   else "only the " + ("first pass's" if scores[0][2] is None else "analysed") + " starts)"))
@@ -200,7 +187,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
                                  f"+{gain:.3g} after the {penalty:.0f}-offset penalty{how})"}
 
 
-def _score(shot: Shot, cfg: Config, ch, start) -> tuple[float, int, np.ndarray | None, tuple | None]:
+def _score(shot: Shot, cfg: Config, ch, start: str) -> tuple[float, int, np.ndarray | None]:
     """The UKF's innovation log-likelihood of the record with the channel
     analysis ``ch`` (its noise as analysed), less ``gate^2 / 2`` per
     rejected channel, for :func:`first_pass_offsets`.
@@ -211,11 +198,10 @@ def _score(shot: Shot, cfg: Config, ch, start) -> tuple[float, int, np.ndarray |
     cfg : Config
     ch : Channels
         The candidate offsets.
-    start : {"pointwise", "filter"} or tuple
+    start : {"pointwise", "filter"}
         Start from the pointwise seed
-        (:func:`~magfilter.estimators.seed.initial_state`), as the filter
-        does (:func:`~magfilter.estimators.ukf.start_state`), or from the
-        given ``(k0, x0, p0)``.
+        (:func:`~magfilter.estimators.seed.initial_state`) or as the filter
+        does (:func:`~magfilter.estimators.ukf.start_state`).
 
     Returns
     -------
@@ -225,8 +211,6 @@ def _score(shot: Shot, cfg: Config, ch, start) -> tuple[float, int, np.ndarray |
         The start's sample (0 on failure).
     per_sample : (N,) array or None
         Each sample's term (0 before the start); None on failure.
-    init : tuple or None
-        The start ``(k0, x0, p0)``; None on failure.
     """
     import warnings
 
@@ -238,52 +222,17 @@ def _score(shot: Shot, cfg: Config, ch, start) -> tuple[float, int, np.ndarray |
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            init = (tuple(start) if not isinstance(start, str)
-                    else initial_state(shot, cfg, ch)[:3] if start == "pointwise"
+            init = (initial_state(shot, cfg, ch)[:3] if start == "pointwise"
                     else ukf.start_state(shot, ch, cfg, ukf.source_model(shot, cfg)[0])[:3])
             run = ukf.run_filter(shot, qa, qd, init, ch, u.alpha, u.beta, u.kappa, u.gate, u.backend)
     except (MagfilterError, np.linalg.LinAlgError, ValueError):
-        return -np.inf, 0, None, None
+        return -np.inf, 0, None
     k0 = max(int(init[0]), 0)
     seen = np.zeros(shot.n_samples, bool)
     seen[k0:] = True
     rejected = np.asarray(run.rejected).reshape(shot.n_samples, -1).sum(axis=1)
     per = np.where(seen, np.nan_to_num(np.asarray(run.loglik, float)) - 0.5 * u.gate ** 2 * rejected, 0.0)
-    return (float(np.nansum(run.loglik[seen])) - 0.5 * u.gate ** 2 * float(run.rejected.sum()), k0, per,
-            tuple(init))
-
-
-def _common_gain(shot: Shot, cfg: Config, cands, scores) -> tuple[float, int]:
-    """The second candidate's log-likelihood less the first's, for
-    :func:`first_pass_offsets`, from comparable starts: both run from each
-    candidate's start, summed on the samples from the later start on, the
-    two differences averaged (no penalty).
-
-    Parameters
-    ----------
-    shot : Shot
-    cfg : Config
-    cands : (Channels, Channels)
-        The analysed offsets and the first pass's.
-    scores : two tuples of :func:`_score`
-        Their own runs, both started.
-
-    Returns
-    -------
-    gain : float
-        ``-inf`` where the first pass's run fails from a start the analysed
-        offsets' run survives, ``+inf`` the other way round.
-    k : int
-        The first sample compared.
-    """
-    k = max(scores[0][1], scores[1][1])
-    diff = []
-    for own, r in enumerate(scores):
-        other = _score(shot, cfg, cands[1 - own], r[3])
-        pair = (r, other) if own == 0 else (other, r)
-        sums = [float(np.sum(p[2][k:])) if p[2] is not None else -np.inf for p in pair]
-        diff.append(sums[1] - sums[0])
-    return float(np.mean(diff)), k
+    return float(np.nansum(run.loglik[seen])) - 0.5 * u.gate ** 2 * float(run.rejected.sum()), k0, per
 
 
 def first_pass_std(ch: Channels) -> np.ndarray:
