@@ -69,6 +69,42 @@ class _SharedFilter:
         self.mod.filter_shot = self.orig
 
 
+class _SharedChannels:
+    """The whole-record channel analysis with its first-pass offsets
+    (:func:`magfilter.estimators.offsets.shot_channels`), shared by the
+    methods of one shot.
+
+    :func:`~magfilter.estimators.run_method` asks for it once per method
+    (rts, graph and fixedlag, and ukf where it is not causal) with the same
+    shot and configuration; on a record without a pre-trigger it runs the
+    first pass (the factor graph with the offsets as variables), the larger
+    part of each method's time on a late start.  Every method is handed a
+    deep copy of the first call's result, so none can see another's changes.
+    """
+
+    def __init__(self) -> None:
+        from magfilter.estimators import offsets
+
+        self.mod, self.orig, self.key, self.value, self.hits = offsets, offsets.shot_channels, None, None, 0
+
+    def __enter__(self) -> _SharedChannels:
+        import copy
+
+        def shared(shot, cfg):
+            key = (id(shot), repr(cfg))
+            if key != self.key:
+                self.key, self.value = key, self.orig(shot, cfg)
+            else:
+                self.hits += 1
+            return copy.deepcopy(self.value)
+
+        self.mod.shot_channels = shared
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.mod.shot_channels = self.orig
+
+
 def make_shot(scen: str, start: str, fault: str, noise: float, seed: int):
     """The benchmark's shot: scenario, record start, faults, noise level and seed."""
     from magfilter.scenario import load_scenario, simulate
@@ -79,7 +115,8 @@ def make_shot(scen: str, start: str, fault: str, noise: float, seed: int):
 
 def run_one(job: tuple) -> list[dict]:
     """Simulate one shot once and run every method of the job on it (the
-    filter run shared by rts and fixedlag)."""
+    filter run shared by rts and fixedlag, the channel analysis and its
+    first-pass offsets by every method that takes them)."""
     from magfilter.estimators import run_method
     from magfilter.evaluate import track_errors
 
@@ -87,7 +124,7 @@ def run_one(job: tuple) -> list[dict]:
     warnings.simplefilter("ignore")
     shot = make_shot(scen, start, fault, noise, seed)
     rows = []
-    with _SharedFilter():
+    with _SharedFilter(), _SharedChannels():
         for m in methods:
             row = {"scenario": scen, "start": start, "faults": fault, "noise": noise, "seed": seed, "method": m,
                    "config": json.dumps(overrides, sort_keys=True)}
