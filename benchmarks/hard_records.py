@@ -226,6 +226,72 @@ def before_after(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+IGNORED_AUTO = ("auto_noise_median_V", "auto_attrs", "auto_source_shape", "auto_source_score",
+                "auto_source_threshold", "auto_offsets_std_median")
+"""``auto`` entries :func:`flagged` does not compare (figures that move with every draw, not decisions)."""
+
+
+def _decisions(auto: str) -> dict:
+    """A row's ``auto`` string as {entry: its head} (a number to two figures,
+    a text up to its first '(' or ':'), for :func:`flagged`."""
+    import re
+
+    out = {}
+    for part in re.split(r"; (?=auto_)", auto or ""):
+        name, _, value = part.partition("=")
+        if not name or name.startswith(IGNORED_AUTO):
+            continue
+        try:
+            out[name[5:]] = f"{float(value):.2g}"
+        except ValueError:
+            out[name[5:]] = re.split(r"[(:]", value)[0].strip()[:48]
+    return out
+
+
+def flagged(rows: list[dict], commit: str) -> str:
+    """Markdown table: the rows re-run on ``commit`` (``--rerun``) that are worse than the
+    latest earlier row of the same shot and method, or lost: RMSE more than
+    5 % above it; 95 % coverage outside 0.90-0.98 and further from that band
+    than before; RMSE above 3x the median of the cell's current rows (its
+    seeds) or coverage below 0.5; an error.  With the ``auto`` decisions
+    whose heads differ (:func:`_decisions`)."""
+    before: dict = {}
+    cells: dict = {}
+    current = [r for r in rows if r.get("config", "{}") == "{}" and not r.get("superseded")]
+    for r in rows:
+        if r.get("config", "{}") == "{}" and r.get("superseded"):
+            before[_key(r)] = r
+    for r in current:
+        if "error" not in r:
+            cells.setdefault(_key(r)[:4] + (r["method"],), []).append(r["rmse_mm"])
+    off = lambda c: max(0.90 - c, c - 0.98, 0.0)  # noqa: E731
+    lines = ["| scenario | start | faults | noise | method | seed | before: commit, RMSE mm, coverage | "
+             "now: commit, RMSE mm, coverage | flags | auto decisions that differ (before -> now) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted((r for r in current if _key(r) in before and r.get("commit") == commit), key=_key):
+        b = before[_key(r)]
+        flags = []
+        if "error" in r:
+            flags.append("error")
+        else:
+            if r["rmse_mm"] > 3 * np.median(cells[_key(r)[:4] + (r["method"],)]) or r["coverage"] < 0.5:
+                flags.append("lost")
+            if "error" not in b and r["rmse_mm"] > 1.05 * b["rmse_mm"]:
+                flags.append(f"RMSE {100 * (r['rmse_mm'] / b['rmse_mm'] - 1):+.0f} %")
+            if "error" not in b and off(r["coverage"]) > off(b["coverage"]) + 1e-9:
+                flags.append("coverage")
+        if not flags:
+            continue
+        db, dn = _decisions(b.get("auto", "")), _decisions(r.get("auto", ""))
+        diff = "; ".join(f"{k}: {db.get(k, '-')} -> {dn.get(k, '-')}" for k in sorted(set(db) | set(dn))
+                         if db.get(k, "-") != dn.get(k, "-"))
+        fmt = lambda x: (f"{x.get('commit', '?')}, error" if "error" in x  # noqa: E731
+                         else f"{x.get('commit', '?')}, {x['rmse_mm']:.3g}, {x['coverage']:.2f}")
+        lines.append(f"| {r['scenario']} | {r['start']} | {r['faults']} | {r['noise']:g} | {r['method']} | "
+                     f"{r['seed']} | {fmt(b)} | {fmt(r)} | {', '.join(flags)} | {diff} |")
+    return "\n".join(lines)
+
+
 def mark_superseded(rows: list[dict]) -> bool:
     """Mark a row superseded (a 'before' row) exactly when a later row of the
     same shot, method and configuration exists; return whether any flag
@@ -314,6 +380,8 @@ def main() -> None:
                          + table(current, c) for c in configs)
     if any(r.get("superseded") for r in done):
         text += "\n\n### Re-run rows: before (earlier commits) and after\n\n" + before_after(done)
+        text += (f"\n\n### Rows re-run on {commit} worse than their before row, or lost (per seed; `flagged`)"
+                 "\n\n" + flagged(done, commit))
     print(text)
     notes = RESULTS / "hard_records_notes.md"
     (RESULTS / "hard_records.md").write_text(

@@ -202,3 +202,37 @@ def test_a_source_s_shape_response_equals_the_runs_it_stands_for():
     scale = np.abs(old).max(axis=0)
     assert scale.min() > 0
     assert np.max(np.abs(new - old) / scale) < 1e-7
+
+
+def test_the_record_after_the_signal_does_not_move_the_offsets():
+    """Offsets a pre-trigger measured, estimated again by the smoother: the
+    samples after the last one where some channel sees the projectile
+    (``ukf.TAIL_SEEN`` deviations) are left out, so halving the tail's
+    voltages (about the offsets) moves neither the offsets nor the track
+    (with the tail in, the offsets absorb the weak far field, which the
+    model predicts least well: complex_manoeuvre far 0.1 %, rts 0.325 mm
+    at coverage 0.80 against 0.180 at 1.00 without it)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        x0 = np.r_[0.0, 0.02, 0.01, 300.0, 0, 0, 2.0, 0, 0, 0, 0, 0]
+        shot = simulate_process_model(load_layout("eight"), np.arange(600) / 1e5, x0, P0, QA, QD, 1e-4, 3)
+        ch = analyse_channels(shot)
+    ch.noise[:] = shot.noise_std
+    err = np.random.default_rng(7).normal(0, 1 / np.sqrt(N_PRE), ch.noise.size)
+    ch = dataclasses.replace(ch, n_pretrigger=N_PRE, offset=err * ch.noise, offset_source="pretrigger",
+                             offset_kind="pretrigger", offset_std=None)
+    assert not ch.cut_after_signal
+    z, mask = ukf._whiten(shot, ch)
+    seen = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > ukf.TAIL_SEEN)
+    tail = seen[-1] + 1
+    assert shot.n_samples - tail > 30                   # the shot has a weak tail after the signal
+    stepped = dataclasses.replace(shot, voltage=shot.voltage.copy())
+    stepped.voltage[tail:] = ch.offset + 0.5 * (shot.voltage[tail:] - ch.offset)
+    cfg = load_config()
+    first = 5
+    (xa, pa, ra), (xb, _, rb) = [ukf.trajectory_smooth(s, ch, s.truth, first, QA, QD, cfg, passes=2, offsets=True)
+                                 for s in (shot, stepped)]
+    np.testing.assert_allclose(rb.info["smoother_offset_V"], ra.info["smoother_offset_V"], rtol=0,
+                               atol=1e-3 * ch.noise.min())
+    sd = np.sqrt(np.einsum("nii->ni", pa[first:tail, :3, :3]))
+    assert np.max(np.abs(xb[first:tail, :3] - xa[first:tail, :3]) / sd) < 1e-3
