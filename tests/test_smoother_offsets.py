@@ -205,9 +205,10 @@ def test_a_source_s_shape_response_equals_the_runs_it_stands_for():
 
 
 def test_the_record_after_the_signal_does_not_move_the_offsets():
-    """Offsets a pre-trigger measured, estimated again by the smoother: the
-    samples after the last one where some channel sees the projectile
-    (``ukf.TAIL_SEEN`` deviations) are left out, so halving the tail's
+    """Offsets a pre-trigger measured, estimated again by the smoother with
+    ``[ukf] smoother_tail = "always"``: the samples after the last one
+    where some channel sees the projectile (``ukf.TAIL_SEEN`` deviations)
+    are left out, so halving the tail's
     voltages (about the offsets) moves neither the offsets nor the track
     (with the tail in, the offsets absorb the weak far field, which the
     model predicts least well: complex_manoeuvre far 0.1 %, rts 0.325 mm
@@ -228,7 +229,7 @@ def test_the_record_after_the_signal_does_not_move_the_offsets():
     assert shot.n_samples - tail > 30                   # the shot has a weak tail after the signal
     stepped = dataclasses.replace(shot, voltage=shot.voltage.copy())
     stepped.voltage[tail:] = ch.offset + 0.5 * (shot.voltage[tail:] - ch.offset)
-    cfg = load_config()
+    cfg = load_config().replace(ukf={"smoother_tail": "always"})
     first = 5
     (xa, pa, ra), (xb, _, rb) = [ukf.trajectory_smooth(s, ch, s.truth, first, QA, QD, cfg, passes=2, offsets=True)
                                  for s in (shot, stepped)]

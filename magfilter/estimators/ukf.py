@@ -1312,10 +1312,11 @@ STRONG = 20.0
 TAIL_SEEN = 5.0
 """Whitened voltage above which a sample counts as seeing the projectile
 where :func:`trajectory_smooth` cuts the tail only because it estimates
-offsets a pre-trigger measured: lower than ``STRONG``, so that a record
-whose signal stays at 6-16 deviations after its strongest samples keeps
-them (tests/test_smoother_offsets.py's process-model shots); the far
-field after the exit falls below it."""
+offsets a pre-trigger measured (``[ukf] smoother_tail = "always"``): lower
+than ``STRONG``, so that a record whose signal stays at 6-16 deviations
+after its strongest samples keeps them (tests/test_smoother_offsets.py's
+process-model shots); the far field after the exit falls below it (at 3
+complex_manoeuvre far keeps its tail's bias: 0.333 mm at coverage 0.79)."""
 
 EXTRA_PASSES = 6
 """Gauss-Newton passes :func:`trajectory_smooth` adds at most, with the
@@ -1522,14 +1523,16 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     sig, why = smoother_offset_prior(ch, cfg)
     if offset_prior is not None:
         sig, why = np.asarray(offset_prior, float), "the caller's"
-    if ch.cut_after_signal or (offsets and sig is not None):
+    if ch.cut_after_signal or (offsets and sig is not None and cfg.ukf.smoother_tail == "always"):
         # the graph's rule (Channels.cut_after_signal: offsets not a pre-trigger's, or noise at the
-        # floor), and wherever the offsets are unknowns here: after the last sample where some
-        # channel sees the projectile (STRONG deviations), the weak far field is confounded with the
-        # offsets, so those samples are left out (measured on complex_manoeuvre late with offsets;
-        # and far, offsets a pre-trigger measured to 0.05 noise deviations: with the tail in, the
-        # smoother moved them by up to 0.41 and rts gave 0.325 / 0.372 / 0.373 mm at coverage
-        # 0.80 / 0.59 / 0.55 on seeds 0-2, 0.1 %; the fixed-lag smoother on the same filter 0.19-0.25)
+        # floor): after the last sample where some channel sees the projectile (STRONG deviations),
+        # the weak far field is confounded with the offsets, so those samples are left out
+        # (measured on complex_manoeuvre late with offsets).  [ukf] smoother_tail = "always"
+        # (opt-in) cuts also where a pre-trigger measured them, below TAIL_SEEN: complex_manoeuvre
+        # far 0.1 %, offsets measured to 0.05 noise deviations, which the tail moved by up to 0.41
+        # (rts 0.325 / 0.372 mm at coverage 0.80 / 0.59 on seeds 0-1 -> 0.180 / 0.222 at 1.00 /
+        # 0.96); not the default: afrl_projectile with its size unknown, 25 kHz, 0.301 -> 0.316 mm
+        # (test_ukf_sources' 1.2x of the point dipole lost; hard_records_notes.md session 11)
         level = STRONG if ch.cut_after_signal else TAIL_SEEN
         strong = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > level)
         if strong.size and strong[-1] + 1 > first:
