@@ -546,6 +546,26 @@ m^4): the unknown is ``c / SHAPE_SCALE``."""
 SHAPE_PRIOR = 5.0
 """Prior standard deviation of the scaled shape coefficients (0.1 m, 0.025 m^2)."""
 
+BORE_DIAMETER = 0.05
+"""The widest body a shot's multipole may stand for, m: the AFRL gun fires
+50 mm projectiles (issue 13), so a magnetised body that came out of it fits
+in a 50 mm cylinder (:func:`c3_floor`)."""
+
+
+def c3_floor(diameter: float = BORE_DIAMETER) -> float:
+    """The least ``c_3`` (m^2) of a body within a cylinder of ``diameter``,
+    magnetised along its axis in one sense: ``-3 D^2 / 8``.
+
+    With ``psi`` the potential of the axial magnetisation ``M_z`` (A/m) and
+    ``r^l P_l`` the solid harmonics, ``M_l = integral M_z d/dz (r^l P_l) dV
+    = l integral M_z r^(l-1) P_(l-1) dV``, so ``c_3 = M_3 / M_1`` is the mean
+    of ``3 z^2 - 3 rho^2 / 2`` over the body weighted by ``M_z`` (a uniform
+    cylinder: ``L^2/4 - 3 D^2/16``, :func:`cylinder_multipole`).  With
+    ``M_z >= 0`` and ``rho <= D/2`` the mean is at least ``-3/2 (D/2)^2``
+    (all the magnetisation on the rim of one cross-section: a thin ring).
+    A lower ``c_3`` needs magnetisation of both senses or a wider body."""
+    return -0.375 * float(diameter) ** 2
+
 
 def shape_vector(scaled: np.ndarray, orders: np.ndarray = SHAPE_ORDERS) -> np.ndarray:
     """Multipole coefficients ``c_2 .. c_max(orders)`` from the scaled

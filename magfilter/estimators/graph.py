@@ -1124,9 +1124,11 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             except RuntimeError:
                 scov = np.full((mmodel.n_shape, mmodel.n_shape), np.nan)
             lead = float(mvalues.atVector(SHAPE)[0] / np.sqrt(scov[0, 0])) if scov[0, 0] > 0 else 0.0
-            keep, log_bf, occam, limit = ukf_mod.multipole_earns_place(drop, scov, SHAPE_PRIOR, lead)
+            floor = ukf_mod.c3_floor_z(float(mvalues.atVector(SHAPE)[0] * SHAPE_SCALE[0]),
+                                       float(np.sqrt(max(scov[0, 0], 0.0)) * SHAPE_SCALE[0]))
+            keep, log_bf, occam, limit = ukf_mod.multipole_earns_place(drop, scov, SHAPE_PRIOR, lead, floor_z=floor)
             test.update(auto_source_cost_drop=drop, auto_source_log_bayes_factor=log_bf, auto_source_occam=occam,
-                        auto_source_drop_limit=limit, auto_source_c3_z=lead)
+                        auto_source_drop_limit=limit, auto_source_c3_z=lead, auto_source_c3_floor_z=floor)
             if keep:
                 model, graph, values, keys, reweight = mmodel, mgraph, mvalues, mkeys, mreweight
                 source_info = {"source_model": "multipole",
@@ -1139,7 +1141,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 test["auto_source_model"] = (
                     f"dipole (the score test asked for the multipole ({test['auto_source_score']:.4g} > "
                     f"{test['auto_source_threshold']:.4g}), but at its solution "
-                    + ukf_mod.shortfall(drop, limit, occam, lead) + ": the dipole's solution kept)")
+                    + ukf_mod.shortfall(drop, limit, occam, lead, floor) + ": the dipole's solution kept)")
         info.update(test)
     if not jerk:
         model, graph, values, keys, reweight, info = _choose_noise(

@@ -93,6 +93,7 @@ from ..physics import (
     SHAPE_SCALE,
     SOURCE_DIPOLE,
     Measurement,
+    c3_floor,
     dipole_measurement,
     disc_order,
     measurement_params,
@@ -1709,9 +1710,10 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         drop = dipole[3] - cost
         test_info["auto_source_cost_drop"] = drop
         lead = float(cs[0] / np.sqrt(cs_cov[0, 0])) if cs_cov[0, 0] > 0 else 0.0
-        keep, log_bf, occam, limit = multipole_earns_place(drop, cs_cov, SHAPE_PRIOR, lead)
+        floor = c3_floor_z(float(cs[0] * SHAPE_SCALE[0]), float(np.sqrt(max(cs_cov[0, 0], 0.0)) * SHAPE_SCALE[0]))
+        keep, log_bf, occam, limit = multipole_earns_place(drop, cs_cov, SHAPE_PRIOR, lead, floor_z=floor)
         test_info.update(auto_source_log_bayes_factor=log_bf, auto_source_occam=occam,
-                         auto_source_drop_limit=limit, auto_source_c3_z=lead)
+                         auto_source_drop_limit=limit, auto_source_c3_z=lead, auto_source_c3_floor_z=floor)
         if not keep:
             # the score test is a linearisation at the dipole's solution and, on a short or
             # noisy record, not chi^2 under the dipole (its process-noise prior leaves a part of
@@ -1724,7 +1726,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             test_info["auto_source_model"] = (
                 f"dipole (the score test asked for the multipole ({test_info['auto_source_score']:.4g} > "
                 f"{test_info['auto_source_threshold']:.4g}), but at its passes' solution "
-                + shortfall(drop, limit, occam, lead) + ": the dipole's solution kept)")
+                + shortfall(drop, limit, occam, lead, floor) + ": the dipole's solution kept)")
             x, p, run, cost, u, u_std, done = dipole
     if callable(p):
         p = p()                          # the accepted pass's covariance
@@ -1773,11 +1775,12 @@ approximation on one motion need not (1 % far seed 16: the graph's
 
 
 def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, lead_z: float,
-                          factor: float = SHAPE_BAYES_FACTOR) -> tuple[bool, float, float, float]:
+                          factor: float = SHAPE_BAYES_FACTOR,
+                          floor_z: float = np.inf) -> tuple[bool, float, float, float]:
     """Whether the multipole replaces the dipole once its passes have run:
     its Bayes factor against the dipole (Laplace approximation at the two
-    solutions) exceeds ``factor``, and its leading shape coefficient
-    ``c_3`` is determined.
+    solutions) exceeds ``factor``, its leading shape coefficient ``c_3`` is
+    determined, and ``c_3`` is one a projectile can have.
 
     ``2 ln B = drop - ln det(P0 S^-1)``: the cost drop (-2 log posterior,
     the dipole's minus the multipole's) less the shape coefficients' Occam
@@ -1797,6 +1800,15 @@ def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, 
     motion that the process-noise prior leaves in the residuals; so ``c_3``
     must differ from 0 by more than :data:`SHAPE_LEAD_DEVIATIONS`.
 
+    Nor may ``c_3`` lie more than :data:`SHAPE_LEAD_DEVIATIONS` below
+    :func:`magfilter.physics.c3_floor`, the least ``c_3`` of a body that fits
+    through the gun's bore: a shape no projectile can have is no evidence
+    for a body, but for a misfit of the dipole's solution that the shape
+    coefficients absorb (eight-sensor sand_stop, a point dipole, at 1 %:
+    seed 0's multipole ``c_3 = -6.9e-3 m^2``, ``-3 D^2/8`` of a body 136 mm
+    wide, 14 deviations from 0 with a cost drop of 307; its track's c2
+    error 42.6 % RMS over seeds 0-4 against the dipole's 5.0 %).
+
     Parameters
     ----------
     drop : float
@@ -1809,6 +1821,9 @@ def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, 
         ``c_3`` over its posterior std.
     factor : float
         The Bayes factor to reach.
+    floor_z : float
+        ``c_3`` less :func:`magfilter.physics.c3_floor`, over its posterior
+        std (default: no floor).
 
     Returns
     -------
@@ -1827,12 +1842,22 @@ def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, 
     occam = float(cov.shape[0] * np.log(prior_std ** 2) - logdet)
     limit = occam + 2.0 * float(np.log(factor))
     log_bf = float(drop) - occam
-    return bool(drop > limit and abs(float(lead_z)) > SHAPE_LEAD_DEVIATIONS), log_bf, occam, limit
+    return (bool(drop > limit and abs(float(lead_z)) > SHAPE_LEAD_DEVIATIONS
+                 and not float(floor_z) < -SHAPE_LEAD_DEVIATIONS), log_bf, occam, limit)
 
 
-def shortfall(drop: float, limit: float, occam: float, lead_z: float) -> str:
+def c3_floor_z(c3: float, c3_std: float) -> float:
+    """``c_3`` (m^2) less :func:`magfilter.physics.c3_floor`, over its std
+    (``floor_z`` of :func:`multipole_earns_place`; +inf without a std)."""
+    return float((c3 - c3_floor()) / c3_std) if c3_std > 0 else float("inf")
+
+
+def shortfall(drop: float, limit: float, occam: float, lead_z: float, floor_z: float = np.inf) -> str:
     """What the multipole missed (:func:`multipole_earns_place`), for the track's ``auto_source_model``."""
     out = []
+    if float(floor_z) < -SHAPE_LEAD_DEVIATIONS:
+        out.append(f"c3 is {-floor_z:.3g} deviations below {c3_floor():.3g} m^2, the least of a body that fits "
+                   "through the gun's bore (physics.c3_floor)")
     if not drop > limit:
         out.append(f"the cost fell by only {drop:.4g}, not more than {limit:.4g} (the shape's Occam term "
                    f"{occam:.4g} + 2 ln {SHAPE_BAYES_FACTOR:g})")
