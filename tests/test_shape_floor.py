@@ -2,12 +2,17 @@
 its use in the source-model choice (:func:`magfilter.estimators.ukf.multipole_earns_place`):
 a multipole whose c_3 no body through the gun's bore can have keeps the dipole."""
 
+import dataclasses
+import warnings
+
 import numpy as np
 import pytest
 
+from magfilter.estimators import run_method
 from magfilter.estimators.ukf import SHAPE_LEAD_DEVIATIONS, c3_floor_z, multipole_earns_place, shortfall
 from magfilter.physics import BORE_DIAMETER, SHAPE_PRIOR, SHAPE_SCALE, c3_floor, cylinders_multipole
-from magfilter.scenario import load_scenario
+from magfilter.layouts import load_layout
+from magfilter.scenario import load_scenario, simulate
 
 
 def test_c3_floor_bounds_the_bodies_that_fit_through_the_bore_and_is_attained():
@@ -52,3 +57,29 @@ def test_a_multipole_below_the_floor_keeps_the_dipole():
     edge = c3_floor() - 0.99 * SHAPE_LEAD_DEVIATIONS * c3_std
     assert multipole_earns_place(182.3, cov, SHAPE_PRIOR, edge / c3_std, floor_z=c3_floor_z(edge, c3_std))[0]
     assert c3_floor_z(c3, 0.0) == np.inf
+
+
+def test_sand_stop_at_1_percent_keeps_the_dipole():
+    """Eight-sensor sand_stop at 1 %, seed 0 (a point dipole that stops in
+    the sand), the record cut 8 ms after the stop: the score test asks for
+    the multipole (its statistic grows with the samples at rest: 8.5 to
+    the stop + 0.2 ms, 60 to + 8 ms), whose passes lower the cost by 83
+    with c_3 = -6.7e-3 m^2, 7.9 deviations from 0: the Bayes factor and
+    c_3's determination pass.  No body through the bore has that c_3: the
+    dipole's solution stays, and the drag law is the truth's (before the
+    floor: the multipole)."""
+    sc = load_scenario("sand_stop")
+    shot = simulate(sc, load_layout("eight"), noise=0.01, seed=0)
+    speed = np.linalg.norm(shot.truth[:, 3:6], axis=1)
+    stop = int(np.flatnonzero((speed == 0) & (shot.truth[:, 0] > sc.entry_x))[0])
+    n = stop + 800
+    cut = dataclasses.replace(shot, time=shot.time[:n], voltage=shot.voltage[:n], truth=shot.truth[:n])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(cut, "rts", None, progress=False)
+    assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"]
+    assert tr.info["source_model"] == "dipole", tr.info["auto_source_model"]
+    assert "gun's bore" in tr.info["auto_source_model"]
+    assert tr.info["auto_source_c3_floor_z"] < -SHAPE_LEAD_DEVIATIONS
+    m = tr.mechanics
+    assert abs(m["c2"] - sc.drag) < 3.0 * m["c2_std"] and abs(m["c0"] - sc.c0) < 3.0 * m["c0_std"]
