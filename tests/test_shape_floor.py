@@ -10,8 +10,8 @@ import pytest
 
 from magfilter.estimators import run_method
 from magfilter.estimators.ukf import SHAPE_LEAD_DEVIATIONS, c3_floor_z, multipole_earns_place, shortfall
-from magfilter.physics import BORE_DIAMETER, SHAPE_PRIOR, SHAPE_SCALE, c3_floor, cylinders_multipole
 from magfilter.layouts import load_layout
+from magfilter.physics import BORE_DIAMETER, SHAPE_PRIOR, SHAPE_SCALE, c3_floor, cylinders_multipole
 from magfilter.scenario import load_scenario, simulate
 
 
