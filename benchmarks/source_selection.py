@@ -52,6 +52,7 @@ from magfilter.scenario import load_scenario, simulate
 warnings.simplefilter("ignore")
 KEYS = ("source_model", "auto_source_score", "auto_source_threshold", "auto_source_cost_drop",
         "auto_source_drop_limit", "auto_source_occam", "auto_source_log_bayes_factor", "auto_source_c3_z",
+        "auto_source_c3_floor_z",
         "auto_source_model")
 
 

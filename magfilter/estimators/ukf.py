@@ -1805,9 +1805,11 @@ def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, 
     through the gun's bore: a shape no projectile can have is no evidence
     for a body, but for a misfit of the dipole's solution that the shape
     coefficients absorb (eight-sensor sand_stop, a point dipole, at 1 %:
-    seed 0's multipole ``c_3 = -6.9e-3 m^2``, ``-3 D^2/8`` of a body 136 mm
-    wide, 14 deviations from 0 with a cost drop of 307; its track's c2
-    error 42.6 % RMS over seeds 0-4 against the dipole's 5.0 %).
+    seed 0's multipole at the configured q_dipole has ``c_3 = -7.3e-3
+    m^2``, ``-3 D^2/8`` of a body 140 mm wide, 9.7 deviations from 0 with
+    a cost drop of 182, gained in the samples after the projectile came to
+    rest; its track's c2 error was 42.6 % RMS over seeds 0-4, the dipole's
+    5.0 %).
 
     Parameters
     ----------
