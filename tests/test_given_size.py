@@ -31,8 +31,10 @@ def test_a_given_size_the_data_contradict_is_reported_and_auto_falls_back():
     (the given cylinder was 3.5-6.7x its point-dipole twin at 0.1 %, its 95 %
     coverage 0.34-0.51: finite_magnet.md, session 10); the uniform
     afrl_projectile given its true size keeps the cylinder (at 20 and 12.5 kHz,
-    for time: the check's ratios were 56 and -13 against 22.5; at 25 kHz 70
-    and -4.5, at 12.5 kHz the nosed body's only 19)."""
+    for time).  The check's multipole has no lever (nested in the cylinder's
+    model): its ratios are 49.6 and 3.4 against chi2_5 99.9 % = 20.5
+    (review 11; with the lever, not nested, they were 56 and -13 against
+    chi2_6's 22.5, at 25 kHz 70 and -4.5, the projectile's +0.74 without)."""
     tr = run_method(_sized("afrl_nosed", rate=20e3), "graph")
     assert "contradict" in tr.info["auto_source_check"], tr.info["auto_source_check"]
     assert tr.info["auto_source_check_lr"] > tr.info["auto_source_check_threshold"]
@@ -42,3 +44,6 @@ def test_a_given_size_the_data_contradict_is_reported_and_auto_falls_back():
     assert tr.info["source_model"] == "cylinder" and tr.info["auto_source_model"].startswith("cylinder")
     assert "fits" in tr.info["auto_source_check"], tr.info["auto_source_check"]
     assert tr.info["auto_source_check_lr"] <= tr.info["auto_source_check_threshold"]
+    # nested: the check's multipole starts at the cylinder's solution (its prior costs 0.09), and its
+    # solve only lowers the error (the non-nested check with the lever gave -12.9 here)
+    assert tr.info["auto_source_check_lr"] > -1.0, tr.info["auto_source_check_lr"]

@@ -1648,20 +1648,31 @@ SIZE_CHECK_PROBABILITY = 0.999
 """The given-size check's level (:func:`_given_size_check`): the data
 contradict the shot's cylinder when twice the drop in error the multipole of
 unknown shape brings exceeds this quantile of chi^2 with one degree of freedom
-per extra variable (its shape coefficients and the lever)."""
+per shape coefficient (the check's multipole has no lever: nested in the
+cylinder's model)."""
 
 
 def _given_size_check(shot: Shot, cfg: Config, ch, setup, current: tuple,
                       positions: np.ndarray) -> tuple[tuple | None, dict]:
     """Do the data contradict the given cylinder?  The multipole of unknown
     shape (c_3 .. c_7 started at the cylinder's exact moments,
-    :func:`magfilter.physics.cylinder_multipole`, and with the drag law the
-    lever, started at 0) is solved from the cylinder's solution ``current``
-    at the same process noise and robust weights; twice the drop in error is
-    a likelihood ratio, chi^2 with one degree of freedom per extra variable
-    where the shot's body is the uniform cylinder it gives (the multipole of
-    order 7 then reproduces it to its truncation error, 5e-5 of the field at
-    0.25 m from a 50 x 150 mm body, :func:`magfilter.physics.cylinder_multipole`).
+    :func:`magfilter.physics.cylinder_multipole`) is solved from the
+    cylinder's solution ``current`` at the same process noise and robust
+    weights; twice the drop in error is a likelihood ratio, chi^2 with one
+    degree of freedom per shape coefficient where the shot's body is the
+    uniform cylinder it gives (the multipole of order 7 then reproduces it to
+    its truncation error, 5e-5 of the field at 0.25 m from a 50 x 150 mm
+    body, :func:`magfilter.physics.cylinder_multipole`).
+
+    The check's multipole has no lever: with the drag law the lever's motion
+    factors use ramped window edges (``WINDOW_RAMP``), the cylinder's graph
+    the RTS track's step fractions, so a multipole with the lever is not
+    nested in the cylinder (at d = 0 and the cylinder's moments it does not
+    reproduce the cylinder's error) and the ratio is not chi^2: on
+    afrl_projectile given its true size at 12.5 kHz, 0.1 %, it came out -12.9
+    with the lever and +3.5 without (review 11, finding 1).  Where the
+    multipole is used instead (``source = "auto"``), it is then solved with
+    the lever from the check's solution.
 
     Returns
     -------
@@ -1681,12 +1692,13 @@ def _given_size_check(shot: Shot, cfg: Config, ch, setup, current: tuple,
     msource, _ = _source(shot, cfg, ch, positions, "multipole")
     start = gtsam.Values(values)
     start.insert(SHAPE, cylinder_multipole(length, diameter, int(SHAPE_ORDERS.max()))[SHAPE_ORDERS - 2] / SHAPE_SCALE)
-    m2, g2, v2, k2, rw2 = setup(model.calibrate, model.gains, msource, start, model.weights)
+    # without the lever: nested in the cylinder's model (see above)
+    m2, g2, v2, k2, rw2 = setup(model.calibrate, model.gains, msource, start, model.weights, lever=False)
     v2, info2 = optimise(g2, v2, k2, rw2, int(cfg.graph.max_iterations), False)
-    dof = m2.n_shape + int(m2.lever_window is not None)
+    dof = m2.n_shape
     lr = 2.0 * (graph.error(values) - g2.error(v2))
     limit = float(chi2.ppf(SIZE_CHECK_PROBABILITY, dof))
-    what = (f"c3..c{int(SHAPE_ORDERS.max())}" + (" and the lever" if m2.lever_window is not None else ""))
+    what = f"c3..c{int(SHAPE_ORDERS.max())}"
     size = f"{length * 1e3:.4g} x {diameter * 1e3:.4g} mm"
     out = {"auto_source_check_lr": float(lr), "auto_source_check_threshold": limit}
     if lr <= limit:
@@ -1698,6 +1710,11 @@ def _given_size_check(shot: Shot, cfg: Config, ch, setup, current: tuple,
              f"lowers twice the error by {lr:.3g} > chi2_{dof} {SIZE_CHECK_PROBABILITY:.1%} ({limit:.3g})")
     if cfg.model.source == "auto":
         out["auto_source_check"] = found + "; the multipole of unknown shape is used (source = auto)"
+        # the multipole used: with the lever where the drag law is the motion model, from the check's solution
+        m3, g3, v3, k3, rw3 = setup(model.calibrate, model.gains, msource, v2, model.weights)
+        if m3.lever_window is not None:
+            m2, g2, rw2, k2 = m3, g3, rw3, k3
+            v2, info2 = optimise(g3, v3, k3, rw3, int(cfg.graph.max_iterations), False)
         return (m2, g2, v2, k2, rw2, {**info2, **{k: v for k, v in info.items() if k.startswith("auto_")}}), out
     out["auto_source_check"] = found + "; kept (source = cylinder, as configured): its bands are too narrow"
     warnings.warn(f"{shot.source}: {out['auto_source_check']}", stacklevel=2)
