@@ -70,7 +70,9 @@ do not determine (a singular Jacobian, a law that accelerates the projectile,
 or samples that begin further from the entry crossing than they span) are
 refused: :func:`drag_law` then warns, writes every value of the law (c0, c2,
 their stds and correlation, the entry speed, the depth) as NaN and the reason
-in ``fit_status`` (``"ok"`` for a fit).  The
+in ``fit_status`` (``"ok"`` for a fit; the graph, where its drag law is the
+motion model and replaces this fit, writes ``"ok (the graph's drag-law
+variable)"``).  The
 entry speed is the fit's (the law's speed at the entry crossing, which pools
 every sample inside); the speed of the last sample in the air before the
 entry is kept as ``entry_speed_track``: the benchmark finds it biased where

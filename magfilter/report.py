@@ -128,7 +128,7 @@ def describe_mechanics(track: Track) -> list[str]:
         for key, name, unit in MECHANICS_ROWS:
             if key in m and np.isfinite(m[key]):
                 lines.append(f"    {name:<18} {m[key]:12.5g} +- {1.96 * m[key + '_std']:.3g} {unit} (95 %)")
-        if m.get("fit_status", "ok") != "ok":
+        if not str(m.get("fit_status", "ok")).startswith("ok"):
             lines.append(f"    the law's fit {m['fit_status']}: no c0, c2, entry speed or depth from it")
         if m.get("stopped_inside"):
             lines.append("    stopped inside the target (no exit crossing): depth from the law")

@@ -640,6 +640,8 @@ def test_graph_with_the_drag_law_as_motion_model_recovers_it(tmp_path):
                                                   "drag_q_select": "fixed"}})
     m = tr.mechanics
     assert m["model"] == "poncelet" and "drag-law variable" in tr.info["auto_mechanics"]
+    # the status is the graph's law's, not the chain's fit of its speeds (which may be refused)
+    assert m["fit_status"] == "ok (the graph's drag-law variable)"
     assert "poncelet inside the target" in tr.info["auto_drag_model"]
     assert tr.info["q_accel"] == 1e4 and "as configured" in tr.info["auto_drag_q_accel"]
     assert m["c0"] == tr.info["drag_c0"] and m["c2"] == tr.info["drag_c2"]

@@ -1261,7 +1261,8 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             tr.info["auto_mechanics"] = ("c0, c2: the graph's drag-law variable (its motion model inside the "
                                          "target) with its marginal covariance; entry speed: the graph's own at "
                                          "the last sample in the air")
-            tr.mechanics.update({"model": "poncelet", "c0": float(c_est[0]),
+            # fit_status: the graph's law, not the chain's fit of its speeds (which may be refused)
+            tr.mechanics.update({"model": "poncelet", "fit_status": GRAPH_LAW_STATUS, "c0": float(c_est[0]),
                                  "c0_std": float(sd[0]), "c2": float(c_est[1]), "c2_std": float(sd[1]),
                                  "c0_c2_corr": float(c_cov[0, 1] / max(sd[0] * sd[1], 1e-300)),
                                  # the entry speed: the graph's own at the last sample before the
@@ -1274,6 +1275,10 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     return tr
 
 
+GRAPH_LAW_STATUS = "ok (the graph's drag-law variable)"
+"""The ``/mechanics`` ``fit_status`` where the graph writes its own drag law
+(its drag variable and marginal covariance), whatever the fit of its chain's
+smoothed speeds said."""
 DRAG_Q_LOW = 1.0
 """Lowest white acceleration (m^2/s^3) the likelihood may leave with the drag
 law (the grid's top is ``[model] q_accel``)."""
