@@ -123,15 +123,24 @@ def describe_mechanics(track: Track) -> list[str]:
                      f"(peak |a| {np.nanmax(np.abs(track.acceleration[track.valid])):.4g} m/s^2)")
     m = track.mechanics
     if m:
-        lines.append(f"  drag law     dv/dt = -(c0 + c2 v^2) over {m.get('samples', '?')} samples inside "
-                     f"(chi2/dof {m.get('chi2_dof', np.nan):.3g}), c0-c2 correlation {m['c0_c2_corr']:+.3f}")
+        # a refused fit: no chi2/dof or correlation (NaN), and no depth from the law
+        fitted = str(m.get("fit_status", "ok")).startswith("ok")
+        head = f"  drag law     dv/dt = -(c0 + c2 v^2) over {m.get('samples', '?')} samples inside"
+        chi2_dof, corr = m.get("chi2_dof", np.nan), m.get("c0_c2_corr", np.nan)
+        if np.isfinite(chi2_dof):
+            head += f" (chi2/dof {chi2_dof:.3g})"
+        if np.isfinite(corr):
+            head += f", c0-c2 correlation {corr:+.3f}"
+        lines.append(head)
         for key, name, unit in MECHANICS_ROWS:
             if key in m and np.isfinite(m[key]):
                 lines.append(f"    {name:<18} {m[key]:12.5g} +- {1.96 * m[key + '_std']:.3g} {unit} (95 %)")
-        if not str(m.get("fit_status", "ok")).startswith("ok"):
+        if not fitted:
             lines.append(f"    the law's fit {m['fit_status']}: no c0, c2, entry speed or depth from it")
         if m.get("stopped_inside"):
-            lines.append("    stopped inside the target (no exit crossing): depth from the law")
+            lines.append("    stopped inside the target (no exit crossing)"
+                         + (": depth from the law" if fitted and np.isfinite(m.get("penetration_depth", np.nan))
+                            else ""))
     return lines
 
 

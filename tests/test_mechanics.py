@@ -308,6 +308,9 @@ def test_refused_fit_writes_no_law_and_says_why(tmp_path):
     lines = [ln.strip() for ln in describe_mechanics(tr)]
     assert any("refused" in ln for ln in lines)
     assert not any(ln.startswith(("c0 ", "c2 ", "entry speed", "penetration depth")) for ln in lines)
+    # ... and nothing that contradicts it: no depth from the law, no NaN chi2/dof or correlation
+    assert any(ln == "stopped inside the target (no exit crossing)" for ln in lines), lines
+    assert not any("depth from the law" in ln or "nan" in ln for ln in lines), lines
 
 
 def test_gls_fit_survives_a_start_whose_law_blows_up():
