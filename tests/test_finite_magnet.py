@@ -117,7 +117,9 @@ def test_auto_source_model(shots):
     """auto: the shot's cylinder when it gives a size; otherwise the score test
     chooses the multipole for the finite body and the dipole for a point."""
     finite, point = shots
-    assert "cylinder" in run_method(finite, "graph").info["auto_source_model"]
+    # (not a substring: the given-size check's fallback reads "multipole (... its cylinder ...)")
+    tr = run_method(finite, "graph")
+    assert tr.info["source_model"] == "cylinder" and tr.info["auto_source_model"].startswith("cylinder")
     unsized = dataclasses.replace(finite, attrs={k: v for k, v in finite.attrs.items() if "magnet" not in k})
     tr = run_method(unsized, "graph")
     assert tr.info["auto_source_model"] == "multipole" and tr.info["source_model"] == "multipole"
