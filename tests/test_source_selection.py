@@ -10,7 +10,7 @@ import pytest
 
 from magfilter.data import Shot
 from magfilter.estimators import run_method
-from magfilter.estimators.ukf import SHAPE_BAYES_FACTOR, SHAPE_LEAD_DEVIATIONS, multipole_earns_place
+from magfilter.estimators.ukf import SHAPE_BAYES_FACTOR, SHAPE_LEAD_DEVIATIONS, multipole_earns_place, shortfall
 from magfilter.evaluate import track_errors
 from magfilter.layouts import load_layout
 from magfilter.models import transition
@@ -80,3 +80,9 @@ def test_the_multipole_must_reach_the_bayes_factor_with_its_c3_determined():
     assert not multipole_earns_place(30.0, finite, SHAPE_PRIOR, 12.0)[0]
     assert not multipole_earns_place(1e3, np.diag([1.0, -1.0, 1.0]), SHAPE_PRIOR, 12.0)[0]
     assert not multipole_earns_place(1e3, np.full((3, 3), np.nan), SHAPE_PRIOR, 12.0)[0]
+    # what the track then says: no "not more than nan", and the c3 clause where it applies
+    _, _, occam, limit = multipole_earns_place(18.0, np.full((3, 3), np.nan), SHAPE_PRIOR, 12.0)
+    said = shortfall(18.0, limit, occam, 12.0)
+    assert "could not be computed" in said and "nan" not in said and "c3" not in said, said
+    assert shortfall(18.0, limit, occam, 1.28).endswith("not more than 5"), shortfall(18.0, limit, occam, 1.28)
+    assert "not more than 40 (" in shortfall(18.0, 40.0, 25.0, 12.0) and "c3" not in shortfall(18.0, 40.0, 25.0, 12.0)

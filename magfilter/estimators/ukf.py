@@ -1831,14 +1831,19 @@ def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, 
 
 
 def shortfall(drop: float, limit: float, occam: float, lead_z: float) -> str:
-    """What the multipole missed (:func:`multipole_earns_place`), for the track's ``auto_source_model``."""
+    """What the multipole missed where :func:`multipole_earns_place` refused
+    it (its ``limit``, ``occam`` NaN: the shape's covariance was not finite
+    and positive definite), for the track's ``auto_source_model``."""
     out = []
-    if not drop > limit:
+    if not np.isfinite(limit):
+        out.append(f"the Bayes factor could not be computed (the cost fell by {drop:.4g}, but the shape's "
+                   "posterior covariance is not finite and positive definite)")
+    elif not drop > limit:
         out.append(f"the cost fell by only {drop:.4g}, not more than {limit:.4g} (the shape's Occam term "
                    f"{occam:.4g} + 2 ln {SHAPE_BAYES_FACTOR:g})")
     if not abs(lead_z) > SHAPE_LEAD_DEVIATIONS:
         out.append(f"c3 is {lead_z:.3g} deviations from 0, not more than {SHAPE_LEAD_DEVIATIONS:g}")
-    return " and ".join(out) if out else "the Bayes factor could not be computed"
+    return " and ".join(out)
 
 
 SHAPE_TEST_PROBABILITY = 0.999
@@ -2689,13 +2694,16 @@ def _shape_test_before_walk(shot: Shot, configured_pass: tuple, shape: Measureme
     valid = run.processed | back
     first = int(np.argmax(valid)) if valid.any() else run.k0
     done: dict = {}
+    why = "dipole (the configured pass's track is not finite: its smoother was not run, no test made)"
     if np.all(np.isfinite(x[first:])):
         again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
                                   offsets=cfg.ukf.smoother_offsets == "variables", shape=shape, shape_test=True)[2]
         done = again.info if again is not None else {}
+        if again is None:
+            why = "dipole (the configured pass's smoother ran, but no pass lowered its cost: no test made)"
     info = {k: v for k, v in done.items() if k.startswith("auto_source")}
     took = "smoother_shape_passes" in done
-    why = info.get("auto_source_model", "dipole (the configured pass's smoother could not be run)")
+    why = info.get("auto_source_model", why)
     info["auto_source_model"] = (f"{'multipole' if took else 'dipole'} (the test at the configured q_dipole "
                                  f"{qd:.3g}, before the stop walk: {why})")
     return (shape if took else None), info
