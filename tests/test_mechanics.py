@@ -325,7 +325,9 @@ def test_gls_fit_survives_a_start_whose_law_blows_up():
     th = np.array([760.0, 0.0, 0.47])
     lag = np.abs(np.subtract.outer(np.arange(57), np.arange(57)))
     cov = 5.0 ** 2 * 0.9 ** lag
-    s = mech.poncelet_speed(t, 0.0, *th) + np.random.default_rng(0).multivariate_normal(np.zeros(57), cov)
+    # (the draw by Cholesky: the default SVD depends on the LAPACK build)
+    s = mech.poncelet_speed(t, 0.0, *th) + np.random.default_rng(0).multivariate_normal(np.zeros(57), cov,
+                                                                                       method="cholesky")
     # the trial law of that shot leaves every finite speed in 0.5 ms: inf, not an overflow
     assert np.isinf(mech.poncelet_speed(t, 0.0, 962.4, 2.0178e6, -2.2748)[-1])
     try:
