@@ -435,8 +435,26 @@ and is refused: on afrl_nosed seed 5 at 1 % the final solve crept 3.7 ->
 ``1 / (ramp x travel)``, against a lever that the data determine to 10 mm);
 three converge.  The ramp keeps the law's impulse (the same in total, centred
 on the plane) and spreads its onset with a standard deviation of
-``WINDOW_RAMP / sqrt(12)`` = 0.87 samples (9 us at 100 kHz: about
-``a sigma_t^2 / 2`` = 10 um of position at Poncelet's 2.7e5 m/s^2 on entry)."""
+``WINDOW_RAMP / sqrt(12)`` = 0.87 samples, so the law starts 1.5 samples'
+travel before the entry plane.  The ramp is in samples, not metres: its width
+and its effect grow as the sample rate falls (``a sigma_t^2 / 2`` at
+Poncelet's 2.7e5 m/s^2 on entry, widths at 750 m/s):
+
+=========  ========  ===========  =====================
+rate       sigma_t   position     ramp width
+=========  ========  ===========  =====================
+100 kHz    8.7 us    10 um        23 mm
+50 kHz     17 us     41 um        45 mm
+25 kHz     35 us     0.16 mm      90 mm
+20 kHz     43 us     0.25 mm      0.11 m
+12.5 kHz   69 us     0.65 mm      0.18 m (0.12 m exit)
+=========  ========  ===========  =====================
+
+At the low rates the data see it: on afrl_projectile at 12.5 kHz (0.1 %) the
+cylinder's solution costs 2534 and 2108 more on the two intervals at the
+entry under the ramped window than under the step (review 11, finding 2).
+So a model with the lever is not nested in one without it (see
+:func:`_given_size_check`, which runs its multipole without the lever)."""
 
 
 def _ramp(x: float, plane: float, width: float) -> tuple[float, float]:
