@@ -308,6 +308,9 @@ def test_refused_fit_writes_no_law_and_says_why(tmp_path):
     lines = [ln.strip() for ln in describe_mechanics(tr)]
     assert any("refused" in ln for ln in lines)
     assert not any(ln.startswith(("c0 ", "c2 ", "entry speed", "penetration depth")) for ln in lines)
+    # ... and nothing that contradicts it: no depth from the law, no NaN chi2/dof or correlation
+    assert any(ln == "stopped inside the target (no exit crossing)" for ln in lines), lines
+    assert not any("depth from the law" in ln or "nan" in ln for ln in lines), lines
 
 
 def test_gls_fit_survives_a_start_whose_law_blows_up():
@@ -322,7 +325,9 @@ def test_gls_fit_survives_a_start_whose_law_blows_up():
     th = np.array([760.0, 0.0, 0.47])
     lag = np.abs(np.subtract.outer(np.arange(57), np.arange(57)))
     cov = 5.0 ** 2 * 0.9 ** lag
-    s = mech.poncelet_speed(t, 0.0, *th) + np.random.default_rng(0).multivariate_normal(np.zeros(57), cov)
+    # (the draw by Cholesky: the default SVD depends on the LAPACK build)
+    s = mech.poncelet_speed(t, 0.0, *th) + np.random.default_rng(0).multivariate_normal(np.zeros(57), cov,
+                                                                                       method="cholesky")
     # the trial law of that shot leaves every finite speed in 0.5 ms: inf, not an overflow
     assert np.isinf(mech.poncelet_speed(t, 0.0, 962.4, 2.0178e6, -2.2748)[-1])
     try:
@@ -640,6 +645,8 @@ def test_graph_with_the_drag_law_as_motion_model_recovers_it(tmp_path):
                                                   "drag_q_select": "fixed"}})
     m = tr.mechanics
     assert m["model"] == "poncelet" and "drag-law variable" in tr.info["auto_mechanics"]
+    # the status is the graph's law's, not the chain's fit of its speeds (which may be refused)
+    assert m["fit_status"] == "ok (the graph's drag-law variable)"
     assert "poncelet inside the target" in tr.info["auto_drag_model"]
     assert tr.info["q_accel"] == 1e4 and "as configured" in tr.info["auto_drag_q_accel"]
     assert m["c0"] == tr.info["drag_c0"] and m["c2"] == tr.info["drag_c2"]
