@@ -54,6 +54,18 @@ def test_filter_and_smoother_bounds_equal_kalman_and_rts_covariances():
     assert np.max(np.abs(sb - p_rts)) < 1e-9 * np.max(np.abs(p_rts))
 
 
+def _add_motion_information(big: np.ndarray, f: np.ndarray, q: np.ndarray, n: int) -> None:
+    """Add the motion model's information (steps ``x_{k+1} = F_k x_k + w``,
+    ``w ~ N(0, Q_k)``, k < n - 1) to the dense information ``big`` of the n stacked states."""
+    for k in range(n - 1):
+        qi = np.linalg.inv(q[k])
+        a, b = slice(12 * k, 12 * k + 12), slice(12 * k + 12, 12 * k + 24)
+        big[a, a] += f[k].T @ qi @ f[k]
+        big[b, b] += qi
+        big[a, b] -= f[k].T @ qi
+        big[b, a] -= qi @ f[k]
+
+
 @pytest.mark.parametrize("at", [0, 5])
 def test_smoother_bound_is_the_inverse_of_the_trajectory_information(at):
     rng = np.random.default_rng(4)
@@ -66,13 +78,7 @@ def test_smoother_bound_is_the_inverse_of_the_trajectory_information(at):
     big[12 * at:12 * at + 12, 12 * at:12 * at + 12] += np.linalg.inv(p0)   # the prior on sample `at`
     if at:
         big[:12, :12] += np.eye(12) / DIFFUSE
-    for k in range(n - 1):
-        qi = np.linalg.inv(q[k])
-        a, b = slice(12 * k, 12 * k + 12), slice(12 * k + 12, 12 * k + 24)
-        big[a, a] += f[k].T @ qi @ f[k]
-        big[b, b] += qi
-        big[a, b] -= f[k].T @ qi
-        big[b, a] -= qi @ f[k]
+    _add_motion_information(big, f, q, n)
     dense = np.linalg.inv(big)
     sb = smoother_bound(f, q, jz, p0, at)
     for k in range(n):
@@ -137,13 +143,7 @@ def test_bounds_with_unknown_offsets_are_the_inverse_of_the_joint_information():
         big[a, u] += hw[k].T
         big[u, a] += hw[k]
         big[u, u] += np.diag(present[k].astype(float))
-    for k in range(n - 1):
-        qi = np.linalg.inv(q[k])
-        a, b = slice(12 * k, 12 * k + 12), slice(12 * k + 12, 12 * k + 24)
-        big[a, a] += f[k].T @ qi @ f[k]
-        big[b, b] += qi
-        big[a, b] -= f[k].T @ qi
-        big[b, a] -= qi @ f[k]
+    _add_motion_information(big, f, q, n)
     dense = np.linalg.inv(big)
     sb = smoother_bound(fa, qa, ja, pa)
     for k in range(n):

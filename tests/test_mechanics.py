@@ -282,10 +282,7 @@ def test_refused_fit_writes_no_law_and_says_why(tmp_path):
     from magfilter.io import read_track, write_track
 
     c0, c2 = 1e5, 0.6
-    t, x = _law_track(c0, c2, v0=500.0, exit_=0.95, n=500)
-    chain = _ar_chain(t, x, 0.2, 0.9)
-    valid = np.ones(t.size, bool)
-    a, _, _ = mech.acceleration(chain, valid)
+    chain, a, valid = _stop_chain(c0, c2)
     ok = mech.drag_law(chain, a, valid, -0.45, 0.95)
     assert ok["fit_status"] == "ok" and np.isfinite(ok["penetration_depth"])
     chain.gain[:] = np.diag(np.r_[[0.9] * 3, [1.3] * 3, [0.9] * 6])
@@ -295,6 +292,7 @@ def test_refused_fit_writes_no_law_and_says_why(tmp_path):
     assert np.isnan(m["penetration_depth"]) and np.isnan(m["penetration_depth_std"]) and np.isnan(m["c0"])
     from magfilter.data import ANGLE_NAMES
 
+    t, x = chain.time, chain.x
     n = t.size
     tr = Track(method="rts", time=t, state=x, covariance=np.broadcast_to(np.eye(12), (n, 12, 12)).copy(),
                valid=valid, angles={a: np.zeros(n) for a in ANGLE_NAMES},
@@ -482,6 +480,16 @@ def _ar_chain(t: np.ndarray, x: np.ndarray, sigma_v: float, rho: float) -> mech.
     return mech.Chain(t, x, p, gain, np.ones(n, bool))
 
 
+def _stop_chain(c0: float, c2: float) -> tuple:
+    """A noise-free 500 m/s track under the law that stops inside a bed from
+    -0.45 to 0.95 m: its chain, acceleration and valid mask."""
+    t, x = _law_track(c0, c2, v0=500.0, exit_=0.95, n=500)
+    chain = _ar_chain(t, x, 0.2, 0.9)
+    valid = np.ones(t.size, bool)
+    a, _, _ = mech.acceleration(chain, valid)
+    return chain, a, valid
+
+
 def _law_track(c0: float, c2: float, v0: float = 760.0, entry: float = -0.45, exit_: float = 0.45,
                dt: float = 1e-5, n: int = 320):
     """A noise-free straight-line trajectory with the law between the planes."""
@@ -524,10 +532,7 @@ def test_noise_free_trajectory_recovers_c0_and_c2():
 
 def test_noise_free_stop_gives_the_law_depth():
     c0, c2 = 1e5, 0.6
-    t, x = _law_track(c0, c2, v0=500.0, exit_=0.95, n=500)
-    chain = _ar_chain(t, x, 0.2, 0.9)
-    valid = np.ones(t.size, bool)
-    a, _, _ = mech.acceleration(chain, valid)
+    chain, a, valid = _stop_chain(c0, c2)
     m = mech.drag_law(chain, a, valid, -0.45, 0.95)
     assert m["stopped_inside"] == 1 and np.isnan(m["exit_speed"])
     assert m["c2"] == pytest.approx(c2, rel=1e-3)
