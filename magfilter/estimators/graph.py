@@ -1299,6 +1299,7 @@ GRAPH_LAW_STATUS = "ok (the graph's drag-law variable)"
 """The ``/mechanics`` ``fit_status`` where the graph writes its own drag law
 (its drag variable and marginal covariance), whatever the fit of its chain's
 smoothed speeds said."""
+
 DRAG_Q_LOW = 1.0
 """Lowest white acceleration (m^2/s^3) the likelihood may leave with the drag
 law (the grid's top is ``[model] q_accel``)."""
