@@ -45,9 +45,10 @@ does this file):
   track, or the exact cylinder of the shot's ``magnet_length`` and
   ``magnet_diameter``; coils with a ``radius`` read the disc average.  By
   default (``auto``) a shot with a magnet size uses the cylinder unless the
-  data contradict it (:func:`_given_size_check`, run on every cylinder: the
-  multipole of unknown shape is then used; the track's ``auto_source_check``
-  says what was found), any other
+  data contradict it (:func:`_given_size_check`, run on every batch graph's
+  cylinder except under ``motion = white_jerk``, not in the fixed-lag
+  smoother: the multipole of unknown shape is then used; the track's
+  ``auto_source_check`` says what was found), any other
   the dipole unless a score test at its solution says the shot needs the
   multipole (:func:`score_test`; the track's ``auto_source_model`` says what
   was chosen, with the statistic and the shape coefficients);
