@@ -172,6 +172,15 @@ def shot_information(shot: Shot, q_accel: float, q_dipole: float, truth: np.ndar
     scale : (12,) array
         Physical covariance = ``scale_i scale_j`` times the scaled one.
     """
+    f, q, h, w, scale = _scaled_terms(shot, q_accel, q_dipole, truth, noise, mask)
+    return f, q, np.einsum("nci,nc,ncj->nij", h, w, h), scale
+
+
+def _scaled_terms(shot: Shot, q_accel: float, q_dipole: float, truth: np.ndarray | None,
+                  noise: np.ndarray | None, mask: np.ndarray | None) -> tuple:
+    """:func:`shot_information`'s terms before the information sum: scaled
+    ``f``, ``q``, the scaled Jacobian ``h`` (N, C, 12), the channels'
+    weights ``w`` (1/noise^2 where present, else 0) and the scale."""
     truth = shot.truth if truth is None else truth
     noise = shot.noise_std if noise is None else noise
     if truth is None or noise is None:
@@ -183,8 +192,7 @@ def shot_information(shot: Shot, q_accel: float, q_dipole: float, truth: np.ndar
     q = q / np.outer(scale, scale)[None]
     h = jacobian_fast(truth, shot.coils.position, shot.coils.axis, shot.coils.sensitivity) * scale[None, None]
     w = np.where(mask, 1.0 / np.asarray(noise, float)[None] ** 2, 0.0)
-    jz = np.einsum("nci,nc,ncj->nij", h, w, h)
-    return f, q, jz, scale
+    return f, q, h, w, scale
 
 
 def bounds(shot: Shot, q_accel: float, q_dipole: float, p0: np.ndarray, k0: int = 0,
@@ -301,9 +309,9 @@ def offset_bounds(shot: Shot, q_accel: float, q_dipole: float, offset_std: np.nd
         NaN before ``first``.
     """
     noise = np.asarray(shot.noise_std if noise is None else noise, float)
-    f, q, jz, s = shot_information(shot, q_accel, q_dipole, noise=noise)
     present = np.isfinite(shot.voltage)
-    h = jacobian_fast(shot.truth, shot.coils.position, shot.coils.axis, shot.coils.sensitivity) * s[None, None]
+    f, q, h, w, s = _scaled_terms(shot, q_accel, q_dipole, None, noise, present)
+    jz = np.einsum("nci,nc,ncj->nij", h, w, h)
     hw = h * np.where(present, 1.0 / noise[None], 0.0)[..., None]
     var = (np.asarray(offset_std, float) / noise) ** 2
     fa, qa, ja, p0a = with_offsets(f[first:], q[first:], jz[first:], hw[first:], present[first:],

@@ -7,6 +7,8 @@ themselves (the first pass runs the graph, which runs the filter)."""
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from ..config import Config
@@ -83,8 +85,6 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     info : dict
         ``auto_offsets``: what was done, naming the offsets in force.
     """
-    import warnings
-
     # a pre-trigger that measured the offsets only at the noise floor (a
     # noise-free record: Channels.offsets_exact False) holds the far field,
     # whose bias the filters that take the offsets as exact cannot carry as
@@ -212,8 +212,6 @@ def _score(shot: Shot, cfg: Config, ch, start: str) -> tuple[float, int, np.ndar
     per_sample : (N,) array or None
         Each sample's term (0 before the start); None on failure.
     """
-    import warnings
-
     from . import ukf
     from .seed import initial_state
 
@@ -232,7 +230,7 @@ def _score(shot: Shot, cfg: Config, ch, start: str) -> tuple[float, int, np.ndar
     seen[k0:] = True
     rejected = np.asarray(run.rejected).reshape(shot.n_samples, -1).sum(axis=1)
     per = np.where(seen, np.nan_to_num(np.asarray(run.loglik, float)) - 0.5 * u.gate ** 2 * rejected, 0.0)
-    return float(np.nansum(run.loglik[seen])) - 0.5 * u.gate ** 2 * float(run.rejected.sum()), k0, per
+    return ukf.innovation_loglik(run, seen, u.gate), k0, per
 
 
 def first_pass_std(ch: Channels) -> np.ndarray:
