@@ -9,6 +9,7 @@ import warnings
 
 import numpy as np
 
+from magfilter.data import Shot
 from magfilter.estimators import ukf
 from magfilter.evaluate import track_errors
 from magfilter.scenario import load_scenario, simulate
@@ -152,3 +153,28 @@ def test_a_reseed_keeps_the_estimates_before_the_diverged_window():
     # no re-seed: every running sample
     assert np.array_equal(ukf.recovered_samples(index, np.ones(index.size, bool), nis, used, [], n, w),
                           np.arange(n) >= 10)
+
+
+def test_the_batch_start_s_offsets_carry_an_error_their_fit_s_covariance_misses():
+    # complex_manoeuvre late with offsets, 0.1 %, hard_records.py's seed 0, its first 420 samples
+    # (the batch start at 223, the array from 346): the start's offsets were 1.9 of their fit's
+    # std off (rms over the coils, up to 4), the same over noise draws (the valley where the far
+    # field's range, the moment's magnitude and the offsets trade), and the filter, taking them as
+    # exact within that std, published bands that covered 0.2 of the array (1.95 mm)
+    sc = dataclasses.replace(load_scenario("complex_manoeuvre"), **LATE, offsets=0.002)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        full = simulate(sc, noise=0.001, seed=sc.seed)
+        shot = Shot(full.time[:420], full.voltage[:420], full.coils, noise_std=full.noise_std, source="head")
+        tracker = ukf.Tracker(shot.coils, ukf.as_config({"seed": {"workers": 1}}), shot.noise_std)
+        est = tracker.step_block(shot.time, shot.voltage)
+    info = tracker.start_info
+    assert info["init_source"] == "batch" and "init_offsets_V" in info
+    err = (tracker._ch.offset - full.attrs["fault_offsets_V"]) / info["init_offsets_std_V"]
+    assert np.sqrt(np.mean(err ** 2)) < 1.2
+    last = est.index.size - 1 - np.unique(est.index[::-1], return_index=True)[1]
+    k, x, p = est.index[last], est.state[last], est.covariance[last]
+    e = x[:, :3] - full.truth[k, :3]
+    d2 = np.einsum("ni,ni->n", e, np.linalg.solve(p[:, :3, :3], e[..., None])[..., 0])
+    inside = k >= 346
+    assert inside.sum() > 60 and np.mean(d2[inside] < 7.8147) >= 0.9

@@ -2191,6 +2191,24 @@ accepted only below this fraction of ``[seed] start_position_std``: the
 filter then takes its offsets as exact, and a start at 3 mm has offsets
 off by 2-4 of their std (straight_yaw late with offsets, 0.1 %, seed 0)."""
 
+START_OFFSETS_INFLATION = 3.0
+"""The factor on the std of the offsets the batch start estimates (:class:`BatchStart`
+with ``offsets``, where nothing measured them) that the :class:`Tracker`'s
+filter carries (in its noise, and in the published covariances through
+:meth:`Tracker._consider`).  The fit's Gauss-Newton covariance is right
+locally (a half-deviation step of one offset raises the profile cost as
+its curvature says, to 1 %) but not along the valley where the far
+field's range, the moment's magnitude and the offsets trade: on
+complex_manoeuvre late with offsets, 0.1 %, seeds 0-2, the accepted
+start's offsets were 1.9-2.5 of their std off (rms over the 24 coils, up
+to 5.7), the same over noise draws (5 draws on seed 0: bias 1-2.4 noise
+deviations on the near coils, spread 0.1-0.2), and the fit with the true
+offsets costs only 28 more (-2 log posterior) than the estimate, against
+a Mahalanobis distance over 50; 1.1-1.4 on straight_yaw late (seeds 1,
+2).  The filter took them as exact within that std: 1.95-2.62 mm at
+coverage 0-0.37, and re-seeded after the array (hard_records_notes.md,
+session 12)."""
+
 FAR_FIELD_REFITS = 4
 """Refits of the causal start about the pre-trigger's offsets less the far
 field predicted from the previous fit (:meth:`BatchStart._far_field_refit`)."""
@@ -2253,7 +2271,7 @@ class BatchStart:
     0 +- ``[ukf] offset_prior`` deviations), accepted only below
     :data:`OFFSET_START_STD` of the position std limit; the accepted
     start's info then holds ``init_offsets_V`` and ``init_offsets_std_V``
-    (scaled as the covariance), which the Tracker's filter takes as its
+    (scaled as the covariance, and by :data:`START_OFFSETS_INFLATION`), which the Tracker's filter takes as its
     offsets (:func:`start_offsets`).  A fit consistent with zero offsets
     keeps them zero (straight_yaw late clean: the start and the track are
     unchanged).
@@ -2490,7 +2508,9 @@ class BatchStart:
         if est:
             # their std scaled as the state's covariance is
             # and the start's error through them (dx/du, whitened offsets), carried to the first sample
-            info.update({"init_offsets_V": off, "init_offsets_std_V": off_std * np.sqrt(max(1.0, red)),
+            # (widened by START_OFFSETS_INFLATION: the fit's covariance is right only locally)
+            info.update({"init_offsets_V": off,
+                         "init_offsets_std_V": START_OFFSETS_INFLATION * off_std * np.sqrt(max(1.0, red)),
                          "init_offsets_response": f @ resp})
         return (m, x0, 0.5 * (p0 + p0.T)), info
 
