@@ -548,16 +548,19 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
     tested.
     """
     n = 12
-    mm, um, b, g, wv = ws.mm, ws.um, ws.b, ws.g, ws.u_prev
+    mm, um, b, g = ws.mm, ws.um, ws.b, ws.g
+    w, lev, proj = ws.jt, ws.hz[0], ws.hz[1]
     e = ws.r
     fresh = False
     while m > 1:
+        # e_q = rw_q (z - h)_q + (A u)_q, summed over the state in order, all channels at once
         for q in range(m):
             c = use[q]
-            s = rw[q] * (zk[c] - h[c])
-            for j in range(n):
-                s += at[j, q] * u[j]
-            e[q] = s
+            e[q] = rw[q] * (zk[c] - h[c])
+        for j in range(n):
+            uj = u[j]
+            for q in range(m):
+                e[q] += at[j, q] * uj
         _normal_equations(at, e, m, mm, b)
         if not _cholesky(mm, um):
             break
@@ -573,19 +576,33 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
         if nis <= 0.999999 * gate * gate:
             fresh = True
             break
+        # w_q = U^-1 a_q of every channel at once (W = U^-1 A^T, row by row: each entry the
+        # forward substitution of _forward, over contiguous channels), then |w_q|^2 and w_q . g
+        for i in range(n):
+            for q in range(m):
+                w[i, q] = at[i, q]
+            for k in range(i):
+                f = um[i, k]
+                for q in range(m):
+                    w[i, q] -= f * w[k, q]
+            d = um[i, i]
+            for q in range(m):
+                w[i, q] /= d
+        for q in range(m):
+            lev[q] = 0.0
+            proj[q] = 0.0
+        for i in range(n):
+            gi = g[i]
+            for q in range(m):
+                lev[q] += w[i, q] * w[i, q]
+                proj[q] += w[i, q] * gi
         worst = -1
         top = gate
         for q in range(m):
-            _forward(um, at[:n, q], wv)
-            lev = 0.0
-            proj = 0.0
-            for i in range(n):
-                lev += wv[i] * wv[i]
-                proj += wv[i] * g[i]
-            d = 1.0 - lev
+            d = 1.0 - lev[q]
             if d < LEVERAGE_TOL:
                 continue
-            t = abs(e[q] - proj) / math.sqrt(d)
+            t = abs(e[q] - proj[q]) / math.sqrt(d)
             if t > top:
                 top = t
                 worst = q
@@ -676,8 +693,9 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
         f = 1.0 / math.sqrt(rc)
         use[kept] = c
         rw[kept] = f
-        for j in range(n):
-            at[j, kept] = f * at[j, q]
+        if f != 1.0 or kept != q:       # (a column kept in place unscaled: nothing to write)
+            for j in range(n):
+                at[j, kept] = f * at[j, q]
         kept += 1
     m = kept
     fresh = False
