@@ -120,6 +120,59 @@ def views(fbuf: np.ndarray, ibuf: np.ndarray) -> StepState:
     return state_views(fbuf, ibuf)[0]
 
 
+@njit(cache=True, fastmath=True, error_model="numpy")
+def cv_predict(dt: float, q_accel: float, q_dipole: float, scale: np.ndarray, x: np.ndarray, p: np.ndarray,
+               xo: np.ndarray, po: np.ndarray, tmp: np.ndarray) -> None:
+    """The running filter's predict over ``dt`` in scaled states (``x /
+    scale`` before and after): ``xo = F x``, ``po = F P F^T + Q`` (12,),
+    (12, 12), with ``tmp`` (12, 12) scratch.
+
+    :func:`magfilter.models.dynamics_kernel` followed by
+    :func:`magfilter.estimators.ukf._predict` (and its flags), without
+    forming F and Q or scanning F for its zeros: F is the identity plus a
+    step from each position (and dipole) to its rate, two entries a row at
+    most, and Q has three entries per pair in its lower triangle; each
+    entry is the same products added to Q's entry in the same order.  The
+    covariance is theirs to the bit; the mean's two-term sums may round
+    differently (the compiler fuses a multiply-add in one and not the
+    other): one unit in the last place, on a few components in a hundred
+    random steps."""
+    d2, d3 = dt * dt / 2.0, dt * dt * dt / 3.0
+    for i in range(12):
+        fii = scale[i] / scale[i]
+        pair = i < 3 or 6 <= i < 9
+        fib = dt * scale[i + 3] / scale[i] if pair else 0.0
+        s = fii * x[i]
+        if fib != 0.0:
+            s += fib * x[i + 3]
+        xo[i] = s
+        for j in range(12):
+            tmp[i, j] = fii * p[i, j]
+        if fib != 0.0:
+            for j in range(12):
+                tmp[i, j] += fib * p[i + 3, j]
+    for j in range(12):
+        fjj = scale[j] / scale[j]
+        pair = j < 3 or 6 <= j < 9
+        fjb = dt * scale[j + 3] / scale[j] if pair else 0.0
+        for i in range(j, 12):                   # Q's lower triangle, column j
+            po[i, j] = 0.0
+        qq = q_accel if j < 6 else q_dipole
+        if pair:
+            po[j, j] = qq * d3 / (scale[j] * scale[j])
+            po[j + 3, j] = qq * d2 / (scale[j] * scale[j + 3])
+        else:
+            po[j, j] = qq * dt / (scale[j] * scale[j])
+        for i in range(j, 12):
+            po[i, j] += tmp[i, j] * fjj
+        if fjb != 0.0:
+            for i in range(j, 12):
+                po[i, j] += tmp[i, j + 3] * fjb
+    for j in range(12):
+        for i in range(j + 1, 12):
+            po[j, i] = po[i, j]
+
+
 @njit(cache=True)
 def whiten_one(v: np.ndarray, offset: np.ndarray, noise: np.ndarray, whole: np.ndarray, hi: np.ndarray,
                lo: np.ndarray, last: np.ndarray, clipped: np.ndarray, z: np.ndarray, mask: np.ndarray) -> None:

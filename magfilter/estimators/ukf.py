@@ -102,7 +102,7 @@ from ..physics import (
     voltages_kernel,
 )
 from ..preprocess import analyse_channels
-from .causal_kernel import new_state, state_views, take, views, watch_push, watch_run, whiten_one
+from .causal_kernel import cv_predict, new_state, state_views, take, views, watch_push, watch_run, whiten_one
 from .common import make_track
 from .seed import initial_state
 
@@ -3033,7 +3033,7 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
         Whether the last processed sample's watch fired.
     """
     views_, mask = _carve(fbuf, ibuf)
-    st, ws, src, fm, qm, pp, po, xp, xo, tmp, z, update, n_iter = views_
+    st, ws, src, _fm, _qm, pp, po, xp, xo, tmp, z, update, n_iter = views_
     n = 12
     nc = st.offset.shape[0]
     q_accel, q_dipole, model_error, gate, spread = st.consts[0], st.consts[1], st.consts[2], st.consts[3], \
@@ -3044,8 +3044,7 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
         row = row0 + i0
         whiten_one(v[i0], st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
         dt = times[i0] - (t_prev if i0 == 0 else times[i0 - 1])
-        dynamics_kernel(dt, q_accel, q_dipole, scale, scale, fm, qm)
-        _predict(x, p, fm, qm, xp, pp, tmp)
+        cv_predict(dt, q_accel, q_dipole, scale, x, p, xp, pp, tmp)
         rej = rb[row]
         for c in range(nc):
             rej[c] = False
