@@ -13,6 +13,7 @@ from scipy.linalg import solve_triangular
 
 from magfilter.config import as_config
 from magfilter.estimators import ukf
+from magfilter.estimators.causal_kernel import cv_predict
 from magfilter.estimators.seed import initial_state
 from magfilter.models import dynamics_kernel, state_scale
 from magfilter.physics import measurement_params
@@ -52,6 +53,26 @@ def test_predict_is_f_p_ft_plus_q():
         assert _rel(po, ref) < 1e-12
         assert np.array_equal(po, po.T)
 
+
+
+def test_the_running_filters_predict_is_the_general_one():
+    """causal_kernel.cv_predict (the structure of F and Q used, nothing formed) against
+    dynamics_kernel + _predict: the covariance to the bit, the mean to one ulp, on a
+    filter pass's posteriors and on steps of zero length."""
+    shot, cfg, _, init, run = _pass()
+    scale = state_scale(init[1])
+    fm, qm, tmp = np.empty((12, 12)), np.empty((12, 12)), np.empty((12, 12))
+    xo, po, xc, pc = np.empty(12), np.empty((12, 12)), np.empty(12), np.empty((12, 12))
+    ks = np.arange(init[0] + 1, shot.n_samples, 7)
+    assert ks.size > 20
+    for k in ks:
+        x, p = run.x[k - 1] / scale, run.p[k - 1] / np.outer(scale, scale)
+        for dt in (shot.time[k] - shot.time[k - 1], 0.0):
+            dynamics_kernel(dt, cfg.model.q_accel, cfg.model.q_dipole, scale, scale, fm, qm)
+            ukf._predict(x, p, fm, qm, xo, po, tmp)
+            cv_predict(dt, cfg.model.q_accel, cfg.model.q_dipole, scale, x, p, xc, pc, tmp)
+            assert np.array_equal(pc, po)
+            assert np.all(np.abs(xc - xo) <= np.spacing(np.abs(xo)))
 
 def test_iterated_update_posterior_is_l_m_inverse_lt_and_the_joseph_form():
     shot, cfg, ch, init, run = _pass()
