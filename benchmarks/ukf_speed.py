@@ -16,12 +16,13 @@ the ``Tracker.step`` latencies are wall-clock (what a stream sees).
    350 kHz), per sample (CPU and wall), and where its time goes (the
    seed's parts timed call by call; cProfile, top entries).
 
-Usage: python benchmarks/ukf_speed.py [--quick | --no-whole | --whole-only]   (prints markdown)
+Usage: python benchmarks/ukf_speed.py [--quick | --no-whole | --whole-only | --step-only]   (prints markdown)
 
 ``--whole-only``: the whole run alone, best and median of five after a warm
 run, as one table row headed by ``--label`` (for alternating an old tree and
 a new one under the same load: ``PYTHONPATH=<old tree> python
-benchmarks/ukf_speed.py --whole-only --label old``).
+benchmarks/ukf_speed.py --whole-only --label old``); ``--step-only``: the
+compiled running step (``causal_block``) alone, in the same way.
 """
 
 import argparse
@@ -244,16 +245,52 @@ def whole_only(cfg, label: str) -> None:
           f"| {med:.3f} | {load0:.1f}-{os.getloadavg()[0]:.1f} |")
 
 
+
+def step_only(cfg, label: str) -> None:
+    """The compiled running step alone (``ukf.causal_block`` over every
+    running sample in one call, armed, from the same started Tracker's
+    state each pass): CPU us per sample, best and median of ten passes
+    after two warm ones, on the stream benchmark's shot (sand_target, `ten`
+    layout, 1 % noise, seed 1, 100 kHz) and on the default sand_target
+    shot; one table row headed by ``label`` (for alternating an old tree
+    and a new one: ``PYTHONPATH=<old tree> python benchmarks/ukf_speed.py
+    --step-only --label old``)."""
+    import os
+
+    cells = []
+    load0 = os.getloadavg()[0]
+    stream_shot = simulate(dataclasses.replace(load_scenario("sand_target"), sample_rate=1e5), load_layout("ten"),
+                           noise=0.01, seed=1)
+    for shot in (stream_shot, simulate(load_scenario("sand_target"))):
+        tr, k = _running(shot, cfg)
+        f0, i0 = tr._F.copy(), tr._I.copy()
+        t, v = shot.time[k:], np.ascontiguousarray(shot.voltage[k:])
+        n, c = t.size, len(shot.coils)
+        out = (np.empty((n, 12)), np.empty((n, 12, 12)), np.empty((n, c), bool), np.empty(n), np.empty(n, np.int64))
+        ts = []
+        for _ in range(12):
+            fb, ib = f0.copy(), i0.copy()
+            t0 = time.process_time()
+            ukf.causal_block(t, tr._t_last, v, True, fb, ib, *out, 0)
+            ts.append((time.process_time() - t0) / n)
+        ts = ts[2:]
+        cells.append(f"{1e6 * min(ts):.2f} | {1e6 * float(np.median(ts)):.2f}")
+    print(f"| {label} (library {provenance_commit()}) | {' | '.join(cells)} | {load0:.1f}-{os.getloadavg()[0]:.1f} |")
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="kernel table only")
     ap.add_argument("--no-whole", action="store_true", help="kernel and Tracker tables, not the whole track run")
     ap.add_argument("--whole-only", action="store_true", help="the whole run alone: best and median of five")
-    ap.add_argument("--label", default="", help="the --whole-only row's first cell (the tree timed)")
+    ap.add_argument("--step-only", action="store_true", help="the compiled running step alone: best and median of ten")
+    ap.add_argument("--label", default="", help="the --whole-only or --step-only row's first cell (the tree timed)")
     args = ap.parse_args()
     cfg = load_config()
     if args.whole_only:
         whole_only(cfg, args.label)
+        return
+    if args.step_only:
+        step_only(cfg, args.label)
         return
     import os
     commit = provenance_commit()
