@@ -8,8 +8,8 @@ one sample), which chains, sample by sample,
 1. the causal whitening and masks of :meth:`magfilter.measurement.Observations.whiten`
    for one sample (:func:`whiten_one`: running extremes, clipped runs,
    whitened voltages, usable mask);
-2. the predict and measurement update of the filter kernel (the body of
-   :func:`magfilter.estimators.ukf._run` for one sample);
+2. the predict (:func:`cv_predict`) and measurement update of the filter
+   kernel (the body of :func:`magfilter.estimators.ukf._run` for one sample);
 3. the posterior in SI units, and the divergence watch of the trailing NIS
    window (:func:`watch_push`, the test of
    :func:`magfilter.estimators.ukf.first_divergence` applied causally).
@@ -19,9 +19,10 @@ arguments are plain arrays and numbers: numba's dispatcher unboxes those in
 tens of nanoseconds each, against microseconds for a namedtuple of arrays,
 so the state lives in two flat buffers (:func:`new_state`, named by
 :data:`StepState`) and the kernel's scratch is carved out of them inside the
-call (:func:`take`).  Nothing here is ``fastmath``: the masks compare with
-NaN and the sums are added in the order of the Python code they replaced,
-so the results are the same.  This module imports nothing from the package
+call (:func:`take`).  Nothing here is ``fastmath`` but :func:`cv_predict`,
+which keeps the flags of the kernel it stands for: the masks compare with
+NaN and the sums are added in the order of the code they replaced, so the
+results are the same.  This module imports nothing from the package
 (the step that needs the filter kernel lives beside it, in ``ukf``).
 """
 
