@@ -134,6 +134,7 @@ RANGES: dict[str, tuple] = {
     "ukf.recoveries": (0, 1000, False, False),
     "ukf.smoother_offsets": ("variables", "fixed"),
     "ukf.smoother_tail": ("data", "always"),
+    "ukf.consider_offsets": ("all", "start"),
     "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
     "graph.robust_k": (0.0, INF, True, True),
@@ -299,6 +300,11 @@ class UkfConfig:
                               "measured them (always: opt-in, hard_records_notes.md session 11)")
     offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns where the "
                                                          "first pass gave no std")
+    consider_offsets: str = _opt("all", "", "the causal filter's (ukf, stream) published covariances carry the "
+                                 "error of every offsets' estimate with a std, the pre-trigger's mean too (all), "
+                                 "or only the batch start's and the far-field-corrected ones (start: the causal "
+                                 "step about half the CPU at 30 coils; ukf_updates.md session 12); fixedlag "
+                                 "carries it always")
     q_dipole_select: str = _opt("auto", "", "rts's q_dipole: where the first RTS pass stops inside the target, "
                                 "the filter's innovation likelihood, decades down from [model] q_dipole to 1e8 "
                                 "(auto), or as configured (fixed); auto is the default since the drag-law "

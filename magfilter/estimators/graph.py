@@ -1599,7 +1599,9 @@ def fixed_lag(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info:
     if gc.fixedlag_solver == "filter":
         run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress, ch, ch_info)
         lag_n = int(round(float(gc.lag) / float(np.median(np.diff(shot.time)))))
-        x, p = ukf_mod.fixed_lag_smooth(run, shot.time, qa, qd, lag_n)
+        # the offsets' error, which the filter takes as exact, in the smoothed covariances
+        cons = ukf_mod.consider_path(run, shot, ch.with_offset_noise(), float(cfg.model.model_error))
+        x, p = ukf_mod.fixed_lag_smooth(run, shot.time, qa, qd, lag_n, cons)
         info = dict(run.info, q_accel=qa, q_dipole=qd, lag_s=float(gc.lag), lag_samples=lag_n,
                     fixedlag_solver="filter")
         return make_track(shot, "fixedlag", x, p, run.processed | np.isfinite(x[:, 0]), info, ch)

@@ -1260,8 +1260,47 @@ def parameter_response(run: FilterRun, times: np.ndarray, q_accel: float, q_dipo
     return out
 
 
+def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The sensitivity of a filter run's estimates to the error of the
+    offsets it took as exact (the Schmidt consider term of
+    :meth:`Tracker._consider`, for a whole-record run): ``S`` (N - k0, 12, C),
+    SI state per whitened offset unit, from zero at ``k0``, and the offsets'
+    whitened variances (C,), or None where no offsets' std is in force
+    (``fch.offset_noise`` False) or the run's source is not the point
+    dipole (the consider Jacobian is the point dipole's).
+
+    Parameters
+    ----------
+    run : FilterRun
+        A pass of :func:`run_filter` over ``shot`` with the channels ``fch``.
+    shot : Shot
+    fch : Channels
+        The channels the run filtered with (:meth:`~magfilter.preprocess.Channels.with_offset_noise`).
+    model_error : float
+        ``[model] model_error``.
+    """
+    if not fch.offset_noise or run.source is not None or run.k0 >= shot.n_samples:
+        return None
+    ks = np.arange(run.k0, shot.n_samples)
+    c = len(shot.coils)
+    x = np.ascontiguousarray(run.x[ks], dtype=float)
+    if not np.all(np.isfinite(x)):
+        return None
+    params = measurement_params(shot.coils.position, shot.coils.axis, shot.coils.sensitivity / fch.noise)
+    h, jac = np.empty((ks.size, c)), np.empty((ks.size, c, 12))
+    _jacobians(DIPOLE, params, NO_SOURCE, x, h, jac, np.zeros((0, c, 0)))
+    used = _whiten(shot, fch)[1][ks] & ~run.rejected[ks]
+    dts = np.diff(np.r_[0.0, shot.time[ks]])
+    path = np.empty((ks.size, 12, c))
+    sig2 = np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float)
+    _consider_run(dts, False, np.zeros((12, c)), used, jac, h, np.ascontiguousarray(run.p[ks], dtype=float), sig2,
+                  float(model_error), path)
+    return path, sig2
+
+
 def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float,
-                     lag: int) -> tuple[np.ndarray, np.ndarray]:
+                     lag: int, consider: tuple[np.ndarray, np.ndarray] | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Fixed-lag smoothing over a filter run: each sample's estimate from the
     data up to ``lag`` samples after it (fewer at the record's end), by the
     RTS recursion run back ``lag`` steps from the filtered estimate there
@@ -1269,6 +1308,13 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     the filter's linearisation), for all samples at once.  The ``lag``
     samples before the run's first one come from its batch start's window
     (``run.lead``, conditioned on the samples up to ``k0 - 1``), when it has one.
+
+    With ``consider`` (:func:`consider_path`: the filter's sensitivities
+    ``S_k`` to the offsets' error and its variances ``sigma``), the smoothed
+    estimates' sensitivities follow the same recursion, ``S^s_k = S_k +
+    G_k (S^s_(k+1) - F_k S_k)``, and ``S^s sigma S^s^T`` is added to their
+    covariances: the offsets' error is the same on every sample, so the
+    smoother does not average it down as it does the white noise.
 
     Returns
     -------
@@ -1283,6 +1329,10 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     k = np.arange(m)
     end = np.minimum(k + int(lag), m - 1)
     xs, ps = x[end].copy(), p[end].copy()
+    if consider is not None:
+        sf, sig2 = consider
+        fs = transitions(times[k0:], q_accel, q_dipole)[0]
+        ss = sf[end].copy()
     for step in range(int(lag) - 1, -1, -1):
         j = k + step
         act = j < end
@@ -1294,6 +1344,11 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
         d = ps[act] - pp[jj + 1]
         pk = p[jj] + gj @ d @ np.swapaxes(gj, 1, 2)
         ps[act] = 0.5 * (pk + np.swapaxes(pk, 1, 2))
+        if consider is not None:
+            ss[act] = sf[jj] + gj @ (ss[act] - fs[jj] @ sf[jj])
+    if consider is not None:
+        add = (ss * sig2[None, None, :]) @ np.swapaxes(ss, 1, 2)
+        ps = ps + 0.5 * (add + np.swapaxes(add, 1, 2))
     out_x = np.full((n, 12), np.nan)
     out_p = np.full((n, 12, 12), np.nan)
     out_x[k0:], out_p[k0:] = xs, ps
@@ -3156,34 +3211,92 @@ as stalled (:class:`Tracker`'s seed may then take its best fit so far)."""
 
 @njit(cache=True)
 def _consider_run(dts: np.ndarray, carried: bool, sens: np.ndarray, used: np.ndarray, jac: np.ndarray, h: np.ndarray,
-                  p: np.ndarray, sig2: np.ndarray, me: float) -> np.ndarray:
+                  p: np.ndarray, sig2: np.ndarray, me: float, path: np.ndarray) -> np.ndarray:
     """The loop of :meth:`Tracker._consider`, compiled: over the samples
     ``i`` of ``p`` (M, 12, 12; widened in place), the consider sensitivity
     ``sens`` (12, C) carried by the transition over ``dts[i]`` (for ``i =
     0`` only if ``carried``), then through the update on the channels
     ``used[i]`` (gain from ``p[i]`` and the Jacobian ``jac[i]``, model
     error ``me`` on the predicted ``h[i]``), and ``sens diag(sig2) sens^T``
-    added to ``p[i]``.  Returns the last sensitivity."""
-    m = p.shape[0]
+    added to ``p[i]``; each sample's sensitivity also into ``path[i]``
+    where ``path`` is (M, 12, C) (:func:`consider_path`; else (0, 12, C)).
+    Returns the last sensitivity."""
+    m, c = p.shape[0], sens.shape[1]
+    keep = path.shape[0] == m
     f, q, one = np.empty((12, 12)), np.empty((12, 12)), np.ones(12)
+    s = sens.copy()
+    t = np.empty((12, c))
+    k = np.empty((12, c))               # the gain's columns of the used channels
+    kh = np.empty((12, 12))
+    hw = np.empty((c, 12))
+    idx = np.empty(c, np.int64)
     for i in range(m):
         if i > 0 or carried:
+            # s = F s (F sparse: the zeros skipped)
             dynamics_kernel(dts[i], 0.0, 0.0, one, one, f, q)
-            sens = f @ sens
-        idx = np.flatnonzero(used[i])
-        nu = idx.size
-        hu = np.empty((nu, 12))
+            for r in range(12):
+                for col in range(c):
+                    t[r, col] = 0.0
+                for j in range(12):
+                    fj = f[r, j]
+                    if fj != 0.0:
+                        for col in range(c):
+                            t[r, col] += fj * s[j, col]
+            s, t = t, s
+        nu = 0
+        for col in range(c):
+            if used[i, col]:
+                idx[nu] = col
+                w = 1.0 / (1.0 + (me * h[i, col]) ** 2)
+                for j in range(12):
+                    hw[nu, j] = w * jac[i, col, j]
+                nu += 1
+        # K = P H^T R^-1 (12 x nu), K H (12 x 12)
+        pi = p[i]
         for a in range(nu):
-            hu[a] = jac[i, idx[a]]
-        k = p[i] @ np.ascontiguousarray(hu.T)
+            for r in range(12):
+                acc = 0.0
+                for j in range(12):
+                    acc += pi[r, j] * hw[a, j]
+                k[r, a] = acc
+        for r in range(12):
+            for j in range(12):
+                kh[r, j] = 0.0
         for a in range(nu):
-            k[:, a] /= 1.0 + (me * h[i, idx[a]]) ** 2
-        sens = sens - k @ (hu @ sens)
+            col = idx[a]
+            for r in range(12):
+                kr = k[r, a]
+                for j in range(12):
+                    kh[r, j] += kr * jac[i, col, j]
+        # s = (I - K H) s - K E: K H first, 144 (m + C) products, not 24 m C
+        for r in range(12):
+            for col in range(c):
+                t[r, col] = s[r, col]
+            for j in range(12):
+                kj = kh[r, j]
+                if kj != 0.0:
+                    for col in range(c):
+                        t[r, col] -= kj * s[j, col]
         for a in range(nu):
-            sens[:, idx[a]] -= k[:, a]
-        sw = sens * sig2.reshape(1, -1)
-        p[i] += sw @ np.ascontiguousarray(sens.T)
-    return sens
+            col = idx[a]
+            for r in range(12):
+                t[r, col] -= k[r, a]
+        s, t = t, s
+        # p += s diag(sig2) s^T (symmetric: the lower triangle mirrored)
+        for r in range(12):
+            for col in range(c):
+                t[r, col] = s[r, col] * sig2[col]
+        for r in range(12):
+            for j in range(r + 1):
+                acc = 0.0
+                for col in range(c):
+                    acc += t[r, col] * s[j, col]
+                pi[r, j] += acc
+                if j != r:
+                    pi[j, r] += acc
+        if keep:
+            path[i] = s
+    return s
 
 
 @njit(cache=True)
@@ -3647,6 +3760,12 @@ class Tracker:
                                  f"up to {far_field_held(ch):.3g} noise deviations)", far_field_V=ch.far_field_V)
             self._cons = []
         fch = self._ch = ch.with_offset_noise()      # (the channels the filter runs with)
+        if fch.offset_noise and self.cfg.ukf.consider_offsets == "all":
+            # any offsets' estimate with a std (also the pre-trigger's mean, n samples: noise / sqrt n, the
+            # same error on every sample, which the std in each sample's noise does not represent): its
+            # error in the published covariances (ukf 1 % far seed 1, 40 draws: coverage 0.89 with the
+            # pre-trigger's offsets taken as exact; ukf_updates.md session 12)
+            self._cons = []
         if self._cons is not None:
             # from this start on: its offsets' error, whitened by the filter's noise, and no effect yet
             s0 = np.zeros((12, len(self.coils)))
@@ -3654,7 +3773,8 @@ class Tracker:
                 # the start's own error through the offsets (its covariance has that part too: left in)
                 s0 = self.start_info["init_offsets_response"] * (fch.noise / ch.noise)[None]
             self._cons = [None, s0, (fch.offset_std / fch.noise) ** 2,
-                          measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / fch.noise)]
+                          measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / fch.noise),
+                          np.zeros((0, 12, len(self.coils)))]
         self.start_info["auto_offset_noise"] = offset_noise_said(ch, fch)
         self.start_info["auto_offsets_far_field"] = far_field_said(ch)
         self.meas = m = Observations(self.coils, fch)
@@ -3705,8 +3825,10 @@ class Tracker:
     def _consider(self, times: np.ndarray, x: np.ndarray, p: np.ndarray, rejected: np.ndarray,
                   voltages: np.ndarray) -> None:
         """Add to the published covariances ``p`` (M, 12, 12), in place, the
-        error of the offsets the batch start estimated (:func:`start_offsets`;
-        nothing otherwise): a Schmidt (consider) term ``S Sigma S^T``.
+        error of the offsets in force (the pre-trigger's mean, less its far
+        field, or the batch start's estimates, :func:`start_offsets`; with
+        ``[ukf] consider_offsets = "all"``, else only the last two): a
+        Schmidt (consider) term ``S Sigma S^T``.
 
         The filter takes those offsets as exact, so their error ``e``
         (whitened, ``Sigma`` diagonal from their std) is the same on every
@@ -3730,7 +3852,7 @@ class Tracker:
         """
         if self._cons is None or len(times) == 0:
             return
-        t_prev, sens, sig2, params = self._cons
+        t_prev, sens, sig2, params, no_path = self._cons
         m, c = x.shape[0], len(self.coils)
         h, jac = np.empty((m, c)), np.empty((m, c, 12))
         _jacobians(DIPOLE, params, NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac, np.zeros((0, c, 0)))
@@ -3739,7 +3861,7 @@ class Tracker:
         dts = np.diff(np.r_[0.0 if t_prev is None else t_prev, np.asarray(times, float)])
         pc = np.ascontiguousarray(p)
         sens = _consider_run(dts, t_prev is not None, np.ascontiguousarray(sens, dtype=float), used, jac, h, pc,
-                             np.ascontiguousarray(sig2, dtype=float), me)
+                             np.ascontiguousarray(sig2, dtype=float), me, no_path)
         if pc is not p:
             p[...] = pc
         self._cons[0], self._cons[1] = float(times[-1]), sens
