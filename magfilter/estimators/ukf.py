@@ -1287,14 +1287,13 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[
     if not np.all(np.isfinite(x)):
         return None
     params = measurement_params(shot.coils.position, shot.coils.axis, shot.coils.sensitivity / fch.noise)
-    h, jac = np.empty((ks.size, c)), np.empty((ks.size, c, 12))
-    _jacobians(DIPOLE, params, NO_SOURCE, x, h, jac, np.zeros((0, c, 0)))
-    used = _whiten(shot, fch)[1][ks] & ~run.rejected[ks]
-    dts = np.diff(np.r_[0.0, shot.time[ks]])
+    # the whitening's mask (saturated, spikes, dead channels) as NaN voltages
+    v = np.where(_whiten(shot, fch)[1][ks], shot.voltage[ks], np.nan)
     path = np.empty((ks.size, 12, c))
     sig2 = np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float)
-    _consider_run(dts, False, np.zeros((12, c)), used, jac, h, np.ascontiguousarray(run.p[ks], dtype=float), sig2,
-                  float(model_error), path)
+    _consider_run(np.ascontiguousarray(shot.time[ks], dtype=float), np.nan, np.zeros((12, c)), x, params, v,
+                  np.zeros(c, np.bool_), np.ascontiguousarray(run.rejected[ks]), np.ascontiguousarray(run.p[ks], dtype=float),
+                  sig2, float(model_error), path)
     return path, sig2
 
 
@@ -3210,90 +3209,68 @@ as stalled (:class:`Tracker`'s seed may then take its best fit so far)."""
 
 
 @njit(cache=True)
-def _consider_run(dts: np.ndarray, carried: bool, sens: np.ndarray, used: np.ndarray, jac: np.ndarray, h: np.ndarray,
-                  p: np.ndarray, sig2: np.ndarray, me: float, path: np.ndarray) -> np.ndarray:
+def _consider_run(times: np.ndarray, t_prev: float, sens: np.ndarray, x: np.ndarray, params: np.ndarray,
+                  voltages: np.ndarray, whole: np.ndarray, rejected: np.ndarray, p: np.ndarray, sig2: np.ndarray,
+                  me: float, path: np.ndarray) -> np.ndarray:
     """The loop of :meth:`Tracker._consider`, compiled: over the samples
     ``i`` of ``p`` (M, 12, 12; widened in place), the consider sensitivity
-    ``sens`` (12, C) carried by the transition over ``dts[i]`` (for ``i =
-    0`` only if ``carried``), then through the update on the channels
-    ``used[i]`` (gain from ``p[i]`` and the Jacobian ``jac[i]``, model
-    error ``me`` on the predicted ``h[i]``), and ``sens diag(sig2) sens^T``
-    added to ``p[i]``; each sample's sensitivity also into ``path[i]``
-    where ``path`` is (M, 12, C) (:func:`consider_path`; else (0, 12, C)).
-    Returns the last sensitivity."""
+    ``sens`` (12, C) carried by the transition from the sample before (at
+    ``t_prev``; none for ``i = 0`` if ``t_prev`` is NaN), then through the
+    update on the usable channels (finite ``voltages[i]``, not ``whole``
+    channels left out, not ``rejected[i]``: the gain ``K = P H^T R^-1``
+    from ``p[i]`` and the point
+    dipole's Jacobian ``H`` at ``x[i]``, SI, whitened ``params``; model
+    error ``me`` on the predicted voltage): ``S <- (I - K H) S - K E``, and
+    ``S diag(sig2) S^T`` added to ``p[i]``; each sample's sensitivity also
+    into ``path[i]`` where ``path`` is (M, 12, C) (:func:`consider_path`;
+    else (0, 12, C)).  ``K H`` (12 x 12) is formed first: 144 (m + C)
+    products a sample, not 24 m C.  Returns the last sensitivity."""
     m, c = p.shape[0], sens.shape[1]
     keep = path.shape[0] == m
-    f, q, one = np.empty((12, 12)), np.empty((12, 12)), np.ones(12)
+    f, q, one, si = np.empty((12, 12)), np.empty((12, 12)), np.ones(12), np.empty(12)
     s = sens.copy()
     t = np.empty((12, c))
-    k = np.empty((12, c))               # the gain's columns of the used channels
-    kh = np.empty((12, 12))
-    hw = np.empty((c, 12))
+    h, jac = np.empty(c), np.empty((c, 12))
+    kt, hu, hw = np.empty((c, 12)), np.empty((c, 12)), np.empty((c, 12))
+    kh, add = np.empty((12, 12)), np.empty((12, 12))
     idx = np.empty(c, np.int64)
+    e0 = t.reshape(-1)[:0]          # the DIPOLE model's unused Source, made here (a namedtuple argument
+    src = Source(np.int64(0), e0.reshape((1, 0)), e0.reshape((0, 1, 3)), e0.reshape((0, 1)),  # costs us to unbox)
+                 e0.reshape((0, 3)), e0, e0.reshape((1, 0, 0)), e0, e0.reshape((0, 12)))
     for i in range(m):
-        if i > 0 or carried:
-            # s = F s (F sparse: the zeros skipped)
-            dynamics_kernel(dts[i], 0.0, 0.0, one, one, f, q)
-            for r in range(12):
-                for col in range(c):
-                    t[r, col] = 0.0
-                for j in range(12):
-                    fj = f[r, j]
-                    if fj != 0.0:
-                        for col in range(c):
-                            t[r, col] += fj * s[j, col]
+        if i > 0 or t_prev == t_prev:
+            dynamics_kernel(times[i] - (times[i - 1] if i > 0 else t_prev), 0.0, 0.0, one, one, f, q)
+            np.dot(f, s, t)
             s, t = t, s
+        _measure(DIPOLE, x[i], one, params, src, si, h, jac)
         nu = 0
         for col in range(c):
-            if used[i, col]:
+            if np.isfinite(voltages[i, col]) and not whole[col] and not rejected[i, col]:
                 idx[nu] = col
-                w = 1.0 / (1.0 + (me * h[i, col]) ** 2)
+                w = 1.0 / (1.0 + (me * h[col]) ** 2)
                 for j in range(12):
-                    hw[nu, j] = w * jac[i, col, j]
+                    hu[nu, j] = jac[col, j]
+                    hw[nu, j] = w * jac[col, j]
                 nu += 1
-        # K = P H^T R^-1 (12 x nu), K H (12 x 12)
-        pi = p[i]
-        for a in range(nu):
-            for r in range(12):
-                acc = 0.0
-                for j in range(12):
-                    acc += pi[r, j] * hw[a, j]
-                k[r, a] = acc
-        for r in range(12):
-            for j in range(12):
-                kh[r, j] = 0.0
-        for a in range(nu):
-            col = idx[a]
-            for r in range(12):
-                kr = k[r, a]
-                for j in range(12):
-                    kh[r, j] += kr * jac[i, col, j]
-        # s = (I - K H) s - K E: K H first, 144 (m + C) products, not 24 m C
+        np.dot(hw[:nu], p[i], kt[:nu])          # K^T = R^-1 H P (P symmetric)
+        np.dot(kt[:nu].T, hu[:nu], kh)
+        np.dot(kh, s, t)
         for r in range(12):
             for col in range(c):
-                t[r, col] = s[r, col]
-            for j in range(12):
-                kj = kh[r, j]
-                if kj != 0.0:
-                    for col in range(c):
-                        t[r, col] -= kj * s[j, col]
+                t[r, col] = s[r, col] - t[r, col]
         for a in range(nu):
             col = idx[a]
             for r in range(12):
-                t[r, col] -= k[r, a]
+                t[r, col] -= kt[a, r]
         s, t = t, s
-        # p += s diag(sig2) s^T (symmetric: the lower triangle mirrored)
         for r in range(12):
             for col in range(c):
                 t[r, col] = s[r, col] * sig2[col]
+        np.dot(t, s.T, add)
+        pi = p[i]
         for r in range(12):
-            for j in range(r + 1):
-                acc = 0.0
-                for col in range(c):
-                    acc += t[r, col] * s[j, col]
-                pi[r, j] += acc
-                if j != r:
-                    pi[j, r] += acc
+            for j in range(12):
+                pi[r, j] += 0.5 * (add[r, j] + add[j, r])
         if keep:
             path[i] = s
     return s
@@ -3772,9 +3749,10 @@ class Tracker:
             if "init_offsets_response" in self.start_info:
                 # the start's own error through the offsets (its covariance has that part too: left in)
                 s0 = self.start_info["init_offsets_response"] * (fch.noise / ch.noise)[None]
-            self._cons = [None, s0, (fch.offset_std / fch.noise) ** 2,
+            self._cons = [np.nan, np.ascontiguousarray(s0, dtype=float),
+                          np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float),
                           measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / fch.noise),
-                          np.zeros((0, 12, len(self.coils)))]
+                          np.zeros((0, 12, len(self.coils))), fch.whole_channel(), float(self._opts["model_error"])]
         self.start_info["auto_offset_noise"] = offset_noise_said(ch, fch)
         self.start_info["auto_offsets_far_field"] = far_field_said(ch)
         self.meas = m = Observations(self.coils, fch)
@@ -3852,19 +3830,12 @@ class Tracker:
         """
         if self._cons is None or len(times) == 0:
             return
-        t_prev, sens, sig2, params, no_path = self._cons
-        m, c = x.shape[0], len(self.coils)
-        h, jac = np.empty((m, c)), np.empty((m, c, 12))
-        _jacobians(DIPOLE, params, NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac, np.zeros((0, c, 0)))
-        used = np.isfinite(voltages) & ~self._ch.whole_channel()[None] & ~rejected
-        me = float(self._opts["model_error"])
-        dts = np.diff(np.r_[0.0 if t_prev is None else t_prev, np.asarray(times, float)])
+        t_prev, sens, sig2, params, no_path, whole, me = self._cons
         pc = np.ascontiguousarray(p)
-        sens = _consider_run(dts, t_prev is not None, np.ascontiguousarray(sens, dtype=float), used, jac, h, pc,
-                             np.ascontiguousarray(sig2, dtype=float), me, no_path)
+        sens = _consider_run(times, t_prev, sens, x, params, voltages, whole, rejected, pc, sig2, me, no_path)
         if pc is not p:
             p[...] = pc
-        self._cons[0], self._cons[1] = float(times[-1]), sens
+        self._cons[0], self._cons[1] = times[-1], sens
 
     def _armed(self) -> bool:
         """Whether the divergence watch may flag a divergence now."""
