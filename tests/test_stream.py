@@ -14,7 +14,7 @@ import pytest
 from conftest import refused, run_cli, small_shot
 
 from magfilter.config import load_config
-from magfilter.estimators.ukf import Observations, Tracker, run_filter, track
+from magfilter.estimators.ukf import Observations, Tracker, consider_path, run_filter, track
 from magfilter.io import write_shot
 
 FIELDS = {"t", "state", "std", "valid", "latency_s"}
@@ -72,7 +72,11 @@ def test_streamed_estimates_equal_the_filter_kernel_from_the_trackers_start(shot
     assert ks[0] == ref.init[0]
     x = np.array([final[shot.time[k]]["state"] for k in ks])
     s = np.array([final[shot.time[k]]["std"] for k in ks])
-    sd = np.sqrt(np.einsum("nii->ni", run.p[ks]))
+    # the published covariances carry the pre-trigger offsets' error ([ukf] consider_offsets = "all")
+    sens, sig2 = consider_path(run, shot, ref._ch, float(cfg.model.model_error))
+    assert np.any(sens[-1] != 0)
+    sk = sens[np.asarray(ks) - run.k0]
+    sd = np.sqrt(np.einsum("nii->ni", run.p[ks] + np.einsum("nic,c,njc->nij", sk, sig2, sk)))
     assert np.max(np.abs(x - run.x[ks]) / sd) < 1e-9
     assert np.max(np.abs(s - sd) / sd) < 1e-9
 
@@ -311,12 +315,15 @@ def test_compiled_step_equals_the_kernel_loop_one_sample_at_a_time():
     from magfilter.estimators.ukf import DIPOLE, NO_SOURCE, UPDATES, _run, new_outputs
 
     shot = small_shot("straight_yaw", noise=0.01, seed=2)
-    cfg = load_config()
+    # the filter's own posterior is published as it is without the consider term of the pre-trigger's
+    # offsets (test_streamed_estimates_equal_the_filter_kernel_from_the_trackers_start checks it with)
+    cfg = load_config().replace(ukf={"consider_offsets": "start"})
     tr = Tracker(shot.coils, cfg, noise_std=shot.noise_std)
     k = 0
     while not tr.running:
         tr.step(shot.time[k], shot.voltage[k])
         k += 1
+    assert tr._cons is None
     ref = Observations(shot.coils, tr._ch)
     ref.whiten(shot.voltage[:k])
     o, sc = tr._opts, tr._scale
@@ -460,12 +467,21 @@ def test_stream_counts_what_fell_behind_and_drops_nothing(shot_file):
     assert [json.loads(a)["state"] for a in got] == [json.loads(b)["state"] for b in got2]
 
 
-def _consider_loop(dts, carried, sens, used, jac, h, p, sig2, me):
-    """``Tracker._consider``'s loop as it was in numpy (the reference of the compiled one)."""
+def _consider_loop(times, t_prev, sens, x, params, voltages, whole, rejected, p, sig2, me, path):
+    """``Tracker._consider``'s loop as it was in numpy (the reference of the
+    compiled one; the Jacobians and the usable mask as ``Tracker._consider``
+    made them before session 12 moved them into the compiled loop)."""
+    from magfilter.estimators import ukf
     from magfilter.models import transition
 
+    m, c = x.shape[0], sens.shape[1]
+    h, jac = np.empty((m, c)), np.empty((m, c, 12))
+    ukf._jacobians(ukf.DIPOLE, params, ukf.NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac,
+                   np.zeros((0, c, 0)))
+    used = np.isfinite(voltages) & ~whole[None] & ~rejected
+    dts = np.diff(np.r_[t_prev, times])
     for i in range(p.shape[0]):
-        if i > 0 or carried:
+        if i > 0 or np.isfinite(t_prev):
             sens = transition(float(dts[i])) @ sens
         u = used[i]
         hu = jac[i, u]
@@ -473,6 +489,8 @@ def _consider_loop(dts, carried, sens, used, jac, h, p, sig2, me):
         sens = sens - k @ (hu @ sens)
         sens[:, u] -= k
         p[i] += (sens * sig2[None]) @ sens.T
+        if path.shape[0] == p.shape[0]:
+            path[i] = sens
     return sens
 
 
