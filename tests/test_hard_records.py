@@ -497,7 +497,9 @@ def test_the_causal_filter_on_a_pretrigger_holding_the_far_field():
         warnings.simplefilter("ignore")
         _, trf = ukf.causal_run(simulate(far, noise=0.001, seed=far.seed), cfg)
     assert trf._ch.offset_kind == "pretrigger less far field" and "std at least" not in trf._ch.offset_source
-    assert "time(s) more" not in trf.start_info["auto_init"] and trf._cons is None
+    assert "time(s) more" not in trf.start_info["auto_init"]
+    # its consider term is the pre-trigger mean's error alone ([ukf] consider_offsets = "all"; session 12)
+    assert trf._cons is not None and np.allclose(trf._cons[2], (trf._ch.offset_std / trf._ch.noise) ** 2)
 
 
 def test_a_failed_pointwise_seed_is_no_evidence_for_the_first_pass_offsets(monkeypatch):

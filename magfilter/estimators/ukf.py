@@ -3740,8 +3740,8 @@ class Tracker:
         if fch.offset_noise and self.cfg.ukf.consider_offsets == "all":
             # any offsets' estimate with a std (also the pre-trigger's mean, n samples: noise / sqrt n, the
             # same error on every sample, which the std in each sample's noise does not represent): its
-            # error in the published covariances (ukf 1 % far seed 1, 40 draws: coverage 0.89 with the
-            # pre-trigger's offsets taken as exact; ukf_updates.md session 12)
+            # error in the published covariances (ukf 1 % far seed 1, 20 draws: coverage 0.88 -> 0.93, NEES
+            # 14.5 -> 12.8; ukf_updates.md session 12)
             self._cons = []
         if self._cons is not None:
             # from this start on: its offsets' error, whitened by the filter's noise, and no effect yet
