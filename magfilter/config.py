@@ -303,7 +303,7 @@ class UkfConfig:
     consider_offsets: str = _opt("all", "", "the causal filter's (ukf, stream) published covariances carry the "
                                  "error of every offsets' estimate with a std, the pre-trigger's mean too (all), "
                                  "or only the batch start's and the far-field-corrected ones (start: the causal "
-                                 "step about half the CPU at 30 coils; ukf_updates.md session 12); fixedlag "
+                                 "step ~40 % cheaper at 30 coils; ukf_updates.md session 12); fixedlag "
                                  "carries it always")
     q_dipole_select: str = _opt("auto", "", "rts's q_dipole: where the first RTS pass stops inside the target, "
                                 "the filter's innovation likelihood, decades down from [model] q_dipole to 1e8 "
