@@ -1278,8 +1278,46 @@ def parameter_response(run: FilterRun, times: np.ndarray, q_accel: float, q_dipo
     return out
 
 
+def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The sensitivity of a filter run's estimates to the error of the
+    offsets it took as exact (the Schmidt consider term of
+    :meth:`Tracker._consider`, for a whole-record run): ``S`` (N - k0, 12, C),
+    SI state per whitened offset unit, from zero at ``k0``, and the offsets'
+    whitened variances (C,), or None where no offsets' std is in force
+    (``fch.offset_noise`` False) or the run's source is not the point
+    dipole (the consider Jacobian is the point dipole's).
+
+    Parameters
+    ----------
+    run : FilterRun
+        A pass of :func:`run_filter` over ``shot`` with the channels ``fch``.
+    shot : Shot
+    fch : Channels
+        The channels the run filtered with (:meth:`~magfilter.preprocess.Channels.with_offset_noise`).
+    model_error : float
+        ``[model] model_error``.
+    """
+    if not fch.offset_noise or run.source is not None or run.k0 >= shot.n_samples:
+        return None
+    ks = np.arange(run.k0, shot.n_samples)
+    c = len(shot.coils)
+    x = np.ascontiguousarray(run.x[ks], dtype=float)
+    if not np.all(np.isfinite(x)):
+        return None
+    params = measurement_params(shot.coils.position, shot.coils.axis, shot.coils.sensitivity / fch.noise)
+    # the whitening's mask (saturated, spikes, dead channels) as NaN voltages
+    v = np.where(_whiten(shot, fch)[1][ks], shot.voltage[ks], np.nan)
+    path = np.empty((ks.size, 12, c))
+    sig2 = np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float)
+    _consider_run(np.ascontiguousarray(shot.time[ks], dtype=float), np.nan, np.zeros((12, c)), x, params, v,
+                  np.zeros(c, np.bool_), np.ascontiguousarray(run.rejected[ks]), np.ascontiguousarray(run.p[ks], dtype=float),
+                  sig2, float(model_error), path)
+    return path, sig2
+
+
 def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float,
-                     lag: int) -> tuple[np.ndarray, np.ndarray]:
+                     lag: int, consider: tuple[np.ndarray, np.ndarray] | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Fixed-lag smoothing over a filter run: each sample's estimate from the
     data up to ``lag`` samples after it (fewer at the record's end), by the
     RTS recursion run back ``lag`` steps from the filtered estimate there
@@ -1287,6 +1325,13 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     the filter's linearisation), for all samples at once.  The ``lag``
     samples before the run's first one come from its batch start's window
     (``run.lead``, conditioned on the samples up to ``k0 - 1``), when it has one.
+
+    With ``consider`` (:func:`consider_path`: the filter's sensitivities
+    ``S_k`` to the offsets' error and its variances ``sigma``), the smoothed
+    estimates' sensitivities follow the same recursion, ``S^s_k = S_k +
+    G_k (S^s_(k+1) - F_k S_k)``, and ``S^s sigma S^s^T`` is added to their
+    covariances: the offsets' error is the same on every sample, so the
+    smoother does not average it down as it does the white noise.
 
     Returns
     -------
@@ -1301,6 +1346,10 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     k = np.arange(m)
     end = np.minimum(k + int(lag), m - 1)
     xs, ps = x[end].copy(), p[end].copy()
+    if consider is not None:
+        sf, sig2 = consider
+        fs = transitions(times[k0:], q_accel, q_dipole)[0]
+        ss = sf[end].copy()
     for step in range(int(lag) - 1, -1, -1):
         j = k + step
         act = j < end
@@ -1312,6 +1361,11 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
         d = ps[act] - pp[jj + 1]
         pk = p[jj] + gj @ d @ np.swapaxes(gj, 1, 2)
         ps[act] = 0.5 * (pk + np.swapaxes(pk, 1, 2))
+        if consider is not None:
+            ss[act] = sf[jj] + gj @ (ss[act] - fs[jj] @ sf[jj])
+    if consider is not None:
+        add = (ss * sig2[None, None, :]) @ np.swapaxes(ss, 1, 2)
+        ps = ps + 0.5 * (add + np.swapaxes(add, 1, 2))
     out_x = np.full((n, 12), np.nan)
     out_p = np.full((n, 12, 12), np.nan)
     out_x[k0:], out_p[k0:] = xs, ps
@@ -3192,35 +3246,71 @@ as stalled (:class:`Tracker`'s seed may then take its best fit so far)."""
 
 
 @njit(cache=True)
-def _consider_run(dts: np.ndarray, carried: bool, sens: np.ndarray, used: np.ndarray, jac: np.ndarray, h: np.ndarray,
-                  p: np.ndarray, sig2: np.ndarray, me: float) -> np.ndarray:
+def _consider_run(times: np.ndarray, t_prev: float, sens: np.ndarray, x: np.ndarray, params: np.ndarray,
+                  voltages: np.ndarray, whole: np.ndarray, rejected: np.ndarray, p: np.ndarray, sig2: np.ndarray,
+                  me: float, path: np.ndarray) -> np.ndarray:
     """The loop of :meth:`Tracker._consider`, compiled: over the samples
     ``i`` of ``p`` (M, 12, 12; widened in place), the consider sensitivity
-    ``sens`` (12, C) carried by the transition over ``dts[i]`` (for ``i =
-    0`` only if ``carried``), then through the update on the channels
-    ``used[i]`` (gain from ``p[i]`` and the Jacobian ``jac[i]``, model
-    error ``me`` on the predicted ``h[i]``), and ``sens diag(sig2) sens^T``
-    added to ``p[i]``.  Returns the last sensitivity."""
-    m = p.shape[0]
-    f, q, one = np.empty((12, 12)), np.empty((12, 12)), np.ones(12)
+    ``sens`` (12, C) carried by the transition from the sample before (at
+    ``t_prev``; none for ``i = 0`` if ``t_prev`` is NaN), then through the
+    update on the usable channels (finite ``voltages[i]``, not ``whole``
+    channels left out, not ``rejected[i]``: the gain ``K = P H^T R^-1``
+    from ``p[i]`` and the point
+    dipole's Jacobian ``H`` at ``x[i]``, SI, whitened ``params``; model
+    error ``me`` on the predicted voltage): ``S <- (I - K H) S - K E``, and
+    ``S diag(sig2) S^T`` added to ``p[i]``; each sample's sensitivity also
+    into ``path[i]`` where ``path`` is (M, 12, C) (:func:`consider_path`;
+    else (0, 12, C)).  ``K H`` (12 x 12) is formed first: 144 (m + C)
+    products a sample, not 24 m C.  Returns the last sensitivity."""
+    m, c = p.shape[0], sens.shape[1]
+    keep = path.shape[0] == m
+    f, q, one, si = np.empty((12, 12)), np.empty((12, 12)), np.ones(12), np.empty(12)
+    s = sens.copy()
+    t = np.empty((12, c))
+    h, jac = np.empty(c), np.empty((c, 12))
+    kt, hu, hw = np.empty((c, 12)), np.empty((c, 12)), np.empty((c, 12))
+    kh, add = np.empty((12, 12)), np.empty((12, 12))
+    idx = np.empty(c, np.int64)
+    e0 = t.reshape(-1)[:0]          # the DIPOLE model's unused Source, made here (a namedtuple argument
+    src = Source(np.int64(0), e0.reshape((1, 0)), e0.reshape((0, 1, 3)), e0.reshape((0, 1)),  # costs us to unbox)
+                 e0.reshape((0, 3)), e0, e0.reshape((1, 0, 0)), e0, e0.reshape((0, 12)))
     for i in range(m):
-        if i > 0 or carried:
-            dynamics_kernel(dts[i], 0.0, 0.0, one, one, f, q)
-            sens = f @ sens
-        idx = np.flatnonzero(used[i])
-        nu = idx.size
-        hu = np.empty((nu, 12))
+        if i > 0 or t_prev == t_prev:
+            dynamics_kernel(times[i] - (times[i - 1] if i > 0 else t_prev), 0.0, 0.0, one, one, f, q)
+            np.dot(f, s, t)
+            s, t = t, s
+        _measure(DIPOLE, x[i], one, params, src, si, h, jac)
+        nu = 0
+        for col in range(c):
+            if np.isfinite(voltages[i, col]) and not whole[col] and not rejected[i, col]:
+                idx[nu] = col
+                w = 1.0 / (1.0 + (me * h[col]) ** 2)
+                for j in range(12):
+                    hu[nu, j] = jac[col, j]
+                    hw[nu, j] = w * jac[col, j]
+                nu += 1
+        np.dot(hw[:nu], p[i], kt[:nu])          # K^T = R^-1 H P (P symmetric)
+        np.dot(kt[:nu].T, hu[:nu], kh)
+        np.dot(kh, s, t)
+        for r in range(12):
+            for col in range(c):
+                t[r, col] = s[r, col] - t[r, col]
         for a in range(nu):
-            hu[a] = jac[i, idx[a]]
-        k = p[i] @ np.ascontiguousarray(hu.T)
-        for a in range(nu):
-            k[:, a] /= 1.0 + (me * h[i, idx[a]]) ** 2
-        sens = sens - k @ (hu @ sens)
-        for a in range(nu):
-            sens[:, idx[a]] -= k[:, a]
-        sw = sens * sig2.reshape(1, -1)
-        p[i] += sw @ np.ascontiguousarray(sens.T)
-    return sens
+            col = idx[a]
+            for r in range(12):
+                t[r, col] -= kt[a, r]
+        s, t = t, s
+        for r in range(12):
+            for col in range(c):
+                t[r, col] = s[r, col] * sig2[col]
+        np.dot(t, s.T, add)
+        pi = p[i]
+        for r in range(12):
+            for j in range(12):
+                pi[r, j] += 0.5 * (add[r, j] + add[j, r])
+        if keep:
+            path[i] = s
+    return s
 
 
 @njit(cache=True)
@@ -3684,14 +3774,22 @@ class Tracker:
                                  f"up to {far_field_held(ch):.3g} noise deviations)", far_field_V=ch.far_field_V)
             self._cons = []
         fch = self._ch = ch.with_offset_noise()      # (the channels the filter runs with)
+        if fch.offset_noise and self.cfg.ukf.consider_offsets == "all":
+            # any offsets' estimate with a std (also the pre-trigger's mean, n samples: noise / sqrt n, the
+            # same error on every sample, which the std in each sample's noise does not represent): its
+            # error in the published covariances (ukf 1 % far seed 1, 20 draws: coverage 0.88 -> 0.93, NEES
+            # 14.5 -> 12.8; ukf_updates.md session 12)
+            self._cons = []
         if self._cons is not None:
             # from this start on: its offsets' error, whitened by the filter's noise, and no effect yet
             s0 = np.zeros((12, len(self.coils)))
             if "init_offsets_response" in self.start_info:
                 # the start's own error through the offsets (its covariance has that part too: left in)
                 s0 = self.start_info["init_offsets_response"] * (fch.noise / ch.noise)[None]
-            self._cons = [None, s0, (fch.offset_std / fch.noise) ** 2,
-                          measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / fch.noise)]
+            self._cons = [np.nan, np.ascontiguousarray(s0, dtype=float),
+                          np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float),
+                          measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / fch.noise),
+                          np.zeros((0, 12, len(self.coils))), fch.whole_channel(), float(self._opts["model_error"])]
         self.start_info["auto_offset_noise"] = offset_noise_said(ch, fch)
         self.start_info["auto_offsets_far_field"] = far_field_said(ch)
         self.meas = m = Observations(self.coils, fch)
@@ -3742,8 +3840,10 @@ class Tracker:
     def _consider(self, times: np.ndarray, x: np.ndarray, p: np.ndarray, rejected: np.ndarray,
                   voltages: np.ndarray) -> None:
         """Add to the published covariances ``p`` (M, 12, 12), in place, the
-        error of the offsets the batch start estimated (:func:`start_offsets`;
-        nothing otherwise): a Schmidt (consider) term ``S Sigma S^T``.
+        error of the offsets in force (the pre-trigger's mean, less its far
+        field, or the batch start's estimates, :func:`start_offsets`; with
+        ``[ukf] consider_offsets = "all"``, else only the last two): a
+        Schmidt (consider) term ``S Sigma S^T``.
 
         The filter takes those offsets as exact, so their error ``e``
         (whitened, ``Sigma`` diagonal from their std) is the same on every
@@ -3767,19 +3867,12 @@ class Tracker:
         """
         if self._cons is None or len(times) == 0:
             return
-        t_prev, sens, sig2, params = self._cons
-        m, c = x.shape[0], len(self.coils)
-        h, jac = np.empty((m, c)), np.empty((m, c, 12))
-        _jacobians(DIPOLE, params, NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac, np.zeros((0, c, 0)))
-        used = np.isfinite(voltages) & ~self._ch.whole_channel()[None] & ~rejected
-        me = float(self._opts["model_error"])
-        dts = np.diff(np.r_[0.0 if t_prev is None else t_prev, np.asarray(times, float)])
+        t_prev, sens, sig2, params, no_path, whole, me = self._cons
         pc = np.ascontiguousarray(p)
-        sens = _consider_run(dts, t_prev is not None, np.ascontiguousarray(sens, dtype=float), used, jac, h, pc,
-                             np.ascontiguousarray(sig2, dtype=float), me)
+        sens = _consider_run(times, t_prev, sens, x, params, voltages, whole, rejected, pc, sig2, me, no_path)
         if pc is not p:
             p[...] = pc
-        self._cons[0], self._cons[1] = float(times[-1]), sens
+        self._cons[0], self._cons[1] = times[-1], sens
 
     def _armed(self) -> bool:
         """Whether the divergence watch may flag a divergence now."""
