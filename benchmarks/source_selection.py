@@ -24,7 +24,7 @@ the criterion it was held to (``auto_source_cost_drop``,
   distribution on one motion.
 
 Usage: python benchmarks/source_selection.py pm NOISE START FIRST LAST [--methods rts,graph] [--jsonl FILE]
-       python benchmarks/source_selection.py fm SHOTS NOISES SEEDS [--methods rts,graph] [--jsonl FILE]
+       python benchmarks/source_selection.py fm SHOTS NOISES SEEDS [--rate HZ] [--methods rts,graph] [--jsonl FILE]
        python benchmarks/source_selection.py draws NOISE START SEED FIRST LAST [--methods rts,graph] [--jsonl FILE]
 (SHOTS, NOISES, SEEDS comma-separated; prints one line per run and a summary table)
 """
@@ -52,7 +52,9 @@ from magfilter.scenario import load_scenario, simulate
 warnings.simplefilter("ignore")
 KEYS = ("source_model", "auto_source_score", "auto_source_threshold", "auto_source_cost_drop",
         "auto_source_drop_limit", "auto_source_occam", "auto_source_log_bayes_factor", "auto_source_c3_z",
-        "auto_source_c3_floor_z",
+        "auto_source_c3_floor_z", "auto_source_null_threshold", "auto_source_null_mean", "auto_source_null_c3_z",
+        "auto_source_shape_c3", "auto_source_shape_c3_std",
+        "auto_source_null_draws", "auto_source_null_seconds",
         "auto_source_model")
 
 
@@ -107,10 +109,14 @@ def draw_rows(noise: float, start: float, seed: int, draws: range, methods: list
             yield {**row, **{k: s[k] for k in ("rmse_over_bound", "pos_rmse_mm", "pos_cov95") if k in s}, **_info(tr)}
 
 
-def fm_rows(shots: list[str], noises: list[float], seeds: list[int], methods: list[str]):
-    """Finite-magnet shots (the size not given): one row per shot, noise, seed and method."""
+def fm_rows(shots: list[str], noises: list[float], seeds: list[int], methods: list[str],
+            rate: float | None = None):
+    """Finite-magnet shots (the size not given): one row per shot, noise, seed and method
+    (``rate``: the scenario's sample rate replaced, Hz)."""
     for name in shots:
         sc = load_scenario(name)
+        if rate is not None:
+            sc = dataclasses.replace(sc, sample_rate=rate)
         for noise in noises:
             for seed in seeds:
                 shot = simulate(sc, noise=noise, seed=seed)
@@ -119,7 +125,8 @@ def fm_rows(shots: list[str], noises: list[float], seeds: list[int], methods: li
                 unsized = dataclasses.replace(shot, attrs={k: v for k, v in shot.attrs.items() if "magnet" not in k})
                 for m in methods:
                     t0 = time.perf_counter()
-                    row = {"kind": "fm", "shot": name, "noise": noise, "seed": seed, "method": m}
+                    row = {"kind": "fm", "shot": name, "noise": noise, "seed": seed, "method": m,
+                           "rate": sc.sample_rate}
                     try:
                         tr = run_method(unsized, m, {"model": {"source": "auto"}})
                     except Exception as err:
@@ -137,7 +144,8 @@ def summary(rows: list[dict]) -> list[str]:
            "|---|---|---|---|---|---|---|---|---|---|"]
     groups: dict = {}
     for r in rows:
-        groups.setdefault((r["kind"], r["noise"], r.get("start", r.get("shot")), r["method"]), []).append(r)
+        where = r.get("start", r.get("shot")) if "rate" not in r else f"{r['shot']} {r['rate'] / 1e3:g} kHz"
+        groups.setdefault((r["kind"], r["noise"], where, r["method"]), []).append(r)
     for (kind, noise, where, m), rs in groups.items():
         tested = [r for r in rs if "auto_source_score" in r]
         chosen = [r for r in tested if r.get("source_model") == "multipole"]
@@ -164,8 +172,9 @@ def main() -> None:
     elif args[0] == "draws":
         gen = draw_rows(float(args[1]), float(args[2]), int(args[3]), range(int(args[4]), int(args[5])), methods)
     else:
+        rate = float(args[args.index("--rate") + 1]) if "--rate" in args else None
         gen = fm_rows(args[1].split(","), [float(x) for x in args[2].split(",")],
-                      [int(x) for x in args[3].split(",")], methods)
+                      [int(x) for x in args[3].split(",")], methods, rate)
     rows = []
     fh = open(jsonl, "a") if jsonl else None
     for r in gen:

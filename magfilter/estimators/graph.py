@@ -1127,6 +1127,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         mmodel, mgraph, mvalues, mkeys, mreweight = setup(model.calibrate, model.gains, msource, values,
                                                           model.weights, lever=False)
         choice, test = score_test(mgraph, mvalues)
+        tmodel, tgraph = mmodel, mgraph          # the test's (for its bootstrap null)
         if choice == "multipole":
             kept = {k: v for k, v in info.items() if k.startswith("auto_")}
             dipole = (model, graph, values, keys, reweight, info, source_info)
@@ -1148,7 +1149,31 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             keep, log_bf, occam, limit = ukf_mod.multipole_earns_place(drop, scov, SHAPE_PRIOR, lead, floor_z=floor)
             test.update(auto_source_cost_drop=drop, auto_source_log_bayes_factor=log_bf, auto_source_occam=occam,
                         auto_source_drop_limit=limit, auto_source_c3_z=lead, auto_source_c3_floor_z=floor)
+            rescued = False
+            if not keep and not floor < -ukf_mod.SHAPE_LEAD_DEVIATIONS:
+                # those rules are set by hand for the worst point-dipole shots and refuse weak true
+                # multipoles (afrl_nosed at 25 kHz, 1 %, seed 3: drop 30.9 < 34.1, c3 4.63
+                # deviations); the score against its own null, measured by a parametric bootstrap
+                # at the dipole's solution, may still keep it
+                t1 = time.perf_counter()
+                null = score_null(model, graph, values, keys, reweight, tmodel, tgraph, first, n,
+                                  int(gc.max_iterations))
+                thr = ukf_mod.null_threshold(null[:, 0])[0]
+                c3_null = ukf_mod.null_deviation(test["auto_source_shape_c3"] / test["auto_source_shape_c3_std"],
+                                                 null[:, 1])
+                rescued = keep = bool(test["auto_source_score"] > thr and abs(c3_null) > ukf_mod.SOURCE_NULL_C3)
+                test.update(auto_source_null_threshold=thr, auto_source_null_mean=float(np.nanmean(null[:, 0])),
+                            auto_source_null_c3_z=c3_null, auto_source_null_draws=int(np.isfinite(null[:, 0]).sum()),
+                            auto_source_null_seconds=time.perf_counter() - t1)
             if keep:
+                if rescued:
+                    test["auto_source_model"] = (
+                        f"multipole (score test {test['auto_source_score']:.4g} > {test['auto_source_threshold']:.4g};"
+                        " at its solution " + ukf_mod.shortfall(drop, limit, occam, lead, floor)
+                        + f", but the score exceeds {thr:.4g}, the {ukf_mod.SHAPE_TEST_PROBABILITY:g} quantile of "
+                        f"its parametric-bootstrap null ({test['auto_source_null_draws']} draws at the dipole's "
+                        f"solution, mean {test['auto_source_null_mean']:.3g}), and its one-step c3 is "
+                        f"{c3_null:.3g} of the null's deviations from the null's mean)")
                 model, graph, values, keys, reweight = mmodel, mgraph, mvalues, mkeys, mreweight
                 source_info = {"source_model": "multipole",
                                **{k: v for k, v in source_info.items() if k != "source_model"}}
@@ -1157,10 +1182,16 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 info.update(kept, dipole_iterations=dip_iterations)
             else:
                 model, graph, values, keys, reweight, info, source_info = dipole
+                null_text = (f"; against its parametric-bootstrap null, the score {test['auto_source_score']:.4g} "
+                             f"(its {ukf_mod.SHAPE_TEST_PROBABILITY:g} quantile {test['auto_source_null_threshold']:.4g})"
+                             f" and the one-step c3 {test['auto_source_null_c3_z']:.3g} null deviations (more than "
+                             f"{ukf_mod.SOURCE_NULL_C3:.3g} needed) do not both stand out"
+                             if "auto_source_null_threshold" in test else "")
                 test["auto_source_model"] = (
                     f"dipole (the score test asked for the multipole ({test['auto_source_score']:.4g} > "
                     f"{test['auto_source_threshold']:.4g}), but at its solution "
-                    + ukf_mod.shortfall(drop, limit, occam, lead, floor) + ": the dipole's solution kept)")
+                    + ukf_mod.shortfall(drop, limit, occam, lead, floor) + null_text
+                    + ": the dipole's solution kept)")
         info.update(test)
     if not jerk:
         model, graph, values, keys, reweight, info = _choose_noise(
@@ -1783,6 +1814,53 @@ TEST_PROBABILITY = 0.999
 """The source-model test's level: the multipole replaces the dipole when the
 score statistic exceeds this quantile of chi^2 with one degree of freedom
 per shape coefficient."""
+
+
+def score_null(model: _Model, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list,
+               reweight, tmodel: _Model, tgraph: gtsam.NonlinearFactorGraph, first: int, n: int,
+               max_iterations: int, draws: int | None = None) -> np.ndarray:
+    """The score test's statistic on parametric-bootstrap records: the
+    dipole's whitened voltages at its solution ``values`` plus noise of the
+    model's variance (``1 + (model_error h)^2``), the dipole solved again
+    from ``values`` and the test made (:func:`score_test` on ``tgraph``, the
+    test's multipole graph); ``model`` and ``tmodel`` (the two graphs'
+    voltage models) are left as they were.
+
+    Returns
+    -------
+    (draws, 2) array
+        Per draw, the statistic and the one-step ``c_3`` over its std (NaN
+        where a solve failed); ``draws`` defaults to
+        :data:`magfilter.estimators.ukf.SOURCE_NULL_DRAWS`.
+    """
+    draws = ukf_mod.SOURCE_NULL_DRAWS if draws is None else int(draws)
+    off = values.atVector(OFFSET) if model.calibrate else None
+    gain = values.atVector(GAIN) if model.gains else None
+    zhat, sd = model.z.copy(), np.ones_like(model.z)
+    for k in range(first, n):
+        h = model.predict(k, values.atVector(X(k)), False)[0]
+        g = np.ones_like(h) if gain is None else gain
+        zhat[k] = g * h + (0.0 if off is None else off)
+        sd[k] = np.sqrt(1.0 + (model.model_error * g * h) ** 2)
+    saved = (model.z, model.weights.copy(), tmodel.z, tmodel.weights.copy())
+    rng = np.random.default_rng(ukf_mod.SOURCE_NULL_SEED)
+    out = np.full((draws, 2), np.nan)
+    try:
+        for d in range(draws):
+            model.z = tmodel.z = zhat + sd * rng.standard_normal(zhat.shape)
+            model.weights[:] = saved[1]
+            try:
+                vd, _ = optimise(graph, gtsam.Values(values), keys, reweight, max_iterations)
+                tv = gtsam.Values(vd)
+                tv.insert(SHAPE, np.zeros(tmodel.n_shape))
+                tmodel.weights = model.weights.copy()
+                t = score_test(tgraph, tv)[1]
+                out[d] = t["auto_source_score"], t["auto_source_shape_c3"] / t["auto_source_shape_c3_std"]
+            except (RuntimeError, np.linalg.LinAlgError):
+                pass
+    finally:
+        model.z, model.weights, tmodel.z, tmodel.weights = saved[0], saved[1], saved[2], saved[3]
+    return out
 
 
 def score_test(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple[str, dict]:
