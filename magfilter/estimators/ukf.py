@@ -74,7 +74,6 @@ record.
 from __future__ import annotations
 
 import math
-import time
 import warnings
 from collections import namedtuple
 from dataclasses import dataclass, field
@@ -1411,8 +1410,7 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
                       offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
-                      offset_prior: np.ndarray | None = None, record: np.ndarray | None = None,
-                      score_only: bool = False) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+                      offset_prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
     the linear Kalman filter and RTS smoother from a diffuse prior at
@@ -1496,12 +1494,6 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         With ``offsets``: the offsets' prior std (noise deviations) instead
         of :func:`smoother_offset_prior`'s (the causal batch start's, where
         nothing measured them: :class:`BatchStart`).
-    record : (N, C) array, optional
-        Whitened voltages in place of the shot's (the test's bootstrap
-        draws, :func:`_score_null`; the shot's mask).
-    score_only : bool
-        With ``shape_test``: return ``(x, None, info)`` as soon as the test
-        is made, ``info`` its attrs (empty where no test was made).
 
     Returns
     -------
@@ -1525,7 +1517,6 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     p = np.full((shot.n_samples, 12, 12), np.nan) if p is None else p
     run = None
     z, mask = _whiten(shot, ch)
-    z = z if record is None else record
     weak = np.ones(shot.n_samples, bool)
     weak[first:] = np.max(np.abs(_whitened_voltages(shot, ch, x[first:], source)), axis=1) < WEAK
     mask = mask & ~weak[:, None]
@@ -1681,16 +1672,12 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         if pending is None:
             if not (done < target or (moved and done < target + EXTRA_PASSES)):
                 if not (shape_test and not tested):
-                    if score_only:
-                        return x, None, test_info
                     break
                 # does the shot need more than a dipole? the score test of the multipole at the
                 # dipole's solution: one Gauss-Newton step of the shape with its covariance
                 tested = True
                 prop = gauss_newton(x, u, cs, True)
                 choice, test_info = _shape_score(prop[3], prop[5])
-                if score_only:
-                    return x, None, test_info
                 if choice != "multipole":
                     break
                 estimating = True
@@ -1734,8 +1721,6 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             moved = moved or bool(np.max(np.abs(ct - cs) / np.sqrt(np.diag(ccov))) > 0.5)
             cs_cov = ccov
         x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
-    if score_only:
-        return x, None, test_info
     if shape_taken and dipole is not None:
         drop = dipole[3] - cost
         test_info["auto_source_cost_drop"] = drop
@@ -1744,43 +1729,6 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         keep, log_bf, occam, limit = multipole_earns_place(drop, cs_cov, SHAPE_PRIOR, lead, floor_z=floor)
         test_info.update(auto_source_log_bayes_factor=log_bf, auto_source_occam=occam,
                          auto_source_drop_limit=limit, auto_source_c3_z=lead, auto_source_c3_floor_z=floor)
-        if not keep and not floor < -SHAPE_LEAD_DEVIATIONS:
-            # those rules are set by hand for the worst point-dipole shots and refuse weak true
-            # multipoles (afrl_nosed at 25 kHz, 1 %, seed 3: drop 28.2 < 29.9, c3 4.86
-            # deviations); the score and the one-step c3 against their own null, measured by a
-            # parametric bootstrap at the dipole's solution, may still keep it (graph.batch's rule)
-            t1 = time.perf_counter()
-            xd, ud = dipole[0], dipole[4]
-            zhat = z.copy()
-            hd = _whitened_voltages(shot, ch, xd[first:], source)
-            zhat[first:] = hd + ud[None]
-            sd = np.sqrt(1.0 + (float(cfg.model.model_error) * hd) ** 2)
-            rng = np.random.default_rng(SOURCE_NULL_SEED)
-            null = np.full((SOURCE_NULL_DRAWS, 2), np.nan)
-            for d in range(SOURCE_NULL_DRAWS):
-                zd = zhat.copy()
-                zd[first:] += sd * rng.standard_normal(sd.shape)
-                t = trajectory_smooth(shot, ch, xd, first, q_accel, q_dipole, cfg, source, passes,
-                                      offsets=offsets, shape=shape, shape_test=True, offset_prior=offset_prior,
-                                      record=zd, score_only=True)[2]
-                if "auto_source_score" in t:
-                    null[d] = t["auto_source_score"], t["auto_source_shape_c3"] / t["auto_source_shape_c3_std"]
-            thr = null_threshold(null[:, 0])[0]
-            c3_null = null_deviation(test_info["auto_source_shape_c3"] / test_info["auto_source_shape_c3_std"],
-                                     null[:, 1])
-            keep = bool(test_info["auto_source_score"] > thr and abs(c3_null) > SOURCE_NULL_C3)
-            test_info.update(auto_source_null_threshold=thr, auto_source_null_mean=float(np.nanmean(null[:, 0])),
-                             auto_source_null_c3_z=c3_null, auto_source_null_draws=int(np.isfinite(null[:, 0]).sum()),
-                             auto_source_null_seconds=time.perf_counter() - t1)
-            if keep:
-                test_info["auto_source_model"] = (
-                    f"multipole (score test {test_info['auto_source_score']:.4g} > "
-                    f"{test_info['auto_source_threshold']:.4g}; at its passes' solution "
-                    + shortfall(drop, limit, occam, lead, floor)
-                    + f", but the score exceeds {thr:.4g}, the {SHAPE_TEST_PROBABILITY:g} quantile of its "
-                    f"parametric-bootstrap null ({test_info['auto_source_null_draws']} draws at the dipole's "
-                    f"solution, mean {test_info['auto_source_null_mean']:.3g}), and its one-step c3 is "
-                    f"{c3_null:.3g} of the null's deviations from the null's mean)")
         if not keep:
             # the score test is a linearisation at the dipole's solution and, on a short or
             # noisy record, not chi^2 under the dipole (its process-noise prior leaves a part of
@@ -1790,15 +1738,10 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             # earn its place by the Bayes factor (multipole_earns_place), so the dipole's
             # solution stays, and the track says so
             shape_taken = False
-            null_text = (f"; against its parametric-bootstrap null, the score {test_info['auto_source_score']:.4g} "
-                         f"(its {SHAPE_TEST_PROBABILITY:g} quantile {test_info['auto_source_null_threshold']:.4g}) "
-                         f"and the one-step c3 {test_info['auto_source_null_c3_z']:.3g} null deviations (more than "
-                         f"{SOURCE_NULL_C3:.3g} needed) do not both stand out"
-                         if "auto_source_null_threshold" in test_info else "")
             test_info["auto_source_model"] = (
                 f"dipole (the score test asked for the multipole ({test_info['auto_source_score']:.4g} > "
                 f"{test_info['auto_source_threshold']:.4g}), but at its passes' solution "
-                + shortfall(drop, limit, occam, lead, floor) + null_text + ": the dipole's solution kept)")
+                + shortfall(drop, limit, occam, lead, floor) + ": the dipole's solution kept)")
             x, p, run, cost, u, u_std, done = dipole
     if callable(p):
         p = p()                          # the accepted pass's covariance
