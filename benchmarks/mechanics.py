@@ -48,6 +48,7 @@ VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "dr
             "rts-qdipole-auto": ("rts", {"ukf": {"q_dipole_select": "auto"}}),
             "rts-qdipole-fixed": ("rts", {"ukf": {"q_dipole_select": "fixed"}}),
             "rts-dipole": ("rts", {"model": {"source": "dipole"}}),
+            "rts-rest-keep": ("rts", {"ukf": {"smoother_rest": "keep"}}),
             **{f"graph-jerk-1e{e}": ("graph", {"graph": {"motion": "white_jerk", "q_jerk": 10.0 ** e}})
                for e in range(9, 15)}}
 """Method names beside the estimators': a method and its configuration
@@ -61,7 +62,8 @@ likelihood on a point dipole too, the default of session 6's runs; ``graph-qdipo
 configured, 1e10, the default on a point dipole before session 8; ``rts-qdipole-auto``: rts with
 [ukf] q_dipole_select = "auto", q_dipole by the filter's likelihood where its track stops inside (the
 default since session 10); ``rts-qdipole-fixed``: q_dipole as configured, the default before; ``rts-dipole``:
-rts with [model] source = "dipole", no source test)."""
+rts with [model] source = "dipole", no source test; ``rts-rest-keep``: rts with [ukf] smoother_rest = "keep",
+the samples after the track comes to rest kept in the smoother's passes, the default before session 12)."""
 
 EDGE = 10
 """Samples next to the planes left out of the 'interior' acceleration RMSE."""
@@ -137,6 +139,8 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
         row = {"scenario": scenario, "layout": layout, "noise": noise, "seed": seed, "method": method,
                "seconds": time.perf_counter() - t0}
         row["q_dipole"] = float(tr.info.get("q_dipole", np.nan))
+        row["smoother_rest"] = str(tr.info.get("auto_smoother_rest", ""))
+        row["source_model"] = str(tr.info.get("source_model", ""))
         if seen:
             # the track's own fit is the last call (the graph's drag-law start and rts's stop check come first)
             row["corr_eig_min"], row["corr_eig_max"] = seen[-1]

@@ -134,6 +134,7 @@ RANGES: dict[str, tuple] = {
     "ukf.recoveries": (0, 1000, False, False),
     "ukf.smoother_offsets": ("variables", "fixed"),
     "ukf.smoother_tail": ("data", "always"),
+    "ukf.smoother_rest": ("cut", "keep"),
     "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
     "graph.robust_k": (0.0, INF, True, True),
@@ -297,6 +298,9 @@ class UkfConfig:
     smoother_tail: str = _opt("data", "", "rts's passes with offset unknowns leave out the record's tail after "
                               "the signal where the offsets are the data's (data), or also where a pre-trigger "
                               "measured them (always: opt-in, hard_records_notes.md session 11)")
+    smoother_rest: str = _opt("cut", "", "rts's passes on a track that comes to rest inside the target: leave out "
+                              "the samples from 1 ms after it comes to rest (cut: noise only, whose fit moved "
+                              "the position, moment and offsets; mechanics.md session 12) or keep them (keep)")
     offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns where the "
                                                          "first pass gave no std")
     q_dipole_select: str = _opt("auto", "", "rts's q_dipole: where the first RTS pass stops inside the target, "

@@ -724,6 +724,47 @@ def crossings(x: np.ndarray, valid: np.ndarray, plane: float) -> np.ndarray:
     return np.flatnonzero(valid[:-1] & valid[1:] & (x[:-1] <= plane) & (x[1:] > plane))
 
 
+REST_CHI2 = 11.34
+"""The chi-square (3 degrees of freedom, 99 %) below which a smoothed
+velocity is consistent with rest (:func:`rest_start`)."""
+
+
+def rest_start(x: np.ndarray, p: np.ndarray, valid: np.ndarray, entry_x: float | None, exit_x: float | None
+               ) -> int | None:
+    """The first sample after the entry crossing where a track that does not
+    cross the exit plane is at rest: its velocity within :data:`REST_CHI2` of
+    zero (``v^T P_vv^-1 v``), None where there is no such sample (or no
+    target).
+
+    A magnet at rest induces no voltage in a B-dot coil: from here on the
+    record is noise, which a smoother fits by moving the unobserved position
+    and moment (benchmarks/results/mechanics.md, session 12).
+
+    Parameters
+    ----------
+    x : (N, 12) array, p : (N, 12, 12) array
+        The smoothed track and its covariances.
+    valid : (N,) bool array
+    entry_x, exit_x : float or None
+        The target planes.
+    """
+    if entry_x is None or exit_x is None:
+        return None
+    ok = valid & np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(p[:, VEL, VEL]), axis=(1, 2))
+    if crossings(x[:, 0], ok, exit_x).size:
+        return None
+    ent = crossings(x[:, 0], ok, entry_x)
+    if ent.size == 0:
+        return None
+    cand = np.flatnonzero(ok & (np.arange(x.shape[0]) > ent[0]))
+    if cand.size == 0:
+        return None
+    v = x[cand, VEL]
+    d2 = np.einsum("ni,ni->n", v, np.linalg.solve(p[cand][:, VEL, VEL], v[:, :, None])[:, :, 0])
+    hit = cand[d2 < REST_CHI2]
+    return int(hit[0]) if hit.size else None
+
+
 def crossing(chain: Chain, valid: np.ndarray, plane: float, side: str) -> dict | None:
     """The sample in the air next to the first crossing of ``x = plane``: the
     last one before it (``side='before'``, the entry) or the first one after

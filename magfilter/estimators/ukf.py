@@ -1410,7 +1410,8 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
                       offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
-                      offset_prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+                      offset_prior: np.ndarray | None = None, rest: int | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
     the linear Kalman filter and RTS smoother from a diffuse prior at
@@ -1494,6 +1495,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         With ``offsets``: the offsets' prior std (noise deviations) instead
         of :func:`smoother_offset_prior`'s (the causal batch start's, where
         nothing measured them: :class:`BatchStart`).
+    rest : int, optional
+        Samples from ``rest`` on are left out, as the weak ones are: the
+        projectile at rest (:func:`rest_cut`).
 
     Returns
     -------
@@ -1519,6 +1523,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     z, mask = _whiten(shot, ch)
     weak = np.ones(shot.n_samples, bool)
     weak[first:] = np.max(np.abs(_whitened_voltages(shot, ch, x[first:], source)), axis=1) < WEAK
+    if rest is not None:
+        weak[rest:] = True               # at rest: noise only (rest_cut)
     mask = mask & ~weak[:, None]
     nc = z.shape[1]
     sig, why = smoother_offset_prior(ch, cfg)
@@ -2017,23 +2023,54 @@ straight_yaw, graph_noise.md)."""
 
 
 def stops_inside(shot: Shot, run: FilterRun, q_accel: float, q_dipole: float) -> bool:
-    """Whether the RTS pass of ``run`` comes to rest between the target planes
-    (:func:`magfilter.mechanics.drag_law`'s ``stopped_inside``)."""
+    """Whether the RTS pass of ``run`` comes to rest between the target
+    planes: its smoothed means cross the entry plane, not the exit plane,
+    and have at least 8 samples inside after the entry (as
+    :func:`magfilter.mechanics.drag_law`'s ``stopped_inside``, without its
+    covariances and fit, which before session 12 were computed here and
+    again by :func:`track`)."""
     from .. import mechanics as mech
 
     if shot.entry_x is None or shot.exit_x is None:
         return False
-    # a track that crosses the exit plane does not stop inside (drag_law's exit crossing): the
-    # smoothed means decide it, without the covariances and the law's fit
     xs = rts_smooth(run, shot.time, q_accel, q_dipole, covariance=False)[0]
-    if mech.crossings(xs[:, 0], run.processed & np.all(np.isfinite(xs), axis=1), shot.exit_x).size:
-        return False
-    xs, ps = rts_smooth(run, shot.time, q_accel, q_dipole)
-    chain = mech.rts_chain(run, shot.time, xs, ps)
     valid = run.processed & np.all(np.isfinite(xs), axis=1)
-    a, _, _ = mech.acceleration(chain, valid, (shot.entry_x, shot.exit_x))
-    law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
-    return bool(law and law["stopped_inside"])
+    ent = mech.crossings(xs[:, 0], valid, shot.entry_x)
+    if ent.size == 0 or mech.crossings(xs[:, 0], valid, shot.exit_x).size:
+        return False
+    inside = valid & (xs[:, 0] > shot.entry_x) & (xs[:, 0] < shot.exit_x) & (np.arange(shot.n_samples) > ent[0])
+    return int(inside.sum()) >= 8
+
+
+REST_KEPT = 1e-3
+"""Time (s) after a track comes to rest inside the target
+(:func:`magfilter.mechanics.rest_start`) that rts's passes keep; the later
+samples are left out (``[ukf] smoother_rest = "cut"``).  A magnet at rest
+induces no voltage: those samples are noise, and their fit moved the state
+the voltages do not see there (sand_stop at 1 %, eight sensors, seed 4:
+the position 20 mm = 12 std past the stop, a coil's offset 13 std; ten
+sensors, seed 0: the moment 0.45 A m^2 = 8.5 std high) and the drag law's
+depth with it (7.2 std long; ten sensors -3.6 std).  Cut 1 ms after the
+stop: +2.0 and -2.2 std (benchmarks/results/mechanics.md, session 12)."""
+
+
+def rest_cut(shot: Shot, x: np.ndarray, p: np.ndarray, valid: np.ndarray) -> tuple[int | None, str]:
+    """The first sample rts's passes leave out where the track comes to rest
+    inside the target (:data:`REST_KEPT` after
+    :func:`magfilter.mechanics.rest_start`), None where it does not; and the
+    ``auto_smoother_rest`` text."""
+    from .. import mechanics as mech
+
+    k = mech.rest_start(x, p, valid, shot.entry_x, shot.exit_x)
+    if k is None:
+        return None, "all samples kept (the track does not come to rest inside the target)"
+    cut = int(np.searchsorted(shot.time, shot.time[k] + REST_KEPT * (1.0 - 1e-9)))
+    if cut >= shot.n_samples:
+        return None, (f"all samples kept (at rest from {1e3 * shot.time[k]:.4g} ms, less than "
+                      f"{1e3 * REST_KEPT:g} ms before the record ends)")
+    return cut, (f"samples from {cut} ({1e3 * shot.time[cut]:.4g} ms) left out of the passes: the track is at rest "
+                 f"from {1e3 * shot.time[k]:.4g} ms (sample {k}), {1e3 * REST_KEPT:g} ms kept; [ukf] smoother_rest "
+                 f"= cut")
 
 
 def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
@@ -2703,8 +2740,8 @@ def shape_unknowns(shot: Shot, cfg: Config, source: Measurement | None) -> tuple
     return source, name == "auto"
 
 
-def _shape_test_before_walk(shot: Shot, configured_pass: tuple, shape: Measurement, passes: int
-                            ) -> tuple[Measurement | None, dict]:
+def _shape_test_before_walk(shot: Shot, configured_pass: tuple, shape: Measurement, passes: int,
+                            rest: int | None = None) -> tuple[Measurement | None, dict]:
     """rts's source-model test where the stop walk lowered ``q_dipole``
     (:func:`stop_q_dipole`): the score test of the multipole is made on the
     smoother of the configured ``q_dipole``'s pass.  Where it keeps the
@@ -2739,7 +2776,8 @@ def _shape_test_before_walk(shot: Shot, configured_pass: tuple, shape: Measureme
     why = "dipole (the configured pass's track is not finite: its smoother was not run, no test made)"
     if np.all(np.isfinite(x[first:])):
         again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
-                                  offsets=cfg.ukf.smoother_offsets == "variables", shape=shape, shape_test=True)[2]
+                                  offsets=cfg.ukf.smoother_offsets == "variables", shape=shape, shape_test=True,
+                                  rest=rest)[2]
         done = again.info if again is not None else {}
         if again is None:
             why = "dipole (the configured pass's smoother ran, but no pass lowered its cost: no test made)"
@@ -2817,17 +2855,19 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
             first = int(np.argmax(valid)) if valid.any() else run.k0
             if passes > 1 and np.all(np.isfinite(x[first:])):
                 # iterated smoother: Gauss-Newton on the whole trajectory, from a diffuse prior
+                rest, extra["auto_smoother_rest"] = (rest_cut(shot, x, p, valid) if cfg.ukf.smoother_rest == "cut"
+                                                     else (None, "all samples kept ([ukf] smoother_rest = keep)"))
                 shape, test = shape_unknowns(shot, cfg, run.source)
                 walked_test = None
                 if test and configured_pass is not None:
-                    keep, walked_test = _shape_test_before_walk(shot, configured_pass, shape, passes)
+                    keep, walked_test = _shape_test_before_walk(shot, configured_pass, shape, passes, rest)
                     if keep is None:
                         shape, test = None, False
                     else:
                         walked_test = None          # the multipole: tested again at the walk's q_dipole, as before
                 x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
                                                 offsets=cfg.ukf.smoother_offsets == "variables", shape=shape,
-                                                shape_test=test)
+                                                shape_test=test, rest=rest)
                 if again is not None:
                     chain_run = again
                     extra.update(again.info)
