@@ -2740,55 +2740,6 @@ def shape_unknowns(shot: Shot, cfg: Config, source: Measurement | None) -> tuple
     return source, name == "auto"
 
 
-def _shape_test_before_walk(shot: Shot, configured_pass: tuple, shape: Measurement, passes: int,
-                            rest: int | None = None) -> tuple[Measurement | None, dict]:
-    """rts's source-model test where the stop walk lowered ``q_dipole``
-    (:func:`stop_q_dipole`): the score test of the multipole is made on the
-    smoother of the configured ``q_dipole``'s pass.  Where it keeps the
-    dipole (None returned) the walk's pass estimates no shape; where it
-    chooses the multipole (``shape`` returned) the walk's pass makes its own
-    test as before.  (Estimating the shape at the walk's value straight
-    away, without its test's dipole passes first, moved sand_stop at 1 %,
-    where both tests choose the multipole, further off: c2 error RMS 43 ->
-    60 % over eight-sensor seeds 0-4.)
-
-    At the walk's stiffer moment the dipole's solution leaves a misfit the
-    shape coefficients take up: on point-dipole shots of sand_stop (eight
-    sensors, 0.1 %, seeds 8 and 13, walked to 1e8) the test chose the
-    multipole (statistic 24.0 against 16.3; 14.5 at the configured 1e10), whose
-    c_3, c_4 (4 std from zero) moved the track 1.2 mm (4 std) at the entry
-    and the law's depth 3-4 std short (benchmarks/results/mechanics.md,
-    session 11).
-
-    Returns
-    -------
-    shape : Measurement or None
-    info : dict
-        The test's attrs (``auto_source_model`` and the score's), saying
-        where it was made.
-    """
-    run, qa, qd, ch, cfg = configured_pass
-    x, p = rts_smooth(run, shot.time, qa, qd)
-    x, p, back, _ = extend_backward(shot, ch, x, p, run.k0, qa, qd, cfg, run.source)
-    valid = run.processed | back
-    first = int(np.argmax(valid)) if valid.any() else run.k0
-    done: dict = {}
-    why = "dipole (the configured pass's track is not finite: its smoother was not run, no test made)"
-    if np.all(np.isfinite(x[first:])):
-        again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
-                                  offsets=cfg.ukf.smoother_offsets == "variables", shape=shape, shape_test=True,
-                                  rest=rest)[2]
-        done = again.info if again is not None else {}
-        if again is None:
-            why = "dipole (the configured pass's smoother ran, but no pass lowered its cost: no test made)"
-    info = {k: v for k, v in done.items() if k.startswith("auto_source")}
-    took = "smoother_shape_passes" in done
-    why = info.get("auto_source_model", why)
-    info["auto_source_model"] = (f"{'multipole' if took else 'dipole'} (the test at the configured q_dipole "
-                                 f"{qd:.3g}, before the stop walk: {why})")
-    return (shape if took else None), info
-
-
 def causal(shot: Shot, cfg: Config) -> bool:
     """Whether ``ukf`` runs the causal :class:`Tracker` procedure on this
     shot (see :func:`track`): no prior, no ``[model] estimate_noise``, and
@@ -2818,7 +2769,6 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
         qa, qd, ch = float(cfg.model.q_accel), float(cfg.model.q_dipole), tracker._ch
     else:
         run, qa, qd, ch = filter_shot(shot, cfg, progress, ch, ch_info)
-        configured_pass = None       # the configured q_dipole's pass, where the stop walk leaves it
         if method == "rts":
             walk = cfg.ukf.q_dipole_select == "auto"
             qinfo = {"auto_q_dipole": f"{qd:.3g} A^2 m^4/s^3 (q_dipole_select = {cfg.ukf.q_dipole_select}"
@@ -2834,7 +2784,6 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                 q, qinfo, chosen = stop_q_dipole(shot, cfg, ch_arg, ch_info, configured)
                 if chosen is not None:
                     # the walk's own filter run at the chosen value (not run again)
-                    configured_pass = (run, qa, qd, ch, cfg)
                     cfg = cfg.replace(model={"q_dipole": q})
                     run, qa, qd, ch = chosen
         if method == "ukf":
@@ -2858,13 +2807,6 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                 rest, extra["auto_smoother_rest"] = (rest_cut(shot, x, p, valid) if cfg.ukf.smoother_rest == "cut"
                                                      else (None, "all samples kept ([ukf] smoother_rest = keep)"))
                 shape, test = shape_unknowns(shot, cfg, run.source)
-                walked_test = None
-                if test and configured_pass is not None:
-                    keep, walked_test = _shape_test_before_walk(shot, configured_pass, shape, passes, rest)
-                    if keep is None:
-                        shape, test = None, False
-                    else:
-                        walked_test = None          # the multipole: tested again at the walk's q_dipole, as before
                 x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
                                                 offsets=cfg.ukf.smoother_offsets == "variables", shape=shape,
                                                 shape_test=test, rest=rest)
@@ -2879,10 +2821,6 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                 elif shape is not None and "smoother_shape_passes" not in extra:
                     extra.setdefault("auto_source_model", "dipole (no pass of the smoother lowered the cost: the "
                                                           "filter's dipole solution kept)")
-                if walked_test is not None:
-                    extra.update(walked_test)
-                    if shape is None:
-                        extra["source_model"] = "dipole"
         else:
             for _ in range(passes - 1):
                 # with the shot's prior: re-linearise every update about the smoothed trajectory
