@@ -61,7 +61,9 @@ def test_a_multipole_below_the_floor_keeps_the_dipole():
 
 def test_sand_stop_at_1_percent_keeps_the_dipole():
     """Eight-sensor sand_stop at 1 %, seed 0 (a point dipole that stops in
-    the sand), the record cut 8 ms after the stop: the score test asks for
+    the sand), the record cut 8 ms after the stop and its samples at rest
+    kept in rts's passes (``[ukf] smoother_rest = "keep"``, the default
+    before session 12): the score test asks for
     the multipole (its statistic grows with the samples at rest: 8.5 to
     the stop + 0.2 ms, 60 to + 8 ms), whose passes lower the cost by 83
     with c_3 = -6.7e-3 m^2, 7.9 deviations from 0: the Bayes factor and
@@ -76,7 +78,9 @@ def test_sand_stop_at_1_percent_keeps_the_dipole():
     cut = dataclasses.replace(shot, time=shot.time[:n], voltage=shot.voltage[:n], truth=shot.truth[:n])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        tr = run_method(cut, "rts", None, progress=False)
+        # the samples at rest kept in the passes (they are what the test fits: with
+        # them left out, the default since session 12, its statistic is below the threshold)
+        tr = run_method(cut, "rts", {"ukf": {"smoother_rest": "keep"}}, progress=False)
     assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"]
     assert tr.info["source_model"] == "dipole", tr.info["auto_source_model"]
     assert "gun's bore" in tr.info["auto_source_model"]

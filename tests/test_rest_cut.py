@@ -1,0 +1,84 @@
+"""A track that comes to rest inside the target: rts's passes leave out the
+samples from :data:`magfilter.estimators.ukf.REST_KEPT` after the stop
+(``[ukf] smoother_rest = "cut"``), where a magnet at rest induces nothing
+but noise (benchmarks/results/mechanics.md, session 12)."""
+
+import dataclasses
+import warnings
+
+import numpy as np
+
+from magfilter import mechanics as mech
+from magfilter.estimators import run_method
+from magfilter.layouts import load_layout
+from magfilter.scenario import load_scenario, simulate
+
+
+def _track(n: int, stop: int, exit_speed: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """A straight track at 500 m/s along x from -1 m, decelerating at a
+    constant rate from sample 40 to ``exit_speed`` at ``stop`` and steady
+    after, samples 10 us apart; velocity std 2 m/s."""
+    dt = 1e-5
+    v = np.full(n, 500.0)
+    k = np.arange(n)
+    v[40:stop] = 500.0 - (500.0 - exit_speed) * (k[40:stop] - 40) / (stop - 40)
+    v[stop:] = exit_speed
+    x = np.zeros((n, 12))
+    x[:, 3] = v
+    x[:, 0] = -1.0 + np.r_[0.0, np.cumsum(v[:-1]) * dt]
+    p = np.broadcast_to(np.eye(12) * 4.0, (n, 12, 12)).copy()
+    return x, p
+
+
+def test_rest_start_is_the_first_sample_whose_velocity_is_consistent_with_zero():
+    """The stop on a decelerating track: the first sample after the entry
+    plane whose velocity is within chi-square 11.34 of zero (speed 6.7 m/s at
+    std 2); None where the track leaves through the exit plane, has no
+    target, or never comes to rest."""
+    n, stop = 400, 240
+    x, p = _track(n, stop)
+    valid = np.ones(n, bool)
+    k = mech.rest_start(x, p, valid, -0.9, 5.0)
+    speed = x[:, 3]
+    assert k is not None and speed[k] < 2.0 * np.sqrt(mech.REST_CHI2) and speed[k - 1] >= 2.0 * np.sqrt(mech.REST_CHI2)
+    assert stop - 5 <= k <= stop
+    # a velocity at rest, but before the entry plane: not the stop
+    early = x.copy()
+    early[10, 3:6] = 0.0
+    assert mech.rest_start(early, p, valid, -0.9, 5.0) == k
+    assert mech.rest_start(x, p, valid, -0.9, x[200, 0]) is None        # through the exit plane
+    assert mech.rest_start(x, p, valid, None, None) is None
+    x2, p2 = _track(n, stop, exit_speed=100.0)                           # slowed, never at rest
+    assert mech.rest_start(x2, p2, valid, -0.9, 5.0) is None
+
+
+def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest():
+    """Eight-sensor sand_stop at 1 %, seed 2, the record cut 8 ms after the
+    true stop (so the run is short).  With the samples at rest in the passes
+    (``[ukf] smoother_rest = "keep"``, before session 12) the law's depth was
+    0.7680 +- 0.0015 m for 0.7636 (2.9 std long; the whole record: 5.4 std):
+    the smoother fitted their noise with a track drifting towards the
+    sensors.  Now they are left out from 1 ms after the track comes to rest
+    (0.7654 +- 0.0016, 1.1 std), and the depth is within 2 std."""
+    sc = load_scenario("sand_stop")
+    shot = simulate(sc, load_layout("eight"), noise=0.01, seed=2)
+    speed = np.linalg.norm(shot.truth[:, 3:6], axis=1)
+    stop = int(np.flatnonzero((speed == 0) & (shot.truth[:, 0] > sc.entry_x))[0])
+    n = stop + 800
+    cut = dataclasses.replace(shot, time=shot.time[:n], voltage=shot.voltage[:n], truth=shot.truth[:n])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(cut, "rts", None, progress=False)
+    m = tr.mechanics
+    truth = mech.penetration_depth(np.array([float(np.linalg.norm(sc.velocity)), sc.c0, sc.drag]), np.zeros((3, 3)))[0]
+    assert m["stopped_inside"] == 1
+    assert abs(m["penetration_depth"] - truth) < 2.0 * m["penetration_depth_std"]
+    assert abs(m["c0"] - sc.c0) < 2.5 * m["c0_std"] and abs(m["c2"] - sc.drag) < 2.5 * m["c2_std"]
+    # where the passes stopped: about REST_KEPT after the stop
+    from magfilter.estimators.ukf import REST_KEPT
+
+    text = tr.info["auto_smoother_rest"]
+    assert "left out of the passes" in text, text
+    first_out = int(text.split("samples from ")[1].split(" ")[0])
+    rate = 1.0 / float(np.median(np.diff(shot.time)))
+    assert stop <= first_out <= stop + int(round((REST_KEPT + 2e-4) * rate))
