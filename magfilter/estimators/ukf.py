@@ -2051,7 +2051,9 @@ the voltages do not see there (sand_stop at 1 %, eight sensors, seed 4:
 the position 20 mm = 12 std past the stop, a coil's offset 13 std; ten
 sensors, seed 0: the moment 0.45 A m^2 = 8.5 std high) and the drag law's
 depth with it (7.2 std long; ten sensors -3.6 std).  Cut 1 ms after the
-stop: +2.0 and -2.2 std (benchmarks/results/mechanics.md, session 12)."""
+stop: +1.9 and -2.2 std; over seeds 0-19 at 1 % the depth's 95 % interval
+covers the truth 100 % (eight) and 85 % (ten), c0's 95 % and 90 %
+(benchmarks/results/mechanics.md, session 12)."""
 
 
 def rest_cut(shot: Shot, x: np.ndarray, p: np.ndarray, valid: np.ndarray) -> tuple[int | None, str]:
