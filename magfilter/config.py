@@ -298,7 +298,7 @@ class UkfConfig:
     smoother_tail: str = _opt("data", "", "rts's passes with offset unknowns leave out the record's tail after "
                               "the signal where the offsets are the data's (data), or also where a pre-trigger "
                               "measured them (always: opt-in, hard_records_notes.md session 11)")
-    smoother_rest: str = _opt("cut", "", "rts's passes on a track that comes to rest inside the target: leave out "
+    smoother_rest: str = _opt("cut", "", "rts's passes and the graph on a track that comes to rest inside the target: leave out "
                               "the samples from 1 ms after it comes to rest (cut: noise only, whose fit moved "
                               "the position, moment and offsets; mechanics.md session 12) or keep them (keep)")
     offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns where the "

@@ -986,6 +986,14 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                                 > ukf_mod.STRONG)
     if ch.cut_after_signal and strong.size and strong[-1] + 1 > k0:
         n = min(n, int(strong[-1]) + 1)
+    # ... nor after the track comes to rest inside the target (rts's rule, [ukf] smoother_rest =
+    # "cut": a magnet at rest induces only noise, whose fit moved the position and the moment and
+    # the law's depth 7 std; mechanics.md session 12): the track ends REST_KEPT after the stop
+    rest_text = "all samples kept ([ukf] smoother_rest = keep)"
+    if cfg.ukf.smoother_rest == "cut":
+        cut, rest_text = ukf_mod.rest_cut(shot, xs, ps, np.all(np.isfinite(xs), axis=1), "the graph")
+        if cut is not None and cut > k0 + 1:
+            n = min(n, cut)
     cal = gc.calibrate
     # auto: offset variables where the first pass (ukf.filter_shot) found the
     # data ask for offsets no quiet pre-trigger measured
@@ -1188,6 +1196,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             info.update(check)
             source_info = {**source_info, "source_model": "multipole"}
     info["auto_calibration"] = why
+    info["auto_smoother_rest"] = rest_text
     info["auto_model_error"] = float(cfg.model.model_error)
     info.update(info_drag)
     t0 = time.perf_counter()

@@ -2056,11 +2056,12 @@ covers the truth 100 % (eight) and 85 % (ten), c0's 95 % and 90 %
 (benchmarks/results/mechanics.md, session 12)."""
 
 
-def rest_cut(shot: Shot, x: np.ndarray, p: np.ndarray, valid: np.ndarray) -> tuple[int | None, str]:
-    """The first sample rts's passes leave out where the track comes to rest
-    inside the target (:data:`REST_KEPT` after
+def rest_cut(shot: Shot, x: np.ndarray, p: np.ndarray, valid: np.ndarray, what: str = "the passes"
+             ) -> tuple[int | None, str]:
+    """The first sample rts's passes (and the graph) leave out where the
+    track comes to rest inside the target (:data:`REST_KEPT` after
     :func:`magfilter.mechanics.rest_start`), None where it does not; and the
-    ``auto_smoother_rest`` text."""
+    ``auto_smoother_rest`` text (``what`` names who leaves them out)."""
     from .. import mechanics as mech
 
     k = mech.rest_start(x, p, valid, shot.entry_x, shot.exit_x)
@@ -2070,7 +2071,7 @@ def rest_cut(shot: Shot, x: np.ndarray, p: np.ndarray, valid: np.ndarray) -> tup
     if cut >= shot.n_samples:
         return None, (f"all samples kept (at rest from {1e3 * shot.time[k]:.4g} ms, less than "
                       f"{1e3 * REST_KEPT:g} ms before the record ends)")
-    return cut, (f"samples from {cut} ({1e3 * shot.time[cut]:.4g} ms) left out of the passes: the track is at rest "
+    return cut, (f"samples from {cut} ({1e3 * shot.time[cut]:.4g} ms) left out of {what}: the track is at rest "
                  f"from {1e3 * shot.time[k]:.4g} ms (sample {k}), {1e3 * REST_KEPT:g} ms kept; [ukf] smoother_rest "
                  f"= cut")
 
