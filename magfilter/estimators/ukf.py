@@ -1482,7 +1482,8 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
                       offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
-                      offset_prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+                      offset_prior: np.ndarray | None = None, rest: int | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
     the linear Kalman filter and RTS smoother from a diffuse prior at
@@ -1566,6 +1567,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         With ``offsets``: the offsets' prior std (noise deviations) instead
         of :func:`smoother_offset_prior`'s (the causal batch start's, where
         nothing measured them: :class:`BatchStart`).
+    rest : int, optional
+        Samples from ``rest`` on are left out, as the weak ones are: the
+        projectile at rest (:func:`rest_cut`).
 
     Returns
     -------
@@ -1591,6 +1595,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     z, mask = _whiten(shot, ch)
     weak = np.ones(shot.n_samples, bool)
     weak[first:] = np.max(np.abs(_whitened_voltages(shot, ch, x[first:], source)), axis=1) < WEAK
+    if rest is not None:
+        weak[rest:] = True               # at rest: noise only (rest_cut)
     mask = mask & ~weak[:, None]
     nc = z.shape[1]
     sig, why = smoother_offset_prior(ch, cfg)
@@ -2155,23 +2161,57 @@ straight_yaw, graph_noise.md)."""
 
 
 def stops_inside(shot: Shot, run: FilterRun, q_accel: float, q_dipole: float) -> bool:
-    """Whether the RTS pass of ``run`` comes to rest between the target planes
-    (:func:`magfilter.mechanics.drag_law`'s ``stopped_inside``)."""
+    """Whether the RTS pass of ``run`` comes to rest between the target
+    planes: its smoothed means cross the entry plane, not the exit plane,
+    and have at least 8 samples inside after the entry (as
+    :func:`magfilter.mechanics.drag_law`'s ``stopped_inside``, without its
+    covariances and fit, which before session 12 were computed here and
+    again by :func:`track`)."""
     from .. import mechanics as mech
 
     if shot.entry_x is None or shot.exit_x is None:
         return False
-    # a track that crosses the exit plane does not stop inside (drag_law's exit crossing): the
-    # smoothed means decide it, without the covariances and the law's fit
     xs = rts_smooth(run, shot.time, q_accel, q_dipole, covariance=False)[0]
-    if mech.crossings(xs[:, 0], run.processed & np.all(np.isfinite(xs), axis=1), shot.exit_x).size:
-        return False
-    xs, ps = rts_smooth(run, shot.time, q_accel, q_dipole)
-    chain = mech.rts_chain(run, shot.time, xs, ps)
     valid = run.processed & np.all(np.isfinite(xs), axis=1)
-    a, _, _ = mech.acceleration(chain, valid, (shot.entry_x, shot.exit_x))
-    law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
-    return bool(law and law["stopped_inside"])
+    ent = mech.crossings(xs[:, 0], valid, shot.entry_x)
+    if ent.size == 0 or mech.crossings(xs[:, 0], valid, shot.exit_x).size:
+        return False
+    inside = valid & (xs[:, 0] > shot.entry_x) & (xs[:, 0] < shot.exit_x) & (np.arange(shot.n_samples) > ent[0])
+    return int(inside.sum()) >= 8
+
+
+REST_KEPT = 1e-3
+"""Time (s) after a track comes to rest inside the target
+(:func:`magfilter.mechanics.rest_start`) that rts's passes keep; the later
+samples are left out (``[ukf] smoother_rest = "cut"``).  A magnet at rest
+induces no voltage: those samples are noise, and their fit moved the state
+the voltages do not see there (sand_stop at 1 %, eight sensors, seed 4:
+the position 20 mm = 12 std past the stop, a coil's offset 13 std; ten
+sensors, seed 0: the moment 0.45 A m^2 = 8.5 std high) and the drag law's
+depth with it (7.2 std long; ten sensors -3.6 std).  Cut 1 ms after the
+stop: +1.9 and -2.2 std; over seeds 0-19 at 1 % the depth's 95 % interval
+covers the truth 100 % (eight) and 85 % (ten), c0's 95 % and 90 %
+(benchmarks/results/mechanics.md, session 12)."""
+
+
+def rest_cut(shot: Shot, x: np.ndarray, p: np.ndarray, valid: np.ndarray, what: str = "the passes"
+             ) -> tuple[int | None, str]:
+    """The first sample rts's passes (and the graph) leave out where the
+    track comes to rest inside the target (:data:`REST_KEPT` after
+    :func:`magfilter.mechanics.rest_start`), None where it does not; and the
+    ``auto_smoother_rest`` text (``what`` names who leaves them out)."""
+    from .. import mechanics as mech
+
+    k = mech.rest_start(x, p, valid, shot.entry_x, shot.exit_x)
+    if k is None:
+        return None, "all samples kept (the track does not come to rest inside the target)"
+    cut = int(np.searchsorted(shot.time, shot.time[k] + REST_KEPT * (1.0 - 1e-9)))
+    if cut >= shot.n_samples:
+        return None, (f"all samples kept (at rest from {1e3 * shot.time[k]:.4g} ms, less than "
+                      f"{1e3 * REST_KEPT:g} ms before the record ends)")
+    return cut, (f"samples from {cut} ({1e3 * shot.time[cut]:.4g} ms) left out of {what}: the track is at rest "
+                 f"from {1e3 * shot.time[k]:.4g} ms (sample {k}), {1e3 * REST_KEPT:g} ms kept; [ukf] smoother_rest "
+                 f"= cut")
 
 
 def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
@@ -2861,54 +2901,6 @@ def shape_unknowns(shot: Shot, cfg: Config, source: Measurement | None) -> tuple
     return source, name == "auto"
 
 
-def _shape_test_before_walk(shot: Shot, configured_pass: tuple, shape: Measurement, passes: int
-                            ) -> tuple[Measurement | None, dict]:
-    """rts's source-model test where the stop walk lowered ``q_dipole``
-    (:func:`stop_q_dipole`): the score test of the multipole is made on the
-    smoother of the configured ``q_dipole``'s pass.  Where it keeps the
-    dipole (None returned) the walk's pass estimates no shape; where it
-    chooses the multipole (``shape`` returned) the walk's pass makes its own
-    test as before.  (Estimating the shape at the walk's value straight
-    away, without its test's dipole passes first, moved sand_stop at 1 %,
-    where both tests choose the multipole, further off: c2 error RMS 43 ->
-    60 % over eight-sensor seeds 0-4.)
-
-    At the walk's stiffer moment the dipole's solution leaves a misfit the
-    shape coefficients take up: on point-dipole shots of sand_stop (eight
-    sensors, 0.1 %, seeds 8 and 13, walked to 1e8) the test chose the
-    multipole (statistic 24.0 against 16.3; 14.5 at the configured 1e10), whose
-    c_3, c_4 (4 std from zero) moved the track 1.2 mm (4 std) at the entry
-    and the law's depth 3-4 std short (benchmarks/results/mechanics.md,
-    session 11).
-
-    Returns
-    -------
-    shape : Measurement or None
-    info : dict
-        The test's attrs (``auto_source_model`` and the score's), saying
-        where it was made.
-    """
-    run, qa, qd, ch, cfg = configured_pass
-    x, p = rts_smooth(run, shot.time, qa, qd)
-    x, p, back, _ = extend_backward(shot, ch, x, p, run.k0, qa, qd, cfg, run.source)
-    valid = run.processed | back
-    first = int(np.argmax(valid)) if valid.any() else run.k0
-    done: dict = {}
-    why = "dipole (the configured pass's track is not finite: its smoother was not run, no test made)"
-    if np.all(np.isfinite(x[first:])):
-        again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
-                                  offsets=cfg.ukf.smoother_offsets == "variables", shape=shape, shape_test=True)[2]
-        done = again.info if again is not None else {}
-        if again is None:
-            why = "dipole (the configured pass's smoother ran, but no pass lowered its cost: no test made)"
-    info = {k: v for k, v in done.items() if k.startswith("auto_source")}
-    took = "smoother_shape_passes" in done
-    why = info.get("auto_source_model", why)
-    info["auto_source_model"] = (f"{'multipole' if took else 'dipole'} (the test at the configured q_dipole "
-                                 f"{qd:.3g}, before the stop walk: {why})")
-    return (shape if took else None), info
-
-
 def causal(shot: Shot, cfg: Config) -> bool:
     """Whether ``ukf`` runs the causal :class:`Tracker` procedure on this
     shot (see :func:`track`): no prior, no ``[model] estimate_noise``, and
@@ -2938,7 +2930,6 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
         qa, qd, ch = float(cfg.model.q_accel), float(cfg.model.q_dipole), tracker._ch
     else:
         run, qa, qd, ch = filter_shot(shot, cfg, progress, ch, ch_info)
-        configured_pass = None       # the configured q_dipole's pass, where the stop walk leaves it
         if method == "rts":
             walk = cfg.ukf.q_dipole_select == "auto"
             qinfo = {"auto_q_dipole": f"{qd:.3g} A^2 m^4/s^3 (q_dipole_select = {cfg.ukf.q_dipole_select}"
@@ -2954,7 +2945,6 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                 q, qinfo, chosen = stop_q_dipole(shot, cfg, ch_arg, ch_info, configured)
                 if chosen is not None:
                     # the walk's own filter run at the chosen value (not run again)
-                    configured_pass = (run, qa, qd, ch, cfg)
                     cfg = cfg.replace(model={"q_dipole": q})
                     run, qa, qd, ch = chosen
         if method == "ukf":
@@ -2975,17 +2965,12 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
             first = int(np.argmax(valid)) if valid.any() else run.k0
             if passes > 1 and np.all(np.isfinite(x[first:])):
                 # iterated smoother: Gauss-Newton on the whole trajectory, from a diffuse prior
+                rest, extra["auto_smoother_rest"] = (rest_cut(shot, x, p, valid) if cfg.ukf.smoother_rest == "cut"
+                                                     else (None, "all samples kept ([ukf] smoother_rest = keep)"))
                 shape, test = shape_unknowns(shot, cfg, run.source)
-                walked_test = None
-                if test and configured_pass is not None:
-                    keep, walked_test = _shape_test_before_walk(shot, configured_pass, shape, passes)
-                    if keep is None:
-                        shape, test = None, False
-                    else:
-                        walked_test = None          # the multipole: tested again at the walk's q_dipole, as before
                 x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
                                                 offsets=cfg.ukf.smoother_offsets == "variables", shape=shape,
-                                                shape_test=test)
+                                                shape_test=test, rest=rest)
                 if again is not None:
                     chain_run = again
                     extra.update(again.info)
@@ -2997,10 +2982,6 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                 elif shape is not None and "smoother_shape_passes" not in extra:
                     extra.setdefault("auto_source_model", "dipole (no pass of the smoother lowered the cost: the "
                                                           "filter's dipole solution kept)")
-                if walked_test is not None:
-                    extra.update(walked_test)
-                    if shape is None:
-                        extra["source_model"] = "dipole"
         else:
             for _ in range(passes - 1):
                 # with the shot's prior: re-linearise every update about the smoothed trajectory
