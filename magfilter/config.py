@@ -133,7 +133,6 @@ RANGES: dict[str, tuple] = {
     "ukf.smoother_passes": (1, 10, False, False),
     "ukf.recoveries": (0, 1000, False, False),
     "ukf.smoother_offsets": ("variables", "fixed"),
-    "ukf.smoother_tail": ("data", "always"),
     "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
     "graph.robust_k": (0.0, INF, True, True),
@@ -294,9 +293,6 @@ class UkfConfig:
     recoveries: int = _opt(3, "re-seeds", "re-seeds allowed after a divergence")
     smoother_offsets: str = _opt("variables", "", "rts's Gauss-Newton passes: each coil's offset a shot-level "
                                  "unknown (variables: 1/sqrt(n) prior from a pre-trigger) or exact (fixed)")
-    smoother_tail: str = _opt("data", "", "rts's passes with offset unknowns leave out the record's tail after "
-                              "the signal where the offsets are the data's (data), or also where a pre-trigger "
-                              "measured them (always: opt-in, hard_records_notes.md session 11)")
     offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns where the "
                                                          "first pass gave no std")
     q_dipole_select: str = _opt("auto", "", "rts's q_dipole: where the first RTS pass stops inside the target, "

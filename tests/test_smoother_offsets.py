@@ -205,8 +205,8 @@ def test_a_source_s_shape_response_equals_the_runs_it_stands_for():
 
 
 def test_the_record_after_the_signal_does_not_move_the_offsets():
-    """Offsets a pre-trigger measured, estimated again by the smoother with
-    ``[ukf] smoother_tail = "always"``: the samples after the last one
+    """Offsets a pre-trigger measured, estimated again by the smoother's
+    dipole passes (the default): the samples after the last one
     where some channel sees the projectile (``ukf.TAIL_SEEN`` deviations)
     are left out, so halving the tail's
     voltages (about the offsets) moves neither the offsets nor the track
@@ -229,7 +229,7 @@ def test_the_record_after_the_signal_does_not_move_the_offsets():
     assert shot.n_samples - tail > 30                   # the shot has a weak tail after the signal
     stepped = dataclasses.replace(shot, voltage=shot.voltage.copy())
     stepped.voltage[tail:] = ch.offset + 0.5 * (shot.voltage[tail:] - ch.offset)
-    cfg = load_config().replace(ukf={"smoother_tail": "always"})
+    cfg = load_config()
     first = 5
     (xa, pa, ra), (xb, _, rb) = [ukf.trajectory_smooth(s, ch, s.truth, first, QA, QD, cfg, passes=2, offsets=True)
                                  for s in (shot, stepped)]

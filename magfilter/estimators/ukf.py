@@ -1312,10 +1312,10 @@ STRONG = 20.0
 
 TAIL_SEEN = 5.0
 """Whitened voltage above which a sample counts as seeing the projectile
-where :func:`trajectory_smooth` cuts the tail only because it estimates
-offsets a pre-trigger measured (``[ukf] smoother_tail = "always"``): lower
-than ``STRONG``, so that a record whose signal stays at 6-16 deviations
-after its strongest samples keeps them (tests/test_smoother_offsets.py's
+where :func:`trajectory_smooth` cuts the tail from the dipole's passes
+because it estimates offsets a pre-trigger measured: lower than
+``STRONG``, so that a record whose signal stays at 6-16 deviations after
+its strongest samples keeps them (tests/test_smoother_offsets.py's
 process-model shots); the far field after the exit falls below it (at 3
 complex_manoeuvre far keeps its tail's bias: 0.333 mm at coverage 0.79)."""
 
@@ -1405,6 +1405,17 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
     cfg : Config
     """
     return ch.offset_prior(float(cfg.ukf.offset_prior))
+
+
+def _cut_tail(z: np.ndarray, mask: np.ndarray, first: int, level: float) -> np.ndarray:
+    """``mask`` without the samples after the last one where some usable
+    channel's whitened voltage ``z`` exceeds ``level`` (the record's tail
+    after the signal), where that is after ``first``."""
+    strong = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > level)
+    if strong.size and strong[-1] + 1 > first:
+        mask = mask.copy()
+        mask[strong[-1] + 1:] = False
+    return mask
 
 
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
@@ -1524,21 +1535,25 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     sig, why = smoother_offset_prior(ch, cfg)
     if offset_prior is not None:
         sig, why = np.asarray(offset_prior, float), "the caller's"
-    if ch.cut_after_signal or (offsets and sig is not None and cfg.ukf.smoother_tail == "always"):
+    if ch.cut_after_signal:
         # the graph's rule (Channels.cut_after_signal: offsets not a pre-trigger's, or noise at the
         # floor): after the last sample where some channel sees the projectile (STRONG deviations),
         # the weak far field is confounded with the offsets, so those samples are left out
-        # (measured on complex_manoeuvre late with offsets).  [ukf] smoother_tail = "always"
-        # (opt-in) cuts also where a pre-trigger measured them, below TAIL_SEEN: complex_manoeuvre
-        # far 0.1 %, offsets measured to 0.05 noise deviations, which the tail moved by up to 0.41
-        # (rts 0.325 / 0.372 mm at coverage 0.80 / 0.59 on seeds 0-1 -> 0.180 / 0.222 at 1.00 /
-        # 0.96); not the default: afrl_projectile with its size unknown, 25 kHz, 0.301 -> 0.316 mm
-        # (test_ukf_sources' 1.2x of the point dipole lost; hard_records_notes.md session 11)
-        level = STRONG if ch.cut_after_signal else TAIL_SEEN
-        strong = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > level)
-        if strong.size and strong[-1] + 1 > first:
-            mask = mask.copy()
-            mask[strong[-1] + 1:] = False
+        # (measured on complex_manoeuvre late with offsets)
+        mask = _cut_tail(z, mask, first, STRONG)
+    whole = mask                        # the shape's passes: the record's tail kept
+    tail_cut = 0
+    if offsets and sig is not None and not ch.cut_after_signal:
+        # offsets a pre-trigger measured: the dipole's passes leave out the samples after the last
+        # one where some channel sees the projectile (TAIL_SEEN deviations).  There the weak far
+        # field pulled the offsets: complex_manoeuvre far 0.1 %, offsets measured to 0.05 noise
+        # deviations moved by up to 0.41 (rts 0.325 / 0.372 mm at coverage 0.80 / 0.59 on seeds
+        # 0-1 -> 0.180 / 0.222 at 1.00 / 0.96).  The shape's passes keep the tail, where the
+        # multipole's higher orders have died away and the dipole term alone is seen:
+        # afrl_projectile at 25 kHz with its size unknown, cut also there, 0.301 -> 0.316 mm
+        # (test_ukf_sources' 1.2x of the point dipole lost; hard_records_notes.md sessions 11-12)
+        mask = _cut_tail(z, mask, first, TAIL_SEEN)
+        tail_cut = int(np.sum(whole[first:].any(axis=1) & ~mask[first:].any(axis=1)))
     cols = np.flatnonzero(mask[first:].any(axis=0)) if offsets and sig is not None else np.zeros(0, int)
     u = np.zeros(nc)
     u_std = np.full(nc, np.nan)
@@ -1546,6 +1561,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     cs = np.zeros(ns)                   # the scaled shape coefficients (c / SHAPE_SCALE)
     cs_cov = np.full((ns, ns), np.nan)
     estimating = shape is not None and not shape_test
+    if estimating:
+        mask = whole
+    cut = mask                          # the dipole's samples (the source-model comparison's)
     test_info: dict = {}
 
     def src_of(ct: np.ndarray) -> Measurement | None:
@@ -1681,8 +1699,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 if choice != "multipole":
                     break
                 estimating = True
-                cost = total(x, u, cs)
                 dipole = (x, p, run, cost, u, u_std, done)    # kept unless the multipole earns its place
+                mask = whole
+                cost = total(x, u, cs)
                 pending, target, moved = prop, done + int(passes), False
                 continue
             prop = gauss_newton(x, u, cs, estimating)
@@ -1722,7 +1741,11 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             cs_cov = ccov
         x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
     if shape_taken and dipole is not None:
-        drop = dipole[3] - cost
+        # on the dipole's samples: the multipole's solution (fitted with the tail) is not their
+        # optimum, so the drop is at most what the multipole would gain there (not overstated)
+        mask, kept = cut, mask
+        drop = dipole[3] - total(x, u, cs)
+        mask = kept
         test_info["auto_source_cost_drop"] = drop
         lead = float(cs[0] / np.sqrt(cs_cov[0, 0])) if cs_cov[0, 0] > 0 else 0.0
         floor = c3_floor_z(float(cs[0] * SHAPE_SCALE[0]), float(np.sqrt(max(cs_cov[0, 0], 0.0)) * SHAPE_SCALE[0]))
@@ -1747,7 +1770,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         p = p()                          # the accepted pass's covariance
     if run is not None and offsets:
         run.info.update({
-            "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why}; {done} passes)"
+            "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why}; {done} passes"
+                                      + (f"; the dipole's passes leave out the {tail_cut} samples after the signal "
+                                         f"(below {TAIL_SEEN:g} deviations)" if tail_cut else "") + ")"
                                       if cols.size else why if sig is None
                                       else "none (no coil with usable samples)"),
             "smoother_offset_V": np.where(np.isin(np.arange(nc), cols), u * ch.noise, np.nan),
