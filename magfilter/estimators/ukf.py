@@ -1312,8 +1312,8 @@ STRONG = 20.0
 
 TAIL_SEEN = 5.0
 """Whitened voltage above which a sample counts as seeing the projectile
-where :func:`trajectory_smooth` cuts the tail from the dipole's passes
-because it estimates offsets a pre-trigger measured: lower than
+where :func:`trajectory_smooth` cuts the tail because, kept, it pulled
+offsets a pre-trigger measured (:func:`tail_contradicts`): lower than
 ``STRONG``, so that a record whose signal stays at 6-16 deviations after
 its strongest samples keeps them (tests/test_smoother_offsets.py's
 process-model shots); the far field after the exit falls below it (at 3
@@ -1407,21 +1407,11 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
     return ch.offset_prior(float(cfg.ukf.offset_prior))
 
 
-def _cut_tail(z: np.ndarray, mask: np.ndarray, first: int, level: float) -> np.ndarray:
-    """``mask`` without the samples after the last one where some usable
-    channel's whitened voltage ``z`` exceeds ``level`` (the record's tail
-    after the signal), where that is after ``first``."""
-    strong = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > level)
-    if strong.size and strong[-1] + 1 > first:
-        mask = mask.copy()
-        mask[strong[-1] + 1:] = False
-    return mask
-
-
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
                       offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
-                      offset_prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+                      offset_prior: np.ndarray | None = None, tail: str = "test"
+                      ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
     the linear Kalman filter and RTS smoother from a diffuse prior at
@@ -1505,6 +1495,12 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         With ``offsets``: the offsets' prior std (noise deviations) instead
         of :func:`smoother_offset_prior`'s (the causal batch start's, where
         nothing measured them: :class:`BatchStart`).
+    tail : {"test", "cut"}
+        Where the offsets are unknowns and a pre-trigger measured them: with
+        ``"test"`` the passes take the whole record, and are made again with
+        ``"cut"`` (the record's tail after the signal left out, below
+        :data:`TAIL_SEEN` deviations) where the offsets they give contradict
+        the pre-trigger's (:func:`tail_contradicts`).
 
     Returns
     -------
@@ -1520,7 +1516,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         ``shape_c3`` .. ``shape_c5`` and their ``_std`` (m^(l-1)) and
         ``source_model`` when the shape was estimated; with ``shape_test``
         the test's ``auto_source_model``, ``auto_source_score``,
-        ``auto_source_threshold`` and its one-step estimates.
+        ``auto_source_threshold`` and its one-step estimates.  Where the
+        tail is tested, ``auto_smoother_tail`` says what was done and
+        ``smoother_tail_chi2`` the offsets' statistic with the tail.
     """
     from ..bounds import DIFFUSE
 
@@ -1535,25 +1533,25 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     sig, why = smoother_offset_prior(ch, cfg)
     if offset_prior is not None:
         sig, why = np.asarray(offset_prior, float), "the caller's"
-    if ch.cut_after_signal:
+    x_in, p_in = x, p
+    # the tail is tested where the offsets are unknowns with a pre-trigger's prior (not the caller's)
+    tested_tail = offsets and sig is not None and offset_prior is None and not ch.cut_after_signal
+    if tested_tail and tail == "test":
+        seen = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > TAIL_SEEN)
+        tested_tail = bool(seen.size) and seen[-1] + 1 > first and bool(mask[seen[-1] + 1:].any())
+    tail_cut = 0
+    if ch.cut_after_signal or (tested_tail and tail == "cut"):
         # the graph's rule (Channels.cut_after_signal: offsets not a pre-trigger's, or noise at the
         # floor): after the last sample where some channel sees the projectile (STRONG deviations),
         # the weak far field is confounded with the offsets, so those samples are left out
-        # (measured on complex_manoeuvre late with offsets)
-        mask = _cut_tail(z, mask, first, STRONG)
-    whole = mask                        # the shape's passes: the record's tail kept
-    tail_cut = 0
-    if offsets and sig is not None and not ch.cut_after_signal:
-        # offsets a pre-trigger measured: the dipole's passes leave out the samples after the last
-        # one where some channel sees the projectile (TAIL_SEEN deviations).  There the weak far
-        # field pulled the offsets: complex_manoeuvre far 0.1 %, offsets measured to 0.05 noise
-        # deviations moved by up to 0.41 (rts 0.325 / 0.372 mm at coverage 0.80 / 0.59 on seeds
-        # 0-1 -> 0.180 / 0.222 at 1.00 / 0.96).  The shape's passes keep the tail, where the
-        # multipole's higher orders have died away and the dipole term alone is seen:
-        # afrl_projectile at 25 kHz with its size unknown, cut also there, 0.301 -> 0.316 mm
-        # (test_ukf_sources' 1.2x of the point dipole lost; hard_records_notes.md sessions 11-12)
-        mask = _cut_tail(z, mask, first, TAIL_SEEN)
-        tail_cut = int(np.sum(whole[first:].any(axis=1) & ~mask[first:].any(axis=1)))
+        # (measured on complex_manoeuvre late with offsets).  Where a pre-trigger measured them the
+        # tail is left out (below TAIL_SEEN) only where, kept, it contradicted them (tail_contradicts)
+        level = STRONG if ch.cut_after_signal else TAIL_SEEN
+        strong = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > level)
+        if strong.size and strong[-1] + 1 > first:
+            tail_cut = int(np.sum(mask[strong[-1] + 1:].any(axis=1)))
+            mask = mask.copy()
+            mask[strong[-1] + 1:] = False
     cols = np.flatnonzero(mask[first:].any(axis=0)) if offsets and sig is not None else np.zeros(0, int)
     u = np.zeros(nc)
     u_std = np.full(nc, np.nan)
@@ -1561,9 +1559,6 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     cs = np.zeros(ns)                   # the scaled shape coefficients (c / SHAPE_SCALE)
     cs_cov = np.full((ns, ns), np.nan)
     estimating = shape is not None and not shape_test
-    if estimating:
-        mask = whole
-    cut = mask                          # the dipole's samples (the source-model comparison's)
     test_info: dict = {}
 
     def src_of(ct: np.ndarray) -> Measurement | None:
@@ -1699,9 +1694,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 if choice != "multipole":
                     break
                 estimating = True
-                dipole = (x, p, run, cost, u, u_std, done)    # kept unless the multipole earns its place
-                mask = whole
                 cost = total(x, u, cs)
+                dipole = (x, p, run, cost, u, u_std, done)    # kept unless the multipole earns its place
                 pending, target, moved = prop, done + int(passes), False
                 continue
             prop = gauss_newton(x, u, cs, estimating)
@@ -1741,11 +1735,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             cs_cov = ccov
         x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
     if shape_taken and dipole is not None:
-        # on the dipole's samples: the multipole's solution (fitted with the tail) is not their
-        # optimum, so the drop is at most what the multipole would gain there (not overstated)
-        mask, kept = cut, mask
-        drop = dipole[3] - total(x, u, cs)
-        mask = kept
+        drop = dipole[3] - cost
         test_info["auto_source_cost_drop"] = drop
         lead = float(cs[0] / np.sqrt(cs_cov[0, 0])) if cs_cov[0, 0] > 0 else 0.0
         floor = c3_floor_z(float(cs[0] * SHAPE_SCALE[0]), float(np.sqrt(max(cs_cov[0, 0], 0.0)) * SHAPE_SCALE[0]))
@@ -1766,13 +1756,40 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 f"{test_info['auto_source_threshold']:.4g}), but at its passes' solution "
                 + shortfall(drop, limit, occam, lead, floor) + ": the dipole's solution kept)")
             x, p, run, cost, u, u_std, done = dipole
+    tail_info: dict = {}
+    if tested_tail and run is not None and tail == "test":
+        contradicts, stat, limit = tail_contradicts(u[cols], u_std[cols], sig[cols])
+        said = f"chi2 {stat:.4g} {'>' if contradicts else '<='} {limit:.4g} over {cols.size} coils"
+        if contradicts:
+            # the weak far field after the signal, which the point dipole's chain predicts least
+            # well, pulled the offsets from the pre-trigger's: complex_manoeuvre far 0.1 %, offsets
+            # measured to 0.05 noise deviations moved by up to 0.41, rts 0.325 / 0.372 / 0.373 mm at
+            # coverage 0.80 / 0.59 / 0.55 on seeds 0-2; with the tail cut 0.180 / 0.222 / 0.122 at
+            # 1.00 / 0.96 / 1.00.  Cut wherever a pre-trigger measured them, it cost afrl_projectile
+            # with its size unknown, 25 kHz, 0.301 -> 0.316 mm and complex_manoeuvre far 1 % seed 0
+            # 0.944 -> 1.061 (hard_records_notes.md sessions 11-12)
+            x, p, again = trajectory_smooth(shot, ch, x_in, first, q_accel, q_dipole, cfg, source, passes, p_in,
+                                            offsets, shape, shape_test, offset_prior, tail="cut")
+            if again is not None:
+                cut = again.info.pop("smoother_tail_samples_cut", 0)
+                again.info.update(smoother_tail_chi2=stat, auto_smoother_tail=(
+                    f"left out ({cut} samples after the last one over {TAIL_SEEN:g} deviations): with it the "
+                    f"offsets contradicted the pre-trigger's ({said})"))
+                return x, p, again
+            tail_info["auto_smoother_tail"] = (f"kept: the offsets contradicted the pre-trigger's ({said}), but "
+                                               "no pass without the tail lowered its cost")
+        else:
+            tail_info["auto_smoother_tail"] = f"kept (the offsets it gives agree with the pre-trigger's: {said})"
+        tail_info["smoother_tail_chi2"] = stat
+    if tail == "cut":
+        tail_info["smoother_tail_samples_cut"] = tail_cut
     if callable(p):
         p = p()                          # the accepted pass's covariance
+    if run is not None:
+        run.info.update(tail_info)
     if run is not None and offsets:
         run.info.update({
-            "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why}; {done} passes"
-                                      + (f"; the dipole's passes leave out the {tail_cut} samples after the signal "
-                                         f"(below {TAIL_SEEN:g} deviations)" if tail_cut else "") + ")"
+            "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why}; {done} passes)"
                                       if cols.size else why if sig is None
                                       else "none (no coil with usable samples)"),
             "smoother_offset_V": np.where(np.isin(np.arange(nc), cols), u * ch.noise, np.nan),
@@ -1786,6 +1803,39 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             for i, order in enumerate(SHAPE_ORDERS):
                 run.info[f"shape_c{order}"], run.info[f"shape_c{order}_std"] = float(c_est[i]), float(c_std[i])
     return x, p, run
+
+
+TAIL_PROBABILITY = 0.999
+"""Quantile of chi-square (one degree of freedom a coil) over which the
+offsets the smoother's passes give with the record's tail contradict the
+pre-trigger's (:func:`tail_contradicts`)."""
+
+
+def tail_contradicts(shift: np.ndarray, post_std: np.ndarray, prior_std: np.ndarray) -> tuple[bool, float, float]:
+    """Whether the offsets' corrections the smoother estimated (``shift``,
+    noise deviations, about the pre-trigger's measurement, whose std is
+    ``prior_std``) contradict that measurement.
+
+    Where both are right, each correction is the difference of two
+    estimates of one offset, the posterior's (std ``post_std``) nested in
+    the prior's, so its variance is ``prior_std**2 - post_std**2``; the sum
+    of the squared standardised corrections is chi-square with one degree
+    of freedom a coil (those whose posterior is narrower than the prior).
+
+    Returns
+    -------
+    contradicts : bool
+        The sum over the :data:`TAIL_PROBABILITY` quantile.
+    stat, limit : float
+        The sum and the quantile.
+    """
+    var = prior_std ** 2 - post_std ** 2
+    use = np.isfinite(shift) & np.isfinite(var) & (var > 0)
+    if not use.any():
+        return False, 0.0, float("inf")
+    stat = float(np.sum(shift[use] ** 2 / var[use]))
+    limit = float(chi2.ppf(TAIL_PROBABILITY, int(use.sum())))
+    return stat > limit, stat, limit
 
 
 SHAPE_STEP = 1e-3
