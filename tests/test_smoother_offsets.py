@@ -204,15 +204,14 @@ def test_a_source_s_shape_response_equals_the_runs_it_stands_for():
     assert np.max(np.abs(new - old) / scale) < 1e-7
 
 
-def test_the_record_after_the_signal_does_not_move_the_offsets():
-    """Offsets a pre-trigger measured, estimated again by the smoother's
-    dipole passes (the default): the samples after the last one
-    where some channel sees the projectile (``ukf.TAIL_SEEN`` deviations)
-    are left out, so halving the tail's
-    voltages (about the offsets) moves neither the offsets nor the track
-    (with the tail in, the offsets absorb the weak far field, which the
-    model predicts least well: complex_manoeuvre far 0.1 %, rts 0.325 mm
-    at coverage 0.80 against 0.180 at 1.00 without it)."""
+def test_a_tail_that_contradicts_the_pre_trigger_is_left_out():
+    """Offsets a pre-trigger measured, estimated again by the smoother: a
+    record's tail after the signal (below ``ukf.TAIL_SEEN`` deviations) that
+    agrees with the pre-trigger is kept; one whose voltages are one noise
+    deviation higher (a far field the model does not predict) would pull the
+    offsets, so it is left out, and the smoother's offsets and track are
+    those of the passes without the tail (complex_manoeuvre far 0.1 %, rts
+    0.325 mm at coverage 0.80 with the tail against 0.180 at 1.00 without)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         x0 = np.r_[0.0, 0.02, 0.01, 300.0, 0, 0, 2.0, 0, 0, 0, 0, 0]
@@ -228,12 +227,18 @@ def test_the_record_after_the_signal_does_not_move_the_offsets():
     tail = seen[-1] + 1
     assert shot.n_samples - tail > 30                   # the shot has a weak tail after the signal
     stepped = dataclasses.replace(shot, voltage=shot.voltage.copy())
-    stepped.voltage[tail:] = ch.offset + 0.5 * (shot.voltage[tail:] - ch.offset)
+    # one noise deviation more (where that keeps the sample below TAIL_SEEN, so the tail starts where it did)
+    stepped.voltage[tail:] += ch.noise * (z[tail:] < ukf.TAIL_SEEN - 1)
     cfg = load_config()
     first = 5
-    (xa, pa, ra), (xb, _, rb) = [ukf.trajectory_smooth(s, ch, s.truth, first, QA, QD, cfg, passes=2, offsets=True)
-                                 for s in (shot, stepped)]
-    np.testing.assert_allclose(rb.info["smoother_offset_V"], ra.info["smoother_offset_V"], rtol=0,
+    (xa, pa, ra), (xb, _, rb), (xc, _, rc) = [
+        ukf.trajectory_smooth(s, ch, s.truth, first, QA, QD, cfg, passes=2, offsets=True, tail=t)
+        for s, t in ((shot, "test"), (stepped, "test"), (shot, "cut"))]
+    assert ra.info["auto_smoother_tail"].startswith("kept")
+    assert rb.info["auto_smoother_tail"].startswith("left out")
+    np.testing.assert_allclose(rb.info["smoother_offset_V"], rc.info["smoother_offset_V"], rtol=0,
                                atol=1e-3 * ch.noise.min())
     sd = np.sqrt(np.einsum("nii->ni", pa[first:tail, :3, :3]))
-    assert np.max(np.abs(xb[first:tail, :3] - xa[first:tail, :3]) / sd) < 1e-3
+    assert np.max(np.abs(xb[first:tail, :3] - xc[first:tail, :3]) / sd) < 1e-3
+    # the kept tail informs the offsets: the track with it is not the one without
+    assert np.max(np.abs(ra.info["smoother_offset_V"] - rc.info["smoother_offset_V"]) / ch.noise) > 1e-2
