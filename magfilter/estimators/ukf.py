@@ -1768,14 +1768,14 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             # 1.00 / 0.96 / 1.00.  Cut wherever a pre-trigger measured them, it cost afrl_projectile
             # with its size unknown, 25 kHz, 0.301 -> 0.316 mm and complex_manoeuvre far 1 % seed 0
             # 0.944 -> 1.061 (hard_records_notes.md sessions 11-12)
-            x, p, again = trajectory_smooth(shot, ch, x_in, first, q_accel, q_dipole, cfg, source, passes, p_in,
-                                            offsets, shape, shape_test, offset_prior, tail="cut")
+            xc, pc, again = trajectory_smooth(shot, ch, x_in, first, q_accel, q_dipole, cfg, source, passes, p_in,
+                                              offsets, shape, shape_test, offset_prior, tail="cut")
             if again is not None:
                 cut = again.info.pop("smoother_tail_samples_cut", 0)
                 again.info.update(smoother_tail_chi2=stat, auto_smoother_tail=(
                     f"left out ({cut} samples after the last one over {TAIL_SEEN:g} deviations): with it the "
                     f"offsets contradicted the pre-trigger's ({said})"))
-                return x, p, again
+                return xc, pc, again
             tail_info["auto_smoother_tail"] = (f"kept: the offsets contradicted the pre-trigger's ({said}), but "
                                                "no pass without the tail lowered its cost")
         else:
