@@ -133,7 +133,6 @@ RANGES: dict[str, tuple] = {
     "ukf.smoother_passes": (1, 10, False, False),
     "ukf.recoveries": (0, 1000, False, False),
     "ukf.smoother_offsets": ("variables", "fixed"),
-    "ukf.smoother_tail": ("data", "always"),
     "ukf.consider_offsets": ("all", "start"),
     "ukf.smoother_rest": ("cut", "keep"),
     "ukf.offset_prior": (0.0, INF, True, True),
@@ -296,9 +295,6 @@ class UkfConfig:
     recoveries: int = _opt(3, "re-seeds", "re-seeds allowed after a divergence")
     smoother_offsets: str = _opt("variables", "", "rts's Gauss-Newton passes: each coil's offset a shot-level "
                                  "unknown (variables: 1/sqrt(n) prior from a pre-trigger) or exact (fixed)")
-    smoother_tail: str = _opt("data", "", "rts's passes with offset unknowns leave out the record's tail after "
-                              "the signal where the offsets are the data's (data), or also where a pre-trigger "
-                              "measured them (always: opt-in, hard_records_notes.md session 11)")
     smoother_rest: str = _opt("cut", "", "rts's passes and the graph on a track that comes to rest inside the target: leave out "
                               "the samples from 1 ms after it comes to rest (cut: noise only, whose fit moved "
                               "the position, moment and offsets; mechanics.md session 12) or keep them (keep)")

@@ -1384,10 +1384,10 @@ STRONG = 20.0
 
 TAIL_SEEN = 5.0
 """Whitened voltage above which a sample counts as seeing the projectile
-where :func:`trajectory_smooth` cuts the tail only because it estimates
-offsets a pre-trigger measured (``[ukf] smoother_tail = "always"``): lower
-than ``STRONG``, so that a record whose signal stays at 6-16 deviations
-after its strongest samples keeps them (tests/test_smoother_offsets.py's
+where :func:`trajectory_smooth` cuts the tail because, kept, it pulled
+offsets a pre-trigger measured (:func:`tail_contradicts`): lower than
+``STRONG``, so that a record whose signal stays at 6-16 deviations after
+its strongest samples keeps them (tests/test_smoother_offsets.py's
 process-model shots); the far field after the exit falls below it (at 3
 complex_manoeuvre far keeps its tail's bias: 0.333 mm at coverage 0.79)."""
 
@@ -1482,7 +1482,7 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
                       offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
-                      offset_prior: np.ndarray | None = None, rest: int | None = None
+                      offset_prior: np.ndarray | None = None, rest: int | None = None, tail: str = "test"
                       ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
@@ -1570,6 +1570,12 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     rest : int, optional
         Samples from ``rest`` on are left out, as the weak ones are: the
         projectile at rest (:func:`rest_cut`).
+    tail : {"test", "cut"}
+        Where the offsets are unknowns and a pre-trigger measured them: with
+        ``"test"`` the passes take the whole record, and are made again with
+        ``"cut"`` (the record's tail after the signal left out, below
+        :data:`TAIL_SEEN` deviations) where the offsets they give contradict
+        the pre-trigger's (:func:`tail_contradicts`).
 
     Returns
     -------
@@ -1585,7 +1591,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         ``shape_c3`` .. ``shape_c5`` and their ``_std`` (m^(l-1)) and
         ``source_model`` when the shape was estimated; with ``shape_test``
         the test's ``auto_source_model``, ``auto_source_score``,
-        ``auto_source_threshold`` and its one-step estimates.
+        ``auto_source_threshold`` and its one-step estimates.  Where the
+        tail is tested, ``auto_smoother_tail`` says what was done and
+        ``smoother_tail_chi2`` the offsets' statistic with the tail.
     """
     from ..bounds import DIFFUSE
 
@@ -1602,19 +1610,23 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     sig, why = smoother_offset_prior(ch, cfg)
     if offset_prior is not None:
         sig, why = np.asarray(offset_prior, float), "the caller's"
-    if ch.cut_after_signal or (offsets and sig is not None and cfg.ukf.smoother_tail == "always"):
+    x_in, p_in = x, p
+    # the tail is tested where the offsets are unknowns with a pre-trigger's prior (not the caller's)
+    tested_tail = offsets and sig is not None and offset_prior is None and not ch.cut_after_signal
+    if tested_tail and tail == "test":
+        seen = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > TAIL_SEEN)
+        tested_tail = bool(seen.size) and seen[-1] + 1 > first and bool(mask[seen[-1] + 1:].any())
+    tail_cut = 0
+    if ch.cut_after_signal or (tested_tail and tail == "cut"):
         # the graph's rule (Channels.cut_after_signal: offsets not a pre-trigger's, or noise at the
         # floor): after the last sample where some channel sees the projectile (STRONG deviations),
         # the weak far field is confounded with the offsets, so those samples are left out
-        # (measured on complex_manoeuvre late with offsets).  [ukf] smoother_tail = "always"
-        # (opt-in) cuts also where a pre-trigger measured them, below TAIL_SEEN: complex_manoeuvre
-        # far 0.1 %, offsets measured to 0.05 noise deviations, which the tail moved by up to 0.41
-        # (rts 0.325 / 0.372 mm at coverage 0.80 / 0.59 on seeds 0-1 -> 0.180 / 0.222 at 1.00 /
-        # 0.96); not the default: afrl_projectile with its size unknown, 25 kHz, 0.301 -> 0.316 mm
-        # (test_ukf_sources' 1.2x of the point dipole lost; hard_records_notes.md session 11)
+        # (measured on complex_manoeuvre late with offsets).  Where a pre-trigger measured them the
+        # tail is left out (below TAIL_SEEN) only where, kept, it contradicted them (tail_contradicts)
         level = STRONG if ch.cut_after_signal else TAIL_SEEN
         strong = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > level)
         if strong.size and strong[-1] + 1 > first:
+            tail_cut = int(np.sum(mask[strong[-1] + 1:].any(axis=1)))
             mask = mask.copy()
             mask[strong[-1] + 1:] = False
     cols = np.flatnonzero(mask[first:].any(axis=0)) if offsets and sig is not None else np.zeros(0, int)
@@ -1821,8 +1833,38 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 f"{test_info['auto_source_threshold']:.4g}), but at its passes' solution "
                 + shortfall(drop, limit, occam, lead, floor) + ": the dipole's solution kept)")
             x, p, run, cost, u, u_std, done = dipole
+    tail_info: dict = {}
+    if tested_tail and run is not None and tail == "test":
+        contradicts, stat, limit = tail_contradicts(u[cols], u_std[cols], sig[cols])
+        said = f"chi2 {stat:.4g} {'>' if contradicts else '<='} {limit:.4g} over {cols.size} coils"
+        if contradicts:
+            # the weak far field after the signal, which the point dipole's chain predicts least
+            # well, pulled the offsets from the pre-trigger's: complex_manoeuvre far 0.1 %, offsets
+            # measured to 0.05 noise deviations moved by up to 0.41, rts 0.325 / 0.372 / 0.373 mm at
+            # coverage 0.80 / 0.59 / 0.55 on seeds 0-2; with the tail cut 0.180 / 0.222 / 0.122 at
+            # 1.00 / 0.96 / 1.00.  Cut wherever a pre-trigger measured them, it cost afrl_projectile
+            # with its size unknown, 25 kHz, 0.301 -> 0.316 mm and complex_manoeuvre far 1 % seed 0
+            # 0.944 -> 1.061 (hard_records_notes.md sessions 11-12)
+            xc, pc, again = trajectory_smooth(shot, ch, x_in, first, q_accel, q_dipole, cfg, source, passes, p_in,
+                                              offsets, shape, shape_test, offset_prior, rest=rest,
+                                              tail="cut")
+            if again is not None:
+                cut = again.info.pop("smoother_tail_samples_cut", 0)
+                again.info.update(smoother_tail_chi2=stat, auto_smoother_tail=(
+                    f"left out ({cut} samples after the last one over {TAIL_SEEN:g} deviations): with it the "
+                    f"offsets contradicted the pre-trigger's ({said})"))
+                return xc, pc, again
+            tail_info["auto_smoother_tail"] = (f"kept: the offsets contradicted the pre-trigger's ({said}), but "
+                                               "no pass without the tail lowered its cost")
+        else:
+            tail_info["auto_smoother_tail"] = f"kept (the offsets it gives agree with the pre-trigger's: {said})"
+        tail_info["smoother_tail_chi2"] = stat
+    if tail == "cut":
+        tail_info["smoother_tail_samples_cut"] = tail_cut
     if callable(p):
         p = p()                          # the accepted pass's covariance
+    if run is not None:
+        run.info.update(tail_info)
     if run is not None and offsets:
         run.info.update({
             "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why}; {done} passes)"
@@ -1839,6 +1881,39 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             for i, order in enumerate(SHAPE_ORDERS):
                 run.info[f"shape_c{order}"], run.info[f"shape_c{order}_std"] = float(c_est[i]), float(c_std[i])
     return x, p, run
+
+
+TAIL_PROBABILITY = 0.999
+"""Quantile of chi-square (one degree of freedom a coil) over which the
+offsets the smoother's passes give with the record's tail contradict the
+pre-trigger's (:func:`tail_contradicts`)."""
+
+
+def tail_contradicts(shift: np.ndarray, post_std: np.ndarray, prior_std: np.ndarray) -> tuple[bool, float, float]:
+    """Whether the offsets' corrections the smoother estimated (``shift``,
+    noise deviations, about the pre-trigger's measurement, whose std is
+    ``prior_std``) contradict that measurement.
+
+    Where both are right, each correction is the difference of two
+    estimates of one offset, the posterior's (std ``post_std``) nested in
+    the prior's, so its variance is ``prior_std**2 - post_std**2``; the sum
+    of the squared standardised corrections is chi-square with one degree
+    of freedom a coil (those whose posterior is narrower than the prior).
+
+    Returns
+    -------
+    contradicts : bool
+        The sum over the :data:`TAIL_PROBABILITY` quantile.
+    stat, limit : float
+        The sum and the quantile.
+    """
+    var = prior_std ** 2 - post_std ** 2
+    use = np.isfinite(shift) & np.isfinite(var) & (var > 0)
+    if not use.any():
+        return False, 0.0, float("inf")
+    stat = float(np.sum(shift[use] ** 2 / var[use]))
+    limit = float(chi2.ppf(TAIL_PROBABILITY, int(use.sum())))
+    return stat > limit, stat, limit
 
 
 SHAPE_STEP = 1e-3
