@@ -133,7 +133,7 @@ RANGES: dict[str, tuple] = {
     "ukf.smoother_passes": (1, 10, False, False),
     "ukf.recoveries": (0, 1000, False, False),
     "ukf.smoother_offsets": ("variables", "fixed"),
-    "ukf.consider_offsets": ("all", "start"),
+    "ukf.consider_offsets": ("auto", "all", "start"),
     "ukf.smoother_rest": ("cut", "keep"),
     "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
@@ -300,11 +300,12 @@ class UkfConfig:
                               "the position, moment and offsets; mechanics.md session 12) or keep them (keep)")
     offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns where the "
                                                          "first pass gave no std")
-    consider_offsets: str = _opt("all", "", "the causal filter's (ukf, stream) published covariances carry the "
-                                 "error of every offsets' estimate with a std, the pre-trigger's mean too (all), "
-                                 "or only the batch start's and the far-field-corrected ones (start: the causal "
-                                 "step ~40 % cheaper at 30 coils; ukf_updates.md session 12); fixedlag "
-                                 "carries it always")
+    consider_offsets: str = _opt("auto", "", "the causal filter's published covariances carry the error of "
+                                 "every offsets' estimate with a std, the pre-trigger's mean too (all), or only the "
+                                 "batch start's and the far-field-corrected ones (start: the running step ~8 us a "
+                                 "sample cheaper at 30 coils); auto: all for ukf's whole-record run (track), start "
+                                 "for the running Tracker (stream: with all its 50 kHz loop does not keep up; "
+                                 "stream.md session 12); fixedlag (filter solver, point dipole) carries it always")
     q_dipole_select: str = _opt("auto", "", "rts's q_dipole: where the first RTS pass stops inside the target, "
                                 "the filter's innovation likelihood, decades down from [model] q_dipole to 1e8 "
                                 "(auto), or as configured (fixed); auto is the default since the drag-law "

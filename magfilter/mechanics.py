@@ -759,10 +759,17 @@ def rest_start(x: np.ndarray, p: np.ndarray, valid: np.ndarray, entry_x: float |
     cand = np.flatnonzero(ok & (np.arange(x.shape[0]) > ent[0]))
     if cand.size == 0:
         return None
-    v = x[cand, VEL]
-    d2 = np.einsum("ni,ni->n", v, np.linalg.solve(p[cand][:, VEL, VEL], v[:, :, None])[:, :, 0])
-    hit = cand[d2 < REST_CHI2]
-    return int(hit[0]) if hit.size else None
+    for k in cand:
+        # a sample whose velocity block is not positive definite (a smoother's symmetrised
+        # covariance need not be) says nothing about rest: it is passed over, never taken as one
+        try:
+            low = np.linalg.cholesky(p[k][VEL, VEL])
+        except np.linalg.LinAlgError:
+            continue
+        w = np.linalg.solve(low, x[k, VEL])
+        if float(w @ w) < REST_CHI2:
+            return int(k)
+    return None
 
 
 def crossing(chain: Chain, valid: np.ndarray, plane: float, side: str) -> dict | None:

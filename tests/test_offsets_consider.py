@@ -66,7 +66,7 @@ def test_the_consider_sensitivity_is_the_filter_s_response_to_an_offset_error():
 
 
 def test_the_causal_filter_publishes_the_pre_trigger_offsets_error():
-    """``[ukf] consider_offsets = "all"`` (default): the causal filter's
+    """``[ukf] consider_offsets = "all"`` (``"auto"``'s choice for ``track``): the causal filter's
     published covariances carry the pre-trigger's offsets' error; the
     estimates are the filter's as before (``"start"``: the older rule, the
     pre-trigger's offsets taken as exact).  On this shot (39 pre-trigger
@@ -74,6 +74,7 @@ def test_the_causal_filter_publishes_the_pre_trigger_offsets_error():
     shot = _shot()
     cfg = {"seed": {"workers": 1}}
     new = run_method(shot, "ukf", cfg)
+    assert "consider_offsets = all" in new.info["auto_consider_offsets"]
     old = run_method(shot, "ukf", dict(cfg, ukf={"consider_offsets": "start"}))
     ok = new.valid & np.isfinite(new.state[:, 0])
     assert ok.sum() > 100 and np.array_equal(ok, old.valid & np.isfinite(old.state[:, 0]))

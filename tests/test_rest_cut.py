@@ -50,6 +50,11 @@ def test_rest_start_is_the_first_sample_whose_velocity_is_consistent_with_zero()
     assert mech.rest_start(x, p, valid, None, None) is None
     x2, p2 = _track(n, stop, exit_speed=100.0)                           # slowed, never at rest
     assert mech.rest_start(x2, p2, valid, -0.9, 5.0) is None
+    # a velocity block that is not positive definite (indefinite, or singular) is no rest
+    bad = p.copy()
+    bad[100, 3, 3] = -1.0                    # 500 m/s with a negative variance: d2 < 0 before
+    bad[101, 3:6, 3:6] = 0.0                 # singular: LinAlgError before
+    assert mech.rest_start(x, bad, valid, -0.9, 5.0) == k
 
 
 def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest():
@@ -82,3 +87,5 @@ def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest():
     first_out = int(text.split("samples from ")[1].split(" ")[0])
     rate = 1.0 / float(np.median(np.diff(shot.time)))
     assert stop <= first_out <= stop + int(round((REST_KEPT + 2e-4) * rate))
+    # the samples left out are the motion model's prediction alone: not valid, as in the graph's track
+    assert tr.valid[first_out - 1] and not tr.valid[first_out:].any()

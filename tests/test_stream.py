@@ -56,11 +56,17 @@ def test_replay_publishes_the_contract_fields_for_every_sample(shot_file):
     assert "1600 samples in" in out.stderr and "nothing dropped" in out.stderr
 
 
-def test_streamed_estimates_equal_the_filter_kernel_from_the_trackers_start(shot_file):
+@pytest.mark.parametrize("consider", ["auto", "all"])
+def test_streamed_estimates_equal_the_filter_kernel_from_the_trackers_start(shot_file, tmp_path, consider):
     """The stream is the Tracker step by step, which must equal one batch
-    pass of the filter kernel from the Tracker's own seed (1e-9 of the std)."""
+    pass of the filter kernel from the Tracker's own seed (1e-9 of the std);
+    its covariances carry the pre-trigger offsets' error with ``[ukf]
+    consider_offsets = "all"``, not by default (``"auto"`` is ``"start"`` in a
+    stream)."""
     shot, path = shot_file
-    out = run_cli("stream", path, "--publish", "-")
+    conf = tmp_path / "consider.toml"
+    conf.write_text(f'[ukf]\nconsider_offsets = "{consider}"\n')
+    out = run_cli("stream", path, "--publish", "-", "--config", str(conf))
     final = last_by_time(messages(out.stdout))
     ref = Tracker(shot.coils, noise_std=shot.noise_std)
     for t, v in zip(shot.time, shot.voltage):
@@ -72,10 +78,10 @@ def test_streamed_estimates_equal_the_filter_kernel_from_the_trackers_start(shot
     assert ks[0] == ref.init[0]
     x = np.array([final[shot.time[k]]["state"] for k in ks])
     s = np.array([final[shot.time[k]]["std"] for k in ks])
-    # the published covariances carry the pre-trigger offsets' error ([ukf] consider_offsets = "all")
+    # with [ukf] consider_offsets = "all" the published covariances carry the pre-trigger offsets' error
     sens, sig2 = consider_path(run, shot, ref._ch, float(cfg.model.model_error))
     assert np.any(sens[-1] != 0)
-    sk = sens[np.asarray(ks) - run.k0]
+    sk = sens[np.asarray(ks) - run.k0] * (consider == "all")
     sd = np.sqrt(np.einsum("nii->ni", run.p[ks] + np.einsum("nic,c,njc->nij", sk, sig2, sk)))
     assert np.max(np.abs(x - run.x[ks]) / sd) < 1e-9
     assert np.max(np.abs(s - sd) / sd) < 1e-9
@@ -415,10 +421,12 @@ def test_step_block_equals_step_sample_by_sample_to_the_bit(disturbed):
     volts = shot.voltage.copy()
     if disturbed:
         volts[780:800] += 20 * shot.noise_std
-    one = Tracker(shot.coils, noise_std=shot.noise_std)
+    # with the consider term on every sample (the whole-record run's "auto" choice)
+    cfg = load_config().replace(ukf={"consider_offsets": "all"})
+    one = Tracker(shot.coils, cfg, noise_std=shot.noise_std)
     ref = Estimates.join([Estimates.of(one.step(t, v), len(shot.coils)) for t, v in zip(shot.time, volts)],
                          len(shot.coils))
-    blk = Tracker(shot.coils, noise_std=shot.noise_std)
+    blk = Tracker(shot.coils, cfg, noise_std=shot.noise_std)
     rng = np.random.default_rng(3)
     cuts = np.cumsum(rng.integers(1, 40, shot.n_samples))
     cuts = np.concatenate([[0], cuts[cuts < shot.n_samples], [shot.n_samples]])

@@ -54,11 +54,11 @@ def test_predict_is_f_p_ft_plus_q():
         assert np.array_equal(po, po.T)
 
 
-
 def test_the_running_filters_predict_is_the_general_one():
     """causal_kernel.cv_predict (the structure of F and Q used, nothing formed) against
-    dynamics_kernel + _predict: the covariance to the bit, the mean to one ulp, on a
-    filter pass's posteriors and on steps of zero length."""
+    dynamics_kernel + _predict: the covariance and the mean to a few ulp (equal to the bit
+    on the development host; both kernels are fastmath, whose contractions may differ
+    with the CPU), on a filter pass's posteriors and on steps of zero length."""
     shot, cfg, _, init, run = _pass()
     scale = state_scale(init[1])
     fm, qm, tmp = np.empty((12, 12)), np.empty((12, 12)), np.empty((12, 12))
@@ -71,8 +71,9 @@ def test_the_running_filters_predict_is_the_general_one():
             dynamics_kernel(dt, cfg.model.q_accel, cfg.model.q_dipole, scale, scale, fm, qm)
             ukf._predict(x, p, fm, qm, xo, po, tmp)
             cv_predict(dt, cfg.model.q_accel, cfg.model.q_dipole, scale, x, p, xc, pc, tmp)
-            assert np.array_equal(pc, po)
-            assert np.all(np.abs(xc - xo) <= np.spacing(np.abs(xo)))
+            assert np.all(np.abs(pc - po) <= 4.0 * np.spacing(np.abs(po)))
+            assert np.all(np.abs(xc - xo) <= 4.0 * np.spacing(np.abs(xo)))
+
 
 def test_iterated_update_posterior_is_l_m_inverse_lt_and_the_joseph_form():
     shot, cfg, ch, init, run = _pass()

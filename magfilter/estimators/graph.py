@@ -1166,7 +1166,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 t1 = time.perf_counter()
                 null = score_null(model, graph, values, keys, reweight, tmodel, tgraph, first, n,
                                   int(gc.max_iterations))
-                thr = ukf_mod.null_threshold(null[:, 0])[0]
+                thr = ukf_mod.null_threshold(null[:, 0], ukf_mod.SHAPE_TEST_PROBABILITY)[0]
                 c3_null = ukf_mod.null_deviation(test["auto_source_shape_c3"] / test["auto_source_shape_c3_std"],
                                                  null[:, 1])
                 rescued = keep = bool(test["auto_source_score"] > thr and abs(c3_null) > ukf_mod.SOURCE_NULL_C3)

@@ -3050,6 +3050,11 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                     chain_run = again
                     extra.update(again.info)
                     valid = again.processed.copy()
+                if rest is not None:
+                    # the samples left out at rest are the motion model's prediction alone (its position
+                    # std grows to ~1 m in 15 ms): not the data's estimate, as in the graph's track
+                    valid = valid.copy()
+                    valid[rest:] = False
                 if shape is not None and not test and "smoother_shape_passes" in extra:
                     extra["auto_source_model"] = ("multipole ([model] source without [model] shape: c_"
                                                   + ", c_".join(map(str, SHAPE_ORDERS))
@@ -3896,7 +3901,7 @@ class Tracker:
                                  f"up to {far_field_held(ch):.3g} noise deviations)", far_field_V=ch.far_field_V)
             self._cons = []
         fch = self._ch = ch.with_offset_noise()      # (the channels the filter runs with)
-        if fch.offset_noise and self.cfg.ukf.consider_offsets == "all":
+        if fch.offset_noise and self.cfg.ukf.consider_offsets == "all":    # ("auto": start, as stream runs)
             # any offsets' estimate with a std (also the pre-trigger's mean, n samples: noise / sqrt n, the
             # same error on every sample, which the std in each sample's noise does not represent): its
             # error in the published covariances (ukf 1 % far seed 1, 20 draws: coverage 0.88 -> 0.93, NEES
@@ -4263,6 +4268,10 @@ def causal_run(shot: Shot, cfg: Config) -> tuple[FilterRun, Tracker]:
     nis = np.full(n, np.nan)
     used = np.zeros(n)
     rej = np.zeros((n, c), bool)
+    if cfg.ukf.consider_offsets == "auto":
+        # offline, the consider term's cost is not a budget (a running stream's is: the Tracker's "auto"
+        # is "start")
+        cfg = cfg.replace(ukf={"consider_offsets": "all"})
     tr = Tracker(shot.coils, cfg, shot.noise_std)
     est = tr.step_block(shot.time, shot.voltage)     # = Tracker.step sample by sample, to the bit
     # the last estimate of each sample (a restart publishes its samples again)
@@ -4291,6 +4300,11 @@ def causal_run(shot: Shot, cfg: Config) -> tuple[FilterRun, Tracker]:
                                    f"{EARLY_LEVEL if cfg.seed.start == 'batch' else tr.start_level:g} noise deviations"
                                    + (", also before the pre-trigger is complete)" if cfg.seed.start == "batch"
                                       else ")"),
-                     "causal_clipped_samples": int(tr.meas.clipped.sum())})
+                     "causal_clipped_samples": int(tr.meas.clipped.sum()),
+                     "auto_consider_offsets": (
+                         "every offsets' estimate's error in the published covariances, the pre-trigger's "
+                         "mean too ([ukf] consider_offsets = all)" if cfg.ukf.consider_offsets == "all" else
+                         "only the batch start's and the far-field-corrected offsets' error in the published "
+                         "covariances ([ukf] consider_offsets = start)")})
     run.info.update({k: v for k, v in tr.start_info.items() if k != "init_sample"})
     return run, tr
