@@ -11,6 +11,7 @@ import pytest
 from scipy.stats import chi2
 from test_source_selection import _seed16_far
 
+from magfilter.estimators import graph as graph_mod
 from magfilter.estimators import run_method
 from magfilter.estimators.ukf import (
     SHAPE_TEST_PROBABILITY,
@@ -35,23 +36,61 @@ def test_the_null_quantile_is_that_of_the_matched_scaled_chi_square():
     assert null_deviation(5.0, np.array([1.0])) == 0.0
 
 
-def test_measured_nulls_tell_a_weak_body_from_a_point_dipole():
-    """The graph's score on 20 records simulated at the dipole's solution
-    (a scratch script re-running the whole graph per draw; session 12).
-    afrl_nosed at 25 kHz, 1 %, seed 3 (a true multipole the Bayes/c3 rule
-    refuses): score 30.3, one-step c3 4.49 deviations; its null is small
-    (mean 2.8).  1 % far seed 16 (a point dipole): score 24.4, its null
-    mean 12.9 (chi^2_5: 5).  Against chi^2_5's 20.5 both pass; against
-    their own nulls only the body does."""
-    nosed = np.array([1.966, 0.424, 7.013, 3.567, 4.149, 4.855, 1.347, 0.837, 1.441, 1.355, 3.094, 3.551,
-                      4.272, 2.067, 2.948, 1.435, 1.864, 0.896, 7.403, 1.316])
-    nosed_c3 = np.array([-0.929, 0.071, 0.566, 0.605, -0.964, -1.204, -0.462, -0.551, -0.385, -0.297, -0.626,
-                         -1.561, 1.085, 0.686, 0.864, -0.851, -0.882, 0.658, 1.055, -0.15])
-    seed16 = np.array([20.279, 9.176, 6.613, 13.471, np.nan, 15.89, 11.0, 19.041, 7.758, 10.172, 16.271,
-                       10.565, 22.875, 11.99, 10.896, 8.221])
-    assert null_threshold(nosed)[0] < 30.34
-    assert abs(null_deviation(4.49, nosed_c3)) > SOURCE_NULL_C3
-    assert null_threshold(seed16)[0] > 24.41 > chi2.ppf(SHAPE_TEST_PROBABILITY, 5)
+def _fake_null(score_scale: float, c3_std: float):
+    """A stand-in for ``graph.score_null``: SOURCE_NULL_DRAWS seeded draws,
+    the score ``score_scale chi^2_5`` and the one-step c3 normal with std
+    ``c3_std`` about 0, one draw failed (NaN); the calls are recorded."""
+    calls = []
+
+    def null(*args, **kwargs):
+        calls.append(args)
+        rng = np.random.default_rng(7)
+        out = np.column_stack([score_scale * rng.chisquare(5, SOURCE_NULL_DRAWS),
+                               c3_std * rng.standard_normal(SOURCE_NULL_DRAWS)])
+        out[0] = np.nan
+        return out
+
+    return null, calls
+
+
+@pytest.mark.parametrize("score_scale, c3_std, kept", [(0.3, 0.05, True), (0.3, 1.0, False), (5.0, 0.05, False)],
+                         ids=["both-stand-out", "c3-within-null", "score-within-null"])
+def test_the_graph_keeps_the_multipole_only_where_score_and_c3_both_stand_out_of_the_null(monkeypatch, score_scale,
+                                                                                           c3_std, kept):
+    """1 % far seed 16's graph (score 24.4 > 20.5, refused by the Bayes/c3
+    rule, one-step c3 0.6 of its std) with its bootstrap replaced by a given
+    null: a narrow one (score 0.3 chi^2_5, 0.999 quantile about 6; c3 std
+    0.05, so 0.6 is > 3.29 of its deviations) rescues the multipole and the
+    track says why; a null the c3 or the score lies within keeps the
+    dipole."""
+    null, calls = _fake_null(score_scale, c3_std)
+    monkeypatch.setattr(graph_mod, "score_null", null)
+    shot = _seed16_far()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(shot, "graph", {"seed": {"workers": 1}})
+    info = tr.info
+    assert len(calls) == 1
+    draws = null()
+    thr = null_threshold(draws[:, 0], SHAPE_TEST_PROBABILITY)[0]
+    c3 = null_deviation(info["auto_source_shape_c3"] / info["auto_source_shape_c3_std"], draws[:, 1])
+    assert info["auto_source_null_threshold"] == pytest.approx(thr)
+    assert info["auto_source_null_c3_z"] == pytest.approx(c3)
+    assert info["auto_source_null_draws"] == SOURCE_NULL_DRAWS - 1
+    assert (info["auto_source_score"] > thr) == (score_scale < 1.0)
+    assert (abs(c3) > SOURCE_NULL_C3) == (c3_std < 0.1)
+    text = info["auto_source_model"]
+    if kept:
+        assert info["source_model"] == "multipole" and "shape_c3" in info
+        assert text.startswith("multipole (score test ")
+        assert f"but the score exceeds {thr:.4g}, the {SHAPE_TEST_PROBABILITY:g} quantile of its parametric-" \
+               f"bootstrap null ({SOURCE_NULL_DRAWS - 1} draws at the dipole's solution" in text
+        assert f"its one-step c3 is {c3:.3g} of the null's deviations" in text
+    else:
+        assert info["source_model"] == "dipole" and "shape_c3" not in info
+        assert text.startswith("dipole (the score test asked for the multipole")
+        assert f"(its {SHAPE_TEST_PROBABILITY:g} quantile {thr:.4g}) and the one-step c3 {c3:.3g} null " \
+               "deviations" in text and text.endswith("do not both stand out: the dipole's solution kept)")
 
 
 def test_the_graph_measures_the_null_where_the_rule_refuses_and_keeps_a_point_dipole():
