@@ -40,6 +40,7 @@ import numpy as np
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 
 from finite_magnet import magnetic_centre_truth
+from provenance import commit as provenance_commit
 from ukf_updates import BOUND_OF, data_bounds, make_shot
 
 from magfilter.campaign import score
@@ -177,7 +178,9 @@ def main() -> None:
                       [int(x) for x in args[3].split(",")], methods, rate)
     rows = []
     fh = open(jsonl, "a") if jsonl else None
+    com = provenance_commit()
     for r in gen:
+        r["commit"] = com
         rows.append(r)
         line = json.dumps(r)
         if fh:
