@@ -2460,7 +2460,11 @@ offsets costs only 28 more (-2 log posterior) than the estimate, against
 a Mahalanobis distance over 50; 1.1-1.4 on straight_yaw late (seeds 1,
 2).  The filter took them as exact within that std: 1.95-2.62 mm at
 coverage 0-0.37, and re-seeded after the array (hard_records_notes.md,
-session 12)."""
+session 12).  Held out (seeds 3-5, 43d0691) the factor does not
+generalise: complex_manoeuvre's ratio was 3.38 / 1.26 / 1.12 (x3: 1.13 /
+0.42 / 0.37), its late offsets/all rows 3.19 / 2.82 mm at coverage 0.74 /
+0.28 on seed 3 and 1.00 on seeds 4-5, and straight_yaw / sand_target
+(ratio 0.60-1.36) at 1.00 on every held-out row."""
 
 FAR_FIELD_REFITS = 4
 """Refits of the causal start about the pre-trigger's offsets less the far
