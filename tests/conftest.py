@@ -69,6 +69,21 @@ def small_shot(name: str, noise: float | None = None, rate: float | None = None,
         return simulate(sc, noise=noise, seed=seed)
 
 
+def sand_stop_shot(seed: int, after: int = 800):
+    """sand_stop on the eight-sensor layout at 1 % noise, the record cut
+    ``after`` samples after the true stop (short runs); returns the shot, the
+    scenario and the stop's sample."""
+    from magfilter.layouts import load_layout
+
+    sc = load_scenario("sand_stop")
+    shot = simulate(sc, load_layout("eight"), noise=0.01, seed=seed)
+    speed = np.linalg.norm(shot.truth[:, 3:6], axis=1)
+    stop = int(np.flatnonzero((speed == 0) & (shot.truth[:, 0] > sc.entry_x))[0])
+    n = stop + after
+    cut = dataclasses.replace(shot, time=shot.time[:n], voltage=shot.voltage[:n], truth=shot.truth[:n])
+    return cut, sc, stop
+
+
 def inside_box(shot, margin=0.0):
     """Samples whose true position is inside the coils' bounding box."""
     pos = shot.coils.position

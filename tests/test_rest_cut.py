@@ -3,15 +3,13 @@ samples from :data:`magfilter.estimators.ukf.REST_KEPT` after the stop
 (``[ukf] smoother_rest = "cut"``), where a magnet at rest induces nothing
 but noise (benchmarks/results/mechanics.md, session 12)."""
 
-import dataclasses
 import warnings
 
 import numpy as np
+from conftest import sand_stop_shot
 
 from magfilter import mechanics as mech
 from magfilter.estimators import run_method
-from magfilter.layouts import load_layout
-from magfilter.scenario import load_scenario, simulate
 
 
 def _track(n: int, stop: int, exit_speed: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -65,12 +63,7 @@ def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest():
     the smoother fitted their noise with a track drifting towards the
     sensors.  Now they are left out from 1 ms after the track comes to rest
     (0.7654 +- 0.0016, 1.1 std), and the depth is within 2 std."""
-    sc = load_scenario("sand_stop")
-    shot = simulate(sc, load_layout("eight"), noise=0.01, seed=2)
-    speed = np.linalg.norm(shot.truth[:, 3:6], axis=1)
-    stop = int(np.flatnonzero((speed == 0) & (shot.truth[:, 0] > sc.entry_x))[0])
-    n = stop + 800
-    cut = dataclasses.replace(shot, time=shot.time[:n], voltage=shot.voltage[:n], truth=shot.truth[:n])
+    cut, sc, stop = sand_stop_shot(2)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         tr = run_method(cut, "rts", None, progress=False)
@@ -85,7 +78,7 @@ def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest():
     text = tr.info["auto_smoother_rest"]
     assert "left out of the passes" in text, text
     first_out = int(text.split("samples from ")[1].split(" ")[0])
-    rate = 1.0 / float(np.median(np.diff(shot.time)))
+    rate = 1.0 / float(np.median(np.diff(cut.time)))
     assert stop <= first_out <= stop + int(round((REST_KEPT + 2e-4) * rate))
     # the samples left out are the motion model's prediction alone: not valid, as in the graph's track
     assert tr.valid[first_out - 1] and not tr.valid[first_out:].any()

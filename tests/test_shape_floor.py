@@ -2,17 +2,16 @@
 its use in the source-model choice (:func:`magfilter.estimators.ukf.multipole_earns_place`):
 a multipole whose c_3 no body through the gun's bore can have keeps the dipole."""
 
-import dataclasses
 import warnings
 
 import numpy as np
 import pytest
+from conftest import sand_stop_shot
 
 from magfilter.estimators import run_method
 from magfilter.estimators.ukf import SHAPE_LEAD_DEVIATIONS, c3_floor_z, multipole_earns_place, shortfall
-from magfilter.layouts import load_layout
 from magfilter.physics import BORE_DIAMETER, SHAPE_PRIOR, SHAPE_SCALE, c3_floor, cylinders_multipole
-from magfilter.scenario import load_scenario, simulate
+from magfilter.scenario import load_scenario
 
 
 def test_c3_floor_bounds_the_bodies_that_fit_through_the_bore_and_is_attained():
@@ -70,12 +69,7 @@ def test_sand_stop_at_1_percent_keeps_the_dipole():
     c_3's determination pass.  No body through the bore has that c_3: the
     dipole's solution stays, and the drag law is the truth's (before the
     floor: the multipole)."""
-    sc = load_scenario("sand_stop")
-    shot = simulate(sc, load_layout("eight"), noise=0.01, seed=0)
-    speed = np.linalg.norm(shot.truth[:, 3:6], axis=1)
-    stop = int(np.flatnonzero((speed == 0) & (shot.truth[:, 0] > sc.entry_x))[0])
-    n = stop + 800
-    cut = dataclasses.replace(shot, time=shot.time[:n], voltage=shot.voltage[:n], truth=shot.truth[:n])
+    cut, sc, stop = sand_stop_shot(0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         # the samples at rest kept in the passes (they are what the test fits: with
