@@ -24,6 +24,9 @@ which keeps the flags of the kernel it stands for: the masks compare with
 NaN and the sums are added in the order of the code they replaced, so the
 results are the same.  This module imports nothing from the package
 (the step that needs the filter kernel lives beside it, in ``ukf``).
+numba's cache checks only the caller's file: after editing this module,
+touch ``ukf.py`` (or clear ``__pycache__``), or its cached kernels keep the
+old :func:`cv_predict` inlined.
 """
 
 from __future__ import annotations

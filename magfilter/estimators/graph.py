@@ -994,6 +994,8 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         cut, rest_text = ukf_mod.rest_cut(shot, xs, ps, np.all(np.isfinite(xs), axis=1), "the graph")
         if cut is not None and cut > k0 + 1:
             n = min(n, cut)
+        elif cut is not None:
+            rest_text = f"all samples kept (the rest cut, sample {cut}, is not after the graph's start {k0})"
     cal = gc.calibrate
     # auto: offset variables where the first pass (ukf.filter_shot) found the
     # data ask for offsets no quiet pre-trigger measured

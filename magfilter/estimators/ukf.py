@@ -3046,6 +3046,9 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                 # iterated smoother: Gauss-Newton on the whole trajectory, from a diffuse prior
                 rest, extra["auto_smoother_rest"] = (rest_cut(shot, x, p, valid) if cfg.ukf.smoother_rest == "cut"
                                                      else (None, "all samples kept ([ukf] smoother_rest = keep)"))
+                if rest is not None and rest <= first + 1:
+                    rest, extra["auto_smoother_rest"] = None, (f"all samples kept (the rest cut, sample {rest}, "
+                                                               f"is not after the passes' first sample {first})")
                 shape, test = shape_unknowns(shot, cfg, run.source)
                 x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
                                                 offsets=cfg.ukf.smoother_offsets == "variables", shape=shape,
