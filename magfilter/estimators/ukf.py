@@ -482,6 +482,23 @@ def _forward(lo: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
 
 
 @njit(**_JIT)
+def _forward_rows(um: np.ndarray, out: np.ndarray, cols: int) -> None:
+    """Solve ``um W = out`` in place for the first ``cols`` columns of
+    ``out`` (``um`` lower triangular, n x n), row by row for all columns at
+    once: each entry the same sums, in the same order, as :func:`_forward`
+    column by column, over contiguous memory."""
+    n = um.shape[0]
+    for i in range(n):
+        for k in range(i):
+            f = um[i, k]
+            for q in range(cols):
+                out[i, q] -= f * out[k, q]
+        d = um[i, i]
+        for q in range(cols):
+            out[i, q] /= d
+
+
+@njit(**_JIT)
 def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarray, m: int, at: np.ndarray,
                  jt: np.ndarray) -> None:
     """``at[:, q] = rw_q (H L)_{use_q}``: the whitened Jacobian rows of the
@@ -581,13 +598,7 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
         for i in range(n):
             for q in range(m):
                 w[i, q] = at[i, q]
-            for k in range(i):
-                f = um[i, k]
-                for q in range(m):
-                    w[i, q] -= f * w[k, q]
-            d = um[i, i]
-            for q in range(m):
-                w[i, q] /= d
+        _forward_rows(um, w, m)
         for q in range(m):
             lev[q] = 0.0
             proj[q] = 0.0
@@ -795,13 +806,7 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
     for i in range(n):
         for col in range(n):
             mm[i, col] = lo[col, i]     # row i of L^T
-        for k in range(i):
-            f = um[i, k]
-            for col in range(n):
-                mm[i, col] -= f * mm[k, col]
-        d = um[i, i]
-        for col in range(n):
-            mm[i, col] /= d             # mm = B
+    _forward_rows(um, mm, n)            # mm = B
     for i in range(n):
         for j in range(n):
             po[i, j] = 0.0
@@ -1348,7 +1353,7 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     xs, ps = x[end].copy(), p[end].copy()
     if consider is not None:
         sf, sig2 = consider
-        fs = transitions(times[k0:], q_accel, q_dipole)[0]
+        fsf = transitions(times[k0:], q_accel, q_dipole)[0] @ sf[:-1]     # F_k S_k (k -> k + 1), once a sample
         ss = sf[end].copy()
     for step in range(int(lag) - 1, -1, -1):
         j = k + step
@@ -1362,7 +1367,7 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
         pk = p[jj] + gj @ d @ np.swapaxes(gj, 1, 2)
         ps[act] = 0.5 * (pk + np.swapaxes(pk, 1, 2))
         if consider is not None:
-            ss[act] = sf[jj] + gj @ (ss[act] - fs[jj] @ sf[jj])
+            ss[act] = sf[jj] + gj @ (ss[act] - fsf[jj])
     if consider is not None:
         add = (ss * sig2[None, None, :]) @ np.swapaxes(ss, 1, 2)
         ps = ps + 0.5 * (add + np.swapaxes(add, 1, 2))
