@@ -77,97 +77,92 @@ def _put(out: np.ndarray, at: int, text: bytes) -> int:
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _digits17(a: float, phi: np.ndarray, plo: np.ndarray) -> tuple[int, int]:
-    """For ``a`` in [1e-280, 1e280): the integer ``n`` of 16 or 17 digits and
-    the power ``k`` with ``a * 10**k`` within one unit of ``n``."""
-    e2 = math.frexp(a)[1]                    # a = f 2**e2, f in [0.5, 1)
-    e10 = int(math.floor((e2 - 1) * 0.30102999566398120))    # log10(a), or one less
-    e10 += int(a >= phi[e10 + 1 - _K0])      # without a branch (it would go either way at random)
-    k = 16 - e10
-    p, e = _two_prod(a, phi[k - _K0])
-    if p >= 1e17:
-        k -= 1
+def _digits(vals: np.ndarray, m: int, phi: np.ndarray, plo: np.ndarray, ns: np.ndarray, ex: np.ndarray) -> None:
+    """For ``vals[:m]`` (each in [1e-280, 1e280) in magnitude): into ``ns``
+    the integer of 17 digits within one unit of ``|vals[i]| * 10**k``, and
+    into ``ex`` the power of ten of its leading digit (``16 - k``).  The
+    binary exponent is read from the double's bits (``math.frexp``, a call,
+    took most of the formatter's time)."""
+    bits = vals.view(np.int64)
+    for i in range(m):
+        a = abs(vals[i])
+        e2 = ((bits[i] >> 52) & 0x7FF) - 1022      # a = f 2**e2, f in [0.5, 1)
+        e10 = ((e2 - 1) * 78913) >> 18             # floor((e2 - 1) log10 2): log10(a), or one less
+        e10 += int(a >= phi[e10 + 1 - _K0])        # without a branch (it would go either way at random)
+        k = 16 - e10
         p, e = _two_prod(a, phi[k - _K0])
-    elif p < 1e16:
-        k += 1
-        p, e = _two_prod(a, phi[k - _K0])
-    e += a * plo[k - _K0]
-    n = np.int64(p) + np.int64(math.floor(e + 0.5))
-    return n, k
+        if p >= 1e17:
+            k -= 1
+            p, e = _two_prod(a, phi[k - _K0])
+        elif p < 1e16:
+            k += 1
+            p, e = _two_prod(a, phi[k - _K0])
+        e += a * plo[k - _K0]
+        n = np.int64(p) + np.int64(math.floor(e + 0.5))
+        if n < 10 ** 16:                           # 16 digits: a trailing 0 makes 17
+            n *= 10
+            k += 1
+        ns[i] = n
+        ex[i] = 16 - k
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def write_number(x: float, out: np.ndarray, at: int, phi: np.ndarray, plo: np.ndarray,
-                 dig: np.ndarray) -> tuple[int, bool]:
-    """``x`` as JSON at ``out[at:]`` (17 significant digits, trailing zeros
-    dropped; ``null`` if not finite); returns the next offset and False if
-    ``x`` is outside the tables' range (nothing sensible written).  ``dig``
-    (20,) uint8 is scratch."""
-    if not math.isfinite(x):
-        return _put(out, at, b"null"), True
-    if x == 0.0:
-        if math.copysign(1.0, x) < 0:
-            return _put(out, at, b"-0.0"), True
-        return _put(out, at, b"0.0"), True
-    a = abs(x)
-    if a < 1e-280 or a >= 1e280:
-        return at, False
-    out[at] = 45                             # '-', kept only if negative (no branch)
+def _pair(out: np.ndarray, at: int, r: int) -> None:
+    out[at] = _PAIRS[2 * r]
+    out[at + 1] = _PAIRS[2 * r + 1]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _seventeen(n: int, out: np.ndarray, at: int) -> None:
+    """The 17 digits of ``n`` at ``out[at:at + 17]``, two at a time (four
+    independent chains of divisions by constants)."""
+    top = n // 10 ** 16
+    n -= top * 10 ** 16
+    hi8 = n // 100000000
+    lo8 = n - hi8 * 100000000
+    out[at] = 48 + top
+    for j, w in ((1, hi8 // 10000), (5, hi8 % 10000), (9, lo8 // 10000), (13, lo8 % 10000)):
+        q = w // 100
+        _pair(out, at + j, q)
+        _pair(out, at + j + 2, w - q * 100)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _emit(x: float, n: int, exp10: int, out: np.ndarray, at: int) -> int:
+    """``x`` (finite, nonzero, in range) as JSON at ``out[at:]`` from its 17
+    digits ``n`` and the power of ten ``exp10`` of the leading one (trailing
+    zeros dropped, at least one digit after the point; plain notation from
+    1e-4 to below 1e16, else an exponent); returns the next offset.  Writes
+    past the number's end within its longest form (24 bytes)."""
+    out[at] = 45                                 # '-', kept only if negative (no branch)
     at += int(x < 0)
-    n, k = _digits17(a, phi, plo)
-    # the digits of n (16 or 17 of them), leading first, into dig[0:17], two at a time
-    # (a 16-digit n is followed by a '0')
-    if n >= 10 ** 16:
-        keep = 17
-        top = n // 10 ** 16
-        dig[0] = 48 + top
-        n -= top * 10 ** 16
-    else:
-        keep = 16
-        dig[16] = 48
-    hi8 = np.uint32(n // 100000000)
-    lo8 = np.uint32(n - np.int64(hi8) * 100000000)
-    at8 = keep - 16
-    for half in (hi8, lo8):
-        for j in range(3, -1, -1):
-            q = half // np.uint32(100)
-            r = half - q * np.uint32(100)
-            dig[at8 + 2 * j] = _PAIRS[2 * r]
-            dig[at8 + 2 * j + 1] = _PAIRS[2 * r + 1]
-            half = q
-        at8 += 8
-    exp10 = keep - 1 - k                     # exponent of the leading digit
-    while dig[keep - 1] == 48:               # trailing zeros (dig[keep:17] stay '0')
+    keep = 17                                    # digits up to the last nonzero one
+    r = n
+    while keep > 1 and r % 10 == 0:
+        r //= 10
         keep -= 1
-    # all 17 digits are copied (fixed trip counts, no branch on the length) and
-    # the end is then set after the last significant one
     if -4 <= exp10 < 16:
         if exp10 >= 0:
-            ip = exp10 + 1                   # digits before the point
-            for i in range(ip):
-                out[at + i] = dig[i]
-            out[at + ip] = 46                # '.'
-            for i in range(ip, 17):
-                out[at + 1 + i] = dig[i]
-            frac = keep - ip                 # at least one digit after the point (a '0')
-            if frac < 1:
-                frac = 1
-            return at + ip + 1 + frac, True
-        lead = -exp10 - 1                    # zeros after the point
+            ip = exp10 + 1                       # digits before the point
+            _seventeen(n, out, at + 1)
+            for i in range(ip):                  # those one place left, then the point
+                out[at + i] = out[at + 1 + i]
+            out[at + ip] = 46
+            return at + 1 + max(keep, ip + 1)
+        lead = -exp10 - 1                        # zeros after the point (0 to 3)
         out[at] = 48
         out[at + 1] = 46
-        for i in range(lead):
-            out[at + 2 + i] = 48
+        out[at + 2] = 48
+        out[at + 3] = 48
+        out[at + 4] = 48
         at += 2 + lead
-        for i in range(17):
-            out[at + i] = dig[i]
-        return at + keep, True
-    out[at] = dig[0]
+        _seventeen(n, out, at)
+        return at + keep
+    _seventeen(n, out, at + 1)
+    out[at] = out[at + 1]
     out[at + 1] = 46
-    for i in range(1, 17):
-        out[at + 1 + i] = dig[i]
-    at += 2 + (keep - 1 if keep > 1 else 1)
-    out[at] = 101                            # 'e'
+    at += 1 + max(keep, 2)
+    out[at] = 101                                # 'e'
     out[at + 1] = 45 if exp10 < 0 else 43
     at += 2
     ex = abs(exp10)
@@ -176,7 +171,20 @@ def write_number(x: float, out: np.ndarray, at: int, phi: np.ndarray, plo: np.nd
         at += 1
     out[at] = 48 + (ex // 10) % 10
     out[at + 1] = 48 + ex % 10
-    return at + 2, True
+    return at + 2
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _number(x: float, n: int, exp10: int, out: np.ndarray, at: int) -> int:
+    """``x`` as JSON at ``out[at:]`` (``null`` if not finite, ``0.0`` or
+    ``-0.0``, else :func:`_emit` of its digits); returns the next offset."""
+    if not math.isfinite(x):
+        return _put(out, at, b"null")
+    if x == 0.0:
+        if math.copysign(1.0, x) < 0:
+            return _put(out, at, b"-0.0")
+        return _put(out, at, b"0.0")
+    return _emit(x, n, exp10, out, at)
 
 
 @njit(cache=True, error_model="numpy")
@@ -185,6 +193,10 @@ def lines(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, va
           phi: np.ndarray, plo: np.ndarray) -> int:
     """The NDJSON lines of a block of ``n`` samples into ``out`` (uint8, at
     least ``n * LINE_BYTES``), each ending in a newline.
+
+    A line's numbers are gathered first (``t``, ``latency_s``, the state,
+    the std), their digits found in one pass (:func:`_digits`), then the
+    text written (:func:`_number`).
 
     Parameters
     ----------
@@ -208,36 +220,49 @@ def lines(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, va
         Bytes written.
     """
     at = 0
-    dig = np.empty(20, np.uint8)
+    vals = np.empty(26)                          # t, latency, state (12), std (12)
+    safe = np.empty(26)                          # the same, 1.0 for those _digits cannot take
+    ns = np.empty(26, np.int64)
+    ex = np.empty(26, np.int64)
     for i in range(t.shape[0]):
+        vals[0] = t[i]
+        vals[1] = latency[i]
+        m = 2
+        if has[i]:
+            for j in range(12):
+                vals[2 + j] = state[i, j]
+                d = cov[i, j, j]
+                if d <= 0.0:                     # (-0.0 too: np.clip gives 0.0)
+                    d = 0.0
+                vals[14 + j] = np.sqrt(d)
+            m = 26
         good = True
+        for j in range(m):
+            a = abs(vals[j])
+            inside = 1e-280 <= a < 1e280         # False for 0, inf and NaN too
+            if not inside and math.isfinite(a) and a != 0.0:
+                good = False
+            safe[j] = vals[j] if inside else 1.0
+        ok[i] = good
+        _digits(safe, m, phi, plo, ns, ex)
         at = _put(out, at, b'{"t": ')
-        at, g = write_number(t[i], out, at, phi, plo, dig)
-        good = good and g
+        at = _number(vals[0], ns[0], ex[0], out, at)
         if has[i]:
             at = _put(out, at, b', "state": [')
-            for j in range(12):
-                if j:
-                    at = _put(out, at, b", ")
-                at, g = write_number(state[i, j], out, at, phi, plo, dig)
-                good = good and g
-            at = _put(out, at, b'], "std": [')
-            for j in range(12):
-                if j:
-                    at = _put(out, at, b", ")
-                d = cov[i, j, j]
-                if d < 0.0:
-                    d = 0.0
-                at, g = write_number(np.sqrt(d), out, at, phi, plo, dig)
-                good = good and g
+            for j in range(2, 26):
+                if j == 14:
+                    at = _put(out, at, b'], "std": [')
+                elif j > 2:
+                    out[at] = 44                 # ', '
+                    out[at + 1] = 32
+                    at += 2
+                at = _number(vals[j], ns[j], ex[j], out, at)
             at = _put(out, at, b"]")
         else:
             at = _put(out, at, b', "state": null, "std": null')
         at = _put(out, at, b', "valid": true' if valid[i] else b', "valid": false')
         at = _put(out, at, b', "latency_s": ')
-        at, g = write_number(latency[i], out, at, phi, plo, dig)
-        good = good and g
+        at = _number(vals[1], ns[1], ex[1], out, at)
         at = _put(out, at, b"}\n")
         ends[i] = at
-        ok[i] = good
     return at

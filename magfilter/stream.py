@@ -146,10 +146,14 @@ def message(t: float, state: np.ndarray | None, cov: np.ndarray | None, valid: b
     and the line of a sample with a number outside its range."""
     std = None if state is None else np.sqrt(np.clip(np.diagonal(cov), 0.0, None))
 
-    def fl(a):
-        return None if a is None else [x if math.isfinite(x) else None for x in map(float, a)]
+    def one(x):
+        x = float(x)
+        return x if math.isfinite(x) else None
 
-    body = {"t": float(t), "state": fl(state), "std": fl(std), "valid": bool(valid), "latency_s": float(latency)}
+    def fl(a):
+        return None if a is None else [one(x) for x in a]
+
+    body = {"t": one(t), "state": fl(state), "std": fl(std), "valid": bool(valid), "latency_s": one(latency)}
     return json.dumps(body, allow_nan=False)
 
 

@@ -725,3 +725,36 @@ def test_a_backlog_gets_its_own_samples_arrivals_after_older_ones_were_let_go():
     assert st.samples == n and len(msgs) == st.messages > n + 10 * 600
     own = np.array([m["latency_s"] for m in msgs]) - ago[k]
     assert own.min() >= 0 and own.max() <= wall
+
+
+def test_compiled_lines_on_hostile_numbers():
+    """Powers of ten and their neighbours over the whole range, the plain
+    notation's edges (1e-4, 1e16), integers, -0.0, NaN and infinities in
+    every field (also ``t`` and ``latency_s``), variances of -0.0, NaN and
+    inf, waiting rows: each line parses to what ``json.dumps`` of the same
+    fields gives (``str`` equal: -0.0, null), the numbers outside the
+    compiled range through ``json.dumps``."""
+    from magfilter.stream import _Lines, message
+
+    pool = [np.nan, np.inf, -np.inf, 0.0, -0.0, 1e-300, 5e-324, 1.7976931348623157e308, 1e280, 1e-280,
+            np.nextafter(1e-280, 0.0), np.nextafter(1e280, 0.0), 0.1, 0.5, 1.0, 123.0, 1e15, 1e16, 1e17,
+            9999999999999998.0, 1e-4, 1e-5, 99999999999999990.0, 2.0 ** 53, 1 / 3]
+    for k in range(-280, 280, 7):
+        x = 10.0 ** k
+        pool += [x, np.nextafter(x, 0.0), np.nextafter(x, np.inf), 9.999999999999999 * x]
+    pool = np.array(pool)
+    rng = np.random.default_rng(11)
+    n = 300
+    pick = rng.integers(0, pool.size, (n, 26)) * np.array([1, -1])[rng.integers(0, 2, (n, 26))]
+    vals = pool[np.abs(pick)] * np.sign(pick + 0.5)
+    cov = np.zeros((n, 12, 12))
+    cov[:, np.arange(12), np.arange(12)] = vals[:, 14:]
+    cov[rng.random((n, 12, 12)) < 0.05] = -0.0
+    has = rng.random(n) < 0.9
+    valid = rng.random(n) < 0.5
+    buf, ends, ok = _Lines().format(vals[:, 0], vals[:, 2:14], cov, has, valid, vals[:, 1])
+    text = buf.tobytes().decode().splitlines()
+    assert len(text) == n and ends[-1] == buf.size and 0 < ok.sum() < n
+    for i, ln in enumerate(text):
+        ref = message(vals[i, 0], vals[i, 2:14] if has[i] else None, cov[i], valid[i], vals[i, 1])
+        assert str(json.loads(ln)) == str(json.loads(ref)), (i, ln, ref)
