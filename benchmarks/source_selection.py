@@ -23,10 +23,14 @@ the criterion it was held to (``auto_source_cost_drop``,
   noise draws (``default_rng(777000 + draw)``), to see the score's
   distribution on one motion.
 
+- ``--screen P``: the graph's bootstrap null runs where the score exceeds
+  chi^2's P quantile (``common.SOURCE_NULL_SCREEN``; 0: on every shot, to
+  measure its calibration); the last table gives its p-values' rates.
+
 Usage: python benchmarks/source_selection.py pm NOISE START FIRST LAST [--methods rts,graph] [--jsonl FILE]
        python benchmarks/source_selection.py fm SHOTS NOISES SEEDS [--rate HZ] [--methods rts,graph] [--jsonl FILE]
        python benchmarks/source_selection.py draws NOISE START SEED FIRST LAST [--methods rts,graph] [--jsonl FILE]
-(SHOTS, NOISES, SEEDS comma-separated; prints one line per run and a summary table)
+(SHOTS, NOISES, SEEDS comma-separated; prints one line per run and the summary tables; [--screen P] on each)
 """
 
 import dataclasses
@@ -36,6 +40,7 @@ import time
 import warnings
 
 import numpy as np
+from scipy.stats import norm
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 
@@ -45,7 +50,7 @@ from ukf_updates import BOUND_OF, data_bounds, make_shot
 
 from magfilter.campaign import score
 from magfilter.config import load_config
-from magfilter.estimators import run_method
+from magfilter.estimators import common, run_method
 from magfilter.evaluate import track_errors
 from magfilter.preprocess import analyse_channels
 from magfilter.scenario import load_scenario, simulate
@@ -55,7 +60,7 @@ KEYS = ("source_model", "auto_source_score", "auto_source_threshold", "auto_sour
         "auto_source_drop_limit", "auto_source_occam", "auto_source_log_bayes_factor", "auto_source_c3_z",
         "auto_source_c3_floor_z", "auto_source_null_threshold", "auto_source_null_mean", "auto_source_null_c3_z",
         "auto_source_shape_c3", "auto_source_shape_c3_std",
-        "auto_source_null_draws", "auto_source_null_seconds",
+        "auto_source_null_draws", "auto_source_null_seconds", "auto_source_null_p", "auto_source_null_screen",
         "auto_source_model")
 
 
@@ -160,6 +165,35 @@ def summary(rows: list[dict]) -> list[str]:
     return out
 
 
+def null_summary(rows: list[dict]) -> list[str]:
+    """The bootstrap test's calibration on the rows whose null ran: per
+    (kind, noise, start or shot, method), how often the score's p under its
+    fitted null, and the one-step c3's null deviation (two-sided normal),
+    fall under each nominal level, and how often the decision (both at
+    0.001) chose the multipole."""
+    levels = (0.5, 0.1, 0.05, 0.01, 0.001)
+    out = ["| kind | noise | start / shot | method | shots (null ran / all) | "
+           + " | ".join(f"score p < {a:g}" for a in levels) + " | "
+           + " | ".join(f"c3 p < {a:g}" for a in levels[1:]) + " | multipole chosen | null seconds (mean, max) |",
+           "|---|---|---|---|---|" + "---|" * (2 * len(levels) - 1) + "---|---|"]
+    groups: dict = {}
+    for r in rows:
+        where = r.get("start", r.get("shot")) if "rate" not in r else f"{r['shot']} {r['rate'] / 1e3:g} kHz"
+        groups.setdefault((r["kind"], r["noise"], where, r["method"]), []).append(r)
+    for (kind, noise, where, m), rs in groups.items():
+        ran = [r for r in rs if "auto_source_null_p" in r]
+        if not ran:
+            continue
+        p = np.array([r["auto_source_null_p"] for r in ran])
+        pc = 2.0 * norm.sf(np.abs([r["auto_source_null_c3_z"] for r in ran]))
+        sec = [r["auto_source_null_seconds"] for r in ran]
+        out.append(f"| {kind} | {noise:g} | {where} | {m} | {len(ran)}/{len(rs)} | "
+                   + " | ".join(f"{int(np.sum(p < a))}" for a in levels) + " | "
+                   + " | ".join(f"{int(np.sum(pc < a))}" for a in levels[1:]) + " | "
+                   + f"{sum(r.get('source_model') == 'multipole' for r in rs)} | {np.mean(sec):.1f}, {max(sec):.1f} |")
+    return out
+
+
 def main() -> None:
     args = sys.argv[1:]
     methods = ["rts", "graph"]
@@ -168,6 +202,10 @@ def main() -> None:
         methods = args[args.index("--methods") + 1].split(",")
     if "--jsonl" in args:
         jsonl = args[args.index("--jsonl") + 1]
+    if "--screen" in args:
+        # the chi^2 quantile over which the graph's bootstrap null runs (0: on every shot, to measure
+        # the null's calibration; below the default screen the default keeps the dipole unasked)
+        common.SOURCE_NULL_SCREEN = float(args[args.index("--screen") + 1])
     if args[0] == "pm":
         gen = pm_rows(float(args[1]), float(args[2]), range(int(args[3]), int(args[4])), methods)
     elif args[0] == "draws":
@@ -188,6 +226,7 @@ def main() -> None:
             fh.flush()
         print(line, flush=True)
     print("\n".join(summary(rows)))
+    print("\n".join(null_summary(rows)))
 
 
 if __name__ == "__main__":

@@ -84,6 +84,46 @@ def sand_stop_shot(seed: int, after: int = 800):
     return cut, sc, stop
 
 
+SEED16_TRUTH = Path(__file__).parent / "data" / "process_model_seed16_truth.npz"
+
+
+def seed16_far_shot():
+    """``benchmarks/ukf_updates.py``'s process-model shot, 1 % noise, record
+    from 3.5 m, seed 16 (its motion stored: the process draw depends on the
+    LAPACK build; the noise draw does not): eight sensors, 50 kHz, a point
+    dipole, the straight noise-free approach before the process-model part;
+    the source test's score exceeds chi^2's 0.999 quantile on it."""
+    from magfilter.data import Shot
+    from magfilter.layouts import load_layout
+    from magfilter.models import transition
+    from magfilter.physics import coil_voltages
+
+    rate = 5e4
+    coils = load_layout("eight")
+    x = np.load(SEED16_TRUTH)["truth"]
+    n_pre = int(round((3.5 - 0.7) / 300.0 * rate))
+    pre = np.array([transition(-(n_pre - k) / rate) @ x[0] for k in range(n_pre)])
+    truth = np.vstack([pre, x])
+    clean = coil_voltages(truth, coils.position, coils.axis, coils.sensitivity)
+    sigma = 0.01 * float(np.max(np.ptp(clean, axis=0)))
+    volt = clean + sigma * np.random.default_rng(10_016).standard_normal(clean.shape)
+    return Shot(np.arange(truth.shape[0]) / rate, volt, coils, 1.0, None, None, np.full(len(coils), sigma), truth,
+                source="process-model-16-far", attrs={}, prior=None)
+
+
+@pytest.fixture(scope="session")
+def seed16_graph():
+    """The graph at its defaults on :func:`seed16_far_shot` (its source test's
+    bootstrap null runs: ~5-10 s), shared by the source-choice tests; returns
+    the shot and the track."""
+    from magfilter.estimators import run_method
+
+    shot = seed16_far_shot()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return shot, run_method(shot, "graph", {"seed": {"workers": 1}})
+
+
 def inside_box(shot, margin=0.0):
     """Samples whose true position is inside the coils' bounding box."""
     pos = shot.coils.position

@@ -1,61 +1,51 @@
 """The source-model choice (``[model] source = "auto"``) on a point-dipole
-shot where the score test asks for the multipole: the multipole must earn
-its place by the Bayes factor, or the dipole's solution stays."""
+shot where the score test asks for the multipole: rts's multipole must earn
+its place by the Bayes factor, or the dipole's solution stays; the graph's
+score must stand out of its bootstrap null (``test_source_null.py``)."""
 
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import seed16_far_shot
 
-from magfilter.data import Shot
 from magfilter.estimators import run_method
 from magfilter.estimators.ukf import SHAPE_BAYES_FACTOR, SHAPE_LEAD_DEVIATIONS, multipole_earns_place, shortfall
 from magfilter.evaluate import track_errors
-from magfilter.layouts import load_layout
-from magfilter.models import transition
-from magfilter.physics import SHAPE_PRIOR, coil_voltages
-
-DATA = Path(__file__).parent / "data" / "process_model_seed16_truth.npz"
+from magfilter.physics import SHAPE_PRIOR
 
 
-def _seed16_far() -> Shot:
-    """``benchmarks/ukf_updates.py``'s process-model shot, 1 % noise, record
-    from 3.5 m, seed 16 (its motion stored: the process draw depends on the
-    LAPACK build; the noise draw does not): eight sensors, 50 kHz, a point
-    dipole, the straight noise-free approach before the process-model part."""
-    rate = 5e4
-    coils = load_layout("eight")
-    x = np.load(DATA)["truth"]
-    n_pre = int(round((3.5 - 0.7) / 300.0 * rate))
-    pre = np.array([transition(-(n_pre - k) / rate) @ x[0] for k in range(n_pre)])
-    truth = np.vstack([pre, x])
-    clean = coil_voltages(truth, coils.position, coils.axis, coils.sensitivity)
-    sigma = 0.01 * float(np.max(np.ptp(clean, axis=0)))
-    volt = clean + sigma * np.random.default_rng(10_016).standard_normal(clean.shape)
-    return Shot(np.arange(truth.shape[0]) / rate, volt, coils, 1.0, None, None, np.full(len(coils), sigma), truth,
-                source="process-model-16-far", attrs={}, prior=None)
-
-
-@pytest.mark.parametrize("method", ["rts", "graph"])
-def test_a_point_dipole_shot_the_score_test_misjudges_keeps_the_dipole(method):
-    """1 % far seed 16: the score test asks for the multipole (rts 22.7 >
-    16.27, graph 24.4 > 20.5) and the multipole's solution lowers the cost by
-    18 (graph 40), more than the test's threshold; taken, it moved the track
-    from 7.3 mm at coverage 1.00 to 23.4 mm (graph 26.7) at coverage 0.  Its
-    c3 is not determined (rts's Bayes factor is also short of
-    SHAPE_BAYES_FACTOR): the dipole's solution stays, the track says why, and
-    its bands cover."""
-    shot = _seed16_far()
+def test_a_point_dipole_shot_the_score_test_misjudges_keeps_the_dipole_rts():
+    """1 % far seed 16: rts's score test asks for the multipole (22.7 >
+    16.27) and the multipole's solution lowers the cost by 18, more than the
+    test's threshold; taken, it moved the track from 7.3 mm at coverage 1.00
+    to 23.4 mm at coverage 0.  Its c3 is not determined (1.3 deviations) and
+    its Bayes factor is short of SHAPE_BAYES_FACTOR: the dipole's solution
+    stays, the track says why, and its bands cover."""
+    shot = seed16_far_shot()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        tr = run_method(shot, method, {"seed": {"workers": 1}})
+        tr = run_method(shot, "rts", {"seed": {"workers": 1}})
     e = track_errors(shot, tr)
     assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"]
     assert tr.info["source_model"] == "dipole" and "shape_c3" not in tr.info
     assert tr.info["auto_source_model"].startswith("dipole (the score test asked for the multipole")
-    # rts: both criteria fail (drop 18.0 <= 24.6, c3 1.3 deviations); the graph: c3 (0.6 deviations)
+    assert tr.info["auto_source_model"].endswith(": the dipole's solution kept)")
     assert abs(tr.info["auto_source_c3_z"]) < SHAPE_LEAD_DEVIATIONS
+    assert e["pos_rmse_mm"] < 10.0 and e["pos_coverage95"] >= 0.9
+
+
+def test_a_point_dipole_shot_the_score_test_misjudges_keeps_the_dipole_graph(seed16_graph):
+    """The same shot, the graph (score 24.4 > chi2_5's 0.999 quantile 20.5;
+    taken, the multipole's track was 26.7 mm at coverage 0): the score does
+    not stand out of its bootstrap null, so the multipole's passes never
+    run, the dipole stays, the track says why, and its bands cover."""
+    shot, tr = seed16_graph
+    e = track_errors(shot, tr)
+    assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"]
+    assert tr.info["source_model"] == "dipole" and "shape_c3" not in tr.info
+    assert tr.info["auto_source_model"].startswith("dipole (the score test's statistic ")
+    assert "auto_source_cost_drop" not in tr.info
     assert e["pos_rmse_mm"] < 10.0 and e["pos_coverage95"] >= 0.9
 
 

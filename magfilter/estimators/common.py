@@ -1,5 +1,6 @@
 """What every estimator shares: configuration, track assembly, local
-derivatives, and parallel per-sample work with a progress bar."""
+derivatives, parallel per-sample work with a progress bar, and the source
+test's parametric-bootstrap null (:func:`null_threshold`)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares, minimize
+from scipy.stats import chi2
 from tqdm import tqdm
 
 from ..angles import finish_track
@@ -324,3 +326,85 @@ def block_covariance(blocks: Sequence[tuple[slice, np.ndarray]], n: int) -> np.n
     for sl, b in blocks:
         cov[:, sl, sl] = b
     return cov
+
+
+SOURCE_NULL_DRAWS = 24
+"""Noise draws of the source test's parametric bootstrap
+(:func:`null_threshold`): records simulated at the dipole's solution with
+the shot's noise, on each of which the dipole is solved again and the
+score test made (``graph.score_null``).  Run where the score exceeds
+:data:`SOURCE_NULL_SCREEN`'s quantile of chi^2; the multipole is chosen
+only where the score and its one-step ``c_3`` both stand out of it.  The
+cost is bounded by the draws: one warm-started solve of the dipole and one
+score test each."""
+
+SOURCE_NULL_SEED = 20_261_224
+"""Seed of the bootstrap's noise draws (the choice is deterministic)."""
+
+SOURCE_NULL_SCREEN = 0.9
+"""The score's chi^2 quantile above which the bootstrap null runs: below it
+the dipole stays without it.  The null's 0.999 quantile was never under
+this one on the shots measured (afrl_nosed at 25 kHz, 1 %: 11.7-12.6
+against chi2_5's 0.9 quantile 9.24), so the screen saves the draws on most
+point-dipole shots and keeps the test's power there."""
+
+
+def null_threshold(stats: np.ndarray, probability: float = 0.999) -> tuple[float, float, float]:
+    """The ``probability`` quantile of the score statistic under the dipole
+    on this shot's motion, from its values on parametric-bootstrap draws:
+    a scaled chi-square ``g chi^2_h`` matched to their mean and variance.
+
+    The score test is not chi-square on a short or noisy record (1 % far
+    point-dipole shots: 4 % over the 0.999 quantile); its null depends on
+    the motion.  Draws simulated at the dipole's own solution measure it
+    (graph, 1 % far seed 16's point dipole: mean 12.9 over 20 draws, chi2_5
+    5; afrl_nosed at 25 kHz, 1 %, seed 3: 2.8, so its score 30.3 stands
+    out though the Bayes factor and c_3 rules refuse it).
+
+    Parameters
+    ----------
+    stats : (B,) array
+        The statistic on each draw (NaN where it could not be computed).
+    probability : float
+
+    Returns
+    -------
+    threshold : float
+        ``g chi2.ppf(probability, h)``; +inf with fewer than 2 finite draws
+        or no spread.
+    g, h : float
+        The scale and the degrees of freedom.
+    """
+    s = np.asarray(stats, float)
+    s = s[np.isfinite(s)]
+    if s.size < 2:
+        return float("inf"), float("nan"), float("nan")
+    mean, var = float(s.mean()), float(s.var(ddof=1))
+    if not (mean > 0 and var > 0):
+        return float("inf"), float("nan"), float("nan")
+    g, h = var / (2.0 * mean), 2.0 * mean ** 2 / var
+    return float(g * chi2.ppf(probability, h)), g, h
+
+
+SOURCE_NULL_C3 = float(np.sqrt(chi2.ppf(0.999, 1)))
+"""How many of its bootstrap null's deviations the score test's one-step
+``c_3`` must lie from the null's mean (:func:`null_deviation`; 3.29, the
+0.999 two-sided normal quantile) for the bootstrap to keep a multipole:
+the score alone, against its null, passes a point dipole whose score
+comes from c_4 (1 % far seed 67, graph: score 25.2 against its null's
+0.999 quantile 18.0, c_3 -1.4 deviations)."""
+
+
+def null_deviation(value: float, draws: np.ndarray) -> float:
+    """``value`` less the mean of its bootstrap ``draws``, over their std
+    (NaN-free draws; 0 with fewer than 2 or no spread)."""
+    s = np.asarray(draws, float)
+    s = s[np.isfinite(s)]
+    sd = float(s.std(ddof=1)) if s.size > 1 else 0.0
+    return float((value - s.mean()) / sd) if sd > 0 and np.isfinite(value) else 0.0
+
+
+def null_p(stat: float, g: float, h: float) -> float:
+    """The tail probability of ``stat`` under the null :func:`null_threshold`
+    matched (``g chi^2_h``; NaN without one): the bootstrap test's p-value."""
+    return float(chi2.sf(stat / g, h)) if g > 0 and h > 0 else float("nan")

@@ -50,8 +50,10 @@ does this file):
   smoother: the multipole of unknown shape is then used; the track's
   ``auto_source_check`` says what was found), any other
   the dipole unless a score test at its solution says the shot needs the
-  multipole (:func:`score_test`; the track's ``auto_source_model`` says what
-  was chosen, with the statistic and the shape coefficients);
+  multipole (:func:`score_test`), judged against its own null measured by a
+  parametric bootstrap at the dipole's solution (:func:`_null_test`,
+  :func:`score_null`; the track's ``auto_source_model`` says what was
+  chosen, with the statistic, the null and the shape coefficients);
 - shot-wide calibration variables, every coil's DC offset (in noise units,
   prior 0 +- ``offset_prior``; where a quiet pre-trigger of n samples
   measured them, prior 0 +- 1/sqrt(n) around that measurement unless
@@ -108,6 +110,7 @@ from ..physics import (
     source_kernel,
     voltages_kernel,
 )
+from . import common
 from . import ukf as ukf_mod
 from .common import make_track
 from .seed import initial_state
@@ -1137,17 +1140,17 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         mmodel, mgraph, mvalues, mkeys, mreweight = setup(model.calibrate, model.gains, msource, values,
                                                           model.weights, lever=False)
         choice, test = score_test(mgraph, mvalues)
-        tmodel, tgraph = mmodel, mgraph          # the test's (for its bootstrap null)
-        if choice == "multipole":
+        keep, test = _null_test(test, mmodel.n_shape, lambda: score_null(
+            model, graph, values, keys, reweight, mmodel, mgraph, first, n, int(gc.max_iterations)))
+        if keep:
             kept = {k: v for k, v in info.items() if k.startswith("auto_")}
             dipole = (model, graph, values, keys, reweight, info, source_info)
             mmodel, mgraph, mvalues, mkeys, mreweight = setup(model.calibrate, model.gains, msource, mvalues,
                                                               model.weights)
             mvalues, minfo = optimise(mgraph, mvalues, mkeys, mreweight, int(gc.max_iterations), progress)
-            # the multipole must earn its place by the Bayes factor at the two solutions, as rts's
-            # (ukf.multipole_earns_place: the score test is not chi^2 under the dipole on a short
-            # or noisy record; 1 % far seed 16: score 24.4, the multipole's track 26.7 mm at
-            # coverage 0 against the dipole's 7.3 mm); the graph's error is half the cost
+            # the null decides; the Bayes factor and c3 at the two solutions (ukf.multipole_earns_place,
+            # rts's rule) are recorded beside it; only a c3 below what fits through the gun's bore
+            # (physics.c3_floor) still keeps the dipole; the graph's error is half the cost
             drop = 2.0 * (info["final_error"] - minfo["final_error"])
             try:
                 scov = marginal(mgraph.linearize(mvalues).eliminateMultifrontal(function=gtsam.EliminateQR), SHAPE)
@@ -1156,52 +1159,22 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             lead = float(mvalues.atVector(SHAPE)[0] / np.sqrt(scov[0, 0])) if scov[0, 0] > 0 else 0.0
             floor = ukf_mod.c3_floor_z(float(mvalues.atVector(SHAPE)[0] * SHAPE_SCALE[0]),
                                        float(np.sqrt(max(scov[0, 0], 0.0)) * SHAPE_SCALE[0]))
-            keep, log_bf, occam, limit = ukf_mod.multipole_earns_place(drop, scov, SHAPE_PRIOR, lead, floor_z=floor)
+            _, log_bf, occam, limit = ukf_mod.multipole_earns_place(drop, scov, SHAPE_PRIOR, lead, floor_z=floor)
             test.update(auto_source_cost_drop=drop, auto_source_log_bayes_factor=log_bf, auto_source_occam=occam,
                         auto_source_drop_limit=limit, auto_source_c3_z=lead, auto_source_c3_floor_z=floor)
-            rescued = False
-            if not keep and not floor < -ukf_mod.SHAPE_LEAD_DEVIATIONS:
-                # those rules are set by hand for the worst point-dipole shots and refuse weak true
-                # multipoles (afrl_nosed at 25 kHz, 1 %, seed 3: drop 30.9 < 34.1, c3 4.63
-                # deviations); the score against its own null, measured by a parametric bootstrap
-                # at the dipole's solution, may still keep it
-                t1 = time.perf_counter()
-                null = score_null(model, graph, values, keys, reweight, tmodel, tgraph, first, n,
-                                  int(gc.max_iterations))
-                thr = ukf_mod.null_threshold(null[:, 0], ukf_mod.SHAPE_TEST_PROBABILITY)[0]
-                c3_null = ukf_mod.null_deviation(test["auto_source_shape_c3"] / test["auto_source_shape_c3_std"],
-                                                 null[:, 1])
-                rescued = keep = bool(test["auto_source_score"] > thr and abs(c3_null) > ukf_mod.SOURCE_NULL_C3)
-                test.update(auto_source_null_threshold=thr, auto_source_null_mean=float(np.nanmean(null[:, 0])),
-                            auto_source_null_c3_z=c3_null, auto_source_null_draws=int(np.isfinite(null[:, 0]).sum()),
-                            auto_source_null_seconds=time.perf_counter() - t1)
-            if keep:
-                if rescued:
-                    test["auto_source_model"] = (
-                        f"multipole (score test {test['auto_source_score']:.4g} > {test['auto_source_threshold']:.4g};"
-                        " at its solution " + ukf_mod.shortfall(drop, limit, occam, lead, floor)
-                        + f", but the score exceeds {thr:.4g}, the {ukf_mod.SHAPE_TEST_PROBABILITY:g} quantile of "
-                        f"its parametric-bootstrap null ({test['auto_source_null_draws']} draws at the dipole's "
-                        f"solution, mean {test['auto_source_null_mean']:.3g}), and its one-step c3 is "
-                        f"{c3_null:.3g} of the null's deviations from the null's mean)")
+            if floor < -ukf_mod.SHAPE_LEAD_DEVIATIONS:
+                keep = False
+                test["auto_source_model"] = ukf_mod.dipole_kept(
+                    test["auto_source_score"], test["auto_source_null_threshold"],
+                    "at its solution " + ukf_mod.below_floor(floor))
+                model, graph, values, keys, reweight, info, source_info = dipole
+            else:
                 model, graph, values, keys, reweight = mmodel, mgraph, mvalues, mkeys, mreweight
                 source_info = {"source_model": "multipole",
                                **{k: v for k, v in source_info.items() if k != "source_model"}}
                 dip_iterations = info["iterations"]
                 info = minfo
                 info.update(kept, dipole_iterations=dip_iterations)
-            else:
-                model, graph, values, keys, reweight, info, source_info = dipole
-                null_text = (f"; against its parametric-bootstrap null, the score {test['auto_source_score']:.4g} "
-                             f"(its {ukf_mod.SHAPE_TEST_PROBABILITY:g} quantile {test['auto_source_null_threshold']:.4g})"
-                             f" and the one-step c3 {test['auto_source_null_c3_z']:.3g} null deviations (more than "
-                             f"{ukf_mod.SOURCE_NULL_C3:.3g} needed) do not both stand out"
-                             if "auto_source_null_threshold" in test else "")
-                test["auto_source_model"] = (
-                    f"dipole (the score test asked for the multipole ({test['auto_source_score']:.4g} > "
-                    f"{test['auto_source_threshold']:.4g}), but at its solution "
-                    + ukf_mod.shortfall(drop, limit, occam, lead, floor) + null_text
-                    + ": the dipole's solution kept)")
         info.update(test)
     if not jerk:
         model, graph, values, keys, reweight, info = _choose_noise(
@@ -1844,9 +1817,9 @@ def score_null(model: _Model, graph: gtsam.NonlinearFactorGraph, values: gtsam.V
     (draws, 2) array
         Per draw, the statistic and the one-step ``c_3`` over its std (NaN
         where a solve failed); ``draws`` defaults to
-        :data:`magfilter.estimators.ukf.SOURCE_NULL_DRAWS`.
+        :data:`magfilter.estimators.common.SOURCE_NULL_DRAWS`.
     """
-    draws = ukf_mod.SOURCE_NULL_DRAWS if draws is None else int(draws)
+    draws = common.SOURCE_NULL_DRAWS if draws is None else int(draws)
     off = values.atVector(OFFSET) if model.calibrate else None
     gain = values.atVector(GAIN) if model.gains else None
     zhat, sd = model.z.copy(), np.ones_like(model.z)
@@ -1856,7 +1829,7 @@ def score_null(model: _Model, graph: gtsam.NonlinearFactorGraph, values: gtsam.V
         zhat[k] = g * h + (0.0 if off is None else off)
         sd[k] = np.sqrt(1.0 + (model.model_error * g * h) ** 2)
     saved = (model.z, model.weights.copy(), tmodel.z, tmodel.weights.copy())
-    rng = np.random.default_rng(ukf_mod.SOURCE_NULL_SEED)
+    rng = np.random.default_rng(common.SOURCE_NULL_SEED)
     out = np.full((draws, 2), np.nan)
     try:
         for d in range(draws):
@@ -1874,6 +1847,46 @@ def score_null(model: _Model, graph: gtsam.NonlinearFactorGraph, values: gtsam.V
     finally:
         model.z, model.weights, tmodel.z, tmodel.weights = saved[0], saved[1], saved[2], saved[3]
     return out
+
+
+def _null_test(test: dict, dof: int, null_draws) -> tuple[bool, dict]:
+    """The source choice from the score test's ``test`` (:func:`score_test`'s
+    attrs, ``dof`` shape coefficients) against its parametric-bootstrap null
+    (``null_draws()``: :func:`score_null`'s array), run where the score
+    exceeds the :data:`~magfilter.estimators.common.SOURCE_NULL_SCREEN`
+    quantile of chi^2: the multipole where the score exceeds the null's
+    :data:`TEST_PROBABILITY` quantile (:func:`~magfilter.estimators.common.null_threshold`)
+    and the one-step ``c_3`` lies more than
+    :data:`~magfilter.estimators.common.SOURCE_NULL_C3` of the null's
+    deviations from its mean.  Returns whether the multipole is asked for,
+    and ``test`` with the null's attrs and ``auto_source_model`` said."""
+    from scipy.stats import chi2
+
+    score = test["auto_source_score"]
+    screen = float(chi2.ppf(common.SOURCE_NULL_SCREEN, dof))
+    test["auto_source_null_screen"] = screen
+    if not score > screen:
+        test["auto_source_model"] = (f"dipole (score test of the multipole's shape coefficients at the dipole's "
+                                     f"solution: {score:.4g} <= {screen:.4g}, chi2_{dof}'s "
+                                     f"{common.SOURCE_NULL_SCREEN:g} quantile: its bootstrap null not run)")
+        return False, test
+    t1 = time.perf_counter()
+    null = np.asarray(null_draws(), float)
+    thr, g, h = common.null_threshold(null[:, 0], TEST_PROBABILITY)
+    c3 = common.null_deviation(test["auto_source_shape_c3"] / test["auto_source_shape_c3_std"], null[:, 1])
+    keep = bool(score > thr and abs(c3) > common.SOURCE_NULL_C3)
+    test.update(auto_source_null_threshold=thr, auto_source_null_mean=float(np.nanmean(null[:, 0])),
+                auto_source_null_p=common.null_p(score, g, h), auto_source_null_c3_z=c3,
+                auto_source_null_draws=int(np.isfinite(null[:, 0]).sum()),
+                auto_source_null_seconds=time.perf_counter() - t1)
+    said = (f"the score test's statistic {score:.4g} (chi2_{dof}'s 0.999 quantile {test['auto_source_threshold']:.4g})"
+            f" against its parametric-bootstrap null ({test['auto_source_null_draws']} draws at the dipole's "
+            f"solution, mean {test['auto_source_null_mean']:.3g}): its {TEST_PROBABILITY:g} quantile {thr:.4g}, "
+            f"p {test['auto_source_null_p']:.3g}; the one-step c3 {c3:.3g} of the null's deviations from its "
+            f"mean (more than {common.SOURCE_NULL_C3:.3g} needed)")
+    test["auto_source_model"] = (f"multipole ({said}: both stand out)" if keep
+                                 else f"dipole ({said}: they do not both stand out)")
+    return keep, test
 
 
 def score_test(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple[str, dict]:

@@ -1833,10 +1833,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             # earn its place by the Bayes factor (multipole_earns_place), so the dipole's
             # solution stays, and the track says so
             shape_taken = False
-            test_info["auto_source_model"] = (
-                f"dipole (the score test asked for the multipole ({test_info['auto_source_score']:.4g} > "
-                f"{test_info['auto_source_threshold']:.4g}), but at its passes' solution "
-                + shortfall(drop, limit, occam, lead, floor) + ": the dipole's solution kept)")
+            test_info["auto_source_model"] = dipole_kept(
+                test_info["auto_source_score"], test_info["auto_source_threshold"],
+                "at its passes' solution " + shortfall(drop, limit, occam, lead, floor))
             x, p, run, cost, u, u_std, done = dipole
     tail_info: dict = {}
     if tested_tail and run is not None and tail == "test":
@@ -2021,76 +2020,17 @@ def multipole_earns_place(drop: float, shape_cov: np.ndarray, prior_std: float, 
                  and not float(floor_z) < -SHAPE_LEAD_DEVIATIONS), log_bf, occam, limit)
 
 
-SOURCE_NULL_DRAWS = 24
-"""Noise draws of the source test's parametric bootstrap
-(:func:`null_threshold`): records simulated at the dipole's solution with
-the shot's noise, on each of which the dipole is solved again and the
-score test made.  Run only where :func:`multipole_earns_place` refused a
-multipole the score test asked for."""
-
-SOURCE_NULL_SEED = 20_261_224
-"""Seed of the bootstrap's noise draws (the choice is deterministic)."""
-
-
-def null_threshold(stats: np.ndarray, probability: float = 0.999) -> tuple[float, float, float]:
-    """The ``probability`` quantile of the score statistic under the dipole
-    on this shot's motion, from its values on parametric-bootstrap draws:
-    a scaled chi-square ``g chi^2_h`` matched to their mean and variance.
-
-    The score test is not chi-square on a short or noisy record (1 % far
-    point-dipole shots: 4 % over the 0.999 quantile); its null depends on
-    the motion.  Draws simulated at the dipole's own solution measure it
-    (graph, 1 % far seed 16's point dipole: mean 12.9 over 20 draws, chi2_5
-    5; afrl_nosed at 25 kHz, 1 %, seed 3: 2.8, so its score 30.3 stands
-    out though the Bayes factor and c_3 rules refuse it).
-
-    Parameters
-    ----------
-    stats : (B,) array
-        The statistic on each draw (NaN where it could not be computed).
-    probability : float
-
-    Returns
-    -------
-    threshold : float
-        ``g chi2.ppf(probability, h)``; +inf with fewer than 2 finite draws
-        or no spread.
-    g, h : float
-        The scale and the degrees of freedom.
-    """
-    s = np.asarray(stats, float)
-    s = s[np.isfinite(s)]
-    if s.size < 2:
-        return float("inf"), float("nan"), float("nan")
-    mean, var = float(s.mean()), float(s.var(ddof=1))
-    if not (mean > 0 and var > 0):
-        return float("inf"), float("nan"), float("nan")
-    g, h = var / (2.0 * mean), 2.0 * mean ** 2 / var
-    return float(g * chi2.ppf(probability, h)), g, h
-
-
-SOURCE_NULL_C3 = float(np.sqrt(chi2.ppf(0.999, 1)))
-"""How many of its bootstrap null's deviations the score test's one-step
-``c_3`` must lie from the null's mean (:func:`null_deviation`; 3.29, the
-0.999 two-sided normal quantile) for the bootstrap to keep a multipole:
-the score alone, against its null, passes a point dipole whose score
-comes from c_4 (1 % far seed 67, graph: score 25.2 against its null's
-0.999 quantile 18.0, c_3 -1.4 deviations)."""
-
-
-def null_deviation(value: float, draws: np.ndarray) -> float:
-    """``value`` less the mean of its bootstrap ``draws``, over their std
-    (NaN-free draws; 0 with fewer than 2 or no spread)."""
-    s = np.asarray(draws, float)
-    s = s[np.isfinite(s)]
-    sd = float(s.std(ddof=1)) if s.size > 1 else 0.0
-    return float((value - s.mean()) / sd) if sd > 0 and np.isfinite(value) else 0.0
-
-
 def c3_floor_z(c3: float, c3_std: float) -> float:
     """``c_3`` (m^2) less :func:`magfilter.physics.c3_floor`, over its std
     (``floor_z`` of :func:`multipole_earns_place`; +inf without a std)."""
     return float((c3 - c3_floor()) / c3_std) if c3_std > 0 else float("inf")
+
+
+def below_floor(floor_z: float) -> str:
+    """What the track says where ``c_3`` lies ``-floor_z`` deviations below
+    :func:`magfilter.physics.c3_floor` (:func:`shortfall`'s clause)."""
+    return (f"c3 is {-floor_z:.3g} deviations below {c3_floor():.3g} m^2, the least of a body that fits "
+            "through the gun's bore (physics.c3_floor)")
 
 
 def shortfall(drop: float, limit: float, occam: float, lead_z: float, floor_z: float = np.inf) -> str:
@@ -2099,8 +2039,7 @@ def shortfall(drop: float, limit: float, occam: float, lead_z: float, floor_z: f
     NaN where the shape's covariance was not finite and positive definite)."""
     out = []
     if float(floor_z) < -SHAPE_LEAD_DEVIATIONS:
-        out.append(f"c3 is {-floor_z:.3g} deviations below {c3_floor():.3g} m^2, the least of a body that fits "
-                   "through the gun's bore (physics.c3_floor)")
+        out.append(below_floor(floor_z))
     if not np.isfinite(limit):
         out.append(f"the Bayes factor could not be computed (the cost fell by {drop:.4g}, but the shape's "
                    "posterior covariance is not finite and positive definite)")
@@ -2110,6 +2049,15 @@ def shortfall(drop: float, limit: float, occam: float, lead_z: float, floor_z: f
     if not abs(lead_z) > SHAPE_LEAD_DEVIATIONS:
         out.append(f"c3 is {lead_z:.3g} deviations from 0, not more than {SHAPE_LEAD_DEVIATIONS:g}")
     return " and ".join(out)
+
+
+def dipole_kept(score: float, threshold: float, why: str) -> str:
+    """The track's ``auto_source_model`` where the score test asked for the
+    multipole (``score`` over ``threshold``) and ``why`` (what the multipole
+    missed, e.g. :func:`shortfall`'s text) kept the dipole: rts's and the
+    graph's."""
+    return (f"dipole (the score test asked for the multipole ({score:.4g} > {threshold:.4g}), but {why}: "
+            "the dipole's solution kept)")
 
 
 SHAPE_TEST_PROBABILITY = 0.999
