@@ -115,15 +115,19 @@ def test_graph_models_on_a_finite_magnet(tmp_path):
 
 def test_auto_source_model(shots):
     """auto: the shot's cylinder when it gives a size; otherwise the score test
-    chooses the multipole for the finite body and the dipole for a point."""
+    against its bootstrap null chooses the multipole for the finite body and
+    the dipole for a point."""
     finite, point = shots
     # (not a substring: the given-size check's fallback reads "multipole (... its cylinder ...)")
     tr = run_method(finite, "graph")
     assert tr.info["source_model"] == "cylinder" and tr.info["auto_source_model"].startswith("cylinder")
     unsized = dataclasses.replace(finite, attrs={k: v for k, v in finite.attrs.items() if "magnet" not in k})
     tr = run_method(unsized, "graph")
-    assert tr.info["auto_source_model"] == "multipole" and tr.info["source_model"] == "multipole"
-    assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"] and "shape_c3_std" in tr.info
+    # (the graph's test: the score against its bootstrap null, graph._null_test)
+    assert tr.info["auto_source_model"].startswith("multipole (") and tr.info["source_model"] == "multipole"
+    assert tr.info["auto_source_model"].endswith(": both stand out)")
+    assert tr.info["auto_source_score"] > tr.info["auto_source_null_threshold"] and "shape_c3_std" in tr.info
+    assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"]
     tr = run_method(point, "graph")
-    assert tr.info["auto_source_model"] == "dipole" and tr.info["source_model"] == "dipole"
+    assert tr.info["auto_source_model"].startswith("dipole (") and tr.info["source_model"] == "dipole"
     assert tr.info["auto_source_score"] < tr.info["auto_source_threshold"] and "auto_source_shape_c3_std" in tr.info
