@@ -1866,7 +1866,8 @@ def _null_test(test: dict, dof: int, null_draws) -> tuple[bool, dict]:
     sand_target 1 %) the score's p under its null fell under 0.5 / 0.1 /
     0.05 / 0.01 on 14 / 4 / 3 / 1 (nominal 14 / 2.8 / 1.4 / 0.3), the
     choice was the dipole on all 28 and on the five 1 % far shots where
-    chi^2's 0.999 quantile fired; the nosed and uniform AFRL bodies at
+    chi^2's 0.999 quantile fired for rts or the graph in session 11 (seeds
+    16, 67, 68, 127, 164); the nosed and uniform AFRL bodies at
     25 kHz, 1 %, kept the multipole (4 of 4).  The score alone is not
     enough: on 1 % far seed 67 (a point dipole) its p is 2e-5, its c_3
     -2.5 null deviations.  The null costs 24 solves of the dipole (7-32 s
