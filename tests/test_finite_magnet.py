@@ -9,7 +9,7 @@ import pytest
 
 from magfilter.config import load_config
 from magfilter.data import MagfilterError
-from magfilter.estimators import run_method
+from magfilter.estimators import common, run_method
 from magfilter.estimators.graph import EVIDENCE_TOL
 from magfilter.evaluate import track_errors
 from magfilter.io import read_shot, write_shot, write_track
@@ -113,10 +113,13 @@ def test_graph_models_on_a_finite_magnet(tmp_path):
     write_track(out["multipole"][0], tmp_path / "t.h5")
 
 
-def test_auto_source_model(shots):
+def test_auto_source_model(shots, monkeypatch):
     """auto: the shot's cylinder when it gives a size; otherwise the score test
     against its bootstrap null chooses the multipole for the finite body and
-    the dipole for a point."""
+    the dipole for a point.  The null with 6 draws instead of 24 (its cost:
+    the body's score, in the thousands at 0.1 %, stands out of any null;
+    the null's own tests are in test_source_null.py)."""
+    monkeypatch.setattr(common, "SOURCE_NULL_DRAWS", 6)
     finite, point = shots
     # (not a substring: the given-size check's fallback reads "multipole (... its cylinder ...)")
     tr = run_method(finite, "graph")
@@ -127,6 +130,7 @@ def test_auto_source_model(shots):
     assert tr.info["auto_source_model"].startswith("multipole (") and tr.info["source_model"] == "multipole"
     assert tr.info["auto_source_model"].endswith(": both stand out)")
     assert tr.info["auto_source_score"] > tr.info["auto_source_null_threshold"] and "shape_c3_std" in tr.info
+    assert tr.info["auto_source_null_draws"] == 6
     assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"]
     tr = run_method(point, "graph")
     assert tr.info["auto_source_model"].startswith("dipole (") and tr.info["source_model"] == "dipole"

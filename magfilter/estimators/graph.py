@@ -90,6 +90,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Callable
 
 import gtsam
 import numpy as np
@@ -1849,7 +1850,7 @@ def score_null(model: _Model, graph: gtsam.NonlinearFactorGraph, values: gtsam.V
     return out
 
 
-def _null_test(test: dict, dof: int, null_draws) -> tuple[bool, dict]:
+def _null_test(test: dict, dof: int, null_draws: Callable[[], np.ndarray]) -> tuple[bool, dict]:
     """The source choice from the score test's ``test`` (:func:`score_test`'s
     attrs, ``dof`` shape coefficients) against its parametric-bootstrap null
     (``null_draws()``: :func:`score_null`'s array), run where the score
