@@ -344,10 +344,11 @@ SOURCE_NULL_SEED = 20_261_224
 SOURCE_NULL_SCREEN = 0.9
 """The score's chi^2 quantile above which the bootstrap null runs: below it
 the dipole stays without it.  The null's 0.999 quantile was never under
-this one on the shots measured (graph, 28 point-dipole shots with the null
-run on each: 9.5-44; afrl_nosed / afrl_projectile at 25 kHz, 1 %: 11.7-16.8;
-chi2_5's 0.9 quantile is 9.24), so the screen changes no choice there and
-saves the draws on most point-dipole shots (3 of those 28 passed it)."""
+this one on the shots measured (graph, 40 point-dipole shots with the null
+run on each: 9.5-44; afrl_nosed / afrl_projectile at 25-50 kHz, 1 %:
+11.7-18.3; chi2_5's 0.9 quantile is 9.24), so the screen changes no choice
+there and saves the draws on most point-dipole shots (4 of those 40 passed
+it)."""
 
 
 def null_threshold(stats: np.ndarray, probability: float = 0.999) -> tuple[float, float, float]:

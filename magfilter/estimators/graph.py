@@ -1862,17 +1862,18 @@ def _null_test(test: dict, dof: int, null_draws: Callable[[], np.ndarray]) -> tu
     deviations from its mean.  Returns whether the multipole is asked for,
     and ``test`` with the null's attrs and ``auto_source_model`` said.
 
-    Measured (``benchmarks/results/finite_magnet.md``, session 13): on 28
+    Measured (``benchmarks/results/finite_magnet.md``, session 13): on 40
     point-dipole shots (process-model 1 % and 0.1 % far, 1 % near,
     sand_target 1 %) the score's p under its null fell under 0.5 / 0.1 /
-    0.05 / 0.01 on 14 / 4 / 3 / 1 (nominal 14 / 2.8 / 1.4 / 0.3), the
-    choice was the dipole on all 28 and on the five 1 % far shots where
+    0.05 / 0.01 on 23 / 5 / 4 / 1 (nominal 20 / 4 / 2 / 0.4), the
+    choice was the dipole on all 40 and on the five 1 % far shots where
     chi^2's 0.999 quantile fired for rts or the graph in session 11 (seeds
     16, 67, 68, 127, 164); the nosed and uniform AFRL bodies at
-    25 kHz, 1 %, kept the multipole (4 of 4).  The score alone is not
+    25 kHz, 1 % (and the nosed at 50 kHz) kept the multipole (5 of 5).  The score alone is not
     enough: on 1 % far seed 67 (a point dipole) its p is 2e-5, its c_3
-    -2.5 null deviations.  The null costs 24 solves of the dipole (7-32 s
-    a shot at load 6-8) where it runs."""
+    -2.5 null deviations.  The null costs 24 solves of the dipole (5-32 s
+    a point-dipole shot, 21-46 s a finite one at 25-50 kHz, load 5-8)
+    where it runs."""
     from scipy.stats import chi2
 
     score = test["auto_source_score"]
