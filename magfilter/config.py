@@ -134,6 +134,7 @@ RANGES: dict[str, tuple] = {
     "ukf.recoveries": (0, 1000, False, False),
     "ukf.smoother_offsets": ("variables", "fixed"),
     "ukf.consider_offsets": ("auto", "all", "start"),
+    "ukf.offset_states": ("auto", "on", "off"),
     "ukf.smoother_rest": ("cut", "keep"),
     "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
@@ -306,6 +307,12 @@ class UkfConfig:
                                  "sample cheaper at 30 coils); auto: all for ukf's whole-record run (track), start "
                                  "for the running Tracker (stream: with all its 50 kHz loop does not keep up; "
                                  "stream.md session 12); fixedlag (filter solver, point dipole) carries it always")
+    offset_states: str = _opt("auto", "", "the causal filter (ukf, Tracker) carries each coil's DC offset as a "
+                              "state it updates (on), or takes the offsets as exact (off: their error only in the "
+                              "noise and the consider term); auto: on in ukf's whole-record run where the offsets "
+                              "are the batch start's estimates (no pre-trigger measured them), off in the running "
+                              "Tracker (stream: the augmented update is not real time at 30 coils); the track's "
+                              "auto_offset_states says which and why")
     q_dipole_select: str = _opt("auto", "", "rts's q_dipole: where the first RTS pass stops inside the target, "
                                 "the filter's innovation likelihood, decades down from [model] q_dipole to 1e8 "
                                 "(auto), or as configured (fixed); auto is the default since the drag-law "
