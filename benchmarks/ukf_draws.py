@@ -20,7 +20,10 @@ here) and the coverage.
 
 Usage: python benchmarks/ukf_draws.py [--noise 0.01] [--start 3.5]
 [--seeds 3,9] [--draws 40] [--methods ukf] [--profile] [--blocks 10]
-[--true-offsets]
+[--true-offsets] [--config JSON]
+
+``--config``: JSON overrides of the methods' configuration (e.g.
+``'{"ukf": {"offset_states": "on"}}'``).
 
 ``--true-offsets``: the whole-record methods (rts, graph, fixedlag) get
 the true DC offsets (zero) with the first pass's std
@@ -123,9 +126,14 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--blocks", type=int, default=10)
     ap.add_argument("--true-offsets", action="store_true")
+    ap.add_argument("--config", default="{}", help="JSON overrides of the methods' configuration")
     args = ap.parse_args()
     if args.true_offsets:
         true_offsets()
+    import json
+
+    over = json.loads(args.config)
+    over.setdefault("seed", {})["workers"] = 1
     cfg = load_config(overrides={"seed": {"workers": 1}})
     methods = args.methods.split(",")
     rows, profiles = [], []
@@ -140,7 +148,7 @@ def main() -> None:
             pre = U.pretrigger_bounds(shot, cfg, ch, first)
             for m in methods:
                 try:
-                    tr = run_method(shot, m, {"seed": {"workers": 1}})
+                    tr = run_method(shot, m, json.loads(json.dumps(over)))
                 except Exception:        # an untracked draw (no determined state): counted as such
                     continue
                 b = data[U.BOUND_OF[m]]

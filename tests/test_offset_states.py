@@ -1,0 +1,200 @@
+"""The DC offsets as states of the causal filter (``[ukf] offset_states``):
+the augmented update against independent references (filterpy's extended
+Kalman filter with the 12 + C state; batch least squares on a linear toy;
+the 12-state running filter where the offsets are exact), and the track's
+decision attrs."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+from conftest import small_shot
+
+from magfilter.estimators import ukf
+from magfilter.models import process_noise, state_scale, transition
+from magfilter.physics import coil_voltages, measurement_params
+from magfilter.preprocess import analyse_channels
+
+
+def _stretch(n: int = 30, coils: tuple = (0, 3, 7, 11)):
+    """A short stretch of straight_yaw (0.1 % noise) inside the array on a few coils:
+    times, the coils' whitened voltages with known offsets added, the truth there."""
+    shot = small_shot("straight_yaw", noise=0.001, seed=0)
+    speed_x = shot.truth[:, 0]
+    mid = int(np.argmin(np.abs(speed_x - np.median(shot.coils.position[:, 0]))))
+    ks = np.arange(mid - n // 2, mid - n // 2 + n)
+    c = np.array(coils)
+    pos, axis = shot.coils.position[c], shot.coils.axis[c]
+    noise = np.full(c.size, 0.001 * np.max(np.ptp(shot.voltage, axis=0)))
+    sens = shot.coils.sensitivity[c] / noise
+    rng = np.random.default_rng(5)
+    off = rng.normal(0.0, 2.0, c.size)                    # whitened true offsets
+    z = coil_voltages(shot.truth[ks], pos, axis, sens) + off + rng.normal(0.0, 1.0, (n, c.size))
+    return shot.time[ks], z, shot.truth[ks], pos, axis, sens, off
+
+
+def _prior(x_true: np.ndarray, c: int, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    sd = np.r_[[2e-3] * 3, [2.0] * 3, [0.05] * 3, [5.0] * 3]
+    x0 = x_true + rng.normal(0.0, 0.3, 12) * sd
+    p = np.diag(np.r_[sd ** 2, np.full(c, 3.0 ** 2)])
+    p[:12, 12] = p[12, :12] = 0.2 * sd * 3.0               # a correlated start, as the batch start's
+    return x0, p, sd
+
+
+def test_offset_states_match_filterpy_ekf():
+    """The compiled augmented update (covariance form, scaled states) over 30
+    samples and 4 coils equals filterpy's ``ExtendedKalmanFilter`` on the
+    16-dimensional state (Joseph form; the dipole's Jacobian by central
+    differences of :func:`magfilter.physics.coil_voltages`, the offsets'
+    the identity) to 1e-7 of each quantity's scale."""
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    t, z, truth, pos, axis, sens, _ = _stretch()
+    n, c = z.shape
+    rng = np.random.default_rng(1)
+    x0, pa0, sd = _prior(truth[0], c, rng)
+    qa, qd = 1e3, 1e-2
+
+    def hx(y):
+        return coil_voltages(y[None, :12], pos, axis, sens)[0] + y[12:]
+
+    def hjac(y):
+        jac = np.zeros((c, 12 + c))
+        for j in range(12):
+            d = np.zeros(12 + c)
+            d[j] = 1e-5 * sd[j]
+            jac[:, j] = (hx(y + d) - hx(y - d)) / (2 * d[j])
+        jac[:, 12:] = np.eye(c)
+        return jac
+
+    ekf = ExtendedKalmanFilter(12 + c, c)
+    ekf.x = np.r_[x0, np.zeros(c)].copy()
+    ekf.P = pa0.copy()
+    ekf.R = np.eye(c)
+    ref_x, ref_p = [], []
+    for k in range(n):
+        if k:
+            dt = t[k] - t[k - 1]
+            ekf.F = np.eye(12 + c)
+            ekf.F[:12, :12] = transition(dt)
+            ekf.Q = np.zeros((12 + c, 12 + c))
+            ekf.Q[:12, :12] = process_noise(dt, qa, qd)
+            ekf.predict()
+        ekf.update(z[k], hjac, hx)
+        ref_x.append(ekf.x.copy())
+        ref_p.append(ekf.P.copy())
+
+    sc = state_scale(x0)
+    sa = np.r_[sc, np.ones(c)]
+    y = np.r_[x0, np.zeros(c)] / sa
+    pa = pa0 / np.outer(sa, sa)
+    params = measurement_params(pos, axis, sens)
+    dts = np.r_[np.nan, np.diff(t)]
+    xs, ps = np.empty((n, 12)), np.empty((n, 12, 12))
+    rej, nis, used = np.zeros((n, c), bool), np.empty(n), np.empty(n, np.int64)
+    ukf.offsets_run(ukf.DIPOLE, params, ukf.NO_SOURCE, dts, z, np.ones((n, c), bool), y, pa, sc, qa, qd, 0.0, 0.0,
+                    np.inf, 1, False, xs, ps, rej, nis, used)
+    assert np.all(used == c) and not rej.any()
+    rx, rp = np.array(ref_x), np.array(ref_p)
+    assert np.allclose(xs, rx[:, :12], rtol=0, atol=1e-7 * sd)
+    assert np.allclose(ps / np.outer(sd, sd), rp[:, :12, :12] / np.outer(sd, sd), rtol=0, atol=1e-7)
+    assert np.allclose(y[12:], rx[-1, 12:], rtol=0, atol=1e-7)
+    assert np.allclose((pa * np.outer(sa, sa))[:, 12:], rp[-1][:, 12:], rtol=0,
+                       atol=1e-7 * np.sqrt(np.outer(np.diag(rp[-1]), np.ones(c))))
+
+
+def test_offset_states_linear_toy_is_batch_least_squares():
+    """On the linear model ``z_k = A x_k + b + v_k`` without process noise,
+    the filter with the offsets as states ends where batch least squares
+    over all samples does (state, offsets and their covariance, 1e-8 of
+    their scale), and the offsets estimated lie within 4 std of the truth."""
+    rng = np.random.default_rng(3)
+    c, n, dt = 8, 200, 2e-3
+    a = rng.normal(0.0, 1.0, (c, 12))
+    sc = np.r_[[1e-2] * 3, [10.0] * 3, [0.1] * 3, [10.0] * 3]
+    a /= sc[None]                                    # each state's unit move of order one volt
+    x_true = rng.normal(0.0, 1.0, 12) * sc
+    b_true = rng.normal(0.0, 3.0, c)
+    fk = [transition(k * dt) for k in range(n)]
+    z = np.array([a @ fk[k] @ x_true + b_true for k in range(n)]) + rng.normal(0.0, 1.0, (n, c))
+    p0 = np.diag(np.r_[(10 * sc) ** 2, np.full(c, 10.0 ** 2)])
+    m0 = np.zeros(12 + c)
+
+    # batch least squares with the prior: unknowns (x at sample 0, b)
+    rows = np.vstack([np.hstack([a @ fk[k], np.eye(c)]) for k in range(n)])
+    info = rows.T @ rows + np.linalg.inv(p0)
+    cov = np.linalg.inv(info)
+    theta = cov @ (rows.T @ z.ravel() + np.linalg.solve(p0, m0))
+    fa = np.eye(12 + c)
+    fa[:12, :12] = fk[n - 1]
+    want_x, want_p = fa @ theta, fa @ cov @ fa.T
+
+    sa = np.r_[sc, np.ones(c)]
+    y = m0 / sa
+    pa = p0 / np.outer(sa, sa)
+    xs, ps = np.empty((n, 12)), np.empty((n, 12, 12))
+    rej, nis, used = np.zeros((n, c), bool), np.empty(n), np.empty(n, np.int64)
+    ukf.offsets_run(ukf.LINEAR, np.ascontiguousarray(a.T), ukf.NO_SOURCE, np.r_[np.nan, np.full(n - 1, dt)], z,
+                    np.ones((n, c), bool), y, pa, sc, 0.0, 0.0, 0.0, 0.0, np.inf, 1, False, xs, ps, rej, nis, used)
+    got_x, got_p = y * sa, pa * np.outer(sa, sa)
+    sd = np.sqrt(np.diag(want_p))
+    assert np.allclose(got_x, want_x, rtol=0, atol=1e-8 * sd)
+    assert np.allclose(got_p / np.outer(sd, sd), want_p / np.outer(sd, sd), rtol=0, atol=1e-8)
+    assert np.all(np.abs(got_x[12:] - b_true) < 4 * sd[12:])
+
+
+def test_exact_offsets_are_the_running_filter():
+    """With no offsets' error (``P_bb = 0``, ``P_xb = 0``) the augmented filter
+    over straight_yaw at 25 kHz (24 coils, from the truth at the array's
+    entry, conditional gate on) is the 12-state running filter
+    (:func:`ukf.run_filter`, iterated update, one step): states within 1e-9
+    of their std, covariances 1e-9, the same channels used."""
+    shot = small_shot("straight_yaw", noise=0.01, rate=25e3, seed=2)
+    ch = analyse_channels(shot)
+    k0 = int(np.argmax(shot.truth[:, 0] > shot.coils.position[:, 0].min() - 0.3))
+    sd = np.r_[[2e-3] * 3, [2.0] * 3, [0.05] * 3, [5.0] * 3]
+    p0 = np.diag(sd ** 2)
+    init = (k0, shot.truth[k0] + 0.5 * sd, p0)
+    from magfilter.measurement import Observations
+
+    zm = Observations(shot.coils, ch).whiten(shot.voltage)
+    kw = dict(update="iekf", iterations=1, gate=6.0, model_error=0.0)
+    old = ukf.run_filter(shot, 1e3, 1e-2, init, ch, zmask=zm, outlier_gate=True, **kw)
+    c = len(shot.coils)
+    y0 = np.r_[init[1] / state_scale(init[1]), np.zeros(c)]
+    pa0 = np.zeros((12 + c, 12 + c))
+    pa0[:12, :12] = p0 / np.outer(state_scale(init[1]), state_scale(init[1]))
+    new, (y, pa, _) = ukf.offsets_filter(shot, 1e3, 1e-2, init, ch, zm, y0, pa0, 0.0, 6.0, 1)
+    ks = slice(k0, None)
+    assert np.array_equal(old.n_used[ks], new.n_used[ks]) and np.array_equal(old.rejected[ks], new.rejected[ks])
+    assert np.allclose(new.x[ks] / sd, old.x[ks] / sd, rtol=0, atol=1e-9)
+    assert np.allclose(new.p[ks] / np.outer(sd, sd), old.p[ks] / np.outer(sd, sd), rtol=0, atol=1e-9)
+    assert np.allclose(new.nis[ks], old.nis[ks], rtol=1e-9, equal_nan=True)
+    assert np.all(y[12:] == 0.0) and np.all(pa[12:, 12:] == 0.0)
+
+
+@pytest.mark.parametrize("mode", ["auto", "off"])
+def test_track_says_offset_states(mode):
+    """straight_yaw late (no pre-trigger) with per-coil offsets, 0.1 %: ``auto``
+    carries the offsets as states in ``track --method ukf`` (the batch start
+    estimated them) and says so; ``off`` does not."""
+    from magfilter.estimators import run_method
+    from magfilter.scenario import load_scenario, simulate
+
+    sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0, offsets=0.002)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.001, seed=sc.seed)
+        tr = run_method(shot, "ukf", {"ukf": {"offset_states": mode}, "seed": {"workers": 1}})
+    said = tr.info["auto_offset_states"]
+    if mode == "auto":
+        assert said.startswith("on (auto)") and "offset_states_V" in tr.info
+        # the offsets it ends with: near the simulated ones on the coils it saw (each within 5 std)
+        err = tr.info["offset_states_V"] - shot.attrs["fault_offsets_V"]
+        std = tr.info["offset_states_std_V"]
+        assert np.all(np.isfinite(err)) and np.mean(np.abs(err) < 5 * std) >= 0.9
+    else:
+        assert said.startswith("off ([ukf] offset_states = off)") and "offset_states_V" not in tr.info
