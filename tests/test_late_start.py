@@ -80,7 +80,9 @@ def test_a_late_start_without_pretrigger_estimates_the_offsets_in_its_start():
 
 def test_the_consider_term_is_the_same_sample_by_sample_and_in_blocks():
     shot = _shot(**LATE, offsets=0.002)
-    cfg = ukf.as_config({"seed": {"workers": 1}})
+    # the consider term is the path of the offsets taken as exact (track's "auto" carries them as
+    # states on this record: test_offset_states.py)
+    cfg = ukf.as_config({"seed": {"workers": 1}, "ukf": {"offset_states": "off"}})
     run, _ = ukf.causal_run(shot, cfg)
     one = ukf.Tracker(shot.coils, cfg, shot.noise_std)
     last: dict = {}

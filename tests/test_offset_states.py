@@ -198,3 +198,27 @@ def test_track_says_offset_states(mode):
         assert np.all(np.isfinite(err)) and np.mean(np.abs(err) < 5 * std) >= 0.9
     else:
         assert said.startswith("off ([ukf] offset_states = off)") and "offset_states_V" not in tr.info
+
+
+def test_offset_states_are_the_same_sample_by_sample_and_in_blocks():
+    """The running Tracker with the offsets as states (``offline``: ``auto``'s rule of
+    :func:`ukf.causal_run`), fed sample by sample through :meth:`Tracker.step`, publishes what
+    the whole-record run (blocks, :func:`ukf.offsets_block`) does, to the bit."""
+    from magfilter.scenario import load_scenario, simulate
+
+    sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0, offsets=0.002)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.001, seed=sc.seed)
+        cfg = ukf.as_config({"seed": {"workers": 1}})
+        run, tr = ukf.causal_run(shot, cfg)
+        one = ukf.Tracker(shot.coils, cfg, shot.noise_std)
+        one.offline = True
+        last: dict = {}
+        for t, v in zip(shot.time, shot.voltage):
+            for est in one.step(float(t), v):
+                last[est.index] = (est.state, est.covariance)
+    assert tr._aug is not None and one._aug is not None and one._cons is None
+    ks = np.flatnonzero(run.processed)
+    np.testing.assert_array_equal(np.stack([last[k][0] for k in ks]), run.x[ks])
+    np.testing.assert_array_equal(np.stack([last[k][1] for k in ks]), run.p[ks])

@@ -516,7 +516,8 @@ def test_the_compiled_consider_term_equals_the_numpy_loop(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         shot = simulate(sc, noise=0.001, seed=sc.seed)
-    cfg = ukf.as_config({"seed": {"workers": 1}})
+    # (the offsets taken as exact: track's "auto" carries them as states on this record)
+    cfg = ukf.as_config({"seed": {"workers": 1}, "ukf": {"offset_states": "off"}})
     run, tr = ukf.causal_run(shot, cfg)
     assert tr._cons is not None
     monkeypatch.setattr(ukf, "_consider_run", _consider_loop)

@@ -3609,6 +3609,11 @@ class Tracker:
         batch start's cap skipped, or made with too short a window, are not counted).
     probes : int
         One-fit tests made before an attempt (:meth:`_probe`).
+    offline : bool
+        Set by :func:`causal_run` (the whole-record run): ``[ukf]
+        offset_states = "auto"`` then carries the offsets as states where
+        the batch start estimated them (:func:`offset_states_decision`);
+        False (a running stream): never.
     """
 
     def __init__(self, coils, config: Config | dict | None = None, noise_std: np.ndarray | None = None,
