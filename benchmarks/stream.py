@@ -5,7 +5,10 @@ subscriber reading it.  Latency is from a sample's scheduled arrival to its
 message being handed to the socket.  Also: the filter's own cost per sample
 (replay as fast as possible) and how many samples fell behind.
 
-Usage: python benchmarks/stream.py [--out benchmarks/results/stream.md] [--rates 50e3,100e3]
+With ``--batch`` the stream publishes one ZeroMQ message a block
+(``magfilter stream --batch``) instead of one a line.
+
+Usage: python benchmarks/stream.py [--out benchmarks/results/stream.md] [--rates 50e3,100e3] [--batch]
 """
 
 from __future__ import annotations
@@ -50,18 +53,20 @@ sub.setsockopt(zmq.RCVHWM, 0)
 sub.connect(sys.argv[1])
 n = 0
 while sub.poll(60000):
-    if not sub.recv():
+    m = sub.recv()
+    if not m:
         break
-    n += 1
+    n += m.count(b"\n") or 1                      # lines: a batched message holds a block of them
 print(n)
 """
 
 
-def run(shot, speed: float, running: bool = False) -> tuple:
+def run(shot, speed: float, running: bool = False, batch: bool = False) -> tuple:
     """One stream over ``shot`` to a ZeroMQ PUB on loopback, read by a
     subscriber in a process of its own (so that it takes no time from the
     stream's interpreter).  Returns the stats, wall s, messages received,
-    and the stream thread's CPU s."""
+    and the stream thread's CPU s.  ``batch``: one message a block
+    (``Publisher(batch=True)``, ``magfilter stream --batch``)."""
     import subprocess
     import sys
 
@@ -69,7 +74,7 @@ def run(shot, speed: float, running: bool = False) -> tuple:
 
     from magfilter.stream import Publisher, replay, run_stream
 
-    pub = Publisher("tcp://127.0.0.1:*", 0.0)
+    pub = Publisher("tcp://127.0.0.1:*", 0.0, batch=batch)
     endpoint = pub.sock.getsockopt_string(zmq.LAST_ENDPOINT)
     proc = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint], stdout=subprocess.PIPE, text=True)
     assert pub.sock.poll(60000), "the subscriber never subscribed"
@@ -112,15 +117,16 @@ def step_costs(shot) -> tuple[str, str]:
             f"{best * 1e6:.1f}")
 
 
-def breakdown(shot) -> list[str]:
+def breakdown(shot, batch: bool = False) -> list[str]:
     """Where the running stream loop's CPU goes, per sample: the compiled
     block step, the compiled formatting, the ZeroMQ sends (one message a
-    line), in blocks of 64 (best of three)."""
+    line, and one message a block, alternated), in blocks of 64 (best of
+    three); the sum with the sends of ``batch``."""
     import zmq
 
     from magfilter.stream import Publisher, _Lines
 
-    best = [np.inf] * 3
+    best = [np.inf] * 4
     for _ in range(3):
         tr, k = started(shot)
         n = shot.n_samples - k
@@ -130,27 +136,31 @@ def breakdown(shot) -> list[str]:
         f = _Lines()
         outs = [f.format(e.time, e.state, e.covariance, np.ones(len(e), bool), e.valid, e.time) for e in res]
         c2 = time.process_time()
-        pub = Publisher("tcp://127.0.0.1:*", 0.0)
-        sub = zmq.Context.instance().socket(zmq.SUB)
-        sub.setsockopt(zmq.SUBSCRIBE, b"")
-        sub.connect(pub.sock.getsockopt_string(zmq.LAST_ENDPOINT))
-        pub.sock.poll(10000)
-        pub.sock.recv()
-        c3 = time.process_time()
-        for buf, ends, _ in outs:
-            pub.lines(buf, ends)
-        c4 = time.process_time()
-        sub.close(linger=0)
-        pub.sock.close(linger=0)
-        best = [min(b, x) for b, x in zip(best, ((c1 - c0) / n, (c2 - c1) / n, (c4 - c3) / n))]
+        sends = []
+        for b in (False, True):
+            pub = Publisher("tcp://127.0.0.1:*", 0.0, batch=b)
+            sub = zmq.Context.instance().socket(zmq.SUB)
+            sub.setsockopt(zmq.SUBSCRIBE, b"")
+            sub.connect(pub.sock.getsockopt_string(zmq.LAST_ENDPOINT))
+            pub.sock.poll(10000)
+            pub.sock.recv()
+            c3 = time.process_time()
+            for buf, ends, _ in outs:
+                pub.lines(buf, ends)
+            sends.append((time.process_time() - c3) / n)
+            sub.close(linger=0)
+            pub.sock.close(linger=0)
+        best = [min(b, x) for b, x in zip(best, ((c1 - c0) / n, (c2 - c1) / n, *sends))]
+    total = best[0] + best[1] + best[3 if batch else 2]
     return [f"| {shot.sample_rate / 1e3:.0f} kHz | {len(shot.coils)} | {best[0] * 1e6:.1f} | {best[1] * 1e6:.1f} | "
-            f"{best[2] * 1e6:.1f} | {sum(best) * 1e6:.1f} |"]
+            f"{best[2] * 1e6:.1f} | {best[3] * 1e6:.1f} | {total * 1e6:.1f} |"]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", help="put the tables at the top of this md, keeping what it held below them")
     ap.add_argument("--rates", default="50e3,100e3", help="sample rates, Hz, comma-separated")
+    ap.add_argument("--batch", action="store_true", help="one ZeroMQ message a block (magfilter stream --batch)")
     a = ap.parse_args()
     load = os.getloadavg()[0]
     rows = ["| rate | coils | samples | mode | latency median (us) | p99 (us) | running: median (us) | "
@@ -160,13 +170,13 @@ def main() -> None:
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     costs = ["| rate | coils | `Tracker.step` once running, sample by sample (us) | `Tracker.step_block`, blocks "
              "of 64, CPU per sample (us) |", "|---|---|---|---|"]
-    parts = ["| rate | coils | step_block (us) | formatting (us) | ZeroMQ sends (us) | sum (us) |",
-             "|---|---|---|---|---|---|"]
+    parts = ["| rate | coils | step_block (us) | formatting (us) | ZeroMQ sends, a message a line (us) | "
+             "ZeroMQ sends, a message a block (us) | sum (us) |", "|---|---|---|---|---|---|---|"]
     for rate in (float(r) for r in a.rates.split(",")):
         shot = shot_at(rate)
-        run(shot, 0.0)                                   # compile and warm up
+        run(shot, 0.0, batch=a.batch)                    # compile and warm up
         for speed, running in ((1.0, False), (0.0, False), (0.0, True), (1.0, True), (0.1, True)):
-            st, wall, recv, cpu = run(shot, speed, running)
+            st, wall, recv, cpu = run(shot, speed, running, a.batch)
             lat = np.asarray(st.latencies) * 1e6
             ok = np.asarray(st.valid)
             mode = ("from the first sample, " if not running else "once running, ") + (
@@ -185,10 +195,12 @@ def main() -> None:
             print(rows[-1], flush=True)
         one, blk = step_costs(shot)
         costs.append(f"| {rate / 1e3:.0f} kHz | {len(shot.coils)} | {one} | {blk} |")
-        parts += breakdown(shot)
+        parts += breakdown(shot, a.batch)
     text = "\n".join([
         "Latency of `magfilter stream` (benchmarks/stream.py): sand_target on the `ten` layout (30 coils), "
-        f"noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber (a process of its own). "
+        "noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber (a process of its own), "
+        + ("one message a block (`--batch`: the block's lines, each ending in a newline; 'received' counts "
+           "lines). " if a.batch else "one message a line. ") +
         f"Code: commit {provenance_commit()}.",
         f"Machine: 2 cores shared with other jobs (1-minute load average {load:.1f} at the start) and the "
         f"benchmark run at nice {os.nice(0)}, so wall-clock latencies are upper bounds, far above what a dedicated "
@@ -212,7 +224,9 @@ def main() -> None:
         "possible) and replay the rest at the given speed: the latency of a running filter, without the seed's "
         "wait.", "",
         *costs, "",
-        "Where the running stream loop's CPU goes, per sample (best of three, blocks of 64; process CPU time):", "",
+        "Where the running stream loop's CPU goes, per sample (best of three, blocks of 64; process CPU time; "
+        "the two ZeroMQ sends alternated in each of the three; the sum with the sends of this run: "
+        + ("a message a block" if a.batch else "a message a line") + "):", "",
         *parts, "",
         f"Load average at the end: {os.getloadavg()[0]:.1f}."])
     print(text)

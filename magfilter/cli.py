@@ -144,7 +144,7 @@ def _stream(args: argparse.Namespace) -> None:
         frames = received(frames_from_file(sys.stdin.buffer, len(coils), args.sample_rate) if args.stdin
                           else frames_from_zmq(args.subscribe, len(coils), args.sample_rate))
         period = 1.0 / args.sample_rate
-    pub = Publisher(args.publish, args.wait_subscriber)
+    pub = Publisher(args.publish, args.wait_subscriber, batch=args.batch)
     try:
         stats = run_stream(coils, frames, pub, args.every, config, noise, period)
     finally:
@@ -288,6 +288,10 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--publish", default="-", help="'-' for stdout (default) or a ZeroMQ PUB address tcp://HOST:PORT")
     st.add_argument("--wait-subscriber", type=float, default=0.0, metavar="SECONDS",
                     help="wait up to this long for a subscriber before starting (ZeroMQ)")
+    st.add_argument("--batch", action="store_true",
+                    help="ZeroMQ: one message per block of estimates instead of one per line; the message holds "
+                         "the block's NDJSON lines unchanged, each ending in a newline (the last one too): a "
+                         "subscriber splits it on newlines (bytes.splitlines). No effect on stdout")
     st.add_argument("--config", help="TOML config ([model] q_accel, q_dipole, ...)")
     st.set_defaults(func=_stream)
     b = sub.add_parser("bench", help="Monte Carlo campaign: scenarios x layouts x noise x methods x seeds")

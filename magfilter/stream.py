@@ -16,7 +16,8 @@ compiled call (:meth:`~magfilter.estimators.ukf.Tracker.step_block`, equal
 to the bit to the step sample by sample), its lines are formatted in one
 compiled call (:func:`magfilter.ndjson.lines`, numbers that read back as the
 same doubles) and handed over at once: one write to standard output, one
-ZeroMQ message per line.  One JSON line per sample (or every ``every``-th)
+ZeroMQ message per line (or, opt-in, one message per block of
+newline-ended lines: :class:`Publisher`'s ``batch``).  One JSON line per sample (or every ``every``-th)
 is published, with the contract's fields ``t``, ``state``, ``std``,
 ``valid`` and ``latency_s`` (from the sample's arrival to the start of its
 block's formatting).  While the filter waits for the signal the message has
@@ -216,7 +217,7 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
     call, its lines are formatted in one compiled call
     (:func:`magfilter.ndjson.lines`) and handed over at once
     (``send.lines(buf, ends)`` of a :class:`Publisher`: one write, or one
-    ZeroMQ message a line; else ``send(line)`` each).  A line's
+    ZeroMQ message a line, or a block with ``batch``; else ``send(line)`` each).  A line's
     ``latency_s`` is stamped when its block's formatting begins; the
     latencies in the stats run to the end of the block's send.
 
@@ -467,10 +468,18 @@ def _zmq():
 class Publisher:
     """Lines to standard output (``-``) or a ZeroMQ PUB socket bound to an
     address (an XPUB, so that ``wait`` seconds can be spent waiting for the
-    first subscriber)."""
+    first subscriber).
 
-    def __init__(self, address: str, wait: float = 0.0):
+    On ZeroMQ each line is one message (without its newline), or with
+    ``batch`` each block's lines are one message: the lines unchanged, each
+    ending in a newline (the last one too), so that a message is exactly
+    the bytes standard output would get for the block and a subscriber
+    splits it on newlines.  ``batch`` changes nothing on standard output.
+    """
+
+    def __init__(self, address: str, wait: float = 0.0, batch: bool = False):
         self.address = address
+        self.batch = batch
         self.sock = None
         if address == "-":
             return
@@ -494,13 +503,14 @@ class Publisher:
         if self.sock is None:
             sys.stdout.write(line + "\n")
         else:
-            self.sock.send_string(line)
+            self.sock.send_string(line + "\n" if self.batch else line)
 
     def lines(self, buf: np.ndarray, ends: np.ndarray) -> None:
         """A block of lines (``buf`` uint8, each line ending in a newline at
         ``ends``): one write to standard output (its bytes, flushed: the
         block leaves now), or one ZeroMQ message a line (without its
-        newline)."""
+        newline), or with ``batch`` one ZeroMQ message of the block's bytes
+        (every line ending in its newline)."""
         data = buf.tobytes()
         if self.sock is None:
             out = sys.stdout
@@ -513,6 +523,9 @@ class Publisher:
             raw.flush()
             return
         send = self._send
+        if self.batch:
+            send(data)
+            return
         a = 0
         for e in ends.tolist():
             send(data[a:e - 1])

@@ -758,3 +758,127 @@ def test_compiled_lines_on_hostile_numbers():
     for i, ln in enumerate(text):
         ref = message(vals[i, 0], vals[i, 2:14] if has[i] else None, cov[i], valid[i], vals[i, 1])
         assert str(json.loads(ln)) == str(json.loads(ref)), (i, ln, ref)
+
+
+def _stream_in_process(shot, every: int, pub, sizes=(1, 37, 64, 5, 130)) -> None:
+    """The shot through :func:`run_stream` into ``pub`` in blocks of varied
+    sizes, arrivals at the sample times and a clock that always reads 1 s
+    (every ``latency_s`` is ``1 - t``: runs comparable byte for byte)."""
+    import types
+
+    from magfilter import stream
+
+    blocks, a = [], 0
+    for size in itertools.cycle(sizes):
+        if a >= shot.n_samples:
+            break
+        b = min(a + size, shot.n_samples)
+        blocks.append((shot.time[a:b], shot.voltage[a:b], shot.time[a:b]))
+        a = b
+    real = stream.time
+    stream.time = types.SimpleNamespace(perf_counter=lambda: 1.0)
+    try:
+        stream.run_stream(shot.coils, blocks, pub, every, None, shot.noise_std)
+    finally:
+        stream.time = real
+        pub.close()
+
+
+def _zmq_messages(shot, every: int, batch: bool, name: str) -> list[bytes]:
+    """Every ZeroMQ message of an in-process stream (an inproc PUB, read after
+    the stream: the queues are unbounded), up to the empty end message."""
+    zmq = pytest.importorskip("zmq")
+    from magfilter.stream import Publisher
+
+    pub = Publisher(f"inproc://{name}", 0.0, batch=batch)
+    sink = zmq.Context.instance().socket(zmq.SUB)
+    sink.setsockopt(zmq.RCVHWM, 0)
+    sink.setsockopt(zmq.SUBSCRIBE, b"")
+    sink.connect(f"inproc://{name}")
+    try:
+        assert pub.sock.poll(10000), "the subscriber never subscribed"
+        pub.sock.recv()
+        _stream_in_process(shot, every, pub)
+        got = []
+        while True:
+            assert sink.poll(10000), "the stream's end message never came"
+            m = sink.recv()
+            if not m:
+                return got
+            got.append(m)
+    finally:
+        sink.close(linger=0)
+
+
+@pytest.mark.parametrize("every", [1, 7])
+def test_batched_zeromq_messages_hold_the_lines_of_one_message_a_line(shot_file, capsysbinary, every):
+    """``Publisher(batch=True)``: a block's lines in one message, each ending
+    in a newline; split on newlines they are the per-line messages, in order,
+    and their bytes are what standard output gets (with or without batch)."""
+    shot, _ = shot_file
+    single = _zmq_messages(shot, every, False, f"single{every}")
+    batched = _zmq_messages(shot, every, True, f"batched{every}")
+    from magfilter.stream import Publisher
+
+    capsysbinary.readouterr()
+    _stream_in_process(shot, every, Publisher("-"))
+    plain = capsysbinary.readouterr().out
+    _stream_in_process(shot, every, Publisher("-", batch=True))
+    assert capsysbinary.readouterr().out == plain              # stdout: the same bytes with batch
+    assert all(b"\n" not in m for m in single)
+    assert all(m.endswith(b"\n") for m in batched)             # every line ends in its newline
+    assert b"".join(batched) == plain == b"".join(m + b"\n" for m in single)
+    split = [ln for m in batched for ln in m.split(b"\n")[:-1]]
+    assert split == single                                     # none dropped, none merged, same order
+    assert 1 < len(batched) < len(single)                      # blocks of several lines
+    msgs = [json.loads(m) for m in split]
+    assert all(set(m) == FIELDS for m in msgs)
+    idx = {t: k for k, t in enumerate(shot.time)}
+    assert {idx[m["t"]] % every for m in msgs} == {0}
+    final = last_by_time(msgs)
+    assert len(final) == len(range(0, shot.n_samples, every)) and any(m["valid"] for m in final.values())
+
+
+def test_batch_from_the_command_line(shot_file):
+    """``magfilter stream --batch`` over ZeroMQ (``--every 7``): the messages
+    split on newlines are the lines standard output gets (but for the
+    latency; ``--batch`` is accepted there and changes nothing: the bytes
+    are checked in the test above)."""
+    zmq = pytest.importorskip("zmq")
+    shot, path = shot_file
+    ref = run_cli("stream", path, "--every", "7", "--batch")
+    assert ref.returncode == 0, ref.stderr
+
+    def fields(line: bytes | str) -> dict:
+        m = json.loads(line)
+        assert set(m) == FIELDS
+        del m["latency_s"]
+        return m
+
+    want = [fields(ln) for ln in ref.stdout.splitlines()]
+    ctx = zmq.Context.instance()
+    sink = ctx.socket(zmq.SUB)
+    sink.setsockopt(zmq.SUBSCRIBE, b"")
+    sink.setsockopt(zmq.RCVHWM, 0)
+    probe = ctx.socket(zmq.PUB)                      # find a free port for the stream's publisher
+    port = probe.bind_to_random_port("tcp://127.0.0.1")
+    probe.close(linger=0)
+    proc = subprocess.Popen([sys.executable, "-m", "magfilter", "stream", str(path), "--every", "7", "--batch",
+                             "--publish", f"tcp://127.0.0.1:{port}", "--wait-subscriber", "60"],
+                            stderr=subprocess.PIPE)
+    got = []
+    try:
+        sink.connect(f"tcp://127.0.0.1:{port}")
+        while sink.poll(60000):
+            m = sink.recv()
+            if not m:
+                break
+            got.append(m)
+        assert proc.wait(120) == 0
+    finally:
+        proc.kill()
+        sink.close(linger=0)
+    assert got and all(m.endswith(b"\n") for m in got)
+    lines = [ln for m in got for ln in m.split(b"\n")[:-1]]
+    assert len(got) < len(lines)
+    assert [fields(ln) for ln in lines] == want
