@@ -839,23 +839,24 @@ def test_batched_zeromq_messages_hold_the_lines_of_one_message_a_line(shot_file,
     assert len(final) == len(range(0, shot.n_samples, every)) and any(m["valid"] for m in final.values())
 
 
-def test_batch_from_the_command_line(shot_file):
+def test_batch_from_the_command_line(shot_file, capsysbinary):
     """``magfilter stream --batch`` over ZeroMQ (``--every 7``): the messages
-    split on newlines are the lines standard output gets (but for the
-    latency; ``--batch`` is accepted there and changes nothing: the bytes
-    are checked in the test above)."""
+    split on newlines are the lines an in-process stream in the CLI's
+    blocks of 64 writes to standard output (but for the latency)."""
     zmq = pytest.importorskip("zmq")
-    shot, path = shot_file
-    ref = run_cli("stream", path, "--every", "7", "--batch")
-    assert ref.returncode == 0, ref.stderr
+    from magfilter.stream import Publisher
 
-    def fields(line: bytes | str) -> dict:
+    shot, path = shot_file
+
+    def fields(line: bytes) -> dict:
         m = json.loads(line)
         assert set(m) == FIELDS
         del m["latency_s"]
         return m
 
-    want = [fields(ln) for ln in ref.stdout.splitlines()]
+    capsysbinary.readouterr()
+    _stream_in_process(shot, 7, Publisher("-"), sizes=(64,))
+    want = [fields(ln) for ln in capsysbinary.readouterr().out.splitlines()]
     ctx = zmq.Context.instance()
     sink = ctx.socket(zmq.SUB)
     sink.setsockopt(zmq.SUBSCRIBE, b"")
