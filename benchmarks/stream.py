@@ -161,6 +161,9 @@ def main() -> None:
     ap.add_argument("--out", help="put the tables at the top of this md, keeping what it held below them")
     ap.add_argument("--rates", default="50e3,100e3", help="sample rates, Hz, comma-separated")
     ap.add_argument("--batch", action="store_true", help="one ZeroMQ message a block (magfilter stream --batch)")
+    ap.add_argument("--alternate", type=int, default=0, metavar="N",
+                    help="also N pairs of 'once running, as fast as possible' runs, a message a line then a "
+                         "message a block, alternated (stream loop CPU per sample)")
     a = ap.parse_args()
     load = os.getloadavg()[0]
     rows = ["| rate | coils | samples | mode | latency median (us) | p99 (us) | running: median (us) | "
@@ -172,6 +175,9 @@ def main() -> None:
              "of 64, CPU per sample (us) |", "|---|---|---|---|"]
     parts = ["| rate | coils | step_block (us) | formatting (us) | ZeroMQ sends, a message a line (us) | "
              "ZeroMQ sends, a message a block (us) | sum (us) |", "|---|---|---|---|---|---|---|"]
+    alt = ["| rate | coils | pairs | a message a line: loop CPU per sample (us) | a message a block (us) | "
+           "median, a line (us) | median, a block (us) | median of the pairs' differences (us) | "
+           "every line received |", "|---|---|---|---|---|---|---|---|---|"]
     for rate in (float(r) for r in a.rates.split(",")):
         shot = shot_at(rate)
         run(shot, 0.0, batch=a.batch)                    # compile and warm up
@@ -196,6 +202,17 @@ def main() -> None:
         one, blk = step_costs(shot)
         costs.append(f"| {rate / 1e3:.0f} kHz | {len(shot.coils)} | {one} | {blk} |")
         parts += breakdown(shot, a.batch)
+        pairs = []
+        for _ in range(a.alternate):
+            pairs.append([run(shot, 0.0, True, b) for b in (False, True)])
+        if pairs:
+            cpu = np.array([[1e6 * r[3] / r[0].samples for r in p] for p in pairs])
+            ok = all(r[0].messages == r[2] for p in pairs for r in p)
+            alt += [f"| {rate / 1e3:.0f} kHz | {len(shot.coils)} | {len(pairs)} | "
+                    + ", ".join(f"{x:.1f}" for x in cpu[:, 0]) + " | " + ", ".join(f"{x:.1f}" for x in cpu[:, 1])
+                    + f" | {np.median(cpu[:, 0]):.1f} | {np.median(cpu[:, 1]):.1f} | "
+                    f"{np.median(cpu[:, 0] - cpu[:, 1]):.2f} | {'yes' if ok else 'NO'} |"]
+            print(alt[-1], flush=True)
     text = "\n".join([
         "Latency of `magfilter stream` (benchmarks/stream.py): sand_target on the `ten` layout (30 coils), "
         "noise 0.01, replayed to a ZeroMQ PUB on loopback with one subscriber (a process of its own), "
@@ -228,6 +245,9 @@ def main() -> None:
         "the two ZeroMQ sends alternated in each of the three; the sum with the sends of this run: "
         + ("a message a block" if a.batch else "a message a line") + "):", "",
         *parts, "",
+        *(["Alternated in this process: 'once running, as fast as possible (blocks of 64)', a message a line "
+           "then a message a block (`--batch`), each pair one after the other; stream loop CPU (thread) per "
+           "sample; the subscriber counts lines:", "", *alt, ""] if a.alternate else []),
         f"Load average at the end: {os.getloadavg()[0]:.1f}."])
     print(text)
     if a.out:
