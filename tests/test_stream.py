@@ -784,11 +784,16 @@ def _stream_in_process(shot, every: int, pub, sizes=(1, 37, 64, 5, 130)) -> None
         pub.close()
 
 
+_INPROC = itertools.count()
+
+
 def _zmq_messages(shot, every: int, batch: bool, name: str) -> list[bytes]:
     """Every ZeroMQ message of an in-process stream (an inproc PUB, read after
     the stream: the queues are unbounded), up to the empty end message."""
     zmq = pytest.importorskip("zmq")
     from magfilter.stream import Publisher
+
+    name = f"magfilter-test-{name}-{next(_INPROC)}"             # an endpoint of its own, however often run
 
     pub = Publisher(f"inproc://{name}", 0.0, batch=batch)
     sink = zmq.Context.instance().socket(zmq.SUB)
