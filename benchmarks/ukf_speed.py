@@ -268,10 +268,11 @@ def step_only(cfg, label: str) -> None:
         n, c = t.size, len(shot.coils)
         out = (np.empty((n, 12)), np.empty((n, 12, 12)), np.empty((n, c), bool), np.empty(n), np.empty(n, np.int64))
         ts = []
+        sens, sig2, on = tr._consider_args()     # the consider term as the Tracker runs it
         for _ in range(12):
-            fb, ib = f0.copy(), i0.copy()
+            fb, ib, cs = f0.copy(), i0.copy(), sens.copy()
             t0 = time.process_time()
-            ukf.causal_block(t, tr._t_last, v, True, fb, ib, *out, 0)
+            ukf.causal_block(t, tr._t_last, v, True, fb, ib, *out, 0, cs, sig2, on)
             ts.append((time.process_time() - t0) / n)
         ts = ts[2:]
         cells.append(f"{1e6 * min(ts):.2f} | {1e6 * float(np.median(ts)):.2f}")

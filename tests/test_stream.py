@@ -475,10 +475,10 @@ def test_stream_counts_what_fell_behind_and_drops_nothing(shot_file):
     assert [json.loads(a)["state"] for a in got] == [json.loads(b)["state"] for b in got2]
 
 
-def _consider_loop(times, t_prev, sens, x, params, voltages, whole, rejected, p, sig2, me, path):
-    """``Tracker._consider``'s loop as it was in numpy (the reference of the
-    compiled one; the Jacobians and the usable mask as ``Tracker._consider``
-    made them before session 12 moved them into the compiled loop)."""
+def _consider_loop(times, t_prev, sens, x, params, used, p, sig2, me, path):
+    """``Tracker._consider``'s loop in numpy (the reference of the compiled
+    one): the Jacobians at the linearisation points ``x``, the channels
+    ``used``."""
     from magfilter.estimators import ukf
     from magfilter.models import transition
 
@@ -486,7 +486,6 @@ def _consider_loop(times, t_prev, sens, x, params, voltages, whole, rejected, p,
     h, jac = np.empty((m, c)), np.empty((m, c, 12))
     ukf._jacobians(ukf.DIPOLE, params, ukf.NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac,
                    np.zeros((0, c, 0)))
-    used = np.isfinite(voltages) & ~whole[None] & ~rejected
     dts = np.diff(np.r_[t_prev, times])
     for i in range(p.shape[0]):
         if i > 0 or np.isfinite(t_prev):

@@ -1310,13 +1310,17 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[
     if not np.all(np.isfinite(x)):
         return None
     params = measurement_params(shot.coils.position, shot.coils.axis, shot.coils.sensitivity / fch.noise)
-    # the whitening's mask (saturated, spikes, dead channels) as NaN voltages
-    v = np.where(_whiten(shot, fch)[1][ks], shot.voltage[ks], np.nan)
+    # the channels each update used: the whitening's mask (saturated, spikes, dead channels) less the
+    # gated ones, on samples with an update; linearised at the prior mean, as the update
+    used = _whiten(shot, fch)[1][ks] & ~run.rejected[ks] & np.isfinite(run.nis[ks])[:, None]
+    xl = np.ascontiguousarray(run.x_prior[ks], dtype=float)
+    if not np.all(np.isfinite(xl)):
+        return None
     path = np.empty((ks.size, 12, c))
     sig2 = np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float)
-    _consider_run(np.ascontiguousarray(shot.time[ks], dtype=float), np.nan, np.zeros((12, c)), x, params, v,
-                  np.zeros(c, np.bool_), np.ascontiguousarray(run.rejected[ks]), np.ascontiguousarray(run.p[ks], dtype=float),
-                  sig2, float(model_error), path)
+    _consider_run(np.ascontiguousarray(shot.time[ks], dtype=float), np.nan, np.zeros((12, c)), xl, params,
+                  np.ascontiguousarray(used), np.ascontiguousarray(run.p[ks], dtype=float), sig2, float(model_error),
+                  path)
     return path, sig2
 
 
@@ -3126,7 +3130,8 @@ class Estimate:
 
 @njit(cache=True)
 def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray, xb: np.ndarray,
-                pb: np.ndarray, rb: np.ndarray, row: int) -> tuple[float, int, int, bool]:
+                pb: np.ndarray, rb: np.ndarray, row: int, csens: np.ndarray, csig2: np.ndarray,
+                con: bool) -> tuple[float, int, int, bool]:
     """One sample of the running causal filter (point dipole, point coils),
     :meth:`Tracker.step`'s one compiled call (:func:`causal_block` over this
     one sample, so that step and block are the same code): whitening and masks
@@ -3151,6 +3156,9 @@ def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: n
     xb, pb, rb : (B, 12), (B, 12, 12), (B, C) bool
         Output blocks: row ``row`` receives the posterior mean and
         covariance (SI) and the channels the gate left out.
+    row : int
+    csens, csig2, con
+        The offsets' consider term (:func:`causal_block`).
 
     Returns
     -------
@@ -3165,7 +3173,7 @@ def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: n
     nisb = np.empty(1)
     usedb = np.empty(1, np.int64)
     _, rep, div = causal_block(np.full(1, dt), 0.0, v.reshape((1, v.shape[0])), armed, fbuf, ibuf, xb, pb, rb, nisb,
-                               usedb, row)
+                               usedb, row, csens, csig2, con)
     return nisb[0], usedb[0], rep, div
 
 
@@ -3223,7 +3231,7 @@ def _carve(fbuf: np.ndarray, ibuf: np.ndarray):
 @njit(cache=True)
 def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray,
                  xb: np.ndarray, pb: np.ndarray, rb: np.ndarray, nisb: np.ndarray, usedb: np.ndarray,
-                 row0: int) -> tuple[int, int, bool]:
+                 row0: int, csens: np.ndarray, csig2: np.ndarray, con: bool) -> tuple[int, int, bool]:
     """The running causal filter over a block of samples in one call
     (:meth:`Tracker.step_block`; :func:`causal_step` is this over one
     sample, so the two are the same code): sample ``i`` (time ``times[i]``,
@@ -3235,6 +3243,17 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
     sample with the views as arguments costs about a microsecond).  Stops
     after the first sample whose divergence watch fires (the Tracker then
     seeks a re-seed, in Python).
+
+    With ``con`` the published covariances (``pb``, not the filter's own)
+    carry the offsets' consider term (:meth:`Tracker._consider`): the
+    sensitivity ``csens`` (12, C, SI per whitened offset unit; updated in
+    place, the last sample's on return) through each sample's transition and
+    update (:func:`_consider_update`), on the channels the update used (the
+    whitening's usable mask less the gated channels; none where it made no
+    update) with its own Jacobian and ``R`` (the iterated update's last
+    linearisation: at the prior mean with ``iterations = 1``; the plain
+    UKF's at the prior mean), and ``S diag(csig2) S^T`` added.  This is
+    :func:`_consider_run` over the same samples, to rounding.
 
     Returns
     -------
@@ -3253,6 +3272,10 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
         st.consts[4]
     x, p, scale = st.x, st.p, st.scale
     rep = 0
+    cs = csens.copy()
+    ct, hu, hw, kt = np.empty((12, nc)), np.empty((nc, 12)), np.empty((nc, 12)), np.empty((nc, 12))
+    kh, add, idx = np.empty((12, 12)), np.empty((12, 12)), np.empty(nc, np.int64)
+    jac, use, rw = ws.jac, ws.use, ws.rw
     for i0 in range(times.shape[0]):
         row = row0 + i0
         whiten_one(v[i0], st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
@@ -3279,8 +3302,30 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
         nisb[i0] = nis
         usedb[i0] = m
         rep += r
+        if con:
+            _consider_predict(dt, cs)
+            nu = 0
+            if m > 0 and nis == nis:
+                if update == 1:         # the plain UKF: its Jacobian at the prior mean
+                    _measure(DIPOLE, xp, scale, st.params, src, ws.si, ws.h, jac)
+                for a in range(m):
+                    col = use[a]
+                    idx[a] = col
+                    if update == 1:
+                        w = 1.0 / (1.0 + (model_error * ws.h[col]) ** 2)
+                    else:
+                        w = rw[a] * rw[a]
+                    for j in range(n):
+                        hu[a, j] = jac[col, j] / scale[j]
+                        hw[a, j] = w * hu[a, j]
+                nu = m
+            cs, ct = _consider_update(cs, ct, hu, hw, kt, kh, add, idx, nu, p_si, csig2)
         if watch_push(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound):
+            if con:
+                csens[...] = cs
             return i0 + 1, rep, True
+    if con:
+        csens[...] = cs
     return times.shape[0], rep, False
 
 
@@ -3385,25 +3430,71 @@ as stalled (:class:`Tracker`'s seed may then take its best fit so far)."""
 
 
 @njit(cache=True)
+def _consider_predict(dt: float, s: np.ndarray) -> None:
+    """The consider sensitivity ``s`` (12, C) through the transition over
+    ``dt`` (:func:`~magfilter.models.dynamics_kernel`'s F, SI), in place:
+    the position and moment rows gain ``dt`` times their rates' (F's only
+    off-diagonal entries)."""
+    for a in (0, 1, 2, 6, 7, 8):
+        for col in range(s.shape[1]):
+            s[a, col] += dt * s[a + 3, col]
+
+
+@njit(cache=True)
+def _consider_update(s: np.ndarray, t: np.ndarray, hu: np.ndarray, hw: np.ndarray, kt: np.ndarray,
+                     kh: np.ndarray, add: np.ndarray, idx: np.ndarray, nu: int, p: np.ndarray,
+                     sig2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One sample's consider update (:func:`_consider_run`, :func:`causal_block`):
+    over the ``nu`` channels the update used (``idx[:nu]``, their Jacobian
+    rows ``hu[:nu]`` (SI) and ``hw[:nu]`` = ``R^-1`` times them), the gain
+    ``K = P H^T R^-1`` from the posterior ``p`` (12, 12, SI) and ``S <- (I -
+    K H) S - K E``; then ``S diag(sig2) S^T`` added to ``p`` in place.
+    ``K H`` (12 x 12) is formed first: 144 (m + C) products, not 24 m C.
+    Returns ``(S, scratch)`` (the two (12, C) buffers ``s``, ``t``, swapped
+    where the update wrote the other one)."""
+    c = s.shape[1]
+    if nu > 0:
+        np.dot(hw[:nu], p, kt[:nu])           # K^T = R^-1 H P (P symmetric)
+        np.dot(kt[:nu].T, hu[:nu], kh)
+        np.dot(kh, s, t)
+        for r in range(12):
+            for col in range(c):
+                t[r, col] = s[r, col] - t[r, col]
+        for a in range(nu):
+            col = idx[a]
+            for r in range(12):
+                t[r, col] -= kt[a, r]
+        s, t = t, s
+    for r in range(12):
+        for col in range(c):
+            t[r, col] = s[r, col] * sig2[col]
+    np.dot(t, s.T, add)
+    for r in range(12):
+        for j in range(12):
+            p[r, j] += 0.5 * (add[r, j] + add[j, r])
+    return s, t
+
+
+@njit(cache=True)
 def _consider_run(times: np.ndarray, t_prev: float, sens: np.ndarray, x: np.ndarray, params: np.ndarray,
-                  voltages: np.ndarray, whole: np.ndarray, rejected: np.ndarray, p: np.ndarray, sig2: np.ndarray,
-                  me: float, path: np.ndarray) -> np.ndarray:
+                  used: np.ndarray, p: np.ndarray, sig2: np.ndarray, me: float, path: np.ndarray) -> np.ndarray:
     """The loop of :meth:`Tracker._consider`, compiled: over the samples
-    ``i`` of ``p`` (M, 12, 12; widened in place), the consider sensitivity
-    ``sens`` (12, C) carried by the transition from the sample before (at
-    ``t_prev``; none for ``i = 0`` if ``t_prev`` is NaN), then through the
-    update on the usable channels (finite ``voltages[i]``, not ``whole``
-    channels left out, not ``rejected[i]``: the gain ``K = P H^T R^-1``
-    from ``p[i]`` and the point
-    dipole's Jacobian ``H`` at ``x[i]``, SI, whitened ``params``; model
-    error ``me`` on the predicted voltage): ``S <- (I - K H) S - K E``, and
-    ``S diag(sig2) S^T`` added to ``p[i]``; each sample's sensitivity also
-    into ``path[i]`` where ``path`` is (M, 12, C) (:func:`consider_path`;
-    else (0, 12, C)).  ``K H`` (12 x 12) is formed first: 144 (m + C)
-    products a sample, not 24 m C.  Returns the last sensitivity."""
+    ``i`` of ``p`` (M, 12, 12: the posteriors, SI; widened in place), the
+    consider sensitivity ``sens`` (12, C) carried by the transition from
+    the sample before (at ``t_prev``; none for ``i = 0`` if ``t_prev`` is
+    NaN), then through the update on the channels it used (``used[i]``:
+    the whitening's usable mask, less the gated channels, on samples whose
+    update was made): the gain from ``p[i]`` and the point dipole's
+    Jacobian ``H`` at ``x[i]``, the update's linearisation point (its
+    prior mean; SI, whitened ``params``; model error ``me`` on the
+    predicted voltage there), and ``S diag(sig2) S^T`` added to ``p[i]``
+    (:func:`_consider_update`, which :func:`causal_block` runs in the
+    running step with the update's own Jacobian); each sample's sensitivity
+    also into ``path[i]`` where ``path`` is (M, 12, C) (:func:`consider_path`;
+    else (0, 12, C)).  Returns the last sensitivity."""
     m, c = p.shape[0], sens.shape[1]
     keep = path.shape[0] == m
-    f, q, one, si = np.empty((12, 12)), np.empty((12, 12)), np.ones(12), np.empty(12)
+    one, si = np.ones(12), np.empty(12)
     s = sens.copy()
     t = np.empty((12, c))
     h, jac = np.empty(c), np.empty((c, 12))
@@ -3415,38 +3506,18 @@ def _consider_run(times: np.ndarray, t_prev: float, sens: np.ndarray, x: np.ndar
                  e0.reshape((0, 3)), e0, e0.reshape((1, 0, 0)), e0, e0.reshape((0, 12)))
     for i in range(m):
         if i > 0 or t_prev == t_prev:
-            dynamics_kernel(times[i] - (times[i - 1] if i > 0 else t_prev), 0.0, 0.0, one, one, f, q)
-            np.dot(f, s, t)
-            s, t = t, s
+            _consider_predict(times[i] - (times[i - 1] if i > 0 else t_prev), s)
         _measure(DIPOLE, x[i], one, params, src, si, h, jac)
         nu = 0
         for col in range(c):
-            if np.isfinite(voltages[i, col]) and not whole[col] and not rejected[i, col]:
+            if used[i, col]:
                 idx[nu] = col
                 w = 1.0 / (1.0 + (me * h[col]) ** 2)
                 for j in range(12):
                     hu[nu, j] = jac[col, j]
                     hw[nu, j] = w * jac[col, j]
                 nu += 1
-        np.dot(hw[:nu], p[i], kt[:nu])          # K^T = R^-1 H P (P symmetric)
-        np.dot(kt[:nu].T, hu[:nu], kh)
-        np.dot(kh, s, t)
-        for r in range(12):
-            for col in range(c):
-                t[r, col] = s[r, col] - t[r, col]
-        for a in range(nu):
-            col = idx[a]
-            for r in range(12):
-                t[r, col] -= kt[a, r]
-        s, t = t, s
-        for r in range(12):
-            for col in range(c):
-                t[r, col] = s[r, col] * sig2[col]
-        np.dot(t, s.T, add)
-        pi = p[i]
-        for r in range(12):
-            for j in range(12):
-                pi[r, j] += 0.5 * (add[r, j] + add[j, r])
+        s, t = _consider_update(s, t, hu, hw, kt, kh, add, idx, nu, p[i], sig2)
         if keep:
             path[i] = s
     return s
@@ -3925,10 +3996,10 @@ class Tracker:
             if "init_offsets_response" in self.start_info:
                 # the start's own error through the offsets (its covariance has that part too: left in)
                 s0 = self.start_info["init_offsets_response"] * (fch.noise / ch.noise)[None]
-            self._cons = [np.nan, np.ascontiguousarray(s0, dtype=float),
+            self._cons = [np.nan, np.array(s0, dtype=float),
                           np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float),
                           measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / fch.noise),
-                          np.zeros((0, 12, len(self.coils))), fch.whole_channel(), float(self._opts["model_error"])]
+                          np.zeros((0, 12, len(self.coils))), float(self._opts["model_error"])]
         self.start_info["auto_offset_noise"] = offset_noise_said(ch, fch)
         self.start_info["auto_offsets_far_field"] = far_field_said(ch)
         self.meas = m = Observations(self.coils, fch)
@@ -3964,7 +4035,10 @@ class Tracker:
         self._row = BLOCK
         ks = np.arange(run.k0, shot.n_samples)
         pk = run.p[run.k0:]
-        self._consider(shot.time[ks], run.x[ks], pk, run.rejected[ks], shot.voltage[ks])
+        # the channels each update used: the whitening's usable mask (clipped runs, rails, missing and
+        # whole channels out) less the gated ones, on samples with an update
+        used = zm[1][ks] & ~run.rejected[ks] & np.isfinite(run.nis[ks])[:, None]
+        self._consider(shot.time[ks], run.x_prior[ks], pk, used)
         nis = np.ascontiguousarray(run.nis[ks], dtype=float)
         dof = np.ascontiguousarray(run.n_used[ks], dtype=float)
         out = Estimates(shot.time[ks], run.x[ks], pk, np.ones(ks.size, bool), nis, run.n_used[ks].astype(np.int64),
@@ -3976,8 +4050,7 @@ class Tracker:
             self._diverged(int(ks[first]) + base)
         return out
 
-    def _consider(self, times: np.ndarray, x: np.ndarray, p: np.ndarray, rejected: np.ndarray,
-                  voltages: np.ndarray) -> None:
+    def _consider(self, times: np.ndarray, x: np.ndarray, p: np.ndarray, used: np.ndarray) -> None:
         """Add to the published covariances ``p`` (M, 12, 12), in place, the
         error of the offsets in force (the pre-trigger's mean, less its far
         field, or the batch start's estimates, :func:`start_offsets`; with
@@ -3988,30 +4061,44 @@ class Tracker:
         (whitened, ``Sigma`` diagonal from their std) is the same on every
         sample and enters each update through the gain: the state's error
         carries ``S e`` with ``S_k = (I - K_k H_k) F_k S_(k-1) - K_k E_k``
-        (``E_k`` the channels the update used, ``K_k = P_k H_k^T R_k^-1`` from
-        the posterior and the Jacobian at the estimate), from zero at the
-        start.  The filter's own covariance (its next prior, the gate and
-        the NIS) is unchanged; only what it publishes is widened.  The loop
-        over the samples is compiled (:func:`_consider_run`).
+        (``E_k`` the channels the update used: the whitening's usable mask
+        less the gated channels; ``K_k = P_k H_k^T R_k^-1`` from the
+        posterior and the update's Jacobian, at its prior mean), from zero at
+        the start.  The filter's own covariance (its next prior, the gate
+        and the NIS) is unchanged; only what it publishes is widened.  This
+        is the start's backlog (:func:`_consider_run`, compiled); the
+        running step carries the term itself, on the same sensitivity
+        (:func:`causal_block`).
 
         Parameters
         ----------
         times : (M,) array
-        x, p : (M, 12), (M, 12, 12) arrays
-            The estimates (SI) of samples ``ks`` (M,), in order.
-        rejected : (M, C) bool array
-            The channels the gates left out.
-        voltages : (M, C) array
-            The samples' voltages.
+        x : (M, 12) array
+            The updates' linearisation points (their prior means, SI) of samples ``ks`` (M,), in order.
+        p : (M, 12, 12) array
+            Their posterior covariances (SI), widened in place.
+        used : (M, C) bool array
+            The channels each update used (none on a sample without one).
         """
         if self._cons is None or len(times) == 0:
             return
-        t_prev, sens, sig2, params, no_path, whole, me = self._cons
+        t_prev, sens, sig2, params, no_path, me = self._cons
         pc = np.ascontiguousarray(p)
-        sens = _consider_run(times, t_prev, sens, x, params, voltages, whole, rejected, pc, sig2, me, no_path)
+        out = _consider_run(times, t_prev, sens, np.ascontiguousarray(x, dtype=float), params,
+                            np.ascontiguousarray(used), pc, sig2, me, no_path)
         if pc is not p:
             p[...] = pc
-        self._cons[0], self._cons[1] = times[-1], sens
+        sens[...] = out                          # (the running step's sensitivity: the same array)
+        self._cons[0] = times[-1]
+
+    def _consider_args(self) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The running step's consider arguments (:func:`causal_block`): the
+        sensitivity (updated in place), the offsets' whitened variances and
+        whether the term is in force."""
+        if self._cons is None:
+            c = len(self.coils)
+            return np.zeros((12, c)), np.zeros(c), False
+        return self._cons[1], self._cons[2], True
 
     def _armed(self) -> bool:
         """Whether the divergence watch may flag a divergence now."""
@@ -4046,10 +4133,10 @@ class Tracker:
             self._blk = (np.empty((BLOCK, 12)), np.empty((BLOCK, 12, 12)), np.empty((BLOCK, c), bool))
             r = 0
         xb, pb, rb = self._blk
-        nis, used, rep, div = self._kernel(dt, v, self._armed(), self._F, self._I, xb, pb, rb, r)
+        nis, used, rep, div = self._kernel(dt, v, self._armed(), self._F, self._I, xb, pb, rb, r,
+                                           *self._consider_args())
         self._row = r + 1
         self.repairs += rep
-        self._consider(np.array([t]), xb[r:r + 1], pb[r:r + 1], rb[r:r + 1], v[None])
         x, p = xb[r], pb[r]
         self._state = (x, p)
         est = [Estimate(t, x, p, True, nis, used, k, rb[r])]
@@ -4193,11 +4280,11 @@ class Tracker:
             blk = self._rows(ts, k0)
             vi = v[i:] if i else v
             done, rep, div = causal_block(ts, self._t_last, vi, self._armed(), self._F, self._I, blk.state,
-                                          blk.covariance, blk.rejected, blk.nis, blk.channels_used, 0)
+                                          blk.covariance, blk.rejected, blk.nis, blk.channels_used, 0,
+                                          *self._consider_args())
             if done < m:                         # the divergence watch fired inside the block
                 blk = blk.take(slice(0, done))
             self._keep(blk.time, vi[:done])
-            self._consider(blk.time, blk.state, blk.covariance, blk.rejected, vi[:done])
             self.repairs += rep
             self._state = (blk.state[done - 1], blk.covariance[done - 1])
             i += done
