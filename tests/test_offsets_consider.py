@@ -85,3 +85,76 @@ def test_the_causal_filter_publishes_the_pre_trigger_offsets_error():
     pos = np.trace(new.covariance[ok, :3, :3], axis1=1, axis2=2) / np.trace(old.covariance[ok, :3, :3], axis1=1,
                                                                              axis2=2)
     assert np.mean(pos[-50:]) > 1.03, np.mean(pos[-50:])
+
+
+def _reference_widening(run, shot, fch, used, me: float, k0: int) -> np.ndarray:
+    """The published covariances of a filter run from ``k0`` with the
+    offsets' consider term, by a plain numpy recursion over the channels
+    ``used`` (N, C): ``S = F S`` between samples, ``S <- S - K (H S) - K E``
+    with ``K = P H^T R^-1`` from the posterior and the Jacobian at the
+    prior mean, ``P + S Sigma S^T``."""
+    from magfilter.models import transition
+
+    c = len(shot.coils)
+    params = ukf.measurement_params(shot.coils.position, shot.coils.axis, shot.coils.sensitivity / fch.noise)
+    ks = np.arange(k0, shot.n_samples)
+    h, jac = np.empty((ks.size, c)), np.empty((ks.size, c, 12))
+    ukf._jacobians(ukf.DIPOLE, params, ukf.NO_SOURCE, np.ascontiguousarray(run.x_prior[ks]), h, jac,
+                   np.zeros((0, c, 0)))
+    sig2 = (fch.offset_std / fch.noise) ** 2
+    s = np.zeros((12, c))
+    out = np.empty((ks.size, 12, 12))
+    for i, k in enumerate(ks):
+        if i:
+            s = transition(float(shot.time[k] - shot.time[k - 1])) @ s
+        u = used[k]
+        gain = (run.p[k] @ jac[i, u].T) / (1.0 + (me * h[i, u]) ** 2)[None]
+        s = s - gain @ (jac[i, u] @ s)
+        s[:, u] -= gain
+        out[i] = run.p[k] + (s * sig2[None]) @ s.T
+    return out
+
+
+def test_the_consider_term_leaves_out_the_clipped_samples_the_update_left_out():
+    """Two channels held at their rails for 12 samples from their peaks
+    (one in each array, while the filter runs): the causal whitening leaves
+    10 of each out of the updates, and
+    the running Tracker's published covariances (``consider_offsets =
+    "all"``) are its filter's from its seed plus the consider term over the
+    channels each update used (a numpy recursion, above), to 1e-9 of the
+    std.  Counted as used (the clipped samples in the gain, review 12
+    finding 3), the term differs by far more."""
+    from magfilter.measurement import Observations
+
+    shot = small_shot("straight_yaw", noise=0.01, seed=1)
+    v = shot.voltage.copy()
+    peaks = np.argmax(np.abs(v), axis=0)                 # coil 0 near the first array's, 14 the second's
+    for c in (0, 14):
+        v[peaks[c]:peaks[c] + 12, c] = v[peaks[c], c]
+    faulty = dataclasses.replace(shot, voltage=v)
+    cfg = load_config().replace(ukf={"consider_offsets": "all"})
+    tr = ukf.Tracker(faulty.coils, cfg, faulty.noise_std)
+    est = tr.step_block(faulty.time, v)
+    last = {int(k): j for j, k in enumerate(est.index)}
+    k0 = tr.init[0]
+    assert not tr.recoveries and "init_offsets_response" not in tr.start_info and k0 < peaks[0] - 20
+    fch = tr._ch
+    assert fch.offset_noise
+    zm = Observations(faulty.coils, fch).whiten(v)
+    for c in (0, 14):
+        assert not zm[1][peaks[c] + 2:peaks[c] + 12, c].any() and zm[1][peaks[c]:peaks[c] + 2, c].all()
+    o = dict(ukf.filter_options(cfg), backend="fast")
+    run = ukf.run_filter(faulty, float(cfg.model.q_accel), float(cfg.model.q_dipole), tr.init, fch, **o, zmask=zm,
+                         outlier_gate=True)
+    ks = np.arange(k0, faulty.n_samples)
+    got = np.stack([est.covariance[last[k]] for k in ks])
+    me = float(cfg.model.model_error)
+    used = zm[1] & ~run.rejected & np.isfinite(run.nis)[:, None]
+    ref = _reference_widening(run, faulty, fch, used, me, k0)
+    sd = np.sqrt(np.einsum("nii->ni", ref))
+    assert np.max(np.abs(np.stack([est.state[last[k]] for k in ks]) - run.x[ks]) / sd) < 1e-9
+    norm = sd[:, :, None] * sd[:, None, :]
+    assert np.max(np.abs(got - ref) / norm) < 1e-9
+    wrong = _reference_widening(run, faulty, fch, np.isfinite(v) & ~fch.whole_channel()[None] & ~run.rejected,
+                                me, k0)
+    assert np.max(np.abs(wrong - ref) / norm) > 1e-6
