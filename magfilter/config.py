@@ -302,10 +302,11 @@ class UkfConfig:
                                                          "first pass gave no std")
     consider_offsets: str = _opt("auto", "", "the causal filter's published covariances carry the error of "
                                  "every offsets' estimate with a std, the pre-trigger's mean too (all), or only the "
-                                 "batch start's and the far-field-corrected ones (start: the running step ~8 us a "
+                                 "batch start's and the far-field-corrected ones (start: the running step 3-4 us a "
                                  "sample cheaper at 30 coils); auto: all for ukf's whole-record run (track), start "
-                                 "for the running Tracker (stream: with all its 50 kHz loop does not keep up; "
-                                 "stream.md session 12); fixedlag (filter solver, point dipole) carries it always")
+                                 "for the running Tracker (stream: its 50 kHz loop is not shown to keep up with "
+                                 "all; stream.md sessions 12-13); fixedlag (filter solver, point dipole) carries it "
+                                 "always")
     q_dipole_select: str = _opt("auto", "", "rts's q_dipole: where the first RTS pass stops inside the target, "
                                 "the filter's innovation likelihood, decades down from [model] q_dipole to 1e8 "
                                 "(auto), or as configured (fixed); auto is the default since the drag-law "

@@ -503,8 +503,10 @@ def _consider_loop(times, t_prev, sens, x, params, used, p, sig2, me, path):
 
 def test_the_compiled_consider_term_equals_the_numpy_loop(monkeypatch):
     """On a late start whose offsets the batch start estimated (the consider
-    term in use), the compiled ``_consider_run`` widens the published
-    covariances as the numpy loop did, to rounding; the states are the same."""
+    term in use), the compiled ``_consider_run`` (the start's backlog; the
+    running step carries the term on from its sensitivity) widens the
+    published covariances as the numpy loop does, to rounding; the states
+    are the same."""
     import dataclasses
     import warnings
 

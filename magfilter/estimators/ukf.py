@@ -1290,7 +1290,10 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[
     SI state per whitened offset unit, from zero at ``k0``, and the offsets'
     whitened variances (C,), or None where no offsets' std is in force
     (``fch.offset_noise`` False) or the run's source is not the point
-    dipole (the consider Jacobian is the point dipole's).
+    dipole (the consider Jacobian is the point dipole's).  Each update
+    counts the channels it used (the whitening's mask less the gated ones)
+    and its linearisation at the prior mean (``run.x_prior``), as the
+    running step does (:func:`causal_block`).
 
     Parameters
     ----------
