@@ -158,3 +158,27 @@ def test_the_consider_term_leaves_out_the_clipped_samples_the_update_left_out():
     wrong = _reference_widening(run, faulty, fch, np.isfinite(v) & ~fch.whole_channel()[None] & ~run.rejected,
                                 me, k0)
     assert np.max(np.abs(wrong - ref) / norm) > 1e-6
+
+
+def test_the_whole_record_ukf_path_publishes_the_offsets_error():
+    """``track --method ukf`` on a shot the causal Tracker does not run
+    (``[model] estimate_noise``: the whole-record filter) adds the offsets'
+    consider term too (:func:`~magfilter.estimators.ukf.consider_path`, as
+    fixedlag): the same estimates, covariances wider by a positive
+    semi-definite term, none with ``consider_offsets = "start"``."""
+    shot = _shot()
+    cfg = {"seed": {"workers": 1}, "model": {"estimate_noise": True}}
+    new = run_method(shot, "ukf", cfg)
+    assert new.info["auto_start"].startswith("whole record")
+    assert "whole record" in new.info["auto_consider_offsets"]
+    old = run_method(shot, "ukf", dict(cfg, ukf={"consider_offsets": "start"}))
+    assert old.info["auto_consider_offsets"].startswith("not applied")
+    ok = new.valid & np.isfinite(new.state[:, 0])
+    assert ok.sum() > 100 and np.array_equal(ok, old.valid & np.isfinite(old.state[:, 0]))
+    assert np.array_equal(new.state[ok], old.state[ok])
+    d = new.covariance[ok] - old.covariance[ok]
+    eig = np.linalg.eigvalsh(d)
+    assert eig.min() > -1e-12 * np.abs(old.covariance[ok]).max() and eig.max(axis=1).min() >= 0
+    pos = np.trace(new.covariance[ok, :3, :3], axis1=1, axis2=2) / np.trace(old.covariance[ok, :3, :3], axis1=1,
+                                                                             axis2=2)
+    assert np.mean(pos[-50:]) > 1.01, np.mean(pos[-50:])

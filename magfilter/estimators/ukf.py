@@ -3001,6 +3001,29 @@ def causal(shot: Shot, cfg: Config) -> bool:
     return shot.prior is None and not cfg.model.estimate_noise and point
 
 
+def _whole_record_consider(run: FilterRun, shot: Shot, ch, cfg: Config, info: dict) -> np.ndarray:
+    """The whole-record ukf path's published covariances (:func:`track`: a
+    shot with a prior, ``[model] estimate_noise``, a finite source): the
+    run's, with the offsets' consider term added (:func:`consider_path`,
+    as fixedlag's) unless ``[ukf] consider_offsets = "start"``; ``info``
+    gets ``auto_consider_offsets`` saying whether it was."""
+    cons = None
+    if cfg.ukf.consider_offsets != "start":
+        cons = consider_path(run, shot, ch.with_offset_noise(), float(cfg.model.model_error))
+    if cons is None:
+        info["auto_consider_offsets"] = ("not applied: " + ("[ukf] consider_offsets = start"
+                                                            if cfg.ukf.consider_offsets == "start" else
+                                                            "no offsets' std in force, or a source other than "
+                                                            "the point dipole"))
+        return run.p
+    sens, sig2 = cons
+    p = run.p.copy()
+    p[run.k0:] += np.einsum("nic,c,njc->nij", sens, sig2, sens)
+    info["auto_consider_offsets"] = ("every offsets' estimate's error in the published covariances "
+                                     "(consider_path, whole record)")
+    return p
+
+
 def track(shot: Shot, config: Config | dict | None = None, progress: bool = False, method: str = "ukf", ch=None,
           ch_info: dict | None = None) -> Track:
     """Causal filter (``method="ukf"``, the configured update) or filter + RTS smoother (``"rts"``).
@@ -3090,6 +3113,8 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
         extra["smoother_passes"] = passes
     else:
         x, p = run.x, run.p
+        if not causal(shot, cfg):
+            p = _whole_record_consider(run, shot, ch, cfg, extra)
     div = divergence_flags(run, int(cfg.ukf.divergence_window))
     rejected = run.rejected.sum(axis=0)
     info = dict(run.info)
