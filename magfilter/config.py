@@ -303,10 +303,11 @@ class UkfConfig:
                                                          "first pass gave no std")
     consider_offsets: str = _opt("auto", "", "the causal filter's published covariances carry the error of "
                                  "every offsets' estimate with a std, the pre-trigger's mean too (all), or only the "
-                                 "batch start's and the far-field-corrected ones (start: the running step ~8 us a "
+                                 "batch start's and the far-field-corrected ones (start: the running step 3-4 us a "
                                  "sample cheaper at 30 coils); auto: all for ukf's whole-record run (track), start "
-                                 "for the running Tracker (stream: with all its 50 kHz loop does not keep up; "
-                                 "stream.md session 12); fixedlag (filter solver, point dipole) carries it always")
+                                 "for the running Tracker (stream: its 50 kHz loop is not shown to keep up with "
+                                 "all; stream.md sessions 12-13); fixedlag (filter solver, point dipole) carries it "
+                                 "always")
     offset_states: str = _opt("auto", "", "the causal filter (ukf, Tracker) carries each coil's DC offset as a "
                               "state it updates (on), or takes the offsets as exact (off: their error only in the "
                               "noise and the consider term); auto: on in ukf's whole-record run where the offsets "
