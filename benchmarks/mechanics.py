@@ -49,6 +49,7 @@ VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "dr
             "rts-qdipole-fixed": ("rts", {"ukf": {"q_dipole_select": "fixed"}}),
             "rts-dipole": ("rts", {"model": {"source": "dipole"}}),
             "rts-rest-keep": ("rts", {"ukf": {"smoother_rest": "keep"}}),
+            **{f"{m}-rest-{r}": (m, {"ukf": {"smoother_rest": r}}) for m in ("rts", "graph") for r in ("cut", "hold")},
             **{f"graph-jerk-1e{e}": ("graph", {"graph": {"motion": "white_jerk", "q_jerk": 10.0 ** e}})
                for e in range(9, 15)}}
 """Method names beside the estimators': a method and its configuration
@@ -63,7 +64,9 @@ configured, 1e10, the default on a point dipole before session 8; ``rts-qdipole-
 [ukf] q_dipole_select = "auto", q_dipole by the filter's likelihood where its track stops inside (the
 default since session 10); ``rts-qdipole-fixed``: q_dipole as configured, the default before; ``rts-dipole``:
 rts with [model] source = "dipole", no source test; ``rts-rest-keep``: rts with [ukf] smoother_rest = "keep",
-the samples after the track comes to rest kept in the smoother's passes, the default before session 12)."""
+the samples after the track comes to rest kept in the smoother's passes, the default before session 12;
+``rts-rest-cut`` / ``rts-rest-hold`` (and the graph's): [ukf] smoother_rest = "cut" (those samples left out) or
+"hold" (the rest model: the state held at rest from there, the samples' voltages measuring the offsets))."""
 
 EDGE = 10
 """Samples next to the planes left out of the 'interior' acceleration RMSE."""
@@ -155,6 +158,12 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
                         "entry_speed_track_truth": truth["entry_speed"],
                         "deflection": m["deflection"], "deflection_std": m["deflection_std"]})
         row.update(accel_metrics(tr.acceleration, tr.acceleration_std, truth, tr.valid))
+        if np.isfinite(truth["penetration_depth"]) and tr.valid.any():
+            # the track's own depth: its last valid sample's x from the entry plane (at rest: the stop)
+            last = int(np.flatnonzero(tr.valid)[-1])
+            row.update(track_depth=float(tr.state[last, 0] - sc.entry_x),
+                       track_depth_std=float(np.sqrt(max(tr.covariance[last, 0, 0], 0.0))),
+                       track_depth_truth=truth["penetration_depth"])
         rows.append(row)
     if variants:
         cfg = load_config()

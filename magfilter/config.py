@@ -134,7 +134,7 @@ RANGES: dict[str, tuple] = {
     "ukf.recoveries": (0, 1000, False, False),
     "ukf.smoother_offsets": ("variables", "fixed"),
     "ukf.consider_offsets": ("auto", "all", "start"),
-    "ukf.smoother_rest": ("cut", "keep"),
+    "ukf.smoother_rest": ("cut", "hold", "keep"),
     "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
     "graph.robust_k": (0.0, INF, True, True),

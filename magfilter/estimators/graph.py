@@ -179,6 +179,9 @@ class _Model:
         # and each interval's fraction inside the target for the drag law (None: no drag law)
         self.model_error = 0.0
         self.offset_sigma: np.ndarray | None = None
+        # the rest model ([ukf] smoother_rest = "hold"): the first sample at rest after the graph's
+        # last (its state held there, the later samples measuring the offsets; None: no rest model)
+        self.rest_hold: int | None = None
         self.drag_fraction: np.ndarray | None = None
         # the lever (set by the caller where used: a multipole with the drag law): each interval's
         # drag-law window is the reference point's, evaluated at the current estimate where True
@@ -284,6 +287,23 @@ def _voltage_factor(model: _Model, k: int) -> gtsam.CustomFactor:
         return _checked(r, [], [])
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, error)
+
+
+def _rest_factor(k: int) -> gtsam.CustomFactor:
+    """The rest model's pseudo-measurement on ``X(k)``: velocity and moment
+    rate zero, std :data:`~magfilter.estimators.ukf.REST_PSEUDO_STD` in the
+    graph's scaled states (units of the RTS track's std there)."""
+    idx = ukf_mod.AT_REST
+    sel = np.zeros((idx.size, 12))
+    sel[np.arange(idx.size), idx] = 1.0
+
+    def error(this, values, H):
+        s = values.atVector(X(k))
+        if H is not None:
+            H[0] = sel
+        return s[idx]
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(idx.size, ukf_mod.REST_PSEUDO_STD), [X(k)], error)
 
 
 def _motion_factor(k: int, fs: np.ndarray, qs: np.ndarray) -> gtsam.CustomFactor:
@@ -701,6 +721,8 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
     if model.n_shape:
         g.add(gtsam.PriorFactorVector(SHAPE, np.zeros(model.n_shape),
                                       gtsam.noiseModel.Isotropic.Sigma(model.n_shape, SHAPE_PRIOR)))
+    if model.rest_hold is not None:
+        g.add(_rest_factor(n - 1))
     if model.calibrate:
         c = shot.coils.position.shape[0]
         gc = cfg.graph
@@ -708,6 +730,14 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
         noise = (gtsam.noiseModel.Isotropic.Sigma(c, gc.offset_prior) if sig is None
                  else gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sig, float)))
         g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), noise))
+        if model.rest_hold is not None:
+            # a magnet at rest induces nothing: each later usable sample is its coil's offset plus noise
+            count, total, _ = ukf_mod.rest_offsets(model.z, model.mask, model.rest_hold)
+            have = count > 0
+            if have.any():
+                mean = np.where(have, total / np.maximum(count, 1.0), 0.0)
+                sd = np.where(have, 1.0 / np.sqrt(np.maximum(count, 1.0)), 1e6)
+                g.add(gtsam.PriorFactorVector(OFFSET, mean, gtsam.noiseModel.Diagonal.Sigmas(sd)))
         if model.gains:
             g.add(gtsam.PriorFactorVector(GAIN, np.ones(c), gtsam.noiseModel.Isotropic.Sigma(c, gc.gain_prior)))
     return g
@@ -989,10 +1019,18 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     # ... nor after the track comes to rest inside the target (rts's rule, [ukf] smoother_rest =
     # "cut": a magnet at rest induces only noise, whose fit moved the position and the moment and
     # the law's depth 7 std; mechanics.md session 12): the track ends REST_KEPT after the stop
+    # With "hold" (the rest model) the graph's last state is held at rest (velocity and moment rate 0)
+    # and the samples after it measure the offsets alone (ukf.trajectory_smooth's rest model)
     rest_text = "all samples kept ([ukf] smoother_rest = keep)"
-    if cfg.ukf.smoother_rest == "cut":
-        cut, rest_text = ukf_mod.rest_cut(shot, xs, ps, np.all(np.isfinite(xs), axis=1), "the graph")
-        if cut is not None and cut > k0 + 1:
+    rest_hold = None
+    if cfg.ukf.smoother_rest in ("cut", "hold"):
+        cut, rest_text = ukf_mod.rest_cut(shot, xs, ps, np.all(np.isfinite(xs), axis=1), "the graph",
+                                          model=cfg.ukf.smoother_rest)
+        if cut is not None and cut > k0 + 1 and cut <= n:
+            n = cut
+            if cfg.ukf.smoother_rest == "hold":
+                rest_hold = cut
+        elif cut is not None and cut > k0 + 1:
             n = min(n, cut)
         elif cut is not None:
             rest_text = f"all samples kept (the rest cut, sample {cut}, is not after the graph's start {k0})"
@@ -1066,6 +1104,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         model = _Model(shot, ch, scale, gc.robust, gc.robust_k, offsets or gains, gains, src)
         model.model_error = float(cfg.model.model_error)
         model.offset_sigma = pre_sigma
+        model.rest_hold = rest_hold
         if weights is not None:
             model.weights = weights.copy()
         values = gtsam.Values() if start is None else gtsam.Values(start)

@@ -1487,8 +1487,8 @@ def smoother_offset_prior(ch, cfg: Config) -> tuple[np.ndarray | None, str]:
 def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float, q_dipole: float, cfg: Config,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
                       offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
-                      offset_prior: np.ndarray | None = None, rest: int | None = None, tail: str = "test"
-                      ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+                      offset_prior: np.ndarray | None = None, rest: int | None = None, tail: str = "test",
+                      rest_model: str = "cut") -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
     the linear Kalman filter and RTS smoother from a diffuse prior at
@@ -1573,8 +1573,16 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         of :func:`smoother_offset_prior`'s (the causal batch start's, where
         nothing measured them: :class:`BatchStart`).
     rest : int, optional
-        Samples from ``rest`` on are left out, as the weak ones are: the
-        projectile at rest (:func:`rest_cut`).
+        Samples from ``rest`` on are left out of the Kalman passes, as the
+        weak ones are: the projectile at rest (:func:`rest_cut`).
+    rest_model : {"cut", "hold"}
+        With ``rest``: ``"cut"`` leaves those samples out altogether (the
+        track there is the motion model's prediction); ``"hold"`` is the
+        rest model (:func:`hold_at_rest`): from ``rest`` on the state is
+        held (velocity and moment rate pinned at zero by a pseudo-measurement
+        at ``rest``), and as a magnet at rest induces nothing, the samples'
+        voltages measure the coils' offsets alone (:func:`rest_offsets`),
+        which enter the offsets' elimination and the cost.
     tail : {"test", "cut"}
         Where the offsets are unknowns and a pre-trigger measured them: with
         ``"test"`` the passes take the whole record, and are made again with
@@ -1610,6 +1618,11 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     weak[first:] = np.max(np.abs(_whitened_voltages(shot, ch, x[first:], source)), axis=1) < WEAK
     if rest is not None:
         weak[rest:] = True               # at rest: noise only (rest_cut)
+    held = rest is not None and rest_model == "hold"
+    if held:
+        # the rest model: the samples at rest measure the offsets (h = 0 there), the state is held
+        rest_n, rest_sum, rest_sq = rest_offsets(z, mask, rest)
+        x = held_start(x, rest)
     mask = mask & ~weak[:, None]
     nc = z.shape[1]
     sig, why = smoother_offset_prior(ch, cfg)
@@ -1649,7 +1662,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     def total(xt: np.ndarray, ut: np.ndarray, ct: np.ndarray) -> float:
         return (trajectory_cost(shot, ch, xt, first, q_accel, q_dipole, src_of(ct), (z - ut[None], mask))
                 + (float(np.sum((ut[cols] / sig[cols]) ** 2)) if cols.size else 0.0)
-                + (float(np.sum((ct / SHAPE_PRIOR) ** 2)) if estimating else 0.0))
+                + (float(np.sum((ct / SHAPE_PRIOR) ** 2)) if estimating else 0.0)
+                + (float(np.sum(rest_sq - 2.0 * ut * rest_sum + rest_n * ut ** 2)) if held else 0.0))
 
     cost = total(x, u, cs)
     if cols.size or ns:
@@ -1668,6 +1682,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         src = src_of(ct)
         again = run_filter(shot, q_accel, q_dipole, (first, x[first].copy(), p0), ch, **opts,
                            linearise_at=x, source=src, zmask=(zu, mask))
+        pseudo = hold_at_rest(again, rest, s) if held else None
         gains = rts_gains(again, shot.time, q_accel, q_dipole)
         xn = rts_smooth(again, shot.time, q_accel, q_dipole, gains, covariance=False)[0]
         consider = None                  # the unknowns' part of the covariance (response, covariance)
@@ -1696,8 +1711,14 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 jpl = measurement_jacobians(shot, ch, xl, mp)[2]
             # the response S = dX/dtheta: one linear pass with the pass's own gains (the smoother
             # is linear in the measurements about this linearisation)
-            resp = parameter_response(again, shot.time, q_accel, q_dipole, hj, np.where(used, rinv, 0.0),
-                                      columns(jpl), gains)
+            if pseudo is None:
+                resp = parameter_response(again, shot.time, q_accel, q_dipole, hj, np.where(used, rinv, 0.0),
+                                          columns(jpl), gains)
+            else:
+                # the rest model's pseudo-measurement is one more update of the linear pass
+                resp = parameter_response(again, shot.time, q_accel, q_dipole,
+                                          *with_pseudo_rows(hj, np.where(used, rinv, 0.0), columns(jpl),
+                                                            rest - first, pseudo), gains)
             if offset_prior is not None:     # the causal start's: dX/du at the window's end (Tracker._consider)
                 again.info["offset_response_end"] = resp[-1, :, :nu].copy()
             lq = _scaled_cholesky(shot.time[first:], q, s)
@@ -1734,6 +1755,10 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             prior = np.r_[sig[cols] if nu else np.zeros(0), np.full(npar - nu, SHAPE_PRIOR)]
             info = b.T @ b + pm.T @ pm + np.diag(1.0 / prior ** 2)
             grad = b.T @ r0 - pm.T @ p0r - theta / prior ** 2
+            if held and nu:
+                # the samples at rest: z_c = u_c + noise on every coil (a held magnet induces nothing)
+                info[np.arange(nu), np.arange(nu)] += rest_n[cols]
+                grad[:nu] += rest_sum[cols] - rest_n[cols] * u[cols]
             try:
                 cov = np.linalg.inv(info)
                 d = cov @ grad
@@ -1852,7 +1877,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             # 0.944 -> 1.061 (hard_records_notes.md sessions 11-12)
             xc, pc, again = trajectory_smooth(shot, ch, x_in, first, q_accel, q_dipole, cfg, source, passes, p_in,
                                               offsets, shape, shape_test, offset_prior, rest=rest,
-                                              tail="cut")
+                                              tail="cut", rest_model=rest_model)
             if again is not None:
                 cut = again.info.pop("smoother_tail_samples_cut", 0)
                 again.info.update(smoother_tail_chi2=stat, auto_smoother_tail=(
@@ -2274,12 +2299,15 @@ covers the truth 100 % (eight) and 85 % (ten), c0's 95 % and 90 %
 (benchmarks/results/mechanics.md, session 12)."""
 
 
-def rest_cut(shot: Shot, x: np.ndarray, p: np.ndarray, valid: np.ndarray, what: str = "the passes"
-             ) -> tuple[int | None, str]:
+def rest_cut(shot: Shot, x: np.ndarray, p: np.ndarray, valid: np.ndarray, what: str = "the passes",
+             model: str = "cut") -> tuple[int | None, str]:
     """The first sample rts's passes (and the graph) leave out where the
     track comes to rest inside the target (:data:`REST_KEPT` after
     :func:`magfilter.mechanics.rest_start`), None where it does not; and the
-    ``auto_smoother_rest`` text (``what`` names who leaves them out)."""
+    ``auto_smoother_rest`` text (``what`` names who leaves them out;
+    ``model`` the ``[ukf] smoother_rest`` value: ``"hold"``, the rest model,
+    holds the track at rest from there and takes those samples' voltages
+    as the offsets' measurement, :func:`trajectory_smooth`)."""
     from .. import mechanics as mech
 
     k = mech.rest_start(x, p, valid, shot.entry_x, shot.exit_x)
@@ -2289,9 +2317,92 @@ def rest_cut(shot: Shot, x: np.ndarray, p: np.ndarray, valid: np.ndarray, what: 
     if cut >= shot.n_samples:
         return None, (f"all samples kept (at rest from {1e3 * shot.time[k]:.4g} ms, less than "
                       f"{1e3 * REST_KEPT:g} ms before the record ends)")
+    if model == "hold":
+        return cut, (f"held at rest from sample {cut} ({1e3 * shot.time[cut]:.4g} ms) in {what} (velocity and moment "
+                     f"rate 0; those samples' voltages measure the offsets): the track is at rest from "
+                     f"{1e3 * shot.time[k]:.4g} ms (sample {k}), {1e3 * REST_KEPT:g} ms moving freely; [ukf] "
+                     f"smoother_rest = hold")
     return cut, (f"samples from {cut} ({1e3 * shot.time[cut]:.4g} ms) left out of {what}: the track is at rest "
                  f"from {1e3 * shot.time[k]:.4g} ms (sample {k}), {1e3 * REST_KEPT:g} ms kept; [ukf] smoother_rest "
                  f"= cut")
+
+
+REST_PSEUDO_STD = 1e-4
+"""Std of the rest model's zero-velocity and zero moment-rate
+pseudo-measurement (:func:`hold_at_rest`), in units of the state's scale
+(:func:`magfilter.models.state_scale`: at least 10 m/s, ``|m| 1000/s``)."""
+
+AT_REST = np.r_[3:6, 9:12]
+"""The state components a magnet at rest holds at zero: velocity and moment rate."""
+
+
+def rest_offsets(z: np.ndarray, mask: np.ndarray, rest: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What the samples at rest (from ``rest`` on) say about each coil's
+    offset correction ``u_c`` (whitened units) under the rest model: a
+    magnet at rest induces nothing, so ``z_kc = u_c + noise``.  Returns the
+    count, sum and sum of squares of the usable whitened voltages per coil
+    (C,) each: their cost is ``sum_k (z_kc - u_c)^2 = sq - 2 u sum + n u^2``."""
+    use = mask[rest:]
+    zr = np.where(use, z[rest:], 0.0)
+    return use.sum(axis=0).astype(float), zr.sum(axis=0), (zr ** 2).sum(axis=0)
+
+
+def held_start(x: np.ndarray, rest: int) -> np.ndarray:
+    """A trajectory held at rest from sample ``rest`` on: the state there
+    with zero velocity and moment rate (the rest model's start for
+    :func:`trajectory_smooth`'s passes)."""
+    out = x.copy()
+    hold = x[rest].copy()
+    hold[AT_REST] = 0.0
+    out[rest:] = hold
+    return out
+
+
+def hold_at_rest(run: FilterRun, rest: int, scale: np.ndarray) -> np.ndarray:
+    """The rest model in a filter run (in place): at sample ``rest`` the
+    pseudo-measurement ``v = 0, dm/dt = 0`` (std :data:`REST_PSEUDO_STD`
+    of ``scale``), and from there on the state held (each later prior and
+    posterior the same), so that the RTS smoother ends on a projectile at
+    rest; the samples at rest must be masked in the run (their voltages
+    measure only the offsets: :func:`rest_offsets`).
+
+    Returns
+    -------
+    (6, 12) array
+        The pseudo-measurement's whitened Jacobian (per SI unit of the state),
+        for :func:`with_pseudo_rows`.
+    """
+    k = int(rest)
+    hs = np.zeros((AT_REST.size, 12))
+    hs[np.arange(AT_REST.size), AT_REST] = 1.0 / REST_PSEUDO_STD      # scaled coordinates
+    xs, ps = run.x[k] / scale, run.p[k] / np.outer(scale, scale)
+    gain = np.linalg.solve(hs @ ps @ hs.T + np.eye(AT_REST.size), hs @ ps).T
+    a = np.eye(12) - gain @ hs
+    xn = (xs - gain @ (hs @ xs)) * scale
+    pn = (a @ ps @ a.T + gain @ gain.T) * np.outer(scale, scale)
+    pn = 0.5 * (pn + pn.T)
+    run.x[k:], run.p[k:] = xn, pn
+    run.x_prior[k + 1:], run.p_prior[k + 1:] = xn, pn
+    return hs / scale[None, :]
+
+
+def with_pseudo_rows(jac: np.ndarray, weight: np.ndarray, columns: np.ndarray, k: int, rows: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`parameter_response`'s ``jac``, ``weight`` and ``columns``
+    with the rest model's pseudo-measurement (``rows``, (R, 12) whitened,
+    from :func:`hold_at_rest`) as R more channels at sample ``k`` (of the
+    response's samples), where no shot parameter enters."""
+    m, c, _ = jac.shape
+    r = rows.shape[0]
+    ja = np.zeros((m, c + r, 12))
+    ja[:, :c] = jac
+    ja[k, c:] = rows
+    wa = np.zeros((m, c + r))
+    wa[:, :c] = weight
+    wa[k, c:] = 1.0
+    ca = np.zeros((m, c + r, columns.shape[2]))
+    ca[:, :c] = columns
+    return ja, wa, ca
 
 
 def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
@@ -3049,7 +3160,9 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
             first = int(np.argmax(valid)) if valid.any() else run.k0
             if passes > 1 and np.all(np.isfinite(x[first:])):
                 # iterated smoother: Gauss-Newton on the whole trajectory, from a diffuse prior
-                rest, extra["auto_smoother_rest"] = (rest_cut(shot, x, p, valid) if cfg.ukf.smoother_rest == "cut"
+                rest_model = cfg.ukf.smoother_rest
+                rest, extra["auto_smoother_rest"] = (rest_cut(shot, x, p, valid, model=rest_model)
+                                                     if rest_model in ("cut", "hold")
                                                      else (None, "all samples kept ([ukf] smoother_rest = keep)"))
                 if rest is not None and rest <= first + 1:
                     rest, extra["auto_smoother_rest"] = None, (f"all samples kept (the rest cut, sample {rest}, "
@@ -3057,12 +3170,12 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                 shape, test = shape_unknowns(shot, cfg, run.source)
                 x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
                                                 offsets=cfg.ukf.smoother_offsets == "variables", shape=shape,
-                                                shape_test=test, rest=rest)
+                                                shape_test=test, rest=rest, rest_model=rest_model)
                 if again is not None:
                     chain_run = again
                     extra.update(again.info)
                     valid = again.processed.copy()
-                if rest is not None:
+                if rest is not None and rest_model == "cut":
                     # the samples left out at rest are the motion model's prediction alone (its position
                     # std grows to ~1 m in 15 ms): not the data's estimate, as in the graph's track
                     valid = valid.copy()
