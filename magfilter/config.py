@@ -295,9 +295,11 @@ class UkfConfig:
     recoveries: int = _opt(3, "re-seeds", "re-seeds allowed after a divergence")
     smoother_offsets: str = _opt("variables", "", "rts's Gauss-Newton passes: each coil's offset a shot-level "
                                  "unknown (variables: 1/sqrt(n) prior from a pre-trigger) or exact (fixed)")
-    smoother_rest: str = _opt("cut", "", "rts's passes and the graph on a track that comes to rest inside the target: leave out "
-                              "the samples from 1 ms after it comes to rest (cut: noise only, whose fit moved "
-                              "the position, moment and offsets; mechanics.md session 12) or keep them (keep)")
+    smoother_rest: str = _opt("hold", "", "rts's passes and the graph on a track that comes to rest inside the "
+                              "target, from 1 ms after it comes to rest: hold the state at rest (hold: velocity "
+                              "and moment rate 0, those samples' voltages measure the offsets; mechanics.md "
+                              "session 13), leave the samples out (cut, session 12) or keep them (keep: noise "
+                              "only, whose fit moved the position, moment and offsets)")
     offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns where the "
                                                          "first pass gave no std")
     consider_offsets: str = _opt("auto", "", "the causal filter's published covariances carry the error of "

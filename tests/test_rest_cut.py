@@ -1,7 +1,9 @@
-"""A track that comes to rest inside the target: rts's passes leave out the
-samples from :data:`magfilter.estimators.ukf.REST_KEPT` after the stop
-(``[ukf] smoother_rest = "cut"``), where a magnet at rest induces nothing
-but noise (benchmarks/results/mechanics.md, session 12)."""
+"""A track that comes to rest inside the target: from
+:data:`magfilter.estimators.ukf.REST_KEPT` after the stop rts's passes hold
+the state at rest and take the samples as the offsets' measurement (``[ukf]
+smoother_rest = "hold"``, the default) or leave them out (``"cut"``), where a
+magnet at rest induces nothing but noise (benchmarks/results/mechanics.md,
+sessions 12-13)."""
 
 import warnings
 
@@ -61,12 +63,12 @@ def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest():
     (``[ukf] smoother_rest = "keep"``, before session 12) the law's depth was
     0.7680 +- 0.0015 m for 0.7636 (2.9 std long; the whole record: 5.4 std):
     the smoother fitted their noise with a track drifting towards the
-    sensors.  Now they are left out from 1 ms after the track comes to rest
-    (0.7654 +- 0.0016, 1.1 std), and the depth is within 2 std."""
+    sensors.  With ``"cut"`` they are left out from 1 ms after the track comes
+    to rest (0.7654 +- 0.0016, 1.1 std), and the depth is within 2 std."""
     cut, sc, stop = sand_stop_shot(2)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        tr = run_method(cut, "rts", None, progress=False)
+        tr = run_method(cut, "rts", {"ukf": {"smoother_rest": "cut"}}, progress=False)
     m = tr.mechanics
     truth = mech.penetration_depth(np.array([float(np.linalg.norm(sc.velocity)), sc.c0, sc.drag]), np.zeros((3, 3)))[0]
     assert m["stopped_inside"] == 1
@@ -82,3 +84,31 @@ def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest():
     assert stop <= first_out <= stop + int(round((REST_KEPT + 2e-4) * rate))
     # the samples left out are the motion model's prediction alone: not valid, as in the graph's track
     assert tr.valid[first_out - 1] and not tr.valid[first_out:].any()
+
+
+def test_rest_model_holds_the_track_and_its_samples_measure_the_offsets():
+    """The rest model (``[ukf] smoother_rest = "hold"``) on the same shot:
+    from the sample where the cut would begin the track is held at rest
+    (velocity 0, the position and moment constant, still valid), and the
+    samples at rest, where a magnet induces nothing, measure the coils'
+    offsets: their posterior std is smaller than the cut's, which has only
+    the pre-trigger and the moving samples; the law's depth within 2 std."""
+    cut, sc, stop = sand_stop_shot(2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        held = run_method(cut, "rts", None, progress=False)                 # the default: hold
+        left = run_method(cut, "rts", {"ukf": {"smoother_rest": "cut"}}, progress=False)
+    text = held.info["auto_smoother_rest"]
+    assert "held at rest from sample" in text, text
+    k = int(text.split("held at rest from sample ")[1].split(" ")[0])
+    assert k == int(left.info["auto_smoother_rest"].split("samples from ")[1].split(" ")[0])
+    assert held.valid[k:].all()
+    assert np.max(np.abs(held.state[k:, 3:6])) < 1e-2                     # m/s
+    assert np.max(np.ptp(held.state[k:, :3], axis=0)) < 1e-6              # m
+    assert np.max(np.ptp(held.state[k:, 6:9], axis=0)) < 1e-6 * np.linalg.norm(held.state[k, 6:9])
+    ratio = held.info["smoother_offset_std_V"] / left.info["smoother_offset_std_V"]
+    assert np.all(ratio < 0.8), ratio
+    m = held.mechanics
+    truth = mech.penetration_depth(np.array([float(np.linalg.norm(sc.velocity)), sc.c0, sc.drag]), np.zeros((3, 3)))[0]
+    assert m["stopped_inside"] == 1
+    assert abs(m["penetration_depth"] - truth) < 2.0 * m["penetration_depth_std"]

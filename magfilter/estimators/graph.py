@@ -1030,6 +1030,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             n = cut
             if cfg.ukf.smoother_rest == "hold":
                 rest_hold = cut
+                rest_text += f" (the graph's last state, sample {cut - 1}, held; its track ends there)"
         elif cut is not None and cut > k0 + 1:
             n = min(n, cut)
         elif cut is not None:

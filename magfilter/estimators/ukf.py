@@ -2287,8 +2287,17 @@ def stops_inside(shot: Shot, run: FilterRun, q_accel: float, q_dipole: float) ->
 
 REST_KEPT = 1e-3
 """Time (s) after a track comes to rest inside the target
-(:func:`magfilter.mechanics.rest_start`) that rts's passes keep; the later
-samples are left out (``[ukf] smoother_rest = "cut"``).  A magnet at rest
+(:func:`magfilter.mechanics.rest_start`) that rts's passes keep moving
+freely; from there ``[ukf] smoother_rest = "hold"`` (the default since
+session 13) holds the state at rest (velocity and moment rate 0,
+:func:`hold_at_rest`) and takes the later samples as the offsets'
+measurement (:func:`rest_offsets`), ``"cut"`` leaves them out.  The rule:
+a magnet at rest induces nothing, so those samples can tell only the
+offsets; left in a moving model, their fit biased the state.  Against the
+cut (sand_stop 1 %, rts, seeds 0-9) the hold's depth error RMS is 1.65 ->
+1.17 mm (eight sensors) and 2.31 -> 1.71 mm (ten), the ten-sensor depth
+coverage 80 -> 100 % and c0's 90 -> 100 %; at 0.1 % 0.12 -> 0.10 and 0.18
+-> 0.15 mm (benchmarks/results/mechanics.md, session 13).  A magnet at rest
 induces no voltage: those samples are noise, and their fit moved the state
 the voltages do not see there (sand_stop at 1 %, eight sensors, seed 4:
 the position 20 mm = 12 std past the stop, a coil's offset 13 std; ten
