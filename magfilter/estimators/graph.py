@@ -1032,7 +1032,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 rest_hold = cut
                 rest_text += f" (the graph's last state, sample {cut - 1}, held; its track ends there)"
         elif cut is not None and cut > k0 + 1:
-            n = min(n, cut)
+            rest_text = f"all samples kept (the graph ends at sample {n - 1}, before the rest cut, sample {cut})"
         elif cut is not None:
             rest_text = f"all samples kept (the rest cut, sample {cut}, is not after the graph's start {k0})"
     cal = gc.calibrate
