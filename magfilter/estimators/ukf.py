@@ -2294,10 +2294,11 @@ session 13) holds the state at rest (velocity and moment rate 0,
 measurement (:func:`rest_offsets`), ``"cut"`` leaves them out.  The rule:
 a magnet at rest induces nothing, so those samples can tell only the
 offsets; left in a moving model, their fit biased the state.  Against the
-cut (sand_stop 1 %, rts, seeds 0-9) the hold's depth error RMS is 1.65 ->
-1.17 mm (eight sensors) and 2.31 -> 1.71 mm (ten), the ten-sensor depth
-coverage 80 -> 100 % and c0's 90 -> 100 %; at 0.1 % 0.12 -> 0.10 and 0.18
--> 0.15 mm (benchmarks/results/mechanics.md, session 13).  A magnet at rest
+cut (sand_stop 1 %, rts, seeds 0-19) the hold's depth error RMS is 1.34 ->
+0.91 mm (eight sensors) and 2.08 -> 1.53 mm (ten), the ten-sensor depth
+coverage 85 -> 100 % and c0's 90 -> 95 %; at 0.1 % (seeds 0-9) 0.12 -> 0.10
+and 0.18 -> 0.15 mm; the graph likewise (benchmarks/results/mechanics.md,
+session 13).  A magnet at rest
 induces no voltage: those samples are noise, and their fit moved the state
 the voltages do not see there (sand_stop at 1 %, eight sensors, seed 4:
 the position 20 mm = 12 std past the stop, a coil's offset 13 std; ten
