@@ -305,3 +305,27 @@ def coil_flux(p: np.ndarray, m: np.ndarray, position: np.ndarray, axis: np.ndarr
     from magfilter.physics import coil_flux_density
 
     return coil_flux_density(p[None], m[None], position, axis)[0]
+
+
+def test_a_passed_peak_without_pretrigger_starts_from_the_batch_solve():
+    """On a record without a pre-trigger whose signal passed its first peak
+    (the near process-model shot of seed 16: the first coil plane passed,
+    the field weak between the planes) before a batch start fell below
+    ``[seed] start_position_std``, the Tracker starts from the batch solve
+    accepted up to ``max_position_std`` (``Tracker._passed_batch``), not
+    from the pointwise fallback, whose constant of integration is not
+    known there: before, the filter started at sample 40 from a pointwise
+    seed 74 mm off along x, its first estimate's position NEES far above
+    chi-square's 0.999 quantile."""
+    from scipy.stats import chi2
+
+    shot, _, _ = _near_shot(16)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(shot, "ukf", {"seed": {"workers": 1}})
+    k0 = int(np.flatnonzero(tr.valid)[0])
+    assert tr.info["init_source"] == "batch"
+    assert "< [seed] max_position_std" in tr.info["auto_init"]
+    e = tr.state[k0, :3] - shot.truth[k0, :3]
+    assert float(e @ np.linalg.solve(tr.covariance[k0, :3, :3], e)) < chi2.ppf(0.999, 3)
+    assert np.linalg.norm(e) < 0.01

@@ -3509,7 +3509,9 @@ class Tracker:
     check on them), tried also before the pre-trigger is complete on a
     record whose signal is up already (some channel above
     :data:`EARLY_LEVEL` noise deviations); the pointwise seed below only
-    once the signal has passed its peak or stalled.  With ``"pointwise"``:
+    once the signal has passed its peak or stalled (on a record without a
+    pre-trigger, first the batch start accepted up to ``[seed]
+    max_position_std``: :meth:`_passed_batch`).  With ``"pointwise"``:
     the pointwise seed (:func:`magfilter.estimators.seed.initial_state`);
     attempts are made every
     ``retry`` samples once some channel exceeds ``start_level`` noise
@@ -3761,7 +3763,8 @@ class Tracker:
         (:class:`BatchStart`, one search per window start, warm from its
         previous attempt), which :func:`scan_start` makes on a whole record;
         else, or once the signal has passed its peak or stalled with no batch
-        start accepted, the pointwise seed."""
+        start accepted, the pointwise seed (on a record without a
+        pre-trigger, first :meth:`_passed_batch`)."""
         from ..data import MagfilterError
         from .fluxfit import determined_samples, flux_problem
 
@@ -3792,6 +3795,10 @@ class Tracker:
         passed = passed_peak(snr[first:], determined[first:])
         if self.cfg.seed.start == "batch" and not passed:
             return None
+        if passed and self.cfg.seed.start == "batch" and not ch.n_pretrigger:
+            got = self._passed_batch(shot, ch, first)
+            if got is not None:
+                return got
         if not passed:
             self.probes += 1
             if not self._probe(shot, ch):
@@ -3810,6 +3817,40 @@ class Tracker:
             return None
         return (k0, x0, p0), dict(info, init_source="pointwise",
                                   auto_init=_pointwise_why(k0, False, self.cfg.seed.start), **note)
+
+    def _passed_batch(self, shot: Shot, ch, first: int) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
+        """Once the signal has passed its peak on a record without a
+        pre-trigger: the batch start at the last sample but one accepted up
+        to ``[seed] max_position_std`` (the pointwise fallback's own limit)
+        instead of ``start_position_std``, warm from the search's last
+        consistent solve; ``((k0, x0, p0), info)`` or None (then the
+        pointwise fallback, as before).
+
+        The pointwise seed integrates the field from the record's first
+        sample, which it takes as zero less a far field extrapolated from
+        its own fits; without a pre-trigger that sample is near the array,
+        and the seed's covariance leaves the constant's error out (process
+        model 0.7 m start, 0.1 %, seed 16: the seed 74 mm off along x at 8
+        of its deviations, position NEES 68; fed the true constant, 2 mm at
+        NEES 1).  The batch solve fits the voltages, which hold no such
+        constant, and its covariance is the solve's (the same shot: 2 mm at
+        a position std of 3.4 mm, rejected by the 3 mm limit only).
+        """
+        import dataclasses
+
+        sc = self.cfg.seed
+        cfg = dataclasses.replace(self.cfg, seed=dataclasses.replace(sc, start_position_std=float(sc.max_position_std)))
+        wide = BatchStart(cfg, offsets=True)
+        if self._search is not None:
+            wide.trajectory = self._search[1].trajectory
+        got = wide.attempt(shot, ch, shot.n_samples - 2, first)
+        self.attempts += wide.attempts
+        if got is None:
+            return None
+        said = got[1]["auto_init"].replace("< [seed] start_position_std", "< [seed] max_position_std")
+        got[1]["auto_init"] = (said + "; the signal had passed its peak with no start below [seed] start_position_std"
+                               ", and without a pre-trigger the pointwise seed's constant of integration is not known")
+        return got
 
     def _probe(self, shot: Shot, ch) -> bool:
         """The cheap test before a full seed: one cold fit at the latest
