@@ -150,7 +150,9 @@ def test_the_attempt_cap_spaces_attempts_and_says_so():
     """With no window accepted (a position std threshold no window meets),
     after ``[seed] start_attempts`` failures the gap to the next attempt
     doubles each time; the scan says so, and so does the causal track (the
-    Tracker's search, whose start then falls to the pointwise seed)."""
+    Tracker's search, whose start then falls to the batch start accepted up
+    to ``[seed] max_position_std`` in the pointwise seed's place: this
+    record has no pre-trigger, ``Tracker._passed_batch``)."""
     shot, ch, _ = _near_shot(1)
     cfg = load_config(overrides={"seed": {"start_attempts": 2, "start_position_std": 1e-5}})
     w, stride = int(cfg.seed.init_window), int(cfg.seed.start_stride)
@@ -180,7 +182,8 @@ def test_the_attempt_cap_spaces_attempts_and_says_so():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         tr = run_method(shot, "ukf", cfg)
-    assert tr.info["init_source"] == "pointwise" and "start_attempts" in tr.info["auto_start_cap"]
+    assert tr.info["init_source"] == "batch" and "start_attempts" in tr.info["auto_start_cap"]
+    assert "< [seed] max_position_std" in tr.info["auto_init"]
 
 
 def test_the_pointwise_seed_reuses_its_cold_fits():

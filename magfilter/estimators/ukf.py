@@ -3795,10 +3795,6 @@ class Tracker:
         passed = passed_peak(snr[first:], determined[first:])
         if self.cfg.seed.start == "batch" and not passed:
             return None
-        if passed and self.cfg.seed.start == "batch" and not ch.n_pretrigger:
-            got = self._passed_batch(shot, ch, first)
-            if got is not None:
-                return got
         if not passed:
             self.probes += 1
             if not self._probe(shot, ch):
@@ -3815,16 +3811,25 @@ class Tracker:
             k0, x0, p0, info = initial_state(shot, self.cfg, ch, fallback=passed, cold=cold)
         except MagfilterError:
             return None
+        if passed and self.cfg.seed.start == "batch" and not ch.n_pretrigger:
+            got = self._passed_batch(shot, ch, first)
+            if got is not None:
+                got[1].update(note)
+                return got
         return (k0, x0, p0), dict(info, init_source="pointwise",
                                   auto_init=_pointwise_why(k0, False, self.cfg.seed.start), **note)
 
     def _passed_batch(self, shot: Shot, ch, first: int) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
-        """Once the signal has passed its peak on a record without a
+        """Where the pointwise fallback would start the filter (the signal
+        passed its peak with no batch start accepted) on a record without a
         pre-trigger: the batch start at the last sample but one accepted up
-        to ``[seed] max_position_std`` (the pointwise fallback's own limit)
-        instead of ``start_position_std``, warm from the search's last
-        consistent solve; ``((k0, x0, p0), info)`` or None (then the
-        pointwise fallback, as before).
+        to ``[seed] max_position_std`` (the fallback's own limit) instead
+        of ``start_position_std``, warm from the search's last consistent
+        solve; ``((k0, x0, p0), info)`` or None (then the pointwise seed, as
+        before).  Only in its place: where no pointwise seed is determined
+        the Tracker waits as before (a wide batch start with the offsets
+        unknown, accepted there, made complex_manoeuvre late 0.1 % with
+        every fault, seed 2, 2.76 mm at coverage 0.72 against 1.49 at 1.00).
 
         The pointwise seed integrates the field from the record's first
         sample, which it takes as zero less a far field extrapolated from
