@@ -292,6 +292,59 @@ def flagged(rows: list[dict], commit: str) -> str:
     return "\n".join(lines)
 
 
+GOAL_METHODS = ("ukf", "rts", "graph", "fixedlag")
+"""The methods issue 11's goals name."""
+
+
+def goals(rows: list[dict], seeds: int = 3) -> str:
+    """Markdown table: issue 11's goals on the current default rows of seeds
+    ``0 .. seeds - 1``, per cell and method of :data:`GOAL_METHODS`: each
+    seed's RMSE over the same seed's far clean row (same scenario, noise and
+    method; median and largest; goal for rts and graph at 0.1 and 1 %: at
+    most 1.5), the 95 % position coverage (median, range; goal 0.90-0.98 for
+    all four, judged on the median: one seed's coverage is of a few hundred
+    correlated samples), the smallest valid fraction inside the array (goal for ukf
+    and fixedlag: 0.95) and the events (goal: entry and exit where the
+    scenario has planes, i.e. sand_target here), with the commits the rows
+    were run on and the goals missed."""
+    current = [r for r in rows if r.get("config", "{}") == "{}" and not r.get("superseded") and r["seed"] < seeds
+               and r["method"] in GOAL_METHODS]
+    by = {_key(r)[:6]: r for r in current}
+    cells: dict = {}
+    for r in current:
+        cells.setdefault((r["scenario"], r["start"], r["faults"], r["noise"], r["method"]), []).append(r)
+    lines = ["| scenario | start | faults | noise | method | seeds | commits | RMSE / far clean (median, max) | "
+             "95 % coverage (median; range) | valid in array (min) | events | goals missed |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for k in sorted(cells, key=lambda k: (k[0], k[1], list(FAULTS).index(k[2]), k[3], GOAL_METHODS.index(k[4]))):
+        g = cells[k]
+        ok = [r for r in g if "error" not in r]
+        miss = [f"{len(g) - len(ok)} error(s)"] if len(ok) < len(g) else []
+        ratio = []
+        for r in ok:
+            ref = by.get((k[0], "far", "clean", k[3], r["seed"], k[4]))
+            if k[3] > 0 and ref is not None and "error" not in ref and ref["rmse_mm"] > 0:
+                ratio.append(r["rmse_mm"] / ref["rmse_mm"])
+        if k[4] in ("rts", "graph") and ratio and max(ratio) > 1.5:
+            miss.append("1.5x")
+        cov = [r["coverage"] for r in ok if np.isfinite(r["coverage"])]
+        low, high = bool(cov) and np.median(cov) < 0.90, bool(cov) and np.median(cov) > 0.98
+        if low or high:
+            miss.append("coverage " + "/".join(w for w, f in (("low", low), ("high", high)) if f))
+        val = [r["valid_frac"] for r in ok]
+        if k[4] in ("ukf", "fixedlag") and val and min(val) < 0.95:
+            miss.append("valid")
+        ev = sorted({r.get("events", "") or "-" for r in ok})
+        if k[0] == "sand_target" and any(r.get("events", "") != "entry,exit" for r in ok):
+            miss.append("events")
+        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]:g} | {k[4]} | {len(g)} | "
+                     f"{','.join(sorted({str(r.get('commit', '?')) for r in g}))} | "
+                     + (f"{np.median(ratio):.2f}, {max(ratio):.2f}" if ratio else "-") + " | "
+                     + (f"{np.median(cov):.2f}; {min(cov):.2f}-{max(cov):.2f}" if cov else "-") + " | "
+                     + (f"{min(val):.2f}" if val else "-") + f" | {','.join(ev)} | {', '.join(miss) or 'met'} |")
+    return "\n".join(lines)
+
+
 def mark_superseded(rows: list[dict]) -> bool:
     """Mark a row superseded (a 'before' row) exactly when a later row of the
     same shot, method and configuration exists; return whether any flag
@@ -378,6 +431,8 @@ def main() -> None:
     text = "\n\n".join((f"### Configuration {c} against the defaults\n\n" + compare(done, c)) if c != "{}"
                          else "### Default configuration (the latest row of each shot and method)\n\n"
                          + table(current, c) for c in configs)
+    text += (f"\n\n### Issue 11's goals on the current rows, seeds 0-{a.seeds - 1} (`goals`; noise 0: no RMSE ratio)"
+             "\n\n" + goals(done, a.seeds))
     if any(r.get("superseded") for r in done):
         text += "\n\n### Re-run rows: before (earlier commits) and after\n\n" + before_after(done)
         text += (f"\n\n### Rows re-run on {commit} worse than their before row, or lost (per seed; `flagged`)"
