@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -222,3 +223,31 @@ def test_offset_states_are_the_same_sample_by_sample_and_in_blocks():
     ks = np.flatnonzero(run.processed)
     np.testing.assert_array_equal(np.stack([last[k][0] for k in ks]), run.x[ks])
     np.testing.assert_array_equal(np.stack([last[k][1] for k in ks]), run.p[ks])
+
+
+def test_a_wide_start_widens_the_offsets_prior():
+    """A start accepted only under ``[seed] max_position_std``
+    (``Tracker._passed_batch``: ``init_offsets_wide``) takes its offsets'
+    covariance, and its response in the state's, times
+    ``START_OFFSETS_INFLATION`` squared; a normal batch start takes the
+    fit's own (``OFFSET_STATES_INFLATION``)."""
+    rng = np.random.default_rng(5)
+    c = 4
+    x0 = np.array([0.0, 0.0, -0.5, 0.0, 0.0, 800.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0])
+    sc = state_scale(x0)
+    a = rng.normal(size=(12, 12))
+    b = rng.normal(size=(c, c))
+    cov = b @ b.T + c * np.eye(c)
+    resp = rng.normal(size=(12, c)) * sc[:, None] * 1e-3
+    # the start's covariance holds its offsets' response (as a batch start's does)
+    p0 = (a @ a.T + 12 * np.eye(12)) * np.outer(sc, sc) * 1e-6 + resp @ cov @ resp.T
+    ch = SimpleNamespace(offset_kind="batch start", noise=np.ones(c), offset_std=None)
+    info = {"init_offsets_cov": cov, "init_offsets_response": resp}
+    _, narrow = ukf.offset_states_prior(ch, info, (0, x0, p0), 10.0)
+    _, wide = ukf.offset_states_prior(ch, dict(info, init_offsets_wide=True), (0, x0, p0), 10.0)
+    f2 = ukf.START_OFFSETS_INFLATION ** 2
+    assert ukf.START_OFFSETS_INFLATION > ukf.OFFSET_STATES_INFLATION
+    np.testing.assert_allclose(narrow[12:, 12:], ukf.OFFSET_STATES_INFLATION ** 2 * cov, rtol=1e-12)
+    np.testing.assert_allclose(wide[12:, 12:], f2 * cov, rtol=1e-12)
+    np.testing.assert_allclose(wide[:12, 12:], f2 * (resp / sc[:, None]) @ cov, rtol=1e-12)
+    assert np.all(np.linalg.eigvalsh(wide) > 0)

@@ -4050,7 +4050,10 @@ class Tracker:
             return None
         said = got[1]["auto_init"].replace("< [seed] start_position_std", "< [seed] max_position_std")
         got[1]["auto_init"] = (said + "; the signal had passed its peak with no start below [seed] start_position_std"
-                               ", and without a pre-trigger the pointwise seed's constant of integration is not known")
+                               ", and without a pre-trigger the pointwise seed's constant of integration is not known"
+                               f"; its offsets' covariance widened {START_OFFSETS_INFLATION:g}x for the offsets as "
+                               "states (a start this weak: its fit's covariance is too narrow)")
+        got[1]["init_offsets_wide"] = True
         return got
 
     def _probe(self, shot: Shot, ch) -> bool:
@@ -5008,6 +5011,12 @@ def offset_states_decision(mode: str, ch, info: dict, offline: bool) -> tuple[bo
     if not offline:
         return False, ("off (auto, running Tracker: the augmented update is not real time at 30 coils); the "
                        "offsets taken as exact, their error in the noise")
+    if batch and ch.noise_floored:
+        # hard_records late, noise 0, seed 0 (s13figs, 245ce19): RMSE 0.11-0.85x off's but coverage
+        # complex_manoeuvre offsets 0.53 -> 0.13, straight_yaw all 1.00 -> 0.00: the bands are the product
+        return False, ("off (auto): the offsets are the batch start's estimates, but the noise is at its floor (a "
+                       "noise-free record, where the states' bands are not honest); the offsets taken as exact, "
+                       "their error in the noise")
     if batch:
         return True, ("on (auto): the offsets are the batch start's estimates (no pre-trigger measured them); "
                       "each coil's offset a state of the filter from the start's joint covariance, no consider term")
@@ -5054,7 +5063,11 @@ def offset_states_prior(ch, info: dict, init: tuple, offset_prior: float) -> tup
     pa = np.zeros((12 + c, 12 + c))
     pa[:12, :12] = p0 / np.outer(sc, sc)
     if ch.offset_kind == "batch start" and "init_offsets_cov" in info:
-        f2 = OFFSET_STATES_INFLATION ** 2
+        # a wide start (Tracker._passed_batch: accepted only under [seed] max_position_std, at a weak signal)
+        # widens as the stream's path does: complex_manoeuvre late 0.1 % seed 5 (the only hard_records row it
+        # starts, seeds 0-5), offsets / all: 1.021 mm at coverage 0.70 / 1.868 at 0.49 -> 0.555 at 0.97 /
+        # 0.694 at 0.94 (x1: the fit's covariance too narrow there, as at seed 3's start)
+        f2 = (START_OFFSETS_INFLATION if info.get("init_offsets_wide") else OFFSET_STATES_INFLATION) ** 2
         cov = np.asarray(info["init_offsets_cov"], float)
         r = np.asarray(info["init_offsets_response"], float) / sc[:, None]
         pbb = f2 * cov
