@@ -12,7 +12,12 @@ with the tilt held at 0 deg (axis along the track) or at 90 deg (no
 rotation), and the tumbling shot at the tilt-0 shot's noise std.  ``--configs``: JSON overrides run on the as-is shots.
 
     python benchmarks/tumbling_start.py [--seeds 3] [--starts far,late] [--noise 0.01]
-        [--configs '{"ukf": {"iterations": 4}}' ...]
+        [--configs '{"ukf": {"iterations": 4}}' ...] [--start-cov-scale 1] [--fixedlag]
+
+``--start-cov-scale K`` multiplies the accepted batch start's covariance by
+K in the configs table (an experiment: the start is accepted on its own
+std as before; the library has no such option).  ``--fixedlag``: the
+fixedlag rows of the as-is shots, with the whole-record start's sample.
 """
 
 from __future__ import annotations
@@ -74,12 +79,30 @@ def figures(shot, tr, width: float) -> dict:
             "recoveries": tr.info.get("auto_recoveries", 0)}
 
 
+def scale_start(k: float) -> None:
+    """Multiply every accepted batch start's covariance by ``k`` (this process only)."""
+    from magfilter.estimators import ukf
+
+    solve = ukf.BatchStart._solve_at
+
+    def scaled(self, *args, **kwargs):
+        got = solve(self, *args, **kwargs)
+        if got is None:
+            return None
+        (m, x0, p0), info = got
+        return (m, x0, k * p0), info
+
+    ukf.BatchStart._solve_at = scaled
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--starts", default="far,late")
     ap.add_argument("--noise", type=float, default=0.01)
     ap.add_argument("--configs", nargs="*", default=[])
+    ap.add_argument("--start-cov-scale", type=float, default=1.0)
+    ap.add_argument("--fixedlag", action="store_true")
     args = ap.parse_args()
     from magfilter.estimators import run_method
     from magfilter.scenario import load_scenario
@@ -105,8 +128,21 @@ def main() -> None:
                       f"{f['region0']} / {f['start']} | {f['nees']:.1f} | "
                       f"{', '.join(f'{v:+.1f}' for v in f['err_mm'])} | {f['head']:.2f} / {f['rest']:.2f} / "
                       f"{f['fast']:.2f} | {1e6 * f['noise']:.0f} | {f['recoveries']} |", flush=True)
+    if args.fixedlag:
+        print("\n| fixedlag, as is: start | seed | RMSE mm | coverage | valid | first array sample / start sample |")
+        print("|---|---|---|---|---|---|")
+        for start in args.starts.split(","):
+            for seed in range(args.seeds):
+                shot = shot_of(start, seed, args.noise, None)
+                tr = run_method(shot, "fixedlag", {"seed": {"workers": 1}})
+                f = figures(shot, tr, width)
+                print(f"| {start} | {seed} | {f['rmse']:.3g} | {f['coverage']:.2f} | {f['valid']:.2f} | "
+                      f"{f['region0']} / {tr.info.get('init_sample')} |", flush=True)
     if args.configs:
-        print("\n| start | seed | " + " | ".join(args.configs) + " |")
+        if args.start_cov_scale != 1.0:
+            scale_start(args.start_cov_scale)
+        print(f"\nstart covariance x{args.start_cov_scale:g}" if args.start_cov_scale != 1.0 else "")
+        print("| start | seed | " + " | ".join(args.configs) + " |")
         print("|---|---|" + "---|" * len(args.configs))
         for start in args.starts.split(","):
             for seed in range(args.seeds):
