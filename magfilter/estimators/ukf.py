@@ -1642,6 +1642,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         seen = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > TAIL_SEEN)
         tested_tail = bool(seen.size) and seen[-1] + 1 > first and bool(mask[seen[-1] + 1:].any())
     tail_cut = 0
+    signal_end = None                    # the first sample the cut after the signal leaves out
     if ch.cut_after_signal or (tested_tail and tail == "cut"):
         # the graph's rule (Channels.cut_after_signal: offsets not a pre-trigger's, or noise at the
         # floor): after the last sample where some channel sees the projectile (STRONG deviations),
@@ -1652,6 +1653,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         strong = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > level)
         if strong.size and strong[-1] + 1 > first:
             tail_cut = int(np.sum(mask[strong[-1] + 1:].any(axis=1)))
+            signal_end = int(strong[-1] + 1) if ch.cut_after_signal and tail_cut else None
             mask = mask.copy()
             mask[strong[-1] + 1:] = False
     cols = np.flatnonzero(mask[first:].any(axis=0)) if offsets and sig is not None else np.zeros(0, int)
@@ -1901,6 +1903,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         p = p()                          # the accepted pass's covariance
     if run is not None:
         run.info.update(tail_info)
+        if signal_end is not None:
+            run.info["smoother_signal_end"] = signal_end
     if run is not None and offsets:
         run.info.update({
             "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why}; {done} passes)"
@@ -1923,6 +1927,49 @@ TAIL_PROBABILITY = 0.999
 """Quantile of chi-square (one degree of freedom a coil) over which the
 offsets the smoother's passes give with the record's tail contradict the
 pre-trigger's (:func:`tail_contradicts`)."""
+
+
+def after_signal(x: np.ndarray, p: np.ndarray, x_rts: np.ndarray, p_rts: np.ndarray, end: int | None,
+                 rest: int | None = None) -> tuple[np.ndarray, np.ndarray, str]:
+    """rts's track after the last sample where some channel sees the
+    projectile strongly: where the Gauss-Newton passes left those samples
+    out (:attr:`Channels.cut_after_signal <magfilter.preprocess.Channels.cut_after_signal>`:
+    offsets no pre-trigger measured), their trajectory there is the motion
+    model's prediction from sample ``end - 1`` alone, which does not follow a
+    deceleration after it (sand_target late 1 %: the last strong sample is
+    inside the array, and the prediction was off by 39 mm at its end and
+    1.3 m at the record's, at coverage 0.66).  The first RTS pass (``x_rts``,
+    ``p_rts``) took those samples with the first pass's offsets, whose error
+    its measurement noise carries: from ``end`` on (up to ``rest``, where
+    the rest model holds the state) the track is that pass's.
+
+    Parameters
+    ----------
+    x, p : (N, 12), (N, 12, 12) arrays
+        The passes' track.
+    x_rts, p_rts : (N, 12), (N, 12, 12) arrays
+        The first RTS pass's track (finite where ``x`` is).
+    end : int or None
+        The first sample the passes left out after the signal (their
+        ``smoother_signal_end``); None where they kept the tail.
+    rest : int, optional
+        The rest cut's sample.
+
+    Returns
+    -------
+    x, p : arrays
+        The track, copies where changed.
+    said : str
+        The ``auto_smoother_after_signal`` text.
+    """
+    if end is None:
+        return x, p, "the passes' (they kept every sample after the signal)"
+    stop = x.shape[0] if rest is None else max(int(rest), end)
+    x, p = x.copy(), p.copy()
+    x[end:stop], p[end:stop] = x_rts[end:stop], p_rts[end:stop]
+    return x, p, (f"the first RTS pass's from sample {end} to {stop} (the passes left out the samples after the "
+                  "last one where a channel sees the projectile strongly: their track there is the motion "
+                  "model's prediction)")
 
 
 def tail_contradicts(shift: np.ndarray, post_std: np.ndarray, prior_std: np.ndarray) -> tuple[bool, float, float]:
@@ -3169,6 +3216,7 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                     rest, extra["auto_smoother_rest"] = None, (f"all samples kept (the rest cut, sample {rest}, "
                                                                f"is not after the passes' first sample {first})")
                 shape, test = shape_unknowns(shot, cfg, run.source)
+                x_rts, p_rts = x, p
                 x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
                                                 offsets=cfg.ukf.smoother_offsets == "variables", shape=shape,
                                                 shape_test=test, rest=rest, rest_model=rest_model)
@@ -3176,6 +3224,8 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                     chain_run = again
                     extra.update(again.info)
                     valid = again.processed.copy()
+                    x, p, extra["auto_smoother_after_signal"] = after_signal(
+                        x, p, x_rts, p_rts, extra.pop("smoother_signal_end", None), rest)
                 if rest is not None and rest_model == "cut":
                     # the samples left out at rest are the motion model's prediction alone (its position
                     # std grows to ~1 m in 15 ms): not the data's estimate, as in the graph's track
