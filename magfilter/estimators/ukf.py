@@ -1963,7 +1963,7 @@ def after_signal(x: np.ndarray, p: np.ndarray, x_rts: np.ndarray, p_rts: np.ndar
         The ``auto_smoother_after_signal`` text.
     """
     if end is None:
-        return x, p, "the passes' (they kept every sample after the signal)"
+        return x, p, "the passes' (no cut after the signal)"
     stop = x.shape[0] if rest is None else max(int(rest), end)
     x, p = x.copy(), p.copy()
     x[end:stop], p[end:stop] = x_rts[end:stop], p_rts[end:stop]
