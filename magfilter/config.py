@@ -314,8 +314,9 @@ class UkfConfig:
                               "state it updates (on), or takes the offsets as exact (off: their error only in the "
                               "noise and the consider term); auto: on in ukf's whole-record run where the offsets "
                               "are the batch start's estimates (no pre-trigger measured them), off in the running "
-                              "Tracker (stream: the augmented update is not real time at 30 coils); the track's "
-                              "auto_offset_states says which and why")
+                              "Tracker (stream: the augmented update is not real time at 30 coils); with the offsets as "
+                              "states the update is always the iterated EKF's (update = ukf not used there); the "
+                              "track's auto_offset_states says which and why")
     q_dipole_select: str = _opt("auto", "", "rts's q_dipole: where the first RTS pass stops inside the target, "
                                 "the filter's innovation likelihood, decades down from [model] q_dipole to 1e8 "
                                 "(auto), or as configured (fixed); auto is the default since the drag-law "

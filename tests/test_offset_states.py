@@ -192,12 +192,15 @@ def test_track_says_offset_states(mode):
     said = tr.info["auto_offset_states"]
     if mode == "auto":
         assert said.startswith("on (auto)") and "offset_states_V" in tr.info
+        # no consider term on this path, and the track says so (not the exact path's term)
+        assert tr.info["auto_consider_offsets"].startswith("none: the offsets are states")
         # the offsets it ends with: near the simulated ones on the coils it saw (each within 5 std)
         err = tr.info["offset_states_V"] - shot.attrs["fault_offsets_V"]
         std = tr.info["offset_states_std_V"]
         assert np.all(np.isfinite(err)) and np.mean(np.abs(err) < 5 * std) >= 0.9
     else:
         assert said.startswith("off ([ukf] offset_states = off)") and "offset_states_V" not in tr.info
+        assert tr.info["auto_consider_offsets"].startswith("every offsets' estimate's error")
 
 
 def test_offset_states_are_the_same_sample_by_sample_and_in_blocks():

@@ -1034,7 +1034,9 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             n = cut
             if cfg.ukf.smoother_rest == "hold":
                 rest_hold = cut
-                rest_text += f" (the graph's last state, sample {cut - 1}, held; its track ends there)"
+                rest_text += (f" (in the graph: the rest pseudo-factor on its last state, sample {cut - 1}, "
+                              f"not on sample {cut} as in rts; the samples from {cut} on only as the offsets' "
+                              f"measurement where the offsets are variables; its track ends there)")
         elif cut is not None and cut > k0 + 1:
             rest_text = f"all samples kept (the graph ends at sample {n - 1}, before the rest cut, sample {cut})"
         elif cut is not None:

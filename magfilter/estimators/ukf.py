@@ -1589,7 +1589,13 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         held (velocity and moment rate pinned at zero by a pseudo-measurement
         at ``rest``), and as a magnet at rest induces nothing, the samples'
         voltages measure the coils' offsets alone (:func:`rest_offsets`),
-        which enter the offsets' elimination and the cost.
+        which enter the offsets' elimination and the cost; where the offsets
+        are not unknowns (``offsets`` false, or no column to estimate) those
+        samples are left out altogether.  The cost that accepts or halves a
+        pass (its ``total``) counts the samples at rest but not the
+        pseudo-measurement's own term, so a pass's cost comparison does not
+        see the hold (harmless while its std, :data:`REST_PSEUDO_STD`, is
+        1e-4 of the scale).
     tail : {"test", "cut"}
         Where the offsets are unknowns and a pre-trigger measured them: with
         ``"test"`` the passes take the whole record, and are made again with
@@ -2284,7 +2290,8 @@ def rest_cut(shot: Shot, x: np.ndarray, p: np.ndarray, valid: np.ndarray, what: 
                       f"{1e3 * REST_KEPT:g} ms before the record ends)")
     if model == "hold":
         return cut, (f"held at rest from sample {cut} ({1e3 * shot.time[cut]:.4g} ms) in {what} (velocity and moment "
-                     f"rate 0; those samples' voltages measure the offsets): the track is at rest from "
+                     f"rate 0; those samples' voltages measure the offsets where they are unknowns, else "
+                     f"are left out): the track is at rest from "
                      f"{1e3 * shot.time[k]:.4g} ms (sample {k}), {1e3 * REST_KEPT:g} ms moving freely; [ukf] "
                      f"smoother_rest = hold")
     return cut, (f"samples from {cut} ({1e3 * shot.time[cut]:.4g} ms) left out of {what}: the track is at rest "
@@ -3364,8 +3371,14 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
     whitening's usable mask less the gated channels; none where it made no
     update) with its own Jacobian and ``R`` (the iterated update's last
     linearisation: at the prior mean with ``iterations = 1``; the plain
-    UKF's at the prior mean), and ``S diag(csig2) S^T`` added.  This is
-    :func:`_consider_run` over the same samples, to rounding.
+    UKF's at the prior mean), and ``S diag(csig2) S^T`` added.  With
+    ``iterations = 1`` (the default) this is :func:`_consider_run` over the
+    same samples, to rounding; with more, the running step uses the
+    iterated update's last linearisation where the start's backlog
+    (:meth:`Tracker._consider`) and fixedlag's :func:`consider_path` use the
+    prior mean.  Without ``con`` its scratch is zero-size (``csens`` and
+    ``csig2`` are then unused: :meth:`Tracker._consider_args` passes
+    zero-size arrays).
 
     Returns
     -------
@@ -3384,9 +3397,11 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
         st.consts[4]
     x, p, scale = st.x, st.p, st.scale
     rep = 0
+    # the consider term's scratch: zero-size without the term (the same types either way)
+    cc, ck = (nc, 12) if con else (0, 0)
     cs = csens.copy()
-    ct, hu, hw, kt = np.empty((12, nc)), np.empty((nc, 12)), np.empty((nc, 12)), np.empty((nc, 12))
-    kh, add, idx = np.empty((12, 12)), np.empty((12, 12)), np.empty(nc, np.int64)
+    ct, hu, hw, kt = np.empty((12, cc)), np.empty((cc, 12)), np.empty((cc, 12)), np.empty((cc, 12))
+    kh, add, idx = np.empty((ck, ck)), np.empty((ck, ck)), np.empty(cc, np.int64)
     jac, use, rw = ws.jac, ws.use, ws.rw
     for i0 in range(times.shape[0]):
         row = row0 + i0
@@ -3824,6 +3839,9 @@ class Tracker:
         self._cold: tuple[tuple, dict] | None = None  # a re-seed's pointwise cold fits, by sample (initial_state)
         self.start_info: dict = {}               # what the latest start decided (track attrs)
         self._cons: list | None = None           # the start's offsets' consider term (_consider)
+        # the step's consider arguments where no term is in force (zero-size, unused): made once, not
+        # on every sample
+        self._no_cons = (np.zeros((12, 0)), np.zeros(0), False)
         self._opts = filter_options(self.cfg)
         o = self._opts
         self._w = merwe_weights(12, o["alpha"], o["beta"], o["kappa"])
@@ -4155,7 +4173,8 @@ class Tracker:
                                  f"up to {far_field_held(ch):.3g} noise deviations)", far_field_V=ch.far_field_V)
             self._cons = []
         aug, aug_why = offset_states_decision(self.cfg.ukf.offset_states, ch, self.start_info, self.offline)
-        self.start_info["auto_offset_states"] = aug_why
+        self.start_info["auto_offset_states"] = aug_why + (offset_states_update_said(self._opts["update"]) if aug
+                                                           else "")
         # (the channels the filter runs with; with the offsets as states their error is a state, not noise)
         fch = self._ch = ch if aug else ch.with_offset_noise()
         if fch.offset_noise and self.cfg.ukf.consider_offsets == "all":    # ("auto": start, as stream runs)
@@ -4278,8 +4297,7 @@ class Tracker:
         sensitivity (updated in place), the offsets' whitened variances and
         whether the term is in force."""
         if self._cons is None:
-            c = len(self.coils)
-            return np.zeros((12, c)), np.zeros(c), False
+            return self._no_cons
         return self._cons[1], self._cons[2], True
 
     def _offsets_step(self, dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray,
@@ -4610,16 +4628,60 @@ def causal_run(shot: Shot, cfg: Config) -> tuple[FilterRun, Tracker]:
                                    + (", also before the pre-trigger is complete)" if cfg.seed.start == "batch"
                                       else ")"),
                      "causal_clipped_samples": int(tr.meas.clipped.sum()),
-                     "auto_consider_offsets": (
-                         "every offsets' estimate's error in the published covariances, the pre-trigger's "
-                         "mean too ([ukf] consider_offsets = all)" if cfg.ukf.consider_offsets == "all" else
-                         "only the batch start's and the far-field-corrected offsets' error in the published "
-                         "covariances ([ukf] consider_offsets = start)")})
+                     "auto_consider_offsets": consider_said(tr, cfg.ukf.consider_offsets)})
     run.info.update({k: v for k, v in tr.start_info.items() if k not in ("init_sample", "init_offsets_cov")})
     got = tr.offset_states()
     if got is not None:
         run.info.update(offset_states_V=got[0], offset_states_std_V=got[1])
     return run, tr
+
+
+def offset_states_update_said(update: str) -> str:
+    """What the track's ``auto_offset_states`` adds where the offsets are
+    states: the augmented update (:func:`offsets_filter`,
+    :func:`offsets_block`) is always the iterated EKF's, whatever
+    ``[ukf] update`` says.
+
+    Parameters
+    ----------
+    update : str
+        ``[ukf] update`` (``"ukf"`` or ``"iekf"``).
+
+    Returns
+    -------
+    str
+    """
+    return ("; the augmented update is the iterated EKF's" + ("" if update != "ukf" else
+                                                              " ([ukf] update = ukf not used on this path)"))
+
+
+def consider_said(tr: Tracker, mode: str) -> str:
+    """What the published covariances of the Tracker's last start carry of
+    the offsets' error (the track's ``auto_consider_offsets``).
+
+    Parameters
+    ----------
+    tr : Tracker
+        After its run: its offsets as states (``_aug``) or its consider term
+        (``_cons``, None where none is in force).
+    mode : str
+        ``[ukf] consider_offsets`` as the run used it (``"all"`` or ``"start"``).
+
+    Returns
+    -------
+    str
+    """
+    if tr._aug is not None:
+        return ("none: the offsets are states of the filter (their error in its covariance; "
+                "auto_offset_states)")
+    if tr._cons is None:
+        return ("none: no offsets' estimate with a std in force" if mode == "all" else
+                "none: no batch start's or far-field-corrected offsets in force (the pre-trigger's mean "
+                "taken as exact, its std in the noise)") + f" ([ukf] consider_offsets = {mode})"
+    return ("every offsets' estimate's error in the published covariances, the pre-trigger's mean too "
+            "([ukf] consider_offsets = all)" if mode == "all" else
+            "only the batch start's and the far-field-corrected offsets' error in the published covariances "
+            "([ukf] consider_offsets = start)")
 
 
 # --------------------------------------------------------------------------
