@@ -8,6 +8,7 @@ sessions 12-13)."""
 import warnings
 
 import numpy as np
+import pytest
 from conftest import sand_stop_shot
 
 from magfilter import mechanics as mech
@@ -28,6 +29,21 @@ def _track(n: int, stop: int, exit_speed: float = 0.0) -> tuple[np.ndarray, np.n
     x[:, 0] = -1.0 + np.r_[0.0, np.cumsum(v[:-1]) * dt]
     p = np.broadcast_to(np.eye(12) * 4.0, (n, 12, 12)).copy()
     return x, p
+
+
+@pytest.fixture(scope="module")
+def sand_stop_tracks():
+    """The eight-sensor sand_stop at 1 %, seed 2 (:func:`conftest.sand_stop_shot`)
+    and its rts tracks with the samples at rest cut (``[ukf] smoother_rest =
+    "cut"``) and held (the default), each computed once for this module's
+    tests; returns the shot, the scenario, the true stop, the cut and the
+    held track."""
+    cut, sc, stop = sand_stop_shot(2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        left = run_method(cut, "rts", {"ukf": {"smoother_rest": "cut"}}, progress=False)
+        held = run_method(cut, "rts", None, progress=False)                 # the default: hold
+    return cut, sc, stop, left, held
 
 
 def test_rest_start_is_the_first_sample_whose_velocity_is_consistent_with_zero():
@@ -57,7 +73,7 @@ def test_rest_start_is_the_first_sample_whose_velocity_is_consistent_with_zero()
     assert mech.rest_start(x, bad, valid, -0.9, 5.0) == k
 
 
-def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest():
+def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest(sand_stop_tracks):
     """Eight-sensor sand_stop at 1 %, seed 2, the record cut 8 ms after the
     true stop (so the run is short).  With the samples at rest in the passes
     (``[ukf] smoother_rest = "keep"``, before session 12) the law's depth was
@@ -65,10 +81,7 @@ def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest():
     the smoother fitted their noise with a track drifting towards the
     sensors.  With ``"cut"`` they are left out from 1 ms after the track comes
     to rest (0.7654 +- 0.0016, 1.1 std), and the depth is within 2 std."""
-    cut, sc, stop = sand_stop_shot(2)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        tr = run_method(cut, "rts", {"ukf": {"smoother_rest": "cut"}}, progress=False)
+    cut, sc, stop, tr, _ = sand_stop_tracks
     m = tr.mechanics
     truth = mech.penetration_depth(np.array([float(np.linalg.norm(sc.velocity)), sc.c0, sc.drag]), np.zeros((3, 3)))[0]
     assert m["stopped_inside"] == 1
@@ -86,18 +99,14 @@ def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest():
     assert tr.valid[first_out - 1] and not tr.valid[first_out:].any()
 
 
-def test_rest_model_holds_the_track_and_its_samples_measure_the_offsets():
+def test_rest_model_holds_the_track_and_its_samples_measure_the_offsets(sand_stop_tracks):
     """The rest model (``[ukf] smoother_rest = "hold"``) on the same shot:
     from the sample where the cut would begin the track is held at rest
     (velocity 0, the position and moment constant, still valid), and the
     samples at rest, where a magnet induces nothing, measure the coils'
     offsets: their posterior std is smaller than the cut's, which has only
     the pre-trigger and the moving samples; the law's depth within 2 std."""
-    cut, sc, stop = sand_stop_shot(2)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        held = run_method(cut, "rts", None, progress=False)                 # the default: hold
-        left = run_method(cut, "rts", {"ukf": {"smoother_rest": "cut"}}, progress=False)
+    _, sc, _, left, held = sand_stop_tracks
     text = held.info["auto_smoother_rest"]
     assert "held at rest from sample" in text, text
     k = int(text.split("held at rest from sample ")[1].split(" ")[0])
