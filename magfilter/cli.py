@@ -144,7 +144,7 @@ def _stream(args: argparse.Namespace) -> None:
         frames = received(frames_from_file(sys.stdin.buffer, len(coils), args.sample_rate) if args.stdin
                           else frames_from_zmq(args.subscribe, len(coils), args.sample_rate))
         period = 1.0 / args.sample_rate
-    pub = Publisher(args.publish, args.wait_subscriber, batch=args.batch)
+    pub = Publisher(args.publish, args.wait_subscriber, batch=args.batch, announce=True)
     try:
         stats = run_stream(coils, frames, pub, args.every, config, noise, period)
     finally:
@@ -285,7 +285,10 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--speed", type=float, default=0.0,
                     help="replay at this multiple of the recorded rate (default 0: as fast as possible)")
     st.add_argument("--every", type=int, default=1, help="publish every k-th sample (default 1)")
-    st.add_argument("--publish", default="-", help="'-' for stdout (default) or a ZeroMQ PUB address tcp://HOST:PORT")
+    st.add_argument("--publish", default="-",
+                    help="'-' for stdout (default) or a ZeroMQ PUB address tcp://HOST:PORT; port 0 or * binds a "
+                         "free port. The bound address is written to stderr as 'publishing on ENDPOINT' before "
+                         "any wait for a subscriber")
     st.add_argument("--wait-subscriber", type=float, default=0.0, metavar="SECONDS",
                     help="wait up to this long for a subscriber before starting (ZeroMQ)")
     st.add_argument("--batch", action="store_true",

@@ -475,12 +475,20 @@ class Publisher:
     ending in a newline (the last one too), so that a message is exactly
     the bytes standard output would get for the block and a subscriber
     splits it on newlines.  ``batch`` changes nothing on standard output.
+
+    Port ``0`` or ``*`` in ``address`` (``tcp://127.0.0.1:0``) binds an
+    ephemeral port; ``endpoint`` is the address bound (ZeroMQ's
+    ``LAST_ENDPOINT``; ``None`` on standard output), and with ``announce``
+    it is written to standard error as ``publishing on ENDPOINT`` before the
+    wait for a subscriber, so that a subscriber in another process can read
+    it and connect.
     """
 
-    def __init__(self, address: str, wait: float = 0.0, batch: bool = False):
+    def __init__(self, address: str, wait: float = 0.0, batch: bool = False, announce: bool = False):
         self.address = address
         self.batch = batch
         self.sock = None
+        self.endpoint: str | None = None
         if address == "-":
             return
         zmq = _zmq()
@@ -491,6 +499,9 @@ class Publisher:
         except zmq.ZMQError as e:
             self.sock.close(linger=0)
             raise MagfilterError(address, "--publish", f"cannot bind ({e})") from None
+        self.endpoint = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        if announce:
+            print(f"publishing on {self.endpoint}", file=sys.stderr, flush=True)
         if wait > 0 and self.sock.poll(int(wait * 1000)):
             self.sock.recv()                     # the subscription message
         # the compiled socket's own send: pyzmq's Python-level send adds only the DRAFT

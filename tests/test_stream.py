@@ -124,6 +124,22 @@ def test_frames_from_stdin(shot_file, tmp_path):
     assert bad.returncode == 2 and b"ends inside a frame" in bad.stderr and b"Traceback" not in bad.stderr
 
 
+def published_endpoint(proc: subprocess.Popen) -> str:
+    """The address a ``magfilter stream --publish tcp://127.0.0.1:0`` bound:
+    its first ``publishing on ENDPOINT`` line on standard error (written
+    before it waits for a subscriber; the port the kernel gave, so no other
+    process can take it between a probe and the bind)."""
+    seen = []
+    for raw in iter(proc.stderr.readline, b""):
+        line = raw.decode(errors="replace").strip()
+        seen.append(line)
+        if line.startswith("publishing on tcp://"):
+            endpoint = line.split("publishing on ", 1)[1]
+            assert not endpoint.endswith(":0"), endpoint
+            return endpoint
+    raise AssertionError(f"the stream never reported its endpoint: {seen}")
+
+
 def test_frames_and_estimates_over_zeromq(shot_file):
     zmq = pytest.importorskip("zmq")
     shot, _ = shot_file
@@ -133,15 +149,12 @@ def test_frames_and_estimates_over_zeromq(shot_file):
     src_port = src.bind_to_random_port("tcp://127.0.0.1")
     sink = ctx.socket(zmq.SUB)
     sink.setsockopt(zmq.SUBSCRIBE, b"")
-    probe = ctx.socket(zmq.PUB)                      # find a free port for the stream's publisher
-    pub_port = probe.bind_to_random_port("tcp://127.0.0.1")
-    probe.close(linger=0)
     proc = subprocess.Popen([sys.executable, "-m", "magfilter", "stream", "--subscribe",
                              f"tcp://127.0.0.1:{src_port}", "--layout", "eight", "--sample-rate",
-                             str(shot.sample_rate), "--publish", f"tcp://127.0.0.1:{pub_port}",
+                             str(shot.sample_rate), "--publish", "tcp://127.0.0.1:0",   # a port the kernel gives
                              "--wait-subscriber", "60"], stderr=subprocess.PIPE)
     try:
-        sink.connect(f"tcp://127.0.0.1:{pub_port}")
+        sink.connect(published_endpoint(proc))
         assert src.poll(60000), "the stream never subscribed"
         src.recv()
         got = []
@@ -868,15 +881,12 @@ def test_batch_from_the_command_line(shot_file, capsysbinary):
     sink = ctx.socket(zmq.SUB)
     sink.setsockopt(zmq.SUBSCRIBE, b"")
     sink.setsockopt(zmq.RCVHWM, 0)
-    probe = ctx.socket(zmq.PUB)                      # find a free port for the stream's publisher
-    port = probe.bind_to_random_port("tcp://127.0.0.1")
-    probe.close(linger=0)
     proc = subprocess.Popen([sys.executable, "-m", "magfilter", "stream", str(path), "--every", "7", "--batch",
-                             "--publish", f"tcp://127.0.0.1:{port}", "--wait-subscriber", "60"],
+                             "--publish", "tcp://127.0.0.1:0", "--wait-subscriber", "60"],
                             stderr=subprocess.PIPE)
     got = []
     try:
-        sink.connect(f"tcp://127.0.0.1:{port}")
+        sink.connect(published_endpoint(proc))
         while sink.poll(60000):
             m = sink.recv()
             if not m:
