@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -140,6 +141,24 @@ def published_endpoint(proc: subprocess.Popen) -> str:
     raise AssertionError(f"the stream never reported its endpoint: {seen}")
 
 
+def until_end(sink, proc: subprocess.Popen, limit: float = 600.0) -> list[bytes]:
+    """The messages ``sink`` receives up to the stream's empty end message,
+    or until ``proc`` has exited and nothing more comes (or ``limit`` s):
+    no timeout between two messages, which a fresh process compiling its
+    kernels on a loaded machine can exceed (a fixed 60 s poll cut a stream
+    short once, at load 8)."""
+    got, end = [], time.monotonic() + limit
+    while time.monotonic() < end:
+        if sink.poll(1000):
+            m = sink.recv()
+            if not m:
+                break
+            got.append(m)
+        elif proc.poll() is not None and not sink.poll(1000):
+            break
+    return got
+
+
 def test_frames_and_estimates_over_zeromq(shot_file):
     zmq = pytest.importorskip("zmq")
     shot, _ = shot_file
@@ -160,11 +179,7 @@ def test_frames_and_estimates_over_zeromq(shot_file):
         got = []
 
         def collect():
-            while sink.poll(60000):
-                m = sink.recv()
-                if not m:
-                    return
-                got.append(json.loads(m))
+            got.extend(json.loads(m) for m in until_end(sink, proc))
 
         th = threading.Thread(target=collect)
         th.start()
@@ -172,7 +187,7 @@ def test_frames_and_estimates_over_zeromq(shot_file):
         for i in range(0, n, 50):                   # several frames per message
             src.send(v[i:i + 50].tobytes())
         src.send(b"")
-        th.join(120)
+        th.join(660)                                # until_end returns within its 600 s limit
         assert proc.wait(120) == 0
     finally:
         proc.kill()
@@ -887,11 +902,7 @@ def test_batch_from_the_command_line(shot_file, capsysbinary):
     got = []
     try:
         sink.connect(published_endpoint(proc))
-        while sink.poll(60000):
-            m = sink.recv()
-            if not m:
-                break
-            got.append(m)
+        got = until_end(sink, proc)
         assert proc.wait(120) == 0
     finally:
         proc.kill()
