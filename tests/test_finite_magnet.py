@@ -113,25 +113,42 @@ def test_graph_models_on_a_finite_magnet(tmp_path):
     write_track(out["multipole"][0], tmp_path / "t.h5")
 
 
-def test_auto_source_model(shots, monkeypatch):
-    """auto: the shot's cylinder when it gives a size; otherwise the score test
-    against its bootstrap null chooses the multipole for the finite body and
-    the dipole for a point.  The null with 6 draws instead of 24 (its cost:
-    the body's score, in the thousands at 0.1 %, stands out of any null;
-    the null's own tests are in test_source_null.py)."""
+def _auto_graph(shot, monkeypatch):
+    """The graph at ``[model] source = "auto"`` (the default) on ``shot``,
+    its score test's bootstrap null with 6 draws instead of 24 (its cost: the
+    body's score, in the thousands at 0.1 %, stands out of any null; the
+    null's own tests are in test_source_null.py)."""
     monkeypatch.setattr(common, "SOURCE_NULL_DRAWS", 6)
-    finite, point = shots
+    return run_method(shot, "graph")
+
+
+# auto, one graph run a test (so that no run is repeated, whichever xdist worker runs which test)
+def test_auto_source_model_is_the_cylinder_when_the_shot_gives_a_size(shots, monkeypatch):
+    """auto: the shot's cylinder when it gives a size."""
+    finite, _ = shots
+    tr = _auto_graph(finite, monkeypatch)
     # (not a substring: the given-size check's fallback reads "multipole (... its cylinder ...)")
-    tr = run_method(finite, "graph")
     assert tr.info["source_model"] == "cylinder" and tr.info["auto_source_model"].startswith("cylinder")
+
+
+def test_auto_source_model_is_the_multipole_for_an_unsized_finite_body(shots, monkeypatch):
+    """auto, no size given: the score test against its bootstrap null
+    (graph._null_test) chooses the multipole for the finite body: its score
+    stands out of both the chi-square threshold and the null's."""
+    finite, _ = shots
     unsized = dataclasses.replace(finite, attrs={k: v for k, v in finite.attrs.items() if "magnet" not in k})
-    tr = run_method(unsized, "graph")
-    # (the graph's test: the score against its bootstrap null, graph._null_test)
+    tr = _auto_graph(unsized, monkeypatch)
     assert tr.info["auto_source_model"].startswith("multipole (") and tr.info["source_model"] == "multipole"
     assert tr.info["auto_source_model"].endswith(": both stand out)")
     assert tr.info["auto_source_score"] > tr.info["auto_source_null_threshold"] and "shape_c3_std" in tr.info
     assert tr.info["auto_source_null_draws"] == 6
     assert tr.info["auto_source_score"] > tr.info["auto_source_threshold"]
-    tr = run_method(point, "graph")
+
+
+def test_auto_source_model_is_the_dipole_for_a_point(shots, monkeypatch):
+    """auto, no size given: the score test keeps the dipole for a point
+    dipole (its score under the threshold)."""
+    _, point = shots
+    tr = _auto_graph(point, monkeypatch)
     assert tr.info["auto_source_model"].startswith("dipole (") and tr.info["source_model"] == "dipole"
     assert tr.info["auto_source_score"] < tr.info["auto_source_threshold"] and "auto_source_shape_c3_std" in tr.info
