@@ -143,15 +143,21 @@ def fm_rows(shots: list[str], noises: list[float], seeds: list[int], methods: li
                            "pos_cov95": e.get("pos_coverage95"), **_info(tr)}
 
 
+def _groups(rows: list[dict]) -> dict:
+    """Rows by (kind, noise, start or shot (and rate), method), in order of first appearance."""
+    groups: dict = {}
+    for r in rows:
+        where = r.get("start", r.get("shot")) if "rate" not in r else f"{r['shot']} {r['rate'] / 1e3:g} kHz"
+        groups.setdefault((r["kind"], r["noise"], where, r["method"]), []).append(r)
+    return groups
+
+
 def summary(rows: list[dict]) -> list[str]:
     """Per (kind, noise, start or shot, method): shots with a test, multipole choices, worst score."""
     out = ["| kind | noise | start / shot | method | shots tested | multipole chosen | score > threshold | "
            "max score | mean score | chosen: RMSE / bound or mm, coverage |",
            "|---|---|---|---|---|---|---|---|---|---|"]
-    groups: dict = {}
-    for r in rows:
-        where = r.get("start", r.get("shot")) if "rate" not in r else f"{r['shot']} {r['rate'] / 1e3:g} kHz"
-        groups.setdefault((r["kind"], r["noise"], where, r["method"]), []).append(r)
+    groups = _groups(rows)
     for (kind, noise, where, m), rs in groups.items():
         tested = [r for r in rs if "auto_source_score" in r]
         chosen = [r for r in tested if r.get("source_model") == "multipole"]
@@ -176,10 +182,7 @@ def null_summary(rows: list[dict]) -> list[str]:
            + " | ".join(f"score p < {a:g}" for a in levels) + " | "
            + " | ".join(f"c3 p < {a:g}" for a in levels[1:]) + " | multipole chosen | null seconds (mean, max) |",
            "|---|---|---|---|---|" + "---|" * (2 * len(levels) - 1) + "---|---|"]
-    groups: dict = {}
-    for r in rows:
-        where = r.get("start", r.get("shot")) if "rate" not in r else f"{r['shot']} {r['rate'] / 1e3:g} kHz"
-        groups.setdefault((r["kind"], r["noise"], where, r["method"]), []).append(r)
+    groups = _groups(rows)
     for (kind, noise, where, m), rs in groups.items():
         ran = [r for r in rs if "auto_source_null_p" in r]
         if not ran:

@@ -4740,10 +4740,6 @@ def consider_said(tr: Tracker, mode: str) -> str:
 # --------------------------------------------------------------------------
 # DC offsets as states of the running filter ([ukf] offset_states)
 
-OFFSET_STATES_CHOICES = ("auto", "on", "off")
-"""``[ukf] offset_states``: see :func:`offset_states_decision`."""
-
-
 @njit(**_JIT)
 def _offsets_predict(dt: float, q_accel: float, q_dipole: float, walk: float, scale: np.ndarray, y: np.ndarray,
                      pa: np.ndarray, x12: np.ndarray, p12: np.ndarray, xo: np.ndarray, po: np.ndarray,
@@ -4776,6 +4772,36 @@ def _offsets_predict(dt: float, q_accel: float, q_dipole: float, walk: float, sc
     if walk > 0.0:
         for c in range(12, na):
             pa[c, c] += walk * dt
+
+
+@njit(**_JIT)
+def _aug_gain(pa: np.ndarray, jac: np.ndarray, use: np.ndarray, m: int, gm: np.ndarray) -> None:
+    """``G = P H_a^T`` (12 + C, m) of the augmented update over the channels
+    ``use[:m]``: ``H_a`` is the point dipole's Jacobian ``jac`` (C, 12) in
+    the 12 states and the identity in the offsets."""
+    na = pa.shape[0]
+    for q in range(m):
+        c = use[q]
+        for i in range(na):
+            s = pa[i, 12 + c]
+            for j in range(12):
+                s += pa[i, j] * jac[c, j]
+            gm[i, q] = s
+
+
+@njit(**_JIT)
+def _aug_innovation_cov(gm: np.ndarray, jac: np.ndarray, use: np.ndarray, rr: np.ndarray, m: int,
+                        sm: np.ndarray) -> None:
+    """``S = H_a G + R`` (m, m) of the augmented update from :func:`_aug_gain`'s
+    ``G`` over the channels ``use[:m]`` (``R = diag rr``)."""
+    for q in range(m):
+        c = use[q]
+        for r in range(m):
+            s = gm[12 + c, r]
+            for j in range(12):
+                s += jac[c, j] * gm[j, r]
+            sm[q, r] = s
+        sm[q, q] += rr[q]
 
 
 @njit(**_JIT)
@@ -4824,19 +4850,8 @@ def _offsets_update(model, params, src, zk, maskk, y, pa, scale, model_error, ga
         c = use[q]
         rr[q] = 1.0 + (model_error * h[c]) ** 2
         ee[q] = zk[c] - h[c] - yp[12 + c]
-        for i in range(na):
-            s = pa[i, 12 + c]
-            for j in range(12):
-                s += pa[i, j] * jac[c, j]
-            gm[i, q] = s
-    for q in range(m):
-        c = use[q]
-        for r in range(m):
-            s = gm[12 + c, r]
-            for j in range(12):
-                s += jac[c, j] * gm[j, r]
-            sm[q, r] = s
-        sm[q, q] += rr[q]
+    _aug_gain(pa, jac, use, m, gm)
+    _aug_innovation_cov(gm, jac, use, rr, m, sm)
     # the per-channel gate, all channels at once
     kept = 0
     for q in range(m):
@@ -4851,14 +4866,7 @@ def _offsets_update(model, params, src, zk, maskk, y, pa, scale, model_error, ga
                 gm[i, kept] = gm[i, q]
         kept += 1
     if kept != m:
-        for q in range(kept):
-            for r in range(kept):
-                c = use[q]
-                s = gm[12 + c, r]
-                for j in range(12):
-                    s += jac[c, j] * gm[j, r]
-                sm[q, r] = s
-            sm[q, q] += rr[q]
+        _aug_innovation_cov(gm, jac, use, rr, kept, sm)
         m = kept
     repairs = 0
     while True:
@@ -4947,19 +4955,8 @@ def _offsets_update(model, params, src, zk, maskk, y, pa, scale, model_error, ga
             for j in range(12):
                 s -= jac[c, j] * (yp[j] - xl[j])
             ee[q] = s - (yp[12 + c] - xl[12 + c])
-            for i in range(na):
-                s = pa[i, 12 + c]
-                for j in range(12):
-                    s += pa[i, j] * jac[c, j]
-                gm[i, q] = s
-        for q in range(m):
-            c = use[q]
-            for r in range(m):
-                s = gm[12 + c, r]
-                for j in range(12):
-                    s += jac[c, j] * gm[j, r]
-                sm[q, r] = s
-            sm[q, q] += rr[q]
+        _aug_gain(pa, jac, use, m, gm)
+        _aug_innovation_cov(gm, jac, use, rr, m, sm)
         if not _cholesky(sm[:m, :m], lq):
             repairs += 1
             break
