@@ -1018,8 +1018,11 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     with np.errstate(invalid="ignore"):
         strong = np.flatnonzero(np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1))
                                 > ukf_mod.STRONG)
+    n_seen, signal_end = n, None
     if ch.cut_after_signal and strong.size and strong[-1] + 1 > k0:
         n = min(n, int(strong[-1]) + 1)
+        # from the cut on (up to n_seen) the track is the RTS pass's (after_signal_tail)
+        signal_end = n if n < n_seen else None
     # ... nor after the track comes to rest inside the target (rts's rule, [ukf] smoother_rest =
     # "cut": a magnet at rest induces only noise, whose fit moved the position and the moment and
     # the law's depth 7 std; mechanics.md session 12): the track ends REST_KEPT after the stop
@@ -1030,6 +1033,10 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     if cfg.ukf.smoother_rest in ("cut", "hold"):
         cut, rest_text = ukf_mod.rest_cut(shot, xs, ps, np.all(np.isfinite(xs), axis=1), "the graph",
                                           model=cfg.ukf.smoother_rest)
+        if cut is not None and signal_end is not None and cut > k0 + 1 and cut <= n:
+            signal_end = None            # the track ends at rest, before the tail
+        elif cut is not None and signal_end is not None and cut > n:
+            n_seen = min(n_seen, cut)    # the tail stops at rest (rts's after_signal)
         if cut is not None and cut > k0 + 1 and cut <= n:
             n = cut
             if cfg.ukf.smoother_rest == "hold":
@@ -1299,6 +1306,12 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         info["lever_offset_std_m"] = float(np.sqrt(marginal(marg, LEVER)[0, 0])) * LEVER_SCALE
     valid = np.zeros(n_total, bool)
     valid[first:n] = True
+    stop, info["auto_graph_after_signal"] = after_signal_tail(state, cov, xs, ps, None if jerk else signal_end,
+                                                              n_seen)
+    if jerk and signal_end is not None:
+        info["auto_graph_after_signal"] = (f"none: the track ends at sample {n} (the last strong one); the RTS "
+                                           "pass's tail is not joined to the white-jerk model's chain")
+    valid[n:stop] = True
     info["graph_samples"] = n - first
     info["backward_samples"] = k0 - first
     tr = make_track(shot, "graph", state, cov, valid, info, ch)
@@ -1310,6 +1323,8 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         chain = graph_chain(lin, X, first, n, scale15, shot.time, np.c_[tr.state, acc[0]], dict(keys), aux_of=A)
     else:
         chain = graph_chain(lin, X, first, n, scale, shot.time, tr.state, dict(keys))
+    if stop > n:
+        chain = chain_with_tail(chain, run, shot.time, xs, ps, n, stop)
     # (the chain carries the shot-wide variables' part: its marginals are the
     # graph's own, and its cross-covariances are consistent with them)
     acc_note, law_seconds = None, 0.0
@@ -1352,6 +1367,66 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 tr.mechanics["penetration_depth"], tr.mechanics["penetration_depth_std"] = _law_depth(
                     marg, chain, tr.valid, shot.entry_x, scale, c_est)
     return tr
+
+
+def after_signal_tail(state: np.ndarray, cov: np.ndarray, xs: np.ndarray, ps: np.ndarray, end: int | None,
+                      stop: int) -> tuple[int, str]:
+    """The graph's track after the last sample where some channel sees the
+    projectile strongly (``ukf.STRONG`` noise deviations), where
+    :attr:`Channels.cut_after_signal <magfilter.preprocess.Channels.cut_after_signal>`
+    ends the graph there (offsets from the data, or the noise at its floor):
+    from ``end`` to ``stop`` (where the RTS position std exceeds ``[graph]
+    max_position_std``, or the rest cut) the track is the RTS pass's the
+    graph starts from (``xs``, ``ps``), which took those samples with the
+    first pass's offsets, whose error its measurement noise carries: rts's
+    own treatment (:func:`magfilter.estimators.ukf.after_signal`).  Before,
+    those samples were invalid (sand_target late 1 %: the last strong sample
+    inside the array, the valid fraction 0.63-0.70 and no exit event).
+
+    Parameters
+    ----------
+    state, cov : (N, 12), (N, 12, 12) arrays
+        The graph's track, filled in place from ``end`` to ``stop``.
+    xs, ps : (N, 12), (N, 12, 12) arrays
+        The RTS pass's track.
+    end : int or None
+        The graph's end at the signal's cut (None: no cut, or one at rest).
+    stop : int
+        The sample after the tail's last.
+
+    Returns
+    -------
+    stop : int
+        The tail's end (``end`` itself where the RTS track is not finite
+        there; 0 where there is no tail).
+    said : str
+        The ``auto_graph_after_signal`` text.
+    """
+    if end is None:
+        return 0, "the graph's (no cut after the signal inside the samples the RTS track determines)"
+    fin = np.all(np.isfinite(xs[end:stop]), axis=1) & np.all(np.isfinite(ps[end:stop]), axis=(1, 2))
+    stop = end + (int(np.argmin(fin)) if not fin.all() else fin.size)
+    state[end:stop], cov[end:stop] = xs[end:stop], ps[end:stop]
+    return stop, (f"the RTS pass's from sample {end} to {stop} (the graph ends at the last sample where a "
+                  "channel sees the projectile strongly: offsets from the data)")
+
+
+def chain_with_tail(chain, run, times: np.ndarray, xs: np.ndarray, ps: np.ndarray, end: int, stop: int):
+    """The graph's chain (samples before ``end``) continued by the RTS pass's
+    from ``end`` to ``stop`` (:func:`after_signal_tail`): its marginals
+    there, and the RTS gains (:func:`magfilter.mechanics.rts_chain`) from
+    sample ``end - 1`` on, so that the mechanics see the track's exit."""
+    from .. import mechanics as mech
+
+    rts = mech.rts_chain(run, times, xs, ps)
+    p, gain, ok = chain.p.copy(), chain.gain.copy(), chain.ok.copy()
+    p[end:stop] = ps[end:stop]
+    gain[end - 1:stop - 1] = rts.gain[end - 1:stop - 1]
+    ok[end:stop] = True
+    resp = None if chain.resp is None else chain.resp.copy()
+    if resp is not None:
+        resp[end:stop] = 0.0             # the RTS pass has no response to the graph's shot-wide variables
+    return type(chain)(chain.time, chain.x, p, gain, ok, resp, chain.sigma)
 
 
 GRAPH_LAW_STATUS = "ok (the graph's drag-law variable)"
@@ -1571,6 +1646,8 @@ def _law_acceleration(lin: gtsam.GaussianFactorGraph, keys: list[tuple[int, int]
     cols = covariance_columns(lin, DRAG, 2, keys)
     c_cov = cols[DRAG] * np.outer(DRAG_SCALE, DRAG_SCALE)
     for k in np.flatnonzero(inside):
+        if X(k) not in cols:
+            continue                     # not a graph variable (the tail after the signal: the chain's)
         cross = cols[X(k)][3:6] * scale[k, 3:6, None] * DRAG_SCALE[None]
         joint = np.block([[cov[k, 3:6, 3:6], cross], [cross.T, c_cov]])
         acc, dv, dc = poncelet_acceleration(state[k, 3:6], c)
