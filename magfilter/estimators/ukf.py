@@ -3482,7 +3482,11 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
         if con:
             _consider_predict(dt, cs)
             nu = 0
-            if m > 0 and nis == nis:
+            if update != 1 and m > 0 and nis == nis:
+                # the iterated update: through its own factors L, U and A (no gain formed)
+                _consider_update_sqrt(cs, ct, ws.lo, ws.um, ws.at, rw, use, m, scale, p_si, csig2)
+                nu = -1
+            elif m > 0 and nis == nis:
                 if update == 1:         # the plain UKF: its Jacobian at the prior mean
                     _measure(DIPOLE, xp, scale, st.params, src, ws.si, ws.h, jac)
                 for a in range(m):
@@ -3496,7 +3500,8 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
                         hu[a, j] = jac[col, j] / scale[j]
                         hw[a, j] = w * hu[a, j]
                 nu = m
-            cs, ct = _consider_update(cs, ct, hu, hw, kt, kh, add, idx, nu, p_si, csig2)
+            if nu >= 0:
+                cs, ct = _consider_update(cs, ct, hu, hw, kt, kh, add, idx, nu, p_si, csig2)
         if watch_push(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound):
             if con:
                 csens[...] = cs
@@ -3650,6 +3655,73 @@ def _consider_update(s: np.ndarray, t: np.ndarray, hu: np.ndarray, hw: np.ndarra
         for j in range(12):
             p[r, j] += 0.5 * (add[r, j] + add[j, r])
     return s, t
+
+
+@njit(**_JIT)
+def _consider_update_sqrt(s: np.ndarray, t: np.ndarray, lo: np.ndarray, um: np.ndarray, at: np.ndarray,
+                          rw: np.ndarray, use: np.ndarray, m: int, scale: np.ndarray, p: np.ndarray,
+                          sig2: np.ndarray) -> None:
+    """:func:`_consider_update` of an iterated update, through its own square-root
+    factors (:func:`causal_block`): ``S <- (I - K H) S - K E`` and ``S diag(sig2) S^T``
+    added to ``p`` (12, 12, SI), in place on ``s`` (12, C, SI; ``t`` (12, C) scratch).
+
+    In the update's scaled states (``D = diag(scale)``), with the prior ``P- = L L^T``
+    (``lo``), ``A = R^-1/2 H L`` (``at`` = its first ``m`` columns transposed, for the
+    channels ``use[:m]`` with ``R^-1/2`` = ``rw``) and ``M = I + A^T A = U U^T`` (``um``),
+    the posterior is ``P = L M^-1 L^T``, so ``K = P H^T R^-1 = L M^-1 A^T R^-1/2`` and
+    ``I - K H = L M^-1 L^-1``::
+
+        S <- D L U^-T U^-1 (L^-1 D^-1 S - A^T R^-1/2 E)
+
+    four triangular passes over 12 x C (``78 C`` products each) and ``S Sigma S^T``'s
+    lower triangle (``78 C``): about 11,700 products a sample at 30 coils against
+    :func:`_consider_update`'s 17,300 (``K^T``, ``K H``, ``(K H) S``, ``S Sigma S^T``
+    in full).  The same maths as :func:`_consider_update` on the posterior ``L M^-1
+    L^T`` of these factors, equal to it to rounding (the triangular solves' rounding
+    scaled by the conditions of ``L`` and ``U``)."""
+    n = 12
+    c = s.shape[1]
+    for i in range(n):
+        f = 1.0 / scale[i]
+        for col in range(c):
+            t[i, col] = s[i, col] * f
+    _forward_rows(lo, t, c)                 # L^-1 D^-1 S
+    for a in range(m):
+        col = use[a]
+        f = rw[a]
+        for i in range(n):
+            t[i, col] -= f * at[i, a]       # - A^T R^-1/2 E
+    _forward_rows(um, t, c)                 # U^-1 (.)
+    for i in range(n - 1, -1, -1):          # U^-T (.): back substitution, row by row
+        for k in range(i + 1, n):
+            f = um[k, i]
+            for col in range(c):
+                t[i, col] -= f * t[k, col]
+        d = 1.0 / um[i, i]
+        for col in range(c):
+            t[i, col] *= d
+    for i in range(n - 1, -1, -1):          # S = D L (.), bottom row first (in place in t)
+        for col in range(c):
+            t[i, col] *= lo[i, i]
+        for k in range(i):
+            f = lo[i, k]
+            for col in range(c):
+                t[i, col] += f * t[k, col]
+    for i in range(n):
+        f = scale[i]
+        for col in range(c):
+            s[i, col] = t[i, col] * f
+    for i in range(n):                      # P += S Sigma S^T, lower triangle mirrored
+        for col in range(c):
+            t[i, col] = s[i, col] * sig2[col]
+    for i in range(n):
+        for j in range(i + 1):
+            a = 0.0
+            for col in range(c):
+                a += t[i, col] * s[j, col]
+            p[i, j] += a
+            if j != i:
+                p[j, i] += a
 
 
 @njit(cache=True)
