@@ -558,6 +558,47 @@ def test_the_compiled_consider_term_equals_the_numpy_loop(monkeypatch):
     assert np.max(np.abs(run.p[ks] / (scale[:, :, None] * scale[:, None, :]) - widened)) < 1e-10
 
 
+def test_the_consider_update_through_the_factors_equals_the_gain_form():
+    """``_consider_update_sqrt`` (the running step's term for an iterated
+    update, through ``L``, ``U`` and ``A``) against ``_consider_update`` (the
+    gain ``K = P H^T R^-1`` from the posterior ``L M^-1 L^T``) on 30 channels,
+    24 of them used (one with a model-error weight), a prior of condition
+    ~1e6 and a scaled state: the sensitivity within 1e-10 of each row's
+    largest entry, the widened covariance within 1e-10 of ``sd_i sd_j``."""
+    from magfilter.estimators import ukf
+
+    rng = np.random.default_rng(11)
+    n, c = 12, 30
+    scale = 10.0 ** rng.uniform(-4, 1, n)
+    q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    lo = np.linalg.cholesky(q @ np.diag(10.0 ** rng.uniform(-3, 3, n)) @ q.T)      # scaled prior factor
+    jac = rng.standard_normal((c, n))                                              # dh/dx, scaled states
+    use = np.sort(rng.choice(c, 24, replace=False)).astype(np.int64)
+    rw = np.ones(24)
+    rw[5] = 0.7
+    at = np.ascontiguousarray((rw[:, None] * (jac[use] @ lo)).T)
+    um = np.linalg.cholesky(np.eye(n) + at @ at.T)
+    post = lo @ np.linalg.solve(um @ um.T, lo.T)
+    p_si = post * np.outer(scale, scale)
+    s0 = rng.standard_normal((n, c)) * scale[:, None]
+    sig2 = rng.uniform(0.1, 2.0, c)
+    # the gain form: its Jacobian rows in SI, R^-1 times them
+    hu = np.zeros((c, n))
+    hw = np.zeros((c, n))
+    hu[:24] = jac[use] / scale
+    hw[:24] = rw[:, None] ** 2 * hu[:24]
+    ref_s, ref_p = s0.copy(), p_si.copy()
+    ref_s, _ = ukf._consider_update(ref_s, np.empty((n, c)), hu, hw, np.empty((c, n)), np.empty((n, n)),
+                                    np.empty((n, n)), use.copy(), 24, ref_p, sig2)
+    got_s, got_p = s0.copy(), p_si.copy()
+    ukf._consider_update_sqrt(got_s, np.empty((n, c)), lo, um, np.pad(at, ((0, 0), (0, c - 24))), rw, use, 24,
+                              scale, got_p, sig2)
+    assert np.max(np.abs(got_s - ref_s) / np.abs(ref_s).max(axis=1, keepdims=True)) < 1e-10
+    sd = np.sqrt(np.diag(ref_p))
+    assert np.max(np.abs(got_p - ref_p) / np.outer(sd, sd)) < 1e-10
+    assert np.max(np.abs(ref_p - p_si) / np.outer(sd, sd)) > 1e-3           # the term is not negligible here
+
+
 def _long_record(lead: int, tail: int):
     """straight_yaw (24 coils) with ``lead`` quiet samples before it and
     ``tail`` after it (noise about the pre-trigger's mean), 20 samples
