@@ -3417,7 +3417,8 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
     carry the offsets' consider term (:meth:`Tracker._consider`): the
     sensitivity ``csens`` (12, C, SI per whitened offset unit; updated in
     place, the last sample's on return) through each sample's transition and
-    update (:func:`_consider_update`), on the channels the update used (the
+    update (:func:`_consider_update`; an iterated update's through its own
+    factors, :func:`_consider_update_sqrt`), on the channels the update used (the
     whitening's usable mask less the gated channels; none where it made no
     update) with its own Jacobian and ``R`` (the iterated update's last
     linearisation: at the prior mean with ``iterations = 1``; the plain
