@@ -1384,10 +1384,71 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     if run.lead is not None:
         # before the filter's first sample: the batch start's window trajectory, conditioned on the
         # samples up to k0 - 1, where that is within the lag
-        first, xl, pl = run.lead
+        first, xl, pl = run.lead[:3]
         a = max(first, k0 - 1 - int(lag))
         out_x[a:k0], out_p[a:k0] = xl[a - first:], pl[a - first:]
+        if len(run.lead) > 3 and run.lead[3] is not None:
+            # and the filter's samples up to each one's lag, carried back through the window
+            lead_fixed_lag(run, times, q_accel, q_dipole, int(lag), g, out_x, out_p, a)
     return out_x, out_p
+
+
+def window_gains(run: FilterRun | None, times: np.ndarray, q_accel: float, q_dipole: float, lo: int
+                 ) -> np.ndarray | None:
+    """RTS gains of a batch start's last Gauss-Newton pass over its window,
+    samples ``lo .. end - 1`` ((end - lo, 12, 12)), for :func:`lead_fixed_lag`;
+    None where the pass is not at hand or a gain is not finite."""
+    if run is None or run.k0 > lo:
+        return None
+    g = rts_gains(run, times, q_accel, q_dipole)[lo - run.k0:]
+    return g.copy() if np.all(np.isfinite(g)) else None
+
+
+def lead_fixed_lag(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float, lag: int, g: np.ndarray,
+                   out_x: np.ndarray, out_p: np.ndarray, a: int) -> None:
+    """The fixed-lag estimates of the batch start's window samples ``a ..
+    k0 - 1`` (in place in ``out_x``, ``out_p``): sample ``j`` gets the data
+    up to ``j + lag``, as every other sample does, not only the window's
+    (up to ``k0 - 1``).
+
+    With ``e = j + lag >= k0``, the filter's estimate at ``k0`` given the
+    samples up to ``e`` (the RTS recursion from ``e`` back to ``k0``) moves
+    the window's end by ``d_(k0-1) = G (x_(k0|e) - x^-_k0)``, ``G =
+    P_(k0-1) F^T (P^-_k0)^-1`` (the window's covariance at its end, the
+    filter's prior at ``k0``: the start's prediction of it), and the
+    window's samples by ``d_i = G_i d_(i+1)`` with the window's own RTS
+    gains ``G_i`` (:func:`window_gains`); the covariances by ``G (P_(k0|e) -
+    P^-_k0) G^T``, carried back the same way: the RTS recursion of a
+    smoothed trajectory that more data reach.  The offsets' consider term
+    is not carried into the window (as before).
+    """
+    k0 = run.k0
+    n = times.shape[0]
+    first, xl, pl, wg = run.lead
+    if wg.shape[0] != k0 - 1 - first:
+        return
+    f_end = transition(float(times[k0] - times[k0 - 1]))
+    pp0 = run.p_prior[k0]
+    try:
+        g_end = np.linalg.solve(pp0, f_end @ pl[-1]).T
+    except np.linalg.LinAlgError:
+        return
+    for j in range(max(a, k0 - lag), k0):
+        e = min(j + lag, n - 1)
+        xs, ps = run.x[e].copy(), run.p[e].copy()
+        for i in range(e - 1, k0 - 1, -1):
+            gi = g[i - k0]
+            xs = run.x[i] + gi @ (xs - run.x_prior[i + 1])
+            ps = run.p[i] + gi @ (ps - run.p_prior[i + 1]) @ gi.T
+        dx = g_end @ (xs - run.x_prior[k0])
+        dp = g_end @ (ps - pp0) @ g_end.T
+        for i in range(k0 - 2, j - 1, -1):
+            gi = wg[i - first]
+            dx = gi @ dx
+            dp = gi @ dp @ gi.T
+        pj = out_p[j] + dp
+        out_x[j] = out_x[j] + dx
+        out_p[j] = 0.5 * (pj + pj.T)
 
 
 STRONG = 20.0
@@ -2867,7 +2928,7 @@ class BatchStart:
                 cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z - off[None] / pch.noise, use))
             dof = int(use.sum()) - 12 - (int(np.sum(off_std > 0)) if est else 0)
             ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
-            return (cost, dof, x, p, off, off_std, resp, ocov) if ok else None
+            return (cost, dof, x, p, off, off_std, resp, ocov, run) if ok else None
 
         best = None
         if self.trajectory is not None:
@@ -2888,7 +2949,7 @@ class BatchStart:
                     best = got
         if best is None:
             return None
-        cost, dof, x, p, off, off_std, resp, ocov = best
+        cost, dof, x, p, off, off_std, resp, ocov, last = best
         self.trajectory = (x, lo, end)
         red = cost / dof
         pe = p[end] * max(1.0, red)
@@ -2897,7 +2958,7 @@ class BatchStart:
         limit = sc.start_position_std * (OFFSET_START_STD if est else 1.0)
         if not (std < limit and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
             return None
-        self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red))
+        self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red), window_gains(last, ps.time, qa, qd, lo))
         dt = float(shot.time[end + 1] - shot.time[end])
         f = transition(dt)
         x0 = f @ x[end]
