@@ -308,8 +308,8 @@ class UkfConfig:
                                  "batch start's and the far-field-corrected ones (start: the running step 3-4 us a "
                                  "sample cheaper at 30 coils); auto: all for ukf's whole-record run (track), start "
                                  "for the running Tracker (stream: its 50 kHz loop is not shown to keep up with "
-                                 "all; stream.md sessions 12-13); fixedlag (filter solver, point dipole) carries it "
-                                 "always")
+                                 "all; stream.md sessions 12-13); fixedlag (filter solver; any source model) carries "
+                                 "it always")
     offset_states: str = _opt("auto", "", "the causal filter (ukf, Tracker) carries each coil's DC offset as a "
                               "state it updates (on), or takes the offsets as exact (off: their error only in the "
                               "noise and the consider term); auto: on in ukf's whole-record run where the offsets "

@@ -182,3 +182,59 @@ def test_the_whole_record_ukf_path_publishes_the_offsets_error():
     pos = np.trace(new.covariance[ok, :3, :3], axis1=1, axis2=2) / np.trace(old.covariance[ok, :3, :3], axis1=1,
                                                                              axis2=2)
     assert np.mean(pos[-50:]) > 1.01, np.mean(pos[-50:])
+
+
+def test_the_consider_term_on_a_finite_source():
+    """With a source other than the point dipole (here the filter's fixed
+    axial multipole, ``[model] shape``), consider_path carries the term too
+    (:func:`~magfilter.estimators.ukf._consider_run_model`, that source's
+    Jacobian; before session 14 it gave none there): its S is a numpy
+    recursion's with the source's Jacobian (1e-9; the point dipole's
+    Jacobian in its place differs by 0.6 % of a row's largest value), the
+    filter's response to a constant offset error (the finite difference of
+    the test above), and the whole-record ukf's published covariances say so."""
+    from magfilter.models import transition
+
+    shot = _shot()
+    cfg = load_config().replace(model={"source": "multipole", "shape": [2e-3, 3e-5]})
+    me = float(cfg.model.model_error)
+    run, qa, qd, ch = ukf.filter_shot(shot, cfg)
+    assert run.source is not None
+    fch = ch.with_offset_noise()
+    got = ukf.consider_path(run, shot, fch, me)
+    assert got is not None
+    s, sig2 = got
+    k0 = run.k0
+    ks = np.arange(k0, shot.n_samples)
+    h, jac, _ = ukf.measurement_jacobians(shot, fch, run.x_prior[ks], run.source)
+    used = ukf._whiten(shot, fch)[1] & ~run.rejected & np.isfinite(run.nis)[:, None]
+    ref = np.empty_like(s)
+    sk = np.zeros((12, len(shot.coils)))
+    for i, k in enumerate(ks):
+        if i:
+            sk = transition(float(shot.time[k] - shot.time[k - 1])) @ sk
+        u = used[k]
+        gain = (run.p[k] @ jac[i, u].T) / (1.0 + (me * h[i, u]) ** 2)[None]
+        sk = sk - gain @ (jac[i, u] @ sk)
+        sk[:, u] -= gain
+        ref[i] = sk
+    row = np.abs(ref).max(axis=(0, 2))
+    assert np.max(np.abs(s - ref).max(axis=(0, 2)) / row) < 1e-9
+    dip = ukf.consider_path(dataclasses.replace(run, source=None), shot, fch, me)[0]
+    assert np.max(np.abs(dip - ref).max(axis=(0, 2)) / row) > 3e-3
+    # the filter's response to an offset error
+    seen = ukf.seen_samples(shot, fch)[k0:]
+    init = (k0, run.x_prior[k0], run.p_prior[k0])
+    opts = dict(ukf.filter_options(cfg), source=run.source)
+    base = ukf.run_filter(shot, qa, qd, init, fch, **opts)
+    assert np.array_equal(base.x[k0:], run.x[k0:])
+    c = int(np.argmax(np.abs(s[-1]).sum(axis=0)))
+    d = 0.05
+    v = shot.voltage.copy()
+    v[k0:, c] += d * fch.noise[c]
+    moved = ukf.run_filter(dataclasses.replace(shot, voltage=v), qa, qd, init, fch, **opts)
+    fd = (moved.x[k0:] - base.x[k0:]) / d
+    err = np.abs(fd + s[:, :, c])[seen] / np.abs(fd[seen]).max(axis=0)
+    assert np.median(err) < 0.05, np.median(err)
+    tr = ukf.track(shot, cfg, method="ukf")
+    assert tr.info["auto_consider_offsets"].startswith("every offsets'"), tr.info["auto_consider_offsets"]

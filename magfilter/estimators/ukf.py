@@ -1289,8 +1289,9 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[
     :meth:`Tracker._consider`, for a whole-record run): ``S`` (N - k0, 12, C),
     SI state per whitened offset unit, from zero at ``k0``, and the offsets'
     whitened variances (C,), or None where no offsets' std is in force
-    (``fch.offset_noise`` False) or the run's source is not the point
-    dipole (the consider Jacobian is the point dipole's).  Each update
+    (``fch.offset_noise`` False).  The Jacobian is the run's source's: the
+    point dipole's (:func:`_consider_run`) or a finite source's (finite
+    magnet, disc coils: :func:`_consider_run_model`).  Each update
     counts the channels it used (the whitening's mask less the gated ones)
     and its linearisation at the prior mean (``run.x_prior``), as the
     running step does (:func:`causal_block`).
@@ -1305,14 +1306,18 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[
     model_error : float
         ``[model] model_error``.
     """
-    if not fch.offset_noise or run.source is not None or run.k0 >= shot.n_samples:
+    if not fch.offset_noise or run.k0 >= shot.n_samples:
         return None
     ks = np.arange(run.k0, shot.n_samples)
     c = len(shot.coils)
     x = np.ascontiguousarray(run.x[ks], dtype=float)
     if not np.all(np.isfinite(x)):
         return None
-    params = measurement_params(shot.coils.position, shot.coils.axis, shot.coils.sensitivity / fch.noise)
+    if run.source is None:
+        model, params, src = DIPOLE, measurement_params(shot.coils.position, shot.coils.axis,
+                                                        shot.coils.sensitivity / fch.noise), None
+    else:
+        model, params, src = kernel_source(run.source, fch.noise)
     # the channels each update used: the whitening's mask (saturated, spikes, dead channels) less the
     # gated ones, on samples with an update; linearised at the prior mean, as the update
     used = _whiten(shot, fch)[1][ks] & ~run.rejected[ks] & np.isfinite(run.nis[ks])[:, None]
@@ -1321,9 +1326,12 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[
         return None
     path = np.empty((ks.size, 12, c))
     sig2 = np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float)
-    _consider_run(np.ascontiguousarray(shot.time[ks], dtype=float), np.nan, np.zeros((12, c)), xl, params,
-                  np.ascontiguousarray(used), np.ascontiguousarray(run.p[ks], dtype=float), sig2, float(model_error),
-                  path)
+    args = (np.ascontiguousarray(shot.time[ks], dtype=float), np.nan, np.zeros((12, c)), xl)
+    rest = (np.ascontiguousarray(used), np.ascontiguousarray(run.p[ks], dtype=float), sig2, float(model_error), path)
+    if src is None:
+        _consider_run(*args, params, *rest)
+    else:
+        _consider_run_model(*args, model, params, src, *rest)
     return path, sig2
 
 
@@ -3210,8 +3218,7 @@ def _whole_record_consider(run: FilterRun, shot: Shot, ch, cfg: Config, info: di
     if cons is None:
         info["auto_consider_offsets"] = ("not applied: " + ("[ukf] consider_offsets = start"
                                                             if cfg.ukf.consider_offsets == "start" else
-                                                            "no offsets' std in force, or a source other than "
-                                                            "the point dipole"))
+                                                            "no offsets' std in force"))
         return run.p
     sens, sig2 = cons
     p = run.p.copy()
@@ -3746,6 +3753,43 @@ def _consider_run(times: np.ndarray, t_prev: float, sens: np.ndarray, x: np.ndar
         if i > 0 or t_prev == t_prev:
             _consider_predict(times[i] - (times[i - 1] if i > 0 else t_prev), s)
         _measure(DIPOLE, x[i], one, params, src, si, h, jac)
+        nu = 0
+        for col in range(c):
+            if used[i, col]:
+                idx[nu] = col
+                w = 1.0 / (1.0 + (me * h[col]) ** 2)
+                for j in range(12):
+                    hu[nu, j] = jac[col, j]
+                    hw[nu, j] = w * jac[col, j]
+                nu += 1
+        s, t = _consider_update(s, t, hu, hw, kt, kh, add, idx, nu, p[i], sig2)
+        if keep:
+            path[i] = s
+    return s
+
+
+@njit(cache=True)
+def _consider_run_model(times: np.ndarray, t_prev: float, sens: np.ndarray, x: np.ndarray, model: int,
+                        params: np.ndarray, src: Source, used: np.ndarray, p: np.ndarray, sig2: np.ndarray,
+                        me: float, path: np.ndarray) -> np.ndarray:
+    """:func:`_consider_run` with the measurement model ``(model, params,
+    src)`` of :func:`kernel_source` (a finite magnet, disc coils) in place of
+    the point dipole's: the Jacobian at ``x[i]`` is that source's, as its
+    filter's update uses (:func:`consider_path`).  Returns the last
+    sensitivity; ``path`` as :func:`_consider_run`'s."""
+    m, c = p.shape[0], sens.shape[1]
+    keep = path.shape[0] == m
+    one, si = np.ones(12), np.empty(12)
+    s = sens.copy()
+    t = np.empty((12, c))
+    h, jac = np.empty(c), np.empty((c, 12))
+    kt, hu, hw = np.empty((c, 12)), np.empty((c, 12)), np.empty((c, 12))
+    kh, add = np.empty((12, 12)), np.empty((12, 12))
+    idx = np.empty(c, np.int64)
+    for i in range(m):
+        if i > 0 or t_prev == t_prev:
+            _consider_predict(times[i] - (times[i - 1] if i > 0 else t_prev), s)
+        _measure(model, x[i], one, params, src, si, h, jac)
         nu = 0
         for col in range(c):
             if used[i, col]:
