@@ -900,10 +900,12 @@ class FilterRun:
 
     Samples before ``k0`` are not processed (``processed`` False).
     ``iterations`` counts the measurement evaluations of each iterated update.
-    ``lead`` is ``(first, x, p)``: the batch start's smoothed trajectory over
+    ``lead`` is ``(first, x, p, gains)``: the batch start's smoothed trajectory over
     its window ``first .. k0 - 1`` (each estimate conditioned on the samples up
-    to ``k0 - 1``), when the run started from it (:func:`fixed_lag_smooth`
-    publishes those within the lag of ``k0 - 1``).  ``consider`` is
+    to ``k0 - 1``) and its last pass's RTS gains (:func:`window_gains`, or
+    None), when the run started from it (:func:`fixed_lag_smooth` publishes
+    those within the lag of ``k0 - 1``, given the data up to their lag by
+    :func:`lead_fixed_lag` where the gains are at hand).  ``consider`` is
     ``(S, sigma)`` on a Gauss-Newton pass of :func:`trajectory_smooth` with
     shot-wide unknowns: their response ``S`` ((N - k0, 12, r), from ``k0``)
     and posterior covariance, which the smoothed covariance adds to the
@@ -1344,7 +1346,9 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     (the process model is linear, so this is the exact fixed-lag smoother of
     the filter's linearisation), for all samples at once.  The ``lag``
     samples before the run's first one come from its batch start's window
-    (``run.lead``, conditioned on the samples up to ``k0 - 1``), when it has one.
+    (``run.lead``, conditioned on the samples up to ``k0 - 1``), when it has one,
+    each then given the filter's samples up to its lag through the window's RTS
+    gains (:func:`lead_fixed_lag`).
 
     With ``consider`` (:func:`consider_path`: the filter's sensitivities
     ``S_k`` to the offsets' error and its variances ``sigma``), the smoothed
@@ -2764,8 +2768,8 @@ class BatchStart:
         The line guesses, with their fit counts.
     trajectory : (x, lo, end) or None
         The last consistent solve (the next attempt's warm start).
-    lead : (lo, x, p) or None
-        The accepted attempt's smoothed window trajectory (:attr:`FilterRun.lead`).
+    lead : (lo, x, p, gains) or None
+        The accepted attempt's smoothed window trajectory and its RTS gains (:attr:`FilterRun.lead`).
     """
 
     def __init__(self, cfg: Config, source: Measurement | None = None, offsets: bool = False):
