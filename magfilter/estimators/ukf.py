@@ -900,10 +900,12 @@ class FilterRun:
 
     Samples before ``k0`` are not processed (``processed`` False).
     ``iterations`` counts the measurement evaluations of each iterated update.
-    ``lead`` is ``(first, x, p)``: the batch start's smoothed trajectory over
+    ``lead`` is ``(first, x, p, gains)``: the batch start's smoothed trajectory over
     its window ``first .. k0 - 1`` (each estimate conditioned on the samples up
-    to ``k0 - 1``), when the run started from it (:func:`fixed_lag_smooth`
-    publishes those within the lag of ``k0 - 1``).  ``consider`` is
+    to ``k0 - 1``) and its last pass's RTS gains (:func:`window_gains`, or
+    None), when the run started from it (:func:`fixed_lag_smooth` publishes
+    those within the lag of ``k0 - 1``, given the data up to their lag by
+    :func:`lead_fixed_lag` where the gains are at hand).  ``consider`` is
     ``(S, sigma)`` on a Gauss-Newton pass of :func:`trajectory_smooth` with
     shot-wide unknowns: their response ``S`` ((N - k0, 12, r), from ``k0``)
     and posterior covariance, which the smoothed covariance adds to the
@@ -1289,8 +1291,9 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[
     :meth:`Tracker._consider`, for a whole-record run): ``S`` (N - k0, 12, C),
     SI state per whitened offset unit, from zero at ``k0``, and the offsets'
     whitened variances (C,), or None where no offsets' std is in force
-    (``fch.offset_noise`` False) or the run's source is not the point
-    dipole (the consider Jacobian is the point dipole's).  Each update
+    (``fch.offset_noise`` False).  The Jacobian is the run's source's: the
+    point dipole's (:func:`_consider_run`) or a finite source's (finite
+    magnet, disc coils: :func:`_consider_run_model`).  Each update
     counts the channels it used (the whitening's mask less the gated ones)
     and its linearisation at the prior mean (``run.x_prior``), as the
     running step does (:func:`causal_block`).
@@ -1305,14 +1308,18 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[
     model_error : float
         ``[model] model_error``.
     """
-    if not fch.offset_noise or run.source is not None or run.k0 >= shot.n_samples:
+    if not fch.offset_noise or run.k0 >= shot.n_samples:
         return None
     ks = np.arange(run.k0, shot.n_samples)
     c = len(shot.coils)
     x = np.ascontiguousarray(run.x[ks], dtype=float)
     if not np.all(np.isfinite(x)):
         return None
-    params = measurement_params(shot.coils.position, shot.coils.axis, shot.coils.sensitivity / fch.noise)
+    if run.source is None:
+        model, params, src = DIPOLE, measurement_params(shot.coils.position, shot.coils.axis,
+                                                        shot.coils.sensitivity / fch.noise), None
+    else:
+        model, params, src = kernel_source(run.source, fch.noise)
     # the channels each update used: the whitening's mask (saturated, spikes, dead channels) less the
     # gated ones, on samples with an update; linearised at the prior mean, as the update
     used = _whiten(shot, fch)[1][ks] & ~run.rejected[ks] & np.isfinite(run.nis[ks])[:, None]
@@ -1321,9 +1328,12 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[
         return None
     path = np.empty((ks.size, 12, c))
     sig2 = np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float)
-    _consider_run(np.ascontiguousarray(shot.time[ks], dtype=float), np.nan, np.zeros((12, c)), xl, params,
-                  np.ascontiguousarray(used), np.ascontiguousarray(run.p[ks], dtype=float), sig2, float(model_error),
-                  path)
+    args = (np.ascontiguousarray(shot.time[ks], dtype=float), np.nan, np.zeros((12, c)), xl)
+    rest = (np.ascontiguousarray(used), np.ascontiguousarray(run.p[ks], dtype=float), sig2, float(model_error), path)
+    if src is None:
+        _consider_run(*args, params, *rest)
+    else:
+        _consider_run_model(*args, model, params, src, *rest)
     return path, sig2
 
 
@@ -1336,7 +1346,9 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     (the process model is linear, so this is the exact fixed-lag smoother of
     the filter's linearisation), for all samples at once.  The ``lag``
     samples before the run's first one come from its batch start's window
-    (``run.lead``, conditioned on the samples up to ``k0 - 1``), when it has one.
+    (``run.lead``, conditioned on the samples up to ``k0 - 1``), when it has one,
+    each then given the filter's samples up to its lag through the window's RTS
+    gains (:func:`lead_fixed_lag`).
 
     With ``consider`` (:func:`consider_path`: the filter's sensitivities
     ``S_k`` to the offsets' error and its variances ``sigma``), the smoothed
@@ -1384,10 +1396,71 @@ def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole
     if run.lead is not None:
         # before the filter's first sample: the batch start's window trajectory, conditioned on the
         # samples up to k0 - 1, where that is within the lag
-        first, xl, pl = run.lead
+        first, xl, pl = run.lead[:3]
         a = max(first, k0 - 1 - int(lag))
         out_x[a:k0], out_p[a:k0] = xl[a - first:], pl[a - first:]
+        if len(run.lead) > 3 and run.lead[3] is not None:
+            # and the filter's samples up to each one's lag, carried back through the window
+            lead_fixed_lag(run, times, q_accel, q_dipole, int(lag), g, out_x, out_p, a)
     return out_x, out_p
+
+
+def window_gains(run: FilterRun | None, times: np.ndarray, q_accel: float, q_dipole: float, lo: int
+                 ) -> np.ndarray | None:
+    """RTS gains of a batch start's last Gauss-Newton pass over its window,
+    samples ``lo .. end - 1`` ((end - lo, 12, 12)), for :func:`lead_fixed_lag`;
+    None where the pass is not at hand or a gain is not finite."""
+    if run is None or run.k0 > lo:
+        return None
+    g = rts_gains(run, times, q_accel, q_dipole)[lo - run.k0:]
+    return g.copy() if np.all(np.isfinite(g)) else None
+
+
+def lead_fixed_lag(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float, lag: int, g: np.ndarray,
+                   out_x: np.ndarray, out_p: np.ndarray, a: int) -> None:
+    """The fixed-lag estimates of the batch start's window samples ``a ..
+    k0 - 1`` (in place in ``out_x``, ``out_p``): sample ``j`` gets the data
+    up to ``j + lag``, as every other sample does, not only the window's
+    (up to ``k0 - 1``).
+
+    With ``e = j + lag >= k0``, the filter's estimate at ``k0`` given the
+    samples up to ``e`` (the RTS recursion from ``e`` back to ``k0``) moves
+    the window's end by ``d_(k0-1) = G (x_(k0|e) - x^-_k0)``, ``G =
+    P_(k0-1) F^T (P^-_k0)^-1`` (the window's covariance at its end, the
+    filter's prior at ``k0``: the start's prediction of it), and the
+    window's samples by ``d_i = G_i d_(i+1)`` with the window's own RTS
+    gains ``G_i`` (:func:`window_gains`); the covariances by ``G (P_(k0|e) -
+    P^-_k0) G^T``, carried back the same way: the RTS recursion of a
+    smoothed trajectory that more data reach.  The offsets' consider term
+    is not carried into the window (as before).
+    """
+    k0 = run.k0
+    n = times.shape[0]
+    first, xl, pl, wg = run.lead
+    if wg.shape[0] != k0 - 1 - first:
+        return
+    f_end = transition(float(times[k0] - times[k0 - 1]))
+    pp0 = run.p_prior[k0]
+    try:
+        g_end = np.linalg.solve(pp0, f_end @ pl[-1]).T
+    except np.linalg.LinAlgError:
+        return
+    for j in range(max(a, k0 - lag), k0):
+        e = min(j + lag, n - 1)
+        xs, ps = run.x[e].copy(), run.p[e].copy()
+        for i in range(e - 1, k0 - 1, -1):
+            gi = g[i - k0]
+            xs = run.x[i] + gi @ (xs - run.x_prior[i + 1])
+            ps = run.p[i] + gi @ (ps - run.p_prior[i + 1]) @ gi.T
+        dx = g_end @ (xs - run.x_prior[k0])
+        dp = g_end @ (ps - pp0) @ g_end.T
+        for i in range(k0 - 2, j - 1, -1):
+            gi = wg[i - first]
+            dx = gi @ dx
+            dp = gi @ dp @ gi.T
+        pj = out_p[j] + dp
+        out_x[j] = out_x[j] + dx
+        out_p[j] = 0.5 * (pj + pj.T)
 
 
 STRONG = 20.0
@@ -2695,8 +2768,8 @@ class BatchStart:
         The line guesses, with their fit counts.
     trajectory : (x, lo, end) or None
         The last consistent solve (the next attempt's warm start).
-    lead : (lo, x, p) or None
-        The accepted attempt's smoothed window trajectory (:attr:`FilterRun.lead`).
+    lead : (lo, x, p, gains) or None
+        The accepted attempt's smoothed window trajectory and its RTS gains (:attr:`FilterRun.lead`).
     """
 
     def __init__(self, cfg: Config, source: Measurement | None = None, offsets: bool = False):
@@ -2867,7 +2940,7 @@ class BatchStart:
                 cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z - off[None] / pch.noise, use))
             dof = int(use.sum()) - 12 - (int(np.sum(off_std > 0)) if est else 0)
             ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
-            return (cost, dof, x, p, off, off_std, resp, ocov) if ok else None
+            return (cost, dof, x, p, off, off_std, resp, ocov, run) if ok else None
 
         best = None
         if self.trajectory is not None:
@@ -2888,7 +2961,7 @@ class BatchStart:
                     best = got
         if best is None:
             return None
-        cost, dof, x, p, off, off_std, resp, ocov = best
+        cost, dof, x, p, off, off_std, resp, ocov, last = best
         self.trajectory = (x, lo, end)
         red = cost / dof
         pe = p[end] * max(1.0, red)
@@ -2897,7 +2970,7 @@ class BatchStart:
         limit = sc.start_position_std * (OFFSET_START_STD if est else 1.0)
         if not (std < limit and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
             return None
-        self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red))
+        self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red), window_gains(last, ps.time, qa, qd, lo))
         dt = float(shot.time[end + 1] - shot.time[end])
         f = transition(dt)
         x0 = f @ x[end]
@@ -3149,8 +3222,7 @@ def _whole_record_consider(run: FilterRun, shot: Shot, ch, cfg: Config, info: di
     if cons is None:
         info["auto_consider_offsets"] = ("not applied: " + ("[ukf] consider_offsets = start"
                                                             if cfg.ukf.consider_offsets == "start" else
-                                                            "no offsets' std in force, or a source other than "
-                                                            "the point dipole"))
+                                                            "no offsets' std in force"))
         return run.p
     sens, sig2 = cons
     p = run.p.copy()
@@ -3758,6 +3830,43 @@ def _consider_run(times: np.ndarray, t_prev: float, sens: np.ndarray, x: np.ndar
         if i > 0 or t_prev == t_prev:
             _consider_predict(times[i] - (times[i - 1] if i > 0 else t_prev), s)
         _measure(DIPOLE, x[i], one, params, src, si, h, jac)
+        nu = 0
+        for col in range(c):
+            if used[i, col]:
+                idx[nu] = col
+                w = 1.0 / (1.0 + (me * h[col]) ** 2)
+                for j in range(12):
+                    hu[nu, j] = jac[col, j]
+                    hw[nu, j] = w * jac[col, j]
+                nu += 1
+        s, t = _consider_update(s, t, hu, hw, kt, kh, add, idx, nu, p[i], sig2)
+        if keep:
+            path[i] = s
+    return s
+
+
+@njit(cache=True)
+def _consider_run_model(times: np.ndarray, t_prev: float, sens: np.ndarray, x: np.ndarray, model: int,
+                        params: np.ndarray, src: Source, used: np.ndarray, p: np.ndarray, sig2: np.ndarray,
+                        me: float, path: np.ndarray) -> np.ndarray:
+    """:func:`_consider_run` with the measurement model ``(model, params,
+    src)`` of :func:`kernel_source` (a finite magnet, disc coils) in place of
+    the point dipole's: the Jacobian at ``x[i]`` is that source's, as its
+    filter's update uses (:func:`consider_path`).  Returns the last
+    sensitivity; ``path`` as :func:`_consider_run`'s."""
+    m, c = p.shape[0], sens.shape[1]
+    keep = path.shape[0] == m
+    one, si = np.ones(12), np.empty(12)
+    s = sens.copy()
+    t = np.empty((12, c))
+    h, jac = np.empty(c), np.empty((c, 12))
+    kt, hu, hw = np.empty((c, 12)), np.empty((c, 12)), np.empty((c, 12))
+    kh, add = np.empty((12, 12)), np.empty((12, 12))
+    idx = np.empty(c, np.int64)
+    for i in range(m):
+        if i > 0 or t_prev == t_prev:
+            _consider_predict(times[i] - (times[i - 1] if i > 0 else t_prev), s)
+        _measure(model, x[i], one, params, src, si, h, jac)
         nu = 0
         for col in range(c):
             if used[i, col]:
