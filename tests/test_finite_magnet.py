@@ -79,20 +79,27 @@ def shots():
     return _shot(), _shot(magnet=False)
 
 
-def test_graph_models_on_a_finite_magnet(tmp_path):
+def test_graph_models_on_a_finite_magnet(shots, tmp_path):
     """The exact cylinder (size given) and the multipole (size unknown, shape
     estimated) track a 50 x 150 mm body about as well as the same motion with
-    a point dipole (at 50 kHz; at 25 kHz the multipole's three shape
-    coefficients cost 1.25x, see benchmarks/results/finite_magnet.md); the
-    dipole model does not."""
-    finite, point = _shot(rate=50e3), _shot(magnet=False, rate=50e3)
-    ref = track_errors(point, run_method(point, "graph", {"model": {"source": "dipole"}}))
+    a point dipole; the dipole model does not.  The multipole at 50 kHz (at
+    25 kHz its three shape coefficients cost 1.55x the point dipole's error,
+    see benchmarks/results/finite_magnet.md), the cylinder and the dipole at
+    25 kHz (the module's shots: cylinder 0.91x, dipole 39x the cylinder's
+    error; at 50 kHz 0.85x and 72x), each against the point dipole at its
+    own rate: the same checks at a third less of the four runs' time."""
+    finite25, point25 = shots
+    finite50, point50 = _shot(rate=50e3), _shot(magnet=False, rate=50e3)
+    ref = {}
+    for rate, point in ((25e3, point25), (50e3, point50)):
+        ref[rate] = track_errors(point, run_method(point, "graph", {"model": {"source": "dipole"}}))
     out = {}
-    for src in ("dipole", "cylinder", "multipole"):
-        tr = run_method(finite, "graph", {"model": {"source": src}})
-        out[src] = (tr, track_errors(finite, tr))
-    assert out["cylinder"][1]["pos_rmse_mm"] < 1.1 * ref["pos_rmse_mm"] + 0.01
-    assert out["multipole"][1]["pos_rmse_mm"] < 1.2 * ref["pos_rmse_mm"] + 0.01
+    for src, shot, rate in (("dipole", finite25, 25e3), ("cylinder", finite25, 25e3),
+                            ("multipole", finite50, 50e3)):
+        tr = run_method(shot, "graph", {"model": {"source": src}})
+        out[src] = (tr, track_errors(shot, tr), ref[rate])
+    assert out["cylinder"][1]["pos_rmse_mm"] < 1.1 * out["cylinder"][2]["pos_rmse_mm"] + 0.01
+    assert out["multipole"][1]["pos_rmse_mm"] < 1.2 * out["multipole"][2]["pos_rmse_mm"] + 0.01
     assert out["dipole"][1]["pos_rmse_mm"] > 5 * out["cylinder"][1]["pos_rmse_mm"]
     for src in ("cylinder", "multipole"):
         assert out[src][1]["pos_coverage95"] >= 0.9
