@@ -18,6 +18,7 @@ from magfilter.estimators.common import (
     SOURCE_NULL_C3,
     SOURCE_NULL_DRAWS,
     SOURCE_NULL_SCREEN,
+    null_c3_level,
     null_deviation,
     null_p,
     null_threshold,
@@ -40,6 +41,25 @@ def test_the_null_quantile_is_that_of_the_matched_scaled_chi_square():
     assert null_threshold(np.array([2.0, 2.0, 2.0]))[0] == np.inf
     assert null_deviation(5.0, np.array([0.0, 2.0])) == pytest.approx(5.0 / np.sqrt(2.0) - 1.0 / np.sqrt(2.0))
     assert null_deviation(5.0, np.array([1.0])) == 0.0
+
+
+def test_the_c3_level_gives_its_nominal_false_alarm_rate():
+    """A normal value against B normal draws of its own law: |its null
+    deviation| passes null_c3_level(B) at the nominal 1e-3 (200,000 seeded
+    trials at B = 24 and B = 5: within 4 binomial sigmas of 200); the
+    normal quantile (3.29, session 13's level) fires far more often at B = 24
+    (its rate is 3.8e-3)."""
+    rng = np.random.default_rng(11)
+    for b in (5, 24):
+        x = rng.standard_normal((200_000, b + 1))
+        dev = np.array([null_deviation(v, d) for v, d in zip(x[:2000, 0], x[:2000, 1:])])
+        fast = (x[:, 0] - x[:, 1:].mean(axis=1)) / x[:, 1:].std(axis=1, ddof=1)
+        assert np.allclose(dev, fast[:2000], rtol=1e-12, atol=1e-12)
+        hits = int(np.sum(np.abs(fast) > null_c3_level(b)))
+        assert abs(hits - 200) < 4.0 * np.sqrt(200.0), (b, hits)
+    assert np.sum(np.abs(fast) > float(np.sqrt(chi2.ppf(0.999, 1)))) > 200 + 8.0 * np.sqrt(200.0)
+    assert SOURCE_NULL_C3 == null_c3_level(SOURCE_NULL_DRAWS)
+    assert null_c3_level(1) == np.inf
 
 
 def _fake_null(score_scale: float, c3_std: float):
@@ -92,7 +112,7 @@ def test_the_null_decides_where_the_score_passes_the_screen(score, score_scale, 
     assert info["auto_source_null_p"] == pytest.approx(null_p(score, g, h))
     assert info["auto_source_null_c3_z"] == pytest.approx(c3)
     assert info["auto_source_null_draws"] == SOURCE_NULL_DRAWS - 1
-    assert (score > thr) == (score_scale < 1.0) and (abs(c3) > SOURCE_NULL_C3) == (c3_std < 0.1)
+    assert (score > thr) == (score_scale < 1.0) and (abs(c3) > null_c3_level(SOURCE_NULL_DRAWS - 1)) == (c3_std < 0.1)
     text = info["auto_source_model"]
     assert f"statistic {score:.4g} (chi2_5's 0.999 quantile 20.52) against its parametric-bootstrap null " \
            f"({SOURCE_NULL_DRAWS - 1} draws at the dipole's solution" in text

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares, minimize
 from scipy.stats import chi2
+from scipy.stats import t as t_dist
 from tqdm import tqdm
 
 from ..angles import finish_track
@@ -388,13 +389,29 @@ def null_threshold(stats: np.ndarray, probability: float = 0.999) -> tuple[float
     return float(g * chi2.ppf(probability, h)), g, h
 
 
-SOURCE_NULL_C3 = float(np.sqrt(chi2.ppf(0.999, 1)))
-"""How many of its bootstrap null's deviations the score test's one-step
-``c_3`` must lie from the null's mean (:func:`null_deviation`; 3.29, the
-0.999 two-sided normal quantile) for the bootstrap to keep a multipole:
-the score alone, against its null, passes a point dipole whose score
-comes from c_4 (1 % far seed 67, graph: score 25.2 against its null's
-0.999 quantile 18.0, c_3 -1.4 deviations)."""
+def null_c3_level(draws: int, probability: float = 0.999) -> float:
+    """How many of its bootstrap null's deviations (:func:`null_deviation`)
+    the one-step ``c_3`` must lie from the null's mean for a false alarm
+    rate of ``1 - probability`` with ``draws`` finite draws.
+
+    A value drawn from the draws' own normal law, less their mean, over
+    their std, is ``t_{B-1} sqrt(1 + 1/B)``: the level is its two-sided
+    ``probability`` quantile (3.85 at B = 24; the normal quantile 3.29
+    session 13 used gives 3.8e-3 at B = 24, 3.8 times the nominal 1e-3:
+    ``benchmarks/results/finite_magnet.md``, session 14).  +inf with fewer
+    than 2 draws.
+    """
+    if draws < 2:
+        return float("inf")
+    return float(t_dist.ppf(0.5 + 0.5 * probability, draws - 1) * np.sqrt(1.0 + 1.0 / draws))
+
+
+SOURCE_NULL_C3 = null_c3_level(SOURCE_NULL_DRAWS)
+""":func:`null_c3_level` at :data:`SOURCE_NULL_DRAWS` (3.85; the test
+takes it at the draws that did not fail) for the bootstrap to keep a
+multipole: the score alone, against its null, passes a point dipole whose
+score comes from c_4 (1 % far seed 67, graph: score 25.2 against its
+null's 0.999 quantile 18.0, c_3 -1.4 deviations)."""
 
 
 def null_deviation(value: float, draws: np.ndarray) -> float:

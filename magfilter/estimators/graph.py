@@ -1977,8 +1977,8 @@ def _null_test(test: dict, dof: int, null_draws: Callable[[], np.ndarray]) -> tu
     quantile of chi^2: the multipole where the score exceeds the null's
     :data:`TEST_PROBABILITY` quantile (:func:`~magfilter.estimators.common.null_threshold`)
     and the one-step ``c_3`` lies more than
-    :data:`~magfilter.estimators.common.SOURCE_NULL_C3` of the null's
-    deviations from its mean.  Returns whether the multipole is asked for,
+    :func:`~magfilter.estimators.common.null_c3_level` of the null's
+    deviations from its mean (3.85 at its 24 draws).  Returns whether the multipole is asked for,
     and ``test`` with the null's attrs and ``auto_source_model`` said.
 
     Measured (``benchmarks/results/finite_magnet.md``, session 13): on 40
@@ -2007,7 +2007,8 @@ def _null_test(test: dict, dof: int, null_draws: Callable[[], np.ndarray]) -> tu
     null = np.asarray(null_draws(), float)
     thr, g, h = common.null_threshold(null[:, 0], TEST_PROBABILITY)
     c3 = common.null_deviation(test["auto_source_shape_c3"] / test["auto_source_shape_c3_std"], null[:, 1])
-    keep = bool(score > thr and abs(c3) > common.SOURCE_NULL_C3)
+    level = common.null_c3_level(int(np.isfinite(null[:, 1]).sum()), TEST_PROBABILITY)
+    keep = bool(score > thr and abs(c3) > level)
     test.update(auto_source_null_threshold=thr, auto_source_null_mean=float(np.nanmean(null[:, 0])),
                 auto_source_null_p=common.null_p(score, g, h), auto_source_null_c3_z=c3,
                 auto_source_null_draws=int(np.isfinite(null[:, 0]).sum()),
@@ -2016,7 +2017,7 @@ def _null_test(test: dict, dof: int, null_draws: Callable[[], np.ndarray]) -> tu
             f" against its parametric-bootstrap null ({test['auto_source_null_draws']} draws at the dipole's "
             f"solution, mean {test['auto_source_null_mean']:.3g}): its {TEST_PROBABILITY:g} quantile {thr:.4g}, "
             f"p {test['auto_source_null_p']:.3g}; the one-step c3 {c3:.3g} of the null's deviations from its "
-            f"mean (more than {common.SOURCE_NULL_C3:.3g} needed)")
+            f"mean (more than {level:.3g} needed)")
     test["auto_source_model"] = (f"multipole ({said}: both stand out)" if keep
                                  else f"dipole ({said}: they do not both stand out)")
     return keep, test
