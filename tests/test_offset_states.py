@@ -255,3 +255,34 @@ def test_a_wide_start_widens_the_offsets_prior():
     np.testing.assert_allclose(wide[12:, 12:], f2 * cov, rtol=1e-12)
     np.testing.assert_allclose(wide[:12, 12:], f2 * (resp / sc[:, None]) @ cov, rtol=1e-12)
     assert np.all(np.linalg.eigvalsh(wide) > 0)
+
+
+def test_a_reseed_keeps_the_offsets_the_states_learnt():
+    """A re-seed after a run with the offsets as states restarts from the
+    offsets the states had learnt at the divergence, not from its start's
+    (review 13 finding 2): straight_yaw late with offsets, 0.1 %, a
+    divergence flagged at sample 300 as the watch flags one
+    (``Tracker._diverged``); the re-seeded filter's offsets are the learnt
+    ones, nearer the simulated ones (0.06 noise deviations rms) than the
+    start's (0.32)."""
+    from magfilter.scenario import load_scenario, simulate
+
+    sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0, offsets=0.002)
+    k = 300
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.001, seed=sc.seed)
+        tr = ukf.Tracker(shot.coils, ukf.as_config({"seed": {"workers": 1}}), shot.noise_std)
+        tr.offline = True
+        tr.step_block(shot.time[:k], shot.voltage[:k])
+        assert tr._aug is not None and not tr.recoveries
+        start, noise, learnt = tr._ch.offset.copy(), tr._ch.noise.copy(), tr.offset_states()
+        tr._diverged(k - 1)
+        tr.step_block(shot.time[k:], shot.voltage[k:])
+    assert tr.recoveries and tr.recoveries[0] >= k
+    np.testing.assert_array_equal(tr._ch.offset, learnt[0])
+
+    def rms(off):
+        return float(np.sqrt(np.mean(((off - shot.attrs["fault_offsets_V"]) / noise) ** 2)))
+
+    assert rms(learnt[0]) < 0.5 * rms(start)

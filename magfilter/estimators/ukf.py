@@ -3885,6 +3885,7 @@ class Tracker:
         self.meas: Observations | None = None
         self._last_try = -10 ** 9
         self._seek: int | None = None            # diverged: a re-seed is sought from this sample
+        self._learnt: tuple | None = None        # the offsets as states' estimates there (_reseed_channels)
         self._search: tuple[int, BatchStart, int] | None = None  # the batch start's search (its window start, oldest)
         self._cold: tuple[tuple, dict] | None = None  # a re-seed's pointwise cold fits, by sample (initial_state)
         self.start_info: dict = {}               # what the latest start decided (track attrs)
@@ -4175,20 +4176,40 @@ class Tracker:
                 self.flipped = ch.flipped
         else:
             b = self._b                          # the shot held starts at sample b
-            ch = dataclasses.replace(self._ch, trigger=max(self._seek, b) - b)
+            base = self._reseed_channels()
+            ch = dataclasses.replace(base, trigger=max(self._seek, b) - b)
             if b and ch.saturated is not None:
                 ch = dataclasses.replace(ch, saturated=ch.saturated[b:], spikes=ch.spikes[b:])
             got = self._seed(shot, ch)
             if got is None or got[0][0] > shot.n_samples - 1:
                 return None
             init, info = got
-            ch = self._ch
+            ch = base
             self.recoveries.append(int(init[0]) + b)
             self._seek = None
             self.start_info = info
             return self._start(shot, ch, init, b)
         self.start_info = info
         return self._start(shot, ch, init)
+
+    def _reseed_channels(self):
+        """The channels a re-seed fits and restarts with: the running
+        filter's, and after a run with the offsets as states, with the
+        offsets it had learnt at the divergence in force (:meth:`offset_states`
+        then; their std its covariance's), not its start's, which a re-seed
+        would otherwise take as exact (review 13 finding 2: straight_yaw late
+        with offsets, 0.1 %, a re-seed at sample 407 restarted on offsets
+        0.32 noise deviations rms off where the states had them to 0.055).
+        Only samples before the re-seed's window (which begins at the
+        divergence) informed them: no sample counts twice.  Their kind stays
+        ``batch start`` (estimates from the data: the re-seed's batch start
+        does not fit them again, and ``auto`` takes them as exact, their std
+        in the noise; ``on`` carries them as states again, uncorrelated)."""
+        if self._learnt is None:
+            return self._ch
+        off, std = self._learnt
+        return self._ch.with_offsets(off, std, "batch start", f"the offsets as states' estimates at the divergence "
+                                     f"(sample {self._seek}), from {self._ch.offset_source}")
 
     def _start(self, shot: Shot, ch, init, base: int = 0) -> Estimates:
         """Start (or restart) the filter from ``init`` on ``shot`` (the
@@ -4392,6 +4413,7 @@ class Tracker:
         (:func:`first_divergence`'s test, causally): seek a re-seed from the
         next sample on."""
         self._seek = max(k, self.init[0] + 1)
+        self._learnt = self.offset_states()
         self._last_try = -10 ** 9
 
     def step(self, t: float, voltages: np.ndarray) -> list[Estimate]:
