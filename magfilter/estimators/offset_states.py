@@ -304,6 +304,23 @@ def _offsets_update(model, params, src, zk, maskk, y, pa, scale, model_error, ga
 
 
 @njit(cache=True)
+def _aug_work(nc: int, na: int) -> tuple:
+    """The scratch of :func:`_offsets_update` and :func:`_offsets_predict`
+    for ``nc`` channels and ``na = 12 + nc`` augmented states, in their
+    argument order: ``h``, ``jac``, ``si``, ``use``, ``rr``, ``ee``, ``w``,
+    ``gm``, ``sm``, ``ls``, ``bm``, ``yp``, ``xl``, then the predict's
+    ``x12``, ``xo``, ``p12``, ``po``, ``tmp``."""
+    h, jac, si = np.empty(nc), np.empty((nc, 12)), np.empty(12)
+    use = np.empty(nc, np.int64)
+    rr, ee, w = np.empty(nc), np.empty(nc), np.empty(nc)
+    gm, sm, ls, bm = np.empty((na, nc)), np.empty((nc, nc)), np.empty((nc, nc)), np.empty((nc, na))
+    yp, xl = np.empty(na), np.empty(na)
+    x12, xo = np.empty(12), np.empty(12)
+    p12, po, tmp = np.empty((12, 12)), np.empty((12, 12)), np.empty((12, 12))
+    return h, jac, si, use, rr, ee, w, gm, sm, ls, bm, yp, xl, x12, xo, p12, po, tmp
+
+
+@njit(cache=True)
 def offsets_run(model, params, src, dts, z, mask, y, pa, scale, q_accel, q_dipole, walk, model_error, gate, n_iter,
                 loo, xs, ps, rej, nis, used) -> int:
     """The filter with the offsets as states over samples already whitened
@@ -318,13 +335,7 @@ def offsets_run(model, params, src, dts, z, mask, y, pa, scale, q_accel, q_dipol
     (any measurement model of :func:`~.ukf._measure`).  Returns the repairs."""
     nc = z.shape[1]
     na = y.shape[0]
-    h, jac, si = np.empty(nc), np.empty((nc, 12)), np.empty(12)
-    use = np.empty(nc, np.int64)
-    rr, ee, w = np.empty(nc), np.empty(nc), np.empty(nc)
-    gm, sm, ls, bm = np.empty((na, nc)), np.empty((nc, nc)), np.empty((nc, nc)), np.empty((nc, na))
-    yp, xl = np.empty(na), np.empty(na)
-    x12, xo = np.empty(12), np.empty(12)
-    p12, po, tmp = np.empty((12, 12)), np.empty((12, 12)), np.empty((12, 12))
+    h, jac, si, use, rr, ee, w, gm, sm, ls, bm, yp, xl, x12, xo, p12, po, tmp = _aug_work(nc, na)
     rep = 0
     for k in range(z.shape[0]):
         if dts[k] == dts[k]:
@@ -364,13 +375,7 @@ def offsets_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, 
     q_accel, q_dipole, model_error, gate = st.consts[0], st.consts[1], st.consts[2], st.consts[3]
     scale = st.scale
     z, mask = np.empty(nc), np.empty(nc, np.bool_)
-    h, jac, si = np.empty(nc), np.empty((nc, 12)), np.empty(12)
-    use = np.empty(nc, np.int64)
-    rr, ee, w = np.empty(nc), np.empty(nc), np.empty(nc)
-    gm, sm, ls, bm = np.empty((na, nc)), np.empty((nc, nc)), np.empty((nc, nc)), np.empty((nc, na))
-    yp, xl = np.empty(na), np.empty(na)
-    x12, xo = np.empty(12), np.empty(12)
-    p12, po, tmp = np.empty((12, 12)), np.empty((12, 12)), np.empty((12, 12))
+    h, jac, si, use, rr, ee, w, gm, sm, ls, bm, yp, xl, x12, xo, p12, po, tmp = _aug_work(nc, na)
     e0 = z[:0]
     src = Source(np.int64(0), e0.reshape((1, 0)), e0.reshape((0, 1, 3)), e0.reshape((0, 1)), e0.reshape((0, 3)),
                  e0, e0.reshape((1, 0, 0)), e0, e0.reshape((0, 12)))
