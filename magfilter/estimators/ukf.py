@@ -3814,35 +3814,10 @@ def _consider_run(times: np.ndarray, t_prev: float, sens: np.ndarray, x: np.ndar
     running step with the update's own Jacobian); each sample's sensitivity
     also into ``path[i]`` where ``path`` is (M, 12, C) (:func:`consider_path`;
     else (0, 12, C)).  Returns the last sensitivity."""
-    m, c = p.shape[0], sens.shape[1]
-    keep = path.shape[0] == m
-    one, si = np.ones(12), np.empty(12)
-    s = sens.copy()
-    t = np.empty((12, c))
-    h, jac = np.empty(c), np.empty((c, 12))
-    kt, hu, hw = np.empty((c, 12)), np.empty((c, 12)), np.empty((c, 12))
-    kh, add = np.empty((12, 12)), np.empty((12, 12))
-    idx = np.empty(c, np.int64)
-    e0 = t.reshape(-1)[:0]          # the DIPOLE model's unused Source, made here (a namedtuple argument
+    e0 = np.empty(0)                # the DIPOLE model's unused Source, made here (a namedtuple argument
     src = Source(np.int64(0), e0.reshape((1, 0)), e0.reshape((0, 1, 3)), e0.reshape((0, 1)),  # costs us to unbox)
                  e0.reshape((0, 3)), e0, e0.reshape((1, 0, 0)), e0, e0.reshape((0, 12)))
-    for i in range(m):
-        if i > 0 or t_prev == t_prev:
-            _consider_predict(times[i] - (times[i - 1] if i > 0 else t_prev), s)
-        _measure(DIPOLE, x[i], one, params, src, si, h, jac)
-        nu = 0
-        for col in range(c):
-            if used[i, col]:
-                idx[nu] = col
-                w = 1.0 / (1.0 + (me * h[col]) ** 2)
-                for j in range(12):
-                    hu[nu, j] = jac[col, j]
-                    hw[nu, j] = w * jac[col, j]
-                nu += 1
-        s, t = _consider_update(s, t, hu, hw, kt, kh, add, idx, nu, p[i], sig2)
-        if keep:
-            path[i] = s
-    return s
+    return _consider_run_model(times, t_prev, sens, x, DIPOLE, params, src, used, p, sig2, me, path)
 
 
 @njit(cache=True)
