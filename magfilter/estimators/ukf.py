@@ -3909,6 +3909,8 @@ class Tracker:
         self._chunk_at = ROWS
         self.offline = False                     # causal_run's whole-record run ([ukf] offset_states = auto)
         self._aug: tuple | None = None           # the offsets as states: augmented mean and covariance
+        self.lookahead: Shot | None = None       # causal_run's record: the start's offsets checked on it
+        self.start_checks: list[tuple[int, dict]] = []   # (start sample, the check's figures) of each start checked
 
     @property
     def running(self) -> bool:
@@ -4117,11 +4119,10 @@ class Tracker:
         if got is None:
             return None
         said = got[1]["auto_init"].replace("< [seed] start_position_std", "< [seed] max_position_std")
+        # (its offsets' covariance as the fit's: where it is too narrow for the offsets as states, the check
+        # of the start's offsets widens it, start_check.start_offsets_checked)
         got[1]["auto_init"] = (said + "; the signal had passed its peak with no start below [seed] start_position_std"
-                               ", and without a pre-trigger the pointwise seed's constant of integration is not known"
-                               f"; its offsets' covariance widened {START_OFFSETS_INFLATION:g}x for the offsets as "
-                               "states (a start this weak: its fit's covariance is too narrow)")
-        got[1]["init_offsets_wide"] = True
+                               ", and without a pre-trigger the pointwise seed's constant of integration is not known")
         return got
 
     def _probe(self, shot: Shot, ch) -> bool:
@@ -4258,6 +4259,8 @@ class Tracker:
         o = dict(self._opts, backend="fast")
         if aug:
             y0, pa0 = offset_states_prior(fch, self.start_info, init, float(self.cfg.ukf.offset_prior))
+            if self.lookahead is not None:
+                pa0 = self._check_start_offsets(fch, init, base, y0, pa0)
             run, self._aug = offsets_filter(shot, self._qa, self._qd, init, fch, zm, y0, pa0,
                                             float(o["model_error"]), float(o["gate"]), int(o["iterations"]))
         else:
@@ -4303,6 +4306,19 @@ class Tracker:
         if first >= 0:
             self._diverged(int(ks[first]) + base)
         return out
+
+    def _check_start_offsets(self, fch, init, base: int, y0: np.ndarray, pa0: np.ndarray) -> np.ndarray:
+        """The start's offsets against the samples after it (:func:`start_offsets_checked`); returns
+        the augmented prior covariance to start from (``pa0``, or widened where the check fails)."""
+        from .start_check import start_offsets_checked
+
+        k0 = int(init[0]) + base
+        pa, figures, said = start_offsets_checked(self.lookahead, fch, k0, init, y0, pa0, self.start_info,
+                                                  self._qa, self._qd, float(self._opts["model_error"]),
+                                                  float(self._opts["gate"]), int(self._opts["iterations"]))
+        self.start_checks.append((k0, figures))
+        self.start_info.update(figures, auto_start_offsets_check=said)
+        return pa
 
     def _consider(self, times: np.ndarray, x: np.ndarray, p: np.ndarray, used: np.ndarray) -> None:
         """Add to the published covariances ``p`` (M, 12, 12), in place, the
@@ -4653,6 +4669,7 @@ def causal_run(shot: Shot, cfg: Config) -> tuple[FilterRun, Tracker]:
         cfg = cfg.replace(ukf={"consider_offsets": "all"})
     tr = Tracker(shot.coils, cfg, shot.noise_std)
     tr.offline = True                                # ([ukf] offset_states = auto: offline's rule)
+    tr.lookahead = shot                              # (the start's offsets checked on the samples after it)
     est = tr.step_block(shot.time, shot.voltage)     # = Tracker.step sample by sample, to the bit
     # the last estimate of each sample (a restart publishes its samples again)
     last = est.index.size - 1 - np.unique(est.index[::-1], return_index=True)[1]
