@@ -199,6 +199,8 @@ def test_track_says_offset_states(mode):
         err = tr.info["offset_states_V"] - shot.attrs["fault_offsets_V"]
         std = tr.info["offset_states_std_V"]
         assert np.all(np.isfinite(err)) and np.mean(np.abs(err) < 5 * std) >= 0.9
+        # the start's offsets checked against the record after it (start_check): a right start passes
+        assert tr.info["auto_start_offsets_check"].startswith("passed") and tr.info["start_offsets_widened"] == 1.0
     else:
         assert said.startswith("off ([ukf] offset_states = off)") and "offset_states_V" not in tr.info
         assert tr.info["auto_consider_offsets"].startswith("every offsets' estimate's error")
