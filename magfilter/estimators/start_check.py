@@ -91,10 +91,11 @@ def offsets_update_stat(d: np.ndarray, p0: np.ndarray, p1: np.ndarray,
     the data took at least ``learnt`` of the prior's variance (the
     generalised eigenproblem ``(p0 - p1) v = lam p0 v``, ``lam >= learnt``;
     coils of zero prior variance left out): ``T`` and those directions'
-    count (0, and ``T`` NaN, where there is none)."""
+    count (0, and ``T`` NaN, where there is none, or where ``d`` or ``p1``
+    is not finite)."""
     on = np.diag(p0) > 0.0
-    if not on.any():
-        return float("nan"), 0
+    if not on.any() or not (np.all(np.isfinite(d)) and np.all(np.isfinite(p1))):
+        return float("nan"), 0       # (also where the check's filter run did not stay finite)
     a, b = p0[np.ix_(on, on)], p1[np.ix_(on, on)]
     lam, v = eigh(0.5 * ((a - b) + (a - b).T), 0.5 * (a + a.T))
     keep = lam >= learnt
@@ -187,7 +188,8 @@ def start_offsets_checked(record, fch, k0: int, init: tuple, y0: np.ndarray, pa0
     first = last = test(pa0)
     if not first["dof"]:
         return pa0, {}, (f"not made: the {first['samples']} samples after the start took less than "
-                         f"{START_CHECK_LEARNT:g} of the offsets' prior variance in every direction")
+                         f"{START_CHECK_LEARNT:g} of the offsets' prior variance in every direction (or the "
+                         "check's filter run did not stay finite)")
     said = (f"the offsets' update over the {first['samples']} samples after the start against its covariance, "
             f"T = {first['stat']:.1f} on {first['dof']} directions (chi-square tail p = {first['p']:.2g}, level "
             f"{level:g})")

@@ -3851,6 +3851,13 @@ class Tracker:
         offset_states = "auto"`` then carries the offsets as states where
         the batch start estimated them (:func:`offset_states_decision`);
         False (a running stream): never.
+    lookahead : Shot or None
+        Set by :func:`causal_run` to the record: a start whose offsets
+        become states is checked against the record after it
+        (:func:`~magfilter.estimators.start_check.start_offsets_checked`,
+        the track's ``auto_start_offsets_check``); None (a running stream): no check.
+    start_checks : list of (int, dict)
+        Each checked start's sample and the check's figures.
     """
 
     def __init__(self, coils, config: Config | dict | None = None, noise_std: np.ndarray | None = None,
