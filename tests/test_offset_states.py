@@ -200,6 +200,8 @@ def test_track_says_offset_states(mode):
         err = tr.info["offset_states_V"] - shot.attrs["fault_offsets_V"]
         std = tr.info["offset_states_std_V"]
         assert np.all(np.isfinite(err)) and np.mean(np.abs(err) < 5 * std) >= 0.9
+        # the start's offsets checked against the record after it (start_check): a right start passes
+        assert tr.info["auto_start_offsets_check"].startswith("passed") and tr.info["start_offsets_widened"] == 1.0
     else:
         assert said.startswith("off ([ukf] offset_states = off)") and "offset_states_V" not in tr.info
         assert tr.info["auto_consider_offsets"].startswith("every offsets' estimate's error")
@@ -229,12 +231,12 @@ def test_offset_states_are_the_same_sample_by_sample_and_in_blocks():
     np.testing.assert_array_equal(np.stack([last[k][1] for k in ks]), run.p[ks])
 
 
-def test_a_wide_start_widens_the_offsets_prior():
-    """A start accepted only under ``[seed] max_position_std``
-    (``Tracker._passed_batch``: ``init_offsets_wide``) takes its offsets'
-    covariance, and its response in the state's, times
-    ``START_OFFSETS_INFLATION`` squared; a normal batch start takes the
-    fit's own (``OFFSET_STATES_INFLATION``)."""
+def test_a_batch_start_gives_the_offsets_prior_its_fit_covariance():
+    """A batch start's offsets' covariance, and its response in the state's,
+    enter the augmented prior times ``OFFSET_STATES_INFLATION`` squared,
+    whether or not the start was a wide one (``init_offsets_wide``: the
+    whole-record run's start check widens where the data say so, session
+    14, not the prior); the prior is positive definite."""
     rng = np.random.default_rng(5)
     c = 4
     x0 = np.array([0.0, 0.0, -0.5, 0.0, 0.0, 800.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0])
@@ -247,14 +249,13 @@ def test_a_wide_start_widens_the_offsets_prior():
     p0 = (a @ a.T + 12 * np.eye(12)) * np.outer(sc, sc) * 1e-6 + resp @ cov @ resp.T
     ch = SimpleNamespace(offset_kind="batch start", noise=np.ones(c), offset_std=None)
     info = {"init_offsets_cov": cov, "init_offsets_response": resp}
-    _, narrow = offset_states.offset_states_prior(ch, info, (0, x0, p0), 10.0)
+    f2 = offset_states.OFFSET_STATES_INFLATION ** 2
+    _, prior = offset_states.offset_states_prior(ch, info, (0, x0, p0), 10.0)
     _, wide = offset_states.offset_states_prior(ch, dict(info, init_offsets_wide=True), (0, x0, p0), 10.0)
-    f2 = ukf.START_OFFSETS_INFLATION ** 2
-    assert ukf.START_OFFSETS_INFLATION > offset_states.OFFSET_STATES_INFLATION
-    np.testing.assert_allclose(narrow[12:, 12:], offset_states.OFFSET_STATES_INFLATION ** 2 * cov, rtol=1e-12)
-    np.testing.assert_allclose(wide[12:, 12:], f2 * cov, rtol=1e-12)
-    np.testing.assert_allclose(wide[:12, 12:], f2 * (resp / sc[:, None]) @ cov, rtol=1e-12)
-    assert np.all(np.linalg.eigvalsh(wide) > 0)
+    np.testing.assert_allclose(prior[12:, 12:], f2 * cov, rtol=1e-12)
+    np.testing.assert_allclose(prior[:12, 12:], f2 * (resp / sc[:, None]) @ cov, rtol=1e-12)
+    np.testing.assert_array_equal(wide, prior)
+    assert np.all(np.linalg.eigvalsh(prior) > 0)
 
 
 def test_a_reseed_keeps_the_offsets_the_states_learnt():

@@ -58,7 +58,7 @@ def test_the_c3_level_gives_its_nominal_false_alarm_rate():
         hits = int(np.sum(np.abs(fast) > null_c3_level(b)))
         assert abs(hits - 200) < 4.0 * np.sqrt(200.0), (b, hits)
     assert np.sum(np.abs(fast) > float(np.sqrt(chi2.ppf(0.999, 1)))) > 200 + 8.0 * np.sqrt(200.0)
-    assert SOURCE_NULL_C3 == null_c3_level(SOURCE_NULL_DRAWS)
+    assert null_c3_level(SOURCE_NULL_DRAWS) == SOURCE_NULL_C3
     assert null_c3_level(1) == np.inf
 
 

@@ -36,7 +36,6 @@ from .ukf import (
     ITERATE_INFO,
     LEVERAGE_TOL,
     NO_SOURCE,
-    START_OFFSETS_INFLATION,
     STEP_TOL,
     FilterRun,
     Source,
@@ -506,11 +505,9 @@ def offset_states_prior(ch, info: dict, init: tuple, offset_prior: float) -> tup
     pa = np.zeros((12 + c, 12 + c))
     pa[:12, :12] = p0 / np.outer(sc, sc)
     if ch.offset_kind == "batch start" and "init_offsets_cov" in info:
-        # a wide start (Tracker._passed_batch: accepted only under [seed] max_position_std, at a weak signal)
-        # widens as the stream's path does: complex_manoeuvre late 0.1 % seed 5 (the only hard_records row it
-        # starts, seeds 0-5), offsets / all: 1.021 mm at coverage 0.70 / 1.868 at 0.49 -> 0.555 at 0.97 /
-        # 0.694 at 0.94 (x1: the fit's covariance too narrow there, as at seed 3's start)
-        f2 = (START_OFFSETS_INFLATION if info.get("init_offsets_wide") else OFFSET_STATES_INFLATION) ** 2
+        # a wide start (Tracker._passed_batch) is no longer widened blindly: the whole-record run checks the
+        # start's offsets against the record after it and widens where they fail (start_check, session 14)
+        f2 = OFFSET_STATES_INFLATION ** 2
         cov = np.asarray(info["init_offsets_cov"], float)
         r = np.asarray(info["init_offsets_response"], float) / sc[:, None]
         pbb = f2 * cov
