@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from magfilter.estimators import start_check, ukf
+from magfilter.estimators import offset_states, start_check, ukf
 from magfilter.preprocess import analyse_channels
 from magfilter.scenario import load_scenario, simulate
 
@@ -42,7 +42,7 @@ def _start(shot, ch, error: np.ndarray):
     sd = np.r_[[1e-3] * 3, [1.0] * 3, [0.02] * 3, [2.0] * 3]
     init = (K0, shot.truth[K0].copy(), np.diag(sd ** 2))
     info = {"init_offsets_cov": SIG ** 2 * np.eye(c), "init_offsets_response": np.zeros((12, c))}
-    y0, pa0 = ukf.offset_states_prior(fch, info, init, 10.0)
+    y0, pa0 = offset_states.offset_states_prior(fch, info, init, 10.0)
     return fch, init, info, y0, pa0
 
 
@@ -60,7 +60,7 @@ def _figures(shot, fch, init, y0, pa):
     cfg = ukf.as_config({})
     o = ukf.filter_options(cfg)
     zm = ukf.Observations(shot.coils, fch).whiten(shot.voltage)
-    run, _ = ukf.offsets_filter(shot, float(cfg.model.q_accel), float(cfg.model.q_dipole), init, fch, zm, y0, pa,
+    run, _ = offset_states.offsets_filter(shot, float(cfg.model.q_accel), float(cfg.model.q_dipole), init, fch, zm, y0, pa,
                                 float(o["model_error"]), float(o["gate"]), int(o["iterations"]))
     lo, hi = shot.coils.position.min(axis=0), shot.coils.position.max(axis=0)
     inside = np.all((shot.truth[:, :3] >= lo) & (shot.truth[:, :3] <= hi), axis=1)

@@ -1,7 +1,7 @@
 """The batch start's offsets checked against the record after it (``[ukf] offset_states``).
 
 Where the causal filter carries the DC offsets as states from a batch start
-(:func:`~magfilter.estimators.ukf.offset_states_decision`: ``track --method
+(:func:`~magfilter.estimators.offset_states.offset_states_decision`: ``track --method
 ukf``'s whole-record run on a record without a pre-trigger), the offsets'
 prior is the start's fit's covariance.  At a weak signal that linearised
 covariance can be far too narrow (complex_manoeuvre late 0.1 %, seed 3: the
@@ -64,7 +64,7 @@ def _offsets_after(params, src, dts, z, mask, y, pa, scale, q_accel, q_dipole, w
     """The filter with the offsets as states over ``z``, ``mask`` (M, C)
     from the prior ``y``, ``pa`` (in place: the posterior at the last
     sample), predict over ``dts`` (none where NaN) and update as
-    :func:`~magfilter.estimators.ukf.offsets_run` does (the conditional
+    :func:`~magfilter.estimators.offset_states.offsets_run` does (the conditional
     gate), without its outputs."""
     nc = z.shape[1]
     na = y.shape[0]
@@ -110,7 +110,7 @@ def offsets_test(shot, fch, k0: int, y0: np.ndarray, pa0: np.ndarray, scale: np.
                  q_dipole: float, walk: float, model_error: float, gate: float, iterations: int) -> dict:
     """:func:`offsets_update_stat` of the filter with the offsets as states
     run from its prior ``y0``, ``pa0`` (scaled by ``scale``, as
-    :func:`~magfilter.estimators.ukf.offsets_filter` runs it) at sample
+    :func:`~magfilter.estimators.offset_states.offsets_filter` runs it) at sample
     ``k0`` to the record's end, on the record's causal whitening from its
     first sample (a Tracker's masks are those of the whole record).
 
@@ -135,7 +135,7 @@ def offsets_test(shot, fch, k0: int, y0: np.ndarray, pa0: np.ndarray, scale: np.
 
 def widened_offsets_prior(pa0: np.ndarray, known: np.ndarray, f2: float) -> np.ndarray:
     """The augmented prior covariance ``pa0`` (12 scaled states, then the
-    C whitened offsets: :func:`~magfilter.estimators.ukf.offset_states_prior`)
+    C whitened offsets: :func:`~magfilter.estimators.offset_states.offset_states_prior`)
     with the offsets of the coils ``known`` (C,) bool widened ``f2`` times in
     variance: ``P_bb`` and ``P_xb`` times ``f2``, ``P_xx`` plus ``(f2 - 1)
     P_xb P_bb^-1 P_bx``, so that the state given the offsets is as before and
