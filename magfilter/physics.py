@@ -287,9 +287,13 @@ def voltage_jacobian(state: np.ndarray, position: np.ndarray, axis: np.ndarray,
 # Compiled kernels: the same equations, one loop, no temporaries.
 
 
-_JIT = dict(cache=True, fastmath=True, error_model="numpy")
-"""Kernels may reassociate sums (fastmath) and never check for division by
-zero (error_model numpy): this lets LLVM vectorise the loop over coils."""
+_JIT = dict(cache=True, fastmath=False, error_model="numpy")
+"""Kernels never check for division by zero (error_model numpy).  No
+fastmath (in no kernel of the package): with it a kernel's machine code
+depended on whether its callees were compiled in the same process or loaded
+from numba's on-disk cache (inlined and re-optimised with reassociation and
+contraction), so two processes sharing the cache gave different tracks for
+the same file and config (the stream test's start: 1e-14 relative)."""
 
 
 @njit(**_JIT)
@@ -578,9 +582,9 @@ def shape_vector(scaled: np.ndarray, orders: np.ndarray = SHAPE_ORDERS) -> np.nd
 _STEP = 1e-20
 """Complex step, in units of the state's rates (seconds)."""
 
-_JITC = dict(cache=True, fastmath=True, error_model="numpy")
-"""Complex kernels: fastmath reassociates real and imaginary parts separately,
-so the complex step survives it (the tests check the Jacobians)."""
+_JITC = dict(cache=True, fastmath=False, error_model="numpy")
+"""Complex kernels, no fastmath as :data:`_JIT` (the complex step is exact
+in IEEE arithmetic; the tests check the Jacobians)."""
 
 
 @njit(inline="always", **_JITC)

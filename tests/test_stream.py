@@ -876,14 +876,13 @@ def test_batched_zeromq_messages_hold_the_lines_of_one_message_a_line(shot_file,
 
 def test_batch_from_the_command_line(shot_file, capsysbinary):
     """``magfilter stream --batch`` over ZeroMQ (``--every 7``): the messages
-    split on newlines are contract lines at the times an in-process stream
-    in the CLI's blocks of 64 writes to standard output.  (The lines' values
-    are compared in-process, byte for byte, by
-    :func:`test_batched_zeromq_messages_hold_the_lines_of_one_message_a_line`:
-    under the full suite with two workers the subprocess's estimate at the
-    filter's start, t = 0.00693 s, differed from the in-process stream's in
-    3 of about 8 runs, never when the file ran alone; not explained, in the
-    session 13 closing note.)"""
+    split on newlines are the lines an in-process stream in the CLI's
+    blocks of 64 writes to standard output (but for the latency), byte for
+    byte.  (Under the full suite with two workers they differed from the
+    filter's start on in 3 of about 8 runs while the kernels were compiled
+    with fastmath: a process that compiled them and one that loaded them from
+    numba's cache ran different code; see
+    :func:`test_no_kernel_compiles_with_fastmath`.)"""
     zmq = pytest.importorskip("zmq")
     from magfilter.stream import Publisher
 
@@ -916,4 +915,35 @@ def test_batch_from_the_command_line(shot_file, capsysbinary):
     assert got and all(m.endswith(b"\n") for m in got)
     lines = [ln for m in got for ln in m.split(b"\n")[:-1]]
     assert len(got) < len(lines)
-    assert [fields(ln)["t"] for ln in lines] == [m["t"] for m in want]
+    assert [fields(ln) for ln in lines] == want
+
+
+def test_no_kernel_compiles_with_fastmath():
+    """Two processes give the same track for the same file and config: no
+    compiled kernel of the package uses fastmath.  With fastmath a kernel's
+    machine code depended on how it was compiled (its callees compiled in
+    the same process or loaded from numba's on-disk cache, inlined and
+    re-optimised with reassociation and contraction), and the cache keeps
+    whichever process wrote last: on the stream test's shot the estimate at
+    the filter's start (t = 0.00693 s, x) was -0.5330396188175496 compiled
+    afresh, ...5437 loaded from the cache, ...5432 with the callers compiled
+    over cached callees; without fastmath all three are the same to the
+    byte (the CLI test above failed this way under the full suite)."""
+    import importlib
+    import pkgutil
+
+    from numba.core.dispatcher import Dispatcher
+
+    import magfilter
+
+    kernels = {}
+    for info in pkgutil.walk_packages(magfilter.__path__, "magfilter."):
+        try:
+            mod = importlib.import_module(info.name)
+        except ImportError:                    # an optional dependency absent: its module has no kernel
+            continue
+        for name, obj in vars(mod).items():
+            if isinstance(obj, Dispatcher) and obj.py_func.__module__ == mod.__name__:
+                kernels[f"{mod.__name__}.{name}"] = obj.targetoptions.get("fastmath")
+    assert len(kernels) > 40 and "magfilter.estimators.ukf.causal_block" in kernels
+    assert {k: v for k, v in kernels.items() if v} == {}

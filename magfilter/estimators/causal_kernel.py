@@ -19,10 +19,10 @@ arguments are plain arrays and numbers: numba's dispatcher unboxes those in
 tens of nanoseconds each, against microseconds for a namedtuple of arrays,
 so the state lives in two flat buffers (:func:`new_state`, named by
 :data:`StepState`) and the kernel's scratch is carved out of them inside the
-call (:func:`take`).  Nothing here is ``fastmath`` but :func:`cv_predict`,
-which keeps the flags of the kernel it stands for: the masks compare with
-NaN and the sums are added in the order of the code they replaced, so the
-results are the same.  This module imports nothing from the package
+call (:func:`take`).  Nothing here is ``fastmath`` (no kernel of the
+package is: :data:`magfilter.physics._JIT`): the masks compare with NaN and
+the sums are added in the order of the code they replaced, so the results
+are the same.  This module imports nothing from the package
 (the step that needs the filter kernel lives beside it, in ``ukf``).
 numba's cache checks only the caller's file: after editing this module,
 touch ``ukf.py`` (or clear ``__pycache__``), or its cached kernels keep the
@@ -124,7 +124,7 @@ def views(fbuf: np.ndarray, ibuf: np.ndarray) -> StepState:
     return state_views(fbuf, ibuf)[0]
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def cv_predict(dt: float, q_accel: float, q_dipole: float, scale: np.ndarray, x: np.ndarray, p: np.ndarray,
                xo: np.ndarray, po: np.ndarray, tmp: np.ndarray) -> None:
     """The running filter's predict over ``dt`` in scaled states (``x /

@@ -201,7 +201,7 @@ def new_outputs(n: int, c: int) -> Outputs:
                    np.zeros(n, np.int64), np.zeros(1, np.int64))
 
 
-_JIT = dict(cache=True, fastmath=True, error_model="numpy")
+_JIT = dict(cache=True, fastmath=False, error_model="numpy")   # no fastmath: :data:`magfilter.physics._JIT`
 
 ITERATE_INFO = 12.0
 """The update iterates only where the data bring at least the prior's
