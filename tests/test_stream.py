@@ -938,6 +938,8 @@ def test_no_kernel_compiles_with_fastmath():
 
     kernels = {}
     for info in pkgutil.walk_packages(magfilter.__path__, "magfilter."):
+        if info.name.endswith("__main__"):   # the command line: runs on import
+            continue
         try:
             mod = importlib.import_module(info.name)
         except ImportError:                    # an optional dependency absent: its module has no kernel
