@@ -112,8 +112,11 @@ class Chain:
         Cov(x_i, x_j) = J_i ... J_{j-1} (P_j - S_j sigma S_j^T) + S_i sigma S_j^T   (i <= j),
 
     the conditional chain (a Gauss-Markov chain whose marginals are ``P_k -
-    S_k sigma S_k^T``) plus the unknowns' part: positive semi-definite by
-    construction.  Without them (``resp`` None) it is ``J_i ... J_{j-1} P_j``.
+    S_k sigma S_k^T``) plus the unknowns' part: positive semi-definite
+    where every ``P_k - S_k sigma S_k^T - J_k (P_{k+1} - S_{k+1} sigma
+    S_{k+1}^T) J_k^T`` is, as for one smoother's own gains and marginals
+    (not for one's marginals with another's gains: :func:`with_tail`).
+    Without them (``resp`` None) it is ``J_i ... J_{j-1} P_j``.
 
     Attributes
     ----------
@@ -203,6 +206,61 @@ def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray) -> Chain:
         resp = np.zeros((n, 12, r.shape[-1]))
         resp[n - r.shape[0]:] = r
     return Chain(np.asarray(times, float), x, p, gain, ok, resp, sigma)
+
+
+def with_tail(chain: Chain, tail: Chain, end: int, stop: int) -> Chain:
+    """``chain`` (samples before ``end``) continued by ``tail`` from ``end``
+    to ``stop``: the track spliced after the signal's cut (the graph's or
+    rts's passes' up to it, the first RTS pass's from it on;
+    :func:`magfilter.estimators.graph.after_signal_tail`,
+    :func:`magfilter.estimators.ukf.after_signal`).
+
+    The two sides are two posteriors, and neither gives their joint: the
+    junction is independent (``gain[end - 1] = 0``, no shot-wide response
+    in the tail; also ``gain[stop - 1]`` where ``chain`` goes on after
+    ``stop``), so the spliced joint is the chains' product, positive
+    semi-definite where each is.  Joining them through the RTS gain
+    ``G_{end-1}`` instead is a covariance only where the conditional
+    marginal at ``end - 1`` exceeds ``G P_end G^T``, which holds for the
+    RTS pass's own marginal and not for the graph's tighter one (sand_target
+    late 1 % seed 0, true offsets: the (x_202, x_203) correlation matrix's
+    least eigenvalue -0.187); shrinking ``G`` until it holds would make that
+    difference singular, i.e. claim one combination of the two samples
+    known exactly.  Independence drops their positive correlation: the
+    variance of a difference across the junction (a speed change) comes out
+    wider, of a sum narrower.  Taking rts's passes' gains for the first
+    pass's marginals in the tail was indefinite too (same shot: the
+    speeds' correlation down to -0.971, the mechanics refused).
+
+    Parameters
+    ----------
+    chain : Chain
+        The track's chain up to ``end`` (its marginals and gains are kept
+        before ``end``).
+    tail : Chain
+        The first RTS pass's chain (:func:`rts_chain`, no shot-wide
+        unknowns), its marginals and gains taken from ``end`` to ``stop``.
+    end, stop : int
+        The tail's first sample and the sample after its last
+        (``0 < end < stop``).
+
+    Returns
+    -------
+    Chain
+    """
+    if tail.resp is not None:
+        raise ValueError("the tail's chain carries shot-wide unknowns: its marginals are not the track's")
+    p, gain, ok = chain.p.copy(), chain.gain.copy(), chain.ok.copy()
+    p[end:stop] = tail.p[end:stop]
+    gain[end:stop - 1] = tail.gain[end:stop - 1]
+    gain[end - 1] = 0.0                 # the junction: independent (see above)
+    if stop - 1 < gain.shape[0]:
+        gain[stop - 1] = 0.0            # and where the chain goes on after the tail (rts's rest cut)
+    ok[end:stop] = tail.ok[end:stop]
+    resp = None if chain.resp is None else chain.resp.copy()
+    if resp is not None:
+        resp[end:stop] = 0.0             # the RTS pass has no response to the track's shot-wide unknowns
+    return Chain(chain.time, chain.x, p, gain, ok, resp, chain.sigma)
 
 
 def _forward_elimination(diag: np.ndarray, off: np.ndarray) -> np.ndarray:

@@ -137,6 +137,51 @@ def position_rmse(track, shot, mask):
     return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))), int(ok.sum())
 
 
+def sand_target_late_true_offsets():
+    """sand_target started 0.7 m out without a pre-trigger, 1 % noise
+    (hard_records' late start, seed 0), and its channels with the true
+    offsets (zero) as a first pass's (the graph's first pass left out for
+    speed): the last sample some channel sees over ``ukf.STRONG`` deviations
+    is inside the array (the signal's cut).  Returns the shot and channels."""
+    from magfilter.config import as_config
+    from magfilter.health import channels_of
+
+    sc = dataclasses.replace(load_scenario("sand_target"), start_distance=0.7, pretrigger=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.01, seed=sc.seed)
+        ch = channels_of(shot, as_config({"seed": {"workers": 1}}))
+    ch = dataclasses.replace(ch, offset=np.zeros_like(ch.noise), offset_kind="first pass",
+                             offset_source="first pass (the true offsets)")
+    return shot, ch
+
+
+def spy_chains(monkeypatch) -> list:
+    """The chains handed to :func:`magfilter.mechanics.attach` from now on
+    (the estimators import it when they attach), appended to the list returned."""
+    from magfilter import mechanics
+
+    chains, attach = [], mechanics.attach
+
+    def spy(track, shot, chain, *args, **kwargs):
+        chains.append(chain)
+        return attach(track, shot, chain, *args, **kwargs)
+
+    monkeypatch.setattr(mechanics, "attach", spy)
+    return chains
+
+
+def joint_correlation_min_eigenvalue(chain, i: int, j: int) -> float:
+    """The least eigenvalue of the correlation matrix of the joint (x_i, x_j)
+    (i < j) a mechanics chain gives: negative where it is no covariance."""
+    from magfilter.mechanics import _cross_cov
+
+    c = _cross_cov(chain, i, j)
+    joint = np.block([[chain.p[i], c], [c.T, chain.p[j]]])
+    d = np.sqrt(np.diag(joint))
+    return float(np.linalg.eigvalsh(0.5 * (joint + joint.T) / np.outer(d, d)).min())
+
+
 def pytest_sessionfinish(session, exitstatus):
     """A run that collected no test is a failure, not pytest's exit 5."""
     if exitstatus == 5:

@@ -1,19 +1,17 @@
 """The graph after the signal's cut: its track continues as the RTS pass's, with honest bands (issue #11)."""
 
-import dataclasses
 import re
 import warnings
 
 import numpy as np
+from conftest import joint_correlation_min_eigenvalue, sand_target_late_true_offsets, spy_chains
 
 from magfilter.config import as_config
 from magfilter.estimators import graph
 from magfilter.evaluate import array_region, track_errors
-from magfilter.health import channels_of
-from magfilter.scenario import load_scenario, simulate
 
 
-def test_graph_track_continues_after_the_last_strong_sample():
+def test_graph_track_continues_after_the_last_strong_sample(monkeypatch):
     """sand_target started 0.7 m out without a pre-trigger, 1 % noise
     (hard_records' late start, seed 0), the offsets as a first pass's (the
     true ones, zero: the first pass is left out for speed).  The graph ends
@@ -22,17 +20,16 @@ def test_graph_track_continues_after_the_last_strong_sample():
     110 of the array's 164, no exit event, the mechanics "stopped inside"
     at a 4 m depth).  Now the track there is the RTS pass's: valid on
     every array sample, the exit event present, the projectile passing
-    through, and the bands honest on the continued part."""
-    sc = dataclasses.replace(load_scenario("sand_target"), start_distance=0.7, pretrigger=0)
-    cfg = as_config({"seed": {"workers": 1}})
+    through, and the bands honest on the continued part.  The mechanics'
+    chain is a covariance across the cut: joined through the RTS gain the
+    joint (x_202, x_203)'s correlation had a least eigenvalue of -0.187."""
+    shot, ch = sand_target_late_true_offsets()
+    assert ch.cut_after_signal
+    chains = spy_chains(monkeypatch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        shot = simulate(sc, noise=0.01, seed=sc.seed)
-        ch = channels_of(shot, cfg)
-        ch = dataclasses.replace(ch, offset=np.zeros_like(ch.noise), offset_kind="first pass",
-                                 offset_source="first pass (the true offsets)")
-        assert ch.cut_after_signal
-        tr = graph.track(shot, cfg, ch=ch, ch_info={"auto_offsets": "the true offsets, as a first pass's"})
+        tr = graph.track(shot, as_config({"seed": {"workers": 1}}), ch=ch,
+                         ch_info={"auto_offsets": "the true offsets, as a first pass's"})
     said = tr.info["auto_graph_after_signal"]
     assert said.startswith("the RTS pass's from sample"), said
     end = int(re.search(r"from sample (\d+)", said).group(1))
@@ -49,6 +46,8 @@ def test_graph_track_continues_after_the_last_strong_sample():
     assert tail.size > 40 and np.mean(nees < 7.815) >= 0.9, np.mean(nees < 7.815)   # chi2(3) 95 %
     assert np.max(np.linalg.norm(err, axis=1)) < 5e-3
     assert e["pos_rmse_mm"] < 3.0 and e["pos_coverage95"] >= 0.9, e
+    for i, j in ((end - 1, end), (end - 1, end + 1), (end - 2, end - 1), (end, end + 1)):
+        assert joint_correlation_min_eigenvalue(chains[-1], i, j) > -1e-9, (i, j)
 
 
 def test_after_signal_tail_fills_from_the_cut_to_the_rts_tracks_end():

@@ -1,18 +1,17 @@
 """rts after the signal's cut: the track follows the data, not the motion model's prediction (issue #11)."""
 
-import dataclasses
+import re
 import warnings
 
 import numpy as np
+from conftest import joint_correlation_min_eigenvalue, sand_target_late_true_offsets, spy_chains
 
 from magfilter.config import as_config
 from magfilter.estimators import ukf
 from magfilter.evaluate import array_region, track_errors
-from magfilter.health import channels_of
-from magfilter.scenario import load_scenario, simulate
 
 
-def test_rts_follows_the_sand_after_the_last_strong_sample():
+def test_rts_follows_the_sand_after_the_last_strong_sample(monkeypatch):
     """sand_target started 0.7 m out without a pre-trigger, 1 % noise
     (hard_records' late start, seed 0), the offsets as a first pass's (the
     true ones, zero: the graph's first pass is left out for speed): the last
@@ -21,18 +20,23 @@ def test_rts_follows_the_sand_after_the_last_strong_sample():
     the samples after it out; before the mend the track there was the motion
     model's prediction, off by up to 39 mm inside the array (RMSE 12 mm at
     coverage 0.66 with the graph's offsets); the first RTS pass's track
-    follows the data (1.9 mm, 0.96)."""
-    sc = dataclasses.replace(load_scenario("sand_target"), start_distance=0.7, pretrigger=0)
-    cfg = as_config({"seed": {"workers": 1}})
+    follows the data (1.9 mm, 0.96).  The mechanics' chain is a covariance
+    there: with the passes' gains beside the first pass's covariances the
+    speeds' correlation had eigenvalues down to -0.971 and the mechanics
+    refused their fit."""
+    shot, ch = sand_target_late_true_offsets()
+    assert ch.cut_after_signal
+    chains = spy_chains(monkeypatch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        shot = simulate(sc, noise=0.01, seed=sc.seed)
-        ch = channels_of(shot, cfg)
-        ch = dataclasses.replace(ch, offset=np.zeros_like(ch.noise), offset_kind="first pass",
-                                 offset_source="first pass (the true offsets)")
-        assert ch.cut_after_signal
-        tr = ukf.track(shot, cfg, method="rts", ch=ch, ch_info={"auto_offsets": "the true offsets, as a first pass's"})
-    assert tr.info["auto_smoother_after_signal"].startswith("the first RTS pass's from sample")
+        tr = ukf.track(shot, as_config({"seed": {"workers": 1}}), method="rts", ch=ch,
+                       ch_info={"auto_offsets": "the true offsets, as a first pass's"})
+    said = tr.info["auto_smoother_after_signal"]
+    assert said.startswith("the first RTS pass's from sample"), said
+    end = int(re.search(r"from sample (\d+)", said).group(1))
+    assert tr.mechanics["fit_status"] == "ok", tr.mechanics["fit_status"]
+    for i, j in ((end - 1, end), (end, end + 1), (end + 20, end + 21)):
+        assert joint_correlation_min_eigenvalue(chains[-1], i, j) > -1e-9, (i, j)
     region = array_region(shot)
     e = track_errors(shot, tr)
     assert e["n_valid"] == e["n_region"]

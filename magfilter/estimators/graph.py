@@ -1414,19 +1414,12 @@ def after_signal_tail(state: np.ndarray, cov: np.ndarray, xs: np.ndarray, ps: np
 def chain_with_tail(chain, run, times: np.ndarray, xs: np.ndarray, ps: np.ndarray, end: int, stop: int):
     """The graph's chain (samples before ``end``) continued by the RTS pass's
     from ``end`` to ``stop`` (:func:`after_signal_tail`): its marginals
-    there, and the RTS gains (:func:`magfilter.mechanics.rts_chain`) from
-    sample ``end - 1`` on, so that the mechanics see the track's exit."""
+    and RTS gains there (:func:`magfilter.mechanics.rts_chain`), joined
+    independently at the cut (:func:`magfilter.mechanics.with_tail`), so
+    that the mechanics see the track's exit."""
     from .. import mechanics as mech
 
-    rts = mech.rts_chain(run, times, xs, ps)
-    p, gain, ok = chain.p.copy(), chain.gain.copy(), chain.ok.copy()
-    p[end:stop] = ps[end:stop]
-    gain[end - 1:stop - 1] = rts.gain[end - 1:stop - 1]
-    ok[end:stop] = True
-    resp = None if chain.resp is None else chain.resp.copy()
-    if resp is not None:
-        resp[end:stop] = 0.0             # the RTS pass has no response to the graph's shot-wide variables
-    return type(chain)(chain.time, chain.x, p, gain, ok, resp, chain.sigma)
+    return mech.with_tail(chain, mech.rts_chain(run, times, xs, ps), end, stop)
 
 
 GRAPH_LAW_STATUS = "ok (the graph's drag-law variable)"

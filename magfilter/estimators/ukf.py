@@ -3208,7 +3208,7 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
     if method == "rts":
         x, p = rts_smooth(run, shot.time, qa, qd)
         passes = int(cfg.ukf.smoother_passes)
-        chain_run = run
+        chain_run, tail = run, None
         if shot.prior is None:
             x, p, back, extra = extend_backward(shot, ch, x, p, run.k0, qa, qd, cfg, run.source)
             valid = valid | back
@@ -3231,8 +3231,11 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                     chain_run = again
                     extra.update(again.info)
                     valid = again.processed.copy()
-                    x, p, extra["auto_smoother_after_signal"] = after_signal(
-                        x, p, x_rts, p_rts, extra.pop("smoother_signal_end", None), rest)
+                    signal_end = extra.pop("smoother_signal_end", None)
+                    x, p, extra["auto_smoother_after_signal"] = after_signal(x, p, x_rts, p_rts, signal_end, rest)
+                    if signal_end is not None:
+                        # the mechanics' chain: the first RTS pass's from the cut on (after_signal's samples)
+                        tail = (x_rts, p_rts, signal_end, x.shape[0] if rest is None else max(int(rest), signal_end))
                 if rest is not None and rest_model == "cut":
                     # the samples left out at rest are the motion model's prediction alone (its position
                     # std grows to ~1 m in 15 ms): not the data's estimate, as in the graph's track
@@ -3273,9 +3276,15 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
     info.update(extra)
     tr = make_track(shot, method, x, p, valid, info, ch)
     if method == "rts":
-        from ..mechanics import attach, rts_chain
+        from ..mechanics import attach, rts_chain, with_tail
 
-        attach(tr, shot, rts_chain(chain_run, shot.time, tr.state, tr.covariance))
+        chain = rts_chain(chain_run, shot.time, tr.state, tr.covariance)
+        if tail is not None:
+            # the passes' gains with the first pass's spliced covariances were no covariance (sand_target
+            # late 1 %, true offsets: the speeds' correlation down to -0.971, the mechanics refused)
+            x_rts, p_rts, end, stop = tail
+            chain = with_tail(chain, rts_chain(run, shot.time, x_rts, p_rts), end, stop)
+        attach(tr, shot, chain)
         tr.info.update(qinfo)
     return tr
 
