@@ -31,6 +31,7 @@ Usage: python benchmarks/bound_gap.py [--noise 0.01] [--start 3.5]
 
 import argparse
 import json
+import sys
 import time
 import warnings
 
@@ -185,7 +186,8 @@ def main() -> None:
             for m in methods:
                 try:
                     tr = run_method(shot, m, json.loads(json.dumps(over)))
-                except Exception:
+                except Exception as err:       # counted and said: the tables are over the draws that ran
+                    print(f"draw {d}: {m} failed ({type(err).__name__}: {err}); left out", file=sys.stderr)
                     continue
                 ok = region & tr.valid & fin
                 per_draw.setdefault(m, []).append(

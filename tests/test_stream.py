@@ -983,7 +983,9 @@ def test_no_kernel_compiles_with_fastmath():
             continue
         try:
             mod = importlib.import_module(info.name)
-        except ImportError:                    # an optional dependency absent: its module has no kernel
+        except ModuleNotFoundError as err:     # an optional dependency absent: its module has no kernel
+            if (err.name or "").split(".")[0] == "magfilter":
+                raise
             continue
         for name, obj in vars(mod).items():
             if isinstance(obj, Dispatcher) and obj.py_func.__module__ == mod.__name__:

@@ -57,8 +57,8 @@ def test_predict_is_f_p_ft_plus_q():
 def test_the_running_filters_predict_is_the_general_one():
     """causal_kernel.cv_predict (the structure of F and Q used, nothing formed) against
     dynamics_kernel + _predict: the covariance and the mean to a few ulp (equal to the bit
-    on the development host; both kernels are fastmath, whose contractions may differ
-    with the CPU), on a filter pass's posteriors and on steps of zero length."""
+    on the development host; the kernels compiled without fastmath since session 14,
+    the tolerance kept for a CPU whose libm differs), on a filter pass's posteriors and on steps of zero length."""
     shot, cfg, _, init, run = _pass()
     scale = state_scale(init[1])
     fm, qm, tmp = np.empty((12, 12)), np.empty((12, 12)), np.empty((12, 12))

@@ -104,10 +104,10 @@ def test_measurement_jacobians_against_finite_differences(finite):
     h1, j1, si = np.empty(c), np.empty((c, 12)), np.empty(12)
     for i in range(xs.shape[0]):
         ukf._measure(code, xs[i], np.ones(12), params, src, si, h1, j1)
-        # to rounding, not bit for bit: the kernels compile with fastmath, so
-        # _measure inlined in _jacobians and _measure called on its own may
-        # contract a product into a different fused multiply-add (the full
-        # suite's xdist workers met a last-bit difference)
+        # to rounding, not bit for bit: the kernels compiled with fastmath until
+        # session 14 (the full suite's xdist workers met a last-bit difference
+        # between _measure inlined in _jacobians and called on its own); the
+        # tolerance is kept for inlining's own freedom
         np.testing.assert_allclose(h1, h[i], rtol=0, atol=1e-13 * np.max(np.abs(h1)))
         np.testing.assert_allclose(j1, jac[i], rtol=0, atol=1e-13 * np.max(np.abs(j1)))
     assert jp.shape == (4, c, 4)

@@ -1309,7 +1309,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     stop, info["auto_graph_after_signal"] = after_signal_tail(state, cov, xs, ps, None if jerk else signal_end,
                                                               n_seen)
     if jerk and signal_end is not None:
-        info["auto_graph_after_signal"] = (f"none: the track ends at sample {n} (the last strong one); the RTS "
+        info["auto_graph_after_signal"] = (f"none: the track ends at sample {n - 1} (the last strong one); the RTS "
                                            "pass's tail is not joined to the white-jerk model's chain")
     valid[n:stop] = True
     info["graph_samples"] = n - first
