@@ -1,5 +1,5 @@
 """The check of the batch start's offsets against the record after it
-(:mod:`magfilter.estimators.start_check`): a start whose offsets are several
+(:func:`magfilter.estimators.ukf.start_offsets_checked`): a start whose offsets are several
 of their std off fails it, and the filter from the widened prior covers the
 truth where the narrow one did not; a start whose offsets are drawn from
 their own prior passes, and its prior is kept."""
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from magfilter.estimators import offset_states, start_check, ukf
+from magfilter.estimators import ukf
 from magfilter.preprocess import analyse_channels
 from magfilter.scenario import load_scenario, simulate
 
@@ -42,14 +42,14 @@ def _start(shot, ch, error: np.ndarray):
     sd = np.r_[[1e-3] * 3, [1.0] * 3, [0.02] * 3, [2.0] * 3]
     init = (K0, shot.truth[K0].copy(), np.diag(sd ** 2))
     info = {"init_offsets_cov": SIG ** 2 * np.eye(c), "init_offsets_response": np.zeros((12, c))}
-    y0, pa0 = offset_states.offset_states_prior(fch, info, init, 10.0)
+    y0, pa0 = ukf.offset_states_prior(fch, info, init, 10.0)
     return fch, init, info, y0, pa0
 
 
 def _check(shot, fch, init, info, y0, pa0):
     cfg = ukf.as_config({})
     o = ukf.filter_options(cfg)
-    return start_check.start_offsets_checked(shot, fch, K0, init, y0, pa0, info, float(cfg.model.q_accel),
+    return ukf.start_offsets_checked(shot, fch, K0, init, y0, pa0, info, float(cfg.model.q_accel),
                                              float(cfg.model.q_dipole), float(o["model_error"]), float(o["gate"]),
                                              int(o["iterations"]))
 
@@ -60,7 +60,7 @@ def _figures(shot, fch, init, y0, pa):
     cfg = ukf.as_config({})
     o = ukf.filter_options(cfg)
     zm = ukf.Observations(shot.coils, fch).whiten(shot.voltage)
-    run, _ = offset_states.offsets_filter(shot, float(cfg.model.q_accel), float(cfg.model.q_dipole), init, fch, zm, y0, pa,
+    run, _ = ukf.offsets_filter(shot, float(cfg.model.q_accel), float(cfg.model.q_dipole), init, fch, zm, y0, pa,
                                 float(o["model_error"]), float(o["gate"]), int(o["iterations"]))
     lo, hi = shot.coils.position.min(axis=0), shot.coils.position.max(axis=0)
     inside = np.all((shot.truth[:, :3] >= lo) & (shot.truth[:, :3] <= hi), axis=1)
