@@ -8,7 +8,8 @@ line per shot and level.
 
 Usage: ``python benchmarks/strong_level.py LEVELS METHODS CELL...`` with
 LEVELS like ``20,10``, METHODS like ``graph,rts`` and each CELL
-``scenario:faults:noise:seed`` (the late start), e.g.
+``scenario:faults:noise:seed`` (the late start) or
+``scenario:faults:noise:seed:start`` (a start of ``hard_records.STARTS``), e.g.
 ``python benchmarks/strong_level.py 20,10 graph sand_target:clean:0.01:0``.
 """
 
@@ -31,8 +32,9 @@ def main() -> None:
     methods = sys.argv[2].split(",")
     default = ukf.STRONG
     for cell in sys.argv[3:]:
-        scen, fault, noise, seed = cell.split(":")
-        shot = hr.make_shot(scen, "late", fault, float(noise), int(seed))
+        scen, fault, noise, seed, *rest = cell.split(":")
+        start = rest[0] if rest else "late"
+        shot = hr.make_shot(scen, start, fault, float(noise), int(seed))
         with hr._SharedFilter(), hr._SharedChannels():
             for m in methods:
                 for level in levels:
@@ -40,7 +42,7 @@ def main() -> None:
                     t0 = time.perf_counter()
                     tr = run_method(shot, m, {"seed": {"workers": 1}})
                     e = track_errors(shot, tr)
-                    print(f"{scen} {fault} {noise} s{seed} {m} STRONG {level:g}: rmse {e['pos_rmse_mm']:.3f} "
+                    print(f"{scen} {start} {fault} {noise} s{seed} {m} STRONG {level:g}: rmse {e['pos_rmse_mm']:.3f} "
                           f"cov {e['pos_coverage95']:.3f} valid {e['n_valid']}/{e['n_region']} "
                           f"events {','.join(sorted(tr.events))} {time.perf_counter() - t0:.0f}s", flush=True)
                 ukf.STRONG = default
