@@ -4295,7 +4295,7 @@ class Tracker:
             return None
         said = got[1]["auto_init"].replace("< [seed] start_position_std", "< [seed] max_position_std")
         # (its offsets' covariance as the fit's: where it is too narrow for the offsets as states, the check
-        # of the start's offsets widens it, start_check.start_offsets_checked)
+        # of the start's offsets widens it, start_offsets_checked)
         got[1]["auto_init"] = (said + "; the signal had passed its peak with no start below [seed] start_position_std"
                                ", and without a pre-trigger the pointwise seed's constant of integration is not known")
         return got
