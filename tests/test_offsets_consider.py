@@ -93,7 +93,6 @@ def _reference_widening(run, shot, fch, used, me: float, k0: int) -> np.ndarray:
     ``used`` (N, C): ``S = F S`` between samples, ``S <- S - K (H S) - K E``
     with ``K = P H^T R^-1`` from the posterior and the Jacobian at the
     prior mean, ``P + S Sigma S^T``."""
-    from magfilter.models import transition
 
     c = len(shot.coils)
     params = ukf.measurement_params(shot.coils.position, shot.coils.axis, shot.coils.sensitivity / fch.noise)
@@ -102,8 +101,20 @@ def _reference_widening(run, shot, fch, used, me: float, k0: int) -> np.ndarray:
     ukf._jacobians(ukf.DIPOLE, params, ukf.NO_SOURCE, np.ascontiguousarray(run.x_prior[ks]), h, jac,
                    np.zeros((0, c, 0)))
     sig2 = (fch.offset_std / fch.noise) ** 2
-    s = np.zeros((12, c))
-    out = np.empty((ks.size, 12, 12))
+    path = _sensitivity_path(shot, run, ks, h, jac, used, me)
+    return run.p[ks] + np.einsum("mic,c,mjc->mij", path, sig2, path)
+
+
+def _sensitivity_path(shot, run, ks: np.ndarray, h: np.ndarray, jac: np.ndarray, used: np.ndarray,
+                      me: float) -> np.ndarray:
+    """The consider sensitivity S_k (M, 12, C) over the samples ``ks`` by the
+    plain recursion: carried by the transition, then ``S - K (H S) - K E_u``
+    with the gain from ``run.p`` and the Jacobian ``jac`` at each sample's
+    used channels (model error ``me`` on the predicted voltage ``h``)."""
+    from magfilter.models import transition
+
+    s = np.zeros((12, h.shape[1]))
+    out = np.empty((ks.size, 12, h.shape[1]))
     for i, k in enumerate(ks):
         if i:
             s = transition(float(shot.time[k] - shot.time[k - 1])) @ s
@@ -111,7 +122,7 @@ def _reference_widening(run, shot, fch, used, me: float, k0: int) -> np.ndarray:
         gain = (run.p[k] @ jac[i, u].T) / (1.0 + (me * h[i, u]) ** 2)[None]
         s = s - gain @ (jac[i, u] @ s)
         s[:, u] -= gain
-        out[i] = run.p[k] + (s * sig2[None]) @ s.T
+        out[i] = s
     return out
 
 
@@ -193,7 +204,6 @@ def test_the_consider_term_on_a_finite_source():
     Jacobian in its place differs by 0.6 % of a row's largest value), the
     filter's response to a constant offset error (the finite difference of
     the test above), and the whole-record ukf's published covariances say so."""
-    from magfilter.models import transition
 
     shot = _shot()
     cfg = load_config().replace(model={"source": "multipole", "shape": [2e-3, 3e-5]})
@@ -208,16 +218,7 @@ def test_the_consider_term_on_a_finite_source():
     ks = np.arange(k0, shot.n_samples)
     h, jac, _ = ukf.measurement_jacobians(shot, fch, run.x_prior[ks], run.source)
     used = ukf._whiten(shot, fch)[1] & ~run.rejected & np.isfinite(run.nis)[:, None]
-    ref = np.empty_like(s)
-    sk = np.zeros((12, len(shot.coils)))
-    for i, k in enumerate(ks):
-        if i:
-            sk = transition(float(shot.time[k] - shot.time[k - 1])) @ sk
-        u = used[k]
-        gain = (run.p[k] @ jac[i, u].T) / (1.0 + (me * h[i, u]) ** 2)[None]
-        sk = sk - gain @ (jac[i, u] @ sk)
-        sk[:, u] -= gain
-        ref[i] = sk
+    ref = _sensitivity_path(shot, run, ks, h, jac, used, me)
     row = np.abs(ref).max(axis=(0, 2))
     assert np.max(np.abs(s - ref).max(axis=(0, 2)) / row) < 1e-9
     dip = ukf.consider_path(dataclasses.replace(run, source=None), shot, fch, me)[0]

@@ -1338,8 +1338,10 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         acc = _law_acceleration(lin, keys, chain, tr.state, tr.covariance, tr.valid, shot, scale,
                                 values.atVector(DRAG) * DRAG_SCALE)
         acc_note = (f"inside the target: the drag law at the graph's velocity, std from the joint marginal of "
-                    f"the velocity and (c0, c2) ({int(np.isfinite(acc[2]).sum())} samples); outside it the "
-                    "chain's differentiated velocities (ICI rule)")
+                    f"the velocity and (c0, c2) ({int(np.isfinite(acc[2]).sum())} samples); outside it"
+                    + (f", and after the signal's cut (samples {n} to {stop - 1}: the RTS pass's track),"
+                       if stop > n else "")
+                    + " the chain's differentiated velocities (ICI rule)")
         acc = acc[:2]
         law_seconds = time.perf_counter() - t0
     tr = attach(tr, shot, chain, acc, acc_note)

@@ -1410,7 +1410,10 @@ def window_gains(run: FilterRun | None, times: np.ndarray, q_accel: float, q_dip
                  ) -> np.ndarray | None:
     """RTS gains of a batch start's last Gauss-Newton pass over its window,
     samples ``lo .. end - 1`` ((end - lo, 12, 12)), for :func:`lead_fixed_lag`;
-    None where the pass is not at hand or a gain is not finite."""
+    None where the pass is not at hand or a gain is not finite.  The gains
+    are the uninflated pass's, while the start's covariances are scaled by
+    ``max(1, chi2 / dof)``: the carried-back estimates are exact only where
+    the fit's reduced chi-square is at most 1 (review 14, finding 15)."""
     if run is None or run.k0 > lo:
         return None
     g = rts_gains(run, times, q_accel, q_dipole)[lo - run.k0:]
