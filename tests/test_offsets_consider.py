@@ -37,16 +37,7 @@ def test_the_consider_sensitivity_is_the_filter_s_response_to_an_offset_error():
     assert np.allclose(sig2, 1.0 / (ch.n_pretrigger + 1.0), rtol=0.05)
     seen = ukf.seen_samples(shot, fch)[k0:]
     assert seen.sum() >= 5
-    init = (k0, run.x_prior[k0], run.p_prior[k0])
-    opts = ukf.filter_options(cfg)
-    base = ukf.run_filter(shot, qa, qd, init, fch, **opts)
-    assert np.array_equal(base.x[k0:], run.x[k0:])
-    c = int(np.argmax(np.abs(s[-1]).sum(axis=0)))
-    d = 0.05
-    v = shot.voltage.copy()
-    v[k0:, c] += d * fch.noise[c]
-    moved = ukf.run_filter(dataclasses.replace(shot, voltage=v), qa, qd, init, fch, **opts)
-    fd = (moved.x[k0:] - base.x[k0:]) / d              # a higher voltage: an offset estimate too low
+    c, fd = _offset_response(shot, run, qa, qd, fch, ukf.filter_options(cfg), s)
     scale = np.abs(fd[seen]).max(axis=0)
     err = np.abs(fd + s[:, :, c])[seen] / scale
     assert np.median(err) < 0.05, np.median(err)
@@ -103,6 +94,25 @@ def _reference_widening(run, shot, fch, used, me: float, k0: int) -> np.ndarray:
     sig2 = (fch.offset_std / fch.noise) ** 2
     path = _sensitivity_path(shot, run, ks, h, jac, used, me)
     return run.p[ks] + np.einsum("mic,c,mjc->mij", path, sig2, path)
+
+
+def _offset_response(shot, run, qa: float, qd: float, fch, opts: dict, s: np.ndarray) -> tuple[int, np.ndarray]:
+    """The whole-record filter's response to a constant offset error, by a
+    finite difference: the coil ``S`` (M, 12, C) is most sensitive to, its
+    voltage shifted by 0.05 noise deviations from the run's first sample on
+    (the same start; the unshifted run must be ``run`` itself).  Returns the
+    coil and the response (M, 12): a higher voltage, an offset estimate too
+    low, so it is ``-S[:, :, c]`` to first order."""
+    k0 = run.k0
+    init = (k0, run.x_prior[k0], run.p_prior[k0])
+    base = ukf.run_filter(shot, qa, qd, init, fch, **opts)
+    assert np.array_equal(base.x[k0:], run.x[k0:])
+    c = int(np.argmax(np.abs(s[-1]).sum(axis=0)))
+    d = 0.05
+    v = shot.voltage.copy()
+    v[k0:, c] += d * fch.noise[c]
+    moved = ukf.run_filter(dataclasses.replace(shot, voltage=v), qa, qd, init, fch, **opts)
+    return c, (moved.x[k0:] - base.x[k0:]) / d
 
 
 def _sensitivity_path(shot, run, ks: np.ndarray, h: np.ndarray, jac: np.ndarray, used: np.ndarray,
@@ -225,16 +235,7 @@ def test_the_consider_term_on_a_finite_source():
     assert np.max(np.abs(dip - ref).max(axis=(0, 2)) / row) > 3e-3
     # the filter's response to an offset error
     seen = ukf.seen_samples(shot, fch)[k0:]
-    init = (k0, run.x_prior[k0], run.p_prior[k0])
-    opts = dict(ukf.filter_options(cfg), source=run.source)
-    base = ukf.run_filter(shot, qa, qd, init, fch, **opts)
-    assert np.array_equal(base.x[k0:], run.x[k0:])
-    c = int(np.argmax(np.abs(s[-1]).sum(axis=0)))
-    d = 0.05
-    v = shot.voltage.copy()
-    v[k0:, c] += d * fch.noise[c]
-    moved = ukf.run_filter(dataclasses.replace(shot, voltage=v), qa, qd, init, fch, **opts)
-    fd = (moved.x[k0:] - base.x[k0:]) / d
+    c, fd = _offset_response(shot, run, qa, qd, fch, dict(ukf.filter_options(cfg), source=run.source), s)
     err = np.abs(fd + s[:, :, c])[seen] / np.abs(fd[seen]).max(axis=0)
     assert np.median(err) < 0.05, np.median(err)
     tr = ukf.track(shot, cfg, method="ukf")
