@@ -164,6 +164,9 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
             row.update(track_depth=float(tr.state[last, 0] - sc.entry_x),
                        track_depth_std=float(np.sqrt(max(tr.covariance[last, 0, 0], 0.0))),
                        track_depth_truth=truth["penetration_depth"])
+            if m and "track_depth" in m:
+                # what /mechanics carries (NaN where the last valid sample is not at rest)
+                row["track_depth_written"] = m["track_depth"]
         rows.append(row)
     if variants:
         cfg = load_config()
@@ -255,6 +258,46 @@ def table(rows: list[dict]) -> str:
     out += ["", f"RMSE is the root of the mean square over every shot's samples inside (the mean of the per-shot "
             f"relative RMSE); 'interior' leaves out {EDGE} samples next to each plane, where the deceleration "
             "jumps from and to zero and a smoothed velocity cannot follow."]
+    return "\n".join(out)
+
+
+def wilson(hit: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson's 95 % interval of a coverage ``hit / n``."""
+    if n == 0:
+        return np.nan, np.nan
+    p = hit / n
+    mid, half = (p + z * z / (2 * n)), z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (mid - half) / (1 + z * z / n), (mid + half) / (1 + z * z / n)
+
+
+COVER_KEYS = ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth", "track_depth")
+
+
+def coverage(rows: list[dict]) -> str:
+    """Per cell and method: the 95 % intervals' coverage of c0, c2, the entry
+    and exit speed, the law's depth and the track's depth, as hits / shots
+    with Wilson's 95 % interval of the coverage, and the z RMS (1 for honest
+    stds)."""
+    groups: dict = {}
+    for r in rows:
+        if "," not in r["method"]:
+            groups.setdefault((r["scenario"], r["layout"], r["noise"], r["method"]), []).append(r)
+    out = ["| scenario | layout | noise | method | seeds | " + " | ".join(COVER_KEYS) + " |",
+           "|---|---|---|---|---|" + "---|" * len(COVER_KEYS)]
+    for (scn, lay, noise, meth), g in sorted(groups.items()):
+        seeds = sorted({r["seed"] for r in g})
+        cells = []
+        for key in COVER_KEYS:
+            ok = [r for r in g if np.isfinite(r.get(key, np.nan)) and np.isfinite(r.get(key + "_truth", np.nan))
+                  and r.get(key + "_std", 0) > 0]
+            if not ok:
+                cells.append("-")
+                continue
+            hit = sum(abs(r[key] - r[key + "_truth"]) <= 1.96 * r[key + "_std"] for r in ok)
+            lo, hi = wilson(hit, len(ok))
+            cells.append(f"{hit}/{len(ok)} ({100 * lo:.0f}-{100 * hi:.0f} %), z RMS {_zrms(ok, key)}")
+        out.append(f"| {scn} | {lay} | {noise:g} | {meth} | {seeds[0]}-{seeds[-1]} ({len(seeds)}) | "
+                   + " | ".join(cells) + " |")
     return "\n".join(out)
 
 
@@ -355,7 +398,11 @@ def main(argv: list[str] | None = None) -> int:
                    "(default: all)")
     p.add_argument("--before-seeds", type=int, default=None, help="keep the --before rows of seeds below this "
                    "(default: all): to pair them with a run of fewer seeds")
+    p.add_argument("--rest-kept", type=float, default=None, help="ms the rest model keeps moving after the track "
+                   "comes to rest (ukf.REST_KEPT, default its value); the methods are then named METHOD-keptXms")
     args = p.parse_args(argv)
+    if args.rest_kept is not None:
+        ukf_mod.REST_KEPT = 1e-3 * args.rest_kept
     if args.rows:
         rows = [r for f in args.rows for r in _load(f)]
         # the same shot and method from two files counts once
@@ -374,11 +421,15 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         t0 = time.perf_counter()
         for i, job in enumerate(jobs):
-            rows += one(*job)
+            got = one(*job)
+            if args.rest_kept is not None:
+                for r in got:
+                    r["method"], r["rest_kept_ms"] = f"{r['method']}-kept{args.rest_kept:g}ms", args.rest_kept
+            rows += got
             print(f"[{i + 1}/{len(jobs)}] {job[:4]} {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
             if args.out:
                 Path(args.out).with_suffix(".json").write_text(json.dumps(rows, indent=1, default=float))
-    text = table(rows)
+    text = table(rows) + "\n\n### Coverage with Wilson's 95 % interval (hits / shots)\n\n" + coverage(rows)
     if args.before:
         keep = {m for m in args.before_methods.split(",") if m}
         before = [r for f in args.before for r in _load(f)

@@ -81,7 +81,10 @@ samples are then weakly determined.  The exit speed is that of the first
 sample in the air after the exit plane, the deflection is the angle between the velocities there, and a
 projectile that does not reach the exit plane gets the law's penetration
 depth ``ln(1 + c2 v_e^2 / c0) / (2 c2)`` with its delta-method standard
-deviation.
+deviation, and, where the track itself ends at rest (its last valid
+sample's velocity within :data:`REST_CHI2` of zero: the rest model's held
+state), the track's own depth ``track_depth``: that sample's x from the
+entry plane, with its std (:func:`track_depth`).
 """
 
 from __future__ import annotations
@@ -1007,10 +1010,42 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     return out
 
 
+def track_depth(track: Track, entry_x: float) -> tuple[float, float]:
+    """The track's own penetration depth: the x of its last valid sample from
+    the entry plane and that coordinate's std, where the track ends at rest
+    (the sample's velocity within :data:`REST_CHI2` of zero, ``v^T P_vv^-1
+    v``: the state the rest model holds, ``[ukf] smoother_rest = "hold"``);
+    (NaN, NaN) where it ends moving (a record or signal cut short) or has no
+    valid sample.
+
+    Parameters
+    ----------
+    track : Track
+        The written track (its state and covariance).
+    entry_x : float
+        The entry plane.
+    """
+    idx = np.flatnonzero(track.valid)
+    if idx.size == 0:
+        return np.nan, np.nan
+    k = int(idx[-1])
+    x, p = track.state[k], track.covariance[k]
+    try:
+        low = np.linalg.cholesky(p[VEL, VEL])
+    except np.linalg.LinAlgError:
+        return np.nan, np.nan
+    w = np.linalg.solve(low, x[VEL])
+    if not (float(w @ w) < REST_CHI2 and x[0] > entry_x):
+        return np.nan, np.nan
+    return float(x[0] - entry_x), float(np.sqrt(max(p[0, 0], 0.0)))
+
+
 def attach(track: Track, shot: Shot, chain: Chain,
            acc: tuple[np.ndarray, np.ndarray] | None = None, note: str | None = None) -> Track:
     """Fill ``track.acceleration``, ``acceleration_std`` and (when the shot has
-    both target planes) ``track.mechanics``; the window rule is recorded in
+    both target planes) ``track.mechanics`` (:func:`drag_law`'s dict, with
+    :func:`track_depth` as ``track_depth`` and ``track_depth_std``, NaN
+    unless the track stops inside); the window rule is recorded in
     ``track.info`` as ``auto_acceleration_window``.  ``acc``: the estimator's
     own acceleration and std, (N, 3) each (the graph's white-jerk model, or
     its drag law inside the target), used instead of differentiating the
@@ -1030,5 +1065,7 @@ def attach(track: Track, shot: Shot, chain: Chain,
     if shot.entry_x is not None and shot.exit_x is not None:
         mech = drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
         if mech is not None:
+            mech["track_depth"], mech["track_depth_std"] = (track_depth(track, shot.entry_x)
+                                                            if mech["stopped_inside"] else (np.nan, np.nan))
             track.mechanics = mech
     return track

@@ -111,7 +111,8 @@ def describe_track(track: Track) -> str:
 
 MECHANICS_ROWS = (("c0", "c0", "m/s^2"), ("c2", "c2", "1/m"), ("entry_speed", "entry speed", "m/s"),
                   ("exit_speed", "exit speed", "m/s"), ("deflection", "deflection", "deg"),
-                  ("penetration_depth", "penetration depth", "m"))
+                  ("penetration_depth", "penetration depth", "m"),
+                  ("track_depth", "track's depth at rest", "m"))
 
 
 def describe_mechanics(track: Track) -> list[str]:

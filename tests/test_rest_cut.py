@@ -121,3 +121,47 @@ def test_rest_model_holds_the_track_and_its_samples_measure_the_offsets(sand_sto
     truth = mech.penetration_depth(np.array([float(np.linalg.norm(sc.velocity)), sc.c0, sc.drag]), np.zeros((3, 3)))[0]
     assert m["stopped_inside"] == 1
     assert abs(m["penetration_depth"] - truth) < 2.0 * m["penetration_depth_std"]
+
+
+def test_track_depth_is_the_last_valid_sample_at_rest_and_nan_while_moving():
+    """``mechanics.track_depth``: the x of the track's last valid sample from
+    the entry plane with that coordinate's std where the track ends at rest
+    (velocity within chi-square 11.34 of zero); NaN where the last valid
+    sample still moves (a record cut before the stop) or lies before the
+    entry plane."""
+    from magfilter.data import Track
+
+    n, stop = 400, 240
+    x, p = _track(n, stop)
+    p[:, 0, 0] = 2.5e-7
+    valid = np.ones(n, bool)
+    tr = Track(time=np.arange(n) * 1e-5, state=x, covariance=p, valid=valid, method="rts")
+    d, sd = mech.track_depth(tr, -0.9)
+    assert d == pytest.approx(x[-1, 0] + 0.9) and sd == pytest.approx(5e-4)
+    tr.valid = np.arange(n) < stop - 20                                  # ends moving at ~40 m/s
+    assert np.isnan(mech.track_depth(tr, -0.9)).all()
+    tr.valid = np.ones(n, bool)
+    assert np.isnan(mech.track_depth(tr, x[-1, 0] + 0.1)).all()         # at rest before the entry plane
+    tr.valid = np.zeros(n, bool)
+    assert np.isnan(mech.track_depth(tr, -0.9)).all()
+
+
+def test_mechanics_carries_the_held_tracks_depth_into_the_file_and_info(sand_stop_tracks, tmp_path):
+    """The held track's own depth is written to ``/mechanics`` as
+    ``track_depth`` / ``track_depth_std`` (the held position from the entry
+    plane), read back from the file, within 3 std of the law's truth and
+    printed by ``info``."""
+    from magfilter.io import read_track, write_track
+    from magfilter.report import describe_track
+
+    _, sc, _, _, held = sand_stop_tracks
+    m = held.mechanics
+    last = int(np.flatnonzero(held.valid)[-1])
+    assert m["track_depth"] == pytest.approx(held.state[last, 0] - sc.entry_x)
+    assert m["track_depth_std"] == pytest.approx(np.sqrt(held.covariance[last, 0, 0]))
+    truth = mech.penetration_depth(np.array([float(np.linalg.norm(sc.velocity)), sc.c0, sc.drag]), np.zeros((3, 3)))[0]
+    assert abs(m["track_depth"] - truth) < 3.0 * m["track_depth_std"]
+    write_track(held, tmp_path / "t.h5")
+    back = read_track(tmp_path / "t.h5").mechanics
+    assert back["track_depth"] == m["track_depth"] and back["track_depth_std"] == m["track_depth_std"]
+    assert "track's depth at rest" in describe_track(held)
