@@ -2391,7 +2391,14 @@ sensors, seed 0: the moment 0.45 A m^2 = 8.5 std high) and the drag law's
 depth with it (7.2 std long; ten sensors -3.6 std).  Cut 1 ms after the
 stop: +1.9 and -2.2 std; over seeds 0-19 at 1 % the depth's 95 % interval
 covers the truth 100 % (eight) and 85 % (ten), c0's 95 % and 90 %
-(benchmarks/results/mechanics.md, session 12)."""
+(benchmarks/results/mechanics.md, session 12).  Measured against 0.5 and
+2 ms (session 15, rts, sand_stop 1 %, seeds 0-9, hold): c0, c2 and the
+entry speed barely move (z RMS within 0.08), the law's depth error RMS is
+1.14 / 1.17 / 1.30 mm (eight sensors) and 1.65 / 1.71 / 1.74 mm (ten) for
+0.5 / 1 / 2 ms; the held track's own depth 1.35 / 1.40 / 1.90 and 1.68 /
+2.63 / 3.56 mm, its std 1.22 / 1.34 / 1.58 and 1.97 / 2.34 / 3.13 mm:
+shorter is better for the held position; not yet taken (10 seeds, the
+graph not run at 0.5 ms)."""
 
 
 def rest_cut(shot: Shot, x: np.ndarray, p: np.ndarray, valid: np.ndarray, what: str = "the passes",
