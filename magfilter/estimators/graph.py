@@ -1016,11 +1016,12 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     # so (the noise at its floor, or offsets from the data: rts's smoother
     # has the same rule)
     with np.errstate(invalid="ignore"):
-        strong = np.flatnonzero(np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1))
-                                > ukf_mod.STRONG)
+        level = np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1))
+    # (or, with ukf_mod.SIGNAL_CUT = "left", where the RTS track leaves the array, if later: signal_cut)
+    end = ukf_mod.signal_cut(shot, level, k0, xs, ps)
     n_seen, signal_end = n, None
-    if ch.cut_after_signal and strong.size and strong[-1] + 1 > k0:
-        n = min(n, int(strong[-1]) + 1)
+    if ch.cut_after_signal and end is not None:
+        n = min(n, end)
         # from the cut on (up to n_seen) the track is the RTS pass's (after_signal_tail)
         signal_end = n if n < n_seen else None
     # ... nor after the track comes to rest inside the target (rts's rule, [ukf] smoother_rest =

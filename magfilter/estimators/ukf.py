@@ -1471,6 +1471,68 @@ STRONG = 20.0
 """Whitened voltage above which a sample counts as seeing the projectile
 (:func:`trajectory_smooth`'s cut of the record's tail)."""
 
+SIGNAL_CUT = "strong"
+"""Where the smoothers cut the record after the signal (where
+:attr:`Channels.cut_after_signal <magfilter.preprocess.Channels.cut_after_signal>`
+says so): ``"strong"``, after the last sample over :data:`STRONG`
+deviations; ``"left"``, at the later of that sample and the one where the
+RTS track has left the array (:func:`signal_cut`)."""
+
+LEFT_STD = 2.0
+"""Position deviations by which the RTS track must lie outside the coils'
+bounding box (on some axis) to count as having left the array
+(:func:`signal_cut`, ``SIGNAL_CUT = "left"``)."""
+
+
+def signal_cut(shot: Shot, level: np.ndarray, first: int, x: np.ndarray | None = None,
+               p: np.ndarray | None = None) -> int | None:
+    """The first sample the cut after the signal leaves out.
+
+    With :data:`SIGNAL_CUT` ``"strong"`` (or no track given) it is the
+    sample after the last one from ``first`` on whose whitened voltage
+    exceeds :data:`STRONG` on some channel.  With ``"left"`` it is moved
+    later, to the sample after the last one where the track ``x``, ``p``
+    (the RTS pass's) may still be inside the coils' bounding box (its
+    position within :data:`LEFT_STD` deviations of it on every axis), but
+    no later than the sample after the last one over :data:`TAIL_SEEN`
+    deviations: where the strong samples end inside the array (1 % noise on
+    sand_target and tumbling late), the samples up to the exit are kept;
+    elsewhere the cut is unchanged.
+
+    Parameters
+    ----------
+    shot : Shot
+    level : (N,) array
+        Largest whitened voltage over the channels, per sample.
+    first : int
+        First sample of the smoothed track.
+    x, p : (N, 12), (N, 12, 12) arrays, optional
+        The RTS track and its covariance (NaN where it has none).
+
+    Returns
+    -------
+    int or None
+        None where no sample after ``first`` exceeds :data:`STRONG`.
+    """
+    strong = np.flatnonzero(level > STRONG)
+    if not strong.size or strong[-1] + 1 <= first:
+        return None
+    cut = int(strong[-1]) + 1
+    if SIGNAL_CUT != "left" or x is None or p is None:
+        return cut
+    pos = shot.coils.position
+    with np.errstate(invalid="ignore"):
+        sd = np.sqrt(np.abs(np.einsum("nii->ni", p[:, :3, :3])))
+        inside = np.all((x[:, :3] + LEFT_STD * sd >= pos.min(axis=0))
+                        & (x[:, :3] - LEFT_STD * sd <= pos.max(axis=0)), axis=1)
+    inside[:first] = False
+    seen = np.flatnonzero(level > TAIL_SEEN)
+    k = np.flatnonzero(inside)
+    if not k.size:
+        return cut
+    return max(cut, min(int(k[-1]) + 1, int(seen[-1]) + 1))
+
+
 TAIL_SEEN = 5.0
 """Whitened voltage above which a sample counts as seeing the projectile
 where :func:`trajectory_smooth` cuts the tail because, kept, it pulled
@@ -1732,13 +1794,18 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         # the weak far field is confounded with the offsets, so those samples are left out
         # (measured on complex_manoeuvre late with offsets).  Where a pre-trigger measured them the
         # tail is left out (below TAIL_SEEN) only where, kept, it contradicted them (tail_contradicts)
-        level = STRONG if ch.cut_after_signal else TAIL_SEEN
-        strong = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > level)
-        if strong.size and strong[-1] + 1 > first:
-            tail_cut = int(np.sum(mask[strong[-1] + 1:].any(axis=1)))
-            signal_end = int(strong[-1] + 1) if ch.cut_after_signal and tail_cut else None
+        zmax = np.max(np.abs(np.where(mask, z, 0.0)), axis=1)
+        if ch.cut_after_signal:
+            # STRONG, or the RTS track's exit from the array where later (signal_cut)
+            end = signal_cut(shot, zmax, first, x_in, p_in)
+        else:
+            strong = np.flatnonzero(zmax > TAIL_SEEN)
+            end = int(strong[-1]) + 1 if strong.size and strong[-1] + 1 > first else None
+        if end is not None:
+            tail_cut = int(np.sum(mask[end:].any(axis=1)))
+            signal_end = end if ch.cut_after_signal and tail_cut else None
             mask = mask.copy()
-            mask[strong[-1] + 1:] = False
+            mask[end:] = False
     cols = np.flatnonzero(mask[first:].any(axis=0)) if offsets and sig is not None else np.zeros(0, int)
     u = np.zeros(nc)
     u_std = np.full(nc, np.nan)

@@ -1,0 +1,66 @@
+"""The cut after the signal by rule: ``ukf.SIGNAL_CUT`` ``"strong"`` (after
+the last sample over ``ukf.STRONG`` deviations) against ``"left"`` (no
+earlier than the RTS track's exit from the array, :func:`ukf.signal_cut`).
+
+Runs one method on hard_records' shots with each rule in turn (the module
+constants rts's passes and the graph read at call time) and prints RMSE,
+coverage, valid fraction, events and the first sample the cut leaves out
+(``-`` for none) over the samples inside the array
+(:func:`magfilter.evaluate.track_errors`), one line per shot and rule.
+
+Usage: ``python benchmarks/cut_rule.py RULES METHODS CELL...`` with RULES
+like ``strong,left:2`` (``left:S``: ``ukf.LEFT_STD = S``), METHODS like
+``graph,rts`` and each CELL ``scenario:faults:noise:seed`` (the late start)
+or ``scenario:faults:noise:seed:start``, e.g.
+``python benchmarks/cut_rule.py strong,left:2 graph sand_target:clean:0.01:0``.
+"""
+
+import re
+import sys
+import time
+import warnings
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+import hard_records as hr
+
+from magfilter.estimators import run_method, ukf
+from magfilter.evaluate import track_errors
+
+
+def cut_sample(info: dict) -> str:
+    """The first sample the cut after the signal leaves out, from the track's
+    ``auto_graph_after_signal`` / ``auto_smoother_after_signal`` text."""
+    said = info.get("auto_graph_after_signal", info.get("auto_smoother_after_signal", ""))
+    m = re.search(r"from sample (\d+)", str(said))
+    return m.group(1) if m else "-"
+
+
+def main() -> None:
+    warnings.simplefilter("ignore")
+    rules = sys.argv[1].split(",")
+    methods = sys.argv[2].split(",")
+    default = ukf.SIGNAL_CUT, ukf.LEFT_STD
+    for cell in sys.argv[3:]:
+        scen, fault, noise, seed, *rest = cell.split(":")
+        start = rest[0] if rest else "late"
+        shot = hr.make_shot(scen, start, fault, float(noise), int(seed))
+        with hr._SharedFilter(), hr._SharedChannels():
+            for m in methods:
+                for rule in rules:
+                    name, *arg = rule.split(":")
+                    ukf.SIGNAL_CUT = name
+                    ukf.LEFT_STD = float(arg[0]) if arg else default[1]
+                    t0 = time.perf_counter()
+                    tr = run_method(shot, m, {"seed": {"workers": 1}})
+                    e = track_errors(shot, tr)
+                    print(f"{scen} {start} {fault} {noise} s{seed} {m} {rule}: rmse {e['pos_rmse_mm']:.3f} "
+                          f"cov {e['pos_coverage95']:.3f} valid {e['n_valid']}/{e['n_region']} "
+                          f"events {','.join(sorted(tr.events))} cut {cut_sample(tr.info)} "
+                          f"{time.perf_counter() - t0:.0f}s", flush=True)
+                ukf.SIGNAL_CUT, ukf.LEFT_STD = default
+
+
+if __name__ == "__main__":
+    main()

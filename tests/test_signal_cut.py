@@ -1,0 +1,60 @@
+"""The cut after the signal: after the strong samples, or no earlier than the RTS track's exit (issue #11)."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from magfilter.estimators import ukf
+
+
+def _line(n: int = 40, exit_at: int = 20, std: float = 0.01):
+    """A shot-like object with four coils on the unit square's corners
+    (z = 0) and a track moving along x through it, inside the box on
+    samples 10..exit_at - 1, with a position std ``std``."""
+    coils = SimpleNamespace(position=np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]]))
+    x = np.zeros((n, 12))
+    x[:, 0] = (np.arange(n) - 9.5) / (exit_at - 10)
+    x[:, 1] = 0.5
+    p = np.broadcast_to(np.eye(12) * std ** 2, (n, 12, 12)).copy()
+    return SimpleNamespace(coils=coils), x, p
+
+
+def test_strong_rule_cuts_after_the_last_strong_sample(monkeypatch):
+    monkeypatch.setattr(ukf, "SIGNAL_CUT", "strong")
+    shot, x, p = _line()
+    level = np.zeros(40)
+    level[12:15] = ukf.STRONG + 1
+    level[15:30] = ukf.TAIL_SEEN + 1
+    assert ukf.signal_cut(shot, level, 0, x, p) == 15
+    assert ukf.signal_cut(shot, level, 15, x, p) is None             # no strong sample after the first
+    assert ukf.signal_cut(shot, np.zeros(40), 0, x, p) is None
+
+
+@pytest.mark.parametrize("std, seen_end, expected", [
+    (1e-6, 30, 20),      # the track's exit (samples 10-19 inside)
+    (0.01, 18, 18),      # the exit capped by the last sample over TAIL_SEEN
+    (0.2, 30, 24),       # two 0.2 m deviations still reach the box on samples 20-23
+])
+def test_left_rule_moves_the_cut_to_the_tracks_exit(monkeypatch, std, seen_end, expected):
+    monkeypatch.setattr(ukf, "SIGNAL_CUT", "left")
+    monkeypatch.setattr(ukf, "LEFT_STD", 2.0)
+    shot, x, p = _line(std=std)
+    level = np.zeros(40)
+    level[12:15] = ukf.STRONG + 1
+    level[15:seen_end] = ukf.TAIL_SEEN + 1
+    assert ukf.signal_cut(shot, level, 0, x, p) == expected
+    assert ukf.signal_cut(shot, level, 0) == 15                       # no track: the strong samples' cut
+
+
+def test_left_rule_never_cuts_before_the_strong_samples_end(monkeypatch):
+    monkeypatch.setattr(ukf, "SIGNAL_CUT", "left")
+    shot, x, p = _line()
+    level = np.zeros(40)
+    level[12:25] = ukf.STRONG + 1                                      # strong after the exit (20)
+    assert ukf.signal_cut(shot, level, 0, x, p) == 25
+    p[:] = np.nan                                                      # no covariance: no exit found
+    level[25:] = 0.0
+    level[12:15] = ukf.STRONG + 1
+    level[15:25] = 0.0
+    assert ukf.signal_cut(shot, level, 0, x, p) == 15
