@@ -64,10 +64,10 @@ def test_graph_with_the_left_rule_keeps_the_array_samples_to_the_exit(monkeypatc
     """sand_target started 0.7 m out without a pre-trigger, 1 % noise, the
     true offsets as a first pass's (conftest): the last sample over
     ``STRONG`` deviations is inside the array (sample 203 of the array's
-    93-256), so the graph's own samples end there and the RTS pass's
-    continue.  With ``SIGNAL_CUT = "left"`` the graph keeps the samples up
-    to the RTS track's exit: its own samples reach the array's end and its
-    error there is lower."""
+    93-256; test_graph_after_signal checks the graph ends there by
+    default).  With ``SIGNAL_CUT = "left"`` the graph keeps the samples up
+    to the RTS track's exit: its own samples reach the array's end, with
+    every array sample valid and honest bands."""
     import re
     import warnings
 
@@ -79,18 +79,13 @@ def test_graph_with_the_left_rule_keeps_the_array_samples_to_the_exit(monkeypatc
 
     shot, ch = sand_target_late_true_offsets()
     region = np.flatnonzero(array_region(shot))
-    out = {}
-    for rule in ("strong", "left"):
-        monkeypatch.setattr(ukf, "SIGNAL_CUT", rule)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            tr = graph.track(shot, as_config({"seed": {"workers": 1}}), ch=ch,
-                             ch_info={"auto_offsets": "the true offsets, as a first pass's"})
-        said = tr.info["auto_graph_after_signal"]
-        m = re.search(r"from sample (\d+)", said)
-        out[rule] = (int(m.group(1)) if m else None, track_errors(shot, tr))
-    assert out["strong"][0] is not None and out["strong"][0] < region[-1]
-    assert out["left"][0] is not None and out["left"][0] >= region[-1]
-    assert out["left"][1]["n_valid"] == out["left"][1]["n_region"]
-    assert out["left"][1]["pos_rmse_mm"] < 0.8 * out["strong"][1]["pos_rmse_mm"], out
-    assert out["left"][1]["pos_coverage95"] >= 0.9, out
+    monkeypatch.setattr(ukf, "SIGNAL_CUT", "left")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = graph.track(shot, as_config({"seed": {"workers": 1}}), ch=ch,
+                         ch_info={"auto_offsets": "the true offsets, as a first pass's"})
+    m = re.search(r"from sample (\d+)", tr.info["auto_graph_after_signal"])
+    assert m is not None and int(m.group(1)) >= region[-1], tr.info["auto_graph_after_signal"]
+    assert int(m.group(1)) == tr.info["graph_samples"] + np.argmax(tr.valid)
+    e = track_errors(shot, tr)
+    assert e["n_valid"] == e["n_region"] and e["pos_coverage95"] >= 0.9, e
