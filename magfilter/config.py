@@ -135,6 +135,7 @@ RANGES: dict[str, tuple] = {
     "ukf.smoother_offsets": ("variables", "fixed"),
     "ukf.consider_offsets": ("auto", "all", "start"),
     "ukf.offset_states": ("auto", "on", "off"),
+    "ukf.start_offsets_check": ("auto", "causal", "off"),
     "ukf.smoother_rest": ("cut", "hold", "keep"),
     "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
@@ -317,6 +318,13 @@ class UkfConfig:
                               "Tracker (stream: the augmented update is not real time at 30 coils); with the offsets as "
                               "states the update is always the iterated EKF's (update = ukf not used there); the "
                               "track's auto_offset_states says which and why")
+    start_offsets_check: str = _opt("auto", "", "with the offsets as states from a batch start's estimates, the "
+                                    "start's offsets checked against the data after it (where they fail, their "
+                                    "prior widened): auto: against the record after the start in ukf's whole-record "
+                                    "run (track, the filter then run again from the widened prior), causally in the "
+                                    "running Tracker (stream: at looks 64 x 2^j samples after the start, the "
+                                    "running posterior widened from there on); causal: causally in both; off: "
+                                    "none; the track's auto_start_offsets_check says which and what it found")
     q_dipole_select: str = _opt("auto", "", "rts's q_dipole: where the first RTS pass stops inside the target, "
                                 "the filter's innovation likelihood, decades down from [model] q_dipole to 1e8 "
                                 "(auto), or as configured (fixed); auto is the default since the drag-law "

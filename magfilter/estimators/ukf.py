@@ -4089,6 +4089,7 @@ class Tracker:
         self._aug: tuple | None = None           # the offsets as states: augmented mean and covariance
         self.lookahead: Shot | None = None       # causal_run's record: the start's offsets checked on it
         self.start_checks: list[tuple[int, dict]] = []   # (start sample, the check's figures) of each start checked
+        self._causal: CausalStartCheck | None = None    # the causal check of the running start's offsets
 
     @property
     def running(self) -> bool:
@@ -4457,12 +4458,16 @@ class Tracker:
         o = dict(self._opts, backend="fast")
         if aug:
             y0, pa0 = offset_states_prior(fch, self.start_info, init, float(self.cfg.ukf.offset_prior))
-            if self.lookahead is not None:
+            mode = self.cfg.ukf.start_offsets_check
+            if self.lookahead is not None and mode == "auto":
                 pa0 = self._check_start_offsets(fch, init, base, y0, pa0)
             run, self._aug = offsets_filter(shot, self._qa, self._qd, init, fch, zm, y0, pa0,
                                             float(o["model_error"]), float(o["gate"]), int(o["iterations"]))
+            self._causal = self._causal_check(int(init[0]) + base, y0, pa0, mode)
         else:
-            self._aug = None
+            self._aug = self._causal = None
+            self.start_info["auto_start_offsets_check"] = ("not made: the offsets are not states of the filter "
+                                                           "(auto_offset_states)")
             run = run_filter(shot, self._qa, self._qd, init, fch, **o, zmask=zm, outlier_gate=True)
         self.repairs += run.repairs
         self._state = (run.x[-1], run.p[-1])
@@ -4503,7 +4508,48 @@ class Tracker:
             self._to_ring()
         if first >= 0:
             self._diverged(int(ks[first]) + base)
+        if self._causal is not None and self._causal.due == self._n:
+            self._causal_look()
         return out
+
+    def _causal_check(self, k0: int, y0: np.ndarray, pa0: np.ndarray, mode: str) -> CausalStartCheck | None:
+        """The causal check of the start's offsets (:class:`CausalStartCheck`) where the Tracker has no record
+        after the start (a running stream; ``[ukf] start_offsets_check = "causal"``: always), or None; the
+        track's ``auto_start_offsets_check`` says which."""
+        if mode == "off":
+            self.start_info["auto_start_offsets_check"] = "not made ([ukf] start_offsets_check = off)"
+            return None
+        if self.lookahead is not None and mode == "auto":
+            return None                          # (the record after the start was read: start_offsets_checked)
+        if "init_offsets_cov" not in self.start_info:
+            self.start_info["auto_start_offsets_check"] = ("not made: the offsets in force are not a batch start's "
+                                                           "estimates")
+            return None
+        known = np.diag(np.asarray(self.start_info["init_offsets_cov"], float)) > 0.0
+        chk = CausalStartCheck(k0, y0, pa0, known, self._n)
+        self.start_checks.append((k0, {}))
+        self.start_info["auto_start_offsets_check"] = chk.said()
+        return chk
+
+    def _causal_look(self) -> None:
+        """The causal check's look due now (the running offsets as states); where it fails, the running
+        posterior becomes the widened prior's (:meth:`CausalStartCheck.look`), and the track says so."""
+        chk = self._causal
+        got = chk.look(self._aug[0], self._aug[1])
+        if got is not None:
+            y, pa = self._aug[0], self._aug[1]
+            y[...], pa[...] = got
+            sc = self._scale
+            self._st.x[...] = y[:12]
+            self._st.p[...] = pa[:12, :12]
+            self._state = (y[:12] * sc, pa[:12, :12] * np.outer(sc, sc))
+            r = chk.looks[-1]
+            warnings.warn(f"Tracker: the start's offsets failed the causal check at sample {r['sample']} (p = "
+                          f"{r['p']:.2g} < {r['level']:.2g}): the offsets' prior widened {r['widened']:.3g}x in std "
+                          "from here on (auto_start_offsets_check)", stacklevel=3)
+        figures = chk.figures()
+        self.start_checks[-1] = (chk.k0, figures)
+        self.start_info.update(figures, auto_start_offsets_check=chk.said())
 
     def _check_start_offsets(self, fch, init, base: int, y0: np.ndarray, pa0: np.ndarray) -> np.ndarray:
         """The start's offsets against the samples after it (:func:`start_offsets_checked`); returns
@@ -4629,6 +4675,8 @@ class Tracker:
         x, p = xb[r], pb[r]
         self._state = (x, p)
         est = [Estimate(t, x, p, True, nis, used, k, rb[r])]
+        if self._causal is not None and self._causal.due == self._n:
+            self._causal_look()
         if div:
             self._diverged(k)
         if self._seek is not None and k + 1 - self._last_try >= self.retry:
@@ -4764,10 +4812,12 @@ class Tracker:
                 i += 1
                 continue
             ts = times[i:] if i else times
-            m = ts.shape[0]
             k0 = self._n
+            if self._causal is not None and self._causal.due - k0 < ts.shape[0]:
+                ts = ts[:self._causal.due - k0]  # (up to the causal check's look: the same samples as step's)
+            m = ts.shape[0]
             blk = self._rows(ts, k0)
-            vi = v[i:] if i else v
+            vi = v[i:i + m]
             if self._aug is None:
                 done, rep, div = causal_block(ts, self._t_last, vi, self._armed(), self._F, self._I, blk.state,
                                               blk.covariance, blk.rejected, blk.nis, blk.channels_used, 0,
@@ -4783,6 +4833,8 @@ class Tracker:
             self.repairs += rep
             self._state = (blk.state[done - 1], blk.covariance[done - 1])
             i += done
+            if self._causal is not None and self._causal.due == self._n:
+                self._causal_look()
             if div:
                 k = k0 + done - 1
                 self._diverged(k)
@@ -5650,3 +5702,169 @@ def start_offsets_checked(record, fch, k0: int, init: tuple, y0: np.ndarray, pa0
     return pa, figures, ("failed: " + said + f"; the offsets' prior widened {np.sqrt(f2):.3g}x in std ({rounds} "
                          f"round(s) of T / dof; then p = {last['p']:.2g}) and the filter run from the start on it "
                          "(the check reads the record after the start: whole-record run only)")
+
+
+# The same check made causally (a running Tracker: magfilter stream, with the offsets as states). A stream has no
+# record after the start to read, so the statistic of offsets_update_stat is taken on the running filter's own
+# offsets at looks j = 0, 1, ... made once CAUSAL_CHECK_FIRST * 2**j samples have been filtered after the start
+# (the same samples whether fed one by one or in blocks: step and step_block stop at a look), each at its own level
+# (causal_check_level: the levels sum to 1 - START_CHECK_PROB, so the chance that a right start ever fails is at most
+# that, however long the stream). Where a look fails, the past is not filtered again (the samples have been
+# published); the running posterior is turned into the one the filter would have from the widened prior
+# (prior_widened_posterior: exact for constant offsets on a linear-Gaussian model), and the filter goes on from it.
+
+
+CAUSAL_CHECK_FIRST = 64
+"""Samples filtered after the start before the causal check's first look;
+look ``j`` is made after ``CAUSAL_CHECK_FIRST * 2**j`` (64, 128, 256, ...)."""
+
+
+def causal_check_level(j: int) -> float:
+    """The tail level of the causal check's look ``j`` (0, 1, ...):
+    ``(1 - START_CHECK_PROB) / ((j + 1) (j + 2))``; the levels of all looks
+    sum to ``1 - START_CHECK_PROB`` (a union bound: a right start fails some
+    look with at most that probability)."""
+    return (1.0 - float(START_CHECK_PROB)) / ((j + 1.0) * (j + 2.0))
+
+
+def prior_widened_posterior(y: np.ndarray, pa: np.ndarray, idx: np.ndarray, b0: np.ndarray, p0: np.ndarray,
+                            f2: float) -> tuple[np.ndarray, np.ndarray]:
+    """The augmented posterior ``(y, pa)`` of a filter whose states ``idx``
+    (constant offsets) had the prior ``N(b0, p0)``, turned into the
+    posterior from the prior ``N(b0, f2 p0)`` with the rest given them as
+    before (:func:`widened_offsets_prior`'s): the posterior times the ratio
+    of the two priors, a function of those states alone, so the other
+    states given them are kept, and their own marginal takes the update
+    ``P' = (P^-1 - (1 - 1/f2) p0^-1)^-1``, ``b' - b0 = P' P^-1 (b - b0)``.
+    Exact for a linear-Gaussian model with constant offsets (the filter
+    run again from the widened prior); in ``p0``'s whitened eigenbasis of
+    ``P`` (eigenvalues ``a``), ``a' = 1 / max(1/a - 1 + 1/f2, 1/f2)``.
+
+    Returns
+    -------
+    y, pa : arrays
+        New arrays (the inputs are not changed).
+    """
+    y, pa = np.array(y, float), np.array(pa, float)
+    if idx.size == 0 or f2 <= 1.0:
+        return y, pa
+    rest = np.setdiff1d(np.arange(y.size), idx)
+    low = np.linalg.cholesky(0.5 * (p0 + p0.T))
+    li = np.linalg.inv(low)
+    pbb = pa[np.ix_(idx, idx)]
+    a, v = np.linalg.eigh(li @ (0.5 * (pbb + pbb.T)) @ li.T)
+    a = np.maximum(a, 1e-300)
+    c = 1.0 - 1.0 / f2
+    a2 = 1.0 / np.maximum(1.0 / a - c, 1.0 / f2)
+    w = v.T @ (li @ (y[idx] - b0))
+    m = pa[np.ix_(rest, idx)] @ li.T @ v      # P_xb in the whitened eigenbasis
+    g = (a2 - a) / (a * a)
+    y[rest] += m @ (g * w)
+    y[idx] = b0 + low @ (v @ (a2 / a * w))
+    pa[np.ix_(rest, rest)] += (m * g) @ m.T
+    pxb = (m * (a2 / a)) @ v.T @ low.T
+    pa[np.ix_(rest, idx)] = pxb
+    pa[np.ix_(idx, rest)] = pxb.T
+    pa[np.ix_(idx, idx)] = low @ (v * a2) @ v.T @ low.T
+    return y, 0.5 * (pa + pa.T)
+
+
+class CausalStartCheck:
+    """The causal check of a batch start's offsets (the comment above) for
+    a filter with the offsets as states started at sample ``k0`` from the
+    augmented prior ``(y0, pa0)``; the coils ``known`` (the start's fit saw
+    them) are the ones widened.
+
+    Attributes
+    ----------
+    due : int
+        The sample count (samples fed to the Tracker) at which the next look is made.
+    looks : list of dict
+        Each look made: ``sample`` (the count), ``stat``, ``dof``, ``p``, ``level``, and where it failed
+        ``widened`` (std factor of that look) and ``p_after``.
+    f2 : float
+        The offsets' prior's widening so far, in variance (1: none).
+    """
+
+    def __init__(self, k0: int, y0: np.ndarray, pa0: np.ndarray, known: np.ndarray, n: int):
+        self.k0 = int(k0)
+        self.b0 = np.array(y0[12:], float)
+        self.pa0 = np.array(pa0, float)
+        self.known = np.asarray(known, bool)
+        self.f2 = 1.0
+        self.looks: list[dict] = []
+        self.j = 0
+        while self.k0 + CAUSAL_CHECK_FIRST * 2 ** self.j < n:
+            self.j += 1                          # (looks the backlog has passed are not made: their level unspent)
+        self.due = self.k0 + CAUSAL_CHECK_FIRST * 2 ** self.j
+
+    def _prior_bb(self) -> np.ndarray:
+        return widened_offsets_prior(self.pa0, self.known, self.f2)[12:, 12:]
+
+    def look(self, y: np.ndarray, pa: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The look due now, on the running augmented posterior ``(y, pa)``;
+        returns the posterior to go on from where it fails (widened by
+        ``T / dof`` until it passes, at most :data:`START_CHECK_ROUNDS`
+        times), else None; the next look is then due."""
+        level = causal_check_level(self.j)
+        p0 = self._prior_bb()
+        stat, dof = offsets_update_stat(y[12:] - self.b0, p0, pa[12:, 12:])
+        p = float(chi2.sf(stat, dof)) if dof else float("nan")
+        rec = {"sample": self.due, "stat": stat, "dof": dof, "p": p, "level": level}
+        self.looks.append(rec)
+        self.j += 1
+        self.due = self.k0 + CAUSAL_CHECK_FIRST * 2 ** self.j
+        if not dof or not p < level:
+            return None
+        idx = 12 + np.flatnonzero(self.known)
+        f0, last = self.f2, (stat, dof, p)
+        for _ in range(START_CHECK_ROUNDS):
+            if not last[2] < level:
+                break
+            f_old = self.f2
+            self.f2 *= max(last[0] / last[1], 1.0)
+            y, pa = prior_widened_posterior(y, pa, idx, self.b0[idx - 12], self._prior_bb_old(f_old, idx),
+                                            self.f2 / f_old)
+            s2, d2 = offsets_update_stat(y[12:] - self.b0, self._prior_bb(), pa[12:, 12:])
+            last = (s2, d2, float(chi2.sf(s2, d2)) if d2 else float("nan"))
+            if not d2:
+                break
+        rec.update(widened=float(np.sqrt(self.f2 / f0)), p_after=last[2])
+        return y, pa
+
+    def _prior_bb_old(self, f2: float, idx: np.ndarray) -> np.ndarray:
+        """The known coils' offsets' prior covariance at widening ``f2``."""
+        return widened_offsets_prior(self.pa0, self.known, f2)[np.ix_(idx, idx)]
+
+    def figures(self) -> dict:
+        """The track's ``start_offsets_check_*`` attrs: the first failed look's
+        (else the latest look's) ``T``, ``dof``, ``p``, its ``p`` after the
+        widening, and the widening so far (std factor); empty before the first look."""
+        if not self.looks:
+            return {}
+        r = next((r for r in self.looks if "widened" in r), self.looks[-1])
+        return {"start_offsets_check_T": r["stat"], "start_offsets_check_dof": r["dof"],
+                "start_offsets_check_p": r["p"], "start_offsets_check_p_after": r.get("p_after", r["p"]),
+                "start_offsets_widened": float(np.sqrt(self.f2))}
+
+    def said(self) -> str:
+        """The check so far in words (the track's ``auto_start_offsets_check``)."""
+        head = (f"causal (a running filter has no record after its start to read): the offsets' update against its "
+                f"covariance at looks after {CAUSAL_CHECK_FIRST} x 2^j samples after the start (sample {self.k0}), "
+                f"look j at level {1.0 - float(START_CHECK_PROB):g} / ((j + 1)(j + 2)); ")
+        if not self.looks:
+            return head + f"no look made yet (the first at sample {self.due})"
+        fails = [r for r in self.looks if "widened" in r]
+        last = self.looks[-1]
+        tail = (f"latest look at sample {last['sample']}: T = {last['stat']:.1f} on {last['dof']} directions, "
+                f"p = {last['p']:.2g} (level {last['level']:.2g})" if last["dof"] else
+                f"latest look at sample {last['sample']}: no direction learnt yet")
+        if not fails:
+            return "passed so far: " + head + f"{len(self.looks)} look(s), " + tail + "; the start's prior kept"
+        f = fails[0]
+        return ("failed: " + head + f"at sample {f['sample']} T = {f['stat']:.1f} on {f['dof']} directions, p = "
+                f"{f['p']:.2g} < {f['level']:.2g}: the filter's posterior turned into the one from the offsets' "
+                f"prior widened {np.sqrt(self.f2):.3g}x in std in all (then p = {fails[-1]['p_after']:.2g}); the "
+                f"estimates published before are not filtered again; {len(fails)} of {len(self.looks)} look(s) "
+                f"failed, " + tail)
+

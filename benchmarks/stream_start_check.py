@@ -1,0 +1,87 @@
+"""The causal check of the batch start's offsets (session 15, branch s15causal): a running filter
+(``magfilter stream``) with the offsets as states, its start's offsets checked at looks 64 x 2^j samples
+after the start (``ukf.CausalStartCheck``), against no check and against the whole-record check.
+
+Each shot of ``hard_records.py``'s grid (late start, no pre-trigger) is tracked by ``track --method ukf``'s
+whole-record run (``[ukf] offset_states`` as ``--states``, default ``auto``: on where the offsets are a batch
+start's estimates, the same starts as the whole-record check's) with ``start_offsets_check`` = ``causal`` (the
+stream's check: the Tracker over the record without reading ahead, to the bit what ``Tracker.step`` sample by
+sample gives), ``off`` (no check) and ``auto`` (the whole-record run's check, which reads the record after the
+start). Printed per shot: position
+RMSE and 95 % coverage over the samples inside the array, and what the check found. Rows go to
+``results/stream_start_check.jsonl``.
+
+Usage: ``python benchmarks/stream_start_check.py [--scenarios a,b] [--faults offsets,all] [--noise 0.001,0.01]
+[--seeds 6] [--checks causal,off,auto]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from hard_records import make_shot
+from provenance import commit as provenance_commit
+
+from magfilter.estimators import run_method
+from magfilter.evaluate import track_errors
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def one(scen: str, fault: str, noise: float, seed: int, check: str, states: str = "auto") -> dict:
+    """One shot, one check mode: RMSE mm, coverage, the check's words and figures."""
+    shot = make_shot(scen, "late", fault, noise, seed)
+    t0 = time.process_time()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tr = run_method(shot, "ukf", {"ukf": {"offset_states": states, "start_offsets_check": check},
+                                      "seed": {"workers": 1}})
+    e = track_errors(shot, tr)
+    info = tr.info
+    return {"scenario": scen, "faults": fault, "noise": noise, "seed": seed, "check": check, "states": states,
+            "rmse_mm": e.get("pos_rmse_mm", np.nan), "coverage": e.get("pos_coverage95", np.nan),
+            "said": str(info.get("auto_start_offsets_check", "")), "init_sample": int(info.get("init_sample", -1)),
+            "p": float(info.get("start_offsets_check_p", np.nan)),
+            "widened": float(info.get("start_offsets_widened", np.nan)), "samples": int(shot.n_samples),
+            "cpu_s": time.process_time() - t0}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenarios", default="complex_manoeuvre,straight_yaw")
+    ap.add_argument("--faults", default="offsets,all")
+    ap.add_argument("--noise", default="0.001,0.01")
+    ap.add_argument("--seeds", default="0,1,2,3,4,5")
+    ap.add_argument("--checks", default="causal,off,auto")
+    ap.add_argument("--states", default="auto", help="[ukf] offset_states")
+    a = ap.parse_args()
+    commit = provenance_commit()
+    out = RESULTS / "stream_start_check.jsonl"
+    print("| scenario | faults | noise | seed | check | RMSE mm | coverage | check said |")
+    print("|---|---|---|---|---|---|---|---|")
+    with out.open("a") as fh:
+        for seed in map(int, a.seeds.split(",")):
+            for scen in a.scenarios.split(","):
+                for fault in a.faults.split(","):
+                    for noise in map(float, a.noise.split(",")):
+                        for check in a.checks.split(","):
+                            r = one(scen, fault, noise, seed, check, a.states)
+                            r.update(commit=commit, load=os.getloadavg()[0])
+                            fh.write(json.dumps(r) + "\n")
+                            fh.flush()
+                            said = r["said"][:160]
+                            print(f"| {scen} | {fault} | {noise:g} | {seed} | {check} | {r['rmse_mm']:.3g} | "
+                                  f"{r['coverage']:.2f} | {said} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
