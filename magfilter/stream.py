@@ -75,7 +75,10 @@ class StreamStats:
     (:attr:`latencies`, :attr:`valid`: arrays, one entry a message; at most
     ``keep`` of them, the latest, so that an open-ended stream's memory
     stays flat: past that the older half is let go, :attr:`released`
-    counts them).  The counts are of every message."""
+    counts them).  The counts are of every message.  :attr:`start_check`: what
+    the Tracker's latest start checked of its offsets (its
+    ``auto_start_offsets_check``, :class:`~magfilter.estimators.ukf.CausalStartCheck`:
+    "not made: ..." where no check is made), in the summary."""
 
     samples: int = 0
     messages: int = 0
@@ -85,6 +88,7 @@ class StreamStats:
     blocks: int = 0
     keep: int = 1 << 20
     released: int = 0
+    start_check: str = ""
     _lat: np.ndarray = field(default_factory=lambda: np.empty(4096), repr=False)
     _ok: np.ndarray = field(default_factory=lambda: np.empty(4096, bool), repr=False)
 
@@ -138,7 +142,8 @@ class StreamStats:
                f"the latency budget or one sample period, {self.period * 1e6:.3g} us, if longer)"
                if self.period else "replayed as fast as possible")
         return (f"stream: {self.samples} samples in, {self.messages} messages out in {self.blocks} blocks, {per}; "
-                f"{q}; nothing dropped")
+                f"{q}; nothing dropped" + (f"; the start's offsets check: {self.start_check}" if self.start_check
+                                           else ""))
 
 
 def message(t: float, state: np.ndarray | None, cov: np.ndarray | None, valid: bool, latency: float) -> str:
@@ -328,6 +333,8 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
         if i < n:
             st.samples += n - i
             publish_estimates(tracker.step_block(t[i:], v[i:]))
+    st.start_check = (getattr(tracker, "start_info", {}).get("auto_start_offsets_check", "") if tracker.running
+                      else "not made: the filter did not start")
     return st
 
 
