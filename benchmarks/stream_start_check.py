@@ -55,6 +55,41 @@ def one(scen: str, fault: str, noise: float, seed: int, check: str, states: str 
             "cpu_s": time.process_time() - t0}
 
 
+def side_by_side(rows: list[dict], commit: str) -> str:
+    """The rows of ``commit``, one line a shot: RMSE mm / coverage with no check, the causal check (and where
+    its first failing look was, samples after the start) and the whole-record check."""
+    by: dict = {}
+    for r in rows:
+        if r.get("commit") == commit:
+            by.setdefault((r["scenario"], r["faults"], r["noise"], r["seed"], r["states"]), {})[r["check"]] = r
+    lines = ["| scenario | faults | noise | seed | off: RMSE mm / cov | causal: RMSE mm / cov | causal check | "
+             "whole-record: RMSE mm / cov | whole-record check |", "|---|---|---|---|---|---|---|---|---|"]
+
+    def cell(r: dict | None) -> str:
+        return "-" if r is None else f"{r['rmse_mm']:.3g} / {r['coverage']:.2f}"
+
+    def causal(r: dict | None) -> str:
+        if r is None:
+            return "-"
+        s = r["said"]
+        if s.startswith("failed"):
+            at = int(s.split("at sample ")[1].split()[0]) - r["init_sample"]
+            return f"failed at +{at} (p {r['p']:.2g}), x{r['widened']:.2f}"
+        return s.split(":")[0] + (f" (latest look's p {r['p']:.2g})" if s.startswith("passed") else "")
+
+    def record(r: dict | None) -> str:
+        if r is None:
+            return "-"
+        s = r["said"]
+        return s.split(":")[0] + (f" (p {r['p']:.2g}, x{r['widened']:.2f})" if s[:1] in "pf" else "")
+
+    for k in sorted(by):
+        g = by[k]
+        lines.append(f"| {k[0]} | {k[1]} | {k[2]:g} | {k[3]} | {cell(g.get('off'))} | {cell(g.get('causal'))} | "
+                     f"{causal(g.get('causal'))} | {cell(g.get('auto'))} | {record(g.get('auto'))} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", default="complex_manoeuvre,straight_yaw")
@@ -63,9 +98,14 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2,3,4,5")
     ap.add_argument("--checks", default="causal,off,auto")
     ap.add_argument("--states", default="auto", help="[ukf] offset_states")
+    ap.add_argument("--table-only", action="store_true", help="print the side-by-side table of --commit's rows")
+    ap.add_argument("--commit", default="", help="the rows' commit for --table-only (default: HEAD)")
     a = ap.parse_args()
-    commit = provenance_commit()
+    commit = a.commit or provenance_commit()
     out = RESULTS / "stream_start_check.jsonl"
+    if a.table_only:
+        print(side_by_side([json.loads(ln) for ln in out.read_text().splitlines()], commit))
+        return
     print("| scenario | faults | noise | seed | check | RMSE mm | coverage | check said |")
     print("|---|---|---|---|---|---|---|---|")
     with out.open("a") as fh:
