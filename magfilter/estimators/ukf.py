@@ -4025,9 +4025,13 @@ class Tracker:
         Set by :func:`causal_run` to the record: a start whose offsets
         become states is checked against the record after it
         (:func:`start_offsets_checked`,
-        the track's ``auto_start_offsets_check``); None (a running stream): no check.
+        the track's ``auto_start_offsets_check``); None (a running stream):
+        the causal check instead (:class:`CausalStartCheck`, at looks 64 x
+        2^j samples after the start; also with ``[ukf] start_offsets_check
+        = "causal"``; none with ``"off"``).
     start_checks : list of (int, dict)
-        Each checked start's sample and the check's figures.
+        Each checked start's sample and the check's figures (a causal
+        check's: the latest look's, :meth:`CausalStartCheck.figures`).
     """
 
     def __init__(self, coils, config: Config | dict | None = None, noise_std: np.ndarray | None = None,
