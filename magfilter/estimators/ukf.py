@@ -4892,7 +4892,9 @@ class Tracker:
             ts = times[i:] if i else times
             k0 = self._n
             if self._causal is not None and self._causal.due - k0 < ts.shape[0]:
-                ts = ts[:self._causal.due - k0]  # (up to the causal check's look: the same samples as step's)
+                # (up to the causal check's look: the same samples as step's; at least one sample, so that
+                # a look already due can never empty the block or cut it from its end)
+                ts = ts[:max(self._causal.due - k0, 1)]
             m = ts.shape[0]
             blk = self._rows(ts, k0)
             vi = v[i:i + m]
