@@ -74,6 +74,8 @@ record.
 from __future__ import annotations
 
 import math
+import sys
+import types
 import warnings
 from collections import namedtuple
 from dataclasses import dataclass, field
@@ -3382,6 +3384,59 @@ class Estimate:
     rejected: np.ndarray | None = None
 
 
+def _inline_copy(kernel, scope: dict | None = None):
+    """A compiled kernel's own Python source compiled again to be inlined
+    into the compiled function that calls it (numba's IR inlining,
+    ``inline="always"``): the same statements, so the same arithmetic (no
+    fastmath), without the call, whose cost is mostly taking and letting go
+    of a reference to each array argument (tens of them with a
+    :data:`Work` or :data:`Source`).  Its global names are looked up in
+    ``scope`` (default: its own module's), so that the kernels it calls can
+    be inlined copies too.  Not cached on its own: it is compiled only as a
+    part of its caller (cached with it).  The inlined statements take the
+    caller's compile options (``error_model`` among them): a caller of
+    kernels compiled with ``error_model="numpy"`` must be compiled so too.
+
+    Parameters
+    ----------
+    kernel : numba dispatcher
+    scope : dict, optional
+
+    Returns
+    -------
+    numba dispatcher
+    """
+    f = kernel.py_func
+    g = f.__globals__ if scope is None else scope
+    return njit(cache=False, fastmath=False, error_model="numpy", inline="always")(
+        types.FunctionType(f.__code__, g, f.__name__, f.__defaults__, f.__closure__))
+
+
+_STEP_SCOPE = dict(globals())
+"""The global names of :func:`causal_block`'s inlined iterated update: this
+module's, with the update's per-sample kernels (and physics'
+``dipole_measurement``) as inlined copies.  Inlining these and
+:func:`~magfilter.estimators.causal_kernel.whiten_one`, ``cv_predict`` and
+``watch_push`` into the running step took about 1.1 us a sample off its
+~8.5 us at 100 kHz, 30 coils, results equal to the bit
+(benchmarks/results/stream.md, session 15).  :func:`causal_block` is
+compiled with ``error_model="numpy"``, as the update's kernels are; of the
+inlined ones compiled without it, ``watch_push`` divides by nothing and
+``whiten_one``'s one division, by a channel's noise, now gives inf where the
+noise is 0 (the channel masked, as :meth:`Observations.whiten` does) instead
+of raising ``ZeroDivisionError``; causal_block's own divisions are by at least 1 and
+by the (positive) state scale."""
+_STEP_SCOPE["dipole_measurement"] = _inline_copy(dipole_measurement)
+for _name in ("_measure", "_whitened_hl", "_normal_equations", "_cholesky", "_chol_repair", "_forward",
+              "_forward_rows", "_outlier_gate"):
+    _STEP_SCOPE[_name] = _inline_copy(globals()[_name], _STEP_SCOPE)
+del _name
+_iekf_update_inline = _inline_copy(_iekf_update, _STEP_SCOPE)
+_whiten_one_inline = _inline_copy(whiten_one)
+_cv_predict_inline = _inline_copy(cv_predict)
+_watch_push_inline = _inline_copy(watch_push)
+
+
 @njit(cache=True)
 def causal_step(dt: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray, xb: np.ndarray,
                 pb: np.ndarray, rb: np.ndarray, row: int, csens: np.ndarray, csig2: np.ndarray,
@@ -3482,7 +3537,7 @@ def _carve(fbuf: np.ndarray, ibuf: np.ndarray):
              ftmp.reshape((n, n)), z, ibuf[3], ibuf[4]), np.zeros(nc, np.bool_))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")   # the inlined kernels' own (_inline_copy)
 def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray,
                  xb: np.ndarray, pb: np.ndarray, rb: np.ndarray, nisb: np.ndarray, usedb: np.ndarray,
                  row0: int, csens: np.ndarray, csig2: np.ndarray, con: bool) -> tuple[int, int, bool]:
@@ -3541,9 +3596,9 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
     jac, use, rw = ws.jac, ws.use, ws.rw
     for i0 in range(times.shape[0]):
         row = row0 + i0
-        whiten_one(v[i0], st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
+        _whiten_one_inline(v[i0], st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
         dt = times[i0] - (t_prev if i0 == 0 else times[i0 - 1])
-        cv_predict(dt, q_accel, q_dipole, scale, x, p, xp, pp, tmp)
+        _cv_predict_inline(dt, q_accel, q_dipole, scale, x, p, xp, pp, tmp)
         rej = rb[row]
         for c in range(nc):
             rej[c] = False
@@ -3551,8 +3606,8 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
             nis, m, _ll, r = _ukf_update(DIPOLE, st.params, src, z, mask, xp, pp, scale, model_error, gate,
                                          st.wm, st.wc, spread, xo, po, rej, ws)
         else:
-            nis, m, _ll, _ev, r = _iekf_update(DIPOLE, st.params, src, z, mask, xp, pp, scale, model_error, gate,
-                                               n_iter, xp, xo, po, rej, ws, True)
+            nis, m, _ll, _ev, r = _iekf_update_inline(DIPOLE, st.params, src, z, mask, xp, pp, scale, model_error,
+                                                      gate, n_iter, xp, xo, po, rej, ws, True)
         x_si = xb[row]
         p_si = pb[row]
         for i in range(n):
@@ -3588,7 +3643,7 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
                 nu = m
             if nu >= 0:
                 cs, ct = _consider_update(cs, ct, hu, hw, kt, kh, add, idx, nu, p_si, csig2)
-        if watch_push(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound):
+        if _watch_push_inline(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound):
             if con:
                 csens[...] = cs
             return i0 + 1, rep, True
@@ -4085,6 +4140,7 @@ class Tracker:
         self._row = 0
         self._chunk: tuple = ()                  # step_block's output rows (_rows)
         self._chunk_at = ROWS
+        self._spare: tuple = ()                  # the chunk before it (_rows: reused once nothing holds it)
         self.offline = False                     # causal_run's whole-record run ([ukf] offset_states = auto)
         self._aug: tuple | None = None           # the offsets as states: augmented mean and covariance
         self.lookahead: Shot | None = None       # causal_run's record: the start's offsets checked on it
@@ -4669,15 +4725,29 @@ class Tracker:
         times ``ts``: views of the next free rows of a chunk of
         :data:`ROWS` (a fresh chunk when too few are left; rows are never
         handed out twice, so what a call returned stays as it was), or
-        arrays of their own for a block longer than a chunk."""
+        arrays of their own for a block longer than a chunk.
+
+        The chunk before the current one is taken again, instead of a fresh
+        one, when nothing else holds any of its arrays (no view of its rows
+        is left: every estimate handed out of it has been let go, so none can
+        change); a fresh chunk's pages cost about 0.4 us a sample at 30
+        coils (the operating system's first touch of 1.2 MB every
+        :data:`ROWS` samples)."""
         m, c = ts.shape[0], len(self.coils)
         if m > ROWS:
             return Estimates(ts, np.empty((m, 12)), np.empty((m, 12, 12)), np.ones(m, bool), np.empty(m),
                              np.empty(m, np.int64), np.arange(k0, k0 + m), np.empty((m, c), bool))
         a = self._chunk_at
         if a + m > ROWS or not self._chunk:
-            self._chunk = (np.empty((ROWS, 12)), np.empty((ROWS, 12, 12)), np.ones(ROWS, bool), np.empty(ROWS),
-                           np.empty(ROWS, np.int64), np.empty((ROWS, c), bool))
+            old, spare = self._chunk, self._spare
+            # the tuple's own reference and getrefcount's argument: 2 where nothing else holds the array
+            if spare and all(sys.getrefcount(spare[j]) == 2 for j in range(len(spare))):
+                spare[2][:] = True               # (valid: as np.ones gives it)
+                self._chunk = spare
+            else:
+                self._chunk = (np.empty((ROWS, 12)), np.empty((ROWS, 12, 12)), np.ones(ROWS, bool),
+                               np.empty(ROWS), np.empty(ROWS, np.int64), np.empty((ROWS, c), bool))
+            self._spare = old
             a = 0
         self._chunk_at = a + m
         x, p, ok, nis, used, rej = self._chunk
