@@ -992,3 +992,37 @@ def test_no_kernel_compiles_with_fastmath():
                 kernels[f"{mod.__name__}.{name}"] = obj.targetoptions.get("fastmath")
     assert len(kernels) > 40 and "magfilter.estimators.ukf.causal_block" in kernels
     assert {k: v for k, v in kernels.items() if v} == {}
+
+
+def test_step_block_takes_a_chunk_again_only_once_nothing_holds_it(monkeypatch):
+    """:meth:`Tracker.step_block`'s output rows come out of blocks; the chunk
+    before the current one is taken again only where no estimate handed out
+    of it is held: the first twelve running blocks, kept, are
+    unchanged at the end (a chunk taken again while held would overwrite
+    them), and after them, where nothing is kept, a block's rows lie
+    in a chunk used before."""
+    import weakref
+
+    from magfilter.estimators import ukf
+
+    monkeypatch.setattr(ukf, "ROWS", 64)                 # many chunks over a short record
+    shot = small_shot("straight_yaw", noise=0.01, seed=2)
+    tr = Tracker(shot.coils, noise_std=shot.noise_std)
+    held, seen, again, blocks = [], [], 0, 0
+    for a in range(0, shot.n_samples, 16):
+        e = tr.step_block(shot.time[a:a + 16], shot.voltage[a:a + 16])
+        if not tr.running or len(e) != 16 or e.covariance.base is None:
+            continue
+        base = e.covariance.base
+        blocks += 1
+        if blocks <= 12:
+            held.append((e, e.state.copy(), e.covariance.copy(), e.nis.copy(), e.rejected.copy()))
+        else:
+            again += any(w() is base for w in seen)
+            seen.append(weakref.ref(base))
+        del base
+    assert len(held) == 12 and blocks - len(held) > 12
+    for e, x, p, nis, rej in held:
+        assert np.array_equal(e.state, x) and np.array_equal(e.covariance, p)
+        assert np.array_equal(e.nis, nis, equal_nan=True) and np.array_equal(e.rejected, rej) and e.valid.all()
+    assert again > 0
