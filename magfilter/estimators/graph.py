@@ -1695,7 +1695,10 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     a, _, _ = mech.acceleration(chain, valid, (shot.entry_x, shot.exit_x))
     law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
     if law is None:
-        return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
+        start, why = track_drag_start(xs, valid, shot.entry_x, shot.exit_x, run.k0)
+        if start is None:
+            return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
+        law = {"fit_status": "ok", "stopped_inside": False, "c0": start[0], "c2": start[1], "why": why}
     if law["fit_status"] != "ok":
         # no start for the drag variable (the RTS speeds do not determine the law)
         return None, None, {"auto_drag_model": f"none (the RTS fit of the law: {law['fit_status']})"}
@@ -1708,7 +1711,53 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     frac[max(n - 1, 0):] = 0.0
     start = np.array([law["c0"], law["c2"]])
     return frac, start, {"auto_drag_model": f"poncelet inside the target ({int((frac > 0).sum())} intervals; "
-                                            f"start c0 = {start[0]:.4g}, c2 = {start[1]:.4g} from the RTS fit)"}
+                                            f"start c0 = {start[0]:.4g}, c2 = {start[1]:.4g} "
+                                            + law.get("why", "from the RTS fit") + ")"}
+
+
+def track_drag_start(xs: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
+                     k0: int) -> tuple[np.ndarray | None, str]:
+    """The drag law's start where the RTS chain does not cover the target
+    but the smoothed track does: the filter started after the exit plane
+    (``k0``), the samples before it are :func:`~magfilter.estimators.ukf.extend_backward`'s,
+    which have no RTS gains, so :func:`magfilter.mechanics.drag_law` finds
+    no crossing.  A finite body tracked by the first pass's point dipole
+    does this (afrl_projectile 0.1 % seed 3 at 25 kHz: the filter starts at
+    sample 168, the exit crossing is at 147; the graph's multipole then had
+    no drag law and tracked 1.55x the point dipole's error).  The start is
+    the law without its constant term, ``c0 = 0`` and ``c2 = ln(v_in /
+    v_out) / (exit_x - entry_x)`` from the track's speeds at its first
+    crossings of the two planes (the graph then solves both); (None, why
+    not) where the track does not cross both planes forward with at least
+    8 samples between them, or does not slow down.  Used wherever the
+    chain gives no law (:func:`_drag_setup`), the filter's start then
+    being inside the target or after it.
+
+    Parameters
+    ----------
+    xs : (N, 12) array
+        The smoothed track (the backward extension included).
+    valid : (N,) bool array
+        Its samples inside the graph's window.
+    entry_x, exit_x : float
+        The target planes.
+    k0 : int
+        The filter's first sample (where the RTS chain starts).
+    """
+    from .. import mechanics as mech
+
+    ok = valid & np.all(np.isfinite(xs), axis=1)
+    ent = mech.crossings(xs[:, 0], ok, entry_x)
+    ext = mech.crossings(xs[:, 0], ok, exit_x)
+    if ent.size == 0 or ext.size == 0 or ext[0] - ent[0] < 8:
+        return None, "the track does not cross the target"
+    v_in = float(np.linalg.norm(xs[ent[0], 3:6]))
+    v_out = float(np.linalg.norm(xs[ext[0] + 1, 3:6]))
+    if not (v_in > v_out > 0.0):
+        return None, "the track does not slow down in the target"
+    c2 = float(np.log(v_in / v_out) / (exit_x - entry_x))
+    return np.array([0.0, c2]), (f"from the track's speeds at the planes: the RTS chain, from the filter's start "
+                                 f"at sample {k0} (the exit crossing: {int(ext[0])}), does not give the law")
 
 
 DRAG_MIN_SPEED = 10.0
