@@ -159,3 +159,45 @@ def test_auto_source_model_is_the_dipole_for_a_point(shots, monkeypatch):
     tr = _auto_graph(point, monkeypatch)
     assert tr.info["auto_source_model"].startswith("dipole (") and tr.info["source_model"] == "dipole"
     assert tr.info["auto_source_score"] < tr.info["auto_source_threshold"] and "auto_source_shape_c3_std" in tr.info
+
+
+def test_the_drag_law_is_kept_where_the_filter_starts_after_the_target():
+    """A finite body tracked by the first pass's point dipole can start its
+    filter after the exit plane (afrl_projectile 0.1 % seed 3 at 25 kHz:
+    sample 168, exit crossing 147): the RTS chain then covers no sample
+    inside, ``mechanics.drag_law`` finds no crossing, and the graph's
+    multipole used to run without the drag law (1.55x the point dipole's
+    error).  The law is kept, its start from the smoothed track's speeds at
+    the planes: here a Poncelet pass with c0 = 0, c2 = 0.45 1/m."""
+    from types import SimpleNamespace
+
+    from magfilter.estimators.graph import _drag_setup
+
+    dt, c2, entry, exit_ = 4e-5, 0.45, -0.45, 0.45
+    n = 120
+    x = np.empty(n)
+    v = np.empty(n)
+    x[0], v[0] = -1.3, 1000.0
+    for k in range(n - 1):
+        # drag (-a = c2 v^2) only between the planes, integrated finely
+        xk, vk = x[k], v[k]
+        for _ in range(100):
+            a = -c2 * vk ** 2 if entry < xk < exit_ else 0.0
+            xk, vk = xk + vk * dt / 100, vk + a * dt / 100
+        x[k + 1], v[k + 1] = xk, vk
+    xs = np.zeros((n, 12))
+    xs[:, 0], xs[:, 3], xs[:, 6] = x, v, 2.0
+    ps = np.broadcast_to(np.eye(12) * 1e-8, (n, 12, 12)).copy()
+    k0 = int(np.argmax(x > exit_)) + 10                  # the filter's first sample: after the exit
+    run = SimpleNamespace(k0=k0, p=ps, p_prior=ps * 2.0, consider=None)
+    shot = SimpleNamespace(entry_x=entry, exit_x=exit_, n_samples=n, time=np.arange(n) * dt)
+    frac, start, info = _drag_setup(shot, run, xs, ps, 0, n, through_only=True)
+    assert frac is not None, info
+    inside = (x[:-1] > entry) & (x[1:] < exit_)
+    assert np.all(frac[inside] > 0) and frac.sum() > 8
+    assert start[0] == 0.0 and abs(start[1] - c2) < 0.05 * c2
+    assert "track's speeds at the planes" in info["auto_drag_model"]
+    # a track that stops inside the target keeps no law from it
+    stop = xs.copy()
+    stop[x > 0.0, 0], stop[x > 0.0, 3] = 0.0, 0.0
+    assert _drag_setup(shot, run, stop, ps, 0, n, through_only=True)[0] is None
