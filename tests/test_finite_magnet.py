@@ -82,22 +82,20 @@ def shots():
 def test_graph_models_on_a_finite_magnet(shots, tmp_path):
     """The exact cylinder (size given) and the multipole (size unknown, shape
     estimated) track a 50 x 150 mm body about as well as the same motion with
-    a point dipole; the dipole model does not.  The multipole at 50 kHz (at
-    25 kHz its three shape coefficients cost 1.55x the point dipole's error,
-    see benchmarks/results/finite_magnet.md), the cylinder and the dipole at
-    25 kHz (the module's shots: cylinder 0.91x, dipole 39x the cylinder's
-    error; at 50 kHz 0.85x and 72x), each against the point dipole at its
-    own rate: the same checks at a third less of the four runs' time."""
+    a point dipole; the dipole model does not.  All at 25 kHz (the module's
+    shots: cylinder 0.91x, multipole 0.88x the point dipole's error, dipole
+    39x the cylinder's; see benchmarks/results/finite_magnet.md).  There the
+    first pass's point-dipole filter on the finite body starts after the
+    target, and the multipole used to run without the drag law (1.55x):
+    the law's start now comes from the smoothed track
+    (:func:`magfilter.estimators.graph.track_drag_start`)."""
     finite25, point25 = shots
-    finite50, point50 = _shot(rate=50e3), _shot(magnet=False, rate=50e3)
-    ref = {}
-    for rate, point in ((25e3, point25), (50e3, point50)):
-        ref[rate] = track_errors(point, run_method(point, "graph", {"model": {"source": "dipole"}}))
+    ref = track_errors(point25, run_method(point25, "graph", {"model": {"source": "dipole"}}))
     out = {}
-    for src, shot, rate in (("dipole", finite25, 25e3), ("cylinder", finite25, 25e3),
-                            ("multipole", finite50, 50e3)):
-        tr = run_method(shot, "graph", {"model": {"source": src}})
-        out[src] = (tr, track_errors(shot, tr), ref[rate])
+    for src in ("dipole", "cylinder", "multipole"):
+        tr = run_method(finite25, "graph", {"model": {"source": src}})
+        out[src] = (tr, track_errors(finite25, tr), ref)
+    assert "track's speeds at the planes" in out["multipole"][0].info["auto_drag_model"]
     assert out["cylinder"][1]["pos_rmse_mm"] < 1.1 * out["cylinder"][2]["pos_rmse_mm"] + 0.01
     assert out["multipole"][1]["pos_rmse_mm"] < 1.2 * out["multipole"][2]["pos_rmse_mm"] + 0.01
     assert out["dipole"][1]["pos_rmse_mm"] > 5 * out["cylinder"][1]["pos_rmse_mm"]
