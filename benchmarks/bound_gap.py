@@ -6,7 +6,8 @@ method's own track, an *oracle*: the Kalman filter of the model linearised
 about the true trajectory (the true Jacobian ``H_k``, the measurement
 ``z_k - h(x_k) + H_k x_k``, the same ``F``, ``Q`` and noise the bound
 uses, a diffuse prior at the trigger), and its fixed-lag smoother (RTS
-over ``[graph] lag``).  That filter's covariance *is* the data-only filter
+over ``[graph] lag``; the whole-record RTS smoother at a lag reaching the
+record's end).  That filter's covariance *is* the data-only filter
 bound (:func:`magfilter.bounds.filter_bound`), so its error is what an
 estimator that attains the bound makes on this trajectory.  It is run on
 
@@ -112,6 +113,11 @@ def oracle(shot, volt: np.ndarray, cfg, first: int, lag: int, offsets: tuple | N
     gains = [None] * n
     for k in range(first, n - 1):
         gains[k] = pf[k] @ f[k].T @ np.linalg.inv(pp[k + 1])
+    if lag >= n - 1 - first:          # the whole-record RTS smoother: one backward pass
+        xl[n - 1] = xf[n - 1]
+        for k in range(n - 2, first - 1, -1):
+            xl[k] = xf[k] + gains[k] @ (xl[k + 1] - xp[k + 1])
+        return xf[:, :12] * s, xl[:, :12] * s, pnoise[:, :12, :12] * np.outer(s, s)
     for k in range(first, n):
         end = min(k + lag, n - 1)
         xs = xf[end]
