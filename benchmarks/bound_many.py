@@ -22,6 +22,9 @@ max of each figure, and the pooled ratio over all trajectories and draws.
 
 Usage: python benchmarks/bound_many.py [--noises 0.001,0.01] [--starts 3.5,0.7]
 [--seeds 0-9] [--draws 3] [--methods ukf,rts,fixedlag] [--jsonl FILE]
+
+or, the tables again from the sums a run wrote: python benchmarks/bound_many.py
+--from-jsonl FILE [--exclude 0.01:0.7:3,...] (trajectories left out: noise:start:seed)
 """
 
 import argparse
@@ -135,6 +138,24 @@ HEADER = ("| method | trajectories | RMSE / bound: mean ± sd (min-max) over tra
           "|---|---|---|---|---|---|---|---|")
 
 
+def from_jsonl(path: str, exclude: str, methods: list[str]) -> None:
+    """The summary tables from a run's ``--jsonl`` sums, less the trajectories ``exclude`` names."""
+    out = {t for t in exclude.split(",") if t}
+    cells = {}
+    for ln in open(path):
+        r = json.loads(ln)
+        if f"{r['noise']:g}:{r['start']:g}:{r['seed']}" in out:
+            continue
+        cells.setdefault((r["noise"], r["start"], r["draws"]), []).append((r["seed"], r["sums"]))
+    for (noise, start, draws), got in cells.items():
+        seeds = [s for s, _ in got]
+        print(f"\n### noise {noise:g}, start {start:g} m, trajectories {','.join(map(str, seeds))}, {draws} draws each"
+              f"{' (left out: ' + exclude + ')' if exclude else ''}\n")
+        print(HEADER)
+        for m in methods:
+            print("\n".join(summarise([a for _, a in got], m)))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--noises", default="0.001,0.01")
@@ -144,7 +165,12 @@ def main() -> None:
     ap.add_argument("--methods", default="ukf,rts,fixedlag")
     ap.add_argument("--config", default="{}", help="JSON overrides of the methods' configuration")
     ap.add_argument("--jsonl", default="", help="append each trajectory's sums to this file")
+    ap.add_argument("--from-jsonl", default="", help="print the tables from this file's sums, run nothing")
+    ap.add_argument("--exclude", default="", help="with --from-jsonl: noise:start:seed,... left out")
     args = ap.parse_args()
+    if args.from_jsonl:
+        from_jsonl(args.from_jsonl, args.exclude, args.methods.split(","))
+        return
     over = json.loads(args.config)
     over.setdefault("seed", {})["workers"] = 1
     cfg = load_config(overrides={"seed": {"workers": 1}})
