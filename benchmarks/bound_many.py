@@ -18,7 +18,9 @@ before its filter's start (``info["init_sample"]``: the window fit's
 samples, ``lead_fixed_lag``) and after it.
 
 Then, per method, over the trajectories: mean, standard deviation, min and
-max of each figure, and the pooled ratio over all trajectories and draws.
+max of each figure, and the pooled ratio over all trajectories and draws;
+the method's RMSE over the oracle's on the same samples (the estimator's
+own share of its ratio: the trajectory's share cancels).
 
 Usage: python benchmarks/bound_many.py [--noises 0.001,0.01] [--starts 3.5,0.7]
 [--seeds 0-9] [--draws 3] [--methods ukf,rts,fixedlag] [--jsonl FILE]
@@ -106,7 +108,7 @@ def summarise(per_traj: list[dict], m: str) -> list[str]:
     """Lines: over the trajectories, mean / std / min / max of each figure."""
     got = [t[m] for t in per_traj if t.get(m) and t[m]["n"] > 0]
     if not got:
-        return [f"| {m} | 0 | | | | | | |"]
+        return [f"| {m} | 0 | | | | | | | |"]
     r = np.array([np.sqrt(g["e2"] / g["b"]) for g in got])
     ro = np.array([np.sqrt(g["o2"] / g["b"]) for g in got])
     cov = np.array([g["inside"] / g["n"] for g in got])
@@ -117,7 +119,8 @@ def summarise(per_traj: list[dict], m: str) -> list[str]:
     def f(a):
         return f"{a.mean():.2f} ± {a.std(ddof=1) if a.size > 1 else 0:.2f} ({a.min():.2f}-{a.max():.2f})"
 
-    lines = [f"| {m} | {len(got)} | {f(r)} | {pooled:.2f} | {f(ro)} | {pooled_o:.2f} | {f(cov)} | {f(ne)} |"]
+    rm = np.array([np.sqrt(g["e2"] / g["o2"]) for g in got])
+    lines = [f"| {m} | {len(got)} | {f(r)} | {pooled:.2f} | {f(ro)} | {pooled_o:.2f} | {f(rm)} | {f(cov)} | {f(ne)} |"]
     if m == "fixedlag":
         for key, label in (("win", "fixedlag, window samples"), ("filt", "fixedlag, filter samples")):
             gg = [g for g in got if g[f"{key}_n"] > 0]
@@ -129,13 +132,13 @@ def summarise(per_traj: list[dict], m: str) -> list[str]:
             pr = np.sqrt(sum(g[f"{key}_e2"] for g in gg) / sum(g[f"{key}_b"] for g in gg))
             pc = sum(g[f"{key}_inside"] for g in gg) / sum(g[f"{key}_n"] for g in gg)
             lines.append(f"| {label} ({sum(g[f'{key}_n'] for g in gg)} samples, pooled coverage {pc:.3f}) | "
-                         f"{len(gg)} | {f(rr)} | {pr:.2f} | | | {f(cc)} | {f(nn)} |")
+                         f"{len(gg)} | {f(rr)} | {pr:.2f} | | | | {f(cc)} | {f(nn)} |")
     return lines
 
 
 HEADER = ("| method | trajectories | RMSE / bound: mean ± sd (min-max) over trajectories | pooled | "
-          "oracle / bound: mean ± sd (min-max) | oracle pooled | 95 % pos coverage | position NEES (3) |\n"
-          "|---|---|---|---|---|---|---|---|")
+          "oracle / bound: mean ± sd (min-max) | oracle pooled | RMSE / oracle's RMSE | 95 % pos coverage | "
+          "position NEES (3) |\n|---|---|---|---|---|---|---|---|---|")
 
 
 def from_jsonl(path: str, exclude: str, methods: list[str]) -> None:
