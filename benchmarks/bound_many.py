@@ -104,11 +104,18 @@ def one_draw(shot, methods, over, cfg, lag) -> dict:
     return out
 
 
-def summarise(per_traj: list[dict], m: str) -> list[str]:
-    """Lines: over the trajectories, mean / std / min / max of each figure."""
+def summarise(per_traj: list[dict], m: str, draws: int) -> list[str]:
+    """Lines: over the trajectories, mean / std / min / max of each figure.
+
+    The figures pool each trajectory's draws the method gave an in-array
+    estimate for; the "draws" column says how many that is of those run
+    (a failed draw is a hard one: the figures are over the rest).
+    """
     got = [t[m] for t in per_traj if t.get(m) and t[m]["n"] > 0]
+    run = draws * len(per_traj)
+    used = run - sum(len(t.get(m, {}).get("failed", [])) for t in per_traj)
     if not got:
-        return [f"| {m} | 0 | | | | | | | |"]
+        return [f"| {m} | 0 | {used}/{run} | | | | | | | |"]
     r = np.array([np.sqrt(g["e2"] / g["b"]) for g in got])
     ro = np.array([np.sqrt(g["o2"] / g["b"]) for g in got])
     cov = np.array([g["inside"] / g["n"] for g in got])
@@ -120,7 +127,7 @@ def summarise(per_traj: list[dict], m: str) -> list[str]:
         return f"{a.mean():.2f} ± {a.std(ddof=1) if a.size > 1 else 0:.2f} ({a.min():.2f}-{a.max():.2f})"
 
     rm = np.array([np.sqrt(g["e2"] / g["o2"]) for g in got])
-    lines = [f"| {m} | {len(got)} | {f(r)} | {pooled:.2f} | {f(ro)} | {pooled_o:.2f} | {f(rm)} | {f(cov)} | {f(ne)} |"]
+    lines = [f"| {m} | {len(got)} | {used}/{run} | {f(r)} | {pooled:.2f} | {f(ro)} | {pooled_o:.2f} | {f(rm)} | {f(cov)} | {f(ne)} |"]
     if m == "fixedlag":
         for key, label in (("win", "fixedlag, window samples"), ("filt", "fixedlag, filter samples")):
             gg = [g for g in got if g[f"{key}_n"] > 0]
@@ -132,13 +139,13 @@ def summarise(per_traj: list[dict], m: str) -> list[str]:
             pr = np.sqrt(sum(g[f"{key}_e2"] for g in gg) / sum(g[f"{key}_b"] for g in gg))
             pc = sum(g[f"{key}_inside"] for g in gg) / sum(g[f"{key}_n"] for g in gg)
             lines.append(f"| {label} ({sum(g[f'{key}_n'] for g in gg)} samples, pooled coverage {pc:.3f}) | "
-                         f"{len(gg)} | {f(rr)} | {pr:.2f} | | | | {f(cc)} | {f(nn)} |")
+                         f"{len(gg)} | | {f(rr)} | {pr:.2f} | | | | {f(cc)} | {f(nn)} |")
     return lines
 
 
-HEADER = ("| method | trajectories | RMSE / bound: mean ± sd (min-max) over trajectories | pooled | "
+HEADER = ("| method | trajectories | draws with an estimate / run | RMSE / bound: mean ± sd (min-max) over trajectories | pooled | "
           "oracle / bound: mean ± sd (min-max) | oracle pooled | RMSE / oracle's RMSE | 95 % pos coverage | "
-          "position NEES (3) |\n|---|---|---|---|---|---|---|---|---|")
+          "position NEES (3) |\n|---|---|---|---|---|---|---|---|---|---|")
 
 
 def from_jsonl(path: str, exclude: str, methods: list[str]) -> None:
@@ -156,7 +163,7 @@ def from_jsonl(path: str, exclude: str, methods: list[str]) -> None:
               f"{' (left out: ' + exclude + ')' if exclude else ''}\n")
         print(HEADER)
         for m in methods:
-            print("\n".join(summarise([a for _, a in got], m)))
+            print("\n".join(summarise([a for _, a in got], m, draws)))
 
 
 def main() -> None:
@@ -212,7 +219,7 @@ def main() -> None:
             lines = [f"\n### noise {noise:g}, start {start:g} m, trajectories {args.seeds}, {args.draws} draws each\n",
                      HEADER]
             for m in methods:
-                lines += summarise(per_traj, m)
+                lines += summarise(per_traj, m, args.draws)
             tables.append("\n".join(lines))
             print(tables[-1], flush=True)
     print(f"\n({time.perf_counter() - t0:.0f} s)\n")
