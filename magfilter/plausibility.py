@@ -302,11 +302,27 @@ def moment_warning(track: Track) -> str | None:
 
 
 def speed_warning(track: Track) -> str | None:
-    """The fitted speed against the physical range of a projectile."""
-    v = _outside(track, slice(3, 6), SPEED_RANGE)
-    if v is None:
+    """The fitted speed against the physical range of a projectile.
+
+    The unit is judged where the projectile moves, since one that comes to
+    rest inside a target is a legitimate record: the time is too small a
+    unit when even the largest speed of the determined samples is below
+    :data:`SPEED_RANGE`, too large a unit when the median speed of the
+    determined samples moving at the range's lower end or faster is above it.
+    """
+    ok = _determined(track)
+    speed = np.linalg.norm(track.state[ok, 3:6], axis=1)
+    speed = speed[np.isfinite(speed)]
+    if speed.size == 0:
         return None
     lo, hi = SPEED_RANGE
+    moving = speed[speed >= lo]
+    if speed.max() < lo:
+        v = float(speed.max())
+    elif float(np.median(moving)) > hi:
+        v = float(np.median(moving))
+    else:
+        return None
     cause = ("the time is probably in a smaller unit read as seconds (ms, us: give --time-units)" if v < lo
              else "the time is probably in seconds read as a smaller unit, or the coil positions are not in metres")
     return f"speed: the fitted speed is {v:.3g} m/s, outside {lo:g} to {hi:g} m/s: {cause}"
