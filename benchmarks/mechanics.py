@@ -159,14 +159,15 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
                         "deflection": m["deflection"], "deflection_std": m["deflection_std"]})
         row.update(accel_metrics(tr.acceleration, tr.acceleration_std, truth, tr.valid))
         if np.isfinite(truth["penetration_depth"]) and tr.valid.any():
-            # the track's own depth: its last valid sample's x from the entry plane (at rest: the stop)
+            # the track's own depth as /mechanics carries it (mech.track_depth: NaN where the last
+            # valid sample is not at rest), and its last valid sample's x from the entry plane
+            # whether at rest or not (the rows' track_depth before session 15's mend)
             last = int(np.flatnonzero(tr.valid)[-1])
-            row.update(track_depth=float(tr.state[last, 0] - sc.entry_x),
-                       track_depth_std=float(np.sqrt(max(tr.covariance[last, 0, 0], 0.0))),
-                       track_depth_truth=truth["penetration_depth"])
-            if m and "track_depth" in m:
-                # what /mechanics carries (NaN where the last valid sample is not at rest)
-                row["track_depth_written"] = m["track_depth"]
+            row.update(last_sample_depth=float(tr.state[last, 0] - sc.entry_x),
+                       last_sample_depth_std=float(np.sqrt(max(tr.covariance[last, 0, 0], 0.0))),
+                       last_sample_depth_truth=truth["penetration_depth"])
+            depth, depth_std = mech.track_depth(tr, sc.entry_x)
+            row.update(track_depth=depth, track_depth_std=depth_std, track_depth_truth=truth["penetration_depth"])
         rows.append(row)
     if variants:
         cfg = load_config()
@@ -270,12 +271,15 @@ def wilson(hit: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (mid - half) / (1 + z * z / n), (mid + half) / (1 + z * z / n)
 
 
-COVER_KEYS = ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth", "track_depth")
+COVER_KEYS = ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth", "track_depth", "last_sample_depth")
+"""The coverage table's columns: ``track_depth`` is ``/mechanics``'
+(:func:`magfilter.mechanics.track_depth`, at rest only), ``last_sample_depth``
+the track's last valid x from the entry plane whether at rest or not."""
 
 
 def coverage(rows: list[dict]) -> str:
     """Per cell and method: the 95 % intervals' coverage of c0, c2, the entry
-    and exit speed, the law's depth and the track's depth, as hits / shots
+    and exit speed, the law's depth and the track's depths (:data:`COVER_KEYS`), as hits / shots
     with Wilson's 95 % interval of the coverage, and the z RMS (1 for honest
     stds)."""
     groups: dict = {}
@@ -356,12 +360,23 @@ def bias(before: list[dict], after: list[dict]) -> str:
 
 
 def _upgrade(row: dict) -> dict:
-    """Rows written before the entry speed became the fit's: the same two
-    numbers under their present names."""
+    """Rows written before the entry speed became the fit's, or before the
+    track's depth became :func:`magfilter.mechanics.track_depth`'s: the same
+    numbers under their present names (the old ``track_depth``, the last
+    valid sample's x whether at rest or not, is ``last_sample_depth``; the
+    library's, ``track_depth_written`` where the row has it, is
+    ``track_depth``, whose std is that sample's, ``last_sample_depth_std``)."""
     if "entry_speed_fit" in row:
         row["entry_speed_track"], row["entry_speed_track_std"] = row["entry_speed"], row["entry_speed_std"]
         row["entry_speed_track_truth"] = row["entry_speed_truth"]
         row["entry_speed"], row["entry_speed_std"] = row.pop("entry_speed_fit"), row.pop("entry_speed_fit_std")
+    if "track_depth" in row and "last_sample_depth" not in row:
+        for end in ("", "_std", "_truth"):
+            row["last_sample_depth" + end] = row.pop("track_depth" + end)
+        if "track_depth_written" in row:
+            written = row.pop("track_depth_written")
+            row.update(track_depth=written, track_depth_truth=row["last_sample_depth_truth"],
+                       track_depth_std=row["last_sample_depth_std"] if np.isfinite(written) else np.nan)
     return row
 
 

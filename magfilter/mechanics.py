@@ -1024,6 +1024,18 @@ def track_depth(track: Track, entry_x: float) -> tuple[float, float]:
         The written track (its state and covariance).
     entry_x : float
         The entry plane.
+
+    Returns
+    -------
+    depth : float
+        m: the last valid sample's x minus ``entry_x``.
+    std : float
+        m: that sample's x std, ``sqrt(P_xx)``.
+
+    Both are NaN where the track has no valid sample, where the last valid
+    sample's velocity covariance is not positive definite, where its
+    velocity is not consistent with rest (``v^T P_vv^-1 v >= REST_CHI2``)
+    or where it is not past the entry plane.
     """
     idx = np.flatnonzero(track.valid)
     if idx.size == 0:
