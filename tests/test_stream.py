@@ -1026,3 +1026,30 @@ def test_step_block_takes_a_chunk_again_only_once_nothing_holds_it(monkeypatch):
         assert np.array_equal(e.state, x) and np.array_equal(e.covariance, p)
         assert np.array_equal(e.nis, nis, equal_nan=True) and np.array_equal(e.rejected, rej) and e.valid.all()
     assert again > 0
+
+
+def test_chunk_reuse_trusts_reference_counts_only_where_they_tell_held_from_free(monkeypatch):
+    """The chunks' reuse reads reference counts against the count measured at
+    start-up (``ukf.FREE_REFS``, :func:`ukf._free_refs`): here it is the count
+    of an array only its tuple holds, one more per view; and the measurement
+    gives None (no chunk is taken again) where ``sys.getrefcount`` counts
+    otherwise: every array alike, or a held array as a free one (the
+    under-count that would hand out rows still held); a count shifted alike
+    for all is still told apart."""
+    import sys
+
+    from magfilter.estimators import ukf
+
+    held = (np.empty(3), np.empty(3))
+    assert ukf.FREE_REFS is not None and ukf._refs(held) == [ukf.FREE_REFS] * 2
+    view = held[1][1:]
+    assert ukf._refs(held) == [ukf.FREE_REFS, ukf.FREE_REFS + 1]
+    del view
+    real = sys.getrefcount
+    monkeypatch.setattr(sys, "getrefcount", lambda a: 2)
+    assert ukf._free_refs() is None
+    monkeypatch.setattr(sys, "getrefcount", lambda a: real(a) - 1)
+    free = ukf._free_refs()
+    assert free is not None
+    monkeypatch.setattr(sys, "getrefcount", lambda a: min(real(a) - 1, free))
+    assert ukf._free_refs() is None

@@ -3486,29 +3486,53 @@ def _inline_copy(kernel, scope: dict | None = None):
         types.FunctionType(f.__code__, g, f.__name__, f.__defaults__, f.__closure__))
 
 
-_STEP_SCOPE = dict(globals())
-"""The global names of :func:`causal_block`'s inlined iterated update: this
-module's, with the update's per-sample kernels (and physics'
-``dipole_measurement``) as inlined copies.  Inlining these and
-:func:`~magfilter.estimators.causal_kernel.whiten_one`, ``cv_predict`` and
-``watch_push`` into the running step took about 1.1 us a sample off its
-~8.5 us at 100 kHz, 30 coils, results equal to the bit
-(benchmarks/results/stream.md, session 15).  :func:`causal_block` is
-compiled with ``error_model="numpy"``, as the update's kernels are; of the
-inlined ones compiled without it, ``watch_push`` divides by nothing and
-``whiten_one``'s one division, by a channel's noise, now gives inf where the
-noise is 0 (the channel masked, as :meth:`Observations.whiten` does) instead
-of raising ``ZeroDivisionError``; causal_block's own divisions are by at least 1 and
-by the (positive) state scale."""
-_STEP_SCOPE["dipole_measurement"] = _inline_copy(dipole_measurement)
-for _name in ("_measure", "_whitened_hl", "_normal_equations", "_cholesky", "_chol_repair", "_forward",
-              "_forward_rows", "_outlier_gate"):
-    _STEP_SCOPE[_name] = _inline_copy(globals()[_name], _STEP_SCOPE)
-del _name
-_iekf_update_inline = _inline_copy(_iekf_update, _STEP_SCOPE)
-_whiten_one_inline = _inline_copy(whiten_one)
-_cv_predict_inline = _inline_copy(cv_predict)
-_watch_push_inline = _inline_copy(watch_push)
+def _inline_kernels(kernels: tuple) -> dict:
+    """Inlined copies (:func:`_inline_copy`) of ``kernels``, each compiled
+    against its *own* module's global names (whatever module defines it),
+    with every name there that refers to one of ``kernels`` bound to that
+    kernel's inlined copy instead: so a copy's calls to the others are
+    inlined too, and each copy reads the constants and helpers its module
+    gives it.  The copies are compiled when their caller first is, by then
+    every scope holds every copy.
+
+    :func:`causal_block` calls the copies of the iterated update, its
+    per-sample kernels (and physics' ``dipole_measurement``) and of
+    :func:`~magfilter.estimators.causal_kernel.whiten_one`, ``cv_predict``
+    and ``watch_push``: inlining them into the running step took about
+    1.1 us a sample off its ~8.5 us at 100 kHz, 30 coils, results equal to
+    the bit (benchmarks/results/stream.md, session 15).  :func:`causal_block`
+    is compiled with ``error_model="numpy"``, as the update's kernels are;
+    of the inlined ones compiled without it, ``watch_push`` divides by
+    nothing and ``whiten_one``'s one division, by a channel's noise, now
+    gives inf where the noise is 0 (the channel masked, as
+    :meth:`Observations.whiten` does) instead of raising
+    ``ZeroDivisionError``; causal_block's own divisions are by at least 1
+    and by the (positive) state scale.
+
+    Parameters
+    ----------
+    kernels : tuple of numba dispatchers
+
+    Returns
+    -------
+    dict
+        Each kernel (the dispatcher) to its inlined copy.
+    """
+    scopes = [dict(k.py_func.__globals__) for k in kernels]
+    copies = {id(k): _inline_copy(k, g) for k, g in zip(kernels, scopes)}
+    for g in scopes:
+        g.update({name: copies[id(f)] for name, f in g.items() if id(f) in copies})
+    return {k: copies[id(k)] for k in kernels}
+
+
+_INLINED = _inline_kernels((dipole_measurement, _measure, _whitened_hl, _normal_equations, _cholesky, _chol_repair,
+                            _forward, _forward_rows, _outlier_gate, _iekf_update, whiten_one, cv_predict,
+                            watch_push))
+"""The inlined copies :func:`causal_block` calls (:func:`_inline_kernels`)."""
+_iekf_update_inline = _INLINED[_iekf_update]
+_whiten_one_inline = _INLINED[whiten_one]
+_cv_predict_inline = _INLINED[cv_predict]
+_watch_push_inline = _INLINED[watch_push]
 
 
 @njit(cache=True)
@@ -3800,6 +3824,55 @@ views of one row."""
 ROWS = 1024
 """Rows of the chunks :meth:`Tracker.step_block` hands its running
 estimates out of (views of the next free rows: no allocation per call)."""
+
+
+def _refs(arrays: tuple) -> list[int]:
+    """``sys.getrefcount`` of each of ``arrays`` (a tuple that holds them),
+    as :meth:`Tracker._rows` reads it of a chunk's arrays.
+
+    Parameters
+    ----------
+    arrays : tuple of numpy.ndarray
+
+    Returns
+    -------
+    list of int
+    """
+    return [sys.getrefcount(a) for a in arrays]
+
+
+def _free_refs() -> int | None:
+    """The count :func:`_refs` gives an array nothing but its tuple holds,
+    measured on fresh arrays held so (the way a :class:`Tracker` holds its
+    chunks), or None where the count does not tell a held array from a free
+    one on this interpreter: unless the count is the same for both arrays, a
+    view of one (and a view of that view: numpy's views hold the array that
+    owns the memory) raises it by one each and letting them go brings it
+    back, no chunk is ever taken again.  The counts are an implementation's
+    (CPython's borrowed references, free-threaded builds), hence measured
+    here, not assumed; where one under-counted, a chunk still held would be
+    handed out again.
+
+    Returns
+    -------
+    int or None
+    """
+    held = (np.empty(2), np.empty(2))
+    free = _refs(held)
+    one = held[1][:1]
+    two = one[:1]
+    seen = [_refs(held)]
+    del two
+    seen.append(_refs(held))
+    del one
+    seen.append(_refs(held))
+    f = free[0]
+    return f if free == [f, f] and seen == [[f, f + 2], [f, f + 1], [f, f]] else None
+
+
+FREE_REFS = _free_refs()
+"""What :func:`_refs` gives an array only its chunk's tuple holds
+(:func:`_free_refs`); None: chunks are never taken again."""
 
 HISTORY_SLACK = 4096
 """Samples the :class:`Tracker`'s ring holds beyond ``history``: the
@@ -4856,9 +4929,11 @@ class Tracker:
         The chunk before the current one is taken again, instead of a fresh
         one, when nothing else holds any of its arrays (no view of its rows
         is left: every estimate handed out of it has been let go, so none can
-        change); a fresh chunk's pages cost about 0.4 us a sample at 30
-        coils (the operating system's first touch of 1.2 MB every
-        :data:`ROWS` samples)."""
+        change): their reference counts are the one :data:`FREE_REFS`
+        measured at start-up on arrays held alike (never, where that
+        measurement did not tell held from free); a fresh chunk's pages cost
+        about 0.4 us a sample at 30 coils (the operating system's first
+        touch of 1.2 MB every :data:`ROWS` samples)."""
         m, c = ts.shape[0], len(self.coils)
         if m > ROWS:
             return Estimates(ts, np.empty((m, 12)), np.empty((m, 12, 12)), np.ones(m, bool), np.empty(m),
@@ -4866,8 +4941,8 @@ class Tracker:
         a = self._chunk_at
         if a + m > ROWS or not self._chunk:
             old, spare = self._chunk, self._spare
-            # the tuple's own reference and getrefcount's argument: 2 where nothing else holds the array
-            if spare and all(sys.getrefcount(spare[j]) == 2 for j in range(len(spare))):
+            # only the tuple holds each array (the count measured at start-up, FREE_REFS): no view is left
+            if spare and FREE_REFS is not None and all(n == FREE_REFS for n in _refs(spare)):
                 spare[2][:] = True               # (valid: as np.ones gives it)
                 self._chunk = spare
             else:
