@@ -136,6 +136,7 @@ RANGES: dict[str, tuple] = {
     "ukf.consider_offsets": ("auto", "all", "start"),
     "ukf.offset_states": ("auto", "on", "off"),
     "ukf.smoother_rest": ("cut", "hold", "keep"),
+    "ukf.signal_cut": ("strong", "left"),
     "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
     "graph.robust_k": (0.0, INF, True, True),
@@ -146,6 +147,7 @@ RANGES: dict[str, tuple] = {
     "health.offsets": ("auto", "pretrigger"),
     "graph.fixedlag_solver": ("filter", "gtsam"),
     "graph.max_position_std": (0.0, INF, True, True),
+    "graph.signal_cut": ("left", "strong"),
     "graph.drag_model": ("auto", "none", "poncelet"),
     "graph.pretrigger_offsets": ("variables", "fixed"),
     "graph.drag_q_accel": (0.0, INF, False, True),
@@ -301,6 +303,12 @@ class UkfConfig:
                               "and moment rate 0, those samples' voltages measure the offsets; mechanics.md "
                               "session 13), leave the samples out (cut, session 12) or keep them (keep: noise "
                               "only, whose fit moved the position, moment and offsets)")
+    signal_cut: str = _opt("strong", "", "rts's passes, where the offsets are the data's (or the noise at its "
+                           "floor): leave out the samples after the last one over 20 deviations (strong), or "
+                           "no earlier than where the first RTS pass's track has left the coils' box by 2 std, "
+                           "no later than the last sample over 5 deviations (left; on sand_target late 1 % "
+                           "seed 1 rts +16-20 %: hard_records_notes.md session 15); the track's "
+                           "auto_smoother_after_signal says which and where")
     offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns where the "
                                                          "first pass gave no std")
     consider_offsets: str = _opt("auto", "", "the causal filter's published covariances carry the error of "
@@ -339,6 +347,12 @@ class GraphConfig:
     fixedlag_solver: str = _opt("filter", "", "fixedlag by the filter's RTS recursion (filter) or gtsam's "
                                               "incremental smoother (gtsam)")
     max_position_std: float = _opt(0.01, "m", "the graph ends where the smoothed position std exceeds this")
+    signal_cut: str = _opt("left", "", "where the offsets are the data's (or the noise at its floor) the "
+                           "graph ends after the last sample over 20 deviations (strong), or no earlier than "
+                           "where the RTS track has left the coils' box by 2 std, no later than the last "
+                           "sample over 5 deviations (left: sand_target late 1 % RMSE -29..-64 %, "
+                           "hard_records_notes.md session 15); the track's auto_graph_after_signal says "
+                           "which and where")
     drag_model: str = _opt("auto", "", "\"poncelet\": Poncelet's drag law as the motion model inside the "
                                        "target, (c0, c2) a shot-wide variable; \"none\": constant velocity; "
                                        "\"auto\": poncelet where the track passes through the shot's "

@@ -14,9 +14,9 @@ from magfilter.evaluate import array_region, track_errors
 def test_graph_track_continues_after_the_last_strong_sample(monkeypatch):
     """sand_target started 0.7 m out without a pre-trigger, 1 % noise
     (hard_records' late start, seed 0), the offsets as a first pass's (the
-    true ones, zero: the first pass is left out for speed).  The graph ends
-    at the last sample some channel sees over ``STRONG`` deviations, inside
-    the array; before the mend the samples after it were invalid (valid
+    true ones, zero: the first pass is left out for speed).  With ``[graph]
+    signal_cut = "strong"`` the graph ends at the last sample some channel
+    sees over ``STRONG`` deviations, inside the array; before the mend the samples after it were invalid (valid
     110 of the array's 164, no exit event, the mechanics "stopped inside"
     at a 4 m depth).  Now the track there is the RTS pass's: valid on
     every array sample, the exit event present, the projectile passing
@@ -28,10 +28,10 @@ def test_graph_track_continues_after_the_last_strong_sample(monkeypatch):
     chains = spy_chains(monkeypatch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        tr = graph.track(shot, as_config({"seed": {"workers": 1}}), ch=ch,
+        tr = graph.track(shot, as_config({"seed": {"workers": 1}, "graph": {"signal_cut": "strong"}}), ch=ch,
                          ch_info={"auto_offsets": "the true offsets, as a first pass's"})
     said = tr.info["auto_graph_after_signal"]
-    assert said.startswith("the RTS pass's from sample"), said
+    assert said.startswith("the RTS pass's from sample") and "signal_cut = strong" in said, said
     end = int(re.search(r"from sample (\d+)", said).group(1))
     region = array_region(shot)
     assert end == tr.info["graph_samples"] + np.argmax(tr.valid)     # the graph's own samples end there

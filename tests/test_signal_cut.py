@@ -20,15 +20,18 @@ def _line(n: int = 40, exit_at: int = 20, std: float = 0.01):
     return SimpleNamespace(coils=coils), x, p
 
 
-def test_strong_rule_cuts_after_the_last_strong_sample(monkeypatch):
-    monkeypatch.setattr(ukf, "SIGNAL_CUT", "strong")
+def test_strong_rule_cuts_after_the_last_strong_sample():
     shot, x, p = _line()
     level = np.zeros(40)
     level[12:15] = ukf.STRONG + 1
     level[15:30] = ukf.TAIL_SEEN + 1
-    assert ukf.signal_cut(shot, level, 0, x, p) == 15
-    assert ukf.signal_cut(shot, level, 15, x, p) is None             # no strong sample after the first
-    assert ukf.signal_cut(shot, np.zeros(40), 0, x, p) is None
+    cut, said = ukf.signal_cut(shot, level, 0, x, p, rule="strong")
+    assert cut == 15 and said.startswith("signal_cut = strong"), said
+    assert ukf.signal_cut(shot, level, 0, x, p)[0] == 15                  # the function's default
+    assert ukf.signal_cut(shot, level, 15, x, p, rule="strong")[0] is None   # no strong sample after first
+    assert ukf.signal_cut(shot, np.zeros(40), 0, x, p, rule="left")[0] is None
+    with pytest.raises(ValueError):
+        ukf.signal_cut(shot, level, 0, x, p, rule="Left")
 
 
 @pytest.mark.parametrize("std, seen_end, expected", [
@@ -37,37 +40,40 @@ def test_strong_rule_cuts_after_the_last_strong_sample(monkeypatch):
     (0.2, 30, 24),       # two 0.2 m deviations still reach the box on samples 20-23
 ])
 def test_left_rule_moves_the_cut_to_the_tracks_exit(monkeypatch, std, seen_end, expected):
-    monkeypatch.setattr(ukf, "SIGNAL_CUT", "left")
     monkeypatch.setattr(ukf, "LEFT_STD", 2.0)
     shot, x, p = _line(std=std)
     level = np.zeros(40)
     level[12:15] = ukf.STRONG + 1
     level[15:seen_end] = ukf.TAIL_SEEN + 1
-    assert ukf.signal_cut(shot, level, 0, x, p) == expected
-    assert ukf.signal_cut(shot, level, 0) == 15                       # no track: the strong samples' cut
+    cut, said = ukf.signal_cut(shot, level, 0, x, p, rule="left")
+    assert cut == expected and said.endswith(f"cut at sample {expected}"), said
+    assert ukf.signal_cut(shot, level, 0, rule="left")[0] == 15        # no covariance: the strong samples' cut
+    assert ukf.signal_cut(shot, level, 0, x, rule="left")[0] == 15
 
 
-def test_left_rule_never_cuts_before_the_strong_samples_end(monkeypatch):
-    monkeypatch.setattr(ukf, "SIGNAL_CUT", "left")
+def test_left_rule_never_cuts_before_the_strong_samples_end():
     shot, x, p = _line()
     level = np.zeros(40)
     level[12:25] = ukf.STRONG + 1                                      # strong after the exit (20)
-    assert ukf.signal_cut(shot, level, 0, x, p) == 25
+    assert ukf.signal_cut(shot, level, 0, x, p, rule="left")[0] == 25
     p[:] = np.nan                                                      # no covariance: no exit found
     level[25:] = 0.0
     level[12:15] = ukf.STRONG + 1
     level[15:25] = 0.0
-    assert ukf.signal_cut(shot, level, 0, x, p) == 15
+    assert ukf.signal_cut(shot, level, 0, x, p, rule="left")[0] == 15
 
 
-def test_graph_with_the_left_rule_keeps_the_array_samples_to_the_exit(monkeypatch):
+def test_graph_by_default_keeps_the_array_samples_to_the_rts_tracks_exit():
     """sand_target started 0.7 m out without a pre-trigger, 1 % noise, the
     true offsets as a first pass's (conftest): the last sample over
     ``STRONG`` deviations is inside the array (sample 203 of the array's
-    93-256; test_graph_after_signal checks the graph ends there by
-    default).  With ``SIGNAL_CUT = "left"`` the graph keeps the samples up
-    to the RTS track's exit: its own samples reach the array's end, with
-    every array sample valid and honest bands."""
+    93-256; test_graph_after_signal checks the graph ends there with
+    ``[graph] signal_cut = "strong"``).  By default (``"left"``) the graph
+    keeps the samples up to the RTS track's exit: its own samples reach the
+    array's end, with every array sample valid and honest bands.  The
+    decision text names the rule and the exit, which lies where the true
+    track leaves the coils' box (the RTS track and its covariance are the
+    ones signal_cut reads: without the covariance the cut stays at 203)."""
     import re
     import warnings
 
@@ -79,13 +85,18 @@ def test_graph_with_the_left_rule_keeps_the_array_samples_to_the_exit(monkeypatc
 
     shot, ch = sand_target_late_true_offsets()
     region = np.flatnonzero(array_region(shot))
-    monkeypatch.setattr(ukf, "SIGNAL_CUT", "left")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         tr = graph.track(shot, as_config({"seed": {"workers": 1}}), ch=ch,
                          ch_info={"auto_offsets": "the true offsets, as a first pass's"})
-    m = re.search(r"from sample (\d+)", tr.info["auto_graph_after_signal"])
-    assert m is not None and int(m.group(1)) >= region[-1], tr.info["auto_graph_after_signal"]
+    said = tr.info["auto_graph_after_signal"]
+    m = re.search(r"from sample (\d+)", said)
+    assert m is not None and int(m.group(1)) >= region[-1], said
     assert int(m.group(1)) == tr.info["graph_samples"] + np.argmax(tr.valid)
+    assert "signal_cut = left" in said and f"cut at sample {m.group(1)}" in said, said
+    pos = shot.coils.position
+    inside = np.all((shot.truth[:, :3] >= pos.min(axis=0)) & (shot.truth[:, :3] <= pos.max(axis=0)), axis=1)
+    exit_ = int(re.search(r"leaves the coils' box \(\S+ std\) at sample (\d+)", said).group(1))
+    assert 0 <= exit_ - (np.flatnonzero(inside)[-1] + 1) <= 3, (exit_, np.flatnonzero(inside)[-1])
     e = track_errors(shot, tr)
     assert e["n_valid"] == e["n_region"] and e["pos_coverage95"] >= 0.9, e

@@ -1017,8 +1017,8 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     # has the same rule)
     with np.errstate(invalid="ignore"):
         level = np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1))
-    # (or, with ukf_mod.SIGNAL_CUT = "left", where the RTS track leaves the array, if later: signal_cut)
-    end = ukf_mod.signal_cut(shot, level, k0, xs, ps)
+    # (or, with [graph] signal_cut = "left", where the RTS track leaves the array, if later: signal_cut)
+    end, cut_said = ukf_mod.signal_cut(shot, level, k0, xs, ps, rule=gc.signal_cut)
     n_seen, signal_end = n, None
     if ch.cut_after_signal and end is not None:
         n = min(n, end)
@@ -1312,6 +1312,8 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     if jerk and signal_end is not None:
         info["auto_graph_after_signal"] = (f"none: the track ends at sample {n - 1} (the last strong one); the RTS "
                                            "pass's tail is not joined to the white-jerk model's chain")
+    if ch.cut_after_signal:
+        info["auto_graph_after_signal"] += f" ({cut_said})"
     valid[n:stop] = True
     info["graph_samples"] = n - first
     info["backward_samples"] = k0 - first
@@ -1410,8 +1412,8 @@ def after_signal_tail(state: np.ndarray, cov: np.ndarray, xs: np.ndarray, ps: np
     fin = np.all(np.isfinite(xs[end:stop]), axis=1) & np.all(np.isfinite(ps[end:stop]), axis=(1, 2))
     stop = end + (int(np.argmin(fin)) if not fin.all() else fin.size)
     state[end:stop], cov[end:stop] = xs[end:stop], ps[end:stop]
-    return stop, (f"the RTS pass's from sample {end} to {stop} (the graph ends at the last sample where a "
-                  "channel sees the projectile strongly: offsets from the data)")
+    return stop, (f"the RTS pass's from sample {end} to {stop} (the graph ends at the cut after the signal, "
+                  "[graph] signal_cut: offsets from the data)")
 
 
 def chain_with_tail(chain, run, times: np.ndarray, xs: np.ndarray, ps: np.ndarray, end: int, stop: int):

@@ -1471,24 +1471,25 @@ STRONG = 20.0
 """Whitened voltage above which a sample counts as seeing the projectile
 (:func:`trajectory_smooth`'s cut of the record's tail)."""
 
-SIGNAL_CUT = "strong"
-"""Where the smoothers cut the record after the signal (where
+SIGNAL_CUTS = ("strong", "left")
+"""Where the smoothers may cut the record after the signal (where
 :attr:`Channels.cut_after_signal <magfilter.preprocess.Channels.cut_after_signal>`
-says so): ``"strong"``, after the last sample over :data:`STRONG`
-deviations; ``"left"``, at the later of that sample and the one where the
-RTS track has left the array (:func:`signal_cut`)."""
+says so), the ``[ukf] signal_cut`` (rts) and ``[graph] signal_cut`` options:
+``"strong"``, after the last sample over :data:`STRONG` deviations;
+``"left"``, at the later of that sample and the one where the RTS track has
+left the array (:func:`signal_cut`)."""
 
 LEFT_STD = 2.0
 """Position deviations by which the RTS track must lie outside the coils'
 bounding box (on some axis) to count as having left the array
-(:func:`signal_cut`, ``SIGNAL_CUT = "left"``)."""
+(:func:`signal_cut`, rule ``"left"``)."""
 
 
 def signal_cut(shot: Shot, level: np.ndarray, first: int, x: np.ndarray | None = None,
-               p: np.ndarray | None = None) -> int | None:
-    """The first sample the cut after the signal leaves out.
+               p: np.ndarray | None = None, rule: str = "strong") -> tuple[int | None, str]:
+    """The first sample the cut after the signal leaves out, and why.
 
-    With :data:`SIGNAL_CUT` ``"strong"`` (or no track given) it is the
+    With ``rule`` ``"strong"`` (or no covariance given) it is the
     sample after the last one from ``first`` on whose whitened voltage
     exceeds :data:`STRONG` on some channel.  With ``"left"`` it is moved
     later, to the sample after the last one where the track ``x``, ``p``
@@ -1508,18 +1509,27 @@ def signal_cut(shot: Shot, level: np.ndarray, first: int, x: np.ndarray | None =
         First sample of the smoothed track.
     x, p : (N, 12), (N, 12, 12) arrays, optional
         The RTS track and its covariance (NaN where it has none).
+    rule : {"strong", "left"}
+        The ``signal_cut`` option (:data:`SIGNAL_CUTS`).
 
     Returns
     -------
-    int or None
+    cut : int or None
         None where no sample after ``first`` exceeds :data:`STRONG`.
+    said : str
+        The rule and where it cut (for the track's after-signal text).
     """
+    if rule not in SIGNAL_CUTS:
+        raise ValueError(f"signal_cut {rule!r} is not one of {SIGNAL_CUTS}")
     strong = np.flatnonzero(level > STRONG)
     if not strong.size or strong[-1] + 1 <= first:
-        return None
+        return None, f"signal_cut = {rule}: no sample over {STRONG:g} deviations after sample {first}"
     cut = int(strong[-1]) + 1
-    if SIGNAL_CUT != "left" or x is None or p is None:
-        return cut
+    said = f"signal_cut = {rule}: the last sample over {STRONG:g} deviations is {cut - 1}"
+    if rule != "left":
+        return cut, said
+    if x is None or p is None:
+        return cut, said + "; no covariance of the RTS track given: cut after it"
     pos = shot.coils.position
     with np.errstate(invalid="ignore"):
         sd = np.sqrt(np.abs(np.einsum("nii->ni", p[:, :3, :3])))
@@ -1529,8 +1539,11 @@ def signal_cut(shot: Shot, level: np.ndarray, first: int, x: np.ndarray | None =
     seen = np.flatnonzero(level > TAIL_SEEN)
     k = np.flatnonzero(inside)
     if not k.size:
-        return cut
-    return max(cut, min(int(k[-1]) + 1, int(seen[-1]) + 1))
+        return cut, said + "; the RTS track is never within the coils' box: cut after it"
+    exit_, cap = int(k[-1]) + 1, int(seen[-1]) + 1
+    left = max(cut, min(exit_, cap))
+    return left, said + (f"; the RTS track leaves the coils' box ({LEFT_STD:g} std) at sample {exit_}, the last "
+                         f"sample over {TAIL_SEEN:g} deviations is {cap - 1}: cut at sample {left}")
 
 
 TAIL_SEEN = 5.0
@@ -1788,6 +1801,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         tested_tail = bool(seen.size) and seen[-1] + 1 > first and bool(mask[seen[-1] + 1:].any())
     tail_cut = 0
     signal_end = None                    # the first sample the cut after the signal leaves out
+    cut_said = None                      # signal_cut's rule and where it cut
     if ch.cut_after_signal or (tested_tail and tail == "cut"):
         # the graph's rule (Channels.cut_after_signal: offsets not a pre-trigger's, or noise at the
         # floor): after the last sample where some channel sees the projectile (STRONG deviations),
@@ -1797,7 +1811,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         zmax = np.max(np.abs(np.where(mask, z, 0.0)), axis=1)
         if ch.cut_after_signal:
             # STRONG, or the RTS track's exit from the array where later (signal_cut)
-            end = signal_cut(shot, zmax, first, x_in, p_in)
+            end, cut_said = signal_cut(shot, zmax, first, x_in, p_in, rule=cfg.ukf.signal_cut)
         else:
             strong = np.flatnonzero(zmax > TAIL_SEEN)
             end = int(strong[-1]) + 1 if strong.size and strong[-1] + 1 > first else None
@@ -2055,6 +2069,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         run.info.update(tail_info)
         if signal_end is not None:
             run.info["smoother_signal_end"] = signal_end
+            run.info["smoother_signal_cut"] = cut_said
     if run is not None and offsets:
         run.info.update({
             "auto_smoother_offsets": (f"variables of the smoother ({cols.size} coils, prior: {why}; {done} passes)"
@@ -2118,8 +2133,7 @@ def after_signal(x: np.ndarray, p: np.ndarray, x_rts: np.ndarray, p_rts: np.ndar
     x, p = x.copy(), p.copy()
     x[end:stop], p[end:stop] = x_rts[end:stop], p_rts[end:stop]
     return x, p, (f"the first RTS pass's from sample {end} to {stop} (the passes left out the samples after the "
-                  "last one where a channel sees the projectile strongly: their track there is the motion "
-                  "model's prediction)")
+                  "signal, [ukf] signal_cut: their track there is the motion model's prediction)")
 
 
 def tail_contradicts(shift: np.ndarray, post_std: np.ndarray, prior_std: np.ndarray) -> tuple[bool, float, float]:
@@ -3382,7 +3396,10 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                     extra.update(again.info)
                     valid = again.processed.copy()
                     signal_end = extra.pop("smoother_signal_end", None)
+                    cut_said = extra.pop("smoother_signal_cut", None)
                     x, p, extra["auto_smoother_after_signal"] = after_signal(x, p, x_rts, p_rts, signal_end, rest)
+                    if cut_said is not None:
+                        extra["auto_smoother_after_signal"] += f" ({cut_said})"
                     if signal_end is not None:
                         # the mechanics' chain: the first RTS pass's from the cut on (after_signal's samples)
                         tail = (x_rts, p_rts, signal_end, x.shape[0] if rest is None else max(int(rest), signal_end))
