@@ -169,7 +169,7 @@ def test_the_drag_law_is_kept_where_the_filter_starts_after_the_target():
     the planes: here a Poncelet pass with c0 = 0, c2 = 0.45 1/m."""
     from types import SimpleNamespace
 
-    from magfilter.estimators.graph import _drag_setup
+    from magfilter.estimators.graph import _drag_setup, track_drag_start
 
     dt, c2, entry, exit_ = 4e-5, 0.45, -0.45, 0.45
     n = 120
@@ -189,13 +189,19 @@ def test_the_drag_law_is_kept_where_the_filter_starts_after_the_target():
     k0 = int(np.argmax(x > exit_)) + 10                  # the filter's first sample: after the exit
     run = SimpleNamespace(k0=k0, p=ps, p_prior=ps * 2.0, consider=None)
     shot = SimpleNamespace(entry_x=entry, exit_x=exit_, n_samples=n, time=np.arange(n) * dt)
-    frac, start, info = _drag_setup(shot, run, xs, ps, 0, n, through_only=True)
+    # the start, from the public function
+    valid = np.ones(n, bool)
+    start, why = track_drag_start(xs, valid, entry, exit_, k0)
+    assert start is not None, why
+    assert start[0] == 0.0 and abs(start[1] - c2) < 0.05 * c2
+    # the graph's setup keeps the law with that start (one call of the private setup)
+    frac, start_used, info = _drag_setup(shot, run, xs, ps, 0, n, through_only=True)
     assert frac is not None, info
     inside = (x[:-1] > entry) & (x[1:] < exit_)
     assert np.all(frac[inside] > 0) and frac.sum() > 8
-    assert start[0] == 0.0 and abs(start[1] - c2) < 0.05 * c2
+    assert np.array_equal(start_used, start)
     assert "track's speeds at the planes" in info["auto_drag_model"]
     # a track that stops inside the target keeps no law from it
     stop = xs.copy()
     stop[x > 0.0, 0], stop[x > 0.0, 3] = 0.0, 0.0
-    assert _drag_setup(shot, run, stop, ps, 0, n, through_only=True)[0] is None
+    assert track_drag_start(stop, valid, entry, exit_, k0)[0] is None

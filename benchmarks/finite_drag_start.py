@@ -1,0 +1,106 @@
+"""The graph's drag law where the first pass starts after the target (issue 13,
+session 15, ``graph.track_drag_start``): afrl_projectile at a low rate, the
+multipole of unknown shape on the finite body against the point dipole on the
+same motion with a point magnet.
+
+Each row: ``simulate(sc, noise, seed)`` of ``afrl_projectile`` at ``--rate``
+(as tests/test_finite_magnet.py's ``_shot``), then
+``run_method(shot, "graph", {"model": {"source": S}})`` and
+``evaluate.track_errors``.  ``--before`` patches ``graph.track_drag_start``
+out (fea4647's path: no law where the RTS chain gives none).
+
+Usage::
+
+    python benchmarks/finite_drag_start.py [--rate 25000] [--seeds 3] [--noise 0.001] [--before] [--no-point]
+
+Prints markdown (commit, load, command first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+import warnings
+
+from magfilter.estimators import graph, run_method
+from magfilter.evaluate import track_errors
+from magfilter.scenario import load_scenario, simulate
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from provenance import commit
+
+
+def shot_of(rate: float, noise: float, seed: int, magnet: bool):
+    """afrl_projectile re-simulated at ``rate``; ``magnet=False``: the same
+    motion with a point dipole."""
+    sc = dataclasses.replace(load_scenario("afrl_projectile"), sample_rate=rate)
+    if not magnet:
+        sc = dataclasses.replace(sc, magnet=None, magnet_uniform=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return simulate(sc, noise=noise, seed=seed)
+
+
+def row(shot, source: str, before: bool) -> dict:
+    """One graph run: error, coverage, the drag law (and its start where it
+    came from the track), c3, lever, CPU seconds."""
+    starts = []
+    real = graph.track_drag_start
+
+    def recording(*a, **k):
+        out = (None, "patched out (--before)") if before else real(*a, **k)
+        starts.append(out[0])
+        return out
+
+    graph.track_drag_start = recording
+    try:
+        t0 = time.process_time()
+        tr = run_method(shot, "graph", {"model": {"source": source}})
+        cpu = time.process_time() - t0
+    finally:
+        graph.track_drag_start = real
+    err = track_errors(shot, tr)
+    info = tr.info
+    start = next((s for s in reversed(starts) if s is not None), None)
+    return {"mm": err["pos_rmse_mm"], "cov": err["pos_coverage95"],
+            "drag": info.get("auto_drag_model", "-"), "c2": info.get("drag_c2"),
+            "c2_start": None if start is None else float(start[1]),
+            "c3": info.get("shape_c3"), "c3_std": info.get("shape_c3_std"),
+            "lever": info.get("lever_offset_m"), "lever_std": info.get("lever_offset_std_m"), "cpu": cpu}
+
+
+def fmt(v, spec: str, scale: float = 1.0) -> str:
+    return "-" if v is None else format(float(v) * scale, spec)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rate", type=float, default=25e3)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[3])
+    ap.add_argument("--noise", type=float, default=0.001)
+    ap.add_argument("--before", action="store_true", help="track_drag_start patched out (fea4647's path)")
+    ap.add_argument("--no-point", action="store_true", help="skip the point dipole's reference run")
+    args = ap.parse_args(argv)
+    print(f"commit {commit()}, load average {os.getloadavg()[0]:.1f} at start, "
+          f"`python benchmarks/finite_drag_start.py {' '.join(sys.argv[1:] if argv is None else argv)}`\n")
+    print("| rate, seed | point dipole mm / cov | multipole mm / cov (x point) | drag law | c2 (start) | "
+          "c3 mm^2 | lever mm | CPU s (this process) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for seed in args.seeds:
+        ref = None if args.no_point else row(shot_of(args.rate, args.noise, seed, False), "dipole", args.before)
+        m = row(shot_of(args.rate, args.noise, seed, True), "multipole", args.before)
+        ratio = "" if ref is None else f" ({m['mm'] / ref['mm']:.2f}x)"
+        pt = "-" if ref is None else f"{ref['mm']:.4f} / {ref['cov']:.2f}"
+        print(f"| {args.rate / 1e3:g} kHz, {seed} | {pt} | {m['mm']:.4f} / {m['cov']:.2f}{ratio} | "
+              f"{m['drag']} | {fmt(m['c2'], '.3f')} ({fmt(m['c2_start'], '.3f')}) | "
+              f"{fmt(m['c3'], '.0f', 1e6)} +- {fmt(m['c3_std'], '.0f', 1e6)} | "
+              f"{fmt(m['lever'], '.1f', 1e3)} +- {fmt(m['lever_std'], '.1f', 1e3)} | "
+              f"{m['cpu'] + (0.0 if ref is None else ref['cpu']):.0f} |", flush=True)
+    print(f"\nload average {os.getloadavg()[0]:.1f} at end")
+
+
+if __name__ == "__main__":
+    main()
