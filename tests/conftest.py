@@ -156,6 +156,44 @@ def sand_target_late_true_offsets():
     return shot, ch
 
 
+LATE_K0 = 143
+"""Where the causal batch start starts on :func:`late_shot`'s record (straight_yaw late)."""
+LATE_SIG = 0.1
+""":func:`late_start`'s offsets' std, noise deviations."""
+
+
+@pytest.fixture(scope="session")
+def late_shot():
+    """straight_yaw late (0.7 m before the first plane, no pre-trigger), per-coil offsets, 0.1 % noise,
+    and its channels (tests/test_start_check.py, tests/test_causal_start_check.py; simulated once)."""
+    from magfilter.preprocess import analyse_channels
+
+    sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0, offsets=0.002)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.001, seed=sc.seed)
+        ch = analyse_channels(shot)
+    return shot, ch
+
+
+def late_start(shot, ch, error: np.ndarray):
+    """A batch start at ``LATE_K0`` on :func:`late_shot`'s record: the true state, its offsets the
+    simulated ones plus ``error`` (noise deviations), their covariance ``LATE_SIG**2`` (uncorrelated with
+    the state).  Returns the channels with those offsets, the start ``(k0, x0, p0)``, the start's info
+    and the offsets-as-states prior ``(y0, pa0)``."""
+    from magfilter.estimators import ukf
+
+    c = len(shot.coils)
+    noise = np.asarray(shot.noise_std, float)
+    off = np.asarray(shot.attrs["fault_offsets_V"], float) + error * noise
+    fch = dataclasses.replace(ch, noise=noise).with_offsets(off, LATE_SIG * noise, "batch start", "test")
+    sd = np.r_[[1e-3] * 3, [1.0] * 3, [0.02] * 3, [2.0] * 3]
+    init = (LATE_K0, shot.truth[LATE_K0].copy(), np.diag(sd ** 2))
+    info = {"init_offsets_cov": LATE_SIG ** 2 * np.eye(c), "init_offsets_response": np.zeros((12, c))}
+    y0, pa0 = ukf.offset_states_prior(fch, info, init, 10.0)
+    return fch, init, info, y0, pa0
+
+
 def spy_chains(monkeypatch) -> list:
     """The chains handed to :func:`magfilter.mechanics.attach` from now on
     (the estimators import it when they attach), appended to the list returned."""

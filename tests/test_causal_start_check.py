@@ -7,22 +7,19 @@ found (or that no check is made)."""
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
 
 import numpy as np
 import pytest
+from conftest import LATE_K0, LATE_SIG, late_start
 from scipy.stats import chi2
 
 from magfilter.estimators import ukf
 from magfilter.measurement import Observations
 from magfilter.models import state_scale
 from magfilter.physics import measurement_params
-from magfilter.preprocess import analyse_channels
-from magfilter.scenario import load_scenario, simulate
 
-K0 = 143          # where the causal batch start starts on this record (straight_yaw late; test_start_check's)
-SIG = 0.1         # the start's offsets' std, noise deviations
+K0, SIG = LATE_K0, LATE_SIG      # where the causal batch start starts on this record; the start's offsets' std
 
 
 def test_the_widened_prior_posterior_is_the_filter_run_again():
@@ -62,31 +59,6 @@ def test_look_levels_sum_to_the_checks_level():
     assert np.all(np.diff(levels) < 0)
     assert levels.sum() <= 1.0 - ukf.START_CHECK_PROB
     assert levels.sum() > 0.9999 * (1.0 - ukf.START_CHECK_PROB)
-
-
-@pytest.fixture(scope="module")
-def late_shot():
-    """straight_yaw late (0.7 m before the first plane, no pre-trigger), per-coil offsets, 0.1 % noise."""
-    sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0, offsets=0.002)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        shot = simulate(sc, noise=0.001, seed=sc.seed)
-        ch = analyse_channels(shot)
-    return shot, ch
-
-
-def _start(shot, ch, error: np.ndarray):
-    """A batch start at K0: the true state, its offsets the simulated ones plus ``error`` (noise deviations),
-    their covariance ``SIG**2`` (uncorrelated with the state)."""
-    c = len(shot.coils)
-    noise = np.asarray(shot.noise_std, float)
-    off = np.asarray(shot.attrs["fault_offsets_V"], float) + error * noise
-    fch = dataclasses.replace(ch, noise=noise).with_offsets(off, SIG * noise, "batch start", "test")
-    sd = np.r_[[1e-3] * 3, [1.0] * 3, [0.02] * 3, [2.0] * 3]
-    init = (K0, shot.truth[K0].copy(), np.diag(sd ** 2))
-    info = {"init_offsets_cov": SIG ** 2 * np.eye(c), "init_offsets_response": np.zeros((12, c))}
-    y0, pa0 = ukf.offset_states_prior(fch, info, init, 10.0)
-    return fch, init, y0, pa0
 
 
 def _run(shot, fch, init, y0, pa0, check: bool):
@@ -134,7 +106,7 @@ def test_a_start_several_std_off_fails_a_look_and_the_filter_covers_after_it(lat
     shot, ch = late_shot
     c = len(shot.coils)
     signs = np.where(np.random.default_rng(3).random(c) < 0.5, -1.0, 1.0)
-    fch, init, y0, pa0 = _start(shot, ch, 5.0 * SIG * signs)      # 5 std off on every coil
+    fch, init, _, y0, pa0 = late_start(shot, ch, 5.0 * SIG * signs)      # 5 std off on every coil
     x0, p0, _ = _run(shot, fch, init, y0, pa0, check=False)
     x1, p1, chk = _run(shot, fch, init, y0, pa0, check=True)
     failed = [r for r in chk.looks if "widened" in r]
@@ -151,7 +123,7 @@ def test_a_start_several_std_off_fails_a_look_and_the_filter_covers_after_it(lat
 def test_a_start_drawn_from_its_prior_passes_every_look(late_shot):
     shot, ch = late_shot
     c = len(shot.coils)
-    fch, init, y0, pa0 = _start(shot, ch, SIG * np.random.default_rng(4).normal(size=c))
+    fch, init, _, y0, pa0 = late_start(shot, ch, SIG * np.random.default_rng(4).normal(size=c))
     x0, p0, _ = _run(shot, fch, init, y0, pa0, check=False)
     x1, p1, chk = _run(shot, fch, init, y0, pa0, check=True)
     assert len(chk.looks) >= 4 and all(r["dof"] > 0 and r["p"] >= r["level"] for r in chk.looks), chk.looks

@@ -6,44 +6,13 @@ their own prior passes, and its prior is kept."""
 
 from __future__ import annotations
 
-import dataclasses
-import warnings
-
 import numpy as np
-import pytest
+from conftest import LATE_K0, LATE_SIG, late_start
 from scipy.stats import chi2
 
 from magfilter.estimators import ukf
-from magfilter.preprocess import analyse_channels
-from magfilter.scenario import load_scenario, simulate
 
-K0 = 143          # where the causal batch start starts on this record (straight_yaw late)
-SIG = 0.1         # the start's offsets' std, noise deviations
-
-
-@pytest.fixture(scope="module")
-def late_shot():
-    """straight_yaw late (0.7 m before the first plane, no pre-trigger), per-coil offsets, 0.1 % noise."""
-    sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0, offsets=0.002)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        shot = simulate(sc, noise=0.001, seed=sc.seed)
-        ch = analyse_channels(shot)
-    return shot, ch
-
-
-def _start(shot, ch, error: np.ndarray):
-    """A batch start at K0: the true state, its offsets the simulated ones plus ``error``
-    (noise deviations), their covariance ``SIG**2`` (uncorrelated with the state)."""
-    c = len(shot.coils)
-    noise = np.asarray(shot.noise_std, float)
-    off = np.asarray(shot.attrs["fault_offsets_V"], float) + error * noise
-    fch = dataclasses.replace(ch, noise=noise).with_offsets(off, SIG * noise, "batch start", "test")
-    sd = np.r_[[1e-3] * 3, [1.0] * 3, [0.02] * 3, [2.0] * 3]
-    init = (K0, shot.truth[K0].copy(), np.diag(sd ** 2))
-    info = {"init_offsets_cov": SIG ** 2 * np.eye(c), "init_offsets_response": np.zeros((12, c))}
-    y0, pa0 = ukf.offset_states_prior(fch, info, init, 10.0)
-    return fch, init, info, y0, pa0
+K0, SIG = LATE_K0, LATE_SIG      # where the causal batch start starts on this record; the start's offsets' std
 
 
 def _check(shot, fch, init, info, y0, pa0):
@@ -75,7 +44,7 @@ def test_a_start_several_std_off_fails_and_the_widened_prior_covers(late_shot):
     shot, ch = late_shot
     c = len(shot.coils)
     signs = np.where(np.random.default_rng(3).random(c) < 0.5, -1.0, 1.0)
-    fch, init, info, y0, pa0 = _start(shot, ch, 5.0 * SIG * signs)      # 5 std off on every coil
+    fch, init, info, y0, pa0 = late_start(shot, ch, 5.0 * SIG * signs)      # 5 std off on every coil
     pa, figures, said = _check(shot, fch, init, info, y0, pa0)
     assert said.startswith("failed") and figures["start_offsets_check_p"] < 1e-3
     assert figures["start_offsets_widened"] > 2.0 and figures["start_offsets_check_p_after"] > 1e-3
@@ -88,7 +57,7 @@ def test_a_start_several_std_off_fails_and_the_widened_prior_covers(late_shot):
 def test_a_start_drawn_from_its_prior_passes(late_shot):
     shot, ch = late_shot
     c = len(shot.coils)
-    fch, init, info, y0, pa0 = _start(shot, ch, SIG * np.random.default_rng(4).normal(size=c))
+    fch, init, info, y0, pa0 = late_start(shot, ch, SIG * np.random.default_rng(4).normal(size=c))
     pa, figures, said = _check(shot, fch, init, info, y0, pa0)
     assert said.startswith("passed") and figures["start_offsets_widened"] == 1.0
     assert figures["start_offsets_check_p"] > 1e-3 and pa is pa0
