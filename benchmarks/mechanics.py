@@ -31,7 +31,7 @@ import numpy as np
 
 from magfilter import mechanics as mech
 from magfilter.config import load_config
-from magfilter.estimators import run_method
+from magfilter.estimators import run_method, smoothing
 from magfilter.estimators import ukf as ukf_mod
 from magfilter.estimators.offsets import shot_channels
 from magfilter.layouts import load_layout
@@ -174,7 +174,7 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             run, qa, qd, _ = ukf_mod.filter_shot(shot, cfg, False, *shot_channels(shot, cfg))
-            xs, ps = ukf_mod.rts_smooth(run, shot.time, qa, qd)
+            xs, ps = smoothing.rts_smooth(run, shot.time, qa, qd)
         chain = mech.rts_chain(run, shot.time, xs, ps)
         valid = run.processed
         planes = (sc.entry_x, sc.exit_x)

@@ -29,7 +29,7 @@ import numpy as np
 from provenance import commit as provenance_commit
 
 from magfilter.config import load_config
-from magfilter.estimators import run_method, ukf
+from magfilter.estimators import run_method, smoothing, ukf
 from magfilter.estimators.seed import initial_state
 from magfilter.evaluate import array_region, track_errors
 from magfilter.health import channels_of
@@ -106,7 +106,7 @@ def true_offsets_mode(args) -> None:
             q = (cfg.model.q_accel, cfg.model.q_dipole)
             run = ukf.run_filter(shot, *q, init, ch, **ukf.filter_options(cfg))
             t_f = time.process_time() - t0
-            xs, ps = ukf.rts_smooth(run, shot.time, *q)
+            xs, ps = smoothing.rts_smooth(run, shot.time, *q)
             t_s = time.process_time() - t0
             nis = float(np.nansum(run.nis) / max(np.sum(run.n_used), 1))
             ev = float(np.mean(run.iterations[run.processed]))

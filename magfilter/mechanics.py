@@ -24,7 +24,7 @@ the graph's offsets, gains, drag law and shape) couple every pair of
 samples: the chain above is the posterior conditional on them, and the
 joint posterior adds ``dx_i/dg sigma (dx_j/dg)^T``, their response and
 covariance (:class:`Chain`; rts: :attr:`FilterRun.consider
-<magfilter.estimators.ukf.FilterRun>`; the graph: the Schur complement of
+<magfilter.estimators.filter_kernels.FilterRun>`; the graph: the Schur complement of
 the states).  Until session 10 the chains paired the full marginals with
 the conditional gains, which is not a covariance: the speeds' joint
 covariance that the drag law weights by had eigenvalues down to -15 (m/s)^2
@@ -172,7 +172,7 @@ def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray) -> Chain:
 
     Parameters
     ----------
-    run : magfilter.estimators.ukf.FilterRun
+    run : magfilter.estimators.filter_kernels.FilterRun
         The filter pass (posterior ``p`` and prior ``p_prior`` covariances).
     times : (N,) array, s
     x, p : (N, 12), (N, 12, 12) arrays

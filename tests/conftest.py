@@ -181,7 +181,7 @@ def late_start(shot, ch, error: np.ndarray):
     simulated ones plus ``error`` (noise deviations), their covariance ``LATE_SIG**2`` (uncorrelated with
     the state).  Returns the channels with those offsets, the start ``(k0, x0, p0)``, the start's info
     and the offsets-as-states prior ``(y0, pa0)``."""
-    from magfilter.estimators import ukf
+    from magfilter.estimators import offset_states
 
     c = len(shot.coils)
     noise = np.asarray(shot.noise_std, float)
@@ -190,7 +190,7 @@ def late_start(shot, ch, error: np.ndarray):
     sd = np.r_[[1e-3] * 3, [1.0] * 3, [0.02] * 3, [2.0] * 3]
     init = (LATE_K0, shot.truth[LATE_K0].copy(), np.diag(sd ** 2))
     info = {"init_offsets_cov": LATE_SIG ** 2 * np.eye(c), "init_offsets_response": np.zeros((12, c))}
-    y0, pa0 = ukf.offset_states_prior(fch, info, init, 10.0)
+    y0, pa0 = offset_states.offset_states_prior(fch, info, init, 10.0)
     return fch, init, info, y0, pa0
 
 

@@ -14,7 +14,7 @@ import pytest
 from conftest import LATE_K0, LATE_SIG, late_start
 from scipy.stats import chi2
 
-from magfilter.estimators import ukf
+from magfilter.estimators import filter_kernels, offset_states, ukf
 from magfilter.measurement import Observations
 from magfilter.models import state_scale
 from magfilter.physics import measurement_params
@@ -57,8 +57,8 @@ def test_look_levels_sum_to_the_checks_level():
     whole-record check's level (a right start fails some look with at most that probability)."""
     levels = np.array([ukf.causal_check_level(j) for j in range(100_000)])
     assert np.all(np.diff(levels) < 0)
-    assert levels.sum() <= 1.0 - ukf.START_CHECK_PROB
-    assert levels.sum() > 0.9999 * (1.0 - ukf.START_CHECK_PROB)
+    assert levels.sum() <= 1.0 - offset_states.START_CHECK_PROB
+    assert levels.sum() > 0.9999 * (1.0 - offset_states.START_CHECK_PROB)
 
 
 def _run(shot, fch, init, y0, pa0, check: bool):
@@ -80,10 +80,10 @@ def _run(shot, fch, init, y0, pa0, check: bool):
     while a < n:
         b = min(chk.due, n) if check else n
         dts = np.r_[np.nan if a == K0 else shot.time[a] - shot.time[a - 1], np.diff(shot.time[a:b])]
-        ukf.offsets_run(ukf.DIPOLE, params, ukf.NO_SOURCE, dts, z[a:b], mask[a:b], y, pa, sc,
-                        float(cfg.model.q_accel), float(cfg.model.q_dipole), ukf.OFFSET_STATES_WALK,
-                        float(o["model_error"]), float(o["gate"]), int(o["iterations"]), True, x[a:b], p[a:b],
-                        rej[a:b], nis[a:b], used[a:b])
+        offset_states.offsets_run(filter_kernels.DIPOLE, params, filter_kernels.NO_SOURCE, dts, z[a:b], mask[a:b], y, pa, sc,
+                                  float(cfg.model.q_accel), float(cfg.model.q_dipole), offset_states.OFFSET_STATES_WALK,
+                                  float(o["model_error"]), float(o["gate"]), int(o["iterations"]), True, x[a:b], p[a:b],
+                                  rej[a:b], nis[a:b], used[a:b])
         if check and b == chk.due:
             got = chk.look(y, pa)
             if got is not None:

@@ -7,7 +7,7 @@ import numpy as np
 
 from magfilter.campaign import PM_X0
 from magfilter.config import ModelConfig
-from magfilter.estimators import ukf
+from magfilter.estimators import filter_kernels, smoothing
 from magfilter.models import state_scale, transitions
 
 
@@ -33,8 +33,8 @@ def _kalman(times, z, h, r, lo, x0, p0, qa, qd):
 def _run(xf, pf, xp, pp, k0):
     n = xf.shape[0]
     z = np.zeros((n, 1))
-    return ukf.FilterRun(xf, pf, xp, pp, z[:, 0], z[:, 0], z[:, 0], np.zeros((1, 1), int),
-                         np.arange(n) >= k0, k0)
+    return filter_kernels.FilterRun(xf, pf, xp, pp, z[:, 0], z[:, 0], z[:, 0], np.zeros((1, 1), int),
+                                    np.arange(n) >= k0, k0)
 
 
 def _rts_back(xf, pf, xp, pp, f, e, j):
@@ -65,8 +65,8 @@ def test_the_window_samples_get_the_data_up_to_their_lag():
     xl, pl = np.array([w[0] for w in win]), np.array([w[1] for w in win])
     run = _run(np.where(np.arange(n)[:, None] >= k0, xf, np.nan),
                np.where(np.arange(n)[:, None, None] >= k0, pf, np.nan), xp, pp, k0)
-    run.lead = (lo, xl, pl, ukf.window_gains(wrun, times[:k0], qa, qd, lo))
-    x, p = ukf.fixed_lag_smooth(run, times, qa, qd, lag)
+    run.lead = (lo, xl, pl, smoothing.window_gains(wrun, times[:k0], qa, qd, lo))
+    x, p = smoothing.fixed_lag_smooth(run, times, qa, qd, lag)
     for j in range(k0 - 1 - lag, k0 + 3):
         xs, ps = _rts_back(xf, pf, xp, pp, f, min(j + lag, n - 1), j)
         assert np.allclose(x[j] / s, xs / s, rtol=0, atol=1e-7), j

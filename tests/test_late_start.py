@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 
 from magfilter.data import Shot
-from magfilter.estimators import ukf
+from magfilter.estimators import filter_kernels, ukf
 from magfilter.evaluate import track_errors
 from magfilter.scenario import load_scenario, simulate
 
@@ -106,7 +106,7 @@ def _loo_reference(a: np.ndarray, e: np.ndarray, gate: float) -> set[int]:
         si = np.linalg.inv(np.eye(len(keep)) + ak @ ak.T)
         lev = np.einsum("qi,ij,qj->q", ak, np.linalg.inv(np.eye(a.shape[1]) + ak.T @ ak), ak)
         t = np.abs(si @ ek) / np.sqrt(np.diag(si))
-        t[1 - lev < ukf.LEVERAGE_TOL] = 0.0
+        t[1 - lev < filter_kernels.LEVERAGE_TOL] = 0.0
         if t.max() <= gate:
             break
         worst = keep[int(np.argmax(t))]

@@ -44,7 +44,7 @@ def _kalman(times, h, r, x0, p0, qa, qd, z):
         p = (np.eye(12) - kg @ h) @ p
         xs[k], ps[k] = x, 0.5 * (p + p.T)
     run = SimpleNamespace(x=xs, p=ps, x_prior=xp, p_prior=pp, k0=0)
-    from magfilter.estimators.ukf import rts_smooth
+    from magfilter.estimators.smoothing import rts_smooth
 
     sx, sp = rts_smooth(run, times, qa, qd)
     return run, sx, sp
@@ -91,7 +91,7 @@ def test_rts_chain_cross_covariances_equal_the_dense_posterior():
 def test_rts_smooth_mean_alone_and_its_covariance_apart_are_the_same_numbers():
     # trajectory_smooth smooths a pass's mean alone and its covariance only once the pass is
     # accepted: the same numbers as the joint recursion
-    from magfilter.estimators.ukf import rts_covariance, rts_gains, rts_smooth
+    from magfilter.estimators.smoothing import rts_covariance, rts_gains, rts_smooth
 
     prob = _linear_problem()
     run, _, _ = _kalman(*prob)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import small_shot
 
-from magfilter.estimators import ukf
+from magfilter.estimators import filter_kernels, offset_states, ukf
 from magfilter.models import process_noise, state_scale, transition
 from magfilter.physics import coil_voltages, measurement_params
 from magfilter.preprocess import analyse_channels
@@ -96,7 +96,7 @@ def test_offset_states_match_filterpy_ekf():
     dts = np.r_[np.nan, np.diff(t)]
     xs, ps = np.empty((n, 12)), np.empty((n, 12, 12))
     rej, nis, used = np.zeros((n, c), bool), np.empty(n), np.empty(n, np.int64)
-    ukf.offsets_run(ukf.DIPOLE, params, ukf.NO_SOURCE, dts, z, np.ones((n, c), bool), y, pa, sc, qa, qd,
+    offset_states.offsets_run(filter_kernels.DIPOLE, params, filter_kernels.NO_SOURCE, dts, z, np.ones((n, c), bool), y, pa, sc, qa, qd,
                               0.0, 0.0, np.inf, 1, False, xs, ps, rej, nis, used)
     assert np.all(used == c) and not rej.any()
     rx, rp = np.array(ref_x), np.array(ref_p)
@@ -138,7 +138,7 @@ def test_offset_states_linear_toy_is_batch_least_squares():
     pa = p0 / np.outer(sa, sa)
     xs, ps = np.empty((n, 12)), np.empty((n, 12, 12))
     rej, nis, used = np.zeros((n, c), bool), np.empty(n), np.empty(n, np.int64)
-    ukf.offsets_run(ukf.LINEAR, np.ascontiguousarray(a.T), ukf.NO_SOURCE,
+    offset_states.offsets_run(filter_kernels.LINEAR, np.ascontiguousarray(a.T), filter_kernels.NO_SOURCE,
                               np.r_[np.nan, np.full(n - 1, dt)], z, np.ones((n, c), bool), y, pa, sc, 0.0, 0.0, 0.0,
                               0.0, np.inf, 1, False, xs, ps, rej, nis, used)
     got_x, got_p = y * sa, pa * np.outer(sa, sa)
@@ -169,7 +169,7 @@ def test_exact_offsets_are_the_running_filter():
     y0 = np.r_[init[1] / state_scale(init[1]), np.zeros(c)]
     pa0 = np.zeros((12 + c, 12 + c))
     pa0[:12, :12] = p0 / np.outer(state_scale(init[1]), state_scale(init[1]))
-    new, (y, pa, _) = ukf.offsets_filter(shot, 1e3, 1e-2, init, ch, zm, y0, pa0, 0.0, 6.0, 1)
+    new, (y, pa, _) = offset_states.offsets_filter(shot, 1e3, 1e-2, init, ch, zm, y0, pa0, 0.0, 6.0, 1)
     ks = slice(k0, None)
     assert np.array_equal(old.n_used[ks], new.n_used[ks]) and np.array_equal(old.rejected[ks], new.rejected[ks])
     assert np.allclose(new.x[ks] / sd, old.x[ks] / sd, rtol=0, atol=1e-9)
@@ -210,7 +210,7 @@ def test_track_says_offset_states(mode):
 def test_offset_states_are_the_same_sample_by_sample_and_in_blocks():
     """The running Tracker with the offsets as states (``offline``: ``auto``'s rule of
     :func:`ukf.causal_run`), fed sample by sample through :meth:`Tracker.step`, publishes what
-    the whole-record run (blocks, :func:`ukf.offsets_block`) does, to the bit."""
+    the whole-record run (blocks, :func:`offset_states.offsets_block`) does, to the bit."""
     from magfilter.scenario import load_scenario, simulate
 
     sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0, offsets=0.002)
@@ -249,9 +249,9 @@ def test_a_batch_start_gives_the_offsets_prior_its_fit_covariance():
     p0 = (a @ a.T + 12 * np.eye(12)) * np.outer(sc, sc) * 1e-6 + resp @ cov @ resp.T
     ch = SimpleNamespace(offset_kind="batch start", noise=np.ones(c), offset_std=None)
     info = {"init_offsets_cov": cov, "init_offsets_response": resp}
-    f2 = ukf.OFFSET_STATES_INFLATION ** 2
-    _, prior = ukf.offset_states_prior(ch, info, (0, x0, p0), 10.0)
-    _, wide = ukf.offset_states_prior(ch, dict(info, init_offsets_wide=True), (0, x0, p0), 10.0)
+    f2 = offset_states.OFFSET_STATES_INFLATION ** 2
+    _, prior = offset_states.offset_states_prior(ch, info, (0, x0, p0), 10.0)
+    _, wide = offset_states.offset_states_prior(ch, dict(info, init_offsets_wide=True), (0, x0, p0), 10.0)
     np.testing.assert_allclose(prior[12:, 12:], f2 * cov, rtol=1e-12)
     np.testing.assert_allclose(prior[:12, 12:], f2 * (resp / sc[:, None]) @ cov, rtol=1e-12)
     np.testing.assert_array_equal(wide, prior)

@@ -11,7 +11,7 @@ import numpy as np
 from conftest import small_shot
 
 from magfilter.config import load_config
-from magfilter.estimators import run_method, ukf
+from magfilter.estimators import filter_kernels, run_method, smoothing, ukf
 
 
 def _shot():
@@ -44,13 +44,13 @@ def test_the_consider_sensitivity_is_the_filter_s_response_to_an_offset_error():
     last = np.flatnonzero(seen)[-1]
     assert np.linalg.norm(fd[last, :3] + s[last, :3, c]) < 0.2 * np.linalg.norm(fd[last, :3])
     # the fixed-lag smoother: lag 0 is the filter plus S sigma S^T; a lag of 10 widens
-    x0, p0 = ukf.fixed_lag_smooth(run, shot.time, qa, qd, 0)
-    x1, p1 = ukf.fixed_lag_smooth(run, shot.time, qa, qd, 0, got)
+    x0, p0 = smoothing.fixed_lag_smooth(run, shot.time, qa, qd, 0)
+    x1, p1 = smoothing.fixed_lag_smooth(run, shot.time, qa, qd, 0, got)
     add = np.einsum("nic,c,njc->nij", s, sig2, s)
     assert np.array_equal(x0, x1, equal_nan=True)
     assert np.allclose(p1[k0:] - p0[k0:], add, rtol=1e-9, atol=1e-12 * np.abs(add).max())
-    x10, p10 = ukf.fixed_lag_smooth(run, shot.time, qa, qd, 10)
-    y10, q10 = ukf.fixed_lag_smooth(run, shot.time, qa, qd, 10, got)
+    x10, p10 = smoothing.fixed_lag_smooth(run, shot.time, qa, qd, 10)
+    y10, q10 = smoothing.fixed_lag_smooth(run, shot.time, qa, qd, 10, got)
     assert np.array_equal(x10, y10, equal_nan=True)
     wide = np.linalg.eigvalsh(q10[k0:] - p10[k0:])
     assert wide.min() > -1e-12 * np.abs(p10[k0:]).max() and wide.max() > 0
@@ -89,7 +89,7 @@ def _reference_widening(run, shot, fch, used, me: float, k0: int) -> np.ndarray:
     params = ukf.measurement_params(shot.coils.position, shot.coils.axis, shot.coils.sensitivity / fch.noise)
     ks = np.arange(k0, shot.n_samples)
     h, jac = np.empty((ks.size, c)), np.empty((ks.size, c, 12))
-    ukf._jacobians(ukf.DIPOLE, params, ukf.NO_SOURCE, np.ascontiguousarray(run.x_prior[ks]), h, jac,
+    ukf._jacobians(filter_kernels.DIPOLE, params, filter_kernels.NO_SOURCE, np.ascontiguousarray(run.x_prior[ks]), h, jac,
                    np.zeros((0, c, 0)))
     sig2 = (fch.offset_std / fch.noise) ** 2
     path = _sensitivity_path(shot, run, ks, h, jac, used, me)

@@ -8,7 +8,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from magfilter.config import load_config
-from magfilter.estimators import ukf
+from magfilter.estimators import smoothing, ukf
 from magfilter.layouts import load_layout
 from magfilter.preprocess import analyse_channels
 from magfilter.scenario import simulate_process_model
@@ -61,7 +61,7 @@ def _smooth_both(shot, ch):
     unknowns and two with them fixed."""
     cfg = load_config()
     run = ukf.run_filter(shot, QA, QD, (60, shot.truth[60] + 1e-3 * np.r_[1, -1, 1, [0] * 9], P0 * 4), ch)
-    x, p = ukf.rts_smooth(run, shot.time, QA, QD)
+    x, p = smoothing.rts_smooth(run, shot.time, QA, QD)
     x, p, back, _ = ukf.extend_backward(shot, ch, x, p, run.k0, QA, QD, cfg, None)
     first = int(np.argmax(run.processed | back))
     xv, pv, again = ukf.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=2, p=p, offsets=True)
@@ -137,7 +137,7 @@ def test_the_offsets_prior_follows_what_measured_them():
 
 def _response_both(shot, ch, source=None, shape_columns=None):
     """The offsets' (and a source's extra columns') response of one
-    Gauss-Newton pass: by the linear pass (:func:`ukf.parameter_response`)
+    Gauss-Newton pass: by the linear pass (:func:`smoothing.parameter_response`)
     and by the form it replaced, one gate-free smoother run per column with
     the measurements lowered by that column (the difference of two runs)."""
     from magfilter.bounds import DIFFUSE
@@ -145,14 +145,14 @@ def _response_both(shot, ch, source=None, shape_columns=None):
     cfg = load_config()
     run0 = ukf.run_filter(shot, QA, QD, (60, shot.truth[60] + 1e-3 * np.r_[1, -1, 1, [0] * 9], P0 * 4), ch,
                           source=source)
-    x, _ = ukf.rts_smooth(run0, shot.time, QA, QD)
+    x, _ = smoothing.rts_smooth(run0, shot.time, QA, QD)
     first = 60
     opts = dict(ukf.filter_options(cfg), update="iekf", iterations=1)
     z, mask = ukf._whiten(shot, ch)
     p0 = DIFFUSE * np.diag(ukf.state_scale(x[first + 10]) ** 2)
     base = ukf.run_filter(shot, QA, QD, (first, x[first].copy(), p0), ch, **opts, linearise_at=x,
                           source=source, zmask=(z, mask))
-    xn = ukf.rts_smooth(base, shot.time, QA, QD)[0]
+    xn = smoothing.rts_smooth(base, shot.time, QA, QD)[0]
     used = (mask & ~base.rejected)[first:]
     m, nc = used.shape
     cols = np.zeros((m, nc, nc))
@@ -165,9 +165,9 @@ def _response_both(shot, ch, source=None, shape_columns=None):
         zc[first:] -= cols[:, :, j]
         rc = ukf.run_filter(shot, QA, QD, (first, x[first].copy(), p0), ch, **dict(opts, gate=np.inf),
                             linearise_at=x, source=source, zmask=(zc, np.r_[mask[:first], used]))
-        old[:, :, j] = ukf.rts_smooth(rc, shot.time, QA, QD)[0][first:] - xn[first:]
+        old[:, :, j] = smoothing.rts_smooth(rc, shot.time, QA, QD)[0][first:] - xn[first:]
     _, jac, _ = ukf.measurement_jacobians(shot, ch, x[first:], source)
-    new = ukf.parameter_response(base, shot.time, QA, QD, jac, used.astype(float), cols)
+    new = smoothing.parameter_response(base, shot.time, QA, QD, jac, used.astype(float), cols)
     return old, new
 
 

@@ -1,5 +1,5 @@
 """The check of the batch start's offsets against the record after it
-(:func:`magfilter.estimators.ukf.start_offsets_checked`): a start whose offsets are several
+(:func:`magfilter.estimators.offset_states.start_offsets_checked`): a start whose offsets are several
 of their std off fails it, and the filter from the widened prior covers the
 truth where the narrow one did not; a start whose offsets are drawn from
 their own prior passes, and its prior is kept."""
@@ -10,7 +10,7 @@ import numpy as np
 from conftest import LATE_K0, LATE_SIG, late_start
 from scipy.stats import chi2
 
-from magfilter.estimators import ukf
+from magfilter.estimators import offset_states, ukf
 
 K0, SIG = LATE_K0, LATE_SIG      # where the causal batch start starts on this record; the start's offsets' std
 
@@ -18,7 +18,7 @@ K0, SIG = LATE_K0, LATE_SIG      # where the causal batch start starts on this r
 def _check(shot, fch, init, info, y0, pa0):
     cfg = ukf.as_config({})
     o = ukf.filter_options(cfg)
-    return ukf.start_offsets_checked(shot, fch, K0, init, y0, pa0, info, float(cfg.model.q_accel),
+    return offset_states.start_offsets_checked(shot, fch, K0, init, y0, pa0, info, float(cfg.model.q_accel),
                                              float(cfg.model.q_dipole), float(o["model_error"]), float(o["gate"]),
                                              int(o["iterations"]))
 
@@ -29,8 +29,8 @@ def _figures(shot, fch, init, y0, pa):
     cfg = ukf.as_config({})
     o = ukf.filter_options(cfg)
     zm = ukf.Observations(shot.coils, fch).whiten(shot.voltage)
-    run, _ = ukf.offsets_filter(shot, float(cfg.model.q_accel), float(cfg.model.q_dipole), init, fch, zm, y0, pa,
-                                float(o["model_error"]), float(o["gate"]), int(o["iterations"]))
+    run, _ = offset_states.offsets_filter(shot, float(cfg.model.q_accel), float(cfg.model.q_dipole), init, fch, zm, y0, pa,
+                                          float(o["model_error"]), float(o["gate"]), int(o["iterations"]))
     lo, hi = shot.coils.position.min(axis=0), shot.coils.position.max(axis=0)
     inside = np.all((shot.truth[:, :3] >= lo) & (shot.truth[:, :3] <= hi), axis=1)
     ks = np.flatnonzero(inside)

@@ -346,7 +346,8 @@ def test_compiled_step_equals_the_kernel_loop_one_sample_at_a_time():
     """Each running step of the Tracker equals the filter kernel's loop
     (:func:`_run`) called for that one sample from the same posterior, with
     the numpy whitening: mean, covariance, NIS, channels used, gated channels."""
-    from magfilter.estimators.ukf import DIPOLE, NO_SOURCE, UPDATES, _run, new_outputs
+    from magfilter.estimators.filter_kernels import DIPOLE, NO_SOURCE
+    from magfilter.estimators.ukf import UPDATES, _run, new_outputs
 
     shot = small_shot("straight_yaw", noise=0.01, seed=2)
     # the filter's own posterior is published as it is without the consider term of the pre-trigger's
@@ -507,12 +508,12 @@ def _consider_loop(times, t_prev, sens, x, params, used, p, sig2, me, path):
     """``Tracker._consider``'s loop in numpy (the reference of the compiled
     one): the Jacobians at the linearisation points ``x``, the channels
     ``used``."""
-    from magfilter.estimators import ukf
+    from magfilter.estimators import filter_kernels, ukf
     from magfilter.models import transition
 
     m, c = x.shape[0], sens.shape[1]
     h, jac = np.empty((m, c)), np.empty((m, c, 12))
-    ukf._jacobians(ukf.DIPOLE, params, ukf.NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac,
+    ukf._jacobians(filter_kernels.DIPOLE, params, filter_kernels.NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac,
                    np.zeros((0, c, 0)))
     dts = np.diff(np.r_[t_prev, times])
     for i in range(p.shape[0]):

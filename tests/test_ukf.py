@@ -8,7 +8,7 @@ from conftest import inside_box, position_rmse, small_shot
 from scipy.stats import chi2
 
 from magfilter.config import load_config
-from magfilter.estimators import run_method, ukf
+from magfilter.estimators import filter_kernels, run_method, smoothing, ukf
 from magfilter.io import write_shot, write_track
 from magfilter.layouts import load_layout
 from magfilter.models import process_noise, transition
@@ -57,7 +57,7 @@ def test_rts_equals_filterpy_smoother_on_a_uniform_axis():
     shot = _model_shot(2, n=80)
     ch = _quiet_channels(shot)
     run = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf)
-    xs, ps = ukf.rts_smooth(run, shot.time, QA, QD)
+    xs, ps = smoothing.rts_smooth(run, shot.time, QA, QD)
     dt = 1e-5
     f = UnscentedKalmanFilter(12, 1, dt, hx=None, fx=lambda x, dt: transition(dt) @ x,
                                   points=MerweScaledSigmaPoints(12, 1.0, 2.0, 0.0))
@@ -203,7 +203,7 @@ def test_rts_reaches_back_from_a_late_seed_to_the_trigger():
 def _kernel_run(model, params, x0, p0, times, z, mask, qa, qd, scale, model_error=0.0, iterations=3, gate=np.inf):
     out = ukf.new_outputs(times.size, z.shape[1])
     wm, wc, spread = ukf.merwe_weights(12, 1.0, 2.0, 0.0)
-    ukf._run(model, params, ukf.NO_SOURCE, x0 / scale, p0 / np.outer(scale, scale), np.r_[0.0, np.diff(times)], z, mask,
+    ukf._run(model, params, filter_kernels.NO_SOURCE, x0 / scale, p0 / np.outer(scale, scale), np.r_[0.0, np.diff(times)], z, mask,
              qa, qd, scale, model_error, gate, ukf.UPDATES["iekf"], iterations, wm, wc, spread,
              np.zeros((0, 12)), 0, out)
     ss = np.outer(scale, scale)
@@ -245,14 +245,14 @@ def test_iterated_update_on_a_linear_model_is_the_kalman_filter():
     params = np.ascontiguousarray(a.T)
     ref_x, ref_p = _kalman(a, X0, P0, times, z, mask, QA, QD)
     for iterations in (1, 3):
-        x, p, out = _kernel_run(ukf.LINEAR, params, X0, P0, times, z, mask, QA, QD, scale, iterations=iterations)
+        x, p, out = _kernel_run(filter_kernels.LINEAR, params, X0, P0, times, z, mask, QA, QD, scale, iterations=iterations)
         assert np.max(np.abs(x - ref_x) / np.sqrt(np.einsum("nii->ni", ref_p))) < 1e-7
         assert np.max(np.abs(p - ref_p) / np.sqrt(np.einsum("nii,njj->nij", ref_p, ref_p))) < 1e-8
         assert np.all(out.n_used == mask.sum(axis=1))
     # the model-error floor: R_c = 1 + (e h_c(x-))^2 at the prior mean
     e = 0.01
     ref_x, ref_p = _kalman(a, X0, P0, times, z, mask, QA, QD, r_of=lambda xp: 1.0 + (e * (a @ xp)) ** 2)
-    x, p, _ = _kernel_run(ukf.LINEAR, params, X0, P0, times, z, mask, QA, QD, scale, model_error=e)
+    x, p, _ = _kernel_run(filter_kernels.LINEAR, params, X0, P0, times, z, mask, QA, QD, scale, model_error=e)
     assert np.max(np.abs(x - ref_x) / np.sqrt(np.einsum("nii->ni", ref_p))) < 1e-7
     assert np.max(np.abs(p - ref_p) / np.sqrt(np.einsum("nii,njj->nij", ref_p, ref_p))) < 1e-8
 
@@ -290,8 +290,8 @@ def test_one_iteration_is_the_ekf_and_many_reach_the_gauss_newton_fixed_point():
     assert np.max(np.abs(run.p - ref_p) / (sd[:, :, None] * sd[:, None, :])) < 1e-6
     assert np.all(run.iterations == 1)
     # iterated to convergence: the Gauss-Newton step still left at each iterated estimate (numpy
-    # physics) is below 0.01 posterior deviations (ukf.STEP_TOL), where the EKF's is not; iterated
-    # are the samples where the data bring at least the prior's information (ukf.ITERATE_INFO)
+    # physics) is below 0.01 posterior deviations (filter_kernels.STEP_TOL), where the EKF's is not; iterated
+    # are the samples where the data bring at least the prior's information (filter_kernels.ITERATE_INFO)
     def left_step(run, ks):
         out = []
         for k in ks:
@@ -359,15 +359,15 @@ def test_fixed_lag_smoother_spans_filter_to_rts():
 
     shot = _model_shot(2, n=80)
     run = ukf.run_filter(shot, QA, QD, (0, X0, P0), _quiet_channels(shot), gate=np.inf)
-    xs, ps = ukf.rts_smooth(run, shot.time, QA, QD)
-    x, p = ukf.fixed_lag_smooth(run, shot.time, QA, QD, 0)
+    xs, ps = smoothing.rts_smooth(run, shot.time, QA, QD)
+    x, p = smoothing.fixed_lag_smooth(run, shot.time, QA, QD, 0)
     assert np.array_equal(x, run.x) and np.array_equal(p, run.p)
-    x, p = ukf.fixed_lag_smooth(run, shot.time, QA, QD, 200)
+    x, p = smoothing.fixed_lag_smooth(run, shot.time, QA, QD, 200)
     assert np.max(np.abs(x - xs) / np.abs(xs).max(axis=0)) < 1e-12 and np.max(np.abs(p - ps)) / np.abs(ps).max() < 1e-12
     lag, k = 5, 10
-    x, p = ukf.fixed_lag_smooth(run, shot.time, QA, QD, lag)
+    x, p = smoothing.fixed_lag_smooth(run, shot.time, QA, QD, lag)
     cut = dataclasses.replace(run, **{f: getattr(run, f)[:k + lag + 1] for f in ("x", "p", "x_prior", "p_prior")})
-    xc, pc = ukf.rts_smooth(cut, shot.time[:k + lag + 1], QA, QD)
+    xc, pc = smoothing.rts_smooth(cut, shot.time[:k + lag + 1], QA, QD)
     assert np.max(np.abs(x[k] - xc[k]) / np.abs(xc[k])) < 1e-9 and np.max(np.abs(p[k] - pc[k])) / np.abs(pc[k]).max() < 1e-9
     assert not np.allclose(x[k], xs[k], rtol=1e-6, atol=0) and not np.allclose(x[k], run.x[k], rtol=1e-6, atol=0)
     tr = run_method(small_shot("sand_target", noise=0.001), "fixedlag")
@@ -407,7 +407,7 @@ def test_iterated_smoother_reaches_its_fixed_point_and_counts_each_sample_once()
     ch = _quiet_channels(shot)
     cfg = load_config()
     run = ukf.run_filter(shot, QA, QD, (60, shot.truth[60] + 1e-3 * np.r_[1, -1, 1, [0] * 9], P0 * 4), ch)
-    x, p = ukf.rts_smooth(run, shot.time, QA, QD)
+    x, p = smoothing.rts_smooth(run, shot.time, QA, QD)
     x, p, back, _ = ukf.extend_backward(shot, ch, x, p, run.k0, QA, QD, cfg, None)
     first = int(np.argmax(run.processed | back))
     x1, _, _ = ukf.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=2)
@@ -584,8 +584,8 @@ def test_rts_gains_survive_a_singular_prior_covariance():
     singular = p.copy()
     singular[3] = np.outer(a[3, 0], a[3, 0])            # rank one
     bad = SimpleNamespace(k0=0, p=p, p_prior=singular)
-    g_good = ukf.rts_gains(good, times, 1e6, 1e10)
-    g_bad = ukf.rts_gains(bad, times, 1e6, 1e10)
+    g_good = smoothing.rts_gains(good, times, 1e6, 1e10)
+    g_bad = smoothing.rts_gains(bad, times, 1e6, 1e10)
     assert np.all(np.isfinite(g_bad))
     keep = np.arange(n - 1) != 2                      # p_prior[k0 + 1 + 2] is sample 3's
     assert np.allclose(g_bad[keep], g_good[keep], rtol=1e-9, atol=1e-12)
@@ -604,11 +604,11 @@ def test_rts_gains_give_nan_not_an_error_where_a_prior_covariance_is_not_finite(
     times = np.arange(n) * 1e-5
     a = rng.normal(size=(n, 12, 12))
     p = np.einsum("nij,nkj->nik", a, a) + 12 * np.eye(12)
-    g_good = ukf.rts_gains(SimpleNamespace(k0=0, p=p, p_prior=p.copy()), times, 1e6, 1e10)
+    g_good = smoothing.rts_gains(SimpleNamespace(k0=0, p=p, p_prior=p.copy()), times, 1e6, 1e10)
     prior = p.copy()
     prior[2] = np.outer(a[2, 0], a[2, 0])             # rank one: sample 2's gain is index 1
     prior[4, 0, 0] = np.nan                           # not finite: index 3
-    g = ukf.rts_gains(SimpleNamespace(k0=0, p=p, p_prior=prior), times, 1e6, 1e10)
+    g = smoothing.rts_gains(SimpleNamespace(k0=0, p=p, p_prior=prior), times, 1e6, 1e10)
     assert np.all(np.isnan(g[3])) and np.all(np.isfinite(g[1]))
     keep = np.array([0, 2, 4])
     assert np.allclose(g[keep], g_good[keep], rtol=1e-9, atol=1e-12)

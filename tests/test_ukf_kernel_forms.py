@@ -12,7 +12,7 @@ from conftest import small_shot
 from scipy.linalg import solve_triangular
 
 from magfilter.config import as_config
-from magfilter.estimators import ukf
+from magfilter.estimators import filter_kernels, ukf
 from magfilter.estimators.causal_kernel import cv_predict
 from magfilter.estimators.seed import initial_state
 from magfilter.models import dynamics_kernel, state_scale
@@ -96,7 +96,7 @@ def test_iterated_update_posterior_is_l_m_inverse_lt_and_the_joseph_form():
             zk = np.ascontiguousarray(z[k])
             mk = np.ones(z.shape[1], bool)
             rej = np.zeros(z.shape[1], bool)
-            ukf._iekf_update(ukf.DIPOLE, params, ukf.NO_SOURCE, zk, mk, xp, pp, scale, 0.0, np.inf, n_iter, xp,
+            ukf._iekf_update(filter_kernels.DIPOLE, params, filter_kernels.NO_SOURCE, zk, mk, xp, pp, scale, 0.0, np.inf, n_iter, xp,
                              xo, po, rej, ws)
             # the square-root form from the kernel's own factors: P = B^T B, U B = L^T
             b = solve_triangular(ws.um, ws.lo.T, lower=True)
@@ -105,7 +105,7 @@ def test_iterated_update_posterior_is_l_m_inverse_lt_and_the_joseph_form():
             if n_iter == 1:
                 # one step from the prior mean is the EKF: Joseph form on the Jacobian there
                 h, jac = np.empty(z.shape[1]), np.empty((z.shape[1], 12))
-                ukf._measure(ukf.DIPOLE, xp, scale, params, ukf.NO_SOURCE, np.empty(12), h, jac)
+                filter_kernels.measure(filter_kernels.DIPOLE, xp, scale, params, filter_kernels.NO_SOURCE, np.empty(12), h, jac)
                 s = jac @ pp @ jac.T + np.eye(z.shape[1])
                 kg = np.linalg.solve(s, jac @ pp).T
                 ikh = np.eye(12) - kg @ jac

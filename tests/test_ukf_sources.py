@@ -1,4 +1,4 @@
-"""The filter's source-model path (ukf.SOURCE): the compiled measurement
+"""The filter's source-model path (filter_kernels.SOURCE): the compiled measurement
 against physics' and the graph's, its Jacobian against finite differences,
 and rts on a finite magnet against the same motion with a point dipole."""
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from magfilter.config import load_config
-from magfilter.estimators import run_method, ukf
+from magfilter.estimators import filter_kernels, run_method, ukf
 from magfilter.evaluate import track_errors
 from magfilter.health import channels_of
 from magfilter.models import state_scale
@@ -47,10 +47,10 @@ def test_kernel_voltages_equal_physics_and_graph(finite, model):
     states = _states(finite)
     me, info = ukf.source_model(finite, cfg, finite.truth[:, :3])
     assert me is not None and me.model == model and info["auto_disc_order"] >= 1
-    code, params, src = ukf.kernel_source(me, ch.noise)
-    assert code == (ukf.DISC_DIPOLE if model == "dipole" else ukf.SOURCE)
+    code, params, src = filter_kernels.kernel_source(me, ch.noise)
+    assert code == (filter_kernels.DISC_DIPOLE if model == "dipole" else filter_kernels.SOURCE)
     out = np.empty((states.shape[0], len(finite.coils)))
-    ukf._voltages(code, states, params, src, out)
+    filter_kernels.measure_states(code, states, params, src, out)
     ref = me.voltages(states) / ch.noise
     assert np.max(np.abs(out - ref)) <= 1e-12 * np.max(np.abs(ref))
     if model != "multipole":          # the graph estimates the multipole's shape (zero at its start)
@@ -62,7 +62,7 @@ def test_kernel_voltages_equal_physics_and_graph(finite, model):
     scale = state_scale(states[0])
     h, jac, si = np.empty(out.shape[1]), np.empty((out.shape[1], 12)), np.empty(12)
     for i in range(3):
-        ukf._measure(code, states[i] / scale, scale, params, src, si, h, jac)
+        filter_kernels.measure(code, states[i] / scale, scale, params, src, si, h, jac)
         assert np.max(np.abs(h - ref[i])) <= 1e-12 * np.max(np.abs(ref[i]))
 
 
@@ -71,20 +71,20 @@ def test_iekf_jacobian_against_finite_differences(finite, model):
     cfg = load_config(overrides={"model": {"source": model, "shape": [0.001, 0.005, 1e-4, 2e-5]}})
     ch = channels_of(finite, cfg)
     me, _ = ukf.source_model(finite, cfg, finite.truth[:, :3])
-    code, params, src = ukf.kernel_source(me, ch.noise)
+    code, params, src = filter_kernels.kernel_source(me, ch.noise)
     x = _states(finite, 2)[1]
     scale = state_scale(x)
     xs = x / scale
     c = len(finite.coils)
     h, jac, si = np.empty(c), np.empty((c, 12)), np.empty(12)
-    ukf._measure(code, xs, scale, params, src, si, h, jac)
+    filter_kernels.measure(code, xs, scale, params, src, si, h, jac)
     fd = np.empty((c, 12))
     hp, hm, jd = np.empty(c), np.empty(c), np.empty((c, 12))
     for j in range(12):
         e = np.zeros(12)
         e[j] = 1e-5
-        ukf._measure(code, xs + e, scale, params, src, si, hp, jd)
-        ukf._measure(code, xs - e, scale, params, src, si, hm, jd)
+        filter_kernels.measure(code, xs + e, scale, params, src, si, hp, jd)
+        filter_kernels.measure(code, xs - e, scale, params, src, si, hm, jd)
         fd[:, j] = (hp - hm) / 2e-5
     assert np.max(np.abs(jac - fd)) <= 1e-6 * np.max(np.abs(jac))
 
@@ -99,11 +99,11 @@ def test_measurement_jacobians_against_finite_differences(finite):
     me, _ = ukf.source_model(finite, cfg, finite.truth[:, :3])
     xs = _states(finite, 4)
     h, jac, jp = ukf.measurement_jacobians(finite, ch, xs, me)
-    code, params, src = ukf.kernel_source(me, ch.noise)
+    code, params, src = filter_kernels.kernel_source(me, ch.noise)
     c = len(finite.coils)
     h1, j1, si = np.empty(c), np.empty((c, 12)), np.empty(12)
     for i in range(xs.shape[0]):
-        ukf._measure(code, xs[i], np.ones(12), params, src, si, h1, j1)
+        filter_kernels.measure(code, xs[i], np.ones(12), params, src, si, h1, j1)
         # to rounding, not bit for bit: the kernels compiled with fastmath until
         # session 14 (the full suite's xdist workers met a last-bit difference
         # between _measure inlined in _jacobians and called on its own); the
@@ -130,7 +130,7 @@ def test_disc_dipole_path_is_the_source_kernel_path(finite):
 
     k0, x0, p0 = initial_state(finite, cfg, ch)[:3]
     me, _ = ukf.source_model(finite, cfg, finite.truth[:, :3])
-    code, params, src = ukf.kernel_source(me, ch.noise)
+    code, params, src = filter_kernels.kernel_source(me, ch.noise)
     z, mask = ukf._whiten(finite, ch)
     z, mask = np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:])
     scale = state_scale(x0)
@@ -138,7 +138,7 @@ def test_disc_dipole_path_is_the_source_kernel_path(finite):
     wm, wc, spread = ukf.merwe_weights(12, 1.0, 2.0, 0.0)
     for update in (0, 1):
         runs = []
-        for model, prm in ((code, params), (ukf.SOURCE, np.zeros((1, 0)))):
+        for model, prm in ((code, params), (filter_kernels.SOURCE, np.zeros((1, 0)))):
             out = ukf.new_outputs(z.shape[0], z.shape[1])
             ukf._run(model, prm, src, x0 / scale, p0 / np.outer(scale, scale), dts, z, mask, 1e6, 1e10, scale,
                      0.0, 6.0, update, 1, wm, wc, spread, np.zeros((0, 12)), 0, out)

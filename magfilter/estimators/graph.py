@@ -111,7 +111,7 @@ from ..physics import (
     source_kernel,
     voltages_kernel,
 )
-from . import common
+from . import common, smoothing
 from . import ukf as ukf_mod
 from .common import make_track
 from .seed import initial_state
@@ -990,7 +990,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     :func:`magfilter.estimators.ukf.filter_shot`)."""
     gc = cfg.graph
     run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress, ch, ch_info)
-    xs, ps = ukf_mod.rts_smooth(run, shot.time, qa, qd)
+    xs, ps = smoothing.rts_smooth(run, shot.time, qa, qd)
     k0 = run.k0
     init = (k0, run.x_prior[k0], run.p_prior[k0])
     first = k0
@@ -1771,7 +1771,7 @@ def fixed_lag(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info:
     """Causal fixed-lag smoothing: each sample's estimate ``lag`` s after it.
 
     ``[graph] fixedlag_solver = "filter"`` (default): the RTS recursion run
-    back ``lag`` from the causal filter (:func:`magfilter.estimators.ukf.fixed_lag_smooth`,
+    back ``lag`` from the causal filter (:func:`magfilter.estimators.smoothing.fixed_lag_smooth`,
     the filter's own update and recovery); ``"gtsam"``: the factors below fed
     to ``gtsam.IncrementalFixedLagSmoother`` sample by sample.  ``ch``,
     ``ch_info``: the channels handed down, as for
@@ -1783,7 +1783,7 @@ def fixed_lag(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info:
         lag_n = int(round(float(gc.lag) / float(np.median(np.diff(shot.time)))))
         # the offsets' error, which the filter takes as exact, in the smoothed covariances
         cons = ukf_mod.consider_path(run, shot, ch.with_offset_noise(), float(cfg.model.model_error))
-        x, p = ukf_mod.fixed_lag_smooth(run, shot.time, qa, qd, lag_n, cons)
+        x, p = smoothing.fixed_lag_smooth(run, shot.time, qa, qd, lag_n, cons)
         info = dict(run.info, q_accel=qa, q_dipole=qd, lag_s=float(gc.lag), lag_samples=lag_n,
                     fixedlag_solver="filter")
         return make_track(shot, "fixedlag", x, p, run.processed | np.isfinite(x[:, 0]), info, ch)

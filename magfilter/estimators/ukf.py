@@ -78,11 +78,10 @@ import sys
 import types
 import warnings
 from collections import namedtuple
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.linalg import eigh
 from scipy.stats import chi2
 
 from ..config import Config, as_config
@@ -94,20 +93,48 @@ from ..physics import (
     SHAPE_ORDERS,
     SHAPE_PRIOR,
     SHAPE_SCALE,
-    SOURCE_DIPOLE,
     Measurement,
     c3_floor,
     dipole_measurement,
     disc_order,
     measurement_params,
     shape_vector,
-    source_kernel,
-    voltages_kernel,
 )
 from ..preprocess import analyse_channels
 from .causal_kernel import cv_predict, new_state, state_views, take, views, watch_push, watch_run, whiten_one
 from .common import make_track
+from .filter_kernels import (
+    DIPOLE,
+    ITERATE_INFO,
+    JIT,
+    LEVERAGE_TOL,
+    NO_SOURCE,
+    SOURCE,
+    STEP_TOL,
+    FilterRun,
+    Source,
+    chol_repair,
+    cholesky,
+    forward,
+    forward_rows,
+    kernel_source,
+    measure,
+    measure_states,
+)
+from .offset_states import (
+    START_CHECK_PROB,
+    START_CHECK_ROUNDS,
+    offset_states_decision,
+    offset_states_prior,
+    offset_states_update_said,
+    offsets_block,
+    offsets_filter,
+    offsets_update_stat,
+    start_offsets_checked,
+    widened_offsets_prior,
+)
 from .seed import initial_state
+from .smoothing import parameter_response, rts_covariance, rts_gains, rts_smooth, window_gains
 
 NAME = "ukf"
 
@@ -138,43 +165,6 @@ def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
 UPDATES = {"iekf": 0, "ukf": 1}
 """``[ukf] update`` -> kernel code: Gauss-Newton iterated EKF, or the plain UKF."""
 
-DIPOLE, LINEAR, SOURCE, DISC_DIPOLE = 0, 1, 2, 3
-"""Measurement models of :func:`_measure`: the point dipole of
-:func:`magfilter.physics.dipole_measurement` over point coils (the fast
-path), ``h = A x`` (``params = A^T``, (12, C)), the linear model the tests
-hold the iterated update to the Kalman filter with, and any source model of
-:func:`magfilter.physics.source_kernel` (multipole, cylinder, disc coils),
-described by a :data:`Source`; ``DISC_DIPOLE``, the point dipole over disc
-coils, evaluates the real dipole kernel at every quadrature point (``params``
-the (7, C Q) parameters of those points, weight times sensitivity) and sums
-each coil's points (the same mean as :func:`magfilter.physics.source_kernel`,
-without its complex step)."""
-
-Source = namedtuple("Source", "code params points weights axis sensitivity jp hq jq")
-"""The arguments of :func:`magfilter.physics.source_kernel` for the
-``SOURCE`` model (whitened sensitivities), ``jp`` (1, C, P) scratch for
-its shape Jacobian, and ``hq`` (C Q,), ``jq`` (C Q, 12) scratch of the
-``DISC_DIPOLE`` model (:func:`kernel_source`)."""
-
-NO_SOURCE = Source(0, np.zeros((1, 0)), np.zeros((0, 1, 3)), np.zeros((0, 1)), np.zeros((0, 3)), np.zeros(0),
-                   np.zeros((1, 0, 0)), np.zeros(0), np.zeros((0, 12)))
-"""The :data:`Source` the ``DIPOLE`` and ``LINEAR`` models pass (unused)."""
-
-
-def kernel_source(me: Measurement, noise: np.ndarray) -> tuple[int, np.ndarray, Source]:
-    """A :class:`~magfilter.physics.Measurement` (volts) as the kernel's
-    ``(model, params, Source)`` of whitened voltages (sensitivity / channel
-    noise): ``DISC_DIPOLE`` for the point dipole, else ``SOURCE``."""
-    c, nq = me.points.shape[:2]
-    sens = np.ascontiguousarray(me.sensitivity / noise)
-    src = Source(int(me.code), np.ascontiguousarray(me.params), me.points, np.ascontiguousarray(me.weights),
-                 me.axis, sens, np.zeros((1, c, me.params.shape[1])), np.zeros(c * nq), np.zeros((c * nq, 12)))
-    if me.code != SOURCE_DIPOLE:
-        return SOURCE, np.zeros((1, 0)), src
-    params = measurement_params(me.points.reshape(-1, 3), np.repeat(me.axis, nq, axis=0),
-                                (sens[:, None] * me.weights).ravel())
-    return DISC_DIPOLE, params, src
-
 
 Outputs = namedtuple("Outputs", "x p x_prior p_prior nis n_used loglik rejected iterations repairs")
 """What the compiled filter writes, per sample (scaled state): posterior and
@@ -204,142 +194,7 @@ def new_outputs(n: int, c: int) -> Outputs:
                    np.zeros(n, np.int64), np.zeros(1, np.int64))
 
 
-_JIT = dict(cache=True, fastmath=False, error_model="numpy")   # no fastmath: :data:`magfilter.physics._JIT`
-
-ITERATE_INFO = 12.0
-"""The update iterates only where the data bring at least the prior's
-information (``trace(M) - 12``, with ``M = I + A^T A`` the posterior
-information in prior-whitened coordinates, at least 12): then the posterior
-is tighter than the prior and its mode may lie far, in posterior deviations,
-from the prior mean the EKF linearises at.  With weaker data (a projectile
-leaving the array at 1 % noise) the prior's linearisation is accurate to
-within the posterior spread, and iterating only finds far modes where a
-stalled state explains the noise and linearises a confident covariance
-(measured on the tumbling shot: the iterated filter's error grew to 3 m with
-a 7 mm sigma)."""
-
-LEVERAGE_TOL = 1e-6
-"""The conditional gate (:func:`_outlier_gate`) tests a channel only where
-the sample's other channels predict it: ``1 - leverage`` at least this."""
-
-STEP_TOL = 1e-4
-"""The iterated update stops once a Gauss-Newton step is below this squared
-length in posterior standard deviations (0.01 of one): further steps move
-the estimate by far less than its uncertainty."""
-
-
-@njit(cache=True)
-def _cholesky(a: np.ndarray, out: np.ndarray) -> bool:
-    """Lower Cholesky factor of a symmetric matrix into ``out``; False if not PD."""
-    n = a.shape[0]
-    for j in range(n):
-        s = a[j, j]
-        for k in range(j):
-            s -= out[j, k] * out[j, k]
-        if not s > 0.0:
-            return False
-        d = math.sqrt(s)
-        out[j, j] = d
-        for i in range(j + 1, n):
-            s = a[i, j]
-            for k in range(j):
-                s -= out[i, k] * out[j, k]
-            out[i, j] = s / d
-        for i in range(j):
-            out[i, j] = 0.0
-    return True
-
-
-@njit(cache=True)
-def _chol_repair(p: np.ndarray, out: np.ndarray) -> int:
-    """Cholesky with growing diagonal jitter; returns the number of repairs."""
-    n = p.shape[0]
-    if _cholesky(p, out):
-        return 0
-    scale = 0.0
-    for i in range(n):
-        scale = max(scale, abs(p[i, i]))
-    jit = 1e-12 * max(scale, 1e-300)
-    tries = 0
-    q = p.copy()
-    while tries < 40:
-        tries += 1
-        for i in range(n):
-            q[i, i] = p[i, i] + jit
-        if _cholesky(q, out):
-            for i in range(n):
-                p[i, i] = q[i, i]
-            return tries
-        jit *= 10.0
-    return tries
-
-
-@njit(**_JIT)
-def _measure(model: int, state: np.ndarray, scale: np.ndarray, params: np.ndarray, src: Source,
-             si: np.ndarray, h: np.ndarray, jac: np.ndarray) -> None:
-    """Measurement and its Jacobian at a scaled state: ``h(state * scale)``
-    into ``h`` (C,) and ``dh/dstate`` into ``jac`` (C, 12); ``si`` (12,) is
-    scratch.  The one place a source model plugs into the iterated update."""
-    for j in range(12):
-        si[j] = state[j] * scale[j]
-    if model == DIPOLE:
-        dipole_measurement(si, params, h, jac)
-    elif model == SOURCE:
-        nc = h.shape[0]
-        source_kernel(si.reshape((1, 12)), src.points, src.weights, src.axis, src.sensitivity, src.code,
-                      src.params, True, h.reshape((1, nc)), jac.reshape((1, nc, 12)), src.jp)
-    elif model == DISC_DIPOLE:
-        nq = src.points.shape[1]
-        dipole_measurement(si, params, src.hq, src.jq)
-        for c in range(h.shape[0]):
-            s = 0.0
-            for j in range(12):
-                jac[c, j] = 0.0
-            for q in range(c * nq, (c + 1) * nq):
-                s += src.hq[q]
-                for j in range(12):
-                    jac[c, j] += src.jq[q, j]
-            h[c] = s
-    else:
-        for c in range(params.shape[1]):
-            s = 0.0
-            for j in range(12):
-                jac[c, j] = params[j, c]
-                s += params[j, c] * si[j]
-            h[c] = s
-    for c in range(h.shape[0]):
-        for j in range(12):
-            jac[c, j] *= scale[j]
-
-
-@njit(**_JIT)
-def _voltages(model: int, states: np.ndarray, params: np.ndarray, src: Source, out: np.ndarray) -> None:
-    """Measurement of many (SI) states, (N, 12) -> (N, C): the UKF's sigma points."""
-    if model == DIPOLE:
-        voltages_kernel(states, params[0:3], params[3:6], params[6], out)
-    elif model == SOURCE:
-        source_kernel(states, src.points, src.weights, src.axis, src.sensitivity, src.code, src.params, False,
-                      out, src.jp, src.jp)
-    elif model == DISC_DIPOLE:
-        nq = src.points.shape[1]
-        vq = np.empty((states.shape[0], params.shape[1]))
-        voltages_kernel(states, params[0:3], params[3:6], params[6], vq)
-        for i in range(states.shape[0]):
-            for c in range(out.shape[1]):
-                s = 0.0
-                for q in range(c * nq, (c + 1) * nq):
-                    s += vq[i, q]
-                out[i, c] = s
-    else:
-        for i in range(states.shape[0]):
-            for c in range(params.shape[1]):
-                s = 0.0
-                for j in range(12):
-                    s += params[j, c] * states[i, j]
-                out[i, c] = s
-
-
-@njit(**_JIT)
+@njit(**JIT)
 def _predict(x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray, xo: np.ndarray, po: np.ndarray,
              tmp: np.ndarray) -> None:
     """``xo = F x``, ``po = F P F^T + Q`` (lower triangle mirrored), skipping
@@ -371,7 +226,7 @@ def _predict(x: np.ndarray, p: np.ndarray, f: np.ndarray, q: np.ndarray, xo: np.
             po[j, i] = po[i, j]
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _sigma_points(x: np.ndarray, lo: np.ndarray, sq: float, sig: np.ndarray) -> None:
     """Van der Merwe sigma points as rows, as filterpy: ``x``, ``x + sq L[:, i]``,
     ``x - sq L[:, i]``."""
@@ -384,7 +239,7 @@ def _sigma_points(x: np.ndarray, lo: np.ndarray, sq: float, sig: np.ndarray) -> 
             sig[1 + n + i, j] = x[j] - sq * lo[j, i]
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _ukf_update(model, params, src, zk, maskk, x, p, scale, model_error, gate, wm, wc, spread, xo, po, rej, ws):
     """The plain UKF update of one sample (module docstring): writes the
     posterior into ``xo, po`` and the gated channels into ``rej``; returns
@@ -398,13 +253,13 @@ def _ukf_update(model, params, src, zk, maskk, x, p, scale, model_error, gate, w
         xo[i] = x[i]
         for j in range(n_s):
             po[i, j] = p[i, j]
-    repairs = _chol_repair(po, lo)
+    repairs = chol_repair(po, lo)
     _sigma_points(x, lo, math.sqrt(spread), sig)
     for i in range(nsig):
         for j in range(n_s):
             sig_si[i, j] = sig[i, j] * scale[j]
             xw[i, j] = wc[i] * (sig[i, j] - x[j])
-    _voltages(model, sig_si, params, src, hz)
+    measure_states(model, sig_si, params, src, hz)
     m = 0
     for c in range(nc):
         if maskk[c]:
@@ -445,7 +300,7 @@ def _ukf_update(model, params, src, zk, maskk, x, p, scale, model_error, gate, w
             continue
         accepted = True
         break
-    if not accepted or not _cholesky(s_mat, ls):
+    if not accepted or not cholesky(s_mat, ls):
         return np.nan, m, np.nan, repairs + (1 if accepted else 0)
     # with S = L L^T and B = L^-1 Pxz^T:  K y = B^T (L^-1 y),  K S K^T = B^T B
     bt = np.ascontiguousarray(hu[:, :m]).T @ xw
@@ -458,7 +313,7 @@ def _ukf_update(model, params, src, zk, maskk, x, p, scale, model_error, gate, w
         for r in range(n_s):
             bt[i, r] *= f
     w = np.empty(m)
-    _forward(ls, y[:m], w)
+    forward(ls, y[:m], w)
     val = 0.0
     logdet = 0.0
     for i in range(m):
@@ -473,35 +328,7 @@ def _ukf_update(model, params, src, zk, maskk, x, p, scale, model_error, gate, w
     return val, m, -0.5 * (val + logdet + m * math.log(2.0 * math.pi)), repairs
 
 
-@njit(**_JIT)
-def _forward(lo: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
-    """Solve ``lo out = b`` (lower triangular, b a vector)."""
-    n = b.shape[0]
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s -= lo[i, k] * out[k]
-        out[i] = s / lo[i, i]
-
-
-@njit(**_JIT)
-def _forward_rows(um: np.ndarray, out: np.ndarray, cols: int) -> None:
-    """Solve ``um W = out`` in place for the first ``cols`` columns of
-    ``out`` (``um`` lower triangular, n x n), row by row for all columns at
-    once: each entry the same sums, in the same order, as :func:`_forward`
-    column by column, over contiguous memory."""
-    n = um.shape[0]
-    for i in range(n):
-        for k in range(i):
-            f = um[i, k]
-            for q in range(cols):
-                out[i, q] -= f * out[k, q]
-        d = um[i, i]
-        for q in range(cols):
-            out[i, q] /= d
-
-
-@njit(**_JIT)
+@njit(**JIT)
 def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarray, m: int, at: np.ndarray,
                  jt: np.ndarray) -> None:
     """``at[:, q] = rw_q (H L)_{use_q}``: the whitened Jacobian rows of the
@@ -523,7 +350,7 @@ def _whitened_hl(jac: np.ndarray, lo: np.ndarray, use: np.ndarray, rw: np.ndarra
                 at[j, q] += lij * jt[i, q]
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _normal_equations(at: np.ndarray, r: np.ndarray, m: int, mm: np.ndarray, b: np.ndarray) -> None:
     """``M = I + A^T A`` into ``mm`` (12, 12) and ``b = A^T r`` into ``b``
     (12,), from the first ``m`` columns of ``at`` (``A^T``, 12 x C) and
@@ -543,7 +370,7 @@ def _normal_equations(at: np.ndarray, r: np.ndarray, m: int, mm: np.ndarray, b: 
             mm[j, i] = s
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
     """The conditional gate: channels ``use[:m]`` (``at`` their columns of
     ``A = R^-1/2 H L``, ``rw`` their ``R^-1/2``) whose innovation,
@@ -582,9 +409,9 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
             for q in range(m):
                 e[q] += at[j, q] * uj
         _normal_equations(at, e, m, mm, b)
-        if not _cholesky(mm, um):
+        if not cholesky(mm, um):
             break
-        _forward(um, b, g)
+        forward(um, b, g)
         # every channel's t_q^2 <= e' S^-1 e = |e|^2 - |g|^2 (Cauchy-Schwarz in S^-1's inner
         # product): a sample whose whole NIS is inside the gate has no channel beyond it, and
         # the per-channel solves are spared (most samples)
@@ -597,11 +424,11 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
             fresh = True
             break
         # w_q = U^-1 a_q of every channel at once (W = U^-1 A^T, row by row: each entry the
-        # forward substitution of _forward, over contiguous channels), then |w_q|^2 and w_q . g
+        # forward substitution of forward, over contiguous channels), then |w_q|^2 and w_q . g
         for i in range(n):
             for q in range(m):
                 w[i, q] = at[i, q]
-        _forward_rows(um, w, m)
+        forward_rows(um, w, m)
         for q in range(m):
             lev[q] = 0.0
             proj[q] = 0.0
@@ -633,7 +460,7 @@ def _outlier_gate(at, use, rw, zk, h, u, m, gate, rej, ws):
     return m, fresh
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate, n_iter, x_start, xo, po, rej, ws,
                  loo=False):
     """Gauss-Newton iterated EKF update of one sample (module docstring).
@@ -661,18 +488,18 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
     for i in range(n):
         for j in range(n):
             po[i, j] = pp[i, j]
-    repairs = _chol_repair(po, lo)
+    repairs = chol_repair(po, lo)
     moved = False
     for j in range(n):
         xi[j] = x_start[j]
         g[j] = xi[j] - xp[j]
         moved = moved or g[j] != 0.0
     if moved:
-        _forward(lo, g, u)
+        forward(lo, g, u)
     else:                               # from the prior mean (the filter): u = 0, no solve
         for j in range(n):
             u[j] = 0.0
-    _measure(model, xi, scale, params, src, si, h, jac)
+    measure(model, xi, scale, params, src, si, h, jac)
     evals = 1
     # gate, on the linearisation about the start point: y_c = z_c - h_c + (H L u)_c,
     # S_cc = |(H L)_c|^2 + R_c
@@ -748,15 +575,15 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
                 for j in range(i + 1):
                     s += lo[i, j] * u[j]
                 xi[i] = s
-            _measure(model, xi, scale, params, src, si, h, jac)
+            measure(model, xi, scale, params, src, si, h, jac)
             evals += 1
             continue
         # M = I + A^T A, b = A^T r, u_new = M^-1 b (on the first step the conditional gate's
         # last factorisation where it was of these channels at this point: the same sums)
         if not (it == 0 and fresh):
             _normal_equations(at, r, m, mm, b)
-            _cholesky(mm, um)
-            _forward(um, b, g)           # g = U^-1 A^T r
+            cholesky(mm, um)
+            forward(um, b, g)           # g = U^-1 A^T r
         if it == 0:
             info = -float(n)
             for i in range(n):
@@ -799,7 +626,7 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
         halvings = 0
         if it >= n_iter or step < STEP_TOL:
             break
-        _measure(model, xi, scale, params, src, si, h, jac)
+        measure(model, xi, scale, params, src, si, h, jac)
         evals += 1
     # posterior: x = xp + L u, P = B^T B with U B = L^T (from the last M); B solved
     # row by row for all columns at once, P summed as rank-one rows of B (each
@@ -809,7 +636,7 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
     for i in range(n):
         for col in range(n):
             mm[i, col] = lo[col, i]     # row i of L^T
-    _forward_rows(um, mm, n)            # mm = B
+    forward_rows(um, mm, n)            # mm = B
     for i in range(n):
         for j in range(n):
             po[i, j] = 0.0
@@ -824,10 +651,10 @@ def _iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate
     return nis, m, loglik, evals, repairs
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _jacobians(model: int, params: np.ndarray, src: Source, states: np.ndarray, h: np.ndarray, jac: np.ndarray,
                jp: np.ndarray) -> None:
-    """The iterated update's measurement and Jacobian (:func:`_measure`) at
+    """The iterated update's measurement and Jacobian (:func:`measure`) at
     many SI states (N, 12): ``h`` (N, C), ``dh/dx`` (N, C, 12) and, for the
     ``SOURCE`` model of a multipole, ``dh/dc_l`` into ``jp`` (N, C, P) (else
     untouched)."""
@@ -835,21 +662,21 @@ def _jacobians(model: int, params: np.ndarray, src: Source, states: np.ndarray, 
     si = np.empty(12)
     want = model == SOURCE and jp.shape[0] == states.shape[0]
     for i in range(states.shape[0]):
-        _measure(model, states[i], one, params, src, si, h[i], jac[i])
+        measure(model, states[i], one, params, src, si, h[i], jac[i])
         if want:
             for c in range(jp.shape[1]):
                 for q in range(jp.shape[2]):
                     jp[i, c, q] = src.jp[0, c, q]
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _run(model, params, src, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, model_error, gate, update, n_iter,
          wm, wc, spread, x_lin, k_start, out, loo=False):
     """The whole filter over N samples (scaled state): predict (F, Q of
     :func:`magfilter.models.dynamics_kernel`) and update, sample by sample.
 
     model, params, src : measurement model, its (P, C) parameters and its
-        :data:`Source` (:func:`_measure`)
+        :data:`Source` (:func:`measure`)
     x0, p0 : scaled prior mean and covariance at sample 0 (before its update)
     dts : (N,) step before each sample (dts[0] unused)
     z : (N, C) whitened measurements; zmask : (N, C) bool, usable
@@ -892,46 +719,6 @@ def _run(model, params, src, x0, p0, dts, z, zmask, q_accel, q_dipole, scale, mo
         out.loglik[k] = ll
         out.iterations[k] = ev
         out.repairs[0] += rep
-
-
-# --------------------------------------------------------------------------
-
-
-@dataclass
-class FilterRun:
-    """Everything a filter pass leaves behind (SI units, all samples).
-
-    Samples before ``k0`` are not processed (``processed`` False).
-    ``iterations`` counts the measurement evaluations of each iterated update.
-    ``lead`` is ``(first, x, p, gains)``: the batch start's smoothed trajectory over
-    its window ``first .. k0 - 1`` (each estimate conditioned on the samples up
-    to ``k0 - 1``) and its last pass's RTS gains (:func:`window_gains`, or
-    None), when the run started from it (:func:`fixed_lag_smooth` publishes
-    those within the lag of ``k0 - 1``, given the data up to their lag by
-    :func:`lead_fixed_lag` where the gains are at hand).  ``consider`` is
-    ``(S, sigma)`` on a Gauss-Newton pass of :func:`trajectory_smooth` with
-    shot-wide unknowns: their response ``S`` ((N - k0, 12, r), from ``k0``)
-    and posterior covariance, which the smoothed covariance adds to the
-    RTS recursion's (``P + S sigma S^T``; the joint posterior,
-    :class:`magfilter.mechanics.Chain`, needs them apart).
-    """
-
-    x: np.ndarray
-    p: np.ndarray
-    x_prior: np.ndarray
-    p_prior: np.ndarray
-    nis: np.ndarray
-    n_used: np.ndarray
-    loglik: np.ndarray
-    rejected: np.ndarray
-    processed: np.ndarray
-    k0: int
-    repairs: int = 0
-    info: dict = field(default_factory=dict)
-    iterations: np.ndarray | None = None
-    source: Measurement | None = None
-    lead: tuple | None = None
-    consider: tuple | None = None
 
 
 def source_model(shot: Shot, cfg: Config, positions: np.ndarray | None = None,
@@ -1132,88 +919,10 @@ def _run_filterpy(shot, z, mask, sens, q_accel, q_dipole, x0, p0, dts, alpha, be
         nused[k] = cols.size
 
 
-def rts_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float,
-               gains: np.ndarray | None = None, covariance: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-    """Rauch-Tung-Striebel smoother over a stored filter run, with each
-    step's own F and Q (non-uniform time axes); ``gains`` the run's
-    :func:`rts_gains`, when the caller has them already.  Without
-    ``covariance`` only the mean is smoothed (the two recursions are
-    independent: :func:`rts_covariance` gives the other, the same numbers).
-
-    Returns
-    -------
-    x : (N, 12) array, p : (N, 12, 12) array or None
-        NaN before the run's first sample.
-    """
-    k0 = run.k0
-    n = times.shape[0]
-    xs = run.x.copy()
-    g = rts_gains(run, times, q_accel, q_dipole) if gains is None else gains
-    for k in range(n - 2, k0 - 1, -1):
-        xs[k] = run.x[k] + g[k - k0] @ (xs[k + 1] - run.x_prior[k + 1])
-    return xs, (rts_covariance(run, g) if covariance else None)
-
-
-def rts_covariance(run: FilterRun, gains: np.ndarray) -> np.ndarray:
-    """The RTS smoother's covariances over a filter run.
-
-    Parameters
-    ----------
-    run : FilterRun
-        The stored filter run (its ``p`` and ``p_prior`` from ``k0`` on).
-    gains : (N-1-k0, 12, 12) array
-        Its :func:`rts_gains`.
-
-    Returns
-    -------
-    (N, 12, 12) array
-        Symmetrised smoothed covariances; NaN before the run's first sample.
-    """
-    k0 = run.k0
-    ps = run.p.copy()
-    for k in range(run.p.shape[0] - 2, k0 - 1, -1):
-        gain = gains[k - k0]
-        pk = run.p[k] + gain @ (ps[k + 1] - run.p_prior[k + 1]) @ gain.T
-        ps[k] = 0.5 * (pk + pk.T)
-    return ps
-
-
-def rts_gains(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float) -> np.ndarray:
-    """RTS gains ``G_k = P_k F_k^T (P^-_{k+1})^-1`` of a filter run, samples
-    ``k0 .. N-2`` ((N-1-k0, 12, 12); the solve is scaled by the prior's
-    deviations), for :func:`rts_smooth` and :func:`fixed_lag_smooth`.
-    Where some prior covariance is singular (seen on a noise-free finite
-    body, in the batch start's solves) the gains there are the
-    pseudo-inverse's; where it is not finite (or the pseudo-inverse fails)
-    they are NaN, so the smoothed trajectory is not finite there and the
-    caller's solve fails as a solve, not with numpy's LinAlgError (seen on
-    tumbling, noise-free with offsets, in the batch start's offsets solve:
-    the shot was refused)."""
-    k0 = run.k0
-    fs, _ = transitions(times[k0:], q_accel, q_dipole)
-    pp = run.p_prior[k0 + 1:]
-    sc = np.sqrt(np.abs(np.einsum("nii->ni", pp))) + 1e-300
-    ppn = pp / (sc[:, :, None] * sc[:, None, :])
-    rhs = np.einsum("nij,nkj->nik", fs, run.p[k0:-1]) / sc[:, :, None]
-    try:
-        g = np.linalg.solve(ppn, rhs)
-    except np.linalg.LinAlgError:
-        g = np.full_like(rhs, np.nan)
-        for i in np.flatnonzero(np.all(np.isfinite(ppn), axis=(1, 2)) & np.all(np.isfinite(rhs), axis=(1, 2))):
-            try:
-                g[i] = np.linalg.solve(ppn[i], rhs[i])
-            except np.linalg.LinAlgError:
-                try:
-                    g[i] = np.linalg.pinv(ppn[i], hermitian=True) @ rhs[i]
-                except np.linalg.LinAlgError:
-                    pass
-    return np.swapaxes(g / sc[:, :, None], 1, 2)
-
-
 def measurement_jacobians(shot: Shot, ch, x: np.ndarray, source: Measurement | None
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The filter's whitened measurement model at SI states (M, 12), as its
-    iterated update evaluates it (:func:`_measure`): voltages (M, C), their
+    iterated update evaluates it (:func:`measure`): voltages (M, C), their
     Jacobian ``dh/dx`` (M, C, 12), and the multipole's ``dh/dc_l`` (M, C, P)
     (P = 0 for any other source)."""
     coils = shot.coils
@@ -1229,63 +938,6 @@ def measurement_jacobians(shot: Shot, ch, x: np.ndarray, source: Measurement | N
     jp = np.zeros((m, c, npar))
     _jacobians(model, params, src, xs, h, jac, jp if npar else np.zeros((0, c, 0)))
     return h, jac, jp
-
-
-def parameter_response(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float, jac: np.ndarray,
-                       weight: np.ndarray, columns: np.ndarray, gains: np.ndarray | None = None) -> np.ndarray:
-    """The smoothed trajectory's response to shot-level parameters of the
-    measurement model, by one linear pass over a filter run.
-
-    About a fixed linearisation (every update of ``run`` an iterated EKF
-    update of one Gauss-Newton step from its ``linearise_at`` state, ungated
-    on the channels it used) the filter and its RTS smoother are linear in
-    the measurements: the update is ``x = x- + K (z - h - H (x- - x_l))``
-    with ``K = P H^T R^-1`` (``P`` the run's posterior covariance), whose
-    gain does not depend on ``z``.  A parameter ``theta_j`` entering the
-    whitened model voltages with the Jacobian column ``J_j = dh/dtheta_j``
-    moves them as ``z`` lowered by ``J_j`` would, so its response
-    ``S_j = dX/dtheta_j`` is the same recursion run on ``-J_j`` from a zero
-    prior: forward ``D_k = D-_k + K_k (-J_jk - H_k D-_k)``,
-    ``D-_(k+1) = F_k D_k``, then back ``S_k = D_k + G_k (S_(k+1) - D-_(k+1))``
-    with the run's RTS gains; all P columns at once.
-
-    Parameters
-    ----------
-    run : FilterRun
-        The pass (SI), from its first sample ``run.k0``.
-    times : (N,) array
-    q_accel, q_dipole : float
-    jac : (M, C, 12) array
-        ``dh/dx`` at the linearisation, samples ``k0 ..`` (M = N - k0)
-        (:func:`measurement_jacobians`).
-    weight : (M, C) array
-        ``R^-1`` of each channel the run used (0 where it did not: missing,
-        masked or gated).
-    columns : (M, C, P) array
-        The parameters' Jacobian columns ``dh/dtheta`` (whitened voltages).
-    gains : array, optional
-        The run's :func:`rts_gains`.
-
-    Returns
-    -------
-    (M, 12, P) array
-        ``dX/dtheta`` of the smoothed states (SI).
-    """
-    k0 = run.k0
-    m, _, npar = columns.shape
-    g = rts_gains(run, times, q_accel, q_dipole) if gains is None else gains
-    fs, _ = transitions(times[k0:], q_accel, q_dipole)
-    gain = np.einsum("nij,ncj->nic", run.p[k0:], jac * weight[..., None])
-    post = np.empty((m, 12, npar))
-    prior = np.zeros((m, 12, npar))
-    for k in range(m):
-        if k:
-            prior[k] = fs[k - 1] @ post[k - 1]
-        post[k] = prior[k] - gain[k] @ (columns[k] + jac[k] @ prior[k])
-    out = post.copy()
-    for k in range(m - 2, -1, -1):
-        out[k] = post[k] + g[k] @ (out[k + 1] - prior[k + 1])
-    return out
 
 
 def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -1338,135 +990,6 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[
     else:
         _consider_run_model(*args, model, params, src, *rest)
     return path, sig2
-
-
-def fixed_lag_smooth(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float,
-                     lag: int, consider: tuple[np.ndarray, np.ndarray] | None = None
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Fixed-lag smoothing over a filter run: each sample's estimate from the
-    data up to ``lag`` samples after it (fewer at the record's end), by the
-    RTS recursion run back ``lag`` steps from the filtered estimate there
-    (the process model is linear, so this is the exact fixed-lag smoother of
-    the filter's linearisation), for all samples at once.  The ``lag``
-    samples before the run's first one come from its batch start's window
-    (``run.lead``, conditioned on the samples up to ``k0 - 1``), when it has one,
-    each then given the filter's samples up to its lag through the window's RTS
-    gains (:func:`lead_fixed_lag`).
-
-    With ``consider`` (:func:`consider_path`: the filter's sensitivities
-    ``S_k`` to the offsets' error and its variances ``sigma``), the smoothed
-    estimates' sensitivities follow the same recursion, ``S^s_k = S_k +
-    G_k (S^s_(k+1) - F_k S_k)``, and ``S^s sigma S^s^T`` is added to their
-    covariances: the offsets' error is the same on every sample, so the
-    smoother does not average it down as it does the white noise.
-
-    Returns
-    -------
-    x : (N, 12) array, p : (N, 12, 12) array
-        NaN before the run's first sample.
-    """
-    k0 = run.k0
-    n = times.shape[0]
-    m = n - k0
-    x, p, xp, pp = run.x[k0:], run.p[k0:], run.x_prior[k0:], run.p_prior[k0:]
-    g = rts_gains(run, times, q_accel, q_dipole)
-    k = np.arange(m)
-    end = np.minimum(k + int(lag), m - 1)
-    xs, ps = x[end].copy(), p[end].copy()
-    if consider is not None:
-        sf, sig2 = consider
-        fsf = transitions(times[k0:], q_accel, q_dipole)[0] @ sf[:-1]     # F_k S_k (k -> k + 1), once a sample
-        ss = sf[end].copy()
-    for step in range(int(lag) - 1, -1, -1):
-        j = k + step
-        act = j < end
-        if not act.any():
-            continue
-        jj = j[act]
-        gj = g[jj]
-        xs[act] = x[jj] + np.einsum("nij,nj->ni", gj, xs[act] - xp[jj + 1])
-        d = ps[act] - pp[jj + 1]
-        pk = p[jj] + gj @ d @ np.swapaxes(gj, 1, 2)
-        ps[act] = 0.5 * (pk + np.swapaxes(pk, 1, 2))
-        if consider is not None:
-            ss[act] = sf[jj] + gj @ (ss[act] - fsf[jj])
-    if consider is not None:
-        add = (ss * sig2[None, None, :]) @ np.swapaxes(ss, 1, 2)
-        ps = ps + 0.5 * (add + np.swapaxes(add, 1, 2))
-    out_x = np.full((n, 12), np.nan)
-    out_p = np.full((n, 12, 12), np.nan)
-    out_x[k0:], out_p[k0:] = xs, ps
-    if run.lead is not None:
-        # before the filter's first sample: the batch start's window trajectory, conditioned on the
-        # samples up to k0 - 1, where that is within the lag
-        first, xl, pl = run.lead[:3]
-        a = max(first, k0 - 1 - int(lag))
-        out_x[a:k0], out_p[a:k0] = xl[a - first:], pl[a - first:]
-        if len(run.lead) > 3 and run.lead[3] is not None:
-            # and the filter's samples up to each one's lag, carried back through the window
-            lead_fixed_lag(run, times, q_accel, q_dipole, int(lag), g, out_x, out_p, a)
-    return out_x, out_p
-
-
-def window_gains(run: FilterRun | None, times: np.ndarray, q_accel: float, q_dipole: float, lo: int
-                 ) -> np.ndarray | None:
-    """RTS gains of a batch start's last Gauss-Newton pass over its window,
-    samples ``lo .. end - 1`` ((end - lo, 12, 12)), for :func:`lead_fixed_lag`;
-    None where the pass is not at hand or a gain is not finite.  The gains
-    are the uninflated pass's, while the start's covariances are scaled by
-    ``max(1, chi2 / dof)``: the carried-back estimates are exact only where
-    the fit's reduced chi-square is at most 1 (review 14, finding 15)."""
-    if run is None or run.k0 > lo:
-        return None
-    g = rts_gains(run, times, q_accel, q_dipole)[lo - run.k0:]
-    return g.copy() if np.all(np.isfinite(g)) else None
-
-
-def lead_fixed_lag(run: FilterRun, times: np.ndarray, q_accel: float, q_dipole: float, lag: int, g: np.ndarray,
-                   out_x: np.ndarray, out_p: np.ndarray, a: int) -> None:
-    """The fixed-lag estimates of the batch start's window samples ``a ..
-    k0 - 1`` (in place in ``out_x``, ``out_p``): sample ``j`` gets the data
-    up to ``j + lag``, as every other sample does, not only the window's
-    (up to ``k0 - 1``).
-
-    With ``e = j + lag >= k0``, the filter's estimate at ``k0`` given the
-    samples up to ``e`` (the RTS recursion from ``e`` back to ``k0``) moves
-    the window's end by ``d_(k0-1) = G (x_(k0|e) - x^-_k0)``, ``G =
-    P_(k0-1) F^T (P^-_k0)^-1`` (the window's covariance at its end, the
-    filter's prior at ``k0``: the start's prediction of it), and the
-    window's samples by ``d_i = G_i d_(i+1)`` with the window's own RTS
-    gains ``G_i`` (:func:`window_gains`); the covariances by ``G (P_(k0|e) -
-    P^-_k0) G^T``, carried back the same way: the RTS recursion of a
-    smoothed trajectory that more data reach.  The offsets' consider term
-    is not carried into the window (as before).
-    """
-    k0 = run.k0
-    n = times.shape[0]
-    first, xl, pl, wg = run.lead
-    if wg.shape[0] != k0 - 1 - first:
-        return
-    f_end = transition(float(times[k0] - times[k0 - 1]))
-    pp0 = run.p_prior[k0]
-    try:
-        g_end = np.linalg.solve(pp0, f_end @ pl[-1]).T
-    except np.linalg.LinAlgError:
-        return
-    for j in range(max(a, k0 - lag), k0):
-        e = min(j + lag, n - 1)
-        xs, ps = run.x[e].copy(), run.p[e].copy()
-        for i in range(e - 1, k0 - 1, -1):
-            gi = g[i - k0]
-            xs = run.x[i] + gi @ (xs - run.x_prior[i + 1])
-            ps = run.p[i] + gi @ (ps - run.p_prior[i + 1]) @ gi.T
-        dx = g_end @ (xs - run.x_prior[k0])
-        dp = g_end @ (ps - pp0) @ g_end.T
-        for i in range(k0 - 2, j - 1, -1):
-            gi = wg[i - first]
-            dx = gi @ dx
-            dp = gi @ dp @ gi.T
-        pj = out_p[j] + dp
-        out_x[j] = out_x[j] + dx
-        out_p[j] = 0.5 * (pj + pj.T)
 
 
 STRONG = 20.0
@@ -1583,7 +1106,7 @@ def _whitened_voltages(shot: Shot, ch, x: np.ndarray, source: Measurement | None
         model, params, src = kernel_source(source, ch.noise)
     xs = np.ascontiguousarray(x, dtype=float)
     h = np.empty((xs.shape[0], coils.position.shape[0]))
-    _voltages(model, xs, params, src, h)
+    measure_states(model, xs, params, src, h)
     return h
 
 
@@ -3542,8 +3065,8 @@ def _inline_kernels(kernels: tuple) -> dict:
     return {k: copies[id(k)] for k in kernels}
 
 
-_INLINED = _inline_kernels((dipole_measurement, _measure, _whitened_hl, _normal_equations, _cholesky, _chol_repair,
-                            _forward, _forward_rows, _outlier_gate, _iekf_update, whiten_one, cv_predict,
+_INLINED = _inline_kernels((dipole_measurement, measure, _whitened_hl, _normal_equations, cholesky, chol_repair,
+                            forward, forward_rows, _outlier_gate, _iekf_update, whiten_one, cv_predict,
                             watch_push))
 """The inlined copies :func:`causal_block` calls (:func:`_inline_kernels`)."""
 _iekf_update_inline = _INLINED[_iekf_update]
@@ -3744,7 +3267,7 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
                 nu = -1
             elif m > 0 and nis == nis:
                 if update == 1:         # the plain UKF: its Jacobian at the prior mean
-                    _measure(DIPOLE, xp, scale, st.params, src, ws.si, ws.h, jac)
+                    measure(DIPOLE, xp, scale, st.params, src, ws.si, ws.h, jac)
                 for a in range(m):
                     col = use[a]
                     idx[a] = col
@@ -3962,7 +3485,7 @@ def _consider_update(s: np.ndarray, t: np.ndarray, hu: np.ndarray, hw: np.ndarra
     return s, t
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _consider_update_sqrt(s: np.ndarray, t: np.ndarray, lo: np.ndarray, um: np.ndarray, at: np.ndarray,
                           rw: np.ndarray, use: np.ndarray, m: int, scale: np.ndarray, p: np.ndarray,
                           sig2: np.ndarray) -> None:
@@ -3990,13 +3513,13 @@ def _consider_update_sqrt(s: np.ndarray, t: np.ndarray, lo: np.ndarray, um: np.n
         f = 1.0 / scale[i]
         for col in range(c):
             t[i, col] = s[i, col] * f
-    _forward_rows(lo, t, c)                 # L^-1 D^-1 S
+    forward_rows(lo, t, c)                 # L^-1 D^-1 S
     for a in range(m):
         col = use[a]
         f = rw[a]
         for i in range(n):
             t[i, col] -= f * at[i, a]       # - A^T R^-1/2 E
-    _forward_rows(um, t, c)                 # U^-1 (.)
+    forward_rows(um, t, c)                 # U^-1 (.)
     for i in range(n - 1, -1, -1):          # U^-T (.): back substitution, row by row
         for k in range(i + 1, n):
             f = um[k, i]
@@ -4073,7 +3596,7 @@ def _consider_run_model(times: np.ndarray, t_prev: float, sens: np.ndarray, x: n
     for i in range(m):
         if i > 0 or t_prev == t_prev:
             _consider_predict(times[i] - (times[i - 1] if i > 0 else t_prev), s)
-        _measure(model, x[i], one, params, src, si, h, jac)
+        measure(model, x[i], one, params, src, si, h, jac)
         nu = 0
         for col in range(c):
             if used[i, col]:
@@ -5228,724 +4751,6 @@ def consider_said(tr: Tracker, mode: str) -> str:
             "([ukf] consider_offsets = start)")
 
 
-# The causal filter with each coil's DC offset as a state ([ukf] offset_states): the augmented state y = (x, b),
-# 12 scaled kinematic states and C whitened offsets' corrections, updated by the Kalman update of the voltages, which
-# are linear in the offsets (_offsets_update). The Tracker runs it where offset_states_decision says so: the backlog
-# at a start by offsets_filter (offsets_run, from offset_states_prior), then the running samples by offsets_block,
-# the twin of causal_block with the augmented predict and update in place of the 12-state step. (A module of its own
-# in session 14's split, put back here: its kernels need ukf's, and the package keeps no import cycle and no private
-# name across modules: tests/test_layers.py.)
-
-
-def offset_states_update_said(update: str) -> str:
-    """What the track's ``auto_offset_states`` adds where the offsets are
-    states: the augmented update (:func:`offsets_filter`,
-    :func:`offsets_block`) is always the iterated EKF's, whatever
-    ``[ukf] update`` says.
-
-    Parameters
-    ----------
-    update : str
-        ``[ukf] update`` (``"ukf"`` or ``"iekf"``).
-
-    Returns
-    -------
-    str
-    """
-    return ("; the augmented update is the iterated EKF's" + ("" if update != "ukf" else
-                                                              " ([ukf] update = ukf not used on this path)"))
-
-
-# --------------------------------------------------------------------------
-# DC offsets as states of the running filter ([ukf] offset_states)
-
-@njit(**_JIT)
-def _offsets_predict(dt: float, q_accel: float, q_dipole: float, walk: float, scale: np.ndarray, y: np.ndarray,
-                     pa: np.ndarray, x12: np.ndarray, p12: np.ndarray, xo: np.ndarray, po: np.ndarray,
-                     tmp: np.ndarray) -> None:
-    """The augmented state's predict over ``dt``, in place: the kinematic
-    block by :func:`~magfilter.estimators.causal_kernel.cv_predict` (the
-    running filter's, scaled states), its cross block with the offsets
-    ``P_xb <- F P_xb``, the offsets constant (``P_bb`` plus ``walk dt`` on
-    its diagonal: a random walk of ``walk`` whitened units squared a
-    second).  ``x12``, ``p12``, ``xo``, ``po``, ``tmp`` are (12,) and
-    (12, 12) scratch."""
-    na = y.shape[0]
-    for i in range(12):
-        x12[i] = y[i]
-        for j in range(12):
-            p12[i, j] = pa[i, j]
-    cv_predict(dt, q_accel, q_dipole, scale, x12, p12, xo, po, tmp)
-    for i in range(12):
-        y[i] = xo[i]
-        for j in range(12):
-            pa[i, j] = po[i, j]
-    for i in range(12):
-        if i < 3 or 6 <= i < 9:
-            fib = dt * scale[i + 3] / scale[i]
-            for c in range(12, na):
-                pa[i, c] += fib * pa[i + 3, c]
-    for i in range(12):
-        for c in range(12, na):
-            pa[c, i] = pa[i, c]
-    if walk > 0.0:
-        for c in range(12, na):
-            pa[c, c] += walk * dt
-
-
-@njit(**_JIT)
-def _aug_gain(pa: np.ndarray, jac: np.ndarray, use: np.ndarray, m: int, gm: np.ndarray) -> None:
-    """``G = P H_a^T`` (12 + C, m) of the augmented update over the channels
-    ``use[:m]``: ``H_a`` is the point dipole's Jacobian ``jac`` (C, 12) in
-    the 12 states and the identity in the offsets."""
-    na = pa.shape[0]
-    for q in range(m):
-        c = use[q]
-        for i in range(na):
-            s = pa[i, 12 + c]
-            for j in range(12):
-                s += pa[i, j] * jac[c, j]
-            gm[i, q] = s
-
-
-@njit(**_JIT)
-def _aug_innovation_cov(gm: np.ndarray, jac: np.ndarray, use: np.ndarray, rr: np.ndarray, m: int,
-                        sm: np.ndarray) -> None:
-    """``S = H_a G + R`` (m, m) of the augmented update from :func:`_aug_gain`'s
-    ``G`` over the channels ``use[:m]`` (``R = diag rr``)."""
-    for q in range(m):
-        c = use[q]
-        for r in range(m):
-            s = gm[12 + c, r]
-            for j in range(12):
-                s += jac[c, j] * gm[j, r]
-            sm[q, r] = s
-        sm[q, q] += rr[q]
-
-
-@njit(**_JIT)
-def _offsets_update(model, params, src, zk, maskk, y, pa, scale, model_error, gate, n_iter, loo, rej, h, jac,
-                    si, use, rr, ee, gm, sm, ls, bm, w, yp, xl):
-    """The measurement update of the augmented state ``y = (x, b)`` (12
-    scaled kinematic states and C whitened offsets' corrections), in place:
-    ``z = h(x) + b + v``, ``v ~ N(0, R)``, ``R_c = 1 + (model_error h_c)^2``.
-    The voltages are linear in the offsets (``dz/db = I`` on the used
-    channels), so the update is the Kalman update of the augmented state
-    with the Jacobian ``H_a = [H, E]`` (``H`` the point dipole's at the
-    linearisation, ``E`` the used channels' rows of the identity), in
-    covariance form: ``G = P H_a^T`` (12 + C, m), ``S = H_a G + R``
-    (m, m), ``B = L_S^-1 G^T``, ``y += B^T L_S^-1 e``, ``P -= B^T B``;
-    at most ``n_iter`` Gauss-Newton (iterated EKF) steps ``y_(i+1) = y- + K_i
-    (z - g(y_i) - H_a,i (y- - y_i))``, ``g(y) = h(x) + E b``, while the first
-    step's information ``trace(H_a P H_a^T R^-1)`` is at least
-    :data:`~.ukf.ITERATE_INFO` and the last step is above :data:`~.ukf.STEP_TOL`
-    (squared, in posterior deviations of each component).  With ``P_bb = 0``
-    and ``P_xb = 0`` it is the running filter's iterated update
-    (:func:`~.ukf._iekf_update`) in another factorisation.
-
-    The gates are the running filter's, on the augmented innovation
-    covariance: a channel whose ``|e_c| / sqrt(S_cc)`` exceeds ``gate`` is
-    left out (all at once), then, with ``loo``, the conditional gate of
-    :func:`~.ukf._outlier_gate` (the worst leave-one-out residual ``|(S^-1 e)_q| /
-    sqrt((S^-1)_qq)`` beyond ``gate`` left out, one at a time, channels of
-    ``R_q (S^-1)_qq`` below :data:`~.ukf.LEVERAGE_TOL` not tested; none once the
-    whole NIS is inside the gate).  Scratch: ``h`` (C,), ``jac`` (C, 12),
-    ``si`` (12,), ``use`` (C,) int, ``rr``, ``ee`` (C,), ``gm`` (12 + C, C),
-    ``sm``, ``ls`` (C, C), ``bm`` (C, 12 + C), ``w`` (C,), ``yp``, ``xl``
-    (12 + C,).  Returns ``(nis, channels used, repairs)``."""
-    na = y.shape[0]
-    nc = zk.shape[0]
-    for j in range(na):
-        yp[j] = y[j]
-        xl[j] = y[j]
-    _measure(model, xl[:12], scale, params, src, si, h, jac)
-    m = 0
-    for c in range(nc):
-        if maskk[c]:
-            use[m] = c
-            m += 1
-    # G = P H_a^T and S = H_a G + R over the usable channels, innovations e = z - h - b
-    for q in range(m):
-        c = use[q]
-        rr[q] = 1.0 + (model_error * h[c]) ** 2
-        ee[q] = zk[c] - h[c] - yp[12 + c]
-    _aug_gain(pa, jac, use, m, gm)
-    _aug_innovation_cov(gm, jac, use, rr, m, sm)
-    # the per-channel gate, all channels at once
-    kept = 0
-    for q in range(m):
-        if abs(ee[q]) > gate * math.sqrt(sm[q, q]):
-            rej[use[q]] = True
-            continue
-        if kept != q:
-            use[kept] = use[q]
-            rr[kept] = rr[q]
-            ee[kept] = ee[q]
-            for i in range(na):
-                gm[i, kept] = gm[i, q]
-        kept += 1
-    if kept != m:
-        _aug_innovation_cov(gm, jac, use, rr, kept, sm)
-        m = kept
-    repairs = 0
-    while True:
-        if m == 0:
-            return np.nan, 0, repairs
-        sq = sm[:m, :m]
-        lq = ls[:m, :m]
-        if not _cholesky(sq, lq):
-            return np.nan, m, repairs + 1
-        _forward(lq, ee[:m], w[:m])
-        nis = 0.0
-        for q in range(m):
-            nis += w[q] * w[q]
-        if not loo or m <= 1 or nis <= 0.999999 * gate * gate:
-            break
-        # the leave-one-out residuals: a = S^-1 e = L^-T w, (S^-1)_qq = |column q of L^-1|^2
-        for q in range(m):               # bm[:m, :m] = L^-1, column by column
-            for r in range(m):
-                bm[r, q] = 1.0 if r == q else 0.0
-        _forward_rows(lq, bm[:m, :m], m)
-        worst = -1
-        top = gate
-        for q in range(m):
-            a = 0.0
-            dq = 0.0
-            for r in range(q, m):
-                a += bm[r, q] * w[r]
-                dq += bm[r, q] * bm[r, q]
-            if rr[q] * dq < LEVERAGE_TOL:
-                continue
-            t = abs(a) / math.sqrt(dq)
-            if t > top:
-                top = t
-                worst = q
-        if worst < 0:
-            break
-        rej[use[worst]] = True
-        for q in range(worst, m - 1):
-            use[q] = use[q + 1]
-            rr[q] = rr[q + 1]
-            ee[q] = ee[q + 1]
-            for i in range(na):
-                gm[i, q] = gm[i, q + 1]
-            for r in range(worst):
-                sm[q, r] = sm[q + 1, r]
-                sm[r, q] = sm[r, q + 1]
-            for r in range(worst, m - 1):
-                sm[q, r] = sm[q + 1, r + 1]
-        m -= 1
-    info = 0.0
-    for q in range(m):
-        info += (sm[q, q] - rr[q]) / rr[q]
-    steps = n_iter if info >= ITERATE_INFO else 1
-    it = 0
-    while True:
-        # B = L_S^-1 G^T (m, 12 + C); the step y = y- + B^T L_S^-1 e
-        for q in range(m):
-            for i in range(na):
-                bm[q, i] = gm[i, q]
-        _forward_rows(lq, bm[:m], na)
-        _forward(lq, ee[:m], w[:m])
-        for i in range(na):
-            s = yp[i]
-            for q in range(m):
-                s += bm[q, i] * w[q]
-            xl[i] = s
-        it += 1
-        if it >= steps:
-            break
-        # relinearise at the new iterate: e = z - g(y_i) - H_a (y- - y_i), G and S from the prior
-        step = 0.0
-        for i in range(na):
-            d = xl[i] - y[i]
-            v = pa[i, i]
-            for q in range(m):
-                v -= bm[q, i] * bm[q, i]
-            step += d * d / v if v > 0.0 else 0.0
-            y[i] = xl[i]
-        if step < STEP_TOL:
-            break
-        _measure(model, xl[:12], scale, params, src, si, h, jac)
-        for q in range(m):
-            c = use[q]
-            rr[q] = 1.0 + (model_error * h[c]) ** 2
-            s = zk[c] - h[c] - xl[12 + c]
-            for j in range(12):
-                s -= jac[c, j] * (yp[j] - xl[j])
-            ee[q] = s - (yp[12 + c] - xl[12 + c])
-        _aug_gain(pa, jac, use, m, gm)
-        _aug_innovation_cov(gm, jac, use, rr, m, sm)
-        if not _cholesky(sm[:m, :m], lq):
-            repairs += 1
-            break
-    for i in range(na):
-        y[i] = xl[i]
-    # P = P- - B^T B (lower triangle, mirrored)
-    for i in range(na):
-        for j in range(i + 1):
-            s = 0.0
-            for q in range(m):
-                s += bm[q, i] * bm[q, j]
-            v = pa[i, j] - s
-            pa[i, j] = v
-            pa[j, i] = v
-    return nis, m, repairs
-
-
-@njit(cache=True)
-def _aug_work(nc: int, na: int) -> tuple:
-    """The scratch of :func:`_offsets_update` and :func:`_offsets_predict`
-    for ``nc`` channels and ``na = 12 + nc`` augmented states, in their
-    argument order: ``h``, ``jac``, ``si``, ``use``, ``rr``, ``ee``, ``w``,
-    ``gm``, ``sm``, ``ls``, ``bm``, ``yp``, ``xl``, then the predict's
-    ``x12``, ``xo``, ``p12``, ``po``, ``tmp``."""
-    h, jac, si = np.empty(nc), np.empty((nc, 12)), np.empty(12)
-    use = np.empty(nc, np.int64)
-    rr, ee, w = np.empty(nc), np.empty(nc), np.empty(nc)
-    gm, sm, ls, bm = np.empty((na, nc)), np.empty((nc, nc)), np.empty((nc, nc)), np.empty((nc, na))
-    yp, xl = np.empty(na), np.empty(na)
-    x12, xo = np.empty(12), np.empty(12)
-    p12, po, tmp = np.empty((12, 12)), np.empty((12, 12)), np.empty((12, 12))
-    return h, jac, si, use, rr, ee, w, gm, sm, ls, bm, yp, xl, x12, xo, p12, po, tmp
-
-
-@njit(cache=True)
-def offsets_run(model, params, src, dts, z, mask, y, pa, scale, q_accel, q_dipole, walk, model_error, gate, n_iter,
-                loo, xs, ps, rej, nis, used) -> int:
-    """The filter with the offsets as states over samples already whitened
-    (``z``, ``mask`` (M, C), as :meth:`~magfilter.measurement.Observations.whiten`
-    gives them): sample ``k`` predicted over ``dts[k]`` (none where NaN:
-    ``y``, ``pa`` are then that sample's prior) and updated
-    (:func:`_offsets_predict`, :func:`_offsets_update`); the augmented mean
-    ``y`` (12 + C,) and covariance ``pa`` (scaled states, whitened offsets)
-    in place, the kinematic posterior (SI) into ``xs`` (M, 12), ``ps`` (M,
-    12, 12), the gated channels, NIS and channels used into ``rej``, ``nis``,
-    ``used``.  The :class:`~.ukf.Tracker`'s backlog at a start, and the tests'
-    (any measurement model of :func:`~.ukf._measure`).  Returns the repairs."""
-    nc = z.shape[1]
-    na = y.shape[0]
-    h, jac, si, use, rr, ee, w, gm, sm, ls, bm, yp, xl, x12, xo, p12, po, tmp = _aug_work(nc, na)
-    rep = 0
-    for k in range(z.shape[0]):
-        if dts[k] == dts[k]:
-            _offsets_predict(dts[k], q_accel, q_dipole, walk, scale, y, pa, x12, p12, xo, po, tmp)
-        for c in range(nc):
-            rej[k, c] = False
-        nk, mk, r = _offsets_update(model, params, src, z[k], mask[k], y, pa, scale, model_error, gate, n_iter,
-                                    loo, rej[k], h, jac, si, use, rr, ee, gm, sm, ls, bm, w, yp, xl)
-        nis[k] = nk
-        used[k] = mk
-        rep += r
-        for i in range(12):
-            xs[k, i] = y[i] * scale[i]
-            for j in range(12):
-                ps[k, i, j] = pa[i, j] * (scale[i] * scale[j])
-    return rep
-
-
-@njit(cache=True)
-def offsets_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray,
-                  y: np.ndarray, pa: np.ndarray, walk: float, xb: np.ndarray, pb: np.ndarray, rb: np.ndarray,
-                  nisb: np.ndarray, usedb: np.ndarray, row0: int) -> tuple[int, int, bool]:
-    """:func:`~.ukf.causal_block` with the offsets as states (``[ukf]
-    offset_states``): per sample the causal whitening of the compiled
-    step's state (``fbuf``, ``ibuf``: the Observations, point dipole, the
-    divergence watch), then :func:`_offsets_predict` and
-    :func:`_offsets_update` (with the conditional gate) on the augmented
-    mean ``y`` and covariance ``pa`` (in place) instead of the 12-state
-    step; the same outputs and returns as :func:`~.ukf.causal_block`.  The
-    published covariance is the kinematic block of the augmented one: it
-    carries the offsets' error, so no consider term is added on this path.
-    Not real time at 30 coils (the update is O((12 + C) C^2) a sample)."""
-    st, _ = state_views(fbuf, ibuf)
-    nc = st.offset.shape[0]
-    na = y.shape[0]
-    n_iter = ibuf[4]
-    q_accel, q_dipole, model_error, gate = st.consts[0], st.consts[1], st.consts[2], st.consts[3]
-    scale = st.scale
-    z, mask = np.empty(nc), np.empty(nc, np.bool_)
-    h, jac, si, use, rr, ee, w, gm, sm, ls, bm, yp, xl, x12, xo, p12, po, tmp = _aug_work(nc, na)
-    e0 = z[:0]
-    src = Source(np.int64(0), e0.reshape((1, 0)), e0.reshape((0, 1, 3)), e0.reshape((0, 1)), e0.reshape((0, 3)),
-                 e0, e0.reshape((1, 0, 0)), e0, e0.reshape((0, 12)))
-    rep = 0
-    for i0 in range(times.shape[0]):
-        row = row0 + i0
-        whiten_one(v[i0], st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
-        dt = times[i0] - (t_prev if i0 == 0 else times[i0 - 1])
-        _offsets_predict(dt, q_accel, q_dipole, walk, scale, y, pa, x12, p12, xo, po, tmp)
-        rej = rb[row]
-        for c in range(nc):
-            rej[c] = False
-        nis, m, r = _offsets_update(DIPOLE, st.params, src, z, mask, y, pa, scale, model_error, gate, n_iter, True,
-                                    rej, h, jac, si, use, rr, ee, gm, sm, ls, bm, w, yp, xl)
-        x_si = xb[row]
-        p_si = pb[row]
-        for i in range(12):
-            st.x[i] = y[i]
-            x_si[i] = y[i] * scale[i]
-        for i in range(12):
-            for j in range(12):
-                st.p[i, j] = pa[i, j]
-                p_si[i, j] = pa[i, j] * (scale[i] * scale[j])
-        nisb[i0] = nis
-        usedb[i0] = m
-        rep += r
-        if watch_push(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound):
-            return i0 + 1, rep, True
-    return times.shape[0], rep, False
-
-
-OFFSET_STATES_INFLATION = 1.0
-"""The factor on the std of the batch start's offsets (its joint
-Gauss-Newton covariance with the state) that the filter with the offsets as
-states starts from (:func:`offset_states_prior`); where the offsets are
-taken as exact the start's std is widened by :data:`~.ukf.START_OFFSETS_INFLATION`
-instead."""
-
-OFFSET_STATES_WALK = 0.0
-"""Random walk of the offsets as states, whitened units squared a second
-(0: constant offsets, as every other estimator here takes them)."""
-
-
-def offset_states_decision(mode: str, ch, info: dict, offline: bool) -> tuple[bool, str]:
-    """Whether the causal filter carries the offsets as states (``[ukf]
-    offset_states``), and why, in words (the track's ``auto_offset_states``).
-
-    ``auto``: on in ``track --method ukf``'s whole-record run
-    (``offline``, :func:`~.ukf.causal_run`) where the offsets in force are the
-    batch start's estimates (no pre-trigger measured them: their error is
-    the late record's systematic, hard_records_notes.md session 13); off
-    where a pre-trigger's mean is in force, and off in a running
-    :class:`~.ukf.Tracker` (``magfilter stream``: the augmented update,
-    O((12 + C) C^2) a sample, is not real time at 30 coils).
-
-    Parameters
-    ----------
-    mode : {'auto', 'on', 'off'}
-    ch : Channels
-        The channels the start runs with (``offset_kind``).
-    info : dict
-        The start's info (``init_offsets_V`` where the batch start estimated the offsets).
-    offline : bool
-        Whether the Tracker is :func:`~.ukf.causal_run`'s.
-
-    Returns
-    -------
-    (bool, str)
-    """
-    kind = str(ch.offset_kind)
-    batch = kind == "batch start" and "init_offsets_V" in info
-    if mode == "on":
-        return True, f"on ([ukf] offset_states = on): each coil's offset a state of the filter, from the {kind}'s"
-    if mode == "off":
-        return False, "off ([ukf] offset_states = off): the offsets taken as exact, their error in the noise"
-    if not offline:
-        return False, ("off (auto, running Tracker: the augmented update is not real time at 30 coils); the "
-                       "offsets taken as exact, their error in the noise")
-    if batch and ch.noise_floored:
-        # hard_records late, noise 0, seed 0 (s13figs, 245ce19): RMSE 0.11-0.85x off's but coverage
-        # complex_manoeuvre offsets 0.53 -> 0.13, straight_yaw all 1.00 -> 0.00: the bands are the product
-        return False, ("off (auto): the offsets are the batch start's estimates, but the noise is at its floor (a "
-                       "noise-free record, where the states' bands are not honest); the offsets taken as exact, "
-                       "their error in the noise")
-    if batch:
-        return True, ("on (auto): the offsets are the batch start's estimates (no pre-trigger measured them); "
-                      "each coil's offset a state of the filter from the start's joint covariance, no consider term")
-    return False, f"off (auto): the offsets are the {kind}'s, taken as exact, their error in the noise"
-
-
-def offset_states_prior(ch, info: dict, init: tuple, offset_prior: float) -> tuple[np.ndarray, np.ndarray]:
-    """The augmented prior ``(y0, P0)`` of the filter with the offsets as
-    states at the start ``init = (k0, x0, p0)``: scaled states
-    (:func:`~magfilter.models.state_scale` of ``x0``) and the offsets'
-    corrections in whitened units (mean 0: the offsets in force are the
-    estimate).
-
-    After a batch start that estimated the offsets (``offset_kind`` ``batch
-    start``) its joint posterior: ``P_bb`` the fit's offsets' covariance
-    (``init_offsets_cov``, times :data:`OFFSET_STATES_INFLATION` squared),
-    ``P_xb = R P_bb`` with ``R`` the start state's response to them
-    (``init_offsets_response``; the fit's mean conditional on the offsets
-    moves by ``R`` per unit), ``P_xx = p0`` (which carries ``R P_bb R^T``
-    already; the inflation's excess is added); a coil the fit had no
-    sample of gets ``offset_prior`` deviations.  Otherwise the offsets'
-    ``offset_std`` (a pre-trigger's mean: ``noise / sqrt(n)``), or
-    ``offset_prior`` deviations where there is none, uncorrelated with the
-    state.
-
-    Parameters
-    ----------
-    ch : Channels
-        The channels the filter runs with (no offset noise).
-    info : dict
-        The start's info.
-    init : (k0, x0, p0)
-    offset_prior : float
-        ``[ukf] offset_prior``, noise deviations.
-
-    Returns
-    -------
-    y0 : (12 + C,) array
-    p0 : (12 + C, 12 + C) array
-    """
-    _, x0, p0 = init
-    sc = state_scale(x0)
-    c = ch.noise.size
-    pa = np.zeros((12 + c, 12 + c))
-    pa[:12, :12] = p0 / np.outer(sc, sc)
-    if ch.offset_kind == "batch start" and "init_offsets_cov" in info:
-        # a wide start (Tracker._passed_batch) is no longer widened blindly: the whole-record run checks the
-        # start's offsets against the record after it and widens where they fail (start_check, session 14)
-        f2 = OFFSET_STATES_INFLATION ** 2
-        cov = np.asarray(info["init_offsets_cov"], float)
-        r = np.asarray(info["init_offsets_response"], float) / sc[:, None]
-        pbb = f2 * cov
-        none = np.diag(cov) <= 0.0
-        pbb[none, :] = 0.0
-        pbb[:, none] = 0.0
-        pbb[none, none] = offset_prior ** 2
-        pxb = r @ (f2 * cov)
-        pa[:12, :12] += (f2 - 1.0) * (r @ cov @ r.T)
-        pa[:12, 12:] = pxb
-        pa[12:, :12] = pxb.T
-        pa[12:, 12:] = pbb
-    else:
-        std = np.full(c, float(offset_prior))
-        if ch.offset_std is not None:
-            got = np.isfinite(ch.offset_std)
-            std[got] = np.asarray(ch.offset_std, float)[got] / ch.noise[got]
-        pa[12:, 12:] = np.diag(std ** 2)
-    pa = 0.5 * (pa + pa.T)
-    return np.r_[x0 / sc, np.zeros(c)], pa
-
-
-def offsets_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple, ch, zmask: tuple, y0: np.ndarray,
-                   p0: np.ndarray, model_error: float, gate: float, iterations: int
-                   ) -> tuple[FilterRun, tuple[np.ndarray, np.ndarray, float]]:
-    """The filter with the offsets as states over a shot from ``init``
-    (:func:`offsets_run`, point dipole, conditional gate): the
-    :class:`~.ukf.Tracker`'s backlog at a start.
-
-    Parameters
-    ----------
-    shot : Shot
-    q_accel, q_dipole : float
-    init : (k0, x0, p0)
-        First sample and its prior (the kinematic part of ``y0``, ``p0``).
-    ch : Channels
-        Offsets and noise the voltages are whitened with (``zmask``'s).
-    zmask : (z, mask)
-        Whitened voltages and usable samples, (N, C) each.
-    y0, p0 : arrays
-        The augmented prior at ``k0`` (:func:`offset_states_prior`).
-    model_error, gate : float
-    iterations : int
-        Gauss-Newton steps of the update.
-
-    Returns
-    -------
-    run : FilterRun
-        Kinematic posteriors (SI) from ``k0``; priors and log-likelihood NaN.
-    state : (y, P, walk)
-        The augmented posterior at the last sample, and the offsets' walk
-        (:data:`OFFSET_STATES_WALK`): the running state.
-    """
-    k0, x0, _ = init
-    z, mask = zmask
-    n, c = z.shape
-    sc = state_scale(x0)
-    coils = shot.coils
-    params = measurement_params(coils.position, coils.axis, coils.sensitivity / ch.noise)
-    dts = np.r_[np.nan, np.diff(shot.time[k0:])]
-    x = np.full((n, 12), np.nan)
-    p = np.full((n, 12, 12), np.nan)
-    rej = np.zeros((n, c), bool)
-    nis = np.full(n, np.nan)
-    used = np.zeros(n, np.int64)
-    y, pa = np.array(y0, float), np.ascontiguousarray(p0, dtype=float).copy()
-    rep = offsets_run(DIPOLE, params, NO_SOURCE, dts, np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:]),
-                      y, pa, sc, float(q_accel), float(q_dipole), OFFSET_STATES_WALK, float(model_error),
-                      float(gate), int(iterations), True, x[k0:], p[k0:], rej[k0:], nis[k0:], used[k0:])
-    processed = np.zeros(n, bool)
-    processed[k0:] = True
-    run = FilterRun(x, p, np.full_like(x, np.nan), np.full_like(p, np.nan), nis, used.astype(float),
-                    np.full(n, np.nan), rej, processed, k0, int(rep))
-    return run, (y, pa, OFFSET_STATES_WALK)
-
-
-# The batch start's offsets checked against the record after it (start_offsets_checked). Where the causal filter
-# carries the DC offsets as states from a batch start (offset_states_decision: track --method ukf's whole-record run
-# on a record without a pre-trigger), the offsets' prior is the start's fit's covariance, which at a weak signal can
-# be far too narrow (complex_manoeuvre late 0.1 %, seed 3: the start's offsets 3.4 of the fit's std off). The
-# innovations do not show it (NIS / dof 0.57-0.99 over 8-512 samples; the state takes up what the offsets' error does
-# to the voltages while the projectile is far); what the record says about the offsets does: a consistent filter's
-# offsets at the record's end b_1 differ from the start's b_0 with covariance P_0 - P_1, so T = d^T (P_0 - P_1)^-1 d
-# is chi-square (offsets_update_stat). Where it fails (START_CHECK_PROB) the offsets' prior is widened by T / dof and
-# tested again (at most START_CHECK_ROUNDS times). The test reads the whole record after the start (the Tracker's
-# lookahead): the whole-record run's, not a running stream's.
-
-
-START_CHECK_PROB = 0.999
-"""The test's level: the start's offsets' prior fails where ``T`` exceeds
-this quantile of its chi-square (straight_yaw and sand_target late 0.1 %,
-offsets and all, seeds 0-2: tails 0.12-0.99; the complex_manoeuvre rows
-under 0.90 coverage: 2e-5 and below)."""
-
-START_CHECK_LEARNT = 0.05
-"""The test's directions: those of the offsets in which the record took at
-least this fraction of the prior's variance (elsewhere ``P_0 - P_1`` is
-too small to divide by, and the data say nothing)."""
-
-START_CHECK_ROUNDS = 4
-"""At most this many widenings of a failing prior (each by the test's
-``T / dof`` on the prior before)."""
-
-
-@njit(cache=True)
-def _offsets_after(params, src, dts, z, mask, y, pa, scale, q_accel, q_dipole, walk, model_error, gate,
-                   n_iter) -> None:
-    """The filter with the offsets as states over ``z``, ``mask`` (M, C)
-    from the prior ``y``, ``pa`` (in place: the posterior at the last
-    sample), predict over ``dts`` (none where NaN) and update as
-    :func:`~magfilter.estimators.ukf.offsets_run` does (the conditional
-    gate), without its outputs."""
-    nc = z.shape[1]
-    h, jac, si, use, rr, ee, w, gm, sm, ls, bm, yp, xl, x12, xo, p12, po, tmp = _aug_work(nc, y.shape[0])
-    rej = np.zeros(nc, np.bool_)
-    for k in range(z.shape[0]):
-        if dts[k] == dts[k]:
-            _offsets_predict(dts[k], q_accel, q_dipole, walk, scale, y, pa, x12, p12, xo, po, tmp)
-        for c in range(nc):
-            rej[c] = False
-        _offsets_update(DIPOLE, params, src, z[k], mask[k], y, pa, scale, model_error, gate, n_iter, True, rej, h,
-                        jac, si, use, rr, ee, gm, sm, ls, bm, w, yp, xl)
-
-
-def offsets_update_stat(d: np.ndarray, p0: np.ndarray, p1: np.ndarray,
-                        learnt: float = START_CHECK_LEARNT) -> tuple[float, int]:
-    """The offsets' update ``d = b_1 - b_0`` (C,) against its covariance
-    ``p0 - p1`` (the prior's less the posterior's), in the directions where
-    the data took at least ``learnt`` of the prior's variance (the
-    generalised eigenproblem ``(p0 - p1) v = lam p0 v``, ``lam >= learnt``;
-    coils of zero prior variance left out): ``T`` and those directions'
-    count (0, and ``T`` NaN, where there is none, or where ``d`` or ``p1``
-    is not finite)."""
-    on = np.diag(p0) > 0.0
-    if not on.any() or not (np.all(np.isfinite(d)) and np.all(np.isfinite(p1))):
-        return float("nan"), 0       # (also where the check's filter run did not stay finite)
-    a, b = p0[np.ix_(on, on)], p1[np.ix_(on, on)]
-    lam, v = eigh(0.5 * ((a - b) + (a - b).T), 0.5 * (a + a.T))
-    keep = lam >= learnt
-    if not keep.any():
-        return float("nan"), 0
-    u = v[:, keep].T @ d[on]          # (v^T p0 v = I: each component's variance under p0 - p1 is its lam)
-    return float(np.sum(u * u / lam[keep])), int(keep.sum())
-
-
-def offsets_test(shot, fch, k0: int, y0: np.ndarray, pa0: np.ndarray, scale: np.ndarray, q_accel: float,
-                 q_dipole: float, walk: float, model_error: float, gate: float, iterations: int) -> dict:
-    """:func:`offsets_update_stat` of the filter with the offsets as states
-    run from its prior ``y0``, ``pa0`` (scaled by ``scale``, as
-    :func:`~magfilter.estimators.ukf.offsets_filter` runs it) at sample
-    ``k0`` to the record's end, on the record's causal whitening from its
-    first sample (a Tracker's masks are those of the whole record).
-
-    Returns
-    -------
-    dict
-        ``stat`` (``T``), ``dof``, ``p`` (its chi-square tail; NaN where
-        there is no direction to test), ``samples`` (after the start).
-    """
-    z, mask = Observations(shot.coils, fch).whiten(shot.voltage)
-    coils = shot.coils
-    params = measurement_params(coils.position, coils.axis, coils.sensitivity / fch.noise)
-    dts = np.r_[np.nan, np.diff(shot.time[k0:])]
-    y, pa = np.array(y0, float), np.ascontiguousarray(pa0, dtype=float).copy()
-    _offsets_after(params, NO_SOURCE, dts, np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:]), y, pa,
-                   np.asarray(scale, float), float(q_accel), float(q_dipole), float(walk), float(model_error),
-                   float(gate), int(iterations))
-    stat, dof = offsets_update_stat(y[12:] - np.asarray(y0, float)[12:], np.asarray(pa0)[12:, 12:], pa[12:, 12:])
-    return {"stat": stat, "dof": dof, "p": float(chi2.sf(stat, dof)) if dof else float("nan"),
-            "samples": int(shot.n_samples - k0)}
-
-
-def widened_offsets_prior(pa0: np.ndarray, known: np.ndarray, f2: float) -> np.ndarray:
-    """The augmented prior covariance ``pa0`` (12 scaled states, then the
-    C whitened offsets: :func:`~magfilter.estimators.ukf.offset_states_prior`)
-    with the offsets of the coils ``known`` (C,) bool widened ``f2`` times in
-    variance: ``P_bb`` and ``P_xb`` times ``f2``, ``P_xx`` plus ``(f2 - 1)
-    P_xb P_bb^-1 P_bx``, so that the state given the offsets is as before and
-    only the offsets' spread (and what it moves of the state) is wider.  The
-    other coils (no sample in the start's fit: their own prior) are kept."""
-    idx = 12 + np.flatnonzero(known)
-    out = np.array(pa0, float)
-    if idx.size == 0 or f2 <= 1.0:
-        return out
-    b = out[np.ix_(idx, idx)]
-    x = out[:12, idx]
-    out[:12, :12] += (f2 - 1.0) * (x @ np.linalg.solve(b, x.T))
-    out[np.ix_(idx, idx)] = f2 * b
-    out[:12, idx] = f2 * x
-    out[idx, :12] = f2 * x.T
-    return 0.5 * (out + out.T)
-
-
-def start_offsets_checked(record, fch, k0: int, init: tuple, y0: np.ndarray, pa0: np.ndarray, info: dict,
-                          q_accel: float, q_dipole: float, model_error: float, gate: float, iterations: int
-                          ) -> tuple[np.ndarray, dict, str]:
-    """The check of the batch start's offsets (the module's docstring) at
-    the start ``init`` (record sample ``k0``) on ``record``: where
-    :func:`offsets_test` fails at :data:`START_CHECK_PROB`, the offsets'
-    prior is widened by its ``T / dof`` (:func:`widened_offsets_prior`) and
-    tested again, at most :data:`START_CHECK_ROUNDS` times.
-
-    Returns
-    -------
-    pa : array
-        The prior covariance to start from (``pa0`` where the check passes or is not made).
-    figures : dict
-        The track's ``start_offsets_check_*`` attrs: the first test's ``T``,
-        ``dof``, ``p``, the last one's ``p`` and the widening (std factor; 1
-        where none); empty where the check is not made.
-    said : str
-        The decision in words (the track's ``auto_start_offsets_check``).
-    """
-    if "init_offsets_cov" not in info:
-        return pa0, {}, "not made: the offsets in force are not a batch start's estimates"
-    scale = state_scale(init[1])
-    known = np.diag(np.asarray(info["init_offsets_cov"], float)) > 0.0
-
-    def test(pa: np.ndarray) -> dict:
-        return offsets_test(record, fch, k0, y0, pa, scale, q_accel, q_dipole, OFFSET_STATES_WALK, model_error,
-                            gate, iterations)
-
-    level = 1.0 - float(START_CHECK_PROB)
-    first = last = test(pa0)
-    if not first["dof"]:
-        return pa0, {}, (f"not made: the {first['samples']} samples after the start took less than "
-                         f"{START_CHECK_LEARNT:g} of the offsets' prior variance in every direction (or the "
-                         "check's filter run did not stay finite)")
-    said = (f"the offsets' update over the {first['samples']} samples after the start against its covariance, "
-            f"T = {first['stat']:.1f} on {first['dof']} directions (chi-square tail p = {first['p']:.2g}, level "
-            f"{level:g})")
-    pa, f2, rounds = pa0, 1.0, 0
-    while last["p"] < level and rounds < START_CHECK_ROUNDS:
-        f2 *= max(last["stat"] / last["dof"], 1.0)
-        pa = widened_offsets_prior(pa0, known, f2)
-        last = test(pa)
-        rounds += 1
-    figures = {"start_offsets_check_T": first["stat"], "start_offsets_check_dof": first["dof"],
-               "start_offsets_check_p": first["p"], "start_offsets_check_p_after": last["p"],
-               "start_offsets_widened": float(np.sqrt(f2))}
-    if not rounds:
-        return pa0, figures, "passed: " + said + "; the start's offsets' prior kept"
-    return pa, figures, ("failed: " + said + f"; the offsets' prior widened {np.sqrt(f2):.3g}x in std ({rounds} "
-                         f"round(s) of T / dof; then p = {last['p']:.2g}) and the filter run from the start on it "
-                         "(the check reads the record after the start: whole-record run only)")
-
-
 # The same check made causally (a running Tracker: magfilter stream, with the offsets as states). A stream has no
 # record after the start to read, so the statistic of offsets_update_stat is taken on the running filter's own
 # offsets at looks j = 0, 1, ... made once CAUSAL_CHECK_FIRST * 2**j samples have been filtered after the start
@@ -6109,4 +4914,3 @@ class CausalStartCheck:
                 f"prior widened {np.sqrt(self.f2):.3g}x in std in all (then p = {fails[-1]['p_after']:.2g}); the "
                 f"estimates published before are not filtered again; {len(fails)} of {len(self.looks)} look(s) "
                 f"failed, " + tail)
-

@@ -1,0 +1,750 @@
+"""The causal filter with each coil's DC offset as a state (``[ukf] offset_states``) and the batch start's
+offsets check (:func:`start_offsets_checked`).
+
+The :class:`magfilter.estimators.ukf.Tracker` runs it where :func:`offset_states_decision` says so; its
+kernels are built on :mod:`magfilter.estimators.filter_kernels`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from scipy.linalg import eigh
+from scipy.stats import chi2
+
+from ..data import Shot
+from ..measurement import Observations
+from ..models import state_scale
+from ..physics import measurement_params
+from .causal_kernel import cv_predict, state_views, watch_push, whiten_one
+from .filter_kernels import (
+    DIPOLE,
+    ITERATE_INFO,
+    JIT,
+    LEVERAGE_TOL,
+    NO_SOURCE,
+    STEP_TOL,
+    FilterRun,
+    Source,
+    cholesky,
+    forward,
+    forward_rows,
+    measure,
+)
+
+# The causal filter with each coil's DC offset as a state ([ukf] offset_states): the augmented state y = (x, b),
+# 12 scaled kinematic states and C whitened offsets' corrections, updated by the Kalman update of the voltages, which
+# are linear in the offsets (_offsets_update). The Tracker runs it where offset_states_decision says so: the backlog
+# at a start by offsets_filter (offsets_run, from offset_states_prior), then the running samples by offsets_block,
+# the twin of causal_block with the augmented predict and update in place of the 12-state step.
+
+
+def offset_states_update_said(update: str) -> str:
+    """What the track's ``auto_offset_states`` adds where the offsets are
+    states: the augmented update (:func:`offsets_filter`,
+    :func:`offsets_block`) is always the iterated EKF's, whatever
+    ``[ukf] update`` says.
+
+    Parameters
+    ----------
+    update : str
+        ``[ukf] update`` (``"ukf"`` or ``"iekf"``).
+
+    Returns
+    -------
+    str
+    """
+    return ("; the augmented update is the iterated EKF's" + ("" if update != "ukf" else
+                                                              " ([ukf] update = ukf not used on this path)"))
+
+
+# --------------------------------------------------------------------------
+# DC offsets as states of the running filter ([ukf] offset_states)
+
+@njit(**JIT)
+def _offsets_predict(dt: float, q_accel: float, q_dipole: float, walk: float, scale: np.ndarray, y: np.ndarray,
+                     pa: np.ndarray, x12: np.ndarray, p12: np.ndarray, xo: np.ndarray, po: np.ndarray,
+                     tmp: np.ndarray) -> None:
+    """The augmented state's predict over ``dt``, in place: the kinematic
+    block by :func:`~magfilter.estimators.causal_kernel.cv_predict` (the
+    running filter's, scaled states), its cross block with the offsets
+    ``P_xb <- F P_xb``, the offsets constant (``P_bb`` plus ``walk dt`` on
+    its diagonal: a random walk of ``walk`` whitened units squared a
+    second).  ``x12``, ``p12``, ``xo``, ``po``, ``tmp`` are (12,) and
+    (12, 12) scratch."""
+    na = y.shape[0]
+    for i in range(12):
+        x12[i] = y[i]
+        for j in range(12):
+            p12[i, j] = pa[i, j]
+    cv_predict(dt, q_accel, q_dipole, scale, x12, p12, xo, po, tmp)
+    for i in range(12):
+        y[i] = xo[i]
+        for j in range(12):
+            pa[i, j] = po[i, j]
+    for i in range(12):
+        if i < 3 or 6 <= i < 9:
+            fib = dt * scale[i + 3] / scale[i]
+            for c in range(12, na):
+                pa[i, c] += fib * pa[i + 3, c]
+    for i in range(12):
+        for c in range(12, na):
+            pa[c, i] = pa[i, c]
+    if walk > 0.0:
+        for c in range(12, na):
+            pa[c, c] += walk * dt
+
+
+@njit(**JIT)
+def _aug_gain(pa: np.ndarray, jac: np.ndarray, use: np.ndarray, m: int, gm: np.ndarray) -> None:
+    """``G = P H_a^T`` (12 + C, m) of the augmented update over the channels
+    ``use[:m]``: ``H_a`` is the point dipole's Jacobian ``jac`` (C, 12) in
+    the 12 states and the identity in the offsets."""
+    na = pa.shape[0]
+    for q in range(m):
+        c = use[q]
+        for i in range(na):
+            s = pa[i, 12 + c]
+            for j in range(12):
+                s += pa[i, j] * jac[c, j]
+            gm[i, q] = s
+
+
+@njit(**JIT)
+def _aug_innovation_cov(gm: np.ndarray, jac: np.ndarray, use: np.ndarray, rr: np.ndarray, m: int,
+                        sm: np.ndarray) -> None:
+    """``S = H_a G + R`` (m, m) of the augmented update from :func:`_aug_gain`'s
+    ``G`` over the channels ``use[:m]`` (``R = diag rr``)."""
+    for q in range(m):
+        c = use[q]
+        for r in range(m):
+            s = gm[12 + c, r]
+            for j in range(12):
+                s += jac[c, j] * gm[j, r]
+            sm[q, r] = s
+        sm[q, q] += rr[q]
+
+
+@njit(**JIT)
+def _offsets_update(model, params, src, zk, maskk, y, pa, scale, model_error, gate, n_iter, loo, rej, h, jac,
+                    si, use, rr, ee, gm, sm, ls, bm, w, yp, xl):
+    """The measurement update of the augmented state ``y = (x, b)`` (12
+    scaled kinematic states and C whitened offsets' corrections), in place:
+    ``z = h(x) + b + v``, ``v ~ N(0, R)``, ``R_c = 1 + (model_error h_c)^2``.
+    The voltages are linear in the offsets (``dz/db = I`` on the used
+    channels), so the update is the Kalman update of the augmented state
+    with the Jacobian ``H_a = [H, E]`` (``H`` the point dipole's at the
+    linearisation, ``E`` the used channels' rows of the identity), in
+    covariance form: ``G = P H_a^T`` (12 + C, m), ``S = H_a G + R``
+    (m, m), ``B = L_S^-1 G^T``, ``y += B^T L_S^-1 e``, ``P -= B^T B``;
+    at most ``n_iter`` Gauss-Newton (iterated EKF) steps ``y_(i+1) = y- + K_i
+    (z - g(y_i) - H_a,i (y- - y_i))``, ``g(y) = h(x) + E b``, while the first
+    step's information ``trace(H_a P H_a^T R^-1)`` is at least
+    :data:`~.ukf.ITERATE_INFO` and the last step is above :data:`~.ukf.STEP_TOL`
+    (squared, in posterior deviations of each component).  With ``P_bb = 0``
+    and ``P_xb = 0`` it is the running filter's iterated update
+    (:func:`~.ukf._iekf_update`) in another factorisation.
+
+    The gates are the running filter's, on the augmented innovation
+    covariance: a channel whose ``|e_c| / sqrt(S_cc)`` exceeds ``gate`` is
+    left out (all at once), then, with ``loo``, the conditional gate of
+    :func:`~.ukf._outlier_gate` (the worst leave-one-out residual ``|(S^-1 e)_q| /
+    sqrt((S^-1)_qq)`` beyond ``gate`` left out, one at a time, channels of
+    ``R_q (S^-1)_qq`` below :data:`~.ukf.LEVERAGE_TOL` not tested; none once the
+    whole NIS is inside the gate).  Scratch: ``h`` (C,), ``jac`` (C, 12),
+    ``si`` (12,), ``use`` (C,) int, ``rr``, ``ee`` (C,), ``gm`` (12 + C, C),
+    ``sm``, ``ls`` (C, C), ``bm`` (C, 12 + C), ``w`` (C,), ``yp``, ``xl``
+    (12 + C,).  Returns ``(nis, channels used, repairs)``."""
+    na = y.shape[0]
+    nc = zk.shape[0]
+    for j in range(na):
+        yp[j] = y[j]
+        xl[j] = y[j]
+    measure(model, xl[:12], scale, params, src, si, h, jac)
+    m = 0
+    for c in range(nc):
+        if maskk[c]:
+            use[m] = c
+            m += 1
+    # G = P H_a^T and S = H_a G + R over the usable channels, innovations e = z - h - b
+    for q in range(m):
+        c = use[q]
+        rr[q] = 1.0 + (model_error * h[c]) ** 2
+        ee[q] = zk[c] - h[c] - yp[12 + c]
+    _aug_gain(pa, jac, use, m, gm)
+    _aug_innovation_cov(gm, jac, use, rr, m, sm)
+    # the per-channel gate, all channels at once
+    kept = 0
+    for q in range(m):
+        if abs(ee[q]) > gate * math.sqrt(sm[q, q]):
+            rej[use[q]] = True
+            continue
+        if kept != q:
+            use[kept] = use[q]
+            rr[kept] = rr[q]
+            ee[kept] = ee[q]
+            for i in range(na):
+                gm[i, kept] = gm[i, q]
+        kept += 1
+    if kept != m:
+        _aug_innovation_cov(gm, jac, use, rr, kept, sm)
+        m = kept
+    repairs = 0
+    while True:
+        if m == 0:
+            return np.nan, 0, repairs
+        sq = sm[:m, :m]
+        lq = ls[:m, :m]
+        if not cholesky(sq, lq):
+            return np.nan, m, repairs + 1
+        forward(lq, ee[:m], w[:m])
+        nis = 0.0
+        for q in range(m):
+            nis += w[q] * w[q]
+        if not loo or m <= 1 or nis <= 0.999999 * gate * gate:
+            break
+        # the leave-one-out residuals: a = S^-1 e = L^-T w, (S^-1)_qq = |column q of L^-1|^2
+        for q in range(m):               # bm[:m, :m] = L^-1, column by column
+            for r in range(m):
+                bm[r, q] = 1.0 if r == q else 0.0
+        forward_rows(lq, bm[:m, :m], m)
+        worst = -1
+        top = gate
+        for q in range(m):
+            a = 0.0
+            dq = 0.0
+            for r in range(q, m):
+                a += bm[r, q] * w[r]
+                dq += bm[r, q] * bm[r, q]
+            if rr[q] * dq < LEVERAGE_TOL:
+                continue
+            t = abs(a) / math.sqrt(dq)
+            if t > top:
+                top = t
+                worst = q
+        if worst < 0:
+            break
+        rej[use[worst]] = True
+        for q in range(worst, m - 1):
+            use[q] = use[q + 1]
+            rr[q] = rr[q + 1]
+            ee[q] = ee[q + 1]
+            for i in range(na):
+                gm[i, q] = gm[i, q + 1]
+            for r in range(worst):
+                sm[q, r] = sm[q + 1, r]
+                sm[r, q] = sm[r, q + 1]
+            for r in range(worst, m - 1):
+                sm[q, r] = sm[q + 1, r + 1]
+        m -= 1
+    info = 0.0
+    for q in range(m):
+        info += (sm[q, q] - rr[q]) / rr[q]
+    steps = n_iter if info >= ITERATE_INFO else 1
+    it = 0
+    while True:
+        # B = L_S^-1 G^T (m, 12 + C); the step y = y- + B^T L_S^-1 e
+        for q in range(m):
+            for i in range(na):
+                bm[q, i] = gm[i, q]
+        forward_rows(lq, bm[:m], na)
+        forward(lq, ee[:m], w[:m])
+        for i in range(na):
+            s = yp[i]
+            for q in range(m):
+                s += bm[q, i] * w[q]
+            xl[i] = s
+        it += 1
+        if it >= steps:
+            break
+        # relinearise at the new iterate: e = z - g(y_i) - H_a (y- - y_i), G and S from the prior
+        step = 0.0
+        for i in range(na):
+            d = xl[i] - y[i]
+            v = pa[i, i]
+            for q in range(m):
+                v -= bm[q, i] * bm[q, i]
+            step += d * d / v if v > 0.0 else 0.0
+            y[i] = xl[i]
+        if step < STEP_TOL:
+            break
+        measure(model, xl[:12], scale, params, src, si, h, jac)
+        for q in range(m):
+            c = use[q]
+            rr[q] = 1.0 + (model_error * h[c]) ** 2
+            s = zk[c] - h[c] - xl[12 + c]
+            for j in range(12):
+                s -= jac[c, j] * (yp[j] - xl[j])
+            ee[q] = s - (yp[12 + c] - xl[12 + c])
+        _aug_gain(pa, jac, use, m, gm)
+        _aug_innovation_cov(gm, jac, use, rr, m, sm)
+        if not cholesky(sm[:m, :m], lq):
+            repairs += 1
+            break
+    for i in range(na):
+        y[i] = xl[i]
+    # P = P- - B^T B (lower triangle, mirrored)
+    for i in range(na):
+        for j in range(i + 1):
+            s = 0.0
+            for q in range(m):
+                s += bm[q, i] * bm[q, j]
+            v = pa[i, j] - s
+            pa[i, j] = v
+            pa[j, i] = v
+    return nis, m, repairs
+
+
+@njit(cache=True)
+def _aug_work(nc: int, na: int) -> tuple:
+    """The scratch of :func:`_offsets_update` and :func:`_offsets_predict`
+    for ``nc`` channels and ``na = 12 + nc`` augmented states, in their
+    argument order: ``h``, ``jac``, ``si``, ``use``, ``rr``, ``ee``, ``w``,
+    ``gm``, ``sm``, ``ls``, ``bm``, ``yp``, ``xl``, then the predict's
+    ``x12``, ``xo``, ``p12``, ``po``, ``tmp``."""
+    h, jac, si = np.empty(nc), np.empty((nc, 12)), np.empty(12)
+    use = np.empty(nc, np.int64)
+    rr, ee, w = np.empty(nc), np.empty(nc), np.empty(nc)
+    gm, sm, ls, bm = np.empty((na, nc)), np.empty((nc, nc)), np.empty((nc, nc)), np.empty((nc, na))
+    yp, xl = np.empty(na), np.empty(na)
+    x12, xo = np.empty(12), np.empty(12)
+    p12, po, tmp = np.empty((12, 12)), np.empty((12, 12)), np.empty((12, 12))
+    return h, jac, si, use, rr, ee, w, gm, sm, ls, bm, yp, xl, x12, xo, p12, po, tmp
+
+
+@njit(cache=True)
+def offsets_run(model, params, src, dts, z, mask, y, pa, scale, q_accel, q_dipole, walk, model_error, gate, n_iter,
+                loo, xs, ps, rej, nis, used) -> int:
+    """The filter with the offsets as states over samples already whitened
+    (``z``, ``mask`` (M, C), as :meth:`~magfilter.measurement.Observations.whiten`
+    gives them): sample ``k`` predicted over ``dts[k]`` (none where NaN:
+    ``y``, ``pa`` are then that sample's prior) and updated
+    (:func:`_offsets_predict`, :func:`_offsets_update`); the augmented mean
+    ``y`` (12 + C,) and covariance ``pa`` (scaled states, whitened offsets)
+    in place, the kinematic posterior (SI) into ``xs`` (M, 12), ``ps`` (M,
+    12, 12), the gated channels, NIS and channels used into ``rej``, ``nis``,
+    ``used``.  The :class:`~.ukf.Tracker`'s backlog at a start, and the tests'
+    (any measurement model of :func:`~.ukf._measure`).  Returns the repairs."""
+    nc = z.shape[1]
+    na = y.shape[0]
+    h, jac, si, use, rr, ee, w, gm, sm, ls, bm, yp, xl, x12, xo, p12, po, tmp = _aug_work(nc, na)
+    rep = 0
+    for k in range(z.shape[0]):
+        if dts[k] == dts[k]:
+            _offsets_predict(dts[k], q_accel, q_dipole, walk, scale, y, pa, x12, p12, xo, po, tmp)
+        for c in range(nc):
+            rej[k, c] = False
+        nk, mk, r = _offsets_update(model, params, src, z[k], mask[k], y, pa, scale, model_error, gate, n_iter,
+                                    loo, rej[k], h, jac, si, use, rr, ee, gm, sm, ls, bm, w, yp, xl)
+        nis[k] = nk
+        used[k] = mk
+        rep += r
+        for i in range(12):
+            xs[k, i] = y[i] * scale[i]
+            for j in range(12):
+                ps[k, i, j] = pa[i, j] * (scale[i] * scale[j])
+    return rep
+
+
+@njit(cache=True)
+def offsets_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, fbuf: np.ndarray, ibuf: np.ndarray,
+                  y: np.ndarray, pa: np.ndarray, walk: float, xb: np.ndarray, pb: np.ndarray, rb: np.ndarray,
+                  nisb: np.ndarray, usedb: np.ndarray, row0: int) -> tuple[int, int, bool]:
+    """:func:`~.ukf.causal_block` with the offsets as states (``[ukf]
+    offset_states``): per sample the causal whitening of the compiled
+    step's state (``fbuf``, ``ibuf``: the Observations, point dipole, the
+    divergence watch), then :func:`_offsets_predict` and
+    :func:`_offsets_update` (with the conditional gate) on the augmented
+    mean ``y`` and covariance ``pa`` (in place) instead of the 12-state
+    step; the same outputs and returns as :func:`~.ukf.causal_block`.  The
+    published covariance is the kinematic block of the augmented one: it
+    carries the offsets' error, so no consider term is added on this path.
+    Not real time at 30 coils (the update is O((12 + C) C^2) a sample)."""
+    st, _ = state_views(fbuf, ibuf)
+    nc = st.offset.shape[0]
+    na = y.shape[0]
+    n_iter = ibuf[4]
+    q_accel, q_dipole, model_error, gate = st.consts[0], st.consts[1], st.consts[2], st.consts[3]
+    scale = st.scale
+    z, mask = np.empty(nc), np.empty(nc, np.bool_)
+    h, jac, si, use, rr, ee, w, gm, sm, ls, bm, yp, xl, x12, xo, p12, po, tmp = _aug_work(nc, na)
+    e0 = z[:0]
+    src = Source(np.int64(0), e0.reshape((1, 0)), e0.reshape((0, 1, 3)), e0.reshape((0, 1)), e0.reshape((0, 3)),
+                 e0, e0.reshape((1, 0, 0)), e0, e0.reshape((0, 12)))
+    rep = 0
+    for i0 in range(times.shape[0]):
+        row = row0 + i0
+        whiten_one(v[i0], st.offset, st.noise, st.whole, st.hi, st.lo, st.last, st.clipped, z, mask)
+        dt = times[i0] - (t_prev if i0 == 0 else times[i0 - 1])
+        _offsets_predict(dt, q_accel, q_dipole, walk, scale, y, pa, x12, p12, xo, po, tmp)
+        rej = rb[row]
+        for c in range(nc):
+            rej[c] = False
+        nis, m, r = _offsets_update(DIPOLE, st.params, src, z, mask, y, pa, scale, model_error, gate, n_iter, True,
+                                    rej, h, jac, si, use, rr, ee, gm, sm, ls, bm, w, yp, xl)
+        x_si = xb[row]
+        p_si = pb[row]
+        for i in range(12):
+            st.x[i] = y[i]
+            x_si[i] = y[i] * scale[i]
+        for i in range(12):
+            for j in range(12):
+                st.p[i, j] = pa[i, j]
+                p_si[i, j] = pa[i, j] * (scale[i] * scale[j])
+        nisb[i0] = nis
+        usedb[i0] = m
+        rep += r
+        if watch_push(nis, float(m), st.ring_nis, st.ring_dof, st.ring_ok, st.count, armed, st.bound):
+            return i0 + 1, rep, True
+    return times.shape[0], rep, False
+
+
+OFFSET_STATES_INFLATION = 1.0
+"""The factor on the std of the batch start's offsets (its joint
+Gauss-Newton covariance with the state) that the filter with the offsets as
+states starts from (:func:`offset_states_prior`); where the offsets are
+taken as exact the start's std is widened by :data:`~.ukf.START_OFFSETS_INFLATION`
+instead."""
+
+OFFSET_STATES_WALK = 0.0
+"""Random walk of the offsets as states, whitened units squared a second
+(0: constant offsets, as every other estimator here takes them)."""
+
+
+def offset_states_decision(mode: str, ch, info: dict, offline: bool) -> tuple[bool, str]:
+    """Whether the causal filter carries the offsets as states (``[ukf]
+    offset_states``), and why, in words (the track's ``auto_offset_states``).
+
+    ``auto``: on in ``track --method ukf``'s whole-record run
+    (``offline``, :func:`~.ukf.causal_run`) where the offsets in force are the
+    batch start's estimates (no pre-trigger measured them: their error is
+    the late record's systematic, hard_records_notes.md session 13); off
+    where a pre-trigger's mean is in force, and off in a running
+    :class:`~.ukf.Tracker` (``magfilter stream``: the augmented update,
+    O((12 + C) C^2) a sample, is not real time at 30 coils).
+
+    Parameters
+    ----------
+    mode : {'auto', 'on', 'off'}
+    ch : Channels
+        The channels the start runs with (``offset_kind``).
+    info : dict
+        The start's info (``init_offsets_V`` where the batch start estimated the offsets).
+    offline : bool
+        Whether the Tracker is :func:`~.ukf.causal_run`'s.
+
+    Returns
+    -------
+    (bool, str)
+    """
+    kind = str(ch.offset_kind)
+    batch = kind == "batch start" and "init_offsets_V" in info
+    if mode == "on":
+        return True, f"on ([ukf] offset_states = on): each coil's offset a state of the filter, from the {kind}'s"
+    if mode == "off":
+        return False, "off ([ukf] offset_states = off): the offsets taken as exact, their error in the noise"
+    if not offline:
+        return False, ("off (auto, running Tracker: the augmented update is not real time at 30 coils); the "
+                       "offsets taken as exact, their error in the noise")
+    if batch and ch.noise_floored:
+        # hard_records late, noise 0, seed 0 (s13figs, 245ce19): RMSE 0.11-0.85x off's but coverage
+        # complex_manoeuvre offsets 0.53 -> 0.13, straight_yaw all 1.00 -> 0.00: the bands are the product
+        return False, ("off (auto): the offsets are the batch start's estimates, but the noise is at its floor (a "
+                       "noise-free record, where the states' bands are not honest); the offsets taken as exact, "
+                       "their error in the noise")
+    if batch:
+        return True, ("on (auto): the offsets are the batch start's estimates (no pre-trigger measured them); "
+                      "each coil's offset a state of the filter from the start's joint covariance, no consider term")
+    return False, f"off (auto): the offsets are the {kind}'s, taken as exact, their error in the noise"
+
+
+def offset_states_prior(ch, info: dict, init: tuple, offset_prior: float) -> tuple[np.ndarray, np.ndarray]:
+    """The augmented prior ``(y0, P0)`` of the filter with the offsets as
+    states at the start ``init = (k0, x0, p0)``: scaled states
+    (:func:`~magfilter.models.state_scale` of ``x0``) and the offsets'
+    corrections in whitened units (mean 0: the offsets in force are the
+    estimate).
+
+    After a batch start that estimated the offsets (``offset_kind`` ``batch
+    start``) its joint posterior: ``P_bb`` the fit's offsets' covariance
+    (``init_offsets_cov``, times :data:`OFFSET_STATES_INFLATION` squared),
+    ``P_xb = R P_bb`` with ``R`` the start state's response to them
+    (``init_offsets_response``; the fit's mean conditional on the offsets
+    moves by ``R`` per unit), ``P_xx = p0`` (which carries ``R P_bb R^T``
+    already; the inflation's excess is added); a coil the fit had no
+    sample of gets ``offset_prior`` deviations.  Otherwise the offsets'
+    ``offset_std`` (a pre-trigger's mean: ``noise / sqrt(n)``), or
+    ``offset_prior`` deviations where there is none, uncorrelated with the
+    state.
+
+    Parameters
+    ----------
+    ch : Channels
+        The channels the filter runs with (no offset noise).
+    info : dict
+        The start's info.
+    init : (k0, x0, p0)
+    offset_prior : float
+        ``[ukf] offset_prior``, noise deviations.
+
+    Returns
+    -------
+    y0 : (12 + C,) array
+    p0 : (12 + C, 12 + C) array
+    """
+    _, x0, p0 = init
+    sc = state_scale(x0)
+    c = ch.noise.size
+    pa = np.zeros((12 + c, 12 + c))
+    pa[:12, :12] = p0 / np.outer(sc, sc)
+    if ch.offset_kind == "batch start" and "init_offsets_cov" in info:
+        # a wide start (Tracker._passed_batch) is no longer widened blindly: the whole-record run checks the
+        # start's offsets against the record after it and widens where they fail (start_check, session 14)
+        f2 = OFFSET_STATES_INFLATION ** 2
+        cov = np.asarray(info["init_offsets_cov"], float)
+        r = np.asarray(info["init_offsets_response"], float) / sc[:, None]
+        pbb = f2 * cov
+        none = np.diag(cov) <= 0.0
+        pbb[none, :] = 0.0
+        pbb[:, none] = 0.0
+        pbb[none, none] = offset_prior ** 2
+        pxb = r @ (f2 * cov)
+        pa[:12, :12] += (f2 - 1.0) * (r @ cov @ r.T)
+        pa[:12, 12:] = pxb
+        pa[12:, :12] = pxb.T
+        pa[12:, 12:] = pbb
+    else:
+        std = np.full(c, float(offset_prior))
+        if ch.offset_std is not None:
+            got = np.isfinite(ch.offset_std)
+            std[got] = np.asarray(ch.offset_std, float)[got] / ch.noise[got]
+        pa[12:, 12:] = np.diag(std ** 2)
+    pa = 0.5 * (pa + pa.T)
+    return np.r_[x0 / sc, np.zeros(c)], pa
+
+
+def offsets_filter(shot: Shot, q_accel: float, q_dipole: float, init: tuple, ch, zmask: tuple, y0: np.ndarray,
+                   p0: np.ndarray, model_error: float, gate: float, iterations: int
+                   ) -> tuple[FilterRun, tuple[np.ndarray, np.ndarray, float]]:
+    """The filter with the offsets as states over a shot from ``init``
+    (:func:`offsets_run`, point dipole, conditional gate): the
+    :class:`~.ukf.Tracker`'s backlog at a start.
+
+    Parameters
+    ----------
+    shot : Shot
+    q_accel, q_dipole : float
+    init : (k0, x0, p0)
+        First sample and its prior (the kinematic part of ``y0``, ``p0``).
+    ch : Channels
+        Offsets and noise the voltages are whitened with (``zmask``'s).
+    zmask : (z, mask)
+        Whitened voltages and usable samples, (N, C) each.
+    y0, p0 : arrays
+        The augmented prior at ``k0`` (:func:`offset_states_prior`).
+    model_error, gate : float
+    iterations : int
+        Gauss-Newton steps of the update.
+
+    Returns
+    -------
+    run : FilterRun
+        Kinematic posteriors (SI) from ``k0``; priors and log-likelihood NaN.
+    state : (y, P, walk)
+        The augmented posterior at the last sample, and the offsets' walk
+        (:data:`OFFSET_STATES_WALK`): the running state.
+    """
+    k0, x0, _ = init
+    z, mask = zmask
+    n, c = z.shape
+    sc = state_scale(x0)
+    coils = shot.coils
+    params = measurement_params(coils.position, coils.axis, coils.sensitivity / ch.noise)
+    dts = np.r_[np.nan, np.diff(shot.time[k0:])]
+    x = np.full((n, 12), np.nan)
+    p = np.full((n, 12, 12), np.nan)
+    rej = np.zeros((n, c), bool)
+    nis = np.full(n, np.nan)
+    used = np.zeros(n, np.int64)
+    y, pa = np.array(y0, float), np.ascontiguousarray(p0, dtype=float).copy()
+    rep = offsets_run(DIPOLE, params, NO_SOURCE, dts, np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:]),
+                      y, pa, sc, float(q_accel), float(q_dipole), OFFSET_STATES_WALK, float(model_error),
+                      float(gate), int(iterations), True, x[k0:], p[k0:], rej[k0:], nis[k0:], used[k0:])
+    processed = np.zeros(n, bool)
+    processed[k0:] = True
+    run = FilterRun(x, p, np.full_like(x, np.nan), np.full_like(p, np.nan), nis, used.astype(float),
+                    np.full(n, np.nan), rej, processed, k0, int(rep))
+    return run, (y, pa, OFFSET_STATES_WALK)
+
+
+# The batch start's offsets checked against the record after it (start_offsets_checked). Where the causal filter
+# carries the DC offsets as states from a batch start (offset_states_decision: track --method ukf's whole-record run
+# on a record without a pre-trigger), the offsets' prior is the start's fit's covariance, which at a weak signal can
+# be far too narrow (complex_manoeuvre late 0.1 %, seed 3: the start's offsets 3.4 of the fit's std off). The
+# innovations do not show it (NIS / dof 0.57-0.99 over 8-512 samples; the state takes up what the offsets' error does
+# to the voltages while the projectile is far); what the record says about the offsets does: a consistent filter's
+# offsets at the record's end b_1 differ from the start's b_0 with covariance P_0 - P_1, so T = d^T (P_0 - P_1)^-1 d
+# is chi-square (offsets_update_stat). Where it fails (START_CHECK_PROB) the offsets' prior is widened by T / dof and
+# tested again (at most START_CHECK_ROUNDS times). The test reads the whole record after the start (the Tracker's
+# lookahead): the whole-record run's, not a running stream's.
+
+
+START_CHECK_PROB = 0.999
+"""The test's level: the start's offsets' prior fails where ``T`` exceeds
+this quantile of its chi-square (straight_yaw and sand_target late 0.1 %,
+offsets and all, seeds 0-2: tails 0.12-0.99; the complex_manoeuvre rows
+under 0.90 coverage: 2e-5 and below)."""
+
+START_CHECK_LEARNT = 0.05
+"""The test's directions: those of the offsets in which the record took at
+least this fraction of the prior's variance (elsewhere ``P_0 - P_1`` is
+too small to divide by, and the data say nothing)."""
+
+START_CHECK_ROUNDS = 4
+"""At most this many widenings of a failing prior (each by the test's
+``T / dof`` on the prior before)."""
+
+
+@njit(cache=True)
+def _offsets_after(params, src, dts, z, mask, y, pa, scale, q_accel, q_dipole, walk, model_error, gate,
+                   n_iter) -> None:
+    """The filter with the offsets as states over ``z``, ``mask`` (M, C)
+    from the prior ``y``, ``pa`` (in place: the posterior at the last
+    sample), predict over ``dts`` (none where NaN) and update as
+    :func:`~magfilter.estimators.ukf.offsets_run` does (the conditional
+    gate), without its outputs."""
+    nc = z.shape[1]
+    h, jac, si, use, rr, ee, w, gm, sm, ls, bm, yp, xl, x12, xo, p12, po, tmp = _aug_work(nc, y.shape[0])
+    rej = np.zeros(nc, np.bool_)
+    for k in range(z.shape[0]):
+        if dts[k] == dts[k]:
+            _offsets_predict(dts[k], q_accel, q_dipole, walk, scale, y, pa, x12, p12, xo, po, tmp)
+        for c in range(nc):
+            rej[c] = False
+        _offsets_update(DIPOLE, params, src, z[k], mask[k], y, pa, scale, model_error, gate, n_iter, True, rej, h,
+                        jac, si, use, rr, ee, gm, sm, ls, bm, w, yp, xl)
+
+
+def offsets_update_stat(d: np.ndarray, p0: np.ndarray, p1: np.ndarray,
+                        learnt: float = START_CHECK_LEARNT) -> tuple[float, int]:
+    """The offsets' update ``d = b_1 - b_0`` (C,) against its covariance
+    ``p0 - p1`` (the prior's less the posterior's), in the directions where
+    the data took at least ``learnt`` of the prior's variance (the
+    generalised eigenproblem ``(p0 - p1) v = lam p0 v``, ``lam >= learnt``;
+    coils of zero prior variance left out): ``T`` and those directions'
+    count (0, and ``T`` NaN, where there is none, or where ``d`` or ``p1``
+    is not finite)."""
+    on = np.diag(p0) > 0.0
+    if not on.any() or not (np.all(np.isfinite(d)) and np.all(np.isfinite(p1))):
+        return float("nan"), 0       # (also where the check's filter run did not stay finite)
+    a, b = p0[np.ix_(on, on)], p1[np.ix_(on, on)]
+    lam, v = eigh(0.5 * ((a - b) + (a - b).T), 0.5 * (a + a.T))
+    keep = lam >= learnt
+    if not keep.any():
+        return float("nan"), 0
+    u = v[:, keep].T @ d[on]          # (v^T p0 v = I: each component's variance under p0 - p1 is its lam)
+    return float(np.sum(u * u / lam[keep])), int(keep.sum())
+
+
+def offsets_test(shot, fch, k0: int, y0: np.ndarray, pa0: np.ndarray, scale: np.ndarray, q_accel: float,
+                 q_dipole: float, walk: float, model_error: float, gate: float, iterations: int) -> dict:
+    """:func:`offsets_update_stat` of the filter with the offsets as states
+    run from its prior ``y0``, ``pa0`` (scaled by ``scale``, as
+    :func:`~magfilter.estimators.ukf.offsets_filter` runs it) at sample
+    ``k0`` to the record's end, on the record's causal whitening from its
+    first sample (a Tracker's masks are those of the whole record).
+
+    Returns
+    -------
+    dict
+        ``stat`` (``T``), ``dof``, ``p`` (its chi-square tail; NaN where
+        there is no direction to test), ``samples`` (after the start).
+    """
+    z, mask = Observations(shot.coils, fch).whiten(shot.voltage)
+    coils = shot.coils
+    params = measurement_params(coils.position, coils.axis, coils.sensitivity / fch.noise)
+    dts = np.r_[np.nan, np.diff(shot.time[k0:])]
+    y, pa = np.array(y0, float), np.ascontiguousarray(pa0, dtype=float).copy()
+    _offsets_after(params, NO_SOURCE, dts, np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:]), y, pa,
+                   np.asarray(scale, float), float(q_accel), float(q_dipole), float(walk), float(model_error),
+                   float(gate), int(iterations))
+    stat, dof = offsets_update_stat(y[12:] - np.asarray(y0, float)[12:], np.asarray(pa0)[12:, 12:], pa[12:, 12:])
+    return {"stat": stat, "dof": dof, "p": float(chi2.sf(stat, dof)) if dof else float("nan"),
+            "samples": int(shot.n_samples - k0)}
+
+
+def widened_offsets_prior(pa0: np.ndarray, known: np.ndarray, f2: float) -> np.ndarray:
+    """The augmented prior covariance ``pa0`` (12 scaled states, then the
+    C whitened offsets: :func:`~magfilter.estimators.ukf.offset_states_prior`)
+    with the offsets of the coils ``known`` (C,) bool widened ``f2`` times in
+    variance: ``P_bb`` and ``P_xb`` times ``f2``, ``P_xx`` plus ``(f2 - 1)
+    P_xb P_bb^-1 P_bx``, so that the state given the offsets is as before and
+    only the offsets' spread (and what it moves of the state) is wider.  The
+    other coils (no sample in the start's fit: their own prior) are kept."""
+    idx = 12 + np.flatnonzero(known)
+    out = np.array(pa0, float)
+    if idx.size == 0 or f2 <= 1.0:
+        return out
+    b = out[np.ix_(idx, idx)]
+    x = out[:12, idx]
+    out[:12, :12] += (f2 - 1.0) * (x @ np.linalg.solve(b, x.T))
+    out[np.ix_(idx, idx)] = f2 * b
+    out[:12, idx] = f2 * x
+    out[idx, :12] = f2 * x.T
+    return 0.5 * (out + out.T)
+
+
+def start_offsets_checked(record, fch, k0: int, init: tuple, y0: np.ndarray, pa0: np.ndarray, info: dict,
+                          q_accel: float, q_dipole: float, model_error: float, gate: float, iterations: int
+                          ) -> tuple[np.ndarray, dict, str]:
+    """The check of the batch start's offsets (the module's docstring) at
+    the start ``init`` (record sample ``k0``) on ``record``: where
+    :func:`offsets_test` fails at :data:`START_CHECK_PROB`, the offsets'
+    prior is widened by its ``T / dof`` (:func:`widened_offsets_prior`) and
+    tested again, at most :data:`START_CHECK_ROUNDS` times.
+
+    Returns
+    -------
+    pa : array
+        The prior covariance to start from (``pa0`` where the check passes or is not made).
+    figures : dict
+        The track's ``start_offsets_check_*`` attrs: the first test's ``T``,
+        ``dof``, ``p``, the last one's ``p`` and the widening (std factor; 1
+        where none); empty where the check is not made.
+    said : str
+        The decision in words (the track's ``auto_start_offsets_check``).
+    """
+    if "init_offsets_cov" not in info:
+        return pa0, {}, "not made: the offsets in force are not a batch start's estimates"
+    scale = state_scale(init[1])
+    known = np.diag(np.asarray(info["init_offsets_cov"], float)) > 0.0
+
+    def test(pa: np.ndarray) -> dict:
+        return offsets_test(record, fch, k0, y0, pa, scale, q_accel, q_dipole, OFFSET_STATES_WALK, model_error,
+                            gate, iterations)
+
+    level = 1.0 - float(START_CHECK_PROB)
+    first = last = test(pa0)
+    if not first["dof"]:
+        return pa0, {}, (f"not made: the {first['samples']} samples after the start took less than "
+                         f"{START_CHECK_LEARNT:g} of the offsets' prior variance in every direction (or the "
+                         "check's filter run did not stay finite)")
+    said = (f"the offsets' update over the {first['samples']} samples after the start against its covariance, "
+            f"T = {first['stat']:.1f} on {first['dof']} directions (chi-square tail p = {first['p']:.2g}, level "
+            f"{level:g})")
+    pa, f2, rounds = pa0, 1.0, 0
+    while last["p"] < level and rounds < START_CHECK_ROUNDS:
+        f2 *= max(last["stat"] / last["dof"], 1.0)
+        pa = widened_offsets_prior(pa0, known, f2)
+        last = test(pa)
+        rounds += 1
+    figures = {"start_offsets_check_T": first["stat"], "start_offsets_check_dof": first["dof"],
+               "start_offsets_check_p": first["p"], "start_offsets_check_p_after": last["p"],
+               "start_offsets_widened": float(np.sqrt(f2))}
+    if not rounds:
+        return pa0, figures, "passed: " + said + "; the start's offsets' prior kept"
+    return pa, figures, ("failed: " + said + f"; the offsets' prior widened {np.sqrt(f2):.3g}x in std ({rounds} "
+                         f"round(s) of T / dof; then p = {last['p']:.2g}) and the filter run from the start on it "
+                         "(the check reads the record after the start: whole-record run only)")
