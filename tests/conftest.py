@@ -194,6 +194,19 @@ def late_start(shot, ch, error: np.ndarray):
     return fch, init, info, y0, pa0
 
 
+def late_figures(shot, x: np.ndarray, p: np.ndarray, after: int = LATE_K0) -> tuple[float, float]:
+    """Position RMSE (m) and 95 % coverage of the track ``(x, p)`` over the samples inside the array from
+    ``after`` on (tests/test_start_check.py, tests/test_causal_start_check.py)."""
+    from scipy.stats import chi2
+
+    lo, hi = shot.coils.position.min(axis=0), shot.coils.position.max(axis=0)
+    ks = np.flatnonzero(np.all((shot.truth[:, :3] >= lo) & (shot.truth[:, :3] <= hi), axis=1))
+    ks = ks[ks >= after]
+    e = x[ks, :3] - shot.truth[ks, :3]
+    nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(p[ks, :3, :3]), e)
+    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))), float(np.mean(nees < chi2.ppf(0.95, 3)))
+
+
 def spy_chains(monkeypatch) -> list:
     """The chains handed to :func:`magfilter.mechanics.attach` from now on
     (the estimators import it when they attach), appended to the list returned."""

@@ -11,8 +11,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import LATE_K0, LATE_SIG, late_start
-from scipy.stats import chi2
+from conftest import LATE_K0, LATE_SIG, late_figures, late_start
 
 from magfilter.estimators import filter_kernels, offset_states, ukf
 from magfilter.measurement import Observations
@@ -92,16 +91,6 @@ def _run(shot, fch, init, y0, pa0, check: bool):
     return x, p, chk
 
 
-def _figures(shot, x, p, after: int):
-    """Position RMSE (m) and 95 % coverage over the samples inside the array from ``after`` on."""
-    lo, hi = shot.coils.position.min(axis=0), shot.coils.position.max(axis=0)
-    ks = np.flatnonzero(np.all((shot.truth[:, :3] >= lo) & (shot.truth[:, :3] <= hi), axis=1))
-    ks = ks[ks >= after]
-    e = x[ks, :3] - shot.truth[ks, :3]
-    nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(p[ks, :3, :3]), e)
-    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))), float(np.mean(nees < chi2.ppf(0.95, 3)))
-
-
 def test_a_start_several_std_off_fails_a_look_and_the_filter_covers_after_it(late_shot):
     shot, ch = late_shot
     c = len(shot.coils)
@@ -114,8 +103,8 @@ def test_a_start_several_std_off_fails_a_look_and_the_filter_covers_after_it(lat
     at = failed[0]["sample"]
     # before the look the two runs are the same filter; the past is not filtered again
     np.testing.assert_array_equal(x1[K0:at], x0[K0:at])
-    rmse0, cov0 = _figures(shot, x0, p0, at)
-    rmse1, cov1 = _figures(shot, x1, p1, at)
+    rmse0, cov0 = late_figures(shot, x0, p0, at)
+    rmse1, cov1 = late_figures(shot, x1, p1, at)
     # (the look at sample 207, 64 after the start: 0.82 mm at 0.58 after it without the check, 0.67 mm at 0.80 with)
     assert cov0 < 0.65 and cov1 >= 0.75 and rmse1 < 0.9 * rmse0, (at, rmse0, cov0, rmse1, cov1)
 

@@ -7,8 +7,7 @@ their own prior passes, and its prior is kept."""
 from __future__ import annotations
 
 import numpy as np
-from conftest import LATE_K0, LATE_SIG, late_start
-from scipy.stats import chi2
+from conftest import LATE_K0, LATE_SIG, late_figures, late_start
 
 from magfilter.estimators import offset_states, ukf
 
@@ -31,13 +30,7 @@ def _figures(shot, fch, init, y0, pa):
     zm = ukf.Observations(shot.coils, fch).whiten(shot.voltage)
     run, _ = offset_states.offsets_filter(shot, float(cfg.model.q_accel), float(cfg.model.q_dipole), init, fch, zm, y0, pa,
                                           float(o["model_error"]), float(o["gate"]), int(o["iterations"]))
-    lo, hi = shot.coils.position.min(axis=0), shot.coils.position.max(axis=0)
-    inside = np.all((shot.truth[:, :3] >= lo) & (shot.truth[:, :3] <= hi), axis=1)
-    ks = np.flatnonzero(inside)
-    ks = ks[ks >= K0]
-    e = run.x[ks, :3] - shot.truth[ks, :3]
-    nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(run.p[ks, :3, :3]), e)
-    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))), float(np.mean(nees < chi2.ppf(0.95, 3)))
+    return late_figures(shot, run.x, run.p, K0)
 
 
 def test_a_start_several_std_off_fails_and_the_widened_prior_covers(late_shot):
