@@ -49,24 +49,20 @@ def main() -> None:
     default = ukf.LEFT_STD
     print(f"# benchmarks/cut_rule.py {' '.join(sys.argv[1:])}: library {commit()}, load "
           f"{os.getloadavg()[0]:.1f} at {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", flush=True)
-    for cell in sys.argv[3:]:
-        scen, fault, noise, seed, *rest = cell.split(":")
-        start = rest[0] if rest else "late"
-        shot = hr.make_shot(scen, start, fault, float(noise), int(seed))
-        with hr._SharedFilter(), hr._SharedChannels():
-            for m in methods:
-                for rule in rules:
-                    name, *arg = rule.split(":")
-                    ukf.LEFT_STD = float(arg[0]) if arg else default
-                    t0 = time.perf_counter()
-                    tr = run_method(shot, m, {"seed": {"workers": 1}, "ukf": {"signal_cut": name},
-                                              "graph": {"signal_cut": name}})
-                    e = track_errors(shot, tr)
-                    print(f"{scen} {start} {fault} {noise} s{seed} {m} {rule}: rmse {e['pos_rmse_mm']:.3f} "
-                          f"cov {e['pos_coverage95']:.3f} valid {e['n_valid']}/{e['n_region']} "
-                          f"events {','.join(sorted(tr.events))} cut {cut_sample(tr.info)} "
-                          f"{time.perf_counter() - t0:.0f}s load {os.getloadavg()[0]:.1f}", flush=True)
-                ukf.LEFT_STD = default
+    for label, shot in hr.cell_shots(sys.argv[3:]):
+        for m in methods:
+            for rule in rules:
+                name, *arg = rule.split(":")
+                ukf.LEFT_STD = float(arg[0]) if arg else default
+                t0 = time.perf_counter()
+                tr = run_method(shot, m, {"seed": {"workers": 1}, "ukf": {"signal_cut": name},
+                                          "graph": {"signal_cut": name}})
+                e = track_errors(shot, tr)
+                print(f"{label} {m} {rule}: rmse {e['pos_rmse_mm']:.3f} "
+                      f"cov {e['pos_coverage95']:.3f} valid {e['n_valid']}/{e['n_region']} "
+                      f"events {','.join(sorted(tr.events))} cut {cut_sample(tr.info)} "
+                      f"{time.perf_counter() - t0:.0f}s load {os.getloadavg()[0]:.1f}", flush=True)
+            ukf.LEFT_STD = default
 
 
 if __name__ == "__main__":

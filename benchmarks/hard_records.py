@@ -113,6 +113,18 @@ def make_shot(scen: str, start: str, fault: str, noise: float, seed: int):
     return simulate(sc, noise=noise, seed=sc.seed + 1000 * seed)
 
 
+def cell_shots(cells: list[str]):
+    """``(label, shot)`` for each ``scenario:fault:noise:seed[:start]`` cell (start ``late`` unless given),
+    one shot at a time, the channel analysis and first pass shared by the runs made on it meanwhile; the
+    label reads ``scenario start fault noise sSEED``."""
+    for cell in cells:
+        scen, fault, noise, seed, *rest = cell.split(":")
+        start = rest[0] if rest else "late"
+        shot = make_shot(scen, start, fault, float(noise), int(seed))
+        with _SharedFilter(), _SharedChannels():
+            yield f"{scen} {start} {fault} {noise} s{seed}", shot
+
+
 def run_one(job: tuple) -> list[dict]:
     """Simulate one shot once and run every method of the job on it (the
     filter run shared by rts and fixedlag, the channel analysis and its

@@ -31,21 +31,17 @@ def main() -> None:
     levels = [float(v) for v in sys.argv[1].split(",")]
     methods = sys.argv[2].split(",")
     default = ukf.STRONG
-    for cell in sys.argv[3:]:
-        scen, fault, noise, seed, *rest = cell.split(":")
-        start = rest[0] if rest else "late"
-        shot = hr.make_shot(scen, start, fault, float(noise), int(seed))
-        with hr._SharedFilter(), hr._SharedChannels():
-            for m in methods:
-                for level in levels:
-                    ukf.STRONG = level
-                    t0 = time.perf_counter()
-                    tr = run_method(shot, m, {"seed": {"workers": 1}})
-                    e = track_errors(shot, tr)
-                    print(f"{scen} {start} {fault} {noise} s{seed} {m} STRONG {level:g}: rmse {e['pos_rmse_mm']:.3f} "
-                          f"cov {e['pos_coverage95']:.3f} valid {e['n_valid']}/{e['n_region']} "
-                          f"events {','.join(sorted(tr.events))} {time.perf_counter() - t0:.0f}s", flush=True)
-                ukf.STRONG = default
+    for label, shot in hr.cell_shots(sys.argv[3:]):
+        for m in methods:
+            for level in levels:
+                ukf.STRONG = level
+                t0 = time.perf_counter()
+                tr = run_method(shot, m, {"seed": {"workers": 1}})
+                e = track_errors(shot, tr)
+                print(f"{label} {m} STRONG {level:g}: rmse {e['pos_rmse_mm']:.3f} "
+                      f"cov {e['pos_coverage95']:.3f} valid {e['n_valid']}/{e['n_region']} "
+                      f"events {','.join(sorted(tr.events))} {time.perf_counter() - t0:.0f}s", flush=True)
+            ukf.STRONG = default
 
 
 if __name__ == "__main__":
