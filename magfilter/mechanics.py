@@ -920,6 +920,12 @@ def penetration_depth(theta: np.ndarray, cov_theta: np.ndarray) -> tuple[float, 
     return d, float(np.sqrt(max(g @ cov_theta @ g, 0.0)))
 
 
+LAW_MIN_SAMPLES = 8
+"""The fewest samples inside the target the drag law is fitted on (the
+chain's first contiguous run; the graph's start from the track's crossings
+asks as many between the planes)."""
+
+
 def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float
              ) -> dict | None:
     """Poncelet's law over the samples between the planes (module docstring).
@@ -949,7 +955,7 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     idx = np.flatnonzero(inside)
     if idx.size:
         idx = idx[: np.argmax(np.r_[np.diff(idx) > 1, True]) + 1]       # the first contiguous run
-    if idx.size < 8:
+    if idx.size < LAW_MIN_SAMPLES:
         return None
     m = idx.size
     cv = lag_covariances(chain.sub(int(idx[0]), int(idx[-1]) + 1), m - 1)

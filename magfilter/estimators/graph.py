@@ -1732,9 +1732,10 @@ def track_drag_start(xs: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: 
     v_out) / (exit_x - entry_x)`` from the track's speeds at its first
     crossings of the two planes (the graph then solves both); (None, why
     not) where the track does not cross both planes forward with at least
-    8 samples between them, or does not slow down.  Used wherever the
-    chain gives no law (:func:`_drag_setup`), the filter's start then
-    being inside the target or after it.
+    :data:`magfilter.mechanics.LAW_MIN_SAMPLES` samples between them, or
+    does not slow down.  Used wherever the chain gives no law
+    (:func:`_drag_setup`), the filter's start then being inside the target
+    or after it.
 
     Parameters
     ----------
@@ -1752,7 +1753,7 @@ def track_drag_start(xs: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: 
     ok = valid & np.all(np.isfinite(xs), axis=1)
     ent = mech.crossings(xs[:, 0], ok, entry_x)
     ext = mech.crossings(xs[:, 0], ok, exit_x)
-    if ent.size == 0 or ext.size == 0 or ext[0] - ent[0] < 8:
+    if ent.size == 0 or ext.size == 0 or ext[0] - ent[0] < mech.LAW_MIN_SAMPLES:
         return None, "the track does not cross the target"
     v_in = float(np.linalg.norm(xs[ent[0], 3:6]))
     v_out = float(np.linalg.norm(xs[ext[0] + 1, 3:6]))
