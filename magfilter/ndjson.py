@@ -49,8 +49,10 @@ POW_HI, POW_LO = _powers()
 LINE_BYTES = 1024
 """Room for one line (26 numbers of at most 24 characters and the keys)."""
 
-_PAIRS = np.frombuffer("".join(f"{i:02d}" for i in range(100)).encode(), np.uint8).copy()
-"""The ASCII digits of 00 to 99, two bytes each."""
+_QUADS = np.frombuffer("".join(f"{i:04d}" for i in range(10000)).encode(), np.uint8).copy()
+"""The ASCII digits of 0000 to 9999, four bytes each (40 kB): a group of
+four digits is four loads, instead of a division by 100 and two lookups of
+two digits (that took half the formatter's time)."""
 
 _SPLIT = 134217729.0                     # 2**27 + 1: Dekker's split of a double into two halves
 
@@ -107,24 +109,31 @@ def _digits(vals: np.ndarray, m: int, phi: np.ndarray, plo: np.ndarray, ns: np.n
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _pair(out: np.ndarray, at: int, r: int) -> None:
-    out[at] = _PAIRS[2 * r]
-    out[at + 1] = _PAIRS[2 * r + 1]
+def _quad(out: np.ndarray, at: int, w: int) -> None:
+    """The four digits of ``w`` (0 to 9999) at ``out[at:at + 4]``."""
+    w *= 4
+    out[at] = _QUADS[w]
+    out[at + 1] = _QUADS[w + 1]
+    out[at + 2] = _QUADS[w + 2]
+    out[at + 3] = _QUADS[w + 3]
 
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _seventeen(n: int, out: np.ndarray, at: int) -> None:
-    """The 17 digits of ``n`` at ``out[at:at + 17]``, two at a time (four
-    independent chains of divisions by constants)."""
-    top = n // 10 ** 16
-    n -= top * 10 ** 16
-    hi8 = n // 100000000
-    lo8 = n - hi8 * 100000000
+    """The 17 digits of ``n`` (10**16 to below 10**17) at ``out[at:at +
+    17]``: its leading digit and four groups of four (two divisions by 10**8,
+    then two by 10**4, each pair independent), written from a table."""
+    hi9 = n // 100000000                         # the leading 9 digits
+    lo8 = n - hi9 * 100000000
+    top = hi9 // 100000000
+    hi8 = hi9 - top * 100000000
     out[at] = 48 + top
-    for j, w in ((1, hi8 // 10000), (5, hi8 % 10000), (9, lo8 // 10000), (13, lo8 % 10000)):
-        q = w // 100
-        _pair(out, at + j, q)
-        _pair(out, at + j + 2, w - q * 100)
+    a = hi8 // 10000
+    b = lo8 // 10000
+    _quad(out, at + 1, a)
+    _quad(out, at + 5, hi8 - a * 10000)
+    _quad(out, at + 9, b)
+    _quad(out, at + 13, lo8 - b * 10000)
 
 
 @njit(cache=True, error_model="numpy", inline="always")

@@ -437,6 +437,62 @@ def test_compiled_lines_are_the_json_encoding():
     assert ends[-1] == buf.size and all(set(m) == FIELDS for m in got)
 
 
+def _reference_number(x: float, n: int, e: int) -> str:
+    """The formatter's text of ``x`` from its 17 digits ``n`` and leading power of ten ``e`` (Python)."""
+    if not np.isfinite(x):
+        return "null"
+    if x == 0.0:
+        return "-0.0" if np.signbit(x) else "0.0"
+    d = str(n)
+    keep = max(len(d.rstrip("0")), 1)
+    sign = "-" if x < 0 else ""
+    if -4 <= e < 16:
+        if e >= 0:
+            return sign + d[:e + 1] + "." + d[e + 1:max(keep, e + 2)]
+        return sign + "0." + "0" * (-e - 1) + d[:keep]
+    return sign + d[0] + "." + d[1:max(keep, 2)] + ("e-" if e < 0 else "e+") + f"{abs(e):02d}"
+
+
+def test_compiled_lines_are_the_text_of_their_digits():
+    """The compiled lines are, byte for byte, the line written in Python
+    from the formatter's own 17 digits of each number (``_digits``): the
+    keys, separators, signs, trailing zeros dropped, plain notation from
+    1e-4 to below 1e16, exponents of one to three digits, null, -0.0 and
+    0.0; so that a faster writing of the digits cannot change the text."""
+    from magfilter.ndjson import LINE_BYTES, POW_HI, POW_LO, _digits, lines
+
+    rng = np.random.default_rng(11)
+    n = 300
+    x = rng.normal(size=(n, 12)) * 10.0 ** rng.integers(-270, 270, (n, 12))
+    x[:100] = rng.normal(size=(100, 12)) * 10.0 ** rng.integers(-7, 18, (100, 12))
+    x[100:110] = np.round(x[100:110] * 1e3) / 8                # short decimals: trailing zeros
+    x[110, :4] = [1e16, 9999999999999998.0, 1e-4, 9.999999999999999e-5]   # the notation's edges
+    x[111, :4] = [-0.0, 0.0, np.nan, -np.inf]
+    cov = np.zeros((n, 12, 12))
+    cov[:, np.arange(12), np.arange(12)] = rng.random((n, 12)) * 10.0 ** rng.integers(-30, 8, (n, 12))
+    cov[112, 0, 0] = -1.0                                     # std 0.0, as np.clip
+    t = np.arange(n) / 1e5
+    lat = rng.random(n) * 10.0 ** rng.integers(-7, 1, n)
+    has = rng.random(n) < 0.9
+    valid = rng.random(n) < 0.5
+    out, ends, ok = np.empty(n * LINE_BYTES, np.uint8), np.empty(n, np.int64), np.empty(n, bool)
+    nb = lines(t, x, cov, has, valid, lat, out, ends, ok, POW_HI, POW_LO)
+    assert ok.all()
+    got = out[:nb].tobytes().decode().splitlines()
+    std = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None))
+    for i in range(n):
+        vals = np.concatenate([[t[i], lat[i]], x[i], std[i]])
+        safe = np.where(np.isfinite(vals) & (vals != 0.0), vals, 1.0)
+        ns, ex = np.empty(26, np.int64), np.empty(26, np.int64)
+        _digits(safe, 26, POW_HI, POW_LO, ns, ex)
+        num = [_reference_number(v, a, b) for v, a, b in zip(vals, ns, ex)]
+        body = (', "state": [' + ", ".join(num[2:14]) + '], "std": [' + ", ".join(num[14:]) + "]" if has[i]
+                else ', "state": null, "std": null')
+        ref = ('{"t": ' + num[0] + body + (', "valid": true' if valid[i] else ', "valid": false') +
+               ', "latency_s": ' + num[1] + "}")
+        assert got[i] == ref, i
+
+
 @pytest.mark.parametrize("disturbed", [False, True])
 def test_step_block_equals_step_sample_by_sample_to_the_bit(disturbed):
     """:meth:`Tracker.step_block` over blocks of uneven sizes returns what

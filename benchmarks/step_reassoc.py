@@ -1,0 +1,78 @@
+"""The running step compiled with ``fastmath={"reassoc"}`` against the
+default (no fastmath), in one process: :func:`magfilter.estimators.ukf.causal_block`'s
+function compiled twice here (never cached; the inlined kernels take their
+caller's options, so the whole step is reassociated), alternated over the
+same blocks of 64 from the same filter state on the stream benchmark's shot
+(sand_target, ``ten``, 30 coils, 1 % noise, seed 1); CPU time a sample and
+the largest difference of the estimates, in posterior standard deviations.
+An experiment only: the library compiles no kernel with fastmath.
+
+Usage: python benchmarks/step_reassoc.py [PAIRS] [RATE]
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import types
+
+import numpy as np
+from numba import njit
+from stream import shot_at, started
+
+from magfilter.estimators import ukf
+
+
+def compiled(fastmath) -> object:
+    pf = ukf.causal_block.py_func
+    g = dict(ukf.__dict__)
+    return njit(cache=False, error_model="numpy", fastmath=fastmath)(
+        types.FunctionType(pf.__code__, g, pf.__name__, pf.__defaults__))
+
+
+def main() -> None:
+    pairs = int(sys.argv[1]) if len(sys.argv) > 1 else 6
+    shot = shot_at(float(sys.argv[2]) if len(sys.argv) > 2 else 1e5)
+    tr, k = started(shot)
+    f0, i0 = tr._F.copy(), tr._I.copy()
+    n = shot.n_samples - k
+    ts, vs = shot.time[k:], np.ascontiguousarray(shot.voltage[k:])
+    cons = tr._consider_args()
+
+    def once(fn):
+        tr._F[:] = f0
+        tr._I[:] = i0
+        tp = shot.time[k - 1]
+        xs, ps = [], []
+        blk = tr._rows(ts[:64], 0)
+        for a in range(0, n - 63, 64):
+            fn(ts[a:a + 64], tp, vs[a:a + 64], True, tr._F, tr._I, blk.state, blk.covariance, blk.rejected,
+               blk.nis, blk.channels_used, 0, *cons)
+            xs.append(blk.state.copy())
+            ps.append(blk.covariance.copy())
+            tp = ts[a + 63]
+        return (n // 64) * 64, np.concatenate(xs), np.concatenate(ps)
+
+    fns = {"plain": compiled(False), "reassoc": compiled({"reassoc"})}
+    outs = {a: once(f)[1:] for a, f in fns.items()}
+    cpu = {a: [] for a in fns}
+    for rep in range(pairs):
+        for name, f in (fns.items() if rep % 2 else reversed(fns.items())):
+            c0 = time.process_time()
+            m, *_ = once(f)
+            cpu[name].append((time.process_time() - c0) / m * 1e6)
+    (x0, p0), (x1, p1) = outs["plain"], outs["reassoc"]
+    sd = np.sqrt(np.diagonal(p0, axis1=1, axis2=2))
+    dx = np.max(np.abs(x1 - x0) / sd)
+    dp = np.max(np.abs(p1 - p0) / (sd[:, :, None] * sd[:, None, :]))
+    print(f"{shot.sample_rate:.0f} Hz, {m} samples; reassoc against plain: max |dx|/sd {dx:.3g}, "
+          f"max |dP|/(sd sd) {dp:.3g}; equal to the bit: {np.array_equal(x0, x1) and np.array_equal(p0, p1)}")
+    for a, v in cpu.items():
+        print(f"{a}: CPU us a sample median {np.median(v):.3f}: " + " ".join(f"{x:.2f}" for x in v))
+    d = np.array(cpu["reassoc"]) - np.array(cpu["plain"])
+    print(f"median of the pair differences {np.median(d):.3f} us; load {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
