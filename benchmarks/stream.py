@@ -221,7 +221,8 @@ def main() -> None:
         f"Code: commit {provenance_commit()}.",
         f"Machine: 2 cores shared with other jobs (1-minute load average {load:.1f} at the start) and the "
         f"benchmark run at nice {os.nice(0)}, so wall-clock latencies are upper bounds, far above what a dedicated "
-        "core gives; the CPU time per sample (thread or process CPU time, which the load does not inflate much) "
+        "core gives; the CPU time per sample (thread or process CPU time; on this VM it grows with the load too, by up to "
+        "~80 % between processes: stream.md, session 16) "
         "is the figure that decides whether one core can keep up: it must stay below the sample period (20 us "
         "at 50 kHz, 10 us at 100 kHz). 'Stream loop CPU per sample' is the CPU time of the thread running the "
         "stream (replay, `Tracker.step_block`, message formatting, the socket sends) per sample, in the runs as "
