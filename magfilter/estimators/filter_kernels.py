@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from .. import kernel_cache
 from ..physics import SOURCE_DIPOLE, Measurement, dipole_measurement, measurement_params, source_kernel, voltages_kernel
 
 DIPOLE, LINEAR, SOURCE, DISC_DIPOLE = 0, 1, 2, 3
@@ -256,3 +257,6 @@ class FilterRun:
     source: Measurement | None = None
     lead: tuple | None = None
     consider: tuple | None = None
+
+
+kernel_cache.refresh(__name__)   # numba keys this module's cache on its own source only: drop it where its callees changed

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from .. import kernel_cache
 from ..config import SeedConfig
 from ..data import Shot
 from ..physics import K_MU0, flux_density_jacobian, flux_kernel
@@ -581,3 +582,6 @@ def fit_lm(pb: FluxProblem, k: int, x0: np.ndarray, max_iter: int = 100
         return x, np.full((6, 6), np.nan), float(cost), False
     scale = np.r_[[pb.pscale] * 3, [pb.mscale] * 3]
     return x, ls_covariance(jac, cost, 6) * np.outer(scale, scale), float(cost), True
+
+
+kernel_cache.refresh(__name__)   # numba keys this module's cache on its own source only: drop it where its callees changed

@@ -14,6 +14,7 @@ from numba import njit
 from scipy.linalg import eigh
 from scipy.stats import chi2
 
+from .. import kernel_cache
 from ..data import Shot
 from ..measurement import Observations
 from ..models import state_scale
@@ -748,3 +749,6 @@ def start_offsets_checked(record, fch, k0: int, init: tuple, y0: np.ndarray, pa0
     return pa, figures, ("failed: " + said + f"; the offsets' prior widened {np.sqrt(f2):.3g}x in std ({rounds} "
                          f"round(s) of T / dof; then p = {last['p']:.2g}) and the filter run from the start on it "
                          "(the check reads the record after the start: whole-record run only)")
+
+
+kernel_cache.refresh(__name__)   # numba keys this module's cache on its own source only: drop it where its callees changed

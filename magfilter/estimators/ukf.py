@@ -84,6 +84,7 @@ import numpy as np
 from numba import njit
 from scipy.stats import chi2
 
+from .. import kernel_cache
 from ..config import Config, as_config
 from ..data import Shot, Track
 from ..health import channels_of
@@ -4914,3 +4915,6 @@ class CausalStartCheck:
                 f"prior widened {np.sqrt(self.f2):.3g}x in std in all (then p = {fails[-1]['p_after']:.2g}); the "
                 f"estimates published before are not filtered again; {len(fails)} of {len(self.looks)} look(s) "
                 f"failed, " + tail)
+
+
+kernel_cache.refresh(__name__)   # numba keys this module's cache on its own source only: drop it where its callees changed
