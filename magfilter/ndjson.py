@@ -275,3 +275,49 @@ def lines(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, va
         at = _put(out, at, b"}\n")
         ends[i] = at
     return at
+
+
+@njit(cache=True, error_model="numpy")
+def lines_since(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, valid: np.ndarray,
+                arrivals: np.ndarray, index: np.ndarray, off: int, now: float, arrival: np.ndarray,
+                latency: np.ndarray, out: np.ndarray, ends: np.ndarray, ok: np.ndarray, phi: np.ndarray,
+                plo: np.ndarray) -> tuple[int, bool]:
+    """:func:`lines` with each line's latency found first, in one call (the
+    stream's block): sample ``i`` arrived at ``arrivals[index[i] - off]``
+    (copied into ``arrival[i]``), its latency is ``now`` minus that (written
+    into ``latency[i]``).
+
+    Parameters
+    ----------
+    arrivals : (m,) float
+        Arrival times, s (``time.perf_counter()`` readings).
+    index : (n,) int64
+        Each sample's place in ``arrivals``, plus ``off``.
+    off : int
+    now : float
+        The time the block's formatting begins, s.
+    arrival, latency : (>= n,) float
+        Receive each sample's arrival and latency, s.
+
+    Other parameters as :func:`lines`.
+
+    Returns
+    -------
+    int
+        Bytes written; -1 (nothing written) where an ``index[i] - off`` is
+        outside ``arrivals``.
+    bool
+        Whether every line was written (``ok[:n]`` all true).
+    """
+    n = t.shape[0]
+    for i in range(n):
+        j = index[i] - off
+        if j < 0 or j >= arrivals.shape[0]:
+            return -1, False
+        arrival[i] = arrivals[j]
+        latency[i] = now - arrivals[j]
+    nb = lines(t, state, cov, has, valid, latency[:n], out, ends, ok, phi, plo)
+    every = True
+    for i in range(n):
+        every = every and ok[i]
+    return nb, every

@@ -55,9 +55,11 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
+from . import kernel_cache
 from .data import CoilArray, MagfilterError
-from .ndjson import LINE_BYTES, POW_HI, POW_LO, lines
+from .ndjson import LINE_BYTES, POW_HI, POW_LO, lines, lines_since
 
 LATENCY_BUDGET = 2e-3
 """Latency, s, beyond which a sample counts as *fell behind* (or one sample
@@ -109,7 +111,28 @@ class StreamStats:
 
     def record(self, latency: np.ndarray, valid: np.ndarray) -> None:
         """Count a block of messages: their latencies, s, and valid flags."""
-        a, n = self.messages - self.released, latency.shape[0]
+        n = latency.shape[0]
+        a = self._room(n)
+        self._lat[a:a + n] = latency
+        self._ok[a:a + n] = valid
+        self.messages += n
+        self.blocks += 1
+
+    def record_since(self, arrival: np.ndarray, now: float, valid: np.ndarray) -> tuple[int, int]:
+        """Count a block of messages as :meth:`record`, the latencies
+        ``now - arrival`` (s), in one compiled call; returns how many are past
+        :attr:`limit` and the first of them (-1: none; none when no limit)."""
+        n = valid.shape[0]
+        a = self._room(n)
+        limit = self.limit
+        late, first = _record_since(self._lat, self._ok, a, arrival, now, valid, math.inf if limit is None else limit)
+        self.messages += n
+        self.blocks += 1
+        return late, first
+
+    def _room(self, n: int) -> int:
+        """Where the next ``n`` messages go in the buffers (made room for)."""
+        a = self.messages - self.released
         if a + n > self.keep:                    # let the older half go
             h = min(a, max(self.keep // 2 - n, 0))
             self._lat[:h], self._ok[:h] = self._lat[a - h:a], self._ok[a - h:a]
@@ -120,10 +143,7 @@ class StreamStats:
             lat, ok = np.empty(size), np.empty(size, bool)
             lat[:a], ok[:a] = self._lat[:a], self._ok[:a]
             self._lat, self._ok = lat, ok
-        self._lat[a:a + n] = latency
-        self._ok[a:a + n] = valid
-        self.messages += n
-        self.blocks += 1
+        return a
 
     def fell_behind(self, k: int, t: float, count: int = 1) -> None:
         """Count samples that fell behind; the first one is reported at once."""
@@ -144,6 +164,23 @@ class StreamStats:
         return (f"stream: {self.samples} samples in, {self.messages} messages out in {self.blocks} blocks, {per}; "
                 f"{q}; nothing dropped" + (f"; the start's offsets check: {self.start_check}" if self.start_check
                                            else ""))
+
+
+@njit(cache=True)
+def _record_since(lat: np.ndarray, ok: np.ndarray, a: int, arrival: np.ndarray, now: float, valid: np.ndarray,
+                  limit: float) -> tuple[int, int]:
+    """:meth:`StreamStats.record_since`'s loop: ``lat[a + i] = now - arrival[i]``,
+    ``ok[a + i] = valid[i]``; the count of latencies past ``limit`` and the first one's ``i`` (-1: none)."""
+    late, first = 0, -1
+    for i in range(valid.shape[0]):
+        x = now - arrival[i]
+        lat[a + i] = x
+        ok[a + i] = valid[i]
+        if x > limit:
+            if first < 0:
+                first = i
+            late += 1
+    return late, first
 
 
 def message(t: float, state: np.ndarray | None, cov: np.ndarray | None, valid: bool, latency: float) -> str:
@@ -170,20 +207,48 @@ class _Lines:
         self.out = np.empty(64 * LINE_BYTES, np.uint8)
         self.ends = np.empty(64, np.int64)
         self.ok = np.empty(64, bool)
+        self.arrival = np.empty(64)
+        self.latency = np.empty(64)
 
     def format(self, t, state, cov, has, valid, latency) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The block's lines: the bytes, the offset past each line's newline
         and whether the compiled formatter wrote it (else ``json.dumps``).
         The arrays are the formatter's buffers, overwritten by the next call."""
         n = t.shape[0]
+        self._grow(n)
+        ends, ok = self.ends[:n], self.ok[:n]
+        nb = lines(t, state, cov, has, valid, latency, self.out, ends, ok, POW_HI, POW_LO)
+        return self._text(nb, ok.all(), t, state, cov, has, valid, latency)
+
+    def format_since(self, t, state, cov, has, valid, arrivals, index, off, now) -> tuple[np.ndarray, np.ndarray]:
+        """The block's lines as :meth:`format`, the latencies ``now`` minus
+        each sample's arrival ``arrivals[index[i] - off]`` (kept in
+        :attr:`arrival`, :attr:`latency`), in one compiled call
+        (:func:`magfilter.ndjson.lines_since`).  Returns the bytes and the
+        offsets past each newline (buffers overwritten by the next call);
+        None where an ``index[i] - off`` is outside ``arrivals``."""
+        n = t.shape[0]
+        self._grow(n)
+        nb, every = lines_since(t, state, cov, has, valid, arrivals, index, off, now, self.arrival, self.latency,
+                                self.out, self.ends, self.ok, POW_HI, POW_LO)
+        if nb < 0:
+            return None
+        return self._text(nb, every, t, state, cov, has, valid, self.latency)[:2]
+
+    def _grow(self, n: int) -> None:
         if self.ends.size < n:
             self.out = np.empty(2 * n * LINE_BYTES, np.uint8)
             self.ends = np.empty(2 * n, np.int64)
             self.ok = np.empty(2 * n, bool)
+            self.arrival = np.empty(2 * n)
+            self.latency = np.empty(2 * n)
+
+    def _text(self, nb, every, t, state, cov, has, valid, latency) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The lines written (``nb`` bytes), those the formatter could not write (not ``every``) by ``json.dumps``."""
+        n = t.shape[0]
         ends, ok = self.ends[:n], self.ok[:n]
-        nb = lines(t, state, cov, has, valid, latency, self.out, ends, ok, POW_HI, POW_LO)
         buf = self.out[:nb]
-        if not ok.all():                         # a number outside the formatter's range: json.dumps
+        if not every:                            # a number outside the formatter's range: json.dumps
             text = []
             a = 0
             for i in range(n):
@@ -252,19 +317,17 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
     eye = np.zeros((64, 12, 12))                          # the state and covariance of a message without
     none = np.zeros((64, 12))
     has = np.ones(256, bool)                              # every published estimate has a state
-    limit = st.limit
 
-    def publish(t, state, cov, has, valid, arr, ks) -> None:
-        now = time.perf_counter()
-        buf, ends, _ = fmt.format(t, state, cov, has, valid, now - arr)
-        _send_lines(send, buf, ends)
-        lat = time.perf_counter() - arr
-        st.record(lat, valid)
-        if limit is not None:
-            late = lat > limit
-            if late.any():
-                j = int(np.argmax(late))
-                st.fell_behind(int(ks[j]), float(t[j]), int(late.sum()))
+    def publish(t, state, cov, has, valid, src, index, off, kbase) -> None:
+        """Message ``j`` of the block: sample ``index[j] - kbase``, arrived at ``src[index[j] - off]``."""
+        got = fmt.format_since(t, state, cov, has, valid, src, index, off, time.perf_counter())
+        if got is None:
+            raise RuntimeError(f"stream: estimate of sample {int(index.min()) - kbase + base} is older than the "
+                               "arrival times kept (a bug: its latency would be another sample's)")
+        _send_lines(send, *got)
+        late, j = st.record_since(fmt.arrival, time.perf_counter(), valid)
+        if late:
+            st.fell_behind(int(index[j]) - kbase, float(t[j]), late)
 
     def publish_waiting(t, arr, k0) -> None:
         """The messages of samples ``k0 ..`` kept while the filter waits (valid false, no state)."""
@@ -272,30 +335,26 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
         ks = np.arange(k0, k0 + t.shape[0])
         if every > 1:
             keep = ks % every == 0
-            t, arr, ks = t[keep], arr[keep], ks[keep]
+            t, ks = t[keep], ks[keep]
         m = t.shape[0]
         if m:
             if m > none.shape[0]:
                 eye, none = np.zeros((2 * m, 12, 12)), np.zeros((2 * m, 12))
             off = np.zeros(m, bool)
-            publish(t, none[:m], eye[:m], off, off, arr, ks)
+            publish(t, none[:m], eye[:m], off, off, np.asarray(arr, dtype=float), ks, k0, 0)
 
     def publish_estimates(ests: Estimates) -> None:
         nonlocal has
-        i = ests.index - base
         if every > 1:
-            keep = i % every == 0
+            keep = (ests.index - base) % every == 0
             if not keep.all():
                 ests = ests.take(keep)
-                i = i[keep]
         m = len(ests)
         if m:
             if m > has.size:
                 has = np.ones(2 * m, bool)
-            if i.min() < a0:
-                raise RuntimeError(f"stream: estimate of sample {int(i.min()) + base} is older than the arrival "
-                                   "times kept (a bug: its latency would be another sample's)")
-            publish(ests.time, ests.state, ests.covariance, has[:m], ests.valid, arrivals[i - a0], i)
+            publish(ests.time, ests.state, ests.covariance, has[:m], ests.valid, arrivals, ests.index, base + a0,
+                    base)
 
     for item in frames:
         t, v, arr = item
@@ -555,3 +614,6 @@ class Publisher:
         else:
             self.sock.send(b"")                  # end of stream
             self.sock.close(linger=10000)
+
+
+kernel_cache.refresh(__name__)   # numba keys this module's cache on its own source only: drop it where its callees changed

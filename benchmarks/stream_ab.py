@@ -1,0 +1,92 @@
+"""``run_stream`` of this tree against that of another commit, in one
+process: :func:`magfilter.stream.run_stream` and ``magfilter/stream.py`` at
+``REV`` (``git show REV:magfilter/stream.py``, loaded as a module of this
+package, so both run on this tree's Tracker and formatter), alternated over
+the same blocks of 64 from the same running Tracker (the stream benchmark's
+shot: sand_target, ``ten``, 30 coils, 1 % noise, seed 1) as fast as
+possible, to a publisher that keeps each block's bytes; CPU time a sample,
+and whether the two texts are identical but for the measured ``latency_s``.
+
+Usage: python benchmarks/stream_ab.py [REV] [PAIRS] [RATE]
+"""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+from stream import shot_at, started
+
+from magfilter.stream import run_stream
+
+
+def other(rev: str):
+    """``run_stream`` of ``magfilter/stream.py`` at ``rev``."""
+    src = subprocess.run(["git", "show", f"{rev}:magfilter/stream.py"], capture_output=True, text=True,
+                         check=True).stdout
+    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as fh:
+        fh.write(src)
+    spec = importlib.util.spec_from_file_location("magfilter.stream_at_rev", fh.name)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    os.unlink(fh.name)
+    return mod.run_stream
+
+
+class _Keep:
+    """A publisher that keeps each block's bytes."""
+
+    def __init__(self) -> None:
+        self.parts: list[bytes] = []
+
+    def lines(self, buf: np.ndarray, ends: np.ndarray) -> None:
+        self.parts.append(buf.tobytes())
+
+
+def main() -> None:
+    rev = sys.argv[1] if len(sys.argv) > 1 else "HEAD"
+    pairs = int(sys.argv[2]) if len(sys.argv) > 2 else 8
+    shot = shot_at(float(sys.argv[3]) if len(sys.argv) > 3 else 1e5)
+    tr0, k = started(shot)
+    n = ((shot.n_samples - k) // 64) * 64
+    ts, vs = shot.time[k:k + n], np.ascontiguousarray(shot.voltage[k:k + n])
+
+    def frames():
+        for a in range(0, n, 64):
+            yield ts[a:a + 64], vs[a:a + 64], np.full(64, time.perf_counter())
+
+    def timed(fn):
+        def run():
+            tr, pub = copy.deepcopy(tr0), _Keep()
+            c0 = time.process_time()
+            fn(shot.coils, frames(), pub, tracker=tr)
+            cpu = (time.process_time() - c0) / n * 1e6
+            return cpu, re.sub(rb'"latency_s": [^}]*', b"", b"".join(pub.parts))
+        return run
+
+    fns = {"this tree": timed(run_stream), rev: timed(other(rev))}
+    texts = {a: f()[1] for a, f in fns.items()}
+    cpu = {a: [] for a in fns}
+    for rep in range(pairs):
+        for name, f in (fns.items() if rep % 2 else reversed(fns.items())):
+            cpu[name].append(f()[0])
+    a, b = texts.values()
+    nl = a.count(b"\n")
+    print(f"{shot.sample_rate:.0f} Hz, {n} running samples in blocks of 64; {nl} lines, identical text "
+          f"but for latency_s: {a == b}")
+    for name, v in cpu.items():
+        print(f"{name}: CPU us a sample median {np.median(v):.3f}: " + " ".join(f"{x:.2f}" for x in v))
+    d = np.array(cpu["this tree"]) - np.array(cpu[rev])
+    print(f"median of the pair differences (this tree - {rev}) {np.median(d):.3f} us; load {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
