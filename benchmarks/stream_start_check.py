@@ -37,9 +37,9 @@ from magfilter.evaluate import track_errors
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def one(scen: str, fault: str, noise: float, seed: int, check: str, states: str = "auto") -> dict:
-    """One shot, one check mode: RMSE mm, coverage, the check's words and figures."""
-    shot = make_shot(scen, "late", fault, noise, seed)
+def one(scen: str, fault: str, noise: float, seed: int, check: str, states: str = "auto", start: str = "late") -> dict:
+    """One shot, one check mode: RMSE mm, coverage, the check's and the states' words and figures."""
+    shot = make_shot(scen, start, fault, noise, seed)
     t0 = time.process_time()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -47,9 +47,10 @@ def one(scen: str, fault: str, noise: float, seed: int, check: str, states: str 
                                       "seed": {"workers": 1}})
     e = track_errors(shot, tr)
     info = tr.info
-    return {"scenario": scen, "faults": fault, "noise": noise, "seed": seed, "check": check, "states": states,
+    return {"scenario": scen, "start": start, "faults": fault, "noise": noise, "seed": seed, "check": check, "states": states,
             "rmse_mm": e.get("pos_rmse_mm", np.nan), "coverage": e.get("pos_coverage95", np.nan),
-            "said": str(info.get("auto_start_offsets_check", "")), "init_sample": int(info.get("init_sample", -1)),
+            "said": str(info.get("auto_start_offsets_check", "")),
+            "states_said": str(info.get("auto_offset_states", "")), "init_sample": int(info.get("init_sample", -1)),
             "p": float(info.get("start_offsets_check_p", np.nan)),
             "widened": float(info.get("start_offsets_widened", np.nan)), "samples": int(shot.n_samples),
             "cpu_s": time.process_time() - t0}
@@ -98,11 +99,13 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2,3,4,5")
     ap.add_argument("--checks", default="causal,off,auto")
     ap.add_argument("--states", default="auto", help="[ukf] offset_states")
+    ap.add_argument("--out", default="stream_start_check.jsonl", help="the rows' file under results/")
+    ap.add_argument("--start", default="late", help="hard_records' record start (late, far)")
     ap.add_argument("--table-only", action="store_true", help="print the side-by-side table of --commit's rows")
     ap.add_argument("--commit", default="", help="the rows' commit for --table-only (default: HEAD)")
     a = ap.parse_args()
     commit = a.commit or provenance_commit()
-    out = RESULTS / "stream_start_check.jsonl"
+    out = RESULTS / a.out
     if a.table_only:
         print(side_by_side([json.loads(ln) for ln in out.read_text().splitlines()], commit))
         return
@@ -114,7 +117,7 @@ def main() -> None:
                 for fault in a.faults.split(","):
                     for noise in map(float, a.noise.split(",")):
                         for check in a.checks.split(","):
-                            r = one(scen, fault, noise, seed, check, a.states)
+                            r = one(scen, fault, noise, seed, check, a.states, a.start)
                             r.update(commit=commit, load=os.getloadavg()[0])
                             fh.write(json.dumps(r) + "\n")
                             fh.flush()
