@@ -320,8 +320,10 @@ class UkfConfig:
                                  "all; stream.md sessions 12-13); fixedlag (filter solver; any source model) carries "
                                  "it always")
     offset_states: str = _opt("auto", "", "the causal filter (ukf, Tracker) carries each coil's DC offset as a "
-                              "state it updates (on), or takes the offsets as exact (off: their error only in the "
-                              "noise and the consider term); auto: on in ukf's whole-record run where the offsets "
+                              "state it updates (on: except from a start whose covariance takes offsets with a "
+                              "non-negligible error as exact, or with none in force, which then runs as off and "
+                              "says so), or takes the offsets as exact (off: their error only in the noise and the "
+                              "consider term); auto: on in ukf's whole-record run where the offsets "
                               "are the batch start's estimates (no pre-trigger measured them), off in the running "
                               "Tracker (stream: the augmented update is not real time at 30 coils); with the offsets as "
                               "states the update is always the iterated EKF's (update = ukf not used there); the "

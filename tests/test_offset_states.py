@@ -287,3 +287,50 @@ def test_a_reseed_keeps_the_offsets_the_states_learnt():
         return float(np.sqrt(np.mean(((off - shot.attrs["fault_offsets_V"]) / noise) ** 2)))
 
     assert rms(learnt[0]) < 0.5 * rms(start)
+
+
+def test_on_refuses_a_start_whose_prior_would_not_cover(late_shot):
+    """``[ukf] offset_states = on`` carries the offsets as states only from a start whose prior covers
+    them (:func:`offset_states.on_start_refused`): from a batch start's estimates (joint covariance) and
+    from a quiet pre-trigger's mean, but not where none are in force (a pointwise seed on a record
+    without a pre-trigger: complex_manoeuvre late 0.1 % offsets seed 3 started at sample 72 and was
+    3.46 mm at coverage 0.03) nor where their std was widened past the pre-trigger mean's (the far field
+    held in the window); those starts run as ``off`` and the track says why."""
+    shot, ch = late_shot
+    c = len(shot.coils)
+    noise = np.asarray(shot.noise_std, float)
+    batch = ch.with_offsets(np.zeros(c), 0.1 * noise, "batch start", "test")
+    info = {"init_offsets_V": np.zeros(c), "init_offsets_cov": 0.01 * np.eye(c)}
+    pre = dataclasses.replace(ch, n_pretrigger=25, noise=noise).with_offsets(np.zeros(c), noise / 5.0,
+                                                                            "pretrigger", "test")
+    wide = pre.with_offsets(np.zeros(c), noise, "pretrigger less far field", "test")
+    none = ch.with_offsets(np.zeros(c), None, "none", "test")
+    for kept in (batch, pre):
+        on, said = offset_states.offset_states_decision("on", kept, info, True)
+        assert on and said.startswith("on ([ukf] offset_states = on)"), said
+    for refused, why in ((none, "no offsets are in force"), (wide, "up to 5x a quiet pre-trigger mean's")):
+        for offline in (True, False):
+            on, said = offset_states.offset_states_decision("on", refused, {}, offline)
+            assert not on and said.startswith("off for this start ([ukf] offset_states = on refused"), said
+            assert why in said, said
+
+
+def test_on_on_a_late_one_percent_record_is_not_a_confident_wrong_answer():
+    """straight_yaw late (no pre-trigger, 0.7 m out), per-coil offsets, 1 % noise (hard_records' shot,
+    seed 0): the batch start took the offsets (the first 21 samples' mean less the far field, their std
+    widened to the far field held there, about one noise deviation) as exact and is 20 mm off at
+    position NEES 85; with ``offset_states = on`` and the states started from it the track was 11.1 mm
+    at 95 % coverage 0.26.  Refused there, the start runs as ``auto``'s (8.06 mm at 0.875)."""
+    from magfilter.estimators import run_method
+    from magfilter.evaluate import track_errors
+    from magfilter.scenario import load_scenario, simulate
+
+    sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0, offsets=0.002)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.01, seed=sc.seed)
+        tr = run_method(shot, "ukf", {"ukf": {"offset_states": "on"}, "seed": {"workers": 1}})
+    said = tr.info["auto_offset_states"]
+    assert said.startswith("off for this start ([ukf] offset_states = on refused"), said
+    e = track_errors(shot, tr)
+    assert e["pos_coverage95"] > 0.8 and e["pos_rmse_mm"] < 9.5, e

@@ -413,9 +413,77 @@ OFFSET_STATES_WALK = 0.0
 (0: constant offsets, as every other estimator here takes them)."""
 
 
+ON_START_STD = 2.0
+"""With ``[ukf] offset_states = on``, the largest ratio of the offsets'
+std in force to a quiet pre-trigger mean's ``noise / sqrt(n)`` (every
+coil) at which a start that took them as exact may carry them as states
+(:func:`on_start_refused`).  The far field's prediction adds 1e-5-6e-5 of
+it on the far records (straight_yaw, complex_manoeuvre 1 %, 0.1 %); the
+late records' far field held in the window (``Tracker._start`` widens
+the std to it) makes it 4-5 (straight_yaw late 1 %: about 1 noise
+deviation against 0.22)."""
+
+
+def on_start_refused(ch, info: dict) -> str:
+    """Why ``[ukf] offset_states = on`` may not carry the offsets as states
+    from this start (``""``: it may).
+
+    The states' prior (:func:`offset_states_prior`) is the start's joint
+    covariance with the offsets where a batch start estimated them;
+    otherwise the start's state covariance, computed with the offsets in
+    force taken as exact, beside the offsets' own std, uncorrelated.  That
+    is honest only where their error is too small to move the start: a
+    quiet pre-trigger's mean (std within :data:`ON_START_STD` of ``noise /
+    sqrt(n)``), or the offsets a filter with them as states had learnt (a
+    re-seed's, :meth:`~.ukf.Tracker._reseed_channels`).  Where none are in
+    force (a pointwise seed on a record without a pre-trigger, its constant
+    of integration unknown: complex_manoeuvre late 0.1 % offsets seed 3,
+    3.46 mm at coverage 0.03, started at sample 72 and never diverged) or
+    their std was widened past the pre-trigger mean's (the far field held
+    in the window: straight_yaw late 1 %, seeds 0-1, 8.3-11.1 mm at coverage
+    0.26-0.45, the start 16-20 mm off at position NEES 44-85), the states'
+    bands do not cover.
+
+    Parameters
+    ----------
+    ch : Channels
+        The channels the start runs with.
+    info : dict
+        The start's info.
+
+    Returns
+    -------
+    str
+        Empty, or the reason in words.
+    """
+    kind = str(ch.offset_kind)
+    if kind == "batch start":
+        return ""                  # a batch start's joint estimate, or a re-seed's learnt offsets
+    if kind == "none" or ch.offset is None:
+        return ("no offsets are in force (none measured or estimated) and the start's covariance leaves their "
+                "error out")
+    if not kind.startswith("pretrigger") or ch.n_pretrigger < 1:
+        return f"the offsets are the {kind}'s and the start's covariance takes them as exact"
+    if ch.offset_std is None:
+        return ""
+    ratio = float(np.max(np.asarray(ch.offset_std, float) * math.sqrt(ch.n_pretrigger) / ch.noise))
+    if ratio > ON_START_STD:
+        return (f"the offsets' std is up to {ratio:.3g}x a quiet pre-trigger mean's (the far field held in the "
+                "window), and the start's covariance takes them as exact")
+    return ""
+
+
 def offset_states_decision(mode: str, ch, info: dict, offline: bool) -> tuple[bool, str]:
     """Whether the causal filter carries the offsets as states (``[ukf]
     offset_states``), and why, in words (the track's ``auto_offset_states``).
+
+    ``on``: on, except from a start whose prior would not cover
+    (:func:`on_start_refused`): that start runs with the offsets taken as
+    exact, their std in the noise, as ``auto`` does there, and the track
+    says why; a later start (a re-seed after a divergence, from a batch
+    start that estimated the offsets) carries them as states again
+    (complex_manoeuvre late 0.1 % offsets seed 3: the pointwise start at
+    sample 72 diverges and re-seeds at 234).
 
     ``auto``: on in ``track --method ukf``'s whole-record run
     (``offline``, :func:`~.ukf.causal_run`) where the offsets in force are the
@@ -442,6 +510,11 @@ def offset_states_decision(mode: str, ch, info: dict, offline: bool) -> tuple[bo
     kind = str(ch.offset_kind)
     batch = kind == "batch start" and "init_offsets_V" in info
     if mode == "on":
+        why = on_start_refused(ch, info)
+        if why:
+            return False, (f"off for this start ([ukf] offset_states = on refused: {why}, so the states' bands "
+                           "would not cover); the offsets taken as exact, their error in the noise; a later start "
+                           "from a batch start's estimates carries them as states")
         return True, f"on ([ukf] offset_states = on): each coil's offset a state of the filter, from the {kind}'s"
     if mode == "off":
         return False, "off ([ukf] offset_states = off): the offsets taken as exact, their error in the noise"
