@@ -91,6 +91,30 @@ def side_by_side(rows: list[dict], commit: str) -> str:
     return "\n".join(lines)
 
 
+def before_after(rows: list[dict], before: str, after: str) -> str:
+    """The rows of two commits side by side, one line a shot and mode: RMSE mm / coverage and what the
+    track said of the offsets as states (``auto_offset_states``'s first words) before and after."""
+    by: dict = {}
+    for r in rows:
+        if r.get("commit") in (before, after):
+            k = (r["scenario"], r.get("start", "late"), r["faults"], r["noise"], r["seed"], r["states"], r["check"])
+            by.setdefault(k, {})[r["commit"]] = r
+
+    def cell(r: dict | None) -> str:
+        if r is None:
+            return "- | -"
+        said = r.get("states_said", "").split(":")[0].split(" (")[0]
+        return f"{r['rmse_mm']:.3g} / {r['coverage']:.2f} (start {r['init_sample']}) | {said}"
+
+    lines = [f"| scenario | start | faults | noise | seed | states | {before}: RMSE mm / cov | states | "
+             f"{after}: RMSE mm / cov | states |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for k in sorted(by):
+        g = by[k]
+        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]:g} | {k[4]} | {k[5]} | {cell(g.get(before))} | "
+                     f"{cell(g.get(after))} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", default="complex_manoeuvre,straight_yaw")
@@ -103,11 +127,13 @@ def main() -> None:
     ap.add_argument("--start", default="late", help="hard_records' record start (late, far)")
     ap.add_argument("--table-only", action="store_true", help="print the side-by-side table of --commit's rows")
     ap.add_argument("--commit", default="", help="the rows' commit for --table-only (default: HEAD)")
+    ap.add_argument("--before", default="", help="with --table-only: the rows of this commit beside --commit's")
     a = ap.parse_args()
     commit = a.commit or provenance_commit()
     out = RESULTS / a.out
     if a.table_only:
-        print(side_by_side([json.loads(ln) for ln in out.read_text().splitlines()], commit))
+        rows = [json.loads(ln) for ln in out.read_text().splitlines()]
+        print(before_after(rows, a.before, commit) if a.before else side_by_side(rows, commit))
         return
     print("| scenario | faults | noise | seed | check | RMSE mm | coverage | check said |")
     print("|---|---|---|---|---|---|---|---|")

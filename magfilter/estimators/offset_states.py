@@ -417,11 +417,12 @@ ON_START_STD = 2.0
 """With ``[ukf] offset_states = on``, the largest ratio of the offsets'
 std in force to a quiet pre-trigger mean's ``noise / sqrt(n)`` (every
 coil) at which a start that took them as exact may carry them as states
-(:func:`on_start_refused`).  The far field's prediction adds 1e-5-6e-5 of
-it on the far records (straight_yaw, complex_manoeuvre 1 %, 0.1 %); the
-late records' far field held in the window (``Tracker._start`` widens
-the std to it) makes it 4-5 (straight_yaw late 1 %: about 1 noise
-deviation against 0.22)."""
+(:func:`on_start_refused`).  The far field's prediction adds about 1e-5
+of it (median over the coils) on the far records (straight_yaw,
+complex_manoeuvre 1 %); the late records' far field held in the window
+(``Tracker._start`` widens the std to it) makes it 12.5-13.8 on the
+largest coil on straight_yaw late 1 % (seeds 0-2) and 5.4-6.7 on
+sand_target late 1 % (seeds 0-1); 2 is set between the two, not fitted."""
 
 
 def on_start_refused(ch, info: dict) -> str:
