@@ -57,14 +57,17 @@ def one(scen: str, fault: str, noise: float, seed: int, check: str, states: str 
 
 
 def side_by_side(rows: list[dict], commit: str) -> str:
-    """The rows of ``commit``, one line a shot: RMSE mm / coverage with no check, the causal check (and where
-    its first failing look was, samples after the start) and the whole-record check."""
+    """The rows of ``commit``, one line a shot (scenario, record start, faults, noise, seed, ``[ukf]
+    offset_states``; rows written before the ``start`` key are ``late``): RMSE mm / coverage with no check, the
+    causal check (and where its first failing look was, samples after the start) and the whole-record check."""
     by: dict = {}
     for r in rows:
         if r.get("commit") == commit:
-            by.setdefault((r["scenario"], r["faults"], r["noise"], r["seed"], r["states"]), {})[r["check"]] = r
-    lines = ["| scenario | faults | noise | seed | off: RMSE mm / cov | causal: RMSE mm / cov | causal check | "
-             "whole-record: RMSE mm / cov | whole-record check |", "|---|---|---|---|---|---|---|---|---|"]
+            k = (r["scenario"], r.get("start", "late"), r["faults"], r["noise"], r["seed"], r["states"])
+            by.setdefault(k, {})[r["check"]] = r
+    lines = ["| scenario | start | faults | noise | seed | states | off: RMSE mm / cov | causal: RMSE mm / cov | "
+             "causal check | whole-record: RMSE mm / cov | whole-record check |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def cell(r: dict | None) -> str:
         return "-" if r is None else f"{r['rmse_mm']:.3g} / {r['coverage']:.2f}"
@@ -86,8 +89,9 @@ def side_by_side(rows: list[dict], commit: str) -> str:
 
     for k in sorted(by):
         g = by[k]
-        lines.append(f"| {k[0]} | {k[1]} | {k[2]:g} | {k[3]} | {cell(g.get('off'))} | {cell(g.get('causal'))} | "
-                     f"{causal(g.get('causal'))} | {cell(g.get('auto'))} | {record(g.get('auto'))} |")
+        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]:g} | {k[4]} | {k[5]} | {cell(g.get('off'))} | "
+                     f"{cell(g.get('causal'))} | {causal(g.get('causal'))} | {cell(g.get('auto'))} | "
+                     f"{record(g.get('auto'))} |")
     return "\n".join(lines)
 
 
