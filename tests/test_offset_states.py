@@ -295,7 +295,9 @@ def test_on_refuses_a_start_whose_prior_would_not_cover(late_shot):
     from a quiet pre-trigger's mean, but not where none are in force (a pointwise seed on a record
     without a pre-trigger: complex_manoeuvre late 0.1 % offsets seed 3 started at sample 72 and was
     3.46 mm at coverage 0.03) nor where their std was widened past the pre-trigger mean's (the far field
-    held in the window); those starts run as ``off`` and the track says why."""
+    held in the window), nor from the first pass's (their std a stand-in, not their error's: refused by
+    kind, here with a std that would pass the ratio rule); those starts run as ``off`` and the track says
+    why."""
     shot, ch = late_shot
     c = len(shot.coils)
     noise = np.asarray(shot.noise_std, float)
@@ -305,10 +307,12 @@ def test_on_refuses_a_start_whose_prior_would_not_cover(late_shot):
                                                                             "pretrigger", "test")
     wide = pre.with_offsets(np.zeros(c), noise, "pretrigger less far field", "test")
     none = ch.with_offsets(np.zeros(c), None, "none", "test")
+    first = pre.with_offsets(np.zeros(c), noise / 5.0, "first pass", "test")
     for kept in (batch, pre):
         on, said = offset_states.offset_states_decision("on", kept, info, True)
         assert on and said.startswith("on ([ukf] offset_states = on)"), said
-    for refused, why in ((none, "no offsets are in force"), (wide, "up to 5x a quiet pre-trigger mean's")):
+    for refused, why in ((none, "no offsets are in force"), (wide, "up to 5x a quiet pre-trigger mean's"),
+                         (first, "the offsets are the first pass's, their std one sample's noise")):
         for offline in (True, False):
             on, said = offset_states.offset_states_decision("on", refused, {}, offline)
             assert not on and said.startswith("off for this start ([ukf] offset_states = on refused"), said

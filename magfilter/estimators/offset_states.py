@@ -425,7 +425,7 @@ largest coil on straight_yaw late 1 % (seeds 0-2) and 5.4-6.7 on
 sand_target late 1 % (seeds 0-1); 2 is set between the two, not fitted."""
 
 
-def on_start_refused(ch, info: dict) -> str:
+def on_start_refused(ch) -> str:
     """Why ``[ukf] offset_states = on`` may not carry the offsets as states
     from this start (``""``: it may).
 
@@ -445,12 +445,30 @@ def on_start_refused(ch, info: dict) -> str:
     0.26-0.45, the start 16-20 mm off at position NEES 44-85), the states'
     bands do not cover.
 
+    The first pass's offsets (``offset_kind`` ``first pass``,
+    :func:`~magfilter.estimators.offsets.first_pass_offsets`) are refused
+    too, though no start reaches this with them today: the first pass reads
+    the whole record (the batch graph), so it runs only for the
+    whole-record methods (:func:`~magfilter.estimators.offsets.needs_first_pass`:
+    rts, graph, fixedlag, and ukf where it is not causal), none of which
+    carries the offsets as states; the :class:`~magfilter.estimators.ukf.Tracker`
+    (the only caller, through :func:`offset_states_decision`; also
+    :func:`~magfilter.estimators.ukf.causal_run`, ``track --method ukf``)
+    makes its own channels (a pre-trigger's mean, less its far field; the
+    batch start's estimates; a re-seed's learnt ones; or none).  Were they
+    handed to it, the ratio rule would not apply: their std
+    (:func:`~magfilter.estimators.offsets.first_pass_std`) is a stand-in of
+    one sample's noise, set so that the seed is not over-confident, not the
+    std of their error (the graph's own is over-confident), and the start's
+    covariance would take them as exact with no response to them computed;
+    whether such a prior covers is not measured, so the start runs as
+    ``off``, as ``auto`` does with them.
+
     Parameters
     ----------
     ch : Channels
-        The channels the start runs with.
-    info : dict
-        The start's info.
+        The channels the start runs with (``offset_kind``, ``offset_std``,
+        ``n_pretrigger``, ``noise``).
 
     Returns
     -------
@@ -463,6 +481,9 @@ def on_start_refused(ch, info: dict) -> str:
     if kind == "none" or ch.offset is None:
         return ("no offsets are in force (none measured or estimated) and the start's covariance leaves their "
                 "error out")
+    if kind == "first pass":
+        return ("the offsets are the first pass's, their std one sample's noise (not their error's), and the "
+                "start's covariance takes them as exact")
     if not kind.startswith("pretrigger") or ch.n_pretrigger < 1:
         return f"the offsets are the {kind}'s and the start's covariance takes them as exact"
     if ch.offset_std is None:
@@ -511,7 +532,7 @@ def offset_states_decision(mode: str, ch, info: dict, offline: bool) -> tuple[bo
     kind = str(ch.offset_kind)
     batch = kind == "batch start" and "init_offsets_V" in info
     if mode == "on":
-        why = on_start_refused(ch, info)
+        why = on_start_refused(ch)
         if why:
             return False, (f"off for this start ([ukf] offset_states = on refused: {why}, so the states' bands "
                            "would not cover); the offsets taken as exact, their error in the noise; a later start "
