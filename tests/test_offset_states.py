@@ -324,7 +324,10 @@ def test_on_on_a_late_one_percent_record_is_not_a_confident_wrong_answer():
     seed 0): the batch start took the offsets (the first 21 samples' mean less the far field, their std
     widened to the far field held there, about one noise deviation) as exact and is 20 mm off at
     position NEES 85; with ``offset_states = on`` and the states started from it the track was 11.1 mm
-    at 95 % coverage 0.26.  Refused there, the start runs as ``auto``'s (8.06 mm at 0.875)."""
+    at 95 % coverage 0.26.  Refused there, the start runs as ``auto``'s (8.06 mm at 0.875, deterministic
+    on this seeded shot).  The bounds are margins about that figure, not a goal: 0.875 is ``auto``'s own
+    coverage on this record, itself under the project's 0.90 (not mended here), and the test guards only
+    against the confident wrong answer (0.26) coming back; do not read 0.8 as the target."""
     from magfilter.estimators import run_method
     from magfilter.evaluate import track_errors
     from magfilter.scenario import load_scenario, simulate
