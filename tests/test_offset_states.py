@@ -341,3 +341,33 @@ def test_on_on_a_late_one_percent_record_is_not_a_confident_wrong_answer():
     assert said.startswith("off for this start ([ukf] offset_states = on refused"), said
     e = track_errors(shot, tr)
     assert e["pos_coverage95"] > 0.8 and e["pos_rmse_mm"] < 9.5, e
+
+
+def test_a_reseed_keeps_why_on_was_refused_at_the_first_start():
+    """The track's ``auto_offset_states`` after a re-seed says the re-seed's decision and, where ``on`` was
+    refused at an earlier start, that refusal too (the published samples from that start to the divergence
+    are that start's): straight_yaw late 1 % offsets, ``on``, the first start (sample 127) refused (the std
+    widened to the far field held in the window), a divergence flagged at sample 200 as the watch flags one
+    (``Tracker._diverged``), the re-seed at 264 (refused too, for its own ratio); before, the track said
+    only the re-seed's words and the first start's reason was lost."""
+    from magfilter.scenario import load_scenario, simulate
+
+    sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0, offsets=0.002)
+    k = 200
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.01, seed=sc.seed)
+        tr = ukf.Tracker(shot.coils, ukf.as_config({"ukf": {"offset_states": "on"}, "seed": {"workers": 1}}),
+                         shot.noise_std)
+        tr.offline = True
+        tr.step_block(shot.time[:k], shot.voltage[:k])
+        first, k0 = tr.start_info["auto_offset_states"], tr.init[0]
+        assert first.startswith("off for this start ([ukf] offset_states = on refused: the offsets' std is up to")
+        assert not tr.recoveries
+        tr._diverged(k - 1)
+        tr.step_block(shot.time[k:], shot.voltage[k:])
+    assert tr.recoveries and tr.recoveries[0] >= k
+    said = tr.start_info["auto_offset_states"]
+    why = first.split("refused: ")[1].split(", so the states' bands")[0]
+    assert f"(this from the re-seed at sample {tr.init[0]}); earlier, the start at sample {k0} ran as off " \
+           f"([ukf] offset_states = on refused there: {why})" in said, said

@@ -495,6 +495,53 @@ def on_start_refused(ch) -> str:
     return ""
 
 
+ON_REFUSED = "off for this start ([ukf] offset_states = on refused: "
+"""How the track's ``auto_offset_states`` begins where ``on`` was refused at
+a start (:func:`offset_states_decision`); the reason follows, up to
+:data:`ON_REFUSED_END`."""
+
+ON_REFUSED_END = ", so the states' bands would not cover"
+
+EARLIER_START = "; earlier, the start at sample "
+"""Where the track's ``auto_offset_states`` after a re-seed goes on with an
+earlier start's refusal (:func:`reseed_states_said`)."""
+
+
+def reseed_states_said(before: str, now: str, k_before: int, k_now: int) -> str:
+    """The track's ``auto_offset_states`` after a re-seed at sample
+    ``k_now``: the re-seed's decision ``now`` and, where ``on`` was refused
+    at an earlier start, why (the previous start's words ``before``, that
+    start at sample ``k_before``, and the refusals ``before`` carried on
+    from starts before it): the published samples from that start to the
+    divergence are its (:func:`~.ukf.recovered_samples`), and the re-seed's
+    words alone lose the reason (straight_yaw late 1 % offsets, ``on``:
+    refused at 127, a re-seed at 264).
+
+    Parameters
+    ----------
+    before, now : str
+        The previous start's and the re-seed's ``auto_offset_states``.
+    k_before, k_now : int
+        Their samples.
+
+    Returns
+    -------
+    str
+        ``now`` where no start before it was refused; else ``now (this from
+        the re-seed at sample k_now); earlier, the start at sample k_before
+        ran as off ([ukf] offset_states = on refused there: why)``, the
+        earlier refusals after it.
+    """
+    head, sep, rest = before.partition(EARLIER_START)
+    earlier = sep + rest
+    if head.startswith(ON_REFUSED):
+        why = head[len(ON_REFUSED):].split(ON_REFUSED_END)[0]
+        earlier = f"{EARLIER_START}{k_before} ran as off ([ukf] offset_states = on refused there: {why})" + earlier
+    if not earlier:
+        return now
+    return f"{now} (this from the re-seed at sample {k_now}){earlier}"
+
+
 def offset_states_decision(mode: str, ch, info: dict, offline: bool) -> tuple[bool, str]:
     """Whether the causal filter carries the offsets as states (``[ukf]
     offset_states``), and why, in words (the track's ``auto_offset_states``).
@@ -534,9 +581,8 @@ def offset_states_decision(mode: str, ch, info: dict, offline: bool) -> tuple[bo
     if mode == "on":
         why = on_start_refused(ch)
         if why:
-            return False, (f"off for this start ([ukf] offset_states = on refused: {why}, so the states' bands "
-                           "would not cover); the offsets taken as exact, their error in the noise; a later start "
-                           "from a batch start's estimates carries them as states")
+            return False, (f"{ON_REFUSED}{why}{ON_REFUSED_END}); the offsets taken as exact, their error in the "
+                           "noise; a later start from a batch start's estimates carries them as states")
         return True, f"on ([ukf] offset_states = on): each coil's offset a state of the filter, from the {kind}'s"
     if mode == "off":
         return False, "off ([ukf] offset_states = off): the offsets taken as exact, their error in the noise"

@@ -130,6 +130,7 @@ from .offset_states import (
     offsets_block,
     offsets_filter,
     offsets_update_stat,
+    reseed_states_said,
     start_offsets_checked,
     widened_offsets_prior,
 )
@@ -4113,8 +4114,13 @@ class Tracker:
             ch = base
             self.recoveries.append(int(init[0]) + b)
             self._seek = None
+            said, k_said = str(self.start_info.get("auto_offset_states", "")), int(self.init[0])
             self.start_info = info
-            return self._start(shot, ch, init, b)
+            out = self._start(shot, ch, init, b)
+            # (an earlier start's refusal of offset_states = on kept beside the re-seed's decision)
+            self.start_info["auto_offset_states"] = reseed_states_said(said, self.start_info["auto_offset_states"],
+                                                                       k_said, self.init[0])
+            return out
         self.start_info = info
         return self._start(shot, ch, init)
 
