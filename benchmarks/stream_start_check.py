@@ -37,9 +37,9 @@ from magfilter.evaluate import track_errors
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def one(scen: str, fault: str, noise: float, seed: int, check: str, states: str = "auto") -> dict:
-    """One shot, one check mode: RMSE mm, coverage, the check's words and figures."""
-    shot = make_shot(scen, "late", fault, noise, seed)
+def one(scen: str, fault: str, noise: float, seed: int, check: str, states: str = "auto", start: str = "late") -> dict:
+    """One shot, one check mode: RMSE mm, coverage, the check's and the states' words and figures."""
+    shot = make_shot(scen, start, fault, noise, seed)
     t0 = time.process_time()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -47,23 +47,27 @@ def one(scen: str, fault: str, noise: float, seed: int, check: str, states: str 
                                       "seed": {"workers": 1}})
     e = track_errors(shot, tr)
     info = tr.info
-    return {"scenario": scen, "faults": fault, "noise": noise, "seed": seed, "check": check, "states": states,
+    return {"scenario": scen, "start": start, "faults": fault, "noise": noise, "seed": seed, "check": check, "states": states,
             "rmse_mm": e.get("pos_rmse_mm", np.nan), "coverage": e.get("pos_coverage95", np.nan),
-            "said": str(info.get("auto_start_offsets_check", "")), "init_sample": int(info.get("init_sample", -1)),
+            "said": str(info.get("auto_start_offsets_check", "")),
+            "states_said": str(info.get("auto_offset_states", "")), "init_sample": int(info.get("init_sample", -1)),
             "p": float(info.get("start_offsets_check_p", np.nan)),
             "widened": float(info.get("start_offsets_widened", np.nan)), "samples": int(shot.n_samples),
             "cpu_s": time.process_time() - t0}
 
 
 def side_by_side(rows: list[dict], commit: str) -> str:
-    """The rows of ``commit``, one line a shot: RMSE mm / coverage with no check, the causal check (and where
-    its first failing look was, samples after the start) and the whole-record check."""
+    """The rows of ``commit``, one line a shot (scenario, record start, faults, noise, seed, ``[ukf]
+    offset_states``; rows written before the ``start`` key are ``late``): RMSE mm / coverage with no check, the
+    causal check (and where its first failing look was, samples after the start) and the whole-record check."""
     by: dict = {}
     for r in rows:
         if r.get("commit") == commit:
-            by.setdefault((r["scenario"], r["faults"], r["noise"], r["seed"], r["states"]), {})[r["check"]] = r
-    lines = ["| scenario | faults | noise | seed | off: RMSE mm / cov | causal: RMSE mm / cov | causal check | "
-             "whole-record: RMSE mm / cov | whole-record check |", "|---|---|---|---|---|---|---|---|---|"]
+            k = (r["scenario"], r.get("start", "late"), r["faults"], r["noise"], r["seed"], r["states"])
+            by.setdefault(k, {})[r["check"]] = r
+    lines = ["| scenario | start | faults | noise | seed | states | off: RMSE mm / cov | causal: RMSE mm / cov | "
+             "causal check | whole-record: RMSE mm / cov | whole-record check |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def cell(r: dict | None) -> str:
         return "-" if r is None else f"{r['rmse_mm']:.3g} / {r['coverage']:.2f}"
@@ -85,8 +89,33 @@ def side_by_side(rows: list[dict], commit: str) -> str:
 
     for k in sorted(by):
         g = by[k]
-        lines.append(f"| {k[0]} | {k[1]} | {k[2]:g} | {k[3]} | {cell(g.get('off'))} | {cell(g.get('causal'))} | "
-                     f"{causal(g.get('causal'))} | {cell(g.get('auto'))} | {record(g.get('auto'))} |")
+        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]:g} | {k[4]} | {k[5]} | {cell(g.get('off'))} | "
+                     f"{cell(g.get('causal'))} | {causal(g.get('causal'))} | {cell(g.get('auto'))} | "
+                     f"{record(g.get('auto'))} |")
+    return "\n".join(lines)
+
+
+def before_after(rows: list[dict], before: str, after: str) -> str:
+    """The rows of two commits side by side, one line a shot and mode: RMSE mm / coverage and what the
+    track said of the offsets as states (``auto_offset_states``'s first words) before and after."""
+    by: dict = {}
+    for r in rows:
+        if r.get("commit") in (before, after):
+            k = (r["scenario"], r.get("start", "late"), r["faults"], r["noise"], r["seed"], r["states"], r["check"])
+            by.setdefault(k, {})[r["commit"]] = r
+
+    def cell(r: dict | None) -> str:
+        if r is None:
+            return "- | -"
+        said = r.get("states_said", "").split(":")[0].split(" (")[0]
+        return f"{r['rmse_mm']:.3g} / {r['coverage']:.2f} (start {r['init_sample']}) | {said}"
+
+    lines = [f"| scenario | start | faults | noise | seed | states | {before}: RMSE mm / cov | states | "
+             f"{after}: RMSE mm / cov | states |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for k in sorted(by):
+        g = by[k]
+        lines.append(f"| {k[0]} | {k[1]} | {k[2]} | {k[3]:g} | {k[4]} | {k[5]} | {cell(g.get(before))} | "
+                     f"{cell(g.get(after))} |")
     return "\n".join(lines)
 
 
@@ -98,13 +127,17 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2,3,4,5")
     ap.add_argument("--checks", default="causal,off,auto")
     ap.add_argument("--states", default="auto", help="[ukf] offset_states")
+    ap.add_argument("--out", default="stream_start_check.jsonl", help="the rows' file under results/")
+    ap.add_argument("--start", default="late", help="hard_records' record start (late, far)")
     ap.add_argument("--table-only", action="store_true", help="print the side-by-side table of --commit's rows")
     ap.add_argument("--commit", default="", help="the rows' commit for --table-only (default: HEAD)")
+    ap.add_argument("--before", default="", help="with --table-only: the rows of this commit beside --commit's")
     a = ap.parse_args()
     commit = a.commit or provenance_commit()
-    out = RESULTS / "stream_start_check.jsonl"
+    out = RESULTS / a.out
     if a.table_only:
-        print(side_by_side([json.loads(ln) for ln in out.read_text().splitlines()], commit))
+        rows = [json.loads(ln) for ln in out.read_text().splitlines()]
+        print(before_after(rows, a.before, commit) if a.before else side_by_side(rows, commit))
         return
     print("| scenario | faults | noise | seed | check | RMSE mm | coverage | check said |")
     print("|---|---|---|---|---|---|---|---|")
@@ -114,7 +147,7 @@ def main() -> None:
                 for fault in a.faults.split(","):
                     for noise in map(float, a.noise.split(",")):
                         for check in a.checks.split(","):
-                            r = one(scen, fault, noise, seed, check, a.states)
+                            r = one(scen, fault, noise, seed, check, a.states, a.start)
                             r.update(commit=commit, load=os.getloadavg()[0])
                             fh.write(json.dumps(r) + "\n")
                             fh.flush()

@@ -414,9 +414,146 @@ OFFSET_STATES_WALK = 0.0
 (0: constant offsets, as every other estimator here takes them)."""
 
 
+ON_START_STD = 2.0
+"""With ``[ukf] offset_states = on``, the largest ratio of the offsets'
+std in force to a quiet pre-trigger mean's ``noise / sqrt(n)`` (every
+coil) at which a start that took them as exact may carry them as states
+(:func:`on_start_refused`).  The far field's prediction adds about 1e-5
+of it (median over the coils) on the far records (straight_yaw,
+complex_manoeuvre 1 %); the late records' far field held in the window
+(``Tracker._start`` widens the std to it) makes it 12.5-13.8 on the
+largest coil on straight_yaw late 1 % (seeds 0-2) and 5.4-6.7 on
+sand_target late 1 % (seeds 0-1); 2 is set between the two, not fitted."""
+
+
+def on_start_refused(ch) -> str:
+    """Why ``[ukf] offset_states = on`` may not carry the offsets as states
+    from this start (``""``: it may).
+
+    The states' prior (:func:`offset_states_prior`) is the start's joint
+    covariance with the offsets where a batch start estimated them;
+    otherwise the start's state covariance, computed with the offsets in
+    force taken as exact, beside the offsets' own std, uncorrelated.  That
+    is honest only where their error is too small to move the start: a
+    quiet pre-trigger's mean (std within :data:`ON_START_STD` of ``noise /
+    sqrt(n)``), or the offsets a filter with them as states had learnt (a
+    re-seed's, :meth:`~.ukf.Tracker._reseed_channels`).  Where none are in
+    force (a pointwise seed on a record without a pre-trigger, its constant
+    of integration unknown: complex_manoeuvre late 0.1 % offsets seed 3,
+    3.46 mm at coverage 0.03, started at sample 72 and never diverged) or
+    their std was widened past the pre-trigger mean's (the far field held
+    in the window: straight_yaw late 1 %, seeds 0-1, 8.3-11.1 mm at coverage
+    0.26-0.45, the start 16-20 mm off at position NEES 44-85), the states'
+    bands do not cover.
+
+    The first pass's offsets (``offset_kind`` ``first pass``,
+    :func:`~magfilter.estimators.offsets.first_pass_offsets`) are refused
+    too, though no start reaches this with them today: the first pass reads
+    the whole record (the batch graph), so it runs only for the
+    whole-record methods (:func:`~magfilter.estimators.offsets.needs_first_pass`:
+    rts, graph, fixedlag, and ukf where it is not causal), none of which
+    carries the offsets as states; the :class:`~magfilter.estimators.ukf.Tracker`
+    (the only caller, through :func:`offset_states_decision`; also
+    :func:`~magfilter.estimators.ukf.causal_run`, ``track --method ukf``)
+    makes its own channels (a pre-trigger's mean, less its far field; the
+    batch start's estimates; a re-seed's learnt ones; or none).  Were they
+    handed to it, the ratio rule would not apply: their std
+    (:func:`~magfilter.estimators.offsets.first_pass_std`) is a stand-in of
+    one sample's noise, set so that the seed is not over-confident, not the
+    std of their error (the graph's own is over-confident), and the start's
+    covariance would take them as exact with no response to them computed;
+    whether such a prior covers is not measured, so the start runs as
+    ``off``, as ``auto`` does with them.
+
+    Parameters
+    ----------
+    ch : Channels
+        The channels the start runs with (``offset_kind``, ``offset_std``,
+        ``n_pretrigger``, ``noise``).
+
+    Returns
+    -------
+    str
+        Empty, or the reason in words.
+    """
+    kind = str(ch.offset_kind)
+    if kind == "batch start":
+        return ""                  # a batch start's joint estimate, or a re-seed's learnt offsets
+    if kind == "none" or ch.offset is None:
+        return ("no offsets are in force (none measured or estimated) and the start's covariance leaves their "
+                "error out")
+    if kind == "first pass":
+        return ("the offsets are the first pass's, their std one sample's noise (not their error's), and the "
+                "start's covariance takes them as exact")
+    if not kind.startswith("pretrigger") or ch.n_pretrigger < 1:
+        return f"the offsets are the {kind}'s and the start's covariance takes them as exact"
+    if ch.offset_std is None:
+        return ""
+    ratio = float(np.max(np.asarray(ch.offset_std, float) * math.sqrt(ch.n_pretrigger) / ch.noise))
+    if ratio > ON_START_STD:
+        return (f"the offsets' std is up to {ratio:.3g}x a quiet pre-trigger mean's (the far field held in the "
+                "window), and the start's covariance takes them as exact")
+    return ""
+
+
+ON_REFUSED = "off for this start ([ukf] offset_states = on refused: "
+"""How the track's ``auto_offset_states`` begins where ``on`` was refused at
+a start (:func:`offset_states_decision`); the reason follows, up to
+:data:`ON_REFUSED_END`."""
+
+ON_REFUSED_END = ", so the states' bands would not cover"
+
+EARLIER_START = "; earlier, the start at sample "
+"""Where the track's ``auto_offset_states`` after a re-seed goes on with an
+earlier start's refusal (:func:`reseed_states_said`)."""
+
+
+def reseed_states_said(before: str, now: str, k_before: int, k_now: int) -> str:
+    """The track's ``auto_offset_states`` after a re-seed at sample
+    ``k_now``: the re-seed's decision ``now`` and, where ``on`` was refused
+    at an earlier start, why (the previous start's words ``before``, that
+    start at sample ``k_before``, and the refusals ``before`` carried on
+    from starts before it): the published samples from that start to the
+    divergence are its (:func:`~.ukf.recovered_samples`), and the re-seed's
+    words alone lose the reason (straight_yaw late 1 % offsets, ``on``:
+    refused at 127, a re-seed at 264).
+
+    Parameters
+    ----------
+    before, now : str
+        The previous start's and the re-seed's ``auto_offset_states``.
+    k_before, k_now : int
+        Their samples.
+
+    Returns
+    -------
+    str
+        ``now`` where no start before it was refused; else ``now (this from
+        the re-seed at sample k_now); earlier, the start at sample k_before
+        ran as off ([ukf] offset_states = on refused there: why)``, the
+        earlier refusals after it.
+    """
+    head, sep, rest = before.partition(EARLIER_START)
+    earlier = sep + rest
+    if head.startswith(ON_REFUSED):
+        why = head[len(ON_REFUSED):].split(ON_REFUSED_END)[0]
+        earlier = f"{EARLIER_START}{k_before} ran as off ([ukf] offset_states = on refused there: {why})" + earlier
+    if not earlier:
+        return now
+    return f"{now} (this from the re-seed at sample {k_now}){earlier}"
+
+
 def offset_states_decision(mode: str, ch, info: dict, offline: bool) -> tuple[bool, str]:
     """Whether the causal filter carries the offsets as states (``[ukf]
     offset_states``), and why, in words (the track's ``auto_offset_states``).
+
+    ``on``: on, except from a start whose prior would not cover
+    (:func:`on_start_refused`): that start runs with the offsets taken as
+    exact, their std in the noise, as ``auto`` does there, and the track
+    says why; a later start (a re-seed after a divergence, from a batch
+    start that estimated the offsets) carries them as states again
+    (complex_manoeuvre late 0.1 % offsets seed 3: the pointwise start at
+    sample 72 diverges and re-seeds at 234).
 
     ``auto``: on in ``track --method ukf``'s whole-record run
     (``offline``, :func:`~.ukf.causal_run`) where the offsets in force are the
@@ -443,6 +580,10 @@ def offset_states_decision(mode: str, ch, info: dict, offline: bool) -> tuple[bo
     kind = str(ch.offset_kind)
     batch = kind == "batch start" and "init_offsets_V" in info
     if mode == "on":
+        why = on_start_refused(ch)
+        if why:
+            return False, (f"{ON_REFUSED}{why}{ON_REFUSED_END}); the offsets taken as exact, their error in the "
+                           "noise; a later start from a batch start's estimates carries them as states")
         return True, f"on ([ukf] offset_states = on): each coil's offset a state of the filter, from the {kind}'s"
     if mode == "off":
         return False, "off ([ukf] offset_states = off): the offsets taken as exact, their error in the noise"
