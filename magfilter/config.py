@@ -157,7 +157,7 @@ RANGES: dict[str, tuple] = {
     "graph.drag_q_select": ("likelihood", "fixed"),
     "graph.q_dipole_select": ("auto", "likelihood", "fixed"),
     "graph.q_accel_select": ("fixed", "likelihood", "axis"),
-    "ukf.q_dipole_select": ("auto", "fixed"),
+    "ukf.q_dipole_select": ("auto", "fixed", "slowing"),
 }
 """Allowed values of the estimator configuration, checked at load time."""
 
@@ -335,8 +335,9 @@ class UkfConfig:
                                     "none; the track's auto_start_offsets_check says which and what it found")
     q_dipole_select: str = _opt("auto", "", "rts's q_dipole: where the first RTS pass stops inside the target, "
                                 "the filter's innovation likelihood, decades down from [model] q_dipole to 1e8 "
-                                "(auto), or as configured (fixed); auto is the default since the drag-law "
-                                "covariance of rts's chain is a covariance (mechanics.md session 10)")
+                                "(auto), also where it slows inside the target by more than 10 % (slowing), or as "
+                                "configured (fixed); auto is the default since the drag-law covariance of rts's "
+                                "chain is a covariance (mechanics.md session 10)")
 
 
 @dataclass(frozen=True)

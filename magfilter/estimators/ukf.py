@@ -1976,6 +1976,33 @@ def stops_inside(shot: Shot, run: FilterRun, q_accel: float, q_dipole: float) ->
     return int(inside.sum()) >= 8
 
 
+SLOWING = 0.1
+"""Fraction of its entry speed that rts's first RTS pass must lose by the
+exit plane for ``[ukf] q_dipole_select = "slowing"`` to walk q_dipole
+(:func:`slows_inside`): sand_target loses ~35 % (760 -> 498 m/s)."""
+
+
+def slows_inside(shot: Shot, run: FilterRun, q_accel: float, q_dipole: float) -> bool:
+    """Whether the RTS pass of ``run`` crosses the entry and the exit plane
+    and its speed along x at the exit crossing is more than :data:`SLOWING`
+    below that at the entry crossing: a projectile slowing in the target,
+    where a loose moment trades its magnitude for the speed as near rest
+    (:func:`stop_q_dipole`; measured on sand_target late 1 %,
+    hard_records_notes.md session 16)."""
+    from .. import mechanics as mech
+
+    if shot.entry_x is None or shot.exit_x is None:
+        return False
+    xs = rts_smooth(run, shot.time, q_accel, q_dipole, covariance=False)[0]
+    valid = run.processed & np.all(np.isfinite(xs), axis=1)
+    ent = mech.crossings(xs[:, 0], valid, shot.entry_x)
+    ext = mech.crossings(xs[:, 0], valid, shot.exit_x)
+    if ent.size == 0 or ext.size == 0 or ext[0] <= ent[0]:
+        return False
+    v_in, v_out = abs(float(xs[int(ent[0]), 3])), abs(float(xs[int(ext[0]), 3]))
+    return bool(v_out < (1.0 - SLOWING) * v_in)
+
+
 REST_KEPT = 1e-3
 """Time (s) after a track comes to rest inside the target
 (:func:`magfilter.mechanics.rest_start`) that rts's passes keep moving
@@ -2115,7 +2142,8 @@ def with_pseudo_rows(jac: np.ndarray, weight: np.ndarray, columns: np.ndarray, k
 
 
 def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
-                  first: tuple[float, float] | None = None) -> tuple[float, dict, tuple | None]:
+                  first: tuple[float, float] | None = None, why: str = "the track stops inside the target"
+                  ) -> tuple[float, dict, tuple | None]:
     """``[ukf] q_dipole_select = "auto"`` where rts's track stops inside the
     target: ``q_dipole`` by the filter's innovation likelihood
     (:func:`innovation_loglik`), decades down from ``[model] q_dipole`` while
@@ -2131,6 +2159,8 @@ def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
         As :func:`filter_shot`'s.
     first : (float, float), optional
         The configured value's log likelihood, already known (not run again).
+    why : str
+        Why the walk is made (the first words of ``auto_q_dipole``).
 
     Returns
     -------
@@ -2158,10 +2188,10 @@ def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
         q /= 10.0
     best = max(tried, key=lambda t: t[1])
     rows = ", ".join(f"{t:.2g}: {e - best[1]:+.1f}" for t, e in sorted(tried))
-    return best[0], {"auto_q_dipole": (f"{best[0]:.3g} A^2 m^4/s^3 (the track stops inside the target: maximum "
+    return best[0], {"auto_q_dipole": (f"{best[0]:.3g} A^2 m^4/s^3 ({why}: maximum "
                                        f"innovation likelihood, decades down from the configured "
                                        f"{tried[0][0]:.3g}, not below {RTS_Q_DIPOLE_FLOOR:.3g}; log likelihood "
-                                       f"against the chosen: {rows}; q_dipole_select = auto)"),
+                                       f"against the chosen: {rows}; q_dipole_select = {cfg.ukf.q_dipole_select})"),
                      "q_dipole_tried": np.array([t for t, _ in tried]),
                      "q_dipole_log_likelihood": np.array([e - best[1] for _, e in tried])}, runs.get(best[0])
 
@@ -2870,18 +2900,25 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
     else:
         run, qa, qd, ch = filter_shot(shot, cfg, progress, ch, ch_info)
         if method == "rts":
-            walk = cfg.ukf.q_dipole_select == "auto"
+            walk = cfg.ukf.q_dipole_select in ("auto", "slowing")
             qinfo = {"auto_q_dipole": f"{qd:.3g} A^2 m^4/s^3 (q_dipole_select = {cfg.ukf.q_dipole_select}"
                                       + (": not walked, [model] estimate_noise chose it)" if walk
                                          and cfg.model.estimate_noise
+                                         else ": the first RTS pass neither stops nor slows inside the target)"
+                                         if walk and cfg.ukf.q_dipole_select == "slowing"
                                          else ": the first RTS pass does not stop inside the target)" if walk
                                          else ")")}
             # with estimate_noise every candidate would estimate q again: the walk is its own choice of q
-            if walk and not cfg.model.estimate_noise and stops_inside(shot, run, qa, qd):
+            why = None
+            if walk and not cfg.model.estimate_noise:
+                why = ("the track stops inside the target" if stops_inside(shot, run, qa, qd)
+                       else "the track slows inside the target"
+                       if cfg.ukf.q_dipole_select == "slowing" and slows_inside(shot, run, qa, qd) else None)
+            if why is not None:
                 # near rest a loose moment trades its magnitude for the speed: q_dipole by the likelihood
                 configured = (qd, innovation_loglik(run, seen_samples(shot, ch.with_offset_noise()),
                                                     float(cfg.ukf.gate)))
-                q, qinfo, chosen = stop_q_dipole(shot, cfg, ch_arg, ch_info, configured)
+                q, qinfo, chosen = stop_q_dipole(shot, cfg, ch_arg, ch_info, configured, why)
                 if chosen is not None:
                     # the walk's own filter run at the chosen value (not run again)
                     cfg = cfg.replace(model={"q_dipole": q})
