@@ -1983,9 +1983,10 @@ exit plane for ``[ukf] q_dipole_select = "slowing"`` to walk q_dipole
 
 
 def slows_inside(shot: Shot, run: FilterRun, q_accel: float, q_dipole: float) -> bool:
-    """Whether the RTS pass of ``run`` crosses the entry and the exit plane
-    and its speed along x at the exit crossing is more than :data:`SLOWING`
-    below that at the entry crossing: a projectile slowing in the target,
+    """Whether the RTS pass of ``run`` crosses the exit plane and its speed
+    along x there is more than :data:`SLOWING` below that at the entry
+    crossing (or, where the filter starts inside the target, at its first
+    sample there): a projectile slowing in the target,
     where a loose moment trades its magnitude for the speed as near rest
     (:func:`stop_q_dipole`; measured on sand_target late 1 %,
     hard_records_notes.md session 16)."""
@@ -1997,9 +1998,12 @@ def slows_inside(shot: Shot, run: FilterRun, q_accel: float, q_dipole: float) ->
     valid = run.processed & np.all(np.isfinite(xs), axis=1)
     ent = mech.crossings(xs[:, 0], valid, shot.entry_x)
     ext = mech.crossings(xs[:, 0], valid, shot.exit_x)
-    if ent.size == 0 or ext.size == 0 or ext[0] <= ent[0]:
+    inside = np.flatnonzero(valid & (xs[:, 0] > shot.entry_x) & (xs[:, 0] < shot.exit_x))
+    # a late start's filter may start inside the target: its first sample there stands for the entry
+    k_in = int(ent[0]) if ent.size else int(inside[0]) if inside.size else -1
+    if k_in < 0 or ext.size == 0 or ext[0] <= k_in:
         return False
-    v_in, v_out = abs(float(xs[int(ent[0]), 3])), abs(float(xs[int(ext[0]), 3]))
+    v_in, v_out = abs(float(xs[k_in, 3])), abs(float(xs[int(ext[0]), 3]))
     return bool(v_out < (1.0 - SLOWING) * v_in)
 
 
