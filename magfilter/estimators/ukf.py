@@ -2145,6 +2145,30 @@ def with_pseudo_rows(jac: np.ndarray, weight: np.ndarray, columns: np.ndarray, k
     return ja, wa, ca
 
 
+def q_dipole_kept_why(cfg: Config) -> str:
+    """Why rts keeps the configured ``[model] q_dipole`` (the words after
+    ``q_dipole_select = ...`` in ``auto_q_dipole``, "" where
+    ``[ukf] q_dipole_select`` is ``"fixed"``) until :func:`stop_q_dipole`
+    walks it.
+
+    Parameters
+    ----------
+    cfg : Config
+
+    Returns
+    -------
+    str
+    """
+    select = cfg.ukf.q_dipole_select
+    if select not in ("auto", "slowing"):
+        return ""
+    if cfg.model.estimate_noise:
+        return ": not walked, [model] estimate_noise chose it"
+    if select == "slowing":
+        return ": the first RTS pass neither stops nor slows inside the target"
+    return ": the first RTS pass does not stop inside the target"
+
+
 def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
                   first: tuple[float, float] | None = None, why: str = "the track stops inside the target"
                   ) -> tuple[float, dict, tuple | None]:
@@ -2906,12 +2930,7 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
         if method == "rts":
             walk = cfg.ukf.q_dipole_select in ("auto", "slowing")
             qinfo = {"auto_q_dipole": f"{qd:.3g} A^2 m^4/s^3 (q_dipole_select = {cfg.ukf.q_dipole_select}"
-                                      + (": not walked, [model] estimate_noise chose it)" if walk
-                                         and cfg.model.estimate_noise
-                                         else ": the first RTS pass neither stops nor slows inside the target)"
-                                         if walk and cfg.ukf.q_dipole_select == "slowing"
-                                         else ": the first RTS pass does not stop inside the target)" if walk
-                                         else ")")}
+                                      + q_dipole_kept_why(cfg) + ")"}
             # with estimate_noise every candidate would estimate q again: the walk is its own choice of q
             why = None
             if walk and not cfg.model.estimate_noise:
