@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import warnings
 
-from conftest import small_shot
+import numpy as np
+from conftest import sand_target_late_true_offsets, small_shot
 
 from magfilter.config import as_config
 from magfilter.estimators import run_method, ukf
+from magfilter.estimators.smoothing import rts_smooth
 
 
 def test_slowing_walks_q_dipole_where_the_track_slows_in_the_target():
@@ -33,3 +35,43 @@ def test_slowing_walks_q_dipole_where_the_track_slows_in_the_target():
     assert ukf.RTS_Q_DIPOLE_FLOOR <= tr.info["q_dipole"] < 1e10
     tumbling = small_shot("tumbling", noise=0.01, rate=50e3, seed=3)
     assert tumbling.entry_x is None and not ukf.slows_inside(tumbling, None, qa, qd)
+
+
+def test_slowing_counts_a_late_start_that_begins_inside_the_target():
+    """sand_target late (0.7 m out, no pre-trigger, 1 %; conftest's shot
+    with the true offsets as a first pass's): the filter's first processed
+    sample is already past the entry plane, so the RTS pass has no entry
+    crossing; its first sample inside the target stands for the entry, and
+    the track counts as slowing (it loses ~35 % of its speed by the exit
+    plane) though it does not stop."""
+    from magfilter import mechanics as mech
+
+    shot, ch = sand_target_late_true_offsets()
+    cfg = as_config({"seed": {"workers": 1}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run, qa, qd, _ = ukf.filter_shot(shot, cfg, ch=ch)
+        xs = rts_smooth(run, shot.time, qa, qd, covariance=False)[0]
+        valid = run.processed & np.all(np.isfinite(xs), axis=1)
+        assert mech.crossings(xs[:, 0], valid, shot.entry_x).size == 0
+        assert mech.crossings(xs[:, 0], valid, shot.exit_x).size > 0
+        assert not ukf.stops_inside(shot, run, qa, qd)
+        assert ukf.slows_inside(shot, run, qa, qd)
+
+
+def test_slowing_counts_a_track_that_crosses_the_entry_plane():
+    """sand_target far start at 0.1 % (50 kHz, seed 3): the filter is
+    processed from before the entry plane, so the RTS pass crosses it, and
+    the speed there is the entry speed (the other branch of
+    :func:`ukf.slows_inside`; the 1 % shots start inside the target)."""
+    from magfilter import mechanics as mech
+
+    shot = small_shot("sand_target", noise=0.001, rate=50e3, seed=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run, qa, qd, _ = ukf.filter_shot(shot, as_config({"seed": {"workers": 1}}))
+        xs = rts_smooth(run, shot.time, qa, qd, covariance=False)[0]
+        valid = run.processed & np.all(np.isfinite(xs), axis=1)
+        assert mech.crossings(xs[:, 0], valid, shot.entry_x).size > 0
+        assert not ukf.stops_inside(shot, run, qa, qd)
+        assert ukf.slows_inside(shot, run, qa, qd)
