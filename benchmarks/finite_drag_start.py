@@ -1,13 +1,17 @@
 """The graph's drag law where the first pass starts after the target (issue 13,
-session 15, ``graph.track_drag_start``): afrl_projectile at a low rate, the
-multipole of unknown shape on the finite body against the point dipole on the
-same motion with a point magnet.
+session 15; session 16: the law's start from the RTS chain through the backward
+extension, ``ukf.extend_backward``'s gains, instead of session 15's
+``graph.track_drag_start``): afrl_projectile at a low rate, the multipole of
+unknown shape on the finite body against the point dipole on the same motion
+with a point magnet.
 
 Each row: ``simulate(sc, noise, seed)`` of ``afrl_projectile`` at ``--rate``
 (as tests/test_finite_magnet.py's ``_shot``), then
 ``run_method(shot, "graph", {"model": {"source": S}})`` and
-``evaluate.track_errors``.  ``--before`` patches ``graph.track_drag_start``
-out (fea4647's path: no law where the RTS chain gives none).
+``evaluate.track_errors``.  ``--before`` drops the extension's gains from the
+drag law's chain (fea4647's path: no law where the RTS chain from the
+filter's start gives none).  The "c2 (start)" column is the drag variable's
+start (the RTS chain's fit), the last the graph's setup made.
 
 Usage::
 
@@ -45,23 +49,25 @@ def shot_of(rate: float, noise: float, seed: int, magnet: bool):
 
 
 def row(shot, source: str, before: bool) -> dict:
-    """One graph run: error, coverage, the drag law (and its start where it
-    came from the track), c3, lever, CPU seconds."""
+    """One graph run: error, coverage, the drag law (and its start, from the
+    RTS chain), c3, lever, CPU seconds."""
     starts = []
-    real = graph.track_drag_start
+    real = graph._drag_setup
 
     def recording(*a, **k):
-        out = (None, "patched out (--before)") if before else real(*a, **k)
-        starts.append(out[0])
+        if before:
+            k["back_gain"] = None
+        out = real(*a, **k)
+        starts.append(out[1])
         return out
 
-    graph.track_drag_start = recording
+    graph._drag_setup = recording
     try:
         t0 = time.process_time()
         tr = run_method(shot, "graph", {"model": {"source": source}})
         cpu = time.process_time() - t0
     finally:
-        graph.track_drag_start = real
+        graph._drag_setup = real
     err = track_errors(shot, tr)
     info = tr.info
     start = next((s for s in reversed(starts) if s is not None), None)
@@ -81,7 +87,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--rate", type=float, default=25e3)
     ap.add_argument("--seeds", type=int, nargs="+", default=[3])
     ap.add_argument("--noise", type=float, default=0.001)
-    ap.add_argument("--before", action="store_true", help="track_drag_start patched out (fea4647's path)")
+    ap.add_argument("--before", action="store_true",
+                    help="the drag law's chain without the backward extension's gains (fea4647's path)")
     ap.add_argument("--no-point", action="store_true", help="skip the point dipole's reference run")
     args = ap.parse_args(argv)
     print(f"commit {commit()}, load average {os.getloadavg()[0]:.1f} at start, "

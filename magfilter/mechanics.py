@@ -167,7 +167,8 @@ class Chain:
                      None if self.resp is None else self.resp[lo:hi], self.sigma)
 
 
-def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray) -> Chain:
+def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray,
+              backward: np.ndarray | None = None) -> Chain:
     """The RTS smoother's chain: gains ``G_k = P_k F_k^T (P^-_{k+1})^-1``.
 
     Parameters
@@ -184,12 +185,27 @@ def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray) -> Chain:
         filter's gains alone made the speeds' joint covariance indefinite
         (sand_stop, eight sensors, seed 8, rts with q_dipole 1e8: eigenvalues
         down to -15 (m/s)^2 against a diagonal of 1.0).
+    backward : (m, 12, 12) array, optional
+        The gains ``J_k`` of the samples ``k0 - m .. k0 - 1`` that the
+        filter's backward run filled in before its first sample
+        (:func:`magfilter.estimators.ukf.extend_backward` with ``gains``,
+        its ``backward_gain``): the chain then starts at ``k0 - m``.  Without
+        them it starts at ``k0``, and a filter that starts inside the target
+        or after it (a late start) leaves the drag law no samples
+        (:func:`drag_law` returns None).  Not with ``run.consider``: the
+        extension's response to the shot-wide unknowns is not known
+        (a Gauss-Newton pass covers its samples itself; ValueError).
     """
     from .models import transition
 
     n = times.shape[0]
     k0 = int(run.k0)
+    first = k0 if backward is None else k0 - int(backward.shape[0])
+    if backward is not None and getattr(run, "consider", None) is not None:
+        raise ValueError("a backward extension's gains with shot-wide unknowns: its response to them is not known")
     gain = np.full((max(n - 1, 0), 12, 12), np.nan)
+    if backward is not None:
+        gain[first:k0] = backward
     for k in range(k0, n - 1):
         f = transition(float(times[k + 1] - times[k]))
         pp = run.p_prior[k + 1]
@@ -198,7 +214,7 @@ def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray) -> Chain:
         gt = np.linalg.solve(pp / np.outer(sc, sc), (f @ run.p[k]) / sc[:, None]) / sc[:, None]
         gain[k] = gt.T
     ok = np.zeros(n, bool)
-    ok[k0:] = True
+    ok[first:] = True
     ok &= np.all(np.isfinite(x), axis=1)
     resp, sigma = None, None
     if getattr(run, "consider", None) is not None:
@@ -922,8 +938,7 @@ def penetration_depth(theta: np.ndarray, cov_theta: np.ndarray) -> tuple[float, 
 
 LAW_MIN_SAMPLES = 8
 """The fewest samples inside the target the drag law is fitted on (the
-chain's first contiguous run; the graph's start from the track's crossings
-asks as many between the planes)."""
+chain's first contiguous run)."""
 
 
 def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float

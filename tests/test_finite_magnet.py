@@ -87,15 +87,15 @@ def test_graph_models_on_a_finite_magnet(shots, tmp_path):
     39x the cylinder's; see benchmarks/results/finite_magnet.md).  There the
     first pass's point-dipole filter on the finite body starts after the
     target, and the multipole used to run without the drag law (1.55x):
-    the law's start now comes from the smoothed track
-    (:func:`magfilter.estimators.graph.track_drag_start`)."""
+    the law's start now comes from the RTS chain through the backward
+    extension (:func:`magfilter.estimators.ukf.backward_gains`)."""
     finite25, point25 = shots
     ref = track_errors(point25, run_method(point25, "graph", {"model": {"source": "dipole"}}))
     out = {}
     for src in ("dipole", "cylinder", "multipole"):
         tr = run_method(finite25, "graph", {"model": {"source": src}})
         out[src] = (tr, track_errors(finite25, tr), ref)
-    assert "track's speeds at the planes" in out["multipole"][0].info["auto_drag_model"]
+    assert "backward extension's samples too" in out["multipole"][0].info["auto_drag_model"]
     assert out["cylinder"][1]["pos_rmse_mm"] < 1.1 * out["cylinder"][2]["pos_rmse_mm"] + 0.01
     assert out["multipole"][1]["pos_rmse_mm"] < 1.2 * out["multipole"][2]["pos_rmse_mm"] + 0.01
     assert out["dipole"][1]["pos_rmse_mm"] > 5 * out["cylinder"][1]["pos_rmse_mm"]
@@ -159,17 +159,20 @@ def test_auto_source_model_is_the_dipole_for_a_point(shots, monkeypatch):
     assert tr.info["auto_source_score"] < tr.info["auto_source_threshold"] and "auto_source_shape_c3_std" in tr.info
 
 
-def test_the_drag_law_is_kept_where_the_filter_starts_after_the_target():
+def test_the_drag_law_is_fitted_where_the_filter_starts_after_the_target():
     """A finite body tracked by the first pass's point dipole can start its
     filter after the exit plane (afrl_projectile 0.1 % seed 3 at 25 kHz:
-    sample 168, exit crossing 147): the RTS chain then covers no sample
-    inside, ``mechanics.drag_law`` finds no crossing, and the graph's
-    multipole used to run without the drag law (1.55x the point dipole's
-    error).  The law is kept, its start from the smoothed track's speeds at
-    the planes: here a Poncelet pass with c0 = 0, c2 = 0.45 1/m."""
+    sample 168, exit crossing 147): the RTS chain from the filter's start
+    covers no sample inside and ``mechanics.drag_law`` finds no law, so the
+    graph's multipole used to run without it (1.55x the point dipole's
+    error; session 15 started it from the track's speeds at the planes,
+    ``track_drag_start``).  With the backward extension's gains
+    (``ukf.extend_backward``'s ``backward_gain``) the chain covers the
+    crossing and the law is the RTS fit's: here a Poncelet pass with c0 = 0,
+    c2 = 0.45 1/m, recovered to 1 %; without them there is none."""
     from types import SimpleNamespace
 
-    from magfilter.estimators.graph import _drag_setup, track_drag_start
+    from magfilter.estimators.graph import _drag_setup
 
     dt, c2, entry, exit_ = 4e-5, 0.45, -0.45, 0.45
     n = 120
@@ -189,19 +192,13 @@ def test_the_drag_law_is_kept_where_the_filter_starts_after_the_target():
     k0 = int(np.argmax(x > exit_)) + 10                  # the filter's first sample: after the exit
     run = SimpleNamespace(k0=k0, p=ps, p_prior=ps * 2.0, consider=None)
     shot = SimpleNamespace(entry_x=entry, exit_x=exit_, n_samples=n, time=np.arange(n) * dt)
-    # the start, from the public function
-    valid = np.ones(n, bool)
-    start, why = track_drag_start(xs, valid, entry, exit_, k0)
-    assert start is not None, why
-    assert start[0] == 0.0 and abs(start[1] - c2) < 0.05 * c2
-    # the graph's setup keeps the law with that start (one call of the private setup)
-    frac, start_used, info = _drag_setup(shot, run, xs, ps, 0, n, through_only=True)
+    # the chain from the filter's start alone: no law, none kept
+    frac, start, info = _drag_setup(shot, run, xs, ps, 0, n, through_only=True)
+    assert frac is None and start is None and "does not cross" in info["auto_drag_model"]
+    # the backward extension's chain (here independent samples, J = 0) from sample 0 on: the RTS fit's law
+    frac, start, info = _drag_setup(shot, run, xs, ps, 0, n, through_only=True, back_gain=np.zeros((k0, 12, 12)))
     assert frac is not None, info
     inside = (x[:-1] > entry) & (x[1:] < exit_)
     assert np.all(frac[inside] > 0) and frac.sum() > 8
-    assert np.array_equal(start_used, start)
-    assert "track's speeds at the planes" in info["auto_drag_model"]
-    # a track that stops inside the target keeps no law from it
-    stop = xs.copy()
-    stop[x > 0.0, 0], stop[x > 0.0, 3] = 0.0, 0.0
-    assert track_drag_start(stop, valid, entry, exit_, k0)[0] is None
+    assert abs(start[1] - c2) < 0.01 * c2 and abs(start[0]) < 0.01 * c2 * v[0] ** 2
+    assert "backward extension's samples too" in info["auto_drag_model"]

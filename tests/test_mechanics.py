@@ -112,6 +112,81 @@ def test_rts_smooth_mean_alone_and_its_covariance_apart_are_the_same_numbers():
     assert np.array_equal(x_both, xs) and np.array_equal(p_both, ps)
 
 
+def test_backward_extension_chain_equals_the_dense_error_covariance():
+    """A filter that starts late (sample k0) is smoothed forward and its
+    samples before k0 filled in by a filter run backward from the smoothed
+    state at k0 (``ukf.extend_backward``).  The chain through both
+    (``mechanics.rts_chain(..., backward=ukf.backward_gains(...))``) gives
+    every cross-covariance of the estimates' errors, built here by
+    propagating each error explicitly (the backward run's ``e = (I - K H)
+    (F e' + w) - K v`` from the smoothed errors, whose joint is the dense
+    posterior) under time reversal's signs, across the junction at k0 and
+    into the forward part.  Before session 16 the chain started at k0 and
+    the drag law had no samples before it (a late start: none)."""
+    from magfilter.estimators.ukf import REVERSE, backward_gains
+
+    times, h, r, _, _, qa, qd, z = _linear_problem(n=14, seed=5)
+    n, k0 = times.size, 6
+    rev = np.diag(REVERSE)
+    # the forward part: smoothed from k0 (its dense posterior: the smoothed errors' joint)
+    x0, p0 = np.zeros(12), np.eye(12) * 0.1
+    sub, sx, sp = _kalman(times[k0:], h, r, x0, p0, qa, qd, z[k0:])
+    _, c_fwd, _ = _dense_posterior(times[k0:], h, r, x0, p0, qa, qd, z[k0:])
+    nan = np.full((k0, 12, 12), np.nan)
+    fwd = SimpleNamespace(k0=k0, p=np.r_[nan, sub.p], p_prior=np.r_[nan, sub.p_prior])
+    x, p = np.r_[np.zeros((k0, 12)), sx], np.r_[nan, sp]
+    # the backward run: reversed time (samples n-1 .. 0), y = R x, z = H x = (H R) y
+    rtime = -times[::-1]
+    hr = h @ rev
+    s0 = n - k0                              # reversed index of k0 - 1
+    y, py = rev @ sx[0], rev @ sp[0] @ rev
+    pb, pbp = np.full((n, 12, 12), np.nan), np.full((n, 12, 12), np.nan)
+    dim = 12 * (n - k0) + 12 * k0 + 6 * k0
+    err = np.zeros((n, 12, dim))             # each estimate's error (record's signs) in the base variables
+    for k in range(k0, n):
+        err[k][:, 12 * (k - k0):12 * (k - k0) + 12] = np.eye(12)
+    base = [c_fwd]
+    ey = rev @ err[k0]
+    col = 12 * (n - k0)
+    for j, s in enumerate(range(s0, n)):
+        dt = rtime[s] - rtime[s - 1]
+        f, q = transition(dt), process_noise(dt, qa, qd)
+        y, py = f @ y, f @ py @ f.T + q
+        pbp[s] = py
+        kg = py @ hr.T @ np.linalg.inv(hr @ py @ hr.T + r)
+        zk = z[n - 1 - s]
+        y, py = y + kg @ (zk - hr @ y), (np.eye(12) - kg @ hr) @ py
+        pb[s] = py = 0.5 * (py + py.T)
+        w = np.zeros((12, dim))
+        w[:, col + 12 * j:col + 12 * j + 12] = np.eye(12)
+        v = np.zeros((6, dim))
+        v[:, col + 12 * k0 + 6 * j:col + 12 * k0 + 6 * j + 6] = np.eye(6)
+        ey = (np.eye(12) - kg @ hr) @ (f @ ey + w) - kg @ v
+        err[n - 1 - s] = rev @ ey
+        x[n - 1 - s], p[n - 1 - s] = rev @ y, rev @ py @ rev
+    base += [process_noise(rtime[s] - rtime[s - 1], qa, qd) for s in range(s0, n)] + [r] * k0
+    sigma = np.zeros((dim, dim))
+    o = 0
+    for b in base:
+        sigma[o:o + b.shape[0], o:o + b.shape[0]] = b
+        o += b.shape[0]
+    flat = err.reshape(12 * n, dim)
+    ref = flat @ sigma @ flat.T
+    gain = backward_gains(SimpleNamespace(p=pb, p_prior=pbp), rtime, s0)
+    assert gain.shape == (k0, 12, 12)
+    chain = mech.rts_chain(fwd, times, x, p, backward=gain)
+    assert chain.ok.all()
+    np.testing.assert_allclose(chain.p[:k0], ref.reshape(n, 12, n, 12)[np.arange(k0), :, np.arange(k0)],
+                               rtol=1e-6, atol=1e-9)
+    cv = mech.lag_covariances(chain, n - 1, slice(0, 12))
+    for lag in (1, 2, 5, n - 1):
+        for i in range(0, n - lag):
+            blk = ref[12 * i:12 * i + 12, 12 * (i + lag):12 * (i + lag) + 12]
+            np.testing.assert_allclose(cv[lag, i], blk, rtol=1e-6, atol=1e-8 * np.abs(blk).max())
+    # without the extension's gains the chain starts at the filter's
+    assert not mech.rts_chain(fwd, times, x, p).ok[:k0].any()
+
+
 def test_information_chain_equals_the_dense_inverse():
     prob = _linear_problem(seed=3)
     _, cov, info = _dense_posterior(*prob)

@@ -993,15 +993,16 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     xs, ps = smoothing.rts_smooth(run, shot.time, qa, qd)
     k0 = run.k0
     init = (k0, run.x_prior[k0], run.p_prior[k0])
-    first = k0
+    first, back_gain = k0, None
     if shot.prior is None:
         # the filter's start came from these same samples (a batch solve or a
         # pointwise fit): as a prior it would count them twice, so it only
         # regularises (std x DIFFUSE_START)
         init = (k0, init[1], init[2] * DIFFUSE_START ** 2)
         # the samples between the trigger and the seed, as the RTS track has them
-        xs, ps, back, _ = ukf_mod.extend_backward(shot, ch, xs, ps, k0, qa, qd, cfg, run.source)
+        xs, ps, back, binfo = ukf_mod.extend_backward(shot, ch, xs, ps, k0, qa, qd, cfg, run.source, gains=True)
         first = int(np.argmax(back)) if back.any() else k0
+        back_gain = binfo.get("backward_gain")
     with np.errstate(invalid="ignore"):
         scale = np.sqrt(np.abs(np.einsum("nii->ni", ps)))
     scale = np.where(np.isfinite(scale) & (scale > 0), scale, state_scale(init[1])[None])
@@ -1085,7 +1086,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         # the law wins on every sand_poncelet cell, but on sand_stop its c2
         # and depth are less accurate than the fit of the smoothed speeds)
         drag_frac, drag_start, dinfo = _drag_setup(shot, run, xs, ps, first, n,
-                                                   through_only=gc.drag_model == "auto")
+                                                   through_only=gc.drag_model == "auto", back_gain=back_gain)
         info_drag = {"auto_drag_model": f"{dinfo['auto_drag_model']} (drag_model = {gc.drag_model})"}
         stops = bool(dinfo.get("stops"))
     else:
@@ -1678,30 +1679,31 @@ def _law_depth(marg: gtsam.GaussianBayesTree, chain, valid: np.ndarray, entry_x:
     return mech.penetration_depth(np.r_[ent["speed"], c], cov3)
 
 
-def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: int, through_only: bool = False
-                ) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
+def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: int, through_only: bool = False,
+                back_gain: np.ndarray | None = None) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
     """``[graph] drag_model = "poncelet"``: each interval's fraction inside
     the target (from the RTS track) and the drag variable's start (the
     generalised least-squares fit of the RTS speeds,
     :func:`magfilter.mechanics.drag_law`); (None, None, why) where the shot
     has no target or the RTS track does not cross it, where that fit is
     refused (its ``fit_status``), or (``through_only``, the ``auto`` rule)
-    where the RTS track stops inside."""
+    where the RTS track stops inside.  ``back_gain``: the chain's gains of
+    the backward extension before the filter's first sample
+    (:func:`magfilter.estimators.ukf.extend_backward`'s ``backward_gain``),
+    so that a filter starting inside the target or after it (a late start)
+    still has the law fitted over the whole crossing."""
     from .. import mechanics as mech
 
     if shot.entry_x is None or shot.exit_x is None:
         return None, None, {"auto_drag_model": "none (the shot has no target planes)"}
-    chain = mech.rts_chain(run, shot.time, xs, ps)
+    chain = mech.rts_chain(run, shot.time, xs, ps, backward=back_gain)
     valid = np.zeros(shot.n_samples, bool)
     valid[first:n] = True
     valid &= np.all(np.isfinite(xs), axis=1)
     a, _, _ = mech.acceleration(chain, valid, (shot.entry_x, shot.exit_x))
     law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
     if law is None:
-        start, why = track_drag_start(xs, valid, shot.entry_x, shot.exit_x, run.k0)
-        if start is None:
-            return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
-        law = {"fit_status": "ok", "stopped_inside": False, "c0": start[0], "c2": start[1], "why": why}
+        return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
     if law["fit_status"] != "ok":
         # no start for the drag variable (the RTS speeds do not determine the law)
         return None, None, {"auto_drag_model": f"none (the RTS fit of the law: {law['fit_status']})"}
@@ -1713,55 +1715,14 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     frac[: max(first, 0)] = 0.0
     frac[max(n - 1, 0):] = 0.0
     start = np.array([law["c0"], law["c2"]])
+    why = "from the RTS fit"
+    ent = mech.crossings(xs[:, 0], valid, shot.entry_x)
+    if back_gain is not None and ent.size and ent[0] < run.k0:
+        why += (f" over the backward extension's samples too (the filter starts at sample {int(run.k0)}, "
+                f"the entry crossing is at {int(ent[0])})")
     return frac, start, {"auto_drag_model": f"poncelet inside the target ({int((frac > 0).sum())} intervals; "
                                             f"start c0 = {start[0]:.4g}, c2 = {start[1]:.4g} "
-                                            + law.get("why", "from the RTS fit") + ")"}
-
-
-def track_drag_start(xs: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
-                     k0: int) -> tuple[np.ndarray | None, str]:
-    """The drag law's start where the RTS chain does not cover the target
-    but the smoothed track does: the filter started after the exit plane
-    (``k0``), the samples before it are :func:`~magfilter.estimators.ukf.extend_backward`'s,
-    which have no RTS gains, so :func:`magfilter.mechanics.drag_law` finds
-    no crossing.  A finite body tracked by the first pass's point dipole
-    does this (afrl_projectile 0.1 % seed 3 at 25 kHz: the filter starts at
-    sample 168, the exit crossing is at 147; the graph's multipole then had
-    no drag law and tracked 1.55x the point dipole's error).  The start is
-    the law without its constant term, ``c0 = 0`` and ``c2 = ln(v_in /
-    v_out) / (exit_x - entry_x)`` from the track's speeds at its first
-    crossings of the two planes (the graph then solves both); (None, why
-    not) where the track does not cross both planes forward with at least
-    :data:`magfilter.mechanics.LAW_MIN_SAMPLES` samples between them, or
-    does not slow down.  Used wherever the chain gives no law
-    (:func:`_drag_setup`), the filter's start then being inside the target
-    or after it.
-
-    Parameters
-    ----------
-    xs : (N, 12) array
-        The smoothed track (the backward extension included).
-    valid : (N,) bool array
-        Its samples inside the graph's window.
-    entry_x, exit_x : float
-        The target planes.
-    k0 : int
-        The filter's first sample (where the RTS chain starts).
-    """
-    from .. import mechanics as mech
-
-    ok = valid & np.all(np.isfinite(xs), axis=1)
-    ent = mech.crossings(xs[:, 0], ok, entry_x)
-    ext = mech.crossings(xs[:, 0], ok, exit_x)
-    if ent.size == 0 or ext.size == 0 or ext[0] - ent[0] < mech.LAW_MIN_SAMPLES:
-        return None, "the track does not cross the target"
-    v_in = float(np.linalg.norm(xs[ent[0], 3:6]))
-    v_out = float(np.linalg.norm(xs[ext[0] + 1, 3:6]))
-    if not (v_in > v_out > 0.0):
-        return None, "the track does not slow down in the target"
-    c2 = float(np.log(v_in / v_out) / (exit_x - entry_x))
-    return np.array([0.0, c2]), (f"from the track's speeds at the planes: the RTS chain, from the filter's start "
-                                 f"at sample {k0} (the exit crossing: {int(ext[0])}), does not give the law")
+                                            + why + ")"}
 
 
 DRAG_MIN_SPEED = 10.0

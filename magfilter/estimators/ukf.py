@@ -1860,7 +1860,7 @@ REVERSE = np.r_[[1.0] * 3, [-1.0] * 3, [1.0] * 3, [-1.0] * 3]
 
 
 def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_accel: float, q_dipole: float,
-                    cfg: Config, source: Measurement | str | None = "auto"
+                    cfg: Config, source: Measurement | str | None = "auto", gains: bool = False
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Smoothed estimates before the filter's first sample, by a UKF run
     backward in time from the smoothed state at ``k0`` down to the trigger.
@@ -1875,11 +1875,27 @@ def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_acc
     (:func:`source_model`; ``"auto"``: chosen from ``cfg`` and the smoothed
     positions).
 
+    ``gains``: also return the extension's chain (for
+    :func:`magfilter.mechanics.rts_chain`'s ``backward``), so that the
+    speeds' joint covariance, and with it the drag law, covers the samples
+    before ``k0``.  The backward run's estimate at ``k`` is a filter's in
+    reversed time, so its error is ``e_k = A_k e_{k+1}`` plus the noise of
+    sample ``k`` and of the step, ``A_k = P_k (P^-_k)^-1 F`` (the backward
+    run's posterior and prior at ``k``, ``F`` its transition from ``k+1``;
+    ``I - K H`` times ``F``), and ``Cov(x_k, x_{k+1}) = A_k P_{k+1}``: the
+    chain's gain ``J_k = A_k`` (time reversal's signs applied), with
+    ``P_{k0}`` the smoothed covariance the run starts from.  Where ``P^-``
+    and ``P`` are the linear filter's, ``P_k - J_k P_{k+1} J_k^T`` is
+    positive semi-definite, so the joint is a covariance.
+
     Returns
     -------
     x, p : the smoothed arrays with samples ``trigger .. k0-1`` filled in
     extended : (N,) bool array, the samples filled in
-    info : dict, ``backward_samples`` and ``backward_gated``
+    info : dict, ``backward_samples`` and ``backward_gated``; with ``gains``
+        also ``backward_gain``, a ``(k0 - trigger, 12, 12)`` array of
+        ``J_k`` for ``k = trigger .. k0-1`` (``J_k`` links ``k`` to ``k+1``;
+        an array, to be popped before the dict goes into a track's info)
     """
     import dataclasses
 
@@ -1908,7 +1924,47 @@ def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_acc
     x[orig] = REVERSE * run.x[idx]
     p[orig] = REVERSE[:, None] * run.p[idx] * REVERSE[None]
     extended[orig] = True
-    return x, p, extended, {"backward_samples": int(idx.size), "backward_gated": int(run.rejected.sum())}
+    info = {"backward_samples": int(idx.size), "backward_gated": int(run.rejected.sum())}
+    if gains:
+        info["backward_gain"] = backward_gains(run, rshot.time, kr + 1)
+    return x, p, extended, info
+
+
+def backward_gains(run: FilterRun, rtime: np.ndarray, s0: int) -> np.ndarray:
+    """The chain's gains of a backward run's estimates
+    (:func:`extend_backward`'s ``gains``), in the record's own time and
+    signs.
+
+    Parameters
+    ----------
+    run : FilterRun
+        The filter run on the time-reversed record, its first update at
+        reversed index ``s0`` (from a prior predicted from ``s0 - 1``: the
+        smoothed state at the original ``k0``).
+    rtime : (M,) array
+        The reversed record's time axis (increasing).
+    s0 : int
+        The run's first processed reversed index.
+
+    Returns
+    -------
+    (M - s0, 12, 12) array
+        Row ``M - 1 - s`` is the gain of reversed index ``s`` (so the rows go
+        in the record's own order, from its first filled sample to the one
+        before ``k0``, whose gain links it to ``k0``): ``J = R A_s R`` with
+        ``A_s = P_s (P^-_s)^-1 F_s`` (``F_s`` the run's step from ``s - 1``,
+        the next sample in the record's order; ``R`` = :data:`REVERSE`).
+    """
+    m = rtime.shape[0]
+    g = np.empty((m - s0, 12, 12))
+    for s in range(s0, m):
+        pp = run.p_prior[s]
+        sc = np.sqrt(np.abs(np.diag(pp))) + 1e-300
+        # (P^-)^-1 P, solved in the prior's own scale; A = ((P^-)^-1 P)^T F (both symmetric)
+        w = np.linalg.solve(pp / np.outer(sc, sc), run.p[s] / sc[:, None]) / sc[:, None]
+        a = w.T @ transition(float(rtime[s] - rtime[s - 1]))
+        g[m - 1 - s] = REVERSE[:, None] * a * REVERSE[None]
+    return g
 
 
 def divergence_flags(run: FilterRun, window: int, prob: float = 0.999) -> np.ndarray:
