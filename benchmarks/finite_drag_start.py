@@ -7,11 +7,13 @@ Each row: ``simulate(sc, noise, seed)`` of ``afrl_projectile`` at ``--rate``
 (as tests/test_finite_magnet.py's ``_shot``), then
 ``run_method(shot, "graph", {"model": {"source": S}})`` and
 ``evaluate.track_errors``.  ``--before`` patches ``graph.track_drag_start``
-out (fea4647's path: no law where the RTS chain gives none).
+out (fea4647's path: no law where the RTS chain gives none); ``--lever-kept``
+patches ``graph._lever_choice`` out (0034a4d's path: the estimated lever
+always kept, session 16).
 
 Usage::
 
-    python benchmarks/finite_drag_start.py [--rate 25000] [--seeds 3] [--noise 0.001] [--before] [--no-point]
+    python benchmarks/finite_drag_start.py [--rate 25000] [--seeds 3] [--noise 0.001] [--before] [--lever-kept] [--no-point]
 
 Prints markdown (commit, load, command first).
 """
@@ -44,7 +46,7 @@ def shot_of(rate: float, noise: float, seed: int, magnet: bool):
         return simulate(sc, noise=noise, seed=seed)
 
 
-def row(shot, source: str, before: bool) -> dict:
+def row(shot, source: str, before: bool, lever_kept: bool = False) -> dict:
     """One graph run: error, coverage, the drag law (and its start where it
     came from the track), c3, lever, CPU seconds."""
     starts = []
@@ -56,20 +58,27 @@ def row(shot, source: str, before: bool) -> dict:
         return out
 
     graph.track_drag_start = recording
+    choice = graph._lever_choice
+    if lever_kept:
+        graph._lever_choice = lambda setup, current, *a, **k: (current, {"auto_lever": "kept (--lever-kept)"})
     try:
         t0 = time.process_time()
         tr = run_method(shot, "graph", {"model": {"source": source}})
         cpu = time.process_time() - t0
     finally:
         graph.track_drag_start = real
+        graph._lever_choice = choice
     err = track_errors(shot, tr)
     info = tr.info
     start = next((s for s in reversed(starts) if s is not None), None)
     return {"mm": err["pos_rmse_mm"], "cov": err["pos_coverage95"],
-            "drag": info.get("auto_drag_model", "-"), "c2": info.get("drag_c2"),
+            "drag": info.get("auto_drag_model", "-"), "c0": info.get("drag_c0"), "c2": info.get("drag_c2"),
             "c2_start": None if start is None else float(start[1]),
             "c3": info.get("shape_c3"), "c3_std": info.get("shape_c3_std"),
-            "lever": info.get("lever_offset_m"), "lever_std": info.get("lever_offset_std_m"), "cpu": cpu}
+            "lever": info.get("lever_offset_m"), "lever_std": info.get("lever_offset_std_m"),
+            "lever_free": info.get("lever_free_offset_m", info.get("lever_offset_m")),
+            "lever_free_std": info.get("lever_free_offset_std_m", info.get("lever_offset_std_m")),
+            "lever_said": str(info.get("auto_lever", "-")).split(" (")[0].split(":")[0], "cpu": cpu}
 
 
 def fmt(v, spec: str, scale: float = 1.0) -> str:
@@ -82,22 +91,23 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[3])
     ap.add_argument("--noise", type=float, default=0.001)
     ap.add_argument("--before", action="store_true", help="track_drag_start patched out (fea4647's path)")
+    ap.add_argument("--lever-kept", action="store_true", help="graph._lever_choice patched out (0034a4d's path)")
     ap.add_argument("--no-point", action="store_true", help="skip the point dipole's reference run")
     args = ap.parse_args(argv)
     print(f"commit {commit()}, load average {os.getloadavg()[0]:.1f} at start, "
           f"`python benchmarks/finite_drag_start.py {' '.join(sys.argv[1:] if argv is None else argv)}`\n")
-    print("| rate, seed | point dipole mm / cov | multipole mm / cov (x point) | drag law | c2 (start) | "
-          "c3 mm^2 | lever mm | CPU s (this process) |")
+    print("| rate, seed | point dipole mm / cov | multipole mm / cov (x point) | drag law | c0 m/s^2, c2 (c2 start) | "
+          "c3 mm^2 | lever mm (estimated; the track's) | CPU s (this process) |")
     print("|---|---|---|---|---|---|---|---|")
     for seed in args.seeds:
         ref = None if args.no_point else row(shot_of(args.rate, args.noise, seed, False), "dipole", args.before)
-        m = row(shot_of(args.rate, args.noise, seed, True), "multipole", args.before)
+        m = row(shot_of(args.rate, args.noise, seed, True), "multipole", args.before, args.lever_kept)
         ratio = "" if ref is None else f" ({m['mm'] / ref['mm']:.2f}x)"
         pt = "-" if ref is None else f"{ref['mm']:.4f} / {ref['cov']:.2f}"
         print(f"| {args.rate / 1e3:g} kHz, {seed} | {pt} | {m['mm']:.4f} / {m['cov']:.2f}{ratio} | "
-              f"{m['drag']} | {fmt(m['c2'], '.3f')} ({fmt(m['c2_start'], '.3f')}) | "
+              f"{m['drag']} | {fmt(m['c0'], '.0f')}, {fmt(m['c2'], '.3f')} ({fmt(m['c2_start'], '.3f')}) | "
               f"{fmt(m['c3'], '.0f', 1e6)} +- {fmt(m['c3_std'], '.0f', 1e6)} | "
-              f"{fmt(m['lever'], '.1f', 1e3)} +- {fmt(m['lever_std'], '.1f', 1e3)} | "
+              f"{fmt(m['lever_free'], '.1f', 1e3)} +- {fmt(m['lever_free_std'], '.1f', 1e3)}; {m['lever_said']} | "
               f"{m['cpu'] + (0.0 if ref is None else ref['cpu']):.0f} |", flush=True)
     print(f"\nload average {os.getloadavg()[0]:.1f} at end")
 

@@ -1,6 +1,8 @@
 """The graph's lever (graph.LEVER): the magnetic centre tracked ``d`` ahead of
 the point the drag law moves."""
 
+from types import SimpleNamespace
+
 import gtsam
 import numpy as np
 
@@ -9,11 +11,11 @@ from magfilter.estimators import graph as G
 ENTRY, EXIT, C2, D = -0.15, 0.15, 0.47, 0.010
 
 
-def _nosed_motion(rate: float = 100e3):
+def _nosed_motion(rate: float = 100e3, d: float = D):
     """A reference point through a target (Poncelet's law, c0 = 0, between
     ENTRY and EXIT), its axis tilting from 1 deg as the square of the depth
-    (to 15 deg at the exit, held after), and the magnetic centre D ahead on
-    the axis: the states of the magnetic centre at ``rate``."""
+    (to 15 deg at the exit, held after), and the magnetic centre ``d`` ahead
+    on the axis: the states of the magnetic centre at ``rate``."""
     sub = 50
     h = 1.0 / rate / sub
     r, v = np.array([-0.35, 0.004, -0.01]), np.array([760.0, 0.0, 1.5])
@@ -32,7 +34,7 @@ def _nosed_motion(rate: float = 100e3):
         thd = 2.0 * k_tilt * depth * v[0] if ENTRY < r[0] < EXIT else 0.0
         u = np.array([np.cos(th), np.sin(th) * np.cos(phi), np.sin(th) * np.sin(phi)])
         ud = np.array([-np.sin(th), np.cos(th) * np.cos(phi), np.cos(th) * np.sin(phi)]) * thd
-        out.append(np.r_[r + D * u, v + D * ud, 2.0 * u, 2.0 * ud])
+        out.append(np.r_[r + d * u, v + d * ud, 2.0 * u, 2.0 * ud])
         for _ in range(sub):        # RK4 of the reference point
             k1v, k1r = acc(r, v), v
             k2v, k2r = acc(r + 0.5 * h * k1r, v + 0.5 * h * k1v), v + 0.5 * h * k1v
@@ -128,3 +130,63 @@ def test_lever_factors_foresee_the_crossing_moving_over_a_sample():
         change += float(np.sum((e1 - e0) ** 2))
         miss += float(np.sum((e0 + col * step - e1) ** 2))
     assert np.sqrt(miss / change) < 0.1, np.sqrt(miss / change)
+
+
+def _lever_setup(states: np.ndarray, dt: float, pos_sigma: float):
+    """A ``setup`` for ``graph._lever_choice``: the lever graph of
+    test_lever_recovers_offset_and_drag_law on ``states``, positions given to
+    ``pos_sigma`` (m), the lever's prior std as asked."""
+    n = len(states)
+    scale = np.r_[np.full(3, 1e-4), np.full(3, 1.0), np.full(3, 1e-4), np.full(3, 1.0)]
+    sig = np.r_[np.full(3, pos_sigma), np.full(3, 1e3), np.full(3, 1e-6), np.full(3, 1e3)] / scale
+    speed = np.linalg.norm(states[:, 3:6], axis=1)
+    wide = G.inside_fractions(states[:, 0], speed, ENTRY - G.WINDOW_MARGIN, EXIT + G.WINDOW_MARGIN, 10.0) > 0
+    model = SimpleNamespace(calibrate=False, gains=False, source=None, weights=None)
+
+    def setup(calibrate, gains, source, start=None, weights=None, q=None, lever=True, lever_prior=G.LEVER_PRIOR):
+        g, values = gtsam.NonlinearFactorGraph(), gtsam.Values() if start is None else gtsam.Values(start)
+        for k in range(n):
+            g.add(gtsam.PriorFactorVector(G.X(k), states[k] / scale, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            if start is None:
+                x0 = states[k].copy()
+                x0[3:6] += np.array([5.0, -1.0, 1.0])       # velocities not given
+                values.insert(G.X(k), x0 / scale)
+            if k:
+                f, qq = G._scaled_dynamics(dt, 10.0, 1e6, scale, scale)
+                g.add(G._lever_motion_factor(k - 1, f, qq, dt, (ENTRY, EXIT), scale, scale) if wide[k - 1]
+                      else G._motion_factor(k - 1, f, qq))
+        g.add(gtsam.PriorFactorVector(G.DRAG, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, G.DRAG_PRIOR)))
+        g.add(gtsam.PriorFactorVector(G.LEVER, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, lever_prior)))
+        if start is None:
+            values.insert(G.DRAG, np.array([0.0, 0.40]) / G.DRAG_SCALE)
+            values.insert(G.LEVER, np.zeros(1))
+        keys = [(G.X(k), 12) for k in range(n)] + [(G.DRAG, 2), (G.LEVER, 1)]
+        return model, g, values, keys, None
+
+    return setup
+
+
+def test_lever_held_at_zero_where_the_data_do_not_earn_it():
+    """``graph._lever_choice``: a lever the data determine (10 mm, positions to
+    10 um) stays estimated; a uniform body's (true 0, positions to 1 mm: d
+    known to a few mm, far narrower than its 0.1 m prior but not away from
+    0) is held at 0, the solution re-solved with it held (before session 16
+    the graph kept every estimated lever: afrl_projectile at 35 kHz, 0.1 %,
+    seed 3, 4.0 +- 1.9 mm against 0 and 1.44x the point dipole's error)."""
+    for d_true, pos_sigma, kept in ((D, 1e-5, True), (0.0, 1e-3, False)):
+        states, dt = _nosed_motion(d=d_true)
+        setup = _lever_setup(states, dt, pos_sigma)
+        model, g, values, keys, _ = setup(False, False, None)
+        values, info = G.optimise(g, values, keys, max_iterations=30)
+        (_, g2, v2, _, _, info2), said = G._lever_choice(setup, (model, g, values, keys, None, info),
+                                                          (10.0, 1e6), 30)
+        d_free = said["lever_free_offset_m"]
+        assert np.isclose(d_free, float(values.atVector(G.LEVER)[0]) * G.LEVER_SCALE)
+        assert said["auto_lever"].startswith("estimated" if kept else "held at 0"), said
+        assert (said["lever_log_bayes_factor"] > 0) == kept
+        d_out = float(v2.atVector(G.LEVER)[0]) * G.LEVER_SCALE
+        if kept:
+            assert v2 is values and abs(d_out - D) < 0.5e-3, d_out
+        else:
+            assert abs(d_out) < 1e-6 and said["lever_free_offset_std_m"] > 1e-4, said
+            assert np.isclose(info2["final_error"], g2.error(v2))

@@ -192,6 +192,8 @@ class _Model:
         self.lever_window: np.ndarray | None = None
         # the drag law's window for the lever's factors: (entry_x, exit_x, entry ramp, exit ramp)
         self.lever_edges: tuple[float, float, float, float] | None = None
+        # the lever's prior std (scaled; LEVER_HELD: held at 0, lever_earns_place)
+        self.lever_prior = LEVER_PRIOR
         self._v = np.empty((1, self.z.shape[1]))
         self._j = np.empty((1, self.z.shape[1], 12))
         self.source = source
@@ -402,6 +404,50 @@ LEVER_PRIOR = 10.0
 """Prior standard deviation of the scaled lever variable (0 +- 0.1 m: it only
 keeps ``d`` determined on a shot where neither the body's rotation nor the
 drag law's window timing says where the reference point is)."""
+LEVER_HELD = 1e-6
+"""Prior standard deviation of the scaled lever variable where the lever is
+held at 0 (:func:`lever_earns_place` found it not worth its place): ``d`` to
+1e-8 m, the same graph and window otherwise."""
+
+
+def lever_earns_place(drop: float, lever_var: float, prior_std: float = LEVER_PRIOR * LEVER_SCALE
+                      ) -> tuple[bool, float]:
+    """Whether the lever ``d`` stays estimated, or is held at 0 (its
+    reference point at the magnetic centre, as for a uniform body): its Bayes
+    factor against ``d = 0`` (Laplace approximation at the two solutions, as
+    :func:`magfilter.estimators.ukf.multipole_earns_place` for the shape),
+    ``2 ln B = drop - ln(prior_std^2 / lever_var)``, must exceed 0.
+
+    The lever is one more way for the drag law's window to move: at a low
+    sample rate (few samples inside the target) it trades with ``c0`` and
+    ``c2``, and a draw of the noise can carry it two of its std away from
+    the truth; the axis's rotation inside the target then bends the tracked
+    centre's path by ``d`` times the rotation (afrl_projectile, a uniform
+    body, 35 kHz, 0.1 %, seed 3: ``d`` 4.0 +- 1.9 mm against 0, ``c0``
+    -6.4e3 m/s^2, position 0.191 mm, 1.44x the point dipole's; with ``d``
+    held at 0 0.145 mm, finite_magnet.md, session 16).  A lever the data
+    determine (afrl_nosed at 0.1 %: 10 +- 1.2 mm, ``2 ln B`` about 60) is
+    kept.
+
+    Parameters
+    ----------
+    drop : float
+        Cost (-2 log posterior) of the solution with ``d`` held at 0 minus
+        that with ``d`` estimated.
+    lever_var : float
+        The estimated ``d``'s marginal variance (m^2).
+    prior_std : float
+        The lever's prior std (m; :data:`LEVER_PRIOR` scaled).
+
+    Returns
+    -------
+    keep : bool
+    two_log_b : float
+    """
+    two_log_b = float(drop) - float(np.log(prior_std ** 2 / lever_var)) if lever_var > 0.0 else -np.inf
+    return bool(two_log_b > 0.0), two_log_b
+
+
 WINDOW_MARGIN = 0.1
 """Distance (m) beyond each target plane, along the RTS track, over which
 the lever's motion factors evaluate the drag law's window from the current
@@ -721,7 +767,7 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
     if drag is not None:
         g.add(gtsam.PriorFactorVector(DRAG, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, DRAG_PRIOR)))
     if model.lever_window is not None:
-        g.add(gtsam.PriorFactorVector(LEVER, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, LEVER_PRIOR)))
+        g.add(gtsam.PriorFactorVector(LEVER, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, model.lever_prior)))
     if model.n_shape:
         g.add(gtsam.PriorFactorVector(SHAPE, np.zeros(model.n_shape),
                                       gtsam.noiseModel.Isotropic.Sigma(model.n_shape, SHAPE_PRIOR)))
@@ -1110,12 +1156,14 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     qnow = [qg, qd]          # the process noise the graphs are built with (select_noise may change it)
 
     def setup(offsets: bool, gains: bool, src: Measurement | None, start: gtsam.Values | None = None,
-              weights: np.ndarray | None = None, q: tuple[float, float] | None = None, lever: bool = True):
+              weights: np.ndarray | None = None, q: tuple[float, float] | None = None, lever: bool = True,
+              lever_prior: float = LEVER_PRIOR):
         """The model, graph, initial values, keys and reweighting of one
         choice of variables (from the RTS track, or from ``start``), with the
         process noise ``q`` (default: ``qnow``); ``lever``: the lever
         variable where the source is a multipole of unknown shape and the
-        drag law is the motion model."""
+        drag law is the motion model, with the prior std ``lever_prior``
+        (scaled; :data:`LEVER_HELD`: held at 0)."""
         model = _Model(shot, ch, scale, gc.robust, gc.robust_k, offsets or gains, gains, src)
         model.model_error = float(cfg.model.model_error)
         model.offset_sigma = pre_sigma
@@ -1136,6 +1184,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             keys.append((SHAPE, model.n_shape))
             if lever and lever_window is not None and not jerk:
                 model.lever_window, model.lever_edges = lever_window, window_edges
+                model.lever_prior = lever_prior
                 if not values.exists(LEVER):
                     values.insert(LEVER, np.zeros(1))
                 keys.append((LEVER, 1))
@@ -1252,6 +1301,11 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 shot, cfg, setup, alt, qnow, first, n, drag_frac is not None, qa, stops)
             info.update(check)
             source_info = {**source_info, "source_model": "multipole"}
+    if model.lever_window is not None:
+        # is the lever worth its place? (else held at 0: lever_earns_place)
+        (model, graph, values, keys, reweight, info), said = _lever_choice(
+            setup, (model, graph, values, keys, reweight, info), tuple(qnow), int(gc.max_iterations), progress)
+        info.update(said)
     info["auto_calibration"] = why
     info["auto_smoother_rest"] = rest_text
     info["auto_model_error"] = float(cfg.model.model_error)
@@ -1459,6 +1513,43 @@ Q_DIPOLE_REFINE = 2
 WALK_ITERATIONS, WALK_TOL = 3, 1e-7
 """Levenberg-Marquardt iterations at most, and relative tolerance, of each
 graph the walk solves (warm-started from the previous one)."""
+
+
+def _lever_choice(setup, current: tuple, q: tuple, max_iterations: int, progress: bool = False
+                  ) -> tuple[tuple, dict]:
+    """The lever estimated or held at 0 (:func:`lever_earns_place`): the
+    solution ``current`` (model, graph, values, keys, reweight, info; with
+    the lever) against one re-solved from it with ``d`` held at 0
+    (:data:`LEVER_HELD`), the same process noise ``q`` and robust weights.
+    Returns the solution kept and what the track says (``auto_lever``,
+    ``lever_log_bayes_factor``, the estimated ``lever_free_offset_m`` and
+    its std)."""
+    model, graph, values = current[:3]
+    d = float(values.atVector(LEVER)[0]) * LEVER_SCALE
+    try:
+        var = float(marginal(graph.linearize(values).eliminateMultifrontal(function=gtsam.EliminateQR),
+                             LEVER)[0, 0]) * LEVER_SCALE ** 2
+    except RuntimeError:
+        return current, {"auto_lever": f"estimated, {d * 1e3:.2f} mm (its marginal could not be formed: "
+                                       "not tested against 0)"}
+    start = gtsam.Values(values)
+    start.update(LEVER, np.zeros(1))
+    m, g, v, kk, rw = setup(model.calibrate, model.gains, model.source, start, model.weights, q,
+                            lever_prior=LEVER_HELD)
+    v, inf = optimise(g, v, kk, None, max_iterations, progress)
+    drop = 2.0 * (g.error(v) - graph.error(values))
+    keep, two_log_b = lever_earns_place(drop, var)
+    said = {"lever_log_bayes_factor": 0.5 * two_log_b, "lever_free_offset_m": d,
+            "lever_free_offset_std_m": float(np.sqrt(var))}
+    what = (f"{d * 1e3:.2f} +- {np.sqrt(var) * 1e3:.2f} mm (with it the cost falls by {drop:.3g}; "
+            f"2 ln B = {two_log_b:.3g} against d = 0, its prior {LEVER_PRIOR * LEVER_SCALE:g} m)")
+    if keep:
+        said["auto_lever"] = f"estimated: {what}"
+        return current, said
+    said["auto_lever"] = f"held at 0 (the magnetic centre is the drag law's point): estimated it was {what}"
+    info = dict(current[5])
+    info.update(final_error=inf["final_error"], lever_held_iterations=inf["iterations"])
+    return (m, g, v, kk, rw, info), said
 
 
 def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, first: int, n: int,
