@@ -7,13 +7,14 @@ Each row: ``simulate(sc, noise, seed)`` of ``afrl_projectile`` at ``--rate``
 (as tests/test_finite_magnet.py's ``_shot``), then
 ``run_method(shot, "graph", {"model": {"source": S}})`` and
 ``evaluate.track_errors``.  ``--before`` patches ``graph.track_drag_start``
-out (fea4647's path: no law where the RTS chain gives none); ``--lever-kept``
-patches ``graph._lever_choice`` out (0034a4d's path: the estimated lever
-always kept, session 16).
+out (fea4647's path: no law where the RTS chain gives none); ``--lever-test``
+runs ``[graph] lever = "test"`` (the lever held at 0 where its Bayes factor
+is below 1, session 16); ``--lever-kept`` patches ``graph._lever_choice`` out
+(with ``--lever-test``: 0034a4d's path, the estimated lever always kept).
 
 Usage::
 
-    python benchmarks/finite_drag_start.py [--rate 25000] [--seeds 3] [--noise 0.001] [--before] [--lever-kept] [--no-point]
+    python benchmarks/finite_drag_start.py [--rate 25000] [--seeds 3] [--noise 0.001] [--before] [--lever-test] [--lever-kept] [--no-point]
 
 Prints markdown (commit, load, command first).
 """
@@ -46,7 +47,7 @@ def shot_of(rate: float, noise: float, seed: int, magnet: bool):
         return simulate(sc, noise=noise, seed=seed)
 
 
-def row(shot, source: str, before: bool, lever_kept: bool = False) -> dict:
+def row(shot, source: str, before: bool, lever_kept: bool = False, lever_test: bool = False) -> dict:
     """One graph run: error, coverage, the drag law (and its start where it
     came from the track), c3, lever, CPU seconds."""
     starts = []
@@ -63,7 +64,10 @@ def row(shot, source: str, before: bool, lever_kept: bool = False) -> dict:
         graph._lever_choice = lambda setup, current, *a, **k: (current, {"auto_lever": "kept (--lever-kept)"})
     try:
         t0 = time.process_time()
-        tr = run_method(shot, "graph", {"model": {"source": source}})
+        cfg = {"model": {"source": source}}
+        if lever_test:
+            cfg["graph"] = {"lever": "test"}
+        tr = run_method(shot, "graph", cfg)
         cpu = time.process_time() - t0
     finally:
         graph.track_drag_start = real
@@ -91,6 +95,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[3])
     ap.add_argument("--noise", type=float, default=0.001)
     ap.add_argument("--before", action="store_true", help="track_drag_start patched out (fea4647's path)")
+    ap.add_argument("--lever-test", action="store_true", help="[graph] lever = \"test\" (session 16)")
     ap.add_argument("--lever-kept", action="store_true", help="graph._lever_choice patched out (0034a4d's path)")
     ap.add_argument("--no-point", action="store_true", help="skip the point dipole's reference run")
     args = ap.parse_args(argv)
@@ -101,7 +106,7 @@ def main(argv: list[str] | None = None) -> None:
     print("|---|---|---|---|---|---|---|---|")
     for seed in args.seeds:
         ref = None if args.no_point else row(shot_of(args.rate, args.noise, seed, False), "dipole", args.before)
-        m = row(shot_of(args.rate, args.noise, seed, True), "multipole", args.before, args.lever_kept)
+        m = row(shot_of(args.rate, args.noise, seed, True), "multipole", args.before, args.lever_kept, args.lever_test)
         ratio = "" if ref is None else f" ({m['mm'] / ref['mm']:.2f}x)"
         pt = "-" if ref is None else f"{ref['mm']:.4f} / {ref['cov']:.2f}"
         print(f"| {args.rate / 1e3:g} kHz, {seed} | {pt} | {m['mm']:.4f} / {m['cov']:.2f}{ratio} | "

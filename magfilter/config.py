@@ -157,6 +157,7 @@ RANGES: dict[str, tuple] = {
     "graph.drag_q_select": ("likelihood", "fixed"),
     "graph.q_dipole_select": ("auto", "likelihood", "fixed"),
     "graph.q_accel_select": ("fixed", "likelihood", "axis"),
+    "graph.lever": ("estimated", "test"),
     "ukf.q_dipole_select": ("auto", "fixed"),
 }
 """Allowed values of the estimator configuration, checked at load time."""
@@ -380,6 +381,12 @@ class GraphConfig:
                                            "(likelihood: one value for the three axes) or per axis (axis: "
                                            "one value for each of x, y, z); not applied with motion = "
                                            "white_jerk")
+    lever: str = _opt("estimated", "", "a multipole of unknown shape under the drag law: its lever (the "
+                                       "magnetic centre ahead of the drag law's point) estimated, or tested "
+                                       "against 0 by its Bayes factor and held at 0 where that is below 1 "
+                                       "(test: afrl_projectile 35 kHz 0.1 % 1.44x -> 1.09x the point dipole, "
+                                       "afrl_nosed 25 kHz 1 % +6-8 % on two of three seeds, finite_magnet.md "
+                                       "session 16); the track's auto_lever says which")
     motion: str = _opt("white_accel", "", "motion model: white acceleration, or white jerk (acceleration variables)")
     q_jerk: float = _opt(1e12, "m^2/s^5", "white jerk spectral density (graph.motion = \"white_jerk\")")
 

@@ -1301,11 +1301,13 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 shot, cfg, setup, alt, qnow, first, n, drag_frac is not None, qa, stops)
             info.update(check)
             source_info = {**source_info, "source_model": "multipole"}
-    if model.lever_window is not None:
+    if model.lever_window is not None and gc.lever == "test":
         # is the lever worth its place? (else held at 0: lever_earns_place)
         (model, graph, values, keys, reweight, info), said = _lever_choice(
             setup, (model, graph, values, keys, reweight, info), tuple(qnow), int(gc.max_iterations), progress)
         info.update(said)
+    elif model.lever_window is not None:
+        info["auto_lever"] = "estimated (lever = estimated)"
     info["auto_calibration"] = why
     info["auto_smoother_rest"] = rest_text
     info["auto_model_error"] = float(cfg.model.model_error)
