@@ -1784,7 +1784,11 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     the backward extension before the filter's first sample
     (:func:`magfilter.estimators.ukf.extend_backward`'s ``backward_gain``),
     so that a filter starting inside the target or after it (a late start)
-    still has the law fitted over the whole crossing."""
+    still has the law fitted over the whole crossing.  The start's text gives
+    the fit's std of c0 and c2 and their correlation: on a finite body seen
+    through the point dipole's first pass the two are nearly degenerate
+    (correlation near -1) and the start is ill-determined (e.g. c0 -1.9e5 +-
+    0.9e5 m/s^2, c2 about twice the truth); the graph's solve moves it."""
     from .. import mechanics as mech
 
     if shot.entry_x is None or shot.exit_x is None:
@@ -1814,8 +1818,9 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
         why += (f" over the backward extension's samples too (the filter starts at sample {int(run.k0)}, "
                 f"the entry crossing is at {int(ent[0])})")
     return frac, start, {"auto_drag_model": f"poncelet inside the target ({int((frac > 0).sum())} intervals; "
-                                            f"start c0 = {start[0]:.4g}, c2 = {start[1]:.4g} "
-                                            + why + ")"}
+                                            f"start c0 = {start[0]:.4g} +- {law['c0_std']:.2g}, "
+                                            f"c2 = {start[1]:.4g} +- {law['c2_std']:.2g} "
+                                            f"(correlation {law['c0_c2_corr']:.3f}) " + why + ")"}
 
 
 DRAG_MIN_SPEED = 10.0
