@@ -67,7 +67,7 @@ def row(shot, source: str, before: bool, lever_kept: bool = False, lever_test: b
     graph._drag_setup = recording
     choice = graph._lever_choice
     if lever_kept:
-        graph._lever_choice = lambda setup, current, *a, **k: (current, {"auto_lever": "kept (--lever-kept)"})
+        graph._lever_choice = lambda setup, current, *a, **k: (current, {"auto_lever": "kept (--lever-kept)"}, None)
     try:
         t0 = time.process_time()
         cfg = {"model": {"source": source}}

@@ -178,8 +178,10 @@ def test_lever_held_at_zero_where_the_data_do_not_earn_it():
         setup = _lever_setup(states, dt, pos_sigma)
         model, g, values, keys, _ = setup(False, False, None)
         values, info = G.optimise(g, values, keys, max_iterations=30)
-        (_, g2, v2, _, _, info2), said = G._lever_choice(setup, (model, g, values, keys, None, info),
-                                                          (10.0, 1e6), 30)
+        (_, g2, v2, _, _, info2), said, elim = G._lever_choice(setup, (model, g, values, keys, None, info),
+                                                                (10.0, 1e6), 30)
+        # the elimination handed back for batch's marginals only where the solution is kept
+        assert (elim is not None) == kept
         d_free = said["lever_free_offset_m"]
         assert np.isclose(d_free, float(values.atVector(G.LEVER)[0]) * G.LEVER_SCALE)
         assert said["auto_lever"].startswith("estimated" if kept else "held at 0"), said

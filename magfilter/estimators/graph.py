@@ -1302,9 +1302,11 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 shot, cfg, setup, alt, qnow, first, n, drag_frac is not None, qa, stops)
             info.update(check)
             source_info = {**source_info, "source_model": "multipole"}
+    elimination = None       # the final graph's (linearisation, QR elimination), where the lever's test kept
+                             # the solution it eliminated
     if model.lever_window is not None and gc.lever == "test":
         # is the lever worth its place? (else held at 0: lever_earns_place)
-        (model, graph, values, keys, reweight, info), said = _lever_choice(
+        (model, graph, values, keys, reweight, info), said, elimination = _lever_choice(
             setup, (model, graph, values, keys, reweight, info), tuple(qnow), int(gc.max_iterations), progress)
         info.update(said)
     elif model.lever_window is not None:
@@ -1316,8 +1318,11 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     t0 = time.perf_counter()
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots
-    lin = graph.linearize(values)
-    marg = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
+    if elimination is not None:
+        lin, marg = elimination
+    else:
+        lin = graph.linearize(values)
+        marg = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
     state = np.full((n_total, 12), np.nan)
     cov = np.full((n_total, 12, 12), np.nan)
     for k in range(first, n):
@@ -1519,22 +1524,26 @@ graph the walk solves (warm-started from the previous one)."""
 
 
 def _lever_choice(setup, current: tuple, q: tuple, max_iterations: int, progress: bool = False
-                  ) -> tuple[tuple, dict]:
+                  ) -> tuple[tuple, dict, tuple | None]:
     """The lever estimated or held at 0 (:func:`lever_earns_place`): the
     solution ``current`` (model, graph, values, keys, reweight, info; with
     the lever) against one re-solved from it with ``d`` held at 0
     (:data:`LEVER_HELD`), the same process noise ``q`` and robust weights.
-    Returns the solution kept and what the track says (``auto_lever``,
+    Returns the solution kept, what the track says (``auto_lever``,
     ``lever_log_bayes_factor``, the estimated ``lever_free_offset_m`` and
-    its std)."""
+    its std) and ``current``'s linearisation and its QR elimination where
+    ``current`` is kept (None where it is not, or its marginal could not be
+    formed), so that ``batch``'s marginals reuse them rather than eliminate
+    the same graph again."""
     model, graph, values = current[:3]
     d = float(values.atVector(LEVER)[0]) * LEVER_SCALE
     try:
-        var = float(marginal(graph.linearize(values).eliminateMultifrontal(function=gtsam.EliminateQR),
-                             LEVER)[0, 0]) * LEVER_SCALE ** 2
+        lin = graph.linearize(values)
+        elimination = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
+        var = float(marginal(elimination, LEVER)[0, 0]) * LEVER_SCALE ** 2
     except RuntimeError:
         return current, {"auto_lever": f"estimated, {d * 1e3:.2f} mm (its marginal could not be formed: "
-                                       "not tested against 0)"}
+                                       "not tested against 0)"}, None
     start = gtsam.Values(values)
     start.update(LEVER, np.zeros(1))
     m, g, v, kk, rw = setup(model.calibrate, model.gains, model.source, start, model.weights, q,
@@ -1548,11 +1557,11 @@ def _lever_choice(setup, current: tuple, q: tuple, max_iterations: int, progress
             f"2 ln B = {two_log_b:.3g} against d = 0, its prior {LEVER_PRIOR * LEVER_SCALE:g} m)")
     if keep:
         said["auto_lever"] = f"estimated: {what}"
-        return current, said
+        return current, said, (lin, elimination)
     said["auto_lever"] = f"held at 0 (the magnetic centre is the drag law's point): estimated it was {what}"
     info = dict(current[5])
     info.update(final_error=inf["final_error"], lever_held_iterations=inf["iterations"])
-    return (m, g, v, kk, rw, info), said
+    return (m, g, v, kk, rw, info), said, None
 
 
 def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, first: int, n: int,
