@@ -5,8 +5,10 @@ from types import SimpleNamespace
 
 import gtsam
 import numpy as np
+from conftest import small_shot
 
 from magfilter.estimators import graph as G
+from magfilter.estimators import run_method
 
 ENTRY, EXIT, C2, D = -0.15, 0.15, 0.47, 0.010
 
@@ -192,3 +194,28 @@ def test_lever_held_at_zero_where_the_data_do_not_earn_it():
         else:
             assert abs(d_out) < 1e-6 and said["lever_free_offset_std_m"] > 1e-4, said
             assert np.isclose(info2["final_error"], g2.error(v2))
+
+
+class _Reached(Exception):
+    """Raised by the spy of test_lever_test_option_reaches_the_choice."""
+
+
+def test_lever_test_option_reaches_the_choice(monkeypatch):
+    """``[graph] lever = "test"`` through a whole graph run (the config, the
+    gate in ``batch``) reaches ``graph._lever_choice`` with the lever in the
+    solution: afrl_projectile at 20 kHz, 0.1 %, the multipole of unknown
+    shape (the lever variable with the drag law); the spy stops the run
+    there, for time.  A broken option name or gate would run to the end."""
+    calls = []
+
+    def spy(setup, current, q, max_iterations, progress=False):
+        calls.append(current[2].exists(G.LEVER))
+        raise _Reached
+
+    monkeypatch.setattr(G, "_lever_choice", spy)
+    shot = small_shot("afrl_projectile", noise=0.001, rate=20e3, seed=3)
+    try:
+        run_method(shot, "graph", {"model": {"source": "multipole"}, "graph": {"lever": "test"}})
+    except _Reached:
+        pass
+    assert calls == [True], calls
