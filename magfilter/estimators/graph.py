@@ -192,6 +192,8 @@ class _Model:
         self.lever_window: np.ndarray | None = None
         # the drag law's window for the lever's factors: (entry_x, exit_x, entry ramp, exit ramp)
         self.lever_edges: tuple[float, float, float, float] | None = None
+        # the lever's prior std (scaled; LEVER_HELD: held at 0, lever_earns_place)
+        self.lever_prior = LEVER_PRIOR
         self._v = np.empty((1, self.z.shape[1]))
         self._j = np.empty((1, self.z.shape[1], 12))
         self.source = source
@@ -402,6 +404,50 @@ LEVER_PRIOR = 10.0
 """Prior standard deviation of the scaled lever variable (0 +- 0.1 m: it only
 keeps ``d`` determined on a shot where neither the body's rotation nor the
 drag law's window timing says where the reference point is)."""
+LEVER_HELD = 1e-6
+"""Prior standard deviation of the scaled lever variable where the lever is
+held at 0 (:func:`lever_earns_place` found it not worth its place): ``d`` to
+1e-8 m, the same graph and window otherwise."""
+
+
+def lever_earns_place(drop: float, lever_var: float, prior_std: float = LEVER_PRIOR * LEVER_SCALE
+                      ) -> tuple[bool, float]:
+    """Whether the lever ``d`` stays estimated, or is held at 0 (its
+    reference point at the magnetic centre, as for a uniform body): its Bayes
+    factor against ``d = 0`` (Laplace approximation at the two solutions, as
+    :func:`magfilter.estimators.ukf.multipole_earns_place` for the shape),
+    ``2 ln B = drop - ln(prior_std^2 / lever_var)``, must exceed 0.
+
+    The lever is one more way for the drag law's window to move: at a low
+    sample rate (few samples inside the target) it trades with ``c0`` and
+    ``c2``, and a draw of the noise can carry it two of its std away from
+    the truth; the axis's rotation inside the target then bends the tracked
+    centre's path by ``d`` times the rotation (afrl_projectile, a uniform
+    body, 35 kHz, 0.1 %, seed 3: ``d`` 4.0 +- 1.9 mm against 0, ``c0``
+    -6.4e3 m/s^2, position 0.191 mm, 1.44x the point dipole's; with ``d``
+    held at 0 0.145 mm, finite_magnet.md, session 16).  A lever the data
+    determine (afrl_nosed at 0.1 %: 10 +- 1.2 mm, ``2 ln B`` about 60) is
+    kept.
+
+    Parameters
+    ----------
+    drop : float
+        Cost (-2 log posterior) of the solution with ``d`` held at 0 minus
+        that with ``d`` estimated.
+    lever_var : float
+        The estimated ``d``'s marginal variance (m^2).
+    prior_std : float
+        The lever's prior std (m; :data:`LEVER_PRIOR` scaled).
+
+    Returns
+    -------
+    keep : bool
+    two_log_b : float
+    """
+    two_log_b = float(drop) - float(np.log(prior_std ** 2 / lever_var)) if lever_var > 0.0 else -np.inf
+    return bool(two_log_b > 0.0), two_log_b
+
+
 WINDOW_MARGIN = 0.1
 """Distance (m) beyond each target plane, along the RTS track, over which
 the lever's motion factors evaluate the drag law's window from the current
@@ -721,7 +767,7 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
     if drag is not None:
         g.add(gtsam.PriorFactorVector(DRAG, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, DRAG_PRIOR)))
     if model.lever_window is not None:
-        g.add(gtsam.PriorFactorVector(LEVER, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, LEVER_PRIOR)))
+        g.add(gtsam.PriorFactorVector(LEVER, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, model.lever_prior)))
     if model.n_shape:
         g.add(gtsam.PriorFactorVector(SHAPE, np.zeros(model.n_shape),
                                       gtsam.noiseModel.Isotropic.Sigma(model.n_shape, SHAPE_PRIOR)))
@@ -993,15 +1039,16 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     xs, ps = smoothing.rts_smooth(run, shot.time, qa, qd)
     k0 = run.k0
     init = (k0, run.x_prior[k0], run.p_prior[k0])
-    first = k0
+    first, back_gain = k0, None
     if shot.prior is None:
         # the filter's start came from these same samples (a batch solve or a
         # pointwise fit): as a prior it would count them twice, so it only
         # regularises (std x DIFFUSE_START)
         init = (k0, init[1], init[2] * DIFFUSE_START ** 2)
         # the samples between the trigger and the seed, as the RTS track has them
-        xs, ps, back, _ = ukf_mod.extend_backward(shot, ch, xs, ps, k0, qa, qd, cfg, run.source)
+        xs, ps, back, binfo = ukf_mod.extend_backward(shot, ch, xs, ps, k0, qa, qd, cfg, run.source, gains=True)
         first = int(np.argmax(back)) if back.any() else k0
+        back_gain = binfo.get("backward_gain")
     with np.errstate(invalid="ignore"):
         scale = np.sqrt(np.abs(np.einsum("nii->ni", ps)))
     scale = np.where(np.isfinite(scale) & (scale > 0), scale, state_scale(init[1])[None])
@@ -1085,7 +1132,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         # the law wins on every sand_poncelet cell, but on sand_stop its c2
         # and depth are less accurate than the fit of the smoothed speeds)
         drag_frac, drag_start, dinfo = _drag_setup(shot, run, xs, ps, first, n,
-                                                   through_only=gc.drag_model == "auto")
+                                                   through_only=gc.drag_model == "auto", back_gain=back_gain)
         info_drag = {"auto_drag_model": f"{dinfo['auto_drag_model']} (drag_model = {gc.drag_model})"}
         stops = bool(dinfo.get("stops"))
     else:
@@ -1110,12 +1157,14 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     qnow = [qg, qd]          # the process noise the graphs are built with (select_noise may change it)
 
     def setup(offsets: bool, gains: bool, src: Measurement | None, start: gtsam.Values | None = None,
-              weights: np.ndarray | None = None, q: tuple[float, float] | None = None, lever: bool = True):
+              weights: np.ndarray | None = None, q: tuple[float, float] | None = None, lever: bool = True,
+              lever_prior: float = LEVER_PRIOR):
         """The model, graph, initial values, keys and reweighting of one
         choice of variables (from the RTS track, or from ``start``), with the
         process noise ``q`` (default: ``qnow``); ``lever``: the lever
         variable where the source is a multipole of unknown shape and the
-        drag law is the motion model."""
+        drag law is the motion model, with the prior std ``lever_prior``
+        (scaled; :data:`LEVER_HELD`: held at 0)."""
         model = _Model(shot, ch, scale, gc.robust, gc.robust_k, offsets or gains, gains, src)
         model.model_error = float(cfg.model.model_error)
         model.offset_sigma = pre_sigma
@@ -1136,6 +1185,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             keys.append((SHAPE, model.n_shape))
             if lever and lever_window is not None and not jerk:
                 model.lever_window, model.lever_edges = lever_window, window_edges
+                model.lever_prior = lever_prior
                 if not values.exists(LEVER):
                     values.insert(LEVER, np.zeros(1))
                 keys.append((LEVER, 1))
@@ -1252,6 +1302,15 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                 shot, cfg, setup, alt, qnow, first, n, drag_frac is not None, qa, stops)
             info.update(check)
             source_info = {**source_info, "source_model": "multipole"}
+    elimination = None       # the final graph's (linearisation, QR elimination), where the lever's test kept
+                             # the solution it eliminated
+    if model.lever_window is not None and gc.lever == "test":
+        # is the lever worth its place? (else held at 0: lever_earns_place)
+        (model, graph, values, keys, reweight, info), said, elimination = _lever_choice(
+            setup, (model, graph, values, keys, reweight, info), tuple(qnow), int(gc.max_iterations), progress)
+        info.update(said)
+    elif model.lever_window is not None:
+        info["auto_lever"] = "estimated (lever = estimated)"
     info["auto_calibration"] = why
     info["auto_smoother_rest"] = rest_text
     info["auto_model_error"] = float(cfg.model.model_error)
@@ -1259,8 +1318,11 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     t0 = time.perf_counter()
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots
-    lin = graph.linearize(values)
-    marg = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
+    if elimination is not None:
+        lin, marg = elimination
+    else:
+        lin = graph.linearize(values)
+        marg = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
     state = np.full((n_total, 12), np.nan)
     cov = np.full((n_total, 12, 12), np.nan)
     for k in range(first, n):
@@ -1459,6 +1521,47 @@ Q_DIPOLE_REFINE = 2
 WALK_ITERATIONS, WALK_TOL = 3, 1e-7
 """Levenberg-Marquardt iterations at most, and relative tolerance, of each
 graph the walk solves (warm-started from the previous one)."""
+
+
+def _lever_choice(setup, current: tuple, q: tuple, max_iterations: int, progress: bool = False
+                  ) -> tuple[tuple, dict, tuple | None]:
+    """The lever estimated or held at 0 (:func:`lever_earns_place`): the
+    solution ``current`` (model, graph, values, keys, reweight, info; with
+    the lever) against one re-solved from it with ``d`` held at 0
+    (:data:`LEVER_HELD`), the same process noise ``q`` and robust weights.
+    Returns the solution kept, what the track says (``auto_lever``,
+    ``lever_log_bayes_factor``, the estimated ``lever_free_offset_m`` and
+    its std) and ``current``'s linearisation and its QR elimination where
+    ``current`` is kept (None where it is not, or its marginal could not be
+    formed), so that ``batch``'s marginals reuse them rather than eliminate
+    the same graph again."""
+    model, graph, values = current[:3]
+    d = float(values.atVector(LEVER)[0]) * LEVER_SCALE
+    try:
+        lin = graph.linearize(values)
+        elimination = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
+        var = float(marginal(elimination, LEVER)[0, 0]) * LEVER_SCALE ** 2
+    except RuntimeError:
+        return current, {"auto_lever": f"estimated, {d * 1e3:.2f} mm (its marginal could not be formed: "
+                                       "not tested against 0)"}, None
+    start = gtsam.Values(values)
+    start.update(LEVER, np.zeros(1))
+    m, g, v, kk, rw = setup(model.calibrate, model.gains, model.source, start, model.weights, q,
+                            lever_prior=LEVER_HELD)
+    v, inf = optimise(g, v, kk, None, max_iterations, progress)
+    drop = 2.0 * (g.error(v) - graph.error(values))
+    keep, two_log_b = lever_earns_place(drop, var)
+    said = {"lever_log_bayes_factor": 0.5 * two_log_b, "lever_free_offset_m": d,
+            "lever_free_offset_std_m": float(np.sqrt(var))}
+    what = (f"{d * 1e3:.2f} +- {np.sqrt(var) * 1e3:.2f} mm (with it the cost falls by {drop:.3g}; "
+            f"2 ln B = {two_log_b:.3g} against d = 0, its prior {LEVER_PRIOR * LEVER_SCALE:g} m)")
+    if keep:
+        said["auto_lever"] = f"estimated: {what}"
+        return current, said, (lin, elimination)
+    said["auto_lever"] = f"held at 0 (the magnetic centre is the drag law's point): estimated it was {what}"
+    info = dict(current[5])
+    info.update(final_error=inf["final_error"], lever_held_iterations=inf["iterations"])
+    return (m, g, v, kk, rw, info), said, None
 
 
 def _choose_noise(shot: Shot, cfg: Config, setup, current: tuple, qnow: list, first: int, n: int,
@@ -1678,30 +1781,35 @@ def _law_depth(marg: gtsam.GaussianBayesTree, chain, valid: np.ndarray, entry_x:
     return mech.penetration_depth(np.r_[ent["speed"], c], cov3)
 
 
-def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: int, through_only: bool = False
-                ) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
+def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: int, through_only: bool = False,
+                back_gain: np.ndarray | None = None) -> tuple[np.ndarray | None, np.ndarray | None, dict]:
     """``[graph] drag_model = "poncelet"``: each interval's fraction inside
     the target (from the RTS track) and the drag variable's start (the
     generalised least-squares fit of the RTS speeds,
     :func:`magfilter.mechanics.drag_law`); (None, None, why) where the shot
     has no target or the RTS track does not cross it, where that fit is
     refused (its ``fit_status``), or (``through_only``, the ``auto`` rule)
-    where the RTS track stops inside."""
+    where the RTS track stops inside.  ``back_gain``: the chain's gains of
+    the backward extension before the filter's first sample
+    (:func:`magfilter.estimators.ukf.extend_backward`'s ``backward_gain``),
+    so that a filter starting inside the target or after it (a late start)
+    still has the law fitted over the whole crossing.  The start's text gives
+    the fit's std of c0 and c2 and their correlation: on a finite body seen
+    through the point dipole's first pass the two are nearly degenerate
+    (correlation near -1) and the start is ill-determined (e.g. c0 -1.9e5 +-
+    0.9e5 m/s^2, c2 about twice the truth); the graph's solve moves it."""
     from .. import mechanics as mech
 
     if shot.entry_x is None or shot.exit_x is None:
         return None, None, {"auto_drag_model": "none (the shot has no target planes)"}
-    chain = mech.rts_chain(run, shot.time, xs, ps)
+    chain = mech.rts_chain(run, shot.time, xs, ps, backward=back_gain)
     valid = np.zeros(shot.n_samples, bool)
     valid[first:n] = True
     valid &= np.all(np.isfinite(xs), axis=1)
     a, _, _ = mech.acceleration(chain, valid, (shot.entry_x, shot.exit_x))
     law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
     if law is None:
-        start, why = track_drag_start(xs, valid, shot.entry_x, shot.exit_x, run.k0)
-        if start is None:
-            return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
-        law = {"fit_status": "ok", "stopped_inside": False, "c0": start[0], "c2": start[1], "why": why}
+        return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
     if law["fit_status"] != "ok":
         # no start for the drag variable (the RTS speeds do not determine the law)
         return None, None, {"auto_drag_model": f"none (the RTS fit of the law: {law['fit_status']})"}
@@ -1713,55 +1821,15 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     frac[: max(first, 0)] = 0.0
     frac[max(n - 1, 0):] = 0.0
     start = np.array([law["c0"], law["c2"]])
+    why = "from the RTS fit"
+    ent = mech.crossings(xs[:, 0], valid, shot.entry_x)
+    if back_gain is not None and ent.size and ent[0] < run.k0:
+        why += (f" over the backward extension's samples too (the filter starts at sample {int(run.k0)}, "
+                f"the entry crossing is at {int(ent[0])})")
     return frac, start, {"auto_drag_model": f"poncelet inside the target ({int((frac > 0).sum())} intervals; "
-                                            f"start c0 = {start[0]:.4g}, c2 = {start[1]:.4g} "
-                                            + law.get("why", "from the RTS fit") + ")"}
-
-
-def track_drag_start(xs: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
-                     k0: int) -> tuple[np.ndarray | None, str]:
-    """The drag law's start where the RTS chain does not cover the target
-    but the smoothed track does: the filter started after the exit plane
-    (``k0``), the samples before it are :func:`~magfilter.estimators.ukf.extend_backward`'s,
-    which have no RTS gains, so :func:`magfilter.mechanics.drag_law` finds
-    no crossing.  A finite body tracked by the first pass's point dipole
-    does this (afrl_projectile 0.1 % seed 3 at 25 kHz: the filter starts at
-    sample 168, the exit crossing is at 147; the graph's multipole then had
-    no drag law and tracked 1.55x the point dipole's error).  The start is
-    the law without its constant term, ``c0 = 0`` and ``c2 = ln(v_in /
-    v_out) / (exit_x - entry_x)`` from the track's speeds at its first
-    crossings of the two planes (the graph then solves both); (None, why
-    not) where the track does not cross both planes forward with at least
-    :data:`magfilter.mechanics.LAW_MIN_SAMPLES` samples between them, or
-    does not slow down.  Used wherever the chain gives no law
-    (:func:`_drag_setup`), the filter's start then being inside the target
-    or after it.
-
-    Parameters
-    ----------
-    xs : (N, 12) array
-        The smoothed track (the backward extension included).
-    valid : (N,) bool array
-        Its samples inside the graph's window.
-    entry_x, exit_x : float
-        The target planes.
-    k0 : int
-        The filter's first sample (where the RTS chain starts).
-    """
-    from .. import mechanics as mech
-
-    ok = valid & np.all(np.isfinite(xs), axis=1)
-    ent = mech.crossings(xs[:, 0], ok, entry_x)
-    ext = mech.crossings(xs[:, 0], ok, exit_x)
-    if ent.size == 0 or ext.size == 0 or ext[0] - ent[0] < mech.LAW_MIN_SAMPLES:
-        return None, "the track does not cross the target"
-    v_in = float(np.linalg.norm(xs[ent[0], 3:6]))
-    v_out = float(np.linalg.norm(xs[ext[0] + 1, 3:6]))
-    if not (v_in > v_out > 0.0):
-        return None, "the track does not slow down in the target"
-    c2 = float(np.log(v_in / v_out) / (exit_x - entry_x))
-    return np.array([0.0, c2]), (f"from the track's speeds at the planes: the RTS chain, from the filter's start "
-                                 f"at sample {k0} (the exit crossing: {int(ext[0])}), does not give the law")
+                                            f"start c0 = {start[0]:.4g} +- {law['c0_std']:.2g}, "
+                                            f"c2 = {start[1]:.4g} +- {law['c2_std']:.2g} "
+                                            f"(correlation {law['c0_c2_corr']:.3f}) " + why + ")"}
 
 
 DRAG_MIN_SPEED = 10.0
