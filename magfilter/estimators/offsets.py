@@ -104,10 +104,13 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 k0, x0, p0 = ukf.start_state(shot, ch, cfg, ukf.source_model(shot, cfg)[0])[:3]
-            # with the process noise over the gap to the window (far_field_gap_var)
-            cff = far_field_offsets(shot, ch, k0, x0, p0, (float(cfg.model.q_accel), float(cfg.model.q_dipole)))
+            cff = far_field_offsets(shot, ch, k0, x0, p0)
+            # the same correction with the process noise over the gap to the
+            # window in its std (far_field_gap_var): only to judge whether the
+            # far field is known to be there (the graph starts from cff, as before)
+            gap = far_field_offsets(shot, ch, k0, x0, p0, (float(cfg.model.q_accel), float(cfg.model.q_dipole)))
         except (MagfilterError, np.linalg.LinAlgError, ValueError):
-            cff = ch
+            cff = gap = ch
         # a window that holds the far field as a level above one sample's
         # noise is no pre-trigger for the filters that take its offsets as
         # exact: a record started near the array, whose "quiet" window
@@ -123,7 +126,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
         # start's window 3.6 ms before it is no evidence, process-model
         # late 1 % seed 3 draw 1: fixedlag 20.5 mm at coverage 0.00 on the
         # first pass it set off, whose offsets were 1.4 deviations rms off)
-        held = not inexact and far_field_known(cff) > FAR_FIELD_HELD
+        held = not inexact and far_field_known(gap) > FAR_FIELD_HELD
         if inexact or held:
             ch = cff
     if (ch.offsets_measured and not inexact and not held) or cfg.health.offsets != "auto":
