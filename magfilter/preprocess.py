@@ -584,8 +584,7 @@ def _trend(x: np.ndarray) -> np.ndarray:
         return np.nan_to_num(np.abs(np.nanmean(x[x.shape[0] - h:], axis=0) - np.nanmean(x[:h], axis=0)))
 
 
-def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray, p0: np.ndarray | None = None,
-                      q: tuple[float, float] | None = None) -> Channels:
+def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray, p0: np.ndarray | None = None) -> Channels:
     """The pre-trigger's offsets less the projectile's far field in its
     window, predicted from the filter's start, with the std of that
     estimate.
@@ -611,14 +610,7 @@ def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray, p0: np.
     channels at the noise floor at least twice the trend left in the window
     once the prediction is taken out (the prediction's own shape error).
     Without ``p0`` the pre-trigger's std is kept (it bounds the error of
-    the corrected mean too).  With ``q`` also the process noise over the
-    gap from the window to the start (:func:`far_field_gap_var`): the
-    constant-velocity carry-back is the process model's mean only, and on a
-    late, weak start the gap is long (process-model late 1 % seed 3, draw 1:
-    3.6 ms, a position std of 126 mm from ``q_accel`` alone, the predicted
-    far field 13.6 noise deviations on the worst coil against its 30.5 from
-    the gap; without it the offsets were taken 12.5 deviations off with a
-    std of 6, and fixedlag published 20 mm at coverage 0.00).
+    the corrected mean too).
 
     Parameters
     ----------
@@ -630,8 +622,6 @@ def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray, p0: np.
         The start's state there (SI).
     p0 : (12, 12) array, optional
         Its covariance.
-    q : (float, float), optional
-        ``(q_accel, q_dipole)`` of the process model, SI; with ``p0``.
 
     Returns
     -------
@@ -676,8 +666,6 @@ def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray, p0: np.
                 jac[:, i] = (np.mean(window(x0 + e), axis=0) - np.mean(window(x0 - e), axis=0)) / (2 * h)
         ok = np.all(np.isfinite(p0)) and np.all(np.isfinite(jac))
         var = np.einsum("ci,ij,cj->c", jac, p0, jac) if ok else np.full(far.size, np.inf)
-        if q is not None:
-            var = var + far_field_gap_var(shot, n, dt, x0, p0, q)
         white = ch.noise / np.sqrt(n)
         floored = std > 1.0001 * white          # the pre-trigger's std was its far field's trend
         pred = np.sqrt(np.maximum(var, 0.0))
@@ -687,67 +675,6 @@ def far_field_offsets(shot: Shot, ch: Channels, k0: int, x0: np.ndarray, p0: np.
     return ch.with_offsets(ch.offset - far, std, "pretrigger less far field",
                            f"{ch.offset_source} less the projectile's far field in it (predicted from the start "
                            f"at sample {int(k0)})", far_field_V=far)
-
-
-def far_field_gap_var(shot: Shot, n: int, dt: np.ndarray, x0: np.ndarray, p0: np.ndarray,
-                      q: tuple[float, float]) -> np.ndarray:
-    """(C,) V^2: the variance of the mean far field over a pre-trigger
-    window of ``n`` samples that the process noise adds between the window
-    and the start, for :func:`far_field_offsets`.
-
-    The state at the window's middle (``dt`` its samples' times less the
-    start's, negative) is the start's carried back at constant velocity and
-    moment plus the process noise of ``|mean(dt)|`` seconds
-    (:func:`~magfilter.models.process_noise`, its cross terms of position
-    and velocity, moment and moment rate negated: carried backwards); that
-    noise is put through the window's mean field linearised about the
-    carried-back state (central differences), the samples spread about the
-    middle at constant velocity and moment, as :func:`far_field_offsets`
-    carries them.
-
-    Parameters
-    ----------
-    shot : Shot
-    n : int
-        The window's samples (the pre-trigger's first ``n``).
-    dt : (n,) array
-        Their times less the start's, s.
-    x0, p0 : (12,) array, (12, 12) array
-        The start's state and covariance (SI; ``p0`` sets the step).
-    q : (float, float)
-        ``(q_accel, q_dipole)``, SI.
-    """
-    from .models import process_noise
-    from .physics import coil_voltages_compiled
-
-    gap = float(np.mean(dt))
-    qq = process_noise(abs(gap), float(q[0]), float(q[1]))
-    sign = np.repeat([1.0, -1.0, 1.0, -1.0], 3)
-    qq = qq * np.outer(sign, sign)
-    co = shot.coils
-    xm = np.asarray(x0, float).copy()
-    xm[:3] = xm[:3] + gap * xm[3:6]
-
-    def mean_field(x: np.ndarray) -> np.ndarray:
-        states = np.zeros((n, 12))
-        states[:, :3] = x[:3] + (dt - gap)[:, None] * x[3:6]
-        states[:, 3:6] = x[3:6]
-        states[:, 6:9] = x[6:9]
-        with np.errstate(all="ignore"):
-            return np.mean(coil_voltages_compiled(states, co.position, co.axis, co.sensitivity), axis=0)
-
-    c = co.position.shape[0]
-    jac = np.zeros((c, 12))
-    for i in range(12):
-        spread = qq[i, i] + (p0[i, i] if np.isfinite(p0[i, i]) else 0.0)
-        h = 1e-3 * np.sqrt(spread) if spread > 0 else 0.0
-        if h > 0:
-            e = np.zeros(12)
-            e[i] = h
-            jac[:, i] = (mean_field(xm + e) - mean_field(xm - e)) / (2 * h)
-    if not np.all(np.isfinite(jac)):
-        return np.full(c, np.inf)
-    return np.maximum(np.einsum("ci,ij,cj->c", jac, qq, jac), 0.0)
 
 
 FAR_FIELD_HELD = 1.0
@@ -784,39 +711,6 @@ def far_field_held(ch: Channels) -> float:
     if ch.far_field_V is None:
         return 0.0
     return float(np.max(np.abs(np.nan_to_num(ch.far_field_V)) / ch.noise))
-
-
-def far_field_known(ch: Channels) -> float:
-    """The far field a pre-trigger window held beyond twice its
-    prediction's error, in one sample's noise: the largest over the coils
-    of ``|far_field_V| - 2 pred`` (0 where none was predicted or none is
-    beyond it), ``pred`` the prediction's std in ``offset_std`` (its
-    quadrature sum with the mean's white noise ``noise / sqrt(n)``, taken
-    out again).
-
-    :func:`far_field_held` asks how much far field was predicted; this asks
-    how much of it is known to be there.  Where the start is far from the
-    window in time (a late, weak start), :func:`far_field_offsets` with the
-    process noise (``q``) finds the prediction uncertain beyond the field
-    itself, and the window is no evidence that it held any: process-model
-    late 1 % seed 3, draw 1, 13.6 deviations predicted against a std of
-    30.5 (the true far field there is at most about one deviation).
-
-    Parameters
-    ----------
-    ch : Channels
-        After :func:`far_field_offsets`.
-
-    Returns
-    -------
-    float
-    """
-    if ch.far_field_V is None or ch.offset_std is None:
-        return 0.0
-    white = ch.noise / np.sqrt(max(int(ch.n_pretrigger), 1))
-    pred = np.sqrt(np.maximum(np.asarray(ch.offset_std, float) ** 2 - white ** 2, 0.0))
-    beyond = np.abs(np.nan_to_num(ch.far_field_V)) - 2.0 * np.nan_to_num(pred, nan=np.inf)
-    return float(np.max(np.maximum(beyond, 0.0) / ch.noise))
 
 
 def bridge_nans(v: np.ndarray, t: np.ndarray, source: str = "shot") -> np.ndarray:

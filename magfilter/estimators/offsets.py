@@ -98,19 +98,15 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     held = False
     if ch.offsets_measured and cfg.health.offsets == "auto":
         # the far field out of the pre-trigger's offsets first, from the filters' start
-        from ..preprocess import FAR_FIELD_HELD, far_field_known, far_field_offsets
+        from ..preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
 
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 k0, x0, p0 = ukf.start_state(shot, ch, cfg, ukf.source_model(shot, cfg)[0])[:3]
             cff = far_field_offsets(shot, ch, k0, x0, p0)
-            # the same correction with the process noise over the gap to the
-            # window in its std (far_field_gap_var): only to judge whether the
-            # far field is known to be there (the graph starts from cff, as before)
-            gap = far_field_offsets(shot, ch, k0, x0, p0, (float(cfg.model.q_accel), float(cfg.model.q_dipole)))
         except (MagfilterError, np.linalg.LinAlgError, ValueError):
-            cff = gap = ch
+            cff = ch
         # a window that holds the far field as a level above one sample's
         # noise is no pre-trigger for the filters that take its offsets as
         # exact: a record started near the array, whose "quiet" window
@@ -121,12 +117,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
         # with the window refused 0.27 / 0.19 mm at 0.98 / 1.00).  Far
         # starts' windows hold 0.02-0.13 deviations (complex_manoeuvre far
         # 0.1 %) and keep the pre-trigger's offsets.
-        # counted only as far as it is known, beyond its prediction's error
-        # (far_field_known: with the gap's process noise; a late, weak
-        # start's window 3.6 ms before it is no evidence, process-model
-        # late 1 % seed 3 draw 1: fixedlag 20.5 mm at coverage 0.00 on the
-        # first pass it set off, whose offsets were 1.4 deviations rms off)
-        held = not inexact and far_field_known(gap) > FAR_FIELD_HELD
+        held = not inexact and far_field_held(cff) > FAR_FIELD_HELD
         if inexact or held:
             ch = cff
     if (ch.offsets_measured and not inexact and not held) or cfg.health.offsets != "auto":

@@ -2766,7 +2766,7 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     from ..preprocess import far_field_offsets
 
     # the filter takes the offsets as exact: less the far field in the pre-trigger, their std in the noise
-    ch = far_field_offsets(shot, ch, k0, x0, p0, (qa, qd))   # the gap's process noise in the std too
+    ch = far_field_offsets(shot, ch, k0, x0, p0)
     fch = ch.with_offset_noise()
     info["auto_offset_noise"] = offset_noise_said(ch, fch)
     info["auto_offsets_far_field"] = far_field_said(ch)
