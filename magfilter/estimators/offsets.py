@@ -96,6 +96,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
 
     inexact = ch.offsets_measured and not ch.offsets_exact
     held = False
+    raw = None
     if ch.offsets_measured and cfg.health.offsets == "auto":
         # the far field out of the pre-trigger's offsets first, from the filters' start
         from ..preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
@@ -118,6 +119,8 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
         # starts' windows hold 0.02-0.13 deviations (complex_manoeuvre far
         # 0.1 %) and keep the pre-trigger's offsets.
         held = not inexact and far_field_held(cff) > FAR_FIELD_HELD
+        if held:
+            raw = ch
         if inexact or held:
             ch = cff
     if (ch.offsets_measured and not inexact and not held) or cfg.health.offsets != "auto":
@@ -143,8 +146,12 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     # error in the seed's integrated-field variance (claiming the graph's
     # own std made the seed over-confident: measured on straight_yaw started
     # 0.7 m out with offsets, rts 0.80 -> 0.60 mm and graph 1.37 -> 0.90 mm
-    # without the claim)
-    new = ch.with_offsets(ch.offset + d, first_pass_std(ch), "first pass",
+    # without the claim); where the graph's own std exceeds one sample's
+    # noise (offsets it knows are loose: late 1 % process-model seed 3, 1.2-1.8
+    # deviations on coil 6) that std is carried instead
+    gstd = np.asarray(tr.info.get("offset_std_V", np.full(len(d), np.nan)), float)
+    std = np.fmax(first_pass_std(ch), np.where(np.isfinite(gstd), gstd, 0.0))
+    new = ch.with_offsets(ch.offset + d, std, "first pass",
                           "first pass (graph offset variables)"
                           + (", the pre-trigger's at the noise floor" if inexact
                              else ", the pre-trigger's holding the far field" if held else ""))
@@ -152,10 +159,18 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     # less one unit per estimated offset (data-estimated offsets are weakly
     # determined on a late start: measured, they cost accuracy when the true
     # offsets are zero and win when they are not); both candidates with the
-    # analysed noise (their stds would otherwise decide it)
-    scores = [_score(shot, cfg, cand, "pointwise") for cand in (ch, new)]
+    # analysed noise (their stds would otherwise decide it).  Where the window
+    # was called held, the raw pre-trigger's offsets are a third candidate:
+    # the far field predicted from a start a few ms later can be far off
+    # (late 1 % process-model seed 3: corrected offsets 12.5 deviations off,
+    # the first pass's 1.40 rms, the raw window's 0.40); the best of the
+    # rivals is what the first pass must beat, and what stays if it does not
+    rivals = [ch] + ([raw] if raw is not None else [])
+    cands = rivals + [new]
+    scores = [_score(shot, cfg, cand, "pointwise") for cand in cands]
     penalty = float(np.sum(ch.usable(shot.voltage).any(axis=0)))
-    gain = scores[1][0] - scores[0][0] - penalty
+    best = int(np.argmax([r[0] for r in scores[:-1]]))
+    gain = scores[-1][0] - scores[best][0] - penalty
     how = ""
     if not np.isfinite(gain):
         # one candidate's pointwise seed or filter run failed, which is no
@@ -164,30 +179,50 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
         # the first pass's scored, gain +inf; its offsets then refused every
         # batch start and the late pointwise seed started on a wrong solution,
         # rts 34x its bound, graph 32x; with the zero offsets the batch start
-        # is accepted).  Both are scored again as the filter would start with
-        # them (start_state: the batch start first), on the samples both runs
-        # cover; one that cannot start the filter at all loses
+        # is accepted).  All are scored again as the filter would start, from
+        # the earliest of the filters' own starts (start_state: the batch
+        # start first), every candidate from that same state, on the samples
+        # from it on (scored from the later start there were 7 samples on
+        # late 1 % seed 3, and the wrong first pass won); one whose offsets
+        # cannot start the filter at all loses
         pw = [r[0] for r in scores]
-        scores = [_score(shot, cfg, cand, "filter") for cand in (ch, new)]
-        k = max(scores[0][1], scores[1][1])
-        both = [float(np.nansum(r[2][k:])) if r[2] is not None else -np.inf for r in scores]
-        gain = both[1] - both[0] - penalty
-        if scores[0][2] is None and scores[1][2] is not None:
+        starts = [_score(shot, cfg, cand, "filter") for cand in cands]
+        ok = [i for i, r in enumerate(starts) if r[2] is not None]
+        k = min((starts[i][1] for i in ok), default=0)
+        if ok:
+            first = min(ok, key=lambda i: starts[i][1])
+            scores = [starts[i] if i == first or i not in ok
+                      else _score(shot, cfg, cand, "filter", init=starts[first][3]) for i, cand in enumerate(cands)]
+        tot = [float(np.nansum(r[2][k:])) if r[2] is not None else -np.inf for r in scores]
+        best = int(np.argmax(tot[:-1]))
+        gain = tot[-1] - tot[best] - penalty
+        if all(r[2] is None for r in scores[:-1]) and scores[-1][2] is not None:
             gain = np.inf
-        how = (f" (the pointwise seeds scored {pw[0]:.3g} / {pw[1]:.3g}: scored from the "
-               f"filters' own starts on samples {k}-)") if np.isfinite(gain) else (
+        names = ["analysed"] + (["raw pre-trigger's"] if raw is not None else []) + ["first pass's"]
+        how = ((" (the pointwise seeds scored " + " / ".join(f"{v:.3g}" for v in pw)
+                + f": scored from the filters' own starts on samples {k}-, all from the earliest start)")
+               if np.isfinite(gain) else
                " (a candidate's pointwise seed failed; scored from the filters' own starts: "
-               + ("neither starts)" if scores[0][2] is None and scores[1][2] is None
-                  else "only the " + ("first pass's" if scores[0][2] is None else "analysed") + " starts)"))
+               + ("neither starts)" if not ok else "only the " + " and ".join(names[i] for i in ok) + " start)"))
+        rival_ok = scores[best][2] is not None
+    else:
+        rival_ok = True
+    if raw is not None:
+        how += (" (rivals: the pre-trigger's offsets less the far field, and as measured; "
+                + ("less the far field" if best == 0 else "as measured") + " scored higher)")
     if not gain > 0:
-        return ch, {"auto_offsets": f"{said}: the first-pass offsets did not raise the UKF likelihood "
-                                    f"(by {gain:.3g} after the {penalty:.0f}-offset penalty{how})"}
+        kept = rivals[best] if rival_ok else ch
+        if kept is not ch:
+            said = f"{kept.offset_kind} in force (as measured: the far field predicted in the window scored lower)"
+        return kept, {"auto_offsets": f"{said}: the first-pass offsets did not raise the UKF likelihood "
+                                      f"(by {gain:.3g} after the {penalty:.0f}-offset penalty{how})"}
     new.offset_source += f" (log-likelihood +{gain:.3g})"
     return new, {"auto_offsets": f"first pass: graph with the offsets as variables (UKF log-likelihood "
                                  f"+{gain:.3g} after the {penalty:.0f}-offset penalty{how})"}
 
 
-def _score(shot: Shot, cfg: Config, ch, start: str) -> tuple[float, int, np.ndarray | None]:
+def _score(shot: Shot, cfg: Config, ch, start: str,
+           init: tuple | None = None) -> tuple[float, int, np.ndarray | None, tuple | None]:
     """The UKF's innovation log-likelihood of the record with the channel
     analysis ``ch`` (its noise as analysed), less ``gate^2 / 2`` per
     rejected channel, for :func:`first_pass_offsets`.
@@ -202,6 +237,9 @@ def _score(shot: Shot, cfg: Config, ch, start: str) -> tuple[float, int, np.ndar
         Start from the pointwise seed
         (:func:`~magfilter.estimators.seed.initial_state`) or as the filter
         does (:func:`~magfilter.estimators.ukf.start_state`).
+    init : tuple, optional
+        ``(k0, x0, p0)`` to start from instead (another candidate's start:
+        every candidate scored from the same state).
 
     Returns
     -------
@@ -211,6 +249,8 @@ def _score(shot: Shot, cfg: Config, ch, start: str) -> tuple[float, int, np.ndar
         The start's sample (0 on failure).
     per_sample : (N,) array or None
         Each sample's term (0 before the start); None on failure.
+    init : tuple or None
+        The ``(k0, x0, p0)`` started from; None on failure.
     """
     from . import ukf
     from .seed import initial_state
@@ -220,17 +260,18 @@ def _score(shot: Shot, cfg: Config, ch, start: str) -> tuple[float, int, np.ndar
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            init = (initial_state(shot, cfg, ch)[:3] if start == "pointwise"
-                    else ukf.start_state(shot, ch, cfg, ukf.source_model(shot, cfg)[0])[:3])
+            if init is None:
+                init = (initial_state(shot, cfg, ch)[:3] if start == "pointwise"
+                        else ukf.start_state(shot, ch, cfg, ukf.source_model(shot, cfg)[0])[:3])
             run = ukf.run_filter(shot, qa, qd, init, ch, u.alpha, u.beta, u.kappa, u.gate, u.backend)
     except (MagfilterError, np.linalg.LinAlgError, ValueError):
-        return -np.inf, 0, None
+        return -np.inf, 0, None, None
     k0 = max(int(init[0]), 0)
     seen = np.zeros(shot.n_samples, bool)
     seen[k0:] = True
     rejected = np.asarray(run.rejected).reshape(shot.n_samples, -1).sum(axis=1)
     per = np.where(seen, np.nan_to_num(np.asarray(run.loglik, float)) - 0.5 * u.gate ** 2 * rejected, 0.0)
-    return ukf.innovation_loglik(run, seen, u.gate), k0, per
+    return ukf.innovation_loglik(run, seen, u.gate), k0, per, tuple(init)
 
 
 def first_pass_std(ch: Channels) -> np.ndarray:
