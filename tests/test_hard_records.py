@@ -531,3 +531,37 @@ def test_a_failed_pointwise_seed_is_no_evidence_for_the_first_pass_offsets(monke
         got, info = offsets.first_pass_offsets(shot, ch, load_config())
     assert got.offset_kind == "none", info["auto_offsets"]
     assert "scored from the filters' own starts" in info["auto_offsets"]
+
+
+def test_a_wrong_far_field_correction_is_no_rival_the_first_pass_need_only_beat(monkeypatch):
+    # late 1 % process-model seed 3: the far field predicted in the window
+    # from a start 3.6 ms later was 6-14 noise deviations where the window
+    # held ~1; the window was called held, the first pass's offsets (1.40
+    # deviations rms off) beat only those corrected ones (12.5 off) and were
+    # kept, though the raw window's (0.40 off) were better: the raw ones are
+    # now a rival too, and stay where they score higher
+    from magfilter import preprocess
+    from magfilter.config import load_config
+    from magfilter.estimators import graph, offsets, ukf
+
+    shot = _sim(noise=0.001)                   # far start: the raw pre-trigger's offsets are right (true 0)
+    ch = _channels(shot)
+    assert ch.offset_kind == "pretrigger" and ch.offsets_exact
+    k0 = int(np.argmax(shot.truth[:, 0] > shot.coils.position[:, 0].min() - 0.7))
+    p0 = np.diag(np.r_[[1e-3 ** 2] * 3, [1.0 ** 2] * 3, [1e-3 ** 2] * 3, [1.0] * 3])
+
+    def wrong_far_field(sh, c, *a, **k):
+        ff = 10.0 * c.noise
+        return c.with_offsets(c.offset - ff, c.offset_std, "pretrigger less far field", "a wrong far field",
+                              far_field_V=ff)
+
+    monkeypatch.setattr(preprocess, "far_field_offsets", wrong_far_field)
+    monkeypatch.setattr(ukf, "start_state", lambda sh, c, cfg, source=None: (k0, shot.truth[k0], p0, {}, None))
+    # the first pass's offsets: 3 deviations off the truth, 7 better than the corrected ones
+    monkeypatch.setattr(graph, "batch", lambda sh, cfg, progress=False, ch=None, ch_info=None: types.SimpleNamespace(
+        info={"offset_estimate_V": 7.0 * ch.noise, "offset_std_V": 0.5 * ch.noise}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        got, info = offsets.first_pass_offsets(shot, ch, load_config())
+    assert got.offset_kind == "pretrigger", info["auto_offsets"]
+    np.testing.assert_allclose(got.offset, ch.offset)
