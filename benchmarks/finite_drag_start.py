@@ -1,6 +1,6 @@
 """The graph's drag law where the first pass starts after the target (issue 13,
 session 15; session 16: the law's start from the RTS chain through the backward
-extension, ``ukf.extend_backward``'s gains, instead of session 15's
+extension, ``trajectory.extend_backward``'s gains, instead of session 15's
 ``graph.track_drag_start``): afrl_projectile at a low rate, the multipole of
 unknown shape on the finite body against the point dipole on the same motion
 with a point magnet.

@@ -287,7 +287,7 @@ def main() -> None:
     print("## Tracking\n")
     rows, shape_rows, score_rows, q_rows, check_rows = tracking_rows(quick, methods)
     print("\n".join(rows))
-    print("\nrts and ukf take the shot's source model and coil discs (`ukf.source_model`: `dipole` is the "
+    print("\nrts and ukf take the shot's source model and coil discs (`kalman.source_model`: `dipole` is the "
           "point dipole over the discs, `cylinder` the shot's size).  Noise-free rows: rts and ukf track to "
           "within 0.01 mm, but their 95 % bands are too tight (coverage about 0.1): with no noise the "
           "channels' noise estimate is tiny and any residual model error (the disc quadrature's ~1e-8 of "

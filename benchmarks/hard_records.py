@@ -39,7 +39,7 @@ FAULTS = {"clean": {}, "offsets": {"offsets": 0.002},
 class _SharedFilter:
     """The forward filter run of one shot, shared by ``rts`` and ``fixedlag``.
 
-    Both call :func:`magfilter.estimators.ukf.filter_shot` with the same shot
+    Both call :func:`magfilter.estimators.trajectory.filter_shot` with the same shot
     and configuration (channel analysis, first-pass offsets, seed, filter,
     recoveries) and only differ in the smoother run over it; neither
     modifies the run (they copy its ``info``), so the second method takes
@@ -48,9 +48,9 @@ class _SharedFilter:
     """
 
     def __init__(self) -> None:
-        from magfilter.estimators import ukf
+        from magfilter.estimators import trajectory, ukf
 
-        self.mod, self.orig, self.key, self.value, self.hits = ukf, ukf.filter_shot, None, None, 0
+        self.mod, self.orig, self.key, self.value, self.hits = ukf, trajectory.filter_shot, None, None, 0
 
     def __enter__(self) -> _SharedFilter:
         def shared(shot, cfg, progress=False, ch=None, ch_info=None):

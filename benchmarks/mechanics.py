@@ -31,8 +31,7 @@ import numpy as np
 
 from magfilter import mechanics as mech
 from magfilter.config import load_config
-from magfilter.estimators import run_method, smoothing
-from magfilter.estimators import ukf as ukf_mod
+from magfilter.estimators import run_method, smoothing, trajectory
 from magfilter.estimators.offsets import shot_channels
 from magfilter.layouts import load_layout
 from magfilter.scenario import load_scenario, simulate
@@ -173,7 +172,7 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
         cfg = load_config()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            run, qa, qd, _ = ukf_mod.filter_shot(shot, cfg, False, *shot_channels(shot, cfg))
+            run, qa, qd, _ = trajectory.filter_shot(shot, cfg, False, *shot_channels(shot, cfg))
             xs, ps = smoothing.rts_smooth(run, shot.time, qa, qd)
         chain = mech.rts_chain(run, shot.time, xs, ps)
         valid = run.processed
@@ -414,10 +413,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--before-seeds", type=int, default=None, help="keep the --before rows of seeds below this "
                    "(default: all): to pair them with a run of fewer seeds")
     p.add_argument("--rest-kept", type=float, default=None, help="ms the rest model keeps moving after the track "
-                   "comes to rest (ukf.REST_KEPT, default its value); the methods are then named METHOD-keptXms")
+                   "comes to rest (trajectory.REST_KEPT, default its value); the methods are then named METHOD-keptXms")
     args = p.parse_args(argv)
     if args.rest_kept is not None:
-        ukf_mod.REST_KEPT = 1e-3 * args.rest_kept
+        trajectory.REST_KEPT = 1e-3 * args.rest_kept
     if args.rows:
         rows = [r for f in args.rows for r in _load(f)]
         # the same shot and method from two files counts once

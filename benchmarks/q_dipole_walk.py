@@ -3,7 +3,7 @@
 For each cell, rts with each SELECT in turn: ``auto`` (the default: the walk
 where the first RTS pass stops inside the target), ``slowing`` (also where it
 slows inside the target, :func:`magfilter.estimators.ukf.slows_inside`),
-``fixed``, or ``forced`` (``auto`` with ``ukf.stops_inside`` patched to say
+``fixed``, or ``forced`` (``auto`` with ``trajectory.stops_inside`` patched to say
 yes: the walk on every shot).  Prints RMSE, coverage, valid fraction,
 events and the q_dipole used over the samples inside the array, one line a
 shot and choice, after a header with the library's commit and the load.
@@ -25,26 +25,28 @@ sys.path.insert(0, str(Path(__file__).parent))
 import hard_records as hr
 from provenance import commit
 
-from magfilter.estimators import run_method, ukf
+from magfilter.estimators import run_method, trajectory, ukf
 from magfilter.evaluate import track_errors
 
 
 def main() -> None:
     warnings.simplefilter("ignore")
     selects = sys.argv[1].split(",")
-    stops = ukf.stops_inside
+    stops = trajectory.stops_inside
     print(f"# benchmarks/q_dipole_walk.py {' '.join(sys.argv[1:])}: library {commit()}, load "
           f"{os.getloadavg()[0]:.1f} at {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", flush=True)
     for label, shot in hr.cell_shots(sys.argv[2:]):
         for sel in selects:
             if sel == "forced":
-                ukf.stops_inside = lambda *a, **k: True
+                trajectory.stops_inside = lambda *a, **k: True
+                ukf.stops_inside = trajectory.stops_inside
             try:
                 t0 = time.process_time()
                 tr = run_method(shot, "rts", {"seed": {"workers": 1},
                                               "ukf": {"q_dipole_select": "auto" if sel == "forced" else sel}})
             finally:
-                ukf.stops_inside = stops
+                trajectory.stops_inside = stops
+                ukf.stops_inside = trajectory.stops_inside
             e = track_errors(shot, tr)
             print(f"{label} rts {sel}: rmse {e['pos_rmse_mm']:.3f} cov {e['pos_coverage95']:.3f} "
                   f"valid {e['n_valid']}/{e['n_region']} events {','.join(sorted(tr.events))} "

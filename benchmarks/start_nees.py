@@ -22,7 +22,7 @@ from scipy.stats import chi2
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 from test_ukf import _near_start_shot
 
-from magfilter.estimators import ukf
+from magfilter.estimators import trajectory
 
 
 def main() -> None:
@@ -38,7 +38,7 @@ def main() -> None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             shot, ch, det, cfg = _near_start_shot(seed)
-            got = ukf.scan_start(shot, ch, cfg)
+            got = trajectory.scan_start(shot, ch, cfg)
         if got is None:
             print(f"| {seed} | {det} | - | none | - | - |")
             continue

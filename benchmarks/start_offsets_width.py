@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hard_records import make_shot
 
 from magfilter.data import Shot
-from magfilter.estimators import ukf
+from magfilter.estimators import kalman, trajectory, ukf
 
 SHOTS = ",".join(f"{s}:{k}" for s in ("complex_manoeuvre", "straight_yaw", "sand_target") for k in range(3))
 
@@ -44,7 +44,7 @@ def start_solves(scen: str, seed: int) -> tuple | None:
     """The Tracker on the shot until its batch start: (shot, start info, the offset solves
     (record, channels, lo, args, kwargs, trajectory, offsets), the costs (n, offsets?, cost))."""
     solves, costs, flag = [], [], [False]
-    smooth, cost = ukf.trajectory_smooth, ukf.trajectory_cost
+    smooth, cost = trajectory.trajectory_smooth, trajectory.trajectory_cost
 
     def wsmooth(ps, pch, xs, lo, *a, **k):
         flag[0] = bool(k.get("offsets"))
@@ -59,7 +59,8 @@ def start_solves(scen: str, seed: int) -> tuple | None:
         costs.append((ps.n_samples, flag[0], c))
         return c
 
-    ukf.trajectory_smooth, ukf.trajectory_cost = wsmooth, wcost
+    trajectory.trajectory_smooth, trajectory.trajectory_cost = wsmooth, wcost
+    ukf.trajectory_smooth = trajectory.trajectory_smooth
     try:
         shot = make_shot(scen, "late", "offsets", 0.001, seed)
         tr = ukf.Tracker(shot.coils, ukf.as_config({"seed": {"workers": 1}}), shot.noise_std)
@@ -68,7 +69,8 @@ def start_solves(scen: str, seed: int) -> tuple | None:
             if tr.start_info.get("init_source") == "batch":
                 break
     finally:
-        ukf.trajectory_smooth, ukf.trajectory_cost = smooth, cost
+        trajectory.trajectory_smooth, trajectory.trajectory_cost = smooth, cost
+        ukf.trajectory_smooth = trajectory.trajectory_smooth
     if "init_offsets_V" not in tr.start_info:
         return None
     return shot, tr.start_info, solves, costs
@@ -82,7 +84,7 @@ def widths(scen: str, seed: int) -> dict | None:
         return None
     shot, info, solves, costs = got
     acc = info["init_offsets_V"]
-    sd = info["init_offsets_std_V"] / ukf.START_OFFSETS_INFLATION
+    sd = info["init_offsets_std_V"] / trajectory.START_OFFSETS_INFLATION
     err = acc - shot.attrs["fault_offsets_V"]
     end = info["init_sample"]
     ps, pch, lo, args, kw, xacc, _ = [s for s in solves if s[0].n_samples == end and np.allclose(s[6], acc)][-1]
@@ -93,13 +95,13 @@ def widths(scen: str, seed: int) -> dict | None:
 
     def profile(o: np.ndarray) -> float:
         p2 = Shot(ps.time, ps.voltage - o[None], ps.coils, noise_std=ps.noise_std, source=ps.source)
-        x = ukf.trajectory_smooth(p2, pch, xacc, lo, qa, qd, cfg, source, passes)[0]
-        zz, mask = ukf._whiten(p2, pch)
+        x = trajectory.trajectory_smooth(p2, pch, xacc, lo, qa, qd, cfg, source, passes)[0]
+        zz, mask = kalman.whiten(p2, pch)
         strong = np.zeros(ps.n_samples, bool)
-        strong[lo:] = np.max(np.abs(ukf._whitened_voltages(p2, pch, x[lo:], source)), axis=1) >= ukf.WEAK
-        return ukf.trajectory_cost(p2, pch, x, lo, qa, qd, source, (zz, mask & strong[:, None]))
+        strong[lo:] = np.max(np.abs(trajectory._whitened_voltages(p2, pch, x[lo:], source)), axis=1) >= trajectory.WEAK
+        return trajectory.trajectory_cost(p2, pch, x, lo, qa, qd, source, (zz, mask & strong[:, None]))
 
-    row = {"shot": f"{scen}:{seed}", "start": end, "fit": z(sd), "x3": z(ukf.START_OFFSETS_INFLATION * sd)}
+    row = {"shot": f"{scen}:{seed}", "start": end, "fit": z(sd), "x3": z(trajectory.START_OFFSETS_INFLATION * sd)}
     c0 = profile(acc)
     row["d truth"] = profile(shot.attrs["fault_offsets_V"]) - c0
     for L in (16, 32, 48):
@@ -113,14 +115,14 @@ def widths(scen: str, seed: int) -> dict | None:
     first = next(i for i, c in enumerate(costs) if c[0] == end and c[1])
     zero = min(c[2] for c in costs[:first] if c[0] == end and not c[1])
     row["zero ray"] = z(np.hypot(sd, np.abs(acc) / np.sqrt(max(zero - c0, 1e-9))))
-    h = ukf._whitened_voltages(ps, pch, xacc[lo:], source) * pch.noise[None]
+    h = trajectory._whitened_voltages(ps, pch, xacc[lo:], source) * pch.noise[None]
     rng = np.random.default_rng(7)
     bias = []
     for _ in range(3):
         v = ps.voltage.copy()
         v[lo:] = h + acc[None] + pch.noise[None] * rng.standard_normal(h.shape)
         p2 = Shot(ps.time, v, ps.coils, noise_std=ps.noise_std, source=ps.source)
-        bias.append(ukf.trajectory_smooth(p2, pch, xacc, lo, *args, **kw)[2].info["smoother_offset_V"] - acc)
+        bias.append(trajectory.trajectory_smooth(p2, pch, xacc, lo, *args, **kw)[2].info["smoother_offset_V"] - acc)
     row["boot"] = z(np.hypot(sd, np.mean(bias, axis=0)))
     return row
 

@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 from stream import shot_at, started
 
-from magfilter.estimators import ukf
+from magfilter.estimators import kalman, ukf
 
 
 def plain_block():
@@ -28,7 +28,7 @@ def plain_block():
     pf = ukf.causal_block.py_func
     g = dict(ukf.__dict__)
     g.update(_whiten_one_inline=ukf.whiten_one, _cv_predict_inline=ukf.cv_predict,
-             _iekf_update_inline=ukf._iekf_update, _watch_push_inline=ukf.watch_push)
+             _iekf_update_inline=kalman.iekf_update, _watch_push_inline=ukf.watch_push)
     return njit(cache=False)(types.FunctionType(pf.__code__, g, pf.__name__, pf.__defaults__))
 
 

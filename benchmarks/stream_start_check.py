@@ -1,6 +1,6 @@
 """The causal check of the batch start's offsets (session 15, branch s15causal): a running filter
 (``magfilter stream``) with the offsets as states, its start's offsets checked at looks 64 x 2^j samples
-after the start (``ukf.CausalStartCheck``), against no check and against the whole-record check.
+after the start (``offset_states.CausalStartCheck``), against no check and against the whole-record check.
 
 Each shot of ``hard_records.py``'s grid (late start, no pre-trigger) is tracked by ``track --method ukf``'s
 whole-record run (``[ukf] offset_states`` as ``--states``, default ``auto``: on where the offsets are a batch

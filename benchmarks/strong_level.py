@@ -1,6 +1,6 @@
-"""The cut after the signal (``ukf.STRONG`` noise deviations) at other levels.
+"""The cut after the signal (``trajectory.STRONG`` noise deviations) at other levels.
 
-Runs one method on hard_records' late-start shots with ``ukf.STRONG`` set to
+Runs one method on hard_records' late-start shots with ``trajectory.STRONG`` set to
 each level in turn (the module constant rts's passes and the graph read at
 call time) and prints RMSE, coverage, valid fraction and events over the
 samples inside the array (:func:`magfilter.evaluate.track_errors`), one
@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 import hard_records as hr
 
-from magfilter.estimators import run_method, ukf
+from magfilter.estimators import run_method, trajectory
 from magfilter.evaluate import track_errors
 
 
@@ -30,18 +30,18 @@ def main() -> None:
     warnings.simplefilter("ignore")
     levels = [float(v) for v in sys.argv[1].split(",")]
     methods = sys.argv[2].split(",")
-    default = ukf.STRONG
+    default = trajectory.STRONG
     for label, shot in hr.cell_shots(sys.argv[3:]):
         for m in methods:
             for level in levels:
-                ukf.STRONG = level
+                trajectory.STRONG = level
                 t0 = time.perf_counter()
                 tr = run_method(shot, m, {"seed": {"workers": 1}})
                 e = track_errors(shot, tr)
                 print(f"{label} {m} STRONG {level:g}: rmse {e['pos_rmse_mm']:.3f} "
                       f"cov {e['pos_coverage95']:.3f} valid {e['n_valid']}/{e['n_region']} "
                       f"events {','.join(sorted(tr.events))} {time.perf_counter() - t0:.0f}s", flush=True)
-            ukf.STRONG = default
+            trajectory.STRONG = default
 
 
 if __name__ == "__main__":

@@ -81,9 +81,9 @@ def figures(shot, tr, width: float) -> dict:
 
 def scale_start(k: float) -> None:
     """Multiply every accepted batch start's covariance by ``k`` (this process only)."""
-    from magfilter.estimators import ukf
+    from magfilter.estimators import trajectory
 
-    solve = ukf.BatchStart._solve_at
+    solve = trajectory.BatchStart._solve_at
 
     def scaled(self, *args, **kwargs):
         got = solve(self, *args, **kwargs)
@@ -92,7 +92,7 @@ def scale_start(k: float) -> None:
         (m, x0, p0), info = got
         return (m, x0, k * p0), info
 
-    ukf.BatchStart._solve_at = scaled
+    trajectory.BatchStart._solve_at = scaled
 
 
 def main() -> None:

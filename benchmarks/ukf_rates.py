@@ -29,7 +29,7 @@ import numpy as np
 from provenance import commit as provenance_commit
 
 from magfilter.config import load_config
-from magfilter.estimators import run_method, smoothing, ukf
+from magfilter.estimators import kalman, run_method, smoothing, trajectory
 from magfilter.estimators.seed import initial_state
 from magfilter.evaluate import array_region, track_errors
 from magfilter.health import channels_of
@@ -104,17 +104,17 @@ def true_offsets_mode(args) -> None:
             ch.offset[:] = 0.0
             init = initial_state(shot, cfg, ch)[:3]
             q = (cfg.model.q_accel, cfg.model.q_dipole)
-            run = ukf.run_filter(shot, *q, init, ch, **ukf.filter_options(cfg))
+            run = kalman.run_filter(shot, *q, init, ch, **kalman.filter_options(cfg))
             t_f = time.process_time() - t0
             xs, ps = smoothing.rts_smooth(run, shot.time, *q)
             t_s = time.process_time() - t0
             nis = float(np.nansum(run.nis) / max(np.sum(run.n_used), 1))
             ev = float(np.mean(run.iterations[run.processed]))
             # the track's rts: backward extension, then Gauss-Newton over the whole trajectory
-            xb, pb, back, _ = ukf.extend_backward(shot, ch, xs, ps, run.k0, *q, cfg, None)
+            xb, pb, back, _ = trajectory.extend_backward(shot, ch, xs, ps, run.k0, *q, cfg, None)
             first = int(np.argmax(run.processed | back))
-            xg, pg, again = ukf.trajectory_smooth(shot, ch, xb, first, *q, cfg, None,
-                                                  int(cfg.ukf.smoother_passes) - 1, pb)
+            xg, pg, again = trajectory.trajectory_smooth(shot, ch, xb, first, *q, cfg, None,
+                                                         int(cfg.ukf.smoother_passes) - 1, pb)
             t_g = time.process_time() - t0
             for method, x, p, sec, ok in (("filter", run.x, run.p, t_f, run.processed),
                                           ("rts", xs, ps, t_s, run.processed),

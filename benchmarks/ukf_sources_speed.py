@@ -1,6 +1,6 @@
 """The causal filter's cost per source model (issue 13 in the filter).
 
-The compiled filter (``ukf.run_filter``, both updates) on the AFRL projectile
+The compiled filter (``kalman.run_filter``, both updates) on the AFRL projectile
 shot (ten sensors, 30 coils of 12.6 mm radius, 50 kHz, 0.1 % noise) with
 each measurement model the filter can take: the point dipole over point coils
 (the fast path of ``benchmarks/ukf_speed.py``), the point dipole over the
@@ -18,7 +18,7 @@ import time
 import warnings
 
 from magfilter.config import load_config
-from magfilter.estimators import ukf
+from magfilter.estimators import kalman
 from magfilter.estimators.seed import initial_state
 from magfilter.physics import cylinder_multipole
 from magfilter.preprocess import analyse_channels
@@ -44,15 +44,15 @@ def main() -> None:
              ("multipole", shot, list(cylinder_multipole(0.15, 0.05, 5)))]
     for src, s, shape in cases:
         c = load_config(overrides={"model": {"source": src, "shape": shape or []}})
-        me = ukf.source_model(s, c, init[1][:3], init[1][3:6])[0]
+        me = kalman.source_model(s, c, init[1][:3], init[1][3:6])[0]
         kind = "DIPOLE" if me is None else ("DISC_DIPOLE" if me.model == "dipole" else "SOURCE")
         npts = 1 if me is None else me.points.shape[1]
         for update in ("iekf", "ukf"):
-            ukf.run_filter(s, *q, init, ch, update=update, source=me)      # compile / warm
+            kalman.run_filter(s, *q, init, ch, update=update, source=me)      # compile / warm
             best = float("inf")
             for _ in range(3):
                 t0 = time.process_time()
-                ukf.run_filter(s, *q, init, ch, update=update, source=me)
+                kalman.run_filter(s, *q, init, ch, update=update, source=me)
                 best = min(best, time.process_time() - t0)
             per = best / (s.n_samples - init[0])
             print(f"| {src} | {'disc' if s.coils.radius is not None else 'point'} | {kind} | {npts} | {update} | "

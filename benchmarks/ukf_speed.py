@@ -38,7 +38,7 @@ import numpy as np
 from provenance import commit as provenance_commit
 
 from magfilter.config import load_config
-from magfilter.estimators import ukf
+from magfilter.estimators import kalman, ukf
 from magfilter.estimators.seed import initial_state
 from magfilter.layouts import load_layout
 from magfilter.preprocess import analyse_channels
@@ -49,7 +49,7 @@ UPDATES = ("iekf", "ukf")
 
 
 def _filter(shot, init, ch, q, update, backend):
-    return ukf.run_filter(shot, *q, init, ch, backend=backend, update=update)
+    return kalman.run_filter(shot, *q, init, ch, backend=backend, update=update)
 
 
 def _time(shot, update, backend, init, ch, q, repeat):

@@ -130,13 +130,13 @@ def _nees(x0, p0, truth):
 
 
 def seed_check(shot, cfg, ch, filt=None):
-    """The filters' start (:func:`magfilter.estimators.ukf.start_state`: the
+    """The filters' start (:func:`magfilter.estimators.trajectory.start_state`: the
     batch start, else the pointwise seed) and the pointwise seed alone
     (``pw_``), each against the truth at its sample: 12-state and position
     NEES, the start sample, and the first sample where the data-only filter
     bound ``filt`` says the position is determined (std below ``[seed]
     start_position_std``, the batch start's acceptance)."""
-    from magfilter.estimators.ukf import start_state
+    from magfilter.estimators.trajectory import start_state
 
     k0, x0, p0, info, _ = start_state(shot, ch, cfg)
     d12, in12, in3 = _nees(x0, p0, shot.truth[k0])

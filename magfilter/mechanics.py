@@ -178,7 +178,7 @@ def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray,
     times : (N,) array, s
     x, p : (N, 12), (N, 12, 12) arrays
         The smoothed means and covariances.  Where ``run.consider`` is set
-        (:func:`magfilter.estimators.ukf.trajectory_smooth`'s shot-wide
+        (:func:`magfilter.estimators.trajectory.trajectory_smooth`'s shot-wide
         unknowns: their response ``S`` from the pass's first sample on and
         covariance ``sigma``), ``p`` is ``P + S sigma S^T`` and the chain
         carries the low-rank part (:class:`Chain`): pairing ``p`` with the
@@ -188,7 +188,7 @@ def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray,
     backward : (m, 12, 12) array, optional
         The gains ``J_k`` of the samples ``k0 - m .. k0 - 1`` that the
         filter's backward run filled in before its first sample
-        (:func:`magfilter.estimators.ukf.extend_backward` with ``gains``,
+        (:func:`magfilter.estimators.trajectory.extend_backward` with ``gains``,
         its ``backward_gain``): the chain then starts at ``k0 - m``.  Without
         them it starts at ``k0``, and a filter that starts inside the target
         or after it (a late start) leaves the drag law no samples
@@ -232,7 +232,7 @@ def with_tail(chain: Chain, tail: Chain, end: int, stop: int) -> Chain:
     to ``stop``: the track spliced after the signal's cut (the graph's or
     rts's passes' up to it, the first RTS pass's from it on;
     :func:`magfilter.estimators.graph.after_signal_tail`,
-    :func:`magfilter.estimators.ukf.after_signal`).
+    :func:`magfilter.estimators.trajectory.after_signal`).
 
     The two sides are two posteriors, and neither gives their joint: the
     junction is independent (``gain[end - 1] = 0``, no shot-wide response

@@ -29,7 +29,7 @@ POS, VEL, MOM, RATE = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
 Q_DIPOLE_POINT_FLOOR = 1e8
 """The lowest moment process noise (A^2 m^4/s^3) a noise walk may choose for a
 point dipole, shared by the factor graph's grid (``graph.Q_DIPOLE_RANGE``) and
-rts's walk where a track stops inside the target (``ukf.RTS_Q_DIPOLE_FLOOR``).
+rts's walk where a track stops inside the target (``trajectory.RTS_Q_DIPOLE_FLOOR``).
 Measured on straight_yaw at 1 %: below it the evidence takes a periodic yaw
 for a steadier moment than it is (benchmarks/results/graph_noise.md)."""
 

@@ -77,7 +77,7 @@ class Channels:
         (:meth:`with_offsets`): ``pretrigger`` (the window's clipped mean),
         ``pretrigger less far field`` (:func:`far_field_offsets`), ``first
         pass`` (:func:`magfilter.estimators.offsets.first_pass_offsets`),
-        ``batch start`` (:func:`magfilter.estimators.ukf.start_offsets`) or
+        ``batch start`` (:func:`magfilter.estimators.trajectory.start_offsets`) or
         ``none`` (zero: nothing measured them).
     offset_samples : int
         Samples an estimate of the offsets from the data counts as (the
@@ -91,7 +91,7 @@ class Channels:
         rising through the window, not the noise, is the error of the mean
         (noise-free records); the other estimates' are theirs (see
         :func:`far_field_offsets`, :func:`magfilter.estimators.offsets.first_pass_offsets`,
-        :func:`magfilter.estimators.ukf.start_offsets`).
+        :func:`magfilter.estimators.trajectory.start_offsets`).
     offset_noise : bool
         True on the copy :meth:`with_offset_noise` makes (``noise`` then
         carries ``offset_std``).
@@ -140,7 +140,7 @@ class Channels:
 
     @property
     def cut_after_signal(self) -> bool:
-        """Whether the smoothers (rts's :func:`~magfilter.estimators.ukf.trajectory_smooth`,
+        """Whether the smoothers (rts's :func:`~magfilter.estimators.trajectory.trajectory_smooth`,
         the graph) leave out the samples after the last one where some
         channel sees the projectile: where some channel's noise is the floor
         (a noise-free record: the floor keeps the position std small long

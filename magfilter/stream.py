@@ -79,7 +79,7 @@ class StreamStats:
     stays flat: past that the older half is let go, :attr:`released`
     counts them).  The counts are of every message.  :attr:`start_check`: what
     the Tracker's latest start checked of its offsets (its
-    ``auto_start_offsets_check``, :class:`~magfilter.estimators.ukf.CausalStartCheck`:
+    ``auto_start_offsets_check``, :class:`~magfilter.estimators.offset_states.CausalStartCheck`:
     "not made: ..." where no check is made), in the summary."""
 
     samples: int = 0

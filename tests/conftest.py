@@ -141,7 +141,7 @@ def sand_target_late_true_offsets():
     """sand_target started 0.7 m out without a pre-trigger, 1 % noise
     (hard_records' late start, seed 0), and its channels with the true
     offsets (zero) as a first pass's (the graph's first pass left out for
-    speed): the last sample some channel sees over ``ukf.STRONG`` deviations
+    speed): the last sample some channel sees over ``trajectory.STRONG`` deviations
     is inside the array (the signal's cut).  Returns the shot and channels."""
     from magfilter.config import as_config
     from magfilter.health import channels_of

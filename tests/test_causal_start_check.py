@@ -1,4 +1,4 @@
-"""The causal check of a batch start's offsets (:class:`magfilter.estimators.ukf.CausalStartCheck`), the
+"""The causal check of a batch start's offsets (:class:`magfilter.estimators.offset_states.CausalStartCheck`), the
 running filter's (``magfilter stream``): it reads no sample after the one it is made at; where a look fails the
 running posterior becomes the one the widened prior gives (exact on a linear-Gaussian model); a start several of
 its std off fails and the filter covers from there on; a right one passes and nothing changes; the Tracker makes
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import LATE_K0, LATE_SIG, late_figures, late_start
 
-from magfilter.estimators import filter_kernels, offset_states, ukf
+from magfilter.estimators import filter_kernels, kalman, offset_states, ukf
 from magfilter.measurement import Observations
 from magfilter.models import state_scale
 from magfilter.physics import measurement_params
@@ -45,7 +45,7 @@ def test_the_widened_prior_posterior_is_the_filter_run_again():
     pw[np.ix_(idx, idx)], pw[:n, idx], pw[idx, :n] = f2 * b, f2 * x, f2 * x.T
     yw, paw = post(m0, pw)
     y, pa = post(m0, p0)
-    y2, pa2 = ukf.prior_widened_posterior(y, pa, idx, m0[idx], b, f2)
+    y2, pa2 = offset_states.prior_widened_posterior(y, pa, idx, m0[idx], b, f2)
     np.testing.assert_allclose(y2, yw, rtol=0, atol=1e-12)
     np.testing.assert_allclose(pa2, paw, rtol=0, atol=1e-12)
     assert not np.allclose(y2, y) and np.all(np.diag(pa2) >= np.diag(pa) - 1e-15)
@@ -54,7 +54,7 @@ def test_the_widened_prior_posterior_is_the_filter_run_again():
 def test_look_levels_sum_to_the_checks_level():
     """Look ``j``'s level ``(1 - START_CHECK_PROB) / ((j + 1)(j + 2))``: all looks together at most the
     whole-record check's level (a right start fails some look with at most that probability)."""
-    levels = np.array([ukf.causal_check_level(j) for j in range(100_000)])
+    levels = np.array([offset_states.causal_check_level(j) for j in range(100_000)])
     assert np.all(np.diff(levels) < 0)
     assert levels.sum() <= 1.0 - offset_states.START_CHECK_PROB
     assert levels.sum() > 0.9999 * (1.0 - offset_states.START_CHECK_PROB)
@@ -65,7 +65,7 @@ def _run(shot, fch, init, y0, pa0, check: bool):
     as the Tracker's backlog), stopped at each causal look (``check``) and going on from what it returns;
     the kinematic posteriors (SI) and the check."""
     cfg = ukf.as_config({})
-    o = ukf.filter_options(cfg)
+    o = kalman.filter_options(cfg)
     z, mask = Observations(shot.coils, fch).whiten(shot.voltage)
     coils = shot.coils
     params = measurement_params(coils.position, coils.axis, coils.sensitivity / fch.noise)
@@ -74,7 +74,7 @@ def _run(shot, fch, init, y0, pa0, check: bool):
     x, p = np.full((n, 12), np.nan), np.full((n, 12, 12), np.nan)
     rej, nis, used = np.zeros((n, c), bool), np.full(n, np.nan), np.zeros(n, np.int64)
     y, pa = np.array(y0, float), np.array(pa0, float)
-    chk = ukf.CausalStartCheck(K0, y0, pa0, np.ones(c, bool), K0)
+    chk = offset_states.CausalStartCheck(K0, y0, pa0, np.ones(c, bool), K0)
     a = K0
     while a < n:
         b = min(chk.due, n) if check else n
@@ -147,7 +147,7 @@ def test_the_running_tracker_looks_at_the_same_samples_one_by_one_and_in_blocks(
     Tracker's without the check (before it, equal)."""
     shot, _ = late_shot
     cfg = ukf.as_config({"seed": {"workers": 1}, "ukf": {"offset_states": "on"}})
-    monkeypatch.setattr(ukf, "causal_check_level", lambda j: 0.5)
+    monkeypatch.setattr(offset_states, "causal_check_level", lambda j: 0.5)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         one, tr1 = _tracker_stream(shot, cfg, None)

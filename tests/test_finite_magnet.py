@@ -88,7 +88,7 @@ def test_graph_models_on_a_finite_magnet(shots, tmp_path):
     first pass's point-dipole filter on the finite body starts after the
     target, and the multipole used to run without the drag law (1.55x):
     the law's start now comes from the RTS chain through the backward
-    extension (:func:`magfilter.estimators.ukf.backward_gains`)."""
+    extension (:func:`magfilter.estimators.trajectory.backward_gains`)."""
     finite25, point25 = shots
     ref = track_errors(point25, run_method(point25, "graph", {"model": {"source": "dipole"}}))
     out = {}
@@ -167,7 +167,7 @@ def test_the_drag_law_is_fitted_where_the_filter_starts_after_the_target():
     graph's multipole used to run without it (1.55x the point dipole's
     error; session 15 started it from the track's speeds at the planes,
     ``track_drag_start``).  With the backward extension's gains
-    (``ukf.extend_backward``'s ``backward_gain``) the chain covers the
+    (``trajectory.extend_backward``'s ``backward_gain``) the chain covers the
     crossing and the law is the RTS fit's: here a Poncelet pass with c0 = 0,
     c2 = 0.45 1/m, recovered to 1 %; without them there is none."""
     from types import SimpleNamespace

@@ -313,7 +313,7 @@ def test_the_far_field_correction_replaces_the_offsets_std_it_was_made_of():
 
 
 def test_every_route_into_the_offsets_replaces_their_std_and_kind_together():
-    from magfilter.estimators.ukf import start_offsets
+    from magfilter.estimators.trajectory import start_offsets
 
     shot, ch, k0, p0 = _far_noise_free()
     c = ch.offset.size
@@ -349,15 +349,15 @@ def test_rts_cuts_the_tail_of_a_noise_free_record_as_the_graph_does():
     # offsets; on a noise-free far record (a pre-trigger at the noise floor)
     # the graph cut it and rts did not
     from magfilter.config import load_config
-    from magfilter.estimators import ukf
+    from magfilter.estimators import trajectory
 
     shot, ch, k0, p0 = _far_noise_free()
     cfg = load_config()
     ch = dataclasses.replace(ch, noise=np.maximum(ch.noise, 1e-3 * np.abs(shot.voltage).max()))
     with np.errstate(invalid="ignore"):
-        strong = np.flatnonzero(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1) > ukf.STRONG)
+        strong = np.flatnonzero(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1) > trajectory.STRONG)
     assert strong[-1] < shot.n_samples - 50                       # a tail after the signal
-    x, p, run = ukf.trajectory_smooth(shot, ch, shot.truth, k0, 1e6, 1e10, cfg, passes=1)
+    x, p, run = trajectory.trajectory_smooth(shot, ch, shot.truth, k0, 1e6, 1e10, cfg, passes=1)
     assert run is not None and not np.any(run.n_used[strong[-1] + 1:])
     assert np.any(run.n_used[k0:strong[-1] + 1])
 
@@ -400,7 +400,7 @@ def test_the_filters_auto_attrs_are_words_and_scalars():
 
 
 def test_far_field_said_gives_the_reason_it_did_nothing():
-    from magfilter.estimators.ukf import far_field_said
+    from magfilter.estimators.trajectory import far_field_said
     from magfilter.preprocess import far_field_offsets
 
     shot, ch, k0, p0 = _far_noise_free()
@@ -509,7 +509,7 @@ def test_a_failed_pointwise_seed_is_no_evidence_for_the_first_pass_offsets(monke
     # (rts 34x its bound); both are now scored from the filters' own start
     from magfilter.config import load_config
     from magfilter.data import MagfilterError
-    from magfilter.estimators import graph, offsets, seed, ukf
+    from magfilter.estimators import graph, offsets, seed, trajectory
 
     shot = _sim(noise=0.001, start_distance=0.7)
     ch = _channels(shot)
@@ -525,7 +525,7 @@ def test_a_failed_pointwise_seed_is_no_evidence_for_the_first_pass_offsets(monke
     monkeypatch.setattr(graph, "batch", lambda sh, cfg, progress=False, ch=None, ch_info=None: types.SimpleNamespace(
         info={"offset_estimate_V": 30.0 * ch.noise, "offset_std_V": ch.noise}))
     monkeypatch.setattr(seed, "initial_state", pointwise)
-    monkeypatch.setattr(ukf, "start_state", lambda sh, c, cfg, source=None: (k0, shot.truth[k0], p0, {}, None))
+    monkeypatch.setattr(trajectory, "start_state", lambda sh, c, cfg, source=None: (k0, shot.truth[k0], p0, {}, None))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         got, info = offsets.first_pass_offsets(shot, ch, load_config())
@@ -542,7 +542,7 @@ def test_a_wrong_far_field_correction_is_no_rival_the_first_pass_need_only_beat(
     # now a rival too, and stay where they score higher
     from magfilter import preprocess
     from magfilter.config import load_config
-    from magfilter.estimators import graph, offsets, ukf
+    from magfilter.estimators import graph, offsets, trajectory
 
     shot = _sim(noise=0.001)                   # far start: the raw pre-trigger's offsets are right (true 0)
     ch = _channels(shot)
@@ -556,7 +556,7 @@ def test_a_wrong_far_field_correction_is_no_rival_the_first_pass_need_only_beat(
                               far_field_V=ff)
 
     monkeypatch.setattr(preprocess, "far_field_offsets", wrong_far_field)
-    monkeypatch.setattr(ukf, "start_state", lambda sh, c, cfg, source=None: (k0, shot.truth[k0], p0, {}, None))
+    monkeypatch.setattr(trajectory, "start_state", lambda sh, c, cfg, source=None: (k0, shot.truth[k0], p0, {}, None))
     # the first pass's offsets: 3 deviations off the truth, 7 better than the corrected ones
     monkeypatch.setattr(graph, "batch", lambda sh, cfg, progress=False, ch=None, ch_info=None: types.SimpleNamespace(
         info={"offset_estimate_V": 7.0 * ch.noise, "offset_std_V": 0.5 * ch.noise}))

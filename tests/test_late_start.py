@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 
 from magfilter.data import Shot
-from magfilter.estimators import filter_kernels, ukf
+from magfilter.estimators import filter_kernels, kalman, ukf
 from magfilter.evaluate import track_errors
 from magfilter.scenario import load_scenario, simulate
 
@@ -53,8 +53,8 @@ def test_spikes_near_the_projectile_are_gated_not_taken_for_a_divergence():
     run, tracker = ukf.causal_run(shot, ukf.as_config({"seed": {"workers": 1}}))
     assert np.all(run.rejected[sp[:, 0], sp[:, 1]])
     zm = ukf.Observations(shot.coils, tracker._ch).whiten(shot.voltage)
-    marginal = ukf.run_filter(shot, tracker._qa, tracker._qd, tracker.init, tracker._ch,
-                              **dict(tracker._opts, backend="fast"), zmask=zm)
+    marginal = kalman.run_filter(shot, tracker._qa, tracker._qd, tracker.init, tracker._ch,
+                                 **dict(tracker._opts, backend="fast"), zmask=zm)
     assert not np.all(marginal.rejected[sp[:, 0], sp[:, 1]])
 
 
@@ -116,7 +116,7 @@ def _loo_reference(a: np.ndarray, e: np.ndarray, gate: float) -> set[int]:
 
 
 def test_the_conditional_gate_equals_dense_leave_one_out():
-    """``ukf._outlier_gate`` (Woodbury on the 12x12 information, and its
+    """``kalman.gate_outliers`` (Woodbury on the 12x12 information, and its
     early exit where the sample's whole NIS is inside the gate) leaves out
     the same channels as the dense leave-one-out reference, on samples
     drawn from the model with and without spikes."""
@@ -131,8 +131,8 @@ def test_the_conditional_gate_equals_dense_leave_one_out():
         ref = _loo_reference(a, e, gate)
         use = np.arange(nc, dtype=np.int64)
         rej = np.zeros(nc, bool)
-        m, _ = ukf._outlier_gate(np.ascontiguousarray(a.T), use, np.ones(nc), e.copy(), np.zeros(nc), np.zeros(12),
-                                 nc, gate, rej, ukf._work(nc))
+        m, _ = kalman.gate_outliers(np.ascontiguousarray(a.T), use, np.ones(nc), e.copy(), np.zeros(nc), np.zeros(12),
+                                    nc, gate, rej, kalman._work(nc))
         assert set(np.flatnonzero(rej)) == ref, trial
         assert m == nc - len(ref) and set(use[:m]) == set(range(nc)) - ref
         cases += bool(ref)

@@ -115,15 +115,15 @@ def test_rts_smooth_mean_alone_and_its_covariance_apart_are_the_same_numbers():
 def test_backward_extension_chain_equals_the_dense_error_covariance():
     """A filter that starts late (sample k0) is smoothed forward and its
     samples before k0 filled in by a filter run backward from the smoothed
-    state at k0 (``ukf.extend_backward``).  The chain through both
-    (``mechanics.rts_chain(..., backward=ukf.backward_gains(...))``) gives
+    state at k0 (``trajectory.extend_backward``).  The chain through both
+    (``mechanics.rts_chain(..., backward=trajectory.backward_gains(...))``) gives
     every cross-covariance of the estimates' errors, built here by
     propagating each error explicitly (the backward run's ``e = (I - K H)
     (F e' + w) - K v`` from the smoothed errors, whose joint is the dense
     posterior) under time reversal's signs, across the junction at k0 and
     into the forward part.  Before session 16 the chain started at k0 and
     the drag law had no samples before it (a late start: none)."""
-    from magfilter.estimators.ukf import REVERSE, backward_gains
+    from magfilter.estimators.trajectory import REVERSE, backward_gains
 
     times, h, r, _, _, qa, qd, z = _linear_problem(n=14, seed=5)
     n, k0 = times.size, 6
@@ -500,7 +500,7 @@ def test_rts_q_dipole_select_auto_on_a_stop():
     filter's likelihood (it rises to the floor there, mechanics.md session 9);
     "fixed" keeps the configured."""
     from magfilter.estimators import run_method
-    from magfilter.estimators.ukf import RTS_Q_DIPOLE_FLOOR
+    from magfilter.estimators.trajectory import RTS_Q_DIPOLE_FLOOR
     from magfilter.scenario import load_scenario, simulate
 
     with warnings.catch_warnings():

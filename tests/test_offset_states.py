@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import small_shot
 
-from magfilter.estimators import filter_kernels, offset_states, ukf
+from magfilter.estimators import filter_kernels, kalman, offset_states, ukf
 from magfilter.models import process_noise, state_scale, transition
 from magfilter.physics import coil_voltages, measurement_params
 from magfilter.preprocess import analyse_channels
@@ -152,7 +152,7 @@ def test_exact_offsets_are_the_running_filter():
     """With no offsets' error (``P_bb = 0``, ``P_xb = 0``) the augmented filter
     over straight_yaw at 25 kHz (24 coils, from the truth at the array's
     entry, conditional gate on) is the 12-state running filter
-    (:func:`ukf.run_filter`, iterated update, one step): states within 1e-9
+    (:func:`kalman.run_filter`, iterated update, one step): states within 1e-9
     of their std, covariances 1e-9, the same channels used."""
     shot = small_shot("straight_yaw", noise=0.01, rate=25e3, seed=2)
     ch = analyse_channels(shot)
@@ -164,7 +164,7 @@ def test_exact_offsets_are_the_running_filter():
 
     zm = Observations(shot.coils, ch).whiten(shot.voltage)
     kw = dict(update="iekf", iterations=1, gate=6.0, model_error=0.0)
-    old = ukf.run_filter(shot, 1e3, 1e-2, init, ch, zmask=zm, outlier_gate=True, **kw)
+    old = kalman.run_filter(shot, 1e3, 1e-2, init, ch, zmask=zm, outlier_gate=True, **kw)
     c = len(shot.coils)
     y0 = np.r_[init[1] / state_scale(init[1]), np.zeros(c)]
     pa0 = np.zeros((12 + c, 12 + c))

@@ -2,7 +2,7 @@
 
 A pre-trigger's mean of n samples is off by noise / sqrt(n), the same on every
 sample; the filters take it as exact, so their published covariances add the
-estimates' response to it (:func:`magfilter.estimators.ukf.consider_path`,
+estimates' response to it (:func:`magfilter.estimators.kalman.consider_path`,
 ``Tracker._consider``)."""
 
 import dataclasses
@@ -11,7 +11,7 @@ import numpy as np
 from conftest import small_shot
 
 from magfilter.config import load_config
-from magfilter.estimators import filter_kernels, run_method, smoothing, ukf
+from magfilter.estimators import filter_kernels, kalman, run_method, smoothing, trajectory, ukf
 
 
 def _shot():
@@ -27,17 +27,17 @@ def test_the_consider_sensitivity_is_the_filter_s_response_to_an_offset_error():
     without the term the error would be 100 %).  The fixed-lag smoother at
     lag 0 adds exactly ``S sigma S^T``, and at a lag widens its covariances."""
     shot, cfg = _shot(), load_config()
-    run, qa, qd, ch = ukf.filter_shot(shot, cfg)
+    run, qa, qd, ch = trajectory.filter_shot(shot, cfg)
     fch = ch.with_offset_noise()
-    got = ukf.consider_path(run, shot, fch, float(cfg.model.model_error))
+    got = kalman.consider_path(run, shot, fch, float(cfg.model.model_error))
     assert got is not None
     s, sig2 = got
     k0 = run.k0
     # the pre-trigger's mean: variance 1 / n of the noise, whitened by the noise carrying it
     assert np.allclose(sig2, 1.0 / (ch.n_pretrigger + 1.0), rtol=0.05)
-    seen = ukf.seen_samples(shot, fch)[k0:]
+    seen = trajectory.seen_samples(shot, fch)[k0:]
     assert seen.sum() >= 5
-    c, fd = _offset_response(shot, run, qa, qd, fch, ukf.filter_options(cfg), s)
+    c, fd = _offset_response(shot, run, qa, qd, fch, kalman.filter_options(cfg), s)
     scale = np.abs(fd[seen]).max(axis=0)
     err = np.abs(fd + s[:, :, c])[seen] / scale
     assert np.median(err) < 0.05, np.median(err)
@@ -89,8 +89,8 @@ def _reference_widening(run, shot, fch, used, me: float, k0: int) -> np.ndarray:
     params = ukf.measurement_params(shot.coils.position, shot.coils.axis, shot.coils.sensitivity / fch.noise)
     ks = np.arange(k0, shot.n_samples)
     h, jac = np.empty((ks.size, c)), np.empty((ks.size, c, 12))
-    ukf._jacobians(filter_kernels.DIPOLE, params, filter_kernels.NO_SOURCE, np.ascontiguousarray(run.x_prior[ks]), h, jac,
-                   np.zeros((0, c, 0)))
+    kalman._jacobians(filter_kernels.DIPOLE, params, filter_kernels.NO_SOURCE, np.ascontiguousarray(run.x_prior[ks]), h, jac,
+                      np.zeros((0, c, 0)))
     sig2 = (fch.offset_std / fch.noise) ** 2
     path = _sensitivity_path(shot, run, ks, h, jac, used, me)
     return run.p[ks] + np.einsum("mic,c,mjc->mij", path, sig2, path)
@@ -105,13 +105,13 @@ def _offset_response(shot, run, qa: float, qd: float, fch, opts: dict, s: np.nda
     low, so it is ``-S[:, :, c]`` to first order."""
     k0 = run.k0
     init = (k0, run.x_prior[k0], run.p_prior[k0])
-    base = ukf.run_filter(shot, qa, qd, init, fch, **opts)
+    base = kalman.run_filter(shot, qa, qd, init, fch, **opts)
     assert np.array_equal(base.x[k0:], run.x[k0:])
     c = int(np.argmax(np.abs(s[-1]).sum(axis=0)))
     d = 0.05
     v = shot.voltage.copy()
     v[k0:, c] += d * fch.noise[c]
-    moved = ukf.run_filter(dataclasses.replace(shot, voltage=v), qa, qd, init, fch, **opts)
+    moved = kalman.run_filter(dataclasses.replace(shot, voltage=v), qa, qd, init, fch, **opts)
     return c, (moved.x[k0:] - base.x[k0:]) / d
 
 
@@ -164,9 +164,9 @@ def test_the_consider_term_leaves_out_the_clipped_samples_the_update_left_out():
     zm = Observations(faulty.coils, fch).whiten(v)
     for c in (0, 14):
         assert not zm[1][peaks[c] + 2:peaks[c] + 12, c].any() and zm[1][peaks[c]:peaks[c] + 2, c].all()
-    o = dict(ukf.filter_options(cfg), backend="fast")
-    run = ukf.run_filter(faulty, float(cfg.model.q_accel), float(cfg.model.q_dipole), tr.init, fch, **o, zmask=zm,
-                         outlier_gate=True)
+    o = dict(kalman.filter_options(cfg), backend="fast")
+    run = kalman.run_filter(faulty, float(cfg.model.q_accel), float(cfg.model.q_dipole), tr.init, fch, **o, zmask=zm,
+                            outlier_gate=True)
     ks = np.arange(k0, faulty.n_samples)
     got = np.stack([est.covariance[last[k]] for k in ks])
     me = float(cfg.model.model_error)
@@ -184,7 +184,7 @@ def test_the_consider_term_leaves_out_the_clipped_samples_the_update_left_out():
 def test_the_whole_record_ukf_path_publishes_the_offsets_error():
     """``track --method ukf`` on a shot the causal Tracker does not run
     (``[model] estimate_noise``: the whole-record filter) adds the offsets'
-    consider term too (:func:`~magfilter.estimators.ukf.consider_path`, as
+    consider term too (:func:`~magfilter.estimators.kalman.consider_path`, as
     fixedlag): the same estimates, covariances wider by a positive
     semi-definite term, none with ``consider_offsets = "start"``."""
     shot = _shot()
@@ -208,7 +208,7 @@ def test_the_whole_record_ukf_path_publishes_the_offsets_error():
 def test_the_consider_term_on_a_finite_source():
     """With a source other than the point dipole (here the filter's fixed
     axial multipole, ``[model] shape``), consider_path carries the term too
-    (:func:`~magfilter.estimators.ukf._consider_run_model`, that source's
+    (:func:`~magfilter.estimators.kalman._consider_run_model`, that source's
     Jacobian; before session 14 it gave none there): its S is a numpy
     recursion's with the source's Jacobian (1e-9; the point dipole's
     Jacobian in its place differs by 0.6 % of a row's largest value), the
@@ -218,24 +218,24 @@ def test_the_consider_term_on_a_finite_source():
     shot = _shot()
     cfg = load_config().replace(model={"source": "multipole", "shape": [2e-3, 3e-5]})
     me = float(cfg.model.model_error)
-    run, qa, qd, ch = ukf.filter_shot(shot, cfg)
+    run, qa, qd, ch = trajectory.filter_shot(shot, cfg)
     assert run.source is not None
     fch = ch.with_offset_noise()
-    got = ukf.consider_path(run, shot, fch, me)
+    got = kalman.consider_path(run, shot, fch, me)
     assert got is not None
     s, sig2 = got
     k0 = run.k0
     ks = np.arange(k0, shot.n_samples)
-    h, jac, _ = ukf.measurement_jacobians(shot, fch, run.x_prior[ks], run.source)
-    used = ukf._whiten(shot, fch)[1] & ~run.rejected & np.isfinite(run.nis)[:, None]
+    h, jac, _ = kalman.measurement_jacobians(shot, fch, run.x_prior[ks], run.source)
+    used = kalman.whiten(shot, fch)[1] & ~run.rejected & np.isfinite(run.nis)[:, None]
     ref = _sensitivity_path(shot, run, ks, h, jac, used, me)
     row = np.abs(ref).max(axis=(0, 2))
     assert np.max(np.abs(s - ref).max(axis=(0, 2)) / row) < 1e-9
-    dip = ukf.consider_path(dataclasses.replace(run, source=None), shot, fch, me)[0]
+    dip = kalman.consider_path(dataclasses.replace(run, source=None), shot, fch, me)[0]
     assert np.max(np.abs(dip - ref).max(axis=(0, 2)) / row) > 3e-3
     # the filter's response to an offset error
-    seen = ukf.seen_samples(shot, fch)[k0:]
-    c, fd = _offset_response(shot, run, qa, qd, fch, dict(ukf.filter_options(cfg), source=run.source), s)
+    seen = trajectory.seen_samples(shot, fch)[k0:]
+    c, fd = _offset_response(shot, run, qa, qd, fch, dict(kalman.filter_options(cfg), source=run.source), s)
     err = np.abs(fd + s[:, :, c])[seen] / np.abs(fd[seen]).max(axis=0)
     assert np.median(err) < 0.05, np.median(err)
     tr = ukf.track(shot, cfg, method="ukf")

@@ -9,7 +9,7 @@ import numpy as np
 from conftest import sand_target_late_true_offsets, small_shot
 
 from magfilter.config import as_config
-from magfilter.estimators import run_method, ukf
+from magfilter.estimators import run_method, trajectory, ukf
 from magfilter.estimators.smoothing import rts_smooth
 
 
@@ -23,8 +23,8 @@ def test_slowing_walks_q_dipole_where_the_track_slows_in_the_target():
     cfg = as_config({"seed": {"workers": 1}})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        run, qa, qd, _ = ukf.filter_shot(shot, cfg)
-        assert not ukf.stops_inside(shot, run, qa, qd)
+        run, qa, qd, _ = trajectory.filter_shot(shot, cfg)
+        assert not trajectory.stops_inside(shot, run, qa, qd)
         assert ukf.slows_inside(shot, run, qa, qd)
         tr = run_method(shot, "rts", {"seed": {"workers": 1}, "ukf": {"q_dipole_select": "slowing"}})
     said = tr.info["auto_q_dipole"]
@@ -32,7 +32,7 @@ def test_slowing_walks_q_dipole_where_the_track_slows_in_the_target():
     assert "q_dipole_select = slowing" in said, said
     ll = dict(zip(tr.info["q_dipole_tried"], tr.info["q_dipole_log_likelihood"]))
     assert len(ll) >= 2 and ll[1e10] < 0 and ll[tr.info["q_dipole"]] == 0.0, ll
-    assert ukf.RTS_Q_DIPOLE_FLOOR <= tr.info["q_dipole"] < 1e10
+    assert trajectory.RTS_Q_DIPOLE_FLOOR <= tr.info["q_dipole"] < 1e10
     tumbling = small_shot("tumbling", noise=0.01, rate=50e3, seed=3)
     assert tumbling.entry_x is None and not ukf.slows_inside(tumbling, None, qa, qd)
 
@@ -50,12 +50,12 @@ def test_slowing_counts_a_late_start_that_begins_inside_the_target():
     cfg = as_config({"seed": {"workers": 1}})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        run, qa, qd, _ = ukf.filter_shot(shot, cfg, ch=ch)
+        run, qa, qd, _ = trajectory.filter_shot(shot, cfg, ch=ch)
         xs = rts_smooth(run, shot.time, qa, qd, covariance=False)[0]
         valid = run.processed & np.all(np.isfinite(xs), axis=1)
         assert mech.crossings(xs[:, 0], valid, shot.entry_x).size == 0
         assert mech.crossings(xs[:, 0], valid, shot.exit_x).size > 0
-        assert not ukf.stops_inside(shot, run, qa, qd)
+        assert not trajectory.stops_inside(shot, run, qa, qd)
         assert ukf.slows_inside(shot, run, qa, qd)
 
 
@@ -69,9 +69,9 @@ def test_slowing_counts_a_track_that_crosses_the_entry_plane():
     shot = small_shot("sand_target", noise=0.001, rate=50e3, seed=3)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        run, qa, qd, _ = ukf.filter_shot(shot, as_config({"seed": {"workers": 1}}))
+        run, qa, qd, _ = trajectory.filter_shot(shot, as_config({"seed": {"workers": 1}}))
         xs = rts_smooth(run, shot.time, qa, qd, covariance=False)[0]
         valid = run.processed & np.all(np.isfinite(xs), axis=1)
         assert mech.crossings(xs[:, 0], valid, shot.entry_x).size > 0
-        assert not ukf.stops_inside(shot, run, qa, qd)
+        assert not trajectory.stops_inside(shot, run, qa, qd)
         assert ukf.slows_inside(shot, run, qa, qd)

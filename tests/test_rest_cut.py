@@ -1,5 +1,5 @@
 """A track that comes to rest inside the target: from
-:data:`magfilter.estimators.ukf.REST_KEPT` after the stop rts's passes hold
+:data:`magfilter.estimators.trajectory.REST_KEPT` after the stop rts's passes hold
 the state at rest and take the samples as the offsets' measurement (``[ukf]
 smoother_rest = "hold"``, the default) or leave them out (``"cut"``), where a
 magnet at rest induces nothing but noise (benchmarks/results/mechanics.md,
@@ -88,7 +88,7 @@ def test_rts_leaves_out_the_record_at_rest_and_the_depth_is_honest(sand_stop_tra
     assert abs(m["penetration_depth"] - truth) < 2.0 * m["penetration_depth_std"]
     assert abs(m["c0"] - sc.c0) < 2.5 * m["c0_std"] and abs(m["c2"] - sc.drag) < 2.5 * m["c2_std"]
     # where the passes stopped: about REST_KEPT after the stop
-    from magfilter.estimators.ukf import REST_KEPT
+    from magfilter.estimators.trajectory import REST_KEPT
 
     text = tr.info["auto_smoother_rest"]
     assert "left out of the passes" in text, text

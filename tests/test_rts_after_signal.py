@@ -7,7 +7,7 @@ import numpy as np
 from conftest import joint_correlation_min_eigenvalue, sand_target_late_true_offsets, spy_chains
 
 from magfilter.config import as_config
-from magfilter.estimators import ukf
+from magfilter.estimators import trajectory, ukf
 from magfilter.evaluate import array_region, track_errors
 
 
@@ -51,9 +51,9 @@ def test_after_signal_keeps_the_passes_track_where_they_kept_the_tail():
     n = 10
     x, p = np.zeros((n, 12)), np.zeros((n, 12, 12))
     xr, pr = np.ones((n, 12)), np.ones((n, 12, 12))
-    xa, pa, said = ukf.after_signal(x, p, xr, pr, None)
+    xa, pa, said = trajectory.after_signal(x, p, xr, pr, None)
     assert xa is x and pa is p and said.startswith("the passes'")
-    xb, pb, _ = ukf.after_signal(x, p, xr, pr, 4, rest=7)
+    xb, pb, _ = trajectory.after_signal(x, p, xr, pr, 4, rest=7)
     np.testing.assert_array_equal(xb[:, 0], [0, 0, 0, 0, 1, 1, 1, 0, 0, 0])
     np.testing.assert_array_equal(pb[:, 0, 0], [0, 0, 0, 0, 1, 1, 1, 0, 0, 0])
     assert np.all(x == 0)

@@ -1,5 +1,5 @@
 """The least c_3 of a projectile (:func:`magfilter.physics.c3_floor`) and
-its use in the source-model choice (:func:`magfilter.estimators.ukf.multipole_earns_place`):
+its use in the source-model choice (:func:`magfilter.estimators.trajectory.multipole_earns_place`):
 a multipole whose c_3 no body through the gun's bore can have keeps the dipole."""
 
 import warnings
@@ -9,7 +9,7 @@ import pytest
 from conftest import sand_stop_shot
 
 from magfilter.estimators import run_method
-from magfilter.estimators.ukf import SHAPE_LEAD_DEVIATIONS, c3_floor_z, multipole_earns_place, shortfall
+from magfilter.estimators.trajectory import SHAPE_LEAD_DEVIATIONS, c3_floor_z, multipole_earns_place, shortfall
 from magfilter.physics import BORE_DIAMETER, SHAPE_PRIOR, SHAPE_SCALE, c3_floor, cylinders_multipole
 from magfilter.scenario import load_scenario
 

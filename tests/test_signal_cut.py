@@ -5,7 +5,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from magfilter.estimators import ukf
+from magfilter.estimators import trajectory
 
 
 def _line(n: int = 40, exit_at: int = 20, std: float = 0.01):
@@ -23,15 +23,15 @@ def _line(n: int = 40, exit_at: int = 20, std: float = 0.01):
 def test_strong_rule_cuts_after_the_last_strong_sample():
     shot, x, p = _line()
     level = np.zeros(40)
-    level[12:15] = ukf.STRONG + 1
-    level[15:30] = ukf.TAIL_SEEN + 1
-    cut, said = ukf.signal_cut(shot, level, 0, x, p, rule="strong")
+    level[12:15] = trajectory.STRONG + 1
+    level[15:30] = trajectory.TAIL_SEEN + 1
+    cut, said = trajectory.signal_cut(shot, level, 0, x, p, rule="strong")
     assert cut == 15 and said.startswith("signal_cut = strong"), said
-    assert ukf.signal_cut(shot, level, 0, x, p)[0] == 15                  # the function's default
-    assert ukf.signal_cut(shot, level, 15, x, p, rule="strong")[0] is None   # no strong sample after first
-    assert ukf.signal_cut(shot, np.zeros(40), 0, x, p, rule="left")[0] is None
+    assert trajectory.signal_cut(shot, level, 0, x, p)[0] == 15                  # the function's default
+    assert trajectory.signal_cut(shot, level, 15, x, p, rule="strong")[0] is None   # no strong sample after first
+    assert trajectory.signal_cut(shot, np.zeros(40), 0, x, p, rule="left")[0] is None
     with pytest.raises(ValueError):
-        ukf.signal_cut(shot, level, 0, x, p, rule="Left")
+        trajectory.signal_cut(shot, level, 0, x, p, rule="Left")
 
 
 @pytest.mark.parametrize("std, seen_end, expected", [
@@ -40,27 +40,27 @@ def test_strong_rule_cuts_after_the_last_strong_sample():
     (0.2, 30, 24),       # two 0.2 m deviations still reach the box on samples 20-23
 ])
 def test_left_rule_moves_the_cut_to_the_tracks_exit(monkeypatch, std, seen_end, expected):
-    monkeypatch.setattr(ukf, "LEFT_STD", 2.0)
+    monkeypatch.setattr(trajectory, "LEFT_STD", 2.0)
     shot, x, p = _line(std=std)
     level = np.zeros(40)
-    level[12:15] = ukf.STRONG + 1
-    level[15:seen_end] = ukf.TAIL_SEEN + 1
-    cut, said = ukf.signal_cut(shot, level, 0, x, p, rule="left")
+    level[12:15] = trajectory.STRONG + 1
+    level[15:seen_end] = trajectory.TAIL_SEEN + 1
+    cut, said = trajectory.signal_cut(shot, level, 0, x, p, rule="left")
     assert cut == expected and said.endswith(f"cut at sample {expected}"), said
-    assert ukf.signal_cut(shot, level, 0, rule="left")[0] == 15        # no covariance: the strong samples' cut
-    assert ukf.signal_cut(shot, level, 0, x, rule="left")[0] == 15
+    assert trajectory.signal_cut(shot, level, 0, rule="left")[0] == 15        # no covariance: the strong samples' cut
+    assert trajectory.signal_cut(shot, level, 0, x, rule="left")[0] == 15
 
 
 def test_left_rule_never_cuts_before_the_strong_samples_end():
     shot, x, p = _line()
     level = np.zeros(40)
-    level[12:25] = ukf.STRONG + 1                                      # strong after the exit (20)
-    assert ukf.signal_cut(shot, level, 0, x, p, rule="left")[0] == 25
+    level[12:25] = trajectory.STRONG + 1                                      # strong after the exit (20)
+    assert trajectory.signal_cut(shot, level, 0, x, p, rule="left")[0] == 25
     p[:] = np.nan                                                      # no covariance: no exit found
     level[25:] = 0.0
-    level[12:15] = ukf.STRONG + 1
+    level[12:15] = trajectory.STRONG + 1
     level[15:25] = 0.0
-    assert ukf.signal_cut(shot, level, 0, x, p, rule="left")[0] == 15
+    assert trajectory.signal_cut(shot, level, 0, x, p, rule="left")[0] == 15
 
 
 def test_graph_by_default_keeps_the_array_samples_to_the_rts_tracks_exit():

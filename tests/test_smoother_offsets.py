@@ -8,7 +8,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from magfilter.config import load_config
-from magfilter.estimators import smoothing, ukf
+from magfilter.estimators import kalman, smoothing, trajectory, ukf
 from magfilter.layouts import load_layout
 from magfilter.preprocess import analyse_channels
 from magfilter.scenario import simulate_process_model
@@ -45,11 +45,11 @@ def test_offset_unknowns_are_eliminated_exactly():
     shot, ch, _ = _shot_and_channels(3)
     cfg = load_config().replace(ukf={"gate": np.inf})
     first = 20
-    xv, pv, run = ukf.trajectory_smooth(shot, ch, shot.truth, first, QA, QD, cfg, passes=1, offsets=True)
+    xv, pv, run = trajectory.trajectory_smooth(shot, ch, shot.truth, first, QA, QD, cfg, passes=1, offsets=True)
     d = run.info["smoother_offset_V"]
     assert np.all(np.isfinite(d)) and run.info["auto_smoother_offsets"].startswith("variables")
     fixed = dataclasses.replace(ch, offset=ch.offset + d)
-    xf, pf, _ = ukf.trajectory_smooth(shot, fixed, shot.truth, first, QA, QD, cfg, passes=1)
+    xf, pf, _ = trajectory.trajectory_smooth(shot, fixed, shot.truth, first, QA, QD, cfg, passes=1)
     sd = np.sqrt(np.einsum("nii->ni", pf[first:]))
     assert np.max(np.abs(xv[first:] - xf[first:]) / sd) < 0.02
     extra = np.einsum("nii->n", pv[first:, :3, :3]) / np.einsum("nii->n", pf[first:, :3, :3])
@@ -60,12 +60,12 @@ def _smooth_both(shot, ch):
     """The RTS track, then two Gauss-Newton passes with the offsets as
     unknowns and two with them fixed."""
     cfg = load_config()
-    run = ukf.run_filter(shot, QA, QD, (60, shot.truth[60] + 1e-3 * np.r_[1, -1, 1, [0] * 9], P0 * 4), ch)
+    run = kalman.run_filter(shot, QA, QD, (60, shot.truth[60] + 1e-3 * np.r_[1, -1, 1, [0] * 9], P0 * 4), ch)
     x, p = smoothing.rts_smooth(run, shot.time, QA, QD)
-    x, p, back, _ = ukf.extend_backward(shot, ch, x, p, run.k0, QA, QD, cfg, None)
+    x, p, back, _ = trajectory.extend_backward(shot, ch, x, p, run.k0, QA, QD, cfg, None)
     first = int(np.argmax(run.processed | back))
-    xv, pv, again = ukf.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=2, p=p, offsets=True)
-    xf, pf, _ = ukf.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=2, p=p)
+    xv, pv, again = trajectory.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=2, p=p, offsets=True)
+    xf, pf, _ = trajectory.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=2, p=p)
     return first, (xv, pv, again), (xf, pf)
 
 
@@ -122,16 +122,16 @@ def test_the_offsets_prior_follows_what_measured_them():
     neither (the first pass found no offsets): none, the offsets stay."""
     shot, ch, _ = _shot_and_channels(1)
     cfg = load_config().replace(ukf={"offset_prior": 7.0})
-    sig, _ = ukf.smoother_offset_prior(ch, cfg)
+    sig, _ = trajectory.smoother_offset_prior(ch, cfg)
     # the window's own noise over sqrt(n) (Channels.offset_prior, the graph's too)
     np.testing.assert_allclose(sig, np.maximum(ch.noise_pretrigger / ch.noise, 1e-3) / np.sqrt(N_PRE))
     none = dataclasses.replace(ch, n_pretrigger=0, offset_source="none: only 0 pre-trigger samples (need 16)",
                                offset_kind="none")
-    assert ukf.smoother_offset_prior(none, cfg)[0] is None
+    assert trajectory.smoother_offset_prior(none, cfg)[0] is None
     for flag in ({"offset_kind": "first pass"}, {"offset_kind": "batch start"}, {"first_pass_failed": True}):
-        sig, why = ukf.smoother_offset_prior(dataclasses.replace(none, **flag), cfg)
+        sig, why = trajectory.smoother_offset_prior(dataclasses.replace(none, **flag), cfg)
         np.testing.assert_allclose(sig, 7.0)
-    x, _, run = ukf.trajectory_smooth(shot, none, shot.truth, 20, QA, QD, cfg, passes=1, offsets=True)
+    x, _, run = trajectory.trajectory_smooth(shot, none, shot.truth, 20, QA, QD, cfg, passes=1, offsets=True)
     assert run.info["auto_smoother_offsets"].startswith("none") and np.isnan(run.info["smoother_offset_V"]).all()
 
 
@@ -143,15 +143,15 @@ def _response_both(shot, ch, source=None, shape_columns=None):
     from magfilter.bounds import DIFFUSE
 
     cfg = load_config()
-    run0 = ukf.run_filter(shot, QA, QD, (60, shot.truth[60] + 1e-3 * np.r_[1, -1, 1, [0] * 9], P0 * 4), ch,
-                          source=source)
+    run0 = kalman.run_filter(shot, QA, QD, (60, shot.truth[60] + 1e-3 * np.r_[1, -1, 1, [0] * 9], P0 * 4), ch,
+                             source=source)
     x, _ = smoothing.rts_smooth(run0, shot.time, QA, QD)
     first = 60
-    opts = dict(ukf.filter_options(cfg), update="iekf", iterations=1)
-    z, mask = ukf._whiten(shot, ch)
+    opts = dict(kalman.filter_options(cfg), update="iekf", iterations=1)
+    z, mask = kalman.whiten(shot, ch)
     p0 = DIFFUSE * np.diag(ukf.state_scale(x[first + 10]) ** 2)
-    base = ukf.run_filter(shot, QA, QD, (first, x[first].copy(), p0), ch, **opts, linearise_at=x,
-                          source=source, zmask=(z, mask))
+    base = kalman.run_filter(shot, QA, QD, (first, x[first].copy(), p0), ch, **opts, linearise_at=x,
+                             source=source, zmask=(z, mask))
     xn = smoothing.rts_smooth(base, shot.time, QA, QD)[0]
     used = (mask & ~base.rejected)[first:]
     m, nc = used.shape
@@ -163,10 +163,10 @@ def _response_both(shot, ch, source=None, shape_columns=None):
     for j in range(cols.shape[2]):
         zc = z.copy()
         zc[first:] -= cols[:, :, j]
-        rc = ukf.run_filter(shot, QA, QD, (first, x[first].copy(), p0), ch, **dict(opts, gate=np.inf),
-                            linearise_at=x, source=source, zmask=(zc, np.r_[mask[:first], used]))
+        rc = kalman.run_filter(shot, QA, QD, (first, x[first].copy(), p0), ch, **dict(opts, gate=np.inf),
+                               linearise_at=x, source=source, zmask=(zc, np.r_[mask[:first], used]))
         old[:, :, j] = smoothing.rts_smooth(rc, shot.time, QA, QD)[0][first:] - xn[first:]
-    _, jac, _ = ukf.measurement_jacobians(shot, ch, x[first:], source)
+    _, jac, _ = kalman.measurement_jacobians(shot, ch, x[first:], source)
     new = smoothing.parameter_response(base, shot.time, QA, QD, jac, used.astype(float), cols)
     return old, new
 
@@ -196,7 +196,7 @@ def test_a_source_s_shape_response_equals_the_runs_it_stands_for():
                      np.full(co.position.shape[0], 0.0126), 2)
 
     def columns(xl):
-        return ukf.measurement_jacobians(shot, ch, xl, me)[2][:, :, SHAPE_ORDERS - 2] * SHAPE_SCALE
+        return kalman.measurement_jacobians(shot, ch, xl, me)[2][:, :, SHAPE_ORDERS - 2] * SHAPE_SCALE
 
     old, new = _response_both(shot, ch, me, columns)
     scale = np.abs(old).max(axis=0)
@@ -206,7 +206,7 @@ def test_a_source_s_shape_response_equals_the_runs_it_stands_for():
 
 def test_a_tail_that_contradicts_the_pre_trigger_is_left_out():
     """Offsets a pre-trigger measured, estimated again by the smoother: a
-    record's tail after the signal (below ``ukf.TAIL_SEEN`` deviations) that
+    record's tail after the signal (below ``trajectory.TAIL_SEEN`` deviations) that
     agrees with the pre-trigger is kept; one whose voltages are one noise
     deviation higher (a far field the model does not predict) would pull the
     offsets, so it is left out, and the smoother's offsets and track are
@@ -222,17 +222,17 @@ def test_a_tail_that_contradicts_the_pre_trigger_is_left_out():
     ch = dataclasses.replace(ch, n_pretrigger=N_PRE, offset=err * ch.noise, offset_source="pretrigger",
                              offset_kind="pretrigger", offset_std=None)
     assert not ch.cut_after_signal
-    z, mask = ukf._whiten(shot, ch)
-    seen = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > ukf.TAIL_SEEN)
+    z, mask = kalman.whiten(shot, ch)
+    seen = np.flatnonzero(np.max(np.abs(np.where(mask, z, 0.0)), axis=1) > trajectory.TAIL_SEEN)
     tail = seen[-1] + 1
     assert shot.n_samples - tail > 30                   # the shot has a weak tail after the signal
     stepped = dataclasses.replace(shot, voltage=shot.voltage.copy())
     # one noise deviation more (where that keeps the sample below TAIL_SEEN, so the tail starts where it did)
-    stepped.voltage[tail:] += ch.noise * (z[tail:] < ukf.TAIL_SEEN - 1)
+    stepped.voltage[tail:] += ch.noise * (z[tail:] < trajectory.TAIL_SEEN - 1)
     cfg = load_config()
     first = 5
     (xa, pa, ra), (xb, _, rb), (xc, _, rc) = [
-        ukf.trajectory_smooth(s, ch, s.truth, first, QA, QD, cfg, passes=2, offsets=True, tail=t)
+        trajectory.trajectory_smooth(s, ch, s.truth, first, QA, QD, cfg, passes=2, offsets=True, tail=t)
         for s, t in ((shot, "test"), (stepped, "test"), (shot, "cut"))]
     assert ra.info["auto_smoother_tail"].startswith("kept")
     assert rb.info["auto_smoother_tail"].startswith("left out")

@@ -10,7 +10,7 @@ import pytest
 from conftest import seed16_far_shot
 
 from magfilter.estimators import run_method
-from magfilter.estimators.ukf import SHAPE_BAYES_FACTOR, SHAPE_LEAD_DEVIATIONS, multipole_earns_place, shortfall
+from magfilter.estimators.trajectory import SHAPE_BAYES_FACTOR, SHAPE_LEAD_DEVIATIONS, multipole_earns_place, shortfall
 from magfilter.evaluate import track_errors
 from magfilter.physics import SHAPE_PRIOR
 

@@ -11,7 +11,7 @@ from conftest import small_shot
 
 from magfilter.campaign import PM_P0, PM_X0
 from magfilter.config import load_config
-from magfilter.estimators import fluxfit, run_method, seed, ukf
+from magfilter.estimators import fluxfit, run_method, seed, trajectory
 from magfilter.layouts import load_layout
 from magfilter.preprocess import analyse_channels
 from magfilter.scenario import simulate_process_model
@@ -125,11 +125,11 @@ def test_line_guesses_equal_line_guess():
 def test_a_consistent_warm_solve_spares_the_line_guesses():
     """Once an attempt's solve is consistent, the next attempt starts from its
     trajectory alone when that solve is consistent too: one solve, no
-    pointwise fit; the scan's start is the one :func:`ukf.scan_start` gives."""
+    pointwise fit; the scan's start is the one :func:`trajectory.scan_start` gives."""
     shot, ch, cfg = _near_shot(0)
     w = int(cfg.seed.init_window)
     first = max(int(ch.trigger), 0)
-    search = ukf.BatchStart(cfg)
+    search = trajectory.BatchStart(cfg)
     spared = 0
     got = None
     for end in range(first + 2 * w - 1, shot.n_samples - 1, int(cfg.seed.start_stride)):
@@ -142,7 +142,7 @@ def test_a_consistent_warm_solve_spares_the_line_guesses():
         if got is not None:
             break
     assert got is not None and spared >= 1
-    ref = ukf.scan_start(shot, ch, cfg)
+    ref = trajectory.scan_start(shot, ch, cfg)
     assert ref[0][0] == got[0][0] and np.array_equal(ref[0][1], got[0][1])
 
 
@@ -157,7 +157,7 @@ def test_the_attempt_cap_spaces_attempts_and_says_so():
     cfg = load_config(overrides={"seed": {"start_attempts": 2, "start_position_std": 1e-5}})
     w, stride = int(cfg.seed.init_window), int(cfg.seed.start_stride)
     first = max(int(ch.trigger), 0)
-    search = ukf.BatchStart(cfg)
+    search = trajectory.BatchStart(cfg)
     made = []
     for end in range(first + 2 * w - 1, shot.n_samples - 1, stride):
         before = search.attempts
@@ -169,13 +169,13 @@ def test_the_attempt_cap_spaces_attempts_and_says_so():
     assert list(gaps[:2]) == [stride, 2 * stride] and np.all(gaps[2:] == 2 * gaps[1:-1])
     assert search.capped_at == made[1]
     note = {}
-    assert ukf.scan_start(shot, ch, cfg, note=note) is None
+    assert trajectory.scan_start(shot, ch, cfg, note=note) is None
     assert "start_attempts" in note["auto_start_cap"]
     # the whole-record start falls to the pointwise seed and says both
-    info = ukf.start_state(shot, ch, cfg)[3]
+    info = trajectory.start_state(shot, ch, cfg)[3]
     assert info["init_source"] == "pointwise" and info["auto_start_cap"] == note["auto_start_cap"]
     # without the cap every attempt is made
-    free = ukf.BatchStart(load_config(overrides={"seed": {"start_attempts": 0, "start_position_std": 1e-5}}))
+    free = trajectory.BatchStart(load_config(overrides={"seed": {"start_attempts": 0, "start_position_std": 1e-5}}))
     for end in range(first + 2 * w - 1, shot.n_samples - 1, stride):
         free.attempt(shot, ch, end, first)
     assert free.skipped == 0 and free.capped_at is None and free.attempts > search.attempts

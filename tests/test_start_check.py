@@ -9,14 +9,14 @@ from __future__ import annotations
 import numpy as np
 from conftest import LATE_K0, LATE_SIG, late_figures, late_start
 
-from magfilter.estimators import offset_states, ukf
+from magfilter.estimators import kalman, offset_states, ukf
 
 K0, SIG = LATE_K0, LATE_SIG      # where the causal batch start starts on this record; the start's offsets' std
 
 
 def _check(shot, fch, init, info, y0, pa0):
     cfg = ukf.as_config({})
-    o = ukf.filter_options(cfg)
+    o = kalman.filter_options(cfg)
     return offset_states.start_offsets_checked(shot, fch, K0, init, y0, pa0, info, float(cfg.model.q_accel),
                                              float(cfg.model.q_dipole), float(o["model_error"]), float(o["gate"]),
                                              int(o["iterations"]))
@@ -26,7 +26,7 @@ def _figures(shot, fch, init, y0, pa):
     """Position RMSE (m) and 95 % coverage, over the samples inside the array (from the start on), of the
     filter with the offsets as states from ``(y0, pa)``."""
     cfg = ukf.as_config({})
-    o = ukf.filter_options(cfg)
+    o = kalman.filter_options(cfg)
     zm = ukf.Observations(shot.coils, fch).whiten(shot.voltage)
     run, _ = offset_states.offsets_filter(shot, float(cfg.model.q_accel), float(cfg.model.q_dipole), init, fch, zm, y0, pa,
                                           float(o["model_error"]), float(o["gate"]), int(o["iterations"]))

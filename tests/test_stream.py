@@ -15,7 +15,8 @@ import pytest
 from conftest import refused, run_cli, small_shot
 
 from magfilter.config import load_config
-from magfilter.estimators.ukf import Observations, Tracker, consider_path, run_filter, track
+from magfilter.estimators.kalman import consider_path, run_filter
+from magfilter.estimators.ukf import Observations, Tracker, track
 from magfilter.io import write_shot
 
 FIELDS = {"t", "state", "std", "valid", "latency_s"}
@@ -319,7 +320,7 @@ def test_compiled_divergence_watch_equals_the_python_watch(case):
     from scipy.stats import chi2
 
     from magfilter.estimators.causal_kernel import watch_push, watch_run
-    from magfilter.estimators.ukf import RECOVER_PROB
+    from magfilter.estimators.trajectory import RECOVER_PROB
 
     rng = np.random.default_rng({"calm": 1, "diverges": 2, "gaps": 3, "disarmed": 2}[case])
     window, c, n = 20, 8, 300
@@ -347,7 +348,7 @@ def test_compiled_step_equals_the_kernel_loop_one_sample_at_a_time():
     (:func:`_run`) called for that one sample from the same posterior, with
     the numpy whitening: mean, covariance, NIS, channels used, gated channels."""
     from magfilter.estimators.filter_kernels import DIPOLE, NO_SOURCE
-    from magfilter.estimators.ukf import UPDATES, _run, new_outputs
+    from magfilter.estimators.kalman import UPDATES, _run, new_outputs
 
     shot = small_shot("straight_yaw", noise=0.01, seed=2)
     # the filter's own posterior is published as it is without the consider term of the pre-trigger's
@@ -564,13 +565,13 @@ def _consider_loop(times, t_prev, sens, x, params, used, p, sig2, me, path):
     """``Tracker._consider``'s loop in numpy (the reference of the compiled
     one): the Jacobians at the linearisation points ``x``, the channels
     ``used``."""
-    from magfilter.estimators import filter_kernels, ukf
+    from magfilter.estimators import filter_kernels, kalman
     from magfilter.models import transition
 
     m, c = x.shape[0], sens.shape[1]
     h, jac = np.empty((m, c)), np.empty((m, c, 12))
-    ukf._jacobians(filter_kernels.DIPOLE, params, filter_kernels.NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac,
-                   np.zeros((0, c, 0)))
+    kalman._jacobians(filter_kernels.DIPOLE, params, filter_kernels.NO_SOURCE, np.ascontiguousarray(x, dtype=float), h, jac,
+                      np.zeros((0, c, 0)))
     dts = np.diff(np.r_[t_prev, times])
     for i in range(p.shape[0]):
         if i > 0 or np.isfinite(t_prev):
@@ -595,7 +596,7 @@ def test_the_compiled_consider_term_equals_the_numpy_loop(monkeypatch):
     import dataclasses
     import warnings
 
-    from magfilter.estimators import ukf
+    from magfilter.estimators import kalman, ukf
     from magfilter.scenario import load_scenario, simulate
 
     sc = dataclasses.replace(load_scenario("straight_yaw"), start_distance=0.7, pretrigger=0, offsets=0.002)
@@ -606,7 +607,8 @@ def test_the_compiled_consider_term_equals_the_numpy_loop(monkeypatch):
     cfg = ukf.as_config({"seed": {"workers": 1}, "ukf": {"offset_states": "off"}})
     run, tr = ukf.causal_run(shot, cfg)
     assert tr._cons is not None
-    monkeypatch.setattr(ukf, "_consider_run", _consider_loop)
+    monkeypatch.setattr(kalman, "consider_run", _consider_loop)
+    monkeypatch.setattr(ukf, "consider_run", _consider_loop)
     ref, _ = ukf.causal_run(shot, cfg)
     ks = np.flatnonzero(run.processed)
     np.testing.assert_array_equal(run.x[ks], ref.x[ks])
@@ -622,7 +624,7 @@ def test_the_consider_update_through_the_factors_equals_the_gain_form():
     24 of them used (one with a model-error weight), a prior of condition
     ~1e6 and a scaled state: the sensitivity within 1e-10 of each row's
     largest entry, the widened covariance within 1e-10 of ``sd_i sd_j``."""
-    from magfilter.estimators import ukf
+    from magfilter.estimators import kalman
 
     rng = np.random.default_rng(11)
     n, c = 12, 30
@@ -645,11 +647,11 @@ def test_the_consider_update_through_the_factors_equals_the_gain_form():
     hu[:24] = jac[use] / scale
     hw[:24] = rw[:, None] ** 2 * hu[:24]
     ref_s, ref_p = s0.copy(), p_si.copy()
-    ref_s, _ = ukf._consider_update(ref_s, np.empty((n, c)), hu, hw, np.empty((c, n)), np.empty((n, n)),
-                                    np.empty((n, n)), use.copy(), 24, ref_p, sig2)
+    ref_s, _ = kalman.consider_update(ref_s, np.empty((n, c)), hu, hw, np.empty((c, n)), np.empty((n, n)),
+                                      np.empty((n, n)), use.copy(), 24, ref_p, sig2)
     got_s, got_p = s0.copy(), p_si.copy()
-    ukf._consider_update_sqrt(got_s, np.empty((n, c)), lo, um, np.pad(at, ((0, 0), (0, c - 24))), rw, use, 24,
-                              scale, got_p, sig2)
+    kalman.consider_update_sqrt(got_s, np.empty((n, c)), lo, um, np.pad(at, ((0, 0), (0, c - 24))), rw, use, 24,
+                                scale, got_p, sig2)
     assert np.max(np.abs(got_s - ref_s) / np.abs(ref_s).max(axis=1, keepdims=True)) < 1e-10
     sd = np.sqrt(np.diag(ref_p))
     assert np.max(np.abs(got_p - ref_p) / np.outer(sd, sd)) < 1e-10

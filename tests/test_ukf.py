@@ -8,7 +8,7 @@ from conftest import inside_box, position_rmse, small_shot
 from scipy.stats import chi2
 
 from magfilter.config import load_config
-from magfilter.estimators import filter_kernels, run_method, smoothing, ukf
+from magfilter.estimators import filter_kernels, kalman, run_method, smoothing, trajectory, ukf
 from magfilter.io import write_shot, write_track
 from magfilter.layouts import load_layout
 from magfilter.models import process_noise, transition
@@ -42,8 +42,8 @@ def test_fast_path_equals_filterpy(uniform):
     shot = _model_shot(0, times=t)
     shot.voltage[30:40, 2] = np.nan                   # missing samples are left out of the update
     ch = _quiet_channels(shot)
-    fast = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, update="ukf")
-    ref = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, backend="filterpy", update="ukf")
+    fast = kalman.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, update="ukf")
+    ref = kalman.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, backend="filterpy", update="ukf")
     scale = np.abs(ref.x).max(axis=0)
     assert np.max(np.abs(fast.x - ref.x) / scale) < 1e-9
     assert np.max(np.abs(fast.p - ref.p)) / np.max(np.abs(ref.p)) < 1e-9
@@ -56,7 +56,7 @@ def test_rts_equals_filterpy_smoother_on_a_uniform_axis():
 
     shot = _model_shot(2, n=80)
     ch = _quiet_channels(shot)
-    run = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf)
+    run = kalman.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf)
     xs, ps = smoothing.rts_smooth(run, shot.time, QA, QD)
     dt = 1e-5
     f = UnscentedKalmanFilter(12, 1, dt, hx=None, fx=lambda x, dt: transition(dt) @ x,
@@ -79,7 +79,7 @@ def test_nees_and_nis_inside_chi_square_bounds_on_process_model_shots():
     nees, nis, dof = [], [], []
     for seed in range(runs):
         shot = _model_shot(100 + seed)
-        run = ukf.run_filter(shot, QA, QD, (0, X0, P0), _quiet_channels(shot), gate=np.inf)
+        run = kalman.run_filter(shot, QA, QD, (0, X0, P0), _quiet_channels(shot), gate=np.inf)
         e = shot.truth - run.x
         nees.append(np.einsum("ni,ni->n", e, np.linalg.solve(run.p, e[..., None])[..., 0]))
         nis.append(run.nis)
@@ -105,7 +105,7 @@ def test_streaming_tracker_equals_the_batch_filter():
         for e in tr.step(shot.time[k], shot.voltage[k]):
             got[e.time] = e
     assert tr.running
-    run = ukf.run_filter(shot, *(getattr(load_config().model, q) for q in ("q_accel", "q_dipole")), tr.init, tr._ch)
+    run = kalman.run_filter(shot, *(getattr(load_config().model, q) for q in ("q_accel", "q_dipole")), tr.init, tr._ch)
     ks = np.flatnonzero(run.processed)
     x = np.array([got[shot.time[k]].state for k in ks])
     assert np.max(np.abs(x - run.x[ks]) / np.abs(run.x[ks]).max(axis=0)) < 1e-9
@@ -201,11 +201,11 @@ def test_rts_reaches_back_from_a_late_seed_to_the_trigger():
 
 
 def _kernel_run(model, params, x0, p0, times, z, mask, qa, qd, scale, model_error=0.0, iterations=3, gate=np.inf):
-    out = ukf.new_outputs(times.size, z.shape[1])
-    wm, wc, spread = ukf.merwe_weights(12, 1.0, 2.0, 0.0)
-    ukf._run(model, params, filter_kernels.NO_SOURCE, x0 / scale, p0 / np.outer(scale, scale), np.r_[0.0, np.diff(times)], z, mask,
-             qa, qd, scale, model_error, gate, ukf.UPDATES["iekf"], iterations, wm, wc, spread,
-             np.zeros((0, 12)), 0, out)
+    out = kalman.new_outputs(times.size, z.shape[1])
+    wm, wc, spread = kalman.merwe_weights(12, 1.0, 2.0, 0.0)
+    kalman._run(model, params, filter_kernels.NO_SOURCE, x0 / scale, p0 / np.outer(scale, scale), np.r_[0.0, np.diff(times)], z, mask,
+                qa, qd, scale, model_error, gate, kalman.UPDATES["iekf"], iterations, wm, wc, spread,
+                np.zeros((0, 12)), 0, out)
     ss = np.outer(scale, scale)
     return out.x * scale, out.p * ss, out
 
@@ -284,7 +284,7 @@ def test_one_iteration_is_the_ekf_and_many_reach_the_gauss_newton_fixed_point():
         ref_x.append(x)
         ref_p.append(p)
     ref_x, ref_p = np.array(ref_x), np.array(ref_p)
-    run = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, iterations=1)
+    run = kalman.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, iterations=1)
     sd = np.sqrt(np.einsum("nii->ni", ref_p))
     assert np.max(np.abs(run.x - ref_x) / sd) < 1e-6
     assert np.max(np.abs(run.p - ref_p) / (sd[:, :, None] * sd[:, None, :])) < 1e-6
@@ -303,11 +303,11 @@ def test_one_iteration_is_the_ekf_and_many_reach_the_gauss_newton_fixed_point():
             out.append(np.sqrt(grad @ np.linalg.solve(info, grad)))
         return np.array(out)
 
-    run = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, iterations=30)
+    run = kalman.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, iterations=30)
     iterated = np.flatnonzero(run.iterations > 1)
     assert iterated.size > 0.8 * shot.n_samples
     assert left_step(run, iterated).max() < 0.01
-    ekf = ukf.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, iterations=1)
+    ekf = kalman.run_filter(shot, QA, QD, (0, X0, P0), ch, gate=np.inf, iterations=1)
     assert left_step(ekf, iterated).max() > 0.1      # the EKF leaves up to half a deviation at the start
     assert run.iterations.max() < 30                 # it stops once the steps vanish
     # covariances stay symmetric positive definite
@@ -319,7 +319,7 @@ def test_a_diverging_filter_is_seeded_again_and_says_so(monkeypatch):
     bound, the filter is seeded again later, and its estimates from there are
     honest and better."""
     shot = small_shot("sand_target", noise=0.001)
-    good = ukf.BatchStart.attempt
+    good = trajectory.BatchStart.attempt
     calls = []
 
     def bad_seed(self, *args, **kw):
@@ -334,7 +334,7 @@ def test_a_diverging_filter_is_seeded_again_and_says_so(monkeypatch):
             p = p * 0.01
         return (k, x, p), info
 
-    monkeypatch.setattr(ukf.BatchStart, "attempt", bad_seed)
+    monkeypatch.setattr(trajectory.BatchStart, "attempt", bad_seed)
     off = run_method(shot, "ukf", {"ukf": {"recoveries": 0}})
     calls.clear()
     tr = run_method(shot, "ukf")
@@ -358,7 +358,7 @@ def test_fixed_lag_smoother_spans_filter_to_rts():
     import dataclasses
 
     shot = _model_shot(2, n=80)
-    run = ukf.run_filter(shot, QA, QD, (0, X0, P0), _quiet_channels(shot), gate=np.inf)
+    run = kalman.run_filter(shot, QA, QD, (0, X0, P0), _quiet_channels(shot), gate=np.inf)
     xs, ps = smoothing.rts_smooth(run, shot.time, QA, QD)
     x, p = smoothing.fixed_lag_smooth(run, shot.time, QA, QD, 0)
     assert np.array_equal(x, run.x) and np.array_equal(p, run.p)
@@ -389,7 +389,7 @@ def test_trajectory_smoother_about_the_truth_is_the_smoother_bound():
     ch.noise[:] = shot.noise_std
     cfg = load_config().replace(ukf={"gate": np.inf})
     first = 20
-    _, p, run = ukf.trajectory_smooth(shot, ch, shot.truth, first, QA, QD, cfg, passes=1)
+    _, p, run = trajectory.trajectory_smooth(shot, ch, shot.truth, first, QA, QD, cfg, passes=1)
     f, q, jz, s = shot_information(shot, QA, QD)
     sb = smoother_bound(f[first:], q[first:], jz[first:], DIFFUSE * np.eye(12)) * np.outer(s, s)
     assert run.k0 == first and np.isnan(p[:first]).all()
@@ -406,13 +406,13 @@ def test_iterated_smoother_reaches_its_fixed_point_and_counts_each_sample_once()
     shot = _model_shot(8, noise=2e-4)
     ch = _quiet_channels(shot)
     cfg = load_config()
-    run = ukf.run_filter(shot, QA, QD, (60, shot.truth[60] + 1e-3 * np.r_[1, -1, 1, [0] * 9], P0 * 4), ch)
+    run = kalman.run_filter(shot, QA, QD, (60, shot.truth[60] + 1e-3 * np.r_[1, -1, 1, [0] * 9], P0 * 4), ch)
     x, p = smoothing.rts_smooth(run, shot.time, QA, QD)
-    x, p, back, _ = ukf.extend_backward(shot, ch, x, p, run.k0, QA, QD, cfg, None)
+    x, p, back, _ = trajectory.extend_backward(shot, ch, x, p, run.k0, QA, QD, cfg, None)
     first = int(np.argmax(run.processed | back))
-    x1, _, _ = ukf.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=2)
-    x2, p2, _ = ukf.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=3)
-    x3, _, _ = ukf.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=4)
+    x1, _, _ = trajectory.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=2)
+    x2, p2, _ = trajectory.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=3)
+    x3, _, _ = trajectory.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=4)
     sd = np.sqrt(np.einsum("nii->ni", p2[first:]))
     step2, step3 = (np.max(np.abs(b[first:] - a[first:]) / sd) for a, b in ((x1, x2), (x2, x3)))
     assert step3 < 0.01 and step3 < 0.5 * step2     # Gauss-Newton contracts
@@ -470,7 +470,7 @@ def test_batch_start_comes_as_the_data_determine_the_state_and_covers_its_error(
     nees, late = [], []
     for seed in range(6):
         shot, ch, det, cfg = _near_start_shot(seed)
-        (k0, x0, p0), info, _ = ukf.scan_start(shot, ch, cfg)
+        (k0, x0, p0), info, _ = trajectory.scan_start(shot, ch, cfg)
         assert info["init_source"] == "batch"
         late.append(k0 - det)
         e = x0 - shot.truth[k0]
@@ -532,14 +532,14 @@ def test_batch_start_reads_no_later_sample_and_the_tracker_starts_with_it():
     ch = tr._ch
     cut = dataclasses.replace(shot, time=shot.time[:k0 + 1], voltage=shot.voltage[:k0 + 1], truth=None)
     chc = dataclasses.replace(ch, saturated=ch.saturated[:k0 + 1], spikes=ch.spikes[:k0 + 1])
-    a = ukf.BatchStart(cfg).attempt(cut, chc, k0 - 1)
+    a = trajectory.BatchStart(cfg).attempt(cut, chc, k0 - 1)
     chf = dataclasses.replace(ch, saturated=np.zeros((shot.n_samples, len(shot.coils)), bool),
                               spikes=np.zeros((shot.n_samples, len(shot.coils)), bool))
     chf.saturated[:k0 + 1], chf.spikes[:k0 + 1] = ch.saturated[:k0 + 1], ch.spikes[:k0 + 1]
     # the whole record, with every voltage from the start sample on changed: none of them may matter
     later = dataclasses.replace(shot, voltage=shot.voltage.copy())
     later.voltage[k0:] += 100.0 * shot.noise_std
-    b = ukf.BatchStart(cfg).attempt(later, chf, k0 - 1)
+    b = trajectory.BatchStart(cfg).attempt(later, chf, k0 - 1)
     assert a is not None and b is not None
     assert a[0][0] == b[0][0] == k0
     assert np.array_equal(a[0][1], b[0][1]) and np.array_equal(a[0][2], b[0][2])
@@ -625,4 +625,4 @@ def test_scaled_process_noise_factors_once_per_step_are_the_factors_of_each():
     for times in (np.arange(400) / 350e3, np.cumsum(rng.uniform(0.5, 1.5, 300)) * 1e-5):
         _, q = transitions(times, 2e3, 3e-4)
         ref = np.linalg.cholesky(q / np.outer(s, s)[None])
-        assert np.array_equal(ukf._scaled_cholesky(times, q, s), ref)
+        assert np.array_equal(trajectory._scaled_cholesky(times, q, s), ref)

@@ -12,7 +12,7 @@ from conftest import small_shot
 from scipy.linalg import solve_triangular
 
 from magfilter.config import as_config
-from magfilter.estimators import filter_kernels, ukf
+from magfilter.estimators import filter_kernels, kalman
 from magfilter.estimators.causal_kernel import cv_predict
 from magfilter.estimators.seed import initial_state
 from magfilter.models import dynamics_kernel, state_scale
@@ -27,7 +27,7 @@ def _pass():
         warnings.simplefilter("ignore")
         ch = analyse_channels(shot)
         init = initial_state(shot, cfg)[:3]
-    run = ukf.run_filter(shot, cfg.model.q_accel, cfg.model.q_dipole, init, ch)
+    run = kalman.run_filter(shot, cfg.model.q_accel, cfg.model.q_dipole, init, ch)
     return shot, cfg, ch, init, run
 
 
@@ -47,7 +47,7 @@ def test_predict_is_f_p_ft_plus_q():
         dt = shot.time[k] - shot.time[k - 1]
         dynamics_kernel(dt, cfg.model.q_accel, cfg.model.q_dipole, scale, scale, fm, qm)
         x, p = run.x[k - 1] / scale, run.p[k - 1] / np.outer(scale, scale)
-        ukf._predict(x, p, fm, qm, xo, po, tmp)
+        kalman._predict(x, p, fm, qm, xo, po, tmp)
         assert np.max(np.abs(xo - fm @ x) / np.sqrt(np.diag(fm @ p @ fm.T + qm))) < 1e-12
         ref = fm @ p @ fm.T + qm
         assert _rel(po, ref) < 1e-12
@@ -69,7 +69,7 @@ def test_the_running_filters_predict_is_the_general_one():
         x, p = run.x[k - 1] / scale, run.p[k - 1] / np.outer(scale, scale)
         for dt in (shot.time[k] - shot.time[k - 1], 0.0):
             dynamics_kernel(dt, cfg.model.q_accel, cfg.model.q_dipole, scale, scale, fm, qm)
-            ukf._predict(x, p, fm, qm, xo, po, tmp)
+            kalman._predict(x, p, fm, qm, xo, po, tmp)
             cv_predict(dt, cfg.model.q_accel, cfg.model.q_dipole, scale, x, p, xc, pc, tmp)
             assert np.all(np.abs(pc - po) <= 4.0 * np.spacing(np.abs(po)))
             assert np.all(np.abs(xc - xo) <= 4.0 * np.spacing(np.abs(xo)))
@@ -80,8 +80,8 @@ def test_iterated_update_posterior_is_l_m_inverse_lt_and_the_joseph_form():
     scale = state_scale(init[1])
     sens = shot.coils.sensitivity / ch.noise
     params = measurement_params(shot.coils.position, shot.coils.axis, sens)
-    z, usable = ukf._whiten(shot, ch)
-    ws = ukf._work(z.shape[1])
+    z, usable = kalman.whiten(shot, ch)
+    ws = kalman._work(z.shape[1])
     xo, po = np.empty(12), np.empty((12, 12))
     ks = np.arange(init[0], shot.n_samples, 41)
     assert ks.size > 5
@@ -96,8 +96,8 @@ def test_iterated_update_posterior_is_l_m_inverse_lt_and_the_joseph_form():
             zk = np.ascontiguousarray(z[k])
             mk = np.ones(z.shape[1], bool)
             rej = np.zeros(z.shape[1], bool)
-            ukf._iekf_update(filter_kernels.DIPOLE, params, filter_kernels.NO_SOURCE, zk, mk, xp, pp, scale, 0.0, np.inf, n_iter, xp,
-                             xo, po, rej, ws)
+            kalman.iekf_update(filter_kernels.DIPOLE, params, filter_kernels.NO_SOURCE, zk, mk, xp, pp, scale, 0.0, np.inf, n_iter, xp,
+                               xo, po, rej, ws)
             # the square-root form from the kernel's own factors: P = B^T B, U B = L^T
             b = solve_triangular(ws.um, ws.lo.T, lower=True)
             assert _rel(po, b.T @ b) < 1e-12

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from magfilter.config import load_config
-from magfilter.estimators import filter_kernels, run_method, ukf
+from magfilter.estimators import filter_kernels, kalman, run_method, trajectory
 from magfilter.evaluate import track_errors
 from magfilter.health import channels_of
 from magfilter.models import state_scale
@@ -45,7 +45,7 @@ def test_kernel_voltages_equal_physics_and_graph(finite, model):
     cfg = load_config(overrides={"model": {"source": model, "shape": [0.0, 0.005, 0.0, 2e-5]}})
     ch = channels_of(finite, cfg)
     states = _states(finite)
-    me, info = ukf.source_model(finite, cfg, finite.truth[:, :3])
+    me, info = kalman.source_model(finite, cfg, finite.truth[:, :3])
     assert me is not None and me.model == model and info["auto_disc_order"] >= 1
     code, params, src = filter_kernels.kernel_source(me, ch.noise)
     assert code == (filter_kernels.DISC_DIPOLE if model == "dipole" else filter_kernels.SOURCE)
@@ -70,7 +70,7 @@ def test_kernel_voltages_equal_physics_and_graph(finite, model):
 def test_iekf_jacobian_against_finite_differences(finite, model):
     cfg = load_config(overrides={"model": {"source": model, "shape": [0.001, 0.005, 1e-4, 2e-5]}})
     ch = channels_of(finite, cfg)
-    me, _ = ukf.source_model(finite, cfg, finite.truth[:, :3])
+    me, _ = kalman.source_model(finite, cfg, finite.truth[:, :3])
     code, params, src = filter_kernels.kernel_source(me, ch.noise)
     x = _states(finite, 2)[1]
     scale = state_scale(x)
@@ -91,14 +91,14 @@ def test_iekf_jacobian_against_finite_differences(finite, model):
 
 def test_measurement_jacobians_against_finite_differences(finite):
     """The whitened model's Jacobians that the smoother's linear pass uses
-    (ukf.measurement_jacobians): ``dh/dx`` equals the iterated update's own
+    (kalman.measurement_jacobians): ``dh/dx`` equals the iterated update's own
     (_measure), and the multipole's ``dh/dc_l`` equals central differences
     of the voltages in each coefficient."""
     cfg = load_config(overrides={"model": {"source": "multipole", "shape": [0.0, 0.005, 1e-4, 2e-5]}})
     ch = channels_of(finite, cfg)
-    me, _ = ukf.source_model(finite, cfg, finite.truth[:, :3])
+    me, _ = kalman.source_model(finite, cfg, finite.truth[:, :3])
     xs = _states(finite, 4)
-    h, jac, jp = ukf.measurement_jacobians(finite, ch, xs, me)
+    h, jac, jp = kalman.measurement_jacobians(finite, ch, xs, me)
     code, params, src = filter_kernels.kernel_source(me, ch.noise)
     c = len(finite.coils)
     h1, j1, si = np.empty(c), np.empty((c, 12)), np.empty(12)
@@ -114,8 +114,8 @@ def test_measurement_jacobians_against_finite_differences(finite):
     for q in range(4):
         step = np.zeros(4)
         step[q] = 1e-4 * 10.0 ** -q
-        hp = ukf.measurement_jacobians(finite, ch, xs, me.with_shape(np.asarray(cfg.model.shape) + step))[0]
-        hm = ukf.measurement_jacobians(finite, ch, xs, me.with_shape(np.asarray(cfg.model.shape) - step))[0]
+        hp = kalman.measurement_jacobians(finite, ch, xs, me.with_shape(np.asarray(cfg.model.shape) + step))[0]
+        hm = kalman.measurement_jacobians(finite, ch, xs, me.with_shape(np.asarray(cfg.model.shape) - step))[0]
         fd = (hp - hm) / (2 * step[q])
         assert np.max(np.abs(jp[:, :, q] - fd)) <= 1e-6 * np.max(np.abs(fd))
 
@@ -129,19 +129,19 @@ def test_disc_dipole_path_is_the_source_kernel_path(finite):
     from magfilter.estimators.seed import initial_state
 
     k0, x0, p0 = initial_state(finite, cfg, ch)[:3]
-    me, _ = ukf.source_model(finite, cfg, finite.truth[:, :3])
+    me, _ = kalman.source_model(finite, cfg, finite.truth[:, :3])
     code, params, src = filter_kernels.kernel_source(me, ch.noise)
-    z, mask = ukf._whiten(finite, ch)
+    z, mask = kalman.whiten(finite, ch)
     z, mask = np.ascontiguousarray(z[k0:]), np.ascontiguousarray(mask[k0:])
     scale = state_scale(x0)
     dts = np.r_[0.0, np.diff(finite.time)][k0:]
-    wm, wc, spread = ukf.merwe_weights(12, 1.0, 2.0, 0.0)
+    wm, wc, spread = kalman.merwe_weights(12, 1.0, 2.0, 0.0)
     for update in (0, 1):
         runs = []
         for model, prm in ((code, params), (filter_kernels.SOURCE, np.zeros((1, 0)))):
-            out = ukf.new_outputs(z.shape[0], z.shape[1])
-            ukf._run(model, prm, src, x0 / scale, p0 / np.outer(scale, scale), dts, z, mask, 1e6, 1e10, scale,
-                     0.0, 6.0, update, 1, wm, wc, spread, np.zeros((0, 12)), 0, out)
+            out = kalman.new_outputs(z.shape[0], z.shape[1])
+            kalman._run(model, prm, src, x0 / scale, p0 / np.outer(scale, scale), dts, z, mask, 1e6, 1e10, scale,
+                        0.0, 6.0, update, 1, wm, wc, spread, np.zeros((0, 12)), 0, out)
             runs.append(out)
         a, b = runs
         assert np.allclose(a.x, b.x, rtol=1e-8, atol=1e-10)
@@ -209,15 +209,15 @@ def test_the_shape_unknowns_are_eliminated_exactly(finite):
     first, end = int(seen[0]), int(seen[-1]) + 1
     finite = dataclasses.replace(finite, time=finite.time[:end], voltage=finite.voltage[:end],
                                  truth=finite.truth[:end])
-    disc = ukf.source_model(finite, load_config(overrides={"model": {"source": "dipole"}}),
-                            finite.truth[:, :3])[0]
+    disc = kalman.source_model(finite, load_config(overrides={"model": {"source": "dipole"}}),
+                               finite.truth[:, :3])[0]
     assert disc is not None and co.radius is not None
     x0 = finite.truth.copy()
-    xv, pv, run = ukf.trajectory_smooth(finite, ch, x0, first, 1e6, 1e10, cfg, disc, passes=6, shape=disc)
+    xv, pv, run = trajectory.trajectory_smooth(finite, ch, x0, first, 1e6, 1e10, cfg, disc, passes=6, shape=disc)
     assert run.info["source_model"] == "multipole"
     est = np.array([run.info[f"shape_c{o}"] for o in (3, 4, 5)])
     fixed = disc.as_multipole(shape_vector(est / SHAPE_SCALE))
-    xf, pf, again = ukf.trajectory_smooth(finite, ch, xv, first, 1e6, 1e10, cfg, fixed, passes=1)
+    xf, pf, again = trajectory.trajectory_smooth(finite, ch, xv, first, 1e6, 1e10, cfg, fixed, passes=1)
     assert again is not None
     sd = np.sqrt(np.einsum("nii->ni", pf[first:, :3, :3]))
     assert np.max(np.abs(xf[first:, :3] - xv[first:, :3]) / sd) < 0.05
@@ -230,13 +230,14 @@ def test_a_multipole_pass_that_does_not_lower_the_cost_is_not_reported(finite, m
     shape columns scaled 1e-3, so its steps are 1e3 times too long and every
     step of the line search raises the cost), the track keeps the dipole's solution and says so: it is not
     labelled multipole with zero coefficients of NaN std."""
-    true_jacobians = ukf.measurement_jacobians
+    true_jacobians = kalman.measurement_jacobians
 
     def wrong(*args, **kw):
         h, jac, jp = true_jacobians(*args, **kw)
         return h, jac, 1e-3 * jp
 
-    monkeypatch.setattr(ukf, "measurement_jacobians", wrong)
+    monkeypatch.setattr(kalman, "measurement_jacobians", wrong)
+    monkeypatch.setattr(trajectory, "measurement_jacobians", wrong)
     cfg = load_config(overrides={"model": {"source": "multipole"}})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

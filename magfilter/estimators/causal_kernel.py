@@ -9,10 +9,10 @@ one sample), which chains, sample by sample,
    for one sample (:func:`whiten_one`: running extremes, clipped runs,
    whitened voltages, usable mask);
 2. the predict (:func:`cv_predict`) and measurement update of the filter
-   kernel (the body of :func:`magfilter.estimators.ukf._run` for one sample);
+   kernel (the body of :func:`magfilter.estimators.kalman._run` for one sample);
 3. the posterior in SI units, and the divergence watch of the trailing NIS
    window (:func:`watch_push`, the test of
-   :func:`magfilter.estimators.ukf.first_divergence` applied causally).
+   :func:`magfilter.estimators.trajectory.first_divergence` applied causally).
 
 Python is left with the rare events (the start, a re-seed).  The step's
 arguments are plain arrays and numbers: numba's dispatcher unboxes those in
@@ -132,7 +132,7 @@ def cv_predict(dt: float, q_accel: float, q_dipole: float, scale: np.ndarray, x:
     (12, 12), with ``tmp`` (12, 12) scratch.
 
     :func:`magfilter.models.dynamics_kernel` followed by
-    :func:`magfilter.estimators.ukf._predict` (and its flags), without
+    :func:`magfilter.estimators.kalman._predict` (and its flags), without
     forming F and Q or scanning F for its zeros: F is the identity plus a
     step from each position (and dipole) to its rate, two entries a row at
     most, and Q has three entries per pair in its lower triangle; each

@@ -13,7 +13,7 @@ does this file):
 - a prior on the seed sample: the pointwise seed, the same as the UKF's; the
   batch graph's variables start earlier, at the trigger, where the RTS track
   (its initial values) reaches back by the backward pass
-  (:func:`magfilter.estimators.ukf.extend_backward`);
+  (:func:`magfilter.estimators.trajectory.extend_backward`);
 - a motion factor between consecutive samples, ``s_{k+1} - F s_k`` with
   noise ``Q`` from the same discretised process model as the UKF; with
   ``[graph] drag_model = "poncelet"`` the intervals inside the target (from
@@ -111,8 +111,7 @@ from ..physics import (
     source_kernel,
     voltages_kernel,
 )
-from . import common, smoothing
-from . import ukf as ukf_mod
+from . import common, kalman, smoothing, trajectory
 from .common import make_track
 from .seed import initial_state
 
@@ -297,9 +296,9 @@ def _voltage_factor(model: _Model, k: int) -> gtsam.CustomFactor:
 
 def _rest_factor(k: int) -> gtsam.CustomFactor:
     """The rest model's pseudo-measurement on ``X(k)``: velocity and moment
-    rate zero, std :data:`~magfilter.estimators.ukf.REST_PSEUDO_STD` in the
+    rate zero, std :data:`~magfilter.estimators.trajectory.REST_PSEUDO_STD` in the
     graph's scaled states (units of the RTS track's std there)."""
-    idx = ukf_mod.AT_REST
+    idx = trajectory.AT_REST
     sel = np.zeros((idx.size, 12))
     sel[np.arange(idx.size), idx] = 1.0
 
@@ -309,7 +308,7 @@ def _rest_factor(k: int) -> gtsam.CustomFactor:
             H[0] = sel
         return s[idx]
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(idx.size, ukf_mod.REST_PSEUDO_STD), [X(k)], error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(idx.size, trajectory.REST_PSEUDO_STD), [X(k)], error)
 
 
 def _motion_factor(k: int, fs: np.ndarray, qs: np.ndarray) -> gtsam.CustomFactor:
@@ -415,7 +414,7 @@ def lever_earns_place(drop: float, lever_var: float, prior_std: float = LEVER_PR
     """Whether the lever ``d`` stays estimated, or is held at 0 (its
     reference point at the magnetic centre, as for a uniform body): its Bayes
     factor against ``d = 0`` (Laplace approximation at the two solutions, as
-    :func:`magfilter.estimators.ukf.multipole_earns_place` for the shape),
+    :func:`magfilter.estimators.trajectory.multipole_earns_place` for the shape),
     ``2 ln B = drop - ln(prior_std^2 / lever_var)``, must exceed 0.
 
     The lever is one more way for the drag law's window to move: at a low
@@ -782,7 +781,7 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
         g.add(gtsam.PriorFactorVector(OFFSET, np.zeros(c), noise))
         if model.rest_hold is not None:
             # a magnet at rest induces nothing: each later usable sample is its coil's offset plus noise
-            count, total, _ = ukf_mod.rest_offsets(model.z, model.mask, model.rest_hold)
+            count, total, _ = trajectory.rest_offsets(model.z, model.mask, model.rest_hold)
             have = count > 0
             if have.any():
                 mean = np.where(have, total / np.maximum(count, 1.0), 0.0)
@@ -1033,9 +1032,9 @@ def optimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list
 def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None) -> Track:
     """Batch factor-graph smoothing of a whole shot, initialised from RTS
     (``ch``, ``ch_info``: the channels handed down, as for
-    :func:`magfilter.estimators.ukf.filter_shot`)."""
+    :func:`magfilter.estimators.trajectory.filter_shot`)."""
     gc = cfg.graph
-    run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress, ch, ch_info)
+    run, qa, qd, ch = trajectory.filter_shot(shot, cfg, progress, ch, ch_info)
     xs, ps = smoothing.rts_smooth(run, shot.time, qa, qd)
     k0 = run.k0
     init = (k0, run.x_prior[k0], run.p_prior[k0])
@@ -1046,7 +1045,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         # regularises (std x DIFFUSE_START)
         init = (k0, init[1], init[2] * DIFFUSE_START ** 2)
         # the samples between the trigger and the seed, as the RTS track has them
-        xs, ps, back, binfo = ukf_mod.extend_backward(shot, ch, xs, ps, k0, qa, qd, cfg, run.source, gains=True)
+        xs, ps, back, binfo = trajectory.extend_backward(shot, ch, xs, ps, k0, qa, qd, cfg, run.source, gains=True)
         first = int(np.argmax(back)) if back.any() else k0
         back_gain = binfo.get("backward_gain")
     with np.errstate(invalid="ignore"):
@@ -1065,7 +1064,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     with np.errstate(invalid="ignore"):
         level = np.nan_to_num(np.nanmax(np.abs((shot.voltage - ch.offset) / ch.noise), axis=1))
     # (or, with [graph] signal_cut = "left", where the RTS track leaves the array, if later: signal_cut)
-    end, cut_said = ukf_mod.signal_cut(shot, level, k0, xs, ps, rule=gc.signal_cut)
+    end, cut_said = trajectory.signal_cut(shot, level, k0, xs, ps, rule=gc.signal_cut)
     n_seen, signal_end = n, None
     if ch.cut_after_signal and end is not None:
         n = min(n, end)
@@ -1075,12 +1074,12 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     # "cut": a magnet at rest induces only noise, whose fit moved the position and the moment and
     # the law's depth 7 std; mechanics.md session 12): the track ends REST_KEPT after the stop
     # With "hold" (the rest model) the graph's last state is held at rest (velocity and moment rate 0)
-    # and the samples after it measure the offsets alone (ukf.trajectory_smooth's rest model)
+    # and the samples after it measure the offsets alone (trajectory.trajectory_smooth's rest model)
     rest_text = "all samples kept ([ukf] smoother_rest = keep)"
     rest_hold = None
     if cfg.ukf.smoother_rest in ("cut", "hold"):
-        cut, rest_text = ukf_mod.rest_cut(shot, xs, ps, np.all(np.isfinite(xs), axis=1), "the graph",
-                                          model=cfg.ukf.smoother_rest)
+        cut, rest_text = trajectory.rest_cut(shot, xs, ps, np.all(np.isfinite(xs), axis=1), "the graph",
+                                             model=cfg.ukf.smoother_rest)
         if cut is not None and signal_end is not None and cut > k0 + 1 and cut <= n:
             signal_end = None            # the track ends at rest, before the tail
         elif cut is not None and signal_end is not None and cut > n:
@@ -1097,7 +1096,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         elif cut is not None:
             rest_text = f"all samples kept (the rest cut, sample {cut}, is not after the graph's start {k0})"
     cal = gc.calibrate
-    # auto: offset variables where the first pass (ukf.filter_shot) found the
+    # auto: offset variables where the first pass (trajectory.filter_shot) found the
     # data ask for offsets no quiet pre-trigger measured
     from_data = ch.offsets_from_data
     want_off = cal in (True, "offsets") or (cal in ("auto", "test") and from_data)
@@ -1249,7 +1248,7 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             mmodel, mgraph, mvalues, mkeys, mreweight = setup(model.calibrate, model.gains, msource, mvalues,
                                                               model.weights)
             mvalues, minfo = optimise(mgraph, mvalues, mkeys, mreweight, int(gc.max_iterations), progress)
-            # the null decides; the Bayes factor and c3 at the two solutions (ukf.multipole_earns_place,
+            # the null decides; the Bayes factor and c3 at the two solutions (trajectory.multipole_earns_place,
             # rts's rule) are recorded beside it; only a c3 below what fits through the gun's bore
             # (physics.c3_floor) still keeps the dipole; the graph's error is half the cost
             drop = 2.0 * (info["final_error"] - minfo["final_error"])
@@ -1258,16 +1257,16 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
             except RuntimeError:
                 scov = np.full((mmodel.n_shape, mmodel.n_shape), np.nan)
             lead = float(mvalues.atVector(SHAPE)[0] / np.sqrt(scov[0, 0])) if scov[0, 0] > 0 else 0.0
-            floor = ukf_mod.c3_floor_z(float(mvalues.atVector(SHAPE)[0] * SHAPE_SCALE[0]),
-                                       float(np.sqrt(max(scov[0, 0], 0.0)) * SHAPE_SCALE[0]))
-            _, log_bf, occam, limit = ukf_mod.multipole_earns_place(drop, scov, SHAPE_PRIOR, lead, floor_z=floor)
+            floor = trajectory.c3_floor_z(float(mvalues.atVector(SHAPE)[0] * SHAPE_SCALE[0]),
+                                          float(np.sqrt(max(scov[0, 0], 0.0)) * SHAPE_SCALE[0]))
+            _, log_bf, occam, limit = trajectory.multipole_earns_place(drop, scov, SHAPE_PRIOR, lead, floor_z=floor)
             test.update(auto_source_cost_drop=drop, auto_source_log_bayes_factor=log_bf, auto_source_occam=occam,
                         auto_source_drop_limit=limit, auto_source_c3_z=lead, auto_source_c3_floor_z=floor)
-            if floor < -ukf_mod.SHAPE_LEAD_DEVIATIONS:
+            if floor < -trajectory.SHAPE_LEAD_DEVIATIONS:
                 keep = False
-                test["auto_source_model"] = ukf_mod.dipole_kept(
+                test["auto_source_model"] = trajectory.dipole_kept(
                     test["auto_source_score"], test["auto_source_null_threshold"],
-                    "at its solution " + ukf_mod.below_floor(floor))
+                    "at its solution " + trajectory.below_floor(floor))
                 model, graph, values, keys, reweight, info, source_info = dipole
             else:
                 model, graph, values, keys, reweight = mmodel, mgraph, mvalues, mkeys, mreweight
@@ -1439,14 +1438,14 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
 def after_signal_tail(state: np.ndarray, cov: np.ndarray, xs: np.ndarray, ps: np.ndarray, end: int | None,
                       stop: int) -> tuple[int, str]:
     """The graph's track after the last sample where some channel sees the
-    projectile strongly (``ukf.STRONG`` noise deviations), where
+    projectile strongly (``trajectory.STRONG`` noise deviations), where
     :attr:`Channels.cut_after_signal <magfilter.preprocess.Channels.cut_after_signal>`
     ends the graph there (offsets from the data, or the noise at its floor):
     from ``end`` to ``stop`` (where the RTS position std exceeds ``[graph]
     max_position_std``, or the rest cut) the track is the RTS pass's the
     graph starts from (``xs``, ``ps``), which took those samples with the
     first pass's offsets, whose error its measurement noise carries: rts's
-    own treatment (:func:`magfilter.estimators.ukf.after_signal`).  Before,
+    own treatment (:func:`magfilter.estimators.trajectory.after_signal`).  Before,
     those samples were invalid (sand_target late 1 %: the last strong sample
     inside the array, the valid fraction 0.63-0.70 and no exit event).
 
@@ -1791,7 +1790,7 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     refused (its ``fit_status``), or (``through_only``, the ``auto`` rule)
     where the RTS track stops inside.  ``back_gain``: the chain's gains of
     the backward extension before the filter's first sample
-    (:func:`magfilter.estimators.ukf.extend_backward`'s ``backward_gain``),
+    (:func:`magfilter.estimators.trajectory.extend_backward`'s ``backward_gain``),
     so that a filter starting inside the target or after it (a late start)
     still has the law fitted over the whole crossing.  The start's text gives
     the fit's std of c0 and c2 and their correlation: on a finite body seen
@@ -1844,14 +1843,14 @@ def fixed_lag(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info:
     the filter's own update and recovery); ``"gtsam"``: the factors below fed
     to ``gtsam.IncrementalFixedLagSmoother`` sample by sample.  ``ch``,
     ``ch_info``: the channels handed down, as for
-    :func:`magfilter.estimators.ukf.filter_shot`.
+    :func:`magfilter.estimators.trajectory.filter_shot`.
     """
     gc = cfg.graph
     if gc.fixedlag_solver == "filter":
-        run, qa, qd, ch = ukf_mod.filter_shot(shot, cfg, progress, ch, ch_info)
+        run, qa, qd, ch = trajectory.filter_shot(shot, cfg, progress, ch, ch_info)
         lag_n = int(round(float(gc.lag) / float(np.median(np.diff(shot.time)))))
         # the offsets' error, which the filter takes as exact, in the smoothed covariances
-        cons = ukf_mod.consider_path(run, shot, ch.with_offset_noise(), float(cfg.model.model_error))
+        cons = kalman.consider_path(run, shot, ch.with_offset_noise(), float(cfg.model.model_error))
         x, p = smoothing.fixed_lag_smooth(run, shot.time, qa, qd, lag_n, cons)
         info = dict(run.info, q_accel=qa, q_dipole=qd, lag_s=float(gc.lag), lag_samples=lag_n,
                     fixedlag_solver="filter")

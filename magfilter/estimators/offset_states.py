@@ -1,5 +1,6 @@
 """The causal filter with each coil's DC offset as a state (``[ukf] offset_states``) and the batch start's
-offsets check (:func:`start_offsets_checked`).
+offsets check: on the record after the start (:func:`start_offsets_checked`, the whole-record
+run) or causally at looks after it (:class:`CausalStartCheck`, a running Tracker).
 
 The :class:`magfilter.estimators.ukf.Tracker` runs it where :func:`offset_states_decision` says so; its
 kernels are built on :mod:`magfilter.estimators.filter_kernels`.
@@ -143,17 +144,17 @@ def _offsets_update(model, params, src, zk, maskk, y, pa, scale, model_error, ga
     at most ``n_iter`` Gauss-Newton (iterated EKF) steps ``y_(i+1) = y- + K_i
     (z - g(y_i) - H_a,i (y- - y_i))``, ``g(y) = h(x) + E b``, while the first
     step's information ``trace(H_a P H_a^T R^-1)`` is at least
-    :data:`~.ukf.ITERATE_INFO` and the last step is above :data:`~.ukf.STEP_TOL`
+    :data:`~.filter_kernels.ITERATE_INFO` and the last step is above :data:`~.filter_kernels.STEP_TOL`
     (squared, in posterior deviations of each component).  With ``P_bb = 0``
     and ``P_xb = 0`` it is the running filter's iterated update
-    (:func:`~.ukf._iekf_update`) in another factorisation.
+    (:func:`~.kalman.iekf_update`) in another factorisation.
 
     The gates are the running filter's, on the augmented innovation
     covariance: a channel whose ``|e_c| / sqrt(S_cc)`` exceeds ``gate`` is
     left out (all at once), then, with ``loo``, the conditional gate of
-    :func:`~.ukf._outlier_gate` (the worst leave-one-out residual ``|(S^-1 e)_q| /
+    :func:`~.kalman.gate_outliers` (the worst leave-one-out residual ``|(S^-1 e)_q| /
     sqrt((S^-1)_qq)`` beyond ``gate`` left out, one at a time, channels of
-    ``R_q (S^-1)_qq`` below :data:`~.ukf.LEVERAGE_TOL` not tested; none once the
+    ``R_q (S^-1)_qq`` below :data:`~.filter_kernels.LEVERAGE_TOL` not tested; none once the
     whole NIS is inside the gate).  Scratch: ``h`` (C,), ``jac`` (C, 12),
     ``si`` (12,), ``use`` (C,) int, ``rr``, ``ee`` (C,), ``gm`` (12 + C, C),
     ``sm``, ``ls`` (C, C), ``bm`` (C, 12 + C), ``w`` (C,), ``yp``, ``xl``
@@ -406,7 +407,7 @@ OFFSET_STATES_INFLATION = 1.0
 """The factor on the std of the batch start's offsets (its joint
 Gauss-Newton covariance with the state) that the filter with the offsets as
 states starts from (:func:`offset_states_prior`); where the offsets are
-taken as exact the start's std is widened by :data:`~.ukf.START_OFFSETS_INFLATION`
+taken as exact the start's std is widened by :data:`~.trajectory.START_OFFSETS_INFLATION`
 instead."""
 
 OFFSET_STATES_WALK = 0.0
@@ -890,6 +891,171 @@ def start_offsets_checked(record, fch, k0: int, init: tuple, y0: np.ndarray, pa0
     return pa, figures, ("failed: " + said + f"; the offsets' prior widened {np.sqrt(f2):.3g}x in std ({rounds} "
                          f"round(s) of T / dof; then p = {last['p']:.2g}) and the filter run from the start on it "
                          "(the check reads the record after the start: whole-record run only)")
+
+
+# The same check made causally (a running Tracker: magfilter stream, with the offsets as states). A stream has no
+# record after the start to read, so the statistic of offsets_update_stat is taken on the running filter's own
+# offsets at looks j = 0, 1, ... made once CAUSAL_CHECK_FIRST * 2**j samples have been filtered after the start
+# (the same samples whether fed one by one or in blocks: step and step_block stop at a look), each at its own level
+# (causal_check_level: the levels sum to 1 - START_CHECK_PROB, so the chance that a right start ever fails is at most
+# that, however long the stream). Where a look fails, the past is not filtered again (the samples have been
+# published); the running posterior is turned into the one the filter would have from the widened prior
+# (prior_widened_posterior: exact for constant offsets on a linear-Gaussian model), and the filter goes on from it.
+
+
+CAUSAL_CHECK_FIRST = 64
+"""Samples filtered after the start before the causal check's first look;
+look ``j`` is made after ``CAUSAL_CHECK_FIRST * 2**j`` (64, 128, 256, ...)."""
+
+
+def causal_check_level(j: int) -> float:
+    """The tail level of the causal check's look ``j`` (0, 1, ...):
+    ``(1 - START_CHECK_PROB) / ((j + 1) (j + 2))``; the levels of all looks
+    sum to ``1 - START_CHECK_PROB`` (a union bound: a right start fails some
+    look with at most that probability)."""
+    return (1.0 - float(START_CHECK_PROB)) / ((j + 1.0) * (j + 2.0))
+
+
+def prior_widened_posterior(y: np.ndarray, pa: np.ndarray, idx: np.ndarray, b0: np.ndarray, p0: np.ndarray,
+                            f2: float) -> tuple[np.ndarray, np.ndarray]:
+    """The augmented posterior ``(y, pa)`` of a filter whose states ``idx``
+    (constant offsets) had the prior ``N(b0, p0)``, turned into the
+    posterior from the prior ``N(b0, f2 p0)`` with the rest given them as
+    before (:func:`widened_offsets_prior`'s): the posterior times the ratio
+    of the two priors, a function of those states alone, so the other
+    states given them are kept, and their own marginal takes the update
+    ``P' = (P^-1 - (1 - 1/f2) p0^-1)^-1``, ``b' - b0 = P' P^-1 (b - b0)``.
+    Exact for a linear-Gaussian model with constant offsets (the filter
+    run again from the widened prior); in ``p0``'s whitened eigenbasis of
+    ``P`` (eigenvalues ``a``), ``a' = 1 / max(1/a - 1 + 1/f2, 1/f2)``.
+
+    Returns
+    -------
+    y, pa : arrays
+        New arrays (the inputs are not changed).
+    """
+    y, pa = np.array(y, float), np.array(pa, float)
+    if idx.size == 0 or f2 <= 1.0:
+        return y, pa
+    rest = np.setdiff1d(np.arange(y.size), idx)
+    low = np.linalg.cholesky(0.5 * (p0 + p0.T))
+    li = np.linalg.inv(low)
+    pbb = pa[np.ix_(idx, idx)]
+    a, v = np.linalg.eigh(li @ (0.5 * (pbb + pbb.T)) @ li.T)
+    a = np.maximum(a, 1e-300)
+    c = 1.0 - 1.0 / f2
+    a2 = 1.0 / np.maximum(1.0 / a - c, 1.0 / f2)
+    w = v.T @ (li @ (y[idx] - b0))
+    m = pa[np.ix_(rest, idx)] @ li.T @ v      # P_xb in the whitened eigenbasis
+    g = (a2 - a) / (a * a)
+    y[rest] += m @ (g * w)
+    y[idx] = b0 + low @ (v @ (a2 / a * w))
+    pa[np.ix_(rest, rest)] += (m * g) @ m.T
+    pxb = (m * (a2 / a)) @ v.T @ low.T
+    pa[np.ix_(rest, idx)] = pxb
+    pa[np.ix_(idx, rest)] = pxb.T
+    pa[np.ix_(idx, idx)] = low @ (v * a2) @ v.T @ low.T
+    return y, 0.5 * (pa + pa.T)
+
+
+class CausalStartCheck:
+    """The causal check of a batch start's offsets (the comment above) for
+    a filter with the offsets as states started at sample ``k0`` from the
+    augmented prior ``(y0, pa0)``; the coils ``known`` (the start's fit saw
+    them) are the ones widened.
+
+    Attributes
+    ----------
+    due : int
+        The sample count (samples fed to the Tracker) at which the next look is made.
+    looks : list of dict
+        Each look made: ``sample`` (the count), ``stat``, ``dof``, ``p``, ``level``, and where it failed
+        ``widened`` (std factor of that look) and ``p_after``.
+    f2 : float
+        The offsets' prior's widening so far, in variance (1: none).
+    """
+
+    def __init__(self, k0: int, y0: np.ndarray, pa0: np.ndarray, known: np.ndarray, n: int):
+        self.k0 = int(k0)
+        self.b0 = np.array(y0[12:], float)
+        self.pa0 = np.array(pa0, float)
+        self.known = np.asarray(known, bool)
+        self.f2 = 1.0
+        self.looks: list[dict] = []
+        self.j = 0
+        while self.k0 + CAUSAL_CHECK_FIRST * 2 ** self.j < n:
+            self.j += 1                          # (looks the backlog has passed are not made: their level unspent)
+        self.due = self.k0 + CAUSAL_CHECK_FIRST * 2 ** self.j
+
+    def _prior_bb(self) -> np.ndarray:
+        return widened_offsets_prior(self.pa0, self.known, self.f2)[12:, 12:]
+
+    def look(self, y: np.ndarray, pa: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The look due now, on the running augmented posterior ``(y, pa)``;
+        returns the posterior to go on from where it fails (widened by
+        ``T / dof`` until it passes, at most :data:`START_CHECK_ROUNDS`
+        times), else None; the next look is then due."""
+        level = causal_check_level(self.j)
+        p0 = self._prior_bb()
+        stat, dof = offsets_update_stat(y[12:] - self.b0, p0, pa[12:, 12:])
+        p = float(chi2.sf(stat, dof)) if dof else float("nan")
+        rec = {"sample": self.due, "stat": stat, "dof": dof, "p": p, "level": level}
+        self.looks.append(rec)
+        self.j += 1
+        self.due = self.k0 + CAUSAL_CHECK_FIRST * 2 ** self.j
+        if not dof or not p < level:
+            return None
+        idx = 12 + np.flatnonzero(self.known)
+        f0, last = self.f2, (stat, dof, p)
+        for _ in range(START_CHECK_ROUNDS):
+            if not last[2] < level:
+                break
+            f_old = self.f2
+            self.f2 *= max(last[0] / last[1], 1.0)
+            y, pa = prior_widened_posterior(y, pa, idx, self.b0[idx - 12], self._prior_bb_old(f_old, idx),
+                                            self.f2 / f_old)
+            s2, d2 = offsets_update_stat(y[12:] - self.b0, self._prior_bb(), pa[12:, 12:])
+            last = (s2, d2, float(chi2.sf(s2, d2)) if d2 else float("nan"))
+            if not d2:
+                break
+        rec.update(widened=float(np.sqrt(self.f2 / f0)), p_after=last[2])
+        return y, pa
+
+    def _prior_bb_old(self, f2: float, idx: np.ndarray) -> np.ndarray:
+        """The known coils' offsets' prior covariance at widening ``f2``."""
+        return widened_offsets_prior(self.pa0, self.known, f2)[np.ix_(idx, idx)]
+
+    def figures(self) -> dict:
+        """The track's ``start_offsets_check_*`` attrs: the first failed look's
+        (else the latest look's) ``T``, ``dof``, ``p``, its ``p`` after the
+        widening, and the widening so far (std factor); empty before the first look."""
+        if not self.looks:
+            return {}
+        r = next((r for r in self.looks if "widened" in r), self.looks[-1])
+        return {"start_offsets_check_T": r["stat"], "start_offsets_check_dof": r["dof"],
+                "start_offsets_check_p": r["p"], "start_offsets_check_p_after": r.get("p_after", r["p"]),
+                "start_offsets_widened": float(np.sqrt(self.f2))}
+
+    def said(self) -> str:
+        """The check so far in words (the track's ``auto_start_offsets_check``)."""
+        head = (f"causal (a running filter has no record after its start to read): the offsets' update against its "
+                f"covariance at looks after {CAUSAL_CHECK_FIRST} x 2^j samples after the start (sample {self.k0}), "
+                f"look j at level {1.0 - float(START_CHECK_PROB):g} / ((j + 1)(j + 2)); ")
+        if not self.looks:
+            return head + f"no look made yet (the first at sample {self.due})"
+        fails = [r for r in self.looks if "widened" in r]
+        last = self.looks[-1]
+        tail = (f"latest look at sample {last['sample']}: T = {last['stat']:.1f} on {last['dof']} directions, "
+                f"p = {last['p']:.2g} (level {last['level']:.2g})" if last["dof"] else
+                f"latest look at sample {last['sample']}: no direction learnt yet")
+        if not fails:
+            return "passed so far: " + head + f"{len(self.looks)} look(s), " + tail + "; the start's prior kept"
+        f = fails[0]
+        return ("failed: " + head + f"at sample {f['sample']} T = {f['stat']:.1f} on {f['dof']} directions, p = "
+                f"{f['p']:.2g} < {f['level']:.2g}: the filter's posterior turned into the one from the offsets' "
+                f"prior widened {np.sqrt(self.f2):.3g}x in std in all (then p = {fails[-1]['p_after']:.2g}); the "
+                f"estimates published before are not filtered again; {len(fails)} of {len(self.looks)} look(s) "
+                f"failed, " + tail)
 
 
 kernel_cache.refresh(__name__)   # numba keys this module's cache on its own source only: drop it where its callees changed

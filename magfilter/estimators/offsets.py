@@ -72,7 +72,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     seed.  Where one of those scores is not finite (its pointwise seed or
     filter run failed: no evidence for the other candidate), both are scored
     again from the filters' own starts
-    (:func:`~magfilter.estimators.ukf.start_state`, the batch start first)
+    (:func:`~magfilter.estimators.trajectory.start_state`, the batch start first)
     on the samples both runs cover; a candidate that cannot start the
     filter loses, and the analysed offsets stay where neither can.
 
@@ -91,7 +91,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
     # white noise (measured on straight_yaw far, clean, noise 0: fixedlag
     # coverage 0.32 with offset_std in the noise, 0.48 with the true error as
     # its std): the first pass estimates them too, about the pre-trigger's
-    from . import ukf
+    from . import kalman, trajectory
     from .graph import batch
 
     inexact = ch.offsets_measured and not ch.offsets_exact
@@ -104,7 +104,7 @@ def first_pass_offsets(shot: Shot, ch, cfg: Config):
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                k0, x0, p0 = ukf.start_state(shot, ch, cfg, ukf.source_model(shot, cfg)[0])[:3]
+                k0, x0, p0 = trajectory.start_state(shot, ch, cfg, kalman.source_model(shot, cfg)[0])[:3]
             cff = far_field_offsets(shot, ch, k0, x0, p0)
         except (MagfilterError, np.linalg.LinAlgError, ValueError):
             cff = ch
@@ -236,7 +236,7 @@ def _score(shot: Shot, cfg: Config, ch, start: str,
     start : {"pointwise", "filter"}
         Start from the pointwise seed
         (:func:`~magfilter.estimators.seed.initial_state`) or as the filter
-        does (:func:`~magfilter.estimators.ukf.start_state`).
+        does (:func:`~magfilter.estimators.trajectory.start_state`).
     init : tuple, optional
         ``(k0, x0, p0)`` to start from instead (another candidate's start:
         every candidate scored from the same state).
@@ -252,7 +252,7 @@ def _score(shot: Shot, cfg: Config, ch, start: str,
     init : tuple or None
         The ``(k0, x0, p0)`` started from; None on failure.
     """
-    from . import ukf
+    from . import kalman, trajectory
     from .seed import initial_state
 
     u = cfg.ukf
@@ -262,8 +262,8 @@ def _score(shot: Shot, cfg: Config, ch, start: str,
             warnings.simplefilter("ignore")
             if init is None:
                 init = (initial_state(shot, cfg, ch)[:3] if start == "pointwise"
-                        else ukf.start_state(shot, ch, cfg, ukf.source_model(shot, cfg)[0])[:3])
-            run = ukf.run_filter(shot, qa, qd, init, ch, u.alpha, u.beta, u.kappa, u.gate, u.backend)
+                        else trajectory.start_state(shot, ch, cfg, kalman.source_model(shot, cfg)[0])[:3])
+            run = kalman.run_filter(shot, qa, qd, init, ch, u.alpha, u.beta, u.kappa, u.gate, u.backend)
     except (MagfilterError, np.linalg.LinAlgError, ValueError):
         return -np.inf, 0, None, None
     k0 = max(int(init[0]), 0)
@@ -271,7 +271,7 @@ def _score(shot: Shot, cfg: Config, ch, start: str,
     seen[k0:] = True
     rejected = np.asarray(run.rejected).reshape(shot.n_samples, -1).sum(axis=1)
     per = np.where(seen, np.nan_to_num(np.asarray(run.loglik, float)) - 0.5 * u.gate ** 2 * rejected, 0.0)
-    return ukf.innovation_loglik(run, seen, u.gate), k0, per, tuple(init)
+    return trajectory.innovation_loglik(run, seen, u.gate), k0, per, tuple(init)
 
 
 def first_pass_std(ch: Channels) -> np.ndarray:
