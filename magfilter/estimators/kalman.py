@@ -824,6 +824,28 @@ def _run_filterpy(shot, z, mask, sens, q_accel, q_dipole, x0, p0, dts, alpha, be
         nused[k] = cols.size
 
 
+def whitened_kernel(shot: Shot, ch, source: Measurement | None) -> tuple:
+    """The compiled measurement model, its parameters and source arrays for
+    voltages whitened by ``ch``'s noise (``source`` None: the point dipole),
+    as :func:`measure` and :func:`~.filter_kernels.measure_states` take them.
+
+    Parameters
+    ----------
+    shot : Shot
+    ch : Channels
+        The channel analysis (its ``noise`` whitens).
+    source : Measurement or None
+
+    Returns
+    -------
+    model, params, src
+    """
+    if source is None:
+        coils = shot.coils
+        return DIPOLE, measurement_params(coils.position, coils.axis, coils.sensitivity / ch.noise), NO_SOURCE
+    return kernel_source(source, ch.noise)
+
+
 def measurement_jacobians(shot: Shot, ch, x: np.ndarray, source: Measurement | None
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The filter's whitened measurement model at SI states (M, 12), as its
@@ -831,11 +853,7 @@ def measurement_jacobians(shot: Shot, ch, x: np.ndarray, source: Measurement | N
     Jacobian ``dh/dx`` (M, C, 12), and the multipole's ``dh/dc_l`` (M, C, P)
     (P = 0 for any other source)."""
     coils = shot.coils
-    if source is None:
-        model, params, src = DIPOLE, measurement_params(coils.position, coils.axis, coils.sensitivity / ch.noise), \
-            NO_SOURCE
-    else:
-        model, params, src = kernel_source(source, ch.noise)
+    model, params, src = whitened_kernel(shot, ch, source)
     xs = np.ascontiguousarray(x, dtype=float)
     m, c = xs.shape[0], coils.position.shape[0]
     h, jac = np.empty((m, c)), np.empty((m, c, 12))

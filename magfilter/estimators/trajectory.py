@@ -16,9 +16,9 @@ from ..config import Config
 from ..data import Shot
 from ..health import channels_of
 from ..models import Q_DIPOLE_POINT_FLOOR, process_noise, state_scale, transition, transitions
-from ..physics import SHAPE_ORDERS, SHAPE_PRIOR, SHAPE_SCALE, Measurement, c3_floor, measurement_params, shape_vector
-from .filter_kernels import DIPOLE, NO_SOURCE, FilterRun, kernel_source, measure_states
-from .kalman import filter_options, measurement_jacobians, run_filter, source_model, whiten
+from ..physics import SHAPE_ORDERS, SHAPE_PRIOR, SHAPE_SCALE, Measurement, c3_floor, shape_vector
+from .filter_kernels import FilterRun, measure_states
+from .kalman import filter_options, measurement_jacobians, run_filter, source_model, whiten, whitened_kernel
 from .seed import initial_state
 from .smoothing import parameter_response, rts_covariance, rts_gains, rts_smooth, window_gains
 
@@ -128,14 +128,9 @@ is left out of the trajectory smoother's Gauss-Newton passes."""
 def _whitened_voltages(shot: Shot, ch, x: np.ndarray, source: Measurement | None) -> np.ndarray:
     """Whitened model voltages (N, C) of SI states (N, 12), by the filter's
     measurement model (``source``; None: the point dipole)."""
-    coils = shot.coils
-    if source is None:
-        model, params, src = DIPOLE, measurement_params(coils.position, coils.axis, coils.sensitivity / ch.noise), \
-            NO_SOURCE
-    else:
-        model, params, src = kernel_source(source, ch.noise)
+    model, params, src = whitened_kernel(shot, ch, source)
     xs = np.ascontiguousarray(x, dtype=float)
-    h = np.empty((xs.shape[0], coils.position.shape[0]))
+    h = np.empty((xs.shape[0], shot.coils.position.shape[0]))
     measure_states(model, xs, params, src, h)
     return h
 
