@@ -18,7 +18,7 @@ import types
 
 import numpy as np
 from numba import njit
-from stream import shot_at, started
+from stream import block_runs, shot_at
 
 from magfilter.estimators import kalman, ukf
 
@@ -35,25 +35,13 @@ def plain_block():
 def main() -> None:
     pairs = int(sys.argv[1]) if len(sys.argv) > 1 else 12
     shot = shot_at(float(sys.argv[2]) if len(sys.argv) > 2 else 1e5)
-    tr, k = started(shot)
-    f0, i0 = tr._F.copy(), tr._I.copy()
-    n = shot.n_samples - k
-    ts, vs = shot.time[k:], np.ascontiguousarray(shot.voltage[k:])
-    cons = tr._consider_args()
+    tr, run = block_runs(shot)
 
     def once(fn):
-        tr._F[:] = f0
-        tr._I[:] = i0
-        tp = shot.time[k - 1]
-        blk = tr._rows(ts[:64], 0)
         out = []
-        for a in range(0, n - 63, 64):
-            fn(ts[a:a + 64], tp, vs[a:a + 64], True, tr._F, tr._I, blk.state, blk.covariance, blk.rejected,
-               blk.nis, blk.channels_used, 0, *cons)
-            out += [blk.state.copy(), blk.covariance.copy(), blk.nis.copy(), blk.rejected.copy(),
-                    blk.channels_used.copy()]
-            tp = ts[a + 63]
-        return (n // 64) * 64, out + [tr._F.copy(), tr._I.copy()]
+        m = run(fn, lambda blk: out.extend([blk.state.copy(), blk.covariance.copy(), blk.nis.copy(),
+                                            blk.rejected.copy(), blk.channels_used.copy()]))
+        return m, out + [tr._F.copy(), tr._I.copy()]
 
     fns = {"inlined": ukf.causal_block, "plain": plain_block()}
     for f in fns.values():

@@ -31,7 +31,7 @@ import types
 
 import numpy as np
 from numba import njit
-from stream import shot_at, started
+from stream import block_runs, shot_at
 
 from magfilter.estimators import ukf
 
@@ -80,25 +80,10 @@ def steal() -> int:
 def main() -> None:
     pairs = int(sys.argv[1]) if len(sys.argv) > 1 else 8
     shot = shot_at(float(sys.argv[2]) if len(sys.argv) > 2 else 1e5)
-    tr, k = started(shot)
-    f0, i0 = tr._F.copy(), tr._I.copy()
-    n = shot.n_samples - k
-    ts, vs = shot.time[k:], np.ascontiguousarray(shot.voltage[k:])
-    cons = tr._consider_args()
+    tr, once = block_runs(shot)
     rng = np.random.default_rng(0)
     m = rng.standard_normal((12, 12))
     spd = m @ m.T + 12 * np.eye(12)
-
-    def once(fn):
-        tr._F[:] = f0
-        tr._I[:] = i0
-        tp = shot.time[k - 1]
-        blk = tr._rows(ts[:64], 0)
-        for a in range(0, n - 63, 64):
-            fn(ts[a:a + 64], tp, vs[a:a + 64], True, tr._F, tr._I, blk.state, blk.covariance, blk.rejected,
-               blk.nis, blk.channels_used, 0, *cons)
-            tp = ts[a + 63]
-        return (n // 64) * 64
 
     def can(_=None):
         canary(spd, 2000)

@@ -45,6 +45,35 @@ def started(shot):
     return tr, k
 
 
+def block_runs(shot):
+    """A Tracker started on ``shot`` (:func:`started`) and ``once(fn, keep)``:
+    runs a compiled block step ``fn`` (``ukf.causal_block``'s arguments) over
+    the rest of the shot in blocks of 64, from the same filter state each
+    time, calling ``keep(rows)`` after each block where given; returns the
+    samples run.  The step benchmarks' shared loop (step_inline.py,
+    step_reassoc.py, step_variation.py)."""
+    tr, k = started(shot)
+    f0, i0 = tr._F.copy(), tr._I.copy()
+    n = shot.n_samples - k
+    ts, vs = shot.time[k:], np.ascontiguousarray(shot.voltage[k:])
+    cons = tr._consider_args()
+
+    def once(fn, keep=None) -> int:
+        tr._F[:] = f0
+        tr._I[:] = i0
+        tp = shot.time[k - 1]
+        blk = tr._rows(ts[:64], 0)
+        for a in range(0, n - 63, 64):
+            fn(ts[a:a + 64], tp, vs[a:a + 64], True, tr._F, tr._I, blk.state, blk.covariance, blk.rejected,
+               blk.nis, blk.channels_used, 0, *cons)
+            if keep is not None:
+                keep(blk)
+            tp = ts[a + 63]
+        return (n // 64) * 64
+
+    return tr, once
+
+
 SUBSCRIBER = r"""
 import sys, zmq
 sub = zmq.Context.instance().socket(zmq.SUB)
