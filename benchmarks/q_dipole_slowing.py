@@ -3,7 +3,9 @@ sand_poncelet / sand_stop (benchmarks/mechanics.py's shots) and the finite
 magnets of benchmarks/finite_magnet.py (afrl_projectile and its kin).
 
 For each cell, rts with each SELECT in turn (``auto``, ``slowing``,
-``fixed``) on the same shot: the position RMSE and 95 % coverage inside the
+``fixed``, or ``inside``: ``slowing`` with ``ukf.slows_inside`` patched in-process
+to ask also that the RTS pass has no entry crossing, i.e. its filter starts
+inside the target, :func:`slows_from_inside`) on the same shot: the position RMSE and 95 % coverage inside the
 array (``evaluate.track_errors``; for a finite magnet against the truth at its
 magnetic centre, as finite_magnet.py), the q_dipole used, and the drag law's
 estimates against the truth (c0, c2, entry and exit speed, the law's depth:
@@ -42,10 +44,25 @@ from finite_magnet import magnetic_centre_truth
 from mechanics import truth_mechanics
 from provenance import commit
 
-from magfilter.estimators import run_method
+from magfilter import mechanics as mech
+from magfilter.estimators import run_method, smoothing, ukf
 from magfilter.evaluate import track_errors
 from magfilter.layouts import load_layout
 from magfilter.scenario import load_scenario, simulate
+
+
+def slows_from_inside(shot, run, q_accel: float, q_dipole: float) -> bool:
+    """``ukf.slows_inside`` where the RTS pass also has no entry crossing (its
+    filter starts inside the target: a late start), the narrower trigger the
+    ``inside`` choice measures."""
+    if not SLOWS(shot, run, q_accel, q_dipole):
+        return False
+    xs = smoothing.rts_smooth(run, shot.time, q_accel, q_dipole, covariance=False)[0]
+    valid = run.processed & np.all(np.isfinite(xs), axis=1)
+    return mech.crossings(xs[:, 0], valid, shot.entry_x).size == 0
+
+
+SLOWS = ukf.slows_inside
 
 KEYS = ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth")
 """The drag law's estimates compared with the truth (``Track.mechanics``)."""
@@ -119,14 +136,21 @@ def main() -> None:
         parts = cell.split(":")
         group = ":".join(parts[:4] if parts[1] in hr.STARTS else parts[:3] + parts[4:])
         for sel in selects:
-            cfg: dict = {"seed": {"workers": 1}, "ukf": {"q_dipole_select": sel}}
+            cfg: dict = {"seed": {"workers": 1}, "ukf": {"q_dipole_select": "slowing" if sel == "inside" else sel}}
             if src:
                 cfg["model"] = {"source": src}
             t0 = time.process_time()
-            tr = run_method(shot, "rts", cfg)
+            ukf.slows_inside = slows_from_inside if sel == "inside" else SLOWS
+            try:
+                tr = run_method(shot, "rts", cfg)
+            finally:
+                ukf.slows_inside = SLOWS
             e = track_errors(ev, tr)
+            first = np.flatnonzero(tr.valid)
+            x0 = float(tr.state[first[0], 0]) if first.size else np.nan
             row = {"cell": label, "group": group, "select": sel, "rmse_mm": float(e["pos_rmse_mm"]),
                    "coverage": float(e["pos_coverage95"]), "q_dipole": float(tr.info["q_dipole"]),
+                   "first_x": x0, "starts_inside": bool(shot.entry_x is not None and x0 > shot.entry_x),
                    "cpu_s": time.process_time() - t0, **mech_row(tr, truth),
                    "walk": {f"{q:.3g}": round(float(ll), 1) for q, ll in
                             zip(tr.info.get("q_dipole_tried", []), tr.info.get("q_dipole_log_likelihood", []))}}
@@ -134,7 +158,7 @@ def main() -> None:
             law = " ".join(f"{k} {row[k + '_err']:+.4g}+-{row[k + '_std']:.3g}{'' if row[k + '_cover'] else '!'}"
                            for k in KEYS if k + "_err" in row)
             print(f"{label} rts {sel}: rmse {row['rmse_mm']:.3f} cov {row['coverage']:.3f} q_dipole "
-                  f"{row['q_dipole']:.3g} walk {row['walk'] or '-'} {law} "
+                  f"{row['q_dipole']:.3g} first x {x0:+.3f} walk {row['walk'] or '-'} {law} "
                   f"{row['cpu_s']:.0f}s cpu load {os.getloadavg()[0]:.1f}", flush=True)
             if out is not None:
                 out.write_text(json.dumps(rows, indent=1))
