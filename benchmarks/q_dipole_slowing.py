@@ -5,7 +5,9 @@ magnets of benchmarks/finite_magnet.py (afrl_projectile and its kin).
 For each cell, rts with each SELECT in turn (``auto``, ``slowing``,
 ``fixed``, or ``inside``: ``slowing`` with ``ukf.slows_inside`` patched in-process
 to ask also that the RTS pass has no entry crossing, i.e. its filter starts
-inside the target, :func:`slows_from_inside`) on the same shot: the position RMSE and 95 % coverage inside the
+inside the target, :func:`slows_from_inside`; or ``slowing-floorQ``: ``slowing`` with
+the walk's floor ``trajectory.RTS_Q_DIPOLE_FLOOR`` patched in-process to Q,
+e.g. ``slowing-floor1e9``) on the same shot: the position RMSE and 95 % coverage inside the
 array (``evaluate.track_errors``; for a finite magnet against the truth at its
 magnetic centre, as finite_magnet.py), the q_dipole used, and the drag law's
 estimates against the truth (c0, c2, entry and exit speed, the law's depth:
@@ -45,7 +47,7 @@ from mechanics import truth_mechanics
 from provenance import commit
 
 from magfilter import mechanics as mech
-from magfilter.estimators import run_method, smoothing, ukf
+from magfilter.estimators import run_method, smoothing, trajectory, ukf
 from magfilter.evaluate import track_errors
 from magfilter.layouts import load_layout
 from magfilter.scenario import load_scenario, simulate
@@ -62,7 +64,7 @@ def slows_from_inside(shot, run, q_accel: float, q_dipole: float) -> bool:
     return mech.crossings(xs[:, 0], valid, shot.entry_x).size == 0
 
 
-SLOWS = ukf.slows_inside
+SLOWS, FLOOR = ukf.slows_inside, trajectory.RTS_Q_DIPOLE_FLOOR
 
 KEYS = ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth")
 """The drag law's estimates compared with the truth (``Track.mechanics``)."""
@@ -141,10 +143,13 @@ def main() -> None:
                 cfg["model"] = {"source": src}
             t0 = time.process_time()
             ukf.slows_inside = slows_from_inside if sel == "inside" else SLOWS
+            if sel.startswith("slowing-floor"):
+                cfg["ukf"]["q_dipole_select"] = "slowing"
+                trajectory.RTS_Q_DIPOLE_FLOOR = float(sel[len("slowing-floor"):])
             try:
                 tr = run_method(shot, "rts", cfg)
             finally:
-                ukf.slows_inside = SLOWS
+                ukf.slows_inside, trajectory.RTS_Q_DIPOLE_FLOOR = SLOWS, FLOOR
             e = track_errors(ev, tr)
             first = np.flatnonzero(tr.valid)
             x0 = float(tr.state[first[0], 0]) if first.size else np.nan
