@@ -11,7 +11,9 @@ e.g. ``slowing-floor1e9``) on the same shot: the position RMSE and 95 % coverage
 array (``evaluate.track_errors``; for a finite magnet against the truth at its
 magnetic centre, as finite_magnet.py), the q_dipole used, and the drag law's
 estimates against the truth (c0, c2, entry and exit speed, the law's depth:
-error, std, whether the 95 % interval covers).  One line a shot and choice,
+error, std, whether the 95 % interval covers), with ``first x``, the
+published track's first valid x (after rts's backward extension: not where
+its filter started).  One line a shot and choice,
 after a header with the library's commit and the load; ``--json FILE``
 writes the rows, and a summary table per cell and choice ends the output.
 
@@ -55,7 +57,8 @@ from magfilter.scenario import load_scenario, simulate
 
 def slows_from_inside(shot, run, q_accel: float, q_dipole: float) -> bool:
     """``ukf.slows_inside`` where the RTS pass also has no entry crossing (its
-    filter starts inside the target: a late start), the narrower trigger the
+    filter starts inside the target: a late start, or a 1 % far start whose
+    first processed sample is already inside), the narrower trigger the
     ``inside`` choice measures."""
     if not SLOWS(shot, run, q_accel, q_dipole):
         return False
