@@ -19,7 +19,7 @@ import tempfile
 import time
 
 import numpy as np
-from stream import shot_at, started
+from stream import alternated, medians, shot_at, started
 
 from magfilter.ndjson import LINE_BYTES, POW_HI, POW_LO, lines
 
@@ -63,14 +63,10 @@ def main() -> None:
 
     fns = {"this tree": timed(lines), rev: timed(other(rev))}
     texts = {a: f()[1] for a, f in fns.items()}
-    cpu = {a: [] for a in fns}
-    for rep in range(pairs):
-        for name, f in (fns.items() if rep % 2 else reversed(fns.items())):
-            cpu[name].append(f()[0])
+    cpu = alternated({a: lambda f=f: f()[0] for a, f in fns.items()}, pairs)
     a, b = texts.values()
     print(f"{n} lines, {len(a)} bytes; identical text: {a == b}")
-    for name, v in cpu.items():
-        print(f"{name}: CPU us a sample median {np.median(v):.3f}: " + " ".join(f"{x:.2f}" for x in v))
+    print("\n".join(medians(cpu)))
     d = np.array(cpu["this tree"]) - np.array(cpu[rev])
     print(f"median of the pair differences (this tree - {rev}) {np.median(d):.3f} us; load {os.getloadavg()[0]:.1f}")
 

@@ -19,7 +19,7 @@ import types
 
 import numpy as np
 from numba import njit
-from stream import block_runs, shot_at
+from stream import alternated, block_runs, medians, shot_at
 
 from magfilter.estimators import ukf
 
@@ -42,21 +42,22 @@ def main() -> None:
         return m, np.concatenate(xs), np.concatenate(ps)
 
     fns = {"plain": compiled(False), "reassoc": compiled({"reassoc"})}
-    outs = {a: once(f)[1:] for a, f in fns.items()}
-    cpu = {a: [] for a in fns}
-    for rep in range(pairs):
-        for name, f in (fns.items() if rep % 2 else reversed(fns.items())):
-            c0 = time.process_time()
-            m, *_ = once(f)
-            cpu[name].append((time.process_time() - c0) / m * 1e6)
-    (x0, p0), (x1, p1) = outs["plain"], outs["reassoc"]
+    outs = {a: once(f) for a, f in fns.items()}
+    m = outs["plain"][0]
+
+    def timed(f):
+        c0 = time.process_time()
+        m, *_ = once(f)
+        return (time.process_time() - c0) / m * 1e6
+
+    cpu = alternated({a: lambda f=f: timed(f) for a, f in fns.items()}, pairs)
+    (x0, p0), (x1, p1) = outs["plain"][1:], outs["reassoc"][1:]
     sd = np.sqrt(np.diagonal(p0, axis1=1, axis2=2))
     dx = np.max(np.abs(x1 - x0) / sd)
     dp = np.max(np.abs(p1 - p0) / (sd[:, :, None] * sd[:, None, :]))
     print(f"{shot.sample_rate:.0f} Hz, {m} samples; reassoc against plain: max |dx|/sd {dx:.3g}, "
           f"max |dP|/(sd sd) {dp:.3g}; equal to the bit: {np.array_equal(x0, x1) and np.array_equal(p0, p1)}")
-    for a, v in cpu.items():
-        print(f"{a}: CPU us a sample median {np.median(v):.3f}: " + " ".join(f"{x:.2f}" for x in v))
+    print("\n".join(medians(cpu)))
     d = np.array(cpu["reassoc"]) - np.array(cpu["plain"])
     print(f"median of the pair differences {np.median(d):.3f} us; load {os.getloadavg()[0]:.1f}")
 

@@ -74,6 +74,49 @@ def block_runs(shot):
     return tr, once
 
 
+def running_frames(shot):
+    """A Tracker started on ``shot`` (:func:`started`), the number ``n`` of
+    its running samples in whole blocks of 64, and ``frames()``: those
+    samples as ``run_stream``'s frames, blocks of 64 stamped when taken (as
+    fast as possible).  The stream A/B scripts' shared source (stream_ab.py,
+    stream_profile.py)."""
+    tr, k = started(shot)
+    n = ((shot.n_samples - k) // 64) * 64
+    ts, vs = shot.time[k:k + n], np.ascontiguousarray(shot.voltage[k:k + n])
+
+    def frames():
+        for a in range(0, n, 64):
+            yield ts[a:a + 64], vs[a:a + 64], np.full(64, time.perf_counter())
+
+    return tr, n, frames
+
+
+def alternated(fns: dict, pairs: int) -> dict[str, list]:
+    """Each of ``fns`` (name: a call without arguments that returns its
+    figure, e.g. CPU us a sample) run ``pairs`` times in one process,
+    alternated: the first round in reverse order, then forward, and so on,
+    so that none always runs first.  The A/B scripts' shared loop
+    (ndjson_ab.py, stream_ab.py, stream_profile.py, step_reassoc.py,
+    step_inline.py).
+
+    Returns
+    -------
+    dict
+        Each name to its figures, in the order run.
+    """
+    out: dict[str, list] = {a: [] for a in fns}
+    for rep in range(pairs):
+        for name, f in (fns.items() if rep % 2 else reversed(fns.items())):
+            out[name].append(f())
+    return out
+
+
+def medians(cpu: dict[str, list]) -> list[str]:
+    """One line a name of :func:`alternated`'s figures: their median and each, CPU us a sample."""
+    return [f"{a}: CPU us a sample median {np.median(v):.3f}: " + " ".join(f"{x:.2f}" for x in v)
+            for a, v in cpu.items()]
+
+
 SUBSCRIBER = r"""
 import sys, zmq
 sub = zmq.Context.instance().socket(zmq.SUB)

@@ -22,7 +22,7 @@ import tempfile
 import time
 
 import numpy as np
-from stream import shot_at, started
+from stream import alternated, medians, running_frames, shot_at
 
 from magfilter.stream import run_stream
 
@@ -55,13 +55,7 @@ def main() -> None:
     rev = sys.argv[1] if len(sys.argv) > 1 else "HEAD"
     pairs = int(sys.argv[2]) if len(sys.argv) > 2 else 8
     shot = shot_at(float(sys.argv[3]) if len(sys.argv) > 3 else 1e5)
-    tr0, k = started(shot)
-    n = ((shot.n_samples - k) // 64) * 64
-    ts, vs = shot.time[k:k + n], np.ascontiguousarray(shot.voltage[k:k + n])
-
-    def frames():
-        for a in range(0, n, 64):
-            yield ts[a:a + 64], vs[a:a + 64], np.full(64, time.perf_counter())
+    tr0, n, frames = running_frames(shot)
 
     def timed(fn):
         def run():
@@ -74,16 +68,12 @@ def main() -> None:
 
     fns = {"this tree": timed(run_stream), rev: timed(other(rev))}
     texts = {a: f()[1] for a, f in fns.items()}
-    cpu = {a: [] for a in fns}
-    for rep in range(pairs):
-        for name, f in (fns.items() if rep % 2 else reversed(fns.items())):
-            cpu[name].append(f()[0])
+    cpu = alternated({a: lambda f=f: f()[0] for a, f in fns.items()}, pairs)
     a, b = texts.values()
     nl = a.count(b"\n")
     print(f"{shot.sample_rate:.0f} Hz, {n} running samples in blocks of 64; {nl} lines, identical text "
           f"but for latency_s: {a == b}")
-    for name, v in cpu.items():
-        print(f"{name}: CPU us a sample median {np.median(v):.3f}: " + " ".join(f"{x:.2f}" for x in v))
+    print("\n".join(medians(cpu)))
     d = np.array(cpu["this tree"]) - np.array(cpu[rev])
     print(f"median of the pair differences (this tree - {rev}) {np.median(d):.3f} us; load {os.getloadavg()[0]:.1f}")
 

@@ -20,7 +20,7 @@ import sys
 import time
 
 import numpy as np
-from stream import shot_at, started
+from stream import alternated, medians, running_frames, shot_at
 
 from magfilter.estimators import ukf
 from magfilter.ndjson import LINE_BYTES, POW_HI, POW_LO, lines
@@ -37,13 +37,9 @@ class _Bytes:
 def main() -> None:
     pairs = int(sys.argv[1]) if len(sys.argv) > 1 else 6
     shot = shot_at(float(sys.argv[2]) if len(sys.argv) > 2 else 1e5)
-    tr0, k = started(shot)
-    n = ((shot.n_samples - k) // 64) * 64
+    tr0, n, frames = running_frames(shot)
+    k = tr0.samples                                      # (the samples started() fed it)
     ts, vs = shot.time[k:k + n], np.ascontiguousarray(shot.voltage[k:k + n])
-
-    def frames():
-        for a in range(0, n, 64):
-            yield ts[a:a + 64], vs[a:a + 64], np.full(64, time.perf_counter())
 
     def stream() -> float:
         tr = copy.deepcopy(tr0)
@@ -74,13 +70,9 @@ def main() -> None:
            "compiled calls, the Tracker's fresh rows": lambda: compiled(True)}
     for f in fns.values():
         f()
-    cpu = {a: [] for a in fns}
-    for rep in range(pairs):
-        for name, f in (fns.items() if rep % 2 else reversed(fns.items())):
-            cpu[name].append(f())
+    cpu = alternated(fns, pairs)
     print(f"{shot.sample_rate:.0f} Hz, {n} running samples in blocks of 64")
-    for a, v in cpu.items():
-        print(f"{a}: CPU us a sample median {np.median(v):.3f}: " + " ".join(f"{x:.2f}" for x in v))
+    print("\n".join(medians(cpu)))
     d = np.array(cpu["run_stream"]) - np.array(cpu["compiled calls alone"])
     r = np.array(cpu["compiled calls, the Tracker's fresh rows"]) - np.array(cpu["compiled calls alone"])
     print(f"median of the differences: run_stream - compiled calls alone {np.median(d):.3f} us, of which the "
