@@ -775,33 +775,6 @@ ROWS = 1024
 estimates out of (views of the next free rows: no allocation per call)."""
 
 
-def _chunk_rows(c: int, touch: bool = False) -> tuple:
-    """A chunk of :data:`ROWS` output rows for :meth:`Tracker._rows` (``c``
-    channels): posterior means, covariances, valid flags (True), NIS,
-    channels used, gated channels.  With ``touch`` every page is written
-    now (zeros): the operating system's first touch of a fresh chunk's
-    1.2 MB at 30 coils costs about 0.2-0.4 us a sample of the rows that
-    first write it (benchmarks/results/stream.md, session 17), which
-    :meth:`Tracker._start` pays once at a running stream's start
-    instead.
-
-    Parameters
-    ----------
-    c : int
-    touch : bool
-
-    Returns
-    -------
-    tuple of numpy.ndarray
-    """
-    rows = (np.empty((ROWS, 12)), np.empty((ROWS, 12, 12)), np.ones(ROWS, bool), np.empty(ROWS),
-            np.empty(ROWS, np.int64), np.empty((ROWS, c), bool))
-    if touch:                                    # (written, not np.zeros: calloc's pages are touched later)
-        for a in rows[:2] + rows[3:]:
-            a.fill(0)
-    return rows
-
-
 def _refs(arrays: tuple) -> list[int]:
     """``sys.getrefcount`` of each of ``arrays`` (a tuple that holds them),
     as :meth:`Tracker._rows` reads it of a chunk's arrays.
@@ -1521,11 +1494,6 @@ class Tracker:
         first = watch_run(nis, dof, st.ring_nis, st.ring_dof, st.ring_ok, st.count, self._armed(), st.bound)
         if self._cap is None:
             self._to_ring()
-            if not self.offline and not self._chunk:
-                # a running stream's first two chunks of output rows, their pages touched now, at the start,
-                # not over its first 2 * ROWS running samples (~1.4 ms at 30 coils; _chunk_rows)
-                self._chunk, self._spare, self._chunk_at = _chunk_rows(len(self.coils), True), \
-                    _chunk_rows(len(self.coils), True), 0
         if first >= 0:
             self._diverged(int(ks[first]) + base)
         if self._causal is not None and self._causal.due == self._n:
@@ -1759,7 +1727,8 @@ class Tracker:
                 spare[2][:] = True               # (valid: as np.ones gives it)
                 self._chunk = spare
             else:
-                self._chunk = _chunk_rows(c)
+                self._chunk = (np.empty((ROWS, 12)), np.empty((ROWS, 12, 12)), np.ones(ROWS, bool),
+                               np.empty(ROWS), np.empty(ROWS, np.int64), np.empty((ROWS, c), bool))
             self._spare = old
             a = 0
         self._chunk_at = a + m
