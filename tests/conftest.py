@@ -69,6 +69,34 @@ def small_shot(name: str, noise: float | None = None, rate: float | None = None,
         return simulate(sc, noise=noise, seed=seed)
 
 
+@pytest.fixture(scope="session")
+def sand_shot():
+    """``small_shot("sand_target", noise=0.001)``, simulated once a test process (tests/test_ukf.py,
+    tests/test_baselines.py share it): read, never changed, by the tests that take it (a test that alters a
+    shot simulates its own)."""
+    return small_shot("sand_target", noise=0.001)
+
+
+@pytest.fixture(scope="session")
+def sand_track(sand_shot):
+    """``sand_track(method)``: ``run_method(sand_shot, method)`` at the defaults, run once a test process on
+    its first use and kept (the same track several tests scored, each running it again); its arrays are
+    read-only, so a test that would change a track another test reads fails instead."""
+    from magfilter.estimators import run_method
+
+    tracks = {}
+
+    def track(method: str):
+        if method not in tracks:
+            tr = run_method(sand_shot, method)
+            for a in (tr.time, tr.state, tr.covariance, tr.valid):
+                a.setflags(write=False)
+            tracks[method] = tr
+        return tracks[method]
+
+    return track
+
+
 def sand_stop_shot(seed: int, after: int = 800):
     """sand_stop on the eight-sensor layout at 1 % noise, the record cut
     ``after`` samples after the true stop (short runs); returns the shot, the

@@ -31,9 +31,8 @@ def test_pointwise_noise_free_well_under_a_millimetre(manoeuvre, pointwise_track
     assert not pointwise_track.valid[far].any()
 
 
-def test_pointwise_covariance_is_honest_with_noise():
-    shot = small_shot("sand_target", noise=0.001)
-    tr = run_method(shot, "pointwise")
+def test_pointwise_covariance_is_honest_with_noise(sand_shot, sand_track):
+    shot, tr = sand_shot, sand_track("pointwise")
     ok = tr.valid & inside_box(shot)
     e = tr.state[ok, :3] - shot.truth[ok, :3]
     z = e / np.sqrt(np.einsum("nii->ni", tr.covariance[ok, :3, :3]))

@@ -112,20 +112,20 @@ def test_streaming_tracker_equals_the_batch_filter():
 
 
 @pytest.fixture(scope="module")
-def sand():
-    return small_shot("sand_target", noise=0.001)
+def sand(sand_shot):
+    return sand_shot
 
 
-def test_ukf_and_rts_beat_pointwise_inside_the_array(sand):
+def test_ukf_and_rts_beat_pointwise_inside_the_array(sand, sand_track):
     box = inside_box(sand)
-    f, _ = position_rmse(run_method(sand, "ukf"), sand, box)
-    s, n = position_rmse(run_method(sand, "rts"), sand, box)
-    p, _ = position_rmse(run_method(sand, "pointwise"), sand, box)
+    f, _ = position_rmse(sand_track("ukf"), sand, box)
+    s, n = position_rmse(sand_track("rts"), sand, box)
+    p, _ = position_rmse(sand_track("pointwise"), sand, box)
     assert n == box.sum()
     assert s < f < p and s < 0.5 * p
 
 
-def test_dead_and_spiky_channels_are_masked_and_reported(sand):
+def test_dead_and_spiky_channels_are_masked_and_reported(sand, sand_track):
     shot = small_shot("sand_target", noise=0.001)
     rng = np.random.default_rng(5)
     spikes = rng.choice(np.flatnonzero(inside_box(shot)), 8, replace=False)
@@ -133,7 +133,7 @@ def test_dead_and_spiky_channels_are_masked_and_reported(sand):
     shot.voltage[400:450, 11] = np.nan
     tr = run_method(shot, "rts")
     assert "s2y:spikes 8" in tr.info["channels_masked"] and "s3z:missing 50" in tr.info["channels_masked"]
-    clean, _ = position_rmse(run_method(sand, "rts"), sand, inside_box(sand))
+    clean, _ = position_rmse(sand_track("rts"), sand, inside_box(sand))
     dirty, _ = position_rmse(tr, shot, inside_box(shot))
     assert dirty < 1.5 * clean
 
