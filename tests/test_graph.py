@@ -76,13 +76,13 @@ def test_batch_graph_equals_rts_on_a_linear_gaussian_model():
 
 
 @pytest.fixture(scope="module")
-def sand():
-    return small_shot("sand_target", noise=0.001)
+def sand(sand_shot):
+    return sand_shot
 
 
 @pytest.fixture(scope="module")
-def sand_rts(sand):
-    return run_method(sand, "rts")
+def sand_rts(sand_track):
+    return sand_track("rts")
 
 
 @pytest.fixture(scope="module")
