@@ -2047,6 +2047,17 @@ def score_null(model: _Model, graph: gtsam.NonlinearFactorGraph, values: gtsam.V
     test's multipole graph); ``model`` and ``tmodel`` (the two graphs'
     voltage models) are left as they were.
 
+    Each draw's robust and model-error weights are taken once, from its own
+    residuals at ``values`` (``reweight``), and held through its solve: a
+    weighted least-squares problem, a few Gauss-Newton steps.  Refreshed at
+    every step (as the shot's own solve does) the weights made each draw a
+    fixed-point iteration that crept where the model-error floor dominates
+    the noise (complex_manoeuvre started late, noise-free: 24-30 iterations,
+    13.7 s CPU a draw, against 5.2 s held); on the finite-body shots where
+    the null decides, held and refreshed draws differ by 0.14 in the score
+    and give the same choice (``benchmarks/results/hard_records_notes.md``,
+    session 17).
+
     Returns
     -------
     (draws, 2) array
@@ -2069,9 +2080,9 @@ def score_null(model: _Model, graph: gtsam.NonlinearFactorGraph, values: gtsam.V
     try:
         for d in range(draws):
             model.z = tmodel.z = zhat + sd * rng.standard_normal(zhat.shape)
-            model.weights[:] = saved[1]
             try:
-                vd, _ = optimise(graph, gtsam.Values(values), keys, reweight, max_iterations)
+                reweight(values)
+                vd, _ = optimise(graph, gtsam.Values(values), keys, None, max_iterations)
                 tv = gtsam.Values(vd)
                 tv.insert(SHAPE, np.zeros(tmodel.n_shape))
                 tmodel.weights = model.weights.copy()
