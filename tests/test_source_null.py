@@ -161,3 +161,55 @@ def test_the_graph_measures_the_null_and_keeps_a_point_dipole(seed16_graph):
     assert info["auto_source_null_p"] > 1.0 - TEST_PROBABILITY
     assert info["source_model"] == "dipole" and "shape_c3" not in info
     assert "parametric-bootstrap null" in info["auto_source_model"]
+
+
+def test_each_null_draw_takes_its_weights_once_and_holds_them_through_its_solve(monkeypatch):
+    """``graph.score_null``: each draw's robust / model-error weights come from
+    its own residuals at the dipole's solution (``reweight`` called once, on
+    the draw's data) and the solve holds them (``optimise`` without
+    ``reweight``): refreshed at every step, the draws crept as a fixed-point
+    iteration where the model-error floor dominates the noise (a late
+    noise-free complex_manoeuvre: 24-30 iterations a draw).  The shot's data
+    and weights are put back afterwards."""
+    import gtsam
+
+    n, c, draws = 4, 3, 5
+
+    class Model:
+        calibrate = gains = False
+        model_error = 0.01
+        n_shape = 2
+
+        def __init__(self):
+            self.z = np.arange(n * c, dtype=float).reshape(n, c)
+            self.weights = np.full((n, c), 0.5)
+
+        def predict(self, k, x, jac):
+            return x[:c].copy(), None
+
+    model, tmodel = Model(), Model()
+    z0, w0 = model.z.copy(), model.weights.copy()
+    values = gtsam.Values()
+    for k in range(n):
+        values.insert(graph_mod.X(k), np.full(12, float(k + 1)))
+    seen, solves = [], []
+
+    def reweight(v):
+        seen.append(model.z.copy())
+        model.weights[:] = 1.0
+        return 0
+
+    def optimise(graph, v, keys, rw=None, max_iterations=30, *args, **kw):
+        solves.append((rw, model.weights.copy()))
+        return v, {}
+
+    monkeypatch.setattr(graph_mod, "optimise", optimise)
+    monkeypatch.setattr(graph_mod, "score_test", lambda g, v: ("dipole", {
+        "auto_source_score": 1.0, "auto_source_shape_c3": 0.5, "auto_source_shape_c3_std": 1.0}))
+    out = graph_mod.score_null(model, None, values, [], reweight, tmodel, None, 0, n, 30, draws)
+    assert out.shape == (draws, 2) and np.all(out == [1.0, 0.5])
+    assert len(seen) == draws and len(solves) == draws
+    assert all(rw is None and np.all(w == 1.0) for rw, w in solves)
+    # each reweight saw its own draw: the dipole's prediction plus noise, not the shot's data
+    assert all(not np.array_equal(s, z0) for s in seen) and not np.array_equal(seen[0], seen[1])
+    assert np.array_equal(model.z, z0) and np.array_equal(model.weights, w0)
