@@ -122,6 +122,27 @@ def _watch_gls() -> list:
     return seen
 
 
+def _watch_sandwich() -> list:
+    """Record, for every call of ``mechanics.noise_sandwich`` from here on,
+    the posterior's stds it replaces (c0, c2, entry speed, the law's depth;
+    inflated by the posterior fit's chi2/dof where above one, as
+    :func:`magfilter.mechanics.drag_law` did before session 17)."""
+    seen: list = []
+    fn = mech.noise_sandwich
+
+    def watched(chain, idx, u, t, s, cov, t0, theta, cov_theta):
+        res = s - mech.poncelet_speed(t, t0, *theta)
+        infl = max(1.0, float(res @ np.linalg.solve(cov, res)) / max(t.size - 3, 1))
+        cth = cov_theta * infl
+        sd = np.sqrt(np.diag(cth))
+        seen.append({"c0_std_posterior": sd[1], "c2_std_posterior": sd[2], "entry_speed_std_posterior": sd[0],
+                     "penetration_depth_std_posterior": mech.penetration_depth(theta, cth)[1]})
+        return fn(chain, idx, u, t, s, cov, t0, theta, cov_theta)
+
+    mech.noise_sandwich = watched
+    return seen
+
+
 def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, variants: bool) -> list[dict]:
     sc = load_scenario(scenario)
     shot = simulate(sc, load_layout(layout), noise=noise, seed=seed)
@@ -131,6 +152,8 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
     for method in methods:
         t0 = time.perf_counter()
         seen = _watch_gls()
+        plain_sandwich = mech.noise_sandwich
+        sandwich = _watch_sandwich()
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -138,6 +161,7 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
                 tr = run_method(shot, base, cfg, progress=False)
         finally:
             mech.gls_fit = fit
+            mech.noise_sandwich = plain_sandwich
         row = {"scenario": scenario, "layout": layout, "noise": noise, "seed": seed, "method": method,
                "seconds": time.perf_counter() - t0}
         row["q_dipole"] = float(tr.info.get("q_dipole", np.nan))
@@ -152,6 +176,10 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
             if m and key in m:
                 row[key], row[key + "_std"], row[key + "_truth"] = m[key], m[key + "_std"], truth[key]
         if m:
+            row.update({key: m[key] for key in ("chi2_dof_noise", "law_covariance", "track_depth_covariance")
+                        if key in m})
+            if sandwich and m.get("law_covariance", "").startswith("the measurement noise"):
+                row.update(sandwich[-1])        # the track's own fit is the last call
             row.update({"c0_c2_corr": m["c0_c2_corr"], "chi2_dof": m["chi2_dof"], "samples": m["samples"],
                         "entry_speed_track": m["entry_speed_track"], "entry_speed_track_std": m["entry_speed_track_std"],
                         "entry_speed_track_truth": truth["entry_speed"],
@@ -167,6 +195,9 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
                        last_sample_depth_truth=truth["penetration_depth"])
             depth, depth_std = mech.track_depth(tr, sc.entry_x)
             row.update(track_depth=depth, track_depth_std=depth_std, track_depth_truth=truth["penetration_depth"])
+            if m and np.isfinite(m.get("track_depth_std", np.nan)):
+                # /mechanics' std (the measurement noise's where the chain has it), the posterior's apart
+                row.update(track_depth_std=m["track_depth_std"], track_depth_std_posterior=depth_std)
         rows.append(row)
     if variants:
         cfg = load_config()
@@ -276,29 +307,35 @@ COVER_KEYS = ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth", "tra
 the track's last valid x from the entry plane whether at rest or not."""
 
 
-def coverage(rows: list[dict]) -> str:
+def coverage(rows: list[dict], suffix: str = "", keys: tuple = COVER_KEYS) -> str:
     """Per cell and method: the 95 % intervals' coverage of c0, c2, the entry
     and exit speed, the law's depth and the track's depths (:data:`COVER_KEYS`), as hits / shots
     with Wilson's 95 % interval of the coverage, and the z RMS (1 for honest
-    stds)."""
+    stds).  ``suffix``: the stds of key ``KEY + "_std" + suffix`` (``"_posterior"``:
+    the smoother's posterior's, where the rows carry the measurement noise's)."""
     groups: dict = {}
     for r in rows:
         if "," not in r["method"]:
             groups.setdefault((r["scenario"], r["layout"], r["noise"], r["method"]), []).append(r)
-    out = ["| scenario | layout | noise | method | seeds | " + " | ".join(COVER_KEYS) + " |",
-           "|---|---|---|---|---|" + "---|" * len(COVER_KEYS)]
+    out = ["| scenario | layout | noise | method | seeds | " + " | ".join(keys) + " |",
+           "|---|---|---|---|---|" + "---|" * len(keys)]
     for (scn, lay, noise, meth), g in sorted(groups.items()):
         seeds = sorted({r["seed"] for r in g})
         cells = []
-        for key in COVER_KEYS:
+        for key in keys:
+            def std(r: dict) -> float:
+                # the suffixed std where the row has it, else the row's own
+                return r.get(key + "_std" + suffix, r.get(key + "_std", 0))
+
             ok = [r for r in g if np.isfinite(r.get(key, np.nan)) and np.isfinite(r.get(key + "_truth", np.nan))
-                  and r.get(key + "_std", 0) > 0]
+                  and std(r) > 0]
             if not ok:
                 cells.append("-")
                 continue
-            hit = sum(abs(r[key] - r[key + "_truth"]) <= 1.96 * r[key + "_std"] for r in ok)
+            z = np.array([(r[key] - r[key + "_truth"]) / std(r) for r in ok])
+            hit = int(np.sum(np.abs(z) <= 1.96))
             lo, hi = wilson(hit, len(ok))
-            cells.append(f"{hit}/{len(ok)} ({100 * lo:.0f}-{100 * hi:.0f} %), z RMS {_zrms(ok, key)}")
+            cells.append(f"{hit}/{len(ok)} ({100 * lo:.0f}-{100 * hi:.0f} %), z RMS {np.sqrt(np.mean(z ** 2)):.2f}")
         out.append(f"| {scn} | {lay} | {noise:g} | {meth} | {seeds[0]}-{seeds[-1]} ({len(seeds)}) | "
                    + " | ".join(cells) + " |")
     return "\n".join(out)
@@ -444,6 +481,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.out:
                 Path(args.out).with_suffix(".json").write_text(json.dumps(rows, indent=1, default=float))
     text = table(rows) + "\n\n### Coverage with Wilson's 95 % interval (hits / shots)\n\n" + coverage(rows)
+    post = ("c0", "c2", "entry_speed", "penetration_depth", "track_depth")
+    if any(r.get(k + "_std_posterior") is not None for r in rows for k in post):
+        text += ("\n\nThe same shots with the smoother's posterior's stds (the law's fit before session 17; "
+                 "a row without them has the posterior's already):\n\n" + coverage(rows, "_posterior", post))
     if args.before:
         keep = {m for m in args.before_methods.split(",") if m}
         before = [r for f in args.before for r in _load(f)
