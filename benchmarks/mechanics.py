@@ -112,11 +112,11 @@ def _watch_gls() -> list:
     seen: list = []
     fit = mech.gls_fit
 
-    def watched(t, s, cov, t0, theta0):
+    def watched(t, s, cov, t0, theta0, **kw):
         sd = np.sqrt(np.diag(cov))
         w = np.linalg.eigvalsh(0.5 * (cov + cov.T) / np.outer(sd, sd))
         seen.append((float(w[0]), float(w[-1])))
-        return fit(t, s, cov, t0, theta0)
+        return fit(t, s, cov, t0, theta0, **kw)
 
     mech.gls_fit = watched
     return seen

@@ -850,7 +850,7 @@ def _correlation_cholesky(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.linalg.cholesky(corr + 2 * PD_TOLERANCE * w[-1] * np.eye(len(sc))), sc
 
 
-def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np.ndarray
+def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np.ndarray, nonneg: bool = False
             ) -> tuple[np.ndarray, np.ndarray, float]:
     """Generalised least squares of speeds on the Poncelet law.
 
@@ -860,6 +860,11 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
     cov : (M, M) array, the speeds' joint covariance
     t0 : float, the reference time (entry)
     theta0 : (3,) array, starting ``(v0, c0, c2)``
+    nonneg : bool
+        Constrain ``c0, c2 >= 0`` (a bounded trust-region solve; the
+        covariance is then the curvature's at the solution, a bound's
+        included): the graph's drag-law start where the free fit is not
+        physical (:func:`magfilter.estimators.graph._drag_setup`).
 
     Returns
     -------
@@ -903,7 +908,11 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
         pred = poncelet_speed(t, t0, th[0], th[1], th[2])
         return white(np.minimum(np.nan_to_num(pred, nan=ceiling, posinf=ceiling), ceiling) - s)
 
-    sol = least_squares(res, theta0 / unit, method="lm", x_scale="jac")
+    if nonneg:
+        q0 = np.r_[theta0[0], max(theta0[1], 0.0), max(theta0[2], 0.0)] / unit
+        sol = least_squares(res, q0, method="trf", x_scale="jac", bounds=([-np.inf, 0.0, 0.0], np.inf))
+    else:
+        sol = least_squares(res, theta0 / unit, method="lm", x_scale="jac")
     theta = sol.x * unit
     # the whitened Jacobian at the solution by central differences (the
     # solver's returned one gave c0 +- 4e-5 m/s^2 where these give +- 5e5:
@@ -1118,9 +1127,10 @@ LAW_MIN_SAMPLES = 8
 chain's first contiguous run)."""
 
 
-def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float
-             ) -> dict | None:
-    """Poncelet's law over the samples between the planes (module docstring).
+def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
+             nonneg: bool = False) -> dict | None:
+    """Poncelet's law over the samples between the planes (module docstring);
+    ``nonneg``: with ``c0, c2 >= 0`` (:func:`gls_fit`).
 
     Returns
     -------
@@ -1181,7 +1191,8 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
         if gap > span:
             raise UndeterminedLaw(f"the fitted samples begin {1e3 * gap:.3g} ms after the entry crossing and span "
                                   f"{1e3 * span:.3g} ms: the entry speed would be extrapolated")
-        theta, cth, chi2 = gls_fit(chain.time[idx], sp[idx], cov, ent["time"], np.array([ent["speed"], c0s, c2s]))
+        theta, cth, chi2 = gls_fit(chain.time[idx], sp[idx], cov, ent["time"], np.array([ent["speed"], c0s, c2s]),
+                                   **({"nonneg": True} if nonneg else {}))
     except RefusedFit as err:
         # no law to report: every value of it NaN (not the start, which looked
         # like an estimate), and the reason in fit_status

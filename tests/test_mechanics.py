@@ -187,6 +187,64 @@ def test_backward_extension_chain_equals_the_dense_error_covariance():
     assert not mech.rts_chain(fwd, times, x, p).ok[:k0].any()
 
 
+def test_noise_covariance_is_the_dense_error_covariance_without_process_noise():
+    """On a path without process noise (a simulated shot follows its law
+    exactly) the smoothed estimates' errors come from the measurement noise
+    and the prior alone: their covariance is ``P (Lambda_prior + H^T R^-1 H)
+    P`` of the dense problem (``P`` the posterior), narrower than ``P``,
+    which also carries the white acceleration (``P Lambda_motion P``).
+    ``mechanics.noise_covariance`` (the speeds along ``u``) and
+    ``noise_marginal`` (one sample) give it from the RTS pass's filter
+    covariances and gains; before session 17 the drag law's covariance was
+    the posterior's (chi2/dof 0.17-0.22 at 1 %, the depth's z RMS 0.3-0.8)."""
+    prob = _linear_problem(n=14, seed=2)
+    times, h, r, x0, p0, qa, qd, z = prob
+    n = times.size
+    run, sx, sp = _kalman(*prob)
+    _, cov, _ = _dense_posterior(*prob)
+    noise_info = np.zeros_like(cov)
+    noise_info[:12, :12] = np.linalg.inv(p0)
+    for k in range(n):
+        noise_info[12 * k:12 * k + 12, 12 * k:12 * k + 12] += h.T @ np.linalg.inv(r) @ h
+    ref = cov @ noise_info @ cov
+    chain = mech.rts_chain(run, times, sx, sp)
+    lo, hi = 3, 11
+    u = np.random.default_rng(1).standard_normal((hi - lo + 1, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    pick = np.zeros((hi - lo + 1, 12 * n))
+    for a, k in enumerate(range(lo, hi + 1)):
+        pick[a, 12 * k + 3:12 * k + 6] = u[a]
+    want = pick @ ref @ pick.T
+    np.testing.assert_allclose(mech.noise_covariance(chain, lo, hi, u), want, rtol=1e-8, atol=1e-10 * want.max())
+    assert np.all(np.diag(want) < 0.6 * np.diag(pick @ cov @ pick.T))     # the process noise's part is not small
+    np.testing.assert_allclose(mech.noise_marginal(chain, 9), ref[108:120, 108:120], rtol=1e-8,
+                               atol=1e-10 * np.abs(ref[108:120, 108:120]).max())
+    assert chain.noise_run(0, n - 1)
+    tailed = mech.with_tail(chain, mech.rts_chain(run, times, sx, sp), 10, n)
+    assert tailed.noise_run(0, 9) and not tailed.noise_run(0, 10)     # the tail's samples are another pass's
+
+
+def test_drag_law_takes_the_measurement_noise_covariance(monkeypatch):
+    """Where the chain carries the RTS pass's filter covariances, the drag
+    law's covariance is the sandwich about the measurement noise's
+    covariance of the speeds (``noise_sandwich``): with that covariance a
+    quarter of the posterior's, every std of the law and the law's depth is
+    half the posterior's, and ``law_covariance`` says which."""
+    c0, c2 = 1e5, 0.6
+    chain, a, valid = _stop_chain(c0, c2)
+    plain = mech.drag_law(chain, a, valid, -0.45, 0.95)
+    assert plain["law_covariance"] == "the smoother's posterior"
+    lag = np.abs(np.subtract.outer(np.arange(600), np.arange(600)))
+    monkeypatch.setattr(mech, "noise_covariance",
+                        lambda ch, lo, hi, u: 0.25 * 0.2 ** 2 * 0.9 ** lag[: hi - lo + 1, : hi - lo + 1])
+    chain.noise, chain.noise_ok = (None, None, None, 0), np.ones(chain.time.size, bool)
+    got = mech.drag_law(chain, a, valid, -0.45, 0.95)
+    assert got["law_covariance"].startswith("the measurement noise")
+    for key in ("c0_std", "c2_std", "entry_speed_std", "penetration_depth_std"):
+        assert got[key] == pytest.approx(0.5 * plain[key], rel=1e-6), key
+    assert got["c2"] == plain["c2"] and got["penetration_depth"] == plain["penetration_depth"]
+
+
 def test_information_chain_equals_the_dense_inverse():
     prob = _linear_problem(seed=3)
     _, cov, info = _dense_posterior(*prob)
@@ -877,3 +935,42 @@ def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
     assert m["penetration_depth_std"] > only_speed
     assert abs(m["penetration_depth"] - truth) < 3 * m["penetration_depth_std"]
     assert m["penetration_depth_std"] < 0.02
+
+
+def test_graph_refuses_a_non_physical_drag_start():
+    """The graph's drag variable starts from the RTS fit of the law
+    (``graph._drag_setup``); a fit with c2 < 0 (seen on sand_target late 1 %
+    all, seed 0: c0 = 2.9e5, c2 = -0.424) or c0 negative beyond its std is
+    no physical start: the fit is made again with c0, c2 >= 0 and
+    ``auto_drag_model`` says so.  Here the speeds follow c0 = 3e5 m/s^2,
+    c2 = -0.2 1/m (a law that still decelerates at these speeds): the free
+    fit finds it, the start is the bounded fit's (c2 at its bound 0)."""
+    from types import SimpleNamespace
+
+    from magfilter.estimators.graph import _drag_setup, physical_drag_start
+
+    dt, c0, c2, entry, exit_ = 4e-5, 3e5, -0.2, -0.45, 0.45
+    n = 120
+    x, v = np.empty(n), np.empty(n)
+    x[0], v[0] = -1.3, 1000.0
+    for k in range(n - 1):
+        xk, vk = x[k], v[k]
+        for _ in range(100):
+            a = -(c0 + c2 * vk ** 2) if entry < xk < exit_ else 0.0
+            xk, vk = xk + vk * dt / 100, vk + a * dt / 100
+        x[k + 1], v[k + 1] = xk, vk
+    xs = np.zeros((n, 12))
+    xs[:, 0], xs[:, 3], xs[:, 6] = x, v, 2.0
+    ps = np.broadcast_to(np.eye(12) * 1e-8, (n, 12, 12)).copy()
+    run = SimpleNamespace(k0=n - 1, p=ps, p_prior=ps * 2.0, consider=None)
+    shot = SimpleNamespace(entry_x=entry, exit_x=exit_, n_samples=n, time=np.arange(n) * dt)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        frac, start, info = _drag_setup(shot, run, xs, ps, 0, n, back_gain=np.zeros((n - 1, 12, 12)))
+    assert frac is not None, info
+    text = info["auto_drag_model"]
+    assert "c2 = -0.2" in text and "is not physical, refused" in text and "with c0, c2 >= 0" in text, text
+    assert start[1] >= 0.0 and start[0] > 0.0, text
+    assert physical_drag_start({"c0": start[0], "c0_std": 0.0, "c2": start[1]})
+    assert not physical_drag_start({"c0": -3.0, "c0_std": 1.0, "c2": 0.5})
+    assert physical_drag_start({"c0": -0.5, "c0_std": 1.0, "c2": 0.5})     # negative within its std

@@ -1815,6 +1815,17 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     if through_only and law["stopped_inside"]:
         return None, None, {"auto_drag_model": "none (the RTS track stops inside the target: the law is "
                                                "fitted to the smoothed speeds instead)", "stops": True}
+    refused = ""
+    if not physical_drag_start(law):
+        # a start outside the physical region (c2 < 0, or c0 negative beyond its std: sand_target late 1 %
+        # all, seed 0, c0 = 2.9e5, c2 = -0.424): the fit again with c0, c2 >= 0
+        free = (f"the free fit's c0 = {law['c0']:.4g} +- {law['c0_std']:.2g}, c2 = {law['c2']:.4g} +- "
+                f"{law['c2_std']:.2g} is not physical")
+        law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x, nonneg=True)
+        if law is None or law["fit_status"] != "ok":
+            return None, None, {"auto_drag_model": f"none ({free}; with c0, c2 >= 0: "
+                                                   f"{'no law' if law is None else law['fit_status']})"}
+        refused = f"; with c0, c2 >= 0: {free}, refused"
     speed = np.linalg.norm(xs[:, 3:6], axis=1)
     frac = inside_fractions(xs[:, 0], speed, shot.entry_x, shot.exit_x, DRAG_MIN_SPEED)
     frac[: max(first, 0)] = 0.0
@@ -1828,7 +1839,16 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     return frac, start, {"auto_drag_model": f"poncelet inside the target ({int((frac > 0).sum())} intervals; "
                                             f"start c0 = {start[0]:.4g} +- {law['c0_std']:.2g}, "
                                             f"c2 = {start[1]:.4g} +- {law['c2_std']:.2g} "
-                                            f"(correlation {law['c0_c2_corr']:.3f}) " + why + ")"}
+                                            f"(correlation {law['c0_c2_corr']:.3f}) " + why + refused + ")"}
+
+
+def physical_drag_start(law: dict) -> bool:
+    """Whether a fitted Poncelet law (:func:`magfilter.mechanics.drag_law`'s
+    dict) is a physical start for the graph's drag variable: ``c2 >= 0``
+    and ``c0`` not negative beyond its std (a granular bed's static
+    resistance cannot pull the projectile forward; a small negative c0
+    within its std is the fit's noise about zero)."""
+    return bool(law["c2"] >= 0.0 and law["c0"] + law["c0_std"] >= 0.0)
 
 
 DRAG_MIN_SPEED = 10.0
