@@ -451,7 +451,11 @@ def main(argv: list[str] | None = None) -> int:
                    "(default: all): to pair them with a run of fewer seeds")
     p.add_argument("--rest-kept", type=float, default=None, help="ms the rest model keeps moving after the track "
                    "comes to rest (trajectory.REST_KEPT, default its value); the methods are then named METHOD-keptXms")
+    p.add_argument("--law-covariance", default="noise", choices=("noise", "posterior"),
+                   help="mechanics.LAW_COVARIANCE for the run (default noise: the rows then carry both the measurement "
+                        "noise's stds and the posterior's, *_std_posterior)")
     args = p.parse_args(argv)
+    mech.LAW_COVARIANCE = args.law_covariance
     if args.rest_kept is not None:
         trajectory.REST_KEPT = 1e-3 * args.rest_kept
     if args.rows:

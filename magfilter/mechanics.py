@@ -1122,6 +1122,21 @@ def noise_sandwich(chain: Chain, idx: np.ndarray, u: np.ndarray, t: np.ndarray, 
     return 0.5 * (out + out.T), float(res @ cho_solve(fn, res))
 
 
+LAW_COVARIANCE = "posterior"
+"""The drag law's parameter covariance and the track depth's std:
+``"posterior"`` (the smoother's joint posterior of the speeds, the GLS's
+``(J^T C^-1 J)^-1`` inflated by its chi2/dof where above one) or
+``"noise"`` (the measurement noise's alone, :func:`noise_sandwich` and
+:func:`noise_marginal`, inflated by the fit's chi2/dof under that
+covariance where above one).  Session 17 (benchmarks/results/mechanics.md)
+measured both on the same shots: under the measurement noise's covariance
+the fit's chi2/dof is 0.92-1.16 where the posterior's is 0.15-0.27 (the
+process noise is what the residuals lack), but the stds of c0, c2, the
+entry speed and both depths move by -14 .. +13 %, no nearer the truth's
+scatter (the depths' z RMS stays 0.5-0.9): not the depth's over-width, so
+the default stays the posterior's."""
+
+
 LAW_MIN_SAMPLES = 8
 """The fewest samples inside the target the drag law is fitted on (the
 chain's first contiguous run)."""
@@ -1202,7 +1217,7 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     dof = max(m - 3, 1)
     infl = max(1.0, chi2 / dof) if np.isfinite(chi2) else 1.0
     source, chi2_noise = "the smoother's posterior", np.nan
-    if status == "ok" and chain.noise_run(int(idx[0]), int(idx[-1])):
+    if LAW_COVARIANCE == "noise" and status == "ok" and chain.noise_run(int(idx[0]), int(idx[-1])):
         got = noise_sandwich(chain, idx, u, chain.time[idx], sp[idx], cov, ent["time"], theta, cth)
         if isinstance(got, str):
             source += f" ({got})"
@@ -1300,7 +1315,8 @@ def attach(track: Track, shot: Shot, chain: Chain,
                                                             if mech["stopped_inside"] else (np.nan, np.nan))
             mech["track_depth_covariance"] = "the smoother's posterior"
             last = int(np.flatnonzero(valid)[-1]) if valid.any() else -1
-            if np.isfinite(mech["track_depth"]) and last >= 0 and chain.noise_run(last, last):
+            if (LAW_COVARIANCE == "noise" and np.isfinite(mech["track_depth"]) and last >= 0
+                    and chain.noise_run(last, last)):
                 # the measurement noise's error of the held position (noise_covariance)
                 mech["track_depth_std"] = float(np.sqrt(max(noise_marginal(chain, last)[0, 0], 0.0)))
                 mech["track_depth_covariance"] = "the measurement noise's"

@@ -225,15 +225,17 @@ def test_noise_covariance_is_the_dense_error_covariance_without_process_noise():
 
 
 def test_drag_law_takes_the_measurement_noise_covariance(monkeypatch):
-    """Where the chain carries the RTS pass's filter covariances, the drag
-    law's covariance is the sandwich about the measurement noise's
-    covariance of the speeds (``noise_sandwich``): with that covariance a
+    """With ``LAW_COVARIANCE = "noise"`` and a chain that carries the RTS
+    pass's filter covariances, the drag law's covariance is the sandwich
+    about the measurement noise's covariance of the speeds
+    (``noise_sandwich``): with that covariance a
     quarter of the posterior's, every std of the law and the law's depth is
     half the posterior's, and ``law_covariance`` says which."""
     c0, c2 = 1e5, 0.6
     chain, a, valid = _stop_chain(c0, c2)
     plain = mech.drag_law(chain, a, valid, -0.45, 0.95)
     assert plain["law_covariance"] == "the smoother's posterior"
+    monkeypatch.setattr(mech, "LAW_COVARIANCE", "noise")
     lag = np.abs(np.subtract.outer(np.arange(600), np.arange(600)))
     monkeypatch.setattr(mech, "noise_covariance",
                         lambda ch, lo, hi, u: 0.25 * 0.2 ** 2 * 0.9 ** lag[: hi - lo + 1, : hi - lo + 1])
