@@ -1129,12 +1129,16 @@ LAW_COVARIANCE = "posterior"
 ``"noise"`` (the measurement noise's alone, :func:`noise_sandwich` and
 :func:`noise_marginal`, inflated by the fit's chi2/dof under that
 covariance where above one).  Session 17 (benchmarks/results/mechanics.md)
-measured both on the same shots: under the measurement noise's covariance
-the fit's chi2/dof is 0.92-1.16 where the posterior's is 0.15-0.27 (the
-process noise is what the residuals lack), but the stds of c0, c2, the
-entry speed and both depths move by -14 .. +13 %, no nearer the truth's
-scatter (the depths' z RMS stays 0.5-0.9): not the depth's over-width, so
-the default stays the posterior's."""
+measured both on the same 70 rts shots (sand_stop, sand_poncelet): under
+the measurement noise's covariance the fit's chi2/dof has median
+0.96-1.00 where the posterior's is 0.10-0.21 at 1 % (the process noise is
+what the residuals lack), but at 1 % the stds of c0, c2, the entry speed
+and the law's depth move by -10 .. +5 % only, the depths' z RMS stays
+below 1 and c0, c2 on sand_poncelet eight under-cover more (z RMS 1.63 ->
+1.77); at 0.1 % the law's depth narrows by 24-38 % (z RMS 0.35-0.44 ->
+0.56-0.59) while the held position's std widens up to 4x (the recursion's
+linear identities do not hold there).  Not the depth's over-width, so the
+default stays the posterior's."""
 
 
 LAW_MIN_SAMPLES = 8
