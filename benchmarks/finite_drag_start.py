@@ -14,11 +14,14 @@ filter's start gives none).  The "c2 (start)" column is the drag variable's
 start (the RTS chain's fit), the last the graph's setup made.  ``--lever-test``
 runs ``[graph] lever = "test"`` (the lever held at 0 where its Bayes factor
 is below 1, session 16); ``--lever-kept`` patches ``graph._lever_choice`` out
-(with ``--lever-test``: 0034a4d's path, the estimated lever always kept).
+(with ``--lever-test``: 0034a4d's path, the estimated lever always kept);
+``--lever-shape`` runs ``[graph] lever = "shape"`` (the lever's prior from
+the fore-aft coefficient c4, ``graph.lever_shape_prior``, session 17; the
+lever column then adds the prior and c4).
 
 Usage::
 
-    python benchmarks/finite_drag_start.py [--rate 25000] [--seeds 3] [--noise 0.001] [--before] [--lever-test] [--lever-kept] [--no-point]
+    python benchmarks/finite_drag_start.py [--rate 25000] [--seeds 3] [--noise 0.001] [--before] [--lever-test] [--lever-shape] [--lever-kept] [--no-point]
 
 Prints markdown (commit, load, command first).
 """
@@ -51,7 +54,8 @@ def shot_of(rate: float, noise: float, seed: int, magnet: bool):
         return simulate(sc, noise=noise, seed=seed)
 
 
-def row(shot, source: str, before: bool, lever_kept: bool = False, lever_test: bool = False) -> dict:
+def row(shot, source: str, before: bool, lever_kept: bool = False, lever_test: bool = False,
+        lever_shape: bool = False) -> dict:
     """One graph run: error, coverage, the drag law (and its start, from the
     RTS chain), c3, lever, CPU seconds."""
     starts = []
@@ -73,6 +77,8 @@ def row(shot, source: str, before: bool, lever_kept: bool = False, lever_test: b
         cfg = {"model": {"source": source}}
         if lever_test:
             cfg["graph"] = {"lever": "test"}
+        if lever_shape:
+            cfg["graph"] = {"lever": "shape"}
         tr = run_method(shot, "graph", cfg)
         cpu = time.process_time() - t0
     finally:
@@ -88,7 +94,9 @@ def row(shot, source: str, before: bool, lever_kept: bool = False, lever_test: b
             "lever": info.get("lever_offset_m"), "lever_std": info.get("lever_offset_std_m"),
             "lever_free": info.get("lever_free_offset_m", info.get("lever_offset_m")),
             "lever_free_std": info.get("lever_free_offset_std_m", info.get("lever_offset_std_m")),
-            "lever_said": str(info.get("auto_lever", "-")).split(" (")[0].split(":")[0], "cpu": cpu}
+            "lever_said": str(info.get("auto_lever", "-")).split(" (")[0].split(":")[0].split(" under")[0],
+            "prior": info.get("lever_prior_m"), "c4": info.get("shape_c4"), "c4_std": info.get("shape_c4_std"),
+            "cpu": cpu}
 
 
 def fmt(v, spec: str, scale: float = 1.0) -> str:
@@ -103,6 +111,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--before", action="store_true",
                     help="the drag law's chain without the backward extension's gains (fea4647's path)")
     ap.add_argument("--lever-test", action="store_true", help="[graph] lever = \"test\" (session 16)")
+    ap.add_argument("--lever-shape", action="store_true",
+                    help="[graph] lever = \"shape\" (the prior from c4, session 17)")
     ap.add_argument("--lever-kept", action="store_true", help="graph._lever_choice patched out (0034a4d's path)")
     ap.add_argument("--no-point", action="store_true", help="skip the point dipole's reference run")
     args = ap.parse_args(argv)
@@ -113,13 +123,16 @@ def main(argv: list[str] | None = None) -> None:
     print("|---|---|---|---|---|---|---|---|")
     for seed in args.seeds:
         ref = None if args.no_point else row(shot_of(args.rate, args.noise, seed, False), "dipole", args.before)
-        m = row(shot_of(args.rate, args.noise, seed, True), "multipole", args.before, args.lever_kept, args.lever_test)
+        m = row(shot_of(args.rate, args.noise, seed, True), "multipole", args.before, args.lever_kept, args.lever_test,
+                args.lever_shape)
+        shape = ("" if m["prior"] is None else f"; final {fmt(m['lever'], '.2f', 1e3)} mm, prior {m['prior'] * 1e3:.2f} mm, c4 {fmt(m['c4'], '.1f', 1e9)} +- "
+                 f"{fmt(m['c4_std'], '.1f', 1e9)} mm^3")
         ratio = "" if ref is None else f" ({m['mm'] / ref['mm']:.2f}x)"
         pt = "-" if ref is None else f"{ref['mm']:.4f} / {ref['cov']:.2f}"
         print(f"| {args.rate / 1e3:g} kHz, {seed} | {pt} | {m['mm']:.4f} / {m['cov']:.2f}{ratio} | "
               f"{m['drag']} | {fmt(m['c0'], '.0f')}, {fmt(m['c2'], '.3f')} ({fmt(m['c2_start'], '.3f')}) | "
               f"{fmt(m['c3'], '.0f', 1e6)} +- {fmt(m['c3_std'], '.0f', 1e6)} | "
-              f"{fmt(m['lever_free'], '.1f', 1e3)} +- {fmt(m['lever_free_std'], '.1f', 1e3)}; {m['lever_said']} | "
+              f"{fmt(m['lever_free'], '.1f', 1e3)} +- {fmt(m['lever_free_std'], '.1f', 1e3)}; {m['lever_said']}{shape} | "
               f"{m['cpu'] + (0.0 if ref is None else ref['cpu']):.0f} |", flush=True)
     print(f"\nload average {os.getloadavg()[0]:.1f} at end")
 

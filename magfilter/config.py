@@ -157,7 +157,7 @@ RANGES: dict[str, tuple] = {
     "graph.drag_q_select": ("likelihood", "fixed"),
     "graph.q_dipole_select": ("auto", "likelihood", "fixed"),
     "graph.q_accel_select": ("fixed", "likelihood", "axis"),
-    "graph.lever": ("estimated", "test"),
+    "graph.lever": ("estimated", "test", "shape"),
     "ukf.q_dipole_select": ("auto", "fixed", "slowing"),
 }
 """Allowed values of the estimator configuration, checked at load time."""

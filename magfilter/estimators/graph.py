@@ -102,6 +102,7 @@ from ..health import channels_of
 from ..measurement import Observations
 from ..models import Q_DIPOLE_POINT_FLOOR, scaled_dynamics, state_scale
 from ..physics import (
+    BORE_DIAMETER,
     ORDER_SCALE,
     SHAPE_PRIOR,
     Measurement,
@@ -445,6 +446,56 @@ def lever_earns_place(drop: float, lever_var: float, prior_std: float = LEVER_PR
     """
     two_log_b = float(drop) - float(np.log(prior_std ** 2 / lever_var)) if lever_var > 0.0 else -np.inf
     return bool(two_log_b > 0.0), two_log_b
+
+
+LEVER_SHAPE_Z = 2.0
+"""How many of its std the fore-aft coefficient ``c_4`` may lie from its
+estimate in :func:`lever_shape_prior` (the asymmetry the data still allow)."""
+
+
+def lever_shape_prior(c3: float, c4: float, c4_std: float, diameter: float = BORE_DIAMETER) -> float:
+    """Prior std (m) of the lever ``d`` from the body's shape (``[graph]
+    lever = "shape"``): the fore-aft asymmetry the data allow,
+    ``(|c_4| + LEVER_SHAPE_Z std(c_4)) / c_3``, at most the body's
+    half-length and :data:`LEVER_PRIOR` (scaled).
+
+    ``d`` is the magnetic centre's offset from the drag law's point.  A body
+    whose magnetisation is fore-aft symmetric about its magnetic centre has
+    ``c_4 = 0`` and (as a uniform body) its magnetic centre at its middle:
+    ``d = 0``.  An asymmetric one (a strong nose) has both: afrl_nosed's two
+    cylinders give ``c_4 / c_3`` = -28 mm about the magnetic centre, 10 mm
+    ahead of the body's middle (:func:`magfilter.physics.cylinders_multipole`).
+    So ``|c_4| / c_3`` (a length: the body's skew) bounds the lever loosely,
+    and where the data determine ``c_4`` near 0 they hold ``d`` near 0
+    (afrl_projectile 0.1 %, where ``d`` alone is undetermined and wanders,
+    finite_magnet.md session 16), while where ``c_4`` is not determined
+    (1 % noise) or clearly not 0 (a nosed body at 0.1 %) ``d`` stays free.
+    The half-length from ``c_3 = h^2 - 3 a^2 / 4`` of a uniform cylinder of
+    radius ``a <= diameter / 2`` (:func:`magfilter.physics.cylinder_multipole`):
+    ``h <= sqrt(c_3 + 3 diameter^2 / 16)``; the lever cannot take the
+    magnetic centre off the body.
+
+    Parameters
+    ----------
+    c3, c4 : float
+        The estimated shape coefficients (m^2, m^3) about the magnetic centre.
+    c4_std : float
+        ``c_4``'s marginal std (m^3).
+    diameter : float
+        The widest body (m; :data:`magfilter.physics.BORE_DIAMETER`).
+
+    Returns
+    -------
+    float
+        The lever's prior std (m), in ``(0, LEVER_PRIOR * LEVER_SCALE]``;
+        :data:`LEVER_PRIOR` scaled where ``c_3 <= 0`` or a figure is not finite.
+    """
+    top = LEVER_PRIOR * LEVER_SCALE
+    if not (np.isfinite(c3) and np.isfinite(c4) and np.isfinite(c4_std)) or c3 <= 0.0:
+        return top
+    half = float(np.sqrt(c3 + 0.1875 * diameter ** 2))
+    skew = (abs(float(c4)) + LEVER_SHAPE_Z * abs(float(c4_std))) / float(c3)
+    return float(max(min(skew, half, top), LEVER_HELD * LEVER_SCALE))
 
 
 WINDOW_MARGIN = 0.1
@@ -1308,6 +1359,11 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         (model, graph, values, keys, reweight, info), said, elimination = _lever_choice(
             setup, (model, graph, values, keys, reweight, info), tuple(qnow), int(gc.max_iterations), progress)
         info.update(said)
+    elif model.lever_window is not None and gc.lever == "shape":
+        # the lever's prior from the body's fore-aft asymmetry (lever_shape_prior)
+        (model, graph, values, keys, reweight, info), said, elimination = _lever_shape_choice(
+            setup, (model, graph, values, keys, reweight, info), tuple(qnow), int(gc.max_iterations), progress)
+        info.update(said)
     elif model.lever_window is not None:
         info["auto_lever"] = "estimated (lever = estimated)"
     info["auto_calibration"] = why
@@ -1560,6 +1616,45 @@ def _lever_choice(setup, current: tuple, q: tuple, max_iterations: int, progress
     said["auto_lever"] = f"held at 0 (the magnetic centre is the drag law's point): estimated it was {what}"
     info = dict(current[5])
     info.update(final_error=inf["final_error"], lever_held_iterations=inf["iterations"])
+    return (m, g, v, kk, rw, info), said, None
+
+
+def _lever_shape_choice(setup, current: tuple, q: tuple, max_iterations: int, progress: bool = False
+                        ) -> tuple[tuple, dict, tuple | None]:
+    """The lever under the prior :func:`lever_shape_prior` of the solution
+    ``current`` (model, graph, values, keys, reweight, info; with the lever
+    under :data:`LEVER_PRIOR`): its ``c_3``, ``c_4`` and ``c_4``'s std; the
+    solution is re-solved from itself under that prior (the same process
+    noise ``q`` and robust weights) where the prior is narrower than
+    :data:`LEVER_PRIOR`.  Returns the solution kept, what the track says
+    (``auto_lever``, ``lever_prior_m``, the estimate under the wide prior
+    ``lever_free_offset_m`` and its std) and ``current``'s linearisation and
+    its QR elimination where ``current`` is kept (else None)."""
+    model, graph, values = current[:3]
+    d = float(values.atVector(LEVER)[0]) * LEVER_SCALE
+    try:
+        lin = graph.linearize(values)
+        elimination = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
+        var = float(marginal(elimination, LEVER)[0, 0]) * LEVER_SCALE ** 2
+        scov = marginal(elimination, SHAPE)
+    except RuntimeError:
+        return current, {"auto_lever": f"estimated, {d * 1e3:.2f} mm (its marginals could not be formed: "
+                                       "no prior from the shape)"}, None
+    c = values.atVector(SHAPE) * SHAPE_SCALE
+    c4_std = float(np.sqrt(max(scov[1, 1], 0.0))) * SHAPE_SCALE[1]
+    prior = lever_shape_prior(float(c[0]), float(c[1]), c4_std)
+    said = {"lever_prior_m": prior, "lever_free_offset_m": d, "lever_free_offset_std_m": float(np.sqrt(var))}
+    what = (f"the shape's prior {prior * 1e3:.3g} mm (c3 {c[0] * 1e6:.4g} mm^2, c4 {c[1] * 1e9:.4g} +- "
+            f"{c4_std * 1e9:.3g} mm^3); under the wide prior {d * 1e3:.2f} +- {np.sqrt(var) * 1e3:.2f} mm")
+    if prior >= LEVER_PRIOR * LEVER_SCALE:
+        said["auto_lever"] = f"estimated: {what}"
+        return current, said, (lin, elimination)
+    m, g, v, kk, rw = setup(model.calibrate, model.gains, model.source, gtsam.Values(values), model.weights, q,
+                            lever_prior=prior / LEVER_SCALE)
+    v, inf = optimise(g, v, kk, None, max_iterations, progress)
+    said["auto_lever"] = f"{float(v.atVector(LEVER)[0]) * LEVER_SCALE * 1e3:.2f} mm under {what}"
+    info = dict(current[5])
+    info.update(final_error=inf["final_error"], lever_shape_iterations=inf["iterations"])
     return (m, g, v, kk, rw, info), said, None
 
 
