@@ -23,12 +23,15 @@ the criterion it was held to (``auto_source_cost_drop``,
   noise draws (``default_rng(777000 + draw)``), to see the score's
   distribution on one motion.
 
+- ``--lever L`` (fm): the graph's ``[graph] lever = L`` (session 17: ``shape``);
+  the rows record the lever's fields and ``shape_c3``, ``shape_c4``.
+
 - ``--screen P``: the graph's bootstrap null runs where the score exceeds
   chi^2's P quantile (``common.SOURCE_NULL_SCREEN``; 0: on every shot, to
   measure its calibration); the last table gives its p-values' rates.
 
 Usage: python benchmarks/source_selection.py pm NOISE START FIRST LAST [--methods rts,graph] [--jsonl FILE]
-       python benchmarks/source_selection.py fm SHOTS NOISES SEEDS [--rate HZ] [--methods rts,graph] [--jsonl FILE]
+       python benchmarks/source_selection.py fm SHOTS NOISES SEEDS [--rate HZ] [--lever L] [--methods rts,graph] [--jsonl FILE]
        python benchmarks/source_selection.py draws NOISE START SEED FIRST LAST [--methods rts,graph] [--jsonl FILE]
 (SHOTS, NOISES, SEEDS comma-separated; prints one line per run and the summary tables; [--screen P] on each)
 """
@@ -61,7 +64,8 @@ KEYS = ("source_model", "auto_source_score", "auto_source_threshold", "auto_sour
         "auto_source_c3_floor_z", "auto_source_null_threshold", "auto_source_null_mean", "auto_source_null_c3_z",
         "auto_source_shape_c3", "auto_source_shape_c3_std",
         "auto_source_null_draws", "auto_source_null_seconds", "auto_source_null_p", "auto_source_null_screen",
-        "auto_source_model")
+        "auto_source_model", "auto_lever", "lever_offset_m", "lever_offset_std_m", "lever_free_offset_m",
+        "lever_free_offset_std_m", "lever_prior_m", "shape_c3", "shape_c4", "shape_c4_std")
 
 
 def _info(tr) -> dict:
@@ -116,9 +120,9 @@ def draw_rows(noise: float, start: float, seed: int, draws: range, methods: list
 
 
 def fm_rows(shots: list[str], noises: list[float], seeds: list[int], methods: list[str],
-            rate: float | None = None):
+            rate: float | None = None, lever: str | None = None):
     """Finite-magnet shots (the size not given): one row per shot, noise, seed and method
-    (``rate``: the scenario's sample rate replaced, Hz)."""
+    (``rate``: the scenario's sample rate replaced, Hz; ``lever``: the graph's ``[graph] lever``)."""
     for name in shots:
         sc = load_scenario(name)
         if rate is not None:
@@ -134,7 +138,11 @@ def fm_rows(shots: list[str], noises: list[float], seeds: list[int], methods: li
                     row = {"kind": "fm", "shot": name, "noise": noise, "seed": seed, "method": m,
                            "rate": sc.sample_rate}
                     try:
-                        tr = run_method(unsized, m, {"model": {"source": "auto"}})
+                        cfg = {"model": {"source": "auto"}}
+                        if lever is not None and m == "graph":
+                            cfg["graph"] = {"lever": lever}
+                            row["lever"] = lever
+                        tr = run_method(unsized, m, cfg)
                     except Exception as err:
                         yield {**row, "failed": str(err)}
                         continue
@@ -216,7 +224,8 @@ def main() -> None:
     else:
         rate = float(args[args.index("--rate") + 1]) if "--rate" in args else None
         gen = fm_rows(args[1].split(","), [float(x) for x in args[2].split(",")],
-                      [int(x) for x in args[3].split(",")], methods, rate)
+                      [int(x) for x in args[3].split(",")], methods, rate,
+                      args[args.index("--lever") + 1] if "--lever" in args else None)
     rows = []
     fh = open(jsonl, "a") if jsonl else None
     com = provenance_commit()
