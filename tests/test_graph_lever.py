@@ -9,6 +9,7 @@ from conftest import small_shot
 
 from magfilter.estimators import graph as G
 from magfilter.estimators import run_method
+from magfilter.physics import cylinder_multipole, cylinders_multipole
 
 ENTRY, EXIT, C2, D = -0.15, 0.15, 0.47, 0.010
 
@@ -219,3 +220,61 @@ def test_lever_test_option_reaches_the_choice(monkeypatch):
     except _Reached:
         pass
     assert calls == [True], calls
+
+
+def test_lever_shape_prior_tells_a_nosed_body_from_a_uniform_one():
+    """``graph.lever_shape_prior`` (``[graph] lever = "shape"``): afrl_nosed's
+    two cylinders (its lever 10 mm, ``c_4`` determined) keep a prior wider
+    than their lever; a uniform 50 x 150 mm body whose ``c_4`` the data put
+    at 0 +- 1e-6 m^3 gets a prior under 1 mm (the data alone knew its lever
+    to 1.9 mm and put it at 4 mm on afrl_projectile 35 kHz, 0.1 %, seed 3);
+    a ``c_4`` not determined (1 % noise) leaves the lever its half-length
+    (the test of session 16 held the nosed 1 % lever at 0: +6-8 %)."""
+    rows = [[0.04, 0.05, 0.03, 0.6], [0.06, 0.04, -0.02, 0.4]]      # afrl_nosed's segments
+    d_true = sum(r[2] * r[3] for r in rows)
+    nosed = cylinders_multipole(rows, 5, d_true)                   # c2 .. c5 about the magnetic centre
+    assert abs(nosed[0]) < 1e-12 and np.isclose(d_true, 0.010)
+    assert G.lever_shape_prior(nosed[1], nosed[2], 2e-6) > 2.0 * d_true
+    uniform = cylinder_multipole(0.15, 0.05, 5)
+    assert G.lever_shape_prior(uniform[1], 0.0, 1e-6) < 1e-3
+    # c4 undetermined: the half-length, sqrt(c3 + 3 D^2 / 16) = 75 mm for the 50 mm-wide body
+    assert np.isclose(G.lever_shape_prior(uniform[1], 0.0, 1e-3), 0.075)
+    assert G.lever_shape_prior(-1e-4, 0.0, 1e-6) == G.LEVER_PRIOR * G.LEVER_SCALE
+
+
+def _with_shape(setup, c: np.ndarray, c_std: np.ndarray):
+    """``setup`` with the shape variable, its data a prior ``c +- c_std``
+    (physical units, c3 .. c7)."""
+    def shaped(*a, **k):
+        model, g, values, keys, rw = setup(*a, **k)
+        g.add(gtsam.PriorFactorVector(G.SHAPE, c / G.SHAPE_SCALE,
+                                      gtsam.noiseModel.Diagonal.Sigmas(c_std / G.SHAPE_SCALE)))
+        if not values.exists(G.SHAPE):
+            values.insert(G.SHAPE, c / G.SHAPE_SCALE)
+        return model, g, values, keys + [(G.SHAPE, G.SHAPE_ORDERS.size)], rw
+
+    return shaped
+
+
+def test_lever_shape_choice_holds_a_symmetric_body_and_frees_a_nosed_one():
+    """``graph._lever_shape_choice`` on the lever graph with positions to
+    1 mm (the lever known to a few mm only, as at 1 % or a low rate): a body
+    whose ``c_4`` is determined near 0 (uniform, true lever 0) has its lever
+    pulled to under a third of the free estimate; a nosed one (``c_4`` of
+    afrl_nosed, true lever 10 mm) keeps it within a tenth of its std."""
+    for d_true, c3, c4 in ((0.0, 5.16e-3, 0.0), (D, 2.0e-3, -5.6e-5)):
+        states, dt = _nosed_motion(d=d_true)
+        c = np.array([c3, c4, 4e-6, 0.0, 0.0])
+        setup = _with_shape(_lever_setup(states, dt, 1e-3), c, np.array([2e-5, 1e-6, 1e-6, 1e-7, 1e-8]))
+        model, g, values, keys, _ = setup(False, False, None)
+        values, info = G.optimise(g, values, keys, max_iterations=30)
+        (_, g2, v2, _, _, info2), said, elim = G._lever_shape_choice(setup, (model, g, values, keys, None, info),
+                                                                      (10.0, 1e6), 30)
+        d_free, d_std = said["lever_free_offset_m"], said["lever_free_offset_std_m"]
+        d_out = float(v2.atVector(G.LEVER)[0]) * G.LEVER_SCALE
+        assert d_std > 1e-3, said
+        if c4 == 0.0:
+            assert said["lever_prior_m"] < 1e-3 and abs(d_out) < abs(d_free) / 3, said
+            assert elim is None and np.isclose(info2["final_error"], g2.error(v2))
+        else:
+            assert said["lever_prior_m"] > 0.02 and abs(d_out - d_free) < 0.1 * d_std, (d_out, said)
