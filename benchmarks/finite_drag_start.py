@@ -17,11 +17,13 @@ is below 1, session 16); ``--lever-kept`` patches ``graph._lever_choice`` out
 (with ``--lever-test``: 0034a4d's path, the estimated lever always kept);
 ``--lever-shape`` runs ``[graph] lever = "shape"`` (the lever's prior from
 the fore-aft coefficient c4, ``graph.lever_shape_prior``, session 17; the
-lever column then adds the prior and c4).
+lever column then adds the prior and c4; the default since session 17);
+``--lever-estimated`` runs ``[graph] lever = "estimated"`` (the prior 0 +- 0.1
+m alone, the default before).
 
 Usage::
 
-    python benchmarks/finite_drag_start.py [--rate 25000] [--seeds 3] [--noise 0.001] [--before] [--lever-test] [--lever-shape] [--lever-kept] [--no-point]
+    python benchmarks/finite_drag_start.py [--rate 25000] [--seeds 3] [--noise 0.001] [--before] [--lever-test] [--lever-shape] [--lever-estimated] [--lever-kept] [--no-point]
 
 Prints markdown (commit, load, command first).
 """
@@ -55,7 +57,7 @@ def shot_of(rate: float, noise: float, seed: int, magnet: bool):
 
 
 def row(shot, source: str, before: bool, lever_kept: bool = False, lever_test: bool = False,
-        lever_shape: bool = False) -> dict:
+        lever_shape: bool = False, lever_estimated: bool = False) -> dict:
     """One graph run: error, coverage, the drag law (and its start, from the
     RTS chain), c3, lever, CPU seconds."""
     starts = []
@@ -79,6 +81,8 @@ def row(shot, source: str, before: bool, lever_kept: bool = False, lever_test: b
             cfg["graph"] = {"lever": "test"}
         if lever_shape:
             cfg["graph"] = {"lever": "shape"}
+        if lever_estimated:
+            cfg["graph"] = {"lever": "estimated"}
         tr = run_method(shot, "graph", cfg)
         cpu = time.process_time() - t0
     finally:
@@ -113,6 +117,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--lever-test", action="store_true", help="[graph] lever = \"test\" (session 16)")
     ap.add_argument("--lever-shape", action="store_true",
                     help="[graph] lever = \"shape\" (the prior from c4, session 17)")
+    ap.add_argument("--lever-estimated", action="store_true",
+                    help="[graph] lever = \"estimated\" (the default before session 17)")
     ap.add_argument("--lever-kept", action="store_true", help="graph._lever_choice patched out (0034a4d's path)")
     ap.add_argument("--no-point", action="store_true", help="skip the point dipole's reference run")
     args = ap.parse_args(argv)
@@ -124,7 +130,7 @@ def main(argv: list[str] | None = None) -> None:
     for seed in args.seeds:
         ref = None if args.no_point else row(shot_of(args.rate, args.noise, seed, False), "dipole", args.before)
         m = row(shot_of(args.rate, args.noise, seed, True), "multipole", args.before, args.lever_kept, args.lever_test,
-                args.lever_shape)
+                args.lever_shape, args.lever_estimated)
         shape = ("" if m["prior"] is None else f"; final {fmt(m['lever'], '.2f', 1e3)} mm, prior {m['prior'] * 1e3:.2f} mm, c4 {fmt(m['c4'], '.1f', 1e9)} +- "
                  f"{fmt(m['c4_std'], '.1f', 1e9)} mm^3")
         ratio = "" if ref is None else f" ({m['mm'] / ref['mm']:.2f}x)"

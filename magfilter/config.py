@@ -384,12 +384,15 @@ class GraphConfig:
                                            "(likelihood: one value for the three axes) or per axis (axis: "
                                            "one value for each of x, y, z); not applied with motion = "
                                            "white_jerk")
-    lever: str = _opt("estimated", "", "a multipole of unknown shape under the drag law: its lever (the "
-                                       "magnetic centre ahead of the drag law's point) estimated, or tested "
-                                       "against 0 by its Bayes factor and held at 0 where that is below 1 "
-                                       "(test: afrl_projectile 35 kHz 0.1 % 1.44x -> 1.09x the point dipole, "
-                                       "afrl_nosed 25 kHz 1 % +6-8 % on two of three seeds, finite_magnet.md "
-                                       "session 16); the track's auto_lever says which")
+    lever: str = _opt("shape", "", "a multipole of unknown shape under the drag law: its lever (the "
+                                   "magnetic centre ahead of the drag law's point) under a prior from the "
+                                   "body's fore-aft asymmetry, 0 +- (|c4| + 2 std c4) / c3 at most the "
+                                   "half-length (shape: graph.lever_shape_prior; afrl 25-100 kHz rows "
+                                   "-4.8..+0.6 %, finite_magnet.md session 17), under 0 +- 0.1 m "
+                                   "(estimated), or tested against 0 by its Bayes factor and held at 0 where "
+                                   "that is below 1 (test: afrl_projectile 35 kHz 0.1 % 1.44x -> 1.09x the "
+                                   "point dipole, afrl_nosed 25 kHz 1 % +6-8 % on two of three seeds, "
+                                   "session 16); the track's auto_lever says which")
     motion: str = _opt("white_accel", "", "motion model: white acceleration, or white jerk (acceleration variables)")
     q_jerk: float = _opt(1e12, "m^2/s^5", "white jerk spectral density (graph.motion = \"white_jerk\")")
 

@@ -25,7 +25,9 @@ does this file):
   and its marginal covariance; where the source is a multipole of unknown
   shape, the tracked magnetic centre need not be the point the drag law
   moves (a nosed body's is ahead of it): one more shot-wide variable, the
-  lever ``d`` (``LEVER``, prior 0 +- 0.1 m), puts that reference point at
+  lever ``d`` (``LEVER``, prior 0 +- 0.1 m, then by default re-solved under
+  the prior from the body's fore-aft asymmetry, :func:`lever_shape_prior`),
+  puts that reference point at
   ``p - d m/|m|``, and inside the target (its planes widened by
   ``WINDOW_MARGIN``) the motion factors and the law's window act on it
   (:func:`_lever_motion_factor`; the track's ``lever_offset_m`` and its
