@@ -27,6 +27,7 @@ import time
 import warnings
 from pathlib import Path
 
+import law_noise
 import numpy as np
 
 from magfilter import mechanics as mech
@@ -123,12 +124,12 @@ def _watch_gls() -> list:
 
 
 def _watch_sandwich() -> list:
-    """Record, for every call of ``mechanics.noise_sandwich`` from here on,
+    """Record, for every call of ``law_noise.noise_sandwich`` from here on,
     the posterior's stds it replaces (c0, c2, entry speed, the law's depth;
     inflated by the posterior fit's chi2/dof where above one, as
     :func:`magfilter.mechanics.drag_law` did before session 17)."""
     seen: list = []
-    fn = mech.noise_sandwich
+    fn = law_noise.noise_sandwich
 
     def watched(chain, idx, u, t, s, cov, t0, theta, cov_theta):
         res = s - mech.poncelet_speed(t, t0, *theta)
@@ -139,7 +140,7 @@ def _watch_sandwich() -> list:
                      "penetration_depth_std_posterior": mech.penetration_depth(theta, cth)[1]})
         return fn(chain, idx, u, t, s, cov, t0, theta, cov_theta)
 
-    mech.noise_sandwich = watched
+    law_noise.noise_sandwich = watched
     return seen
 
 
@@ -152,7 +153,7 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
     for method in methods:
         t0 = time.perf_counter()
         seen = _watch_gls()
-        plain_sandwich = mech.noise_sandwich
+        plain_sandwich = law_noise.noise_sandwich
         sandwich = _watch_sandwich()
         try:
             with warnings.catch_warnings():
@@ -161,7 +162,7 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
                 tr = run_method(shot, base, cfg, progress=False)
         finally:
             mech.gls_fit = fit
-            mech.noise_sandwich = plain_sandwich
+            law_noise.noise_sandwich = plain_sandwich
         row = {"scenario": scenario, "layout": layout, "noise": noise, "seed": seed, "method": method,
                "seconds": time.perf_counter() - t0}
         row["q_dipole"] = float(tr.info.get("q_dipole", np.nan))
@@ -452,10 +453,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rest-kept", type=float, default=None, help="ms the rest model keeps moving after the track "
                    "comes to rest (trajectory.REST_KEPT, default its value); the methods are then named METHOD-keptXms")
     p.add_argument("--law-covariance", default="noise", choices=("noise", "posterior"),
-                   help="mechanics.LAW_COVARIANCE for the run (default noise: the rows then carry both the measurement "
-                        "noise's stds and the posterior's, *_std_posterior)")
+                   help="the drag law's and the track depth's covariance (default noise: law_noise.install(), the "
+                        "measurement noise's alone, and the rows then carry the posterior's too, *_std_posterior; "
+                        "posterior: the library's)")
     args = p.parse_args(argv)
-    mech.LAW_COVARIANCE = args.law_covariance
+    if args.law_covariance == "noise":
+        law_noise.install()
     if args.rest_kept is not None:
         trajectory.REST_KEPT = 1e-3 * args.rest_kept
     if args.rows:

@@ -140,8 +140,9 @@ class Chain:
     noise : tuple, optional
         ``(p_filter, p_prior, gain, k0)`` of the RTS pass the chain comes
         from (its filter's posterior and prior covariances, its own smoother
-        gains and first sample): what :func:`noise_covariance` needs to give
-        the estimates' error covariance under the measurement noise alone.
+        gains and first sample): what the estimates' error covariance under
+        the measurement noise alone is formed from (benchmarks/law_noise.py,
+        session 17's measurement; not used by the library).
     noise_ok : (N,) bool array, optional
         Samples whose estimate is that pass's (False where another pass's
         samples were spliced in: :func:`with_tail`).
@@ -175,12 +176,6 @@ class Chain:
         """Samples ``lo .. hi-1``."""
         return Chain(self.time[lo:hi], self.x[lo:hi], self.p[lo:hi], self.gain[lo:hi - 1], self.ok[lo:hi],
                      None if self.resp is None else self.resp[lo:hi], self.sigma)
-
-    def noise_run(self, lo: int, hi: int) -> bool:
-        """Whether :func:`noise_covariance` covers samples ``lo .. hi`` (both included)."""
-        if self.noise is None or self.noise_ok is None:
-            return False
-        return bool(lo >= int(self.noise[3]) and np.all(self.noise_ok[lo:hi + 1]))
 
 
 def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray,
@@ -302,117 +297,6 @@ def with_tail(chain: Chain, tail: Chain, end: int, stop: int) -> Chain:
     if noise_ok is not None:
         noise_ok[end:] = False           # the tail's estimates are another pass's
     return Chain(chain.time, chain.x, p, gain, ok, resp, chain.sigma, chain.noise, noise_ok)
-
-
-def _scaled_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a^-1 b`` for a covariance ``a``, solved in its own diagonal scale."""
-    sc = np.sqrt(np.abs(np.diag(a))) + 1e-300
-    return np.linalg.solve(a / np.outer(sc, sc), b / sc[:, None]) / sc[:, None]
-
-
-def _noise_parts(chain: Chain, lo: int, hi: int) -> tuple[dict, dict, dict, dict, dict]:
-    """:func:`noise_covariance`'s recursions over samples ``lo .. hi``:
-    ``I - G_k F_k``, ``(A_{k+1} F_k)^T``, ``Pa_k``, ``T_k`` and ``N_k``
-    (dicts by sample)."""
-    from .models import transition
-
-    pf, pp, gain, k0 = chain.noise
-    n = chain.time.shape[0]
-    w = pf.shape[-1]
-    eye = np.eye(w)
-    t = chain.time
-    fs = {k: transition(float(t[k + 1] - t[k])) for k in range(k0, n - 1)}
-    amat, umat = {}, {}
-    for k in range(k0 + 1, n):
-        # A_k = P_k (P^-_k)^-1 (= I - K H) and K R K^T = P_k - A_k P_k
-        a = _scaled_solve(pp[k], pf[k]).T
-        kr = pf[k] - a @ pf[k]
-        amat[k], umat[k] = a, 0.5 * (kr + kr.T)
-    pa = {k0: pf[k0]}
-    for k in range(k0, hi):
-        m = amat[k + 1] @ fs[k]
-        pa[k + 1] = m @ pa[k] @ m.T + umat[k + 1]
-    tm, nm = {n - 1: eye}, {n - 1: np.zeros((w, w))}
-    for k in range(n - 2, lo - 1, -1):
-        g, f = gain[k], fs[k]
-        tm[k] = eye - g @ f + g @ tm[k + 1] @ amat[k + 1] @ f
-        nk = g @ (tm[k + 1] @ umat[k + 1] @ tm[k + 1].T + nm[k + 1]) @ g.T
-        nm[k] = 0.5 * (nk + nk.T)
-    igf = {k: eye - gain[k] @ fs[k] for k in range(lo, hi)}
-    amt = {k: (amat[k + 1] @ fs[k]).T for k in range(lo, hi)}
-    return igf, amt, pa, tm, nm
-
-
-def noise_marginal(chain: Chain, k: int) -> np.ndarray:
-    """The error covariance of sample ``k``'s estimate under the measurement
-    noise alone (:func:`noise_covariance`; (w, w), with the shot-wide
-    unknowns' part)."""
-    _, _, pa, tm, nm = _noise_parts(chain, k, k)
-    out = tm[k] @ pa[k] @ tm[k].T + nm[k]
-    r = chain.lowrank()
-    if r is not None:
-        out = out + r[k] @ r[k].T
-    return 0.5 * (out + out.T)
-
-
-def noise_covariance(chain: Chain, lo: int, hi: int, u: np.ndarray) -> np.ndarray:
-    """The joint covariance of the errors of the speeds ``u_k . v_k`` (``k =
-    lo .. hi``) that the measurement noise (and the filter's prior) makes,
-    where the path itself follows the motion model without process noise.
-
-    The smoother's posterior (:func:`lag_covariances`) also carries the
-    process noise: the white acceleration it needs to follow a deceleration
-    of 1e5 m/s^2, and the moment's random walk.  The simulated path has
-    neither (it follows the drag law exactly), and the posterior is then
-    wider than the errors: the drag-law fit's chi2/dof 0.17-0.22 at 1 %
-    noise, the depth's z RMS 0.3-0.8 (benchmarks/results/mechanics.md,
-    session 16).  Here each estimate is a linear function of the filter's
-    errors: the filter's ``e_k = A_k F e_{k-1} + u_k`` with ``A_k = P_k
-    (P^-_k)^-1`` (``= I - K H``) and ``Cov(u_k) = K R K^T = P_k - A_k
-    P_k``, whose covariance ``Pa_k`` goes forward from the pass's first
-    sample (``Pa_{k0} = P_{k0}``, the prior's error kept); the smoother's
-    ``s_k = (I - G_k F) e_k + G_k s_{k+1}`` (no ``w``), so ``s_k = T_k e_k
-    + n_k`` with ``T_k = I - G_k F + G_k T_{k+1} A_{k+1} F`` and ``n_k``
-    (covariance ``N_k``) independent of every earlier error; then
-    ``Cov(s_i, s_j) = (I - G_i F) Pa_i Phi_ji^T T_j^T + G_i Cov(s_{i+1},
-    s_j)`` (``Phi_ji`` the filter's error propagation from ``i`` to ``j``)
-    and ``Cov(s_j, s_j) = T_j Pa_j T_j^T + N_j``.  Shot-wide unknowns
-    (:class:`Chain`'s low-rank part) keep their posterior covariance.
-
-    Parameters
-    ----------
-    chain : Chain
-        With ``noise`` covering ``lo .. hi`` (:meth:`Chain.noise_run`).
-    lo, hi : int
-        The first and last sample (``hi`` included).
-    u : (hi - lo + 1, 3) array
-        The unit directions the speeds are taken along.
-
-    Returns
-    -------
-    (m, m) array
-    """
-    igf, amt, pa, tm, nm = _noise_parts(chain, lo, hi)
-    gain = chain.noise[2]
-    m = hi - lo + 1
-    out = np.empty((m, m))
-    ue = np.zeros((m, gain.shape[-1]))
-    ue[:, VEL] = u
-    for jj in range(m):
-        j = lo + jj
-        col = (tm[j] @ pa[j] @ tm[j].T + nm[j]) @ ue[jj]
-        out[jj, jj] = ue[jj] @ col
-        phi = tm[j].T @ ue[jj]
-        for ii in range(jj - 1, -1, -1):
-            i = lo + ii
-            phi = amt[i] @ phi
-            col = igf[i] @ (pa[i] @ phi) + gain[i] @ col
-            out[ii, jj] = out[jj, ii] = ue[ii] @ col
-    r = chain.lowrank()
-    if r is not None:
-        ru = np.einsum("ic,icr->ir", u, r[lo:hi + 1, VEL, :])
-        out = out + ru @ ru.T
-    return out
 
 
 def _forward_elimination(diag: np.ndarray, off: np.ndarray) -> np.ndarray:
@@ -1078,69 +962,6 @@ def penetration_depth(theta: np.ndarray, cov_theta: np.ndarray) -> tuple[float, 
     return d, float(np.sqrt(max(g @ cov_theta @ g, 0.0)))
 
 
-def noise_sandwich(chain: Chain, idx: np.ndarray, u: np.ndarray, t: np.ndarray, s: np.ndarray, cov: np.ndarray,
-                   t0: float, theta: np.ndarray, cov_theta: np.ndarray) -> tuple[np.ndarray, float] | str:
-    """The fit's parameter covariance under the measurement noise alone.
-
-    The law is fitted with the smoother's posterior ``C`` of the speeds as
-    weights (:func:`gls_fit`); their errors' covariance ``C_n`` is the
-    measurement noise's (:func:`noise_covariance`), so the estimate's
-    covariance is the sandwich ``M J^T C^-1 C_n C^-1 J M`` with ``M =
-    (J^T C^-1 J)^-1`` (``cov_theta``) and ``J`` the law's speeds' Jacobian
-    at ``theta``.  Also the fit's residual chi-square under ``C_n`` (which
-    :func:`drag_law` inflates by where it exceeds the degrees of freedom:
-    errors the noise alone does not explain, e.g. the smoother's lag
-    behind the deceleration).
-
-    Returns
-    -------
-    (cov_theta, chi2) or, where ``C_n`` is not positive definite, a string
-    saying so (the caller keeps the posterior's covariance).
-    """
-    from scipy.linalg import cho_factor, cho_solve
-
-    cn = noise_covariance(chain, int(idx[0]), int(idx[-1]), u)
-    sc = np.sqrt(np.abs(np.diag(cov)))
-    scn = np.sqrt(np.abs(np.diag(cn)))
-    if not (np.all(np.isfinite(cn)) and np.all(scn > 0)):
-        return "the measurement noise's covariance has non-finite or non-positive variances"
-    try:
-        fn = cho_factor(cn / np.outer(scn, scn), lower=True)
-    except np.linalg.LinAlgError:
-        return "the measurement noise's covariance of the speeds is not positive definite"
-    fc = cho_factor(cov / np.outer(sc, sc), lower=True)
-    mag = np.maximum(np.abs(theta), [1.0, 1e3, 1e-2])
-    jac = np.empty((t.size, 3))
-    for i in range(3):
-        e = np.zeros(3)
-        e[i] = 1e-6 * mag[i]
-        jac[:, i] = (poncelet_speed(t, t0, *(theta + e)) - poncelet_speed(t, t0, *(theta - e))) / (2 * e[i])
-    cj = cho_solve(fc, jac / sc[:, None]) / sc[:, None]          # C^-1 J
-    bread = cj.T @ cn @ cj
-    out = cov_theta @ bread @ cov_theta
-    res = (s - poncelet_speed(t, t0, *theta)) / scn
-    return 0.5 * (out + out.T), float(res @ cho_solve(fn, res))
-
-
-LAW_COVARIANCE = "posterior"
-"""The drag law's parameter covariance and the track depth's std:
-``"posterior"`` (the smoother's joint posterior of the speeds, the GLS's
-``(J^T C^-1 J)^-1`` inflated by its chi2/dof where above one) or
-``"noise"`` (the measurement noise's alone, :func:`noise_sandwich` and
-:func:`noise_marginal`, inflated by the fit's chi2/dof under that
-covariance where above one).  Session 17 (benchmarks/results/mechanics.md)
-measured both on the same 70 rts shots (sand_stop, sand_poncelet): under
-the measurement noise's covariance the fit's chi2/dof has median
-0.96-1.00 where the posterior's is 0.10-0.21 at 1 % (the process noise is
-what the residuals lack), but at 1 % the stds of c0, c2, the entry speed
-and the law's depth move by -10 .. +5 % only, the depths' z RMS stays
-below 1 and c0, c2 on sand_poncelet eight under-cover more (z RMS 1.63 ->
-1.77); at 0.1 % the law's depth narrows by 24-38 % (z RMS 0.35-0.44 ->
-0.56-0.59) while the held position's std widens up to 4x (the recursion's
-linear identities do not hold there).  Not the depth's over-width, so the
-default stays the posterior's."""
-
-
 LAW_MIN_SAMPLES = 8
 """The fewest samples inside the target the drag law is fitted on (the
 chain's first contiguous run)."""
@@ -1220,23 +1041,13 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
         status = f"refused: {err}"
     dof = max(m - 3, 1)
     infl = max(1.0, chi2 / dof) if np.isfinite(chi2) else 1.0
-    source, chi2_noise = "the smoother's posterior", np.nan
-    if LAW_COVARIANCE == "noise" and status == "ok" and chain.noise_run(int(idx[0]), int(idx[-1])):
-        got = noise_sandwich(chain, idx, u, chain.time[idx], sp[idx], cov, ent["time"], theta, cth)
-        if isinstance(got, str):
-            source += f" ({got})"
-        else:
-            cth, chi2_noise = got
-            infl = max(1.0, chi2_noise / dof)
-            source = "the measurement noise's (sandwich)"
     cth = cth * infl
     sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
     out = {"model": "poncelet", "fit_status": status, "c0": float(theta[1]), "c0_std": float(sd[1]),
            "c2": float(theta[2]), "c2_std": float(sd[2]), "c0_c2_corr": float(cth[1, 2] / max(sd[1] * sd[2], 1e-300)),
            "entry_speed": float(theta[0]), "entry_speed_std": float(sd[0]),
            "entry_speed_track": ent["speed"], "entry_speed_track_std": ent["speed_std"],
-           "samples": int(m), "chi2_dof": float(chi2 / dof), "chi2_dof_noise": float(chi2_noise / dof),
-           "law_covariance": source, "stopped_inside": int(ext is None)}
+           "samples": int(m), "chi2_dof": float(chi2 / dof), "stopped_inside": int(ext is None)}
     if ext is not None:
         out.update({"exit_speed": ext["speed"], "exit_speed_std": ext["speed_std"]})
         out["deflection"], out["deflection_std"] = deflection(chain, ent, ext)
@@ -1317,12 +1128,5 @@ def attach(track: Track, shot: Shot, chain: Chain,
         if mech is not None:
             mech["track_depth"], mech["track_depth_std"] = (track_depth(track, shot.entry_x)
                                                             if mech["stopped_inside"] else (np.nan, np.nan))
-            mech["track_depth_covariance"] = "the smoother's posterior"
-            last = int(np.flatnonzero(valid)[-1]) if valid.any() else -1
-            if (LAW_COVARIANCE == "noise" and np.isfinite(mech["track_depth"]) and last >= 0
-                    and chain.noise_run(last, last)):
-                # the measurement noise's error of the held position (noise_covariance)
-                mech["track_depth_std"] = float(np.sqrt(max(noise_marginal(chain, last)[0, 0], 0.0)))
-                mech["track_depth_covariance"] = "the measurement noise's"
             track.mechanics = mech
     return track

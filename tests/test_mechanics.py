@@ -187,66 +187,6 @@ def test_backward_extension_chain_equals_the_dense_error_covariance():
     assert not mech.rts_chain(fwd, times, x, p).ok[:k0].any()
 
 
-def test_noise_covariance_is_the_dense_error_covariance_without_process_noise():
-    """On a path without process noise (a simulated shot follows its law
-    exactly) the smoothed estimates' errors come from the measurement noise
-    and the prior alone: their covariance is ``P (Lambda_prior + H^T R^-1 H)
-    P`` of the dense problem (``P`` the posterior), narrower than ``P``,
-    which also carries the white acceleration (``P Lambda_motion P``).
-    ``mechanics.noise_covariance`` (the speeds along ``u``) and
-    ``noise_marginal`` (one sample) give it from the RTS pass's filter
-    covariances and gains; before session 17 the drag law's covariance was
-    the posterior's (chi2/dof 0.17-0.22 at 1 %, the depth's z RMS 0.3-0.8)."""
-    prob = _linear_problem(n=14, seed=2)
-    times, h, r, x0, p0, qa, qd, z = prob
-    n = times.size
-    run, sx, sp = _kalman(*prob)
-    _, cov, _ = _dense_posterior(*prob)
-    noise_info = np.zeros_like(cov)
-    noise_info[:12, :12] = np.linalg.inv(p0)
-    for k in range(n):
-        noise_info[12 * k:12 * k + 12, 12 * k:12 * k + 12] += h.T @ np.linalg.inv(r) @ h
-    ref = cov @ noise_info @ cov
-    chain = mech.rts_chain(run, times, sx, sp)
-    lo, hi = 3, 11
-    u = np.random.default_rng(1).standard_normal((hi - lo + 1, 3))
-    u /= np.linalg.norm(u, axis=1)[:, None]
-    pick = np.zeros((hi - lo + 1, 12 * n))
-    for a, k in enumerate(range(lo, hi + 1)):
-        pick[a, 12 * k + 3:12 * k + 6] = u[a]
-    want = pick @ ref @ pick.T
-    np.testing.assert_allclose(mech.noise_covariance(chain, lo, hi, u), want, rtol=1e-8, atol=1e-10 * want.max())
-    assert np.all(np.diag(want) < 0.6 * np.diag(pick @ cov @ pick.T))     # the process noise's part is not small
-    np.testing.assert_allclose(mech.noise_marginal(chain, 9), ref[108:120, 108:120], rtol=1e-8,
-                               atol=1e-10 * np.abs(ref[108:120, 108:120]).max())
-    assert chain.noise_run(0, n - 1)
-    tailed = mech.with_tail(chain, mech.rts_chain(run, times, sx, sp), 10, n)
-    assert tailed.noise_run(0, 9) and not tailed.noise_run(0, 10)     # the tail's samples are another pass's
-
-
-def test_drag_law_takes_the_measurement_noise_covariance(monkeypatch):
-    """With ``LAW_COVARIANCE = "noise"`` and a chain that carries the RTS
-    pass's filter covariances, the drag law's covariance is the sandwich
-    about the measurement noise's covariance of the speeds
-    (``noise_sandwich``): with that covariance a
-    quarter of the posterior's, every std of the law and the law's depth is
-    half the posterior's, and ``law_covariance`` says which."""
-    c0, c2 = 1e5, 0.6
-    chain, a, valid = _stop_chain(c0, c2)
-    plain = mech.drag_law(chain, a, valid, -0.45, 0.95)
-    assert plain["law_covariance"] == "the smoother's posterior"
-    monkeypatch.setattr(mech, "LAW_COVARIANCE", "noise")
-    lag = np.abs(np.subtract.outer(np.arange(600), np.arange(600)))
-    monkeypatch.setattr(mech, "noise_covariance",
-                        lambda ch, lo, hi, u: 0.25 * 0.2 ** 2 * 0.9 ** lag[: hi - lo + 1, : hi - lo + 1])
-    chain.noise, chain.noise_ok = (None, None, None, 0), np.ones(chain.time.size, bool)
-    got = mech.drag_law(chain, a, valid, -0.45, 0.95)
-    assert got["law_covariance"].startswith("the measurement noise")
-    for key in ("c0_std", "c2_std", "entry_speed_std", "penetration_depth_std"):
-        assert got[key] == pytest.approx(0.5 * plain[key], rel=1e-6), key
-    assert got["c2"] == plain["c2"] and got["penetration_depth"] == plain["penetration_depth"]
-
-
 def test_information_chain_equals_the_dense_inverse():
     prob = _linear_problem(seed=3)
     _, cov, info = _dense_posterior(*prob)
@@ -972,6 +912,7 @@ def test_graph_refuses_a_non_physical_drag_start():
     assert frac is not None, info
     text = info["auto_drag_model"]
     assert "c2 = -0.2" in text and "is not physical, refused" in text and "with c0, c2 >= 0" in text, text
+    assert "c2 at its bound (0)" in text and "c0 = " in text, text        # not "c2 = 8.8e-26 +- 0.044"
     assert start[1] >= 0.0 and start[0] > 0.0, text
     assert physical_drag_start({"c0": start[0], "c0_std": 0.0, "c2": start[1]})
     assert not physical_drag_start({"c0": -3.0, "c0_std": 1.0, "c2": 0.5})

@@ -1580,6 +1580,22 @@ WALK_ITERATIONS, WALK_TOL = 3, 1e-7
 graph the walk solves (warm-started from the previous one)."""
 
 
+def _lever_marginal(graph, values, keys: tuple = ()) -> tuple | None:
+    """``graph``'s linearisation at ``values``, its QR elimination, the
+    lever's marginal variance (m^2) and the marginal covariances of
+    ``keys`` (a list, in the variables' scaled units): what
+    :func:`_lever_choice` and :func:`_lever_shape_choice` start from; None
+    where gtsam cannot form them (a RuntimeError)."""
+    try:
+        lin = graph.linearize(values)
+        elimination = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
+        var = float(marginal(elimination, LEVER)[0, 0]) * LEVER_SCALE ** 2
+        extra = [marginal(elimination, k) for k in keys]
+    except RuntimeError:
+        return None
+    return lin, elimination, var, extra
+
+
 def _lever_choice(setup, current: tuple, q: tuple, max_iterations: int, progress: bool = False
                   ) -> tuple[tuple, dict, tuple | None]:
     """The lever estimated or held at 0 (:func:`lever_earns_place`): the
@@ -1594,13 +1610,11 @@ def _lever_choice(setup, current: tuple, q: tuple, max_iterations: int, progress
     the same graph again."""
     model, graph, values = current[:3]
     d = float(values.atVector(LEVER)[0]) * LEVER_SCALE
-    try:
-        lin = graph.linearize(values)
-        elimination = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
-        var = float(marginal(elimination, LEVER)[0, 0]) * LEVER_SCALE ** 2
-    except RuntimeError:
+    got = _lever_marginal(graph, values)
+    if got is None:
         return current, {"auto_lever": f"estimated, {d * 1e3:.2f} mm (its marginal could not be formed: "
                                        "not tested against 0)"}, None
+    lin, elimination, var, _ = got
     start = gtsam.Values(values)
     start.update(LEVER, np.zeros(1))
     m, g, v, kk, rw = setup(model.calibrate, model.gains, model.source, start, model.weights, q,
@@ -1634,14 +1648,11 @@ def _lever_shape_choice(setup, current: tuple, q: tuple, max_iterations: int, pr
     its QR elimination where ``current`` is kept (else None)."""
     model, graph, values = current[:3]
     d = float(values.atVector(LEVER)[0]) * LEVER_SCALE
-    try:
-        lin = graph.linearize(values)
-        elimination = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
-        var = float(marginal(elimination, LEVER)[0, 0]) * LEVER_SCALE ** 2
-        scov = marginal(elimination, SHAPE)
-    except RuntimeError:
+    got = _lever_marginal(graph, values, (SHAPE,))
+    if got is None:
         return current, {"auto_lever": f"estimated, {d * 1e3:.2f} mm (its marginals could not be formed: "
                                        "no prior from the shape)"}, None
+    lin, elimination, var, (scov,) = got
     c = values.atVector(SHAPE) * SHAPE_SCALE
     c4_std = float(np.sqrt(max(scov[1, 1], 0.0))) * SHAPE_SCALE[1]
     prior = lever_shape_prior(float(c[0]), float(c[1]), c4_std)
@@ -1933,10 +1944,19 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     if back_gain is not None and ent.size and ent[0] < run.k0:
         why += (f" over the backward extension's samples too (the filter starts at sample {int(run.k0)}, "
                 f"the entry crossing is at {int(ent[0])})")
+    # the bounded fit's parameter at its bound is said so, not as a value +- std (c0 = 1.1e-09 +- 9.1e+04)
+    bound = [bool(refused) and v <= BOUND_TOLERANCE * max(law[k + "_std"], 1e-300)
+             for k, v in (("c0", start[0]), ("c2", start[1]))]
+    said = [f"{k} at its bound (0)" if b else f"{k} = {v:.4g} +- {law[k + '_std']:.2g}"
+            for k, v, b in (("c0", start[0], bound[0]), ("c2", start[1], bound[1]))]
+    corr = "" if any(bound) else f"(correlation {law['c0_c2_corr']:.3f}) "
     return frac, start, {"auto_drag_model": f"poncelet inside the target ({int((frac > 0).sum())} intervals; "
-                                            f"start c0 = {start[0]:.4g} +- {law['c0_std']:.2g}, "
-                                            f"c2 = {start[1]:.4g} +- {law['c2_std']:.2g} "
-                                            f"(correlation {law['c0_c2_corr']:.3f}) " + why + refused + ")"}
+                                            f"start {said[0]}, {said[1]} " + corr + why + refused + ")"}
+
+
+BOUND_TOLERANCE = 1e-6
+"""A bounded drag-law start's c0 or c2 within this many of its stds of 0 is
+said to be at its bound (``graph._drag_setup``'s text)."""
 
 
 def physical_drag_start(law: dict) -> bool:
