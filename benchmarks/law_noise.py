@@ -137,6 +137,12 @@ def noise_covariance(chain: mech.Chain, lo: int, hi: int, u: np.ndarray) -> np.n
     and ``Cov(s_j, s_j) = T_j Pa_j T_j^T + N_j``.  Shot-wide unknowns
     (:class:`magfilter.mechanics.Chain`'s low-rank part) keep their posterior covariance.
 
+    The std this gives is honest only where the path follows the motion
+    model without process noise (a simulated shot's law); on a real record
+    the path's own departures are in the residuals, and what guards the
+    law's covariance there is the inflation by the fit's chi2/dof under
+    this covariance (:func:`drag_law`), not this covariance.
+
     Parameters
     ----------
     chain : Chain
