@@ -49,6 +49,7 @@ from __future__ import annotations
 import numpy as np
 
 from magfilter import mechanics as mech
+from magfilter.data import Shot, Track
 from magfilter.models import transition
 
 _LIBRARY = {"drag_law": mech.drag_law, "attach": mech.attach}
@@ -271,7 +272,8 @@ def drag_law(chain: mech.Chain, acc: np.ndarray, valid: np.ndarray, entry_x: flo
     return out
 
 
-def attach(track, shot, chain: mech.Chain, acc=None, note=None):
+def attach(track: Track, shot: Shot, chain: mech.Chain, acc: tuple[np.ndarray, np.ndarray] | None = None,
+           note: str | None = None) -> Track:
     """:func:`magfilter.mechanics.attach` (whose drag law is then
     :func:`drag_law`, once installed) with the track depth's std the
     measurement noise's error of the held position (:func:`noise_marginal`)
