@@ -137,6 +137,15 @@ class Chain:
         ``S_k``, the response of each sample to the r shot-wide unknowns.
     sigma : (r, r) array, optional
         Their posterior covariance (in the units ``resp`` is per).
+    noise : tuple, optional
+        ``(p_filter, p_prior, gain, k0)`` of the RTS pass the chain comes
+        from (its filter's posterior and prior covariances, its own smoother
+        gains and first sample): what the estimates' error covariance under
+        the measurement noise alone is formed from (benchmarks/law_noise.py,
+        session 17's measurement; not used by the library).
+    noise_ok : (N,) bool array, optional
+        Samples whose estimate is that pass's (False where another pass's
+        samples were spliced in: :func:`with_tail`).
     """
 
     time: np.ndarray
@@ -146,6 +155,8 @@ class Chain:
     ok: np.ndarray
     resp: np.ndarray | None = None
     sigma: np.ndarray | None = None
+    noise: tuple | None = None
+    noise_ok: np.ndarray | None = None
 
     def lowrank(self) -> np.ndarray | None:
         """``R_k = S_k L`` with ``sigma = L L^T`` ((N, w, r); None without
@@ -224,7 +235,10 @@ def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray,
         r, sigma = run.consider
         resp = np.zeros((n, 12, r.shape[-1]))
         resp[n - r.shape[0]:] = r
-    return Chain(np.asarray(times, float), x, p, gain, ok, resp, sigma)
+    noise_ok = np.zeros(n, bool)
+    noise_ok[k0:] = ok[k0:]
+    return Chain(np.asarray(times, float), x, p, gain, ok, resp, sigma,
+                 noise=(run.p, run.p_prior, gain, k0), noise_ok=noise_ok)
 
 
 def with_tail(chain: Chain, tail: Chain, end: int, stop: int) -> Chain:
@@ -279,7 +293,10 @@ def with_tail(chain: Chain, tail: Chain, end: int, stop: int) -> Chain:
     resp = None if chain.resp is None else chain.resp.copy()
     if resp is not None:
         resp[end:stop] = 0.0             # the RTS pass has no response to the track's shot-wide unknowns
-    return Chain(chain.time, chain.x, p, gain, ok, resp, chain.sigma)
+    noise_ok = None if chain.noise_ok is None else chain.noise_ok.copy()
+    if noise_ok is not None:
+        noise_ok[end:] = False           # the tail's estimates are another pass's
+    return Chain(chain.time, chain.x, p, gain, ok, resp, chain.sigma, chain.noise, noise_ok)
 
 
 def _forward_elimination(diag: np.ndarray, off: np.ndarray) -> np.ndarray:
@@ -717,7 +734,7 @@ def _correlation_cholesky(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.linalg.cholesky(corr + 2 * PD_TOLERANCE * w[-1] * np.eye(len(sc))), sc
 
 
-def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np.ndarray
+def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np.ndarray, nonneg: bool = False
             ) -> tuple[np.ndarray, np.ndarray, float]:
     """Generalised least squares of speeds on the Poncelet law.
 
@@ -727,6 +744,11 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
     cov : (M, M) array, the speeds' joint covariance
     t0 : float, the reference time (entry)
     theta0 : (3,) array, starting ``(v0, c0, c2)``
+    nonneg : bool
+        Constrain ``c0, c2 >= 0`` (a bounded trust-region solve; the
+        covariance is then the curvature's at the solution, a bound's
+        included): the graph's drag-law start where the free fit is not
+        physical (:func:`magfilter.estimators.graph._drag_setup`).
 
     Returns
     -------
@@ -770,7 +792,11 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
         pred = poncelet_speed(t, t0, th[0], th[1], th[2])
         return white(np.minimum(np.nan_to_num(pred, nan=ceiling, posinf=ceiling), ceiling) - s)
 
-    sol = least_squares(res, theta0 / unit, method="lm", x_scale="jac")
+    if nonneg:
+        q0 = np.r_[theta0[0], max(theta0[1], 0.0), max(theta0[2], 0.0)] / unit
+        sol = least_squares(res, q0, method="trf", x_scale="jac", bounds=([-np.inf, 0.0, 0.0], np.inf))
+    else:
+        sol = least_squares(res, theta0 / unit, method="lm", x_scale="jac")
     theta = sol.x * unit
     # the whitened Jacobian at the solution by central differences (the
     # solver's returned one gave c0 +- 4e-5 m/s^2 where these give +- 5e5:
@@ -941,9 +967,10 @@ LAW_MIN_SAMPLES = 8
 chain's first contiguous run)."""
 
 
-def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float
-             ) -> dict | None:
-    """Poncelet's law over the samples between the planes (module docstring).
+def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
+             nonneg: bool = False) -> dict | None:
+    """Poncelet's law over the samples between the planes (module docstring);
+    ``nonneg``: with ``c0, c2 >= 0`` (:func:`gls_fit`).
 
     Returns
     -------
@@ -1004,7 +1031,8 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
         if gap > span:
             raise UndeterminedLaw(f"the fitted samples begin {1e3 * gap:.3g} ms after the entry crossing and span "
                                   f"{1e3 * span:.3g} ms: the entry speed would be extrapolated")
-        theta, cth, chi2 = gls_fit(chain.time[idx], sp[idx], cov, ent["time"], np.array([ent["speed"], c0s, c2s]))
+        theta, cth, chi2 = gls_fit(chain.time[idx], sp[idx], cov, ent["time"], np.array([ent["speed"], c0s, c2s]),
+                                   **({"nonneg": True} if nonneg else {}))
     except RefusedFit as err:
         # no law to report: every value of it NaN (not the start, which looked
         # like an estimate), and the reason in fit_status

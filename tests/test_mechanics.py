@@ -877,3 +877,43 @@ def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
     assert m["penetration_depth_std"] > only_speed
     assert abs(m["penetration_depth"] - truth) < 3 * m["penetration_depth_std"]
     assert m["penetration_depth_std"] < 0.02
+
+
+def test_graph_refuses_a_non_physical_drag_start():
+    """The graph's drag variable starts from the RTS fit of the law
+    (``graph._drag_setup``); a fit with c2 < 0 (seen on sand_target late 1 %
+    all, seed 0: c0 = 2.9e5, c2 = -0.424) or c0 negative beyond its std is
+    no physical start: the fit is made again with c0, c2 >= 0 and
+    ``auto_drag_model`` says so.  Here the speeds follow c0 = 3e5 m/s^2,
+    c2 = -0.2 1/m (a law that still decelerates at these speeds): the free
+    fit finds it, the start is the bounded fit's (c2 at its bound 0)."""
+    from types import SimpleNamespace
+
+    from magfilter.estimators.graph import _drag_setup, physical_drag_start
+
+    dt, c0, c2, entry, exit_ = 4e-5, 3e5, -0.2, -0.45, 0.45
+    n = 120
+    x, v = np.empty(n), np.empty(n)
+    x[0], v[0] = -1.3, 1000.0
+    for k in range(n - 1):
+        xk, vk = x[k], v[k]
+        for _ in range(100):
+            a = -(c0 + c2 * vk ** 2) if entry < xk < exit_ else 0.0
+            xk, vk = xk + vk * dt / 100, vk + a * dt / 100
+        x[k + 1], v[k + 1] = xk, vk
+    xs = np.zeros((n, 12))
+    xs[:, 0], xs[:, 3], xs[:, 6] = x, v, 2.0
+    ps = np.broadcast_to(np.eye(12) * 1e-8, (n, 12, 12)).copy()
+    run = SimpleNamespace(k0=n - 1, p=ps, p_prior=ps * 2.0, consider=None)
+    shot = SimpleNamespace(entry_x=entry, exit_x=exit_, n_samples=n, time=np.arange(n) * dt)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        frac, start, info = _drag_setup(shot, run, xs, ps, 0, n, back_gain=np.zeros((n - 1, 12, 12)))
+    assert frac is not None, info
+    text = info["auto_drag_model"]
+    assert "c2 = -0.2" in text and "is not physical, refused" in text and "with c0, c2 >= 0" in text, text
+    assert "c2 at its bound (0)" in text and "c0 = " in text, text        # not "c2 = 8.8e-26 +- 0.044"
+    assert start[1] >= 0.0 and start[0] > 0.0, text
+    assert physical_drag_start({"c0": start[0], "c0_std": 0.0, "c2": start[1]})
+    assert not physical_drag_start({"c0": -3.0, "c0_std": 1.0, "c2": 0.5})
+    assert physical_drag_start({"c0": -0.5, "c0_std": 1.0, "c2": 0.5})     # negative within its std

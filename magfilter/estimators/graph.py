@@ -25,7 +25,9 @@ does this file):
   and its marginal covariance; where the source is a multipole of unknown
   shape, the tracked magnetic centre need not be the point the drag law
   moves (a nosed body's is ahead of it): one more shot-wide variable, the
-  lever ``d`` (``LEVER``, prior 0 +- 0.1 m), puts that reference point at
+  lever ``d`` (``LEVER``, prior 0 +- 0.1 m, then by default re-solved under
+  the prior from the body's fore-aft asymmetry, :func:`lever_shape_prior`),
+  puts that reference point at
   ``p - d m/|m|``, and inside the target (its planes widened by
   ``WINDOW_MARGIN``) the motion factors and the law's window act on it
   (:func:`_lever_motion_factor`; the track's ``lever_offset_m`` and its
@@ -102,6 +104,7 @@ from ..health import channels_of
 from ..measurement import Observations
 from ..models import Q_DIPOLE_POINT_FLOOR, scaled_dynamics, state_scale
 from ..physics import (
+    BORE_DIAMETER,
     ORDER_SCALE,
     SHAPE_PRIOR,
     Measurement,
@@ -445,6 +448,56 @@ def lever_earns_place(drop: float, lever_var: float, prior_std: float = LEVER_PR
     """
     two_log_b = float(drop) - float(np.log(prior_std ** 2 / lever_var)) if lever_var > 0.0 else -np.inf
     return bool(two_log_b > 0.0), two_log_b
+
+
+LEVER_SHAPE_Z = 2.0
+"""How many of its std the fore-aft coefficient ``c_4`` may lie from its
+estimate in :func:`lever_shape_prior` (the asymmetry the data still allow)."""
+
+
+def lever_shape_prior(c3: float, c4: float, c4_std: float, diameter: float = BORE_DIAMETER) -> float:
+    """Prior std (m) of the lever ``d`` from the body's shape (``[graph]
+    lever = "shape"``): the fore-aft asymmetry the data allow,
+    ``(|c_4| + LEVER_SHAPE_Z std(c_4)) / c_3``, at most the body's
+    half-length and :data:`LEVER_PRIOR` (scaled).
+
+    ``d`` is the magnetic centre's offset from the drag law's point.  A body
+    whose magnetisation is fore-aft symmetric about its magnetic centre has
+    ``c_4 = 0`` and (as a uniform body) its magnetic centre at its middle:
+    ``d = 0``.  An asymmetric one (a strong nose) has both: afrl_nosed's two
+    cylinders give ``c_4 / c_3`` = -28 mm about the magnetic centre, 10 mm
+    ahead of the body's middle (:func:`magfilter.physics.cylinders_multipole`).
+    So ``|c_4| / c_3`` (a length: the body's skew) bounds the lever loosely,
+    and where the data determine ``c_4`` near 0 they hold ``d`` near 0
+    (afrl_projectile 0.1 %, where ``d`` alone is undetermined and wanders,
+    finite_magnet.md session 16), while where ``c_4`` is not determined
+    (1 % noise) or clearly not 0 (a nosed body at 0.1 %) ``d`` stays free.
+    The half-length from ``c_3 = h^2 - 3 a^2 / 4`` of a uniform cylinder of
+    radius ``a <= diameter / 2`` (:func:`magfilter.physics.cylinder_multipole`):
+    ``h <= sqrt(c_3 + 3 diameter^2 / 16)``; the lever cannot take the
+    magnetic centre off the body.
+
+    Parameters
+    ----------
+    c3, c4 : float
+        The estimated shape coefficients (m^2, m^3) about the magnetic centre.
+    c4_std : float
+        ``c_4``'s marginal std (m^3).
+    diameter : float
+        The widest body (m; :data:`magfilter.physics.BORE_DIAMETER`).
+
+    Returns
+    -------
+    float
+        The lever's prior std (m), in ``(0, LEVER_PRIOR * LEVER_SCALE]``;
+        :data:`LEVER_PRIOR` scaled where ``c_3 <= 0`` or a figure is not finite.
+    """
+    top = LEVER_PRIOR * LEVER_SCALE
+    if not (np.isfinite(c3) and np.isfinite(c4) and np.isfinite(c4_std)) or c3 <= 0.0:
+        return top
+    half = float(np.sqrt(c3 + 0.1875 * diameter ** 2))
+    skew = (abs(float(c4)) + LEVER_SHAPE_Z * abs(float(c4_std))) / float(c3)
+    return float(max(min(skew, half, top), LEVER_HELD * LEVER_SCALE))
 
 
 WINDOW_MARGIN = 0.1
@@ -1308,6 +1361,11 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
         (model, graph, values, keys, reweight, info), said, elimination = _lever_choice(
             setup, (model, graph, values, keys, reweight, info), tuple(qnow), int(gc.max_iterations), progress)
         info.update(said)
+    elif model.lever_window is not None and gc.lever == "shape":
+        # the lever's prior from the body's fore-aft asymmetry (lever_shape_prior)
+        (model, graph, values, keys, reweight, info), said, elimination = _lever_shape_choice(
+            setup, (model, graph, values, keys, reweight, info), tuple(qnow), int(gc.max_iterations), progress)
+        info.update(said)
     elif model.lever_window is not None:
         info["auto_lever"] = "estimated (lever = estimated)"
     info["auto_calibration"] = why
@@ -1522,6 +1580,22 @@ WALK_ITERATIONS, WALK_TOL = 3, 1e-7
 graph the walk solves (warm-started from the previous one)."""
 
 
+def _lever_marginal(graph, values, keys: tuple = ()) -> tuple | None:
+    """``graph``'s linearisation at ``values``, its QR elimination, the
+    lever's marginal variance (m^2) and the marginal covariances of
+    ``keys`` (a list, in the variables' scaled units): what
+    :func:`_lever_choice` and :func:`_lever_shape_choice` start from; None
+    where gtsam cannot form them (a RuntimeError)."""
+    try:
+        lin = graph.linearize(values)
+        elimination = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
+        var = float(marginal(elimination, LEVER)[0, 0]) * LEVER_SCALE ** 2
+        extra = [marginal(elimination, k) for k in keys]
+    except RuntimeError:
+        return None
+    return lin, elimination, var, extra
+
+
 def _lever_choice(setup, current: tuple, q: tuple, max_iterations: int, progress: bool = False
                   ) -> tuple[tuple, dict, tuple | None]:
     """The lever estimated or held at 0 (:func:`lever_earns_place`): the
@@ -1536,13 +1610,11 @@ def _lever_choice(setup, current: tuple, q: tuple, max_iterations: int, progress
     the same graph again."""
     model, graph, values = current[:3]
     d = float(values.atVector(LEVER)[0]) * LEVER_SCALE
-    try:
-        lin = graph.linearize(values)
-        elimination = lin.eliminateMultifrontal(function=gtsam.EliminateQR)
-        var = float(marginal(elimination, LEVER)[0, 0]) * LEVER_SCALE ** 2
-    except RuntimeError:
+    got = _lever_marginal(graph, values)
+    if got is None:
         return current, {"auto_lever": f"estimated, {d * 1e3:.2f} mm (its marginal could not be formed: "
                                        "not tested against 0)"}, None
+    lin, elimination, var, _ = got
     start = gtsam.Values(values)
     start.update(LEVER, np.zeros(1))
     m, g, v, kk, rw = setup(model.calibrate, model.gains, model.source, start, model.weights, q,
@@ -1560,6 +1632,42 @@ def _lever_choice(setup, current: tuple, q: tuple, max_iterations: int, progress
     said["auto_lever"] = f"held at 0 (the magnetic centre is the drag law's point): estimated it was {what}"
     info = dict(current[5])
     info.update(final_error=inf["final_error"], lever_held_iterations=inf["iterations"])
+    return (m, g, v, kk, rw, info), said, None
+
+
+def _lever_shape_choice(setup, current: tuple, q: tuple, max_iterations: int, progress: bool = False
+                        ) -> tuple[tuple, dict, tuple | None]:
+    """The lever under the prior :func:`lever_shape_prior` of the solution
+    ``current`` (model, graph, values, keys, reweight, info; with the lever
+    under :data:`LEVER_PRIOR`): its ``c_3``, ``c_4`` and ``c_4``'s std; the
+    solution is re-solved from itself under that prior (the same process
+    noise ``q`` and robust weights) where the prior is narrower than
+    :data:`LEVER_PRIOR`.  Returns the solution kept, what the track says
+    (``auto_lever``, ``lever_prior_m``, the estimate under the wide prior
+    ``lever_free_offset_m`` and its std) and ``current``'s linearisation and
+    its QR elimination where ``current`` is kept (else None)."""
+    model, graph, values = current[:3]
+    d = float(values.atVector(LEVER)[0]) * LEVER_SCALE
+    got = _lever_marginal(graph, values, (SHAPE,))
+    if got is None:
+        return current, {"auto_lever": f"estimated, {d * 1e3:.2f} mm (its marginals could not be formed: "
+                                       "no prior from the shape)"}, None
+    lin, elimination, var, (scov,) = got
+    c = values.atVector(SHAPE) * SHAPE_SCALE
+    c4_std = float(np.sqrt(max(scov[1, 1], 0.0))) * SHAPE_SCALE[1]
+    prior = lever_shape_prior(float(c[0]), float(c[1]), c4_std)
+    said = {"lever_prior_m": prior, "lever_free_offset_m": d, "lever_free_offset_std_m": float(np.sqrt(var))}
+    what = (f"the shape's prior {prior * 1e3:.3g} mm (c3 {c[0] * 1e6:.4g} mm^2, c4 {c[1] * 1e9:.4g} +- "
+            f"{c4_std * 1e9:.3g} mm^3); under the wide prior {d * 1e3:.2f} +- {np.sqrt(var) * 1e3:.2f} mm")
+    if prior >= LEVER_PRIOR * LEVER_SCALE:
+        said["auto_lever"] = f"estimated: {what}"
+        return current, said, (lin, elimination)
+    m, g, v, kk, rw = setup(model.calibrate, model.gains, model.source, gtsam.Values(values), model.weights, q,
+                            lever_prior=prior / LEVER_SCALE)
+    v, inf = optimise(g, v, kk, None, max_iterations, progress)
+    said["auto_lever"] = f"{float(v.atVector(LEVER)[0]) * LEVER_SCALE * 1e3:.2f} mm under {what}"
+    info = dict(current[5])
+    info.update(final_error=inf["final_error"], lever_shape_iterations=inf["iterations"])
     return (m, g, v, kk, rw, info), said, None
 
 
@@ -1815,6 +1923,17 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     if through_only and law["stopped_inside"]:
         return None, None, {"auto_drag_model": "none (the RTS track stops inside the target: the law is "
                                                "fitted to the smoothed speeds instead)", "stops": True}
+    refused = ""
+    if not physical_drag_start(law):
+        # a start outside the physical region (c2 < 0, or c0 negative beyond its std: sand_target late 1 %
+        # all, seed 0, c0 = 2.9e5, c2 = -0.424): the fit again with c0, c2 >= 0
+        free = (f"the free fit's c0 = {law['c0']:.4g} +- {law['c0_std']:.2g}, c2 = {law['c2']:.4g} +- "
+                f"{law['c2_std']:.2g} is not physical")
+        law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x, nonneg=True)
+        if law is None or law["fit_status"] != "ok":
+            return None, None, {"auto_drag_model": f"none ({free}; with c0, c2 >= 0: "
+                                                   f"{'no law' if law is None else law['fit_status']})"}
+        refused = f"; with c0, c2 >= 0: {free}, refused"
     speed = np.linalg.norm(xs[:, 3:6], axis=1)
     frac = inside_fractions(xs[:, 0], speed, shot.entry_x, shot.exit_x, DRAG_MIN_SPEED)
     frac[: max(first, 0)] = 0.0
@@ -1825,10 +1944,28 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     if back_gain is not None and ent.size and ent[0] < run.k0:
         why += (f" over the backward extension's samples too (the filter starts at sample {int(run.k0)}, "
                 f"the entry crossing is at {int(ent[0])})")
+    # the bounded fit's parameter at its bound is said so, not as a value +- std (c0 = 1.1e-09 +- 9.1e+04)
+    bound = [bool(refused) and v <= BOUND_TOLERANCE * max(law[k + "_std"], 1e-300)
+             for k, v in (("c0", start[0]), ("c2", start[1]))]
+    said = [f"{k} at its bound (0)" if b else f"{k} = {v:.4g} +- {law[k + '_std']:.2g}"
+            for k, v, b in (("c0", start[0], bound[0]), ("c2", start[1], bound[1]))]
+    corr = "" if any(bound) else f"(correlation {law['c0_c2_corr']:.3f}) "
     return frac, start, {"auto_drag_model": f"poncelet inside the target ({int((frac > 0).sum())} intervals; "
-                                            f"start c0 = {start[0]:.4g} +- {law['c0_std']:.2g}, "
-                                            f"c2 = {start[1]:.4g} +- {law['c2_std']:.2g} "
-                                            f"(correlation {law['c0_c2_corr']:.3f}) " + why + ")"}
+                                            f"start {said[0]}, {said[1]} " + corr + why + refused + ")"}
+
+
+BOUND_TOLERANCE = 1e-6
+"""A bounded drag-law start's c0 or c2 within this many of its stds of 0 is
+said to be at its bound (``graph._drag_setup``'s text)."""
+
+
+def physical_drag_start(law: dict) -> bool:
+    """Whether a fitted Poncelet law (:func:`magfilter.mechanics.drag_law`'s
+    dict) is a physical start for the graph's drag variable: ``c2 >= 0``
+    and ``c0`` not negative beyond its std (a granular bed's static
+    resistance cannot pull the projectile forward; a small negative c0
+    within its std is the fit's noise about zero)."""
+    return bool(law["c2"] >= 0.0 and law["c0"] + law["c0_std"] >= 0.0)
 
 
 DRAG_MIN_SPEED = 10.0
