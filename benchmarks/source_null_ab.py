@@ -8,7 +8,9 @@ test (the track depends on the null through its choice alone).
 
 SPEC: ``hard:SCENARIO:START:FAULTS:NOISE:SEED`` (the hard_records shot; the whole-record first pass's
 graph) or ``SCENARIO:NOISE:SEED:RATE:finite|point`` (``-`` for the scenario's own seed or rate; the
-graph at ``source = auto`` on the shot without its size, as ``finite_magnet.py``).  DRAWS: the null's
+graph at ``source = auto`` on the shot without its size, as ``finite_magnet.py``) or ``pm:NOISE:START:SEED``
+(a point-dipole process-model shot, ``ukf_updates.make_shot``; the graph at its defaults, as
+``source_null_tail.py pool``; the null runs only where the score passes the screen).  DRAWS: the null's
 draws (default ``common.SOURCE_NULL_DRAWS``).  Run from the repository root (it reads the old
 function with ``git show``).
 """
@@ -76,6 +78,15 @@ for spec in sys.argv[1:]:
         try:
             offsets.shot_channels(shot, as_config({}))
             print(f"RESULT {tag}: the first pass ran no source test", flush=True)
+        except Abort:
+            pass
+        continue
+    if spec.startswith("pm:"):
+        from ukf_updates import make_shot as pm_shot
+        _, noise, start, seed = spec.split(":")
+        try:
+            run_method(pm_shot(float(start), float(noise), int(seed)), "graph", {"seed": {"workers": 1}})
+            print(f"RESULT {tag}: no source test reached", flush=True)
         except Abort:
             pass
         continue

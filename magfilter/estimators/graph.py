@@ -2049,7 +2049,12 @@ def score_null(model: _Model, graph: gtsam.NonlinearFactorGraph, values: gtsam.V
 
     Each draw's robust and model-error weights are taken once, from its own
     residuals at ``values`` (``reweight``), and held through its solve: a
-    weighted least-squares problem, a few Gauss-Newton steps.  Refreshed at
+    weighted least-squares problem, a few Gauss-Newton steps.  It is the
+    same null as the shot's own statistic (solved with its weights refreshed
+    to convergence) because the draws start at the dipole's solution, so
+    the weights they take there are the converged ones to first order
+    (measured: held and refreshed draws differ by at most 0.14 in the score
+    on the finite shots below).  Refreshed at
     every step (as the shot's own solve does) the weights made each draw a
     fixed-point iteration that crept where the model-error floor dominates
     the noise (complex_manoeuvre started late, noise-free: 24-30 iterations,
