@@ -2053,15 +2053,14 @@ def score_null(model: _Model, graph: gtsam.NonlinearFactorGraph, values: gtsam.V
     same null as the shot's own statistic (solved with its weights refreshed
     to convergence) because the draws start at the dipole's solution, so
     the weights they take there are the converged ones to first order
-    (measured: held and refreshed draws differ by at most 0.14 in the score
-    on the finite shots below).  Refreshed at
+    (measured, session 17: held and refreshed draws differ by 0.06-0.17 in
+    the score on ten finite and point-dipole shots, 0.8 on a finite one
+    whose null's mean is 134; the same choice on all).  Refreshed at
     every step (as the shot's own solve does) the weights made each draw a
     fixed-point iteration that crept where the model-error floor dominates
     the noise (complex_manoeuvre started late, noise-free: 24-30 iterations,
-    13.7 s CPU a draw, against 5.2 s held); on the finite-body shots where
-    the null decides, held and refreshed draws differ by 0.14 in the score
-    and give the same choice (``benchmarks/results/hard_records_notes.md``,
-    session 17).
+    13.7 s CPU a draw, against 5.2 s held;
+    ``benchmarks/results/hard_records_notes.md``, session 17).
 
     Returns
     -------
