@@ -2055,7 +2055,8 @@ def score_null(model: _Model, graph: gtsam.NonlinearFactorGraph, values: gtsam.V
     the weights they take there are the converged ones to first order
     (measured, session 17: held and refreshed draws differ by 0.06-0.17 in
     the score on ten finite and point-dipole shots, 0.8 on a finite one
-    whose null's mean is 134; the same choice on all).  Refreshed at
+    whose null's mean is 134; the same choice on the nine compared).
+    Refreshed at
     every step (as the shot's own solve does) the weights made each draw a
     fixed-point iteration that crept where the model-error floor dominates
     the noise (complex_manoeuvre started late, noise-free: 24-30 iterations,
