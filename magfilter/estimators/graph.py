@@ -2053,11 +2053,11 @@ def score_null(model: _Model, graph: gtsam.NonlinearFactorGraph, values: gtsam.V
     same null as the shot's own statistic (solved with its weights refreshed
     to convergence) because the draws start at the dipole's solution, so
     the weights they take there are the converged ones to first order
-    (measured, session 17: held and refreshed draws differ by 0.06-0.17 in
-    the score on ten finite and point-dipole shots, 0.8 on a finite one
-    whose null's mean is 134; the same choice on the nine compared).
-    Refreshed at
-    every step (as the shot's own solve does) the weights made each draw a
+    (measured, session 17: held and refreshed draws differ by 0.06-0.18 in
+    the score on twelve finite and point-dipole shots, 0.8 on one whose
+    null's mean is 134, 2-3 % on two noise-free ones where the refreshed
+    draws stop at the iteration cap; the same choice on the thirteen
+    compared).  Refreshed at every step (as the shot's own solve does) the weights made each draw a
     fixed-point iteration that crept where the model-error floor dominates
     the noise (complex_manoeuvre started late, noise-free: 24-30 iterations,
     13.7 s CPU a draw, against 5.2 s held;
