@@ -120,6 +120,56 @@ biased its offsets by ~1 floor deviation); at 0.1 % the extra passes moved
 the offsets as much but the RMSE by 0.05 % (0.2083 -> 0.2082 mm) at three
 times the CPU, so they are not run there."""
 
+CONVERGED_DROP = 1.0
+"""Cost drop (:func:`trajectory_cost`'s units, twice a log-likelihood) of a
+Gauss-Newton pass of :func:`trajectory_smooth` with ``converge`` below
+which the passes have converged (:func:`passes_converged`).  Measured on
+late 1 % process-model seed 3, draw 1 (``bound_many.py``): the default two
+passes stopped at cost 4730 -> 1487 (52 mm at coverage 0.00, the last pass's
+innovations 2.25 a channel: its linearisation does not hold there); passes
+until a drop below 1 reach 1266.1 (6.2 mm at coverage 1.00, 0.96 a
+channel).  Converged rows stop at drops of 0.0-0.1 (seeds 1, 9)."""
+
+
+def passes_converged(costs: list[float], stalled: bool) -> tuple[bool, str]:
+    """Whether :func:`trajectory_smooth`'s Gauss-Newton passes converged
+    (the last accepted pass lowered the cost by at most
+    :data:`CONVERGED_DROP`, or no further pass lowered it), and what the
+    track says about it (``auto_smoother_passes``).
+
+    Parameters
+    ----------
+    costs : list of float
+        The cost before the passes, then after each accepted pass.
+    stalled : bool
+        Whether the passes stopped because a pass (halved three times) did
+        not lower the cost.
+
+    Returns
+    -------
+    converged : bool
+        False where the passes stopped (at their cap, :data:`EXTRA_PASSES`
+        beyond the configured ones) with the cost still falling by more
+        than :data:`CONVERGED_DROP`: a pass linearised about a trajectory
+        still far from the one it leads to, whose covariance (the
+        linearisation's) is not the data's.
+    said : str
+    """
+    done = len(costs) - 1
+    drops = ", ".join(f"{c:.6g}" for c in costs)
+    if done == 0:
+        return True, f"no pass lowered the cost ({costs[0]:.6g})"
+    drop = costs[-2] - costs[-1]
+    if drop <= CONVERGED_DROP:
+        return True, (f"converged after {done} passes (the last lowered the cost by {drop:.3g} <= "
+                      f"{CONVERGED_DROP:g}; costs {drops})")
+    if stalled:
+        return True, (f"{done} passes, stopped where no further pass lowered the cost (the last by {drop:.3g}; "
+                      f"costs {drops})")
+    return False, (f"refused: not converged after {done} passes (the last still lowered the cost by {drop:.3g} > "
+                   f"{CONVERGED_DROP:g}; costs {drops}): the first RTS pass's track kept")
+
+
 WEAK = 0.3
 """Model voltage (noise deviations) below which, on every channel, a sample
 is left out of the trajectory smoother's Gauss-Newton passes."""
@@ -197,7 +247,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
                       offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
                       offset_prior: np.ndarray | None = None, rest: int | None = None, tail: str = "test",
-                      rest_model: str = "cut") -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+                      rest_model: str = "cut", converge: bool = False, said: dict | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
     the linear Kalman filter and RTS smoother from a diffuse prior at
@@ -304,6 +355,15 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         ``"cut"`` (the record's tail after the signal left out, below
         :data:`TAIL_SEEN` deviations) where the offsets they give contradict
         the pre-trigger's (:func:`tail_contradicts`).
+    converge : bool
+        Pass on (up to :data:`EXTRA_PASSES` more) while the last pass
+        lowered the cost by more than :data:`CONVERGED_DROP`; where the cap
+        is reached with the cost still falling so, refuse the passes: return
+        ``x``, ``p`` as given and no run (:func:`passes_converged`; rts's
+        passes in :func:`~.ukf.track`).
+    said : dict, optional
+        With ``converge``: receives ``auto_smoother_passes``, what was
+        decided (also where the passes are refused and no run is returned).
 
     Returns
     -------
@@ -510,6 +570,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
 
     done, moved, floored = 0, False, bool(cols.size) and ch.noise_floored
     target, pending, tested, shape_taken = int(passes), None, False, False
+    costs = [cost]                        # before the passes, then after each accepted one (converge)
+    stalled = False                       # the last pass tried did not lower the cost
     dipole: tuple | None = None           # the dipole's solution while the multipole is tried
     while True:
         if pending is None:
@@ -526,6 +588,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 estimating = True
                 cost = total(x, u, cs)
                 dipole = (x, p, run, cost, u, u_std, done)    # kept unless the multipole earns its place
+                dipole_costs = list(costs)
                 pending, target, moved = prop, done + int(passes), False
                 continue
             prop = gauss_newton(x, u, cs, estimating)
@@ -544,6 +607,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 accepted = True
                 break
             step *= 0.5
+        stalled = not accepted
         if not accepted:
             if estimating and shape_test and not shape_taken:
                 # the test chose the multipole, but its first pass did not lower the cost: the
@@ -563,6 +627,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         if estimating and ccov is not None:
             moved = moved or bool(np.max(np.abs(ct - cs) / np.sqrt(np.diag(ccov))) > 0.5)
             cs_cov = ccov
+        # not converged while a pass still lowers the cost by more than CONVERGED_DROP: pass again
+        moved = moved or (converge and cost - c > CONVERGED_DROP)
+        costs.append(c)
         x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
     if shape_taken and dipole is not None:
         drop = dipole[3] - cost
@@ -585,6 +652,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 test_info["auto_source_score"], test_info["auto_source_threshold"],
                 "at its passes' solution " + shortfall(drop, limit, occam, lead, floor))
             x, p, run, cost, u, u_std, done = dipole
+            costs, stalled = dipole_costs, True
     tail_info: dict = {}
     if tested_tail and run is not None and tail == "test":
         contradicts, stat, limit = tail_contradicts(u[cols], u_std[cols], sig[cols])
@@ -599,7 +667,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             # 0.944 -> 1.061 (hard_records_notes.md sessions 11-12)
             xc, pc, again = trajectory_smooth(shot, ch, x_in, first, q_accel, q_dipole, cfg, source, passes, p_in,
                                               offsets, shape, shape_test, offset_prior, rest=rest,
-                                              tail="cut", rest_model=rest_model)
+                                              tail="cut", rest_model=rest_model, converge=converge, said=said)
             if again is not None:
                 cut = again.info.pop("smoother_tail_samples_cut", 0)
                 again.info.update(smoother_tail_chi2=stat, auto_smoother_tail=(
@@ -613,6 +681,13 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         tail_info["smoother_tail_chi2"] = stat
     if tail == "cut":
         tail_info["smoother_tail_samples_cut"] = tail_cut
+    if converge:
+        ok, why_passes = passes_converged(costs, stalled)
+        if said is not None:
+            said["auto_smoother_passes"] = why_passes
+        if not ok:
+            return x_in, (p_in() if callable(p_in) else p_in), None
+        tail_info["auto_smoother_passes"] = why_passes
     if callable(p):
         p = p()                          # the accepted pass's covariance
     if run is not None:

@@ -324,7 +324,8 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                 x_rts, p_rts = x, p
                 x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
                                                 offsets=cfg.ukf.smoother_offsets == "variables", shape=shape,
-                                                shape_test=test, rest=rest, rest_model=rest_model)
+                                                shape_test=test, rest=rest, rest_model=rest_model,
+                                                converge=True, said=extra)
                 if again is not None:
                     chain_run = again
                     extra.update(again.info)
