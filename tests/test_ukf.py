@@ -422,6 +422,36 @@ def test_iterated_smoother_reaches_its_fixed_point_and_counts_each_sample_once()
     assert np.all(np.abs(ratio - 1) < 0.05)
 
 
+def test_rts_passes_run_to_their_fixed_point_or_are_refused(monkeypatch):
+    """Late 1 % seed 3 (bound_gap.md, session 17): from a trajectory far off, two
+    Gauss-Newton passes stopped with the cost still falling (52 mm at coverage 0.00
+    there).  With ``converge`` (rts's) they pass on until a pass lowers the cost by at
+    most ``CONVERGED_DROP``, so a further pass changes nothing, and the track says so;
+    where the cap leaves them still falling, the passes are refused (the given
+    trajectory kept, no run)."""
+    shot = _model_shot(8, noise=2e-4)
+    ch = _quiet_channels(shot)
+    cfg = load_config()
+    first = 20
+    x0 = shot.truth.copy()
+    x0[first:, :3] += np.r_[0.1, -0.067, 0.067]      # two passes leave the cost 4488, the fixed point 4219
+    x0[first:, 3:6] *= 1.3
+    said: dict = {}
+    x, p, run = trajectory.trajectory_smooth(shot, ch, x0, first, QA, QD, cfg, passes=2, converge=True, said=said)
+    assert run is not None and said["auto_smoother_passes"].startswith("converged")
+    assert run.info["auto_smoother_passes"] == said["auto_smoother_passes"]
+    x1, _, _ = trajectory.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=1)
+    drop = trajectory.trajectory_cost(shot, ch, x, first, QA, QD) - trajectory.trajectory_cost(shot, ch, x1, first,
+                                                                                                 QA, QD)
+    assert drop <= trajectory.CONVERGED_DROP
+    monkeypatch.setattr(trajectory, "EXTRA_PASSES", 0)
+    said = {}
+    xr, pr, rr = trajectory.trajectory_smooth(shot, ch, x0, first, QA, QD, cfg, passes=2, p=np.zeros((200, 12, 12)),
+                                              converge=True, said=said)
+    assert rr is None and said["auto_smoother_passes"].startswith("refused")
+    assert np.array_equal(xr, x0) and not pr.any()
+
+
 def _near_start_shot(seed, noise=0.001, rate=5e4):
     """A process-model shot whose record starts 0.7 m before the array
     (``benchmarks/ukf_updates.py``'s near start), with its data-only filter
