@@ -437,7 +437,7 @@ def test_rts_passes_run_to_their_fixed_point_or_are_refused(monkeypatch):
     x0[first:, :3] += np.r_[0.1, -0.067, 0.067]      # two passes leave the cost 4488, the fixed point 4219
     x0[first:, 3:6] *= 1.3
     said: dict = {}
-    x, p, run = trajectory.trajectory_smooth(shot, ch, x0, first, QA, QD, cfg, passes=2, converge=True, said=said)
+    x, p, run = trajectory.trajectory_smooth(shot, ch, x0, first, QA, QD, cfg, passes=2, converge=True, passes_said=said)
     assert run is not None and said["auto_smoother_passes"].startswith("converged")
     assert run.info["auto_smoother_passes"] == said["auto_smoother_passes"]
     x1, _, _ = trajectory.trajectory_smooth(shot, ch, x, first, QA, QD, cfg, passes=1)
@@ -447,7 +447,7 @@ def test_rts_passes_run_to_their_fixed_point_or_are_refused(monkeypatch):
     monkeypatch.setattr(trajectory, "EXTRA_PASSES", 0)
     said = {}
     xr, pr, rr = trajectory.trajectory_smooth(shot, ch, x0, first, QA, QD, cfg, passes=2, p=np.zeros((200, 12, 12)),
-                                              converge=True, said=said)
+                                              converge=True, passes_said=said)
     assert rr is None and said["auto_smoother_passes"].startswith("refused")
     assert np.array_equal(xr, x0) and not pr.any()
 

@@ -125,10 +125,11 @@ CONVERGED_DROP = 1.0
 Gauss-Newton pass of :func:`trajectory_smooth` with ``converge`` below
 which the passes have converged (:func:`passes_converged`).  Measured on
 late 1 % process-model seed 3, draw 1 (``bound_many.py``): the default two
-passes stopped at cost 4730 -> 1487 (52 mm at coverage 0.00, the last pass's
-innovations 2.25 a channel: its linearisation does not hold there); passes
-until a drop below 1 reach 1266.1 (6.2 mm at coverage 1.00, 0.96 a
-channel).  Converged rows stop at drops of 0.0-0.1 (seeds 1, 9)."""
+passes stopped at cost 679097 -> 4887 -> 1653 (52 mm at coverage 0.00, the
+last pass's innovations 2.25 a channel: its linearisation did not hold
+there); passed on until a drop below 1, 1326.7 after 6 passes (6.3 mm at
+coverage 1.00).  Converged rows stop at drops of 0.0-0.23 (late 1 % seeds 1,
+9; four hard_records late cells, bound_gap.md session 17)."""
 
 
 def passes_converged(costs: list[float], stalled: bool) -> tuple[bool, str]:
@@ -247,7 +248,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
                       offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
                       offset_prior: np.ndarray | None = None, rest: int | None = None, tail: str = "test",
-                      rest_model: str = "cut", converge: bool = False, said: dict | None = None
+                      rest_model: str = "cut", converge: bool = False, passes_said: dict | None = None
                       ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
@@ -361,7 +362,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         is reached with the cost still falling so, refuse the passes: return
         ``x``, ``p`` as given and no run (:func:`passes_converged`; rts's
         passes in :func:`~.ukf.track`).
-    said : dict, optional
+    passes_said : dict, optional
         With ``converge``: receives ``auto_smoother_passes``, what was
         decided (also where the passes are refused and no run is returned).
 
@@ -388,6 +389,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     opts = dict(filter_options(cfg), update="iekf", iterations=1)
     p = np.full((shot.n_samples, 12, 12), np.nan) if p is None else p
     run = None
+    x_given, p_given = x, p              # returned where the passes are refused (converge)
     z, mask = whiten(shot, ch)
     weak = np.ones(shot.n_samples, bool)
     weak[first:] = np.max(np.abs(_whitened_voltages(shot, ch, x[first:], source)), axis=1) < WEAK
@@ -667,7 +669,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             # 0.944 -> 1.061 (hard_records_notes.md sessions 11-12)
             xc, pc, again = trajectory_smooth(shot, ch, x_in, first, q_accel, q_dipole, cfg, source, passes, p_in,
                                               offsets, shape, shape_test, offset_prior, rest=rest,
-                                              tail="cut", rest_model=rest_model, converge=converge, said=said)
+                                              tail="cut", rest_model=rest_model, converge=converge,
+                                              passes_said=passes_said)
             if again is not None:
                 cut = again.info.pop("smoother_tail_samples_cut", 0)
                 again.info.update(smoother_tail_chi2=stat, auto_smoother_tail=(
@@ -683,10 +686,10 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         tail_info["smoother_tail_samples_cut"] = tail_cut
     if converge:
         ok, why_passes = passes_converged(costs, stalled)
-        if said is not None:
-            said["auto_smoother_passes"] = why_passes
+        if passes_said is not None:
+            passes_said["auto_smoother_passes"] = why_passes
         if not ok:
-            return x_in, (p_in() if callable(p_in) else p_in), None
+            return x_given, p_given, None
         tail_info["auto_smoother_passes"] = why_passes
     if callable(p):
         p = p()                          # the accepted pass's covariance
