@@ -422,13 +422,12 @@ def test_iterated_smoother_reaches_its_fixed_point_and_counts_each_sample_once()
     assert np.all(np.abs(ratio - 1) < 0.05)
 
 
-def test_rts_passes_run_to_their_fixed_point_or_are_refused(monkeypatch):
+def test_rts_passes_run_to_their_fixed_point(monkeypatch):
     """Late 1 % seed 3 (bound_gap.md, session 17): from a trajectory far off, two
     Gauss-Newton passes stopped with the cost still falling (52 mm at coverage 0.00
     there).  With ``converge`` (rts's) they pass on until a pass lowers the cost by at
-    most ``CONVERGED_DROP``, so a further pass changes nothing, and the track says so;
-    where the cap leaves them still falling, the passes are refused (the given
-    trajectory kept, no run)."""
+    most ``CONVERGED_DROP``, so a further pass changes nothing, and the track says so,
+    also where the cap leaves them still falling."""
     shot = _model_shot(8, noise=2e-4)
     ch = _quiet_channels(shot)
     cfg = load_config()
@@ -446,10 +445,9 @@ def test_rts_passes_run_to_their_fixed_point_or_are_refused(monkeypatch):
     assert drop <= trajectory.CONVERGED_DROP
     monkeypatch.setattr(trajectory, "EXTRA_PASSES", 0)
     said = {}
-    xr, pr, rr = trajectory.trajectory_smooth(shot, ch, x0, first, QA, QD, cfg, passes=2, p=np.zeros((200, 12, 12)),
-                                              converge=True, passes_said=said)
-    assert rr is None and said["auto_smoother_passes"].startswith("refused")
-    assert np.array_equal(xr, x0) and not pr.any()
+    xr, _, rr = trajectory.trajectory_smooth(shot, ch, x0, first, QA, QD, cfg, passes=2, converge=True,
+                                             passes_said=said)
+    assert rr is not None and said["auto_smoother_passes"].startswith("not converged after 2 passes")
 
 
 def _near_start_shot(seed, noise=0.001, rate=5e4):

@@ -151,9 +151,10 @@ def passes_converged(costs: list[float], stalled: bool) -> tuple[bool, str]:
     converged : bool
         False where the passes stopped (at their cap, :data:`EXTRA_PASSES`
         beyond the configured ones) with the cost still falling by more
-        than :data:`CONVERGED_DROP`: a pass linearised about a trajectory
-        still far from the one it leads to, whose covariance (the
-        linearisation's) is not the data's.
+        than :data:`CONVERGED_DROP`.  Not a refusal: refusing them (the
+        first RTS pass kept) lost straight_yaw 0.1 % at 50 kHz, whose cost
+        falls slowly but steadily (641826 -> 10367 -> ... -> 10142 -> 10139.6
+        in 8 passes, the first RTS pass's track 60x the cost).
     said : str
     """
     done = len(costs) - 1
@@ -167,8 +168,8 @@ def passes_converged(costs: list[float], stalled: bool) -> tuple[bool, str]:
     if stalled:
         return True, (f"{done} passes, stopped where no further pass lowered the cost (the last by {drop:.3g}; "
                       f"costs {drops})")
-    return False, (f"refused: not converged after {done} passes (the last still lowered the cost by {drop:.3g} > "
-                   f"{CONVERGED_DROP:g}; costs {drops}): the first RTS pass's track kept")
+    return False, (f"not converged after {done} passes, the cap (the last still lowered the cost by {drop:.3g} > "
+                   f"{CONVERGED_DROP:g}; costs {drops}): the last pass kept")
 
 
 WEAK = 0.3
@@ -358,13 +359,11 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         the pre-trigger's (:func:`tail_contradicts`).
     converge : bool
         Pass on (up to :data:`EXTRA_PASSES` more) while the last pass
-        lowered the cost by more than :data:`CONVERGED_DROP`; where the cap
-        is reached with the cost still falling so, refuse the passes: return
-        ``x``, ``p`` as given and no run (:func:`passes_converged`; rts's
-        passes in :func:`~.ukf.track`).
+        lowered the cost by more than :data:`CONVERGED_DROP`
+        (:func:`passes_converged`; rts's passes in :func:`~.ukf.track`).
     passes_said : dict, optional
         With ``converge``: receives ``auto_smoother_passes``, what was
-        decided (also where the passes are refused and no run is returned).
+        decided (also where no pass was accepted and no run is returned).
 
     Returns
     -------
@@ -389,7 +388,6 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     opts = dict(filter_options(cfg), update="iekf", iterations=1)
     p = np.full((shot.n_samples, 12, 12), np.nan) if p is None else p
     run = None
-    x_given, p_given = x, p              # returned where the passes are refused (converge)
     z, mask = whiten(shot, ch)
     weak = np.ones(shot.n_samples, bool)
     weak[first:] = np.max(np.abs(_whitened_voltages(shot, ch, x[first:], source)), axis=1) < WEAK
@@ -685,11 +683,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     if tail == "cut":
         tail_info["smoother_tail_samples_cut"] = tail_cut
     if converge:
-        ok, why_passes = passes_converged(costs, stalled)
+        why_passes = passes_converged(costs, stalled)[1]
         if passes_said is not None:
             passes_said["auto_smoother_passes"] = why_passes
-        if not ok:
-            return x_given, p_given, None
         tail_info["auto_smoother_passes"] = why_passes
     if callable(p):
         p = p()                          # the accepted pass's covariance
