@@ -121,15 +121,28 @@ the offsets as much but the RMSE by 0.05 % (0.2083 -> 0.2082 mm) at three
 times the CPU, so they are not run there."""
 
 CONVERGED_DROP = 1.0
-"""Cost drop (:func:`trajectory_cost`'s units, twice a log-likelihood) of a
-Gauss-Newton pass of :func:`trajectory_smooth` with ``converge`` below
-which the passes have converged (:func:`passes_converged`).  Measured on
-late 1 % process-model seed 3, draw 1 (``bound_many.py``): the default two
-passes stopped at cost 679097 -> 4887 -> 1653 (52 mm at coverage 0.00, the
-last pass's innovations 2.25 a channel: its linearisation did not hold
-there); passed on until a drop below 1, 1326.7 after 6 passes (6.3 mm at
-coverage 1.00).  Converged rows stop at drops of 0.0-0.23 (late 1 % seeds 1,
-9; four hard_records late cells, bound_gap.md session 17)."""
+"""Cost drop (:func:`trajectory_cost`'s units, twice a negative
+log-likelihood: chi-square units) of a Gauss-Newton pass of
+:func:`trajectory_smooth` with ``converge`` below which the passes have
+converged (:func:`passes_converged`).  Why 1: a full Gauss-Newton step
+``d`` lowers the linearised cost by ``d' P^-1 d`` (``P`` the pass's
+posterior covariance), the step's squared length in posterior deviations,
+so a drop of at most 1 says the last pass moved the trajectory by less
+than one posterior deviation jointly.  Absolute, not relative to the cost:
+the cost grows with the record's samples, not with the distance to the
+fixed point.  Not 0.1: the rows measured that converge stop at drops of
+0.0-0.1 (late 1 % seeds 1, 9; afrl_projectile 25 kHz 0.1 % multipole
+0.043), 0.10-0.23 (four hard_records late cells) but also 0.52 and 0.89
+(sand_poncelet ten 1 % and sand_target far 1 %, seed 0), which a smaller
+value would pass on.  Measured on late 1 % process-model seed 3, draw 1
+(``bound_many.py``): the default two passes stopped at cost 679097 -> 4887
+-> 1653 (52 mm at coverage 0.00, the last pass's innovations 2.25 a
+channel: its linearisation did not hold there); passed on until a drop
+below 1, 1326.7 after 6 passes (6.3 mm at coverage 1.00).  On built-in
+0.1 % shots the cost creeps to the cap, still falling by 1.9-5.9 at the
+last pass (straight_yaw 50 kHz, tumbling far, complex_manoeuvre far), and
+their RMSE moves by +1.6 %, +20 % and -5 % (bound_gap.md session 17,
+s17gnmend)."""
 
 
 def passes_converged(costs: list[float], stalled: bool) -> tuple[bool, str]:
@@ -675,8 +688,12 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                     f"left out ({cut} samples after the last one over {TAIL_SEEN:g} deviations): with it the "
                     f"offsets contradicted the pre-trigger's ({said})"))
                 return xc, pc, again
+            # the inner call returns no run only where it kept no pass (passes stopped at their cap
+            # keep the last one: passes_converged): none lowered the cost, or only the multipole's,
+            # which did not earn its place
             tail_info["auto_smoother_tail"] = (f"kept: the offsets contradicted the pre-trigger's ({said}), but "
-                                               "no pass without the tail lowered its cost")
+                                               "without the tail no pass was kept (none lowered the cost, or only "
+                                               "the multipole's, which did not earn its place)")
         else:
             tail_info["auto_smoother_tail"] = f"kept (the offsets it gives agree with the pre-trigger's: {said})"
         tail_info["smoother_tail_chi2"] = stat

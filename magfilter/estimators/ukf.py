@@ -348,6 +348,9 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                                                   + ", c_".join(map(str, SHAPE_ORDERS))
                                                   + " estimated by the smoother, the filter's pass a dipole)")
                 elif shape is not None and "smoother_shape_passes" not in extra:
+                    # reached without the test's words only where no pass was kept (again is None):
+                    # passes stopped at their cap keep their last (trajectory.passes_converged), and the
+                    # test's words then stand beside auto_smoother_passes' "not converged ... the cap"
                     extra.setdefault("auto_source_model", "dipole (no pass of the smoother lowered the cost: the "
                                                           "filter's dipole solution kept)")
         else:
