@@ -67,6 +67,9 @@ def cells() -> list:
     out.append(("sand_poncelet ten 1 % s0",
                 lambda: (simulate(load_scenario("sand_poncelet"), load_layout("ten"), noise=0.01, seed=0), None, None)))
     out.append(("afrl_projectile 25 kHz 0.1 % rts multipole", _afrl))
+    for scen in ("straight_yaw", "sand_target"):
+        out.append((f"{scen} far clean 0.1 % s0",
+                    lambda scen=scen: (hard_records.make_shot(scen, "far", "clean", 0.001, 0), None, None)))
     return out
 
 
