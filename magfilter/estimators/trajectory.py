@@ -139,10 +139,10 @@ value would pass on.  Measured on late 1 % process-model seed 3, draw 1
 -> 1653 (52 mm at coverage 0.00, the last pass's innovations 2.25 a
 channel: its linearisation did not hold there); passed on until a drop
 below 1, 1326.7 after 6 passes (6.3 mm at coverage 1.00).  On built-in
-0.1 % shots the cost creeps to the cap, still falling by 1.9-5.9 at the
-last pass (straight_yaw 50 kHz, tumbling far, complex_manoeuvre far), and
-their RMSE moves by +1.6 %, +20 % and -5 % (bound_gap.md session 17,
-s17gnmend)."""
+0.1 % shots the cost creeps to the cap, still falling by 1.1-9.7 at the
+last pass (five measured: straight_yaw 50 kHz and far, sand_target far,
+tumbling far, complex_manoeuvre far), and their RMSE moves by -5 % to +20 %
+(tumbling; bound_gap.md session 17, s17gnmend)."""
 
 
 def passes_converged(costs: list[float], stalled: bool) -> tuple[bool, str]:
