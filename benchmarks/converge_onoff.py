@@ -1,7 +1,10 @@
 """rts with :func:`~magfilter.estimators.trajectory.trajectory_smooth`'s
 ``converge`` rule off and on, in one process (bound_gap.md, session 17,
-s17gnmend): RMSE, coverage, what the passes said and CPU seconds
-(``getrusage``) on the cells the rule may move.
+s17gnmend, s17gnmend2): RMSE, coverage, what the passes said and CPU seconds
+(``getrusage``) on the cells the rule may move.  Off is 5d63777's rts
+(``converge=False``: the configured passes); on is the library's rule as it
+stands (since s17gnmend2 the trigger: passes on only where the configured
+passes ended far from their fixed point, ``trajectory.FAR_DROP_RATIO``).
 
 Usage (from the repository root)::
 

@@ -142,10 +142,40 @@ below 1, 1326.7 after 6 passes (6.3 mm at coverage 1.00).  On built-in
 0.1 % shots the cost creeps to the cap, still falling by 1.1-9.7 at the
 last pass (five measured: straight_yaw 50 kHz and far, sand_target far,
 tumbling far, complex_manoeuvre far), and their RMSE moves by -5 % to +20 %
-(tumbling; bound_gap.md session 17, s17gnmend)."""
+(tumbling; bound_gap.md session 17, s17gnmend): so the passes go on only
+where the configured ones ended far from their fixed point
+(:data:`FAR_DROP_RATIO`)."""
 
 
-def passes_converged(costs: list[float], stalled: bool) -> tuple[bool, str]:
+FAR_DROP_RATIO = 0.25
+"""Fraction of the cost above which the last of :func:`trajectory_smooth`'s
+configured Gauss-Newton passes (with ``converge``: rts's) lowered it by so
+much that the passes ended far from their fixed point
+(:func:`far_from_fixed_point`), and pass on to :data:`CONVERGED_DROP`.
+Why a fraction: the configured passes' last drop, on the cost it left,
+separates a linearisation that did not hold from the slow creep of the
+offsets / model-error floor.  Measured (bound_gap.md session 17, s17gn and
+s17gnmend2): late 1 % process-model seed 3, draw 1, 4887 -> 1653, drop 1.96
+of the cost (52 mm at coverage 0.00; passed on, 1326.7 after 6 passes, 6.3
+mm at 1.00); the built-in 0.1 % rows whose cost creeps to the cap with
+their RMSE moving by -5 % to +20 %: tumbling far 0.0283, straight_yaw far
+0.0057, straight_yaw 50 kHz 0.0037, sand_target far 0.0013 (1 % rows
+1e-4, and below :data:`CONVERGED_DROP`).  0.25 is 7.8x below seed 3 and
+8.8x above tumbling (the gap between them 69x).  complex_manoeuvre far
+0.1 % s0 is also far by it (208958 -> 49780, 3.2): passed on, it keeps
+its tail and gains 5 % (0.1803 -> 0.1714 mm)."""
+
+
+def far_from_fixed_point(before: float, after: float) -> bool:
+    """Whether a Gauss-Newton pass that took the cost from ``before`` to
+    ``after`` lowered it by more than :data:`FAR_DROP_RATIO` of ``after``
+    (and by more than :data:`CONVERGED_DROP`): asked of the last
+    configured pass of :func:`trajectory_smooth` with ``converge``."""
+    drop = before - after
+    return bool(drop > CONVERGED_DROP and drop > FAR_DROP_RATIO * abs(after))
+
+
+def passes_converged(costs: list[float], stalled: bool, configured: int | None = None) -> tuple[bool, str]:
     """Whether :func:`trajectory_smooth`'s Gauss-Newton passes converged
     (the last accepted pass lowered the cost by at most
     :data:`CONVERGED_DROP`, or no further pass lowered it), and what the
@@ -158,6 +188,11 @@ def passes_converged(costs: list[float], stalled: bool) -> tuple[bool, str]:
     stalled : bool
         Whether the passes stopped because a pass (halved three times) did
         not lower the cost.
+    configured : int, optional
+        The configured passes (``passes`` of the last stage): where all of
+        them were accepted and the last did not end far from the fixed
+        point (:func:`far_from_fixed_point`), the passes stopped there, and
+        the words say so.
 
     Returns
     -------
@@ -175,6 +210,27 @@ def passes_converged(costs: list[float], stalled: bool) -> tuple[bool, str]:
     if done == 0:
         return True, f"no pass lowered the cost ({costs[0]:.6g})"
     drop = costs[-2] - costs[-1]
+    if configured and done >= configured:
+        k = len(costs) - 1 - (done - configured)      # index of the cost after the last configured pass
+        before, after = costs[k - 1], costs[k]
+        ratio = (before - after) / abs(after) if after else float("inf")
+        if not far_from_fixed_point(before, after):
+            if drop <= CONVERGED_DROP:
+                return True, (f"converged after {done} passes (the last lowered the cost by {drop:.3g} <= "
+                              f"{CONVERGED_DROP:g}; costs {drops})")
+            return True, (f"{done} passes, the configured ones: they ended near their fixed point (the last "
+                          f"lowered the cost by {drop:.3g}, {ratio:.3g} of it <= {FAR_DROP_RATIO:g}), not passed "
+                          f"on; costs {drops}")
+        why = (f"the configured {configured} ended far from their fixed point: the last lowered the cost by "
+               f"{before - after:.3g}, {ratio:.3g} of it > {FAR_DROP_RATIO:g}")
+        if drop <= CONVERGED_DROP:
+            return True, (f"converged after {done} passes ({why}; passed on until one lowered it by {drop:.3g} <= "
+                          f"{CONVERGED_DROP:g}; costs {drops})")
+        if stalled:
+            return True, (f"{done} passes ({why}; passed on until no further pass lowered it, the last by "
+                          f"{drop:.3g}; costs {drops})")
+        return False, (f"not converged after {done} passes, the cap ({why}; passed on, the last still lowered "
+                       f"it by {drop:.3g} > {CONVERGED_DROP:g}; costs {drops}): the last pass kept")
     if drop <= CONVERGED_DROP:
         return True, (f"converged after {done} passes (the last lowered the cost by {drop:.3g} <= "
                       f"{CONVERGED_DROP:g}; costs {drops})")
@@ -371,9 +427,13 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         :data:`TAIL_SEEN` deviations) where the offsets they give contradict
         the pre-trigger's (:func:`tail_contradicts`).
     converge : bool
-        Pass on (up to :data:`EXTRA_PASSES` more) while the last pass
-        lowered the cost by more than :data:`CONVERGED_DROP`
-        (:func:`passes_converged`; rts's passes in :func:`~.ukf.track`).
+        Where the last configured pass lowered the cost by more than
+        :data:`FAR_DROP_RATIO` of it (:func:`far_from_fixed_point`: they
+        ended far from their fixed point), pass on (up to
+        :data:`EXTRA_PASSES` more) while the last pass lowered the cost by
+        more than :data:`CONVERGED_DROP`; elsewhere the configured passes
+        stand, as without it (:func:`passes_converged`; rts's passes in
+        :func:`~.ukf.track`).
     passes_said : dict, optional
         With ``converge``: receives ``auto_smoother_passes``, what was
         decided (also where no pass was accepted and no run is returned).
@@ -585,6 +645,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     target, pending, tested, shape_taken = int(passes), None, False, False
     costs = [cost]                        # before the passes, then after each accepted one (converge)
     stalled = False                       # the last pass tried did not lower the cost
+    far = False                           # the configured passes ended far from their fixed point (converge)
     dipole: tuple | None = None           # the dipole's solution while the multipole is tried
     while True:
         if pending is None:
@@ -602,7 +663,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 cost = total(x, u, cs)
                 dipole = (x, p, run, cost, u, u_std, done)    # kept unless the multipole earns its place
                 dipole_costs = list(costs)
-                pending, target, moved = prop, done + int(passes), False
+                pending, target, moved, far = prop, done + int(passes), False, False
                 continue
             prop = gauss_newton(x, u, cs, estimating)
         else:
@@ -640,8 +701,12 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         if estimating and ccov is not None:
             moved = moved or bool(np.max(np.abs(ct - cs) / np.sqrt(np.diag(ccov))) > 0.5)
             cs_cov = ccov
-        # not converged while a pass still lowers the cost by more than CONVERGED_DROP: pass again
-        moved = moved or (converge and cost - c > CONVERGED_DROP)
+        # the configured passes' last lowered the cost by a large part of it (far_from_fixed_point):
+        # they ended far from their fixed point, pass on while a pass lowers it by more than
+        # CONVERGED_DROP; where not, they stop at the configured count (the 0.1 % rows' creep)
+        if converge and done == target:
+            far = far_from_fixed_point(cost, c)
+        moved = moved or (far and cost - c > CONVERGED_DROP)
         costs.append(c)
         x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
     if shape_taken and dipole is not None:
@@ -700,7 +765,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     if tail == "cut":
         tail_info["smoother_tail_samples_cut"] = tail_cut
     if converge:
-        why_passes = passes_converged(costs, stalled)[1]
+        why_passes = passes_converged(costs, stalled, target)[1]
         if passes_said is not None:
             passes_said["auto_smoother_passes"] = why_passes
         tail_info["auto_smoother_passes"] = why_passes
