@@ -425,9 +425,12 @@ def test_iterated_smoother_reaches_its_fixed_point_and_counts_each_sample_once()
 def test_rts_passes_run_to_their_fixed_point(monkeypatch):
     """Late 1 % seed 3 (bound_gap.md, session 17): from a trajectory far off, two
     Gauss-Newton passes stopped with the cost still falling (52 mm at coverage 0.00
-    there).  With ``converge`` (rts's) they pass on until a pass lowers the cost by at
-    most ``CONVERGED_DROP``, so a further pass changes nothing, and the track says so,
-    also where the cap leaves them still falling."""
+    there).  With ``converge`` (rts's), where the last configured pass lowered the cost
+    by more than ``FAR_DROP_RATIO`` of it (here 2920 on 4488, 0.65), they pass on until
+    a pass lowers the cost by at most ``CONVERGED_DROP``, so a further pass changes
+    nothing, and the track says so, also where the cap leaves them still falling;
+    where it did not (the ratio set above 0.65), the configured passes stand, exactly
+    as without ``converge`` (the 0.1 % rows' creep to the cap, bound_gap.md s17gnmend)."""
     shot = _model_shot(8, noise=2e-4)
     ch = _quiet_channels(shot)
     cfg = load_config()
@@ -448,6 +451,13 @@ def test_rts_passes_run_to_their_fixed_point(monkeypatch):
     xr, _, rr = trajectory.trajectory_smooth(shot, ch, x0, first, QA, QD, cfg, passes=2, converge=True,
                                              passes_said=said)
     assert rr is not None and said["auto_smoother_passes"].startswith("not converged after 2 passes")
+    monkeypatch.setattr(trajectory, "EXTRA_PASSES", 6)
+    monkeypatch.setattr(trajectory, "FAR_DROP_RATIO", 1.0)
+    said = {}
+    xn, _, rn = trajectory.trajectory_smooth(shot, ch, x0, first, QA, QD, cfg, passes=2, converge=True,
+                                             passes_said=said)
+    assert rn is not None and "the configured ones: they ended near their fixed point" in said["auto_smoother_passes"]
+    assert np.array_equal(xn, xr)      # the two configured passes, as without converge
 
 
 def _near_start_shot(seed, noise=0.001, rate=5e4):
