@@ -215,6 +215,12 @@ def passes_converged(costs: list[float], stalled: bool, configured: int | None =
         before, after = costs[k - 1], costs[k]
         ratio = (before - after) / abs(after) if after else float("inf")
         if not far_from_fixed_point(before, after):
+            if done > configured:
+                # passed on by the offsets' (noise-free) or the shape's rule, not by this one
+                return True, (f"{done} passes (the configured {configured} ended near their fixed point: the last "
+                              f"lowered the cost by {before - after:.3g}, {ratio:.3g} of it <= {FAR_DROP_RATIO:g}; "
+                              f"the offsets or the shape still moving passed on, the last by {drop:.3g}; costs "
+                              f"{drops})")
             if drop <= CONVERGED_DROP:
                 return True, (f"converged after {done} passes (the last lowered the cost by {drop:.3g} <= "
                               f"{CONVERGED_DROP:g}; costs {drops})")
