@@ -120,6 +120,133 @@ biased its offsets by ~1 floor deviation); at 0.1 % the extra passes moved
 the offsets as much but the RMSE by 0.05 % (0.2083 -> 0.2082 mm) at three
 times the CPU, so they are not run there."""
 
+CONVERGED_DROP = 1.0
+"""Cost drop (:func:`trajectory_cost`'s units, twice a negative
+log-likelihood: chi-square units) of a Gauss-Newton pass of
+:func:`trajectory_smooth` with ``converge`` below which the passes have
+converged (:func:`passes_converged`).  Why 1: a full Gauss-Newton step
+``d`` lowers the linearised cost by ``d' P^-1 d`` (``P`` the pass's
+posterior covariance), the step's squared length in posterior deviations,
+so a drop of at most 1 says the last pass moved the trajectory by less
+than one posterior deviation jointly.  Absolute, not relative to the cost:
+the cost grows with the record's samples, not with the distance to the
+fixed point.  Not 0.1: the rows measured that converge stop at drops of
+0.0-0.1 (late 1 % seeds 1, 9; afrl_projectile 25 kHz 0.1 % multipole
+0.043), 0.10-0.23 (four hard_records late cells) but also 0.52 and 0.89
+(sand_poncelet ten 1 % and sand_target far 1 %, seed 0), which a smaller
+value would pass on.  Measured on late 1 % process-model seed 3, draw 1
+(``bound_many.py``): the default two passes stopped at cost 679097 -> 4887
+-> 1653 (52 mm at coverage 0.00, the last pass's innovations 2.25 a
+channel: its linearisation did not hold there); passed on until a drop
+below 1, 1326.7 after 6 passes (6.3 mm at coverage 1.00).  On built-in
+0.1 % shots the cost creeps to the cap, still falling by 1.1-9.7 at the
+last pass (five measured: straight_yaw 50 kHz and far, sand_target far,
+tumbling far, complex_manoeuvre far), and their RMSE moves by -5 % to +20 %
+(tumbling; bound_gap.md session 17, s17gnmend): so the passes go on only
+where the configured ones ended far from their fixed point
+(:data:`FAR_DROP_RATIO`)."""
+
+
+FAR_DROP_RATIO = 0.25
+"""Fraction of the cost above which the last of :func:`trajectory_smooth`'s
+configured Gauss-Newton passes (with ``converge``: rts's) lowered it by so
+much that the passes ended far from their fixed point
+(:func:`far_from_fixed_point`), and pass on to :data:`CONVERGED_DROP`.
+Why a fraction: the configured passes' last drop, on the cost it left,
+separates a linearisation that did not hold from the slow creep of the
+offsets / model-error floor.  Measured (bound_gap.md session 17, s17gn and
+s17gnmend2): late 1 % process-model seed 3, draw 1, 4887 -> 1653, drop 1.96
+of the cost (52 mm at coverage 0.00; passed on, 1326.7 after 6 passes, 6.3
+mm at 1.00); the built-in 0.1 % rows whose cost creeps to the cap with
+their RMSE moving by -5 % to +20 %: tumbling far 0.0283, straight_yaw far
+0.0057, straight_yaw 50 kHz 0.0037, sand_target far 0.0013 (1 % rows
+1e-4, and below :data:`CONVERGED_DROP`).  0.25 is 7.8x below seed 3 and
+8.8x above tumbling (the gap between them 69x).  complex_manoeuvre far
+0.1 % s0 is also far by it (208958 -> 49780, 3.2): passed on, it keeps
+its tail and gains 5 % (0.1803 -> 0.1714 mm)."""
+
+
+def far_from_fixed_point(before: float, after: float) -> bool:
+    """Whether a Gauss-Newton pass that took the cost from ``before`` to
+    ``after`` lowered it by more than :data:`FAR_DROP_RATIO` of ``after``
+    (and by more than :data:`CONVERGED_DROP`): asked of the last
+    configured pass of :func:`trajectory_smooth` with ``converge``."""
+    drop = before - after
+    return bool(drop > CONVERGED_DROP and drop > FAR_DROP_RATIO * abs(after))
+
+
+def passes_converged(costs: list[float], stalled: bool, configured: int | None = None) -> tuple[bool, str]:
+    """Whether :func:`trajectory_smooth`'s Gauss-Newton passes converged
+    (the last accepted pass lowered the cost by at most
+    :data:`CONVERGED_DROP`, or no further pass lowered it), and what the
+    track says about it (``auto_smoother_passes``).
+
+    Parameters
+    ----------
+    costs : list of float
+        The cost before the passes, then after each accepted pass.
+    stalled : bool
+        Whether the passes stopped because a pass (halved three times) did
+        not lower the cost.
+    configured : int, optional
+        The configured passes (``passes`` of the last stage): where all of
+        them were accepted and the last did not end far from the fixed
+        point (:func:`far_from_fixed_point`), the passes stopped there, and
+        the words say so.
+
+    Returns
+    -------
+    converged : bool
+        False where the passes stopped (at their cap, :data:`EXTRA_PASSES`
+        beyond the configured ones) with the cost still falling by more
+        than :data:`CONVERGED_DROP`.  Not a refusal: refusing them (the
+        first RTS pass kept) lost straight_yaw 0.1 % at 50 kHz, whose cost
+        falls slowly but steadily (641826 -> 10367 -> ... -> 10142 -> 10139.6
+        in 8 passes, the first RTS pass's track 60x the cost).
+    said : str
+    """
+    done = len(costs) - 1
+    drops = ", ".join(f"{c:.6g}" for c in costs)
+    if done == 0:
+        return True, f"no pass lowered the cost ({costs[0]:.6g})"
+    drop = costs[-2] - costs[-1]
+    if configured and done >= configured:
+        k = len(costs) - 1 - (done - configured)      # index of the cost after the last configured pass
+        before, after = costs[k - 1], costs[k]
+        ratio = (before - after) / abs(after) if after else float("inf")
+        if not far_from_fixed_point(before, after):
+            if done > configured:
+                # passed on by the offsets' (noise-free) or the shape's rule, not by this one
+                return True, (f"{done} passes (the configured {configured} ended near their fixed point: the last "
+                              f"lowered the cost by {before - after:.3g}, {ratio:.3g} of it <= {FAR_DROP_RATIO:g}; "
+                              f"the offsets or the shape still moving passed on, the last by {drop:.3g}; costs "
+                              f"{drops})")
+            if drop <= CONVERGED_DROP:
+                return True, (f"converged after {done} passes (the last lowered the cost by {drop:.3g} <= "
+                              f"{CONVERGED_DROP:g}; costs {drops})")
+            return True, (f"{done} passes, the configured ones: they ended near their fixed point (the last "
+                          f"lowered the cost by {drop:.3g}, {ratio:.3g} of it <= {FAR_DROP_RATIO:g}), not passed "
+                          f"on; costs {drops}")
+        why = (f"the configured {configured} ended far from their fixed point: the last lowered the cost by "
+               f"{before - after:.3g}, {ratio:.3g} of it > {FAR_DROP_RATIO:g}")
+        if drop <= CONVERGED_DROP:
+            return True, (f"converged after {done} passes ({why}; passed on until one lowered it by {drop:.3g} <= "
+                          f"{CONVERGED_DROP:g}; costs {drops})")
+        if stalled:
+            return True, (f"{done} passes ({why}; passed on until no further pass lowered it, the last by "
+                          f"{drop:.3g}; costs {drops})")
+        return False, (f"not converged after {done} passes, the cap ({why}; passed on, the last still lowered "
+                       f"it by {drop:.3g} > {CONVERGED_DROP:g}; costs {drops}): the last pass kept")
+    if drop <= CONVERGED_DROP:
+        return True, (f"converged after {done} passes (the last lowered the cost by {drop:.3g} <= "
+                      f"{CONVERGED_DROP:g}; costs {drops})")
+    if stalled:
+        return True, (f"{done} passes, stopped where no further pass lowered the cost (the last by {drop:.3g}; "
+                      f"costs {drops})")
+    return False, (f"not converged after {done} passes, the cap (the last still lowered the cost by {drop:.3g} > "
+                   f"{CONVERGED_DROP:g}; costs {drops}): the last pass kept")
+
+
 WEAK = 0.3
 """Model voltage (noise deviations) below which, on every channel, a sample
 is left out of the trajectory smoother's Gauss-Newton passes."""
@@ -197,7 +324,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
                       offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
                       offset_prior: np.ndarray | None = None, rest: int | None = None, tail: str = "test",
-                      rest_model: str = "cut") -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
+                      rest_model: str = "cut", converge: bool = False, passes_said: dict | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
     the linear Kalman filter and RTS smoother from a diffuse prior at
@@ -304,6 +432,17 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         ``"cut"`` (the record's tail after the signal left out, below
         :data:`TAIL_SEEN` deviations) where the offsets they give contradict
         the pre-trigger's (:func:`tail_contradicts`).
+    converge : bool
+        Where the last configured pass lowered the cost by more than
+        :data:`FAR_DROP_RATIO` of it (:func:`far_from_fixed_point`: they
+        ended far from their fixed point), pass on (up to
+        :data:`EXTRA_PASSES` more) while the last pass lowered the cost by
+        more than :data:`CONVERGED_DROP`; elsewhere the configured passes
+        stand, as without it (:func:`passes_converged`; rts's passes in
+        :func:`~.ukf.track`).
+    passes_said : dict, optional
+        With ``converge``: receives ``auto_smoother_passes``, what was
+        decided (also where no pass was accepted and no run is returned).
 
     Returns
     -------
@@ -510,6 +649,9 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
 
     done, moved, floored = 0, False, bool(cols.size) and ch.noise_floored
     target, pending, tested, shape_taken = int(passes), None, False, False
+    costs = [cost]                        # before the passes, then after each accepted one (converge)
+    stalled = False                       # the last pass tried did not lower the cost
+    far = False                           # the configured passes ended far from their fixed point (converge)
     dipole: tuple | None = None           # the dipole's solution while the multipole is tried
     while True:
         if pending is None:
@@ -526,7 +668,8 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 estimating = True
                 cost = total(x, u, cs)
                 dipole = (x, p, run, cost, u, u_std, done)    # kept unless the multipole earns its place
-                pending, target, moved = prop, done + int(passes), False
+                dipole_costs = list(costs)
+                pending, target, moved, far = prop, done + int(passes), False, False
                 continue
             prop = gauss_newton(x, u, cs, estimating)
         else:
@@ -544,6 +687,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 accepted = True
                 break
             step *= 0.5
+        stalled = not accepted
         if not accepted:
             if estimating and shape_test and not shape_taken:
                 # the test chose the multipole, but its first pass did not lower the cost: the
@@ -563,6 +707,13 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         if estimating and ccov is not None:
             moved = moved or bool(np.max(np.abs(ct - cs) / np.sqrt(np.diag(ccov))) > 0.5)
             cs_cov = ccov
+        # the configured passes' last lowered the cost by a large part of it (far_from_fixed_point):
+        # they ended far from their fixed point, pass on while a pass lowers it by more than
+        # CONVERGED_DROP; where not, they stop at the configured count (the 0.1 % rows' creep)
+        if converge and done == target:
+            far = far_from_fixed_point(cost, c)
+        moved = moved or (far and cost - c > CONVERGED_DROP)
+        costs.append(c)
         x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
     if shape_taken and dipole is not None:
         drop = dipole[3] - cost
@@ -585,6 +736,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                 test_info["auto_source_score"], test_info["auto_source_threshold"],
                 "at its passes' solution " + shortfall(drop, limit, occam, lead, floor))
             x, p, run, cost, u, u_std, done = dipole
+            costs, stalled = dipole_costs, True
     tail_info: dict = {}
     if tested_tail and run is not None and tail == "test":
         contradicts, stat, limit = tail_contradicts(u[cols], u_std[cols], sig[cols])
@@ -599,20 +751,30 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
             # 0.944 -> 1.061 (hard_records_notes.md sessions 11-12)
             xc, pc, again = trajectory_smooth(shot, ch, x_in, first, q_accel, q_dipole, cfg, source, passes, p_in,
                                               offsets, shape, shape_test, offset_prior, rest=rest,
-                                              tail="cut", rest_model=rest_model)
+                                              tail="cut", rest_model=rest_model, converge=converge,
+                                              passes_said=passes_said)
             if again is not None:
                 cut = again.info.pop("smoother_tail_samples_cut", 0)
                 again.info.update(smoother_tail_chi2=stat, auto_smoother_tail=(
                     f"left out ({cut} samples after the last one over {TAIL_SEEN:g} deviations): with it the "
                     f"offsets contradicted the pre-trigger's ({said})"))
                 return xc, pc, again
+            # the inner call returns no run only where it kept no pass (passes stopped at their cap
+            # keep the last one: passes_converged): none lowered the cost, or only the multipole's,
+            # which did not earn its place
             tail_info["auto_smoother_tail"] = (f"kept: the offsets contradicted the pre-trigger's ({said}), but "
-                                               "no pass without the tail lowered its cost")
+                                               "without the tail no pass was kept (none lowered the cost, or only "
+                                               "the multipole's, which did not earn its place)")
         else:
             tail_info["auto_smoother_tail"] = f"kept (the offsets it gives agree with the pre-trigger's: {said})"
         tail_info["smoother_tail_chi2"] = stat
     if tail == "cut":
         tail_info["smoother_tail_samples_cut"] = tail_cut
+    if converge:
+        why_passes = passes_converged(costs, stalled, target)[1]
+        if passes_said is not None:
+            passes_said["auto_smoother_passes"] = why_passes
+        tail_info["auto_smoother_passes"] = why_passes
     if callable(p):
         p = p()                          # the accepted pass's covariance
     if run is not None:
