@@ -375,7 +375,7 @@ def test_compiled_step_equals_the_kernel_loop_one_sample_at_a_time():
         out.rejected[1] = False
         _run(DIPOLE, ref.params, NO_SOURCE, out.x[0], out.p[0], np.array([0.0, shot.time[j] - shot.time[j - 1]]),
              zz, mm, tr._qa, tr._qd, sc, o["model_error"], float(o["gate"]), UPDATES[o["update"]], o["iterations"],
-             wm, wc, spread, np.zeros((0, 12)), 1, out)
+             wm, wc, spread, np.zeros((0, 12)), 1, out, False)
         out.x[0], out.p[0] = out.x[1], out.p[1]
         (e,) = tr.step(shot.time[j], shot.voltage[j])
         sd = np.sqrt(np.diag(e.covariance))

@@ -205,7 +205,7 @@ def _kernel_run(model, params, x0, p0, times, z, mask, qa, qd, scale, model_erro
     wm, wc, spread = kalman.merwe_weights(12, 1.0, 2.0, 0.0)
     kalman._run(model, params, filter_kernels.NO_SOURCE, x0 / scale, p0 / np.outer(scale, scale), np.r_[0.0, np.diff(times)], z, mask,
                 qa, qd, scale, model_error, gate, kalman.UPDATES["iekf"], iterations, wm, wc, spread,
-                np.zeros((0, 12)), 0, out)
+                np.zeros((0, 12)), 0, out, False)
     ss = np.outer(scale, scale)
     return out.x * scale, out.p * ss, out
 

@@ -141,7 +141,7 @@ def test_disc_dipole_path_is_the_source_kernel_path(finite):
         for model, prm in ((code, params), (filter_kernels.SOURCE, np.zeros((1, 0)))):
             out = kalman.new_outputs(z.shape[0], z.shape[1])
             kalman._run(model, prm, src, x0 / scale, p0 / np.outer(scale, scale), dts, z, mask, 1e6, 1e10, scale,
-                        0.0, 6.0, update, 1, wm, wc, spread, np.zeros((0, 12)), 0, out)
+                        0.0, 6.0, update, 1, wm, wc, spread, np.zeros((0, 12)), 0, out, False)
             runs.append(out)
         a, b = runs
         assert np.allclose(a.x, b.x, rtol=1e-8, atol=1e-10)

@@ -92,27 +92,27 @@ def state_views(fbuf: np.ndarray, ibuf: np.ndarray) -> tuple[StepState, int]:
     """The named views of the buffers of :func:`new_state`, and where the
     float scratch begins."""
     nc, w1, nb = ibuf[0], ibuf[1], ibuf[2]
-    at = 0
+    at = np.int64(0)              # not a literal: take compiles once (int64 offsets, sizes)
     offset, at = take(fbuf, at, nc)
     noise, at = take(fbuf, at, nc)
     hi, at = take(fbuf, at, nc)
     lo, at = take(fbuf, at, nc)
     last, at = take(fbuf, at, 2 * nc)
     params, at = take(fbuf, at, 7 * nc)
-    x, at = take(fbuf, at, N_STATE)
+    x, at = take(fbuf, at, np.int64(N_STATE))
     p, at = take(fbuf, at, N_STATE * N_STATE)
-    scale, at = take(fbuf, at, N_STATE)
-    wm, at = take(fbuf, at, N_SIGMA)
-    wc, at = take(fbuf, at, N_SIGMA)
-    consts, at = take(fbuf, at, 5)
+    scale, at = take(fbuf, at, np.int64(N_STATE))
+    wm, at = take(fbuf, at, np.int64(N_SIGMA))
+    wc, at = take(fbuf, at, np.int64(N_SIGMA))
+    consts, at = take(fbuf, at, np.int64(5))
     ring_nis, at = take(fbuf, at, w1)
     ring_dof, at = take(fbuf, at, w1)
     bound, at = take(fbuf, at, nb)
-    it = _HEAD
+    it = np.int64(_HEAD)
     whole, it = take(ibuf, it, nc)
     clipped, it = take(ibuf, it, nc)
     ring_ok, it = take(ibuf, it, w1)
-    count, it = take(ibuf, it, 1)
+    count, it = take(ibuf, it, np.int64(1))
     return StepState(offset, noise, hi, lo, last.reshape((2, nc)), params.reshape((7, nc)), x,
                      p.reshape((N_STATE, N_STATE)), scale, wm, wc, consts, ring_nis, ring_dof, bound, whole,
                      clipped, ring_ok, count), at

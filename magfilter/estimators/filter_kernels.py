@@ -139,7 +139,7 @@ def measure(model: int, state: np.ndarray, scale: np.ndarray, params: np.ndarray
     elif model == SOURCE:
         nc = h.shape[0]
         source_kernel(si.reshape((1, 12)), src.points, src.weights, src.axis, src.sensitivity, src.code,
-                      src.params, True, h.reshape((1, nc)), jac.reshape((1, nc, 12)), src.jp)
+                      src.params, np.bool_(True), h.reshape((1, nc)), jac.reshape((1, nc, 12)), src.jp)
     elif model == DISC_DIPOLE:
         nq = src.points.shape[1]
         dipole_measurement(si, params, src.hq, src.jq)
@@ -170,7 +170,7 @@ def measure_states(model: int, states: np.ndarray, params: np.ndarray, src: Sour
     if model == DIPOLE:
         voltages_kernel(states, params[0:3], params[3:6], params[6], out)
     elif model == SOURCE:
-        source_kernel(states, src.points, src.weights, src.axis, src.sensitivity, src.code, src.params, False,
+        source_kernel(states, src.points, src.weights, src.axis, src.sensitivity, src.code, src.params, np.bool_(False),
                       out, src.jp, src.jp)
     elif model == DISC_DIPOLE:
         nq = src.points.shape[1]

@@ -408,7 +408,7 @@ def iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate,
     evals = 1
     # gate, on the linearisation about the start point: y_c = z_c - h_c + (H L u)_c,
     # S_cc = |(H L)_c|^2 + R_c
-    m = 0
+    m = np.int64(0)   # int64, not a literal: the kernels it is passed to compile once
     for c in range(nc):
         if maskk[c]:
             use[m] = c
@@ -427,7 +427,7 @@ def iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate,
             a = at[j, q]
             yv[q] += a * uj
             sv[q] += a * a
-    kept = 0
+    kept = np.int64(0)
     for q in range(m):
         c = use[q]
         rc = 1.0 + (model_error * h[c]) ** 2
@@ -541,7 +541,7 @@ def iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate,
     for i in range(n):
         for col in range(n):
             mm[i, col] = lo[col, i]     # row i of L^T
-    forward_rows(um, mm, n)            # mm = B
+    forward_rows(um, mm, np.int64(n))  # mm = B (n as int64, as forward_rows' other callers pass)
     for i in range(n):
         for j in range(n):
             po[i, j] = 0.0
@@ -1073,7 +1073,7 @@ def _consider_run_model(times: np.ndarray, t_prev: float, sens: np.ndarray, x: n
         if i > 0 or t_prev == t_prev:
             consider_predict(times[i] - (times[i - 1] if i > 0 else t_prev), s)
         measure(model, x[i], one, params, src, si, h, jac)
-        nu = 0
+        nu = np.int64(0)   # int64, not a literal: the kernels it is passed to compile once
         for col in range(c):
             if used[i, col]:
                 idx[nu] = col

@@ -165,7 +165,7 @@ def _offsets_update(model, params, src, zk, maskk, y, pa, scale, model_error, ga
         yp[j] = y[j]
         xl[j] = y[j]
     measure(model, xl[:12], scale, params, src, si, h, jac)
-    m = 0
+    m = np.int64(0)   # int64, not a literal: the kernels it is passed to compile once
     for c in range(nc):
         if maskk[c]:
             use[m] = c
@@ -178,7 +178,7 @@ def _offsets_update(model, params, src, zk, maskk, y, pa, scale, model_error, ga
     _aug_gain(pa, jac, use, m, gm)
     _aug_innovation_cov(gm, jac, use, rr, m, sm)
     # the per-channel gate, all channels at once
-    kept = 0
+    kept = np.int64(0)
     for q in range(m):
         if abs(ee[q]) > gate * math.sqrt(sm[q, q]):
             rej[use[q]] = True

@@ -539,7 +539,7 @@ def _carve(fbuf: np.ndarray, ibuf: np.ndarray):
     :data:`~.kalman.Work` space and the step's own scratch) and a mask buffer: made
     once per call of :func:`causal_step`, or once per block
     (:func:`causal_block`)."""
-    n, s = 12, 25
+    n, s = np.int64(12), np.int64(25)          # not literals: take compiles once
     st, at = state_views(fbuf, ibuf)
     nc = st.offset.shape[0]
     flo, at = take(fbuf, at, n * n)
