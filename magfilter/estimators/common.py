@@ -211,13 +211,12 @@ def run_chunks(fn: Callable[[np.ndarray], Any], index: np.ndarray, size: int, wo
                 bar.update(c.size)
         else:
             # workers ignore Ctrl-C (the terminal sends it to them too); the parent
-            # stops them without waiting for the queued chunks.  The first chunk runs here
-            # first: the workers, forked after it, inherit the kernels it compiled (or loaded),
-            # where on a cold cache each would compile them again
-            out.append((chunks[0], fn(chunks[0])))
-            bar.update(chunks[0].size)
+            # stops them without waiting for the queued chunks.  One sample is fitted here
+            # first (its result dropped): the workers, forked after it, inherit the kernels it
+            # compiled (or loaded), where on a cold cache each would compile them again
+            fn(chunks[0][:1])
             with worker_pool(workers) as pool:
-                futs = [(c, pool.submit(fn, c)) for c in chunks[1:]]
+                futs = [(c, pool.submit(fn, c)) for c in chunks]
                 for c, fu in futs:
                     out.append((c, fu.result()))
                     bar.update(c.size)
