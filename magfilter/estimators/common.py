@@ -211,10 +211,7 @@ def run_chunks(fn: Callable[[np.ndarray], Any], index: np.ndarray, size: int, wo
                 bar.update(c.size)
         else:
             # workers ignore Ctrl-C (the terminal sends it to them too); the parent
-            # stops them without waiting for the queued chunks.  One sample is fitted here
-            # first (its result dropped): the workers, forked after it, inherit the kernels it
-            # compiled (or loaded), where on a cold cache each would compile them again
-            fn(chunks[0][:1])
+            # stops them without waiting for the queued chunks
             with worker_pool(workers) as pool:
                 futs = [(c, pool.submit(fn, c)) for c in chunks]
                 for c, fu in futs:
