@@ -221,30 +221,24 @@ def passes_converged(costs: list[float], stalled: bool, configured: int | None =
                               f"lowered the cost by {before - after:.3g}, {ratio:.3g} of it <= {FAR_DROP_RATIO:g}; "
                               f"the offsets or the shape still moving passed on, the last by {drop:.3g}; costs "
                               f"{drops})")
-            if drop <= CONVERGED_DROP:
-                return True, (f"converged after {done} passes (the last lowered the cost by {drop:.3g} <= "
-                              f"{CONVERGED_DROP:g}; costs {drops})")
-            return True, (f"{done} passes, the configured ones: they ended near their fixed point (the last "
-                          f"lowered the cost by {drop:.3g}, {ratio:.3g} of it <= {FAR_DROP_RATIO:g}), not passed "
-                          f"on; costs {drops}")
-        why = (f"the configured {configured} ended far from their fixed point: the last lowered the cost by "
-               f"{before - after:.3g}, {ratio:.3g} of it > {FAR_DROP_RATIO:g}")
-        if drop <= CONVERGED_DROP:
-            return True, (f"converged after {done} passes ({why}; passed on until one lowered it by {drop:.3g} <= "
-                          f"{CONVERGED_DROP:g}; costs {drops})")
-        if stalled:
-            return True, (f"{done} passes ({why}; passed on until no further pass lowered it, the last by "
-                          f"{drop:.3g}; costs {drops})")
-        return False, (f"not converged after {done} passes, the cap ({why}; passed on, the last still lowered "
-                       f"it by {drop:.3g} > {CONVERGED_DROP:g}; costs {drops}): the last pass kept")
+            if drop > CONVERGED_DROP:
+                return True, (f"{done} passes, the configured ones: they ended near their fixed point (the last "
+                              f"lowered the cost by {drop:.3g}, {ratio:.3g} of it <= {FAR_DROP_RATIO:g}), not "
+                              f"passed on; costs {drops}")
+            lead = ""                     # converged within the configured passes: the words below
+        else:
+            lead = (f"the configured {configured} ended far from their fixed point: the last lowered the cost by "
+                    f"{before - after:.3g}, {ratio:.3g} of it > {FAR_DROP_RATIO:g}; passed on, ")
+    else:
+        lead = ""
     if drop <= CONVERGED_DROP:
-        return True, (f"converged after {done} passes (the last lowered the cost by {drop:.3g} <= "
+        return True, (f"converged after {done} passes ({lead}the last lowered the cost by {drop:.3g} <= "
                       f"{CONVERGED_DROP:g}; costs {drops})")
     if stalled:
-        return True, (f"{done} passes, stopped where no further pass lowered the cost (the last by {drop:.3g}; "
-                      f"costs {drops})")
-    return False, (f"not converged after {done} passes, the cap (the last still lowered the cost by {drop:.3g} > "
-                   f"{CONVERGED_DROP:g}; costs {drops}): the last pass kept")
+        return True, (f"{done} passes ({lead}stopped where no further pass lowered the cost, the last by "
+                      f"{drop:.3g}; costs {drops})")
+    return False, (f"not converged after {done} passes, the cap ({lead}the last still lowered the cost by "
+                   f"{drop:.3g} > {CONVERGED_DROP:g}; costs {drops}): the last pass kept")
 
 
 WEAK = 0.3
