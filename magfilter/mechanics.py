@@ -1032,7 +1032,7 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
             raise UndeterminedLaw(f"the fitted samples begin {1e3 * gap:.3g} ms after the entry crossing and span "
                                   f"{1e3 * span:.3g} ms: the entry speed would be extrapolated")
         theta, cth, chi2 = gls_fit(chain.time[idx], sp[idx], cov, ent["time"], np.array([ent["speed"], c0s, c2s]),
-                                   **({"nonneg": True} if nonneg else {}))
+                                   nonneg=nonneg)
     except RefusedFit as err:
         # no law to report: every value of it NaN (not the start, which looked
         # like an estimate), and the reason in fit_status
