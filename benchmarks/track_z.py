@@ -66,24 +66,34 @@ def one(sc, layout: str, noise: float, seed: int, name: str, cfg: dict) -> dict:
 
 def table(rows: list[dict]) -> str:
     """Markdown: per cell and switch, the states' z RMS inside the target and
-    the law's z RMS (c0, c2, entry speed) and c2's relative error RMS."""
+    the law's z RMS (c0, c2, entry speed, depth where it stops), c2's 95 %
+    interval coverage and relative error RMS."""
     groups: dict = {}
     for r in rows:
         groups.setdefault((r["scenario"], r["layout"], r["noise"], r["variant"]), []).append(r)
     out = ["| cell | switch | shots | q_accel, q_dipole (median) | z RMS inside: " + ", ".join(STATES)
-           + " | z RMS c0 / c2 / entry | c2 rel. err RMS |", "|---|---|---|---|---|---|---|"]
+           + " | z RMS c0 / c2 / entry / depth | c2 covered | c2 rel. err RMS |", "|---|---|---|---|---|---|---|---|"]
     for (scen, lay, noise, var), g in groups.items():
         z = np.sqrt(np.mean([r["z2_inside"] for r in g], axis=0))
 
+        def zs(k: str) -> list:
+            truth = [r["truth"].get(k, np.nan) if k != "penetration_depth" else np.nan
+                     if r["scenario"] == "sand_poncelet" else np.log1p(
+                         r["truth"]["c2"] * r["truth"]["entry_speed"] ** 2 / r["truth"]["c0"]) / (2 * r["truth"]["c2"])
+                     for r in g]
+            return [(r[k] - t) / r[k + "_std"] for r, t in zip(g, truth)
+                    if k in r and r[k + "_std"] > 0 and np.isfinite(t)]
+
         def zl(k: str) -> str:
-            v = [(r[k] - r["truth"][k]) / r[k + "_std"] for r in g if k in r and r[k + "_std"] > 0]
+            v = zs(k)
             return f"{np.sqrt(np.mean(np.square(v))):.2f}" if v else "-"
 
         rel = [(r["c2"] - r["truth"]["c2"]) / r["truth"]["c2"] for r in g if "c2" in r]
         out.append(f"| {scen} {lay} {100 * noise:g} % | {var} | {len(g)} (s{min(r['seed'] for r in g)}-"
                    f"{max(r['seed'] for r in g)}) | {np.median([r['q_accel'] for r in g]):.2g}, "
                    f"{np.median([r['q_dipole'] for r in g]):.2g} | " + " ".join(f"{v:.2f}" for v in z)
-                   + f" | {zl('c0')} / {zl('c2')} / {zl('entry_speed')} | "
+                   + f" | {zl('c0')} / {zl('c2')} / {zl('entry_speed')} / {zl('penetration_depth')} | "
+                   + f"{sum(abs(v) <= 1.96 for v in zs('c2'))}/{len(zs('c2'))} | "
                    + (f"{100 * np.sqrt(np.mean(np.square(rel))):.1f} %" if rel else "-") + " |")
     return "\n".join(out)
 
