@@ -1,17 +1,20 @@
 """``run_stream`` of this tree against that of another commit, in one
 process: :func:`magfilter.stream.run_stream` and ``magfilter/stream.py`` at
 ``REV`` (``git show REV:magfilter/stream.py``, loaded as a module of this
-package, so both run on this tree's Tracker and formatter), alternated over
+package, so both run on this tree's formatter and kernels; with ``--block``
+REV's side also runs REV's ``Tracker.step_block``, its source compiled in
+this tree's ``ukf`` module and bound to REV's Tracker), alternated over
 the same blocks of 64 from the same running Tracker (the stream benchmark's
 shot: sand_target, ``ten``, 30 coils, 1 % noise, seed 1) as fast as
 possible, to a publisher that keeps each block's bytes; CPU time a sample,
 and whether the two texts are identical but for the measured ``latency_s``.
 
-Usage: python benchmarks/stream_ab.py [REV] [PAIRS] [RATE]
+Usage: python benchmarks/stream_ab.py [REV] [PAIRS] [RATE] [--block]
 """
 
 from __future__ import annotations
 
+import ast
 import copy
 import importlib.util
 import os
@@ -19,11 +22,14 @@ import re
 import subprocess
 import sys
 import tempfile
+import textwrap
 import time
+import types
 
 import numpy as np
 from stream import alternated, medians, running_frames, shot_at
 
+from magfilter.estimators import ukf
 from magfilter.stream import run_stream
 
 
@@ -41,6 +47,17 @@ def other(rev: str):
     return mod.run_stream
 
 
+def old_step_block(rev: str):
+    """``Tracker.step_block`` of ``magfilter/estimators/ukf.py`` at ``rev``, defined in this tree's ``ukf`` module."""
+    src = subprocess.run(["git", "show", f"{rev}:magfilter/estimators/ukf.py"], capture_output=True, text=True,
+                         check=True).stdout
+    cls = next(n for n in ast.parse(src).body if isinstance(n, ast.ClassDef) and n.name == "Tracker")
+    fn = next(n for n in cls.body if isinstance(n, ast.FunctionDef) and n.name == "step_block")
+    scope = dict(vars(ukf))
+    exec(textwrap.dedent(ast.get_source_segment(src, fn)), scope)
+    return scope["step_block"]
+
+
 class _Keep:
     """A publisher that keeps each block's bytes."""
 
@@ -52,26 +69,32 @@ class _Keep:
 
 
 def main() -> None:
-    rev = sys.argv[1] if len(sys.argv) > 1 else "HEAD"
-    pairs = int(sys.argv[2]) if len(sys.argv) > 2 else 8
-    shot = shot_at(float(sys.argv[3]) if len(sys.argv) > 3 else 1e5)
+    block = "--block" in sys.argv
+    args = [a for a in sys.argv[1:] if a != "--block"]
+    rev = args[0] if args else "HEAD"
+    pairs = int(args[1]) if len(args) > 1 else 8
+    shot = shot_at(float(args[2]) if len(args) > 2 else 1e5)
     tr0, n, frames = running_frames(shot)
+    step_block = old_step_block(rev) if block else None
 
-    def timed(fn):
+    def timed(fn, old=False):
         def run():
             tr, pub = copy.deepcopy(tr0), _Keep()
+            if old and step_block is not None:
+                tr.step_block = types.MethodType(step_block, tr)
             c0 = time.process_time()
             fn(shot.coils, frames(), pub, tracker=tr)
             cpu = (time.process_time() - c0) / n * 1e6
             return cpu, re.sub(rb'"latency_s": [^}]*', b"", b"".join(pub.parts))
         return run
 
-    fns = {"this tree": timed(run_stream), rev: timed(other(rev))}
+    fns = {"this tree": timed(run_stream), rev: timed(other(rev), old=True)}
     texts = {a: f()[1] for a, f in fns.items()}
     cpu = alternated({a: lambda f=f: f()[0] for a, f in fns.items()}, pairs)
     a, b = texts.values()
     nl = a.count(b"\n")
-    print(f"{shot.sample_rate:.0f} Hz, {n} running samples in blocks of 64; {nl} lines, identical text "
+    print(f"{shot.sample_rate:.0f} Hz, {n} running samples in blocks of 64"
+          + (f" ({rev}'s Tracker.step_block on its side)" if block else "") + f"; {nl} lines, identical text "
           f"but for latency_s: {a == b}")
     print("\n".join(medians(cpu)))
     d = np.array(cpu["this tree"]) - np.array(cpu[rev])

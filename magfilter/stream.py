@@ -274,6 +274,14 @@ def _send_lines(send, buf: np.ndarray, ends: np.ndarray) -> None:
         a = e
 
 
+def _rows(m: int, c: int) -> tuple[np.ndarray, ...]:
+    """Rows for ``m`` running estimates of ``c`` channels (:meth:`~magfilter.estimators.ukf.Tracker.step_rows`'s
+    state, covariance, gated channels, NIS, channels used), ``m`` true flags (has a state, valid) and the
+    indices ``0 .. m - 1``."""
+    return (np.empty((m, 12)), np.empty((m, 12, 12)), np.empty((m, c), bool), np.empty(m), np.empty(m, np.int64),
+            np.ones(m, bool), np.arange(m))
+
+
 def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], None], every: int = 1,
                config: dict | None = None, noise_std: np.ndarray | None = None, period: float | None = None,
                tracker=None, budget: float = LATENCY_BUDGET) -> StreamStats:
@@ -317,6 +325,8 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
     eye = np.zeros((64, 12, 12))                          # the state and covariance of a message without
     none = np.zeros((64, 12))
     has = np.ones(256, bool)                              # every published estimate has a state
+    rows = _rows(256, c)                                  # a running block's estimates (Tracker.step_rows)
+    step_rows = getattr(tracker, "step_rows", None)       # (a tracker without it: step_block's arrays)
 
     def publish(t, state, cov, has, valid, src, index, off, kbase) -> None:
         """Message ``j`` of the block: sample ``index[j] - kbase``, arrived at ``src[index[j] - off]``."""
@@ -391,7 +401,26 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
                 i += 1
         if i < n:
             st.samples += n - i
-            publish_estimates(tracker.step_block(t[i:], v[i:]))
+            if every == 1 and step_rows is not None:      # running: the step into the stream's own rows
+                if n - i > rows[0].shape[0]:
+                    rows = _rows(2 * (n - i), c)
+                x, p, rej, nis, used, ones, iota = rows
+                vi = np.ascontiguousarray(v[i:])
+                while i < n:
+                    done, again = step_rows(t[i:], vi, x, p, rej, nis, used)
+                    if not done:                          # a re-seed's search (or no start yet): step_block
+                        break
+                    pub = done - (again is not None)      # (a re-seed's backlog holds the last sample's estimate)
+                    if pub:
+                        s0 = k0 + i                       # the stream's index of row 0
+                        publish(t[i:i + pub], x[:pub], p[:pub], ones[:pub], ones[:pub], arrivals, iota[:pub],
+                                a0 - s0, -s0)
+                    if again is not None:
+                        publish_estimates(again)
+                    i += done
+                    vi = vi[done:]
+            if i < n:
+                publish_estimates(tracker.step_block(t[i:], v[i:]))
     st.start_check = (getattr(tracker, "start_info", {}).get("auto_start_offsets_check", "") if tracker.running
                       else "not made: the filter did not start")
     return st

@@ -1788,6 +1788,65 @@ class Tracker:
             return done + stop
         return done
 
+    def _look_cut(self, m: int) -> int:
+        """How many of the next ``m`` samples go in one compiled call: up to the
+        causal check's look (the same samples as :meth:`step`'s; at least one,
+        so that a look already due can never empty the block or cut it from its end)."""
+        if self._causal is not None and self._causal.due - self._n < m:
+            return max(self._causal.due - self._n, 1)
+        return m
+
+    def step_rows(self, times: np.ndarray, voltages: np.ndarray, state: np.ndarray, covariance: np.ndarray,
+                  rejected: np.ndarray, nis: np.ndarray, channels_used: np.ndarray) -> tuple[int, Estimates | None]:
+        """The running filter over the first samples of a block in one
+        compiled call, into the caller's rows: :meth:`step_block`'s running
+        case without its output arrays (a stream that formats the rows at
+        once, :func:`magfilter.stream.run_stream`, needs none of its own).
+
+        Parameters
+        ----------
+        times : (n,) float array
+        voltages : (n, C) float array, C-contiguous
+        state, covariance, rejected, nis, channels_used : arrays of >= n rows
+            Receive sample ``i``'s estimate in row ``i``: (12,), (12, 12), (C,) bool, NIS, channels used
+            (as :class:`Estimates`' fields).
+
+        Returns
+        -------
+        done : int
+            Samples taken (the rows written): up to the causal check's look
+            or the first sample whose divergence watch fires, else all; 0 (nothing
+            taken) while the filter waits for its start or seeks a re-seed
+            (then :meth:`step_block`).
+        again : Estimates or None
+            The backlog of a re-seed made at the last sample taken (its row
+            is then not a published estimate: the backlog holds that sample's);
+            None otherwise.
+        """
+        if self._state is None or self._seek is not None:
+            return 0, None
+        m = self._look_cut(times.shape[0])
+        ts, vi = (times, voltages) if m == times.shape[0] else (times[:m], voltages[:m])
+        k0 = self._n
+        if self._aug is None:
+            done, rep, div = causal_block(ts, self._t_last, vi, self._armed(), self._F, self._I, state, covariance,
+                                          rejected, nis, channels_used, 0, *self._consider_args())
+        else:
+            done, rep, div = offsets_block(ts, self._t_last, vi, self._armed(), self._F, self._I, *self._aug,
+                                           state, covariance, rejected, nis, channels_used, 0)
+        self._keep(ts[:done] if done < m else ts, vi[:done] if done < m else vi)
+        self.repairs += rep
+        self._state = (state[done - 1].copy(), covariance[done - 1].copy())
+        if self._causal is not None and self._causal.due == self._n:
+            self._causal_look()
+        if div:
+            k = k0 + done - 1
+            self._diverged(k)
+            if self._seek is not None and k + 1 - self._last_try >= self.retry:
+                self._last_try = k + 1
+                return done, self._try_start()
+        return done, None
+
     def step_block(self, times: np.ndarray, voltages: np.ndarray) -> Estimates:
         """Add a block of samples (``times`` (n,), ``voltages`` (n, C)); returns
         the estimates that became available, as arrays: exactly what
@@ -1820,41 +1879,19 @@ class Tracker:
                 i += 1
                 continue
             ts = times[i:] if i else times
-            k0 = self._n
-            if self._causal is not None and self._causal.due - k0 < ts.shape[0]:
-                # (up to the causal check's look: the same samples as step's; at least one sample, so that
-                # a look already due can never empty the block or cut it from its end)
-                ts = ts[:max(self._causal.due - k0, 1)]
-            m = ts.shape[0]
-            blk = self._rows(ts, k0)
-            vi = v[i:i + m]
-            if self._aug is None:
-                done, rep, div = causal_block(ts, self._t_last, vi, self._armed(), self._F, self._I, blk.state,
-                                              blk.covariance, blk.rejected, blk.nis, blk.channels_used, 0,
-                                              *self._consider_args())
-            else:
-
-                done, rep, div = offsets_block(ts, self._t_last, vi, self._armed(), self._F, self._I, *self._aug,
-                                               blk.state, blk.covariance, blk.rejected, blk.nis,
-                                               blk.channels_used, 0)
+            m = self._look_cut(ts.shape[0])
+            if m < ts.shape[0]:
+                ts = ts[:m]
+            blk = self._rows(ts, self._n)
+            done, again = self.step_rows(ts, v[i:i + m], blk.state, blk.covariance, blk.rejected, blk.nis,
+                                         blk.channels_used)
             if done < m:                         # the divergence watch fired inside the block
                 blk = blk.take(slice(0, done))
-            self._keep(blk.time, vi[:done])
-            self.repairs += rep
-            self._state = (blk.state[done - 1], blk.covariance[done - 1])
             i += done
-            if self._causal is not None and self._causal.due == self._n:
-                self._causal_look()
-            if div:
-                k = k0 + done - 1
-                self._diverged(k)
-                if self._seek is not None and k + 1 - self._last_try >= self.retry:
-                    self._last_try = k + 1
-                    again = self._try_start()
-                    if again is not None:        # the last sample's estimate is in the new backlog
-                        parts.append(blk.take(slice(0, done - 1)))
-                        parts.append(again)
-                        continue
+            if again is not None:                # the last sample's estimate is in the new backlog
+                parts.append(blk.take(slice(0, done - 1)))
+                parts.append(again)
+                continue
             parts.append(blk)
         if not parts:
             return Estimates.of([], c)
