@@ -12,8 +12,10 @@ The stream works in blocks: every frame that has arrived while the previous
 block was being handled makes the next block.  While the filter waits for
 the signal the samples go one by one through
 :meth:`magfilter.estimators.ukf.Tracker.step`; once it runs, a block is one
-compiled call (:meth:`~magfilter.estimators.ukf.Tracker.step_block`, equal
-to the bit to the step sample by sample), its lines are formatted in one
+compiled call into the stream's own rows, reused block after block
+(:meth:`~magfilter.estimators.ukf.Tracker.step_rows`, the running case of
+:meth:`~magfilter.estimators.ukf.Tracker.step_block`, equal to the bit to
+the step sample by sample), its lines are formatted in one
 compiled call (:func:`magfilter.ndjson.lines`, numbers that read back as the
 same doubles) and handed over at once: one write to standard output, one
 ZeroMQ message per line (or, opt-in, one message per block of
@@ -291,8 +293,10 @@ def run_stream(coils: CoilArray, frames: Iterable[tuple], send: Callable[[str], 
     voltages (n, C) and arrivals (n,) (``time.perf_counter()`` readings), or
     one sample (a time, a (C,) row, an arrival).  While the filter waits for
     its start the samples go one by one through :meth:`Tracker.step`; once it
-    runs, a block goes through :meth:`Tracker.step_block` in one compiled
-    call, its lines are formatted in one compiled call
+    runs, a block goes through :meth:`Tracker.step_rows` in one compiled
+    call into the stream's own rows (:meth:`Tracker.step_block` where the
+    tracker seeks a re-seed, publishes every ``every``-th sample only or has
+    no ``step_rows``), its lines are formatted in one compiled call
     (:func:`magfilter.ndjson.lines`) and handed over at once
     (``send.lines(buf, ends)`` of a :class:`Publisher`: one write, or one
     ZeroMQ message a line, or a block with ``batch``; else ``send(line)`` each).  A line's
