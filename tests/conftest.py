@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import subprocess
@@ -77,11 +78,17 @@ def sand_shot():
     return small_shot("sand_target", noise=0.001)
 
 
+SHARED_TRACK_DICTS = ("info", "events", "angles", "angles_std", "mechanics")
+"""The :class:`~magfilter.data.Track` fields :func:`sand_track` copies for each caller."""
+
+
 @pytest.fixture(scope="session")
 def sand_track(sand_shot):
     """``sand_track(method)``: ``run_method(sand_shot, method)`` at the defaults, run once a test process on
     its first use and kept (the same track several tests scored, each running it again); its arrays are
-    read-only, so a test that would change a track another test reads fails instead."""
+    read-only, so a test that would change a track another test reads fails instead, and each call hands
+    out its own copy of the track's dicts (``info``, ``events``, ``angles``, ``angles_std``,
+    ``mechanics``: a test that changes one changes only its own)."""
     from magfilter.estimators import run_method
 
     tracks = {}
@@ -89,10 +96,12 @@ def sand_track(sand_shot):
     def track(method: str):
         if method not in tracks:
             tr = run_method(sand_shot, method)
-            for a in (tr.time, tr.state, tr.covariance, tr.valid):
-                a.setflags(write=False)
+            for a in (tr.time, tr.state, tr.covariance, tr.valid, tr.acceleration, tr.acceleration_std):
+                if a is not None:
+                    a.setflags(write=False)
             tracks[method] = tr
-        return tracks[method]
+        tr = tracks[method]
+        return dataclasses.replace(tr, **{f: copy.deepcopy(getattr(tr, f)) for f in SHARED_TRACK_DICTS})
 
     return track
 

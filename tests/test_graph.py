@@ -86,9 +86,19 @@ def sand_rts(sand_track):
 
 
 @pytest.fixture(scope="module")
-def sand_graph(sand):
-    """The graph's default track of ``sand`` (read, never changed, by the tests)."""
-    return run_method(sand, "graph")
+def sand_graph(sand_track):
+    """The graph's default track of ``sand`` (``sand_track``'s: its arrays read-only, its dicts each test's own)."""
+    return sand_track("graph")
+
+
+def held_noise(tr) -> dict:
+    """The configuration holding the graph's process noise at what the default graph ``tr`` chose by maximum
+    marginal likelihood (its drag-law white acceleration and moment noise): the graphs below skip the
+    likelihood walks (each several graph solves; test_graph_matches_rts_and_passes_the_contract checks the
+    walks) and compare the robust loss or the calibration alone, on the clean shot's noise."""
+    assert "maximum marginal likelihood" in tr.info["auto_drag_q_accel"], tr.info["auto_drag_q_accel"]
+    return {"graph": {"drag_q_select": "fixed", "q_dipole_select": "fixed", "drag_q_accel": tr.info["q_accel"]},
+            "model": {"q_dipole": tr.info["q_dipole"]}}
 
 
 def test_graph_matches_rts_and_passes_the_contract(sand, sand_rts, sand_graph, tmp_path, checker):
@@ -108,7 +118,9 @@ def test_graph_matches_rts_and_passes_the_contract(sand, sand_rts, sand_graph, t
 
 
 def test_robust_graph_resists_dead_coil_spikes_and_gaps(sand, sand_graph):
+    """Two graphs of the faulted shot, the noise held at the clean graph's (:func:`held_noise`)."""
     clean = track_errors(sand, sand_graph)["pos_rmse_mm"]
+    held = held_noise(sand_graph)
     shot = small_shot("sand_target", noise=0.001)
     box = np.flatnonzero(array_region(shot))
     rng = np.random.default_rng(2)
@@ -116,21 +128,25 @@ def test_robust_graph_resists_dead_coil_spikes_and_gaps(sand, sand_graph):
     burst = rng.choice(box[:-3], 4, replace=False)[:, None] + np.arange(3)       # 3-sample bursts:
     shot.voltage[burst.ravel(), 13] += 80 * shot.noise_std[13]                   # not one-sample spikes
     shot.voltage[box[20]:box[40], 20:23] = np.nan                 # a gap in one sensor
-    robust = track_errors(shot, run_method(shot, "graph"))["pos_rmse_mm"]
-    plain = track_errors(shot, run_method(shot, "graph", {"graph": {"robust": "none"}}))["pos_rmse_mm"]
+    robust = track_errors(shot, run_method(shot, "graph", held))["pos_rmse_mm"]
+    plain = track_errors(shot, run_method(shot, "graph", {**held, "graph": {**held["graph"], "robust": "none"}}))
+    plain = plain["pos_rmse_mm"]
     assert robust < 2.0 * clean
     assert robust < plain
 
 
-def test_self_calibration_recovers_offsets_and_gains():
+def test_self_calibration_recovers_offsets_and_gains(sand_graph):
+    """Two graphs of the shot with gain and offset errors, the noise held at the clean graph's
+    (:func:`held_noise`)."""
+    held = held_noise(sand_graph)
     shot = small_shot("sand_target", noise=0.001)
     rng = np.random.default_rng(4)
     c = len(shot.coils)
     gains = 1 + rng.uniform(-0.05, 0.05, c)
     offsets = rng.normal(0.0, 5.0, c) * shot.noise_std
     shot.voltage = shot.voltage * gains + offsets
-    plain = run_method(shot, "graph")
-    cal = run_method(shot, "graph", {"graph": {"calibrate": True}})
+    plain = run_method(shot, "graph", held)
+    cal = run_method(shot, "graph", {**held, "graph": {**held["graph"], "calibrate": True}})
     est = cal.info["gain_estimate"]
     # a common factor of every gain is the moment's magnitude over again (the
     # voltages see only their product, which the gain prior alone pins): the
