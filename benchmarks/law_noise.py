@@ -224,8 +224,8 @@ def noise_sandwich(chain: mech.Chain, idx: np.ndarray, u: np.ndarray, t: np.ndar
     return 0.5 * (out + out.T), float(res @ cho_solve(fn, res))
 
 
-def drag_law(chain: mech.Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
-             nonneg: bool = False) -> dict | None:
+def drag_law(chain: mech.Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float
+             ) -> dict | None:
     """:func:`magfilter.mechanics.drag_law` with the parameter covariance
     under the measurement noise alone (:func:`noise_sandwich`, inflated by
     the fit's chi2/dof under it where above one) where :func:`covers` holds
@@ -242,13 +242,14 @@ def drag_law(chain: mech.Chain, acc: np.ndarray, valid: np.ndarray, entry_x: flo
 
     mech.gls_fit = watched
     try:
-        out = _LIBRARY["drag_law"](chain, acc, valid, entry_x, exit_x, nonneg)
+        out = _LIBRARY["drag_law"](chain, acc, valid, entry_x, exit_x)
     finally:
         mech.gls_fit = fit
     if out is None:
         return None
     out.update(chi2_dof_noise=np.nan, law_covariance="the smoother's posterior")
-    if out["fit_status"] != "ok" or not calls:
+    # (a bounded fit, "ok (with c0, c2 >= 0: ...)": the last call, the bounded one's)
+    if not out["fit_status"].startswith("ok") or not calls:
         return out
     t, s, cov, t0, (theta, cth, _) = calls[-1]
     idx = np.searchsorted(chain.time, t)
@@ -268,7 +269,9 @@ def drag_law(chain: mech.Chain, acc: np.ndarray, valid: np.ndarray, entry_x: flo
                entry_speed_std=float(sd[0]), chi2_dof_noise=float(chi2_noise / dof),
                law_covariance="the measurement noise's (sandwich)")
     if out["stopped_inside"]:
-        out["penetration_depth_std"] = mech.penetration_depth(theta, cth)[1]
+        # at the reported law (a bounded fit's parameter at its bound written as 0)
+        out["penetration_depth_std"] = mech.penetration_depth(
+            np.array([out["entry_speed"], out["c0"], out["c2"]]), cth)[1]
     return out
 
 

@@ -64,7 +64,14 @@ with their joint covariance ``u_i^T Cov(v_i, v_j) u_j`` (``u`` the direction
 of flight), on the solution of the ODE from the entry crossing (parameters
 entry speed, c0, c2; the ODE is integrated by RK4).  The parameter
 covariance is ``(J^T C^-1 J)^-1``, scaled up by the fit's chi-square per
-degree of freedom where that exceeds one (written as ``chi2_dof``).  A
+degree of freedom where that exceeds one (written as ``chi2_dof``).  The law
+must be physical, ``c2 >= 0`` and ``c0`` not negative beyond its std
+(:func:`physical_law`): where the free fit is not, it is made again with
+``c0, c2 >= 0``, a parameter at its bound written as 0 and said so in
+``fit_status`` (``"ok (with c0, c2 >= 0: c0 at its bound (0); the free
+fit's ...)"``), its std the bounded fit's curvature at the bound (the
+parameter's spread were the bound lifted: an interval ``0 +- 1.96 std``
+whose negative half is outside the physical region).  A
 covariance that is not positive definite (beyond rounding), a law the samples
 do not determine (a singular Jacobian, a law that accelerates the projectile,
 or samples that begin further from the entry crossing than they span) are
@@ -747,8 +754,8 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
     nonneg : bool
         Constrain ``c0, c2 >= 0`` (a bounded trust-region solve; the
         covariance is then the curvature's at the solution, a bound's
-        included): the graph's drag-law start where the free fit is not
-        physical (:func:`magfilter.estimators.graph._drag_setup`).
+        included): :func:`drag_law` where the free fit is not physical
+        (:func:`physical_law`).
 
     Returns
     -------
@@ -967,16 +974,35 @@ LAW_MIN_SAMPLES = 8
 chain's first contiguous run)."""
 
 
-def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
-             nonneg: bool = False) -> dict | None:
-    """Poncelet's law over the samples between the planes (module docstring);
-    ``nonneg``: with ``c0, c2 >= 0`` (:func:`gls_fit`).
+BOUND_TOLERANCE = 1e-6
+"""A bounded fit's c0 or c2 within this many of its stds of 0 is at its
+bound: written as exactly 0 and said so (:func:`drag_law`'s
+``fit_status``; a bounded solve stops a hair inside, c0 = 1.1e-09 +- 9.1e+04)."""
+
+
+def physical_law(c0: float, c0_std: float, c2: float) -> bool:
+    """Whether a fitted Poncelet law is physical: ``c2 >= 0`` and ``c0`` not
+    negative beyond its std (a granular bed's static resistance cannot pull
+    the projectile forward; a small negative c0 within its std is the fit's
+    noise about zero).  The one rule :func:`drag_law` applies (and through
+    it the graph's drag-law start)."""
+    return bool(c2 >= 0.0 and c0 + c0_std >= 0.0)
+
+
+def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float) -> dict | None:
+    """Poncelet's law over the samples between the planes (module docstring),
+    physical (:func:`physical_law`): where the free fit is not, the fit
+    again with ``c0, c2 >= 0`` (:func:`gls_fit`'s ``nonneg``), a parameter
+    at its bound written as 0 (:data:`BOUND_TOLERANCE`) with the bounded
+    fit's curvature std; where that fails too, refused.
 
     Returns
     -------
     dict of the ``/mechanics`` attrs (CONTRACT.md additions) plus
-    ``fit_status`` (``"ok"``, or ``"refused: <why>"`` with every value of
-    the law NaN: :class:`RefusedFit`), ``entry_speed_track`` (and ``_std``),
+    ``fit_status`` (``"ok"``; ``"ok (with c0, c2 >= 0: c0 at its bound (0);
+    the free fit's c0 = ... +- ..., c2 = ... +- ... is not physical)"`` for
+    the bounded fit; or ``"refused: <why>"`` with every value of the law
+    NaN: :class:`RefusedFit`), ``entry_speed_track`` (and ``_std``),
     ``samples``, ``chi2_dof``, ``stopped_inside``, ``penetration_depth`` and
     ``penetration_depth_std``; None when the track does not cross the entry
     plane or has fewer than 8 samples inside.
@@ -1026,35 +1052,59 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     # track from x = 0.14 m in a bed from -0.45 m: 0.9 ms to the first
     # sample, 0.56 ms of samples; its fit was v0 561 +- 7 m/s for 760)
     gap, span = float(chain.time[idx[0]] - ent["time"]), float(chain.time[idx[-1]] - chain.time[idx[0]])
+    dof = max(m - 3, 1)
+
+    def fit(nonneg: bool) -> tuple[np.ndarray, np.ndarray, float]:
+        # the covariance scaled up by the fit's chi2/dof where above one
+        th, ct, c2_ = gls_fit(chain.time[idx], sp[idx], cov, ent["time"], np.array([ent["speed"], c0s, c2s]),
+                              nonneg=nonneg)
+        return th, ct * max(1.0, c2_ / dof), c2_
+
     status = "ok"
     try:
         if gap > span:
             raise UndeterminedLaw(f"the fitted samples begin {1e3 * gap:.3g} ms after the entry crossing and span "
                                   f"{1e3 * span:.3g} ms: the entry speed would be extrapolated")
-        theta, cth, chi2 = gls_fit(chain.time[idx], sp[idx], cov, ent["time"], np.array([ent["speed"], c0s, c2s]),
-                                   nonneg=nonneg)
+        theta, cth, chi2 = fit(False)
+        sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
+        if not physical_law(theta[1], sd[1], theta[2]):
+            # not physical (c2 < 0, or c0 negative beyond its std: sand_target
+            # late 1 % all, seed 0, the graph's start c0 = 2.9e5, c2 = -0.424;
+            # afrl_projectile 25-35 kHz, c0 -1.5e5 .. -2.1e5 +- 0.6e5 .. 0.9e5):
+            # the fit again with c0, c2 >= 0
+            free = (f"the free fit's c0 = {theta[1]:.4g} +- {sd[1]:.2g}, c2 = {theta[2]:.4g} +- {sd[2]:.2g} "
+                    f"is not physical")
+            try:
+                theta, cth, chi2 = fit(True)
+            except RefusedFit as err:
+                raise type(err)(f"{free}; with c0, c2 >= 0: {err}") from None
+            sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
+            said = []
+            for i, name in ((1, "c0"), (2, "c2")):
+                if theta[i] <= BOUND_TOLERANCE * max(sd[i], 1e-300):
+                    theta[i] = 0.0
+                    said.append(f"{name} at its bound (0)")
+            status = f"ok (with c0, c2 >= 0: {'; '.join(said + [free])})"
     except RefusedFit as err:
         # no law to report: every value of it NaN (not the start, which looked
         # like an estimate), and the reason in fit_status
         warnings.warn(f"drag law refused: {err}", RuntimeWarning, stacklevel=2)
         theta, cth, chi2 = np.full(3, np.nan), np.full((3, 3), np.nan), np.nan
         status = f"refused: {err}"
-    dof = max(m - 3, 1)
-    infl = max(1.0, chi2 / dof) if np.isfinite(chi2) else 1.0
-    cth = cth * infl
     sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
     out = {"model": "poncelet", "fit_status": status, "c0": float(theta[1]), "c0_std": float(sd[1]),
            "c2": float(theta[2]), "c2_std": float(sd[2]), "c0_c2_corr": float(cth[1, 2] / max(sd[1] * sd[2], 1e-300)),
            "entry_speed": float(theta[0]), "entry_speed_std": float(sd[0]),
            "entry_speed_track": ent["speed"], "entry_speed_track_std": ent["speed_std"],
            "samples": int(m), "chi2_dof": float(chi2 / dof), "stopped_inside": int(ext is None)}
+    fitted = status.startswith("ok")
     if ext is not None:
         out.update({"exit_speed": ext["speed"], "exit_speed_std": ext["speed_std"]})
         out["deflection"], out["deflection_std"] = deflection(chain, ent, ext)
         out["penetration_depth"], out["penetration_depth_std"] = np.nan, np.nan
     else:
         out.update({"exit_speed": np.nan, "exit_speed_std": np.nan, "deflection": np.nan, "deflection_std": np.nan})
-        out["penetration_depth"], out["penetration_depth_std"] = (penetration_depth(theta, cth) if status == "ok"
+        out["penetration_depth"], out["penetration_depth_std"] = (penetration_depth(theta, cth) if fitted
                                                                   else (np.nan, np.nan))
     return out
 

@@ -879,6 +879,29 @@ def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
     assert m["penetration_depth_std"] < 0.02
 
 
+def test_drag_law_is_physical_or_bounded():
+    """:func:`mech.drag_law` reports a physical law (``mech.physical_law``):
+    speeds that follow c0 = 3e5 m/s^2, c2 = -0.2 1/m (a law that still
+    decelerates at these speeds) give a free fit with c2 < 0, so the law
+    reported is the fit again with c0, c2 >= 0, c2 written as 0 at its bound
+    and ``fit_status`` saying so and giving the free fit; a physical law's
+    fit is the free one, ``"ok"``."""
+    t, x = _law_track(3e5, -0.2)
+    chain = _ar_chain(t, x, 1.0, 0.9)
+    valid = np.ones(t.size, bool)
+    a, _, _ = mech.acceleration(chain, valid)
+    m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    assert m["fit_status"].startswith("ok (with c0, c2 >= 0: c2 at its bound (0); the free fit's c0 = "), m
+    assert "c2 = -0.2" in m["fit_status"] and "is not physical)" in m["fit_status"], m["fit_status"]
+    assert m["c2"] == 0.0 and m["c0"] > 0.0 and m["c2_std"] > 0.0 and np.isfinite(m["entry_speed"])
+    assert mech.physical_law(m["c0"], m["c0_std"], m["c2"])
+    t, x = _law_track(3e5, 0.2)
+    chain = _ar_chain(t, x, 1.0, 0.9)
+    a, _, _ = mech.acceleration(chain, valid)
+    m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    assert m["fit_status"] == "ok" and m["c2"] == pytest.approx(0.2, rel=0.05), m
+
+
 def test_graph_refuses_a_non_physical_drag_start():
     """The graph's drag variable starts from the RTS fit of the law
     (``graph._drag_setup``); a fit with c2 < 0 (seen on sand_target late 1 %
@@ -889,7 +912,7 @@ def test_graph_refuses_a_non_physical_drag_start():
     fit finds it, the start is the bounded fit's (c2 at its bound 0)."""
     from types import SimpleNamespace
 
-    from magfilter.estimators.graph import _drag_setup, physical_drag_start
+    from magfilter.estimators.graph import _drag_setup
 
     dt, c0, c2, entry, exit_ = 4e-5, 3e5, -0.2, -0.45, 0.45
     n = 120
@@ -914,6 +937,6 @@ def test_graph_refuses_a_non_physical_drag_start():
     assert "c2 = -0.2" in text and "is not physical, refused" in text and "with c0, c2 >= 0" in text, text
     assert "c2 at its bound (0)" in text and "c0 = " in text, text        # not "c2 = 8.8e-26 +- 0.044"
     assert start[1] >= 0.0 and start[0] > 0.0, text
-    assert physical_drag_start({"c0": start[0], "c0_std": 0.0, "c2": start[1]})
-    assert not physical_drag_start({"c0": -3.0, "c0_std": 1.0, "c2": 0.5})
-    assert physical_drag_start({"c0": -0.5, "c0_std": 1.0, "c2": 0.5})     # negative within its std
+    assert mech.physical_law(start[0], 0.0, start[1])
+    assert not mech.physical_law(-3.0, 1.0, 0.5)
+    assert mech.physical_law(-0.5, 1.0, 0.5)     # negative within its std

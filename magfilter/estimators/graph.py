@@ -1917,23 +1917,17 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
     if law is None:
         return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
-    if law["fit_status"] != "ok":
-        # no start for the drag variable (the RTS speeds do not determine the law)
+    if not law["fit_status"].startswith("ok"):
+        # no start for the drag variable (the RTS speeds do not determine the
+        # law, or do not give a physical one: mechanics.physical_law)
         return None, None, {"auto_drag_model": f"none (the RTS fit of the law: {law['fit_status']})"}
     if through_only and law["stopped_inside"]:
         return None, None, {"auto_drag_model": "none (the RTS track stops inside the target: the law is "
                                                "fitted to the smoothed speeds instead)", "stops": True}
-    refused = ""
-    if not physical_drag_start(law):
-        # a start outside the physical region (c2 < 0, or c0 negative beyond its std: sand_target late 1 %
-        # all, seed 0, c0 = 2.9e5, c2 = -0.424): the fit again with c0, c2 >= 0
-        free = (f"the free fit's c0 = {law['c0']:.4g} +- {law['c0_std']:.2g}, c2 = {law['c2']:.4g} +- "
-                f"{law['c2_std']:.2g} is not physical")
-        law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x, nonneg=True)
-        if law is None or law["fit_status"] != "ok":
-            return None, None, {"auto_drag_model": f"none ({free}; with c0, c2 >= 0: "
-                                                   f"{'no law' if law is None else law['fit_status']})"}
-        refused = f"; with c0, c2 >= 0: {free}, refused"
+    # a bounded fit (the free one not physical: sand_target late 1 % all, seed
+    # 0, c0 = 2.9e5, c2 = -0.424; afrl_projectile at 25-35 kHz) says so
+    bounded = law["fit_status"] != "ok"
+    refused = f"; {law['fit_status'][len('ok ('):-1]}, refused" if bounded else ""
     speed = np.linalg.norm(xs[:, 3:6], axis=1)
     frac = inside_fractions(xs[:, 0], speed, shot.entry_x, shot.exit_x, DRAG_MIN_SPEED)
     frac[: max(first, 0)] = 0.0
@@ -1944,28 +1938,13 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     if back_gain is not None and ent.size and ent[0] < run.k0:
         why += (f" over the backward extension's samples too (the filter starts at sample {int(run.k0)}, "
                 f"the entry crossing is at {int(ent[0])})")
-    # the bounded fit's parameter at its bound is said so, not as a value +- std (c0 = 1.1e-09 +- 9.1e+04)
-    bound = [bool(refused) and v <= BOUND_TOLERANCE * max(law[k + "_std"], 1e-300)
-             for k, v in (("c0", start[0]), ("c2", start[1]))]
+    # the bounded fit's parameter at its bound (written as 0) is said so, not as a value +- std
+    bound = [bounded and v == 0.0 for v in start]
     said = [f"{k} at its bound (0)" if b else f"{k} = {v:.4g} +- {law[k + '_std']:.2g}"
             for k, v, b in (("c0", start[0], bound[0]), ("c2", start[1], bound[1]))]
     corr = "" if any(bound) else f"(correlation {law['c0_c2_corr']:.3f}) "
     return frac, start, {"auto_drag_model": f"poncelet inside the target ({int((frac > 0).sum())} intervals; "
                                             f"start {said[0]}, {said[1]} " + corr + why + refused + ")"}
-
-
-BOUND_TOLERANCE = 1e-6
-"""A bounded drag-law start's c0 or c2 within this many of its stds of 0 is
-said to be at its bound (``graph._drag_setup``'s text)."""
-
-
-def physical_drag_start(law: dict) -> bool:
-    """Whether a fitted Poncelet law (:func:`magfilter.mechanics.drag_law`'s
-    dict) is a physical start for the graph's drag variable: ``c2 >= 0``
-    and ``c0`` not negative beyond its std (a granular bed's static
-    resistance cannot pull the projectile forward; a small negative c0
-    within its std is the fit's noise about zero)."""
-    return bool(law["c2"] >= 0.0 and law["c0"] + law["c0_std"] >= 0.0)
 
 
 DRAG_MIN_SPEED = 10.0
