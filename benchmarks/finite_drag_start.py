@@ -23,7 +23,7 @@ m alone, the default before).
 
 Usage::
 
-    python benchmarks/finite_drag_start.py [--rate 25000] [--seeds 3] [--noise 0.001] [--before] [--lever-test] [--lever-shape] [--lever-estimated] [--lever-kept] [--no-point]
+    python benchmarks/finite_drag_start.py [--rate 25000] [--seeds 3] [--noise 0.001] [--before] [--lever-test] [--lever-shape] [--lever-estimated] [--lever-kept] [--no-point] [--c0-bound]
 
 Prints markdown (commit, load, command first).
 """
@@ -57,7 +57,7 @@ def shot_of(rate: float, noise: float, seed: int, magnet: bool):
 
 
 def row(shot, source: str, before: bool, lever_kept: bool = False, lever_test: bool = False,
-        lever_shape: bool = False, lever_estimated: bool = False) -> dict:
+        lever_shape: bool = False, lever_estimated: bool = False, c0_bound: bool = False) -> dict:
     """One graph run: error, coverage, the drag law (and its start, from the
     RTS chain), c3, lever, CPU seconds."""
     starts = []
@@ -83,6 +83,8 @@ def row(shot, source: str, before: bool, lever_kept: bool = False, lever_test: b
             cfg["graph"] = {"lever": "shape"}
         if lever_estimated:
             cfg["graph"] = {"lever": "estimated"}
+        if c0_bound:
+            cfg.setdefault("graph", {})["drag_c0_bound"] = "hinge"
         tr = run_method(shot, "graph", cfg)
         cpu = time.process_time() - t0
     finally:
@@ -100,7 +102,8 @@ def row(shot, source: str, before: bool, lever_kept: bool = False, lever_test: b
             "lever_free_std": info.get("lever_free_offset_std_m", info.get("lever_offset_std_m")),
             "lever_said": str(info.get("auto_lever", "-")).split(" (")[0].split(":")[0].split(" under")[0],
             "prior": info.get("lever_prior_m"), "c4": info.get("shape_c4"), "c4_std": info.get("shape_c4_std"),
-            "cpu": cpu}
+            "cpu": cpu, "c0_std": (tr.mechanics or {}).get("c0_std"),
+            "c0_bound": info.get("auto_drag_c0_bound", "-")}
 
 
 def fmt(v, spec: str, scale: float = 1.0) -> str:
@@ -121,16 +124,18 @@ def main(argv: list[str] | None = None) -> None:
                     help="[graph] lever = \"estimated\" (the default before session 17)")
     ap.add_argument("--lever-kept", action="store_true", help="graph._lever_choice patched out (0034a4d's path)")
     ap.add_argument("--no-point", action="store_true", help="skip the point dipole's reference run")
+    ap.add_argument("--c0-bound", action="store_true",
+                    help="[graph] drag_c0_bound = \"hinge\" (c0 >= 0 in the solve, session 18)")
     args = ap.parse_args(argv)
     print(f"commit {commit()}, load average {os.getloadavg()[0]:.1f} at start, "
           f"`python benchmarks/finite_drag_start.py {' '.join(sys.argv[1:] if argv is None else argv)}`\n")
     print("| rate, seed | point dipole mm / cov | multipole mm / cov (x point) | drag law | c0 m/s^2, c2 (c2 start) | "
-          "c3 mm^2 | lever mm (estimated; the track's) | CPU s (this process) |")
-    print("|---|---|---|---|---|---|---|---|")
+          "c3 mm^2 | lever mm (estimated; the track's) | CPU s (this process) | c0 std m/s^2; the c0 bound |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for seed in args.seeds:
         ref = None if args.no_point else row(shot_of(args.rate, args.noise, seed, False), "dipole", args.before)
         m = row(shot_of(args.rate, args.noise, seed, True), "multipole", args.before, args.lever_kept, args.lever_test,
-                args.lever_shape, args.lever_estimated)
+                args.lever_shape, args.lever_estimated, args.c0_bound)
         shape = ("" if m["prior"] is None else f"; final {fmt(m['lever'], '.2f', 1e3)} mm, prior {m['prior'] * 1e3:.2f} mm, c4 {fmt(m['c4'], '.1f', 1e9)} +- "
                  f"{fmt(m['c4_std'], '.1f', 1e9)} mm^3")
         ratio = "" if ref is None else f" ({m['mm'] / ref['mm']:.2f}x)"
@@ -139,7 +144,8 @@ def main(argv: list[str] | None = None) -> None:
               f"{m['drag']} | {fmt(m['c0'], '.0f')}, {fmt(m['c2'], '.3f')} ({fmt(m['c2_start'], '.3f')}) | "
               f"{fmt(m['c3'], '.0f', 1e6)} +- {fmt(m['c3_std'], '.0f', 1e6)} | "
               f"{fmt(m['lever_free'], '.1f', 1e3)} +- {fmt(m['lever_free_std'], '.1f', 1e3)}; {m['lever_said']}{shape} | "
-              f"{m['cpu'] + (0.0 if ref is None else ref['cpu']):.0f} |", flush=True)
+              f"{m['cpu'] + (0.0 if ref is None else ref['cpu']):.0f} | {fmt(m['c0_std'], '.0f')}; {m['c0_bound']} |",
+              flush=True)
     print(f"\nload average {os.getloadavg()[0]:.1f} at end")
 
 

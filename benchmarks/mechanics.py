@@ -123,6 +123,32 @@ def _watch_gls() -> list:
     return seen
 
 
+def _watch_free_law() -> tuple[list, object]:
+    """Record, for every call of ``mechanics.drag_law`` from here on, the law
+    without the physical-law rule too (``mechanics.physical_law`` patched to
+    accept every law: the free fit, the library's law before session 18),
+    computed before the law itself, so that the other watchers' last call
+    stays the law's own.  Returns the list and the unwatched ``drag_law``."""
+    seen: list = []
+    law = mech.drag_law
+
+    def watched(*a, **k):
+        rule = mech.physical_law
+        mech.physical_law = lambda *_: True
+        try:
+            seen.append(law(*a, **k))
+        finally:
+            mech.physical_law = rule
+        return law(*a, **k)
+
+    mech.drag_law = watched
+    return seen, law
+
+
+LAW_KEYS = ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth")
+"""The law's values a row carries (each with ``_std`` and ``_truth``)."""
+
+
 def _watch_sandwich() -> list:
     """Record, for every call of ``law_noise.noise_sandwich`` from here on,
     the posterior's stds it replaces (c0, c2, entry speed, the law's depth;
@@ -144,7 +170,11 @@ def _watch_sandwich() -> list:
     return seen
 
 
-def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, variants: bool) -> list[dict]:
+def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, variants: bool,
+        free_law: list | None = None) -> list[dict]:
+    """The rows of one shot; ``free_law``: a list that gets, for each row, the
+    same row with the law's free fit (:func:`_watch_free_law`: the law before
+    the physical-law rule of session 18, on the same track)."""
     sc = load_scenario(scenario)
     shot = simulate(sc, load_layout(layout), noise=noise, seed=seed)
     truth = truth_mechanics(sc, shot)
@@ -155,6 +185,7 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
         seen = _watch_gls()
         plain_sandwich = law_noise.noise_sandwich
         sandwich = _watch_sandwich()
+        frees, law = _watch_free_law() if free_law is not None else ([], mech.drag_law)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -163,6 +194,7 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
         finally:
             mech.gls_fit = fit
             law_noise.noise_sandwich = plain_sandwich
+            mech.drag_law = law
         row = {"scenario": scenario, "layout": layout, "noise": noise, "seed": seed, "method": method,
                "seconds": time.perf_counter() - t0}
         row["q_dipole"] = float(tr.info.get("q_dipole", np.nan))
@@ -173,9 +205,11 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
             row["corr_eig_min"], row["corr_eig_max"] = seen[-1]
             row["corr_eig_min_all"] = min(w[0] for w in seen)
         m = tr.mechanics
-        for key in ("c0", "c2", "entry_speed", "exit_speed", "penetration_depth"):
+        for key in LAW_KEYS:
             if m and key in m:
                 row[key], row[key + "_std"], row[key + "_truth"] = m[key], m[key + "_std"], truth[key]
+        if m:
+            row["fit_status"] = str(m.get("fit_status", ""))
         if m:
             row.update({key: m[key] for key in ("chi2_dof_noise", "law_covariance", "track_depth_covariance")
                         if key in m})
@@ -199,6 +233,17 @@ def one(scenario: str, layout: str, noise: float, seed: int, methods: tuple, var
             if m and np.isfinite(m.get("track_depth_std", np.nan)):
                 # /mechanics' std (the measurement noise's where the chain has it), the posterior's apart
                 row.update(track_depth_std=m["track_depth_std"], track_depth_std_posterior=depth_std)
+        if free_law is not None:
+            # the same row with the law's free fit (the track's own law is the last call)
+            free = dict(row)
+            f = frees[-1] if frees and m else None
+            if f is not None and f["fit_status"] != row.get("fit_status"):
+                for key in LAW_KEYS:
+                    if key in f:
+                        free[key], free[key + "_std"] = f[key], f[key + "_std"]
+                    free.pop(key + "_std_posterior", None)
+                free.update(fit_status=f["fit_status"], c0_c2_corr=f["c0_c2_corr"], chi2_dof=f["chi2_dof"])
+            free_law.append(free)
         rows.append(row)
     if variants:
         cfg = load_config()
@@ -452,6 +497,9 @@ def main(argv: list[str] | None = None) -> int:
                    "(default: all): to pair them with a run of fewer seeds")
     p.add_argument("--rest-kept", type=float, default=None, help="ms the rest model keeps moving after the track "
                    "comes to rest (trajectory.REST_KEPT, default its value); the methods are then named METHOD-keptXms")
+    p.add_argument("--free-law", action="store_true",
+                   help="also the rows of the law's free fit on the same tracks (the law before session 18's "
+                        "physical-law rule), written beside --out as <out>_free.json: tabulate with --rows, or --before against the rows)")
     p.add_argument("--law-covariance", default="noise", choices=("noise", "posterior"),
                    help="the drag law's and the track depth's covariance (default noise: law_noise.install(), the "
                         "measurement noise's alone, and the rows then carry the posterior's too, *_std_posterior; "
@@ -476,10 +524,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.cells:
             want = {tuple(c.split(":")) for c in args.cells.split(",")}
             jobs = [j for j in jobs if (j[0], j[1], f"{j[2]:g}") in want]
-        rows = []
+        rows, free = [], [] if args.free_law else None
         t0 = time.perf_counter()
         for i, job in enumerate(jobs):
-            got = one(*job)
+            got = one(*job, free_law=free)
             if args.rest_kept is not None:
                 for r in got:
                     r["method"], r["rest_kept_ms"] = f"{r['method']}-kept{args.rest_kept:g}ms", args.rest_kept
@@ -487,6 +535,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{i + 1}/{len(jobs)}] {job[:4]} {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
             if args.out:
                 Path(args.out).with_suffix(".json").write_text(json.dumps(rows, indent=1, default=float))
+                if free is not None:
+                    Path(args.out[: -len(Path(args.out).suffix)] + "_free.json").write_text(
+                        json.dumps(free, indent=1, default=float))
     text = table(rows) + "\n\n### Coverage with Wilson's 95 % interval (hits / shots)\n\n" + coverage(rows)
     post = ("c0", "c2", "entry_speed", "penetration_depth", "track_depth")
     if any(r.get(k + "_std_posterior") is not None for r in rows for k in post):

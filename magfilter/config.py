@@ -150,6 +150,7 @@ RANGES: dict[str, tuple] = {
     "graph.max_position_std": (0.0, INF, True, True),
     "graph.signal_cut": ("left", "strong"),
     "graph.drag_model": ("auto", "none", "poncelet"),
+    "graph.drag_c0_bound": ("none", "hinge"),
     "graph.pretrigger_offsets": ("variables", "fixed"),
     "graph.drag_q_accel": (0.0, INF, False, True),
     "graph.motion": ("white_accel", "white_jerk"),
@@ -369,6 +370,10 @@ class GraphConfig:
                                        "target, (c0, c2) a shot-wide variable; \"none\": constant velocity; "
                                        "\"auto\": poncelet where the track passes through the shot's "
                                        "target planes, none where it stops inside")
+    drag_c0_bound: str = _opt("none", "", "the drag variable's c0 >= 0 in the graph's solve: \"hinge\": a "
+                                          "one-sided factor (0 for c0 >= 0) and the solution put on the bound "
+                                          "where it rests below it, c0's std the data's curvature there "
+                                          "(finite_magnet.md, session 18); \"none\": c0 free")
     pretrigger_offsets: str = _opt("variables", "", "offsets a quiet pre-trigger measured: variables with a "
                                                     "1/sqrt(n) prior (variables) or taken as exact (fixed)")
     drag_q_accel: float = _opt(1e2, "m^2/s^3", "white acceleration left with the drag law (0: [model] q_accel; "

@@ -940,3 +940,28 @@ def test_graph_refuses_a_non_physical_drag_start():
     assert mech.physical_law(start[0], 0.0, start[1])
     assert not mech.physical_law(-3.0, 1.0, 0.5)
     assert mech.physical_law(-0.5, 1.0, 0.5)     # negative within its std
+
+
+def test_graph_c0_bound_factor_is_one_sided():
+    """``[graph] drag_c0_bound = "hinge"``: the one-sided factor on the drag
+    variable is flat (error and Jacobian 0) for c0 >= 0 and holds a
+    solution the data pull to c0 < 0 within ``C0_BOUND_SIGMA^2`` times that
+    pull of the bound (a prior at c0 = -0.5 +- 0.1, scaled: c0 rests at
+    -0.5 s^2 / (s^2 + 0.01), c2 untouched)."""
+    import gtsam
+
+    from magfilter.estimators.graph import C0_BOUND_SIGMA, DRAG, _c0_bound_factor
+
+    f = _c0_bound_factor()
+    v = gtsam.Values()
+    v.insert(DRAG, np.array([0.2, 1.0]))
+    assert f.error(v) == 0.0
+    assert np.all(f.linearize(v).jacobian()[0] == 0.0)
+    v.update(DRAG, np.array([-0.2, 1.0]))
+    assert f.error(v) == pytest.approx(0.5 * (0.2 / C0_BOUND_SIGMA) ** 2)
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorVector(DRAG, np.array([-0.5, 1.0]), gtsam.noiseModel.Isotropic.Sigma(2, 0.1)))
+    g.add(f)
+    got = gtsam.LevenbergMarquardtOptimizer(g, v).optimize().atVector(DRAG)
+    s2 = C0_BOUND_SIGMA ** 2
+    assert got[0] == pytest.approx(-0.5 * s2 / (s2 + 0.01), rel=1e-3) and got[1] == pytest.approx(1.0)

@@ -336,6 +336,30 @@ m/s^2 and 0 +- 100 1/m: no information, it only keeps a shot that never
 enters the target determined)."""
 
 
+C0_BOUND_SIGMA = 1e-3
+"""Width of the one-sided factor on the scaled c0 (``[graph] drag_c0_bound =
+"hinge"``, :func:`_c0_bound_factor`): 1e-3 of ``DRAG_SCALE``, 10 m/s^2."""
+
+
+def _c0_bound_factor() -> gtsam.CustomFactor:
+    """The physical bound ``c0 >= 0`` on the drag variable as a one-sided
+    (hinge) factor, GTSAM's ``BoundingConstraint`` written as a
+    CustomFactor: error ``min(c0, 0) / C0_BOUND_SIGMA`` (scaled c0), flat
+    (error and Jacobian 0) for ``c0 >= 0``.  A solution resting below the
+    bound sits ``C0_BOUND_SIGMA^2`` times the data's pull under it;
+    :func:`batch` puts it on the bound before the marginals, where the
+    factor is flat, so c0's std is the data's curvature there (as
+    :func:`magfilter.mechanics.gls_fit`'s bounded fit)."""
+
+    def error(this, values, H):
+        c0 = float(values.atVector(DRAG)[0])
+        if H is not None:
+            H[0] = np.array([[1.0 / C0_BOUND_SIGMA if c0 < 0.0 else 0.0, 0.0]])
+        return np.array([min(c0, 0.0) / C0_BOUND_SIGMA])
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [DRAG], error)
+
+
 def poncelet_acceleration(v: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Poncelet's drag ``a = -(c0 + c2 |v|^2) v / |v|`` and its Jacobians.
 
@@ -818,6 +842,8 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
             g.add(_voltage_factor(model, k))
     if drag is not None:
         g.add(gtsam.PriorFactorVector(DRAG, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, DRAG_PRIOR)))
+        if cfg.graph.drag_c0_bound == "hinge":
+            g.add(_c0_bound_factor())
     if model.lever_window is not None:
         g.add(gtsam.PriorFactorVector(LEVER, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, model.lever_prior)))
     if model.n_shape:
@@ -1373,6 +1399,21 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     info["auto_model_error"] = float(cfg.model.model_error)
     info.update(info_drag)
     t0 = time.perf_counter()
+    if drag_frac is not None and gc.drag_c0_bound == "hinge":
+        # c0 >= 0 (the one-sided factor): a solution resting below the bound
+        # (by C0_BOUND_SIGMA^2 times the data's pull) is put on it, where the
+        # factor is flat, so that c0's marginal std is the data's curvature at
+        # the bound, not the factor's width
+        dv = values.atVector(DRAG)
+        if dv[0] < 0.0:
+            values = gtsam.Values(values)
+            values.update(DRAG, np.array([0.0, dv[1]]))
+            elimination = None
+            info["auto_drag_c0_bound"] = (f"c0 at its bound (0): the solve rested at {dv[0] * DRAG_SCALE[0]:.3g} "
+                                          "m/s^2 under the one-sided factor, put on the bound; its std is the "
+                                          "data's curvature there ([graph] drag_c0_bound = hinge)")
+        else:
+            info["auto_drag_c0_bound"] = "c0 inside the bound ([graph] drag_c0_bound = hinge): the factor is flat"
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots
     if elimination is not None:
@@ -1480,7 +1521,9 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                                          "target) with its marginal covariance; entry speed: the graph's own at "
                                          "the last sample in the air")
             # fit_status: the graph's law, not the chain's fit of its speeds (which may be refused)
-            tr.mechanics.update({"model": "poncelet", "fit_status": GRAPH_LAW_STATUS, "c0": float(c_est[0]),
+            status = (GRAPH_LAW_STATUS[:-1] + "; c0 at its bound (0))"
+                      if gc.drag_c0_bound == "hinge" and c_est[0] == 0.0 else GRAPH_LAW_STATUS)
+            tr.mechanics.update({"model": "poncelet", "fit_status": status, "c0": float(c_est[0]),
                                  "c0_std": float(sd[0]), "c2": float(c_est[1]), "c2_std": float(sd[1]),
                                  "c0_c2_corr": float(c_cov[0, 1] / max(sd[0] * sd[1], 1e-300)),
                                  # the entry speed: the graph's own at the last sample before the
