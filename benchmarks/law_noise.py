@@ -224,8 +224,8 @@ def noise_sandwich(chain: mech.Chain, idx: np.ndarray, u: np.ndarray, t: np.ndar
     return 0.5 * (out + out.T), float(res @ cho_solve(fn, res))
 
 
-def drag_law(chain: mech.Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float
-             ) -> dict | None:
+def drag_law(chain: mech.Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
+             physical: bool = True) -> dict | None:
     """:func:`magfilter.mechanics.drag_law` with the parameter covariance
     under the measurement noise alone (:func:`noise_sandwich`, inflated by
     the fit's chi2/dof under it where above one) where :func:`covers` holds
@@ -242,7 +242,7 @@ def drag_law(chain: mech.Chain, acc: np.ndarray, valid: np.ndarray, entry_x: flo
 
     mech.gls_fit = watched
     try:
-        out = _LIBRARY["drag_law"](chain, acc, valid, entry_x, exit_x)
+        out = _LIBRARY["drag_law"](chain, acc, valid, entry_x, exit_x, physical)
     finally:
         mech.gls_fit = fit
     if out is None:

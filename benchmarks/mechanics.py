@@ -125,20 +125,15 @@ def _watch_gls() -> list:
 
 def _watch_free_law() -> tuple[list, object]:
     """Record, for every call of ``mechanics.drag_law`` from here on, the law
-    without the physical-law rule too (``mechanics.physical_law`` patched to
-    accept every law: the free fit, the library's law before session 18),
-    computed before the law itself, so that the other watchers' last call
-    stays the law's own.  Returns the list and the unwatched ``drag_law``."""
+    without the physical-law rule too (``physical=False``: the free fit, the
+    library's law before session 18), computed before the law itself, so
+    that the other watchers' last call stays the law's own.  Returns the
+    list and the unwatched ``drag_law``."""
     seen: list = []
     law = mech.drag_law
 
     def watched(*a, **k):
-        rule = mech.physical_law
-        mech.physical_law = lambda *_: True
-        try:
-            seen.append(law(*a, **k))
-        finally:
-            mech.physical_law = rule
+        seen.append(law(*a, **dict(k, physical=False)))
         return law(*a, **k)
 
     mech.drag_law = watched

@@ -716,6 +716,12 @@ class UndeterminedLaw(RefusedFit):
     (:data:`LAW_RCOND`), or the law found accelerates the projectile."""
 
 
+class AcceleratingLaw(UndeterminedLaw):
+    """The law found accelerates the projectile (at the entry speed or the
+    slowest speed fitted): not physical, so :func:`drag_law` fits again with
+    ``c0, c2 >= 0``."""
+
+
 def _correlation_cholesky(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lower Cholesky factor of the correlation matrix of ``cov`` and the
     standard deviations.  A joint posterior covariance cannot be indefinite:
@@ -822,7 +828,7 @@ def gls_fit(t: np.ndarray, s: np.ndarray, cov: np.ndarray, t0: float, theta0: np
                               f"{sv[0]:.3g} .. {sv[-1]:.3g} (ratio below {LAW_RCOND:g})")
     v_slow = float(np.min(s))
     if not (theta[1] + theta[2] * theta[0] ** 2 > 0 and theta[1] + theta[2] * v_slow ** 2 > 0):
-        raise UndeterminedLaw(f"the law found (c0 = {theta[1]:.4g} m/s^2, c2 = {theta[2]:.4g} 1/m) "
+        raise AcceleratingLaw(f"the law found (c0 = {theta[1]:.4g} m/s^2, c2 = {theta[2]:.4g} 1/m) "
                               f"accelerates the projectile between {v_slow:.4g} and {theta[0]:.4g} m/s")
     cov_theta = (vt.T / sv ** 2) @ vt * np.outer(mag, mag)
     return theta, cov_theta, float(sol.fun @ sol.fun)
@@ -989,12 +995,16 @@ def physical_law(c0: float, c0_std: float, c2: float) -> bool:
     return bool(c2 >= 0.0 and c0 + c0_std >= 0.0)
 
 
-def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float) -> dict | None:
+def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
+             physical: bool = True) -> dict | None:
     """Poncelet's law over the samples between the planes (module docstring),
-    physical (:func:`physical_law`): where the free fit is not, the fit
+    physical (:func:`physical_law`): where the free fit is not (or the law
+    it finds accelerates the projectile, :class:`AcceleratingLaw`), the fit
     again with ``c0, c2 >= 0`` (:func:`gls_fit`'s ``nonneg``), a parameter
     at its bound written as 0 (:data:`BOUND_TOLERANCE`) with the bounded
-    fit's curvature std; where that fails too, refused.
+    fit's curvature std; where that fails too, refused.  ``physical=False``:
+    the free fit as it is (the law before session 18; the benchmarks'
+    before / after on the same track).
 
     Returns
     -------
@@ -1065,15 +1075,23 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
         if gap > span:
             raise UndeterminedLaw(f"the fitted samples begin {1e3 * gap:.3g} ms after the entry crossing and span "
                                   f"{1e3 * span:.3g} ms: the entry speed would be extrapolated")
-        theta, cth, chi2 = fit(False)
-        sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
-        if not physical_law(theta[1], sd[1], theta[2]):
-            # not physical (c2 < 0, or c0 negative beyond its std: sand_target
-            # late 1 % all, seed 0, the graph's start c0 = 2.9e5, c2 = -0.424;
-            # afrl_projectile 25-35 kHz, c0 -1.5e5 .. -2.1e5 +- 0.6e5 .. 0.9e5):
+        free = None
+        try:
+            theta, cth, chi2 = fit(False)
+            sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
+            if physical and not physical_law(theta[1], sd[1], theta[2]):
+                # not physical (c2 < 0, or c0 negative beyond its std: sand_target
+                # late 1 % all, seed 0, the graph's start c0 = 2.9e5, c2 = -0.424;
+                # afrl_projectile 25-35 kHz, c0 -1.5e5 .. -2.1e5 +- 0.6e5 .. 0.9e5)
+                free = (f"the free fit's c0 = {theta[1]:.4g} +- {sd[1]:.2g}, c2 = {theta[2]:.4g} +- "
+                        f"{sd[2]:.2g} is not physical")
+        except AcceleratingLaw as err:
+            if not physical:
+                raise
+            # (afrl_projectile 35 kHz 1 % seed 2: c0 = -4.4e5, c2 = 1.67)
+            free = f"the free fit is not physical: {err}"
+        if free is not None:
             # the fit again with c0, c2 >= 0
-            free = (f"the free fit's c0 = {theta[1]:.4g} +- {sd[1]:.2g}, c2 = {theta[2]:.4g} +- {sd[2]:.2g} "
-                    f"is not physical")
             try:
                 theta, cth, chi2 = fit(True)
             except RefusedFit as err:

@@ -884,8 +884,10 @@ def test_drag_law_is_physical_or_bounded():
     speeds that follow c0 = 3e5 m/s^2, c2 = -0.2 1/m (a law that still
     decelerates at these speeds) give a free fit with c2 < 0, so the law
     reported is the fit again with c0, c2 >= 0, c2 written as 0 at its bound
-    and ``fit_status`` saying so and giving the free fit; a physical law's
-    fit is the free one, ``"ok"``."""
+    and ``fit_status`` saying so and giving the free fit; so too a free fit
+    that accelerates the projectile (refused outright before session 18, as
+    ``physical=False`` still does; here the bounded fit is refused too, with
+    both reasons); a physical law's fit is the free one, ``"ok"``."""
     t, x = _law_track(3e5, -0.2)
     chain = _ar_chain(t, x, 1.0, 0.9)
     valid = np.ones(t.size, bool)
@@ -895,6 +897,20 @@ def test_drag_law_is_physical_or_bounded():
     assert "c2 = -0.2" in m["fit_status"] and "is not physical)" in m["fit_status"], m["fit_status"]
     assert m["c2"] == 0.0 and m["c0"] > 0.0 and m["c2_std"] > 0.0 and np.isfinite(m["entry_speed"])
     assert mech.physical_law(m["c0"], m["c0_std"], m["c2"])
+    assert mech.drag_law(chain, a, valid, -0.45, 0.45, physical=False)["c2"] == pytest.approx(-0.2, rel=1e-3)
+    # a law that accelerates the projectile (c0 = -2e5: faster inside): fitted again with c0, c2 >= 0,
+    # which leaves no drag (c0 = c2 = 0, undetermined): refused with both reasons
+    t, x = _law_track(-2e5, 0.2)
+    chain = _ar_chain(t, x, 1.0, 0.9)
+    a, _, _ = mech.acceleration(chain, valid)
+    with pytest.warns(RuntimeWarning, match="with c0, c2 >= 0: "):
+        m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    assert m["fit_status"].startswith("refused: the free fit is not physical: the law found (c0 = -2e+05"), m
+    assert "accelerates the projectile" in m["fit_status"] and "; with c0, c2 >= 0: " in m["fit_status"]
+    assert np.isnan(m["c0"]) and np.isnan(m["entry_speed"])
+    with pytest.warns(RuntimeWarning, match="accelerates"):
+        free = mech.drag_law(chain, a, valid, -0.45, 0.45, physical=False)["fit_status"]
+    assert free.startswith("refused: the law found") and "with c0, c2 >= 0" not in free
     t, x = _law_track(3e5, 0.2)
     chain = _ar_chain(t, x, 1.0, 0.9)
     a, _, _ = mech.acceleration(chain, valid)
