@@ -1936,7 +1936,8 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     """``[graph] drag_model = "poncelet"``: each interval's fraction inside
     the target (from the RTS track) and the drag variable's start (the
     generalised least-squares fit of the RTS speeds,
-    :func:`magfilter.mechanics.drag_law`); (None, None, why) where the shot
+    :func:`magfilter.mechanics.drag_law`, physical by its rule: the bounded
+    fit where the free one is not, said in the text); (None, None, why) where the shot
     has no target or the RTS track does not cross it, where that fit is
     refused (its ``fit_status``), or (``through_only``, the ``auto`` rule)
     where the RTS track stops inside.  ``back_gain``: the chain's gains of
