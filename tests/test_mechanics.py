@@ -879,6 +879,45 @@ def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
     assert m["penetration_depth_std"] < 0.02
 
 
+def test_drag_law_is_physical_or_bounded():
+    """:func:`mech.drag_law` reports a physical law (``mech.physical_law``):
+    speeds that follow c0 = 3e5 m/s^2, c2 = -0.2 1/m (a law that still
+    decelerates at these speeds) give a free fit with c2 < 0, so the law
+    reported is the fit again with c0, c2 >= 0, c2 written as 0 at its bound
+    and ``fit_status`` saying so and giving the free fit; so too a free fit
+    that accelerates the projectile (refused outright before session 18, as
+    ``physical=False`` still does; here the bounded fit is refused too, with
+    both reasons); a physical law's fit is the free one, ``"ok"``."""
+    t, x = _law_track(3e5, -0.2)
+    chain = _ar_chain(t, x, 1.0, 0.9)
+    valid = np.ones(t.size, bool)
+    a, _, _ = mech.acceleration(chain, valid)
+    m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    assert m["fit_status"].startswith("ok (with c0, c2 >= 0: c2 at its bound (0); the free fit's c0 = "), m
+    assert "c2 = -0.2" in m["fit_status"] and "is not physical)" in m["fit_status"], m["fit_status"]
+    assert m["c2"] == 0.0 and m["c0"] > 0.0 and m["c2_std"] > 0.0 and np.isfinite(m["entry_speed"])
+    assert mech.physical_law(m["c0"], m["c0_std"], m["c2"])
+    assert mech.drag_law(chain, a, valid, -0.45, 0.45, physical=False)["c2"] == pytest.approx(-0.2, rel=1e-3)
+    # a law that accelerates the projectile (c0 = -2e5: faster inside): fitted again with c0, c2 >= 0,
+    # which leaves no drag (c0 = c2 = 0, undetermined): refused with both reasons
+    t, x = _law_track(-2e5, 0.2)
+    chain = _ar_chain(t, x, 1.0, 0.9)
+    a, _, _ = mech.acceleration(chain, valid)
+    with pytest.warns(RuntimeWarning, match="with c0, c2 >= 0: "):
+        m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    assert m["fit_status"].startswith("refused: the free fit is not physical: the law found (c0 = -2e+05"), m
+    assert "accelerates the projectile" in m["fit_status"] and "; with c0, c2 >= 0: " in m["fit_status"]
+    assert np.isnan(m["c0"]) and np.isnan(m["entry_speed"])
+    with pytest.warns(RuntimeWarning, match="accelerates"):
+        free = mech.drag_law(chain, a, valid, -0.45, 0.45, physical=False)["fit_status"]
+    assert free.startswith("refused: the law found") and "with c0, c2 >= 0" not in free
+    t, x = _law_track(3e5, 0.2)
+    chain = _ar_chain(t, x, 1.0, 0.9)
+    a, _, _ = mech.acceleration(chain, valid)
+    m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    assert m["fit_status"] == "ok" and m["c2"] == pytest.approx(0.2, rel=0.05), m
+
+
 def test_graph_refuses_a_non_physical_drag_start():
     """The graph's drag variable starts from the RTS fit of the law
     (``graph._drag_setup``); a fit with c2 < 0 (seen on sand_target late 1 %
@@ -889,7 +928,7 @@ def test_graph_refuses_a_non_physical_drag_start():
     fit finds it, the start is the bounded fit's (c2 at its bound 0)."""
     from types import SimpleNamespace
 
-    from magfilter.estimators.graph import _drag_setup, physical_drag_start
+    from magfilter.estimators.graph import _drag_setup
 
     dt, c0, c2, entry, exit_ = 4e-5, 3e5, -0.2, -0.45, 0.45
     n = 120
@@ -914,6 +953,31 @@ def test_graph_refuses_a_non_physical_drag_start():
     assert "c2 = -0.2" in text and "is not physical, refused" in text and "with c0, c2 >= 0" in text, text
     assert "c2 at its bound (0)" in text and "c0 = " in text, text        # not "c2 = 8.8e-26 +- 0.044"
     assert start[1] >= 0.0 and start[0] > 0.0, text
-    assert physical_drag_start({"c0": start[0], "c0_std": 0.0, "c2": start[1]})
-    assert not physical_drag_start({"c0": -3.0, "c0_std": 1.0, "c2": 0.5})
-    assert physical_drag_start({"c0": -0.5, "c0_std": 1.0, "c2": 0.5})     # negative within its std
+    assert mech.physical_law(start[0], 0.0, start[1])
+    assert not mech.physical_law(-3.0, 1.0, 0.5)
+    assert mech.physical_law(-0.5, 1.0, 0.5)     # negative within its std
+
+
+def test_graph_c0_bound_factor_is_one_sided():
+    """``[graph] drag_c0_bound = "hinge"``: the one-sided factor on the drag
+    variable is flat (error and Jacobian 0) for c0 >= 0 and holds a
+    solution the data pull to c0 < 0 within ``C0_BOUND_SIGMA^2`` times that
+    pull of the bound (a prior at c0 = -0.5 +- 0.1, scaled: c0 rests at
+    -0.5 s^2 / (s^2 + 0.01), c2 untouched)."""
+    import gtsam
+
+    from magfilter.estimators.graph import C0_BOUND_SIGMA, DRAG, _c0_bound_factor
+
+    f = _c0_bound_factor()
+    v = gtsam.Values()
+    v.insert(DRAG, np.array([0.2, 1.0]))
+    assert f.error(v) == 0.0
+    assert np.all(f.linearize(v).jacobian()[0] == 0.0)
+    v.update(DRAG, np.array([-0.2, 1.0]))
+    assert f.error(v) == pytest.approx(0.5 * (0.2 / C0_BOUND_SIGMA) ** 2)
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorVector(DRAG, np.array([-0.5, 1.0]), gtsam.noiseModel.Isotropic.Sigma(2, 0.1)))
+    g.add(f)
+    got = gtsam.LevenbergMarquardtOptimizer(g, v).optimize().atVector(DRAG)
+    s2 = C0_BOUND_SIGMA ** 2
+    assert got[0] == pytest.approx(-0.5 * s2 / (s2 + 0.01), rel=1e-3) and got[1] == pytest.approx(1.0)

@@ -336,6 +336,30 @@ m/s^2 and 0 +- 100 1/m: no information, it only keeps a shot that never
 enters the target determined)."""
 
 
+C0_BOUND_SIGMA = 1e-3
+"""Width of the one-sided factor on the scaled c0 (``[graph] drag_c0_bound =
+"hinge"``, :func:`_c0_bound_factor`): 1e-3 of ``DRAG_SCALE``, 10 m/s^2."""
+
+
+def _c0_bound_factor() -> gtsam.CustomFactor:
+    """The physical bound ``c0 >= 0`` on the drag variable as a one-sided
+    (hinge) factor, GTSAM's ``BoundingConstraint`` written as a
+    CustomFactor: error ``min(c0, 0) / C0_BOUND_SIGMA`` (scaled c0), flat
+    (error and Jacobian 0) for ``c0 >= 0``.  A solution resting below the
+    bound sits ``C0_BOUND_SIGMA^2`` times the data's pull under it;
+    :func:`batch` puts it on the bound before the marginals, where the
+    factor is flat, so c0's std is the data's curvature there (as
+    :func:`magfilter.mechanics.gls_fit`'s bounded fit)."""
+
+    def error(this, values, H):
+        c0 = float(values.atVector(DRAG)[0])
+        if H is not None:
+            H[0] = np.array([[1.0 / C0_BOUND_SIGMA if c0 < 0.0 else 0.0, 0.0]])
+        return np.array([min(c0, 0.0) / C0_BOUND_SIGMA])
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [DRAG], error)
+
+
 def poncelet_acceleration(v: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Poncelet's drag ``a = -(c0 + c2 |v|^2) v / |v|`` and its Jacobians.
 
@@ -818,6 +842,8 @@ def build_graph(shot: Shot, model: _Model, init: tuple, q: tuple[float, float], 
             g.add(_voltage_factor(model, k))
     if drag is not None:
         g.add(gtsam.PriorFactorVector(DRAG, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, DRAG_PRIOR)))
+        if cfg.graph.drag_c0_bound == "hinge":
+            g.add(_c0_bound_factor())
     if model.lever_window is not None:
         g.add(gtsam.PriorFactorVector(LEVER, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, model.lever_prior)))
     if model.n_shape:
@@ -1373,6 +1399,21 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
     info["auto_model_error"] = float(cfg.model.model_error)
     info.update(info_drag)
     t0 = time.perf_counter()
+    if drag_frac is not None and gc.drag_c0_bound == "hinge":
+        # c0 >= 0 (the one-sided factor): a solution resting below the bound
+        # (by C0_BOUND_SIGMA^2 times the data's pull) is put on it, where the
+        # factor is flat, so that c0's marginal std is the data's curvature at
+        # the bound, not the factor's width
+        dv = values.atVector(DRAG)
+        if dv[0] < 0.0:
+            values = gtsam.Values(values)
+            values.update(DRAG, np.array([0.0, dv[1]]))
+            elimination = None
+            info["auto_drag_c0_bound"] = (f"c0 at its bound (0): the solve rested at {dv[0] * DRAG_SCALE[0]:.3g} "
+                                          "m/s^2 under the one-sided factor, put on the bound; its std is the "
+                                          "data's curvature there ([graph] drag_c0_bound = hinge)")
+        else:
+            info["auto_drag_c0_bound"] = "c0 inside the bound ([graph] drag_c0_bound = hinge): the factor is flat"
     # marginals from a QR elimination of the final linearisation: gtsam.Marginals
     # eliminates by Cholesky, which fails ("indeterminate") on long shots
     if elimination is not None:
@@ -1480,7 +1521,9 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                                          "target) with its marginal covariance; entry speed: the graph's own at "
                                          "the last sample in the air")
             # fit_status: the graph's law, not the chain's fit of its speeds (which may be refused)
-            tr.mechanics.update({"model": "poncelet", "fit_status": GRAPH_LAW_STATUS, "c0": float(c_est[0]),
+            status = (GRAPH_LAW_STATUS[:-1] + "; c0 at its bound (0))"
+                      if gc.drag_c0_bound == "hinge" and c_est[0] == 0.0 else GRAPH_LAW_STATUS)
+            tr.mechanics.update({"model": "poncelet", "fit_status": status, "c0": float(c_est[0]),
                                  "c0_std": float(sd[0]), "c2": float(c_est[1]), "c2_std": float(sd[1]),
                                  "c0_c2_corr": float(c_cov[0, 1] / max(sd[0] * sd[1], 1e-300)),
                                  # the entry speed: the graph's own at the last sample before the
@@ -1893,7 +1936,8 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     """``[graph] drag_model = "poncelet"``: each interval's fraction inside
     the target (from the RTS track) and the drag variable's start (the
     generalised least-squares fit of the RTS speeds,
-    :func:`magfilter.mechanics.drag_law`); (None, None, why) where the shot
+    :func:`magfilter.mechanics.drag_law`, physical by its rule: the bounded
+    fit where the free one is not, said in the text); (None, None, why) where the shot
     has no target or the RTS track does not cross it, where that fit is
     refused (its ``fit_status``), or (``through_only``, the ``auto`` rule)
     where the RTS track stops inside.  ``back_gain``: the chain's gains of
@@ -1917,23 +1961,17 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
     if law is None:
         return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
-    if law["fit_status"] != "ok":
-        # no start for the drag variable (the RTS speeds do not determine the law)
+    if not law["fit_status"].startswith("ok"):
+        # no start for the drag variable (the RTS speeds do not determine the
+        # law, or do not give a physical one: mechanics.physical_law)
         return None, None, {"auto_drag_model": f"none (the RTS fit of the law: {law['fit_status']})"}
     if through_only and law["stopped_inside"]:
         return None, None, {"auto_drag_model": "none (the RTS track stops inside the target: the law is "
                                                "fitted to the smoothed speeds instead)", "stops": True}
-    refused = ""
-    if not physical_drag_start(law):
-        # a start outside the physical region (c2 < 0, or c0 negative beyond its std: sand_target late 1 %
-        # all, seed 0, c0 = 2.9e5, c2 = -0.424): the fit again with c0, c2 >= 0
-        free = (f"the free fit's c0 = {law['c0']:.4g} +- {law['c0_std']:.2g}, c2 = {law['c2']:.4g} +- "
-                f"{law['c2_std']:.2g} is not physical")
-        law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x, nonneg=True)
-        if law is None or law["fit_status"] != "ok":
-            return None, None, {"auto_drag_model": f"none ({free}; with c0, c2 >= 0: "
-                                                   f"{'no law' if law is None else law['fit_status']})"}
-        refused = f"; with c0, c2 >= 0: {free}, refused"
+    # a bounded fit (the free one not physical: sand_target late 1 % all, seed
+    # 0, c0 = 2.9e5, c2 = -0.424; afrl_projectile at 25-35 kHz) says so
+    bounded = law["fit_status"] != "ok"
+    refused = f"; {law['fit_status'][len('ok ('):-1]}, refused" if bounded else ""
     speed = np.linalg.norm(xs[:, 3:6], axis=1)
     frac = inside_fractions(xs[:, 0], speed, shot.entry_x, shot.exit_x, DRAG_MIN_SPEED)
     frac[: max(first, 0)] = 0.0
@@ -1944,28 +1982,13 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     if back_gain is not None and ent.size and ent[0] < run.k0:
         why += (f" over the backward extension's samples too (the filter starts at sample {int(run.k0)}, "
                 f"the entry crossing is at {int(ent[0])})")
-    # the bounded fit's parameter at its bound is said so, not as a value +- std (c0 = 1.1e-09 +- 9.1e+04)
-    bound = [bool(refused) and v <= BOUND_TOLERANCE * max(law[k + "_std"], 1e-300)
-             for k, v in (("c0", start[0]), ("c2", start[1]))]
+    # the bounded fit's parameter at its bound (written as 0) is said so, not as a value +- std
+    bound = [bounded and v == 0.0 for v in start]
     said = [f"{k} at its bound (0)" if b else f"{k} = {v:.4g} +- {law[k + '_std']:.2g}"
             for k, v, b in (("c0", start[0], bound[0]), ("c2", start[1], bound[1]))]
     corr = "" if any(bound) else f"(correlation {law['c0_c2_corr']:.3f}) "
     return frac, start, {"auto_drag_model": f"poncelet inside the target ({int((frac > 0).sum())} intervals; "
                                             f"start {said[0]}, {said[1]} " + corr + why + refused + ")"}
-
-
-BOUND_TOLERANCE = 1e-6
-"""A bounded drag-law start's c0 or c2 within this many of its stds of 0 is
-said to be at its bound (``graph._drag_setup``'s text)."""
-
-
-def physical_drag_start(law: dict) -> bool:
-    """Whether a fitted Poncelet law (:func:`magfilter.mechanics.drag_law`'s
-    dict) is a physical start for the graph's drag variable: ``c2 >= 0``
-    and ``c0`` not negative beyond its std (a granular bed's static
-    resistance cannot pull the projectile forward; a small negative c0
-    within its std is the fit's noise about zero)."""
-    return bool(law["c2"] >= 0.0 and law["c0"] + law["c0_std"] >= 0.0)
 
 
 DRAG_MIN_SPEED = 10.0
