@@ -138,6 +138,7 @@ RANGES: dict[str, tuple] = {
     "ukf.start_offsets_check": ("auto", "causal", "off"),
     "ukf.smoother_rest": ("cut", "hold", "keep"),
     "ukf.signal_cut": ("strong", "left"),
+    "ukf.smoother_from": ("trigger", "pretrigger"),
     "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
     "graph.robust_k": (0.0, INF, True, True),
@@ -311,6 +312,11 @@ class UkfConfig:
                            "no later than the last sample over 5 deviations (left; on sand_target late 1 % "
                            "seed 1 rts +16-20 %: hard_records_notes.md session 15); the track's "
                            "auto_smoother_after_signal says which and where")
+    smoother_from: str = _opt("trigger", "", "rts's backward extension and Gauss-Newton passes begin at the "
+                              "trigger, or at the end of the quiet pre-trigger window (pretrigger: the samples "
+                              "below the trigger's threshold enter the passes, the track is published from the "
+                              "trigger on; late 1 % process-model seed 9 rts 2.01x -> 0.74x the smoothing bound, "
+                              "bound_gap.md session 18)")
     offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns where the "
                                                          "first pass gave no std")
     consider_offsets: str = _opt("auto", "", "the causal filter's published covariances carry the error of "

@@ -1041,10 +1041,11 @@ REVERSE = np.r_[[1.0] * 3, [-1.0] * 3, [1.0] * 3, [-1.0] * 3]
 
 
 def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_accel: float, q_dipole: float,
-                    cfg: Config, source: Measurement | str | None = "auto", gains: bool = False
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+                    cfg: Config, source: Measurement | str | None = "auto", gains: bool = False,
+                    down_to: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Smoothed estimates before the filter's first sample, by a UKF run
-    backward in time from the smoothed state at ``k0`` down to the trigger.
+    backward in time from the smoothed state at ``k0`` down to the trigger
+    (or to ``down_to`` where given and earlier: :func:`passes_from`).
 
     Reversing time keeps position and moment, flips velocity and dipole rate,
     and flips the sign of every voltage (``V`` is linear in the rates); the
@@ -1071,7 +1072,7 @@ def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_acc
 
     Returns
     -------
-    x, p : the smoothed arrays with samples ``trigger .. k0-1`` filled in
+    x, p : the smoothed arrays with samples ``trigger .. k0-1`` (``down_to ..``) filled in
     extended : (N,) bool array, the samples filled in
     info : dict, ``backward_samples`` and ``backward_gated``; with ``gains``
         also ``backward_gain``, a ``(k0 - trigger, 12, 12)`` array of
@@ -1083,7 +1084,7 @@ def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_acc
     from ..models import process_noise, transition
 
     n = shot.n_samples
-    start = max(int(ch.trigger), 0)
+    start = max(int(ch.trigger), 0) if down_to is None else max(min(int(down_to), int(ch.trigger)), 0)
     extended = np.zeros(n, bool)
     if k0 - start < 1:
         return x, p, extended, {"backward_samples": 0}
@@ -1109,6 +1110,37 @@ def extend_backward(shot: Shot, ch, x: np.ndarray, p: np.ndarray, k0: int, q_acc
     if gains:
         info["backward_gain"] = backward_gains(run, rshot.time, kr + 1)
     return x, p, extended, info
+
+
+def passes_from(ch, cfg: Config) -> tuple[int | None, str]:
+    """Where rts's backward extension, and with it its Gauss-Newton passes,
+    begin (``[ukf] smoother_from``): None, the trigger (``"trigger"``, the
+    default); or the end of the quiet pre-trigger window (``"pretrigger"``,
+    where one was found before the trigger), so that the samples between the
+    window and the trigger, where the signal is below the trigger's threshold
+    but above the noise on a weak record, enter the passes (the window's own
+    samples are not: they measured the offsets the passes start from, and
+    counted again they would count twice).  The track is published from the
+    trigger on either way.  Measured on late 1 % process-model seed 9
+    (bound_gap.md, session 18): rts 2.01x the smoothing bound -> 0.74x on
+    its three draws, its offsets as unknowns of the passes then held by the
+    samples before the trigger.
+
+    Returns
+    -------
+    down_to : int or None
+        The first sample of the extension (None: the trigger).
+    said : str
+        ``auto_smoother_from``: what was done.
+    """
+    if cfg.ukf.smoother_from != "pretrigger":
+        return None, "the trigger ([ukf] smoother_from = trigger)"
+    k = int(ch.n_pretrigger)
+    if not ch.offsets_measured or k >= int(ch.trigger):
+        return None, "the trigger (no quiet pre-trigger window before it)"
+    return k, (f"sample {k}, the end of the quiet pre-trigger window: the {int(ch.trigger) - k} samples before the "
+               f"trigger at {int(ch.trigger)} in the passes, the track published from the trigger on "
+               "([ukf] smoother_from = pretrigger)")
 
 
 def backward_gains(run: FilterRun, rtime: np.ndarray, s0: int) -> np.ndarray:

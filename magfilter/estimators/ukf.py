@@ -140,6 +140,7 @@ from .trajectory import (
     filter_shot,
     innovation_loglik,
     offset_noise_said,
+    passes_from,
     pointwise_why,
     rest_cut,
     seen_samples,
@@ -308,7 +309,9 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
         passes = int(cfg.ukf.smoother_passes)
         chain_run, tail = run, None
         if shot.prior is None:
-            x, p, back, extra = extend_backward(shot, ch, x, p, run.k0, qa, qd, cfg, run.source)
+            down_to, said_from = passes_from(ch, cfg)
+            x, p, back, extra = extend_backward(shot, ch, x, p, run.k0, qa, qd, cfg, run.source, down_to=down_to)
+            extra["auto_smoother_from"] = said_from
             valid = valid | back
             first = int(np.argmax(valid)) if valid.any() else run.k0
             if passes > 1 and np.all(np.isfinite(x[first:])):
@@ -353,6 +356,10 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                     # test's words then stand beside auto_smoother_passes' "not converged ... the cap"
                     extra.setdefault("auto_source_model", "dipole (no pass of the smoother lowered the cost: the "
                                                           "filter's dipole solution kept)")
+            if down_to is not None:
+                # the samples before the trigger held the passes' offsets and trajectory: published from it on
+                valid = valid.copy()
+                valid[:max(int(ch.trigger), 0)] = False
         else:
             for _ in range(passes - 1):
                 # with the shot's prior: re-linearise every update about the smoothed trajectory
