@@ -458,6 +458,27 @@ def test_rts_passes_run_to_their_fixed_point(monkeypatch):
                                              passes_said=said)
     assert rn is not None and "the configured ones: they ended near their fixed point" in said["auto_smoother_passes"]
     assert np.array_equal(xn, xr)      # the two configured passes, as without converge
+    # "always" (rts's passes from before the trigger): on to the fixed point wherever the configured ones end
+    said = {}
+    xa, _, ra = trajectory.trajectory_smooth(shot, ch, x0, first, QA, QD, cfg, passes=2, converge="always",
+                                             passes_said=said)
+    assert ra is not None and said["auto_smoother_passes"].startswith("converged after")
+    assert not np.array_equal(xa, xr)
+
+
+def test_passes_from_the_pretrigger_window_only_where_asked_and_one_was_found():
+    """``[ukf] smoother_from`` (bound_gap.md, session 18): the default keeps rts's
+    extension at the trigger; "pretrigger" moves it to the end of the quiet window,
+    and where no window was found before the trigger (a late start) it stays."""
+    import dataclasses
+
+    shot = _model_shot(8, noise=2e-4)
+    ch = dataclasses.replace(_quiet_channels(shot), n_pretrigger=30, trigger=90)
+    assert trajectory.passes_from(ch, load_config())[0] is None
+    cfg = load_config(overrides={"ukf": {"smoother_from": "pretrigger"}})
+    k, said = trajectory.passes_from(ch, cfg)
+    assert k == 30 and "the 60 samples before the trigger at 90" in said
+    assert trajectory.passes_from(dataclasses.replace(ch, n_pretrigger=0), cfg)[0] is None
 
 
 def _near_start_shot(seed, noise=0.001, rate=5e4):

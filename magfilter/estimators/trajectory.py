@@ -318,7 +318,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
                       source: Measurement | None = None, passes: int = 2, p: np.ndarray | None = None,
                       offsets: bool = False, shape: Measurement | None = None, shape_test: bool = False,
                       offset_prior: np.ndarray | None = None, rest: int | None = None, tail: str = "test",
-                      rest_model: str = "cut", converge: bool = False, passes_said: dict | None = None
+                      rest_model: str = "cut", converge: bool | str = False, passes_said: dict | None = None
                       ) -> tuple[np.ndarray, np.ndarray, FilterRun | None]:
     """Gauss-Newton on the whole trajectory from sample ``first``: each pass
     linearises every measurement about the current trajectory ``x`` and runs
@@ -426,14 +426,20 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         ``"cut"`` (the record's tail after the signal left out, below
         :data:`TAIL_SEEN` deviations) where the offsets they give contradict
         the pre-trigger's (:func:`tail_contradicts`).
-    converge : bool
+    converge : bool or "always"
         Where the last configured pass lowered the cost by more than
         :data:`FAR_DROP_RATIO` of it (:func:`far_from_fixed_point`: they
         ended far from their fixed point), pass on (up to
         :data:`EXTRA_PASSES` more) while the last pass lowered the cost by
         more than :data:`CONVERGED_DROP`; elsewhere the configured passes
         stand, as without it (:func:`passes_converged`; rts's passes in
-        :func:`~.ukf.track`).
+        :func:`~.ukf.track`).  ``"always"``: pass on to
+        :data:`CONVERGED_DROP` wherever the configured passes end (rts's
+        passes from before the trigger, :func:`passes_from`: their cost
+        holds the long stretch of weak samples, so a drop far from the
+        fixed point is a small part of it: late 1 % process-model seed 0
+        draw 2, 4933 -> 4687, 0.05 of the cost, stopped there 1.33x the
+        bound at coverage 0.00, passed on 0.59x at 1.00).
     passes_said : dict, optional
         With ``converge``: receives ``auto_smoother_passes``, what was
         decided (also where no pass was accepted and no run is returned).
@@ -705,7 +711,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
         # they ended far from their fixed point, pass on while a pass lowers it by more than
         # CONVERGED_DROP; where not, they stop at the configured count (the 0.1 % rows' creep)
         if converge and done == target:
-            far = far_from_fixed_point(cost, c)
+            far = converge == "always" or far_from_fixed_point(cost, c)
         moved = moved or (far and cost - c > CONVERGED_DROP)
         costs.append(c)
         x, p, run, cost, u, u_std, cs = xt, pn, again, c, ut, sd, ct
@@ -765,7 +771,7 @@ def trajectory_smooth(shot: Shot, ch, x: np.ndarray, first: int, q_accel: float,
     if tail == "cut":
         tail_info["smoother_tail_samples_cut"] = tail_cut
     if converge:
-        why_passes = passes_converged(costs, stalled, target)[1]
+        why_passes = passes_converged(costs, stalled, None if converge == "always" else target)[1]
         if passes_said is not None:
             passes_said["auto_smoother_passes"] = why_passes
         tail_info["auto_smoother_passes"] = why_passes
@@ -1121,7 +1127,8 @@ def passes_from(ch, cfg: Config) -> tuple[int | None, str]:
     but above the noise on a weak record, enter the passes (the window's own
     samples are not: they measured the offsets the passes start from, and
     counted again they would count twice).  The track is published from the
-    trigger on either way.  Measured on late 1 % process-model seed 9
+    trigger on either way.  Those passes run to :data:`CONVERGED_DROP`
+    (``converge="always"`` in :func:`trajectory_smooth`).  Measured on late 1 % process-model seed 9
     (bound_gap.md, session 18): rts 2.01x the smoothing bound -> 0.74x on
     its three draws, its offsets as unknowns of the passes then held by the
     samples before the trigger.

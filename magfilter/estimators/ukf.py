@@ -328,7 +328,8 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
                 x, p, again = trajectory_smooth(shot, ch, x, first, qa, qd, cfg, run.source, passes - 1, p,
                                                 offsets=cfg.ukf.smoother_offsets == "variables", shape=shape,
                                                 shape_test=test, rest=rest, rest_model=rest_model,
-                                                converge=True, passes_said=extra)
+                                                converge=True if down_to is None else "always",
+                                                passes_said=extra)
                 if again is not None:
                     chain_run = again
                     extra.update(again.info)
