@@ -8,6 +8,7 @@ import numpy as np
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
 import ukf_draws as D
 import ukf_updates as U
+from pooled import add
 
 from magfilter.campaign import array_region
 from magfilter.config import load_config
@@ -39,17 +40,7 @@ for d, shot in D.draws(noise, start, seed, 3):
             print(name, d, "FAILED", e)
             continue
         v["_true"] = offsets.first_pass_offsets is truth
-        ok = reg & tr.valid & np.all(np.isfinite(tr.covariance[:, 0, :3]), axis=1) & np.all(np.isfinite(bnd[:, 0, :3]), axis=1)
-        idx = np.flatnonzero(ok)
-        e = tr.state[idx, :3] - shot.truth[idx, :3]
-        P = tr.covariance[idx, :3, :3]
-        nees = np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0])
-        bt = np.trace(bnd[idx, :3, :3], axis1=1, axis2=2)
-        a = acc.setdefault(name, [0, 0, 0, 0])
-        a[0] += (e**2).sum()
-        a[1] += bt.sum()
-        a[2] += (nees < 7.815).sum()
-        a[3] += idx.size
-        print(f"{name} d{d}: n {idx.size} ratio {np.sqrt((e**2).sum()/bt.sum()):.3f} cov {np.mean(nees<7.815):.2f} nees {nees.mean():.2f} | {tr.info.get('auto_smoother_offsets','')[:150]} | {tr.info.get('auto_offsets','')[:100]}", flush=True)
+        n, r, c, ne = add(acc, name, shot, tr, bnd, reg)
+        print(f"{name} d{d}: n {n} ratio {r:.3f} cov {c:.2f} nees {ne:.2f} | {tr.info.get('auto_smoother_offsets','')[:150]} | {tr.info.get('auto_offsets','')[:100]}", flush=True)
 for name, a in acc.items():
     print(f"POOLED {name}: ratio {np.sqrt(a[0]/a[1]):.3f} cov {a[2]/a[3]:.3f} n {a[3]}")
