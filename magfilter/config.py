@@ -316,8 +316,9 @@ class UkfConfig:
     smoother_from: str = _opt("trigger", "", "rts's backward extension and Gauss-Newton passes begin at the "
                               "trigger, or at the end of the quiet pre-trigger window (pretrigger: the samples "
                               "below the trigger's threshold enter the passes, the track is published from the "
-                              "trigger on; late 1 % process-model seed 9 rts 2.01x -> 0.74x the smoothing bound, "
-                              "bound_gap.md session 18)")
+                              "trigger on; late 1 % process-model seed 9 rts 2.01x -> 0.74x the smoothing bound but "
+                              "coverage 0.95 -> 0.83; the built-in far 0.1 % rows lose 1-25 % RMSE and up to "
+                              "0.14 coverage: bound_gap.md session 18)")
     offset_prior: float = _opt(10.0, "noise deviations", "prior std of the rts offset unknowns where the "
                                                          "first pass gave no std")
     consider_offsets: str = _opt("auto", "", "the causal filter's published covariances carry the error of "
