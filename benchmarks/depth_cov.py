@@ -160,6 +160,13 @@ def report(rows: list[dict], rng: np.random.Generator) -> str:
                     for i in range(3)] for e, c in zip(err, covs)])
     lines.append("reported correlation's eigen-directions (scaled): eigenvalues " + " ".join(f"{v:.3g}" for v in w)
                  + " | z RMS along each " + " ".join(f"{v:.2f}" for v in np.sqrt(np.mean(zz ** 2, axis=0))))
+    # as reported: the covariance inflated by max(1, chi2/dof) (drag_law), the depth's std drag_law's
+    infl = np.array([max(1.0, r["chi2"] / max(len(r["t"]) - 3, 1)) for r in rows])
+    zp = err / np.sqrt(np.diagonal(covs, axis1=1, axis2=2) * infl[:, None])
+    zdep = np.array([(r["reported"][3] - true_depth(r["truth"])) / r["reported"][4] for r in rows])
+    lines.append("as reported, 95 % covered / z RMS: " + ", ".join(
+        f"{nm} {int(np.sum(np.abs(v) <= 1.96))}/{n} {np.sqrt(np.mean(v ** 2)):.2f}"
+        for nm, v in zip(("v_e", "c0", "c2", "depth"), list(zp.T) + [zdep])))
     z3 = [e @ np.linalg.solve(c, e) for e, c in zip(err, covs)]
     lines.append(f"theta's NEES (3 dof) mean {np.mean(z3):.2f}")
     # the depth
