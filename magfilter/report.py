@@ -125,7 +125,8 @@ def describe_mechanics(track: Track) -> list[str]:
     m = track.mechanics
     if m:
         # a refused fit: no chi2/dof or correlation (NaN), and no depth from the law
-        fitted = str(m.get("fit_status", "ok")).startswith("ok")
+        status = str(m.get("fit_status", "ok"))
+        fitted = status.startswith("ok")
         head = f"  drag law     dv/dt = -(c0 + c2 v^2) over {m.get('samples', '?')} samples inside"
         chi2_dof, corr = m.get("chi2_dof", np.nan), m.get("c0_c2_corr", np.nan)
         if np.isfinite(chi2_dof):
@@ -137,7 +138,10 @@ def describe_mechanics(track: Track) -> list[str]:
             if key in m and np.isfinite(m[key]):
                 lines.append(f"    {name:<18} {m[key]:12.5g} +- {1.96 * m[key + '_std']:.3g} {unit} (95 %)")
         if not fitted:
-            lines.append(f"    the law's fit {m['fit_status']}: no c0, c2, entry speed or depth from it")
+            lines.append(f"    the law's fit {status}: no c0, c2, entry speed or depth from it")
+        elif status != "ok":
+            # a fit made again with c0, c2 >= 0 (mechanics.drag_law): say so
+            lines.append(f"    the law's fit: {status}")
         if m.get("stopped_inside"):
             lines.append("    stopped inside the target (no exit crossing)"
                          + (": depth from the law" if fitted and np.isfinite(m.get("penetration_depth", np.nan))

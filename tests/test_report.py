@@ -66,3 +66,25 @@ def test_report_refuses_a_track_of_another_shot(files, tmp_path):
     out = run_cli("report", d / "shot.h5", tmp_path / "other.h5", "--out", tmp_path / "rep")
     assert out.returncode == 2 and "other.h5" in out.stderr and "time axis" in out.stderr
     assert not (tmp_path / "rep").exists()
+
+
+def test_describe_mechanics_says_a_bounded_law():
+    """A law fitted again with c0, c2 >= 0 (mechanics.drag_law's physical-law
+    rule) is a fit, with its values, and ``magfilter info`` (and the report's
+    track text) says it was bounded; a plain "ok" fit adds no status line."""
+    from magfilter.data import Track
+    from magfilter.report import describe_mechanics
+
+    n = 4
+    bounded = ("ok (with c0, c2 >= 0: c0 at its bound (0); the free fit's c0 = -2.598e+04 +- 4.3e+03, "
+               "c2 = 0.5396 +- 0.012 is not physical)")
+    law = {"model": "poncelet", "fit_status": bounded, "c0": 0.0, "c0_std": 3.0e3, "c2": 0.52, "c2_std": 0.01,
+           "c0_c2_corr": -0.9, "entry_speed": 700.0, "entry_speed_std": 2.0, "samples": 40, "chi2_dof": 1.1,
+           "stopped_inside": 0, "exit_speed": 400.0, "exit_speed_std": 1.0}
+    tr = Track(time=np.arange(n) * 1e-5, state=np.zeros((n, 12)), covariance=np.broadcast_to(np.eye(12), (n, 12, 12)),
+               valid=np.ones(n, bool), method="rts", mechanics=law)
+    lines = [ln.strip() for ln in describe_mechanics(tr)]
+    assert f"the law's fit: {bounded}" in lines, lines
+    assert any(ln.startswith("c2 ") for ln in lines) and not any("no c0, c2" in ln for ln in lines), lines
+    tr.mechanics = dict(law, fit_status="ok")
+    assert not any("the law's fit" in ln for ln in describe_mechanics(tr))
