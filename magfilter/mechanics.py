@@ -995,6 +995,36 @@ def physical_law(c0: float, c0_std: float, c2: float) -> bool:
     return bool(c2 >= 0.0 and c0 + c0_std >= 0.0)
 
 
+LAW_FACTS = ("bounded", "free_fit")
+""":func:`drag_law`'s fields kept in memory only (:func:`attach` drops them
+from ``/mechanics``): ``bounded``, the names of the parameters at their
+bound (``()`` unless the bounded fit was made), and ``free_fit``, the free
+fit's ``c0``, ``c0_std``, ``c2``, ``c2_std`` and ``accelerating`` (the
+reason where it accelerates the projectile, its values then NaN; ``""``
+otherwise) where the rule replaced it, else None."""
+
+
+def free_fit_text(free_fit: dict) -> str:
+    """Why the rule replaced the free fit, from :func:`drag_law`'s
+    ``free_fit`` (:data:`LAW_FACTS`): ``"the free fit's c0 = ... +- ..., c2
+    = ... +- ... is not physical"`` or ``"the free fit is not physical:
+    <why it accelerates the projectile>"``."""
+    f = free_fit
+    if f["accelerating"]:
+        return f"the free fit is not physical: {f['accelerating']}"
+    return (f"the free fit's c0 = {f['c0']:.4g} +- {f['c0_std']:.2g}, c2 = {f['c2']:.4g} +- {f['c2_std']:.2g} "
+            "is not physical")
+
+
+def bound_text(bounded: tuple[str, ...], free_fit: dict) -> str:
+    """The rule's text from :func:`drag_law`'s ``bounded`` and ``free_fit``
+    (:data:`LAW_FACTS`): ``"with c0, c2 >= 0: c0 at its bound (0); the free
+    fit's c0 = ... +- ..., c2 = ... +- ... is not physical"``, the body of a
+    bounded law's ``fit_status`` and of the graph's drag start's text."""
+    return "with c0, c2 >= 0: " + "; ".join([f"{name} at its bound (0)" for name in bounded]
+                                             + [free_fit_text(free_fit)])
+
+
 def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
              physical: bool = True) -> dict | None:
     """Poncelet's law over the samples between the planes (module docstring),
@@ -1014,7 +1044,8 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
     the bounded fit; or ``"refused: <why>"`` with every value of the law
     NaN: :class:`RefusedFit`), ``entry_speed_track`` (and ``_std``),
     ``samples``, ``chi2_dof``, ``stopped_inside``, ``penetration_depth`` and
-    ``penetration_depth_std``; None when the track does not cross the entry
+    ``penetration_depth_std``, and the rule's facts ``bounded`` and
+    ``free_fit`` (:data:`LAW_FACTS`, not written to ``/mechanics``); None when the track does not cross the entry
     plane or has fewer than 8 samples inside.
     """
     ent = crossing(chain, valid, entry_x, "before")
@@ -1070,12 +1101,11 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
                               nonneg=nonneg)
         return th, ct * max(1.0, c2_ / dof), c2_
 
-    status = "ok"
+    status, bounded, free = "ok", (), None
     try:
         if gap > span:
             raise UndeterminedLaw(f"the fitted samples begin {1e3 * gap:.3g} ms after the entry crossing and span "
                                   f"{1e3 * span:.3g} ms: the entry speed would be extrapolated")
-        free = None
         try:
             theta, cth, chi2 = fit(False)
             sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
@@ -1083,26 +1113,25 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
                 # not physical (c2 < 0, or c0 negative beyond its std: sand_target
                 # late 1 % all, seed 0, the graph's start c0 = 2.9e5, c2 = -0.424;
                 # afrl_projectile 25-35 kHz, c0 -1.5e5 .. -2.1e5 +- 0.6e5 .. 0.9e5)
-                free = (f"the free fit's c0 = {theta[1]:.4g} +- {sd[1]:.2g}, c2 = {theta[2]:.4g} +- "
-                        f"{sd[2]:.2g} is not physical")
+                free = {"c0": float(theta[1]), "c0_std": float(sd[1]), "c2": float(theta[2]),
+                        "c2_std": float(sd[2]), "accelerating": ""}
         except AcceleratingLaw as err:
             if not physical:
                 raise
             # (afrl_projectile 35 kHz 1 % seed 2: c0 = -4.4e5, c2 = 1.67)
-            free = f"the free fit is not physical: {err}"
+            free = {"c0": np.nan, "c0_std": np.nan, "c2": np.nan, "c2_std": np.nan, "accelerating": str(err)}
         if free is not None:
             # the fit again with c0, c2 >= 0
             try:
                 theta, cth, chi2 = fit(True)
             except RefusedFit as err:
-                raise type(err)(f"{free}; with c0, c2 >= 0: {err}") from None
+                raise type(err)(f"{free_fit_text(free)}; with c0, c2 >= 0: {err}") from None
             sd = np.sqrt(np.maximum(np.diag(cth), 0.0))
-            said = []
             for i, name in ((1, "c0"), (2, "c2")):
                 if theta[i] <= BOUND_TOLERANCE * max(sd[i], 1e-300):
                     theta[i] = 0.0
-                    said.append(f"{name} at its bound (0)")
-            status = f"ok (with c0, c2 >= 0: {'; '.join(said + [free])})"
+                    bounded += (name,)
+            status = f"ok ({bound_text(bounded, free)})"
     except RefusedFit as err:
         # no law to report: every value of it NaN (not the start, which looked
         # like an estimate), and the reason in fit_status
@@ -1114,7 +1143,8 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
            "c2": float(theta[2]), "c2_std": float(sd[2]), "c0_c2_corr": float(cth[1, 2] / max(sd[1] * sd[2], 1e-300)),
            "entry_speed": float(theta[0]), "entry_speed_std": float(sd[0]),
            "entry_speed_track": ent["speed"], "entry_speed_track_std": ent["speed_std"],
-           "samples": int(m), "chi2_dof": float(chi2 / dof), "stopped_inside": int(ext is None)}
+           "samples": int(m), "chi2_dof": float(chi2 / dof), "stopped_inside": int(ext is None),
+           "bounded": bounded if status.startswith("ok") else (), "free_fit": free}
     fitted = status.startswith("ok")
     if ext is not None:
         out.update({"exit_speed": ext["speed"], "exit_speed_std": ext["speed_std"]})
@@ -1194,6 +1224,8 @@ def attach(track: Track, shot: Shot, chain: Chain,
     if shot.entry_x is not None and shot.exit_x is not None:
         mech = drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
         if mech is not None:
+            for key in LAW_FACTS:          # in memory only: not /mechanics attrs
+                mech.pop(key, None)
             mech["track_depth"], mech["track_depth_std"] = (track_depth(track, shot.entry_x)
                                                             if mech["stopped_inside"] else (np.nan, np.nan))
             track.mechanics = mech

@@ -371,7 +371,8 @@ def test_refused_fit_writes_no_law_and_says_why(tmp_path):
     n = t.size
     tr = Track(method="rts", time=t, state=x, covariance=np.broadcast_to(np.eye(12), (n, 12, 12)).copy(),
                valid=valid, angles={a: np.zeros(n) for a in ANGLE_NAMES},
-               angles_std={a: np.ones(n) for a in ANGLE_NAMES}, mechanics=m)
+               angles_std={a: np.ones(n) for a in ANGLE_NAMES},
+               mechanics={k: v for k, v in m.items() if k not in mech.LAW_FACTS})      # as attach keeps it
     write_track(tr, tmp_path / "t.h5")
     back = read_track(tmp_path / "t.h5").mechanics
     assert back["fit_status"] == m["fit_status"] and np.isnan(back["c0"])
@@ -879,7 +880,7 @@ def test_graph_default_drag_law_by_the_target_and_the_depth_from_its_joint():
     assert m["penetration_depth_std"] < 0.02
 
 
-def test_drag_law_is_physical_or_bounded():
+def test_drag_law_is_physical_or_bounded(tmp_path):
     """:func:`mech.drag_law` reports a physical law (``mech.physical_law``):
     speeds that follow c0 = 3e5 m/s^2, c2 = -0.2 1/m (a law that still
     decelerates at these speeds) give a free fit with c2 < 0, so the law
@@ -897,7 +898,23 @@ def test_drag_law_is_physical_or_bounded():
     assert "c2 = -0.2" in m["fit_status"] and "is not physical)" in m["fit_status"], m["fit_status"]
     assert m["c2"] == 0.0 and m["c0"] > 0.0 and m["c2_std"] > 0.0 and np.isfinite(m["entry_speed"])
     assert mech.physical_law(m["c0"], m["c0_std"], m["c2"])
-    assert mech.drag_law(chain, a, valid, -0.45, 0.45, physical=False)["c2"] == pytest.approx(-0.2, rel=1e-3)
+    free = mech.drag_law(chain, a, valid, -0.45, 0.45, physical=False)
+    assert free["c2"] == pytest.approx(-0.2, rel=1e-3)
+    # the facts as fields (in memory only): the parameter at its bound, the free fit's values
+    assert m["bounded"] == ("c2",) and m["free_fit"]["c2"] == free["c2"] and m["free_fit"]["c0_std"] == free["c0_std"]
+    assert free["bounded"] == () and free["free_fit"] is None
+    # attach keeps them out of /mechanics (the status says it), and the file reads back
+    from magfilter.data import ANGLE_NAMES, Track
+    from magfilter.io import read_track, write_track
+
+    n = t.size
+    tr = mech.attach(Track(method="rts", time=t, state=chain.x, covariance=chain.p, valid=valid,
+                           angles={nm: np.zeros(n) for nm in ANGLE_NAMES},
+                           angles_std={nm: np.ones(n) for nm in ANGLE_NAMES}),
+                     SimpleNamespace(entry_x=-0.45, exit_x=0.45), chain)
+    assert tr.mechanics["fit_status"] == m["fit_status"] and not set(mech.LAW_FACTS) & set(tr.mechanics)
+    write_track(tr, tmp_path / "t.h5")
+    assert read_track(tmp_path / "t.h5").mechanics["fit_status"] == m["fit_status"]
     # a law that accelerates the projectile (c0 = -2e5: faster inside): fitted again with c0, c2 >= 0,
     # which leaves no drag (c0 = c2 = 0, undetermined): refused with both reasons
     t, x = _law_track(-2e5, 0.2)
@@ -916,6 +933,7 @@ def test_drag_law_is_physical_or_bounded():
     a, _, _ = mech.acceleration(chain, valid)
     m = mech.drag_law(chain, a, valid, -0.45, 0.45)
     assert m["fit_status"] == "ok" and m["c2"] == pytest.approx(0.2, rel=0.05), m
+    assert m["bounded"] == () and m["free_fit"] is None
 
 
 def test_graph_refuses_a_non_physical_drag_start():
