@@ -1559,6 +1559,17 @@ def _cv_fill(times: np.ndarray, x: np.ndarray, lo: int, hi: int) -> np.ndarray:
     return out
 
 
+def far_field_over_mean(cff, ch) -> float:
+    """The far field a pre-trigger window held (``cff.far_field_V``, from
+    :func:`~magfilter.preprocess.far_field_offsets` of ``ch``) against the
+    window mean's own error ``noise / sqrt(n)``: the largest over the coils
+    (0 where none was predicted)."""
+    if cff.far_field_V is None:
+        return 0.0
+    mean_std = ch.noise / np.sqrt(max(int(ch.n_pretrigger), 1))
+    return float(np.max(np.abs(np.nan_to_num(cff.far_field_V)) / mean_std))
+
+
 class BatchStart:
     """The causal start as soon as the data determine the state: a short
     batch Gauss-Newton solve of the trajectory over the samples so far
@@ -1603,6 +1614,13 @@ class BatchStart:
     keeps them zero (straight_yaw late clean: the start and the track are
     unchanged).
 
+    On a quiet pre-trigger's offsets (the whole-record scan's as the
+    Tracker's), an accepted attempt is fitted again about the offsets less
+    the projectile's far field the window held, predicted from it, where
+    that far field exceeds the window mean's own error
+    (:meth:`_far_field_refit`), and refused where that refit is not
+    accepted.
+
     Attempts are capped on records where no window is determined: after
     ``[seed] start_attempts`` consecutive attempts not accepted, the gap to
     the next attempt doubles with each further failure (from twice ``[seed]
@@ -1619,6 +1637,9 @@ class BatchStart:
         Consecutive attempts not accepted; calls skipped by the cap.
     capped_at : int or None
         The attempt sample at which the cap first acted.
+    far_refused : int
+        Accepted attempts refused because their refit about the pre-trigger's offsets less the far
+        field was not accepted (:meth:`_far_field_refit`).
     solves : int
         Batch solves made (one to three an attempt).
     guesses : :class:`~magfilter.estimators.seed.LineGuesses`
@@ -1640,6 +1661,7 @@ class BatchStart:
         self.failed = 0
         self.skipped = 0
         self.capped_at: int | None = None
+        self.far_refused = 0
         self._next: int | None = None
         self.guesses = LineGuesses()
         self.trajectory: tuple[np.ndarray, int, int] | None = None
@@ -1677,7 +1699,7 @@ class BatchStart:
         if got is None and self.offsets and not ch.offsets_measured and not ch.offsets_from_data:
             # the offsets taken as zero give no consistent fit: try them as unknowns of the fit
             got = self._solve_at(shot, ch, end, lo, offsets=True)
-        if (got is not None and self.offsets and self.cfg.health.offsets == "auto" and ch.offset_kind == "pretrigger"
+        if (got is not None and self.cfg.health.offsets == "auto" and ch.offset_kind == "pretrigger"
                 and ch.offsets_exact):
             got = self._far_field_refit(shot, ch, end, lo, got)
         cap = int(sc.start_attempts)
@@ -1704,26 +1726,38 @@ class BatchStart:
             x, lo, end = self.trajectory
             self.trajectory = (x[shift:], lo - shift, end - shift) if lo >= shift else None
 
-    def _far_field_refit(self, shot: Shot, ch, end: int, lo: int, got: tuple) -> tuple:
+    def _far_field_refit(self, shot: Shot, ch, end: int, lo: int, got: tuple) -> tuple | None:
         """The accepted start ``got`` fitted again about the pre-trigger's
         offsets less the far field its window held as predicted from it
         (:func:`~magfilter.preprocess.far_field_offsets`), where that far
-        field exceeds one sample's noise on some coil
-        (:func:`~magfilter.preprocess.far_field_held`), again while it moves
-        by more than a tenth of a noise deviation (at most
-        :data:`FAR_FIELD_REFITS` times); the last consistent fit is returned.  The fit made about offsets biased by the
-        far field is biased itself, and so is the far field predicted from
-        it (tumbling late 0.1 %: corrected offsets off by 1.0-1.3 noise
-        deviations rms from the first fit's start, 0.2 from the true start)."""
-        from ..preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
+        field exceeds the pre-trigger mean's own error ``noise / sqrt(n)``
+        on some coil (:func:`far_field_over_mean`; the fit takes the offsets
+        as exact), again while it moves by more than a tenth of a noise
+        deviation (at most :data:`FAR_FIELD_REFITS` times); the last
+        consistent fit is returned, or None (the attempt refused, counted in
+        :attr:`far_refused`) where the first refit is not accepted: the
+        window does not determine the start once its offsets are corrected.
+        The fit made about offsets biased by the far field is biased itself,
+        and so is the far field predicted from it (tumbling late 0.1 %:
+        corrected offsets off by 1.0-1.3 noise deviations rms from the first
+        fit's start, 0.2 from the true start).  Below one sample's noise the
+        far field still biases the fit, whose window has tens to hundreds of
+        samples: tumbling late 1 %, 58-60 pre-trigger samples holding up to
+        0.5-0.75 noise deviations (4-6 of the mean's error), the whole-record
+        start 10-17 mm off at a 3 mm std (position NEES 15-57, seeds 1-3);
+        refitted, 1-2 (``hard_records_notes.md``, session 18)."""
+        from ..preprocess import far_field_held, far_field_offsets
 
         cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
-        if far_field_held(cff) <= FAR_FIELD_HELD:
+        if far_field_over_mean(cff, ch) <= 1.0:
             return got
         refits = 0
         for _ in range(FAR_FIELD_REFITS):
             again = self._solve_at(shot, cff, end, lo)
             if again is None:
+                if not refits:
+                    self.far_refused += 1
+                    return None
                 break
             got, refits = again, refits + 1
             new = far_field_offsets(shot, ch, got[0][0], got[0][1])
@@ -1733,10 +1767,12 @@ class BatchStart:
             cff = new
             if moved <= 0.1:
                 break
-        if refits:
-            got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
-                                    f"pre-trigger's offsets less the far field its window held (up to "
-                                    f"{far_field_held(cff):.3g} noise deviations), predicted from the fit before")
+        got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
+                                f"pre-trigger's offsets less the far field its window held (up to "
+                                f"{far_field_held(cff):.3g} noise deviations, {far_field_over_mean(cff, ch):.3g} "
+                                f"of its mean's error), predicted from the fit before"
+                                + (f"; {self.far_refused} earlier accepted attempt(s) refused: not determined "
+                                   "once so refitted" if self.far_refused else ""))
         return got
 
     def cap_note(self) -> str:
