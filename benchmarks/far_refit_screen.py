@@ -14,9 +14,14 @@ no ``refused`` event runs the previous code's path.  Runs with whichever
 ``magfilter`` is imported (so the previous commit's tree gives its rows).
 
     python benchmarks/far_refit_screen.py CELL ... [--methods ukf,fixedlag] [--jsonl FILE] [--grid NOISE]
+        [--faults clean,offsets,all] [--ab]
 
 ``--grid NOISE``: every built-in hard_records cell at that noise (scenarios of
-``hard_records.py``'s default list, far and late, its three faults, seeds 0-2).
+``hard_records.py``'s default list, far and late, ``--faults``, seeds 0-2).
+``--ab``: each row run twice in the same process, first with the previous
+refit (:func:`previous_refit`, aca9062's: the Tracker's start only, above one
+sample's noise, the biased fit kept where the refit is not accepted), then
+with the library's; each run makes its own channel analysis (nothing shared).
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ import numpy as np
 from provenance import commit as provenance_commit
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from hard_records import FAULTS, cell_shots
+from hard_records import FAULTS, cell_shots, make_shot
 
 EVENTS = {"calls": 0, "new": 0, "refused": 0}
 
@@ -77,12 +82,42 @@ def watch() -> None:
         trajectory.BatchStart.attempt = counted
 
 
+def previous_refit(self, shot, ch, end, lo, got):
+    """aca9062's ``BatchStart._far_field_refit`` (and its call's condition: the Tracker's start only)."""
+    from magfilter.estimators.trajectory import FAR_FIELD_REFITS
+    from magfilter.preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
+
+    if not self.offsets:
+        return got
+    cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
+    if far_field_held(cff) <= FAR_FIELD_HELD:
+        return got
+    refits = 0
+    for _ in range(FAR_FIELD_REFITS):
+        again = self._solve_at(shot, cff, end, lo)
+        if again is None:
+            break
+        got, refits = again, refits + 1
+        new = far_field_offsets(shot, ch, got[0][0], got[0][1])
+        if new.far_field_V is None:
+            break
+        moved = float(np.max(np.abs(new.far_field_V - cff.far_field_V) / ch.noise))
+        cff = new
+        if moved <= 0.1:
+            break
+    if refits:
+        got[1]["auto_init"] += f"; fitted {refits} time(s) more (previous rule)"
+    return got
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cells", nargs="*")
     ap.add_argument("--methods", default="ukf,fixedlag")
     ap.add_argument("--jsonl", default=None)
     ap.add_argument("--grid", type=float, default=None)
+    ap.add_argument("--faults", default=",".join(FAULTS))
+    ap.add_argument("--ab", action="store_true")
     args = ap.parse_args()
     from magfilter.estimators import run_method
     from magfilter.evaluate import track_errors
@@ -92,7 +127,10 @@ def main() -> None:
     if args.grid is not None:
         cells += [f"{s}:{f}:{args.grid:g}:{seed}:{st}" for s in ("straight_yaw", "sand_target", "tumbling",
                                                                  "complex_manoeuvre")
-                  for st in ("far", "late") for f in FAULTS for seed in range(3)]
+                  for st in ("far", "late") for f in args.faults.split(",") for seed in range(3)]
+    if args.ab:
+        ab(cells, args)
+        return
     watch()
     print(f"commit {provenance_commit()}; load {os.getloadavg()[0]:.1f}\n")
     print("| cell | method | RMSE mm | coverage | valid | start | refit calls / new / refused | s |")
@@ -115,6 +153,44 @@ def main() -> None:
                   flush=True)
             if out:
                 out.write(json.dumps(row) + "\n")
+                out.flush()
+
+
+def ab(cells: list[str], args) -> None:
+    """``--ab``: previous refit, then the library's, on each row (see the module docstring)."""
+    from magfilter.estimators import run_method, trajectory
+    from magfilter.evaluate import track_errors
+
+    current = trajectory.BatchStart._far_field_refit
+    print(f"commit {provenance_commit()}; load {os.getloadavg()[0]:.1f}; previous -> this refit\n")
+    print("| cell | method | RMSE mm previous -> this | change | coverage | valid | start | s |")
+    print("|---|---|---|---|---|---|---|---|")
+    out = open(args.jsonl, "a") if args.jsonl else None
+    for cell in cells:
+        scen, fault, noise, seed, *rest = cell.split(":")
+        start = rest[0] if rest else "late"
+        shot = make_shot(scen, start, fault, float(noise), int(seed))
+        for m in args.methods.split(","):
+            got = []
+            for fn in (previous_refit, current):
+                trajectory.BatchStart._far_field_refit = fn
+                t0 = time.perf_counter()
+                tr = run_method(shot, m, {"seed": {"workers": 1}})
+                e = track_errors(shot, tr)
+                k = re.search(r"start at sample (\d+)", str(tr.info.get("auto_init", "")))
+                got.append({"rmse_mm": e.get("pos_rmse_mm", np.nan), "coverage": e.get("pos_coverage95", np.nan),
+                            "valid": e["n_valid"] / max(e["n_region"], 1),
+                            "start": int(k.group(1)) if k else tr.info.get("init_sample"),
+                            "seconds": time.perf_counter() - t0})
+            trajectory.BatchStart._far_field_refit = current
+            a, b = got
+            ch = 100.0 * (b["rmse_mm"] / a["rmse_mm"] - 1.0)
+            print(f"| {scen} {start} {fault} {noise} s{seed} | {m} | {a['rmse_mm']:.4g} -> {b['rmse_mm']:.4g} | "
+                  f"{ch:+.1f} % | {a['coverage']:.3f} -> {b['coverage']:.3f} | {a['valid']:.2f} -> {b['valid']:.2f} | "
+                  f"{a['start']} -> {b['start']} | {a['seconds']:.1f} / {b['seconds']:.1f} |", flush=True)
+            if out:
+                out.write(json.dumps({"cell": cell, "method": m, "previous": a, "this": b,
+                                      "commit": provenance_commit()}) + "\n")
                 out.flush()
 
 

@@ -502,6 +502,32 @@ def test_the_causal_filter_on_a_pretrigger_holding_the_far_field():
     assert trf._cons is not None and np.allclose(trf._cons[2], (trf._ch.offset_std / trf._ch.noise) ** 2)
 
 
+def test_the_whole_record_start_is_refitted_about_offsets_less_a_far_field_below_one_samples_noise():
+    """tumbling started 0.7 m out at 1 %, seed 1: the 58-sample "pre-trigger"
+    holds up to 0.75 noise deviations of far field (under one sample's
+    noise, so no first pass, but ~6 of the mean's own error), and the
+    whole-record batch start fitted about that mean was 17 mm off at a 3 mm
+    std (position NEES 57; fixedlag coverage 0.77).  Refitted about the
+    offsets less the far field (and the attempts whose refit is not
+    accepted refused), it starts later and covers its error.  (The batch
+    scan alone, ~5 s CPU: the one shot where the rule decides.)"""
+    from magfilter.config import as_config
+    from magfilter.estimators import trajectory
+    from magfilter.health import channels_of
+
+    cfg = as_config({"seed": {"workers": 1}})
+    sc = dataclasses.replace(load_scenario("tumbling"), start_distance=0.7, pretrigger=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        shot = simulate(sc, noise=0.01, seed=sc.seed + 1000)
+        ch = channels_of(shot, cfg)
+        (k0, x0, p0), info, _ = trajectory.scan_start(shot, ch, cfg)
+    assert ch.offset_kind == "pretrigger" and ch.offsets_exact
+    e = x0[:3] - shot.truth[k0, :3]
+    assert e @ np.linalg.solve(p0[:3, :3], e) < 9.35           # chi-square(3)'s 97.5 % point
+    assert "time(s) more" in info["auto_init"] and "of its mean's error" in info["auto_init"]
+
+
 def test_a_failed_pointwise_seed_is_no_evidence_for_the_first_pass_offsets(monkeypatch):
     # process-model campaign, 1 % noise, 0.7 m out, seed 21: the analysed
     # (zero) offsets' pointwise seed failed, so their score was -inf and the

@@ -1540,6 +1540,12 @@ FAR_FIELD_REFITS = 4
 """Refits of the causal start about the pre-trigger's offsets less the far
 field predicted from the previous fit (:meth:`BatchStart._far_field_refit`)."""
 
+FAR_FIELD_SHIFT = 1.0
+"""A refit of the batch start about offsets less a far field under one
+sample's noise (:meth:`BatchStart._far_field_refit`) is taken where it moves
+the start's position by more than this squared Mahalanobis distance in the
+first fit's covariance (one std)."""
+
 START_PROB = 0.999
 """The batch start's fit is consistent when its cost (whitened residuals and
 process-noise terms) stays below the chi-square bound at this probability."""
@@ -1618,8 +1624,8 @@ class BatchStart:
     Tracker's), an accepted attempt is fitted again about the offsets less
     the projectile's far field the window held, predicted from it, where
     that far field exceeds the window mean's own error
-    (:meth:`_far_field_refit`), and refused where that refit is not
-    accepted.
+    (:meth:`_far_field_refit`: taken where it moves the start by more than
+    its std), and refused where that refit is not accepted.
 
     Attempts are capped on records where no window is determined: after
     ``[seed] start_attempts`` consecutive attempts not accepted, the gap to
@@ -1729,33 +1735,43 @@ class BatchStart:
     def _far_field_refit(self, shot: Shot, ch, end: int, lo: int, got: tuple) -> tuple | None:
         """The accepted start ``got`` fitted again about the pre-trigger's
         offsets less the far field its window held as predicted from it
-        (:func:`~magfilter.preprocess.far_field_offsets`), where that far
-        field exceeds the pre-trigger mean's own error ``noise / sqrt(n)``
-        on some coil (:func:`far_field_over_mean`; the fit takes the offsets
-        as exact), again while it moves by more than a tenth of a noise
-        deviation (at most :data:`FAR_FIELD_REFITS` times); the last
-        consistent fit is returned, or None (the attempt refused, counted in
-        :attr:`far_refused`) where the first refit is not accepted: the
-        window does not determine the start once its offsets are corrected.
-        The fit made about offsets biased by the far field is biased itself,
-        and so is the far field predicted from it (tumbling late 0.1 %:
-        corrected offsets off by 1.0-1.3 noise deviations rms from the first
-        fit's start, 0.2 from the true start).  Below one sample's noise the
-        far field still biases the fit, whose window has tens to hundreds of
-        samples: tumbling late 1 %, 58-60 pre-trigger samples holding up to
-        0.5-0.75 noise deviations (4-6 of the mean's error), the whole-record
-        start 10-17 mm off at a 3 mm std (position NEES 15-57, seeds 1-3);
-        refitted, 1-2 (``hard_records_notes.md``, session 18)."""
-        from ..preprocess import far_field_held, far_field_offsets
+        (:func:`~magfilter.preprocess.far_field_offsets`), again while it
+        moves by more than a tenth of a noise deviation (at most
+        :data:`FAR_FIELD_REFITS` times).  The fit made about offsets biased
+        by the far field is biased itself, and so is the far field predicted
+        from it (tumbling late 0.1 %: corrected offsets off by 1.0-1.3 noise
+        deviations rms from the first fit's start, 0.2 from the true start).
+
+        Where that far field exceeds one sample's noise on some coil
+        (:func:`~magfilter.preprocess.far_field_held`; the Tracker's start
+        only, whose offsets are those of its samples so far) the last
+        consistent fit is returned.  Below it, on the whole-record scan's
+        start as on the Tracker's, where the far field exceeds the window
+        mean's own error ``noise / sqrt(n)`` (:func:`far_field_over_mean`; the
+        fit takes the offsets as exact): the refit is taken where it moves
+        the start's position by more than its std (:data:`FAR_FIELD_SHIFT`),
+        and the attempt is refused (counted in :attr:`far_refused`) where the
+        first refit is not accepted: the window does not determine the
+        start once its offsets are corrected.  The fit's window has tens to
+        hundreds of samples, so a far field under one sample's noise biases
+        it still: tumbling late 1 %, 58-60 pre-trigger samples holding up to
+        0.5-0.75 noise deviations (4-6 of the mean's error), the
+        whole-record start 10-17 mm off at a 3 mm std (position NEES 15-57,
+        seeds 1-3), refitted 1-2; the far starts' long pre-triggers (0.04-0.2
+        deviations, 1-3 of the mean's error) move their starts by 0.07-0.6
+        of a std, and keep them (``hard_records_notes.md``, session 18)."""
+        from ..preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
 
         cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
-        if far_field_over_mean(cff, ch) <= 1.0:
+        held = self.offsets and far_field_held(cff) > FAR_FIELD_HELD
+        if not held and far_field_over_mean(cff, ch) <= 1.0:
             return got
+        first = got
         refits = 0
         for _ in range(FAR_FIELD_REFITS):
             again = self._solve_at(shot, cff, end, lo)
             if again is None:
-                if not refits:
+                if not refits and not held:
                     self.far_refused += 1
                     return None
                 break
@@ -1767,10 +1783,17 @@ class BatchStart:
             cff = new
             if moved <= 0.1:
                 break
+        if not refits:
+            return got
+        d = got[0][1][:3] - first[0][1][:3]
+        shift = float(d @ np.linalg.solve(first[0][2][:3, :3], d))
+        if not held and shift <= FAR_FIELD_SHIFT:
+            return first
         got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
                                 f"pre-trigger's offsets less the far field its window held (up to "
                                 f"{far_field_held(cff):.3g} noise deviations, {far_field_over_mean(cff, ch):.3g} "
                                 f"of its mean's error), predicted from the fit before"
+                                + ("" if held else f" (the start moved by {np.sqrt(shift):.3g} of its std)")
                                 + (f"; {self.far_refused} earlier accepted attempt(s) refused: not determined "
                                    "once so refitted" if self.far_refused else ""))
         return got
