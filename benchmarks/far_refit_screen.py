@@ -6,11 +6,11 @@ accepted).  Per cell (``scenario:fault:noise:seed[:start]``, start ``late``
 unless given) and method, the row's figures as ``hard_records.py`` gives
 them (position RMSE, 95 % coverage, valid fraction in the array, start
 sample) and the refit's events in the run: ``calls`` (accepted attempts on
-a quiet pre-trigger's offsets), ``new`` (calls where the far field is over
-its mean's error but not over one sample's noise on the Tracker's start, or
-over its mean's error on the whole-record scan: the previous code made no
-refit there) and ``refused`` (attempts refused).  A row with no ``new`` and
-no ``refused`` event runs the previous code's path.  Runs with whichever
+a quiet pre-trigger's offsets), ``new`` (calls whose result is not the
+previous code's: a refit taken, or an attempt refused, where the previous
+code made none) and ``refused`` (attempts refused).  A row with no ``new``
+event runs the previous code's path.  Method ``scan``: the whole-record
+start alone (``trajectory.start_state`` on the analysed channels).  Runs with whichever
 ``magfilter`` is imported (so the previous commit's tree gives its rows).
 
     python benchmarks/far_refit_screen.py CELL ... [--methods ukf,fixedlag] [--jsonl FILE] [--grid NOISE]
@@ -44,7 +44,9 @@ EVENTS = {"calls": 0, "new": 0, "refused": 0}
 
 
 def watch() -> None:
-    """Wrap ``BatchStart._far_field_refit`` to count its events (:data:`EVENTS`)."""
+    """Wrap ``BatchStart._far_field_refit`` to count its events (:data:`EVENTS`): ``calls``; ``new``, where
+    its result differs from the previous code's (:func:`previous_refit`: the whole-record scan made no refit,
+    the Tracker's only above one sample's noise, the same way); ``refused``."""
     from magfilter.estimators import trajectory
     from magfilter.preprocess import far_field_held, far_field_offsets
 
@@ -52,34 +54,15 @@ def watch() -> None:
 
     def watched(self, shot, ch, end, lo, got):
         EVENTS["calls"] += 1
-        cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
-        over = 0.0
-        if cff.far_field_V is not None:
-            over = float(np.max(np.abs(np.nan_to_num(cff.far_field_V)) * np.sqrt(max(int(ch.n_pretrigger), 1))
-                                / ch.noise))
-        if over > 1.0 and (not self.offsets or far_field_held(cff) <= 1.0):
-            EVENTS["new"] += 1
+        held = self.offsets and far_field_held(far_field_offsets(shot, ch, got[0][0], got[0][1])) > 1.0
         out = orig(self, shot, ch, end, lo, got)
         if out is None:
             EVENTS["refused"] += 1
+        if not held and out is not got:
+            EVENTS["new"] += 1
         return out
 
     trajectory.BatchStart._far_field_refit = watched
-    attempt = trajectory.BatchStart.attempt
-    if "self.offsets and self.cfg.health.offsets" in open(trajectory.__file__).read():
-        # the previous code: the whole-record scan made no refit at all; count where this one would
-        def counted(self, shot, ch, end, first=None):
-            got = attempt(self, shot, ch, end, first)
-            if (got is not None and not self.offsets and ch.offset_kind == "pretrigger" and ch.offsets_exact
-                    and self.cfg.health.offsets == "auto"):
-                cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
-                EVENTS["calls"] += 1
-                if cff.far_field_V is not None and np.max(np.abs(np.nan_to_num(cff.far_field_V)) * np.sqrt(
-                        max(int(ch.n_pretrigger), 1)) / ch.noise) > 1.0:
-                    EVENTS["new"] += 1
-            return got
-
-        trajectory.BatchStart.attempt = counted
 
 
 def previous_refit(self, shot, ch, end, lo, got):
@@ -141,6 +124,22 @@ def main() -> None:
             for k in EVENTS:
                 EVENTS[k] = 0
             t0 = time.perf_counter()
+            if m == "scan":
+                # the whole-record start alone (start_state on the analysed channels): fixedlag's and rts's
+                # rows are the previous code's where it makes no "new" event and the first pass, if any, runs
+                # on channels that are not the pre-trigger's
+                from magfilter.config import as_config
+                from magfilter.estimators import trajectory
+                from magfilter.health import channels_of
+
+                cfg = as_config({"seed": {"workers": 1}})
+                ch = channels_of(shot, cfg)
+                k0 = trajectory.start_state(shot, ch, cfg)[0]
+                print(f"| {label} | scan | | | | {k0} | {EVENTS['calls']} / {EVENTS['new']} / "
+                      f"{EVENTS['refused']} | {time.perf_counter() - t0:.1f} |", flush=True)
+                if out:
+                    out.write(json.dumps({"cell": label, "method": m, "start": k0, **EVENTS}) + "\n")
+                continue
             tr = run_method(shot, m, {"seed": {"workers": 1}})
             e = track_errors(shot, tr)
             k = re.search(r"start at sample (\d+)", str(tr.info.get("auto_init", "")))
