@@ -21,7 +21,14 @@ start alone (``trajectory.start_state`` on the analysed channels).  Runs with wh
 ``--ab``: each row run twice in the same process, first with the previous
 refit (:func:`previous_refit`, aca9062's: the Tracker's start only, above one
 sample's noise, the biased fit kept where the refit is not accepted), then
-with the library's; each run makes its own channel analysis (nothing shared).
+with the library's under ``[seed] far_refit = --far-refit`` (default
+"mean", the opt-in rule; "sample", the library's default, must give
+aca9062's tracks: column ``same``, the two tracks' state, covariance and
+valid arrays equal bit for bit); each run makes its own channel analysis
+(nothing shared).  The watch mode and ``scan`` also run under
+``--far-refit``.  ``far/mean`` in the watch mode's table: the far field
+the first fit's window held, in one sample's noise / in its mean's error
+(``preprocess.far_field_held``), the largest over its calls.
 """
 
 from __future__ import annotations
@@ -40,7 +47,7 @@ from provenance import commit as provenance_commit
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from hard_records import FAULTS, cell_shots, make_shot
 
-EVENTS = {"calls": 0, "new": 0, "refused": 0}
+EVENTS = {"calls": 0, "new": 0, "refused": 0, "held": 0.0, "over_mean": 0.0}
 
 
 def watch() -> None:
@@ -54,7 +61,10 @@ def watch() -> None:
 
     def watched(self, shot, ch, end, lo, got):
         EVENTS["calls"] += 1
-        held = self.offsets and far_field_held(far_field_offsets(shot, ch, got[0][0], got[0][1])) > 1.0
+        cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
+        EVENTS["held"] = max(EVENTS["held"], far_field_held(cff))
+        EVENTS["over_mean"] = max(EVENTS["over_mean"], far_field_held(cff, per_mean=True))
+        held = self.offsets and far_field_held(cff) > 1.0
         out = orig(self, shot, ch, end, lo, got)
         if out is None:
             EVENTS["refused"] += 1
@@ -101,7 +111,9 @@ def main() -> None:
     ap.add_argument("--grid", type=float, default=None)
     ap.add_argument("--faults", default=",".join(FAULTS))
     ap.add_argument("--ab", action="store_true")
+    ap.add_argument("--far-refit", default="mean", choices=("sample", "mean"))
     args = ap.parse_args()
+    conf = {"seed": {"workers": 1, "far_refit": args.far_refit}}
     from magfilter.estimators import run_method
     from magfilter.evaluate import track_errors
 
@@ -112,12 +124,12 @@ def main() -> None:
                                                                  "complex_manoeuvre")
                   for st in ("far", "late") for f in args.faults.split(",") for seed in range(3)]
     if args.ab:
-        ab(cells, args)
+        ab(cells, args, conf)
         return
     watch()
-    print(f"commit {provenance_commit()}; load {os.getloadavg()[0]:.1f}\n")
-    print("| cell | method | RMSE mm | coverage | valid | start | refit calls / new / refused | s |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(f"commit {provenance_commit()}; load {os.getloadavg()[0]:.1f}; far_refit {args.far_refit}\n")
+    print("| cell | method | RMSE mm | coverage | valid | start | refit calls / new / refused | far / mean | s |")
+    print("|---|---|---|---|---|---|---|---|---|")
     out = open(args.jsonl, "a") if args.jsonl else None
     for label, shot in cell_shots(cells):
         for m in args.methods.split(","):
@@ -132,15 +144,16 @@ def main() -> None:
                 from magfilter.estimators import trajectory
                 from magfilter.health import channels_of
 
-                cfg = as_config({"seed": {"workers": 1}})
+                cfg = as_config(conf)
                 ch = channels_of(shot, cfg)
                 k0 = trajectory.start_state(shot, ch, cfg)[0]
                 print(f"| {label} | scan | | | | {k0} | {EVENTS['calls']} / {EVENTS['new']} / "
-                      f"{EVENTS['refused']} | {time.perf_counter() - t0:.1f} |", flush=True)
+                      f"{EVENTS['refused']} | {EVENTS['held']:.2f} / {EVENTS['over_mean']:.2f} | "
+                      f"{time.perf_counter() - t0:.1f} |", flush=True)
                 if out:
                     out.write(json.dumps({"cell": label, "method": m, "start": k0, **EVENTS}) + "\n")
                 continue
-            tr = run_method(shot, m, {"seed": {"workers": 1}})
+            tr = run_method(shot, m, conf)
             e = track_errors(shot, tr)
             k = re.search(r"start at sample (\d+)", str(tr.info.get("auto_init", "")))
             row = {"cell": label, "method": m, "rmse_mm": e.get("pos_rmse_mm", np.nan),
@@ -148,33 +161,36 @@ def main() -> None:
                    "start": int(k.group(1)) if k else tr.info.get("init_sample"), **EVENTS,
                    "seconds": time.perf_counter() - t0, "commit": provenance_commit()}
             print(f"| {label} | {m} | {row['rmse_mm']:.4g} | {row['coverage']:.3f} | {row['valid']:.2f} | "
-                  f"{row['start']} | {row['calls']} / {row['new']} / {row['refused']} | {row['seconds']:.1f} |",
+                  f"{row['start']} | {row['calls']} / {row['new']} / {row['refused']} | {row['held']:.2f} / "
+                  f"{row['over_mean']:.2f} | {row['seconds']:.1f} |",
                   flush=True)
             if out:
                 out.write(json.dumps(row) + "\n")
                 out.flush()
 
 
-def ab(cells: list[str], args) -> None:
+def ab(cells: list[str], args, conf: dict) -> None:
     """``--ab``: previous refit, then the library's, on each row (see the module docstring)."""
     from magfilter.estimators import run_method, trajectory
     from magfilter.evaluate import track_errors
 
     current = trajectory.BatchStart._far_field_refit
-    print(f"commit {provenance_commit()}; load {os.getloadavg()[0]:.1f}; previous -> this refit\n")
-    print("| cell | method | RMSE mm previous -> this | change | coverage | valid | start | s |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(f"commit {provenance_commit()}; load {os.getloadavg()[0]:.1f}; previous -> this refit "
+          f"(far_refit {args.far_refit})\n")
+    print("| cell | method | RMSE mm previous -> this | change | coverage | valid | start | same | s |")
+    print("|---|---|---|---|---|---|---|---|---|")
     out = open(args.jsonl, "a") if args.jsonl else None
     for cell in cells:
         scen, fault, noise, seed, *rest = cell.split(":")
         start = rest[0] if rest else "late"
         shot = make_shot(scen, start, fault, float(noise), int(seed))
         for m in args.methods.split(","):
-            got = []
-            for fn in (previous_refit, current):
+            got, tracks = [], []
+            for fn, c in ((previous_refit, {"seed": {"workers": 1}}), (current, conf)):
                 trajectory.BatchStart._far_field_refit = fn
                 t0 = time.perf_counter()
-                tr = run_method(shot, m, {"seed": {"workers": 1}})
+                tr = run_method(shot, m, c)
+                tracks.append(tr)
                 e = track_errors(shot, tr)
                 k = re.search(r"start at sample (\d+)", str(tr.info.get("auto_init", "")))
                 got.append({"rmse_mm": e.get("pos_rmse_mm", np.nan), "coverage": e.get("pos_coverage95", np.nan),
@@ -183,10 +199,14 @@ def ab(cells: list[str], args) -> None:
                             "seconds": time.perf_counter() - t0})
             trajectory.BatchStart._far_field_refit = current
             a, b = got
+            same = all(np.array_equal(getattr(tracks[0], f), getattr(tracks[1], f), equal_nan=True)
+                       for f in ("state", "covariance", "valid"))
+            b["same"] = same
             ch = 100.0 * (b["rmse_mm"] / a["rmse_mm"] - 1.0)
             print(f"| {scen} {start} {fault} {noise} s{seed} | {m} | {a['rmse_mm']:.4g} -> {b['rmse_mm']:.4g} | "
                   f"{ch:+.1f} % | {a['coverage']:.3f} -> {b['coverage']:.3f} | {a['valid']:.2f} -> {b['valid']:.2f} | "
-                  f"{a['start']} -> {b['start']} | {a['seconds']:.1f} / {b['seconds']:.1f} |", flush=True)
+                  f"{a['start']} -> {b['start']} | {'yes' if same else 'no'} | {a['seconds']:.1f} / {b['seconds']:.1f} |",
+                  flush=True)
             if out:
                 out.write(json.dumps({"cell": cell, "method": m, "previous": a, "this": b,
                                       "commit": provenance_commit()}) + "\n")

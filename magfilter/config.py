@@ -122,6 +122,7 @@ RANGES: dict[str, tuple] = {
     "seed.start_passes": (1, 20, False, False),
     "seed.start_stride": (1, INF, False, True),
     "seed.start_attempts": (0, INF, False, True),
+    "seed.far_refit": ("sample", "mean"),
     "ukf.alpha": (0.0, 1.0, True, False),
     "ukf.beta": (0.0, INF, False, True),
     "ukf.kappa": (-12.0, INF, True, True),
@@ -281,6 +282,14 @@ class SeedConfig:
     start_stride: int = _opt(16, "samples", "samples between the whole-record scan's batch-start attempts")
     start_attempts: int = _opt(32, "attempts", "failed batch-start attempts of one search after which the gap to "
                                "the next doubles with each failure (from 2 start_stride on; 0: never)")
+    far_refit: str = _opt("sample", "", "when the batch start on a quiet pre-trigger's offsets is fitted again "
+                          "about them less the far field its window held: sample (the causal start only, that "
+                          "far field above one sample's noise) or mean (opt-in: also the whole-record start, "
+                          "and above the window mean's own error noise/sqrt(n), the refit taken where it moves "
+                          "the start by more than its std; tumbling late 1 %: ukf better on all 6 seeds, "
+                          "fixedlag seeds 1-3 coverage 0.77/0.85/0.77 -> 1.00, but fixedlag seed 5 +15 % RMSE "
+                          "and coverage 0.96 -> 0.76, fixedlag valid 0.99 -> 0.80 / 0.98 -> 0.88 on seeds 1-2, "
+                          "rts seed 2 +2.4 %: hard_records_notes.md session 18)")
 
 
 @dataclass(frozen=True)

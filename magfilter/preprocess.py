@@ -683,10 +683,12 @@ a pre-trigger window is no quiet pre-trigger for the filters that take its
 offsets as exact (the rule of the first pass and of the causal start)."""
 
 
-def far_field_held(ch: Channels) -> float:
+def far_field_held(ch: Channels, per_mean: bool = False) -> float:
     """The far field a pre-trigger window held, as predicted by
-    :func:`far_field_offsets` (``ch.far_field_V``), in one sample's noise:
-    the largest over the coils (0 where none was predicted).
+    :func:`far_field_offsets` (``ch.far_field_V``), in one sample's noise
+    (``per_mean``: in the window mean's own error ``noise / sqrt(n)``, n
+    the pre-trigger's samples): the largest over the coils (0 where none
+    was predicted).
 
     Above :data:`FAR_FIELD_HELD` the window is no quiet pre-trigger for the filters that take
     its offsets as exact: a record started near the array, whose "quiet"
@@ -703,6 +705,9 @@ def far_field_held(ch: Channels) -> float:
     ----------
     ch : Channels
         After :func:`far_field_offsets`.
+    per_mean : bool
+        In the mean's error (``[seed] far_refit = "mean"``,
+        :meth:`~magfilter.estimators.trajectory.BatchStart._far_field_refit`).
 
     Returns
     -------
@@ -710,7 +715,8 @@ def far_field_held(ch: Channels) -> float:
     """
     if ch.far_field_V is None:
         return 0.0
-    return float(np.max(np.abs(np.nan_to_num(ch.far_field_V)) / ch.noise))
+    scale = np.sqrt(max(int(ch.n_pretrigger), 1)) if per_mean else 1.0
+    return float(np.max(np.abs(np.nan_to_num(ch.far_field_V)) / ch.noise) * scale)
 
 
 def bridge_nans(v: np.ndarray, t: np.ndarray, source: str = "shot") -> np.ndarray:

@@ -1565,17 +1565,6 @@ def _cv_fill(times: np.ndarray, x: np.ndarray, lo: int, hi: int) -> np.ndarray:
     return out
 
 
-def far_field_over_mean(cff, ch) -> float:
-    """The far field a pre-trigger window held (``cff.far_field_V``, from
-    :func:`~magfilter.preprocess.far_field_offsets` of ``ch``) against the
-    window mean's own error ``noise / sqrt(n)``: the largest over the coils
-    (0 where none was predicted)."""
-    if cff.far_field_V is None:
-        return 0.0
-    mean_std = ch.noise / np.sqrt(max(int(ch.n_pretrigger), 1))
-    return float(np.max(np.abs(np.nan_to_num(cff.far_field_V)) / mean_std))
-
-
 class BatchStart:
     """The causal start as soon as the data determine the state: a short
     batch Gauss-Newton solve of the trajectory over the samples so far
@@ -1620,12 +1609,15 @@ class BatchStart:
     keeps them zero (straight_yaw late clean: the start and the track are
     unchanged).
 
-    On a quiet pre-trigger's offsets (the whole-record scan's as the
-    Tracker's), an accepted attempt is fitted again about the offsets less
-    the projectile's far field the window held, predicted from it, where
-    that far field exceeds the window mean's own error
-    (:meth:`_far_field_refit`: taken where it moves the start by more than
-    its std), and refused where that refit is not accepted.
+    On a quiet pre-trigger's offsets, an accepted attempt is fitted again
+    about the offsets less the projectile's far field the window held,
+    predicted from it (:meth:`_far_field_refit`): by default (``[seed]
+    far_refit = "sample"``) the Tracker's start only, where that far field
+    exceeds one sample's noise; opt-in (``"mean"``) also the whole-record
+    scan's, where it exceeds the window mean's own error, taken where it
+    moves the start by more than its std, and the attempt refused where
+    such a refit is not accepted.  The accepted start's info says which
+    rule ran (``auto_far_refit``).
 
     Attempts are capped on records where no window is determined: after
     ``[seed] start_attempts`` consecutive attempts not accepted, the gap to
@@ -1668,6 +1660,7 @@ class BatchStart:
         self.skipped = 0
         self.capped_at: int | None = None
         self.far_refused = 0
+        self._tried: np.ndarray | None = None
         self._next: int | None = None
         self.guesses = LineGuesses()
         self.trajectory: tuple[np.ndarray, int, int] | None = None
@@ -1705,9 +1698,17 @@ class BatchStart:
         if got is None and self.offsets and not ch.offsets_measured and not ch.offsets_from_data:
             # the offsets taken as zero give no consistent fit: try them as unknowns of the fit
             got = self._solve_at(shot, ch, end, lo, offsets=True)
-        if (got is not None and self.cfg.health.offsets == "auto" and ch.offset_kind == "pretrigger"
-                and ch.offsets_exact):
+        mean = self.cfg.seed.far_refit == "mean"
+        if (got is not None and (self.offsets or mean) and self.cfg.health.offsets == "auto"
+                and ch.offset_kind == "pretrigger" and ch.offsets_exact):
             got = self._far_field_refit(shot, ch, end, lo, got)
+            if got is not None:
+                got[1]["auto_far_refit"] = (
+                    f'[seed] far_refit = "{self.cfg.seed.far_refit}": '
+                    + ("the start refitted about the pre-trigger's offsets less the far field its window held "
+                       "above the window mean's own error (taken where it moves the start by more than its std)"
+                       if mean else "the causal start refitted about the pre-trigger's offsets less the far "
+                                    "field its window held above one sample's noise"))
         cap = int(sc.start_attempts)
         if got is not None:
             if self.capped_at is not None:
@@ -1742,38 +1743,57 @@ class BatchStart:
         from it (tumbling late 0.1 %: corrected offsets off by 1.0-1.3 noise
         deviations rms from the first fit's start, 0.2 from the true start).
 
-        Where that far field exceeds one sample's noise on some coil
-        (:func:`~magfilter.preprocess.far_field_held`; the Tracker's start
-        only, whose offsets are those of its samples so far) the last
-        consistent fit is returned.  Below it, on the whole-record scan's
-        start as on the Tracker's, where the far field exceeds the window
-        mean's own error ``noise / sqrt(n)`` (:func:`far_field_over_mean`; the
-        fit takes the offsets as exact): the refit is taken where it moves
-        the start's position by more than its std (:data:`FAR_FIELD_SHIFT`),
-        and the attempt is refused (counted in :attr:`far_refused`) where the
-        first refit is not accepted: the window does not determine the
-        start once its offsets are corrected.  The fit's window has tens to
-        hundreds of samples, so a far field under one sample's noise biases
-        it still: tumbling late 1 %, 58-60 pre-trigger samples holding up to
-        0.5-0.75 noise deviations (4-6 of the mean's error), the
-        whole-record start 10-17 mm off at a 3 mm std (position NEES 15-57,
-        seeds 1-3), refitted 1-2; the far starts' long pre-triggers (0.04-0.2
-        deviations, 1-3 of the mean's error) move their starts by 0.07-0.6
-        of a std, and keep them (``hard_records_notes.md``, session 18)."""
+        ``[seed] far_refit = "sample"`` (the default): the Tracker's start
+        only (``offsets``: its offsets are those of its samples so far),
+        where that far field exceeds one sample's noise on some coil
+        (:func:`~magfilter.preprocess.far_field_held`); the last consistent
+        fit is returned.
+
+        ``"mean"`` (opt-in): also below one sample's noise, on the
+        whole-record scan's start as on the Tracker's, where the far field
+        exceeds the window mean's own error ``noise / sqrt(n)``
+        (``far_field_held(..., per_mean=True)``; the fit takes the offsets as
+        exact).  There the refit is taken where it moves the start's
+        position by more than its std (:data:`FAR_FIELD_SHIFT`); where the
+        first refit is not accepted, the attempt is refused (counted in
+        :attr:`far_refused`) if that refit's solution (consistent but not
+        determined, or the lowest-cost inconsistent one) moved the start
+        by more than its std, else the first fit is kept.  The fit's window
+        has tens to hundreds of samples, so a far field under one sample's
+        noise biases it still: tumbling late 1 %, 58-60 pre-trigger samples
+        holding up to 0.5-0.75 noise deviations (4-6 of the mean's error),
+        the whole-record start 10-17 mm off at a 3 mm std (position NEES
+        15-57, seeds 1-3), refitted 1-2; the far starts' long pre-triggers
+        (0.04-0.2 deviations, 1-3 of the mean's error) move their starts by
+        0.07-0.6 of a std, and keep them.  Opt-in because fixedlag seed 5
+        there loses (+15 % RMSE, coverage 0.96 -> 0.76;
+        ``hard_records_notes.md``, session 18)."""
         from ..preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
 
+        mean = self.cfg.seed.far_refit == "mean"
         cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
         held = self.offsets and far_field_held(cff) > FAR_FIELD_HELD
-        if not held and far_field_over_mean(cff, ch) <= 1.0:
+        if not held and (not mean or far_field_held(cff, per_mean=True) <= 1.0):
             return got
-        first = got
+        first, kept = got, (self.trajectory, self.lead)
+
+        def shift_of(x0: np.ndarray) -> float:
+            """The squared Mahalanobis distance of ``x0``'s position from the first fit's, in its covariance."""
+            d = x0[:3] - first[0][1][:3]
+            return float(d @ np.linalg.solve(first[0][2][:3, :3], d))
+
         refits = 0
         for _ in range(FAR_FIELD_REFITS):
             again = self._solve_at(shot, cff, end, lo)
             if again is None:
                 if not refits and not held:
-                    self.far_refused += 1
-                    return None
+                    # the refit not accepted: refuse the attempt only where it was going to move the start
+                    tried = self._tried
+                    if tried is not None and shift_of(tried) > FAR_FIELD_SHIFT:
+                        self.far_refused += 1
+                        return None
+                    self.trajectory, self.lead = kept
+                    return first
                 break
             got, refits = again, refits + 1
             new = far_field_offsets(shot, ch, got[0][0], got[0][1])
@@ -1785,17 +1805,22 @@ class BatchStart:
                 break
         if not refits:
             return got
-        d = got[0][1][:3] - first[0][1][:3]
-        shift = float(d @ np.linalg.solve(first[0][2][:3, :3], d))
-        if not held and shift <= FAR_FIELD_SHIFT:
+        if held:
+            got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
+                                    f"pre-trigger's offsets less the far field its window held (up to "
+                                    f"{far_field_held(cff):.3g} noise deviations), predicted from the fit before")
+            return got
+        shift = shift_of(got[0][1])
+        if shift <= FAR_FIELD_SHIFT:
+            self.trajectory, self.lead = kept
             return first
         got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
                                 f"pre-trigger's offsets less the far field its window held (up to "
-                                f"{far_field_held(cff):.3g} noise deviations, {far_field_over_mean(cff, ch):.3g} "
-                                f"of its mean's error), predicted from the fit before"
-                                + ("" if held else f" (the start moved by {np.sqrt(shift):.3g} of its std)")
-                                + (f"; {self.far_refused} earlier accepted attempt(s) refused: not determined "
-                                   "once so refitted" if self.far_refused else ""))
+                                f"{far_field_held(cff):.3g} noise deviations, "
+                                f"{far_field_held(cff, per_mean=True):.3g} of its mean's error), predicted from "
+                                f"the fit before (the start moved by {np.sqrt(shift):.3g} of its std)"
+                                + (f"; {self.far_refused} earlier accepted attempt(s) refused: their refit moved "
+                                   "the start but was not accepted" if self.far_refused else ""))
         return got
 
     def cap_note(self) -> str:
@@ -1825,6 +1850,9 @@ class BatchStart:
         # no pre-trigger measured the offsets (nor the data, before): unknowns of the solve
         est = offsets
         prior = np.full(nc, float(cfg.ukf.offset_prior)) if est else None
+        # the lowest-cost solve's state at end, accepted or not (the far-field refit's shift, "mean" rule)
+        lowest: list = [np.inf, None]
+        self._tried = None
 
         def solve(xs: np.ndarray) -> tuple | None:
             """The batch solve from ``xs``: (cost, dof, x, p, offsets, their std) if consistent, else None."""
@@ -1855,6 +1883,8 @@ class BatchStart:
                 use = mask & strong[:, None]
                 cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z - off[None] / pch.noise, use))
             dof = int(use.sum()) - 12 - (int(np.sum(off_std > 0)) if est else 0)
+            if np.isfinite(cost) and cost < lowest[0]:
+                lowest[:] = [cost, x[end].copy()]
             ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
             return (cost, dof, x, p, off, off_std, resp, ocov, run) if ok else None
 
@@ -1875,9 +1905,13 @@ class BatchStart:
                 got = solve(_cv_fill(ps.time, xs, lo, end))
                 if got is not None and (best is None or got[0] < best[0]):
                     best = got
+        dt = float(shot.time[end + 1] - shot.time[end])
         if best is None:
+            if lowest[1] is not None:
+                self._tried = transition(dt) @ lowest[1]
             return None
         cost, dof, x, p, off, off_std, resp, ocov, last = best
+        self._tried = transition(dt) @ x[end]
         self.trajectory = (x, lo, end)
         red = cost / dof
         pe = p[end] * max(1.0, red)
@@ -1887,7 +1921,6 @@ class BatchStart:
         if not (std < limit and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
             return None
         self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red), window_gains(last, ps.time, qa, qd, lo))
-        dt = float(shot.time[end + 1] - shot.time[end])
         f = transition(dt)
         x0 = f @ x[end]
         p0 = f @ pe @ f.T + process_noise(dt, qa, qd)
