@@ -502,30 +502,105 @@ def test_the_causal_filter_on_a_pretrigger_holding_the_far_field():
     assert trf._cons is not None and np.allclose(trf._cons[2], (trf._ch.offset_std / trf._ch.noise) ** 2)
 
 
-def test_the_whole_record_start_is_refitted_about_offsets_less_a_far_field_below_one_samples_noise():
-    """tumbling started 0.7 m out at 1 %, seed 1: the 58-sample "pre-trigger"
-    holds up to 0.75 noise deviations of far field (under one sample's
-    noise, so no first pass, but ~6 of the mean's own error), and the
-    whole-record batch start fitted about that mean was 17 mm off at a 3 mm
-    std (position NEES 57; fixedlag coverage 0.77).  Refitted about the
-    offsets less the far field (and the attempts whose refit is not
-    accepted refused), it starts later and covers its error.  (The batch
-    scan alone, ~5 s CPU: the one shot where the rule decides.)"""
+@pytest.fixture(scope="module")
+def tumbling_late_1pc():
+    """tumbling started 0.7 m out at 1 %, seed 1 (session 18's far-field refit shot) and its channels."""
     from magfilter.config import as_config
-    from magfilter.estimators import trajectory
     from magfilter.health import channels_of
 
-    cfg = as_config({"seed": {"workers": 1}})
     sc = dataclasses.replace(load_scenario("tumbling"), start_distance=0.7, pretrigger=0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         shot = simulate(sc, noise=0.01, seed=sc.seed + 1000)
-        ch = channels_of(shot, cfg)
-        (k0, x0, p0), info, _ = trajectory.scan_start(shot, ch, cfg)
+        ch = channels_of(shot, as_config({"seed": {"workers": 1}}))
+    return shot, ch
+
+
+def test_the_whole_record_start_is_refitted_about_offsets_less_a_far_field_below_one_samples_noise(tumbling_late_1pc):
+    """tumbling started 0.7 m out at 1 %, seed 1: the 58-sample "pre-trigger"
+    holds up to 0.75 noise deviations of far field (under one sample's
+    noise, so no first pass, but ~6 of the mean's own error), and the
+    whole-record batch start fitted about that mean was 17 mm off at a 3 mm
+    std (position NEES 57; fixedlag coverage 0.77).  With the opt-in
+    ``[seed] far_refit = "mean"``, refitted about the offsets less the far
+    field, it covers its error; the default keeps aca9062's start (no
+    refit: the far field is under one sample's noise).  (The batch scan
+    alone, twice, ~8 s CPU: the one shot where the rule decides.)"""
+    from magfilter.config import as_config
+    from magfilter.estimators import trajectory
+
+    shot, ch = tumbling_late_1pc
     assert ch.offset_kind == "pretrigger" and ch.offsets_exact
-    e = x0[:3] - shot.truth[k0, :3]
-    assert e @ np.linalg.solve(p0[:3, :3], e) < 9.35           # chi-square(3)'s 97.5 % point
-    assert "time(s) more" in info["auto_init"] and "of its mean's error" in info["auto_init"]
+    for rule in ("mean", "sample"):
+        cfg = as_config({"seed": {"workers": 1, "far_refit": rule}})
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            (k0, x0, p0), info, _ = trajectory.scan_start(shot, ch, cfg)
+        e = x0[:3] - shot.truth[k0, :3]
+        nees = e @ np.linalg.solve(p0[:3, :3], e)
+        assert f'far_refit = "{rule}"' in info["auto_far_refit"]
+        if rule == "mean":
+            assert nees < 9.35                                 # chi-square(3)'s 97.5 % point
+            assert "time(s) more" in info["auto_init"] and "of its mean's error" in info["auto_init"]
+            assert "earlier accepted attempt(s) refused" in info["auto_init"]     # the refit at 288 (below)
+        else:
+            assert nees > 9.35 and "time(s) more" not in info["auto_init"]
+
+
+def _before_first_accepted(shot, ch, cfg):
+    """The default rule's whole-record search (:func:`~magfilter.estimators.trajectory.scan_start`'s
+    attempts) just before its first accepted attempt: a copy of the :class:`BatchStart`, that attempt's
+    sample and the window's first sample."""
+    import copy
+
+    from magfilter.estimators import trajectory
+
+    w, first = int(cfg.seed.init_window), max(int(ch.trigger), 0)
+    search = trajectory.BatchStart(cfg)
+    for end in range(first + 2 * w - 1, shot.n_samples - 1, int(cfg.seed.start_stride)):
+        before = copy.deepcopy(search)
+        if search.attempt(shot, ch, end, first) is not None:
+            return before, end, first
+    raise AssertionError("no accepted attempt")
+
+
+def test_the_mean_rule_refuses_a_moving_refit_not_accepted_and_keeps_the_first_fit_under_far_field_shift(
+        tumbling_late_1pc, monkeypatch):
+    """``[seed] far_refit = "mean"`` on the shot above, at the default rule's
+    first accepted whole-record attempt (sample 288; each from a copy of the
+    search just before it, the rule swapped in): the refit about the
+    offsets less the far field moves the start by more than its std and is
+    not accepted (no determined window once the offsets are corrected), so
+    the attempt is refused and counted; with :data:`FAR_FIELD_SHIFT` above
+    that move, the first fit is kept, the default rule's to the bit.  (Three
+    attempts, ~2 s CPU.)"""
+    import copy
+
+    from magfilter.config import as_config
+    from magfilter.estimators import trajectory
+
+    shot, ch = tumbling_late_1pc
+    sample = as_config({"seed": {"workers": 1}})
+    mean = as_config({"seed": {"workers": 1, "far_refit": "mean"}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        before, end, first = _before_first_accepted(shot, ch, sample)
+
+        def search(cfg):
+            got = copy.deepcopy(before)
+            got.cfg = cfg
+            return got
+
+        base = search(sample).attempt(shot, ch, end, first)
+        refusing = search(mean)
+        assert base is not None and refusing.attempt(shot, ch, end, first) is None
+        assert refusing.far_refused == 1 and refusing._tried is not None
+        monkeypatch.setattr(trajectory, "FAR_FIELD_SHIFT", 1e9)
+        kept = search(mean)
+        got = kept.attempt(shot, ch, end, first)
+    assert got is not None and kept.far_refused == 0 and "time(s) more" not in got[1]["auto_init"]
+    assert np.array_equal(got[0][1], base[0][1]) and np.array_equal(got[0][2], base[0][2])
+    assert got[1]["auto_init"] == base[1]["auto_init"]
 
 
 def test_a_failed_pointwise_seed_is_no_evidence_for_the_first_pass_offsets(monkeypatch):

@@ -1699,16 +1699,20 @@ class BatchStart:
             # the offsets taken as zero give no consistent fit: try them as unknowns of the fit
             got = self._solve_at(shot, ch, end, lo, offsets=True)
         mean = self.cfg.seed.far_refit == "mean"
-        if (got is not None and (self.offsets or mean) and self.cfg.health.offsets == "auto"
-                and ch.offset_kind == "pretrigger" and ch.offsets_exact):
-            got = self._far_field_refit(shot, ch, end, lo, got)
+        if (got is not None and self.cfg.health.offsets == "auto" and ch.offset_kind == "pretrigger"
+                and ch.offsets_exact):
+            if self.offsets or mean:
+                got = self._far_field_refit(shot, ch, end, lo, got)
             if got is not None:
                 got[1]["auto_far_refit"] = (
                     f'[seed] far_refit = "{self.cfg.seed.far_refit}": '
                     + ("the start refitted about the pre-trigger's offsets less the far field its window held "
-                       "above the window mean's own error (taken where it moves the start by more than its std)"
-                       if mean else "the causal start refitted about the pre-trigger's offsets less the far "
-                                    "field its window held above one sample's noise"))
+                       "where above the window mean's own error (taken where it moves the start by more than "
+                       "its std)" if mean else
+                       "the causal start refitted about the pre-trigger's offsets less the far field its window "
+                       "held where above one sample's noise" if self.offsets else
+                       "the whole-record start not refitted about the pre-trigger's offsets less the far field "
+                       "(\"mean\" would)"))
         cap = int(sc.start_attempts)
         if got is not None:
             if self.capped_at is not None:
