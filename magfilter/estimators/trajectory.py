@@ -1706,11 +1706,12 @@ class BatchStart:
             if got is not None:
                 got[1]["auto_far_refit"] = (
                     f'[seed] far_refit = "{self.cfg.seed.far_refit}": '
-                    + ("the start refitted about the pre-trigger's offsets less the far field its window held "
-                       "where above the window mean's own error (taken where it moves the start by more than "
-                       "its std)" if mean else
-                       "the causal start refitted about the pre-trigger's offsets less the far field its window "
-                       "held where above one sample's noise" if self.offsets else
+                    + ("the start is refitted about the pre-trigger's offsets less the far field its window "
+                       "held where that exceeds the window mean's own error, taken where it moves the start by "
+                       "more than its std (auto_init says if it was)" if mean else
+                       "the causal start is refitted about the pre-trigger's offsets less the far field its "
+                       "window held where that exceeds one sample's noise (auto_init says if it was)"
+                       if self.offsets else
                        "the whole-record start not refitted about the pre-trigger's offsets less the far field "
                        "(\"mean\" would)"))
         cap = int(sc.start_attempts)
