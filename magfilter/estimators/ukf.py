@@ -948,10 +948,11 @@ class Tracker:
     the noise and in the published covariances the same way; its batch
     start is fitted again about those offsets until the far field predicted
     from it settles (:meth:`~.trajectory.BatchStart._far_field_refit`).
-    Under one sample's noise but over the window mean's own error, the
-    start is fitted again as well, and the refit taken where it moves the
-    start by more than its std (tumbling late 1 %: the start 10-14 mm off
-    at a 2 mm std before; session 18).
+    With the opt-in ``[seed] far_refit = "mean"``, under one sample's noise
+    but over the window mean's own error the start is fitted again as
+    well, and the refit taken where it moves the start by more than its
+    std (tumbling late 1 %: the start 10-14 mm off at a 2 mm std before;
+    session 18).
 
     Divergence recovery (``[ukf] recoveries`` times at most): when the NIS of
     the trailing ``divergence_window`` processed samples leaves its
