@@ -1579,6 +1579,12 @@ FAR_FIELD_REFITS = 4
 """Refits of the causal start about the pre-trigger's offsets less the far
 field predicted from the previous fit (:meth:`BatchStart._far_field_refit`)."""
 
+FAR_FIELD_SHIFT = 1.0
+"""A refit of the batch start about offsets less a far field under one
+sample's noise (:meth:`BatchStart._far_field_refit`) is taken where it moves
+the start's position by more than this squared Mahalanobis distance in the
+first fit's covariance (one std)."""
+
 START_PROB = 0.999
 """The batch start's fit is consistent when its cost (whitened residuals and
 process-noise terms) stays below the chi-square bound at this probability."""
@@ -1642,6 +1648,16 @@ class BatchStart:
     keeps them zero (straight_yaw late clean: the start and the track are
     unchanged).
 
+    On a quiet pre-trigger's offsets, an accepted attempt is fitted again
+    about the offsets less the projectile's far field the window held,
+    predicted from it (:meth:`_far_field_refit`): by default (``[seed]
+    far_refit = "sample"``) the Tracker's start only, where that far field
+    exceeds one sample's noise; opt-in (``"mean"``) also the whole-record
+    scan's, where it exceeds the window mean's own error, taken where it
+    moves the start by more than its std, and the attempt refused where
+    such a refit is not accepted.  The accepted start's info says which
+    rule ran (``auto_far_refit``).
+
     Attempts are capped on records where no window is determined: after
     ``[seed] start_attempts`` consecutive attempts not accepted, the gap to
     the next attempt doubles with each further failure (from twice ``[seed]
@@ -1658,6 +1674,9 @@ class BatchStart:
         Consecutive attempts not accepted; calls skipped by the cap.
     capped_at : int or None
         The attempt sample at which the cap first acted.
+    far_refused : int
+        Accepted attempts refused because their refit about the pre-trigger's offsets less the far
+        field was not accepted (:meth:`_far_field_refit`).
     solves : int
         Batch solves made (one to three an attempt).
     guesses : :class:`~magfilter.estimators.seed.LineGuesses`
@@ -1679,6 +1698,8 @@ class BatchStart:
         self.failed = 0
         self.skipped = 0
         self.capped_at: int | None = None
+        self.far_refused = 0
+        self._tried: np.ndarray | None = None
         self._next: int | None = None
         self.guesses = LineGuesses()
         self.trajectory: tuple[np.ndarray, int, int] | None = None
@@ -1716,9 +1737,22 @@ class BatchStart:
         if got is None and self.offsets and not ch.offsets_measured and not ch.offsets_from_data:
             # the offsets taken as zero give no consistent fit: try them as unknowns of the fit
             got = self._solve_at(shot, ch, end, lo, offsets=True)
-        if (got is not None and self.offsets and self.cfg.health.offsets == "auto" and ch.offset_kind == "pretrigger"
+        mean = self.cfg.seed.far_refit == "mean"
+        if (got is not None and self.cfg.health.offsets == "auto" and ch.offset_kind == "pretrigger"
                 and ch.offsets_exact):
-            got = self._far_field_refit(shot, ch, end, lo, got)
+            if self.offsets or mean:
+                got = self._far_field_refit(shot, ch, end, lo, got)
+            if got is not None:
+                got[1]["auto_far_refit"] = (
+                    f'[seed] far_refit = "{self.cfg.seed.far_refit}": '
+                    + ("the start is refitted about the pre-trigger's offsets less the far field its window "
+                       "held where that exceeds the window mean's own error, taken where it moves the start by "
+                       "more than its std (auto_init says if it was)" if mean else
+                       "the causal start is refitted about the pre-trigger's offsets less the far field its "
+                       "window held where that exceeds one sample's noise (auto_init says if it was)"
+                       if self.offsets else
+                       "the whole-record start not refitted about the pre-trigger's offsets less the far field "
+                       "(\"mean\" would)"))
         cap = int(sc.start_attempts)
         if got is not None:
             if self.capped_at is not None:
@@ -1743,26 +1777,67 @@ class BatchStart:
             x, lo, end = self.trajectory
             self.trajectory = (x[shift:], lo - shift, end - shift) if lo >= shift else None
 
-    def _far_field_refit(self, shot: Shot, ch, end: int, lo: int, got: tuple) -> tuple:
+    def _far_field_refit(self, shot: Shot, ch, end: int, lo: int, got: tuple) -> tuple | None:
         """The accepted start ``got`` fitted again about the pre-trigger's
         offsets less the far field its window held as predicted from it
-        (:func:`~magfilter.preprocess.far_field_offsets`), where that far
-        field exceeds one sample's noise on some coil
-        (:func:`~magfilter.preprocess.far_field_held`), again while it moves
-        by more than a tenth of a noise deviation (at most
-        :data:`FAR_FIELD_REFITS` times); the last consistent fit is returned.  The fit made about offsets biased by the
-        far field is biased itself, and so is the far field predicted from
-        it (tumbling late 0.1 %: corrected offsets off by 1.0-1.3 noise
-        deviations rms from the first fit's start, 0.2 from the true start)."""
+        (:func:`~magfilter.preprocess.far_field_offsets`), again while it
+        moves by more than a tenth of a noise deviation (at most
+        :data:`FAR_FIELD_REFITS` times).  The fit made about offsets biased
+        by the far field is biased itself, and so is the far field predicted
+        from it (tumbling late 0.1 %: corrected offsets off by 1.0-1.3 noise
+        deviations rms from the first fit's start, 0.2 from the true start).
+
+        ``[seed] far_refit = "sample"`` (the default): the Tracker's start
+        only (``offsets``: its offsets are those of its samples so far),
+        where that far field exceeds one sample's noise on some coil
+        (:func:`~magfilter.preprocess.far_field_held`); the last consistent
+        fit is returned.
+
+        ``"mean"`` (opt-in): also below one sample's noise, on the
+        whole-record scan's start as on the Tracker's, where the far field
+        exceeds the window mean's own error ``noise / sqrt(n)``
+        (``far_field_held(..., per_mean=True)``; the fit takes the offsets as
+        exact).  There the refit is taken where it moves the start's
+        position by more than its std (:data:`FAR_FIELD_SHIFT`); where the
+        first refit is not accepted, the attempt is refused (counted in
+        :attr:`far_refused`) if that refit's solution (consistent but not
+        determined, or the lowest-cost inconsistent one) moved the start
+        by more than its std, else the first fit is kept.  The fit's window
+        has tens to hundreds of samples, so a far field under one sample's
+        noise biases it still: tumbling late 1 %, 58-60 pre-trigger samples
+        holding up to 0.5-0.75 noise deviations (4-6 of the mean's error),
+        the whole-record start 10-17 mm off at a 3 mm std (position NEES
+        15-57, seeds 1-3), refitted 1-2; the far starts' long pre-triggers
+        (0.04-0.2 deviations, 1-3 of the mean's error) move their starts by
+        0.07-0.6 of a std, and keep them.  Opt-in because fixedlag seed 5
+        there loses (+15 % RMSE, coverage 0.96 -> 0.76;
+        ``hard_records_notes.md``, session 18)."""
         from ..preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
 
+        mean = self.cfg.seed.far_refit == "mean"
         cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
-        if far_field_held(cff) <= FAR_FIELD_HELD:
+        held = self.offsets and far_field_held(cff) > FAR_FIELD_HELD
+        if not held and (not mean or far_field_held(cff, per_mean=True) <= 1.0):
             return got
+        first, kept = got, (self.trajectory, self.lead)
+
+        def shift_of(x0: np.ndarray) -> float:
+            """The squared Mahalanobis distance of ``x0``'s position from the first fit's, in its covariance."""
+            d = x0[:3] - first[0][1][:3]
+            return float(d @ np.linalg.solve(first[0][2][:3, :3], d))
+
         refits = 0
         for _ in range(FAR_FIELD_REFITS):
             again = self._solve_at(shot, cff, end, lo)
             if again is None:
+                if not refits and not held:
+                    # the refit not accepted: refuse the attempt only where it was going to move the start
+                    tried = self._tried
+                    if tried is not None and shift_of(tried) > FAR_FIELD_SHIFT:
+                        self.far_refused += 1
+                        return None
+                    self.trajectory, self.lead = kept
+                    return first
                 break
             got, refits = again, refits + 1
             new = far_field_offsets(shot, ch, got[0][0], got[0][1])
@@ -1772,10 +1847,24 @@ class BatchStart:
             cff = new
             if moved <= 0.1:
                 break
-        if refits:
+        if not refits:
+            return got
+        if held:
             got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
                                     f"pre-trigger's offsets less the far field its window held (up to "
                                     f"{far_field_held(cff):.3g} noise deviations), predicted from the fit before")
+            return got
+        shift = shift_of(got[0][1])
+        if shift <= FAR_FIELD_SHIFT:
+            self.trajectory, self.lead = kept
+            return first
+        got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
+                                f"pre-trigger's offsets less the far field its window held (up to "
+                                f"{far_field_held(cff):.3g} noise deviations, "
+                                f"{far_field_held(cff, per_mean=True):.3g} of its mean's error), predicted from "
+                                f"the fit before (the start moved by {np.sqrt(shift):.3g} of its std)"
+                                + (f"; {self.far_refused} earlier accepted attempt(s) refused: their refit moved "
+                                   "the start but was not accepted" if self.far_refused else ""))
         return got
 
     def cap_note(self) -> str:
@@ -1805,6 +1894,9 @@ class BatchStart:
         # no pre-trigger measured the offsets (nor the data, before): unknowns of the solve
         est = offsets
         prior = np.full(nc, float(cfg.ukf.offset_prior)) if est else None
+        # the lowest-cost solve's state at end, accepted or not (the far-field refit's shift, "mean" rule)
+        lowest: list = [np.inf, None]
+        self._tried = None
 
         def solve(xs: np.ndarray) -> tuple | None:
             """The batch solve from ``xs``: (cost, dof, x, p, offsets, their std) if consistent, else None."""
@@ -1835,6 +1927,8 @@ class BatchStart:
                 use = mask & strong[:, None]
                 cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z - off[None] / pch.noise, use))
             dof = int(use.sum()) - 12 - (int(np.sum(off_std > 0)) if est else 0)
+            if np.isfinite(cost) and cost < lowest[0]:
+                lowest[:] = [cost, x[end].copy()]
             ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
             return (cost, dof, x, p, off, off_std, resp, ocov, run) if ok else None
 
@@ -1855,9 +1949,13 @@ class BatchStart:
                 got = solve(_cv_fill(ps.time, xs, lo, end))
                 if got is not None and (best is None or got[0] < best[0]):
                     best = got
+        dt = float(shot.time[end + 1] - shot.time[end])
         if best is None:
+            if lowest[1] is not None:
+                self._tried = transition(dt) @ lowest[1]
             return None
         cost, dof, x, p, off, off_std, resp, ocov, last = best
+        self._tried = transition(dt) @ x[end]
         self.trajectory = (x, lo, end)
         red = cost / dof
         pe = p[end] * max(1.0, red)
@@ -1867,7 +1965,6 @@ class BatchStart:
         if not (std < limit and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
             return None
         self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red), window_gains(last, ps.time, qa, qd, lo))
-        dt = float(shot.time[end + 1] - shot.time[end])
         f = transition(dt)
         x0 = f @ x[end]
         p0 = f @ pe @ f.T + process_noise(dt, qa, qd)
