@@ -1521,8 +1521,8 @@ def batch(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dic
                                          "target) with its marginal covariance; entry speed: the graph's own at "
                                          "the last sample in the air")
             # fit_status: the graph's law, not the chain's fit of its speeds (which may be refused)
-            status = (GRAPH_LAW_STATUS[:-1] + "; c0 at its bound (0))"
-                      if gc.drag_c0_bound == "hinge" and c_est[0] == 0.0 else GRAPH_LAW_STATUS)
+            status = (GRAPH_LAW_AT_BOUND_STATUS if gc.drag_c0_bound == "hinge" and c_est[0] == 0.0
+                      else GRAPH_LAW_STATUS)
             tr.mechanics.update({"model": "poncelet", "fit_status": status, "c0": float(c_est[0]),
                                  "c0_std": float(sd[0]), "c2": float(c_est[1]), "c2_std": float(sd[1]),
                                  "c0_c2_corr": float(c_cov[0, 1] / max(sd[0] * sd[1], 1e-300)),
@@ -1593,6 +1593,11 @@ GRAPH_LAW_STATUS = "ok (the graph's drag-law variable)"
 """The ``/mechanics`` ``fit_status`` where the graph writes its own drag law
 (its drag variable and marginal covariance), whatever the fit of its chain's
 smoothed speeds said."""
+
+
+GRAPH_LAW_AT_BOUND_STATUS = "ok (the graph's drag-law variable; c0 at its bound (0))"
+""":data:`GRAPH_LAW_STATUS` where ``[graph] drag_c0_bound = "hinge"`` put c0
+on its bound."""
 
 DRAG_Q_LOW = 1.0
 """Lowest white acceleration (m^2/s^3) the likelihood may leave with the drag

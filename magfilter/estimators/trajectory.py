@@ -1585,6 +1585,19 @@ sample's noise (:meth:`BatchStart._far_field_refit`) is taken where it moves
 the start's position by more than this squared Mahalanobis distance in the
 first fit's covariance (one std)."""
 
+FAR_REFIT_SAID = {
+    "mean": ("the start is refitted about the pre-trigger's offsets less the far field its window held where that "
+             "exceeds the window mean's own error, taken where it moves the start by more than its std (auto_init "
+             "says if it was)"),
+    "causal": ("the causal start is refitted about the pre-trigger's offsets less the far field its window held "
+               "where that exceeds one sample's noise (auto_init says if it was)"),
+    "whole": ("the whole-record start not refitted about the pre-trigger's offsets less the far field "
+              "(\"mean\" would)"),
+}
+"""``auto_far_refit``'s words (:meth:`BatchStart.attempt`) for the ``[seed]
+far_refit = "mean"`` rule, and for the default rule on the Tracker's (causal)
+start and on the whole-record scan's."""
+
 START_PROB = 0.999
 """The batch start's fit is consistent when its cost (whitened residuals and
 process-noise terms) stays below the chi-square bound at this probability."""
@@ -1743,16 +1756,8 @@ class BatchStart:
             if self.offsets or mean:
                 got = self._far_field_refit(shot, ch, end, lo, got)
             if got is not None:
-                got[1]["auto_far_refit"] = (
-                    f'[seed] far_refit = "{self.cfg.seed.far_refit}": '
-                    + ("the start is refitted about the pre-trigger's offsets less the far field its window "
-                       "held where that exceeds the window mean's own error, taken where it moves the start by "
-                       "more than its std (auto_init says if it was)" if mean else
-                       "the causal start is refitted about the pre-trigger's offsets less the far field its "
-                       "window held where that exceeds one sample's noise (auto_init says if it was)"
-                       if self.offsets else
-                       "the whole-record start not refitted about the pre-trigger's offsets less the far field "
-                       "(\"mean\" would)"))
+                rule = "mean" if mean else "causal" if self.offsets else "whole"
+                got[1]["auto_far_refit"] = f'[seed] far_refit = "{self.cfg.seed.far_refit}": ' + FAR_REFIT_SAID[rule]
         cap = int(sc.start_attempts)
         if got is not None:
             if self.capped_at is not None:
