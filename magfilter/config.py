@@ -123,6 +123,7 @@ RANGES: dict[str, tuple] = {
     "seed.start_stride": (1, INF, False, True),
     "seed.start_attempts": (0, INF, False, True),
     "seed.far_refit": ("sample", "mean"),
+    "seed.start_offsets": ("pretrigger", "record"),
     "ukf.alpha": (0.0, 1.0, True, False),
     "ukf.beta": (0.0, INF, False, True),
     "ukf.kappa": (-12.0, INF, True, True),
@@ -284,6 +285,11 @@ class SeedConfig:
     start_stride: int = _opt(16, "samples", "samples between the whole-record scan's batch-start attempts")
     start_attempts: int = _opt(32, "attempts", "failed batch-start attempts of one search after which the gap to "
                                "the next doubles with each failure (from 2 start_stride on; 0: never)")
+    start_offsets: str = _opt("pretrigger", "", "the causal (ukf, stream) batch start on a quiet pre-trigger's "
+                              "offsets: pretrigger (taken as exact) or record (opt-in: where no fit about them "
+                              "is consistent, the window from the record's first sample with each coil's offset "
+                              "an unknown, while the record is at most start_window samples; late 1 % records: "
+                              "bound_gap.md session 19)")
     far_refit: str = _opt("sample", "", "when the batch start on a quiet pre-trigger's offsets is fitted again "
                           "about them less the far field its window held: sample (the causal start only, that "
                           "far field above one sample's noise) or mean (opt-in: also the whole-record start, "

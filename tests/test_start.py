@@ -332,3 +332,43 @@ def test_a_passed_peak_without_pretrigger_starts_from_the_batch_solve():
     e = tr.state[k0, :3] - shot.truth[k0, :3]
     assert float(e @ np.linalg.solve(tr.covariance[k0, :3, :3], e)) < chi2.ppf(0.999, 3)
     assert np.linalg.norm(e) < 0.01
+
+
+def test_the_causal_start_fits_the_offsets_from_the_records_first_sample_only_where_asked():
+    """``[seed] start_offsets = "record"``: on a late 1 % record whose quiet pre-trigger holds the
+    projectile's far field (process model seed 4, 0.7 m start: the bound_many draw the causal ukf lost),
+    the Tracker's attempt at sample 142 with those offsets exact is not consistent; asked, the attempt
+    is solved again over the window from the record's first sample with the offsets unknowns, and
+    accepted with its position inside its 99 % ellipsoid; not asked, or on a re-seed's search
+    (``from_record`` False), it is refused as before.  (One attempt of each and the causal run: ~5 s CPU,
+    the solves over 143 samples with 12 offsets.)"""
+    from magfilter.data import Shot
+
+    full, _, _ = _near_shot(4, 0.01)
+    end = 142
+    shot = Shot(full.time[:end + 2], full.voltage[:end + 2], full.coils, noise_std=full.noise_std, source="p")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ch = analyse_channels(shot)
+    assert trajectory.quiet_offsets(ch)
+    cfg = load_config()
+    asked = load_config(overrides={"seed": {"start_offsets": "record"}})
+    assert trajectory.BatchStart(cfg, offsets=True, from_record=True).attempt(shot, ch, end) is None
+    assert trajectory.BatchStart(asked, offsets=True).attempt(shot, ch, end) is None
+    got = trajectory.BatchStart(asked, offsets=True, from_record=True).attempt(shot, ch, end)
+    assert got is not None
+    (k0, x0, p0), info = got
+    assert k0 == end + 1 and info["init_window_first"] == 0 and "start_offsets = record" in info["auto_init"]
+    assert info["init_position_std_m"] < asked.seed.start_position_std and np.any(info["init_offsets_V"] != 0)
+    e = x0[:3] - full.truth[k0, :3]
+    assert e @ np.linalg.solve(p0[:3, :3], e) < 11.34
+    # the causal filter over the record starts there, on the pre-trigger's offsets plus the fit's estimates
+    # (not corrected for a far field first: the fit's unknowns are about the pre-trigger's mean itself)
+    from magfilter.estimators import ukf
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run, tr = ukf.causal_run(full, asked)
+        whole = analyse_channels(full)
+    assert tr.init[0] == k0 and tr._ch.offset_kind == "batch start"
+    np.testing.assert_allclose(tr._ch.offset, whole.offset + tr.start_info["init_offsets_V"], rtol=0, atol=1e-15)

@@ -1598,6 +1598,13 @@ FAR_REFIT_SAID = {
 far_refit = "mean"`` rule, and for the default rule on the Tracker's (causal)
 start and on the whole-record scan's."""
 
+def quiet_offsets(ch) -> bool:
+    """Whether ``ch``'s offsets in force are a quiet pre-trigger's mean, taken as exact (where no fit about
+    them is consistent, the causal start may fit them from the record's first sample: ``[seed]
+    start_offsets = "record"``, :meth:`BatchStart.attempt`)."""
+    return ch.offset_kind == "pretrigger" and bool(ch.offsets_exact)
+
+
 START_PROB = 0.999
 """The batch start's fit is consistent when its cost (whitened residuals and
 process-noise terms) stays below the chi-square bound at this probability."""
@@ -1700,12 +1707,14 @@ class BatchStart:
         The accepted attempt's smoothed window trajectory and its RTS gains (:attr:`FilterRun.lead`).
     """
 
-    def __init__(self, cfg: Config, source: Measurement | None = None, offsets: bool = False):
+    def __init__(self, cfg: Config, source: Measurement | None = None, offsets: bool = False,
+                 from_record: bool = False):
         from .seed import LineGuesses
 
         self.cfg = cfg
         self.source = source
         self.offsets = bool(offsets)
+        self.from_record = bool(from_record)
         self.attempts = 0
         self.solves = 0
         self.failed = 0
@@ -1747,11 +1756,18 @@ class BatchStart:
         if self._box is None:
             self._box = grown_box(shot)
         got = self._solve_at(shot, ch, end, lo)
+        whole = False
         if got is None and self.offsets and not ch.offsets_measured and not ch.offsets_from_data:
             # the offsets taken as zero give no consistent fit: try them as unknowns of the fit
             got = self._solve_at(shot, ch, end, lo, offsets=True)
+        elif got is None and self.from_record and self.cfg.seed.start_offsets == "record" and quiet_offsets(ch) \
+                and end + 1 <= int(sc.start_window):
+            # the quiet pre-trigger's offsets give no consistent fit (the far field its window held): the window
+            # from the record's first sample, every coil's offset an unknown (the pre-trigger's samples measure them)
+            got = self._solve_at(shot, ch, end, 0, offsets=True, whole=True)
+            whole = got is not None
         mean = self.cfg.seed.far_refit == "mean"
-        if (got is not None and self.cfg.health.offsets == "auto" and ch.offset_kind == "pretrigger"
+        if (got is not None and not whole and self.cfg.health.offsets == "auto" and ch.offset_kind == "pretrigger"
                 and ch.offsets_exact):
             if self.offsets or mean:
                 got = self._far_field_refit(shot, ch, end, lo, got)
@@ -1880,9 +1896,11 @@ class BatchStart:
                 f"{self.capped_at} ([seed] start_attempts), then the gap to each next attempt doubled; "
                 f"{self.attempts} attempts made, {self.skipped} skipped")
 
-    def _solve_at(self, shot: Shot, ch, end: int, lo: int, offsets: bool = False
+    def _solve_at(self, shot: Shot, ch, end: int, lo: int, offsets: bool = False, whole: bool = False
                   ) -> tuple[tuple[int, np.ndarray, np.ndarray], dict] | None:
-        """The attempt at ``end`` over the window from ``lo`` (:meth:`attempt`)."""
+        """The attempt at ``end`` over the window from ``lo`` (:meth:`attempt`); ``whole``: the window
+        from the record's first sample with the offsets unknowns about a quiet pre-trigger's (``[seed]
+        start_offsets = "record"``), accepted below ``[seed] start_position_std`` itself."""
         import dataclasses
 
         from .fluxfit import flux_problem
@@ -1966,7 +1984,7 @@ class BatchStart:
         pe = p[end] * max(1.0, red)
         std = float(np.sqrt(np.max(np.diag(pe)[:3])))
         box = self._box
-        limit = sc.start_position_std * (OFFSET_START_STD if est else 1.0)
+        limit = sc.start_position_std * (OFFSET_START_STD if est and not whole else 1.0)
         if not (std < limit and np.all(x[end, :3] >= box[0]) and np.all(x[end, :3] <= box[1])):
             return None
         self.lead = (lo, x[lo:m].copy(), p[lo:m] * max(1.0, red), window_gains(last, ps.time, qa, qd, lo))
@@ -1978,7 +1996,11 @@ class BatchStart:
                 "auto_init": f"batch start at sample {m}: a Gauss-Newton trajectory fit of samples {lo}-{end} "
                              f"(chi2/dof {red:.3g}{', covariance scaled by it' if red > 1 else ''}, position std "
                              f"{std * 1e3:.3g} mm < [seed] start_position_std"
-                             + (f"; the {int(np.sum(off_std > 0))} coils' DC offsets unknowns of the fit, no "
+                             + (f"; the {int(np.sum(off_std > 0))} coils' DC offsets unknowns of the fit about "
+                                f"the {int(ch.n_pretrigger)}-sample pre-trigger's, the window from the record's "
+                                "first sample: with them exact no fit was consistent, [seed] start_offsets = "
+                                "record)" if whole else
+                                f"; the {int(np.sum(off_std > 0))} coils' DC offsets unknowns of the fit, no "
                                 "pre-trigger measured them)" if est else ")")}
         if est:
             # their std scaled as the state's covariance is

@@ -1218,7 +1218,9 @@ class Tracker:
         if self.cfg.seed.start == "batch":
             first_at = first + self._b               # the window's first sample, in the stream
             if self._search is None or self._search[0] != first_at:
-                self._search = (first_at, BatchStart(self.cfg, offsets=True), self._b)
+                # (a re-seed's window starts at its divergence: never from the record's first sample)
+                self._search = (first_at, BatchStart(self.cfg, offsets=True, from_record=self._seek is None),
+                                self._b)
             elif self._search[2] != self._b:         # samples left the ring during the search
                 self._search[1].rebase(self._b - self._search[2])
                 self._search = (first_at, self._search[1], self._b)
@@ -1406,7 +1408,9 @@ class Tracker:
         # the filter takes the offsets as exact: less the far field in the pre-trigger (or the batch
         # start's estimates where none measured them), their std in the noise
         exact = ch.offset_kind == "pretrigger" and ch.offsets_exact
-        if base == 0:
+        if "init_offsets_V" in self.start_info:
+            pass                                 # the fit's offsets (the pre-trigger's, or zero, plus its estimates)
+        elif base == 0:
             ch = far_field_offsets(shot, ch, init[0], init[1], init[2])   # the start's covariance: the std
         else:
             # the pre-trigger has left the ring: its samples kept apart, and the start's time
