@@ -1598,6 +1598,7 @@ FAR_REFIT_SAID = {
 far_refit = "mean"`` rule, and for the default rule on the Tracker's (causal)
 start and on the whole-record scan's."""
 
+
 def quiet_offsets(ch) -> bool:
     """Whether ``ch``'s offsets in force are a quiet pre-trigger's mean, taken as exact (where no fit about
     them is consistent, the causal start may fit them from the record's first sample: ``[seed]
@@ -1677,6 +1678,15 @@ class BatchStart:
     moves the start by more than its std, and the attempt refused where
     such a refit is not accepted.  The accepted start's info says which
     rule ran (``auto_far_refit``).
+
+    Opt-in ``[seed] start_offsets = "record"`` (the Tracker's first start only,
+    ``from_record``): where the fit about a quiet pre-trigger's offsets taken as
+    exact is not consistent, the attempt is solved again over the window from
+    the record's first sample (while it is at most ``start_window`` samples)
+    with every coil's offset an unknown, accepted below ``start_position_std``
+    itself, with no far-field refit after it (late 1 % process-model records:
+    the pre-trigger's offsets 0.5-1.1 noise deviations off by the far field
+    they held, every attempt inconsistent; bound_gap.md, session 19).
 
     Attempts are capped on records where no window is determined: after
     ``[seed] start_attempts`` consecutive attempts not accepted, the gap to
