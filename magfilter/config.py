@@ -140,6 +140,7 @@ RANGES: dict[str, tuple] = {
     "ukf.smoother_rest": ("cut", "hold", "keep"),
     "ukf.signal_cut": ("strong", "left"),
     "ukf.smoother_from": ("trigger", "pretrigger"),
+    "ukf.stop_walk": ("rise", "plateau"),
     "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
     "graph.robust_k": (0.0, INF, True, True),
@@ -358,6 +359,11 @@ class UkfConfig:
                                 "(auto), also where it slows inside the target by more than 10 % (slowing), or as "
                                 "configured (fixed); auto is the default since the drag-law covariance of rts's "
                                 "chain is a covariance (mechanics.md session 10)")
+    stop_walk: str = _opt("rise", "", "rts's q_dipole walk where the track stops inside the target: down "
+                          "while the likelihood rises, to 1e8 (rise), or while it is within 2 of its best, to "
+                          "1e2, the smallest such value taken (plateau: on sand_stop 1 % the law's depth z RMS "
+                          "0.46 -> 0.87 and c2's error 2.5 -> 1.4 % with eight sensors, but the held track's "
+                          "own depth 2.0 -> 6.9 mm with ten; mechanics.md session 19)")
 
 
 @dataclass(frozen=True)

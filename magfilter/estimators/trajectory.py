@@ -1231,6 +1231,23 @@ stops inside the target: the graph's floor for a point dipole
 (:data:`magfilter.estimators.graph.Q_DIPOLE_RANGE`, measured on
 straight_yaw, graph_noise.md)."""
 
+STOP_Q_DIPOLE_FLOOR = 1e2
+"""The lowest ``q_dipole`` (A^2 m^4/s^3) of rts's plateau walk where its
+track stops inside the target (``[ukf] stop_walk = "plateau"``,
+:func:`stop_q_dipole`): over the 4 ms of a stop it lets the moment wander
+~1.5e-3 A m^2 (1e8: ~1.5 A m^2 on a 2 A m^2 magnet).  On sand_stop 1 %
+(eight sensors, seeds 10-14) the innovation likelihood rises 17-28 log units
+from 1e8 to 1e6 and is flat (within 0.5) from 1e6 to 1e-2, while the law's
+depth std falls 1.28 -> 0.87 mm from 1e8 to 1e2 and no further below
+(benchmarks/results/mechanics.md, session 19)."""
+
+STOP_Q_PLATEAU = 2.0
+"""Log-likelihood margin of the plateau walk (:func:`stop_q_dipole`): it
+goes on down while a value is within this of the best so far and takes
+the smallest value within it of the best (about a 95 % likelihood-ratio
+test of one parameter: the data cannot tell those values apart, and the
+least wandering moment they accept is taken)."""
+
 
 def stops_inside(shot: Shot, run: FilterRun, q_accel: float, q_dipole: float) -> bool:
     """Whether the RTS pass of ``run`` comes to rest between the target
@@ -1391,14 +1408,21 @@ def with_pseudo_rows(jac: np.ndarray, weight: np.ndarray, columns: np.ndarray, k
 
 
 def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
-                  first: tuple[float, float] | None = None, why: str = "the track stops inside the target"
-                  ) -> tuple[float, dict, tuple | None]:
+                  first: tuple[float, float] | None = None, why: str = "the track stops inside the target",
+                  plateau: bool = False) -> tuple[float, dict, tuple | None]:
     """``[ukf] q_dipole_select = "auto"`` where rts's track stops inside the
     target: ``q_dipole`` by the filter's innovation likelihood
     (:func:`innovation_loglik`), decades down from ``[model] q_dipole`` while
     it rises, not below :data:`RTS_Q_DIPOLE_FLOOR`.  Near rest the voltages
     fix only the product of moment and speed, and a loose moment trades its
     magnitude for the speed (benchmarks/results/mechanics.md, session 9).
+    With ``plateau`` (``[ukf] stop_walk = "plateau"``): decades down while
+    the value is within :data:`STOP_Q_PLATEAU` of the best so far, not below
+    :data:`STOP_Q_DIPOLE_FLOOR`, and the smallest value within it of the
+    best is taken: below 1e8 the likelihood is flat on a stop, and the
+    moment's wander it leaves widens the covariance of the distance
+    travelled (the law's depth) far beyond its errors
+    (benchmarks/results/mechanics.md, session 19).
 
     Parameters
     ----------
@@ -1410,6 +1434,8 @@ def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
         The configured value's log likelihood, already known (not run again).
     why : str
         Why the walk is made (the first words of ``auto_q_dipole``).
+    plateau : bool
+        The plateau walk (above) instead of the walk while it rises.
 
     Returns
     -------
@@ -1422,27 +1448,36 @@ def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
         ``first``'s, which this function did not run).
     """
     q = float(cfg.model.q_dipole)
+    floor = STOP_Q_DIPOLE_FLOOR if plateau else RTS_Q_DIPOLE_FLOOR
+    margin = STOP_Q_PLATEAU if plateau else 0.0
     tried: list[tuple[float, float]] = [first] if first is not None else []
     runs: dict[float, tuple] = {}
     if first is not None:
         q /= 10.0
-    while q >= RTS_Q_DIPOLE_FLOOR * (1.0 - 1e-9):
+    while q >= floor * (1.0 - 1e-9):
         got = filter_shot(shot, cfg.replace(model={"q_dipole": q}), False, ch, ch_info)
         tried.append((q, innovation_loglik(got[0], seen_samples(shot, got[3].with_offset_noise()),
                                            float(cfg.ukf.gate))))
-        if tried[-1][1] > max((e for _, e in tried[:-1]), default=-np.inf):
-            runs = {q: got}              # only the best run so far is kept (a run holds the whole record)
-        if len(tried) > 1 and not tried[-1][1] > tried[-2][1]:
+        top = max(e for _, e in tried)
+        if tried[-1][1] > max((e for _, e in tried[:-1]), default=-np.inf) or (plateau and tried[-1][1] >= top - margin):
+            runs = {q: got}              # only the chosen run so far is kept (a run holds the whole record)
+        if plateau:
+            if not tried[-1][1] >= top - margin:
+                break
+        elif len(tried) > 1 and not tried[-1][1] > tried[-2][1]:
             break
         q /= 10.0
     best = max(tried, key=lambda t: t[1])
-    rows = ", ".join(f"{t:.2g}: {e - best[1]:+.1f}" for t, e in sorted(tried))
-    return best[0], {"auto_q_dipole": (f"{best[0]:.3g} A^2 m^4/s^3 ({why}: maximum "
-                                       f"innovation likelihood, decades down from the configured "
-                                       f"{tried[0][0]:.3g}, not below {RTS_Q_DIPOLE_FLOOR:.3g}; log likelihood "
-                                       f"against the chosen: {rows}; q_dipole_select = {cfg.ukf.q_dipole_select})"),
-                     "q_dipole_tried": np.array([t for t, _ in tried]),
-                     "q_dipole_log_likelihood": np.array([e - best[1] for _, e in tried])}, runs.get(best[0])
+    chosen = min((t for t in tried if t[1] >= best[1] - margin), key=lambda t: t[0]) if plateau else best
+    rows = ", ".join(f"{t:.2g}: {e - chosen[1]:+.1f}" for t, e in sorted(tried))
+    rule = (f"the smallest within {margin:g} of the maximum innovation likelihood" if plateau
+            else "maximum innovation likelihood")
+    return chosen[0], {"auto_q_dipole": (f"{chosen[0]:.3g} A^2 m^4/s^3 ({why}: {rule}, decades down from the "
+                                         f"configured {tried[0][0]:.3g}, not below {floor:.3g}; log likelihood "
+                                         f"against the chosen: {rows}; q_dipole_select = {cfg.ukf.q_dipole_select}"
+                                         + (f", stop_walk = {cfg.ukf.stop_walk})" if plateau else ")")),
+                       "q_dipole_tried": np.array([t for t, _ in tried]),
+                       "q_dipole_log_likelihood": np.array([e - chosen[1] for _, e in tried])}, runs.get(chosen[0])
 
 
 def estimate_process_noise(shot: Shot, init: tuple, ch, cfg: Config, progress: bool = False,

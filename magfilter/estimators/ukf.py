@@ -282,16 +282,18 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
             qinfo = {"auto_q_dipole": f"{qd:.3g} A^2 m^4/s^3 (q_dipole_select = {cfg.ukf.q_dipole_select}"
                                       + q_dipole_kept_why(cfg) + ")"}
             # with estimate_noise every candidate would estimate q again: the walk is its own choice of q
-            why = None
+            why, stop = None, False
             if walk and not cfg.model.estimate_noise:
-                why = ("the track stops inside the target" if stops_inside(shot, run, qa, qd)
+                stop = stops_inside(shot, run, qa, qd)
+                why = ("the track stops inside the target" if stop
                        else "the track slows inside the target"
                        if cfg.ukf.q_dipole_select == "slowing" and slows_inside(shot, run, qa, qd) else None)
             if why is not None:
                 # near rest a loose moment trades its magnitude for the speed: q_dipole by the likelihood
                 configured = (qd, innovation_loglik(run, seen_samples(shot, ch.with_offset_noise()),
                                                     float(cfg.ukf.gate)))
-                q, qinfo, chosen = stop_q_dipole(shot, cfg, ch_arg, ch_info, configured, why)
+                q, qinfo, chosen = stop_q_dipole(shot, cfg, ch_arg, ch_info, configured, why,
+                                                 plateau=stop and cfg.ukf.stop_walk == "plateau")
                 if chosen is not None:
                     # the walk's own filter run at the chosen value (not run again)
                     cfg = cfg.replace(model={"q_dipole": q})
