@@ -361,9 +361,10 @@ class UkfConfig:
                                 "chain is a covariance (mechanics.md session 10)")
     stop_walk: str = _opt("rise", "", "rts's q_dipole walk where the track stops inside the target: down "
                           "while the likelihood rises, to 1e8 (rise), or while it is within 2 of its best, to "
-                          "1e2, the smallest such value taken (plateau: on sand_stop 1 % the law's depth z RMS "
-                          "0.46 -> 0.87 and c2's error 2.5 -> 1.4 % with eight sensors, but the held track's "
-                          "own depth 2.0 -> 6.9 mm with ten; mechanics.md session 19)")
+                          "1e2, the smallest such value taken (plateau: on sand_stop 1 %, seeds 10-29, the law's "
+                          "depth z RMS 0.76 -> 1.05 and c2's error 3.3 -> 2.4 % with eight sensors, but c0 / c2 / "
+                          "entry coverage 95 / 90 / 85 -> 85 / 85 / 75 %, and the held track's depth 2.6 -> 6.0 "
+                          "mm with ten; mechanics.md session 19)")
 
 
 @dataclass(frozen=True)

@@ -1419,10 +1419,11 @@ def stop_q_dipole(shot: Shot, cfg: Config, ch=None, ch_info: dict | None = None,
     With ``plateau`` (``[ukf] stop_walk = "plateau"``): decades down while
     the value is within :data:`STOP_Q_PLATEAU` of the best so far, not below
     :data:`STOP_Q_DIPOLE_FLOOR`, and the smallest value within it of the
-    best is taken: below 1e8 the likelihood is flat on a stop, and the
-    moment's wander it leaves widens the covariance of the distance
-    travelled (the law's depth) far beyond its errors
-    (benchmarks/results/mechanics.md, session 19).
+    best is taken: below 1e6 the likelihood is flat on a stop, and the
+    moment's wander left at 1e8 widens the covariance of the distance
+    travelled (the law's depth std 1.28 mm at 1e8, 0.87 mm at 1e2 on
+    sand_stop 1 %, eight sensors; opt-in, as c0, c2 and the entry speed
+    then under-cover: benchmarks/results/mechanics.md, session 19).
 
     Parameters
     ----------
