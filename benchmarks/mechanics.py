@@ -50,6 +50,7 @@ VARIANTS = {"graph-poncelet": ("graph", {"graph": {"drag_model": "poncelet", "dr
             "rts-dipole": ("rts", {"model": {"source": "dipole"}}),
             "rts-rest-keep": ("rts", {"ukf": {"smoother_rest": "keep"}}),
             "rts-stop-rise": ("rts", {"ukf": {"stop_walk": "rise"}}),
+            "rts-stop-plateau": ("rts", {"ukf": {"stop_walk": "plateau"}}),
             **{f"{m}-rest-{r}": (m, {"ukf": {"smoother_rest": r}}) for m in ("rts", "graph") for r in ("cut", "hold")},
             **{f"graph-jerk-1e{e}": ("graph", {"graph": {"motion": "white_jerk", "q_jerk": 10.0 ** e}})
                for e in range(9, 15)}}
