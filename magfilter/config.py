@@ -141,6 +141,7 @@ RANGES: dict[str, tuple] = {
     "ukf.smoother_rest": ("cut", "hold", "keep"),
     "ukf.signal_cut": ("strong", "left"),
     "ukf.smoother_from": ("trigger", "pretrigger"),
+    "ukf.stop_walk": ("rise", "plateau"),
     "ukf.offset_prior": (0.0, INF, True, True),
     "graph.robust": ("huber", "cauchy", "none"),
     "graph.robust_k": (0.0, INF, True, True),
@@ -364,6 +365,12 @@ class UkfConfig:
                                 "(auto), also where it slows inside the target by more than 10 % (slowing), or as "
                                 "configured (fixed); auto is the default since the drag-law covariance of rts's "
                                 "chain is a covariance (mechanics.md session 10)")
+    stop_walk: str = _opt("rise", "", "rts's q_dipole walk where the track stops inside the target: down "
+                          "while the likelihood rises, to 1e8 (rise), or while it is within 2 of its best, to "
+                          "1e2, the smallest such value taken (plateau: on sand_stop 1 %, seeds 10-29, the law's "
+                          "depth z RMS 0.76 -> 1.05 and c2's error 3.3 -> 2.4 % with eight sensors, but c0 / c2 / "
+                          "entry coverage 95 / 90 / 85 -> 85 / 85 / 75 %, and the held track's depth 2.6 -> 6.0 "
+                          "mm with ten; mechanics.md session 19)")
 
 
 @dataclass(frozen=True)
