@@ -135,6 +135,7 @@ RANGES: dict[str, tuple] = {
     "ukf.recoveries": (0, 1000, False, False),
     "ukf.smoother_offsets": ("variables", "fixed"),
     "ukf.consider_offsets": ("auto", "all", "start"),
+    "ukf.consider_start": ("window", "zero"),
     "ukf.offset_states": ("auto", "on", "off"),
     "ukf.start_offsets_check": ("auto", "causal", "off"),
     "ukf.smoother_rest": ("cut", "hold", "keep"),
@@ -337,6 +338,10 @@ class UkfConfig:
                                  "for the running Tracker (stream: its 50 kHz loop is not shown to keep up with "
                                  "all; stream.md sessions 12-13); fixedlag (filter solver; any source model) carries "
                                  "it always")
+    consider_start: str = _opt("window", "", "where the published covariances carry the offsets' error (the "
+                               "consider term), its sensitivity at a batch start fitted about offsets taken as exact: "
+                               "window (the fit's own, its window's last pass's Schmidt recursion: the start's error "
+                               "through the same offsets) or zero (as before session 19: the term starts from none)")
     offset_states: str = _opt("auto", "", "the causal filter (ukf, Tracker) carries each coil's DC offset as a "
                               "state it updates (on: except from a start whose covariance takes offsets with a "
                               "non-negligible error as exact, or with none in force, which then runs as off and "

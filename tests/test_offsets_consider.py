@@ -29,7 +29,8 @@ def test_the_consider_sensitivity_is_the_filter_s_response_to_an_offset_error():
     shot, cfg = _shot(), load_config()
     run, qa, qd, ch = trajectory.filter_shot(shot, cfg)
     fch = ch.with_offset_noise()
-    got = kalman.consider_path(run, shot, fch, float(cfg.model.model_error))
+    # (from no sensitivity at the start: the finite difference below holds the start fixed)
+    got = kalman.consider_path(run, shot, fch, float(cfg.model.model_error), start=np.zeros((12, len(shot.coils))))
     assert got is not None
     s, sig2 = got
     k0 = run.k0
@@ -54,6 +55,61 @@ def test_the_consider_sensitivity_is_the_filter_s_response_to_an_offset_error():
     assert np.array_equal(x10, y10, equal_nan=True)
     wide = np.linalg.eigvalsh(q10[k0:] - p10[k0:])
     assert wide.min() > -1e-12 * np.abs(p10[k0:]).max() and wide.max() > 0
+
+
+def test_the_start_s_offsets_sensitivity_is_its_pass_s_response_to_an_offset():
+    """``kalman.offsets_sensitivity`` (the batch start's error through the
+    offsets it was fitted about, ``[ukf] consider_start = "window"``) is a
+    linearised pass's response to its offsets: about a fixed linearisation
+    (one Gauss-Newton step from the run's own states, no gate) the pass is
+    linear in the data, so the state at its last sample moves by the
+    sensitivity times a change of one coil's offset, to rounding (measured:
+    1e-7 of the response; per whitened unit instead of per volt it would be
+    off by the noise, ~1e4)."""
+    shot, cfg = _shot(), load_config()
+    run, qa, qd, ch = trajectory.filter_shot(shot, cfg)
+    fch = ch.with_offset_noise()
+    k0, me = run.k0, float(cfg.model.model_error)
+    end = k0 + 80
+    part = dataclasses.replace(shot, time=shot.time[:end], voltage=shot.voltage[:end])
+    xl = run.x[:end]
+    init = (k0, run.x_prior[k0], run.p_prior[k0])
+    opts = dict(kalman.filter_options(cfg), gate=np.inf, iterations=1, linearise_at=xl)
+    base = kalman.run_filter(part, qa, qd, init, fch, **opts)
+    sens = kalman.offsets_sensitivity(base, part, fch, kalman.whiten(part, fch)[1], xl, me)
+    assert sens is not None and sens.shape == (12, len(shot.coils))
+    c = int(np.argmax(np.abs(sens[:3]).sum(axis=0)))
+    d = 0.05 * fch.noise[c]
+    off = fch.offset.copy()
+    off[c] += d
+    moved = kalman.run_filter(part, qa, qd, init, dataclasses.replace(fch, offset=off), **opts)
+    fd = (moved.x[-1] - base.x[-1]) / d
+    assert np.linalg.norm(fd[:3]) > 0
+    assert np.allclose(fd, sens[:, c], rtol=1e-4, atol=1e-4 * np.abs(fd).max()), (fd[:3], sens[:3, c])
+
+
+def test_the_consider_term_starts_from_the_batch_start_s_own_offsets_error():
+    """``[ukf] consider_start = "window"`` (the default): a batch start fitted
+    about the pre-trigger's offsets taken as exact hands its sensitivity to
+    them to the run (``start_sensitivity``, not a track attribute), and
+    fixedlag's and ukf's published covariances carry it (``"zero"``, as
+    before: from none): the states are the same to the bit, the position
+    covariance at the start wider by the start's own part (later the two
+    parts of the sensitivity may also cancel: the difference need not be
+    positive semi-definite)."""
+    shot, cfg = _shot(), load_config()
+    run = trajectory.filter_shot(shot, cfg)[0]
+    assert run.info.get("init_source") == "batch" and run.start_sensitivity is not None
+    assert "init_offsets_sensitivity" not in run.info
+    zero = load_config(overrides={"ukf": {"consider_start": "zero"}})
+    assert trajectory.filter_shot(shot, zero)[0].start_sensitivity is None
+    for m in ("fixedlag", "ukf"):
+        a, b = run_method(shot, m, zero), run_method(shot, m, cfg)
+        assert np.array_equal(a.state, b.state, equal_nan=True) and np.array_equal(a.valid, b.valid)
+        assert "init_offsets_sensitivity" not in b.info
+        k = int(b.info["init_sample"])
+        d = b.covariance[k, :3, :3] - a.covariance[k, :3, :3]
+        assert np.trace(d) > 0.01 * np.trace(a.covariance[k, :3, :3]), m
 
 
 def test_the_causal_filter_publishes_the_pre_trigger_offsets_error():
@@ -153,7 +209,9 @@ def test_the_consider_term_leaves_out_the_clipped_samples_the_update_left_out():
     for c in (0, 14):
         v[peaks[c]:peaks[c] + 12, c] = v[peaks[c], c]
     faulty = dataclasses.replace(shot, voltage=v)
-    cfg = load_config().replace(ukf={"consider_offsets": "all"})
+    # (the reference recursion starts from zero: consider_start = "zero"; the start's own part is the
+    # test of the window's sensitivity above)
+    cfg = load_config().replace(ukf={"consider_offsets": "all", "consider_start": "zero"})
     tr = ukf.Tracker(faulty.coils, cfg, faulty.noise_std)
     est = tr.step_block(faulty.time, v)
     last = {int(k): j for j, k in enumerate(est.index)}
@@ -221,7 +279,9 @@ def test_the_consider_term_on_a_finite_source():
     run, qa, qd, ch = trajectory.filter_shot(shot, cfg)
     assert run.source is not None
     fch = ch.with_offset_noise()
-    got = kalman.consider_path(run, shot, fch, me)
+    # (from no sensitivity at the start, as the reference recursion and the finite difference)
+    zero = np.zeros((12, len(shot.coils)))
+    got = kalman.consider_path(run, shot, fch, me, start=zero)
     assert got is not None
     s, sig2 = got
     k0 = run.k0
@@ -231,7 +291,7 @@ def test_the_consider_term_on_a_finite_source():
     ref = _sensitivity_path(shot, run, ks, h, jac, used, me)
     row = np.abs(ref).max(axis=(0, 2))
     assert np.max(np.abs(s - ref).max(axis=(0, 2)) / row) < 1e-9
-    dip = kalman.consider_path(dataclasses.replace(run, source=None), shot, fch, me)[0]
+    dip = kalman.consider_path(dataclasses.replace(run, source=None), shot, fch, me, start=zero)[0]
     assert np.max(np.abs(dip - ref).max(axis=(0, 2)) / row) > 3e-3
     # the filter's response to an offset error
     seen = trajectory.seen_samples(shot, fch)[k0:]

@@ -239,6 +239,10 @@ class FilterRun:
     and posterior covariance, which the smoothed covariance adds to the
     RTS recursion's (``P + S sigma S^T``; the joint posterior,
     :class:`magfilter.mechanics.Chain`, needs them apart).
+    ``start_sensitivity`` (12, C): the batch start's sensitivity to the
+    offsets it was fitted about, taken as exact (whitened by the channels'
+    noise without the offsets' std; ``init_offsets_sensitivity`` of
+    :class:`~.trajectory.BatchStart`), where the run started from it.
     """
 
     x: np.ndarray
@@ -257,6 +261,7 @@ class FilterRun:
     source: Measurement | None = None
     lead: tuple | None = None
     consider: tuple | None = None
+    start_sensitivity: np.ndarray | None = None
 
 
 kernel_cache.refresh(__name__)   # numba keys this module's cache on its own source only: drop it where its callees changed

@@ -863,18 +863,19 @@ def measurement_jacobians(shot: Shot, ch, x: np.ndarray, source: Measurement | N
     return h, jac, jp
 
 
-def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[np.ndarray, np.ndarray] | None:
+def consider_path(run: FilterRun, shot: Shot, fch, model_error: float, start: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray] | None:
     """The sensitivity of a filter run's estimates to the error of the
     offsets it took as exact (the Schmidt consider term of
     :meth:`~.ukf.Tracker._consider`, for a whole-record run): ``S`` (N - k0, 12, C),
-    SI state per whitened offset unit, from zero at ``k0``, and the offsets'
-    whitened variances (C,), or None where no offsets' std is in force
-    (``fch.offset_noise`` False).  The Jacobian is the run's source's: the
-    point dipole's (:func:`consider_run`) or a finite source's (finite
-    magnet, disc coils: :func:`_consider_run_model`).  Each update
-    counts the channels it used (the whitening's mask less the gated ones)
-    and its linearisation at the prior mean (``run.x_prior``), as the
-    running step does (:func:`~.ukf.causal_block`).
+    SI state per whitened offset unit, from ``start`` at ``k0`` (zero where
+    not given), and the offsets' whitened variances (C,), or None where no
+    offsets' std is in force (``fch.offset_noise`` False).  The Jacobian is
+    the run's source's: the point dipole's (:func:`consider_run`) or a
+    finite source's (finite magnet, disc coils: :func:`_consider_run_model`).
+    Each update counts the channels it used (the whitening's mask less the
+    gated ones) and its linearisation at the prior mean (``run.x_prior``),
+    as the running step does (:func:`~.ukf.causal_block`).
 
     Parameters
     ----------
@@ -885,34 +886,96 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float) -> tuple[
         The channels the run filtered with (:meth:`~magfilter.preprocess.Channels.with_offset_noise`).
     model_error : float
         ``[model] model_error``.
+    start : (12, C) array, optional
+        The start's own sensitivity to the same offsets (its prior at
+        ``k0``, SI state per volt); default the run's
+        ``start_sensitivity`` (a batch start fitted about them,
+        :func:`offsets_sensitivity`), else zero.
     """
     if not fch.offset_noise or run.k0 >= shot.n_samples:
         return None
     ks = np.arange(run.k0, shot.n_samples)
-    c = len(shot.coils)
     x = np.ascontiguousarray(run.x[ks], dtype=float)
     if not np.all(np.isfinite(x)):
         return None
-    if run.source is None:
-        model, params, src = DIPOLE, measurement_params(shot.coils.position, shot.coils.axis,
-                                                        shot.coils.sensitivity / fch.noise), None
-    else:
-        model, params, src = kernel_source(run.source, fch.noise)
     # the channels each update used: the whitening's mask (saturated, spikes, dead channels) less the
     # gated ones, on samples with an update; linearised at the prior mean, as the update
     used = whiten(shot, fch)[1][ks] & ~run.rejected[ks] & np.isfinite(run.nis[ks])[:, None]
     xl = np.ascontiguousarray(run.x_prior[ks], dtype=float)
     if not np.all(np.isfinite(xl)):
         return None
-    path = np.empty((ks.size, 12, c))
     sig2 = np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float)
-    args = (np.ascontiguousarray(shot.time[ks], dtype=float), np.nan, np.zeros((12, c)), xl)
-    rest = (np.ascontiguousarray(used), np.ascontiguousarray(run.p[ks], dtype=float), sig2, float(model_error), path)
+    start = run.start_sensitivity if start is None else start
+    path = sensitivity_path(run, shot, fch.noise, used, xl, sig2, model_error,
+                            None if start is None else start * fch.noise[None], run.source)
+    return path, sig2
+
+
+def sensitivity_path(run: FilterRun, shot: Shot, noise: np.ndarray, used: np.ndarray, xl: np.ndarray,
+                     sig2: np.ndarray, model_error: float, start: np.ndarray | None = None,
+                     source: Measurement | None = None) -> np.ndarray:
+    """(M, 12, C): the consider sensitivity of ``run``'s posteriors from
+    ``run.k0`` on (M samples), per offset whitened by ``noise`` (C,), the
+    updates' channels ``used`` (M, C) and Jacobians at ``xl`` (M, 12, SI),
+    from ``start`` (12, C; zero where None) at ``k0``, with ``source``'s
+    Jacobian (None: the point dipole's) (:func:`consider_path`,
+    :func:`offsets_sensitivity`; ``sig2`` (C,) the whitened variances, for
+    the kernel only: the run's own covariances are not changed)."""
+    ks = np.arange(run.k0, run.k0 + used.shape[0])
+    c = len(shot.coils)
+    if source is None:
+        model, params, src = DIPOLE, measurement_params(shot.coils.position, shot.coils.axis,
+                                                        shot.coils.sensitivity / noise), None
+    else:
+        model, params, src = kernel_source(source, noise)
+    path = np.empty((ks.size, 12, c))
+    s0 = np.zeros((12, c)) if start is None else np.ascontiguousarray(start, dtype=float)
+    args = (np.ascontiguousarray(shot.time[ks], dtype=float), np.nan, s0, np.ascontiguousarray(xl, dtype=float))
+    rest = (np.ascontiguousarray(used), np.array(run.p[ks], dtype=float), np.ascontiguousarray(sig2, dtype=float),
+            float(model_error), path)
     if src is None:
         consider_run(*args, params, *rest)
     else:
         _consider_run_model(*args, model, params, src, *rest)
-    return path, sig2
+    return path
+
+
+def offsets_sensitivity(run: FilterRun, shot: Shot, ch, used: np.ndarray, x: np.ndarray,
+                        model_error: float, source: Measurement | None = None) -> np.ndarray | None:
+    """(12, C): the sensitivity of a linear pass's state at its last sample
+    to the offsets its data were whitened with (SI state per volt), or None
+    where it is not finite: the Schmidt recursion of :func:`consider_path`
+    over ``run``, a pass of :func:`run_filter` whose every update was
+    linearised at ``x`` (N, 12; one Gauss-Newton step, ``linearise_at``), on
+    the channels it used (``used`` (N, C), less the gated ones, from
+    ``run.k0``), the Jacobians at ``x`` too: about a fixed linearisation the
+    pass is linear in the data, so this is its exact response.  A batch
+    start's window pass about its solution
+    (:func:`~.trajectory.window_offsets_sensitivity`): the fit takes the
+    offsets as exact, so its covariance lacks this part; the filters'
+    consider term starts from it (``init_offsets_sensitivity``).
+
+    Parameters
+    ----------
+    run : FilterRun
+    shot : Shot
+        The window's samples (up to its last).
+    ch : Channels
+        The channels the fit whitened with.
+    used : (N, C) bool array
+    x : (N, 12) array
+    model_error : float
+    source : Measurement, optional
+        The fit's source model (None: the point dipole).
+    """
+    k0 = run.k0
+    use = np.asarray(used, bool)[k0:] & ~run.rejected[k0:]
+    xl = np.asarray(x, float)[k0:]
+    if not (xl.shape[0] and np.all(np.isfinite(xl)) and np.all(np.isfinite(run.p[k0:]))):
+        return None
+    s = sensitivity_path(run, shot, ch.noise, use, xl, np.zeros(len(shot.coils)), model_error, None,
+                         source)[-1] / ch.noise[None]
+    return s if np.all(np.isfinite(s)) else None
 
 
 @njit(cache=True)

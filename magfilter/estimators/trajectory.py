@@ -18,7 +18,15 @@ from ..health import channels_of
 from ..models import Q_DIPOLE_POINT_FLOOR, process_noise, state_scale, transition, transitions
 from ..physics import SHAPE_ORDERS, SHAPE_PRIOR, SHAPE_SCALE, Measurement, c3_floor, shape_vector
 from .filter_kernels import FilterRun, measure_states
-from .kalman import filter_options, measurement_jacobians, run_filter, source_model, whiten, whitened_kernel
+from .kalman import (
+    filter_options,
+    measurement_jacobians,
+    offsets_sensitivity,
+    run_filter,
+    source_model,
+    whiten,
+    whitened_kernel,
+)
 from .seed import initial_state
 from .smoothing import parameter_response, rts_covariance, rts_gains, rts_smooth, window_gains
 
@@ -1935,7 +1943,7 @@ class BatchStart:
             if np.isfinite(cost) and cost < lowest[0]:
                 lowest[:] = [cost, x[end].copy()]
             ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
-            return (cost, dof, x, p, off, off_std, resp, ocov, run) if ok else None
+            return (cost, dof, x, p, off, off_std, resp, ocov, run, use) if ok else None
 
         best = None
         if self.trajectory is not None:
@@ -1959,7 +1967,7 @@ class BatchStart:
             if lowest[1] is not None:
                 self._tried = transition(dt) @ lowest[1]
             return None
-        cost, dof, x, p, off, off_std, resp, ocov, last = best
+        cost, dof, x, p, off, off_std, resp, ocov, last, use = best
         self._tried = transition(dt) @ x[end]
         self.trajectory = (x, lo, end)
         red = cost / dof
@@ -1980,6 +1988,12 @@ class BatchStart:
                              f"{std * 1e3:.3g} mm < [seed] start_position_std"
                              + (f"; the {int(np.sum(off_std > 0))} coils' DC offsets unknowns of the fit, no "
                                 "pre-trigger measured them)" if est else ")")}
+        if not est and pch.offset_std is not None and cfg.ukf.consider_start == "window":
+            # the fit took the offsets in force as exact: its error through them, which the filters'
+            # consider term starts from (kalman.consider_path; the start's covariance lacks it)
+            sens = window_offsets_sensitivity(ps, pch, x, lo, use, qa, qd, cfg, source)
+            if sens is not None:
+                info["init_offsets_sensitivity"] = f @ sens
         if est:
             # their std scaled as the state's covariance is
             # and the start's error through them (dx/du, whitened offsets), carried to the first sample
@@ -1989,6 +2003,38 @@ class BatchStart:
                          "init_offsets_response": f @ resp,
                          "init_offsets_cov": ocov * max(1.0, red)})
         return (m, x0, 0.5 * (p0 + p0.T)), info
+
+
+def window_offsets_sensitivity(shot: Shot, ch, x: np.ndarray, lo: int, used: np.ndarray, q_accel: float,
+                               q_dipole: float, cfg: Config, source: Measurement | None) -> np.ndarray | None:
+    """(12, C), SI state per volt: the sensitivity of a batch start's window
+    solution ``x`` (samples ``lo ..``, the window's last sample the shot's)
+    at its last sample to the offsets it was fitted about, taken as exact
+    (:class:`BatchStart`, ``[ukf] consider_start = "window"``), or None.
+
+    One more linear pass over the window about the solution itself (the
+    Gauss-Newton pass of :func:`trajectory_smooth`: from its diffuse prior,
+    every update linearised at ``x``, on the channels ``used`` (N, C)), and
+    the Schmidt recursion over it with the same Jacobians
+    (:func:`~.kalman.offsets_sensitivity`): about the fit's own
+    linearisation the recursion and the pass agree (the fit's last pass was
+    linearised about the trajectory before it, and with a diffuse prior a
+    gain from one linearisation and a Jacobian from another do not cancel:
+    complex_manoeuvre far 0.1 % s0, a position std 1e8 times the fit's)."""
+    from ..bounds import DIFFUSE
+
+    xw = np.asarray(x, float)
+    if not np.all(np.isfinite(xw[lo:])):
+        return None
+    sc = state_scale(xw[lo + int(np.argmax(np.linalg.norm(xw[lo:, 6:9], axis=1)))])
+    z, _ = whiten(shot, ch)
+    opts = dict(filter_options(cfg), update="iekf", iterations=1, gate=np.inf)
+    with np.errstate(all="ignore"):
+        run = run_filter(shot, q_accel, q_dipole, (lo, xw[lo].copy(), DIFFUSE * np.diag(sc ** 2)), ch, **opts,
+                         linearise_at=xw, source=source, zmask=(z, np.asarray(used, bool)))
+        if not np.all(np.isfinite(run.p[lo:])):
+            return None
+        return offsets_sensitivity(run, shot, ch, used, xw, float(cfg.model.model_error), source)
 
 
 def start_offsets(ch, info: dict):
@@ -2140,6 +2186,7 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     """
     ch = channels_of(shot, cfg) if ch is None else ch
     k0, x0, p0, info, lead = start_state(shot, ch, cfg, source_model(shot, cfg)[0])
+    sens0 = info.pop("init_offsets_sensitivity", None)   # (the run's, not a track attr)
     info.update(ch_info or {})
     source, sinfo = source_model(shot, cfg, x0[:3], x0[3:6])
     info.update(sinfo)
@@ -2157,7 +2204,7 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     opts = filter_options(cfg)
     opts["source"] = source
     run = run_filter(shot, qa, qd, (k0, x0, p0), fch, **opts)
-    run.lead = lead
+    run.lead, run.start_sensitivity = lead, sens0
     window = int(cfg.ukf.divergence_window)
     starts = []
     for _ in range(int(cfg.ukf.recoveries)):

@@ -1401,6 +1401,7 @@ class Tracker:
         index); returns the backlog's estimates, from the start's first
         sample to the last one held, as arrays."""
         self.init = (int(init[0]) + base, init[1], init[2])
+        sens0 = self.start_info.pop("init_offsets_sensitivity", None)     # (per volt; not a track attr)
         from ..preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
 
         # the filter takes the offsets as exact: less the far field in the pre-trigger (or the batch
@@ -1447,6 +1448,9 @@ class Tracker:
             if "init_offsets_response" in self.start_info:
                 # the start's own error through the offsets (its covariance has that part too: left in)
                 s0 = self.start_info["init_offsets_response"] * (fch.noise / ch.noise)[None]
+            elif sens0 is not None:
+                # a start fitted about offsets taken as exact: its error through them ([ukf] consider_start)
+                s0 = sens0 * fch.noise[None]
             self._cons = [np.nan, np.array(s0, dtype=float),
                           np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float),
                           measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / fch.noise),
