@@ -96,7 +96,7 @@ def test_the_consider_term_starts_from_the_batch_start_s_own_offsets_error():
     before: from none): the states are the same to the bit, the position
     covariance at the start wider by the start's own part (later the two
     parts of the sensitivity may also cancel: the difference need not be
-    positive semi-definite)."""
+    positive semi-definite); ``auto_consider_start`` says which rule ran."""
     shot, cfg = _shot(), load_config()
     run = trajectory.filter_shot(shot, cfg)[0]
     assert run.info.get("init_source") == "batch" and run.start_sensitivity is not None
@@ -107,6 +107,8 @@ def test_the_consider_term_starts_from_the_batch_start_s_own_offsets_error():
         a, b = run_method(shot, m, zero), run_method(shot, m, cfg)
         assert np.array_equal(a.state, b.state, equal_nan=True) and np.array_equal(a.valid, b.valid)
         assert "init_offsets_sensitivity" not in b.info
+        assert "consider_start = window" in b.info["auto_consider_start"], m
+        assert "consider_start = zero" in a.info["auto_consider_start"], m
         k = int(b.info["init_sample"])
         d = b.covariance[k, :3, :3] - a.covariance[k, :3, :3]
         assert np.trace(d) > 0.01 * np.trace(a.covariance[k, :3, :3]), m

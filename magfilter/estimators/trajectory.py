@@ -1593,6 +1593,16 @@ sample's noise (:meth:`BatchStart._far_field_refit`) is taken where it moves
 the start's position by more than this squared Mahalanobis distance in the
 first fit's covariance (one std)."""
 
+CONSIDER_START_SAID = {
+    "window": ("the offsets' consider term starts from the batch start's own error through the offsets it was fitted "
+               "about as exact ([ukf] consider_start = window: a linear pass over its window)"),
+    "zero": "the offsets' consider term starts from none at the batch start ([ukf] consider_start = zero)",
+    "none": ("the offsets' consider term starts from none at the batch start (its window's sensitivity to them was "
+             "not finite)"),
+}
+"""``auto_consider_start``'s words (:meth:`BatchStart._solve_at`, a start
+fitted about offsets with a std taken as exact)."""
+
 FAR_REFIT_SAID = {
     "mean": ("the start is refitted about the pre-trigger's offsets less the far field its window held where that "
              "exceeds the window mean's own error, taken where it moves the start by more than its std (auto_init "
@@ -1988,12 +1998,15 @@ class BatchStart:
                              f"{std * 1e3:.3g} mm < [seed] start_position_std"
                              + (f"; the {int(np.sum(off_std > 0))} coils' DC offsets unknowns of the fit, no "
                                 "pre-trigger measured them)" if est else ")")}
-        if not est and pch.offset_std is not None and cfg.ukf.consider_start == "window":
+        if not est and pch.offset_std is not None:
             # the fit took the offsets in force as exact: its error through them, which the filters'
             # consider term starts from (kalman.consider_path; the start's covariance lacks it)
-            sens = window_offsets_sensitivity(ps, pch, x, lo, use, qa, qd, cfg, source)
+            sens = (window_offsets_sensitivity(ps, pch, x, lo, use, qa, qd, cfg, source)
+                    if cfg.ukf.consider_start == "window" else None)
             if sens is not None:
                 info["init_offsets_sensitivity"] = f @ sens
+            info["auto_consider_start"] = CONSIDER_START_SAID["window" if sens is not None else
+                                                              "zero" if cfg.ukf.consider_start == "zero" else "none"]
         if est:
             # their std scaled as the state's covariance is
             # and the start's error through them (dx/du, whitened offsets), carried to the first sample
