@@ -64,13 +64,15 @@ def test_streamed_estimates_equal_the_filter_kernel_from_the_trackers_start(shot
     pass of the filter kernel from the Tracker's own seed (1e-9 of the std);
     its covariances carry the pre-trigger offsets' error with ``[ukf]
     consider_offsets = "all"``, not by default (``"auto"`` is ``"start"`` in a
-    stream)."""
+    stream).  (The term from none at the start, ``[ukf] consider_start =
+    "zero"``, as the reference recursion here: the start's own part is
+    tests/test_offsets_consider.py's.)"""
     shot, path = shot_file
     conf = tmp_path / "consider.toml"
-    conf.write_text(f'[ukf]\nconsider_offsets = "{consider}"\n')
+    conf.write_text(f'[ukf]\nconsider_offsets = "{consider}"\nconsider_start = "zero"\n')
     out = run_cli("stream", path, "--publish", "-", "--config", str(conf))
     final = last_by_time(messages(out.stdout))
-    ref = Tracker(shot.coils, noise_std=shot.noise_std)
+    ref = Tracker(shot.coils, load_config(overrides={"ukf": {"consider_start": "zero"}}), noise_std=shot.noise_std)
     for t, v in zip(shot.time, shot.voltage):
         ref.step(t, v)
     cfg, u = ref.cfg, ref.cfg.ukf
