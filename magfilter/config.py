@@ -341,7 +341,9 @@ class UkfConfig:
     consider_start: str = _opt("window", "", "where the published covariances carry the offsets' error (the "
                                "consider term), its sensitivity at a batch start fitted about offsets taken as exact: "
                                "window (the fit's own, its window's last pass's Schmidt recursion: the start's error "
-                               "through the same offsets) or zero (as before session 19: the term starts from none)")
+                               "through the same offsets; only covariances change: tumbling late 1 % seeds 0-6 ukf coverage up on all 7, "
+                               "fixedlag on 3, the 0.1 % grid's 48 rows' states identical: hard_records_notes.md "
+                               "session 19) or zero (as before session 19: the term starts from none)")
     offset_states: str = _opt("auto", "", "the causal filter (ukf, Tracker) carries each coil's DC offset as a "
                               "state it updates (on: except from a start whose covariance takes offsets with a "
                               "non-negligible error as exact, or with none in force, which then runs as off and "
