@@ -304,15 +304,20 @@ def gate_outliers(at, use, rw, zk, h, u, m, gate, rej, ws):
     w, lev, proj = ws.jt, ws.hz[0], ws.hz[1]
     e = ws.r
     fresh = False
+    moved = False
+    for j in range(n):
+        moved = moved or u[j] != 0.0
     while m > 1:
         # e_q = rw_q (z - h)_q + (A u)_q, summed over the state in order, all channels at once
+        # (A u = 0 from the prior mean, u = 0: adding its zeros leaves e as it is, so they are not)
         for q in range(m):
             c = use[q]
             e[q] = rw[q] * (zk[c] - h[c])
-        for j in range(n):
-            uj = u[j]
-            for q in range(m):
-                e[q] += at[j, q] * uj
+        if moved:
+            for j in range(n):
+                uj = u[j]
+                for q in range(m):
+                    e[q] += at[j, q] * uj
         normal_equations(at, e, m, mm, b)
         if not cholesky(mm, um):
             break
@@ -423,10 +428,15 @@ def iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate,
         sv[q] = 1.0 + (model_error * h[c]) ** 2
     for j in range(n):
         uj = u[j]
-        for q in range(m):
-            a = at[j, q]
-            yv[q] += a * uj
-            sv[q] += a * a
+        if moved:
+            for q in range(m):
+                a = at[j, q]
+                yv[q] += a * uj
+                sv[q] += a * a
+        else:                           # u = 0 (from the prior mean): A u adds zeros to y
+            for q in range(m):
+                a = at[j, q]
+                sv[q] += a * a
     kept = np.int64(0)
     for q in range(m):
         c = use[q]
@@ -467,10 +477,11 @@ def iekf_update(model, params, src, zk, maskk, xp, pp, scale, model_error, gate,
             e = rw[q] * (zk[use[q]] - h[use[q]])
             cost += e * e
             r[q] = e
-        for j in range(n):
-            uj = u[j]
-            for q in range(m):
-                r[q] += at[j, q] * uj
+        if it > 0 or moved:             # (the first step from the prior mean: u = 0, A u adds zeros)
+            for j in range(n):
+                uj = u[j]
+                for q in range(m):
+                    r[q] += at[j, q] * uj
         if it > 0 and cost > cost_prev and halvings < 3:
             halvings += 1
             for j in range(n):
