@@ -35,6 +35,8 @@ from collections import namedtuple
 
 import numpy as np
 from numba import njit
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 N_STATE = 12
 N_SIGMA = 2 * N_STATE + 1
@@ -79,6 +81,28 @@ def new_state(nc: int, window: int, update: int, n_iter: int) -> tuple[np.ndarra
     ibuf = np.zeros(ni, np.int64)
     ibuf[:_HEAD] = nc, w1, nb, update, n_iter
     return np.zeros(nf), ibuf
+
+
+@intrinsic
+def borrowed(typingctx, arr):
+    """A view of ``arr`` (the whole of it) that holds no reference to its
+    memory: numba's reference counting of every view taken of it, and of a
+    namedtuple of such views (a :data:`~.kalman.Work` space: one count per
+    array each time it is assigned or passed), is then a test of a null
+    pointer instead of an atomic add.  For the running step's buffers and
+    output rows, which its caller holds for the whole call
+    (:func:`magfilter.estimators.ukf.causal_block`): about 90 counts up and
+    as many down a sample at 30 coils, ~0.5-1 us of its ~6-9 us
+    (benchmarks/results/ukf_speed.md, session 19).  Only for arrays that
+    outlive every view of them, and never returned to Python (its views
+    would not keep the memory alive).  The data, shape and strides are the
+    array's: the arithmetic on them is the same."""
+    def codegen(context, builder, sig, args):
+        src = context.make_array(sig.args[0])(context, builder, args[0])
+        out = context.make_array(sig.return_type)(context, builder, args[0])
+        out.meminfo = cgutils.get_null_value(src.meminfo.type)
+        return out._getvalue()
+    return arr(arr), codegen
 
 
 @njit(cache=True)

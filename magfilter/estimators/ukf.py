@@ -98,7 +98,7 @@ from ..measurement import Observations
 from ..models import state_scale
 from ..physics import SHAPE_ORDERS, Measurement, dipole_measurement, measurement_params
 from ..preprocess import analyse_channels
-from .causal_kernel import cv_predict, new_state, state_views, take, views, watch_push, watch_run, whiten_one
+from .causal_kernel import borrowed, cv_predict, new_state, state_views, take, views, watch_push, watch_run, whiten_one
 from .common import make_track
 from .filter_kernels import DIPOLE, FilterRun, Source, chol_repair, cholesky, forward, forward_rows, measure
 from .kalman import (
@@ -639,8 +639,11 @@ def causal_block(times: np.ndarray, t_prev: float, v: np.ndarray, armed: bool, f
     diverged : bool
         Whether the last processed sample's watch fired.
     """
-    views_, mask = _carve(fbuf, ibuf)
+    # the buffers and rows as views that hold no reference (borrowed: the caller holds them for the call)
+    views_, mask = _carve(borrowed(fbuf), borrowed(ibuf))
     st, ws, src, _fm, _qm, pp, po, xp, xo, tmp, z, update, n_iter = views_
+    times, v, xb, pb, rb, nisb, usedb = (borrowed(times), borrowed(v), borrowed(xb), borrowed(pb), borrowed(rb),
+                                         borrowed(nisb), borrowed(usedb))
     n = 12
     nc = st.offset.shape[0]
     q_accel, q_dipole, model_error, gate, spread = st.consts[0], st.consts[1], st.consts[2], st.consts[3], \
