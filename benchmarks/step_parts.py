@@ -117,7 +117,7 @@ kalman.normal_equations(at, r, nc, mm, b)
 po = np.empty((12, 12))
 xo = np.empty(12)
 tmp = np.empty((12, 12))
-# inputs for iekf: a real sample
+# one running sample: its whitening and predict
 k = 700
 v = np.ascontiguousarray(shot.voltage[-N + k])
 z = np.empty(nc)
