@@ -25,7 +25,9 @@ import math
 from fractions import Fraction
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 _K0 = -300
 """Exponent of the first entry of the power-of-ten tables."""
@@ -49,10 +51,25 @@ POW_HI, POW_LO = _powers()
 LINE_BYTES = 1024
 """Room for one line (26 numbers of at most 24 characters and the keys)."""
 
-_QUADS = np.frombuffer("".join(f"{i:04d}" for i in range(10000)).encode(), np.uint8).copy()
-"""The ASCII digits of 0000 to 9999, four bytes each (40 kB): a group of
-four digits is four loads, instead of a division by 100 and two lookups of
-two digits (that took half the formatter's time)."""
+
+def _words(text: bytes) -> tuple[int, ...]:
+    """``text`` as little-endian int64 words of 8 bytes (the last one padded
+    with zeros): a constant of the lines written a word at a time."""
+    text += b"\0" * (-len(text) % 8)
+    return tuple(int.from_bytes(text[i:i + 8], "little") for i in range(0, len(text), 8))
+
+
+_KEYS = (b'{"t": ', b', "state": [', b", ", b'], "std": [', b'], "valid": true, "latency_s": ',
+         b'], "valid": false, "latency_s": ', b', "state": null, "std": null, "valid": true, "latency_s": ',
+         b', "state": null, "std": null, "valid": false, "latency_s": ', b"}\n", b"null", b"0.0", b"-0.0",
+         b"0.000")
+"""The text between the numbers (and ``null``, the zeros and the plain
+notation's "0.000"), each a run of int64 words in :data:`_KEY_WORDS`."""
+_T, _STATE, _SEP, _STD, _END_TRUE, _END_FALSE, _NULL_TRUE, _NULL_FALSE, _CLOSE, _NULL, _ZERO, _NEG_ZERO, \
+    _ZEROS = range(len(_KEYS))
+_KEY_WORDS = sum((_words(k) for k in _KEYS), ())
+_KEY_AT = tuple(np.cumsum([0] + [len(_words(k)) for k in _KEYS]).tolist())   # key k: words _KEY_AT[k:k + 2]
+_KEY_LEN = tuple(len(k) for k in _KEYS)
 
 _SPLIT = 134217729.0                     # 2**27 + 1: Dekker's split of a double into two halves
 
@@ -71,11 +88,46 @@ def _two_prod(a: float, b: float) -> tuple[float, float]:
     return p, e
 
 
+@intrinsic
+def _word(typingctx, out, at, w):
+    """The 8 bytes of the int64 ``w`` (little-endian) at ``out[at:at + 8]``
+    (a uint8 array; no bounds check): one unaligned 64-bit store, where
+    numba's byte stores stay eight (LLVM merges none of them here)."""
+    sig = types.void(out, at, w)
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        word = ir.IntType(64)
+        ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), word.as_pointer())
+        builder.store(context.cast(builder, args[2], signature.args[2], types.int64), ptr, align=1)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
 @njit(cache=True, error_model="numpy", inline="always")
-def _put(out: np.ndarray, at: int, text: bytes) -> int:
-    for i in range(len(text)):
-        out[at + i] = text[i]
-    return at + len(text)
+def _eight(y: int) -> int:
+    """The 8 ASCII digits of ``y`` (0 to 99999999) in one int64, the first
+    digit in the low byte (in memory order once stored by :func:`_word`):
+    halves, quarters and eighths found lane by lane with multiplications
+    (no division, no table)."""
+    hi = (y * 3518437209) >> 45                  # y // 10000, exact below 2**32
+    v = hi | ((y - hi * 10000) << 32)            # two lanes of 4 digits
+    q = ((v * 10486) >> 20) & 0x0000007F0000007F    # each lane // 100, exact below 10**4
+    v = q | ((v - q * 100) << 16)                # four lanes of 2 digits
+    q = ((v * 103) >> 10) & 0x000F000F000F000F      # each lane // 10, exact below 100
+    v = q | ((v - q * 10) << 8)                  # eight lanes of 1 digit
+    return v + 0x3030303030303030
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _kept(n: int) -> int:
+    """How many of the 17 digits of ``n`` go up to its last nonzero one (at least 1)."""
+    keep = 17
+    while keep > 1 and n % 10 == 0:
+        n //= 10
+        keep -= 1
+    return keep
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -108,94 +160,6 @@ def _digits(vals: np.ndarray, m: int, phi: np.ndarray, plo: np.ndarray, ns: np.n
         ex[i] = 16 - k
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _quad(out: np.ndarray, at: int, w: int) -> None:
-    """The four digits of ``w`` (0 to 9999) at ``out[at:at + 4]``."""
-    w *= 4
-    out[at] = _QUADS[w]
-    out[at + 1] = _QUADS[w + 1]
-    out[at + 2] = _QUADS[w + 2]
-    out[at + 3] = _QUADS[w + 3]
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _seventeen(n: int, out: np.ndarray, at: int) -> None:
-    """The 17 digits of ``n`` (10**16 to below 10**17) at ``out[at:at +
-    17]``: its leading digit and four groups of four (two divisions by 10**8,
-    then two by 10**4, each pair independent), written from a table."""
-    hi9 = n // 100000000                         # the leading 9 digits
-    lo8 = n - hi9 * 100000000
-    top = hi9 // 100000000
-    hi8 = hi9 - top * 100000000
-    out[at] = 48 + top
-    a = hi8 // 10000
-    b = lo8 // 10000
-    _quad(out, at + 1, a)
-    _quad(out, at + 5, hi8 - a * 10000)
-    _quad(out, at + 9, b)
-    _quad(out, at + 13, lo8 - b * 10000)
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _emit(x: float, n: int, exp10: int, out: np.ndarray, at: int) -> int:
-    """``x`` (finite, nonzero, in range) as JSON at ``out[at:]`` from its 17
-    digits ``n`` and the power of ten ``exp10`` of the leading one (trailing
-    zeros dropped, at least one digit after the point; plain notation from
-    1e-4 to below 1e16, else an exponent); returns the next offset.  Writes
-    past the number's end within its longest form (24 bytes)."""
-    out[at] = 45                                 # '-', kept only if negative (no branch)
-    at += int(x < 0)
-    keep = 17                                    # digits up to the last nonzero one
-    r = n
-    while keep > 1 and r % 10 == 0:
-        r //= 10
-        keep -= 1
-    if -4 <= exp10 < 16:
-        if exp10 >= 0:
-            ip = exp10 + 1                       # digits before the point
-            _seventeen(n, out, at + 1)
-            for i in range(ip):                  # those one place left, then the point
-                out[at + i] = out[at + 1 + i]
-            out[at + ip] = 46
-            return at + 1 + max(keep, ip + 1)
-        lead = -exp10 - 1                        # zeros after the point (0 to 3)
-        out[at] = 48
-        out[at + 1] = 46
-        out[at + 2] = 48
-        out[at + 3] = 48
-        out[at + 4] = 48
-        at += 2 + lead
-        _seventeen(n, out, at)
-        return at + keep
-    _seventeen(n, out, at + 1)
-    out[at] = out[at + 1]
-    out[at + 1] = 46
-    at += 1 + max(keep, 2)
-    out[at] = 101                                # 'e'
-    out[at + 1] = 45 if exp10 < 0 else 43
-    at += 2
-    ex = abs(exp10)
-    if ex >= 100:
-        out[at] = 48 + ex // 100
-        at += 1
-    out[at] = 48 + (ex // 10) % 10
-    out[at + 1] = 48 + ex % 10
-    return at + 2
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _number(x: float, n: int, exp10: int, out: np.ndarray, at: int) -> int:
-    """``x`` as JSON at ``out[at:]`` (``null`` if not finite, ``0.0`` or
-    ``-0.0``, else :func:`_emit` of its digits); returns the next offset."""
-    if not math.isfinite(x):
-        return _put(out, at, b"null")
-    if x == 0.0:
-        if math.copysign(1.0, x) < 0:
-            return _put(out, at, b"-0.0")
-        return _put(out, at, b"0.0")
-    return _emit(x, n, exp10, out, at)
-
-
 @njit(cache=True, error_model="numpy")
 def lines(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, valid: np.ndarray,
           latency: np.ndarray, out: np.ndarray, ends: np.ndarray, ok: np.ndarray,
@@ -203,9 +167,14 @@ def lines(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, va
     """The NDJSON lines of a block of ``n`` samples into ``out`` (uint8, at
     least ``n * LINE_BYTES``), each ending in a newline.
 
-    A line's numbers are gathered first (``t``, ``latency_s``, the state,
-    the std), their digits found in one pass (:func:`_digits`), then the
-    text written (:func:`_number`).
+    A line's numbers are gathered first (``t``, the state, the std,
+    ``latency_s``), their digits found in one pass (:func:`_digits`), then
+    the text written number after number, each after the text before it
+    (:data:`_KEYS`), in this function's own body: the text and the digits
+    go out 8 bytes a word (:func:`_word`, :func:`_eight`), which may write
+    up to 7 bytes past a piece's end; the next piece (at least a word)
+    writes over them, and past the last line they are not part of the
+    lines.
 
     Parameters
     ----------
@@ -229,22 +198,22 @@ def lines(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, va
         Bytes written.
     """
     at = 0
-    vals = np.empty(26)                          # t, latency, state (12), std (12)
+    vals = np.empty(26)                          # t, state (12), std (12), latency: in the line's order
     safe = np.empty(26)                          # the same, 1.0 for those _digits cannot take
     ns = np.empty(26, np.int64)
     ex = np.empty(26, np.int64)
     for i in range(t.shape[0]):
         vals[0] = t[i]
-        vals[1] = latency[i]
         m = 2
         if has[i]:
             for j in range(12):
-                vals[2 + j] = state[i, j]
+                vals[1 + j] = state[i, j]
                 d = cov[i, j, j]
                 if d <= 0.0:                     # (-0.0 too: np.clip gives 0.0)
                     d = 0.0
-                vals[14 + j] = np.sqrt(d)
+                vals[13 + j] = np.sqrt(d)
             m = 26
+        vals[m - 1] = latency[i]
         good = True
         for j in range(m):
             a = abs(vals[j])
@@ -254,25 +223,75 @@ def lines(t: np.ndarray, state: np.ndarray, cov: np.ndarray, has: np.ndarray, va
             safe[j] = vals[j] if inside else 1.0
         ok[i] = good
         _digits(safe, m, phi, plo, ns, ex)
-        at = _put(out, at, b'{"t": ')
-        at = _number(vals[0], ns[0], ex[0], out, at)
-        if has[i]:
-            at = _put(out, at, b', "state": [')
-            for j in range(2, 26):
-                if j == 14:
-                    at = _put(out, at, b'], "std": [')
-                elif j > 2:
-                    out[at] = 44                 # ', '
-                    out[at + 1] = 32
-                    at += 2
-                at = _number(vals[j], ns[j], ex[j], out, at)
-            at = _put(out, at, b"]")
-        else:
-            at = _put(out, at, b', "state": null, "std": null')
-        at = _put(out, at, b', "valid": true' if valid[i] else b', "valid": false')
-        at = _put(out, at, b', "latency_s": ')
-        at = _number(vals[1], ns[1], ex[1], out, at)
-        at = _put(out, at, b"}\n")
+        for j in range(m):
+            # the text before number j
+            if j == 0:
+                key = _T
+            elif j == m - 1:
+                if has[i]:
+                    key = _END_TRUE if valid[i] else _END_FALSE
+                else:
+                    key = _NULL_TRUE if valid[i] else _NULL_FALSE
+            elif j == 1:
+                key = _STATE
+            elif j == 13:
+                key = _STD
+            else:
+                key = _SEP
+            w0 = _KEY_AT[key]
+            for w in range(w0, _KEY_AT[key + 1]):
+                _word(out, at + 8 * (w - w0), _KEY_WORDS[w])
+            at += _KEY_LEN[key]
+            # number j: null, 0.0 / -0.0, or its digits
+            x = vals[j]
+            if not math.isfinite(x) or x == 0.0:
+                key = _NULL if not math.isfinite(x) else (_NEG_ZERO if math.copysign(1.0, x) < 0 else _ZERO)
+                _word(out, at, _KEY_WORDS[_KEY_AT[key]])
+                at += _KEY_LEN[key]
+                continue
+            n = ns[j]
+            e10 = ex[j]                          # the power of ten of the leading digit
+            out[at] = 45                         # '-', kept only if negative (no branch)
+            at += int(x < 0)
+            keep = _kept(n)
+            top = n // 10000000000000000
+            rest = n - top * 10000000000000000
+            hi = rest // 100000000
+            lead, mid, low = 48 + top, _eight(hi), _eight(rest - hi * 100000000)
+            if 0 <= e10 < 16:                    # plain, digits before the point
+                ip = e10 + 1
+                out[at + 1] = lead
+                _word(out, at + 2, mid)
+                _word(out, at + 10, low)
+                for k in range(ip):              # those one place left, then the point
+                    out[at + k] = out[at + 1 + k]
+                out[at + ip] = 46
+                at += 1 + max(keep, ip + 1)
+            elif -4 <= e10 < 0:                  # plain, "0.", zeros, the digits
+                _word(out, at, _KEY_WORDS[_KEY_AT[_ZEROS]])
+                at += 1 - e10
+                out[at] = lead
+                _word(out, at + 1, mid)
+                _word(out, at + 9, low)
+                at += keep
+            else:                                # d.ddd, e, the exponent's sign and two or three digits
+                out[at] = lead
+                out[at + 1] = 46
+                _word(out, at + 2, mid)
+                _word(out, at + 10, low)
+                at += 1 + max(keep, 2)
+                out[at] = 101
+                out[at + 1] = 45 if e10 < 0 else 43
+                at += 2
+                e = abs(e10)
+                if e >= 100:
+                    out[at] = 48 + e // 100
+                    at += 1
+                out[at] = 48 + (e // 10) % 10
+                out[at + 1] = 48 + e % 10
+                at += 2
+        _word(out, at, _KEY_WORDS[_KEY_AT[_CLOSE]])
+        at += 2
         ends[i] = at
     return at
 

@@ -857,6 +857,27 @@ def test_a_backlog_gets_its_own_samples_arrivals_after_older_ones_were_let_go():
     assert own.min() >= 0 and own.max() <= wall
 
 
+def test_compiled_lines_write_a_word_past_their_end_at_most():
+    """The formatter stores 8 bytes a word (``ndjson._word``), up to 7 past
+    a piece's end: the longest lines (26 negative numbers of 17 digits and
+    three-digit exponents) stay 8 bytes inside ``LINE_BYTES`` each, and
+    nothing past the last line's end plus 7 bytes is written."""
+    from magfilter.ndjson import LINE_BYTES, POW_HI, POW_LO, lines
+
+    n = 5
+    x = np.full((n, 12), -1.2345678901234567e-123)
+    cov = np.zeros((n, 12, 12))
+    cov[:, np.arange(12), np.arange(12)] = 1.5241578753238837e-246   # std 1.2345678901234567e-123
+    t = np.full(n, -1.2345678901234567e-123)
+    out = np.full(n * LINE_BYTES, 0xAB, np.uint8)
+    ends, ok = np.empty(n, np.int64), np.empty(n, bool)
+    nb = lines(t, x, cov, np.ones(n, bool), np.zeros(n, bool), t, out, ends, ok, POW_HI, POW_LO)
+    assert ok.all() and nb == ends[-1]
+    assert np.diff(np.r_[0, ends]).max() <= LINE_BYTES - 8
+    assert json.loads(out[:ends[0]].tobytes())["std"][0] == np.sqrt(cov[0, 0, 0])
+    assert (out[nb + 7:] == 0xAB).all()
+
+
 def test_compiled_lines_on_hostile_numbers():
     """Powers of ten and their neighbours over the whole range, the plain
     notation's edges (1e-4, 1e16), integers, -0.0, NaN and infinities in
