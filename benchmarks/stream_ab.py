@@ -3,18 +3,21 @@ process: :func:`magfilter.stream.run_stream` and ``magfilter/stream.py`` at
 ``REV`` (``git show REV:magfilter/stream.py``, loaded as a module of this
 package, so both run on this tree's formatter and kernels; with ``--block``
 REV's side also runs REV's ``Tracker.step_block``, its source compiled in
-this tree's ``ukf`` module and bound to REV's Tracker), alternated over
+this tree's ``ukf`` module and bound to REV's Tracker; with ``--ndjson`` REV's side
+also formats with REV's ``magfilter/ndjson.py``, compiled here without numba's
+cache), alternated over
 the same blocks of 64 from the same running Tracker (the stream benchmark's
 shot: sand_target, ``ten``, 30 coils, 1 % noise, seed 1) as fast as
 possible, to a publisher that keeps each block's bytes; CPU time a sample,
 and whether the two texts are identical but for the measured ``latency_s``.
 
-Usage: python benchmarks/stream_ab.py [REV] [PAIRS] [RATE] [--block]
+Usage: python benchmarks/stream_ab.py [REV] [PAIRS] [RATE] [--block] [--ndjson]
 """
 
 from __future__ import annotations
 
 import ast
+import atexit
 import copy
 import importlib.util
 import os
@@ -33,18 +36,27 @@ from magfilter.estimators import ukf
 from magfilter.stream import run_stream
 
 
-def other(rev: str):
-    """``run_stream`` of ``magfilter/stream.py`` at ``rev``."""
-    src = subprocess.run(["git", "show", f"{rev}:magfilter/stream.py"], capture_output=True, text=True,
-                         check=True).stdout
+def _module_at(rev: str, path: str, name: str, edit=lambda src: src):
+    """The module ``path`` at ``rev`` (its source through ``edit``), loaded as ``magfilter.NAME``."""
+    src = edit(subprocess.run(["git", "show", f"{rev}:{path}"], capture_output=True, text=True, check=True).stdout)
     with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as fh:
         fh.write(src)
-    spec = importlib.util.spec_from_file_location("magfilter.stream_at_rev", fh.name)
+    spec = importlib.util.spec_from_file_location(f"magfilter.{name}", fh.name)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
-    os.unlink(fh.name)
-    return mod.run_stream
+    atexit.register(os.unlink, fh.name)          # (kernel_cache reads the callee modules' files)
+    return mod
+
+
+def other(rev: str, ndjson: bool = False):
+    """``run_stream`` of ``magfilter/stream.py`` at ``rev`` (with ``ndjson``, on ``magfilter/ndjson.py`` at ``rev``,
+    compiled without numba's cache)."""
+    edit = lambda src: src                                   # noqa: E731
+    if ndjson:
+        _module_at(rev, "magfilter/ndjson.py", "ndjson_at_rev", lambda src: src.replace("cache=True", "cache=False"))
+        edit = lambda src: src.replace("from .ndjson import", "from .ndjson_at_rev import")   # noqa: E731
+    return _module_at(rev, "magfilter/stream.py", "stream_at_rev", edit).run_stream
 
 
 def old_step_block(rev: str):
@@ -70,7 +82,8 @@ class _Keep:
 
 def main() -> None:
     block = "--block" in sys.argv
-    args = [a for a in sys.argv[1:] if a != "--block"]
+    ndjson = "--ndjson" in sys.argv
+    args = [a for a in sys.argv[1:] if a not in ("--block", "--ndjson")]
     rev = args[0] if args else "HEAD"
     pairs = int(args[1]) if len(args) > 1 else 8
     shot = shot_at(float(args[2]) if len(args) > 2 else 1e5)
@@ -88,13 +101,14 @@ def main() -> None:
             return cpu, re.sub(rb'"latency_s": [^}]*', b"", b"".join(pub.parts))
         return run
 
-    fns = {"this tree": timed(run_stream), rev: timed(other(rev), old=True)}
+    fns = {"this tree": timed(run_stream), rev: timed(other(rev, ndjson), old=True)}
     texts = {a: f()[1] for a, f in fns.items()}
     cpu = alternated({a: lambda f=f: f()[0] for a, f in fns.items()}, pairs)
     a, b = texts.values()
     nl = a.count(b"\n")
     print(f"{shot.sample_rate:.0f} Hz, {n} running samples in blocks of 64"
-          + (f" ({rev}'s Tracker.step_block on its side)" if block else "") + f"; {nl} lines, identical text "
+          + (f" ({rev}'s Tracker.step_block on its side)" if block else "")
+          + (f" ({rev}'s ndjson formatter on its side)" if ndjson else "") + f"; {nl} lines, identical text "
           f"but for latency_s: {a == b}")
     print("\n".join(medians(cpu)))
     d = np.array(cpu["this tree"]) - np.array(cpu[rev])
