@@ -68,7 +68,7 @@ notation's "0.000"), each a run of int64 words in :data:`_KEY_WORDS`."""
 _T, _STATE, _SEP, _STD, _END_TRUE, _END_FALSE, _NULL_TRUE, _NULL_FALSE, _CLOSE, _NULL, _ZERO, _NEG_ZERO, \
     _ZEROS = range(len(_KEYS))
 _KEY_WORDS = sum((_words(k) for k in _KEYS), ())
-_KEY_AT = tuple(np.cumsum([0] + [len(_words(k)) for k in _KEYS]).tolist())   # key k: words _KEY_AT[k:k + 2]
+_KEY_AT = tuple(np.cumsum([0] + [len(_words(k)) for k in _KEYS]).tolist())   # key k: _KEY_WORDS[_KEY_AT[k]:_KEY_AT[k + 1]]
 _KEY_LEN = tuple(len(k) for k in _KEYS)
 
 _SPLIT = 134217729.0                     # 2**27 + 1: Dekker's split of a double into two halves
@@ -93,6 +93,8 @@ def _word(typingctx, out, at, w):
     """The 8 bytes of the int64 ``w`` (little-endian) at ``out[at:at + 8]``
     (a uint8 array; no bounds check): one unaligned 64-bit store, where
     numba's byte stores stay eight (LLVM merges none of them here)."""
+    if not (isinstance(out, types.Array) and out.dtype == types.uint8 and out.layout == "C"):
+        return None                              # (a strided or other array: no such function)
     sig = types.void(out, at, w)
 
     def codegen(context, builder, signature, args):
