@@ -10,8 +10,8 @@ smoother needs to follow a deceleration of 1e5 m/s^2, the moment's random
 walk), which a simulated path does not have: it follows its law exactly.
 Here the errors' covariance ``C_n`` is the measurement noise's (and the
 filter's prior's) alone, formed from the RTS pass's filter covariances and
-gains that :func:`magfilter.mechanics.rts_chain` keeps on the chain
-(``Chain.noise``), and the law's covariance is the sandwich about it.
+gains, which :func:`rts_chain` keeps on the chain once installed
+(:class:`NoiseChain`), and the law's covariance is the sandwich about it.
 
 **Where it is honest.**  ``C_n`` is the error covariance only where the
 path itself follows the motion model without process noise, i.e. where the
@@ -39,12 +39,16 @@ keeps the posterior's.
 (module attributes: the estimators import them at call time) by versions
 that take these covariances where the chain has them, with the keys
 ``law_covariance``, ``chi2_dof_noise`` and ``track_depth_covariance`` that
-say which; :func:`uninstall` puts the library's back.  Moved here from
-``magfilter/mechanics.py`` (s17depth's ``LAW_COVARIANCE = "noise"``) by
-s17dlmend, same arithmetic.
+say which, and ``rts_chain`` and ``with_tail`` by versions whose chains
+keep what they are formed from (:class:`NoiseChain`); :func:`uninstall`
+puts the library's back.  Moved here from ``magfilter/mechanics.py``
+(s17depth's ``LAW_COVARIANCE = "noise"``) by s17dlmend, same arithmetic;
+the chain's fields too (session 19: the library's chain no longer fills them).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
@@ -52,15 +56,65 @@ from magfilter import mechanics as mech
 from magfilter.data import Shot, Track
 from magfilter.models import transition
 
-_LIBRARY = {"drag_law": mech.drag_law, "attach": mech.attach}
+_LIBRARY = {"drag_law": mech.drag_law, "attach": mech.attach, "rts_chain": mech.rts_chain,
+            "with_tail": mech.with_tail}
+
+
+@dataclasses.dataclass
+class NoiseChain(mech.Chain):
+    """A :class:`magfilter.mechanics.Chain` with what the estimates' error
+    covariance under the measurement noise alone is formed from (the
+    installed :func:`rts_chain`, :func:`with_tail`).
+
+    Attributes
+    ----------
+    noise : tuple, optional
+        ``(p_filter, p_prior, gain, k0)`` of the RTS pass the chain comes
+        from (its filter's posterior and prior covariances, its own smoother
+        gains and first sample).
+    noise_ok : (N,) bool array, optional
+        Samples whose estimate is that pass's (False where another pass's
+        samples were spliced in: :func:`with_tail`).
+    """
+
+    noise: tuple | None = None
+    noise_ok: np.ndarray | None = None
+
+
+def _chain_fields(chain: mech.Chain) -> dict:
+    """The library chain's fields of ``chain``, by name."""
+    return {f.name: getattr(chain, f.name) for f in dataclasses.fields(mech.Chain)}
+
+
+def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray, backward: np.ndarray | None = None) -> NoiseChain:
+    """:func:`magfilter.mechanics.rts_chain` keeping the RTS pass's filter
+    covariances, its gains and first sample (``noise``) and the samples from
+    that first sample on where the chain is defined (``noise_ok``)."""
+    chain = _LIBRARY["rts_chain"](run, times, x, p, backward)
+    k0 = int(run.k0)
+    noise_ok = np.zeros(chain.ok.shape[0], bool)
+    noise_ok[k0:] = chain.ok[k0:]
+    return NoiseChain(**_chain_fields(chain), noise=(run.p, run.p_prior, chain.gain, k0), noise_ok=noise_ok)
+
+
+def with_tail(chain: mech.Chain, tail: mech.Chain, end: int, stop: int) -> mech.Chain:
+    """:func:`magfilter.mechanics.with_tail`, keeping ``chain``'s ``noise``
+    (a :class:`NoiseChain`) with the samples from ``end`` on not its pass's
+    (the tail's estimates are another pass's)."""
+    out = _LIBRARY["with_tail"](chain, tail, end, stop)
+    if getattr(chain, "noise_ok", None) is None:
+        return out
+    noise_ok = chain.noise_ok.copy()
+    noise_ok[end:] = False
+    return NoiseChain(**_chain_fields(out), noise=chain.noise, noise_ok=noise_ok)
 
 
 def covers(chain: mech.Chain, lo: int, hi: int) -> bool:
     """Whether :func:`noise_covariance` covers samples ``lo .. hi`` (both
-    included): the chain has its RTS pass's filter covariances and these
-    samples are that pass's (not spliced in by
-    :func:`magfilter.mechanics.with_tail`)."""
-    if chain.noise is None or chain.noise_ok is None:
+    included): the chain has its RTS pass's filter covariances (a
+    :class:`NoiseChain`) and these samples are that pass's (not spliced in
+    by :func:`with_tail`)."""
+    if getattr(chain, "noise", None) is None or getattr(chain, "noise_ok", None) is None:
         return False
     return bool(lo >= int(chain.noise[3]) and np.all(chain.noise_ok[lo:hi + 1]))
 
@@ -298,10 +352,13 @@ def attach(track: Track, shot: Shot, chain: mech.Chain, acc: tuple[np.ndarray, n
 
 def install() -> None:
     """Take the measurement noise's covariances in every drag law and track
-    depth from here on (:func:`drag_law`, :func:`attach`)."""
-    mech.drag_law, mech.attach = drag_law, attach
+    depth from here on (:func:`drag_law`, :func:`attach`; the chains from
+    :func:`rts_chain` and :func:`with_tail`)."""
+    mech.drag_law, mech.attach, mech.rts_chain, mech.with_tail = drag_law, attach, rts_chain, with_tail
 
 
 def uninstall() -> None:
-    """Put the library's :func:`magfilter.mechanics.drag_law` and ``attach`` back."""
-    mech.drag_law, mech.attach = _LIBRARY["drag_law"], _LIBRARY["attach"]
+    """Put the library's :func:`magfilter.mechanics.drag_law`, ``attach``,
+    ``rts_chain`` and ``with_tail`` back."""
+    for name, fn in _LIBRARY.items():
+        setattr(mech, name, fn)

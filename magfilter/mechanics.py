@@ -144,15 +144,6 @@ class Chain:
         ``S_k``, the response of each sample to the r shot-wide unknowns.
     sigma : (r, r) array, optional
         Their posterior covariance (in the units ``resp`` is per).
-    noise : tuple, optional
-        ``(p_filter, p_prior, gain, k0)`` of the RTS pass the chain comes
-        from (its filter's posterior and prior covariances, its own smoother
-        gains and first sample): what the estimates' error covariance under
-        the measurement noise alone is formed from (benchmarks/law_noise.py,
-        session 17's measurement; not used by the library).
-    noise_ok : (N,) bool array, optional
-        Samples whose estimate is that pass's (False where another pass's
-        samples were spliced in: :func:`with_tail`).
     """
 
     time: np.ndarray
@@ -162,8 +153,6 @@ class Chain:
     ok: np.ndarray
     resp: np.ndarray | None = None
     sigma: np.ndarray | None = None
-    noise: tuple | None = None
-    noise_ok: np.ndarray | None = None
 
     def lowrank(self) -> np.ndarray | None:
         """``R_k = S_k L`` with ``sigma = L L^T`` ((N, w, r); None without
@@ -242,10 +231,7 @@ def rts_chain(run, times: np.ndarray, x: np.ndarray, p: np.ndarray,
         r, sigma = run.consider
         resp = np.zeros((n, 12, r.shape[-1]))
         resp[n - r.shape[0]:] = r
-    noise_ok = np.zeros(n, bool)
-    noise_ok[k0:] = ok[k0:]
-    return Chain(np.asarray(times, float), x, p, gain, ok, resp, sigma,
-                 noise=(run.p, run.p_prior, gain, k0), noise_ok=noise_ok)
+    return Chain(np.asarray(times, float), x, p, gain, ok, resp, sigma)
 
 
 def with_tail(chain: Chain, tail: Chain, end: int, stop: int) -> Chain:
@@ -300,10 +286,7 @@ def with_tail(chain: Chain, tail: Chain, end: int, stop: int) -> Chain:
     resp = None if chain.resp is None else chain.resp.copy()
     if resp is not None:
         resp[end:stop] = 0.0             # the RTS pass has no response to the track's shot-wide unknowns
-    noise_ok = None if chain.noise_ok is None else chain.noise_ok.copy()
-    if noise_ok is not None:
-        noise_ok[end:] = False           # the tail's estimates are another pass's
-    return Chain(chain.time, chain.x, p, gain, ok, resp, chain.sigma, chain.noise, noise_ok)
+    return Chain(chain.time, chain.x, p, gain, ok, resp, chain.sigma)
 
 
 def _forward_elimination(diag: np.ndarray, off: np.ndarray) -> np.ndarray:
