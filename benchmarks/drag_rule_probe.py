@@ -47,7 +47,7 @@ def probe(shot) -> tuple[str, str]:
     law, setup = mech.drag_law, graph._drag_setup
 
     def watched(*a, **k):
-        seen.append((law(*a, **dict(k, physical=False))["fit_status"], law(*a, **k)["fit_status"]))
+        seen.append((law(*a, **dict(k, physical=False))[0]["fit_status"], law(*a, **k)[0]["fit_status"]))
         return law(*a, **k)
 
     def stop(*a, **k):

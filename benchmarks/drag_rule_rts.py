@@ -43,8 +43,9 @@ def laws(shot) -> tuple[dict | None, dict | None]:
     law = mech.drag_law
 
     def watched(*a, **k):
-        seen.append((law(*a, **dict(k, physical=False)), law(*a, **k)))
-        return seen[-1][1]
+        free, ruled = law(*a, **dict(k, physical=False)), law(*a, **k)
+        seen.append((free and free[0], ruled and ruled[0]))
+        return ruled
 
     mech.drag_law = watched
     try:

@@ -279,7 +279,7 @@ def noise_sandwich(chain: mech.Chain, idx: np.ndarray, u: np.ndarray, t: np.ndar
 
 
 def drag_law(chain: mech.Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
-             physical: bool = True) -> dict | None:
+             physical: bool = True) -> tuple[dict, mech.LawFacts] | None:
     """:func:`magfilter.mechanics.drag_law` with the parameter covariance
     under the measurement noise alone (:func:`noise_sandwich`, inflated by
     the fit's chi2/dof under it where above one) where :func:`covers` holds
@@ -296,25 +296,26 @@ def drag_law(chain: mech.Chain, acc: np.ndarray, valid: np.ndarray, entry_x: flo
 
     mech.gls_fit = watched
     try:
-        out = _LIBRARY["drag_law"](chain, acc, valid, entry_x, exit_x, physical)
+        got = _LIBRARY["drag_law"](chain, acc, valid, entry_x, exit_x, physical)
     finally:
         mech.gls_fit = fit
-    if out is None:
+    if got is None:
         return None
+    out, facts = got
     out.update(chi2_dof_noise=np.nan, law_covariance="the smoother's posterior")
     # (a bounded fit, "ok (with c0, c2 >= 0: ...)": the last call, the bounded one's)
     if not out["fit_status"].startswith("ok") or not calls:
-        return out
+        return out, facts
     t, s, cov, t0, (theta, cth, _) = calls[-1]
     idx = np.searchsorted(chain.time, t)
     if not (covers(chain, int(idx[0]), int(idx[-1])) and np.array_equal(chain.time[idx], t)):
-        return out
+        return out, facts
     v = chain.x[idx, mech.VEL]
     u = v / np.linalg.norm(v, axis=1)[:, None]
     got = noise_sandwich(chain, idx, u, t, s, cov, t0, theta, cth)
     if isinstance(got, str):
         out["law_covariance"] += f" ({got})"
-        return out
+        return out, facts
     cth, chi2_noise = got
     dof = max(idx.size - 3, 1)
     cth = cth * max(1.0, chi2_noise / dof)
@@ -326,7 +327,7 @@ def drag_law(chain: mech.Chain, acc: np.ndarray, valid: np.ndarray, entry_x: flo
         # at the reported law (a bounded fit's parameter at its bound written as 0)
         out["penetration_depth_std"] = mech.penetration_depth(
             np.array([out["entry_speed"], out["c0"], out["c2"]]), cth)[1]
-    return out
+    return out, facts
 
 
 def attach(track: Track, shot: Shot, chain: mech.Chain, acc: tuple[np.ndarray, np.ndarray] | None = None,

@@ -133,7 +133,8 @@ def _watch_free_law() -> tuple[list, object]:
     law = mech.drag_law
 
     def watched(*a, **k):
-        seen.append(law(*a, **dict(k, physical=False)))
+        free = law(*a, **dict(k, physical=False))
+        seen.append(None if free is None else free[0])
         return law(*a, **k)
 
     mech.drag_law = watched

@@ -978,18 +978,30 @@ def physical_law(c0: float, c0_std: float, c2: float) -> bool:
     return bool(c2 >= 0.0 and c0 + c0_std >= 0.0)
 
 
-LAW_FACTS = ("bounded", "free_fit")
-""":func:`drag_law`'s fields kept in memory only (:func:`attach` drops them
-from ``/mechanics``): ``bounded``, the names of the parameters at their
-bound (``()`` unless the bounded fit was made), and ``free_fit``, the free
-fit's ``c0``, ``c0_std``, ``c2``, ``c2_std`` and ``accelerating`` (the
-reason where it accelerates the projectile, its values then NaN; ``""``
-otherwise) where the rule replaced it, else None."""
+@dataclass(frozen=True)
+class LawFacts:
+    """The physical-law rule's facts, returned beside :func:`drag_law`'s
+    dict (in memory only: not ``/mechanics`` attrs).
+
+    Attributes
+    ----------
+    bounded : tuple of str
+        The names of the parameters at their bound (``()`` unless the
+        bounded fit was made and reported).
+    free_fit : dict or None
+        The free fit's ``c0``, ``c0_std``, ``c2``, ``c2_std`` and
+        ``accelerating`` (the reason where it accelerates the projectile,
+        its values then NaN; ``""`` otherwise) where the rule replaced it,
+        else None.
+    """
+
+    bounded: tuple[str, ...] = ()
+    free_fit: dict | None = None
 
 
 def free_fit_text(free_fit: dict) -> str:
     """Why the rule replaced the free fit, from :func:`drag_law`'s
-    ``free_fit`` (:data:`LAW_FACTS`): ``"the free fit's c0 = ... +- ..., c2
+    ``free_fit`` (:class:`LawFacts`): ``"the free fit's c0 = ... +- ..., c2
     = ... +- ... is not physical"`` or ``"the free fit is not physical:
     <why it accelerates the projectile>"``."""
     f = free_fit
@@ -1001,7 +1013,7 @@ def free_fit_text(free_fit: dict) -> str:
 
 def bound_text(bounded: tuple[str, ...], free_fit: dict) -> str:
     """The rule's text from :func:`drag_law`'s ``bounded`` and ``free_fit``
-    (:data:`LAW_FACTS`): ``"with c0, c2 >= 0: c0 at its bound (0); the free
+    (:class:`LawFacts`): ``"with c0, c2 >= 0: c0 at its bound (0); the free
     fit's c0 = ... +- ..., c2 = ... +- ... is not physical"``, the body of a
     bounded law's ``fit_status`` and of the graph's drag start's text."""
     return "with c0, c2 >= 0: " + "; ".join([f"{name} at its bound (0)" for name in bounded]
@@ -1009,7 +1021,7 @@ def bound_text(bounded: tuple[str, ...], free_fit: dict) -> str:
 
 
 def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, exit_x: float,
-             physical: bool = True) -> dict | None:
+             physical: bool = True) -> tuple[dict, LawFacts] | None:
     """Poncelet's law over the samples between the planes (module docstring),
     physical (:func:`physical_law`): where the free fit is not (or the law
     it finds accelerates the projectile, :class:`AcceleratingLaw`), the fit
@@ -1021,15 +1033,19 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
 
     Returns
     -------
-    dict of the ``/mechanics`` attrs (CONTRACT.md additions) plus
-    ``fit_status`` (``"ok"``; ``"ok (with c0, c2 >= 0: c0 at its bound (0);
-    the free fit's c0 = ... +- ..., c2 = ... +- ... is not physical)"`` for
-    the bounded fit; or ``"refused: <why>"`` with every value of the law
-    NaN: :class:`RefusedFit`), ``entry_speed_track`` (and ``_std``),
-    ``samples``, ``chi2_dof``, ``stopped_inside``, ``penetration_depth`` and
-    ``penetration_depth_std``, and the rule's facts ``bounded`` and
-    ``free_fit`` (:data:`LAW_FACTS`, not written to ``/mechanics``); None when the track does not cross the entry
-    plane or has fewer than 8 samples inside.
+    law : dict
+        The ``/mechanics`` attrs (CONTRACT.md additions) plus
+        ``fit_status`` (``"ok"``; ``"ok (with c0, c2 >= 0: c0 at its bound
+        (0); the free fit's c0 = ... +- ..., c2 = ... +- ... is not
+        physical)"`` for the bounded fit; or ``"refused: <why>"`` with every
+        value of the law NaN: :class:`RefusedFit`), ``entry_speed_track``
+        (and ``_std``), ``samples``, ``chi2_dof``, ``stopped_inside``,
+        ``penetration_depth`` and ``penetration_depth_std``.
+    facts : LawFacts
+        The rule's facts (not written to ``/mechanics``).
+
+    None instead of the pair when the track does not cross the entry plane
+    or has fewer than 8 samples inside.
     """
     ent = crossing(chain, valid, entry_x, "before")
     if ent is None:
@@ -1126,8 +1142,7 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
            "c2": float(theta[2]), "c2_std": float(sd[2]), "c0_c2_corr": float(cth[1, 2] / max(sd[1] * sd[2], 1e-300)),
            "entry_speed": float(theta[0]), "entry_speed_std": float(sd[0]),
            "entry_speed_track": ent["speed"], "entry_speed_track_std": ent["speed_std"],
-           "samples": int(m), "chi2_dof": float(chi2 / dof), "stopped_inside": int(ext is None),
-           "bounded": bounded if status.startswith("ok") else (), "free_fit": free}
+           "samples": int(m), "chi2_dof": float(chi2 / dof), "stopped_inside": int(ext is None)}
     fitted = status.startswith("ok")
     if ext is not None:
         out.update({"exit_speed": ext["speed"], "exit_speed_std": ext["speed_std"]})
@@ -1137,7 +1152,7 @@ def drag_law(chain: Chain, acc: np.ndarray, valid: np.ndarray, entry_x: float, e
         out.update({"exit_speed": np.nan, "exit_speed_std": np.nan, "deflection": np.nan, "deflection_std": np.nan})
         out["penetration_depth"], out["penetration_depth_std"] = (penetration_depth(theta, cth) if fitted
                                                                   else (np.nan, np.nan))
-    return out
+    return out, LawFacts(bounded if fitted else (), free)
 
 
 def track_depth(track: Track, entry_x: float) -> tuple[float, float]:
@@ -1205,10 +1220,9 @@ def attach(track: Track, shot: Shot, chain: Chain,
             f"samples (median {int(np.median(used)) if used.size else 0})")
     track.acceleration, track.acceleration_std = a, s
     if shot.entry_x is not None and shot.exit_x is not None:
-        mech = drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
-        if mech is not None:
-            for key in LAW_FACTS:          # in memory only: not /mechanics attrs
-                mech.pop(key, None)
+        got = drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
+        if got is not None:
+            mech = got[0]
             mech["track_depth"], mech["track_depth_std"] = (track_depth(track, shot.entry_x)
                                                             if mech["stopped_inside"] else (np.nan, np.nan))
             track.mechanics = mech

@@ -341,7 +341,7 @@ def test_gls_fit_refuses_an_indefinite_covariance():
     chain.gain[:] = np.diag(np.r_[[0.9] * 3, [1.3] * 3, [0.9] * 6])
     valid = np.ones(tt.size, bool)
     with pytest.warns(RuntimeWarning, match="indefinite"):
-        m = mech.drag_law(chain, np.zeros((tt.size, 3)), valid, -0.45, 0.45)
+        m, _ = mech.drag_law(chain, np.zeros((tt.size, 3)), valid, -0.45, 0.45)
     assert np.isnan(m["c0_std"]) and np.isnan(m["c2_std"]) and np.isnan(m["entry_speed_std"])
     # no value of the refused law either (it used to report the straight-line start as c0, c2, v0)
     assert np.isnan(m["c0"]) and np.isnan(m["c2"]) and np.isnan(m["entry_speed"]) and np.isnan(m["c0_c2_corr"])
@@ -358,11 +358,11 @@ def test_refused_fit_writes_no_law_and_says_why(tmp_path):
 
     c0, c2 = 1e5, 0.6
     chain, a, valid = _stop_chain(c0, c2)
-    ok = mech.drag_law(chain, a, valid, -0.45, 0.95)
+    ok, _ = mech.drag_law(chain, a, valid, -0.45, 0.95)
     assert ok["fit_status"] == "ok" and np.isfinite(ok["penetration_depth"])
     chain.gain[:] = np.diag(np.r_[[0.9] * 3, [1.3] * 3, [0.9] * 6])
     with pytest.warns(RuntimeWarning, match="refused"):
-        m = mech.drag_law(chain, a, valid, -0.45, 0.95)
+        m, _ = mech.drag_law(chain, a, valid, -0.45, 0.95)
     assert m["stopped_inside"] == 1 and m["fit_status"].startswith("refused: ")
     assert np.isnan(m["penetration_depth"]) and np.isnan(m["penetration_depth_std"]) and np.isnan(m["c0"])
     from magfilter.data import ANGLE_NAMES
@@ -372,7 +372,7 @@ def test_refused_fit_writes_no_law_and_says_why(tmp_path):
     tr = Track(method="rts", time=t, state=x, covariance=np.broadcast_to(np.eye(12), (n, 12, 12)).copy(),
                valid=valid, angles={a: np.zeros(n) for a in ANGLE_NAMES},
                angles_std={a: np.ones(n) for a in ANGLE_NAMES},
-               mechanics={k: v for k, v in m.items() if k not in mech.LAW_FACTS})      # as attach keeps it
+               mechanics=m)
     write_track(tr, tmp_path / "t.h5")
     back = read_track(tmp_path / "t.h5").mechanics
     assert back["fit_status"] == m["fit_status"] and np.isnan(back["c0"])
@@ -422,12 +422,12 @@ def test_drag_law_refuses_a_law_extrapolated_to_the_entry():
     a, _, _ = mech.acceleration(chain, valid)
     chain.ok[: int(np.argmax(x[:, 0] > 0.14))] = False
     with pytest.warns(RuntimeWarning, match="extrapolated"):
-        m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+        m, _ = mech.drag_law(chain, a, valid, -0.45, 0.45)
     assert m["fit_status"].startswith("refused: ") and np.isnan(m["entry_speed"]) and np.isnan(m["c2"])
     # from 0.3 m before the exit on, the samples span longer than the gap: fitted
     chain.ok[:] = True
     chain.ok[: int(np.argmax(x[:, 0] > -0.15))] = False
-    m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    m, _ = mech.drag_law(chain, a, valid, -0.45, 0.45)
     assert m["fit_status"] == "ok" and m["c2"] == pytest.approx(c2, rel=1e-3)
 
 
@@ -597,7 +597,7 @@ def test_noise_free_trajectory_recovers_c0_and_c2():
     chain = _ar_chain(t, x, 1.0, 0.9)
     valid = np.ones(t.size, bool)
     a, s, _ = mech.acceleration(chain, valid)
-    m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    m, _ = mech.drag_law(chain, a, valid, -0.45, 0.45)
     assert m["model"] == "poncelet" and m["stopped_inside"] == 0
     assert m["c2"] == pytest.approx(c2, rel=1e-4)
     assert m["c0"] == pytest.approx(c0, rel=2e-3)
@@ -609,7 +609,7 @@ def test_noise_free_trajectory_recovers_c0_and_c2():
 def test_noise_free_stop_gives_the_law_depth():
     c0, c2 = 1e5, 0.6
     chain, a, valid = _stop_chain(c0, c2)
-    m = mech.drag_law(chain, a, valid, -0.45, 0.95)
+    m, _ = mech.drag_law(chain, a, valid, -0.45, 0.95)
     assert m["stopped_inside"] == 1 and np.isnan(m["exit_speed"])
     assert m["c2"] == pytest.approx(c2, rel=1e-3)
     assert m["penetration_depth"] == pytest.approx(np.log(2.5) / 1.2, rel=1e-3)
@@ -893,17 +893,19 @@ def test_drag_law_is_physical_or_bounded(tmp_path):
     chain = _ar_chain(t, x, 1.0, 0.9)
     valid = np.ones(t.size, bool)
     a, _, _ = mech.acceleration(chain, valid)
-    m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    m, facts = mech.drag_law(chain, a, valid, -0.45, 0.45)
     assert m["fit_status"].startswith("ok (with c0, c2 >= 0: c2 at its bound (0); the free fit's c0 = "), m
     assert "c2 = -0.2" in m["fit_status"] and "is not physical)" in m["fit_status"], m["fit_status"]
     assert m["c2"] == 0.0 and m["c0"] > 0.0 and m["c2_std"] > 0.0 and np.isfinite(m["entry_speed"])
     assert mech.physical_law(m["c0"], m["c0_std"], m["c2"])
-    free = mech.drag_law(chain, a, valid, -0.45, 0.45, physical=False)
+    free, free_facts = mech.drag_law(chain, a, valid, -0.45, 0.45, physical=False)
     assert free["c2"] == pytest.approx(-0.2, rel=1e-3)
-    # the facts as fields (in memory only): the parameter at its bound, the free fit's values
-    assert m["bounded"] == ("c2",) and m["free_fit"]["c2"] == free["c2"] and m["free_fit"]["c0_std"] == free["c0_std"]
-    assert free["bounded"] == () and free["free_fit"] is None
-    # attach keeps them out of /mechanics (the status says it), and the file reads back
+    # the facts beside the law (in memory only): the parameter at its bound, the free fit's values
+    assert facts.bounded == ("c2",) and facts.free_fit["c2"] == free["c2"]
+    assert facts.free_fit["c0_std"] == free["c0_std"]
+    assert free_facts == mech.LawFacts() and free_facts.free_fit is None
+    assert not {"bounded", "free_fit"} & set(m)
+    # attach writes the law's dict (the status says it), and the file reads back
     from magfilter.data import ANGLE_NAMES, Track
     from magfilter.io import read_track, write_track
 
@@ -912,7 +914,7 @@ def test_drag_law_is_physical_or_bounded(tmp_path):
                            angles={nm: np.zeros(n) for nm in ANGLE_NAMES},
                            angles_std={nm: np.ones(n) for nm in ANGLE_NAMES}),
                      SimpleNamespace(entry_x=-0.45, exit_x=0.45), chain)
-    assert tr.mechanics["fit_status"] == m["fit_status"] and not set(mech.LAW_FACTS) & set(tr.mechanics)
+    assert tr.mechanics["fit_status"] == m["fit_status"] and not {"bounded", "free_fit"} & set(tr.mechanics)
     write_track(tr, tmp_path / "t.h5")
     assert read_track(tmp_path / "t.h5").mechanics["fit_status"] == m["fit_status"]
     # a law that accelerates the projectile (c0 = -2e5: faster inside): fitted again with c0, c2 >= 0,
@@ -921,19 +923,19 @@ def test_drag_law_is_physical_or_bounded(tmp_path):
     chain = _ar_chain(t, x, 1.0, 0.9)
     a, _, _ = mech.acceleration(chain, valid)
     with pytest.warns(RuntimeWarning, match="with c0, c2 >= 0: "):
-        m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+        m, _ = mech.drag_law(chain, a, valid, -0.45, 0.45)
     assert m["fit_status"].startswith("refused: the free fit is not physical: the law found (c0 = -2e+05"), m
     assert "accelerates the projectile" in m["fit_status"] and "; with c0, c2 >= 0: " in m["fit_status"]
     assert np.isnan(m["c0"]) and np.isnan(m["entry_speed"])
     with pytest.warns(RuntimeWarning, match="accelerates"):
-        free = mech.drag_law(chain, a, valid, -0.45, 0.45, physical=False)["fit_status"]
+        free = mech.drag_law(chain, a, valid, -0.45, 0.45, physical=False)[0]["fit_status"]
     assert free.startswith("refused: the law found") and "with c0, c2 >= 0" not in free
     t, x = _law_track(3e5, 0.2)
     chain = _ar_chain(t, x, 1.0, 0.9)
     a, _, _ = mech.acceleration(chain, valid)
-    m = mech.drag_law(chain, a, valid, -0.45, 0.45)
+    m, facts = mech.drag_law(chain, a, valid, -0.45, 0.45)
     assert m["fit_status"] == "ok" and m["c2"] == pytest.approx(0.2, rel=0.05), m
-    assert m["bounded"] == () and m["free_fit"] is None
+    assert facts == mech.LawFacts()
 
 
 def test_graph_refuses_a_non_physical_drag_start():

@@ -1963,9 +1963,10 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
     valid[first:n] = True
     valid &= np.all(np.isfinite(xs), axis=1)
     a, _, _ = mech.acceleration(chain, valid, (shot.entry_x, shot.exit_x))
-    law = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
-    if law is None:
+    got = mech.drag_law(chain, a, valid, shot.entry_x, shot.exit_x)
+    if got is None:
         return None, None, {"auto_drag_model": "none (the RTS track does not cross the target)"}
+    law, facts = got
     if not law["fit_status"].startswith("ok"):
         # no start for the drag variable (the RTS speeds do not determine the
         # law, or do not give a physical one: mechanics.physical_law)
@@ -1975,7 +1976,7 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
                                                "fitted to the smoothed speeds instead)", "stops": True}
     # a bounded fit (the free one not physical: sand_target late 1 % all, seed
     # 0, c0 = 2.9e5, c2 = -0.424; afrl_projectile at 25-35 kHz) says so
-    refused = f"; {mech.bound_text(law['bounded'], law['free_fit'])}, refused" if law["free_fit"] else ""
+    refused = f"; {mech.bound_text(facts.bounded, facts.free_fit)}, refused" if facts.free_fit else ""
     speed = np.linalg.norm(xs[:, 3:6], axis=1)
     frac = inside_fractions(xs[:, 0], speed, shot.entry_x, shot.exit_x, DRAG_MIN_SPEED)
     frac[: max(first, 0)] = 0.0
@@ -1987,7 +1988,7 @@ def _drag_setup(shot: Shot, run, xs: np.ndarray, ps: np.ndarray, first: int, n: 
         why += (f" over the backward extension's samples too (the filter starts at sample {int(run.k0)}, "
                 f"the entry crossing is at {int(ent[0])})")
     # the bounded fit's parameter at its bound (written as 0) is said so, not as a value +- std
-    bound = [k in law["bounded"] for k in ("c0", "c2")]
+    bound = [k in facts.bounded for k in ("c0", "c2")]
     said = [f"{k} at its bound (0)" if b else f"{k} = {v:.4g} +- {law[k + '_std']:.2g}"
             for k, v, b in (("c0", start[0], bound[0]), ("c2", start[1], bound[1]))]
     corr = "" if any(bound) else f"(correlation {law['c0_c2_corr']:.3f}) "
