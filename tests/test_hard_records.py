@@ -591,7 +591,9 @@ def test_the_mean_rule_refuses_a_moving_refit_not_accepted_and_keeps_the_first_f
             got.cfg = cfg
             return got
 
-        base = search(sample).attempt(shot, ch, end, first)
+        sampled = search(sample)
+        base = sampled.attempt(shot, ch, end, first)
+        assert sampled._tried is None           # the mean rule's shift: not formed under the default
         refusing = search(mean)
         assert base is not None and refusing.attempt(shot, ch, end, first) is None
         assert refusing.far_refused == 1 and refusing._tried is not None

@@ -1903,8 +1903,9 @@ class BatchStart:
         # no pre-trigger measured the offsets (nor the data, before): unknowns of the solve
         est = offsets
         prior = np.full(nc, float(cfg.ukf.offset_prior)) if est else None
-        # the lowest-cost solve's state at end, accepted or not (the far-field refit's shift, "mean" rule)
-        lowest: list = [np.inf, None]
+        # the lowest-cost solve's state at end, accepted or not: the far-field refit's shift, which only
+        # the "mean" rule asks for (_far_field_refit), so formed only under it
+        lowest: list | None = [np.inf, None] if sc.far_refit == "mean" else None
         self._tried = None
 
         def solve(xs: np.ndarray) -> tuple | None:
@@ -1936,7 +1937,7 @@ class BatchStart:
                 use = mask & strong[:, None]
                 cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z - off[None] / pch.noise, use))
             dof = int(use.sum()) - 12 - (int(np.sum(off_std > 0)) if est else 0)
-            if np.isfinite(cost) and cost < lowest[0]:
+            if lowest is not None and np.isfinite(cost) and cost < lowest[0]:
                 lowest[:] = [cost, x[end].copy()]
             ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
             return (cost, dof, x, p, off, off_std, resp, ocov, run) if ok else None
@@ -1960,11 +1961,12 @@ class BatchStart:
                     best = got
         dt = float(shot.time[end + 1] - shot.time[end])
         if best is None:
-            if lowest[1] is not None:
+            if lowest is not None and lowest[1] is not None:
                 self._tried = transition(dt) @ lowest[1]
             return None
         cost, dof, x, p, off, off_std, resp, ocov, last = best
-        self._tried = transition(dt) @ x[end]
+        if lowest is not None:
+            self._tried = transition(dt) @ x[end]
         self.trajectory = (x, lo, end)
         red = cost / dof
         pe = p[end] * max(1.0, red)
