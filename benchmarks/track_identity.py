@@ -35,18 +35,29 @@ CASES = {
     "sand_target-rts": ("sand_target", "far", "clean", 0.001, 0, "rts", {}),
     "straight_yaw-ukf": ("straight_yaw", "far", "clean", 0.001, 0, "ukf", {}),
     "sand_target-late-fixedlag": ("sand_target", "late", "offsets", 0.001, 0, "fixedlag", {}),
-    "sand_target-late-rts-bounded": ("sand_target", "late", "offsets", 0.001, 0, "rts", {}),
-    "sand_target-late-graph-bounded": ("sand_target", "late", "all", 0.01, 0, "graph", {}),
+    "sand_target-late-rts": ("sand_target", "late", "offsets", 0.001, 0, "rts", {}),
+    "sand_target-late-graph": ("sand_target", "late", "offsets", 0.001, 0, "graph", {}),
+    "sand_target-late-all-graph": ("sand_target", "late", "all", 0.01, 0, "graph", {}),
     "tumbling-late-ukf": ("tumbling", "late", "clean", 0.001, 0, "ukf", {}),
     "tumbling-late-fixedlag-mean": ("tumbling", "late", "clean", 0.01, 1, "fixedlag", {"seed": {"far_refit": "mean"}}),
+    "afrl_projectile-35k-graph": ("afrl_projectile", "35000", "clean", 0.001, 0, "graph", {}),
 }
-"""name: (scenario, start, faults, noise, seed, method, configuration).  The
-bounded cases: rts's law on sand_target late offsets 0.1 % seed 0 and the
-graph's drag start on sand_target late all 1 % seed 0 are fitted again with
-c0, c2 >= 0 (drag_rule_rts.py, graph._drag_setup); the tumbling cases'
-starts are refitted about the pre-trigger's offsets less the far field (the
-Tracker's ``"sample"`` rule at 0.1 %, the opt-in ``"mean"`` rule at 1 %
-seed 1: tests/test_hard_records.py's shot)."""
+"""name: (scenario, start, faults, noise, seed, method, configuration); a
+start that is a number is a sample rate instead (Hz: the scenario's own
+start, re-simulated at that rate with the seed as given, as
+finite_drag_start.py does).  The two graph shots of session 18 whose drag
+start was the RTS law fitted again with c0, c2 >= 0 (sand_target late
+offsets 0.1 % seed 0, drag_rule_probe_s18drag.md; afrl_projectile 35 kHz
+0.1 % seed 0, finite_drag_start_s18drag_default_35000_0.001.md) no longer
+take that path at c13ea7f (the table's "paths taken" says so); the
+tumbling cases' starts are refitted about the
+pre-trigger's offsets less the far field (the Tracker's ``"sample"`` rule
+at 0.1 %, the opt-in ``"mean"`` rule at 1 % seed 1: tests/test_hard_records.py's
+shot)."""
+
+TIMINGS = "_seconds"
+"""Attributes whose name ends so are wall times (the graph's
+``optimise_seconds`` etc.): not compared (their count is given)."""
 
 
 def paths_taken(f: h5py.File) -> str:
@@ -65,6 +76,17 @@ def paths_taken(f: h5py.File) -> str:
     return ", ".join(said) or "-"
 
 
+def shot_of(scen: str, start: str, fault: str, noise: float, seed: int):
+    """The case's shot (:data:`CASES`)."""
+    if not start.isdigit():
+        return make_shot(scen, start, fault, noise, seed)
+    import dataclasses
+
+    from magfilter.scenario import load_scenario, simulate
+
+    return simulate(dataclasses.replace(load_scenario(scen), sample_rate=float(start)), noise=noise, seed=seed)
+
+
 def write(out: Path, names: list[str]) -> None:
     """Track each case and write its file to ``out`` (``NAME.h5``)."""
     from magfilter.estimators import run_method
@@ -76,7 +98,7 @@ def write(out: Path, names: list[str]) -> None:
         t0 = time.process_time()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            shot = make_shot(scen, start, fault, noise, seed)
+            shot = shot_of(scen, start, fault, noise, seed)
             tr = run_method(shot, method, json.loads(json.dumps(dict(cfg, seed={**cfg.get("seed", {}), "workers": 1}))))
         write_track(tr, out / f"{name}.h5")
         print(f"{name}: {time.process_time() - t0:.1f} s CPU", file=sys.stderr, flush=True)
@@ -112,10 +134,13 @@ def compare(a: Path, b: Path, names: list[str]) -> str:
         with h5py.File(a / f"{name}.h5", "r") as fa, h5py.File(b / f"{name}.h5", "r") as fb:
             ia, ib = _items(fa), _items(fb)
             taken = paths_taken(fb)
-        diff = sorted(set(ia) ^ set(ib)) + sorted(k for k in set(ia) & set(ib) if not _same(ia[k], ib[k]))
+        timed = {k for k in set(ia) | set(ib) if k.startswith("@") and k.endswith(TIMINGS)}
+        diff = sorted((set(ia) ^ set(ib)) - timed) + sorted(k for k in (set(ia) & set(ib)) - timed
+                                                            if not _same(ia[k], ib[k]))
         nd = sum(not k.startswith("@") for k in ia)
         result = "**bit-identical**" if not diff else "DIFFERS: " + ", ".join(diff[:8]) + (" ..." if len(diff) > 8 else "")
-        lines.append(f"| {name} | {CASES[name][5]} | {taken} | {nd} | {len(ia) - nd} | {result} |")
+        lines.append(f"| {name} | {CASES[name][5]} | {taken} | {nd} | {len(ia) - nd - len(timed)} "
+                     f"(+{len(timed)} timings) | {result} |")
     return "\n".join(lines)
 
 
