@@ -1901,10 +1901,12 @@ class BatchStart:
 
         mean = self.cfg.seed.far_refit == "mean"
         cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
-        held = self.offsets and far_field_held(cff) > FAR_FIELD_HELD
-        if not held and (not mean or far_field_held(cff, per_mean=True) <= 1.0):
+        # the far field held, in one sample's noise and in the window mean's error (once per channels)
+        far = (far_field_held(cff), far_field_held(cff, per_mean=True))
+        held = self.offsets and far[0] > FAR_FIELD_HELD
+        if not held and (not mean or far[1] <= 1.0):
             return got
-        first, kept = got, (self.trajectory, self.lead)
+        first, kept, cff0 = got, (self.trajectory, self.lead), cff
 
         def shift_of(x0: np.ndarray) -> float:
             """The squared Mahalanobis distance of ``x0``'s position from the first fit's, in its covariance."""
@@ -1934,10 +1936,12 @@ class BatchStart:
                 break
         if not refits:
             return got
+        if cff is not cff0:              # the last refit's channels
+            far = (far_field_held(cff), far_field_held(cff, per_mean=True))
         if held:
             got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
                                     f"pre-trigger's offsets less the far field its window held (up to "
-                                    f"{far_field_held(cff):.3g} noise deviations), predicted from the fit before")
+                                    f"{far[0]:.3g} noise deviations), predicted from the fit before")
             return got
         shift = shift_of(got[0][1])
         if shift <= FAR_FIELD_SHIFT:
@@ -1945,8 +1949,8 @@ class BatchStart:
             return first
         got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
                                 f"pre-trigger's offsets less the far field its window held (up to "
-                                f"{far_field_held(cff):.3g} noise deviations, "
-                                f"{far_field_held(cff, per_mean=True):.3g} of its mean's error), predicted from "
+                                f"{far[0]:.3g} noise deviations, "
+                                f"{far[1]:.3g} of its mean's error), predicted from "
                                 f"the fit before (the start moved by {np.sqrt(shift):.3g} of its std)"
                                 + (f"; {self.far_refused} earlier accepted attempt(s) refused: their refit moved "
                                    "the start but was not accepted" if self.far_refused else ""))
@@ -1981,8 +1985,9 @@ class BatchStart:
         # no pre-trigger measured the offsets (nor the data, before): unknowns of the solve
         est = offsets
         prior = np.full(nc, float(cfg.ukf.offset_prior)) if est else None
-        # the lowest-cost solve's state at end, accepted or not (the far-field refit's shift, "mean" rule)
-        lowest: list = [np.inf, None]
+        # the lowest-cost solve's state at end, accepted or not: the far-field refit's shift, which only
+        # the "mean" rule asks for (_far_field_refit), so formed only under it
+        lowest: list | None = [np.inf, None] if sc.far_refit == "mean" else None
         self._tried = None
 
         def solve(xs: np.ndarray) -> tuple | None:
@@ -2014,7 +2019,7 @@ class BatchStart:
                 use = mask & strong[:, None]
                 cost = trajectory_cost(ps, pch, x, lo, qa, qd, source, (z - off[None] / pch.noise, use))
             dof = int(use.sum()) - 12 - (int(np.sum(off_std > 0)) if est else 0)
-            if np.isfinite(cost) and cost < lowest[0]:
+            if lowest is not None and np.isfinite(cost) and cost < lowest[0]:
                 lowest[:] = [cost, x[end].copy()]
             ok = dof >= 1 and np.isfinite(cost) and cost <= chi2.ppf(START_PROB, dof)
             return (cost, dof, x, p, off, off_std, resp, ocov, run, use) if ok else None
@@ -2038,11 +2043,12 @@ class BatchStart:
                     best = got
         dt = float(shot.time[end + 1] - shot.time[end])
         if best is None:
-            if lowest[1] is not None:
+            if lowest is not None and lowest[1] is not None:
                 self._tried = transition(dt) @ lowest[1]
             return None
         cost, dof, x, p, off, off_std, resp, ocov, last, use = best
-        self._tried = transition(dt) @ x[end]
+        if lowest is not None:
+            self._tried = transition(dt) @ x[end]
         self.trajectory = (x, lo, end)
         red = cost / dof
         pe = p[end] * max(1.0, red)
