@@ -17,17 +17,24 @@ random doubles of every magnitude.  Non-finite numbers become ``null``, as
 the contract asks.  Magnitudes below 1e-280 or from 1e280 up (never a state,
 std, time or latency of a real record) are flagged and their line is left
 to ``json.dumps`` by the caller.
+
+The lines are stored eight bytes at a time as little-endian 64-bit words, so
+the module refuses to import on a big-endian host rather than write garbage.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 from fractions import Fraction
 
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
+
+if sys.byteorder != "little":
+    raise ImportError("magfilter.ndjson stores its lines as little-endian 64-bit words; this host is big-endian")
 
 _K0 = -300
 """Exponent of the first entry of the power-of-ten tables."""
