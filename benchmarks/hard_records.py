@@ -53,11 +53,11 @@ class _SharedFilter:
         self.mod, self.orig, self.key, self.value, self.hits = ukf, trajectory.filter_shot, None, None, 0
 
     def __enter__(self) -> _SharedFilter:
-        def shared(shot, cfg, progress=False, ch=None, ch_info=None):
+        def shared(shot, cfg, progress=False, ch=None, ch_info=None, consider=False):
             # run_method decides the channels (and first-pass offsets) the same way for the same shot and config
-            key = (id(shot), repr(cfg))
+            key = (id(shot), repr(cfg), consider)   # (consider: the start's sensitivity in the run)
             if key != self.key:
-                self.key, self.value = key, self.orig(shot, cfg, progress, ch, ch_info)
+                self.key, self.value = key, self.orig(shot, cfg, progress, ch, ch_info, consider)
             else:
                 self.hits += 1
             return self.value

@@ -93,10 +93,10 @@ class Capture:
         self.mods, self.orig, self.key, self.value = (trajectory, ukf), trajectory.filter_shot, None, None
 
     def __enter__(self) -> Capture:
-        def shared(shot, cfg, progress=False, ch=None, ch_info=None):
-            key = (id(shot), repr(cfg))
+        def shared(shot, cfg, progress=False, ch=None, ch_info=None, consider=False):
+            key = (id(shot), repr(cfg), consider)   # (consider: the start's sensitivity in the run)
             if key != self.key:
-                self.key, self.value = key, self.orig(shot, cfg, progress, ch, ch_info)
+                self.key, self.value = key, self.orig(shot, cfg, progress, ch, ch_info, consider)
             return self.value
 
         for m in self.mods:

@@ -96,13 +96,18 @@ def test_the_consider_term_starts_from_the_batch_start_s_own_offsets_error():
     before: from none): the states are the same to the bit, the position
     covariance at the start wider by the start's own part (later the two
     parts of the sensitivity may also cancel: the difference need not be
-    positive semi-definite); ``auto_consider_start`` says which rule ran."""
+    positive semi-definite); ``auto_consider_start`` says which rule ran.
+    A run that publishes no consider term (``consider`` False: rts's, the
+    graph's) neither makes the window's pass nor says it."""
     shot, cfg = _shot(), load_config()
-    run = trajectory.filter_shot(shot, cfg)[0]
+    run = trajectory.filter_shot(shot, cfg, consider=True)[0]
     assert run.info.get("init_source") == "batch" and run.start_sensitivity is not None
     assert "init_offsets_sensitivity" not in run.info
+    bare = trajectory.filter_shot(shot, cfg)[0]
+    assert bare.start_sensitivity is None and "auto_consider_start" not in bare.info
+    assert "init_offsets_sensitivity" not in bare.info
     zero = load_config(overrides={"ukf": {"consider_start": "zero"}})
-    assert trajectory.filter_shot(shot, zero)[0].start_sensitivity is None
+    assert trajectory.filter_shot(shot, zero, consider=True)[0].start_sensitivity is None
     for m in ("fixedlag", "ukf"):
         a, b = run_method(shot, m, zero), run_method(shot, m, cfg)
         assert np.array_equal(a.state, b.state, equal_nan=True) and np.array_equal(a.valid, b.valid)

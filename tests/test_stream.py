@@ -64,17 +64,22 @@ def test_streamed_estimates_equal_the_filter_kernel_from_the_trackers_start(shot
     pass of the filter kernel from the Tracker's own seed (1e-9 of the std);
     its covariances carry the pre-trigger offsets' error with ``[ukf]
     consider_offsets = "all"``, not by default (``"auto"`` is ``"start"`` in a
-    stream).  (The term from none at the start, ``[ukf] consider_start =
-    "zero"``, as the reference recursion here: the start's own part is
-    tests/test_offsets_consider.py's.)"""
+    stream).  The term starts from the batch start's own sensitivity to
+    the offsets it was fitted about as exact (``[ukf] consider_start =
+    "window"``, the default: ``Tracker.start_sensitivity``, seeding the
+    reference recursion here), worked out only where the term is published
+    (``"auto"``: none)."""
     shot, path = shot_file
     conf = tmp_path / "consider.toml"
-    conf.write_text(f'[ukf]\nconsider_offsets = "{consider}"\nconsider_start = "zero"\n')
+    conf.write_text(f'[ukf]\nconsider_offsets = "{consider}"\n')
     out = run_cli("stream", path, "--publish", "-", "--config", str(conf))
     final = last_by_time(messages(out.stdout))
-    ref = Tracker(shot.coils, load_config(overrides={"ukf": {"consider_start": "zero"}}), noise_std=shot.noise_std)
+    ref = Tracker(shot.coils, load_config(overrides={"ukf": {"consider_offsets": consider}}),
+                  noise_std=shot.noise_std)
     for t, v in zip(shot.time, shot.voltage):
         ref.step(t, v)
+    assert (ref.start_sensitivity is not None) == (consider == "all")
+    assert ("auto_consider_start" in ref.start_info) == (consider == "all")
     cfg, u = ref.cfg, ref.cfg.ukf
     run = run_filter(shot, cfg.model.q_accel, cfg.model.q_dipole, ref.init, ref._ch,
                      u.alpha, u.beta, u.kappa, u.gate)
@@ -83,7 +88,7 @@ def test_streamed_estimates_equal_the_filter_kernel_from_the_trackers_start(shot
     x = np.array([final[shot.time[k]]["state"] for k in ks])
     s = np.array([final[shot.time[k]]["std"] for k in ks])
     # with [ukf] consider_offsets = "all" the published covariances carry the pre-trigger offsets' error
-    sens, sig2 = consider_path(run, shot, ref._ch, float(cfg.model.model_error))
+    sens, sig2 = consider_path(run, shot, ref._ch, float(cfg.model.model_error), start=ref.start_sensitivity)
     assert np.any(sens[-1] != 0)
     sk = sens[np.asarray(ks) - run.k0] * (consider == "all")
     sd = np.sqrt(np.einsum("nii->ni", run.p[ks] + np.einsum("nic,c,njc->nij", sk, sig2, sk)))

@@ -241,8 +241,10 @@ class FilterRun:
     :class:`magfilter.mechanics.Chain`, needs them apart).
     ``start_sensitivity`` (12, C): the batch start's sensitivity to the
     offsets it was fitted about, taken as exact (whitened by the channels'
-    noise without the offsets' std; ``init_offsets_sensitivity`` of
-    :class:`~.trajectory.BatchStart`), where the run started from it.
+    noise without the offsets' std; :func:`~.trajectory.consider_start`),
+    where the run started from it and publishes the consider term
+    (``filter_shot(..., consider=True)``: fixedlag, the whole-record ukf
+    path; not rts, the graph).
     """
 
     x: np.ndarray

@@ -2011,7 +2011,7 @@ def fixed_lag(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info:
     """
     gc = cfg.graph
     if gc.fixedlag_solver == "filter":
-        run, qa, qd, ch = trajectory.filter_shot(shot, cfg, progress, ch, ch_info)
+        run, qa, qd, ch = trajectory.filter_shot(shot, cfg, progress, ch, ch_info, consider=True)
         lag_n = int(round(float(gc.lag) / float(np.median(np.diff(shot.time)))))
         # the offsets' error, which the filter takes as exact, in the smoothed covariances
         cons = kalman.consider_path(run, shot, ch.with_offset_noise(), float(cfg.model.model_error))

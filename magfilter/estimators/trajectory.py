@@ -1600,8 +1600,9 @@ CONSIDER_START_SAID = {
     "none": ("the offsets' consider term starts from none at the batch start (its window's sensitivity to them was "
              "not finite)"),
 }
-"""``auto_consider_start``'s words (:meth:`BatchStart._solve_at`, a start
-fitted about offsets with a std taken as exact)."""
+"""``auto_consider_start``'s words (:func:`consider_start`, a start fitted
+about offsets with a std taken as exact, where the run publishes the
+offsets' consider term)."""
 
 FAR_REFIT_SAID = {
     "mean": ("the start is refitted about the pre-trigger's offsets less the far field its window held where that "
@@ -1748,8 +1749,10 @@ class BatchStart:
             ``k0 = end + 1`` and the prior there; info: ``init_sample``,
             ``init_source`` ("batch"), ``init_window_first``, ``init_chi2``
             (reduced chi-square), ``init_position_std_m``, and
-            ``auto_start_cap`` if the attempt cap acted in this search.  None
-            when not accepted (or skipped by the cap).
+            ``auto_start_cap`` if the attempt cap acted in this search, and
+            ``init_offsets_sensitivity`` (not a track attr: the pass
+            :func:`consider_start` makes) where the fit took offsets with a
+            std as exact.  None when not accepted (or skipped by the cap).
         """
         from .fluxfit import grown_box
 
@@ -1999,14 +2002,15 @@ class BatchStart:
                              + (f"; the {int(np.sum(off_std > 0))} coils' DC offsets unknowns of the fit, no "
                                 "pre-trigger measured them)" if est else ")")}
         if not est and pch.offset_std is not None:
-            # the fit took the offsets in force as exact: its error through them, which the filters'
-            # consider term starts from (kalman.consider_path; the start's covariance lacks it)
-            sens = (window_offsets_sensitivity(ps, pch, x, lo, use, qa, qd, cfg, source)
-                    if cfg.ukf.consider_start == "window" else None)
-            if sens is not None:
-                info["init_offsets_sensitivity"] = f @ sens
-            info["auto_consider_start"] = CONSIDER_START_SAID["window" if sens is not None else
-                                                              "zero" if cfg.ukf.consider_start == "zero" else "none"]
+            # the fit took the offsets in force as exact: its error through them, which a published
+            # consider term starts from (kalman.consider_path; the start's covariance lacks it).  Handed on
+            # as the pass to make (consider_start), made only by a run that publishes the term: not by rts's
+            # or the graph's, nor for a far-field refit's solves that are not kept
+            def window() -> np.ndarray | None:
+                sens = window_offsets_sensitivity(ps, pch, x, lo, use, qa, qd, cfg, source)
+                return None if sens is None else f @ sens
+
+            info["init_offsets_sensitivity"] = window
         if est:
             # their std scaled as the state's covariance is
             # and the start's error through them (dx/du, whitened offsets), carried to the first sample
@@ -2016,6 +2020,30 @@ class BatchStart:
                          "init_offsets_response": f @ resp,
                          "init_offsets_cov": ocov * max(1.0, red)})
         return (m, x0, 0.5 * (p0 + p0.T)), info
+
+
+def consider_start(window, cfg: Config) -> tuple[np.ndarray | None, str]:
+    """Where a run publishes the offsets' consider term from a batch start
+    fitted about offsets taken as exact (the start info's
+    ``init_offsets_sensitivity``, ``window``: the pass that gives its
+    sensitivity to them, :meth:`BatchStart._solve_at`): that sensitivity
+    ((12, C), SI state per volt, at the start's sample; None under ``[ukf]
+    consider_start = "zero"`` or where it is not finite) and the
+    ``auto_consider_start`` words (:data:`CONSIDER_START_SAID`).  Only
+    fixedlag, the whole-record ukf path and the :class:`~.ukf.Tracker`
+    (with a consider term in force) call it: the pass is not made for a run
+    whose covariances leave the term out (rts, the graph).
+
+    Parameters
+    ----------
+    window : callable
+        ``window()`` -> (12, C) array or None.
+    cfg : Config
+    """
+    if cfg.ukf.consider_start == "zero":
+        return None, CONSIDER_START_SAID["zero"]
+    sens = window()
+    return sens, CONSIDER_START_SAID["window" if sens is not None else "none"]
 
 
 def window_offsets_sensitivity(shot: Shot, ch, x: np.ndarray, lo: int, used: np.ndarray, q_accel: float,
@@ -2167,8 +2195,8 @@ def far_field_said(ch) -> str:
             f"std)")
 
 
-def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None
-                ) -> tuple[FilterRun, float, float, object]:
+def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_info: dict | None = None,
+                consider: bool = False) -> tuple[FilterRun, float, float, object]:
     """Initialise (:func:`start_state`: the batch start as soon as the data
     determine the state, else the pointwise seed), optionally estimate q,
     and run the filter.
@@ -2194,12 +2222,21 @@ def filter_shot(shot: Shot, cfg: Config, progress: bool = False, ch=None, ch_inf
     :meth:`~magfilter.preprocess.Channels.with_offset_noise` (their std in
     each channel's noise; ``auto_offset_noise`` says so).
 
+    ``consider``: the caller publishes the offsets' consider term
+    (fixedlag, the whole-record ukf path): a batch start fitted about
+    offsets taken as exact then hands its own sensitivity to them to the
+    run (``start_sensitivity``, :func:`consider_start`; ``auto_consider_start``
+    says which rule ran); else (rts, the graph) it is not worked out.
+
     Returns the run, the q values used, and the channel analysis (without
     the offsets' std in its noise).
     """
     ch = channels_of(shot, cfg) if ch is None else ch
     k0, x0, p0, info, lead = start_state(shot, ch, cfg, source_model(shot, cfg)[0])
-    sens0 = info.pop("init_offsets_sensitivity", None)   # (the run's, not a track attr)
+    start_pass = info.pop("init_offsets_sensitivity", None)   # (the pass to make, not a track attr)
+    sens0 = None
+    if consider and start_pass is not None:
+        sens0, info["auto_consider_start"] = consider_start(start_pass, cfg)
     info.update(ch_info or {})
     source, sinfo = source_model(shot, cfg, x0[:3], x0[3:6])
     info.update(sinfo)

@@ -134,6 +134,7 @@ from .trajectory import (
     RECOVER_PROB,
     BatchStart,
     after_signal,
+    consider_start,
     divergence_flags,
     extend_backward,
     far_field_said,
@@ -276,7 +277,9 @@ def track(shot: Shot, config: Config | dict | None = None, progress: bool = Fals
         run, tracker = causal_run(shot, cfg)
         qa, qd, ch = float(cfg.model.q_accel), float(cfg.model.q_dipole), tracker._ch
     else:
-        run, qa, qd, ch = filter_shot(shot, cfg, progress, ch, ch_info)
+        # (the batch start's part of the consider term only where the track publishes the term)
+        run, qa, qd, ch = filter_shot(shot, cfg, progress, ch, ch_info,
+                                      consider=method == "ukf" and cfg.ukf.consider_offsets != "start")
         if method == "rts":
             walk = cfg.ukf.q_dipole_select in ("auto", "slowing")
             qinfo = {"auto_q_dipole": f"{qd:.3g} A^2 m^4/s^3 (q_dipole_select = {cfg.ukf.q_dipole_select}"
@@ -1027,6 +1030,12 @@ class Tracker:
     start_checks : list of (int, dict)
         Each checked start's sample and the check's figures (a causal
         check's: the latest look's, :meth:`~.offset_states.CausalStartCheck.figures`).
+    start_sensitivity : (12, C) array or None
+        The latest start's sensitivity to the offsets it was fitted about as
+        exact (SI state per volt), which the consider term starts from
+        (:func:`~.trajectory.consider_start`; as :class:`FilterRun`'s); None
+        where no consider term is in force, the start estimated its offsets,
+        or ``[ukf] consider_start = "zero"``.
     """
 
     def __init__(self, coils, config: Config | dict | None = None, noise_std: np.ndarray | None = None,
@@ -1066,6 +1075,7 @@ class Tracker:
         self._cold: tuple[tuple, dict] | None = None  # a re-seed's pointwise cold fits, by sample (initial_state)
         self.start_info: dict = {}               # what the latest start decided (track attrs)
         self._cons: list | None = None           # the start's offsets' consider term (_consider)
+        self.start_sensitivity: np.ndarray | None = None
         # the step's consider arguments where no term is in force (zero-size, unused): made once, not
         # on every sample
         self._no_cons = (np.zeros((12, 0)), np.zeros(0), False)
@@ -1401,7 +1411,8 @@ class Tracker:
         index); returns the backlog's estimates, from the start's first
         sample to the last one held, as arrays."""
         self.init = (int(init[0]) + base, init[1], init[2])
-        sens0 = self.start_info.pop("init_offsets_sensitivity", None)     # (per volt; not a track attr)
+        start_pass = self.start_info.pop("init_offsets_sensitivity", None)     # (not a track attr)
+        self.start_sensitivity = None
         from ..preprocess import FAR_FIELD_HELD, far_field_held, far_field_offsets
 
         # the filter takes the offsets as exact: less the far field in the pre-trigger (or the batch
@@ -1448,9 +1459,12 @@ class Tracker:
             if "init_offsets_response" in self.start_info:
                 # the start's own error through the offsets (its covariance has that part too: left in)
                 s0 = self.start_info["init_offsets_response"] * (fch.noise / ch.noise)[None]
-            elif sens0 is not None:
-                # a start fitted about offsets taken as exact: its error through them ([ukf] consider_start)
-                s0 = sens0 * fch.noise[None]
+            elif start_pass is not None and not aug:
+                # a start fitted about offsets taken as exact: its error through them ([ukf] consider_start),
+                # worked out only here, where the published covariances carry the term
+                self.start_sensitivity, self.start_info["auto_consider_start"] = consider_start(start_pass, self.cfg)
+                if self.start_sensitivity is not None:
+                    s0 = self.start_sensitivity * fch.noise[None]
             self._cons = [np.nan, np.array(s0, dtype=float),
                           np.ascontiguousarray((fch.offset_std / fch.noise) ** 2, dtype=float),
                           measurement_params(self.coils.position, self.coils.axis, self.coils.sensitivity / fch.noise),
