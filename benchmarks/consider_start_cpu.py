@@ -75,19 +75,20 @@ def main() -> None:
           f"{shot.sample_rate / 1e3:g} kHz {shot.n_samples} samples, noise {args.noise:g}, seed {args.seed}, "
           f"[ukf] consider_offsets = {args.consider}; pairs alternated in one process (first pair warms up)")
     print("| pair | rule | start sample | start step ms | window pass ms (calls) | states = other rule's | "
-          "std ratio median (window/zero) | auto_consider_start |")
+          "position std ratio window/zero: median (at the start, max) | auto_consider_start |")
     print("|---|---|---|---|---|---|---|---|")
     rows: dict[str, list] = {"zero": [], "window": []}
     for i in range(args.pairs):
         order = ("zero", "window") if i % 2 == 0 else ("window", "zero")
         got = {m: run(shot, m, args.consider) for m in order}
         same = np.array_equal(got["zero"]["x"], got["window"]["x"], equal_nan=True)
-        ratio = float(np.nanmedian(got["window"]["s"][:, :3] / got["zero"]["s"][:, :3]))
+        r = got["window"]["s"][:, :3] / got["zero"]["s"][:, :3]
+        ratio = f"{float(np.nanmedian(r)):.4f} ({float(np.nanmax(r[0])):.3f} at the start, {float(np.nanmax(r)):.3f} max)"
         for m in order:
             g = got[m]
             rows[m].append(g)
             print(f"| {i} | {m} | {g['k0']} | {g['start_s'] * 1e3:.1f} | {g['pass_s'] * 1e3:.2f} ({g['calls']}) | "
-                  f"{same} | {ratio:.4f} | {g['said'][:60]} |")
+                  f"{same} | {ratio} | {g['said'][:60]} |")
     for m in ("zero", "window"):
         st = [g["start_s"] * 1e3 for g in rows[m][1:]]
         ps = [g["pass_s"] * 1e3 for g in rows[m][1:]]

@@ -7,8 +7,9 @@
 The shots: sand_target at 0.1 % (the tests' ``sand_shot``) and
 straight_yaw at 1 %, seed 1 (tests/test_stream.py's).  Per shot and
 method: whether the states, covariances and valid flags are identical
-(``np.array_equal``, NaN equal), the largest relative covariance change
-where not, and the info keys added, removed or changed.
+(``np.array_equal``, NaN equal), the largest covariance change where not
+(in the scale of the entry's stds, ``|dP_ij| / sqrt(P_ii P_jj)``), and the
+info keys added, removed or changed (timings, ``*_seconds``, left out).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ def compare(a: str, b: str, labels: list[str]) -> None:
     fa, fb = np.load(a), np.load(b)
     la, lb = labels if len(labels) == 2 else (str(fa["commit"]), str(fb["commit"]))
     print(f"# track_identity_methods.py: {la} against {lb}")
-    print("| shot | method | states | covariances (largest relative change) | valid | info keys added / removed / "
+    print("| shot | method | states | covariances (largest change / std scale) | valid | info keys added / removed / "
           "changed |")
     print("|---|---|---|---|---|---|")
     for key in sorted({k.rsplit("|", 1)[0] for k in fa.files if k != "commit"}):
@@ -53,10 +54,12 @@ def compare(a: str, b: str, labels: list[str]) -> None:
         same = [np.array_equal(fa[f"{key}|{f}"], fb[f"{key}|{f}"], equal_nan=True) for f in ("state", "cov", "valid")]
         ca, cb = fa[key + "|cov"], fb[key + "|cov"]
         with np.errstate(all="ignore"):
-            rel = np.nanmax(np.abs(cb - ca) / np.maximum(np.abs(ca), 1e-300)) if not same[1] else 0.0
+            # the change in the scale of the entry's stds (sqrt(P_ii P_jj))
+            d = np.sqrt(np.abs(np.einsum("nii->ni", ca)))
+            rel = np.nanmax(np.abs(cb - ca) / (d[:, :, None] * d[:, None, :])) if not same[1] else 0.0
         ia, ib = (dict(ast.literal_eval(str(f[key + "|info"]))) for f in (fa, fb))
         added, removed = sorted(set(ib) - set(ia)), sorted(set(ia) - set(ib))
-        changed = sorted(k for k in set(ia) & set(ib) if ia[k] != ib[k])
+        changed = sorted(k for k in set(ia) & set(ib) if ia[k] != ib[k] and not k.endswith("_seconds"))
         shot, noise, method = key.split("|")
         print(f"| {shot} {noise} | {method} | {same[0]} | {same[1]}{'' if same[1] else f' ({rel:.3g})'} | {same[2]} | "
               f"{', '.join(added) or '-'} / {', '.join(removed) or '-'} / {', '.join(changed) or '-'} |")
