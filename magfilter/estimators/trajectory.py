@@ -9,6 +9,8 @@ Built on :mod:`magfilter.estimators.kalman`; used by :mod:`magfilter.estimators.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from scipy.stats import chi2
 
@@ -2022,7 +2024,7 @@ class BatchStart:
         return (m, x0, 0.5 * (p0 + p0.T)), info
 
 
-def consider_start(window, cfg: Config) -> tuple[np.ndarray | None, str]:
+def consider_start(window: Callable[[], np.ndarray | None], cfg: Config) -> tuple[np.ndarray | None, str]:
     """Where a run publishes the offsets' consider term from a batch start
     fitted about offsets taken as exact (the start info's
     ``init_offsets_sensitivity``, ``window``: the pass that gives its
