@@ -925,13 +925,36 @@ def consider_path(run: FilterRun, shot: Shot, fch, model_error: float, start: np
 def sensitivity_path(run: FilterRun, shot: Shot, noise: np.ndarray, used: np.ndarray, xl: np.ndarray,
                      sig2: np.ndarray, model_error: float, start: np.ndarray | None = None,
                      source: Measurement | None = None) -> np.ndarray:
-    """(M, 12, C): the consider sensitivity of ``run``'s posteriors from
-    ``run.k0`` on (M samples), per offset whitened by ``noise`` (C,), the
-    updates' channels ``used`` (M, C) and Jacobians at ``xl`` (M, 12, SI),
-    from ``start`` (12, C; zero where None) at ``k0``, with ``source``'s
-    Jacobian (None: the point dipole's) (:func:`consider_path`,
-    :func:`offsets_sensitivity`; ``sig2`` (C,) the whitened variances, for
-    the kernel only: the run's own covariances are not changed)."""
+    """The consider sensitivity of ``run``'s posteriors from ``run.k0`` on
+    (M samples) to the offsets (:func:`consider_path`,
+    :func:`offsets_sensitivity`); the run's own covariances are not changed.
+
+    Parameters
+    ----------
+    run : FilterRun
+        The filter pass (its ``k0`` and posterior covariances ``p``).
+    shot : Shot
+        The shot (its times and coils).
+    noise : (C,) array
+        The channels' noise (V) the offsets are whitened by.
+    used : (M, C) bool array
+        The channels each update used.
+    xl : (M, 12) array
+        The states (SI) the updates' Jacobians are taken at.
+    sig2 : (C,) array
+        The whitened variances, for the kernel only.
+    model_error : float
+        ``[model] model_error``.
+    start : (12, C) array, optional
+        The sensitivity at ``k0`` (SI state per whitened offset); zero where None.
+    source : Measurement, optional
+        The source model whose Jacobian is used (None: the point dipole's).
+
+    Returns
+    -------
+    (M, 12, C) array
+        The sensitivity at each sample from ``k0``, SI state per whitened offset.
+    """
     ks = np.arange(run.k0, run.k0 + used.shape[0])
     c = len(shot.coils)
     if source is None:

@@ -1659,7 +1659,18 @@ start and on the whole-record scan's."""
 def quiet_offsets(ch) -> bool:
     """Whether ``ch``'s offsets in force are a quiet pre-trigger's mean, taken as exact (where no fit about
     them is consistent, the causal start may fit them from the record's first sample: ``[seed]
-    start_offsets = "record"``, :meth:`BatchStart.attempt`)."""
+    start_offsets = "record"``, :meth:`BatchStart.attempt`).
+
+    Parameters
+    ----------
+    ch : Channels
+        The channels (:func:`magfilter.preprocess.analyse_channels`).
+
+    Returns
+    -------
+    bool
+        True where the offsets are the pre-trigger's mean, taken as exact.
+    """
     return ch.offset_kind == "pretrigger" and bool(ch.offsets_exact)
 
 
@@ -2137,7 +2148,32 @@ def window_offsets_sensitivity(shot: Shot, ch, x: np.ndarray, lo: int, used: np.
     linearisation the recursion and the pass agree (the fit's last pass was
     linearised about the trajectory before it, and with a diffuse prior a
     gain from one linearisation and a Jacobian from another do not cancel:
-    complex_manoeuvre far 0.1 % s0, a position std 1e8 times the fit's)."""
+    complex_manoeuvre far 0.1 % s0, a position std 1e8 times the fit's).
+
+    Parameters
+    ----------
+    shot : Shot
+        The shot the window is taken from (its last sample the window's last).
+    ch : Channels
+        The channels in force (the offsets the fit took as exact).
+    x : (N, 12) array
+        The window solution (SI), finite from ``lo`` on.
+    lo : int
+        The window's first sample.
+    used : (N, C) bool array
+        The channels the fit used at each sample.
+    q_accel, q_dipole : float
+        The process noise of the fit.
+    cfg : Config
+        The configuration (the filter's options, ``[model] model_error``).
+    source : Measurement or None
+        The source model (None: the point dipole).
+
+    Returns
+    -------
+    (12, C) array or None
+        SI state per volt at the window's last sample; None where the pass is not finite.
+    """
     from ..bounds import DIFFUSE
 
     xw = np.asarray(x, float)
