@@ -34,7 +34,6 @@ from stream import shot_at
 
 T: dict = defaultdict(float)        # part -> CPU s
 N: dict = defaultdict(int)          # part -> calls
-DEPTH = [0]
 TRIES: list = []                    # tries: (samples held, cpu, of it the channel analysis, attempts, started)
 LOG: list = []                      # attempts: (end sample, solves, passes, guesses, window, accepted, cpu)
 
@@ -85,23 +84,26 @@ def instrument() -> None:
         return wrapper
 
     trajectory.BatchStart.attempt = before_attempt(trajectory.BatchStart.attempt)
-    timed(trajectory.BatchStart, "_solve_at", "BatchStart._solve_at")
-    timed(trajectory.BatchStart, "_far_field_refit", "far-field refit")
-    timed(trajectory, "trajectory_smooth", "trajectory_smooth (the solves)")
-    timed(trajectory, "rts_smooth", "passes (rts_smooth in trajectory_smooth)")
-    timed(trajectory, "run_filter", "run_filter in trajectory_smooth")
-    timed(trajectory, "trajectory_cost", "trajectory_cost")
-    timed(trajectory, "window_gains", "window_gains (accepted)")
-    timed(seed.LineGuesses, "__call__", "line guesses (generator build)")
-    timed(seed.LineGuesses, "_fit", "line guesses: pointwise fits")
-    timed(fluxfit, "flux_problem", "flux_problem")
-    timed(fluxfit, "grown_box", "grown_box")
-    timed(fluxfit, "determined_samples", "determined_samples (pointwise check)")
-    timed(ukf, "analyse_channels", "analyse_channels (channel analysis)")
-    timed(ukf, "initial_state", "initial_state (pointwise seed)")
-    timed(ukf, "consider_start", "consider_start (window pass)")
-    timed(ukf, "passed_peak", "passed_peak")
-    timed(health, "polarity_check", "polarity_check (health)")
+    for owner, name, part in (
+        (trajectory.BatchStart, "_solve_at", "BatchStart._solve_at"),
+        (trajectory.BatchStart, "_far_field_refit", "far-field refit"),
+        (trajectory, "trajectory_smooth", "trajectory_smooth (the solves)"),
+        (trajectory, "rts_smooth", "passes (rts_smooth in trajectory_smooth)"),
+        (trajectory, "run_filter", "run_filter in trajectory_smooth"),
+        (trajectory, "trajectory_cost", "trajectory_cost"),
+        (trajectory, "window_gains", "window_gains (accepted)"),
+        (seed.LineGuesses, "__call__", "line guesses (generator build)"),
+        (seed.LineGuesses, "_fit", "line guesses: pointwise fits"),
+        (fluxfit, "flux_problem", "flux_problem"),
+        (fluxfit, "grown_box", "grown_box"),
+        (fluxfit, "determined_samples", "determined_samples (pointwise check)"),
+        (ukf, "analyse_channels", "analyse_channels (channel analysis)"),
+        (ukf, "initial_state", "initial_state (pointwise seed)"),
+        (ukf, "consider_start", "consider_start (window pass)"),
+        (ukf, "passed_peak", "passed_peak"),
+        (health, "polarity_check", "polarity_check (health)"),
+    ):
+        timed(owner, name, part)
     ffo = pre.far_field_offsets
 
     def far_field(*a, **k):
