@@ -18,7 +18,7 @@ where cheap, a few what-ifs on the same shot, each a config override of a
 fresh Tracker, run after the steady pass (not defaults; only to size what a
 change could save).
 
-Usage: python benchmarks/start_cost.py [--out benchmarks/results/start_cost.txt] [--whatif]
+Usage: python benchmarks/start_cost.py [--out benchmarks/results/start_cost.txt] [--whatif] [--voltages]
 """
 
 from __future__ import annotations
@@ -293,12 +293,39 @@ def single_attempts(shot) -> list[str]:
     return out + [""]
 
 
+def voltage_calls(shot) -> list[str]:
+    """CPU of one compiled dipole-voltage call (``coil_voltages_compiled``,
+    what ``far_field_offsets``' window prediction makes 25 times for its
+    central-difference Jacobian) on 200 samples and on 25 x 200 at once:
+    whether batching the 25 calls could save anything."""
+    from magfilter.physics import coil_voltages_compiled
+
+    co = shot.coils
+    out = ["### the compiled dipole voltages: one 200-sample window vs 25 at once (200 calls each)", "",
+           "| samples a call | CPU a call (ms) |", "|---|---|"]
+    for n in (200, 25 * 200):
+        st = np.zeros((n, 12))
+        st[:, 0], st[:, 2], st[:, 3], st[:, 8] = 0.5, 1.0, -100.0, 1.0
+        coil_voltages_compiled(st, co.position, co.axis, co.sensitivity)
+        c0 = time.process_time()
+        for _ in range(200):
+            coil_voltages_compiled(st, co.position, co.axis, co.sensitivity)
+        out.append(f"| {n} | {(time.process_time() - c0) / 200 * 1e3:.3f} |")
+    return out + [f"(load {os.getloadavg()[0]:.1f} after)", ""]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=None)
     ap.add_argument("--whatif", action="store_true", help="also a few config what-ifs (not defaults)")
+    ap.add_argument("--voltages", action="store_true", help="only the compiled voltages' cost a call")
     args = ap.parse_args()
     shot = shot_at(100e3)
+    if args.voltages:
+        print("\n".join([f"# start_cost.py --voltages, commit {provenance_commit()}, "
+                         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load {os.getloadavg()[0]:.1f}", ""]
+                        + voltage_calls(shot)))
+        return
     instrument()
     lines = [f"# start_cost.py, commit {provenance_commit()}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
              f"load {os.getloadavg()[0]:.1f}", ""]
