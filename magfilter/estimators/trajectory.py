@@ -1917,12 +1917,10 @@ class BatchStart:
 
         mean = self.cfg.seed.far_refit == "mean"
         cff = far_field_offsets(shot, ch, got[0][0], got[0][1])
-        # the far field held, in one sample's noise and in the window mean's error (once per channels)
-        far = (far_field_held(cff), far_field_held(cff, per_mean=True))
-        held = self.offsets and far[0] > FAR_FIELD_HELD
-        if not held and (not mean or far[1] <= 1.0):
+        held = self.offsets and far_field_held(cff) > FAR_FIELD_HELD
+        if not held and (not mean or far_field_held(cff, per_mean=True) <= 1.0):
             return got
-        first, kept, cff0 = got, (self.trajectory, self.lead), cff
+        first, kept = got, (self.trajectory, self.lead)
 
         def shift_of(x0: np.ndarray) -> float:
             """The squared Mahalanobis distance of ``x0``'s position from the first fit's, in its covariance."""
@@ -1952,12 +1950,10 @@ class BatchStart:
                 break
         if not refits:
             return got
-        if cff is not cff0:              # the last refit's channels
-            far = (far_field_held(cff), far_field_held(cff, per_mean=True))
         if held:
             got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
                                     f"pre-trigger's offsets less the far field its window held (up to "
-                                    f"{far[0]:.3g} noise deviations), predicted from the fit before")
+                                    f"{far_field_held(cff):.3g} noise deviations), predicted from the fit before")
             return got
         shift = shift_of(got[0][1])
         if shift <= FAR_FIELD_SHIFT:
@@ -1965,8 +1961,8 @@ class BatchStart:
             return first
         got[1]["auto_init"] += (f"; fitted {refits} time(s) more about the {int(ch.n_pretrigger)}-sample "
                                 f"pre-trigger's offsets less the far field its window held (up to "
-                                f"{far[0]:.3g} noise deviations, "
-                                f"{far[1]:.3g} of its mean's error), predicted from "
+                                f"{far_field_held(cff):.3g} noise deviations, "
+                                f"{far_field_held(cff, per_mean=True):.3g} of its mean's error), predicted from "
                                 f"the fit before (the start moved by {np.sqrt(shift):.3g} of its std)"
                                 + (f"; {self.far_refused} earlier accepted attempt(s) refused: their refit moved "
                                    "the start but was not accepted" if self.far_refused else ""))
